@@ -1,0 +1,35 @@
+"""Errors that reach a person: each carries one clear message and maps to an exit status."""
+
+from __future__ import annotations
+
+
+class LabfluxError(Exception):
+    """Base of labflux's own errors."""
+
+
+class UserError(LabfluxError):
+    """Bad input from a person (a file, a field, a value): exit status 2, no traceback."""
+
+    exit_status = 2
+
+
+class EnvelopeError(UserError):
+    """A set-point outside the rig's safety envelope (stroke, frequency, Γ, D/d)."""
+
+
+class RigFault(LabfluxError):
+    """An instrument or the rig failed during a run: the run stops safely (exit status 3)."""
+
+    exit_status = 3
+
+
+class BalanceOverload(RigFault):
+    """The balance reads above its capacity (MT-SICS ``S +``)."""
+
+
+class BalanceUnderload(RigFault):
+    """The balance reads below zero range (MT-SICS ``S -``, e.g. collector removed)."""
+
+
+class ShakerFault(RigFault):
+    """The shaker could not reach or hold its set-point, or a sensor failed."""

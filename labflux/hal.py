@@ -1,0 +1,182 @@
+"""The roles the planner and runner know: Balance, Shaker, Accelerometers, Clock, Rig.
+
+Nothing above this module imports a driver or the simulator. Readings are frozen
+dataclasses in SI units; times are seconds on the rig's own clock (virtual on the simulated
+rig, monotonic on hardware).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Iterator, Protocol, runtime_checkable
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class MassReading:
+    """One balance reading: rig time, mass on the pan (after tare), stability flag."""
+
+    t_s: float
+    mass_kg: float
+    stable: bool
+
+
+@dataclass(frozen=True)
+class MassBlock:
+    """Consecutive balance readings, as arrays of equal length (a chunk of a stream)."""
+
+    t_s: np.ndarray
+    mass_kg: np.ndarray
+    stable: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.t_s)
+
+
+@dataclass(frozen=True)
+class VibrationReading:
+    """The vessel's vibration as the two rim accelerometers see it.
+
+    ``gamma_a``/``gamma_b``: peak acceleration of the fundamental over g on each sensor;
+    ``phase_deg_b``: phase of sensor b relative to sensor a.
+    """
+
+    t_s: float
+    frequency_hz: float
+    gamma_a: float
+    gamma_b: float
+    phase_deg_b: float = 0.0
+
+    @property
+    def gamma_mean(self) -> float:
+        return 0.5 * (self.gamma_a + self.gamma_b)
+
+
+@dataclass(frozen=True)
+class SettleCriteria:
+    """When Γ counts as settled: both sensors within ``tolerance_db`` for ``hold_s``."""
+
+    tolerance_db: float = 0.1
+    hold_s: float = 1.0
+    timeout_s: float = 30.0
+    poll_s: float = 0.2
+
+
+@dataclass(frozen=True)
+class SettleReport:
+    """How the shaker reached its set-point."""
+
+    settled: bool
+    elapsed_s: float
+    gamma_a: float
+    gamma_b: float
+
+
+@runtime_checkable
+class Clock(Protocol):
+    def now(self) -> float:
+        """Seconds on the rig's clock."""
+
+    def sleep(self, duration_s: float) -> None:
+        """Let ``duration_s`` of rig time pass."""
+
+
+@runtime_checkable
+class Balance(Protocol):
+    rate_hz: float
+    capacity_kg: float
+    readability_kg: float
+
+    def read(self) -> MassReading:
+        """The current reading, stable or not."""
+
+    def tare(self) -> None:
+        """Tare now (not waiting for stability: grains keep landing)."""
+
+    def stream(self, duration_s: float, chunk_s: float = 1.0) -> Iterator[MassBlock]:
+        """Readings at ``rate_hz`` for ``duration_s``, yielded in chunks of about ``chunk_s``.
+
+        Raises ``BalanceOverload``/``BalanceUnderload`` or another ``RigFault``.
+        """
+
+
+@runtime_checkable
+class Accelerometers(Protocol):
+    def read(self) -> VibrationReading:
+        """Γ of the fundamental on both sensors now."""
+
+
+@runtime_checkable
+class Shaker(Protocol):
+    def drive(self, frequency_hz: float, gamma: float) -> None:
+        """Start (or retarget) closed-loop drive towards Γ at f; checks the envelope first."""
+
+    def wait_settled(self, criteria: SettleCriteria) -> SettleReport:
+        """Block until Γ is settled on both sensors; raises ``ShakerFault`` on timeout."""
+
+    def stop(self) -> None:
+        """Ramp the drive down to zero and switch the output off. Safe to call at any time."""
+
+    @property
+    def driven(self) -> bool:
+        """Whether the output is on."""
+
+
+@runtime_checkable
+class Operator(Protocol):
+    def perform(self, step: Any) -> None:
+        """Carry out an operator step (refill, empty the collector, change plate or grains).
+
+        On hardware: a prompt that waits for the person. On the simulated rig: done at once.
+        """
+
+
+class RigState(Protocol):
+    """What a backend keeps between repeats beyond the instruments (the SimWorld)."""
+
+    def seed_repeat(self, key: tuple[int, ...]) -> None: ...
+
+    def snapshot(self) -> dict: ...
+
+    def restore(self, state: dict) -> None: ...
+
+
+@dataclass
+class Rig:
+    """The instruments of one rig, bundled; ``backend`` is "sim" or "hardware".
+
+    ``state`` is the simulated world (reseeded per repeat, snapshotted for resume); hardware
+    rigs have none. ``closers`` are called by ``close`` after the shaker is stopped.
+    """
+
+    balance: Balance
+    shaker: Shaker
+    accelerometers: Accelerometers
+    clock: Clock
+    operator: Operator
+    backend: str
+    description: dict = field(default_factory=dict)
+    state: RigState | None = None
+    closers: list = field(default_factory=list)
+
+    def seed_repeat(self, key: tuple[int, ...]) -> None:
+        """Simulated rig: reseed all noise from ``key`` (seed, point, repeat). Hardware: no-op."""
+        if self.state is not None:
+            self.state.seed_repeat(key)
+
+    def snapshot(self) -> dict:
+        """State to restore on resume (simulated rig: the SimWorld). Hardware: empty."""
+        return self.state.snapshot() if self.state is not None else {}
+
+    def restore(self, state: dict) -> None:
+        if self.state is not None and state:
+            self.state.restore(state)
+
+    def close(self) -> None:
+        """Leave the rig safe: shaker stopped (ramped down, output off), then ports closed."""
+        try:
+            self.shaker.stop()
+        finally:
+            for close in self.closers:
+                close()

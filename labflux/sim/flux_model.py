@@ -1,0 +1,54 @@
+"""Flux models for the simulated rig: the mean flux of a bed in a given state.
+
+A model answers one question, the mean flux Φ [kg/s] through the hole for a setup, a drive
+and a bed depth; the SimWorld adds the noise (grain counting, repeat scatter). The continuum
+model is the paper's laws (``labflux.physics``); the DEM model (``labflux.sim.dem``) plugs in
+behind the same protocol.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+from labflux import physics
+
+
+@dataclass(frozen=True)
+class FlowState:
+    """What the flux depends on: the setup, the drive (f = 0 or Γ = 0: not vibrated), the bed."""
+
+    hole_diameter_m: float
+    grain_diameter_m: float
+    bulk_density_kg_m3: float
+    frequency_hz: float
+    gamma: float
+    bed_layers: float
+
+
+class FluxModel(Protocol):
+    name: str
+
+    def mean_flux_kg_s(self, state: FlowState) -> float:
+        """Mean flux [kg/s] in this state (0 when the hole cannot flow)."""
+
+
+@dataclass(frozen=True)
+class ContinuumFluxModel:
+    """Beverloo × the dilation law, extended (see ``physics.ContinuumParameters``)."""
+
+    params: physics.ContinuumParameters = physics.ContinuumParameters()
+    name: str = "continuum"
+
+    def mean_flux_kg_s(self, state: FlowState) -> float:
+        p = self.params
+        phi0 = physics.beverloo_flux_kg_s(
+            state.hole_diameter_m,
+            state.grain_diameter_m,
+            state.bulk_density_kg_m3,
+            p.beverloo_c,
+            p.beverloo_k,
+            p.g_m_s2,
+        )
+        ratio = physics.continuum_flux_ratio(state.frequency_hz, state.gamma, state.grain_diameter_m, p)
+        return phi0 * ratio * physics.bed_mass_factor(state.bed_layers, p)
