@@ -5,9 +5,7 @@ from __future__ import annotations
 import importlib
 
 #: Modules that add ``labflux bench`` subcommands through ``register(bench_subparsers)``.
-BENCH_MODULES = [
-    "labflux.bench_campaign",  # campaign, estimator
-]
+BENCH_MODULES: list[str] = []
 
 
 def register(sub) -> None:
