@@ -1,0 +1,54 @@
+"""``labflux simulate SCENE.toml``: run one DEM scene and print Φ ± error, grains, cost."""
+
+from __future__ import annotations
+
+import json
+
+
+def register(sub) -> None:
+    p = sub.add_parser("simulate", help="run a DEM scene file and print the flux with its error and cost")
+    p.add_argument("scene", help="scene file (TOML), e.g. protocols/scenes/liggghts_discharge.toml")
+    p.add_argument("--threads", type=int, default=None, help="numba threads (default: all cores)")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    p.add_argument("--no-cache", action="store_true", help="do not reuse a cached settled bed")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=_main)
+
+
+def _main(args) -> int:
+    import sys
+
+    from labflux.sim.dem.runner import run_scene
+    from labflux.sim.dem.scene import load_scene
+
+    scene = load_scene(args.scene)
+
+    def progress(eng, est):
+        if not args.quiet and not args.json:
+            print(f"  t = {eng.t:6.3f} s  counted {est.counted:6d}  rate {est.rate_per_s:8.1f} /s  "
+                  f"rel. error {100 * est.relative_error:6.2f} %  transient {est.transient_s:.2f} s", file=sys.stderr)
+
+    res = run_scene(scene, threads=args.threads, progress=progress, use_cache=not args.no_cache)
+    if args.json:
+        d = res.to_dict()
+        d["observables"] = {k: v for k, v in d["observables"].items() if k != "kinetic_energy_J"}
+        print(json.dumps(d))
+        return 0
+    print(f"scene {res.scene} [{res.scene_hash}]: {res.n_grains} grains, dt = {res.dt_s:.3g} s, threads = {res.threads}")
+    if res.vibration:
+        v = res.vibration
+        print(f"  drive: f = {v['frequency_hz']:.2f} Hz, A = {v['amplitude_m'] * 1e3:.3f} mm, Gamma = {v['gamma']:.2f}, "
+              f"v_max = {v['vmax_m_s']:.3f} m/s ({v['frame']} frame)")
+    print(f"  settled packing fraction {res.packing_fraction_settled:.3f}")
+    if res.grains_counted > 0:
+        rel = res.flux_err_kg_s / res.flux_kg_s
+        print(f"  Phi = {res.flux_kg_s * 1e3:.2f} +- {res.flux_err_kg_s * 1e3:.2f} g/s ({100 * rel:.1f} %), "
+              f"{res.grains_counted} grains counted in {res.window_s:.2f} s after a {res.transient_s:.2f} s transient")
+        if res.beverloo_kg_s > 0:
+            print(f"  Beverloo (C = 0.54, k = 1.3, rho_B from the settled bed): {res.beverloo_kg_s * 1e3:.2f} g/s, "
+                  f"ratio {res.flux_kg_s / res.beverloo_kg_s:.3f}")
+    else:
+        print("  no grains counted (closed floor or no flow)")
+    print(f"  cost: {res.wall_s:.1f} s wall, {res.steps} flow steps, "
+          f"{res.steps * res.n_grains / max(res.wall_s, 1e-9):.3g} particle-steps/s")
+    return 0

@@ -1,0 +1,521 @@
+"""Numba kernels of the DEM (float64, parallel over ``numba.get_num_threads()`` threads).
+
+Data layout: per-grain arrays of shape (N, 3) or (N,); a half neighbour list (pair (i, j) with
+i < j is stored in row i of ``nbr``), with the tangential displacement of each pair in
+``hist`` beside it. Pair forces are accumulated thread-privately: thread t owns the rows
+``chunk(t)`` of the list and writes both partners' forces into its own buffer ``fbuf[t]``;
+the integrator sums the buffers (and zeroes them) in the same pass that kicks the grains.
+
+One step of velocity Verlet is ``start`` (half kick, drift) → ``pair_forces`` →
+``finish`` (sum forces, walls, gravity, half kick). ``integrate`` fuses ``finish`` of one step
+with ``start`` of the next, so a step makes two passes over memory.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+from numba import prange
+
+_opts = dict(cache=True, fastmath=True, nogil=True, boundscheck=False)
+
+FAR_Z = -1.0e3  # where grains that left through the hole wait for reinsertion [m]
+
+
+@nb.njit(**_opts, inline="always")
+def _chunk(t, nt, n):
+    return (t * n) // nt, ((t + 1) * n) // nt
+
+
+@nb.njit(parallel=True, **_opts)
+def pair_forces(x, v, w, rad, mass, nbr, nn, hist, fbuf, tbuf, lx, ly, e_eff, g_eff, cdamp, mu, dt, friction):
+    """Hertz–Mindlin pair forces with restitution damping, accumulated into fbuf/tbuf.
+
+    Normal: F = (4/3) E* √R* δ^{3/2} + cdamp √(S_n m*) (−v_n), S_n = 2 E* √(R* δ), clipped at 0.
+    Tangential (``friction``): ξ rotated into the tangent plane (magnitude kept), ξ += v_t dt,
+    F_t = −k_t ξ − cdamp √(k_t m*) v_t with k_t = 8 G* √(R* δ); if k_t |ξ| > μ F_n the
+    spring is cut back to μ F_n and the dashpot dropped (LIGGGHTS ``tangential history``).
+    cdamp = −2 √(5/6) β ≥ 0.
+    """
+    nt = fbuf.shape[0]
+    n = x.shape[0]
+    hx = 0.5 * lx
+    hy = 0.5 * ly
+    for t in prange(nt):
+        lo, hi = _chunk(t, nt, n)
+        for i in range(lo, hi):
+            xi0 = x[i, 0]
+            xi1 = x[i, 1]
+            xi2 = x[i, 2]
+            ri = rad[i]
+            mi = mass[i]
+            fi0 = 0.0
+            fi1 = 0.0
+            fi2 = 0.0
+            ti0 = 0.0
+            ti1 = 0.0
+            ti2 = 0.0
+            for k in range(nn[i]):
+                j = nbr[i, k]
+                d0 = xi0 - x[j, 0]
+                d1 = xi1 - x[j, 1]
+                d2 = xi2 - x[j, 2]
+                if d0 > hx:
+                    d0 -= lx
+                elif d0 < -hx:
+                    d0 += lx
+                if d1 > hy:
+                    d1 -= ly
+                elif d1 < -hy:
+                    d1 += ly
+                rj = rad[j]
+                rs = ri + rj
+                r2 = d0 * d0 + d1 * d1 + d2 * d2
+                if r2 >= rs * rs:
+                    if friction:
+                        hist[i, k, 0] = 0.0
+                        hist[i, k, 1] = 0.0
+                        hist[i, k, 2] = 0.0
+                    continue
+                r = math.sqrt(r2)
+                rinv = 1.0 / r
+                n0 = d0 * rinv
+                n1 = d1 * rinv
+                n2 = d2 * rinv
+                delta = rs - r
+                mj = mass[j]
+                meff = mi * mj / (mi + mj)
+                reff = ri * rj / rs
+                sqrd = math.sqrt(reff * delta)
+                vr0 = v[i, 0] - v[j, 0]
+                vr1 = v[i, 1] - v[j, 1]
+                vr2 = v[i, 2] - v[j, 2]
+                vn = vr0 * n0 + vr1 * n1 + vr2 * n2
+                sn = 2.0 * e_eff * sqrd
+                fn = (2.0 / 3.0) * sn * delta - cdamp * math.sqrt(sn * meff) * vn
+                if fn < 0.0:
+                    fn = 0.0
+                f0 = fn * n0
+                f1 = fn * n1
+                f2 = fn * n2
+                if friction:
+                    wr0 = ri * w[i, 0] + rj * w[j, 0]
+                    wr1 = ri * w[i, 1] + rj * w[j, 1]
+                    wr2 = ri * w[i, 2] + rj * w[j, 2]
+                    # v_t = v_r − v_n n − (wr × n)
+                    vt0 = vr0 - vn * n0 - (wr1 * n2 - wr2 * n1)
+                    vt1 = vr1 - vn * n1 - (wr2 * n0 - wr0 * n2)
+                    vt2 = vr2 - vn * n2 - (wr0 * n1 - wr1 * n0)
+                    s0 = hist[i, k, 0]
+                    s1 = hist[i, k, 1]
+                    s2 = hist[i, k, 2]
+                    smag2 = s0 * s0 + s1 * s1 + s2 * s2
+                    if smag2 > 0.0:
+                        sdn = s0 * n0 + s1 * n1 + s2 * n2
+                        s0 -= sdn * n0
+                        s1 -= sdn * n1
+                        s2 -= sdn * n2
+                        pm2 = s0 * s0 + s1 * s1 + s2 * s2
+                        if pm2 > 0.0:
+                            sc = math.sqrt(smag2 / pm2)
+                            s0 *= sc
+                            s1 *= sc
+                            s2 *= sc
+                    s0 += vt0 * dt
+                    s1 += vt1 * dt
+                    s2 += vt2 * dt
+                    kt = 8.0 * g_eff * sqrd
+                    fs = kt * math.sqrt(s0 * s0 + s1 * s1 + s2 * s2)
+                    flim = mu * fn
+                    if fs > flim:
+                        sc = flim / fs
+                        s0 *= sc
+                        s1 *= sc
+                        s2 *= sc
+                        ft0 = -kt * s0
+                        ft1 = -kt * s1
+                        ft2 = -kt * s2
+                    else:
+                        gt = cdamp * math.sqrt(kt * meff)
+                        ft0 = -kt * s0 - gt * vt0
+                        ft1 = -kt * s1 - gt * vt1
+                        ft2 = -kt * s2 - gt * vt2
+                    hist[i, k, 0] = s0
+                    hist[i, k, 1] = s1
+                    hist[i, k, 2] = s2
+                    f0 += ft0
+                    f1 += ft1
+                    f2 += ft2
+                    # torque: τ_i = −r_i n × F_t, τ_j = −r_j n × F_t
+                    c0 = n1 * ft2 - n2 * ft1
+                    c1 = n2 * ft0 - n0 * ft2
+                    c2 = n0 * ft1 - n1 * ft0
+                    ti0 -= ri * c0
+                    ti1 -= ri * c1
+                    ti2 -= ri * c2
+                    tbuf[t, j, 0] -= rj * c0
+                    tbuf[t, j, 1] -= rj * c1
+                    tbuf[t, j, 2] -= rj * c2
+                fi0 += f0
+                fi1 += f1
+                fi2 += f2
+                fbuf[t, j, 0] -= f0
+                fbuf[t, j, 1] -= f1
+                fbuf[t, j, 2] -= f2
+            fbuf[t, i, 0] += fi0
+            fbuf[t, i, 1] += fi1
+            fbuf[t, i, 2] += fi2
+            if friction:
+                tbuf[t, i, 0] += ti0
+                tbuf[t, i, 1] += ti1
+                tbuf[t, i, 2] += ti2
+
+
+@nb.njit(**_opts, inline="always")
+def _wall_force(i, x, v, w, rad, mass, whist, zf, vzf, cx, cy, rhole, e_eff, g_eff, cdamp, mu, dt, friction, out):
+    """Force and torque of the floor (plane z = zf with a hole of radius rhole at (cx, cy))."""
+    out[0] = 0.0
+    out[1] = 0.0
+    out[2] = 0.0
+    out[3] = 0.0
+    out[4] = 0.0
+    out[5] = 0.0
+    ri = rad[i]
+    dz = x[i, 2] - zf
+    if dz >= ri or dz <= -ri:
+        if friction:
+            whist[i, 0] = 0.0
+            whist[i, 1] = 0.0
+            whist[i, 2] = 0.0
+        return 0.0
+    n0 = 0.0
+    n1 = 0.0
+    dist = abs(dz)
+    n2 = 1.0 if dz >= 0.0 else -1.0
+    if rhole > 0.0:
+        ex = x[i, 0] - cx
+        ey = x[i, 1] - cy
+        rxy = math.sqrt(ex * ex + ey * ey)
+        if rxy < rhole:
+            gap = rhole - rxy
+            dist = math.sqrt(gap * gap + dz * dz)
+            if dist >= ri:
+                if friction:
+                    whist[i, 0] = 0.0
+                    whist[i, 1] = 0.0
+                    whist[i, 2] = 0.0
+                return 0.0
+            if rxy > 0.0:
+                n0 = -ex / rxy * gap / dist
+                n1 = -ey / rxy * gap / dist
+            n2 = dz / dist
+    delta = ri - dist
+    meff = mass[i]
+    sqrd = math.sqrt(ri * delta)
+    vr0 = v[i, 0]
+    vr1 = v[i, 1]
+    vr2 = v[i, 2] - vzf
+    vn = vr0 * n0 + vr1 * n1 + vr2 * n2
+    sn = 2.0 * e_eff * sqrd
+    fn = (2.0 / 3.0) * sn * delta - cdamp * math.sqrt(sn * meff) * vn
+    if fn < 0.0:
+        fn = 0.0
+    out[0] = fn * n0
+    out[1] = fn * n1
+    out[2] = fn * n2
+    if friction:
+        wr0 = ri * w[i, 0]
+        wr1 = ri * w[i, 1]
+        wr2 = ri * w[i, 2]
+        vt0 = vr0 - vn * n0 - (wr1 * n2 - wr2 * n1)
+        vt1 = vr1 - vn * n1 - (wr2 * n0 - wr0 * n2)
+        vt2 = vr2 - vn * n2 - (wr0 * n1 - wr1 * n0)
+        s0 = whist[i, 0]
+        s1 = whist[i, 1]
+        s2 = whist[i, 2]
+        smag2 = s0 * s0 + s1 * s1 + s2 * s2
+        if smag2 > 0.0:
+            sdn = s0 * n0 + s1 * n1 + s2 * n2
+            s0 -= sdn * n0
+            s1 -= sdn * n1
+            s2 -= sdn * n2
+            pm2 = s0 * s0 + s1 * s1 + s2 * s2
+            if pm2 > 0.0:
+                sc = math.sqrt(smag2 / pm2)
+                s0 *= sc
+                s1 *= sc
+                s2 *= sc
+        s0 += vt0 * dt
+        s1 += vt1 * dt
+        s2 += vt2 * dt
+        kt = 8.0 * g_eff * sqrd
+        fs = kt * math.sqrt(s0 * s0 + s1 * s1 + s2 * s2)
+        flim = mu * fn
+        if fs > flim:
+            sc = flim / fs
+            s0 *= sc
+            s1 *= sc
+            s2 *= sc
+            ft0 = -kt * s0
+            ft1 = -kt * s1
+            ft2 = -kt * s2
+        else:
+            gt = cdamp * math.sqrt(kt * meff)
+            ft0 = -kt * s0 - gt * vt0
+            ft1 = -kt * s1 - gt * vt1
+            ft2 = -kt * s2 - gt * vt2
+        whist[i, 0] = s0
+        whist[i, 1] = s1
+        whist[i, 2] = s2
+        out[0] += ft0
+        out[1] += ft1
+        out[2] += ft2
+        out[3] = -ri * (n1 * ft2 - n2 * ft1)
+        out[4] = -ri * (n2 * ft0 - n0 * ft2)
+        out[5] = -ri * (n0 * ft1 - n1 * ft0)
+    return delta
+
+
+@nb.njit(parallel=True, **_opts)
+def integrate(
+    do_finish, do_start,
+    x, v, w, f, tq, rad, mass, inv_inertia, active, whist, fbuf, tbuf, x0,
+    dt, gz, zf, vzf, cx, cy, rhole, e_eff, g_eff, cdamp, mu, friction,
+    lx, ly, zsink, thread_out,
+):
+    """``finish`` (sum pair forces, floor, gravity gz along z; half kick) then ``start`` (half
+    kick, drift, periodic wrap, outflow below zsink, displacement since the list was built).
+
+    thread_out[t] receives: 0 kinetic energy (translational + rotational) at the full step,
+    1 largest squared displacement since the last rebuild, 2 grains that left, 3 largest
+    overlap with the floor, 4 rotational kinetic energy.
+    """
+    nt = fbuf.shape[0]
+    n = x.shape[0]
+    h = 0.5 * dt
+    for t in prange(nt):
+        lo, hi = _chunk(t, nt, n)
+        wf = np.empty(6)
+        ke = 0.0
+        ker = 0.0
+        dmax = 0.0
+        nexit = 0.0
+        wov = 0.0
+        for i in range(lo, hi):
+            if active[i] == 0:
+                continue
+            im = 1.0 / mass[i]
+            if do_finish:
+                a0 = 0.0
+                a1 = 0.0
+                a2 = 0.0
+                for s in range(nt):
+                    a0 += fbuf[s, i, 0]
+                    a1 += fbuf[s, i, 1]
+                    a2 += fbuf[s, i, 2]
+                    fbuf[s, i, 0] = 0.0
+                    fbuf[s, i, 1] = 0.0
+                    fbuf[s, i, 2] = 0.0
+                ov = _wall_force(i, x, v, w, rad, mass, whist, zf, vzf, cx, cy, rhole, e_eff, g_eff, cdamp, mu, dt, friction, wf)
+                if ov > wov:
+                    wov = ov
+                f[i, 0] = a0 + wf[0]
+                f[i, 1] = a1 + wf[1]
+                f[i, 2] = a2 + wf[2] + mass[i] * gz
+                v[i, 0] += h * f[i, 0] * im
+                v[i, 1] += h * f[i, 1] * im
+                v[i, 2] += h * f[i, 2] * im
+                ke += 0.5 * mass[i] * (v[i, 0] ** 2 + v[i, 1] ** 2 + v[i, 2] ** 2)
+                if friction:
+                    b0 = wf[3]
+                    b1 = wf[4]
+                    b2 = wf[5]
+                    for s in range(nt):
+                        b0 += tbuf[s, i, 0]
+                        b1 += tbuf[s, i, 1]
+                        b2 += tbuf[s, i, 2]
+                        tbuf[s, i, 0] = 0.0
+                        tbuf[s, i, 1] = 0.0
+                        tbuf[s, i, 2] = 0.0
+                    tq[i, 0] = b0
+                    tq[i, 1] = b1
+                    tq[i, 2] = b2
+                    ii = inv_inertia[i]
+                    w[i, 0] += h * b0 * ii
+                    w[i, 1] += h * b1 * ii
+                    w[i, 2] += h * b2 * ii
+                    ker += 0.5 / ii * (w[i, 0] ** 2 + w[i, 1] ** 2 + w[i, 2] ** 2)
+            if do_start:
+                v[i, 0] += h * f[i, 0] * im
+                v[i, 1] += h * f[i, 1] * im
+                v[i, 2] += h * f[i, 2] * im
+                p0 = x[i, 0] + dt * v[i, 0]
+                p1 = x[i, 1] + dt * v[i, 1]
+                p2 = x[i, 2] + dt * v[i, 2]
+                if p0 >= lx:
+                    p0 -= lx
+                elif p0 < 0.0:
+                    p0 += lx
+                if p1 >= ly:
+                    p1 -= ly
+                elif p1 < 0.0:
+                    p1 += ly
+                x[i, 0] = p0
+                x[i, 1] = p1
+                x[i, 2] = p2
+                if friction:
+                    ii = inv_inertia[i]
+                    w[i, 0] += h * tq[i, 0] * ii
+                    w[i, 1] += h * tq[i, 1] * ii
+                    w[i, 2] += h * tq[i, 2] * ii
+                if p2 < zsink:
+                    active[i] = 0
+                    nexit += 1.0
+                    x[i, 2] = FAR_Z
+                    v[i, 0] = 0.0
+                    v[i, 1] = 0.0
+                    v[i, 2] = 0.0
+                    continue
+                e0 = p0 - x0[i, 0]
+                e1 = p1 - x0[i, 1]
+                e2 = p2 - x0[i, 2]
+                if e0 > 0.5 * lx:
+                    e0 -= lx
+                elif e0 < -0.5 * lx:
+                    e0 += lx
+                if e1 > 0.5 * ly:
+                    e1 -= ly
+                elif e1 < -0.5 * ly:
+                    e1 += ly
+                dd = e0 * e0 + e1 * e1 + e2 * e2
+                if dd > dmax:
+                    dmax = dd
+        thread_out[t, 0] = ke + ker
+        thread_out[t, 1] = dmax
+        thread_out[t, 2] = nexit
+        thread_out[t, 3] = wov
+        thread_out[t, 4] = ker
+
+
+@nb.njit(**_opts)
+def bin_grains(x, active, lx, ly, zlo, cell, ncx, ncy, ncz, cell_start, cell_items):
+    """Counting sort of the active grains into cells (z clamped to the grid)."""
+    n = x.shape[0]
+    ncell = ncx * ncy * ncz
+    for c in range(ncell + 1):
+        cell_start[c] = 0
+    cid = np.empty(n, np.int64)
+    for i in range(n):
+        if active[i] == 0:
+            cid[i] = -1
+            continue
+        ix = int(x[i, 0] / lx * ncx)
+        iy = int(x[i, 1] / ly * ncy)
+        iz = int((x[i, 2] - zlo) / cell)
+        ix = min(max(ix, 0), ncx - 1)
+        iy = min(max(iy, 0), ncy - 1)
+        iz = min(max(iz, 0), ncz - 1)
+        c = (iz * ncy + iy) * ncx + ix
+        cid[i] = c
+        cell_start[c + 1] += 1
+    for c in range(ncell):
+        cell_start[c + 1] += cell_start[c]
+    fill = cell_start[:-1].copy()
+    for i in range(n):
+        c = cid[i]
+        if c >= 0:
+            cell_items[fill[c]] = i
+            fill[c] += 1
+    return cid
+
+
+@nb.njit(parallel=True, **_opts)
+def build_neighbours(x, rad, cid, lx, ly, ncx, ncy, ncz, cell_start, cell_items, skin, nbr, nn, old_nbr, old_nn, old_hist, hist, friction):
+    """Half list: j > i within r_i + r_j + skin; history copied from the old list by pair.
+
+    Returns the largest row length found (rows longer than nbr's width are truncated and
+    the caller rebuilds with a wider array).
+    """
+    n = x.shape[0]
+    maxn = nbr.shape[1]
+    hx = 0.5 * lx
+    hy = 0.5 * ly
+    longest = np.zeros(n, np.int64)
+    for i in prange(n):
+        c = cid[i]
+        cnt = 0
+        if c >= 0:
+            ix = c % ncx
+            iy = (c // ncx) % ncy
+            iz = c // (ncx * ncy)
+            for dz in range(-1, 2):
+                jz = iz + dz
+                if jz < 0 or jz >= ncz:
+                    continue
+                for dy in range(-1, 2):
+                    jy = (iy + dy) % ncy
+                    for dx in range(-1, 2):
+                        jx = (ix + dx) % ncx
+                        cc = (jz * ncy + jy) * ncx + jx
+                        for q in range(cell_start[cc], cell_start[cc + 1]):
+                            j = cell_items[q]
+                            if j <= i:
+                                continue
+                            d0 = x[i, 0] - x[j, 0]
+                            d1 = x[i, 1] - x[j, 1]
+                            d2 = x[i, 2] - x[j, 2]
+                            if d0 > hx:
+                                d0 -= lx
+                            elif d0 < -hx:
+                                d0 += lx
+                            if d1 > hy:
+                                d1 -= ly
+                            elif d1 < -hy:
+                                d1 += ly
+                            rc = rad[i] + rad[j] + skin
+                            if d0 * d0 + d1 * d1 + d2 * d2 < rc * rc:
+                                if cnt < maxn:
+                                    nbr[i, cnt] = j
+                                    if friction:
+                                        h0 = 0.0
+                                        h1 = 0.0
+                                        h2 = 0.0
+                                        for k in range(old_nn[i]):
+                                            if old_nbr[i, k] == j:
+                                                h0 = old_hist[i, k, 0]
+                                                h1 = old_hist[i, k, 1]
+                                                h2 = old_hist[i, k, 2]
+                                                break
+                                        hist[i, cnt, 0] = h0
+                                        hist[i, cnt, 1] = h1
+                                        hist[i, cnt, 2] = h2
+                                cnt += 1
+        nn[i] = min(cnt, maxn)
+        longest[i] = cnt
+    return longest.max()
+
+
+@nb.njit(**_opts)
+def overlaps_any(p, r, x, rad, active, lx, ly, gap):
+    """True if a sphere at p of radius r overlaps an active grain (with a margin ``gap``)."""
+    n = x.shape[0]
+    for j in range(n):
+        if active[j] == 0:
+            continue
+        d0 = p[0] - x[j, 0]
+        d1 = p[1] - x[j, 1]
+        d2 = p[2] - x[j, 2]
+        if d0 > 0.5 * lx:
+            d0 -= lx
+        elif d0 < -0.5 * lx:
+            d0 += lx
+        if d1 > 0.5 * ly:
+            d1 -= ly
+        elif d1 < -0.5 * ly:
+            d1 += ly
+        rr = r + rad[j] + gap
+        if d0 * d0 + d1 * d1 + d2 * d2 < rr * rr:
+            return True
+    return False

@@ -1,0 +1,211 @@
+"""Scene files: a DEM setup in TOML (lab units in the keys), validated by pydantic.
+
+A scene says what the grains are, the container (periodic box with a floor and an optional
+hole), how it is filled, the drive, the stopping rule and the observables. ``load_scene``
+turns every problem into one UserError that names the file and the field.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import tomllib
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from labflux import physics
+from labflux.errors import UserError
+from labflux.sim.dem import contact
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Grains(_Model):
+    diameter_mm: float = Field(gt=0.05, le=20.0)
+    size_spread: float = Field(0.0, ge=0.0, le=0.5, description="relative half-width of a uniform spread of d")
+    density_kg_m3: float = Field(physics.PARTICLE_DENSITY_KG_M3, gt=100.0, le=20000.0)
+    youngs_modulus_pa: float = Field(gt=1.0e4, le=1.0e12)
+    poisson_ratio: float = Field(0.3, ge=0.0, lt=0.5)
+    restitution: float = Field(0.9, gt=0.0, le=1.0)
+    friction: float = Field(0.5, ge=0.0, le=2.0)
+
+
+class Container(_Model):
+    box_x_mm: float = Field(gt=0.0)
+    box_y_mm: float = Field(gt=0.0)
+    hole_diameter_mm: float = Field(0.0, ge=0.0, description="0: closed floor")
+    sink_depth_mm: float = Field(8.0, gt=0.0, description="grains are counted this far below the floor")
+    insert_low_mm: float | None = Field(None, description="reinsertion slab above the floor (default: above the fill)")
+    insert_high_mm: float | None = None
+    insert_speed_m_s: float = Field(0.3, ge=0.0)
+    insert_every_steps: int = Field(1000, ge=1)
+
+    @model_validator(mode="after")
+    def _hole_fits(self):
+        if self.hole_diameter_mm >= min(self.box_x_mm, self.box_y_mm):
+            raise ValueError("hole_diameter_mm must be smaller than the box")
+        if (self.insert_low_mm is None) != (self.insert_high_mm is None):
+            raise ValueError("give both insert_low_mm and insert_high_mm, or neither")
+        if self.insert_low_mm is not None and self.insert_high_mm <= self.insert_low_mm:
+            raise ValueError("insert_high_mm must exceed insert_low_mm")
+        return self
+
+
+class Fill(_Model):
+    """Initial grains on a jittered simple-cubic lattice (the LIGGGHTS bed scene's start)."""
+
+    lattice_spacing_mm: float | None = Field(None, gt=0.0, description="default: a packing fraction of 0.35")
+    jitter_mm: float = Field(0.0, ge=0.0)
+    z_low_mm: float = Field(0.5, ge=0.0)
+    z_high_mm: float = Field(gt=0.0)
+    count: int | None = Field(None, ge=1, description="keep only the lowest `count` sites")
+    seed: int = 123457
+
+
+class Vibration(_Model):
+    frequency_hz: float | None = Field(None, gt=0.0)
+    gamma: float | None = Field(None, gt=0.0, le=50.0)
+    amplitude_mm: float | None = Field(None, gt=0.0)
+    vmax_m_s: float | None = Field(None, gt=0.0)
+    frame: Literal["vessel", "floor"] = "vessel"
+
+    @model_validator(mode="after")
+    def _two_of(self):
+        given = [k for k in ("frequency_hz", "gamma", "amplitude_mm", "vmax_m_s") if getattr(self, k) is not None]
+        if len(given) != 2:
+            raise ValueError(f"give exactly two of frequency_hz, gamma, amplitude_mm, vmax_m_s (got {given or 'none'})")
+        return self
+
+    def resolved(self) -> tuple[float, float]:
+        """(frequency [Hz], amplitude [m])."""
+        g = physics.G_M_S2
+        f, gm, a, vm = self.frequency_hz, self.gamma, self.amplitude_mm, self.vmax_m_s
+        a = a * 1e-3 if a is not None else None
+        if f is not None and gm is not None:
+            return f, physics.amplitude_m(f, gm)
+        if f is not None and a is not None:
+            return f, a
+        if f is not None and vm is not None:
+            return f, vm / (2 * math.pi * f)
+        if gm is not None and vm is not None:
+            f = physics.frequency_from_vmax(vm, gm)
+            return f, vm / (2 * math.pi * f)
+        if gm is not None and a is not None:
+            return physics.frequency_from_amplitude(a, gm), a
+        # amplitude and vmax
+        om = vm / a
+        return om / (2 * math.pi), a
+
+
+class Run(_Model):
+    dt_s: float | None = Field(None, description="default: the cheapest stable step for the scene")
+    skin_mm: float | None = Field(None, gt=0.0, description="default 0.2 d")
+    settle_s: float = Field(0.0, ge=0.0, description="hole closed, not vibrated")
+    duration_s: float | None = Field(None, gt=0.0, description="flow time after the settle")
+    target_precision: float | None = Field(None, gt=0.0, lt=1.0, description="stop when SE(Φ)/Φ reaches this")
+    max_duration_s: float = Field(10.0, gt=0.0)
+    threads: int | None = Field(None, ge=1, le=256)
+    g_m_s2: float = Field(physics.G_M_S2, ge=0.0)
+
+    @model_validator(mode="after")
+    def _one_stop(self):
+        if self.duration_s is not None and self.target_precision is not None:
+            raise ValueError("give duration_s or target_precision, not both")
+        return self
+
+
+class Observe(_Model):
+    flux: bool = True
+    packing_profile: bool = False
+    base_contact_phase: bool = False
+    kinetic_energy: bool = False
+    snapshots_every_s: float = Field(0.0, ge=0.0)
+
+
+class Scene(_Model):
+    name: str = "scene"
+    description: str = ""
+    grains: Grains
+    container: Container
+    fill: Fill
+    vibration: Vibration | None = None
+    run: Run = Run()
+    observe: Observe = Observe()
+
+    # ---- derived quantities ------------------------------------------------------------
+    @property
+    def d_m(self) -> float:
+        return self.grains.diameter_mm * 1e-3
+
+    def impact_speed_m_s(self) -> float:
+        """Fastest contact the scene should see: insertion fall, drive, a grain-sized drop."""
+        g = self.run.g_m_s2 or physics.G_M_S2
+        v = math.sqrt(2 * g * max(self.fill.z_high_mm - self.fill.z_low_mm, 1.0) * 1e-3 * 0.1) + 0.1
+        c = self.container
+        if c.insert_high_mm is not None:
+            v = max(v, c.insert_speed_m_s + math.sqrt(2 * g * 0.5 * (c.insert_high_mm - c.insert_low_mm) * 1e-3))
+        if c.hole_diameter_mm > 0:
+            v = max(v, math.sqrt(2 * g * c.hole_diameter_mm * 1e-3))
+        if self.vibration is not None:
+            f, a = self.vibration.resolved()
+            v = max(v, 2.0 * a * 2 * math.pi * f)
+        return v
+
+    def time_scales(self) -> contact.TimeScales:
+        gr = self.grains
+        rmin = 0.5 * self.d_m * (1.0 - gr.size_spread)
+        return contact.time_scales(rmin, gr.density_kg_m3, gr.youngs_modulus_pa, gr.poisson_ratio, self.impact_speed_m_s())
+
+    def resolved_dt(self, where: str = "scene") -> float:
+        """dt of the run: given (and checked) or the cheapest stable one; a whole fraction of the
+        drive period when vibrated."""
+        ts = self.time_scales()
+        dt = self.run.dt_s if self.run.dt_s is not None else ts.default_dt_s()
+        contact.check_dt(dt, ts, f"{where}: [run] dt_s")
+        if self.vibration is not None:
+            f, _ = self.vibration.resolved()
+            period = 1.0 / f
+            steps = math.ceil(period / dt * (1 - 1e-12))
+            dt = period / steps
+        return dt
+
+    def hash(self) -> str:
+        """Stable hash of everything that changes the physics (not the name or the threads)."""
+        data = self.model_dump(exclude={"name": True, "description": True, "run": {"threads"}})
+        blob = json.dumps(data, sort_keys=True, default=float).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def _fmt_loc(loc) -> str:
+    return ".".join(str(p) for p in loc)
+
+
+def parse_scene(data: dict, where: str = "scene") -> Scene:
+    try:
+        scene = Scene.model_validate(data)
+    except ValidationError as exc:
+        errs = exc.errors()
+        e = errs[0]
+        field = _fmt_loc(e.get("loc", ()))
+        more = f" (and {len(errs) - 1} more)" if len(errs) > 1 else ""
+        raise UserError(f"{where}: {field or 'scene'}: {e['msg']}{more}") from None
+    scene.resolved_dt(where)  # refuse an unstable dt up front
+    return scene
+
+
+def load_scene(path: str | Path) -> Scene:
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise UserError(f"{p}: cannot read scene file ({exc.strerror})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise UserError(f"{p}: not valid TOML ({exc})") from None
+    return parse_scene(data, str(p))
