@@ -519,3 +519,71 @@ def overlaps_any(p, r, x, rad, active, lx, ly, gap):
         if d0 * d0 + d1 * d1 + d2 * d2 < rr * rr:
             return True
     return False
+
+
+@nb.njit(cache=True)
+def random_fill(rad, lx, ly, z0, z1, fraction, seed):
+    """Random sequential placement without overlap, filling from z0 upwards in slabs so that
+    each slab holds ``fraction`` by volume (z1 only bounds the first slab's height)."""
+    np.random.seed(seed)
+    n = rad.shape[0]
+    x = np.empty((n, 3))
+    rmax = rad.max()
+    cell = 2.0 * rmax
+    ncx = max(1, int(lx / cell))
+    ncy = max(1, int(ly / cell))
+    slab_h = 4.0 * cell
+    per_slab = max(1, int(fraction * lx * ly * slab_h / (4.0 / 3.0 * math.pi * rmax**3)))
+    ncz = 4 * (n // per_slab + 2) + 4
+    cap = 16
+    grid = -np.ones((ncz, ncy, ncx, cap), np.int64)
+    gcount = np.zeros((ncz, ncy, ncx), np.int64)
+    placed = 0
+    zbase = z0
+    while placed < n:
+        goal = min(n, placed + per_slab)
+        tries = 0
+        while placed < goal and tries < 200 * per_slab:
+            tries += 1
+            r = rad[placed]
+            p0 = np.random.random() * lx
+            p1 = np.random.random() * ly
+            p2 = zbase + r + np.random.random() * (slab_h - 2 * r)
+            ix = min(int(p0 / lx * ncx), ncx - 1)
+            iy = min(int(p1 / ly * ncy), ncy - 1)
+            iz = int((p2 - z0) / cell)
+            ok = True
+            for dz in range(-1, 2):
+                jz = iz + dz
+                if jz < 0 or jz >= ncz:
+                    continue
+                for dy in range(-1, 2):
+                    jy = (iy + dy) % ncy
+                    for dx in range(-1, 2):
+                        jx = (ix + dx) % ncx
+                        for q in range(gcount[jz, jy, jx]):
+                            j = grid[jz, jy, jx, q]
+                            d0 = p0 - x[j, 0]
+                            d1 = p1 - x[j, 1]
+                            d2 = p2 - x[j, 2]
+                            d0 -= lx * round(d0 / lx)
+                            d1 -= ly * round(d1 / ly)
+                            rr = r + rad[j]
+                            if d0 * d0 + d1 * d1 + d2 * d2 < rr * rr:
+                                ok = False
+                                break
+                        if not ok:
+                            break
+                    if not ok:
+                        break
+                if not ok:
+                    break
+            if ok and gcount[iz, iy, ix] < cap:
+                x[placed, 0] = p0
+                x[placed, 1] = p1
+                x[placed, 2] = p2
+                grid[iz, iy, ix, gcount[iz, iy, ix]] = placed
+                gcount[iz, iy, ix] += 1
+                placed += 1
+        zbase += slab_h
+    return x

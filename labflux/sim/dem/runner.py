@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from labflux import physics
-from labflux.sim.dem import analysis
+from labflux.sim.dem import analysis, kernels
 from labflux.sim.dem.engine import Engine, Insertion, Material, Vibration
 from labflux.sim.dem.scene import Scene
 
@@ -27,6 +27,8 @@ def initial_grains(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     """Jittered simple-cubic lattice: sites (i a, j a, k a) with z in [z_low, z_high]."""
     fl, c, gr = scene.fill, scene.container, scene.grains
     d = scene.d_m
+    if fl.method == "random":
+        return _random_fill(scene)
     dmax = d * (1 + gr.size_spread)
     a = fl.lattice_spacing_mm * 1e-3 if fl.lattice_spacing_mm else dmax * (math.pi / 6 / 0.35) ** (1 / 3)
     lx, ly = c.box_x_mm * 1e-3, c.box_y_mm * 1e-3
@@ -50,6 +52,20 @@ def initial_grains(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     r = np.full(len(x), 0.5 * d)
     if gr.size_spread > 0:
         r *= 1 + rng.uniform(-gr.size_spread, gr.size_spread, len(x))
+    return x, r
+
+
+def _random_fill(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    fl, c, gr = scene.fill, scene.container, scene.grains
+    lx, ly = c.box_x_mm * 1e-3, c.box_y_mm * 1e-3
+    z0, z1 = fl.z_low_mm * 1e-3, fl.z_high_mm * 1e-3
+    rng = np.random.default_rng(fl.seed)
+    r0 = 0.5 * scene.d_m
+    n = fl.count or int(fl.volume_fraction * lx * ly * (z1 - z0) / (4 / 3 * math.pi * r0**3))
+    r = np.full(n, r0)
+    if gr.size_spread > 0:
+        r *= 1 + rng.uniform(-gr.size_spread, gr.size_spread, n)
+    x = kernels.random_fill(r, lx, ly, z0, z1, fl.volume_fraction, fl.seed)
     return x, r
 
 

@@ -57,8 +57,11 @@ class Container(_Model):
 
 
 class Fill(_Model):
-    """Initial grains on a jittered simple-cubic lattice (the LIGGGHTS bed scene's start)."""
+    """Initial grains: a jittered simple-cubic lattice (the LIGGGHTS bed scene's start) or
+    random non-overlapping places (LIGGGHTS ``insert/pack``), lowest sites first."""
 
+    method: Literal["lattice", "random"] = "lattice"
+    volume_fraction: float = Field(0.35, gt=0.0, le=0.45, description="random fill density")
     lattice_spacing_mm: float | None = Field(None, gt=0.0, description="default: a packing fraction of 0.35")
     jitter_mm: float = Field(0.0, ge=0.0)
     z_low_mm: float = Field(0.5, ge=0.0)

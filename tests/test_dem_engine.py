@@ -1,0 +1,145 @@
+"""Many-body behaviour of the engine: energy, packing, history across rebuilds, frames."""
+
+import math
+
+import numpy as np
+import pytest
+
+from labflux.sim.dem import runner
+from labflux.sim.dem.engine import Engine, Material, Vibration
+from labflux.sim.dem.scene import parse_scene
+
+D = 2.0e-3
+
+
+def _gas(n_side=6, layers=6, restitution=1.0, friction=0.0, dt=1e-5, threads=2, seed=3, speed=0.3):
+    a = 1.6 * D
+    L = n_side * a
+    g = np.stack(np.meshgrid(np.arange(n_side) * a, np.arange(n_side) * a, D + np.arange(layers) * a, indexing="ij"), -1)
+    x = g.reshape(-1, 3) + 0.25 * D * np.random.default_rng(seed).uniform(-1, 1, (n_side * n_side * layers, 3))
+    x[:, 0] %= L
+    x[:, 1] %= L
+    x[:, 2] = np.maximum(x[:, 2], 0.6 * D)
+    v = np.random.default_rng(seed + 1).normal(0.0, speed, x.shape)
+    mat = Material(restitution=restitution, friction=friction)
+    return Engine(x, np.full(len(x), D / 2), mat, (L, L), dt, velocities=v, threads=threads)
+
+
+@pytest.mark.timeout(60)
+def test_undamped_frictionless_energy_conserved_over_1e4_steps():
+    eng = _gas()
+    e0 = eng.total_kinetic_energy() + eng.potential_energy()
+    energies = []
+    for _ in range(20):
+        eng.run(500)
+        energies.append(eng.total_kinetic_energy() + eng.potential_energy())
+    assert eng.step == 10_000
+    assert eng.rebuilds > 5  # grains did move through the lists
+    drift = max(abs(e - e0) for e in energies) / e0
+    assert drift < 1e-3
+
+
+@pytest.mark.timeout(60)
+def test_damping_does_dissipate():
+    eng = _gas(restitution=0.5)
+    e0 = eng.total_kinetic_energy() + eng.potential_energy()
+    eng.run(3000)
+    assert eng.total_kinetic_energy() + eng.potential_energy() < 0.98 * e0
+
+
+@pytest.mark.timeout(60)
+def test_frictionless_scene_never_rotates():
+    eng = _gas(restitution=0.8, friction=0.0)
+    eng.run(2000)
+    assert not eng.friction and np.all(eng.w == 0.0)
+    fr = _gas(restitution=0.8, friction=0.5)
+    fr.run(2000)
+    assert np.abs(fr.w).max() > 0.0
+
+
+@pytest.mark.timeout(60)
+def test_contact_history_survives_neighbour_rebuilds():
+    """Rebuilding the lists every few steps changes nothing; dropping the history would."""
+    a = _gas(restitution=0.6, friction=0.5, threads=1, speed=0.02)
+    b = _gas(restitution=0.6, friction=0.5, threads=1, speed=0.02)
+    a.run(8000)
+    b.run(8000)
+    forced = 0
+    for _ in range(30):
+        a.run(10)
+        b.rebuild()
+        forced += 1
+        b.run(10)
+    sticking = np.count_nonzero(np.abs(a.hist).sum(axis=2))
+    assert sticking > 50  # frictional contacts with a tangential spring loaded
+    assert forced == 30 and b.rebuilds > a.rebuilds
+    assert np.abs(a.x - b.x).max() < 1e-6 * D
+    # the same with the history wiped at each rebuild ends elsewhere
+    c = _gas(restitution=0.6, friction=0.5, threads=1, speed=0.02)
+    c.run(8000)
+    for _ in range(30):
+        c.run(10)
+        c.hist[:] = 0.0
+        c.whist[:] = 0.0
+        c.rebuild()
+    assert np.abs(a.x - c.x).max() > 1e-4 * D
+
+
+def _bed_scene(**run):
+    return parse_scene({
+        "name": "test-bed",
+        "grains": {"diameter_mm": 2.0, "youngs_modulus_pa": 5e7, "restitution": 0.9, "friction": 0.3},
+        "container": {"box_x_mm": 16.0, "box_y_mm": 16.0},
+        "fill": {"method": "random", "z_low_mm": 1.0, "z_high_mm": 60.0, "count": 900, "seed": 11},
+        "run": {"dt_s": 1e-5, "settle_s": 0.2, **run},
+    })
+
+
+@pytest.fixture(scope="module")
+def settled_bed():
+    eng, _, _ = runner.settled_engine(_bed_scene(), threads=2, use_cache=False)
+    return eng
+
+
+@pytest.mark.timeout(60)
+def test_poured_bed_settles_to_random_packing(settled_bed):
+    eng = settled_bed
+    assert eng.total_kinetic_energy() < 1e-3 * eng.mass.sum() * 9.81 * D  # at rest
+    top = np.quantile(eng.x[:, 2], 0.98)
+    phi = runner.packing_fraction(eng.x, eng.rad, eng.lx, eng.ly, 3 * D, top - 3 * D)
+    assert 0.58 <= phi <= 0.64
+    assert eng.max_floor_overlap < 0.01 * D
+
+
+def _shaken_bed(base, frame, gamma=3.0, f=60.0):
+    a = gamma * 9.81 / (2 * math.pi * f) ** 2
+    period = 1.0 / f
+    dt = period / int(math.ceil(period / 1e-5))
+    eng = Engine(base.x, base.rad, base.mat, (base.lx, base.ly), dt, velocities=base.v, threads=2,
+                 vibration=Vibration(f, a, frame))
+    eng.w[:] = base.w
+    steps = int(round(period / dt))
+    heights = []
+
+    def obs(e):
+        heights.append(np.mean(e.x[:, 2]) - e.floor_state(e.t)[0])
+
+    eng.run(2 * steps)  # let it reach the periodic state
+    per_cycle = []
+    for _ in range(5):
+        heights.clear()
+        eng.run(steps, observe=obs, observe_every=max(1, steps // 25))
+        per_cycle.append(np.mean(heights))
+    return np.array(per_cycle), a
+
+
+@pytest.mark.timeout(90)
+def test_vessel_frame_and_moving_floor_agree(settled_bed):
+    rest = np.mean(settled_bed.x[:, 2])
+    hv, a = _shaken_bed(settled_bed, "vessel")
+    hf, _ = _shaken_bed(settled_bed, "floor")
+    # the drive lifts the bed off its rest height (so the comparison is not trivial) ...
+    assert hv.mean() - rest > 0.05 * a
+    # ... by the same amount in both frames
+    err = math.hypot(hv.std(ddof=1), hf.std(ddof=1)) / math.sqrt(len(hv))
+    assert abs(hv.mean() - hf.mean()) < max(3 * err, 0.02 * a)

@@ -1,0 +1,110 @@
+"""Scene files: the shipped scenes load; bad files and unstable steps are refused clearly."""
+
+import glob
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from labflux.errors import UserError
+from labflux.sim.dem.scene import load_scene, parse_scene
+
+pytestmark = pytest.mark.timeout(30)
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENES = sorted(glob.glob(str(ROOT / "protocols" / "scenes" / "*.toml")))
+
+GOOD = """
+name = "t"
+[grains]
+diameter_mm = 2.0
+youngs_modulus_pa = 5e7
+[container]
+box_x_mm = 30
+box_y_mm = 30
+hole_diameter_mm = 10
+[fill]
+z_high_mm = 40
+[run]
+dt_s = 1e-5
+duration_s = 0.5
+"""
+
+
+def test_shipped_scenes_load_and_include_the_liggghts_bed():
+    names = {load_scene(p).name for p in SCENES}
+    assert "liggghts-settled-bed" in names and "liggghts-discharge" in names
+    bed = load_scene(ROOT / "protocols" / "scenes" / "liggghts_settled_bed.toml")
+    assert bed.resolved_dt() == 5e-6 and bed.run.skin_mm == 0.2
+
+
+def _write(tmp_path, text):
+    p = tmp_path / "scene.toml"
+    p.write_text(text)
+    return p
+
+
+def test_unknown_key_is_named(tmp_path):
+    p = _write(tmp_path, GOOD.replace("diameter_mm = 2.0", "diameter_mm = 2.0\ndiamter_mm = 3"))
+    with pytest.raises(UserError, match=r"scene.toml.*grains\.diamter_mm"):
+        load_scene(p)
+
+
+def test_out_of_range_value_is_named(tmp_path):
+    with pytest.raises(UserError, match=r"grains\.restitution"):
+        load_scene(_write(tmp_path, GOOD.replace("youngs_modulus_pa = 5e7", "youngs_modulus_pa = 5e7\nrestitution = 1.5")))
+
+
+def test_not_toml_and_missing_file(tmp_path):
+    with pytest.raises(UserError, match="not valid TOML"):
+        load_scene(_write(tmp_path, "[grains\n"))
+    with pytest.raises(UserError, match="cannot read"):
+        load_scene(tmp_path / "nope.toml")
+
+
+def test_unstable_dt_refused_with_the_bound(tmp_path):
+    p = _write(tmp_path, GOOD.replace("dt_s = 1e-5", "dt_s = 3e-5"))
+    with pytest.raises(UserError, match=r"unstable.*Rayleigh time.*dt_s <= "):
+        load_scene(p)
+
+
+def test_default_dt_is_stable_and_a_whole_fraction_of_the_period():
+    data = {
+        "grains": {"diameter_mm": 2.0, "youngs_modulus_pa": 5e7},
+        "container": {"box_x_mm": 30, "box_y_mm": 30, "hole_diameter_mm": 10},
+        "fill": {"z_high_mm": 40},
+        "vibration": {"gamma": 4.0, "vmax_m_s": 0.2},
+    }
+    s = parse_scene(data)
+    dt = s.resolved_dt()
+    f, _ = s.vibration.resolved()
+    n = (1.0 / f) / dt
+    assert abs(n - round(n)) < 1e-9
+    assert dt <= s.time_scales().limit_dt_s()
+
+
+def test_vibration_needs_exactly_two_of_its_parameters():
+    data = {
+        "grains": {"diameter_mm": 2.0, "youngs_modulus_pa": 5e7},
+        "container": {"box_x_mm": 30, "box_y_mm": 30},
+        "fill": {"z_high_mm": 40},
+        "vibration": {"gamma": 4.0},
+    }
+    with pytest.raises(UserError, match="exactly two"):
+        parse_scene(data)
+
+
+def test_scene_hash_ignores_name_and_threads_only():
+    base = parse_scene({"name": "a", "grains": {"diameter_mm": 2.0, "youngs_modulus_pa": 5e7},
+                        "container": {"box_x_mm": 30, "box_y_mm": 30}, "fill": {"z_high_mm": 40}})
+    renamed = base.model_copy(update={"name": "b", "run": base.run.model_copy(update={"threads": 1})})
+    other = base.model_copy(update={"grains": base.grains.model_copy(update={"friction": 0.3})})
+    assert base.hash() == renamed.hash() != other.hash()
+
+
+def test_cli_bad_scene_one_line_exit_2(tmp_path):
+    p = _write(tmp_path, GOOD.replace("dt_s = 1e-5", "dt_s = 3e-5"))
+    r = subprocess.run([sys.executable, "-m", "labflux.cli", "simulate", str(p)], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 2
+    assert r.stderr.count("\n") == 1 and "unstable" in r.stderr and "Traceback" not in r.stderr
