@@ -5,7 +5,9 @@ from __future__ import annotations
 import importlib
 
 #: Modules that add ``labflux bench`` subcommands through ``register(bench_subparsers)``.
-BENCH_MODULES: list[str] = []
+BENCH_MODULES: list[str] = [
+    "labflux.sim.dem.bench",  # bench dem throughput | error | stress
+]
 
 
 def register(sub) -> None:

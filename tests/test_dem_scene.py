@@ -108,3 +108,41 @@ def test_cli_bad_scene_one_line_exit_2(tmp_path):
     r = subprocess.run([sys.executable, "-m", "labflux.cli", "simulate", str(p)], capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 2
     assert r.stderr.count("\n") == 1 and "unstable" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_dem_flux_model_builds_a_stable_scene_and_caches_by_hash(tmp_path):
+    from labflux.sim.dem.model import DemFluxModel, scene_for_state
+    from labflux.sim.flux_model import FlowState
+
+    calls = []
+
+    def fake_run(scene, threads=None):  # records what would be simulated
+        calls.append(scene.hash())
+        return {"flux_kg_s": 1e-3 * len(calls), "scene_hash": scene.hash()}
+
+    st = FlowState(hole_diameter_m=6.4e-3, grain_diameter_m=0.91e-3, bulk_density_kg_m3=1500.0,
+                   frequency_hz=50.0, gamma=4.0, bed_layers=50)
+    scene = scene_for_state(st)
+    assert scene.container.box_x_mm >= max(2.5 * 6.4, 6.4 + 30 * 0.91)
+    assert scene.resolved_dt() <= scene.time_scales().limit_dt_s()
+    m = DemFluxModel(cache=tmp_path, runner=fake_run)
+    a = m.mean_flux_kg_s(st)
+    assert m.mean_flux_kg_s(st) == a and len(calls) == 1  # the second call reads the cache
+    # a fresh instance (a new campaign) on the same cache computes nothing
+    m2 = DemFluxModel(cache=tmp_path, runner=fake_run)
+    assert m2.mean_flux_kg_s(st) == a and m2.computed == 0
+    # another point is a new scene
+    m2.mean_flux_kg_s(FlowState(6.4e-3, 0.91e-3, 1500.0, 60.0, 4.0, 50))
+    assert len(calls) == 2
+    # a hole below the empty annulus cannot flow: no simulation at all
+    assert m2.mean_flux_kg_s(FlowState(1.0e-3, 0.91e-3, 1500.0, 0.0, 0.0, 50)) == 0.0 and len(calls) == 2
+
+
+def test_high_frequency_scenes_are_stiffer():
+    from labflux.sim.dem.model import scene_for_state
+    from labflux.sim.flux_model import FlowState
+
+    low = scene_for_state(FlowState(6.4e-3, 0.91e-3, 1500.0, 20.0, 4.0, 30))
+    high = scene_for_state(FlowState(6.4e-3, 0.91e-3, 1500.0, 400.0, 1.25, 30))
+    assert high.grains.youngs_modulus_pa > 5 * low.grains.youngs_modulus_pa
+    assert high.resolved_dt() < low.resolved_dt()

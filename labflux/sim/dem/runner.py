@@ -127,9 +127,10 @@ def settled_engine(scene: Scene, threads: int | None = None, dt_s: float | None 
     return eng, wall, nsettle * len(eng.x)
 
 
-def restart(eng: Engine) -> Engine:
+def restart(eng: Engine, threads: int | None = None) -> Engine:
+    """A fresh engine (t = 0, no drive, floor closed) from another's grains."""
     e = Engine(eng.x, eng.rad, eng.mat, (eng.lx, eng.ly), eng.dt, skin_m=eng.skin, z_sink_m=eng.z_sink,
-               g_m_s2=eng.g, threads=eng.threads, velocities=eng.v)
+               g_m_s2=eng.g, threads=threads or eng.threads, velocities=eng.v)
     e.w[:] = eng.w
     e.whist[:] = eng.whist
     return e

@@ -1,0 +1,58 @@
+"""``labflux bench dem throughput | error | stress``: the DEM's figures (printed, not tested)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+SCENES = Path(__file__).resolve().parents[3] / "protocols" / "scenes"
+
+
+def register(bench_sub) -> None:
+    p = bench_sub.add_parser("dem", help="DEM benchmarks: throughput, error, stress")
+    sub = p.add_subparsers(dest="dem_bench", metavar="WHICH")
+
+    t = sub.add_parser("throughput", help="particle-steps/s on the LIGGGHTS settled-bed scene (and LIGGGHTS beside it)")
+    t.add_argument("--threads", type=int, default=None, help="threads (default: 1 and 2)")
+    t.add_argument("--steps", type=int, default=5000, help="timed steps (default 5000, as LIGGGHTS's time.in)")
+    t.add_argument("--repeats", type=int, default=3, help="repeats, interleaved with LIGGGHTS; medians reported")
+    t.add_argument("--scene", default=str(SCENES / "liggghts_settled_bed.toml"))
+    t.add_argument("--no-liggghts", action="store_true", help="skip the LIGGGHTS side-by-side run")
+    t.add_argument("--json", action="store_true", help="one JSON object")
+    t.set_defaults(func=_throughput)
+
+    e = sub.add_parser("error", help="Phi0's error against a converged reference vs dt, domain and time; PNG")
+    e.add_argument("--out", default="dem_error.png", help="PNG of run time against error")
+    e.add_argument("--threads", type=int, default=None)
+    e.add_argument("--quick", action="store_true", help="a smaller sweep (minutes)")
+    e.add_argument("--json", action="store_true")
+    e.set_defaults(func=_error)
+
+    s = sub.add_parser("stress", help="dt sweep to the refusal limit, Gamma = 10 at 15 Hz, 400 Hz at Gamma = 1.25, a long run")
+    s.add_argument("--threads", type=int, default=None)
+    s.add_argument("--long-steps", type=int, default=200_000, help="steps of the long run")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=_stress)
+    p.set_defaults(func=lambda args: p.print_help() or 2)
+
+
+def _throughput(args) -> int:
+    from labflux.sim.dem.bench_throughput import run
+
+    return run(args)
+
+
+def _error(args) -> int:
+    from labflux.sim.dem.bench_error import run
+
+    return run(args)
+
+
+def _stress(args) -> int:
+    from labflux.sim.dem.bench_stress import run
+
+    return run(args)
+
+
+def dump(obj) -> None:
+    print(json.dumps(obj))

@@ -1,0 +1,110 @@
+"""The ``dem`` flux model of the simulated rig: a DEM scene per FlowState, cached by hash.
+
+Each state becomes a scene (``scene_for_state``): glass-like grains of the state's diameter
+in a periodic box around the hole, sized by the reference's rules (domain ≥ max(2.5 D, D + 30 d)
+wide, bed ≥ max(2 D, 20 d) deep), a closed-floor settle, then the flow, in the vessel frame
+when vibrated, until Φ's standard error reaches ``target_precision``. The result is stored under
+the scene's hash in ``cache_dir()/results`` so a campaign never computes a point twice.
+
+The DEM finds its own bulk density: ``FlowState.bulk_density_kg_m3`` is not an input, and the
+bed depth is capped at ``max_layers`` (the flux depends on depth by under 10 %, paper).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from labflux import physics
+from labflux.sim.flux_model import FlowState
+
+
+@dataclass(frozen=True)
+class DemParameters:
+    youngs_modulus_pa: float = 5.0e7   # softened glass (LIGGGHTS reference); raised for high f
+    poisson_ratio: float = 0.3
+    restitution: float = 0.9
+    friction: float = 0.5
+    density_kg_m3: float = physics.PARTICLE_DENSITY_KG_M3
+    target_precision: float = 0.02
+    max_duration_s: float = 4.0
+    settle_s: float = 0.3
+    max_layers: float = 30.0
+    threads: int | None = None
+    #: static base overlap allowed as a fraction of the drive amplitude (reference dem.md)
+    overlap_to_amplitude: float = 0.1
+
+
+def softened_modulus(state: FlowState, p: DemParameters, layers: float) -> float:
+    """Smallest E ≥ p.youngs_modulus_pa whose static overlap under the bed stays below
+    ``overlap_to_amplitude`` × A (the binding rule at high f, small A); capped at glass."""
+    e = p.youngs_modulus_pa
+    if state.frequency_hz > 0 and state.gamma > 0:
+        a = physics.amplitude_m(state.frequency_hz, state.gamma)
+        r = 0.5 * state.grain_diameter_m
+        m = physics.grain_mass_kg(state.grain_diameter_m, p.density_kg_m3)
+        force = m * physics.G_M_S2 * layers * (1 + state.gamma)
+        # δ = (3 F / (4 E* √R))^{2/3} ≤ q A  →  E* ≥ 3 F / (4 √R (q A)^{3/2})
+        e_star = 3 * force / (4 * math.sqrt(r) * (p.overlap_to_amplitude * a) ** 1.5)
+        e = max(e, 2 * (1 - p.poisson_ratio**2) * e_star)
+    return min(e, 63e9)
+
+
+def scene_for_state(state: FlowState, p: DemParameters = DemParameters()):
+    from labflux.sim.dem.scene import parse_scene
+
+    d_mm = state.grain_diameter_m * 1e3
+    dh_mm = state.hole_diameter_m * 1e3
+    box = max(2.5 * dh_mm, dh_mm + 30 * d_mm)
+    layers = min(max(state.bed_layers, max(2 * dh_mm, 20 * d_mm) / d_mm), p.max_layers)
+    height = layers * d_mm
+    data = {
+        "name": f"dem-d{d_mm:g}-D{dh_mm:g}-f{state.frequency_hz:g}-G{state.gamma:g}",
+        "grains": {"diameter_mm": d_mm, "density_kg_m3": p.density_kg_m3,
+                   "youngs_modulus_pa": softened_modulus(state, p, layers), "poisson_ratio": p.poisson_ratio,
+                   "restitution": p.restitution, "friction": p.friction},
+        "container": {"box_x_mm": box, "box_y_mm": box, "hole_diameter_mm": dh_mm, "sink_depth_mm": 4 * d_mm,
+                      "insert_low_mm": height + 2 * d_mm, "insert_high_mm": height + 7 * d_mm},
+        "fill": {"method": "random", "z_low_mm": 0.5 * d_mm, "z_high_mm": 2 * height,
+                 "count": int(0.6 * box * box * height / (math.pi / 6 * d_mm**3))},
+        "run": {"settle_s": p.settle_s, "target_precision": p.target_precision, "max_duration_s": p.max_duration_s},
+    }
+    if state.frequency_hz > 0 and state.gamma > 0:
+        data["vibration"] = {"frequency_hz": state.frequency_hz, "gamma": state.gamma, "frame": "vessel"}
+    return parse_scene(data, where=data["name"])
+
+
+class DemFluxModel:
+    """FluxModel backed by the DEM (``flux_model = "dem"`` in the sim rig config)."""
+
+    name = "dem"
+
+    def __init__(self, params: DemParameters = DemParameters(), cache: str | os.PathLike | None = None, runner=None):
+        from labflux.sim.dem import runner as _runner
+
+        self.params = params
+        self.cache = Path(cache) if cache is not None else _runner.cache_dir() / "results"
+        self.cache.mkdir(parents=True, exist_ok=True)
+        self._run = runner or _runner.run_scene
+        self.computed = 0  # points simulated by this instance (not read from the cache)
+
+    def result_for(self, state: FlowState) -> dict:
+        scene = scene_for_state(state, self.params)
+        path = self.cache / f"{scene.hash()}.json"
+        if path.exists():
+            return json.loads(path.read_text())
+        res = self._run(scene, threads=self.params.threads)
+        d = res.to_dict() if hasattr(res, "to_dict") else dict(res)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(d))
+        os.replace(tmp, path)
+        self.computed += 1
+        return d
+
+    def mean_flux_kg_s(self, state: FlowState) -> float:
+        if state.hole_diameter_m <= physics.BEVERLOO_K * state.grain_diameter_m:
+            return 0.0
+        return float(self.result_for(state)["flux_kg_s"])
