@@ -108,7 +108,7 @@ def settled_engine(scene: Scene, threads: int | None = None, dt_s: float | None 
     """Engine after the settle (hole closed, no drive); the settled state is cached on disk.
 
     Returns (engine, settle wall seconds spent now, settle particle-steps done now)."""
-    dt = dt_s if dt_s is not None else scene.resolved_dt()
+    dt = dt_s if dt_s is not None else scene.base_dt()
     eng = make_engine(scene, threads, dt)
     nsettle = int(round(scene.run.settle_s / dt))
     path = cache_dir() / f"settled-{_settle_key(scene, dt)}.npz"
@@ -127,9 +127,9 @@ def settled_engine(scene: Scene, threads: int | None = None, dt_s: float | None 
     return eng, wall, nsettle * len(eng.x)
 
 
-def restart(eng: Engine, threads: int | None = None) -> Engine:
+def restart(eng: Engine, threads: int | None = None, dt_s: float | None = None) -> Engine:
     """A fresh engine (t = 0, no drive, floor closed) from another's grains."""
-    e = Engine(eng.x, eng.rad, eng.mat, (eng.lx, eng.ly), eng.dt, skin_m=eng.skin, z_sink_m=eng.z_sink,
+    e = Engine(eng.x, eng.rad, eng.mat, (eng.lx, eng.ly), dt_s or eng.dt, skin_m=eng.skin, z_sink_m=eng.z_sink,
                g_m_s2=eng.g, threads=threads or eng.threads, velocities=eng.v)
     e.w[:] = eng.w
     e.whist[:] = eng.whist
@@ -169,17 +169,19 @@ class SceneResult:
 
 
 def run_scene(scene: Scene, threads: int | None = None, progress=None, use_cache: bool = True, dt_s: float | None = None,
-              vibration_frame: str | None = None) -> SceneResult:
+              vibration_frame: str | None = None, keep_engine: bool = False) -> SceneResult:
     """Fill, settle (cached), open the hole, drive, count until the stopping rule is met."""
     t_wall0 = time.perf_counter()
     dt = dt_s if dt_s is not None else scene.resolved_dt()
-    settled, _, _ = settled_engine(scene, threads, dt, use_cache)
+    # the settle runs undriven at the scene's base step (shared by all drives of a scene);
+    # the flow at dt, a whole fraction of the drive period
+    settled, _, _ = settled_engine(scene, threads, dt_s if dt_s is not None else scene.base_dt(), use_cache)
     d = scene.d_m
     lx, ly = settled.lx, settled.ly
     zs = settled.x[:, 2]
     bed_top = float(np.quantile(zs, 0.99))
     phi_settled = packing_fraction(settled.x, settled.rad, lx, ly, 0.25 * bed_top, 0.75 * bed_top)
-    eng = restart(settled)
+    eng = restart(settled, dt_s=dt)
     c = scene.container
     eng.rhole = 0.5 * c.hole_diameter_mm * 1e-3
     eng.ins = _insertion(scene, bed_top)
@@ -225,7 +227,7 @@ def run_scene(scene: Scene, threads: int | None = None, progress=None, use_cache
     m = physics.grain_mass_kg(d, scene.grains.density_kg_m3)
     rho_b = phi_settled * scene.grains.density_kg_m3
     bev = physics.beverloo_flux_kg_s(c.hole_diameter_mm * 1e-3, d, rho_b) if c.hole_diameter_mm > 0 else 0.0
-    return SceneResult(
+    out = SceneResult(
         scene=scene.name, scene_hash=scene.hash(), flux_kg_s=est.rate_per_s * m, flux_err_kg_s=est.stderr_per_s * m,
         rate_grains_s=est.rate_per_s, grains_counted=est.counted, transient_s=est.transient_s, window_s=est.window_s,
         flow_s=eng.t, settle_s=scene.run.settle_s, n_grains=len(eng.x), dt_s=dt, steps=eng.step,
@@ -235,6 +237,9 @@ def run_scene(scene: Scene, threads: int | None = None, progress=None, use_cache
                                                 gamma=vib.gamma, vmax_m_s=vib.vmax_m_s, frame=vib.frame),
         observables=obs.summary(),
     )
+    if keep_engine:
+        out.engine = eng
+    return out
 
 
 class _Observers:

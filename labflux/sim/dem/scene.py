@@ -164,6 +164,13 @@ class Scene(_Model):
         rmin = 0.5 * self.d_m * (1.0 - gr.size_spread)
         return contact.time_scales(rmin, gr.density_kg_m3, gr.youngs_modulus_pa, gr.poisson_ratio, self.impact_speed_m_s())
 
+    def base_dt(self, where: str = "scene") -> float:
+        """dt given (and checked) or the cheapest stable one, before fitting it to the drive."""
+        ts = self.time_scales()
+        dt = self.run.dt_s if self.run.dt_s is not None else ts.default_dt_s()
+        contact.check_dt(dt, ts, f"{where}: [run] dt_s")
+        return dt
+
     def resolved_dt(self, where: str = "scene") -> float:
         """dt of the run: given (and checked) or the cheapest stable one; a whole fraction of the
         drive period when vibrated."""
