@@ -2,7 +2,7 @@
 
 The count of grains that crossed the sink is binned (bins a whole number of drive periods
 when vibrated). The start of the steady state is the truncation that minimises the marginal
-standard error of the remaining bin rates (MSER, White 1997), searched over the first half.
+standard error of the remaining rates (MSER-5: on means of 5 bins, White 1997), searched over the first half.
 Φ is the mean rate over the steady bins; its error is the larger of the Poisson error √N/T
 and the batch-means error (8 or more batches), as in the LIGGGHTS reference's analysis.
 """
@@ -61,7 +61,9 @@ def steady_flux(times_s, counts, t_start: float, t_end: float, bin_s: float, min
     bins = bin_counts(times_s, counts, t_start, t_end, bin_s)
     if bins.size == 0 or bins.sum() == 0:
         return FluxEstimate(0.0, math.inf, 0.0, 0, 0.0, math.inf, math.inf)
-    d = mser_truncation(bins)
+    # MSER-5: truncate on means of 5 bins (less noisy), in whole groups
+    g = len(bins) // 5
+    d = 5 * mser_truncation(bins[: 5 * g].reshape(g, 5).mean(axis=1)) if g >= 4 else 0
     steady = bins[d:]
     T = len(steady) * bin_s
     N = float(steady.sum())

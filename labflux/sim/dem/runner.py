@@ -237,6 +237,10 @@ def run_scene(scene: Scene, threads: int | None = None, progress=None, use_cache
                                                 gamma=vib.gamma, vmax_m_s=vib.vmax_m_s, frame=vib.frame),
         observables=obs.summary(),
     )
+    if scene.observe.flux:
+        # the outflow record itself, so a result can be re-analysed: (step, grains) pairs
+        out.observables["outflow_steps"] = [int(k) for k in eng.counter.steps]
+        out.observables["outflow_counts"] = [int(c) for c in eng.counter.counts]
     if keep_engine:
         out.engine = eng
     return out
