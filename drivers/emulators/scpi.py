@@ -1,0 +1,137 @@
+"""SCPI command parsing for the emulators: long or short mnemonics in any case, optional
+leading colon, numeric channel suffixes, ``;``-separated commands, NRf numbers, an error
+queue, ``*IDN?``/``*CLS``/``*OPC?``/``SYST:ERR?``."""
+
+from __future__ import annotations
+
+import re
+from typing import Callable
+
+from drivers.emulators.base import Device, Faults
+
+_NUM = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$")
+
+
+def mnemonic_matches(node: str, spec: str) -> bool:
+    """``spec`` is written SCPI style, short form in capitals: ``FREQuency``."""
+    short = "".join(c for c in spec if c.isupper() or c.isdigit() or c in "*?")
+    node = node.upper()
+    return node == short or node == spec.upper()
+
+
+class ScpiDevice(Device):
+    """Subclasses fill ``self.commands``: a list of (pattern, handler). A pattern is a tuple
+    of mnemonic specs, with ``[...]`` marking an optional node; the handler gets
+    (suffixes, argument text, is_query) and returns a reply string or None."""
+
+    idn = "labflux,EMULATOR,0,1.0"
+
+    def __init__(self, seed: int = 0):
+        self.faults = Faults(seed)
+        self.errors: list[tuple[int, str]] = []
+        self.log: list[str] = []
+        self.table: list[tuple[tuple[str, ...], Callable]] = [
+            (("*IDN?",), lambda s, a, q: self.idn),
+            (("*CLS",), self._cls),
+            (("*OPC?",), lambda s, a, q: self.opc()),
+            (("*OPC",), lambda s, a, q: None),
+            (("*RST",), lambda s, a, q: self.rst()),
+            (("SYSTem", "ERRor"), self._syst_err),
+        ]
+
+    def push_error(self, code: int, msg: str) -> None:
+        if len(self.errors) < 20:
+            self.errors.append((code, msg))
+
+    def _cls(self, s, a, q):
+        self.errors.clear()
+
+    def _syst_err(self, s, a, q):
+        if not q:
+            self.push_error(-113, "Undefined header")
+            return None
+        code, msg = self.errors.pop(0) if self.errors else (0, "No error")
+        return f"{code:+d},\"{msg}\""
+
+    def opc(self) -> str:
+        return "1"
+
+    def rst(self) -> None:
+        self.errors.clear()
+
+    def number(self, arg: str, lo: float, hi: float) -> float | None:
+        a = arg.strip().upper()
+        if a in ("MIN", "MINIMUM"):
+            return lo
+        if a in ("MAX", "MAXIMUM"):
+            return hi
+        if not _NUM.match(a):
+            self.push_error(-104, "Data type error")
+            return None
+        v = float(a)
+        if not lo <= v <= hi:
+            self.push_error(-222, "Data out of range")
+            return None
+        return v
+
+    def boolean(self, arg: str) -> bool | None:
+        a = arg.strip().upper()
+        if a in ("1", "ON"):
+            return True
+        if a in ("0", "OFF"):
+            return False
+        self.push_error(-224, "Illegal parameter value")
+        return None
+
+    def _match(self, nodes: list[str], pattern: tuple[str, ...]) -> list[int] | None:
+        suffixes: list[int] = []
+        i = 0
+        for spec in pattern:
+            optional = spec.startswith("[")
+            spec = spec.strip("[]")
+            if i < len(nodes):
+                m = re.fullmatch(r"([A-Za-z*]+\??)(\d*)", nodes[i])
+                if m and mnemonic_matches(m.group(1), spec):
+                    suffixes.append(int(m.group(2)) if m.group(2) else 1)
+                    i += 1
+                    continue
+            if optional:
+                suffixes.append(1)
+                continue
+            return None
+        return suffixes if i == len(nodes) else None
+
+    def execute(self, command: str) -> str | None:
+        command = command.strip()
+        if not command:
+            return None
+        header, _, arg = command.partition(" ")
+        is_query = header.endswith("?")
+        nodes = [n for n in header.lstrip(":").rstrip("?").split(":")]
+        if header.startswith("*"):
+            nodes = [header]
+        for pattern, handler in self.table:
+            pat = pattern if header.startswith("*") else tuple(p.rstrip("?") for p in pattern)
+            s = self._match(nodes, pat)
+            if s is not None:
+                return handler(s, arg, is_query)
+        self.push_error(-113, "Undefined header")
+        return None
+
+    def handle(self, raw: bytes) -> bytes:
+        try:
+            text = raw.decode("ascii")
+        except UnicodeDecodeError:
+            self.push_error(-101, "Invalid character")
+            return b""
+        self.log.append(text)
+        replies = []
+        for part in text.split(";"):
+            r = self.execute(part)
+            if r is not None:
+                replies.append(r.encode() if isinstance(r, str) else r)
+        if not replies:
+            return b""
+        if len(replies) == 1 and not isinstance(replies[0], str) and replies[0].startswith(b"#"):
+            return replies[0] + b"\n"
+        return b";".join(replies) + b"\n"

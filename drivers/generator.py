@@ -1,0 +1,103 @@
+"""SCPI signal generator driving the shaker amplifier (Keysight 33220A/33500B subset).
+
+Sine only, amplitude in Vpp, zero offset, high-Z load; the amplitude range is fixed before
+closed-loop control (``VOLT:RANG:AUTO OFF``) so no relay switches under the loop; ``*RST``
+is refused while the output is on (it can briefly put out 5 Vpp at 1 kHz); the output is
+ramped down before it is switched off.
+"""
+
+from __future__ import annotations
+
+import time
+
+from drivers.errors import DriverError, UnsafeCommand
+from drivers.scpi import ScpiInstrument
+from drivers.transport import Transport
+
+
+class ScpiGenerator(ScpiInstrument):
+    expected_models = ("33",)
+    kind = "signal generator"
+
+    def __init__(self, transport: Transport, channel: int | None = None, min_vpp: float = 0.01, max_vpp: float = 10.0):
+        super().__init__(transport)
+        self.channel = channel
+        self.min_vpp = min_vpp
+        self.max_vpp = max_vpp
+        self.vpp = 0.0
+        self.frequency_hz = 0.0
+        self._output = False
+
+    def _src(self, cmd: str) -> str:
+        return f"SOUR{self.channel}:{cmd}" if self.channel else cmd
+
+    def _outp(self, rest: str = "") -> str:
+        return f"OUTP{self.channel or ''}{rest}"
+
+    @property
+    def output_on(self) -> bool:
+        return self._output
+
+    def read_output(self) -> bool:
+        reply = self.query(self._outp("?")).strip()
+        if reply not in ("0", "1", "ON", "OFF"):
+            from drivers.scpi import ScpiParseError
+
+            raise ScpiParseError(f"OUTP? reply {reply!r}")
+        self._output = reply in ("1", "ON")
+        return self._output
+
+    def prepare(self, frequency_hz: float, range_vpp: float) -> None:
+        """Output off (ramped down if it was on), sine, high-Z, Vpp, no offset, the range
+        fixed for amplitudes up to ``range_vpp``, amplitude at its minimum."""
+        if self.read_output():
+            self.vpp = self.query_number(self._src("VOLT?"))
+            self.ramp_off()
+        self.write("*CLS")
+        self.write(self._outp(":LOAD INF"))
+        self.write(self._src("FUNC SIN"))
+        self.write(self._src("VOLT:UNIT VPP"))
+        self.write(self._src("VOLT:OFFS 0"))
+        self.set_frequency(frequency_hz)
+        self.set_vpp(max(self.min_vpp, min(range_vpp, self.max_vpp)))
+        self.write(self._src("VOLT:RANG:AUTO OFF"))
+        self.set_vpp(self.min_vpp)
+
+    def set_frequency(self, frequency_hz: float) -> None:
+        self.write(self._src(f"FREQ {frequency_hz:.6f}"))
+        self.frequency_hz = frequency_hz
+
+    def set_vpp(self, vpp: float) -> None:
+        if not self.min_vpp <= vpp <= self.max_vpp:
+            raise UnsafeCommand(f"amplitude {vpp:g} Vpp outside {self.min_vpp:g}-{self.max_vpp:g} Vpp")
+        self.write(self._src(f"VOLT {vpp:.6g}"))
+        self.vpp = vpp
+
+    def output(self, on: bool) -> None:
+        self.write(self._outp(" ON" if on else " OFF"))
+        self._output = on
+
+    def output_off_now(self) -> None:
+        """Output off at once (hard fault path): no ramp, no error-queue read that could hang."""
+        self.transport.write_line(self._outp(" OFF"))
+        self._output = False
+
+    def ramp_off(self, steps: int = 10, step_s: float = 0.02) -> None:
+        """Ramp the amplitude down to the minimum, then switch the output off."""
+        v = self.vpp
+        for i in range(steps, 0, -1):
+            target = max(self.min_vpp, v * (i - 1) / steps)
+            if target < self.vpp:
+                self.set_vpp(target)
+            time.sleep(step_s)
+        self.output(False)
+
+    def reset(self) -> None:
+        """``*RST`` — only with the output confirmed off."""
+        if self.read_output():
+            raise UnsafeCommand("refusing *RST with the output on (it can put out 5 Vpp at 1 kHz)")
+        self.write("*RST")
+        self.write("*CLS")
+
+
+__all__ = ["DriverError", "ScpiGenerator"]

@@ -1,0 +1,340 @@
+"""Mettler Toledo MT-SICS balance driver (level 0/1 subset): I1/I2/I4, S, SI, SIR, T/TI,
+Z/ZI and @, with every reply and error mapped to a typed error.
+
+Replies are ``ID Status [params]``, split on white space (never by column): a sign may be
+separated from its digits, units are converted to kg. The balance stamps nothing, so each
+line is stamped on arrival with the rig's clock.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Callable, Iterator
+
+import numpy as np
+
+from drivers.errors import (
+    BalanceBusy,
+    BalanceWeightError,
+    DriverError,
+    LinkGarbage,
+    LinkTimeout,
+    MtSicsLogicError,
+    MtSicsOverload,
+    MtSicsSyntaxError,
+    MtSicsTransmissionError,
+    MtSicsUnderload,
+    ProtocolError,
+    WrongInstrument,
+)
+from drivers.transport import Transport
+from labflux.hal import MassBlock, MassReading
+
+#: Units a balance may report, in kg.
+UNITS_KG = {
+    "g": 1e-3,
+    "kg": 1.0,
+    "mg": 1e-6,
+    "ug": 1e-9,
+    "ct": 2e-4,
+    "lb": 0.45359237,
+    "oz": 0.028349523125,
+}
+
+
+class MtSicsParseError(ProtocolError, LinkGarbage):
+    """A line that is not an MT-SICS reply of the expected shape."""
+
+
+@dataclass(frozen=True)
+class WeightReply:
+    """A parsed weight line: value in kg, stability, and what the balance printed."""
+
+    mass_kg: float
+    stable: bool
+    unit: str
+    text: str
+
+
+def _split(line: str) -> list[str]:
+    if not isinstance(line, str):
+        raise MtSicsParseError(f"not text: {line!r}")
+    tokens = line.split()
+    if not tokens:
+        raise MtSicsParseError("empty reply")
+    return tokens
+
+
+def _raise_general_error(tokens: list[str], line: str) -> None:
+    head = tokens[0]
+    if len(tokens) == 1:
+        if head == "ES":
+            raise MtSicsSyntaxError(f"balance: syntax error (ES): command not recognised")
+        if head == "ET":
+            raise MtSicsTransmissionError("balance: transmission error (ET)")
+        if head == "EL":
+            raise MtSicsLogicError("balance: logic error (EL): cannot execute the command now")
+
+
+def parse_weight(line: str, ids: tuple[str, ...] = ("S", "SI")) -> WeightReply:
+    """Parse a weight reply (``S S 100.00 g``, ``S D - 1.5 g``) or raise the driver's error.
+
+    ``S I`` → ``BalanceBusy``, ``S +`` → ``MtSicsOverload``, ``S -`` → ``MtSicsUnderload``,
+    ``ES``/``ET``/``EL`` → their errors, ``S S Error 3t`` → ``BalanceWeightError``; anything
+    else that is not a weight line → ``MtSicsParseError``.
+    """
+    tokens = _split(line)
+    _raise_general_error(tokens, line)
+    if tokens[0] not in ids:
+        raise MtSicsParseError(f"expected a weight reply ({'/'.join(ids)}), got {line!r}")
+    if len(tokens) < 2:
+        raise MtSicsParseError(f"weight reply without status: {line!r}")
+    status = tokens[1]
+    if status == "I" and len(tokens) == 2:
+        raise BalanceBusy("balance busy or not stable in time (S I)")
+    if status == "+" and len(tokens) == 2:
+        raise MtSicsOverload("balance overload (S +): above capacity")
+    if status == "-" and len(tokens) == 2:
+        raise MtSicsUnderload("balance underload (S -): below zero range; is the collector on the pan?")
+    if status not in ("S", "D"):
+        raise MtSicsParseError(f"unknown weight status {status!r} in {line!r}")
+    rest = tokens[2:]
+    if rest and rest[0].lower() == "error":
+        raise BalanceWeightError(f"balance weight error: {' '.join(rest[1:]) or '?'}")
+    if rest and rest[0] in ("+", "-") and len(rest) >= 2:
+        rest = [rest[0] + rest[1]] + rest[2:]
+    if len(rest) != 2:
+        raise MtSicsParseError(f"expected '<value> <unit>' in {line!r}")
+    value_text, unit = rest
+    if not all(c in "+-.0123456789" for c in value_text):
+        raise MtSicsParseError(f"not a number: {value_text!r} in {line!r}")
+    try:
+        value = float(value_text)
+    except ValueError:
+        raise MtSicsParseError(f"not a number: {value_text!r} in {line!r}") from None
+    if not math.isfinite(value):
+        raise MtSicsParseError(f"not a finite number: {value_text!r}")
+    factor = UNITS_KG.get(unit)
+    if factor is None:
+        raise MtSicsParseError(f"unknown unit {unit!r} in {line!r}")
+    return WeightReply(value * factor, status == "S", unit, line)
+
+
+def parse_quoted(line: str, ident: str) -> str:
+    """``I2 A "WXS205SDU 220.0000 g"`` → the quoted text (``I2``/``I4``/``I1`` replies)."""
+    tokens = _split(line)
+    _raise_general_error(tokens, line)
+    if tokens[0] != ident or len(tokens) < 2:
+        raise MtSicsParseError(f"expected an {ident} reply, got {line!r}")
+    if tokens[1] == "I":
+        raise BalanceBusy(f"balance cannot answer {ident} now ({ident} I)")
+    if tokens[1] not in ("A", "B"):
+        raise MtSicsParseError(f"unknown {ident} status {tokens[1]!r}")
+    first, last = line.find('"'), line.rfind('"')
+    if first < 0 or last <= first:
+        raise MtSicsParseError(f"{ident} reply without quoted text: {line!r}")
+    return line[first + 1 : last]
+
+
+def parse_capacity_kg(i2_text: str) -> float | None:
+    """Capacity from the I2 text (``WXS205SDU 220.0000 g``), or None when not stated."""
+    tokens = i2_text.split()
+    for value, unit in zip(tokens, tokens[1:]):
+        if unit in UNITS_KG:
+            try:
+                v = float(value)
+            except ValueError:
+                continue
+            if math.isfinite(v) and v > 0:
+                return v * UNITS_KG[unit]
+    return None
+
+
+def parse_ack(line: str, ident: str) -> WeightReply | None:
+    """Tare/zero replies: ``T S 12.3 g``/``TI D ..`` (a weight), ``Z A``/``ZI D`` (None).
+
+    ``<id> I`` → ``BalanceBusy``, ``<id> +``/``<id> -`` → over-/underload.
+    """
+    tokens = _split(line)
+    _raise_general_error(tokens, line)
+    if tokens[0] != ident or len(tokens) < 2:
+        raise MtSicsParseError(f"expected a {ident} reply, got {line!r}")
+    status = tokens[1]
+    if len(tokens) == 2:
+        if status == "I":
+            raise BalanceBusy(f"balance could not {ident} (busy or not stable in time)")
+        if status == "+":
+            raise MtSicsOverload(f"{ident}: balance overload")
+        if status == "-":
+            raise MtSicsUnderload(f"{ident}: balance underload")
+        if status in ("A", "D", "S"):
+            return None
+        raise MtSicsParseError(f"unknown {ident} status {status!r}")
+    return parse_weight(line, ids=(ident,))
+
+
+@dataclass(frozen=True)
+class BalanceIdentity:
+    model: str
+    capacity_kg: float | None
+    serial_number: str
+
+
+class MtSicsBalance:
+    """The ``Balance`` role over MT-SICS.
+
+    ``clock`` stamps each line on arrival (the rig clock: monotonic on hardware).
+    ``rate_hz`` is the balance's configured output rate (Excellence: 2, 5, 6 or 10 lines/s).
+    """
+
+    def __init__(
+        self,
+        transport: Transport,
+        clock=None,
+        rate_hz: float = 10.0,
+        capacity_kg: float | None = None,
+        readability_kg: float = 1e-5,
+        stable_timeout_s: float = 5.0,
+        stream_gap_s: float | None = None,
+    ):
+        self.transport = transport
+        self.clock = clock
+        self.rate_hz = float(rate_hz)
+        self.capacity_kg = capacity_kg if capacity_kg is not None else math.nan
+        self.readability_kg = readability_kg
+        self.stable_timeout_s = stable_timeout_s
+        #: Silence longer than this during SIR means the stream stopped.
+        self.stream_gap_s = stream_gap_s if stream_gap_s is not None else max(5.0 / self.rate_hz, transport.timeout_s)
+        self.identity: BalanceIdentity | None = None
+
+    def _now(self) -> float:
+        return self.clock.now() if self.clock is not None else time.monotonic()
+
+    # -- identify and reset --------------------------------------------------------------------
+
+    def identify(self) -> BalanceIdentity:
+        """I2 and I4; ``WrongInstrument`` when the device does not speak MT-SICS."""
+        try:
+            i2 = parse_quoted(self.transport.query("I2"), "I2")
+            i4 = parse_quoted(self.transport.query("I4"), "I4")
+        except (ProtocolError, MtSicsSyntaxError) as exc:
+            raise WrongInstrument(f"{self.transport.name}: not an MT-SICS balance ({exc})") from exc
+        model = i2.split()[0] if i2.split() else i2
+        cap = parse_capacity_kg(i2)
+        if cap is not None and math.isnan(self.capacity_kg):
+            self.capacity_kg = cap
+        self.identity = BalanceIdentity(model, cap, i4)
+        return self.identity
+
+    def reset(self) -> str:
+        """``@``: reset and cancel a running SIR; returns the serial number. Lines still in
+        flight from a stream are read and dropped until the ``I4`` answer arrives."""
+        with self.transport.exchange():
+            self.transport.write_line("@")
+            deadline = time.monotonic() + max(self.transport.timeout_s, 2.0 / self.rate_hz)
+            while True:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise LinkTimeout(f"{self.transport.name}: no I4 reply to @")
+                line = self.transport.read_line(left)
+                if line.split()[:1] == ["I4"]:
+                    return parse_quoted(line, "I4")
+
+    # -- weighing ------------------------------------------------------------------------------
+
+    def weigh_now(self) -> tuple[float, WeightReply]:
+        """``SI``: the weight now, stable or dynamic, stamped on arrival."""
+        with self.transport.exchange():
+            line = self.transport.query("SI")
+            t = self._now()
+        return t, parse_weight(line)
+
+    def weigh_stable(self) -> tuple[float, WeightReply]:
+        """``S``: the next stable weight (``BalanceBusy`` when none in time)."""
+        with self.transport.exchange():
+            line = self.transport.query("S", timeout_s=max(self.stable_timeout_s, self.transport.timeout_s))
+            t = self._now()
+        return t, parse_weight(line)
+
+    def read(self) -> MassReading:
+        t, w = self.weigh_now()
+        return MassReading(t, w.mass_kg, w.stable)
+
+    def tare(self) -> None:
+        """``TI``: tare now (grains keep landing, so no wait for stability)."""
+        parse_ack(self.transport.query("TI"), "TI")
+
+    def tare_stable(self) -> float:
+        """``T``: tare on the next stable weight; returns the tare weight in kg."""
+        w = parse_ack(self.transport.query("T", timeout_s=max(self.stable_timeout_s, self.transport.timeout_s)), "T")
+        return w.mass_kg if w is not None else math.nan
+
+    def zero(self) -> None:
+        """``Z``: zero on the next stable weight."""
+        parse_ack(self.transport.query("Z", timeout_s=max(self.stable_timeout_s, self.transport.timeout_s)), "Z")
+
+    def zero_now(self) -> None:
+        """``ZI``: zero now."""
+        parse_ack(self.transport.query("ZI"), "ZI")
+
+    # -- streaming -----------------------------------------------------------------------------
+
+    def lines(self, duration_s: float) -> Iterator[tuple[float, WeightReply]]:
+        """``SIR`` for ``duration_s`` of rig time: (arrival time, reply) per line; ``@``
+        cancels the stream at the end or on any error. ``S D`` lines are normal."""
+        with self.transport.exchange():
+            self.transport.write_line("SIR")
+            t_end = self._now() + duration_s
+            ok = False
+            try:
+                while True:
+                    line = self.transport.read_line(self.stream_gap_s)
+                    t = self._now()
+                    reply = parse_weight(line)
+                    yield t, reply
+                    if t >= t_end:
+                        break
+                ok = True
+            except LinkTimeout as exc:
+                raise LinkTimeout(f"{self.transport.name}: balance stopped streaming ({exc})") from exc
+            finally:
+                self._cancel_stream(quiet=not ok)
+
+    def _cancel_stream(self, quiet: bool) -> None:
+        """Stop SIR with ``SI`` (``@`` would also clear the tare) and drain the lines still
+        in flight: the stream is over when the balance stays quiet for three line periods."""
+        try:
+            self.transport.write_line("SI")
+            quiet_s = min(self.stream_gap_s, 3.0 / self.rate_hz)
+            got = 0
+            while True:
+                try:
+                    self.transport.read_line(quiet_s if got else self.transport.timeout_s)
+                    got += 1
+                except LinkTimeout:
+                    if got:
+                        return
+                    raise
+        except DriverError:
+            if not quiet:
+                raise
+
+    def stream(self, duration_s: float, chunk_s: float = 1.0) -> Iterator[MassBlock]:
+        t_buf: list[float] = []
+        m_buf: list[float] = []
+        s_buf: list[bool] = []
+        chunk_start = None
+        for t, reply in self.lines(duration_s):
+            if chunk_start is None:
+                chunk_start = t
+            t_buf.append(t)
+            m_buf.append(reply.mass_kg)
+            s_buf.append(reply.stable)
+            if t - chunk_start >= chunk_s:
+                yield MassBlock(np.array(t_buf), np.array(m_buf), np.array(s_buf, dtype=bool))
+                t_buf, m_buf, s_buf = [], [], []
+                chunk_start = None
+        if t_buf:
+            yield MassBlock(np.array(t_buf), np.array(m_buf), np.array(s_buf, dtype=bool))

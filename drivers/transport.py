@@ -1,0 +1,276 @@
+"""A line/block transport on ``serial.serial_for_url``: device paths, ``socket://HOST:PORT``.
+
+One command is outstanding at a time (a lock covers each exchange), every read has a
+timeout, and failures come back as typed errors: ``LinkTimeout`` (silence), ``LinkGarbage``
+(bytes that are not a line), ``LinkDropped`` (the port or socket went away). ``reconnect``
+reopens the port; ``traffic_log`` (a text file) records every byte each way for diagnosis.
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from dataclasses import dataclass
+from typing import TextIO
+
+import serial
+
+from drivers.errors import LinkDropped, LinkGarbage, LinkTimeout
+
+_EOLS = {"CRLF": "\r\n", "CR": "\r", "LF": "\n"}
+_PARITIES = {"N": serial.PARITY_NONE, "E": serial.PARITY_EVEN, "O": serial.PARITY_ODD,
+             "M": serial.PARITY_MARK, "S": serial.PARITY_SPACE}
+
+
+@dataclass(frozen=True)
+class SerialSettings:
+    """Line settings. Ignored by sockets and ptys; a real serial port uses them all.
+
+    ``line_end`` is ``"CRLF"``, ``"CR"`` or ``"LF"``: what we send. On reading, any of CR LF,
+    CR or LF ends a line, so a balance configured differently still parses.
+    """
+
+    baudrate: int = 9600
+    bytesize: int = 8
+    parity: str = "N"
+    stopbits: float = 1
+    xonxoff: bool = False
+    rtscts: bool = False
+    line_end: str = "CRLF"
+
+    def __post_init__(self):
+        if self.line_end not in _EOLS:
+            raise ValueError(f"line_end must be one of {sorted(_EOLS)}, not {self.line_end!r}")
+        if self.parity not in _PARITIES:
+            raise ValueError(f"parity must be one of {sorted(_PARITIES)}, not {self.parity!r}")
+        if self.bytesize not in (5, 6, 7, 8):
+            raise ValueError(f"bytesize must be 5-8, not {self.bytesize}")
+        if self.stopbits not in (1, 1.5, 2):
+            raise ValueError(f"stopbits must be 1, 1.5 or 2, not {self.stopbits}")
+
+    @property
+    def eol(self) -> str:
+        return _EOLS[self.line_end]
+
+
+class Transport:
+    """One instrument link. Use ``with transport.exchange():`` to hold it for a multi-line
+    exchange; ``query`` and ``write_line`` take the lock themselves."""
+
+    def __init__(
+        self,
+        url: str,
+        settings: SerialSettings = SerialSettings(),
+        timeout_s: float = 1.0,
+        max_line: int = 4096,
+        traffic_log: TextIO | None = None,
+        name: str = "",
+        open_now: bool = True,
+    ):
+        self.url = url
+        self.settings = settings
+        self.timeout_s = float(timeout_s)
+        self.max_line = max_line
+        self.traffic_log = traffic_log
+        self.name = name or url
+        self._lock = threading.RLock()
+        self._buf = bytearray()
+        self._port: serial.SerialBase | None = None
+        if open_now:
+            self.open()
+
+    # -- port life -----------------------------------------------------------------------------
+
+    def open(self) -> None:
+        s = self.settings
+        try:
+            self._port = serial.serial_for_url(
+                self.url,
+                baudrate=s.baudrate,
+                bytesize=s.bytesize,
+                parity=_PARITIES[s.parity],
+                stopbits=s.stopbits,
+                xonxoff=s.xonxoff,
+                rtscts=s.rtscts,
+                timeout=self.timeout_s,
+                write_timeout=self.timeout_s,
+            )
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise LinkDropped(f"{self.name}: cannot open: {exc}") from exc
+        sock = getattr(self._port, "_socket", None)
+        if sock is not None:  # socket://: no Nagle delay between a write and its SYST:ERR?
+            try:
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            except OSError:
+                pass
+        self._buf.clear()
+        self._log("open", b"")
+
+    def close(self) -> None:
+        port, self._port = self._port, None
+        if port is not None:
+            try:
+                port.close()
+            except Exception:  # noqa: BLE001 - closing a dead port must not raise
+                pass
+            self._log("close", b"")
+
+    @property
+    def is_open(self) -> bool:
+        return self._port is not None
+
+    def reconnect(self, attempts: int = 3, delay_s: float = 0.2) -> None:
+        """Close and reopen the port, trying ``attempts`` times ``delay_s`` apart."""
+        with self._lock:
+            self.close()
+            last: Exception | None = None
+            for i in range(attempts):
+                try:
+                    self.open()
+                    return
+                except LinkDropped as exc:
+                    last = exc
+                    if i + 1 < attempts:
+                        time.sleep(delay_s)
+            raise LinkDropped(f"{self.name}: reconnect failed after {attempts} attempts: {last}")
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def exchange(self) -> threading.RLock:
+        """The lock that keeps one command outstanding; hold it across a multi-line exchange."""
+        return self._lock
+
+    # -- bytes ---------------------------------------------------------------------------------
+
+    def _need_port(self) -> serial.SerialBase:
+        if self._port is None:
+            raise LinkDropped(f"{self.name}: port is closed")
+        return self._port
+
+    def _log(self, direction: str, data: bytes) -> None:
+        if self.traffic_log is not None:
+            self.traffic_log.write(f"{time.monotonic():.6f} {self.name} {direction} {data!r}\n")
+            self.traffic_log.flush()
+
+    def write(self, data: bytes) -> None:
+        with self._lock:
+            port = self._need_port()
+            self._log(">>", data)
+            try:
+                port.write(data)
+                port.flush()
+            except serial.SerialTimeoutException as exc:
+                raise LinkTimeout(f"{self.name}: write timed out (handshake held?)") from exc
+            except (serial.SerialException, OSError) as exc:
+                self.close()
+                raise LinkDropped(f"{self.name}: write failed: {exc}") from exc
+
+    def _read_some(self, deadline: float) -> bytes:
+        port = self._need_port()
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            return b""
+        try:
+            port.timeout = remaining
+            waiting = port.in_waiting
+            chunk = port.read(max(1, min(waiting, 65536)))
+        except (serial.SerialException, OSError) as exc:
+            self.close()
+            raise LinkDropped(f"{self.name}: link dropped: {exc}") from exc
+        if chunk:
+            self._log("<<", chunk)
+        return chunk
+
+    def read_line(self, timeout_s: float | None = None) -> str:
+        """The next line, without its terminator (CR LF, CR or LF)."""
+        timeout = self.timeout_s if timeout_s is None else timeout_s
+        deadline = time.monotonic() + timeout
+        with self._lock:
+            while True:
+                line = self._take_line()
+                if line is not None:
+                    return line
+                if len(self._buf) > self.max_line:
+                    junk = bytes(self._buf[:64])
+                    self._buf.clear()
+                    raise LinkGarbage(f"{self.name}: {self.max_line}+ bytes without a line end: {junk!r}...")
+                chunk = self._read_some(deadline)
+                if not chunk:
+                    if time.monotonic() >= deadline:
+                        partial = bytes(self._buf)
+                        self._buf.clear()
+                        if partial:
+                            raise LinkTimeout(f"{self.name}: line cut off after {partial!r} (no reply for {timeout:g} s)")
+                        raise LinkTimeout(f"{self.name}: no reply within {timeout:g} s")
+                    continue
+                self._buf += chunk
+
+    def _take_line(self) -> str | None:
+        """Split one line off the buffer. CR, LF and CR LF all end a line; a LF left over
+        from a CR LF split across reads shows up as an empty line, which is skipped."""
+        buf = self._buf
+        while True:
+            cut = next((i for i, b in enumerate(buf) if b in (0x0D, 0x0A)), None)
+            if cut is None:
+                return None
+            raw = bytes(buf[:cut])
+            end = cut + 1
+            if buf[cut] == 0x0D and end < len(buf) and buf[end] == 0x0A:
+                end += 1
+            del buf[:end]
+            if raw:
+                return self._decode(raw)
+
+    def _decode(self, raw: bytes) -> str:
+        # Xon/Xoff bytes may show up in the data on a software-handshake link.
+        raw = raw.replace(b"\x11", b"").replace(b"\x13", b"")
+        try:
+            text = raw.decode("ascii")
+        except UnicodeDecodeError as exc:
+            raise LinkGarbage(f"{self.name}: non-ASCII bytes {raw[:64]!r}") from exc
+        if any(ord(c) < 0x20 and c != "\t" for c in text):
+            raise LinkGarbage(f"{self.name}: control bytes in line {raw[:64]!r}")
+        return text
+
+    def read_exact(self, n: int, timeout_s: float | None = None) -> bytes:
+        """Exactly ``n`` bytes (for binary block transfers)."""
+        timeout = self.timeout_s if timeout_s is None else timeout_s
+        deadline = time.monotonic() + timeout
+        with self._lock:
+            while len(self._buf) < n:
+                chunk = self._read_some(deadline)
+                if not chunk and time.monotonic() >= deadline:
+                    got = len(self._buf)
+                    self._buf.clear()
+                    raise LinkTimeout(f"{self.name}: {got} of {n} bytes within {timeout:g} s")
+                self._buf += chunk
+            out = bytes(self._buf[:n])
+            del self._buf[:n]
+            return out
+
+    def discard_input(self) -> None:
+        """Drop whatever is buffered (stale replies before a fresh exchange)."""
+        with self._lock:
+            self._buf.clear()
+            port = self._need_port()
+            try:
+                port.reset_input_buffer()
+            except (serial.SerialException, OSError) as exc:
+                self.close()
+                raise LinkDropped(f"{self.name}: link dropped: {exc}") from exc
+
+    # -- lines ---------------------------------------------------------------------------------
+
+    def write_line(self, text: str) -> None:
+        self.write(text.encode("ascii") + self.settings.eol.encode("ascii"))
+
+    def query(self, command: str, timeout_s: float | None = None) -> str:
+        """Send one command and return its one-line reply."""
+        with self._lock:
+            self.write_line(command)
+            return self.read_line(timeout_s)
