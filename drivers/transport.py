@@ -177,8 +177,9 @@ class Transport:
             return b""
         try:
             port.timeout = remaining
-            waiting = port.in_waiting
-            chunk = port.read(max(1, min(waiting, 65536)))
+            chunk = port.read(max(1, min(port.in_waiting, 65536)))
+            if chunk and port.in_waiting:  # the rest of what arrived with the first byte
+                chunk += port.read(min(port.in_waiting, 65536))
         except (serial.SerialException, OSError) as exc:
             self.close()
             raise LinkDropped(f"{self.name}: link dropped: {exc}") from exc

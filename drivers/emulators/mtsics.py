@@ -56,6 +56,8 @@ class MtSicsEmulator(Device):
         self.underload = False
         self.busy = False
         self.stream_stop_after: int | None = None
+        #: commands answered ``EL`` (cannot execute now)
+        self.refuse: set[str] = set()
         self.commands: list[str] = []
         self._streaming = False
         self._stream_sent = 0
@@ -84,9 +86,15 @@ class MtSicsEmulator(Device):
         if self.underload or gross - self.zero_kg < -0.01 * self.capacity_kg:
             return "-", None
         t = self._world_now()
-        stable = True
-        if self._last is not None:
-            stable = abs(gross - self._last[1]) <= self.stable_band_kg
+        period = 1.0 / self.rate_hz
+        if self._last is None or t - self._last[0] > 1.0:
+            # no recent reading to compare with: take one a line period ago's worth later
+            self._last = (t, gross)
+            time.sleep(period * self._real_per_world())
+            t, gross = self._world_now(), self.gross_kg()
+        # movement over one line period, whatever the time since the last reading
+        moved = abs(gross - self._last[1]) * period / max(t - self._last[0], period)
+        stable = moved <= self.stable_band_kg
         self._last = (t, gross)
         net = gross - self.zero_kg - self.tare_kg
         net = round(net / self.readability_kg) * self.readability_kg
@@ -125,6 +133,8 @@ class MtSicsEmulator(Device):
         if not parts:
             return b""
         head = parts[0]
+        if head in self.refuse:
+            return self._line("EL")
         if head in ("S", "SI", "SR", "@") and self._streaming:
             self._streaming = False
         if head == "@":

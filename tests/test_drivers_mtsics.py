@@ -1,0 +1,359 @@
+"""MT-SICS balance driver against the byte-level emulator on a pty pair (real pyserial)."""
+
+import time
+
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from drivers import errors as E
+from drivers.emulators.base import PtyServer, TcpServer
+from drivers.emulators.mtsics import MtSicsEmulator
+from drivers.mtsics import MtSicsBalance, parse_ack, parse_capacity_kg, parse_quoted, parse_weight
+from drivers.transport import SerialSettings, Transport
+from labflux.errors import BalanceOverload, BalanceUnderload, RigFault
+
+pytestmark = pytest.mark.timeout(10)
+
+
+class Pan:
+    """Mass on the pan: a fixed load plus an optional flow [kg/s] since ``start``."""
+
+    def __init__(self, mass_kg=0.1, flow_kg_s=0.0):
+        self.mass_kg, self.flow_kg_s, self.t0 = mass_kg, flow_kg_s, time.monotonic()
+
+    def __call__(self):
+        return self.mass_kg + self.flow_kg_s * (time.monotonic() - self.t0)
+
+
+@pytest.fixture
+def rig():
+    pan = Pan()
+    emu = MtSicsEmulator(mass_source=pan, rate_hz=20.0, seed=1, stable_timeout_s=0.2)
+    server = PtyServer(emu).start()
+    transport = Transport(server.url, timeout_s=0.3)
+    balance = MtSicsBalance(transport, rate_hz=20.0, stable_timeout_s=0.5)
+    yield pan, emu, server, balance
+    transport.close()
+    server.close()
+
+
+def test_identify_reads_model_capacity_and_serial(rig):
+    _, emu, _, bal = rig
+    ident = bal.identify()
+    assert ident.model == "WXS205SDU"
+    assert ident.capacity_kg == pytest.approx(emu.capacity_kg)
+    assert ident.serial_number == emu.serial_number
+    assert bal.capacity_kg == pytest.approx(emu.capacity_kg)
+
+
+def test_si_reads_net_mass_in_kg_stable_when_still(rig):
+    pan, emu, _, bal = rig
+    r1 = bal.read()
+    r2 = bal.read()
+    assert r2.mass_kg == pytest.approx(pan.mass_kg + emu.container_kg, abs=3e-5)
+    assert r2.stable and r2.t_s > r1.t_s
+
+
+def test_si_is_dynamic_while_grains_land(rig):
+    pan, _, _, bal = rig
+    pan.flow_kg_s = 5e-3
+    bal.read()
+    time.sleep(0.05)
+    assert not bal.read().stable
+
+
+def test_tare_now_then_read_is_zero_and_tracks_added_mass(rig):
+    pan, _, _, bal = rig
+    bal.tare()
+    assert bal.read().mass_kg == pytest.approx(0.0, abs=3e-5)
+    pan.mass_kg += 0.0123
+    assert bal.read().mass_kg == pytest.approx(0.0123, abs=3e-5)
+
+
+def test_tare_on_stable_returns_tare_weight(rig):
+    pan, emu, _, bal = rig
+    assert bal.tare_stable() == pytest.approx(pan.mass_kg + emu.container_kg, abs=3e-5)
+    assert bal.read().mass_kg == pytest.approx(0.0, abs=3e-5)
+
+
+def test_stable_weight_times_out_as_busy_when_never_stable(rig):
+    pan, _, _, bal = rig
+    pan.flow_kg_s = 5e-3
+    with pytest.raises(E.BalanceBusy):
+        bal.weigh_stable()
+    pan.flow_kg_s = 0.0
+    t, w = bal.weigh_stable()
+    assert w.stable
+
+
+def test_zero_and_zero_now(rig):
+    pan, _, _, bal = rig
+    bal.zero()
+    assert bal.read().mass_kg == pytest.approx(0.0, abs=3e-5)
+    pan.mass_kg += 0.002
+    bal.zero_now()
+    assert bal.read().mass_kg == pytest.approx(0.0, abs=3e-5)
+
+
+def test_reset_answers_serial_and_clears_tare(rig):
+    pan, emu, _, bal = rig
+    bal.tare()
+    assert bal.reset() == emu.serial_number
+    assert bal.read().mass_kg == pytest.approx(pan.mass_kg + emu.container_kg, abs=3e-5)
+
+
+def test_sir_stream_stamps_lines_on_arrival_in_chunks_and_keeps_tare(rig):
+    pan, _, _, bal = rig
+    bal.tare()
+    pan.flow_kg_s = 5e-3
+    blocks = list(bal.stream(0.6, chunk_s=0.2))
+    n = sum(len(b) for b in blocks)
+    assert 2 <= len(blocks) <= 5
+    assert 9 <= n <= 16  # 20 lines/s for 0.6 s
+    import numpy as np
+
+    t = np.concatenate([b.t_s for b in blocks])
+    m = np.concatenate([b.mass_kg for b in blocks])
+    assert np.all(np.diff(t) > 0)
+    slope = np.polyfit(t - t[0], m, 1)[0]
+    assert slope == pytest.approx(5e-3, rel=0.15)
+    # the stream was cancelled cleanly and the tare survived
+    r = bal.read()
+    assert r.mass_kg == pytest.approx(pan() - pan.mass_kg, abs=1.5e-3)  # net of the tare
+
+
+def test_overload_is_typed_and_a_balance_overload(rig):
+    _, emu, _, bal = rig
+    emu.overload = True
+    with pytest.raises(E.MtSicsOverload) as info:
+        bal.read()
+    assert isinstance(info.value, BalanceOverload)
+    with pytest.raises(BalanceOverload):
+        list(bal.stream(0.5))
+    emu.overload = False
+    assert bal.read().mass_kg > 0  # the stream was cancelled: the link is usable
+
+
+def test_underload_is_typed(rig):
+    _, emu, _, bal = rig
+    emu.underload = True
+    with pytest.raises(BalanceUnderload):
+        bal.read()
+    with pytest.raises(E.MtSicsUnderload):
+        bal.tare()
+
+
+def test_busy_reply(rig):
+    _, emu, _, bal = rig
+    emu.busy = True
+    with pytest.raises(E.BalanceBusy):
+        bal.read()
+    with pytest.raises(E.BalanceBusy):
+        bal.zero_now()
+
+
+def test_unknown_command_is_syntax_error(rig):
+    _, _, _, bal = rig
+    with pytest.raises(E.MtSicsSyntaxError):
+        parse_weight(bal.transport.query("XYZ"))
+
+
+def test_corrupted_command_is_transmission_error(rig):
+    _, _, _, bal = rig
+    with bal.transport.exchange():
+        bal.transport.write(b"S\xff\r\n")
+        with pytest.raises(E.MtSicsTransmissionError):
+            parse_weight(bal.transport.read_line())
+
+
+def test_logic_error(rig):
+    _, emu, _, bal = rig
+    emu.refuse = {"ZI"}
+    with pytest.raises(E.MtSicsLogicError):
+        bal.zero_now()
+
+
+def test_silence_is_a_timeout_within_the_timeout(rig):
+    _, emu, _, bal = rig
+    emu.faults.silent = True
+    t0 = time.monotonic()
+    with pytest.raises(E.LinkTimeout):
+        bal.read()
+    assert time.monotonic() - t0 < 0.6
+    emu.faults.silent = False
+    assert bal.read().stable is not None
+
+
+def test_garbled_line_is_garbage_and_the_next_command_works(rig):
+    _, emu, _, bal = rig
+    emu.faults.garble_lines = 1
+    with pytest.raises(E.LinkGarbage):
+        bal.read()
+    assert bal.read().mass_kg > 0
+
+
+def test_line_cut_off_is_a_timeout(rig):
+    _, emu, _, bal = rig
+    emu.faults.truncate_lines = 1
+    with pytest.raises(E.LinkTimeout, match="cut off"):
+        bal.read()
+
+
+def test_stream_that_stops_raises_and_says_so(rig):
+    _, emu, _, bal = rig
+    bal.stream_gap_s = 0.3
+    emu.stream_stop_after = 5
+    t0 = time.monotonic()
+    with pytest.raises(E.LinkTimeout, match="stopped streaming"):
+        list(bal.stream(3.0))
+    assert time.monotonic() - t0 < 1.5
+
+
+def test_pty_dropped_is_link_dropped(rig):
+    _, _, server, bal = rig
+    bal.read()
+    server.drop()
+    time.sleep(0.05)
+    with pytest.raises(E.LinkDropped):
+        bal.read()
+        bal.read()
+
+
+def test_socket_drop_then_reconnect():
+    emu = MtSicsEmulator(mass_source=Pan(0.05), rate_hz=10.0)
+    with TcpServer(emu).start() as server:
+        transport = Transport(server.url, timeout_s=0.3)
+        bal = MtSicsBalance(transport, rate_hz=10.0)
+        assert bal.read().mass_kg > 0
+        server.drop()
+        time.sleep(0.05)
+        with pytest.raises(E.LinkDropped):
+            bal.read()
+        transport.reconnect(attempts=3, delay_s=0.05)
+        assert bal.read().mass_kg == pytest.approx(0.05 + emu.container_kg, abs=3e-5)
+        assert server.connections == 2
+        transport.close()
+
+
+@pytest.mark.parametrize("line_end,eol", [("CR", b"\r"), ("LF", b"\n"), ("CRLF", b"\r\n")])
+def test_line_end_configurable(line_end, eol):
+    emu = MtSicsEmulator(mass_source=Pan(0.02), line_end=eol)
+    with PtyServer(emu).start() as server:
+        settings = SerialSettings(baudrate=19200, xonxoff=True, line_end=line_end)
+        with Transport(server.url, settings=settings, timeout_s=0.3) as transport:
+            bal = MtSicsBalance(transport)
+            assert bal.identify().serial_number == emu.serial_number
+            assert bal.read().mass_kg == pytest.approx(0.02 + emu.container_kg, abs=3e-5)
+        assert emu.commands[-1] == "SI"
+
+
+def test_serial_settings_reach_the_port():
+    settings = SerialSettings(baudrate=2400, bytesize=7, parity="E", stopbits=2, rtscts=True)
+    with Transport("loop://", settings=settings, timeout_s=0.1) as t:
+        port = t._port
+        assert (port.baudrate, port.bytesize, port.parity, port.stopbits, port.rtscts) == (2400, 7, "E", 2, True)
+        t.write_line("SI")  # loop:// echoes: framing only
+        assert t.read_line() == "SI"
+    with pytest.raises(ValueError):
+        SerialSettings(line_end="CRCR")
+
+
+def test_traffic_log_records_both_directions(tmp_path):
+    emu = MtSicsEmulator(mass_source=Pan(0.02))
+    log = open(tmp_path / "traffic.log", "w")
+    with PtyServer(emu).start() as server:
+        with Transport(server.url, timeout_s=0.3, traffic_log=log) as transport:
+            MtSicsBalance(transport).read()
+    log.close()
+    text = (tmp_path / "traffic.log").read_text()
+    assert ">> b'SI\\r\\n'" in text and "<< b'S S" in text
+
+
+# --- parsing -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "line,mass,stable",
+    [
+        ("S S     100.00 g", 0.1, True),
+        ("S D      99.98 g", 0.09998, False),
+        ("S S    -12.50 g", -0.0125, True),
+        ("S S -   12.50 g", -0.0125, True),
+        ("S  D  0.5 kg", 0.5, False),
+        ("S S 250 mg", 250e-6, True),
+        ("S\tS\t1.5\tg", 1.5e-3, True),
+        ("S S +1.25 g", 1.25e-3, True),
+    ],
+)
+def test_weight_parsing_is_tolerant(line, mass, stable):
+    w = parse_weight(line)
+    assert w.mass_kg == pytest.approx(mass)
+    assert w.stable is stable
+
+
+@pytest.mark.parametrize(
+    "line,error",
+    [
+        ("S I", E.BalanceBusy),
+        ("S +", E.MtSicsOverload),
+        ("S -", E.MtSicsUnderload),
+        ("ES", E.MtSicsSyntaxError),
+        ("ET", E.MtSicsTransmissionError),
+        ("EL", E.MtSicsLogicError),
+        ("S S Error 3t", E.BalanceWeightError),
+        ("S S 12.3", E.ProtocolError),
+        ("S S 12.3 furlong", E.ProtocolError),
+        ("S X 12.3 g", E.ProtocolError),
+        ("I4 A \"123\"", E.ProtocolError),
+        ("S S 1e5 g", E.ProtocolError),
+        ("S S nan g", E.ProtocolError),
+        ("", E.ProtocolError),
+    ],
+)
+def test_weight_errors_are_typed(line, error):
+    with pytest.raises(error):
+        parse_weight(line)
+
+
+def test_identity_and_ack_parsing():
+    assert parse_quoted('I2 A "WXS205SDU 220.0000 g"', "I2") == "WXS205SDU 220.0000 g"
+    assert parse_capacity_kg("WXS205SDU 220.0000 g") == pytest.approx(0.22)
+    assert parse_capacity_kg("XS") is None
+    assert parse_ack("Z A", "Z") is None
+    assert parse_ack("T S 100.00 g", "T").mass_kg == pytest.approx(0.1)
+    with pytest.raises(E.BalanceBusy):
+        parse_ack("T I", "T")
+    with pytest.raises(E.ProtocolError):
+        parse_quoted("I2 A no quotes", "I2")
+
+
+VALID = ['S S     100.00 g', 'S D -  1.5 kg', 'I2 A "WXS205SDU 220.0000 g"', "T S 3.2 g", "Z A", "S +", "ES"]
+
+
+def _check(fn, *args):
+    try:
+        fn(*args)
+    except E.DriverError:
+        pass
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.one_of(st.text(max_size=40), st.sampled_from(VALID).flatmap(lambda s: st.integers(0, len(s)).map(lambda k: s[:k]))))
+def test_fuzz_parsers_return_a_reading_or_raise_driver_error(text):
+    _check(parse_weight, text)
+    _check(parse_quoted, text, "I2")
+    _check(parse_ack, text, "T")
+    _check(parse_ack, text, "Z")
+    parse_capacity_kg(text)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=64))
+def test_fuzz_transport_line_splitting(data):
+    t = Transport("loop://", open_now=False)
+    t._buf += data
+    try:
+        while (line := t._take_line()) is not None:
+            assert isinstance(line, str) and "\r" not in line and "\n" not in line
+    except E.LinkGarbage:
+        pass
