@@ -11,10 +11,11 @@ it is an extension of the paper's laws.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
+from pydantic import ConfigDict
+from pydantic.dataclasses import dataclass
 
 #: Gravitational acceleration used throughout the paper [m/s²].
 G_M_S2 = 9.81
@@ -143,7 +144,7 @@ def bed_rest_fraction(gamma) -> float:
     return _bed_rest_fraction_cached(round(float(gamma), 9))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=ConfigDict(extra="forbid"))
 class ContinuumParameters:
     """Parameters of the continuum flux model: the paper's laws, extended.
 

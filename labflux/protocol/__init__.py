@@ -1,0 +1,1 @@
+"""Protocols: spec (the TOML files), plan (points, envelope, inventory), runner."""

@@ -1,0 +1,283 @@
+"""From a protocol to a plan: points, the safety envelope, the bed inventory, the duration.
+
+The planner follows the vessel's inventory and the collector's load with the rig's flux
+model and inserts operator steps where an acquisition would take the bed outside its
+allowed depth (20–90 layers by default) or the balance past its capacity. It refuses a point
+outside the envelope, naming it, before anything is driven.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from labflux import physics
+from labflux.errors import EnvelopeError, UserError
+from labflux.protocol.spec import (
+    AmplitudeSweep,
+    FrequencyGammaSweep,
+    ProtocolSpec,
+    Setup,
+    UnvibratedSweep,
+    VmaxSweep,
+    _values,
+)
+from labflux.rigspec import RigSpec
+from labflux.sim.flux_model import ContinuumFluxModel, FlowState, FluxModel
+
+#: Lab-time estimates of what the runner does besides acquiring [s].
+SETTLE_NEW_SETPOINT_S = 3.0
+TARE_S = 0.5
+OPERATOR_STEP_S = {"prepare": 600.0, "change_setup": 600.0, "refill": 180.0, "empty_collector": 60.0}
+
+
+@dataclass(frozen=True)
+class SetupSI:
+    """A setup in SI units, as the rig and the data files see it."""
+
+    index: int
+    name: str
+    hole_diameter_m: float
+    grain_diameter_m: float
+    bulk_density_kg_m3: float
+    particle_density_kg_m3: float
+
+    @classmethod
+    def from_spec(cls, index: int, s: Setup) -> "SetupSI":
+        return cls(index, s.name, s.hole_diameter_m, s.grain_diameter_m, s.bulk_density_kg_m3, s.particle_density_kg_m3)
+
+
+@dataclass(frozen=True)
+class Point:
+    index: int
+    setup: SetupSI
+    frequency_hz: float  #: 0 when not vibrated
+    gamma: float  #: 0 when not vibrated
+    predicted_flux_kg_s: float = math.nan
+
+    @property
+    def vibrated(self) -> bool:
+        return self.gamma > 0
+
+    @property
+    def amplitude_m(self) -> float:
+        return physics.amplitude_m(self.frequency_hz, self.gamma) if self.vibrated else 0.0
+
+    @property
+    def vmax_m_s(self) -> float:
+        return physics.peak_velocity_m_s(self.frequency_hz, self.gamma) if self.vibrated else 0.0
+
+    def describe(self) -> str:
+        s = self.setup
+        where = f"D = {s.hole_diameter_m * 1e3:g} mm, d = {s.grain_diameter_m * 1e3:g} mm"
+        if not self.vibrated:
+            return f"point {self.index} ({where}, unvibrated)"
+        return f"point {self.index} ({where}, f = {self.frequency_hz:.4g} Hz, Γ = {self.gamma:g})"
+
+    def parameters(self) -> dict:
+        """The point's parameters under the data contract's column names."""
+        s = self.setup
+        return {
+            "point": self.index,
+            "setup": s.index,
+            "label": s.name,
+            "hole_diameter_m": s.hole_diameter_m,
+            "grain_diameter_m": s.grain_diameter_m,
+            "bulk_density_kg_m3": s.bulk_density_kg_m3,
+            "vibrated": self.vibrated,
+            "frequency_hz": self.frequency_hz,
+            "gamma": self.gamma,
+            "amplitude_m": self.amplitude_m,
+            "vmax_m_s": self.vmax_m_s,
+        }
+
+
+@dataclass(frozen=True)
+class OperatorStep:
+    """Something a person does with the shaker off (automatic on the simulated rig)."""
+
+    kind: str  #: prepare | change_setup | refill | empty_collector
+    message: str
+    setup: SetupSI
+    fill_to_layers: float | None = None
+    empty_collector: bool = False
+
+
+@dataclass(frozen=True)
+class AcquireStep:
+    point: int
+    repeat: int
+
+
+@dataclass
+class Plan:
+    protocol: ProtocolSpec
+    points: list[Point]
+    steps: list = field(default_factory=list)
+    duration_s: float = 0.0  #: estimated lab time
+    acquisition_total_s: float = 0.0
+    operator_total_s: float = 0.0
+
+    @property
+    def n_acquisitions(self) -> int:
+        return sum(isinstance(s, AcquireStep) for s in self.steps)
+
+    @property
+    def operator_steps(self) -> list[OperatorStep]:
+        return [s for s in self.steps if isinstance(s, OperatorStep)]
+
+
+def expand_points(protocol: ProtocolSpec, rig: RigSpec) -> list[Point]:
+    """Every (setup, drive) the protocol asks for, in order: setups outer, sweeps inner."""
+    drives_by_setup: list[list[tuple[float, float]]] = [[] for _ in protocol.setups]
+    for sweep in protocol.sweeps:
+        targets = range(len(protocol.setups)) if sweep.setups is None else sweep.setups
+        if isinstance(sweep, UnvibratedSweep):
+            drives = [(0.0, 0.0)]
+        elif isinstance(sweep, FrequencyGammaSweep):
+            drives = []
+            for gamma in sweep.gammas:
+                if sweep.within_stroke and not isinstance(sweep.frequencies_hz, list):
+                    freqs = sweep.frequencies_hz.values(start=rig.envelope.min_frequency_for_gamma_hz(gamma))
+                else:
+                    freqs = _values(sweep.frequencies_hz)
+                drives += [(f, gamma) for f in freqs]
+        elif isinstance(sweep, AmplitudeSweep):
+            drives = [(physics.frequency_from_amplitude(a * 1e-3, sweep.gamma), sweep.gamma) for a in _values(sweep.amplitudes_mm)]
+        elif isinstance(sweep, VmaxSweep):
+            drives = [(physics.frequency_from_vmax(v, g), g) for g in sweep.gammas for v in _values(sweep.vmax_m_s)]
+        else:  # pragma: no cover - the spec's union is closed
+            raise TypeError(sweep)
+        for t in targets:
+            drives_by_setup[t] += drives
+    points = []
+    for si, setup in enumerate(protocol.setups):
+        s = SetupSI.from_spec(si, setup)
+        for f, g in drives_by_setup[si]:
+            points.append(Point(len(points), s, float(f), float(g)))
+    return points
+
+
+def check_envelope(points: list[Point], rig: RigSpec) -> None:
+    """Raise ``EnvelopeError`` naming every point outside the envelope."""
+    problems = []
+    for p in points:
+        why = rig.envelope.setup_problems(p.setup.hole_diameter_m, p.setup.grain_diameter_m)
+        if p.vibrated:
+            why += rig.envelope.drive_problems(p.frequency_hz, p.gamma)
+        if why:
+            problems.append(f"{p.describe()}: " + "; ".join(why))
+    if problems:
+        shown = problems[:8] + ([f"... and {len(problems) - 8} more"] if len(problems) > 8 else [])
+        raise EnvelopeError(
+            f"{len(problems)} point(s) outside the rig's safety envelope; nothing was driven:\n  " + "\n  ".join(shown)
+        )
+
+
+def make_plan(protocol: ProtocolSpec, rig: RigSpec, flux_model: FluxModel | None = None) -> Plan:
+    """Expand, check and schedule a protocol. Raises ``UserError`` when it cannot be run."""
+    flux_model = flux_model or ContinuumFluxModel()
+    points = expand_points(protocol, rig)
+    if not points:
+        raise UserError(f"protocol {protocol.name!r} expands to no points")
+    check_envelope(points, rig)
+
+    vessel, balance = rig.vessel, rig.balance
+    capacity_kg = balance.capacity_g * 1e-3 * (1.0 - balance.load_margin_fraction) - balance.collector_mass_g * 1e-3
+    plan = Plan(protocol, [])
+    vessel_kg = 0.0
+    collected_kg = 0.0
+    current = None  # (hole, grain) fitted
+    drive = None
+    t = 0.0
+
+    def operator(step: OperatorStep):
+        nonlocal t
+        plan.steps.append(step)
+        dt = OPERATOR_STEP_S.get(step.kind, 60.0)
+        plan.operator_total_s += dt
+        t += dt
+
+    for p in points:
+        s = p.setup
+        layer_kg = physics.layer_mass_kg(s.grain_diameter_m, s.bulk_density_kg_m3, vessel.diameter_mm * 1e-3)
+        full_kg = vessel.max_layers * layer_kg
+        floor_kg = vessel.min_layers * layer_kg
+        key = (s.hole_diameter_m, s.grain_diameter_m, s.bulk_density_kg_m3, s.particle_density_kg_m3)
+        if current is None or key != current:
+            new_grains = current is None or key[1:] != current[1:]
+            if current is None:
+                msg = (f"Fit the D = {s.hole_diameter_m * 1e3:g} mm hole plate, load {s.grain_diameter_m * 1e3:g} mm "
+                       f"grains to {vessel.max_layers:g} layers ({full_kg * 1e3:.0f} g), put the empty collector on the balance")
+                kind = "prepare"
+            elif new_grains:
+                msg = (f"Change to the D = {s.hole_diameter_m * 1e3:g} mm plate and {s.grain_diameter_m * 1e3:g} mm grains: "
+                       f"empty the vessel, load {vessel.max_layers:g} layers ({full_kg * 1e3:.0f} g), empty the collector")
+                kind = "change_setup"
+            else:
+                msg = f"Change the hole plate to D = {s.hole_diameter_m * 1e3:g} mm"
+                kind = "change_setup"
+            if new_grains:
+                vessel_kg = 0.0
+            empty = new_grains and collected_kg > 0
+            operator(OperatorStep(kind, msg, s, fill_to_layers=vessel.max_layers if new_grains else None, empty_collector=empty))
+            if new_grains:
+                vessel_kg = full_kg
+                collected_kg = 0.0
+            current = key
+            drive = None
+
+        settle_s = (SETTLE_NEW_SETPOINT_S if (p.frequency_hz, p.gamma) != drive else 0.0) + protocol.settle.hold_s
+        drive = (p.frequency_hz, p.gamma) if p.vibrated else None
+        per_repeat_s = (settle_s if p.vibrated else 0.0) + TARE_S + protocol.acquisition_s
+        flux = None
+        for r in range(protocol.repeats):
+            layers = vessel_kg / layer_kg
+            flux = flux_model.mean_flux_kg_s(
+                FlowState(s.hole_diameter_m, s.grain_diameter_m, s.bulk_density_kg_m3, p.frequency_hz, p.gamma, layers)
+            )
+            drain_kg = flux * per_repeat_s * 1.05  # 5 % margin for the repeat scatter
+            if drain_kg > full_kg - floor_kg:
+                most_s = (full_kg - floor_kg) / (flux * 1.05) - (per_repeat_s - protocol.acquisition_s)
+                raise UserError(
+                    f"{p.describe()}: one {protocol.acquisition_s:g} s acquisition drains {drain_kg / layer_kg:.0f} layers "
+                    f"at {flux * 1e3:.3g} g/s, more than the {vessel.max_layers - vessel.min_layers:g} the vessel may lose; "
+                    f"use acquisition_s ≤ {max(most_s, 0):.0f} s or a smaller hole"
+                )
+            if drain_kg > capacity_kg:
+                raise UserError(
+                    f"{p.describe()}: one acquisition collects {drain_kg * 1e3:.0f} g, more than the balance's "
+                    f"{balance.capacity_g:g} g capacity; shorten acquisition_s"
+                )
+            refill = vessel_kg - drain_kg < floor_kg
+            empty = collected_kg + drain_kg > capacity_kg
+            if refill or empty:
+                parts = []
+                if refill:
+                    parts.append(f"refill the vessel to {vessel.max_layers:g} layers (add {(full_kg - vessel_kg) * 1e3:.0f} g)")
+                if empty:
+                    parts.append(f"empty the collector ({collected_kg * 1e3:.0f} g)")
+                operator(OperatorStep(
+                    "refill" if refill else "empty_collector",
+                    "; ".join(parts).capitalize(),
+                    s,
+                    fill_to_layers=vessel.max_layers if refill else None,
+                    empty_collector=empty,
+                ))
+                if refill:
+                    vessel_kg = full_kg
+                if empty:
+                    collected_kg = 0.0
+                drive = None
+                flux = flux_model.mean_flux_kg_s(
+                    FlowState(s.hole_diameter_m, s.grain_diameter_m, s.bulk_density_kg_m3, p.frequency_hz, p.gamma,
+                              vessel_kg / layer_kg))
+                drain_kg = flux * per_repeat_s
+            plan.steps.append(AcquireStep(p.index, r))
+            vessel_kg -= flux * per_repeat_s
+            collected_kg += flux * per_repeat_s
+            plan.acquisition_total_s += protocol.acquisition_s
+            t += per_repeat_s
+        plan.points.append(Point(p.index, p.setup, p.frequency_hz, p.gamma, predicted_flux_kg_s=flux))
+    plan.duration_s = t
+    return plan

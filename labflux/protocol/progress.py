@@ -1,0 +1,71 @@
+"""Progress of a run: point, repeat, ETA and the latest Φ, on the terminal (stderr)."""
+
+from __future__ import annotations
+
+from labflux.protocol.plan import AcquireStep, Plan
+
+
+class NullProgress:
+    def start(self, plan: Plan, done_steps: int = 0) -> None: ...
+    def repeat_started(self, point, repeat: int) -> None: ...
+    def advance(self, lab_s: float) -> None: ...
+    def repeat_done(self, point, repeat: int, flux_kg_s: float) -> None: ...
+    def note(self, message: str) -> None: ...
+    def stop(self) -> None: ...
+
+
+class RichProgress(NullProgress):
+    """A bar over the run's acquisition time with ETA; the line names point, repeat and last Φ."""
+
+    def __init__(self, console=None):
+        from rich.console import Console
+
+        self.console = console or Console(stderr=True)
+        self._progress = None
+        self._task = None
+        self._last_flux = ""
+        self._where = ""
+
+    def start(self, plan: Plan, done_steps: int = 0) -> None:
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+        self.plan = plan
+        total = plan.n_acquisitions * plan.protocol.acquisition_s
+        done = sum(isinstance(s, AcquireStep) for s in plan.steps[:done_steps]) * plan.protocol.acquisition_s
+        self._progress = Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            TextColumn("{task.percentage:>5.1f}%"),
+            TimeElapsedColumn(),
+            TextColumn("ETA"),
+            TimeRemainingColumn(),
+            console=self.console,
+            transient=False,
+            refresh_per_second=4,
+        )
+        self._progress.start()
+        self._task = self._progress.add_task("starting", total=total, completed=done)
+
+    def _describe(self) -> None:
+        self._progress.update(self._task, description=f"{self._where}{self._last_flux}")
+
+    def repeat_started(self, point, repeat: int) -> None:
+        n = len(self.plan.points)
+        self._where = f"point {point.index + 1}/{n} repeat {repeat + 1}/{self.plan.protocol.repeats}"
+        self._describe()
+
+    def advance(self, lab_s: float) -> None:
+        self._progress.advance(self._task, lab_s)
+
+    def repeat_done(self, point, repeat: int, flux_kg_s: float) -> None:
+        self._last_flux = f"  Φ = {flux_kg_s * 1e3:.3f} g/s"
+        self._describe()
+
+    def note(self, message: str) -> None:
+        if self._progress is not None:
+            self._progress.console.print(f"[dim]{message}[/dim]")
+
+    def stop(self) -> None:
+        if self._progress is not None:
+            self._progress.stop()
+            self._progress = None

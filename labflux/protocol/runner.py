@@ -1,0 +1,237 @@
+"""Run a plan on a rig: settle → tare → acquire → store, with a journal, resume and safe shutdown.
+
+Whatever ends a run — the last step, Ctrl-C, a fault, any exception — the shaker is ramped
+down and switched off, the open files are closed (a partial repeat stays as ``.csv.part``),
+and the manifest says how the run ended.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+from contextlib import contextmanager
+
+import numpy as np
+
+from labflux import __version__
+from labflux.analysis.flux import fit_slope, point_statistics
+from labflux.errors import UserError
+from labflux.hal import Rig, SettleCriteria
+from labflux.protocol.plan import AcquireStep, OperatorStep, Plan
+from labflux.protocol.progress import NullProgress
+from labflux.store import RunStore, utc_now
+
+#: Length of the chunks the balance is read in [s]: each is flushed to disk as it arrives.
+CHUNK_S = 1.0
+
+
+@contextmanager
+def sigterm_as_interrupt():
+    """Treat SIGTERM like Ctrl-C so a killed run still ramps the shaker down."""
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    try:
+        previous = signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread: leave signals alone
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def summary_rows(plan: Plan, repeats: dict[tuple[int, int], dict]) -> list[dict]:
+    """One row per point from the finished repeats (the journal's ``repeat_done`` records)."""
+    rows = []
+    for p in plan.points:
+        done = [repeats[(p.index, r)] for r in range(plan.protocol.repeats) if (p.index, r) in repeats]
+        stats = point_statistics([d["flux_kg_s"] for d in done])
+        gammas = [d["gamma_measured"] for d in done if d.get("gamma_measured") is not None]
+        rows.append({
+            **p.parameters(),
+            "gamma_measured": float(np.mean(gammas)) if gammas else math.nan,
+            "flux_kg_s": stats.flux_kg_s,
+            "flux_std_kg_s": stats.flux_std_kg_s,
+            "flux_sem_kg_s": stats.flux_sem_kg_s,
+            "n_repeats": stats.n_repeats,
+            "acquisition_s": plan.protocol.acquisition_s,
+            "transient_s": plan.protocol.transient_s,
+        })
+    return rows
+
+
+class Runner:
+    def __init__(self, plan: Plan, rig: Rig, store: RunStore, progress=None):
+        self.plan = plan
+        self.rig = rig
+        self.store = store
+        self.progress = progress or NullProgress()
+        self.settle = SettleCriteria(
+            tolerance_db=plan.protocol.settle.tolerance_db,
+            hold_s=plan.protocol.settle.hold_s,
+            timeout_s=plan.protocol.settle.timeout_s,
+        )
+        self.repeats: dict[tuple[int, int], dict] = {}
+        self._writer = None
+
+    # -- resume -------------------------------------------------------------------------------
+    def _replay_journal(self) -> int:
+        """Restore finished repeats and the rig state; return the first step still to do."""
+        next_step = 0
+        snapshot = None
+        for ev in self.store.events():
+            if ev["event"] == "step_done":
+                if ev["step"] != next_step:
+                    raise UserError(f"{self.store.journal_path}: steps out of order at step {ev['step']}")
+                next_step += 1
+                snapshot = ev.get("rig_state") or snapshot
+                if ev.get("kind") == "acquire":
+                    self.repeats[(ev["point"], ev["repeat"])] = ev
+        if snapshot:
+            self.rig.restore(snapshot)
+        return next_step
+
+    # -- the run ------------------------------------------------------------------------------
+    def run(self, resume: bool = False) -> list[dict]:
+        store, rig, plan = self.store, self.rig, self.plan
+        start = self._replay_journal() if resume else 0
+        store.journal("resumed" if resume else "started", first_step=start, n_steps=len(plan.steps))
+        store.update_manifest(status="running", **({"resumed_utc": utc_now()} if resume else {}))
+        self.progress.start(plan, done_steps=start)
+        try:
+            with sigterm_as_interrupt():
+                for i in range(start, len(plan.steps)):
+                    step = plan.steps[i]
+                    if isinstance(step, OperatorStep):
+                        self._operator(i, step)
+                    else:
+                        self._acquire(i, step)
+                rig.shaker.stop()
+        except BaseException as exc:
+            self._shutdown(exc)
+            raise
+        finally:
+            self.progress.stop()
+        rows = summary_rows(plan, self.repeats)
+        store.write_summary(rows)
+        store.journal("finished", sync=True)
+        store.update_manifest(status="complete", finished_utc=utc_now())
+        store.close()
+        rig.close()
+        return rows
+
+    def _shutdown(self, exc: BaseException) -> None:
+        """Shaker down and off first, then files; record how the run ended."""
+        shaker_error = None
+        try:
+            self.rig.shaker.stop()
+        except BaseException as stop_exc:  # keep going: the files must still be closed
+            shaker_error = stop_exc
+        if self._writer is not None:
+            self._writer.abort()
+        interrupted = isinstance(exc, KeyboardInterrupt)
+        status = "interrupted" if interrupted else "failed"
+        reason = "interrupted by the user" if interrupted else f"{type(exc).__name__}: {exc}"
+        try:
+            self.store.journal(status, sync=True, reason=reason, shaker_off=not self.rig.shaker.driven,
+                               shaker_error=repr(shaker_error) if shaker_error else None)
+            self.store.update_manifest(status=status, reason=reason, finished_utc=utc_now())
+            if self.repeats:
+                # What was measured is summarized, even for a run that stopped early.
+                self.store.write_summary(summary_rows(self.plan, self.repeats))
+        finally:
+            self.store.close()
+            try:
+                self.rig.close()
+            except BaseException:
+                pass
+
+    def _operator(self, i: int, step: OperatorStep) -> None:
+        if self.rig.shaker.driven:
+            self.rig.shaker.stop()
+        self.progress.note(f"operator: {step.message}")
+        self.rig.operator.perform(step)
+        self.store.journal("step_done", step=i, kind=step.kind, message=step.message, rig_state=self.rig.snapshot())
+
+    def _acquire(self, i: int, step: AcquireStep) -> None:
+        rig, plan = self.rig, self.plan
+        point = plan.points[step.point]
+        proto = plan.protocol
+        rig.seed_repeat((proto.seed, point.index, step.repeat))
+        self.progress.repeat_started(point, step.repeat)
+        settle = None
+        if point.vibrated:
+            rig.shaker.drive(point.frequency_hz, point.gamma)
+            settle = rig.shaker.wait_settled(self.settle)
+        elif rig.shaker.driven:
+            rig.shaker.stop()
+        rig.balance.tare()
+        metadata = {**point.parameters(), "repeat": step.repeat, "seed": proto.seed,
+                    "acquisition_s": proto.acquisition_s, "transient_s": proto.transient_s,
+                    "rate_hz": rig.balance.rate_hz, "backend": rig.backend}
+        writer = self.store.repeat_writer(point.index, step.repeat, metadata)
+        self._writer = writer
+        t0 = rig.clock.now()
+        gamma_sum = 0.0
+        gamma_n = 0
+        for block in rig.balance.stream(proto.acquisition_s, CHUNK_S):
+            if point.vibrated:
+                vib = rig.accelerometers.read()
+                ga, gb = vib.gamma_a, vib.gamma_b
+                gamma_sum += vib.gamma_mean
+                gamma_n += 1
+            else:
+                ga = gb = 0.0
+            writer.append(np.round(block.t_s - t0, 6), block.mass_kg, block.stable, ga, gb)
+            self.progress.advance(float(block.t_s[-1] - block.t_s[0]) + 1.0 / rig.balance.rate_hz)
+        data = writer.arrays()
+        fit = fit_slope(data["t_s"], data["mass_kg"], proto.transient_s)
+        gamma_measured = gamma_sum / gamma_n if gamma_n else 0.0
+        writer.finalize({"flux_kg_s": fit.flux_kg_s, "flux_stderr_kg_s": fit.stderr_kg_s,
+                         "gamma_measured": gamma_measured})
+        self._writer = None
+        record = {
+            "step": i, "kind": "acquire", "point": point.index, "repeat": step.repeat,
+            "flux_kg_s": fit.flux_kg_s, "flux_stderr_kg_s": fit.stderr_kg_s,
+            "gamma_measured": gamma_measured if point.vibrated else None,
+            "settle_s": settle.elapsed_s if settle else None, "n_samples": int(len(data["t_s"])),
+            "file": writer.stem,
+        }
+        self.repeats[(point.index, step.repeat)] = record
+        self.store.journal("step_done", **record, rig_state=rig.snapshot())
+        self.progress.repeat_done(point, step.repeat, fit.flux_kg_s)
+
+
+def new_manifest(plan: Plan, protocol_path: str, protocol_sha256: str, rig: Rig, flux_model: str) -> dict:
+    return {
+        "labflux_version": __version__,
+        "status": "planned",
+        "backend": rig.backend,
+        "flux_model": flux_model,
+        "seed": plan.protocol.seed,
+        "protocol_path": protocol_path,
+        "protocol_sha256": protocol_sha256,
+        "protocol": plan.protocol.model_dump(mode="json"),
+        "rig": rig.description,
+        "n_points": len(plan.points),
+        "n_acquisitions": plan.n_acquisitions,
+        "estimated_lab_s": plan.duration_s,
+        "started_utc": utc_now(),
+        "finished_utc": None,
+        "commit": _git_commit(),
+    }
+
+
+def _git_commit() -> str | None:
+    import subprocess
+    from pathlib import Path
+
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
+                             capture_output=True, text=True, timeout=2)
+        return out.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None

@@ -1,0 +1,172 @@
+"""Protocol files: TOML validated by pydantic models (lab units, the unit in each key).
+
+A protocol names one or more setups (hole plate and grains) and one or more sweeps; every
+sweep runs on every setup unless it lists the setups it applies to::
+
+    name = "quickstart"
+    acquisition_s = 120        # per repeat (default 120)
+    repeats = 5                # per point (default 5)
+    seed = 1
+
+    [[setup]]
+    hole_diameter_mm = 6.4
+    grain_diameter_mm = 0.91
+
+    [[sweep]]
+    kind = "frequency_gamma"   # every frequency at every Γ
+    gammas = [4.0]
+    frequencies_hz = [30, 80, 200]
+
+Sweep kinds: ``unvibrated`` (Φ0), ``frequency_gamma`` (``frequencies_hz`` list or
+``{start, stop, count, spacing}`` span; ``within_stroke = true`` starts each Γ's span at the
+lowest frequency the stroke allows), ``amplitude`` (``gamma``, ``amplitudes_mm``) and
+``vmax`` (``gammas``, ``vmax_m_s``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, ClassVar, Literal, Union
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, model_validator
+
+from labflux import physics
+from labflux.tomlfile import load_model
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+
+
+class Span(_Model):
+    """``count`` values from ``start`` to ``stop`` inclusive, log- or linearly spaced."""
+
+    start: PositiveFloat
+    stop: PositiveFloat
+    count: int = Field(ge=1, le=1000)
+    spacing: Literal["log", "linear"] = "log"
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        if self.stop < self.start:
+            raise ValueError(f"stop ({self.stop:g}) is below start ({self.start:g})")
+        return self
+
+    def values(self, start: float | None = None) -> list[float]:
+        lo = self.start if start is None else max(start, self.start)
+        if self.count == 1:
+            return [lo]
+        if self.spacing == "log":
+            return [float(v) for v in np.geomspace(lo, self.stop, self.count)]
+        return [float(v) for v in np.linspace(lo, self.stop, self.count)]
+
+
+Values = Union[Annotated[list[PositiveFloat], Field(min_length=1)], Span]
+
+
+def _values(v: Values) -> list[float]:
+    return v.values() if isinstance(v, Span) else [float(x) for x in v]
+
+
+class Setup(_Model):
+    """A hole plate and a batch of grains."""
+
+    hole_diameter_mm: PositiveFloat
+    grain_diameter_mm: PositiveFloat
+    bulk_density_kg_m3: PositiveFloat = physics.BULK_DENSITY_KG_M3
+    particle_density_kg_m3: PositiveFloat = physics.PARTICLE_DENSITY_KG_M3
+    label: str | None = None
+
+    @property
+    def hole_diameter_m(self) -> float:
+        return self.hole_diameter_mm * 1e-3
+
+    @property
+    def grain_diameter_m(self) -> float:
+        return self.grain_diameter_mm * 1e-3
+
+    @property
+    def name(self) -> str:
+        return self.label or f"D{self.hole_diameter_mm:g}mm_d{self.grain_diameter_mm:g}mm"
+
+
+class _Sweep(_Model):
+    setups: list[int] | None = Field(None, description="indices of the setups this sweep runs on")
+
+
+class UnvibratedSweep(_Sweep):
+    kind: Literal["unvibrated"]
+
+
+class FrequencyGammaSweep(_Sweep):
+    kind: Literal["frequency_gamma"]
+    gammas: Annotated[list[PositiveFloat], Field(min_length=1)]
+    frequencies_hz: Values
+    within_stroke: bool = Field(False, description="start each Γ's span at the stroke's lowest frequency")
+
+
+class AmplitudeSweep(_Sweep):
+    kind: Literal["amplitude"]
+    gamma: PositiveFloat
+    amplitudes_mm: Values
+
+
+class VmaxSweep(_Sweep):
+    kind: Literal["vmax"]
+    gammas: Annotated[list[PositiveFloat], Field(min_length=1)]
+    vmax_m_s: Values
+
+
+Sweep = Annotated[
+    Union[UnvibratedSweep, FrequencyGammaSweep, AmplitudeSweep, VmaxSweep], Field(discriminator="kind")
+]
+
+
+class SettleSpec(_Model):
+    """When Γ counts as settled before an acquisition."""
+
+    tolerance_db: float = Field(0.1, gt=0, le=3)
+    hold_s: float = Field(1.0, ge=0, le=60)
+    timeout_s: float = Field(30.0, gt=0, le=600)
+
+
+class ProtocolSpec(_Model):
+    name: str = Field(min_length=1)
+    description: str = ""
+    seed: int = Field(0, ge=0)
+    acquisition_s: float = Field(120.0, gt=0, le=3600)
+    repeats: int = Field(5, ge=1, le=100)
+    transient_s: float = Field(2.0, ge=0, description="start of each m(t) left out of the flux fit")
+    setups: Annotated[list[Setup], Field(min_length=1, alias="setup")]
+    sweeps: Annotated[list[Sweep], Field(min_length=1, alias="sweep")]
+    settle: SettleSpec = SettleSpec()
+
+    #: Names pydantic puts into error locations for union members; hidden from people.
+    loc_tags: ClassVar[frozenset[str]] = frozenset({"unvibrated", "frequency_gamma", "amplitude", "vmax"})
+
+    @model_validator(mode="after")
+    def _consistent(self):
+        if self.transient_s >= self.acquisition_s:
+            raise ValueError(
+                f"transient_s ({self.transient_s:g} s) must be shorter than acquisition_s ({self.acquisition_s:g} s)"
+            )
+        for i, sweep in enumerate(self.sweeps):
+            for s in sweep.setups or []:
+                if not 0 <= s < len(self.setups):
+                    raise ValueError(f"sweep[{i}].setups: no setup {s} (there are {len(self.setups)}, from 0)")
+        return self
+
+    def with_overrides(self, *, seed=None, acquisition_s=None, repeats=None) -> "ProtocolSpec":
+        data = self.model_dump(by_alias=True)
+        for key, value in (("seed", seed), ("acquisition_s", acquisition_s), ("repeats", repeats)):
+            if value is not None:
+                data[key] = value
+        return ProtocolSpec.model_validate(data)
+
+
+def load_protocol(path: str | Path) -> ProtocolSpec:
+    return load_model(Path(path), ProtocolSpec, what="protocol file")
+
+
+__all__ = ["ProtocolSpec", "Setup", "Sweep", "SettleSpec", "Span", "load_protocol", "_values"]

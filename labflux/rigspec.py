@@ -1,0 +1,102 @@
+"""What any rig declares about itself: the safety envelope, the vessel, the balance.
+
+The planner checks a protocol against these before anything is driven. Files written for
+people use lab units with the unit in the key (``max_stroke_mm``); properties give SI.
+"""
+
+from __future__ import annotations
+
+import math
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from labflux import physics
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Envelope(_Model):
+    """Set-points the rig may be driven at (paper: f 6–400 Hz, Γ 1.25–10, A ≤ 12 mm, D/d ≥ 3.6)."""
+
+    max_stroke_mm: float = Field(12.0, gt=0, description="peak displacement limit A_max")
+    min_frequency_hz: float = Field(6.0, gt=0)
+    max_frequency_hz: float = Field(400.0, gt=0)
+    min_gamma: float = Field(1.25, gt=0)
+    max_gamma: float = Field(10.0, gt=0)
+    max_vmax_m_s: float = Field(2.0, gt=0, description="peak velocity limit of the shaker")
+    min_hole_to_grain_ratio: float = Field(physics.MIN_HOLE_TO_GRAIN_RATIO, gt=0)
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        if self.min_frequency_hz >= self.max_frequency_hz:
+            raise ValueError("min_frequency_hz must be below max_frequency_hz")
+        if self.min_gamma > self.max_gamma:
+            raise ValueError("min_gamma must not exceed max_gamma")
+        return self
+
+    def min_frequency_for_gamma_hz(self, gamma: float) -> float:
+        """Lowest frequency at which Γ fits the stroke: f ≥ √(Γ g / A_max) / 2π."""
+        return max(
+            self.min_frequency_hz,
+            physics.frequency_from_amplitude(self.max_stroke_mm * 1e-3, gamma),
+            physics.frequency_from_vmax(self.max_vmax_m_s, gamma),
+        )
+
+    def drive_problems(self, frequency_hz: float, gamma: float) -> list[str]:
+        """Why a vibrated set-point is outside the envelope (empty when it is inside)."""
+        out = []
+        if not math.isfinite(frequency_hz) or not (self.min_frequency_hz <= frequency_hz <= self.max_frequency_hz):
+            out.append(f"f = {frequency_hz:g} Hz is outside {self.min_frequency_hz:g}–{self.max_frequency_hz:g} Hz")
+        if not math.isfinite(gamma) or not (self.min_gamma <= gamma <= self.max_gamma):
+            out.append(f"Γ = {gamma:g} is outside {self.min_gamma:g}–{self.max_gamma:g}")
+        if not out:
+            a_mm = physics.amplitude_m(frequency_hz, gamma) * 1e3
+            if a_mm > self.max_stroke_mm * (1 + 1e-9):
+                out.append(
+                    f"amplitude {a_mm:.3g} mm exceeds the {self.max_stroke_mm:g} mm stroke "
+                    f"(Γ = {gamma:g} needs f ≥ {physics.frequency_from_amplitude(self.max_stroke_mm * 1e-3, gamma):.3g} Hz)"
+                )
+            v = physics.peak_velocity_m_s(frequency_hz, gamma)
+            if v > self.max_vmax_m_s * (1 + 1e-9):
+                out.append(f"peak velocity {v:.3g} m/s exceeds {self.max_vmax_m_s:g} m/s")
+        return out
+
+    def setup_problems(self, hole_diameter_m: float, grain_diameter_m: float) -> list[str]:
+        ratio = hole_diameter_m / grain_diameter_m
+        if ratio < self.min_hole_to_grain_ratio:
+            return [
+                f"D/d = {ratio:.3g} is below {self.min_hole_to_grain_ratio:g} (grains would not flow unvibrated)"
+            ]
+        return []
+
+
+class VesselSpec(_Model):
+    """The vessel and the bed depths data may be taken at (paper: 152 mm, 20–90 layers)."""
+
+    diameter_mm: float = Field(physics.VESSEL_DIAMETER_M * 1e3, gt=0)
+    min_layers: float = Field(20.0, gt=0)
+    max_layers: float = Field(90.0, gt=0)
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        if self.min_layers >= self.max_layers:
+            raise ValueError("min_layers must be below max_layers")
+        return self
+
+
+class BalanceSpec(_Model):
+    """The balance as the planner needs it: capacity, readability, update rate."""
+
+    capacity_g: float = Field(6200.0, gt=0)
+    readability_g: float = Field(0.01, gt=0)
+    rate_hz: float = Field(10.0, ge=2.0, le=20.0)
+    collector_mass_g: float = Field(250.0, ge=0, description="the empty collector on the pan")
+    load_margin_fraction: float = Field(0.05, ge=0, lt=1, description="capacity kept free")
+
+
+class RigSpec(_Model):
+    envelope: Envelope = Envelope()
+    vessel: VesselSpec = VesselSpec()
+    balance: BalanceSpec = BalanceSpec()

@@ -1,0 +1,185 @@
+"""SimWorld: the one simulated apparatus that every simulated device is a view on.
+
+It holds the vessel's inventory, the grains in the collector, the hole and grains fitted, the
+vessel's vibration, and time. Devices advance it lazily to the clock's time when they are
+read, so nothing is computed between readings that nobody asked for.
+
+Flow noise is grain counting: the grains landing in an interval are Poisson-distributed
+about the model's mean (relative noise 1/√N over N grains). Each repeat also draws a flux
+factor (``repeat_scatter_fraction``), the repeat-to-repeat scatter of a real bed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from labflux import physics
+from labflux.sim.clock import VirtualClock
+from labflux.sim.config import SimRigConfig
+from labflux.sim.flux_model import FlowState, FluxModel
+
+
+@dataclass
+class Drive:
+    """The vessel's vibration: Γ relaxes from ``gamma_from`` towards ``gamma_to`` after ``t0_s``."""
+
+    frequency_hz: float = 0.0
+    gamma_from: float = 0.0
+    gamma_to: float = 0.0
+    t0_s: float = 0.0
+    tau_s: float = 0.25
+
+    def gamma_at(self, t_s: float) -> float:
+        if self.tau_s <= 0 or t_s <= self.t0_s:
+            return self.gamma_from if t_s <= self.t0_s else self.gamma_to
+        w = math.exp(-(t_s - self.t0_s) / self.tau_s)
+        return self.gamma_to + (self.gamma_from - self.gamma_to) * w
+
+
+class SimWorld:
+    def __init__(self, config: SimRigConfig, flux_model: FluxModel, clock: VirtualClock):
+        self.config = config
+        self.flux_model = flux_model
+        self.clock = clock
+        self.t_s = clock.now()
+        self.hole_diameter_m = 0.0
+        self.grain_diameter_m = 0.0
+        self.bulk_density_kg_m3 = physics.BULK_DENSITY_KG_M3
+        self.particle_density_kg_m3 = physics.PARTICLE_DENSITY_KG_M3
+        self.vessel_mass_kg = 0.0
+        self.collected_kg = 0.0  #: grains in the collector
+        self.drive = Drive(tau_s=config.sim_shaker.response_time_s)
+        self.output_on = False
+        self.rng = np.random.default_rng(0)
+        self.repeat_factor = 1.0
+        self._flux_cache: dict[FlowState, float] = {}
+
+    # -- noise ---------------------------------------------------------------------------
+    def seed_repeat(self, key: tuple[int, ...]) -> None:
+        self.rng = np.random.default_rng([int(k) for k in key])
+        self.repeat_factor = max(0.0, 1.0 + self.config.continuum.repeat_scatter_fraction * self.rng.standard_normal())
+
+    # -- operator actions ----------------------------------------------------------------
+    def fit_setup(self, hole_diameter_m: float, grain_diameter_m: float, bulk_density_kg_m3: float,
+                  particle_density_kg_m3: float) -> None:
+        self.advance_to(self.clock.now())
+        if grain_diameter_m != self.grain_diameter_m:
+            self.vessel_mass_kg = 0.0  # changing grains empties the vessel
+        self.hole_diameter_m = hole_diameter_m
+        self.grain_diameter_m = grain_diameter_m
+        self.bulk_density_kg_m3 = bulk_density_kg_m3
+        self.particle_density_kg_m3 = particle_density_kg_m3
+
+    def fill_to_layers(self, layers: float) -> None:
+        self.advance_to(self.clock.now())
+        self.vessel_mass_kg = max(self.vessel_mass_kg, layers * self.layer_mass_kg)
+
+    def empty_collector(self) -> None:
+        self.advance_to(self.clock.now())
+        self.collected_kg = 0.0
+
+    # -- state -----------------------------------------------------------------------------
+    @property
+    def layer_mass_kg(self) -> float:
+        if self.grain_diameter_m <= 0:
+            return math.inf
+        return physics.layer_mass_kg(self.grain_diameter_m, self.bulk_density_kg_m3, self.config.vessel.diameter_mm * 1e-3)
+
+    @property
+    def bed_layers(self) -> float:
+        return self.vessel_mass_kg / self.layer_mass_kg if self.grain_diameter_m > 0 else 0.0
+
+    def gamma_at(self, t_s: float) -> float:
+        return self.drive.gamma_at(t_s)
+
+    def mean_flux_kg_s(self, t_s: float | None = None) -> float:
+        """The model's mean flux now (repeat factor included), 0 with an empty vessel."""
+        if self.vessel_mass_kg <= 0 or self.grain_diameter_m <= 0:
+            return 0.0
+        t = self.t_s if t_s is None else t_s
+        gamma = self.gamma_at(t)
+        f = self.drive.frequency_hz if gamma > 0 else 0.0
+        # Round the state so the cache sees a handful of distinct states per point.
+        state = FlowState(
+            self.hole_diameter_m,
+            self.grain_diameter_m,
+            self.bulk_density_kg_m3,
+            round(f, 6),
+            round(gamma, 4),
+            round(self.bed_layers, 1),
+        )
+        flux = self._flux_cache.get(state)
+        if flux is None:
+            flux = self.flux_model.mean_flux_kg_s(state)
+            if len(self._flux_cache) > 100_000:
+                self._flux_cache.clear()
+            self._flux_cache[state] = flux
+        return flux * self.repeat_factor
+
+    def impact_load_kg(self, flux_kg_s: float) -> float:
+        """Extra load of the stream landing at √(2 g h): Φ v / g, in kg on the pan."""
+        h = self.config.sim_balance.fall_height_mm * 1e-3
+        return flux_kg_s * math.sqrt(2.0 * physics.G_M_S2 * h) / physics.G_M_S2
+
+    # -- time --------------------------------------------------------------------------------
+    def advance_to(self, t_s: float) -> None:
+        """Let grains flow until ``t_s``."""
+        if t_s > self.t_s:
+            self.sample_collected(np.array([t_s]))
+
+    def sample_collected(self, times_s: np.ndarray) -> np.ndarray:
+        """Collected mass at each (increasing, future) time, advancing the world to the last.
+
+        The flux is evaluated once per call, at its start: callers ask for chunks of about a
+        second, over which the bed's depth and the drive do not change measurably.
+        """
+        times_s = np.asarray(times_s, dtype=np.float64)
+        if times_s.size == 0:
+            return times_s
+        dts = np.diff(times_s, prepend=self.t_s)
+        if np.any(dts < -1e-12):
+            raise ValueError("the simulated world cannot go back in time")
+        flux = self.mean_flux_kg_s()
+        grain_kg = physics.grain_mass_kg(self.grain_diameter_m, self.particle_density_kg_m3) if self.grain_diameter_m > 0 else 0.0
+        if flux > 0 and grain_kg > 0:
+            grains = self.rng.poisson(np.maximum(dts, 0.0) * flux / grain_kg)
+            increments = grains * grain_kg
+            total = float(increments.sum())
+            if total > self.vessel_mass_kg:  # the vessel runs dry during this chunk
+                cum = np.minimum(np.cumsum(increments), self.vessel_mass_kg)
+                increments = np.diff(cum, prepend=0.0)
+                total = self.vessel_mass_kg
+            collected = self.collected_kg + np.cumsum(increments)
+            self.collected_kg += total
+            self.vessel_mass_kg = max(0.0, self.vessel_mass_kg - total)
+        else:
+            collected = np.full(times_s.shape, self.collected_kg)
+        self.t_s = float(times_s[-1])
+        return collected
+
+    # -- resume ---------------------------------------------------------------------------
+    def snapshot(self) -> dict:
+        self.advance_to(self.clock.now())
+        return {
+            "t_s": self.t_s,
+            "hole_diameter_m": self.hole_diameter_m,
+            "grain_diameter_m": self.grain_diameter_m,
+            "bulk_density_kg_m3": self.bulk_density_kg_m3,
+            "particle_density_kg_m3": self.particle_density_kg_m3,
+            "vessel_mass_kg": self.vessel_mass_kg,
+            "collected_kg": self.collected_kg,
+            "output_on": self.output_on,
+            "drive": [self.drive.frequency_hz, self.drive.gamma_from, self.drive.gamma_to, self.drive.t0_s],
+        }
+
+    def restore(self, state: dict) -> None:
+        self.clock.set(state["t_s"])
+        self.t_s = state["t_s"]
+        for key in ("hole_diameter_m", "grain_diameter_m", "bulk_density_kg_m3", "particle_density_kg_m3",
+                    "vessel_mass_kg", "collected_kg", "output_on"):
+            setattr(self, key, state[key])
+        f, g0, g1, t0 = state["drive"]
+        self.drive = Drive(f, g0, g1, t0, self.config.sim_shaker.response_time_s)

@@ -1,0 +1,234 @@
+"""The run folder: manifest, append-only journal, m(t) files, summary — all crash-safe.
+
+- ``manifest.json`` is rewritten atomically (temporary file, then rename).
+- ``journal.jsonl`` gets one JSON line per event, flushed at once; it is the source of truth
+  for ``--resume``. A line torn by a crash is ignored on reading.
+- Each repeat's m(t) is streamed to ``data/pNNN_rRR.csv.part`` and flushed chunk by chunk while
+  it is acquired, so a crash keeps what was measured; when the repeat ends the Parquet file is
+  written to a temporary name and renamed, then the CSV is renamed into place.
+- ``summary.csv`` and ``summary.parquet`` are written atomically at the end of a run.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.csv as pacsv
+import pyarrow.parquet as pq
+
+from labflux.errors import UserError
+
+MT_SCHEMA = pa.schema(
+    [
+        ("t_s", pa.float64()),
+        ("mass_kg", pa.float64()),
+        ("stable", pa.bool_()),
+        ("gamma_a", pa.float64()),
+        ("gamma_b", pa.float64()),
+    ]
+)
+
+SUMMARY_COLUMNS = [
+    "point", "setup", "label", "hole_diameter_m", "grain_diameter_m", "bulk_density_kg_m3", "vibrated",
+    "frequency_hz", "gamma", "gamma_measured", "amplitude_m", "vmax_m_s", "flux_kg_s", "flux_std_kg_s",
+    "flux_sem_kg_s", "n_repeats", "acquisition_s", "transient_s",
+]
+
+
+def utc_now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def repeat_stem(point: int, repeat: int) -> str:
+    return f"p{point:03d}_r{repeat:02d}"
+
+
+class RepeatWriter:
+    """Streams one repeat's m(t) to CSV as it is acquired; finalizes Parquet and CSV atomically."""
+
+    def __init__(self, data_dir: Path, point: int, repeat: int, metadata: dict):
+        self.stem = repeat_stem(point, repeat)
+        self.csv_path = data_dir / f"{self.stem}.csv"
+        self.parquet_path = data_dir / f"{self.stem}.parquet"
+        self.part_path = data_dir / f"{self.stem}.csv.part"
+        self.metadata = dict(metadata)
+        self._chunks: list[pa.RecordBatch] = []
+        self._fh = open(self.part_path, "wb")
+        self._fh.write(f"# labflux: {json.dumps(self.metadata, sort_keys=True)}\n".encode())
+        self._writer = pacsv.CSVWriter(self._fh, MT_SCHEMA)
+        self.closed = False
+
+    def append(self, t_s, mass_kg, stable, gamma_a, gamma_b) -> None:
+        n = len(t_s)
+        batch = pa.record_batch(
+            [
+                pa.array(np.asarray(t_s, np.float64)),
+                pa.array(np.asarray(mass_kg, np.float64)),
+                pa.array(np.asarray(stable, bool)),
+                pa.array(np.broadcast_to(np.asarray(gamma_a, np.float64), (n,))),
+                pa.array(np.broadcast_to(np.asarray(gamma_b, np.float64), (n,))),
+            ],
+            schema=MT_SCHEMA,
+        )
+        self._writer.write_batch(batch)
+        self._fh.flush()
+        self._chunks.append(batch)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        table = pa.Table.from_batches(self._chunks, schema=MT_SCHEMA)
+        return {name: table.column(name).to_numpy() for name in MT_SCHEMA.names}
+
+    def finalize(self, extra_metadata: dict) -> None:
+        """Parquet (with the point's parameters and the fit in its metadata), then the CSV."""
+        self._writer.close()
+        self._fh.flush()
+        os.fsync(self._fh.fileno())
+        self._fh.close()
+        meta = {**self.metadata, **extra_metadata}
+        table = pa.Table.from_batches(self._chunks, schema=MT_SCHEMA).replace_schema_metadata(
+            {"labflux": json.dumps(meta, sort_keys=True)}
+        )
+        tmp = self.parquet_path.with_name(self.parquet_path.name + ".tmp")
+        pq.write_table(table, tmp)
+        os.replace(tmp, self.parquet_path)
+        os.replace(self.part_path, self.csv_path)
+        self.closed = True
+
+    def abort(self) -> None:
+        """Close the partial CSV where it is (``.csv.part``): what was measured survives."""
+        if self.closed:
+            return
+        try:
+            self._writer.close()
+        except Exception:  # the writer may already be broken by the fault being handled
+            pass
+        self._fh.close()
+        self.closed = True
+
+
+class RunStore:
+    def __init__(self, run_dir: Path):
+        self.run_dir = Path(run_dir)
+        self.data_dir = self.run_dir / "data"
+        self.manifest_path = self.run_dir / "manifest.json"
+        self.journal_path = self.run_dir / "journal.jsonl"
+        self._journal = None
+
+    # -- creation ---------------------------------------------------------------------------
+    @classmethod
+    def create(cls, out_dir: Path, name: str, manifest: dict) -> "RunStore":
+        out_dir = Path(out_dir)
+        try:
+            out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise UserError(f"--out {out_dir}: cannot create the folder: {exc}") from None
+        stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
+        base = f"{re.sub(r'[^A-Za-z0-9_.-]+', '_', name)}-{stamp}"
+        for n in range(1000):
+            run_dir = out_dir / (base if n == 0 else f"{base}-{n + 1}")
+            try:
+                run_dir.mkdir()
+                break
+            except FileExistsError:
+                continue
+        else:  # pragma: no cover
+            raise UserError(f"--out {out_dir}: cannot find a free run folder name")
+        store = cls(run_dir)
+        store.data_dir.mkdir()
+        store.write_manifest({"run_id": run_dir.name, **manifest})
+        return store
+
+    @classmethod
+    def open_existing(cls, run_dir: Path) -> "RunStore":
+        store = cls(Path(run_dir))
+        if not store.manifest_path.is_file() or not store.journal_path.is_file():
+            raise UserError(f"--resume {run_dir}: not a labflux run folder (no manifest.json and journal.jsonl)")
+        return store
+
+    # -- manifest ---------------------------------------------------------------------------
+    def read_manifest(self) -> dict:
+        try:
+            return json.loads(self.manifest_path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise UserError(f"{self.manifest_path}: unreadable manifest: {exc}") from None
+
+    def write_manifest(self, manifest: dict) -> None:
+        _atomic_write_bytes(self.manifest_path, json.dumps(manifest, indent=2, sort_keys=True).encode())
+
+    def update_manifest(self, **changes) -> dict:
+        manifest = self.read_manifest()
+        manifest.update(changes)
+        self.write_manifest(manifest)
+        return manifest
+
+    # -- journal ----------------------------------------------------------------------------
+    def journal(self, event: str, sync: bool = False, **fields) -> None:
+        if self._journal is None:
+            self._journal = open(self.journal_path, "a", encoding="utf-8")
+        self._journal.write(json.dumps({"event": event, "utc": utc_now(), **fields}) + "\n")
+        self._journal.flush()
+        if sync:
+            os.fsync(self._journal.fileno())
+
+    def events(self) -> list[dict]:
+        if not self.journal_path.exists():
+            return []
+        out = []
+        for line in self.journal_path.read_text(encoding="utf-8").splitlines():
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue  # a line torn by a crash
+        return out
+
+    def close(self) -> None:
+        if self._journal is not None:
+            self._journal.close()
+            self._journal = None
+
+    # -- data -------------------------------------------------------------------------------
+    def repeat_writer(self, point: int, repeat: int, metadata: dict) -> RepeatWriter:
+        return RepeatWriter(self.data_dir, point, repeat, metadata)
+
+    def write_summary(self, rows: list[dict]) -> None:
+        table = pa.Table.from_pylist([{c: row[c] for c in SUMMARY_COLUMNS} for row in rows])
+        for path, write in (
+            (self.run_dir / "summary.parquet", lambda t, p: pq.write_table(t, p)),
+            (self.run_dir / "summary.csv", lambda t, p: pacsv.write_csv(t, p)),
+        ):
+            tmp = path.with_name(path.name + ".tmp")
+            write(table, str(tmp))
+            os.replace(tmp, path)
+
+
+def read_mt(path: Path) -> tuple[dict, "pa.Table"]:
+    """An m(t) file (Parquet or CSV) as (metadata, table)."""
+    path = Path(path)
+    if path.suffix == ".parquet":
+        table = pq.read_table(path)
+        meta = json.loads((table.schema.metadata or {}).get(b"labflux", b"{}"))
+        return meta, table
+    with open(path, "rb") as fh:
+        first = fh.readline().decode()
+    meta = json.loads(first.split(":", 1)[1]) if first.startswith("# labflux:") else {}
+    table = pacsv.read_csv(
+        path,
+        read_options=pacsv.ReadOptions(skip_rows=1 if meta else 0),
+        convert_options=pacsv.ConvertOptions(column_types=MT_SCHEMA),
+    )
+    return meta, table

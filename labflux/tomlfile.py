@@ -1,0 +1,125 @@
+"""Read a TOML file into a pydantic model, with one clear message per problem for people."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import TypeVar
+
+from pydantic import BaseModel, ValidationError
+
+from labflux.errors import UserError
+
+M = TypeVar("M", bound=BaseModel)
+
+
+def _loc_text(loc: tuple) -> str:
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += ("." if out else "") + str(part)
+    return out or "(top level)"
+
+
+def _strip_union_tags(loc: tuple, model: type[BaseModel]) -> tuple:
+    """Drop the discriminator tags pydantic inserts into error locations ('sweep', 0, 'vmax', ...)."""
+    tags = getattr(model, "loc_tags", frozenset())
+    return tuple(
+        p for p in loc if not (isinstance(p, str) and (p in tags or "[" in p or p == "Span"))
+    )
+
+
+def _models_in(annotation) -> list[type[BaseModel]]:
+    """The pydantic models an annotation can hold (through lists, unions, Annotated)."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return [annotation]
+    if hasattr(annotation, "__pydantic_fields__") and isinstance(annotation, type):
+        return [annotation]
+    out = []
+    for arg in getattr(annotation, "__args__", ()) or ():
+        out.extend(_models_in(arg))
+    origin = getattr(annotation, "__origin__", None)
+    if origin is not None and not out:
+        out.extend(_models_in(origin))
+    return out
+
+
+def _allowed_keys(model, loc: tuple) -> list[str]:
+    """Keys allowed in the table that holds the last part of ``loc``."""
+    candidates = [model]
+    for part in loc[:-1]:
+        if isinstance(part, int):
+            continue
+        nxt = []
+        for cand in candidates:
+            fields = getattr(cand, "__pydantic_fields__", {})
+            for name, info in fields.items():
+                if part in (name, info.alias):
+                    nxt.extend(_models_in(info.annotation))
+        if nxt:
+            candidates = nxt
+        else:  # a union tag: keep the member whose `kind` is this tag
+            tagged = [c for c in candidates if part in getattr(getattr(c, "__pydantic_fields__", {}).get("kind"), "annotation", ()).__args__] if candidates else []
+            candidates = tagged or candidates
+    keys = []
+    for cand in candidates[:1]:
+        for name, info in getattr(cand, "__pydantic_fields__", {}).items():
+            keys.append(info.alias or name)
+    return keys
+
+
+def format_validation_error(path: Path, exc: ValidationError, model: type[BaseModel]) -> str:
+    lines = []
+    errors = exc.errors()
+    located = {}
+    for err in errors:
+        located.setdefault(_loc_text(_strip_union_tags(tuple(err["loc"]), model)), []).append(err["type"])
+    for err in errors:
+        loc = _loc_text(_strip_union_tags(tuple(err["loc"]), model))
+        kind = err["type"]
+        if kind in ("list_type", "model_type", "dict_type") and len(located[loc]) > 1:
+            continue  # a union member that did not match; the other member's error says why
+        if kind in ("extra_forbidden", "unexpected_keyword_argument"):
+            try:
+                allowed = _allowed_keys(model, tuple(err["loc"]))
+            except Exception:  # the hint is a courtesy; never let it hide the error
+                allowed = []
+            msg = "unknown key" + (f" (allowed: {', '.join(allowed)})" if allowed else "")
+        elif kind == "missing":
+            msg = "required key is missing"
+        elif kind == "union_tag_invalid":
+            ctx = err.get("ctx", {})
+            msg = f"kind must be one of {ctx.get('expected_tags', '')} (got {ctx.get('tag', '')!r})"
+        else:
+            msg = err["msg"]
+            if "input" in err and not isinstance(err["input"], (dict, list)):
+                msg += f" (got {err['input']!r})"
+        if msg.startswith("Value error, "):
+            msg = msg[len("Value error, "):]
+        lines.append(f"{path}: {loc}: {msg}")
+    return "\n".join(lines)
+
+
+def read_toml(path: Path, what: str) -> dict:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise UserError(f"{path}: no such {what}") from None
+    except IsADirectoryError:
+        raise UserError(f"{path}: is a folder, not a {what}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UserError(f"{path}: cannot read the {what}: {exc}") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise UserError(f"{path}: not valid TOML: {exc}") from None
+
+
+def load_model(path: Path, model: type[M], what: str) -> M:
+    data = read_toml(path, what)
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        raise UserError(format_validation_error(path, exc, model)) from None
