@@ -9,6 +9,8 @@ line is stamped on arrival with the rig's clock.
 from __future__ import annotations
 
 import math
+import queue
+import threading
 import time
 from dataclasses import dataclass
 from typing import Callable, Iterator
@@ -282,24 +284,44 @@ class MtSicsBalance:
     # -- streaming -----------------------------------------------------------------------------
 
     def lines(self, duration_s: float) -> Iterator[tuple[float, WeightReply]]:
-        """``SIR`` for ``duration_s`` of rig time: (arrival time, reply) per line; ``@``
-        cancels the stream at the end or on any error. ``S D`` lines are normal."""
+        """``SIR`` for ``duration_s`` of rig time: (arrival time, reply) per line.
+
+        A reader thread stamps each line the moment it arrives, so the stamps stay right
+        while the consumer is busy between lines (the runner reads the accelerometers
+        between chunks). The stream is cancelled at the end or on any error. ``S D`` lines
+        are normal while grains land.
+        """
         with self.transport.exchange():
             self.transport.write_line("SIR")
+            arrivals: queue.Queue = queue.Queue()
+            stop = threading.Event()
+
+            def reader():
+                try:
+                    while not stop.is_set():
+                        line = self.transport.read_line_unlocked(self.stream_gap_s)
+                        arrivals.put((self._now(), line, None))
+                except Exception as exc:  # noqa: BLE001 - handed to the consumer
+                    arrivals.put((self._now(), None, exc))
+
+            thread = threading.Thread(target=reader, name="mtsics-sir", daemon=True)
+            thread.start()
             t_end = self._now() + duration_s
             ok = False
             try:
                 while True:
-                    line = self.transport.read_line(self.stream_gap_s)
-                    t = self._now()
-                    reply = parse_weight(line)
-                    yield t, reply
+                    t, line, exc = arrivals.get()
+                    if exc is not None:
+                        if isinstance(exc, LinkTimeout):
+                            raise LinkTimeout(f"{self.transport.name}: balance stopped streaming ({exc})") from exc
+                        raise exc
+                    yield t, parse_weight(line)
                     if t >= t_end:
                         break
                 ok = True
-            except LinkTimeout as exc:
-                raise LinkTimeout(f"{self.transport.name}: balance stopped streaming ({exc})") from exc
             finally:
+                stop.set()
+                thread.join(self.stream_gap_s + 1.0)
                 self._cancel_stream(quiet=not ok)
 
     def _cancel_stream(self, quiet: bool) -> None:

@@ -189,9 +189,15 @@ class Transport:
 
     def read_line(self, timeout_s: float | None = None) -> str:
         """The next line, without its terminator (CR LF, CR or LF)."""
+        with self._lock:
+            return self.read_line_unlocked(timeout_s)
+
+    def read_line_unlocked(self, timeout_s: float | None = None) -> str:
+        """``read_line`` for a helper thread reading on behalf of the thread that holds the
+        exchange (a balance stream stamped on arrival); nobody else may read meanwhile."""
         timeout = self.timeout_s if timeout_s is None else timeout_s
         deadline = time.monotonic() + timeout
-        with self._lock:
+        if True:
             while True:
                 line = self._take_line()
                 if line is not None:

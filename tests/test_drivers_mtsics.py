@@ -357,3 +357,19 @@ def test_fuzz_transport_line_splitting(data):
             assert isinstance(line, str) and "\r" not in line and "\n" not in line
     except E.LinkGarbage:
         pass
+
+
+def test_stream_stamps_stay_on_arrival_while_the_consumer_is_busy(rig):
+    """Lines are stamped by a reader thread: a consumer that stalls between chunks (the
+    runner reading the accelerometers) does not bunch the time stamps."""
+    import numpy as np
+
+    pan, _, _, bal = rig
+    pan.flow_kg_s = 5e-3
+    t = []
+    for block in bal.stream(1.0, chunk_s=0.25):
+        t.extend(block.t_s)
+        time.sleep(0.2)  # busy elsewhere for 4 line periods
+    gaps = np.diff(t)
+    assert gaps.min() > 0.3 / 20.0  # no bunching: each line keeps its own arrival time
+    assert np.median(gaps) == pytest.approx(1 / 20.0, rel=0.3)

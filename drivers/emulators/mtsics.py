@@ -76,8 +76,9 @@ class MtSicsEmulator(Device):
     def gross_kg(self) -> float:
         return float(self.mass_source()) + self.container_kg + float(self.rng.normal(0.0, self.noise_kg))
 
-    def _weigh(self) -> tuple[str, float | None]:
-        """('S'|'D'|'+'|'-'|'I', net kg)."""
+    def _weigh(self, presample: bool = True) -> tuple[str, float | None]:
+        """('S'|'D'|'+'|'-'|'I', net kg). Without a recent reading to compare with, take one
+        more a line period later (``presample``) or call it dynamic (in a stream)."""
         if self.busy:
             return "I", None
         gross = self.gross_kg()
@@ -87,8 +88,11 @@ class MtSicsEmulator(Device):
             return "-", None
         t = self._world_now()
         period = 1.0 / self.rate_hz
+        if (self._last is None or t - self._last[0] > 1.0) and not presample:
+            self._last = (t, gross)
+            net = gross - self.zero_kg - self.tare_kg
+            return "D", round(net / self.readability_kg) * self.readability_kg
         if self._last is None or t - self._last[0] > 1.0:
-            # no recent reading to compare with: take one a line period ago's worth later
             self._last = (t, gross)
             time.sleep(period * self._real_per_world())
             t, gross = self._world_now(), self.gross_kg()
@@ -195,7 +199,7 @@ class MtSicsEmulator(Device):
         now = time.monotonic()
         if self._next_line_at < now - 1.0:  # fell far behind (paused): don't burst
             self._next_line_at = now
-        status, net = self._weigh()
+        status, net = self._weigh(presample=False)
         if status in ("+", "-", "I"):
             return self._line(f"S {status}")
         return self._fmt("S", status, net)
