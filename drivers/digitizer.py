@@ -168,6 +168,14 @@ class VibrationMeasurement:
         return math.degrees(np.angle(self.b.fundamental / self.a.fundamental))
 
     @property
+    def complex_a(self) -> complex:
+        return self.a.fundamental
+
+    @property
+    def complex_b(self) -> complex:
+        return self.b.fundamental
+
+    @property
     def mean_fundamental(self) -> complex:
         """Mean of the complex fundamentals: a flipped sensor shows as a collapse."""
         return 0.5 * (self.a.fundamental + self.b.fundamental)

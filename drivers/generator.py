@@ -78,9 +78,14 @@ class ScpiGenerator(ScpiInstrument):
         self._output = on
 
     def output_off_now(self) -> None:
-        """Output off at once (hard fault path): no ramp, no error-queue read that could hang."""
-        self.transport.write_line(self._outp(" OFF"))
+        """Output off at once (hard fault path): no ramp. The error queue is read afterwards
+        to confirm the command arrived; a failure there is not raised (the command is out)."""
         self._output = False
+        self.transport.write_line(self._outp(" OFF"))
+        try:
+            self.errors()
+        except DriverError:
+            pass
 
     def ramp_off(self, steps: int = 10, step_s: float = 0.02) -> None:
         """Ramp the amplitude down to the minimum, then switch the output off."""

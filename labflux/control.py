@@ -183,7 +183,10 @@ class GammaLoop:
         st = self.state
         if not self.driven or st.target_gamma <= 0:
             raise ShakerFault("wait_settled called with the shaker off")
+        # settling time counts from the drive() that set this target; a repeat at the same
+        # set-point (drive() had nothing to do) counts from now
         start = st.drive_started_s if math.isfinite(st.drive_started_s) else self.clock.now()
+        st.drive_started_s = math.nan
         held_since = None
         with self._fault_guard():
             while True:

@@ -201,3 +201,16 @@ def test_retarget_at_same_frequency_and_new_frequency():
     loop.wait_settled(FAST)
     assert plant.frequency_hz == 120.0
     assert trajectory(plant, clock)[1][-1] == pytest.approx(3.0, rel=0.01)
+
+
+def test_a_second_wait_at_the_same_set_point_counts_from_now():
+    """Repeats at one point call drive() (nothing to do) and wait_settled() again, long after
+    the first drive: that must not count as a settle timeout."""
+    loop, _, _, clock = make()
+    loop.drive(40.0, 3.0)
+    loop.wait_settled(FAST)
+    clock.sleep(60.0)  # an acquisition
+    loop.read()
+    loop.drive(40.0, 3.0)
+    report = loop.wait_settled(SettleCriteria(tolerance_db=0.1, hold_s=0.2, timeout_s=5.0))
+    assert report.settled and report.elapsed_s < 2.0

@@ -58,6 +58,8 @@ class MtSicsEmulator(Device):
         self.stream_stop_after: int | None = None
         #: commands answered ``EL`` (cannot execute now)
         self.refuse: set[str] = set()
+        #: called on every tare (the emulated rig draws its next repeat)
+        self.on_tare: Callable[[], None] | None = None
         self.commands: list[str] = []
         self._streaming = False
         self._stream_sent = 0
@@ -168,6 +170,8 @@ class MtSicsEmulator(Device):
                 if reply.split()[1] == b"I":
                     return reply
                 status = "S"
+            if self.on_tare is not None:
+                self.on_tare()
             gross = self._last[1] if self._last else self.gross_kg()
             self.tare_kg = gross - self.zero_kg
             return self._fmt(head, status, self.tare_kg)

@@ -1,0 +1,174 @@
+"""The whole rig emulated on one SimWorld: balance (pty), generator, digitizer and an
+operator service (loopback sockets), for ``labflux emulate`` and the integration tests.
+
+The world's clock is the wall clock sped up ``time_scale`` times; the rig file written for
+the drivers carries the same ``time_scale``, so a protocol's durations mean the same on both
+sides. The balance reports the collector's mass (plus the collector and the stream's impact),
+the generator's drive moves the shaker plant, the digitizer samples the plant's acceleration.
+Each tare draws the world's next repeat factor (a fresh bed state per repeat, as the
+simulated rig reseeds per repeat). One lock serialises every touch of the world.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+from pathlib import Path
+
+from drivers.clock import MonotonicClock
+from drivers.emulators.base import Device, Faults, PtyServer, TcpServer
+from drivers.emulators.digitizer import DigitizerEmulator
+from drivers.emulators.generator import GeneratorEmulator
+from drivers.emulators.mtsics import MtSicsEmulator
+
+
+class OperatorService(Device):
+    """Operator steps as JSON lines (``{"kind": ..., "setup": {...}, ...}``) → ``OK``."""
+
+    def __init__(self, perform):
+        self.faults = Faults()
+        self.perform = perform
+        self.steps: list[dict] = []
+
+    def handle(self, raw: bytes) -> bytes:
+        try:
+            step = json.loads(raw.decode())
+            self.perform(step)
+        except Exception as exc:  # noqa: BLE001 - reported to the client
+            return f"ERR {type(exc).__name__}: {exc}\r\n".encode()
+        self.steps.append(step)
+        return b"OK\r\n"
+
+
+class EmulatedRig:
+    def __init__(self, sim_config=None, time_scale: float = 1.0, seed: int = 0,
+                 sensitivities_mv_per_g=(100.0, 100.0)):
+        from labflux.sim.config import SimRigConfig
+        from labflux.sim.plant import ShakerPlant
+        from labflux.sim.rig import make_flux_model
+        from labflux.sim.world import SimWorld
+
+        self.sim_config = sim_config or SimRigConfig()
+        self.time_scale = time_scale
+        self.seed = seed
+        self.clock = MonotonicClock(time_scale)
+        self.world = SimWorld(self.sim_config, make_flux_model(self.sim_config), self.clock)
+        self.world.seed_repeat((seed, 0))
+        self.plant = ShakerPlant(self.world)
+        self.lock = threading.RLock()
+        self._tares = 0
+        cfg = self.sim_config
+        self.sensitivities = sensitivities_mv_per_g
+
+        self.balance = MtSicsEmulator(
+            mass_source=self._pan_mass, clock=self.clock, rate_hz=cfg.balance.rate_hz,
+            capacity_kg=cfg.balance.capacity_g * 1e-3, noise_kg=cfg.sim_balance.noise_g * 1e-3,
+            readability_kg=cfg.balance.readability_g * 1e-3, container_kg=cfg.balance.collector_mass_g * 1e-3,
+            seed=seed, stable_band_kg=max(cfg.balance.readability_g * 1e-3, 3 * cfg.sim_balance.noise_g * 1e-3),
+        )
+        self.balance.on_tare = self._next_repeat
+        self.generator = GeneratorEmulator(model="33522B", on_change=self._drive_changed, seed=seed)
+        self.digitizer = DigitizerEmulator(source=self._acceleration, clock=self.clock,
+                                           sensitivity_mv_per_g=sensitivities_mv_per_g, seed=seed + 1)
+        self.operator = OperatorService(self._perform)
+        self.servers = [PtyServer(self.balance), TcpServer(self.generator), TcpServer(self.digitizer),
+                        TcpServer(self.operator)]
+        for s in self.servers:
+            s.start()
+
+    # -- couplings (each under the world's lock) -----------------------------------------------
+
+    def _pan_mass(self) -> float:
+        with self.lock:
+            w = self.world
+            w.advance_to(self.clock.now())
+            return w.collected_kg + w.impact_load_kg(w.mean_flux_kg_s())
+
+    def _next_repeat(self) -> None:
+        with self.lock:
+            self._tares += 1
+            self.world.advance_to(self.clock.now())
+            self.world.seed_repeat((self.seed, self._tares))
+
+    def _drive_changed(self, state) -> None:
+        with self.lock:
+            self.plant.set_drive(state.frequency_hz, state.vpp, state.output and state.function == "SIN")
+
+    def _acceleration(self, t0, n, rate):
+        with self.lock:
+            return self.plant.acceleration_g(t0, n, rate)
+
+    def _perform(self, step: dict) -> None:
+        with self.lock:
+            w = self.world
+            s = step.get("setup") or {}
+            if step.get("kind") in ("prepare", "change_setup") and s:
+                w.fit_setup(float(s["hole_diameter_m"]), float(s["grain_diameter_m"]), float(s["bulk_density_kg_m3"]),
+                            float(s["particle_density_kg_m3"]))
+            if step.get("kind") == "empty_collector" or step.get("empty_collector"):
+                w.empty_collector()
+            if step.get("fill_to_layers"):
+                w.fill_to_layers(float(step["fill_to_layers"]))
+
+    # -- the rig file ----------------------------------------------------------------------------
+
+    @property
+    def urls(self) -> dict:
+        b, g, d, o = self.servers
+        return {"balance": b.url, "generator": g.url, "digitizer": d.url, "operator": o.url}
+
+    def rig_toml(self) -> str:
+        cfg = self.sim_config
+        u = self.urls
+        env = cfg.envelope
+        vessel = cfg.vessel
+        lines = [
+            "# Rig file for the emulated instruments of `labflux emulate` (one SimWorld behind them).",
+            "# A real rig file has the same keys: replace the ports, sensors and limits.",
+            "[clock]",
+            f"time_scale = {self.time_scale!r}  # the emulated world runs this much faster than the wall clock",
+            "",
+            "[balance]",
+            f"port = \"{u['balance']}\"",
+            "baudrate = 9600",
+            "xonxoff = true",
+            "timeout_s = 1.0",
+            f"rate_hz = {cfg.balance.rate_hz!r}",
+            f"capacity_g = {cfg.balance.capacity_g!r}",
+            f"readability_g = {cfg.balance.readability_g!r}",
+            f"collector_mass_g = {cfg.balance.collector_mass_g!r}",
+            "",
+            "[generator]",
+            f"port = \"{u['generator']}\"",
+            "channel = 1",
+            "max_vpp = 10.0",
+            f"nominal_gain_gamma_per_vpp = {self.plant.config.gain_gamma_per_vpp!r}",
+            "timeout_s = 1.0",
+            "",
+            "[digitizer]",
+            f"port = \"{u['digitizer']}\"",
+            "timeout_s = 2.0",
+            "",
+        ]
+        for i, s in enumerate(self.sensitivities):
+            lines += ["[[sensors]]", f"sensitivity_mv_per_g = {s!r}", f"serial_number = \"EMU-{'AB'[i]}\"",
+                      "calibrated = \"emulated\"", ""]
+        lines += ["[envelope]"] + [f"{k} = {v!r}" for k, v in env.model_dump().items()] + [""]
+        lines += ["[vessel]"] + [f"{k} = {v!r}" for k, v in vessel.model_dump().items()] + [""]
+        lines += ["[operator]", "mode = \"emulator\"", f"port = \"{u['operator']}\"", ""]
+        return "\n".join(lines)
+
+    def write_rig(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.write_text(self.rig_toml(), encoding="utf-8")
+        return path
+
+    def close(self) -> None:
+        for s in self.servers:
+            s.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

@@ -1,0 +1,283 @@
+"""``labflux emulate`` and ``labflux instrument ...``: rehearse the hardware path on emulated
+instruments, and talk to one instrument from the command line.
+
+Every instrument problem (silence, overload, a device that is not what was asked for) is one
+line on stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+from labflux.errors import UserError
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "emulate",
+        help="serve emulated instruments (balance, generator, digitizer) on one simulated world",
+        description="Start byte-level emulators of the rig's instruments, coupled to one simulated world, "
+        "write a rig file that points at them, and serve until Ctrl-C. Then: "
+        "labflux run PROTOCOL --backend hardware --rig FILE",
+    )
+    p.add_argument("--rig-out", metavar="FILE", required=True, help="where to write the matching rig file")
+    p.add_argument("--time-scale", type=float, default=1.0, metavar="X",
+                   help="run the emulated world X times faster than the wall clock (default 1)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the emulators' noise")
+    p.add_argument("--sim-rig", metavar="SIMRIG.toml", help="simulated rig parameters (as for the sim backend)")
+    p.set_defaults(func=emulate_command)
+
+    ip = sub.add_parser("instrument", help="talk to one instrument: read/tare the balance, switch the shaker off, probe")
+    isub = ip.add_subparsers(dest="instrument", metavar="INSTRUMENT")
+    bal = isub.add_parser("balance", help="MT-SICS balance")
+    bsub = bal.add_subparsers(dest="action", metavar="ACTION")
+    br = bsub.add_parser("read", help="print the mass now and whether it is stable")
+    _serial_args(br)
+    br.set_defaults(func=balance_read_command)
+    bt = bsub.add_parser("tare", help="tare (on the next stable weight; --now: at once)")
+    _serial_args(bt)
+    bt.add_argument("--now", action="store_true", help="tare immediately (TI), not waiting for stability")
+    bt.set_defaults(func=balance_tare_command)
+    bal.set_defaults(func=lambda a: bal.print_help() or 2)
+    sh = isub.add_parser("shaker", help="the signal generator driving the shaker")
+    ssub = sh.add_subparsers(dest="action", metavar="ACTION")
+    so = ssub.add_parser("off", help="ramp the generator's output down and switch it off")
+    _serial_args(so)
+    so.add_argument("--channel", type=int, default=1, help="generator channel (0: no prefix, 33220A)")
+    so.set_defaults(func=shaker_off_command)
+    sh.set_defaults(func=lambda a: sh.print_help() or 2)
+    pr = isub.add_parser("probe", help="say what answers on a port")
+    _serial_args(pr, timeout=0.5)
+    pr.set_defaults(func=probe_command)
+    ip.set_defaults(func=lambda a: ip.print_help() or 2)
+
+
+def _serial_args(p: argparse.ArgumentParser, timeout: float = 1.0) -> None:
+    p.add_argument("--port", required=True, metavar="URL", help="device path or URL (socket://HOST:PORT)")
+    p.add_argument("--baudrate", type=int, default=9600)
+    p.add_argument("--bytesize", type=int, choices=[7, 8], default=8)
+    p.add_argument("--parity", choices=["N", "E", "O"], default="N")
+    p.add_argument("--stopbits", type=int, choices=[1, 2], default=1)
+    p.add_argument("--xonxoff", action="store_true", help="software handshake (Mettler Excellence default)")
+    p.add_argument("--rtscts", action="store_true", help="hardware handshake")
+    p.add_argument("--line-end", choices=["CRLF", "CR", "LF"], default="CRLF")
+    p.add_argument("--timeout-s", type=float, default=timeout, help=f"reply timeout (default {timeout:g} s)")
+
+
+def _open(args):
+    from drivers.errors import DriverError
+    from drivers.transport import SerialSettings, Transport
+
+    if not (math.isfinite(args.timeout_s) and 0 < args.timeout_s <= 60):
+        raise UserError(f"--timeout-s must be in (0, 60] s (got {args.timeout_s:g})")
+    settings = SerialSettings(args.baudrate, args.bytesize, args.parity, args.stopbits, args.xonxoff, args.rtscts,
+                              args.line_end)
+    try:
+        return Transport(args.port, settings, timeout_s=args.timeout_s)
+    except DriverError as exc:
+        raise UserError(f"{args.port}: {_first_line(exc).replace(args.port + ': ', '')}") from None
+
+
+def _first_line(exc) -> str:
+    return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+
+
+def _as_user_error(port: str, exc) -> UserError:
+    from drivers import errors as E
+
+    msg = _first_line(exc).replace(f"{port}: ", "")
+
+    if isinstance(exc, E.MtSicsOverload):
+        return UserError(f"{port}: balance overloaded (S +): take load off the pan")
+    if isinstance(exc, E.MtSicsUnderload):
+        return UserError(f"{port}: balance underloaded (S -): is the collector on the pan?")
+    if isinstance(exc, E.BalanceBusy):
+        return UserError(f"{port}: balance busy or not stable in time (S I); try again, or read without waiting")
+    if isinstance(exc, E.LinkTimeout):
+        return UserError(f"{port}: no answer from a balance (check the cable, power and the serial settings): {msg}")
+    if isinstance(exc, (E.WrongInstrument, E.ProtocolError, E.MtSicsSyntaxError)):
+        return UserError(f"{port}: not an MT-SICS balance: {msg}")
+    return UserError(f"{port}: {msg}")
+
+
+def _balance(args):
+    from drivers.errors import DriverError, LinkTimeout
+    from drivers.mtsics import MtSicsBalance
+
+    transport = _open(args)
+    bal = MtSicsBalance(transport, stable_timeout_s=max(args.timeout_s, 5.0))
+    try:
+        bal.identify()
+    except LinkTimeout as exc:
+        other = _scpi_identity(transport)
+        transport.close()
+        if other:
+            raise UserError(f"{args.port}: not an MT-SICS balance: it answers *IDN? as {other}") from None
+        raise _as_user_error(args.port, exc) from None
+    except DriverError as exc:
+        transport.close()
+        raise _as_user_error(args.port, exc) from None
+    return transport, bal
+
+
+def _scpi_identity(transport) -> str | None:
+    """What an instrument that ignored MT-SICS says to ``*IDN?`` (None if nothing)."""
+    from drivers.errors import DriverError
+    from drivers.scpi import parse_idn
+
+    try:
+        transport.discard_input()
+        ident = parse_idn(transport.query("*IDN?"))
+        transport.query("SYST:ERR?")
+        return f"{ident.manufacturer} {ident.model}"
+    except DriverError:
+        return None
+
+
+def balance_read_command(args) -> int:
+    from drivers.errors import DriverError
+
+    transport, bal = _balance(args)
+    try:
+        _, w = bal.weigh_now()
+    except DriverError as exc:
+        raise _as_user_error(args.port, exc) from None
+    finally:
+        transport.close()
+    ident = bal.identity
+    print(f"{w.mass_kg * 1e3:.{_decimals(bal, w)}f} g {'stable' if w.stable else 'dynamic (not stable)'}"
+          f"  [{ident.model} s/n {ident.serial_number}]")
+    return 0
+
+
+def _decimals(bal, w) -> int:
+    text = w.text.split()
+    for tok in text:
+        if any(c.isdigit() for c in tok) and "." in tok:
+            return len(tok.split(".")[1])
+    return 2
+
+
+def balance_tare_command(args) -> int:
+    from drivers.errors import DriverError
+
+    transport, bal = _balance(args)
+    try:
+        if args.now:
+            bal.tare()
+            print("tared (immediately)")
+        else:
+            tare = bal.tare_stable()
+            print(f"tared on a stable weight: tare {tare * 1e3:.2f} g")
+    except DriverError as exc:
+        raise _as_user_error(args.port, exc) from None
+    finally:
+        transport.close()
+    return 0
+
+
+def shaker_off_command(args) -> int:
+    from drivers.errors import DriverError
+    from drivers.generator import ScpiGenerator
+
+    transport = _open(args)
+    try:
+        gen = ScpiGenerator(transport, channel=args.channel or None)
+        ident = gen.identify()
+        if gen.read_output():
+            gen.vpp = gen.query_number(gen._src("VOLT?"))
+            gen.min_vpp = min(gen.min_vpp, gen.vpp)
+            gen.ramp_off()
+            print(f"output ramped down from {gen.vpp:.3g} Vpp and switched off [{ident.model}]")
+        else:
+            gen.output(False)
+            print(f"output was already off; sent OUTP OFF again [{ident.model}]")
+    except DriverError as exc:
+        try:
+            transport.write_line(f"OUTP{args.channel or ''} OFF")
+        except DriverError:
+            pass
+        msg = _first_line(exc)
+        raise UserError(f"{args.port}: could not confirm the output is off ({msg}); switch the amplifier off") from None
+    finally:
+        transport.close()
+    return 0
+
+
+def probe_command(args) -> int:
+    """MT-SICS first (I2/I4), then SCPI (*IDN?). Harmless to either kind of instrument."""
+    from drivers import errors as E
+    from drivers.mtsics import parse_quoted
+    from drivers.scpi import parse_idn
+
+    transport = _open(args)
+    try:
+        found = None
+        try:
+            i2 = parse_quoted(transport.query("I2"), "I2")
+            i4 = parse_quoted(transport.query("I4"), "I4")
+            found = f"MT-SICS balance: {i2} (serial {i4})"
+        except E.LinkDropped:
+            raise
+        except E.DriverError:
+            transport.discard_input()
+        if found is None:
+            try:
+                ident = parse_idn(transport.query("*IDN?"))
+                transport.query("SYST:ERR?")  # clear the error our I2 left in its queue
+                transport.discard_input()
+                found = f"SCPI instrument: {ident.manufacturer} {ident.model} (serial {ident.serial_number}, firmware {ident.firmware})"
+            except E.LinkTimeout:
+                raise UserError(f"{args.port}: nothing answers (no reply to MT-SICS I2 or SCPI *IDN? within "
+                                f"{args.timeout_s:g} s)") from None
+            except E.DriverError as exc:
+                raise UserError(f"{args.port}: something answers, but neither MT-SICS nor SCPI: {_first_line(exc)}") from None
+        print(f"{args.port}: {found}")
+        return 0
+    except E.DriverError as exc:
+        raise UserError(f"{args.port}: {_first_line(exc)}") from None
+    finally:
+        transport.close()
+
+
+def emulate_command(args) -> int:
+    import signal
+    import threading
+    from pathlib import Path
+
+    from drivers.emulators.rig import EmulatedRig
+
+    if not (math.isfinite(args.time_scale) and 0 < args.time_scale <= 1000):
+        raise UserError(f"--time-scale must be in (0, 1000] (got {args.time_scale:g})")
+    sim_config = None
+    if args.sim_rig:
+        from labflux.sim.rig import load_sim_config
+
+        sim_config = load_sim_config(args.sim_rig)
+    out = Path(args.rig_out)
+    if out.parent and not out.parent.exists():
+        raise UserError(f"--rig-out {out}: folder {out.parent} does not exist")
+    stop = threading.Event()
+    previous = signal.signal(signal.SIGTERM, lambda *a: stop.set())
+    emu = EmulatedRig(sim_config, time_scale=args.time_scale, seed=args.seed)
+    try:
+        emu.write_rig(out)
+        u = emu.urls
+        print(f"Emulated instruments on one simulated world (time × {args.time_scale:g}):", flush=True)
+        print(f"  balance    MT-SICS on pty    {u['balance']}")
+        print(f"  generator  SCPI on socket    {u['generator']}")
+        print(f"  digitizer  SCPI on socket    {u['digitizer']}")
+        print(f"  operator   steps on socket   {u['operator']}")
+        print(f"Rig file: {out}\nTry: labflux run protocols/quickstart.toml --backend hardware --rig {out}")
+        print("Serving until Ctrl-C.", flush=True)
+        try:
+            while not stop.wait(0.5):
+                pass
+        except KeyboardInterrupt:
+            pass
+    finally:
+        emu.close()
+        signal.signal(signal.SIGTERM, previous)
+    print("Emulators stopped.", flush=True)
+    return 0

@@ -1,0 +1,134 @@
+"""The hardware backend: rig files, building a Rig of real drivers, and a whole protocol run
+over the emulated instruments compared with the simulated backend."""
+
+import json
+import math
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from drivers.emulators.base import TcpServer
+from drivers.emulators.generator import GeneratorEmulator
+from drivers.emulators.rig import EmulatedRig
+from labflux.cli import main
+from labflux.errors import UserError
+from labflux.hardware import build_hardware_rig, load_hardware_config
+
+ROOT = Path(__file__).resolve().parents[1]
+QUICKSTART = str(ROOT / "protocols" / "quickstart.toml")
+
+
+@pytest.fixture
+def emulated():
+    emu = EmulatedRig(time_scale=50.0, seed=4)
+    yield emu
+    emu.close()
+
+
+@pytest.mark.timeout(10)
+def test_rig_file_errors_name_the_file_and_the_field(tmp_path, emulated):
+    good = emulated.rig_toml()
+    cfg = load_hardware_config(emulated.write_rig(tmp_path / "rig.toml"))
+    assert cfg.balance.port == emulated.urls["balance"] and len(cfg.sensors) == 2
+    bad = tmp_path / "bad.toml"
+    bad.write_text(good.replace("sensitivity_mv_per_g = 100.0", "sensitivity_mv_per_g = -5", 1))
+    with pytest.raises(UserError, match=r"bad\.toml: sensors\[0\]\.sensitivity_mv_per_g"):
+        load_hardware_config(bad)
+    bad.write_text(good.replace("[digitizer]", "[digitiser]"))
+    with pytest.raises(UserError, match=r"bad\.toml: .*digiti"):
+        load_hardware_config(bad)
+    bad.write_text(good.replace("xonxoff = true", 'xonxoff = "maybe"'))
+    with pytest.raises(UserError, match=r"bad\.toml: balance\.xonxoff"):
+        load_hardware_config(bad)
+    with pytest.raises(UserError, match="no such rig file"):
+        load_hardware_config(tmp_path / "missing.toml")
+
+
+@pytest.mark.timeout(10)
+def test_build_refuses_a_port_with_the_wrong_instrument(tmp_path, emulated):
+    text = emulated.rig_toml().replace(emulated.urls["balance"], emulated.urls["generator"])
+    path = tmp_path / "rig.toml"
+    path.write_text(text.replace("timeout_s = 1.0", "timeout_s = 0.3"))
+    with pytest.raises(UserError, match=r"\[balance\] port = 'socket://127\.0\.0\.1:\d+'"):
+        build_hardware_rig(path)
+    path.write_text(emulated.rig_toml().replace(emulated.urls["digitizer"], "socket://127.0.0.1:9"))
+    with pytest.raises(UserError, match=r"\[digitizer\]"):
+        build_hardware_rig(path)
+
+
+@pytest.mark.timeout(10)
+def test_built_rig_drives_holds_and_stops_through_the_emulators(tmp_path, emulated):
+    from labflux.hal import SettleCriteria
+
+    rig = build_hardware_rig(emulated.write_rig(tmp_path / "rig.toml"))
+    try:
+        assert rig.backend == "hardware"
+        assert rig.description["instruments"]["balance"]["serial_number"] == emulated.balance.serial_number
+        rig.shaker.drive(30.0, 3.0)
+        report = rig.shaker.wait_settled(SettleCriteria(0.1, 0.5, 20.0))
+        assert report.settled
+        assert emulated.generator.state.output and not emulated.generator.state.range_auto
+        assert emulated.world.gamma_at(emulated.clock.now()) == pytest.approx(3.0, rel=0.01)
+        r = rig.accelerometers.read()
+        assert r.frequency_hz == 30.0 and r.gamma_mean == pytest.approx(3.0, rel=0.01)
+        rig.close()
+        assert not emulated.generator.state.output
+        assert emulated.generator.hazards == []
+        log = emulated.generator.log
+        assert "*RST" not in log
+        writes = [i for i, c in enumerate(log) if not c.endswith("?")]
+        assert all(log[i + 1] == "SYST:ERR?" for i in writes if i + 1 < len(log))
+    finally:
+        rig.close()
+
+
+@pytest.mark.timeout(10)
+def test_silent_digitizer_during_hold_switches_the_output_off(tmp_path, emulated):
+    from labflux.errors import ShakerFault
+    from labflux.hal import SettleCriteria
+
+    text = emulated.rig_toml().replace("timeout_s = 2.0", "timeout_s = 0.3")
+    (tmp_path / "rig.toml").write_text(text)
+    rig = build_hardware_rig(tmp_path / "rig.toml")
+    try:
+        rig.shaker.drive(50.0, 2.0)
+        rig.shaker.wait_settled(SettleCriteria(0.1, 0.2, 20.0))
+        emulated.digitizer.faults.silent = True
+        with pytest.raises(ShakerFault, match="LinkTimeout"):
+            rig.accelerometers.read()
+        assert not emulated.generator.state.output
+    finally:
+        rig.close()
+
+
+def _summary(out: Path) -> pd.DataFrame:
+    runs = sorted(p for p in out.iterdir() if p.is_dir())
+    assert len(runs) == 1
+    return pd.read_csv(runs[0] / "summary.csv"), runs[0]
+
+
+@pytest.mark.timeout(60)
+def test_quickstart_over_the_emulators_agrees_with_the_simulated_backend(tmp_path, emulated, capsys):
+    rig_file = emulated.write_rig(tmp_path / "rig.toml")
+    hw_out, sim_out = tmp_path / "hw", tmp_path / "sim"
+    common = ["--acquisition-s", "10", "--repeats", "2", "--quiet"]
+    assert main(["run", QUICKSTART, "--backend", "hardware", "--rig", str(rig_file), "--out", str(hw_out), *common]) == 0
+    assert main(["run", QUICKSTART, "--out", str(sim_out), *common]) == 0
+    hw, hw_dir = _summary(hw_out)
+    sim, _ = _summary(sim_out)
+    manifest = json.loads((hw_dir / "manifest.json").read_text())
+    assert manifest["backend"] == "hardware" and manifest["status"] == "complete"
+    assert len(hw) == len(sim) == 3 and (hw["n_repeats"] == 2).all()
+    # the emulated instruments drove the world: the operator filled the vessel, the shaker is off
+    assert emulated.operator.steps and not emulated.generator.state.output
+    # Within the error bars: the difference of the two means against their standard errors,
+    # with the repeat scatter pooled over the points (2 repeats alone give a poor std).
+    rel_var_hw = float(((hw["flux_std_kg_s"] / hw["flux_kg_s"]) ** 2).mean())
+    rel_var_sim = float(((sim["flux_std_kg_s"] / sim["flux_kg_s"]) ** 2).mean())
+    for (_, h), (_, s) in zip(hw.iterrows(), sim.iterrows()):
+        assert h["frequency_hz"] == s["frequency_hz"]
+        sem = s["flux_kg_s"] * math.sqrt((rel_var_hw + rel_var_sim) / 2)
+        assert abs(h["flux_kg_s"] - s["flux_kg_s"]) <= 3 * sem, (h["frequency_hz"], h["flux_kg_s"], s["flux_kg_s"], sem)
+    # and the physics is there, not a constant: vibration at 20 Hz cuts the flux by > 2×
+    assert hw["flux_kg_s"].iloc[0] < 0.5 * hw["flux_kg_s"].iloc[2]
