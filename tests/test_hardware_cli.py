@@ -1,0 +1,134 @@
+"""``labflux instrument ...`` and ``labflux emulate`` as a user runs them."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from drivers.emulators.base import PtyServer, TcpServer
+from drivers.emulators.generator import GeneratorEmulator
+from drivers.emulators.mtsics import MtSicsEmulator
+from labflux.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.timeout(20)
+
+
+@pytest.fixture
+def balance():
+    emu = MtSicsEmulator(mass_source=lambda: 0.01234, seed=2)
+    with PtyServer(emu).start() as server:
+        yield emu, server.url
+
+
+@pytest.fixture
+def generator():
+    emu = GeneratorEmulator(model="33522B")
+    with TcpServer(emu).start() as server:
+        yield emu, server.url
+
+
+def run(capsys, *argv):
+    rc = main(list(argv))
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def test_balance_read_prints_mass_and_stability(capsys, balance):
+    emu, url = balance
+    rc, out, err = run(capsys, "instrument", "balance", "read", "--port", url)
+    assert rc == 0, err
+    assert out.startswith("262.34 g stable")  # 12.34 g + the 250 g collector
+    assert "WXS205SDU" in out
+
+
+def test_balance_tare_then_read(capsys, balance):
+    emu, url = balance
+    assert run(capsys, "instrument", "balance", "tare", "--port", url)[0] == 0
+    rc, out, _ = run(capsys, "instrument", "balance", "read", "--port", url)
+    assert out.startswith("0.00 g stable")
+
+
+@pytest.mark.parametrize(
+    "fault,expected",
+    [("overload", "overloaded"), ("underload", "underloaded"), ("silent", "no answer")],
+)
+def test_balance_read_problems_are_one_line_exit_2(capsys, balance, fault, expected):
+    emu, url = balance
+    if fault == "silent":
+        emu.faults.silent = True
+    else:
+        setattr(emu, fault, True)
+    rc, out, err = run(capsys, "instrument", "balance", "read", "--port", url, "--timeout-s", "0.3")
+    assert rc == 2
+    assert out == ""
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and expected in lines[0] and url in lines[0] and "Traceback" not in err
+
+
+def test_balance_read_on_a_generator_says_it_is_not_a_balance(capsys, generator):
+    _, url = generator
+    rc, out, err = run(capsys, "instrument", "balance", "read", "--port", url, "--timeout-s", "0.3")
+    assert rc == 2 and len(err.strip().splitlines()) == 1
+    assert "not an MT-SICS balance" in err and "33522B" in err
+
+
+def test_balance_read_on_a_missing_port(capsys):
+    rc, _, err = run(capsys, "instrument", "balance", "read", "--port", "/dev/does-not-exist")
+    assert rc == 2 and "/dev/does-not-exist" in err and len(err.strip().splitlines()) == 1
+
+
+def test_probe_says_what_answers(capsys, balance, generator):
+    rc, out, _ = run(capsys, "instrument", "probe", "--port", balance[1])
+    assert rc == 0 and "MT-SICS balance" in out and balance[0].serial_number in out
+    rc, out, _ = run(capsys, "instrument", "probe", "--port", generator[1])
+    assert rc == 0 and "SCPI instrument" in out and "33522B" in out
+    generator[0].faults.silent = True
+    rc, out, err = run(capsys, "instrument", "probe", "--port", generator[1], "--timeout-s", "0.2")
+    assert rc == 2 and "nothing answers" in err
+
+
+def test_shaker_off_ramps_a_live_output_down(capsys, generator):
+    emu, url = generator
+    from drivers.generator import ScpiGenerator
+    from drivers.transport import Transport
+
+    with Transport(url, timeout_s=0.3) as t:
+        g = ScpiGenerator(t, channel=1)
+        g.prepare(40.0, 4.0)
+        g.set_vpp(2.0)
+        g.output(True)
+    capsys.readouterr()
+    start = len(emu.log)
+    rc, out, err = run(capsys, "instrument", "shaker", "off", "--port", url)
+    assert rc == 0 and "switched off" in out
+    assert not emu.state.output
+    volts = [float(c.split()[1]) for c in emu.log[start:] if c.startswith("SOUR1:VOLT ")]
+    assert len(volts) >= 5 and volts == sorted(volts, reverse=True)
+
+
+def test_emulate_serves_a_rig_file_until_interrupted(tmp_path):
+    rig = tmp_path / "rig.toml"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([sys.executable, "-m", "labflux.cli", "emulate", "--rig-out", str(rig), "--time-scale", "5"],
+                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 15
+        while not rig.exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert rig.exists()
+        from labflux.hardware import load_hardware_config
+
+        cfg = load_hardware_config(rig)
+        assert cfg.clock.time_scale == 5.0 and cfg.operator.mode == "emulator"
+        assert main(["instrument", "balance", "read", "--port", cfg.balance.port]) == 0
+        assert main(["instrument", "probe", "--port", cfg.digitizer.port]) == 0
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=10)
+    assert proc.returncode == 0, err
+    assert "Serving until Ctrl-C" in out and "Emulators stopped" in out
