@@ -159,6 +159,10 @@ class Rig:
     description: dict = field(default_factory=dict)
     state: RigState | None = None
     closers: list = field(default_factory=list)
+    #: Seconds of rig time per balance chunk: each chunk is written and flushed as it arrives.
+    stream_chunk_s: float = 1.0
+    #: fsync each finished repeat (hardware: data that cannot be taken again).
+    durable: bool = True
 
     def seed_repeat(self, key: tuple[int, ...]) -> None:
         """Simulated rig: reseed all noise from ``key`` (seed, point, repeat). Hardware: no-op."""

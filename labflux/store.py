@@ -93,11 +93,15 @@ class RepeatWriter:
         table = pa.Table.from_batches(self._chunks, schema=MT_SCHEMA)
         return {name: table.column(name).to_numpy() for name in MT_SCHEMA.names}
 
-    def finalize(self, extra_metadata: dict) -> None:
-        """Parquet (with the point's parameters and the fit in its metadata), then the CSV."""
+    def finalize(self, extra_metadata: dict, durable: bool = True) -> None:
+        """Parquet (with the point's parameters and the fit in its metadata), then the CSV.
+
+        ``durable``: fsync both before renaming, so a power cut cannot leave an empty file.
+        """
         self._writer.close()
         self._fh.flush()
-        os.fsync(self._fh.fileno())
+        if durable:
+            os.fsync(self._fh.fileno())
         self._fh.close()
         meta = {**self.metadata, **extra_metadata}
         table = pa.Table.from_batches(self._chunks, schema=MT_SCHEMA).replace_schema_metadata(
@@ -105,6 +109,9 @@ class RepeatWriter:
         )
         tmp = self.parquet_path.with_name(self.parquet_path.name + ".tmp")
         pq.write_table(table, tmp)
+        if durable:
+            with open(tmp, "rb") as fh:
+                os.fsync(fh.fileno())
         os.replace(tmp, self.parquet_path)
         os.replace(self.part_path, self.csv_path)
         self.closed = True

@@ -21,9 +21,6 @@ from labflux.protocol.plan import AcquireStep, OperatorStep, Plan
 from labflux.protocol.progress import NullProgress
 from labflux.store import RunStore, utc_now
 
-#: Length of the chunks the balance is read in [s]: each is flushed to disk as it arrives.
-CHUNK_S = 1.0
-
 
 @contextmanager
 def sigterm_as_interrupt():
@@ -177,7 +174,7 @@ class Runner:
         t0 = rig.clock.now()
         gamma_sum = 0.0
         gamma_n = 0
-        for block in rig.balance.stream(proto.acquisition_s, CHUNK_S):
+        for block in rig.balance.stream(proto.acquisition_s, rig.stream_chunk_s):
             if point.vibrated:
                 vib = rig.accelerometers.read()
                 ga, gb = vib.gamma_a, vib.gamma_b
@@ -190,7 +187,7 @@ class Runner:
         data = writer.arrays()
         fit = fit_slope(data["t_s"], data["mass_kg"], proto.transient_s)
         gamma_measured = gamma_sum / gamma_n if gamma_n else 0.0
-        writer.finalize({"flux_kg_s": fit.flux_kg_s, "flux_stderr_kg_s": fit.stderr_kg_s,
+        writer.finalize(durable=rig.durable, extra_metadata={"flux_kg_s": fit.flux_kg_s, "flux_stderr_kg_s": fit.stderr_kg_s,
                          "gamma_measured": gamma_measured})
         self._writer = None
         record = {

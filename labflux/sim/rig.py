@@ -43,4 +43,8 @@ def build_sim_rig(config: SimRigConfig | None = None, speed: float | None = None
         backend="sim",
         description={"backend": "sim", "config": config.model_dump(mode="json")},
         state=world,
+        # Virtual time costs nothing, Python calls do: write in 10 s chunks (Γ is then read
+        # every 10 s). The same at every --speed, so a paced run gives the very same data.
+        stream_chunk_s=10.0,
+        durable=False,
     )

@@ -1,0 +1,130 @@
+"""The planner: envelope, inventory, the shipped protocols."""
+
+import numpy as np
+import pytest
+
+from labflux import physics
+from labflux.errors import EnvelopeError, UserError
+from labflux.protocol.plan import AcquireStep, OperatorStep, make_plan
+from labflux.protocol.spec import load_protocol
+from labflux.rigspec import RigSpec
+from labflux.sim.rig import build_sim_rig
+
+from conftest import PROTOCOLS, SMALL_PROTOCOL
+
+
+def plan_of(write_protocol, text):
+    return make_plan(load_protocol(write_protocol(text)), RigSpec())
+
+
+@pytest.mark.parametrize(
+    "sweep,needle",
+    [
+        ('kind = "frequency_gamma"\ngammas = [10.0]\nfrequencies_hz = [10.0]', "exceeds the 12 mm stroke"),
+        ('kind = "frequency_gamma"\ngammas = [4.0]\nfrequencies_hz = [500.0]', "outside 6–400 Hz"),
+        ('kind = "frequency_gamma"\ngammas = [12.0]\nfrequencies_hz = [100.0]', "Γ = 12 is outside 1.25–10"),
+        ('kind = "amplitude"\ngamma = 4.0\namplitudes_mm = [15.0]', "exceeds the 12 mm stroke"),
+    ],
+)
+def test_envelope_rejects_the_point_and_names_it(write_protocol, sweep, needle):
+    text = f'name = "x"\n[[setup]]\nhole_diameter_mm = 6.4\ngrain_diameter_mm = 0.91\n[[sweep]]\n{sweep}\n'
+    with pytest.raises(EnvelopeError) as exc:
+        plan_of(write_protocol, text)
+    assert needle in str(exc.value)
+    assert "point 0 (D = 6.4 mm, d = 0.91 mm" in str(exc.value)
+
+
+def test_hole_too_small_for_grains_is_rejected(write_protocol):
+    text = 'name = "x"\n[[setup]]\nhole_diameter_mm = 3.0\ngrain_diameter_mm = 0.91\n[[sweep]]\nkind = "unvibrated"\n'
+    with pytest.raises(EnvelopeError, match=r"D/d = 3.3 is below 3.6"):
+        plan_of(write_protocol, text)
+
+
+def test_hole_that_drains_the_vessel_in_one_acquisition_is_refused_with_a_way_out(write_protocol):
+    text = 'name = "x"\n[[setup]]\nhole_diameter_mm = 12.0\ngrain_diameter_mm = 0.91\n[[sweep]]\nkind = "unvibrated"\n'
+    with pytest.raises(UserError, match=r"drains \d+ layers.*use acquisition_s ≤ \d+ s"):
+        plan_of(write_protocol, text)
+
+
+def _simulate_inventory(plan):
+    """Run the plan's steps on a simulated rig, recording layers and balance load."""
+    rig = build_sim_rig()
+    world = rig.state
+    lows, highs, loads = [], [], []
+    for step in plan.steps:
+        if isinstance(step, OperatorStep):
+            rig.operator.perform(step)
+            continue
+        p = plan.points[step.point]
+        if p.vibrated:
+            world.drive.frequency_hz, world.drive.gamma_to, world.drive.gamma_from = p.frequency_hz, p.gamma, p.gamma
+        else:
+            world.drive.gamma_to = world.drive.gamma_from = 0.0
+        highs.append(world.bed_layers)
+        rig.clock.sleep(plan.protocol.acquisition_s + 5.0)
+        world.advance_to(rig.clock.now())
+        lows.append(world.bed_layers)
+        loads.append(world.collected_kg + RigSpec().balance.collector_mass_g * 1e-3)
+    return np.array(lows), np.array(highs), np.array(loads)
+
+
+@pytest.mark.parametrize("name", ["quickstart", "fig1_hole_diameter", "fig4_grain_size"])
+def test_operator_steps_keep_the_bed_within_20_to_90_layers_and_the_balance_under_capacity(name):
+    plan = make_plan(load_protocol(PROTOCOLS / f"{name}.toml"), RigSpec())
+    assert any(s.kind == "refill" for s in plan.operator_steps)
+    lows, highs, loads = _simulate_inventory(plan)
+    assert lows.min() >= 20 * 0.97  # the plan's 5 % margin absorbs the repeat scatter
+    assert highs.max() <= 90 + 1e-9
+    assert loads.max() < RigSpec().balance.capacity_g * 1e-3
+
+
+def test_changing_grains_inserts_a_change_step_and_refills(write_protocol):
+    text = """name = "x"
+[[setup]]
+hole_diameter_mm = 6.4
+grain_diameter_mm = 0.91
+[[setup]]
+hole_diameter_mm = 9.5
+grain_diameter_mm = 2.0
+[[sweep]]
+kind = "unvibrated"
+"""
+    plan = plan_of(write_protocol, text)
+    kinds = [s.kind for s in plan.operator_steps]
+    assert kinds[0] == "prepare" and "change_setup" in kinds
+    change = next(s for s in plan.operator_steps if s.kind == "change_setup")
+    assert change.fill_to_layers == 90 and "2 mm grains" in change.message
+
+
+def test_duration_estimate_counts_acquisitions_and_operator_steps(write_protocol):
+    plan = plan_of(write_protocol, SMALL_PROTOCOL)
+    assert plan.n_acquisitions == 3 * 3
+    assert plan.duration_s > plan.acquisition_total_s == 9 * 20
+    assert plan.duration_s >= plan.acquisition_total_s + plan.operator_total_s
+
+
+def test_shipped_figure_protocols_cover_what_the_paper_shows():
+    spec = RigSpec()
+    fig1 = make_plan(load_protocol(PROTOCOLS / "fig1_hole_diameter.toml"), spec)
+    holes = {p.setup.hole_diameter_m for p in fig1.points if not p.vibrated}
+    assert len(holes) >= 5 and min(holes) / 0.91e-3 >= 3.6
+
+    fig2 = make_plan(load_protocol(PROTOCOLS / "fig2_amplitude.toml"), spec)
+    assert len({p.setup.hole_diameter_m for p in fig2.points}) == 4
+    assert {p.gamma for p in fig2.points if p.vibrated} == {4.0}
+
+    fig3 = make_plan(load_protocol(PROTOCOLS / "fig3_frequency_sweep.toml"), spec)
+    for g in (1.25, 1.5, 2.0, 4.0, 6.0, 10.0):
+        freqs = sorted(p.frequency_hz for p in fig3.points if p.gamma == g)
+        assert len(freqs) >= 10 and 6.0 <= freqs[0] and freqs[-1] <= 400.0
+        assert np.allclose(np.diff(np.log(freqs)), np.diff(np.log(freqs))[0])  # log-spaced
+        assert max(physics.amplitude_m(f, g) for f in freqs) <= 12e-3 + 1e-12
+
+    fig4 = make_plan(load_protocol(PROTOCOLS / "fig4_grain_size.toml"), spec)
+    assert {p.setup.grain_diameter_m for p in fig4.points} == {0.91e-3, 2e-3, 3e-3}
+    assert min(p.gamma for p in fig4.points if p.vibrated) >= 2.0
+
+    quick = make_plan(load_protocol(PROTOCOLS / "quickstart.toml"), spec)
+    assert quick.protocol.acquisition_s == 120 and quick.protocol.repeats == 5
+    top = max(quick.points, key=lambda p: p.frequency_hz)
+    assert top.predicted_flux_kg_s == pytest.approx(physics.beverloo_flux_kg_s(6.4e-3, 0.91e-3), rel=0.01)

@@ -1,0 +1,237 @@
+"""End to end on the simulated rig: data, reproducibility, interruption, resume, bad input."""
+
+import json
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from labflux import physics
+from labflux.cli import main as labflux_main
+from labflux.errors import BalanceOverload
+from labflux.protocol.plan import make_plan
+from labflux.protocol.runner import Runner, new_manifest
+from labflux.protocol.spec import load_protocol
+from labflux.sim.rig import build_sim_rig
+from labflux.store import RunStore
+
+from conftest import PROTOCOLS, ROOT, SMALL_PROTOCOL, labflux_cmd, run_labflux
+
+
+def only_run(out: Path) -> Path:
+    runs = [p for p in out.iterdir() if p.is_dir()]
+    assert len(runs) == 1, runs
+    return runs[0]
+
+
+def read_all_mt(run: Path) -> dict[str, pd.DataFrame]:
+    return {p.stem: pd.read_parquet(p) for p in sorted((run / "data").glob("*.parquet"))}
+
+
+@pytest.mark.timeout(120)
+def test_quickstart_gives_the_lab_data_and_beverloo_at_the_highest_frequency(tmp_path):
+    res = run_labflux("run", PROTOCOLS / "quickstart.toml", "--out", tmp_path, "--quiet")
+    assert res.returncode == 0, res.stderr
+    run = only_run(tmp_path)
+    manifest = json.loads((run / "manifest.json").read_text())
+    assert manifest["status"] == "complete" and manifest["backend"] == "sim"
+    summary = pd.read_parquet(run / "summary.parquet")
+    assert summary.equals(pd.read_csv(run / "summary.csv")[summary.columns].astype(summary.dtypes))
+    for point in summary.point:
+        files = sorted((run / "data").glob(f"p{point:03d}_r*.parquet"))
+        assert len(files) == 5
+        for f in files:
+            pq_data = pd.read_parquet(f)
+            csv_data = pd.read_csv(f.with_suffix(".csv"), comment="#")
+            pd.testing.assert_frame_equal(pq_data, csv_data)
+            assert len(pq_data) == 120 * 10  # 120 s at the balance's 10 Hz
+            assert pq_data.t_s.iloc[0] == pytest.approx(0.1) and pq_data.t_s.iloc[-1] == pytest.approx(120.0)
+    top = summary.loc[summary.frequency_hz.idxmax()]
+    assert top.flux_kg_s == pytest.approx(physics.beverloo_flux_kg_s(6.4e-3, 0.91e-3), rel=0.03)
+    assert top.flux_std_kg_s > 0 and top.n_repeats == 5
+    assert "Φ (g/s)" in res.stdout  # the closing table of points
+
+
+def test_same_seed_same_data_other_seed_other_data(tmp_path, write_protocol):
+    proto = write_protocol(SMALL_PROTOCOL)
+    for name, seed in (("a", 7), ("b", 7), ("c", 8)):
+        assert labflux_main(["run", str(proto), "--out", str(tmp_path / name), "--quiet", "--seed", str(seed)]) == 0
+    a, b, c = (read_all_mt(only_run(tmp_path / n)) for n in "abc")
+    assert a.keys() == b.keys() and len(a) == 9
+    for key in a:
+        pd.testing.assert_frame_equal(a[key], b[key])
+    assert not a["p001_r00"].mass_kg.equals(c["p001_r00"].mass_kg)
+    sa, sb = (pd.read_parquet(only_run(tmp_path / n) / "summary.parquet") for n in "ab")
+    pd.testing.assert_frame_equal(sa, sb)
+
+
+def _journal_acquired(run: Path) -> int:
+    path = run / "journal.jsonl"
+    if not path.exists():
+        return 0
+    return sum('"kind": "acquire"' in line for line in path.read_text().splitlines())
+
+
+def _start_paced(proto, out, speed):
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    return subprocess.Popen(labflux_cmd("run", proto, "--out", out, "--quiet", "--speed", speed),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
+
+
+def _wait_for_acquired(out: Path, n: int, proc, timeout_s=60.0) -> Path:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        runs = [p for p in out.iterdir() if p.is_dir()] if out.exists() else []
+        if runs and _journal_acquired(runs[0]) >= n:
+            return runs[0]
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.02)
+    proc.kill()
+    raise AssertionError("run did not progress")
+
+
+@pytest.mark.timeout(120)
+def test_kill_9_then_resume_gives_the_summary_of_an_uninterrupted_run(tmp_path, write_protocol):
+    proto = write_protocol(SMALL_PROTOCOL)
+    assert labflux_main(["run", str(proto), "--out", str(tmp_path / "ref"), "--quiet"]) == 0
+    ref = only_run(tmp_path / "ref")
+
+    proc = _start_paced(proto, tmp_path / "killed", 200)
+    run = _wait_for_acquired(tmp_path / "killed", 4, proc)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=10)
+    assert json.loads((run / "manifest.json").read_text())["status"] == "running"  # it had no chance
+    kept = {p.name: p.stat().st_mtime_ns for p in (run / "data").glob("*.parquet")}
+    assert 4 <= len(kept) < 9
+
+    res = run_labflux("run", proto, "--resume", run, "--quiet")
+    assert res.returncode == 0, res.stderr
+    assert json.loads((run / "manifest.json").read_text())["status"] == "complete"
+    for name, mtime in kept.items():  # finished repeats were kept, not redone
+        assert (run / "data" / name).stat().st_mtime_ns == mtime
+    assert not list((run / "data").glob("*.part"))
+    pd.testing.assert_frame_equal(pd.read_parquet(run / "summary.parquet"), pd.read_parquet(ref / "summary.parquet"))
+    assert (run / "summary.csv").read_bytes() == (ref / "summary.csv").read_bytes()
+    for key, frame in read_all_mt(ref).items():
+        pd.testing.assert_frame_equal(read_all_mt(run)[key], frame)
+
+
+@pytest.mark.timeout(60)
+def test_ctrl_c_ramps_the_shaker_down_closes_files_and_marks_the_run_interrupted(tmp_path, write_protocol):
+    proto = write_protocol(SMALL_PROTOCOL)
+    proc = _start_paced(proto, tmp_path, 100)
+    run = _wait_for_acquired(tmp_path, 4, proc)  # point 1 is vibrated: the shaker is driven now
+    time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=20)
+    assert proc.returncode == 130
+    assert "Traceback" not in err and "--resume" in err
+    assert json.loads((run / "manifest.json").read_text())["status"] == "interrupted"
+    last = json.loads((run / "journal.jsonl").read_text().splitlines()[-1])
+    assert last["event"] == "interrupted" and last["shaker_off"] is True
+    res = run_labflux("run", proto, "--resume", run, "--quiet")
+    assert res.returncode == 0, res.stderr
+
+
+def test_interrupt_mid_acquisition_ramps_down_before_switching_off(tmp_path, write_protocol):
+    protocol = load_protocol(write_protocol(SMALL_PROTOCOL))
+    rig = build_sim_rig()
+    plan = make_plan(protocol, rig.state.config)
+    store = RunStore.create(tmp_path, "t", new_manifest(plan, "p.toml", "x", rig, "continuum"))
+    real_stream = rig.balance.stream
+
+    def stream_then_interrupt(duration_s, chunk_s=1.0):
+        for i, block in enumerate(real_stream(duration_s, chunk_s)):
+            if rig.state.output_on and i == 1:
+                raise KeyboardInterrupt
+            yield block
+
+    rig.balance.stream = stream_then_interrupt
+    with pytest.raises(KeyboardInterrupt):
+        Runner(plan, rig, store).run()
+    world = rig.state
+    assert not world.output_on and world.gamma_at(world.clock.now()) == 0.0
+    t_off = next(t for t, what, *_ in rig.shaker.events if what == "off")
+    assert t_off - world.config.sim_shaker.ramp_down_s >= max(t for t, what, *_ in rig.shaker.events if what == "drive")
+    assert list((store.data_dir).glob("*.csv.part"))  # what was measured is kept
+    assert json.loads(store.manifest_path.read_text())["status"] == "interrupted"
+
+
+def test_a_fault_stops_the_shaker_and_marks_the_run_failed(tmp_path, write_protocol):
+    protocol = load_protocol(write_protocol(SMALL_PROTOCOL))
+    rig = build_sim_rig()
+    plan = make_plan(protocol, rig.state.config)
+    store = RunStore.create(tmp_path, "t", new_manifest(plan, "p.toml", "x", rig, "continuum"))
+    real_tare = rig.balance.tare
+    calls = []
+
+    def tare_then_overload():
+        calls.append(1)
+        if len(calls) == 5:
+            raise BalanceOverload("balance overloaded")
+        real_tare()
+
+    rig.balance.tare = tare_then_overload
+    with pytest.raises(BalanceOverload):
+        Runner(plan, rig, store).run()
+    assert not rig.shaker.driven
+    manifest = json.loads(store.manifest_path.read_text())
+    assert manifest["status"] == "failed" and "overloaded" in manifest["reason"]
+    summary = pd.read_parquet(store.run_dir / "summary.parquet")
+    assert summary.n_repeats.tolist()[:2] == [3, 1]  # what was measured is summarized
+
+
+BAD_INPUTS = [
+    ("missing", None, "no such protocol file"),
+    ("syntax", 'name = "x"\n[[setup]\n', "not valid TOML"),
+    ("unknown key", 'name = "x"\nrepeat = 5\n[[setup]]\nhole_diameter_mm = 6.4\ngrain_diameter_mm = 0.91\n[[sweep]]\nkind = "unvibrated"\n', "repeat: unknown key (allowed: name, "),
+    ("wrong type", 'name = "x"\nrepeats = "five"\n[[setup]]\nhole_diameter_mm = 6.4\ngrain_diameter_mm = 0.91\n[[sweep]]\nkind = "unvibrated"\n', "repeats: Input should be a valid integer"),
+    ("out of range", 'name = "x"\n[[setup]]\nhole_diameter_mm = -6.4\ngrain_diameter_mm = 0.91\n[[sweep]]\nkind = "unvibrated"\n', "setup[0].hole_diameter_mm: Input should be greater than 0 (got -6.4)"),
+    ("bad kind", 'name = "x"\n[[setup]]\nhole_diameter_mm = 6.4\ngrain_diameter_mm = 0.91\n[[sweep]]\nkind = "random"\n', "sweep[0]: kind must be one of"),
+    ("envelope", 'name = "x"\n[[setup]]\nhole_diameter_mm = 6.4\ngrain_diameter_mm = 0.91\n[[sweep]]\nkind = "frequency_gamma"\ngammas = [10.0]\nfrequencies_hz = [8.0]\n', "exceeds the 12 mm stroke"),
+]
+
+
+@pytest.mark.parametrize("case,text,needle", BAD_INPUTS, ids=[c[0] for c in BAD_INPUTS])
+def test_bad_input_gives_one_clear_message_exit_2_and_writes_nothing(tmp_path, case, text, needle):
+    path = tmp_path / "proto.toml"
+    if text is not None:
+        path.write_text(text)
+    out = tmp_path / "out"
+    res = run_labflux("run", path, "--out", out)
+    assert res.returncode == 2
+    assert "Traceback" not in res.stderr
+    assert str(path) in res.stderr or case == "envelope"
+    assert needle in res.stderr, res.stderr
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--speed", "-1"], "--speed must be a positive number"),
+    (["--repeats", "0"], "--repeats must be between 1 and 100"),
+    (["--backend", "hardware"], "needs --rig"),
+    (["--resume", "/nonexistent"], "not a labflux run folder"),
+])
+def test_bad_options_give_exit_2(tmp_path, args, needle, capsys):
+    out = tmp_path / "out"
+    assert labflux_main(["run", str(PROTOCOLS / "quickstart.toml"), "--out", str(out), *args]) == 2
+    assert needle in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_dry_run_prints_plan_and_estimate_and_writes_nothing(tmp_path):
+    res = run_labflux("run", PROTOCOLS / "fig3_frequency_sweep.toml", "--dry-run", "--out", tmp_path / "o")
+    assert res.returncode == 0, res.stderr
+    assert "Estimated lab time" in res.stdout and "Refill the vessel" in res.stdout
+    assert "nothing was driven" in res.stdout
+    assert not (tmp_path / "o").exists()
+
+
+def test_help_lists_the_commands():
+    res = run_labflux("--help")
+    assert res.returncode == 0 and "run" in res.stdout and "bench" in res.stdout
