@@ -5,7 +5,9 @@ from __future__ import annotations
 import importlib
 
 #: Modules that add ``labflux bench`` subcommands through ``register(bench_subparsers)``.
-BENCH_MODULES: list[str] = []
+BENCH_MODULES = [
+    "labflux.bench_campaign",  # campaign, estimator
+]
 
 
 def register(sub) -> None:

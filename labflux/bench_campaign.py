@@ -1,0 +1,120 @@
+"""``labflux bench campaign`` and ``labflux bench estimator``: run time and flux error."""
+
+from __future__ import annotations
+
+import math
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+PROTOCOLS = Path(__file__).resolve().parent.parent / "protocols"
+
+
+def register(bench_sub) -> None:
+    p = bench_sub.add_parser("campaign", help="simulate the fig3 campaign: wall time against lab time")
+    p.add_argument("--protocol", default=str(PROTOCOLS / "fig3_frequency_sweep.toml"), help="protocol to run")
+    p.add_argument("--runs", type=int, default=5, help="runs to take the median of (default 5)")
+    p.set_defaults(func=campaign)
+
+    e = bench_sub.add_parser("estimator", help="flux error against acquisition time and repeats")
+    e.add_argument("--trials", type=int, default=200, help="simulated acquisitions per cell (default 200)")
+    e.add_argument("--seed", type=int, default=0)
+    e.set_defaults(func=estimator)
+
+
+def _run_once(protocol_path: str, out: Path) -> tuple[float, float]:
+    from labflux.protocol.plan import make_plan
+    from labflux.protocol.runner import Runner, new_manifest
+    from labflux.protocol.spec import load_protocol
+    from labflux.sim.rig import build_sim_rig
+    from labflux.store import RunStore
+
+    t0 = time.perf_counter()
+    protocol = load_protocol(protocol_path)
+    rig = build_sim_rig()
+    plan = make_plan(protocol, rig.state.config)
+    store = RunStore.create(out, protocol.name, new_manifest(plan, protocol_path, "bench", rig, "continuum"))
+    Runner(plan, rig, store).run()
+    return time.perf_counter() - t0, rig.clock.now()
+
+
+def campaign(args) -> int:
+    from labflux.errors import UserError
+
+    if args.runs < 1:
+        raise UserError("--runs must be at least 1")
+    walls, lab_s = [], 0.0
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(args.runs):
+            wall, lab_s = _run_once(args.protocol, Path(tmp) / f"run{i}")
+            walls.append(wall)
+            print(f"run {i + 1}: {wall:.2f} s wall (in process, logs included)")
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "labflux.cli", "run", args.protocol, "--out", str(Path(tmp) / "cli"),
+                        "--quiet"], check=True, stdout=subprocess.DEVNULL)
+        command_s = time.perf_counter() - t0
+    med = statistics.median(walls)
+    print(f"protocol: {args.protocol}")
+    print(f"median wall time: {med:.2f} s over {args.runs} runs (min {min(walls):.2f}, max {max(walls):.2f})")
+    print(f"whole 'labflux run' command, start-up included: {command_s:.2f} s")
+    print(f"simulated lab time: {lab_s:.0f} s ({lab_s / 3600:.2f} h)")
+    print(f"speed-up over real time: {lab_s / med:,.0f}×")
+    return 0
+
+
+def estimator(args) -> int:
+    """Error of Φ from the simulated balance against T and r, beside the two noise limits."""
+    import numpy as np
+
+    from labflux import physics
+    from labflux.analysis.flux import cramer_rao_flux_stderr_kg_s, fit_slope
+    from labflux.protocol.plan import OperatorStep, SetupSI
+    from labflux.sim.config import SimRigConfig
+    from labflux.sim.rig import build_sim_rig
+
+    hole_m, grain_m = 6.4e-3, 0.91e-3
+    setup = SetupSI(0, "bench", hole_m, grain_m, physics.BULK_DENSITY_KG_M3, physics.PARTICLE_DENSITY_KG_M3)
+    cfg = SimRigConfig()
+    # Without the repeat scatter, what is left is the measurement itself: grains and balance.
+    no_scatter = cfg.model_copy(update={"continuum": physics.ContinuumParameters(repeat_scatter_fraction=0.0)})
+    phi0 = physics.beverloo_flux_kg_s(hole_m, grain_m)
+    grain_kg = physics.grain_mass_kg(grain_m)
+    sigma_kg = math.hypot(cfg.sim_balance.noise_g * 1e-3, cfg.balance.readability_g * 1e-3 / math.sqrt(12))
+    rate = cfg.balance.rate_hz
+    print(f"Φ0 = {phi0 * 1e3:.3f} g/s through D = 6.4 mm, d = 0.91 mm; balance σ = {sigma_kg * 1e6:.2f} mg "
+          f"(noise and 0.01 g steps), {rate:g} Hz; {args.trials} trials a cell")
+    print(f"{'T [s]':>6} {'r':>3} {'error [%]':>10} {'CR bound [%]':>13} {'1/√N [%]':>9} "
+          f"{'with scatter [%]':>17}")
+    rng = np.random.default_rng(args.seed)
+    for duration in (10.0, 30.0, 60.0, 120.0):
+        for repeats in (1, 3, 5, 10):
+            estimates = {}
+            for label, config in (("bare", no_scatter), ("scatter", cfg)):
+                rig = build_sim_rig(config)
+                rig.operator.perform(OperatorStep("prepare", "", setup, fill_to_layers=50.0))
+                means = []
+                for trial in range(args.trials):
+                    fluxes = []
+                    for r in range(repeats):
+                        rig.state.vessel_mass_kg = 50 * rig.state.layer_mass_kg  # hold the bed at 50 layers
+                        rig.state.collected_kg = 0.0  # and the collector empty
+                        rig.seed_repeat((args.seed, int(rng.integers(2**31)), r))
+                        rig.balance.tare()
+                        t, m = [], []
+                        for block in rig.balance.stream(duration, 10.0):
+                            t.append(block.t_s)
+                            m.append(block.mass_kg)
+                        fluxes.append(fit_slope(np.concatenate(t), np.concatenate(m), 0.0).flux_kg_s)
+                    means.append(np.mean(fluxes))
+                estimates[label] = np.std(means, ddof=1) / phi0 * 100
+            crb = cramer_rao_flux_stderr_kg_s(sigma_kg, rate, duration, repeats) / phi0 * 100
+            grains = phi0 * duration * repeats / grain_kg
+            print(f"{duration:6.0f} {repeats:3d} {estimates['bare']:10.4f} {crb:13.2e} {100 / math.sqrt(grains):9.4f} "
+                  f"{estimates['scatter']:17.3f}")
+    print("error: standard deviation of the mean of r repeats over the trials, relative to Φ0, "
+          "from the simulated balance without repeat scatter; 'with scatter' adds the model's "
+          f"{cfg.continuum.repeat_scatter_fraction:.1%} repeat-to-repeat scatter (the paper's error bars).")
+    return 0
