@@ -149,7 +149,8 @@ class Runner:
     def _operator(self, i: int, step: OperatorStep) -> None:
         if self.rig.shaker.driven:
             self.rig.shaker.stop()
-        self.progress.note(f"operator: {step.message}")
+        who = "operator (done by the simulated rig)" if self.rig.backend == "sim" else "operator"
+        self.progress.note(f"{who}: {step.message}")
         self.rig.operator.perform(step)
         self.store.journal("step_done", step=i, kind=step.kind, message=step.message, rig_state=self.rig.snapshot())
 
