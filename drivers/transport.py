@@ -8,6 +8,7 @@ reopens the port; ``traffic_log`` (a text file) records every byte each way for 
 
 from __future__ import annotations
 
+import select
 import socket
 import threading
 import time
@@ -176,10 +177,21 @@ class Transport:
         if remaining <= 0:
             return b""
         try:
-            port.timeout = remaining
-            chunk = port.read(max(1, min(port.in_waiting, 65536)))
-            if chunk and port.in_waiting:  # the rest of what arrived with the first byte
-                chunk += port.read(min(port.in_waiting, 65536))
+            sock = getattr(port, "_socket", None)
+            if sock is not None:
+                # socket://: pyserial's in_waiting says only "something", so its reads come a
+                # byte at a time; take whatever has arrived straight from the socket instead.
+                ready, _, _ = select.select([sock], [], [], remaining)
+                if not ready:
+                    return b""
+                chunk = sock.recv(65536)
+                if not chunk:
+                    raise serial.SerialException("socket disconnected")
+            else:
+                port.timeout = remaining
+                chunk = port.read(max(1, min(port.in_waiting, 65536)))
+                if chunk and port.in_waiting:  # the rest of what arrived with the first byte
+                    chunk += port.read(min(port.in_waiting, 65536))
         except (serial.SerialException, OSError) as exc:
             self.close()
             raise LinkDropped(f"{self.name}: link dropped: {exc}") from exc

@@ -44,8 +44,6 @@ A rig file (TOML, lab units, every key but the ports optional)::
 from __future__ import annotations
 
 import json
-import math
-import sys
 from dataclasses import asdict, fields, is_dataclass
 from pathlib import Path
 from typing import Literal
@@ -171,22 +169,6 @@ def _step_dict(step) -> dict:
     return dict(step) if isinstance(step, dict) else {"kind": str(step)}
 
 
-class PromptOperator:
-    """A person does the step: the message is printed and Enter confirms it."""
-
-    def __init__(self, stream_in=None, stream_out=None):
-        self.stream_in = stream_in or sys.stdin
-        self.stream_out = stream_out or sys.stderr
-
-    def perform(self, step) -> None:
-        msg = getattr(step, "message", str(step))
-        print(f"\n>>> operator: {msg}\n    press Enter when done (Ctrl-C stops the run safely)", file=self.stream_out,
-              flush=True)
-        line = self.stream_in.readline()
-        if line == "":
-            raise UserError(f"operator step not confirmed (no input): {msg}")
-
-
 class EmulatorOperator:
     """Operator steps done by the emulated rig (``labflux emulate``): sent over its socket."""
 
@@ -273,7 +255,9 @@ def build_hardware_rig(config: HardwareRigConfig | str | Path) -> Rig:
         if config.operator.mode == "emulator":
             operator = EmulatorOperator(open_link("operator", SerialFields(port=config.operator.port)))
         else:
-            operator = PromptOperator()
+            from labflux.protocol.operator import ConsoleOperator
+
+            operator = ConsoleOperator()
     except BaseException:
         for t in opened:
             t.close()

@@ -214,3 +214,26 @@ def test_a_second_wait_at_the_same_set_point_counts_from_now():
     loop.drive(40.0, 3.0)
     report = loop.wait_settled(SettleCriteria(tolerance_db=0.1, hold_s=0.2, timeout_s=5.0))
     assert report.settled and report.elapsed_s < 2.0
+
+
+def test_simulated_rig_runs_this_loop_and_its_state_survives_a_snapshot():
+    import json
+
+    from labflux.sim.rig import build_sim_rig
+
+    rig = build_sim_rig()
+    rig.shaker.drive(40.0, 3.0)
+    rig.shaker.wait_settled(FAST)
+    assert rig.shaker.loop.state.updates >= 3  # the closed loop, not a set-point shortcut
+    snap = json.loads(json.dumps(rig.snapshot(), allow_nan=False))  # strict JSON for the journal
+    other = build_sim_rig()
+    other.restore(snap)
+    assert other.shaker.driven and other.shaker.loop.state.vpp == pytest.approx(rig.shaker.loop.state.vpp)
+    other.shaker.drive(40.0, 3.0)  # same set-point: no new loop check, no ramp from rest
+    report = other.shaker.wait_settled(FAST)
+    assert report.gamma_a == pytest.approx(3.0, rel=0.01)
+    assert all(d.gamma_to > 2.5 for d in other.shaker.plant.history)
+    with pytest.raises(EnvelopeError):
+        rig.shaker.drive(6.0, 10.0)
+    rig.shaker.stop()
+    assert not rig.shaker.driven and rig.state.gamma_at(rig.clock.now()) == 0.0

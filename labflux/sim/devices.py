@@ -106,80 +106,92 @@ class SimAccelerometers:
         )
 
 
+def _json_float(v):
+    """NaN is not JSON: journal it as null."""
+    return None if isinstance(v, float) and math.isnan(v) else v
+
+
 class SimShaker:
-    """The shaker under closed-loop control: Γ approaches the set-point with the loop's time
-    constant (the loop holds the mean of the two sensors on target)."""
+    """The shaker under the closed Γ loop of ``labflux.control`` (the one the hardware rig
+    runs), driving the shaker plant of ``labflux.sim.plant`` on this world: loop check at
+    −20 dB, clipped dB steps, envelope clamp, abort checks, ramp down on stop."""
 
     def __init__(self, world: SimWorld, accelerometers: SimAccelerometers, envelope: Envelope):
+        from labflux.control import GammaLoop, LoopSettings
+        from labflux.sim.plant import ShakerPlant, SimDriveOutput, SimVibrationSensors
+
         self.world = world
         self.accelerometers = accelerometers
         self.envelope = envelope
+        self.plant = ShakerPlant(world)
+        self.output = SimDriveOutput(self.plant)
+        self.sensors = SimVibrationSensors(self.plant)
+        self.loop = GammaLoop(
+            self.output, self.sensors, world.clock, envelope, nominal_gain=self.plant.nominal_gain,
+            settings=LoopSettings(ramp_down_s=world.config.sim_shaker.ramp_down_s),
+        )
         self.events: list[tuple[float, str, float, float]] = []  #: (t_s, what, f, Γ) for diagnosis
+        world.state_hooks["shaker"] = (self._get_state, self._set_state)
+
+    _LOOP_FIELDS = ("frequency_hz", "target_gamma", "vpp", "gain_gamma_per_vpp", "settled", "armed", "in_tolerance",
+                    "disagree", "updates", "drive_started_s")
+
+    def _get_state(self) -> dict:
+        st, out = self.loop.state, self.output
+        return {
+            "loop": {k: _json_float(getattr(st, k)) for k in self._LOOP_FIELDS},
+            "output": [out._f, out._v, out._on],
+            "plant": [self.plant.frequency_hz, self.plant.vpp, self.plant.on],
+            "sensors_frequency_hz": self.sensors.frequency_hz,
+            "tau_s": self.world.drive.tau_s,
+        }
+
+    def _set_state(self, state: dict) -> None:
+        for k, v in state["loop"].items():
+            setattr(self.loop.state, k, math.nan if v is None else v)
+        self.output._f, self.output._v, self.output._on = state["output"]
+        self.plant.frequency_hz, self.plant.vpp, self.plant.on = state["plant"]
+        self.sensors.frequency_hz = state["sensors_frequency_hz"]
+        d = self.world.drive
+        self.world.drive = Drive(d.frequency_hz, d.gamma_from, d.gamma_to, d.t0_s, state["tau_s"])
 
     @property
     def driven(self) -> bool:
-        return self.world.output_on
+        return self.loop.driven or self.world.output_on
 
     def drive(self, frequency_hz: float, gamma: float) -> None:
-        problems = self.envelope.drive_problems(frequency_hz, gamma)
-        if problems:
-            raise EnvelopeError(f"shaker refused f = {frequency_hz:g} Hz, Γ = {gamma:g}: " + "; ".join(problems))
-        w = self.world
-        t = w.clock.now()
-        w.advance_to(t)
-        now_gamma = w.gamma_at(t) if w.drive.frequency_hz == frequency_hz else 0.0
-        if w.output_on and w.drive.frequency_hz == frequency_hz and w.drive.gamma_to == gamma:
-            return
-        if w.output_on and w.drive.frequency_hz != frequency_hz:
-            self._ramp_down()
-            now_gamma = 0.0
-        w.drive = Drive(frequency_hz, now_gamma, gamma, t, w.config.sim_shaker.response_time_s)
-        w.output_on = True
+        if self.world.output_on and not self.loop.driven:
+            self._off_restored()
+        t = self.world.clock.now()
+        self.loop.drive(frequency_hz, gamma)
         self.events.append((t, "drive", frequency_hz, gamma))
 
     def wait_settled(self, criteria: SettleCriteria) -> SettleReport:
-        w = self.world
-        clock = w.clock
-        target = w.drive.gamma_to
-        if not w.output_on or target <= 0:
-            raise ShakerFault("wait_settled called with the shaker off")
-        start = clock.now()
-        held = 0.0
-        while True:
-            clock.sleep(criteria.poll_s)
-            r = self.accelerometers.read()
-            ok = all(
-                g > 0 and abs(20.0 * math.log10(g / target)) < criteria.tolerance_db for g in (r.gamma_a, r.gamma_b)
-            )
-            held = held + criteria.poll_s if ok else 0.0
-            elapsed = clock.now() - start
-            if held >= criteria.hold_s - 1e-9:
-                return SettleReport(True, elapsed, r.gamma_a, r.gamma_b)
-            if elapsed > criteria.timeout_s:
-                self.stop()
-                raise ShakerFault(
-                    f"Γ did not settle within {criteria.tolerance_db:g} dB of {target:g} in {criteria.timeout_s:g} s "
-                    f"(sensors read {r.gamma_a:.3g} and {r.gamma_b:.3g}); shaker switched off"
-                )
+        try:
+            return self.loop.wait_settled(criteria)
+        finally:
+            if not self.driven and (not self.events or self.events[-1][1] != "off"):
+                self.events.append((self.world.clock.now(), "off", 0.0, 0.0))
 
-    def _ramp_down(self) -> None:
+    def _off_restored(self) -> None:
+        """A resumed world may say the output is on while this loop never drove it."""
         w = self.world
         t = w.clock.now()
-        ramp = w.config.sim_shaker.ramp_down_s
         w.advance_to(t)
-        w.drive = Drive(w.drive.frequency_hz, w.gamma_at(t), 0.0, t, ramp / 5.0 if ramp > 0 else 0.0)
-        if ramp > 0:
-            w.clock.sleep(ramp)
-            w.advance_to(w.clock.now())
-        w.drive = Drive(0.0, 0.0, 0.0, w.clock.now(), w.config.sim_shaker.response_time_s)
+        w.drive = Drive(w.drive.frequency_hz, w.gamma_at(t), 0.0, t, w.config.sim_shaker.ramp_down_s / 5.0)
+        w.clock.sleep(w.config.sim_shaker.ramp_down_s)
+        w.advance_to(w.clock.now())
+        w.drive = Drive(0.0, 0.0, 0.0, w.clock.now(), 0.0)
+        w.output_on = False
 
     def stop(self) -> None:
-        w = self.world
-        if not w.output_on:
+        if not self.driven:
             return
-        self._ramp_down()
-        w.output_on = False
-        self.events.append((w.clock.now(), "off", 0.0, 0.0))
+        if self.loop.driven:
+            self.loop.stop()
+        if self.world.output_on:
+            self._off_restored()
+        self.events.append((self.world.clock.now(), "off", 0.0, 0.0))
 
 
 class SimOperator:

@@ -85,9 +85,13 @@ class ShakerPlant:
         same_f = frequency_hz == self.frequency_hz
         now_gamma = w.gamma_at(t) if same_f else 0.0
         self.frequency_hz, self.vpp, self.on = frequency_hz, vpp, on
-        target = abs(self.response(frequency_hz, vpp)) if on else 0.0
-        w.drive = Drive(frequency_hz if on else w.drive.frequency_hz if same_f else 0.0, now_gamma, target, t,
-                        self.config.time_constant_s)
+        if on:
+            target = abs(self.response(frequency_hz, vpp))
+            w.drive = Drive(frequency_hz, now_gamma, target, t, self.config.time_constant_s)
+        else:
+            # Output off: the loop only switches off from the bottom of its ramp (about 1 % of
+            # the set-point); that residue is taken to stop at once.
+            w.drive = Drive(0.0, 0.0, 0.0, t, self.config.time_constant_s)
         self.history.append(w.drive)
         w.output_on = on
 

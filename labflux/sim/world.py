@@ -56,6 +56,9 @@ class SimWorld:
         self.rng = np.random.default_rng(0)
         self.repeat_factor = 1.0
         self._flux_cache: dict[FlowState, float] = {}
+        #: Devices with state of their own (the shaker's control loop) register
+        #: ``name: (get, set)`` here; it travels in the snapshot, so a resume continues exactly.
+        self.state_hooks: dict = {}
 
     # -- noise ---------------------------------------------------------------------------
     def seed_repeat(self, key: tuple[int, ...]) -> None:
@@ -173,6 +176,7 @@ class SimWorld:
             "collected_kg": self.collected_kg,
             "output_on": self.output_on,
             "drive": [self.drive.frequency_hz, self.drive.gamma_from, self.drive.gamma_to, self.drive.t0_s],
+            "devices": {name: get() for name, (get, _) in self.state_hooks.items()},
         }
 
     def restore(self, state: dict) -> None:
@@ -183,3 +187,6 @@ class SimWorld:
             setattr(self, key, state[key])
         f, g0, g1, t0 = state["drive"]
         self.drive = Drive(f, g0, g1, t0, self.config.sim_shaker.response_time_s)
+        for name, device_state in state.get("devices", {}).items():
+            if name in self.state_hooks:
+                self.state_hooks[name][1](device_state)
