@@ -259,7 +259,8 @@ def emulate_command(args) -> int:
     if out.parent and not out.parent.exists():
         raise UserError(f"--rig-out {out}: folder {out.parent} does not exist")
     stop = threading.Event()
-    previous = signal.signal(signal.SIGTERM, lambda *a: stop.set())
+    # Ctrl-C and SIGTERM both stop serving (SIGINT explicitly: a background job ignores it)
+    previous = {sig: signal.signal(sig, lambda *a: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     emu = EmulatedRig(sim_config, time_scale=args.time_scale, seed=args.seed)
     try:
         emu.write_rig(out)
@@ -271,13 +272,11 @@ def emulate_command(args) -> int:
         print(f"  operator   steps on socket   {u['operator']}")
         print(f"Rig file: {out}\nTry: labflux run protocols/quickstart.toml --backend hardware --rig {out}")
         print("Serving until Ctrl-C.", flush=True)
-        try:
-            while not stop.wait(0.5):
-                pass
-        except KeyboardInterrupt:
+        while not stop.wait(0.5):
             pass
     finally:
         emu.close()
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     print("Emulators stopped.", flush=True)
     return 0
