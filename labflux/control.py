@@ -98,7 +98,10 @@ class LoopSettings:
     phase_abort_deg: float = 10.0
     disagree_updates: int = 2  #: consecutive updates past the abort threshold before aborting
     abort_deviation_db: float = 3.0  #: after settling, |error| that aborts (lost control, silent sensor)
-    envelope_margin: float = 1.0  #: V_max(f) puts Γ at this fraction of the envelope's Γ limit
+    #: V_max(f) puts the measured Γ at this fraction of the envelope's Γ limit: 0.5 % of room
+    #: for measurement noise, so the true Γ stays inside while a set-point on the boundary
+    #: still settles (0.5 % is 0.04 dB, inside the 0.1 dB band)
+    envelope_margin: float = 0.995
 
 
 @dataclass

@@ -57,10 +57,11 @@ def test_settles_within_1_percent_in_under_2_s_across_the_envelope_and_never_lea
         t, gam = trajectory(plant, clock)
         assert gam[-1] == pytest.approx(g, rel=0.01), (f, g)
         worst = max(worst, report.elapsed_s)
-        # never outside the envelope (up to the loop's 0.1 dB settling band at the boundary)
+        # never outside the envelope, not even for a moment, not even at its boundary
         limit = envelope_gamma_limit(CFG.envelope, f)
-        assert gam.max() <= limit * 1.01, (f, g, gam.max(), limit)
-        assert physics.amplitude_m(f, gam.max()) <= CFG.envelope.max_stroke_mm * 1e-3 * 1.01
+        assert gam.max() <= limit, (f, g, gam.max(), limit)
+        assert physics.amplitude_m(f, gam.max()) <= CFG.envelope.max_stroke_mm * 1e-3
+        assert physics.peak_velocity_m_s(f, gam.max()) <= CFG.envelope.max_vmax_m_s
         loop.stop()
         assert not loop.driven and plant.history[-1].gamma_to == 0.0
     assert worst > 0.5  # the low frequencies take real time: measurement windows are whole cycles
@@ -237,3 +238,14 @@ def test_simulated_rig_runs_this_loop_and_its_state_survives_a_snapshot():
         rig.shaker.drive(6.0, 10.0)
     rig.shaker.stop()
     assert not rig.shaker.driven and rig.state.gamma_at(rig.clock.now()) == 0.0
+
+
+def test_sim_sensor_window_mean_is_the_exact_mean_of_the_drive():
+    from labflux.sim.world import Drive
+
+    loop, plant, _, clock = make()
+    plant.world.drive = Drive(50.0, 1.0, 3.0, 10.0, 0.05)
+    for t0, t1 in ((9.0, 9.5), (9.9, 10.2), (10.01, 10.07), (11.0, 11.3)):
+        ts = np.linspace(t0, t1, 200001)
+        expected = np.mean([plant.world.drive.gamma_at(float(t)) for t in ts[::100]])
+        assert plant.mean_gamma(t0, t1) == pytest.approx(expected, rel=2e-3)

@@ -81,7 +81,10 @@ class ShakerPlant:
         """The generator changed: Γ starts moving towards its new steady state."""
         w = self.world
         t = w.clock.now()
-        w.advance_to(t)
+        if on != self.on:
+            # Let the grains flow up to the switch: the world evaluates the flux once per
+            # interval, at its start. Amplitude steps of the loop are not worth an interval each.
+            w.advance_to(t)
         same_f = frequency_hz == self.frequency_hz
         now_gamma = w.gamma_at(t) if same_f else 0.0
         self.frequency_hz, self.vpp, self.on = frequency_hz, vpp, on
@@ -98,9 +101,19 @@ class ShakerPlant:
     def phase_rad(self) -> float:
         return cmath.phase(self.response(self.frequency_hz, max(self.vpp, 1e-3))) if self.frequency_hz > 0 else 0.0
 
-    def mean_gamma(self, t0: float, t1: float, n: int = 16) -> float:
-        ts = np.linspace(t0, t1, n)
-        return float(np.mean([self.world.gamma_at(float(t)) for t in ts]))
+    def mean_gamma(self, t0: float, t1: float) -> float:
+        """Mean Γ over [t0, t1] of the world's present drive (exact for its exponential)."""
+        d = self.world.drive
+        if t1 <= t0:
+            return d.gamma_at(t0)
+        if d.tau_s <= 0 or t1 <= d.t0_s:
+            return d.gamma_at(t1)
+        a = max(t0, d.t0_s)
+        before = (a - t0) * d.gamma_from  # part of the window before the change
+        span = t1 - a
+        decay = d.tau_s * (math.exp(-(a - d.t0_s) / d.tau_s) - math.exp(-(t1 - d.t0_s) / d.tau_s))
+        after = d.gamma_to * span + (d.gamma_from - d.gamma_to) * decay
+        return (before + after) / (t1 - t0)
 
     def acceleration_g(self, t0: float, n: int, rate_hz: float) -> np.ndarray:
         """(2, n) acceleration at sensors a and b from world time ``t0`` (emulated digitizer)."""
@@ -200,7 +213,6 @@ class SimVibrationSensors:
         t0 = w.clock.now()
         w.clock.sleep(self.window_s(frequency_hz))
         t1 = w.clock.now()
-        w.advance_to(t1)
         gamma = p.mean_gamma(t0, t1) if w.drive.frequency_hz == frequency_hz else 0.0
         ph = p.phase_rad()
         na, nb = w.rng.standard_normal(2)
