@@ -167,6 +167,13 @@ class VibrationMeasurement:
             return 0.0
         return math.degrees(np.angle(self.b.fundamental / self.a.fundamental))
 
+    def diagnostics(self) -> dict:
+        """Per sensor: 2f/3f distortion, true peak and RMS [g], residual noise [g]."""
+        return {
+            name: {"distortion": fit.distortion, "peak_g": fit.peak, "rms_g": fit.rms, "noise_g": fit.residual_rms}
+            for name, fit in (("a", self.a), ("b", self.b))
+        }
+
     @property
     def complex_a(self) -> complex:
         return self.a.fundamental

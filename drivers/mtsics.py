@@ -140,6 +140,14 @@ def parse_quoted(line: str, ident: str) -> str:
     return line[first + 1 : last]
 
 
+def parse_quoted_all(line: str, ident: str) -> list[str]:
+    """Every quoted field of an ``I1``-style reply: ``I1 A "01" "2.20" "2.20" "" ""``."""
+    import re
+
+    parse_quoted(line, ident)  # the shape and the status
+    return re.findall(r'"([^"]*)"', line)
+
+
 def parse_capacity_kg(i2_text: str) -> float | None:
     """Capacity from the I2 text (``WXS205SDU 220.0000 g``), or None when not stated."""
     tokens = i2_text.split()
@@ -229,6 +237,10 @@ class MtSicsBalance:
             self.capacity_kg = cap
         self.identity = BalanceIdentity(model, cap, i4)
         return self.identity
+
+    def levels(self) -> list[str]:
+        """``I1``: the MT-SICS level and the versions of each level."""
+        return parse_quoted_all(self.transport.query("I1"), "I1")
 
     def reset(self) -> str:
         """``@``: reset and cancel a running SIR; returns the serial number. Lines still in

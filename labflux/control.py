@@ -117,6 +117,8 @@ class LoopState:
     updates: int = 0
     drive_started_s: float = math.nan  #: when ``drive`` was called (settling time counts from here)
     last: VibrationReading | None = None
+    #: the last measurement's diagnostics where the sensors give them (distortion, peak, RMS)
+    diagnostics: dict | None = None
     warnings: list[str] = field(default_factory=list)
 
 
@@ -255,6 +257,10 @@ class GammaLoop:
         r = self._reading(m)
         st.last = r
         st.updates += 1
+        diag = getattr(m, "diagnostics", None)
+        if callable(diag):
+            st.diagnostics = diag()
+            log.debug("f = %g Hz, Γ a/b = %.4g/%.4g, %s", st.frequency_hz, r.gamma_a, r.gamma_b, st.diagnostics)
         self._check_agreement(m)
         mean = abs(0.5 * (m.complex_a + m.complex_b))
         err = self._error_db(r, mean)

@@ -46,6 +46,11 @@ def test_identify_reads_model_capacity_and_serial(rig):
     assert bal.capacity_kg == pytest.approx(emu.capacity_kg)
 
 
+def test_i1_levels(rig):
+    _, _, _, bal = rig
+    assert bal.levels()[:2] == ["01", "2.20"]
+
+
 def test_si_reads_net_mass_in_kg_stable_when_still(rig):
     pan, emu, _, bal = rig
     r1 = bal.read()

@@ -102,6 +102,29 @@ def test_silent_digitizer_during_hold_switches_the_output_off(tmp_path, emulated
         rig.close()
 
 
+@pytest.mark.timeout(10)
+def test_sensor_going_dead_during_hold_aborts_with_output_off(tmp_path, emulated):
+    from labflux.errors import ShakerFault
+    from labflux.hal import SettleCriteria
+
+    rig = build_hardware_rig(emulated.write_rig(tmp_path / "rig.toml"))
+    try:
+        rig.shaker.drive(80.0, 3.0)
+        rig.shaker.wait_settled(SettleCriteria(0.1, 0.2, 20.0))
+        r = rig.accelerometers.read()
+        diag = rig.shaker.state.diagnostics
+        assert diag["a"]["distortion"] == pytest.approx(0.01, abs=3e-3)  # the plant's 1 % 2f
+        assert diag["a"]["peak_g"] == pytest.approx(r.gamma_a * 1.01, rel=0.02)
+        emulated.digitizer.dead[1] = True  # sensor b's cable pulled
+        with pytest.raises(ShakerFault, match="silent sensor"):
+            for _ in range(3):
+                rig.accelerometers.read()
+        assert not emulated.generator.state.output
+        assert emulated.world.gamma_at(emulated.clock.now()) == 0.0
+    finally:
+        rig.close()
+
+
 def _summary(out: Path) -> pd.DataFrame:
     runs = sorted(p for p in out.iterdir() if p.is_dir())
     assert len(runs) == 1
