@@ -157,6 +157,22 @@ def test_busy_reply(rig):
         bal.zero_now()
 
 
+def test_weight_error_reply(rig):
+    _, emu, _, bal = rig
+    emu.weight_error = "3t"
+    with pytest.raises(E.BalanceWeightError, match="3t"):
+        bal.read()
+    with pytest.raises(E.BalanceWeightError):
+        bal.weigh_stable()
+
+
+def test_zero_when_overloaded(rig):
+    _, emu, _, bal = rig
+    emu.overload = True
+    with pytest.raises(E.MtSicsOverload):
+        bal.zero()
+
+
 def test_unknown_command_is_syntax_error(rig):
     _, _, _, bal = rig
     with pytest.raises(E.MtSicsSyntaxError):

@@ -55,6 +55,8 @@ class MtSicsEmulator(Device):
         self.overload = False
         self.underload = False
         self.busy = False
+        #: a weight-error code to report (``S S Error 3t``), or None
+        self.weight_error: str | None = None
         self.stream_stop_after: int | None = None
         #: commands answered ``EL`` (cannot execute now)
         self.refuse: set[str] = set()
@@ -115,6 +117,8 @@ class MtSicsEmulator(Device):
         return text.encode() + self.line_end
 
     def _weight_reply(self, ident: str, need_stable: bool) -> bytes:
+        if self.weight_error:
+            return self._line(f"{ident} S Error {self.weight_error}")
         deadline = time.monotonic() + self.stable_timeout_s
         while True:
             status, net = self._weigh()
