@@ -44,7 +44,7 @@ A rig file (TOML, lab units, every key but the ports optional)::
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, fields, is_dataclass
+from dataclasses import asdict, is_dataclass
 from pathlib import Path
 from typing import Literal
 

@@ -1,6 +1,5 @@
 """The closed Γ loop (labflux.control) against the simulated shaker plant on a SimWorld."""
 
-import math
 
 import numpy as np
 import pytest

@@ -10,7 +10,7 @@ from drivers.emulators.base import PtyServer, TcpServer
 from drivers.emulators.mtsics import MtSicsEmulator
 from drivers.mtsics import MtSicsBalance, parse_ack, parse_capacity_kg, parse_quoted, parse_weight
 from drivers.transport import SerialSettings, Transport
-from labflux.errors import BalanceOverload, BalanceUnderload, RigFault
+from labflux.errors import BalanceOverload, BalanceUnderload
 
 pytestmark = pytest.mark.timeout(10)
 

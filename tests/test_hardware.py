@@ -8,8 +8,6 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from drivers.emulators.base import TcpServer
-from drivers.emulators.generator import GeneratorEmulator
 from drivers.emulators.rig import EmulatedRig
 from labflux.cli import main
 from labflux.errors import UserError

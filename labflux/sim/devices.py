@@ -7,10 +7,9 @@ from typing import Iterator
 
 import numpy as np
 
-from labflux.errors import BalanceOverload, ShakerFault
+from labflux.errors import BalanceOverload
 from labflux.hal import MassBlock, MassReading, SettleCriteria, SettleReport, VibrationReading
 from labflux.rigspec import Envelope
-from labflux.errors import EnvelopeError
 from labflux.sim.world import Drive, SimWorld
 
 
