@@ -16,6 +16,7 @@ from labflux.errors import LabfluxError, UserError
 
 #: Modules that add subcommands, in the order ``labflux --help`` lists them.
 SUBCOMMAND_MODULES = [
+    "labflux.analysis.cli",  # analyze
     "labflux.bench",  # bench
 ]
 

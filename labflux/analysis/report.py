@@ -1,0 +1,239 @@
+"""``labflux analyze``: run folders → fits.json, points.csv, figures and report.md."""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import math
+import os
+import pathlib
+from dataclasses import dataclass
+
+import numpy as np
+
+from labflux import __version__
+from labflux.analysis import fits as _fits
+from labflux.analysis.runs import Run, combined_points, load_runs
+from labflux.errors import UserError
+
+
+@dataclass
+class AnalysisOutput:
+    out: pathlib.Path
+    analysis: _fits.Analysis
+    runs: list[Run]
+    figures: dict
+    fits_path: pathlib.Path
+    report_path: pathlib.Path
+    points_path: pathlib.Path
+
+    @property
+    def any_fit(self) -> bool:
+        an = self.analysis
+        return bool(an.beverloo or an.alpha or an.slope or an.collapse)
+
+
+def analyse_runs(
+    run_dirs,
+    gamma_min: float | None = _fits.DEFAULT_GAMMA_MIN,
+    vmax_max: float | None = _fits.DEFAULT_VMAX_MAX_M_S,
+    collapse_gamma_min: float | None = _fits.DEFAULT_GAMMA_MIN,
+) -> tuple[list[Run], _fits.Analysis]:
+    if gamma_min is not None and not gamma_min >= 0:
+        raise UserError(f"--gamma-min {gamma_min:g}: must be 0 or more (or 'none')")
+    if vmax_max is not None and not vmax_max > 0:
+        raise UserError(f"--vmax-max {vmax_max:g}: must be above 0 m/s (or 'none')")
+    runs = load_runs(run_dirs)
+    points = combined_points(runs)
+    if points.empty:
+        raise UserError("the runs have no points in their summaries")
+    return runs, _fits.analyse(points, gamma_min, vmax_max, collapse_gamma_min)
+
+
+def write_analysis(
+    run_dirs,
+    out=None,
+    gamma_min: float | None = _fits.DEFAULT_GAMMA_MIN,
+    vmax_max: float | None = _fits.DEFAULT_VMAX_MAX_M_S,
+    collapse_gamma_min: float | None = _fits.DEFAULT_GAMMA_MIN,
+    mt_figures: bool = True,
+) -> AnalysisOutput:
+    from labflux.analysis.figures import all_figures  # matplotlib only when figures are made
+
+    run_dirs = [pathlib.Path(p) for p in run_dirs]
+    runs, an = analyse_runs(run_dirs, gamma_min, vmax_max, collapse_gamma_min)
+    out = pathlib.Path(out) if out is not None else run_dirs[0] / "analysis"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"{out}: cannot create the output folder ({exc.strerror})") from None
+    figs = all_figures(an, runs, out, mt=mt_figures)
+    doc = an.fits_json()
+    doc["runs"] = [_run_info(r) for r in runs]
+    doc["labflux_version"] = __version__
+    fits_path = out / "fits.json"
+    fits_path.write_text(json.dumps(doc, indent=2, ensure_ascii=False) + "\n")
+    points_path = out / "points.csv"
+    _points_table(an).to_csv(points_path, index=False)
+    report_path = out / "report.md"
+    report_path.write_text(render_report(an, runs, figs, out))
+    return AnalysisOutput(out, an, runs, figs, fits_path, report_path, points_path)
+
+
+def _run_info(run: Run) -> dict:
+    m = run.manifest
+    return {
+        "run_id": run.run_id,
+        "path": str(run.path),
+        "protocol": run.protocol_name,
+        "protocol_path": m.get("protocol_path"),
+        "backend": m.get("backend"),
+        "flux_model": m.get("flux_model"),
+        "seed": m.get("seed"),
+        "status": m.get("status"),
+        "labflux_version": m.get("labflux_version"),
+        "started_utc": m.get("started_utc"),
+        "finished_utc": m.get("finished_utc"),
+        "n_points": int(len(run.summary)),
+    }
+
+
+def _points_table(an: _fits.Analysis):
+    df = an.points.copy()
+    used = set()
+    for a in an.alpha:
+        used |= set(a.used)
+    df["in_alpha_fit"] = df.index.isin(list(used))
+    if an.beverloo is not None:
+        df["in_beverloo_fit"] = df.index.isin(list(an.beverloo.used))
+    df = df.drop(columns=["setup_key", "run_index"])
+    return df
+
+
+# --------------------------------------------------------------------------------------------
+# report.md
+
+
+def _pm(est, digits: int = 3) -> str:
+    if est is None or not math.isfinite(est.value):
+        return "—"
+    return f"{est.value:.{digits}g} ± {est.stderr:.2g}"
+
+
+def _f(x, fmt="{:.3g}") -> str:
+    try:
+        x = float(x)
+    except (TypeError, ValueError):
+        return "—"
+    return fmt.format(x) if math.isfinite(x) else "—"
+
+
+def _rel(path: pathlib.Path | None, out: pathlib.Path) -> str | None:
+    return None if path is None else os.path.relpath(path, out)
+
+
+def render_report(an: _fits.Analysis, runs: list[Run], figs: dict, out: pathlib.Path) -> str:
+    now = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    L = [f"# labflux analysis", "", f"labflux {__version__}, {now}, from {len(runs)} run(s).", ""]
+    L += ["## Runs", "", "| run | protocol | backend | flux model | seed | status | points | started (UTC) | finished (UTC) |",
+          "|---|---|---|---|---|---|---|---|---|"]
+    for r in runs:
+        i = _run_info(r)
+        L.append(
+            f"| `{i['run_id']}` | {i['protocol']} (`{i['protocol_path']}`) | {i['backend']} | {i['flux_model']} | {i['seed']} "
+            f"| {i['status']} | {i['n_points']} | {i['started_utc']} | {i['finished_utc']} |"
+        )
+    for r in runs:
+        for note in r.notes:
+            L.append(f"\n> note: {note}")
+    L += ["", "## Fits", "", "Values with standard errors (`fits.json` has every number).", ""]
+    L += ["| quantity | value | χ²/dof | points | notes |", "|---|---|---|---|---|"]
+    if an.beverloo:
+        b = an.beverloo
+        note = f"Φ0 = C ρ_B g^½ (D − k d)^{{5/2}} on the unvibrated points; {b.n_holes} holes; weights {b.weighting}"
+        L.append(f"| Beverloo C | {_pm(b.c)} | {_f(b.chi2_red, '{:.2f}')} | {b.n_points} | {note} |")
+        L.append(f"| Beverloo k | {_pm(b.k)} | | | paper: C = 0.54 ± 0.03, k = 1.3 ± 0.2 |")
+    for a in an.alpha:
+        cuts = _fits._cut_text(a.gamma_min, a.vmax_max_m_s)
+        L.append(
+            f"| α, d = {a.grain_diameter_m * 1e3:g} mm | {_pm(a.alpha)} | {_f(a.chi2_red, '{:.2f}')} | {a.n_points} | "
+            f"eq. 5 on {cuts}; stderr = statistical {_f(a.stderr_stat, '{:.2g}')} ⊕ Φ0 reference {_f(a.stderr_phi0, '{:.2g}')}; "
+            f"paper: 23.4 per mm × d = {a.grain_diameter_m * 1e3 * 23.4:.1f} |"
+        )
+    if an.slope:
+        s = an.slope
+        L.append(
+            f"| α/d slope [1/mm] | {_pm(s.slope_per_mm)} | {_f(s.chi2_red, '{:.2f}')} | {s.n_grain_sizes} | α = slope × d[mm]; "
+            f"paper 23.4 ± 1.0 |"
+        )
+    if an.collapse:
+        c = an.collapse
+        cut = f"Γ ≥ {c.gamma_min:g}" if c.gamma_min is not None else "all Γ"
+        for name, label in (("vmax", "v_max"), ("amplitude", "A"), ("gamma", "Γ")):
+            L.append(
+                f"| collapse scatter against {label} | {_pm(c.scatter[name], 2)} | | {c.n_points} | weighted r.m.s. of Φ/Φ0 about a "
+                f"master curve in log {label} ({cut}); smaller is tighter |"
+            )
+        if an.collapse_all is not None and an.collapse_all.gamma_min != c.gamma_min:
+            ca = an.collapse_all
+            vals = ", ".join(f"{lbl} {_pm(ca.scatter[n], 2)}" for n, lbl in (("vmax", "v_max"), ("amplitude", "A"), ("gamma", "Γ")))
+            L.append(f"| collapse scatter, all Γ | {vals} | | {ca.n_points} | the same measure with the Γ < {c.gamma_min:g} points |")
+    if an.collapse:
+        sc = an.collapse.scatter
+        best = min(sc, key=lambda n: sc[n].value)
+        names = {"vmax": "v_max", "amplitude": "A", "gamma": "Γ"}
+        L += ["", f"Φ/Φ0 collapses most tightly against **{names[best]}**: scatter "
+              + ", ".join(f"{names[n]} {sc[n].value:.3g}" for n in ("vmax", "amplitude", "gamma")) + "."]
+    if an.refused:
+        L += ["", "### Not fitted", ""]
+        L += [f"- {msg}" for msg in an.refused.values()]
+    # Φ0 references
+    vib = an.points[an.points["vibrated"]]
+    if not vib.empty:
+        L += ["", "### Φ0 references", "", "Φ/Φ0 divides each point by the Φ0 of its hole and grains: from that setup's unvibrated "
+              "points when the runs have them (inverse-variance mean), else from the Beverloo fit (grain sizes it saw only).", "",
+              "| D [mm] | d [mm] | Φ0 [g/s] | source | vibrated points |", "|---|---|---|---|---|"]
+        for key, g in vib.groupby("setup_key"):
+            L.append(
+                f"| {key[0] * 1e-4:g} | {key[1] * 1e-4:g} | {_f(g['phi0_kg_s'].iloc[0] * 1e3, '{:.4g}')} ± "
+                f"{_f(g['phi0_stderr_kg_s'].iloc[0] * 1e3, '{:.2g}')} | {g['phi0_source'].iloc[0] or 'none (no Φ/Φ0)'} | {len(g)} |"
+            )
+    # figures
+    L += ["", "## Figures", ""]
+    captions = {
+        "fig1": "Fig. 1: unvibrated flux Φ0 against hole diameter D, with the Beverloo fit (error bars: std of repeats).",
+        "fig2": "Fig. 2: Φ/Φ0 against amplitude A, one colour per hole, one marker per Γ (open: Γ below the fit cut).",
+        "fig3": "Fig. 3: Φ against A (a), v_max (b) and Γ (c); one colour per Γ.",
+        "fig4": "Fig. 4: Φ/Φ0 against v_max with the fitted eq. 5 (solid in the fit range, dashed beyond); inset α against d.",
+    }
+    for key, cap in captions.items():
+        p = figs.get(key)
+        if p is None:
+            L.append(f"- {cap.split(':')[0]}: not drawn (no data for it in these runs).")
+        else:
+            L += [f"![{cap}]({_rel(p, out)})", "", f"*{cap}*", ""]
+    mt = figs.get("mt") or {}
+    if mt:
+        L += [f"m(t) quality figures, one per point (repeats with their fitted lines, residuals, repeat fluxes): `mt/<run>/pNNN.png`, "
+              "linked from the table below.", ""]
+    # points
+    L += ["## Points", "", "| run | point | D [mm] | d [mm] | f [Hz] | Γ | A [mm] | v_max [m/s] | Φ [g/s] | Φ/Φ0 | Φ0 from | in α fit | m(t) |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    used = set()
+    for a in an.alpha:
+        used |= set(a.used)
+    for idx, r in an.points.iterrows():
+        link = mt.get((r["run_id"], int(r["point"])))
+        link = f"[png]({_rel(link, out)})" if link else "—"
+        vib_ = bool(r["vibrated"])
+        L.append(
+            f"| `{r['run_id']}` | {int(r['point'])} | {r['hole_diameter_m'] * 1e3:g} | {r['grain_diameter_m'] * 1e3:g} | "
+            f"{_f(r['frequency_hz'], '{:.4g}') if vib_ else '0'} | {_f(r['gamma'], '{:g}') if vib_ else '0'} | "
+            f"{_f(r['amplitude_m'] * 1e3) if vib_ else '0'} | {_f(r['vmax_m_s']) if vib_ else '0'} | "
+            f"{_f(r['flux_kg_s'] * 1e3, '{:.4g}')} ± {_f(r['flux_std_kg_s'] * 1e3, '{:.2g}')} | "
+            f"{(_f(r['ratio'], '{:.3f}') + ' ± ' + _f(r['ratio_err'], '{:.2g}')) if vib_ and np.isfinite(r['ratio']) else '—'} | "
+            f"{(r['phi0_source'] or '—') if vib_ else '(reference)'} | {'yes' if idx in used else ''} | {link} |"
+        )
+    L += ["", "## Method", "", _fits.__doc__.split("Weights and errors, one policy for every fit:", 1)[-1].strip(), "",
+          _fits.collapse_measure.__doc__.strip().replace("\n    ", "\n"), ""]
+    return "\n".join(L) + "\n"
