@@ -7,7 +7,8 @@ Weights and errors, one policy for every fit:
 
 - A point's flux is the mean of its repeats; its statistical uncertainty is the standard
   error of that mean, σ = std/√n (``flux_sem_kg_s``), the paper's error bar (std) over √n.
-  Fits weight by 1/σ².
+  Fits weight by 1/σ², with σ floored at half the median relative σ of the fit's points (a
+  std from five repeats is itself uncertain; see ``floored_sigma``).
 - Standard errors come from the covariance with those absolute σ, multiplied by √(χ²/dof)
   when χ²/dof > 1 (the Birge ratio: scatter beyond the error bars widens the errors, it
   never narrows them). χ²/dof is reported with every fit.
@@ -170,11 +171,34 @@ def point_sigma_kg_s(points: pd.DataFrame) -> np.ndarray:
     return sem
 
 
+#: A point's σ is floored at this share of the median relative σ of the fit's points.
+SIGMA_FLOOR_OF_MEDIAN = 0.5
+
+
+def floored_sigma(y, sigma) -> np.ndarray:
+    """σ with a floor at ``SIGMA_FLOOR_OF_MEDIAN`` × the median relative σ × |y|.
+
+    A standard deviation from five repeats is itself uncertain (±35 %), and now and then the
+    repeats of one point agree by chance to a tenth of the true scatter; weighting by 1/σ²
+    would then hand the fit to that point. The floor keeps every point's weight within a
+    factor four of the typical one.
+    """
+    y = np.abs(np.asarray(y, float))
+    sigma = np.asarray(sigma, float)
+    rel = sigma / np.where(y > 0, y, np.nan)
+    med = np.nanmedian(rel) if np.isfinite(rel).any() else np.nan
+    if not np.isfinite(med):
+        return sigma
+    return np.maximum(sigma, SIGMA_FLOOR_OF_MEDIAN * med * y)
+
+
 def _weighted_fit(model, x, y, sigma, p0, bounds=(-np.inf, np.inf)):
     """curve_fit under the module's error policy; returns (params, cov, chi2_red, dof, weighting)."""
     y = np.asarray(y, float)
     dof = y.size - len(p0)
     weighted = bool(np.all(np.isfinite(sigma)) and np.all(sigma > 0))
+    if weighted:
+        sigma = floored_sigma(y, sigma)
     try:
         if weighted:
             popt, pcov = curve_fit(model, x, y, p0=p0, sigma=sigma, absolute_sigma=True, bounds=bounds, maxfev=20000)
