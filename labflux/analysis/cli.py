@@ -69,6 +69,8 @@ def _main(args) -> int:
         sc = an.collapse.scatter
         print("collapse scatter of Φ/Φ0: " + ", ".join(
             f"{lbl} {sc[n].value:.4f} ± {sc[n].stderr:.4f}" for n, lbl in (("vmax", "v_max"), ("amplitude", "A"), ("gamma", "Γ"))))
+        if an.collapse.note:
+            print(f"  note: {an.collapse.note}")
     for msg in an.refused.values():
         print(f"refused: {msg}", file=sys.stderr)
     n_fig = sum(p is not None for k, p in res.figures.items() if k != "mt") + len(res.figures.get("mt") or {})

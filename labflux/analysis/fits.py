@@ -140,6 +140,7 @@ class CollapseResult:
     residuals: dict[str, np.ndarray] = field(default_factory=dict)
     master: dict[str, np.ndarray] = field(default_factory=dict)
     used: pd.Index | None = None
+    note: str | None = None
 
     def as_json(self) -> dict:
         out = {name: est.as_json() for name, est in self.scatter.items()}
@@ -149,6 +150,8 @@ class CollapseResult:
             span=self.span,
             measure="weighted r.m.s. of Φ/Φ0 about a leave-one-out local-linear master curve in log x",
         )
+        if self.note:
+            out["note"] = self.note
         return out
 
 
@@ -531,7 +534,13 @@ def collapse_measure(norm: pd.DataFrame, gamma_min: float | None = None, span: f
         scatter[name] = Estimate(float(math.sqrt(wr2.sum() / w.sum())), se)
         residuals[name] = r
         master[name] = pred
-    return CollapseResult(scatter, len(rows), gamma_min, span, residuals, master, used)
+    note = None
+    if rows["gamma"].round(6).nunique() < 2:
+        note = (
+            f"one Γ only (Γ = {rows['gamma'].iloc[0]:g}): v_max = √(A Γ g) orders the points as A does, so the measure "
+            "cannot tell v_max from A; it takes several Γ (e.g. the fig3 protocol)"
+        )
+    return CollapseResult(scatter, len(rows), gamma_min, span, residuals, master, used, note)
 
 
 # --------------------------------------------------------------------------------------------

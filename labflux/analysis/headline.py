@@ -8,7 +8,7 @@ from labflux.errors import UserError
 
 
 def headline_text(run_dir: pathlib.Path) -> str | None:
-    """The fit(s) this run's protocol supports on its own, as short text; None when none.
+    """The fit(s) this run's protocol supports on its own, one line each; None when none.
 
     e.g. "Beverloo: C = 0.541 ± 0.008, k = 1.31 ± 0.05 (χ²/dof 1.2)" or
     "α = 21.2 ± 0.4 at d = 0.91 mm (χ²/dof 1.1, Γ ≥ 2 and v_max ≤ 0.3 m/s)". Never raises
@@ -32,13 +32,13 @@ def headline_text(run_dir: pathlib.Path) -> str | None:
     if an.slope is not None:
         s = an.slope.slope_per_mm
         parts.append(f"α/d slope = {s.value:.1f} ± {s.stderr:.1f} per mm")
-    if an.collapse is not None:
+    if an.collapse is not None and not an.collapse.note:  # one Γ: the measure cannot compare
         sc = an.collapse.scatter
         parts.append(
             "collapse scatter of Φ/Φ0: "
             f"v_max {sc['vmax'].value:.3f}, A {sc['amplitude'].value:.3f}, Γ {sc['gamma'].value:.3f}"
         )
-    return "; ".join(parts) if parts else None
+    return "\n".join(parts) if parts else None
 
 
 def safe_headline_text(run_dir: pathlib.Path) -> str | None:

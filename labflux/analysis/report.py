@@ -184,6 +184,8 @@ def render_report(an: _fits.Analysis, runs: list[Run], figs: dict, out: pathlib.
         names = {"vmax": "v_max", "amplitude": "A", "gamma": "Γ"}
         L += ["", f"Φ/Φ0 collapses most tightly against **{names[best]}**: scatter "
               + ", ".join(f"{names[n]} {sc[n].value:.3g}" for n in ("vmax", "amplitude", "gamma")) + "."]
+        if an.collapse.note:
+            L += ["", f"> note: {an.collapse.note}."]
     if an.refused:
         L += ["", "### Not fitted", ""]
         L += [f"- {msg}" for msg in an.refused.values()]
