@@ -103,14 +103,15 @@ def test_phi0_falls_back_to_the_beverloo_fit(tmp_path):
     assert "no Φ0 reference" in an2.refused["alpha"]
 
 
-def test_unvibrated_reference_wins_over_beverloo_and_errors_propagate(tmp_path):
+def test_same_run_reference_wins_then_other_runs_and_errors_propagate(tmp_path):
     bev = write_run(tmp_path, "bev", beverloo_points(), seed=4)
-    sweep = write_run(tmp_path, "sweep", frequency_sweep_points(), seed=5)
-    norm = fits.normalize(_points(bev, sweep), fits.fit_beverloo(_points(bev, sweep)))
+    sweep = write_run(tmp_path, "sweep", [SynthPoint(6.4, 0.91)] * 2 + frequency_sweep_points()[1:], seed=5)
+    bare = write_run(tmp_path, "bare", frequency_sweep_points(with_reference=False), seed=6)
+    pts = _points(bev, sweep, bare)
+    norm = fits.normalize(pts, fits.fit_beverloo(pts))
     row = norm[norm["vibrated"] & (norm["run_id"] == "sweep")].iloc[3]
-    ref = norm[(~norm["vibrated"]) & (norm["setup_key"] == row["setup_key"])]
-    assert row["phi0_source"] == "unvibrated"
-    assert len(ref) == 2  # the bev run's 6.4 mm point and the sweep's own reference
+    ref = norm[(~norm["vibrated"]) & (norm["run_id"] == "sweep")]
+    assert row["phi0_source"] == "unvibrated" and len(ref) == 2
     sem = (ref["flux_std_kg_s"] / np.sqrt(ref["n_repeats"])).to_numpy()
     w = 1 / sem**2
     phi0 = float(np.sum(w * ref["flux_kg_s"]) / np.sum(w))
@@ -119,6 +120,12 @@ def test_unvibrated_reference_wins_over_beverloo_and_errors_propagate(tmp_path):
     r = row["flux_kg_s"] / phi0
     assert row["ratio"] == pytest.approx(r)
     assert row["ratio_err"] == pytest.approx(r * math.hypot(row["flux_std_kg_s"] / row["flux_kg_s"], phi0_err / phi0))
+    # A run without its own reference borrows the other runs' (all three 6.4 mm points), not Beverloo.
+    other = norm[norm["vibrated"] & (norm["run_id"] == "bare")]
+    assert set(other["phi0_source"]) == {"unvibrated, other runs"}
+    all_refs = norm[(~norm["vibrated"]) & (norm["setup_key"] == row["setup_key"])]
+    assert len(all_refs) == 3
+    assert other["phi0_stderr_kg_s"].iloc[0] < phi0_err
 
 
 def test_alpha_slope_across_grain_sizes(tmp_path):

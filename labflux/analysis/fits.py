@@ -22,11 +22,12 @@ Weights and errors, one policy for every fit:
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
 import pandas as pd
-from scipy.optimize import curve_fit
+from scipy.optimize import OptimizeWarning, curve_fit
 
 from labflux import physics
 from labflux.errors import UserError
@@ -203,12 +204,16 @@ def _weighted_fit(model, x, y, sigma, p0, bounds=(-np.inf, np.inf)):
     if weighted:
         sigma = floored_sigma(y, sigma)
     try:
-        if weighted:
-            popt, pcov = curve_fit(model, x, y, p0=p0, sigma=sigma, absolute_sigma=True, bounds=bounds, maxfev=20000)
-        else:
-            popt, pcov = curve_fit(model, x, y, p0=p0, bounds=bounds, maxfev=20000)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", OptimizeWarning)
+            if weighted:
+                popt, pcov = curve_fit(model, x, y, p0=p0, sigma=sigma, absolute_sigma=True, bounds=bounds, maxfev=20000)
+            else:
+                popt, pcov = curve_fit(model, x, y, p0=p0, bounds=bounds, maxfev=20000)
     except (RuntimeError, ValueError) as exc:
         raise UserError(f"the fit did not converge ({exc})") from None
+    if not np.all(np.isfinite(pcov)):
+        raise UserError("the points do not constrain the fit (its covariance is undefined)")
     resid = y - model(x, *popt)
     if weighted:
         chi2_red = float(np.sum((resid / sigma) ** 2) / dof) if dof > 0 else math.nan
@@ -244,12 +249,15 @@ def fit_beverloo(points: pd.DataFrame) -> BeverlooFit:
     # Start from the straight line (Φ0 / ρ_B g^½)^{2/5} = C^{2/5} (D − k d).
     lin = (y / (rho * math.sqrt(physics.G_M_S2))) ** 0.4
     slope, intercept = np.polyfit(D, lin, 1)
-    c0 = max(slope, 1e-3) ** 2.5
+    c0 = float(np.clip(max(slope, 1e-3) ** 2.5, 1e-4, 5.0))
     k0 = -intercept / (max(slope, 1e-3) * float(np.mean(d)))
     k0 = k0 if 0 < k0 < float(np.min(D / d)) else physics.BEVERLOO_K
-    popt, pcov, chi2_red, dof, weighting = _weighted_fit(
-        model, np.vstack([D, d, rho]), y, sigma, p0=[c0, k0], bounds=([1e-6, -10.0], [10.0, float(np.min(D / d))])
-    )
+    try:
+        popt, pcov, chi2_red, dof, weighting = _weighted_fit(
+            model, np.vstack([D, d, rho]), y, sigma, p0=[c0, k0], bounds=([1e-6, -10.0], [10.0, float(np.min(D / d))])
+        )
+    except UserError as exc:
+        raise UserError(f"Beverloo fit refused: {exc}") from None
     err = np.sqrt(np.diag(pcov))
     return BeverlooFit(
         c=Estimate(float(popt[0]), float(err[0])),
@@ -269,49 +277,58 @@ def fit_beverloo(points: pd.DataFrame) -> BeverlooFit:
 # Φ/Φ0
 
 
-def phi0_references(points: pd.DataFrame) -> dict:
-    """Φ0 of each hole-and-grains pair from its unvibrated points (inverse-variance mean)."""
-    refs = {}
-    rows = points[(~points["vibrated"]) & np.isfinite(points["flux_kg_s"])]
+def _pooled_reference(y: np.ndarray, sem: np.ndarray) -> tuple[float, float]:
+    if np.all(np.isfinite(sem) & (sem > 0)):
+        w = 1.0 / sem**2
+        return float(np.sum(w * y) / np.sum(w)), float(1.0 / math.sqrt(np.sum(w)))
+    return float(np.mean(y)), (float(np.std(y, ddof=1) / math.sqrt(y.size)) if y.size > 1 else math.nan)
+
+
+def phi0_references(points: pd.DataFrame) -> tuple[dict, dict]:
+    """Φ0 of each hole-and-grains pair from its unvibrated points (inverse-variance mean):
+    per run, keyed (run_id, setup_key), and over all runs, keyed setup_key."""
+    rows = points[(~points["vibrated"]) & np.isfinite(points["flux_kg_s"]) & (points["flux_kg_s"] > 0)]
     sem_all = point_sigma_kg_s(rows)
-    for key, grp in rows.groupby("setup_key"):
-        y = grp["flux_kg_s"].to_numpy(float)
-        sem = sem_all[rows.index.get_indexer(grp.index)]
-        if np.all(np.isfinite(sem) & (sem > 0)):
-            w = 1.0 / sem**2
-            value = float(np.sum(w * y) / np.sum(w))
-            stderr = float(1.0 / math.sqrt(np.sum(w)))
-        else:
-            value = float(np.mean(y))
-            stderr = float(np.std(y, ddof=1) / math.sqrt(y.size)) if y.size > 1 else math.nan
-        refs[key] = {"value": value, "stderr": stderr, "n_points": int(y.size), "source": "unvibrated"}
-    return refs
+    per_run, pooled = {}, {}
+    for keys, table in ((["run_id", "setup_key"], per_run), (["setup_key"], pooled)):
+        for key, grp in rows.groupby(keys if len(keys) > 1 else keys[0]):
+            sem = sem_all[rows.index.get_indexer(grp.index)]
+            value, stderr = _pooled_reference(grp["flux_kg_s"].to_numpy(float), sem)
+            table[key] = {"value": value, "stderr": stderr, "n_points": int(len(grp))}
+    return per_run, pooled
 
 
 def normalize(points: pd.DataFrame, beverloo: BeverlooFit | None = None) -> pd.DataFrame:
-    """Φ/Φ0 for every point, with Φ0 from the unvibrated points of the same hole and grains,
-    or else from the Beverloo fit (only for grain sizes the fit saw).
+    """Φ/Φ0 for every point, with Φ0 from the unvibrated points of the same hole and grains
+    (of the same run when it has them, else of the other runs), or else from the Beverloo fit
+    (only for grain sizes the fit saw).
 
-    Adds ``phi0_kg_s``, ``phi0_stderr_kg_s``, ``phi0_source`` ("unvibrated", "beverloo" or
-    None), ``ratio``, ``ratio_err`` (the error bar: the point's std and Φ0's stderr
+    Adds ``phi0_kg_s``, ``phi0_stderr_kg_s``, ``phi0_source`` ("unvibrated", "unvibrated,
+    other runs", "beverloo" or None), ``phi0_ref`` (which reference: points sharing it share
+    its error), ``ratio``, ``ratio_err`` (the error bar: the point's std and Φ0's stderr
     propagated), ``ratio_sem`` (the point's own σ of the mean, for weighting) and
     ``phi0_rel_err``.
     """
     out = points.copy()
-    refs = phi0_references(points)
+    per_run, pooled = phi0_references(points)
     phi0 = np.full(len(out), np.nan)
     phi0_err = np.full(len(out), np.nan)
     source: list[str | None] = [None] * len(out)
+    ref_id: list[str | None] = [None] * len(out)
     fitted_d = {round(x * 1e7) for x in beverloo.grain_diameters_m} if beverloo else set()
-    for i, (key, D, d, rho) in enumerate(
-        zip(out["setup_key"], out["hole_diameter_m"], out["grain_diameter_m"], out["bulk_density_kg_m3"])
+    for i, (run_id, key, D, d, rho) in enumerate(
+        zip(out["run_id"], out["setup_key"], out["hole_diameter_m"], out["grain_diameter_m"], out["bulk_density_kg_m3"])
     ):
-        if key in refs:
-            phi0[i], phi0_err[i], source[i] = refs[key]["value"], refs[key]["stderr"], "unvibrated"
+        if (run_id, key) in per_run:
+            ref = per_run[(run_id, key)]
+            phi0[i], phi0_err[i], source[i], ref_id[i] = ref["value"], ref["stderr"], "unvibrated", f"{run_id}:{key}"
+        elif key in pooled:
+            ref = pooled[key]
+            phi0[i], phi0_err[i], source[i], ref_id[i] = ref["value"], ref["stderr"], "unvibrated, other runs", f"*:{key}"
         elif beverloo is not None and key[1] in fitted_d:
             est = beverloo.phi0(D, d, rho)
             if est.value > 0:
-                phi0[i], phi0_err[i], source[i] = est.value, est.stderr, "beverloo"
+                phi0[i], phi0_err[i], source[i], ref_id[i] = est.value, est.stderr, "beverloo", "beverloo"
     flux = out["flux_kg_s"].to_numpy(float)
     std = out["flux_std_kg_s"].to_numpy(float)
     sem = point_sigma_kg_s(out)
@@ -325,6 +342,7 @@ def normalize(points: pd.DataFrame, beverloo: BeverlooFit | None = None) -> pd.D
     out["phi0_stderr_kg_s"] = phi0_err
     out["phi0_rel_err"] = rel0
     out["phi0_source"] = source
+    out["phi0_ref"] = ref_id
     return out
 
 
@@ -412,17 +430,21 @@ def fit_alpha(
             )
             continue
         ratio = grp["ratio"].to_numpy(float)
-        popt, pcov, chi2_red, dof, weighting = _fit_alpha_once(grp, ratio, d)
+        try:
+            popt, pcov, chi2_red, dof, weighting = _fit_alpha_once(grp, ratio, d)
+        except UserError as exc:
+            refused.append(f"α fit for d = {d * 1e3:g} mm refused: {exc}")
+            continue
         alpha = float(popt[0])
         stat = float(math.sqrt(pcov[0, 0]))
         # The reference Φ0 is common to its hole's points: move each by its stderr, refit.
         sys2 = 0.0
-        for key, sub in grp.groupby("setup_key"):
+        for key, sub in grp.groupby("phi0_ref"):
             rel = float(sub["phi0_rel_err"].iloc[0])
             if not math.isfinite(rel) or rel <= 0:
                 continue
             shifted = ratio.copy()
-            mask = (grp["setup_key"] == key).to_numpy()
+            mask = (grp["phi0_ref"] == key).to_numpy()
             shifted[mask] = ratio[mask] / (1.0 + rel)
             p_shift = _fit_alpha_once(grp, shifted, d)[0]
             sys2 += (float(p_shift[0]) - alpha) ** 2
@@ -461,7 +483,10 @@ def fit_alpha_slope(alpha_fits: list[AlphaFit]) -> SlopeResult:
         return physics.alpha_for_grain(x, slope)
 
     p0 = [float(np.sum(a * d * 1e3) / np.sum((d * 1e3) ** 2))]
-    popt, pcov, chi2_red, dof, _ = _weighted_fit(model, d, a, s, p0=p0)
+    try:
+        popt, pcov, chi2_red, dof, _ = _weighted_fit(model, d, a, s, p0=p0)
+    except UserError as exc:
+        raise UserError(f"α-against-d slope refused: {exc}") from None
     return SlopeResult(Estimate(float(popt[0]), float(math.sqrt(pcov[0, 0]))), chi2_red, dof, len(alpha_fits))
 
 

@@ -106,7 +106,7 @@ def _points_table(an: _fits.Analysis):
     df["in_alpha_fit"] = df.index.isin(list(used))
     if an.beverloo is not None:
         df["in_beverloo_fit"] = df.index.isin(list(an.beverloo.used))
-    df = df.drop(columns=["setup_key", "run_index"])
+    df = df.drop(columns=["setup_key", "run_index", "phi0_ref"])
     return df
 
 
@@ -192,12 +192,13 @@ def render_report(an: _fits.Analysis, runs: list[Run], figs: dict, out: pathlib.
     # Φ0 references
     vib = an.points[an.points["vibrated"]]
     if not vib.empty:
-        L += ["", "### Φ0 references", "", "Φ/Φ0 divides each point by the Φ0 of its hole and grains: from that setup's unvibrated "
-              "points when the runs have them (inverse-variance mean), else from the Beverloo fit (grain sizes it saw only).", "",
-              "| D [mm] | d [mm] | Φ0 [g/s] | source | vibrated points |", "|---|---|---|---|---|"]
-        for key, g in vib.groupby("setup_key"):
+        L += ["", "### Φ0 references", "", "Φ/Φ0 divides each point by the Φ0 of its hole and grains: from the unvibrated points of "
+              "that setup in the same run (inverse-variance mean), else in the other runs given, else from the Beverloo fit "
+              "(for grain sizes it saw only).", "",
+              "| run | D [mm] | d [mm] | Φ0 [g/s] | source | vibrated points |", "|---|---|---|---|---|---|"]
+        for (run_id, key), g in vib.groupby(["run_id", "setup_key"], sort=False):
             L.append(
-                f"| {key[0] * 1e-4:g} | {key[1] * 1e-4:g} | {_f(g['phi0_kg_s'].iloc[0] * 1e3, '{:.4g}')} ± "
+                f"| `{run_id}` | {key[0] * 1e-4:g} | {key[1] * 1e-4:g} | {_f(g['phi0_kg_s'].iloc[0] * 1e3, '{:.4g}')} ± "
                 f"{_f(g['phi0_stderr_kg_s'].iloc[0] * 1e3, '{:.2g}')} | {g['phi0_source'].iloc[0] or 'none (no Φ/Φ0)'} | {len(g)} |"
             )
     # figures
