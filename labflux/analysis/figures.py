@@ -210,7 +210,7 @@ def figure_dilation_law(an: Analysis, out: pathlib.Path) -> pathlib.Path | None:
     pts = an.points[an.points["vibrated"] & np.isfinite(an.points["ratio"]) & (an.points["vmax_m_s"] > 0)]
     if pts.empty:
         return None
-    fig = _new((9.6, 5.2))
+    fig = _new((9.6, 6.2))
     if an.alpha:  # the paper's inset, as a side panel so that it hides no point
         ax, ins = fig.subplots(1, 2, width_ratios=[3, 1])
     else:
@@ -264,7 +264,8 @@ def figure_dilation_law(an: Analysis, out: pathlib.Path) -> pathlib.Path | None:
     ax.set_ylim(0, max(1.15, float(np.nanmax(pts["ratio"] + pts["ratio_err"].fillna(0))) * 1.05))
     ax.set_xlim(0, None)
     ax.set_title("Fig. 4: the dilation law $\\Phi/\\Phi_0 = (1+v_{max}^2/\\alpha g d)^{-3}$", fontsize=10)
-    ax.legend(handles=handles, fontsize=7.5, loc="lower left")
+    # Below the axes: inside, it would cover the points between 0.2 and 0.3 m/s.
+    fig.legend(handles=handles, fontsize=7.5, loc="outside lower center", ncol=3 if len(handles) > 4 else len(handles))
     if ins is not None:
         d = np.array([a.grain_diameter_m for a in an.alpha]) * 1e3
         av = np.array([a.alpha.value for a in an.alpha])
