@@ -138,3 +138,15 @@ def test_mt_csv_carries_the_same_data_and_metadata(runs):
     assert pq_meta == csv_meta and pq_meta["point"] == 1
     assert list(csv_df.columns) == ["t_s", "mass_kg", "stable", "gamma_a", "gamma_b"]
     assert csv_df["mass_kg"].to_numpy() == pytest.approx(pq_df["mass_kg"].to_numpy())
+
+
+def test_csv_only_run_folders_are_read(tmp_path):
+    run = write_run(tmp_path, "csv-only", beverloo_points(holes_mm=(4, 5, 6.4)), PARAMS, repeats=3)
+    (run / "summary.parquet").unlink()
+    for p in (run / "data").glob("*.parquet"):
+        p.unlink()
+    out = tmp_path / "a"
+    assert main(["analyze", str(run), "--out", str(out)]) == 0
+    doc = json.loads((out / "fits.json").read_text())
+    assert doc["C"]["value"] > 0
+    assert (out / "mt" / "csv-only" / "p002.png").stat().st_size > 5_000

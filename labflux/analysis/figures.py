@@ -138,7 +138,7 @@ def figure_ratio_vs_amplitude(an: Analysis, out: pathlib.Path) -> pathlib.Path |
     ax.axhline(1.0, color="0.6", lw=0.8, ls=":")
     ax.set_xscale("log")
     ax.set_xlabel("vibration amplitude A [mm]")
-    ax.set_ylabel("normalized flux $\\Phi/\\Phi_0$")
+    ax.set_ylabel("normalized flux $\\Phi/\\Phi_0$ [1]")
     sources = sorted(set(pts["phi0_source"].dropna()))
     ax.set_title(f"Fig. 2: normalized flux against amplitude ($\\Phi_0$ from {', '.join(sources)})", fontsize=10)
     handles = [
@@ -260,7 +260,7 @@ def figure_dilation_law(an: Analysis, out: pathlib.Path) -> pathlib.Path | None:
         ax.axvline(vcut, color="0.7", ls=":", lw=1)
         handles.append(Line2D([], [], color="0.7", ls=":", label=f"fit range v_max ≤ {vcut:g} m/s"))
     ax.set_xlabel("peak velocity $v_{max}$ [m/s]")
-    ax.set_ylabel("normalized flux $\\Phi/\\Phi_0$")
+    ax.set_ylabel("normalized flux $\\Phi/\\Phi_0$ [1]")
     ax.set_ylim(0, max(1.15, float(np.nanmax(pts["ratio"] + pts["ratio_err"].fillna(0))) * 1.05))
     ax.set_xlim(0, None)
     ax.set_title("Fig. 4: the dilation law $\\Phi/\\Phi_0 = (1+v_{max}^2/\\alpha g d)^{-3}$", fontsize=10)

@@ -115,9 +115,13 @@ def _points_table(an: _fits.Analysis):
 
 
 def _pm(est, digits: int = 3) -> str:
+    """value ± stderr, both to the decimal of the stderr's second significant digit."""
     if est is None or not math.isfinite(est.value):
         return "—"
-    return f"{est.value:.{digits}g} ± {est.stderr:.2g}"
+    if not (math.isfinite(est.stderr) and est.stderr > 0):
+        return f"{est.value:.{digits}g} ± ?"
+    dec = max(0, 1 - math.floor(math.log10(est.stderr)))
+    return f"{est.value:.{dec}f} ± {est.stderr:.{dec}f}"
 
 
 def _f(x, fmt="{:.3g}") -> str:
