@@ -357,7 +357,7 @@ def figure_mt_point(run: Run, row: pd.Series, out: pathlib.Path) -> pathlib.Path
     axf.set_xlabel("repeat")
     axf.set_ylabel("flux Φ [g/s]")
     if row.get("vibrated", False):
-        drive = f"f = {row['frequency_hz']:g} Hz, Γ = {row['gamma']:g}, A = {row['amplitude_m'] * 1e3:.3g} mm, v_max = {row['vmax_m_s']:.3g} m/s"
+        drive = f"f = {row['frequency_hz']:.4g} Hz, Γ = {row['gamma']:g}, A = {row['amplitude_m'] * 1e3:.3g} mm, v_max = {row['vmax_m_s']:.3g} m/s"
     else:
         drive = "unvibrated"
     fig.suptitle(
