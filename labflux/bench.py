@@ -7,6 +7,7 @@ import importlib
 #: Modules that add ``labflux bench`` subcommands through ``register(bench_subparsers)``.
 BENCH_MODULES = [
     "labflux.bench_campaign",  # campaign, estimator
+    "labflux.bench_loop",  # gamma-loop, link
 ]
 
 

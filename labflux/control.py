@@ -116,6 +116,7 @@ class LoopState:
     disagree: int = 0
     updates: int = 0
     drive_started_s: float = math.nan  #: when ``drive`` was called (settling time counts from here)
+    plant_settled: bool = True  #: the plant had its full settling wait since the last drive change
     last: VibrationReading | None = None
     #: the last measurement's diagnostics where the sensors give them (distortion, peak, RMS)
     diagnostics: dict | None = None
@@ -269,18 +270,24 @@ class GammaLoop:
                 f"Γ {mean:.3g} is {err:+.1f} dB from the set-point {st.target_gamma:g} after settling "
                 f"(sensors {r.gamma_a:.3g}, {r.gamma_b:.3g}): lost control or a silent sensor"
             )
-        if mean > 0 and st.vpp > 0:
+        if mean > 0 and st.vpp > 0 and st.plant_settled:
+            # only a measurement the plant had time to settle for gives the gain (a lagging
+            # one underestimates it, and V_max(f) would then let Γ past the envelope)
             st.gain_gamma_per_vpp = mean / st.vpp
         st.in_tolerance = st.in_tolerance + 1 if abs(err) < s.settled_db else 0
         step = max(-s.max_step_db, min(s.max_step_db, s.gain_k * err))
         if self.trace:
             self.trace(r.t_s, "update", st.vpp, r)
         new = min(self._vmax(), max(self.output.min_vpp, st.vpp * 10.0 ** (step / 20.0)))
+        st.plant_settled = True
         if new != st.vpp:
             self.output.set_vpp(new)
             st.vpp = new
-            if abs(step) >= s.settled_db:
-                self.clock.sleep(s.plant_settle_s)
+            # the plant's transient is in proportion to the step: a full wait after a big one,
+            # half after a small one (the next gain estimate is skipped then)
+            big = abs(step) >= s.settled_db
+            self.clock.sleep(s.plant_settle_s if big else 0.5 * s.plant_settle_s)
+            st.plant_settled = big
         return r
 
     # -- pieces ------------------------------------------------------------------------------

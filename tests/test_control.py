@@ -19,10 +19,10 @@ CFG = SimRigConfig()
 FAST = SettleCriteria(tolerance_db=0.1, hold_s=0.0, timeout_s=10.0)
 
 
-def make(max_vpp=10.0, nominal_factor=1.0, settings=LoopSettings()):
+def make(max_vpp=10.0, nominal_factor=1.0, settings=LoopSettings(), seed=(1, 2, 3)):
     clock = VirtualClock()
     world = SimWorld(CFG, ContinuumFluxModel(), clock)
-    world.seed_repeat((1, 2, 3))
+    world.seed_repeat(seed)
     plant = ShakerPlant(world)
     out = SimDriveOutput(plant, max_vpp=max_vpp)
     sensors = SimVibrationSensors(plant)
@@ -42,13 +42,14 @@ def trajectory(plant, clock, n=6000):
     return t, plant.gamma_history(t)
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])  # sensor noise
 @pytest.mark.parametrize("nominal_factor", [1.0, 0.4, 2.5])  # rig file's gain right, or off by −8/+8 dB
-def test_settles_within_1_percent_in_under_2_s_across_the_envelope_and_never_leaves_it(nominal_factor):
+def test_settles_within_1_percent_in_under_2_s_across_the_envelope_and_never_leaves_it(nominal_factor, seed):
     cases = list(grid())
     assert len(cases) >= 30 and (6.0, 1.25) in cases and (14.4, 10.0) in cases and (400.0, 10.0) in cases
     worst = 0.0
     for f, g in cases:
-        loop, plant, _, clock = make(nominal_factor=nominal_factor)
+        loop, plant, _, clock = make(nominal_factor=nominal_factor, seed=(seed,))
         loop.drive(f, g)
         report = loop.wait_settled(FAST)
         assert report.settled
