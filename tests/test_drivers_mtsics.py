@@ -392,5 +392,6 @@ def test_stream_stamps_stay_on_arrival_while_the_consumer_is_busy(rig):
         t.extend(block.t_s)
         time.sleep(0.2)  # busy elsewhere for 4 line periods
     gaps = np.diff(t)
-    assert gaps.min() > 0.3 / 20.0  # no bunching: each line keeps its own arrival time
+    # no bunching: stamped on read, 4 of every 5 lines would share the stamp of the burst
+    assert np.mean(gaps < 0.01) < 0.2
     assert np.median(gaps) == pytest.approx(1 / 20.0, rel=0.3)

@@ -1,0 +1,60 @@
+"""The emulators themselves: coupled to one SimWorld, and robust to any bytes."""
+
+import time
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from drivers.emulators.digitizer import DigitizerEmulator
+from drivers.emulators.generator import GeneratorEmulator
+from drivers.emulators.mtsics import MtSicsEmulator
+from drivers.emulators.rig import EmulatedRig
+
+pytestmark = pytest.mark.timeout(20)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.binary(max_size=40))
+def test_emulators_answer_any_bytes_without_raising(data):
+    for emu in (GeneratorEmulator(), DigitizerEmulator(), MtSicsEmulator(stable_timeout_s=0.0, rate_hz=1000.0)):
+        out = emu.handle(data)
+        assert isinstance(out, bytes)
+
+
+def test_scpi_emulator_mnemonics_and_error_queue():
+    g = GeneratorEmulator()
+    g.handle(b":sour1:freq 2.5E+02;:VOLTage 1.5")
+    assert g.state.frequency_hz == 250.0 and g.state.vpp == 1.5
+    g.handle(b"VOLT 99")
+    g.handle(b"BOGUS")
+    assert g.handle(b"SYST:ERR?") == b'-222,"Data out of range"\n'
+    assert g.handle(b"SYST:ERR?") == b'-113,"Undefined header"\n'
+    assert g.handle(b"SYST:ERR?") == b'+0,"No error"\n'
+
+
+def test_emulated_rig_couples_all_instruments_to_one_world():
+    with EmulatedRig(time_scale=20.0, seed=3) as emu:
+        w = emu.world
+        # operator: fit the setup and fill the vessel; the balance then sees the flow
+        emu._perform({"kind": "prepare", "setup": {"hole_diameter_m": 6.4e-3, "grain_diameter_m": 0.91e-3,
+                                                   "bulk_density_kg_m3": 1500.0, "particle_density_kg_m3": 2500.0},
+                      "fill_to_layers": 90})
+        m0 = emu._pan_mass()
+        time.sleep(0.1)  # 2 s of world time
+        m1 = emu._pan_mass()
+        assert (m1 - m0) / 2.0 == pytest.approx(5.0e-3, rel=0.25)  # Beverloo, unvibrated
+        # generator drive → plant → world Γ → digitizer samples
+        emu.generator.handle(b"FREQ 50;VOLT 2;OUTP ON")
+        time.sleep(0.05)
+        gamma = w.gamma_at(emu.clock.now())
+        assert gamma == pytest.approx(abs(emu.plant.response(50.0, 2.0)), rel=0.01) and gamma > 1
+        emu.digitizer.handle(b"ACQ:SRAT 5000;ACQ:POIN 1000")
+        emu.digitizer.handle(b"DIG")
+        emu.digitizer.handle(b"*OPC?")
+        block = emu.digitizer.handle(b"WAV:DATA?")
+        volts = np.frombuffer(block[2 + int(block[1:2]):-1], dtype=">i2") * (5.0 / 32767)
+        g_peak = np.abs(np.fft.rfft(volts)).max() * 2 / volts.size / 0.1
+        assert g_peak == pytest.approx(gamma * emu.plant.gain_a, rel=0.03)
+        emu.generator.handle(b"OUTP OFF")
+        assert w.gamma_at(emu.clock.now()) == 0.0 and not w.output_on
