@@ -153,3 +153,17 @@ def test_quickstart_over_the_emulators_agrees_with_the_simulated_backend(tmp_pat
         assert abs(h["flux_kg_s"] - s["flux_kg_s"]) <= 3 * sem, (h["frequency_hz"], h["flux_kg_s"], s["flux_kg_s"], sem)
     # and the physics is there, not a constant: vibration at 20 Hz cuts the flux by > 2×
     assert hw["flux_kg_s"].iloc[0] < 0.5 * hw["flux_kg_s"].iloc[2]
+
+
+@pytest.mark.timeout(30)
+def test_balance_that_stops_streaming_mid_run_fails_the_run_with_the_shaker_off(tmp_path, emulated, capsys):
+    rig_file = emulated.write_rig(tmp_path / "rig.toml")
+    emulated.balance.stream_stop_after = 30  # 3 s into the first acquisition
+    rc = main(["run", QUICKSTART, "--backend", "hardware", "--rig", str(rig_file), "--out", str(tmp_path / "hw"),
+               "--acquisition-s", "10", "--repeats", "1", "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 3
+    assert "stopped streaming" in err and "Traceback" not in err
+    assert not emulated.generator.state.output  # ramped down and off
+    run = next((tmp_path / "hw").iterdir())
+    assert json.loads((run / "manifest.json").read_text())["status"] == "failed"
