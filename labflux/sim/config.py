@@ -30,10 +30,24 @@ class SimBalanceConfig(_Model):
     fall_height_mm: float = Field(100.0, ge=0, description="drop from the hole to the collector")
 
 
-class SimShakerConfig(_Model):
-    """Shaker plant: first-order approach of Γ to the loop's set-point, two imperfect sensors."""
+class PlantConfig(_Model):
+    """Generator volts → Γ of the vessel (see ``labflux.sim.plant``)."""
 
-    response_time_s: float = Field(0.25, gt=0, description="time constant of Γ under closed loop")
+    gain_gamma_per_vpp: float = Field(2.0, gt=0, description="G0: Γ per Vpp well above the suspension resonance")
+    resonance_hz: float = Field(8.0, gt=0, description="suspension resonance f0")
+    quality: float = Field(1.5, gt=0, description="Q of the suspension resonance")
+    coil_cutoff_hz: float = Field(2000.0, gt=0, description="amplifier/coil low-pass")
+    compression_vpp: float = Field(12.0, gt=0, description="drive at which the gain has fallen by 1/√2")
+    time_constant_s: float = Field(0.015, gt=0, description="lag of Γ behind a change of drive")
+    sensor_phase_deg_b: float = Field(0.0, description="phase of sensor b relative to a (mounting)")
+    harmonic_2f: float = Field(0.01, ge=0, description="2f content of the acceleration, relative")
+
+
+class SimShakerConfig(_Model):
+    """The simulated shaker: its plant (under the closed loop of ``labflux.control``), the
+    ramp down on stop, and two imperfect rim sensors."""
+
+    plant: PlantConfig = PlantConfig()
     ramp_down_s: float = Field(0.5, ge=0, description="ramp from the set-point to zero on stop")
     sensor_noise_fraction: float = Field(0.002, ge=0, description="relative noise of one Γ reading")
     sensor_mismatch_fraction: float = Field(

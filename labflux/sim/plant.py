@@ -18,30 +18,16 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
-
+from labflux.sim.config import PlantConfig
 from labflux.sim.world import Drive, SimWorld
-
-
-class PlantConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    gain_gamma_per_vpp: float = Field(2.0, gt=0, description="G0: Γ per Vpp well above the suspension resonance")
-    resonance_hz: float = Field(8.0, gt=0, description="suspension resonance f0")
-    quality: float = Field(1.5, gt=0, description="Q of the suspension resonance")
-    coil_cutoff_hz: float = Field(2000.0, gt=0, description="amplifier/coil low-pass")
-    compression_vpp: float = Field(12.0, gt=0, description="drive at which the gain has fallen by 1/√2")
-    time_constant_s: float = Field(0.015, gt=0, description="lag of Γ behind a change of drive")
-    sensor_phase_deg_b: float = Field(0.0, description="phase of sensor b relative to a (mounting)")
-    harmonic_2f: float = Field(0.01, ge=0, description="2f content of the acceleration, relative")
 
 
 class ShakerPlant:
     """Γ of the vessel for the generator's drive, written into the SimWorld."""
 
-    def __init__(self, world: SimWorld, config: PlantConfig = PlantConfig()):
+    def __init__(self, world: SimWorld, config: PlantConfig | None = None):
         self.world = world
-        self.config = config
+        self.config = config or world.config.sim_shaker.plant
         cfg = world.config.sim_shaker
         self.gain_a = 1.0 - 0.5 * cfg.sensor_mismatch_fraction
         self.gain_b = 1.0 + 0.5 * cfg.sensor_mismatch_fraction

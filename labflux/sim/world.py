@@ -51,7 +51,7 @@ class SimWorld:
         self.particle_density_kg_m3 = physics.PARTICLE_DENSITY_KG_M3
         self.vessel_mass_kg = 0.0
         self.collected_kg = 0.0  #: grains in the collector
-        self.drive = Drive(tau_s=config.sim_shaker.response_time_s)
+        self.drive = Drive(tau_s=config.sim_shaker.plant.time_constant_s)
         self.output_on = False
         self.rng = np.random.default_rng(0)
         self.repeat_factor = 1.0
@@ -186,7 +186,7 @@ class SimWorld:
                     "vessel_mass_kg", "collected_kg", "output_on"):
             setattr(self, key, state[key])
         f, g0, g1, t0 = state["drive"]
-        self.drive = Drive(f, g0, g1, t0, self.config.sim_shaker.response_time_s)
+        self.drive = Drive(f, g0, g1, t0, self.config.sim_shaker.plant.time_constant_s)
         for name, device_state in state.get("devices", {}).items():
             if name in self.state_hooks:
                 self.state_hooks[name][1](device_state)
