@@ -43,7 +43,7 @@ def test_balance_read_prints_mass_and_stability(capsys, balance):
     rc, out, err = run(capsys, "instrument", "balance", "read", "--port", url)
     assert rc == 0, err
     assert out.startswith("262.34 g stable")  # 12.34 g + the 250 g collector
-    assert "WXS205SDU" in out
+    assert "MS6002S" in out
 
 
 def test_balance_tare_then_read(capsys, balance):

@@ -29,7 +29,7 @@ class MtSicsEmulator(Device):
         noise_kg: float = 2e-6,
         readability_kg: float = 1e-5,
         container_kg: float = 0.25,
-        model: str = "WXS205SDU",
+        model: str = "MS6002S",  # a 6200 g × 0.01 g precision balance
         serial_number: str = "B123456789",
         line_end: bytes = b"\r\n",
         seed: int = 0,
