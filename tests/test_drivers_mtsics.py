@@ -40,7 +40,7 @@ def rig():
 def test_identify_reads_model_capacity_and_serial(rig):
     _, emu, _, bal = rig
     ident = bal.identify()
-    assert ident.model == "WXS205SDU"
+    assert ident.model == emu.model
     assert ident.capacity_kg == pytest.approx(emu.capacity_kg)
     assert ident.serial_number == emu.serial_number
     assert bal.capacity_kg == pytest.approx(emu.capacity_kg)
