@@ -5,8 +5,10 @@ from __future__ import annotations
 import importlib
 
 #: Modules that add ``labflux bench`` subcommands through ``register(bench_subparsers)``.
-BENCH_MODULES: list[str] = [
-    "labflux.sim.dem.bench",  # bench dem throughput | error | stress
+BENCH_MODULES = [
+    "labflux.bench_campaign",  # campaign, estimator
+    "labflux.bench_loop",  # gamma-loop, link
+    "labflux.sim.dem.bench",  # dem throughput | error | stress
 ]
 
 
