@@ -146,3 +146,13 @@ def test_high_frequency_scenes_are_stiffer():
     high = scene_for_state(FlowState(6.4e-3, 0.91e-3, 1500.0, 400.0, 1.25, 30))
     assert high.grains.youngs_modulus_pa > 5 * low.grains.youngs_modulus_pa
     assert high.resolved_dt() < low.resolved_dt()
+
+
+def test_sim_rig_config_selects_the_dem_model(tmp_path):
+    from labflux.sim.config import SimRigConfig
+    from labflux.sim.dem.model import DemFluxModel
+    from labflux.sim.rig import make_flux_model
+
+    m = make_flux_model(SimRigConfig(flux_model="dem"))
+    assert isinstance(m, DemFluxModel) and m.name == "dem"
+    assert DemFluxModel.from_rig_config(type("C", (), {"dem": {"friction": 0.3, "cache_dir": str(tmp_path)}})()).params.friction == 0.3

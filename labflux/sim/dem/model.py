@@ -77,10 +77,41 @@ def scene_for_state(state: FlowState, p: DemParameters = DemParameters()):
     return parse_scene(data, where=data["name"])
 
 
+def dem_config_model():
+    """The pydantic model of a ``[dem]`` section for the sim rig file (all keys optional)."""
+    from pydantic import BaseModel, ConfigDict, Field
+
+    class DemConfig(BaseModel):
+        model_config = ConfigDict(extra="forbid", frozen=True)
+        youngs_modulus_pa: float = Field(DemParameters.youngs_modulus_pa, gt=1e4)
+        poisson_ratio: float = Field(DemParameters.poisson_ratio, ge=0, lt=0.5)
+        restitution: float = Field(DemParameters.restitution, gt=0, le=1)
+        friction: float = Field(DemParameters.friction, ge=0, le=2)
+        density_kg_m3: float = Field(DemParameters.density_kg_m3, gt=0)
+        target_precision: float = Field(DemParameters.target_precision, gt=0, lt=1)
+        max_duration_s: float = Field(DemParameters.max_duration_s, gt=0)
+        settle_s: float = Field(DemParameters.settle_s, ge=0)
+        max_layers: float = Field(DemParameters.max_layers, gt=0)
+        threads: int | None = Field(None, ge=1)
+        cache_dir: str | None = None
+
+    return DemConfig
+
+
 class DemFluxModel:
     """FluxModel backed by the DEM (``flux_model = "dem"`` in the sim rig config)."""
 
     name = "dem"
+
+    @classmethod
+    def from_rig_config(cls, config) -> "DemFluxModel":
+        """From the sim rig config's optional ``dem`` section (see ``dem_config_model``)."""
+        sec = getattr(config, "dem", None)
+        if sec is None:
+            return cls()
+        d = sec.model_dump() if hasattr(sec, "model_dump") else dict(sec)
+        cache = d.pop("cache_dir", None)
+        return cls(DemParameters(**d), cache=cache)
 
     def __init__(self, params: DemParameters = DemParameters(), cache: str | os.PathLike | None = None, runner=None):
         from labflux.sim.dem import runner as _runner
