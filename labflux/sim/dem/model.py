@@ -36,6 +36,9 @@ class DemParameters:
     threads: int | None = None
     #: static base overlap allowed as a fraction of the drive amplitude (reference dem.md)
     overlap_to_amplitude: float = 0.1
+    #: largest base contact force over the mean column weight: force chains (measured by
+    #: ``bench dem stress`` at 400 Hz: with 1 the floor overlap peaked at 0.42 A, not 0.1 A)
+    force_chain_factor: float = 4.0
 
 
 def softened_modulus(state: FlowState, p: DemParameters, layers: float) -> float:
@@ -46,7 +49,7 @@ def softened_modulus(state: FlowState, p: DemParameters, layers: float) -> float
         a = physics.amplitude_m(state.frequency_hz, state.gamma)
         r = 0.5 * state.grain_diameter_m
         m = physics.grain_mass_kg(state.grain_diameter_m, p.density_kg_m3)
-        force = m * physics.G_M_S2 * layers * (1 + state.gamma)
+        force = p.force_chain_factor * m * physics.G_M_S2 * layers * (1 + state.gamma)
         # δ = (3 F / (4 E* √R))^{2/3} ≤ q A  →  E* ≥ 3 F / (4 √R (q A)^{3/2})
         e_star = 3 * force / (4 * math.sqrt(r) * (p.overlap_to_amplitude * a) ** 1.5)
         e = max(e, 2 * (1 - p.poisson_ratio**2) * e_star)
