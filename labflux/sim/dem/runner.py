@@ -163,6 +163,8 @@ class SceneResult:
     beverloo_kg_s: float
     vibration: dict | None = None
     observables: dict = field(default_factory=dict)
+    settle_wall_s: float = 0.0   # 0 when the settled bed came from the cache
+    flow_wall_s: float = 0.0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -175,7 +177,8 @@ def run_scene(scene: Scene, threads: int | None = None, progress=None, use_cache
     dt = dt_s if dt_s is not None else scene.resolved_dt()
     # the settle runs undriven at the scene's base step (shared by all drives of a scene);
     # the flow at dt, a whole fraction of the drive period
-    settled, _, _ = settled_engine(scene, threads, dt_s if dt_s is not None else scene.base_dt(), use_cache)
+    settled, settle_wall, settle_psteps = settled_engine(scene, threads, dt_s if dt_s is not None else scene.base_dt(), use_cache)
+    t_flow0 = time.perf_counter()
     d = scene.d_m
     lx, ly = settled.lx, settled.ly
     zs = settled.x[:, 2]
@@ -235,7 +238,7 @@ def run_scene(scene: Scene, threads: int | None = None, progress=None, use_cache
         beverloo_kg_s=bev,
         vibration=None if vib is None else dict(frequency_hz=vib.frequency_hz, amplitude_m=vib.amplitude_m,
                                                 gamma=vib.gamma, vmax_m_s=vib.vmax_m_s, frame=vib.frame),
-        observables=obs.summary(),
+        observables=obs.summary(), settle_wall_s=settle_wall, flow_wall_s=time.perf_counter() - t_flow0,
     )
     if scene.observe.flux:
         # the outflow record itself, so a result can be re-analysed: (step, grains) pairs
