@@ -89,3 +89,18 @@ def test_dt_rule_refuses_what_it_cannot_resolve():
     with pytest.raises(UserError, match="Rayleigh"):
         contact.check_dt(0.5 * ts.rayleigh_s, ts)
     assert ts.default_dt_s() < ts.limit_dt_s()
+
+
+def test_cylinder_wall_impact_restitution_and_containment():
+    # a grain thrown sideways at a vertical wall of radius 6 mm (no gravity) bounces back with e
+    mat = Material(restitution=0.9, friction=0.0)
+    rc = 6e-3
+    x = np.array([[10e-3 + rc - R - 1e-6, 10e-3, 5e-3]])
+    v = np.array([[V0, 0.0, 0.0]])
+    m = mat.density_kg_m3 * 4 / 3 * math.pi * R**3
+    t_h = contact.hertz_contact_time_s(m, R, mat.e_eff, V0)
+    eng = Engine(x, np.full(1, R), mat, (20e-3, 20e-3), t_h / 100, g_m_s2=0.0, velocities=v, threads=1,
+                 cylinder_diameter_m=2 * rc)
+    eng.run(300)
+    assert -eng.v[0, 0] / V0 == pytest.approx(0.9, rel=0.01)
+    assert np.hypot(eng.x[0, 0] - 10e-3, eng.x[0, 1] - 10e-3) < rc

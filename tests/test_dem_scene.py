@@ -156,3 +156,22 @@ def test_sim_rig_config_selects_the_dem_model(tmp_path):
     m = make_flux_model(SimRigConfig(flux_model="dem"))
     assert isinstance(m, DemFluxModel) and m.name == "dem"
     assert DemFluxModel.from_rig_config(type("C", (), {"dem": {"friction": 0.3, "cache_dir": str(tmp_path)}})()).params.friction == 0.3
+
+
+def test_cylinder_container_is_validated_and_holds_its_grains(tmp_path, monkeypatch):
+    import numpy as np
+
+    from labflux.sim.dem import runner
+
+    monkeypatch.setenv("LABFLUX_DEM_CACHE", str(tmp_path))
+    base = {"grains": {"diameter_mm": 2.0, "youngs_modulus_pa": 5e7},
+            "fill": {"method": "random", "z_high_mm": 30, "count": 300},
+            "run": {"dt_s": 1e-5, "settle_s": 0.03}}
+    with pytest.raises(UserError, match="two grain diameters"):
+        parse_scene({**base, "container": {"box_x_mm": 20, "box_y_mm": 20, "lateral": "cylinder", "cylinder_diameter_mm": 19}})
+    with pytest.raises(UserError, match="needs cylinder_diameter_mm"):
+        parse_scene({**base, "container": {"box_x_mm": 20, "box_y_mm": 20, "lateral": "cylinder"}})
+    sc = parse_scene({**base, "container": {"box_x_mm": 24, "box_y_mm": 24, "lateral": "cylinder", "cylinder_diameter_mm": 18}})
+    eng, _, _ = runner.settled_engine(sc, threads=1)
+    r = np.hypot(eng.x[:, 0] - 12e-3, eng.x[:, 1] - 12e-3)
+    assert len(eng.x) > 50 and np.all(r < 9e-3)  # the fill keeps the lattice/random sites inside

@@ -92,6 +92,7 @@ class Engine:
         *,
         skin_m: float | None = None,
         hole_diameter_m: float = 0.0,
+        cylinder_diameter_m: float = 0.0,
         z_sink_m: float = -math.inf,
         g_m_s2: float = G_M_S2,
         vibration: Vibration | None = None,
@@ -110,6 +111,7 @@ class Engine:
         self.dt = float(dt_s)
         self.skin = float(skin_m if skin_m is not None else 0.2 * 2.0 * self.rad.min())
         self.rhole = 0.5 * float(hole_diameter_m)
+        self.rcyl = 0.5 * float(cylinder_diameter_m)  # 0: periodic box, no lateral wall
         self.z_sink = float(z_sink_m)
         self.g = float(g_m_s2)
         self.vib = vibration
@@ -123,6 +125,7 @@ class Engine:
         self.f = np.zeros((n, 3))
         self.tq = np.zeros((n, 3))
         self.whist = np.zeros((n, 3))
+        self.chist = np.zeros((n, 3))
         self.active = np.ones(n, np.uint8)
         self.fbuf = np.zeros((self.threads, n, 3))
         self.tbuf = np.zeros((self.threads, n, 3)) if self.friction else np.zeros((self.threads, 1, 3))
@@ -205,6 +208,8 @@ class Engine:
                     self.rng.uniform(0.0, self.ly),
                     zf + self.rng.uniform(ins.z_low_m + r, max(ins.z_high_m - r, ins.z_low_m + r)),
                 ])
+                if self.rcyl > 0.0 and math.hypot(p[0] - 0.5 * self.lx, p[1] - 0.5 * self.ly) > self.rcyl - r:
+                    continue
                 if not kernels.overlaps_any(p, r, self.x, self.rad, self.active, self.lx, self.ly, 0.0):
                     self.x[i] = p
                     self.v[i] = (0.0, 0.0, vzf - ins.speed_m_s)
@@ -213,6 +218,7 @@ class Engine:
                     self.f[i, 2] = -self.mass[i] * self.g
                     self.tq[i] = 0.0
                     self.whist[i] = 0.0
+                    self.chist[i] = 0.0
                     self.active[i] = 1
                     break
 
@@ -221,14 +227,14 @@ class Engine:
         zf, vzf, gz = self.floor_state(t)
         m = self.mat
         return (
-            self.dt, gz, zf, vzf, 0.5 * self.lx, 0.5 * self.ly, self.rhole, m.e_eff, m.g_eff,
+            self.dt, gz, zf, vzf, 0.5 * self.lx, 0.5 * self.ly, self.rhole, self.rcyl, m.e_eff, m.g_eff,
             m.damping_coefficient, m.friction, self.friction, self.lx, self.ly, self.z_sink, self.thread_out,
         )
 
     def _integrate(self, finish: bool, start: bool, t: float) -> None:
         kernels.integrate(
             finish, start, self.x, self.v, self.w, self.f, self.tq, self.rad, self.mass, self.inv_inertia,
-            self.active, self.whist, self.fbuf, self.tbuf, self.x0, *self._args(t),
+            self.active, self.whist, self.chist, self.fbuf, self.tbuf, self.x0, *self._args(t),
         )
 
     def _pairs(self) -> None:

@@ -174,57 +174,23 @@ def pair_forces(x, v, w, rad, mass, nbr, nn, hist, fbuf, tbuf, lx, ly, e_eff, g_
 
 
 @nb.njit(**_opts, inline="always")
-def _wall_force(i, x, v, w, rad, mass, whist, zf, vzf, cx, cy, rhole, e_eff, g_eff, cdamp, mu, dt, friction, out):
-    """Force and torque of the floor (plane z = zf with a hole of radius rhole at (cx, cy))."""
-    out[0] = 0.0
-    out[1] = 0.0
-    out[2] = 0.0
-    out[3] = 0.0
-    out[4] = 0.0
-    out[5] = 0.0
+def _wall_contact(i, n0, n1, n2, delta, vwz, x, v, w, rad, mass, hist, e_eff, g_eff, cdamp, mu, dt, friction, out):
+    """Hertz–Mindlin contact of grain i with a wall (R* = r, m* = m) along the unit normal n
+    (from the wall to the grain), overlap delta, wall velocity (0, 0, vwz); adds to out."""
     ri = rad[i]
-    dz = x[i, 2] - zf
-    if dz >= ri or dz <= -ri:
-        if friction:
-            whist[i, 0] = 0.0
-            whist[i, 1] = 0.0
-            whist[i, 2] = 0.0
-        return 0.0
-    n0 = 0.0
-    n1 = 0.0
-    dist = abs(dz)
-    n2 = 1.0 if dz >= 0.0 else -1.0
-    if rhole > 0.0:
-        ex = x[i, 0] - cx
-        ey = x[i, 1] - cy
-        rxy = math.sqrt(ex * ex + ey * ey)
-        if rxy < rhole:
-            gap = rhole - rxy
-            dist = math.sqrt(gap * gap + dz * dz)
-            if dist >= ri:
-                if friction:
-                    whist[i, 0] = 0.0
-                    whist[i, 1] = 0.0
-                    whist[i, 2] = 0.0
-                return 0.0
-            if rxy > 0.0:
-                n0 = -ex / rxy * gap / dist
-                n1 = -ey / rxy * gap / dist
-            n2 = dz / dist
-    delta = ri - dist
     meff = mass[i]
     sqrd = math.sqrt(ri * delta)
     vr0 = v[i, 0]
     vr1 = v[i, 1]
-    vr2 = v[i, 2] - vzf
+    vr2 = v[i, 2] - vwz
     vn = vr0 * n0 + vr1 * n1 + vr2 * n2
     sn = 2.0 * e_eff * sqrd
     fn = (2.0 / 3.0) * sn * delta - cdamp * math.sqrt(sn * meff) * vn
     if fn < 0.0:
         fn = 0.0
-    out[0] = fn * n0
-    out[1] = fn * n1
-    out[2] = fn * n2
+    out[0] += fn * n0
+    out[1] += fn * n1
+    out[2] += fn * n2
     if friction:
         wr0 = ri * w[i, 0]
         wr1 = ri * w[i, 1]
@@ -232,9 +198,9 @@ def _wall_force(i, x, v, w, rad, mass, whist, zf, vzf, cx, cy, rhole, e_eff, g_e
         vt0 = vr0 - vn * n0 - (wr1 * n2 - wr2 * n1)
         vt1 = vr1 - vn * n1 - (wr2 * n0 - wr0 * n2)
         vt2 = vr2 - vn * n2 - (wr0 * n1 - wr1 * n0)
-        s0 = whist[i, 0]
-        s1 = whist[i, 1]
-        s2 = whist[i, 2]
+        s0 = hist[i, 0]
+        s1 = hist[i, 1]
+        s2 = hist[i, 2]
         smag2 = s0 * s0 + s1 * s1 + s2 * s2
         if smag2 > 0.0:
             sdn = s0 * n0 + s1 * n1 + s2 * n2
@@ -266,23 +232,70 @@ def _wall_force(i, x, v, w, rad, mass, whist, zf, vzf, cx, cy, rhole, e_eff, g_e
             ft0 = -kt * s0 - gt * vt0
             ft1 = -kt * s1 - gt * vt1
             ft2 = -kt * s2 - gt * vt2
-        whist[i, 0] = s0
-        whist[i, 1] = s1
-        whist[i, 2] = s2
+        hist[i, 0] = s0
+        hist[i, 1] = s1
+        hist[i, 2] = s2
         out[0] += ft0
         out[1] += ft1
         out[2] += ft2
-        out[3] = -ri * (n1 * ft2 - n2 * ft1)
-        out[4] = -ri * (n2 * ft0 - n0 * ft2)
-        out[5] = -ri * (n0 * ft1 - n1 * ft0)
+        out[3] -= ri * (n1 * ft2 - n2 * ft1)
+        out[4] -= ri * (n2 * ft0 - n0 * ft2)
+        out[5] -= ri * (n0 * ft1 - n1 * ft0)
+
+
+@nb.njit(**_opts, inline="always")
+def _clear(hist, i, friction):
+    if friction:
+        hist[i, 0] = 0.0
+        hist[i, 1] = 0.0
+        hist[i, 2] = 0.0
+
+
+@nb.njit(**_opts, inline="always")
+def _wall_force(i, x, v, w, rad, mass, whist, chist, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, dt, friction, out):
+    """Force and torque of the floor (plane z = zf with a hole of radius rhole at (cx, cy)) and,
+    when rcyl > 0, of a vertical cylinder of radius rcyl about the same axis (moving with the
+    floor). Returns the floor overlap."""
+    for q in range(6):
+        out[q] = 0.0
+    ri = rad[i]
+    ex = x[i, 0] - cx
+    ey = x[i, 1] - cy
+    rxy = math.sqrt(ex * ex + ey * ey)
+    if rcyl > 0.0:
+        dc = rxy + ri - rcyl
+        if dc > 0.0 and rxy > 0.0:
+            _wall_contact(i, -ex / rxy, -ey / rxy, 0.0, dc, vzf, x, v, w, rad, mass, chist, e_eff, g_eff, cdamp, mu, dt, friction, out)
+        else:
+            _clear(chist, i, friction)
+    dz = x[i, 2] - zf
+    if dz >= ri or dz <= -ri:
+        _clear(whist, i, friction)
+        return 0.0
+    n0 = 0.0
+    n1 = 0.0
+    dist = abs(dz)
+    n2 = 1.0 if dz >= 0.0 else -1.0
+    if rhole > 0.0 and rxy < rhole:
+        gap = rhole - rxy
+        dist = math.sqrt(gap * gap + dz * dz)
+        if dist >= ri:
+            _clear(whist, i, friction)
+            return 0.0
+        if rxy > 0.0:
+            n0 = -ex / rxy * gap / dist
+            n1 = -ey / rxy * gap / dist
+        n2 = dz / dist
+    delta = ri - dist
+    _wall_contact(i, n0, n1, n2, delta, vzf, x, v, w, rad, mass, whist, e_eff, g_eff, cdamp, mu, dt, friction, out)
     return delta
 
 
 @nb.njit(parallel=True, **_opts)
 def integrate(
     do_finish, do_start,
-    x, v, w, f, tq, rad, mass, inv_inertia, active, whist, fbuf, tbuf, x0,
-    dt, gz, zf, vzf, cx, cy, rhole, e_eff, g_eff, cdamp, mu, friction,
+    x, v, w, f, tq, rad, mass, inv_inertia, active, whist, chist, fbuf, tbuf, x0,
+    dt, gz, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, friction,
     lx, ly, zsink, thread_out,
 ):
     """``finish`` (sum pair forces, floor, gravity gz along z; half kick) then ``start`` (half
@@ -318,7 +331,7 @@ def integrate(
                     fbuf[s, i, 0] = 0.0
                     fbuf[s, i, 1] = 0.0
                     fbuf[s, i, 2] = 0.0
-                ov = _wall_force(i, x, v, w, rad, mass, whist, zf, vzf, cx, cy, rhole, e_eff, g_eff, cdamp, mu, dt, friction, wf)
+                ov = _wall_force(i, x, v, w, rad, mass, whist, chist, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, dt, friction, wf)
                 if ov > wov:
                     wov = ov
                 f[i, 0] = a0 + wf[0]

@@ -27,7 +27,9 @@ class DemParameters:
     youngs_modulus_pa: float = 5.0e7   # softened glass (LIGGGHTS reference); raised for high f
     poisson_ratio: float = 0.3
     restitution: float = 0.9
-    friction: float = 0.5
+    #: calibrated towards Beverloo's C = 0.54, k = 1.3 on the 2 mm LIGGGHTS bed (docs/dem.md):
+    #: Φ0/Beverloo = 0.877 ± 0.013 at μ = 0.5, 0.941 ± 0.023 at μ = 0.2
+    friction: float = 0.2
     density_kg_m3: float = physics.PARTICLE_DENSITY_KG_M3
     target_precision: float = 0.02
     max_duration_s: float = 4.0

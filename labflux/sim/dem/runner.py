@@ -88,11 +88,15 @@ def _insertion(scene: Scene, bed_top_m: float) -> Insertion | None:
 def make_engine(scene: Scene, threads: int | None = None, dt_s: float | None = None) -> Engine:
     x, r = initial_grains(scene)
     c = scene.container
+    if c.lateral == "cylinder":  # keep the grains inside the wall
+        rc = 0.5 * c.cylinder_m
+        inside = np.hypot(x[:, 0] - 0.5e-3 * c.box_x_mm, x[:, 1] - 0.5e-3 * c.box_y_mm) < rc - r
+        x, r = x[inside], r[inside]
     dt = dt_s if dt_s is not None else scene.resolved_dt()
     skin = scene.run.skin_mm * 1e-3 if scene.run.skin_mm else 0.2 * scene.d_m
     return Engine(
         x, r, material(scene), (c.box_x_mm * 1e-3, c.box_y_mm * 1e-3), dt,
-        skin_m=skin, hole_diameter_m=0.0, z_sink_m=-c.sink_depth_mm * 1e-3,
+        skin_m=skin, hole_diameter_m=0.0, cylinder_diameter_m=c.cylinder_m, z_sink_m=-c.sink_depth_mm * 1e-3,
         g_m_s2=scene.run.g_m_s2, threads=threads or scene.run.threads, seed=scene.fill.seed,
     )
 
@@ -101,6 +105,8 @@ def _settle_key(scene: Scene, dt: float) -> str:
     import hashlib, json
     data = scene.model_dump(include={"grains": True, "fill": True, "container": {"box_x_mm", "box_y_mm"}, "run": {"settle_s", "skin_mm", "g_m_s2"}})
     data["dt"] = dt
+    if scene.container.lateral == "cylinder":
+        data["cylinder_diameter_mm"] = scene.container.cylinder_diameter_mm
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -115,13 +121,15 @@ def settled_engine(scene: Scene, threads: int | None = None, dt_s: float | None 
     if use_cache and path.exists() and nsettle > 0:
         z = np.load(path)
         eng.x[:], eng.v[:], eng.w[:], eng.whist[:] = z["x"], z["v"], z["w"], z["whist"]
+        if "chist" in z:
+            eng.chist[:] = z["chist"]
         return eng, 0.0, 0
     t0 = time.perf_counter()
     eng.run(nsettle)
     wall = time.perf_counter() - t0
     if use_cache and nsettle > 0:
         tmp = path.with_suffix(".tmp.npz")
-        np.savez(tmp, x=eng.x, v=eng.v, w=eng.w, whist=eng.whist)
+        np.savez(tmp, x=eng.x, v=eng.v, w=eng.w, whist=eng.whist, chist=eng.chist)
         os.replace(tmp, path)
     # a fresh engine from the settled state (time restarts at 0)
     return eng, wall, nsettle * len(eng.x)
@@ -130,16 +138,20 @@ def settled_engine(scene: Scene, threads: int | None = None, dt_s: float | None 
 def restart(eng: Engine, threads: int | None = None, dt_s: float | None = None) -> Engine:
     """A fresh engine (t = 0, no drive, floor closed) from another's grains."""
     e = Engine(eng.x, eng.rad, eng.mat, (eng.lx, eng.ly), dt_s or eng.dt, skin_m=eng.skin, z_sink_m=eng.z_sink,
+               cylinder_diameter_m=2.0 * eng.rcyl,
                g_m_s2=eng.g, threads=threads or eng.threads, velocities=eng.v)
     e.w[:] = eng.w
     e.whist[:] = eng.whist
+    e.chist[:] = eng.chist
     return e
 
 
-def packing_fraction(x: np.ndarray, r: np.ndarray, lx: float, ly: float, z0: float, z1: float) -> float:
-    """Volume fraction from grain centres in the slab z0 < z < z1 (as the reference counts it)."""
+def packing_fraction(x: np.ndarray, r: np.ndarray, lx: float, ly: float, z0: float, z1: float, rcyl: float = 0.0) -> float:
+    """Volume fraction from grain centres in the slab z0 < z < z1 (as the reference counts it);
+    inside the cylinder of radius rcyl when there is one."""
     m = (x[:, 2] > z0) & (x[:, 2] < z1)
-    return float(np.sum(4.0 / 3.0 * math.pi * r[m] ** 3) / (lx * ly * (z1 - z0)))
+    area = math.pi * rcyl * rcyl if rcyl > 0 else lx * ly
+    return float(np.sum(4.0 / 3.0 * math.pi * r[m] ** 3) / (area * (z1 - z0)))
 
 
 @dataclass
@@ -183,7 +195,7 @@ def run_scene(scene: Scene, threads: int | None = None, progress=None, use_cache
     lx, ly = settled.lx, settled.ly
     zs = settled.x[:, 2]
     bed_top = float(np.quantile(zs, 0.99))
-    phi_settled = packing_fraction(settled.x, settled.rad, lx, ly, 0.25 * bed_top, 0.75 * bed_top)
+    phi_settled = packing_fraction(settled.x, settled.rad, lx, ly, 0.25 * bed_top, 0.75 * bed_top, settled.rcyl)
     eng = restart(settled, dt_s=dt)
     c = scene.container
     eng.rhole = 0.5 * c.hole_diameter_mm * 1e-3

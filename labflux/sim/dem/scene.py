@@ -39,6 +39,8 @@ class Container(_Model):
     box_x_mm: float = Field(gt=0.0)
     box_y_mm: float = Field(gt=0.0)
     hole_diameter_mm: float = Field(0.0, ge=0.0, description="0: closed floor")
+    lateral: Literal["periodic", "cylinder"] = Field("periodic", description="periodic box, or a cylinder wall in it")
+    cylinder_diameter_mm: float | None = Field(None, gt=0.0, description="with lateral = 'cylinder', about the hole")
     sink_depth_mm: float = Field(8.0, gt=0.0, description="grains are counted this far below the floor")
     insert_low_mm: float | None = Field(None, description="reinsertion slab above the floor (default: above the fill)")
     insert_high_mm: float | None = None
@@ -53,7 +55,20 @@ class Container(_Model):
             raise ValueError("give both insert_low_mm and insert_high_mm, or neither")
         if self.insert_low_mm is not None and self.insert_high_mm <= self.insert_low_mm:
             raise ValueError("insert_high_mm must exceed insert_low_mm")
+        if self.lateral == "cylinder":
+            if self.cylinder_diameter_mm is None:
+                raise ValueError("lateral = 'cylinder' needs cylinder_diameter_mm")
+            if self.cylinder_diameter_mm > min(self.box_x_mm, self.box_y_mm):
+                raise ValueError("cylinder_diameter_mm must fit in the box")
+            if self.hole_diameter_mm >= self.cylinder_diameter_mm:
+                raise ValueError("hole_diameter_mm must be smaller than cylinder_diameter_mm")
+        elif self.cylinder_diameter_mm is not None:
+            raise ValueError("cylinder_diameter_mm needs lateral = 'cylinder'")
         return self
+
+    @property
+    def cylinder_m(self) -> float:
+        return self.cylinder_diameter_mm * 1e-3 if self.lateral == "cylinder" else 0.0
 
 
 class Fill(_Model):
@@ -66,7 +81,7 @@ class Fill(_Model):
     jitter_mm: float = Field(0.0, ge=0.0)
     z_low_mm: float = Field(0.5, ge=0.0)
     z_high_mm: float = Field(gt=0.0)
-    count: int | None = Field(None, ge=1, description="keep only the lowest `count` sites")
+    count: int | None = Field(None, ge=1, description="keep only the lowest `count` sites (before a cylinder cuts the fill)")
     seed: int = 123457
 
 
@@ -139,6 +154,16 @@ class Scene(_Model):
     vibration: Vibration | None = None
     run: Run = Run()
     observe: Observe = Observe()
+
+    @model_validator(mode="after")
+    def _walls_clear_of_images(self):
+        c = self.container
+        if c.lateral == "cylinder":
+            need = c.cylinder_diameter_mm + 2.0 * self.grains.diameter_mm * (1 + self.grains.size_spread)
+            if min(c.box_x_mm, c.box_y_mm) < need:
+                raise ValueError(f"the box must exceed the cylinder by two grain diameters ({need:g} mm), "
+                                 "so grains never meet a periodic image through the wall")
+        return self
 
     # ---- derived quantities ------------------------------------------------------------
     @property
