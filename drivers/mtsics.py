@@ -73,7 +73,7 @@ def _raise_general_error(tokens: list[str], line: str) -> None:
     head = tokens[0]
     if len(tokens) == 1:
         if head == "ES":
-            raise MtSicsSyntaxError(f"balance: syntax error (ES): command not recognised")
+            raise MtSicsSyntaxError("balance: syntax error (ES): command not recognised")
         if head == "ET":
             raise MtSicsTransmissionError("balance: transmission error (ET)")
         if head == "EL":

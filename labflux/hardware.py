@@ -239,7 +239,7 @@ def build_hardware_rig(config: HardwareRigConfig | str | Path) -> Rig:
                                   max_sample_rate_hz=d.max_sample_rate_hz)
         for section, inst in (("balance", balance), ("generator", generator), ("digitizer", digitizer)):
             try:
-                ident = inst.identify()
+                inst.identify()
             except DriverError as exc:
                 raise UserError(f"[{section}] port = {inst.transport.url!r}: {exc}") from None
         if generator.read_output():

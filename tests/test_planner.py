@@ -5,7 +5,7 @@ import pytest
 
 from labflux import physics
 from labflux.errors import EnvelopeError, UserError
-from labflux.protocol.plan import AcquireStep, OperatorStep, make_plan
+from labflux.protocol.plan import OperatorStep, make_plan
 from labflux.protocol.spec import load_protocol
 from labflux.rigspec import RigSpec
 from labflux.sim.rig import build_sim_rig

@@ -138,7 +138,7 @@ def _rel(path: pathlib.Path | None, out: pathlib.Path) -> str | None:
 
 def render_report(an: _fits.Analysis, runs: list[Run], figs: dict, out: pathlib.Path) -> str:
     now = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
-    L = [f"# labflux analysis", "", f"labflux {__version__}, {now}, from {len(runs)} run(s).", ""]
+    L = ["# labflux analysis", "", f"labflux {__version__}, {now}, from {len(runs)} run(s).", ""]
     L += ["## Runs", "", "| run | protocol | backend | flux model | seed | status | points | started (UTC) | finished (UTC) |",
           "|---|---|---|---|---|---|---|---|---|"]
     for r in runs:
@@ -221,7 +221,7 @@ def render_report(an: _fits.Analysis, runs: list[Run], figs: dict, out: pathlib.
             L += [f"![{cap}]({_rel(p, out)})", "", f"*{cap}*", ""]
     mt = figs.get("mt") or {}
     if mt:
-        L += [f"m(t) quality figures, one per point (repeats with their fitted lines, residuals, repeat fluxes): `mt/<run>/pNNN.png`, "
+        L += ["m(t) quality figures, one per point (repeats with their fitted lines, residuals, repeat fluxes): `mt/<run>/pNNN.png`, "
               "linked from the table below.", ""]
     # points
     L += ["## Points", "", "| run | point | D [mm] | d [mm] | f [Hz] | Γ | A [mm] | v_max [m/s] | Φ [g/s] | Φ/Φ0 | Φ0 from | in α fit | m(t) |",
