@@ -7,6 +7,8 @@ Given as a TOML file to ``labflux run --rig SIMRIG.toml`` (all keys optional), e
     repeat_scatter_fraction = 0.02
     [sim_balance]
     noise_g = 0.01
+    [dem]                      # with flux_model = "dem"
+    friction = 0.2
 """
 
 from __future__ import annotations
@@ -17,6 +19,10 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from labflux import physics
 from labflux.rigspec import RigSpec
+from labflux.sim.dem.model import dem_config_model
+
+#: The ``[dem]`` section: the DEM's material and stopping rule (``labflux.sim.dem.model``).
+DemConfig = dem_config_model()
 
 
 class _Model(BaseModel):
@@ -62,3 +68,4 @@ class SimRigConfig(RigSpec):
     continuum: physics.ContinuumParameters = physics.ContinuumParameters()
     sim_balance: SimBalanceConfig = SimBalanceConfig()
     sim_shaker: SimShakerConfig = SimShakerConfig()
+    dem: DemConfig | None = None

@@ -7,10 +7,13 @@
 """
 
 import os as _os
+import sys as _sys
 
 # numba's TBB pool stalls badly when the cores are shared with other work (measured here:
 # 7x slower on 2 threads than on 1 under a load of 3 on 2 cores); GNU OpenMP does not.
+# Set without importing numba, so that reading a rig file's [dem] section stays cheap.
 if "NUMBA_THREADING_LAYER" not in _os.environ:
-    import numba as _numba
-
-    _numba.config.THREADING_LAYER = "omp"
+    if "numba" in _sys.modules:
+        _sys.modules["numba"].config.THREADING_LAYER = "omp"
+    else:
+        _os.environ["NUMBA_THREADING_LAYER"] = "omp"
