@@ -163,6 +163,7 @@ class SimShaker:
             self._off_restored()
         t = self.world.clock.now()
         self.loop.drive(frequency_hz, gamma)
+        self.world.setpoint = (frequency_hz, gamma)
         self.events.append((t, "drive", frequency_hz, gamma))
 
     def wait_settled(self, criteria: SettleCriteria) -> SettleReport:
@@ -190,6 +191,7 @@ class SimShaker:
             self.loop.stop()
         if self.world.output_on:
             self._off_restored()
+        self.world.setpoint = (0.0, 0.0)
         self.events.append((self.world.clock.now(), "off", 0.0, 0.0))
 
 

@@ -28,6 +28,9 @@ class FlowState:
 
 class FluxModel(Protocol):
     name: str
+    #: True for a model too costly to follow transients (the DEM): the SimWorld then asks it
+    #: for the shaker's set-point and the bed depth to ten layers only.
+    steady_state_only: bool
 
     def mean_flux_kg_s(self, state: FlowState) -> float:
         """Mean flux [kg/s] in this state (0 when the hole cannot flow)."""
@@ -39,6 +42,7 @@ class ContinuumFluxModel:
 
     params: physics.ContinuumParameters = physics.ContinuumParameters()
     name: str = "continuum"
+    steady_state_only: bool = False
 
     def mean_flux_kg_s(self, state: FlowState) -> float:
         p = self.params

@@ -53,6 +53,8 @@ class SimWorld:
         self.collected_kg = 0.0  #: grains in the collector
         self.drive = Drive(tau_s=config.sim_shaker.plant.time_constant_s)
         self.output_on = False
+        #: (f, Γ) the shaker was last asked for; (0, 0) when stopped
+        self.setpoint: tuple[float, float] = (0.0, 0.0)
         self.rng = np.random.default_rng(0)
         self.repeat_factor = 1.0
         self._flux_cache: dict[FlowState, float] = {}
@@ -105,6 +107,14 @@ class SimWorld:
         t = self.t_s if t_s is None else t_s
         gamma = self.gamma_at(t)
         f = self.drive.frequency_hz if gamma > 0 else 0.0
+        layers = round(self.bed_layers, 1)
+        if getattr(self.flux_model, "steady_state_only", False):
+            # An expensive model (the DEM) is asked for steady states only: the shaker's
+            # set-point rather than the loop's every step, the depth to ten layers (Φ depends
+            # on it by under 10 % over 20–90 layers), so a point costs one or two scenes.
+            if gamma > 0:
+                f, gamma = self.setpoint if self.setpoint[1] > 0 else (f, float(f"{gamma:.2g}"))
+            layers = round(self.bed_layers, -1)
         # Round the state so the cache sees a handful of distinct states per point.
         state = FlowState(
             self.hole_diameter_m,
@@ -112,7 +122,7 @@ class SimWorld:
             self.bulk_density_kg_m3,
             round(f, 6),
             round(gamma, 4),
-            round(self.bed_layers, 1),
+            layers,
         )
         flux = self._flux_cache.get(state)
         if flux is None:
@@ -175,6 +185,7 @@ class SimWorld:
             "vessel_mass_kg": self.vessel_mass_kg,
             "collected_kg": self.collected_kg,
             "output_on": self.output_on,
+            "setpoint": list(self.setpoint),
             "drive": [self.drive.frequency_hz, self.drive.gamma_from, self.drive.gamma_to, self.drive.t0_s],
             "devices": {name: get() for name, (get, _) in self.state_hooks.items()},
         }
@@ -185,6 +196,7 @@ class SimWorld:
         for key in ("hole_diameter_m", "grain_diameter_m", "bulk_density_kg_m3", "particle_density_kg_m3",
                     "vessel_mass_kg", "collected_kg", "output_on"):
             setattr(self, key, state[key])
+        self.setpoint = tuple(state["setpoint"])
         f, g0, g1, t0 = state["drive"]
         self.drive = Drive(f, g0, g1, t0, self.config.sim_shaker.plant.time_constant_s)
         for name, device_state in state.get("devices", {}).items():

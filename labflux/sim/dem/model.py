@@ -107,6 +107,7 @@ class DemFluxModel:
     """FluxModel backed by the DEM (``flux_model = "dem"`` in the sim rig config)."""
 
     name = "dem"
+    steady_state_only = True  # one scene per set-point and depth band, not one per loop step
 
     @classmethod
     def from_rig_config(cls, config) -> "DemFluxModel":
