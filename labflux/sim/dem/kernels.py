@@ -29,6 +29,53 @@ def _chunk(t, nt, n):
     return (t * n) // nt, ((t + 1) * n) // nt
 
 
+@nb.njit(**_opts, inline="always")
+def _mindlin(hist, row, n0, n1, n2, vt0, vt1, vt2, dt, kt, flim, cdamp, meff):
+    """Mindlin tangential force of one contact, updating its displacement ξ = hist[row].
+
+    ξ is rotated into the current tangent plane (magnitude kept), then ξ += v_t dt; the force is
+    −k_t ξ − cdamp √(k_t m*) v_t, or, past the Coulomb limit μ F_n (``flim``), ξ is cut back so
+    that k_t |ξ| = μ F_n and the dashpot is dropped (LIGGGHTS ``tangential history``).
+    """
+    h = hist[row]
+    s0 = h[0]
+    s1 = h[1]
+    s2 = h[2]
+    smag2 = s0 * s0 + s1 * s1 + s2 * s2
+    if smag2 > 0.0:
+        sdn = s0 * n0 + s1 * n1 + s2 * n2
+        s0 -= sdn * n0
+        s1 -= sdn * n1
+        s2 -= sdn * n2
+        pm2 = s0 * s0 + s1 * s1 + s2 * s2
+        if pm2 > 0.0:
+            sc = math.sqrt(smag2 / pm2)
+            s0 *= sc
+            s1 *= sc
+            s2 *= sc
+    s0 += vt0 * dt
+    s1 += vt1 * dt
+    s2 += vt2 * dt
+    fs = kt * math.sqrt(s0 * s0 + s1 * s1 + s2 * s2)
+    if fs > flim:
+        sc = flim / fs
+        s0 *= sc
+        s1 *= sc
+        s2 *= sc
+        ft0 = -kt * s0
+        ft1 = -kt * s1
+        ft2 = -kt * s2
+    else:
+        gt = cdamp * math.sqrt(kt * meff)
+        ft0 = -kt * s0 - gt * vt0
+        ft1 = -kt * s1 - gt * vt1
+        ft2 = -kt * s2 - gt * vt2
+    h[0] = s0
+    h[1] = s1
+    h[2] = s2
+    return ft0, ft1, ft2
+
+
 @nb.njit(parallel=True, **_opts)
 def pair_forces(x, v, w, rad, mass, nbr, nn, hist, fbuf, tbuf, lx, ly, e_eff, g_eff, cdamp, mu, dt, friction):
     """Hertz–Mindlin pair forces with restitution damping, accumulated into fbuf/tbuf.
@@ -108,43 +155,8 @@ def pair_forces(x, v, w, rad, mass, nbr, nn, hist, fbuf, tbuf, lx, ly, e_eff, g_
                     vt0 = vr0 - vn * n0 - (wr1 * n2 - wr2 * n1)
                     vt1 = vr1 - vn * n1 - (wr2 * n0 - wr0 * n2)
                     vt2 = vr2 - vn * n2 - (wr0 * n1 - wr1 * n0)
-                    s0 = hist[i, k, 0]
-                    s1 = hist[i, k, 1]
-                    s2 = hist[i, k, 2]
-                    smag2 = s0 * s0 + s1 * s1 + s2 * s2
-                    if smag2 > 0.0:
-                        sdn = s0 * n0 + s1 * n1 + s2 * n2
-                        s0 -= sdn * n0
-                        s1 -= sdn * n1
-                        s2 -= sdn * n2
-                        pm2 = s0 * s0 + s1 * s1 + s2 * s2
-                        if pm2 > 0.0:
-                            sc = math.sqrt(smag2 / pm2)
-                            s0 *= sc
-                            s1 *= sc
-                            s2 *= sc
-                    s0 += vt0 * dt
-                    s1 += vt1 * dt
-                    s2 += vt2 * dt
-                    kt = 8.0 * g_eff * sqrd
-                    fs = kt * math.sqrt(s0 * s0 + s1 * s1 + s2 * s2)
-                    flim = mu * fn
-                    if fs > flim:
-                        sc = flim / fs
-                        s0 *= sc
-                        s1 *= sc
-                        s2 *= sc
-                        ft0 = -kt * s0
-                        ft1 = -kt * s1
-                        ft2 = -kt * s2
-                    else:
-                        gt = cdamp * math.sqrt(kt * meff)
-                        ft0 = -kt * s0 - gt * vt0
-                        ft1 = -kt * s1 - gt * vt1
-                        ft2 = -kt * s2 - gt * vt2
-                    hist[i, k, 0] = s0
-                    hist[i, k, 1] = s1
-                    hist[i, k, 2] = s2
+                    ft0, ft1, ft2 = _mindlin(hist[i], k, n0, n1, n2, vt0, vt1, vt2, dt,
+                                             8.0 * g_eff * sqrd, mu * fn, cdamp, meff)
                     f0 += ft0
                     f1 += ft1
                     f2 += ft2
@@ -198,43 +210,8 @@ def _wall_contact(i, n0, n1, n2, delta, vwz, x, v, w, rad, mass, hist, e_eff, g_
         vt0 = vr0 - vn * n0 - (wr1 * n2 - wr2 * n1)
         vt1 = vr1 - vn * n1 - (wr2 * n0 - wr0 * n2)
         vt2 = vr2 - vn * n2 - (wr0 * n1 - wr1 * n0)
-        s0 = hist[i, 0]
-        s1 = hist[i, 1]
-        s2 = hist[i, 2]
-        smag2 = s0 * s0 + s1 * s1 + s2 * s2
-        if smag2 > 0.0:
-            sdn = s0 * n0 + s1 * n1 + s2 * n2
-            s0 -= sdn * n0
-            s1 -= sdn * n1
-            s2 -= sdn * n2
-            pm2 = s0 * s0 + s1 * s1 + s2 * s2
-            if pm2 > 0.0:
-                sc = math.sqrt(smag2 / pm2)
-                s0 *= sc
-                s1 *= sc
-                s2 *= sc
-        s0 += vt0 * dt
-        s1 += vt1 * dt
-        s2 += vt2 * dt
-        kt = 8.0 * g_eff * sqrd
-        fs = kt * math.sqrt(s0 * s0 + s1 * s1 + s2 * s2)
-        flim = mu * fn
-        if fs > flim:
-            sc = flim / fs
-            s0 *= sc
-            s1 *= sc
-            s2 *= sc
-            ft0 = -kt * s0
-            ft1 = -kt * s1
-            ft2 = -kt * s2
-        else:
-            gt = cdamp * math.sqrt(kt * meff)
-            ft0 = -kt * s0 - gt * vt0
-            ft1 = -kt * s1 - gt * vt1
-            ft2 = -kt * s2 - gt * vt2
-        hist[i, 0] = s0
-        hist[i, 1] = s1
-        hist[i, 2] = s2
+        ft0, ft1, ft2 = _mindlin(hist, i, n0, n1, n2, vt0, vt1, vt2, dt,
+                                 8.0 * g_eff * sqrd, mu * fn, cdamp, meff)
         out[0] += ft0
         out[1] += ft1
         out[2] += ft2
