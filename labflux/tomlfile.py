@@ -46,6 +46,12 @@ def _models_in(annotation) -> list[type[BaseModel]]:
     return out
 
 
+def _kind_tags(model) -> tuple:
+    """The values a model's ``kind: Literal[...]`` field takes (none without such a field)."""
+    kind = getattr(model, "__pydantic_fields__", {}).get("kind")
+    return getattr(kind.annotation, "__args__", ()) if kind is not None else ()
+
+
 def _allowed_keys(model, loc: tuple) -> list[str]:
     """Keys allowed in the table that holds the last part of ``loc``."""
     candidates = [model]
@@ -61,8 +67,7 @@ def _allowed_keys(model, loc: tuple) -> list[str]:
         if nxt:
             candidates = nxt
         else:  # a union tag: keep the member whose `kind` is this tag
-            tagged = [c for c in candidates if part in getattr(getattr(c, "__pydantic_fields__", {}).get("kind"), "annotation", ()).__args__] if candidates else []
-            candidates = tagged or candidates
+            candidates = [c for c in candidates if part in _kind_tags(c)] or candidates
     keys = []
     for cand in candidates[:1]:
         for name, info in getattr(cand, "__pydantic_fields__", {}).items():
