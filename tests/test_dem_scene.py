@@ -175,3 +175,62 @@ def test_cylinder_container_is_validated_and_holds_its_grains(tmp_path, monkeypa
     eng, _, _ = runner.settled_engine(sc, threads=1)
     r = np.hypot(eng.x[:, 0] - 12e-3, eng.x[:, 1] - 12e-3)
     assert len(eng.x) > 50 and np.all(r < 9e-3)  # the fill keeps the lattice/random sites inside
+
+
+def test_dem_model_reports_progress_while_a_scene_computes(tmp_path):
+    """`labflux run` on the DEM shows a line per chunk (error, target, time left), then clears it."""
+    from types import SimpleNamespace
+
+    from labflux.sim.dem.model import DemFluxModel, SceneProgressLine, scene_for_state
+    from labflux.sim.flux_model import FlowState
+
+    lines = []
+
+    def fake_run(scene, threads=None, progress=None):
+        for t, err in ((0.1, 0.08), (0.2, 0.04)):  # two chunks: the error halves
+            progress(SimpleNamespace(t=t), SimpleNamespace(counted=100, relative_error=err, rate_per_s=5000.0,
+                                                           window_s=t))
+        return {"flux_kg_s": 4.9e-3, "scene_hash": scene.hash()}
+
+    st = FlowState(6.4e-3, 0.91e-3, 1500.0, 0.0, 0.0, 30)
+    m = DemFluxModel(cache=tmp_path, runner=fake_run)
+    m.on_progress = lines.append
+    assert m.mean_flux_kg_s(st) == 4.9e-3
+    assert lines[0].startswith("DEM: simulating") and lines[-1] == ""
+    assert "error 4.0 % (target 2.0 %)" in lines[2] and "left" in lines[2]
+    # cached: no scene, no line
+    lines.clear()
+    m.mean_flux_kg_s(st)
+    assert lines == []
+
+    # time left: 1 s of wall per 0.1 s simulated; 4 % → 2 % needs 3 × the 0.2 s window more
+    scene = scene_for_state(st)
+    clock = iter([0.0, 10.0, 11.0]).__next__
+    line = SceneProgressLine(scene, lines.append, clock=clock)
+    line(SimpleNamespace(t=0.1), SimpleNamespace(counted=10, relative_error=0.08, rate_per_s=5e3, window_s=0.1))
+    line(SimpleNamespace(t=0.2), SimpleNamespace(counted=20, relative_error=0.04, rate_per_s=5e3, window_s=0.2))
+    assert "about 6 s left" in lines[-1], lines[-1]
+
+
+def test_rich_progress_shows_and_clears_a_status_line():
+    import io
+
+    from rich.console import Console
+
+    from labflux.protocol.progress import RichProgress
+
+    class _Plan:
+        n_acquisitions, points, steps = 1, [], []
+        protocol = type("P", (), {"acquisition_s": 120.0, "repeats": 1})
+
+    buf = io.StringIO()
+    p = RichProgress(Console(file=buf, force_terminal=True, width=120))
+    p.start(_Plan())
+    p.status("DEM demo-scene: 0.40 s simulated")
+    p._progress.refresh()
+    p.status("")
+    p._progress.refresh()
+    p.stop()
+    out = buf.getvalue()
+    assert "DEM demo-scene: 0.40 s simulated" in out
+    assert p._status == ""

@@ -192,6 +192,9 @@ def run_command(args) -> int:
                                 new_manifest(plan, str(args.protocol), protocol_digest(protocol), rig, flux_model))
     console.print(f"Run folder: {store.run_dir}")
     progress = NullProgress() if args.quiet else RichProgress()
+    model = getattr(rig.state, "flux_model", None)
+    if hasattr(model, "on_progress"):  # the DEM: minutes of wall time per new scene
+        model.on_progress = progress.status
     runner = Runner(plan, rig, store, progress)
     try:
         rows = runner.run(resume=bool(args.resume))

@@ -11,6 +11,7 @@ class NullProgress:
     def advance(self, lab_s: float) -> None: ...
     def repeat_done(self, point, repeat: int, flux_kg_s: float) -> None: ...
     def note(self, message: str) -> None: ...
+    def status(self, message: str) -> None: ...
     def stop(self) -> None: ...
 
 
@@ -25,6 +26,7 @@ class RichProgress(NullProgress):
         self._task = None
         self._last_flux = ""
         self._where = ""
+        self._status = ""
 
     def start(self, plan: Plan, done_steps: int = 0) -> None:
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -47,7 +49,8 @@ class RichProgress(NullProgress):
         self._task = self._progress.add_task("starting", total=total, completed=done)
 
     def _describe(self) -> None:
-        self._progress.update(self._task, description=f"{self._where}{self._last_flux}")
+        status = f"\n  [dim]{self._status}[/dim]" if self._status else ""
+        self._progress.update(self._task, description=f"{self._where}{self._last_flux}{status}")
 
     def repeat_started(self, point, repeat: int) -> None:
         n = len(self.plan.points)
@@ -64,6 +67,13 @@ class RichProgress(NullProgress):
     def note(self, message: str) -> None:
         if self._progress is not None:
             self._progress.console.print(f"[dim]{message}[/dim]")
+
+    def status(self, message: str) -> None:
+        """A second line under the bar for work the bar does not measure (a DEM scene computing);
+        an empty message clears it."""
+        self._status = message
+        if self._progress is not None:
+            self._describe()
 
     def stop(self) -> None:
         if self._progress is not None:

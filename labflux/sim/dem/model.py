@@ -103,6 +103,43 @@ def dem_config_model():
     return DemConfig
 
 
+class SceneProgressLine:
+    """Turns the runner's per-chunk callback into a line: simulated time, Φ's error against the
+    target, and the wall time left, extrapolated with the error falling as 1/√(window)."""
+
+    def __init__(self, scene, emit, clock=None):
+        import time
+
+        self.scene, self.emit = scene, emit
+        self.clock = clock or time.perf_counter
+        self.t0 = self.clock()
+        self._first = None  # (wall, simulated time) at the first report: the settle is behind it
+
+    def __call__(self, eng, est) -> None:
+        wall = self.clock() - self.t0
+        if self._first is None:
+            self._first = (wall, eng.t)
+        w0, t0 = self._first
+        wall_per_sim_s = (wall - w0) / (eng.t - t0) if eng.t > t0 else wall / max(eng.t, 1e-12)
+        target = self.scene.run.target_precision
+        line = f"DEM {self.scene.name}: {eng.t:.2f} s simulated"
+        if est.counted > 0 and math.isfinite(est.relative_error):
+            m = physics.grain_mass_kg(self.scene.d_m, self.scene.grains.density_kg_m3)
+            line += f", Φ = {est.rate_per_s * m * 1e3:.2f} g/s, error {100 * est.relative_error:.1f} %"
+            if target is not None:
+                line += f" (target {100 * target:.1f} %)"
+                if est.relative_error > target and est.window_s > 0:
+                    more_s = est.window_s * ((est.relative_error / target) ** 2 - 1.0)
+                    left_s = min(more_s, max(self.scene.run.max_duration_s - eng.t, 0.0)) * wall_per_sim_s
+                    line += f", about {_fmt_wall(left_s)} left"
+        line += f", {_fmt_wall(wall)} so far"
+        self.emit(line)
+
+
+def _fmt_wall(s: float) -> str:
+    return f"{s / 60:.0f} min" if s >= 90 else f"{s:.0f} s"
+
+
 class DemFluxModel:
     """FluxModel backed by the DEM (``flux_model = "dem"`` in the sim rig config)."""
 
@@ -127,13 +164,21 @@ class DemFluxModel:
         self.cache.mkdir(parents=True, exist_ok=True)
         self._run = runner or _runner.run_scene
         self.computed = 0  # points simulated by this instance (not read from the cache)
+        #: called with one line of text while a scene computes (``labflux run`` shows it under
+        #: its bar): a scene is minutes of wall time during which the virtual clock stands still
+        self.on_progress = None
 
     def result_for(self, state: FlowState) -> dict:
         scene = scene_for_state(state, self.params)
         path = self.cache / f"{scene.hash()}.json"
         if path.exists():
             return json.loads(path.read_text())
-        res = self._run(scene, threads=self.params.threads)
+        if self.on_progress is None:
+            res = self._run(scene, threads=self.params.threads)
+        else:
+            self.on_progress(f"DEM: simulating {scene.name} ({scene.fill.count or '?'} grains; cached once done)")
+            res = self._run(scene, threads=self.params.threads, progress=SceneProgressLine(scene, self.on_progress))
+            self.on_progress("")
         d = res.to_dict() if hasattr(res, "to_dict") else dict(res)
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps(d))
