@@ -23,6 +23,8 @@ G_M_S2 = 9.81
 BEVERLOO_C = 0.54
 #: Beverloo empty-annulus coefficient (paper: 1.3 ± 0.2, d = 0.91 mm).
 BEVERLOO_K = 1.3
+#: The exponent of (D − k d) in Beverloo's law: 5/2, from dimensional analysis (paper eq. 1).
+BEVERLOO_EXPONENT = 2.5
 #: Bulk density of the bed at rest [kg/m³] (paper: about 1.5 g/cm³).
 BULK_DENSITY_KG_M3 = 1500.0
 #: Density of a glass bead [kg/m³] (reference dem.md).
@@ -42,13 +44,20 @@ def beverloo_flux_kg_s(
     c=BEVERLOO_C,
     k=BEVERLOO_K,
     g_m_s2=G_M_S2,
+    exponent=BEVERLOO_EXPONENT,
 ):
     """Unvibrated flux Φ0 = C ρ_B g^½ (D − k d)^{5/2} [kg/s] (paper eq. 1).
 
     Zero where the hole is smaller than the empty annulus (D ≤ k d). Works on arrays.
+    ``exponent`` is there to test the law (a fit with the exponent free): the gap is then
+    measured in grain diameters, Φ0 = C ρ_B g^½ d^{5/2} (D/d − k)^n, so C stays dimensionless.
     """
-    gap_m = np.maximum(np.asarray(hole_diameter_m, float) - k * np.asarray(grain_diameter_m, float), 0.0)
-    out = c * bulk_density_kg_m3 * np.sqrt(g_m_s2) * gap_m**2.5
+    d = np.asarray(grain_diameter_m, float)
+    gap_m = np.maximum(np.asarray(hole_diameter_m, float) - k * d, 0.0)
+    if exponent == BEVERLOO_EXPONENT:
+        out = c * bulk_density_kg_m3 * np.sqrt(g_m_s2) * gap_m**2.5
+    else:
+        out = c * bulk_density_kg_m3 * np.sqrt(g_m_s2) * d**2.5 * (gap_m / d) ** exponent
     return float(out) if np.ndim(out) == 0 else out
 
 

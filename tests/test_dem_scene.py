@@ -13,7 +13,7 @@ from labflux.sim.dem.scene import load_scene, parse_scene
 pytestmark = pytest.mark.timeout(30)
 
 ROOT = Path(__file__).resolve().parents[1]
-SCENES = sorted(glob.glob(str(ROOT / "protocols" / "scenes" / "*.toml")))
+SCENES = sorted(glob.glob(str(ROOT / "protocols" / "scenes" / "**" / "*.toml"), recursive=True))
 
 GOOD = """
 name = "t"

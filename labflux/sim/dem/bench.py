@@ -1,4 +1,4 @@
-"""``labflux bench dem throughput | error | stress``: the DEM's figures (printed, not tested)."""
+"""``labflux bench dem throughput | error | stress | beverloo | calibrate``: the DEM's figures (printed, not tested)."""
 
 from __future__ import annotations
 
@@ -33,6 +33,18 @@ def register(bench_sub) -> None:
     s.add_argument("--long-steps", type=int, default=200_000, help="steps of the long run")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=_stress)
+
+    b = sub.add_parser("beverloo", help="Phi0 through several holes (one material): fit C, k and the exponent; PNG")
+    b.add_argument("scenes", nargs="+", metavar="SCENE", help="unvibrated scene files, one hole each, same [grains]")
+    b.add_argument("--out", default="dem_beverloo.png", help="PNG of Phi0 against D with the fits ('' for none)")
+    c = sub.add_parser("calibrate", help="Phi0 through one hole at several frictions against the paper's Beverloo law")
+    c.add_argument("scenes", nargs="+", metavar="SCENE", help="unvibrated scene files, one hole, friction differs")
+    for q in (b, c):
+        q.add_argument("--threads", type=int, default=None, help="threads for scenes not in the result cache")
+        q.add_argument("--recompute", action="store_true", help="simulate even the scenes whose result is cached")
+        q.add_argument("--json", action="store_true", help="one JSON object")
+    b.set_defaults(func=_beverloo)
+    c.set_defaults(func=_calibrate)
     p.set_defaults(func=lambda args: p.print_help() or 2)
 
 
@@ -52,6 +64,18 @@ def _stress(args) -> int:
     from labflux.sim.dem.bench_stress import run
 
     return run(args)
+
+
+def _beverloo(args) -> int:
+    from labflux.sim.dem.bench_beverloo import beverloo
+
+    return beverloo(args)
+
+
+def _calibrate(args) -> int:
+    from labflux.sim.dem.bench_beverloo import calibrate
+
+    return calibrate(args)
 
 
 def dump(obj) -> None:

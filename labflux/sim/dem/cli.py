@@ -18,7 +18,7 @@ def register(sub) -> None:
 def _main(args) -> int:
     import sys
 
-    from labflux.sim.dem.runner import run_scene
+    from labflux.sim.dem.runner import result_dict, run_scene, store_result
     from labflux.sim.dem.scene import load_scene
 
     scene = load_scene(args.scene)
@@ -29,9 +29,9 @@ def _main(args) -> int:
                   f"rel. error {100 * est.relative_error:6.2f} %  transient {est.transient_s:.2f} s", file=sys.stderr)
 
     res = run_scene(scene, threads=args.threads, progress=progress, use_cache=not args.no_cache)
+    d = result_dict(res)
+    stored = store_result(scene, d)  # `bench dem beverloo` and the DEM flux model reuse it
     if args.json:
-        d = res.to_dict()
-        d["observables"] = {k: v for k, v in d["observables"].items() if k != "kinetic_energy_J"}
         print(json.dumps(d))
         return 0
     print(f"scene {res.scene} [{res.scene_hash}]: {res.n_grains} grains, dt = {res.dt_s:.3g} s, threads = {res.threads}")
@@ -52,4 +52,5 @@ def _main(args) -> int:
     settle = f"settle {res.settle_wall_s:.1f} s" if res.settle_wall_s > 0 else "settled bed from the cache"
     print(f"  cost: {res.wall_s:.1f} s wall on {res.threads} threads ({settle}; flow {res.flow_wall_s:.1f} s for "
           f"{res.steps} steps, {res.steps * res.n_grains / max(res.flow_wall_s, 1e-9):.3g} particle-steps/s)")
+    print(f"  result: {stored}")
     return 0

@@ -160,7 +160,7 @@ class DemFluxModel:
         from labflux.sim.dem import runner as _runner
 
         self.params = params
-        self.cache = Path(cache) if cache is not None else _runner.cache_dir() / "results"
+        self.cache = Path(cache) if cache is not None else _runner.results_dir()
         self.cache.mkdir(parents=True, exist_ok=True)
         self._run = runner or _runner.run_scene
         self.computed = 0  # points simulated by this instance (not read from the cache)
@@ -169,20 +169,20 @@ class DemFluxModel:
         self.on_progress = None
 
     def result_for(self, state: FlowState) -> dict:
+        from labflux.sim.dem import runner as _runner
+
         scene = scene_for_state(state, self.params)
-        path = self.cache / f"{scene.hash()}.json"
-        if path.exists():
-            return json.loads(path.read_text())
+        cached = _runner.load_cached_result(scene, self.cache)
+        if cached is not None:
+            return cached
         if self.on_progress is None:
             res = self._run(scene, threads=self.params.threads)
         else:
             self.on_progress(f"DEM: simulating {scene.name} ({scene.fill.count or '?'} grains; cached once done)")
             res = self._run(scene, threads=self.params.threads, progress=SceneProgressLine(scene, self.on_progress))
             self.on_progress("")
-        d = res.to_dict() if hasattr(res, "to_dict") else dict(res)
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(d))
-        os.replace(tmp, path)
+        d = _runner.result_dict(res) if hasattr(res, "to_dict") else dict(res)
+        _runner.store_result(scene, d, self.cache)
         self.computed += 1
         return d
 

@@ -261,6 +261,49 @@ def run_scene(scene: Scene, threads: int | None = None, progress=None, use_cache
     return out
 
 
+def results_dir() -> Path:
+    """Scene results by scene hash, shared by ``labflux simulate``, the DEM flux model and
+    ``labflux bench dem beverloo``: a scene computed once is never computed again."""
+    p = cache_dir() / "results"
+    p.mkdir(parents=True, exist_ok=True)
+    return p
+
+
+def result_path(scene: Scene, where: Path | None = None) -> Path:
+    return (where or results_dir()) / f"{scene.hash()}.json"
+
+
+def load_cached_result(scene: Scene, where: Path | None = None) -> dict | None:
+    import json
+
+    path = result_path(scene, where)
+    if not path.exists():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):  # a torn or foreign file: compute again
+        return None
+
+
+def store_result(scene: Scene, result: dict, where: Path | None = None) -> Path:
+    """Write a result atomically (a crash leaves the old file or none, never half a file)."""
+    import json
+
+    path = result_path(scene, where)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(result))
+    os.replace(tmp, path)
+    return path
+
+
+def result_dict(res: SceneResult) -> dict:
+    """A result as stored and printed: everything but the kinetic-energy trace (large)."""
+    d = res.to_dict()
+    d["observables"] = {k: v for k, v in d["observables"].items() if k != "kinetic_energy_J"}
+    return d
+
+
 class _Observers:
     """What the scene asked to record, sampled every ``every`` steps (nothing if nothing asked)."""
 
