@@ -234,3 +234,68 @@ def test_rich_progress_shows_and_clears_a_status_line():
     out = buf.getvalue()
     assert "DEM demo-scene: 0.40 s simulated" in out
     assert p._status == ""
+
+
+SNAP = """
+name = "snaps"
+[grains]
+diameter_mm = 2.0
+youngs_modulus_pa = 5e7
+friction = 0.0
+[container]
+box_x_mm = 12
+box_y_mm = 12
+hole_diameter_mm = 0
+[fill]
+z_high_mm = 20
+count = 40
+[run]
+dt_s = 1e-5
+duration_s = 0.02
+[vibration]
+frequency_hz = 50
+gamma = 2
+[observe]
+snapshots_every_s = 0.005
+"""
+
+
+@pytest.mark.timeout(240)
+def test_simulate_writes_snapshots_to_disk_in_the_lab_frame(tmp_path):
+    import json
+
+    import pandas as pd
+
+    p = _write(tmp_path, SNAP)
+    out = tmp_path / "out"
+    env = {**__import__("os").environ, "LABFLUX_DEM_CACHE": str(tmp_path / "cache")}
+    r = subprocess.run([sys.executable, "-m", "labflux.cli", "simulate", str(p), "--threads", "1", "--quiet", "--out", str(out)],
+                       capture_output=True, text=True, cwd=ROOT, env=env, timeout=230)
+    assert r.returncode == 0, r.stderr
+    files = sorted(out.glob("snapshot_*.parquet"))
+    res = json.loads((out / "result.json").read_text())
+    times = res["observables"]["snapshot_times_s"]
+    assert len(files) == res["observables"]["snapshots"] == len(times) >= 4  # every 5 ms of a 20 ms run
+    assert all(0.0049 < b - a < 0.0051 for a, b in zip(times, times[1:]))
+    assert f"snapshots: {len(files)}" in r.stdout
+    frames = [pd.read_parquet(f) for f in files]
+    assert all(len(f) == 40 for f in frames)
+    assert [round(f["t_s"].iloc[0], 4) for f in frames] == [round(t, 4) for t in res["observables"]["snapshot_times_s"]]
+    assert not any(f.isna().any().any() for f in frames)
+    # lab frame: the floor is at A sin ωt; no grain centre is below it by more than an overlap
+    import math
+
+    a = 2 * 9.81 / (2 * math.pi * 50) ** 2
+    for f in frames:
+        floor = a * math.sin(2 * math.pi * 50 * f["t_s"].iloc[0])
+        assert (f["z_m"] - floor).min() > 0.5e-3 - 1e-4
+    assert not list(out.glob("*.part"))
+
+
+def test_simulate_without_out_says_snapshots_are_not_kept(tmp_path):
+    p = _write(tmp_path, SNAP.replace("duration_s = 0.02", "duration_s = 0.001"))
+    env = {**__import__("os").environ, "LABFLUX_DEM_CACHE": str(tmp_path / "cache")}
+    r = subprocess.run([sys.executable, "-m", "labflux.cli", "simulate", str(p), "--threads", "1", "--quiet"],
+                       capture_output=True, text=True, cwd=ROOT, env=env, timeout=200)
+    assert r.returncode == 0, r.stderr
+    assert "only their count is kept unless --out DIR" in r.stderr

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
+
+from labflux.errors import UserError
 
 
 def register(sub) -> None:
@@ -12,6 +15,9 @@ def register(sub) -> None:
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.add_argument("--no-cache", action="store_true", help="do not reuse a cached settled bed")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="also write result.json here, and the snapshots the scene asks for "
+                        "([observe] snapshots_every_s) as snapshot_NNNNN.parquet, each as it is taken")
     p.set_defaults(func=_main)
 
 
@@ -28,9 +34,20 @@ def _main(args) -> int:
             print(f"  t = {eng.t:6.3f} s  counted {est.counted:6d}  rate {est.rate_per_s:8.1f} /s  "
                   f"rel. error {100 * est.relative_error:6.2f} %  transient {est.transient_s:.2f} s", file=sys.stderr)
 
-    res = run_scene(scene, threads=args.threads, progress=progress, use_cache=not args.no_cache)
+    out = Path(args.out) if args.out else None
+    if out is not None:
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise UserError(f"--out {out}: cannot create it ({exc.strerror})") from None
+    elif scene.observe.snapshots_every_s > 0:
+        print(f"note: {args.scene} asks for snapshots; only their count is kept unless --out DIR is given",
+              file=sys.stderr)
+    res = run_scene(scene, threads=args.threads, progress=progress, use_cache=not args.no_cache, snapshot_dir=out)
     d = result_dict(res)
     stored = store_result(scene, d)  # `bench dem beverloo` and the DEM flux model reuse it
+    if out is not None:
+        (out / "result.json").write_text(json.dumps(d, indent=1))
     if args.json:
         print(json.dumps(d))
         return 0
@@ -52,5 +69,7 @@ def _main(args) -> int:
     settle = f"settle {res.settle_wall_s:.1f} s" if res.settle_wall_s > 0 else "settled bed from the cache"
     print(f"  cost: {res.wall_s:.1f} s wall on {res.threads} threads ({settle}; flow {res.flow_wall_s:.1f} s for "
           f"{res.steps} steps, {res.steps * res.n_grains / max(res.flow_wall_s, 1e-9):.3g} particle-steps/s)")
-    print(f"  result: {stored}")
+    print(f"  result: {stored}" + (f" and {out / 'result.json'}" if out else ""))
+    if out is not None and res.observables.get("snapshots"):
+        print(f"  snapshots: {res.observables['snapshots']} in {out} (snapshot_NNNNN.parquet)")
     return 0

@@ -183,8 +183,12 @@ class SceneResult:
 
 
 def run_scene(scene: Scene, threads: int | None = None, progress=None, use_cache: bool = True, dt_s: float | None = None,
-              vibration_frame: str | None = None, keep_engine: bool = False) -> SceneResult:
-    """Fill, settle (cached), open the hole, drive, count until the stopping rule is met."""
+              vibration_frame: str | None = None, keep_engine: bool = False,
+              snapshot_dir: str | os.PathLike | None = None) -> SceneResult:
+    """Fill, settle (cached), open the hole, drive, count until the stopping rule is met.
+
+    With ``snapshot_dir`` and ``[observe] snapshots_every_s``, each snapshot is written there as
+    it is taken (``write_snapshot``), so a run cut short keeps the ones before the cut."""
     t_wall0 = time.perf_counter()
     dt = dt_s if dt_s is not None else scene.resolved_dt()
     # the settle runs undriven at the scene's base step (shared by all drives of a scene);
@@ -223,7 +227,15 @@ def run_scene(scene: Scene, threads: int | None = None, progress=None, use_cache
         t_stop, target = run.max_duration_s, run.target_precision
     else:
         t_stop, target = min(run.max_duration_s, 2.0), None
-    obs = _Observers(scene, eng, vib, bed_top)
+    sink = None
+    if snapshot_dir is not None and scene.observe.snapshots_every_s > 0:
+        sdir = Path(snapshot_dir)
+        sdir.mkdir(parents=True, exist_ok=True)
+
+        def sink(k, eng_):
+            write_snapshot(sdir / f"snapshot_{k:05d}.parquet", eng_)
+    obs = _Observers(scene, eng, vib, bed_top, snapshot_sink=sink)
+    obs.snapshot(eng)  # the first at t = 0, as the flow starts
     est = None
     while eng.t < t_stop - 0.5 * dt:
         nsteps = min(chunk, int(round((t_stop - eng.t) / dt)))
@@ -259,6 +271,26 @@ def run_scene(scene: Scene, threads: int | None = None, progress=None, use_cache
     if keep_engine:
         out.engine = eng
     return out
+
+
+def write_snapshot(path: Path, eng: Engine) -> None:
+    """The grains in play (parked outflow excluded) at eng.t, one Parquet file, atomically:
+    columns grain, t_s, x_m, y_m, z_m (lab frame: the floor's offset added), radius_m, vx_m_s,
+    vy_m_s, vz_m_s."""
+    import pandas as pd
+
+    a = eng.active.astype(bool)
+    zf = vf = 0.0
+    if eng.vib is not None and eng.vib.frame == "vessel":  # the vessel frame moves with the floor
+        zf = eng.floor_z_lab(eng.t)
+        vf = eng.vib.amplitude_m * eng.vib.omega * math.cos(eng.vib.omega * eng.t)
+    x, v = eng.x[a], eng.v[a]
+    df = pd.DataFrame({"grain": np.flatnonzero(a).astype(np.int32), "t_s": eng.t, "x_m": x[:, 0], "y_m": x[:, 1],
+                       "z_m": x[:, 2] + zf, "radius_m": eng.rad[a], "vx_m_s": v[:, 0], "vy_m_s": v[:, 1],
+                       "vz_m_s": v[:, 2] + vf})
+    tmp = path.with_name(path.name + ".part")
+    df.to_parquet(tmp, index=False)
+    os.replace(tmp, path)
 
 
 def results_dir() -> Path:
@@ -307,8 +339,9 @@ def result_dict(res: SceneResult) -> dict:
 class _Observers:
     """What the scene asked to record, sampled every ``every`` steps (nothing if nothing asked)."""
 
-    def __init__(self, scene: Scene, eng: Engine, vib, bed_top: float):
+    def __init__(self, scene: Scene, eng: Engine, vib, bed_top: float, snapshot_sink=None):
         o = scene.observe
+        self.snapshot_sink = snapshot_sink  # (index, engine) -> None; else kept in memory
         self.scene, self.vib = scene, vib
         self.want_profile = o.packing_profile
         self.want_phase = o.base_contact_phase and vib is not None
@@ -346,8 +379,15 @@ class _Observers:
             self.phase_n[k] += 1
         if self.want_ke:
             self.ke.append((eng.t, eng.total_kinetic_energy()))
-        if self.snap_every > 0 and eng.t >= self.next_snap:
-            self.snaps.append((eng.t, eng.x[a].copy()))
+        self.snapshot(eng)
+
+    def snapshot(self, eng: Engine) -> None:
+        if self.snap_every > 0 and eng.t >= self.next_snap - 0.5 * eng.dt:
+            if self.snapshot_sink is not None:
+                self.snapshot_sink(len(self.snaps), eng)
+                self.snaps.append((eng.t, None))
+            else:
+                self.snaps.append((eng.t, eng.x[eng.active.astype(bool)].copy()))
             self.next_snap += self.snap_every
 
     def summary(self) -> dict:
@@ -361,4 +401,5 @@ class _Observers:
             out["kinetic_energy_J"] = self.ke
         if self.snaps:
             out["snapshots"] = len(self.snaps)
+            out["snapshot_times_s"] = [float(t) for t, _ in self.snaps]
         return out
