@@ -299,3 +299,29 @@ def test_simulate_without_out_says_snapshots_are_not_kept(tmp_path):
                        capture_output=True, text=True, cwd=ROOT, env=env, timeout=200)
     assert r.returncode == 0, r.stderr
     assert "only their count is kept unless --out DIR" in r.stderr
+
+
+def test_a_run_folder_records_the_dem_scenes_it_used(tmp_path):
+    """The manifest lists every DEM scene a run used, and their results are copied into the
+    folder, merged over a resume; a cache gone later does not lose them."""
+    import json
+
+    from labflux.protocol.cli import _record_dem_scenes
+    from labflux.sim.dem.model import DemFluxModel
+    from labflux.sim.flux_model import FlowState
+    from labflux.store import RunStore
+
+    def fake_run(scene, threads=None):
+        return {"flux_kg_s": 4.2e-3, "scene_hash": scene.hash()}
+
+    store = RunStore.create(tmp_path / "runs", "demo", {"status": "running"})
+    m = DemFluxModel(cache=tmp_path / "cache", runner=fake_run)
+    m.mean_flux_kg_s(FlowState(6.4e-3, 0.91e-3, 1500.0, 0.0, 0.0, 30))
+    _record_dem_scenes(store, m)
+    m2 = DemFluxModel(cache=tmp_path / "cache", runner=fake_run)  # the resumed run
+    m2.mean_flux_kg_s(FlowState(6.4e-3, 0.91e-3, 1500.0, 60.0, 4.0, 30))
+    _record_dem_scenes(store, m2)
+    listed = store.read_manifest()["dem_scenes"]
+    assert len(listed) == 2 and all(d["result"] for d in listed)
+    for d in listed:
+        assert json.loads((store.run_dir / d["result"]).read_text())["scene_hash"] == d["scene_hash"]

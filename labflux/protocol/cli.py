@@ -139,6 +139,19 @@ def _headline(run_dir: Path) -> str | None:
         return None
 
 
+def _record_dem_scenes(store, model) -> None:
+    """The DEM scenes a run used, in its manifest and its folder (merged over resumes)."""
+    try:
+        used = model.record_in(store.run_dir)
+        if not used:
+            return
+        before = store.read_manifest().get("dem_scenes", [])
+        merged = {d["scene_hash"]: d for d in before + used}
+        store.update_manifest(dem_scenes=sorted(merged.values(), key=lambda d: d["scene"]))
+    except (OSError, UserError) as exc:  # never hide how the run itself ended
+        print(f"warning: could not record the DEM scenes in {store.run_dir}: {exc}", file=sys.stderr)
+
+
 def run_command(args) -> int:
     from rich.console import Console
 
@@ -211,6 +224,9 @@ def run_command(args) -> int:
         if isinstance(exc, LabfluxError):
             print(f"Run stopped: shaker ramped down and off, files closed ({store.run_dir}).", file=sys.stderr)
         raise
+    finally:
+        if hasattr(model, "record_in"):
+            _record_dem_scenes(store, model)
     print_points(rows, console)
     headline = _headline(store.run_dir)
     if headline:

@@ -167,11 +167,14 @@ class DemFluxModel:
         #: called with one line of text while a scene computes (``labflux run`` shows it under
         #: its bar): a scene is minutes of wall time during which the virtual clock stands still
         self.on_progress = None
+        #: scene hash → scene name for every scene this instance used, cached or computed
+        self.scenes_used: dict[str, str] = {}
 
     def result_for(self, state: FlowState) -> dict:
         from labflux.sim.dem import runner as _runner
 
         scene = scene_for_state(state, self.params)
+        self.scenes_used[scene.hash()] = scene.name
         cached = _runner.load_cached_result(scene, self.cache)
         if cached is not None:
             return cached
@@ -185,6 +188,21 @@ class DemFluxModel:
         _runner.store_result(scene, d, self.cache)
         self.computed += 1
         return d
+
+    def record_in(self, run_dir: Path) -> list[dict]:
+        """Copy the results of the scenes used into ``run_dir/dem_results/`` (a run folder then
+        says which DEM points it used, whatever happens to the cache) and list them."""
+        import shutil
+
+        dest = Path(run_dir) / "dem_results"
+        listed = []
+        for h, name in sorted(self.scenes_used.items(), key=lambda kv: kv[1]):
+            src = self.cache / f"{h}.json"
+            if src.exists():
+                dest.mkdir(exist_ok=True)
+                shutil.copyfile(src, dest / src.name)
+            listed.append({"scene_hash": h, "scene": name, "result": f"dem_results/{h}.json" if src.exists() else None})
+        return listed
 
     def mean_flux_kg_s(self, state: FlowState) -> float:
         if state.hole_diameter_m <= physics.BEVERLOO_K * state.grain_diameter_m:
