@@ -41,3 +41,33 @@ def test_error_bar_covers_the_truth_and_shrinks_as_root_n():
 def test_no_flow_gives_zero_and_infinite_error():
     est = steady_flux(np.zeros(0), np.zeros(0), 0.0, 1.0, 0.01)
     assert est.rate_per_s == 0.0 and est.counted == 0
+
+
+def test_clog_is_a_quiet_hole_long_against_the_flow_so_far():
+    from labflux.sim.dem.analysis import clogged_since
+
+    steady = np.arange(1, 1001) * 1e-3            # one grain a millisecond for 1 s
+    assert clogged_since(steady, 1.05) is None     # 50 ms quiet: a fluctuation
+    assert clogged_since(steady, 1.31) == 1.0      # 0.31 s quiet, > 30 intervals: an arch
+    slow = np.arange(1, 11) * 0.05                 # a grain every 50 ms (a small hole)
+    assert clogged_since(slow, 1.0) is None        # 0.5 s quiet is only 10 intervals
+    assert clogged_since(slow, 2.1) == 0.5
+    assert clogged_since([], 0.2) is None and clogged_since([], 0.4) == 0.0
+
+
+@pytest.mark.timeout(240)
+def test_a_hole_of_two_grains_clogs_and_the_run_says_so(tmp_path, monkeypatch):
+    from labflux.sim.dem.runner import run_scene
+    from labflux.sim.dem.scene import parse_scene
+
+    monkeypatch.setenv("LABFLUX_DEM_CACHE", str(tmp_path))
+    scene = parse_scene({
+        "name": "clog", "grains": {"diameter_mm": 2.0, "youngs_modulus_pa": 5e7, "friction": 0.5},
+        "container": {"box_x_mm": 12, "box_y_mm": 12, "hole_diameter_mm": 4.0, "sink_depth_mm": 4.0},
+        "fill": {"z_high_mm": 30, "count": 150, "seed": 3},
+        "run": {"dt_s": 1e-5, "settle_s": 0.1, "target_precision": 0.02, "max_duration_s": 3.0},
+    })
+    res = run_scene(scene, threads=1)
+    assert res.clogged_at_s is not None
+    assert res.flow_s < 3.0 - 0.1  # stopped early, not at the cap
+    assert res.flow_s - res.clogged_at_s > 0.3

@@ -77,3 +77,25 @@ def steady_flux(times_s, counts, t_start: float, t_end: float, bin_s: float, min
     else:
         e_b = math.inf
     return FluxEstimate(rate, max(e_p, e_b), d * bin_s, int(N), T, e_p, e_b)
+
+
+#: A hole is clogged when no grain has left for this long at least ...
+CLOG_QUIET_S = 0.3
+#: ... and for this many mean intervals between the outflow events so far.
+CLOG_QUIET_INTERVALS = 30.0
+
+
+def clogged_since(times_s, t_now_s: float, quiet_s: float = CLOG_QUIET_S,
+                  quiet_intervals: float = CLOG_QUIET_INTERVALS) -> float | None:
+    """The time of the last outflow if the hole has been quiet since for longer than
+    max(quiet_s, quiet_intervals × the mean interval between outflow events): an arch. None
+    while grains still flow. A hole no grain ever left counts as clogged from t = 0 once
+    ``quiet_s`` has passed."""
+    times_s = np.asarray(times_s, float)
+    if times_s.size == 0:
+        return 0.0 if t_now_s > quiet_s else None
+    last = float(times_s[-1])
+    mean_interval = last / times_s.size
+    if t_now_s - last > max(quiet_s, quiet_intervals * mean_interval):
+        return last
+    return None

@@ -48,6 +48,9 @@ def _points(rows) -> "pd.DataFrame":
 
     recs = []
     for path, scene, res in rows:
+        if res.get("clogged_at_s") is not None:
+            raise UserError(f"{path}: the hole clogged at t = {res['clogged_at_s']:.3f} s in the DEM (no steady flow); "
+                            f"leave it out of the fit, or use a larger hole")
         if res["grains_counted"] <= 0:
             raise UserError(f"{path}: no grains flowed (a clogged or closed hole); it cannot enter a Beverloo fit")
         recs.append({

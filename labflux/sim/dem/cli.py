@@ -66,6 +66,9 @@ def _main(args) -> int:
                   f"ratio {res.flux_kg_s / res.beverloo_kg_s:.3f}")
     else:
         print("  no grains counted (closed floor or no flow)")
+    if res.clogged_at_s is not None:
+        print(f"  the hole clogged: no grain left after t = {res.clogged_at_s:.3f} s (an arch; run stopped at "
+              f"{res.flow_s:.3f} s); Phi above is the flow before it")
     settle = f"settle {res.settle_wall_s:.1f} s" if res.settle_wall_s > 0 else "settled bed from the cache"
     print(f"  cost: {res.wall_s:.1f} s wall on {res.threads} threads ({settle}; flow {res.flow_wall_s:.1f} s for "
           f"{res.steps} steps, {res.steps * res.n_grains / max(res.flow_wall_s, 1e-9):.3g} particle-steps/s)")

@@ -207,4 +207,7 @@ class DemFluxModel:
     def mean_flux_kg_s(self, state: FlowState) -> float:
         if state.hole_diameter_m <= physics.BEVERLOO_K * state.grain_diameter_m:
             return 0.0
-        return float(self.result_for(state)["flux_kg_s"])
+        res = self.result_for(state)
+        if res.get("clogged_at_s") is not None:
+            return 0.0  # an arch closed the hole in the DEM: no steady flow
+        return float(res["flux_kg_s"])

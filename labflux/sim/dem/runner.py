@@ -177,6 +177,8 @@ class SceneResult:
     observables: dict = field(default_factory=dict)
     settle_wall_s: float = 0.0   # 0 when the settled bed came from the cache
     flow_wall_s: float = 0.0
+    #: the last outflow before an arch closed the hole (``analysis.clogged_since``); None: it flowed
+    clogged_at_s: float | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -237,6 +239,7 @@ def run_scene(scene: Scene, threads: int | None = None, progress=None, use_cache
     obs = _Observers(scene, eng, vib, bed_top, snapshot_sink=sink)
     obs.snapshot(eng)  # the first at t = 0, as the flow starts
     est = None
+    clogged_at = None
     while eng.t < t_stop - 0.5 * dt:
         nsteps = min(chunk, int(round((t_stop - eng.t) / dt)))
         eng.run(nsteps, observe=obs if obs.active else None, observe_every=obs.every)
@@ -247,6 +250,10 @@ def run_scene(scene: Scene, threads: int | None = None, progress=None, use_cache
         est = analysis.steady_flux(times, counts, 0.0, eng.t, bin_s)
         if progress is not None:
             progress(eng, est)
+        if c.hole_diameter_mm > 0:
+            clogged_at = analysis.clogged_since(times, eng.t)
+            if clogged_at is not None:  # an arch over the hole: nothing more will be counted
+                break
         if target is not None and est.counted > 0 and est.relative_error <= target and est.window_s >= 0.3:
             break
     if est is None:
@@ -263,6 +270,7 @@ def run_scene(scene: Scene, threads: int | None = None, progress=None, use_cache
         vibration=None if vib is None else dict(frequency_hz=vib.frequency_hz, amplitude_m=vib.amplitude_m,
                                                 gamma=vib.gamma, vmax_m_s=vib.vmax_m_s, frame=vib.frame),
         observables=obs.summary(), settle_wall_s=settle_wall, flow_wall_s=time.perf_counter() - t_flow0,
+        clogged_at_s=clogged_at,
     )
     if scene.observe.flux:
         # the outflow record itself, so a result can be re-analysed: (step, grains) pairs
