@@ -123,7 +123,8 @@ def test_dem_flux_model_builds_a_stable_scene_and_caches_by_hash(tmp_path):
     st = FlowState(hole_diameter_m=6.4e-3, grain_diameter_m=0.91e-3, bulk_density_kg_m3=1500.0,
                    frequency_hz=50.0, gamma=4.0, bed_layers=50)
     scene = scene_for_state(st)
-    assert scene.container.box_x_mm >= max(2.5 * 6.4, 6.4 + 30 * 0.91)
+    assert scene.container.box_x_mm >= max(2.5 * 6.4, 26 * 0.91)
+    assert scene.grains.youngs_modulus_pa >= 5e7 * 0.91 / 2  # the calibration's E/d, or stiffer
     assert scene.resolved_dt() <= scene.time_scales().limit_dt_s()
     m = DemFluxModel(cache=tmp_path, runner=fake_run)
     a = m.mean_flux_kg_s(st)

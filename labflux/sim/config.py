@@ -8,7 +8,7 @@ Given as a TOML file to ``labflux run --rig SIMRIG.toml`` (all keys optional), e
     [sim_balance]
     noise_g = 0.01
     [dem]                      # with flux_model = "dem"
-    friction = 0.2
+    friction = 0.15
 """
 
 from __future__ import annotations

@@ -1,8 +1,9 @@
 """The ``dem`` flux model of the simulated rig: a DEM scene per FlowState, cached by hash.
 
 Each state becomes a scene (``scene_for_state``): glass-like grains of the state's diameter
-in a periodic box around the hole, sized by the reference's rules (domain ≥ max(2.5 D, D + 30 d)
-wide, bed ≥ max(2 D, 20 d) deep), a closed-floor settle, then the flow, in the vessel frame
+in a periodic box around the hole, sized as the calibration scenes (protocols/scenes/paper_beads/:
+box ≥ max(2.5 D, 26 d) wide, bed ≥ max(2 D, 20 d) deep; a periodic box has no wall, so the
+reference's D + 30 d silo-wall rule does not apply), a closed-floor settle, then the flow, in the vessel frame
 when vibrated, until Φ's standard error reaches ``target_precision``. The result is stored under
 the scene's hash in ``cache_dir()/results`` so a campaign never computes a point twice.
 
@@ -24,12 +25,15 @@ from labflux.sim.flux_model import FlowState
 
 @dataclass(frozen=True)
 class DemParameters:
-    youngs_modulus_pa: float = 5.0e7   # softened glass (LIGGGHTS reference); raised for high f
+    #: softened glass: None scales the LIGGGHTS discharge scene's 5e7 Pa at d = 2 mm with d
+    #: (the same E/(ρ g d), the stiffness the friction was calibrated at); raised for high f
+    youngs_modulus_pa: float | None = None
     poisson_ratio: float = 0.3
     restitution: float = 0.9
-    #: calibrated towards Beverloo's C = 0.54, k = 1.3 on the 2 mm LIGGGHTS bed (docs/dem.md):
-    #: Φ0/Beverloo = 0.877 ± 0.013 at μ = 0.5, 0.941 ± 0.023 at μ = 0.2
-    friction: float = 0.2
+    #: calibrated on the unvibrated flux of the paper's 0.91 mm beads through D = 6.4 mm towards
+    #: Beverloo with C = 0.54, k = 1.3 (docs/dem.md, ``bench dem calibrate``): Φ0/Beverloo =
+    #: 1.050 ± 0.015 at μ = 0.1, 0.944 ± 0.014 at μ = 0.2; they meet at μ = 0.147
+    friction: float = 0.15
     density_kg_m3: float = physics.PARTICLE_DENSITY_KG_M3
     target_precision: float = 0.02
     max_duration_s: float = 4.0
@@ -43,10 +47,15 @@ class DemParameters:
     force_chain_factor: float = 4.0
 
 
+#: The LIGGGHTS discharge scene's softened E over its grain diameter: 5e7 Pa / 2 mm. At the
+#: same E/d (and so the same E/(ρ g d)) scenes of any d are the same dimensionless problem.
+LIGGGHTS_E_PER_D_PA_M = 5.0e7 / 2.0e-3
+
+
 def softened_modulus(state: FlowState, p: DemParameters, layers: float) -> float:
-    """Smallest E ≥ p.youngs_modulus_pa whose static overlap under the bed stays below
+    """Smallest E ≥ the base modulus (``youngs_modulus_pa``, or E/d scaled) whose static overlap under the bed stays below
     ``overlap_to_amplitude`` × A (the binding rule at high f, small A); capped at glass."""
-    e = p.youngs_modulus_pa
+    e = p.youngs_modulus_pa if p.youngs_modulus_pa is not None else LIGGGHTS_E_PER_D_PA_M * state.grain_diameter_m
     if state.frequency_hz > 0 and state.gamma > 0:
         a = physics.amplitude_m(state.frequency_hz, state.gamma)
         r = 0.5 * state.grain_diameter_m
@@ -58,12 +67,17 @@ def softened_modulus(state: FlowState, p: DemParameters, layers: float) -> float
     return min(e, 63e9)
 
 
+#: The periodic box's least width in grain diameters: the calibration scenes' 24 mm for 0.91 mm
+#: beads (the LIGGGHTS discharge scene: 25 d).
+BOX_GRAINS = 26.0
+
+
 def scene_for_state(state: FlowState, p: DemParameters = DemParameters()):
     from labflux.sim.dem.scene import parse_scene
 
     d_mm = state.grain_diameter_m * 1e3
     dh_mm = state.hole_diameter_m * 1e3
-    box = max(2.5 * dh_mm, dh_mm + 30 * d_mm)
+    box = max(2.5 * dh_mm, BOX_GRAINS * d_mm)
     layers = min(max(state.bed_layers, max(2 * dh_mm, 20 * d_mm) / d_mm), p.max_layers)
     height = layers * d_mm
     data = {
@@ -88,7 +102,7 @@ def dem_config_model():
 
     class DemConfig(BaseModel):
         model_config = ConfigDict(extra="forbid", frozen=True)
-        youngs_modulus_pa: float = Field(DemParameters.youngs_modulus_pa, gt=1e4)
+        youngs_modulus_pa: float | None = Field(DemParameters.youngs_modulus_pa, gt=1e4)
         poisson_ratio: float = Field(DemParameters.poisson_ratio, ge=0, lt=0.5)
         restitution: float = Field(DemParameters.restitution, gt=0, le=1)
         friction: float = Field(DemParameters.friction, ge=0, le=2)
