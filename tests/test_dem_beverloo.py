@@ -139,6 +139,8 @@ def test_bench_calibrate_interpolates_the_friction_that_meets_the_paper(tmp_path
     assert r.returncode == 0, r.stderr
     res = json.loads(r.stdout)
     assert res["calibrated_friction"] == pytest.approx(0.1 + 0.1 * 0.02 / 0.06)
+    # its error: ∂μ/∂r at the crossing times the ratios' 1.5 %: Δμ/(a − b)² × hypot(b σa, a σb)
+    assert res["calibrated_friction_err"] == pytest.approx(0.1 / 0.06**2 * math.hypot(0.04 * 0.015, 0.02 * 0.015))
     assert res["ratio_to_paper"] == pytest.approx([1.02, 0.96, 0.88])
     # no pair brackets 1: the nearest scene, said so
     r = _cli(tmp_path, "calibrate", *paths[1:])

@@ -132,10 +132,11 @@ def calibrate(args) -> int:
     ratio = pts["flux_kg_s"].to_numpy() / paper
     ratio_err = pts["flux_sem_kg_s"].to_numpy() / paper
     mu = pts["friction"].to_numpy()
-    best, how = _meeting_friction(mu, ratio)
+    best, best_err, how = _meeting_friction(mu, ratio, ratio_err)
     out = {"hole_diameter_m": float(pts["hole_diameter_m"].iloc[0]), "grain_diameter_m": float(pts["grain_diameter_m"].iloc[0]),
            "friction": mu.tolist(), "flux_kg_s": pts["flux_kg_s"].tolist(), "flux_err_kg_s": pts["flux_sem_kg_s"].tolist(),
-           "ratio_to_paper": ratio.tolist(), "ratio_err": ratio_err.tolist(), "calibrated_friction": best, "how": how}
+           "ratio_to_paper": ratio.tolist(), "ratio_err": ratio_err.tolist(), "calibrated_friction": best,
+           "calibrated_friction_err": best_err, "how": how}
     if args.json:
         print(json.dumps(out))
         return 0
@@ -145,20 +146,26 @@ def calibrate(args) -> int:
     for m, r, p, q, e in zip(mu, pts.itertuples(), paper, ratio, ratio_err):
         print(f"{m:5.2f} {r.flux_kg_s * 1e3:9.3f} {r.flux_sem_kg_s * 1e3:6.3f} {r.bulk_density_kg_m3:6.0f} "
               f"{p * 1e3:10.3f} {q:6.3f} +- {e:.3f}")
-    print(f"calibrated friction: {best:.3f} ({how})")
+    err = f" +- {best_err:.3f}" if math.isfinite(best_err) else ""
+    print(f"calibrated friction: {best:.3f}{err} ({how})")
     return 0
 
 
-def _meeting_friction(mu: np.ndarray, ratio: np.ndarray) -> tuple[float, str]:
-    """The friction where Φ0/paper crosses 1, linearly between the scenes that bracket it."""
+def _meeting_friction(mu: np.ndarray, ratio: np.ndarray, ratio_err: np.ndarray) -> tuple[float, float, str]:
+    """The friction where Φ0/paper crosses 1, linearly between the scenes that bracket it, with
+    its error from the two ratios' errors (NaN for the nearest-scene fallback)."""
     for i in range(len(mu) - 1):
         a, b = ratio[i] - 1.0, ratio[i + 1] - 1.0
         if a == 0:
-            return float(mu[i]), "Phi0 equals the paper's law there"
+            return float(mu[i]), math.nan, "Phi0 equals the paper's law there"
         if a * b < 0:
-            return float(mu[i] + (mu[i + 1] - mu[i]) * a / (a - b)), "interpolated between the scenes that bracket 1"
+            span = mu[i + 1] - mu[i]
+            best = mu[i] + span * a / (a - b)
+            # ∂μ*/∂a = −Δμ b/(a − b)², ∂μ*/∂b = Δμ a/(a − b)²
+            err = abs(span) / (a - b) ** 2 * math.hypot(b * ratio_err[i], a * ratio_err[i + 1])
+            return float(best), float(err), "interpolated between the scenes that bracket 1"
     i = int(np.argmin(np.abs(ratio - 1.0)))
-    return float(mu[i]), "no scene pair brackets the paper's law: the nearest scene"
+    return float(mu[i]), math.nan, "no scene pair brackets the paper's law: the nearest scene"
 
 
 def _figure(pts, free, fixed, path: str) -> None:
