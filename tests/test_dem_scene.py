@@ -188,6 +188,7 @@ def test_dem_model_reports_progress_while_a_scene_computes(tmp_path):
     lines = []
 
     def fake_run(scene, threads=None, progress=None):
+        progress.settle(0.15, 0.3)
         for t, err in ((0.1, 0.08), (0.2, 0.04)):  # two chunks: the error halves
             progress(SimpleNamespace(t=t), SimpleNamespace(counted=100, relative_error=err, rate_per_s=5000.0,
                                                            window_s=t))
@@ -198,7 +199,8 @@ def test_dem_model_reports_progress_while_a_scene_computes(tmp_path):
     m.on_progress = lines.append
     assert m.mean_flux_kg_s(st) == 4.9e-3
     assert lines[0].startswith("DEM: simulating") and lines[-1] == ""
-    assert "error 4.0 % (target 2.0 %)" in lines[2] and "left" in lines[2]
+    assert "settling the bed, 0.15 of 0.30 s" in lines[1]
+    assert "error 4.0 % (target 2.0 %)" in lines[3] and "left" in lines[3]
     # cached: no scene, no line
     lines.clear()
     m.mean_flux_kg_s(st)
@@ -326,3 +328,17 @@ def test_a_run_folder_records_the_dem_scenes_it_used(tmp_path):
     assert len(listed) == 2 and all(d["result"] for d in listed)
     for d in listed:
         assert json.loads((store.run_dir / d["result"]).read_text())["scene_hash"] == d["scene_hash"]
+
+
+def test_settle_reports_its_progress_and_ends_where_one_pass_ends(tmp_path, monkeypatch):
+    from labflux.sim.dem.runner import settled_engine
+
+    monkeypatch.setenv("LABFLUX_DEM_CACHE", str(tmp_path))
+    scene = parse_scene({"name": "s", "grains": {"diameter_mm": 2.0, "youngs_modulus_pa": 5e7, "friction": 0.0},
+                         "container": {"box_x_mm": 12, "box_y_mm": 12}, "fill": {"z_high_mm": 20, "count": 30},
+                         "run": {"dt_s": 1e-5, "settle_s": 0.2, "duration_s": 0.01}})
+    seen = []
+    chunked, _, _ = settled_engine(scene, threads=1, use_cache=False, progress=lambda t, total: seen.append((t, total)))
+    whole, _, _ = settled_engine(scene, threads=1, use_cache=False)
+    assert len(seen) == 4 and abs(seen[-1][0] - 0.2) < 1e-9 and all(tot == 0.2 for _, tot in seen)
+    assert abs(chunked.x - whole.x).max() < 1e-12  # chunks are the same steps as one pass

@@ -34,6 +34,11 @@ def _main(args) -> int:
             print(f"  t = {eng.t:6.3f} s  counted {est.counted:6d}  rate {est.rate_per_s:8.1f} /s  "
                   f"rel. error {100 * est.relative_error:6.2f} %  transient {est.transient_s:.2f} s", file=sys.stderr)
 
+    def settle(t_s, settle_s):
+        if not args.quiet and not args.json:
+            print(f"  settling the bed (hole closed): {t_s:.3f} of {settle_s:.3f} s", file=sys.stderr)
+
+    progress.settle = settle
     out = Path(args.out) if args.out else None
     if out is not None:
         try:

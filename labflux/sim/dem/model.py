@@ -129,6 +129,15 @@ class SceneProgressLine:
         self.t0 = self.clock()
         self._first = None  # (wall, simulated time) at the first report: the settle is behind it
 
+    def settle(self, t_s: float, settle_s: float) -> None:
+        """While the bed settles (hole closed): how far, and the time left at the pace so far."""
+        wall = self.clock() - self.t0
+        left = wall * (settle_s - t_s) / t_s if t_s > 0 else math.inf
+        line = f"DEM {self.scene.name}: settling the bed, {t_s:.2f} of {settle_s:.2f} s"
+        if math.isfinite(left):
+            line += f", about {_fmt_wall(left)} left"
+        self.emit(line)
+
     def __call__(self, eng, est) -> None:
         wall = self.clock() - self.t0
         if self._first is None:

@@ -110,10 +110,12 @@ def _settle_key(scene: Scene, dt: float) -> str:
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def settled_engine(scene: Scene, threads: int | None = None, dt_s: float | None = None, use_cache: bool = True):
+def settled_engine(scene: Scene, threads: int | None = None, dt_s: float | None = None, use_cache: bool = True,
+                   progress=None):
     """Engine after the settle (hole closed, no drive); the settled state is cached on disk.
 
-    Returns (engine, settle wall seconds spent now, settle particle-steps done now)."""
+    ``progress(t_s, settle_s)`` is called every ~0.05 s of settling. Returns (engine, settle wall
+    seconds spent now, settle particle-steps done now)."""
     dt = dt_s if dt_s is not None else scene.base_dt()
     eng = make_engine(scene, threads, dt)
     nsettle = int(round(scene.run.settle_s / dt))
@@ -125,7 +127,11 @@ def settled_engine(scene: Scene, threads: int | None = None, dt_s: float | None 
             eng.chist[:] = z["chist"]
         return eng, 0.0, 0
     t0 = time.perf_counter()
-    eng.run(nsettle)
+    chunk = max(1, int(round(0.05 / dt))) if progress is not None else max(nsettle, 1)
+    while eng.step < nsettle:
+        eng.run(min(chunk, nsettle - eng.step))
+        if progress is not None:
+            progress(eng.t, scene.run.settle_s)
     wall = time.perf_counter() - t0
     if use_cache and nsettle > 0:
         tmp = path.with_suffix(".tmp.npz")
@@ -195,7 +201,8 @@ def run_scene(scene: Scene, threads: int | None = None, progress=None, use_cache
     dt = dt_s if dt_s is not None else scene.resolved_dt()
     # the settle runs undriven at the scene's base step (shared by all drives of a scene);
     # the flow at dt, a whole fraction of the drive period
-    settled, settle_wall, settle_psteps = settled_engine(scene, threads, dt_s if dt_s is not None else scene.base_dt(), use_cache)
+    settled, settle_wall, settle_psteps = settled_engine(scene, threads, dt_s if dt_s is not None else scene.base_dt(), use_cache,
+                                                         progress=getattr(progress, "settle", None))
     t_flow0 = time.perf_counter()
     d = scene.d_m
     lx, ly = settled.lx, settled.ly
