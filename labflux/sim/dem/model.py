@@ -32,7 +32,8 @@ class DemParameters:
     restitution: float = 0.9
     #: calibrated on the unvibrated flux of the paper's 0.91 mm beads through D = 6.4 mm towards
     #: Beverloo with C = 0.54, k = 1.3 (docs/dem.md, ``bench dem calibrate``): Φ0/Beverloo =
-    #: 1.050 ± 0.015 at μ = 0.1, 0.944 ± 0.014 at μ = 0.2; they meet at μ = 0.147
+    #: 1.050 ± 0.015 at μ = 0.1, 0.982 ± 0.014 at μ = 0.15, 0.944 ± 0.014 at μ = 0.2; the law is
+    #: met at μ = 0.137 ± 0.008. The hole sweep at 0.15 gives C = 0.546, k = 1.33 (n = 5/2).
     friction: float = 0.15
     density_kg_m3: float = physics.PARTICLE_DENSITY_KG_M3
     target_precision: float = 0.02
