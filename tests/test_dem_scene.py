@@ -342,3 +342,22 @@ def test_settle_reports_its_progress_and_ends_where_one_pass_ends(tmp_path, monk
     whole, _, _ = settled_engine(scene, threads=1, use_cache=False)
     assert len(seen) == 4 and abs(seen[-1][0] - 0.2) < 1e-9 and all(tot == 0.2 for _, tot in seen)
     assert abs(chunked.x - whole.x).max() < 1e-12  # chunks are the same steps as one pass
+
+
+@pytest.mark.timeout(240)
+def test_bench_throughput_prints_its_table_without_liggghts(tmp_path):
+    """A machine without LIGGGHTS (or --no-liggghts) gets labflux's figures and a '-' beside them."""
+    import os
+
+    text = (ROOT / "protocols" / "scenes" / "liggghts_settled_bed.toml").read_text()
+    text = text.replace("box_x_mm = 20.9", "box_x_mm = 6.6").replace("box_y_mm = 20.9", "box_y_mm = 6.6")
+    text = text.replace("z_high_mm = 50.0", "z_high_mm = 5.0").replace("settle_s = 0.125", "settle_s = 0.001")
+    p = _write(tmp_path, text)
+    env = {**os.environ, "LABFLUX_DEM_CACHE": str(tmp_path / "cache")}
+    r = subprocess.run([sys.executable, "-m", "labflux.cli", "bench", "dem", "throughput", "--scene", str(p),
+                        "--threads", "1", "--steps", "100", "--repeats", "1", "--no-liggghts"],
+                       capture_output=True, text=True, cwd=ROOT, env=env, timeout=230)
+    assert r.returncode == 0, r.stderr
+    row = [line for line in r.stdout.splitlines() if line.strip().startswith("1 ")]
+    assert len(row) == 1 and row[0].split()[2] == "-"
+    assert float(row[0].split()[1]) > 0  # particle-steps per second

@@ -79,7 +79,7 @@ def run(args) -> int:
     print(f"{'threads':>7} {'labflux /s':>12} {'LIGGGHTS /s':>12} {'ratio':>6}")
     for r in runs:
         lg = r.get("liggghts_particle_steps_per_s")
-        print(f"{r['threads']:>7} {r['particle_steps_per_s']:>12.3e} {lg if lg is None else format(lg, '12.3e'):>12} "
+        print(f"{r['threads']:>7} {r['particle_steps_per_s']:>12.3e} {'-' if lg is None else format(lg, '12.3e'):>12} "
               f"{'' if lg is None else format(r['ratio_median'], '6.2f'):>6}")
     if len(runs) == 2 and runs[1].get("liggghts_particle_steps_per_s"):
         l1 = runs[0]["liggghts_particle_steps_per_s"]
