@@ -332,8 +332,8 @@ def _hertz_energy(x, rad, nbr, nn, lx, ly, e_eff):
             d0 = x[i, 0] - x[j, 0]
             d1 = x[i, 1] - x[j, 1]
             d2 = x[i, 2] - x[j, 2]
-            d0 -= lx * round(d0 / lx)
-            d1 -= ly * round(d1 / ly)
+            d0 = kernels.min_image(d0, lx)
+            d1 = kernels.min_image(d1, ly)
             r = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
             dl = rad[i] + rad[j] - r
             if dl > 0.0:
@@ -351,8 +351,8 @@ def _pair_overlaps(x, rad, nbr, nn, lx, ly):
             d0 = x[i, 0] - x[j, 0]
             d1 = x[i, 1] - x[j, 1]
             d2 = x[i, 2] - x[j, 2]
-            d0 -= lx * round(d0 / lx)
-            d1 -= ly * round(d1 / ly)
+            d0 = kernels.min_image(d0, lx)
+            d1 = kernels.min_image(d1, ly)
             r = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
             dl = (rad[i] + rad[j] - r) / (rad[i] + rad[j])
             if dl > out[i]:

@@ -25,6 +25,17 @@ FAR_Z = -1.0e3  # where grains that left through the hole wait for reinsertion [
 
 
 @nb.njit(**_opts, inline="always")
+def min_image(d, length):
+    """A separation along a periodic axis of this length, folded to its nearest image
+    (|d| < 1.5 length, as between grains of one box)."""
+    if d > 0.5 * length:
+        return d - length
+    if d < -0.5 * length:
+        return d + length
+    return d
+
+
+@nb.njit(**_opts, inline="always")
 def _chunk(t, nt, n):
     return (t * n) // nt, ((t + 1) * n) // nt
 
@@ -88,8 +99,6 @@ def pair_forces(x, v, w, rad, mass, nbr, nn, hist, fbuf, tbuf, lx, ly, e_eff, g_
     """
     nt = fbuf.shape[0]
     n = x.shape[0]
-    hx = 0.5 * lx
-    hy = 0.5 * ly
     for t in prange(nt):
         lo, hi = _chunk(t, nt, n)
         for i in range(lo, hi):
@@ -109,14 +118,8 @@ def pair_forces(x, v, w, rad, mass, nbr, nn, hist, fbuf, tbuf, lx, ly, e_eff, g_
                 d0 = xi0 - x[j, 0]
                 d1 = xi1 - x[j, 1]
                 d2 = xi2 - x[j, 2]
-                if d0 > hx:
-                    d0 -= lx
-                elif d0 < -hx:
-                    d0 += lx
-                if d1 > hy:
-                    d1 -= ly
-                elif d1 < -hy:
-                    d1 += ly
+                d0 = min_image(d0, lx)
+                d1 = min_image(d1, ly)
                 rj = rad[j]
                 rs = ri + rj
                 r2 = d0 * d0 + d1 * d1 + d2 * d2
@@ -430,8 +433,6 @@ def build_neighbours(x, rad, cid, lx, ly, ncx, ncy, ncz, cell_start, cell_items,
     """
     n = x.shape[0]
     maxn = nbr.shape[1]
-    hx = 0.5 * lx
-    hy = 0.5 * ly
     longest = np.zeros(n, np.int64)
     for i in prange(n):
         c = cid[i]
@@ -456,14 +457,8 @@ def build_neighbours(x, rad, cid, lx, ly, ncx, ncy, ncz, cell_start, cell_items,
                             d0 = x[i, 0] - x[j, 0]
                             d1 = x[i, 1] - x[j, 1]
                             d2 = x[i, 2] - x[j, 2]
-                            if d0 > hx:
-                                d0 -= lx
-                            elif d0 < -hx:
-                                d0 += lx
-                            if d1 > hy:
-                                d1 -= ly
-                            elif d1 < -hy:
-                                d1 += ly
+                            d0 = min_image(d0, lx)
+                            d1 = min_image(d1, ly)
                             rc = rad[i] + rad[j] + skin
                             if d0 * d0 + d1 * d1 + d2 * d2 < rc * rc:
                                 if cnt < maxn:
@@ -497,14 +492,8 @@ def overlaps_any(p, r, x, rad, active, lx, ly, gap):
         d0 = p[0] - x[j, 0]
         d1 = p[1] - x[j, 1]
         d2 = p[2] - x[j, 2]
-        if d0 > 0.5 * lx:
-            d0 -= lx
-        elif d0 < -0.5 * lx:
-            d0 += lx
-        if d1 > 0.5 * ly:
-            d1 -= ly
-        elif d1 < -0.5 * ly:
-            d1 += ly
+        d0 = min_image(d0, lx)
+        d1 = min_image(d1, ly)
         rr = r + rad[j] + gap
         if d0 * d0 + d1 * d1 + d2 * d2 < rr * rr:
             return True
@@ -556,8 +545,8 @@ def random_fill(rad, lx, ly, z0, z1, fraction, seed):
                             d0 = p0 - x[j, 0]
                             d1 = p1 - x[j, 1]
                             d2 = p2 - x[j, 2]
-                            d0 -= lx * round(d0 / lx)
-                            d1 -= ly * round(d1 / ly)
+                            d0 = min_image(d0, lx)
+                            d1 = min_image(d1, ly)
                             rr = r + rad[j]
                             if d0 * d0 + d1 * d1 + d2 * d2 < rr * rr:
                                 ok = False
