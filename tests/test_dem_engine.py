@@ -6,23 +6,15 @@ import numpy as np
 import pytest
 
 from labflux.sim.dem import runner
-from labflux.sim.dem.engine import Engine, Material, Vibration
+from labflux.sim.dem.bench_stress import gas_engine
+from labflux.sim.dem.engine import Engine, Vibration
 from labflux.sim.dem.scene import parse_scene
 
 D = 2.0e-3
 
 
-def _gas(n_side=6, layers=6, restitution=1.0, friction=0.0, dt=1e-5, threads=2, seed=3, speed=0.3):
-    a = 1.6 * D
-    L = n_side * a
-    g = np.stack(np.meshgrid(np.arange(n_side) * a, np.arange(n_side) * a, D + np.arange(layers) * a, indexing="ij"), -1)
-    x = g.reshape(-1, 3) + 0.25 * D * np.random.default_rng(seed).uniform(-1, 1, (n_side * n_side * layers, 3))
-    x[:, 0] %= L
-    x[:, 1] %= L
-    x[:, 2] = np.maximum(x[:, 2], 0.6 * D)
-    v = np.random.default_rng(seed + 1).normal(0.0, speed, x.shape)
-    mat = Material(restitution=restitution, friction=friction)
-    return Engine(x, np.full(len(x), D / 2), mat, (L, L), dt, velocities=v, threads=threads)
+def _gas(**kw):
+    return gas_engine(**{"dt": 1e-5, "threads": 2, "seed": 3, **kw})
 
 
 @pytest.mark.timeout(60)

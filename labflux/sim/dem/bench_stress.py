@@ -17,7 +17,10 @@ from labflux.sim.dem import contact
 from labflux.sim.dem.engine import Engine, Material, Vibration
 
 
-def _gas(dt, n_side=6, layers=6, restitution=1.0, friction=0.0, threads=None, d=2e-3, seed=5, speed=0.3, E=5e7):
+def gas_engine(dt=1e-5, n_side=6, layers=6, restitution=1.0, friction=0.0, threads=None, d=2e-3, seed=5, speed=0.3,
+               E=5e7):
+    """A jittered lattice of n_side² × layers grains with random velocities, on the floor of a
+    periodic box: the gas of the energy checks (here and in tests/test_dem_engine.py)."""
     a = 1.6 * d
     L = n_side * a
     g = np.stack(np.meshgrid(np.arange(n_side) * a, np.arange(n_side) * a, d + np.arange(layers) * a, indexing="ij"), -1)
@@ -98,7 +101,7 @@ def run(args) -> int:
             row["accepted"] = False
             row["refusal"] = str(exc)
         row["restitution"] = _impact_restitution(dt)
-        g = _gas(dt, threads=args.threads)
+        g = gas_engine(dt, threads=args.threads)
         e0 = g.total_kinetic_energy() + g.potential_energy()
         nsteps = int(round(0.05 / dt))
         g.run(nsteps)
@@ -134,7 +137,7 @@ def run(args) -> int:
         f"floor overlap {r['max_floor_overlap_m'] * 1e6:.3f} um = {r['floor_overlap_over_A']:.2f} A, NaN {r['nan']}")
     # 4. a long undamped run: energy drift
     dt = 0.2 * ts.rayleigh_s
-    g = _gas(dt, threads=args.threads)
+    g = gas_engine(dt, threads=args.threads)
     e0 = g.total_kinetic_energy() + g.potential_energy()
     drifts = []
     t0 = time.perf_counter()
