@@ -187,8 +187,8 @@ def test_dem_model_reports_progress_while_a_scene_computes(tmp_path):
 
     lines = []
 
-    def fake_run(scene, threads=None, progress=None):
-        progress.settle(0.15, 0.3)
+    def fake_run(scene, threads=None, progress=None, settle_progress=None):
+        settle_progress(0.15, 0.3)
         for t, err in ((0.1, 0.08), (0.2, 0.04)):  # two chunks: the error halves
             progress(SimpleNamespace(t=t), SimpleNamespace(counted=100, relative_error=err, rate_per_s=5000.0,
                                                            window_s=t))

@@ -36,7 +36,8 @@ def _results(paths: list[str], threads: int | None, recompute: bool, quiet: bool
         if res is None:
             emit = (lambda s: None) if quiet else (lambda s: print(f"  {s}", file=sys.stderr))
             emit(f"{path}: not in the result cache, simulating")
-            r = run_scene(scene, threads=threads, progress=SceneProgressLine(scene, emit))
+            line = SceneProgressLine(scene, emit)
+            r = run_scene(scene, threads=threads, progress=line, settle_progress=line.settle)
             res = result_dict(r)
             store_result(scene, res)
         out.append((path, scene, res))

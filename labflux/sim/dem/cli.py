@@ -38,7 +38,6 @@ def _main(args) -> int:
         if not args.quiet and not args.json:
             print(f"  settling the bed (hole closed): {t_s:.3f} of {settle_s:.3f} s", file=sys.stderr)
 
-    progress.settle = settle
     out = Path(args.out) if args.out else None
     if out is not None:
         try:
@@ -48,7 +47,8 @@ def _main(args) -> int:
     elif scene.observe.snapshots_every_s > 0:
         print(f"note: {args.scene} asks for snapshots; only their count is kept unless --out DIR is given",
               file=sys.stderr)
-    res = run_scene(scene, threads=args.threads, progress=progress, use_cache=not args.no_cache, snapshot_dir=out)
+    res = run_scene(scene, threads=args.threads, progress=progress, use_cache=not args.no_cache, snapshot_dir=out,
+                    settle_progress=settle)
     d = result_dict(res)
     stored = store_result(scene, d)  # `bench dem beverloo` and the DEM flux model reuse it
     if out is not None:

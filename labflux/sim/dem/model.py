@@ -206,7 +206,8 @@ class DemFluxModel:
             res = self._run(scene, threads=self.params.threads)
         else:
             self.on_progress(f"DEM: simulating {scene.name} ({scene.fill.count or '?'} grains; cached once done)")
-            res = self._run(scene, threads=self.params.threads, progress=SceneProgressLine(scene, self.on_progress))
+            line = SceneProgressLine(scene, self.on_progress)
+            res = self._run(scene, threads=self.params.threads, progress=line, settle_progress=line.settle)
             self.on_progress("")
         d = _runner.result_dict(res) if hasattr(res, "to_dict") else dict(res)
         _runner.store_result(scene, d, self.cache)

@@ -192,8 +192,11 @@ class SceneResult:
 
 def run_scene(scene: Scene, threads: int | None = None, progress=None, use_cache: bool = True, dt_s: float | None = None,
               vibration_frame: str | None = None, keep_engine: bool = False,
-              snapshot_dir: str | os.PathLike | None = None) -> SceneResult:
+              snapshot_dir: str | os.PathLike | None = None, settle_progress=None) -> SceneResult:
     """Fill, settle (cached), open the hole, drive, count until the stopping rule is met.
+
+    ``progress(engine, estimate)`` is called after each ~0.1 s chunk of flow,
+    ``settle_progress(t_s, settle_s)`` during a settle that is not cached.
 
     With ``snapshot_dir`` and ``[observe] snapshots_every_s``, each snapshot is written there as
     it is taken (``write_snapshot``), so a run cut short keeps the ones before the cut."""
@@ -202,7 +205,7 @@ def run_scene(scene: Scene, threads: int | None = None, progress=None, use_cache
     # the settle runs undriven at the scene's base step (shared by all drives of a scene);
     # the flow at dt, a whole fraction of the drive period
     settled, settle_wall, settle_psteps = settled_engine(scene, threads, dt_s if dt_s is not None else scene.base_dt(), use_cache,
-                                                         progress=getattr(progress, "settle", None))
+                                                         progress=settle_progress)
     t_flow0 = time.perf_counter()
     d = scene.d_m
     lx, ly = settled.lx, settled.ly
