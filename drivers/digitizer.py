@@ -15,10 +15,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers.errors import DriverError, LinkTimeout
-from drivers.scpi import ScpiInstrument, ScpiParseError, parse_block_header, parse_nrf
-from drivers.sinefit import HarmonicFit, fit_harmonics
-from drivers.transport import Transport
+from labflux.drivers.errors import DriverError, LinkTimeout
+from labflux.drivers.scpi import ScpiInstrument, ScpiParseError, parse_block_header, parse_nrf
+from labflux.drivers.sinefit import HarmonicFit, fit_harmonics
+from labflux.drivers.transport import Transport
 from labflux.hal import VibrationReading
 
 

@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import time
 
-from drivers.errors import DriverError, UnsafeCommand
-from drivers.scpi import ScpiInstrument
-from drivers.transport import Transport
+from labflux.drivers.errors import DriverError, UnsafeCommand
+from labflux.drivers.scpi import ScpiInstrument
+from labflux.drivers.transport import Transport
 
 
 class ScpiGenerator(ScpiInstrument):
@@ -41,7 +41,7 @@ class ScpiGenerator(ScpiInstrument):
     def read_output(self) -> bool:
         reply = self.query(self._outp("?")).strip()
         if reply not in ("0", "1", "ON", "OFF"):
-            from drivers.scpi import ScpiParseError
+            from labflux.drivers.scpi import ScpiParseError
 
             raise ScpiParseError(f"OUTP? reply {reply!r}")
         self._output = reply in ("1", "ON")

@@ -17,7 +17,7 @@ from typing import Iterator
 
 import numpy as np
 
-from drivers.errors import (
+from labflux.drivers.errors import (
     BalanceBusy,
     BalanceWeightError,
     DriverError,
@@ -31,7 +31,7 @@ from drivers.errors import (
     ProtocolError,
     WrongInstrument,
 )
-from drivers.transport import Transport
+from labflux.drivers.transport import Transport
 from labflux.hal import MassBlock, MassReading
 
 #: Units a balance may report, in kg.

@@ -8,8 +8,8 @@ import math
 import re
 from dataclasses import dataclass
 
-from drivers.errors import DriverError, LinkGarbage, ProtocolError, ScpiError, WrongInstrument
-from drivers.transport import Transport
+from labflux.drivers.errors import DriverError, LinkGarbage, ProtocolError, ScpiError, WrongInstrument
+from labflux.drivers.transport import Transport
 
 _NRF = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$")
 

@@ -17,7 +17,7 @@ from typing import TextIO
 
 import serial
 
-from drivers.errors import LinkDropped, LinkGarbage, LinkTimeout
+from labflux.drivers.errors import LinkDropped, LinkGarbage, LinkTimeout
 
 _EOLS = {"CRLF": "\r\n", "CR": "\r", "LF": "\n"}
 _PARITIES = {"N": serial.PARITY_NONE, "E": serial.PARITY_EVEN, "O": serial.PARITY_ODD,

@@ -10,7 +10,9 @@ import tempfile
 import time
 from pathlib import Path
 
-PROTOCOLS = Path(__file__).resolve().parent.parent / "protocols"
+from labflux.shipped import protocols_dir
+
+PROTOCOLS = protocols_dir()
 
 
 def register(bench_sub) -> None:

@@ -26,7 +26,7 @@ def gamma_loop(args) -> int:
     from labflux.hal import SettleCriteria
     from labflux.sim.clock import VirtualClock
     from labflux.sim.config import SimRigConfig
-    from labflux.sim.flux_model import ContinuumFluxModel
+    from labflux.flux_model import ContinuumFluxModel
     from labflux.sim.plant import ShakerPlant, SimDriveOutput, SimVibrationSensors
     from labflux.sim.world import SimWorld
 
@@ -66,7 +66,7 @@ def link(args) -> int:
     import tempfile
     from pathlib import Path
 
-    from drivers.emulators.rig import EmulatedRig
+    from labflux.drivers.emulators.rig import EmulatedRig
     from labflux.hardware import build_hardware_rig
 
     with EmulatedRig(time_scale=1.0) as emu:

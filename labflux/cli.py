@@ -17,6 +17,7 @@ from labflux.errors import LabfluxError, UserError
 #: Modules that add subcommands, in the order ``labflux --help`` lists them.
 SUBCOMMAND_MODULES = [
     "labflux.protocol.cli",  # run
+    "labflux.protocol.shipped_cli",  # protocols
     "labflux.analysis.cli",  # analyze
     "labflux.hardware_cli",  # emulate, instrument
     "labflux.bench",  # bench

@@ -16,9 +16,9 @@ Practice from ``reference/instruments.md``:
 - ``stop`` ramps down to the minimum before the output goes off; any fault or exception
   inside the loop switches the output off at once.
 
-The loop needs a ``DriveOutput`` (``drivers.generator.ScpiGenerator`` on hardware,
+The loop needs a ``DriveOutput`` (``labflux.drivers.generator.ScpiGenerator`` on hardware,
 ``labflux.sim.plant.SimDriveOutput`` on the simulated rig) and ``VibrationSensors``
-(``drivers.digitizer.DigitizerAccelerometers`` or ``labflux.sim.plant.SimVibrationSensors``).
+(``labflux.drivers.digitizer.DigitizerAccelerometers`` or ``labflux.sim.plant.SimVibrationSensors``).
 """
 
 from __future__ import annotations

@@ -71,7 +71,7 @@ class SerialFields(_Model):
     timeout_s: float = Field(1.0, gt=0, le=60)
 
     def settings(self):
-        from drivers.transport import SerialSettings
+        from labflux.drivers.transport import SerialSettings
 
         return SerialSettings(self.baudrate, self.bytesize, self.parity, self.stopbits, self.xonxoff, self.rtscts,
                               self.line_end)
@@ -176,7 +176,7 @@ class EmulatorOperator:
         self.transport = transport
 
     def perform(self, step) -> None:
-        from drivers.errors import ProtocolError
+        from labflux.drivers.errors import ProtocolError
 
         reply = self.transport.query(json.dumps(_step_dict(step)), timeout_s=max(self.transport.timeout_s, 5.0))
         if reply.strip() != "OK":
@@ -206,12 +206,12 @@ def build_hardware_rig(config: HardwareRigConfig | str | Path) -> Rig:
     """
     if not isinstance(config, HardwareRigConfig):
         config = load_hardware_config(config)
-    from drivers.clock import MonotonicClock
-    from drivers.digitizer import DigitizerAccelerometers, ScpiDigitizer, SensorCalibration
-    from drivers.errors import DriverError
-    from drivers.generator import ScpiGenerator
-    from drivers.mtsics import MtSicsBalance
-    from drivers.transport import Transport
+    from labflux.drivers.clock import MonotonicClock
+    from labflux.drivers.digitizer import DigitizerAccelerometers, ScpiDigitizer, SensorCalibration
+    from labflux.drivers.errors import DriverError
+    from labflux.drivers.generator import ScpiGenerator
+    from labflux.drivers.mtsics import MtSicsBalance
+    from labflux.drivers.transport import Transport
     from labflux.control import GammaLoop
 
     clock = MonotonicClock(config.clock.time_scale)

@@ -66,8 +66,8 @@ def _serial_args(p: argparse.ArgumentParser, timeout: float = 1.0) -> None:
 
 
 def _open(args):
-    from drivers.errors import DriverError
-    from drivers.transport import SerialSettings, Transport
+    from labflux.drivers.errors import DriverError
+    from labflux.drivers.transport import SerialSettings, Transport
 
     if not (math.isfinite(args.timeout_s) and 0 < args.timeout_s <= 60):
         raise UserError(f"--timeout-s must be in (0, 60] s (got {args.timeout_s:g})")
@@ -84,7 +84,7 @@ def _first_line(exc) -> str:
 
 
 def _as_user_error(port: str, exc) -> UserError:
-    from drivers import errors as E
+    from labflux.drivers import errors as E
 
     msg = _first_line(exc).replace(f"{port}: ", "")
 
@@ -102,8 +102,8 @@ def _as_user_error(port: str, exc) -> UserError:
 
 
 def _balance(args):
-    from drivers.errors import DriverError, LinkTimeout
-    from drivers.mtsics import MtSicsBalance
+    from labflux.drivers.errors import DriverError, LinkTimeout
+    from labflux.drivers.mtsics import MtSicsBalance
 
     transport = _open(args)
     bal = MtSicsBalance(transport, stable_timeout_s=max(args.timeout_s, 5.0))
@@ -123,8 +123,8 @@ def _balance(args):
 
 def _scpi_identity(transport) -> str | None:
     """What an instrument that ignored MT-SICS says to ``*IDN?`` (None if nothing)."""
-    from drivers.errors import DriverError
-    from drivers.scpi import parse_idn
+    from labflux.drivers.errors import DriverError
+    from labflux.drivers.scpi import parse_idn
 
     try:
         transport.discard_input()
@@ -136,7 +136,7 @@ def _scpi_identity(transport) -> str | None:
 
 
 def balance_read_command(args) -> int:
-    from drivers.errors import DriverError
+    from labflux.drivers.errors import DriverError
 
     transport, bal = _balance(args)
     try:
@@ -160,7 +160,7 @@ def _decimals(bal, w) -> int:
 
 
 def balance_tare_command(args) -> int:
-    from drivers.errors import DriverError
+    from labflux.drivers.errors import DriverError
 
     transport, bal = _balance(args)
     try:
@@ -178,8 +178,8 @@ def balance_tare_command(args) -> int:
 
 
 def shaker_off_command(args) -> int:
-    from drivers.errors import DriverError
-    from drivers.generator import ScpiGenerator
+    from labflux.drivers.errors import DriverError
+    from labflux.drivers.generator import ScpiGenerator
 
     transport = _open(args)
     try:
@@ -207,9 +207,9 @@ def shaker_off_command(args) -> int:
 
 def probe_command(args) -> int:
     """MT-SICS first (I2/I4), then SCPI (*IDN?). Harmless to either kind of instrument."""
-    from drivers import errors as E
-    from drivers.mtsics import parse_quoted
-    from drivers.scpi import parse_idn
+    from labflux.drivers import errors as E
+    from labflux.drivers.mtsics import parse_quoted
+    from labflux.drivers.scpi import parse_idn
 
     transport = _open(args)
     try:
@@ -246,7 +246,7 @@ def emulate_command(args) -> int:
     import threading
     from pathlib import Path
 
-    from drivers.emulators.rig import EmulatedRig
+    from labflux.drivers.emulators.rig import EmulatedRig
 
     if not (math.isfinite(args.time_scale) and 0 < args.time_scale <= 1000):
         raise UserError(f"--time-scale must be in (0, 1000] (got {args.time_scale:g})")
@@ -270,7 +270,7 @@ def emulate_command(args) -> int:
         print(f"  generator  SCPI on socket    {u['generator']}")
         print(f"  digitizer  SCPI on socket    {u['digitizer']}")
         print(f"  operator   steps on socket   {u['operator']}")
-        print(f"Rig file: {out}\nTry: labflux run protocols/quickstart.toml --backend hardware --rig {out}")
+        print(f"Rig file: {out}\nTry: labflux run quickstart --backend hardware --rig {out}")
         print("Serving until Ctrl-C.", flush=True)
         while not stop.wait(0.5):
             pass

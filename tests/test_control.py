@@ -10,7 +10,7 @@ from labflux.errors import EnvelopeError, ShakerFault
 from labflux.hal import SettleCriteria
 from labflux.sim.clock import VirtualClock
 from labflux.sim.config import SimRigConfig
-from labflux.sim.flux_model import ContinuumFluxModel
+from labflux.flux_model import ContinuumFluxModel
 from labflux.sim.plant import ShakerPlant, SimDriveOutput, SimVibrationSensors
 from labflux.sim.world import SimWorld
 

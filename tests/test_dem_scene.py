@@ -112,7 +112,7 @@ def test_cli_bad_scene_one_line_exit_2(tmp_path):
 
 def test_dem_flux_model_builds_a_stable_scene_and_caches_by_hash(tmp_path):
     from labflux.sim.dem.model import DemFluxModel, scene_for_state
-    from labflux.sim.flux_model import FlowState
+    from labflux.flux_model import FlowState
 
     calls = []
 
@@ -141,7 +141,7 @@ def test_dem_flux_model_builds_a_stable_scene_and_caches_by_hash(tmp_path):
 
 def test_high_frequency_scenes_are_stiffer():
     from labflux.sim.dem.model import scene_for_state
-    from labflux.sim.flux_model import FlowState
+    from labflux.flux_model import FlowState
 
     low = scene_for_state(FlowState(6.4e-3, 0.91e-3, 1500.0, 20.0, 4.0, 30))
     high = scene_for_state(FlowState(6.4e-3, 0.91e-3, 1500.0, 400.0, 1.25, 30))
@@ -183,7 +183,7 @@ def test_dem_model_reports_progress_while_a_scene_computes(tmp_path):
     from types import SimpleNamespace
 
     from labflux.sim.dem.model import DemFluxModel, SceneProgressLine, scene_for_state
-    from labflux.sim.flux_model import FlowState
+    from labflux.flux_model import FlowState
 
     lines = []
 
@@ -311,7 +311,7 @@ def test_a_run_folder_records_the_dem_scenes_it_used(tmp_path):
 
     from labflux.protocol.cli import _record_dem_scenes
     from labflux.sim.dem.model import DemFluxModel
-    from labflux.sim.flux_model import FlowState
+    from labflux.flux_model import FlowState
     from labflux.store import RunStore
 
     def fake_run(scene, threads=None):

@@ -5,12 +5,12 @@ transport, into each driver. The driver only ever returns a reading or raises it
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from drivers.digitizer import ScpiDigitizer
-from drivers.emulators.base import Device, Faults, TcpServer
-from drivers.errors import DriverError
-from drivers.generator import ScpiGenerator
-from drivers.mtsics import MtSicsBalance
-from drivers.transport import Transport
+from labflux.drivers.digitizer import ScpiDigitizer
+from labflux.drivers.emulators.base import Device, Faults, TcpServer
+from labflux.drivers.errors import DriverError
+from labflux.drivers.generator import ScpiGenerator
+from labflux.drivers.mtsics import MtSicsBalance
+from labflux.drivers.transport import Transport
 
 pytestmark = pytest.mark.timeout(60)
 

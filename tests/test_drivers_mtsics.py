@@ -5,11 +5,11 @@ import time
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from drivers import errors as E
-from drivers.emulators.base import PtyServer, TcpServer
-from drivers.emulators.mtsics import MtSicsEmulator
-from drivers.mtsics import MtSicsBalance, parse_ack, parse_capacity_kg, parse_quoted, parse_weight
-from drivers.transport import SerialSettings, Transport
+from labflux.drivers import errors as E
+from labflux.drivers.emulators.base import PtyServer, TcpServer
+from labflux.drivers.emulators.mtsics import MtSicsEmulator
+from labflux.drivers.mtsics import MtSicsBalance, parse_ack, parse_capacity_kg, parse_quoted, parse_weight
+from labflux.drivers.transport import SerialSettings, Transport
 from labflux.errors import BalanceOverload, BalanceUnderload
 
 pytestmark = pytest.mark.timeout(10)

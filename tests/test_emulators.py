@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from drivers.emulators.digitizer import DigitizerEmulator
-from drivers.emulators.generator import GeneratorEmulator
-from drivers.emulators.mtsics import MtSicsEmulator
-from drivers.emulators.rig import EmulatedRig
+from labflux.drivers.emulators.digitizer import DigitizerEmulator
+from labflux.drivers.emulators.generator import GeneratorEmulator
+from labflux.drivers.emulators.mtsics import MtSicsEmulator
+from labflux.drivers.emulators.rig import EmulatedRig
 
 pytestmark = pytest.mark.timeout(20)
 

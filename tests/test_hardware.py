@@ -8,7 +8,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from drivers.emulators.rig import EmulatedRig
+from labflux.drivers.emulators.rig import EmulatedRig
 from labflux.cli import main
 from labflux.errors import UserError
 from labflux.hardware import build_hardware_rig, load_hardware_config

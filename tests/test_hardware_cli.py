@@ -9,9 +9,9 @@ from pathlib import Path
 
 import pytest
 
-from drivers.emulators.base import PtyServer, TcpServer
-from drivers.emulators.generator import GeneratorEmulator
-from drivers.emulators.mtsics import MtSicsEmulator
+from labflux.drivers.emulators.base import PtyServer, TcpServer
+from labflux.drivers.emulators.generator import GeneratorEmulator
+from labflux.drivers.emulators.mtsics import MtSicsEmulator
 from labflux.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -94,8 +94,8 @@ def test_probe_says_what_answers(capsys, balance, generator):
 
 def test_shaker_off_ramps_a_live_output_down(capsys, generator):
     emu, url = generator
-    from drivers.generator import ScpiGenerator
-    from drivers.transport import Transport
+    from labflux.drivers.generator import ScpiGenerator
+    from labflux.drivers.transport import Transport
 
     with Transport(url, timeout_s=0.3) as t:
         g = ScpiGenerator(t, channel=1)

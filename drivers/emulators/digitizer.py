@@ -15,7 +15,7 @@ from typing import Callable
 
 import numpy as np
 
-from drivers.emulators.scpi import ScpiDevice
+from labflux.drivers.emulators.scpi import ScpiDevice
 
 
 def sine_source(gamma=(1.0, 1.0), frequency_hz=50.0, phase_deg=(0.0, 0.0), second_harmonic=0.01):

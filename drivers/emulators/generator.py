@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from typing import Callable
 
-from drivers.emulators.scpi import ScpiDevice
+from labflux.drivers.emulators.scpi import ScpiDevice
 
 
 @dataclass(frozen=True)

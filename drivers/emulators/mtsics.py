@@ -16,7 +16,7 @@ from typing import Callable
 
 import numpy as np
 
-from drivers.emulators.base import Device, Faults
+from labflux.drivers.emulators.base import Device, Faults
 
 
 class MtSicsEmulator(Device):

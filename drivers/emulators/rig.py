@@ -15,11 +15,11 @@ import json
 import threading
 from pathlib import Path
 
-from drivers.clock import MonotonicClock
-from drivers.emulators.base import Device, Faults, PtyServer, TcpServer
-from drivers.emulators.digitizer import DigitizerEmulator
-from drivers.emulators.generator import GeneratorEmulator
-from drivers.emulators.mtsics import MtSicsEmulator
+from labflux.drivers.clock import MonotonicClock
+from labflux.drivers.emulators.base import Device, Faults, PtyServer, TcpServer
+from labflux.drivers.emulators.digitizer import DigitizerEmulator
+from labflux.drivers.emulators.generator import GeneratorEmulator
+from labflux.drivers.emulators.mtsics import MtSicsEmulator
 
 
 class OperatorService(Device):

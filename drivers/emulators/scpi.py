@@ -7,7 +7,7 @@ from __future__ import annotations
 import re
 from typing import Callable
 
-from drivers.emulators.base import Device, Faults
+from labflux.drivers.emulators.base import Device, Faults
 
 _NUM = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$")
 

@@ -18,7 +18,7 @@ def register(sub) -> None:
         description="Plan a protocol, check it against the rig's envelope and inventory, and run it: "
         "m(t) for every repeat, a summary with Φ and its error bar per point.",
     )
-    p.add_argument("protocol", metavar="PROTOCOL", help="protocol TOML file, e.g. protocols/quickstart.toml")
+    p.add_argument("protocol", metavar="PROTOCOL", help="protocol TOML file, or a shipped protocol by name (labflux protocols list), e.g. quickstart")
     p.add_argument("--backend", choices=["sim", "hardware"], default="sim", help="simulated rig (default) or instruments")
     p.add_argument("--rig", metavar="RIG.toml", help="rig file (required for hardware; optional sim parameters)")
     p.add_argument("--out", metavar="DIR", default="runs", help="where run folders are created (default: runs)")
@@ -157,7 +157,7 @@ def run_command(args) -> int:
 
     from labflux.protocol.plan import make_plan
     from labflux.protocol.spec import load_protocol
-    from labflux.sim.flux_model import ContinuumFluxModel
+    from labflux.flux_model import ContinuumFluxModel
 
     console = Console(stderr=False)
     _check_args(args)

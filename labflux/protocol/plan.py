@@ -23,7 +23,7 @@ from labflux.protocol.spec import (
     _values,
 )
 from labflux.rigspec import RigSpec
-from labflux.sim.flux_model import ContinuumFluxModel, FlowState, FluxModel
+from labflux.flux_model import ContinuumFluxModel, FlowState, FluxModel
 
 #: Lab-time estimates of what the runner does besides acquiring [s].
 SETTLE_NEW_SETPOINT_S = 3.0

@@ -32,6 +32,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, model_validator
 
 from labflux import physics
+from labflux.shipped import resolve_protocol
 from labflux.tomlfile import load_model
 
 
@@ -165,8 +166,9 @@ class ProtocolSpec(_Model):
         return ProtocolSpec.model_validate(data)
 
 
-def load_protocol(path: str | Path) -> ProtocolSpec:
-    return load_model(Path(path), ProtocolSpec, what="protocol file")
+def load_protocol(path_or_name: str | Path) -> ProtocolSpec:
+    """A protocol file, or a shipped protocol by name (``quickstart``)."""
+    return load_model(resolve_protocol(path_or_name), ProtocolSpec, what="protocol file")
 
 
 __all__ = ["ProtocolSpec", "Setup", "Sweep", "SettleSpec", "Span", "load_protocol", "_values"]

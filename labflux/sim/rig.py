@@ -8,7 +8,7 @@ from labflux.hal import Rig
 from labflux.sim.clock import VirtualClock
 from labflux.sim.config import SimRigConfig
 from labflux.sim.devices import SimAccelerometers, SimBalance, SimOperator, SimShaker
-from labflux.sim.flux_model import ContinuumFluxModel, FluxModel
+from labflux.flux_model import ContinuumFluxModel, FluxModel
 from labflux.sim.world import SimWorld
 
 

@@ -19,7 +19,7 @@ import numpy as np
 from labflux import physics
 from labflux.sim.clock import VirtualClock
 from labflux.sim.config import SimRigConfig
-from labflux.sim.flux_model import FlowState, FluxModel
+from labflux.flux_model import FlowState, FluxModel
 
 
 @dataclass

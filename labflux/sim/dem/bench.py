@@ -5,7 +5,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-SCENES = Path(__file__).resolve().parents[3] / "protocols" / "scenes"
+from labflux.shipped import scenes_dir
+
+SCENES = scenes_dir()
 
 
 def register(bench_sub) -> None:

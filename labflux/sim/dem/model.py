@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from labflux import physics
-from labflux.sim.flux_model import FlowState
+from labflux.flux_model import FlowState
 
 
 @dataclass(frozen=True)

@@ -1,9 +1,10 @@
-"""Flux models for the simulated rig: the mean flux of a bed in a given state.
+"""Flux models: the mean flux of a bed in a given state, a role every layer may use.
 
 A model answers one question, the mean flux Φ [kg/s] through the hole for a setup, a drive
-and a bed depth; the SimWorld adds the noise (grain counting, repeat scatter). The continuum
-model is the paper's laws (``labflux.physics``); the DEM model (``labflux.sim.dem``) plugs in
-behind the same protocol.
+and a bed depth. The planner asks it to follow the inventory and estimate the lab time (on
+any backend); the simulated rig's SimWorld asks it for the flow and adds the noise (grain
+counting, repeat scatter). The continuum model is the paper's laws (``labflux.physics``);
+the DEM model (``labflux.sim.dem``) plugs in behind the same protocol.
 """
 
 from __future__ import annotations
