@@ -47,12 +47,26 @@ class ScpiGenerator(ScpiInstrument):
         self._output = reply in ("1", "ON")
         return self._output
 
+    def read_vpp(self) -> float:
+        """The amplitude the generator is set to now [Vpp] (``VOLT?``)."""
+        self.vpp = self.query_number(self._src("VOLT?"))
+        return self.vpp
+
+    def ramp_off_if_on(self) -> float | None:
+        """If the output is on, ramp it down from the amplitude it is at and switch it off.
+
+        Returns that amplitude [Vpp], or None when the output was already off.
+        """
+        if not self.read_output():
+            return None
+        vpp = self.read_vpp()
+        self.ramp_off()
+        return vpp
+
     def prepare(self, frequency_hz: float, range_vpp: float) -> None:
         """Output off (ramped down if it was on), sine, high-Z, Vpp, no offset, the range
         fixed for amplitudes up to ``range_vpp``, amplitude at its minimum."""
-        if self.read_output():
-            self.vpp = self.query_number(self._src("VOLT?"))
-            self.ramp_off()
+        self.ramp_off_if_on()
         self.write("*CLS")
         self.write(self._outp(":LOAD INF"))
         self.write(self._src("FUNC SIN"))

@@ -73,7 +73,7 @@ def estimator(args) -> int:
 
     from labflux import physics
     from labflux.analysis.flux import cramer_rao_flux_stderr_kg_s, fit_slope
-    from labflux.protocol.plan import OperatorStep, SetupSI
+    from labflux.hal import OperatorStep, SetupSI
     from labflux.sim.config import SimRigConfig
     from labflux.sim.rig import build_sim_rig
 

@@ -66,8 +66,8 @@ def link(args) -> int:
     import tempfile
     from pathlib import Path
 
-    from labflux.drivers.emulators.rig import EmulatedRig
-    from labflux.hardware import build_hardware_rig
+    from labflux.sim.emulated_rig import EmulatedRig
+    from labflux.backends.hardware import build_hardware_rig
 
     with EmulatedRig(time_scale=1.0) as emu:
         rig = build_hardware_rig(emu.write_rig(Path(tempfile.mkdtemp()) / "rig.toml"))

@@ -1,4 +1,5 @@
-"""The roles the planner and runner know: Balance, Shaker, Accelerometers, Clock, Rig.
+"""The roles the planner and runner know: Balance, Shaker, Accelerometers, Clock, Operator,
+Rig, and the operator steps a plan hands to the Operator.
 
 Nothing above this module imports a driver or the simulator. Readings are frozen
 dataclasses in SI units; times are seconds on the rig's own clock (virtual on the simulated
@@ -7,8 +8,8 @@ rig, monotonic on hardware).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Any, Iterator, Protocol, runtime_checkable
+from dataclasses import asdict, dataclass, field
+from typing import Iterator, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -73,6 +74,63 @@ class SettleReport:
     gamma_b: float
 
 
+@dataclass(frozen=True)
+class SetupSI:
+    """A setup (hole plate and grains) in SI units, as the rig and the data files see it."""
+
+    index: int
+    name: str
+    hole_diameter_m: float
+    grain_diameter_m: float
+    bulk_density_kg_m3: float
+    particle_density_kg_m3: float
+
+
+#: What an operator step can be: the first setup, a change of plate or grains, a refill of the
+#: vessel, emptying the collector.
+OPERATOR_STEP_KINDS = ("prepare", "change_setup", "refill", "empty_collector")
+
+
+@dataclass(frozen=True)
+class OperatorStep:
+    """Something a person does with the shaker off (done at once by a simulated rig).
+
+    ``setup`` is the setup fitted after the step; ``fill_to_layers`` (when set) is the bed
+    depth to fill the vessel to; ``empty_collector`` says the collector is emptied too.
+    """
+
+    kind: str  #: one of ``OPERATOR_STEP_KINDS``
+    message: str
+    setup: SetupSI
+    fill_to_layers: float | None = None
+    empty_collector: bool = False
+
+    def __post_init__(self):
+        if self.kind not in OPERATOR_STEP_KINDS:
+            raise ValueError(f"operator step kind {self.kind!r} is not one of {OPERATOR_STEP_KINDS}")
+
+    @property
+    def fits_setup(self) -> bool:
+        """Whether the step fits a (new) hole plate or grains."""
+        return self.kind in ("prepare", "change_setup")
+
+    @property
+    def empties_collector(self) -> bool:
+        return self.kind == "empty_collector" or self.empty_collector
+
+    def to_dict(self) -> dict:
+        """JSON-ready (the emulated rig receives steps over a socket)."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "OperatorStep":
+        """From ``to_dict``'s form; a setup's ``index`` and ``name`` and the ``message`` may be
+        left out (they are for people, not for what the step does)."""
+        fields = {"message": "", **data}
+        fields["setup"] = SetupSI(**{"index": 0, "name": "", **fields["setup"]})
+        return cls(**fields)
+
+
 @runtime_checkable
 class Clock(Protocol):
     def now(self) -> float:
@@ -125,7 +183,11 @@ class Shaker(Protocol):
 
 @runtime_checkable
 class Operator(Protocol):
-    def perform(self, step: Any) -> None:
+    #: how the run's progress names who does the steps ("operator", or "operator (done by
+    #: the simulated rig)")
+    label: str
+
+    def perform(self, step: OperatorStep) -> None:
         """Carry out an operator step (refill, empty the collector, change plate or grains).
 
         On hardware: a prompt that waits for the person. On the simulated rig: done at once.

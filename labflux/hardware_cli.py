@@ -185,14 +185,15 @@ def shaker_off_command(args) -> int:
     try:
         gen = ScpiGenerator(transport, channel=args.channel or None)
         ident = gen.identify()
-        if gen.read_output():
-            gen.vpp = gen.query_number(gen._src("VOLT?"))
-            gen.min_vpp = min(gen.min_vpp, gen.vpp)
-            gen.ramp_off()
-            print(f"output ramped down from {gen.vpp:.3g} Vpp and switched off [{ident.model}]")
-        else:
+        was_vpp = gen.ramp_off_if_on()
+        if was_vpp is None:
             gen.output(False)
-            print(f"output was already off; sent OUTP OFF again [{ident.model}]")
+        if gen.read_output():  # said only once the generator answers that it is off
+            raise UserError(f"{args.port}: the generator still reports its output on; switch the amplifier off")
+        if was_vpp is not None:
+            print(f"output ramped down from {was_vpp:.3g} Vpp and switched off (confirmed) [{ident.model}]")
+        else:
+            print(f"output was already off; sent OUTP OFF again (confirmed) [{ident.model}]")
     except DriverError as exc:
         try:
             transport.write_line(f"OUTP{args.channel or ''} OFF")
@@ -246,7 +247,7 @@ def emulate_command(args) -> int:
     import threading
     from pathlib import Path
 
-    from labflux.drivers.emulators.rig import EmulatedRig
+    from labflux.sim.emulated_rig import EmulatedRig
 
     if not (math.isfinite(args.time_scale) and 0 < args.time_scale <= 1000):
         raise UserError(f"--time-scale must be in (0, 1000] (got {args.time_scale:g})")

@@ -9,7 +9,7 @@ from hypothesis import given, settings, strategies as st
 from labflux.drivers.emulators.digitizer import DigitizerEmulator
 from labflux.drivers.emulators.generator import GeneratorEmulator
 from labflux.drivers.emulators.mtsics import MtSicsEmulator
-from labflux.drivers.emulators.rig import EmulatedRig
+from labflux.sim.emulated_rig import EmulatedRig
 
 pytestmark = pytest.mark.timeout(20)
 

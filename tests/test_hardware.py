@@ -8,10 +8,10 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from labflux.drivers.emulators.rig import EmulatedRig
+from labflux.sim.emulated_rig import EmulatedRig
 from labflux.cli import main
 from labflux.errors import UserError
-from labflux.hardware import build_hardware_rig, load_hardware_config
+from labflux.backends.hardware import build_hardware_rig, load_hardware_config
 
 ROOT = Path(__file__).resolve().parents[1]
 QUICKSTART = str(ROOT / "protocols" / "quickstart.toml")

@@ -121,7 +121,7 @@ def test_emulate_serves_a_rig_file_until_interrupted(tmp_path):
         while not rig.exists() and time.monotonic() < deadline:
             time.sleep(0.1)
         assert rig.exists()
-        from labflux.hardware import load_hardware_config
+        from labflux.backends.hardware_config import load_hardware_config
 
         cfg = load_hardware_config(rig)
         assert cfg.clock.time_scale == 5.0 and cfg.operator.mode == "emulator"

@@ -2,7 +2,7 @@
 
 from labflux.sim.config import SimRigConfig
 from labflux.sim.rig import build_sim_rig
-from labflux.protocol.plan import OperatorStep, SetupSI
+from labflux.hal import OperatorStep, SetupSI
 from labflux.hal import SettleCriteria
 
 

@@ -32,44 +32,14 @@ def register(sub) -> None:
     p.set_defaults(func=run_command)
 
 
+#: How ``labflux run`` names the protocol fields it can override (for messages).
+OVERRIDE_OPTIONS = {"seed": "--seed", "acquisition_s": "--acquisition-s", "repeats": "--repeats"}
+
+
 def _check_args(args) -> None:
-    if args.speed is not None and not (math.isfinite(args.speed) and args.speed > 0):
-        raise UserError(f"--speed must be a positive number (got {args.speed:g})")
-    if args.speed is not None and args.backend != "sim":
-        raise UserError("--speed applies to the simulated rig only")
-    if args.acquisition_s is not None and not (math.isfinite(args.acquisition_s) and 0 < args.acquisition_s <= 3600):
-        raise UserError(f"--acquisition-s must be in (0, 3600] s (got {args.acquisition_s:g})")
-    if args.repeats is not None and not 1 <= args.repeats <= 100:
-        raise UserError(f"--repeats must be between 1 and 100 (got {args.repeats})")
-    if args.seed is not None and args.seed < 0:
-        raise UserError(f"--seed must be ≥ 0 (got {args.seed})")
-    if args.backend == "hardware" and not args.rig:
-        raise UserError("--backend hardware needs --rig RIG.toml (the ports and limits of your instruments)")
+    """What no backend or protocol can check: combinations of options."""
     if args.dry_run and args.resume:
         raise UserError("--dry-run and --resume cannot be combined")
-
-
-def _load_rig_config(args):
-    """The rig's spec for planning (no port is opened)."""
-    if args.backend == "sim":
-        from labflux.sim.rig import load_sim_config
-
-        return load_sim_config(args.rig)
-    try:
-        from labflux.hardware import load_hardware_config
-    except ImportError:
-        raise UserError("the hardware backend is not installed in this version of labflux") from None
-    return load_hardware_config(Path(args.rig))
-
-
-def _build_rig(args, config):
-    if args.backend == "sim":
-        from labflux.sim.rig import build_sim_rig
-
-        return build_sim_rig(config, speed=args.speed)
-    from labflux.hardware import build_hardware_rig
-
-    return build_hardware_rig(config)
 
 
 def protocol_digest(protocol) -> str:
@@ -130,64 +100,55 @@ def print_points(rows, console) -> None:
 
 def _headline(run_dir: Path) -> str | None:
     try:
-        from labflux.analysis.headline import headline_text
+        from labflux.analysis.headline import safe_headline_text
     except ImportError:
         return None
-    try:
-        return headline_text(run_dir)
-    except UserError:
-        return None
+    return safe_headline_text(run_dir)
 
 
-def _record_dem_scenes(store, model) -> None:
-    """The DEM scenes a run used, in its manifest and its folder (merged over resumes)."""
-    try:
-        used = model.record_in(store.run_dir)
-        if not used:
-            return
-        before = store.read_manifest().get("dem_scenes", [])
-        merged = {d["scene_hash"]: d for d in before + used}
-        store.update_manifest(dem_scenes=sorted(merged.values(), key=lambda d: d["scene"]))
-    except (OSError, UserError) as exc:  # never hide how the run itself ended
-        print(f"warning: could not record the DEM scenes in {store.run_dir}: {exc}", file=sys.stderr)
+def _resume_protocol(args, store):
+    """The protocol of the run in ``--resume``, with the options it was started with."""
+    from labflux.protocol.spec import load_protocol
+
+    manifest = store.read_manifest()
+    if manifest.get("status") == "complete":
+        raise UserError(f"--resume {args.resume}: this run is already complete")
+    if manifest.get("backend") != args.backend:
+        raise UserError(f"--resume {args.resume}: the run used the {manifest.get('backend')} backend, not {args.backend}")
+    saved = manifest["protocol"]
+    protocol = load_protocol(args.protocol).with_overrides(
+        OVERRIDE_OPTIONS,
+        seed=saved["seed"] if args.seed is None else args.seed,
+        acquisition_s=saved["acquisition_s"] if args.acquisition_s is None else args.acquisition_s,
+        repeats=saved["repeats"] if args.repeats is None else args.repeats,
+    )
+    if protocol_digest(protocol) != manifest.get("protocol_sha256"):
+        raise UserError(
+            f"--resume {args.resume}: {args.protocol} (with these options) is not the protocol this run started with"
+        )
+    return protocol
 
 
 def run_command(args) -> int:
     from rich.console import Console
 
+    from labflux.backends import open_backend
     from labflux.protocol.plan import make_plan
     from labflux.protocol.spec import load_protocol
-    from labflux.flux_model import ContinuumFluxModel
+    from labflux.store import RunStore
 
     console = Console(stderr=False)
     _check_args(args)
     store = None
     if args.resume:
-        from labflux.store import RunStore
-
         store = RunStore.open_existing(Path(args.resume))
-        manifest = store.read_manifest()
-        if manifest.get("status") == "complete":
-            raise UserError(f"--resume {args.resume}: this run is already complete")
-        if manifest.get("backend") != args.backend:
-            raise UserError(f"--resume {args.resume}: the run used the {manifest.get('backend')} backend, not {args.backend}")
-        saved = manifest["protocol"]
-        protocol = load_protocol(args.protocol).with_overrides(
-            seed=saved["seed"] if args.seed is None else args.seed,
-            acquisition_s=saved["acquisition_s"] if args.acquisition_s is None else args.acquisition_s,
-            repeats=saved["repeats"] if args.repeats is None else args.repeats,
-        )
-        if protocol_digest(protocol) != manifest.get("protocol_sha256"):
-            raise UserError(
-                f"--resume {args.resume}: {args.protocol} (with these options) is not the protocol this run started with"
-            )
+        protocol = _resume_protocol(args, store)
     else:
         protocol = load_protocol(args.protocol).with_overrides(
-            seed=args.seed, acquisition_s=args.acquisition_s, repeats=args.repeats
+            OVERRIDE_OPTIONS, seed=args.seed, acquisition_s=args.acquisition_s, repeats=args.repeats
         )
-    config = _load_rig_config(args)
-    continuum = getattr(config, "continuum", None)
-    plan = make_plan(protocol, config, ContinuumFluxModel(continuum) if continuum else None)
+    backend = open_backend(args.backend, rig_path=args.rig, speed=args.speed)
+    plan = make_plan(protocol, backend.spec, backend.planning_flux_model())
 
     if args.dry_run:
         print_plan(plan, console)
@@ -196,37 +157,29 @@ def run_command(args) -> int:
 
     from labflux.protocol.progress import NullProgress, RichProgress
     from labflux.protocol.runner import Runner, new_manifest
-    from labflux.store import RunStore
 
-    rig = _build_rig(args, config)
-    flux_model = getattr(config, "flux_model", "hardware")
+    progress = NullProgress() if args.quiet else RichProgress()
+    rig = backend.build_rig(status=progress.status)
     if store is None:
         store = RunStore.create(Path(args.out), protocol.name,
-                                new_manifest(plan, str(args.protocol), protocol_digest(protocol), rig, flux_model))
+                                new_manifest(plan, str(args.protocol), protocol_digest(protocol), rig,
+                                             backend.flux_model_name))
     console.print(f"Run folder: {store.run_dir}")
-    progress = NullProgress() if args.quiet else RichProgress()
-    model = getattr(rig.state, "flux_model", None)
-    if hasattr(model, "on_progress"):  # the DEM: minutes of wall time per new scene
-        model.on_progress = progress.status
     runner = Runner(plan, rig, store, progress)
     try:
         rows = runner.run(resume=bool(args.resume))
     except KeyboardInterrupt:
-        print(
-            f"Run interrupted: shaker ramped down and off, files closed. Resume with:\n"
-            f"  labflux run {args.protocol} --resume {store.run_dir}",
-            file=sys.stderr,
-        )
+        resume = " ".join(["labflux run", str(args.protocol), *backend.command_options(), "--resume", str(store.run_dir)])
+        print(f"Run interrupted: {runner.shutdown_summary}. Resume with:\n  {resume}", file=sys.stderr)
         raise
     except Exception as exc:
         from labflux.errors import LabfluxError
 
         if isinstance(exc, LabfluxError):
-            print(f"Run stopped: shaker ramped down and off, files closed ({store.run_dir}).", file=sys.stderr)
+            print(f"Run stopped: {runner.shutdown_summary} ({store.run_dir}).", file=sys.stderr)
         raise
     finally:
-        if hasattr(model, "record_in"):
-            _record_dem_scenes(store, model)
+        backend.record_run(rig, store)
     print_points(rows, console)
     headline = _headline(store.run_dir)
     if headline:

@@ -1,7 +1,7 @@
-"""From a protocol to a plan: points, the safety envelope, the bed inventory, the duration.
+"""From a protocol to a plan: points, the safety envelope, the schedule, the duration.
 
-The planner follows the vessel's inventory and the collector's load with the rig's flux
-model and inserts operator steps where an acquisition would take the bed outside its
+The planner follows the vessel's inventory and the collector's load (``inventory``) with a
+flux model and inserts operator steps where an acquisition would take the bed outside its
 allowed depth (20–90 layers by default) or the balance past its capacity. It refuses a point
 outside the envelope, naming it, before anything is driven.
 """
@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 
 from labflux import physics
 from labflux.errors import EnvelopeError, UserError
+from labflux.hal import OperatorStep, SetupSI
+from labflux.protocol.inventory import Inventory
 from labflux.protocol.spec import (
     AmplitudeSweep,
     FrequencyGammaSweep,
@@ -31,20 +33,9 @@ TARE_S = 0.5
 OPERATOR_STEP_S = {"prepare": 600.0, "change_setup": 600.0, "refill": 180.0, "empty_collector": 60.0}
 
 
-@dataclass(frozen=True)
-class SetupSI:
-    """A setup in SI units, as the rig and the data files see it."""
-
-    index: int
-    name: str
-    hole_diameter_m: float
-    grain_diameter_m: float
-    bulk_density_kg_m3: float
-    particle_density_kg_m3: float
-
-    @classmethod
-    def from_spec(cls, index: int, s: Setup) -> "SetupSI":
-        return cls(index, s.name, s.hole_diameter_m, s.grain_diameter_m, s.bulk_density_kg_m3, s.particle_density_kg_m3)
+def setup_si(index: int, s: Setup) -> SetupSI:
+    """A protocol's setup in SI units, as the rig and the data files see it."""
+    return SetupSI(index, s.name, s.hole_diameter_m, s.grain_diameter_m, s.bulk_density_kg_m3, s.particle_density_kg_m3)
 
 
 @dataclass(frozen=True)
@@ -90,17 +81,6 @@ class Point:
             "amplitude_m": self.amplitude_m,
             "vmax_m_s": self.vmax_m_s,
         }
-
-
-@dataclass(frozen=True)
-class OperatorStep:
-    """Something a person does with the shaker off (automatic on the simulated rig)."""
-
-    kind: str  #: prepare | change_setup | refill | empty_collector
-    message: str
-    setup: SetupSI
-    fill_to_layers: float | None = None
-    empty_collector: bool = False
 
 
 @dataclass(frozen=True)
@@ -152,7 +132,7 @@ def expand_points(protocol: ProtocolSpec, rig: RigSpec) -> list[Point]:
             drives_by_setup[t] += drives
     points = []
     for si, setup in enumerate(protocol.setups):
-        s = SetupSI.from_spec(si, setup)
+        s = setup_si(si, setup)
         for f, g in drives_by_setup[si]:
             points.append(Point(len(points), s, float(f), float(g)))
     return points
@@ -175,107 +155,52 @@ def check_envelope(points: list[Point], rig: RigSpec) -> None:
 
 
 def make_plan(protocol: ProtocolSpec, rig: RigSpec, flux_model: FluxModel | None = None) -> Plan:
-    """Expand, check and schedule a protocol. Raises ``UserError`` when it cannot be run."""
+    """Expand, check and schedule a protocol. Raises ``UserError`` when it cannot be run.
+
+    ``flux_model`` (default: the continuum model, the paper's laws) predicts each point's flux,
+    which the inventory follows and the lab-time estimate uses.
+    """
     flux_model = flux_model or ContinuumFluxModel()
     points = expand_points(protocol, rig)
     if not points:
         raise UserError(f"protocol {protocol.name!r} expands to no points")
     check_envelope(points, rig)
 
-    vessel, balance = rig.vessel, rig.balance
-    capacity_kg = balance.capacity_g * 1e-3 * (1.0 - balance.load_margin_fraction) - balance.collector_mass_g * 1e-3
     plan = Plan(protocol, [])
-    vessel_kg = 0.0
-    collected_kg = 0.0
-    current = None  # (hole, grain) fitted
-    drive = None
+    inventory = Inventory(rig)
+    drive = None  # the (f, Γ) the shaker holds, None when it is off
     t = 0.0
 
-    def operator(step: OperatorStep):
-        nonlocal t
+    def operator(step: OperatorStep | None) -> None:
+        nonlocal t, drive
+        if step is None:
+            return
         plan.steps.append(step)
         dt = OPERATOR_STEP_S.get(step.kind, 60.0)
         plan.operator_total_s += dt
         t += dt
+        drive = None
+
+    def flux_now(p: Point) -> float:
+        s = p.setup
+        return flux_model.mean_flux_kg_s(FlowState(s.hole_diameter_m, s.grain_diameter_m, s.bulk_density_kg_m3,
+                                                   p.frequency_hz, p.gamma, inventory.layers))
 
     for p in points:
-        s = p.setup
-        layer_kg = physics.layer_mass_kg(s.grain_diameter_m, s.bulk_density_kg_m3, vessel.diameter_mm * 1e-3)
-        full_kg = vessel.max_layers * layer_kg
-        floor_kg = vessel.min_layers * layer_kg
-        key = (s.hole_diameter_m, s.grain_diameter_m, s.bulk_density_kg_m3, s.particle_density_kg_m3)
-        if current is None or key != current:
-            new_grains = current is None or key[1:] != current[1:]
-            if current is None:
-                msg = (f"Fit the D = {s.hole_diameter_m * 1e3:g} mm hole plate, load {s.grain_diameter_m * 1e3:g} mm "
-                       f"grains to {vessel.max_layers:g} layers ({full_kg * 1e3:.0f} g), put the empty collector on the balance")
-                kind = "prepare"
-            elif new_grains:
-                msg = (f"Change to the D = {s.hole_diameter_m * 1e3:g} mm plate and {s.grain_diameter_m * 1e3:g} mm grains: "
-                       f"empty the vessel, load {vessel.max_layers:g} layers ({full_kg * 1e3:.0f} g), empty the collector")
-                kind = "change_setup"
-            else:
-                msg = f"Change the hole plate to D = {s.hole_diameter_m * 1e3:g} mm"
-                kind = "change_setup"
-            if new_grains:
-                vessel_kg = 0.0
-            empty = new_grains and collected_kg > 0
-            operator(OperatorStep(kind, msg, s, fill_to_layers=vessel.max_layers if new_grains else None, empty_collector=empty))
-            if new_grains:
-                vessel_kg = full_kg
-                collected_kg = 0.0
-            current = key
-            drive = None
-
+        operator(inventory.fit(p.setup))
         settle_s = (SETTLE_NEW_SETPOINT_S if (p.frequency_hz, p.gamma) != drive else 0.0) + protocol.settle.hold_s
         drive = (p.frequency_hz, p.gamma) if p.vibrated else None
         per_repeat_s = (settle_s if p.vibrated else 0.0) + TARE_S + protocol.acquisition_s
         flux = None
         for r in range(protocol.repeats):
-            layers = vessel_kg / layer_kg
-            flux = flux_model.mean_flux_kg_s(
-                FlowState(s.hole_diameter_m, s.grain_diameter_m, s.bulk_density_kg_m3, p.frequency_hz, p.gamma, layers)
-            )
-            drain_kg = flux * per_repeat_s * 1.05  # 5 % margin for the repeat scatter
-            if drain_kg > full_kg - floor_kg:
-                most_s = (full_kg - floor_kg) / (flux * 1.05) - (per_repeat_s - protocol.acquisition_s)
-                raise UserError(
-                    f"{p.describe()}: one {protocol.acquisition_s:g} s acquisition drains {drain_kg / layer_kg:.0f} layers "
-                    f"at {flux * 1e3:.3g} g/s, more than the {vessel.max_layers - vessel.min_layers:g} the vessel may lose; "
-                    f"use acquisition_s ≤ {max(most_s, 0):.0f} s or a smaller hole"
-                )
-            if drain_kg > capacity_kg:
-                raise UserError(
-                    f"{p.describe()}: one acquisition collects {drain_kg * 1e3:.0f} g, more than the balance's "
-                    f"{balance.capacity_g:g} g capacity; shorten acquisition_s"
-                )
-            refill = vessel_kg - drain_kg < floor_kg
-            empty = collected_kg + drain_kg > capacity_kg
-            if refill or empty:
-                parts = []
-                if refill:
-                    parts.append(f"refill the vessel to {vessel.max_layers:g} layers (add {(full_kg - vessel_kg) * 1e3:.0f} g)")
-                if empty:
-                    parts.append(f"empty the collector ({collected_kg * 1e3:.0f} g)")
-                operator(OperatorStep(
-                    "refill" if refill else "empty_collector",
-                    "; ".join(parts).capitalize(),
-                    s,
-                    fill_to_layers=vessel.max_layers if refill else None,
-                    empty_collector=empty,
-                ))
-                if refill:
-                    vessel_kg = full_kg
-                if empty:
-                    collected_kg = 0.0
-                drive = None
-                flux = flux_model.mean_flux_kg_s(
-                    FlowState(s.hole_diameter_m, s.grain_diameter_m, s.bulk_density_kg_m3, p.frequency_hz, p.gamma,
-                              vessel_kg / layer_kg))
-                drain_kg = flux * per_repeat_s
+            flux = flux_now(p)
+            inventory.check_acquisition(p.describe(), flux, per_repeat_s, protocol.acquisition_s)
+            step = inventory.before_acquisition(flux, per_repeat_s)
+            if step is not None:
+                operator(step)
+                flux = flux_now(p)
             plan.steps.append(AcquireStep(p.index, r))
-            vessel_kg -= flux * per_repeat_s
-            collected_kg += flux * per_repeat_s
+            inventory.drain(flux * per_repeat_s)
             plan.acquisition_total_s += protocol.acquisition_s
             t += per_repeat_s
         plan.points.append(Point(p.index, p.setup, p.frequency_hz, p.gamma, predicted_flux_kg_s=flux))

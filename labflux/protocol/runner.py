@@ -16,8 +16,8 @@ import numpy as np
 from labflux import __version__
 from labflux.analysis.flux import fit_slope, point_statistics
 from labflux.errors import UserError
-from labflux.hal import Rig, SettleCriteria
-from labflux.protocol.plan import AcquireStep, OperatorStep, Plan
+from labflux.hal import OperatorStep, Rig, SettleCriteria
+from labflux.protocol.plan import AcquireStep, Plan
 from labflux.protocol.progress import NullProgress
 from labflux.store import RunStore, utc_now
 
@@ -73,6 +73,8 @@ class Runner:
         )
         self.repeats: dict[tuple[int, int], dict] = {}
         self._writer = None
+        #: how the rig was left when the run stopped early, in words (only what was confirmed)
+        self.shutdown_summary = ""
 
     # -- resume -------------------------------------------------------------------------------
     def _replay_journal(self) -> int:
@@ -132,10 +134,20 @@ class Runner:
         interrupted = isinstance(exc, KeyboardInterrupt)
         status = "interrupted" if interrupted else "failed"
         reason = "interrupted by the user" if interrupted else f"{type(exc).__name__}: {exc}"
+        # "off" only when stopping raised nothing and the shaker says it is not driven
+        shaker_off = shaker_error is None and not self.rig.shaker.driven
+        if shaker_off:
+            self.shutdown_summary = "shaker ramped down and off, files closed"
+        else:
+            why = f" ({type(shaker_error).__name__}: {shaker_error})" if shaker_error else ""
+            self.shutdown_summary = (f"the shaker's output state is UNKNOWN{why}: switch the amplifier off by hand; "
+                                     f"files closed")
         try:
-            self.store.journal(status, sync=True, reason=reason, shaker_off=not self.rig.shaker.driven,
+            self.store.journal(status, sync=True, reason=reason, shaker_off=shaker_off if shaker_off else None,
+                               shaker_state="off" if shaker_off else "unknown",
                                shaker_error=repr(shaker_error) if shaker_error else None)
-            self.store.update_manifest(status=status, reason=reason, finished_utc=utc_now())
+            self.store.update_manifest(status=status, reason=reason, finished_utc=utc_now(),
+                                       shaker_state="off" if shaker_off else "unknown")
             if self.repeats:
                 # What was measured is summarized, even for a run that stopped early.
                 self.store.write_summary(summary_rows(self.plan, self.repeats))
@@ -149,8 +161,7 @@ class Runner:
     def _operator(self, i: int, step: OperatorStep) -> None:
         if self.rig.shaker.driven:
             self.rig.shaker.stop()
-        who = "operator (done by the simulated rig)" if self.rig.backend == "sim" else "operator"
-        self.progress.note(f"{who}: {step.message}")
+        self.progress.note(f"{self.rig.operator.label}: {step.message}")
         self.rig.operator.perform(step)
         self.store.journal("step_done", step=i, kind=step.kind, message=step.message, rig_state=self.rig.snapshot())
 

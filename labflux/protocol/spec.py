@@ -25,13 +25,15 @@ lowest frequency the stroke allows), ``amplitude`` (``gamma``, ``amplitudes_mm``
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Annotated, ClassVar, Literal, Union
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, ValidationError, model_validator
 
 from labflux import physics
+from labflux.errors import UserError
 from labflux.shipped import resolve_protocol
 from labflux.tomlfile import load_model
 
@@ -158,12 +160,60 @@ class ProtocolSpec(_Model):
                     raise ValueError(f"sweep[{i}].setups: no setup {s} (there are {len(self.setups)}, from 0)")
         return self
 
-    def with_overrides(self, *, seed=None, acquisition_s=None, repeats=None) -> "ProtocolSpec":
-        data = self.model_dump(by_alias=True)
-        for key, value in (("seed", seed), ("acquisition_s", acquisition_s), ("repeats", repeats)):
-            if value is not None:
-                data[key] = value
-        return ProtocolSpec.model_validate(data)
+    #: Fields a run may override (``labflux run --seed/--acquisition-s/--repeats``).
+    overridable: ClassVar[tuple[str, ...]] = ("seed", "acquisition_s", "repeats")
+
+    def with_overrides(self, names: dict[str, str] | None = None, **overrides) -> "ProtocolSpec":
+        """This protocol with some fields replaced (a value of None keeps the file's).
+
+        A bad value raises ``UserError`` naming the option as the person gave it: ``names``
+        maps a field to that (``{"repeats": "--repeats"}``); by default the field's own name.
+        """
+        names = names or {}
+        unknown = sorted(set(overrides) - set(self.overridable))
+        if unknown:
+            raise UserError(f"cannot override {', '.join(unknown)} (only {', '.join(self.overridable)})")
+        given = {k: v for k, v in overrides.items() if v is not None}
+        for key, value in given.items():
+            problem = _range_problem(key, type(self).model_fields[key], value)
+            if problem:
+                raise UserError(f"{names.get(key, key)} must be {problem} (got {value:g})")
+        data = {**self.model_dump(by_alias=True), **given}
+        try:
+            return ProtocolSpec.model_validate(data)
+        except ValidationError as exc:
+            err = exc.errors()[0]
+            msg = err["msg"].removeprefix("Value error, ")
+            options = ", ".join(names.get(k, k) for k in given) or "the protocol"
+            raise UserError(f"{options}: {msg}") from None
+
+
+def _range_problem(name: str, info, value) -> str | None:
+    """The allowed range of a numeric field in words, when ``value`` is outside it."""
+    bounds = {type(m).__name__: getattr(m, type(m).__name__.lower()) for m in info.metadata
+              if type(m).__name__ in ("Ge", "Gt", "Le", "Lt")}
+    unit = " s" if name.endswith("_s") else ""
+    try:
+        ok = math.isfinite(value)
+    except TypeError:
+        return None
+    ok = ok and all((
+        value >= bounds["Ge"] if "Ge" in bounds else True,
+        value > bounds["Gt"] if "Gt" in bounds else True,
+        value <= bounds["Le"] if "Le" in bounds else True,
+        value < bounds["Lt"] if "Lt" in bounds else True,
+    ))
+    if ok:
+        return None
+    lo = ("[", bounds["Ge"]) if "Ge" in bounds else ("(", bounds["Gt"]) if "Gt" in bounds else None
+    hi = ("]", bounds["Le"]) if "Le" in bounds else (")", bounds["Lt"]) if "Lt" in bounds else None
+    if lo and hi and lo[0] == "[" and hi[0] == "]" and float(lo[1]).is_integer() and float(hi[1]).is_integer():
+        return f"between {lo[1]:g} and {hi[1]:g}{unit}"
+    if lo and hi:
+        return f"in {lo[0]}{lo[1]:g}, {hi[1]:g}{hi[0]}{unit}"
+    if lo:
+        return f"{'≥' if lo[0] == '[' else '>'} {lo[1]:g}{unit}"
+    return f"{'≤' if hi[0] == ']' else '<'} {hi[1]:g}{unit}"
 
 
 def load_protocol(path_or_name: str | Path) -> ProtocolSpec:

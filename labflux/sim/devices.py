@@ -1,4 +1,8 @@
-"""Simulated instruments: views on one SimWorld that implement the roles of ``labflux.hal``."""
+"""Simulated instruments: views on one SimWorld that implement the roles of ``labflux.hal``.
+
+The accelerometers are the shaker's own loop (``GammaLoop.read``), as on hardware: one
+sensor model (``labflux.sim.plant.SimVibrationSensors``) read through one loop.
+"""
 
 from __future__ import annotations
 
@@ -8,7 +12,7 @@ from typing import Iterator
 import numpy as np
 
 from labflux.errors import BalanceOverload
-from labflux.hal import MassBlock, MassReading, SettleCriteria, SettleReport, VibrationReading
+from labflux.hal import MassBlock, MassReading, OperatorStep, SettleCriteria, SettleReport
 from labflux.rigspec import Envelope
 from labflux.sim.world import Drive, SimWorld
 
@@ -83,28 +87,6 @@ class SimBalance:
             yield MassBlock(times, self._display(gross), np.full(n, self._stable(flux)))
 
 
-class SimAccelerometers:
-    """Two rim sensors reading the vessel's Γ, with a calibration mismatch and noise."""
-
-    def __init__(self, world: SimWorld):
-        self.world = world
-        cfg = world.config.sim_shaker
-        self._gain_a = 1.0 - 0.5 * cfg.sensor_mismatch_fraction
-        self._gain_b = 1.0 + 0.5 * cfg.sensor_mismatch_fraction
-        self._noise = cfg.sensor_noise_fraction
-
-    def read(self) -> VibrationReading:
-        t = self.world.clock.now()
-        gamma = self.world.gamma_at(t)
-        na, nb = self.world.rng.standard_normal(2)
-        return VibrationReading(
-            t_s=t,
-            frequency_hz=self.world.drive.frequency_hz,
-            gamma_a=max(0.0, gamma * self._gain_a * (1.0 + self._noise * na)),
-            gamma_b=max(0.0, gamma * self._gain_b * (1.0 + self._noise * nb)),
-        )
-
-
 def _json_float(v):
     """NaN is not JSON: journal it as null."""
     return None if isinstance(v, float) and math.isnan(v) else v
@@ -115,12 +97,11 @@ class SimShaker:
     runs), driving the shaker plant of ``labflux.sim.plant`` on this world: loop check at
     −20 dB, clipped dB steps, envelope clamp, abort checks, ramp down on stop."""
 
-    def __init__(self, world: SimWorld, accelerometers: SimAccelerometers, envelope: Envelope):
+    def __init__(self, world: SimWorld, envelope: Envelope):
         from labflux.control import GammaLoop, LoopSettings
         from labflux.sim.plant import ShakerPlant, SimDriveOutput, SimVibrationSensors
 
         self.world = world
-        self.accelerometers = accelerometers
         self.envelope = envelope
         self.plant = ShakerPlant(world)
         self.output = SimDriveOutput(self.plant)
@@ -198,15 +179,10 @@ class SimShaker:
 class SimOperator:
     """Operator steps done at once on the simulated rig."""
 
+    label = "operator (done by the simulated rig)"
+
     def __init__(self, world: SimWorld):
         self.world = world
 
-    def perform(self, step) -> None:
-        w = self.world
-        if step.kind in ("prepare", "change_setup"):
-            s = step.setup
-            w.fit_setup(s.hole_diameter_m, s.grain_diameter_m, s.bulk_density_kg_m3, s.particle_density_kg_m3)
-        if step.kind == "empty_collector" or step.empty_collector:
-            w.empty_collector()
-        if step.fill_to_layers:
-            w.fill_to_layers(step.fill_to_layers)
+    def perform(self, step: OperatorStep) -> None:
+        self.world.apply(step)

@@ -7,7 +7,7 @@ from pathlib import Path
 from labflux.hal import Rig
 from labflux.sim.clock import VirtualClock
 from labflux.sim.config import SimRigConfig
-from labflux.sim.devices import SimAccelerometers, SimBalance, SimOperator, SimShaker
+from labflux.sim.devices import SimBalance, SimOperator, SimShaker
 from labflux.flux_model import ContinuumFluxModel, FluxModel
 from labflux.sim.world import SimWorld
 
@@ -33,11 +33,11 @@ def build_sim_rig(config: SimRigConfig | None = None, speed: float | None = None
     config = config or SimRigConfig()
     clock = VirtualClock(speed=speed)
     world = SimWorld(config, make_flux_model(config), clock)
-    accelerometers = SimAccelerometers(world)
+    shaker = SimShaker(world, config.envelope)
     return Rig(
         balance=SimBalance(world),
-        shaker=SimShaker(world, accelerometers, config.envelope),
-        accelerometers=accelerometers,
+        shaker=shaker,
+        accelerometers=shaker.loop,  # as on hardware: Γ read through the loop that holds it
         clock=clock,
         operator=SimOperator(world),
         backend="sim",

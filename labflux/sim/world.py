@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from labflux import physics
+from labflux.hal import OperatorStep
 from labflux.sim.clock import VirtualClock
 from labflux.sim.config import SimRigConfig
 from labflux.flux_model import FlowState, FluxModel
@@ -68,6 +69,16 @@ class SimWorld:
         self.repeat_factor = max(0.0, 1.0 + self.config.continuum.repeat_scatter_fraction * self.rng.standard_normal())
 
     # -- operator actions ----------------------------------------------------------------
+    def apply(self, step: OperatorStep) -> None:
+        """Carry out an operator step at once: fit the setup, empty the collector, fill the bed."""
+        if step.fits_setup:
+            s = step.setup
+            self.fit_setup(s.hole_diameter_m, s.grain_diameter_m, s.bulk_density_kg_m3, s.particle_density_kg_m3)
+        if step.empties_collector:
+            self.empty_collector()
+        if step.fill_to_layers:
+            self.fill_to_layers(step.fill_to_layers)
+
     def fit_setup(self, hole_diameter_m: float, grain_diameter_m: float, bulk_density_kg_m3: float,
                   particle_density_kg_m3: float) -> None:
         self.advance_to(self.clock.now())

@@ -11,43 +11,25 @@ simulated rig reseeds per repeat). One lock serialises every touch of the world.
 
 from __future__ import annotations
 
-import json
 import threading
 from pathlib import Path
 
 from labflux.drivers.clock import MonotonicClock
-from labflux.drivers.emulators.base import Device, Faults, PtyServer, TcpServer
+from labflux.drivers.emulators.base import PtyServer, TcpServer
 from labflux.drivers.emulators.digitizer import DigitizerEmulator
 from labflux.drivers.emulators.generator import GeneratorEmulator
 from labflux.drivers.emulators.mtsics import MtSicsEmulator
-
-
-class OperatorService(Device):
-    """Operator steps as JSON lines (``{"kind": ..., "setup": {...}, ...}``) → ``OK``."""
-
-    def __init__(self, perform):
-        self.faults = Faults()
-        self.perform = perform
-        self.steps: list[dict] = []
-
-    def handle(self, raw: bytes) -> bytes:
-        try:
-            step = json.loads(raw.decode())
-            self.perform(step)
-        except Exception as exc:  # noqa: BLE001 - reported to the client
-            return f"ERR {type(exc).__name__}: {exc}\r\n".encode()
-        self.steps.append(step)
-        return b"OK\r\n"
+from labflux.drivers.emulators.operator import OperatorService
+from labflux.hal import OperatorStep
+from labflux.sim.config import SimRigConfig
+from labflux.sim.plant import ShakerPlant
+from labflux.sim.rig import make_flux_model
+from labflux.sim.world import SimWorld
 
 
 class EmulatedRig:
     def __init__(self, sim_config=None, time_scale: float = 1.0, seed: int = 0,
                  sensitivities_mv_per_g=(100.0, 100.0)):
-        from labflux.sim.config import SimRigConfig
-        from labflux.sim.plant import ShakerPlant
-        from labflux.sim.rig import make_flux_model
-        from labflux.sim.world import SimWorld
-
         self.sim_config = sim_config or SimRigConfig()
         self.time_scale = time_scale
         self.seed = seed
@@ -100,15 +82,7 @@ class EmulatedRig:
 
     def _perform(self, step: dict) -> None:
         with self.lock:
-            w = self.world
-            s = step.get("setup") or {}
-            if step.get("kind") in ("prepare", "change_setup") and s:
-                w.fit_setup(float(s["hole_diameter_m"]), float(s["grain_diameter_m"]), float(s["bulk_density_kg_m3"]),
-                            float(s["particle_density_kg_m3"]))
-            if step.get("kind") == "empty_collector" or step.get("empty_collector"):
-                w.empty_collector()
-            if step.get("fill_to_layers"):
-                w.fill_to_layers(float(step["fill_to_layers"]))
+            self.world.apply(OperatorStep.from_dict(step))
 
     # -- the rig file ----------------------------------------------------------------------------
 

@@ -1,0 +1,75 @@
+"""Backends: everything that differs between the simulated rig and the lab's instruments.
+
+A backend loads its rig file (or its defaults), says what the planner needs of it (the rig's
+spec and the flux model for the inventory and the lab-time estimate), builds the ``Rig`` of
+``labflux.hal`` roles, and records what a run used beyond the protocol (the DEM's scenes).
+The planner, the runner and the CLI know the roles and this interface only; the backends are
+found by name here, so nothing above imports a particular one::
+
+    backend = open_backend("sim", rig_path=None, speed=None)
+    plan = make_plan(protocol, backend.spec, backend.planning_flux_model())
+    rig = backend.build_rig(status=progress.status)
+    ...
+    backend.record_run(rig, store)
+"""
+
+from __future__ import annotations
+
+import importlib
+from pathlib import Path
+from typing import Callable, Protocol
+
+from labflux.errors import UserError
+from labflux.flux_model import FluxModel
+from labflux.hal import Rig
+from labflux.rigspec import RigSpec
+
+#: Backend name → "module:class". A new backend is one module and one line here.
+BACKENDS = {
+    "sim": "labflux.backends.sim:SimBackend",
+    "hardware": "labflux.backends.hardware:HardwareBackend",
+}
+
+
+class RunRecord(Protocol):
+    """What a backend may write to a run folder after a run (``labflux.store.RunStore``)."""
+
+    run_dir: Path
+
+    def read_manifest(self) -> dict: ...
+
+    def update_manifest(self, **changes) -> dict: ...
+
+
+class Backend(Protocol):
+    name: str
+    #: the rig's spec (envelope, vessel, balance): what the planner checks a protocol against
+    spec: RigSpec
+    #: the name of the flux model behind the data ("continuum", "dem"; "hardware": the grains)
+    flux_model_name: str
+
+    def planning_flux_model(self) -> FluxModel:
+        """The model the planner follows the inventory with and estimates lab time from."""
+
+    def build_rig(self, status: Callable[[str], None] | None = None) -> Rig:
+        """Open (or simulate) the instruments. ``status`` takes one line of text about work the
+        progress bar does not measure (a DEM scene computing); an empty line clears it."""
+
+    def record_run(self, rig: Rig, store: RunRecord) -> None:
+        """After a run, however it ended: record what the backend used in the run folder."""
+
+    def command_options(self) -> list[str]:
+        """The ``labflux run`` options that select this backend and its rig file (for the
+        resume command printed after an interruption)."""
+
+
+def open_backend(name: str, rig_path: str | Path | None = None, speed: float | None = None) -> Backend:
+    """The named backend with its rig file loaded and checked (no port is opened).
+
+    Raises ``UserError`` for an unknown backend, a bad rig file or an option the backend does
+    not take.
+    """
+    if name not in BACKENDS:
+        raise UserError(f"no backend {name!r} (there are: {', '.join(BACKENDS)})")
+    module, cls = BACKENDS[name].split(":")
+    return getattr(importlib.import_module(module), cls)(rig_path=Path(rig_path) if rig_path else None, speed=speed)

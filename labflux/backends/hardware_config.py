@@ -1,0 +1,156 @@
+"""The hardware rig file: ports, serial settings, sensors and limits, checked before any port
+is opened.
+
+A rig file (TOML, lab units, every key but the ports optional)::
+
+    [balance]                       # Mettler Toledo MT-SICS
+    port = "/dev/ttyUSB0"           # or socket://HOST:PORT through a serial server
+    baudrate = 9600
+    xonxoff = true
+    rate_hz = 10                    # the balance's configured output rate
+    capacity_g = 6200
+    readability_g = 0.01
+
+    [generator]                     # Keysight 33500B/33220A driving the amplifier
+    port = "socket://192.168.1.20:5025"
+    channel = 1                     # 33500B: SOUR1/OUTP1; 0 for a 33220A
+    max_vpp = 5.0                   # amplifier input limit
+    nominal_gain_gamma_per_vpp = 2.0  # sets the loop-check level only
+
+    [digitizer]
+    port = "socket://192.168.1.21:5025"
+
+    [[sensors]]                     # exactly two: a, then b
+    serial_number = "A1234"
+    sensitivity_mv_per_g = 100.3
+    calibrated = "2026-03-01"
+    [[sensors]]
+    serial_number = "A1235"
+    sensitivity_mv_per_g = 99.1
+
+    [envelope]                      # as the simulated rig's
+    max_stroke_mm = 12.0
+
+    [loop]                          # optional: labflux.control.LoopSettings fields
+    gain_k = 0.6
+
+    [operator]
+    mode = "prompt"                 # a person does the steps; "emulator" for labflux emulate
+
+    [clock]
+    time_scale = 1.0                # > 1 only with emulated instruments (labflux emulate)
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from labflux.rigspec import BalanceSpec, RigSpec
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class SerialFields(_Model):
+    port: str = Field(min_length=1, description="device path or URL (socket://HOST:PORT)")
+    baudrate: int = Field(9600, ge=50, le=921600)
+    bytesize: Literal[7, 8] = 8
+    parity: Literal["N", "E", "O"] = "N"
+    stopbits: Literal[1, 2] = 1
+    xonxoff: bool = False
+    rtscts: bool = False
+    line_end: Literal["CRLF", "CR", "LF"] = "CRLF"
+    timeout_s: float = Field(1.0, gt=0, le=60)
+
+    def settings(self):
+        from labflux.drivers.transport import SerialSettings
+
+        return SerialSettings(self.baudrate, self.bytesize, self.parity, self.stopbits, self.xonxoff, self.rtscts,
+                              self.line_end)
+
+
+class HardwareBalance(BalanceSpec, SerialFields):
+    driver: Literal["mtsics"] = "mtsics"
+    stable_timeout_s: float = Field(5.0, gt=0, le=120)
+
+
+class GeneratorConfig(SerialFields):
+    channel: int = Field(1, ge=0, le=2, description="33500B channel (SOUR<n>); 0: no prefix (33220A)")
+    min_vpp: float = Field(0.01, gt=0)
+    max_vpp: float = Field(5.0, gt=0, le=20, description="the amplifier's input limit")
+    nominal_gain_gamma_per_vpp: float = Field(2.0, gt=0, description="sets the loop-check level only")
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        if self.min_vpp >= self.max_vpp:
+            raise ValueError("min_vpp must be below max_vpp")
+        return self
+
+
+class DigitizerConfig(SerialFields):
+    max_sample_rate_hz: float = Field(100_000.0, gt=0)
+    cycles: int = Field(2, ge=1, le=50, description="whole cycles per measurement")
+    min_window_s: float = Field(0.02, gt=0, le=10)
+
+
+class SensorConfig(_Model):
+    sensitivity_mv_per_g: float = Field(gt=0, le=10_000, description="from the calibration certificate")
+    serial_number: str = ""
+    calibrated: str = ""
+
+
+class LoopConfig(_Model):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    gain_k: float | None = Field(None, gt=0, le=1)
+    max_step_db: float | None = Field(None, gt=0, le=3)
+    settled_db: float | None = Field(None, gt=0, le=1)
+    settled_updates: int | None = Field(None, ge=1, le=20)
+    plant_settle_s: float | None = Field(None, ge=0, le=5)
+    mismatch_warn_fraction: float | None = Field(None, gt=0, le=1)
+    mismatch_abort_fraction: float | None = Field(None, gt=0, le=1)
+    phase_warn_deg: float | None = Field(None, gt=0, le=180)
+    phase_abort_deg: float | None = Field(None, gt=0, le=180)
+    abort_deviation_db: float | None = Field(None, gt=0, le=20)
+    ramp_down_s: float | None = Field(None, ge=0, le=60)
+
+    def settings(self):
+        from labflux.control import LoopSettings
+
+        return LoopSettings(**{k: v for k, v in self.model_dump().items() if v is not None})
+
+
+class OperatorConfig(_Model):
+    mode: Literal["prompt", "emulator"] = "prompt"
+    port: str | None = Field(None, description="emulator mode: the emulator's operator socket")
+
+    @model_validator(mode="after")
+    def _port(self):
+        if self.mode == "emulator" and not self.port:
+            raise ValueError("mode = \"emulator\" needs port = \"socket://127.0.0.1:PORT\"")
+        return self
+
+
+class ClockConfig(_Model):
+    time_scale: float = Field(1.0, gt=0, le=1000, description="> 1 only with emulated instruments")
+
+
+class HardwareRigConfig(RigSpec):
+    balance: HardwareBalance
+    generator: GeneratorConfig
+    digitizer: DigitizerConfig
+    sensors: list[SensorConfig] = Field(min_length=2, max_length=2)
+    loop: LoopConfig = LoopConfig()
+    operator: OperatorConfig = OperatorConfig()
+    clock: ClockConfig = ClockConfig()
+    traffic_log: str | None = Field(None, description="file to log every byte on every link")
+
+
+def load_hardware_config(path: str | Path) -> HardwareRigConfig:
+    """Read and check a rig file; a bad one raises ``UserError`` naming the file and field."""
+    from labflux.tomlfile import load_model
+
+    return load_model(Path(path), HardwareRigConfig, what="rig file")
