@@ -22,7 +22,7 @@ def gamma_loop(args) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from labflux.control import GammaLoop, envelope_gamma_limit
+    from labflux.control import GammaLoop
     from labflux.hal import SettleCriteria
     from labflux.sim.clock import VirtualClock
     from labflux.sim.config import SimRigConfig
@@ -50,7 +50,7 @@ def gamma_loop(args) -> int:
             gam = plant.gamma_history(t)
             bad = np.nonzero(np.abs(gam / g - 1.0) > 0.01)[0]
             t1 = float(t[bad[-1] + 1]) if bad.size and bad[-1] + 1 < t.size else 0.0
-            ratio = float(gam.max() / envelope_gamma_limit(cfg.envelope, f))
+            ratio = float(gam.max() / cfg.envelope.max_gamma_at(f))
             worst = (max(worst[0], t1), max(worst[1], rep.elapsed_s), max(worst[2], ratio))
             table.add_row(f"{f:g}", f"{g:g}", f"{t1:.2f}", f"{rep.elapsed_s:.2f}", str(loop.state.updates),
                           f"{(gam[-1] / g - 1) * 100:+.2f}", f"{ratio:.4f}")

@@ -29,7 +29,6 @@ import math
 from dataclasses import dataclass, field
 from typing import Callable, Protocol
 
-from labflux import physics
 from labflux.errors import EnvelopeError, ShakerFault
 from labflux.hal import Clock, SettleCriteria, SettleReport, VibrationReading
 
@@ -121,15 +120,6 @@ class LoopState:
     #: the last measurement's diagnostics where the sensors give them (distortion, peak, RMS)
     diagnostics: dict | None = None
     warnings: list[str] = field(default_factory=list)
-
-
-def envelope_gamma_limit(envelope, frequency_hz: float) -> float:
-    """The largest Γ the envelope allows at f: Γ_max, the stroke and the velocity limits."""
-    return min(
-        envelope.max_gamma,
-        physics.gamma_from_amplitude(frequency_hz, envelope.max_stroke_mm * 1e-3),
-        envelope.max_vmax_m_s * 2.0 * math.pi * frequency_hz / physics.G_M_S2,
-    )
 
 
 class GammaLoop:
@@ -313,7 +303,7 @@ class GammaLoop:
         limit = self.output.max_vpp
         g = st.gain_gamma_per_vpp
         if g > 0 and math.isfinite(g):
-            limit = min(limit, self.settings.envelope_margin * envelope_gamma_limit(self.envelope, st.frequency_hz) / g)
+            limit = min(limit, self.settings.envelope_margin * self.envelope.max_gamma_at(st.frequency_hz) / g)
         return max(self.output.min_vpp, limit)
 
     def _loop_check(self) -> None:

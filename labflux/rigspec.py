@@ -36,8 +36,18 @@ class Envelope(_Model):
             raise ValueError("min_gamma must not exceed max_gamma")
         return self
 
+    def max_gamma_at(self, frequency_hz: float) -> float:
+        """The largest Γ the envelope allows at f: Γ_max, the stroke (Γ = A_max ω²/g) and the
+        peak-velocity limit (Γ = v_max ω/g), whichever binds. The Γ loop clamps its drive to it."""
+        return min(
+            self.max_gamma,
+            physics.gamma_from_amplitude(frequency_hz, self.max_stroke_mm * 1e-3),
+            self.max_vmax_m_s / physics.peak_velocity_m_s(frequency_hz, 1.0),  # v_max is linear in Γ
+        )
+
     def min_frequency_for_gamma_hz(self, gamma: float) -> float:
-        """Lowest frequency at which Γ fits the stroke: f ≥ √(Γ g / A_max) / 2π."""
+        """Lowest frequency at which Γ fits the stroke and the velocity limit (the inverse of
+        ``max_gamma_at`` below Γ_max): f ≥ √(Γ g / A_max) / 2π and f ≥ Γ g / (2π v_max)."""
         return max(
             self.min_frequency_hz,
             physics.frequency_from_amplitude(self.max_stroke_mm * 1e-3, gamma),

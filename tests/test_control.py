@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from labflux import physics
-from labflux.control import GammaLoop, LoopSettings, envelope_gamma_limit
+from labflux.control import GammaLoop, LoopSettings
 from labflux.errors import EnvelopeError, ShakerFault
 from labflux.hal import SettleCriteria
 from labflux.sim.clock import VirtualClock
@@ -58,7 +58,7 @@ def test_settles_within_1_percent_in_under_2_s_across_the_envelope_and_never_lea
         assert gam[-1] == pytest.approx(g, rel=0.01), (f, g)
         worst = max(worst, report.elapsed_s)
         # never outside the envelope, not even for a moment, not even at its boundary
-        limit = envelope_gamma_limit(CFG.envelope, f)
+        limit = CFG.envelope.max_gamma_at(f)
         assert gam.max() <= limit, (f, g, gam.max(), limit)
         assert physics.amplitude_m(f, gam.max()) <= CFG.envelope.max_stroke_mm * 1e-3
         assert physics.peak_velocity_m_s(f, gam.max()) <= CFG.envelope.max_vmax_m_s

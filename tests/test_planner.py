@@ -128,3 +128,19 @@ def test_shipped_figure_protocols_cover_what_the_paper_shows():
     assert quick.protocol.acquisition_s == 120 and quick.protocol.repeats == 5
     top = max(quick.points, key=lambda p: p.frequency_hz)
     assert top.predicted_flux_kg_s == pytest.approx(physics.beverloo_flux_kg_s(6.4e-3, 0.91e-3), rel=0.01)
+
+
+def test_the_envelope_gives_one_gamma_limit_the_loop_and_the_planner_share():
+    """max_gamma_at(f) is what drive_problems accepts, and min_frequency_for_gamma_hz inverts it."""
+    env = RigSpec().envelope
+    for gamma in (1.25, 2.0, 4.0, 6.0, 10.0):
+        f_min = env.min_frequency_for_gamma_hz(gamma)
+        assert env.max_gamma_at(f_min) == pytest.approx(gamma, rel=1e-9) or f_min == env.min_frequency_hz
+        assert not env.drive_problems(f_min, gamma)
+        assert env.drive_problems(f_min * 0.99, gamma) or f_min == env.min_frequency_hz
+    for f in (6.0, 10.0, 14.0, 50.0, 400.0):
+        limit = env.max_gamma_at(f)
+        assert limit <= env.max_gamma
+        if limit >= env.min_gamma:
+            assert not env.drive_problems(f, limit * (1 - 1e-9))
+        assert env.drive_problems(f, limit * 1.01)
