@@ -382,18 +382,25 @@ class GammaLoop:
         self._off_now()
         raise ShakerFault(message)
 
-    def _fault_guard(self):
-        loop = self
+    def _fault_guard(self) -> "_FaultGuard":
+        return _FaultGuard(self)
 
-        class _Guard:
-            def __enter__(self):
-                return self
 
-            def __exit__(self, kind, exc, tb):
-                if exc is not None and isinstance(exc, Exception):
-                    loop._off_now()
-                    if not isinstance(exc, ShakerFault) and not isinstance(exc, EnvelopeError):
-                        raise ShakerFault(f"shaker loop failed ({type(exc).__name__}: {exc}); output switched off") from exc
-                return False
+class _FaultGuard:
+    """Inside the loop: any exception switches the output off at once; one that is not already
+    a ``ShakerFault`` or ``EnvelopeError`` is raised as a ``ShakerFault`` saying so."""
 
-        return _Guard()
+    __slots__ = ("loop",)
+
+    def __init__(self, loop: GammaLoop):
+        self.loop = loop
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, kind, exc, tb):
+        if exc is not None and isinstance(exc, Exception):
+            self.loop._off_now()
+            if not isinstance(exc, (ShakerFault, EnvelopeError)):
+                raise ShakerFault(f"shaker loop failed ({type(exc).__name__}: {exc}); output switched off") from exc
+        return False

@@ -125,16 +125,15 @@ def _bed_rest_fraction_cached(gamma: float) -> float:
             - math.sin(phi0 + dphi)
         )
 
+    # The first landing: scan one cycle on a fine grid (all at once), then bisect its step.
     n = 4000
     step = 2.0 * math.pi / n
-    lo = None
-    for i in range(1, n + 1):
-        if height(i * step) < 0.0:
-            lo = ((i - 1) * step, i * step)
-            break
-    if lo is None:
+    x = np.arange(1, n + 1) * step
+    below = np.flatnonzero(math.sin(phi0) + math.cos(phi0) * x - x * x / (2.0 * gamma) - np.sin(phi0 + x) < 0.0)
+    if below.size == 0:
         return 0.0  # in flight for a whole cycle or longer: never rests
-    a, b = lo
+    i = int(below[0]) + 1
+    a, b = (i - 1) * step, i * step
     for _ in range(60):
         mid = 0.5 * (a + b)
         if height(mid) > 0.0:

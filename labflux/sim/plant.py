@@ -178,7 +178,8 @@ class SimVibrationSensors:
 
     A measurement takes its window of virtual time (``cycles`` whole cycles and at least
     ``min_window_s``, as the digitizer does) and returns the window's mean Γ with the
-    sensors' gains, the plant's phase and seeded noise. ``dead_b``/``gain_b`` inject faults.
+    sensors' gains, the plant's phase and seeded noise. ``dead[i]``, ``extra_gain[i]`` and
+    ``extra_phase_deg[i]`` (i = 0 for sensor a, 1 for b) inject faults.
     """
 
     def __init__(self, plant: ShakerPlant, cycles: int = 2, min_window_s: float = 0.02):
