@@ -61,36 +61,64 @@ def beverloo_flux_kg_s(
     return float(out) if np.ndim(out) == 0 else out
 
 
+def angular_frequency_rad_s(frequency_hz):
+    """ω = 2π f [rad/s] of a sinusoidal drive at f [Hz]."""
+    out = 2.0 * np.pi * np.asarray(frequency_hz, float)
+    return float(out) if np.ndim(out) == 0 else out
+
+
 def amplitude_m(frequency_hz, gamma, g_m_s2=G_M_S2):
     """Peak displacement A = Γ g / ω² [m]."""
-    omega = 2.0 * np.pi * np.asarray(frequency_hz, float)
-    out = np.asarray(gamma, float) * g_m_s2 / omega**2
+    out = np.asarray(gamma, float) * g_m_s2 / np.asarray(angular_frequency_rad_s(frequency_hz)) ** 2
     return float(out) if np.ndim(out) == 0 else out
 
 
 def peak_velocity_m_s(frequency_hz, gamma, g_m_s2=G_M_S2):
     """Peak velocity v_max = A ω = Γ g / ω [m/s]."""
-    omega = 2.0 * np.pi * np.asarray(frequency_hz, float)
-    out = np.asarray(gamma, float) * g_m_s2 / omega
+    out = np.asarray(gamma, float) * g_m_s2 / np.asarray(angular_frequency_rad_s(frequency_hz))
     return float(out) if np.ndim(out) == 0 else out
 
 
 def gamma_from_amplitude(frequency_hz, amplitude_m_, g_m_s2=G_M_S2):
     """Γ = A ω² / g for a peak displacement A [m] at frequency f [Hz]."""
-    omega = 2.0 * np.pi * np.asarray(frequency_hz, float)
-    out = np.asarray(amplitude_m_, float) * omega**2 / g_m_s2
+    out = np.asarray(amplitude_m_, float) * np.asarray(angular_frequency_rad_s(frequency_hz)) ** 2 / g_m_s2
+    return float(out) if np.ndim(out) == 0 else out
+
+
+def peak_velocity_from_amplitude(frequency_hz, amplitude_m_):
+    """Peak velocity v_max = A ω [m/s] of a displacement A sin(ω t) [m] at frequency f [Hz]."""
+    out = np.asarray(amplitude_m_, float) * np.asarray(angular_frequency_rad_s(frequency_hz))
+    return float(out) if np.ndim(out) == 0 else out
+
+
+def amplitude_from_vmax(frequency_hz, vmax_m_s):
+    """Peak displacement A = v_max / ω [m] for a peak velocity v_max [m/s] at frequency f [Hz]."""
+    out = np.asarray(vmax_m_s, float) / np.asarray(angular_frequency_rad_s(frequency_hz))
+    return float(out) if np.ndim(out) == 0 else out
+
+
+def gamma_from_vmax(frequency_hz, vmax_m_s, g_m_s2=G_M_S2):
+    """Γ = v_max ω / g for a peak velocity v_max [m/s] at frequency f [Hz]."""
+    out = np.asarray(vmax_m_s, float) * np.asarray(angular_frequency_rad_s(frequency_hz)) / g_m_s2
     return float(out) if np.ndim(out) == 0 else out
 
 
 def frequency_from_vmax(vmax_m_s, gamma, g_m_s2=G_M_S2):
-    """The frequency [Hz] at which acceleration Γ has peak velocity v_max."""
+    """The frequency [Hz] at which acceleration Γ has peak velocity v_max: f = Γ g / (2π v_max)."""
     out = np.asarray(gamma, float) * g_m_s2 / (2.0 * np.pi * np.asarray(vmax_m_s, float))
     return float(out) if np.ndim(out) == 0 else out
 
 
 def frequency_from_amplitude(amplitude_m_, gamma, g_m_s2=G_M_S2):
-    """The frequency [Hz] at which acceleration Γ has peak displacement A."""
+    """The frequency [Hz] at which acceleration Γ has peak displacement A: f = √(Γ g / A) / 2π."""
     out = np.sqrt(np.asarray(gamma, float) * g_m_s2 / np.asarray(amplitude_m_, float)) / (2.0 * np.pi)
+    return float(out) if np.ndim(out) == 0 else out
+
+
+def frequency_from_amplitude_and_vmax(amplitude_m_, vmax_m_s):
+    """The frequency [Hz] of a drive with peak displacement A [m] and peak velocity v_max [m/s]:
+    f = (v_max / A) / 2π."""
+    out = np.asarray(vmax_m_s, float) / np.asarray(amplitude_m_, float) / (2.0 * np.pi)
     return float(out) if np.ndim(out) == 0 else out
 
 

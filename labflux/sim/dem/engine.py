@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import numba
 import numpy as np
 
+from labflux import physics
 from labflux.physics import G_M_S2
 from labflux.sim.dem import contact, kernels
 
@@ -51,15 +52,15 @@ class Vibration:
 
     @property
     def omega(self) -> float:
-        return 2.0 * math.pi * self.frequency_hz
+        return physics.angular_frequency_rad_s(self.frequency_hz)
 
     @property
     def gamma(self) -> float:
-        return self.amplitude_m * self.omega**2 / G_M_S2
+        return physics.gamma_from_amplitude(self.frequency_hz, self.amplitude_m)
 
     @property
     def vmax_m_s(self) -> float:
-        return self.amplitude_m * self.omega
+        return physics.peak_velocity_from_amplitude(self.frequency_hz, self.amplitude_m)
 
 
 @dataclass(frozen=True)
@@ -152,13 +153,21 @@ class Engine:
         """(floor z, floor vz, gravity along z) at time t in the frame the engine runs in."""
         if self.vib is None:
             return 0.0, 0.0, -self.g
-        a, om = self.vib.amplitude_m, self.vib.omega
         if self.vib.frame == "floor":
-            return a * math.sin(om * t), a * om * math.cos(om * t), -self.g
+            return self.floor_z_lab(t), self.floor_vz_lab(t), -self.g
+        a, om = self.vib.amplitude_m, self.vib.omega
         return 0.0, 0.0, -self.g + a * om * om * math.sin(om * t)
 
     def floor_z_lab(self, t: float) -> float:
+        """The floor's height A sin(ω t) in the lab frame (0 undriven)."""
         return 0.0 if self.vib is None else self.vib.amplitude_m * math.sin(self.vib.omega * t)
+
+    def floor_vz_lab(self, t: float) -> float:
+        """The floor's velocity A ω cos(ω t) in the lab frame (0 undriven)."""
+        if self.vib is None:
+            return 0.0
+        a, om = self.vib.amplitude_m, self.vib.omega
+        return a * om * math.cos(om * t)
 
     # -- neighbour lists ---------------------------------------------------------------
     def rebuild(self) -> None:

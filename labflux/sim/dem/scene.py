@@ -101,7 +101,6 @@ class Vibration(_Model):
 
     def resolved(self) -> tuple[float, float]:
         """(frequency [Hz], amplitude [m])."""
-        g = physics.G_M_S2
         f, gm, a, vm = self.frequency_hz, self.gamma, self.amplitude_mm, self.vmax_m_s
         a = a * 1e-3 if a is not None else None
         if f is not None and gm is not None:
@@ -109,15 +108,14 @@ class Vibration(_Model):
         if f is not None and a is not None:
             return f, a
         if f is not None and vm is not None:
-            return f, vm / (2 * math.pi * f)
+            return f, physics.amplitude_from_vmax(f, vm)
         if gm is not None and vm is not None:
             f = physics.frequency_from_vmax(vm, gm)
-            return f, vm / (2 * math.pi * f)
+            return f, physics.amplitude_from_vmax(f, vm)
         if gm is not None and a is not None:
             return physics.frequency_from_amplitude(a, gm), a
         # amplitude and vmax
-        om = vm / a
-        return om / (2 * math.pi), a
+        return physics.frequency_from_amplitude_and_vmax(a, vm), a
 
 
 class Run(_Model):
@@ -181,7 +179,7 @@ class Scene(_Model):
             v = max(v, math.sqrt(2 * g * c.hole_diameter_mm * 1e-3))
         if self.vibration is not None:
             f, a = self.vibration.resolved()
-            v = max(v, 2.0 * a * 2 * math.pi * f)
+            v = max(v, 2.0 * physics.peak_velocity_from_amplitude(f, a))
         return v
 
     def time_scales(self) -> contact.TimeScales:
