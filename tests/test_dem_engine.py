@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from labflux.sim.dem import runner
-from labflux.sim.dem.bench_stress import gas_engine
+from labflux.sim.dem.gas import gas_engine
 from labflux.sim.dem.engine import Engine, Vibration
 from labflux.sim.dem.scene import parse_scene
 

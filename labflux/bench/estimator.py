@@ -1,70 +1,16 @@
-"""``labflux bench campaign`` and ``labflux bench estimator``: run time and flux error."""
+"""``labflux bench estimator``: the error of Φ from the simulated balance against acquisition
+time and repeats, beside the two noise limits."""
 
 from __future__ import annotations
 
 import math
-import statistics
-import subprocess
-import sys
-import tempfile
-import time
-from pathlib import Path
-
-from labflux.shipped import protocols_dir
-
-PROTOCOLS = protocols_dir()
 
 
 def register(bench_sub) -> None:
-    p = bench_sub.add_parser("campaign", help="simulate the fig3 campaign: wall time against lab time")
-    p.add_argument("--protocol", default=str(PROTOCOLS / "fig3_frequency_sweep.toml"), help="protocol to run")
-    p.add_argument("--runs", type=int, default=5, help="runs to take the median of (default 5)")
-    p.set_defaults(func=campaign)
-
     e = bench_sub.add_parser("estimator", help="flux error against acquisition time and repeats")
     e.add_argument("--trials", type=int, default=200, help="simulated acquisitions per cell (default 200)")
     e.add_argument("--seed", type=int, default=0)
     e.set_defaults(func=estimator)
-
-
-def _run_once(protocol_path: str, out: Path) -> tuple[float, float]:
-    from labflux.protocol.plan import make_plan
-    from labflux.protocol.runner import Runner, new_manifest
-    from labflux.protocol.spec import load_protocol
-    from labflux.sim.rig import build_sim_rig
-    from labflux.store import RunStore
-
-    t0 = time.perf_counter()
-    protocol = load_protocol(protocol_path)
-    rig = build_sim_rig()
-    plan = make_plan(protocol, rig.state.config)
-    store = RunStore.create(out, protocol.name, new_manifest(plan, protocol_path, "bench", rig, "continuum"))
-    Runner(plan, rig, store).run()
-    return time.perf_counter() - t0, rig.clock.now()
-
-
-def campaign(args) -> int:
-    from labflux.errors import UserError
-
-    if args.runs < 1:
-        raise UserError("--runs must be at least 1")
-    walls, lab_s = [], 0.0
-    with tempfile.TemporaryDirectory() as tmp:
-        for i in range(args.runs):
-            wall, lab_s = _run_once(args.protocol, Path(tmp) / f"run{i}")
-            walls.append(wall)
-            print(f"run {i + 1}: {wall:.2f} s wall (in process, logs included)")
-        t0 = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "labflux.cli", "run", args.protocol, "--out", str(Path(tmp) / "cli"),
-                        "--quiet"], check=True, stdout=subprocess.DEVNULL)
-        command_s = time.perf_counter() - t0
-    med = statistics.median(walls)
-    print(f"protocol: {args.protocol}")
-    print(f"median wall time: {med:.2f} s over {args.runs} runs (min {min(walls):.2f}, max {max(walls):.2f})")
-    print(f"whole 'labflux run' command, start-up included: {command_s:.2f} s")
-    print(f"simulated lab time: {lab_s:.0f} s ({lab_s / 3600:.2f} h)")
-    print(f"speed-up over real time: {lab_s / med:,.0f}×")
-    return 0
 
 
 def estimator(args) -> int:

@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
 from labflux.shipped import scenes_dir
 
 SCENES = scenes_dir()
@@ -51,34 +48,31 @@ def register(bench_sub) -> None:
 
 
 def _throughput(args) -> int:
-    from labflux.sim.dem.bench_throughput import run
+    from labflux.bench.dem_throughput import run
 
     return run(args)
 
 
 def _error(args) -> int:
-    from labflux.sim.dem.bench_error import run
+    from labflux.bench.dem_error import run
 
     return run(args)
 
 
 def _stress(args) -> int:
-    from labflux.sim.dem.bench_stress import run
+    from labflux.bench.dem_stress import run
 
     return run(args)
 
 
 def _beverloo(args) -> int:
-    from labflux.sim.dem.bench_beverloo import beverloo
+    from labflux.bench.dem_beverloo import beverloo
 
     return beverloo(args)
 
 
 def _calibrate(args) -> int:
-    from labflux.sim.dem.bench_beverloo import calibrate
+    from labflux.bench.dem_beverloo import calibrate
 
     return calibrate(args)
 
-
-def dump(obj) -> None:
-    print(json.dumps(obj))

@@ -1,0 +1,44 @@
+"""``labflux bench link``: the drivers' round trips over the emulated instruments."""
+
+from __future__ import annotations
+
+import time
+
+
+def register(bench_sub) -> None:
+    q = bench_sub.add_parser("link", help="driver round trips over the emulated instruments")
+    q.add_argument("--n", type=int, default=50, help="repetitions (default 50)")
+    q.set_defaults(func=link)
+
+
+def link(args) -> int:
+    import statistics
+    import tempfile
+    from pathlib import Path
+
+    from labflux.drivers.emulators.rig import EmulatedRig
+    from labflux.hardware import build_hardware_rig
+
+    with EmulatedRig(time_scale=1.0) as emu:
+        rig = build_hardware_rig(emu.write_rig(Path(tempfile.mkdtemp()) / "rig.toml"))
+        try:
+            def timed(fn):
+                out = []
+                for _ in range(args.n):
+                    t0 = time.perf_counter()
+                    fn()
+                    out.append((time.perf_counter() - t0) * 1e3)
+                return statistics.median(out), max(out)
+
+            bal, gen = rig.balance, rig.shaker.output
+            acc = rig.shaker.sensors
+            rows = [
+                ("balance SI (pty)", timed(bal.read)),
+                ("generator VOLT + SYST:ERR? (socket)", timed(lambda: gen.set_vpp(0.1))),
+                ("digitizer 2-channel acquisition at 400 Hz, 20 ms window", timed(lambda: acc.measure(400.0))),
+            ]
+        finally:
+            rig.close()
+    for name, (med, mx) in rows:
+        print(f"{name:58s} median {med:7.2f} ms   max {mx:7.2f} ms")
+    return 0
