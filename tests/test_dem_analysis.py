@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from labflux.sim.dem.analysis import steady_flux
+from labflux.sim.dem.steady_flux import steady_flux
 
 pytestmark = pytest.mark.timeout(20)
 
@@ -44,7 +44,7 @@ def test_no_flow_gives_zero_and_infinite_error():
 
 
 def test_clog_is_a_quiet_hole_long_against_the_flow_so_far():
-    from labflux.sim.dem.analysis import clogged_since
+    from labflux.sim.dem.steady_flux import clogged_since
 
     steady = np.arange(1, 1001) * 1e-3            # one grain a millisecond for 1 s
     assert clogged_since(steady, 1.05) is None     # 50 ms quiet: a fluctuation

@@ -48,7 +48,7 @@ def _law(D_m, c=0.50, k=1.5, n=2.5, rho=1525.0, d=0.91e-3):
 
 
 def _store(tmp_path, D_mm, mu, flux, err, counted=5000):
-    from labflux.sim.dem.runner import store_result
+    from labflux.sim.dem.cache import store_result
     from labflux.sim.dem.scene import load_scene
 
     p = tmp_path / f"bev_D{D_mm}_mu{mu}.toml"

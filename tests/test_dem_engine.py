@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from labflux.sim.dem import runner
+from labflux.sim.dem import observe, runner
 from labflux.sim.dem.gas import gas_engine
 from labflux.sim.dem.engine import Engine, Vibration
 from labflux.sim.dem.scene import parse_scene
@@ -98,7 +98,7 @@ def test_poured_bed_settles_to_random_packing(settled_bed):
     eng = settled_bed
     assert eng.total_kinetic_energy() < 1e-3 * eng.mass.sum() * 9.81 * D  # at rest
     top = np.quantile(eng.x[:, 2], 0.98)
-    phi = runner.packing_fraction(eng.x, eng.rad, eng.lx, eng.ly, 3 * D, top - 3 * D)
+    phi = observe.packing_fraction(eng.x, eng.rad, eng.lx, eng.ly, 3 * D, top - 3 * D)
     assert 0.58 <= phi <= 0.64
     assert eng.max_floor_overlap < 0.01 * D
 

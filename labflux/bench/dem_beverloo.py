@@ -26,7 +26,8 @@ from labflux.errors import UserError
 
 def _results(paths: list[str], threads: int | None, recompute: bool, quiet: bool):
     from labflux.sim.dem.model import SceneProgressLine
-    from labflux.sim.dem.runner import load_cached_result, result_dict, run_scene, store_result
+    from labflux.sim.dem.cache import load_cached_result, result_dict, store_result
+    from labflux.sim.dem.runner import run_scene
     from labflux.sim.dem.scene import load_scene
 
     scenes = [load_scene(p) for p in paths]  # every file is checked before anything runs

@@ -34,17 +34,17 @@ def _scene(box_mm: float, dt_s: float, duration: float, hole_mm: float = 15.0, d
 
 
 def run(args) -> int:
-    from labflux.sim.dem import analysis
-    from labflux.sim.dem.runner import restart, run_scene, settled_engine
+    from labflux.sim.dem.runner import run_scene, settled_engine
+    from labflux.sim.dem.steady_flux import steady_flux
 
     if args.quick:
         boxes, dts, times = [30.0, 45.0], [1.0e-5, 0.5e-5], [0.25, 0.5, 1.0]
     else:
         boxes, dts, times = [30.0, 45.0, 60.0], [1.0e-5, 0.5e-5], [0.25, 0.5, 1.0, 2.0]
-    import os
     import tempfile
+    from pathlib import Path
 
-    os.environ["LABFLUX_DEM_CACHE"] = tempfile.mkdtemp(prefix="labflux-dem-error-")  # settles are timed
+    beds = Path(tempfile.mkdtemp(prefix="labflux-dem-error-"))  # a fresh bed cache: the settles are timed
     say = (lambda *a: print(*a, file=sys.stderr)) if args.json else print
     m = physics.grain_mass_kg(3e-3)
     rows = []
@@ -52,16 +52,16 @@ def run(args) -> int:
         for dt in dts:
             sc = _scene(box, dt, max(times))
             t0 = time.perf_counter()
-            settled_engine(sc, args.threads, dt, use_cache=True)
+            settled_engine(sc, args.threads, dt, use_cache=True, cache_dir=beds)
             t1 = time.perf_counter()
-            res = run_scene(sc, threads=args.threads, use_cache=True, dt_s=dt, keep_engine=True)
+            res = run_scene(sc, threads=args.threads, use_cache=True, dt_s=dt, keep_engine=True, cache_dir=beds)
             flow_wall = res.wall_s
             eng = res.engine
             times_s, _ = eng.counted()
             counts = np.asarray(eng.counter.counts, float)
             bin_s = 0.01
             for T in times:
-                est = analysis.steady_flux(times_s, counts, 0.0, T, bin_s)
+                est = steady_flux(times_s, counts, 0.0, T, bin_s)
                 rows.append(dict(box_mm=box, dt_s=dt, sim_s=T, n_grains=res.n_grains,
                                  flux_g_s=est.rate_per_s * m * 1e3, err_g_s=est.stderr_per_s * m * 1e3,
                                  run_s=(t1 - t0) + flow_wall * T / max(times)))

@@ -25,7 +25,8 @@ def _ours(settled, threads: int, nsteps: int) -> dict:
 
 def run(args) -> int:
     from labflux.sim.dem import liggghts
-    from labflux.sim.dem.runner import cache_dir, settled_engine
+    from labflux.sim.dem.cache import cache_dir
+    from labflux.sim.dem.runner import settled_engine
     from labflux.sim.dem.scene import load_scene
 
     scene = load_scene(args.scene)

@@ -24,7 +24,8 @@ def register(sub) -> None:
 def _main(args) -> int:
     import sys
 
-    from labflux.sim.dem.runner import result_dict, run_scene, store_result
+    from labflux.sim.dem.cache import result_dict, store_result
+    from labflux.sim.dem.runner import run_scene
     from labflux.sim.dem.scene import load_scene
 
     scene = load_scene(args.scene)

@@ -21,6 +21,7 @@ from pathlib import Path
 
 from labflux import physics
 from labflux.flux_model import FlowState
+from labflux.sim.dem import cache as cache_mod
 
 
 @dataclass(frozen=True)
@@ -184,7 +185,7 @@ class DemFluxModel:
         from labflux.sim.dem import runner as _runner
 
         self.params = params
-        self.cache = Path(cache) if cache is not None else _runner.results_dir()
+        self.cache = Path(cache) if cache is not None else cache_mod.results_dir()
         self.cache.mkdir(parents=True, exist_ok=True)
         self._run = runner or _runner.run_scene
         self.computed = 0  # points simulated by this instance (not read from the cache)
@@ -195,11 +196,9 @@ class DemFluxModel:
         self.scenes_used: dict[str, str] = {}
 
     def result_for(self, state: FlowState) -> dict:
-        from labflux.sim.dem import runner as _runner
-
         scene = scene_for_state(state, self.params)
         self.scenes_used[scene.hash()] = scene.name
-        cached = _runner.load_cached_result(scene, self.cache)
+        cached = cache_mod.load_cached_result(scene, self.cache)
         if cached is not None:
             return cached
         if self.on_progress is None:
@@ -209,8 +208,8 @@ class DemFluxModel:
             line = SceneProgressLine(scene, self.on_progress)
             res = self._run(scene, threads=self.params.threads, progress=line, settle_progress=line.settle)
             self.on_progress("")
-        d = _runner.result_dict(res) if hasattr(res, "to_dict") else dict(res)
-        _runner.store_result(scene, d, self.cache)
+        d = cache_mod.result_dict(res) if hasattr(res, "to_dict") else dict(res)
+        cache_mod.store_result(scene, d, self.cache)
         self.computed += 1
         return d
 
