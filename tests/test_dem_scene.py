@@ -111,7 +111,8 @@ def test_cli_bad_scene_one_line_exit_2(tmp_path):
 
 
 def test_dem_flux_model_builds_a_stable_scene_and_caches_by_hash(tmp_path):
-    from labflux.sim.dem.model import DemFluxModel, scene_for_state
+    from labflux.sim.dem.model import DemFluxModel
+    from labflux.sim.dem.state_scene import scene_for_state
     from labflux.flux_model import FlowState
 
     calls = []
@@ -140,7 +141,7 @@ def test_dem_flux_model_builds_a_stable_scene_and_caches_by_hash(tmp_path):
 
 
 def test_high_frequency_scenes_are_stiffer():
-    from labflux.sim.dem.model import scene_for_state
+    from labflux.sim.dem.state_scene import scene_for_state
     from labflux.flux_model import FlowState
 
     low = scene_for_state(FlowState(6.4e-3, 0.91e-3, 1500.0, 20.0, 4.0, 30))
@@ -182,7 +183,9 @@ def test_dem_model_reports_progress_while_a_scene_computes(tmp_path):
     """`labflux run` on the DEM shows a line per chunk (error, target, time left), then clears it."""
     from types import SimpleNamespace
 
-    from labflux.sim.dem.model import DemFluxModel, SceneProgressLine, scene_for_state
+    from labflux.sim.dem.model import DemFluxModel
+    from labflux.sim.dem.progress import SceneProgressLine
+    from labflux.sim.dem.state_scene import scene_for_state
     from labflux.flux_model import FlowState
 
     lines = []

@@ -25,7 +25,7 @@ from labflux.errors import UserError
 
 
 def _results(paths: list[str], threads: int | None, recompute: bool, quiet: bool):
-    from labflux.sim.dem.model import SceneProgressLine
+    from labflux.sim.dem.progress import SceneProgressLine
     from labflux.sim.dem.cache import load_cached_result, result_dict, store_result
     from labflux.sim.dem.runner import run_scene
     from labflux.sim.dem.scene import load_scene

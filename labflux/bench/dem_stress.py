@@ -108,7 +108,8 @@ def run(args) -> int:
     say(f"Gamma = 10 at 15 Hz (A = {r['amplitude_m'] * 1e3:.1f} mm, {r['cycles']} cycles, {r['steps']} steps): "
         f"largest pair overlap {100 * r['max_pair_overlap_over_d']:.2f} % of d, NaN {r['nan']}, bed lifted {r['mean_lift_m'] * 1e3:.1f} mm")
     # 3. 400 Hz at Gamma = 1.25 (A = 1.9 um): the stiffness rule raises E so the static overlap stays << A
-    from labflux.sim.dem.model import DemParameters, softened_modulus
+    from labflux.sim.dem.parameters import DemParameters
+    from labflux.sim.dem.state_scene import softened_modulus
     from labflux.flux_model import FlowState
 
     st = FlowState(14e-3, 2e-3, 1500.0, 400.0, 1.25, 12)

@@ -19,10 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from labflux import physics
 from labflux.rigspec import RigSpec
-from labflux.sim.dem.model import dem_config_model
-
-#: The ``[dem]`` section: the DEM's material and stopping rule (``labflux.sim.dem.model``).
-DemConfig = dem_config_model()
+from labflux.sim.dem.parameters import DemParameters
 
 
 class _Model(BaseModel):
@@ -68,4 +65,5 @@ class SimRigConfig(RigSpec):
     continuum: physics.ContinuumParameters = physics.ContinuumParameters()
     sim_balance: SimBalanceConfig = SimBalanceConfig()
     sim_shaker: SimShakerConfig = SimShakerConfig()
-    dem: DemConfig | None = None
+    #: The ``[dem]`` section: the DEM's material, stopping rule and cache (``labflux.sim.dem.parameters``).
+    dem: DemParameters | None = None
