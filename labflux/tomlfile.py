@@ -75,7 +75,8 @@ def _allowed_keys(model, loc: tuple) -> list[str]:
     return keys
 
 
-def format_validation_error(path: Path, exc: ValidationError, model: type[BaseModel]) -> str:
+def format_validation_error(path: Path | str, exc: ValidationError, model: type[BaseModel]) -> str:
+    """One line a problem: ``path: field: message`` (``path`` may name where the data came from)."""
     lines = []
     errors = exc.errors()
     located = {}
@@ -111,7 +112,7 @@ def read_toml(path: Path, what: str) -> dict:
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise UserError(f"{path}: no such {what}") from None
+        raise UserError(f"{path}: no such {what} (cannot read it)") from None
     except IsADirectoryError:
         raise UserError(f"{path}: is a folder, not a {what}") from None
     except (OSError, UnicodeDecodeError) as exc:
@@ -122,9 +123,15 @@ def read_toml(path: Path, what: str) -> dict:
         raise UserError(f"{path}: not valid TOML: {exc}") from None
 
 
-def load_model(path: Path, model: type[M], what: str) -> M:
-    data = read_toml(path, what)
+def validate_model(data: dict, model: type[M], where: Path | str) -> M:
+    """``model`` from an already-parsed table (a file's, or one built in code), every problem
+    one line naming ``where`` and the field (``format_validation_error``)."""
     try:
         return model.model_validate(data)
     except ValidationError as exc:
-        raise UserError(format_validation_error(path, exc, model)) from None
+        raise UserError(format_validation_error(where, exc, model)) from None
+
+
+def load_model(path: Path, model: type[M], what: str) -> M:
+    """``model`` from the TOML file at ``path`` (``what`` names the kind of file in messages)."""
+    return validate_model(read_toml(path, what), model, path)

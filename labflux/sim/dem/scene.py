@@ -2,7 +2,8 @@
 
 A scene says what the grains are, the container (periodic box with a floor and an optional
 hole), how it is filled, the drive, the stopping rule and the observables. ``load_scene``
-turns every problem into one UserError that names the file and the field.
+reads a file through ``labflux.tomlfile``: one UserError, a line per problem naming the file
+and the field.
 """
 
 from __future__ import annotations
@@ -10,15 +11,14 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import tomllib
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from labflux import physics
-from labflux.errors import UserError
 from labflux.sim.dem import contact
+from labflux.tomlfile import read_toml, validate_model
 
 
 class _Model(BaseModel):
@@ -214,31 +214,15 @@ class Scene(_Model):
         return hashlib.sha256(blob).hexdigest()[:16]
 
 
-def _fmt_loc(loc) -> str:
-    return ".".join(str(p) for p in loc)
-
-
 def parse_scene(data: dict, where: str = "scene") -> Scene:
-    try:
-        scene = Scene.model_validate(data)
-    except ValidationError as exc:
-        errs = exc.errors()
-        e = errs[0]
-        field = _fmt_loc(e.get("loc", ()))
-        more = f" (and {len(errs) - 1} more)" if len(errs) > 1 else ""
-        raise UserError(f"{where}: {field or 'scene'}: {e['msg']}{more}") from None
-    scene.resolved_dt(where)  # refuse an unstable dt up front
+    """A scene from a parsed table (a file's, or one built in code): every problem one line
+    naming ``where`` and the field; an unstable dt is refused here too."""
+    scene = validate_model(data, Scene, where)
+    scene.resolved_dt(str(where))  # refuse an unstable dt up front
     return scene
 
 
 def load_scene(path: str | Path) -> Scene:
+    """A scene file, checked as ``parse_scene`` checks it (``labflux.tomlfile``'s messages)."""
     p = Path(path)
-    try:
-        text = p.read_text()
-    except OSError as exc:
-        raise UserError(f"{p}: cannot read scene file ({exc.strerror})") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise UserError(f"{p}: not valid TOML ({exc})") from None
-    return parse_scene(data, str(p))
+    return parse_scene(read_toml(p, "scene file"), str(p))
