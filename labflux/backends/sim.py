@@ -47,19 +47,23 @@ class SimBackend:
         return rig
 
     def record_run(self, rig: Rig, store) -> None:
-        """A DEM run lists the scenes it used in its manifest and copies their results into its
-        folder (merged over resumes)."""
-        if self.config.flux_model != "dem" or self._model is None:
-            return
-        try:
-            used = self._model.record_in(store.run_dir)
-            if not used:
-                return
-            before = store.read_manifest().get("dem_scenes", [])
-            merged = {d["scene_hash"]: d for d in before + used}
-            store.update_manifest(dem_scenes=sorted(merged.values(), key=lambda d: d["scene"]))
-        except (OSError, UserError) as exc:  # never hide how the run itself ended
-            print(f"warning: could not record the DEM scenes in {store.run_dir}: {exc}", file=sys.stderr)
+        if self.config.flux_model == "dem" and self._model is not None:
+            record_dem_scenes(store, self._model)
 
     def command_options(self) -> list[str]:
         return ["--rig", str(self.rig_path)] if self.rig_path else []
+
+
+def record_dem_scenes(store, model) -> None:
+    """The DEM scenes a run used, listed in its manifest (``dem_scenes``) and their results
+    copied into its folder, merged over resumes; a failure warns and never hides how the run
+    itself ended."""
+    try:
+        used = model.record_in(store.run_dir)
+        if not used:
+            return
+        before = store.read_manifest().get("dem_scenes", [])
+        merged = {d["scene_hash"]: d for d in before + used}
+        store.update_manifest(dem_scenes=sorted(merged.values(), key=lambda d: d["scene"]))
+    except (OSError, UserError) as exc:
+        print(f"warning: could not record the DEM scenes in {store.run_dir}: {exc}", file=sys.stderr)

@@ -2,7 +2,8 @@
 
 A scene says what the grains are, the container (periodic box with a floor and an optional
 hole), how it is filled, the drive, the stopping rule and the observables. ``load_scene``
-turns every problem into one UserError that names the file and the field.
+reads a file through ``labflux.tomlfile``: one UserError, a line per problem naming the file
+and the field.
 """
 
 from __future__ import annotations
@@ -10,15 +11,14 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import tomllib
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from labflux import physics
-from labflux.errors import UserError
 from labflux.sim.dem import contact
+from labflux.tomlfile import read_toml, validate_model
 
 
 class _Model(BaseModel):
@@ -101,7 +101,6 @@ class Vibration(_Model):
 
     def resolved(self) -> tuple[float, float]:
         """(frequency [Hz], amplitude [m])."""
-        g = physics.G_M_S2
         f, gm, a, vm = self.frequency_hz, self.gamma, self.amplitude_mm, self.vmax_m_s
         a = a * 1e-3 if a is not None else None
         if f is not None and gm is not None:
@@ -109,15 +108,14 @@ class Vibration(_Model):
         if f is not None and a is not None:
             return f, a
         if f is not None and vm is not None:
-            return f, vm / (2 * math.pi * f)
+            return f, physics.amplitude_from_vmax(f, vm)
         if gm is not None and vm is not None:
             f = physics.frequency_from_vmax(vm, gm)
-            return f, vm / (2 * math.pi * f)
+            return f, physics.amplitude_from_vmax(f, vm)
         if gm is not None and a is not None:
             return physics.frequency_from_amplitude(a, gm), a
         # amplitude and vmax
-        om = vm / a
-        return om / (2 * math.pi), a
+        return physics.frequency_from_amplitude_and_vmax(a, vm), a
 
 
 class Run(_Model):
@@ -181,7 +179,7 @@ class Scene(_Model):
             v = max(v, math.sqrt(2 * g * c.hole_diameter_mm * 1e-3))
         if self.vibration is not None:
             f, a = self.vibration.resolved()
-            v = max(v, 2.0 * a * 2 * math.pi * f)
+            v = max(v, 2.0 * physics.peak_velocity_from_amplitude(f, a))
         return v
 
     def time_scales(self) -> contact.TimeScales:
@@ -216,31 +214,15 @@ class Scene(_Model):
         return hashlib.sha256(blob).hexdigest()[:16]
 
 
-def _fmt_loc(loc) -> str:
-    return ".".join(str(p) for p in loc)
-
-
 def parse_scene(data: dict, where: str = "scene") -> Scene:
-    try:
-        scene = Scene.model_validate(data)
-    except ValidationError as exc:
-        errs = exc.errors()
-        e = errs[0]
-        field = _fmt_loc(e.get("loc", ()))
-        more = f" (and {len(errs) - 1} more)" if len(errs) > 1 else ""
-        raise UserError(f"{where}: {field or 'scene'}: {e['msg']}{more}") from None
-    scene.resolved_dt(where)  # refuse an unstable dt up front
+    """A scene from a parsed table (a file's, or one built in code): every problem one line
+    naming ``where`` and the field; an unstable dt is refused here too."""
+    scene = validate_model(data, Scene, where)
+    scene.resolved_dt(str(where))  # refuse an unstable dt up front
     return scene
 
 
 def load_scene(path: str | Path) -> Scene:
+    """A scene file, checked as ``parse_scene`` checks it (``labflux.tomlfile``'s messages)."""
     p = Path(path)
-    try:
-        text = p.read_text()
-    except OSError as exc:
-        raise UserError(f"{p}: cannot read scene file ({exc.strerror})") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise UserError(f"{p}: not valid TOML ({exc})") from None
-    return parse_scene(data, str(p))
+    return parse_scene(read_toml(p, "scene file"), str(p))
