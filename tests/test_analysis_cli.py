@@ -9,8 +9,9 @@ import pytest
 from analysis_synth import beverloo_points, frequency_sweep_points, write_run
 from labflux import physics
 from labflux.analysis.headline import headline_text, safe_headline_text
-from labflux.analysis.runs import load_run, read_mt
+from labflux.analysis.runs import load_run
 from labflux.cli import main
+from labflux.store import read_mt
 
 PARAMS = physics.ContinuumParameters(beverloo_c=0.58, beverloo_k=1.5, alpha_slope_per_mm=26.0)
 FIGURES = (

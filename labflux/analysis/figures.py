@@ -19,7 +19,8 @@ from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
 from labflux import physics
 from labflux.analysis.fits import Analysis
 from labflux.analysis.flux import fit_slope, point_statistics
-from labflux.analysis.runs import Run, read_mt
+from labflux.analysis.runs import Run
+from labflux.store import read_mt
 
 DPI = 110
 MARKERS = ["o", "s", "^", "D", "v", "P", "X", "<", ">", "h"]

@@ -1,4 +1,4 @@
-"""The run folder: manifest, append-only journal, m(t) files, summary — all crash-safe.
+"""Writing the run folder: manifest, append-only journal, m(t) files, summary — all crash-safe.
 
 - ``manifest.json`` is rewritten atomically (temporary file, then rename).
 - ``journal.jsonl`` gets one JSON line per event, flushed at once; it is the source of truth
@@ -7,6 +7,8 @@
   it is acquired, so a crash keeps what was measured; when the repeat ends the Parquet file is
   written to a temporary name and renamed, then the CSV is renamed into place.
 - ``summary.csv`` and ``summary.parquet`` are written atomically at the end of a run.
+
+Names, columns and metadata come from ``labflux.store.contract``.
 """
 
 from __future__ import annotations
@@ -23,22 +25,18 @@ import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
 from labflux.errors import UserError
-
-MT_SCHEMA = pa.schema(
-    [
-        ("t_s", pa.float64()),
-        ("mass_kg", pa.float64()),
-        ("stable", pa.bool_()),
-        ("gamma_a", pa.float64()),
-        ("gamma_b", pa.float64()),
-    ]
+from labflux.store.contract import (
+    DATA_DIR_NAME,
+    JOURNAL_NAME,
+    MANIFEST_NAME,
+    MT_CSV_METADATA_PREFIX,
+    MT_METADATA_KEY,
+    MT_SCHEMA,
+    SUMMARY_COLUMNS,
+    SUMMARY_CSV_NAME,
+    SUMMARY_PARQUET_NAME,
+    repeat_stem,
 )
-
-SUMMARY_COLUMNS = [
-    "point", "setup", "label", "hole_diameter_m", "grain_diameter_m", "bulk_density_kg_m3", "vibrated",
-    "frequency_hz", "gamma", "gamma_measured", "amplitude_m", "vmax_m_s", "flux_kg_s", "flux_std_kg_s",
-    "flux_sem_kg_s", "n_repeats", "acquisition_s", "transient_s",
-]
 
 
 def utc_now() -> str:
@@ -54,10 +52,6 @@ def _atomic_write_bytes(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
-def repeat_stem(point: int, repeat: int) -> str:
-    return f"p{point:03d}_r{repeat:02d}"
-
-
 class RepeatWriter:
     """Streams one repeat's m(t) to CSV as it is acquired; finalizes Parquet and CSV atomically."""
 
@@ -69,7 +63,7 @@ class RepeatWriter:
         self.metadata = dict(metadata)
         self._chunks: list[pa.RecordBatch] = []
         self._fh = open(self.part_path, "wb")
-        self._fh.write(f"# labflux: {json.dumps(self.metadata, sort_keys=True)}\n".encode())
+        self._fh.write(f"{MT_CSV_METADATA_PREFIX} {json.dumps(self.metadata, sort_keys=True)}\n".encode())
         self._writer = pacsv.CSVWriter(self._fh, MT_SCHEMA)
         self.closed = False
 
@@ -105,7 +99,7 @@ class RepeatWriter:
         self._fh.close()
         meta = {**self.metadata, **extra_metadata}
         table = pa.Table.from_batches(self._chunks, schema=MT_SCHEMA).replace_schema_metadata(
-            {"labflux": json.dumps(meta, sort_keys=True)}
+            {MT_METADATA_KEY: json.dumps(meta, sort_keys=True)}
         )
         tmp = self.parquet_path.with_name(self.parquet_path.name + ".tmp")
         pq.write_table(table, tmp)
@@ -131,9 +125,9 @@ class RepeatWriter:
 class RunStore:
     def __init__(self, run_dir: Path):
         self.run_dir = Path(run_dir)
-        self.data_dir = self.run_dir / "data"
-        self.manifest_path = self.run_dir / "manifest.json"
-        self.journal_path = self.run_dir / "journal.jsonl"
+        self.data_dir = self.run_dir / DATA_DIR_NAME
+        self.manifest_path = self.run_dir / MANIFEST_NAME
+        self.journal_path = self.run_dir / JOURNAL_NAME
         self._journal = None
 
     # -- creation ---------------------------------------------------------------------------
@@ -215,27 +209,9 @@ class RunStore:
     def write_summary(self, rows: list[dict]) -> None:
         table = pa.Table.from_pylist([{c: row[c] for c in SUMMARY_COLUMNS} for row in rows])
         for path, write in (
-            (self.run_dir / "summary.parquet", lambda t, p: pq.write_table(t, p)),
-            (self.run_dir / "summary.csv", lambda t, p: pacsv.write_csv(t, p)),
+            (self.run_dir / SUMMARY_PARQUET_NAME, lambda t, p: pq.write_table(t, p)),
+            (self.run_dir / SUMMARY_CSV_NAME, lambda t, p: pacsv.write_csv(t, p)),
         ):
             tmp = path.with_name(path.name + ".tmp")
             write(table, str(tmp))
             os.replace(tmp, path)
-
-
-def read_mt(path: Path) -> tuple[dict, "pa.Table"]:
-    """An m(t) file (Parquet or CSV) as (metadata, table)."""
-    path = Path(path)
-    if path.suffix == ".parquet":
-        table = pq.read_table(path)
-        meta = json.loads((table.schema.metadata or {}).get(b"labflux", b"{}"))
-        return meta, table
-    with open(path, "rb") as fh:
-        first = fh.readline().decode()
-    meta = json.loads(first.split(":", 1)[1]) if first.startswith("# labflux:") else {}
-    table = pacsv.read_csv(
-        path,
-        read_options=pacsv.ReadOptions(skip_rows=1 if meta else 0),
-        convert_options=pacsv.ConvertOptions(column_types=MT_SCHEMA),
-    )
-    return meta, table

@@ -1,0 +1,85 @@
+"""The data contract of a run folder, declared once: the writers write it, the readers check it.
+
+A run is one folder, ``<out>/<run-id>/``::
+
+    manifest.json           resolved protocol, rig, backend, versions, times, status
+    journal.jsonl           one JSON line per event; the source of truth for --resume
+    data/pNNN_rRR.parquet   m(t) of one repeat (the point's parameters in its metadata) ...
+    data/pNNN_rRR.csv       ... and the same as CSV, its metadata on a first comment line
+    summary.parquet         one row per point ...
+    summary.csv             ... and the same as CSV
+
+Column names carry SI units as suffixes.
+"""
+
+from __future__ import annotations
+
+import pathlib
+
+import pyarrow as pa
+
+MANIFEST_NAME = "manifest.json"
+JOURNAL_NAME = "journal.jsonl"
+DATA_DIR_NAME = "data"
+SUMMARY_PARQUET_NAME = "summary.parquet"
+SUMMARY_CSV_NAME = "summary.csv"
+
+#: Where an m(t) file keeps its metadata (a JSON object): the Parquet schema metadata key, and
+#: the first line of the CSV (``# labflux: {...}``).
+MT_METADATA_KEY = "labflux"
+MT_CSV_METADATA_PREFIX = f"# {MT_METADATA_KEY}:"
+
+#: The m(t) columns of one repeat, in file order.
+MT_SCHEMA = pa.schema(
+    [
+        ("t_s", pa.float64()),
+        ("mass_kg", pa.float64()),
+        ("stable", pa.bool_()),
+        ("gamma_a", pa.float64()),
+        ("gamma_b", pa.float64()),
+    ]
+)
+MT_COLUMNS: tuple[str, ...] = tuple(MT_SCHEMA.names)
+
+#: The summary columns, one row per point, in file order.
+SUMMARY_COLUMNS: tuple[str, ...] = (
+    "point", "setup", "label", "hole_diameter_m", "grain_diameter_m", "bulk_density_kg_m3", "vibrated",
+    "frequency_hz", "gamma", "gamma_measured", "amplitude_m", "vmax_m_s", "flux_kg_s", "flux_std_kg_s",
+    "flux_sem_kg_s", "n_repeats", "acquisition_s", "transient_s",
+)
+
+#: Summary columns a reader requires (older summaries may lack the others, e.g. ``flux_sem_kg_s``).
+REQUIRED_SUMMARY_COLUMNS: tuple[str, ...] = (
+    "point",
+    "setup",
+    "hole_diameter_m",
+    "grain_diameter_m",
+    "bulk_density_kg_m3",
+    "vibrated",
+    "frequency_hz",
+    "gamma",
+    "amplitude_m",
+    "vmax_m_s",
+    "flux_kg_s",
+    "flux_std_kg_s",
+    "n_repeats",
+)
+assert set(REQUIRED_SUMMARY_COLUMNS) <= set(SUMMARY_COLUMNS)
+
+#: The boolean summary column; every other required column is a number (``setup`` is an index).
+SUMMARY_BOOL_COLUMNS: tuple[str, ...] = ("vibrated",)
+
+
+def repeat_stem(point: int, repeat: int) -> str:
+    """File stem of one repeat's m(t): ``p001_r00``."""
+    return f"p{point:03d}_r{repeat:02d}"
+
+
+def mt_path(run_dir: pathlib.Path, point: int, repeat: int) -> pathlib.Path | None:
+    """The m(t) file of one repeat (Parquet preferred), or None when neither exists."""
+    stem = pathlib.Path(run_dir) / DATA_DIR_NAME / repeat_stem(int(point), int(repeat))
+    for suffix in (".parquet", ".csv"):
+        p = stem.with_suffix(suffix)
+        if p.is_file():
+            return p
+    return None

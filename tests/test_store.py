@@ -1,0 +1,89 @@
+"""The store writes its data contract and reads it back: one declaration of the columns serves
+the writers and the readers."""
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from labflux.errors import UserError
+from labflux.store import (
+    MT_COLUMNS,
+    REQUIRED_SUMMARY_COLUMNS,
+    SUMMARY_COLUMNS,
+    RunStore,
+    mt_path,
+    read_mt,
+    read_summary,
+)
+
+
+def _row(point: int, vibrated: bool) -> dict:
+    return dict(point=point, setup=0, label=f"p{point}", hole_diameter_m=6.4e-3, grain_diameter_m=9.1e-4,
+                bulk_density_kg_m3=1500.0, vibrated=vibrated, frequency_hz=50.0 if vibrated else 0.0,
+                gamma=2.5 if vibrated else 0.0, gamma_measured=2.49, amplitude_m=2.5e-4, vmax_m_s=0.08,
+                flux_kg_s=5e-3, flux_std_kg_s=1e-4, flux_sem_kg_s=4e-5, n_repeats=5, acquisition_s=120.0,
+                transient_s=5.0, not_a_column=1)
+
+
+@pytest.fixture
+def store(tmp_path):
+    store = RunStore(tmp_path / "run")
+    store.data_dir.mkdir(parents=True)
+    return store
+
+
+def test_mt_written_then_read_in_both_formats(store):
+    w = store.repeat_writer(3, 1, {"point": 3, "gamma": 2.5})
+    t = np.arange(6) * 0.5
+    w.append(t[:3], 1e-3 * t[:3], [False, True, True], 2.5, 2.4)
+    w.append(t[3:], 1e-3 * t[3:], [True, True, True], 2.6, 2.5)
+    w.finalize({"flux_kg_s": 1e-3}, durable=False)
+    assert mt_path(store.run_dir, 3, 1) == w.parquet_path
+    pq_df, pq_meta = read_mt(w.parquet_path)
+    csv_df, csv_meta = read_mt(w.csv_path)
+    assert pq_meta == {"point": 3, "gamma": 2.5, "flux_kg_s": 1e-3}
+    assert csv_meta == {"point": 3, "gamma": 2.5}  # the CSV's header is written when streaming starts
+    for df in (pq_df, csv_df):
+        assert tuple(df.columns) == MT_COLUMNS
+        assert df["t_s"].tolist() == t.tolist()
+        assert df["stable"].tolist() == [False, True, True, True, True, True]
+        assert df["gamma_a"].tolist() == [2.5] * 3 + [2.6] * 3
+    w.parquet_path.unlink()
+    assert mt_path(store.run_dir, 3, 1) == w.csv_path
+    assert mt_path(store.run_dir, 3, 2) is None
+
+
+def test_summary_written_in_contract_order_then_read_typed(store):
+    store.write_summary([_row(0, False), _row(1, True)])
+    header = (store.run_dir / "summary.csv").read_text().splitlines()[0]
+    assert tuple(json.loads(f"[{header}]")) == SUMMARY_COLUMNS  # pyarrow quotes each name
+    for name in ("summary.parquet", "summary.csv"):
+        if name == "summary.csv":
+            (store.run_dir / "summary.parquet").unlink()
+        df = read_summary(store.run_dir)
+        assert tuple(df.columns) == SUMMARY_COLUMNS
+        assert df["vibrated"].tolist() == [False, True]
+        assert pd.api.types.is_float_dtype(df["flux_kg_s"])
+
+
+def test_summary_lacking_a_required_column_is_refused_by_name(store):
+    store.write_summary([_row(0, False)])
+    df = pd.read_parquet(store.run_dir / "summary.parquet").drop(columns=["gamma", "n_repeats"])
+    df.to_parquet(store.run_dir / "summary.parquet")
+    with pytest.raises(UserError, match=r"summary lacks column\(s\) gamma, n_repeats"):
+        read_summary(store.run_dir)
+    assert set(REQUIRED_SUMMARY_COLUMNS) <= set(SUMMARY_COLUMNS)
+
+
+def test_missing_or_unreadable_files_are_user_errors(store, tmp_path):
+    with pytest.raises(UserError, match="no summary.parquet or summary.csv"):
+        read_summary(store.run_dir)
+    (store.run_dir / "summary.parquet").write_bytes(b"not parquet")
+    with pytest.raises(UserError, match="unreadable summary"):
+        read_summary(store.run_dir)
+    bad = store.data_dir / "p000_r00.parquet"
+    bad.write_bytes(b"nope")
+    with pytest.raises(UserError, match="unreadable m\\(t\\) file"):
+        read_mt(bad)
