@@ -158,7 +158,7 @@ def render_report(an: _fits.Analysis, runs: list[Run], figs: dict, out: pathlib.
         L.append(f"| Beverloo C | {_pm(b.c)} | {_f(b.chi2_red, '{:.2f}')} | {b.n_points} | {note} |")
         L.append(f"| Beverloo k | {_pm(b.k)} | | | paper: C = 0.54 ± 0.03, k = 1.3 ± 0.2 |")
     for a in an.alpha:
-        cuts = _fits._cut_text(a.gamma_min, a.vmax_max_m_s)
+        cuts = _fits.cut_text(a.gamma_min, a.vmax_max_m_s)
         L.append(
             f"| α, d = {a.grain_diameter_m * 1e3:g} mm | {_pm(a.alpha)} | {_f(a.chi2_red, '{:.2f}')} | {a.n_points} | "
             f"eq. 5 on {cuts}; stderr = statistical {_f(a.stderr_stat, '{:.2g}')} ⊕ Φ0 reference {_f(a.stderr_phi0, '{:.2g}')}; "
