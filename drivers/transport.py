@@ -209,25 +209,24 @@ class Transport:
         exchange (a balance stream stamped on arrival); nobody else may read meanwhile."""
         timeout = self.timeout_s if timeout_s is None else timeout_s
         deadline = time.monotonic() + timeout
-        if True:
-            while True:
-                line = self._take_line()
-                if line is not None:
-                    return line
-                if len(self._buf) > self.max_line:
-                    junk = bytes(self._buf[:64])
+        while True:
+            line = self._take_line()
+            if line is not None:
+                return line
+            if len(self._buf) > self.max_line:
+                junk = bytes(self._buf[:64])
+                self._buf.clear()
+                raise LinkGarbage(f"{self.name}: {self.max_line}+ bytes without a line end: {junk!r}...")
+            chunk = self._read_some(deadline)
+            if not chunk:
+                if time.monotonic() >= deadline:
+                    partial = bytes(self._buf)
                     self._buf.clear()
-                    raise LinkGarbage(f"{self.name}: {self.max_line}+ bytes without a line end: {junk!r}...")
-                chunk = self._read_some(deadline)
-                if not chunk:
-                    if time.monotonic() >= deadline:
-                        partial = bytes(self._buf)
-                        self._buf.clear()
-                        if partial:
-                            raise LinkTimeout(f"{self.name}: line cut off after {partial!r} (no reply for {timeout:g} s)")
-                        raise LinkTimeout(f"{self.name}: no reply within {timeout:g} s")
-                    continue
-                self._buf += chunk
+                    if partial:
+                        raise LinkTimeout(f"{self.name}: line cut off after {partial!r} (no reply for {timeout:g} s)")
+                    raise LinkTimeout(f"{self.name}: no reply within {timeout:g} s")
+                continue
+            self._buf += chunk
 
     def _take_line(self) -> str | None:
         """Split one line off the buffer. CR, LF and CR LF all end a line; a LF left over

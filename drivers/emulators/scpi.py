@@ -1,6 +1,6 @@
 """SCPI command parsing for the emulators: long or short mnemonics in any case, optional
 leading colon, numeric channel suffixes, ``;``-separated commands, NRf numbers, an error
-queue, ``*IDN?``/``*CLS``/``*OPC?``/``SYST:ERR?``."""
+queue, ``*IDN?``/``*CLS``/``*OPC``/``*OPC?``/``*RST``/``SYST:ERR?``."""
 
 from __future__ import annotations
 
@@ -20,9 +20,10 @@ def mnemonic_matches(node: str, spec: str) -> bool:
 
 
 class ScpiDevice(Device):
-    """Subclasses fill ``self.commands``: a list of (pattern, handler). A pattern is a tuple
+    """Subclasses extend ``self.table``: a list of (pattern, handler). A pattern is a tuple
     of mnemonic specs, with ``[...]`` marking an optional node; the handler gets
-    (suffixes, argument text, is_query) and returns a reply string or None."""
+    (suffixes, argument text, is_query) and returns a reply string, bytes (a binary block,
+    ``#...``) or None."""
 
     idn = "labflux,EMULATOR,0,1.0"
 
@@ -132,6 +133,4 @@ class ScpiDevice(Device):
                 replies.append(r.encode() if isinstance(r, str) else r)
         if not replies:
             return b""
-        if len(replies) == 1 and not isinstance(replies[0], str) and replies[0].startswith(b"#"):
-            return replies[0] + b"\n"
-        return b";".join(replies) + b"\n"
+        return b";".join(replies) + b"\n"  # a lone binary block (``#...``) goes out as it is
