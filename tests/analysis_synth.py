@@ -19,6 +19,7 @@ import pyarrow.parquet as pq
 
 from labflux import physics
 from labflux.analysis.flux import fit_slope, point_statistics
+from labflux.store import MT_CSV_METADATA_PREFIX, MT_METADATA_KEY, repeat_stem
 
 
 @dataclass(frozen=True)
@@ -86,12 +87,12 @@ def write_run(
             meta = dict(base, repeat=r, flux_kg_s=fit.flux_kg_s, flux_stderr_kg_s=fit.stderr_kg_s)
             df = pd.DataFrame({"t_s": t, "mass_kg": mass, "stable": np.ones(t.size, bool), "gamma_a": ga, "gamma_b": gb})
             table = pa.Table.from_pandas(df, preserve_index=False)
-            table = table.replace_schema_metadata({**(table.schema.metadata or {}), b"labflux": json.dumps(meta).encode()})
-            stem = run / "data" / f"p{i:03d}_r{r:02d}"
+            table = table.replace_schema_metadata({**(table.schema.metadata or {}), MT_METADATA_KEY.encode(): json.dumps(meta).encode()})
+            stem = run / "data" / repeat_stem(i, r)
             pq.write_table(table, stem.with_suffix(".parquet"))
             if mt_csv:
                 with stem.with_suffix(".csv").open("w") as fh:
-                    fh.write(f"# labflux: {json.dumps(meta)}\n")
+                    fh.write(f"{MT_CSV_METADATA_PREFIX} {json.dumps(meta)}\n")
                     df.to_csv(fh, index=False)
         st = point_statistics(fluxes)
         rows.append(

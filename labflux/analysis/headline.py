@@ -1,4 +1,9 @@
-"""The one-line headline fit of a run, for ``labflux run`` to print after its points table."""
+"""The one-line headline fit of a run, for ``labflux run`` to print after its points table.
+
+``safe_headline_text`` is what the end of a run calls: a run whose folder cannot be analysed
+prints no headline rather than failing a run that has already recorded its data.
+``headline_text`` is the same text, raising ``UserError`` for a folder that is not a run.
+"""
 
 from __future__ import annotations
 
