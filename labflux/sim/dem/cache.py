@@ -15,7 +15,6 @@ from labflux.sim.dem.scene import Scene
 
 if TYPE_CHECKING:
     from labflux.sim.dem.engine import Engine
-    from labflux.sim.dem.runner import SceneResult
 
 
 def cache_dir() -> Path:
@@ -88,8 +87,9 @@ def store_result(scene: Scene, result: dict, where: Path | None = None) -> Path:
     return path
 
 
-def result_dict(res: SceneResult) -> dict:
-    """A result as stored and printed: everything but the kinetic-energy trace (large)."""
+def result_dict(res) -> dict:
+    """A result (``runner.SceneResult``) as stored and printed: everything but the
+    kinetic-energy trace (large)."""
     d = res.to_dict()
     d["observables"] = {k: v for k, v in d["observables"].items() if k != "kinetic_energy_J"}
     return d

@@ -332,18 +332,22 @@ class Engine:
         return s, c
 
 
+@numba.njit(cache=True, inline="always")
+def _pair_distance(x, i, j, lx, ly):
+    """Centre distance of grains i and j, periodic in x and y."""
+    d0 = kernels.min_image(x[i, 0] - x[j, 0], lx)
+    d1 = kernels.min_image(x[i, 1] - x[j, 1], ly)
+    d2 = x[i, 2] - x[j, 2]
+    return math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+
+
 @numba.njit(cache=True)
 def _hertz_energy(x, rad, nbr, nn, lx, ly, e_eff):
     tot = 0.0
     for i in range(x.shape[0]):
         for k in range(nn[i]):
             j = nbr[i, k]
-            d0 = x[i, 0] - x[j, 0]
-            d1 = x[i, 1] - x[j, 1]
-            d2 = x[i, 2] - x[j, 2]
-            d0 = kernels.min_image(d0, lx)
-            d1 = kernels.min_image(d1, ly)
-            r = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            r = _pair_distance(x, i, j, lx, ly)
             dl = rad[i] + rad[j] - r
             if dl > 0.0:
                 reff = rad[i] * rad[j] / (rad[i] + rad[j])
@@ -357,12 +361,7 @@ def _pair_overlaps(x, rad, nbr, nn, lx, ly):
     for i in range(x.shape[0]):
         for k in range(nn[i]):
             j = nbr[i, k]
-            d0 = x[i, 0] - x[j, 0]
-            d1 = x[i, 1] - x[j, 1]
-            d2 = x[i, 2] - x[j, 2]
-            d0 = kernels.min_image(d0, lx)
-            d1 = kernels.min_image(d1, ly)
-            r = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            r = _pair_distance(x, i, j, lx, ly)
             dl = (rad[i] + rad[j] - r) / (rad[i] + rad[j])
             if dl > out[i]:
                 out[i] = dl
