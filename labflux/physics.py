@@ -265,3 +265,9 @@ def layer_mass_kg(
 def grain_mass_kg(grain_diameter_m: float, particle_density_kg_m3: float = PARTICLE_DENSITY_KG_M3) -> float:
     """Mass of one spherical grain (0.986 mg for a 0.91 mm glass bead)."""
     return particle_density_kg_m3 * math.pi * grain_diameter_m**3 / 6.0
+
+
+def stream_impact_load_kg(flux_kg_s: float, fall_height_m: float, g_m_s2: float = G_M_S2) -> float:
+    """Extra load on a balance of a stream landing after a free fall of ``fall_height_m``:
+    the momentum flux Φ √(2 g h) over g, in kg (a balance reads force as mass)."""
+    return flux_kg_s * math.sqrt(2.0 * g_m_s2 * fall_height_m) / g_m_s2

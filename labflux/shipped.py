@@ -47,6 +47,25 @@ def resolve_protocol(name_or_path: str | Path) -> Path:
     )
 
 
-def shipped_scene(relative: str) -> Path:
-    """A shipped scene file by its path below ``protocols/scenes`` (e.g. ``liggghts_discharge.toml``)."""
-    return scenes_dir() / relative
+def shipped_scenes() -> dict[str, Path]:
+    """Shipped scene name (its file's stem) → file, every folder below ``protocols/scenes``."""
+    return {p.stem: p for p in sorted(scenes_dir().rglob("*.toml"))}
+
+
+def resolve_scene(name_or_path: str | Path) -> Path:
+    """A scene file on disk, or a shipped scene by name (``liggghts_discharge``) or by its path
+    in a clone (``protocols/scenes/paper_beads/...toml``). An unknown name is returned as it is,
+    for the scene reader to say it does not exist."""
+    path = Path(name_or_path)
+    if path.exists():
+        return path
+    parts = path.parts
+    if "scenes" in parts:  # protocols/scenes/... from outside a clone
+        inside = scenes_dir().joinpath(*parts[parts.index("scenes") + 1:])
+        if inside.exists():
+            return inside
+    stem = path.name[:-5] if path.name.endswith(".toml") else path.name
+    shipped = shipped_scenes()
+    if len(parts) == 1 and stem in shipped:
+        return shipped[stem]
+    return path

@@ -70,3 +70,16 @@ def test_protocols_list_and_copy(tmp_path):
     assert again.returncode == 2 and "--force" in again.stderr
     bad = run_labflux("protocols", "copy", "nosuch", tmp_path)
     assert bad.returncode == 2 and "Traceback" not in bad.stderr
+
+
+def test_a_scene_is_found_by_name_or_clone_path(tmp_path, monkeypatch):
+    from labflux.shipped import resolve_scene, shipped_scenes
+    from labflux.sim.dem.scene import load_scene
+
+    monkeypatch.chdir(tmp_path)
+    assert resolve_scene("liggghts_discharge") == shipped_scenes()["liggghts_discharge"]
+    assert resolve_scene("protocols/scenes/paper_beads/calibration_d0.91_mu0.15_D6.4.toml") == \
+        shipped_scenes()["calibration_d0.91_mu0.15_D6.4"]
+    assert load_scene("liggghts_discharge").hash() == load_scene(shipped_scenes()["liggghts_discharge"]).hash()
+    with pytest.raises(UserError, match="no_such_scene"):
+        load_scene("no_such_scene")

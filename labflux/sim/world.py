@@ -144,9 +144,8 @@ class SimWorld:
         return flux * self.repeat_factor
 
     def impact_load_kg(self, flux_kg_s: float) -> float:
-        """Extra load of the stream landing at √(2 g h): Φ v / g, in kg on the pan."""
-        h = self.config.sim_balance.fall_height_mm * 1e-3
-        return flux_kg_s * math.sqrt(2.0 * physics.G_M_S2 * h) / physics.G_M_S2
+        """Extra load of the stream landing on the collector, in kg on the pan."""
+        return physics.stream_impact_load_kg(flux_kg_s, self.config.sim_balance.fall_height_mm * 1e-3)
 
     # -- time --------------------------------------------------------------------------------
     def advance_to(self, t_s: float) -> None:

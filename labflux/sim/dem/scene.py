@@ -223,6 +223,9 @@ def parse_scene(data: dict, where: str = "scene") -> Scene:
 
 
 def load_scene(path: str | Path) -> Scene:
-    """A scene file, checked as ``parse_scene`` checks it (``labflux.tomlfile``'s messages)."""
-    p = Path(path)
+    """A scene file, or a shipped scene by name, checked as ``parse_scene`` checks it
+    (``labflux.tomlfile``'s messages)."""
+    from labflux.shipped import resolve_scene
+
+    p = resolve_scene(path)
     return parse_scene(read_toml(p, "scene file"), str(p))
