@@ -97,10 +97,10 @@ def test_analyze_defaults_to_analysis_in_the_first_run(runs, tmp_path):
 
 def test_analyze_refuses_what_the_data_cannot_support(tmp_path, capsys):
     run = write_run(tmp_path, "two-holes", beverloo_points(holes_mm=(5, 8)), repeats=3)
-    assert main(["analyze", str(run), "--no-mt-figures"]) == 2
+    assert main(["analyze", str(run), "--no-mt-figures"]) == 0  # it wrote what the runs support
     err = capsys.readouterr().err
     assert "Beverloo fit refused" in err and "Traceback" not in err
-    assert err.strip().splitlines()[-1].startswith("labflux: error: no fit these runs support")
+    assert err.strip().splitlines()[-1].startswith("labflux: no fit these runs support")
     doc = json.loads((run / "analysis" / "fits.json").read_text())
     assert "C" not in doc and "k" not in doc and "beverloo" in doc["refused"]
 

@@ -140,7 +140,7 @@ def test_quickstart_over_the_emulators_agrees_with_the_simulated_backend(tmp_pat
     sim, _ = _summary(sim_out)
     manifest = json.loads((hw_dir / "manifest.json").read_text())
     assert manifest["backend"] == "hardware" and manifest["status"] == "complete"
-    assert len(hw) == len(sim) == 3 and (hw["n_repeats"] == 2).all()
+    assert len(hw) == len(sim) == 4 and (hw["n_repeats"] == 2).all()  # three drives and Φ0
     # the emulated instruments drove the world: the operator filled the vessel, the shaker is off
     assert emulated.operator.steps and not emulated.generator.state.output
     # Within the error bars: the difference of the two means against their standard errors,

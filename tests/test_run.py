@@ -17,7 +17,7 @@ from labflux.protocol.plan import make_plan
 from labflux.protocol.runner import Runner, new_manifest
 from labflux.protocol.spec import load_protocol
 from labflux.sim.rig import build_sim_rig
-from labflux.store import RunStore
+from labflux.store import SUMMARY_UTC_COLUMNS, RunStore
 
 from conftest import PROTOCOLS, ROOT, SMALL_PROTOCOL, labflux_cmd, run_labflux
 
@@ -26,6 +26,18 @@ def only_run(out: Path) -> Path:
     runs = [p for p in out.iterdir() if p.is_dir()]
     assert len(runs) == 1, runs
     return runs[0]
+
+
+def _summary_data(run: Path) -> pd.DataFrame:
+    """The summary without its wall-clock columns (when each point was measured)."""
+    return pd.read_parquet(run / "summary.parquet").drop(columns=list(SUMMARY_UTC_COLUMNS))
+
+
+def _summary_csv_data(run: Path) -> list[list[str]]:
+    """The summary CSV's cells as text, without the wall-clock columns."""
+    rows = [line.split(",") for line in (run / "summary.csv").read_text().splitlines()]
+    drop = [i for i, name in enumerate(rows[0]) if name.strip('"') in SUMMARY_UTC_COLUMNS]
+    return [[cell for i, cell in enumerate(row) if i not in drop] for row in rows]
 
 
 def read_all_mt(run: Path) -> dict[str, pd.DataFrame]:
@@ -65,7 +77,7 @@ def test_same_seed_same_data_other_seed_other_data(tmp_path, write_protocol):
     for key in a:
         pd.testing.assert_frame_equal(a[key], b[key])
     assert not a["p001_r00"].mass_kg.equals(c["p001_r00"].mass_kg)
-    sa, sb = (pd.read_parquet(only_run(tmp_path / n) / "summary.parquet") for n in "ab")
+    sa, sb = (_summary_data(only_run(tmp_path / n)) for n in "ab")
     pd.testing.assert_frame_equal(sa, sb)
 
 
@@ -114,8 +126,8 @@ def test_kill_9_then_resume_gives_the_summary_of_an_uninterrupted_run(tmp_path, 
     for name, mtime in kept.items():  # finished repeats were kept, not redone
         assert (run / "data" / name).stat().st_mtime_ns == mtime
     assert not list((run / "data").glob("*.part"))
-    pd.testing.assert_frame_equal(pd.read_parquet(run / "summary.parquet"), pd.read_parquet(ref / "summary.parquet"))
-    assert (run / "summary.csv").read_bytes() == (ref / "summary.csv").read_bytes()
+    pd.testing.assert_frame_equal(_summary_data(run), _summary_data(ref))
+    assert _summary_csv_data(run) == _summary_csv_data(ref)
     for key, frame in read_all_mt(ref).items():
         pd.testing.assert_frame_equal(read_all_mt(run)[key], frame)
 

@@ -43,7 +43,6 @@ def register(sub) -> None:
 
 def _main(args) -> int:
     from labflux.analysis.report import write_analysis
-    from labflux.errors import UserError
 
     collapse_gamma_min = getattr(args, "collapse_gamma_min", args.gamma_min)
     res = write_analysis(
@@ -55,6 +54,13 @@ def _main(args) -> int:
         mt_figures=not args.no_mt_figures,
     )
     an = res.analysis
+    for ref in an.phi0_references():
+        print(f"Φ0 (D = {ref['hole_diameter_m'] * 1e3:g} mm, d = {ref['grain_diameter_m'] * 1e3:g} mm) = "
+              f"{ref['value_kg_s'] * 1e3:.4g} ± {ref['stderr_kg_s'] * 1e3:.2g} g/s ({ref['source']})")
+    ratios = an.flux_ratios()
+    if ratios:
+        values = ", ".join(f"{r['value']:.3f}" for r in ratios[:8]) + (", ..." if len(ratios) > 8 else "")
+        print(f"Φ/Φ0 at {len(ratios)} vibrated point(s): {values} (points.csv has each with its error)")
     if an.beverloo:
         b = an.beverloo
         print(f"Beverloo: C = {b.c.value:.4f} ± {b.c.stderr:.4f}, k = {b.k.value:.3f} ± {b.k.stderr:.3f} "
@@ -76,5 +82,7 @@ def _main(args) -> int:
     n_fig = sum(p is not None for k, p in res.figures.items() if k != "mt") + len(res.figures.get("mt") or {})
     print(f"wrote {res.report_path}, {res.fits_path.name}, {res.points_path.name} and {n_fig} figures in {res.out}")
     if not res.any_fit:
-        raise UserError("no fit these runs support (see the refusals above); report and figures written to " + str(res.out))
+        # what the runs support is written; exit 0 keeps a `run && analyze` chain going
+        print(f"labflux: no fit these runs support (each refusal above says what it would need); "
+              f"report and figures written to {res.out}", file=sys.stderr)
     return 0

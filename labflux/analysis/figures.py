@@ -314,12 +314,15 @@ def figure_mt_point(run: Run, row: pd.Series, out: pathlib.Path) -> pathlib.Path
         series.append((r, df, fit))
     if not series:
         return None
-    fig = _new((9.0, 5.2), layout=None)  # fixed margins: constrained layout doubles the cost
-    gs = fig.add_gridspec(2, 2, width_ratios=[3, 1.2], height_ratios=[2.2, 1], left=0.09, right=0.98, bottom=0.1,
-                          top=0.87, wspace=0.28, hspace=0.06)
-    ax, axr, axf = fig.add_subplot(gs[0, 0]), fig.add_subplot(gs[1, 0]), fig.add_subplot(gs[:, 1])
+    fig = _new((9.0, 6.4), layout=None)  # fixed margins: constrained layout doubles the cost
+    gs = fig.add_gridspec(3, 2, width_ratios=[3, 1.2], height_ratios=[2.2, 1, 1], left=0.09, right=0.98, bottom=0.08,
+                          top=0.82, wspace=0.28, hspace=0.08)
+    ax, axr, axg = fig.add_subplot(gs[0, 0]), fig.add_subplot(gs[1, 0]), fig.add_subplot(gs[2, 0])
+    axf = fig.add_subplot(gs[:, 1])
     axr.sharex(ax)
+    axg.sharex(ax)
     ax.tick_params(labelbottom=False)
+    axr.tick_params(labelbottom=False)
     fluxes, errs, reps = [], [], []
     for i, (r, df, fit) in enumerate(series):
         t = df["t_s"].to_numpy(float)
@@ -327,6 +330,10 @@ def figure_mt_point(run: Run, row: pd.Series, out: pathlib.Path) -> pathlib.Path
         step = max(1, t.size // MAX_PLOT_SAMPLES)
         c = f"C{i % 10}"
         ax.plot(t[::step], m[::step] * 1e3, ".", ms=2, color=c, label=f"repeat {r}")
+        if "gamma_a" in df and bool(row.get("vibrated", False)):
+            # Γ is read once a chunk and held over its samples (gamma_t_s: when): drawn as steps
+            axg.step(t[::step], df["gamma_a"].to_numpy(float)[::step], where="post", color=c, lw=0.8)
+            axg.step(t[::step], df["gamma_b"].to_numpy(float)[::step], where="post", color=c, lw=0.8, ls="--")
         if fit is not None:
             ax.plot([fit.t_start_s, fit.t_end_s], (fit.intercept_kg + fit.flux_kg_s * np.array([fit.t_start_s, fit.t_end_s])) * 1e3,
                     "-", color="k", lw=0.8)
@@ -343,8 +350,15 @@ def figure_mt_point(run: Run, row: pd.Series, out: pathlib.Path) -> pathlib.Path
     axr.axhline(0, color="0.5", lw=0.6)
     ax.set_ylabel("collected mass m [g]")
     axr.set_ylabel("residual [g]")
-    axr.set_xlabel("time since acquisition start t [s]")
-    ax.legend(fontsize=7, loc="upper left", markerscale=3)
+    if bool(row.get("vibrated", False)):
+        axg.set_ylabel("Γ (— a, -- b)")
+        axg.axhline(float(row["gamma"]), color="0.5", lw=0.6)
+    else:
+        axg.text(0.5, 0.5, "unvibrated", transform=axg.transAxes, ha="center", va="center", color="0.5")
+        axg.set_yticks([])
+    axg.set_xlabel("time since acquisition start t [s]")
+    # the legend sits above the data, never on it
+    ax.legend(fontsize=7, loc="lower left", bbox_to_anchor=(0.0, 1.01), ncol=4, markerscale=3, frameon=False)
     if fluxes:
         st = point_statistics(fluxes)
         axf.errorbar(reps, np.array(fluxes) * 1e3, yerr=np.array(errs) * 1e3, fmt="o", color="k", capsize=3,
@@ -354,17 +368,19 @@ def figure_mt_point(run: Run, row: pd.Series, out: pathlib.Path) -> pathlib.Path
             axf.axhspan((st.flux_kg_s - st.flux_std_kg_s) * 1e3, (st.flux_kg_s + st.flux_std_kg_s) * 1e3, color="C3",
                         alpha=0.15, label="± std (error bar)")
         axf.set_xticks(reps)
-        axf.legend(fontsize=7, loc="best")
+        axf.legend(fontsize=7, loc="lower left", bbox_to_anchor=(0.0, 1.01), frameon=False)
     axf.set_xlabel("repeat")
     axf.set_ylabel("flux Φ [g/s]")
     if row.get("vibrated", False):
         drive = f"f = {row['frequency_hz']:.4g} Hz, Γ = {row['gamma']:g}, A = {row['amplitude_m'] * 1e3:.3g} mm, v_max = {row['vmax_m_s']:.3g} m/s"
     else:
         drive = "unvibrated"
+    spread = (f"± {row['flux_std_kg_s'] * 1e3:.2g} g/s (std of {n_rep} repeats)" if np.isfinite(row["flux_std_kg_s"])
+              else f"({n_rep} repeat: no std)")
     fig.suptitle(
         f"{run.run_id} point {point}: {_setup_label(row['hole_diameter_m'], row['grain_diameter_m'])}, {drive}\n"
-        f"Φ = {row['flux_kg_s'] * 1e3:.4g} ± {row['flux_std_kg_s'] * 1e3:.2g} g/s (std of {n_rep} repeats)",
-        fontsize=9,
+        f"Φ = {row['flux_kg_s'] * 1e3:.4g} g/s {spread}",
+        fontsize=9, y=0.985,
     )
     return _save(fig, out / "mt" / run.run_id / f"p{point:03d}.png", dpi=80)
 

@@ -30,7 +30,7 @@ class AnalysisOutput:
     @property
     def any_fit(self) -> bool:
         an = self.analysis
-        return bool(an.beverloo or an.alpha or an.slope or an.collapse)
+        return bool(an.beverloo or an.alpha or an.slope or an.collapse or an.flux_ratios())
 
 
 def analyse_runs(
@@ -132,6 +132,11 @@ def _f(x, fmt="{:.3g}") -> str:
     return fmt.format(x) if math.isfinite(x) else "—"
 
 
+def _pm_std(std) -> str:
+    """" ± std", or nothing for a point of one repeat (no spread to state)."""
+    return f" ± {_f(std, '{:.2g}')}" if math.isfinite(float(std)) else ""
+
+
 def _rel(path: pathlib.Path | None, out: pathlib.Path) -> str | None:
     return None if path is None else os.path.relpath(path, out)
 
@@ -199,7 +204,7 @@ def render_report(an: _fits.Analysis, runs: list[Run], figs: dict, out: pathlib.
         L += ["", "### Φ0 references", "", "Φ/Φ0 divides each point by the Φ0 of its hole and grains: from the unvibrated points of "
               "that setup in the same run (inverse-variance mean), else in the other runs given, else from the Beverloo fit "
               "(for grain sizes it saw only).", "",
-              "| run | D [mm] | d [mm] | Φ0 [g/s] | source | vibrated points |", "|---|---|---|---|---|---|"]
+              "| run | D [mm] | d [mm] | Φ0 ± standard error [g/s] | source | vibrated points |", "|---|---|---|---|---|---|"]
         for (run_id, key), g in vib.groupby(["run_id", "setup_key"], sort=False):
             L.append(
                 f"| `{run_id}` | {key[0] * 1e-4:g} | {key[1] * 1e-4:g} | {_f(g['phi0_kg_s'].iloc[0] * 1e3, '{:.4g}')} ± "
@@ -224,7 +229,9 @@ def render_report(an: _fits.Analysis, runs: list[Run], figs: dict, out: pathlib.
         L += ["m(t) quality figures, one per point (repeats with their fitted lines, residuals, repeat fluxes): `mt/<run>/pNNN.png`, "
               "linked from the table below.", ""]
     # points
-    L += ["## Points", "", "| run | point | D [mm] | d [mm] | f [Hz] | Γ | A [mm] | v_max [m/s] | Φ [g/s] | Φ/Φ0 | Φ0 from | in α fit | m(t) |",
+    L += ["## Points", "", "Φ ± the standard deviation of its repeats (the paper's error bar; — with one repeat); "
+          "Φ/Φ0 ± its propagated standard error. Points and repeats are numbered from 0, as in the file names.", "",
+          "| run | point | D [mm] | d [mm] | f [Hz] | Γ | A [mm] | v_max [m/s] | Φ ± std [g/s] | Φ/Φ0 ± stderr | Φ0 from | in α fit | m(t) |",
           "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     used = set()
     for a in an.alpha:
@@ -237,7 +244,7 @@ def render_report(an: _fits.Analysis, runs: list[Run], figs: dict, out: pathlib.
             f"| `{r['run_id']}` | {int(r['point'])} | {r['hole_diameter_m'] * 1e3:g} | {r['grain_diameter_m'] * 1e3:g} | "
             f"{_f(r['frequency_hz'], '{:.4g}') if vib_ else '0'} | {_f(r['gamma'], '{:g}') if vib_ else '0'} | "
             f"{_f(r['amplitude_m'] * 1e3) if vib_ else '0'} | {_f(r['vmax_m_s']) if vib_ else '0'} | "
-            f"{_f(r['flux_kg_s'] * 1e3, '{:.4g}')} ± {_f(r['flux_std_kg_s'] * 1e3, '{:.2g}')} | "
+            f"{_f(r['flux_kg_s'] * 1e3, '{:.4g}')}{_pm_std(r['flux_std_kg_s'] * 1e3)} | "
             f"{(_f(r['ratio'], '{:.3f}') + ' ± ' + _f(r['ratio_err'], '{:.2g}')) if vib_ and np.isfinite(r['ratio']) else '—'} | "
             f"{(r['phi0_source'] or '—') if vib_ else '(reference)'} | {'yes' if idx in used else ''} | {link} |"
         )

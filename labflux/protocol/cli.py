@@ -2,10 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
-import json
-import math
-import sys
 from pathlib import Path
 
 from labflux.errors import UserError
@@ -28,6 +24,7 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, metavar="N", help="override the protocol's seed")
     p.add_argument("--acquisition-s", type=float, metavar="T", help="override the acquisition time per repeat [s]")
     p.add_argument("--repeats", type=int, metavar="N", help="override the repeats per point")
+    p.add_argument("--note", metavar="TEXT", help="a note on this run, kept in the manifest and the summary")
     p.add_argument("--quiet", action="store_true", help="no progress display")
     p.set_defaults(func=run_command)
 
@@ -40,10 +37,6 @@ def _check_args(args) -> None:
     """What no backend or protocol can check: combinations of options."""
     if args.dry_run and args.resume:
         raise UserError("--dry-run and --resume cannot be combined")
-
-
-def protocol_digest(protocol) -> str:
-    return hashlib.sha256(json.dumps(protocol.model_dump(mode="json"), sort_keys=True).encode()).hexdigest()
 
 
 def _fmt_duration(s: float) -> str:
@@ -73,7 +66,7 @@ def print_plan(plan, console) -> None:
     for i, step in enumerate(plan.steps):
         if isinstance(step, OperatorStep):
             nxt = next((s for s in plan.steps[i:] if isinstance(s, AcquireStep)), None)
-            where = f"before point {nxt.point} repeat {nxt.repeat + 1}" if nxt else "at the end"
+            where = f"before point {nxt.point} repeat {nxt.repeat}" if nxt else "at the end"
             console.print(f"  - {where}: {step.message}")
     console.print(
         f"Estimated lab time: {_fmt_duration(plan.duration_s)} "
@@ -106,83 +99,29 @@ def _headline(run_dir: Path) -> str | None:
     return safe_headline_text(run_dir)
 
 
-def _resume_protocol(args, store):
-    """The protocol of the run in ``--resume``, with the options it was started with."""
-    from labflux.protocol.spec import load_protocol
-
-    manifest = store.read_manifest()
-    if manifest.get("status") == "complete":
-        raise UserError(f"--resume {args.resume}: this run is already complete")
-    if manifest.get("backend") != args.backend:
-        raise UserError(f"--resume {args.resume}: the run used the {manifest.get('backend')} backend, not {args.backend}")
-    saved = manifest["protocol"]
-    protocol = load_protocol(args.protocol).with_overrides(
-        OVERRIDE_OPTIONS,
-        seed=saved["seed"] if args.seed is None else args.seed,
-        acquisition_s=saved["acquisition_s"] if args.acquisition_s is None else args.acquisition_s,
-        repeats=saved["repeats"] if args.repeats is None else args.repeats,
-    )
-    if protocol_digest(protocol) != manifest.get("protocol_sha256"):
-        raise UserError(
-            f"--resume {args.resume}: {args.protocol} (with these options) is not the protocol this run started with"
-        )
-    return protocol
-
-
 def run_command(args) -> int:
     from rich.console import Console
 
-    from labflux.backends import open_backend
-    from labflux.protocol.plan import make_plan
-    from labflux.protocol.spec import load_protocol
-    from labflux.store import RunStore
+    from labflux.protocol.progress import NullProgress, RichProgress
+    from labflux.protocol.session import execute_run, prepare_run
 
     console = Console(stderr=False)
     _check_args(args)
-    store = None
-    if args.resume:
-        store = RunStore.open_existing(Path(args.resume))
-        protocol = _resume_protocol(args, store)
-    else:
-        protocol = load_protocol(args.protocol).with_overrides(
-            OVERRIDE_OPTIONS, seed=args.seed, acquisition_s=args.acquisition_s, repeats=args.repeats
-        )
-    backend = open_backend(args.backend, rig_path=args.rig, speed=args.speed)
-    plan = make_plan(protocol, backend.spec, backend.planning_flux_model())
-
+    prepared = prepare_run(
+        args.protocol, backend=args.backend, rig=args.rig, speed=args.speed, resume=args.resume,
+        overrides={"seed": args.seed, "acquisition_s": args.acquisition_s, "repeats": args.repeats},
+        option_names=OVERRIDE_OPTIONS, note=args.note,
+    )
     if args.dry_run:
-        print_plan(plan, console)
+        print_plan(prepared.plan, console)
         console.print("Dry run: nothing was driven and no files were written.")
         return 0
-
-    from labflux.protocol.progress import NullProgress, RichProgress
-    from labflux.protocol.runner import Runner, new_manifest
-
     progress = NullProgress() if args.quiet else RichProgress()
-    rig = backend.build_rig(status=progress.status)
-    if store is None:
-        store = RunStore.create(Path(args.out), protocol.name,
-                                new_manifest(plan, str(args.protocol), protocol_digest(protocol), rig,
-                                             backend.flux_model_name))
-    console.print(f"Run folder: {store.run_dir}")
-    runner = Runner(plan, rig, store, progress)
-    try:
-        rows = runner.run(resume=bool(args.resume))
-    except KeyboardInterrupt:
-        resume = " ".join(["labflux run", str(args.protocol), *backend.command_options(), "--resume", str(store.run_dir)])
-        print(f"Run interrupted: {runner.shutdown_summary}. Resume with:\n  {resume}", file=sys.stderr)
-        raise
-    except Exception as exc:
-        from labflux.errors import LabfluxError
-
-        if isinstance(exc, LabfluxError):
-            print(f"Run stopped: {runner.shutdown_summary} ({store.run_dir}).", file=sys.stderr)
-        raise
-    finally:
-        backend.record_run(rig, store)
-    print_points(rows, console)
-    headline = _headline(store.run_dir)
+    done = execute_run(prepared, out=args.out, progress=progress,
+                       announce=lambda run_dir: console.print(f"Run folder: {run_dir}"))
+    print_points(done.rows, console)
+    headline = _headline(done.run_dir)
     if headline:
         console.print(headline)
-    console.print(f"Data: {store.run_dir}")
+    console.print(f"Data: {done.run_dir}")
     return 0

@@ -53,8 +53,9 @@ class RichProgress(NullProgress):
         self._progress.update(self._task, description=f"{self._where}{self._last_flux}{status}")
 
     def repeat_started(self, point, repeat: int) -> None:
-        n = len(self.plan.points)
-        self._where = f"point {point.index + 1}/{n} repeat {repeat + 1}/{self.plan.protocol.repeats}"
+        # numbered from 0, as in the file names (p000_r00) and the summary's point column
+        last_point, last_repeat = len(self.plan.points) - 1, self.plan.protocol.repeats - 1
+        self._where = f"point {point.index} (of 0–{last_point}) repeat {repeat} (of 0–{last_repeat})"
         self._describe()
 
     def advance(self, lab_s: float) -> None:

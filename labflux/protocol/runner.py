@@ -41,12 +41,14 @@ def sigterm_as_interrupt():
 
 
 def summary_rows(plan: Plan, repeats: dict[tuple[int, int], dict]) -> list[dict]:
-    """One row per point from the finished repeats (the journal's ``repeat_done`` records)."""
+    """One row per point from the finished repeats (the journal's ``repeat_done`` records),
+    then the protocol's ``[metadata]`` as columns of every row."""
     rows = []
     for p in plan.points:
         done = [repeats[(p.index, r)] for r in range(plan.protocol.repeats) if (p.index, r) in repeats]
         stats = point_statistics([d["flux_kg_s"] for d in done])
         gammas = [d["gamma_measured"] for d in done if d.get("gamma_measured") is not None]
+        starts = sorted(d["start_utc"] for d in done if d.get("start_utc"))
         rows.append({
             **p.parameters(),
             "gamma_measured": float(np.mean(gammas)) if gammas else math.nan,
@@ -56,6 +58,9 @@ def summary_rows(plan: Plan, repeats: dict[tuple[int, int], dict]) -> list[dict]
             "n_repeats": stats.n_repeats,
             "acquisition_s": plan.protocol.acquisition_s,
             "transient_s": plan.protocol.transient_s,
+            "first_start_utc": starts[0] if starts else None,
+            "last_start_utc": starts[-1] if starts else None,
+            **plan.protocol.metadata,
         })
     return rows
 
@@ -115,7 +120,7 @@ class Runner:
         finally:
             self.progress.stop()
         rows = summary_rows(plan, self.repeats)
-        store.write_summary(rows)
+        store.write_summary(rows, tuple(plan.protocol.metadata))
         store.journal("finished", sync=True)
         store.update_manifest(status="complete", finished_utc=utc_now())
         store.close()
@@ -150,7 +155,7 @@ class Runner:
                                        shaker_state="off" if shaker_off else "unknown")
             if self.repeats:
                 # What was measured is summarized, even for a run that stopped early.
-                self.store.write_summary(summary_rows(self.plan, self.repeats))
+                self.store.write_summary(summary_rows(self.plan, self.repeats), tuple(self.plan.protocol.metadata))
         finally:
             self.store.close()
             try:
@@ -178,7 +183,8 @@ class Runner:
         elif rig.shaker.driven:
             rig.shaker.stop()
         rig.balance.tare()
-        metadata = {**point.parameters(), "repeat": step.repeat, "seed": proto.seed,
+        start_utc = utc_now()
+        metadata = {**point.parameters(), "repeat": step.repeat, "seed": proto.seed, "start_utc": start_utc,
                     "acquisition_s": proto.acquisition_s, "transient_s": proto.transient_s,
                     "rate_hz": rig.balance.rate_hz, "backend": rig.backend}
         writer = self.store.repeat_writer(point.index, step.repeat, metadata)
@@ -187,14 +193,15 @@ class Runner:
         gamma_sum = 0.0
         gamma_n = 0
         for block in rig.balance.stream(proto.acquisition_s, rig.stream_chunk_s):
+            # Γ is read once a chunk and held over the chunk's samples; gamma_t_s says when
             if point.vibrated:
                 vib = rig.accelerometers.read()
-                ga, gb = vib.gamma_a, vib.gamma_b
+                ga, gb, gt = vib.gamma_a, vib.gamma_b, vib.t_s - t0
                 gamma_sum += vib.gamma_mean
                 gamma_n += 1
-            else:
-                ga = gb = 0.0
-            writer.append(np.round(block.t_s - t0, 6), block.mass_kg, block.stable, ga, gb)
+            else:  # no reading is taken of a vessel at rest
+                ga = gb = gt = float("nan")
+            writer.append(np.round(block.t_s - t0, 6), block.mass_kg, block.stable, ga, gb, round(gt, 6))
             self.progress.advance(float(block.t_s[-1] - block.t_s[0]) + 1.0 / rig.balance.rate_hz)
         data = writer.arrays()
         fit = fit_slope(data["t_s"], data["mass_kg"], proto.transient_s)
@@ -207,7 +214,7 @@ class Runner:
             "flux_kg_s": fit.flux_kg_s, "flux_stderr_kg_s": fit.stderr_kg_s,
             "gamma_measured": gamma_measured if point.vibrated else None,
             "settle_s": settle.elapsed_s if settle else None, "n_samples": int(len(data["t_s"])),
-            "file": writer.stem,
+            "file": writer.stem, "start_utc": start_utc,
         }
         self.repeats[(point.index, step.repeat)] = record
         self.store.journal("step_done", **record, rig_state=rig.snapshot())

@@ -26,15 +26,17 @@ lowest frequency the stroke allows), ``amplitude`` (``gamma``, ``amplitudes_mm``
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 from typing import Annotated, ClassVar, Literal, Union
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, StrictBool, StrictInt, ValidationError, model_validator
 
 from labflux import physics
 from labflux.errors import UserError
 from labflux.shipped import resolve_protocol
+from labflux.store.contract import SUMMARY_COLUMNS
 from labflux.tomlfile import load_model
 
 
@@ -134,6 +136,11 @@ class SettleSpec(_Model):
     timeout_s: float = Field(30.0, gt=0, le=600)
 
 
+#: A ``[metadata]`` value: text, a number or a flag.
+MetadataValue = Union[StrictBool, StrictInt, float, str]
+METADATA_KEY = re.compile(r"[a-z][a-z0-9_]*")
+
+
 class ProtocolSpec(_Model):
     name: str = Field(min_length=1)
     description: str = ""
@@ -144,6 +151,9 @@ class ProtocolSpec(_Model):
     setups: Annotated[list[Setup], Field(min_length=1, alias="setup")]
     sweeps: Annotated[list[Sweep], Field(min_length=1, alias="sweep")]
     settle: SettleSpec = SettleSpec()
+    #: What the lab records beside the data (``[metadata]``: operator, bead_batch,
+    #: humidity_percent, notes, ...): kept in the manifest and as summary columns
+    metadata: dict[str, MetadataValue] = Field(default_factory=dict)
 
     #: Names pydantic puts into error locations for union members; hidden from people.
     loc_tags: ClassVar[frozenset[str]] = frozenset({"unvibrated", "frequency_gamma", "amplitude", "vmax"})
@@ -154,6 +164,11 @@ class ProtocolSpec(_Model):
             raise ValueError(
                 f"transient_s ({self.transient_s:g} s) must be shorter than acquisition_s ({self.acquisition_s:g} s)"
             )
+        for key in self.metadata:
+            if not METADATA_KEY.fullmatch(key):
+                raise ValueError(f"metadata.{key}: a key is lowercase letters, digits and _ (e.g. humidity_percent)")
+            if key in SUMMARY_COLUMNS:
+                raise ValueError(f"metadata.{key}: the summary has a column of that name; choose another key")
         for i, sweep in enumerate(self.sweeps):
             for s in sweep.setups or []:
                 if not 0 <= s < len(self.setups):

@@ -18,6 +18,7 @@ from labflux.store.contract import (
     SUMMARY_COLUMNS,
     SUMMARY_CSV_NAME,
     SUMMARY_PARQUET_NAME,
+    SUMMARY_UTC_COLUMNS,
     mt_path,
     repeat_stem,
 )
@@ -37,6 +38,7 @@ __all__ = [
     "SUMMARY_COLUMNS",
     "SUMMARY_CSV_NAME",
     "SUMMARY_PARQUET_NAME",
+    "SUMMARY_UTC_COLUMNS",
     "RepeatWriter",
     "RunStore",
     "mt_path",

@@ -37,6 +37,10 @@ MT_SCHEMA = pa.schema(
         ("stable", pa.bool_()),
         ("gamma_a", pa.float64()),
         ("gamma_b", pa.float64()),
+        # Γ is read once a chunk (1 s on hardware, 10 s on the simulated rig) and held over the
+        # chunk's samples: gamma_t_s is when that reading was taken (from the acquisition's
+        # start); Γ and its time are NaN when the point is not vibrated (no reading is taken)
+        ("gamma_t_s", pa.float64()),
     ]
 )
 MT_COLUMNS: tuple[str, ...] = tuple(MT_SCHEMA.names)
@@ -45,8 +49,12 @@ MT_COLUMNS: tuple[str, ...] = tuple(MT_SCHEMA.names)
 SUMMARY_COLUMNS: tuple[str, ...] = (
     "point", "setup", "label", "hole_diameter_m", "grain_diameter_m", "bulk_density_kg_m3", "vibrated",
     "frequency_hz", "gamma", "gamma_measured", "amplitude_m", "vmax_m_s", "flux_kg_s", "flux_std_kg_s",
-    "flux_sem_kg_s", "n_repeats", "acquisition_s", "transient_s",
+    "flux_sem_kg_s", "n_repeats", "acquisition_s", "transient_s", "first_start_utc", "last_start_utc",
 )
+
+#: Summary columns of wall-clock time (UTC, ISO 8601): the only ones two runs of the same
+#: protocol and seed do not share.
+SUMMARY_UTC_COLUMNS: tuple[str, ...] = ("first_start_utc", "last_start_utc")
 
 #: Summary columns a reader requires (older summaries may lack the others, e.g. ``flux_sem_kg_s``).
 REQUIRED_SUMMARY_COLUMNS: tuple[str, ...] = (

@@ -67,7 +67,8 @@ class RepeatWriter:
         self._writer = pacsv.CSVWriter(self._fh, MT_SCHEMA)
         self.closed = False
 
-    def append(self, t_s, mass_kg, stable, gamma_a, gamma_b) -> None:
+    def append(self, t_s, mass_kg, stable, gamma_a, gamma_b, gamma_t_s=np.nan) -> None:
+        """One chunk of readings; Γ and its reading time held (or given per sample)."""
         n = len(t_s)
         batch = pa.record_batch(
             [
@@ -76,6 +77,7 @@ class RepeatWriter:
                 pa.array(np.asarray(stable, bool)),
                 pa.array(np.broadcast_to(np.asarray(gamma_a, np.float64), (n,))),
                 pa.array(np.broadcast_to(np.asarray(gamma_b, np.float64), (n,))),
+                pa.array(np.broadcast_to(np.asarray(gamma_t_s, np.float64), (n,))),
             ],
             schema=MT_SCHEMA,
         )
@@ -206,8 +208,11 @@ class RunStore:
     def repeat_writer(self, point: int, repeat: int, metadata: dict) -> RepeatWriter:
         return RepeatWriter(self.data_dir, point, repeat, metadata)
 
-    def write_summary(self, rows: list[dict]) -> None:
-        table = pa.Table.from_pylist([{c: row[c] for c in SUMMARY_COLUMNS} for row in rows])
+    def write_summary(self, rows: list[dict], extra_columns: tuple[str, ...] = ()) -> None:
+        """The contract's columns in order, then ``extra_columns`` (the protocol's ``[metadata]``
+        keys); other keys of the rows are not written."""
+        columns = (*SUMMARY_COLUMNS, *(c for c in extra_columns if c not in SUMMARY_COLUMNS))
+        table = pa.Table.from_pylist([{c: row.get(c) for c in columns} for row in rows])
         for path, write in (
             (self.run_dir / SUMMARY_PARQUET_NAME, lambda t, p: pq.write_table(t, p)),
             (self.run_dir / SUMMARY_CSV_NAME, lambda t, p: pacsv.write_csv(t, p)),

@@ -51,9 +51,30 @@ class Analysis:
                 } | {"n_points": self.collapse_all.n_points}
         sources = self.points.loc[self.points["vibrated"], "phi0_source"].dropna()
         out["phi0_source"] = sorted(set(sources))
+        out["phi0"] = self.phi0_references()
+        out["flux_ratio"] = self.flux_ratios()
         out["cuts"] = {"gamma_min": json_number(self.gamma_min), "vmax_max_m_s": json_number(self.vmax_max)}
         out["refused"] = dict(self.refused)
         return out
+
+
+    def phi0_references(self) -> list[dict]:
+        """The Φ0 each setup's vibrated points are divided by, one entry a run and setup."""
+        vib = self.points[self.points["vibrated"] & self.points["phi0_kg_s"].notna()]
+        out = []
+        for (run_id, _), g in vib.groupby(["run_id", "setup_key"], sort=False):
+            r = g.iloc[0]
+            out.append({"run_id": run_id, "hole_diameter_m": float(r["hole_diameter_m"]),
+                        "grain_diameter_m": float(r["grain_diameter_m"]), "value_kg_s": json_number(r["phi0_kg_s"]),
+                        "stderr_kg_s": json_number(r["phi0_stderr_kg_s"]), "source": r["phi0_source"]})
+        return out
+
+    def flux_ratios(self) -> list[dict]:
+        """Φ/Φ0 of every vibrated point with a reference, with its propagated standard error."""
+        vib = self.points[self.points["vibrated"] & self.points["ratio"].notna()]
+        return [{"run_id": r["run_id"], "point": int(r["point"]), "frequency_hz": float(r["frequency_hz"]),
+                 "gamma": float(r["gamma"]), "vmax_m_s": float(r["vmax_m_s"]), "value": json_number(r["ratio"]),
+                 "stderr": json_number(r["ratio_err"])} for _, r in vib.iterrows()]
 
 
 def analyse(

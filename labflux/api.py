@@ -1,0 +1,144 @@
+"""labflux from Python: run a protocol, open a run folder, read its data, analyse it, list runs.
+
+    import labflux
+    run = labflux.run("quickstart", out="runs", repeats=2)      # a Run
+    run.summary                                                # pandas DataFrame, a row a point
+    run.mt(point=1, repeat=0)                                  # that repeat's m(t)
+    run.analyze()                                              # the fits, as fits.json has them
+    labflux.runs("runs")                                       # every run in a folder
+
+The CLI is a thin layer on the same functions (``labflux.protocol.session``): bad input raises
+``labflux.UserError`` with the messages the CLI prints; Ctrl-C (``KeyboardInterrupt``) stops a
+run safely (shaker down and off, files closed) and leaves a folder ``--resume`` completes.
+A run may be started from any thread; SIGTERM is only handled on the main thread.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import pandas as pd
+
+from labflux.errors import UserError
+
+
+def load_protocol(path_or_name: str | Path, **overrides):
+    """A protocol file or a shipped protocol by name, with overrides (``seed``,
+    ``acquisition_s``, ``repeats``) applied; a ``ProtocolSpec``."""
+    from labflux.protocol.spec import load_protocol as _load
+
+    return _load(path_or_name).with_overrides(**overrides)
+
+
+@dataclass(frozen=True)
+class Run:
+    """A run folder, read on demand (a run in progress shows what it has so far)."""
+
+    path: Path
+
+    @property
+    def manifest(self) -> dict:
+        from labflux.store import MANIFEST_NAME
+
+        try:
+            return json.loads((self.path / MANIFEST_NAME).read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise UserError(f"{self.path}: unreadable manifest ({exc})") from None
+
+    @property
+    def status(self) -> str:
+        """running, complete, interrupted or failed."""
+        return str(self.manifest.get("status"))
+
+    @property
+    def summary(self) -> pd.DataFrame:
+        """The summary file's columns, one row per point (empty before the first point ends)."""
+        from labflux.store import SUMMARY_COLUMNS, read_summary
+
+        try:
+            return read_summary(self.path)
+        except UserError:
+            if self.status == "complete":
+                raise
+            return pd.DataFrame(columns=list(SUMMARY_COLUMNS))
+
+    @property
+    def points(self) -> list[dict]:
+        """Each point's row of the summary, as a dict (``point`` numbers as in the file names)."""
+        return self.summary.to_dict("records")
+
+    def mt(self, point: int, repeat: int) -> pd.DataFrame:
+        """One repeat's m(t) (``t_s``, ``mass_kg``, ``stable``, Γ columns); the point's
+        parameters and the repeat's fit are in ``.attrs["labflux"]``."""
+        from labflux.store import mt_path, read_mt
+
+        path = mt_path(self.path, point, repeat)
+        if path is None:
+            raise UserError(f"{self.path}: no m(t) file for point {point}, repeat {repeat}")
+        df, meta = read_mt(path)
+        df.attrs["labflux"] = meta
+        return df
+
+    def analyze(self, out: str | Path | None = None) -> dict:
+        """The fits this run supports, as ``fits.json`` has them (refusals under ``refused``).
+        With ``out``: ``labflux analyze``'s files (fits, points, figures, report) there too."""
+        from labflux.analysis.report import analyse_runs, write_analysis
+
+        if out is not None:
+            return write_analysis([self.path], Path(out)).analysis.fits_json()
+        _, analysis = analyse_runs([self.path])
+        return analysis.fits_json()
+
+
+def open_run(path: str | Path) -> Run:
+    """A run folder; ``UserError`` when it is not one."""
+    from labflux.store import MANIFEST_NAME
+
+    path = Path(path)
+    if not (path / MANIFEST_NAME).is_file():
+        raise UserError(f"{path}: not a labflux run folder (no {MANIFEST_NAME})")
+    return Run(path)
+
+
+def run(protocol, *, backend: str = "sim", rig: str | Path | None = None, out: str | Path = "runs",
+        seed: int | None = None, progress: bool = True, speed: float | None = None, note: str | None = None,
+        resume: str | Path | None = None, **overrides) -> Run:
+    """Run a protocol (a path, a shipped name or a ``ProtocolSpec``) to its end; the ``Run``.
+
+    ``overrides``: ``acquisition_s``, ``repeats``. Raises ``UserError`` (bad input),
+    ``RigFault`` (an instrument stopped the run) or ``KeyboardInterrupt``, with the rig left safe.
+    """
+    from labflux.protocol.progress import NullProgress, RichProgress
+    from labflux.protocol.session import execute_run, prepare_run
+
+    prepared = prepare_run(protocol, backend=backend, rig=rig, speed=speed, resume=resume,
+                           overrides={"seed": seed, **overrides}, note=note)
+    done = execute_run(prepared, out=out, progress=RichProgress() if progress else NullProgress())
+    return Run(done.run_dir)
+
+
+def runs(directory: str | Path = "runs") -> pd.DataFrame:
+    """One row a run folder under ``directory``: id, protocol, status, backend, points, started,
+    finished, path (oldest first)."""
+    from labflux.store import MANIFEST_NAME
+
+    rows = []
+    for manifest_path in sorted(Path(directory).glob(f"*/{MANIFEST_NAME}")):
+        try:
+            m = json.loads(manifest_path.read_text())
+        except (OSError, json.JSONDecodeError):
+            continue  # not readable as a run: not listed
+        rows.append({
+            "id": manifest_path.parent.name,
+            "protocol": (m.get("protocol") or {}).get("name"),
+            "status": m.get("status"),
+            "backend": m.get("backend"),
+            "points": m.get("n_points"),
+            "started": m.get("started_utc"),
+            "finished": m.get("finished_utc"),
+            "path": str(manifest_path.parent),
+        })
+    columns = ["id", "protocol", "status", "backend", "points", "started", "finished", "path"]
+    return pd.DataFrame(rows, columns=columns).sort_values("started", kind="stable").reset_index(drop=True)

@@ -1,0 +1,130 @@
+"""One run from start to end, the same for ``labflux run`` and for ``labflux.run`` in Python:
+a protocol and its overrides, a backend, the plan, the rig, the run folder, the run.
+
+Whatever stops a run early, the message says how the rig was left (only what was confirmed)
+and how to resume it; the exception is raised on to the caller (the CLI turns it into an exit
+status, Python gets it as it is: ``KeyboardInterrupt``, ``RigFault``, ``UserError``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from labflux.errors import LabfluxError, UserError
+
+
+def protocol_digest(protocol) -> str:
+    """What makes two protocols the same run: everything but an empty ``[metadata]`` (runs
+    started before the table existed resume as they were)."""
+    data = protocol.model_dump(mode="json")
+    if not data.get("metadata"):
+        data.pop("metadata", None)
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()
+
+
+@dataclass
+class PreparedRun:
+    """A protocol checked against a backend's rig and planned; nothing opened yet."""
+
+    protocol: object  #: ``ProtocolSpec`` with the overrides applied
+    protocol_source: str  #: the path or name it was given as (for the manifest and messages)
+    backend: object  #: ``labflux.backends.Backend``
+    plan: object  #: ``labflux.protocol.plan.Plan``
+    resume_dir: Path | None = None
+
+
+def _with_metadata(protocol, note: str | None):
+    if not note:
+        return protocol
+    return protocol.model_copy(update={"metadata": {**protocol.metadata, "note": note}})
+
+
+def prepare_run(protocol, *, protocol_source: str | None = None, backend: str = "sim", rig=None,
+                speed: float | None = None, resume=None, overrides: dict | None = None,
+                option_names: dict[str, str] | None = None, note: str | None = None) -> PreparedRun:
+    """Load (a path or a shipped name) or take (a ``ProtocolSpec``) the protocol, apply the
+    overrides (None keeps the file's), open the backend's rig file and plan the run.
+
+    With ``resume`` (a run folder), the protocol must be the one that run started with, and the
+    overrides default to the ones it used. Raises ``UserError`` on any bad input.
+    """
+    from labflux.backends import open_backend
+    from labflux.protocol.plan import make_plan
+    from labflux.protocol.spec import ProtocolSpec, load_protocol
+    from labflux.store import RunStore
+
+    overrides = dict(overrides or {})
+    if isinstance(protocol, ProtocolSpec):
+        base, source = protocol, protocol_source or protocol.name
+    else:
+        base, source = load_protocol(protocol), protocol_source or str(protocol)
+    resume_dir = None
+    if resume is not None:
+        resume_dir = Path(resume)
+        manifest = RunStore.open_existing(resume_dir).read_manifest()
+        if manifest.get("status") == "complete":
+            raise UserError(f"--resume {resume}: this run is already complete")
+        if manifest.get("backend") != backend:
+            raise UserError(f"--resume {resume}: the run used the {manifest.get('backend')} backend, not {backend}")
+        saved = manifest["protocol"]
+        overrides = {k: saved[k] if overrides.get(k) is None else overrides[k] for k in base.overridable}
+        note = None  # the note is the started run's, in its protocol's metadata
+        base = base.model_copy(update={"metadata": saved.get("metadata") or {}})
+    spec = _with_metadata(base.with_overrides(option_names, **overrides), note)
+    if resume_dir is not None and protocol_digest(spec) != manifest.get("protocol_sha256"):
+        raise UserError(f"--resume {resume}: {source} (with these options) is not the protocol this run started with")
+    chosen = open_backend(backend, rig_path=rig, speed=speed)
+    plan = make_plan(spec, chosen.spec, chosen.planning_flux_model())
+    return PreparedRun(spec, source, chosen, plan, resume_dir)
+
+
+@dataclass
+class FinishedRun:
+    run_dir: Path
+    rows: list[dict]
+
+
+def execute_run(prepared: PreparedRun, *, out: str | Path = "runs", progress=None, announce=None) -> FinishedRun:
+    """Build the rig, create (or reopen) the run folder and run the plan to its end.
+
+    ``progress``: a ``labflux.protocol.progress`` display (None: nothing shown). ``announce``
+    is called with the run folder once it exists. On an interruption or a fault the message
+    is printed to stderr and the exception raised on.
+    """
+    from labflux.protocol.progress import NullProgress
+    from labflux.protocol.runner import Runner, new_manifest
+    from labflux.store import RunStore
+
+    progress = progress or NullProgress()
+    backend, plan = prepared.backend, prepared.plan
+    rig = backend.build_rig(status=progress.status)
+    if prepared.resume_dir is not None:
+        store = RunStore.open_existing(prepared.resume_dir)
+    else:
+        manifest = new_manifest(plan, prepared.protocol_source, protocol_digest(prepared.protocol), rig,
+                                backend.flux_model_name)
+        try:
+            store = RunStore.create(Path(out), prepared.protocol.name, manifest)
+        except BaseException:
+            rig.close()
+            raise
+    if announce is not None:
+        announce(store.run_dir)
+    runner = Runner(plan, rig, store, progress)
+    try:
+        rows = runner.run(resume=prepared.resume_dir is not None)
+    except KeyboardInterrupt:
+        resume = " ".join(["labflux run", prepared.protocol_source, *backend.command_options(),
+                           "--resume", str(store.run_dir)])
+        print(f"Run interrupted: {runner.shutdown_summary}. Resume with:\n  {resume}", file=sys.stderr)
+        raise
+    except LabfluxError:
+        print(f"Run stopped: {runner.shutdown_summary} ({store.run_dir}).", file=sys.stderr)
+        raise
+    finally:
+        backend.record_run(rig, store)
+    return FinishedRun(store.run_dir, rows)
