@@ -104,17 +104,23 @@ def open_run(path: str | Path) -> Run:
 
 def run(protocol, *, backend: str = "sim", rig: str | Path | None = None, out: str | Path = "runs",
         seed: int | None = None, progress: bool = True, speed: float | None = None, note: str | None = None,
-        resume: str | Path | None = None, **overrides) -> Run:
+        resume: str | Path | None = None, workers: int | None = None, scheduler: str | None = None,
+        cluster: str | Path | None = None, cache: str | Path | None = None, **overrides) -> Run:
     """Run a protocol (a path, a shipped name or a ``ProtocolSpec``) to its end; the ``Run``.
 
-    ``overrides``: ``acquisition_s``, ``repeats``. Raises ``UserError`` (bad input),
-    ``RigFault`` (an instrument stopped the run) or ``KeyboardInterrupt``, with the rig left safe.
+    ``overrides``: ``acquisition_s``, ``repeats``. With the DEM flux model, ``workers``,
+    ``scheduler`` or ``cluster`` compute the run's scenes first on Dask, ``cache`` keeps them.
+    Raises ``UserError`` (bad input), ``RigFault`` (an instrument stopped the run) or
+    ``KeyboardInterrupt``, with the rig left safe.
     """
     from labflux.protocol.progress import NullProgress, RichProgress
     from labflux.protocol.session import execute_run, prepare_run
 
+    scenes = None
+    if workers is not None or scheduler is not None or cluster is not None:
+        scenes = {"workers": workers, "scheduler": scheduler, "cluster_file": cluster}
     prepared = prepare_run(protocol, backend=backend, rig=rig, speed=speed, resume=resume,
-                           overrides={"seed": seed, **overrides}, note=note)
+                           overrides={"seed": seed, **overrides}, note=note, scenes=scenes, dem_cache=cache)
     done = execute_run(prepared, out=out, progress=RichProgress() if progress else NullProgress())
     return Run(done.run_dir)
 

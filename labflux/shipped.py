@@ -47,6 +47,21 @@ def resolve_protocol(name_or_path: str | Path) -> Path:
     )
 
 
+def shipped_rigs() -> dict[str, Path]:
+    """Shipped rig file name → file (``protocols/rigs/``: simulated rigs for rehearsals)."""
+    return {p.stem: p for p in sorted((protocols_dir() / "rigs").glob("*.toml"))}
+
+
+def resolve_rig(name_or_path: str | Path) -> Path:
+    """A rig file on disk, or a shipped rig by name; an unknown name is returned as it is, for
+    the rig file's reader to say it does not exist."""
+    path = Path(name_or_path)
+    if path.exists():
+        return path
+    stem = path.name[:-5] if path.name.endswith(".toml") else path.name
+    return shipped_rigs().get(stem, path) if len(path.parts) == 1 else path
+
+
 def shipped_scenes() -> dict[str, Path]:
     """Shipped scene name (its file's stem) → file, every folder below ``protocols/scenes``."""
     return {p.stem: p for p in sorted(scenes_dir().rglob("*.toml"))}

@@ -51,6 +51,13 @@ class Backend(Protocol):
     def planning_flux_model(self) -> FluxModel:
         """The model the planner follows the inventory with and estimates lab time from."""
 
+    def describe_plan(self, plan) -> list[str]:
+        """Lines the dry run prints after the plan: what this backend will compute or ask for
+        beyond the lab time (the DEM's scenes and their cost)."""
+
+    def before_run(self, plan, status: Callable[[str], None] | None = None) -> None:
+        """Work the plan makes known before the run starts (the DEM's scenes, on an executor)."""
+
     def build_rig(self, status: Callable[[str], None] | None = None) -> Rig:
         """Open (or simulate) the instruments. ``status`` takes one line of text about work the
         progress bar does not measure (a DEM scene computing); an empty line clears it."""
@@ -63,13 +70,21 @@ class Backend(Protocol):
         resume command printed after an interruption)."""
 
 
-def open_backend(name: str, rig_path: str | Path | None = None, speed: float | None = None) -> Backend:
+def open_backend(name: str, rig_path: str | Path | None = None, speed: float | None = None, scenes=None,
+                 dem_cache: str | Path | None = None) -> Backend:
     """The named backend with its rig file loaded and checked (no port is opened).
 
-    Raises ``UserError`` for an unknown backend, a bad rig file or an option the backend does
-    not take.
+    ``scenes``: where the DEM's scenes run (``{"workers": N}``, ``{"scheduler": ADDR}`` or
+    ``{"cluster_file": PATH}``);
+    ``dem_cache``: the folder of DEM results. Raises ``UserError`` for an unknown backend, a bad
+    rig file or an option the backend does not take.
     """
     if name not in BACKENDS:
         raise UserError(f"no backend {name!r} (there are: {', '.join(BACKENDS)})")
     module, cls = BACKENDS[name].split(":")
-    return getattr(importlib.import_module(module), cls)(rig_path=Path(rig_path) if rig_path else None, speed=speed)
+    from labflux.shipped import resolve_rig
+
+    options = {"rig_path": resolve_rig(rig_path) if rig_path else None, "speed": speed}
+    if scenes is not None or dem_cache is not None:
+        options |= {"scenes": scenes, "dem_cache": Path(dem_cache) if dem_cache else None}
+    return getattr(importlib.import_module(module), cls)(**options)

@@ -110,7 +110,9 @@ class HardwareBackend:
     name = "hardware"
     flux_model_name = "hardware"
 
-    def __init__(self, rig_path: Path | None = None, speed: float | None = None):
+    def __init__(self, rig_path: Path | None = None, speed: float | None = None, scenes=None, dem_cache=None):
+        if scenes is not None or dem_cache is not None:
+            raise UserError("--workers, --scheduler, --cluster and --cache apply to the simulated rig's DEM only")
         if speed is not None:
             raise UserError("--speed applies to the simulated rig only")
         if rig_path is None:
@@ -121,6 +123,12 @@ class HardwareBackend:
 
     def planning_flux_model(self) -> FluxModel:
         return ContinuumFluxModel()  # the paper's laws: the inventory of real grains
+
+    def describe_plan(self, plan) -> list[str]:
+        return []
+
+    def before_run(self, plan, status: Callable[[str], None] | None = None) -> None:
+        """Nothing to compute ahead: the instruments measure."""
 
     def build_rig(self, status: Callable[[str], None] | None = None) -> Rig:
         return build_hardware_rig(self.config)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 from labflux.errors import UserError
@@ -25,12 +26,24 @@ def register(sub) -> None:
     p.add_argument("--acquisition-s", type=float, metavar="T", help="override the acquisition time per repeat [s]")
     p.add_argument("--repeats", type=int, metavar="N", help="override the repeats per point")
     p.add_argument("--note", metavar="TEXT", help="a note on this run, kept in the manifest and the summary")
+    dem = p.add_argument_group("DEM flux model (flux_model = \"dem\" in the --rig file)")
+    dem.add_argument("--workers", type=int, metavar="N", help="compute the run's scenes first, on N local worker processes")
+    dem.add_argument("--scheduler", metavar="ADDR", help="... on an existing Dask scheduler (tcp://HOST:8786)")
+    dem.add_argument("--cluster", metavar="FILE", help="... on a SLURM/PBS cluster started from a dask-jobqueue spec")
+    dem.add_argument("--cache", metavar="DIR", help="scene results folder (shared by the cluster's nodes)")
     p.add_argument("--quiet", action="store_true", help="no progress display")
     p.set_defaults(func=run_command)
 
 
 #: How ``labflux run`` names the protocol fields it can override (for messages).
 OVERRIDE_OPTIONS = {"seed": "--seed", "acquisition_s": "--acquisition-s", "repeats": "--repeats"}
+
+
+def _scene_executor(args) -> dict | None:
+    """Where a DEM-backed run's scenes are computed (None: one at a time, when asked)."""
+    if args.workers is None and args.scheduler is None and args.cluster is None:
+        return None
+    return {"workers": args.workers, "scheduler": args.scheduler, "cluster_file": args.cluster}
 
 
 def _check_args(args) -> None:
@@ -110,15 +123,18 @@ def run_command(args) -> int:
     prepared = prepare_run(
         args.protocol, backend=args.backend, rig=args.rig, speed=args.speed, resume=args.resume,
         overrides={"seed": args.seed, "acquisition_s": args.acquisition_s, "repeats": args.repeats},
-        option_names=OVERRIDE_OPTIONS, note=args.note,
+        option_names=OVERRIDE_OPTIONS, note=args.note, scenes=_scene_executor(args), dem_cache=args.cache,
     )
     if args.dry_run:
         print_plan(prepared.plan, console)
+        for line in prepared.backend.describe_plan(prepared.plan):
+            console.print(line)
         console.print("Dry run: nothing was driven and no files were written.")
         return 0
     progress = NullProgress() if args.quiet else RichProgress()
     done = execute_run(prepared, out=args.out, progress=progress,
-                       announce=lambda run_dir: console.print(f"Run folder: {run_dir}"))
+                       announce=lambda run_dir: console.print(f"Run folder: {run_dir}"),
+                       note_line=None if args.quiet else lambda line: print(line, file=sys.stderr, flush=True))
     print_points(done.rows, console)
     headline = _headline(done.run_dir)
     if headline:

@@ -45,12 +45,14 @@ def _with_metadata(protocol, note: str | None):
 
 def prepare_run(protocol, *, protocol_source: str | None = None, backend: str = "sim", rig=None,
                 speed: float | None = None, resume=None, overrides: dict | None = None,
-                option_names: dict[str, str] | None = None, note: str | None = None) -> PreparedRun:
+                option_names: dict[str, str] | None = None, note: str | None = None, scenes=None,
+                dem_cache=None) -> PreparedRun:
     """Load (a path or a shipped name) or take (a ``ProtocolSpec``) the protocol, apply the
     overrides (None keeps the file's), open the backend's rig file and plan the run.
 
     With ``resume`` (a run folder), the protocol must be the one that run started with, and the
-    overrides default to the ones it used. Raises ``UserError`` on any bad input.
+    overrides default to the ones it used. ``scenes`` and ``dem_cache``: where a DEM-backed
+    run's scenes are computed and kept. Raises ``UserError`` on any bad input.
     """
     from labflux.backends import open_backend
     from labflux.protocol.plan import make_plan
@@ -77,7 +79,7 @@ def prepare_run(protocol, *, protocol_source: str | None = None, backend: str = 
     spec = _with_metadata(base.with_overrides(option_names, **overrides), note)
     if resume_dir is not None and protocol_digest(spec) != manifest.get("protocol_sha256"):
         raise UserError(f"--resume {resume}: {source} (with these options) is not the protocol this run started with")
-    chosen = open_backend(backend, rig_path=rig, speed=speed)
+    chosen = open_backend(backend, rig_path=rig, speed=speed, scenes=scenes, dem_cache=dem_cache)
     plan = make_plan(spec, chosen.spec, chosen.planning_flux_model())
     return PreparedRun(spec, source, chosen, plan, resume_dir)
 
@@ -88,12 +90,15 @@ class FinishedRun:
     rows: list[dict]
 
 
-def execute_run(prepared: PreparedRun, *, out: str | Path = "runs", progress=None, announce=None) -> FinishedRun:
-    """Build the rig, create (or reopen) the run folder and run the plan to its end.
+def execute_run(prepared: PreparedRun, *, out: str | Path = "runs", progress=None, announce=None,
+                note_line=None) -> FinishedRun:
+    """Compute what the plan makes known ahead (the backend's ``before_run``), build the rig,
+    create (or reopen) the run folder and run the plan to its end.
 
     ``progress``: a ``labflux.protocol.progress`` display (None: nothing shown). ``announce``
-    is called with the run folder once it exists. On an interruption or a fault the message
-    is printed to stderr and the exception raised on.
+    is called with the run folder once it exists; ``note_line`` with lines of progress before
+    the run starts. On an interruption or a fault the message is printed to stderr and the
+    exception raised on.
     """
     from labflux.protocol.progress import NullProgress
     from labflux.protocol.runner import Runner, new_manifest
@@ -101,6 +106,7 @@ def execute_run(prepared: PreparedRun, *, out: str | Path = "runs", progress=Non
 
     progress = progress or NullProgress()
     backend, plan = prepared.backend, prepared.plan
+    backend.before_run(plan, status=note_line)
     rig = backend.build_rig(status=progress.status)
     if prepared.resume_dir is not None:
         store = RunStore.open_existing(prepared.resume_dir)

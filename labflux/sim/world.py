@@ -40,6 +40,14 @@ class Drive:
         return self.gamma_to + (self.gamma_from - self.gamma_to) * w
 
 
+def flow_state(hole_diameter_m: float, grain_diameter_m: float, bulk_density_kg_m3: float, frequency_hz: float,
+               gamma: float, bed_layers: float) -> FlowState:
+    """The state a flux model is asked for, rounded so its cache sees a handful of states a point
+    (an expensive model is given the set-point and the depth to ten layers: ``steady_state_only``)."""
+    return FlowState(hole_diameter_m, grain_diameter_m, bulk_density_kg_m3, round(frequency_hz, 6), round(gamma, 4),
+                     bed_layers)
+
+
 class SimWorld:
     def __init__(self, config: SimRigConfig, flux_model: FluxModel, clock: VirtualClock):
         self.config = config
@@ -126,15 +134,7 @@ class SimWorld:
             if gamma > 0:
                 f, gamma = self.setpoint if self.setpoint[1] > 0 else (f, float(f"{gamma:.2g}"))
             layers = round(self.bed_layers, -1)
-        # Round the state so the cache sees a handful of distinct states per point.
-        state = FlowState(
-            self.hole_diameter_m,
-            self.grain_diameter_m,
-            self.bulk_density_kg_m3,
-            round(f, 6),
-            round(gamma, 4),
-            layers,
-        )
+        state = flow_state(self.hole_diameter_m, self.grain_diameter_m, self.bulk_density_kg_m3, f, gamma, layers)
         flux = self._flux_cache.get(state)
         if flux is None:
             flux = self.flux_model.mean_flux_kg_s(state)

@@ -1,4 +1,8 @@
-"""``labflux simulate SCENE.toml``: run one DEM scene and print Φ ± error, grains, cost."""
+"""``labflux simulate SCENE...``: run DEM scenes and print Φ ± error, grains, cost.
+
+One scene runs in this process on every core (``--threads``), with progress; several scenes,
+or ``--workers``/``--scheduler``/``--cluster``, run on Dask (``executor``), a scene a worker.
+"""
 
 from __future__ import annotations
 
@@ -9,8 +13,13 @@ from labflux.errors import UserError
 
 
 def register(sub) -> None:
-    p = sub.add_parser("simulate", help="run a DEM scene file and print the flux with its error and cost")
-    p.add_argument("scene", help="scene file (TOML), e.g. protocols/scenes/liggghts_discharge.toml")
+    p = sub.add_parser("simulate", help="run DEM scene files and print the flux with its error and cost")
+    p.add_argument("scenes", nargs="+", metavar="SCENE",
+                   help="scene file(s) (TOML) or shipped scene name(s), e.g. liggghts_discharge")
+    p.add_argument("--workers", type=int, metavar="N", help="run the scenes on N local worker processes (Dask)")
+    p.add_argument("--scheduler", metavar="ADDR", help="run them on an existing Dask scheduler (tcp://HOST:8786)")
+    p.add_argument("--cluster", metavar="FILE", help="start a SLURM/PBS cluster from a dask-jobqueue spec file")
+    p.add_argument("--cache", metavar="DIR", help="scene results folder (default: ~/.cache/labflux/dem/results)")
     p.add_argument("--threads", type=int, default=None, help="numba threads (default: all cores)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.add_argument("--no-cache", action="store_true", help="do not reuse a cached settled bed")
@@ -22,13 +31,69 @@ def register(sub) -> None:
 
 
 def _main(args) -> int:
+    from labflux.sim.dem.executor import ExecutorOptions, load_options
+
+    options = load_options(args.workers, args.scheduler, args.cluster)
+    if options is None and len(args.scenes) == 1:
+        return _one_scene(args, args.scenes[0])
+    for flag, given in (("--out", args.out), ("--threads", args.threads), ("--no-cache", args.no_cache)):
+        if given:
+            raise UserError(f"{flag} applies to one scene run here, not to a sweep on workers")
+    return _sweep(args, options or ExecutorOptions())
+
+
+def _sweep(args, options) -> int:
+    import sys
+
+    from labflux.sim.dem.executor import Sweep, run_sweep
+    from labflux.sim.dem.scene import load_scene
+
+    sweep = Sweep.of((load_scene(p), str(p)) for p in args.scenes)
+    cache = Path(args.cache) if args.cache else None
+
+    def show(o) -> None:
+        if args.json:
+            print(json.dumps(o.as_json()), flush=True)
+        elif o.error:
+            print(f"{o.label}: FAILED: {o.error}", flush=True)
+        else:
+            r = o.result
+            how = "cached" if o.cached else f"{o.wall_s:.1f} s on {o.worker}"
+            print(f"{o.label} [{o.scene_hash}]: Phi = {r['flux_kg_s'] * 1e3:.3f} +- {r['flux_err_kg_s'] * 1e3:.3f} g/s "
+                  f"({how})", flush=True)
+
+    def status(line: str) -> None:
+        if not args.quiet and not args.json:
+            print(f"  {line}", file=sys.stderr, flush=True)
+
+    import time
+
+    t0 = time.perf_counter()
+    outcomes = run_sweep(sweep, options, cache, on_outcome=show, on_status=status)
+    failed = [o for o in outcomes if o.error]
+    totals = {"scenes": len(outcomes), "computed": sum(not o.cached and not o.error for o in outcomes),
+              "cached": sum(o.cached for o in outcomes), "failed": len(failed),
+              "wall_s": round(time.perf_counter() - t0, 3), "executor": options.describe()}
+    if args.json:
+        print(json.dumps({"totals": totals}), flush=True)
+    else:
+        print(f"{totals['scenes']} scene(s): {totals['computed']} computed, {totals['cached']} from the cache, "
+              f"{totals['failed']} failed, in {totals['wall_s']:.1f} s on {totals['executor']}")
+    if failed:
+        print(f"labflux: {len(failed)} scene(s) failed: " + "; ".join(f"{o.label}: {o.error}" for o in failed),
+              file=sys.stderr)
+        return 3
+    return 0
+
+
+def _one_scene(args, scene_path) -> int:
     import sys
 
     from labflux.sim.dem.cache import result_dict, store_result
     from labflux.sim.dem.runner import run_scene
     from labflux.sim.dem.scene import load_scene
 
-    scene = load_scene(args.scene)
+    scene = load_scene(scene_path)
 
     def progress(eng, est):
         if not args.quiet and not args.json:
@@ -46,12 +111,12 @@ def _main(args) -> int:
         except OSError as exc:
             raise UserError(f"--out {out}: cannot create it ({exc.strerror})") from None
     elif scene.observe.snapshots_every_s > 0:
-        print(f"note: {args.scene} asks for snapshots; only their count is kept unless --out DIR is given",
+        print(f"note: {scene_path} asks for snapshots; only their count is kept unless --out DIR is given",
               file=sys.stderr)
     res = run_scene(scene, threads=args.threads, progress=progress, use_cache=not args.no_cache, snapshot_dir=out,
                     settle_progress=settle)
     d = result_dict(res)
-    stored = store_result(scene, d)  # `bench dem beverloo` and the DEM flux model reuse it
+    stored = store_result(scene, d, Path(args.cache) if args.cache else None)  # reused by benches and the DEM model
     if out is not None:
         (out / "result.json").write_text(json.dumps(d, indent=1))
     if args.json:

@@ -27,8 +27,23 @@ class DemFluxModel:
     @classmethod
     def from_rig_config(cls, config) -> "DemFluxModel":
         """From the sim rig config's optional ``dem`` section (``DemParameters``, or its dict)."""
+        return cls(cls.parameters_of(config))
+
+    @staticmethod
+    def parameters_of(config) -> DemParameters:
         sec = getattr(config, "dem", None)
-        return cls() if sec is None else cls(DemParameters.model_validate(sec))
+        return DemParameters() if sec is None else DemParameters.model_validate(sec)
+
+    @classmethod
+    def cache_of(cls, config) -> Path:
+        """The folder of scene results a model of this config reads and writes."""
+        params = cls.parameters_of(config)
+        return Path(params.cache_dir) if params.cache_dir is not None else results_dir()
+
+    @staticmethod
+    def can_flow(hole_diameter_m: float, grain_diameter_m: float) -> bool:
+        """Whether a scene is worth running: D above k d (Beverloo's flux is zero below)."""
+        return hole_diameter_m > physics.BEVERLOO_K * grain_diameter_m
 
     def __init__(self, params: DemParameters = DemParameters(), cache: str | os.PathLike | None = None, runner=None):
         """``cache``: the folder of scene results (default ``params.cache_dir``, else
@@ -82,7 +97,7 @@ class DemFluxModel:
         return listed
 
     def mean_flux_kg_s(self, state: FlowState) -> float:
-        if state.hole_diameter_m <= physics.BEVERLOO_K * state.grain_diameter_m:
+        if not self.can_flow(state.hole_diameter_m, state.grain_diameter_m):
             return 0.0
         res = self.result_for(state)
         if res.get("clogged_at_s") is not None:

@@ -32,6 +32,9 @@ class DemParameters(BaseModel):
     max_duration_s: float = Field(4.0, gt=0, description="longest flow of one scene")
     settle_s: float = Field(0.3, ge=0, description="settle with the hole closed before the flow")
     max_layers: float = Field(30.0, gt=0, description="bed depth cap in grain layers (Φ depends on it by < 10 %)")
+    box_grains: float = Field(
+        26.0, gt=2, description="the periodic box's least width in grain diameters (at least 2.5 D): the "
+        "calibration scenes' 24 mm for 0.91 mm beads; smaller only for rehearsals")
     threads: int | None = Field(None, ge=1, description="numba threads (None: all cores)")
     cache_dir: str | None = Field(None, description="folder of scene results (None: the DEM result cache)")
     overlap_to_amplitude: float = Field(

@@ -42,8 +42,8 @@ def softened_modulus(state: FlowState, p: DemParameters, layers: float) -> float
 
 
 #: The periodic box's least width in grain diameters: the calibration scenes' 24 mm for 0.91 mm
-#: beads (the LIGGGHTS discharge scene: 25 d).
-BOX_GRAINS = 26.0
+#: beads (the LIGGGHTS discharge scene: 25 d); ``DemParameters.box_grains``.
+BOX_GRAINS = DemParameters.model_fields["box_grains"].default
 
 
 def scene_for_state(state: FlowState, p: DemParameters = DemParameters()) -> Scene:
@@ -51,7 +51,7 @@ def scene_for_state(state: FlowState, p: DemParameters = DemParameters()) -> Sce
 
     d_mm = state.grain_diameter_m * 1e3
     dh_mm = state.hole_diameter_m * 1e3
-    box = max(2.5 * dh_mm, BOX_GRAINS * d_mm)
+    box = max(2.5 * dh_mm, p.box_grains * d_mm)
     layers = min(max(state.bed_layers, max(2 * dh_mm, 20 * d_mm) / d_mm), p.max_layers)
     height = layers * d_mm
     data = {
