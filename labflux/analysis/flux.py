@@ -1,11 +1,15 @@
-"""Flux from m(t): the slope of one repeat, and the statistics of a point's repeats."""
+"""Flux from m(t): the slope of one repeat (``fit_flux``: random walk + reading noise, the
+runner's; ``fit_slope``: ordinary least squares), and the statistics of a point's repeats."""
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.fft
+import scipy.stats
 
 from labflux.errors import UserError
 
@@ -62,26 +66,262 @@ def fit_slope(t_s, mass_kg, transient_s: float = 0.0) -> SlopeFit:
     )
 
 
+# -- the honest per-repeat estimator ------------------------------------------------------------
+#
+# m(t_i) = m0 + Φ t_i + W(t_i) + e_i: W a random walk (grains land one by one, the stream's
+# impact fluctuates: variance q Δt per interval), e white reading noise (variance s², the
+# balance's noise and its readability steps). The increments d_i = m_i − m_{i−1} are then
+# Φ Δ + u_i with Cov(u) = q Δ I + s² T, T = tridiag(−1, 2, −1). The discrete sine transform
+# (DST-I) diagonalises T exactly, eigenvalues μ_k = 2 − 2 cos(π k / (n + 1)), so the exact
+# Gaussian likelihood, the GLS slope and its variance are sums over k: O(n log n) per repeat.
+# Differencing removes m0 exactly; both noise levels are fitted by restricted maximum
+# likelihood (REML: the noise levels' likelihood with Φ integrated out).
+
+#: Outlier threshold on increments, in robust standard deviations (MAD × 1.4826).
+OUTLIER_SIGMAS = 6.0
+#: Noise ratios s² / (q Δ) searched first (natural log, 1.5 decades apart), besides the two
+#: pure cases; a record of n samples resolves ratios up to about n² (white noise's reach).
+_LOG_RATIO_STEP = 1.5 * math.log(10.0)
+_LOG_RATIO_GRID = np.arange(-4.5, 9.01, 1.5) * math.log(10.0)
+_GOLDEN_STEPS = 12
+
+
+@dataclass(frozen=True)
+class FluxFit:
+    """One repeat's flux from its increments, under random walk + white reading noise."""
+
+    flux_kg_s: float
+    stderr_kg_s: float  #: from the fitted noise model (GLS), not from the samples' scatter
+    random_walk_kg2_s: float  #: q: variance the random walk adds per second [kg²/s]
+    white_noise_kg: float  #: s: standard deviation of the reading noise [kg]
+    n_samples: int
+    n_outliers: int  #: increments replaced as outliers (spikes and steps on the pan)
+    t_start_s: float
+    t_end_s: float
+
+
+def _window(t_s, mass_kg, transient_s: float) -> tuple[np.ndarray, np.ndarray]:
+    t = np.asarray(t_s, dtype=np.float64)
+    m = np.asarray(mass_kg, dtype=np.float64)
+    if t.shape != m.shape:
+        raise UserError(f"m(t): {t.size} times but {m.size} masses")
+    keep = np.isfinite(t) & np.isfinite(m)
+    if t.size:
+        keep &= t >= t[0] + transient_s
+    return t[keep], m[keep]
+
+
+def _robust_sigma(x: np.ndarray) -> tuple[float, float]:
+    med = float(np.median(x))
+    return med, 1.4826 * float(np.median(np.abs(x - med)))
+
+
+def _clean_increments(d: np.ndarray) -> tuple[np.ndarray, int]:
+    """Replace outlying increments: a spike (a run of outliers whose sum is ordinary: the pan
+    came back) by the run's mean, i.e. the samples inside it by the line between its ends; a
+    step (a run whose sum is itself an outlier: something stayed on the pan) by the median."""
+    med, sig = _robust_sigma(d)
+    if not sig > 0:
+        return d, 0
+    bad = np.abs(d - med) > OUTLIER_SIGMAS * sig
+    if not bad.any():
+        return d, 0
+    d = d.copy()
+    idx = np.flatnonzero(bad)
+    # runs of consecutive outliers, allowing a single ordinary increment inside a spike
+    runs, start, prev = [], idx[0], idx[0]
+    for i in idx[1:]:
+        if i - prev > 2:
+            runs.append((start, prev))
+            start = i
+        prev = i
+    runs.append((start, prev))
+    for a, b in runs:
+        seg = slice(a, b + 1)
+        n = b - a + 1
+        excess = float(d[seg].sum()) - n * med
+        if abs(excess) <= OUTLIER_SIGMAS * sig * math.sqrt(n):
+            d[seg] = d[seg].sum() / n
+        else:
+            d[seg] = med
+    return d, int(bad.sum())
+
+
+@functools.lru_cache(maxsize=64)
+def _fast_length(n: int) -> int:
+    """The largest length ≤ n whose DST-I is fast (2(n+1) with small prime factors only)."""
+    m = n
+    while m > 1 and scipy.fft.next_fast_len(2 * (m + 1), real=True) != 2 * (m + 1):
+        m -= 1
+    return m
+
+
+@functools.lru_cache(maxsize=64)
+def _eigen_mu(n: int) -> np.ndarray:
+    """Eigenvalues of tridiag(−1, 2, −1), in the DST-I order."""
+    mu = 2.0 - 2.0 * np.cos(np.pi * np.arange(1, n + 1) / (n + 1))
+    mu.setflags(write=False)
+    return mu
+
+
+def _dst(x: np.ndarray) -> np.ndarray:
+    return scipy.fft.dst(x, type=1, norm="ortho", axis=-1)
+
+
+class _Reml:
+    """The restricted log-likelihood of the increments' noise ratio ρ = s²/(qΔ), the slope
+    and the scale profiled out: eigenvalues σ² (1 + ρ μ_k), or σ² μ_k for pure white noise."""
+
+    def __init__(self, z: np.ndarray, c: np.ndarray, mu: np.ndarray):
+        self.n = z.size
+        self.mu = mu
+        self.moments = np.stack([c * c, c * z, z * z], axis=-1)  # n × 3
+
+    def shapes(self, log_rho: np.ndarray) -> np.ndarray:
+        """Eigenvalue shapes for each log ρ (+inf: pure white, −inf: pure random walk)."""
+        rho = np.exp(np.clip(log_rho, -700, 700))
+        g = 1.0 + rho[:, None] * self.mu
+        white = np.isposinf(log_rho)
+        if white.any():
+            g[white] = self.mu
+        return g
+
+    def evaluate(self, log_rho) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        log_rho = np.atleast_1d(np.asarray(log_rho, dtype=np.float64))
+        g = self.shapes(log_rho)
+        cc, cz, zz = ((1.0 / g) @ self.moments).T
+        flux = cz / cc
+        scale = (zz - cz * flux) / (self.n - 1)
+        loglik = -0.5 * (self.n - 1) * np.log(scale) - 0.5 * np.log(g).sum(axis=1) - 0.5 * np.log(cc)
+        return loglik, flux, scale, cc
+
+
+def _maximise(reml: _Reml) -> float:
+    """log ρ at the REML maximum: a coarse grid (both pure cases included), then golden-section
+    search between the best grid point's neighbours."""
+    grid = np.concatenate([[-np.inf], _LOG_RATIO_GRID, [np.inf]])
+    loglik = reml.evaluate(grid)[0]
+    best = int(np.argmax(loglik))
+    if best in (0, grid.size - 1):
+        return float(grid[best])
+    lo = float(grid[best - 1]) if best > 1 else float(grid[best]) - _LOG_RATIO_STEP
+    hi = float(grid[best + 1]) if best < grid.size - 2 else float(grid[best]) + _LOG_RATIO_STEP
+    golden = 0.5 * (math.sqrt(5.0) - 1.0)
+    x1, x2 = hi - golden * (hi - lo), lo + golden * (hi - lo)
+    f1, f2 = reml.evaluate([x1, x2])[0]
+    for _ in range(_GOLDEN_STEPS):
+        if f1 > f2:
+            hi, x2, f2 = x2, x1, f1
+            x1 = hi - golden * (hi - lo)
+            f1 = float(reml.evaluate(x1)[0][0])
+        else:
+            lo, x1, f1 = x1, x2, f2
+            x2 = lo + golden * (hi - lo)
+            f2 = float(reml.evaluate(x2)[0][0])
+    return 0.5 * (lo + hi)
+
+
+def fit_flux(t_s, mass_kg, transient_s: float = 0.0) -> FluxFit:
+    """The flux of one repeat and its true standard error (see the comment above).
+
+    Skips the first ``transient_s`` seconds (and the few increments after them that make the
+    sine transform's length fast); replaces outlying increments (a bump on the pan). The
+    covariance takes the median reading interval (the slope's regressor keeps each actual
+    one). Needs at least 8 samples after the transient.
+    """
+    t, m = _window(t_s, mass_kg, transient_s)
+    if t.size < 8:
+        raise UserError(f"m(t): {t.size} samples after the {transient_s:g} s transient; the flux needs at least 8")
+    dt = np.diff(t)
+    if not np.all(dt > 0):
+        raise UserError("m(t): times do not increase")
+    n = _fast_length(dt.size)
+    skip = dt.size - n
+    t, dt = t[skip:], dt[skip:]
+    d, n_outliers = _clean_increments(np.diff(m[skip:]))
+    step_s = float(np.median(dt))
+    z, c = _dst(np.stack([d, dt]))
+    reml = _Reml(z, c, _eigen_mu(n))
+    log_rho = _maximise(reml)
+    _, flux, scale, info = (float(v[0]) for v in reml.evaluate(log_rho))
+    if math.isinf(log_rho):
+        q, s2 = (0.0, scale) if log_rho > 0 else (scale / step_s, 0.0)
+    else:
+        q, s2 = scale / step_s, scale * math.exp(log_rho)
+    return FluxFit(
+        flux_kg_s=flux,
+        stderr_kg_s=math.sqrt(scale / info),
+        random_walk_kg2_s=q,
+        white_noise_kg=math.sqrt(s2),
+        n_samples=int(t.size),
+        n_outliers=n_outliers,
+        t_start_s=float(t[0]),
+        t_end_s=float(t[-1]),
+    )
+
+
+def flux_stderr_bound_kg_s(random_walk_kg2_s: float, white_noise_kg: float, rate_hz: float, duration_s: float) -> float:
+    """Cramér–Rao bound on Φ for the same noise model with known q and s, sampled at
+    ``rate_hz`` for ``duration_s`` (m0 unknown): 1/√(xᵀ Σ⁻¹ x) on the increments."""
+    n = int(round(rate_hz * duration_s))
+    step_s = 1.0 / rate_hz
+    mu = _eigen_mu(n)
+    c = _dst(np.full(n, step_s))
+    eig = random_walk_kg2_s * step_s + white_noise_kg**2 * mu
+    return float(1.0 / math.sqrt(np.sum(c**2 / eig)))
+
+
+def grain_count_stderr_kg_s(flux_kg_s: float, grain_kg: float, duration_s: float) -> float:
+    """The grain-counting limit on one repeat's flux: √(Φ m_grain / T)."""
+    return math.sqrt(max(flux_kg_s, 0.0) * grain_kg / duration_s)
+
+
 @dataclass(frozen=True)
 class PointStatistics:
-    """A point's flux over its repeats: mean, standard deviation (the paper's error bar), SEM."""
+    """A point's flux over its repeats: mean, standard deviation (the paper's error bar), SEM;
+    with the repeats' own errors, also their inverse-variance weighted mean and the test of
+    whether they scatter more than those errors allow (the repeat-to-repeat excess)."""
 
     flux_kg_s: float
     flux_std_kg_s: float
     flux_sem_kg_s: float
     n_repeats: int
+    flux_weighted_kg_s: float = math.nan
+    flux_weighted_stderr_kg_s: float = math.nan  #: from the repeats' stated errors alone
+    repeat_chi2_dof: float = math.nan  #: Σ((Φ_i − Φ_w)/σ_i)² / (n − 1): 1 when the errors explain the scatter
+    repeat_excess_p: float = math.nan  #: P(χ²_{n−1} ≥ observed): small when the repeats scatter in excess
+    repeat_excess_fraction: float = math.nan  #: excess scatter, relative to Φ_w (moments; 0 when none)
 
 
-def point_statistics(repeat_fluxes_kg_s) -> PointStatistics:
-    """Mean, sample standard deviation (ddof = 1) and standard error of the mean."""
+def point_statistics(repeat_fluxes_kg_s, repeat_stderrs_kg_s=None) -> PointStatistics:
+    """Mean, sample standard deviation (ddof = 1) and standard error of the mean; with the
+    repeats' stated errors, the weighted mean, χ²/dof, its p-value and the excess scatter."""
     x = np.asarray(repeat_fluxes_kg_s, dtype=np.float64)
-    x = x[np.isfinite(x)]
+    err = (np.full(x.shape, np.nan) if repeat_stderrs_kg_s is None
+           else np.asarray(repeat_stderrs_kg_s, dtype=np.float64))
+    ok = np.isfinite(x)
+    x, err = x[ok], err[ok]
     n = int(x.size)
     if n == 0:
         return PointStatistics(math.nan, math.nan, math.nan, 0)
     mean = float(x.mean())
     std = float(x.std(ddof=1)) if n > 1 else math.nan
-    return PointStatistics(mean, std, std / math.sqrt(n) if n > 1 else math.nan, n)
+    sem = std / math.sqrt(n) if n > 1 else math.nan
+    if not np.all(np.isfinite(err) & (err > 0)):
+        return PointStatistics(mean, std, sem, n)
+    w = 1.0 / err**2
+    wmean = float(np.sum(w * x) / np.sum(w))
+    wstderr = float(1.0 / math.sqrt(np.sum(w)))
+    if n < 2:
+        return PointStatistics(mean, std, sem, n, wmean, wstderr)
+    chi2 = float(np.sum(w * (x - wmean) ** 2))
+    excess_var = max(0.0, float(np.var(x, ddof=1)) - float(np.mean(err**2)))
+    return PointStatistics(
+        mean, std, sem, n, wmean, wstderr,
+        repeat_chi2_dof=chi2 / (n - 1),
+        repeat_excess_p=float(scipy.stats.chi2.sf(chi2, n - 1)),
+        repeat_excess_fraction=math.sqrt(excess_var) / abs(wmean) if wmean else math.nan,
+    )
 
 
 def cramer_rao_flux_stderr_kg_s(noise_kg: float, rate_hz: float, duration_s: float, repeats: int = 1) -> float:

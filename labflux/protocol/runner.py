@@ -14,9 +14,10 @@ from contextlib import contextmanager
 import numpy as np
 
 from labflux import __version__
-from labflux.analysis.flux import fit_slope, point_statistics
+from labflux.analysis.flux import fit_flux, point_statistics
 from labflux.errors import UserError
 from labflux.hal import OperatorStep, Rig, SettleCriteria
+from labflux.protocol.bed import BedDepth
 from labflux.protocol.plan import AcquireStep, Plan
 from labflux.protocol.progress import NullProgress
 from labflux.store import RunStore, utc_now
@@ -45,8 +46,13 @@ def summary_rows(plan: Plan, repeats: dict[tuple[int, int], dict]) -> list[dict]
     rows = []
     for p in plan.points:
         done = [repeats[(p.index, r)] for r in range(plan.protocol.repeats) if (p.index, r) in repeats]
-        stats = point_statistics([d["flux_kg_s"] for d in done])
+        stats = point_statistics([d["flux_kg_s"] for d in done],
+                                 [d.get("flux_stderr_kg_s", math.nan) for d in done])
         gammas = [d["gamma_measured"] for d in done if d.get("gamma_measured") is not None]
+        beds_kg = [0.5 * (d["bed_start_kg"] + d["bed_end_kg"]) for d in done
+                   if d.get("bed_start_kg") is not None and d.get("bed_end_kg") is not None]
+        beds_layers = [0.5 * (d["bed_start_layers"] + d["bed_end_layers"]) for d in done
+                       if d.get("bed_start_layers") is not None and d.get("bed_end_layers") is not None]
         rows.append({
             **p.parameters(),
             "gamma_measured": float(np.mean(gammas)) if gammas else math.nan,
@@ -56,6 +62,13 @@ def summary_rows(plan: Plan, repeats: dict[tuple[int, int], dict]) -> list[dict]
             "n_repeats": stats.n_repeats,
             "acquisition_s": plan.protocol.acquisition_s,
             "transient_s": plan.protocol.transient_s,
+            "flux_weighted_kg_s": stats.flux_weighted_kg_s,
+            "flux_weighted_stderr_kg_s": stats.flux_weighted_stderr_kg_s,
+            "repeat_chi2_dof": stats.repeat_chi2_dof,
+            "repeat_excess_p": stats.repeat_excess_p,
+            "repeat_excess_fraction": stats.repeat_excess_fraction,
+            "bed_kg_mean": float(np.mean(beds_kg)) if beds_kg else math.nan,
+            "bed_layers_mean": float(np.mean(beds_layers)) if beds_layers else math.nan,
         })
     return rows
 
@@ -72,6 +85,7 @@ class Runner:
             timeout_s=plan.protocol.settle.timeout_s,
         )
         self.repeats: dict[tuple[int, int], dict] = {}
+        self.bed = BedDepth(rig, plan.vessel_diameter_m)
         self._writer = None
         #: how the rig was left when the run stopped early, in words (only what was confirmed)
         self.shutdown_summary = ""
@@ -87,6 +101,7 @@ class Runner:
                     raise UserError(f"{self.store.journal_path}: steps out of order at step {ev['step']}")
                 next_step += 1
                 snapshot = ev.get("rig_state") or snapshot
+                self.bed.restore(ev.get("bed_estimate_kg"), ev.get("bed_grains"))
                 if ev.get("kind") == "acquire":
                     self.repeats[(ev["point"], ev["repeat"])] = ev
         if snapshot:
@@ -163,7 +178,14 @@ class Runner:
             self.rig.shaker.stop()
         self.progress.note(f"{self.rig.operator.label}: {step.message}")
         self.rig.operator.perform(step)
-        self.store.journal("step_done", step=i, kind=step.kind, message=step.message, rig_state=self.rig.snapshot())
+        self.bed.operator_done(step)
+        self.store.journal("step_done", step=i, kind=step.kind, message=step.message, **self._bed_estimate(),
+                           rig_state=self.rig.snapshot())
+
+    def _bed_estimate(self) -> dict:
+        """What resuming needs to go on estimating the bed (hardware) after this step."""
+        return {"bed_estimate_kg": None if math.isnan(self.bed.vessel_kg) else self.bed.vessel_kg,
+                "bed_grains": list(self.bed.grain_key) if self.bed.grain_key else None}
 
     def _acquire(self, i: int, step: AcquireStep) -> None:
         rig, plan = self.rig, self.plan
@@ -178,9 +200,13 @@ class Runner:
         elif rig.shaker.driven:
             rig.shaker.stop()
         rig.balance.tare()
+        layer_kg = self.bed.layer_kg(point.setup)
+        bed_start_kg = self.bed.now_kg()
         metadata = {**point.parameters(), "repeat": step.repeat, "seed": proto.seed,
                     "acquisition_s": proto.acquisition_s, "transient_s": proto.transient_s,
-                    "rate_hz": rig.balance.rate_hz, "backend": rig.backend}
+                    "rate_hz": rig.balance.rate_hz, "backend": rig.backend,
+                    "bed_start_kg": _finite_or_none(bed_start_kg),
+                    "bed_start_layers": _finite_or_none(bed_start_kg / layer_kg)}
         writer = self.store.repeat_writer(point.index, step.repeat, metadata)
         self._writer = writer
         t0 = rig.clock.now()
@@ -197,21 +223,33 @@ class Runner:
             writer.append(np.round(block.t_s - t0, 6), block.mass_kg, block.stable, ga, gb)
             self.progress.advance(float(block.t_s[-1] - block.t_s[0]) + 1.0 / rig.balance.rate_hz)
         data = writer.arrays()
-        fit = fit_slope(data["t_s"], data["mass_kg"], proto.transient_s)
+        fit = fit_flux(data["t_s"], data["mass_kg"], proto.transient_s)
         gamma_measured = gamma_sum / gamma_n if gamma_n else 0.0
-        writer.finalize(durable=rig.durable, extra_metadata={"flux_kg_s": fit.flux_kg_s, "flux_stderr_kg_s": fit.stderr_kg_s,
-                         "gamma_measured": gamma_measured})
+        collected_kg = float(data["mass_kg"][-1]) if len(data["mass_kg"]) else 0.0
+        bed_end_kg = self.bed.acquisition_done(collected_kg, fit.flux_kg_s)
+        fit_fields = {"flux_kg_s": fit.flux_kg_s, "flux_stderr_kg_s": fit.stderr_kg_s,
+                      "flux_random_walk_kg2_s": fit.random_walk_kg2_s, "flux_white_noise_kg": fit.white_noise_kg,
+                      "flux_outliers": fit.n_outliers}
+        bed_fields = {"bed_start_kg": metadata["bed_start_kg"], "bed_end_kg": _finite_or_none(bed_end_kg),
+                      "bed_start_layers": metadata["bed_start_layers"],
+                      "bed_end_layers": _finite_or_none(bed_end_kg / layer_kg)}
+        writer.finalize(durable=rig.durable, extra_metadata={**fit_fields, "gamma_measured": gamma_measured, **bed_fields})
         self._writer = None
         record = {
             "step": i, "kind": "acquire", "point": point.index, "repeat": step.repeat,
-            "flux_kg_s": fit.flux_kg_s, "flux_stderr_kg_s": fit.stderr_kg_s,
+            **fit_fields,
             "gamma_measured": gamma_measured if point.vibrated else None,
             "settle_s": settle.elapsed_s if settle else None, "n_samples": int(len(data["t_s"])),
-            "file": writer.stem,
+            "file": writer.stem, **bed_fields,
         }
         self.repeats[(point.index, step.repeat)] = record
-        self.store.journal("step_done", **record, rig_state=rig.snapshot())
+        self.store.journal("step_done", **record, **self._bed_estimate(), rig_state=rig.snapshot())
         self.progress.repeat_done(point, step.repeat, fit.flux_kg_s)
+
+
+def _finite_or_none(x: float) -> float | None:
+    """NaN (a bed no fill was confirmed for) is not JSON: journal it as null."""
+    return float(x) if math.isfinite(x) else None
 
 
 def new_manifest(plan: Plan, protocol_path: str, protocol_sha256: str, rig: Rig, flux_model: str) -> dict:

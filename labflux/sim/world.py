@@ -104,6 +104,11 @@ class SimWorld:
             return math.inf
         return physics.layer_mass_kg(self.grain_diameter_m, self.bulk_density_kg_m3, self.config.vessel.diameter_mm * 1e-3)
 
+    def bed_mass_kg(self) -> float:
+        """The grains in the vessel now (exact: the world follows every grain it lets fall)."""
+        self.advance_to(self.clock.now())
+        return self.vessel_mass_kg
+
     @property
     def bed_layers(self) -> float:
         return self.vessel_mass_kg / self.layer_mass_kg if self.grain_diameter_m > 0 else 0.0

@@ -46,6 +46,9 @@ SUMMARY_COLUMNS: tuple[str, ...] = (
     "point", "setup", "label", "hole_diameter_m", "grain_diameter_m", "bulk_density_kg_m3", "vibrated",
     "frequency_hz", "gamma", "gamma_measured", "amplitude_m", "vmax_m_s", "flux_kg_s", "flux_std_kg_s",
     "flux_sem_kg_s", "n_repeats", "acquisition_s", "transient_s",
+    # the repeats' own errors (labflux.analysis.flux.point_statistics) and the bed's depth
+    "flux_weighted_kg_s", "flux_weighted_stderr_kg_s", "repeat_chi2_dof", "repeat_excess_p",
+    "repeat_excess_fraction", "bed_kg_mean", "bed_layers_mean",
 )
 
 #: Summary columns a reader requires (older summaries may lack the others, e.g. ``flux_sem_kg_s``).

@@ -32,6 +32,7 @@ from labflux.store.contract import (
     MT_CSV_METADATA_PREFIX,
     MT_METADATA_KEY,
     MT_SCHEMA,
+    REQUIRED_SUMMARY_COLUMNS,
     SUMMARY_COLUMNS,
     SUMMARY_CSV_NAME,
     SUMMARY_PARQUET_NAME,
@@ -207,7 +208,9 @@ class RunStore:
         return RepeatWriter(self.data_dir, point, repeat, metadata)
 
     def write_summary(self, rows: list[dict]) -> None:
-        table = pa.Table.from_pylist([{c: row[c] for c in SUMMARY_COLUMNS} for row in rows])
+        # every required column must be there; an optional one a row lacks is left empty
+        table = pa.Table.from_pylist([{c: row[c] if c in REQUIRED_SUMMARY_COLUMNS else row.get(c)
+                                       for c in SUMMARY_COLUMNS} for row in rows])
         for path, write in (
             (self.run_dir / SUMMARY_PARQUET_NAME, lambda t, p: pq.write_table(t, p)),
             (self.run_dir / SUMMARY_CSV_NAME, lambda t, p: pacsv.write_csv(t, p)),

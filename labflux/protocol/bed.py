@@ -1,0 +1,68 @@
+"""The bed's depth at each repeat's start and end, in kg and grain layers.
+
+The rig's own figure when it has one (the simulated rig knows its bed exactly); otherwise the
+fill the operator confirmed, less the mass collected since: each repeat's m(t) plus, between
+acquisitions, the last fitted flux over the time the hole was open.
+"""
+
+from __future__ import annotations
+
+import math
+
+from labflux import physics
+from labflux.hal import OperatorStep, Rig, SetupSI
+
+
+class BedDepth:
+    def __init__(self, rig: Rig, vessel_diameter_m: float):
+        self.rig = rig
+        self.vessel_diameter_m = vessel_diameter_m
+        self.vessel_kg = math.nan  #: the estimate (hardware); NaN before the first confirmed fill
+        self.grain_key: tuple | None = None
+        self._flux_kg_s = 0.0  #: the last fitted flux, for the flow between acquisitions
+        self._since_s: float | None = None  #: when the last acquisition ended
+
+    def layer_kg(self, setup: SetupSI) -> float:
+        return physics.layer_mass_kg(setup.grain_diameter_m, setup.bulk_density_kg_m3, self.vessel_diameter_m)
+
+    def _exact_kg(self) -> float | None:
+        exact = getattr(self.rig.state, "bed_mass_kg", None)
+        return float(exact()) if callable(exact) else None
+
+    def operator_done(self, step: OperatorStep) -> None:
+        """A confirmed step: new grains empty the vessel; a fill brings it to its layers."""
+        key = (step.setup.grain_diameter_m, step.setup.bulk_density_kg_m3)
+        if step.fits_setup and key != self.grain_key:
+            self.vessel_kg = 0.0
+            self.grain_key = key
+        if step.fill_to_layers:
+            fill_kg = step.fill_to_layers * self.layer_kg(step.setup)
+            self.vessel_kg = fill_kg if math.isnan(self.vessel_kg) else max(self.vessel_kg, fill_kg)
+        self._since_s = None  # the hole is closed while the operator works
+
+    def now_kg(self) -> float:
+        """The bed's mass now."""
+        exact = self._exact_kg()
+        if exact is not None:
+            return exact
+        if self._since_s is not None:
+            drained = self._flux_kg_s * max(0.0, self.rig.clock.now() - self._since_s)
+            self.vessel_kg = max(0.0, self.vessel_kg - drained)
+            self._since_s = self.rig.clock.now()
+        return self.vessel_kg
+
+    def acquisition_done(self, collected_kg: float, flux_kg_s: float) -> float:
+        """An acquisition collected ``collected_kg`` (its m(t)'s last reading); the bed's mass after it."""
+        exact = self._exact_kg()
+        if exact is None:
+            self.vessel_kg = max(0.0, self.vessel_kg - max(collected_kg, 0.0))
+        self._flux_kg_s = max(flux_kg_s, 0.0) if math.isfinite(flux_kg_s) else 0.0
+        self._since_s = self.rig.clock.now()
+        return exact if exact is not None else self.vessel_kg
+
+    def restore(self, vessel_kg: float | None, grain_key) -> None:
+        """Resume: the estimate journalled with the last finished step."""
+        if vessel_kg is not None:
+            self.vessel_kg = float(vessel_kg)
+        if grain_key is not None:
+            self.grain_key = tuple(grain_key)
