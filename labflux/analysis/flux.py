@@ -112,8 +112,13 @@ def _window(t_s, mass_kg, transient_s: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _robust_sigma(x: np.ndarray) -> tuple[float, float]:
+    """Median and a robust standard deviation: the larger of 1.4826 MAD and the mean absolute
+    deviation of the central 95 % (× √(π/2)), which stays finite when readings in whole counts
+    make most increments equal (MAD = 0)."""
     med = float(np.median(x))
-    return med, 1.4826 * float(np.median(np.abs(x - med)))
+    dev = np.abs(x - med)
+    central = np.sort(dev)[: max(1, int(0.95 * dev.size))]
+    return med, max(1.4826 * float(np.median(dev)), math.sqrt(math.pi / 2) * float(central.mean()))
 
 
 def _clean_increments(d: np.ndarray) -> tuple[np.ndarray, int]:
@@ -137,13 +142,14 @@ def _clean_increments(d: np.ndarray) -> tuple[np.ndarray, int]:
         prev = i
     runs.append((start, prev))
     for a, b in runs:
-        seg = slice(a, b + 1)
-        n = b - a + 1
-        excess = float(d[seg].sum()) - n * med
+        # the run with one increment either side: a spike's way back may sit under the threshold
+        lo, hi = max(a - 1, 0), min(b + 2, d.size)
+        n = hi - lo
+        excess = float(d[lo:hi].sum()) - n * med
         if abs(excess) <= OUTLIER_SIGMAS * sig * math.sqrt(n):
-            d[seg] = d[seg].sum() / n
+            d[lo:hi] = d[lo:hi].sum() / n
         else:
-            d[seg] = med
+            d[a:b + 1] = med
     return d, int(bad.sum())
 
 
@@ -175,7 +181,8 @@ class _Reml:
     def __init__(self, z: np.ndarray, c: np.ndarray, mu: np.ndarray):
         self.n = z.size
         self.mu = mu
-        self.moments = np.stack([c * c, c * z, z * z], axis=-1)  # n × 3
+        self.z, self.c = z, c
+        self.moments = np.stack([c * c, c * z], axis=-1)  # n × 2
 
     def shapes(self, log_rho: np.ndarray) -> np.ndarray:
         """Eigenvalue shapes for each log ρ (+inf: pure white, −inf: pure random walk)."""
@@ -189,9 +196,11 @@ class _Reml:
     def evaluate(self, log_rho) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         log_rho = np.atleast_1d(np.asarray(log_rho, dtype=np.float64))
         g = self.shapes(log_rho)
-        cc, cz, zz = ((1.0 / g) @ self.moments).T
+        inv = 1.0 / g
+        cc, cz = (inv @ self.moments).T
         flux = cz / cc
-        scale = (zz - cz * flux) / (self.n - 1)
+        # the residuals themselves, not zz − cz²/cc: the low modes of white noise cancel digits
+        scale = np.sum((self.z - flux[:, None] * self.c) ** 2 * inv, axis=1) / (self.n - 1)
         loglik = -0.5 * (self.n - 1) * np.log(scale) - 0.5 * np.log(g).sum(axis=1) - 0.5 * np.log(cc)
         return loglik, flux, scale, cc
 
@@ -221,13 +230,15 @@ def _maximise(reml: _Reml) -> float:
     return 0.5 * (lo + hi)
 
 
-def fit_flux(t_s, mass_kg, transient_s: float = 0.0) -> FluxFit:
+def fit_flux(t_s, mass_kg, transient_s: float = 0.0, grain_kg: float | None = None) -> FluxFit:
     """The flux of one repeat and its true standard error (see the comment above).
 
     Skips the first ``transient_s`` seconds (and the few increments after them that make the
     sine transform's length fast); replaces outlying increments (a bump on the pan). The
     covariance takes the median reading interval (the slope's regressor keeps each actual
-    one). Needs at least 8 samples after the transient.
+    one). Needs at least 8 samples after the transient. With ``grain_kg`` (the mass of one
+    grain), the random walk is at least grain counting's, q ≥ Φ m_grain: the stated error is
+    then never below √(Φ m_grain / T).
     """
     t, m = _window(t_s, mass_kg, transient_s)
     if t.size < 8:
@@ -248,9 +259,16 @@ def fit_flux(t_s, mass_kg, transient_s: float = 0.0) -> FluxFit:
         q, s2 = (0.0, scale) if log_rho > 0 else (scale / step_s, 0.0)
     else:
         q, s2 = scale / step_s, scale * math.exp(log_rho)
+    variance = scale / info
+    if grain_kg is not None and grain_kg > 0 and q < flux * grain_kg:
+        # grain counting's random walk is certain: fit again with it (and the reading noise found)
+        q = flux * grain_kg
+        eig = q * step_s + s2 * reml.mu
+        cc, cz = (1.0 / eig) @ reml.moments
+        flux, variance = cz / cc, 1.0 / cc
     return FluxFit(
         flux_kg_s=flux,
-        stderr_kg_s=math.sqrt(scale / info),
+        stderr_kg_s=math.sqrt(variance),
         random_walk_kg2_s=q,
         white_noise_kg=math.sqrt(s2),
         n_samples=int(t.size),
@@ -293,22 +311,26 @@ class PointStatistics:
     repeat_excess_fraction: float = math.nan  #: excess scatter, relative to Φ_w (moments; 0 when none)
 
 
-def point_statistics(repeat_fluxes_kg_s, repeat_stderrs_kg_s=None) -> PointStatistics:
-    """Mean, sample standard deviation (ddof = 1) and standard error of the mean; with the
-    repeats' stated errors, the weighted mean, χ²/dof, its p-value and the excess scatter."""
+def point_statistics(repeat_fluxes_kg_s, repeat_stderrs_kg_s=None, referred=None) -> PointStatistics:
+    """Mean, sample standard deviation (ddof = 1) and standard error of the mean (of the
+    fluxes as measured); with the repeats' stated errors, the weighted mean, χ²/dof, its
+    p-value and the excess scatter, of the fluxes (and errors) times ``referred`` when given
+    (each repeat's factor to a common bed depth)."""
     x = np.asarray(repeat_fluxes_kg_s, dtype=np.float64)
     err = (np.full(x.shape, np.nan) if repeat_stderrs_kg_s is None
            else np.asarray(repeat_stderrs_kg_s, dtype=np.float64))
+    k = np.ones(x.shape) if referred is None else np.asarray(referred, dtype=np.float64)
     ok = np.isfinite(x)
-    x, err = x[ok], err[ok]
+    x, err, k = x[ok], err[ok], k[ok]
     n = int(x.size)
     if n == 0:
         return PointStatistics(math.nan, math.nan, math.nan, 0)
     mean = float(x.mean())
     std = float(x.std(ddof=1)) if n > 1 else math.nan
     sem = std / math.sqrt(n) if n > 1 else math.nan
-    if not np.all(np.isfinite(err) & (err > 0)):
+    if not np.all(np.isfinite(err) & (err > 0) & np.isfinite(k)):
         return PointStatistics(mean, std, sem, n)
+    x, err = x * k, err * k
     w = 1.0 / err**2
     wmean = float(np.sum(w * x) / np.sum(w))
     wstderr = float(1.0 / math.sqrt(np.sum(w)))

@@ -1,24 +1,107 @@
-"""``labflux bench estimator``: the error of Φ from the simulated balance against acquisition
-time and repeats, beside the two noise limits."""
+"""``labflux bench estimator``: coverage, bias and efficiency of the per-repeat flux estimator
+(``labflux.analysis.flux.fit_flux``) on synthetic m(t) with known truth and on the simulated
+balance, beside the Cramér–Rao bound of the same noise model."""
 
 from __future__ import annotations
 
 import math
+import time
+
+RATE_HZ = 10.0
+DURATION_S = 120.0
+TRANSIENT_S = 2.0
+FLUX_KG_S = 5e-3
+READABILITY_KG = 1e-5
 
 
 def register(bench_sub) -> None:
-    e = bench_sub.add_parser("estimator", help="flux error against acquisition time and repeats")
-    e.add_argument("--trials", type=int, default=200, help="simulated acquisitions per cell (default 200)")
+    e = bench_sub.add_parser("estimator", help="coverage, bias and efficiency of the per-repeat flux estimator")
+    e.add_argument("--trials", type=int, default=400, help="synthetic m(t) a case (default 400)")
+    e.add_argument("--rig-trials", type=int, default=200, help="simulated-rig acquisitions (default 200)")
     e.add_argument("--seed", type=int, default=0)
     e.set_defaults(func=estimator)
 
 
+def synthetic_cases(grain_kg: float) -> list[tuple[str, float, float, bool]]:
+    """(name, random walk q [kg²/s], white σ [kg], with outliers) of the synthetic table."""
+    q_grains = FLUX_KG_S * grain_kg
+    return [
+        ("random walk only (grains)", q_grains, 0.0, False),
+        ("white only (5 mg)", 0.0, 5e-6, False),
+        ("mixture: grains + 5 mg", q_grains, 5e-6, False),
+        ("mixture: grains/100 + 20 mg", q_grains / 100, 2e-5, False),
+        ("mixture: grains/1000 + 20 mg", q_grains / 1000, 2e-5, False),
+        ("grains + 5 mg, spike and step", q_grains, 5e-6, True),
+    ]
+
+
+def synthetic_mt(rng, q_kg2_s: float, white_kg: float, outliers: bool):
+    """m(t) at 10 Hz, 0.01 g steps, a 2 g settling transient in the first second, optionally
+    a 50 g spike of two samples (a tap on the pan) and a 20 g step (a grain pile shifting)."""
+    import numpy as np
+
+    n = int(DURATION_S * RATE_HZ)
+    t = np.arange(1, n + 1) / RATE_HZ
+    walk = np.cumsum(math.sqrt(q_kg2_s / RATE_HZ) * rng.standard_normal(n))
+    m = FLUX_KG_S * t + walk + white_kg * rng.standard_normal(n) + 2e-3 * np.exp(-5.0 * t)
+    if outliers:
+        i = int(rng.integers(200, n - 200))
+        m[i:i + 2] += 0.05
+        j = int(rng.integers(200, n - 200))
+        m[j:] += 0.02 * (1 if abs(j - i) > 3 else 0)
+    return t, np.round(m / READABILITY_KG) * READABILITY_KG
+
+
+def _row(name, est, se, truth, crb, ms):
+    import numpy as np
+
+    est, se, truth = np.asarray(est), np.asarray(se), np.asarray(truth)
+    cover = np.mean(np.abs(est - truth) < 1.96 * se) * 100
+    bias = np.mean(est / truth - 1.0) * 100
+    spread = np.std(est - truth, ddof=1)
+    print(f"{name:34s} {cover:8.1f} {bias:+9.4f} {spread / np.mean(se):9.3f} {crb**2 / spread**2:8.3f} "
+          f"{np.mean(se) / np.mean(truth) * 100:9.4f} {ms:7.3f}")
+
+
 def estimator(args) -> int:
-    """Error of Φ from the simulated balance against T and r, beside the two noise limits."""
     import numpy as np
 
     from labflux import physics
-    from labflux.analysis.flux import cramer_rao_flux_stderr_kg_s, fit_slope
+    from labflux.analysis.flux import fit_flux, flux_stderr_bound_kg_s
+
+    grain_kg = physics.grain_mass_kg(0.91e-3)
+    rng = np.random.default_rng(args.seed)
+    window_s = DURATION_S - TRANSIENT_S
+    print(f"per-repeat flux: REML on random walk + white reading noise; {DURATION_S:g} s at {RATE_HZ:g} Hz, "
+          f"first {TRANSIENT_S:g} s left out, 95 % intervals ±1.96 σ_stated")
+    header = (f"{'case':34s} {'cover %':>8s} {'bias %':>9s} {'std/σ':>9s} {'CRB eff':>8s} {'σ/Φ %':>9s} {'ms/fit':>7s}")
+    print(f"\nsynthetic m(t), Φ = {FLUX_KG_S * 1e3:g} g/s, 0.01 g steps, a 2 g transient; {args.trials} trials a case")
+    print(header)
+    for name, q, white, outliers in synthetic_cases(grain_kg):
+        est, se, spent = [], [], 0.0
+        for _ in range(args.trials):
+            t, m = synthetic_mt(rng, q, white, outliers)
+            t0 = time.perf_counter()
+            fit = fit_flux(t, m, TRANSIENT_S)
+            spent += time.perf_counter() - t0
+            est.append(fit.flux_kg_s)
+            se.append(fit.stderr_kg_s)
+        white_eff = math.hypot(white, READABILITY_KG / math.sqrt(12))
+        crb = flux_stderr_bound_kg_s(q, white_eff, RATE_HZ, window_s)
+        _row(name, est, se, np.full(len(est), FLUX_KG_S), crb, spent / args.trials * 1e3)
+    _simulated_rig(args, rng, header, grain_kg)
+    print("\ncover: share of 95 % intervals holding the truth; std/σ: scatter of the estimates over their "
+          "mean stated error (1 = honest); CRB eff: Cramér–Rao variance of the same noise model (known "
+          "levels, m0 unknown; white includes the 0.01 g steps) over the estimates' variance; σ/Φ: mean stated "
+          "error. Simulated rig: truth is the world's mean flux over the fitted window.")
+    return 0
+
+
+def _simulated_rig(args, rng, header, grain_kg) -> None:
+    import numpy as np
+
+    from labflux import physics
+    from labflux.analysis.flux import fit_flux, flux_stderr_bound_kg_s, grain_count_stderr_kg_s
     from labflux.hal import OperatorStep, SetupSI
     from labflux.sim.config import SimRigConfig
     from labflux.sim.rig import build_sim_rig
@@ -26,43 +109,40 @@ def estimator(args) -> int:
     hole_m, grain_m = 6.4e-3, 0.91e-3
     setup = SetupSI(0, "bench", hole_m, grain_m, physics.BULK_DENSITY_KG_M3, physics.PARTICLE_DENSITY_KG_M3)
     cfg = SimRigConfig()
-    # Without the repeat scatter, what is left is the measurement itself: grains and balance.
-    no_scatter = cfg.model_copy(update={"continuum": physics.ContinuumParameters(repeat_scatter_fraction=0.0)})
-    phi0 = physics.beverloo_flux_kg_s(hole_m, grain_m)
-    grain_kg = physics.grain_mass_kg(grain_m)
-    sigma_kg = math.hypot(cfg.sim_balance.noise_g * 1e-3, cfg.balance.readability_g * 1e-3 / math.sqrt(12))
-    rate = cfg.balance.rate_hz
-    print(f"Φ0 = {phi0 * 1e3:.3f} g/s through D = 6.4 mm, d = 0.91 mm; balance σ = {sigma_kg * 1e6:.2f} mg "
-          f"(noise and 0.01 g steps), {rate:g} Hz; {args.trials} trials a cell")
-    print(f"{'T [s]':>6} {'r':>3} {'error [%]':>10} {'CR bound [%]':>13} {'1/√N [%]':>9} "
-          f"{'with scatter [%]':>17}")
-    rng = np.random.default_rng(args.seed)
-    for duration in (10.0, 30.0, 60.0, 120.0):
-        for repeats in (1, 3, 5, 10):
-            estimates = {}
-            for label, config in (("bare", no_scatter), ("scatter", cfg)):
-                rig = build_sim_rig(config)
-                rig.operator.perform(OperatorStep("prepare", "", setup, fill_to_layers=50.0))
-                means = []
-                for trial in range(args.trials):
-                    fluxes = []
-                    for r in range(repeats):
-                        rig.state.vessel_mass_kg = 50 * rig.state.layer_mass_kg  # hold the bed at 50 layers
-                        rig.state.collected_kg = 0.0  # and the collector empty
-                        rig.seed_repeat((args.seed, int(rng.integers(2**31)), r))
-                        rig.balance.tare()
-                        t, m = [], []
-                        for block in rig.balance.stream(duration, 10.0):
-                            t.append(block.t_s)
-                            m.append(block.mass_kg)
-                        fluxes.append(fit_slope(np.concatenate(t), np.concatenate(m), 0.0).flux_kg_s)
-                    means.append(np.mean(fluxes))
-                estimates[label] = np.std(means, ddof=1) / phi0 * 100
-            crb = cramer_rao_flux_stderr_kg_s(sigma_kg, rate, duration, repeats) / phi0 * 100
-            grains = phi0 * duration * repeats / grain_kg
-            print(f"{duration:6.0f} {repeats:3d} {estimates['bare']:10.4f} {crb:13.2e} {100 / math.sqrt(grains):9.4f} "
-                  f"{estimates['scatter']:17.3f}")
-    print("error: standard deviation of the mean of r repeats over the trials, relative to Φ0, "
-          "from the simulated balance without repeat scatter; 'with scatter' adds the model's "
-          f"{cfg.continuum.repeat_scatter_fraction:.1%} repeat-to-repeat scatter (the paper's error bars).")
-    return 0
+    cfg = cfg.model_copy(update={"continuum": physics.ContinuumParameters(repeat_scatter_fraction=0.0)})
+    rig = build_sim_rig(cfg)
+    world = rig.state
+    rig.operator.perform(OperatorStep("prepare", "", setup, fill_to_layers=90.0))
+    est, se, truth, spent = [], [], [], 0.0
+    chunk_s = 10.0
+    for trial in range(args.rig_trials):
+        world.vessel_mass_kg = 90 * world.layer_mass_kg  # each from a full bed, as after a refill
+        world.collected_kg = 0.0
+        rig.seed_repeat((args.seed, trial))
+        rig.balance.tare()
+        t, m, flux = [], [], []
+        t0 = rig.clock.now()
+        chunk_flux = world.mean_flux_kg_s()  # the world's flux for the next chunk
+        for block in rig.balance.stream(DURATION_S, chunk_s):
+            t.append(block.t_s - t0)
+            m.append(block.mass_kg)
+            flux.append(np.full(len(block.t_s), chunk_flux))
+            chunk_flux = world.mean_flux_kg_s()
+        t, m, flux = np.concatenate(t), np.concatenate(m), np.concatenate(flux)
+        c0 = time.perf_counter()
+        fit = fit_flux(t, m, TRANSIENT_S, grain_kg=grain_kg)
+        spent += time.perf_counter() - c0
+        est.append(fit.flux_kg_s)
+        se.append(fit.stderr_kg_s)
+        truth.append(float(flux[t > fit.t_start_s].mean()))  # the flux of each increment fitted
+    phi = float(np.mean(truth))
+    white = math.hypot(cfg.sim_balance.noise_g * 1e-3, READABILITY_KG / math.sqrt(12))
+    crb = flux_stderr_bound_kg_s(phi * grain_kg, white, cfg.balance.rate_hz, DURATION_S - TRANSIENT_S)
+    print(f"\nsimulated rig (D = 6.4 mm, d = 0.91 mm, unvibrated, from 90 layers, repeat scatter off, "
+          f"Φ ≈ {phi * 1e3:.3f} g/s); {args.rig_trials} acquisitions")
+    print(header)
+    _row("simulated balance", est, se, truth, crb, spent / args.rig_trials * 1e3)
+    limit = grain_count_stderr_kg_s(phi, grain_kg, DURATION_S - TRANSIENT_S)
+    print(f"grain-count limit √(Φ m_grain / T) = {limit / phi * 100:.4f} %; least stated error "
+          f"{min(se) / phi * 100:.4f} %; the balance alone (white noise only) would allow "
+          f"{flux_stderr_bound_kg_s(0.0, white, cfg.balance.rate_hz, DURATION_S - TRANSIENT_S) / phi * 100:.2e} %")

@@ -13,7 +13,7 @@ from contextlib import contextmanager
 
 import numpy as np
 
-from labflux import __version__
+from labflux import __version__, physics
 from labflux.analysis.flux import fit_flux, point_statistics
 from labflux.errors import UserError
 from labflux.hal import OperatorStep, Rig, SettleCriteria
@@ -46,13 +46,21 @@ def summary_rows(plan: Plan, repeats: dict[tuple[int, int], dict]) -> list[dict]
     rows = []
     for p in plan.points:
         done = [repeats[(p.index, r)] for r in range(plan.protocol.repeats) if (p.index, r) in repeats]
-        stats = point_statistics([d["flux_kg_s"] for d in done],
-                                 [d.get("flux_stderr_kg_s", math.nan) for d in done])
         gammas = [d["gamma_measured"] for d in done if d.get("gamma_measured") is not None]
         beds_kg = [0.5 * (d["bed_start_kg"] + d["bed_end_kg"]) for d in done
                    if d.get("bed_start_kg") is not None and d.get("bed_end_kg") is not None]
-        beds_layers = [0.5 * (d["bed_start_layers"] + d["bed_end_layers"]) for d in done
-                       if d.get("bed_start_layers") is not None and d.get("bed_end_layers") is not None]
+        layers = [0.5 * (d["bed_start_layers"] + d["bed_end_layers"])
+                  if d.get("bed_start_layers") is not None and d.get("bed_end_layers") is not None else math.nan
+                  for d in done]
+        beds_layers = [x for x in layers if math.isfinite(x)]
+        # The repeats' own errors are tested about the bed-mass law: each repeat referred to
+        # the point's mean depth (when every depth is known), as the analysis corrects Φ.
+        to_mean = np.ones(len(done))
+        if beds_layers and len(beds_layers) == len(done):
+            mean_factor = physics.bed_mass_factor(float(np.mean(beds_layers)))
+            to_mean = np.array([mean_factor / physics.bed_mass_factor(x) for x in layers])
+        stats = point_statistics([d["flux_kg_s"] for d in done],
+                                 [d.get("flux_stderr_kg_s", math.nan) for d in done], to_mean)
         rows.append({
             **p.parameters(),
             "gamma_measured": float(np.mean(gammas)) if gammas else math.nan,
@@ -223,7 +231,8 @@ class Runner:
             writer.append(np.round(block.t_s - t0, 6), block.mass_kg, block.stable, ga, gb)
             self.progress.advance(float(block.t_s[-1] - block.t_s[0]) + 1.0 / rig.balance.rate_hz)
         data = writer.arrays()
-        fit = fit_flux(data["t_s"], data["mass_kg"], proto.transient_s)
+        fit = fit_flux(data["t_s"], data["mass_kg"], proto.transient_s,
+                       grain_kg=physics.grain_mass_kg(point.setup.grain_diameter_m, point.setup.particle_density_kg_m3))
         gamma_measured = gamma_sum / gamma_n if gamma_n else 0.0
         collected_kg = float(data["mass_kg"][-1]) if len(data["mass_kg"]) else 0.0
         bed_end_kg = self.bed.acquisition_done(collected_kg, fit.flux_kg_s)

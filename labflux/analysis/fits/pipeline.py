@@ -9,6 +9,7 @@ import pandas as pd
 
 from labflux.analysis.fits.beverloo import BeverlooFit, fit_beverloo
 from labflux.analysis.fits.collapse import CollapseResult, collapse_measure
+from labflux.analysis.fits.depth import correct_for_depth, correction_json
 from labflux.analysis.fits.cuts import DEFAULT_GAMMA_MIN, DEFAULT_VMAX_MAX_M_S
 from labflux.analysis.fits.dilation import AlphaFit, SlopeResult, fit_alpha, fit_alpha_slope
 from labflux.analysis.fits.lsq import json_number
@@ -51,6 +52,7 @@ class Analysis:
                 } | {"n_points": self.collapse_all.n_points}
         sources = self.points.loc[self.points["vibrated"], "phi0_source"].dropna()
         out["phi0_source"] = sorted(set(sources))
+        out["depth_correction"] = correction_json(self.points)
         out["cuts"] = {"gamma_min": json_number(self.gamma_min), "vmax_max_m_s": json_number(self.vmax_max)}
         out["refused"] = dict(self.refused)
         return out
@@ -64,6 +66,7 @@ def analyse(
 ) -> Analysis:
     """Every fit the points support; each one they cannot support is in ``refused`` with why."""
     refused: dict[str, str] = {}
+    points = correct_for_depth(points)
     bev = None
     try:
         bev = fit_beverloo(points)
