@@ -33,14 +33,7 @@ def fit_slope(t_s, mass_kg, transient_s: float = 0.0) -> SlopeFit:
     digits. The standard error assumes independent reading noise; repeat-to-repeat scatter
     is the error bar the paper reports (``point_statistics``).
     """
-    t = np.asarray(t_s, dtype=np.float64)
-    m = np.asarray(mass_kg, dtype=np.float64)
-    if t.shape != m.shape:
-        raise UserError(f"m(t): {t.size} times but {m.size} masses")
-    keep = np.isfinite(t) & np.isfinite(m)
-    if t.size:
-        keep &= t >= t[0] + transient_s
-    t, m = t[keep], m[keep]
+    t, m = _window(t_s, mass_kg, transient_s)
     if t.size < 3:
         raise UserError(
             f"m(t): {t.size} samples after the {transient_s:g} s transient; a slope needs at least 3"
