@@ -32,6 +32,7 @@ from labflux.store.contract import (
     MT_CSV_METADATA_PREFIX,
     MT_METADATA_KEY,
     MT_SCHEMA,
+    REQUIRED_SUMMARY_COLUMNS,
     SUMMARY_COLUMNS,
     SUMMARY_CSV_NAME,
     SUMMARY_PARQUET_NAME,
@@ -210,9 +211,11 @@ class RunStore:
 
     def write_summary(self, rows: list[dict], extra_columns: tuple[str, ...] = ()) -> None:
         """The contract's columns in order, then ``extra_columns`` (the protocol's ``[metadata]``
-        keys); other keys of the rows are not written."""
+        keys); every required column must be in each row, an optional one a row lacks is left
+        empty, and other keys of the rows are not written."""
         columns = (*SUMMARY_COLUMNS, *(c for c in extra_columns if c not in SUMMARY_COLUMNS))
-        table = pa.Table.from_pylist([{c: row.get(c) for c in columns} for row in rows])
+        table = pa.Table.from_pylist([{c: row[c] if c in REQUIRED_SUMMARY_COLUMNS else row.get(c) for c in columns}
+                                      for row in rows])
         for path, write in (
             (self.run_dir / SUMMARY_PARQUET_NAME, lambda t, p: pq.write_table(t, p)),
             (self.run_dir / SUMMARY_CSV_NAME, lambda t, p: pacsv.write_csv(t, p)),

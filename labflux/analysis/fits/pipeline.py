@@ -9,6 +9,7 @@ import pandas as pd
 
 from labflux.analysis.fits.beverloo import BeverlooFit, fit_beverloo
 from labflux.analysis.fits.collapse import CollapseResult, collapse_measure
+from labflux.analysis.fits.depth import correct_for_depth, correction_json
 from labflux.analysis.fits.cuts import DEFAULT_GAMMA_MIN, DEFAULT_VMAX_MAX_M_S
 from labflux.analysis.fits.dilation import AlphaFit, SlopeResult, fit_alpha, fit_alpha_slope
 from labflux.analysis.fits.lsq import json_number
@@ -53,6 +54,7 @@ class Analysis:
         out["phi0_source"] = sorted(set(sources))
         out["phi0"] = self.phi0_references()
         out["flux_ratio"] = self.flux_ratios()
+        out["depth_correction"] = correction_json(self.points)
         out["cuts"] = {"gamma_min": json_number(self.gamma_min), "vmax_max_m_s": json_number(self.vmax_max)}
         out["refused"] = dict(self.refused)
         return out
@@ -85,6 +87,7 @@ def analyse(
 ) -> Analysis:
     """Every fit the points support; each one they cannot support is in ``refused`` with why."""
     refused: dict[str, str] = {}
+    points = correct_for_depth(points)
     bev = None
     try:
         bev = fit_beverloo(points)
