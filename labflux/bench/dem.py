@@ -1,4 +1,4 @@
-"""``labflux bench dem throughput | error | stress | beverloo | calibrate``: the DEM's figures (printed, not tested)."""
+"""``labflux bench dem throughput | error | stress | sweep | beverloo | calibrate``: the DEM's figures (printed, not tested)."""
 
 from __future__ import annotations
 
@@ -33,6 +33,14 @@ def register(bench_sub) -> None:
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=_stress)
 
+    w = sub.add_parser("sweep", help="fresh scenes on 1, 2, ... Dask worker processes: wall time, speed-up")
+    w.add_argument("--workers", default="1,2", help="worker counts to compare (default 1,2)")
+    w.add_argument("--scenes", type=int, default=4, help="scenes per sweep (default 4)")
+    w.add_argument("--grains", type=int, default=400, help="grains per scene (default 400)")
+    w.add_argument("--flow-s", type=float, default=0.3, help="simulated flow per scene [s] (default 0.3)")
+    w.add_argument("--json", action="store_true", help="one JSON list")
+    w.set_defaults(func=_sweep)
+
     b = sub.add_parser("beverloo", help="Phi0 through several holes (one material): fit C, k and the exponent; PNG")
     b.add_argument("scenes", nargs="+", metavar="SCENE", help="unvibrated scene files, one hole each, same [grains]")
     b.add_argument("--out", default="dem_beverloo.png", help="PNG of Phi0 against D with the fits ('' for none)")
@@ -61,6 +69,12 @@ def _error(args) -> int:
 
 def _stress(args) -> int:
     from labflux.bench.dem_stress import run
+
+    return run(args)
+
+
+def _sweep(args) -> int:
+    from labflux.bench.dem_sweep import run
 
     return run(args)
 

@@ -49,8 +49,10 @@ def load_settled_bed(path: Path, eng: Engine) -> bool:
 
 
 def store_settled_bed(path: Path, eng: Engine) -> None:
-    """Write ``eng``'s grains to ``path`` atomically."""
-    tmp = path.with_suffix(".tmp.npz")
+    """Write ``eng``'s grains to ``path`` atomically (two workers settling the same bed each
+    write their own temporary file; the last rename wins, and both are the same bed)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
     np.savez(tmp, x=eng.x, v=eng.v, w=eng.w, whist=eng.whist, chist=eng.chist)
     os.replace(tmp, path)
 
@@ -81,7 +83,7 @@ def store_result(scene: Scene, result: dict, where: Path | None = None) -> Path:
     """Write a result atomically (a crash leaves the old file or none, never half a file)."""
     path = result_path(scene, where)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
+    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp")
     tmp.write_text(json.dumps(result))
     os.replace(tmp, path)
     return path

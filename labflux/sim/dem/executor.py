@@ -123,7 +123,11 @@ class ClusterSpec:
 
 def open_client(options: ExecutorOptions):
     """A Dask client for ``options`` and a function that closes what was started for it."""
+    import logging
+
     distributed = _distributed()
+    # Dask's own chatter (workers starting and closing) is not for the person at the terminal
+    logging.getLogger("distributed").setLevel(logging.ERROR)
     if options.scheduler:
         try:
             client = distributed.Client(options.scheduler, timeout="20s")
@@ -135,6 +139,7 @@ def open_client(options: ExecutorOptions):
     else:
         cluster = distributed.LocalCluster(
             n_workers=options.cores, threads_per_worker=1, processes=True, dashboard_address=":0",
+            silence_logs=logging.ERROR,
             env={"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "NUMBA_THREADING_LAYER": "omp"},
         )
     client = distributed.Client(cluster)
@@ -146,9 +151,10 @@ def open_client(options: ExecutorOptions):
     return client, close
 
 
-def compute_scene(scene_data: dict, expected_hash: str) -> dict:
+def compute_scene(scene_data: dict, expected_hash: str, settle_cache: str | None = None) -> dict:
     """The task a worker runs: rebuild the scene, check it is the one submitted, run it on one
-    thread, and return its result (with the worker's address)."""
+    thread, and return its result (with the worker's address). ``settle_cache``: where the
+    settled bed is kept (default: the DEM cache)."""
     from labflux.sim.dem.cache import result_dict
     from labflux.sim.dem.runner import run_scene
     from labflux.sim.dem.scene import parse_scene
@@ -156,7 +162,7 @@ def compute_scene(scene_data: dict, expected_hash: str) -> dict:
     scene = parse_scene(scene_data, where=str(scene_data.get("name", "scene")))
     if scene.hash() != expected_hash:
         raise RuntimeError(f"scene {scene.name} changed in transit: hash {scene.hash()}, submitted {expected_hash}")
-    result = result_dict(run_scene(scene, threads=1))
+    result = result_dict(run_scene(scene, threads=1, cache_dir=Path(settle_cache) if settle_cache else None))
     try:
         from distributed import get_worker
 
@@ -227,10 +233,11 @@ class Sweep:
 
 def run_sweep(sweep: Sweep, options: ExecutorOptions, cache: Path | None = None,
               on_outcome: Callable[[SceneOutcome], None] | None = None,
-              on_status: Callable[[str], None] | None = None) -> list[SceneOutcome]:
+              on_status: Callable[[str], None] | None = None, settle_cache: Path | None = None) -> list[SceneOutcome]:
     """Compute every scene of ``sweep`` whose result is not in ``cache``; return one outcome a
     scene (cached ones first), calling ``on_outcome`` as each is known and ``on_status`` with
-    one line of progress (done, running, queued, the ETA from the throughput so far)."""
+    one line of progress (done, running, queued, the ETA from the throughput so far).
+    ``settle_cache``: where the workers keep settled beds (default: the DEM cache)."""
     cache = cache or results_dir()
     outcomes: list[SceneOutcome] = []
 
@@ -256,7 +263,8 @@ def run_sweep(sweep: Sweep, options: ExecutorOptions, cache: Path | None = None,
         t0 = time.perf_counter()
         for h in todo:
             scene, _ = sweep.scenes[h]
-            fut = client.submit(compute_scene, scene.model_dump(mode="json"), h, key=f"dem-scene-{h}-{os.getpid()}",
+            fut = client.submit(compute_scene, scene.model_dump(mode="json"), h,
+                                str(settle_cache) if settle_cache else None, key=f"dem-scene-{h}-{os.getpid()}",
                                 pure=False, retries=1)
             futures[fut] = h
         done = 0
