@@ -19,6 +19,7 @@ SUBCOMMAND_MODULES = [
     "labflux.protocol.cli",  # run
     "labflux.protocol.shipped_cli",  # protocols
     "labflux.analysis.cli",  # analyze
+    "labflux.watch.cli",  # watch
     "labflux.hardware_cli",  # emulate, instrument
     "labflux.bench",  # bench
     "labflux.sim.dem.cli",  # simulate

@@ -1,5 +1,6 @@
 """The run folder: its data contract (``contract``), its crash-safe writers (``writer``: manifest,
-journal, m(t) files, summary) and the readers of its data (``reader``: m(t), summary).
+journal, m(t) files, summary) and the readers of its data (``reader``: manifest, journal, m(t) finished or in progress,
+summary).
 
 The store owns the format; the runner writes through ``RunStore`` and the analysis reads
 through ``read_mt`` and ``read_summary``, so a column is named in one place.
@@ -21,7 +22,7 @@ from labflux.store.contract import (
     mt_path,
     repeat_stem,
 )
-from labflux.store.reader import read_mt, read_summary
+from labflux.store.reader import read_journal, read_manifest, read_mt, read_mt_metadata, read_mt_partial, read_summary
 from labflux.store.writer import RepeatWriter, RunStore, utc_now
 
 __all__ = [
@@ -40,7 +41,11 @@ __all__ = [
     "RepeatWriter",
     "RunStore",
     "mt_path",
+    "read_journal",
+    "read_manifest",
     "read_mt",
+    "read_mt_metadata",
+    "read_mt_partial",
     "read_summary",
     "repeat_stem",
     "utc_now",

@@ -1,8 +1,14 @@
-"""Reading the run folder's data back: one repeat's m(t), and the summary checked against
-the contract. A missing or malformed file is a ``UserError`` naming it."""
+"""Reading the run folder's data back: the manifest, the journal, one repeat's m(t) (finished,
+or still being written), and the summary checked against the contract. A missing or malformed
+file is a ``UserError`` naming it.
+
+Every reader opens files read-only and never writes, so a run can be read (watched) while
+another process writes it: a journal line or an m(t) row torn by a write in flight is left out.
+"""
 
 from __future__ import annotations
 
+import io
 import json
 import pathlib
 
@@ -11,13 +17,99 @@ import pyarrow.parquet as pq
 
 from labflux.errors import UserError
 from labflux.store.contract import (
+    JOURNAL_NAME,
+    MANIFEST_NAME,
     MT_CSV_METADATA_PREFIX,
     MT_METADATA_KEY,
+    MT_SCHEMA,
     REQUIRED_SUMMARY_COLUMNS,
     SUMMARY_BOOL_COLUMNS,
     SUMMARY_CSV_NAME,
     SUMMARY_PARQUET_NAME,
 )
+
+
+def read_manifest(run_dir) -> dict:
+    """The manifest of a run folder; a folder without one is not a run."""
+    path = pathlib.Path(run_dir) / MANIFEST_NAME
+    if not path.is_file():
+        raise UserError(f"{run_dir}: not a labflux run folder (no {MANIFEST_NAME})")
+    try:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise UserError(f"{path}: unreadable manifest ({exc})") from None
+    if not isinstance(manifest, dict):
+        raise UserError(f"{path}: unreadable manifest (not a JSON object)")
+    return manifest
+
+
+def read_journal(path) -> list[dict]:
+    """The events of a journal (``journal.jsonl``, or the run folder holding it), in order.
+
+    A missing journal has no events; a line that is not a JSON object (torn by a crash, or
+    being written now) is skipped.
+    """
+    path = pathlib.Path(path)
+    if path.is_dir():
+        path = path / JOURNAL_NAME
+    try:
+        text = path.read_text(encoding="utf-8", errors="replace")
+    except FileNotFoundError:
+        return []
+    except OSError as exc:
+        raise UserError(f"{path}: unreadable journal ({exc})") from None
+    events = []
+    for line in text.splitlines():
+        try:
+            event = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(event, dict):
+            events.append(event)
+    return events
+
+
+def read_mt_partial(path) -> tuple[pd.DataFrame, dict]:
+    """m(t) of a repeat still being acquired (``data/pNNN_rRR.csv.part``) and its metadata.
+
+    Only whole rows are read: a last line without its newline (being written) is left out, and
+    so is a file cut before its header (no rows yet).
+    """
+    path = pathlib.Path(path)
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise UserError(f"{path}: unreadable m(t) file ({exc})") from None
+    text = raw[: raw.rfind(b"\n") + 1].decode("utf-8", errors="replace")
+    meta: dict = {}
+    lines = text.splitlines(keepends=True)
+    if lines and lines[0].startswith(MT_CSV_METADATA_PREFIX):
+        try:
+            meta = json.loads(lines[0].split(":", 1)[1])
+        except json.JSONDecodeError as exc:
+            raise UserError(f"{path}: unreadable m(t) metadata ({exc})") from None
+        lines = lines[1:]
+    if not lines:
+        return MT_SCHEMA.empty_table().to_pandas(), meta
+    try:
+        frame = pd.read_csv(io.StringIO("".join(lines)))
+    except Exception as exc:  # pandas raises many kinds
+        raise UserError(f"{path}: unreadable m(t) file ({exc})") from None
+    return frame, meta
+
+
+def read_mt_metadata(path) -> dict:
+    """Only the metadata of an m(t) file (Parquet schema, or the CSV's first line)."""
+    path = pathlib.Path(path)
+    try:
+        if path.suffix == ".parquet":
+            raw = (pq.read_schema(path).metadata or {}).get(MT_METADATA_KEY.encode())
+            return json.loads(raw) if raw else {}
+        with path.open(encoding="utf-8") as fh:
+            first = fh.readline()
+        return json.loads(first.split(":", 1)[1]) if first.startswith(MT_CSV_METADATA_PREFIX) else {}
+    except Exception as exc:  # pyarrow and json raise many kinds
+        raise UserError(f"{path}: unreadable m(t) metadata ({exc})") from None
 
 
 def read_mt(path) -> tuple[pd.DataFrame, dict]:

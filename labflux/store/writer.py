@@ -25,6 +25,7 @@ import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
 from labflux.errors import UserError
+from labflux.store.reader import read_journal
 from labflux.store.contract import (
     DATA_DIR_NAME,
     JOURNAL_NAME,
@@ -187,15 +188,8 @@ class RunStore:
             os.fsync(self._journal.fileno())
 
     def events(self) -> list[dict]:
-        if not self.journal_path.exists():
-            return []
-        out = []
-        for line in self.journal_path.read_text(encoding="utf-8").splitlines():
-            try:
-                out.append(json.loads(line))
-            except json.JSONDecodeError:
-                continue  # a line torn by a crash
-        return out
+        """The journal's events; a line torn by a crash is skipped (``read_journal``)."""
+        return read_journal(self.journal_path)
 
     def close(self) -> None:
         if self._journal is not None:

@@ -1,0 +1,277 @@
+"""What the live view shows, built from the run folder alone (read-only, through the store's
+readers): the run's state and pace, the current repeat's m(t) with its running fit and Γ on
+both sensors, and Φ of every point finished so far.
+
+Points and repeats are numbered from 0, as in the file names (``p000_r00``) and the summary.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import math
+import pathlib
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from labflux.analysis.flux import SlopeFit, fit_slope, point_statistics
+from labflux.errors import UserError
+from labflux.protocol.plan import OPERATOR_STEP_S, TARE_S
+from labflux.store.contract import DATA_DIR_NAME, JOURNAL_NAME, SUMMARY_CSV_NAME, SUMMARY_PARQUET_NAME, mt_path
+from labflux.store.reader import (
+    read_journal,
+    read_manifest,
+    read_mt,
+    read_mt_metadata,
+    read_mt_partial,
+    read_summary,
+)
+
+#: Lab time the plan gives an operator step of an unknown kind [s] (as ``make_plan`` does).
+OTHER_OPERATOR_STEP_S = 60.0
+#: Journal events after which a run is no longer acquiring.
+END_EVENTS = ("finished", "interrupted", "failed")
+
+
+@dataclass(frozen=True)
+class CurrentRepeat:
+    """The repeat being acquired (``in_progress``), else the last one finished."""
+
+    point: int
+    repeat: int
+    stem: str
+    in_progress: bool
+    vibrated: bool
+    frequency_hz: float
+    gamma: float  #: the set-point (0 when unvibrated)
+    transient_s: float
+    acquisition_s: float
+    t_s: np.ndarray
+    mass_kg: np.ndarray
+    gamma_a: np.ndarray
+    gamma_b: np.ndarray
+    fit: SlopeFit | None  #: least-squares slope after the transient; None while too few samples
+    fit_note: str = ""  #: why there is no fit yet
+
+
+@dataclass(frozen=True)
+class PointFlux:
+    """Φ of one point over its finished repeats; std is the paper's error bar (NaN for one repeat)."""
+
+    point: int
+    vibrated: bool
+    frequency_hz: float
+    gamma: float
+    vmax_m_s: float
+    flux_kg_s: float
+    flux_std_kg_s: float
+    n_repeats: int
+
+
+@dataclass(frozen=True)
+class Frame:
+    run_dir: pathlib.Path
+    run_id: str
+    protocol: str
+    backend: str
+    status: str  #: the manifest's status: planned, running, complete, interrupted, failed
+    reason: str  #: why a run stopped (the manifest's ``reason``), else ""
+    n_points: int
+    n_repeats: int  #: repeats per point
+    n_acquisitions: int
+    acquisitions_done: int
+    lab_done_s: float  #: estimated lab time of the steps done, plus the current repeat's acquired time
+    lab_estimate_s: float  #: the plan's estimate for the whole run (manifest)
+    wall_elapsed_s: float | None  #: wall time since the run (or its latest resume) started
+    eta_s: float | None  #: wall time left at the pace so far; None when unknown
+    idle_s: float | None  #: wall time since the run last wrote its journal or m(t); None if unknown
+    current: CurrentRepeat | None
+    points: list[PointFlux] = field(default_factory=list)
+
+    @property
+    def running(self) -> bool:
+        return self.status == "running"
+
+
+def read_frame(run_dir, now: float | None = None) -> Frame:
+    """The frame of a run folder as it is on disk now. A folder that is not a run is a
+    ``UserError``; a half-written last journal line or m(t) row is left out."""
+    run_dir = pathlib.Path(run_dir)
+    if not run_dir.is_dir():
+        raise UserError(f"{run_dir}: not a folder")
+    manifest = read_manifest(run_dir)
+    events = read_journal(run_dir / JOURNAL_NAME)
+    protocol = manifest.get("protocol") or {}
+    acquisition_s = float(protocol.get("acquisition_s") or 0.0)
+    transient_s = float(protocol.get("transient_s") or 0.0)
+    now = time.time() if now is None else now
+    status = str(manifest.get("status") or "unknown")
+
+    done = [e for e in events if e.get("event") == "step_done"]
+    acquired = [e for e in done if e.get("kind") == "acquire"]
+    current = _current_repeat(run_dir, acquired, transient_s, acquisition_s)
+    in_progress_s = _acquired_s(current) if current is not None and current.in_progress else 0.0
+    lab_done_s = sum(_step_lab_s(e, acquisition_s) for e in done) + in_progress_s
+    lab_estimate_s = float(manifest.get("estimated_lab_s") or 0.0)
+    wall_elapsed_s, eta_s = _pace(events, done, status, lab_done_s, in_progress_s, lab_estimate_s, acquisition_s, now)
+    return Frame(
+        run_dir=run_dir,
+        run_id=str(manifest.get("run_id") or run_dir.name),
+        protocol=str(protocol.get("name") or manifest.get("protocol_path") or "?"),
+        backend=str(manifest.get("backend") or "?"),
+        status=status,
+        reason=str(manifest.get("reason") or ""),
+        n_points=int(manifest.get("n_points") or 0),
+        n_repeats=int(protocol.get("repeats") or 0),
+        n_acquisitions=int(manifest.get("n_acquisitions") or 0),
+        acquisitions_done=len({(e.get("point"), e.get("repeat")) for e in acquired}),
+        lab_done_s=lab_done_s,
+        lab_estimate_s=lab_estimate_s,
+        wall_elapsed_s=wall_elapsed_s,
+        eta_s=eta_s,
+        idle_s=_idle_s(run_dir, now) if status == "running" else None,
+        current=current,
+        points=_points(run_dir, status, acquired),
+    )
+
+
+# -- the current repeat -------------------------------------------------------------------------
+def _current_repeat(run_dir: pathlib.Path, acquired: list[dict], transient_s: float,
+                    acquisition_s: float) -> CurrentRepeat | None:
+    found = _latest_repeat_data(run_dir, acquired)
+    if found is None:
+        return None
+    data, meta, stem, in_progress = found
+    t = data["t_s"].to_numpy(np.float64)
+    m = data["mass_kg"].to_numpy(np.float64)
+    transient_s = float(meta.get("transient_s", transient_s))
+    fit, note = None, ""
+    try:
+        fit = fit_slope(t, m, transient_s)
+    except UserError:
+        note = f"fit after {transient_s:g} s: too few samples yet"
+    vibrated = bool(meta.get("vibrated", False))
+    return CurrentRepeat(
+        point=int(meta.get("point", _stem_number(stem, "p"))),
+        repeat=int(meta.get("repeat", _stem_number(stem, "r"))),
+        stem=stem,
+        in_progress=in_progress,
+        vibrated=vibrated,
+        frequency_hz=float(meta.get("frequency_hz", 0.0)),
+        gamma=float(meta.get("gamma", 0.0)),
+        transient_s=transient_s,
+        acquisition_s=float(meta.get("acquisition_s", acquisition_s)),
+        t_s=t,
+        mass_kg=m,
+        gamma_a=data["gamma_a"].to_numpy(np.float64),
+        gamma_b=data["gamma_b"].to_numpy(np.float64),
+        fit=fit,
+        fit_note=note,
+    )
+
+
+def _latest_repeat_data(run_dir: pathlib.Path, acquired: list[dict]):
+    """(m(t), metadata, stem, in progress) of the newest ``.csv.part``, else of the last
+    finished repeat; None before the first repeat."""
+    parts = sorted((run_dir / DATA_DIR_NAME).glob("p*_r*.csv.part"), key=_mtime)
+    if parts:
+        try:
+            data, meta = read_mt_partial(parts[-1])
+            return data, meta, parts[-1].name.removesuffix(".csv.part"), True
+        except UserError:
+            if parts[-1].exists():
+                raise
+            # renamed into place since it was listed: the last finished repeat instead
+    if not acquired:
+        return None
+    path = mt_path(run_dir, acquired[-1]["point"], acquired[-1]["repeat"])
+    if path is None:
+        return None
+    data, meta = read_mt(path)
+    return data, meta, path.stem, False
+
+
+def _stem_number(stem: str, prefix: str) -> int:
+    """The point (``p``) or repeat (``r``) number of a file stem ``pNNN_rRR``."""
+    for part in stem.split("_"):
+        if part.startswith(prefix) and part[1:].isdigit():
+            return int(part[1:])
+    return -1
+
+
+def _acquired_s(current: CurrentRepeat) -> float:
+    return float(current.t_s[-1]) if current.t_s.size else 0.0
+
+
+def _mtime(path: pathlib.Path) -> float:
+    try:
+        return path.stat().st_mtime
+    except OSError:  # removed (renamed into place) since it was listed
+        return -math.inf
+
+
+def _idle_s(run_dir: pathlib.Path, now: float) -> float | None:
+    paths = [run_dir / JOURNAL_NAME, *(run_dir / DATA_DIR_NAME).glob("p*_r*.csv*")]
+    latest = max((_mtime(p) for p in paths), default=-math.inf)
+    return max(0.0, now - latest) if math.isfinite(latest) else None
+
+
+# -- the points so far --------------------------------------------------------------------------
+def _points(run_dir: pathlib.Path, status: str, acquired: list[dict]) -> list[PointFlux]:
+    """From the summary once the run has ended (it is rewritten then), else from the journal's
+    finished repeats and each point's parameters in its first m(t) file's metadata."""
+    if status != "running" and any((run_dir / n).is_file() for n in (SUMMARY_PARQUET_NAME, SUMMARY_CSV_NAME)):
+        summary = read_summary(run_dir)
+        summary = summary[summary["n_repeats"] > 0]
+        return [PointFlux(int(r.point), bool(r.vibrated), float(r.frequency_hz), float(r.gamma), float(r.vmax_m_s),
+                          float(r.flux_kg_s), float(r.flux_std_kg_s), int(r.n_repeats)) for r in summary.itertuples()]
+    by_point: dict[int, dict[int, dict]] = {}
+    for e in acquired:
+        by_point.setdefault(int(e["point"]), {})[int(e["repeat"])] = e  # a resume redoes a repeat
+    points = []
+    for index in sorted(by_point):
+        records = list(by_point[index].values())
+        path = mt_path(run_dir, index, records[0]["repeat"])
+        meta = read_mt_metadata(path) if path is not None else {}
+        stats = point_statistics([r["flux_kg_s"] for r in records])
+        points.append(PointFlux(index, bool(meta.get("vibrated", False)), float(meta.get("frequency_hz", math.nan)),
+                                float(meta.get("gamma", math.nan)), float(meta.get("vmax_m_s", math.nan)),
+                                stats.flux_kg_s, stats.flux_std_kg_s, stats.n_repeats))
+    return points
+
+
+# -- lab time and pace --------------------------------------------------------------------------
+def _step_lab_s(event: dict, acquisition_s: float) -> float:
+    """Lab time of one finished step, as the plan estimates it (settling as measured)."""
+    if event.get("kind") == "acquire":
+        return acquisition_s + TARE_S + float(event.get("settle_s") or 0.0)
+    return OPERATOR_STEP_S.get(str(event.get("kind")), OTHER_OPERATOR_STEP_S)
+
+
+def _pace(events, done, status, lab_done_s, in_progress_s, lab_estimate_s, acquisition_s, now):
+    """Wall time since the latest start (or resume) and the ETA at the lab-time pace since then."""
+    starts = [e for e in events if e.get("event") in ("started", "resumed")]
+    if not starts:
+        return None, None
+    start = starts[-1]
+    t0 = _utc_seconds(start.get("utc"))
+    if t0 is None:
+        return None, None
+    ended = [e for e in events[events.index(start):] if e.get("event") in END_EVENTS]
+    t1 = _utc_seconds(ended[-1].get("utc")) if ended else None
+    wall_s = max(0.0, (t1 if t1 is not None else now) - t0)
+    if status == "complete":
+        return wall_s, 0.0
+    first_step = int(start.get("first_step") or 0)
+    lab_since_s = sum(_step_lab_s(e, acquisition_s) for e in done if int(e.get("step", 0)) >= first_step) + in_progress_s
+    if status != "running" or lab_since_s <= 0.0 or wall_s <= 0.0:
+        return wall_s, None
+    return wall_s, max(0.0, lab_estimate_s - lab_done_s) * wall_s / lab_since_s
+
+
+def _utc_seconds(text) -> float | None:
+    try:
+        return _dt.datetime.fromisoformat(str(text)).timestamp()
+    except ValueError:
+        return None
