@@ -29,6 +29,7 @@ def register(sub) -> None:
     p.add_argument("--acquisition-s", type=float, metavar="T", help="override the acquisition time per repeat [s]")
     p.add_argument("--repeats", type=int, metavar="N", help="override the repeats per point")
     p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.add_argument("--live", action="store_true", help="show the live view (labflux watch) in this terminal instead of the progress bar")
     p.set_defaults(func=run_command)
 
 
@@ -106,6 +107,13 @@ def _headline(run_dir: Path) -> str | None:
     return safe_headline_text(run_dir)
 
 
+def _start_live_view(run_dir: Path):
+    """``--live``: the live view of ``labflux watch`` in this terminal, in a background thread."""
+    from labflux.watch import start_live_view
+
+    return start_live_view(run_dir)
+
+
 def _resume_protocol(args, store):
     """The protocol of the run in ``--resume``, with the options it was started with."""
     from labflux.protocol.spec import load_protocol
@@ -158,7 +166,7 @@ def run_command(args) -> int:
     from labflux.protocol.progress import NullProgress, RichProgress
     from labflux.protocol.runner import Runner, new_manifest
 
-    progress = NullProgress() if args.quiet else RichProgress()
+    progress = NullProgress() if args.quiet or args.live else RichProgress()
     rig = backend.build_rig(status=progress.status)
     if store is None:
         store = RunStore.create(Path(args.out), protocol.name,
@@ -166,6 +174,7 @@ def run_command(args) -> int:
                                              backend.flux_model_name))
     console.print(f"Run folder: {store.run_dir}")
     runner = Runner(plan, rig, store, progress)
+    live = _start_live_view(store.run_dir) if args.live and not args.quiet else None
     try:
         rows = runner.run(resume=bool(args.resume))
     except KeyboardInterrupt:
@@ -179,6 +188,8 @@ def run_command(args) -> int:
             print(f"Run stopped: {runner.shutdown_summary} ({store.run_dir}).", file=sys.stderr)
         raise
     finally:
+        if live is not None:
+            live.stop()
         backend.record_run(rig, store)
     print_points(rows, console)
     headline = _headline(store.run_dir)

@@ -130,14 +130,14 @@ def _draw_mt(plt, c: CurrentRepeat | None) -> str:
         f = c.fit
         ts = [f.t_start_s, f.t_end_s]
         plt.plot(ts, [(f.intercept_kg + f.flux_kg_s * t) * 1e3 for t in ts], marker="dot", label="fit")
-        what = f"fit Φ {f.flux_kg_s * 1e3:.3f} ± {f.stderr_kg_s * 1e3:.3f} g/s (t > {c.transient_s:g} s)"
+        what = f"fit t>{c.transient_s:g} s: Φ {f.flux_kg_s * 1e3:.3f}±{f.stderr_kg_s * 1e3:.3f} g/s"
     else:
         what = c.fit_note
     if c.transient_s > 0 and c.t_s[-1] > c.transient_s:
         plt.vline(c.transient_s)
     plt.xlabel("t (s)")
     plt.ylabel("m (g)")
-    return f"{c.stem} · {what}"
+    return f"{c.stem} {what}"
 
 
 def _draw_flux(plt, points: list[PointFlux]) -> str:
