@@ -263,11 +263,14 @@ def _pace(events, done, status, lab_done_s, in_progress_s, lab_estimate_s, acqui
     wall_s = max(0.0, (t1 if t1 is not None else now) - t0)
     if status == "complete":
         return wall_s, 0.0
+    # The pace is wall time per lab second of acquiring (settle, tare, acquisition): an operator
+    # step takes what the person (or the emulated operator) takes, not the plan's estimate.
     first_step = int(start.get("first_step") or 0)
-    lab_since_s = sum(_step_lab_s(e, acquisition_s) for e in done if int(e.get("step", 0)) >= first_step) + in_progress_s
-    if status != "running" or lab_since_s <= 0.0 or wall_s <= 0.0:
+    acquired_since_s = sum(_step_lab_s(e, acquisition_s) for e in done
+                           if e.get("kind") == "acquire" and int(e.get("step", 0)) >= first_step) + in_progress_s
+    if status != "running" or acquired_since_s <= 0.0 or wall_s <= 0.0:
         return wall_s, None
-    return wall_s, max(0.0, lab_estimate_s - lab_done_s) * wall_s / lab_since_s
+    return wall_s, max(0.0, lab_estimate_s - lab_done_s) * wall_s / acquired_since_s
 
 
 def _utc_seconds(text) -> float | None:

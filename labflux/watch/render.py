@@ -130,7 +130,7 @@ def _draw_mt(plt, c: CurrentRepeat | None) -> str:
         f = c.fit
         ts = [f.t_start_s, f.t_end_s]
         plt.plot(ts, [(f.intercept_kg + f.flux_kg_s * t) * 1e3 for t in ts], marker="dot", label="fit")
-        what = f"fit t>{c.transient_s:g} s: Φ {f.flux_kg_s * 1e3:.3f}±{f.stderr_kg_s * 1e3:.3f} g/s"
+        what = f"fit t>{c.transient_s:g} s: Φ {f.flux_kg_s * 1e3:.3f}±{f.stderr_kg_s * 1e3:.1g} g/s"
     else:
         what = c.fit_note
     if c.transient_s > 0 and c.t_s[-1] > c.transient_s:
