@@ -32,6 +32,7 @@ def register(sub) -> None:
     dem.add_argument("--cluster", metavar="FILE", help="... on a SLURM/PBS cluster started from a dask-jobqueue spec")
     dem.add_argument("--cache", metavar="DIR", help="scene results folder (shared by the cluster's nodes)")
     p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.add_argument("--live", action="store_true", help="show the live view (labflux watch) in this terminal instead of the progress bar")
     p.set_defaults(func=run_command)
 
 
@@ -112,6 +113,13 @@ def _headline(run_dir: Path) -> str | None:
     return safe_headline_text(run_dir)
 
 
+def _start_live_view(run_dir: Path):
+    """``--live``: the live view of ``labflux watch`` in this terminal, in a background thread."""
+    from labflux.watch import start_live_view
+
+    return start_live_view(run_dir)
+
+
 def run_command(args) -> int:
     from rich.console import Console
 
@@ -131,10 +139,20 @@ def run_command(args) -> int:
             console.print(line)
         console.print("Dry run: nothing was driven and no files were written.")
         return 0
-    progress = NullProgress() if args.quiet else RichProgress()
-    done = execute_run(prepared, out=args.out, progress=progress,
-                       announce=lambda run_dir: console.print(f"Run folder: {run_dir}"),
-                       note_line=None if args.quiet else lambda line: print(line, file=sys.stderr, flush=True))
+    progress = NullProgress() if args.quiet or args.live else RichProgress()
+    views = []
+
+    def announce(run_dir: Path) -> None:
+        console.print(f"Run folder: {run_dir}")
+        if args.live and not args.quiet:
+            views.append(_start_live_view(run_dir))
+
+    try:
+        done = execute_run(prepared, out=args.out, progress=progress, announce=announce,
+                           note_line=None if args.quiet else lambda line: print(line, file=sys.stderr, flush=True))
+    finally:
+        for view in views:
+            view.stop()
     print_points(done.rows, console)
     headline = _headline(done.run_dir)
     if headline:

@@ -24,13 +24,9 @@ from labflux.protocol.spec import (
     VmaxSweep,
     _values,
 )
-from labflux.rigspec import RigSpec
+from labflux.rigspec import OPERATOR_STEP_S, SETTLE_NEW_SETPOINT_S, TARE_S, RigSpec
 from labflux.flux_model import ContinuumFluxModel, FlowState, FluxModel
 
-#: Lab-time estimates of what the runner does besides acquiring [s].
-SETTLE_NEW_SETPOINT_S = 3.0
-TARE_S = 0.5
-OPERATOR_STEP_S = {"prepare": 600.0, "change_setup": 600.0, "refill": 180.0, "empty_collector": 60.0}
 
 
 def setup_si(index: int, s: Setup) -> SetupSI:
@@ -75,6 +71,7 @@ class Point:
             "hole_diameter_m": s.hole_diameter_m,
             "grain_diameter_m": s.grain_diameter_m,
             "bulk_density_kg_m3": s.bulk_density_kg_m3,
+            "particle_density_kg_m3": s.particle_density_kg_m3,
             "vibrated": self.vibrated,
             "frequency_hz": self.frequency_hz,
             "gamma": self.gamma,
