@@ -1,5 +1,7 @@
 """The planner: envelope, inventory, the shipped protocols."""
 
+import re
+
 import numpy as np
 import pytest
 
@@ -7,7 +9,7 @@ from labflux import physics
 from labflux.errors import EnvelopeError, UserError
 from labflux.protocol.plan import OperatorStep, make_plan
 from labflux.protocol.spec import load_protocol
-from labflux.rigspec import RigSpec
+from labflux.rigspec import BalanceSpec, RigSpec
 from labflux.sim.rig import build_sim_rig
 
 from conftest import PROTOCOLS, SMALL_PROTOCOL
@@ -24,6 +26,10 @@ def plan_of(write_protocol, text):
         ('kind = "frequency_gamma"\ngammas = [4.0]\nfrequencies_hz = [500.0]', "outside 6–400 Hz"),
         ('kind = "frequency_gamma"\ngammas = [12.0]\nfrequencies_hz = [100.0]', "Γ = 12 is outside 1.25–10"),
         ('kind = "amplitude"\ngamma = 4.0\namplitudes_mm = [15.0]', "exceeds the 12 mm stroke"),
+        # the lower bounds: f ≥ 6 Hz, Γ ≥ 1.25 (README "The safety envelope")
+        ('kind = "frequency_gamma"\ngammas = [1.25]\nfrequencies_hz = [5.9]', "f = 5.9 Hz is outside 6–400 Hz"),
+        ('kind = "frequency_gamma"\ngammas = [1.2]\nfrequencies_hz = [50.0]', "Γ = 1.2 is outside 1.25–10"),
+        ('kind = "vmax"\ngammas = [1.0]\nvmax_m_s = [0.1]', "Γ = 1 is outside 1.25–10"),
     ],
 )
 def test_envelope_rejects_the_point_and_names_it(write_protocol, sweep, needle):
@@ -34,6 +40,24 @@ def test_envelope_rejects_the_point_and_names_it(write_protocol, sweep, needle):
     assert "point 0 (D = 6.4 mm, d = 0.91 mm" in str(exc.value)
 
 
+def test_the_envelope_bounds_themselves_are_inside():
+    env = RigSpec().envelope
+    assert env.drive_problems(6.0, 1.25) == []  # A = 8.6 mm: inside the stroke
+    assert env.drive_problems(400.0, 10.0) == []
+    assert env.drive_problems(6.0 * (1 - 1e-6), 1.25) and env.drive_problems(400.0 * (1 + 1e-6), 10.0)
+    assert env.drive_problems(100.0, 1.25 * (1 - 1e-6)) and env.drive_problems(100.0, 10.0 * (1 + 1e-6))
+    assert env.min_frequency_for_gamma_hz(1.25) == 6.0  # the stroke does not bind at Γ = 1.25
+    assert env.max_gamma_at(400.0) == 10.0
+
+
+def test_the_shaker_refuses_a_drive_below_the_envelope():
+    rig = build_sim_rig()
+    for f, gamma in ((5.0, 1.25), (50.0, 1.0)):
+        with pytest.raises(EnvelopeError, match="outside"):
+            rig.shaker.drive(f, gamma)
+    assert not rig.shaker.driven
+
+
 def test_hole_too_small_for_grains_is_rejected(write_protocol):
     text = 'name = "x"\n[[setup]]\nhole_diameter_mm = 3.0\ngrain_diameter_mm = 0.91\n[[sweep]]\nkind = "unvibrated"\n'
     with pytest.raises(EnvelopeError, match=r"D/d = 3.3 is below 3.6"):
@@ -42,8 +66,33 @@ def test_hole_too_small_for_grains_is_rejected(write_protocol):
 
 def test_hole_that_drains_the_vessel_in_one_acquisition_is_refused_with_a_way_out(write_protocol):
     text = 'name = "x"\n[[setup]]\nhole_diameter_mm = 12.0\ngrain_diameter_mm = 0.91\n[[sweep]]\nkind = "unvibrated"\n'
-    with pytest.raises(UserError, match=r"drains \d+ layers.*use acquisition_s ≤ \d+ s"):
+    with pytest.raises(UserError, match=r"drains \d+ layers.*use acquisition_s ≤ \d+ s") as exc:
         plan_of(write_protocol, text)
+    # the way out is the longest acquisition that fits: it plans, one second more does not
+    longest = int(re.search(r"acquisition_s ≤ (\d+) s", str(exc.value)).group(1))
+    # by hand: 70 layers of 24.8 g over Beverloo's 31.9 g/s with the 5 % margin, less the tare
+    phi0 = physics.beverloo_flux_kg_s(12e-3, 0.91e-3)
+    assert longest == pytest.approx(70 * physics.layer_mass_kg(0.91e-3) / (1.05 * phi0) - 0.5, abs=1.0)
+    plan_of(write_protocol, text.replace('name = "x"', f'name = "x"\nacquisition_s = {longest - 1}'))
+    with pytest.raises(UserError, match="drains"):
+        plan_of(write_protocol, text.replace('name = "x"', f'name = "x"\nacquisition_s = {longest + 2}'))
+
+
+def test_an_acquisition_that_overfills_the_collector_is_refused_naming_the_capacity(write_protocol):
+    """README: the collector may not pass the balance's capacity (the collector's own mass
+    included, 5 % kept free). 5 g/s for 120 s is 630 g with the margin: over 600 g × 0.95 − 250 g."""
+    text = 'name = "x"\n[[setup]]\nhole_diameter_mm = 6.4\ngrain_diameter_mm = 0.91\n[[sweep]]\nkind = "unvibrated"\n'
+    small = RigSpec(balance=BalanceSpec(capacity_g=600.0))
+    with pytest.raises(UserError, match=r"point 0 .*collects 6\d\d g, more than the balance's 600 g capacity"):
+        make_plan(load_protocol(write_protocol(text)), small)
+    # 1000 g holds one acquisition (1000 × 0.95 − 250 = 700 g) but not two: the collector is emptied
+    plan = make_plan(load_protocol(write_protocol(text)), RigSpec(balance=BalanceSpec(capacity_g=1000.0)))
+    emptied = [isinstance(s, OperatorStep) and s.empty_collector for s in plan.steps]
+    assert sum(emptied) == plan.protocol.repeats - 1
+    # never two acquisitions without an emptying between them
+    acquire = [not isinstance(s, OperatorStep) for s in plan.steps]
+    between = [i for i, a in enumerate(acquire) if a]
+    assert all(any(emptied[i:j]) for i, j in zip(between, between[1:]))
 
 
 def _simulate_inventory(plan):
