@@ -76,10 +76,22 @@ def _journal_acquired(run: Path) -> int:
     return sum('"kind": "acquire"' in line for line in path.read_text().splitlines())
 
 
-def _start_paced(proto, out, speed):
+def _sigint_default():
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def _sigint_ignored():
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _start_paced(proto, out, speed, background=False):
+    """The run as a user starts it: in the foreground (SIGINT at its default, whatever pytest
+    itself inherited: under nohup or ``&`` SIGINT is ignored, and children inherit that), or
+    as a background job (``labflux run ... &``: SIGINT ignored)."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     return subprocess.Popen(labflux_cmd("run", proto, "--out", out, "--quiet", "--speed", speed),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT,
+                            preexec_fn=_sigint_ignored if background else _sigint_default)
 
 
 def _wait_for_acquired(out: Path, n: int, proc, timeout_s=60.0) -> Path:
@@ -135,6 +147,45 @@ def test_ctrl_c_ramps_the_shaker_down_closes_files_and_marks_the_run_interrupted
     assert last["event"] == "interrupted" and last["shaker_off"] is True
     res = run_labflux("run", proto, "--resume", run, "--quiet")
     assert res.returncode == 0, res.stderr
+
+
+def _assert_stopped_safely(run: Path, proc, err: str, status: str = "interrupted") -> None:
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "--resume" in err
+    assert "shaker ramped down and off" in err
+    assert json.loads((run / "manifest.json").read_text())["status"] == status
+    events = [json.loads(line) for line in (run / "journal.jsonl").read_text().splitlines()]
+    last = events[-1]
+    assert last["event"] == status and last["shaker_off"] is True and last["shaker_state"] == "off"
+
+
+@pytest.mark.timeout(60)
+def test_sigterm_ramps_the_shaker_down_and_marks_the_run_interrupted(tmp_path, write_protocol):
+    """README: SIGTERM does what Ctrl-C does (``kill -TERM PID`` stops a background run)."""
+    proto = write_protocol(SMALL_PROTOCOL)
+    proc = _start_paced(proto, tmp_path, 100)
+    run = _wait_for_acquired(tmp_path, 4, proc)  # point 1 is vibrated: the shaker is driven now
+    time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=20)
+    _assert_stopped_safely(run, proc, err)
+    res = run_labflux("run", proto, "--resume", run, "--quiet")
+    assert res.returncode == 0, res.stderr
+
+
+@pytest.mark.timeout(60)
+def test_a_background_run_ignores_sigint_and_stops_on_sigterm(tmp_path, write_protocol):
+    """README: a run started with ``&`` ignores Ctrl-C's SIGINT, as every background job does."""
+    proto = write_protocol(SMALL_PROTOCOL)
+    proc = _start_paced(proto, tmp_path, 100, background=True)
+    run = _wait_for_acquired(tmp_path, 4, proc)
+    proc.send_signal(signal.SIGINT)
+    _wait_for_acquired(tmp_path, 5, proc)  # still running: another repeat finished after SIGINT
+    assert proc.poll() is None
+    assert json.loads((run / "manifest.json").read_text())["status"] == "running"
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=20)
+    _assert_stopped_safely(run, proc, err)
 
 
 def test_interrupt_mid_acquisition_ramps_down_before_switching_off(tmp_path, write_protocol):
@@ -234,3 +285,32 @@ def test_dry_run_prints_plan_and_estimate_and_writes_nothing(tmp_path):
 def test_help_lists_the_commands():
     res = run_labflux("--help")
     assert res.returncode == 0 and "run" in res.stdout and "bench" in res.stdout
+
+
+def test_several_problems_in_one_protocol_file_give_one_message_each(tmp_path):
+    """README: one message per problem, naming the file and the field; exit 2; nothing written."""
+    path = tmp_path / "proto.toml"
+    path.write_text('name = "x"\nrepeat = 5\nacquisition_s = -3\n[[setup]]\nhole_diameter_mm = "big"\n'
+                    'grain_diameter_mm = 0.91\n[[sweep]]\nkind = "unvibrated"\n')
+    res = run_labflux("run", path, "--out", tmp_path / "out")
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    lines = [line.removeprefix("labflux: error: ") for line in res.stderr.strip().splitlines()]
+    fields = ("acquisition_s:", "setup[0].hole_diameter_mm:", "repeat: unknown key")
+    assert len(lines) == len(fields), res.stderr
+    for field in fields:
+        (line,) = [line for line in lines if line.startswith(f"{path}: {field}")]
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("backend", ["sim", "hardware"])
+def test_a_bad_rig_file_gives_exit_2_naming_the_file_and_field(tmp_path, backend):
+    rig = tmp_path / "rig.toml"
+    rig.write_text('bogus = 1\n[balance]\ncapacity_g = -5\n')
+    res = run_labflux("run", "quickstart", "--backend", backend, "--rig", rig, "--out", tmp_path / "out")
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert f"{rig}: balance.capacity_g: Input should be greater than 0 (got -5)" in res.stderr
+    assert f"{rig}: bogus: unknown key" in res.stderr
+    assert not (tmp_path / "out").exists()
+    rig.write_text("[balance\n")
+    res = run_labflux("run", "quickstart", "--backend", backend, "--rig", rig, "--out", tmp_path / "out")
+    assert res.returncode == 2 and str(rig) in res.stderr and "Traceback" not in res.stderr
