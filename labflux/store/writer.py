@@ -181,6 +181,8 @@ class RunStore:
     def journal(self, event: str, sync: bool = False, **fields) -> None:
         if self._journal is None:
             self._journal = open(self.journal_path, "a", encoding="utf-8")
+            if self._journal.tell() > 0 and not self.journal_path.read_bytes().endswith(b"\n"):
+                self._journal.write("\n")  # end a line torn by a crash: the next event is a line of its own
         self._journal.write(json.dumps({"event": event, "utc": utc_now(), **fields}) + "\n")
         self._journal.flush()
         if sync:
