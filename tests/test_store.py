@@ -87,3 +87,18 @@ def test_missing_or_unreadable_files_are_user_errors(store, tmp_path):
     bad.write_bytes(b"nope")
     with pytest.raises(UserError, match="unreadable m\\(t\\) file"):
         read_mt(bad)
+
+
+def test_a_torn_last_journal_line_is_skipped_and_the_rest_read(store):
+    """A crash mid-write leaves half a line at the end of journal.jsonl; ``--resume`` reads on."""
+    store.journal("started", first_step=0)
+    store.journal("step_done", step=0, kind="prepare")
+    store.close()
+    with open(store.journal_path, "a", encoding="utf-8") as fh:
+        fh.write('{"event": "step_done", "step": 1, "kind": "acq')  # no newline: torn by the crash
+    events = store.events()
+    assert [e["event"] for e in events] == ["started", "step_done"]
+    assert events[1]["step"] == 0
+    # and the journal goes on after it: the next event is a line of its own
+    store.journal("resumed", first_step=1)
+    assert [e["event"] for e in store.events()][-1] == "resumed"
