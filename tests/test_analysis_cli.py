@@ -149,5 +149,8 @@ def test_csv_only_run_folders_are_read(tmp_path):
     out = tmp_path / "a"
     assert main(["analyze", str(run), "--out", str(out)]) == 0
     doc = json.loads((out / "fits.json").read_text())
-    assert doc["C"]["value"] > 0
+    # the same fit as from the Parquet files: C and k of the data's law, within its error
+    c, k = doc["C"], doc["k"]
+    assert 0 < c["stderr"] < 0.05 and abs(c["value"] - PARAMS.beverloo_c) < 4 * c["stderr"]
+    assert abs(k["value"] - PARAMS.beverloo_k) < 4 * k["stderr"]
     assert (out / "mt" / "csv-only" / "p002.png").stat().st_size > 5_000

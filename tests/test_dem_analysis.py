@@ -1,5 +1,7 @@
 """Steady-flux estimate: the transient is found and cut, the error is honest."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -41,6 +43,7 @@ def test_error_bar_covers_the_truth_and_shrinks_as_root_n():
 def test_no_flow_gives_zero_and_infinite_error():
     est = steady_flux(np.zeros(0), np.zeros(0), 0.0, 1.0, 0.01)
     assert est.rate_per_s == 0.0 and est.counted == 0
+    assert est.relative_error == math.inf and est.stderr_per_s == math.inf
 
 
 def test_clog_is_a_quiet_hole_long_against_the_flow_so_far():

@@ -234,12 +234,14 @@ def test_rich_progress_shows_and_clears_a_status_line():
     p.start(_Plan())
     p.status("DEM demo-scene: 0.40 s simulated")
     p._progress.refresh()
+    shown = p._progress.tasks[0].description
     p.status("")
     p._progress.refresh()
+    cleared = p._progress.tasks[0].description
     p.stop()
     out = buf.getvalue()
-    assert "DEM demo-scene: 0.40 s simulated" in out
-    assert p._status == ""
+    assert "DEM demo-scene: 0.40 s simulated" in out and "DEM demo-scene" in shown
+    assert "DEM" not in cleared and "\n" not in cleared  # the second line is gone from the bar
 
 
 SNAP = """

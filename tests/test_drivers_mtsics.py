@@ -195,14 +195,16 @@ def test_logic_error(rig):
 
 
 def test_silence_is_a_timeout_within_the_timeout(rig):
-    _, emu, _, bal = rig
+    pan, emu, _, bal = rig
     emu.faults.silent = True
     t0 = time.monotonic()
     with pytest.raises(E.LinkTimeout):
         bal.read()
     assert time.monotonic() - t0 < 0.6
     emu.faults.silent = False
-    assert bal.read().stable is not None
+    r = bal.read()  # the link recovers: the next read is a whole, right reading
+    assert r.mass_kg == pytest.approx(pan.mass_kg + emu.container_kg, abs=3e-5)
+    assert r.stable is True
 
 
 def test_garbled_line_is_garbage_and_the_next_command_works(rig):
@@ -324,6 +326,9 @@ def test_weight_parsing_is_tolerant(line, mass, stable):
         ("S S Error 3t", E.BalanceWeightError),
         ("S S 12.3", E.ProtocolError),
         ("S S 12.3 furlong", E.ProtocolError),
+        ("S S 12.3 g extra", E.ProtocolError),  # a trailing token: not a reply this driver knows
+        ("S D - 12.3 g 7", E.ProtocolError),
+        ("S S 12.3 g g", E.ProtocolError),
         ("S X 12.3 g", E.ProtocolError),
         ("I4 A \"123\"", E.ProtocolError),
         ("S S 1e5 g", E.ProtocolError),
@@ -344,6 +349,8 @@ def test_identity_and_ack_parsing():
     assert parse_ack("T S 100.00 g", "T").mass_kg == pytest.approx(0.1)
     with pytest.raises(E.BalanceBusy):
         parse_ack("T I", "T")
+    with pytest.raises(E.ProtocolError):
+        parse_ack("T S 100.00 g 5", "T")  # a trailing token
     with pytest.raises(E.ProtocolError):
         parse_quoted("I2 A no quotes", "I2")
 

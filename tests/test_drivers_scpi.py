@@ -156,7 +156,7 @@ def test_digitizer_measures_gamma_per_sensor_sensitivity_and_phase(dig):
     assert m.a.distortion == pytest.approx(0.01, abs=2e-3)  # the emulated 1 % 2f
     assert m.a.peak == pytest.approx(2.5 * 1.01, rel=0.02)
     assert m.a.rms == pytest.approx(2.5 / math.sqrt(2), rel=0.01)
-    assert m.a.cycles >= 2 and m.a.samples == d.points or m.a.samples <= d.points
+    assert m.a.cycles >= 2 and 0 < m.a.samples <= d.points
 
 
 def test_digitizer_wrong_certificate_shows_as_gamma_error(dig):
