@@ -249,3 +249,38 @@ def test_sim_sensor_window_mean_is_the_exact_mean_of_the_drive():
         ts = np.linspace(t0, t1, 200001)
         expected = np.mean([plant.world.drive.gamma_at(float(t)) for t in ts[::100]])
         assert plant.mean_gamma(t0, t1) == pytest.approx(expected, rel=2e-3)
+
+
+def _settle_with_trace(hold_s):
+    clock = VirtualClock()
+    world = SimWorld(CFG, ContinuumFluxModel(), clock)
+    world.seed_repeat((5,))
+    plant = ShakerPlant(world)
+    readings = []
+    loop = GammaLoop(SimDriveOutput(plant, max_vpp=10.0), SimVibrationSensors(plant), clock, CFG.envelope,
+                     plant.nominal_gain, trace=lambda t, what, vpp, r: readings.append(r))
+    loop.drive(40.0, 4.0)
+    report = loop.wait_settled(SettleCriteria(tolerance_db=0.1, hold_s=hold_s, timeout_s=30.0))
+    return report, readings, clock.now()
+
+
+def test_settling_holds_gamma_within_the_tolerance_for_the_hold_time():
+    """README: Γ must hold within 0.1 dB on both sensors for 1 s before the balance is tared."""
+    quick, _, _ = _settle_with_trace(0.0)
+    report, readings, t_end = _settle_with_trace(1.0)
+    assert report.settled
+    assert quick.elapsed_s + 1.0 - 0.1 <= report.elapsed_s <= quick.elapsed_s + 1.5  # the hold is waited for
+    held = [r for r in readings if r.t_s >= t_end - 1.0]
+    assert len(held) >= 5  # the loop kept measuring through the hold
+    for r in held:
+        for gamma in (r.gamma_a, r.gamma_b, r.gamma_mean):
+            assert abs(20 * np.log10(gamma / 4.0)) < 0.1 + 0.05, r  # mean within 0.1 dB; sensors 0.5 % apart
+        assert abs(20 * np.log10(r.gamma_mean / 4.0)) < 0.1
+
+
+def test_a_reading_outside_the_tolerance_restarts_the_hold():
+    """A Γ that leaves the band during the hold does not count: the hold starts again."""
+    report, readings, t_end = _settle_with_trace(1.0)
+    big = [r for r in readings if abs(20 * np.log10(max(r.gamma_mean, 1e-9) / 4.0)) >= 0.1]
+    last_out = max(r.t_s for r in big)  # the ramp up is outside the band
+    assert t_end - last_out >= 1.0 - 1e-6

@@ -1,6 +1,7 @@
 """End to end on the simulated rig: data, reproducibility, interruption, resume, bad input."""
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -314,3 +315,30 @@ def test_a_bad_rig_file_gives_exit_2_naming_the_file_and_field(tmp_path, backend
     rig.write_text("[balance\n")
     res = run_labflux("run", "quickstart", "--backend", backend, "--rig", rig, "--out", tmp_path / "out")
     assert res.returncode == 2 and str(rig) in res.stderr and "Traceback" not in res.stderr
+
+
+def test_every_vibrated_acquisition_is_tared_after_gamma_held_1_s_within_0_1_db(tmp_path, write_protocol):
+    """README: Γ must hold within 0.1 dB on both sensors for 1 s before the balance is tared."""
+    protocol = load_protocol(write_protocol(SMALL_PROTOCOL))
+    rig = build_sim_rig()
+    plan = make_plan(protocol, rig.state.config)
+    store = RunStore.create(tmp_path, "t", new_manifest(plan, "p.toml", "x", rig, "continuum"))
+    readings, tares = [], []
+    loop = rig.shaker.loop
+    loop.trace = lambda t, what, vpp, r: readings.append((r, loop.state.target_gamma))
+    real_tare = rig.balance.tare
+
+    def tare():
+        tares.append((rig.clock.now(), loop.state.target_gamma if rig.shaker.driven else 0.0))
+        real_tare()
+
+    rig.balance.tare = tare
+    Runner(plan, rig, store).run()
+    vibrated = [(t, g) for t, g in tares if g > 0]
+    assert len(vibrated) == 6  # two vibrated points, three repeats each
+    for t_tare, target in vibrated:
+        held = [r for r, g in readings if t_tare - 1.0 <= r.t_s <= t_tare and g == target]
+        assert len(held) >= 5 and min(r.t_s for r in held) <= t_tare - 0.9
+        for r in held:
+            assert abs(20 * math.log10(r.gamma_mean / target)) < 0.1
+            assert abs(20 * math.log10(r.gamma_a / target)) < 0.15 and abs(20 * math.log10(r.gamma_b / target)) < 0.15
