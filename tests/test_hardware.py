@@ -3,6 +3,7 @@ over the emulated instruments compared with the simulated backend."""
 
 import json
 import math
+import os
 from pathlib import Path
 
 import pandas as pd
@@ -129,13 +130,34 @@ def _summary(out: Path) -> pd.DataFrame:
     return pd.read_csv(runs[0] / "summary.csv"), runs[0]
 
 
+def _record_fsyncs(monkeypatch) -> list[str]:
+    """The path of every file descriptor passed to os.fsync (the fsync still happens)."""
+    synced, real = [], os.fsync
+
+    def fsync(fd):
+        synced.append(os.readlink(f"/proc/self/fd/{fd}"))
+        real(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    return synced
+
+
 @pytest.mark.timeout(60)
-def test_quickstart_over_the_emulators_agrees_with_the_simulated_backend(tmp_path, emulated, capsys):
+def test_quickstart_over_the_emulators_agrees_with_the_simulated_backend(tmp_path, emulated, capsys, monkeypatch):
     rig_file = emulated.write_rig(tmp_path / "rig.toml")
     hw_out, sim_out = tmp_path / "hw", tmp_path / "sim"
     common = ["--acquisition-s", "10", "--repeats", "2", "--quiet"]
+    synced = _record_fsyncs(monkeypatch)
     assert main(["run", QUICKSTART, "--backend", "hardware", "--rig", str(rig_file), "--out", str(hw_out), *common]) == 0
+    # README: hardware runs fsync both m(t) files of every repeat before renaming them into place
+    data = [p for p in synced if "/data/" in p]
+    for n in range(3 * 2):
+        stem = f"p{n // 2:03d}_r{n % 2:02d}"
+        assert any(p.endswith(f"{stem}.csv.part") for p in data), (stem, data)
+        assert any(p.endswith(f"{stem}.parquet.tmp") for p in data), (stem, data)
+    synced.clear()
     assert main(["run", QUICKSTART, "--out", str(sim_out), *common]) == 0
+    assert not [p for p in synced if "/data/" in p]  # the simulated rig does not wait for the disk
     hw, hw_dir = _summary(hw_out)
     sim, _ = _summary(sim_out)
     manifest = json.loads((hw_dir / "manifest.json").read_text())
