@@ -41,9 +41,15 @@ def test_emulated_rig_couples_all_instruments_to_one_world():
                                                    "bulk_density_kg_m3": 1500.0, "particle_density_kg_m3": 2500.0},
                       "fill_to_layers": 90})
         m0 = emu._pan_mass()
-        time.sleep(0.1)  # 2 s of world time
+        t0 = w.t_s  # the world time that mass is of
+        time.sleep(0.1)  # about 2 s of world time: the rate is taken over the world time that passed
         m1 = emu._pan_mass()
-        assert (m1 - m0) / 2.0 == pytest.approx(5.0e-3, rel=0.25)  # Beverloo, unvibrated
+        t1 = w.t_s
+        assert t1 - t0 >= 1.0
+        # the world's flux (Beverloo's 4.99 g/s × the repeat's 1.5 % scatter × 90 layers' +1.8 %),
+        # within the grain count's 1/√N (about 1 % for 2 s): the balance sees that flow
+        assert (m1 - m0) / (t1 - t0) == pytest.approx(w.mean_flux_kg_s(), rel=0.04)
+        assert w.mean_flux_kg_s() == pytest.approx(4.99e-3 * 1.018, rel=0.05)
         # generator drive → plant → world Γ → digitizer samples
         emu.generator.handle(b"FREQ 50;VOLT 2;OUTP ON")
         time.sleep(0.05)

@@ -165,14 +165,17 @@ def test_quickstart_over_the_emulators_agrees_with_the_simulated_backend(tmp_pat
     assert len(hw) == len(sim) == 3 and (hw["n_repeats"] == 2).all()
     # the emulated instruments drove the world: the operator filled the vessel, the shaker is off
     assert emulated.operator.steps and not emulated.generator.state.output
-    # Within the error bars: the difference of the two means against their standard errors,
-    # with the repeat scatter pooled over the points (2 repeats alone give a poor std).
+    # Within the error bars: the difference of the two means of 2 repeats has the standard
+    # deviation σ_repeat · √(1/2 + 1/2) = σ_repeat, pooled over the three points and both
+    # backends (2 repeats alone give a poor std); the simulated rig's 1.5 % scatter bounds it.
     rel_var_hw = float(((hw["flux_std_kg_s"] / hw["flux_kg_s"]) ** 2).mean())
     rel_var_sim = float(((sim["flux_std_kg_s"] / sim["flux_kg_s"]) ** 2).mean())
     for (_, h), (_, s) in zip(hw.iterrows(), sim.iterrows()):
         assert h["frequency_hz"] == s["frequency_hz"]
-        sem = s["flux_kg_s"] * math.sqrt((rel_var_hw + rel_var_sim) / 2)
-        assert abs(h["flux_kg_s"] - s["flux_kg_s"]) <= 3 * sem, (h["frequency_hz"], h["flux_kg_s"], s["flux_kg_s"], sem)
+        sigma_diff = s["flux_kg_s"] * math.sqrt((rel_var_hw + rel_var_sim) / 2)
+        sigma_diff = min(sigma_diff, s["flux_kg_s"] * 0.015 * 2)  # a pooled std far above 1.5 % is no bar
+        assert abs(h["flux_kg_s"] - s["flux_kg_s"]) <= 3 * sigma_diff, (h["frequency_hz"], h["flux_kg_s"],
+                                                                         s["flux_kg_s"], sigma_diff)
     # and the physics is there, not a constant: vibration at 20 Hz cuts the flux by > 2×
     assert hw["flux_kg_s"].iloc[0] < 0.5 * hw["flux_kg_s"].iloc[2]
 

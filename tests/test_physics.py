@@ -47,7 +47,9 @@ def test_no_dilation_at_or_below_gamma_one_and_takeoff_raises_flux():
 
 
 def test_bed_mass_dependence_under_ten_percent():
-    assert physics.bed_mass_factor(90) / physics.bed_mass_factor(20) - 1 < 0.10
+    effect = physics.bed_mass_factor(90) / physics.bed_mass_factor(20) - 1
+    assert effect < 0.10  # the paper's bound
+    assert effect == pytest.approx(0.046, abs=0.003)  # README's 4.6 %: 0 or a quarter off fails
     assert physics.bed_mass_factor(50) == 1.0
 
 
