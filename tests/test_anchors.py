@@ -195,3 +195,84 @@ def test_alpha_fit_ignores_points_outside_its_cuts(tmp_path):
     (fit,) = result.alpha
     assert fit.n_points == 8  # Γ ∈ {2, 4} × v ∈ {0.05, 0.1, 0.2, 0.3}
     assert fit.alpha.value == pytest.approx(alpha, rel=1e-3)
+
+
+# --- the laws' edges, types and parameters (what the mutation run found unguarded) ------------
+
+SCALAR_LAWS = [
+    (physics.angular_frequency_rad_s, (50.0,), 2 * math.pi * 50),
+    (physics.amplitude_m, (50.0, 4.0), 4 * G / (2 * math.pi * 50) ** 2),
+    (physics.peak_velocity_m_s, (50.0, 4.0), 4 * G / (2 * math.pi * 50)),
+    (physics.gamma_from_amplitude, (50.0, 4e-4), 4e-4 * (2 * math.pi * 50) ** 2 / G),
+    (physics.peak_velocity_from_amplitude, (50.0, 4e-4), 4e-4 * 2 * math.pi * 50),
+    (physics.amplitude_from_vmax, (50.0, 0.1), 0.1 / (2 * math.pi * 50)),
+    (physics.gamma_from_vmax, (50.0, 0.1), 0.1 * 2 * math.pi * 50 / G),
+    (physics.frequency_from_vmax, (0.1, 4.0), 4 * G / (2 * math.pi * 0.1)),
+    (physics.frequency_from_amplitude, (4e-4, 4.0), math.sqrt(4 * G / 4e-4) / (2 * math.pi)),
+    (physics.frequency_from_amplitude_and_vmax, (4e-4, 0.1), 0.1 / 4e-4 / (2 * math.pi)),
+    (physics.beverloo_flux_kg_s, (6.4e-3, 0.91e-3), beverloo_by_hand(6.4e-3, 0.91e-3)),
+]
+
+
+@pytest.mark.parametrize("law,args,by_hand", SCALAR_LAWS, ids=[f[0].__name__ for f in SCALAR_LAWS])
+def test_each_law_by_hand_a_float_for_scalars_an_array_for_arrays(law, args, by_hand):
+    got = law(*args)
+    assert type(got) is float and got == pytest.approx(by_hand, rel=1e-12)
+    arr = law(*(np.array([a, a]) for a in args))
+    assert isinstance(arr, np.ndarray) and arr.shape == (2,) and arr == pytest.approx([by_hand] * 2, rel=1e-12)
+
+
+def test_g_is_a_parameter_of_every_law_that_uses_it():
+    g = 9.0
+    f, gamma, d, alpha = 50.0, 4.0, 1e-3, 25.0
+    w = 2 * math.pi * f
+    assert physics.amplitude_m(f, gamma, g) == pytest.approx(gamma * g / w**2, rel=1e-12)
+    assert physics.peak_velocity_m_s(f, gamma, g) == pytest.approx(gamma * g / w, rel=1e-12)
+    assert physics.gamma_from_amplitude(f, 4e-4, g) == pytest.approx(4e-4 * w**2 / g, rel=1e-12)
+    assert physics.gamma_from_vmax(f, 0.1, g) == pytest.approx(0.1 * w / g, rel=1e-12)
+    assert physics.frequency_from_vmax(0.1, gamma, g) == pytest.approx(gamma * g / (2 * math.pi * 0.1), rel=1e-12)
+    assert physics.frequency_from_amplitude(4e-4, gamma, g) == pytest.approx(math.sqrt(gamma * g / 4e-4) / (2 * math.pi))
+    assert physics.dilation_flux_ratio(0.2, alpha, d, g) == pytest.approx((1 + 0.04 / (alpha * g * d)) ** -3, rel=1e-12)
+    assert physics.beverloo_flux_kg_s(6.4e-3, 0.91e-3, g_m_s2=g) == pytest.approx(
+        0.54 * 1500 * math.sqrt(g) * (6.4e-3 - 1.3 * 0.91e-3) ** 2.5, rel=1e-12)
+    assert physics.stream_impact_load_kg(5e-3, 0.1, g) == pytest.approx(5e-3 * math.sqrt(2 * g * 0.1) / g, rel=1e-12)
+
+
+def test_stream_impact_load_by_hand():
+    # 5 g/s falling 100 mm: Φ √(2 g h) / g = 5e-3 · 1.4007 / 9.81 = 0.714 g
+    assert physics.stream_impact_load_kg(5e-3, 0.1) == pytest.approx(0.7139e-3, rel=1e-3)
+
+
+def test_the_continuum_model_uses_its_parameters():
+    d, v = 0.91e-3, 0.2
+    f = 4.0 * G / (2 * math.pi * v)
+    p = physics.ContinuumParameters(alpha_slope_per_mm=30.0)
+    assert physics.continuum_flux_ratio(f, 4.0, d, p) == pytest.approx(eqn5_by_hand(v, 30.0 * 0.91, d), rel=1e-9)
+    p = physics.ContinuumParameters(g_m_s2=9.0)
+    f9 = 4.0 * 9.0 / (2 * math.pi * v)  # the same v_max under g = 9
+    assert physics.continuum_flux_ratio(f9, 4.0, d, p) == pytest.approx(
+        (1 + v**2 / (23.4 * 0.91 * 9.0 * d)) ** -3, rel=1e-9)
+    # take-off below the reference Γ: at Γ = 2.5 nothing with the default 2, something with 3
+    f25 = 2.5 * G / (2 * math.pi * v)
+    assert physics.continuum_flux_ratio(f25, 2.5, d) == pytest.approx(eqn5_by_hand(v, 23.4 * 0.91, d), rel=1e-9)
+    assert physics.continuum_flux_ratio(f25, 2.5, d, physics.ContinuumParameters(takeoff_reference_gamma=3.0)) > \
+        eqn5_by_hand(v, 23.4 * 0.91, d) + 0.01
+
+
+def test_no_vibration_means_no_dilation_whichever_of_f_and_gamma_is_zero():
+    assert physics.continuum_flux_ratio(50.0, 0.0, 0.91e-3) == 1.0
+    assert physics.continuum_flux_ratio(0.0, 4.0, 0.91e-3) == 1.0
+
+
+def test_takeoff_weight_by_the_rest_fractions():
+    """w = (rest(Γ) − rest(2)) / (1 − rest(2)): 0 at and above Γ = 2, (0.43 − 0.26)/0.74 at 1.5."""
+    r2 = physics.bed_rest_fraction(2.0)
+    assert physics.takeoff_weight(2.5) == 0.0 and physics.takeoff_weight(2.0) == 0.0
+    assert physics.takeoff_weight(1.5) == pytest.approx((physics.bed_rest_fraction(1.5) - r2) / (1 - r2), rel=1e-12)
+    assert physics.takeoff_weight(1.5) == pytest.approx(0.23, abs=0.02)
+    assert physics.takeoff_weight(1.0) == 1.0
+
+
+def test_bed_mass_factor_counts_at_least_one_layer():
+    assert physics.bed_mass_factor(1.0) == pytest.approx(1 + 0.03 * math.log(1 / 50), rel=1e-12)
+    assert physics.bed_mass_factor(0.2) == physics.bed_mass_factor(1.0)

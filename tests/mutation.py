@@ -1,0 +1,126 @@
+"""Mutation testing, one module at a time: ``python tests/mutation.py MODULE [MODULE ...]``.
+
+A periodic check, not part of ``.ci/run`` (docs/testing.md). For each MODULE named below it
+copies the repository's tracked files to ``build/mutation/MODULE``, points mutmut at that
+module's source files and at the tests that guard them, runs ``mutmut run`` there and prints
+mutants, killed, survived and the wall time (and the survivors' names, for ``mutmut show``).
+``--list`` lists the modules. Needs the ``dev`` extra (``pip install -e '.[dev]'``).
+
+This file is not a test (pytest collects ``test_*.py`` only).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: module → (source files to mutate, tests that guard them, functions left out with why)
+MODULES: dict[str, tuple[list[str], list[str]]] = {
+    "physics": (["labflux/physics.py"], ["tests/test_anchors.py", "tests/test_physics.py"]),
+    "flux": (["labflux/analysis/flux.py"], ["tests/test_flux_estimator.py", "tests/test_anchors.py"]),
+    "envelope": (["labflux/rigspec.py"], ["tests/test_planner.py"]),
+    "planner": (["labflux/protocol/plan.py", "labflux/protocol/inventory.py"], ["tests/test_planner.py"]),
+    "store": (["labflux/store/writer.py", "labflux/store/reader.py"], ["tests/test_store.py"]),
+    "runner": (["labflux/protocol/runner.py"], ["tests/test_run.py"]),
+    "parsers": (["drivers/mtsics.py", "drivers/scpi.py"], ["tests/test_drivers_mtsics.py", "tests/test_drivers_scpi.py"]),
+    "control": (["labflux/control.py"], ["tests/test_control.py"]),
+}
+
+_DRIVERS_SHIM = '''
+# mutation testing: import the mutated drivers/ as labflux.drivers (the editable install maps
+# that name to the unmutated folder)
+import importlib.util as _ilu, sys as _sys
+from pathlib import Path as _P
+_d = _P(__file__).resolve().parents[1] / "drivers"
+_spec = _ilu.spec_from_file_location("labflux.drivers", _d / "__init__.py", submodule_search_locations=[str(_d)])
+_mod = _ilu.module_from_spec(_spec); _sys.modules["labflux.drivers"] = _mod; _spec.loader.exec_module(_mod)
+'''
+
+
+def _copy_tree(dest: Path) -> None:
+    if dest.exists():
+        shutil.rmtree(dest)
+    files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard"], cwd=ROOT, capture_output=True,
+                           text=True, check=True).stdout.split()
+    for name in files:
+        src = ROOT / name
+        if src.is_file() and not name.startswith("build/"):
+            (dest / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, dest / name)
+
+
+def _configure(dest: Path, sources: list[str], tests: list[str]) -> None:
+    text = (dest / "pyproject.toml").read_text()
+    text = re.sub(r"\n\[tool\.mutmut\][^\[]*", "\n", text)
+    text += ("\n[tool.mutmut]\n"
+             f"source_paths = {json.dumps(sorted({str(Path(s).parent) + '/' for s in sources}))}\n"
+             f"only_mutate = {json.dumps(sources)}\n"
+             'also_copy = ["protocols/"]\n'
+             f"pytest_add_cli_args_test_selection = {json.dumps(tests)}\n"
+             'pytest_add_cli_args = ["-p", "no:cacheprovider", "-q", "-x"]\n')
+    (dest / "pyproject.toml").write_text(text)
+    if any(s.startswith("drivers/") for s in sources):
+        conftest = dest / "tests" / "conftest.py"
+        conftest.write_text(_DRIVERS_SHIM + conftest.read_text())
+
+
+def run_module(name: str, max_children: int) -> dict:
+    sources, tests = MODULES[name]
+    dest = ROOT / "build" / "mutation" / name
+    _copy_tree(dest)
+    _configure(dest, sources, tests)
+    env = {**os.environ, "PYTHONPATH": str(dest)}
+    t0 = time.monotonic()
+    subprocess.run([sys.executable, "-m", "mutmut", "run", "--max-children", str(max_children)], cwd=dest, env=env)
+    wall_s = time.monotonic() - t0
+    out = subprocess.run([sys.executable, "-m", "mutmut", "results", "--all", "true"], cwd=dest, env=env,
+                         capture_output=True, text=True).stdout
+    status = dict(re.findall(r"^\s*(\S+): (\w[\w ]*)$", out, re.M))
+    counts: dict[str, int] = {}
+    for s in status.values():
+        counts[s] = counts.get(s, 0) + 1
+    survivors = sorted(m for m, s in status.items() if s in ("survived", "no tests"))
+    total = len(status)
+    killed = counts.get("killed", 0) + counts.get("timeout", 0)
+    result = {"module": name, "mutants": total, "killed": killed, "survived": len(survivors),
+              "other": {k: v for k, v in counts.items() if k not in ("killed", "timeout", "survived", "no tests")},
+              "wall_s": round(wall_s), "survivors": survivors}
+    print(f"{name}: {total} mutants, {killed} killed ({100 * killed / max(total, 1):.0f} %), "
+          f"{len(survivors)} survived, {wall_s:.0f} s", flush=True)
+    for m in survivors:
+        print(f"  survived: {m}")
+    return result
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("modules", nargs="*", help=f"any of {', '.join(MODULES)} (default: all)")
+    parser.add_argument("--list", action="store_true")
+    parser.add_argument("--max-children", type=int, default=2, help="parallel mutants (the 2 cores: 2)")
+    parser.add_argument("--json", type=Path, help="write the results here")
+    args = parser.parse_args()
+    if args.list:
+        for name, (sources, tests) in MODULES.items():
+            print(f"{name:9s} {' '.join(sources)}  <- {' '.join(tests)}")
+        return 0
+    unknown = [m for m in args.modules if m not in MODULES]
+    if unknown:
+        print(f"unknown module(s) {', '.join(unknown)}; choose from {', '.join(MODULES)}", file=sys.stderr)
+        return 2
+    results = [run_module(m, args.max_children) for m in (args.modules or MODULES)]
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
