@@ -23,7 +23,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
-#: module → (source files to mutate, tests that guard them, functions left out with why)
+#: module → (source files to mutate, the tests that guard them)
 MODULES: dict[str, tuple[list[str], list[str]]] = {
     "physics": (["labflux/physics.py"], ["tests/test_anchors.py", "tests/test_physics.py"]),
     "flux": (["labflux/analysis/flux.py"], ["tests/test_flux_estimator.py", "tests/test_anchors.py"]),
@@ -35,15 +35,6 @@ MODULES: dict[str, tuple[list[str], list[str]]] = {
     "control": (["labflux/control.py"], ["tests/test_control.py"]),
 }
 
-_DRIVERS_SHIM = '''
-# mutation testing: import the mutated drivers/ as labflux.drivers (the editable install maps
-# that name to the unmutated folder)
-import importlib.util as _ilu, sys as _sys
-from pathlib import Path as _P
-_d = _P(__file__).resolve().parents[1] / "drivers"
-_spec = _ilu.spec_from_file_location("labflux.drivers", _d / "__init__.py", submodule_search_locations=[str(_d)])
-_mod = _ilu.module_from_spec(_spec); _sys.modules["labflux.drivers"] = _mod; _spec.loader.exec_module(_mod)
-'''
 
 
 def _copy_tree(dest: Path) -> None:
@@ -58,19 +49,24 @@ def _copy_tree(dest: Path) -> None:
             shutil.copy2(src, dest / name)
 
 
-def _configure(dest: Path, sources: list[str], tests: list[str]) -> None:
+def _configure(dest: Path, sources: list[str], tests: list[str]) -> list[str]:
+    """mutmut's settings in the copy's pyproject.toml; returns the paths it mutates there.
+
+    drivers/ installs as labflux.drivers, and mutmut names a mutant by its file's path: in the
+    copy drivers/ is moved to labflux/drivers/, so that path and the import name agree."""
+    if any(s.startswith("drivers/") for s in sources):
+        shutil.move(dest / "drivers", dest / "labflux" / "drivers")
+        sources = [f"labflux/{s}" if s.startswith("drivers/") else s for s in sources]
     text = (dest / "pyproject.toml").read_text()
     text = re.sub(r"\n\[tool\.mutmut\][^\[]*", "\n", text)
     text += ("\n[tool.mutmut]\n"
-             f"source_paths = {json.dumps(sorted({str(Path(s).parent) + '/' for s in sources}))}\n"
+             'source_paths = ["labflux/"]\n'
              f"only_mutate = {json.dumps(sources)}\n"
              'also_copy = ["protocols/"]\n'
              f"pytest_add_cli_args_test_selection = {json.dumps(tests)}\n"
              'pytest_add_cli_args = ["-p", "no:cacheprovider", "-q", "-x"]\n')
     (dest / "pyproject.toml").write_text(text)
-    if any(s.startswith("drivers/") for s in sources):
-        conftest = dest / "tests" / "conftest.py"
-        conftest.write_text(_DRIVERS_SHIM + conftest.read_text())
+    return sources
 
 
 def run_module(name: str, max_children: int) -> dict:

@@ -276,3 +276,8 @@ def test_takeoff_weight_by_the_rest_fractions():
 def test_bed_mass_factor_counts_at_least_one_layer():
     assert physics.bed_mass_factor(1.0) == pytest.approx(1 + 0.03 * math.log(1 / 50), rel=1e-12)
     assert physics.bed_mass_factor(0.2) == physics.bed_mass_factor(1.0)
+
+
+def test_a_slow_large_drive_dilates_to_the_saturated_flux():
+    # f = 0.5 Hz at Γ = 4: v_max = 12.5 m/s, far past the knee: Φ/Φ0 at the saturation floor
+    assert physics.continuum_flux_ratio(0.5, 4.0, 0.91e-3) == pytest.approx(1.55**-3, rel=1e-3)

@@ -9,7 +9,7 @@ from labflux import physics
 from labflux.errors import EnvelopeError, UserError
 from labflux.protocol.plan import OperatorStep, make_plan
 from labflux.protocol.spec import load_protocol
-from labflux.rigspec import BalanceSpec, RigSpec
+from labflux.rigspec import BalanceSpec, Envelope, RigSpec
 from labflux.sim.rig import build_sim_rig
 
 from conftest import PROTOCOLS, SMALL_PROTOCOL
@@ -48,6 +48,32 @@ def test_the_envelope_bounds_themselves_are_inside():
     assert env.drive_problems(100.0, 1.25 * (1 - 1e-6)) and env.drive_problems(100.0, 10.0 * (1 + 1e-6))
     assert env.min_frequency_for_gamma_hz(1.25) == 6.0  # the stroke does not bind at Γ = 1.25
     assert env.max_gamma_at(400.0) == 10.0
+
+
+def test_the_velocity_limit_binds_when_it_is_below_what_the_stroke_allows():
+    """With the defaults the stroke binds first (v_max ≤ 1.08 m/s); a 0.5 m/s shaker shows
+    the velocity limit: f ≥ Γ g / (2π v_max), Γ ≤ v_max ω / g."""
+    env = Envelope(max_vmax_m_s=0.5)
+    assert env.drive_problems(20.0, 4.0) == []  # 0.31 m/s
+    (why,) = env.drive_problems(10.0, 4.0)  # 0.62 m/s; A = 9.9 mm is inside the stroke
+    assert why == "peak velocity 0.625 m/s exceeds 0.5 m/s"
+    f_at_limit = 4.0 * 9.81 / (2 * np.pi * 0.5)
+    assert env.drive_problems(f_at_limit, 4.0) == [] and env.drive_problems(f_at_limit * 0.999, 4.0)
+    assert env.min_frequency_for_gamma_hz(4.0) == pytest.approx(f_at_limit, rel=1e-12)
+    assert env.max_gamma_at(10.0) == pytest.approx(0.5 * 2 * np.pi * 10 / 9.81, rel=1e-12)  # 3.20
+    assert RigSpec().envelope.max_gamma_at(10.0) == pytest.approx(0.012 * (2 * np.pi * 10) ** 2 / 9.81, rel=1e-12)
+
+
+def test_the_stroke_message_names_the_lowest_frequency_that_fits():
+    (why,) = RigSpec().envelope.drive_problems(10.0, 10.0)
+    # A = 10 · 9.81 / (2π 10)² = 24.8 mm; f ≥ √(10 · 9.81 / 0.012) / 2π = 14.4 Hz
+    assert why == "amplitude 24.8 mm exceeds the 12 mm stroke (Γ = 10 needs f ≥ 14.4 Hz)"
+
+
+def test_the_hole_to_grain_limit_itself_is_allowed():
+    ratio = 6.4e-3 / 0.91e-3
+    assert Envelope(min_hole_to_grain_ratio=ratio).setup_problems(6.4e-3, 0.91e-3) == []
+    assert Envelope(min_hole_to_grain_ratio=ratio * 1.001).setup_problems(6.4e-3, 0.91e-3)
 
 
 def test_the_shaker_refuses_a_drive_below_the_envelope():
