@@ -133,41 +133,25 @@ def test_kill_9_then_resume_gives_the_summary_of_an_uninterrupted_run(tmp_path, 
         pd.testing.assert_frame_equal(read_all_mt(run)[key], frame)
 
 
-@pytest.mark.timeout(60)
-def test_ctrl_c_ramps_the_shaker_down_closes_files_and_marks_the_run_interrupted(tmp_path, write_protocol):
-    proto = write_protocol(SMALL_PROTOCOL)
-    proc = _start_paced(proto, tmp_path, 100)
-    run = _wait_for_acquired(tmp_path, 4, proc)  # point 1 is vibrated: the shaker is driven now
-    time.sleep(0.05)
-    proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=20)
-    assert proc.returncode == 130
-    assert "Traceback" not in err and "--resume" in err
-    assert json.loads((run / "manifest.json").read_text())["status"] == "interrupted"
-    last = json.loads((run / "journal.jsonl").read_text().splitlines()[-1])
-    assert last["event"] == "interrupted" and last["shaker_off"] is True
-    res = run_labflux("run", proto, "--resume", run, "--quiet")
-    assert res.returncode == 0, res.stderr
-
-
-def _assert_stopped_safely(run: Path, proc, err: str, status: str = "interrupted") -> None:
+def _assert_stopped_safely(run: Path, proc, err: str) -> None:
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "--resume" in err
     assert "shaker ramped down and off" in err
-    assert json.loads((run / "manifest.json").read_text())["status"] == status
-    events = [json.loads(line) for line in (run / "journal.jsonl").read_text().splitlines()]
-    last = events[-1]
-    assert last["event"] == status and last["shaker_off"] is True and last["shaker_state"] == "off"
+    assert json.loads((run / "manifest.json").read_text())["status"] == "interrupted"
+    last = json.loads((run / "journal.jsonl").read_text().splitlines()[-1])
+    assert last["event"] == "interrupted" and last["shaker_off"] is True and last["shaker_state"] == "off"
 
 
 @pytest.mark.timeout(60)
-def test_sigterm_ramps_the_shaker_down_and_marks_the_run_interrupted(tmp_path, write_protocol):
-    """README: SIGTERM does what Ctrl-C does (``kill -TERM PID`` stops a background run)."""
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_ctrl_c_ramps_the_shaker_down_closes_files_and_marks_the_run_interrupted(tmp_path, write_protocol, sig):
+    """README: Ctrl-C, or SIGTERM (``kill -TERM PID`` stops a background run), ramps the shaker
+    down and switches it off, marks the run interrupted, and the run resumes."""
     proto = write_protocol(SMALL_PROTOCOL)
     proc = _start_paced(proto, tmp_path, 100)
     run = _wait_for_acquired(tmp_path, 4, proc)  # point 1 is vibrated: the shaker is driven now
     time.sleep(0.05)
-    proc.send_signal(signal.SIGTERM)
+    proc.send_signal(sig)
     out, err = proc.communicate(timeout=20)
     _assert_stopped_safely(run, proc, err)
     res = run_labflux("run", proto, "--resume", run, "--quiet")
