@@ -3,6 +3,7 @@ over the emulated instruments compared with the simulated backend."""
 
 import json
 import math
+import os
 from pathlib import Path
 
 import pandas as pd
@@ -19,7 +20,7 @@ QUICKSTART = str(ROOT / "protocols" / "quickstart.toml")
 
 @pytest.fixture
 def emulated():
-    emu = EmulatedRig(time_scale=50.0, seed=4)
+    emu = EmulatedRig(time_scale=25.0, seed=4)  # 250 balance lines a second: stamps hold on a busy machine
     yield emu
     emu.close()
 
@@ -129,13 +130,34 @@ def _summary(out: Path) -> pd.DataFrame:
     return pd.read_csv(runs[0] / "summary.csv"), runs[0]
 
 
+def _record_fsyncs(monkeypatch) -> list[str]:
+    """The path of every file descriptor passed to os.fsync (the fsync still happens)."""
+    synced, real = [], os.fsync
+
+    def fsync(fd):
+        synced.append(os.readlink(f"/proc/self/fd/{fd}"))
+        real(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    return synced
+
+
 @pytest.mark.timeout(60)
-def test_quickstart_over_the_emulators_agrees_with_the_simulated_backend(tmp_path, emulated, capsys):
+def test_quickstart_over_the_emulators_agrees_with_the_simulated_backend(tmp_path, emulated, capsys, monkeypatch):
     rig_file = emulated.write_rig(tmp_path / "rig.toml")
     hw_out, sim_out = tmp_path / "hw", tmp_path / "sim"
     common = ["--acquisition-s", "10", "--repeats", "2", "--quiet"]
+    synced = _record_fsyncs(monkeypatch)
     assert main(["run", QUICKSTART, "--backend", "hardware", "--rig", str(rig_file), "--out", str(hw_out), *common]) == 0
+    # README: hardware runs fsync both m(t) files of every repeat before renaming them into place
+    data = [p for p in synced if "/data/" in p]
+    for n in range(3 * 2):
+        stem = f"p{n // 2:03d}_r{n % 2:02d}"
+        assert any(p.endswith(f"{stem}.csv.part") for p in data), (stem, data)
+        assert any(p.endswith(f"{stem}.parquet.tmp") for p in data), (stem, data)
+    synced.clear()
     assert main(["run", QUICKSTART, "--out", str(sim_out), *common]) == 0
+    assert not [p for p in synced if "/data/" in p]  # the simulated rig does not wait for the disk
     hw, hw_dir = _summary(hw_out)
     sim, _ = _summary(sim_out)
     manifest = json.loads((hw_dir / "manifest.json").read_text())
@@ -143,14 +165,17 @@ def test_quickstart_over_the_emulators_agrees_with_the_simulated_backend(tmp_pat
     assert len(hw) == len(sim) == 4 and (hw["n_repeats"] == 2).all()  # three drives and Φ0
     # the emulated instruments drove the world: the operator filled the vessel, the shaker is off
     assert emulated.operator.steps and not emulated.generator.state.output
-    # Within the error bars: the difference of the two means against their standard errors,
-    # with the repeat scatter pooled over the points (2 repeats alone give a poor std).
+    # Within the error bars: the difference of the two means of 2 repeats has the standard
+    # deviation σ_repeat · √(1/2 + 1/2) = σ_repeat, pooled over the three points and both
+    # backends (2 repeats alone give a poor std); the simulated rig's 1.5 % scatter bounds it.
     rel_var_hw = float(((hw["flux_std_kg_s"] / hw["flux_kg_s"]) ** 2).mean())
     rel_var_sim = float(((sim["flux_std_kg_s"] / sim["flux_kg_s"]) ** 2).mean())
     for (_, h), (_, s) in zip(hw.iterrows(), sim.iterrows()):
         assert h["frequency_hz"] == s["frequency_hz"]
-        sem = s["flux_kg_s"] * math.sqrt((rel_var_hw + rel_var_sim) / 2)
-        assert abs(h["flux_kg_s"] - s["flux_kg_s"]) <= 3 * sem, (h["frequency_hz"], h["flux_kg_s"], s["flux_kg_s"], sem)
+        sigma_diff = s["flux_kg_s"] * math.sqrt((rel_var_hw + rel_var_sim) / 2)
+        sigma_diff = min(sigma_diff, s["flux_kg_s"] * 0.015 * 2)  # a pooled std far above 1.5 % is no bar
+        assert abs(h["flux_kg_s"] - s["flux_kg_s"]) <= 3 * sigma_diff, (h["frequency_hz"], h["flux_kg_s"],
+                                                                         s["flux_kg_s"], sigma_diff)
     # and the physics is there, not a constant: vibration at 20 Hz cuts the flux by > 2×
     assert hw["flux_kg_s"].iloc[0] < 0.5 * hw["flux_kg_s"].iloc[2]
 
