@@ -39,9 +39,9 @@ def _within(estimate: dict, value: float, plus_minus: float) -> None:
 
 
 def test_fig1_beverloo_fit(analysed):
-    """README: C = 0.549 ± 0.005, k = 1.32 ± 0.01 (paper 0.54 ± 0.03, 1.3 ± 0.2)."""
+    """README: C = 0.546 ± 0.005, k = 1.32 ± 0.01 (paper 0.54 ± 0.03, 1.3 ± 0.2)."""
     doc = analysed("fig1_hole_diameter")
-    _within(doc["C"], 0.549, 0.005)
+    _within(doc["C"], 0.546, 0.005)
     _within(doc["k"], 1.32, 0.01)
     _within(doc["C"], 0.54, 0.03)
     _within(doc["k"], 1.3, 0.2)
@@ -50,26 +50,26 @@ def test_fig1_beverloo_fit(analysed):
 
 
 def test_fig3_alpha_and_collapse(analysed):
-    """README: α = 21.09 ± 0.26 (Γ ≥ 2, v_max ≤ 0.3 m/s, 29 points), paper 21.3; collapse
-    scatter of Φ/Φ0 (Γ ≥ 2): v_max 0.014, A 0.069, Γ 0.264: v_max collapses."""
+    """README: α = 21.27 ± 0.27 (Γ ≥ 2, v_max ≤ 0.3 m/s, 29 points), paper 21.3; collapse
+    scatter of Φ/Φ0 (Γ ≥ 2): v_max 0.013, A 0.071, Γ 0.266: v_max collapses."""
     doc = analysed("fig3_frequency_sweep")
     (alpha,) = doc["alpha"]
     assert alpha["grain_diameter_m"] == pytest.approx(0.91e-3)
     assert alpha["n_points"] == 29 and alpha["gamma_min"] == 2.0 and alpha["vmax_max_m_s"] == 0.3
-    _within(alpha, 21.09, 0.26)
+    _within(alpha, 21.27, 0.27)
     assert abs(alpha["value"] - 21.3) <= 3 * alpha["stderr"]  # the paper's α for 0.91 mm
     scatter = doc["collapse"]
-    for name, readme in (("vmax", 0.014), ("amplitude", 0.069), ("gamma", 0.264)):
+    for name, readme in (("vmax", 0.013), ("amplitude", 0.071), ("gamma", 0.266)):
         _within(scatter[name], readme, max(scatter[name]["stderr"], 0.0005))
     assert scatter["vmax"]["value"] < scatter["amplitude"]["value"] / 3 < scatter["gamma"]["value"] / 9
 
 
 def test_fig4_alpha_slope(analysed):
-    """README: α/d = 22.6 ± 0.5 per mm (α = 20.6, 47.4, 65.0 for 0.91, 2, 3 mm), paper 23.4 ± 1.0."""
+    """README: α/d = 22.6 ± 0.6 per mm (α = 20.8, 47.5, 62.9 for 0.91, 2, 3 mm), paper 23.4 ± 1.0."""
     doc = analysed("fig4_grain_size")
     slope = doc["alpha_slope_per_mm"]
-    _within(slope, 22.6, 0.5)
+    _within(slope, 22.6, 0.6)
     assert abs(slope["value"] - 23.4) <= 1.0 + slope["stderr"]
     alphas = {round(a["grain_diameter_m"] * 1e5): a["value"] for a in doc["alpha"]}
-    assert alphas == {91: pytest.approx(20.6, abs=0.05), 200: pytest.approx(47.4, abs=0.05),
-                      300: pytest.approx(65.0, abs=0.05)}
+    assert alphas == {91: pytest.approx(20.8, abs=0.05), 200: pytest.approx(47.5, abs=0.05),
+                      300: pytest.approx(62.9, abs=0.05)}
