@@ -33,3 +33,8 @@ class BalanceUnderload(RigFault):
 
 class ShakerFault(RigFault):
     """The shaker could not reach or hold its set-point, or a sensor failed."""
+
+
+class StorageFault(RigFault):
+    """The run folder could not be written (disk full, read-only, an I/O error): the shaker is
+    switched off, what was written stays readable, and the run resumes once it can write."""

@@ -15,7 +15,7 @@ import numpy as np
 
 from labflux import __version__, physics
 from labflux.analysis.flux import fit_flux, point_statistics
-from labflux.errors import UserError
+from labflux.errors import LabfluxError, UserError
 from labflux.hal import OperatorStep, Rig, SettleCriteria
 from labflux.protocol.bed import BedDepth
 from labflux.protocol.plan import AcquireStep, Plan
@@ -170,21 +170,29 @@ class Runner:
             why = f" ({type(shaker_error).__name__}: {shaker_error})" if shaker_error else ""
             self.shutdown_summary = (f"the shaker's output state is UNKNOWN{why}: switch the amplifier off by hand; "
                                      f"files closed")
-        try:
-            self.store.journal(status, sync=True, reason=reason, shaker_off=shaker_off if shaker_off else None,
-                               shaker_state="off" if shaker_off else "unknown",
-                               shaker_error=repr(shaker_error) if shaker_error else None)
-            self.store.update_manifest(status=status, reason=reason, finished_utc=utc_now(),
-                                       shaker_state="off" if shaker_off else "unknown")
-            if self.repeats:
-                # What was measured is summarized, even for a run that stopped early.
-                self.store.write_summary(summary_rows(self.plan, self.repeats), tuple(self.plan.protocol.metadata))
-        finally:
-            self.store.close()
+        unrecorded = []  # a full disk may refuse these too: the run's end is then only in this message
+
+        def record(what, write):
             try:
-                self.rig.close()
-            except BaseException:
-                pass
+                write()
+            except (LabfluxError, OSError) as record_exc:
+                unrecorded.append(f"{what} ({record_exc})")
+
+        record("the journal", lambda: self.store.journal(
+            status, sync=True, reason=reason, shaker_off=shaker_off if shaker_off else None,
+            shaker_state="off" if shaker_off else "unknown", shaker_error=repr(shaker_error) if shaker_error else None))
+        record("the manifest", lambda: self.store.update_manifest(
+            status=status, reason=reason, finished_utc=utc_now(), shaker_state="off" if shaker_off else "unknown"))
+        if self.repeats:  # what was measured is summarized, even for a run that stopped early
+            record("the summary", lambda: self.store.write_summary(summary_rows(self.plan, self.repeats),
+                                                                   tuple(self.plan.protocol.metadata)))
+        if unrecorded:
+            self.shutdown_summary += "; could not record the end in " + ", ".join(unrecorded)
+        self.store.close()
+        try:
+            self.rig.close()
+        except BaseException:
+            pass
 
     def _operator(self, i: int, step: OperatorStep) -> None:
         if self.rig.shaker.driven:

@@ -17,6 +17,7 @@ import datetime as _dt
 import json
 import os
 import re
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +25,7 @@ import pyarrow as pa
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
-from labflux.errors import UserError
+from labflux.errors import StorageFault, UserError
 from labflux.store.reader import read_journal
 from labflux.store.contract import (
     DATA_DIR_NAME,
@@ -39,6 +40,19 @@ from labflux.store.contract import (
     SUMMARY_PARQUET_NAME,
     repeat_stem,
 )
+
+
+@contextmanager
+def storage(path: Path, what: str):
+    """Turn an OS error while writing ``path`` into a ``StorageFault`` naming the path and the
+    cause (a full disk, a read-only folder, an I/O error): a fault like any other."""
+    try:
+        yield
+    except StorageFault:
+        raise
+    except OSError as exc:
+        cause = exc.strerror or str(exc) or type(exc).__name__
+        raise StorageFault(f"cannot write the {what} {path}: {cause}") from exc
 
 
 def utc_now() -> str:
@@ -64,10 +78,11 @@ class RepeatWriter:
         self.part_path = data_dir / f"{self.stem}.csv.part"
         self.metadata = dict(metadata)
         self._chunks: list[pa.RecordBatch] = []
-        self._fh = open(self.part_path, "wb")
-        self._fh.write(f"{MT_CSV_METADATA_PREFIX} {json.dumps(self.metadata, sort_keys=True)}\n".encode())
-        self._writer = pacsv.CSVWriter(self._fh, MT_SCHEMA)
         self.closed = False
+        with storage(self.part_path, "m(t) file"):
+            self._fh = open(self.part_path, "wb")
+            self._fh.write(f"{MT_CSV_METADATA_PREFIX} {json.dumps(self.metadata, sort_keys=True)}\n".encode())
+            self._writer = pacsv.CSVWriter(self._fh, MT_SCHEMA)
 
     def append(self, t_s, mass_kg, stable, gamma_a, gamma_b, gamma_t_s=np.nan) -> None:
         """One chunk of readings; Γ and its reading time held (or given per sample)."""
@@ -83,9 +98,10 @@ class RepeatWriter:
             ],
             schema=MT_SCHEMA,
         )
-        self._writer.write_batch(batch)
-        self._fh.flush()
         self._chunks.append(batch)
+        with storage(self.part_path, "m(t) file"):
+            self._writer.write_batch(batch)
+            self._fh.flush()
 
     def arrays(self) -> dict[str, np.ndarray]:
         table = pa.Table.from_batches(self._chunks, schema=MT_SCHEMA)
@@ -96,6 +112,11 @@ class RepeatWriter:
 
         ``durable``: fsync both before renaming, so a power cut cannot leave an empty file.
         """
+        with storage(self.parquet_path, "m(t) file"):
+            self._finalize(extra_metadata, durable)
+        self.closed = True
+
+    def _finalize(self, extra_metadata: dict, durable: bool) -> None:
         self._writer.close()
         self._fh.flush()
         if durable:
@@ -112,17 +133,16 @@ class RepeatWriter:
                 os.fsync(fh.fileno())
         os.replace(tmp, self.parquet_path)
         os.replace(self.part_path, self.csv_path)
-        self.closed = True
 
     def abort(self) -> None:
         """Close the partial CSV where it is (``.csv.part``): what was measured survives."""
         if self.closed:
             return
-        try:
-            self._writer.close()
-        except Exception:  # the writer may already be broken by the fault being handled
-            pass
-        self._fh.close()
+        for close in (self._writer.close, self._fh.close):
+            try:
+                close()
+            except Exception:  # noqa: BLE001 - broken by the fault being handled (a full disk)
+                pass
         self.closed = True
 
 
@@ -173,7 +193,8 @@ class RunStore:
             raise UserError(f"{self.manifest_path}: unreadable manifest: {exc}") from None
 
     def write_manifest(self, manifest: dict) -> None:
-        _atomic_write_bytes(self.manifest_path, json.dumps(manifest, indent=2, sort_keys=True).encode())
+        with storage(self.manifest_path, "manifest"):
+            _atomic_write_bytes(self.manifest_path, json.dumps(manifest, indent=2, sort_keys=True).encode())
 
     def update_manifest(self, **changes) -> dict:
         manifest = self.read_manifest()
@@ -183,6 +204,10 @@ class RunStore:
 
     # -- journal ----------------------------------------------------------------------------
     def journal(self, event: str, sync: bool = False, **fields) -> None:
+        with storage(self.journal_path, "journal"):
+            self._write_journal(event, sync, fields)
+
+    def _write_journal(self, event: str, sync: bool, fields: dict) -> None:
         if self._journal is None:
             self._journal = open(self.journal_path, "a", encoding="utf-8")
             if self._journal.tell() > 0 and not self.journal_path.read_bytes().endswith(b"\n"):
@@ -198,8 +223,11 @@ class RunStore:
 
     def close(self) -> None:
         if self._journal is not None:
-            self._journal.close()
-            self._journal = None
+            journal, self._journal = self._journal, None
+            try:
+                journal.close()
+            except OSError:  # its last write failed already (reported as a StorageFault)
+                pass
 
     # -- data -------------------------------------------------------------------------------
     def repeat_writer(self, point: int, repeat: int, metadata: dict) -> RepeatWriter:
@@ -217,5 +245,6 @@ class RunStore:
             (self.run_dir / SUMMARY_CSV_NAME, lambda t, p: pacsv.write_csv(t, p)),
         ):
             tmp = path.with_name(path.name + ".tmp")
-            write(table, str(tmp))
-            os.replace(tmp, path)
+            with storage(path, "summary"):
+                write(table, str(tmp))
+                os.replace(tmp, path)
