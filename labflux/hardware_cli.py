@@ -271,7 +271,7 @@ def emulate_command(args) -> int:
         print(f"  generator  SCPI on socket    {u['generator']}")
         print(f"  digitizer  SCPI on socket    {u['digitizer']}")
         print(f"  operator   steps on socket   {u['operator']}")
-        print(f"Rig file: {out}\nTry: labflux run quickstart --backend hardware --rig {out}")
+        print(f"Rig file: {out}\nTry: labflux run quickstart --backend hardware --rig {out} --acquisition-s 10 --repeats 2")
         print("Serving until Ctrl-C.", flush=True)
         while not stop.wait(0.5):
             pass

@@ -132,3 +132,4 @@ def test_emulate_serves_a_rig_file_until_interrupted(tmp_path):
         out, err = proc.communicate(timeout=10)
     assert proc.returncode == 0, err
     assert "Serving until Ctrl-C" in out and "Emulators stopped" in out
+    assert f"Try: labflux run quickstart --backend hardware --rig {rig} --acquisition-s 10 --repeats 2" in out

@@ -71,5 +71,29 @@ def open_backend(name: str, rig_path: str | Path | None = None, speed: float | N
     """
     if name not in BACKENDS:
         raise UserError(f"no backend {name!r} (there are: {', '.join(BACKENDS)})")
+    if rig_path is not None:
+        _refuse_other_backends_rig(name, Path(rig_path))
     module, cls = BACKENDS[name].split(":")
     return getattr(importlib.import_module(module), cls)(rig_path=Path(rig_path) if rig_path else None, speed=speed)
+
+
+#: Sections only one backend's rig file has: a file with them given to the other backend is
+#: named as what it is in one line, not as a list of unknown keys.
+_TELL_TALE_SECTIONS = {
+    "hardware": ("generator", "digitizer", "sensors", "operator", "clock"),
+    "sim": ("sim_balance", "sim_shaker", "continuum", "dem", "flux_model"),
+}
+
+
+def _refuse_other_backends_rig(name: str, path: Path) -> None:
+    from labflux.tomlfile import read_toml
+
+    if not path.is_file():
+        return  # the backend's own loader says so
+    data = read_toml(path, "rig file")
+    for other, sections in _TELL_TALE_SECTIONS.items():
+        found = [s for s in sections if s in data]
+        if other != name and found and not any(s in data for s in _TELL_TALE_SECTIONS[name]):
+            hint = f"--backend {other} --rig {path}"
+            raise UserError(f"{path}: this is a {other} rig file (it has {', '.join(f'[{s}]' for s in found)}), "
+                            f"not a {name} one: run with {hint}")

@@ -98,6 +98,11 @@ class Runner:
         store, rig, plan = self.store, self.rig, self.plan
         start = self._replay_journal() if resume else 0
         store.journal("resumed" if resume else "started", first_step=start, n_steps=len(plan.steps))
+        if resume:  # how the last attempt ended is history (the journal keeps it), not this run's state
+            manifest = store.read_manifest()
+            for stale in ("reason", "shaker_state", "finished_utc"):
+                manifest.pop(stale, None)
+            store.write_manifest(manifest)
         store.update_manifest(status="running", **({"resumed_utc": utc_now()} if resume else {}))
         self.progress.start(plan, done_steps=start)
         try:
