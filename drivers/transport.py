@@ -1,4 +1,10 @@
-"""A line/block transport on ``serial.serial_for_url``: device paths, ``socket://HOST:PORT``.
+"""Instrument links: one line/block interface (``LineTransport``), two implementations.
+
+``Transport`` runs on ``serial.serial_for_url`` (device paths, ``socket://HOST:PORT``,
+``rfc2217://...``); ``labflux.drivers.visa.VisaTransport`` on PyVISA (resource strings such as
+``TCPIP0::HOST::5025::SOCKET``, ``TCPIP0::HOST::INSTR``, ``USB0::...::INSTR``,
+``ASRL/dev/ttyUSB0::INSTR``, ``GPIB0::N::INSTR``). ``open_transport`` picks one by the form of
+the port string, so drivers never know which they have.
 
 One command is outstanding at a time (a lock covers each exchange), every read has a
 timeout, and failures come back as typed errors: ``LinkTimeout`` (silence), ``LinkGarbage``
@@ -8,6 +14,7 @@ reopens the port; ``traffic_log`` (a text file) records every byte each way for 
 
 from __future__ import annotations
 
+import re
 import select
 import socket
 import threading
@@ -55,9 +62,14 @@ class SerialSettings:
         return _EOLS[self.line_end]
 
 
-class Transport:
-    """One instrument link. Use ``with transport.exchange():`` to hold it for a multi-line
-    exchange; ``query`` and ``write_line`` take the lock themselves."""
+class LineTransport:
+    """One instrument link, whatever carries it. Use ``with transport.exchange():`` to hold it
+    for a multi-line exchange; ``query`` and ``write_line`` take the lock themselves.
+
+    A subclass supplies the port: ``_open_port``, ``_close_port``, ``_write_bytes`` and
+    ``_read_chunk`` (raising ``LinkTimeout``/``LinkDropped`` for its own library's errors),
+    ``_reset_input``; lines, blocks, the lock and the traffic log are here, once.
+    """
 
     def __init__(
         self,
@@ -77,49 +89,49 @@ class Transport:
         self.name = name or url
         self._lock = threading.RLock()
         self._buf = bytearray()
-        self._port: serial.SerialBase | None = None
+        self._is_open = False
         if open_now:
             self.open()
+
+    # -- what a subclass supplies --------------------------------------------------------------
+
+    def _open_port(self) -> None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def _close_port(self) -> None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def _write_bytes(self, data: bytes) -> None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def _read_chunk(self, remaining_s: float, want: int | None = None) -> bytes:  # pragma: no cover
+        """Whatever has arrived within ``remaining_s`` (b"" on none); ``want``: a binary block
+        needs this many bytes more (a link may then read them without looking for line ends)."""
+        raise NotImplementedError
+
+    def _reset_input(self) -> None:  # pragma: no cover - interface
+        raise NotImplementedError
 
     # -- port life -----------------------------------------------------------------------------
 
     def open(self) -> None:
-        s = self.settings
-        try:
-            self._port = serial.serial_for_url(
-                self.url,
-                baudrate=s.baudrate,
-                bytesize=s.bytesize,
-                parity=_PARITIES[s.parity],
-                stopbits=s.stopbits,
-                xonxoff=s.xonxoff,
-                rtscts=s.rtscts,
-                timeout=self.timeout_s,
-                write_timeout=self.timeout_s,
-            )
-        except (serial.SerialException, OSError, ValueError) as exc:
-            raise LinkDropped(f"{self.name}: cannot open: {exc}") from exc
-        sock = getattr(self._port, "_socket", None)
-        if sock is not None:  # socket://: no Nagle delay between a write and its SYST:ERR?
-            try:
-                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            except OSError:
-                pass
+        self._open_port()
+        self._is_open = True
         self._buf.clear()
         self._log("open", b"")
 
     def close(self) -> None:
-        port, self._port = self._port, None
-        if port is not None:
+        if self._is_open:
+            self._is_open = False
             try:
-                port.close()
+                self._close_port()
             except Exception:  # noqa: BLE001 - closing a dead port must not raise
                 pass
             self._log("close", b"")
 
     @property
     def is_open(self) -> bool:
-        return self._port is not None
+        return self._is_open
 
     def reconnect(self, attempts: int = 3, delay_s: float = 0.2) -> None:
         """Close and reopen the port, trying ``attempts`` times ``delay_s`` apart."""
@@ -148,10 +160,9 @@ class Transport:
 
     # -- bytes ---------------------------------------------------------------------------------
 
-    def _need_port(self) -> serial.SerialBase:
-        if self._port is None:
+    def _need_open(self) -> None:
+        if not self._is_open:
             raise LinkDropped(f"{self.name}: port is closed")
-        return self._port
 
     def _log(self, direction: str, data: bytes) -> None:
         if self.traffic_log is not None:
@@ -160,41 +171,24 @@ class Transport:
 
     def write(self, data: bytes) -> None:
         with self._lock:
-            port = self._need_port()
+            self._need_open()
             self._log(">>", data)
             try:
-                port.write(data)
-                port.flush()
-            except serial.SerialTimeoutException as exc:
-                raise LinkTimeout(f"{self.name}: write timed out (handshake held?)") from exc
-            except (serial.SerialException, OSError) as exc:
+                self._write_bytes(data)
+            except LinkDropped:
                 self.close()
-                raise LinkDropped(f"{self.name}: write failed: {exc}") from exc
+                raise
 
-    def _read_some(self, deadline: float) -> bytes:
-        port = self._need_port()
+    def _read_some(self, deadline: float, want: int | None = None) -> bytes:
+        self._need_open()
         remaining = deadline - time.monotonic()
         if remaining <= 0:
             return b""
         try:
-            sock = getattr(port, "_socket", None)
-            if sock is not None:
-                # socket://: pyserial's in_waiting says only "something", so its reads come a
-                # byte at a time; take whatever has arrived straight from the socket instead.
-                ready, _, _ = select.select([sock], [], [], remaining)
-                if not ready:
-                    return b""
-                chunk = sock.recv(65536)
-                if not chunk:
-                    raise serial.SerialException("socket disconnected")
-            else:
-                port.timeout = remaining
-                chunk = port.read(max(1, min(port.in_waiting, 65536)))
-                if chunk and port.in_waiting:  # the rest of what arrived with the first byte
-                    chunk += port.read(min(port.in_waiting, 65536))
-        except (serial.SerialException, OSError) as exc:
+            chunk = self._read_chunk(remaining, want)
+        except LinkDropped:
             self.close()
-            raise LinkDropped(f"{self.name}: link dropped: {exc}") from exc
+            raise
         if chunk:
             self._log("<<", chunk)
         return chunk
@@ -261,7 +255,7 @@ class Transport:
         deadline = time.monotonic() + timeout
         with self._lock:
             while len(self._buf) < n:
-                chunk = self._read_some(deadline)
+                chunk = self._read_some(deadline, want=n - len(self._buf))
                 if not chunk and time.monotonic() >= deadline:
                     got = len(self._buf)
                     self._buf.clear()
@@ -275,12 +269,12 @@ class Transport:
         """Drop whatever is buffered (stale replies before a fresh exchange)."""
         with self._lock:
             self._buf.clear()
-            port = self._need_port()
+            self._need_open()
             try:
-                port.reset_input_buffer()
-            except (serial.SerialException, OSError) as exc:
+                self._reset_input()
+            except LinkDropped:
                 self.close()
-                raise LinkDropped(f"{self.name}: link dropped: {exc}") from exc
+                raise
 
     # -- lines ---------------------------------------------------------------------------------
 
@@ -292,3 +286,93 @@ class Transport:
         with self._lock:
             self.write_line(command)
             return self.read_line(timeout_s)
+
+
+class Transport(LineTransport):
+    """A link on ``serial.serial_for_url``: device paths, ``socket://HOST:PORT``."""
+
+    _port: serial.SerialBase | None = None
+
+    def _open_port(self) -> None:
+        s = self.settings
+        try:
+            self._port = serial.serial_for_url(
+                self.url,
+                baudrate=s.baudrate,
+                bytesize=s.bytesize,
+                parity=_PARITIES[s.parity],
+                stopbits=s.stopbits,
+                xonxoff=s.xonxoff,
+                rtscts=s.rtscts,
+                timeout=self.timeout_s,
+                write_timeout=self.timeout_s,
+            )
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise LinkDropped(f"{self.name}: cannot open: {exc}") from exc
+        sock = getattr(self._port, "_socket", None)
+        if sock is not None:  # socket://: no Nagle delay between a write and its SYST:ERR?
+            try:
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            except OSError:
+                pass
+
+    def _close_port(self) -> None:
+        port, self._port = self._port, None
+        if port is not None:
+            port.close()
+
+    def _write_bytes(self, data: bytes) -> None:
+        try:
+            self._port.write(data)
+            self._port.flush()
+        except serial.SerialTimeoutException as exc:
+            raise LinkTimeout(f"{self.name}: write timed out (handshake held?)") from exc
+        except (serial.SerialException, OSError) as exc:
+            raise LinkDropped(f"{self.name}: write failed: {exc}") from exc
+
+    def _read_chunk(self, remaining_s: float, want: int | None = None) -> bytes:
+        port = self._port
+        try:
+            sock = getattr(port, "_socket", None)
+            if sock is not None:
+                # socket://: pyserial's in_waiting says only "something", so its reads come a
+                # byte at a time; take whatever has arrived straight from the socket instead.
+                ready, _, _ = select.select([sock], [], [], remaining_s)
+                if not ready:
+                    return b""
+                chunk = sock.recv(65536)
+                if not chunk:
+                    raise serial.SerialException("socket disconnected")
+                return chunk
+            port.timeout = remaining_s
+            chunk = port.read(max(1, min(port.in_waiting, 65536)))
+            if chunk and port.in_waiting:  # the rest of what arrived with the first byte
+                chunk += port.read(min(port.in_waiting, 65536))
+            return chunk
+        except (serial.SerialException, OSError) as exc:
+            raise LinkDropped(f"{self.name}: link dropped: {exc}") from exc
+
+    def _reset_input(self) -> None:
+        try:
+            self._port.reset_input_buffer()
+        except (serial.SerialException, OSError) as exc:
+            raise LinkDropped(f"{self.name}: link dropped: {exc}") from exc
+
+
+#: The interface types of a VISA resource string (``TCPIP0::...``, ``ASRL/dev/x::INSTR``).
+_VISA_RESOURCE = re.compile(r"^(TCPIP|USB|GPIB|ASRL|VXI|PXI|VICP)[^:]*::.+", re.IGNORECASE)
+
+
+def is_visa_resource(port: str) -> bool:
+    """Whether ``port`` is a VISA resource string rather than a pyserial path or URL."""
+    return bool(_VISA_RESOURCE.match(port.strip()))
+
+
+def open_transport(url: str, settings: SerialSettings = SerialSettings(), **kw) -> LineTransport:
+    """The link for a port string: a VISA resource through PyVISA, anything else through
+    pyserial. Same arguments as ``Transport``."""
+    if is_visa_resource(url):
+        from labflux.drivers.visa import VisaTransport
+
+        return VisaTransport(url, settings, **kw)
+    return Transport(url, settings, **kw)

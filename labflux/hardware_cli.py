@@ -26,6 +26,8 @@ def register(sub) -> None:
                    help="run the emulated world X times faster than the wall clock (default 1)")
     p.add_argument("--seed", type=int, default=0, help="seed of the emulators' noise")
     p.add_argument("--sim-rig", metavar="SIMRIG.toml", help="simulated rig parameters (as for the sim backend)")
+    p.add_argument("--visa", action="store_true",
+                   help="write the rig file's ports as VISA resource strings (needs labflux[visa])")
     p.set_defaults(func=emulate_command)
 
     ip = sub.add_parser("instrument", help="talk to one instrument: read/tare the balance, switch the shaker off, probe")
@@ -54,7 +56,7 @@ def register(sub) -> None:
 
 
 def _serial_args(p: argparse.ArgumentParser, timeout: float = 1.0) -> None:
-    p.add_argument("--port", required=True, metavar="URL", help="device path or URL (socket://HOST:PORT)")
+    p.add_argument("--port", required=True, metavar="URL", help="device path, URL (socket://HOST:PORT) or VISA resource (TCPIP0::HOST::5025::SOCKET, USB0::...::INSTR)")
     p.add_argument("--baudrate", type=int, default=9600)
     p.add_argument("--bytesize", type=int, choices=[7, 8], default=8)
     p.add_argument("--parity", choices=["N", "E", "O"], default="N")
@@ -67,14 +69,14 @@ def _serial_args(p: argparse.ArgumentParser, timeout: float = 1.0) -> None:
 
 def _open(args):
     from labflux.drivers.errors import DriverError
-    from labflux.drivers.transport import SerialSettings, Transport
+    from labflux.drivers.transport import SerialSettings, open_transport
 
     if not (math.isfinite(args.timeout_s) and 0 < args.timeout_s <= 60):
         raise UserError(f"--timeout-s must be in (0, 60] s (got {args.timeout_s:g})")
     settings = SerialSettings(args.baudrate, args.bytesize, args.parity, args.stopbits, args.xonxoff, args.rtscts,
                               args.line_end)
     try:
-        return Transport(args.port, settings, timeout_s=args.timeout_s)
+        return open_transport(args.port, settings, timeout_s=args.timeout_s)
     except DriverError as exc:
         raise UserError(f"{args.port}: {_first_line(exc).replace(args.port + ': ', '')}") from None
 
@@ -264,8 +266,8 @@ def emulate_command(args) -> int:
     previous = {sig: signal.signal(sig, lambda *a: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     emu = EmulatedRig(sim_config, time_scale=args.time_scale, seed=args.seed)
     try:
-        emu.write_rig(out)
-        u = emu.urls
+        emu.write_rig(out, visa=args.visa)
+        u = emu.visa_resources if args.visa else emu.urls
         print(f"Emulated instruments on one simulated world (time × {args.time_scale:g}):", flush=True)
         print(f"  balance    MT-SICS on pty    {u['balance']}")
         print(f"  generator  SCPI on socket    {u['generator']}")

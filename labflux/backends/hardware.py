@@ -29,16 +29,16 @@ def build_hardware_rig(config: HardwareRigConfig | str | Path) -> Rig:
     from labflux.drivers.errors import DriverError
     from labflux.drivers.generator import ScpiGenerator
     from labflux.drivers.mtsics import MtSicsBalance
-    from labflux.drivers.transport import Transport
+    from labflux.drivers.transport import LineTransport, open_transport
     from labflux.control import GammaLoop
 
     clock = MonotonicClock(config.clock.time_scale)
     log = open(config.traffic_log, "a", encoding="utf-8") if config.traffic_log else None
     opened: list = []
 
-    def open_link(section: str, c: SerialFields) -> Transport:
+    def open_link(section: str, c: SerialFields) -> LineTransport:
         try:
-            t = Transport(c.port, c.settings(), timeout_s=c.timeout_s, traffic_log=log, name=f"{section} {c.port}")
+            t = open_transport(c.port, c.settings(), timeout_s=c.timeout_s, traffic_log=log, name=f"{section} {c.port}")
         except DriverError as exc:
             raise UserError(f"[{section}] port = {c.port!r}: {exc}") from None
         opened.append(t)

@@ -4,7 +4,7 @@ is opened.
 A rig file (TOML, lab units, every key but the ports optional)::
 
     [balance]                       # Mettler Toledo MT-SICS
-    port = "/dev/ttyUSB0"           # or socket://HOST:PORT through a serial server
+    port = "/dev/ttyUSB0"           # or socket://HOST:PORT, or a VISA resource: ASRL/dev/ttyUSB0::INSTR
     baudrate = 9600
     xonxoff = true
     rate_hz = 10                    # the balance's configured output rate
@@ -12,7 +12,7 @@ A rig file (TOML, lab units, every key but the ports optional)::
     readability_g = 0.01
 
     [generator]                     # Keysight 33500B/33220A driving the amplifier
-    port = "socket://192.168.1.20:5025"
+    port = "socket://192.168.1.20:5025"   # or "TCPIP0::192.168.1.20::5025::SOCKET", "USB0::0x0957::...::INSTR"
     channel = 1                     # 33500B: SOUR1/OUTP1; 0 for a 33220A
     max_vpp = 5.0                   # amplifier input limit
     nominal_gain_gamma_per_vpp = 2.0  # sets the loop-check level only
@@ -56,7 +56,7 @@ class _Model(BaseModel):
 
 
 class SerialFields(_Model):
-    port: str = Field(min_length=1, description="device path or URL (socket://HOST:PORT)")
+    port: str = Field(min_length=1, description="device path, URL (socket://HOST:PORT) or VISA resource string")
     baudrate: int = Field(9600, ge=50, le=921600)
     bytesize: Literal[7, 8] = 8
     parity: Literal["N", "E", "O"] = "N"

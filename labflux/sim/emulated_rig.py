@@ -91,9 +91,15 @@ class EmulatedRig:
         b, g, d, o = self.servers
         return {"balance": b.url, "generator": g.url, "digitizer": d.url, "operator": o.url}
 
-    def rig_toml(self) -> str:
+    @property
+    def visa_resources(self) -> dict:
+        """The same ports as VISA resource strings (``ASRL/dev/pts/N::INSTR``,
+        ``TCPIP0::127.0.0.1::PORT::SOCKET``)."""
+        return {role: visa_resource(url) for role, url in self.urls.items()}
+
+    def rig_toml(self, visa: bool = False) -> str:
         cfg = self.sim_config
-        u = self.urls
+        u = self.visa_resources if visa else self.urls
         env = cfg.envelope
         vessel = cfg.vessel
         lines = [
@@ -132,9 +138,9 @@ class EmulatedRig:
         lines += ["[operator]", "mode = \"emulator\"", f"port = \"{u['operator']}\"", ""]
         return "\n".join(lines)
 
-    def write_rig(self, path: str | Path) -> Path:
+    def write_rig(self, path: str | Path, visa: bool = False) -> Path:
         path = Path(path)
-        path.write_text(self.rig_toml(), encoding="utf-8")
+        path.write_text(self.rig_toml(visa=visa), encoding="utf-8")
         return path
 
     def close(self) -> None:
@@ -146,3 +152,11 @@ class EmulatedRig:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def visa_resource(url: str) -> str:
+    """A pyserial port of the emulators written as a VISA resource string."""
+    if url.startswith("socket://"):
+        host, port = url[len("socket://"):].rsplit(":", 1)
+        return f"TCPIP0::{host}::{port}::SOCKET"
+    return f"ASRL{url}::INSTR"

@@ -1,0 +1,134 @@
+"""VISA resource strings as ports: PyVISA with pyvisa-py against the emulators, on loopback
+(``TCPIP0::127.0.0.1::PORT::SOCKET``) and on the pty (``ASRL/dev/pts/N::INSTR``)."""
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from labflux.cli import main
+from labflux.drivers.emulators.base import PtyServer, TcpServer
+from labflux.drivers.emulators.digitizer import DigitizerEmulator
+from labflux.drivers.emulators.generator import GeneratorEmulator
+from labflux.drivers.emulators.mtsics import MtSicsEmulator
+from labflux.drivers.errors import LinkDropped, LinkGarbage, LinkTimeout
+from labflux.drivers.mtsics import MtSicsBalance
+from labflux.drivers.transport import Transport, is_visa_resource, open_transport
+from labflux.sim.emulated_rig import EmulatedRig, visa_resource
+
+pytestmark = pytest.mark.timeout(30)
+ROOT = Path(__file__).resolve().parents[1]
+QUICKSTART = str(ROOT / "protocols" / "quickstart.toml")
+
+needs_pyvisa = pytest.mark.skipif(
+    not all(__import__("importlib").util.find_spec(m) for m in ("pyvisa", "pyvisa_py")),
+    reason="pyvisa and pyvisa-py not installed (pip install 'labflux[visa]')")
+
+
+@pytest.mark.parametrize("port,visa", [
+    ("TCPIP0::192.168.1.20::5025::SOCKET", True), ("TCPIP0::192.168.1.20::INSTR", True),
+    ("TCPIP0::k-33522b::hislip0::INSTR", True), ("USB0::0x0957::0x2C07::MY52800000::INSTR", True),
+    ("ASRL/dev/ttyUSB0::INSTR", True), ("ASRL3::INSTR", True), ("GPIB0::10::INSTR", True),
+    ("/dev/ttyUSB0", False), ("socket://127.0.0.1:5025", False), ("COM3", False), ("loop://", False),
+])
+def test_resource_strings_are_recognised_by_their_form(port, visa):
+    assert is_visa_resource(port) is visa
+    assert (visa_resource("socket://127.0.0.1:5025") == "TCPIP0::127.0.0.1::5025::SOCKET"
+            and visa_resource("/dev/pts/7") == "ASRL/dev/pts/7::INSTR")
+
+
+def test_a_visa_string_without_pyvisa_says_what_to_install(capsys, monkeypatch):
+    from labflux.drivers import visa
+
+    monkeypatch.setitem(sys.modules, "pyvisa", None)  # import pyvisa now fails
+    monkeypatch.setattr(visa, "_managers", {})
+    rc = main(["instrument", "probe", "--port", "TCPIP0::127.0.0.1::9::SOCKET"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "pip install 'labflux[visa]'" in err[0]
+
+
+@pytest.fixture
+def generator():
+    emu = GeneratorEmulator(model="33522B")
+    with TcpServer(emu).start() as server:
+        yield emu, f"TCPIP0::127.0.0.1::{server.port}::SOCKET"
+
+
+@pytest.fixture
+def balance():
+    emu = MtSicsEmulator(mass_source=lambda: 0.01234, seed=2)
+    with PtyServer(emu).start() as server:
+        yield emu, f"ASRL{server.url}::INSTR"
+
+
+@needs_pyvisa
+def test_probe_identifies_the_generator_and_the_digitizer_through_pyvisa(capsys, generator):
+    rc = main(["instrument", "probe", "--port", generator[1]])
+    out = capsys.readouterr().out
+    assert rc == 0 and "SCPI instrument" in out and "33522B" in out
+    dig = DigitizerEmulator(source=lambda t0, n, rate: [[0.0] * n, [0.0] * n])
+    with TcpServer(dig).start() as server:
+        rc = main(["instrument", "probe", "--port", f"TCPIP0::127.0.0.1::{server.port}::SOCKET"])
+    out = capsys.readouterr().out
+    assert rc == 0 and dig.idn.split(",")[1] in out
+
+
+@needs_pyvisa
+def test_balance_read_over_asrl_on_the_pty(capsys, balance):
+    rc = main(["instrument", "balance", "read", "--port", balance[1]])
+    out = capsys.readouterr().out
+    assert rc == 0 and out.startswith("262.34 g stable")
+
+
+@needs_pyvisa
+def test_visa_link_has_the_same_typed_errors_and_traffic_log(tmp_path, generator):
+    emu, url = generator
+    log = open(tmp_path / "traffic.log", "w")
+    link = open_transport(url, timeout_s=0.3, traffic_log=log, name="gen")
+    try:
+        assert type(link).__name__ == "VisaTransport" and isinstance(link.query("*IDN?"), str)
+        emu.faults.silent = True
+        with pytest.raises(LinkTimeout, match="no reply within 0.3 s"):
+            link.query("*IDN?")
+        emu.faults.silent = False
+        emu.faults.garble_lines = 1
+        with pytest.raises(LinkGarbage):
+            link.query("*IDN?")
+    finally:
+        link.close()
+        log.close()
+    text = (tmp_path / "traffic.log").read_text()
+    assert "gen >> b'*IDN?\\r\\n'" in text and "gen << b'Agilent" in text and "gen close" in text
+    # pyvisa-py reports a refused connection at the first write, not at open
+    with pytest.raises(LinkDropped, match="refused"):
+        with open_transport("TCPIP0::127.0.0.1::9::SOCKET", timeout_s=0.3) as dead:
+            dead.query("*IDN?")
+
+
+@needs_pyvisa
+def test_the_same_driver_reads_the_same_balance_over_either_link(balance):
+    emu, resource = balance
+    pty = resource[len("ASRL"):-len("::INSTR")]
+    for link in (open_transport(resource, timeout_s=0.5), Transport(pty, timeout_s=0.5)):
+        with link:
+            bal = MtSicsBalance(link)
+            assert bal.identify().serial_number == emu.serial_number
+            assert bal.read().mass_kg == pytest.approx(0.01234 + emu.container_kg, abs=3e-5)
+
+
+@needs_pyvisa
+@pytest.mark.timeout(90)
+def test_hardware_rehearsal_with_every_port_a_visa_resource(tmp_path):
+    with EmulatedRig(time_scale=50.0, seed=4) as emulated:
+        rig_file = emulated.write_rig(tmp_path / "rig.toml", visa=True)
+        text = rig_file.read_text()
+        assert "socket://" not in text and text.count("::SOCKET") == 3 and "::INSTR" in text
+        rc = main(["run", QUICKSTART, "--backend", "hardware", "--rig", str(rig_file), "--out", str(tmp_path / "hw"),
+                   "--acquisition-s", "4", "--repeats", "1", "--quiet"])
+        assert rc == 0
+        run = next((tmp_path / "hw").iterdir())
+        manifest = json.loads((run / "manifest.json").read_text())
+        assert manifest["status"] == "complete"
+        assert manifest["rig"]["config"]["generator"]["port"].startswith("TCPIP0::")
+        assert not emulated.generator.state.output
