@@ -73,6 +73,29 @@ class MtSicsUnderload(MtSicsError, BalanceUnderload):
     """``S -``: below the zero range (collector removed?)."""
 
 
+# --- Sartorius SBI -------------------------------------------------------------------------
+
+
+class SbiError(DriverError):
+    """Base of errors a Sartorius SBI balance reports."""
+
+
+class SbiBalanceError(SbiError):
+    """``Err ###``: the balance reports an error code."""
+
+
+class SbiBusy(SbiError):
+    """``C``: calibration or adjustment under way."""
+
+
+class SbiOverload(SbiError, BalanceOverload):
+    """``High``/``H``: above the balance's capacity."""
+
+
+class SbiUnderload(SbiError, BalanceUnderload):
+    """``Low``/``L``: below the zero range (collector removed?)."""
+
+
 # --- SCPI ----------------------------------------------------------------------------------
 
 

@@ -9,13 +9,9 @@ line is stamped on arrival with the rig's clock.
 from __future__ import annotations
 
 import math
-import queue
-import threading
 import time
 from dataclasses import dataclass
 from typing import Iterator
-
-import numpy as np
 
 from labflux.drivers.errors import (
     BalanceBusy,
@@ -31,7 +27,8 @@ from labflux.drivers.errors import (
     ProtocolError,
     WrongInstrument,
 )
-from labflux.drivers.transport import Transport
+from labflux.drivers.balance_stream import mass_blocks, stamped_lines
+from labflux.drivers.transport import LineTransport
 from labflux.hal import MassBlock, MassReading
 
 #: Units a balance may report, in kg.
@@ -201,7 +198,7 @@ class MtSicsBalance:
 
     def __init__(
         self,
-        transport: Transport,
+        transport: LineTransport,
         clock=None,
         rate_hz: float = 10.0,
         capacity_kg: float | None = None,
@@ -296,44 +293,18 @@ class MtSicsBalance:
     # -- streaming -----------------------------------------------------------------------------
 
     def lines(self, duration_s: float) -> Iterator[tuple[float, WeightReply]]:
-        """``SIR`` for ``duration_s`` of rig time: (arrival time, reply) per line.
-
-        A reader thread stamps each line the moment it arrives, so the stamps stay right
-        while the consumer is busy between lines (the runner reads the accelerometers
-        between chunks). The stream is cancelled at the end or on any error. ``S D`` lines
-        are normal while grains land.
+        """``SIR`` for ``duration_s`` of rig time: (arrival time, reply) per line, stamped on
+        arrival (``balance_stream.stamped_lines``). The stream is cancelled at the end or on
+        any error. ``S D`` lines are normal while grains land.
         """
         with self.transport.exchange():
             self.transport.write_line("SIR")
-            arrivals: queue.Queue = queue.Queue()
-            stop = threading.Event()
-
-            def reader():
-                try:
-                    while not stop.is_set():
-                        line = self.transport.read_line_unlocked(self.stream_gap_s)
-                        arrivals.put((self._now(), line, None))
-                except Exception as exc:  # noqa: BLE001 - handed to the consumer
-                    arrivals.put((self._now(), None, exc))
-
-            thread = threading.Thread(target=reader, name="mtsics-sir", daemon=True)
-            thread.start()
-            t_end = self._now() + duration_s
             ok = False
             try:
-                while True:
-                    t, line, exc = arrivals.get()
-                    if exc is not None:
-                        if isinstance(exc, LinkTimeout):
-                            raise LinkTimeout(f"{self.transport.name}: balance stopped streaming ({exc})") from exc
-                        raise exc
-                    yield t, parse_weight(line)
-                    if t >= t_end:
-                        break
+                yield from stamped_lines(self.transport, self._now, self.stream_gap_s, duration_s, parse_weight,
+                                         name="mtsics-sir")
                 ok = True
             finally:
-                stop.set()
-                thread.join(self.stream_gap_s + 1.0)
                 self._cancel_stream(quiet=not ok)
 
     def _cancel_stream(self, quiet: bool) -> None:
@@ -356,19 +327,4 @@ class MtSicsBalance:
                 raise
 
     def stream(self, duration_s: float, chunk_s: float = 1.0) -> Iterator[MassBlock]:
-        t_buf: list[float] = []
-        m_buf: list[float] = []
-        s_buf: list[bool] = []
-        chunk_start = None
-        for t, reply in self.lines(duration_s):
-            if chunk_start is None:
-                chunk_start = t
-            t_buf.append(t)
-            m_buf.append(reply.mass_kg)
-            s_buf.append(reply.stable)
-            if t - chunk_start >= chunk_s:
-                yield MassBlock(np.array(t_buf), np.array(m_buf), np.array(s_buf, dtype=bool))
-                t_buf, m_buf, s_buf = [], [], []
-                chunk_start = None
-        if t_buf:
-            yield MassBlock(np.array(t_buf), np.array(m_buf), np.array(s_buf, dtype=bool))
+        return mass_blocks(self.lines(duration_s), chunk_s)

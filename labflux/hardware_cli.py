@@ -26,19 +26,23 @@ def register(sub) -> None:
                    help="run the emulated world X times faster than the wall clock (default 1)")
     p.add_argument("--seed", type=int, default=0, help="seed of the emulators' noise")
     p.add_argument("--sim-rig", metavar="SIMRIG.toml", help="simulated rig parameters (as for the sim backend)")
+    p.add_argument("--balance", choices=["mtsics", "sbi"], default="mtsics",
+                   help="the balance's protocol: Mettler MT-SICS (default) or Sartorius SBI")
     p.add_argument("--visa", action="store_true",
                    help="write the rig file's ports as VISA resource strings (needs labflux[visa])")
     p.set_defaults(func=emulate_command)
 
     ip = sub.add_parser("instrument", help="talk to one instrument: read/tare the balance, switch the shaker off, probe")
     isub = ip.add_subparsers(dest="instrument", metavar="INSTRUMENT")
-    bal = isub.add_parser("balance", help="MT-SICS balance")
+    bal = isub.add_parser("balance", help="the balance (Mettler MT-SICS or Sartorius SBI)")
     bsub = bal.add_subparsers(dest="action", metavar="ACTION")
     br = bsub.add_parser("read", help="print the mass now and whether it is stable")
     _serial_args(br)
+    _driver_arg(br)
     br.set_defaults(func=balance_read_command)
     bt = bsub.add_parser("tare", help="tare (on the next stable weight; --now: at once)")
     _serial_args(bt)
+    _driver_arg(bt)
     bt.add_argument("--now", action="store_true", help="tare immediately (TI), not waiting for stability")
     bt.set_defaults(func=balance_tare_command)
     bal.set_defaults(func=lambda a: bal.print_help() or 2)
@@ -53,6 +57,11 @@ def register(sub) -> None:
     _serial_args(pr, timeout=0.5)
     pr.set_defaults(func=probe_command)
     ip.set_defaults(func=lambda a: ip.print_help() or 2)
+
+
+def _driver_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--driver", choices=["mtsics", "sbi"], default="mtsics",
+                   help="the balance's protocol: Mettler MT-SICS (default) or Sartorius SBI")
 
 
 def _serial_args(p: argparse.ArgumentParser, timeout: float = 1.0) -> None:
@@ -85,41 +94,52 @@ def _first_line(exc) -> str:
     return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
 
 
-def _as_user_error(port: str, exc) -> UserError:
+_BALANCE_NAMES = {"mtsics": "an MT-SICS balance", "sbi": "an SBI balance"}
+
+
+def _as_user_error(port: str, exc, driver: str = "mtsics") -> UserError:
     from labflux.drivers import errors as E
 
     msg = _first_line(exc).replace(f"{port}: ", "")
-
+    what = _BALANCE_NAMES[driver]
     if isinstance(exc, E.MtSicsOverload):
         return UserError(f"{port}: balance overloaded (S +): take load off the pan")
     if isinstance(exc, E.MtSicsUnderload):
         return UserError(f"{port}: balance underloaded (S -): is the collector on the pan?")
+    if isinstance(exc, E.SbiOverload):
+        return UserError(f"{port}: balance overloaded (High): take load off the pan")
+    if isinstance(exc, E.SbiUnderload):
+        return UserError(f"{port}: balance underloaded (Low): is the collector on the pan?")
     if isinstance(exc, E.BalanceBusy):
         return UserError(f"{port}: balance busy or not stable in time (S I); try again, or read without waiting")
+    if isinstance(exc, E.SbiError):
+        return UserError(f"{port}: {msg}")
     if isinstance(exc, E.LinkTimeout):
         return UserError(f"{port}: no answer from a balance (check the cable, power and the serial settings): {msg}")
+    if isinstance(exc, E.LinkGarbage) and not isinstance(exc, E.ProtocolError):
+        return UserError(f"{port}: garbled reply (check the baud rate, parity and line settings): {msg}")
     if isinstance(exc, (E.WrongInstrument, E.ProtocolError, E.MtSicsSyntaxError)):
-        return UserError(f"{port}: not an MT-SICS balance: {msg}")
+        return UserError(f"{port}: not {what}: {msg}")
     return UserError(f"{port}: {msg}")
 
 
 def _balance(args):
+    from labflux.backends.hardware import open_balance
     from labflux.drivers.errors import DriverError, LinkTimeout
-    from labflux.drivers.mtsics import MtSicsBalance
 
     transport = _open(args)
-    bal = MtSicsBalance(transport, stable_timeout_s=max(args.timeout_s, 5.0))
+    bal = open_balance(args.driver, transport, stable_timeout_s=max(args.timeout_s, 5.0))
     try:
         bal.identify()
     except LinkTimeout as exc:
         other = _scpi_identity(transport)
         transport.close()
         if other:
-            raise UserError(f"{args.port}: not an MT-SICS balance: it answers *IDN? as {other}") from None
-        raise _as_user_error(args.port, exc) from None
+            raise UserError(f"{args.port}: not {_BALANCE_NAMES[args.driver]}: it answers *IDN? as {other}") from None
+        raise _as_user_error(args.port, exc, args.driver) from None
     except DriverError as exc:
         transport.close()
-        raise _as_user_error(args.port, exc) from None
+        raise _as_user_error(args.port, exc, args.driver) from None
     return transport, bal
 
 
@@ -144,7 +164,7 @@ def balance_read_command(args) -> int:
     try:
         _, w = bal.weigh_now()
     except DriverError as exc:
-        raise _as_user_error(args.port, exc) from None
+        raise _as_user_error(args.port, exc, args.driver) from None
     finally:
         transport.close()
     ident = bal.identity
@@ -166,14 +186,19 @@ def balance_tare_command(args) -> int:
 
     transport, bal = _balance(args)
     try:
-        if args.now:
+        if args.driver == "sbi":  # ESC T has no reply: the reading after it says whether it took
+            bal.tare()
+            _, w = bal.weigh_now()
+            print(f"tare sent (ESC T; SBI does not acknowledge); the balance now reads {w.mass_kg * 1e3:.2f} g"
+                  f"{'' if w.stable else ' (not stable)'}")
+        elif args.now:
             bal.tare()
             print("tared (immediately)")
         else:
             tare = bal.tare_stable()
             print(f"tared on a stable weight: tare {tare * 1e3:.2f} g")
     except DriverError as exc:
-        raise _as_user_error(args.port, exc) from None
+        raise _as_user_error(args.port, exc, args.driver) from None
     finally:
         transport.close()
     return 0
@@ -209,9 +234,11 @@ def shaker_off_command(args) -> int:
 
 
 def probe_command(args) -> int:
-    """MT-SICS first (I2/I4), then SCPI (*IDN?). Harmless to either kind of instrument."""
+    """MT-SICS first (I2/I4), then SBI (ESC x1_/x2_), then SCPI (*IDN?). Harmless to each
+    kind of instrument: an SBI balance ignores I2, a SCPI instrument queues an error for both."""
     from labflux.drivers import errors as E
     from labflux.drivers.mtsics import parse_quoted
+    from labflux.drivers.sbi import SbiBalance
     from labflux.drivers.scpi import parse_idn
 
     transport = _open(args)
@@ -227,12 +254,22 @@ def probe_command(args) -> int:
             transport.discard_input()
         if found is None:
             try:
+                ident = SbiBalance(transport).identify()
+                found = f"SBI balance: {ident.model} (serial {ident.serial_number}, software {ident.software})"
+            except E.LinkDropped:
+                raise
+            except E.DriverError:
+                transport.discard_input()
+        if found is None:
+            try:
                 ident = parse_idn(transport.query("*IDN?"))
-                transport.query("SYST:ERR?")  # clear the error our I2 left in its queue
+                for _ in range(5):  # clear the errors our I2 and ESC x1_ left in its queue
+                    if transport.query("SYST:ERR?").strip().split(",")[0].lstrip("+") in ("0", ""):
+                        break
                 transport.discard_input()
                 found = f"SCPI instrument: {ident.manufacturer} {ident.model} (serial {ident.serial_number}, firmware {ident.firmware})"
             except E.LinkTimeout:
-                raise UserError(f"{args.port}: nothing answers (no reply to MT-SICS I2 or SCPI *IDN? within "
+                raise UserError(f"{args.port}: nothing answers (no reply to MT-SICS I2, SBI ESC x1_ or SCPI *IDN? within "
                                 f"{args.timeout_s:g} s)") from None
             except E.DriverError as exc:
                 raise UserError(f"{args.port}: something answers, but neither MT-SICS nor SCPI: {_first_line(exc)}") from None
@@ -264,12 +301,12 @@ def emulate_command(args) -> int:
     stop = threading.Event()
     # Ctrl-C and SIGTERM both stop serving (SIGINT explicitly: a background job ignores it)
     previous = {sig: signal.signal(sig, lambda *a: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
-    emu = EmulatedRig(sim_config, time_scale=args.time_scale, seed=args.seed)
+    emu = EmulatedRig(sim_config, time_scale=args.time_scale, seed=args.seed, balance=args.balance)
     try:
         emu.write_rig(out, visa=args.visa)
         u = emu.visa_resources if args.visa else emu.urls
         print(f"Emulated instruments on one simulated world (time × {args.time_scale:g}):", flush=True)
-        print(f"  balance    MT-SICS on pty    {u['balance']}")
+        print(f"  balance    {'MT-SICS' if args.balance == 'mtsics' else 'SBI    '} on pty    {u['balance']}")
         print(f"  generator  SCPI on socket    {u['generator']}")
         print(f"  digitizer  SCPI on socket    {u['digitizer']}")
         print(f"  operator   steps on socket   {u['operator']}")

@@ -10,6 +10,7 @@ from labflux.drivers.emulators.base import Device, Faults, TcpServer
 from labflux.drivers.errors import DriverError
 from labflux.drivers.generator import ScpiGenerator
 from labflux.drivers.mtsics import MtSicsBalance
+from labflux.drivers.sbi import SbiBalance
 from labflux.drivers.transport import Transport
 
 pytestmark = pytest.mark.timeout(60)
@@ -38,7 +39,8 @@ def parrot():
 REPLIES = st.one_of(
     st.binary(max_size=48),
     st.sampled_from([b"S S     100.00 g\r\n", b'I2 A "WXS 220.0 g"\r\n', b"+0,\"No error\"\r\n", b"#14abcd\n",
-                     b"+1,+0,+2,+1,+1.0E-04,+0.0E+00,+0,+1.0E-03,+0.0E+00,+0\n"]).flatmap(
+                     b"+1,+0,+2,+1,+1.0E-04,+0.0E+00,+0,+1.0E-03,+0.0E+00,+0\n",
+                     b"+   123.56 g  \r\n", b"N     -    12.30    \r\n", b"Stat     Err 003    \r\n"]).flatmap(
         lambda s: st.integers(0, len(s)).map(lambda k: s[:k])),
     st.text(max_size=30).map(lambda s: s.encode("utf-8", "replace") + b"\r\n"),
 )
@@ -68,3 +70,8 @@ def test_fuzz_balance_generator_digitizer_on_the_wire(parrot, reply):
     dig = ScpiDigitizer(t)
     dig.sample_rate_hz, dig.points = 1000.0, 2
     _only_driver_errors(dig.acquire)
+    for autoprint in (True, False):
+        sbi = SbiBalance(t, rate_hz=20.0, autoprint=autoprint)
+        _only_driver_errors(sbi.identify)
+        _only_driver_errors(sbi.read)
+        _only_driver_errors(lambda: list(sbi.lines(0.05)))

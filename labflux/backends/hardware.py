@@ -28,7 +28,6 @@ def build_hardware_rig(config: HardwareRigConfig | str | Path) -> Rig:
     from labflux.drivers.digitizer import DigitizerAccelerometers, ScpiDigitizer, SensorCalibration
     from labflux.drivers.errors import DriverError
     from labflux.drivers.generator import ScpiGenerator
-    from labflux.drivers.mtsics import MtSicsBalance
     from labflux.drivers.transport import LineTransport, open_transport
     from labflux.control import GammaLoop
 
@@ -46,9 +45,9 @@ def build_hardware_rig(config: HardwareRigConfig | str | Path) -> Rig:
 
     try:
         b = config.balance
-        balance = MtSicsBalance(open_link("balance", b), clock=clock, rate_hz=b.rate_hz,
-                                capacity_kg=b.capacity_g * 1e-3, readability_kg=b.readability_g * 1e-3,
-                                stable_timeout_s=b.stable_timeout_s)
+        balance = open_balance(b.driver, open_link("balance", b), clock=clock, rate_hz=b.rate_hz,
+                               capacity_kg=b.capacity_g * 1e-3, readability_kg=b.readability_g * 1e-3,
+                               stable_timeout_s=b.stable_timeout_s, autoprint=b.autoprint)
         g = config.generator
         generator = ScpiGenerator(open_link("generator", g), channel=g.channel or None, min_vpp=g.min_vpp,
                                   max_vpp=g.max_vpp)
@@ -102,6 +101,20 @@ def build_hardware_rig(config: HardwareRigConfig | str | Path) -> Rig:
         description=description,
         closers=[close_all],
     )
+
+
+def open_balance(driver: str, transport, clock=None, rate_hz: float = 10.0, capacity_kg: float | None = None,
+                 readability_kg: float = 1e-5, stable_timeout_s: float = 5.0, autoprint: bool = True):
+    """The balance driver the rig file names (``[balance] driver``) on an open link."""
+    if driver == "sbi":
+        from labflux.drivers.sbi import SbiBalance
+
+        return SbiBalance(transport, clock=clock, rate_hz=rate_hz, capacity_kg=capacity_kg,
+                          readability_kg=readability_kg, autoprint=autoprint)
+    from labflux.drivers.mtsics import MtSicsBalance
+
+    return MtSicsBalance(transport, clock=clock, rate_hz=rate_hz, capacity_kg=capacity_kg,
+                         readability_kg=readability_kg, stable_timeout_s=stable_timeout_s)
 
 
 class HardwareBackend:

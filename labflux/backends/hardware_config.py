@@ -3,13 +3,15 @@ is opened.
 
 A rig file (TOML, lab units, every key but the ports optional)::
 
-    [balance]                       # Mettler Toledo MT-SICS
+    [balance]                       # Mettler Toledo MT-SICS (driver = "sbi": Sartorius SBI)
+    driver = "mtsics"
     port = "/dev/ttyUSB0"           # or socket://HOST:PORT, or a VISA resource: ASRL/dev/ttyUSB0::INSTR
     baudrate = 9600
     xonxoff = true
     rate_hz = 10                    # the balance's configured output rate
     capacity_g = 6200
     readability_g = 0.01
+    # autoprint = true              # SBI: print menu on autoprint at rate_hz; false: ESC P polled
 
     [generator]                     # Keysight 33500B/33220A driving the amplifier
     port = "socket://192.168.1.20:5025"   # or "TCPIP0::192.168.1.20::5025::SOCKET", "USB0::0x0957::...::INSTR"
@@ -74,8 +76,9 @@ class SerialFields(_Model):
 
 
 class HardwareBalance(BalanceSpec, SerialFields):
-    driver: Literal["mtsics"] = "mtsics"
-    stable_timeout_s: float = Field(5.0, gt=0, le=120)
+    driver: Literal["mtsics", "sbi"] = Field("mtsics", description="Mettler MT-SICS or Sartorius SBI")
+    stable_timeout_s: float = Field(5.0, gt=0, le=120, description="MT-SICS: wait for a stable weight")
+    autoprint: bool = Field(True, description="SBI: the print menu is set to autoprint (ESC P starts/stops it)")
 
 
 class GeneratorConfig(SerialFields):

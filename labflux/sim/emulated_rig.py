@@ -20,6 +20,7 @@ from labflux.drivers.emulators.digitizer import DigitizerEmulator
 from labflux.drivers.emulators.generator import GeneratorEmulator
 from labflux.drivers.emulators.mtsics import MtSicsEmulator
 from labflux.drivers.emulators.operator import OperatorService
+from labflux.drivers.emulators.sbi import SbiEmulator
 from labflux.hal import OperatorStep
 from labflux.sim.config import SimRigConfig
 from labflux.sim.plant import ShakerPlant
@@ -27,9 +28,13 @@ from labflux.sim.rig import make_flux_model
 from labflux.sim.world import SimWorld
 
 
+#: The balance protocols ``labflux emulate --balance`` serves (the rig file's ``[balance] driver``).
+BALANCE_EMULATORS = {"mtsics": MtSicsEmulator, "sbi": SbiEmulator}
+
+
 class EmulatedRig:
     def __init__(self, sim_config=None, time_scale: float = 1.0, seed: int = 0,
-                 sensitivities_mv_per_g=(100.0, 100.0)):
+                 sensitivities_mv_per_g=(100.0, 100.0), balance: str = "mtsics"):
         self.sim_config = sim_config or SimRigConfig()
         self.time_scale = time_scale
         self.seed = seed
@@ -42,7 +47,10 @@ class EmulatedRig:
         cfg = self.sim_config
         self.sensitivities = sensitivities_mv_per_g
 
-        self.balance = MtSicsEmulator(
+        if balance not in BALANCE_EMULATORS:
+            raise ValueError(f"balance must be one of {sorted(BALANCE_EMULATORS)}, not {balance!r}")
+        self.balance_driver = balance
+        self.balance = BALANCE_EMULATORS[balance](
             mass_source=self._pan_mass, clock=self.clock, rate_hz=cfg.balance.rate_hz,
             capacity_kg=cfg.balance.capacity_g * 1e-3, noise_kg=cfg.sim_balance.noise_g * 1e-3,
             readability_kg=cfg.balance.readability_g * 1e-3, container_kg=cfg.balance.collector_mass_g * 1e-3,
@@ -109,6 +117,7 @@ class EmulatedRig:
             f"time_scale = {self.time_scale!r}  # the emulated world runs this much faster than the wall clock",
             "",
             "[balance]",
+            f"driver = \"{self.balance_driver}\"",
             f"port = \"{u['balance']}\"",
             "baudrate = 9600",
             "xonxoff = true",

@@ -1,0 +1,138 @@
+"""The pan of an emulated balance, whatever protocol it speaks: mass, zero, tare, stability,
+over- and underload, and the time it answers in.
+
+The mass on the pan comes from ``mass_source()`` (kg; the SimWorld's collector mass when
+coupled) plus the collector's own ``container_kg``; time from ``clock`` (world seconds).
+Stability: a reading counts as stable when the mass moved by less than ``stable_band_kg``
+since the previous reading. ``overload``/``underload``/``busy`` flags force those states.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Callable
+
+import numpy as np
+
+from labflux.drivers.emulators.base import Device, Faults
+
+
+class ScaleEmulator(Device):
+    def __init__(
+        self,
+        mass_source: Callable[[], float] = lambda: 0.0,
+        clock=None,
+        rate_hz: float = 10.0,
+        capacity_kg: float = 2.2,
+        noise_kg: float = 2e-6,
+        readability_kg: float = 1e-5,
+        container_kg: float = 0.25,
+        model: str = "",
+        serial_number: str = "",
+        line_end: bytes = b"\r\n",
+        seed: int = 0,
+        stable_timeout_s: float = 1.0,
+        stable_band_kg: float = 5e-5,
+    ):
+        self.mass_source = mass_source
+        self.clock = clock
+        self.rate_hz = rate_hz
+        self.capacity_kg = capacity_kg
+        self.noise_kg = noise_kg
+        self.readability_kg = readability_kg
+        self.container_kg = container_kg
+        self.model = model
+        self.serial_number = serial_number
+        self.line_end = line_end
+        self.rng = np.random.default_rng(seed)
+        self.faults = Faults(seed)
+        self.stable_timeout_s = stable_timeout_s
+        self.stable_band_kg = stable_band_kg
+        self.zero_kg = 0.0
+        self.tare_kg = 0.0
+        self.overload = False
+        self.underload = False
+        self.busy = False
+        #: a weight-error code to report (MT-SICS ``S S Error 3t``, SBI ``Err 003``), or None
+        self.weight_error: str | None = None
+        #: the stream goes quiet after this many lines (a balance that stops streaming)
+        self.stream_stop_after: int | None = None
+        #: commands refused (MT-SICS answers ``EL``)
+        self.refuse: set[str] = set()
+        #: called on every tare (the emulated rig draws its next repeat)
+        self.on_tare: Callable[[], None] | None = None
+        self.commands: list[str] = []
+        self._streaming = False
+        self._stream_sent = 0
+        self._next_line_at = 0.0
+        self._last: tuple[float, float] | None = None
+        self._lock = threading.Lock()
+
+    # -- the scale -------------------------------------------------------------------------
+
+    def _world_now(self) -> float:
+        return self.clock.now() if self.clock is not None else time.monotonic()
+
+    def _real_per_world(self) -> float:
+        return 1.0 / getattr(self.clock, "time_scale", 1.0)
+
+    def gross_kg(self) -> float:
+        return float(self.mass_source()) + self.container_kg + float(self.rng.normal(0.0, self.noise_kg))
+
+    def _weigh(self, presample: bool = True) -> tuple[str, float | None]:
+        """('S'|'D'|'+'|'-'|'I', net kg). Without a recent reading to compare with, take one
+        more a line period later (``presample``) or call it dynamic (in a stream)."""
+        if self.busy:
+            return "I", None
+        gross = self.gross_kg()
+        if self.overload or gross > self.capacity_kg:
+            return "+", None
+        if self.underload or gross - self.zero_kg < -0.01 * self.capacity_kg:
+            return "-", None
+        t = self._world_now()
+        period = 1.0 / self.rate_hz
+        if (self._last is None or t - self._last[0] > 1.0) and not presample:
+            self._last = (t, gross)
+            net = gross - self.zero_kg - self.tare_kg
+            return "D", round(net / self.readability_kg) * self.readability_kg
+        if self._last is None or t - self._last[0] > 1.0:
+            self._last = (t, gross)
+            time.sleep(period * self._real_per_world())
+            t, gross = self._world_now(), self.gross_kg()
+        # movement over one line period, whatever the time since the last reading
+        moved = abs(gross - self._last[1]) * period / max(t - self._last[0], period)
+        stable = moved <= self.stable_band_kg
+        self._last = (t, gross)
+        net = gross - self.zero_kg - self.tare_kg
+        net = round(net / self.readability_kg) * self.readability_kg
+        return ("S" if stable else "D"), net
+
+    # -- streaming (MT-SICS SIR, SBI autoprint) ----------------------------------------------
+
+    def start_stream(self) -> None:
+        self._streaming = True
+        self._stream_sent = 0
+        self._next_line_at = time.monotonic()
+
+    def stream_line(self) -> bytes:  # pragma: no cover - interface
+        """One line of the stream in the protocol's bytes."""
+        raise NotImplementedError
+
+    def next_tick_s(self) -> float | None:
+        if not self._streaming:
+            return None
+        if self.stream_stop_after is not None and self._stream_sent >= self.stream_stop_after:
+            return None
+        return self._next_line_at - time.monotonic()
+
+    def tick(self) -> bytes:
+        self._stream_sent += 1
+        self._next_line_at += self._real_per_world() / self.rate_hz
+        now = time.monotonic()
+        if self._next_line_at < now - 1.0:  # fell far behind (paused): don't burst
+            self._next_line_at = now
+        return self.stream_line()
+
+    def on_disconnect(self) -> None:
+        self._streaming = False

@@ -1,0 +1,249 @@
+"""Sartorius SBI balance driver: ``ESC P`` print, ``ESC T`` tare, ``ESC x1_``/``x2_``/``x3_``
+identification, and streaming by the balance's autoprint, every line mapped to a reading or
+a typed error.
+
+Commands are ESC (0x1b) and a letter; the CR LF after them is optional (sent here). A reply is
+16 bytes (sign, space, 8 characters of value with its decimal point, space, 3 characters of
+unit, CR LF: ``+   123.56 g  ``) or 22 bytes (the same after a 6-character identifier such
+as ``N     `` net or ``Stat  ``). A blank unit marks an unstable reading; ``High``/``H`` and
+``Low``/``L`` overload and underload; ``Err ###`` an error; ``C`` a calibration under way.
+
+The line is checked by its length and characters, then parsed by fields (white space), never
+by column alone. The balance stamps nothing: each line is stamped with the rig clock on
+arrival, as MT-SICS ``SIR`` lines are.
+
+Streaming: with ``autoprint`` (the balance's print menu set to automatic print at its rate),
+``ESC P`` starts and stops the stream, as the print key does; without it, each reading is one
+``ESC P`` at ``rate_hz``.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import time
+from dataclasses import dataclass
+from typing import Iterator
+
+from labflux.drivers.balance_stream import mass_blocks, stamped_lines
+from labflux.drivers.errors import (
+    DriverError,
+    LinkGarbage,
+    LinkTimeout,
+    ProtocolError,
+    SbiBalanceError,
+    SbiBusy,
+    SbiOverload,
+    SbiUnderload,
+    WrongInstrument,
+)
+from labflux.drivers.mtsics import UNITS_KG, BalanceIdentity, WeightReply
+from labflux.drivers.transport import LineTransport
+from labflux.hal import MassBlock, MassReading
+
+ESC = "\x1b"
+PRINT, TARE = ESC + "P", ESC + "T"
+IDENTIFY = {"model": ESC + "x1_", "serial_number": ESC + "x2_", "software": ESC + "x3_"}
+
+#: Lengths of a reply without its CR LF: 14 (16-byte reply), 20 (22-byte, with identifier).
+BODY_LEN, ID_LEN = 14, 6
+_VALUE = re.compile(r"^(\d+\.?\d*|\.\d+)$")
+_ERROR = re.compile(r"^Err\s*(\d{1,4})$")
+
+
+class SbiParseError(ProtocolError, LinkGarbage):
+    """A line that is not an SBI reply of the expected shape."""
+
+
+def parse_reading(line: str, blank_unit: str = "g") -> WeightReply:
+    """A 16- or 22-byte SBI reply (without its CR LF) → ``WeightReply`` or the driver's error.
+    An unstable reading has no unit: it is taken to be ``blank_unit`` (the last one shown).
+
+    ``High``/``H`` → ``SbiOverload``, ``Low``/``L`` → ``SbiUnderload``, ``Err ###`` →
+    ``SbiBalanceError``, ``C`` → ``SbiBusy``; anything else that is not a reading →
+    ``SbiParseError``.
+    """
+    if not isinstance(line, str):
+        raise SbiParseError(f"not text: {line!r}")
+    if len(line) not in (BODY_LEN, ID_LEN + BODY_LEN):
+        raise SbiParseError(f"an SBI reply is {BODY_LEN} or {ID_LEN + BODY_LEN} characters before CR LF, "
+                            f"not {len(line)}: {line!r}")
+    if not all(0x20 <= ord(c) < 0x7F for c in line):
+        raise SbiParseError(f"non-printing characters in {line!r}")
+    ident = line[:-BODY_LEN].strip()
+    if ident and not ident.isalpha():
+        raise SbiParseError(f"identifier {line[:-BODY_LEN]!r} is not a word in {line!r}")
+    body = line[-BODY_LEN:]
+    sign, rest = body[0], body[1:]
+    if sign not in "+- ":
+        raise SbiParseError(f"sign {sign!r} is not '+', '-' or ' ' in {line!r}")
+    tokens = rest.split()
+    if not tokens:
+        raise SbiParseError(f"no value in {line!r}")
+    word = " ".join(tokens)
+    if word in ("High", "H") or tokens[0] in ("High", "H"):
+        raise SbiOverload("balance overload (High): above capacity")
+    if word in ("Low", "L") or tokens[0] in ("Low", "L"):
+        raise SbiUnderload("balance underload (Low): below the zero range; is the collector on the pan?")
+    err = _ERROR.match(word)
+    if err:
+        raise SbiBalanceError(f"balance reports Err {err.group(1)}")
+    if word == "C":
+        raise SbiBusy("balance busy (C: calibration or adjustment under way)")
+    if len(tokens) > 2 or not _VALUE.match(tokens[0]):
+        raise SbiParseError(f"expected '<value> [unit]' in {line!r}")
+    unit = tokens[1] if len(tokens) == 2 else ""
+    if unit and unit not in UNITS_KG:
+        raise SbiParseError(f"unknown unit {unit!r} in {line!r}")
+    value = float(tokens[0])
+    if not math.isfinite(value):  # pragma: no cover - the pattern allows digits only
+        raise SbiParseError(f"not a finite number in {line!r}")
+    if sign == "-":
+        value = -value
+    # a blank unit field marks an unstable reading; its unit is the one the balance shows
+    factor = UNITS_KG[unit or blank_unit]
+    return WeightReply(value * factor, bool(unit), unit, line)
+
+
+def format_reading(value: float, unit: str, stable: bool, decimals: int, ident: str | None = None) -> str:
+    """The reply a balance prints for ``value`` in ``unit`` (without CR LF); the inverse of
+    ``parse_reading``, for the emulator and the tests."""
+    sign = "-" if value < 0 else "+"
+    text = f"{sign} {abs(value):>8.{decimals}f} {(unit if stable else ''):<3}"
+    return text if ident is None else f"{ident:<6}{text}"
+
+
+@dataclass(frozen=True)
+class SbiIdentity(BalanceIdentity):
+    software: str = ""
+
+
+class SbiBalance:
+    """The ``Balance`` role over Sartorius SBI (see the module's docstring)."""
+
+    def __init__(
+        self,
+        transport: LineTransport,
+        clock=None,
+        rate_hz: float = 10.0,
+        capacity_kg: float | None = None,
+        readability_kg: float = 1e-5,
+        autoprint: bool = True,
+        stream_gap_s: float | None = None,
+    ):
+        self.transport = transport
+        self.clock = clock
+        self.rate_hz = float(rate_hz)
+        self.capacity_kg = capacity_kg if capacity_kg is not None else math.nan
+        self.readability_kg = readability_kg
+        self.autoprint = autoprint
+        self.stream_gap_s = stream_gap_s if stream_gap_s is not None else max(5.0 / self.rate_hz, transport.timeout_s)
+        self.identity: SbiIdentity | None = None
+        self._unit = "g"  # the unit of the last stable reading: an unstable one shows none
+
+    def _parse(self, line: str) -> WeightReply:
+        reply = parse_reading(line, self._unit)
+        if reply.unit:
+            self._unit = reply.unit
+        return reply
+
+    def _now(self) -> float:
+        return self.clock.now() if self.clock is not None else time.monotonic()
+
+    def _text(self, command: str) -> str:
+        line = self.transport.query(command).strip()
+        if not line or not all(0x20 <= ord(c) < 0x7F for c in line):
+            raise SbiParseError(f"unreadable reply to {command!r}: {line!r}")
+        return line
+
+    def identify(self) -> SbiIdentity:
+        """``ESC x1_``/``x2_``/``x3_``: model, serial number, software; ``WrongInstrument``
+        when what answers is not an SBI balance (an MT-SICS balance answers ``ES``)."""
+        self.transport.discard_input()  # a stream left running by an earlier session
+        try:
+            found = {key: self._text(cmd) for key, cmd in IDENTIFY.items()}
+        except ProtocolError as exc:
+            raise WrongInstrument(f"{self.transport.name}: not an SBI balance ({exc})") from exc
+        if found["model"].split()[:1] in (["ES"], ["ET"], ["EL"]):
+            raise WrongInstrument(f"{self.transport.name}: not an SBI balance: it answers {found['model']!r} "
+                                  "(an MT-SICS balance?)")
+        self.identity = SbiIdentity(found["model"], None, found["serial_number"], found["software"])
+        return self.identity
+
+    # -- weighing ------------------------------------------------------------------------------
+
+    def weigh_now(self) -> tuple[float, WeightReply]:
+        """One reading, stamped on arrival (``ESC P``; with autoprint: the stream's first line,
+        and the stream stopped again)."""
+        with self.transport.exchange():
+            if not self.autoprint:
+                line = self.transport.query(PRINT)
+                return self._now(), self._parse(line)
+            self.transport.write_line(PRINT)
+            try:
+                line = self.transport.read_line(max(self.transport.timeout_s, 2.0 / self.rate_hz))
+                t = self._now()
+            finally:
+                self._stop_autoprint(quiet=True)
+        return t, self._parse(line)
+
+    def read(self) -> MassReading:
+        t, w = self.weigh_now()
+        return MassReading(t, w.mass_kg, w.stable)
+
+    def tare(self) -> None:
+        """``ESC T``: tare (SBI does not acknowledge it)."""
+        self.transport.write_line(TARE)
+
+    # -- streaming -----------------------------------------------------------------------------
+
+    def lines(self, duration_s: float) -> Iterator[tuple[float, WeightReply]]:
+        """(arrival time, reply) per line for ``duration_s`` of rig time."""
+        if not self.autoprint:
+            yield from self._polled(duration_s)
+            return
+        with self.transport.exchange():
+            self.transport.write_line(PRINT)
+            ok = False
+            try:
+                yield from stamped_lines(self.transport, self._now, self.stream_gap_s, duration_s, self._parse,
+                                         name="sbi-autoprint")
+                ok = True
+            finally:
+                self._stop_autoprint(quiet=not ok)
+
+    def _polled(self, duration_s: float) -> Iterator[tuple[float, WeightReply]]:
+        t_end = self._now() + duration_s
+        period_s = 1.0 / self.rate_hz
+        while True:
+            t, reply = self.weigh_now()
+            yield t, reply
+            if t >= t_end:
+                return
+            wait = period_s - (self._now() - t)
+            if wait > 0 and self.clock is not None:
+                self.clock.sleep(wait)
+            elif wait > 0:
+                time.sleep(wait)
+
+    def _stop_autoprint(self, quiet: bool) -> None:
+        """``ESC P`` again stops the autoprint; the lines still in flight are drained: the
+        stream is over when the balance stays quiet for three line periods."""
+        try:
+            self.transport.write_line(PRINT)
+            quiet_s = min(self.stream_gap_s, 3.0 / self.rate_hz)
+            for _ in range(int(10 * self.rate_hz) + 10):
+                try:
+                    self.transport.read_line(quiet_s)
+                except LinkTimeout:
+                    return
+                except LinkGarbage:
+                    continue
+            raise ProtocolError(f"{self.transport.name}: autoprint did not stop on ESC P "
+                                "(is the balance's print menu set to autoprint?)")
+        except DriverError:
+            if not quiet:
+                raise
+
+    def stream(self, duration_s: float, chunk_s: float = 1.0) -> Iterator[MassBlock]:
+        return mass_blocks(self.lines(duration_s), chunk_s)

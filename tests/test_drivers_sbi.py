@@ -1,0 +1,212 @@
+"""The Sartorius SBI balance: its parser against the manual's formats (and fuzzed), the driver
+against the byte-level emulator, and ``labflux instrument balance ... --driver sbi``."""
+
+import itertools
+
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from labflux.cli import main
+from labflux.drivers.emulators.base import PtyServer, TcpServer
+from labflux.drivers.emulators.generator import GeneratorEmulator
+from labflux.drivers.emulators.mtsics import MtSicsEmulator
+from labflux.drivers.emulators.sbi import SbiEmulator
+from labflux.drivers.errors import (DriverError, LinkTimeout, SbiBalanceError, SbiBusy, SbiOverload, SbiUnderload,
+                                    WrongInstrument)
+from labflux.drivers.mtsics import UNITS_KG
+from labflux.drivers.sbi import SbiBalance, SbiParseError, format_reading, parse_reading
+from labflux.drivers.transport import Transport
+
+pytestmark = pytest.mark.timeout(30)
+
+
+# -- the parser, on the formats of the manual --------------------------------------------------
+
+@pytest.mark.parametrize("line,mass_kg,stable", [
+    ("+   123.56 g  ", 0.12356, True),             # 16-byte reply: sign, space, 8 value, space, 3 unit
+    ("+   123.56    ", 0.12356, False),            # blank unit: not stable
+    ("-     1.50 g  ", -0.0015, True),
+    ("      0.00 g  ", 0.0, True),                 # a space for the sign of zero
+    ("+   1.2345 kg ", 1.2345, True),
+    ("N     +   123.56 g  ", 0.12356, True),       # 22-byte reply: 6-character identifier first
+    ("N     -    12.30    ", -0.0123, False),
+    ("G     +  6200.00 g  ", 6.2, True),
+    ("+ 12345678 mg ", 12.345678, True),           # all eight value characters used
+])
+def test_parser_reads_the_manuals_formats(line, mass_kg, stable):
+    assert len(line) + 2 in (16, 22)
+    r = parse_reading(line)
+    assert r.mass_kg == pytest.approx(mass_kg) and r.stable is stable
+
+
+@pytest.mark.parametrize("line,error", [
+    ("+     High    ", SbiOverload), ("+        H    ", SbiOverload),
+    ("-      Low    ", SbiUnderload), ("-        L    ", SbiUnderload),
+    ("Stat  +     High    ", SbiOverload), ("Stat  -      Low    ", SbiUnderload),
+    ("Stat       Err 003    ", SbiParseError),  # 22 characters: too long by two
+    ("Stat     Err 003    ", SbiBalanceError), ("     Err 54     "[:14], SbiBalanceError),
+    ("         C    ", SbiBusy),
+    ("+   123.56 g", SbiParseError),             # 12 characters: cut off
+    ("+   123.56 g    ", SbiParseError),         # 16: neither length
+    ("*   123.56 g  ", SbiParseError),           # not a sign
+    ("+   12a.56 g  ", SbiParseError),
+    ("+   123.56 xyz", SbiParseError),           # unknown unit
+    ("+  1.2.3.4 g  ", SbiParseError),
+    ("12345 +   1.00 g  ", SbiParseError),       # identifier of digits (an 18-character line anyway)
+    ("1234  +     1.00 g  ", SbiParseError),
+    ("+   123.56 g \x07", SbiParseError),
+    ("S S     100.00 g", SbiParseError),         # an MT-SICS line
+])
+def test_parser_maps_every_other_line_to_a_typed_error(line, error):
+    with pytest.raises(error):
+        parse_reading(line)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.text(max_size=30))
+def test_fuzz_parser_returns_a_reading_or_a_driver_error(text):
+    try:
+        r = parse_reading(text)
+    except DriverError:
+        return
+    assert r.unit in UNITS_KG or r.unit == ""
+
+
+@settings(max_examples=300, deadline=None)
+@given(value=st.decimals(min_value=-99999, max_value=99999, places=2, allow_nan=False),
+       unit=st.sampled_from(["g", "kg", "mg", "ct", "lb", "oz"]), stable=st.booleans(),
+       ident=st.sampled_from([None, "N", "G", "T", "Net"]))
+def test_fuzz_formatted_readings_parse_back(value, unit, stable, ident):
+    line = format_reading(float(value), unit, stable, 2, ident)
+    r = parse_reading(line, blank_unit=unit)
+    assert r.stable is stable and r.mass_kg == pytest.approx(float(value) * UNITS_KG[unit], abs=1e-12)
+
+
+# -- the driver over the emulator --------------------------------------------------------------
+
+class Growing:
+    """A pan that gains 1 g every reading (grains landing: never stable)."""
+
+    def __init__(self):
+        self.n = itertools.count()
+
+    def __call__(self):
+        return 0.01 + 1e-3 * next(self.n)
+
+
+@pytest.fixture(params=[False, True], ids=["16-byte", "22-byte"])
+def sbi(request):
+    emu = SbiEmulator(mass_source=lambda: 0.01234, seed=2, with_id=request.param)
+    with PtyServer(emu).start() as server:
+        yield emu, server.url
+
+
+def test_driver_identifies_reads_tares_and_streams(sbi):
+    emu, url = sbi
+    with Transport(url, timeout_s=0.5) as t:
+        bal = SbiBalance(t, rate_hz=emu.rate_hz)
+        ident = bal.identify()
+        assert (ident.model, ident.serial_number, ident.software) == (emu.model, emu.serial_number, emu.software)
+        assert bal.read().mass_kg == pytest.approx(0.01234 + emu.container_kg, abs=1e-5)
+        bal.tare()
+        lines = list(bal.lines(1.0))
+        assert len(lines) >= 8 and all(abs(r.mass_kg) < 1e-4 for _, r in lines)
+        stamps = [t for t, _ in lines]
+        assert all(b > a for a, b in zip(stamps, stamps[1:]))
+        assert not emu._streaming  # the autoprint was stopped again
+        assert bal.read().mass_kg == pytest.approx(0.0, abs=1e-4)  # the link is clean after the stream
+
+
+def test_polled_mode_reads_one_line_per_esc_p():
+    emu = SbiEmulator(mass_source=lambda: 0.5, autoprint=False)
+    with PtyServer(emu).start() as server, Transport(server.url, timeout_s=0.5) as t:
+        bal = SbiBalance(t, rate_hz=10.0, autoprint=False)
+        bal.identify()
+        lines = list(bal.lines(0.5))
+        assert len(lines) >= 4 and emu.commands.count("P") == len(lines)
+
+
+def test_stream_that_goes_quiet_is_a_link_timeout(sbi):
+    emu, url = sbi
+    emu.stream_stop_after = 5
+    with Transport(url, timeout_s=0.3) as t:
+        bal = SbiBalance(t, rate_hz=emu.rate_hz)
+        with pytest.raises(LinkTimeout, match="stopped streaming"):
+            list(bal.lines(3.0))
+
+
+def test_an_mtsics_balance_is_not_an_sbi_balance():
+    with PtyServer(MtSicsEmulator()).start() as server, Transport(server.url, timeout_s=0.3) as t:
+        with pytest.raises(WrongInstrument, match="MT-SICS"):
+            SbiBalance(t).identify()
+
+
+# -- the command line --------------------------------------------------------------------------
+
+def run(capsys, *argv):
+    rc = main(list(argv))
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def test_cli_reads_stable_and_unstable_in_both_reply_lengths(capsys, sbi):
+    emu, url = sbi
+    emu.autoprint = False  # ESC P prints one line; the driver handles either menu setting
+    rc, out, err = run(capsys, "instrument", "balance", "read", "--driver", "sbi", "--port", url)
+    assert rc == 0, err
+    assert out.startswith("262.34 g stable") and emu.model in out
+    emu.mass_source = Growing()
+    rc, out, err = run(capsys, "instrument", "balance", "read", "--driver", "sbi", "--port", url)
+    assert rc == 0 and "dynamic (not stable)" in out
+
+
+def test_cli_tare_reads_back(capsys, sbi):
+    emu, url = sbi
+    rc, out, err = run(capsys, "instrument", "balance", "tare", "--driver", "sbi", "--port", url)
+    assert rc == 0, err
+    assert "now reads 0.00 g" in out
+
+
+@pytest.mark.parametrize("fault,expected", [
+    ("overload", "overloaded (High)"), ("underload", "underloaded (Low)"), ("silent", "no answer"),
+    ("garble", "garbled reply"), ("error", "Err 003"),
+])
+def test_cli_problems_are_one_line_exit_2(capsys, sbi, fault, expected):
+    emu, url = sbi
+    if fault == "silent":
+        emu.faults.silent = True
+    elif fault == "garble":
+        emu.faults.garble_lines = 10
+    elif fault == "error":
+        emu.weight_error = "003"
+    else:
+        setattr(emu, fault, True)
+    rc, out, err = run(capsys, "instrument", "balance", "read", "--driver", "sbi", "--port", url, "--timeout-s", "0.3")
+    lines = err.strip().splitlines()
+    assert rc == 2 and out == "" and len(lines) == 1, err
+    assert expected in lines[0] and url in lines[0] and "Traceback" not in err
+
+
+def test_cli_on_a_port_that_is_not_a_balance(capsys):
+    with TcpServer(GeneratorEmulator(model="33522B")).start() as server:
+        rc, out, err = run(capsys, "instrument", "balance", "read", "--driver", "sbi", "--port", server.url,
+                           "--timeout-s", "0.3")
+    assert rc == 2 and len(err.strip().splitlines()) == 1
+    assert "not an SBI balance" in err and "33522B" in err
+    with PtyServer(MtSicsEmulator()).start() as server:
+        rc, out, err = run(capsys, "instrument", "balance", "read", "--driver", "sbi", "--port", server.url,
+                           "--timeout-s", "0.3")
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "not an SBI balance" in err
+
+
+def test_probe_recognises_both_balances_and_a_generator(capsys, sbi):
+    emu, url = sbi
+    rc, out, _ = run(capsys, "instrument", "probe", "--port", url)
+    assert rc == 0 and "SBI balance" in out and emu.model in out
+    with PtyServer(MtSicsEmulator()).start() as server:
+        rc, out, _ = run(capsys, "instrument", "probe", "--port", server.url)
+    assert rc == 0 and "MT-SICS balance" in out
+    gen = GeneratorEmulator(model="33522B")
+    with TcpServer(gen).start() as server:
+        rc, out, _ = run(capsys, "instrument", "probe", "--port", server.url)
+    assert rc == 0 and "33522B" in out and not gen.errors
