@@ -210,3 +210,37 @@ def test_probe_recognises_both_balances_and_a_generator(capsys, sbi):
     with TcpServer(gen).start() as server:
         rc, out, _ = run(capsys, "instrument", "probe", "--port", server.url)
     assert rc == 0 and "33522B" in out and not gen.errors
+
+
+# -- the whole rig with an SBI balance ---------------------------------------------------------
+
+@pytest.mark.timeout(120)
+def test_quickstart_over_sbi_gives_the_fluxes_of_mtsics_within_error_bars(tmp_path):
+    import math
+    from pathlib import Path
+
+    import pandas as pd
+
+    from labflux.backends.hardware_config import load_hardware_config
+    from labflux.sim.emulated_rig import EmulatedRig
+
+    summaries = {}
+    for balance in ("mtsics", "sbi"):
+        with EmulatedRig(time_scale=50.0, seed=4, balance=balance) as emu:
+            rig = emu.write_rig(tmp_path / f"{balance}.toml")
+            assert load_hardware_config(rig).balance.driver == balance
+            out = tmp_path / balance
+            assert main(["run", "quickstart", "--backend", "hardware", "--rig", str(rig), "--out", str(out),
+                         "--acquisition-s", "10", "--repeats", "2", "--quiet"]) == 0
+            assert not emu.generator.state.output
+            if balance == "sbi":
+                assert "P" in emu.balance.commands and "T" in emu.balance.commands  # autoprint and tare over SBI bytes
+        summaries[balance] = pd.read_csv(next(Path(out).iterdir()) / "summary.csv")
+    mt, sbi = summaries["mtsics"], summaries["sbi"]
+    assert len(mt) == len(sbi) == 3
+    rel_var = float((((mt["flux_std_kg_s"] / mt["flux_kg_s"]) ** 2 + (sbi["flux_std_kg_s"] / sbi["flux_kg_s"]) ** 2) / 2).mean())
+    for (_, a), (_, b) in zip(mt.iterrows(), sbi.iterrows()):
+        assert a["frequency_hz"] == b["frequency_hz"]
+        sem = a["flux_kg_s"] * math.sqrt(rel_var)
+        assert abs(a["flux_kg_s"] - b["flux_kg_s"]) <= 3 * sem, (a["frequency_hz"], a["flux_kg_s"], b["flux_kg_s"])
+    assert sbi["flux_kg_s"].iloc[0] < 0.5 * sbi["flux_kg_s"].iloc[2]  # the physics, not a constant
