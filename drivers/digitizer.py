@@ -203,8 +203,11 @@ class DigitizerAccelerometers:
         cycles: int = 2,
         min_window_s: float = 0.02,
         samples_per_cycle: int = 64,
+        conditioner_gain: float = 1.0,
     ):
         self.digitizer = digitizer
+        #: V/V of the IEPE signal conditioner between the sensors and the digitizer
+        self.conditioner_gain = conditioner_gain
         self.sensors = sensors
         self.clock = clock
         self.cycles = cycles
@@ -230,7 +233,7 @@ class DigitizerAccelerometers:
         t = self.clock.now() if self.clock is not None else math.nan
         fits = []
         for volts, cal in zip(acq.volts, self.sensors):
-            g = volts / (cal.sensitivity_mv_per_g / 1000.0)
+            g = volts / (cal.sensitivity_mv_per_g / 1000.0 * self.conditioner_gain)
             try:
                 fits.append(fit_harmonics(g, acq.sample_rate_hz, frequency_hz, min_cycles=1))
             except ValueError as exc:

@@ -6,6 +6,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 from labflux.drivers.digitizer import ScpiDigitizer
+from labflux.drivers.infiniivision import InfiniiVisionScope
 from labflux.drivers.emulators.base import Device, Faults, TcpServer
 from labflux.drivers.errors import DriverError
 from labflux.drivers.generator import ScpiGenerator
@@ -70,6 +71,9 @@ def test_fuzz_balance_generator_digitizer_on_the_wire(parrot, reply):
     dig = ScpiDigitizer(t)
     dig.sample_rate_hz, dig.points = 1000.0, 2
     _only_driver_errors(dig.acquire)
+    scope = InfiniiVisionScope(t)
+    scope.sample_rate_hz, scope.points, scope._set_up = 1000.0, 2, True
+    _only_driver_errors(scope.acquire)
     for autoprint in (True, False):
         sbi = SbiBalance(t, rate_hz=20.0, autoprint=autoprint)
         _only_driver_errors(sbi.identify)

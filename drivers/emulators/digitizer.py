@@ -44,8 +44,11 @@ class DigitizerEmulator(ScpiDevice):
         seed: int = 0,
         max_rate_hz: float = 100_000.0,
         max_points: int = 200_000,
+        conditioner_gain: float = 1.0,
     ):
         super().__init__(seed)
+        #: V/V of the IEPE signal conditioner ahead of the digitizer
+        self.conditioner_gain = conditioner_gain
         self.idn = f"labflux,EMU-DIG2,DG{seed:06d},1.0"
         self.source = source
         self.clock = clock
@@ -65,7 +68,11 @@ class DigitizerEmulator(ScpiDevice):
         self._pending: tuple[float, float] | None = None  # (world t0, real time done)
         self._data: np.ndarray | None = None
         self._t0 = 0.0
-        self.table += [
+        self.table += self._commands()
+
+    def _commands(self) -> list:
+        """The instrument's own commands (a subclass that is another instrument replaces them)."""
+        return [
             (("ACQuire", "SRATe"), self._srat),
             (("ACQuire", "POINts"), self._poin),
             (("CHANnel", "RANGe"), self._rang),
@@ -120,21 +127,28 @@ class DigitizerEmulator(ScpiDevice):
             self._capture()
         return "1"
 
-    def _capture(self) -> None:
-        t0, _ = self._pending
-        self._pending = None
-        g = np.asarray(self.source(t0, self.points, self.rate_hz), dtype=np.float64)
-        n = self.points
-        codes = np.empty((2, n), dtype=">i2")
+    def sensor_volts(self, t0: float, n: int, rate: float) -> np.ndarray:
+        """(2, n) volts at the digitizer's inputs: each sensor's g through its true
+        sensitivity (and ``gain``: a loose sensor; a conditioner's gain), ``dead`` and
+        ``delay_s`` faults, plus seeded noise."""
+        g = np.asarray(self.source(t0, n, rate), dtype=np.float64)
+        volts = np.empty((2, n))
         for ch in range(2):
             sig = g[ch]
             if self.delay_s[ch]:
-                sig = np.asarray(self.source(t0 - self.delay_s[ch], n, self.rate_hz), dtype=np.float64)[ch]
-            volts = 0.0 if self.dead[ch] else sig * self.gain[ch] * self.sensitivity[ch] / 1000.0
-            volts = volts + self.rng.normal(0.0, self.noise_v, n)
+                sig = np.asarray(self.source(t0 - self.delay_s[ch], n, rate), dtype=np.float64)[ch]
+            v = 0.0 if self.dead[ch] else sig * self.gain[ch] * self.sensitivity[ch] / 1000.0 * self.conditioner_gain
+            volts[ch] = v + self.rng.normal(0.0, self.noise_v, n)
+        return volts
+
+    def _capture(self) -> None:
+        t0, _ = self._pending
+        self._pending = None
+        volts = self.sensor_volts(t0, self.points, self.rate_hz)
+        codes = np.empty((2, self.points), dtype=">i2")
+        for ch in range(2):
             rng_v = self.range_v[ch]
-            volts = np.clip(volts, -rng_v, rng_v)
-            codes[ch] = np.round(volts / (rng_v / 32767.0)).astype(np.int64)
+            codes[ch] = np.round(np.clip(volts[ch], -rng_v, rng_v) / (rng_v / 32767.0)).astype(np.int64)
         self._data = codes
         self._t0 = t0
         self.acquisitions += 1

@@ -25,7 +25,7 @@ def build_hardware_rig(config: HardwareRigConfig | str | Path) -> Rig:
     if not isinstance(config, HardwareRigConfig):
         config = load_hardware_config(config)
     from labflux.drivers.clock import MonotonicClock
-    from labflux.drivers.digitizer import DigitizerAccelerometers, ScpiDigitizer, SensorCalibration
+    from labflux.drivers.digitizer import DigitizerAccelerometers, SensorCalibration
     from labflux.drivers.errors import DriverError
     from labflux.drivers.generator import ScpiGenerator
     from labflux.drivers.transport import LineTransport, open_transport
@@ -52,8 +52,8 @@ def build_hardware_rig(config: HardwareRigConfig | str | Path) -> Rig:
         generator = ScpiGenerator(open_link("generator", g), channel=g.channel or None, min_vpp=g.min_vpp,
                                   max_vpp=g.max_vpp)
         d = config.digitizer
-        digitizer = ScpiDigitizer(open_link("digitizer", d), time_scale=config.clock.time_scale,
-                                  max_sample_rate_hz=d.max_sample_rate_hz)
+        digitizer = open_digitizer(d.driver, open_link("digitizer", d), time_scale=config.clock.time_scale,
+                                   max_sample_rate_hz=d.max_sample_rate_hz, volts_full_scale=d.volts_full_scale)
         for section, inst in (("balance", balance), ("generator", generator), ("digitizer", digitizer)):
             try:
                 inst.identify()
@@ -63,7 +63,7 @@ def build_hardware_rig(config: HardwareRigConfig | str | Path) -> Rig:
         sensors = DigitizerAccelerometers(
             digitizer,
             tuple(SensorCalibration(s.sensitivity_mv_per_g, s.serial_number, s.calibrated) for s in config.sensors),
-            clock=clock, cycles=d.cycles, min_window_s=d.min_window_s,
+            clock=clock, cycles=d.cycles, min_window_s=d.min_window_s, conditioner_gain=d.conditioner_gain,
         )
         loop = GammaLoop(generator, sensors, clock, config.envelope, nominal_gain=g.nominal_gain_gamma_per_vpp,
                          settings=config.loop.settings())
@@ -115,6 +115,19 @@ def open_balance(driver: str, transport, clock=None, rate_hz: float = 10.0, capa
 
     return MtSicsBalance(transport, clock=clock, rate_hz=rate_hz, capacity_kg=capacity_kg,
                          readability_kg=readability_kg, stable_timeout_s=stable_timeout_s)
+
+
+def open_digitizer(driver: str, transport, time_scale: float = 1.0, max_sample_rate_hz: float = 100_000.0,
+                   volts_full_scale: float = 2.0):
+    """The digitizer driver the rig file names (``[digitizer] driver``) on an open link."""
+    if driver == "infiniivision":
+        from labflux.drivers.infiniivision import InfiniiVisionScope
+
+        return InfiniiVisionScope(transport, time_scale=time_scale, max_sample_rate_hz=max_sample_rate_hz,
+                                  volts_full_scale=volts_full_scale)
+    from labflux.drivers.digitizer import ScpiDigitizer
+
+    return ScpiDigitizer(transport, time_scale=time_scale, max_sample_rate_hz=max_sample_rate_hz)
 
 
 class HardwareBackend:

@@ -19,8 +19,11 @@ A rig file (TOML, lab units, every key but the ports optional)::
     max_vpp = 5.0                   # amplifier input limit
     nominal_gain_gamma_per_vpp = 2.0  # sets the loop-check level only
 
-    [digitizer]
-    port = "socket://192.168.1.21:5025"
+    [digitizer]                     # Keysight InfiniiVision X-Series (driver = "scpi": generic)
+    driver = "infiniivision"
+    port = "TCPIP0::192.168.1.21::INSTR"
+    conditioner_gain = 1.0          # the IEPE signal conditioner's gain (V/V)
+    volts_full_scale = 2.0          # ±V on screen: Γ_max × S × gain with a margin
 
     [[sensors]]                     # exactly two: a, then b
     serial_number = "A1234"
@@ -95,6 +98,10 @@ class GeneratorConfig(SerialFields):
 
 
 class DigitizerConfig(SerialFields):
+    driver: Literal["infiniivision", "scpi"] = Field(
+        "infiniivision", description="Keysight InfiniiVision X-Series scope, or the generic SCPI digitizer")
+    conditioner_gain: float = Field(1.0, gt=0, le=1000, description="V/V of the IEPE signal conditioner")
+    volts_full_scale: float = Field(2.0, gt=0, le=40, description="InfiniiVision: ±V on screen (4 × V/div)")
     max_sample_rate_hz: float = Field(100_000.0, gt=0)
     cycles: int = Field(2, ge=1, le=50, description="whole cycles per measurement")
     min_window_s: float = Field(0.02, gt=0, le=10)

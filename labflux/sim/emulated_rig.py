@@ -18,6 +18,7 @@ from labflux.drivers.clock import MonotonicClock
 from labflux.drivers.emulators.base import PtyServer, TcpServer
 from labflux.drivers.emulators.digitizer import DigitizerEmulator
 from labflux.drivers.emulators.generator import GeneratorEmulator
+from labflux.drivers.emulators.infiniivision import InfiniiVisionEmulator
 from labflux.drivers.emulators.mtsics import MtSicsEmulator
 from labflux.drivers.emulators.operator import OperatorService
 from labflux.drivers.emulators.sbi import SbiEmulator
@@ -30,11 +31,14 @@ from labflux.sim.world import SimWorld
 
 #: The balance protocols ``labflux emulate --balance`` serves (the rig file's ``[balance] driver``).
 BALANCE_EMULATORS = {"mtsics": MtSicsEmulator, "sbi": SbiEmulator}
+#: The digitizers it serves (``[digitizer] driver``): the InfiniiVision scope, or the generic one.
+DIGITIZER_EMULATORS = {"infiniivision": InfiniiVisionEmulator, "scpi": DigitizerEmulator}
 
 
 class EmulatedRig:
     def __init__(self, sim_config=None, time_scale: float = 1.0, seed: int = 0,
-                 sensitivities_mv_per_g=(100.0, 100.0), balance: str = "mtsics"):
+                 sensitivities_mv_per_g=(100.0, 100.0), balance: str = "mtsics", digitizer: str = "infiniivision",
+                 conditioner_gain: float = 1.0):
         self.sim_config = sim_config or SimRigConfig()
         self.time_scale = time_scale
         self.seed = seed
@@ -58,8 +62,13 @@ class EmulatedRig:
         )
         self.balance.on_tare = self._next_repeat
         self.generator = GeneratorEmulator(model="33522B", on_change=self._drive_changed, seed=seed)
-        self.digitizer = DigitizerEmulator(source=self._acceleration, clock=self.clock,
-                                           sensitivity_mv_per_g=sensitivities_mv_per_g, seed=seed + 1)
+        if digitizer not in DIGITIZER_EMULATORS:
+            raise ValueError(f"digitizer must be one of {sorted(DIGITIZER_EMULATORS)}, not {digitizer!r}")
+        self.digitizer_driver = digitizer
+        self.conditioner_gain = conditioner_gain
+        self.digitizer = DIGITIZER_EMULATORS[digitizer](
+            source=self._acceleration, clock=self.clock, conditioner_gain=conditioner_gain,
+            sensitivity_mv_per_g=sensitivities_mv_per_g, seed=seed + 1)
         self.operator = OperatorService(self._perform)
         self.servers = [PtyServer(self.balance), TcpServer(self.generator), TcpServer(self.digitizer),
                         TcpServer(self.operator)]
@@ -135,7 +144,9 @@ class EmulatedRig:
             "timeout_s = 1.0",
             "",
             "[digitizer]",
+            f"driver = \"{self.digitizer_driver}\"",
             f"port = \"{u['digitizer']}\"",
+            f"conditioner_gain = {self.conditioner_gain!r}  # the IEPE signal conditioner ahead of the scope",
             "timeout_s = 2.0",
             "",
         ]
