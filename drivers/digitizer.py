@@ -18,6 +18,7 @@ import numpy as np
 from labflux.drivers.errors import DriverError, LinkTimeout
 from labflux.drivers.scpi import ScpiInstrument, ScpiParseError, parse_block_header, parse_nrf
 from labflux.drivers.sinefit import HarmonicFit, fit_harmonics
+from labflux.drivers.registry import DriverInfo
 from labflux.drivers.transport import Transport
 from labflux.hal import VibrationReading
 
@@ -251,3 +252,12 @@ class DigitizerAccelerometers:
 
 __all__ = ["Acquisition", "DigitizerAccelerometers", "LinkTimeout", "Preamble", "ScpiDigitizer",
            "SensorCalibration", "VibrationMeasurement", "decode_words", "parse_preamble"]
+
+
+def _open(transport, section, clock) -> ScpiDigitizer:
+    return ScpiDigitizer(transport, time_scale=getattr(clock, "time_scale", 1.0),
+                         max_sample_rate_hz=section.max_sample_rate_hz)
+
+
+DRIVER = DriverInfo("digitizer", "scpi", _open,
+                    "generic two-channel SCPI digitizer (ACQ:SRAT, ACQ:POIN, DIG, WAV:PRE?, WAV:DATA?)")

@@ -12,6 +12,7 @@ import time
 
 from labflux.drivers.errors import DriverError, UnsafeCommand
 from labflux.drivers.scpi import ScpiInstrument
+from labflux.drivers.registry import DriverInfo
 from labflux.drivers.transport import Transport
 
 
@@ -120,3 +121,11 @@ class ScpiGenerator(ScpiInstrument):
 
 
 __all__ = ["DriverError", "ScpiGenerator"]
+
+
+def _open(transport, section, clock) -> ScpiGenerator:
+    return ScpiGenerator(transport, channel=section.channel or None, min_vpp=section.min_vpp, max_vpp=section.max_vpp)
+
+
+DRIVER = DriverInfo("generator", "keysight-33500", _open,
+                    "Keysight 33500B/33220A function generator (SCPI: FUNC SIN, FREQ, VOLT Vpp, OUTP)")

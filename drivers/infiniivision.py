@@ -37,6 +37,7 @@ import numpy as np
 from labflux.drivers.digitizer import Acquisition, ScpiDigitizer, decode_words, parse_preamble
 from labflux.drivers.errors import DriverError
 from labflux.drivers.scpi import ScpiParseError
+from labflux.drivers.registry import DriverInfo
 from labflux.drivers.transport import LineTransport
 
 #: *IDN? model prefixes of the InfiniiVision X-Series (DSO/MSO, 2000 X to 4000 X; "DSO-X" on older firmware).
@@ -150,3 +151,12 @@ class _Clipped(DriverError):
     def __init__(self, channel: int, message: str):
         super().__init__(message)
         self.channel = channel
+
+
+def _open(transport, section, clock) -> InfiniiVisionScope:
+    return InfiniiVisionScope(transport, time_scale=getattr(clock, "time_scale", 1.0),
+                              max_sample_rate_hz=section.max_sample_rate_hz, volts_full_scale=section.volts_full_scale)
+
+
+DRIVER = DriverInfo("digitizer", "infiniivision", _open,
+                    "Keysight InfiniiVision 2000/3000/4000 X-Series oscilloscope (the guide's :WAVeform subsystem)")

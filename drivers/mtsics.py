@@ -28,6 +28,7 @@ from labflux.drivers.errors import (
     WrongInstrument,
 )
 from labflux.drivers.balance_stream import mass_blocks, stamped_lines
+from labflux.drivers.registry import DriverInfo
 from labflux.drivers.transport import LineTransport
 from labflux.hal import MassBlock, MassReading
 
@@ -328,3 +329,11 @@ class MtSicsBalance:
 
     def stream(self, duration_s: float, chunk_s: float = 1.0) -> Iterator[MassBlock]:
         return mass_blocks(self.lines(duration_s), chunk_s)
+
+
+def _open(transport, section, clock) -> MtSicsBalance:
+    return MtSicsBalance(transport, clock=clock, rate_hz=section.rate_hz, capacity_kg=section.capacity_g * 1e-3,
+                         readability_kg=section.readability_g * 1e-3, stable_timeout_s=section.stable_timeout_s)
+
+
+DRIVER = DriverInfo("balance", "mtsics", _open, "Mettler Toledo MT-SICS (level 0/1: S, SI, SIR, T, Z, I2, I4)")

@@ -38,6 +38,7 @@ from labflux.drivers.errors import (
     WrongInstrument,
 )
 from labflux.drivers.mtsics import UNITS_KG, BalanceIdentity, WeightReply
+from labflux.drivers.registry import DriverInfo
 from labflux.drivers.transport import LineTransport
 from labflux.hal import MassBlock, MassReading
 
@@ -247,3 +248,11 @@ class SbiBalance:
 
     def stream(self, duration_s: float, chunk_s: float = 1.0) -> Iterator[MassBlock]:
         return mass_blocks(self.lines(duration_s), chunk_s)
+
+
+def _open(transport, section, clock) -> SbiBalance:
+    return SbiBalance(transport, clock=clock, rate_hz=section.rate_hz, capacity_kg=section.capacity_g * 1e-3,
+                      readability_kg=section.readability_g * 1e-3, autoprint=section.autoprint)
+
+
+DRIVER = DriverInfo("balance", "sbi", _open, "Sartorius SBI (ESC P print/autoprint, ESC T tare, ESC x1_-x3_)")

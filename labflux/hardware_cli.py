@@ -53,6 +53,8 @@ def register(sub) -> None:
     so.add_argument("--channel", type=int, default=1, help="generator channel (0: no prefix, 33220A)")
     so.set_defaults(func=shaker_off_command)
     sh.set_defaults(func=lambda a: sh.print_help() or 2)
+    dr = isub.add_parser("drivers", help="list the installed instrument drivers (built-in and plug-ins)")
+    dr.set_defaults(func=drivers_command)
     pr = isub.add_parser("probe", help="say what answers on a port")
     _serial_args(pr, timeout=0.5)
     pr.set_defaults(func=probe_command)
@@ -60,8 +62,9 @@ def register(sub) -> None:
 
 
 def _driver_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--driver", choices=["mtsics", "sbi"], default="mtsics",
-                   help="the balance's protocol: Mettler MT-SICS (default) or Sartorius SBI")
+    p.add_argument("--driver", default="mtsics", metavar="NAME",
+                   help="the balance's driver: mtsics (Mettler MT-SICS, default), sbi (Sartorius SBI) "
+                        "or a plug-in's (labflux instrument drivers)")
 
 
 def _serial_args(p: argparse.ArgumentParser, timeout: float = 1.0) -> None:
@@ -97,11 +100,15 @@ def _first_line(exc) -> str:
 _BALANCE_NAMES = {"mtsics": "an MT-SICS balance", "sbi": "an SBI balance"}
 
 
+def _balance_name(driver: str) -> str:
+    return _BALANCE_NAMES.get(driver, f"a {driver} balance")
+
+
 def _as_user_error(port: str, exc, driver: str = "mtsics") -> UserError:
     from labflux.drivers import errors as E
 
     msg = _first_line(exc).replace(f"{port}: ", "")
-    what = _BALANCE_NAMES[driver]
+    what = _balance_name(driver)
     if isinstance(exc, E.MtSicsOverload):
         return UserError(f"{port}: balance overloaded (S +): take load off the pan")
     if isinstance(exc, E.MtSicsUnderload):
@@ -124,18 +131,21 @@ def _as_user_error(port: str, exc, driver: str = "mtsics") -> UserError:
 
 
 def _balance(args):
-    from labflux.backends.hardware import open_balance
+    from labflux.backends.hardware_config import HardwareBalance
+    from labflux.drivers import registry
     from labflux.drivers.errors import DriverError, LinkTimeout
 
+    info = registry.get("balance", args.driver)
     transport = _open(args)
-    bal = open_balance(args.driver, transport, stable_timeout_s=max(args.timeout_s, 5.0))
+    section = HardwareBalance(port=args.port, driver=args.driver, stable_timeout_s=max(args.timeout_s, 5.0))
+    bal = info.open(transport, section, None)
     try:
         bal.identify()
     except LinkTimeout as exc:
         other = _scpi_identity(transport)
         transport.close()
         if other:
-            raise UserError(f"{args.port}: not {_BALANCE_NAMES[args.driver]}: it answers *IDN? as {other}") from None
+            raise UserError(f"{args.port}: not {_balance_name(args.driver)}: it answers *IDN? as {other}") from None
         raise _as_user_error(args.port, exc, args.driver) from None
     except DriverError as exc:
         transport.close()
@@ -279,6 +289,19 @@ def probe_command(args) -> int:
         raise UserError(f"{args.port}: {_first_line(exc)}") from None
     finally:
         transport.close()
+
+
+def drivers_command(args) -> int:
+    """Every driver by kind: its name (what the rig file's ``driver =`` says), where it comes
+    from, and what it speaks."""
+    from labflux.drivers import registry
+
+    print(f"{'kind':<10} {'name':<16} {'from':<42} description")
+    for kind in registry.KINDS:
+        for name, info in registry.drivers(kind).items():
+            origin = "built-in" if name in registry.BUILTIN[kind] else f"plug-in {info.open.__module__}"
+            print(f"{kind:<10} {name:<16} {origin:<42} {info.description}")
+    return 0
 
 
 def emulate_command(args) -> int:

@@ -27,7 +27,7 @@ def build_hardware_rig(config: HardwareRigConfig | str | Path) -> Rig:
     from labflux.drivers.clock import MonotonicClock
     from labflux.drivers.digitizer import DigitizerAccelerometers, SensorCalibration
     from labflux.drivers.errors import DriverError
-    from labflux.drivers.generator import ScpiGenerator
+    from labflux.drivers import registry
     from labflux.drivers.transport import LineTransport, open_transport
     from labflux.control import GammaLoop
 
@@ -44,16 +44,10 @@ def build_hardware_rig(config: HardwareRigConfig | str | Path) -> Rig:
         return t
 
     try:
-        b = config.balance
-        balance = open_balance(b.driver, open_link("balance", b), clock=clock, rate_hz=b.rate_hz,
-                               capacity_kg=b.capacity_g * 1e-3, readability_kg=b.readability_g * 1e-3,
-                               stable_timeout_s=b.stable_timeout_s, autoprint=b.autoprint)
-        g = config.generator
-        generator = ScpiGenerator(open_link("generator", g), channel=g.channel or None, min_vpp=g.min_vpp,
-                                  max_vpp=g.max_vpp)
-        d = config.digitizer
-        digitizer = open_digitizer(d.driver, open_link("digitizer", d), time_scale=config.clock.time_scale,
-                                   max_sample_rate_hz=d.max_sample_rate_hz, volts_full_scale=d.volts_full_scale)
+        b, g, d = config.balance, config.generator, config.digitizer
+        balance = registry.get("balance", b.driver).open(open_link("balance", b), b, clock)
+        generator = registry.get("generator", g.driver).open(open_link("generator", g), g, clock)
+        digitizer = registry.get("digitizer", d.driver).open(open_link("digitizer", d), d, clock)
         for section, inst in (("balance", balance), ("generator", generator), ("digitizer", digitizer)):
             try:
                 inst.identify()
@@ -101,33 +95,6 @@ def build_hardware_rig(config: HardwareRigConfig | str | Path) -> Rig:
         description=description,
         closers=[close_all],
     )
-
-
-def open_balance(driver: str, transport, clock=None, rate_hz: float = 10.0, capacity_kg: float | None = None,
-                 readability_kg: float = 1e-5, stable_timeout_s: float = 5.0, autoprint: bool = True):
-    """The balance driver the rig file names (``[balance] driver``) on an open link."""
-    if driver == "sbi":
-        from labflux.drivers.sbi import SbiBalance
-
-        return SbiBalance(transport, clock=clock, rate_hz=rate_hz, capacity_kg=capacity_kg,
-                          readability_kg=readability_kg, autoprint=autoprint)
-    from labflux.drivers.mtsics import MtSicsBalance
-
-    return MtSicsBalance(transport, clock=clock, rate_hz=rate_hz, capacity_kg=capacity_kg,
-                         readability_kg=readability_kg, stable_timeout_s=stable_timeout_s)
-
-
-def open_digitizer(driver: str, transport, time_scale: float = 1.0, max_sample_rate_hz: float = 100_000.0,
-                   volts_full_scale: float = 2.0):
-    """The digitizer driver the rig file names (``[digitizer] driver``) on an open link."""
-    if driver == "infiniivision":
-        from labflux.drivers.infiniivision import InfiniiVisionScope
-
-        return InfiniiVisionScope(transport, time_scale=time_scale, max_sample_rate_hz=max_sample_rate_hz,
-                                  volts_full_scale=volts_full_scale)
-    from labflux.drivers.digitizer import ScpiDigitizer
-
-    return ScpiDigitizer(transport, time_scale=time_scale, max_sample_rate_hz=max_sample_rate_hz)
 
 
 class HardwareBackend:

@@ -49,9 +49,9 @@ A rig file (TOML, lab units, every key but the ports optional)::
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from labflux.rigspec import BalanceSpec, RigSpec
 
@@ -78,17 +78,46 @@ class SerialFields(_Model):
                               self.line_end)
 
 
-class HardwareBalance(BalanceSpec, SerialFields):
-    driver: Literal["mtsics", "sbi"] = Field("mtsics", description="Mettler MT-SICS or Sartorius SBI")
+def _installed(kind: str, name: str) -> str:
+    """A rig file's ``driver = NAME``: one of the installed drivers of that kind."""
+    from labflux.drivers import registry
+
+    try:
+        known = registry.names(kind)
+    except Exception as exc:  # noqa: BLE001 - a broken plug-in is named in the message
+        raise ValueError(str(exc)) from None
+    if name not in known:
+        raise ValueError(f"no {kind} driver {name!r} is installed (installed: {', '.join(known)})")
+    return name
+
+
+class DriverFields(_Model):
+    #: the driver's own settings, for a plug-in driver (``[balance.options]``)
+    options: dict[str, Any] = Field(default_factory=dict)
+
+
+class HardwareBalance(BalanceSpec, SerialFields, DriverFields):
+    driver: str = Field("mtsics", description="mtsics (Mettler MT-SICS), sbi (Sartorius SBI) or a plug-in's name")
     stable_timeout_s: float = Field(5.0, gt=0, le=120, description="MT-SICS: wait for a stable weight")
     autoprint: bool = Field(True, description="SBI: the print menu is set to autoprint (ESC P starts/stops it)")
 
+    @field_validator("driver")
+    @classmethod
+    def _driver(cls, v):
+        return _installed("balance", v)
 
-class GeneratorConfig(SerialFields):
+
+class GeneratorConfig(SerialFields, DriverFields):
+    driver: str = Field("keysight-33500", description="keysight-33500 (33500B/33220A SCPI) or a plug-in's name")
     channel: int = Field(1, ge=0, le=2, description="33500B channel (SOUR<n>); 0: no prefix (33220A)")
     min_vpp: float = Field(0.01, gt=0)
     max_vpp: float = Field(5.0, gt=0, le=20, description="the amplifier's input limit")
     nominal_gain_gamma_per_vpp: float = Field(2.0, gt=0, description="sets the loop-check level only")
+
+    @field_validator("driver")
+    @classmethod
+    def _driver(cls, v):
+        return _installed("generator", v)
 
     @model_validator(mode="after")
     def _ordered(self):
@@ -97,14 +126,19 @@ class GeneratorConfig(SerialFields):
         return self
 
 
-class DigitizerConfig(SerialFields):
-    driver: Literal["infiniivision", "scpi"] = Field(
-        "infiniivision", description="Keysight InfiniiVision X-Series scope, or the generic SCPI digitizer")
+class DigitizerConfig(SerialFields, DriverFields):
+    driver: str = Field("infiniivision", description="infiniivision (Keysight InfiniiVision X-Series), "
+                                                      "scpi (generic SCPI digitizer) or a plug-in's name")
     conditioner_gain: float = Field(1.0, gt=0, le=1000, description="V/V of the IEPE signal conditioner")
     volts_full_scale: float = Field(2.0, gt=0, le=40, description="InfiniiVision: ±V on screen (4 × V/div)")
     max_sample_rate_hz: float = Field(100_000.0, gt=0)
     cycles: int = Field(2, ge=1, le=50, description="whole cycles per measurement")
     min_window_s: float = Field(0.02, gt=0, le=10)
+
+    @field_validator("driver")
+    @classmethod
+    def _driver(cls, v):
+        return _installed("digitizer", v)
 
 
 class SensorConfig(_Model):
