@@ -15,6 +15,75 @@ from labflux.flux_model import ContinuumFluxModel, FluxModel
 from labflux.hal import Rig
 
 
+class Links:
+    """The links a session opened, closed together; ``open(section_name, fields)`` opens one
+    through ``open_transport`` (a port that cannot be opened is a ``UserError`` naming it)."""
+
+    def __init__(self, traffic_log: str | None = None):
+        self.log = open(traffic_log, "a", encoding="utf-8") if traffic_log else None
+        self.opened: list = []
+
+    def open(self, section: str, c: SerialFields):
+        from labflux.drivers.errors import DriverError
+        from labflux.drivers.transport import open_transport
+
+        try:
+            t = open_transport(c.port, c.settings(), timeout_s=c.timeout_s, traffic_log=self.log,
+                               name=f"{section} {c.port}")
+        except DriverError as exc:
+            raise UserError(f"[{section}] port = {c.port!r}: {exc}") from None
+        self.opened.append(t)
+        return t
+
+    def close(self) -> None:
+        for t in self.opened:
+            t.close()
+        if self.log is not None:
+            self.log.close()
+            self.log = None
+
+
+def open_instrument(kind: str, section, links: Links, clock, identify: bool = True):
+    """The ``kind`` driver the rig file's section names, on its link, identified (an
+    instrument that is silent or not what the section says is a ``UserError`` naming it)."""
+    from labflux.drivers import registry
+    from labflux.drivers.errors import DriverError
+
+    inst = registry.get(kind, section.driver).open(links.open(kind, section), section, clock)
+    if identify:
+        try:
+            inst.identify()
+        except DriverError as exc:
+            raise UserError(f"[{kind}] port = {section.port!r}: {exc}") from None
+    return inst
+
+
+def make_sensors(config: HardwareRigConfig, digitizer, clock):
+    """The two accelerometers of the rig file on its digitizer (certificates, conditioner gain)."""
+    from labflux.drivers.digitizer import DigitizerAccelerometers, SensorCalibration
+
+    d = config.digitizer
+    return DigitizerAccelerometers(
+        digitizer,
+        tuple(SensorCalibration(s.sensitivity_mv_per_g, s.serial_number, s.calibrated) for s in config.sensors),
+        clock=clock, cycles=d.cycles, min_window_s=d.min_window_s, conditioner_gain=d.conditioner_gain,
+    )
+
+
+def make_loop(config: HardwareRigConfig, generator, digitizer, clock):
+    """The closed Γ loop over the rig file's generator, digitizer and sensors."""
+    from labflux.control import GammaLoop
+
+    return GammaLoop(generator, make_sensors(config, digitizer, clock), clock, config.envelope,
+                     nominal_gain=config.generator.nominal_gain_gamma_per_vpp, settings=config.loop.settings())
+
+
+def rig_clock(config: HardwareRigConfig):
+    from labflux.drivers.clock import MonotonicClock
+
+    return MonotonicClock(config.clock.time_scale)
+
+
 def build_hardware_rig(config: HardwareRigConfig | str | Path) -> Rig:
     """Open every instrument of the rig file, identify it, and bundle them as a ``Rig``.
 
@@ -24,57 +93,21 @@ def build_hardware_rig(config: HardwareRigConfig | str | Path) -> Rig:
     """
     if not isinstance(config, HardwareRigConfig):
         config = load_hardware_config(config)
-    from labflux.drivers.clock import MonotonicClock
-    from labflux.drivers.digitizer import DigitizerAccelerometers, SensorCalibration
-    from labflux.drivers.errors import DriverError
-    from labflux.drivers import registry
-    from labflux.drivers.transport import LineTransport, open_transport
-    from labflux.control import GammaLoop
-
-    clock = MonotonicClock(config.clock.time_scale)
-    log = open(config.traffic_log, "a", encoding="utf-8") if config.traffic_log else None
-    opened: list = []
-
-    def open_link(section: str, c: SerialFields) -> LineTransport:
-        try:
-            t = open_transport(c.port, c.settings(), timeout_s=c.timeout_s, traffic_log=log, name=f"{section} {c.port}")
-        except DriverError as exc:
-            raise UserError(f"[{section}] port = {c.port!r}: {exc}") from None
-        opened.append(t)
-        return t
-
+    clock = rig_clock(config)
+    links = Links(config.traffic_log)
     try:
-        b, g, d = config.balance, config.generator, config.digitizer
-        balance = registry.get("balance", b.driver).open(open_link("balance", b), b, clock)
-        generator = registry.get("generator", g.driver).open(open_link("generator", g), g, clock)
-        digitizer = registry.get("digitizer", d.driver).open(open_link("digitizer", d), d, clock)
-        for section, inst in (("balance", balance), ("generator", generator), ("digitizer", digitizer)):
-            try:
-                inst.identify()
-            except DriverError as exc:
-                raise UserError(f"[{section}] port = {inst.transport.url!r}: {exc}") from None
+        balance = open_instrument("balance", config.balance, links, clock)
+        generator = open_instrument("generator", config.generator, links, clock)
+        digitizer = open_instrument("digitizer", config.digitizer, links, clock)
         generator.ramp_off_if_on()  # left driven by an earlier session: down and off first
-        sensors = DigitizerAccelerometers(
-            digitizer,
-            tuple(SensorCalibration(s.sensitivity_mv_per_g, s.serial_number, s.calibrated) for s in config.sensors),
-            clock=clock, cycles=d.cycles, min_window_s=d.min_window_s, conditioner_gain=d.conditioner_gain,
-        )
-        loop = GammaLoop(generator, sensors, clock, config.envelope, nominal_gain=g.nominal_gain_gamma_per_vpp,
-                         settings=config.loop.settings())
+        loop = make_loop(config, generator, digitizer, clock)
         if config.operator.mode == "emulator":
-            operator = EmulatorOperator(open_link("operator", SerialFields(port=config.operator.port)))
+            operator = EmulatorOperator(links.open("operator", SerialFields(port=config.operator.port)))
         else:
             operator = ConsoleOperator()
     except BaseException:
-        for t in opened:
-            t.close()
+        links.close()
         raise
-
-    def close_all():
-        for t in opened:
-            t.close()
-        if log is not None:
-            log.close()
 
     description = {
         "backend": "hardware",
@@ -93,7 +126,7 @@ def build_hardware_rig(config: HardwareRigConfig | str | Path) -> Rig:
         operator=operator,
         backend="hardware",
         description=description,
-        closers=[close_all],
+        closers=[links.close],
     )
 
 

@@ -1,0 +1,147 @@
+"""``labflux instrument balance read|tare|stream``: the balance the rig file (or ``--port``
+and ``--driver``) names. Overload, underload, silence, garbage or a device that is not that
+balance: one line, exit 2."""
+
+from __future__ import annotations
+
+import math
+
+from labflux.errors import UserError
+from labflux.instrument_cli.common import first_line, load_rig, open_link, scpi_identity, section
+
+_BALANCE_NAMES = {"mtsics": "an MT-SICS balance", "sbi": "an SBI balance"}
+
+
+def balance_name(driver: str) -> str:
+    return _BALANCE_NAMES.get(driver, f"a {driver} balance")
+
+
+def as_user_error(port: str, exc, driver: str = "mtsics") -> UserError:
+    from labflux.drivers import errors as E
+
+    msg = first_line(exc).replace(f"{port}: ", "")
+    what = balance_name(driver)
+    if isinstance(exc, E.MtSicsOverload):
+        return UserError(f"{port}: balance overloaded (S +): take load off the pan")
+    if isinstance(exc, E.MtSicsUnderload):
+        return UserError(f"{port}: balance underloaded (S -): is the collector on the pan?")
+    if isinstance(exc, E.SbiOverload):
+        return UserError(f"{port}: balance overloaded (High): take load off the pan")
+    if isinstance(exc, E.SbiUnderload):
+        return UserError(f"{port}: balance underloaded (Low): is the collector on the pan?")
+    if isinstance(exc, E.BalanceBusy):
+        return UserError(f"{port}: balance busy or not stable in time (S I); try again, or read without waiting")
+    if isinstance(exc, E.SbiError):
+        return UserError(f"{port}: {msg}")
+    if isinstance(exc, E.LinkTimeout):
+        return UserError(f"{port}: no answer from a balance (check the cable, power and the serial settings): {msg}")
+    if isinstance(exc, E.LinkGarbage) and not isinstance(exc, E.ProtocolError):
+        return UserError(f"{port}: garbled reply (check the baud rate, parity and line settings): {msg}")
+    if isinstance(exc, (E.WrongInstrument, E.ProtocolError, E.MtSicsSyntaxError)):
+        return UserError(f"{port}: not {what}: {msg}")
+    return UserError(f"{port}: {msg}")
+
+
+def open_balance(args):
+    """(transport, identified balance, section)."""
+    from labflux.drivers import registry
+    from labflux.drivers.clock import MonotonicClock
+    from labflux.drivers.errors import DriverError, LinkTimeout
+
+    rig = load_rig(args)
+    sec = section(args, "balance")
+    sec = sec.model_copy(update={"stable_timeout_s": max(sec.timeout_s, sec.stable_timeout_s)})
+    info = registry.get("balance", sec.driver)
+    transport = open_link(sec)
+    bal = info.open(transport, sec, MonotonicClock(rig.clock.time_scale if rig is not None else 1.0))
+    try:
+        bal.identify()
+    except LinkTimeout as exc:
+        other = scpi_identity(transport)
+        transport.close()
+        if other:
+            raise UserError(f"{sec.port}: not {balance_name(sec.driver)}: it answers *IDN? as {other}") from None
+        raise as_user_error(sec.port, exc, sec.driver) from None
+    except DriverError as exc:
+        transport.close()
+        raise as_user_error(sec.port, exc, sec.driver) from None
+    return transport, bal, sec
+
+
+def _decimals(w) -> int:
+    for tok in w.text.split():
+        if any(c.isdigit() for c in tok) and "." in tok:
+            return len(tok.split(".")[1])
+    return 2
+
+
+def _identity(bal) -> str:
+    ident = bal.identity
+    return f"{ident.model} s/n {ident.serial_number}" if ident is not None else "?"
+
+
+def read_command(args) -> int:
+    from labflux.drivers.errors import DriverError
+
+    transport, bal, sec = open_balance(args)
+    try:
+        _, w = bal.weigh_now()
+    except DriverError as exc:
+        raise as_user_error(sec.port, exc, sec.driver) from None
+    finally:
+        transport.close()
+    print(f"{w.mass_kg * 1e3:.{_decimals(w)}f} g {'stable' if w.stable else 'dynamic (not stable)'}  [{_identity(bal)}]")
+    return 0
+
+
+def tare_command(args) -> int:
+    from labflux.drivers.errors import DriverError
+
+    transport, bal, sec = open_balance(args)
+    try:
+        if not hasattr(bal, "tare_stable"):  # SBI: ESC T has no reply; the reading after it says whether it took
+            bal.tare()
+            _, w = bal.weigh_now()
+            print(f"tare sent (no acknowledgement in this protocol); the balance now reads {w.mass_kg * 1e3:.2f} g"
+                  f"{'' if w.stable else ' (not stable)'}")
+        elif args.now:
+            bal.tare()
+            print("tared (immediately)")
+        else:
+            tare = bal.tare_stable()
+            print(f"tared on a stable weight: tare {tare * 1e3:.2f} g")
+    except DriverError as exc:
+        raise as_user_error(sec.port, exc, sec.driver) from None
+    finally:
+        transport.close()
+    return 0
+
+
+def stream_command(args) -> int:
+    """Every line of the balance's stream for ``--seconds``, stamped on arrival, as CSV."""
+    from labflux.drivers.errors import DriverError
+
+    if not (math.isfinite(args.seconds) and 0 < args.seconds <= 86_400):
+        raise UserError(f"--seconds must be in (0, 86400] (got {args.seconds:g})")
+    transport, bal, sec = open_balance(args)
+    n = 0
+    t0 = None
+    lines = bal.lines(args.seconds)
+    try:
+        print("t_s,mass_g,stable", flush=True)
+        for t, w in lines:
+            t0 = t if t0 is None else t0
+            n += 1
+            print(f"{t - t0:.3f},{w.mass_kg * 1e3:.{_decimals(w)}f},{int(w.stable)}", flush=True)
+    except DriverError as exc:
+        raise as_user_error(sec.port, exc, sec.driver) from None
+    except KeyboardInterrupt:
+        print(f"# stopped by Ctrl-C after {n} lines", flush=True)
+        return 130
+    finally:
+        lines.close()  # the stream is stopped before the port closes
+        transport.close()
+    span = (t - t0) if n > 1 else 0.0
+    rate = f", {(n - 1) / span:.2f} lines/s" if span > 0 else ""
+    print(f"# {n} lines in {span:.2f} s{rate} [{_identity(bal)}]", flush=True)
+    return 0
