@@ -7,14 +7,45 @@ busy between lines (the runner reads the accelerometers between chunks).
 
 from __future__ import annotations
 
+import math
 import queue
 import threading
+import time
 from typing import Callable, Iterator
 
 import numpy as np
 
 from labflux.drivers.errors import LinkTimeout
-from labflux.hal import MassBlock
+from labflux.hal import MassBlock, MassReading
+
+
+class StampedBalance:
+    """What a balance driver whose lines carry no time shares: the rig clock that stamps
+    them, its configured line rate, ``read`` from ``weigh_now`` and ``stream`` from
+    ``lines``. A subclass supplies ``identify``, ``weigh_now``, ``tare`` and ``lines``.
+
+    ``stream_gap_s``: silence longer than this during a stream means the stream stopped.
+    """
+
+    def __init__(self, transport, clock=None, rate_hz: float = 10.0, capacity_kg: float | None = None,
+                 readability_kg: float = 1e-5, stream_gap_s: float | None = None):
+        self.transport = transport
+        self.clock = clock
+        self.rate_hz = float(rate_hz)
+        self.capacity_kg = capacity_kg if capacity_kg is not None else math.nan
+        self.readability_kg = readability_kg
+        self.stream_gap_s = stream_gap_s if stream_gap_s is not None else max(5.0 / self.rate_hz, transport.timeout_s)
+        self.identity = None
+
+    def _now(self) -> float:
+        return self.clock.now() if self.clock is not None else time.monotonic()
+
+    def read(self) -> MassReading:
+        t, w = self.weigh_now()
+        return MassReading(t, w.mass_kg, w.stable)
+
+    def stream(self, duration_s: float, chunk_s: float = 1.0) -> Iterator[MassBlock]:
+        return mass_blocks(self.lines(duration_s), chunk_s)
 
 
 def stamped_lines(transport, now: Callable[[], float], gap_s: float, duration_s: float,

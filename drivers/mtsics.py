@@ -27,10 +27,9 @@ from labflux.drivers.errors import (
     ProtocolError,
     WrongInstrument,
 )
-from labflux.drivers.balance_stream import mass_blocks, stamped_lines
+from labflux.drivers.balance_stream import StampedBalance, stamped_lines
 from labflux.drivers.registry import DriverInfo
 from labflux.drivers.transport import LineTransport
-from labflux.hal import MassBlock, MassReading
 
 #: Units a balance may report, in kg.
 UNITS_KG = {
@@ -190,7 +189,7 @@ class BalanceIdentity:
     serial_number: str
 
 
-class MtSicsBalance:
+class MtSicsBalance(StampedBalance):
     """The ``Balance`` role over MT-SICS.
 
     ``clock`` stamps each line on arrival (the rig clock: monotonic on hardware).
@@ -207,18 +206,9 @@ class MtSicsBalance:
         stable_timeout_s: float = 5.0,
         stream_gap_s: float | None = None,
     ):
-        self.transport = transport
-        self.clock = clock
-        self.rate_hz = float(rate_hz)
-        self.capacity_kg = capacity_kg if capacity_kg is not None else math.nan
-        self.readability_kg = readability_kg
+        super().__init__(transport, clock, rate_hz, capacity_kg, readability_kg, stream_gap_s)
         self.stable_timeout_s = stable_timeout_s
-        #: Silence longer than this during SIR means the stream stopped.
-        self.stream_gap_s = stream_gap_s if stream_gap_s is not None else max(5.0 / self.rate_hz, transport.timeout_s)
         self.identity: BalanceIdentity | None = None
-
-    def _now(self) -> float:
-        return self.clock.now() if self.clock is not None else time.monotonic()
 
     # -- identify and reset --------------------------------------------------------------------
 
@@ -269,10 +259,6 @@ class MtSicsBalance:
             line = self.transport.query("S", timeout_s=max(self.stable_timeout_s, self.transport.timeout_s))
             t = self._now()
         return t, parse_weight(line)
-
-    def read(self) -> MassReading:
-        t, w = self.weigh_now()
-        return MassReading(t, w.mass_kg, w.stable)
 
     def tare(self) -> None:
         """``TI``: tare now (grains keep landing, so no wait for stability)."""
@@ -326,9 +312,6 @@ class MtSicsBalance:
         except DriverError:
             if not quiet:
                 raise
-
-    def stream(self, duration_s: float, chunk_s: float = 1.0) -> Iterator[MassBlock]:
-        return mass_blocks(self.lines(duration_s), chunk_s)
 
 
 def _open(transport, section, clock) -> MtSicsBalance:

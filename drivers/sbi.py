@@ -25,7 +25,7 @@ import time
 from dataclasses import dataclass
 from typing import Iterator
 
-from labflux.drivers.balance_stream import mass_blocks, stamped_lines
+from labflux.drivers.balance_stream import StampedBalance, stamped_lines
 from labflux.drivers.errors import (
     DriverError,
     LinkGarbage,
@@ -40,7 +40,6 @@ from labflux.drivers.errors import (
 from labflux.drivers.mtsics import UNITS_KG, BalanceIdentity, WeightReply
 from labflux.drivers.registry import DriverInfo
 from labflux.drivers.transport import LineTransport
-from labflux.hal import MassBlock, MassReading
 
 ESC = "\x1b"
 PRINT, TARE = ESC + "P", ESC + "T"
@@ -119,7 +118,7 @@ class SbiIdentity(BalanceIdentity):
     software: str = ""
 
 
-class SbiBalance:
+class SbiBalance(StampedBalance):
     """The ``Balance`` role over Sartorius SBI (see the module's docstring)."""
 
     def __init__(
@@ -132,13 +131,8 @@ class SbiBalance:
         autoprint: bool = True,
         stream_gap_s: float | None = None,
     ):
-        self.transport = transport
-        self.clock = clock
-        self.rate_hz = float(rate_hz)
-        self.capacity_kg = capacity_kg if capacity_kg is not None else math.nan
-        self.readability_kg = readability_kg
+        super().__init__(transport, clock, rate_hz, capacity_kg, readability_kg, stream_gap_s)
         self.autoprint = autoprint
-        self.stream_gap_s = stream_gap_s if stream_gap_s is not None else max(5.0 / self.rate_hz, transport.timeout_s)
         self.identity: SbiIdentity | None = None
         self._unit = "g"  # the unit of the last stable reading: an unstable one shows none
 
@@ -147,9 +141,6 @@ class SbiBalance:
         if reply.unit:
             self._unit = reply.unit
         return reply
-
-    def _now(self) -> float:
-        return self.clock.now() if self.clock is not None else time.monotonic()
 
     def _text(self, command: str) -> str:
         line = self.transport.query(command).strip()
@@ -187,10 +178,6 @@ class SbiBalance:
             finally:
                 self._stop_autoprint(quiet=True)
         return t, self._parse(line)
-
-    def read(self) -> MassReading:
-        t, w = self.weigh_now()
-        return MassReading(t, w.mass_kg, w.stable)
 
     def tare(self) -> None:
         """``ESC T``: tare (SBI does not acknowledge it)."""
@@ -246,8 +233,6 @@ class SbiBalance:
             if not quiet:
                 raise
 
-    def stream(self, duration_s: float, chunk_s: float = 1.0) -> Iterator[MassBlock]:
-        return mass_blocks(self.lines(duration_s), chunk_s)
 
 
 def _open(transport, section, clock) -> SbiBalance:
