@@ -34,7 +34,7 @@ def test_scpi_emulator_mnemonics_and_error_queue():
 
 
 def test_emulated_rig_couples_all_instruments_to_one_world():
-    with EmulatedRig(time_scale=20.0, seed=3) as emu:
+    with EmulatedRig(time_scale=20.0, seed=3, digitizer="scpi") as emu:  # the generic digitizer's commands below
         w = emu.world
         # operator: fit the setup and fill the vessel; the balance then sees the flow
         emu._perform({"kind": "prepare", "setup": {"hole_diameter_m": 6.4e-3, "grain_diameter_m": 0.91e-3,
