@@ -59,7 +59,7 @@ def emulate_command(args) -> int:
         print(f"Emulated instruments on one simulated world (time × {args.time_scale:g}):", flush=True)
         print(f"  balance    {'MT-SICS' if args.balance == 'mtsics' else 'SBI    '} on pty    {u['balance']}")
         print(f"  generator  SCPI on socket    {u['generator']}")
-        print(f"  digitizer  SCPI on socket    {u['digitizer']}")
+        print(f"  digitizer  {emu.digitizer.idn.split(',')[1]} scope on socket  {u['digitizer']}")
         print(f"  operator   steps on socket   {u['operator']}")
         print(f"Rig file: {out}\nTry: labflux run quickstart --backend hardware --rig {out} --acquisition-s 10 --repeats 2")
         print("Serving until Ctrl-C.", flush=True)
