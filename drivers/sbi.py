@@ -234,7 +234,6 @@ class SbiBalance(StampedBalance):
                 raise
 
 
-
 def _open(transport, section, clock) -> SbiBalance:
     return SbiBalance(transport, clock=clock, rate_hz=section.rate_hz, capacity_kg=section.capacity_g * 1e-3,
                       readability_kg=section.readability_g * 1e-3, autoprint=section.autoprint)
