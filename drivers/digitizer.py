@@ -18,6 +18,7 @@ import numpy as np
 from labflux.drivers.errors import DriverError, LinkTimeout
 from labflux.drivers.scpi import ScpiInstrument, ScpiParseError, parse_block_header, parse_nrf
 from labflux.drivers.sinefit import HarmonicFit, fit_harmonics
+from labflux.drivers.registry import DriverInfo
 from labflux.drivers.transport import Transport
 from labflux.hal import VibrationReading
 
@@ -203,8 +204,11 @@ class DigitizerAccelerometers:
         cycles: int = 2,
         min_window_s: float = 0.02,
         samples_per_cycle: int = 64,
+        conditioner_gain: float = 1.0,
     ):
         self.digitizer = digitizer
+        #: V/V of the IEPE signal conditioner between the sensors and the digitizer
+        self.conditioner_gain = conditioner_gain
         self.sensors = sensors
         self.clock = clock
         self.cycles = cycles
@@ -230,7 +234,7 @@ class DigitizerAccelerometers:
         t = self.clock.now() if self.clock is not None else math.nan
         fits = []
         for volts, cal in zip(acq.volts, self.sensors):
-            g = volts / (cal.sensitivity_mv_per_g / 1000.0)
+            g = volts / (cal.sensitivity_mv_per_g / 1000.0 * self.conditioner_gain)
             try:
                 fits.append(fit_harmonics(g, acq.sample_rate_hz, frequency_hz, min_cycles=1))
             except ValueError as exc:
@@ -248,3 +252,12 @@ class DigitizerAccelerometers:
 
 __all__ = ["Acquisition", "DigitizerAccelerometers", "LinkTimeout", "Preamble", "ScpiDigitizer",
            "SensorCalibration", "VibrationMeasurement", "decode_words", "parse_preamble"]
+
+
+def _open(transport, section, clock) -> ScpiDigitizer:
+    return ScpiDigitizer(transport, time_scale=getattr(clock, "time_scale", 1.0),
+                         max_sample_rate_hz=section.max_sample_rate_hz)
+
+
+DRIVER = DriverInfo("digitizer", "scpi", _open,
+                    "generic two-channel SCPI digitizer (ACQ:SRAT, ACQ:POIN, DIG, WAV:PRE?, WAV:DATA?)")

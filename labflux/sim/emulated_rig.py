@@ -18,8 +18,10 @@ from labflux.drivers.clock import MonotonicClock
 from labflux.drivers.emulators.base import PtyServer, TcpServer
 from labflux.drivers.emulators.digitizer import DigitizerEmulator
 from labflux.drivers.emulators.generator import GeneratorEmulator
+from labflux.drivers.emulators.infiniivision import InfiniiVisionEmulator
 from labflux.drivers.emulators.mtsics import MtSicsEmulator
 from labflux.drivers.emulators.operator import OperatorService
+from labflux.drivers.emulators.sbi import SbiEmulator
 from labflux.hal import OperatorStep
 from labflux.sim.config import SimRigConfig
 from labflux.sim.plant import ShakerPlant
@@ -27,9 +29,16 @@ from labflux.sim.rig import make_flux_model
 from labflux.sim.world import SimWorld
 
 
+#: The balance protocols ``labflux emulate --balance`` serves (the rig file's ``[balance] driver``).
+BALANCE_EMULATORS = {"mtsics": MtSicsEmulator, "sbi": SbiEmulator}
+#: The digitizers it serves (``[digitizer] driver``): the InfiniiVision scope, or the generic one.
+DIGITIZER_EMULATORS = {"infiniivision": InfiniiVisionEmulator, "scpi": DigitizerEmulator}
+
+
 class EmulatedRig:
     def __init__(self, sim_config=None, time_scale: float = 1.0, seed: int = 0,
-                 sensitivities_mv_per_g=(100.0, 100.0)):
+                 sensitivities_mv_per_g=(100.0, 100.0), balance: str = "mtsics", digitizer: str = "infiniivision",
+                 conditioner_gain: float = 1.0):
         self.sim_config = sim_config or SimRigConfig()
         self.time_scale = time_scale
         self.seed = seed
@@ -42,7 +51,10 @@ class EmulatedRig:
         cfg = self.sim_config
         self.sensitivities = sensitivities_mv_per_g
 
-        self.balance = MtSicsEmulator(
+        if balance not in BALANCE_EMULATORS:
+            raise ValueError(f"balance must be one of {sorted(BALANCE_EMULATORS)}, not {balance!r}")
+        self.balance_driver = balance
+        self.balance = BALANCE_EMULATORS[balance](
             mass_source=self._pan_mass, clock=self.clock, rate_hz=cfg.balance.rate_hz,
             capacity_kg=cfg.balance.capacity_g * 1e-3, noise_kg=cfg.sim_balance.noise_g * 1e-3,
             readability_kg=cfg.balance.readability_g * 1e-3, container_kg=cfg.balance.collector_mass_g * 1e-3,
@@ -50,8 +62,13 @@ class EmulatedRig:
         )
         self.balance.on_tare = self._next_repeat
         self.generator = GeneratorEmulator(model="33522B", on_change=self._drive_changed, seed=seed)
-        self.digitizer = DigitizerEmulator(source=self._acceleration, clock=self.clock,
-                                           sensitivity_mv_per_g=sensitivities_mv_per_g, seed=seed + 1)
+        if digitizer not in DIGITIZER_EMULATORS:
+            raise ValueError(f"digitizer must be one of {sorted(DIGITIZER_EMULATORS)}, not {digitizer!r}")
+        self.digitizer_driver = digitizer
+        self.conditioner_gain = conditioner_gain
+        self.digitizer = DIGITIZER_EMULATORS[digitizer](
+            source=self._acceleration, clock=self.clock, conditioner_gain=conditioner_gain,
+            sensitivity_mv_per_g=sensitivities_mv_per_g, seed=seed + 1)
         self.operator = OperatorService(self._perform)
         self.servers = [PtyServer(self.balance), TcpServer(self.generator), TcpServer(self.digitizer),
                         TcpServer(self.operator)]
@@ -91,9 +108,15 @@ class EmulatedRig:
         b, g, d, o = self.servers
         return {"balance": b.url, "generator": g.url, "digitizer": d.url, "operator": o.url}
 
-    def rig_toml(self) -> str:
+    @property
+    def visa_resources(self) -> dict:
+        """The same ports as VISA resource strings (``ASRL/dev/pts/N::INSTR``,
+        ``TCPIP0::127.0.0.1::PORT::SOCKET``)."""
+        return {role: visa_resource(url) for role, url in self.urls.items()}
+
+    def rig_toml(self, visa: bool = False) -> str:
         cfg = self.sim_config
-        u = self.urls
+        u = self.visa_resources if visa else self.urls
         env = cfg.envelope
         vessel = cfg.vessel
         lines = [
@@ -103,6 +126,7 @@ class EmulatedRig:
             f"time_scale = {self.time_scale!r}  # the emulated world runs this much faster than the wall clock",
             "",
             "[balance]",
+            f"driver = \"{self.balance_driver}\"",
             f"port = \"{u['balance']}\"",
             "baudrate = 9600",
             "xonxoff = true",
@@ -120,7 +144,9 @@ class EmulatedRig:
             "timeout_s = 1.0",
             "",
             "[digitizer]",
+            f"driver = \"{self.digitizer_driver}\"",
             f"port = \"{u['digitizer']}\"",
+            f"conditioner_gain = {self.conditioner_gain!r}  # the IEPE signal conditioner ahead of the scope",
             "timeout_s = 2.0",
             "",
         ]
@@ -132,9 +158,9 @@ class EmulatedRig:
         lines += ["[operator]", "mode = \"emulator\"", f"port = \"{u['operator']}\"", ""]
         return "\n".join(lines)
 
-    def write_rig(self, path: str | Path) -> Path:
+    def write_rig(self, path: str | Path, visa: bool = False) -> Path:
         path = Path(path)
-        path.write_text(self.rig_toml(), encoding="utf-8")
+        path.write_text(self.rig_toml(visa=visa), encoding="utf-8")
         return path
 
     def close(self) -> None:
@@ -146,3 +172,11 @@ class EmulatedRig:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def visa_resource(url: str) -> str:
+    """A pyserial port of the emulators written as a VISA resource string."""
+    if url.startswith("socket://"):
+        host, port = url[len("socket://"):].rsplit(":", 1)
+        return f"TCPIP0::{host}::{port}::SOCKET"
+    return f"ASRL{url}::INSTR"
