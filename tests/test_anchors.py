@@ -129,7 +129,7 @@ def _row(i, setup, D, d, f_hz, gamma, flux, rel_sd=0.002, n=5):
                gamma_measured=gamma, amplitude_m=gamma * G / omega**2 if vib else 0.0,
                vmax_m_s=gamma * G / omega if vib else 0.0, flux_kg_s=flux, flux_std_kg_s=rel_sd * flux,
                flux_sem_kg_s=rel_sd * flux / math.sqrt(n), n_repeats=n, acquisition_s=120.0, transient_s=2.0)
-    return {c: row[c] for c in SUMMARY_COLUMNS}
+    return {c: row.get(c, math.nan) for c in SUMMARY_COLUMNS}  # the optional columns empty
 
 
 def _write_run(root, name, rows):

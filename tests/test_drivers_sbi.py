@@ -237,7 +237,7 @@ def test_quickstart_over_sbi_gives_the_fluxes_of_mtsics_within_error_bars(tmp_pa
                 assert "P" in emu.balance.commands and "T" in emu.balance.commands  # autoprint and tare over SBI bytes
         summaries[balance] = pd.read_csv(next(Path(out).iterdir()) / "summary.csv")
     mt, sbi = summaries["mtsics"], summaries["sbi"]
-    assert len(mt) == len(sbi) == 3
+    assert len(mt) == len(sbi) == 4  # three drives and the Φ0 reference
     rel_var = float((((mt["flux_std_kg_s"] / mt["flux_kg_s"]) ** 2 + (sbi["flux_std_kg_s"] / sbi["flux_kg_s"]) ** 2) / 2).mean())
     for (_, a), (_, b) in zip(mt.iterrows(), sbi.iterrows()):
         assert a["frequency_hz"] == b["frequency_hz"]
