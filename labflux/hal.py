@@ -186,6 +186,8 @@ class Operator(Protocol):
     #: how the run's progress names who does the steps ("operator", or "operator (done by
     #: the simulated rig)")
     label: str
+    #: a person must act (a console prompt): the run tells ``--notify`` it is waiting.
+    #: Operators that act at once (simulated, emulated) leave it out: False.
 
     def perform(self, step: OperatorStep) -> None:
         """Carry out an operator step (refill, empty the collector, change plate or grains).

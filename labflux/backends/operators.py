@@ -14,6 +14,7 @@ class ConsoleOperator:
     """Print the step and wait for Enter; the shaker is already off when this is called."""
 
     label = "operator"
+    waits_for_person = True  #: ``--notify`` is told ``waiting-for-operator``
 
     def __init__(self, stream_in=None, stream_out=None):
         self._in = stream_in or sys.stdin

@@ -32,6 +32,10 @@ def register(sub) -> None:
     dem.add_argument("--cluster", metavar="FILE", help="... on a SLURM/PBS cluster started from a dask-jobqueue spec")
     dem.add_argument("--cache", metavar="DIR", help="scene results folder (shared by the cluster's nodes)")
     p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.add_argument("--log-level", choices=["debug", "info", "warning", "error"], default="info",
+                   help="what run.log in the run folder keeps (default info)")
+    p.add_argument("--notify", metavar="CMD", help="run 'CMD RUN_DIR STATUS' when the run ends (complete, failed, "
+                   "interrupted) or waits for the operator (waiting-for-operator)")
     p.add_argument("--live", action="store_true", help="show the live view (labflux watch) in this terminal instead of the progress bar")
     p.set_defaults(func=run_command)
 
@@ -149,7 +153,8 @@ def run_command(args) -> int:
 
     try:
         done = execute_run(prepared, out=args.out, progress=progress, announce=announce,
-                           note_line=None if args.quiet else lambda line: print(line, file=sys.stderr, flush=True))
+                           note_line=None if args.quiet else lambda line: print(line, file=sys.stderr, flush=True),
+                           log_level=args.log_level, notify=args.notify)
     finally:
         for view in views:
             view.stop()

@@ -20,6 +20,7 @@ from labflux.hal import OperatorStep, Rig, SettleCriteria
 from labflux.protocol.bed import BedDepth
 from labflux.protocol.plan import AcquireStep, Plan
 from labflux.protocol.progress import NullProgress
+from labflux.protocol.runlog import log
 from labflux.store import RunStore, utc_now
 
 
@@ -87,8 +88,10 @@ def summary_rows(plan: Plan, repeats: dict[tuple[int, int], dict]) -> list[dict]
 
 
 class Runner:
-    def __init__(self, plan: Plan, rig: Rig, store: RunStore, progress=None):
+    def __init__(self, plan: Plan, rig: Rig, store: RunStore, progress=None, notify=None):
+        """``notify(status)``: told when the run waits for a person (``waiting-for-operator``)."""
         self.plan = plan
+        self.notify = notify or (lambda status: None)
         self.rig = rig
         self.store = store
         self.progress = progress or NullProgress()
@@ -126,6 +129,8 @@ class Runner:
         store, rig, plan = self.store, self.rig, self.plan
         start = self._replay_journal() if resume else 0
         store.journal("resumed" if resume else "started", first_step=start, n_steps=len(plan.steps))
+        log.info("%s %s on the %s backend: step %d of %d, %d acquisitions planned", "resumed" if resume else "started",
+                 plan.protocol.name, rig.backend, start, len(plan.steps), plan.n_acquisitions)
         if resume:  # how the last attempt ended is history (the journal keeps it), not this run's state
             manifest = store.read_manifest()
             for stale in ("reason", "shaker_state", "finished_utc"):
@@ -151,6 +156,7 @@ class Runner:
         store.write_summary(rows, tuple(plan.protocol.metadata))
         store.journal("finished", sync=True)
         store.update_manifest(status="complete", finished_utc=utc_now())
+        log.info("complete: %d points, summary written", len(rows))
         store.close()
         rig.close()
         return rows
@@ -203,6 +209,9 @@ class Runner:
         if self.rig.shaker.driven:
             self.rig.shaker.stop()
         self.progress.note(f"{self.rig.operator.label}: {step.message}")
+        log.info("operator step %d (%s): %s", i, step.kind, step.message)
+        if getattr(self.rig.operator, "waits_for_person", False):
+            self.notify("waiting-for-operator")
         self.rig.operator.perform(step)
         self.bed.operator_done(step)
         self.store.journal("step_done", step=i, kind=step.kind, message=step.message, **self._bed_estimate(),
@@ -223,6 +232,8 @@ class Runner:
         if point.vibrated:
             rig.shaker.drive(point.frequency_hz, point.gamma)
             settle = rig.shaker.wait_settled(self.settle)
+            log.info("point %d repeat %d: Γ settled at %g in %.2f s (sensors %.4g, %.4g)", point.index, step.repeat,
+                     point.gamma, settle.elapsed_s, settle.gamma_a, settle.gamma_b)
         elif rig.shaker.driven:
             rig.shaker.stop()
         rig.balance.tare()
@@ -274,6 +285,8 @@ class Runner:
         self.repeats[(point.index, step.repeat)] = record
         self.store.journal("step_done", **record, **self._bed_estimate(), rig_state=rig.snapshot())
         self.progress.repeat_done(point, step.repeat, fit.flux_kg_s)
+        log.info("point %d repeat %d: Φ = %.4f ± %.4f g/s (%s)", point.index, step.repeat, fit.flux_kg_s * 1e3,
+                 fit.stderr_kg_s * 1e3, writer.stem)
 
 
 def _finite_or_none(x: float) -> float | None:

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from labflux.errors import LabfluxError, UserError
+from labflux.protocol.runlog import Notifier, RunLog, log
 
 
 def protocol_digest(protocol) -> str:
@@ -91,14 +92,15 @@ class FinishedRun:
 
 
 def execute_run(prepared: PreparedRun, *, out: str | Path = "runs", progress=None, announce=None,
-                note_line=None) -> FinishedRun:
+                note_line=None, log_level: str = "info", notify: str | None = None) -> FinishedRun:
     """Compute what the plan makes known ahead (the backend's ``before_run``), build the rig,
     create (or reopen) the run folder and run the plan to its end.
 
     ``progress``: a ``labflux.protocol.progress`` display (None: nothing shown). ``announce``
     is called with the run folder once it exists; ``note_line`` with lines of progress before
-    the run starts. On an interruption or a fault the message is printed to stderr and the
-    exception raised on.
+    the run starts. The run logs to ``run.log`` in its folder at ``log_level``; ``notify`` is a
+    command told when the run ends or waits for the operator (``runlog.Notifier``). On an
+    interruption or a fault the message is printed to stderr and the exception raised on.
     """
     from labflux.protocol.progress import NullProgress
     from labflux.protocol.runner import Runner, new_manifest
@@ -120,17 +122,28 @@ def execute_run(prepared: PreparedRun, *, out: str | Path = "runs", progress=Non
             raise
     if announce is not None:
         announce(store.run_dir)
-    runner = Runner(plan, rig, store, progress)
+    runlog = RunLog(store, rig.clock, log_level)
+    notifier = Notifier(notify)
+    notifier.run_dir = store.run_dir
+    runner = Runner(plan, rig, store, progress, notify=notifier)
     try:
         rows = runner.run(resume=prepared.resume_dir is not None)
+        notifier("complete")
     except KeyboardInterrupt:
         resume = " ".join(["labflux run", prepared.protocol_source, *backend.command_options(),
                            "--resume", str(store.run_dir)])
-        print(f"Run interrupted: {runner.shutdown_summary}. Resume with:\n  {resume}", file=sys.stderr)
+        message = f"Run interrupted: {runner.shutdown_summary}. Resume with:\n  {resume}"
+        log.warning(message.replace("\n  ", " "))
+        print(message, file=sys.stderr)
+        notifier("interrupted")
         raise
-    except LabfluxError:
-        print(f"Run stopped: {runner.shutdown_summary} ({store.run_dir}).", file=sys.stderr)
+    except BaseException as exc:
+        log.error("Run stopped by %s: %s: %s", type(exc).__name__, exc, runner.shutdown_summary)
+        if isinstance(exc, LabfluxError):
+            print(f"Run stopped: {runner.shutdown_summary} ({store.run_dir}).", file=sys.stderr)
+        notifier("failed")
         raise
     finally:
         backend.record_run(rig, store)
+        runlog.close()
     return FinishedRun(store.run_dir, rows)
