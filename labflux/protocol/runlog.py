@@ -18,6 +18,7 @@ from pathlib import Path
 RUN_LOG_NAME = "run.log"
 LEVELS = ("debug", "info", "warning", "error")
 log = logging.getLogger("labflux.run")
+notify_log = logging.getLogger("labflux.notify")
 
 
 class _RigTime(logging.Filter):
@@ -37,7 +38,8 @@ class _RigTime(logging.Filter):
 
 
 class _JournalHandler(logging.Handler):
-    """Warnings and errors as journal records (``event: "log"``)."""
+    """Warnings and errors as journal records (``event: "log"``), except the run's own
+    narrative (``labflux.run``), whose facts the journal has as events already."""
 
     def __init__(self, store):
         super().__init__(logging.WARNING)
@@ -45,7 +47,7 @@ class _JournalHandler(logging.Handler):
         self._inside = False
 
     def emit(self, record: logging.LogRecord) -> None:
-        if self._inside:  # a failing journal write logs nothing about itself into the journal
+        if self._inside or record.name == log.name:  # no record of a failing journal write, nor of the run's story
             return
         self._inside = True
         try:
@@ -100,8 +102,8 @@ class Notifier:
             done = subprocess.run([*self.argv, str(self.run_dir), status], stdin=subprocess.DEVNULL,
                                   capture_output=True, text=True, timeout=self.TIMEOUT_S)
         except (OSError, subprocess.SubprocessError) as exc:
-            log.warning("--notify %s %s: could not run it: %s", shlex.join(self.argv), status, exc)
+            notify_log.warning("--notify %s %s: could not run it: %s", shlex.join(self.argv), status, exc)
             return
         if done.returncode != 0:
-            log.warning("--notify %s %s: exit status %d%s", shlex.join(self.argv), status, done.returncode,
+            notify_log.warning("--notify %s %s: exit status %d%s", shlex.join(self.argv), status, done.returncode,
                         f" ({done.stderr.strip().splitlines()[-1]})" if done.stderr.strip() else "")
