@@ -30,6 +30,10 @@ class LinkDropped(LinkError):
     """The port or connection went away (cable pulled, socket closed, device unplugged)."""
 
 
+class PortInUse(LinkError):
+    """Another labflux process holds this port (one instrument, one owner)."""
+
+
 class ProtocolError(DriverError):
     """A well-formed line that is not a valid reply to the command sent."""
 

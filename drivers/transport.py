@@ -24,6 +24,7 @@ from typing import TextIO
 
 import serial
 
+from labflux.drivers.locks import PortLock
 from labflux.drivers.errors import LinkDropped, LinkGarbage, LinkTimeout
 
 _EOLS = {"CRLF": "\r\n", "CR": "\r", "LF": "\n"}
@@ -90,6 +91,8 @@ class LineTransport:
         self._lock = threading.RLock()
         self._buf = bytearray()
         self._is_open = False
+        #: this process owns the port while the link is open (``locks.PortLock``)
+        self.owner = PortLock(url)
         if open_now:
             self.open()
 
@@ -115,12 +118,24 @@ class LineTransport:
     # -- port life -----------------------------------------------------------------------------
 
     def open(self) -> None:
-        self._open_port()
+        """Take the port's lock (``PortInUse`` when another process has it), then open it."""
+        first = not self.owner.held
+        self.owner.acquire()
+        try:
+            self._open_port()
+        except BaseException:
+            if first:
+                self.owner.release()
+            raise
         self._is_open = True
         self._buf.clear()
         self._log("open", b"")
 
     def close(self) -> None:
+        self._close()
+        self.owner.release()
+
+    def _close(self) -> None:
         if self._is_open:
             self._is_open = False
             try:
@@ -136,7 +151,7 @@ class LineTransport:
     def reconnect(self, attempts: int = 3, delay_s: float = 0.2) -> None:
         """Close and reopen the port, trying ``attempts`` times ``delay_s`` apart."""
         with self._lock:
-            self.close()
+            self._close()  # the port stays this process's while it reconnects
             last: Exception | None = None
             for i in range(attempts):
                 try:
