@@ -102,6 +102,23 @@ class ScpiGenerator(ScpiInstrument):
         except DriverError:
             pass
 
+    def emergency_off(self, confirm_wait_s: float = 2.0) -> str:
+        """Output off from outside whatever holds the link (a stalled exchange): ``OUTP OFF``
+        sent at once, then confirmed by ``OUTP?`` if the link comes free within
+        ``confirm_wait_s``. Returns "off" only when the generator answered so, else "unknown"."""
+        from labflux.drivers.errors import LinkError
+
+        self._output = False
+        try:
+            self.transport.write_line_now(self._outp(" OFF"))
+        except LinkError:
+            return "unknown"
+        try:
+            reply = self.transport.try_query(self._outp("?"), wait_s=confirm_wait_s, timeout_s=confirm_wait_s)
+        except DriverError:
+            return "unknown"
+        return "off" if reply is not None and reply.strip() in ("0", "OFF") else "unknown"
+
     def ramp_off(self, steps: int = 10, step_s: float = 0.02) -> None:
         """Ramp the amplitude down to the minimum, then switch the output off."""
         v = self.vpp

@@ -296,6 +296,24 @@ class LineTransport:
     def write_line(self, text: str) -> None:
         self.write(text.encode("ascii") + self.settings.eol.encode("ascii"))
 
+    def write_line_now(self, text: str) -> None:
+        """Send one line without waiting for the link's lock: the path a watchdog takes when the
+        thread holding the link is stuck. The bytes go out between whatever else is on the
+        wire; raises ``LinkError`` if the port is gone."""
+        self._need_open()
+        data = text.encode("ascii") + self.settings.eol.encode("ascii")
+        self._log(">>!", data)
+        self._write_bytes(data)
+
+    def try_query(self, command: str, wait_s: float, timeout_s: float | None = None) -> str | None:
+        """``query`` if the link's lock comes free within ``wait_s``; None when it does not."""
+        if not self._lock.acquire(timeout=wait_s):
+            return None
+        try:
+            return self.query(command, timeout_s)
+        finally:
+            self._lock.release()
+
     def query(self, command: str, timeout_s: float | None = None) -> str:
         """Send one command and return its one-line reply."""
         with self._lock:

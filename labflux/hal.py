@@ -9,7 +9,7 @@ rig, monotonic on hardware).
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from typing import Iterator, Protocol, runtime_checkable
+from typing import Callable, Iterator, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -227,6 +227,12 @@ class Rig:
     stream_chunk_s: float = 1.0
     #: fsync each finished repeat (hardware: data that cannot be taken again).
     durable: bool = True
+    #: Output off over a path that does not wait on a stalled exchange (the watchdog's):
+    #: returns "off" only when the instrument confirmed it, else "unknown".
+    emergency_off: "Callable[[], str] | None" = None
+    #: Wall seconds without progress after which the watchdog stops the run (None: no watchdog,
+    #: as on the simulated rig, where a DEM scene may compute for minutes).
+    watchdog_s: float | None = None
 
     def seed_repeat(self, key: tuple[int, ...]) -> None:
         """Simulated rig: reseed all noise from ``key`` (seed, point, repeat). Hardware: no-op."""

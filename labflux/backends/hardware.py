@@ -127,6 +127,8 @@ def build_hardware_rig(config: HardwareRigConfig | str | Path) -> Rig:
         backend="hardware",
         description=description,
         closers=[links.close],
+        emergency_off=generator.emergency_off,
+        watchdog_s=config.watchdog_s,
     )
 
 

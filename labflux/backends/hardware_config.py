@@ -191,6 +191,9 @@ class HardwareRigConfig(RigSpec):
     operator: OperatorConfig = OperatorConfig()
     clock: ClockConfig = ClockConfig()
     traffic_log: str | None = Field(None, description="file to log every byte on every link")
+    watchdog_s: float | None = Field(
+        120.0, gt=0, description="wall seconds without progress (a hung instrument or driver) after which the "
+        "watchdog switches the output off and stops the run; longer than the settle timeout; none: no watchdog")
 
 
 def load_hardware_config(path: str | Path) -> HardwareRigConfig:

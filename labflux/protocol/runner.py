@@ -88,10 +88,13 @@ def summary_rows(plan: Plan, repeats: dict[tuple[int, int], dict]) -> list[dict]
 
 
 class Runner:
-    def __init__(self, plan: Plan, rig: Rig, store: RunStore, progress=None, notify=None):
-        """``notify(status)``: told when the run waits for a person (``waiting-for-operator``)."""
+    def __init__(self, plan: Plan, rig: Rig, store: RunStore, progress=None, notify=None, watchdog=None):
+        """``notify(status)``: told when the run waits for a person (``waiting-for-operator``);
+        ``watchdog``: a ``labflux.protocol.watchdog.Watchdog`` the run beats at every step and
+        chunk (started and stopped here)."""
         self.plan = plan
         self.notify = notify or (lambda status: None)
+        self.watchdog = watchdog
         self.rig = rig
         self.store = store
         self.progress = progress or NullProgress()
@@ -138,6 +141,8 @@ class Runner:
             store.write_manifest(manifest)
         store.update_manifest(status="running", **({"resumed_utc": utc_now()} if resume else {}))
         self.progress.start(plan, done_steps=start)
+        if self.watchdog is not None:
+            self.watchdog.start()
         try:
             with sigterm_as_interrupt():
                 for i in range(start, len(plan.steps)):
@@ -146,12 +151,16 @@ class Runner:
                         self._operator(i, step)
                     else:
                         self._acquire(i, step)
+                self._beat("stopping the shaker")
                 rig.shaker.stop()
         except BaseException as exc:
+            self._beat("shutting down")
             self._shutdown(exc)
             raise
         finally:
             self.progress.stop()
+            if self.watchdog is not None:
+                self.watchdog.stop()
         rows = summary_rows(plan, self.repeats)
         store.write_summary(rows, tuple(plan.protocol.metadata))
         store.journal("finished", sync=True)
@@ -205,14 +214,22 @@ class Runner:
         except BaseException:
             pass
 
+    def _beat(self, phase: str) -> None:
+        if self.watchdog is not None:
+            self.watchdog.beat(phase)
+
     def _operator(self, i: int, step: OperatorStep) -> None:
+        self._beat(f"before operator step {i}")
         if self.rig.shaker.driven:
             self.rig.shaker.stop()
         self.progress.note(f"{self.rig.operator.label}: {step.message}")
         log.info("operator step %d (%s): %s", i, step.kind, step.message)
         if getattr(self.rig.operator, "waits_for_person", False):
             self.notify("waiting-for-operator")
+            if self.watchdog is not None:
+                self.watchdog.pause(f"waiting for the operator (step {i})")
         self.rig.operator.perform(step)
+        self._beat(f"after operator step {i}")
         self.bed.operator_done(step)
         self.store.journal("step_done", step=i, kind=step.kind, message=step.message, **self._bed_estimate(),
                            rig_state=self.rig.snapshot())
@@ -228,6 +245,7 @@ class Runner:
         proto = plan.protocol
         rig.seed_repeat((proto.seed, point.index, step.repeat))
         self.progress.repeat_started(point, step.repeat)
+        self._beat(f"settling point {point.index} repeat {step.repeat}")
         settle = None
         if point.vibrated:
             rig.shaker.drive(point.frequency_hz, point.gamma)
@@ -250,7 +268,9 @@ class Runner:
         t0 = rig.clock.now()
         gamma_sum = 0.0
         gamma_n = 0
+        self._beat(f"acquiring point {point.index} repeat {step.repeat}")
         for block in rig.balance.stream(proto.acquisition_s, rig.stream_chunk_s):
+            self._beat(f"acquiring point {point.index} repeat {step.repeat}")
             # Γ is read once a chunk and held over the chunk's samples; gamma_t_s says when
             if point.vibrated:
                 vib = rig.accelerometers.read()

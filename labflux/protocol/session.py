@@ -125,7 +125,14 @@ def execute_run(prepared: PreparedRun, *, out: str | Path = "runs", progress=Non
     runlog = RunLog(store, rig.clock, log_level)
     notifier = Notifier(notify)
     notifier.run_dir = store.run_dir
-    runner = Runner(plan, rig, store, progress, notify=notifier)
+    watchdog = None
+    if rig.watchdog_s is not None:  # longer than the longest legitimate silence, the settle
+        from labflux.protocol.watchdog import Watchdog, stop_stalled_run
+
+        deadline = max(rig.watchdog_s, 1.5 * prepared.protocol.settle.timeout_s)
+        watchdog = Watchdog(deadline, lambda phase, stalled_s: stop_stalled_run(
+            rig, store.run_dir, phase, stalled_s, notify=notifier))
+    runner = Runner(plan, rig, store, progress, notify=notifier, watchdog=watchdog)
     try:
         rows = runner.run(resume=prepared.resume_dir is not None)
         notifier("complete")

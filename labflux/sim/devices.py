@@ -165,6 +165,11 @@ class SimShaker:
         w.drive = Drive(0.0, 0.0, 0.0, w.clock.now(), 0.0)
         w.output_on = False
 
+    def emergency_off(self) -> str:
+        """Output off at once (the watchdog's path); the simulated generator always answers."""
+        self.output.output_off_now()
+        return "off"
+
     def stop(self) -> None:
         if not self.driven:
             return

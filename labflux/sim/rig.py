@@ -47,4 +47,5 @@ def build_sim_rig(config: SimRigConfig | None = None, speed: float | None = None
         # every 10 s). The same at every --speed, so a paced run gives the very same data.
         stream_chunk_s=10.0,
         durable=False,
+        emergency_off=shaker.emergency_off,
     )
