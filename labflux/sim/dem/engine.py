@@ -135,6 +135,8 @@ class Engine:
         self.nbr = np.zeros((n, self.maxn), np.int32)
         self.nn = np.zeros(n, np.int32)
         self.hist = np.zeros((n, self.maxn, 3)) if self.friction else np.zeros((1, 1, 3))
+        self.deferred_mark = np.zeros(n, np.uint8)  # partners of another thread's rows (kernels.step)
+        self.deferred = np.zeros(0, np.int64)
         self.x0 = self.x.copy()
         self.step = 0
         self.t = 0.0
@@ -199,6 +201,8 @@ class Engine:
                 break
             self.maxn = int(longest) + 4
         self.nbr, self.nn, self.hist = nbr, nn, hist
+        if self.threads > 1:
+            self.deferred_mark, self.deferred = kernels.cross_thread_partners(nbr, nn, self.threads)
         self.x0[:] = self.x
         self.rebuilds += 1
 
@@ -232,32 +236,27 @@ class Engine:
                     break
 
     # -- time stepping -----------------------------------------------------------------
-    def _args(self, t):
+    def _step(self, start: bool, t: float) -> None:
+        """Pair forces at t, the second half kick, and with ``start`` the next first half kick
+        and drift (``kernels.step``)."""
         zf, vzf, gz = self.floor_state(t)
         m = self.mat
-        return (
-            self.dt, gz, zf, vzf, 0.5 * self.lx, 0.5 * self.ly, self.rhole, self.rcyl, m.e_eff, m.g_eff,
-            m.damping_coefficient, m.friction, self.friction, self.lx, self.ly, self.z_sink, self.thread_out,
+        kernels.step(
+            start, self.x, self.v, self.w, self.f, self.tq, self.rad, self.mass, self.inv_inertia, self.active,
+            self.whist, self.chist, self.fbuf, self.tbuf, self.x0, self.nbr, self.nn, self.hist,
+            self.deferred_mark, self.deferred, self.dt, gz, zf, vzf, 0.5 * self.lx, 0.5 * self.ly, self.rhole,
+            self.rcyl, m.e_eff, m.g_eff, m.damping_coefficient, m.friction, self.friction, self.lx, self.ly,
+            self.z_sink, self.thread_out,
         )
 
-    def _integrate(self, finish: bool, start: bool, t: float) -> None:
-        kernels.integrate(
-            finish, start, self.x, self.v, self.w, self.f, self.tq, self.rad, self.mass, self.inv_inertia,
-            self.active, self.whist, self.chist, self.fbuf, self.tbuf, self.x0, *self._args(t),
-        )
-
-    def _pairs(self) -> None:
-        m = self.mat
-        kernels.pair_forces(
-            self.x, self.v, self.w, self.rad, self.mass, self.nbr, self.nn, self.hist, self.fbuf, self.tbuf,
-            self.lx, self.ly, m.e_eff, m.g_eff, m.damping_coefficient, m.friction, self.dt, self.friction,
-        )
+    def _start_pass(self) -> None:
+        kernels.start_pass(self.x, self.v, self.w, self.f, self.tq, self.mass, self.inv_inertia, self.active,
+                           self.x0, self.dt, self.friction, self.lx, self.ly, self.z_sink, self.thread_out)
 
     def _start(self) -> None:
         """Forces at t = 0 so the first half kick has them."""
         self.rebuild()
-        self._pairs()
-        self._integrate(True, False, self.t)
+        self._step(False, self.t)
         # finish() kicked v by dt/2 with f(0); undo that so v stays v(0)
         self.v -= 0.5 * self.dt * self.f / self.mass[:, None]
         if self.friction:
@@ -273,7 +272,7 @@ class Engine:
         half_skin2 = (0.5 * self.skin) ** 2
         tout = self.thread_out
         ins_every = self.ins.every_steps if self.ins is not None else 0
-        self._integrate(False, True, self.t)
+        self._start_pass()
         for k in range(nsteps):
             self.step += 1
             self.t = self.step * self.dt
@@ -283,10 +282,9 @@ class Engine:
                 self.counter.counts.append(int(nexit))
             if tout[:, 1].max() > half_skin2 or (ins_every and self.step % ins_every == 0 and nexit + self.n_waiting > 0):
                 self.rebuild()
-            self._pairs()
             last = k == nsteps - 1
             obs = observe is not None and observe_every and self.step % observe_every == 0
-            self._integrate(True, not (last or obs), self.t)
+            self._step(not (last or obs), self.t)
             self.kinetic_energy = float(tout[:, 0].sum())
             ov = float(tout[:, 3].max())
             if ov > self.max_floor_overlap:
@@ -294,7 +292,7 @@ class Engine:
             if obs:
                 observe(self)  # sees x(t), v(t) at the full step
                 if not last:
-                    self._integrate(False, True, self.t)
+                    self._start_pass()
         # last pass was finish only: state is x(t), v(t)
 
     @property

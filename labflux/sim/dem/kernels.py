@@ -4,11 +4,11 @@ Data layout: per-grain arrays of shape (N, 3) or (N,); a half neighbour list (pa
 i < j is stored in row i of ``nbr``), with the tangential displacement of each pair in
 ``hist`` beside it. Pair forces are accumulated thread-privately: thread t owns the rows
 ``chunk(t)`` of the list and writes both partners' forces into its own buffer ``fbuf[t]``;
-the integrator sums the buffers (and zeroes them) in the same pass that kicks the grains.
+grain i's force is summed from the buffers (and they are zeroed) when it is kicked.
 
-One step of velocity Verlet is ``start`` (half kick, drift) → ``pair_forces`` →
-``finish`` (sum forces, walls, gravity, half kick). ``integrate`` fuses ``finish`` of one step
-with ``start`` of the next, so a step makes two passes over memory.
+One step of velocity Verlet is ``_start`` (half kick, drift) → pair forces (``_row``) →
+``_finish`` (sum forces, walls, gravity, half kick). ``step`` does the pair forces of a step,
+its ``_finish`` and the next step's ``_start`` in one pass over memory, grain by grain.
 """
 
 from __future__ import annotations
@@ -87,9 +87,10 @@ def _mindlin(hist, row, n0, n1, n2, vt0, vt1, vt2, dt, kt, flim, cdamp, meff):
     return ft0, ft1, ft2
 
 
-@nb.njit(parallel=True, **_opts)
-def pair_forces(x, v, w, rad, mass, nbr, nn, hist, fbuf, tbuf, lx, ly, e_eff, g_eff, cdamp, mu, dt, friction):
-    """Hertz–Mindlin pair forces with restitution damping, accumulated into fbuf/tbuf.
+@nb.njit(**_opts, inline="always")
+def _row(i, t, x, v, w, rad, mass, nbr, nn, hist, fbuf, tbuf, lx, ly, e_eff, g_eff, cdamp, mu, dt, friction):
+    """Hertz–Mindlin forces of the pairs in row i of the list: the partners' parts go into
+    fbuf[t]/tbuf[t], grain i's part is returned (force, torque).
 
     Normal: F = (4/3) E* √R* δ^{3/2} + cdamp √(S_n m*) (−v_n), S_n = 2 E* √(R* δ), clipped at 0.
     Tangential (``friction``): ξ rotated into the tangent plane (magnitude kept), ξ += v_t dt,
@@ -97,95 +98,84 @@ def pair_forces(x, v, w, rad, mass, nbr, nn, hist, fbuf, tbuf, lx, ly, e_eff, g_
     spring is cut back to μ F_n and the dashpot dropped (LIGGGHTS ``tangential history``).
     cdamp = −2 √(5/6) β ≥ 0.
     """
-    nt = fbuf.shape[0]
-    n = x.shape[0]
-    for t in prange(nt):
-        lo, hi = _chunk(t, nt, n)
-        for i in range(lo, hi):
-            xi0 = x[i, 0]
-            xi1 = x[i, 1]
-            xi2 = x[i, 2]
-            ri = rad[i]
-            mi = mass[i]
-            fi0 = 0.0
-            fi1 = 0.0
-            fi2 = 0.0
-            ti0 = 0.0
-            ti1 = 0.0
-            ti2 = 0.0
-            for k in range(nn[i]):
-                j = nbr[i, k]
-                d0 = xi0 - x[j, 0]
-                d1 = xi1 - x[j, 1]
-                d2 = xi2 - x[j, 2]
-                d0 = min_image(d0, lx)
-                d1 = min_image(d1, ly)
-                rj = rad[j]
-                rs = ri + rj
-                r2 = d0 * d0 + d1 * d1 + d2 * d2
-                if r2 >= rs * rs:
-                    if friction:
-                        hist[i, k, 0] = 0.0
-                        hist[i, k, 1] = 0.0
-                        hist[i, k, 2] = 0.0
-                    continue
-                r = math.sqrt(r2)
-                rinv = 1.0 / r
-                n0 = d0 * rinv
-                n1 = d1 * rinv
-                n2 = d2 * rinv
-                delta = rs - r
-                mj = mass[j]
-                meff = mi * mj / (mi + mj)
-                reff = ri * rj / rs
-                sqrd = math.sqrt(reff * delta)
-                vr0 = v[i, 0] - v[j, 0]
-                vr1 = v[i, 1] - v[j, 1]
-                vr2 = v[i, 2] - v[j, 2]
-                vn = vr0 * n0 + vr1 * n1 + vr2 * n2
-                sn = 2.0 * e_eff * sqrd
-                fn = (2.0 / 3.0) * sn * delta - cdamp * math.sqrt(sn * meff) * vn
-                if fn < 0.0:
-                    fn = 0.0
-                f0 = fn * n0
-                f1 = fn * n1
-                f2 = fn * n2
-                if friction:
-                    wr0 = ri * w[i, 0] + rj * w[j, 0]
-                    wr1 = ri * w[i, 1] + rj * w[j, 1]
-                    wr2 = ri * w[i, 2] + rj * w[j, 2]
-                    # v_t = v_r − v_n n − (wr × n)
-                    vt0 = vr0 - vn * n0 - (wr1 * n2 - wr2 * n1)
-                    vt1 = vr1 - vn * n1 - (wr2 * n0 - wr0 * n2)
-                    vt2 = vr2 - vn * n2 - (wr0 * n1 - wr1 * n0)
-                    ft0, ft1, ft2 = _mindlin(hist[i], k, n0, n1, n2, vt0, vt1, vt2, dt,
-                                             8.0 * g_eff * sqrd, mu * fn, cdamp, meff)
-                    f0 += ft0
-                    f1 += ft1
-                    f2 += ft2
-                    # torque: τ_i = −r_i n × F_t, τ_j = −r_j n × F_t
-                    c0 = n1 * ft2 - n2 * ft1
-                    c1 = n2 * ft0 - n0 * ft2
-                    c2 = n0 * ft1 - n1 * ft0
-                    ti0 -= ri * c0
-                    ti1 -= ri * c1
-                    ti2 -= ri * c2
-                    tbuf[t, j, 0] -= rj * c0
-                    tbuf[t, j, 1] -= rj * c1
-                    tbuf[t, j, 2] -= rj * c2
-                fi0 += f0
-                fi1 += f1
-                fi2 += f2
-                fbuf[t, j, 0] -= f0
-                fbuf[t, j, 1] -= f1
-                fbuf[t, j, 2] -= f2
-            fbuf[t, i, 0] += fi0
-            fbuf[t, i, 1] += fi1
-            fbuf[t, i, 2] += fi2
+    xi0 = x[i, 0]
+    xi1 = x[i, 1]
+    xi2 = x[i, 2]
+    ri = rad[i]
+    mi = mass[i]
+    fi0 = 0.0
+    fi1 = 0.0
+    fi2 = 0.0
+    ti0 = 0.0
+    ti1 = 0.0
+    ti2 = 0.0
+    for k in range(nn[i]):
+        j = nbr[i, k]
+        d0 = xi0 - x[j, 0]
+        d1 = xi1 - x[j, 1]
+        d2 = xi2 - x[j, 2]
+        d0 = min_image(d0, lx)
+        d1 = min_image(d1, ly)
+        rj = rad[j]
+        rs = ri + rj
+        r2 = d0 * d0 + d1 * d1 + d2 * d2
+        if r2 >= rs * rs:
             if friction:
-                tbuf[t, i, 0] += ti0
-                tbuf[t, i, 1] += ti1
-                tbuf[t, i, 2] += ti2
+                hist[i, k, 0] = 0.0
+                hist[i, k, 1] = 0.0
+                hist[i, k, 2] = 0.0
+            continue
+        r = math.sqrt(r2)
+        rinv = 1.0 / r
+        n0 = d0 * rinv
+        n1 = d1 * rinv
+        n2 = d2 * rinv
+        delta = rs - r
+        mj = mass[j]
+        meff = mi * mj / (mi + mj)
+        reff = ri * rj / rs
+        sqrd = math.sqrt(reff * delta)
+        vr0 = v[i, 0] - v[j, 0]
+        vr1 = v[i, 1] - v[j, 1]
+        vr2 = v[i, 2] - v[j, 2]
+        vn = vr0 * n0 + vr1 * n1 + vr2 * n2
+        sn = 2.0 * e_eff * sqrd
+        fn = (2.0 / 3.0) * sn * delta - cdamp * math.sqrt(sn * meff) * vn
+        if fn < 0.0:
+            fn = 0.0
+        f0 = fn * n0
+        f1 = fn * n1
+        f2 = fn * n2
+        if friction:
+            wr0 = ri * w[i, 0] + rj * w[j, 0]
+            wr1 = ri * w[i, 1] + rj * w[j, 1]
+            wr2 = ri * w[i, 2] + rj * w[j, 2]
+            # v_t = v_r − v_n n − (wr × n)
+            vt0 = vr0 - vn * n0 - (wr1 * n2 - wr2 * n1)
+            vt1 = vr1 - vn * n1 - (wr2 * n0 - wr0 * n2)
+            vt2 = vr2 - vn * n2 - (wr0 * n1 - wr1 * n0)
+            ft0, ft1, ft2 = _mindlin(hist[i], k, n0, n1, n2, vt0, vt1, vt2, dt,
+                                     8.0 * g_eff * sqrd, mu * fn, cdamp, meff)
+            f0 += ft0
+            f1 += ft1
+            f2 += ft2
+            # torque: τ_i = −r_i n × F_t, τ_j = −r_j n × F_t
+            c0 = n1 * ft2 - n2 * ft1
+            c1 = n2 * ft0 - n0 * ft2
+            c2 = n0 * ft1 - n1 * ft0
+            ti0 -= ri * c0
+            ti1 -= ri * c1
+            ti2 -= ri * c2
+            tbuf[t, j, 0] -= rj * c0
+            tbuf[t, j, 1] -= rj * c1
+            tbuf[t, j, 2] -= rj * c2
+        fi0 += f0
+        fi1 += f1
+        fi2 += f2
+        fbuf[t, j, 0] -= f0
+        fbuf[t, j, 1] -= f1
+        fbuf[t, j, 2] -= f2
+    return fi0, fi1, fi2, ti0, ti1, ti2
 
 
 @nb.njit(**_opts, inline="always")
@@ -271,15 +261,111 @@ def _wall_force(i, x, v, w, rad, mass, whist, chist, zf, vzf, cx, cy, rhole, rcy
     return delta
 
 
+@nb.njit(**_opts, inline="always")
+def _finish(i, s_lo, s_hi, x, v, w, f, tq, rad, mass, inv_inertia, whist, chist, fbuf, tbuf, wf,
+            dt, gz, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, friction):
+    """Second half kick of grain i: its pair force (the sum of fbuf[s_lo:s_hi], which are
+    zeroed), the walls, gravity gz along z. Returns (kinetic energy, rotational part, floor
+    overlap)."""
+    h = 0.5 * dt
+    im = 1.0 / mass[i]
+    a0 = 0.0
+    a1 = 0.0
+    a2 = 0.0
+    for s in range(s_lo, s_hi):
+        a0 += fbuf[s, i, 0]
+        a1 += fbuf[s, i, 1]
+        a2 += fbuf[s, i, 2]
+        fbuf[s, i, 0] = 0.0
+        fbuf[s, i, 1] = 0.0
+        fbuf[s, i, 2] = 0.0
+    ov = _wall_force(i, x, v, w, rad, mass, whist, chist, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, dt, friction, wf)
+    f[i, 0] = a0 + wf[0]
+    f[i, 1] = a1 + wf[1]
+    f[i, 2] = a2 + wf[2] + mass[i] * gz
+    v[i, 0] += h * f[i, 0] * im
+    v[i, 1] += h * f[i, 1] * im
+    v[i, 2] += h * f[i, 2] * im
+    ke = 0.5 * mass[i] * (v[i, 0] ** 2 + v[i, 1] ** 2 + v[i, 2] ** 2)
+    ker = 0.0
+    if friction:
+        b0 = wf[3]
+        b1 = wf[4]
+        b2 = wf[5]
+        for s in range(s_lo, s_hi):
+            b0 += tbuf[s, i, 0]
+            b1 += tbuf[s, i, 1]
+            b2 += tbuf[s, i, 2]
+            tbuf[s, i, 0] = 0.0
+            tbuf[s, i, 1] = 0.0
+            tbuf[s, i, 2] = 0.0
+        tq[i, 0] = b0
+        tq[i, 1] = b1
+        tq[i, 2] = b2
+        ii = inv_inertia[i]
+        w[i, 0] += h * b0 * ii
+        w[i, 1] += h * b1 * ii
+        w[i, 2] += h * b2 * ii
+        ker = 0.5 / ii * (w[i, 0] ** 2 + w[i, 1] ** 2 + w[i, 2] ** 2)
+    return ke, ker, ov
+
+
+@nb.njit(**_opts, inline="always")
+def _start(i, x, v, w, f, tq, mass, inv_inertia, active, x0, dt, friction, lx, ly, zsink):
+    """First half kick and drift of grain i (periodic wrap; below zsink it leaves and is parked
+    at FAR_Z). Returns (squared displacement since the list was built, 1.0 if it left)."""
+    h = 0.5 * dt
+    im = 1.0 / mass[i]
+    v[i, 0] += h * f[i, 0] * im
+    v[i, 1] += h * f[i, 1] * im
+    v[i, 2] += h * f[i, 2] * im
+    p0 = x[i, 0] + dt * v[i, 0]
+    p1 = x[i, 1] + dt * v[i, 1]
+    p2 = x[i, 2] + dt * v[i, 2]
+    if p0 >= lx:
+        p0 -= lx
+    elif p0 < 0.0:
+        p0 += lx
+    if p1 >= ly:
+        p1 -= ly
+    elif p1 < 0.0:
+        p1 += ly
+    x[i, 0] = p0
+    x[i, 1] = p1
+    x[i, 2] = p2
+    if friction:
+        ii = inv_inertia[i]
+        w[i, 0] += h * tq[i, 0] * ii
+        w[i, 1] += h * tq[i, 1] * ii
+        w[i, 2] += h * tq[i, 2] * ii
+    if p2 < zsink:
+        active[i] = 0
+        x[i, 2] = FAR_Z
+        v[i, 0] = 0.0
+        v[i, 1] = 0.0
+        v[i, 2] = 0.0
+        return 0.0, 1.0
+    e0 = min_image(p0 - x0[i, 0], lx)
+    e1 = min_image(p1 - x0[i, 1], ly)
+    e2 = p2 - x0[i, 2]
+    return e0 * e0 + e1 * e1 + e2 * e2, 0.0
+
+
 @nb.njit(parallel=True, **_opts)
-def integrate(
-    do_finish, do_start,
-    x, v, w, f, tq, rad, mass, inv_inertia, active, whist, chist, fbuf, tbuf, x0,
+def step(
+    do_start,
+    x, v, w, f, tq, rad, mass, inv_inertia, active, whist, chist, fbuf, tbuf, x0, nbr, nn, hist, deferred_mark, deferred,
     dt, gz, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, friction,
     lx, ly, zsink, thread_out,
 ):
-    """``finish`` (sum pair forces, floor, gravity gz along z; half kick) then ``start`` (half
-    kick, drift, periodic wrap, outflow below zsink, displacement since the list was built).
+    """One pass over the grains: the pair forces of row i, then, as soon as grain i's force is
+    complete, its second half kick (``_finish``) and, with ``do_start``, the next step's first
+    half kick and drift (``_start``).
+
+    Row i holds only partners j > i, so once thread t has done row i, grain i has all its pair
+    forces in fbuf[t] and no later row of t reads it, unless it is a partner in a row of another
+    thread: those grains (``deferred``, listed at the rebuild) are finished in a second pass
+    after every thread is done.
 
     thread_out[t] receives: 0 kinetic energy (translational + rotational) at the full step,
     1 largest squared displacement since the last rebuild, 2 grains that left, 3 largest
@@ -287,7 +373,7 @@ def integrate(
     """
     nt = fbuf.shape[0]
     n = x.shape[0]
-    h = 0.5 * dt
+    nd = deferred.shape[0]
     for t in prange(nt):
         lo, hi = _chunk(t, nt, n)
         wf = np.empty(6)
@@ -297,92 +383,26 @@ def integrate(
         nexit = 0.0
         wov = 0.0
         for i in range(lo, hi):
-            if active[i] == 0:
+            fi0, fi1, fi2, ti0, ti1, ti2 = _row(i, t, x, v, w, rad, mass, nbr, nn, hist, fbuf, tbuf, lx, ly,
+                                                e_eff, g_eff, cdamp, mu, dt, friction)
+            fbuf[t, i, 0] += fi0
+            fbuf[t, i, 1] += fi1
+            fbuf[t, i, 2] += fi2
+            if friction:
+                tbuf[t, i, 0] += ti0
+                tbuf[t, i, 1] += ti1
+                tbuf[t, i, 2] += ti2
+            if active[i] == 0 or deferred_mark[i]:
                 continue
-            im = 1.0 / mass[i]
-            if do_finish:
-                a0 = 0.0
-                a1 = 0.0
-                a2 = 0.0
-                for s in range(nt):
-                    a0 += fbuf[s, i, 0]
-                    a1 += fbuf[s, i, 1]
-                    a2 += fbuf[s, i, 2]
-                    fbuf[s, i, 0] = 0.0
-                    fbuf[s, i, 1] = 0.0
-                    fbuf[s, i, 2] = 0.0
-                ov = _wall_force(i, x, v, w, rad, mass, whist, chist, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, dt, friction, wf)
-                if ov > wov:
-                    wov = ov
-                f[i, 0] = a0 + wf[0]
-                f[i, 1] = a1 + wf[1]
-                f[i, 2] = a2 + wf[2] + mass[i] * gz
-                v[i, 0] += h * f[i, 0] * im
-                v[i, 1] += h * f[i, 1] * im
-                v[i, 2] += h * f[i, 2] * im
-                ke += 0.5 * mass[i] * (v[i, 0] ** 2 + v[i, 1] ** 2 + v[i, 2] ** 2)
-                if friction:
-                    b0 = wf[3]
-                    b1 = wf[4]
-                    b2 = wf[5]
-                    for s in range(nt):
-                        b0 += tbuf[s, i, 0]
-                        b1 += tbuf[s, i, 1]
-                        b2 += tbuf[s, i, 2]
-                        tbuf[s, i, 0] = 0.0
-                        tbuf[s, i, 1] = 0.0
-                        tbuf[s, i, 2] = 0.0
-                    tq[i, 0] = b0
-                    tq[i, 1] = b1
-                    tq[i, 2] = b2
-                    ii = inv_inertia[i]
-                    w[i, 0] += h * b0 * ii
-                    w[i, 1] += h * b1 * ii
-                    w[i, 2] += h * b2 * ii
-                    ker += 0.5 / ii * (w[i, 0] ** 2 + w[i, 1] ** 2 + w[i, 2] ** 2)
+            e, er, ov = _finish(i, t, t + 1, x, v, w, f, tq, rad, mass, inv_inertia, whist, chist, fbuf, tbuf, wf,
+                                dt, gz, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, friction)
+            ke += e
+            ker += er
+            if ov > wov:
+                wov = ov
             if do_start:
-                v[i, 0] += h * f[i, 0] * im
-                v[i, 1] += h * f[i, 1] * im
-                v[i, 2] += h * f[i, 2] * im
-                p0 = x[i, 0] + dt * v[i, 0]
-                p1 = x[i, 1] + dt * v[i, 1]
-                p2 = x[i, 2] + dt * v[i, 2]
-                if p0 >= lx:
-                    p0 -= lx
-                elif p0 < 0.0:
-                    p0 += lx
-                if p1 >= ly:
-                    p1 -= ly
-                elif p1 < 0.0:
-                    p1 += ly
-                x[i, 0] = p0
-                x[i, 1] = p1
-                x[i, 2] = p2
-                if friction:
-                    ii = inv_inertia[i]
-                    w[i, 0] += h * tq[i, 0] * ii
-                    w[i, 1] += h * tq[i, 1] * ii
-                    w[i, 2] += h * tq[i, 2] * ii
-                if p2 < zsink:
-                    active[i] = 0
-                    nexit += 1.0
-                    x[i, 2] = FAR_Z
-                    v[i, 0] = 0.0
-                    v[i, 1] = 0.0
-                    v[i, 2] = 0.0
-                    continue
-                e0 = p0 - x0[i, 0]
-                e1 = p1 - x0[i, 1]
-                e2 = p2 - x0[i, 2]
-                if e0 > 0.5 * lx:
-                    e0 -= lx
-                elif e0 < -0.5 * lx:
-                    e0 += lx
-                if e1 > 0.5 * ly:
-                    e1 -= ly
-                elif e1 < -0.5 * ly:
-                    e1 += ly
-                dd = e0 * e0 + e1 * e1 + e2 * e2
+                dd, gone = _start(i, x, v, w, f, tq, mass, inv_inertia, active, x0, dt, friction, lx, ly, zsink)
+                nexit += gone
                 if dd > dmax:
                     dmax = dd
         thread_out[t, 0] = ke + ker
@@ -390,6 +410,63 @@ def integrate(
         thread_out[t, 2] = nexit
         thread_out[t, 3] = wov
         thread_out[t, 4] = ker
+    if nd == 0:
+        return
+    for t in prange(nt):
+        lo, hi = _chunk(t, nt, nd)
+        wf = np.empty(6)
+        for q in range(lo, hi):
+            i = deferred[q]
+            if active[i] == 0:
+                continue
+            e, er, ov = _finish(i, 0, nt, x, v, w, f, tq, rad, mass, inv_inertia, whist, chist, fbuf, tbuf, wf,
+                                dt, gz, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, friction)
+            thread_out[t, 0] += e + er
+            thread_out[t, 4] += er
+            if ov > thread_out[t, 3]:
+                thread_out[t, 3] = ov
+            if do_start:
+                dd, gone = _start(i, x, v, w, f, tq, mass, inv_inertia, active, x0, dt, friction, lx, ly, zsink)
+                thread_out[t, 2] += gone
+                if dd > thread_out[t, 1]:
+                    thread_out[t, 1] = dd
+
+
+@nb.njit(parallel=True, **_opts)
+def start_pass(x, v, w, f, tq, mass, inv_inertia, active, x0, dt, friction, lx, ly, zsink, thread_out):
+    """``_start`` of every active grain (the first step after a pass that only finished);
+    thread_out[t] receives 1 largest squared displacement, 2 grains that left."""
+    nt = thread_out.shape[0]
+    n = x.shape[0]
+    for t in prange(nt):
+        lo, hi = _chunk(t, nt, n)
+        dmax = 0.0
+        nexit = 0.0
+        for i in range(lo, hi):
+            if active[i] == 0:
+                continue
+            dd, gone = _start(i, x, v, w, f, tq, mass, inv_inertia, active, x0, dt, friction, lx, ly, zsink)
+            nexit += gone
+            if dd > dmax:
+                dmax = dd
+        thread_out[t, 1] = dmax
+        thread_out[t, 2] = nexit
+
+
+@nb.njit(**_opts)
+def cross_thread_partners(nbr, nn, nt):
+    """The grains that are a partner in a row owned by another thread: (a mark per grain, their
+    indices). ``step`` finishes them after all threads are done."""
+    n = nn.shape[0]
+    mark = np.zeros(n, np.uint8)
+    for t in range(nt):
+        lo, hi = _chunk(t, nt, n)
+        for i in range(lo, hi):
+            for k in range(nn[i]):
+                j = nbr[i, k]
+                if j >= hi:
+                    mark[j] = 1
+    return mark, np.flatnonzero(mark).astype(np.int64)
 
 
 @nb.njit(**_opts)
