@@ -41,12 +41,13 @@ def _chunk(t, nt, n):
 
 
 @nb.njit(**_opts, inline="always")
-def _mindlin(hist, row, n0, n1, n2, vt0, vt1, vt2, dt, kt, flim, cdamp, meff):
+def _mindlin(hist, row, n0, n1, n2, vt0, vt1, vt2, dt, kt, flim, gt):
     """Mindlin tangential force of one contact, updating its displacement ξ = hist[row].
 
     ξ is rotated into the current tangent plane (magnitude kept), then ξ += v_t dt; the force is
-    −k_t ξ − cdamp √(k_t m*) v_t, or, past the Coulomb limit μ F_n (``flim``), ξ is cut back so
-    that k_t |ξ| = μ F_n and the dashpot is dropped (LIGGGHTS ``tangential history``).
+    −k_t ξ − gt v_t (gt = cdamp √(k_t m*)), or, past the Coulomb limit μ F_n (``flim``), ξ is
+    cut back so that k_t |ξ| = μ F_n and the dashpot is dropped (LIGGGHTS ``tangential
+    history``). The limit is tested on squares: a sticking contact takes no square root here.
     """
     h = hist[row]
     s0 = h[0]
@@ -67,9 +68,9 @@ def _mindlin(hist, row, n0, n1, n2, vt0, vt1, vt2, dt, kt, flim, cdamp, meff):
     s0 += vt0 * dt
     s1 += vt1 * dt
     s2 += vt2 * dt
-    fs = kt * math.sqrt(s0 * s0 + s1 * s1 + s2 * s2)
-    if fs > flim:
-        sc = flim / fs
+    q2 = s0 * s0 + s1 * s1 + s2 * s2
+    if kt * kt * q2 > flim * flim:
+        sc = flim / (kt * math.sqrt(q2))
         s0 *= sc
         s1 *= sc
         s2 *= sc
@@ -77,7 +78,6 @@ def _mindlin(hist, row, n0, n1, n2, vt0, vt1, vt2, dt, kt, flim, cdamp, meff):
         ft1 = -kt * s1
         ft2 = -kt * s2
     else:
-        gt = cdamp * math.sqrt(kt * meff)
         ft0 = -kt * s0 - gt * vt0
         ft1 = -kt * s1 - gt * vt1
         ft2 = -kt * s2 - gt * vt2
@@ -85,6 +85,18 @@ def _mindlin(hist, row, n0, n1, n2, vt0, vt1, vt2, dt, kt, flim, cdamp, meff):
     h[1] = s1
     h[2] = s2
     return ft0, ft1, ft2
+
+
+@nb.njit(**_opts, inline="always")
+def _normal(delta, sqrd, meff, vn, e_eff, cdamp):
+    """Hertz normal force with restitution damping, clipped at 0, and √(S_n m*) (S_n = 2 E* √(R* δ),
+    sqrd = √(R* δ)): F_n = (2/3) S_n δ − cdamp √(S_n m*) v_n."""
+    sn = 2.0 * e_eff * sqrd
+    root = math.sqrt(sn * meff)
+    fn = (2.0 / 3.0) * sn * delta - cdamp * root * vn
+    if fn < 0.0:
+        fn = 0.0
+    return fn, root
 
 
 @nb.njit(**_opts, inline="always")
@@ -132,17 +144,16 @@ def _row(i, t, x, v, w, rad, mass, nbr, nn, hist, fbuf, tbuf, lx, ly, e_eff, g_e
         n2 = d2 * rinv
         delta = rs - r
         mj = mass[j]
-        meff = mi * mj / (mi + mj)
-        reff = ri * rj / rs
+        ms = mi + mj
+        q = 1.0 / (ms * rs)  # one division for m* = mi mj / ms and R* = ri rj / rs
+        meff = mi * mj * rs * q
+        reff = ri * rj * ms * q
         sqrd = math.sqrt(reff * delta)
         vr0 = v[i, 0] - v[j, 0]
         vr1 = v[i, 1] - v[j, 1]
         vr2 = v[i, 2] - v[j, 2]
         vn = vr0 * n0 + vr1 * n1 + vr2 * n2
-        sn = 2.0 * e_eff * sqrd
-        fn = (2.0 / 3.0) * sn * delta - cdamp * math.sqrt(sn * meff) * vn
-        if fn < 0.0:
-            fn = 0.0
+        fn, root = _normal(delta, sqrd, meff, vn, e_eff, cdamp)
         f0 = fn * n0
         f1 = fn * n1
         f2 = fn * n2
@@ -154,8 +165,9 @@ def _row(i, t, x, v, w, rad, mass, nbr, nn, hist, fbuf, tbuf, lx, ly, e_eff, g_e
             vt0 = vr0 - vn * n0 - (wr1 * n2 - wr2 * n1)
             vt1 = vr1 - vn * n1 - (wr2 * n0 - wr0 * n2)
             vt2 = vr2 - vn * n2 - (wr0 * n1 - wr1 * n0)
-            ft0, ft1, ft2 = _mindlin(hist[i], k, n0, n1, n2, vt0, vt1, vt2, dt,
-                                     8.0 * g_eff * sqrd, mu * fn, cdamp, meff)
+            # √(k_t m*) = √(4 G*/E*) √(S_n m*)
+            ft0, ft1, ft2 = _mindlin(hist[i], k, n0, n1, n2, vt0, vt1, vt2, dt, 8.0 * g_eff * sqrd, mu * fn,
+                                     cdamp * math.sqrt(4.0 * g_eff / e_eff) * root)
             f0 += ft0
             f1 += ft1
             f2 += ft2
@@ -189,10 +201,7 @@ def _wall_contact(i, n0, n1, n2, delta, vwz, x, v, w, rad, mass, hist, e_eff, g_
     vr1 = v[i, 1]
     vr2 = v[i, 2] - vwz
     vn = vr0 * n0 + vr1 * n1 + vr2 * n2
-    sn = 2.0 * e_eff * sqrd
-    fn = (2.0 / 3.0) * sn * delta - cdamp * math.sqrt(sn * meff) * vn
-    if fn < 0.0:
-        fn = 0.0
+    fn, root = _normal(delta, sqrd, meff, vn, e_eff, cdamp)
     out[0] += fn * n0
     out[1] += fn * n1
     out[2] += fn * n2
@@ -203,8 +212,8 @@ def _wall_contact(i, n0, n1, n2, delta, vwz, x, v, w, rad, mass, hist, e_eff, g_
         vt0 = vr0 - vn * n0 - (wr1 * n2 - wr2 * n1)
         vt1 = vr1 - vn * n1 - (wr2 * n0 - wr0 * n2)
         vt2 = vr2 - vn * n2 - (wr0 * n1 - wr1 * n0)
-        ft0, ft1, ft2 = _mindlin(hist, i, n0, n1, n2, vt0, vt1, vt2, dt,
-                                 8.0 * g_eff * sqrd, mu * fn, cdamp, meff)
+        ft0, ft1, ft2 = _mindlin(hist, i, n0, n1, n2, vt0, vt1, vt2, dt, 8.0 * g_eff * sqrd, mu * fn,
+                                 cdamp * math.sqrt(4.0 * g_eff / e_eff) * root)
         out[0] += ft0
         out[1] += ft1
         out[2] += ft2
@@ -231,8 +240,9 @@ def _wall_force(i, x, v, w, rad, mass, whist, chist, zf, vzf, cx, cy, rhole, rcy
     ri = rad[i]
     ex = x[i, 0] - cx
     ey = x[i, 1] - cy
-    rxy = math.sqrt(ex * ex + ey * ey)
+    rxy2 = ex * ex + ey * ey
     if rcyl > 0.0:
+        rxy = math.sqrt(rxy2)
         dc = rxy + ri - rcyl
         if dc > 0.0 and rxy > 0.0:
             _wall_contact(i, -ex / rxy, -ey / rxy, 0.0, dc, vzf, x, v, w, rad, mass, chist, e_eff, g_eff, cdamp, mu, dt, friction, out)
@@ -246,7 +256,8 @@ def _wall_force(i, x, v, w, rad, mass, whist, chist, zf, vzf, cx, cy, rhole, rcy
     n1 = 0.0
     dist = abs(dz)
     n2 = 1.0 if dz >= 0.0 else -1.0
-    if rhole > 0.0 and rxy < rhole:
+    if rhole > 0.0 and rxy2 < rhole * rhole:
+        rxy = math.sqrt(rxy2)
         gap = rhole - rxy
         dist = math.sqrt(gap * gap + dz * dz)
         if dist >= ri:
@@ -262,13 +273,12 @@ def _wall_force(i, x, v, w, rad, mass, whist, chist, zf, vzf, cx, cy, rhole, rcy
 
 
 @nb.njit(**_opts, inline="always")
-def _finish(i, s_lo, s_hi, x, v, w, f, tq, rad, mass, inv_inertia, whist, chist, fbuf, tbuf, wf,
+def _finish(i, im, s_lo, s_hi, x, v, w, f, tq, rad, mass, inv_inertia, whist, chist, fbuf, tbuf, wf,
             dt, gz, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, friction):
     """Second half kick of grain i: its pair force (the sum of fbuf[s_lo:s_hi], which are
     zeroed), the walls, gravity gz along z. Returns (kinetic energy, rotational part, floor
-    overlap)."""
+    overlap). im = 1 / mass[i]."""
     h = 0.5 * dt
-    im = 1.0 / mass[i]
     a0 = 0.0
     a1 = 0.0
     a2 = 0.0
@@ -311,11 +321,11 @@ def _finish(i, s_lo, s_hi, x, v, w, f, tq, rad, mass, inv_inertia, whist, chist,
 
 
 @nb.njit(**_opts, inline="always")
-def _start(i, x, v, w, f, tq, mass, inv_inertia, active, x0, dt, friction, lx, ly, zsink):
+def _start(i, im, x, v, w, f, tq, mass, inv_inertia, active, x0, dt, friction, lx, ly, zsink):
     """First half kick and drift of grain i (periodic wrap; below zsink it leaves and is parked
-    at FAR_Z). Returns (squared displacement since the list was built, 1.0 if it left)."""
+    at FAR_Z). Returns (squared displacement since the list was built, 1.0 if it left).
+    im = 1 / mass[i]."""
     h = 0.5 * dt
-    im = 1.0 / mass[i]
     v[i, 0] += h * f[i, 0] * im
     v[i, 1] += h * f[i, 1] * im
     v[i, 2] += h * f[i, 2] * im
@@ -394,14 +404,15 @@ def step(
                 tbuf[t, i, 2] += ti2
             if active[i] == 0 or deferred_mark[i]:
                 continue
-            e, er, ov = _finish(i, t, t + 1, x, v, w, f, tq, rad, mass, inv_inertia, whist, chist, fbuf, tbuf, wf,
+            im = 1.0 / mass[i]
+            e, er, ov = _finish(i, im, t, t + 1, x, v, w, f, tq, rad, mass, inv_inertia, whist, chist, fbuf, tbuf, wf,
                                 dt, gz, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, friction)
             ke += e
             ker += er
             if ov > wov:
                 wov = ov
             if do_start:
-                dd, gone = _start(i, x, v, w, f, tq, mass, inv_inertia, active, x0, dt, friction, lx, ly, zsink)
+                dd, gone = _start(i, im, x, v, w, f, tq, mass, inv_inertia, active, x0, dt, friction, lx, ly, zsink)
                 nexit += gone
                 if dd > dmax:
                     dmax = dd
@@ -419,14 +430,15 @@ def step(
             i = deferred[q]
             if active[i] == 0:
                 continue
-            e, er, ov = _finish(i, 0, nt, x, v, w, f, tq, rad, mass, inv_inertia, whist, chist, fbuf, tbuf, wf,
+            im = 1.0 / mass[i]
+            e, er, ov = _finish(i, im, 0, nt, x, v, w, f, tq, rad, mass, inv_inertia, whist, chist, fbuf, tbuf, wf,
                                 dt, gz, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, friction)
             thread_out[t, 0] += e + er
             thread_out[t, 4] += er
             if ov > thread_out[t, 3]:
                 thread_out[t, 3] = ov
             if do_start:
-                dd, gone = _start(i, x, v, w, f, tq, mass, inv_inertia, active, x0, dt, friction, lx, ly, zsink)
+                dd, gone = _start(i, im, x, v, w, f, tq, mass, inv_inertia, active, x0, dt, friction, lx, ly, zsink)
                 thread_out[t, 2] += gone
                 if dd > thread_out[t, 1]:
                     thread_out[t, 1] = dd
@@ -445,7 +457,7 @@ def start_pass(x, v, w, f, tq, mass, inv_inertia, active, x0, dt, friction, lx, 
         for i in range(lo, hi):
             if active[i] == 0:
                 continue
-            dd, gone = _start(i, x, v, w, f, tq, mass, inv_inertia, active, x0, dt, friction, lx, ly, zsink)
+            dd, gone = _start(i, 1.0 / mass[i], x, v, w, f, tq, mass, inv_inertia, active, x0, dt, friction, lx, ly, zsink)
             nexit += gone
             if dd > dmax:
                 dmax = dd
