@@ -128,8 +128,8 @@ class Engine:
         self.whist = np.zeros((n, 3))
         self.chist = np.zeros((n, 3))
         self.active = np.ones(n, np.uint8)
-        self.fbuf = np.zeros((self.threads, n, 3))
-        self.tbuf = np.zeros((self.threads, n, 3)) if self.friction else np.zeros((self.threads, 1, 3))
+        # pair forces by thread (kernels.step): force in 0:3, torque in 3:6 (with friction)
+        self.fbuf = np.zeros((self.threads, n, 6 if self.friction else 3))
         self.thread_out = np.zeros((self.threads, 5))
         self.maxn = 16
         self.nbr = np.zeros((n, self.maxn), np.int32)
@@ -243,7 +243,7 @@ class Engine:
         m = self.mat
         kernels.step(
             start, self.x, self.v, self.w, self.f, self.tq, self.rad, self.mass, self.inv_inertia, self.active,
-            self.whist, self.chist, self.fbuf, self.tbuf, self.x0, self.nbr, self.nn, self.hist,
+            self.whist, self.chist, self.fbuf, self.x0, self.nbr, self.nn, self.hist,
             self.deferred_mark, self.deferred, self.dt, gz, zf, vzf, 0.5 * self.lx, 0.5 * self.ly, self.rhole,
             self.rcyl, m.e_eff, m.g_eff, m.damping_coefficient, m.friction, self.friction, self.lx, self.ly,
             self.z_sink, self.thread_out,

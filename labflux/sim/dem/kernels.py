@@ -100,9 +100,9 @@ def _normal(delta, sqrd, meff, vn, e_eff, cdamp):
 
 
 @nb.njit(**_opts, inline="always")
-def _row(i, t, x, v, w, rad, mass, nbr, nn, hist, fbuf, tbuf, lx, ly, e_eff, g_eff, cdamp, mu, dt, friction):
+def _row(i, t, x, v, w, rad, mass, nbr, nn, hist, fbuf, lx, ly, e_eff, g_eff, cdamp, mu, dt, friction):
     """Hertz–Mindlin forces of the pairs in row i of the list: the partners' parts go into
-    fbuf[t]/tbuf[t], grain i's part is returned (force, torque).
+    fbuf[t] (force in 0:3, torque in 3:6), grain i's part is returned (force, torque).
 
     Normal: F = (4/3) E* √R* δ^{3/2} + cdamp √(S_n m*) (−v_n), S_n = 2 E* √(R* δ), clipped at 0.
     Tangential (``friction``): ξ rotated into the tangent plane (magnitude kept), ξ += v_t dt,
@@ -178,9 +178,9 @@ def _row(i, t, x, v, w, rad, mass, nbr, nn, hist, fbuf, tbuf, lx, ly, e_eff, g_e
             ti0 -= ri * c0
             ti1 -= ri * c1
             ti2 -= ri * c2
-            tbuf[t, j, 0] -= rj * c0
-            tbuf[t, j, 1] -= rj * c1
-            tbuf[t, j, 2] -= rj * c2
+            fbuf[t, j, 3] -= rj * c0
+            fbuf[t, j, 4] -= rj * c1
+            fbuf[t, j, 5] -= rj * c2
         fi0 += f0
         fi1 += f1
         fi2 += f2
@@ -273,11 +273,12 @@ def _wall_force(i, x, v, w, rad, mass, whist, chist, zf, vzf, cx, cy, rhole, rcy
 
 
 @nb.njit(**_opts, inline="always")
-def _finish(i, im, s_lo, s_hi, x, v, w, f, tq, rad, mass, inv_inertia, whist, chist, fbuf, tbuf, wf,
+def _finish(i, im, s_lo, s_hi, keep, x, v, w, f, tq, rad, mass, inv_inertia, whist, chist, fbuf, wf,
             dt, gz, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, friction):
-    """Second half kick of grain i: its pair force (the sum of fbuf[s_lo:s_hi], which are
-    zeroed), the walls, gravity gz along z. Returns (kinetic energy, rotational part, floor
-    overlap). im = 1 / mass[i]."""
+    """Second half kick of grain i: its pair force and torque (the sum of fbuf[s_lo:s_hi], which
+    are zeroed), the walls, gravity gz along z. Returns (kinetic energy, rotational part, floor
+    overlap, force, torque); the force and torque are stored in f and tq only with ``keep``
+    (for a ``start_pass`` later). im = 1 / mass[i]."""
     h = 0.5 * dt
     a0 = 0.0
     a1 = 0.0
@@ -290,48 +291,62 @@ def _finish(i, im, s_lo, s_hi, x, v, w, f, tq, rad, mass, inv_inertia, whist, ch
         fbuf[s, i, 1] = 0.0
         fbuf[s, i, 2] = 0.0
     ov = _wall_force(i, x, v, w, rad, mass, whist, chist, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, dt, friction, wf)
-    f[i, 0] = a0 + wf[0]
-    f[i, 1] = a1 + wf[1]
-    f[i, 2] = a2 + wf[2] + mass[i] * gz
-    v[i, 0] += h * f[i, 0] * im
-    v[i, 1] += h * f[i, 1] * im
-    v[i, 2] += h * f[i, 2] * im
-    ke = 0.5 * mass[i] * (v[i, 0] ** 2 + v[i, 1] ** 2 + v[i, 2] ** 2)
+    f0 = a0 + wf[0]
+    f1 = a1 + wf[1]
+    f2 = a2 + wf[2] + mass[i] * gz
+    v0 = v[i, 0] + h * f0 * im
+    v1 = v[i, 1] + h * f1 * im
+    v2 = v[i, 2] + h * f2 * im
+    v[i, 0] = v0
+    v[i, 1] = v1
+    v[i, 2] = v2
+    ke = 0.5 * mass[i] * (v0 ** 2 + v1 ** 2 + v2 ** 2)
     ker = 0.0
+    b0 = 0.0
+    b1 = 0.0
+    b2 = 0.0
     if friction:
         b0 = wf[3]
         b1 = wf[4]
         b2 = wf[5]
         for s in range(s_lo, s_hi):
-            b0 += tbuf[s, i, 0]
-            b1 += tbuf[s, i, 1]
-            b2 += tbuf[s, i, 2]
-            tbuf[s, i, 0] = 0.0
-            tbuf[s, i, 1] = 0.0
-            tbuf[s, i, 2] = 0.0
-        tq[i, 0] = b0
-        tq[i, 1] = b1
-        tq[i, 2] = b2
+            b0 += fbuf[s, i, 3]
+            b1 += fbuf[s, i, 4]
+            b2 += fbuf[s, i, 5]
+            fbuf[s, i, 3] = 0.0
+            fbuf[s, i, 4] = 0.0
+            fbuf[s, i, 5] = 0.0
         ii = inv_inertia[i]
-        w[i, 0] += h * b0 * ii
-        w[i, 1] += h * b1 * ii
-        w[i, 2] += h * b2 * ii
-        ker = 0.5 / ii * (w[i, 0] ** 2 + w[i, 1] ** 2 + w[i, 2] ** 2)
-    return ke, ker, ov
+        w0 = w[i, 0] + h * b0 * ii
+        w1 = w[i, 1] + h * b1 * ii
+        w2 = w[i, 2] + h * b2 * ii
+        w[i, 0] = w0
+        w[i, 1] = w1
+        w[i, 2] = w2
+        ker = 0.5 / ii * (w0 ** 2 + w1 ** 2 + w2 ** 2)
+        if keep:
+            tq[i, 0] = b0
+            tq[i, 1] = b1
+            tq[i, 2] = b2
+    if keep:
+        f[i, 0] = f0
+        f[i, 1] = f1
+        f[i, 2] = f2
+    return ke, ker, ov, f0, f1, f2, b0, b1, b2
 
 
 @nb.njit(**_opts, inline="always")
-def _start(i, im, x, v, w, f, tq, mass, inv_inertia, active, x0, dt, friction, lx, ly, zsink):
-    """First half kick and drift of grain i (periodic wrap; below zsink it leaves and is parked
-    at FAR_Z). Returns (squared displacement since the list was built, 1.0 if it left).
-    im = 1 / mass[i]."""
+def _start(i, im, f0, f1, f2, b0, b1, b2, x, v, w, inv_inertia, active, x0, dt, friction, lx, ly, zsink):
+    """First half kick (force f, torque b) and drift of grain i (periodic wrap; below zsink it
+    leaves and is parked at FAR_Z). Returns (squared displacement since the list was built, 1.0
+    if it left). im = 1 / mass[i]."""
     h = 0.5 * dt
-    v[i, 0] += h * f[i, 0] * im
-    v[i, 1] += h * f[i, 1] * im
-    v[i, 2] += h * f[i, 2] * im
-    p0 = x[i, 0] + dt * v[i, 0]
-    p1 = x[i, 1] + dt * v[i, 1]
-    p2 = x[i, 2] + dt * v[i, 2]
+    v0 = v[i, 0] + h * f0 * im
+    v1 = v[i, 1] + h * f1 * im
+    v2 = v[i, 2] + h * f2 * im
+    p0 = x[i, 0] + dt * v0
+    p1 = x[i, 1] + dt * v1
+    p2 = x[i, 2] + dt * v2
     if p0 >= lx:
         p0 -= lx
     elif p0 < 0.0:
@@ -345,9 +360,9 @@ def _start(i, im, x, v, w, f, tq, mass, inv_inertia, active, x0, dt, friction, l
     x[i, 2] = p2
     if friction:
         ii = inv_inertia[i]
-        w[i, 0] += h * tq[i, 0] * ii
-        w[i, 1] += h * tq[i, 1] * ii
-        w[i, 2] += h * tq[i, 2] * ii
+        w[i, 0] += h * b0 * ii
+        w[i, 1] += h * b1 * ii
+        w[i, 2] += h * b2 * ii
     if p2 < zsink:
         active[i] = 0
         x[i, 2] = FAR_Z
@@ -355,6 +370,9 @@ def _start(i, im, x, v, w, f, tq, mass, inv_inertia, active, x0, dt, friction, l
         v[i, 1] = 0.0
         v[i, 2] = 0.0
         return 0.0, 1.0
+    v[i, 0] = v0
+    v[i, 1] = v1
+    v[i, 2] = v2
     e0 = min_image(p0 - x0[i, 0], lx)
     e1 = min_image(p1 - x0[i, 1], ly)
     e2 = p2 - x0[i, 2]
@@ -364,7 +382,7 @@ def _start(i, im, x, v, w, f, tq, mass, inv_inertia, active, x0, dt, friction, l
 @nb.njit(parallel=True, **_opts)
 def step(
     do_start,
-    x, v, w, f, tq, rad, mass, inv_inertia, active, whist, chist, fbuf, tbuf, x0, nbr, nn, hist, deferred_mark, deferred,
+    x, v, w, f, tq, rad, mass, inv_inertia, active, whist, chist, fbuf, x0, nbr, nn, hist, deferred_mark, deferred,
     dt, gz, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, friction,
     lx, ly, zsink, thread_out,
 ):
@@ -393,26 +411,27 @@ def step(
         nexit = 0.0
         wov = 0.0
         for i in range(lo, hi):
-            fi0, fi1, fi2, ti0, ti1, ti2 = _row(i, t, x, v, w, rad, mass, nbr, nn, hist, fbuf, tbuf, lx, ly,
+            fi0, fi1, fi2, ti0, ti1, ti2 = _row(i, t, x, v, w, rad, mass, nbr, nn, hist, fbuf, lx, ly,
                                                 e_eff, g_eff, cdamp, mu, dt, friction)
             fbuf[t, i, 0] += fi0
             fbuf[t, i, 1] += fi1
             fbuf[t, i, 2] += fi2
             if friction:
-                tbuf[t, i, 0] += ti0
-                tbuf[t, i, 1] += ti1
-                tbuf[t, i, 2] += ti2
+                fbuf[t, i, 3] += ti0
+                fbuf[t, i, 4] += ti1
+                fbuf[t, i, 5] += ti2
             if active[i] == 0 or deferred_mark[i]:
                 continue
             im = 1.0 / mass[i]
-            e, er, ov = _finish(i, im, t, t + 1, x, v, w, f, tq, rad, mass, inv_inertia, whist, chist, fbuf, tbuf, wf,
+            e, er, ov, f0, f1, f2, b0, b1, b2 = _finish(
+                i, im, t, t + 1, not do_start, x, v, w, f, tq, rad, mass, inv_inertia, whist, chist, fbuf, wf,
                                 dt, gz, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, friction)
             ke += e
             ker += er
             if ov > wov:
                 wov = ov
             if do_start:
-                dd, gone = _start(i, im, x, v, w, f, tq, mass, inv_inertia, active, x0, dt, friction, lx, ly, zsink)
+                dd, gone = _start(i, im, f0, f1, f2, b0, b1, b2, x, v, w, inv_inertia, active, x0, dt, friction, lx, ly, zsink)
                 nexit += gone
                 if dd > dmax:
                     dmax = dd
@@ -431,14 +450,15 @@ def step(
             if active[i] == 0:
                 continue
             im = 1.0 / mass[i]
-            e, er, ov = _finish(i, im, 0, nt, x, v, w, f, tq, rad, mass, inv_inertia, whist, chist, fbuf, tbuf, wf,
+            e, er, ov, f0, f1, f2, b0, b1, b2 = _finish(
+                i, im, 0, nt, not do_start, x, v, w, f, tq, rad, mass, inv_inertia, whist, chist, fbuf, wf,
                                 dt, gz, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, friction)
             thread_out[t, 0] += e + er
             thread_out[t, 4] += er
             if ov > thread_out[t, 3]:
                 thread_out[t, 3] = ov
             if do_start:
-                dd, gone = _start(i, im, x, v, w, f, tq, mass, inv_inertia, active, x0, dt, friction, lx, ly, zsink)
+                dd, gone = _start(i, im, f0, f1, f2, b0, b1, b2, x, v, w, inv_inertia, active, x0, dt, friction, lx, ly, zsink)
                 thread_out[t, 2] += gone
                 if dd > thread_out[t, 1]:
                     thread_out[t, 1] = dd
@@ -457,7 +477,8 @@ def start_pass(x, v, w, f, tq, mass, inv_inertia, active, x0, dt, friction, lx, 
         for i in range(lo, hi):
             if active[i] == 0:
                 continue
-            dd, gone = _start(i, 1.0 / mass[i], x, v, w, f, tq, mass, inv_inertia, active, x0, dt, friction, lx, ly, zsink)
+            dd, gone = _start(i, 1.0 / mass[i], f[i, 0], f[i, 1], f[i, 2], tq[i, 0], tq[i, 1], tq[i, 2], x, v, w,
+                              inv_inertia, active, x0, dt, friction, lx, ly, zsink)
             nexit += gone
             if dd > dmax:
                 dmax = dd
