@@ -62,7 +62,7 @@ def test_contact_history_survives_neighbour_rebuilds():
         b.rebuild()
         forced += 1
         b.run(10)
-    sticking = np.count_nonzero(np.abs(a.hist).sum(axis=2))
+    sticking = np.count_nonzero(np.abs(a.hist).sum(axis=-1))
     assert sticking > 50  # frictional contacts with a tangential spring loaded
     assert forced == 30 and b.rebuilds > a.rebuilds
     assert np.abs(a.x - b.x).max() < 1e-6 * D

@@ -131,10 +131,12 @@ class Engine:
         # pair forces by thread (kernels.step): force in 0:3, torque in 3:6 (with friction)
         self.fbuf = np.zeros((self.threads, n, 6 if self.friction else 3))
         self.thread_out = np.zeros((self.threads, 5))
-        self.maxn = 16
-        self.nbr = np.zeros((n, self.maxn), np.int32)
+        self.maxn = 16  # width of the rows the list is built in (kernels.build_neighbours)
+        # half list in compressed rows: partners of i are nbr[first[i]:first[i + 1]], nn[i] of them
+        self.first = np.zeros(n + 1, np.int64)
+        self.nbr = np.zeros(0, np.int32)
         self.nn = np.zeros(n, np.int32)
-        self.hist = np.zeros((n, self.maxn, 3)) if self.friction else np.zeros((1, 1, 3))
+        self.hist = np.zeros((0, 3)) if self.friction else np.zeros((1, 3))
         self.deferred_mark = np.zeros(n, np.uint8)  # partners of another thread's rows (kernels.step)
         self.deferred = np.zeros(0, np.int64)
         self.x0 = self.x.copy()
@@ -188,21 +190,19 @@ class Engine:
         cell_start = np.zeros(ncx * ncy * ncz + 1, np.int64)
         cell_items = np.zeros(self.x.shape[0], np.int64)
         cid = kernels.bin_grains(self.x, self.active, self.lx, self.ly, zlo, cell, ncx, ncy, ncz, cell_start, cell_items)
-        old_nbr, old_nn, old_hist = self.nbr, self.nn, self.hist
         while True:
-            nbr = np.zeros((self.x.shape[0], self.maxn), np.int32)
+            rows = np.empty((self.x.shape[0], self.maxn), np.int32)
             nn = np.zeros(self.x.shape[0], np.int32)
-            hist = np.zeros((self.x.shape[0], self.maxn, 3)) if self.friction else self.hist
             longest = kernels.build_neighbours(
-                self.x, self.rad, cid, self.lx, self.ly, ncx, ncy, ncz, cell_start, cell_items, self.skin,
-                nbr, nn, old_nbr, old_nn, old_hist, hist, self.friction,
+                self.x, self.rad, cid, self.lx, self.ly, ncx, ncy, ncz, cell_start, cell_items, self.skin, rows, nn,
             )
             if longest <= self.maxn:
                 break
             self.maxn = int(longest) + 4
-        self.nbr, self.nn, self.hist = nbr, nn, hist
+        self.first, self.nbr, self.hist = kernels.compress_neighbours(rows, nn, self.first, self.nbr, self.hist, self.friction)
+        self.nn = nn
         if self.threads > 1:
-            self.deferred_mark, self.deferred = kernels.cross_thread_partners(nbr, nn, self.threads)
+            self.deferred_mark, self.deferred = kernels.cross_thread_partners(self.first, self.nbr, self.threads)
         self.x0[:] = self.x
         self.rebuilds += 1
 
@@ -243,7 +243,7 @@ class Engine:
         m = self.mat
         kernels.step(
             start, self.x, self.v, self.w, self.f, self.tq, self.rad, self.mass, self.inv_inertia, self.active,
-            self.whist, self.chist, self.fbuf, self.x0, self.nbr, self.nn, self.hist,
+            self.whist, self.chist, self.fbuf, self.x0, self.first, self.nbr, self.hist,
             self.deferred_mark, self.deferred, self.dt, gz, zf, vzf, 0.5 * self.lx, 0.5 * self.ly, self.rhole,
             self.rcyl, m.e_eff, m.g_eff, m.damping_coefficient, m.friction, self.friction, self.lx, self.ly,
             self.z_sink, self.thread_out,
@@ -313,7 +313,7 @@ class Engine:
         a = self.active.astype(bool)
         e = self.mat.e_eff
         pe = float(np.sum(self.mass[a] * self.g * self.x[a, 2]))
-        pe += _hertz_energy(self.x, self.rad, self.nbr, self.nn, self.lx, self.ly, e)
+        pe += _hertz_energy(self.x, self.rad, self.first, self.nbr, self.lx, self.ly, e)
         zf = self.floor_state(self.t)[0]
         dz = np.abs(self.x[a, 2] - zf)
         ov = np.maximum(self.rad[a] - dz, 0.0)
@@ -321,7 +321,7 @@ class Engine:
         return pe
 
     def pair_overlaps(self) -> np.ndarray:
-        return _pair_overlaps(self.x, self.rad, self.nbr, self.nn, self.lx, self.ly)
+        return _pair_overlaps(self.x, self.rad, self.first, self.nbr, self.lx, self.ly)
 
     def counted(self) -> tuple[np.ndarray, np.ndarray]:
         """(times [s], cumulative grains) of the outflow events."""
@@ -340,11 +340,11 @@ def _pair_distance(x, i, j, lx, ly):
 
 
 @numba.njit(cache=True)
-def _hertz_energy(x, rad, nbr, nn, lx, ly, e_eff):
+def _hertz_energy(x, rad, first, nbr, lx, ly, e_eff):
     tot = 0.0
     for i in range(x.shape[0]):
-        for k in range(nn[i]):
-            j = nbr[i, k]
+        for k in range(first[i], first[i + 1]):
+            j = nbr[k]
             r = _pair_distance(x, i, j, lx, ly)
             dl = rad[i] + rad[j] - r
             if dl > 0.0:
@@ -354,11 +354,11 @@ def _hertz_energy(x, rad, nbr, nn, lx, ly, e_eff):
 
 
 @numba.njit(cache=True)
-def _pair_overlaps(x, rad, nbr, nn, lx, ly):
+def _pair_overlaps(x, rad, first, nbr, lx, ly):
     out = np.zeros(x.shape[0])
     for i in range(x.shape[0]):
-        for k in range(nn[i]):
-            j = nbr[i, k]
+        for k in range(first[i], first[i + 1]):
+            j = nbr[k]
             r = _pair_distance(x, i, j, lx, ly)
             dl = (rad[i] + rad[j] - r) / (rad[i] + rad[j])
             if dl > out[i]:

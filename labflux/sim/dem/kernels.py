@@ -1,8 +1,8 @@
 """Numba kernels of the DEM (float64, parallel over ``numba.get_num_threads()`` threads).
 
-Data layout: per-grain arrays of shape (N, 3) or (N,); a half neighbour list (pair (i, j) with
-i < j is stored in row i of ``nbr``), with the tangential displacement of each pair in
-``hist`` beside it. Pair forces are accumulated thread-privately: thread t owns the rows
+Data layout: per-grain arrays of shape (N, 3) or (N,); a half neighbour list in compressed
+rows (pair (i, j) with i < j is ``nbr[k]`` for k in ``first[i]:first[i + 1]``), with the
+tangential displacement of each pair in ``hist[k]``, contiguous in the order a step reads them. Pair forces are accumulated thread-privately: thread t owns the rows
 ``chunk(t)`` of the list and writes both partners' forces into its own buffer ``fbuf[t]``;
 grain i's force is summed from the buffers (and they are zeroed) when it is kicked.
 
@@ -100,7 +100,7 @@ def _normal(delta, sqrd, meff, vn, e_eff, cdamp):
 
 
 @nb.njit(**_opts, inline="always")
-def _row(i, t, x, v, w, rad, mass, nbr, nn, hist, fbuf, lx, ly, e_eff, g_eff, cdamp, mu, dt, friction):
+def _row(i, t, x, v, w, rad, mass, first, nbr, hist, fbuf, lx, ly, e_eff, g_eff, cdamp, mu, dt, friction):
     """Hertz–Mindlin forces of the pairs in row i of the list: the partners' parts go into
     fbuf[t] (force in 0:3, torque in 3:6), grain i's part is returned (force, torque).
 
@@ -121,8 +121,8 @@ def _row(i, t, x, v, w, rad, mass, nbr, nn, hist, fbuf, lx, ly, e_eff, g_eff, cd
     ti0 = 0.0
     ti1 = 0.0
     ti2 = 0.0
-    for k in range(nn[i]):
-        j = nbr[i, k]
+    for k in range(first[i], first[i + 1]):
+        j = nbr[k]
         d0 = xi0 - x[j, 0]
         d1 = xi1 - x[j, 1]
         d2 = xi2 - x[j, 2]
@@ -133,9 +133,9 @@ def _row(i, t, x, v, w, rad, mass, nbr, nn, hist, fbuf, lx, ly, e_eff, g_eff, cd
         r2 = d0 * d0 + d1 * d1 + d2 * d2
         if r2 >= rs * rs:
             if friction:
-                hist[i, k, 0] = 0.0
-                hist[i, k, 1] = 0.0
-                hist[i, k, 2] = 0.0
+                hist[k, 0] = 0.0
+                hist[k, 1] = 0.0
+                hist[k, 2] = 0.0
             continue
         r = math.sqrt(r2)
         rinv = 1.0 / r
@@ -166,7 +166,7 @@ def _row(i, t, x, v, w, rad, mass, nbr, nn, hist, fbuf, lx, ly, e_eff, g_eff, cd
             vt1 = vr1 - vn * n1 - (wr2 * n0 - wr0 * n2)
             vt2 = vr2 - vn * n2 - (wr0 * n1 - wr1 * n0)
             # √(k_t m*) = √(4 G*/E*) √(S_n m*)
-            ft0, ft1, ft2 = _mindlin(hist[i], k, n0, n1, n2, vt0, vt1, vt2, dt, 8.0 * g_eff * sqrd, mu * fn,
+            ft0, ft1, ft2 = _mindlin(hist, k, n0, n1, n2, vt0, vt1, vt2, dt, 8.0 * g_eff * sqrd, mu * fn,
                                      cdamp * math.sqrt(4.0 * g_eff / e_eff) * root)
             f0 += ft0
             f1 += ft1
@@ -382,7 +382,7 @@ def _start(i, im, f0, f1, f2, b0, b1, b2, x, v, w, inv_inertia, active, x0, dt, 
 @nb.njit(parallel=True, **_opts)
 def step(
     do_start,
-    x, v, w, f, tq, rad, mass, inv_inertia, active, whist, chist, fbuf, x0, nbr, nn, hist, deferred_mark, deferred,
+    x, v, w, f, tq, rad, mass, inv_inertia, active, whist, chist, fbuf, x0, first, nbr, hist, deferred_mark, deferred,
     dt, gz, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, friction,
     lx, ly, zsink, thread_out,
 ):
@@ -411,7 +411,7 @@ def step(
         nexit = 0.0
         wov = 0.0
         for i in range(lo, hi):
-            fi0, fi1, fi2, ti0, ti1, ti2 = _row(i, t, x, v, w, rad, mass, nbr, nn, hist, fbuf, lx, ly,
+            fi0, fi1, fi2, ti0, ti1, ti2 = _row(i, t, x, v, w, rad, mass, first, nbr, hist, fbuf, lx, ly,
                                                 e_eff, g_eff, cdamp, mu, dt, friction)
             fbuf[t, i, 0] += fi0
             fbuf[t, i, 1] += fi1
@@ -487,16 +487,16 @@ def start_pass(x, v, w, f, tq, mass, inv_inertia, active, x0, dt, friction, lx, 
 
 
 @nb.njit(**_opts)
-def cross_thread_partners(nbr, nn, nt):
+def cross_thread_partners(first, nbr, nt):
     """The grains that are a partner in a row owned by another thread: (a mark per grain, their
     indices). ``step`` finishes them after all threads are done."""
-    n = nn.shape[0]
+    n = first.shape[0] - 1
     mark = np.zeros(n, np.uint8)
     for t in range(nt):
         lo, hi = _chunk(t, nt, n)
         for i in range(lo, hi):
-            for k in range(nn[i]):
-                j = nbr[i, k]
+            for k in range(first[i], first[i + 1]):
+                j = nbr[k]
                 if j >= hi:
                     mark[j] = 1
     return mark, np.flatnonzero(mark).astype(np.int64)
@@ -535,14 +535,14 @@ def bin_grains(x, active, lx, ly, zlo, cell, ncx, ncy, ncz, cell_start, cell_ite
 
 
 @nb.njit(parallel=True, **_opts)
-def build_neighbours(x, rad, cid, lx, ly, ncx, ncy, ncz, cell_start, cell_items, skin, nbr, nn, old_nbr, old_nn, old_hist, hist, friction):
-    """Half list: j > i within r_i + r_j + skin; history copied from the old list by pair.
+def build_neighbours(x, rad, cid, lx, ly, ncx, ncy, ncz, cell_start, cell_items, skin, rows, nn):
+    """Half list in fixed-width rows: j > i within r_i + r_j + skin.
 
-    Returns the largest row length found (rows longer than nbr's width are truncated and
-    the caller rebuilds with a wider array).
+    Returns the largest row length found (rows longer than the width of ``rows`` are truncated
+    and the caller rebuilds with a wider array); ``compress_neighbours`` packs the rows.
     """
     n = x.shape[0]
-    maxn = nbr.shape[1]
+    maxn = rows.shape[1]
     longest = np.zeros(n, np.int64)
     for i in prange(n):
         c = cid[i]
@@ -572,24 +572,36 @@ def build_neighbours(x, rad, cid, lx, ly, ncx, ncy, ncz, cell_start, cell_items,
                             rc = rad[i] + rad[j] + skin
                             if d0 * d0 + d1 * d1 + d2 * d2 < rc * rc:
                                 if cnt < maxn:
-                                    nbr[i, cnt] = j
-                                    if friction:
-                                        h0 = 0.0
-                                        h1 = 0.0
-                                        h2 = 0.0
-                                        for k in range(old_nn[i]):
-                                            if old_nbr[i, k] == j:
-                                                h0 = old_hist[i, k, 0]
-                                                h1 = old_hist[i, k, 1]
-                                                h2 = old_hist[i, k, 2]
-                                                break
-                                        hist[i, cnt, 0] = h0
-                                        hist[i, cnt, 1] = h1
-                                        hist[i, cnt, 2] = h2
+                                    rows[i, cnt] = j
                                 cnt += 1
         nn[i] = min(cnt, maxn)
         longest[i] = cnt
     return longest.max()
+
+
+@nb.njit(parallel=True, **_opts)
+def compress_neighbours(rows, nn, old_first, old_nbr, old_hist, friction):
+    """(first, nbr, hist) of the rows ``rows[i, :nn[i]]``; each pair's history is copied from
+    the old list (old_first, old_nbr, old_hist) where the pair was in it, else zero."""
+    n = nn.shape[0]
+    first = np.zeros(n + 1, np.int64)
+    for i in range(n):
+        first[i + 1] = first[i] + nn[i]
+    nbr = np.empty(first[n], np.int32)
+    hist = np.zeros((first[n] if friction else 1, 3))
+    for i in prange(n):
+        k0 = first[i]
+        for c in range(nn[i]):
+            j = rows[i, c]
+            nbr[k0 + c] = j
+            if friction:
+                for k in range(old_first[i], old_first[i + 1]):
+                    if old_nbr[k] == j:
+                        hist[k0 + c, 0] = old_hist[k, 0]
+                        hist[k0 + c, 1] = old_hist[k, 1]
+                        hist[k0 + c, 2] = old_hist[k, 2]
+                        break
+    return first, nbr, hist
 
 
 @nb.njit(**_opts)
