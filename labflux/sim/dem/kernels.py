@@ -49,10 +49,9 @@ def _mindlin(hist, row, n0, n1, n2, vt0, vt1, vt2, dt, kt, flim, gt):
     cut back so that k_t |ξ| = μ F_n and the dashpot is dropped (LIGGGHTS ``tangential
     history``). The limit is tested on squares: a sticking contact takes no square root here.
     """
-    h = hist[row]
-    s0 = h[0]
-    s1 = h[1]
-    s2 = h[2]
+    s0 = hist[row, 0]  # indexed in place: a view of the row would cost two reference counts
+    s1 = hist[row, 1]
+    s2 = hist[row, 2]
     smag2 = s0 * s0 + s1 * s1 + s2 * s2
     if smag2 > 0.0:
         sdn = s0 * n0 + s1 * n1 + s2 * n2
@@ -81,9 +80,9 @@ def _mindlin(hist, row, n0, n1, n2, vt0, vt1, vt2, dt, kt, flim, gt):
         ft0 = -kt * s0 - gt * vt0
         ft1 = -kt * s1 - gt * vt1
         ft2 = -kt * s2 - gt * vt2
-    h[0] = s0
-    h[1] = s1
-    h[2] = s2
+    hist[row, 0] = s0
+    hist[row, 1] = s1
+    hist[row, 2] = s2
     return ft0, ft1, ft2
 
 
