@@ -77,6 +77,25 @@ def test_contact_history_survives_neighbour_rebuilds():
     assert np.abs(a.x - c.x).max() > 1e-4 * D
 
 
+
+@pytest.mark.timeout(60)
+def test_two_threads_follow_one_thread():
+    """The thread count changes only the order of float sums: with 2 threads the grains that are
+    partners of the other thread's rows are kicked after both threads (kernels.step), and the
+    trajectory stays on the 1-thread one; the observed force and torque are the same."""
+    one = _gas(restitution=0.6, friction=0.5, threads=1, speed=0.02)
+    two = _gas(restitution=0.6, friction=0.5, threads=2, speed=0.02)
+    seen = {1: [], 2: []}
+    one.run(3000, observe=lambda e: seen[1].append(e.f[:, 2].copy()), observe_every=500)
+    two.run(3000, observe=lambda e: seen[2].append(e.f[:, 2].copy()), observe_every=500)
+    assert len(two.deferred) > 0 and len(one.deferred) == 0  # the cross-thread path did run
+    assert one.rebuilds > 1 and np.abs(one.w).max() > 0.0
+    assert np.abs(one.x - two.x).max() < 1e-9 * D
+    assert np.abs(one.w - two.w).max() < 1e-6 * np.abs(one.w).max()
+    scale = np.abs(seen[1][-1]).max()
+    assert all(np.abs(a - b).max() < 1e-6 * scale for a, b in zip(seen[1], seen[2]))
+
+
 def _bed_scene(**run):
     return parse_scene({
         "name": "test-bed",
