@@ -272,6 +272,34 @@ def _wall_force(i, x, v, w, rad, mass, whist, chist, zf, vzf, cx, cy, rhole, rcy
 
 
 @nb.njit(**_opts, inline="always")
+def _take(fbuf, i, s_lo, s_hi, c):
+    """The sum over threads s_lo..s_hi − 1 of fbuf[s, i, c:c + 3], zeroing them."""
+    a0 = 0.0
+    a1 = 0.0
+    a2 = 0.0
+    for s in range(s_lo, s_hi):
+        a0 += fbuf[s, i, c]
+        a1 += fbuf[s, i, c + 1]
+        a2 += fbuf[s, i, c + 2]
+        fbuf[s, i, c] = 0.0
+        fbuf[s, i, c + 1] = 0.0
+        fbuf[s, i, c + 2] = 0.0
+    return a0, a1, a2
+
+
+@nb.njit(**_opts, inline="always")
+def _kick(a, i, h, scale, f0, f1, f2):
+    """a[i] += h · scale · f (a half kick of v with 1/m or of ω with 1/I); returns the new a[i]."""
+    a0 = a[i, 0] + h * f0 * scale
+    a1 = a[i, 1] + h * f1 * scale
+    a2 = a[i, 2] + h * f2 * scale
+    a[i, 0] = a0
+    a[i, 1] = a1
+    a[i, 2] = a2
+    return a0, a1, a2
+
+
+@nb.njit(**_opts, inline="always")
 def _finish(i, im, s_lo, s_hi, keep, x, v, w, f, tq, rad, mass, inv_inertia, whist, chist, fbuf, wf,
             dt, gz, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, friction):
     """Second half kick of grain i: its pair force and torque (the sum of fbuf[s_lo:s_hi], which
@@ -279,49 +307,24 @@ def _finish(i, im, s_lo, s_hi, keep, x, v, w, f, tq, rad, mass, inv_inertia, whi
     overlap, force, torque); the force and torque are stored in f and tq only with ``keep``
     (for a ``start_pass`` later). im = 1 / mass[i]."""
     h = 0.5 * dt
-    a0 = 0.0
-    a1 = 0.0
-    a2 = 0.0
-    for s in range(s_lo, s_hi):
-        a0 += fbuf[s, i, 0]
-        a1 += fbuf[s, i, 1]
-        a2 += fbuf[s, i, 2]
-        fbuf[s, i, 0] = 0.0
-        fbuf[s, i, 1] = 0.0
-        fbuf[s, i, 2] = 0.0
+    a0, a1, a2 = _take(fbuf, i, s_lo, s_hi, 0)
     ov = _wall_force(i, x, v, w, rad, mass, whist, chist, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, dt, friction, wf)
     f0 = a0 + wf[0]
     f1 = a1 + wf[1]
     f2 = a2 + wf[2] + mass[i] * gz
-    v0 = v[i, 0] + h * f0 * im
-    v1 = v[i, 1] + h * f1 * im
-    v2 = v[i, 2] + h * f2 * im
-    v[i, 0] = v0
-    v[i, 1] = v1
-    v[i, 2] = v2
+    v0, v1, v2 = _kick(v, i, h, im, f0, f1, f2)
     ke = 0.5 * mass[i] * (v0 ** 2 + v1 ** 2 + v2 ** 2)
     ker = 0.0
     b0 = 0.0
     b1 = 0.0
     b2 = 0.0
     if friction:
-        b0 = wf[3]
-        b1 = wf[4]
-        b2 = wf[5]
-        for s in range(s_lo, s_hi):
-            b0 += fbuf[s, i, 3]
-            b1 += fbuf[s, i, 4]
-            b2 += fbuf[s, i, 5]
-            fbuf[s, i, 3] = 0.0
-            fbuf[s, i, 4] = 0.0
-            fbuf[s, i, 5] = 0.0
+        b0, b1, b2 = _take(fbuf, i, s_lo, s_hi, 3)
+        b0 += wf[3]
+        b1 += wf[4]
+        b2 += wf[5]
         ii = inv_inertia[i]
-        w0 = w[i, 0] + h * b0 * ii
-        w1 = w[i, 1] + h * b1 * ii
-        w2 = w[i, 2] + h * b2 * ii
-        w[i, 0] = w0
-        w[i, 1] = w1
-        w[i, 2] = w2
+        w0, w1, w2 = _kick(w, i, h, ii, b0, b1, b2)
         ker = 0.5 / ii * (w0 ** 2 + w1 ** 2 + w2 ** 2)
         if keep:
             tq[i, 0] = b0
