@@ -123,18 +123,24 @@ class Engine:
         numba.set_num_threads(self.threads)
         self.v = np.zeros((n, 3)) if velocities is None else np.array(velocities, dtype=np.float64)
         self.w = np.zeros((n, 3))
+        # force and torque at the full step where run() stopped or observed (kernels.step keeps
+        # them in registers between the two kicks of the other steps)
         self.f = np.zeros((n, 3))
         self.tq = np.zeros((n, 3))
         self.whist = np.zeros((n, 3))
         self.chist = np.zeros((n, 3))
         self.active = np.ones(n, np.uint8)
-        self.fbuf = np.zeros((self.threads, n, 3))
-        self.tbuf = np.zeros((self.threads, n, 3)) if self.friction else np.zeros((self.threads, 1, 3))
+        # pair forces by thread (kernels.step): force in 0:3, torque in 3:6 (with friction)
+        self.fbuf = np.zeros((self.threads, n, 6 if self.friction else 3))
         self.thread_out = np.zeros((self.threads, 5))
-        self.maxn = 16
-        self.nbr = np.zeros((n, self.maxn), np.int32)
+        self.maxn = 16  # width of the rows the list is built in (kernels.build_neighbours)
+        # half list in compressed rows: partners of i are nbr[first[i]:first[i + 1]], nn[i] of them
+        self.first = np.zeros(n + 1, np.int64)
+        self.nbr = np.zeros(0, np.int32)
         self.nn = np.zeros(n, np.int32)
-        self.hist = np.zeros((n, self.maxn, 3)) if self.friction else np.zeros((1, 1, 3))
+        self.hist = np.zeros((0, 3)) if self.friction else np.zeros((1, 3))
+        self.deferred_mark = np.zeros(n, np.uint8)  # partners of another thread's rows (kernels.step)
+        self.deferred = np.zeros(0, np.int64)
         self.x0 = self.x.copy()
         self.step = 0
         self.t = 0.0
@@ -186,19 +192,19 @@ class Engine:
         cell_start = np.zeros(ncx * ncy * ncz + 1, np.int64)
         cell_items = np.zeros(self.x.shape[0], np.int64)
         cid = kernels.bin_grains(self.x, self.active, self.lx, self.ly, zlo, cell, ncx, ncy, ncz, cell_start, cell_items)
-        old_nbr, old_nn, old_hist = self.nbr, self.nn, self.hist
         while True:
-            nbr = np.zeros((self.x.shape[0], self.maxn), np.int32)
+            rows = np.empty((self.x.shape[0], self.maxn), np.int32)
             nn = np.zeros(self.x.shape[0], np.int32)
-            hist = np.zeros((self.x.shape[0], self.maxn, 3)) if self.friction else self.hist
             longest = kernels.build_neighbours(
-                self.x, self.rad, cid, self.lx, self.ly, ncx, ncy, ncz, cell_start, cell_items, self.skin,
-                nbr, nn, old_nbr, old_nn, old_hist, hist, self.friction,
+                self.x, self.rad, cid, self.lx, self.ly, ncx, ncy, ncz, cell_start, cell_items, self.skin, rows, nn,
             )
             if longest <= self.maxn:
                 break
             self.maxn = int(longest) + 4
-        self.nbr, self.nn, self.hist = nbr, nn, hist
+        self.first, self.nbr, self.hist = kernels.compress_neighbours(rows, nn, self.first, self.nbr, self.hist, self.friction)
+        self.nn = nn
+        if self.threads > 1:
+            self.deferred_mark, self.deferred = kernels.cross_thread_partners(self.first, self.nbr, self.threads)
         self.x0[:] = self.x
         self.rebuilds += 1
 
@@ -232,32 +238,27 @@ class Engine:
                     break
 
     # -- time stepping -----------------------------------------------------------------
-    def _args(self, t):
+    def _step(self, start: bool, t: float) -> None:
+        """Pair forces at t, the second half kick, and with ``start`` the next first half kick
+        and drift (``kernels.step``)."""
         zf, vzf, gz = self.floor_state(t)
         m = self.mat
-        return (
-            self.dt, gz, zf, vzf, 0.5 * self.lx, 0.5 * self.ly, self.rhole, self.rcyl, m.e_eff, m.g_eff,
-            m.damping_coefficient, m.friction, self.friction, self.lx, self.ly, self.z_sink, self.thread_out,
+        kernels.step(
+            start, self.x, self.v, self.w, self.f, self.tq, self.rad, self.mass, self.inv_inertia, self.active,
+            self.whist, self.chist, self.fbuf, self.x0, self.first, self.nbr, self.hist,
+            self.deferred_mark, self.deferred, self.dt, gz, zf, vzf, 0.5 * self.lx, 0.5 * self.ly, self.rhole,
+            self.rcyl, m.e_eff, m.g_eff, m.damping_coefficient, m.friction, self.friction, self.lx, self.ly,
+            self.z_sink, self.thread_out,
         )
 
-    def _integrate(self, finish: bool, start: bool, t: float) -> None:
-        kernels.integrate(
-            finish, start, self.x, self.v, self.w, self.f, self.tq, self.rad, self.mass, self.inv_inertia,
-            self.active, self.whist, self.chist, self.fbuf, self.tbuf, self.x0, *self._args(t),
-        )
-
-    def _pairs(self) -> None:
-        m = self.mat
-        kernels.pair_forces(
-            self.x, self.v, self.w, self.rad, self.mass, self.nbr, self.nn, self.hist, self.fbuf, self.tbuf,
-            self.lx, self.ly, m.e_eff, m.g_eff, m.damping_coefficient, m.friction, self.dt, self.friction,
-        )
+    def _start_pass(self) -> None:
+        kernels.start_pass(self.x, self.v, self.w, self.f, self.tq, self.mass, self.inv_inertia, self.active,
+                           self.x0, self.dt, self.friction, self.lx, self.ly, self.z_sink, self.thread_out)
 
     def _start(self) -> None:
         """Forces at t = 0 so the first half kick has them."""
         self.rebuild()
-        self._pairs()
-        self._integrate(True, False, self.t)
+        self._step(False, self.t)
         # finish() kicked v by dt/2 with f(0); undo that so v stays v(0)
         self.v -= 0.5 * self.dt * self.f / self.mass[:, None]
         if self.friction:
@@ -273,7 +274,7 @@ class Engine:
         half_skin2 = (0.5 * self.skin) ** 2
         tout = self.thread_out
         ins_every = self.ins.every_steps if self.ins is not None else 0
-        self._integrate(False, True, self.t)
+        self._start_pass()
         for k in range(nsteps):
             self.step += 1
             self.t = self.step * self.dt
@@ -283,10 +284,9 @@ class Engine:
                 self.counter.counts.append(int(nexit))
             if tout[:, 1].max() > half_skin2 or (ins_every and self.step % ins_every == 0 and nexit + self.n_waiting > 0):
                 self.rebuild()
-            self._pairs()
             last = k == nsteps - 1
             obs = observe is not None and observe_every and self.step % observe_every == 0
-            self._integrate(True, not (last or obs), self.t)
+            self._step(not (last or obs), self.t)
             self.kinetic_energy = float(tout[:, 0].sum())
             ov = float(tout[:, 3].max())
             if ov > self.max_floor_overlap:
@@ -294,7 +294,7 @@ class Engine:
             if obs:
                 observe(self)  # sees x(t), v(t) at the full step
                 if not last:
-                    self._integrate(False, True, self.t)
+                    self._start_pass()
         # last pass was finish only: state is x(t), v(t)
 
     @property
@@ -315,7 +315,7 @@ class Engine:
         a = self.active.astype(bool)
         e = self.mat.e_eff
         pe = float(np.sum(self.mass[a] * self.g * self.x[a, 2]))
-        pe += _hertz_energy(self.x, self.rad, self.nbr, self.nn, self.lx, self.ly, e)
+        pe += _hertz_energy(self.x, self.rad, self.first, self.nbr, self.lx, self.ly, e)
         zf = self.floor_state(self.t)[0]
         dz = np.abs(self.x[a, 2] - zf)
         ov = np.maximum(self.rad[a] - dz, 0.0)
@@ -323,7 +323,7 @@ class Engine:
         return pe
 
     def pair_overlaps(self) -> np.ndarray:
-        return _pair_overlaps(self.x, self.rad, self.nbr, self.nn, self.lx, self.ly)
+        return _pair_overlaps(self.x, self.rad, self.first, self.nbr, self.lx, self.ly)
 
     def counted(self) -> tuple[np.ndarray, np.ndarray]:
         """(times [s], cumulative grains) of the outflow events."""
@@ -342,11 +342,11 @@ def _pair_distance(x, i, j, lx, ly):
 
 
 @numba.njit(cache=True)
-def _hertz_energy(x, rad, nbr, nn, lx, ly, e_eff):
+def _hertz_energy(x, rad, first, nbr, lx, ly, e_eff):
     tot = 0.0
     for i in range(x.shape[0]):
-        for k in range(nn[i]):
-            j = nbr[i, k]
+        for k in range(first[i], first[i + 1]):
+            j = nbr[k]
             r = _pair_distance(x, i, j, lx, ly)
             dl = rad[i] + rad[j] - r
             if dl > 0.0:
@@ -356,11 +356,11 @@ def _hertz_energy(x, rad, nbr, nn, lx, ly, e_eff):
 
 
 @numba.njit(cache=True)
-def _pair_overlaps(x, rad, nbr, nn, lx, ly):
+def _pair_overlaps(x, rad, first, nbr, lx, ly):
     out = np.zeros(x.shape[0])
     for i in range(x.shape[0]):
-        for k in range(nn[i]):
-            j = nbr[i, k]
+        for k in range(first[i], first[i + 1]):
+            j = nbr[k]
             r = _pair_distance(x, i, j, lx, ly)
             dl = (rad[i] + rad[j] - r) / (rad[i] + rad[j])
             if dl > out[i]:
