@@ -5,7 +5,7 @@ From Python: ``labflux.run``, ``labflux.open_run``, ``labflux.runs``, ``labflux.
 ``import labflux`` and the ``labflux`` command stay fast.
 """
 
-__version__ = "0.1.0"
+from labflux.version import __version__
 
 _API = ("run", "open_run", "runs", "load_protocol", "Run")
 __all__ = ["UserError", "RigFault", "LabfluxError", *_API, "__version__"]

@@ -11,7 +11,7 @@ import argparse
 import importlib
 import sys
 
-from labflux import __version__
+from labflux.version import __version__
 from labflux.errors import LabfluxError, UserError
 
 #: Modules that add subcommands, in the order ``labflux --help`` lists them.

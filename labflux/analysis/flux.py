@@ -9,7 +9,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.fft
-import scipy.stats
 
 from labflux.errors import UserError
 
@@ -309,6 +308,8 @@ def point_statistics(repeat_fluxes_kg_s, repeat_stderrs_kg_s=None, referred=None
     fluxes as measured); with the repeats' stated errors, the weighted mean, χ²/dof, its
     p-value and the excess scatter, of the fluxes (and errors) times ``referred`` when given
     (each repeat's factor to a common bed depth)."""
+    from scipy.special import chdtrc  # the χ² survival function; scipy.stats costs a second to import
+
     x = np.asarray(repeat_fluxes_kg_s, dtype=np.float64)
     err = (np.full(x.shape, np.nan) if repeat_stderrs_kg_s is None
            else np.asarray(repeat_stderrs_kg_s, dtype=np.float64))
@@ -334,7 +335,7 @@ def point_statistics(repeat_fluxes_kg_s, repeat_stderrs_kg_s=None, referred=None
     return PointStatistics(
         mean, std, sem, n, wmean, wstderr,
         repeat_chi2_dof=chi2 / (n - 1),
-        repeat_excess_p=float(scipy.stats.chi2.sf(chi2, n - 1)),
+        repeat_excess_p=float(chdtrc(n - 1, chi2)),  # P(χ²_{n−1} ≥ observed)
         repeat_excess_fraction=math.sqrt(excess_var) / abs(wmean) if wmean else math.nan,
     )
 

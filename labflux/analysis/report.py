@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from labflux import __version__
+from labflux.version import __version__
 from labflux.analysis import fits as _fits
 from labflux.analysis.runs import Run, combined_points, load_runs
 from labflux.errors import UserError

@@ -13,7 +13,8 @@ from contextlib import contextmanager
 
 import numpy as np
 
-from labflux import __version__, physics
+from labflux import physics
+from labflux.version import __version__
 from labflux.analysis.flux import fit_flux, point_statistics
 from labflux.errors import LabfluxError, UserError
 from labflux.hal import OperatorStep, Rig, SettleCriteria
