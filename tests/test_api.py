@@ -158,3 +158,16 @@ def test_run_then_analyze_is_a_chain_that_exits_0_with_phi0_and_ratios(tmp_path)
     fits = json.loads((folder / "analysis" / "fits.json").read_text())
     assert fits["phi0"][0]["source"] == "unvibrated" and len(fits["flux_ratio"]) == 3
     assert "no fit these runs support" not in res.stderr
+
+
+@pytest.mark.timeout(120)
+def test_a_point_of_one_repeat_prints_no_nan_and_analyses(tmp_path):
+    out = tmp_path / "runs"
+    res = run_labflux("run", "quickstart", "--out", out, "--repeats", "1", "--acquisition-s", "30", "--quiet")
+    assert res.returncode == 0, res.stderr
+    assert "nan" not in res.stdout.lower() and "one repeat" in res.stdout
+    (folder,) = out.iterdir()
+    res = run_labflux("analyze", folder, "--no-mt-figures")
+    assert res.returncode == 0 and "Traceback" not in res.stderr, res.stderr
+    assert "nan" not in res.stdout.lower() and "Φ0 (D = 6.4 mm, d = 0.91 mm)" in res.stdout
+    assert "nan" not in (folder / "analysis" / "report.md").read_text().lower()

@@ -55,9 +55,12 @@ def _main(args) -> int:
     )
     an = res.analysis
     for ref in an.phi0_references():
+        if ref["value_kg_s"] is None:
+            continue
+        error = f" ± {ref['stderr_kg_s'] * 1e3:.2g}" if ref["stderr_kg_s"] is not None else " (one repeat: no error)"
         print(f"Φ0 (D = {ref['hole_diameter_m'] * 1e3:g} mm, d = {ref['grain_diameter_m'] * 1e3:g} mm) = "
-              f"{ref['value_kg_s'] * 1e3:.4g} ± {ref['stderr_kg_s'] * 1e3:.2g} g/s ({ref['source']})")
-    ratios = an.flux_ratios()
+              f"{ref['value_kg_s'] * 1e3:.4g}{error} g/s ({ref['source']})")
+    ratios = [r for r in an.flux_ratios() if r["value"] is not None]
     if ratios:
         values = ", ".join(f"{r['value']:.3f}" for r in ratios[:8]) + (", ..." if len(ratios) > 8 else "")
         print(f"Φ/Φ0 at {len(ratios)} vibrated point(s): {values} (points.csv has each with its error)")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 
@@ -104,7 +105,9 @@ def print_points(rows, console) -> None:
             str(r["point"]), r["label"],
             f"{r['frequency_hz']:.4g}" if r["vibrated"] else "–", f"{r['gamma']:g}" if r["vibrated"] else "–",
             f"{r['vmax_m_s']:.3g}" if r["vibrated"] else "–",
-            f"{r['flux_kg_s'] * 1e3:.3f}", f"{r['flux_std_kg_s'] * 1e3:.3f}", str(r["n_repeats"]),
+            f"{r['flux_kg_s'] * 1e3:.3f}",
+            f"{r['flux_std_kg_s'] * 1e3:.3f}" if math.isfinite(r["flux_std_kg_s"]) else "– (one repeat)",
+            str(r["n_repeats"]),
         )
     console.print(table)
 
