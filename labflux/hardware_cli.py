@@ -25,6 +25,9 @@ def register(sub) -> None:
                    help="the balance's protocol: Mettler MT-SICS (default) or Sartorius SBI")
     p.add_argument("--visa", action="store_true",
                    help="write the rig file's ports as VISA resource strings (needs labflux[visa])")
+    p.add_argument("--fault", metavar="KIND@T[:DURATION],...",
+                   help="inject faults at T seconds of rig time (DURATION: how long they last). KIND: "
+                   + ", ".join(__import__("labflux.sim.rig_faults", fromlist=["KINDS"]).KINDS))
     p.set_defaults(func=emulate_command)
 
     from labflux import instrument_cli
@@ -46,13 +49,18 @@ def emulate_command(args) -> int:
         from labflux.sim.rig import load_sim_config
 
         sim_config = load_sim_config(args.sim_rig)
+    faults = None
+    if args.fault is not None:
+        from labflux.sim.rig_faults import parse_faults
+
+        faults = parse_faults(args.fault)
     out = Path(args.rig_out)
     if out.parent and not out.parent.exists():
         raise UserError(f"--rig-out {out}: folder {out.parent} does not exist")
     stop = threading.Event()
     # Ctrl-C and SIGTERM both stop serving (SIGINT explicitly: a background job ignores it)
     previous = {sig: signal.signal(sig, lambda *a: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
-    emu = EmulatedRig(sim_config, time_scale=args.time_scale, seed=args.seed, balance=args.balance)
+    emu = EmulatedRig(sim_config, time_scale=args.time_scale, seed=args.seed, balance=args.balance, faults=faults)
     try:
         emu.write_rig(out, visa=args.visa)
         u = emu.visa_resources if args.visa else emu.urls
@@ -61,6 +69,8 @@ def emulate_command(args) -> int:
         print(f"  generator  SCPI on socket    {u['generator']}")
         print(f"  digitizer  {emu.digitizer.idn.split(',')[1]} scope on socket  {u['digitizer']}")
         print(f"  operator   steps on socket   {u['operator']}")
+        for f in faults or []:
+            print(f"  fault      {f} (rig seconds)")
         print(f"Rig file: {out}\nTry: labflux run quickstart --backend hardware --rig {out} --acquisition-s 10 --repeats 2")
         print("Serving until Ctrl-C.", flush=True)
         while not stop.wait(0.5):

@@ -3,7 +3,10 @@
 A device implements ``handle(line) -> bytes`` (the framed reply, possibly empty),
 optionally ``tick() -> bytes`` with ``next_tick_s()`` for unsolicited output (MT-SICS SIR).
 The server thread owns the I/O; faults (``silent``, ``garble_lines``, ``drop``) apply to
-every device.
+every device, and ``burst`` (bytes sent once, unasked: noise on the line). A server's
+``drop(down_s)`` takes the port away for ``down_s`` real seconds (a socket refuses its
+clients meanwhile; a pty behind a ``link_path`` comes back on a fresh pty the link then
+points at).
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ import random
 import select
 import socket
 import threading
+import time
 import tty
 
 
@@ -24,7 +28,16 @@ class Faults:
         self.silent = False  #: swallow commands, answer nothing
         self.garble_lines = 0  #: garble this many of the next replies
         self.truncate_lines = 0  #: send only the first half (no line end) of the next replies
+        self.burst = b""  #: bytes the server sends once, unasked (a burst of noise on the line)
         self.rng = random.Random(seed)
+
+    def garbage(self, n_bytes: int) -> bytes:
+        """``n_bytes`` of line noise (high bytes, no line end)."""
+        return bytes(self.rng.choice(range(0x80, 0x100)) for _ in range(n_bytes))
+
+    def take_burst(self) -> bytes:
+        data, self.burst = self.burst, b""
+        return data
 
     def mangle(self, data: bytes) -> bytes:
         if not data:
@@ -75,6 +88,7 @@ class _Server:
         self.device = device
         self._stop = threading.Event()
         self._drop = threading.Event()
+        self._down_until = 0.0  #: time.monotonic() before which the port stays away
         self._thread = threading.Thread(target=self._run, name=f"emulator-{type(device).__name__}", daemon=True)
         self._wake_r, self._wake_w = os.pipe()
 
@@ -82,10 +96,27 @@ class _Server:
         self._thread.start()
         return self
 
-    def drop(self) -> None:
-        """Drop the connection (pty: close the master; socket: close the client)."""
+    def drop(self, down_s: float = 0.0) -> None:
+        """Drop the connection (pty: close the master; socket: close the client), and keep
+        the port away for ``down_s`` real seconds."""
+        self._down_until = time.monotonic() + max(0.0, down_s)
         self._drop.set()
         os.write(self._wake_w, b"x")
+
+    def wake(self) -> None:
+        """Make the server look at its device's faults now (a burst to send)."""
+        try:
+            os.write(self._wake_w, b"x")
+        except OSError:
+            pass
+
+    @property
+    def down(self) -> bool:
+        return time.monotonic() < self._down_until
+
+    def _wait_up(self) -> None:
+        while self.down and not self._stop.is_set():
+            self._stop.wait(min(0.05, max(0.0, self._down_until - time.monotonic())))
 
     def close(self) -> None:
         self._stop.set()
@@ -119,6 +150,12 @@ class _Server:
             r, _, _ = select.select([fileno, self._wake_r], [], [], timeout)
             if self._wake_r in r:
                 os.read(self._wake_r, 64)
+            burst = dev.faults.take_burst()
+            if burst:
+                try:
+                    write(burst)
+                except OSError:
+                    return "eof"
             if fileno in r:
                 try:
                     data = read()
@@ -150,29 +187,53 @@ class _Server:
 class PtyServer(_Server):
     """The device on a pty pair; the driver opens ``url`` (the slave's path).
 
-    A drop closes the master for good (the slave then errors): a pty cannot be reconnected,
-    use ``TcpServer`` to test reconnects.
+    A drop closes the master (the slave then errors). Without ``link_path`` that is for good;
+    with it, ``url`` is that path, a symbolic link to the pty's slave, and after the drop's
+    down time the device comes back on a fresh pty the link is pointed at (a USB serial
+    adapter unplugged and plugged in again), so a driver can reconnect.
     """
 
-    def __init__(self, device: Device):
+    def __init__(self, device: Device, link_path: str | os.PathLike | None = None):
         super().__init__(device)
+        self.link_path = os.fspath(link_path) if link_path is not None else None
+        self._closed = True
+        self._open_pty()
+        self.url = self.link_path or os.ttyname(self.slave)
+
+    def _open_pty(self) -> None:
         self.master, self.slave = pty.openpty()
         tty.setraw(self.slave)
-        self.url = os.ttyname(self.slave)
         self._closed = False
+        if self.link_path is not None:
+            tmp = self.link_path + ".new"
+            if os.path.lexists(tmp):
+                os.unlink(tmp)
+            os.symlink(os.ttyname(self.slave), tmp)
+            os.replace(tmp, self.link_path)
 
     def _run(self):
-        m = self.master
+        while True:
+            m = self.master
 
-        def write(data: bytes):
-            view = memoryview(data)
-            while view:
-                n = os.write(m, view)
-                view = view[n:]
+            def write(data: bytes, m=m):
+                view = memoryview(data)
+                while view:
+                    n = os.write(m, view)
+                    view = view[n:]
 
-        self._serve_fd(lambda: os.read(m, 4096), write, m)
-        self.device.on_disconnect()
-        self._close_fds()
+            why = self._serve_fd(lambda: os.read(m, 4096), write, m)
+            self.device.on_disconnect()
+            self._close_fds()
+            if why != "drop" or self.link_path is None:
+                return
+            try:
+                os.unlink(self.link_path)  # the port is gone while it is down
+            except OSError:
+                pass
+            self._wait_up()
+            if self._stop.is_set():
+                return
+            self._open_pty()
 
     def _close_fds(self):
         if not self._closed:
@@ -186,6 +247,8 @@ class PtyServer(_Server):
     def close(self):
         super().close()
         self._close_fds()
+        if self.link_path is not None and os.path.islink(self.link_path):
+            os.unlink(self.link_path)
 
 
 class TcpServer(_Server):
@@ -212,6 +275,9 @@ class TcpServer(_Server):
                 if self.listener not in r:
                     continue
                 conn, _ = self.listener.accept()
+                if self.down:  # the instrument is away: the connection closes at once
+                    conn.close()
+                    continue
                 self.connections += 1
                 conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
                 try:

@@ -7,10 +7,18 @@ sides. The balance reports the collector's mass (plus the collector and the stre
 the generator's drive moves the shaker plant, the digitizer samples the plant's acceleration.
 Each tare draws the world's next repeat factor (a fresh bed state per repeat, as the
 simulated rig reseeds per repeat). One lock serialises every touch of the world.
+
+``faults`` (``rig_faults.FaultSpec``s, or the ``--fault`` text) are injected at their rig
+times by a scheduler thread; ``start_fault``/``end_fault`` inject one now. ``fault_log``
+lists (rig time, kind, "start"|"end") as they happened. The balance's pty is reached through
+a symbolic link (``url``) so a dropped balance can come back on a fresh pty.
 """
 
 from __future__ import annotations
 
+import math
+import shutil
+import tempfile
 import threading
 from pathlib import Path
 
@@ -26,6 +34,7 @@ from labflux.hal import OperatorStep
 from labflux.sim.config import SimRigConfig
 from labflux.sim.plant import ShakerPlant
 from labflux.sim.rig import make_flux_model
+from labflux.sim.rig_faults import DRIFT_GAIN, GARBAGE_BYTES, KINDS, FaultSpec, parse_faults
 from labflux.sim.world import SimWorld
 
 
@@ -38,7 +47,7 @@ DIGITIZER_EMULATORS = {"infiniivision": InfiniiVisionEmulator, "scpi": Digitizer
 class EmulatedRig:
     def __init__(self, sim_config=None, time_scale: float = 1.0, seed: int = 0,
                  sensitivities_mv_per_g=(100.0, 100.0), balance: str = "mtsics", digitizer: str = "infiniivision",
-                 conditioner_gain: float = 1.0):
+                 conditioner_gain: float = 1.0, faults: str | list[FaultSpec] | None = None):
         self.sim_config = sim_config or SimRigConfig()
         self.time_scale = time_scale
         self.seed = seed
@@ -70,10 +79,88 @@ class EmulatedRig:
             source=self._acceleration, clock=self.clock, conditioner_gain=conditioner_gain,
             sensitivity_mv_per_g=sensitivities_mv_per_g, seed=seed + 1)
         self.operator = OperatorService(self._perform)
-        self.servers = [PtyServer(self.balance), TcpServer(self.generator), TcpServer(self.digitizer),
-                        TcpServer(self.operator)]
+        self._link_dir = tempfile.mkdtemp(prefix="labflux-emulate-")
+        self.servers = [PtyServer(self.balance, link_path=Path(self._link_dir) / "balance"), TcpServer(self.generator),
+                        TcpServer(self.digitizer), TcpServer(self.operator)]
         for s in self.servers:
             s.start()
+        self.faults = parse_faults(faults) if isinstance(faults, str) else list(faults or [])
+        self.fault_log: list[tuple[float, str, str]] = []
+        self._stop_faults = threading.Event()
+        self._fault_thread = None
+        if self.faults:
+            self._fault_thread = threading.Thread(target=self._schedule_faults, name="emulator-faults", daemon=True)
+            self._fault_thread.start()
+
+    # -- faults ----------------------------------------------------------------------------------
+
+    def _schedule_faults(self) -> None:
+        pending = sorted(((f.at_s, 0, i, f) for i, f in enumerate(self.faults)), key=lambda e: e[:3])
+        while pending and not self._stop_faults.is_set():
+            t, phase, i, f = pending[0]
+            wait_s = self.clock.real_s(t - self.clock.now())
+            if wait_s > 0:
+                self._stop_faults.wait(min(wait_s, 0.05))
+                continue
+            pending.pop(0)
+            if phase == 0:
+                self.start_fault(f.kind, f.duration_s)
+                end = f.end_s
+                if math.isfinite(end) and KINDS[f.kind].has_duration:
+                    pending.append((end, 1, i, f))
+                    pending.sort(key=lambda e: e[:3])
+            else:
+                self.end_fault(f.kind)
+
+    def start_fault(self, kind: str, duration_s: float | None = None) -> None:
+        """Inject ``kind`` now (``duration_s`` only sets how long a dropped port stays away; the
+        other kinds last until ``end_fault``)."""
+        if kind not in KINDS:
+            raise ValueError(f"unknown fault {kind!r}; one of {sorted(KINDS)}")
+        k = KINDS[kind]
+        d = duration_s if duration_s is not None else k.default_duration_s
+        down_s = self.clock.real_s(d if d is not None else 1e9)
+        bal, gen, dig, _ = self.servers
+        if kind == "balance-drop":
+            bal.drop(down_s)
+        elif kind == "balance-silence":
+            self.balance.faults.silent = True
+        elif kind == "balance-garbage":
+            self.balance.faults.burst = self.balance.faults.garbage(GARBAGE_BYTES)
+            bal.wake()
+        elif kind == "balance-overload":
+            self.balance.overload = True
+        elif kind == "generator-drop":
+            gen.drop(down_s)
+        elif kind == "generator-hang":
+            self.generator.faults.silent = True
+        elif kind == "generator-error":
+            self.generator.push_error(-222, "Data out of range")
+        elif kind == "scope-drop":
+            dig.drop(down_s)
+        elif kind == "sensor-dead":
+            self.digitizer.dead[0] = True
+        elif kind == "sensor-drift":
+            self.digitizer.gain[1] = DRIFT_GAIN
+        elif kind == "operator-absent":
+            self.operator.faults.silent = True
+        self.fault_log.append((self.clock.now(), kind, "start"))
+
+    def end_fault(self, kind: str) -> None:
+        """End ``kind`` now (a dropped port comes back by itself after its down time)."""
+        if kind == "balance-silence":
+            self.balance.faults.silent = False
+        elif kind == "balance-overload":
+            self.balance.overload = False
+        elif kind == "generator-hang":
+            self.generator.faults.silent = False
+        elif kind == "sensor-dead":
+            self.digitizer.dead[0] = False
+        elif kind == "sensor-drift":
+            self.digitizer.gain[1] = 1.0
+        elif kind == "operator-absent":
+            self.operator.faults.silent = False
+        self.fault_log.append((self.clock.now(), kind, "end"))
 
     # -- couplings (each under the world's lock) -----------------------------------------------
 
@@ -164,8 +251,12 @@ class EmulatedRig:
         return path
 
     def close(self) -> None:
+        self._stop_faults.set()
+        if self._fault_thread is not None:
+            self._fault_thread.join(timeout=2.0)
         for s in self.servers:
             s.close()
+        shutil.rmtree(self._link_dir, ignore_errors=True)
 
     def __enter__(self):
         return self
