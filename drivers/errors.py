@@ -7,14 +7,14 @@ subclasses that role-level error.
 
 from __future__ import annotations
 
-from labflux.errors import BalanceOverload, BalanceUnderload, RigFault
+from labflux.errors import BalanceOverload, BalanceUnderload, LinkLost, RigFault
 
 
 class DriverError(RigFault):
     """An instrument did not answer as its protocol says."""
 
 
-class LinkError(DriverError):
+class LinkError(DriverError, LinkLost):
     """The link to the instrument failed (base of silence, garbage, dropped)."""
 
 

@@ -27,7 +27,8 @@ class ScpiGenerator(ScpiInstrument):
         self.max_vpp = max_vpp
         self.vpp = 0.0
         self.frequency_hz = 0.0
-        self._output = False
+        #: the output as last confirmed: True, False, or None (unknown: a command or its check failed)
+        self._output: bool | None = False
 
     def _src(self, cmd: str) -> str:
         return f"SOUR{self.channel}:{cmd}" if self.channel else cmd
@@ -37,7 +38,13 @@ class ScpiGenerator(ScpiInstrument):
 
     @property
     def output_on(self) -> bool:
-        return self._output
+        """True unless the output is known to be off (an unknown state counts as on)."""
+        return self._output is not False
+
+    @property
+    def output_state(self) -> str:
+        """"on", "off" or "unknown" (not confirmed since a command to it failed)."""
+        return {True: "on", False: "off", None: "unknown"}[self._output]
 
     def read_output(self) -> bool:
         reply = self.query(self._outp("?")).strip()
@@ -89,18 +96,24 @@ class ScpiGenerator(ScpiInstrument):
         self.vpp = vpp
 
     def output(self, on: bool) -> None:
+        """Switch the output; off is confirmed by ``OUTP?`` (until then the state is unknown)."""
+        self._output = None
         self.write(self._outp(" ON" if on else " OFF"))
-        self._output = on
+        if on:
+            self._output = True
+            return
+        if self.read_output():  # OUTP? answered on: the state is known, and wrong
+            raise DriverError(f"{self.kind}: output still on after {self._outp(' OFF')} (OUTP? says on)")
 
     def output_off_now(self) -> None:
-        """Output off at once (hard fault path): no ramp. The error queue is read afterwards
-        to confirm the command arrived; a failure there is not raised (the command is out)."""
-        self._output = False
-        self.transport.write_line(self._outp(" OFF"))
+        """Output off at once (hard fault path): no ramp, then ``OUTP?`` to confirm. Until it
+        answers off the state stays unknown; a failure here is not raised (the command may be out)."""
+        self._output = None
         try:
-            self.errors()
+            self.transport.write_line(self._outp(" OFF"))
+            self.read_output()
         except DriverError:
-            pass
+            self._output = None
 
     def ramp_off(self, steps: int = 10, step_s: float = 0.02) -> None:
         """Ramp the amplitude down to the minimum, then switch the output off."""

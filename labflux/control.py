@@ -29,7 +29,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Callable, Protocol
 
-from labflux.errors import EnvelopeError, ShakerFault
+from labflux.errors import EnvelopeError, LinkLost, SensorFault, ShakerFault, ShakerLinkLost
 from labflux.hal import Clock, SettleCriteria, SettleReport, VibrationReading
 
 log = logging.getLogger("labflux.control")
@@ -326,14 +326,13 @@ class GammaLoop:
             if g < expected / tol:
                 self._fault(
                     f"loop check at {f:g} Hz: sensor {name} reads Γ {g:.3g} at {v0:.3g} Vpp where about "
-                    f"{expected:.3g} was expected (open or unplugged sensor, amplifier off?); output switched off"
-                )
+                    f"{expected:.3g} was expected (open or unplugged sensor, amplifier off?); output switched off",
+                    SensorFault)
             if g > expected * tol:
                 self._fault(
                     f"loop check at {f:g} Hz: sensor {name} reads Γ {g:.3g} at {v0:.3g} Vpp, over "
                     f"{s.loop_check_tolerance_db:g} dB above the {expected:.3g} expected (wrong gain or sensitivity "
-                    f"in the rig file?); output switched off"
-                )
+                    f"in the rig file?); output switched off", SensorFault)
         self._check_agreement(m, strict=True)
         mean = abs(0.5 * (m.complex_a + m.complex_b))
         st.gain_gamma_per_vpp = mean / v0
@@ -363,7 +362,7 @@ class GammaLoop:
         if bad:
             st.disagree += 1
             if strict or st.disagree >= s.disagree_updates:
-                self._fault(what + " (rocking or a loose sensor); output switched off")
+                self._fault(what + " (rocking or a loose sensor); output switched off", SensorFault)
         else:
             st.disagree = 0
         if bad or mismatch > s.mismatch_warn_fraction or phase > s.phase_warn_deg:
@@ -378,9 +377,9 @@ class GammaLoop:
         self.state.vpp = 0.0
         self.state.settled = self.state.armed = False
 
-    def _fault(self, message: str) -> None:
+    def _fault(self, message: str, kind: type[ShakerFault] = ShakerFault) -> None:
         self._off_now()
-        raise ShakerFault(message)
+        raise kind(message)
 
     def _fault_guard(self) -> "_FaultGuard":
         return _FaultGuard(self)
@@ -401,6 +400,9 @@ class _FaultGuard:
     def __exit__(self, kind, exc, tb):
         if exc is not None and isinstance(exc, Exception):
             self.loop._off_now()
+            if isinstance(exc, LinkLost) and not isinstance(exc, ShakerFault):
+                raise ShakerLinkLost(f"shaker loop lost a link ({type(exc).__name__}: {exc}); output switched off "
+                                     f"(unconfirmed until the generator answers)") from exc
             if not isinstance(exc, (ShakerFault, EnvelopeError)):
                 raise ShakerFault(f"shaker loop failed ({type(exc).__name__}: {exc}); output switched off") from exc
         return False

@@ -23,6 +23,11 @@ class RigFault(LabfluxError):
     exit_status = 3
 
 
+class LinkLost(RigFault):
+    """A link to an instrument dropped, fell silent or sent garbage: a fault the rig may
+    recover from by reconnecting (``Rig.recover``), the repeat in progress then redone."""
+
+
 class BalanceOverload(RigFault):
     """The balance reads above its capacity (MT-SICS ``S +``)."""
 
@@ -33,6 +38,16 @@ class BalanceUnderload(RigFault):
 
 class ShakerFault(RigFault):
     """The shaker could not reach or hold its set-point, or a sensor failed."""
+
+
+class ShakerLinkLost(ShakerFault, LinkLost):
+    """The Γ loop lost a link (the generator's or the digitizer's); its output was switched off
+    (confirmed or not: the generator's state says)."""
+
+
+class SensorFault(ShakerFault):
+    """The accelerometers disagree, or one reads what the drive cannot give (dead, drifting,
+    loose): the point stops with the output off."""
 
 
 class StorageFault(RigFault):

@@ -9,7 +9,7 @@ rig, monotonic on hardware).
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from typing import Iterator, Protocol, runtime_checkable
+from typing import Callable, Iterator, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -204,6 +204,24 @@ class RigState(Protocol):
     def restore(self, state: dict) -> None: ...
 
 
+@dataclass(frozen=True)
+class Recovery:
+    """What a rig did about a fault (``Rig.recover``) and what the run should do next.
+
+    ``action``: "redo" (the links are back and the output confirmed off: redo the repeat),
+    "skip_point" (the point's sensors failed; go on with the next point), or "stop".
+    ``output_state``: the generator's output as confirmed: "off", "on" or "unknown".
+    """
+
+    action: str
+    detail: str
+    output_state: str = "unknown"
+
+    REDO = "redo"
+    SKIP_POINT = "skip_point"
+    STOP = "stop"
+
+
 @dataclass
 class Rig:
     """The instruments of one rig, bundled; ``backend`` is "sim" or "hardware".
@@ -225,6 +243,16 @@ class Rig:
     stream_chunk_s: float = 1.0
     #: fsync each finished repeat (hardware: data that cannot be taken again).
     durable: bool = True
+    #: ``fault -> Recovery``: the backend's recovery policy (hardware: reconnect with back-off);
+    #: None (the simulated rig): every fault stops the run.
+    recoverer: Callable[[BaseException, int], Recovery] | None = None
+
+    def recover(self, fault: BaseException, attempt: int = 1) -> Recovery:
+        """Try to recover from ``fault``, the ``attempt``-th abandoned try of the repeat in
+        progress (the runner has set it aside)."""
+        if self.recoverer is None:
+            return Recovery(Recovery.STOP, "this rig has no recovery policy")
+        return self.recoverer(fault, attempt)
 
     def seed_repeat(self, key: tuple[int, ...]) -> None:
         """Simulated rig: reseed all noise from ``key`` (seed, point, repeat). Hardware: no-op."""

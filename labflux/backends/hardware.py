@@ -118,7 +118,10 @@ def build_hardware_rig(config: HardwareRigConfig | str | Path) -> Rig:
             "digitizer": asdict(digitizer.identity) if digitizer.identity else None,
         },
     }
+    from labflux.backends.recovery import HardwareRecovery
+
     return Rig(
+        recoverer=HardwareRecovery(config.recovery, clock, generator, balance, digitizer),
         balance=balance,
         shaker=loop,
         accelerometers=loop,  # while driven, each reading is a loop update (Γ held, abort checks armed)

@@ -44,6 +44,15 @@ A rig file (TOML, lab units, every key but the ports optional)::
 
     [clock]
     time_scale = 1.0                # > 1 only with emulated instruments (labflux emulate)
+
+    [recovery]                      # optional: what a run does about a fault (docs/hardware.md)
+    reconnect_attempts = 5          # tries to reconnect a link that dropped, fell silent or sent garbage
+    reconnect_window_s = 60.0       # ... spread over this long (back-off doubling)
+    max_redos_per_repeat = 3        # a repeat abandoned this often: the run stops
+    max_recoveries_per_run = 20     # recoveries in one run before it stops
+    skip_point_on_sensor_fault = false  # a dead or drifting sensor: stop (false) or go on to the next point
+    operator_wait_s = 3600.0        # wait this long for the operator (shaker off), then stop
+    operator_reminder_s = 60.0      # say that it is waiting this often
 """
 
 from __future__ import annotations
@@ -182,6 +191,27 @@ class ClockConfig(_Model):
     time_scale: float = Field(1.0, gt=0, le=1000, description="> 1 only with emulated instruments")
 
 
+class RecoveryConfig(_Model):
+    """The recovery policy (docs/hardware.md, "Recovery"); times in seconds of rig time."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    reconnect_attempts: int = Field(5, ge=1, le=50, description="tries to reconnect a lost link")
+    reconnect_window_s: float = Field(60.0, ge=0, le=3600, description="the tries spread over this long")
+    max_redos_per_repeat: int = Field(3, ge=0, le=20, description="abandoned attempts of one repeat before stopping")
+    max_recoveries_per_run: int = Field(20, ge=0, le=1000, description="recoveries in one run before stopping")
+    skip_point_on_sensor_fault: bool = Field(False, description="a sensor fault: go on with the next point")
+    operator_wait_s: float = Field(3600.0, gt=0, le=7 * 86400, description="wait for the operator, then stop")
+    operator_reminder_s: float = Field(60.0, gt=0, le=3600, description="say it is waiting this often")
+
+    def backoff_delays_s(self) -> list[float]:
+        """The waits between reconnect tries: doubling, summing to ``reconnect_window_s``."""
+        n = self.reconnect_attempts - 1
+        if n <= 0:
+            return []
+        first = self.reconnect_window_s / (2 ** n - 1)
+        return [first * 2 ** i for i in range(n)]
+
+
 class HardwareRigConfig(RigSpec):
     balance: HardwareBalance
     generator: GeneratorConfig
@@ -190,6 +220,7 @@ class HardwareRigConfig(RigSpec):
     loop: LoopConfig = LoopConfig()
     operator: OperatorConfig = OperatorConfig()
     clock: ClockConfig = ClockConfig()
+    recovery: RecoveryConfig = RecoveryConfig()
     traffic_log: str | None = Field(None, description="file to log every byte on every link")
 
 

@@ -15,8 +15,8 @@ import numpy as np
 
 from labflux import __version__, physics
 from labflux.analysis.flux import fit_flux, point_statistics
-from labflux.errors import LabfluxError, UserError
-from labflux.hal import OperatorStep, Rig, SettleCriteria
+from labflux.errors import LabfluxError, LinkLost, SensorFault, UserError
+from labflux.hal import OperatorStep, Recovery, Rig, SettleCriteria
 from labflux.protocol.bed import BedDepth
 from labflux.protocol.plan import AcquireStep, Plan
 from labflux.protocol.progress import NullProgress
@@ -100,6 +100,7 @@ class Runner:
         self.repeats: dict[tuple[int, int], dict] = {}
         self.bed = BedDepth(rig, plan.vessel_diameter_m)
         self._writer = None
+        self._skipped_points: dict[int, str] = {}  #: point → why its remaining repeats were skipped
         #: how the rig was left when the run stopped early, in words (only what was confirmed)
         self.shutdown_summary = ""
 
@@ -140,7 +141,7 @@ class Runner:
                     if isinstance(step, OperatorStep):
                         self._operator(i, step)
                     else:
-                        self._acquire(i, step)
+                        self._acquire_recovering(i, step)
                 rig.shaker.stop()
         except BaseException as exc:
             self._shutdown(exc)
@@ -212,6 +213,37 @@ class Runner:
         """What resuming needs to go on estimating the bed (hardware) after this step."""
         return {"bed_estimate_kg": None if math.isnan(self.bed.vessel_kg) else self.bed.vessel_kg,
                 "bed_grains": list(self.bed.grain_key) if self.bed.grain_key else None}
+
+    def _acquire_recovering(self, i: int, step: AcquireStep) -> None:
+        """``_acquire``, redone after a fault the rig recovers from (``Rig.recover``): the attempt
+        in progress is set aside (its ``.part`` kept, journaled ``repeat_abandoned``); a point
+        whose sensors failed is skipped when the rig's policy says so."""
+        if step.point in self._skipped_points:
+            self.store.journal("step_done", step=i, kind="skipped", point=step.point, repeat=step.repeat,
+                               reason=self._skipped_points[step.point])
+            return
+        attempt = 0
+        while True:
+            try:
+                self._acquire(i, step)
+                return
+            except (LinkLost, SensorFault) as fault:
+                attempt += 1
+                kept = self._writer.set_aside(attempt) if self._writer is not None else None
+                self._writer = None
+                outcome = self.rig.recover(fault, attempt)
+                self.store.journal("repeat_abandoned", sync=True, step=i, point=step.point, repeat=step.repeat,
+                                   attempt=attempt, part_file=kept.name if kept else None,
+                                   fault=f"{type(fault).__name__}: {fault}", recovery=outcome.action,
+                                   detail=outcome.detail, shaker_state=outcome.output_state)
+                self.progress.note(f"point {step.point} repeat {step.repeat}: {outcome.detail}")
+                if outcome.action == Recovery.SKIP_POINT:
+                    self._skipped_points[step.point] = outcome.detail
+                    self.store.journal("step_done", step=i, kind="skipped", point=step.point, repeat=step.repeat,
+                                       reason=outcome.detail)
+                    return
+                if outcome.action != Recovery.REDO:
+                    raise type(fault)(f"{fault} — {outcome.detail}") from fault
 
     def _acquire(self, i: int, step: AcquireStep) -> None:
         rig, plan = self.rig, self.plan

@@ -146,6 +146,16 @@ class RepeatWriter:
         self.closed = True
 
 
+    def set_aside(self, attempt: int) -> Path:
+        """Close an abandoned attempt and keep its partial CSV as ``pNNN_rRR.abandoned<attempt>.part``
+        (the repeat is redone under its own name). Returns where it is kept."""
+        self.abort()
+        kept = self.part_path.with_name(f"{self.stem}.abandoned{attempt}.part")
+        with storage(kept, "abandoned m(t) file"):
+            os.replace(self.part_path, kept)
+        return kept
+
+
 class RunStore:
     def __init__(self, run_dir: Path):
         self.run_dir = Path(run_dir)
