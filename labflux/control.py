@@ -258,8 +258,8 @@ class GammaLoop:
         if st.armed and abs(err) > s.abort_deviation_db:
             self._fault(
                 f"Γ {mean:.3g} is {err:+.1f} dB from the set-point {st.target_gamma:g} after settling "
-                f"(sensors {r.gamma_a:.3g}, {r.gamma_b:.3g}): lost control or a silent sensor"
-            )
+                f"(sensors {r.gamma_a:.3g}, {r.gamma_b:.3g}): lost control or a silent sensor",
+                SensorFault if st.disagree else ShakerFault)
         if mean > 0 and st.vpp > 0 and st.plant_settled:
             # only a measurement the plant had time to settle for gives the gain (a lagging
             # one underestimates it, and V_max(f) would then let Γ past the envelope)

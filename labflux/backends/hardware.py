@@ -102,7 +102,9 @@ def build_hardware_rig(config: HardwareRigConfig | str | Path) -> Rig:
         generator.ramp_off_if_on()  # left driven by an earlier session: down and off first
         loop = make_loop(config, generator, digitizer, clock)
         if config.operator.mode == "emulator":
-            operator = EmulatorOperator(links.open("operator", SerialFields(port=config.operator.port)))
+            operator = EmulatorOperator(links.open("operator", SerialFields(port=config.operator.port)), clock,
+                                        wait_s=config.recovery.operator_wait_s,
+                                        reminder_s=config.recovery.operator_reminder_s)
         else:
             operator = ConsoleOperator()
     except BaseException:

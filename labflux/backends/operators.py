@@ -4,10 +4,13 @@ rig's operator service (``labflux emulate``)."""
 from __future__ import annotations
 
 import json
+import logging
 import sys
 
 from labflux.errors import RigFault
 from labflux.hal import OperatorStep
+
+log = logging.getLogger("labflux.recovery")
 
 
 class ConsoleOperator:
@@ -29,16 +32,50 @@ class ConsoleOperator:
 
 
 class EmulatorOperator:
-    """Operator steps done by the emulated rig (``labflux emulate``): sent over its socket as JSON."""
+    """Operator steps done by the emulated rig (``labflux emulate``): sent over its socket as JSON.
+
+    An operator that does not answer is waited for (the runner switched the shaker off before
+    the step), said so every ``reminder_s`` and the step sent again, up to ``wait_s`` (rig
+    seconds, the rig file's ``[recovery] operator_wait_s``); then the run stops.
+    """
 
     label = "operator"
 
-    def __init__(self, transport):
+    def __init__(self, transport, clock=None, wait_s: float = 3600.0, reminder_s: float = 60.0):
         self.transport = transport
+        self.clock = clock
+        self.wait_s = wait_s
+        self.reminder_s = reminder_s
+        #: how many times a step had to be waited for (for tests and the run's messages)
+        self.waits = 0
+
+    def _real_s(self, rig_s: float) -> float:
+        return self.clock.real_s(rig_s) if self.clock is not None else rig_s
+
+    def _now(self) -> float:
+        import time
+
+        return self.clock.now() if self.clock is not None else time.monotonic()
 
     def perform(self, step: OperatorStep) -> None:
-        from labflux.drivers.errors import ProtocolError
+        from labflux.drivers.errors import LinkTimeout, ProtocolError
 
-        reply = self.transport.query(json.dumps(step.to_dict()), timeout_s=max(self.transport.timeout_s, 5.0))
+        started = self._now()
+        message = json.dumps(step.to_dict())
+        while True:
+            try:
+                reply = self.transport.query(message, timeout_s=max(self.transport.timeout_s,
+                                                                     self._real_s(self.reminder_s)))
+                break
+            except LinkTimeout:
+                waited_s = self._now() - started
+                if waited_s >= self.wait_s:
+                    raise RigFault(f"the operator did not answer the step within {self.wait_s:g} s "
+                                   f"([recovery] operator_wait_s); the shaker was switched off before it: {step.message}"
+                                   ) from None
+                self.waits += 1
+                log.warning("the operator has not answered for %.0f s (step: %s); the shaker was switched off "
+                            "before the step; waiting (up to %g s)", waited_s, step.message, self.wait_s)
+                self.transport.discard_input()
         if reply.strip() != "OK":
             raise ProtocolError(f"emulated operator refused the step: {reply!r}")

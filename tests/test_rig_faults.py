@@ -1,0 +1,322 @@
+"""Faults injected into the emulated rig, and the recovery policy that answers them: every fault
+kind either recovers (the run completes, no finished repeat lost or duplicated, the abandoned
+attempt's ``.part`` kept and journaled) or stops safely with the output confirmed off (or
+reported unknown, never claimed off)."""
+
+import json
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from labflux.cli import main
+from labflux.errors import UserError
+from labflux.sim.emulated_rig import EmulatedRig
+from labflux.sim.rig_faults import KINDS, FaultSpec, parse_faults
+
+TIME_SCALE = 25.0  # 250 balance lines a second: stamps hold on a busy machine (as test_hardware)
+PROTOCOL = """name = "faults"
+seed = 1
+acquisition_s = 10
+repeats = 2
+[[setup]]
+hole_diameter_mm = 6.4
+grain_diameter_mm = 0.91
+[[sweep]]
+kind = "frequency_gamma"
+gammas = [4.0]
+frequencies_hz = [60.0, 100.0]
+"""
+
+
+# -- the --fault text ---------------------------------------------------------------------------
+
+def test_fault_text_parses_and_bad_text_is_one_user_error():
+    assert parse_faults("balance-drop@30:5, sensor-drift@100") == [FaultSpec("balance-drop", 30.0, 5.0),
+                                                                   FaultSpec("sensor-drift", 100.0, None)]
+    assert FaultSpec("balance-drop", 30.0).end_s == 35.0  # the kind's default duration
+    assert FaultSpec("sensor-dead", 1.0).end_s == float("inf")
+    for bad, match in [("bogus@1", "unknown fault 'bogus'"), ("balance-drop", r"balance-drop@T\[:DURATION\]"),
+                       ("balance-drop@-1", "T must be"), ("balance-drop@1:x", "DURATION must be"),
+                       ("generator-error@1:5", "has no duration"), (",", "no fault given")]:
+        with pytest.raises(UserError, match=match):
+            parse_faults(bad)
+
+
+@pytest.mark.timeout(20)
+def test_emulate_refuses_bad_fault_text_with_exit_2(tmp_path, capsys):
+    rc = main(["emulate", "--rig-out", str(tmp_path / "rig.toml"), "--fault", "balance-drop@soon"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "balance-drop@soon" in err and "Traceback" not in err
+    assert not (tmp_path / "rig.toml").exists()
+
+
+@pytest.mark.timeout(20)
+def test_scheduled_faults_start_and_end_at_their_rig_times():
+    emu = EmulatedRig(time_scale=TIME_SCALE, faults="balance-silence@2:3,generator-error@1,sensor-drift@2.5:1")
+    try:
+        deadline = time.monotonic() + 5
+        while len(emu.fault_log) < 5 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        log = [(kind, what) for _, kind, what in emu.fault_log]
+        assert log == [("generator-error", "start"), ("balance-silence", "start"), ("sensor-drift", "start"),
+                       ("sensor-drift", "end"), ("balance-silence", "end")]
+        assert all(t >= at for (t, _, _), at in zip(emu.fault_log, [1, 2, 2.5, 3.5, 5]))
+        assert emu.generator.errors == [(-222, "Data out of range")]
+        assert not emu.balance.faults.silent and emu.digitizer.gain[1] == 1.0
+    finally:
+        emu.close()
+
+
+@pytest.mark.timeout(20)
+def test_dropped_balance_port_comes_back_for_a_reconnect():
+    from labflux.drivers.errors import LinkDropped
+    from labflux.drivers.transport import Transport
+
+    emu = EmulatedRig(time_scale=TIME_SCALE)
+    try:
+        with Transport(emu.urls["balance"], timeout_s=0.5) as t:
+            assert t.query("I4").startswith("I4 A")
+            emu.start_fault("balance-drop", 0.5 * TIME_SCALE)  # half a real second away
+            time.sleep(0.1)
+            with pytest.raises(LinkDropped):
+                t.query("I4")
+            with pytest.raises(LinkDropped):
+                t.reconnect(attempts=1)
+            t.reconnect(attempts=20, delay_s=0.1)
+            assert t.query("I4").startswith("I4 A")
+    finally:
+        emu.close()
+
+
+def test_recovery_backoff_spends_its_tries_within_the_window():
+    from labflux.backends.hardware_config import RecoveryConfig
+
+    delays = RecoveryConfig().backoff_delays_s()
+    assert len(delays) == 4 and sum(delays) == pytest.approx(60.0)
+    assert all(b == pytest.approx(2 * a) for a, b in zip(delays, delays[1:]))
+    assert RecoveryConfig(reconnect_attempts=1).backoff_delays_s() == []
+
+
+# -- runs with a fault ----------------------------------------------------------------------------
+
+def _when(predicate, action, timeout_s=30.0):
+    """Run ``action`` on a thread once ``predicate()`` holds (the fault at a phase of the run)."""
+
+    def watch():
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if predicate():
+                action()
+                return
+            time.sleep(0.01)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
+def _acquiring(emu, n):
+    """True once the n-th acquisition (1-based) streams."""
+    return lambda: emu.balance.commands.count("SIR") >= n
+
+
+def _run(tmp_path, emu, recovery="", capsys=None):
+    proto = tmp_path / "p.toml"
+    proto.write_text(PROTOCOL)
+    rig = emu.write_rig(tmp_path / "rig.toml")
+    if recovery:
+        rig.write_text(rig.read_text() + "\n[recovery]\n" + recovery + "\n")
+    rc = main(["run", str(proto), "--backend", "hardware", "--rig", str(rig), "--out", str(tmp_path / "run"),
+               "--quiet"])
+    run = next((tmp_path / "run").iterdir())
+    events = [json.loads(line) for line in (run / "journal.jsonl").read_text().splitlines()]
+    manifest = json.loads((run / "manifest.json").read_text())
+    err = capsys.readouterr().err if capsys else ""
+    return rc, run, events, manifest, err
+
+
+def _assert_recovered(rc, run, events, manifest):
+    assert rc == 0 and manifest["status"] == "complete"
+    done = [(e["point"], e["repeat"]) for e in events if e["event"] == "step_done" and e.get("kind") == "acquire"]
+    assert sorted(done) == [(0, 0), (0, 1), (1, 0), (1, 1)]  # each finished repeat once: none lost, none twice
+    import pandas as pd
+
+    summary = pd.read_csv(run / "summary.csv")
+    assert (summary["n_repeats"] == 2).all() and (summary["flux_kg_s"] > 0).all()
+    abandoned = [e for e in events if e["event"] == "repeat_abandoned"]
+    for e in abandoned:
+        assert e["recovery"] == "redo" and e["shaker_state"] == "off"
+        assert e["part_file"] and (run / "data" / e["part_file"]).exists()  # what was measured is kept
+    return abandoned
+
+
+def _assert_stopped_off(rc, emu, events, manifest, err):
+    assert rc == 3 and manifest["status"] == "failed" and manifest["shaker_state"] == "off"
+    assert not emu.generator.state.output  # the emulated generator's own output is off
+    assert events[-1]["event"] == "failed" and events[-1]["shaker_state"] == "off"
+    assert "Traceback" not in err
+
+
+@pytest.mark.timeout(90)
+@pytest.mark.parametrize("kind, duration_s", [("balance-drop", 5.0), ("balance-silence", 50.0),  # past the driver's 1 s (real) stream gap
+                                              ("scope-drop", 5.0)])
+def test_lost_link_during_an_acquisition_is_reconnected_and_the_repeat_redone(tmp_path, kind, duration_s):
+    emu = EmulatedRig(time_scale=TIME_SCALE, seed=4)
+    try:
+        def inject():
+            time.sleep(0.1)  # 2.5 s into the second acquisition
+            emu.start_fault(kind, duration_s)
+            emu.clock.sleep(duration_s)
+            emu.end_fault(kind)
+
+        _when(_acquiring(emu, 2), inject)
+        rc, run, events, manifest, _ = _run(tmp_path, emu)
+        abandoned = _assert_recovered(rc, run, events, manifest)
+        assert [(e["point"], e["repeat"]) for e in abandoned] == [(0, 1)]
+        assert not emu.generator.state.output
+    finally:
+        emu.close()
+
+
+@pytest.mark.timeout(90)
+def test_garbage_burst_loses_no_repeat(tmp_path):
+    emu = EmulatedRig(time_scale=TIME_SCALE, seed=4)
+    try:
+        _when(_acquiring(emu, 2), lambda: (time.sleep(0.1), emu.start_fault("balance-garbage")))
+        rc, run, events, manifest, _ = _run(tmp_path, emu)
+        _assert_recovered(rc, run, events, manifest)  # tolerated by the driver, or redone
+        assert [k for _, k, _ in emu.fault_log] == ["balance-garbage"]
+    finally:
+        emu.close()
+
+
+@pytest.mark.timeout(90)
+def test_lost_link_that_never_comes_back_stops_once_the_policy_is_spent(tmp_path, capsys):
+    emu = EmulatedRig(time_scale=TIME_SCALE, seed=4)
+    try:
+        _when(_acquiring(emu, 2), lambda: (time.sleep(0.1), emu.start_fault("balance-drop", 1e6)))
+        rc, run, events, manifest, err = _run(tmp_path, emu, "reconnect_attempts = 3\nreconnect_window_s = 20",
+                                              capsys)
+        _assert_stopped_off(rc, emu, events, manifest, err)
+        abandoned = [e for e in events if e["event"] == "repeat_abandoned"]
+        assert len(abandoned) == 1 and abandoned[0]["recovery"] == "stop"
+        assert "did not come back after 3 reconnect tries" in err
+        assert (run / "data" / "p000_r00.csv").exists()  # the finished repeat is kept
+    finally:
+        emu.close()
+
+
+@pytest.mark.timeout(90)
+@pytest.mark.parametrize("kind, message", [("balance-overload", "overload"), ("generator-error", "Data out of range"),
+                                           ("generator-drop", "confirmed off")])
+def test_faults_that_stop_the_run_leave_the_output_confirmed_off(tmp_path, capsys, kind, message):
+    emu = EmulatedRig(time_scale=TIME_SCALE, seed=4)
+    try:
+        _when(_acquiring(emu, 2), lambda: (time.sleep(0.1), emu.start_fault(kind)))
+        rc, run, events, manifest, err = _run(tmp_path, emu, capsys=capsys)
+        _assert_stopped_off(rc, emu, events, manifest, err)
+        assert message in err
+        assert [e["repeat"] for e in events if e["event"] == "step_done" and e.get("kind") == "acquire"] == [0]
+    finally:
+        emu.close()
+
+
+@pytest.mark.timeout(90)
+def test_generator_that_hangs_leaves_the_output_state_unknown_never_claimed_off(tmp_path, capsys):
+    emu = EmulatedRig(time_scale=TIME_SCALE, seed=4)
+    try:
+        _when(_acquiring(emu, 2), lambda: (time.sleep(0.1), emu.start_fault("generator-hang")))
+        rc, run, events, manifest, err = _run(tmp_path, emu, "reconnect_attempts = 2\nreconnect_window_s = 5",
+                                              capsys)
+        assert rc == 3 and manifest["status"] == "failed"
+        assert manifest["shaker_state"] == "unknown" and events[-1]["shaker_state"] == "unknown"
+        abandoned = [e for e in events if e["event"] == "repeat_abandoned"]
+        assert abandoned and abandoned[-1]["shaker_state"] == "unknown"
+        assert "UNKNOWN" in err and "by hand" in err
+        assert "ramped down and off" not in err and "confirmed off" not in err
+    finally:
+        emu.close()
+
+
+@pytest.mark.timeout(90)
+def test_dead_sensor_stops_the_run_with_the_output_off(tmp_path, capsys):
+    emu = EmulatedRig(time_scale=TIME_SCALE, seed=4)
+    try:
+        _when(_acquiring(emu, 2), lambda: (time.sleep(0.1), emu.start_fault("sensor-dead")))
+        rc, run, events, manifest, err = _run(tmp_path, emu, capsys=capsys)
+        _assert_stopped_off(rc, emu, events, manifest, err)
+        assert "SensorFault" in events[-1]["reason"]
+    finally:
+        emu.close()
+
+
+@pytest.mark.timeout(90)
+def test_drifting_sensor_skips_the_point_when_the_policy_says_so(tmp_path):
+    emu = EmulatedRig(time_scale=TIME_SCALE, seed=4)
+    try:
+        # sensor b loses 20 % during point 0's second repeat, and comes back for point 1
+        def inject():
+            time.sleep(0.1)
+            emu.start_fault("sensor-drift")
+            _when(lambda: any(e.get("kind") == "skipped" for e in _journal(tmp_path)),
+                  lambda: emu.end_fault("sensor-drift"))
+
+        _when(_acquiring(emu, 2), inject)
+        rc, run, events, manifest, _ = _run(tmp_path, emu, "skip_point_on_sensor_fault = true")
+        assert rc == 0 and manifest["status"] == "complete"
+        skipped = [e for e in events if e["event"] == "step_done" and e.get("kind") == "skipped"]
+        assert [(e["point"], e["repeat"]) for e in skipped] == [(0, 1)]
+        done = [(e["point"], e["repeat"]) for e in events if e["event"] == "step_done" and e.get("kind") == "acquire"]
+        assert done == [(0, 0), (1, 0), (1, 1)]
+        assert not emu.generator.state.output
+    finally:
+        emu.close()
+
+
+def _journal(tmp_path):
+    """The journal so far of the run under ``tmp_path`` (complete lines only)."""
+    runs = list((tmp_path / "run").glob("*/journal.jsonl"))
+    if not runs:
+        return []
+    out = []
+    for line in runs[0].read_text().splitlines():
+        try:
+            out.append(json.loads(line))
+        except ValueError:  # the line being written
+            pass
+    return out
+
+
+@pytest.mark.timeout(90)
+def test_absent_operator_is_waited_for_with_the_shaker_off(tmp_path, caplog):
+    emu = EmulatedRig(time_scale=TIME_SCALE, seed=4)
+    try:
+        emu.start_fault("operator-absent")  # not there for the first step (the fill)
+        _when(lambda: any("operator has not answered" in r.getMessage() for r in caplog.records),
+              lambda: emu.end_fault("operator-absent"))
+        with caplog.at_level("WARNING", logger="labflux.recovery"):
+            rc, run, events, manifest, _ = _run(tmp_path, emu, "operator_reminder_s = 25")
+        _assert_recovered(rc, run, events, manifest)
+        waits = [r.getMessage() for r in caplog.records if "operator has not answered" in r.getMessage()]
+        assert waits and "switched off" in waits[0]
+        assert emu.operator.steps  # the step was done once the operator came back
+    finally:
+        emu.close()
+
+
+@pytest.mark.timeout(60)
+def test_absent_operator_past_the_policy_stops_the_run_safely(tmp_path, capsys):
+    emu = EmulatedRig(time_scale=TIME_SCALE, seed=4)
+    try:
+        emu.start_fault("operator-absent")
+        rc, run, events, manifest, err = _run(tmp_path, emu, "operator_reminder_s = 25\noperator_wait_s = 50",
+                                              capsys)
+        _assert_stopped_off(rc, emu, events, manifest, err)
+        assert "operator did not answer" in err
+    finally:
+        emu.close()
+
+
+def test_every_fault_kind_is_exercised_here():
+    text = Path(__file__).read_text()
+    assert all(f'"{k}"' in text for k in KINDS)
