@@ -184,7 +184,8 @@ def test_garbage_burst_loses_no_repeat(tmp_path):
     try:
         _when(_acquiring(emu, 2), lambda: (time.sleep(0.1), emu.start_fault("balance-garbage")))
         rc, run, events, manifest, _ = _run(tmp_path, emu)
-        _assert_recovered(rc, run, events, manifest)  # tolerated by the driver, or redone
+        abandoned = _assert_recovered(rc, run, events, manifest)
+        assert [(e["point"], e["repeat"]) for e in abandoned] == [(0, 1)] and "LinkGarbage" in abandoned[0]["fault"]
         assert [k for _, k, _ in emu.fault_log] == ["balance-garbage"]
     finally:
         emu.close()
