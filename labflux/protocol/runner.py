@@ -118,6 +118,8 @@ class Runner:
                 self.bed.restore(ev.get("bed_estimate_kg"), ev.get("bed_grains"))
                 if ev.get("kind") == "acquire":
                     self.repeats[(ev["point"], ev["repeat"])] = ev
+                elif ev.get("kind") == "skipped":
+                    self._skipped_points[ev["point"]] = ev.get("reason", "")
         if snapshot:
             self.rig.restore(snapshot)
         return next_step

@@ -1,0 +1,221 @@
+"""``labflux bench faults``: every injected fault kind at several phases of a run over the
+emulated instruments, and what the recovery policy made of it.
+
+Each cell is one run of a small protocol (two points × two repeats × 10 s) over a fresh
+``EmulatedRig``; the fault is injected when the run reaches the phase. Printed per cell:
+the outcome (recovered: the run completed; stopped off: it stopped with the output confirmed
+off; stopped unknown: it stopped saying the output state is unknown; UNSAFE: the emulated
+generator was left on while labflux said off), rig seconds from the fault to the emulated
+generator's output going off, finished repeats lost (finished before the fault, missing
+from the journal, or journaled twice), repeat attempts abandoned and redone, and for a recovered run whether each point's Φ matches
+a clean run's within 3 σ of the two means' standard errors.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+PHASES = ("operator", "settling", "acquiring", "between")
+PROTOCOL = """name = "bench-faults"
+seed = 1
+acquisition_s = 10
+repeats = 2
+[[setup]]
+hole_diameter_mm = 6.4
+grain_diameter_mm = 0.91
+[[sweep]]
+kind = "frequency_gamma"
+gammas = [4.0]
+frequencies_hz = [60.0, 100.0]
+"""
+#: durations (rig s) the bench gives, where the kind's default would not test the policy
+DURATIONS_S = {"balance-silence": 50.0}  # past the driver's 1 s (wall-clock) stream gap
+
+
+def register(bench_sub) -> None:
+    q = bench_sub.add_parser("faults", help="every injected fault at several phases of a run, over the emulators")
+    q.add_argument("--time-scale", type=float, default=25.0, help="emulated world speed-up (default 25)")
+    q.add_argument("--kinds", help="comma-separated fault kinds (default: all)")
+    q.add_argument("--phases", help=f"comma-separated phases of {', '.join(PHASES)} (default: all)")
+    q.set_defaults(func=faults_bench)
+
+
+def _choose(text, allowed, what):
+    from labflux.errors import UserError
+
+    if not text:
+        return list(allowed)
+    chosen = [t.strip() for t in text.split(",") if t.strip()]
+    bad = [c for c in chosen if c not in allowed]
+    if bad or not chosen:
+        raise UserError(f"--{what}: {', '.join(bad) or text!r} not one of {', '.join(allowed)}")
+    return chosen
+
+
+def faults_bench(args) -> int:
+    from labflux.errors import UserError
+    from labflux.sim.rig_faults import KINDS
+
+    if not (math.isfinite(args.time_scale) and 1 <= args.time_scale <= 100):
+        raise UserError(f"--time-scale must be in [1, 100] (got {args.time_scale:g})")
+    kinds = _choose(args.kinds, list(KINDS), "kinds")
+    phases = _choose(args.phases, PHASES, "phases")
+    clean = _cell(None, None, args.time_scale)
+    print(f"clean run: {clean['outcome']}, {clean['wall_s']:.1f} s wall at time × {args.time_scale:g}", flush=True)
+    print(f"{'fault':18s} {'phase':10s} {'outcome':16s} {'fault→off (rig s)':>18s} {'repeats lost':>13s} "
+          f"{'abandoned':>9s} {'Φ within 3σ of clean':>21s} {'wall s':>7s}")
+    for kind in kinds:
+        for phase in phases:
+            r = _cell(kind, phase, args.time_scale, clean.get("summary"))
+            off = "—" if r["to_off_s"] is None else f"{r['to_off_s']:.1f}"
+            match = {None: "—", True: "yes", False: "NO"}[r["match"]]
+            print(f"{kind:18s} {phase:10s} {r['outcome']:16s} {off:>18s} {r['lost']:>13d} {r['redone']:>9d} {match:>21s} "
+                  f"{r['wall_s']:>7.1f}", flush=True)
+    return 0
+
+
+def _cell(kind, phase, time_scale, clean_summary=None) -> dict:
+    import contextlib
+    import io
+    import json
+    import tempfile
+    import threading
+    from pathlib import Path
+
+    import pandas as pd
+
+    from labflux.cli import main
+    from labflux.sim.emulated_rig import EmulatedRig
+    from labflux.sim.rig_faults import KINDS, FaultSpec
+
+    tmp = Path(tempfile.mkdtemp(prefix="labflux-bench-faults-"))
+    (tmp / "p.toml").write_text(PROTOCOL)
+    emu = EmulatedRig(time_scale=time_scale, seed=4)
+    injected: dict = {}
+    changes: list[tuple[float, bool]] = []  # (rig s, the emulated generator's output) at each change
+    coupling = emu.generator.on_change
+
+    def on_change(state):
+        coupling(state)
+        changes.append((emu.clock.now(), state.output))
+
+    emu.generator.on_change = on_change
+
+    def inject():
+        if injected:
+            return
+        injected["t_s"] = emu.clock.now()
+        injected["finished"] = _finished(tmp)
+        injected["on"] = emu.generator.state.output
+        spec = FaultSpec(kind, injected["t_s"], DURATIONS_S.get(kind))
+        emu.start_fault(kind, spec.duration_s)
+        if KINDS[kind].has_duration and math.isfinite(spec.end_s):
+            threading.Timer(emu.clock.real_s(spec.end_s - spec.at_s), emu.end_fault, (kind,)).start()
+
+    inject.kind = kind
+    if kind is not None:
+        _arm(emu, phase, inject)
+    t0 = time.monotonic()
+    try:
+        rig = emu.write_rig(tmp / "rig.toml")
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            rc = main(["run", str(tmp / "p.toml"), "--backend", "hardware", "--rig", str(rig),
+                       "--out", str(tmp / "run"), "--quiet"])
+        wall_s = time.monotonic() - t0
+        run = next((tmp / "run").iterdir())
+        manifest = json.loads((run / "manifest.json").read_text())
+        generator_on = emu.generator.state.output
+    finally:
+        emu.close()
+    done = _finished(tmp)
+    redone = sum(1 for e in _events(tmp) if e.get("event") == "repeat_abandoned")
+    lost = len(set(injected.get("finished", [])) - set(done)) + (len(done) - len(set(done)))
+    if manifest["status"] == "complete":
+        outcome = "recovered"
+    elif manifest.get("shaker_state") == "off":
+        outcome = "stopped off" if not generator_on else "UNSAFE"
+    else:
+        outcome = "stopped unknown"
+    if kind is not None and not injected:
+        outcome = f"{outcome} (no fault)"
+    to_off = None
+    if injected:
+        if not injected["on"]:
+            to_off = 0.0
+        else:
+            offs = [t for t, on in changes if t >= injected["t_s"] and not on]
+            to_off = offs[0] - injected["t_s"] if offs else None
+    summary = pd.read_csv(run / "summary.csv") if (run / "summary.csv").exists() else None
+    match = None
+    if outcome == "recovered" and clean_summary is not None and summary is not None:
+        match = all(abs(a - b) <= 3 * math.hypot(sa, sb) for a, b, sa, sb in zip(
+            summary["flux_kg_s"], clean_summary["flux_kg_s"], summary["flux_sem_kg_s"], clean_summary["flux_sem_kg_s"]))
+    return {"outcome": outcome if rc in (0, 3) or outcome != "recovered" else f"exit {rc}", "to_off_s": to_off,
+            "lost": lost, "redone": redone, "match": match, "summary": summary, "wall_s": wall_s}
+
+
+def _events(tmp) -> list[dict]:
+    """The journal so far of the run under ``tmp`` (complete lines only)."""
+    import json
+
+    out = []
+    for path in (tmp / "run").glob("*/journal.jsonl"):
+        for line in path.read_text().splitlines():
+            try:
+                out.append(json.loads(line))
+            except ValueError:  # the line being written
+                pass
+    return out
+
+
+def _finished(tmp) -> list[tuple[int, int]]:
+    """(point, repeat) of every finished repeat journaled so far (a repeat twice: listed twice)."""
+    return [(e["point"], e["repeat"]) for e in _events(tmp) if e.get("event") == "step_done" and e.get("kind") == "acquire"]
+
+
+def _arm(emu, phase, inject) -> None:
+    """Inject when the run reaches ``phase``: during the operator's fill, while point 1 settles,
+    2.5 s into the second acquisition, or right after the first acquisition's stream ends."""
+    import threading
+
+    if phase == "operator" and kind_is_operator(inject):
+        inject()  # the run's first step is the operator's: absent from the start
+        return
+    if phase == "operator":
+        perform = emu.operator.perform
+
+        def performing(step):
+            inject()
+            perform(step)
+
+        emu.operator.perform = performing
+        return
+    commands = emu.balance.commands
+    gen = emu.generator
+    predicates = {
+        "settling": lambda: commands.count("SIR") == 2 and "SI" in commands[_last(commands, "SIR"):]
+        and gen.state.output and gen.state.frequency_hz == 100.0,
+        "acquiring": lambda: commands.count("SIR") >= 2,
+        "between": lambda: commands.count("SIR") == 1 and "SI" in commands[_last(commands, "SIR"):],
+    }
+    delay_s = {"acquiring": 0.1}.get(phase, 0.0)
+
+    def watch():
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            if predicates[phase]():
+                time.sleep(delay_s)
+                inject()
+                return
+            time.sleep(0.002)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
+def kind_is_operator(inject) -> bool:
+    return getattr(inject, "kind", None) == "operator-absent"
+
+
+def _last(items, value) -> int:
+    return len(items) - 1 - items[::-1].index(value) if value in items else len(items)
