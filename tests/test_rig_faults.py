@@ -10,24 +10,13 @@ from pathlib import Path
 
 import pytest
 
+from labflux.bench.faults import PROTOCOL, run_events
 from labflux.cli import main
 from labflux.errors import UserError
 from labflux.sim.emulated_rig import EmulatedRig
 from labflux.sim.rig_faults import KINDS, FaultSpec, parse_faults
 
 TIME_SCALE = 25.0  # 250 balance lines a second: stamps hold on a busy machine (as test_hardware)
-PROTOCOL = """name = "faults"
-seed = 1
-acquisition_s = 10
-repeats = 2
-[[setup]]
-hole_diameter_mm = 6.4
-grain_diameter_mm = 0.91
-[[sweep]]
-kind = "frequency_gamma"
-gammas = [4.0]
-frequencies_hz = [60.0, 100.0]
-"""
 
 
 # -- the --fault text ---------------------------------------------------------------------------
@@ -101,6 +90,13 @@ def test_recovery_backoff_spends_its_tries_within_the_window():
 
 # -- runs with a fault ----------------------------------------------------------------------------
 
+@pytest.fixture
+def emu():
+    rig = EmulatedRig(time_scale=TIME_SCALE, seed=4)
+    yield rig
+    rig.close()
+
+
 def _when(predicate, action, timeout_s=30.0):
     """Run ``action`` on a thread once ``predicate()`` holds (the fault at a phase of the run)."""
 
@@ -160,162 +156,104 @@ def _assert_stopped_off(rc, emu, events, manifest, err):
 @pytest.mark.timeout(90)
 @pytest.mark.parametrize("kind, duration_s", [("balance-drop", 5.0), ("balance-silence", 50.0),  # past the driver's 1 s (real) stream gap
                                               ("scope-drop", 5.0)])
-def test_lost_link_during_an_acquisition_is_reconnected_and_the_repeat_redone(tmp_path, kind, duration_s):
-    emu = EmulatedRig(time_scale=TIME_SCALE, seed=4)
-    try:
-        def inject():
-            time.sleep(0.1)  # 2.5 s into the second acquisition
-            emu.start_fault(kind, duration_s)
-            emu.clock.sleep(duration_s)
-            emu.end_fault(kind)
+def test_lost_link_during_an_acquisition_is_reconnected_and_the_repeat_redone(emu, tmp_path, kind, duration_s):
+    def inject():
+        time.sleep(0.1)  # 2.5 s into the second acquisition
+        emu.start_fault(kind, duration_s)
+        emu.clock.sleep(duration_s)
+        emu.end_fault(kind)
 
-        _when(_acquiring(emu, 2), inject)
-        rc, run, events, manifest, _ = _run(tmp_path, emu)
-        abandoned = _assert_recovered(rc, run, events, manifest)
-        assert [(e["point"], e["repeat"]) for e in abandoned] == [(0, 1)]
-        assert not emu.generator.state.output
-    finally:
-        emu.close()
+    _when(_acquiring(emu, 2), inject)
+    rc, run, events, manifest, _ = _run(tmp_path, emu)
+    abandoned = _assert_recovered(rc, run, events, manifest)
+    assert [(e["point"], e["repeat"]) for e in abandoned] == [(0, 1)]
+    assert not emu.generator.state.output
 
 
 @pytest.mark.timeout(90)
-def test_garbage_burst_loses_no_repeat(tmp_path):
-    emu = EmulatedRig(time_scale=TIME_SCALE, seed=4)
-    try:
-        _when(_acquiring(emu, 2), lambda: (time.sleep(0.1), emu.start_fault("balance-garbage")))
-        rc, run, events, manifest, _ = _run(tmp_path, emu)
-        abandoned = _assert_recovered(rc, run, events, manifest)
-        assert [(e["point"], e["repeat"]) for e in abandoned] == [(0, 1)] and "LinkGarbage" in abandoned[0]["fault"]
-        assert [k for _, k, _ in emu.fault_log] == ["balance-garbage"]
-    finally:
-        emu.close()
+def test_garbage_burst_loses_no_repeat(emu, tmp_path):
+    _when(_acquiring(emu, 2), lambda: (time.sleep(0.1), emu.start_fault("balance-garbage")))
+    rc, run, events, manifest, _ = _run(tmp_path, emu)
+    abandoned = _assert_recovered(rc, run, events, manifest)
+    assert [(e["point"], e["repeat"]) for e in abandoned] == [(0, 1)] and "LinkGarbage" in abandoned[0]["fault"]
+    assert [k for _, k, _ in emu.fault_log] == ["balance-garbage"]
 
 
 @pytest.mark.timeout(90)
-def test_lost_link_that_never_comes_back_stops_once_the_policy_is_spent(tmp_path, capsys):
-    emu = EmulatedRig(time_scale=TIME_SCALE, seed=4)
-    try:
-        _when(_acquiring(emu, 2), lambda: (time.sleep(0.1), emu.start_fault("balance-drop", 1e6)))
-        rc, run, events, manifest, err = _run(tmp_path, emu, "reconnect_attempts = 3\nreconnect_window_s = 20",
-                                              capsys)
-        _assert_stopped_off(rc, emu, events, manifest, err)
-        abandoned = [e for e in events if e["event"] == "repeat_abandoned"]
-        assert len(abandoned) == 1 and abandoned[0]["recovery"] == "stop"
-        assert "did not come back after 3 reconnect tries" in err
-        assert (run / "data" / "p000_r00.csv").exists()  # the finished repeat is kept
-    finally:
-        emu.close()
+def test_lost_link_that_never_comes_back_stops_once_the_policy_is_spent(emu, tmp_path, capsys):
+    _when(_acquiring(emu, 2), lambda: (time.sleep(0.1), emu.start_fault("balance-drop", 1e6)))
+    rc, run, events, manifest, err = _run(tmp_path, emu, "reconnect_attempts = 3\nreconnect_window_s = 20",
+                                          capsys)
+    _assert_stopped_off(rc, emu, events, manifest, err)
+    abandoned = [e for e in events if e["event"] == "repeat_abandoned"]
+    assert len(abandoned) == 1 and abandoned[0]["recovery"] == "stop"
+    assert "did not come back after 3 reconnect tries" in err
+    assert (run / "data" / "p000_r00.csv").exists()  # the finished repeat is kept
 
 
 @pytest.mark.timeout(90)
 @pytest.mark.parametrize("kind, message", [("balance-overload", "overload"), ("generator-error", "Data out of range"),
-                                           ("generator-drop", "confirmed off")])
-def test_faults_that_stop_the_run_leave_the_output_confirmed_off(tmp_path, capsys, kind, message):
-    emu = EmulatedRig(time_scale=TIME_SCALE, seed=4)
-    try:
-        _when(_acquiring(emu, 2), lambda: (time.sleep(0.1), emu.start_fault(kind)))
-        rc, run, events, manifest, err = _run(tmp_path, emu, capsys=capsys)
-        _assert_stopped_off(rc, emu, events, manifest, err)
-        assert message in err
-        assert [e["repeat"] for e in events if e["event"] == "step_done" and e.get("kind") == "acquire"] == [0]
-    finally:
-        emu.close()
+                                           ("generator-drop", "confirmed off"), ("sensor-dead", "SensorFault")])
+def test_faults_that_stop_the_run_leave_the_output_confirmed_off(emu, tmp_path, capsys, kind, message):
+    _when(_acquiring(emu, 2), lambda: (time.sleep(0.1), emu.start_fault(kind)))
+    rc, run, events, manifest, err = _run(tmp_path, emu, capsys=capsys)
+    _assert_stopped_off(rc, emu, events, manifest, err)
+    assert message in err
+    assert [e["repeat"] for e in events if e["event"] == "step_done" and e.get("kind") == "acquire"] == [0]
 
 
 @pytest.mark.timeout(90)
-def test_generator_that_hangs_leaves_the_output_state_unknown_never_claimed_off(tmp_path, capsys):
-    emu = EmulatedRig(time_scale=TIME_SCALE, seed=4)
-    try:
-        _when(_acquiring(emu, 2), lambda: (time.sleep(0.1), emu.start_fault("generator-hang")))
-        rc, run, events, manifest, err = _run(tmp_path, emu, "reconnect_attempts = 2\nreconnect_window_s = 5",
-                                              capsys)
-        assert rc == 3 and manifest["status"] == "failed"
-        assert manifest["shaker_state"] == "unknown" and events[-1]["shaker_state"] == "unknown"
-        abandoned = [e for e in events if e["event"] == "repeat_abandoned"]
-        assert abandoned and abandoned[-1]["shaker_state"] == "unknown"
-        assert "UNKNOWN" in err and "by hand" in err
-        assert "ramped down and off" not in err and "confirmed off" not in err
-    finally:
-        emu.close()
+def test_generator_that_hangs_leaves_the_output_state_unknown_never_claimed_off(emu, tmp_path, capsys):
+    _when(_acquiring(emu, 2), lambda: (time.sleep(0.1), emu.start_fault("generator-hang")))
+    rc, run, events, manifest, err = _run(tmp_path, emu, "reconnect_attempts = 2\nreconnect_window_s = 5",
+                                          capsys)
+    assert rc == 3 and manifest["status"] == "failed"
+    assert manifest["shaker_state"] == "unknown" and events[-1]["shaker_state"] == "unknown"
+    abandoned = [e for e in events if e["event"] == "repeat_abandoned"]
+    assert abandoned and abandoned[-1]["shaker_state"] == "unknown"
+    assert "UNKNOWN" in err and "by hand" in err
+    assert "ramped down and off" not in err and "confirmed off" not in err
 
 
 @pytest.mark.timeout(90)
-def test_dead_sensor_stops_the_run_with_the_output_off(tmp_path, capsys):
-    emu = EmulatedRig(time_scale=TIME_SCALE, seed=4)
-    try:
-        _when(_acquiring(emu, 2), lambda: (time.sleep(0.1), emu.start_fault("sensor-dead")))
-        rc, run, events, manifest, err = _run(tmp_path, emu, capsys=capsys)
-        _assert_stopped_off(rc, emu, events, manifest, err)
-        assert "SensorFault" in events[-1]["reason"]
-    finally:
-        emu.close()
+def test_drifting_sensor_skips_the_point_when_the_policy_says_so(emu, tmp_path):
+    # sensor b loses 20 % during point 0's second repeat, and comes back for point 1
+    def inject():
+        time.sleep(0.1)
+        emu.start_fault("sensor-drift")
+        _when(lambda: any(e.get("kind") == "skipped" for e in run_events(tmp_path)),
+              lambda: emu.end_fault("sensor-drift"))
+
+    _when(_acquiring(emu, 2), inject)
+    rc, run, events, manifest, _ = _run(tmp_path, emu, "skip_point_on_sensor_fault = true")
+    assert rc == 0 and manifest["status"] == "complete"
+    skipped = [e for e in events if e["event"] == "step_done" and e.get("kind") == "skipped"]
+    assert [(e["point"], e["repeat"]) for e in skipped] == [(0, 1)]
+    done = [(e["point"], e["repeat"]) for e in events if e["event"] == "step_done" and e.get("kind") == "acquire"]
+    assert done == [(0, 0), (1, 0), (1, 1)]
+    assert not emu.generator.state.output
 
 
 @pytest.mark.timeout(90)
-def test_drifting_sensor_skips_the_point_when_the_policy_says_so(tmp_path):
-    emu = EmulatedRig(time_scale=TIME_SCALE, seed=4)
-    try:
-        # sensor b loses 20 % during point 0's second repeat, and comes back for point 1
-        def inject():
-            time.sleep(0.1)
-            emu.start_fault("sensor-drift")
-            _when(lambda: any(e.get("kind") == "skipped" for e in _journal(tmp_path)),
-                  lambda: emu.end_fault("sensor-drift"))
-
-        _when(_acquiring(emu, 2), inject)
-        rc, run, events, manifest, _ = _run(tmp_path, emu, "skip_point_on_sensor_fault = true")
-        assert rc == 0 and manifest["status"] == "complete"
-        skipped = [e for e in events if e["event"] == "step_done" and e.get("kind") == "skipped"]
-        assert [(e["point"], e["repeat"]) for e in skipped] == [(0, 1)]
-        done = [(e["point"], e["repeat"]) for e in events if e["event"] == "step_done" and e.get("kind") == "acquire"]
-        assert done == [(0, 0), (1, 0), (1, 1)]
-        assert not emu.generator.state.output
-    finally:
-        emu.close()
-
-
-def _journal(tmp_path):
-    """The journal so far of the run under ``tmp_path`` (complete lines only)."""
-    runs = list((tmp_path / "run").glob("*/journal.jsonl"))
-    if not runs:
-        return []
-    out = []
-    for line in runs[0].read_text().splitlines():
-        try:
-            out.append(json.loads(line))
-        except ValueError:  # the line being written
-            pass
-    return out
-
-
-@pytest.mark.timeout(90)
-def test_absent_operator_is_waited_for_with_the_shaker_off(tmp_path, caplog):
-    emu = EmulatedRig(time_scale=TIME_SCALE, seed=4)
-    try:
-        emu.start_fault("operator-absent")  # not there for the first step (the fill)
-        _when(lambda: any("operator has not answered" in r.getMessage() for r in caplog.records),
-              lambda: emu.end_fault("operator-absent"))
-        with caplog.at_level("WARNING", logger="labflux.recovery"):
-            rc, run, events, manifest, _ = _run(tmp_path, emu, "operator_reminder_s = 25")
-        _assert_recovered(rc, run, events, manifest)
-        waits = [r.getMessage() for r in caplog.records if "operator has not answered" in r.getMessage()]
-        assert waits and "switched off" in waits[0]
-        assert emu.operator.steps  # the step was done once the operator came back
-    finally:
-        emu.close()
+def test_absent_operator_is_waited_for_with_the_shaker_off(emu, tmp_path, caplog):
+    emu.start_fault("operator-absent")  # not there for the first step (the fill)
+    _when(lambda: any("operator has not answered" in r.getMessage() for r in caplog.records),
+          lambda: emu.end_fault("operator-absent"))
+    with caplog.at_level("WARNING", logger="labflux.recovery"):
+        rc, run, events, manifest, _ = _run(tmp_path, emu, "operator_reminder_s = 25")
+    _assert_recovered(rc, run, events, manifest)
+    waits = [r.getMessage() for r in caplog.records if "operator has not answered" in r.getMessage()]
+    assert waits and "switched off" in waits[0]
+    assert emu.operator.steps  # the step was done once the operator came back
 
 
 @pytest.mark.timeout(60)
-def test_absent_operator_past_the_policy_stops_the_run_safely(tmp_path, capsys):
-    emu = EmulatedRig(time_scale=TIME_SCALE, seed=4)
-    try:
-        emu.start_fault("operator-absent")
-        rc, run, events, manifest, err = _run(tmp_path, emu, "operator_reminder_s = 25\noperator_wait_s = 50",
-                                              capsys)
-        _assert_stopped_off(rc, emu, events, manifest, err)
-        assert "operator did not answer" in err
-    finally:
-        emu.close()
+def test_absent_operator_past_the_policy_stops_the_run_safely(emu, tmp_path, capsys):
+    emu.start_fault("operator-absent")
+    rc, run, events, manifest, err = _run(tmp_path, emu, "operator_reminder_s = 25\noperator_wait_s = 50",
+                                          capsys)
+    _assert_stopped_off(rc, emu, events, manifest, err)
+    assert "operator did not answer" in err
 
 
 def test_every_fault_kind_is_exercised_here():

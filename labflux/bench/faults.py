@@ -129,7 +129,7 @@ def _cell(kind, phase, time_scale, clean_summary=None) -> dict:
     finally:
         emu.close()
     done = _finished(tmp)
-    redone = sum(1 for e in _events(tmp) if e.get("event") == "repeat_abandoned")
+    redone = sum(1 for e in run_events(tmp) if e.get("event") == "repeat_abandoned")
     lost = len(set(injected.get("finished", [])) - set(done)) + (len(done) - len(set(done)))
     if manifest["status"] == "complete":
         outcome = "recovered"
@@ -155,8 +155,8 @@ def _cell(kind, phase, time_scale, clean_summary=None) -> dict:
             "lost": lost, "redone": redone, "match": match, "summary": summary, "wall_s": wall_s}
 
 
-def _events(tmp) -> list[dict]:
-    """The journal so far of the run under ``tmp`` (complete lines only)."""
+def run_events(tmp) -> list[dict]:
+    """The journal so far of the run under ``tmp/run`` (complete lines only)."""
     import json
 
     out = []
@@ -171,7 +171,7 @@ def _events(tmp) -> list[dict]:
 
 def _finished(tmp) -> list[tuple[int, int]]:
     """(point, repeat) of every finished repeat journaled so far (a repeat twice: listed twice)."""
-    return [(e["point"], e["repeat"]) for e in _events(tmp) if e.get("event") == "step_done" and e.get("kind") == "acquire"]
+    return [(e["point"], e["repeat"]) for e in run_events(tmp) if e.get("event") == "step_done" and e.get("kind") == "acquire"]
 
 
 def _arm(emu, phase, inject) -> None:
