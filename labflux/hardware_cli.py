@@ -25,9 +25,11 @@ def register(sub) -> None:
                    help="the balance's protocol: Mettler MT-SICS (default) or Sartorius SBI")
     p.add_argument("--visa", action="store_true",
                    help="write the rig file's ports as VISA resource strings (needs labflux[visa])")
+    from labflux.sim.rig_faults import KINDS  # light: the fault table only
+
     p.add_argument("--fault", metavar="KIND@T[:DURATION],...",
                    help="inject faults at T seconds of rig time (DURATION: how long they last). KIND: "
-                   + ", ".join(__import__("labflux.sim.rig_faults", fromlist=["KINDS"]).KINDS))
+                   + ", ".join(KINDS))
     p.set_defaults(func=emulate_command)
 
     from labflux import instrument_cli

@@ -15,7 +15,7 @@ import numpy as np
 
 from labflux import __version__, physics
 from labflux.analysis.flux import fit_flux, point_statistics
-from labflux.errors import LabfluxError, LinkLost, SensorFault, UserError
+from labflux.errors import LabfluxError, LinkLost, RigFault, SensorFault, UserError
 from labflux.hal import OperatorStep, Recovery, Rig, SettleCriteria
 from labflux.protocol.bed import BedDepth
 from labflux.protocol.plan import AcquireStep, Plan
@@ -245,7 +245,7 @@ class Runner:
                                        reason=outcome.detail)
                     return
                 if outcome.action != Recovery.REDO:
-                    raise type(fault)(f"{fault} — {outcome.detail}") from fault
+                    raise _with_detail(fault, outcome.detail) from fault
 
     def _acquire(self, i: int, step: AcquireStep) -> None:
         rig, plan = self.rig, self.plan
@@ -308,6 +308,15 @@ class Runner:
         self.repeats[(point.index, step.repeat)] = record
         self.store.journal("step_done", **record, **self._bed_estimate(), rig_state=rig.snapshot())
         self.progress.repeat_done(point, step.repeat, fit.flux_kg_s)
+
+
+def _with_detail(fault: Exception, detail: str) -> Exception:
+    """The fault again, its message followed by what recovery found (a plug-in's exception
+    that cannot be built from a message becomes a ``RigFault``)."""
+    try:
+        return type(fault)(f"{fault} — {detail}")
+    except Exception:  # noqa: BLE001 - any constructor
+        return RigFault(f"{type(fault).__name__}: {fault} — {detail}")
 
 
 def _finite_or_none(x: float) -> float | None:
