@@ -300,6 +300,9 @@ class MtSicsBalance(StampedBalance):
         try:
             self.transport.write_line("SI")
             quiet_s = min(self.stream_gap_s, 3.0 / self.rate_hz)
+            # a balance that swallowed the SI (silent for a while) streams on: SI once more after
+            # 5 s of lines (50 at least), and give up after twice that (not an endless drain)
+            resend_at = max(50, int(5 * self.rate_hz))
             got = 0
             while True:
                 try:
@@ -309,6 +312,10 @@ class MtSicsBalance(StampedBalance):
                     if got:
                         return
                     raise
+                if got == resend_at:
+                    self.transport.write_line("SI")
+                elif got >= 2 * resend_at:
+                    raise LinkTimeout(f"{self.transport.name}: the balance did not stop streaming after SI (twice)")
         except DriverError:
             if not quiet:
                 raise

@@ -259,3 +259,23 @@ def test_absent_operator_past_the_policy_stops_the_run_safely(emu, tmp_path, cap
 def test_every_fault_kind_is_exercised_here():
     text = Path(__file__).read_text()
     assert all(f'"{k}"' in text for k in KINDS)
+
+
+@pytest.mark.timeout(30)
+def test_stream_cancel_swallowed_by_a_silent_balance_does_not_drain_forever():
+    from labflux.drivers.emulators.base import PtyServer
+    from labflux.drivers.emulators.mtsics import MtSicsEmulator
+    from labflux.drivers.errors import LinkTimeout
+    from labflux.drivers.mtsics import MtSicsBalance
+    from labflux.drivers.transport import Transport
+
+    emu = MtSicsEmulator(rate_hz=50.0)
+    with PtyServer(emu).start() as server, Transport(server.url, timeout_s=0.3) as t:
+        lines = MtSicsBalance(t, rate_hz=50.0).lines(60.0)
+        next(lines)
+        emu.faults.silent = True  # the stream stops, and the cancel's SI is swallowed ...
+        threading.Timer(0.5, setattr, (emu.faults, "silent", False)).start()  # ... then it streams on
+        with pytest.raises(LinkTimeout, match="stopped streaming"):
+            for _ in lines:
+                pass
+        assert not emu._streaming  # the second SI stopped it; the drain ended
