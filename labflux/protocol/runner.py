@@ -16,8 +16,8 @@ import numpy as np
 from labflux import physics
 from labflux.version import __version__
 from labflux.analysis.flux import fit_flux, point_statistics
-from labflux.errors import LabfluxError, UserError
-from labflux.hal import OperatorStep, Rig, SettleCriteria
+from labflux.errors import LabfluxError, LinkLost, RigFault, SensorFault, UserError
+from labflux.hal import OperatorStep, Recovery, Rig, SettleCriteria
 from labflux.protocol.bed import BedDepth
 from labflux.protocol.plan import AcquireStep, Plan
 from labflux.protocol.progress import NullProgress
@@ -107,6 +107,7 @@ class Runner:
         self.repeats: dict[tuple[int, int], dict] = {}
         self.bed = BedDepth(rig, plan.vessel_diameter_m)
         self._writer = None
+        self._skipped_points: dict[int, str] = {}  #: point → why its remaining repeats were skipped
         #: how the rig was left when the run stopped early, in words (only what was confirmed)
         self.shutdown_summary = ""
 
@@ -124,6 +125,8 @@ class Runner:
                 self.bed.restore(ev.get("bed_estimate_kg"), ev.get("bed_grains"))
                 if ev.get("kind") == "acquire":
                     self.repeats[(ev["point"], ev["repeat"])] = ev
+                elif ev.get("kind") == "skipped":
+                    self._skipped_points[ev["point"]] = ev.get("reason", "")
         if snapshot:
             self.rig.restore(snapshot)
         return next_step
@@ -151,7 +154,7 @@ class Runner:
                     if isinstance(step, OperatorStep):
                         self._operator(i, step)
                     else:
-                        self._acquire(i, step)
+                        self._acquire_recovering(i, step)
                 self._beat("stopping the shaker")
                 rig.shaker.stop()
         except BaseException as exc:
@@ -227,8 +230,8 @@ class Runner:
         log.info("operator step %d (%s): %s", i, step.kind, step.message)
         if getattr(self.rig.operator, "waits_for_person", False):
             self.notify("waiting-for-operator")
-            if self.watchdog is not None:
-                self.watchdog.pause(f"waiting for the operator (step {i})")
+        if self.watchdog is not None:  # an operator step has no deadline of the watchdog's (it may wait for a person)
+            self.watchdog.pause(f"waiting for the operator (step {i})")
         self.rig.operator.perform(step)
         self._beat(f"after operator step {i}")
         self.bed.operator_done(step)
@@ -239,6 +242,39 @@ class Runner:
         """What resuming needs to go on estimating the bed (hardware) after this step."""
         return {"bed_estimate_kg": None if math.isnan(self.bed.vessel_kg) else self.bed.vessel_kg,
                 "bed_grains": list(self.bed.grain_key) if self.bed.grain_key else None}
+
+    def _acquire_recovering(self, i: int, step: AcquireStep) -> None:
+        """``_acquire``, redone after a fault the rig recovers from (``Rig.recover``): the attempt
+        in progress is set aside (its ``.part`` kept, journaled ``repeat_abandoned``); a point
+        whose sensors failed is skipped when the rig's policy says so."""
+        if step.point in self._skipped_points:
+            self.store.journal("step_done", step=i, kind="skipped", point=step.point, repeat=step.repeat,
+                               reason=self._skipped_points[step.point])
+            return
+        attempt = 0
+        while True:
+            try:
+                self._acquire(i, step)
+                return
+            except (LinkLost, SensorFault) as fault:
+                attempt += 1
+                kept = self._writer.set_aside(attempt) if self._writer is not None else None
+                self._writer = None
+                self._beat(f"recovering point {step.point} repeat {step.repeat} (attempt {attempt})")
+                outcome = self.rig.recover(fault, attempt)  # bounded by the policy's back-off window
+                self._beat(f"recovered point {step.point} repeat {step.repeat}")
+                self.store.journal("repeat_abandoned", sync=True, step=i, point=step.point, repeat=step.repeat,
+                                   attempt=attempt, part_file=kept.name if kept else None,
+                                   fault=f"{type(fault).__name__}: {fault}", recovery=outcome.action,
+                                   detail=outcome.detail, shaker_state=outcome.output_state)
+                self.progress.note(f"point {step.point} repeat {step.repeat}: {outcome.detail}")
+                if outcome.action == Recovery.SKIP_POINT:
+                    self._skipped_points[step.point] = outcome.detail
+                    self.store.journal("step_done", step=i, kind="skipped", point=step.point, repeat=step.repeat,
+                                       reason=outcome.detail)
+                    return
+                if outcome.action != Recovery.REDO:
+                    raise _with_detail(fault, outcome.detail) from fault
 
     def _acquire(self, i: int, step: AcquireStep) -> None:
         rig, plan = self.rig, self.plan
@@ -308,6 +344,15 @@ class Runner:
         self.progress.repeat_done(point, step.repeat, fit.flux_kg_s)
         log.info("point %d repeat %d: Φ = %.4f ± %.4f g/s (%s)", point.index, step.repeat, fit.flux_kg_s * 1e3,
                  fit.stderr_kg_s * 1e3, writer.stem)
+
+
+def _with_detail(fault: Exception, detail: str) -> Exception:
+    """The fault again, its message followed by what recovery found (a plug-in's exception
+    that cannot be built from a message becomes a ``RigFault``)."""
+    try:
+        return type(fault)(f"{fault} — {detail}")
+    except Exception:  # noqa: BLE001 - any constructor
+        return RigFault(f"{type(fault).__name__}: {fault} — {detail}")
 
 
 def _finite_or_none(x: float) -> float | None:
