@@ -78,7 +78,7 @@ class SimBackend:
     def describe_plan(self, plan) -> list[str]:
         if self.config.flux_model != "dem":
             return []
-        from labflux.sim.dem.executor import ExecutorOptions, estimated_core_s
+        from labflux.sim.dem.executor import ExecutorOptions, estimated_core_s, format_wall_s
         from labflux.sim.dem.model import DemFluxModel
 
         sweep = self._dem_sweep(plan)
@@ -87,7 +87,7 @@ class SimBackend:
         core_s = sum(estimated_core_s(sweep.scenes[h][0]) for h in missing)
         options = self.scenes or ExecutorOptions(workers=1)
         cores = options.cores
-        on = (f", about {_fmt_s(core_s / min(cores, max(len(missing), 1)))} of wall time on {options.describe()}"
+        on = (f", about {format_wall_s(core_s / min(cores, max(len(missing), 1)))} of wall time on {options.describe()}"
               if cores else f" on {options.describe()}")
         return [f"DEM: {len(sweep.scenes)} scene(s), {len(sweep.scenes) - len(missing)} already in {cache}; "
                 f"computing the other {len(missing)} costs at most {core_s / 3600:.2g} core-hours{on}"]
@@ -121,10 +121,6 @@ class SimBackend:
 
     def command_options(self) -> list[str]:
         return ["--rig", str(self.rig_path)] if self.rig_path else []
-
-
-def _fmt_s(s: float) -> str:
-    return f"{s / 3600:.1f} h" if s >= 5400 else f"{s / 60:.0f} min" if s >= 90 else f"{s:.0f} s"
 
 
 def record_dem_scenes(store, model) -> None:

@@ -113,10 +113,8 @@ def print_points(rows, console) -> None:
 
 
 def _headline(run_dir: Path) -> str | None:
-    try:
-        from labflux.analysis.headline import safe_headline_text
-    except ImportError:
-        return None
+    from labflux.analysis.headline import safe_headline_text
+
     return safe_headline_text(run_dir)
 
 

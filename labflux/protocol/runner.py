@@ -138,12 +138,12 @@ class Runner:
         store.journal("resumed" if resume else "started", first_step=start, n_steps=len(plan.steps))
         log.info("%s %s on the %s backend: step %d of %d, %d acquisitions planned", "resumed" if resume else "started",
                  plan.protocol.name, rig.backend, start, len(plan.steps), plan.n_acquisitions)
+        manifest = store.read_manifest()
         if resume:  # how the last attempt ended is history (the journal keeps it), not this run's state
-            manifest = store.read_manifest()
             for stale in ("reason", "shaker_state", "finished_utc"):
                 manifest.pop(stale, None)
-            store.write_manifest(manifest)
-        store.update_manifest(status="running", **({"resumed_utc": utc_now()} if resume else {}))
+            manifest["resumed_utc"] = utc_now()
+        store.write_manifest({**manifest, "status": "running"})
         self.progress.start(plan, done_steps=start)
         if self.watchdog is not None:
             self.watchdog.start()

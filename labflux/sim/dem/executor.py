@@ -288,7 +288,7 @@ def run_sweep(sweep: Sweep, options: ExecutorOptions, cache: Path | None = None,
                 rate = done / (time.perf_counter() - t0)
                 left = (len(todo) - done) / rate if rate > 0 else math.inf
                 on_status(f"DEM scenes: {done} of {len(todo)} computed ({len(outcomes) - done} cached), "
-                          f"{len(todo) - done} running or queued, about {_fmt_s(left)} left")
+                          f"{len(todo) - done} running or queued, about {format_wall_s(left)} left")
     finally:
         for fut in futures:
             fut.cancel()
@@ -310,7 +310,8 @@ def _check_memory(client, scenes: list[Scene]) -> None:
                             f"{limit / 2**30:.1f} GiB; give the workers more memory or fewer grains")
 
 
-def _fmt_s(s: float) -> str:
+def format_wall_s(s: float) -> str:
+    """A wall time for people: s, min or h ("?" when unknown)."""
     if not math.isfinite(s):
         return "?"
     return f"{s / 3600:.1f} h" if s >= 5400 else f"{s / 60:.0f} min" if s >= 90 else f"{s:.0f} s"
@@ -323,5 +324,5 @@ def load_options(workers: int | None, scheduler: str | None, cluster_file: str |
     return ExecutorOptions(workers, scheduler, Path(cluster_file) if cluster_file else None)
 
 
-__all__ = ["ExecutorOptions", "SceneOutcome", "Sweep", "compute_scene", "estimated_core_s", "load_options",
-           "open_client", "run_sweep", "tomllib"]
+__all__ = ["ExecutorOptions", "SceneOutcome", "Sweep", "compute_scene", "estimated_core_s", "format_wall_s",
+           "load_options", "open_client", "run_sweep"]
