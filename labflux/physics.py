@@ -31,6 +31,8 @@ BULK_DENSITY_KG_M3 = 1500.0
 PARTICLE_DENSITY_KG_M3 = 2500.0
 #: Slope of the dilation parameter α against grain diameter [1/mm] (paper: 23.4 ± 1.0).
 ALPHA_SLOPE_PER_MM = 23.4
+#: The gap ratio s/d at which Φ/Φ0 stops falling with v_max (paper: a plateau at s/d ≈ 0.4).
+PLATEAU_GAP_RATIO = 0.4
 #: Inner diameter of the paper's vessel [m].
 VESSEL_DIAMETER_M = 0.152
 #: Smallest hole-to-grain ratio at which grains flow unvibrated (paper: D/d ≥ 3.6).
@@ -203,7 +205,7 @@ class ContinuumParameters:
     beverloo_c: float = BEVERLOO_C
     beverloo_k: float = BEVERLOO_K
     alpha_slope_per_mm: float = ALPHA_SLOPE_PER_MM
-    saturation_knee_gap_ratio: float = 0.4
+    saturation_knee_gap_ratio: float = PLATEAU_GAP_RATIO
     saturation_max_gap_ratio: float = 0.55
     takeoff_reference_gamma: float = 2.0
     bed_mass_coefficient: float = 0.03

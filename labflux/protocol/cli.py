@@ -70,7 +70,10 @@ def print_plan(plan, console) -> None:
     from labflux.protocol.plan import AcquireStep, OperatorStep
 
     proto = plan.protocol
-    table = Table(title=f"{proto.name}: {len(plan.points)} points × {proto.repeats} repeats × {proto.acquisition_s:g} s")
+    title = (f"{proto.name}: the adaptive design's first {len(plan.points)} points, {plan.n_acquisitions} acquisitions "
+             f"× {proto.acquisition_s:g} s" if plan.adaptive else
+             f"{proto.name}: {len(plan.points)} points × {proto.repeats} repeats × {proto.acquisition_s:g} s")
+    table = Table(title=title)
     for col in ("#", "setup", "f (Hz)", "Γ", "A (mm)", "v_max (m/s)", "Φ model (g/s)"):
         table.add_column(col, justify="right" if col != "setup" else "left")
     for p in plan.points:
@@ -87,8 +90,11 @@ def print_plan(plan, console) -> None:
             nxt = next((s for s in plan.steps[i:] if isinstance(s, AcquireStep)), None)
             where = f"before point {nxt.point} repeat {nxt.repeat}" if nxt else "at the end"
             console.print(f"  - {where}: {step.message}")
+    if plan.adaptive:
+        for line in plan.design.budget_lines():
+            console.print(line)
     console.print(
-        f"Estimated lab time: {_fmt_duration(plan.duration_s)} "
+        f"Estimated lab time{' of the first points' if plan.adaptive else ''}: {_fmt_duration(plan.duration_s)} "
         f"({plan.n_acquisitions} acquisitions, {_fmt_duration(plan.acquisition_total_s)} acquiring, "
         f"{_fmt_duration(plan.operator_total_s)} of operator steps)"
     )
@@ -116,6 +122,18 @@ def _headline(run_dir: Path) -> str | None:
     from labflux.analysis.headline import safe_headline_text
 
     return safe_headline_text(run_dir)
+
+
+def _design_outcomes(run_dir: Path) -> list[dict]:
+    """What an adaptive design reached and why it stopped, from the run's manifest."""
+    import json
+
+    from labflux.store import MANIFEST_NAME
+
+    try:
+        return list(json.loads((run_dir / MANIFEST_NAME).read_text()).get("design") or [])
+    except (OSError, ValueError):
+        return []
 
 
 def _start_live_view(run_dir: Path):
@@ -160,6 +178,8 @@ def run_command(args) -> int:
         for view in views:
             view.stop()
     print_points(done.rows, console)
+    for outcome in _design_outcomes(done.run_dir):
+        console.print(f"Adaptive design, d = {outcome['grain_diameter_m'] * 1e3:g} mm: {outcome['reason']}")
     headline = _headline(done.run_dir)
     if headline:
         console.print(headline)

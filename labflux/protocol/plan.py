@@ -21,6 +21,7 @@ from labflux.protocol.spec import (
     ProtocolSpec,
     Setup,
     UnvibratedSweep,
+    VmaxAdaptiveSweep,
     VmaxSweep,
     _values,
 )
@@ -96,6 +97,26 @@ class Plan:
     operator_total_s: float = 0.0
     #: the vessel's inner diameter (grain layers ↔ kg for the bed's depth in the data)
     vessel_diameter_m: float = math.nan
+    #: an adaptive sweep's design (``labflux.protocol.design.AdaptiveDesign``), None for a fixed plan
+    design: object = None
+
+    @property
+    def adaptive(self) -> bool:
+        return self.design is not None
+
+    def extend(self, repeats: dict[tuple[int, int], dict]) -> dict | None:
+        """An adaptive plan's next acquisitions, from the repeats finished so far: appended to
+        ``steps`` (and new points to ``points``); returns the decision as a journal record, or
+        None when the design has finished (always None for a fixed plan)."""
+        return self.design.extend(repeats) if self.design is not None else None
+
+    def replay(self, decision: dict) -> None:
+        """Apply a decision ``extend`` returned in an earlier attempt of the run (resume)."""
+        self.design.replay(decision)
+
+    def repeats_of(self, point: int) -> int:
+        """How many acquisitions of ``point`` the plan holds."""
+        return sum(1 for s in self.steps if isinstance(s, AcquireStep) and s.point == point)
 
     @property
     def n_acquisitions(self) -> int:
@@ -153,55 +174,91 @@ def check_envelope(points: list[Point], rig: RigSpec) -> None:
         )
 
 
+class Schedule:
+    """Puts acquisitions into a plan in order, with the operator steps the inventory needs
+    before them, and counts the lab time; ``make_plan`` fills it with a protocol's points, an
+    adaptive design (``labflux.protocol.design``) adds to it as its run goes."""
+
+    def __init__(self, plan: Plan, rig: RigSpec, flux_model: FluxModel):
+        self.plan = plan
+        self.flux_model = flux_model
+        self.inventory = Inventory(rig)
+        self.drive: tuple[float, float] | None = None  #: the (f, Γ) the shaker holds, None when off
+        self._by_index: dict[int, Point] = {}
+
+    @property
+    def protocol(self) -> ProtocolSpec:
+        return self.plan.protocol
+
+    def _operator(self, step: OperatorStep | None) -> None:
+        if step is None:
+            return
+        self.plan.steps.append(step)
+        dt = OPERATOR_STEP_S.get(step.kind, 60.0)
+        self.plan.operator_total_s += dt
+        self.plan.duration_s += dt
+        self.drive = None
+
+    def flux_now(self, p: Point) -> float:
+        s = p.setup
+        return self.flux_model.mean_flux_kg_s(FlowState(s.hole_diameter_m, s.grain_diameter_m, s.bulk_density_kg_m3,
+                                                        p.frequency_hz, p.gamma, self.inventory.layers))
+
+    def repeat_cost_s(self, p: Point) -> float:
+        """Lab time of the next repeat of ``p`` from where the schedule stands (no operator step)."""
+        settle_s = SETTLE_NEW_SETPOINT_S if (p.frequency_hz, p.gamma) != self.drive else 0.0
+        return (settle_s + self.protocol.settle.hold_s if p.vibrated else 0.0) + TARE_S + self.protocol.acquisition_s
+
+    def add(self, p: Point, repeats: int, first_repeat: int = 0) -> Point:
+        """``repeats`` acquisitions of ``p`` (numbered from ``first_repeat``), after the steps
+        they need; returns the point with its predicted flux (also kept in ``plan.points``)."""
+        proto, inventory = self.protocol, self.inventory
+        self._operator(inventory.fit(p.setup))
+        # each repeat is counted at the cost of the first (a new set-point's settle included)
+        per_repeat_s = self.repeat_cost_s(p)
+        self.drive = (p.frequency_hz, p.gamma) if p.vibrated else None
+        flux = self.flux_now(p)
+        for r in range(first_repeat, first_repeat + repeats):
+            flux = self.flux_now(p)
+            inventory.check_acquisition(p.describe(), flux, per_repeat_s, proto.acquisition_s)
+            step = inventory.before_acquisition(flux, per_repeat_s)
+            if step is not None:
+                self._operator(step)
+                flux = self.flux_now(p)
+            self.plan.steps.append(AcquireStep(p.index, r))
+            inventory.drain(flux * per_repeat_s)
+            self.plan.acquisition_total_s += proto.acquisition_s
+            self.plan.duration_s += per_repeat_s
+        placed = Point(p.index, p.setup, p.frequency_hz, p.gamma, predicted_flux_kg_s=flux)
+        if p.index in self._by_index:
+            self.plan.points[self.plan.points.index(self._by_index[p.index])] = placed
+        else:
+            self.plan.points.append(placed)
+        self._by_index[p.index] = placed
+        return placed
+
+
 def make_plan(protocol: ProtocolSpec, rig: RigSpec, flux_model: FluxModel | None = None) -> Plan:
     """Expand, check and schedule a protocol. Raises ``UserError`` when it cannot be run.
 
     ``flux_model`` (default: the continuum model, the paper's laws) predicts each point's flux,
-    which the inventory follows and the lab-time estimate uses.
+    which the inventory follows and the lab-time estimate uses. A protocol with an adaptive
+    sweep gets the design's first acquisitions; the design adds the rest as the run goes
+    (``Plan.extend``).
     """
     flux_model = flux_model or ContinuumFluxModel()
+    plan = Plan(protocol, [], vessel_diameter_m=rig.vessel.diameter_mm * 1e-3)
+    schedule = Schedule(plan, rig, flux_model)
+    if any(isinstance(s, VmaxAdaptiveSweep) for s in protocol.sweeps):
+        from labflux.protocol.design import AdaptiveDesign
+
+        plan.design = AdaptiveDesign(protocol, rig, schedule)
+        plan.design.begin()
+        return plan
     points = expand_points(protocol, rig)
     if not points:
         raise UserError(f"protocol {protocol.name!r} expands to no points")
     check_envelope(points, rig)
-
-    plan = Plan(protocol, [], vessel_diameter_m=rig.vessel.diameter_mm * 1e-3)
-    inventory = Inventory(rig)
-    drive = None  # the (f, Γ) the shaker holds, None when it is off
-    t = 0.0
-
-    def operator(step: OperatorStep | None) -> None:
-        nonlocal t, drive
-        if step is None:
-            return
-        plan.steps.append(step)
-        dt = OPERATOR_STEP_S.get(step.kind, 60.0)
-        plan.operator_total_s += dt
-        t += dt
-        drive = None
-
-    def flux_now(p: Point) -> float:
-        s = p.setup
-        return flux_model.mean_flux_kg_s(FlowState(s.hole_diameter_m, s.grain_diameter_m, s.bulk_density_kg_m3,
-                                                   p.frequency_hz, p.gamma, inventory.layers))
-
     for p in points:
-        operator(inventory.fit(p.setup))
-        settle_s = (SETTLE_NEW_SETPOINT_S if (p.frequency_hz, p.gamma) != drive else 0.0) + protocol.settle.hold_s
-        drive = (p.frequency_hz, p.gamma) if p.vibrated else None
-        per_repeat_s = (settle_s if p.vibrated else 0.0) + TARE_S + protocol.acquisition_s
-        flux = None
-        for r in range(protocol.repeats):
-            flux = flux_now(p)
-            inventory.check_acquisition(p.describe(), flux, per_repeat_s, protocol.acquisition_s)
-            step = inventory.before_acquisition(flux, per_repeat_s)
-            if step is not None:
-                operator(step)
-                flux = flux_now(p)
-            plan.steps.append(AcquireStep(p.index, r))
-            inventory.drain(flux * per_repeat_s)
-            plan.acquisition_total_s += protocol.acquisition_s
-            t += per_repeat_s
-        plan.points.append(Point(p.index, p.setup, p.frequency_hz, p.gamma, predicted_flux_kg_s=flux))
-    plan.duration_s = t
+        schedule.add(p, protocol.repeats)
     return plan

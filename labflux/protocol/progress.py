@@ -10,6 +10,7 @@ class NullProgress:
     def repeat_started(self, point, repeat: int) -> None: ...
     def advance(self, lab_s: float) -> None: ...
     def repeat_done(self, point, repeat: int, flux_kg_s: float) -> None: ...
+    def plan_extended(self, plan: Plan) -> None: ...
     def note(self, message: str) -> None: ...
     def status(self, message: str) -> None: ...
     def stop(self) -> None: ...
@@ -54,12 +55,17 @@ class RichProgress(NullProgress):
 
     def repeat_started(self, point, repeat: int) -> None:
         # numbered from 0, as in the file names (p000_r00) and the summary's point column
-        last_point, last_repeat = len(self.plan.points) - 1, self.plan.protocol.repeats - 1
+        last_point, last_repeat = len(self.plan.points) - 1, self.plan.repeats_of(point.index) - 1
         self._where = f"point {point.index} (of 0–{last_point}) repeat {repeat} (of 0–{last_repeat})"
         self._describe()
 
     def advance(self, lab_s: float) -> None:
         self._progress.advance(self._task, lab_s)
+
+    def plan_extended(self, plan: Plan) -> None:
+        """An adaptive design added acquisitions: the bar runs to the end of what is planned now."""
+        if self._progress is not None:
+            self._progress.update(self._task, total=plan.n_acquisitions * plan.protocol.acquisition_s)
 
     def repeat_done(self, point, repeat: int, flux_kg_s: float) -> None:
         self._last_flux = f"  Φ = {flux_kg_s * 1e3:.3f} g/s"

@@ -15,13 +15,14 @@ import numpy as np
 
 from labflux import physics
 from labflux.version import __version__
-from labflux.analysis.flux import fit_flux, point_statistics
+from labflux.analysis.flux import fit_flux
 from labflux.errors import LabfluxError, LinkLost, RigFault, SensorFault, UserError
 from labflux.hal import OperatorStep, Recovery, Rig, SettleCriteria
 from labflux.protocol.bed import BedDepth
 from labflux.protocol.plan import AcquireStep, Plan
 from labflux.protocol.progress import NullProgress
 from labflux.protocol.runlog import log
+from labflux.protocol.summary import summary_rows
 from labflux.store import RunStore, utc_now
 
 
@@ -41,51 +42,6 @@ def sigterm_as_interrupt():
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
-
-
-def summary_rows(plan: Plan, repeats: dict[tuple[int, int], dict]) -> list[dict]:
-    """One row per point from the finished repeats (the journal's ``repeat_done`` records),
-    then the protocol's ``[metadata]`` as columns of every row."""
-    rows = []
-    for p in plan.points:
-        done = [repeats[(p.index, r)] for r in range(plan.protocol.repeats) if (p.index, r) in repeats]
-        gammas = [d["gamma_measured"] for d in done if d.get("gamma_measured") is not None]
-        starts = sorted(d["start_utc"] for d in done if d.get("start_utc"))
-        beds_kg = [0.5 * (d["bed_start_kg"] + d["bed_end_kg"]) for d in done
-                   if d.get("bed_start_kg") is not None and d.get("bed_end_kg") is not None]
-        layers = [0.5 * (d["bed_start_layers"] + d["bed_end_layers"])
-                  if d.get("bed_start_layers") is not None and d.get("bed_end_layers") is not None else math.nan
-                  for d in done]
-        beds_layers = [x for x in layers if math.isfinite(x)]
-        # The repeats' own errors are tested about the bed-mass law: each repeat referred to
-        # the point's mean depth (when every depth is known), as the analysis corrects Φ.
-        to_mean = np.ones(len(done))
-        if beds_layers and len(beds_layers) == len(done):
-            mean_factor = physics.bed_mass_factor(float(np.mean(beds_layers)))
-            to_mean = np.array([mean_factor / physics.bed_mass_factor(x) for x in layers])
-        stats = point_statistics([d["flux_kg_s"] for d in done],
-                                 [d.get("flux_stderr_kg_s", math.nan) for d in done], to_mean)
-        rows.append({
-            **p.parameters(),
-            "gamma_measured": float(np.mean(gammas)) if gammas else math.nan,
-            "flux_kg_s": stats.flux_kg_s,
-            "flux_std_kg_s": stats.flux_std_kg_s,
-            "flux_sem_kg_s": stats.flux_sem_kg_s,
-            "n_repeats": stats.n_repeats,
-            "acquisition_s": plan.protocol.acquisition_s,
-            "transient_s": plan.protocol.transient_s,
-            "flux_weighted_kg_s": stats.flux_weighted_kg_s,
-            "flux_weighted_stderr_kg_s": stats.flux_weighted_stderr_kg_s,
-            "repeat_chi2_dof": stats.repeat_chi2_dof,
-            "repeat_excess_p": stats.repeat_excess_p,
-            "repeat_excess_fraction": stats.repeat_excess_fraction,
-            "bed_kg_mean": float(np.mean(beds_kg)) if beds_kg else math.nan,
-            "bed_layers_mean": float(np.mean(beds_layers)) if beds_layers else math.nan,
-            "first_start_utc": starts[0] if starts else None,
-            "last_start_utc": starts[-1] if starts else None,
-            **plan.protocol.metadata,
-        })
-    return rows
 
 
 class Runner:
@@ -127,6 +83,8 @@ class Runner:
                     self.repeats[(ev["point"], ev["repeat"])] = ev
                 elif ev.get("kind") == "skipped":
                     self._skipped_points[ev["point"]] = ev.get("reason", "")
+            elif ev["event"] == "designed":
+                self.plan.replay(ev)
         if snapshot:
             self.rig.restore(snapshot)
         return next_step
@@ -149,12 +107,14 @@ class Runner:
             self.watchdog.start()
         try:
             with sigterm_as_interrupt():
-                for i in range(start, len(plan.steps)):
+                i = start
+                while i < len(plan.steps) or self._extend():
                     step = plan.steps[i]
                     if isinstance(step, OperatorStep):
                         self._operator(i, step)
                     else:
                         self._acquire_recovering(i, step)
+                    i += 1
                 self._beat("stopping the shaker")
                 rig.shaker.stop()
         except BaseException as exc:
@@ -168,7 +128,9 @@ class Runner:
         rows = summary_rows(plan, self.repeats)
         store.write_summary(rows, tuple(plan.protocol.metadata))
         store.journal("finished", sync=True)
-        store.update_manifest(status="complete", finished_utc=utc_now())
+        design = {"design": plan.design.outcomes, "n_points": len(plan.points), "n_acquisitions": plan.n_acquisitions,
+                  "estimated_lab_s": plan.duration_s} if plan.adaptive else {}
+        store.update_manifest(status="complete", finished_utc=utc_now(), **design)
         log.info("complete: %d points, summary written", len(rows))
         store.close()
         rig.close()
@@ -217,6 +179,24 @@ class Runner:
             self.rig.close()
         except BaseException:
             pass
+
+    def _extend(self) -> bool:
+        """An adaptive plan's next acquisitions (journaled before they run); False when there
+        are none: a fixed plan's end, or the design finished."""
+        decision = self.plan.extend(self.repeats)
+        if decision is None:
+            return False
+        self.store.journal("designed", sync=True, **decision)
+        alpha, rel = decision.get("alpha"), decision.get("alpha_rel_error")
+        where = f"α = {alpha:.4g} ± {rel * 100:.2f} %" if alpha is not None and rel is not None else "α not fitted yet"
+        placed = ", ".join(f"point {p['point']} ({_drive_text(p)}) × {p['repeats']}" for p in decision["placements"])
+        text = f"design: {where}; {decision['action'].replace('_', ' ')}" + (f": {placed}" if placed else "")
+        if decision.get("reason"):
+            text += f" — {decision['reason']}"
+        log.info("%s", text)
+        self.progress.note(text)
+        self.progress.plan_extended(self.plan)
+        return bool(decision["placements"]) or self._extend()
 
     def _beat(self, phase: str) -> None:
         if self.watchdog is not None:
@@ -344,6 +324,12 @@ class Runner:
         self.progress.repeat_done(point, step.repeat, fit.flux_kg_s)
         log.info("point %d repeat %d: Φ = %.4f ± %.4f g/s (%s)", point.index, step.repeat, fit.flux_kg_s * 1e3,
                  fit.stderr_kg_s * 1e3, writer.stem)
+
+
+def _drive_text(placement: dict) -> str:
+    if not placement["gamma"]:
+        return "Φ0"
+    return f"v_max {placement['vmax_m_s']:.3g} m/s, Γ {placement['gamma']:g}"
 
 
 def _with_detail(fault: Exception, detail: str) -> Exception:

@@ -82,6 +82,10 @@ def prepare_run(protocol, *, protocol_source: str | None = None, backend: str = 
         raise UserError(f"--resume {resume}: {source} (with these options) is not the protocol this run started with")
     chosen = open_backend(backend, rig_path=rig, speed=speed, scenes=scenes, dem_cache=dem_cache)
     plan = make_plan(spec, chosen.spec, chosen.planning_flux_model())
+    if plan.adaptive and resume_dir is None and overrides.get("repeats") is not None:
+        name = (option_names or {}).get("repeats", "repeats")
+        raise UserError(f"{name}: {source} has an adaptive sweep, which chooses its own repeats "
+                        f"(a new point gets the sweep's min_repeats)")
     return PreparedRun(spec, source, chosen, plan, resume_dir)
 
 

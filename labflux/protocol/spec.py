@@ -20,7 +20,10 @@ sweep runs on every setup unless it lists the setups it applies to::
 Sweep kinds: ``unvibrated`` (Φ0), ``frequency_gamma`` (``frequencies_hz`` list or
 ``{start, stop, count, spacing}`` span; ``within_stroke = true`` starts each Γ's span at the
 lowest frequency the stroke allows), ``amplitude`` (``gamma``, ``amplitudes_mm``) and
-``vmax`` (``gammas``, ``vmax_m_s``).
+``vmax`` (``gammas``, ``vmax_m_s``), and ``vmax_adaptive`` (``gammas`` ≥ 2, a ``vmax_m_s``
+range ``{start, stop}``, ``alpha_rel_error``, ``max_lab_hours``): the points are chosen as the run
+goes, each where it most reduces α's uncertainty (``labflux.protocol.design``); such a sweep is
+its protocol's only one and measures its own Φ0.
 """
 
 from __future__ import annotations
@@ -123,8 +126,44 @@ class VmaxSweep(_Sweep):
     vmax_m_s: Values
 
 
+class VmaxRange(_Model):
+    """The v_max an adaptive sweep may choose from, ``start`` to ``stop`` [m/s]."""
+
+    start: PositiveFloat
+    stop: PositiveFloat
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        if self.stop <= self.start:
+            raise ValueError(f"stop ({self.stop:g}) must be above start ({self.start:g})")
+        return self
+
+
+class VmaxAdaptiveSweep(_Sweep):
+    """Φ/Φ0 against v_max at Γ ≥ 2 with the points chosen as the run goes, for α of Eqn 5.
+
+    It starts from Φ0 and ``initial_points`` log-spaced v_max over the range, each measured
+    ``min_repeats`` times; after every acquisition it fits Eqn 5 and takes the acquisition (a
+    new v_max, another repeat of a point, or of Φ0) that most reduces α's variance per lab
+    second, keeping points on the plateau (s/d ≥ ``plateau_gap_ratio``) out of α's fit. It stops
+    when α's relative error is at most ``alpha_rel_error`` or ``max_lab_hours`` are spent.
+    """
+
+    kind: Literal["vmax_adaptive"]
+    gammas: Annotated[list[Annotated[float, Field(ge=2.0)]], Field(min_length=1)] = Field(
+        description="accelerations to choose from (Γ ≥ 2: a fluidized bed, where Eqn 5 holds)")
+    vmax_m_s: VmaxRange
+    alpha_rel_error: float = Field(0.01, gt=0, lt=1, description="stop when α's relative standard error is this")
+    max_lab_hours: float = Field(4.0, gt=0, le=200, description="stop when the sweep has used this much lab time")
+    initial_points: int = Field(3, ge=1, le=20, description="log-spaced v_max measured before the first choice")
+    min_repeats: int = Field(3, ge=2, le=20, description="repeats of a new point (its std needs several)")
+    plateau_gap_ratio: float = Field(physics.PLATEAU_GAP_RATIO, gt=0, le=2,
+                                     description="s/d at which the plateau starts (paper: 0.4)")
+
+
 Sweep = Annotated[
-    Union[UnvibratedSweep, FrequencyGammaSweep, AmplitudeSweep, VmaxSweep], Field(discriminator="kind")
+    Union[UnvibratedSweep, FrequencyGammaSweep, AmplitudeSweep, VmaxSweep, VmaxAdaptiveSweep],
+    Field(discriminator="kind"),
 ]
 
 
@@ -156,7 +195,7 @@ class ProtocolSpec(_Model):
     metadata: dict[str, MetadataValue] = Field(default_factory=dict)
 
     #: Names pydantic puts into error locations for union members; hidden from people.
-    loc_tags: ClassVar[frozenset[str]] = frozenset({"unvibrated", "frequency_gamma", "amplitude", "vmax"})
+    loc_tags: ClassVar[frozenset[str]] = frozenset({"unvibrated", "frequency_gamma", "amplitude", "vmax", "vmax_adaptive"})
 
     @model_validator(mode="after")
     def _consistent(self):
@@ -169,6 +208,10 @@ class ProtocolSpec(_Model):
                 raise ValueError(f"metadata.{key}: a key is lowercase letters, digits and _ (e.g. humidity_percent)")
             if key in SUMMARY_COLUMNS:
                 raise ValueError(f"metadata.{key}: the summary has a column of that name; choose another key")
+        adaptive = [i for i, sweep in enumerate(self.sweeps) if isinstance(sweep, VmaxAdaptiveSweep)]
+        if adaptive and len(self.sweeps) > 1:
+            raise ValueError(f"sweep[{adaptive[0]}]: a vmax_adaptive sweep is its protocol's only sweep "
+                             f"(it measures its own Φ0 and chooses its points); put the other sweeps in another protocol")
         for i, sweep in enumerate(self.sweeps):
             for s in sweep.setups or []:
                 if not 0 <= s < len(self.setups):
@@ -236,4 +279,5 @@ def load_protocol(path_or_name: str | Path) -> ProtocolSpec:
     return load_model(resolve_protocol(path_or_name), ProtocolSpec, what="protocol file")
 
 
-__all__ = ["ProtocolSpec", "Setup", "Sweep", "SettleSpec", "Span", "load_protocol", "_values"]
+__all__ = ["ProtocolSpec", "Setup", "Sweep", "SettleSpec", "Span", "VmaxAdaptiveSweep", "VmaxRange", "load_protocol",
+           "_values"]
