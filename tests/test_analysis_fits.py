@@ -185,3 +185,16 @@ def test_unvibrated_points_stay_out_of_the_alpha_fit(tmp_path):
     norm = fits.normalize(_points(run))
     (fit,), _ = fits.fit_alpha(norm)
     assert not norm.loc[fit.used, "vibrated"].eq(False).any()
+
+
+def test_the_references_bench_keeps_only_each_setups_first_reference():
+    from labflux.bench.references import first_reference_only
+
+    points = pd.DataFrame({
+        "run_id": ["a"] * 6 + ["b"] * 2,
+        "setup": [0, 0, 0, 1, 1, 1, 0, 0],
+        "point": [0, 1, 2, 3, 4, 5, 0, 1],
+        "vibrated": [False, True, False, False, True, False, False, True],
+    })
+    kept = first_reference_only(points)
+    assert list(zip(kept["run_id"], kept["point"])) == [("a", 0), ("a", 1), ("a", 3), ("a", 4), ("b", 0), ("b", 1)]

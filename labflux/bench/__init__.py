@@ -1,6 +1,6 @@
 """``labflux bench ...``: benchmarks that print their figures (timing is never a test).
 
-One module a bench: ``campaign``, ``estimator``, ``design``, ``gamma_loop``, ``link``, ``faults``, and ``dem`` (the
+One module a bench: ``campaign``, ``estimator``, ``design``, ``references``, ``gamma_loop``, ``link``, ``faults``, and ``dem`` (the
 ``bench dem`` sub-registry) with ``dem_throughput``, ``dem_error``, ``dem_stress`` and
 ``dem_beverloo`` (beverloo and calibrate, which share the result cache and the fit). Each
 module's ``register(bench_subparsers)`` adds its parser; heavy imports wait in the commands.
@@ -15,6 +15,7 @@ BENCH_MODULES = [
     "labflux.bench.campaign",  # campaign
     "labflux.bench.estimator",  # estimator
     "labflux.bench.design",  # design
+    "labflux.bench.references",  # references
     "labflux.bench.gamma_loop",  # gamma-loop
     "labflux.bench.link",  # link
     "labflux.bench.faults",  # faults
