@@ -28,10 +28,11 @@ def _coverage(rng, q, white, outliers=False, trials=300):
 
 
 @pytest.mark.parametrize("q,white", [(FLUX_KG_S * GRAIN_KG, 0.0), (0.0, 5e-6), (FLUX_KG_S * GRAIN_KG, 5e-6),
-                                     (FLUX_KG_S * GRAIN_KG / 100, 2e-5)])
+                                     (FLUX_KG_S * GRAIN_KG / 100, 2e-5), (FLUX_KG_S * GRAIN_KG / 1000, 2e-5)],
+                         ids=["walk", "white", "both", "weak walk", "walk seen by the lowest modes only"])
 def test_intervals_cover_the_truth_and_bias_is_below_0p1_percent(q, white):
-    cover, bias = _coverage(np.random.default_rng(7), q, white)
-    assert 0.91 <= cover <= 0.99
+    cover, bias = _coverage(np.random.default_rng(7), q, white, trials=1000)
+    assert 0.93 <= cover <= 0.975  # the 93–97 %; binomial(1000, 0.95) is ±0.7 % a σ
     assert abs(bias) < 1e-3
 
 

@@ -252,15 +252,18 @@ def fit_flux(t_s, mass_kg, transient_s: float = 0.0, grain_kg: float | None = No
     else:
         q, s2 = scale / step_s, scale * math.exp(log_rho)
     variance = scale / info
+    walk_known = False
     if grain_kg is not None and grain_kg > 0 and q < flux * grain_kg:
         # grain counting's random walk is certain: fit again with it (and the reading noise found)
         q = flux * grain_kg
+        walk_known = True
         eig = q * step_s + s2 * reml.mu
         cc, cz = (1.0 / eig) @ reml.moments
         flux, variance = cz / cc, 1.0 / cc
+    dof = _variance_dof(q * step_s, s2, reml.mu, c, walk_known)
     return FluxFit(
         flux_kg_s=flux,
-        stderr_kg_s=math.sqrt(variance),
+        stderr_kg_s=math.sqrt(variance) * _t_inflation(dof),
         random_walk_kg2_s=q,
         white_noise_kg=math.sqrt(s2),
         n_samples=int(t.size),
@@ -268,6 +271,43 @@ def fit_flux(t_s, mass_kg, transient_s: float = 0.0, grain_kg: float | None = No
         t_start_s=float(t[0]),
         t_end_s=float(t[-1]),
     )
+
+
+def _variance_dof(walk_kg2: float, white_kg2: float, mu: np.ndarray, c: np.ndarray, walk_known: bool) -> float:
+    """Satterthwaite's degrees of freedom of the slope's variance V: 2 / Var(ln V), with
+    Var(ln V) from the Fisher information of the two fitted noise levels (ln qΔ, ln s²).
+
+    A random walk that only the lowest sine modes see is known to a few degrees of freedom,
+    and so is the slope's variance; the interval must then be Student's, not the normal's.
+    """
+    eig = walk_kg2 + white_kg2 * mu
+    if not np.all(eig > 0):
+        return math.inf
+    w = c * c / eig
+    variance = 1.0 / float(w.sum())
+    shares = [walk_kg2 / eig] if walk_kg2 > 0 and not walk_known else []
+    if white_kg2 > 0:
+        shares.append(white_kg2 * mu / eig)
+    if not shares:
+        return math.inf
+    h = np.stack(shares)  # ∂ ln eig_k / ∂ ln(level), one row a fitted level
+    grad = variance * (h @ w)  # ∂ ln V / ∂ ln(level)
+    info = 0.5 * (h @ h.T)
+    try:
+        var_log_v = float(grad @ np.linalg.solve(info, grad))
+    except np.linalg.LinAlgError:
+        return math.inf
+    return 2.0 / var_log_v if var_log_v > 0 else math.inf
+
+
+def _t_inflation(dof: float) -> float:
+    """Student's 97.5 % point over the normal's for ``dof`` (1 for many): the stated error
+    times this gives 95 % intervals of ±1.96 stated errors."""
+    from scipy.special import stdtrit
+
+    if not math.isfinite(dof) or dof > 1e6:
+        return 1.0
+    return float(stdtrit(max(dof, 1.0), 0.975)) / 1.959963984540054
 
 
 def flux_stderr_bound_kg_s(random_walk_kg2_s: float, white_noise_kg: float, rate_hz: float, duration_s: float) -> float:
