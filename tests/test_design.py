@@ -113,6 +113,8 @@ def test_an_interrupted_adaptive_run_resumes_with_the_points_it_had_chosen(tmp_p
         runner.run()
     run = next((tmp_path / "cut").iterdir())
     assert len(_events(run, "designed")) >= 1
+    # the manifest (the live view's source) holds what was planned when the run stopped
+    assert json.loads((run / "manifest.json").read_text())["n_acquisitions"] == runner.plan.n_acquisitions > 12
     resumed, _ = _runner(protocol, None, resume_store=RunStore.open_existing(run))
     resumed.run(resume=True)
 

@@ -187,6 +187,9 @@ class Runner:
         if decision is None:
             return False
         self.store.journal("designed", sync=True, **decision)
+        # what is planned now, for the live view and for ``labflux runs``
+        self.store.update_manifest(n_points=len(self.plan.points), n_acquisitions=self.plan.n_acquisitions,
+                                   estimated_lab_s=self.plan.duration_s)
         alpha, rel = decision.get("alpha"), decision.get("alpha_rel_error")
         where = f"α = {alpha:.4g} ± {rel * 100:.2f} %" if alpha is not None and rel is not None else "α not fitted yet"
         placed = ", ".join(f"point {p['point']} ({_drive_text(p)}) × {p['repeats']}" for p in decision["placements"])
