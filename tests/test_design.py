@@ -141,6 +141,13 @@ def test_a_bad_adaptive_sweep_is_refused_naming_the_field(tmp_path, write_protoc
     assert words in err and key in err and "Traceback" not in err
 
 
+def test_a_budget_below_what_the_start_needs_is_refused_before_anything_runs(write_protocol, capsys):
+    proto = write_protocol(ADAPTIVE.format(target=0.01, hours=0.2))
+    assert labflux_main(["run", str(proto), "--dry-run"]) == 2
+    err = capsys.readouterr().err
+    assert "max_lab_hours: 0.2 h is less than the design's start needs" in err and "Traceback" not in err
+
+
 def test_an_adaptive_sweep_is_its_protocols_only_sweep(write_protocol, capsys):
     proto = write_protocol(ADAPTIVE.format(target=0.01, hours=4) + '\n[[sweep]]\nkind = "unvibrated"\n')
     assert labflux_main(["run", str(proto), "--dry-run"]) == 2

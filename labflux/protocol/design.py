@@ -83,6 +83,7 @@ class AdaptiveDesign:
         from labflux.protocol.plan import setup_si
 
         self.sweep = protocol.sweeps[0]
+        self.protocol_name = protocol.name
         self.rig = rig
         self.schedule = schedule
         self.plan = schedule.plan
@@ -122,7 +123,14 @@ class AdaptiveDesign:
 
     # -- placing acquisitions ----------------------------------------------------------------
     def begin(self) -> None:
+        """The first setup's start; refused when it alone would spend the budget."""
         self._start_setup()
+        if self.used_s > self.budget_s:
+            s = self.sweep
+            raise UserError(
+                f"protocol {self.protocol_name!r}, sweep[0].max_lab_hours: {s.max_lab_hours:g} h is less than the design's start needs "
+                f"({self.used_s / 3600:.2f} h for Φ0 and {s.initial_points} v_max × {s.min_repeats} repeats, with the "
+                f"operator's steps); raise max_lab_hours or lower initial_points or min_repeats")
 
     def _start_setup(self) -> list[dict]:
         from labflux.protocol.plan import Point
