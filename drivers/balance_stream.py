@@ -2,11 +2,18 @@
 they arrive (MT-SICS ``SIR``, SBI autoprint), and those lines gathered into ``MassBlock``s.
 
 A reader thread stamps each line on arrival, so the stamps stay right while the consumer is
-busy between lines (the runner reads the accelerometers between chunks).
+busy between lines (the runner reads the accelerometers between chunks). A reader that was
+itself held up (the process descheduled, another thread holding the interpreter) reads the
+lines sent meanwhile in a burst, each stamped late; ``restamped`` gives each line the latest
+time it can have been sent (no later than any later line's arrival less the line periods
+between them), which undoes a hold-up without hiding a real silence (after one the lines come
+back at the line rate, not in a burst). A silence longer than ``max_gap_s`` of rig time
+between two lines is a fault (``LinkTimeout``): the stream has a hole the repeat cannot keep.
 """
 
 from __future__ import annotations
 
+import collections
 import math
 import queue
 import threading
@@ -24,17 +31,20 @@ class StampedBalance:
     them, its configured line rate, ``read`` from ``weigh_now`` and ``stream`` from
     ``lines``. A subclass supplies ``identify``, ``weigh_now``, ``tare`` and ``lines``.
 
-    ``stream_gap_s``: silence longer than this during a stream means the stream stopped.
+    ``stream_gap_s``: wall seconds of silence after which the reader gives up on a stream (the
+    link's read timeout); ``max_gap_s``: rig seconds between two lines' (restamped) times
+    beyond which the stream has a hole (default ``MAX_GAP_PERIODS`` line periods).
     """
 
     def __init__(self, transport, clock=None, rate_hz: float = 10.0, capacity_kg: float | None = None,
-                 readability_kg: float = 1e-5, stream_gap_s: float | None = None):
+                 readability_kg: float = 1e-5, stream_gap_s: float | None = None, max_gap_s: float | None = None):
         self.transport = transport
         self.clock = clock
         self.rate_hz = float(rate_hz)
         self.capacity_kg = capacity_kg if capacity_kg is not None else math.nan
         self.readability_kg = readability_kg
         self.stream_gap_s = stream_gap_s if stream_gap_s is not None else max(5.0 / self.rate_hz, transport.timeout_s)
+        self.max_gap_s = max_gap_s if max_gap_s is not None else MAX_GAP_PERIODS / self.rate_hz
         self.identity = None
 
     def _now(self) -> float:
@@ -45,7 +55,61 @@ class StampedBalance:
         return MassReading(t, w.mass_kg, w.stable)
 
     def stream(self, duration_s: float, chunk_s: float = 1.0) -> Iterator[MassBlock]:
-        return mass_blocks(self.lines(duration_s), chunk_s)
+        # a hold-up is wall time: on a sped-up (emulated) clock it spans more rig seconds
+        window_s = max(RESTAMP_WINDOW_S, RESTAMP_WINDOW_WALL_S * getattr(self.clock, "time_scale", 1.0))
+        lines = restamped(self.lines(duration_s), 1.0 / self.rate_hz, self.max_gap_s, self.transport.name, window_s)
+        return mass_blocks(lines, chunk_s)
+
+
+#: a stream's hole: more than this many line periods between two lines (rig time)
+MAX_GAP_PERIODS = 10
+#: how far ahead ``restamped`` looks for the arrivals that date a line: rig seconds, and wall
+#: seconds (a stream's ``restamped`` window is the longer of the two on the rig's clock)
+RESTAMP_WINDOW_S = 2.0
+RESTAMP_WINDOW_WALL_S = 0.25
+#: the line period ``restamped`` assumes, as a fraction of the nominal one: a balance up to
+#: this much faster than its nominal rate is never dated early
+RESTAMP_PERIOD_FRACTION = 0.98
+
+
+def restamped(lines: Iterator[tuple[float, object]], period_s: float, max_gap_s: float = math.inf,
+              name: str = "balance", window_s: float = RESTAMP_WINDOW_S) -> Iterator[tuple[float, object]]:
+    """Arrival-stamped lines of a fixed-rate stream, each dated the latest time it can have
+    been sent: ``min(arrival_j − (j − i)·P)`` over the line itself and the lines arriving in the
+    next ``window_s`` (``P``: ``RESTAMP_PERIOD_FRACTION`` of ``period_s``). Lines come out
+    ``window_s`` of lines late (all of them when the stream ends). Two
+    dated lines more than ``max_gap_s`` apart raise ``LinkTimeout``."""
+    p = RESTAMP_PERIOD_FRACTION * period_s
+    window = max(1, int(math.ceil(window_s / period_s)))
+    held: collections.deque = collections.deque()  # (index, arrival, reply) not yet dated
+    lows: collections.deque = collections.deque()  # (index, arrival − index·P), increasing: the window's minimum first
+    previous = [None]
+
+    def date(i, reply):
+        while lows[0][0] < i:
+            lows.popleft()
+        t = lows[0][1] + i * p
+        if previous[0] is not None and t - previous[0] > max_gap_s:
+            raise LinkTimeout(f"{name}: the balance fell silent for {t - previous[0]:.2f} s of rig time "
+                              f"(more than {max_gap_s:g} s between two lines); the stream has a hole")
+        previous[0] = t
+        return t, reply
+
+    try:
+        for j, (arrival, reply) in enumerate(lines):
+            b = arrival - j * p
+            while lows and lows[-1][1] >= b:
+                lows.pop()
+            lows.append((j, b))
+            held.append((j, reply))
+            if len(held) >= window:
+                yield date(*held.popleft())
+        while held:
+            yield date(*held.popleft())
+    finally:  # a hole, or the consumer stopping: the stream is cancelled now, not when collected
+        close = getattr(lines, "close", None)
+        if close is not None:
+            close()
 
 
 def stamped_lines(transport, now: Callable[[], float], gap_s: float, duration_s: float,

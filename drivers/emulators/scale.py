@@ -67,18 +67,37 @@ class ScaleEmulator(Device):
         self._stream_sent = 0
         self._next_line_at = 0.0
         self._last: tuple[float, float] | None = None
+        #: world seconds the stream line being made is late (the server thread was held up): the
+        #: line reports the pan as it was when the line was due, as a balance's own clock would
+        self._lag_s = 0.0
+        self._source_last: tuple[float, float] | None = None  #: (world s, mass_source) last reported
         self._lock = threading.Lock()
 
     # -- the scale -------------------------------------------------------------------------
 
     def _world_now(self) -> float:
-        return self.clock.now() if self.clock is not None else time.monotonic()
+        return (self.clock.now() if self.clock is not None else time.monotonic()) - self._lag_s
 
     def _real_per_world(self) -> float:
         return 1.0 / getattr(self.clock, "time_scale", 1.0)
 
     def gross_kg(self) -> float:
-        return float(self.mass_source()) + self.container_kg + float(self.rng.normal(0.0, self.noise_kg))
+        return self._source_kg() + self.container_kg + float(self.rng.normal(0.0, self.noise_kg))
+
+    def _source_kg(self) -> float:
+        """``mass_source()`` at the line's time: for a late line, interpolated between the last
+        value reported and now (the source only moves forward)."""
+        m = float(self.mass_source())
+        t = self._world_now()
+        last = self._source_last
+        if self._lag_s > 0 and last is not None:
+            t_now = t + self._lag_s
+            if t <= last[0]:
+                m, t = last[1], last[0]
+            elif t_now > last[0]:
+                m = last[1] + (m - last[1]) * (t - last[0]) / (t_now - last[0])
+        self._source_last = (t, m)
+        return m
 
     def _weigh(self, presample: bool = True) -> tuple[str, float | None]:
         """('S'|'D'|'+'|'-'|'I', net kg). Without a recent reading to compare with, take one
@@ -128,11 +147,19 @@ class ScaleEmulator(Device):
 
     def tick(self) -> bytes:
         self._stream_sent += 1
+        due = self._next_line_at
         self._next_line_at += self._real_per_world() / self.rate_hz
         now = time.monotonic()
         if self._next_line_at < now - 1.0:  # fell far behind (paused): don't burst
             self._next_line_at = now
-        return self.stream_line()
+            due = now
+        # a line sent late (this thread was held up) catches up in a burst, each line the pan
+        # at its due time: the driver dates a burst back from the lines after it
+        self._lag_s = max(0.0, now - due) / self._real_per_world()
+        try:
+            return self.stream_line()
+        finally:
+            self._lag_s = 0.0
 
     def on_disconnect(self) -> None:
         self._streaming = False
