@@ -50,6 +50,14 @@ class StampedBalance:
     def _now(self) -> float:
         return self.clock.now() if self.clock is not None else time.monotonic()
 
+    def quiet_s(self, periods: float = 3.0) -> float:
+        """Wall seconds of silence that end a stream being stopped: ``periods`` line periods
+        on the rig's clock (a sped-up emulated clock: fewer wall seconds), at least
+        ``QUIET_WALL_S`` (the reader's own scheduling), at most ``stream_gap_s``."""
+        rig_s = periods / self.rate_hz
+        wall_s = self.clock.real_s(rig_s) if hasattr(self.clock, "real_s") else rig_s
+        return min(self.stream_gap_s, max(wall_s, QUIET_WALL_S))
+
     def read(self) -> MassReading:
         t, w = self.weigh_now()
         return MassReading(t, w.mass_kg, w.stable)
@@ -61,6 +69,8 @@ class StampedBalance:
         return mass_blocks(lines, chunk_s)
 
 
+#: the least wall time of silence taken for a stopped stream (``StampedBalance.quiet_s``)
+QUIET_WALL_S = 0.05
 #: a stream's hole: more than this many line periods between two lines (rig time)
 MAX_GAP_PERIODS = 10
 #: how far ahead ``restamped`` looks for the arrivals that date a line: rig seconds, and wall

@@ -299,7 +299,7 @@ class MtSicsBalance(StampedBalance):
         in flight: the stream is over when the balance stays quiet for three line periods."""
         try:
             self.transport.write_line("SI")
-            quiet_s = min(self.stream_gap_s, 3.0 / self.rate_hz)
+            quiet_s = self.quiet_s()
             # a balance that swallowed the SI (silent for a while) streams on: SI once more after
             # 5 s of lines (50 at least), and give up after twice that (not an endless drain)
             resend_at = max(50, int(5 * self.rate_hz))

@@ -219,7 +219,7 @@ class SbiBalance(StampedBalance):
         stream is over when the balance stays quiet for three line periods."""
         try:
             self.transport.write_line(PRINT)
-            quiet_s = min(self.stream_gap_s, 3.0 / self.rate_hz)
+            quiet_s = self.quiet_s()
             for _ in range(int(10 * self.rate_hz) + 10):
                 try:
                     self.transport.read_line(quiet_s)
