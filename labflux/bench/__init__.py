@@ -1,6 +1,6 @@
 """``labflux bench ...``: benchmarks that print their figures (timing is never a test).
 
-One module a bench: ``campaign``, ``estimator``, ``gamma_loop``, ``link``, ``faults``, and ``dem`` (the
+One module a bench: ``campaign``, ``estimator``, ``gamma_loop``, ``link``, ``faults``, ``night``, and ``dem`` (the
 ``bench dem`` sub-registry) with ``dem_throughput``, ``dem_error``, ``dem_stress`` and
 ``dem_beverloo`` (beverloo and calibrate, which share the result cache and the fit). Each
 module's ``register(bench_subparsers)`` adds its parser; heavy imports wait in the commands.
@@ -17,6 +17,7 @@ BENCH_MODULES = [
     "labflux.bench.gamma_loop",  # gamma-loop
     "labflux.bench.link",  # link
     "labflux.bench.faults",  # faults
+    "labflux.bench.night",  # night
     "labflux.bench.dem",  # dem throughput | error | stress | beverloo | calibrate
 ]
 

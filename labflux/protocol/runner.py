@@ -264,7 +264,7 @@ class Runner:
                 outcome = self.rig.recover(fault, attempt)  # bounded by the policy's back-off window
                 self._beat(f"recovered point {step.point} repeat {step.repeat}")
                 self.store.journal("repeat_abandoned", sync=True, step=i, point=step.point, repeat=step.repeat,
-                                   attempt=attempt, part_file=kept.name if kept else None,
+                                   attempt=attempt, rig_t_s=round(float(self.rig.clock.now()), 3), part_file=kept.name if kept else None,
                                    fault=f"{type(fault).__name__}: {fault}", recovery=outcome.action,
                                    detail=outcome.detail, shaker_state=outcome.output_state)
                 self.progress.note(f"point {step.point} repeat {step.repeat}: {outcome.detail}")

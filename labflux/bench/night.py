@@ -1,0 +1,299 @@
+"""``labflux bench night``: a whole campaign over the emulated instruments at a high time scale,
+faults injected about ``--faults-per-hour`` times a lab hour, run unattended; what recovery
+made of each fault, and the summary against a clean reference.
+
+The faults are drawn from ``--seed``: one in each slot of ``3600 / faults-per-hour`` seconds of
+the plan's lab time less its operator steps (the emulated operator does them at once), at a uniform time in the middle 80 % of its slot, of a kind drawn
+uniformly from the kinds the recovery policy lets a run go on after (``DRAWN_S``; the sensor
+faults too with ``--skip-point-on-sensor-fault``, which writes that policy into the rig file).
+The campaign runs over a fresh ``EmulatedRig`` with the faults at their rig times.
+
+The clean reference (``--reference``): ``sim``, the simulated backend's run of the protocol,
+or ``emulated``, a clean run over a fresh ``EmulatedRig``. Both are the same SimWorld (the
+continuum model, the default sim rig) but neither repeats the other's draws: the emulated rig
+draws each repeat's bed state at the balance's tare (an abandoned attempt's tare shifts every
+draw after it) and its settle times come from the Γ loop, so the comparison is within the
+error bars: |ΔΦ| ≤ 3 σ with σ² the sum of the two points' squared standard errors.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+#: kinds the draw takes, with the rig seconds each lasts (None: a kind without a duration)
+DRAWN_S = {"balance-drop": 5.0, "balance-silence": 10.0, "balance-garbage": None, "scope-drop": 5.0,
+           "operator-absent": 60.0}
+#: drawn with ``--skip-point-on-sensor-fault`` (the point is skipped, the run goes on)
+SENSOR_S = {"sensor-dead": 10.0, "sensor-drift": 10.0}
+#: kinds left out of the draw, and why (docs/hardware.md, "Recovery")
+EXCLUDED = {
+    "balance-overload": "not a lost link: the policy stops the run (a person must look at the pan)",
+    "generator-drop": "the generator unreachable is the dangerous case: the run stops once its output is "
+                      "confirmed off",
+    "generator-hang": "as generator-drop (a hang within the link's timeout is only a slow reply)",
+    "generator-error": "an error the generator reports stops the run",
+}
+SENSOR_EXCLUDED = ("stops the point and the run ([recovery] skip_point_on_sensor_fault = false); "
+                   "--skip-point-on-sensor-fault draws them")
+SIGMAS = 3.0
+#: rig seconds after a fault's end within which an abandoned attempt is put down to it (a port
+#: that dropped between repeats is found at the next tare)
+ATTRIBUTE_S = 300.0
+
+
+def register(bench_sub) -> None:
+    q = bench_sub.add_parser("night", help="a whole campaign over the emulators with faults about once a lab hour")
+    q.add_argument("--protocol", default="fig3_frequency_sweep", help="protocol file or shipped name "
+                   "(default fig3_frequency_sweep: 61 points x 5 x 120 s)")
+    q.add_argument("--time-scale", type=float, default=100.0, help="emulated world speed-up (default 100)")
+    q.add_argument("--faults-per-hour", type=float, default=1.0, help="faults per lab hour (default 1; 0: none)")
+    q.add_argument("--seed", type=int, default=1, help="draws the faults and seeds the emulators (default 1)")
+    q.add_argument("--reference", choices=("sim", "emulated"), default="sim",
+                   help="the clean run to compare with (default sim: the simulated backend)")
+    q.add_argument("--skip-point-on-sensor-fault", action="store_true",
+                   help="the rig file's policy goes on after a sensor fault: draw the sensor faults too")
+    q.add_argument("--out", help="keep the run folders here (default: a temporary folder, removed)")
+    q.set_defaults(func=night_bench)
+
+
+def draw_faults(lab_s: float, per_hour: float, kinds: dict, seed: int) -> list:
+    """``FaultSpec``s about ``per_hour`` a lab hour over ``lab_s``: one a slot, reproducible."""
+    import numpy as np
+
+    from labflux.sim.rig_faults import FaultSpec
+
+    n = int(round(lab_s / 3600.0 * per_hour))
+    if n <= 0:
+        return []
+    rng = np.random.default_rng(seed)
+    slot_s = lab_s / n
+    names = sorted(kinds)
+    out = []
+    for k in range(n):
+        kind = names[int(rng.integers(len(names)))]
+        at_s = (k + rng.uniform(0.1, 0.9)) * slot_s
+        out.append(FaultSpec(kind, round(at_s, 1), kinds[kind]))
+    return out
+
+
+def night_bench(args) -> int:
+    import contextlib
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    from labflux.errors import UserError
+
+    if not (math.isfinite(args.time_scale) and 1 <= args.time_scale <= 1000):
+        raise UserError(f"--time-scale must be in [1, 1000] (got {args.time_scale:g})")
+    if not (math.isfinite(args.faults_per_hour) and 0 <= args.faults_per_hour <= 120):
+        raise UserError(f"--faults-per-hour must be in [0, 120] (got {args.faults_per_hour:g})")
+    protocol_path, plan = _plan(args.protocol)
+    kinds = {**DRAWN_S, **(SENSOR_S if args.skip_point_on_sensor_fault else {})}
+    lab_s = plan.duration_s - _operator_s(plan)
+    faults = draw_faults(lab_s, args.faults_per_hour, kinds, args.seed)
+    p = plan.protocol
+    print(f"protocol {p.name}: {len(plan.points)} points x {p.repeats} repeats x {p.acquisition_s:g} s, "
+          f"{lab_s:,.0f} s of lab time planned without the operator's steps ({lab_s / 3600:.2f} h)")
+    print(f"time x {args.time_scale:g}, seed {args.seed}: {len(faults)} faults "
+          f"({args.faults_per_hour:g} a lab hour) drawn from {', '.join(sorted(kinds))}")
+    excluded = {**EXCLUDED, **({} if args.skip_point_on_sensor_fault else dict.fromkeys(SENSOR_S, SENSOR_EXCLUDED))}
+    for kind, why in excluded.items():
+        print(f"  not drawn: {kind}: {why}")
+    with contextlib.ExitStack() as stack:
+        if args.out:
+            out = Path(args.out)
+            out.mkdir(parents=True, exist_ok=True)
+        else:
+            out = Path(tempfile.mkdtemp(prefix="labflux-bench-night-"))
+            stack.callback(shutil.rmtree, out, True)
+        night = _campaign(protocol_path, plan, args.time_scale, args.seed, faults, args.skip_point_on_sensor_fault,
+                          out / "night")
+        _report_night(night, faults, args.time_scale)
+        if night["summary"] is None:
+            return 1
+        if args.reference == "sim":
+            reference = _sim_reference(protocol_path, out / "reference")
+            print(f"reference: the simulated backend's run of {p.name} (same SimWorld and model; its own draws), "
+                  f"{reference['wall_s']:.1f} s wall")
+        else:
+            reference = _campaign(protocol_path, plan, args.time_scale, args.seed, [], args.skip_point_on_sensor_fault,
+                                  out / "reference")
+            print(f"reference: a clean emulated run at time x {args.time_scale:g}: {reference['outcome']}, "
+                  f"{reference['wall_s']:.0f} s wall, {reference['abandoned']} attempts abandoned")
+        agree = _compare(night["summary"], reference["summary"])
+        if args.out:
+            print(f"run folders: {out}")
+    ok = night["outcome"] == "complete" and night["lost"] == 0 and night["duplicated"] == 0 and agree
+    return 0 if ok else 1
+
+
+def _plan(name_or_path):
+    from labflux.backends import open_backend
+    from labflux.protocol.plan import make_plan
+    from labflux.protocol.spec import load_protocol
+    from labflux.shipped import resolve_protocol
+
+    path = resolve_protocol(name_or_path)
+    backend = open_backend("sim")  # the emulated rig's world is the default sim rig's
+    return path, make_plan(load_protocol(path), backend.spec, backend.planning_flux_model())
+
+
+def _operator_s(plan) -> float:
+    """The plan's estimate of its operator steps' time."""
+    from labflux.hal import OperatorStep
+    from labflux.rigspec import OPERATOR_STEP_S
+
+    return sum(OPERATOR_STEP_S.get(s.kind, 60.0) for s in plan.steps if isinstance(s, OperatorStep))
+
+
+def _quiet_main(argv) -> tuple[int, str]:
+    import contextlib
+    import io
+
+    from labflux.cli import main
+
+    err = io.StringIO()
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err):
+        rc = main(argv)
+    return rc, err.getvalue()
+
+
+def _campaign(protocol_path, plan, time_scale, seed, faults, skip_sensor, out) -> dict:
+    import json
+
+    import pandas as pd
+
+    from labflux.protocol.plan import AcquireStep
+    from labflux.sim.emulated_rig import EmulatedRig
+
+    out.mkdir(parents=True)
+    t0 = time.monotonic()
+    emu = EmulatedRig(time_scale=time_scale, seed=seed, faults=faults)
+    try:
+        rig = emu.write_rig(out / "rig.toml")
+        if skip_sensor:
+            rig.write_text(rig.read_text() + "\n[recovery]\nskip_point_on_sensor_fault = true\n")
+        rc, err = _quiet_main(["run", str(protocol_path), "--backend", "hardware", "--rig", str(rig),
+                               "--out", str(out / "run"), "--quiet"])
+        lab_s = emu.clock.now()
+        generator_on = emu.generator.state.output
+        fault_log = list(emu.fault_log)
+    finally:
+        emu.close()
+    wall_s = time.monotonic() - t0
+    runs = sorted((out / "run").glob("*/manifest.json"))
+    if not runs:
+        from labflux.errors import RigFault
+
+        raise RigFault(f"the run over the emulators did not start (exit {rc}): {err.strip()[-500:]}")
+    run = runs[0].parent
+    manifest = json.loads((run / "manifest.json").read_text())
+    from labflux.store.reader import read_journal
+
+    events = read_journal(run / "journal.jsonl")
+    done = [(e["point"], e["repeat"]) for e in events if e["event"] == "step_done" and e.get("kind") == "acquire"]
+    skipped = {(e["point"], e["repeat"]) for e in events if e["event"] == "step_done" and e.get("kind") == "skipped"}
+    planned = {(s.point, s.repeat) for s in plan.steps if isinstance(s, AcquireStep)}
+    missing_files = [pr for pr in set(done) if not (run / "data" / f"p{pr[0]:03d}_r{pr[1]:02d}.csv").exists()]
+    summary = pd.read_csv(run / "summary.csv") if manifest["status"] == "complete" else None
+    return {
+        "outcome": manifest["status"], "rc": rc, "err": err, "shaker_state": manifest.get("shaker_state"),
+        "generator_on": generator_on, "events": events, "fault_log": fault_log, "lab_s": lab_s, "wall_s": wall_s,
+        "planned": len(planned), "finished": len(set(done)), "skipped": sorted(skipped),
+        "lost": len(planned - set(done) - skipped) + len(missing_files), "duplicated": len(done) - len(set(done)),
+        "abandoned": sum(1 for e in events if e["event"] == "repeat_abandoned"), "summary": summary,
+    }
+
+
+def _sim_reference(protocol_path, out) -> dict:
+    import pandas as pd
+
+    t0 = time.monotonic()
+    rc, err = _quiet_main(["run", str(protocol_path), "--out", str(out), "--quiet"])
+    if rc != 0:
+        from labflux.errors import RigFault
+
+        raise RigFault(f"the simulated reference run failed (exit {rc}): {err.strip()[-300:]}")
+    run = next(out.iterdir())
+    return {"summary": pd.read_csv(run / "summary.csv"), "wall_s": time.monotonic() - t0}
+
+
+def _window(events, event, t_s, until_s) -> list[dict]:
+    return [e for e in events if e["event"] == event and t_s <= (e.get("rig_t_s") or -1) < until_s]
+
+
+def _what_recovery_did(events, t_s, until_s) -> str:
+    """The journal's account of the faults between rig times ``t_s`` and ``until_s``."""
+    abandoned = _window(events, "repeat_abandoned", t_s, until_s)
+    logged = _window(events, "log", t_s, until_s)
+    if abandoned:
+        parts = []
+        for e in abandoned:
+            fault = e["fault"].split(":")[0]
+            if e["recovery"] == "skip_point":
+                parts.append(f"p{e['point']} r{e['repeat']} abandoned ({fault}), point {e['point']} skipped")
+            else:
+                parts.append(f"p{e['point']} r{e['repeat']} abandoned ({fault}), {e['recovery']}")
+        return "; ".join(parts)
+    waited = [e for e in logged if "operator" in e.get("message", "").lower()]
+    if waited:
+        return f"no repeat abandoned; the run waited for the operator ({len(waited)} log records)"
+    return "no repeat abandoned (the faulty part was not in use)" + (f"; {len(logged)} warnings logged" if logged else "")
+
+
+def _report_night(night, faults, time_scale) -> None:
+    started = [t for t, _, what in night["fault_log"] if what == "start"]
+    print(f"{'#':>3s} {'fault':16s} {'rig t (s)':>10s} {'lasts (s)':>9s}  what recovery did")
+    windows = []  # (from, until) rig s of each injected fault's consequences
+    for i, f in enumerate(faults):
+        injected = i < len(started)
+        until = min(faults[i + 1].at_s if i + 1 < len(faults) else math.inf,
+                    f.at_s + (f.duration_s or 0.0) + ATTRIBUTE_S)
+        if injected:
+            windows.append((f.at_s, until))
+        what = _what_recovery_did(night["events"], f.at_s, until) if injected else "not reached (the run had ended)"
+        lasts = "—" if f.duration_s is None else f"{f.duration_s:g}"
+        print(f"{i:>3d} {f.kind:16s} {f.at_s:>10.1f} {lasts:>9s}  {what}")
+    state = {True: "the emulated generator's output ON", False: "the emulated generator's output off"}
+    print(f"outcome: {night['outcome']} (exit {night['rc']}), output {night['shaker_state'] or 'off'} as labflux "
+          f"recorded it, {state[night['generator_on']]}")
+    if night["outcome"] != "complete":
+        print("  " + night["err"].strip().replace("\n", "\n  ")[-2000:])
+    unattributed = [e for e in night["events"] if e["event"] == "repeat_abandoned"
+                    and not any(a <= (e.get("rig_t_s") or -1) < b for a, b in windows)]
+    if unattributed:
+        print(f"abandoned with no injected fault shortly before: {len(unattributed)} (" + "; ".join(
+            f"p{e['point']} r{e['repeat']} at {e.get('rig_t_s')} s: {e['fault'][:150]}" for e in unattributed) + ")")
+    skipped_points = sorted({p for p, _ in night["skipped"]})
+    print(f"repeats: {night['finished']} finished of {night['planned']} planned, {night['abandoned']} attempts "
+          f"abandoned and redone or skipped, {len(night['skipped'])} skipped"
+          + (f" (points {', '.join(map(str, skipped_points))})" if skipped_points else "")
+          + f"; finished repeats lost {night['lost']}, duplicated {night['duplicated']}")
+    print(f"lab time {night['lab_s']:,.0f} s on the rig clock ({night['lab_s'] / 3600:.2f} h), "
+          f"{night['wall_s']:.0f} s wall ({night['lab_s'] / night['wall_s']:.0f} x real time at time x {time_scale:g})")
+
+
+def _compare(night, reference) -> bool:
+    """Per point: Φ of the night's run against the reference's, within SIGMAS of the two
+    standard errors combined. Prints the table; True when every point measured in both agrees."""
+    print(f"{'point':>5s} {'f (Hz)':>7s} {'Γ':>5s} {'Φ night (g/s)':>16s} {'Φ reference (g/s)':>20s} {'z':>6s}")
+    agree = n = 0
+    worst = 0.0
+    for (_, a), (_, b) in zip(night.iterrows(), reference.iterrows()):
+        sigma = math.hypot(a["flux_sem_kg_s"], b["flux_sem_kg_s"])
+        z = (a["flux_kg_s"] - b["flux_kg_s"]) / sigma if sigma > 0 else math.nan
+        if math.isfinite(z):
+            n += 1
+            agree += abs(z) <= SIGMAS
+            worst = max(worst, abs(z))
+        f = "—" if not a["vibrated"] else f"{a['frequency_hz']:.1f}"
+        g = "—" if not a["vibrated"] else f"{a['gamma']:g}"
+        mark = "" if not math.isfinite(z) or abs(z) <= SIGMAS else "  <- outside"
+        print(f"{int(a['point']):>5d} {f:>7s} {g:>5s} {a['flux_kg_s'] * 1e3:>8.4f} ± {a['flux_sem_kg_s'] * 1e3:.4f}"
+              f" {b['flux_kg_s'] * 1e3:>11.4f} ± {b['flux_sem_kg_s'] * 1e3:.4f} {z:>6.2f}{mark}")
+    unmeasured = len(night) - n
+    print(f"agreement: {agree} of {n} points within {SIGMAS:g} σ (max |z| {worst:.2f})"
+          + (f"; {unmeasured} without a standard error in one run (skipped or one repeat)" if unmeasured else ""))
+    return agree == n
