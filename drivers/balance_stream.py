@@ -106,14 +106,22 @@ def restamped(lines: Iterator[tuple[float, object]], period_s: float, max_gap_s:
         return t, reply
 
     try:
-        for j, (arrival, reply) in enumerate(lines):
-            b = arrival - j * p
-            while lows and lows[-1][1] >= b:
-                lows.pop()
-            lows.append((j, b))
-            held.append((j, reply))
-            if len(held) >= window:
-                yield date(*held.popleft())
+        try:
+            for j, (arrival, reply) in enumerate(lines):
+                b = arrival - j * p
+                while lows and lows[-1][1] >= b:
+                    lows.pop()
+                lows.append((j, b))
+                held.append((j, reply))
+                if len(held) >= window:
+                    yield date(*held.popleft())
+        except Exception:  # the stream failed: what arrived before is still data (the attempt's .part)
+            try:
+                while held:
+                    yield date(*held.popleft())
+            except LinkTimeout:
+                pass
+            raise
         while held:
             yield date(*held.popleft())
     finally:  # a hole, or the consumer stopping: the stream is cancelled now, not when collected
@@ -157,20 +165,26 @@ def stamped_lines(transport, now: Callable[[], float], gap_s: float, duration_s:
 
 
 def mass_blocks(lines: Iterator[tuple[float, object]], chunk_s: float) -> Iterator[MassBlock]:
-    """Stamped weight replies (each with ``mass_kg`` and ``stable``) in blocks of ``chunk_s``."""
+    """Stamped weight replies (each with ``mass_kg`` and ``stable``) in blocks of ``chunk_s``; a
+    failing stream's last lines come as a block before its error."""
     t_buf: list[float] = []
     m_buf: list[float] = []
     s_buf: list[bool] = []
     chunk_start = None
-    for t, reply in lines:
-        if chunk_start is None:
-            chunk_start = t
-        t_buf.append(t)
-        m_buf.append(reply.mass_kg)
-        s_buf.append(reply.stable)
-        if t - chunk_start >= chunk_s:
+    try:
+        for t, reply in lines:
+            if chunk_start is None:
+                chunk_start = t
+            t_buf.append(t)
+            m_buf.append(reply.mass_kg)
+            s_buf.append(reply.stable)
+            if t - chunk_start >= chunk_s:
+                yield MassBlock(np.array(t_buf), np.array(m_buf), np.array(s_buf, dtype=bool))
+                t_buf, m_buf, s_buf = [], [], []
+                chunk_start = None
+    except Exception:  # the lines before a fault are handed on first
+        if t_buf:
             yield MassBlock(np.array(t_buf), np.array(m_buf), np.array(s_buf, dtype=bool))
-            t_buf, m_buf, s_buf = [], [], []
-            chunk_start = None
+        raise
     if t_buf:
         yield MassBlock(np.array(t_buf), np.array(m_buf), np.array(s_buf, dtype=bool))

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from labflux.analysis.flux import fit_flux
-from labflux.drivers.balance_stream import restamped
+from labflux.drivers.balance_stream import mass_blocks, restamped
 from labflux.drivers.errors import LinkTimeout
 
 PERIOD_S = 0.1
@@ -71,3 +71,15 @@ def test_the_stream_is_closed_when_a_hole_stops_it():
     with pytest.raises(LinkTimeout):
         list(restamped(lines(), PERIOD_S, max_gap_s=1.0, window_s=0.1))
     assert closed == [True]
+
+
+def test_lines_held_for_dating_are_handed_on_before_a_stream_error():
+    def lines():
+        yield from _lines(np.arange(30) * PERIOD_S, np.arange(30) * 1e-3)
+        raise LinkTimeout("balance: no reply within 1 s")
+
+    got = []
+    with pytest.raises(LinkTimeout, match="no reply"):
+        for block in mass_blocks(restamped(lines(), PERIOD_S, max_gap_s=1.0, window_s=10.0), chunk_s=1.0):
+            got.extend(block.mass_kg)
+    assert got == pytest.approx(list(np.arange(30) * 1e-3))  # every line before the fault is data (the .part)

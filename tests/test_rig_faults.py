@@ -203,6 +203,32 @@ def test_faults_that_stop_the_run_leave_the_output_confirmed_off(emu, tmp_path, 
 
 
 @pytest.mark.timeout(90)
+def test_a_sensor_fault_says_the_output_went_off_at_once_not_ramped(emu, tmp_path, capsys):
+    _when(_acquiring(emu, 2), lambda: (time.sleep(0.1), emu.start_fault("sensor-dead")))
+    rc, run, events, manifest, err = _run(tmp_path, emu, capsys=capsys)
+    _assert_stopped_off(rc, emu, events, manifest, err)
+    assert "switched off at once, without a ramp down" in err
+    assert "ramped down and off" not in err  # the loop switched it off at the fault: no ramp was done
+
+
+@pytest.mark.timeout(90)
+def test_grains_of_an_abandoned_attempt_leave_the_bed_estimate(emu, tmp_path):
+    import pandas as pd
+
+    _when(_acquiring(emu, 1), lambda: (time.sleep(0.1), emu.start_fault("balance-drop", 5.0)))
+    rc, run, events, manifest, _ = _run(tmp_path, emu)
+    (abandoned,) = _assert_recovered(rc, run, events, manifest)
+    assert (abandoned["point"], abandoned["repeat"]) == (0, 0)  # the first acquisition after the fill
+    part = pd.read_csv(run / "data" / abandoned["part_file"], comment="#")
+    collected_kg = float(part["mass_kg"].iloc[-1])
+    assert collected_kg > 1e-3  # grains fell in the abandoned attempt
+    fill_kg = next(e for e in events if e["event"] == "step_done" and e.get("kind") == "prepare")["bed_estimate_kg"]
+    assert abandoned["bed_estimate_kg"] == pytest.approx(fill_kg - collected_kg, abs=1e-9)
+    redo = next(e for e in events if e["event"] == "step_done" and e.get("kind") == "acquire")
+    assert redo["bed_start_kg"] == pytest.approx(fill_kg - collected_kg, abs=1e-9)  # no flux fitted yet: no flow
+
+
+@pytest.mark.timeout(90)
 def test_generator_that_hangs_leaves_the_output_state_unknown_never_claimed_off(emu, tmp_path, capsys):
     _when(_acquiring(emu, 2), lambda: (time.sleep(0.1), emu.start_fault("generator-hang")))
     rc, run, events, manifest, err = _run(tmp_path, emu, "reconnect_attempts = 2\nreconnect_window_s = 5",

@@ -37,6 +37,12 @@ EXCLUDED = {
 SENSOR_EXCLUDED = ("stops the point and the run ([recovery] skip_point_on_sensor_fault = false); "
                    "--skip-point-on-sensor-fault draws them")
 SIGMAS = 3.0
+#: the collector's headroom the plan keeps (``[balance] load_margin_fraction``, default 0.05):
+#: the emulated repeats take the software's own wall time (the Γ loop's updates, a stream's
+#: end, the files) times the time scale longer than planned, 15–30 % of a 120 s repeat at
+#: time x 100, and the grains keep falling meanwhile; with the default margin the collector
+#: passes the balance's capacity before the planned emptying (an overload stops the run)
+LOAD_MARGIN_FRACTION = 0.3
 #: rig seconds after a fault's end within which an abandoned attempt is put down to it (a port
 #: that dropped between repeats is found at the next tare)
 ATTRIBUTE_S = 300.0
@@ -101,6 +107,8 @@ def night_bench(args) -> int:
     excluded = {**EXCLUDED, **({} if args.skip_point_on_sensor_fault else dict.fromkeys(SENSOR_S, SENSOR_EXCLUDED))}
     for kind, why in excluded.items():
         print(f"  not drawn: {kind}: {why}")
+    print(f"the rig file keeps {LOAD_MARGIN_FRACTION:.0%} of the balance's capacity free (default 5 %): each "
+          "emulated repeat lasts the software's wall time x the time scale longer than planned")
     with contextlib.ExitStack() as stack:
         if args.out:
             out = Path(args.out)
@@ -170,7 +178,7 @@ def _campaign(protocol_path, plan, time_scale, seed, faults, skip_sensor, out) -
 
     out.mkdir(parents=True)
     t0 = time.monotonic()
-    emu = EmulatedRig(time_scale=time_scale, seed=seed, faults=faults)
+    emu = EmulatedRig(time_scale=time_scale, seed=seed, faults=faults, load_margin_fraction=LOAD_MARGIN_FRACTION)
     try:
         rig = emu.write_rig(out / "rig.toml")
         if skip_sensor:

@@ -1,8 +1,9 @@
 """The bed's depth at each repeat's start and end, in kg and grain layers.
 
 The rig's own figure when it has one (the simulated rig knows its bed exactly); otherwise the
-fill the operator confirmed, less the mass collected since: each repeat's m(t) plus, between
-acquisitions, the last fitted flux over the time the hole was open.
+fill the operator confirmed, less the mass collected since: each repeat's m(t) (an abandoned
+attempt's too, up to its last reading) plus, between acquisitions, the last fitted flux over
+the time the hole was open.
 """
 
 from __future__ import annotations
@@ -59,6 +60,15 @@ class BedDepth:
         self._flux_kg_s = max(flux_kg_s, 0.0) if math.isfinite(flux_kg_s) else 0.0
         self._since_s = self.rig.clock.now()
         return exact if exact is not None else self.vessel_kg
+
+    def attempt_abandoned(self, collected_kg: float | None) -> None:
+        """An attempt set aside after its m(t) read ``collected_kg`` (None: it had no m(t) yet):
+        those grains left the vessel too; the flow after it is counted from now."""
+        if self._exact_kg() is not None or math.isnan(self.vessel_kg):
+            return
+        if collected_kg is not None and math.isfinite(collected_kg):
+            self.vessel_kg = max(0.0, self.vessel_kg - max(collected_kg, 0.0))
+            self._since_s = self.rig.clock.now()
 
     def restore(self, vessel_kg: float | None, grain_key) -> None:
         """Resume: the estimate journalled with the last finished step."""

@@ -107,6 +107,9 @@ class Runner:
         self.repeats: dict[tuple[int, int], dict] = {}
         self.bed = BedDepth(rig, plan.vessel_diameter_m)
         self._writer = None
+        #: the runner's last word to the shaker was drive (not stop): were it found off, something
+        #: switched it off at once, without the ramp down (the Γ loop on a fault, or a recovery)
+        self._commanded_on = False
         self._skipped_points: dict[int, str] = {}  #: point → why its remaining repeats were skipped
         #: how the rig was left when the run stopped early, in words (only what was confirmed)
         self.shutdown_summary = ""
@@ -127,6 +130,8 @@ class Runner:
                     self.repeats[(ev["point"], ev["repeat"])] = ev
                 elif ev.get("kind") == "skipped":
                     self._skipped_points[ev["point"]] = ev.get("reason", "")
+            elif ev["event"] == "repeat_abandoned" and "bed_estimate_kg" in ev:  # its grains left the vessel
+                self.bed.restore(ev.get("bed_estimate_kg"), ev.get("bed_grains"))
         if snapshot:
             self.rig.restore(snapshot)
         return next_step
@@ -157,6 +162,7 @@ class Runner:
                         self._acquire_recovering(i, step)
                 self._beat("stopping the shaker")
                 rig.shaker.stop()
+                self._commanded_on = False
         except BaseException as exc:
             self._beat("shutting down")
             self._shutdown(exc)
@@ -177,7 +183,9 @@ class Runner:
     def _shutdown(self, exc: BaseException) -> None:
         """Shaker down and off first, then files; record how the run ended."""
         shaker_error = None
+        was_driven = None
         try:
+            was_driven = self.rig.shaker.driven
             self.rig.shaker.stop()
         except BaseException as stop_exc:  # keep going: the files must still be closed
             shaker_error = stop_exc
@@ -189,7 +197,7 @@ class Runner:
         # "off" only when stopping raised nothing and the shaker says it is not driven
         shaker_off = shaker_error is None and not self.rig.shaker.driven
         if shaker_off:
-            self.shutdown_summary = "shaker ramped down and off, files closed"
+            self.shutdown_summary = _how_it_went_off(was_driven, self._commanded_on) + ", files closed"
         else:
             why = f" ({type(shaker_error).__name__}: {shaker_error})" if shaker_error else ""
             self.shutdown_summary = (f"the shaker's output state is UNKNOWN{why}: switch the amplifier off by hand; "
@@ -226,6 +234,7 @@ class Runner:
         self._beat(f"before operator step {i}")
         if self.rig.shaker.driven:
             self.rig.shaker.stop()
+        self._commanded_on = False
         self.progress.note(f"{self.rig.operator.label}: {step.message}")
         log.info("operator step %d (%s): %s", i, step.kind, step.message)
         if getattr(self.rig.operator, "waits_for_person", False):
@@ -258,6 +267,7 @@ class Runner:
                 return
             except (LinkLost, SensorFault) as fault:
                 attempt += 1
+                self.bed.attempt_abandoned(_last_mass_kg(self._writer))
                 kept = self._writer.set_aside(attempt) if self._writer is not None else None
                 self._writer = None
                 self._beat(f"recovering point {step.point} repeat {step.repeat} (attempt {attempt})")
@@ -266,7 +276,7 @@ class Runner:
                 self.store.journal("repeat_abandoned", sync=True, step=i, point=step.point, repeat=step.repeat,
                                    attempt=attempt, rig_t_s=round(float(self.rig.clock.now()), 3), part_file=kept.name if kept else None,
                                    fault=f"{type(fault).__name__}: {fault}", recovery=outcome.action,
-                                   detail=outcome.detail, shaker_state=outcome.output_state)
+                                   detail=outcome.detail, shaker_state=outcome.output_state, **self._bed_estimate())
                 self.progress.note(f"point {step.point} repeat {step.repeat}: {outcome.detail}")
                 if outcome.action == Recovery.SKIP_POINT:
                     self._skipped_points[step.point] = outcome.detail
@@ -285,12 +295,16 @@ class Runner:
         self._beat(f"settling point {point.index} repeat {step.repeat}")
         settle = None
         if point.vibrated:
+            self._commanded_on = True
             rig.shaker.drive(point.frequency_hz, point.gamma)
             settle = rig.shaker.wait_settled(self.settle)
             log.info("point %d repeat %d: Γ settled at %g in %.2f s (sensors %.4g, %.4g)", point.index, step.repeat,
                      point.gamma, settle.elapsed_s, settle.gamma_a, settle.gamma_b)
         elif rig.shaker.driven:
             rig.shaker.stop()
+            self._commanded_on = False
+        else:
+            self._commanded_on = False
         rig.balance.tare()
         start_utc = utc_now()
         layer_kg = self.bed.layer_kg(point.setup)
@@ -344,6 +358,26 @@ class Runner:
         self.progress.repeat_done(point, step.repeat, fit.flux_kg_s)
         log.info("point %d repeat %d: Φ = %.4f ± %.4f g/s (%s)", point.index, step.repeat, fit.flux_kg_s * 1e3,
                  fit.stderr_kg_s * 1e3, writer.stem)
+
+
+def _last_mass_kg(writer) -> float | None:
+    """The last mass an attempt's m(t) read (None: no writer, or nothing written yet)."""
+    if writer is None:
+        return None
+    try:
+        mass = writer.arrays()["mass_kg"]
+    except Exception:  # noqa: BLE001 - a writer broken by the fault being handled
+        return None
+    return float(mass[-1]) if len(mass) else None
+
+
+def _how_it_went_off(was_driven: bool, commanded_on: bool) -> str:
+    """What stopping did to a shaker now confirmed off, in words (``Runner.shutdown_summary``)."""
+    if was_driven:
+        return "shaker ramped down and off"
+    if commanded_on:
+        return "shaker off: its output was switched off at once, without a ramp down, when the fault was found"
+    return "shaker off: it was not being driven (ramped down before, or never on)"
 
 
 def _with_detail(fault: Exception, detail: str) -> Exception:

@@ -47,7 +47,8 @@ DIGITIZER_EMULATORS = {"infiniivision": InfiniiVisionEmulator, "scpi": Digitizer
 class EmulatedRig:
     def __init__(self, sim_config=None, time_scale: float = 1.0, seed: int = 0,
                  sensitivities_mv_per_g=(100.0, 100.0), balance: str = "mtsics", digitizer: str = "infiniivision",
-                 conditioner_gain: float = 1.0, faults: str | list[FaultSpec] | None = None):
+                 conditioner_gain: float = 1.0, faults: str | list[FaultSpec] | None = None,
+                 load_margin_fraction: float | None = None):
         self.sim_config = sim_config or SimRigConfig()
         self.time_scale = time_scale
         self.seed = seed
@@ -59,6 +60,9 @@ class EmulatedRig:
         self._tares = 0
         cfg = self.sim_config
         self.sensitivities = sensitivities_mv_per_g
+        #: the rig file's ``[balance] load_margin_fraction`` (None: the default): the planner's
+        #: headroom on the collector, for a run whose repeats take longer than planned
+        self.load_margin_fraction = load_margin_fraction
 
         if balance not in BALANCE_EMULATORS:
             raise ValueError(f"balance must be one of {sorted(BALANCE_EMULATORS)}, not {balance!r}")
@@ -222,6 +226,10 @@ class EmulatedRig:
             f"capacity_g = {cfg.balance.capacity_g!r}",
             f"readability_g = {cfg.balance.readability_g!r}",
             f"collector_mass_g = {cfg.balance.collector_mass_g!r}",
+        ]
+        if self.load_margin_fraction is not None:
+            lines.append(f"load_margin_fraction = {self.load_margin_fraction!r}")
+        lines += [
             "",
             "[generator]",
             f"port = \"{u['generator']}\"",
