@@ -229,6 +229,26 @@ def test_grains_of_an_abandoned_attempt_leave_the_bed_estimate(emu, tmp_path):
 
 
 @pytest.mark.timeout(90)
+def test_a_redo_the_bed_cannot_afford_gets_a_refill_first(emu, tmp_path):
+    # a vessel of 23 layers with its floor at 20: the plan refills before every repeat, with
+    # nothing to spare for an abandoned attempt's grains
+    _when(_acquiring(emu, 2), lambda: (time.sleep(0.1), emu.start_fault("balance-drop", 5.0)))
+    rig_text = emu.rig_toml().replace("max_layers = 90.0", "max_layers = 23.0")
+    assert "min_layers = 20.0" in rig_text and "max_layers = 23.0" in rig_text
+    emu.write_rig = lambda path: Path(path).write_text(rig_text) and Path(path)
+    rc, run, events, manifest, _ = _run(tmp_path, emu)
+    (abandoned,) = _assert_recovered(rc, run, events, manifest)
+    names = [e["event"] for e in events]
+    extra = [e for e in events if e["event"] == "operator_step_extra"]
+    assert len(extra) == 1 and extra[0]["kind"] == "refill" and extra[0]["step"] == abandoned["step"]
+    redo = next(e for e in events if e["event"] == "step_done" and e.get("step") == abandoned["step"])
+    assert names.index("repeat_abandoned") < names.index("operator_step_extra") < events.index(redo)
+    assert redo["bed_start_layers"] >= 20.0  # the redo starts above the floor
+    planned = sum(1 for e in events if e["event"] == "step_done" and e.get("kind") in ("prepare", "refill"))
+    assert len(emu.operator.steps) == planned + 1  # the emulated operator did the extra refill
+
+
+@pytest.mark.timeout(90)
 def test_generator_that_hangs_leaves_the_output_state_unknown_never_claimed_off(emu, tmp_path, capsys):
     _when(_acquiring(emu, 2), lambda: (time.sleep(0.1), emu.start_fault("generator-hang")))
     rc, run, events, manifest, err = _run(tmp_path, emu, "reconnect_attempts = 2\nreconnect_window_s = 5",

@@ -46,6 +46,9 @@ LOAD_MARGIN_FRACTION = 0.3
 #: rig seconds after a fault's end within which an abandoned attempt is put down to it (a port
 #: that dropped between repeats is found at the next tare)
 ATTRIBUTE_S = 300.0
+#: and before its start: the journal's times are the run's rig clock, which started when the
+#: run opened the instruments, some rig seconds after the emulators' (the faults' times)
+CLOCK_OFFSET_S = 60.0
 
 
 def register(bench_sub) -> None:
@@ -97,7 +100,7 @@ def night_bench(args) -> int:
         raise UserError(f"--faults-per-hour must be in [0, 120] (got {args.faults_per_hour:g})")
     protocol_path, plan = _plan(args.protocol)
     kinds = {**DRAWN_S, **(SENSOR_S if args.skip_point_on_sensor_fault else {})}
-    lab_s = plan.duration_s - _operator_s(plan)
+    lab_s = plan.duration_s - plan.operator_total_s
     faults = draw_faults(lab_s, args.faults_per_hour, kinds, args.seed)
     p = plan.protocol
     print(f"protocol {p.name}: {len(plan.points)} points x {p.repeats} repeats x {p.acquisition_s:g} s, "
@@ -146,14 +149,6 @@ def _plan(name_or_path):
     path = resolve_protocol(name_or_path)
     backend = open_backend("sim")  # the emulated rig's world is the default sim rig's
     return path, make_plan(load_protocol(path), backend.spec, backend.planning_flux_model())
-
-
-def _operator_s(plan) -> float:
-    """The plan's estimate of its operator steps' time."""
-    from labflux.hal import OperatorStep
-    from labflux.rigspec import OPERATOR_STEP_S
-
-    return sum(OPERATOR_STEP_S.get(s.kind, 60.0) for s in plan.steps if isinstance(s, OperatorStep))
 
 
 def _quiet_main(argv) -> tuple[int, str]:
@@ -260,8 +255,9 @@ def _report_night(night, faults, time_scale) -> None:
         until = min(faults[i + 1].at_s if i + 1 < len(faults) else math.inf,
                     f.at_s + (f.duration_s or 0.0) + ATTRIBUTE_S)
         if injected:
-            windows.append((f.at_s, until))
-        what = _what_recovery_did(night["events"], f.at_s, until) if injected else "not reached (the run had ended)"
+            windows.append((f.at_s - CLOCK_OFFSET_S, until))
+        what = (_what_recovery_did(night["events"], f.at_s - CLOCK_OFFSET_S, until) if injected
+                else "not reached (the run had ended)")
         lasts = "—" if f.duration_s is None else f"{f.duration_s:g}"
         print(f"{i:>3d} {f.kind:16s} {f.at_s:>10.1f} {lasts:>9s}  {what}")
     state = {True: "the emulated generator's output ON", False: "the emulated generator's output off"}

@@ -3,7 +3,8 @@
 The rig's own figure when it has one (the simulated rig knows its bed exactly); otherwise the
 fill the operator confirmed, less the mass collected since: each repeat's m(t) (an abandoned
 attempt's too, up to its last reading) plus, between acquisitions, the last fitted flux over
-the time the hole was open.
+the time the hole was open. The same grains are in the collector: its estimate starts empty and
+is emptied by a confirmed step that empties it.
 """
 
 from __future__ import annotations
@@ -19,9 +20,15 @@ class BedDepth:
         self.rig = rig
         self.vessel_diameter_m = vessel_diameter_m
         self.vessel_kg = math.nan  #: the estimate (hardware); NaN before the first confirmed fill
+        self.collector_kg = 0.0  #: the grains in the collector (hardware's estimate)
         self.grain_key: tuple | None = None
         self._flux_kg_s = 0.0  #: the last fitted flux, for the flow between acquisitions
         self._since_s: float | None = None  #: when the last acquisition ended
+
+    @property
+    def flux_kg_s(self) -> float:
+        """The last fitted flux (the flow between acquisitions)."""
+        return self._flux_kg_s
 
     def layer_kg(self, setup: SetupSI) -> float:
         return physics.layer_mass_kg(setup.grain_diameter_m, setup.bulk_density_kg_m3, self.vessel_diameter_m)
@@ -36,6 +43,8 @@ class BedDepth:
         if step.fits_setup and key != self.grain_key:
             self.vessel_kg = 0.0
             self.grain_key = key
+        if step.empties_collector:
+            self.collector_kg = 0.0
         if step.fill_to_layers:
             fill_kg = step.fill_to_layers * self.layer_kg(step.setup)
             self.vessel_kg = fill_kg if math.isnan(self.vessel_kg) else max(self.vessel_kg, fill_kg)
@@ -48,7 +57,7 @@ class BedDepth:
             return exact
         if self._since_s is not None:
             drained = self._flux_kg_s * max(0.0, self.rig.clock.now() - self._since_s)
-            self.vessel_kg = max(0.0, self.vessel_kg - drained)
+            self._moved(drained)
             self._since_s = self.rig.clock.now()
         return self.vessel_kg
 
@@ -56,7 +65,7 @@ class BedDepth:
         """An acquisition collected ``collected_kg`` (its m(t)'s last reading); the bed's mass after it."""
         exact = self._exact_kg()
         if exact is None:
-            self.vessel_kg = max(0.0, self.vessel_kg - max(collected_kg, 0.0))
+            self._moved(collected_kg)
         self._flux_kg_s = max(flux_kg_s, 0.0) if math.isfinite(flux_kg_s) else 0.0
         self._since_s = self.rig.clock.now()
         return exact if exact is not None else self.vessel_kg
@@ -67,12 +76,20 @@ class BedDepth:
         if self._exact_kg() is not None or math.isnan(self.vessel_kg):
             return
         if collected_kg is not None and math.isfinite(collected_kg):
-            self.vessel_kg = max(0.0, self.vessel_kg - max(collected_kg, 0.0))
+            self._moved(collected_kg)
             self._since_s = self.rig.clock.now()
 
-    def restore(self, vessel_kg: float | None, grain_key) -> None:
+    def _moved(self, mass_kg: float) -> None:
+        """``mass_kg`` fell from the vessel into the collector."""
+        mass_kg = max(mass_kg, 0.0)
+        self.vessel_kg = max(0.0, self.vessel_kg - mass_kg)
+        self.collector_kg += mass_kg
+
+    def restore(self, vessel_kg: float | None, grain_key, collector_kg: float | None = None) -> None:
         """Resume: the estimate journalled with the last finished step."""
         if vessel_kg is not None:
             self.vessel_kg = float(vessel_kg)
+        if collector_kg is not None:
+            self.collector_kg = float(collector_kg)
         if grain_key is not None:
             self.grain_key = tuple(grain_key)

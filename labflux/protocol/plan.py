@@ -96,6 +96,8 @@ class Plan:
     operator_total_s: float = 0.0
     #: the vessel's inner diameter (grain layers ↔ kg for the bed's depth in the data)
     vessel_diameter_m: float = math.nan
+    #: the rig's spec the plan was made for (the runner's inventory after a redone repeat)
+    rig: RigSpec | None = None
 
     @property
     def n_acquisitions(self) -> int:
@@ -165,7 +167,7 @@ def make_plan(protocol: ProtocolSpec, rig: RigSpec, flux_model: FluxModel | None
         raise UserError(f"protocol {protocol.name!r} expands to no points")
     check_envelope(points, rig)
 
-    plan = Plan(protocol, [], vessel_diameter_m=rig.vessel.diameter_mm * 1e-3)
+    plan = Plan(protocol, [], vessel_diameter_m=rig.vessel.diameter_mm * 1e-3, rig=rig)
     inventory = Inventory(rig)
     drive = None  # the (f, Γ) the shaker holds, None when it is off
     t = 0.0

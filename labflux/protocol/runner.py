@@ -19,9 +19,11 @@ from labflux.analysis.flux import fit_flux, point_statistics
 from labflux.errors import LabfluxError, LinkLost, RigFault, SensorFault, UserError
 from labflux.hal import OperatorStep, Recovery, Rig, SettleCriteria
 from labflux.protocol.bed import BedDepth
+from labflux.protocol.inventory import Inventory
 from labflux.protocol.plan import AcquireStep, Plan
 from labflux.protocol.progress import NullProgress
 from labflux.protocol.runlog import log
+from labflux.rigspec import SETTLE_NEW_SETPOINT_S, TARE_S
 from labflux.store import RunStore, utc_now
 
 
@@ -125,13 +127,13 @@ class Runner:
                     raise UserError(f"{self.store.journal_path}: steps out of order at step {ev['step']}")
                 next_step += 1
                 snapshot = ev.get("rig_state") or snapshot
-                self.bed.restore(ev.get("bed_estimate_kg"), ev.get("bed_grains"))
+                self.bed.restore(ev.get("bed_estimate_kg"), ev.get("bed_grains"), ev.get("bed_collector_kg"))
                 if ev.get("kind") == "acquire":
                     self.repeats[(ev["point"], ev["repeat"])] = ev
                 elif ev.get("kind") == "skipped":
                     self._skipped_points[ev["point"]] = ev.get("reason", "")
-            elif ev["event"] == "repeat_abandoned" and "bed_estimate_kg" in ev:  # its grains left the vessel
-                self.bed.restore(ev.get("bed_estimate_kg"), ev.get("bed_grains"))
+            elif ev["event"] in ("repeat_abandoned", "operator_step_extra") and "bed_estimate_kg" in ev:
+                self.bed.restore(ev.get("bed_estimate_kg"), ev.get("bed_grains"), ev.get("bed_collector_kg"))
         if snapshot:
             self.rig.restore(snapshot)
         return next_step
@@ -231,6 +233,12 @@ class Runner:
             self.watchdog.beat(phase)
 
     def _operator(self, i: int, step: OperatorStep) -> None:
+        self._perform(i, step)
+        self.store.journal("step_done", step=i, kind=step.kind, message=step.message, **self._bed_estimate(),
+                           rig_state=self.rig.snapshot())
+
+    def _perform(self, i: int, step: OperatorStep) -> None:
+        """An operator step done with the shaker off (the watchdog paused while a person works)."""
         self._beat(f"before operator step {i}")
         if self.rig.shaker.driven:
             self.rig.shaker.stop()
@@ -244,13 +252,36 @@ class Runner:
         self.rig.operator.perform(step)
         self._beat(f"after operator step {i}")
         self.bed.operator_done(step)
-        self.store.journal("step_done", step=i, kind=step.kind, message=step.message, **self._bed_estimate(),
-                           rig_state=self.rig.snapshot())
+
+    def _top_up(self, i: int, step: AcquireStep) -> None:
+        """Before redoing an abandoned repeat: the refill or emptying the plan did not foresee.
+        The abandoned attempts' grains left the vessel and fill the collector; the planner's
+        inventory, given the bed's estimate, says whether the repeat still fits."""
+        spec = self.plan.rig
+        if spec is None or math.isnan(self.bed.vessel_kg) or self.bed.grain_key is None:
+            return
+        point = self.plan.points[step.point]
+        inventory = Inventory(spec)
+        inventory.setup = point.setup
+        inventory.vessel_kg = self.bed.now_kg()
+        inventory.collected_kg = self.bed.collector_kg
+        per_repeat_s = SETTLE_NEW_SETPOINT_S + self.settle.hold_s + TARE_S + self.plan.protocol.acquisition_s
+        flux_kg_s = point.predicted_flux_kg_s if math.isfinite(point.predicted_flux_kg_s) else self.bed.flux_kg_s
+        extra = inventory.before_acquisition(flux_kg_s, per_repeat_s)
+        if extra is None:
+            return
+        log.warning("point %d repeat %d: the abandoned attempts drained the bed to %.0f g with %.0f g collected; "
+                    "an extra step first: %s", step.point, step.repeat, inventory.vessel_kg * 1e3,
+                    self.bed.collector_kg * 1e3, extra.message)
+        self._perform(i, extra)
+        self.store.journal("operator_step_extra", step=i, kind=extra.kind, message=extra.message,
+                           **self._bed_estimate())
 
     def _bed_estimate(self) -> dict:
         """What resuming needs to go on estimating the bed (hardware) after this step."""
         return {"bed_estimate_kg": None if math.isnan(self.bed.vessel_kg) else self.bed.vessel_kg,
-                "bed_grains": list(self.bed.grain_key) if self.bed.grain_key else None}
+                "bed_grains": list(self.bed.grain_key) if self.bed.grain_key else None,
+                "bed_collector_kg": self.bed.collector_kg}
 
     def _acquire_recovering(self, i: int, step: AcquireStep) -> None:
         """``_acquire``, redone after a fault the rig recovers from (``Rig.recover``): the attempt
@@ -285,6 +316,7 @@ class Runner:
                     return
                 if outcome.action != Recovery.REDO:
                     raise _with_detail(fault, outcome.detail) from fault
+                self._top_up(i, step)
 
     def _acquire(self, i: int, step: AcquireStep) -> None:
         rig, plan = self.rig, self.plan
