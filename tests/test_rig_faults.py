@@ -154,7 +154,8 @@ def _assert_stopped_off(rc, emu, events, manifest, err):
 
 
 @pytest.mark.timeout(90)
-@pytest.mark.parametrize("kind, duration_s", [("balance-drop", 5.0), ("balance-silence", 50.0),  # past the driver's 1 s (real) stream gap
+@pytest.mark.parametrize("kind, duration_s", [("balance-drop", 5.0), ("balance-silence", 50.0),  # past the 1 s (wall) read timeout
+                                              ("balance-silence", 3.0),  # within it: a hole in the dated lines
                                               ("scope-drop", 5.0)])
 def test_lost_link_during_an_acquisition_is_reconnected_and_the_repeat_redone(emu, tmp_path, kind, duration_s):
     def inject():

@@ -30,7 +30,7 @@ gammas = [4.0]
 frequencies_hz = [60.0, 100.0]
 """
 #: durations (rig s) the bench gives, where the kind's default would not test the policy
-DURATIONS_S = {"balance-silence": 50.0}  # past the driver's 1 s (wall-clock) stream gap
+DURATIONS_S = {"balance-silence": 50.0}  # past the 1 s (wall) read timeout too, not only the 1 s (rig) hole
 
 
 def register(bench_sub) -> None:

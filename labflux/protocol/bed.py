@@ -48,7 +48,11 @@ class BedDepth:
         if step.fill_to_layers:
             fill_kg = step.fill_to_layers * self.layer_kg(step.setup)
             self.vessel_kg = fill_kg if math.isnan(self.vessel_kg) else max(self.vessel_kg, fill_kg)
-        self._since_s = None  # the hole is closed while the operator works
+        # the hole is closed while the operator works, open again from now at the last flux fitted
+        # (none yet for a plate or grains just fitted)
+        if step.fits_setup:
+            self._flux_kg_s = 0.0
+        self._since_s = self.rig.clock.now()
 
     def now_kg(self) -> float:
         """The bed's mass now."""
@@ -61,23 +65,25 @@ class BedDepth:
             self._since_s = self.rig.clock.now()
         return self.vessel_kg
 
-    def acquisition_done(self, collected_kg: float, flux_kg_s: float) -> float:
-        """An acquisition collected ``collected_kg`` (its m(t)'s last reading); the bed's mass after it."""
+    def acquisition_done(self, collected_kg: float, flux_kg_s: float, ended_s: float | None = None) -> float:
+        """An acquisition collected ``collected_kg`` (its m(t)'s last reading, at rig time
+        ``ended_s``: the flow after it is counted from then; None: from now); the bed's mass after it."""
         exact = self._exact_kg()
         if exact is None:
             self._moved(collected_kg)
         self._flux_kg_s = max(flux_kg_s, 0.0) if math.isfinite(flux_kg_s) else 0.0
-        self._since_s = self.rig.clock.now()
+        self._since_s = ended_s if ended_s is not None else self.rig.clock.now()
         return exact if exact is not None else self.vessel_kg
 
-    def attempt_abandoned(self, collected_kg: float | None) -> None:
-        """An attempt set aside after its m(t) read ``collected_kg`` (None: it had no m(t) yet):
-        those grains left the vessel too; the flow after it is counted from now."""
+    def attempt_abandoned(self, collected_kg: float | None, ended_s: float | None = None) -> None:
+        """An attempt set aside after its m(t) read ``collected_kg`` at rig time ``ended_s``
+        (None: it had no m(t) yet): those grains left the vessel too; the flow after its last
+        reading is counted from then."""
         if self._exact_kg() is not None or math.isnan(self.vessel_kg):
             return
         if collected_kg is not None and math.isfinite(collected_kg):
             self._moved(collected_kg)
-            self._since_s = self.rig.clock.now()
+            self._since_s = ended_s if ended_s is not None else self.rig.clock.now()
 
     def _moved(self, mass_kg: float) -> None:
         """``mass_kg`` fell from the vessel into the collector."""

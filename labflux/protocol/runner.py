@@ -109,6 +109,7 @@ class Runner:
         self.repeats: dict[tuple[int, int], dict] = {}
         self.bed = BedDepth(rig, plan.vessel_diameter_m)
         self._writer = None
+        self._t0_s = 0.0  #: the rig time the m(t) being acquired counts from
         #: the runner's last word to the shaker was drive (not stop): were it found off, something
         #: switched it off at once, without the ramp down (the Γ loop on a fault, or a recovery)
         self._commanded_on = False
@@ -298,7 +299,7 @@ class Runner:
                 return
             except (LinkLost, SensorFault) as fault:
                 attempt += 1
-                self.bed.attempt_abandoned(_last_mass_kg(self._writer))
+                self.bed.attempt_abandoned(*_last_reading(self._writer, self._t0_s))
                 kept = self._writer.set_aside(attempt) if self._writer is not None else None
                 self._writer = None
                 self._beat(f"recovering point {step.point} repeat {step.repeat} (attempt {attempt})")
@@ -349,6 +350,7 @@ class Runner:
         writer = self.store.repeat_writer(point.index, step.repeat, metadata)
         self._writer = writer
         t0 = rig.clock.now()
+        self._t0_s = t0
         gamma_sum = 0.0
         gamma_n = 0
         self._beat(f"acquiring point {point.index} repeat {step.repeat}")
@@ -369,7 +371,8 @@ class Runner:
                        grain_kg=physics.grain_mass_kg(point.setup.grain_diameter_m, point.setup.particle_density_kg_m3))
         gamma_measured = gamma_sum / gamma_n if gamma_n else 0.0
         collected_kg = float(data["mass_kg"][-1]) if len(data["mass_kg"]) else 0.0
-        bed_end_kg = self.bed.acquisition_done(collected_kg, fit.flux_kg_s)
+        ended_s = t0 + float(data["t_s"][-1]) if len(data["t_s"]) else None
+        bed_end_kg = self.bed.acquisition_done(collected_kg, fit.flux_kg_s, ended_s)
         fit_fields = {"flux_kg_s": fit.flux_kg_s, "flux_stderr_kg_s": fit.stderr_kg_s,
                       "flux_random_walk_kg2_s": fit.random_walk_kg2_s, "flux_white_noise_kg": fit.white_noise_kg,
                       "flux_outliers": fit.n_outliers}
@@ -392,15 +395,18 @@ class Runner:
                  fit.stderr_kg_s * 1e3, writer.stem)
 
 
-def _last_mass_kg(writer) -> float | None:
-    """The last mass an attempt's m(t) read (None: no writer, or nothing written yet)."""
+def _last_reading(writer, t0_s: float) -> tuple[float | None, float | None]:
+    """An attempt's m(t)'s last mass and its rig time (None, None: no writer, or nothing
+    written yet)."""
     if writer is None:
-        return None
+        return None, None
     try:
-        mass = writer.arrays()["mass_kg"]
+        data = writer.arrays()
     except Exception:  # noqa: BLE001 - a writer broken by the fault being handled
-        return None
-    return float(mass[-1]) if len(mass) else None
+        return None, None
+    if not len(data["mass_kg"]):
+        return None, None
+    return float(data["mass_kg"][-1]), t0_s + float(data["t_s"][-1])
 
 
 def _how_it_went_off(was_driven: bool, commanded_on: bool) -> str:
