@@ -92,7 +92,8 @@ def restamped(lines: Iterator[tuple[float, object]], period_s: float, max_gap_s:
     p = RESTAMP_PERIOD_FRACTION * period_s
     window = max(1, int(math.ceil(window_s / period_s)))
     held: collections.deque = collections.deque()  # (index, arrival, reply) not yet dated
-    lows: collections.deque = collections.deque()  # (index, arrival − index·P), increasing: the window's minimum first
+    #: (index, arrival − index·P), increasing: the window's minimum first
+    lows: collections.deque = collections.deque()
     previous = [None]
 
     def date(i, reply):

@@ -7,22 +7,12 @@ import re
 
 import pytest
 
+from labflux.bench.faults import PROTOCOL as FAULTS_PROTOCOL
 from labflux.bench.night import DRAWN_S, EXCLUDED, SENSOR_S, draw_faults
 from labflux.cli import main
 from labflux.sim.rig_faults import KINDS
 
-PROTOCOL = """name = "bench-night-test"
-seed = 1
-acquisition_s = 10
-repeats = 3
-[[setup]]
-hole_diameter_mm = 6.4
-grain_diameter_mm = 0.91
-[[sweep]]
-kind = "frequency_gamma"
-gammas = [4.0]
-frequencies_hz = [60.0, 100.0]
-"""
+PROTOCOL = FAULTS_PROTOCOL.replace("repeats = 2", "repeats = 3")  # two points x three repeats x 10 s
 
 
 def test_the_draw_is_reproducible_about_the_rate_asked_and_only_recoverable_kinds():
@@ -56,6 +46,7 @@ def test_a_short_night_completes_unattended_with_nothing_lost(tmp_path, capsys):
     assert agreement and int(agreement[2]) == 2
     assert rc == (0 if agreement[1] == agreement[2] else 1)
     assert "not drawn: generator-drop" in out and "not drawn: sensor-dead" in out
+    assert "finished repeats with no flow (a vessel run dry): 0" in out
 
 
 def test_bad_figures_are_one_user_error(capsys):

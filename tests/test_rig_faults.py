@@ -208,7 +208,7 @@ def test_a_sensor_fault_says_the_output_went_off_at_once_not_ramped(emu, tmp_pat
     _when(_acquiring(emu, 2), lambda: (time.sleep(0.1), emu.start_fault("sensor-dead")))
     rc, run, events, manifest, err = _run(tmp_path, emu, capsys=capsys)
     _assert_stopped_off(rc, emu, events, manifest, err)
-    assert "switched off at once, without a ramp down" in err
+    assert "switched off at once, without a ramp down (by the Γ loop or a recovery)" in err
     assert "ramped down and off" not in err  # the loop switched it off at the fault: no ramp was done
 
 

@@ -3,17 +3,22 @@ faults injected about ``--faults-per-hour`` times a lab hour, run unattended; wh
 made of each fault, and the summary against a clean reference.
 
 The faults are drawn from ``--seed``: one in each slot of ``3600 / faults-per-hour`` seconds of
-the plan's lab time less its operator steps (the emulated operator does them at once), at a uniform time in the middle 80 % of its slot, of a kind drawn
-uniformly from the kinds the recovery policy lets a run go on after (``DRAWN_S``; the sensor
+the plan's lab time less its operator steps (the emulated operator does them at once), at a
+uniform time in the middle 80 % of its slot, of a kind drawn uniformly from the kinds the recovery policy lets a run go on after (``DRAWN_S``; the sensor
 faults too with ``--skip-point-on-sensor-fault``, which writes that policy into the rig file).
 The campaign runs over a fresh ``EmulatedRig`` with the faults at their rig times.
 
-The clean reference (``--reference``): ``sim``, the simulated backend's run of the protocol,
-or ``emulated``, a clean run over a fresh ``EmulatedRig``. Both are the same SimWorld (the
-continuum model, the default sim rig) but neither repeats the other's draws: the emulated rig
-draws each repeat's bed state at the balance's tare (an abandoned attempt's tare shifts every
-draw after it) and its settle times come from the Γ loop, so the comparison is within the
-error bars: |ΔΦ| ≤ 3 σ with σ² the sum of the two points' squared standard errors.
+The clean reference (``--reference``): ``emulated`` (the default), a clean run over a fresh
+``EmulatedRig`` at the same time scale, or ``sim``, the simulated backend's run of the protocol.
+All are the same SimWorld (the continuum model, the default sim rig) but none repeats another's
+draws: the emulated rig draws each repeat's bed state at the balance's tare (an abandoned
+attempt's tare shifts every draw after it) and its settle times come from the Γ loop, so the
+comparison is within the error bars: |ΔΦ| ≤ 3 σ with σ² the sum of the two points' squared
+standard errors. The simulated run is not the same physics at a high time scale: each emulated
+repeat lasts the software's own wall time times the scale longer (about 15 % of a 120 s repeat
+at time x 100), so the bed between the plan's refills is shallower and Φ lower by the bed-mass
+law (fig3 at x100: Φ 0.55 % below the simulated run's on average, mean z −0.53); a clean
+emulated run has the same bias, so it is the reference that isolates what the faults did.
 """
 
 from __future__ import annotations
@@ -58,8 +63,9 @@ def register(bench_sub) -> None:
     q.add_argument("--time-scale", type=float, default=100.0, help="emulated world speed-up (default 100)")
     q.add_argument("--faults-per-hour", type=float, default=1.0, help="faults per lab hour (default 1; 0: none)")
     q.add_argument("--seed", type=int, default=1, help="draws the faults and seeds the emulators (default 1)")
-    q.add_argument("--reference", choices=("sim", "emulated"), default="sim",
-                   help="the clean run to compare with (default sim: the simulated backend)")
+    q.add_argument("--reference", choices=("emulated", "sim"), default="emulated",
+                   help="the clean run to compare with (default emulated: a clean run over fresh emulators at the "
+                   "same time scale; sim: the simulated backend's, quicker)")
     q.add_argument("--skip-point-on-sensor-fault", action="store_true",
                    help="the rig file's policy goes on after a sensor fault: draw the sensor faults too")
     q.add_argument("--out", help="keep the run folders here (default: a temporary folder, removed)")
@@ -136,7 +142,8 @@ def night_bench(args) -> int:
         agree = _compare(night["summary"], reference["summary"])
         if args.out:
             print(f"run folders: {out}")
-    ok = night["outcome"] == "complete" and night["lost"] == 0 and night["duplicated"] == 0 and agree
+    ok = (night["outcome"] == "complete" and night["lost"] == 0 and night["duplicated"] == 0 and not night["no_flow"]
+          and agree)
     return 0 if ok else 1
 
 
@@ -207,6 +214,9 @@ def _campaign(protocol_path, plan, time_scale, seed, faults, skip_sensor, out) -
         "planned": len(planned), "finished": len(set(done)), "skipped": sorted(skipped),
         "lost": len(planned - set(done) - skipped) + len(missing_files), "duplicated": len(done) - len(set(done)),
         "abandoned": sum(1 for e in events if e["event"] == "repeat_abandoned"), "summary": summary,
+        "no_flow": [(e["point"], e["repeat"]) for e in events if e["event"] == "step_done"
+                    and e.get("kind") == "acquire" and not e["flux_kg_s"] > 0],  # a vessel run dry
+        "extra_steps": [e["message"] for e in events if e["event"] == "operator_step_extra"],
     }
 
 
@@ -243,7 +253,8 @@ def _what_recovery_did(events, t_s, until_s) -> str:
     waited = [e for e in logged if "operator" in e.get("message", "").lower()]
     if waited:
         return f"no repeat abandoned; the run waited for the operator ({len(waited)} log records)"
-    return "no repeat abandoned (the faulty part was not in use)" + (f"; {len(logged)} warnings logged" if logged else "")
+    warned = f"; {len(logged)} warnings logged" if logged else ""
+    return "no repeat abandoned (the faulty part was not in use)" + warned
 
 
 def _report_night(night, faults, time_scale) -> None:
@@ -275,6 +286,10 @@ def _report_night(night, faults, time_scale) -> None:
           f"abandoned and redone or skipped, {len(night['skipped'])} skipped"
           + (f" (points {', '.join(map(str, skipped_points))})" if skipped_points else "")
           + f"; finished repeats lost {night['lost']}, duplicated {night['duplicated']}")
+    print(f"finished repeats with no flow (a vessel run dry): {len(night['no_flow'])}"
+          + (f" ({', '.join(f'p{p} r{r}' for p, r in night['no_flow'])})" if night["no_flow"] else "")
+          + f"; extra operator steps before a redo: {len(night['extra_steps'])}"
+          + (f" ({'; '.join(night['extra_steps'])})" if night["extra_steps"] else ""))
     print(f"lab time {night['lab_s']:,.0f} s on the rig clock ({night['lab_s'] / 3600:.2f} h), "
           f"{night['wall_s']:.0f} s wall ({night['lab_s'] / night['wall_s']:.0f} x real time at time x {time_scale:g})")
 
@@ -285,10 +300,12 @@ def _compare(night, reference) -> bool:
     print(f"{'point':>5s} {'f (Hz)':>7s} {'Γ':>5s} {'Φ night (g/s)':>16s} {'Φ reference (g/s)':>20s} {'z':>6s}")
     agree = n = 0
     worst = 0.0
+    zs = []
     for (_, a), (_, b) in zip(night.iterrows(), reference.iterrows()):
         sigma = math.hypot(a["flux_sem_kg_s"], b["flux_sem_kg_s"])
         z = (a["flux_kg_s"] - b["flux_kg_s"]) / sigma if sigma > 0 else math.nan
         if math.isfinite(z):
+            zs.append(z)
             n += 1
             agree += abs(z) <= SIGMAS
             worst = max(worst, abs(z))
@@ -298,6 +315,7 @@ def _compare(night, reference) -> bool:
         print(f"{int(a['point']):>5d} {f:>7s} {g:>5s} {a['flux_kg_s'] * 1e3:>8.4f} ± {a['flux_sem_kg_s'] * 1e3:.4f}"
               f" {b['flux_kg_s'] * 1e3:>11.4f} ± {b['flux_sem_kg_s'] * 1e3:.4f} {z:>6.2f}{mark}")
     unmeasured = len(night) - n
-    print(f"agreement: {agree} of {n} points within {SIGMAS:g} σ (max |z| {worst:.2f})"
+    mean_z = sum(zs) / len(zs) if zs else math.nan
+    print(f"agreement: {agree} of {n} points within {SIGMAS:g} σ (max |z| {worst:.2f}, mean z {mean_z:+.2f})"
           + (f"; {unmeasured} without a standard error in one run (skipped or one repeat)" if unmeasured else ""))
     return agree == n

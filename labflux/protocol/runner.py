@@ -306,7 +306,8 @@ class Runner:
                 outcome = self.rig.recover(fault, attempt)  # bounded by the policy's back-off window
                 self._beat(f"recovered point {step.point} repeat {step.repeat}")
                 self.store.journal("repeat_abandoned", sync=True, step=i, point=step.point, repeat=step.repeat,
-                                   attempt=attempt, rig_t_s=round(float(self.rig.clock.now()), 3), part_file=kept.name if kept else None,
+                                   attempt=attempt, rig_t_s=round(float(self.rig.clock.now()), 3),
+                                   part_file=kept.name if kept else None,
                                    fault=f"{type(fault).__name__}: {fault}", recovery=outcome.action,
                                    detail=outcome.detail, shaker_state=outcome.output_state, **self._bed_estimate())
                 self.progress.note(f"point {step.point} repeat {step.repeat}: {outcome.detail}")
@@ -333,10 +334,9 @@ class Runner:
             settle = rig.shaker.wait_settled(self.settle)
             log.info("point %d repeat %d: Γ settled at %g in %.2f s (sensors %.4g, %.4g)", point.index, step.repeat,
                      point.gamma, settle.elapsed_s, settle.gamma_a, settle.gamma_b)
-        elif rig.shaker.driven:
-            rig.shaker.stop()
-            self._commanded_on = False
         else:
+            if rig.shaker.driven:
+                rig.shaker.stop()
             self._commanded_on = False
         rig.balance.tare()
         start_utc = utc_now()
@@ -414,7 +414,8 @@ def _how_it_went_off(was_driven: bool, commanded_on: bool) -> str:
     if was_driven:
         return "shaker ramped down and off"
     if commanded_on:
-        return "shaker off: its output was switched off at once, without a ramp down, when the fault was found"
+        return ("shaker off: its output had been switched off at once, without a ramp down "
+                "(by the Γ loop or a recovery)")
     return "shaker off: it was not being driven (ramped down before, or never on)"
 
 
