@@ -71,7 +71,7 @@ class BedDepth:
         exact = self._exact_kg()
         if exact is None:
             self._moved(collected_kg)
-        self._flux_kg_s = max(flux_kg_s, 0.0) if math.isfinite(flux_kg_s) else 0.0
+        self._flux_kg_s = max(float(flux_kg_s), 0.0) if math.isfinite(flux_kg_s) else 0.0
         self._since_s = ended_s if ended_s is not None else self.rig.clock.now()
         return exact if exact is not None else self.vessel_kg
 
@@ -87,7 +87,7 @@ class BedDepth:
 
     def _moved(self, mass_kg: float) -> None:
         """``mass_kg`` fell from the vessel into the collector."""
-        mass_kg = max(mass_kg, 0.0)
+        mass_kg = max(float(mass_kg), 0.0)
         self.vessel_kg = max(0.0, self.vessel_kg - mass_kg)
         self.collector_kg += mass_kg
 

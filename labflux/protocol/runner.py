@@ -264,11 +264,11 @@ class Runner:
         point = self.plan.points[step.point]
         inventory = Inventory(spec)
         inventory.setup = point.setup
-        inventory.vessel_kg = self.bed.now_kg()
-        inventory.collected_kg = self.bed.collector_kg
+        inventory.vessel_kg = float(self.bed.now_kg())  # plain floats: the step goes out as JSON
+        inventory.collected_kg = float(self.bed.collector_kg)
         per_repeat_s = SETTLE_NEW_SETPOINT_S + self.settle.hold_s + TARE_S + self.plan.protocol.acquisition_s
         flux_kg_s = point.predicted_flux_kg_s if math.isfinite(point.predicted_flux_kg_s) else self.bed.flux_kg_s
-        extra = inventory.before_acquisition(flux_kg_s, per_repeat_s)
+        extra = inventory.before_acquisition(float(flux_kg_s), per_repeat_s)
         if extra is None:
             return
         log.warning("point %d repeat %d: the abandoned attempts drained the bed to %.0f g with %.0f g collected; "
