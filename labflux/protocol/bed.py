@@ -26,6 +26,11 @@ class BedDepth:
         self._since_s: float | None = None  #: when the last acquisition ended
 
     @property
+    def estimated(self) -> bool:
+        """Whether the bed is estimated (hardware), not known exactly (the simulated rig)."""
+        return self._exact_kg() is None
+
+    @property
     def flux_kg_s(self) -> float:
         """The last fitted flux (the flow between acquisitions)."""
         return self._flux_kg_s

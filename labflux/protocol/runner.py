@@ -255,11 +255,12 @@ class Runner:
         self.bed.operator_done(step)
 
     def _top_up(self, i: int, step: AcquireStep) -> None:
-        """Before redoing an abandoned repeat: the refill or emptying the plan did not foresee.
-        The abandoned attempts' grains left the vessel and fill the collector; the planner's
-        inventory, given the bed's estimate, says whether the repeat still fits."""
+        """Before each attempt on a rig whose bed is estimated (hardware): the refill or emptying
+        the plan did not foresee. Abandoned attempts' grains left the vessel and fill the
+        collector, and repeats last longer than planned; the planner's inventory, given the
+        bed's and the collector's estimates, says whether the repeat still fits."""
         spec = self.plan.rig
-        if spec is None or math.isnan(self.bed.vessel_kg) or self.bed.grain_key is None:
+        if spec is None or not self.bed.estimated or math.isnan(self.bed.vessel_kg) or self.bed.grain_key is None:
             return
         point = self.plan.points[step.point]
         inventory = Inventory(spec)
@@ -271,9 +272,9 @@ class Runner:
         extra = inventory.before_acquisition(float(flux_kg_s), per_repeat_s)
         if extra is None:
             return
-        log.warning("point %d repeat %d: the abandoned attempts drained the bed to %.0f g with %.0f g collected; "
-                    "an extra step first: %s", step.point, step.repeat, inventory.vessel_kg * 1e3,
-                    self.bed.collector_kg * 1e3, extra.message)
+        log.warning("point %d repeat %d: the bed is at %.0f g with %.0f g collected, more than the plan foresaw "
+                    "(abandoned attempts, longer repeats); an extra step first: %s", step.point, step.repeat,
+                    inventory.vessel_kg * 1e3, self.bed.collector_kg * 1e3, extra.message)
         self._perform(i, extra)
         self.store.journal("operator_step_extra", step=i, kind=extra.kind, message=extra.message,
                            **self._bed_estimate())
@@ -295,6 +296,7 @@ class Runner:
         attempt = 0
         while True:
             try:
+                self._top_up(i, step)
                 self._acquire(i, step)
                 return
             except (LinkLost, SensorFault) as fault:
@@ -318,7 +320,6 @@ class Runner:
                     return
                 if outcome.action != Recovery.REDO:
                     raise _with_detail(fault, outcome.detail) from fault
-                self._top_up(i, step)
 
     def _acquire(self, i: int, step: AcquireStep) -> None:
         rig, plan = self.rig, self.plan
