@@ -41,7 +41,9 @@ def test_a_run_that_cannot_write_stops_with_exit_3_and_resumes_once_it_can(tmp_p
     error = [line for line in res.stderr.splitlines() if line.startswith("labflux:")]
     assert len(error) == 1 and "StorageFault: cannot write the m(t) file" in error[0]
     assert str(run / "data") in error[0] and "File too large" in error[0]
-    assert "shaker ramped down and off" in res.stderr  # stopped safely, and it says so
+    # stopped safely, and it says so: the fault is in the unvibrated first point (p000_r00), so nothing
+    # was ramped down (the message said "ramped down" whatever happened)
+    assert "shaker off: it was not being driven" in res.stderr and "ramped down and off" not in res.stderr
     manifest = json.loads((run / "manifest.json").read_text())
     assert manifest["status"] == "failed" and manifest["shaker_state"] == "off"
     part = list((run / "data").glob("*.csv.part"))

@@ -217,6 +217,8 @@ def _campaign(protocol_path, plan, time_scale, seed, faults, skip_sensor, out) -
         "no_flow": [(e["point"], e["repeat"]) for e in events if e["event"] == "step_done"
                     and e.get("kind") == "acquire" and not e["flux_kg_s"] > 0],  # a vessel run dry
         "extra_steps": [e["message"] for e in events if e["event"] == "operator_step_extra"],
+        "extra_kinds": [(e["kind"], "empty the collector" in e["message"].lower()) for e in events
+                        if e["event"] == "operator_step_extra"],
     }
 
 
@@ -288,10 +290,16 @@ def _report_night(night, faults, time_scale) -> None:
           + f"; finished repeats lost {night['lost']}, duplicated {night['duplicated']}")
     print(f"finished repeats with no flow (a vessel run dry): {len(night['no_flow'])}"
           + (f" ({', '.join(f'p{p} r{r}' for p, r in night['no_flow'])})" if night["no_flow"] else "")
-          + f"; extra operator steps before a redo: {len(night['extra_steps'])}"
-          + (f" ({'; '.join(night['extra_steps'])})" if night["extra_steps"] else ""))
+          + f"; extra operator steps before a repeat: {len(night['extra_steps'])}"
+          + (f" ({_step_counts(night['extra_kinds'])})" if night["extra_steps"] else ""))
     print(f"lab time {night['lab_s']:,.0f} s on the rig clock ({night['lab_s'] / 3600:.2f} h), "
           f"{night['wall_s']:.0f} s wall ({night['lab_s'] / night['wall_s']:.0f} x real time at time x {time_scale:g})")
+
+
+def _step_counts(kinds) -> str:
+    refills = sum(1 for kind, _ in kinds if kind == "refill")
+    empties = sum(1 for _, empties in kinds if empties)
+    return f"{refills} refills, {empties} with the collector emptied"
 
 
 def _compare(night, reference) -> bool:
