@@ -154,7 +154,8 @@ def _assert_stopped_off(rc, emu, events, manifest, err):
 
 
 @pytest.mark.timeout(90)
-@pytest.mark.parametrize("kind, duration_s", [("balance-drop", 5.0), ("balance-silence", 50.0),  # past the driver's 1 s (real) stream gap
+@pytest.mark.parametrize("kind, duration_s", [("balance-drop", 5.0), ("balance-silence", 50.0),  # past the 1 s (wall) read timeout
+                                              ("balance-silence", 3.0),  # within it: a hole in the dated lines
                                               ("scope-drop", 5.0)])
 def test_lost_link_during_an_acquisition_is_reconnected_and_the_repeat_redone(emu, tmp_path, kind, duration_s):
     def inject():
@@ -200,6 +201,52 @@ def test_faults_that_stop_the_run_leave_the_output_confirmed_off(emu, tmp_path, 
     _assert_stopped_off(rc, emu, events, manifest, err)
     assert message in err
     assert [e["repeat"] for e in events if e["event"] == "step_done" and e.get("kind") == "acquire"] == [0]
+
+
+@pytest.mark.timeout(90)
+def test_a_sensor_fault_says_the_output_went_off_at_once_not_ramped(emu, tmp_path, capsys):
+    _when(_acquiring(emu, 2), lambda: (time.sleep(0.1), emu.start_fault("sensor-dead")))
+    rc, run, events, manifest, err = _run(tmp_path, emu, capsys=capsys)
+    _assert_stopped_off(rc, emu, events, manifest, err)
+    assert "switched off at once, without a ramp down (by the Γ loop or a recovery)" in err
+    assert "ramped down and off" not in err  # the loop switched it off at the fault: no ramp was done
+
+
+@pytest.mark.timeout(90)
+def test_grains_of_an_abandoned_attempt_leave_the_bed_estimate(emu, tmp_path):
+    import pandas as pd
+
+    _when(_acquiring(emu, 1), lambda: (time.sleep(0.1), emu.start_fault("balance-drop", 5.0)))
+    rc, run, events, manifest, _ = _run(tmp_path, emu)
+    (abandoned,) = _assert_recovered(rc, run, events, manifest)
+    assert (abandoned["point"], abandoned["repeat"]) == (0, 0)  # the first acquisition after the fill
+    part = pd.read_csv(run / "data" / abandoned["part_file"], comment="#")
+    collected_kg = float(part["mass_kg"].iloc[-1])
+    assert collected_kg > 1e-3  # grains fell in the abandoned attempt
+    fill_kg = next(e for e in events if e["event"] == "step_done" and e.get("kind") == "prepare")["bed_estimate_kg"]
+    assert abandoned["bed_estimate_kg"] == pytest.approx(fill_kg - collected_kg, abs=1e-9)
+    redo = next(e for e in events if e["event"] == "step_done" and e.get("kind") == "acquire")
+    assert redo["bed_start_kg"] == pytest.approx(fill_kg - collected_kg, abs=1e-9)  # no flux fitted yet: no flow
+
+
+@pytest.mark.timeout(90)
+def test_a_redo_the_bed_cannot_afford_gets_a_refill_first(emu, tmp_path):
+    # a vessel of 23 layers with its floor at 20: the plan refills before every repeat, with
+    # nothing to spare for an abandoned attempt's grains
+    _when(_acquiring(emu, 2), lambda: (time.sleep(0.1), emu.start_fault("balance-drop", 5.0)))
+    rig_text = emu.rig_toml().replace("max_layers = 90.0", "max_layers = 23.0")
+    assert "min_layers = 20.0" in rig_text and "max_layers = 23.0" in rig_text
+    emu.write_rig = lambda path: Path(path).write_text(rig_text) and Path(path)
+    rc, run, events, manifest, _ = _run(tmp_path, emu)
+    (abandoned,) = _assert_recovered(rc, run, events, manifest)
+    names = [e["event"] for e in events]
+    extra = [e for e in events if e["event"] == "operator_step_extra"]
+    assert len(extra) == 1 and extra[0]["kind"] == "refill" and extra[0]["step"] == abandoned["step"]
+    redo = next(e for e in events if e["event"] == "step_done" and e.get("step") == abandoned["step"])
+    assert names.index("repeat_abandoned") < names.index("operator_step_extra") < events.index(redo)
+    assert redo["bed_start_layers"] >= 20.0  # the redo starts above the floor
+    planned = sum(1 for e in events if e["event"] == "step_done" and e.get("kind") in ("prepare", "refill"))
+    assert len(emu.operator.steps) == planned + 1  # the emulated operator did the extra refill
 
 
 @pytest.mark.timeout(90)

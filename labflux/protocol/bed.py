@@ -1,8 +1,10 @@
 """The bed's depth at each repeat's start and end, in kg and grain layers.
 
 The rig's own figure when it has one (the simulated rig knows its bed exactly); otherwise the
-fill the operator confirmed, less the mass collected since: each repeat's m(t) plus, between
-acquisitions, the last fitted flux over the time the hole was open.
+fill the operator confirmed, less the mass collected since: each repeat's m(t) (an abandoned
+attempt's too, up to its last reading) plus, between acquisitions, the last fitted flux over
+the time the hole was open. The same grains are in the collector: its estimate starts empty and
+is emptied by a confirmed step that empties it.
 """
 
 from __future__ import annotations
@@ -18,9 +20,20 @@ class BedDepth:
         self.rig = rig
         self.vessel_diameter_m = vessel_diameter_m
         self.vessel_kg = math.nan  #: the estimate (hardware); NaN before the first confirmed fill
+        self.collector_kg = 0.0  #: the grains in the collector (hardware's estimate)
         self.grain_key: tuple | None = None
         self._flux_kg_s = 0.0  #: the last fitted flux, for the flow between acquisitions
         self._since_s: float | None = None  #: when the last acquisition ended
+
+    @property
+    def estimated(self) -> bool:
+        """Whether the bed is estimated (hardware), not known exactly (the simulated rig)."""
+        return self._exact_kg() is None
+
+    @property
+    def flux_kg_s(self) -> float:
+        """The last fitted flux (the flow between acquisitions)."""
+        return self._flux_kg_s
 
     def layer_kg(self, setup: SetupSI) -> float:
         return physics.layer_mass_kg(setup.grain_diameter_m, setup.bulk_density_kg_m3, self.vessel_diameter_m)
@@ -35,10 +48,16 @@ class BedDepth:
         if step.fits_setup and key != self.grain_key:
             self.vessel_kg = 0.0
             self.grain_key = key
+        if step.empties_collector:
+            self.collector_kg = 0.0
         if step.fill_to_layers:
             fill_kg = step.fill_to_layers * self.layer_kg(step.setup)
             self.vessel_kg = fill_kg if math.isnan(self.vessel_kg) else max(self.vessel_kg, fill_kg)
-        self._since_s = None  # the hole is closed while the operator works
+        # the hole is closed while the operator works, open again from now at the last flux fitted
+        # (none yet for a plate or grains just fitted)
+        if step.fits_setup:
+            self._flux_kg_s = 0.0
+        self._since_s = self.rig.clock.now()
 
     def now_kg(self) -> float:
         """The bed's mass now."""
@@ -47,22 +66,41 @@ class BedDepth:
             return exact
         if self._since_s is not None:
             drained = self._flux_kg_s * max(0.0, self.rig.clock.now() - self._since_s)
-            self.vessel_kg = max(0.0, self.vessel_kg - drained)
+            self._moved(drained)
             self._since_s = self.rig.clock.now()
         return self.vessel_kg
 
-    def acquisition_done(self, collected_kg: float, flux_kg_s: float) -> float:
-        """An acquisition collected ``collected_kg`` (its m(t)'s last reading); the bed's mass after it."""
+    def acquisition_done(self, collected_kg: float, flux_kg_s: float, ended_s: float | None = None) -> float:
+        """An acquisition collected ``collected_kg`` (its m(t)'s last reading, at rig time
+        ``ended_s``: the flow after it is counted from then; None: from now); the bed's mass after it."""
         exact = self._exact_kg()
         if exact is None:
-            self.vessel_kg = max(0.0, self.vessel_kg - max(collected_kg, 0.0))
-        self._flux_kg_s = max(flux_kg_s, 0.0) if math.isfinite(flux_kg_s) else 0.0
-        self._since_s = self.rig.clock.now()
+            self._moved(collected_kg)
+        self._flux_kg_s = max(float(flux_kg_s), 0.0) if math.isfinite(flux_kg_s) else 0.0
+        self._since_s = ended_s if ended_s is not None else self.rig.clock.now()
         return exact if exact is not None else self.vessel_kg
 
-    def restore(self, vessel_kg: float | None, grain_key) -> None:
+    def attempt_abandoned(self, collected_kg: float | None, ended_s: float | None = None) -> None:
+        """An attempt set aside after its m(t) read ``collected_kg`` at rig time ``ended_s``
+        (None: it had no m(t) yet): those grains left the vessel too; the flow after its last
+        reading is counted from then."""
+        if self._exact_kg() is not None or math.isnan(self.vessel_kg):
+            return
+        if collected_kg is not None and math.isfinite(collected_kg):
+            self._moved(collected_kg)
+            self._since_s = ended_s if ended_s is not None else self.rig.clock.now()
+
+    def _moved(self, mass_kg: float) -> None:
+        """``mass_kg`` fell from the vessel into the collector."""
+        mass_kg = max(float(mass_kg), 0.0)
+        self.vessel_kg = max(0.0, self.vessel_kg - mass_kg)
+        self.collector_kg += mass_kg
+
+    def restore(self, vessel_kg: float | None, grain_key, collector_kg: float | None = None) -> None:
         """Resume: the estimate journalled with the last finished step."""
         if vessel_kg is not None:
             self.vessel_kg = float(vessel_kg)
+        if collector_kg is not None:
+            self.collector_kg = float(collector_kg)
         if grain_key is not None:
             self.grain_key = tuple(grain_key)

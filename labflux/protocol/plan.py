@@ -97,6 +97,8 @@ class Plan:
     operator_total_s: float = 0.0
     #: the vessel's inner diameter (grain layers ↔ kg for the bed's depth in the data)
     vessel_diameter_m: float = math.nan
+    #: the rig's spec the plan was made for (the runner's inventory after a redone repeat)
+    rig: RigSpec | None = None
     #: an adaptive sweep's design (``labflux.protocol.design.AdaptiveDesign``), None for a fixed plan
     design: object = None
 
@@ -247,7 +249,7 @@ def make_plan(protocol: ProtocolSpec, rig: RigSpec, flux_model: FluxModel | None
     (``Plan.extend``).
     """
     flux_model = flux_model or ContinuumFluxModel()
-    plan = Plan(protocol, [], vessel_diameter_m=rig.vessel.diameter_mm * 1e-3)
+    plan = Plan(protocol, [], vessel_diameter_m=rig.vessel.diameter_mm * 1e-3, rig=rig)
     schedule = Schedule(plan, rig, flux_model)
     if any(isinstance(s, VmaxAdaptiveSweep) for s in protocol.sweeps):
         from labflux.protocol.design import AdaptiveDesign

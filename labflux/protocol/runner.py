@@ -19,10 +19,12 @@ from labflux.analysis.flux import fit_flux
 from labflux.errors import LabfluxError, LinkLost, RigFault, SensorFault, UserError
 from labflux.hal import OperatorStep, Recovery, Rig, SettleCriteria
 from labflux.protocol.bed import BedDepth
+from labflux.protocol.inventory import Inventory
 from labflux.protocol.plan import AcquireStep, Plan
 from labflux.protocol.progress import NullProgress
 from labflux.protocol.runlog import log
 from labflux.protocol.summary import summary_rows
+from labflux.rigspec import SETTLE_NEW_SETPOINT_S, TARE_S
 from labflux.store import RunStore, utc_now
 
 
@@ -63,6 +65,10 @@ class Runner:
         self.repeats: dict[tuple[int, int], dict] = {}
         self.bed = BedDepth(rig, plan.vessel_diameter_m)
         self._writer = None
+        self._t0_s = 0.0  #: the rig time the m(t) being acquired counts from
+        #: the runner's last word to the shaker was drive (not stop): were it found off, something
+        #: switched it off at once, without the ramp down (the Γ loop on a fault, or a recovery)
+        self._commanded_on = False
         self._skipped_points: dict[int, str] = {}  #: point → why its remaining repeats were skipped
         #: how the rig was left when the run stopped early, in words (only what was confirmed)
         self.shutdown_summary = ""
@@ -78,13 +84,15 @@ class Runner:
                     raise UserError(f"{self.store.journal_path}: steps out of order at step {ev['step']}")
                 next_step += 1
                 snapshot = ev.get("rig_state") or snapshot
-                self.bed.restore(ev.get("bed_estimate_kg"), ev.get("bed_grains"))
+                self.bed.restore(ev.get("bed_estimate_kg"), ev.get("bed_grains"), ev.get("bed_collector_kg"))
                 if ev.get("kind") == "acquire":
                     self.repeats[(ev["point"], ev["repeat"])] = ev
                 elif ev.get("kind") == "skipped":
                     self._skipped_points[ev["point"]] = ev.get("reason", "")
             elif ev["event"] == "designed":
                 self.plan.replay(ev)
+            elif ev["event"] in ("repeat_abandoned", "operator_step_extra") and "bed_estimate_kg" in ev:
+                self.bed.restore(ev.get("bed_estimate_kg"), ev.get("bed_grains"), ev.get("bed_collector_kg"))
         if snapshot:
             self.rig.restore(snapshot)
         return next_step
@@ -117,6 +125,7 @@ class Runner:
                     i += 1
                 self._beat("stopping the shaker")
                 rig.shaker.stop()
+                self._commanded_on = False
         except BaseException as exc:
             self._beat("shutting down")
             self._shutdown(exc)
@@ -139,7 +148,9 @@ class Runner:
     def _shutdown(self, exc: BaseException) -> None:
         """Shaker down and off first, then files; record how the run ended."""
         shaker_error = None
+        was_driven = None
         try:
+            was_driven = self.rig.shaker.driven
             self.rig.shaker.stop()
         except BaseException as stop_exc:  # keep going: the files must still be closed
             shaker_error = stop_exc
@@ -151,7 +162,7 @@ class Runner:
         # "off" only when stopping raised nothing and the shaker says it is not driven
         shaker_off = shaker_error is None and not self.rig.shaker.driven
         if shaker_off:
-            self.shutdown_summary = "shaker ramped down and off, files closed"
+            self.shutdown_summary = _how_it_went_off(was_driven, self._commanded_on) + ", files closed"
         else:
             why = f" ({type(shaker_error).__name__}: {shaker_error})" if shaker_error else ""
             self.shutdown_summary = (f"the shaker's output state is UNKNOWN{why}: switch the amplifier off by hand; "
@@ -206,9 +217,16 @@ class Runner:
             self.watchdog.beat(phase)
 
     def _operator(self, i: int, step: OperatorStep) -> None:
+        self._perform(i, step)
+        self.store.journal("step_done", step=i, kind=step.kind, message=step.message, **self._bed_estimate(),
+                           rig_state=self.rig.snapshot())
+
+    def _perform(self, i: int, step: OperatorStep) -> None:
+        """An operator step done with the shaker off (the watchdog paused while a person works)."""
         self._beat(f"before operator step {i}")
         if self.rig.shaker.driven:
             self.rig.shaker.stop()
+        self._commanded_on = False
         self.progress.note(f"{self.rig.operator.label}: {step.message}")
         log.info("operator step %d (%s): %s", i, step.kind, step.message)
         if getattr(self.rig.operator, "waits_for_person", False):
@@ -218,13 +236,37 @@ class Runner:
         self.rig.operator.perform(step)
         self._beat(f"after operator step {i}")
         self.bed.operator_done(step)
-        self.store.journal("step_done", step=i, kind=step.kind, message=step.message, **self._bed_estimate(),
-                           rig_state=self.rig.snapshot())
+
+    def _top_up(self, i: int, step: AcquireStep) -> None:
+        """Before each attempt on a rig whose bed is estimated (hardware): the refill or emptying
+        the plan did not foresee. Abandoned attempts' grains left the vessel and fill the
+        collector, and repeats last longer than planned; the planner's inventory, given the
+        bed's and the collector's estimates, says whether the repeat still fits."""
+        spec = self.plan.rig
+        if spec is None or not self.bed.estimated or math.isnan(self.bed.vessel_kg) or self.bed.grain_key is None:
+            return
+        point = self.plan.points[step.point]
+        inventory = Inventory(spec)
+        inventory.setup = point.setup
+        inventory.vessel_kg = float(self.bed.now_kg())  # plain floats: the step goes out as JSON
+        inventory.collected_kg = float(self.bed.collector_kg)
+        per_repeat_s = SETTLE_NEW_SETPOINT_S + self.settle.hold_s + TARE_S + self.plan.protocol.acquisition_s
+        flux_kg_s = point.predicted_flux_kg_s if math.isfinite(point.predicted_flux_kg_s) else self.bed.flux_kg_s
+        extra = inventory.before_acquisition(float(flux_kg_s), per_repeat_s)
+        if extra is None:
+            return
+        log.warning("point %d repeat %d: the bed is at %.0f g with %.0f g collected, more than the plan foresaw "
+                    "(abandoned attempts, longer repeats); an extra step first: %s", step.point, step.repeat,
+                    inventory.vessel_kg * 1e3, self.bed.collector_kg * 1e3, extra.message)
+        self._perform(i, extra)
+        self.store.journal("operator_step_extra", step=i, kind=extra.kind, message=extra.message,
+                           **self._bed_estimate())
 
     def _bed_estimate(self) -> dict:
         """What resuming needs to go on estimating the bed (hardware) after this step."""
         return {"bed_estimate_kg": None if math.isnan(self.bed.vessel_kg) else self.bed.vessel_kg,
-                "bed_grains": list(self.bed.grain_key) if self.bed.grain_key else None}
+                "bed_grains": list(self.bed.grain_key) if self.bed.grain_key else None,
+                "bed_collector_kg": self.bed.collector_kg}
 
     def _acquire_recovering(self, i: int, step: AcquireStep) -> None:
         """``_acquire``, redone after a fault the rig recovers from (``Rig.recover``): the attempt
@@ -237,19 +279,22 @@ class Runner:
         attempt = 0
         while True:
             try:
+                self._top_up(i, step)
                 self._acquire(i, step)
                 return
             except (LinkLost, SensorFault) as fault:
                 attempt += 1
+                self.bed.attempt_abandoned(*_last_reading(self._writer, self._t0_s))
                 kept = self._writer.set_aside(attempt) if self._writer is not None else None
                 self._writer = None
                 self._beat(f"recovering point {step.point} repeat {step.repeat} (attempt {attempt})")
                 outcome = self.rig.recover(fault, attempt)  # bounded by the policy's back-off window
                 self._beat(f"recovered point {step.point} repeat {step.repeat}")
                 self.store.journal("repeat_abandoned", sync=True, step=i, point=step.point, repeat=step.repeat,
-                                   attempt=attempt, part_file=kept.name if kept else None,
+                                   attempt=attempt, rig_t_s=round(float(self.rig.clock.now()), 3),
+                                   part_file=kept.name if kept else None,
                                    fault=f"{type(fault).__name__}: {fault}", recovery=outcome.action,
-                                   detail=outcome.detail, shaker_state=outcome.output_state)
+                                   detail=outcome.detail, shaker_state=outcome.output_state, **self._bed_estimate())
                 self.progress.note(f"point {step.point} repeat {step.repeat}: {outcome.detail}")
                 if outcome.action == Recovery.SKIP_POINT:
                     self._skipped_points[step.point] = outcome.detail
@@ -268,12 +313,15 @@ class Runner:
         self._beat(f"settling point {point.index} repeat {step.repeat}")
         settle = None
         if point.vibrated:
+            self._commanded_on = True
             rig.shaker.drive(point.frequency_hz, point.gamma)
             settle = rig.shaker.wait_settled(self.settle)
             log.info("point %d repeat %d: Γ settled at %g in %.2f s (sensors %.4g, %.4g)", point.index, step.repeat,
                      point.gamma, settle.elapsed_s, settle.gamma_a, settle.gamma_b)
-        elif rig.shaker.driven:
-            rig.shaker.stop()
+        else:
+            if rig.shaker.driven:
+                rig.shaker.stop()
+            self._commanded_on = False
         rig.balance.tare()
         start_utc = utc_now()
         layer_kg = self.bed.layer_kg(point.setup)
@@ -286,6 +334,7 @@ class Runner:
         writer = self.store.repeat_writer(point.index, step.repeat, metadata)
         self._writer = writer
         t0 = rig.clock.now()
+        self._t0_s = t0
         gamma_sum = 0.0
         gamma_n = 0
         self._beat(f"acquiring point {point.index} repeat {step.repeat}")
@@ -306,7 +355,8 @@ class Runner:
                        grain_kg=physics.grain_mass_kg(point.setup.grain_diameter_m, point.setup.particle_density_kg_m3))
         gamma_measured = gamma_sum / gamma_n if gamma_n else 0.0
         collected_kg = float(data["mass_kg"][-1]) if len(data["mass_kg"]) else 0.0
-        bed_end_kg = self.bed.acquisition_done(collected_kg, fit.flux_kg_s)
+        ended_s = t0 + float(data["t_s"][-1]) if len(data["t_s"]) else None
+        bed_end_kg = self.bed.acquisition_done(collected_kg, fit.flux_kg_s, ended_s)
         fit_fields = {"flux_kg_s": fit.flux_kg_s, "flux_stderr_kg_s": fit.stderr_kg_s,
                       "flux_random_walk_kg2_s": fit.random_walk_kg2_s, "flux_white_noise_kg": fit.white_noise_kg,
                       "flux_outliers": fit.n_outliers}
@@ -333,6 +383,28 @@ def _drive_text(placement: dict) -> str:
     if not placement["gamma"]:
         return "Φ0"
     return f"v_max {placement['vmax_m_s']:.3g} m/s, Γ {placement['gamma']:g}"
+def _last_reading(writer, t0_s: float) -> tuple[float | None, float | None]:
+    """An attempt's m(t)'s last mass and its rig time (None, None: no writer, or nothing
+    written yet)."""
+    if writer is None:
+        return None, None
+    try:
+        data = writer.arrays()
+    except Exception:  # noqa: BLE001 - a writer broken by the fault being handled
+        return None, None
+    if not len(data["mass_kg"]):
+        return None, None
+    return float(data["mass_kg"][-1]), t0_s + float(data["t_s"][-1])
+
+
+def _how_it_went_off(was_driven: bool, commanded_on: bool) -> str:
+    """What stopping did to a shaker now confirmed off, in words (``Runner.shutdown_summary``)."""
+    if was_driven:
+        return "shaker ramped down and off"
+    if commanded_on:
+        return ("shaker off: its output had been switched off at once, without a ramp down "
+                "(by the Γ loop or a recovery)")
+    return "shaker off: it was not being driven (ramped down before, or never on)"
 
 
 def _with_detail(fault: Exception, detail: str) -> Exception:
