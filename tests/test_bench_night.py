@@ -55,3 +55,22 @@ def test_bad_figures_are_one_user_error(capsys):
     err = capsys.readouterr().err
     assert "--time-scale must be in [1, 1000]" in err and "--faults-per-hour must be in [0, 120]" in err
     assert "Traceback" not in err
+
+
+def test_bench_faults_compares_fluxes_at_one_depth_with_the_error_a_mean_of_repeats_has():
+    import pandas as pd
+
+    from labflux import physics
+    from labflux.bench.faults import fluxes_agree
+
+    def table(flux_kg_s, layers, stderr_kg_s=2e-5):
+        return pd.DataFrame({"flux_kg_s": [flux_kg_s], "flux_weighted_stderr_kg_s": [stderr_kg_s],
+                             "bed_layers_mean": [layers], "n_repeats": [2]})
+
+    clean = table(4.70e-3, 83.0)
+    # a recovery drained the bed: Φ lower by the bed-mass law alone agrees
+    shallower = 4.70e-3 * physics.bed_mass_factor(60.0) / physics.bed_mass_factor(83.0)
+    assert fluxes_agree(table(shallower, 60.0), clean)
+    # 1.5 % a repeat over √2 and the stated errors: 2 % is inside 3 σ, 6 % is not
+    assert fluxes_agree(table(4.70e-3 * 1.02, 83.0), clean)
+    assert not fluxes_agree(table(4.70e-3 * 1.06, 83.0), clean)

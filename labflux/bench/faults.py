@@ -8,7 +8,8 @@ off; stopped unknown: it stopped saying the output state is unknown; UNSAFE: the
 generator was left on while labflux said off), rig seconds from the fault to the emulated
 generator's output going off, finished repeats lost (finished before the fault, missing
 from the journal, or journaled twice), repeat attempts abandoned and redone, and for a recovered run whether each point's Φ matches
-a clean run's within 3 σ of the two means' standard errors.
+a clean run's within 3 σ (both referred to the bed-mass law's depth; σ from the repeats' stated errors
+and the world's repeat-to-repeat scatter).
 """
 
 from __future__ import annotations
@@ -149,10 +150,32 @@ def _cell(kind, phase, time_scale, clean_summary=None) -> dict:
     summary = pd.read_csv(run / "summary.csv") if (run / "summary.csv").exists() else None
     match = None
     if outcome == "recovered" and clean_summary is not None and summary is not None:
-        match = all(abs(a - b) <= 3 * math.hypot(sa, sb) for a, b, sa, sb in zip(
-            summary["flux_kg_s"], clean_summary["flux_kg_s"], summary["flux_sem_kg_s"], clean_summary["flux_sem_kg_s"]))
+        match = fluxes_agree(summary, clean_summary)
     return {"outcome": outcome if rc in (0, 3) or outcome != "recovered" else f"exit {rc}", "to_off_s": to_off,
             "lost": lost, "redone": redone, "match": match, "summary": summary, "wall_s": wall_s}
+
+
+def fluxes_agree(summary, clean_summary) -> bool:
+    """Every point's Φ within 3 σ of the clean run's, both referred to the bed-mass law's depth
+    (a recovery drains the bed: the redone repeat flows from a shallower bed). σ of a point is
+    what its mean of n repeats is known to: the repeats' stated errors and the emulated world's
+    repeat-to-repeat scatter (``repeat_scatter_fraction``) over √n; a standard deviation of two
+    repeats would be no error bar (it was 0.02 % at one point of the clean run and 2.7 % at
+    another)."""
+    from labflux import physics
+
+    scatter = physics.ContinuumParameters().repeat_scatter_fraction
+
+    def corrected(table):
+        factor = [physics.bed_mass_factor(x) if math.isfinite(x) else 1.0 for x in table["bed_layers_mean"]]
+        flux = table["flux_kg_s"] / factor
+        sigma = [math.hypot(e / k, scatter * f / math.sqrt(n))
+                 for e, k, f, n in zip(table["flux_weighted_stderr_kg_s"], factor, flux, table["n_repeats"])]
+        return flux, sigma
+
+    a, sa = corrected(summary)
+    b, sb = corrected(clean_summary)
+    return bool(all(abs(x - y) <= 3 * math.hypot(u, w) for x, y, u, w in zip(a, b, sa, sb)))
 
 
 def run_events(tmp) -> list[dict]:
