@@ -66,7 +66,7 @@ def _split(line: str) -> list[str]:
     return tokens
 
 
-def _raise_general_error(tokens: list[str], line: str) -> None:
+def _raise_general_error(tokens: list[str]) -> None:
     head = tokens[0]
     if len(tokens) == 1:
         if head == "ES":
@@ -85,7 +85,7 @@ def parse_weight(line: str, ids: tuple[str, ...] = ("S", "SI")) -> WeightReply:
     else that is not a weight line → ``MtSicsParseError``.
     """
     tokens = _split(line)
-    _raise_general_error(tokens, line)
+    _raise_general_error(tokens)
     if tokens[0] not in ids:
         raise MtSicsParseError(f"expected a weight reply ({'/'.join(ids)}), got {line!r}")
     if len(tokens) < 2:
@@ -124,7 +124,7 @@ def parse_weight(line: str, ids: tuple[str, ...] = ("S", "SI")) -> WeightReply:
 def parse_quoted(line: str, ident: str) -> str:
     """``I2 A "WXS205SDU 220.0000 g"`` → the quoted text (``I2``/``I4``/``I1`` replies)."""
     tokens = _split(line)
-    _raise_general_error(tokens, line)
+    _raise_general_error(tokens)
     if tokens[0] != ident or len(tokens) < 2:
         raise MtSicsParseError(f"expected an {ident} reply, got {line!r}")
     if tokens[1] == "I":
@@ -165,7 +165,7 @@ def parse_ack(line: str, ident: str) -> WeightReply | None:
     ``<id> I`` → ``BalanceBusy``, ``<id> +``/``<id> -`` → over-/underload.
     """
     tokens = _split(line)
-    _raise_general_error(tokens, line)
+    _raise_general_error(tokens)
     if tokens[0] != ident or len(tokens) < 2:
         raise MtSicsParseError(f"expected a {ident} reply, got {line!r}")
     status = tokens[1]

@@ -1,7 +1,10 @@
 """MT-SICS balance driver against the byte-level emulator on a pty pair (real pyserial)."""
 
+import itertools
+import re
 import time
 
+import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
@@ -306,6 +309,7 @@ def test_traffic_log_records_both_directions(tmp_path):
         ("S S 250 mg", 250e-6, True),
         ("S\tS\t1.5\tg", 1.5e-3, True),
         ("S S +1.25 g", 1.25e-3, True),
+        ("S S +   1.25 g", 1.25e-3, True),
     ],
 )
 def test_weight_parsing_is_tolerant(line, mass, stable):
@@ -402,3 +406,251 @@ def test_stream_stamps_stay_on_arrival_while_the_consumer_is_busy(rig):
     # no bunching: stamped on read, 4 of every 5 lines would share the stamp of the burst
     assert np.mean(gaps < 0.01) < 0.2
     assert np.median(gaps) == pytest.approx(1 / 20.0, rel=0.3)
+
+
+# --- replies no emulator gives, over a scripted link ---------------------------------------
+
+
+def _balance(answers: dict, **kw):
+    """An MtSicsBalance on a scripted link: ``answers`` maps a command to its reply lines."""
+    from scripted_link import ScriptedLink
+
+    link_kw = {k: kw.pop(k) for k in ("stream", "delay_s", "timeout_s") if k in kw}
+    link = ScriptedLink(lambda command: answers.get(command, ["ES"]), **link_kw)
+    return MtSicsBalance(link, **kw), link
+
+
+def test_each_parse_error_names_the_line_that_came():
+    for parse, line in ((parse_weight, "S X 12.3 g"), (parse_weight, "T S 1 g"), (parse_weight, "S S 1.2.3 g"),
+                        (parse_weight, "S"), (parse_weight, "S S"), (parse_weight, "S S 12a g"),
+                        (parse_weight, "S S 12.3 furlong"), (parse_quoted, "I4 A \"1\""),
+                        (parse_quoted, "I2 A no quotes"), (parse_ack, "Z S 1 g 7")):
+        with pytest.raises(E.ProtocolError, match=re.escape(repr(line))):
+            parse(line, *(("I2",) if parse is parse_quoted else ("Z",) if parse is parse_ack else ()))
+    with pytest.raises(E.ProtocolError, match="not text: b'S S 1 g'"):
+        parse_weight(b"S S 1 g")
+    with pytest.raises(E.ProtocolError, match=re.escape("expected a weight reply (S/SI), got 'T S 1 g'")):
+        parse_weight("T S 1 g")
+    with pytest.raises(E.ProtocolError, match="not a finite number"):
+        parse_weight("S S " + "9" * 400 + " g")
+    with pytest.raises(E.ProtocolError, match="empty reply"):
+        parse_weight("  ")
+
+
+def test_each_balance_condition_is_named_with_the_code_the_balance_sent():
+    """The operator reads these: the MT-SICS code as sent and what it means."""
+    cases = [("S I", E.BalanceBusy, ["balance busy", "(S I)"]), ("S +", E.MtSicsOverload, ["overload", "(S +)"]),
+             ("S -", E.MtSicsUnderload, ["underload", "(S -)", "collector"]),
+             ("ES", E.MtSicsSyntaxError, ["syntax error", "(ES)"]),
+             ("ET", E.MtSicsTransmissionError, ["transmission error", "(ET)"]),
+             ("EL", E.MtSicsLogicError, ["logic error", "(EL)"]),
+             ("S S Error 3 t", E.BalanceWeightError, ["balance weight error: 3 t"]),
+             ("S S Error", E.BalanceWeightError, ["balance weight error: ?"])]
+    for line, error, words in cases:
+        with pytest.raises(error) as info:
+            parse_weight(line)
+        for word in words:
+            assert word in str(info.value), (line, str(info.value))
+
+
+def test_a_weight_reply_keeps_what_the_balance_printed():
+    w = parse_weight("S S     12.345 kg")
+    assert (w.unit, w.text) == ("kg", "S S     12.345 kg")
+
+
+def test_busy_identification_is_busy_not_garbage():
+    with pytest.raises(E.BalanceBusy, match="I2"):
+        parse_quoted("I2 I", "I2")
+
+
+def test_capacity_is_the_first_positive_finite_value_with_a_unit():
+    assert parse_capacity_kg("ME 0.62 kg") == pytest.approx(0.62)
+    assert parse_capacity_kg("Excellence Plus g 220.0000 g") == pytest.approx(0.22)  # a unit word after no number
+    for text in ("XS 0 g", "XS inf g", "XS nan g", "XS -5 g"):
+        assert parse_capacity_kg(text) is None, text
+
+
+def test_identify_keeps_the_rig_files_capacity_and_takes_the_balances_when_none_is_given():
+    answers = {"I2": ['I2 A "WXS205SDU 220.0000 g"'], "I4": ['I4 A "SN1"']}
+    configured, _ = _balance(answers, capacity_kg=0.1)
+    assert configured.identify().capacity_kg == pytest.approx(0.22)
+    assert configured.capacity_kg == pytest.approx(0.1)
+    unset, _ = _balance(answers)
+    unset.identify()
+    assert unset.capacity_kg == pytest.approx(0.22)
+    silent_on_capacity, _ = _balance({"I2": ['I2 A ""'], "I4": ['I4 A "SN1"']})
+    ident = silent_on_capacity.identify()
+    assert (ident.model, ident.capacity_kg, ident.serial_number) == ("", None, "SN1")
+    assert np.isnan(silent_on_capacity.capacity_kg)
+
+
+def test_a_device_that_does_not_speak_mt_sics_is_the_wrong_instrument_naming_the_link():
+    bal, _ = _balance({"I2": ["hello"]})
+    with pytest.raises(E.WrongInstrument, match=r"scripted: not an MT-SICS balance \(expected an I2 reply, got 'hello'\)"):
+        bal.identify()
+
+
+def test_reset_drops_stream_lines_in_flight_and_gives_up_when_no_i4_comes():
+    bal, _ = _balance({"@": ["S D 1.00 g", "S D 1.01 g", 'I4 A "SN1"']}, rate_hz=20.0)
+    assert bal.reset() == "SN1"
+    streaming = itertools.repeat("S D 1.00 g")  # a balance that ignores @ and streams on
+    bal, _ = _balance({"@": []}, rate_hz=20.0, stream=streaming)
+    with pytest.raises(E.LinkTimeout, match="scripted: no I4 reply to @"):
+        bal.reset()
+
+
+@pytest.mark.parametrize("command", ["S", "T", "Z"])
+def test_a_stable_weight_is_waited_for_past_the_link_timeout(command):
+    """S, T and Z answer when the weight is stable: up to ``stable_timeout_s``, longer than a
+    reply to any other command may take."""
+    answers = {"S": ["S S 100.00 g"], "T": ["T S 100.00 g"], "Z": ["Z A"]}
+    bal, link = _balance(answers, timeout_s=0.05, delay_s=lambda c: 0.3, stable_timeout_s=3.0)
+    action = {"S": bal.weigh_stable, "T": bal.tare_stable, "Z": bal.zero}[command]
+    action()
+    assert link.commands == [command]
+
+
+def test_a_stable_weight_is_stamped_by_the_rig_clock():
+    class Clock:
+        def now(self):
+            return 1234.5
+
+    bal, _ = _balance({"S": ["S S 100.00 g"], "SI": ["S D 99.00 g"]}, clock=Clock())
+    t, w = bal.weigh_stable()
+    assert (t, w.mass_kg, w.stable) == (1234.5, pytest.approx(0.1), True)
+    assert bal.read().t_s == 1234.5
+
+
+def test_a_tare_acknowledged_without_a_weight_is_an_unknown_tare_weight():
+    bal, _ = _balance({"T": ["T S"]})
+    assert np.isnan(bal.tare_stable())
+
+
+def test_the_rig_files_balance_section_reaches_the_driver_in_si_units():
+    from labflux.backends.hardware_config import HardwareBalance
+    from labflux.drivers import registry
+
+    section = HardwareBalance(port="socket://x:1", rate_hz=5.0, capacity_g=220.0, readability_g=0.1,
+                              stable_timeout_s=7.0)
+    clock = object()
+    from scripted_link import ScriptedLink
+
+    link = ScriptedLink(lambda command: [])
+    bal = registry.get("balance", "mtsics").open(link, section, clock)
+    assert isinstance(bal, MtSicsBalance)
+    assert (bal.transport, bal.clock, bal.rate_hz, bal.stable_timeout_s) == (link, clock, 5.0, 7.0)
+    assert bal.capacity_kg == pytest.approx(0.22) and bal.readability_kg == pytest.approx(1e-4)
+
+
+def test_identification_and_ack_replies_in_every_status_mt_sics_gives():
+    assert parse_quoted('I2 B "WXS205SDU 220.0000 g"', "I2") == "WXS205SDU 220.0000 g"  # B: more lines follow
+    assert parse_ack("ZI S", "ZI") is None and parse_ack("ZI D", "ZI") is None and parse_ack("Z A", "Z") is None
+    cases = [(parse_quoted, 'I2 X "x"', "I2", E.ProtocolError, "unknown I2 status 'X'"),
+             (parse_quoted, 'I2 A "unterminated', "I2", E.ProtocolError, "I2 reply without quoted text: 'I2 A \"unterminated'"),
+             (parse_ack, "S S 1.00 g", "Z", E.ProtocolError, "expected a Z reply, got 'S S 1.00 g'"),
+             (parse_ack, "Z X", "Z", E.ProtocolError, "unknown Z status 'X'"),
+             (parse_ack, "T I", "T", E.BalanceBusy, "balance could not T (busy or not stable in time)"),
+             (parse_ack, "T +", "T", E.MtSicsOverload, "T: balance overload"),
+             (parse_ack, "T -", "T", E.MtSicsUnderload, "T: balance underload")]
+    for parse, line, ident, error, message in cases:
+        with pytest.raises(error, match=re.escape(message)):
+            parse(line, ident)
+
+
+def _streaming_balance(stop_on_si: bool, stream_line: str = "S D 1.00 g"):
+    """A balance on a scripted link that streams ``stream_line`` after SIR until SI; with
+    ``stop_on_si`` false it then stays silent (no line to drain: the cancel is not confirmed)."""
+    from scripted_link import ScriptedLink
+
+    def answer(command):
+        if command == "SIR":
+            link.stream = itertools.repeat(stream_line)
+        elif command == "SI":
+            link.stream = None
+            return ["S S 1.00 g"] if stop_on_si else []
+        return []
+
+    link = ScriptedLink(answer, timeout_s=0.1)
+    return MtSicsBalance(link, rate_hz=20.0, stream_gap_s=0.1), link
+
+
+def test_a_stream_is_cancelled_with_one_si():
+    bal, link = _streaming_balance(stop_on_si=True)
+    assert len(list(bal.lines(0.05))) >= 2
+    assert link.commands == ["SIR", "SI"]
+
+
+def test_an_error_in_the_stream_is_raised_even_when_the_cancel_fails_too():
+    bal, link = _streaming_balance(stop_on_si=False, stream_line="S +")
+    with pytest.raises(E.MtSicsOverload):
+        list(bal.lines(1.0))
+    assert link.commands == ["SIR", "SI"]
+
+
+def test_a_stream_that_ends_well_but_cannot_be_cancelled_says_so():
+    """A balance that does not answer the SI may still be streaming: the caller is told."""
+    bal, _ = _streaming_balance(stop_on_si=False)
+    with pytest.raises(E.LinkTimeout, match="no reply"):
+        list(bal.lines(0.05))
+
+
+def test_the_drivers_defaults_are_the_rig_files():
+    from labflux.backends.hardware_config import HardwareBalance
+    from scripted_link import ScriptedLink
+
+    section = HardwareBalance(port="x")
+    bal = MtSicsBalance(ScriptedLink(lambda command: []))
+    assert (bal.rate_hz, bal.readability_kg, bal.stable_timeout_s) == (
+        section.rate_hz, pytest.approx(section.readability_g * 1e-3), section.stable_timeout_s)
+    assert bal.identity is None and np.isnan(bal.capacity_kg) and bal.clock is None
+    assert MtSicsBalance(ScriptedLink(lambda command: []), stream_gap_s=0.7).stream_gap_s == 0.7
+
+
+def _stubborn_balance(ignore_si: int, si_delay_s: float = 0.0, rate_hz: float = 20.0):
+    """Streams after SIR, ignoring the first ``ignore_si`` SI commands (it stops at the next;
+    ``ignore_si`` < 0: never); the SI that stops it is answered after ``si_delay_s``."""
+    from scripted_link import ScriptedLink
+
+    sis = itertools.count(1)
+    delay = {"s": 0.0}
+
+    def answer(command):
+        delay["s"] = 0.0
+        if command == "SIR":
+            link.stream = itertools.repeat("S D 1.00 g")
+        elif command == "SI" and link.stream is not None:
+            if ignore_si < 0 or next(sis) <= ignore_si:
+                return []
+            link.stream = None
+            delay["s"] = si_delay_s
+            return ["S S 1.00 g"]
+        elif command == "SI":
+            return ["S S 2.00 g"]  # a fresh weight, asked after the stream
+        return []
+
+    link = ScriptedLink(answer, timeout_s=1.0, delay_s=lambda command: delay["s"])
+    return MtSicsBalance(link, rate_hz=rate_hz, stream_gap_s=0.1), link
+
+
+def test_after_a_stream_the_next_reading_is_fresh_not_a_line_left_from_it():
+    bal, _ = _stubborn_balance(ignore_si=0)
+    list(bal.lines(0.05))
+    assert bal.read().mass_kg == pytest.approx(2e-3)
+
+
+def test_a_balance_slow_to_answer_the_si_is_waited_for_up_to_the_link_timeout():
+    bal, link = _stubborn_balance(ignore_si=0, si_delay_s=0.3)  # longer than three line periods
+    list(bal.lines(0.05))
+    assert link.commands == ["SIR", "SI"]
+    assert bal.read().mass_kg == pytest.approx(2e-3)
+
+
+def test_a_balance_that_swallowed_the_si_gets_it_again_and_one_that_never_stops_is_a_timeout():
+    bal, link = _stubborn_balance(ignore_si=1, rate_hz=2.0)
+    list(bal.lines(0.05))
+    assert link.commands == ["SIR", "SI", "SI"]
+    assert bal.read().mass_kg == pytest.approx(2e-3)
+    bal, link = _stubborn_balance(ignore_si=-1, rate_hz=2.0)
+    with pytest.raises(E.LinkTimeout, match=re.escape("scripted: the balance did not stop streaming after SI (twice)")):
+        list(bal.lines(0.05))
+    assert link.commands == ["SIR", "SI", "SI"]

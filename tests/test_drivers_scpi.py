@@ -1,6 +1,8 @@
 """SCPI generator and digitizer drivers against their emulators on loopback sockets."""
 
+import itertools
 import math
+import re
 import time
 
 import numpy as np
@@ -13,7 +15,7 @@ from labflux.drivers.emulators.base import TcpServer
 from labflux.drivers.emulators.digitizer import DigitizerEmulator, sine_source
 from labflux.drivers.emulators.generator import GeneratorEmulator
 from labflux.drivers.generator import ScpiGenerator
-from labflux.drivers.scpi import parse_block, parse_block_header, parse_error_reply, parse_idn, parse_nrf
+from labflux.drivers.scpi import ScpiInstrument, parse_block, parse_block_header, parse_error_reply, parse_idn, parse_nrf
 from labflux.drivers.sinefit import fit_harmonics
 from labflux.drivers.transport import Transport
 
@@ -276,3 +278,94 @@ def test_fuzz_block_parsers(data):
     _ok(parse_block_header, data)
     pre = parse_preamble(PREAMBLE)
     _ok(decode_words, data, pre)
+
+
+# --- what a malformed reply gives (each error names what came, so the operator can see it) ---
+
+
+def test_idn_needs_a_manufacturer_and_a_model_not_a_serial_number():
+    assert parse_idn("Keysight Technologies,33522B,,4.00").serial_number == ""  # some firmware leaves it empty
+    for bad in (",33522B,MY1,4.00", "Keysight Technologies,,MY1,4.00", "Keysight,33522B,MY1"):
+        with pytest.raises(E.ProtocolError, match=re.escape(repr(bad))):
+            parse_idn(bad)
+
+
+def test_each_parser_refuses_bytes_for_text_naming_them():
+    for parse in (parse_nrf, parse_error_reply, parse_idn):
+        with pytest.raises(E.ProtocolError, match=r"not text: b'\+1'"):
+            parse(b"+1")
+
+
+def test_a_definite_block_with_nine_length_digits_or_no_line_end_is_read():
+    assert parse_block_header(b"#9000000012") == (11, 12)
+    assert parse_block(b"#15hello") == b"hello"
+    assert parse_block(b"#15hello\r\n") == b"hello"
+
+
+def test_block_errors_say_what_is_wrong_with_the_bytes():
+    assert parse_block(b"#19abcdefghi") == b"abcdefghi"  # a 9 in the length
+    cases = [(b"#", "not a block: b'#'"), (b"x5hello", "not a block: b'x5hello'"),
+             (b"#1", "block header cut off: b'#1'"), (b"#5123", "block header cut off: b'#5123'"),
+             (b"#0", "not a definite-length block header: b'#0'"),
+             (b"#:1234567890", "not a definite-length block header"), (b"#1:", "bad block length digits: b':'"),
+             (b"#2a1", "bad block length digits: b'a1'"),
+             (b"#15hel", "block cut off: 3 of 5 bytes"), (b"#15hello!!", "bytes after the block: b'!!'")]
+    for data, message in cases:
+        with pytest.raises(E.ProtocolError, match=re.escape(message)):
+            parse_block(data)
+
+
+class _Instrument(ScpiInstrument):
+    expected_models = ("DSOX", "MSOX")
+    kind = "digitizer"
+
+
+def _scripted(idn: str):
+    from scripted_link import ScriptedLink
+
+    return ScriptedLink(lambda command: [idn] if command.upper() == "*IDN?" else [])
+
+
+def test_identify_matches_the_model_in_any_case_and_keeps_the_identity():
+    link = _scripted("KEYSIGHT TECHNOLOGIES,msox3104t,MY1,07.50")
+    inst = _Instrument(link)
+    ident = inst.identify()
+    assert ident.model == "msox3104t" and inst.identity == ident
+
+
+def test_the_wrong_instrument_is_named_with_what_was_expected():
+    inst = _Instrument(_scripted("Agilent Technologies,33220A,MY1,2.02"))
+    with pytest.raises(E.WrongInstrument, match=r"scripted: Agilent Technologies 33220A is not a digitizer "
+                                                r"\(expected a model starting DSOX/MSOX\)"):
+        inst.identify()
+    assert inst.identity is None
+    with pytest.raises(E.WrongInstrument, match=r"scripted: not an SCPI digitizer \(not an \*IDN\? reply: 'hello'\)"):
+        _Instrument(_scripted("hello")).identify()
+
+
+def test_number_and_error_queue_replies_that_are_not_what_they_should_be_are_named():
+    with pytest.raises(E.ProtocolError, match=re.escape("not a number: '12 V'")):
+        parse_nrf("12 V")
+    with pytest.raises(E.ProtocolError, match=re.escape("not a finite number: '1e999'")):
+        parse_nrf("1e999")  # an overflow reply
+    with pytest.raises(E.ProtocolError, match=re.escape("not a SYST:ERR? reply: 'hello'")):
+        parse_error_reply("hello")
+    assert parse_error_reply('-113,"Undefined header; FROB,1"') == (-113, "Undefined header; FROB,1")
+    assert parse_error_reply('+0,""') == (0, "")
+
+
+def test_an_error_queue_that_never_empties_is_a_protocol_error_with_the_latest_errors():
+    from scripted_link import ScriptedLink
+
+    reads = itertools.count()
+    link = ScriptedLink(lambda command: [f'-{100 + next(reads)},"error"'] if command == "SYST:ERR?" else [])
+    with pytest.raises(E.ProtocolError, match=re.escape(
+            "scripted: error queue did not empty after 32 reads: [(-129, 'error'), (-130, 'error'), (-131, 'error')]")):
+        ScpiInstrument(link).errors()
+    assert link.commands == ["SYST:ERR?"] * 32
+
+
+def test_a_refused_command_is_named_in_the_error(gen):
+    _, _, g = gen
+    with pytest.raises(E.ScpiError, match=re.escape("'SOUR1:FREQ 3e9': instrument reports -222,'Data out of range'")):
+        g.write("SOUR1:FREQ 3e9")
