@@ -114,3 +114,164 @@ def test_a_sim_run_records_the_bed_depth_per_repeat_and_per_point(tmp_path, caps
     summary = pd.read_csv(run / "summary.csv")
     assert summary["bed_layers_mean"].between(20, 90).all()
     assert summary["repeat_chi2_dof"].notna().all()
+
+
+# --- the estimator against the same likelihood written out here, with dense linear algebra ---
+#
+# Increments d = Φ Δ + u, Cov(u) = σ² G(ρ), G = I + ρ T (T = tridiag(−1, 2, −1); ρ = s²/(qΔ)),
+# G = T for pure white noise (ρ → ∞) and G = I for a pure random walk (ρ → 0). REML with the
+# slope and σ² profiled out: ℓ(ρ) = −½(n−1) ln σ̂² − ½ ln|G| − ½ ln cᵀG⁻¹c. Diagonalised here
+# by numpy's dense eigensolver, not by the sine transform the estimator uses.
+
+N_SAMPLES = 256  # 255 increments: 2 × 256 is a fast transform length, so none is skipped
+
+
+def _record(seed, q_kg2_s, white_kg, rate_hz=10.0):
+    rng = np.random.default_rng(seed)
+    t = np.arange(1, N_SAMPLES + 1) / rate_hz
+    walk = np.cumsum(np.sqrt(q_kg2_s / rate_hz) * rng.standard_normal(N_SAMPLES))
+    return t, FLUX_KG_S * t + walk + white_kg * rng.standard_normal(N_SAMPLES)
+
+
+class _DenseReml:
+    def __init__(self, t, m):
+        self.d, self.c = np.diff(m), np.diff(t)
+        n = self.d.size
+        T = 2 * np.eye(n) - np.eye(n, k=1) - np.eye(n, k=-1)
+        self.mu, V = np.linalg.eigh(T)
+        self.zd, self.zc = V.T @ self.d, V.T @ self.c
+
+    def at(self, log_rho):
+        """(ℓ, flux, σ̂², cᵀG⁻¹c) at ln ρ (±inf: the pure cases)."""
+        g = self.mu if log_rho == np.inf else np.ones_like(self.mu) if log_rho == -np.inf else 1 + np.exp(log_rho) * self.mu
+        cc, cd = np.sum(self.zc**2 / g), np.sum(self.zc * self.zd / g)
+        flux = cd / cc
+        n = self.d.size
+        scale = np.sum((self.zd - flux * self.zc) ** 2 / g) / (n - 1)
+        return -0.5 * (n - 1) * np.log(scale) - 0.5 * np.sum(np.log(g)) - 0.5 * np.log(cc), flux, scale, cc
+
+    def best_loglik(self):
+        return max(self.at(x)[0] for x in [-np.inf, np.inf, *np.arange(-16.0, 26.0, 0.02)])
+
+
+def _fit_log_rho(fit, step_s):
+    if fit.random_walk_kg2_s == 0:
+        return np.inf
+    if fit.white_noise_kg == 0:
+        return -np.inf
+    return np.log(fit.white_noise_kg**2 / (fit.random_walk_kg2_s * step_s))
+
+
+@pytest.mark.parametrize("seed,q,white", [(1, FLUX_KG_S * GRAIN_KG, 5e-6), (2, FLUX_KG_S * GRAIN_KG / 20, 5e-6),
+                                          (3, 0.0, 5e-6), (1, 0.0, 5e-6), (4, FLUX_KG_S * GRAIN_KG, 0.0),
+                                          (5, FLUX_KG_S * GRAIN_KG, 0.0)])
+def test_the_fit_is_the_restricted_likelihoods_maximum_and_its_numbers_are_that_likelihoods(seed, q, white):
+    t, m = _record(seed, q, white)
+    fit = fit_flux(t, m)
+    assert (fit.n_samples, fit.n_outliers, fit.t_start_s, fit.t_end_s) == (N_SAMPLES, 0, t[0], t[-1])
+    dense = _DenseReml(t, m)
+    log_rho = _fit_log_rho(fit, 0.1)
+    loglik, flux, scale, cc = dense.at(log_rho)
+    assert loglik >= dense.best_loglik() - 1e-3  # the maximum, to within the search's resolution
+    assert fit.flux_kg_s == pytest.approx(flux, rel=1e-9)
+    assert fit.stderr_kg_s == pytest.approx(np.sqrt(scale / cc), rel=1e-6)
+    if log_rho == np.inf:
+        assert fit.white_noise_kg == pytest.approx(np.sqrt(scale), rel=1e-6)
+    else:
+        assert fit.random_walk_kg2_s == pytest.approx(scale / 0.1, rel=1e-6)
+        if log_rho > -np.inf:
+            assert fit.white_noise_kg**2 == pytest.approx(scale * np.exp(log_rho), rel=1e-6)
+
+
+def test_pure_white_noise_is_found_as_such_and_gives_least_squares_and_a_pure_walk_its_own_limit():
+    """(Records where the maximum is the pure case itself; in some others a finite ratio has a
+    likelihood as high, and the parametrized test above checks those.)"""
+    t, m = _record(1, 0.0, 5e-6)
+    white = fit_flux(t, m)
+    ols = fit_slope(t, m)
+    assert white.random_walk_kg2_s == 0.0
+    assert white.flux_kg_s == pytest.approx(ols.flux_kg_s, rel=1e-9)
+    assert white.stderr_kg_s == pytest.approx(ols.stderr_kg_s, rel=1e-6)
+    t, m = _record(5, FLUX_KG_S * GRAIN_KG, 0.0)
+    walk = fit_flux(t, m)
+    d = np.diff(m)
+    assert walk.white_noise_kg == 0.0
+    assert walk.flux_kg_s == pytest.approx((m[-1] - m[0]) / (t[-1] - t[0]), rel=1e-9)
+    assert walk.random_walk_kg2_s == pytest.approx(np.var(d, ddof=1) / 0.1, rel=1e-6)
+    assert walk.stderr_kg_s == pytest.approx(np.sqrt(walk.random_walk_kg2_s / (t[-1] - t[0])), rel=1e-6)
+
+
+def test_the_grain_counting_floor_refits_with_that_random_walk_and_leaves_a_larger_one_alone():
+    t, m = _record(2, FLUX_KG_S * GRAIN_KG / 20, 5e-6)  # less walk than grains of this mass allow
+    free = fit_flux(t, m)
+    floored = fit_flux(t, m, grain_kg=GRAIN_KG)
+    q = free.flux_kg_s * GRAIN_KG
+    assert floored.random_walk_kg2_s == pytest.approx(q, rel=1e-12) and floored.white_noise_kg == free.white_noise_kg
+    dense = _DenseReml(t, m)
+    cov_eig = q * 0.1 + free.white_noise_kg**2 * dense.mu
+    cc = np.sum(dense.zc**2 / cov_eig)
+    assert floored.flux_kg_s == pytest.approx(np.sum(dense.zc * dense.zd / cov_eig) / cc, rel=1e-9)
+    assert floored.stderr_kg_s == pytest.approx(1 / np.sqrt(cc), rel=1e-9)
+    t, m = _record(1, FLUX_KG_S * GRAIN_KG * 4, 5e-6)  # more walk than grain counting's
+    assert fit_flux(t, m, grain_kg=GRAIN_KG) == fit_flux(t, m)
+
+
+def test_the_cramer_rao_bound_of_a_pure_walk_is_its_own_formula():
+    q = FLUX_KG_S * GRAIN_KG  # the increments are independent: var Φ = q / T
+    assert flux_stderr_bound_kg_s(q, 0.0, 10.0, 60.0) == pytest.approx(np.sqrt(q / 60.0), rel=1e-9)
+
+
+def test_the_fewest_samples_and_the_window():
+    t = np.arange(8) * 0.1
+    assert fit_flux(t, 5e-3 * t + 1e-6 * np.sin(7 * t)).n_samples == 8
+    with pytest.raises(UserError, match="do not increase"):
+        fit_flux(np.r_[0.0, 0.1, 0.2, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7], np.arange(9) * 1e-3)  # a repeated stamp
+    m = 5e-3 * t
+    m_nan = m.copy()
+    m_nan[3] = np.nan  # a reading the balance did not give
+    full = fit_slope(np.delete(t, 3), np.delete(m, 3))
+    assert fit_slope(t, m_nan).flux_kg_s == pytest.approx(full.flux_kg_s) and fit_slope(t, m_nan).n_samples == 7
+    with pytest.raises(UserError, match="m\\(t\\): 8 times but 7 masses"):
+        fit_slope(t, m[:7])
+
+
+def _long_record(seed=21):
+    """120 s at 10 Hz, grain counting's walk and 5 mg of reading noise, in 0.01 g steps."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(1, 1201) / 10.0
+    m = FLUX_KG_S * t + np.cumsum(np.sqrt(FLUX_KG_S * GRAIN_KG / 10.0) * rng.standard_normal(t.size))
+    return t, np.round((m + 5e-6 * rng.standard_normal(t.size)) / 1e-5) * 1e-5
+
+
+def test_a_tap_and_things_left_on_the_pan_leave_the_fit_as_it_is_without_them():
+    t, m = _long_record()
+    clean = fit_flux(t, m)
+    assert clean.n_outliers == 0  # noise alone replaces nothing
+    tapped = m.copy()
+    tapped[400:402] += 0.05  # a 50 g tap for two samples: up, and back
+    stepped = m.copy()
+    for j in (300, 600, 900):  # three things dropped on the pan, each staying there
+        stepped[j:] += 0.02
+    for bumped, n_bad in ((tapped, 2), (stepped, 3)):
+        fit = fit_flux(t, bumped)
+        assert fit.n_outliers == n_bad
+        assert abs(fit.flux_kg_s - clean.flux_kg_s) < 0.2 * clean.stderr_kg_s
+        assert fit.stderr_kg_s == pytest.approx(clean.stderr_kg_s, rel=0.02)
+        assert fit.random_walk_kg2_s == pytest.approx(clean.random_walk_kg2_s, rel=0.05)
+
+
+def test_the_outlier_threshold_is_six_robust_standard_deviations_of_the_increments():
+    t, m = _long_record()
+    d = np.diff(m)
+    sigma = 1.4826 * np.median(np.abs(d - np.median(d)))  # written out here: MAD of the increments
+    for size, replaced in ((9.0, 1), (3.0, 0)):
+        bumped = m.copy()
+        bumped[700:] += size * sigma
+        assert fit_flux(t, bumped).n_outliers == replaced, size
+
+
+@pytest.mark.filterwarnings("ignore:divide by zero encountered in log")  # no noise at all: a likelihood of log 0
+def test_an_exact_line_has_no_noise_and_no_outliers():
+    t = np.arange(64) * 0.125
+    fit = fit_flux(t, t / 256.0)  # binary fractions: every increment exactly the same
+    assert fit.n_outliers == 0 and fit.flux_kg_s == 1 / 256.0
