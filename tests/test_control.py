@@ -7,7 +7,7 @@ import pytest
 from labflux import physics
 from labflux.control import GammaLoop, LoopSettings
 from labflux.errors import EnvelopeError, ShakerFault
-from labflux.hal import SettleCriteria
+from labflux.hal import SettleCriteria, VibrationReading
 from labflux.sim.clock import VirtualClock
 from labflux.sim.config import SimRigConfig
 from labflux.flux_model import ContinuumFluxModel
@@ -284,3 +284,313 @@ def test_a_reading_outside_the_tolerance_restarts_the_hold():
     big = [r for r in readings if abs(20 * np.log10(max(r.gamma_mean, 1e-9) / 4.0)) >= 0.1]
     last_out = max(r.t_s for r in big)  # the ramp up is outside the band
     assert t_end - last_out >= 1.0 - 1e-6
+
+
+# --- the loop's documented law on a plant without noise or lag ---------------------------------
+#
+# A deterministic drive and pair of sensors: Γ = G(V) V with the output on, read by sensors a
+# and b with their own factors and phases, each measurement taking WINDOW_S of rig time.
+
+import cmath  # noqa: E402
+import logging  # noqa: E402
+import math  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
+
+from labflux.errors import LinkLost, SensorFault, ShakerLinkLost  # noqa: E402
+
+WINDOW_S = 0.1
+
+
+class FakeOutput:
+    min_vpp, max_vpp = 0.01, 10.0
+
+    def __init__(self):
+        self.on, self.vpp, self.log = False, 0.0, []
+        self.ignores_off = self.off_now_fails = False
+
+    @property
+    def output_on(self):
+        return self.on
+
+    def prepare(self, frequency_hz, range_vpp):
+        self.log.append(("prepare", frequency_hz, range_vpp))
+        self.on, self.vpp = False, self.min_vpp
+
+    def set_frequency(self, frequency_hz):
+        self.log.append(("frequency", frequency_hz))
+
+    def set_vpp(self, vpp):
+        self.log.append(("vpp", vpp))
+        self.vpp = vpp
+
+    def output(self, on):
+        self.log.append(("output", on))
+        if on or not self.ignores_off:
+            self.on = bool(on)
+
+    def output_off_now(self):
+        self.log.append(("off now",))
+        if self.off_now_fails:
+            raise OSError("generator gone")
+        self.on = False
+
+
+@dataclass
+class Measured:
+    t_s: float
+    frequency_hz: float
+    complex_a: complex
+    complex_b: complex
+    diagnostics: object = None
+
+
+class FakeSensors:
+    def __init__(self, output, clock, gain=lambda v: 0.5):
+        self.output, self.clock, self.gain = output, clock, gain
+        self.frequency_hz = None
+        self.factor = [1.0, 1.0]
+        self.phase_deg = [10.0, 10.0]
+        self.fail = None  #: an exception the next measurement raises
+        self.diagnostics = None
+
+    def gamma(self):
+        return self.gain(self.output.vpp) * self.output.vpp if self.output.on else 0.0
+
+    def measure(self, frequency_hz):
+        if self.fail is not None:
+            raise self.fail
+        self.clock.sleep(WINDOW_S)
+        g = self.gamma()
+        a, b = (g * k * cmath.exp(1j * math.radians(p)) for k, p in zip(self.factor, self.phase_deg))
+        diag = (lambda d=self.diagnostics: d) if self.diagnostics is not None else None
+        return Measured(self.clock.now(), frequency_hz, a, b, diag)
+
+    def window_s(self, frequency_hz):
+        return WINDOW_S
+
+
+def fake_loop(gain=lambda v: 0.5, nominal_gain=0.5, **settings):
+    clock = VirtualClock()
+    out = FakeOutput()
+    sensors = FakeSensors(out, clock, gain)
+    trace = []
+    loop = GammaLoop(out, sensors, clock, CFG.envelope, nominal_gain, LoopSettings(**settings),
+                     trace=lambda t, what, vpp, r: trace.append((t, what, vpp, r)))
+    return loop, out, sensors, clock, trace
+
+
+def compressive(v):
+    return 0.5 / (1.0 + v / 10.0)  # the gain falls with drive: the feed-forward lands short
+
+
+def test_the_loop_check_drives_20_db_below_the_nominal_prediction_and_the_ramp_rises_in_equal_db_steps():
+    loop, out, sensors, clock, trace = fake_loop(nominal_gain=lambda f: 0.25)
+    loop.drive(40.0, 4.0)
+    assert out.log[0] == ("prepare", 40.0, out.max_vpp)  # range fixed for the largest drive, output off
+    drives = [e[1] for e in out.log if e[0] == "vpp"]
+    assert drives[0] == pytest.approx(0.1 * 4.0 / 0.25)  # 20 dB below what the nominal gain predicts
+    assert out.log.index(("output", True)) == 2  # switched on at the loop-check level, not before
+    t, what, vpp, r = trace[0]
+    assert (what, vpp, r.frequency_hz) == ("loop_check", drives[0], 40.0) and r.gamma_a == pytest.approx(0.8)
+    ramp = drives[1:]
+    assert len(ramp) == loop.settings.ramp_up_steps and ramp[-1] == pytest.approx(4.0 / 0.5)  # the measured gain
+    ratios = np.diff(np.log(drives))
+    assert ratios == pytest.approx(np.full(len(ramp), ratios[0]))  # equal steps in dB
+    s = loop.settings
+    assert clock.now() == pytest.approx(s.loop_check_settle_s + WINDOW_S + 3 * s.ramp_up_step_s + s.plant_settle_s)
+    assert sensors.frequency_hz == 40.0
+    loop, out, *_ = fake_loop(nominal_gain=1.0)
+    loop.drive(40.0, 4.0)
+    assert out.log[1] == ("vpp", pytest.approx(0.1 * 4.0 / 1.0))  # a number is the gain at every f
+    clock = VirtualClock()
+    assert GammaLoop(out, FakeSensors(out, clock), clock, CFG.envelope).nominal_gain(40.0) == 1.0  # the default
+
+
+def test_each_update_corrects_the_drive_by_k_times_the_error_in_db_at_most_half_a_db():
+    loop, out, sensors, clock, trace = fake_loop(gain=compressive, nominal_gain=0.5)
+    loop.drive(40.0, 2.0)
+    loop.wait_settled(FAST)
+    updates = [(t, vpp, r) for t, what, vpp, r in trace if what == "update"]
+    assert len(updates) >= 4 and loop.state.updates == len(updates)
+    s = loop.settings
+    steps = []
+    for (t0, v0, r0), (t1, v1, _) in zip(updates, updates[1:]):
+        err = 20 * math.log10(2.0 / r0.gamma_mean)
+        step = max(-s.max_step_db, min(s.max_step_db, s.gain_k * err))
+        assert 20 * math.log10(v1 / v0) == pytest.approx(step, abs=1e-9)
+        # a full settling wait after a step of 0.1 dB or more, half after a smaller one
+        wait = s.plant_settle_s if abs(step) >= s.settled_db else 0.5 * s.plant_settle_s
+        assert t1 - t0 == pytest.approx(WINDOW_S + wait)
+        steps.append(step)
+    assert max(steps) == pytest.approx(s.max_step_db)  # the clip was reached
+    assert loop.state.last == updates[-1][2]
+
+
+def test_settled_means_three_updates_in_a_row_within_the_band_counted_from_drive():
+    loop, out, sensors, clock, trace = fake_loop(gain=compressive, nominal_gain=0.5)
+    t_drive = clock.now()
+    loop.drive(40.0, 2.0)
+    clock.sleep(5.0)  # time between drive() and wait_settled() counts
+    report = loop.wait_settled(FAST)
+    updates = [r for _, what, _, r in trace if what == "update"]
+    errs = [abs(20 * math.log10(2.0 / r.gamma_mean)) for r in updates]
+    assert all(e < 0.1 for e in errs[-3:]) and errs[-4] >= 0.1  # three in a row, the one before out
+    assert report.elapsed_s == pytest.approx(clock.now() - t_drive)
+    assert (report.gamma_a, report.gamma_b) == (updates[-1].gamma_a, updates[-1].gamma_b)
+
+
+def test_a_set_point_on_the_envelope_boundary_settles_half_a_percent_inside_it():
+    loop, out, sensors, clock, trace = fake_loop()
+    limit = CFG.envelope.max_gamma_at(10.0)  # the stroke binds at 10 Hz
+    assert limit < CFG.envelope.max_gamma
+    loop.drive(10.0, limit)
+    report = loop.wait_settled(FAST)
+    assert report.gamma_a == pytest.approx(limit * loop.settings.envelope_margin, rel=1e-9)
+    assert max(r.gamma_a for _, _, _, r in trace) <= limit * loop.settings.envelope_margin * (1 + 1e-9)
+
+
+def test_retargeting_at_the_same_frequency_keeps_the_output_on_and_a_new_frequency_restarts():
+    loop, out, sensors, clock, _ = fake_loop()
+    loop.drive(40.0, 2.0)
+    loop.wait_settled(FAST)
+    n = len(out.log)
+    loop.drive(40.0, 3.0)
+    loop.wait_settled(FAST)
+    assert ("output", False) not in out.log[n:] and not any(e[0] == "prepare" for e in out.log[n:])
+    loop.drive(80.0, 3.0)  # same Γ, new frequency: down, off, a new loop check at 80 Hz
+    assert ("prepare", 80.0, out.max_vpp) in out.log and sensors.frequency_hz == 80.0
+    assert loop.wait_settled(FAST).gamma_a == pytest.approx(3.0, rel=0.012)
+
+
+def test_stop_ramps_down_over_its_time_in_falling_steps_and_leaves_the_state_off():
+    loop, out, sensors, clock, _ = fake_loop()
+    loop.drive(40.0, 4.0)
+    loop.wait_settled(FAST)
+    n, t0 = len(out.log), clock.now()
+    loop.stop()
+    ramp = [e[1] for e in out.log[n:] if e[0] == "vpp"]
+    assert np.all(np.diff(ramp) < 0) and ramp[-1] == out.min_vpp and out.log[-1] == ("output", False)
+    assert clock.now() - t0 == pytest.approx(loop.settings.ramp_down_s)
+    st = loop.state
+    assert (st.vpp, st.settled, st.armed) == (0.0, False, False)
+    with pytest.raises(ShakerFault, match="wait_settled called with the shaker off"):
+        loop.wait_settled(FAST)
+    r = loop.read()  # off: a plain measurement at the last frequency, no drive change
+    assert (r.frequency_hz, r.gamma_a, r.gamma_b) == (40.0, 0.0, 0.0) and out.log[-1] == ("output", False)
+    off, *_ = fake_loop()
+    assert off.read() == VibrationReading(0.0, 0.0, 0.0, 0.0, 0.0)  # never driven: nothing to measure
+    loop, out, *_ = fake_loop()
+    loop.drive(40.0, 4.0)
+    out.ignores_off = True  # a generator that did not switch off
+    v = loop.state.vpp
+    loop.stop()
+    assert loop.state.vpp == out.min_vpp and v > out.min_vpp  # where it was left, not 0
+
+
+def test_readings_give_each_sensors_gamma_and_b_s_phase_relative_to_a():
+    loop, out, sensors, clock, _ = fake_loop()
+    sensors.phase_deg = [10.0, 13.0]
+    loop.drive(40.0, 1.5)
+    r = loop.read()
+    assert r.phase_deg_b == pytest.approx(3.0) and r.frequency_hz == 40.0
+    assert loop.state.diagnostics is None
+    sensors.diagnostics = {"distortion_a": 0.01}
+    loop.read()
+    assert loop.state.diagnostics == {"distortion_a": 0.01}
+    low, out, sensors, clock, _ = fake_loop()
+    sensors.phase_deg = [10.0, 13.0]
+    out.on, out.vpp = True, 1.0  # 0.5 g: the phase of a small reading is still a phase
+    sensors.frequency_hz = 40.0
+    assert low.read().phase_deg_b == pytest.approx(3.0)
+    sensors.factor = [0.0, 1.0]  # a dead sensor: no phase to give
+    dead = low.read()
+    assert (dead.gamma_a, dead.phase_deg_b) == (0.0, 0.0) and dead.gamma_b == pytest.approx(0.5)
+
+
+def test_the_loop_check_allows_12_db_between_expected_and_measured_on_each_sensor():
+    for factor_db in (-11.6, 11.6):  # both sensors, so that they agree with each other
+        loop, out, sensors, clock, _ = fake_loop()
+        sensors.factor = [10 ** (factor_db / 20)] * 2
+        loop.drive(40.0, 1.5)
+        assert out.on
+    for factor_db, sensor in ((-12.2, 1), (12.2, 0)):
+        loop, out, sensors, clock, _ = fake_loop()
+        sensors.factor[sensor] = 10 ** (factor_db / 20)
+        with pytest.raises(SensorFault, match=f"loop check at 40 Hz: sensor {'ab'[sensor]} reads") as info:
+            loop.drive(40.0, 1.5)
+        assert ("over 12 dB above" in str(info.value)) == (factor_db > 0)
+        assert not out.on
+
+
+def test_sensors_that_disagree_warn_with_the_figures_and_a_dead_one_is_a_sensor_fault(caplog):
+    loop, out, sensors, clock, _ = fake_loop()
+    loop.drive(40.0, 4.0)
+    loop.wait_settled(FAST)
+    sensors.factor = [1.07, 1.0]
+    with caplog.at_level(logging.WARNING, logger="labflux.control"):
+        loop.read()
+    assert "(7.0 %), phase 0.0°" in loop.state.warnings[-1] and caplog.records[-1].getMessage() == loop.state.warnings[-1]
+    sensors.factor = [1.2, 1.0]
+    loop.read()
+    with pytest.raises(SensorFault, match="rocking or a loose sensor"):
+        loop.read()
+    loop, out, sensors, clock, _ = fake_loop()
+    loop.drive(40.0, 4.0)
+    loop.wait_settled(FAST)
+    sensors.factor = [1.0, 0.0]  # sensor b goes silent: Γ falls 6 dB on the mean
+    with pytest.raises(SensorFault, match="dB from the set-point 4 after settling .*silent sensor"):
+        loop.read()
+    assert not out.on and (loop.state.vpp, loop.state.armed) == (0.0, False)
+    loop, out, sensors, clock, _ = fake_loop()
+    loop.drive(40.0, 4.0)
+    loop.wait_settled(FAST)
+    sensors.factor = [0.5, 0.5]  # both agree, and Γ is 6 dB off: lost control, not a sensor
+    with pytest.raises(ShakerFault) as info:
+        loop.read()
+    assert type(info.value) is ShakerFault and "lost control" in str(info.value)
+
+
+def test_a_fault_inside_the_loop_switches_off_at_once_and_says_what_it_was(caplog):
+    loop, out, sensors, clock, _ = fake_loop()
+    loop.drive(40.0, 4.0)
+    loop.wait_settled(FAST)
+    sensors.fail = RuntimeError("digitizer fell over")
+    with pytest.raises(ShakerFault) as info:
+        loop.read()
+    assert type(info.value) is ShakerFault
+    assert str(info.value) == "shaker loop failed (RuntimeError: digitizer fell over); output switched off"
+    assert out.log[-1] == ("off now",) and (loop.state.vpp, loop.state.settled) == (0.0, False)
+    loop, out, sensors, clock, _ = fake_loop()
+    loop.drive(40.0, 4.0)
+    sensors.fail = LinkLost("digitizer silent")
+    with pytest.raises(ShakerLinkLost, match=r"shaker loop lost a link \(LinkLost: digitizer silent\); output switched off"):
+        loop.read()
+    loop, out, sensors, clock, _ = fake_loop()
+    loop.drive(40.0, 4.0)
+    out.off_now_fails = True
+    sensors.fail = RuntimeError("digitizer fell over")
+    with caplog.at_level(logging.ERROR, logger="labflux.control"), pytest.raises(ShakerFault):
+        loop.read()
+    assert caplog.records[-1].getMessage() == "could not switch the output off: generator gone"
+    loop, out, sensors, clock, _ = fake_loop()
+    loop.drive(40.0, 4.0)
+    sensors.fail = KeyboardInterrupt()  # Ctrl-C: left to the runner's ramp down, not cut here
+    with pytest.raises(KeyboardInterrupt):
+        loop.read()
+    assert out.on
+
+
+def test_two_envelope_problems_are_both_named():
+    loop, *_ = fake_loop()
+    with pytest.raises(EnvelopeError, match=r"shaker refused f = 500 Hz, Γ = 20: .*; Γ = 20 is outside"):
+        loop.drive(500.0, 20.0)
+
+
+def test_each_update_is_in_the_debug_log_with_its_diagnostics(caplog):
+    loop, out, sensors, clock, _ = fake_loop()
+    sensors.diagnostics = {"distortion_a": 0.01}
+    loop.drive(40.0, 4.0)
+    with caplog.at_level(logging.DEBUG, logger="labflux.control"):
+        r = loop.read()
+    assert caplog.records[-1].getMessage() == (f"f = 40 Hz, Γ a/b = {r.gamma_a:.4g}/{r.gamma_b:.4g}, "
+                                               "{'distortion_a': 0.01}")
