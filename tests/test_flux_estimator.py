@@ -117,6 +117,11 @@ def test_point_statistics_by_hand_with_the_repeats_errors():
     assert s.repeat_chi2_dof == pytest.approx(chi2 / 4)
     assert s.repeat_excess_p == pytest.approx(chi2_dist.sf(chi2, 4))
     assert s.repeat_excess_fraction == pytest.approx(np.sqrt(x.var(ddof=1) - np.mean(err**2)) / wmean)
+    x = 5e-3 + err * np.array([1.0, -0.5, 0.8, -1.2, 0.3])  # scatter as the errors say: p of order 1
+    s = point_statistics(x, err)
+    w = 1 / err**2
+    chi2 = np.sum(w * (x - np.sum(w * x) / np.sum(w)) ** 2)
+    assert 0.1 < s.repeat_excess_p == pytest.approx(chi2_dist.sf(chi2, 4))
 
 
 def test_point_statistics_refers_each_repeat_by_its_factor():

@@ -164,7 +164,8 @@ def _fit_log_rho(fit, step_s):
 
 @pytest.mark.parametrize("seed,q,white", [(1, FLUX_KG_S * GRAIN_KG, 5e-6), (2, FLUX_KG_S * GRAIN_KG / 20, 5e-6),
                                           (3, 0.0, 5e-6), (1, 0.0, 5e-6), (4, FLUX_KG_S * GRAIN_KG, 0.0),
-                                          (5, FLUX_KG_S * GRAIN_KG, 0.0)])
+                                          (5, FLUX_KG_S * GRAIN_KG, 0.0),
+                                          (163, FLUX_KG_S * GRAIN_KG, 0.0)])  # its best grid ratio is the least
 def test_the_fit_is_the_restricted_likelihoods_maximum_and_its_numbers_are_that_likelihoods(seed, q, white):
     t, m = _record(seed, q, white)
     fit = fit_flux(t, m)
@@ -264,9 +265,10 @@ def test_the_outlier_threshold_is_six_robust_standard_deviations_of_the_incremen
     t, m = _long_record()
     d = np.diff(m)
     sigma = 1.4826 * np.median(np.abs(d - np.median(d)))  # written out here: MAD of the increments
-    for size, replaced in ((9.0, 1), (3.0, 0)):
+    j = 600 + int(np.argmin(np.abs(d[600:900] - np.median(d))))  # an ordinary increment, to make a step of
+    for size, replaced in ((7.5, 1), (3.0, 0)):
         bumped = m.copy()
-        bumped[700:] += size * sigma
+        bumped[j + 1:] += size * sigma
         assert fit_flux(t, bumped).n_outliers == replaced, size
 
 
