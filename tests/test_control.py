@@ -304,9 +304,10 @@ WINDOW_S = 0.1
 class FakeOutput:
     min_vpp, max_vpp = 0.01, 10.0
 
-    def __init__(self):
+    def __init__(self, clock=None):
         self.on, self.vpp, self.log = False, 0.0, []
         self.ignores_off = self.off_now_fails = False
+        self.clock, self.changed_s, self.previous_vpp = clock, -math.inf, 0.0
 
     @property
     def output_on(self):
@@ -321,7 +322,9 @@ class FakeOutput:
 
     def set_vpp(self, vpp):
         self.log.append(("vpp", vpp))
-        self.vpp = vpp
+        self.previous_vpp, self.vpp = self.vpp, vpp
+        if self.clock is not None:
+            self.changed_s = self.clock.now()
 
     def output(self, on):
         self.log.append(("output", on))
@@ -352,15 +355,18 @@ class FakeSensors:
         self.phase_deg = [10.0, 10.0]
         self.fail = None  #: an exception the next measurement raises
         self.diagnostics = None
+        self.lag_s = 0.0  #: a measurement started sooner than this after a drive change sees the old drive
 
-    def gamma(self):
-        return self.gain(self.output.vpp) * self.output.vpp if self.output.on else 0.0
+    def gamma(self, vpp=None):
+        vpp = self.output.vpp if vpp is None else vpp
+        return self.gain(vpp) * vpp if self.output.on else 0.0
 
     def measure(self, frequency_hz):
         if self.fail is not None:
             raise self.fail
+        lagging = self.clock.now() - self.output.changed_s < self.lag_s - 1e-12
         self.clock.sleep(WINDOW_S)
-        g = self.gamma()
+        g = self.gamma(self.output.previous_vpp if lagging else None)
         a, b = (g * k * cmath.exp(1j * math.radians(p)) for k, p in zip(self.factor, self.phase_deg))
         diag = (lambda d=self.diagnostics: d) if self.diagnostics is not None else None
         return Measured(self.clock.now(), frequency_hz, a, b, diag)
@@ -371,7 +377,7 @@ class FakeSensors:
 
 def fake_loop(gain=lambda v: 0.5, nominal_gain=0.5, **settings):
     clock = VirtualClock()
-    out = FakeOutput()
+    out = FakeOutput(clock)
     sensors = FakeSensors(out, clock, gain)
     trace = []
     loop = GammaLoop(out, sensors, clock, CFG.envelope, nominal_gain, LoopSettings(**settings),
@@ -391,7 +397,7 @@ def test_the_loop_check_drives_20_db_below_the_nominal_prediction_and_the_ramp_r
     assert drives[0] == pytest.approx(0.1 * 4.0 / 0.25)  # 20 dB below what the nominal gain predicts
     assert out.log.index(("output", True)) == 2  # switched on at the loop-check level, not before
     t, what, vpp, r = trace[0]
-    assert (what, vpp, r.frequency_hz) == ("loop_check", drives[0], 40.0) and r.gamma_a == pytest.approx(0.8)
+    assert (t, what, vpp, r.frequency_hz) == (r.t_s, "loop_check", drives[0], 40.0) and r.gamma_a == pytest.approx(0.8)
     ramp = drives[1:]
     assert len(ramp) == loop.settings.ramp_up_steps and ramp[-1] == pytest.approx(4.0 / 0.5)  # the measured gain
     ratios = np.diff(np.log(drives))
@@ -477,8 +483,9 @@ def test_stop_ramps_down_over_its_time_in_falling_steps_and_leaves_the_state_off
         loop.wait_settled(FAST)
     r = loop.read()  # off: a plain measurement at the last frequency, no drive change
     assert (r.frequency_hz, r.gamma_a, r.gamma_b) == (40.0, 0.0, 0.0) and out.log[-1] == ("output", False)
-    off, *_ = fake_loop()
-    assert off.read() == VibrationReading(0.0, 0.0, 0.0, 0.0, 0.0)  # never driven: nothing to measure
+    off, _, _, off_clock, _ = fake_loop()
+    off_clock.sleep(7.0)
+    assert off.read() == VibrationReading(7.0, 0.0, 0.0, 0.0, 0.0)  # never driven: nothing to measure
     loop, out, *_ = fake_loop()
     loop.drive(40.0, 4.0)
     out.ignores_off = True  # a generator that did not switch off
@@ -541,6 +548,14 @@ def test_sensors_that_disagree_warn_with_the_figures_and_a_dead_one_is_a_sensor_
     with pytest.raises(SensorFault, match="dB from the set-point 4 after settling .*silent sensor"):
         loop.read()
     assert not out.on and (loop.state.vpp, loop.state.armed) == (0.0, False)
+    assert "(inf %), phase 180.0°" in loop.state.warnings[-1]
+    for factor, phase in (([0.0, 0.0], [10.0, 10.0]), ([1.0, 1.0], [10.0, 190.0])):  # both silent; b flipped
+        loop, out, sensors, clock, _ = fake_loop()
+        loop.drive(40.0, 4.0)
+        loop.wait_settled(FAST)
+        sensors.factor, sensors.phase_deg = factor, phase
+        with pytest.raises(SensorFault, match="dB from the set-point"):  # at the first reading: the mean collapses
+            loop.read()
     loop, out, sensors, clock, _ = fake_loop()
     loop.drive(40.0, 4.0)
     loop.wait_settled(FAST)
@@ -594,3 +609,27 @@ def test_each_update_is_in_the_debug_log_with_its_diagnostics(caplog):
         r = loop.read()
     assert caplog.records[-1].getMessage() == (f"f = 40 Hz, Γ a/b = {r.gamma_a:.4g}/{r.gamma_b:.4g}, "
                                                "{'distortion_a': 0.01}")
+
+
+def test_a_2_db_sag_at_the_lowest_gamma_is_corrected_not_aborted():
+    gain = {"g": 0.5}
+    loop, out, sensors, clock, _ = fake_loop(gain=lambda v: gain["g"])
+    loop.drive(40.0, 1.25)
+    loop.wait_settled(FAST)
+    gain["g"] = 0.5 * 10 ** (-2.0 / 20)  # Γ falls to 0.99: below 1 g, inside the 3 dB abort band
+    loop.read()
+    assert out.on
+    assert loop.wait_settled(FAST).gamma_a == pytest.approx(1.25, rel=0.012)
+
+
+def test_the_gain_follows_the_plant_from_measurements_it_had_time_to_settle_for():
+    """A measurement taken after only half the settling wait sees the drive before the change
+    (this plant lags): it corrects Γ but must not set the gain, which V_max(f) is made from."""
+    gain = {"g": 0.5}
+    loop, out, sensors, clock, _ = fake_loop(gain=lambda v: gain["g"])
+    sensors.lag_s = loop.settings.plant_settle_s
+    loop.drive(40.0, 2.0)
+    loop.wait_settled(FAST)
+    gain["g"] = 0.5 * 1.05  # the plant warms up: 0.42 dB more Γ per volt
+    loop.wait_settled(FAST)
+    assert loop.state.gain_gamma_per_vpp == pytest.approx(gain["g"], rel=1e-9)
