@@ -102,3 +102,74 @@ def test_a_torn_last_journal_line_is_skipped_and_the_rest_read(store):
     # and the journal goes on after it: the next event is a line of its own
     store.journal("resumed", first_step=1)
     assert [e["event"] for e in store.events()][-1] == "resumed"
+
+
+def test_an_abandoned_attempt_is_kept_beside_the_repeat_which_is_then_redone_under_its_own_name(store):
+    from labflux.store import read_mt_partial
+
+    w = store.repeat_writer(3, 1, {"point": 3})
+    w.append([0.0, 0.1], [1e-3, 2e-3], [True, True], 2.5, 2.4)
+    kept = w.set_aside(2)
+    assert kept == store.data_dir / "p003_r01.abandoned2.part" and not w.part_path.exists()
+    df, meta = read_mt_partial(kept)
+    assert df["mass_kg"].tolist() == [1e-3, 2e-3] and meta == {"point": 3}
+    again = store.repeat_writer(3, 1, {"point": 3})
+    again.append([0.0], [5e-4], [True], 2.5, 2.4)
+    again.finalize({}, durable=False)
+    assert read_mt(again.parquet_path)[0]["mass_kg"].tolist() == [5e-4]
+    w.abort()  # closed already: nothing more to do
+
+
+def test_an_abandoned_attempt_that_cannot_be_kept_is_a_storage_fault_naming_the_file(store):
+    from labflux.errors import StorageFault
+
+    w = store.repeat_writer(0, 0, {})
+    (store.data_dir / "p000_r00.abandoned1.part").mkdir()  # something in the way
+    with pytest.raises(StorageFault, match=r"cannot write the abandoned m\(t\) file .*p000_r00\.abandoned1\.part: "):
+        w.set_aside(1)
+
+
+def test_the_metadata_alone_is_read_from_either_format_with_colons_in_its_values(store):
+    from labflux.store import read_mt_metadata
+
+    meta = {"point": 3, "label": "f = 40 Hz: Γ = 2.5", "note": "a:b:c"}
+    w = store.repeat_writer(3, 0, meta)
+    w.append([0.0], [0.0], [True], 2.5, 2.4)
+    w.finalize({"flux_kg_s": 1e-3}, durable=False)
+    assert read_mt_metadata(w.parquet_path) == {**meta, "flux_kg_s": 1e-3}
+    assert read_mt_metadata(w.csv_path) == meta
+    plain = store.data_dir / "plain.csv"
+    plain.write_text("t_s,mass_kg\n0,0\n")
+    assert read_mt_metadata(plain) == {} and read_mt(plain)[1] == {}
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    bare = store.data_dir / "bare.parquet"
+    pq.write_table(pa.table({"t_s": [0.0]}), bare)
+    assert read_mt_metadata(bare) == {} and read_mt(bare)[1] == {}
+    broken = store.data_dir / "broken.csv"
+    broken.write_text("# labflux: {not json\nt_s\n0\n")
+    with pytest.raises(UserError, match=r"broken\.csv: unreadable m\(t\) metadata"):
+        read_mt_metadata(broken)
+
+
+def test_a_repeat_being_written_reads_as_its_whole_rows_and_its_metadata(store):
+    from labflux.store import read_mt_partial
+
+    part = store.data_dir / "p000_r00.csv.part"
+    part.write_bytes(b"")  # cut before its header: no rows yet
+    df, meta = read_mt_partial(part)
+    assert len(df) == 0 and meta == {}
+    part.write_bytes(b't_s,mass_kg\n0.0,0.001\n0.1,0.00')  # no metadata line; the last row being written
+    df, meta = read_mt_partial(part)
+    assert df["mass_kg"].tolist() == [0.001] and meta == {}
+    part.write_bytes(b'# labflux: {"label": "\xff"}\nt_s,mass_kg\n0.0,0.001\n')  # a stray byte: replaced, not fatal
+    assert read_mt_partial(part)[1] == {"label": "\ufffd"}
+    part.write_bytes(b"# labflux: {torn\nt_s\n0\n")
+    with pytest.raises(UserError, match=r"p000_r00\.csv\.part: unreadable m\(t\) metadata"):
+        read_mt_partial(part)
+    part.write_bytes(b't_s,mass_kg\n"0.0,0.001\n')  # a quote never closed
+    with pytest.raises(UserError, match=r"p000_r00\.csv\.part: unreadable m\(t\) file"):
+        read_mt_partial(part)
+    with pytest.raises(UserError, match=r"missing\.csv\.part: unreadable m\(t\) file"):
+        read_mt_partial(store.data_dir / "missing.csv.part")
