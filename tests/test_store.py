@@ -173,3 +173,33 @@ def test_a_repeat_being_written_reads_as_its_whole_rows_and_its_metadata(store):
         read_mt_partial(part)
     with pytest.raises(UserError, match=r"missing\.csv\.part: unreadable m\(t\) file"):
         read_mt_partial(store.data_dir / "missing.csv.part")
+
+
+def test_a_run_folder_is_made_under_a_new_nested_out_folder_and_resumed_only_when_whole(tmp_path):
+    from labflux.store import read_manifest
+
+    store = RunStore.create(tmp_path / "new" / "nested", "my run", {"protocol": "p.toml"})
+    assert store.run_dir.parent == tmp_path / "new" / "nested" and store.run_dir.name.startswith("my_run-")
+    assert read_manifest(store.run_dir)["protocol"] == "p.toml" and store.data_dir.is_dir()
+    w = store.repeat_writer(0, 0, {})
+    assert {k: v.size for k, v in w.arrays().items()} == dict.fromkeys(MT_COLUMNS, 0)  # nothing acquired yet
+    w.abort()
+    with pytest.raises(UserError, match=r"--resume .*: not a labflux run folder \(no manifest.json and journal.jsonl\)"):
+        RunStore.open_existing(store.run_dir)  # a manifest but no journal yet
+    store.journal("started", first_step=0)
+    assert RunStore.open_existing(store.run_dir).events()[0]["event"] == "started"
+
+
+def test_a_manifest_that_is_missing_unreadable_or_not_an_object_is_named(tmp_path):
+    from labflux.store import read_manifest
+
+    with pytest.raises(UserError, match=r"not a labflux run folder \(no manifest.json\)"):
+        read_manifest(tmp_path)
+    (tmp_path / "manifest.json").write_text("{torn")
+    with pytest.raises(UserError, match=r"manifest.json: unreadable manifest \("):
+        read_manifest(tmp_path)
+    with pytest.raises(UserError, match=r"manifest.json: unreadable manifest: "):
+        RunStore(tmp_path).read_manifest()
+    (tmp_path / "manifest.json").write_text("[1, 2]")
+    with pytest.raises(UserError, match=r"manifest.json: unreadable manifest \(not a JSON object\)"):
+        read_manifest(tmp_path)
