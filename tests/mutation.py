@@ -102,7 +102,8 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("modules", nargs="*", help=f"any of {', '.join(MODULES)} (default: all)")
     parser.add_argument("--list", action="store_true")
-    parser.add_argument("--max-children", type=int, default=2, help="parallel mutants (the 2 cores: 2)")
+    parser.add_argument("--max-children", type=int, default=1,
+                        help="parallel mutants (default 1: the development machine's 2 cores are shared)")
     parser.add_argument("--json", type=Path, help="write the results here")
     args = parser.parse_args()
     if args.list:

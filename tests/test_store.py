@@ -203,3 +203,57 @@ def test_a_manifest_that_is_missing_unreadable_or_not_an_object_is_named(tmp_pat
     (tmp_path / "manifest.json").write_text("[1, 2]")
     with pytest.raises(UserError, match=r"manifest.json: unreadable manifest \(not a JSON object\)"):
         read_manifest(tmp_path)
+
+
+@pytest.fixture
+def frozen_utc(monkeypatch):
+    """The store's clock stopped at 2026-12-15 05:00:07 UTC (another hour in any other zone)."""
+    import datetime as real
+    import types
+
+    from labflux.store import writer
+
+    at = real.datetime(2026, 12, 15, 5, 0, 7, tzinfo=real.timezone.utc)
+
+    class Stopped(real.datetime):
+        @classmethod
+        def now(cls, tz=None):
+            return at if tz is real.timezone.utc else (at + real.timedelta(hours=1)).replace(tzinfo=None)
+
+    monkeypatch.setattr(writer, "_dt", types.SimpleNamespace(datetime=Stopped, timezone=real.timezone))
+    return at
+
+
+def test_run_folders_are_named_from_the_protocol_and_the_utc_second_and_never_reused(tmp_path, frozen_utc):
+    from labflux.store import read_manifest
+
+    runs = [RunStore.create(tmp_path, "Fig 3/α sweep", {}) for _ in range(3)]
+    names = [r.run_dir.name for r in runs]
+    assert names == ["Fig_3_sweep-20261215-050007", "Fig_3_sweep-20261215-050007-2", "Fig_3_sweep-20261215-050007-3"]
+    assert [read_manifest(r.run_dir)["run_id"] for r in runs] == names
+    runs[0].journal("started", first_step=0)
+    assert runs[0].events()[0]["utc"] == "2026-12-15T05:00:07+00:00"
+    for n in range(4, 1001):
+        (tmp_path / f"Fig_3_sweep-20261215-050007-{n}").mkdir()
+    with pytest.raises(UserError, match="--out .*: cannot find a free run folder name"):
+        RunStore.create(tmp_path, "Fig 3/α sweep", {})
+
+
+def test_the_manifest_that_cannot_be_written_is_a_storage_fault_naming_it(store):
+    from labflux.errors import StorageFault
+
+    store.manifest_path.mkdir()  # something in the way
+    with pytest.raises(StorageFault, match=r"cannot write the manifest .*manifest\.json: "):
+        store.write_manifest({"status": "running"})
+
+
+def test_the_journal_is_synced_to_disk_where_the_runner_asks_not_at_every_event(store, monkeypatch):
+    import os
+
+    synced = []
+    real_fsync = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: (synced.append(fd), real_fsync(fd)))
+    store.journal("step_done", step=0)
+    assert synced == []
+    store.journal("finished", sync=True)
+    assert len(synced) == 1
