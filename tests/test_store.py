@@ -257,3 +257,22 @@ def test_the_journal_is_synced_to_disk_where_the_runner_asks_not_at_every_event(
     assert synced == []
     store.journal("finished", sync=True)
     assert len(synced) == 1
+
+
+def test_the_summary_carries_optional_columns_and_the_protocols_metadata_and_refuses_a_row_without_a_required_one(store):
+    from labflux.errors import StorageFault
+
+    row = {**_row(0, True), "flux_weighted_kg_s": 4.9e-3, "operator": "ana"}  # the protocol's [metadata]
+    store.write_summary([row], extra_columns=("operator", "gamma"))  # a metadata key that is a column: once
+    df = read_summary(store.run_dir)
+    assert tuple(df.columns) == (*SUMMARY_COLUMNS, "operator")
+    assert (df["flux_weighted_kg_s"].iloc[0], df["operator"].iloc[0]) == (4.9e-3, "ana")
+    assert pd.isna(df["bed_kg_mean"].iloc[0])  # an optional column the row lacks: empty
+    lacking = _row(1, True)
+    del lacking["flux_kg_s"]
+    with pytest.raises(KeyError):
+        store.write_summary([lacking])
+    (store.run_dir / "summary.parquet").unlink()
+    (store.run_dir / "summary.parquet").mkdir()  # something in the way
+    with pytest.raises(StorageFault, match=r"cannot write the summary .*summary\.parquet: "):
+        store.write_summary([row])
