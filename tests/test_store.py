@@ -276,3 +276,20 @@ def test_the_summary_carries_optional_columns_and_the_protocols_metadata_and_ref
     (store.run_dir / "summary.parquet").mkdir()  # something in the way
     with pytest.raises(StorageFault, match=r"cannot write the summary .*summary\.parquet: "):
         store.write_summary([row])
+
+
+def test_readings_given_as_integers_are_stored_in_the_contracts_types(store):
+    w = store.repeat_writer(0, 0, {})
+    w.append([0, 1, 2], [0, 1, 2], [1, 0, 1], 2, 2)
+    w.finalize({}, durable=False)
+    df, _ = read_mt(w.parquet_path)
+    assert df["t_s"].dtype == np.float64 and df["mass_kg"].tolist() == [0.0, 1.0, 2.0]
+    assert df["stable"].tolist() == [True, False, True]
+
+
+def test_an_m_t_file_that_cannot_be_created_is_a_storage_fault_naming_it(store):
+    from labflux.errors import StorageFault
+
+    (store.data_dir / "p002_r04.csv.part").mkdir()  # something in the way
+    with pytest.raises(StorageFault, match=r"cannot write the m\(t\) file .*p002_r04\.csv\.part: "):
+        store.repeat_writer(2, 4, {})
