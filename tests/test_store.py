@@ -2,6 +2,7 @@
 the writers and the readers."""
 
 import json
+import os
 
 import numpy as np
 import pandas as pd
@@ -280,11 +281,14 @@ def test_the_summary_carries_optional_columns_and_the_protocols_metadata_and_ref
 
 def test_readings_given_as_integers_are_stored_in_the_contracts_types(store):
     w = store.repeat_writer(0, 0, {})
-    w.append([0, 1, 2], [0, 1, 2], [1, 0, 1], 2, 2)
+    w.append([0, 1, 2], [0, 1, 2], [1, 0, 1], 2, 3)
+    w.append([3], [3], [1], 2, 3, gamma_t_s=4)
     w.finalize({}, durable=False)
     df, _ = read_mt(w.parquet_path)
-    assert df["t_s"].dtype == np.float64 and df["mass_kg"].tolist() == [0.0, 1.0, 2.0]
-    assert df["stable"].tolist() == [True, False, True]
+    assert df["t_s"].dtype == np.float64 and df["mass_kg"].tolist() == [0.0, 1.0, 2.0, 3.0]
+    assert df["stable"].tolist() == [True, False, True, True]
+    assert df["gamma_a"].tolist() == [2.0] * 4 and df["gamma_b"].tolist() == [3.0] * 4
+    assert np.isnan(df["gamma_t_s"].iloc[:3]).all() and df["gamma_t_s"].iloc[3] == 4.0  # held Γ's time: unknown
 
 
 def test_an_m_t_file_that_cannot_be_created_is_a_storage_fault_naming_it(store):
@@ -293,3 +297,36 @@ def test_an_m_t_file_that_cannot_be_created_is_a_storage_fault_naming_it(store):
     (store.data_dir / "p002_r04.csv.part").mkdir()  # something in the way
     with pytest.raises(StorageFault, match=r"cannot write the m\(t\) file .*p002_r04\.csv\.part: "):
         store.repeat_writer(2, 4, {})
+
+
+needs_dev_full = pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full (Linux)")
+
+
+@needs_dev_full
+def test_a_full_disk_while_streaming_or_finishing_a_repeat_is_a_storage_fault_naming_the_file(store):
+    from labflux.errors import StorageFault
+
+    (store.data_dir / "p000_r00.csv.part").symlink_to("/dev/full")  # every write: no space left
+    w = store.repeat_writer(0, 0, {})
+    with pytest.raises(StorageFault, match=r"cannot write the m\(t\) file .*p000_r00\.csv\.part: No space left"):
+        w.append([0.0], [0.0], [True], 2.5, 2.4)
+    (store.data_dir / "p001_r00.parquet.tmp").symlink_to("/dev/full")
+    w = store.repeat_writer(1, 0, {})
+    w.append([0.0], [0.0], [True], 2.5, 2.4)
+    with pytest.raises(StorageFault, match=r"cannot write the m\(t\) file .*p001_r00\.parquet: "):
+        w.finalize({}, durable=False)
+
+
+def test_a_finished_repeat_is_synced_to_disk_unless_asked_not_to_be_and_may_be_empty(store, monkeypatch):
+    synced = []
+    real_fsync = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: (synced.append(fd), real_fsync(fd)))
+    w = store.repeat_writer(0, 0, {})
+    w.append([0.0], [0.0], [True], 2.5, 2.4)
+    w.finalize({})
+    assert len(synced) == 2  # the CSV and the Parquet, before each is renamed into place
+    empty = store.repeat_writer(1, 0, {})  # stopped before its first chunk
+    empty.finalize({}, durable=False)
+    assert len(synced) == 2
+    df, _ = read_mt(empty.parquet_path)
+    assert tuple(df.columns) == MT_COLUMNS and len(df) == 0
