@@ -330,3 +330,24 @@ def test_a_finished_repeat_is_synced_to_disk_unless_asked_not_to_be_and_may_be_e
     assert len(synced) == 2
     df, _ = read_mt(empty.parquet_path)
     assert tuple(df.columns) == MT_COLUMNS and len(df) == 0
+
+
+def test_a_summary_csv_written_elsewhere_reads_its_true_false_words(store):
+    store.write_summary([_row(i, True) for i in range(6)])
+    (store.run_dir / "summary.parquet").unlink()
+    csv = store.run_dir / "summary.csv"
+    df = pd.read_csv(csv)
+    df["vibrated"] = ["True", " yes", "1", "false", "0", "No"]  # a spreadsheet's words for it
+    df.to_csv(csv, index=False)
+    assert read_summary(store.run_dir)["vibrated"].tolist() == [True, True, True, False, False, False]
+
+
+def test_a_journal_with_a_stray_byte_reads_its_other_lines_and_one_that_is_not_a_file_is_named(store):
+    from labflux.store import read_journal
+
+    store.journal_path.write_bytes(b'{"event": "started"}\n{"event": "log", "text": "\xff"}\n{"event": "step_done"}\n')
+    assert [e["event"] for e in read_journal(store.run_dir)] == ["started", "log", "step_done"]
+    store.journal_path.unlink()
+    store.journal_path.mkdir()
+    with pytest.raises(UserError, match=r"journal\.jsonl: unreadable journal \("):
+        read_journal(store.run_dir)
