@@ -219,3 +219,50 @@ def test_the_envelope_gives_one_gamma_limit_the_loop_and_the_planner_share():
         if limit >= env.min_gamma:
             assert not env.drive_problems(f, limit * (1 - 1e-9))
         assert env.drive_problems(f, limit * 1.01)
+
+
+def test_the_lab_time_is_the_operator_steps_then_each_repeat_settle_tare_and_acquisition(write_protocol):
+    from labflux.rigspec import OPERATOR_STEP_S, SETTLE_NEW_SETPOINT_S, TARE_S
+
+    plan = plan_of(write_protocol, SMALL_PROTOCOL)  # unvibrated, then 30 and 200 Hz at Γ 4; 3 × 20 s each
+    assert [s.kind for s in plan.operator_steps] == ["prepare"]
+    hold_s = plan.protocol.settle.hold_s
+    assert plan.operator_total_s == OPERATOR_STEP_S["prepare"]
+    assert plan.acquisition_total_s == 9 * 20
+    unvibrated = 3 * (TARE_S + 20)
+    vibrated = 2 * 3 * (SETTLE_NEW_SETPOINT_S + hold_s + TARE_S + 20)  # a new set-point each point
+    assert plan.duration_s == pytest.approx(OPERATOR_STEP_S["prepare"] + unvibrated + vibrated)
+    assert [(s.point, s.repeat) for s in plan.steps if not isinstance(s, OperatorStep)] == [
+        (p, r) for p in range(3) for r in range(3)]
+    assert [p.index for p in plan.points] == [0, 1, 2] and plan.vessel_diameter_m == RigSpec().vessel.diameter_mm * 1e-3
+
+
+def test_a_points_parameters_are_the_data_contracts_columns():
+    from labflux.store.contract import SUMMARY_COLUMNS
+
+    rig = RigSpec()
+    plan = make_plan(load_protocol(PROTOCOLS / "quickstart.toml"), rig)
+    for p in plan.points:
+        params = p.parameters()
+        assert set(params) - {"particle_density_kg_m3"} <= set(SUMMARY_COLUMNS)  # that one: the m(t) metadata only
+        s = p.setup
+        assert params == {
+            "point": p.index, "setup": s.index, "label": s.name, "hole_diameter_m": s.hole_diameter_m,
+            "grain_diameter_m": s.grain_diameter_m, "bulk_density_kg_m3": s.bulk_density_kg_m3,
+            "particle_density_kg_m3": s.particle_density_kg_m3, "vibrated": p.gamma > 0,
+            "frequency_hz": p.frequency_hz, "gamma": p.gamma,
+            "amplitude_m": physics.amplitude_m(p.frequency_hz, p.gamma) if p.gamma > 0 else 0.0,
+            "vmax_m_s": physics.peak_velocity_m_s(p.frequency_hz, p.gamma) if p.gamma > 0 else 0.0}
+        assert s.name == plan.protocol.setups[s.index].name
+
+
+def test_many_points_outside_the_envelope_are_listed_eight_then_counted(write_protocol):
+    freqs = ", ".join(str(f) for f in range(401, 411))  # ten frequencies above 400 Hz
+    text = (f'name = "x"\n[[setup]]\nhole_diameter_mm = 6.4\ngrain_diameter_mm = 0.91\n[[sweep]]\n'
+            f'kind = "frequency_gamma"\ngammas = [12.0]\nfrequencies_hz = [{freqs}]\n')
+    with pytest.raises(EnvelopeError) as info:
+        plan_of(write_protocol, text)
+    lines = str(info.value).splitlines()
+    assert lines[0] == "10 point(s) outside the rig's safety envelope; nothing was driven:"
+    assert len(lines) == 1 + 8 + 1 and lines[-1] == "  ... and 2 more"
+    assert lines[1] == "  point 0 (D = 6.4 mm, d = 0.91 mm, f = 401 Hz, Γ = 12): f = 401 Hz is outside 6–400 Hz; Γ = 12 is outside 1.25–10"
