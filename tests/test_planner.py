@@ -266,3 +266,27 @@ def test_many_points_outside_the_envelope_are_listed_eight_then_counted(write_pr
     assert lines[0] == "10 point(s) outside the rig's safety envelope; nothing was driven:"
     assert len(lines) == 1 + 8 + 1 and lines[-1] == "  ... and 2 more"
     assert lines[1] == "  point 0 (D = 6.4 mm, d = 0.91 mm, f = 401 Hz, Γ = 12): f = 401 Hz is outside 6–400 Hz; Γ = 12 is outside 1.25–10"
+
+
+def test_the_operator_reads_what_to_fit_load_refill_and_empty_with_its_figures():
+    rig = RigSpec()
+    plan = make_plan(load_protocol(PROTOCOLS / "fig2_amplitude.toml"), rig)
+    steps = plan.operator_steps
+    first = steps[0].setup
+    layer_g = physics.layer_mass_kg(first.grain_diameter_m, first.bulk_density_kg_m3, rig.vessel.diameter_mm * 1e-3) * 1e3
+    assert steps[0].kind == "prepare" and steps[0].message == (
+        f"Fit the D = {first.hole_diameter_m * 1e3:g} mm hole plate, load {first.grain_diameter_m * 1e3:g} mm grains "
+        f"to {rig.vessel.max_layers:g} layers ({rig.vessel.max_layers * layer_g:.0f} g), put the empty collector on the balance")
+    change = next(s for s in steps if s.kind == "change_setup")
+    assert change.message == f"Change the hole plate to D = {change.setup.hole_diameter_m * 1e3:g} mm"
+    assert change.fill_to_layers is None and not change.empty_collector  # same grains: the bed stays
+    may_lose_g = (rig.vessel.max_layers - rig.vessel.min_layers) * layer_g
+    capacity_g = rig.balance.capacity_g * (1 - rig.balance.load_margin_fraction) - rig.balance.collector_mass_g
+    for s in steps[1:]:
+        assert s.setup is not None
+        if s.kind == "refill":
+            added = float(re.search(r"Refill the vessel to 90 layers \(add (\d+) g\)", s.message).group(1))
+            assert 0.5 * may_lose_g < added <= may_lose_g and s.fill_to_layers == rig.vessel.max_layers
+        if s.kind == "empty_collector":
+            emptied = float(re.fullmatch(r"Empty the collector \((\d+) g\)", s.message).group(1))
+            assert 0.5 * capacity_g < emptied <= capacity_g and s.fill_to_layers is None and s.empty_collector
