@@ -351,3 +351,34 @@ def test_a_journal_with_a_stray_byte_reads_its_other_lines_and_one_that_is_not_a
     store.journal_path.mkdir()
     with pytest.raises(UserError, match=r"journal\.jsonl: unreadable journal \("):
         read_journal(store.run_dir)
+
+
+def test_a_journal_that_cannot_be_written_is_a_storage_fault_and_one_torn_after_a_byte_goes_on(store):
+    from labflux.errors import StorageFault
+
+    store.journal_path.write_bytes(b"{")  # a crash after the first byte of the first event
+    store.journal("resumed", first_step=0)
+    assert [e["event"] for e in store.events()] == ["resumed"]
+    store.close()
+    store.journal_path.unlink()
+    store.journal_path.mkdir()  # something in the way
+    with pytest.raises(StorageFault, match=r"cannot write the journal .*journal\.jsonl: "):
+        store.journal("started")
+
+
+def test_a_summary_csv_with_a_comment_and_a_cell_that_is_no_number_reads(store):
+    store.write_summary([_row(0, True), _row(1, True)])
+    (store.run_dir / "summary.parquet").unlink()
+    csv = store.run_dir / "summary.csv"
+    df = pd.read_csv(csv)
+    df["flux_kg_s"] = df["flux_kg_s"].astype(object)
+    df.loc[1, "flux_kg_s"] = "n/a"
+    csv.write_text("# edited by hand\n" + df.to_csv(index=False))
+    out = read_summary(store.run_dir)
+    assert out["flux_kg_s"].iloc[0] == 5e-3 and np.isnan(out["flux_kg_s"].iloc[1])
+
+
+def test_an_out_folder_that_cannot_be_made_is_named(tmp_path):
+    (tmp_path / "file").write_text("")
+    with pytest.raises(UserError, match=r"--out .*file.*: cannot create the folder"):
+        RunStore.create(tmp_path / "file" / "runs", "x", {})
