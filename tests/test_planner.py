@@ -290,3 +290,27 @@ def test_the_operator_reads_what_to_fit_load_refill_and_empty_with_its_figures()
         if s.kind == "empty_collector":
             emptied = float(re.fullmatch(r"Empty the collector \((\d+) g\)", s.message).group(1))
             assert 0.5 * capacity_g < emptied <= capacity_g and s.fill_to_layers is None and s.empty_collector
+
+
+def test_every_operator_steps_time_is_counted_and_unvibrated_points_have_no_drive():
+    from labflux.rigspec import OPERATOR_STEP_S
+
+    plan = make_plan(load_protocol(PROTOCOLS / "fig2_amplitude.toml"), RigSpec())
+    assert len(plan.operator_steps) > 3
+    assert plan.operator_total_s == pytest.approx(sum(OPERATOR_STEP_S[s.kind] for s in plan.operator_steps))
+    assert plan.duration_s > plan.operator_total_s + plan.acquisition_total_s
+    quick = make_plan(load_protocol(PROTOCOLS / "quickstart.toml"), RigSpec())
+    still = [p for p in quick.points if not p.vibrated]
+    assert still and all((p.frequency_hz, p.gamma, p.amplitude_m, p.vmax_m_s) == (0.0, 0.0, 0.0, 0.0) for p in still)
+
+
+@pytest.mark.parametrize("n_bad", [1, 8, 9])
+def test_points_outside_the_envelope_are_all_listed_up_to_eight(write_protocol, n_bad):
+    freqs = ", ".join(str(f) for f in range(401, 401 + n_bad))
+    text = (f'name = "x"\n[[setup]]\nhole_diameter_mm = 6.4\ngrain_diameter_mm = 0.91\n[[sweep]]\n'
+            f'kind = "frequency_gamma"\ngammas = [4.0]\nfrequencies_hz = [{freqs}]\n')
+    with pytest.raises(EnvelopeError) as info:
+        plan_of(write_protocol, text)
+    lines = str(info.value).splitlines()
+    assert len(lines) == 1 + min(n_bad, 8) + (n_bad > 8)
+    assert (lines[-1] == f"  ... and {n_bad - 8} more") == (n_bad > 8)
