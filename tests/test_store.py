@@ -372,7 +372,7 @@ def test_a_summary_csv_with_a_comment_and_a_cell_that_is_no_number_reads(store):
     csv = store.run_dir / "summary.csv"
     df = pd.read_csv(csv)
     df["flux_kg_s"] = df["flux_kg_s"].astype(object)
-    df.loc[1, "flux_kg_s"] = "n/a"
+    df.loc[1, "flux_kg_s"] = "abc"  # not a number pandas knows as missing
     csv.write_text("# edited by hand\n" + df.to_csv(index=False))
     out = read_summary(store.run_dir)
     assert out["flux_kg_s"].iloc[0] == 5e-3 and np.isnan(out["flux_kg_s"].iloc[1])
