@@ -219,3 +219,98 @@ def test_the_envelope_gives_one_gamma_limit_the_loop_and_the_planner_share():
         if limit >= env.min_gamma:
             assert not env.drive_problems(f, limit * (1 - 1e-9))
         assert env.drive_problems(f, limit * 1.01)
+
+
+def test_the_lab_time_is_the_operator_steps_then_each_repeat_settle_tare_and_acquisition(write_protocol):
+    from labflux.rigspec import OPERATOR_STEP_S, SETTLE_NEW_SETPOINT_S, TARE_S
+
+    plan = plan_of(write_protocol, SMALL_PROTOCOL)  # unvibrated, then 30 and 200 Hz at Γ 4; 3 × 20 s each
+    assert [s.kind for s in plan.operator_steps] == ["prepare"]
+    hold_s = plan.protocol.settle.hold_s
+    assert plan.operator_total_s == OPERATOR_STEP_S["prepare"]
+    assert plan.acquisition_total_s == 9 * 20
+    unvibrated = 3 * (TARE_S + 20)
+    vibrated = 2 * 3 * (SETTLE_NEW_SETPOINT_S + hold_s + TARE_S + 20)  # a new set-point each point
+    assert plan.duration_s == pytest.approx(OPERATOR_STEP_S["prepare"] + unvibrated + vibrated)
+    assert [(s.point, s.repeat) for s in plan.steps if not isinstance(s, OperatorStep)] == [
+        (p, r) for p in range(3) for r in range(3)]
+    assert [p.index for p in plan.points] == [0, 1, 2] and plan.vessel_diameter_m == RigSpec().vessel.diameter_mm * 1e-3
+
+
+def test_a_points_parameters_are_the_data_contracts_columns():
+    from labflux.store.contract import SUMMARY_COLUMNS
+
+    rig = RigSpec()
+    plan = make_plan(load_protocol(PROTOCOLS / "quickstart.toml"), rig)
+    for p in plan.points:
+        params = p.parameters()
+        assert set(params) - {"particle_density_kg_m3"} <= set(SUMMARY_COLUMNS)  # that one: the m(t) metadata only
+        s = p.setup
+        assert params == {
+            "point": p.index, "setup": s.index, "label": s.name, "hole_diameter_m": s.hole_diameter_m,
+            "grain_diameter_m": s.grain_diameter_m, "bulk_density_kg_m3": s.bulk_density_kg_m3,
+            "particle_density_kg_m3": s.particle_density_kg_m3, "vibrated": p.gamma > 0,
+            "frequency_hz": p.frequency_hz, "gamma": p.gamma,
+            "amplitude_m": physics.amplitude_m(p.frequency_hz, p.gamma) if p.gamma > 0 else 0.0,
+            "vmax_m_s": physics.peak_velocity_m_s(p.frequency_hz, p.gamma) if p.gamma > 0 else 0.0}
+        assert s.name == plan.protocol.setups[s.index].name
+
+
+def test_many_points_outside_the_envelope_are_listed_eight_then_counted(write_protocol):
+    freqs = ", ".join(str(f) for f in range(401, 411))  # ten frequencies above 400 Hz
+    text = (f'name = "x"\n[[setup]]\nhole_diameter_mm = 6.4\ngrain_diameter_mm = 0.91\n[[sweep]]\n'
+            f'kind = "frequency_gamma"\ngammas = [12.0]\nfrequencies_hz = [{freqs}]\n')
+    with pytest.raises(EnvelopeError) as info:
+        plan_of(write_protocol, text)
+    lines = str(info.value).splitlines()
+    assert lines[0] == "10 point(s) outside the rig's safety envelope; nothing was driven:"
+    assert len(lines) == 1 + 8 + 1 and lines[-1] == "  ... and 2 more"
+    assert lines[1] == "  point 0 (D = 6.4 mm, d = 0.91 mm, f = 401 Hz, Γ = 12): f = 401 Hz is outside 6–400 Hz; Γ = 12 is outside 1.25–10"
+
+
+def test_the_operator_reads_what_to_fit_load_refill_and_empty_with_its_figures():
+    rig = RigSpec()
+    plan = make_plan(load_protocol(PROTOCOLS / "fig2_amplitude.toml"), rig)
+    steps = plan.operator_steps
+    first = steps[0].setup
+    layer_g = physics.layer_mass_kg(first.grain_diameter_m, first.bulk_density_kg_m3, rig.vessel.diameter_mm * 1e-3) * 1e3
+    assert steps[0].kind == "prepare" and steps[0].message == (
+        f"Fit the D = {first.hole_diameter_m * 1e3:g} mm hole plate, load {first.grain_diameter_m * 1e3:g} mm grains "
+        f"to {rig.vessel.max_layers:g} layers ({rig.vessel.max_layers * layer_g:.0f} g), put the empty collector on the balance")
+    change = next(s for s in steps if s.kind == "change_setup")
+    assert change.message == f"Change the hole plate to D = {change.setup.hole_diameter_m * 1e3:g} mm"
+    assert change.fill_to_layers is None and not change.empty_collector  # same grains: the bed stays
+    may_lose_g = (rig.vessel.max_layers - rig.vessel.min_layers) * layer_g
+    capacity_g = rig.balance.capacity_g * (1 - rig.balance.load_margin_fraction) - rig.balance.collector_mass_g
+    for s in steps[1:]:
+        assert s.setup is not None
+        if s.kind == "refill":
+            added = float(re.search(r"Refill the vessel to 90 layers \(add (\d+) g\)", s.message).group(1))
+            assert 0.5 * may_lose_g < added <= may_lose_g and s.fill_to_layers == rig.vessel.max_layers
+        if s.kind == "empty_collector":
+            emptied = float(re.fullmatch(r"Empty the collector \((\d+) g\)", s.message).group(1))
+            assert 0.5 * capacity_g < emptied <= capacity_g and s.fill_to_layers is None and s.empty_collector
+
+
+def test_every_operator_steps_time_is_counted_and_unvibrated_points_have_no_drive():
+    from labflux.rigspec import OPERATOR_STEP_S
+
+    plan = make_plan(load_protocol(PROTOCOLS / "fig2_amplitude.toml"), RigSpec())
+    assert len(plan.operator_steps) > 3
+    assert plan.operator_total_s == pytest.approx(sum(OPERATOR_STEP_S[s.kind] for s in plan.operator_steps))
+    assert plan.duration_s > plan.operator_total_s + plan.acquisition_total_s
+    quick = make_plan(load_protocol(PROTOCOLS / "quickstart.toml"), RigSpec())
+    still = [p for p in quick.points if not p.vibrated]
+    assert still and all((p.frequency_hz, p.gamma, p.amplitude_m, p.vmax_m_s) == (0.0, 0.0, 0.0, 0.0) for p in still)
+
+
+@pytest.mark.parametrize("n_bad", [1, 8, 9])
+def test_points_outside_the_envelope_are_all_listed_up_to_eight(write_protocol, n_bad):
+    freqs = ", ".join(str(f) for f in range(401, 401 + n_bad))
+    text = (f'name = "x"\n[[setup]]\nhole_diameter_mm = 6.4\ngrain_diameter_mm = 0.91\n[[sweep]]\n'
+            f'kind = "frequency_gamma"\ngammas = [4.0]\nfrequencies_hz = [{freqs}]\n')
+    with pytest.raises(EnvelopeError) as info:
+        plan_of(write_protocol, text)
+    lines = str(info.value).splitlines()
+    assert len(lines) == 1 + min(n_bad, 8) + (n_bad > 8)
+    assert (lines[-1] == f"  ... and {n_bad - 8} more") == (n_bad > 8)

@@ -2,6 +2,7 @@
 the writers and the readers."""
 
 import json
+import os
 
 import numpy as np
 import pandas as pd
@@ -102,3 +103,282 @@ def test_a_torn_last_journal_line_is_skipped_and_the_rest_read(store):
     # and the journal goes on after it: the next event is a line of its own
     store.journal("resumed", first_step=1)
     assert [e["event"] for e in store.events()][-1] == "resumed"
+
+
+def test_an_abandoned_attempt_is_kept_beside_the_repeat_which_is_then_redone_under_its_own_name(store):
+    from labflux.store import read_mt_partial
+
+    w = store.repeat_writer(3, 1, {"point": 3})
+    w.append([0.0, 0.1], [1e-3, 2e-3], [True, True], 2.5, 2.4)
+    kept = w.set_aside(2)
+    assert kept == store.data_dir / "p003_r01.abandoned2.part" and not w.part_path.exists()
+    df, meta = read_mt_partial(kept)
+    assert df["mass_kg"].tolist() == [1e-3, 2e-3] and meta == {"point": 3}
+    again = store.repeat_writer(3, 1, {"point": 3})
+    again.append([0.0], [5e-4], [True], 2.5, 2.4)
+    again.finalize({}, durable=False)
+    assert read_mt(again.parquet_path)[0]["mass_kg"].tolist() == [5e-4]
+    w.abort()  # closed already: nothing more to do
+
+
+def test_an_abandoned_attempt_that_cannot_be_kept_is_a_storage_fault_naming_the_file(store):
+    from labflux.errors import StorageFault
+
+    w = store.repeat_writer(0, 0, {})
+    (store.data_dir / "p000_r00.abandoned1.part").mkdir()  # something in the way
+    with pytest.raises(StorageFault, match=r"cannot write the abandoned m\(t\) file .*p000_r00\.abandoned1\.part: "):
+        w.set_aside(1)
+
+
+def test_the_metadata_alone_is_read_from_either_format_with_colons_in_its_values(store):
+    from labflux.store import read_mt_metadata
+
+    meta = {"point": 3, "label": "f = 40 Hz: Γ = 2.5", "note": "a:b:c"}
+    w = store.repeat_writer(3, 0, meta)
+    w.append([0.0], [0.0], [True], 2.5, 2.4)
+    w.finalize({"flux_kg_s": 1e-3}, durable=False)
+    assert read_mt_metadata(w.parquet_path) == {**meta, "flux_kg_s": 1e-3}
+    assert read_mt_metadata(w.csv_path) == meta
+    plain = store.data_dir / "plain.csv"
+    plain.write_text("t_s,mass_kg\n0,0\n")
+    assert read_mt_metadata(plain) == {} and read_mt(plain)[1] == {}
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    bare = store.data_dir / "bare.parquet"
+    pq.write_table(pa.table({"t_s": [0.0]}), bare)
+    assert read_mt_metadata(bare) == {} and read_mt(bare)[1] == {}
+    broken = store.data_dir / "broken.csv"
+    broken.write_text("# labflux: {not json\nt_s\n0\n")
+    with pytest.raises(UserError, match=r"broken\.csv: unreadable m\(t\) metadata"):
+        read_mt_metadata(broken)
+
+
+def test_a_repeat_being_written_reads_as_its_whole_rows_and_its_metadata(store):
+    from labflux.store import read_mt_partial
+
+    part = store.data_dir / "p000_r00.csv.part"
+    part.write_bytes(b"")  # cut before its header: no rows yet
+    df, meta = read_mt_partial(part)
+    assert len(df) == 0 and meta == {}
+    part.write_bytes(b't_s,mass_kg\n0.0,0.001\n0.1,0.00')  # no metadata line; the last row being written
+    df, meta = read_mt_partial(part)
+    assert df["mass_kg"].tolist() == [0.001] and meta == {}
+    part.write_bytes(b'# labflux: {"label": "\xff"}\nt_s,mass_kg\n0.0,0.001\n')  # a stray byte: replaced, not fatal
+    assert read_mt_partial(part)[1] == {"label": "\ufffd"}
+    part.write_bytes(b"# labflux: {torn\nt_s\n0\n")
+    with pytest.raises(UserError, match=r"p000_r00\.csv\.part: unreadable m\(t\) metadata"):
+        read_mt_partial(part)
+    part.write_bytes(b't_s,mass_kg\n"0.0,0.001\n')  # a quote never closed
+    with pytest.raises(UserError, match=r"p000_r00\.csv\.part: unreadable m\(t\) file"):
+        read_mt_partial(part)
+    with pytest.raises(UserError, match=r"missing\.csv\.part: unreadable m\(t\) file"):
+        read_mt_partial(store.data_dir / "missing.csv.part")
+
+
+def test_a_run_folder_is_made_under_a_new_nested_out_folder_and_resumed_only_when_whole(tmp_path):
+    from labflux.store import read_manifest
+
+    store = RunStore.create(tmp_path / "new" / "nested", "my run", {"protocol": "p.toml"})
+    assert store.run_dir.parent == tmp_path / "new" / "nested" and store.run_dir.name.startswith("my_run-")
+    assert read_manifest(store.run_dir)["protocol"] == "p.toml" and store.data_dir.is_dir()
+    w = store.repeat_writer(0, 0, {})
+    assert {k: v.size for k, v in w.arrays().items()} == dict.fromkeys(MT_COLUMNS, 0)  # nothing acquired yet
+    w.abort()
+    with pytest.raises(UserError, match=r"--resume .*: not a labflux run folder \(no manifest.json and journal.jsonl\)"):
+        RunStore.open_existing(store.run_dir)  # a manifest but no journal yet
+    store.journal("started", first_step=0)
+    assert RunStore.open_existing(store.run_dir).events()[0]["event"] == "started"
+
+
+def test_a_manifest_that_is_missing_unreadable_or_not_an_object_is_named(tmp_path):
+    from labflux.store import read_manifest
+
+    with pytest.raises(UserError, match=r"not a labflux run folder \(no manifest.json\)"):
+        read_manifest(tmp_path)
+    (tmp_path / "manifest.json").write_text("{torn")
+    with pytest.raises(UserError, match=r"manifest.json: unreadable manifest \("):
+        read_manifest(tmp_path)
+    with pytest.raises(UserError, match=r"manifest.json: unreadable manifest: "):
+        RunStore(tmp_path).read_manifest()
+    (tmp_path / "manifest.json").write_text("[1, 2]")
+    with pytest.raises(UserError, match=r"manifest.json: unreadable manifest \(not a JSON object\)"):
+        read_manifest(tmp_path)
+
+
+@pytest.fixture
+def frozen_utc(monkeypatch):
+    """The store's clock stopped at 2026-12-15 05:00:07 UTC (another hour in any other zone)."""
+    import datetime as real
+    import types
+
+    from labflux.store import writer
+
+    at = real.datetime(2026, 12, 15, 5, 0, 7, tzinfo=real.timezone.utc)
+
+    class Stopped(real.datetime):
+        @classmethod
+        def now(cls, tz=None):
+            return at if tz is real.timezone.utc else (at + real.timedelta(hours=1)).replace(tzinfo=None)
+
+    monkeypatch.setattr(writer, "_dt", types.SimpleNamespace(datetime=Stopped, timezone=real.timezone))
+    return at
+
+
+def test_run_folders_are_named_from_the_protocol_and_the_utc_second_and_never_reused(tmp_path, frozen_utc):
+    from labflux.store import read_manifest
+
+    runs = [RunStore.create(tmp_path, "Fig 3/α sweep", {}) for _ in range(3)]
+    names = [r.run_dir.name for r in runs]
+    assert names == ["Fig_3_sweep-20261215-050007", "Fig_3_sweep-20261215-050007-2", "Fig_3_sweep-20261215-050007-3"]
+    assert [read_manifest(r.run_dir)["run_id"] for r in runs] == names
+    runs[0].journal("started", first_step=0)
+    assert runs[0].events()[0]["utc"] == "2026-12-15T05:00:07+00:00"
+    for n in range(4, 1001):
+        (tmp_path / f"Fig_3_sweep-20261215-050007-{n}").mkdir()
+    with pytest.raises(UserError, match="--out .*: cannot find a free run folder name"):
+        RunStore.create(tmp_path, "Fig 3/α sweep", {})
+
+
+def test_the_manifest_that_cannot_be_written_is_a_storage_fault_naming_it(store):
+    from labflux.errors import StorageFault
+
+    store.manifest_path.mkdir()  # something in the way
+    with pytest.raises(StorageFault, match=r"cannot write the manifest .*manifest\.json: "):
+        store.write_manifest({"status": "running"})
+
+
+def test_the_journal_is_synced_to_disk_where_the_runner_asks_not_at_every_event(store, monkeypatch):
+    import os
+
+    synced = []
+    real_fsync = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: (synced.append(fd), real_fsync(fd)))
+    store.journal("step_done", step=0)
+    assert synced == []
+    store.journal("finished", sync=True)
+    assert len(synced) == 1
+
+
+def test_the_summary_carries_optional_columns_and_the_protocols_metadata_and_refuses_a_row_without_a_required_one(store):
+    from labflux.errors import StorageFault
+
+    row = {**_row(0, True), "flux_weighted_kg_s": 4.9e-3, "operator": "ana"}  # the protocol's [metadata]
+    store.write_summary([row], extra_columns=("operator", "gamma"))  # a metadata key that is a column: once
+    df = read_summary(store.run_dir)
+    assert tuple(df.columns) == (*SUMMARY_COLUMNS, "operator")
+    assert (df["flux_weighted_kg_s"].iloc[0], df["operator"].iloc[0]) == (4.9e-3, "ana")
+    assert pd.isna(df["bed_kg_mean"].iloc[0])  # an optional column the row lacks: empty
+    lacking = _row(1, True)
+    del lacking["flux_kg_s"]
+    with pytest.raises(KeyError):
+        store.write_summary([lacking])
+    (store.run_dir / "summary.parquet").unlink()
+    (store.run_dir / "summary.parquet").mkdir()  # something in the way
+    with pytest.raises(StorageFault, match=r"cannot write the summary .*summary\.parquet: "):
+        store.write_summary([row])
+
+
+def test_readings_given_as_integers_are_stored_in_the_contracts_types(store):
+    w = store.repeat_writer(0, 0, {})
+    w.append([0, 1, 2], [0, 1, 2], [1, 0, 1], 2, 3)
+    w.append([3], [3], [1], 2, 3, gamma_t_s=4)
+    w.finalize({}, durable=False)
+    df, _ = read_mt(w.parquet_path)
+    assert df["t_s"].dtype == np.float64 and df["mass_kg"].tolist() == [0.0, 1.0, 2.0, 3.0]
+    assert df["stable"].tolist() == [True, False, True, True]
+    assert df["gamma_a"].tolist() == [2.0] * 4 and df["gamma_b"].tolist() == [3.0] * 4
+    assert np.isnan(df["gamma_t_s"].iloc[:3]).all() and df["gamma_t_s"].iloc[3] == 4.0  # held Γ's time: unknown
+
+
+def test_an_m_t_file_that_cannot_be_created_is_a_storage_fault_naming_it(store):
+    from labflux.errors import StorageFault
+
+    (store.data_dir / "p002_r04.csv.part").mkdir()  # something in the way
+    with pytest.raises(StorageFault, match=r"cannot write the m\(t\) file .*p002_r04\.csv\.part: "):
+        store.repeat_writer(2, 4, {})
+
+
+needs_dev_full = pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full (Linux)")
+
+
+@needs_dev_full
+def test_a_full_disk_while_streaming_or_finishing_a_repeat_is_a_storage_fault_naming_the_file(store):
+    from labflux.errors import StorageFault
+
+    (store.data_dir / "p000_r00.csv.part").symlink_to("/dev/full")  # every write: no space left
+    w = store.repeat_writer(0, 0, {})
+    with pytest.raises(StorageFault, match=r"cannot write the m\(t\) file .*p000_r00\.csv\.part: No space left"):
+        w.append([0.0], [0.0], [True], 2.5, 2.4)
+    (store.data_dir / "p001_r00.parquet.tmp").symlink_to("/dev/full")
+    w = store.repeat_writer(1, 0, {})
+    w.append([0.0], [0.0], [True], 2.5, 2.4)
+    with pytest.raises(StorageFault, match=r"cannot write the m\(t\) file .*p001_r00\.parquet: "):
+        w.finalize({}, durable=False)
+
+
+def test_a_finished_repeat_is_synced_to_disk_unless_asked_not_to_be_and_may_be_empty(store, monkeypatch):
+    synced = []
+    real_fsync = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: (synced.append(fd), real_fsync(fd)))
+    w = store.repeat_writer(0, 0, {})
+    w.append([0.0], [0.0], [True], 2.5, 2.4)
+    w.finalize({})
+    assert len(synced) == 2  # the CSV and the Parquet, before each is renamed into place
+    empty = store.repeat_writer(1, 0, {})  # stopped before its first chunk
+    empty.finalize({}, durable=False)
+    assert len(synced) == 2
+    df, _ = read_mt(empty.parquet_path)
+    assert tuple(df.columns) == MT_COLUMNS and len(df) == 0
+
+
+def test_a_summary_csv_written_elsewhere_reads_its_true_false_words(store):
+    store.write_summary([_row(i, True) for i in range(6)])
+    (store.run_dir / "summary.parquet").unlink()
+    csv = store.run_dir / "summary.csv"
+    df = pd.read_csv(csv)
+    df["vibrated"] = ["True", " yes", "1", "false", "0", "No"]  # a spreadsheet's words for it
+    df.to_csv(csv, index=False)
+    assert read_summary(store.run_dir)["vibrated"].tolist() == [True, True, True, False, False, False]
+
+
+def test_a_journal_with_a_stray_byte_reads_its_other_lines_and_one_that_is_not_a_file_is_named(store):
+    from labflux.store import read_journal
+
+    store.journal_path.write_bytes(b'{"event": "started"}\n{"event": "log", "text": "\xff"}\n{"event": "step_done"}\n')
+    assert [e["event"] for e in read_journal(store.run_dir)] == ["started", "log", "step_done"]
+    store.journal_path.unlink()
+    store.journal_path.mkdir()
+    with pytest.raises(UserError, match=r"journal\.jsonl: unreadable journal \("):
+        read_journal(store.run_dir)
+
+
+def test_a_journal_that_cannot_be_written_is_a_storage_fault_and_one_torn_after_a_byte_goes_on(store):
+    from labflux.errors import StorageFault
+
+    store.journal_path.write_bytes(b"{")  # a crash after the first byte of the first event
+    store.journal("resumed", first_step=0)
+    assert [e["event"] for e in store.events()] == ["resumed"]
+    store.close()
+    store.journal_path.unlink()
+    store.journal_path.mkdir()  # something in the way
+    with pytest.raises(StorageFault, match=r"cannot write the journal .*journal\.jsonl: "):
+        store.journal("started")
+
+
+def test_a_summary_csv_with_a_comment_and_a_cell_that_is_no_number_reads(store):
+    store.write_summary([_row(0, True), _row(1, True)])
+    (store.run_dir / "summary.parquet").unlink()
+    csv = store.run_dir / "summary.csv"
+    df = pd.read_csv(csv)
+    df["flux_kg_s"] = df["flux_kg_s"].astype(object)
+    df.loc[1, "flux_kg_s"] = "abc"  # not a number pandas knows as missing
+    csv.write_text("# edited by hand\n" + df.to_csv(index=False))
+    out = read_summary(store.run_dir)
+    assert out["flux_kg_s"].iloc[0] == 5e-3 and np.isnan(out["flux_kg_s"].iloc[1])
+
+
+def test_an_out_folder_that_cannot_be_made_is_named(tmp_path):
+    (tmp_path / "file").write_text("")
+    with pytest.raises(UserError, match=r"--out .*file.*: cannot create the folder"):
+        RunStore.create(tmp_path / "file" / "runs", "x", {})
