@@ -151,6 +151,21 @@ class _DenseReml:
         scale = np.sum((self.zd - flux * self.zc) ** 2 / g) / (n - 1)
         return -0.5 * (n - 1) * np.log(scale) - 0.5 * np.sum(np.log(g)) - 0.5 * np.log(cc), flux, scale, cc
 
+    def student_factor(self, log_rho, scale):
+        """t₀.₉₇₅(ν)/z₀.₉₇₅ with ν Satterthwaite's: 2 / Var(ln V), V the slope's variance, from the
+        REML information (n − 1)/(2n) Σ h hᵀ of the fitted levels' logs (h: ∂ ln eig / ∂ ln level)."""
+        from scipy import stats
+
+        n = self.d.size
+        walk, white = (0.0, scale) if log_rho == np.inf else (scale, 0.0) if log_rho == -np.inf else (scale, scale * np.exp(log_rho))
+        eig = walk + white * self.mu
+        w = self.zc**2 / eig
+        v = 1 / w.sum()
+        h = np.array([row for row, level in ((walk / eig, walk), (white * self.mu / eig, white)) if level > 0])
+        grad = v * (h @ w)
+        var_log_v = grad @ np.linalg.inv((n - 1) / (2 * n) * h @ h.T) @ grad
+        return stats.t.ppf(0.975, 2 / var_log_v) / stats.norm.ppf(0.975)
+
     def best_loglik(self):
         return max(self.at(x)[0] for x in [-np.inf, np.inf, *np.arange(-16.0, 26.0, 0.02)])
 
@@ -176,7 +191,7 @@ def test_the_fit_is_the_restricted_likelihoods_maximum_and_its_numbers_are_that_
     loglik, flux, scale, cc = dense.at(log_rho)
     assert loglik >= dense.best_loglik() - 1e-3  # the maximum, to within the search's resolution
     assert fit.flux_kg_s == pytest.approx(flux, rel=1e-9)
-    assert fit.stderr_kg_s == pytest.approx(np.sqrt(scale / cc), rel=1e-6)
+    assert fit.stderr_kg_s == pytest.approx(np.sqrt(scale / cc) * dense.student_factor(log_rho, scale), rel=1e-6)
     if log_rho == np.inf:
         assert fit.white_noise_kg == pytest.approx(np.sqrt(scale), rel=1e-6)
     else:
@@ -193,14 +208,18 @@ def test_pure_white_noise_is_found_as_such_and_gives_least_squares_and_a_pure_wa
     ols = fit_slope(t, m)
     assert white.random_walk_kg2_s == 0.0
     assert white.flux_kg_s == pytest.approx(ols.flux_kg_s, rel=1e-9)
-    assert white.stderr_kg_s == pytest.approx(ols.stderr_kg_s, rel=1e-6)
+    from scipy import stats  # least squares' error, Student's for its n − 2 degrees of freedom
+
+    assert white.stderr_kg_s == pytest.approx(
+        ols.stderr_kg_s * stats.t.ppf(0.975, N_SAMPLES - 2) / stats.norm.ppf(0.975), rel=1e-6)
     t, m = _record(5, FLUX_KG_S * GRAIN_KG, 0.0)
     walk = fit_flux(t, m)
     d = np.diff(m)
     assert walk.white_noise_kg == 0.0
     assert walk.flux_kg_s == pytest.approx((m[-1] - m[0]) / (t[-1] - t[0]), rel=1e-9)
     assert walk.random_walk_kg2_s == pytest.approx(np.var(d, ddof=1) / 0.1, rel=1e-6)
-    assert walk.stderr_kg_s == pytest.approx(np.sqrt(walk.random_walk_kg2_s / (t[-1] - t[0])), rel=1e-6)
+    assert walk.stderr_kg_s == pytest.approx(np.sqrt(walk.random_walk_kg2_s / (t[-1] - t[0]))
+                                             * stats.t.ppf(0.975, d.size - 1) / stats.norm.ppf(0.975), rel=1e-6)
 
 
 def test_the_grain_counting_floor_refits_with_that_random_walk_and_leaves_a_larger_one_alone():

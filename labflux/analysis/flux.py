@@ -275,7 +275,8 @@ def fit_flux(t_s, mass_kg, transient_s: float = 0.0, grain_kg: float | None = No
 
 def _variance_dof(walk_kg2: float, white_kg2: float, mu: np.ndarray, c: np.ndarray, walk_known: bool) -> float:
     """Satterthwaite's degrees of freedom of the slope's variance V: 2 / Var(ln V), with
-    Var(ln V) from the Fisher information of the two fitted noise levels (ln qΔ, ln s²).
+    Var(ln V) from the Fisher information of the two fitted noise levels (ln qΔ, ln s²); n − 1
+    for one level (least squares' own n_samples − 2 for pure white noise).
 
     A random walk that only the lowest sine modes see is known to a few degrees of freedom,
     and so is the slope's variance; the interval must then be Student's, not the normal's.
@@ -292,7 +293,8 @@ def _variance_dof(walk_kg2: float, white_kg2: float, mu: np.ndarray, c: np.ndarr
         return math.inf
     h = np.stack(shares)  # ∂ ln eig_k / ∂ ln(level), one row a fitted level
     grad = variance * (h @ w)  # ∂ ln V / ∂ ln(level)
-    info = 0.5 * (h @ h.T)
+    n = mu.size
+    info = 0.5 * (n - 1) / n * (h @ h.T)  # REML: the slope takes one of the n increments' degrees of freedom
     try:
         var_log_v = float(grad @ np.linalg.solve(info, grad))
     except np.linalg.LinAlgError:
