@@ -63,6 +63,8 @@ def test_protocols_list_and_copy(tmp_path):
     for name in shipped_protocols():
         assert name in res.stdout
     assert "61" in res.stdout  # fig3's points
+    adaptive = next(line for line in res.stdout.splitlines() if "alpha_adaptive" in line)
+    assert "adaptive" in adaptive.split("alpha_adaptive", 1)[1] and "≤ 4 h 00 min" in adaptive  # its budget
     res = run_labflux("protocols", "copy", "quickstart", tmp_path)
     assert res.returncode == 0, res.stderr
     assert (tmp_path / "quickstart.toml").read_text() == shipped_protocols()["quickstart"].read_text()

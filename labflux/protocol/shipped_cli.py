@@ -43,7 +43,11 @@ def list_command(args) -> int:
         protocol = load_protocol(path)
         plan = make_plan(protocol, RigSpec(), ContinuumFluxModel())
         what = protocol.description.splitlines()[0] if protocol.description else ""
-        table.add_row(name, str(len(plan.points)), _fmt_lab_time(plan.duration_s), what)
+        if plan.adaptive:  # chosen as it runs: its budget, not its first points
+            budget_s = plan.design.budget_s * len(plan.design.setups)
+            table.add_row(name, "adaptive", f"≤ {_fmt_lab_time(budget_s)}", what)
+        else:
+            table.add_row(name, str(len(plan.points)), _fmt_lab_time(plan.duration_s), what)
     Console().print(table)
     return 0
 
