@@ -93,6 +93,11 @@ def combined_points(runs: list[Run]) -> pd.DataFrame:
         df.insert(1, "run_index", i)
         frames.append(df)
     df = pd.concat(frames, ignore_index=True)
-    # One key per hole-and-grains pair, robust to float noise (0.1 µm resolution).
-    df["setup_key"] = list(zip(np.round(df["hole_diameter_m"] * 1e7).astype(int), np.round(df["grain_diameter_m"] * 1e7).astype(int)))
+    df["setup_key"] = setup_keys(df)
     return df
+
+
+def setup_keys(points: pd.DataFrame) -> list[tuple[int, int]]:
+    """One key per hole-and-grains pair, robust to float noise (0.1 µm resolution)."""
+    return list(zip(np.round(points["hole_diameter_m"] * 1e7).astype(int),
+                    np.round(points["grain_diameter_m"] * 1e7).astype(int)))

@@ -41,14 +41,12 @@ def _alpha_of(run_dir, grain_diameter_m: float) -> tuple[float, float]:
 
 
 def _run(protocol: str, seed: int, out) -> tuple[dict, float]:
-    import json
-
     from labflux.api import run
 
     t0 = time.perf_counter()
     r = run(protocol, seed=seed, out=out, progress=False)
     wall = time.perf_counter() - t0
-    return json.loads((r.path / "manifest.json").read_text()) | {"path": str(r.path)}, wall
+    return r.manifest | {"path": str(r.path)}, wall
 
 
 def design_bench(args) -> int:

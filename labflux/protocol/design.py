@@ -265,7 +265,7 @@ class AdaptiveDesign:
         fit.fit_points = used
         fit.plateau_points = [pi for pi in per_point if points[pi].vibrated and pi not in used
                               and (measured_gap(pi, a) >= plateau_share or x_of[pi] * math.exp(-b) >= plateau_share)]
-        gaps = [measured_gap(pi, a) for pi in fit.plateau_points if math.isfinite(measured_gap(pi, a))]
+        gaps = [g for g in (measured_gap(pi, a) for pi in fit.plateau_points) if math.isfinite(g)]
         fit.plateau_gap_ratio_measured = float(np.mean(gaps)) if gaps else math.nan
         fit.phi0_kg_s, fit.alpha, fit.information = math.exp(a), math.exp(b), info
         if used and cov is not None and np.isfinite(cov[1, 1]) and cov[1, 1] >= 0:
@@ -306,6 +306,7 @@ class AdaptiveDesign:
         from labflux.analysis.fits.depth import correct_for_depth
         from labflux.analysis.fits.dilation import fit_alpha
         from labflux.analysis.fits.reference import normalize
+        from labflux.analysis.runs import setup_keys
         from labflux.protocol.summary import summary_rows
 
         rows = [r for r in summary_rows(self.plan, repeats) if r["setup"] == setup.index and r["n_repeats"] > 0]
@@ -313,8 +314,7 @@ class AdaptiveDesign:
             return math.inf
         df = pd.DataFrame(rows)
         df.insert(0, "run_id", "design")
-        df["setup_key"] = list(zip(np.round(df["hole_diameter_m"] * 1e7).astype(int),
-                                   np.round(df["grain_diameter_m"] * 1e7).astype(int)))
+        df["setup_key"] = setup_keys(df)
         try:
             fits, _ = fit_alpha(normalize(correct_for_depth(df)))
         except UserError:
