@@ -62,7 +62,7 @@ def test_contact_history_survives_neighbour_rebuilds():
         b.rebuild()
         forced += 1
         b.run(10)
-    sticking = np.count_nonzero(np.abs(a.hist).sum(axis=-1))
+    sticking = np.count_nonzero(np.abs(a.hist).sum(axis=0))  # hist[:, k]: one column a pair
     assert sticking > 50  # frictional contacts with a tangential spring loaded
     assert forced == 30 and b.rebuilds > a.rebuilds
     assert np.abs(a.x - b.x).max() < 1e-6 * D
@@ -80,20 +80,18 @@ def test_contact_history_survives_neighbour_rebuilds():
 
 @pytest.mark.timeout(60)
 def test_two_threads_follow_one_thread():
-    """The thread count changes only the order of float sums: with 2 threads the grains that are
-    partners of the other thread's rows are kicked after both threads (kernels.step), and the
-    trajectory stays on the 1-thread one; the observed force and torque are the same."""
+    """Each pair is computed alone and each grain sums its pairs in one fixed order whatever
+    the thread count (kernels.pair_forces, kernels.advance): with 2 threads the trajectory,
+    forces and torques are the 1-thread ones exactly."""
     one = _gas(restitution=0.6, friction=0.5, threads=1, speed=0.02)
     two = _gas(restitution=0.6, friction=0.5, threads=2, speed=0.02)
     seen = {1: [], 2: []}
-    one.run(3000, observe=lambda e: seen[1].append(e.f[:, 2].copy()), observe_every=500)
-    two.run(3000, observe=lambda e: seen[2].append(e.f[:, 2].copy()), observe_every=500)
-    assert len(two.deferred) > 0 and len(one.deferred) == 0  # the cross-thread path did run
+    one.run(3000, observe=lambda e: seen[1].append((e.f.copy(), e.tq.copy())), observe_every=500)
+    two.run(3000, observe=lambda e: seen[2].append((e.f.copy(), e.tq.copy())), observe_every=500)
     assert one.rebuilds > 1 and np.abs(one.w).max() > 0.0
-    assert np.abs(one.x - two.x).max() < 1e-9 * D
-    assert np.abs(one.w - two.w).max() < 1e-6 * np.abs(one.w).max()
-    scale = np.abs(seen[1][-1]).max()
-    assert all(np.abs(a - b).max() < 1e-6 * scale for a, b in zip(seen[1], seen[2]))
+    assert np.abs(one.f).max() > 0.0 and len(seen[1]) == len(seen[2]) == 6
+    assert np.array_equal(one.x, two.x) and np.array_equal(one.v, two.v) and np.array_equal(one.w, two.w)
+    assert all(np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1]) for a, b in zip(seen[1], seen[2]))
 
 
 def _bed_scene(**run):

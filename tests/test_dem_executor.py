@@ -82,7 +82,9 @@ def test_a_worker_killed_mid_sweep_still_ends_with_every_result(dem_cache):
             return
         time.sleep(1.5)  # the workers are inside their first scenes
         # a LocalCluster's workers are this process's children started by multiprocessing's spawn
-        workers = [p for p in psutil.Process().children() if any("spawn_main" in part for part in p.cmdline())]
+        # (named "dask worker [...]" instead where setproctitle is installed)
+        workers = [p for p in psutil.Process().children()
+                   if any("spawn_main" in part or part.startswith("dask worker") for part in p.cmdline())]
         assert workers, "no worker process found"
         workers[0].send_signal(signal.SIGKILL)
         killed.append(workers[0].pid)

@@ -130,17 +130,20 @@ class Engine:
         self.whist = np.zeros((n, 3))
         self.chist = np.zeros((n, 3))
         self.active = np.ones(n, np.uint8)
-        # pair forces by thread (kernels.step): force in 0:3, torque in 3:6 (with friction)
-        self.fbuf = np.zeros((self.threads, n, 6 if self.friction else 3))
         self.thread_out = np.zeros((self.threads, 5))
         self.maxn = 16  # width of the rows the list is built in (kernels.build_neighbours)
-        # half list in compressed rows: partners of i are nbr[first[i]:first[i + 1]], nn[i] of them
+        # half list in compressed rows: partners of i are nbr[first[i]:first[i + 1]], nn[i] of them;
+        # pair_i[k] is the row of pair k, rk[rfirst[j]:rfirst[j + 1]] the pairs with partner j
         self.first = np.zeros(n + 1, np.int64)
         self.nbr = np.zeros(0, np.int32)
+        self.pair_i = np.zeros(0, np.int32)
+        self.rfirst = np.zeros(n + 1, np.int64)
+        self.rk = np.zeros(0, np.int32)
         self.nn = np.zeros(n, np.int32)
-        self.hist = np.zeros((0, 3)) if self.friction else np.zeros((1, 3))
-        self.deferred_mark = np.zeros(n, np.uint8)  # partners of another thread's rows (kernels.step)
-        self.deferred = np.zeros(0, np.int64)
+        # tangential displacement of each pair, one row a component: hist[:, k]
+        self.hist = np.zeros((3, 0)) if self.friction else np.zeros((3, 1))
+        # the pair pass's output (kernels.pair_forces): force in rows 0:3, n × F_t in 3:6
+        self.pf = np.zeros((6 if self.friction else 3, 0))
         self.x0 = self.x.copy()
         self.step = 0
         self.t = 0.0
@@ -201,10 +204,11 @@ class Engine:
             if longest <= self.maxn:
                 break
             self.maxn = int(longest) + 4
-        self.first, self.nbr, self.hist = kernels.compress_neighbours(rows, nn, self.first, self.nbr, self.hist, self.friction)
+        self.first, self.nbr, self.pair_i, self.hist = kernels.compress_neighbours(
+            rows, nn, self.first, self.nbr, self.hist, self.friction)
+        self.rfirst, self.rk = kernels.partner_rows(self.nbr, self.x.shape[0])
+        self.pf = np.empty((self.pf.shape[0], self.nbr.shape[0]))
         self.nn = nn
-        if self.threads > 1:
-            self.deferred_mark, self.deferred = kernels.cross_thread_partners(self.first, self.nbr, self.threads)
         self.x0[:] = self.x
         self.rebuilds += 1
 
@@ -240,14 +244,17 @@ class Engine:
     # -- time stepping -----------------------------------------------------------------
     def _step(self, start: bool, t: float) -> None:
         """Pair forces at t, the second half kick, and with ``start`` the next first half kick
-        and drift (``kernels.step``)."""
+        and drift (``kernels.pair_forces``, then ``kernels.advance``)."""
         zf, vzf, gz = self.floor_state(t)
         m = self.mat
-        kernels.step(
+        cdamp = m.damping_coefficient
+        kernels.pair_forces(self.x, self.v, self.w, self.rad, self.mass, self.pair_i, self.nbr, self.hist, self.pf,
+                            self.lx, self.ly, m.e_eff, m.g_eff, cdamp, m.friction, self.dt, self.friction, self.threads)
+        kernels.advance(
             start, self.x, self.v, self.w, self.f, self.tq, self.rad, self.mass, self.inv_inertia, self.active,
-            self.whist, self.chist, self.fbuf, self.x0, self.first, self.nbr, self.hist,
-            self.deferred_mark, self.deferred, self.dt, gz, zf, vzf, 0.5 * self.lx, 0.5 * self.ly, self.rhole,
-            self.rcyl, m.e_eff, m.g_eff, m.damping_coefficient, m.friction, self.friction, self.lx, self.ly,
+            self.whist, self.chist, self.x0, self.first, self.rfirst, self.rk, self.pf,
+            self.dt, gz, zf, vzf, 0.5 * self.lx, 0.5 * self.ly, self.rhole,
+            self.rcyl, m.e_eff, m.g_eff, cdamp, m.friction, self.friction, self.lx, self.ly,
             self.z_sink, self.thread_out,
         )
 

@@ -1,14 +1,18 @@
 """Numba kernels of the DEM (float64, parallel over ``numba.get_num_threads()`` threads).
 
 Data layout: per-grain arrays of shape (N, 3) or (N,); a half neighbour list in compressed
-rows (pair (i, j) with i < j is ``nbr[k]`` for k in ``first[i]:first[i + 1]``), with the
-tangential displacement of each pair in ``hist[k]``, contiguous in the order a step reads them. Pair forces are accumulated thread-privately: thread t owns the rows
-``chunk(t)`` of the list and writes both partners' forces into its own buffer ``fbuf[t]``;
-grain i's force is summed from the buffers (and they are zeroed) when it is kicked.
+rows (pair (i, j) with i < j is ``nbr[k]`` for k in ``first[i]:first[i + 1]``, and
+``pair_i[k] = i``), with the tangential displacement of each pair in ``hist[:, k]`` (three
+rows, one a component, so that a step reads them as vectors). ``rk[rfirst[j]:rfirst[j + 1]]``
+are the k of the pairs where grain j is the partner (built with the list).
 
-One step of velocity Verlet is ``_start`` (half kick, drift) → pair forces (``_row``) →
-``_finish`` (sum forces, walls, gravity, half kick). ``step`` does the pair forces of a step,
-its ``_finish`` and the next step's ``_start`` in one pass over memory, grain by grain.
+One step of velocity Verlet is ``_start`` (half kick, drift) → pair forces → ``_finish`` (sum
+forces, walls, gravity, half kick). A step is two passes: ``pair_forces`` computes every pair
+of the list independently (no branch, so that LLVM vectorises it, gathering the grains'
+positions and velocities) into ``pf``; ``advance`` then takes grain by grain the sum of its
+pairs (its row's and the partner rows' from ``rk``), its walls, the second half kick and the
+next step's first half kick and drift. Each grain's sum is in one fixed order, so the
+trajectory does not depend on the number of threads.
 """
 
 from __future__ import annotations
@@ -20,8 +24,12 @@ import numpy as np
 from numba import prange
 
 _opts = dict(cache=True, fastmath=True, nogil=True, boundscheck=False)
+# the pair pass must not raise (a ZeroDivisionError would be an exit from the loop, which
+# LLVM cannot vectorise); its divisions are guarded by TINY instead
+_vec_opts = dict(_opts, error_model="numpy")
 
 FAR_Z = -1.0e3  # where grains that left through the hole wait for reinsertion [m]
+TINY = 1.0e-300  # a floor under denominators that are zero only where the result is discarded
 
 
 @nb.njit(**_opts, inline="always")
@@ -41,49 +49,34 @@ def _chunk(t, nt, n):
 
 
 @nb.njit(**_opts, inline="always")
-def _mindlin(hist, row, n0, n1, n2, vt0, vt1, vt2, dt, kt, flim, gt):
-    """Mindlin tangential force of one contact, updating its displacement ξ = hist[row].
+def _mindlin(s0, s1, s2, n0, n1, n2, vt0, vt1, vt2, dt, kt, flim, gt):
+    """Mindlin tangential force of one contact from its displacement ξ = (s0, s1, s2): returns
+    (new ξ, force).
 
     ξ is rotated into the current tangent plane (magnitude kept), then ξ += v_t dt; the force is
     −k_t ξ − gt v_t (gt = cdamp √(k_t m*)), or, past the Coulomb limit μ F_n (``flim``), ξ is
     cut back so that k_t |ξ| = μ F_n and the dashpot is dropped (LIGGGHTS ``tangential
-    history``). The limit is tested on squares: a sticking contact takes no square root here.
+    history``). Written without branches (selects), so that the pair pass vectorises; the
+    limit is tested on squares.
     """
-    s0 = hist[row, 0]  # indexed in place: a view of the row would cost two reference counts
-    s1 = hist[row, 1]
-    s2 = hist[row, 2]
     smag2 = s0 * s0 + s1 * s1 + s2 * s2
-    if smag2 > 0.0:
-        sdn = s0 * n0 + s1 * n1 + s2 * n2
-        s0 -= sdn * n0
-        s1 -= sdn * n1
-        s2 -= sdn * n2
-        pm2 = s0 * s0 + s1 * s1 + s2 * s2
-        if pm2 > 0.0:
-            sc = math.sqrt(smag2 / pm2)
-            s0 *= sc
-            s1 *= sc
-            s2 *= sc
-    s0 += vt0 * dt
-    s1 += vt1 * dt
-    s2 += vt2 * dt
+    sdn = s0 * n0 + s1 * n1 + s2 * n2
+    s0 -= sdn * n0
+    s1 -= sdn * n1
+    s2 -= sdn * n2
+    pm2 = s0 * s0 + s1 * s1 + s2 * s2
+    sc = math.sqrt(smag2 / max(pm2, TINY)) if pm2 > 0.0 else 1.0
+    s0 = s0 * sc + vt0 * dt
+    s1 = s1 * sc + vt1 * dt
+    s2 = s2 * sc + vt2 * dt
     q2 = s0 * s0 + s1 * s1 + s2 * s2
-    if kt * kt * q2 > flim * flim:
-        sc = flim / (kt * math.sqrt(q2))
-        s0 *= sc
-        s1 *= sc
-        s2 *= sc
-        ft0 = -kt * s0
-        ft1 = -kt * s1
-        ft2 = -kt * s2
-    else:
-        ft0 = -kt * s0 - gt * vt0
-        ft1 = -kt * s1 - gt * vt1
-        ft2 = -kt * s2 - gt * vt2
-    hist[row, 0] = s0
-    hist[row, 1] = s1
-    hist[row, 2] = s2
-    return ft0, ft1, ft2
+    slide = kt * kt * q2 > flim * flim
+    cut = flim / max(kt * math.sqrt(q2), TINY) if slide else 1.0
+    s0 *= cut
+    s1 *= cut
+    s2 *= cut
+    gs = 0.0 if slide else gt
+    return s0, s1, s2, -kt * s0 - gs * vt0, -kt * s1 - gs * vt1, -kt * s2 - gs * vt2
 
 
 @nb.njit(**_opts, inline="always")
@@ -92,101 +85,119 @@ def _normal(delta, sqrd, meff, vn, e_eff, cdamp):
     sqrd = √(R* δ)): F_n = (2/3) S_n δ − cdamp √(S_n m*) v_n."""
     sn = 2.0 * e_eff * sqrd
     root = math.sqrt(sn * meff)
-    fn = (2.0 / 3.0) * sn * delta - cdamp * root * vn
-    if fn < 0.0:
-        fn = 0.0
+    fn = max((2.0 / 3.0) * sn * delta - cdamp * root * vn, 0.0)
     return fn, root
 
 
-@nb.njit(**_opts, inline="always")
-def _row(i, t, x, v, w, rad, mass, first, nbr, hist, fbuf, lx, ly, e_eff, g_eff, cdamp, mu, dt, friction):
-    """Hertz–Mindlin forces of the pairs in row i of the list: the partners' parts go into
-    fbuf[t] (force in 0:3, torque in 3:6), grain i's part is returned (force, torque).
+@nb.njit(parallel=True, **_vec_opts)
+def pair_forces(x, v, w, rad, mass, pair_i, nbr, hist, pf, lx, ly, e_eff, g_eff, cdamp, mu, dt, friction, nt):
+    """Hertz–Mindlin force of every pair k of the list: pf[0:3, k] the force on grain
+    pair_i[k] (its partner nbr[k] takes −pf[0:3, k]); with ``friction``, pf[3:6, k] = n × F_t,
+    whose torque on each partner is −r n × F_t. The history hist[:, k] is updated; a pair not
+    in contact gets zero force and zero history.
 
     Normal: F = (4/3) E* √R* δ^{3/2} + cdamp √(S_n m*) (−v_n), S_n = 2 E* √(R* δ), clipped at 0.
-    Tangential (``friction``): ξ rotated into the tangent plane (magnitude kept), ξ += v_t dt,
-    F_t = −k_t ξ − cdamp √(k_t m*) v_t with k_t = 8 G* √(R* δ); if k_t |ξ| > μ F_n the
-    spring is cut back to μ F_n and the dashpot dropped (LIGGGHTS ``tangential history``).
-    cdamp = −2 √(5/6) β ≥ 0.
+    Tangential: ``_mindlin`` with k_t = 8 G* √(R* δ), dashpot cdamp √(k_t m*) = cdamp √(4 G*/E*)
+    √(S_n m*). cdamp = −2 √(5/6) β ≥ 0. Every pair is computed the same way (a pair out of
+    contact has δ = 0), so the loop has no branch and runs in SIMD lanes.
     """
-    xi0 = x[i, 0]
-    xi1 = x[i, 1]
-    xi2 = x[i, 2]
-    ri = rad[i]
-    mi = mass[i]
-    fi0 = 0.0
-    fi1 = 0.0
-    fi2 = 0.0
-    ti0 = 0.0
-    ti1 = 0.0
-    ti2 = 0.0
-    for k in range(first[i], first[i + 1]):
-        j = nbr[k]
-        d0 = xi0 - x[j, 0]
-        d1 = xi1 - x[j, 1]
-        d2 = xi2 - x[j, 2]
-        d0 = min_image(d0, lx)
-        d1 = min_image(d1, ly)
-        rj = rad[j]
-        rs = ri + rj
-        r2 = d0 * d0 + d1 * d1 + d2 * d2
-        if r2 >= rs * rs:
+    npair = nbr.shape[0]
+    hlx = 0.5 * lx
+    hly = 0.5 * ly
+    tfac = cdamp * math.sqrt(4.0 * g_eff / e_eff)
+    for t in prange(nt):
+        lo, hi = _chunk(t, nt, npair)
+        # unsigned: an index known not to be negative lets LLVM see hist[:, k] and pf[:, k]
+        # as contiguous (numba wraps negative signed indices)
+        for k in range(np.uint64(lo), np.uint64(hi)):
+            i = pair_i[k]
+            j = nbr[k]
+            d0 = x[i, 0] - x[j, 0]
+            d1 = x[i, 1] - x[j, 1]
+            d2 = x[i, 2] - x[j, 2]
+            d0 = d0 - lx if d0 > hlx else (d0 + lx if d0 < -hlx else d0)  # min_image, as selects
+            d1 = d1 - ly if d1 > hly else (d1 + ly if d1 < -hly else d1)
+            ri = rad[i]
+            rj = rad[j]
+            rs = ri + rj
+            r2 = d0 * d0 + d1 * d1 + d2 * d2
+            touch = r2 < rs * rs
+            r = math.sqrt(max(r2, TINY))
+            rinv = 1.0 / r
+            n0 = d0 * rinv
+            n1 = d1 * rinv
+            n2 = d2 * rinv
+            delta = rs - r if touch else 0.0
+            mi = mass[i]
+            mj = mass[j]
+            ms = mi + mj
+            q = 1.0 / (ms * rs)  # one division for m* = mi mj / ms and R* = ri rj / rs
+            meff = mi * mj * rs * q
+            sqrd = math.sqrt(ri * rj * ms * q * delta)
+            vr0 = v[i, 0] - v[j, 0]
+            vr1 = v[i, 1] - v[j, 1]
+            vr2 = v[i, 2] - v[j, 2]
+            vn = vr0 * n0 + vr1 * n1 + vr2 * n2
+            fn, root = _normal(delta, sqrd, meff, vn, e_eff, cdamp)
+            f0 = fn * n0
+            f1 = fn * n1
+            f2 = fn * n2
             if friction:
-                hist[k, 0] = 0.0
-                hist[k, 1] = 0.0
-                hist[k, 2] = 0.0
-            continue
-        r = math.sqrt(r2)
-        rinv = 1.0 / r
-        n0 = d0 * rinv
-        n1 = d1 * rinv
-        n2 = d2 * rinv
-        delta = rs - r
-        mj = mass[j]
-        ms = mi + mj
-        q = 1.0 / (ms * rs)  # one division for m* = mi mj / ms and R* = ri rj / rs
-        meff = mi * mj * rs * q
-        reff = ri * rj * ms * q
-        sqrd = math.sqrt(reff * delta)
-        vr0 = v[i, 0] - v[j, 0]
-        vr1 = v[i, 1] - v[j, 1]
-        vr2 = v[i, 2] - v[j, 2]
-        vn = vr0 * n0 + vr1 * n1 + vr2 * n2
-        fn, root = _normal(delta, sqrd, meff, vn, e_eff, cdamp)
-        f0 = fn * n0
-        f1 = fn * n1
-        f2 = fn * n2
+                wr0 = ri * w[i, 0] + rj * w[j, 0]
+                wr1 = ri * w[i, 1] + rj * w[j, 1]
+                wr2 = ri * w[i, 2] + rj * w[j, 2]
+                # v_t = v_r − v_n n − (wr × n)
+                vt0 = vr0 - vn * n0 - (wr1 * n2 - wr2 * n1)
+                vt1 = vr1 - vn * n1 - (wr2 * n0 - wr0 * n2)
+                vt2 = vr2 - vn * n2 - (wr0 * n1 - wr1 * n0)
+                s0, s1, s2, ft0, ft1, ft2 = _mindlin(hist[0, k], hist[1, k], hist[2, k], n0, n1, n2, vt0, vt1, vt2, dt,
+                                                     8.0 * g_eff * sqrd, mu * fn, tfac * root)
+                keep = 1.0 if touch else 0.0  # out of contact: ξ = 0 (and so F_t = 0)
+                hist[0, k] = s0 * keep
+                hist[1, k] = s1 * keep
+                hist[2, k] = s2 * keep
+                ft0 *= keep
+                ft1 *= keep
+                ft2 *= keep
+                f0 += ft0
+                f1 += ft1
+                f2 += ft2
+                pf[3, k] = n1 * ft2 - n2 * ft1
+                pf[4, k] = n2 * ft0 - n0 * ft2
+                pf[5, k] = n0 * ft1 - n1 * ft0
+            pf[0, k] = f0
+            pf[1, k] = f1
+            pf[2, k] = f2
+
+
+@nb.njit(**_opts, inline="always")
+def _pair_sum(i, first, rfirst, rk, pf, friction):
+    """Grain i's part of the pair forces: (force, n × F_t summed); its torque is −r_i times the
+    second. The row's pairs are added, the partner rows' (``rk``) subtracted from the force."""
+    a0 = 0.0
+    a1 = 0.0
+    a2 = 0.0
+    c0 = 0.0
+    c1 = 0.0
+    c2 = 0.0
+    for k in range(first[i], first[i + 1]):
+        a0 += pf[0, k]
+        a1 += pf[1, k]
+        a2 += pf[2, k]
         if friction:
-            wr0 = ri * w[i, 0] + rj * w[j, 0]
-            wr1 = ri * w[i, 1] + rj * w[j, 1]
-            wr2 = ri * w[i, 2] + rj * w[j, 2]
-            # v_t = v_r − v_n n − (wr × n)
-            vt0 = vr0 - vn * n0 - (wr1 * n2 - wr2 * n1)
-            vt1 = vr1 - vn * n1 - (wr2 * n0 - wr0 * n2)
-            vt2 = vr2 - vn * n2 - (wr0 * n1 - wr1 * n0)
-            # √(k_t m*) = √(4 G*/E*) √(S_n m*)
-            ft0, ft1, ft2 = _mindlin(hist, k, n0, n1, n2, vt0, vt1, vt2, dt, 8.0 * g_eff * sqrd, mu * fn,
-                                     cdamp * math.sqrt(4.0 * g_eff / e_eff) * root)
-            f0 += ft0
-            f1 += ft1
-            f2 += ft2
-            # torque: τ_i = −r_i n × F_t, τ_j = −r_j n × F_t
-            c0 = n1 * ft2 - n2 * ft1
-            c1 = n2 * ft0 - n0 * ft2
-            c2 = n0 * ft1 - n1 * ft0
-            ti0 -= ri * c0
-            ti1 -= ri * c1
-            ti2 -= ri * c2
-            fbuf[t, j, 3] -= rj * c0
-            fbuf[t, j, 4] -= rj * c1
-            fbuf[t, j, 5] -= rj * c2
-        fi0 += f0
-        fi1 += f1
-        fi2 += f2
-        fbuf[t, j, 0] -= f0
-        fbuf[t, j, 1] -= f1
-        fbuf[t, j, 2] -= f2
-    return fi0, fi1, fi2, ti0, ti1, ti2
+            c0 += pf[3, k]
+            c1 += pf[4, k]
+            c2 += pf[5, k]
+    for q in range(rfirst[i], rfirst[i + 1]):
+        k = rk[q]
+        a0 -= pf[0, k]
+        a1 -= pf[1, k]
+        a2 -= pf[2, k]
+        if friction:
+            c0 += pf[3, k]
+            c1 += pf[4, k]
+            c2 += pf[5, k]
+    return a0, a1, a2, c0, c1, c2
 
 
 @nb.njit(**_opts, inline="always")
@@ -211,8 +222,11 @@ def _wall_contact(i, n0, n1, n2, delta, vwz, x, v, w, rad, mass, hist, e_eff, g_
         vt0 = vr0 - vn * n0 - (wr1 * n2 - wr2 * n1)
         vt1 = vr1 - vn * n1 - (wr2 * n0 - wr0 * n2)
         vt2 = vr2 - vn * n2 - (wr0 * n1 - wr1 * n0)
-        ft0, ft1, ft2 = _mindlin(hist, i, n0, n1, n2, vt0, vt1, vt2, dt, 8.0 * g_eff * sqrd, mu * fn,
-                                 cdamp * math.sqrt(4.0 * g_eff / e_eff) * root)
+        s0, s1, s2, ft0, ft1, ft2 = _mindlin(hist[i, 0], hist[i, 1], hist[i, 2], n0, n1, n2, vt0, vt1, vt2, dt,
+                                             8.0 * g_eff * sqrd, mu * fn, cdamp * math.sqrt(4.0 * g_eff / e_eff) * root)
+        hist[i, 0] = s0
+        hist[i, 1] = s1
+        hist[i, 2] = s2
         out[0] += ft0
         out[1] += ft1
         out[2] += ft2
@@ -272,22 +286,6 @@ def _wall_force(i, x, v, w, rad, mass, whist, chist, zf, vzf, cx, cy, rhole, rcy
 
 
 @nb.njit(**_opts, inline="always")
-def _take(fbuf, i, s_lo, s_hi, c):
-    """The sum over threads s_lo..s_hi − 1 of fbuf[s, i, c:c + 3], zeroing them."""
-    a0 = 0.0
-    a1 = 0.0
-    a2 = 0.0
-    for s in range(s_lo, s_hi):
-        a0 += fbuf[s, i, c]
-        a1 += fbuf[s, i, c + 1]
-        a2 += fbuf[s, i, c + 2]
-        fbuf[s, i, c] = 0.0
-        fbuf[s, i, c + 1] = 0.0
-        fbuf[s, i, c + 2] = 0.0
-    return a0, a1, a2
-
-
-@nb.njit(**_opts, inline="always")
 def _kick(a, i, h, scale, f0, f1, f2):
     """a[i] += h · scale · f (a half kick of v with 1/m or of ω with 1/I); returns the new a[i]."""
     a0 = a[i, 0] + h * f0 * scale
@@ -300,14 +298,16 @@ def _kick(a, i, h, scale, f0, f1, f2):
 
 
 @nb.njit(**_opts, inline="always")
-def _finish(i, im, s_lo, s_hi, keep, x, v, w, f, tq, rad, mass, inv_inertia, whist, chist, fbuf, wf,
+def _finish(i, im, keep, a, c, x, v, w, f, tq, rad, mass, inv_inertia, whist, chist, wf,
             dt, gz, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, friction):
-    """Second half kick of grain i: its pair force and torque (the sum of fbuf[s_lo:s_hi], which
-    are zeroed), the walls, gravity gz along z. Returns (kinetic energy, rotational part, floor
-    overlap, force, torque); the force and torque are stored in f and tq only with ``keep``
-    (for a ``start_pass`` later). im = 1 / mass[i]."""
+    """Second half kick of grain i: its pair force a and torque −r_i c (``_pair_sum``, two
+    3-tuples: a call with more than 30 arguments is not inlined by numba), the walls, gravity
+    gz along z. Returns (kinetic energy, rotational part, floor overlap, force,
+    torque); the force and torque are stored in f and tq only with ``keep`` (for a
+    ``start_pass`` later). im = 1 / mass[i]."""
     h = 0.5 * dt
-    a0, a1, a2 = _take(fbuf, i, s_lo, s_hi, 0)
+    a0, a1, a2 = a
+    c0, c1, c2 = c
     ov = _wall_force(i, x, v, w, rad, mass, whist, chist, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, dt, friction, wf)
     f0 = a0 + wf[0]
     f1 = a1 + wf[1]
@@ -319,10 +319,10 @@ def _finish(i, im, s_lo, s_hi, keep, x, v, w, f, tq, rad, mass, inv_inertia, whi
     b1 = 0.0
     b2 = 0.0
     if friction:
-        b0, b1, b2 = _take(fbuf, i, s_lo, s_hi, 3)
-        b0 += wf[3]
-        b1 += wf[4]
-        b2 += wf[5]
+        ri = rad[i]
+        b0 = wf[3] - ri * c0
+        b1 = wf[4] - ri * c1
+        b2 = wf[5] - ri * c2
         ii = inv_inertia[i]
         w0, w1, w2 = _kick(w, i, h, ii, b0, b1, b2)
         ker = 0.5 / ii * (w0 ** 2 + w1 ** 2 + w2 ** 2)
@@ -382,28 +382,21 @@ def _start(i, im, f0, f1, f2, b0, b1, b2, x, v, w, inv_inertia, active, x0, dt, 
 
 
 @nb.njit(parallel=True, **_opts)
-def step(
+def advance(
     do_start,
-    x, v, w, f, tq, rad, mass, inv_inertia, active, whist, chist, fbuf, x0, first, nbr, hist, deferred_mark, deferred,
+    x, v, w, f, tq, rad, mass, inv_inertia, active, whist, chist, x0, first, rfirst, rk, pf,
     dt, gz, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, friction,
     lx, ly, zsink, thread_out,
 ):
-    """One pass over the grains: the pair forces of row i, then, as soon as grain i's force is
-    complete, its second half kick (``_finish``) and, with ``do_start``, the next step's first
-    half kick and drift (``_start``).
-
-    Row i holds only partners j > i, so once thread t has done row i, grain i has all its pair
-    forces in fbuf[t] and no later row of t reads it, unless it is a partner in a row of another
-    thread: those grains (``deferred``, listed at the rebuild) are finished in a second pass
-    after every thread is done.
+    """Grain by grain, after ``pair_forces``: the sum of its pairs, its second half kick
+    (``_finish``) and, with ``do_start``, the next step's first half kick and drift (``_start``).
 
     thread_out[t] receives: 0 kinetic energy (translational + rotational) at the full step,
     1 largest squared displacement since the last rebuild, 2 grains that left, 3 largest
     overlap with the floor, 4 rotational kinetic energy.
     """
-    nt = fbuf.shape[0]
+    nt = thread_out.shape[0]
     n = x.shape[0]
-    nd = deferred.shape[0]
     for t in prange(nt):
         lo, hi = _chunk(t, nt, n)
         wf = np.empty(6)
@@ -413,21 +406,13 @@ def step(
         nexit = 0.0
         wov = 0.0
         for i in range(lo, hi):
-            fi0, fi1, fi2, ti0, ti1, ti2 = _row(i, t, x, v, w, rad, mass, first, nbr, hist, fbuf, lx, ly,
-                                                e_eff, g_eff, cdamp, mu, dt, friction)
-            fbuf[t, i, 0] += fi0
-            fbuf[t, i, 1] += fi1
-            fbuf[t, i, 2] += fi2
-            if friction:
-                fbuf[t, i, 3] += ti0
-                fbuf[t, i, 4] += ti1
-                fbuf[t, i, 5] += ti2
-            if active[i] == 0 or deferred_mark[i]:
+            if active[i] == 0:
                 continue
+            a0, a1, a2, c0, c1, c2 = _pair_sum(i, first, rfirst, rk, pf, friction)
             im = 1.0 / mass[i]
             e, er, ov, f0, f1, f2, b0, b1, b2 = _finish(
-                i, im, t, t + 1, not do_start, x, v, w, f, tq, rad, mass, inv_inertia, whist, chist, fbuf, wf,
-                                dt, gz, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, friction)
+                i, im, not do_start, (a0, a1, a2), (c0, c1, c2), x, v, w, f, tq, rad, mass, inv_inertia, whist, chist,
+                wf, dt, gz, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, friction)
             ke += e
             ker += er
             if ov > wov:
@@ -442,28 +427,6 @@ def step(
         thread_out[t, 2] = nexit
         thread_out[t, 3] = wov
         thread_out[t, 4] = ker
-    if nd == 0:
-        return
-    for t in prange(nt):
-        lo, hi = _chunk(t, nt, nd)
-        wf = np.empty(6)
-        for q in range(lo, hi):
-            i = deferred[q]
-            if active[i] == 0:
-                continue
-            im = 1.0 / mass[i]
-            e, er, ov, f0, f1, f2, b0, b1, b2 = _finish(
-                i, im, 0, nt, not do_start, x, v, w, f, tq, rad, mass, inv_inertia, whist, chist, fbuf, wf,
-                                dt, gz, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, friction)
-            thread_out[t, 0] += e + er
-            thread_out[t, 4] += er
-            if ov > thread_out[t, 3]:
-                thread_out[t, 3] = ov
-            if do_start:
-                dd, gone = _start(i, im, f0, f1, f2, b0, b1, b2, x, v, w, inv_inertia, active, x0, dt, friction, lx, ly, zsink)
-                thread_out[t, 2] += gone
-                if dd > thread_out[t, 1]:
-                    thread_out[t, 1] = dd
 
 
 @nb.njit(parallel=True, **_opts)
@@ -486,22 +449,6 @@ def start_pass(x, v, w, f, tq, mass, inv_inertia, active, x0, dt, friction, lx, 
                 dmax = dd
         thread_out[t, 1] = dmax
         thread_out[t, 2] = nexit
-
-
-@nb.njit(**_opts)
-def cross_thread_partners(first, nbr, nt):
-    """The grains that are a partner in a row owned by another thread: (a mark per grain, their
-    indices). ``step`` finishes them after all threads are done."""
-    n = first.shape[0] - 1
-    mark = np.zeros(n, np.uint8)
-    for t in range(nt):
-        lo, hi = _chunk(t, nt, n)
-        for i in range(lo, hi):
-            for k in range(first[i], first[i + 1]):
-                j = nbr[k]
-                if j >= hi:
-                    mark[j] = 1
-    return mark, np.flatnonzero(mark).astype(np.int64)
 
 
 @nb.njit(**_opts)
@@ -583,27 +530,47 @@ def build_neighbours(x, rad, cid, lx, ly, ncx, ncy, ncz, cell_start, cell_items,
 
 @nb.njit(parallel=True, **_opts)
 def compress_neighbours(rows, nn, old_first, old_nbr, old_hist, friction):
-    """(first, nbr, hist) of the rows ``rows[i, :nn[i]]``; each pair's history is copied from
-    the old list (old_first, old_nbr, old_hist) where the pair was in it, else zero."""
+    """(first, nbr, pair_i, hist) of the rows ``rows[i, :nn[i]]``; each pair's history is
+    copied from the old list (old_first, old_nbr, old_hist) where the pair was in it, else zero."""
     n = nn.shape[0]
     first = np.zeros(n + 1, np.int64)
     for i in range(n):
         first[i + 1] = first[i] + nn[i]
     nbr = np.empty(first[n], np.int32)
-    hist = np.zeros((first[n] if friction else 1, 3))
+    pair_i = np.empty(first[n], np.int32)
+    hist = np.zeros((3, first[n] if friction else 1))
     for i in prange(n):
         k0 = first[i]
         for c in range(nn[i]):
             j = rows[i, c]
             nbr[k0 + c] = j
+            pair_i[k0 + c] = i
             if friction:
                 for k in range(old_first[i], old_first[i + 1]):
                     if old_nbr[k] == j:
-                        hist[k0 + c, 0] = old_hist[k, 0]
-                        hist[k0 + c, 1] = old_hist[k, 1]
-                        hist[k0 + c, 2] = old_hist[k, 2]
+                        hist[0, k0 + c] = old_hist[0, k]
+                        hist[1, k0 + c] = old_hist[1, k]
+                        hist[2, k0 + c] = old_hist[2, k]
                         break
-    return first, nbr, hist
+    return first, nbr, pair_i, hist
+
+
+@nb.njit(**_opts)
+def partner_rows(nbr, n):
+    """(rfirst, rk): rk[rfirst[j]:rfirst[j + 1]] are the pairs k whose partner nbr[k] is j, in
+    increasing k (a counting sort)."""
+    rfirst = np.zeros(n + 1, np.int64)
+    for k in range(nbr.shape[0]):
+        rfirst[nbr[k] + 1] += 1
+    for j in range(n):
+        rfirst[j + 1] += rfirst[j]
+    fill = rfirst[:-1].copy()
+    rk = np.empty(nbr.shape[0], np.int32)
+    for k in range(nbr.shape[0]):
+        j = nbr[k]
+        rk[fill[j]] = k
+        fill[j] += 1
+    return rfirst, rk
 
 
 @nb.njit(**_opts)
