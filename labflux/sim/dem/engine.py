@@ -132,13 +132,20 @@ class Engine:
         self.active = np.ones(n, np.uint8)
         self.thread_out = np.zeros((self.threads, 5))
         self.maxn = 16  # width of the rows the list is built in (kernels.build_neighbours)
-        # half list in compressed rows: partners of i are nbr[first[i]:first[i + 1]], nn[i] of them;
-        # pair_i[k] is the row of pair k, rk[rfirst[j]:rfirst[j + 1]] the pairs with partner j
+        # half list in compressed rows, in two parts (kernels.compress_neighbours): the pairs in
+        # contact at the rebuild (hot: row i's partners are nbr[first[i]:first[i + 1]]), then the
+        # others (cold: nbr[firstc[i]:firstc[i + 1]], from hot_end on); nn[i] partners in all.
+        # pair_i[k] is the row of pair k; inc[ifirst[i]:ifirst[i + 1]] are all pairs of grain i,
+        # sgn the sign of their force on it (kernels.incidence).
         self.first = np.zeros(n + 1, np.int64)
+        self.firstc = np.zeros(n + 1, np.int64)
+        self.hot_end = 0
+        self.cold_dirty = np.zeros(0, np.uint8)  # a group of cold pairs computed at the last step
         self.nbr = np.zeros(0, np.int32)
         self.pair_i = np.zeros(0, np.int32)
-        self.rfirst = np.zeros(n + 1, np.int64)
-        self.rk = np.zeros(0, np.int32)
+        self.ifirst = np.zeros(n + 1, np.int64)
+        self.inc = np.zeros(0, np.int32)
+        self.sgn = np.zeros(0)
         self.nn = np.zeros(n, np.int32)
         # tangential displacement of each pair, one row a component: hist[:, k]
         self.hist = np.zeros((3, 0)) if self.friction else np.zeros((3, 1))
@@ -204,9 +211,11 @@ class Engine:
             if longest <= self.maxn:
                 break
             self.maxn = int(longest) + 4
-        self.first, self.nbr, self.pair_i, self.hist = kernels.compress_neighbours(
-            rows, nn, self.first, self.nbr, self.hist, self.friction)
-        self.rfirst, self.rk = kernels.partner_rows(self.nbr, self.x.shape[0])
+        self.first, self.firstc, self.nbr, self.pair_i, self.hist, self.hot_end = kernels.compress_neighbours(
+            rows, nn, self.x, self.rad, self.lx, self.ly, self.first, self.firstc, self.nbr, self.hist, self.friction)
+        ncold = self.nbr.shape[0] - self.hot_end
+        self.cold_dirty = np.ones(-(-ncold // kernels.COLD_GROUP), np.uint8)  # histories copied: computed once
+        self.ifirst, self.inc, self.sgn = kernels.incidence(self.first, self.firstc, self.nbr, self.x.shape[0])
         self.pf = np.empty((self.pf.shape[0], self.nbr.shape[0]))
         self.nn = nn
         self.x0[:] = self.x
@@ -249,10 +258,10 @@ class Engine:
         m = self.mat
         cdamp = m.damping_coefficient
         kernels.pair_forces(self.x, self.v, self.w, self.rad, self.mass, self.pair_i, self.nbr, self.hist, self.pf,
-                            self.lx, self.ly, m.e_eff, m.g_eff, cdamp, m.friction, self.dt, self.friction, self.threads)
+                            self.hot_end, self.cold_dirty, self.lx, self.ly, m.e_eff, m.g_eff, cdamp, m.friction, self.dt, self.friction, self.threads)
         kernels.advance(
             start, self.x, self.v, self.w, self.f, self.tq, self.rad, self.mass, self.inv_inertia, self.active,
-            self.whist, self.chist, self.x0, self.first, self.rfirst, self.rk, self.pf,
+            self.whist, self.chist, self.x0, self.ifirst, self.inc, self.sgn, self.pf,
             self.dt, gz, zf, vzf, 0.5 * self.lx, 0.5 * self.ly, self.rhole,
             self.rcyl, m.e_eff, m.g_eff, cdamp, m.friction, self.friction, self.lx, self.ly,
             self.z_sink, self.thread_out,
@@ -322,7 +331,7 @@ class Engine:
         a = self.active.astype(bool)
         e = self.mat.e_eff
         pe = float(np.sum(self.mass[a] * self.g * self.x[a, 2]))
-        pe += _hertz_energy(self.x, self.rad, self.first, self.nbr, self.lx, self.ly, e)
+        pe += _hertz_energy(self.x, self.rad, self.pair_i, self.nbr, self.lx, self.ly, e)
         zf = self.floor_state(self.t)[0]
         dz = np.abs(self.x[a, 2] - zf)
         ov = np.maximum(self.rad[a] - dz, 0.0)
@@ -330,7 +339,7 @@ class Engine:
         return pe
 
     def pair_overlaps(self) -> np.ndarray:
-        return _pair_overlaps(self.x, self.rad, self.first, self.nbr, self.lx, self.ly)
+        return _pair_overlaps(self.x, self.rad, self.pair_i, self.nbr, self.lx, self.ly)
 
     def counted(self) -> tuple[np.ndarray, np.ndarray]:
         """(times [s], cumulative grains) of the outflow events."""
@@ -349,27 +358,28 @@ def _pair_distance(x, i, j, lx, ly):
 
 
 @numba.njit(cache=True)
-def _hertz_energy(x, rad, first, nbr, lx, ly, e_eff):
+def _hertz_energy(x, rad, pair_i, nbr, lx, ly, e_eff):
     tot = 0.0
-    for i in range(x.shape[0]):
-        for k in range(first[i], first[i + 1]):
-            j = nbr[k]
-            r = _pair_distance(x, i, j, lx, ly)
-            dl = rad[i] + rad[j] - r
-            if dl > 0.0:
-                reff = rad[i] * rad[j] / (rad[i] + rad[j])
-                tot += 8.0 / 15.0 * e_eff * math.sqrt(reff) * dl**2.5
+    for k in range(nbr.shape[0]):
+        i = pair_i[k]
+        j = nbr[k]
+        r = _pair_distance(x, i, j, lx, ly)
+        dl = rad[i] + rad[j] - r
+        if dl > 0.0:
+            reff = rad[i] * rad[j] / (rad[i] + rad[j])
+            tot += 8.0 / 15.0 * e_eff * math.sqrt(reff) * dl**2.5
     return tot
 
 
 @numba.njit(cache=True)
-def _pair_overlaps(x, rad, first, nbr, lx, ly):
+def _pair_overlaps(x, rad, pair_i, nbr, lx, ly):
+    """Each grain's largest overlap with a partner of its row, over the pair's r_i + r_j."""
     out = np.zeros(x.shape[0])
-    for i in range(x.shape[0]):
-        for k in range(first[i], first[i + 1]):
-            j = nbr[k]
-            r = _pair_distance(x, i, j, lx, ly)
-            dl = (rad[i] + rad[j] - r) / (rad[i] + rad[j])
-            if dl > out[i]:
-                out[i] = dl
+    for k in range(nbr.shape[0]):
+        i = pair_i[k]
+        j = nbr[k]
+        r = _pair_distance(x, i, j, lx, ly)
+        dl = (rad[i] + rad[j] - r) / (rad[i] + rad[j])
+        if dl > out[i]:
+            out[i] = dl
     return out

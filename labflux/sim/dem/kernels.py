@@ -27,6 +27,10 @@ _opts = dict(cache=True, fastmath=True, nogil=True, boundscheck=False)
 # the pair pass must not raise (a ZeroDivisionError would be an exit from the loop, which
 # LLVM cannot vectorise); its divisions are guarded by TINY instead
 _vec_opts = dict(_opts, error_model="numpy")
+# the grain pass sums a grain's ~9 pairs: without reassociation LLVM keeps that loop scalar,
+# which is faster for so short a loop than its vector form with a remainder (0.42 against
+# 0.57 ms a step on the settled bed)
+_sum_opts = dict(_opts, fastmath={"nnan", "ninf", "nsz", "arcp", "contract", "afn"})
 
 FAR_Z = -1.0e3  # where grains that left through the hole wait for reinsertion [m]
 TINY = 1.0e-300  # a floor under denominators that are zero only where the result is discarded
@@ -89,110 +93,152 @@ def _normal(delta, sqrd, meff, vn, e_eff, cdamp):
     return fn, root
 
 
-@nb.njit(parallel=True, **_vec_opts)
-def pair_forces(x, v, w, rad, mass, pair_i, nbr, hist, pf, lx, ly, e_eff, g_eff, cdamp, mu, dt, friction, nt):
-    """Hertz–Mindlin force of every pair k of the list: pf[0:3, k] the force on grain
-    pair_i[k] (its partner nbr[k] takes −pf[0:3, k]); with ``friction``, pf[3:6, k] = n × F_t,
-    whose torque on each partner is −r n × F_t. The history hist[:, k] is updated; a pair not
-    in contact gets zero force and zero history.
+@nb.njit(**_vec_opts, forceinline=True)
+def _pairs(k_lo, k_hi, x, v, w, rad, mass, pair_i, nbr, hist, pf, lx, ly, e_eff, g_eff, cdamp, mu, dt, friction):
+    """Hertz–Mindlin force of the pairs k_lo <= k < k_hi of the list: pf[0:3, k] the force on
+    grain pair_i[k] (its partner nbr[k] takes −pf[0:3, k]); with ``friction``, pf[3:6, k] =
+    n × F_t, whose torque on each partner is −r n × F_t. The history hist[:, k] is updated; a pair not in contact gets
+    zero force and zero history.
 
     Normal: F = (4/3) E* √R* δ^{3/2} + cdamp √(S_n m*) (−v_n), S_n = 2 E* √(R* δ), clipped at 0.
     Tangential: ``_mindlin`` with k_t = 8 G* √(R* δ), dashpot cdamp √(k_t m*) = cdamp √(4 G*/E*)
     √(S_n m*). cdamp = −2 √(5/6) β ≥ 0. Every pair is computed the same way (a pair out of
-    contact has δ = 0), so the loop has no branch and runs in SIMD lanes.
+    contact has δ = 0), without a branch, so that the loop runs in SIMD lanes. Inlined by LLVM
+    (``forceinline``), not by numba: numba's inlining would make the arrays aliases, and a
+    parallel loop with aliases loses the noalias marks that let LLVM vectorise; and the loop is
+    in here, not around the call, because a call's reference counting would stop it too.
     """
-    npair = nbr.shape[0]
     hlx = 0.5 * lx
     hly = 0.5 * ly
     tfac = cdamp * math.sqrt(4.0 * g_eff / e_eff)
-    for t in prange(nt):
-        lo, hi = _chunk(t, nt, npair)
-        # unsigned: an index known not to be negative lets LLVM see hist[:, k] and pf[:, k]
-        # as contiguous (numba wraps negative signed indices)
-        for k in range(np.uint64(lo), np.uint64(hi)):
-            i = pair_i[k]
-            j = nbr[k]
-            d0 = x[i, 0] - x[j, 0]
-            d1 = x[i, 1] - x[j, 1]
-            d2 = x[i, 2] - x[j, 2]
-            d0 = d0 - lx if d0 > hlx else (d0 + lx if d0 < -hlx else d0)  # min_image, as selects
-            d1 = d1 - ly if d1 > hly else (d1 + ly if d1 < -hly else d1)
-            ri = rad[i]
-            rj = rad[j]
-            rs = ri + rj
-            r2 = d0 * d0 + d1 * d1 + d2 * d2
-            touch = r2 < rs * rs
-            r = math.sqrt(max(r2, TINY))
-            rinv = 1.0 / r
-            n0 = d0 * rinv
-            n1 = d1 * rinv
-            n2 = d2 * rinv
-            delta = rs - r if touch else 0.0
-            mi = mass[i]
-            mj = mass[j]
-            ms = mi + mj
-            q = 1.0 / (ms * rs)  # one division for m* = mi mj / ms and R* = ri rj / rs
-            meff = mi * mj * rs * q
-            sqrd = math.sqrt(ri * rj * ms * q * delta)
-            vr0 = v[i, 0] - v[j, 0]
-            vr1 = v[i, 1] - v[j, 1]
-            vr2 = v[i, 2] - v[j, 2]
-            vn = vr0 * n0 + vr1 * n1 + vr2 * n2
-            fn, root = _normal(delta, sqrd, meff, vn, e_eff, cdamp)
-            f0 = fn * n0
-            f1 = fn * n1
-            f2 = fn * n2
-            if friction:
-                wr0 = ri * w[i, 0] + rj * w[j, 0]
-                wr1 = ri * w[i, 1] + rj * w[j, 1]
-                wr2 = ri * w[i, 2] + rj * w[j, 2]
-                # v_t = v_r − v_n n − (wr × n)
-                vt0 = vr0 - vn * n0 - (wr1 * n2 - wr2 * n1)
-                vt1 = vr1 - vn * n1 - (wr2 * n0 - wr0 * n2)
-                vt2 = vr2 - vn * n2 - (wr0 * n1 - wr1 * n0)
-                s0, s1, s2, ft0, ft1, ft2 = _mindlin(hist[0, k], hist[1, k], hist[2, k], n0, n1, n2, vt0, vt1, vt2, dt,
-                                                     8.0 * g_eff * sqrd, mu * fn, tfac * root)
-                keep = 1.0 if touch else 0.0  # out of contact: ξ = 0 (and so F_t = 0)
-                hist[0, k] = s0 * keep
-                hist[1, k] = s1 * keep
-                hist[2, k] = s2 * keep
-                ft0 *= keep
-                ft1 *= keep
-                ft2 *= keep
-                f0 += ft0
-                f1 += ft1
-                f2 += ft2
-                pf[3, k] = n1 * ft2 - n2 * ft1
-                pf[4, k] = n2 * ft0 - n0 * ft2
-                pf[5, k] = n0 * ft1 - n1 * ft0
-            pf[0, k] = f0
-            pf[1, k] = f1
-            pf[2, k] = f2
+    # unsigned: an index known not to be negative lets LLVM see hist[:, k] and pf[:, k] as
+    # contiguous (numba wraps negative signed indices)
+    for k in range(np.uint64(k_lo), np.uint64(k_hi)):
+        i = pair_i[k]
+        j = nbr[k]
+        d0 = x[i, 0] - x[j, 0]
+        d1 = x[i, 1] - x[j, 1]
+        d2 = x[i, 2] - x[j, 2]
+        d0 = d0 - lx if d0 > hlx else (d0 + lx if d0 < -hlx else d0)  # min_image, as selects
+        d1 = d1 - ly if d1 > hly else (d1 + ly if d1 < -hly else d1)
+        ri = rad[i]
+        rj = rad[j]
+        rs = ri + rj
+        r2 = d0 * d0 + d1 * d1 + d2 * d2
+        touch = r2 < rs * rs
+        r = math.sqrt(max(r2, TINY))
+        rinv = 1.0 / r
+        n0 = d0 * rinv
+        n1 = d1 * rinv
+        n2 = d2 * rinv
+        delta = rs - r if touch else 0.0
+        mi = mass[i]
+        mj = mass[j]
+        ms = mi + mj
+        q = 1.0 / (ms * rs)  # one division for m* = mi mj / ms and R* = ri rj / rs
+        meff = mi * mj * rs * q
+        sqrd = math.sqrt(ri * rj * ms * q * delta)
+        vr0 = v[i, 0] - v[j, 0]
+        vr1 = v[i, 1] - v[j, 1]
+        vr2 = v[i, 2] - v[j, 2]
+        vn = vr0 * n0 + vr1 * n1 + vr2 * n2
+        fn, root = _normal(delta, sqrd, meff, vn, e_eff, cdamp)
+        f0 = fn * n0
+        f1 = fn * n1
+        f2 = fn * n2
+        if friction:
+            wr0 = ri * w[i, 0] + rj * w[j, 0]
+            wr1 = ri * w[i, 1] + rj * w[j, 1]
+            wr2 = ri * w[i, 2] + rj * w[j, 2]
+            # v_t = v_r − v_n n − (wr × n)
+            vt0 = vr0 - vn * n0 - (wr1 * n2 - wr2 * n1)
+            vt1 = vr1 - vn * n1 - (wr2 * n0 - wr0 * n2)
+            vt2 = vr2 - vn * n2 - (wr0 * n1 - wr1 * n0)
+            s0, s1, s2, ft0, ft1, ft2 = _mindlin(hist[0, k], hist[1, k], hist[2, k], n0, n1, n2, vt0, vt1, vt2, dt,
+                                                 8.0 * g_eff * sqrd, mu * fn, tfac * root)
+            keep = 1.0 if touch else 0.0  # out of contact: ξ = 0 (and so F_t = 0)
+            hist[0, k] = s0 * keep
+            hist[1, k] = s1 * keep
+            hist[2, k] = s2 * keep
+            ft0 *= keep
+            ft1 *= keep
+            ft2 *= keep
+            f0 += ft0
+            f1 += ft1
+            f2 += ft2
+            pf[3, k] = n1 * ft2 - n2 * ft1
+            pf[4, k] = n2 * ft0 - n0 * ft2
+            pf[5, k] = n0 * ft1 - n1 * ft0
+        pf[0, k] = f0
+        pf[1, k] = f1
+        pf[2, k] = f2
 
 
 @nb.njit(**_opts, inline="always")
-def _pair_sum(i, first, rfirst, rk, pf, friction):
+def _touches(k, x, rad, pair_i, nbr, lx, ly):
+    """1 if the grains of pair k overlap."""
+    i = pair_i[k]
+    j = nbr[k]
+    d0 = x[i, 0] - x[j, 0]
+    d1 = x[i, 1] - x[j, 1]
+    d2 = x[i, 2] - x[j, 2]
+    d0 = d0 - lx if d0 > 0.5 * lx else (d0 + lx if d0 < -0.5 * lx else d0)
+    d1 = d1 - ly if d1 > 0.5 * ly else (d1 + ly if d1 < -0.5 * ly else d1)
+    rs = rad[i] + rad[j]
+    return 1 if d0 * d0 + d1 * d1 + d2 * d2 < rs * rs else 0
+
+
+#: Pairs of the cold part of the list (not in contact at the rebuild) checked together in
+#: ``pair_forces``: a group none of whose grains touch, now or at the step before, is skipped.
+COLD_GROUP = 8
+
+
+@nb.njit(parallel=True, **_vec_opts)
+def pair_forces(x, v, w, rad, mass, pair_i, nbr, hist, pf, hot_end, cold_dirty, lx, ly, e_eff, g_eff, cdamp, mu, dt,
+                friction, nt):
+    """The pair forces of a step (``_pairs``) into pf.
+
+    The list's pairs k < hot_end were in contact at the rebuild and are computed every step in
+    SIMD lanes. The others (about half the list of a bed: within the skin but apart) are taken
+    in groups of COLD_GROUP: only their overlap is tested (positions and radii alone), and the
+    group is computed in full only if one of its pairs touches now or touched at the step before
+    (``cold_dirty[g]``): a skipped group's forces and histories are zero already.
+    """
+    npair = nbr.shape[0]
+    for t in prange(nt):
+        lo, hi = _chunk(t, nt, hot_end)
+        _pairs(lo, hi, x, v, w, rad, mass, pair_i, nbr, hist, pf, lx, ly, e_eff, g_eff, cdamp, mu, dt, friction)
+    ngroup = cold_dirty.shape[0]
+    for t in prange(nt):
+        glo, ghi = _chunk(t, nt, ngroup)
+        for g in range(glo, ghi):
+            k0 = hot_end + COLD_GROUP * g
+            k1 = min(k0 + COLD_GROUP, npair)
+            touch = 0
+            for k in range(k0, k1):
+                touch |= _touches(k, x, rad, pair_i, nbr, lx, ly)
+            if touch or cold_dirty[g]:
+                _pairs(k0, k1, x, v, w, rad, mass, pair_i, nbr, hist, pf, lx, ly, e_eff, g_eff, cdamp, mu, dt, friction)
+            cold_dirty[g] = touch
+
+
+@nb.njit(**_opts, inline="always")
+def _pair_sum(i, ifirst, inc, sgn, pf, friction):
     """Grain i's part of the pair forces: (force, n × F_t summed); its torque is −r_i times the
-    second. The row's pairs are added, the partner rows' (``rk``) subtracted from the force."""
+    second. inc[ifirst[i]:ifirst[i + 1]] are its pairs (``incidence``), sgn the sign of each
+    pair's force on it."""
     a0 = 0.0
     a1 = 0.0
     a2 = 0.0
     c0 = 0.0
     c1 = 0.0
     c2 = 0.0
-    for k in range(first[i], first[i + 1]):
-        a0 += pf[0, k]
-        a1 += pf[1, k]
-        a2 += pf[2, k]
-        if friction:
-            c0 += pf[3, k]
-            c1 += pf[4, k]
-            c2 += pf[5, k]
-    for q in range(rfirst[i], rfirst[i + 1]):
-        k = rk[q]
-        a0 -= pf[0, k]
-        a1 -= pf[1, k]
-        a2 -= pf[2, k]
+    for q in range(ifirst[i], ifirst[i + 1]):
+        k = inc[q]
+        sg = sgn[q]
+        a0 += sg * pf[0, k]
+        a1 += sg * pf[1, k]
+        a2 += sg * pf[2, k]
         if friction:
             c0 += pf[3, k]
             c1 += pf[4, k]
@@ -381,10 +427,10 @@ def _start(i, im, f0, f1, f2, b0, b1, b2, x, v, w, inv_inertia, active, x0, dt, 
     return e0 * e0 + e1 * e1 + e2 * e2, 0.0
 
 
-@nb.njit(parallel=True, **_opts)
+@nb.njit(parallel=True, **_sum_opts)
 def advance(
     do_start,
-    x, v, w, f, tq, rad, mass, inv_inertia, active, whist, chist, x0, first, rfirst, rk, pf,
+    x, v, w, f, tq, rad, mass, inv_inertia, active, whist, chist, x0, ifirst, inc, sgn, pf,
     dt, gz, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, friction,
     lx, ly, zsink, thread_out,
 ):
@@ -408,7 +454,7 @@ def advance(
         for i in range(lo, hi):
             if active[i] == 0:
                 continue
-            a0, a1, a2, c0, c1, c2 = _pair_sum(i, first, rfirst, rk, pf, friction)
+            a0, a1, a2, c0, c1, c2 = _pair_sum(i, ifirst, inc, sgn, pf, friction)
             im = 1.0 / mass[i]
             e, er, ov, f0, f1, f2, b0, b1, b2 = _finish(
                 i, im, not do_start, (a0, a1, a2), (c0, c1, c2), x, v, w, f, tq, rad, mass, inv_inertia, whist, chist,
@@ -528,49 +574,91 @@ def build_neighbours(x, rad, cid, lx, ly, ncx, ncy, ncz, cell_start, cell_items,
     return longest.max()
 
 
-@nb.njit(parallel=True, **_opts)
-def compress_neighbours(rows, nn, old_first, old_nbr, old_hist, friction):
-    """(first, nbr, pair_i, hist) of the rows ``rows[i, :nn[i]]``; each pair's history is
-    copied from the old list (old_first, old_nbr, old_hist) where the pair was in it, else zero."""
+@nb.njit(**_opts)
+def compress_neighbours(rows, nn, x, rad, lx, ly, old_first, old_firstc, old_nbr, old_hist, friction):
+    """The list of the rows ``rows[i, :nn[i]]`` in two parts: the pairs in contact now (hot,
+    row i's at first[i]:first[i + 1]), then the others (cold, at firstc[i]:firstc[i + 1]);
+    returns (first, firstc, nbr, pair_i, hist, hot_end). Each pair's history is copied from the
+    old list where the pair was in it, else zero."""
     n = nn.shape[0]
-    first = np.zeros(n + 1, np.int64)
+    nhot = np.zeros(n, np.int64)
     for i in range(n):
-        first[i + 1] = first[i] + nn[i]
-    nbr = np.empty(first[n], np.int32)
-    pair_i = np.empty(first[n], np.int32)
-    hist = np.zeros((3, first[n] if friction else 1))
-    for i in prange(n):
-        k0 = first[i]
         for c in range(nn[i]):
             j = rows[i, c]
-            nbr[k0 + c] = j
-            pair_i[k0 + c] = i
+            d0 = min_image(x[i, 0] - x[j, 0], lx)
+            d1 = min_image(x[i, 1] - x[j, 1], ly)
+            d2 = x[i, 2] - x[j, 2]
+            rs = rad[i] + rad[j]
+            if d0 * d0 + d1 * d1 + d2 * d2 < rs * rs:
+                rows[i, c] = -1 - j  # marked hot
+                nhot[i] += 1
+    first = np.zeros(n + 1, np.int64)
+    firstc = np.zeros(n + 1, np.int64)
+    for i in range(n):
+        first[i + 1] = first[i] + nhot[i]
+    hot_end = first[n]
+    firstc[0] = hot_end
+    for i in range(n):
+        firstc[i + 1] = firstc[i] + nn[i] - nhot[i]
+    npair = firstc[n]
+    nbr = np.empty(npair, np.int32)
+    pair_i = np.empty(npair, np.int32)
+    hist = np.zeros((3, npair if friction else 1))
+    for i in range(n):
+        kh = first[i]
+        kc = firstc[i]
+        for c in range(nn[i]):
+            j = rows[i, c]
+            if j < 0:
+                j = -1 - j
+                k = kh
+                kh += 1
+            else:
+                k = kc
+                kc += 1
+            nbr[k] = j
+            pair_i[k] = i
             if friction:
-                for k in range(old_first[i], old_first[i + 1]):
-                    if old_nbr[k] == j:
-                        hist[0, k0 + c] = old_hist[0, k]
-                        hist[1, k0 + c] = old_hist[1, k]
-                        hist[2, k0 + c] = old_hist[2, k]
-                        break
-    return first, nbr, pair_i, hist
+                for part in range(2):
+                    fr = old_first if part == 0 else old_firstc
+                    for ko in range(fr[i], fr[i + 1]):
+                        if old_nbr[ko] == j:
+                            hist[0, k] = old_hist[0, ko]
+                            hist[1, k] = old_hist[1, ko]
+                            hist[2, k] = old_hist[2, ko]
+                            break
+    return first, firstc, nbr, pair_i, hist, hot_end
 
 
 @nb.njit(**_opts)
-def partner_rows(nbr, n):
-    """(rfirst, rk): rk[rfirst[j]:rfirst[j + 1]] are the pairs k whose partner nbr[k] is j, in
-    increasing k (a counting sort)."""
-    rfirst = np.zeros(n + 1, np.int64)
+def incidence(first, firstc, nbr, n):
+    """(ifirst, inc, sgn): inc[ifirst[i]:ifirst[i + 1]] are the pairs k of grain i, its row's
+    (hot part, then cold part, sign +1) and then those where it is the partner (in increasing
+    k, sign −1: the force of pair k on its partner is −pf[0:3, k])."""
+    nrev = np.zeros(n, np.int64)
     for k in range(nbr.shape[0]):
-        rfirst[nbr[k] + 1] += 1
-    for j in range(n):
-        rfirst[j + 1] += rfirst[j]
-    fill = rfirst[:-1].copy()
-    rk = np.empty(nbr.shape[0], np.int32)
-    for k in range(nbr.shape[0]):
+        nrev[nbr[k]] += 1
+    ifirst = np.zeros(n + 1, np.int64)
+    for i in range(n):
+        ifirst[i + 1] = ifirst[i] + (first[i + 1] - first[i]) + (firstc[i + 1] - firstc[i]) + nrev[i]
+    inc = np.empty(ifirst[n], np.int32)
+    sgn = np.empty(ifirst[n])
+    fill = ifirst[:-1].copy()
+    for i in range(n):
+        for k in range(first[i], first[i + 1]):
+            inc[fill[i]] = k
+            sgn[fill[i]] = 1.0
+            fill[i] += 1
+        for k in range(firstc[i], firstc[i + 1]):
+            inc[fill[i]] = k
+            sgn[fill[i]] = 1.0
+            fill[i] += 1
+    for k in range(nbr.shape[0]):  # in increasing k
         j = nbr[k]
-        rk[fill[j]] = k
+        inc[fill[j]] = k
+        sgn[fill[j]] = -1.0
         fill[j] += 1
-    return rfirst, rk
+    return ifirst, inc, sgn
 
 
 @nb.njit(**_opts)
