@@ -144,6 +144,8 @@ class Engine:
         self.nbr = np.zeros(0, np.int32)
         self.pair_i = np.zeros(0, np.int32)
         self.ifirst = np.zeros(n + 1, np.int64)
+        self.icold = np.zeros(n, np.int64)
+        self.cold_grain = np.zeros(n, np.uint8)  # grains with a cold pair computed this step
         self.inc = np.zeros(0, np.int32)
         self.sgn = np.zeros(0)
         self.nn = np.zeros(n, np.int32)
@@ -215,8 +217,9 @@ class Engine:
             rows, nn, self.x, self.rad, self.lx, self.ly, self.first, self.firstc, self.nbr, self.hist, self.friction)
         ncold = self.nbr.shape[0] - self.hot_end
         self.cold_dirty = np.ones(-(-ncold // kernels.COLD_GROUP), np.uint8)  # histories copied: computed once
-        self.ifirst, self.inc, self.sgn = kernels.incidence(self.first, self.firstc, self.nbr, self.x.shape[0])
-        self.pf = np.empty((self.pf.shape[0], self.nbr.shape[0]))
+        self.ifirst, self.icold, self.inc, self.sgn = kernels.incidence(self.first, self.firstc, self.nbr, self.hot_end,
+                                                                        self.x.shape[0])
+        self.pf = np.zeros((self.pf.shape[0], self.nbr.shape[0]))  # a cold pair not yet computed has no force
         self.nn = nn
         self.x0[:] = self.x
         self.rebuilds += 1
@@ -258,10 +261,10 @@ class Engine:
         m = self.mat
         cdamp = m.damping_coefficient
         kernels.pair_forces(self.x, self.v, self.w, self.rad, self.mass, self.pair_i, self.nbr, self.hist, self.pf,
-                            self.hot_end, self.cold_dirty, self.lx, self.ly, m.e_eff, m.g_eff, cdamp, m.friction, self.dt, self.friction, self.threads)
+                            self.hot_end, self.cold_dirty, self.cold_grain, self.lx, self.ly, m.e_eff, m.g_eff, cdamp, m.friction, self.dt, self.friction, self.threads)
         kernels.advance(
             start, self.x, self.v, self.w, self.f, self.tq, self.rad, self.mass, self.inv_inertia, self.active,
-            self.whist, self.chist, self.x0, self.ifirst, self.inc, self.sgn, self.pf,
+            self.whist, self.chist, self.x0, self.ifirst, self.icold, self.inc, self.sgn, self.pf, self.cold_grain,
             self.dt, gz, zf, vzf, 0.5 * self.lx, 0.5 * self.ly, self.rhole,
             self.rcyl, m.e_eff, m.g_eff, cdamp, m.friction, self.friction, self.lx, self.ly,
             self.z_sink, self.thread_out,

@@ -194,15 +194,17 @@ COLD_GROUP = 8
 
 
 @nb.njit(parallel=True, **_vec_opts)
-def pair_forces(x, v, w, rad, mass, pair_i, nbr, hist, pf, hot_end, cold_dirty, lx, ly, e_eff, g_eff, cdamp, mu, dt,
-                friction, nt):
+def pair_forces(x, v, w, rad, mass, pair_i, nbr, hist, pf, hot_end, cold_dirty, cold_grain, lx, ly, e_eff, g_eff, cdamp,
+                mu, dt, friction, nt):
     """The pair forces of a step (``_pairs``) into pf.
 
     The list's pairs k < hot_end were in contact at the rebuild and are computed every step in
     SIMD lanes. The others (about half the list of a bed: within the skin but apart) are taken
     in groups of COLD_GROUP: only their overlap is tested (positions and radii alone), and the
     group is computed in full only if one of its pairs touches now or touched at the step before
-    (``cold_dirty[g]``): a skipped group's forces and histories are zero already.
+    (``cold_dirty[g]``): a skipped group's forces and histories are zero already. The grains of
+    a computed group are marked in ``cold_grain``, so that ``advance`` sums their cold pairs
+    (and only theirs: the others' are zero).
     """
     npair = nbr.shape[0]
     for t in prange(nt):
@@ -219,21 +221,26 @@ def pair_forces(x, v, w, rad, mass, pair_i, nbr, hist, pf, hot_end, cold_dirty, 
                 touch |= _touches(k, x, rad, pair_i, nbr, lx, ly)
             if touch or cold_dirty[g]:
                 _pairs(k0, k1, x, v, w, rad, mass, pair_i, nbr, hist, pf, lx, ly, e_eff, g_eff, cdamp, mu, dt, friction)
+                for k in range(k0, k1):  # another thread may mark the same grain: it writes 1 too
+                    cold_grain[pair_i[k]] = 1
+                    cold_grain[nbr[k]] = 1
             cold_dirty[g] = touch
 
 
 @nb.njit(**_opts, inline="always")
-def _pair_sum(i, ifirst, inc, sgn, pf, friction):
+def _pair_sum(i, ifirst, icold, inc, sgn, pf, cold, friction):
     """Grain i's part of the pair forces: (force, n × F_t summed); its torque is −r_i times the
-    second. inc[ifirst[i]:ifirst[i + 1]] are its pairs (``incidence``), sgn the sign of each
-    pair's force on it."""
+    second. inc[ifirst[i]:ifirst[i + 1]] are its pairs (``incidence``), hot ones before
+    icold[i], sgn the sign of each pair's force on it; the cold ones are summed only with
+    ``cold`` (else their forces are zero)."""
     a0 = 0.0
     a1 = 0.0
     a2 = 0.0
     c0 = 0.0
     c1 = 0.0
     c2 = 0.0
-    for q in range(ifirst[i], ifirst[i + 1]):
+    end = ifirst[i + 1] if cold else icold[i]
+    for q in range(ifirst[i], end):
         k = inc[q]
         sg = sgn[q]
         a0 += sg * pf[0, k]
@@ -430,7 +437,7 @@ def _start(i, im, f0, f1, f2, b0, b1, b2, x, v, w, inv_inertia, active, x0, dt, 
 @nb.njit(parallel=True, **_sum_opts)
 def advance(
     do_start,
-    x, v, w, f, tq, rad, mass, inv_inertia, active, whist, chist, x0, ifirst, inc, sgn, pf,
+    x, v, w, f, tq, rad, mass, inv_inertia, active, whist, chist, x0, ifirst, icold, inc, sgn, pf, cold_grain,
     dt, gz, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, friction,
     lx, ly, zsink, thread_out,
 ):
@@ -454,7 +461,8 @@ def advance(
         for i in range(lo, hi):
             if active[i] == 0:
                 continue
-            a0, a1, a2, c0, c1, c2 = _pair_sum(i, ifirst, inc, sgn, pf, friction)
+            a0, a1, a2, c0, c1, c2 = _pair_sum(i, ifirst, icold, inc, sgn, pf, cold_grain[i], friction)
+            cold_grain[i] = 0
             im = 1.0 / mass[i]
             e, er, ov, f0, f1, f2, b0, b1, b2 = _finish(
                 i, im, not do_start, (a0, a1, a2), (c0, c1, c2), x, v, w, f, tq, rad, mass, inv_inertia, whist, chist,
@@ -631,34 +639,47 @@ def compress_neighbours(rows, nn, x, rad, lx, ly, old_first, old_firstc, old_nbr
 
 
 @nb.njit(**_opts)
-def incidence(first, firstc, nbr, n):
-    """(ifirst, inc, sgn): inc[ifirst[i]:ifirst[i + 1]] are the pairs k of grain i, its row's
-    (hot part, then cold part, sign +1) and then those where it is the partner (in increasing
-    k, sign −1: the force of pair k on its partner is −pf[0:3, k])."""
-    nrev = np.zeros(n, np.int64)
+def incidence(first, firstc, nbr, hot_end, n):
+    """(ifirst, icold, inc, sgn): inc[ifirst[i]:ifirst[i + 1]] are the pairs k of grain i, the
+    hot ones (k < hot_end) before icold[i]; in each part its row's pairs (sign +1) and then
+    those where it is the partner (in increasing k, sign −1: the force of pair k on its partner
+    is −pf[0:3, k])."""
+    nrev_hot = np.zeros(n, np.int64)
+    nrev_cold = np.zeros(n, np.int64)
     for k in range(nbr.shape[0]):
-        nrev[nbr[k]] += 1
+        if k < hot_end:
+            nrev_hot[nbr[k]] += 1
+        else:
+            nrev_cold[nbr[k]] += 1
     ifirst = np.zeros(n + 1, np.int64)
+    icold = np.zeros(n, np.int64)
     for i in range(n):
-        ifirst[i + 1] = ifirst[i] + (first[i + 1] - first[i]) + (firstc[i + 1] - firstc[i]) + nrev[i]
+        icold[i] = ifirst[i] + (first[i + 1] - first[i]) + nrev_hot[i]
+        ifirst[i + 1] = icold[i] + (firstc[i + 1] - firstc[i]) + nrev_cold[i]
     inc = np.empty(ifirst[n], np.int32)
     sgn = np.empty(ifirst[n])
-    fill = ifirst[:-1].copy()
+    fill_hot = ifirst[:-1].copy()
+    fill_cold = icold.copy()
     for i in range(n):
         for k in range(first[i], first[i + 1]):
-            inc[fill[i]] = k
-            sgn[fill[i]] = 1.0
-            fill[i] += 1
+            inc[fill_hot[i]] = k
+            sgn[fill_hot[i]] = 1.0
+            fill_hot[i] += 1
         for k in range(firstc[i], firstc[i + 1]):
-            inc[fill[i]] = k
-            sgn[fill[i]] = 1.0
-            fill[i] += 1
+            inc[fill_cold[i]] = k
+            sgn[fill_cold[i]] = 1.0
+            fill_cold[i] += 1
     for k in range(nbr.shape[0]):  # in increasing k
         j = nbr[k]
-        inc[fill[j]] = k
-        sgn[fill[j]] = -1.0
-        fill[j] += 1
-    return ifirst, inc, sgn
+        if k < hot_end:
+            inc[fill_hot[j]] = k
+            sgn[fill_hot[j]] = -1.0
+            fill_hot[j] += 1
+        else:
+            inc[fill_cold[j]] = k
+            sgn[fill_cold[j]] = -1.0
+            fill_cold[j] += 1
+    return ifirst, icold, inc, sgn
 
 
 @nb.njit(**_opts)
