@@ -94,6 +94,40 @@ def test_two_threads_follow_one_thread():
     assert all(np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1]) for a, b in zip(seen[1], seen[2]))
 
 
+def _approaching_pair(**kw):
+    """Two grains of 1 mm, 0.2 mm apart and closing at 0.6 m/s, no gravity, skin 0.5 mm: in the
+    list, but apart, when it is built (a cold pair), and in contact 330 steps later, before any
+    grain has moved the half skin that would rebuild the list."""
+    from labflux.sim.dem.engine import Material
+
+    x = np.array([[0.004, 0.005, 0.01], [0.0052, 0.005, 0.01]])
+    v = np.array([[0.3, 0.0, 0.0], [-0.3, 0.0, 0.0]])
+    return Engine(x, np.full(2, 0.0005), Material(restitution=0.9, friction=0.5), (0.01, 0.01), 1e-6, skin_m=5e-4,
+                  g_m_s2=0.0, velocities=v, threads=1, **kw)
+
+
+@pytest.mark.timeout(60)
+def test_a_pair_apart_at_the_rebuild_still_collides_as_one_listed_in_contact():
+    """The list's cold part (pairs apart at the rebuild) is only tested for overlap until one of
+    a group touches: the collision must be the one a list rebuilt at every step gives, where
+    the pair is in the hot part from its first contact."""
+    cold = _approaching_pair()
+    cold.run(1)
+    assert cold.hot_end == 0 and len(cold.nbr) == 1  # listed, apart
+    cold.run(1200)
+    assert cold.rebuilds == 1  # no rebuild: the contact was found in the cold part
+    hot = _approaching_pair()
+    for _ in range(1201):
+        hot.run(1)
+        hot.rebuild()
+    assert hot.hot_end == 0 and hot.rebuilds > 1000
+    e_out = (cold.v[1, 0] - cold.v[0, 0]) / 0.6
+    assert 0.88 < e_out < 0.92  # restitution 0.9: the grains did collide
+    assert np.abs(cold.v - hot.v).max() < 1e-9 and np.abs(cold.x - hot.x).max() < 1e-12
+    # and apart again, the cold pair's history is zero
+    assert not cold.hist.any()
+
+
 def _bed_scene(**run):
     return parse_scene({
         "name": "test-bed",

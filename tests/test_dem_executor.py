@@ -60,6 +60,22 @@ def test_a_sweep_stopped_part_way_computes_only_what_is_missing(dem_cache):
 
 
 @pytest.mark.timeout(240)
+def test_a_result_of_another_engine_version_is_computed_again(dem_cache):
+    from labflux.sim.dem.cache import ENGINE_VERSION, result_path
+
+    scene = tiny_scene(7)
+    first = run_sweep(Sweep.of([(scene, "tiny7")]), ExecutorOptions(workers=1), dem_cache)
+    path = result_path(scene, dem_cache)
+    stored = json.loads(path.read_text())
+    assert not first[0].cached and stored["engine_version"] == ENGINE_VERSION
+    stored["engine_version"] = ENGINE_VERSION - 1  # as an older engine left it
+    path.write_text(json.dumps(stored))
+    again = run_sweep(Sweep.of([(scene, "tiny7")]), ExecutorOptions(workers=1), dem_cache)
+    assert not again[0].cached and json.loads(path.read_text())["engine_version"] == ENGINE_VERSION
+    assert run_sweep(Sweep.of([(scene, "tiny7")]), ExecutorOptions(workers=1), dem_cache)[0].cached
+
+
+@pytest.mark.timeout(240)
 def test_a_scene_that_fails_is_reported_and_the_sweep_goes_on(dem_cache):
     good = tiny_scene(1)
     bad = tiny_scene(2)

@@ -1,5 +1,6 @@
 """The DEM's disk cache: settled beds (by the settle's inputs and dt) and scene results (by
-scene hash), under ``cache_dir()`` (``LABFLUX_DEM_CACHE`` moves it)."""
+scene hash), under ``cache_dir()`` (``LABFLUX_DEM_CACHE`` moves it); both only from the same
+``ENGINE_VERSION``."""
 
 from __future__ import annotations
 
@@ -17,6 +18,13 @@ if TYPE_CHECKING:
     from labflux.sim.dem.engine import Engine
 
 
+#: The DEM engine's version, in the settled beds' keys and in every stored result: raised with
+#: any change that alters what a scene gives, even in the last bit, so that nothing an older
+#: engine computed is reused. 1: the scalar one-pass step; 2: the SIMD pair pass with the hot
+#: and cold parts of the list (2026-12-15).
+ENGINE_VERSION = 2
+
+
 def cache_dir() -> Path:
     """Where settled beds and scene results are kept (``LABFLUX_DEM_CACHE`` overrides)."""
     p = Path(os.environ.get("LABFLUX_DEM_CACHE", Path.home() / ".cache" / "labflux" / "dem"))
@@ -27,6 +35,7 @@ def cache_dir() -> Path:
 def _settle_key(scene: Scene, dt: float) -> str:
     data = scene.model_dump(include={"grains": True, "fill": True, "container": {"box_x_mm", "box_y_mm"}, "run": {"settle_s", "skin_mm", "g_m_s2"}})
     data["dt"] = dt
+    data["engine_version"] = ENGINE_VERSION
     if scene.container.lateral == "cylinder":
         data["cylinder_diameter_mm"] = scene.container.cylinder_diameter_mm
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
@@ -70,21 +79,26 @@ def result_path(scene: Scene, where: Path | None = None) -> Path:
 
 
 def load_cached_result(scene: Scene, where: Path | None = None) -> dict | None:
+    """The stored result of ``scene``, or None if there is none from this ``ENGINE_VERSION``."""
     path = result_path(scene, where)
     if not path.exists():
         return None
     try:
-        return json.loads(path.read_text())
+        result = json.loads(path.read_text())
     except (OSError, ValueError):  # a torn or foreign file: compute again
         return None
+    if not isinstance(result, dict) or result.get("engine_version") != ENGINE_VERSION:
+        return None  # another engine's (or a foreign file): computed again, and replaced
+    return result
 
 
 def store_result(scene: Scene, result: dict, where: Path | None = None) -> Path:
-    """Write a result atomically (a crash leaves the old file or none, never half a file)."""
+    """Write a result atomically (a crash leaves the old file or none, never half a file),
+    marked with this ``ENGINE_VERSION``."""
     path = result_path(scene, where)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(result))
+    tmp.write_text(json.dumps({**result, "engine_version": ENGINE_VERSION}))
     os.replace(tmp, path)
     return path
 

@@ -123,8 +123,8 @@ class Engine:
         numba.set_num_threads(self.threads)
         self.v = np.zeros((n, 3)) if velocities is None else np.array(velocities, dtype=np.float64)
         self.w = np.zeros((n, 3))
-        # force and torque at the full step where run() stopped or observed (kernels.step keeps
-        # them in registers between the two kicks of the other steps)
+        # force and torque at the full step where run() stopped or observed (kernels.advance
+        # keeps them in registers between the two kicks of the other steps)
         self.f = np.zeros((n, 3))
         self.tq = np.zeros((n, 3))
         self.whist = np.zeros((n, 3))

@@ -1,17 +1,19 @@
 """Numba kernels of the DEM (float64, parallel over ``numba.get_num_threads()`` threads).
 
-Data layout: per-grain arrays of shape (N, 3) or (N,); a half neighbour list in compressed
-rows (pair (i, j) with i < j is ``nbr[k]`` for k in ``first[i]:first[i + 1]``, and
-``pair_i[k] = i``), with the tangential displacement of each pair in ``hist[:, k]`` (three
-rows, one a component, so that a step reads them as vectors). ``rk[rfirst[j]:rfirst[j + 1]]``
-are the k of the pairs where grain j is the partner (built with the list).
+Data layout: per-grain arrays of shape (N, 3) or (N,); a half neighbour list (pair (i, j)
+with i < j is pair k, ``pair_i[k] = i``, ``nbr[k] = j``) in compressed rows and in two parts:
+the pairs in contact at the rebuild (hot: row i's are k in ``first[i]:first[i + 1]``, all
+below ``hot_end``), then the others (cold: ``firstc[i]:firstc[i + 1]``). The tangential
+displacement of pair k is ``hist[:, k]`` (three rows, one a component, so that a step reads
+them as vectors). ``inc[ifirst[i]:ifirst[i + 1]]`` are all the pairs of grain i, hot ones
+before ``icold[i]``, with the sign of their force on it in ``sgn`` (``incidence``).
 
 One step of velocity Verlet is ``_start`` (half kick, drift) → pair forces → ``_finish`` (sum
-forces, walls, gravity, half kick). A step is two passes: ``pair_forces`` computes every pair
-of the list independently (no branch, so that LLVM vectorises it, gathering the grains'
-positions and velocities) into ``pf``; ``advance`` then takes grain by grain the sum of its
-pairs (its row's and the partner rows' from ``rk``), its walls, the second half kick and the
-next step's first half kick and drift. Each grain's sum is in one fixed order, so the
+forces, walls, gravity, half kick). A step is two passes: ``pair_forces`` computes each pair
+independently (no branch, so that LLVM vectorises it, gathering the grains' positions and
+velocities) into ``pf``, the hot pairs all, the cold ones by groups where one touches;
+``advance`` then takes grain by grain the sum of its pairs, its walls, the second half kick and
+the next step's first half kick and drift. Each grain's sum is in one fixed order, so the
 trajectory does not depend on the number of threads.
 """
 
