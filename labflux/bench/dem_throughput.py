@@ -82,6 +82,8 @@ def run(args) -> int:
         lg = r.get("liggghts_particle_steps_per_s")
         print(f"{r['threads']:>7} {r['particle_steps_per_s']:>12.3e} {'-' if lg is None else format(lg, '12.3e'):>12} "
               f"{'' if lg is None else format(r['ratio_median'], '6.2f'):>6}")
+    if any(r.get("liggghts_particle_steps_per_s") for r in runs):
+        print("ratio: the median of the per-run ratios, labflux against LIGGGHTS at the same core count (target >= 2.0)")
     if len(runs) == 2 and runs[1].get("liggghts_particle_steps_per_s"):
         l1 = runs[0]["liggghts_particle_steps_per_s"]
         print(f"labflux on 2 threads / LIGGGHTS on 1 rank: {runs[1]['particle_steps_per_s'] / l1:.2f} (target >= 1.7)")
