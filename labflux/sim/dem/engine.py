@@ -216,7 +216,8 @@ class Engine:
         self.first, self.firstc, self.nbr, self.pair_i, self.hist, self.hot_end = kernels.compress_neighbours(
             rows, nn, self.x, self.rad, self.lx, self.ly, self.first, self.firstc, self.nbr, self.hist, self.friction)
         ncold = self.nbr.shape[0] - self.hot_end
-        self.cold_dirty = np.ones(-(-ncold // kernels.COLD_GROUP), np.uint8)  # histories copied: computed once
+        # every cold group is computed at the next step: a history copied from the old list is zeroed there
+        self.cold_dirty = np.ones(-(-ncold // kernels.COLD_GROUP), np.uint8)
         self.ifirst, self.icold, self.inc, self.sgn = kernels.incidence(self.first, self.firstc, self.nbr, self.hot_end,
                                                                         self.x.shape[0])
         self.pf = np.zeros((self.pf.shape[0], self.nbr.shape[0]))  # a cold pair not yet computed has no force
@@ -261,7 +262,8 @@ class Engine:
         m = self.mat
         cdamp = m.damping_coefficient
         kernels.pair_forces(self.x, self.v, self.w, self.rad, self.mass, self.pair_i, self.nbr, self.hist, self.pf,
-                            self.hot_end, self.cold_dirty, self.cold_grain, self.lx, self.ly, m.e_eff, m.g_eff, cdamp, m.friction, self.dt, self.friction, self.threads)
+                            self.hot_end, self.cold_dirty, self.cold_grain, self.lx, self.ly, m.e_eff, m.g_eff, cdamp,
+                            m.friction, self.dt, self.friction, self.threads)
         kernels.advance(
             start, self.x, self.v, self.w, self.f, self.tq, self.rad, self.mass, self.inv_inertia, self.active,
             self.whist, self.chist, self.x0, self.ifirst, self.icold, self.inc, self.sgn, self.pf, self.cold_grain,

@@ -99,8 +99,8 @@ def _normal(delta, sqrd, meff, vn, e_eff, cdamp):
 def _pairs(k_lo, k_hi, x, v, w, rad, mass, pair_i, nbr, hist, pf, lx, ly, e_eff, g_eff, cdamp, mu, dt, friction):
     """Hertz–Mindlin force of the pairs k_lo <= k < k_hi of the list: pf[0:3, k] the force on
     grain pair_i[k] (its partner nbr[k] takes −pf[0:3, k]); with ``friction``, pf[3:6, k] =
-    n × F_t, whose torque on each partner is −r n × F_t. The history hist[:, k] is updated; a pair not in contact gets
-    zero force and zero history.
+    n × F_t, whose torque on each partner is −r n × F_t. The history hist[:, k] is updated;
+    a pair not in contact gets zero force and zero history.
 
     Normal: F = (4/3) E* √R* δ^{3/2} + cdamp √(S_n m*) (−v_n), S_n = 2 E* √(R* δ), clipped at 0.
     Tangential: ``_mindlin`` with k_t = 8 G* √(R* δ), dashpot cdamp √(k_t m*) = cdamp √(4 G*/E*)
