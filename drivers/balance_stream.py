@@ -94,16 +94,17 @@ def restamped(lines: Iterator[tuple[float, object]], period_s: float, max_gap_s:
     held: collections.deque = collections.deque()  # (index, arrival, reply) not yet dated
     #: (index, arrival − index·P), increasing: the window's minimum first
     lows: collections.deque = collections.deque()
-    previous = [None]
+    previous = None  # the last line's date
 
     def date(i, reply):
+        nonlocal previous
         while lows[0][0] < i:
             lows.popleft()
         t = lows[0][1] + i * p
-        if previous[0] is not None and t - previous[0] > max_gap_s:
-            raise LinkTimeout(f"{name}: the balance fell silent for {t - previous[0]:.2f} s of rig time "
+        if previous is not None and t - previous > max_gap_s:
+            raise LinkTimeout(f"{name}: the balance fell silent for {t - previous:.2f} s of rig time "
                               f"(more than {max_gap_s:g} s between two lines); the stream has a hole")
-        previous[0] = t
+        previous = t
         return t, reply
 
     try:

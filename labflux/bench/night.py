@@ -171,8 +171,6 @@ def _quiet_main(argv) -> tuple[int, str]:
 
 
 def _campaign(protocol_path, plan, time_scale, seed, faults, skip_sensor, out) -> dict:
-    import json
-
     import pandas as pd
 
     from labflux.protocol.plan import AcquireStep
@@ -199,8 +197,9 @@ def _campaign(protocol_path, plan, time_scale, seed, faults, skip_sensor, out) -
 
         raise RigFault(f"the run over the emulators did not start (exit {rc}): {err.strip()[-500:]}")
     run = runs[0].parent
-    manifest = json.loads((run / "manifest.json").read_text())
-    from labflux.store.reader import read_journal
+    from labflux.store.reader import read_journal, read_manifest
+
+    manifest = read_manifest(run)
 
     events = read_journal(run / "journal.jsonl")
     done = [(e["point"], e["repeat"]) for e in events if e["event"] == "step_done" and e.get("kind") == "acquire"]

@@ -126,13 +126,11 @@ def _headline(run_dir: Path) -> str | None:
 
 def _design_outcomes(run_dir: Path) -> list[dict]:
     """What an adaptive design reached and why it stopped, from the run's manifest."""
-    import json
-
-    from labflux.store import MANIFEST_NAME
+    from labflux.store.reader import read_manifest
 
     try:
-        return list(json.loads((run_dir / MANIFEST_NAME).read_text()).get("design") or [])
-    except (OSError, ValueError):
+        return list(read_manifest(run_dir).get("design") or [])
+    except UserError:  # no readable manifest: nothing to say
         return []
 
 

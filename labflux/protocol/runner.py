@@ -383,6 +383,8 @@ def _drive_text(placement: dict) -> str:
     if not placement["gamma"]:
         return "Φ0"
     return f"v_max {placement['vmax_m_s']:.3g} m/s, Γ {placement['gamma']:g}"
+
+
 def _last_reading(writer, t0_s: float) -> tuple[float | None, float | None]:
     """An attempt's m(t)'s last mass and its rig time (None, None: no writer, or nothing
     written yet)."""
