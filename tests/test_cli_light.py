@@ -54,3 +54,32 @@ def test_every_command_of_the_table_has_its_parser_and_is_loaded_alone():
     only_run = next(a for a in build_parser(["run", "x"])._actions if isinstance(a, argparse._SubParsersAction))
     assert only_run.choices["run"].get_default("func") is not None
     assert only_run.choices["simulate"].get_default("func") is None  # not configured: not imported
+
+
+def test_a_run_no_fit_can_be_made_of_loads_no_frames_fits_or_fft(tmp_path):
+    """quickstart's four points support no fit: the run writes and checks its data without
+    pandas, scipy.optimize or scipy.fft (the end-of-run headline is not even attempted)."""
+    out = _loaded("run", "quickstart", "--quiet", "--out", str(tmp_path))
+    assert out["rc"] == 0
+    assert not {"pandas", "scipy.optimize", "scipy.fft", "numba"} & set(out["loaded"])
+    assert any(tmp_path.glob("quickstart-*/summary.parquet"))  # and it wrote its files (pyarrow)
+
+
+def test_fits_within_reach_never_rules_out_a_fit_the_analysis_makes():
+    """The run's shortcut may say "maybe" too often, never "no" for a run the analysis fits."""
+    from labflux.analysis.fits.cuts import fits_within_reach
+
+    def row(d_mm=0.91, hole_mm=6.4, vibrated=True, gamma=4.0, vmax=0.1, flux=4e-3):
+        return {"grain_diameter_m": d_mm * 1e-3, "hole_diameter_m": hole_mm * 1e-3, "vibrated": vibrated,
+                "gamma": gamma if vibrated else 0.0, "vmax_m_s": vmax if vibrated else 0.0, "flux_kg_s": flux}
+
+    phi0 = row(vibrated=False)
+    assert fits_within_reach([phi0, row(vmax=0.31), row(vmax=0.1), row(vmax=0.02)]) == []  # quickstart's
+    assert fits_within_reach([phi0, row(vmax=0.3), row(vmax=0.1), row(vmax=0.02)]) == ["alpha"]  # at the cut
+    assert fits_within_reach([phi0, row(gamma=1.99), row(), row()]) == []
+    assert fits_within_reach([row(vibrated=False, hole_mm=h) for h in (4, 5, 6)]) == ["beverloo"]
+    assert fits_within_reach([row(vibrated=False, hole_mm=h) for h in (4, 5)]) == []
+    assert fits_within_reach([row(vibrated=False, hole_mm=5, flux=0.0) for _ in range(3)]) == []
+    eight_fast = [row(vmax=0.5) for _ in range(8)]
+    assert fits_within_reach([phi0, *eight_fast]) == ["collapse"]
+    assert fits_within_reach([phi0, *eight_fast[:4], *(row(d_mm=2, vmax=0.5) for _ in range(4))]) == []

@@ -428,3 +428,31 @@ def test_an_out_folder_that_cannot_be_made_is_named(tmp_path):
     (tmp_path / "file").write_text("")
     with pytest.raises(UserError, match=r"--out .*file.*: cannot create the folder"):
         RunStore.create(tmp_path / "file" / "runs", "x", {})
+
+
+def test_arrow_columns_built_from_buffers_are_what_pyarrow_infers():
+    """The writer builds its Arrow columns without ``pyarrow.array`` (which imports pandas):
+    they must be the arrays pyarrow itself makes, nulls, NaN and odd text included."""
+    import numpy as np
+    import pyarrow as pa
+
+    from labflux.store.arrow_columns import column, numeric_column, table_from_rows
+
+    for values in ([1.5, None, float("nan"), -0.0], [1, None, 3], [1, 2.5], [True, None, False], [None, None],
+                   ["Φ0 é", None, "", "a,b\"c"], [], [2**63], [1, "x"], [True, 1], [{"a": 1}]):
+        try:
+            expected = pa.array(values)
+        except (pa.ArrowInvalid, pa.ArrowTypeError, TypeError, OverflowError) as exc:
+            with pytest.raises(type(exc)):
+                column(values)
+            continue
+        got = column(values)  # repr: NaN is not equal to itself, and -0.0 keeps its sign there
+        assert (got.type, got.null_count, repr(got.to_pylist())) == (
+            expected.type, expected.null_count, repr(expected.to_pylist())), values
+    for arr in (np.array([0.1, np.nan, np.inf]), np.array([3, -1]), np.array([True, False, True] * 5)):
+        assert repr(numeric_column(arr).to_pylist()) == repr(pa.array(arr).to_pylist())
+        assert numeric_column(arr).type == pa.array(arr).type
+    with pytest.raises(TypeError):
+        numeric_column(np.array(["a"]))
+    rows = [{"a": 1.0, "b": "x"}, {"a": None}]
+    assert table_from_rows(rows, ("a", "b")).equals(pa.Table.from_pylist([{"a": 1.0, "b": "x"}, {"a": None, "b": None}]))

@@ -9,7 +9,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.fft
 
 from labflux.errors import UserError
 
@@ -146,11 +145,19 @@ def _clean_increments(d: np.ndarray) -> tuple[np.ndarray, int]:
     return d, int(bad.sum())
 
 
+def _is_5_smooth(n: int) -> bool:
+    """n has no prime factor above 5: the lengths FFTs (numpy's pocketfft) do fastest."""
+    for p in (2, 3, 5):
+        while n % p == 0:
+            n //= p
+    return n == 1
+
+
 @functools.lru_cache(maxsize=64)
 def _fast_length(n: int) -> int:
-    """The largest length ≤ n whose DST-I is fast (2(n+1) with small prime factors only)."""
+    """The largest length ≤ n whose DST-I is fast (2(n+1) with prime factors 2, 3, 5 only)."""
     m = n
-    while m > 1 and scipy.fft.next_fast_len(2 * (m + 1), real=True) != 2 * (m + 1):
+    while m > 1 and not _is_5_smooth(2 * (m + 1)):
         m -= 1
     return m
 
@@ -164,7 +171,14 @@ def _eigen_mu(n: int) -> np.ndarray:
 
 
 def _dst(x: np.ndarray) -> np.ndarray:
-    return scipy.fft.dst(x, type=1, norm="ortho", axis=-1)
+    """The orthonormal DST-I along the last axis, as the real FFT of the odd extension
+    [0, x, 0, −x reversed] (what pocketfft does inside scipy.fft.dst; numpy's own FFT spares
+    every run the 0.1–0.3 s of importing scipy.fft). It is its own inverse."""
+    n = x.shape[-1]
+    odd = np.zeros(x.shape[:-1] + (2 * (n + 1),))
+    odd[..., 1:n + 1] = x
+    odd[..., n + 2:] = -x[..., ::-1]
+    return np.fft.rfft(odd, axis=-1).imag[..., 1:n + 1] * -math.sqrt(0.5 / (n + 1))
 
 
 class _Reml:

@@ -46,8 +46,14 @@ def headline_text(run_dir: pathlib.Path) -> str | None:
     return "\n".join(parts) if parts else None
 
 
-def safe_headline_text(run_dir: pathlib.Path) -> str | None:
-    """``headline_text`` that turns a UserError into None (for the end of a run)."""
+def safe_headline_text(run_dir: pathlib.Path, rows: list[dict] | None = None) -> str | None:
+    """``headline_text`` that turns a UserError into None (for the end of a run). With the run's
+    summary ``rows``, a run whose points are too few for any fit (``fits_within_reach``) gets
+    None without loading the analysis (pandas, scipy.optimize: half a second of CPU)."""
+    from labflux.analysis.fits.cuts import fits_within_reach
+
+    if rows is not None and not fits_within_reach(rows):
+        return None
     try:
         return headline_text(run_dir)
     except UserError:

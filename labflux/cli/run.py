@@ -152,7 +152,6 @@ def _execute(args, prepared, console) -> int:
     from labflux.analysis.headline import safe_headline_text
     from labflux.running.session import execute_run
     from labflux.store.reader import read_manifest
-    from labflux.watch import start_live_view
 
     progress = NullProgress() if args.quiet or args.live else RichProgress()
     views = []
@@ -160,6 +159,8 @@ def _execute(args, prepared, console) -> int:
     def announce(run_dir: Path) -> None:
         console.print(f"Run folder: {run_dir}")
         if args.live and not args.quiet:
+            from labflux.watch import start_live_view  # the live view's reading and fitting: only with --live
+
             views.append(start_live_view(run_dir))  # --live: labflux watch's view, in a background thread
 
     try:
@@ -176,7 +177,7 @@ def _execute(args, prepared, console) -> int:
         outcomes = []
     for outcome in outcomes:
         console.print(f"Adaptive design, d = {outcome['grain_diameter_m'] * 1e3:g} mm: {outcome['reason']}")
-    headline = safe_headline_text(done.run_dir)
+    headline = safe_headline_text(done.run_dir, done.rows)
     if headline:
         console.print(headline)
     for line in done.warnings[:-1][:20]:  # the quality gates' flagged repeats and points, then their count

@@ -12,10 +12,12 @@ from __future__ import annotations
 import io
 import json
 import pathlib
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
-import pyarrow.parquet as pq
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 from labflux.errors import DataError, UserError
 from labflux.store.integrity import check_file
@@ -98,6 +100,8 @@ def read_mt_partial(path) -> tuple[pd.DataFrame, dict]:
     Only whole rows are read: a last line without its newline (being written) is left out, and
     so is a file cut before its header (no rows yet).
     """
+    import pandas as pd  # pandas and pyarrow load when data are read, not for the manifest or journal
+
     path = pathlib.Path(path)
     try:
         raw = path.read_bytes()
@@ -128,6 +132,8 @@ def read_mt_partial(path) -> tuple[pd.DataFrame, dict]:
 
 def read_mt_metadata(path) -> dict:
     """Only the metadata of an m(t) file (Parquet schema, or the CSV's first line)."""
+    import pyarrow.parquet as pq
+
     path = pathlib.Path(path)
     try:
         check_file(path)
@@ -150,6 +156,9 @@ def read_mt_metadata(path) -> dict:
 def read_mt(path) -> tuple[pd.DataFrame, dict]:
     """m(t) of one repeat (Parquet or CSV, by suffix) and its metadata (the ``labflux`` JSON
     object; empty when the file has none)."""
+    import pandas as pd
+    import pyarrow.parquet as pq
+
     path = pathlib.Path(path)
     meta: dict = {}
     check_file(path)
@@ -176,6 +185,8 @@ def read_mt(path) -> tuple[pd.DataFrame, dict]:
 def _checked_mt(frame: pd.DataFrame, path: pathlib.Path) -> pd.DataFrame:
     """The m(t) columns there are, as numbers a rig can give (``MT_VALUE_LIMITS``), times in
     order; else a ``DataError`` naming the file and the first bad column."""
+    import pandas as pd
+
     for col, limit in MT_VALUE_LIMITS.items():
         if col not in frame.columns:
             continue
@@ -205,6 +216,8 @@ def read_summary(run_dir) -> pd.DataFrame:
     ``vibrated``, numbers for the rest, NaN where a cell is not one); other columns are carried
     along as read.
     """
+    import pandas as pd
+
     run_dir = pathlib.Path(run_dir)
     if (run_dir / SUMMARY_PARQUET_NAME).is_file():
         check_file(run_dir / SUMMARY_PARQUET_NAME, run_dir)
@@ -224,6 +237,8 @@ def read_summary(run_dir) -> pd.DataFrame:
 
 
 def _read_summary_file(run_dir: pathlib.Path) -> pd.DataFrame:
+    import pandas as pd
+
     parquet = run_dir / SUMMARY_PARQUET_NAME
     csv = run_dir / SUMMARY_CSV_NAME
     try:

@@ -32,6 +32,7 @@ import pyarrow.parquet as pq
 
 from labflux.errors import StorageFault, UserError
 from labflux.safefile import atomic_write_bytes, open_append, open_new, remove_quietly
+from labflux.store.arrow_columns import numeric_column, table_from_rows
 from labflux.store.integrity import FILE_EVENT, relative_name
 from labflux.store.reader import read_journal, read_manifest
 from labflux.store.contract import (
@@ -89,6 +90,7 @@ class RepeatWriter:
         self.part_path = data_dir / f"{self.stem}.csv.part"
         self.metadata = dict(metadata)
         self._chunks: list[pa.RecordBatch] = []
+        self._columns: list[tuple[np.ndarray, ...]] = []  # the same readings, as numpy arrays
         self.closed = False
         with storage(self.part_path, "m(t) file"):
             self._fh = open_new(self.part_path, read_back=True)
@@ -98,25 +100,27 @@ class RepeatWriter:
     def append(self, t_s, mass_kg, stable, gamma_a, gamma_b, gamma_t_s=np.nan) -> None:
         """One chunk of readings; Γ and its reading time held (or given per sample)."""
         n = len(t_s)
-        batch = pa.record_batch(
-            [
-                pa.array(np.asarray(t_s, np.float64)),
-                pa.array(np.asarray(mass_kg, np.float64)),
-                pa.array(np.asarray(stable, bool)),
-                pa.array(np.broadcast_to(np.asarray(gamma_a, np.float64), (n,))),
-                pa.array(np.broadcast_to(np.asarray(gamma_b, np.float64), (n,))),
-                pa.array(np.broadcast_to(np.asarray(gamma_t_s, np.float64), (n,))),
-            ],
-            schema=MT_SCHEMA,
+        columns = (
+            np.array(t_s, np.float64),
+            np.array(mass_kg, np.float64),
+            np.array(stable, bool),
+            np.broadcast_to(np.asarray(gamma_a, np.float64), (n,)).copy(),
+            np.broadcast_to(np.asarray(gamma_b, np.float64), (n,)).copy(),
+            np.broadcast_to(np.asarray(gamma_t_s, np.float64), (n,)).copy(),
         )
+        batch = pa.RecordBatch.from_arrays([numeric_column(c) for c in columns], schema=MT_SCHEMA)
+        self._columns.append(columns)
         self._chunks.append(batch)
         with storage(self.part_path, "m(t) file"):
             self._writer.write_batch(batch)
             self._fh.flush()
 
     def arrays(self) -> dict[str, np.ndarray]:
-        table = pa.Table.from_batches(self._chunks, schema=MT_SCHEMA)
-        return {name: table.column(name).to_numpy() for name in MT_SCHEMA.names}
+        """The repeat's readings so far, a numpy array a column (those appended, not read back
+        from Arrow: its ``to_numpy`` imports pandas)."""
+        if not self._columns:
+            return {name: np.empty(0, dtype=bool if name == "stable" else np.float64) for name in MT_SCHEMA.names}
+        return {name: np.concatenate([c[k] for c in self._columns]) for k, name in enumerate(MT_SCHEMA.names)}
 
     def finalize(self, extra_metadata: dict, durable: bool = True) -> None:
         """Parquet (with the point's parameters and the fit in its metadata), then the CSV.
@@ -354,8 +358,8 @@ class RunStore:
         keys); every required column must be in each row, an optional one a row lacks is left
         empty, and other keys of the rows are not written."""
         columns = (*SUMMARY_COLUMNS, *(c for c in extra_columns if c not in SUMMARY_COLUMNS))
-        table = pa.Table.from_pylist([{c: row[c] if c in REQUIRED_SUMMARY_COLUMNS else row.get(c) for c in columns}
-                                      for row in rows])
+        table = table_from_rows([{c: row[c] if c in REQUIRED_SUMMARY_COLUMNS else row.get(c) for c in columns}
+                                 for row in rows], columns)
         for path, write in (
             (self.run_dir / SUMMARY_PARQUET_NAME, pq.write_table),
             (self.run_dir / SUMMARY_CSV_NAME, pacsv.write_csv),

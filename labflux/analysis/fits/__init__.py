@@ -27,10 +27,10 @@ import importlib
 #: name → the module of the fits that defines it, imported on first use (as ``labflux.store``
 #: does): the planner's adaptive design needs the cuts' values, not scipy.optimize nor pandas
 _WHERE = {
-    **dict.fromkeys(("MIN_BEVERLOO_HOLES", "MIN_BEVERLOO_HOLES_FREE_EXPONENT", "BeverlooFit", "fit_beverloo"), "beverloo"),
-    **dict.fromkeys(("COLLAPSE_SPAN", "COLLAPSE_VARIABLES", "MIN_COLLAPSE_POINTS", "CollapseResult",
-                     "collapse_measure"), "collapse"),
-    **dict.fromkeys(("DEFAULT_GAMMA_MIN", "DEFAULT_VMAX_MAX_M_S", "MIN_ALPHA_POINTS", "cut_text"), "cuts"),
+    **dict.fromkeys(("BeverlooFit", "fit_beverloo"), "beverloo"),
+    **dict.fromkeys(("COLLAPSE_SPAN", "COLLAPSE_VARIABLES", "CollapseResult", "collapse_measure"), "collapse"),
+    **dict.fromkeys(("DEFAULT_GAMMA_MIN", "DEFAULT_VMAX_MAX_M_S", "MIN_ALPHA_POINTS", "MIN_BEVERLOO_HOLES",
+                     "MIN_BEVERLOO_HOLES_FREE_EXPONENT", "MIN_COLLAPSE_POINTS", "cut_text", "fits_within_reach"), "cuts"),
     **dict.fromkeys(("AlphaFit", "SlopeResult", "fit_alpha", "fit_alpha_slope"), "dilation"),
     **dict.fromkeys(("SIGMA_FLOOR_OF_MEDIAN", "Estimate", "floored_sigma", "point_sigma_kg_s"), "lsq"),
     **dict.fromkeys(("Analysis", "analyse"), "pipeline"),

@@ -9,13 +9,9 @@ import numpy as np
 import pandas as pd
 
 from labflux import physics
+from labflux.analysis.fits.cuts import MIN_BEVERLOO_HOLES, MIN_BEVERLOO_HOLES_FREE_EXPONENT
 from labflux.analysis.fits.lsq import Estimate, json_number, point_sigma_kg_s, weighted_fit
 from labflux.errors import UserError
-
-#: Points at or above this many hole diameters are needed for a two-parameter Beverloo fit.
-MIN_BEVERLOO_HOLES = 3
-#: ... and for the fit with the exponent free as well (C, k, n).
-MIN_BEVERLOO_HOLES_FREE_EXPONENT = 4
 
 
 @dataclass

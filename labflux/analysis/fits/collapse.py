@@ -8,14 +8,12 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from labflux.analysis.fits.cuts import gamma_at_least
+from labflux.analysis.fits.cuts import MIN_COLLAPSE_POINTS, gamma_at_least
 from labflux.analysis.fits.lsq import Estimate, json_number
 from labflux.errors import UserError
 
 #: Share of the points in each local fit of the master curve (collapse measure).
 COLLAPSE_SPAN = 0.25
-#: Points of one grain size needed for the collapse measure.
-MIN_COLLAPSE_POINTS = 8
 
 
 @dataclass
