@@ -118,6 +118,28 @@ def test_a_run_in_progress_with_a_torn_journal_line_and_a_half_written_row(finis
     assert folder_state(run) == before
 
 
+
+def test_a_repeat_put_in_place_between_the_journal_and_its_part_is_shown_finished(finished_run, tmp_path, monkeypatch):
+    """A run renames a finished repeat's .csv.part after journaling it; a view that read the
+    journal before the record and lists the .part just before the rename shows the repeat it
+    became, not "no repeat started yet"."""
+    from labflux.watch import frame as frame_module
+
+    run = _in_progress_copy(finished_run, tmp_path, whole_steps=1)  # prepare only: no repeat journaled
+    part = run / "data" / "p000_r00.csv.part"
+    shutil.copy(finished_run / "data" / "p000_r00.csv", part)
+    original = frame_module.read_mt_partial
+
+    def renamed_meanwhile(path):
+        os.replace(path, run / "data" / "p000_r00.csv")  # the writer puts it in place, now
+        return original(path)
+
+    monkeypatch.setattr(frame_module, "read_mt_partial", renamed_meanwhile)
+    monkeypatch.setattr(frame_module, "check_existing_files", lambda run_dir: None)  # the copy's digests differ
+    c = read_frame(run).current
+    assert c is not None and (c.stem, c.in_progress) == ("p000_r00", False)
+    assert len(c.t_s) == len(read_mt(finished_run / "data" / "p000_r00.csv")[0])
+
 def test_a_partial_csv_reads_whole_rows_only(tmp_path):
     part = tmp_path / "p000_r00.csv.part"
     part.write_text('# labflux: {"point": 0}\n"t_s","mass_kg","stable","gamma_a","gamma_b"\n'

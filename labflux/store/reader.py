@@ -100,13 +100,12 @@ def read_mt_partial(path) -> tuple[pd.DataFrame, dict]:
     Only whole rows are read: a last line without its newline (being written) is left out, and
     so is a file cut before its header (no rows yet).
     """
-    import pandas as pd  # pandas and pyarrow load when data are read, not for the manifest or journal
-
     path = pathlib.Path(path)
     try:
         raw = path.read_bytes()
     except OSError as exc:
         raise UserError(f"{path}: unreadable m(t) file ({exc})") from None
+    import pandas as pd  # after the read: the file may be renamed into place meanwhile
     text = raw[: raw.rfind(b"\n") + 1].decode("utf-8", errors="replace")
     meta: dict = {}
     lines = text.splitlines(keepends=True)

@@ -312,13 +312,19 @@ def _latest_repeat_data(run_dir: pathlib.Path, acquired: list[dict]):
     finished repeat; None before the first repeat."""
     parts = sorted((run_dir / DATA_DIR_NAME).glob("p*_r*.csv.part"), key=_mtime)
     if parts:
+        stem = parts[-1].name.removesuffix(".csv.part")
         try:
             data, meta = read_mt_partial(parts[-1])
-            return data, meta, parts[-1].name.removesuffix(".csv.part"), True
+            return data, meta, stem, True
         except UserError:
             if parts[-1].exists():
                 raise
-            # renamed into place since it was listed: the last finished repeat instead
+            # renamed into place since it was listed (after the journal was read, which may not
+            # have its record yet): the repeat it became, finished
+            finished = run_dir / DATA_DIR_NAME / f"{stem}.csv"
+            if finished.is_file():
+                data, meta = read_mt(finished)
+                return data, meta, stem, False
     if not acquired:
         return None
     path = mt_path(run_dir, acquired[-1]["point"], acquired[-1]["repeat"])
