@@ -34,6 +34,12 @@ class MonotonicClock:
         return duration_s / self.time_scale
 
 
+    def sleep_until(self, t_s: float) -> None:
+        """Return once ``now()`` has reached ``t_s`` (at once if it has)."""
+        while (left := t_s - self.now()) > 0:
+            time.sleep(left / self.time_scale)
+
+
 #: The wall's own monotonic clock (``now()`` is ``time.monotonic()``): what a driver given no
 #: rig clock uses.
 WALL = MonotonicClock(1.0, epoch=0.0)
@@ -42,6 +48,29 @@ WALL = MonotonicClock(1.0, epoch=0.0)
 def or_wall(clock):
     """``clock``, or the wall's monotonic clock when there is none (one default for every driver)."""
     return WALL if clock is None else clock
+
+
+#: Rig clocks served by this very process (an emulated rig in a test or a bench), by the
+#: address they are served at: a client in the same process reads the object itself, not an
+#: estimate of it over a socket (``in_process_clock``).
+_SERVED_HERE: dict[str, object] = {}
+_SERVED_HERE_LOCK = threading.Lock()
+
+
+def serve_in_process(address: str, clock) -> None:
+    with _SERVED_HERE_LOCK:
+        _SERVED_HERE[address] = clock
+
+
+def withdraw_in_process(address: str) -> None:
+    with _SERVED_HERE_LOCK:
+        _SERVED_HERE.pop(address, None)
+
+
+def in_process_clock(address: str):
+    """The clock this process serves at ``address``, or None (a rig in another process, or real)."""
+    with _SERVED_HERE_LOCK:
+        return _SERVED_HERE.get(address)
 
 
 class ServedClock(MonotonicClock):

@@ -92,21 +92,86 @@ def test_a_clock_port_that_answers_something_else_is_refused(served):
         server.close()
 
 
-def test_the_emulated_rigs_rig_file_names_its_clock_and_the_hardware_rig_reads_it():
+def test_the_emulated_rigs_rig_file_names_its_clock_and_the_hardware_rig_reads_it(tmp_path):
+    """A run in another process reads the clock over its port (here: the emulators withdrawn
+    from this process's table, as another process sees them); a run in the same process reads
+    the emulators' clock object itself."""
     from labflux.backends.hardware import build_hardware_rig
+    from labflux.drivers.clock import in_process_clock, withdraw_in_process
     from labflux.sim.emulated_rig import EmulatedRig
 
     with EmulatedRig(time_scale=10.0) as emu:
         assert f'port = "{emu.urls["clock"]}"' in emu.rig_toml()
-        import tempfile
-        from pathlib import Path
+        assert in_process_clock(emu.urls["clock"]) is emu.clock
+        rig = build_hardware_rig(emu.write_rig(tmp_path / "rig.toml"))
+        try:
+            assert rig.clock is emu.clock
+        finally:
+            rig.close()
+        withdraw_in_process(emu.urls["clock"])
+        rig = build_hardware_rig(emu.write_rig(tmp_path / "rig.toml"))
+        try:
+            assert isinstance(rig.clock, ServedClock) and rig.clock.time_scale == 10.0
+            emu.clock.epoch -= 3600.0  # the world an hour further on: the rig's next read sees it
+            rig.clock._sync()
+            assert rig.clock.now() >= 10.0 * 3600.0
+        finally:
+            rig.close()
+    assert in_process_clock(emu.urls["clock"]) is None
 
-        with tempfile.TemporaryDirectory() as d:
-            rig = build_hardware_rig(emu.write_rig(Path(d) / "rig.toml"))
-            try:
-                assert isinstance(rig.clock, ServedClock) and rig.clock.time_scale == 10.0
-                emu.clock.epoch -= 3600.0  # the world an hour further on: the rig's next read sees it
-                rig.clock._sync()
-                assert rig.clock.now() >= 10.0 * 3600.0
-            finally:
-                rig.close()
+
+class SteppedWall:
+    """time.monotonic() as a test moves it."""
+
+    def __init__(self):
+        self.t = 1000.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def test_a_governed_clock_stands_still_while_its_process_is_held_up(monkeypatch):
+    from labflux.drivers.emulators import rigclock
+
+    wall = SteppedWall()
+    monkeypatch.setattr(rigclock.time, "monotonic", wall)
+    clock = rigclock.GovernedClock(time_scale=25.0, hold_up_wall_s=0.010)
+    readings = []
+    for _ in range(100):  # read every 5 ms (the monitor's pace): the wall times 25
+        wall.t += 0.005
+        readings.append(clock.now())
+    assert readings[-1] == pytest.approx(25.0 * 0.5)
+    wall.t += 0.200  # the process descheduled for 200 ms: no reader ran
+    after = clock.now()
+    assert after == pytest.approx(readings[-1] + 25.0 * 0.010)  # the world moved on by the tolerance only
+    assert clock.held_wall_s == pytest.approx(0.190)
+    wall.t += 0.005
+    assert clock.now() == pytest.approx(after + 25.0 * 0.005)  # and goes on at its scale
+    assert readings == sorted(readings)
+
+
+def test_a_balance_stream_on_a_governed_clock_sends_no_burst_after_a_hold_up(monkeypatch):
+    """Lines are due in rig time: a world that stood still owes none; on the plain sped-up clock
+    the same hold-up is made up in a burst of lines (what went wrong at x 25 on a busy machine)."""
+    from labflux.drivers.clock import MonotonicClock
+    from labflux.drivers.emulators.mtsics import MtSicsEmulator
+    from labflux.drivers.emulators.rigclock import GovernedClock
+
+    wall = SteppedWall()
+    monkeypatch.setattr(time, "monotonic", wall)
+
+    def lines_due_after_a_hold_up(clock) -> int:
+        scale = MtSicsEmulator(clock=clock, mass_source=lambda: 0.0)
+        scale.start_stream()
+        scale.tick()  # the first line, at once
+        wall.t += 0.005
+        clock.now()
+        wall.t += 0.500  # no thread read the clock for half a second: held up
+        due = 0
+        while scale.next_tick_s() <= 0 and due < 1000:
+            scale.tick()
+            due += 1
+        return due
+
+    assert lines_due_after_a_hold_up(GovernedClock(time_scale=25.0, hold_up_wall_s=0.010)) == 3  # (5 + 10) ms x 25
+    assert lines_due_after_a_hold_up(MonotonicClock(25.0)) == 126  # 0.505 s x 25 = 12.6 rig s at 10 Hz

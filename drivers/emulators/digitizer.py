@@ -65,7 +65,7 @@ class DigitizerEmulator(ScpiDevice):
         self.gain = [1.0, 1.0]
         self.delay_s = [0.0, 0.0]
         self.acquisitions = 0
-        self._pending: tuple[float, float] | None = None  # (world t0, real time done)
+        self._pending: tuple[float, float] | None = None  # (world t0, world t done)
         self._data: np.ndarray | None = None
         self._t0 = 0.0
         self.table += self._commands()
@@ -88,6 +88,11 @@ class DigitizerEmulator(ScpiDevice):
 
     def _scale(self) -> float:
         return getattr(self.clock, "time_scale", 1.0)
+
+    def _sleep_until(self, t_s: float) -> None:
+        """Until the world's clock reads ``t_s`` (it may stand still while the process is held up)."""
+        while (left := t_s - self._now()) > 0:
+            time.sleep(left / self._scale())
 
     def _srat(self, s, a, q):
         if q:
@@ -116,14 +121,12 @@ class DigitizerEmulator(ScpiDevice):
 
     def _dig(self, s, a, q):
         duration = self.points / self.rate_hz
-        self._pending = (self._now(), time.monotonic() + duration / self._scale())
+        self._pending = (self._now(), self._now() + duration)  # (start, end) in rig seconds
         self._data = None
 
     def opc(self) -> str:
         if self._pending is not None:
-            wait = self._pending[1] - time.monotonic()
-            if wait > 0:
-                time.sleep(wait)
+            self._sleep_until(self._pending[1])
             self._capture()
         return "1"
 

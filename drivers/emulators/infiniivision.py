@@ -232,7 +232,7 @@ class InfiniiVisionEmulator(DigitizerEmulator):
         self.points = self.transfer_points()
         span_s = 10 * self.timebase_s_per_div
         self.rate_hz = self.points / span_s
-        self._pending = (self._now(), time.monotonic() + span_s / self._scale())
+        self._pending = (self._now(), self._now() + span_s)  # (start, end) in rig seconds
         self._data = None
 
     def _capture(self) -> None:

@@ -7,6 +7,13 @@ A thread held up for h wall seconds answers h·X seconds late on the rig's clock
 hold-ups (a thread that should wake every few milliseconds, and how late it wakes) and says
 the scale does not hold when one in the last window exceeds ``TOLERANCE_RIG_S``.
 
+``GovernedClock`` is a world clock that waits for its instruments: when the emulators' process
+could not run (no thread of it read the clock for longer than ``HOLD_UP_WALL_S``: the monitor
+reads it every few milliseconds), the world stands still for that time instead of jumping
+ahead of instruments that could not keep up. An emulated rig in the same process as the run
+(tests, benches) uses it, and the run reads that very clock; its time scale then holds in rig
+time whatever the load, only the wall time stretches.
+
 ``ClockService`` serves the rig clock on its own socket: ``CLOCK?`` is answered
 ``<rig seconds> <time scale> HOLDING|BEHIND <worst hold-up, rig seconds>``, so that a client
 (``drivers.clock.ServedClock``) reads the world's time instead of assuming it, and can tell
@@ -19,6 +26,7 @@ import collections
 import threading
 import time
 
+from labflux.drivers.clock import MonotonicClock
 from labflux.drivers.emulators.base import Device, Faults
 
 #: the longest hold-up (rig seconds) with which the scale still holds: half the ten line
@@ -28,6 +36,39 @@ TOLERANCE_RIG_S = 0.5
 WINDOW_WALL_S = 5.0
 #: how often the monitor's thread asks to wake (wall seconds)
 PERIOD_WALL_S = 0.005
+#: a governed clock not read for longer than this (wall seconds) was held up: the world waits
+HOLD_UP_WALL_S = 0.010
+
+
+class GovernedClock(MonotonicClock):
+    """The wall clock sped up ``time_scale`` times, less every hold-up of its process: a gap of
+    more than ``hold_up_wall_s`` between two reads (the ``ScaleMonitor`` reads it every
+    ``PERIOD_WALL_S``) counts ``hold_up_wall_s`` only. It never goes back; ``held_wall_s`` is
+    the wall time the world has waited in all."""
+
+    def __init__(self, time_scale: float = 1.0, hold_up_wall_s: float = HOLD_UP_WALL_S):
+        super().__init__(time_scale)
+        self.hold_up_wall_s = hold_up_wall_s
+        self.held_wall_s = 0.0
+        self._last_read = self.epoch
+        self._read_lock = threading.Lock()
+
+    def now(self) -> float:
+        with self._read_lock:
+            wall = time.monotonic()
+            gap = wall - self._last_read
+            if gap > self.hold_up_wall_s:
+                self.held_wall_s += gap - self.hold_up_wall_s
+            self._last_read = wall
+            return (wall - self.epoch - self.held_wall_s) * self.time_scale
+
+    def sleep(self, duration_s: float) -> None:
+        if duration_s > 0:
+            self.sleep_until(self.now() + duration_s)
+
+    def real_s(self, duration_s: float) -> float:
+        """Wall seconds ``duration_s`` takes when the process is not held up."""
+        return duration_s / self.time_scale
 
 
 class ScaleMonitor:
@@ -57,6 +98,7 @@ class ScaleMonitor:
         scale = getattr(self.clock, "time_scale", 1.0)
         due = time.monotonic() + self.period_s
         while not self._stop.wait(max(0.0, due - time.monotonic())):
+            self.clock.now()  # a governed clock learns of hold-ups by being read
             now = time.monotonic()
             late_rig_s = max(0.0, now - due) * scale
             with self._lock:

@@ -79,8 +79,11 @@ class ScaleEmulator(Device):
 
     # -- the scale -------------------------------------------------------------------------
 
+    def _rig_now(self) -> float:
+        return self.clock.now() if self.clock is not None else time.monotonic()
+
     def _world_now(self) -> float:
-        return (self.clock.now() if self.clock is not None else time.monotonic()) - self._lag_s
+        return self._rig_now() - self._lag_s
 
     def _real_per_world(self) -> float:
         return 1.0 / getattr(self.clock, "time_scale", 1.0)
@@ -144,7 +147,7 @@ class ScaleEmulator(Device):
     def start_stream(self) -> None:
         self._streaming = True
         self._stream_sent = 0
-        self._next_line_at = time.monotonic()
+        self._next_line_at = self._rig_now()  #: rig seconds: the lines keep the world's time, held up or not
 
     def stream_line(self) -> bytes:  # pragma: no cover - interface
         """One line of the stream in the protocol's bytes."""
@@ -155,19 +158,20 @@ class ScaleEmulator(Device):
             return None
         if self.stream_stop_after is not None and self._stream_sent >= self.stream_stop_after:
             return None
-        return self._next_line_at - time.monotonic()
+        return (self._next_line_at - self._rig_now()) * self._real_per_world()
 
     def tick(self) -> bytes:
         self._stream_sent += 1
         due = self._next_line_at
-        self._next_line_at += self._real_per_world() / self.rate_hz
-        now = time.monotonic()
-        if self._next_line_at < now - 1.0:  # fell far behind (paused): don't burst
+        self._next_line_at += 1.0 / self.rate_hz
+        now = self._rig_now()
+        if self._next_line_at < now - 1.0 / self._real_per_world():  # a wall second behind (paused): don't burst
             self._next_line_at = now
             due = now
         # a line sent late (this thread was held up) catches up in a burst, each line the pan
-        # at its due time: the driver dates a burst back from the lines after it
-        self._lag_s = max(0.0, now - due) / self._real_per_world()
+        # at its due time: the driver dates a burst back from the lines after it (a governed
+        # world clock, rigclock.GovernedClock, stood still meanwhile: no burst)
+        self._lag_s = max(0.0, now - due)
         try:
             return self.stream_line()
         finally:

@@ -13,7 +13,7 @@ from labflux.backends.operators import ConsoleOperator, EmulatorOperator
 from labflux.backends.recovery import HardwareRecovery
 from labflux.control import GammaLoop
 from labflux.drivers import registry
-from labflux.drivers.clock import MonotonicClock, ServedClock
+from labflux.drivers.clock import MonotonicClock, ServedClock, in_process_clock
 from labflux.drivers.digitizer import DigitizerAccelerometers, SensorCalibration
 from labflux.drivers.errors import DriverError
 from labflux.drivers.transport import open_transport
@@ -79,6 +79,8 @@ def rig_clock(config: HardwareRigConfig, links: Links | None = None):
     """The rig's clock: the emulated world's, read from its ``[clock] port`` when the rig file
     names one (``labflux emulate``), so that the run counts the world's time and not the wall
     clock times the scale; else monotonic seconds at ``time_scale``."""
+    if config.clock.port and (here := in_process_clock(config.clock.port)) is not None:
+        return here  # emulators in this very process (a test, a bench): their clock itself
     if config.clock.port and links is not None:
         link = links.open("clock", SerialFields(port=config.clock.port, timeout_s=config.clock.timeout_s))
         try:

@@ -68,6 +68,7 @@ def emulate_command(args) -> int:
     if args.balance_line is not None:
         LineSettings.parse(args.balance_line)  # bad text: one line, before anything starts
     emu = EmulatedRig(sim_config, time_scale=args.time_scale, seed=args.seed, balance=args.balance, faults=faults,
+                      governed=False,  # its runs are other processes: they read the clock over its socket
                       balance_line=args.balance_line, sbi_print=args.sbi_print, sbi_format=args.sbi_format,
                       on_fault=_say_fault)
     try:

@@ -4,7 +4,12 @@ operator service (loopback sockets), for ``labflux emulate`` and the integration
 The world's clock is the wall clock sped up ``time_scale`` times; the rig file written for
 the drivers carries the same ``time_scale`` and the port of the world's clock (served with
 ``CLOCK?``, ``drivers.emulators.rigclock``), which the drivers read, so a protocol's durations
-mean the same on both sides; ``scale_monitor`` says whether the emulators keep that scale. The balance reports the collector's mass (plus the collector and the stream's impact),
+mean the same on both sides; ``scale_monitor`` says whether the emulators keep that scale.
+``governed`` (the default): the clock stands still while this process is held up
+(``rigclock.GovernedClock``), and a run in this same process reads that clock object itself
+(``drivers.clock.in_process_clock``), so a busy machine stretches the wall time of a test or
+a bench, never the rig's; ``labflux emulate`` serves runs in other processes, which read the
+clock over its socket, and keeps the plain sped-up wall clock (and says when it cannot keep it). The balance reports the collector's mass (plus the collector and the stream's impact),
 the generator's drive moves the shaker plant, the digitizer samples the plant's acceleration.
 Each tare draws the world's next repeat factor (a fresh bed state per repeat, as the
 simulated rig reseeds per repeat). One lock serialises every touch of the world.
@@ -26,14 +31,14 @@ import threading
 from dataclasses import replace
 from pathlib import Path
 
-from labflux.drivers.clock import MonotonicClock
+from labflux.drivers.clock import MonotonicClock, serve_in_process, withdraw_in_process
 from labflux.drivers.emulators.base import PtyServer, TcpServer
 from labflux.drivers.emulators.digitizer import DigitizerEmulator
 from labflux.drivers.emulators.generator import GeneratorEmulator
 from labflux.drivers.emulators.infiniivision import InfiniiVisionEmulator
 from labflux.drivers.emulators.mtsics import MtSicsEmulator
 from labflux.drivers.emulators.operator import OperatorService
-from labflux.drivers.emulators.rigclock import ClockService, ScaleMonitor
+from labflux.drivers.emulators.rigclock import ClockService, GovernedClock, ScaleMonitor
 from labflux.drivers.emulators.sbi import SbiEmulator
 from labflux.drivers.emulators.uart import LineSettings
 from labflux.hal import OperatorStep
@@ -55,11 +60,11 @@ class EmulatedRig:
                  sensitivities_mv_per_g=(100.0, 100.0), balance: str = "mtsics", digitizer: str = "infiniivision",
                  conditioner_gain: float = 1.0, faults: str | list[FaultSpec] | None = None,
                  load_margin_fraction: float | None = None, balance_line: str | None = None,
-                 sbi_print: str = "manual", sbi_format: int = 16, on_fault=None):
+                 sbi_print: str = "manual", sbi_format: int = 16, on_fault=None, governed: bool = True):
         self.sim_config = sim_config or SimRigConfig()
         self.time_scale = time_scale
         self.seed = seed
-        self.clock = MonotonicClock(time_scale)
+        self.clock = GovernedClock(time_scale) if governed else MonotonicClock(time_scale)
         self.world = SimWorld(self.sim_config, make_flux_model(self.sim_config), self.clock)
         self.world.seed_repeat((seed, 0))
         self.plant = ShakerPlant(self.world)
@@ -107,6 +112,7 @@ class EmulatedRig:
         self.scale_monitor = ScaleMonitor(self.clock).start()
         self.clock_server = TcpServer(ClockService(self.clock, self.scale_monitor))
         self.clock_server.start()
+        serve_in_process(self.clock_server.url, self.clock)  # a run in this process reads the object
         self.faults = parse_faults(faults) if isinstance(faults, str) else list(faults or [])
         self.fault_log: list[tuple[float, str, str]] = []
         self.on_fault = on_fault
@@ -324,6 +330,7 @@ class EmulatedRig:
             self._fault_thread.join(timeout=2.0)
         for s in self.servers:
             s.close()
+        withdraw_in_process(self.clock_server.url)
         self.clock_server.close()
         self.scale_monitor.stop()
         shutil.rmtree(self._link_dir, ignore_errors=True)
