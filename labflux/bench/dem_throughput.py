@@ -8,6 +8,7 @@ import time
 
 import numba
 
+from labflux.bench.children import busy_processes, check_busy
 from labflux.errors import UserError
 from labflux.sim.dem import liggghts
 from labflux.sim.dem.cache import cache_dir
@@ -39,8 +40,7 @@ def run(args) -> int:
     threads_list = [args.threads] if args.threads else [1, 2]
     if args.steps < 100 or args.repeats < 1:
         raise UserError("--steps must be >= 100 and --repeats >= 1")
-    if not 0 <= args.busy <= 64:
-        raise UserError(f"--busy must be between 0 and 64 processes (got {args.busy})")
+    check_busy(args.busy)
     if args.busy:
         return _busy(args, scene)
     say = (lambda *a: print(*a, file=sys.stderr)) if args.json else print
@@ -100,13 +100,6 @@ def run(args) -> int:
 
 # -- --busy N: the default threads against one thread with N CPU-bound processes beside them ------
 
-def _spin_processes(n: int) -> list:
-    """``n`` CPU-bound processes (a Python loop each), stopped by the caller."""
-    import subprocess
-
-    return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
-
-
 def _busy(args, scene) -> int:
     """The default thread count (chosen at each run from the cores and their load), one thread
     and all cores, alternately, with ``args.busy`` CPU-bound processes running beside them."""
@@ -124,9 +117,8 @@ def _busy(args, scene) -> int:
         say(f"  labflux settle: {wall:.1f} s")
     variants = [("default", args.threads), ("1 thread", 1), (f"all {cores} cores", cores)]
     load0 = os.getloadavg()
-    busy = _spin_processes(args.busy)
     runs: dict[str, list[dict]] = {name: [] for name, _ in variants}
-    try:
+    with busy_processes(args.busy):
         time.sleep(1.0)  # the spinners running
         say(f"{args.busy} CPU-bound process(es) beside the bench on {cores} core(s); load average before "
             f"{load0[0]:.2f}")
@@ -140,11 +132,6 @@ def _busy(args, scene) -> int:
             d, one = runs["default"][-1], runs["1 thread"][-1]
             say(f"  run {k + 1}: " + "   ".join(parts) + f"   default/1 {d['particle_steps_per_s'] / one['particle_steps_per_s']:.2f}"
                 f"   (load {os.getloadavg()[0]:.2f})")
-    finally:
-        for p in busy:
-            p.kill()
-        for p in busy:
-            p.wait()
     load1 = os.getloadavg()
 
     def ratio(name: str) -> float:

@@ -23,7 +23,7 @@ def _lazy(module: str, name: str):
 
 def configure(parser) -> None:
     bench_sub = parser.add_subparsers(dest="bench", metavar="BENCH")
-    for add in (_campaign, _estimator, _design, _references, _gamma_loop, _link, _faults, _night, _dem):
+    for add in (_campaign, _estimator, _design, _references, _gamma_loop, _link, _faults, _night, _timescale, _dem):
         add(bench_sub)
     parser.set_defaults(func=lambda args: parser.print_help() or 2)
 
@@ -93,6 +93,15 @@ def _night(bench_sub) -> None:
                    help="the rig file's policy goes on after a sensor fault: draw the sensor faults too")
     q.add_argument("--out", help="keep the run folders here (default: a temporary folder, removed)")
     q.set_defaults(func=_lazy("night", "night_bench"))
+
+
+def _timescale(bench_sub) -> None:
+    q = bench_sub.add_parser("timescale", help="the largest labflux emulate --time-scale this machine keeps, "
+                             "with a client streaming the balance")
+    q.add_argument("--scales", default="5,10,25,50,100", help="comma-separated time scales (default 5,10,25,50,100)")
+    q.add_argument("--seconds", type=float, default=12.0, help="wall seconds a scale (default 12)")
+    q.add_argument("--busy", type=int, default=0, metavar="N", help="run N CPU-bound processes beside the bench")
+    q.set_defaults(func=_lazy("timescale", "timescale_bench"))
 
 
 def _dem(bench_sub) -> None:
