@@ -43,6 +43,8 @@ START_TIMEOUT_S = 60.0
 #: the emulators count a hold-up from a tenth of their 0.5 rig s tolerance
 #: (``drivers/emulators/rigclock.py``, which a bench does not import): none counted is less
 COUNTED_FROM_RIG_S = 0.05
+#: lines a stream may come short with nothing lost (its start, the driver's dating: ``_stream``)
+SLACK_LINES = 3
 #: the largest scale ``labflux emulate`` takes
 MAX_SCALE = 1000.0
 
@@ -98,15 +100,16 @@ def timescale_bench(args) -> int:
             r = one_scale(scale, args.seconds, Path(d))
             results.append(r)
             print(_row(r), flush=True)
-            for why in r.breaks:
-                print(f"        stream broke: {why}")
+            if r.breaks:
+                more = f" (and {len(r.breaks) - 1} more)" if len(r.breaks) > 1 else ""
+                print(f"        the stream broke {len(r.breaks)} time(s), restarted each time; the first: {r.breaks[0]}{more}")
     load1 = os.getloadavg()
     held = [r.scale for r in results if r.holds]
     print(f"load average {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f} at end")
     print(f"largest time scale that held: {'× ' + format(max(held), 'g') if held else 'none'}"
           + ("" if not held or all(r.holds for r in results if r.scale <= max(held)) else
              " (a smaller one did not: the load changed during the bench)"))
-    lossy = [r for r in results if r.holds and (r.lines < r.expected or r.breaks)]
+    lossy = [r for r in results if r.holds and (r.expected - r.lines > SLACK_LINES or r.breaks)]
     for r in lossy:
         print(f"note: × {r.scale:g} held on CLOCK? and the stream still lost "
               f"{r.expected - r.lines} of {r.expected} lines" + (f", {len(r.breaks)} break(s)" if r.breaks else ""))
@@ -155,23 +158,31 @@ def one_scale(scale: float, seconds: float, folder: Path) -> ScaleResult:
 
 def _stream(rig, seconds: float, scale: float, result: ScaleResult) -> None:
     """The balance streamed until ``seconds`` of wall time have passed, a broken stream started
-    again; lines counted against each stream's span in rig time at the balance's rate."""
+    again; the lines received counted against those the rig time from the first stream's start
+    to the last line should carry at the balance's rate, so that the lines a break cost (its hole,
+    the restart) count as missing.
+
+    The end is the driver's date (``restamped``: each line the latest time it can have been
+    sent, from the arrivals after it) of the last line but one, plus a line: the last line has
+    no later arrival to date it and carries its own reader's delay (at × 50, 5-11 ms of wall
+    time were 2-6 line periods on a busy machine), which would count lines as lost that were
+    not. With no break a few lines either way remain: the first comes up to a line period after
+    the stream starts, and ``restamped`` dates a burst's lines at 98 % of the period."""
     balance = rig.balance
     t_end = time.monotonic() + seconds
+    t0_rig_s = rig.clock.now()
+    tail: list[float] = []  # the dates of the last two lines
     while (left_s := t_end - time.monotonic()) > 0.2:
-        first = last = None
-        n = 0
         try:
             for block in balance.stream(left_s * scale, chunk_s=1.0):
-                if len(block):
-                    first = block.t_s[0] if first is None else first
-                    last = block.t_s[-1]
-                    n += len(block)
+                tail = (tail + list(block.t_s[-2:]))[-2:]
+                result.lines += len(block)
         except LinkLost as exc:
             result.breaks.append(str(exc))
-        result.lines += n
-        if first is not None:
-            result.expected += int(round((last - first) * balance.rate_hz)) + 1
+    if len(tail) == 2:
+        result.expected = int(round((tail[0] - t0_rig_s) * balance.rate_hz)) + 1
+    else:
+        result.expected = result.lines
 
 
 class _ClockPoller:
