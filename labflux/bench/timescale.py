@@ -5,10 +5,10 @@ the emulators say on their console and in ``CLOCK?`` when a hold-up passes their
 (``drivers.emulators.rigclock``). For each scale this bench does what a user does: it starts
 ``labflux emulate --time-scale X`` in a process of its own, builds the hardware rig from the rig
 file it writes (``build_hardware_rig``: the drivers and the served rig clock), streams the
-balance for ``--seconds`` of wall time, and polls ``CLOCK?`` on a link of its own. A scale
+balance for ``--seconds`` of wall time, and polls ``CLOCK?`` on the rig clock's link. A scale
 holds when every ``CLOCK?`` after the first ``SETTLE_S`` says ``HOLDING``. The balance lines
-received are counted against those the stream's rig-time span should carry (a scale can hold on
-the clock's tolerance and still lose lines, or the other way round: both are printed).
+received are counted against those the rig time since the stream's start should carry (a scale
+can hold on the clock's tolerance and still lose lines, or the other way round: both are printed).
 ``--busy N`` runs N CPU-bound processes beside the whole bench, as a shared machine does.
 
 Every child (the emulators, the busy processes) runs with SIGINT at its default and is stopped
@@ -43,7 +43,7 @@ START_TIMEOUT_S = 60.0
 #: the emulators count a hold-up from a tenth of their 0.5 rig s tolerance
 #: (``drivers/emulators/rigclock.py``, which a bench does not import): none counted is less
 COUNTED_FROM_RIG_S = 0.05
-#: lines a stream may come short with nothing lost (its start, the driver's dating: ``_stream``)
+#: lines the count may come short with nothing lost (the driver's dating: ``_stream``)
 SLACK_LINES = 3
 #: the largest scale ``labflux emulate`` takes
 MAX_SCALE = 1000.0
@@ -57,7 +57,7 @@ class ScaleResult:
     poll_errors: int = 0  #: CLOCK? unanswered or garbled after SETTLE_S
     worst_late_rig_s: float = 0.0  #: the longest hold-up those answers named
     lines: int = 0  #: balance lines received
-    expected: int = 0  #: lines the streams' rig-time spans should carry
+    expected: int = 0  #: lines the rig time from the first stream's start should carry
     breaks: list[str] = field(default_factory=list)  #: streams that failed (a hole, silence)
     warnings: int = 0  #: "WARNING: cannot keep time" lines on the emulators' console
 
@@ -163,11 +163,12 @@ def _stream(rig, seconds: float, scale: float, result: ScaleResult) -> None:
     the restart) count as missing.
 
     The end is the driver's date (``restamped``: each line the latest time it can have been
-    sent, from the arrivals after it) of the last line but one, plus a line: the last line has
+    sent, from the arrivals after it) of the last line but one, plus the last: the last line has
     no later arrival to date it and carries its own reader's delay (at × 50, 5-11 ms of wall
     time were 2-6 line periods on a busy machine), which would count lines as lost that were
-    not. With no break a few lines either way remain: the first comes up to a line period after
-    the stream starts, and ``restamped`` dates a burst's lines at 98 % of the period."""
+    not. With no break the count may still be a line or two off either way (the rig clock is
+    read just before the stream starts; ``restamped`` dates a burst's lines 98 % of a period
+    apart)."""
     balance = rig.balance
     t_end = time.monotonic() + seconds
     t0_rig_s = rig.clock.now()
@@ -180,7 +181,8 @@ def _stream(rig, seconds: float, scale: float, result: ScaleResult) -> None:
         except LinkLost as exc:
             result.breaks.append(str(exc))
     if len(tail) == 2:
-        result.expected = int(round((tail[0] - t0_rig_s) * balance.rate_hz)) + 1
+        # the first line goes at the stream's start (t0), the last but one n − 2 periods later
+        result.expected = int(round((tail[0] - t0_rig_s) * balance.rate_hz)) + 2
     else:
         result.expected = result.lines
 
