@@ -40,7 +40,9 @@ def busy_processes(n: int) -> Iterator[list[subprocess.Popen]]:
     procs: list[subprocess.Popen] = []
     try:
         for _ in range(n):
+            # quiet: a Ctrl-C at the terminal reaches them too, and each would print its traceback
             procs.append(subprocess.Popen([sys.executable, "-c", "while True: pass"], stdin=subprocess.DEVNULL,
+                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                           preexec_fn=sigint_default))
         yield procs
     finally:
