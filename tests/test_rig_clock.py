@@ -175,3 +175,28 @@ def test_a_balance_stream_on_a_governed_clock_sends_no_burst_after_a_hold_up(mon
 
     assert lines_due_after_a_hold_up(GovernedClock(time_scale=25.0, hold_up_wall_s=0.010)) == 3  # (5 + 10) ms x 25
     assert lines_due_after_a_hold_up(MonotonicClock(25.0)) == 126  # 0.505 s x 25 = 12.6 rig s at 10 Hz
+
+
+def test_a_governed_world_waits_for_a_balance_stream_that_falls_behind(monkeypatch):
+    """A stream thread that cannot keep its line rate (the CPU shared) holds the world to a
+    couple of line periods past its next line; a stream nobody reads (its thread blocked for
+    longer than PACE_STALL_WALL_S) does not stop the world."""
+    from labflux.drivers.emulators import scale as scale_module
+    from labflux.drivers.emulators.mtsics import MtSicsEmulator
+    from labflux.drivers.emulators.rigclock import GovernedClock
+
+    wall = SteppedWall()
+    monkeypatch.setattr(time, "monotonic", wall)
+    clock = GovernedClock(time_scale=50.0, hold_up_wall_s=1.0)
+    balance = MtSicsEmulator(clock=clock, mass_source=lambda: 0.0)
+    clock.add_pacer(balance.paced_until_rig_s)
+    balance.start_stream()
+    balance.tick()
+    wall.t += 0.1  # 5 rig s later by the wall, but the stream sent no line since: 0.2 rig s past the next
+    assert clock.now() == pytest.approx(0.1 + scale_module.PACE_LINES / balance.rate_hz)
+    held = clock.now()
+    balance.tick()
+    wall.t += 0.001  # the world goes on from where it waited, at its scale (no jump to the new limit)
+    assert clock.now() == pytest.approx(held + 0.05)
+    wall.t += scale_module.PACE_STALL_WALL_S + 0.01  # no line for longer: a blocked port, not a slow thread
+    assert clock.now() > 5.0

@@ -10,7 +10,8 @@ the scale does not hold when one in the last window exceeds ``TOLERANCE_RIG_S``.
 ``GovernedClock`` is a world clock that waits for its instruments: when the emulators' process
 could not run (no thread of it read the clock for longer than ``HOLD_UP_WALL_S``: the monitor
 reads it every few milliseconds), the world stands still for that time instead of jumping
-ahead of instruments that could not keep up. An emulated rig in the same process as the run
+ahead of instruments that could not keep up; and it never runs more than a little ahead of a
+balance stream whose thread falls behind its line rate (``add_pacer``). An emulated rig in the same process as the run
 (tests, benches) uses it, and the run reads that very clock; its time scale then holds in rig
 time whatever the load, only the wall time stretches.
 
@@ -23,6 +24,7 @@ when the emulators fall behind it.
 from __future__ import annotations
 
 import collections
+import math
 import threading
 import time
 
@@ -51,7 +53,16 @@ class GovernedClock(MonotonicClock):
         self.hold_up_wall_s = hold_up_wall_s
         self.held_wall_s = 0.0
         self._last_read = self.epoch
+        self._last_rig_s = 0.0
         self._read_lock = threading.Lock()
+        self._pacers: list = []
+
+    def add_pacer(self, limit) -> None:
+        """``limit()``: the latest rig time the world may show now (``math.inf``: no limit), e.g.
+        a balance stream's next line due plus a little: the world waits for an instrument whose
+        thread cannot keep the pace (the CPU shared with other work), not only for a held-up
+        process. It must not read this clock."""
+        self._pacers.append(limit)
 
     def now(self) -> float:
         with self._read_lock:
@@ -60,7 +71,13 @@ class GovernedClock(MonotonicClock):
             if gap > self.hold_up_wall_s:
                 self.held_wall_s += gap - self.hold_up_wall_s
             self._last_read = wall
-            return (wall - self.epoch - self.held_wall_s) * self.time_scale
+            rig_s = (wall - self.epoch - self.held_wall_s) * self.time_scale
+            limit = min((pace() for pace in self._pacers), default=math.inf)
+            if rig_s > limit:  # an instrument is behind: the world waits for it
+                rig_s = max(limit, self._last_rig_s)
+                self.held_wall_s = wall - self.epoch - rig_s / self.time_scale
+            self._last_rig_s = rig_s
+            return rig_s
 
     def sleep(self, duration_s: float) -> None:
         if duration_s > 0:

@@ -11,6 +11,7 @@ falls on it, a tare zeroing the frozen reading).
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from typing import Callable
@@ -18,6 +19,12 @@ from typing import Callable
 import numpy as np
 
 from labflux.drivers.emulators.base import Device, Faults
+
+#: a governed world runs at most this many line periods ahead of the next stream line due
+PACE_LINES = 2.0
+#: a stream thread that sent no line for this long (wall s) is blocked (a port nobody reads):
+#: the world does not wait for it
+PACE_STALL_WALL_S = 0.25
 
 
 class ScaleEmulator(Device):
@@ -70,6 +77,7 @@ class ScaleEmulator(Device):
         self._streaming = False
         self._stream_sent = 0
         self._next_line_at = 0.0
+        self._last_tick_wall_s = 0.0
         self._last: tuple[float, float] | None = None
         #: world seconds the stream line being made is late (the server thread was held up): the
         #: line reports the pan as it was when the line was due, as a balance's own clock would
@@ -144,9 +152,21 @@ class ScaleEmulator(Device):
 
     # -- streaming (MT-SICS SIR, SBI autoprint) ----------------------------------------------
 
+    def paced_until_rig_s(self) -> float:
+        """The latest rig time a governed world may show (``rigclock.GovernedClock.add_pacer``):
+        ``PACE_LINES`` line periods past the next line due while the stream runs and its thread
+        sends lines; no limit otherwise (no stream, or a thread blocked writing to a port nobody
+        reads for ``PACE_STALL_WALL_S``: the world does not wait for that)."""
+        if not self._streaming or (self.stream_stop_after is not None and self._stream_sent >= self.stream_stop_after):
+            return math.inf
+        if time.monotonic() - self._last_tick_wall_s > PACE_STALL_WALL_S:
+            return math.inf
+        return self._next_line_at + PACE_LINES / self.rate_hz
+
     def start_stream(self) -> None:
         self._streaming = True
         self._stream_sent = 0
+        self._last_tick_wall_s = time.monotonic()
         self._next_line_at = self._rig_now()  #: rig seconds: the lines keep the world's time, held up or not
 
     def stream_line(self) -> bytes:  # pragma: no cover - interface
@@ -162,6 +182,7 @@ class ScaleEmulator(Device):
 
     def tick(self) -> bytes:
         self._stream_sent += 1
+        self._last_tick_wall_s = time.monotonic()
         due = self._next_line_at
         self._next_line_at += 1.0 / self.rate_hz
         now = self._rig_now()

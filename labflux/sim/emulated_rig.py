@@ -113,6 +113,8 @@ class EmulatedRig:
         self.clock_server = TcpServer(ClockService(self.clock, self.scale_monitor))
         self.clock_server.start()
         serve_in_process(self.clock_server.url, self.clock)  # a run in this process reads the object
+        if governed:  # the world waits for a balance stream that cannot keep its line rate
+            self.clock.add_pacer(self.balance.paced_until_rig_s)
         self.faults = parse_faults(faults) if isinstance(faults, str) else list(faults or [])
         self.fault_log: list[tuple[float, str, str]] = []
         self.on_fault = on_fault
