@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 import shutil
+import sys
 import tempfile
 import threading
 from dataclasses import replace
@@ -48,6 +49,9 @@ from labflux.sim.rig import make_flux_model
 from labflux.sim.rig_faults import DRIFT_GAIN, GARBAGE_BYTES, KINDS, MISS_FRACTION, FaultSpec, parse_faults
 from labflux.sim.world import SimWorld
 
+
+#: The interpreter's thread switch interval while a governed rig serves a run in its process (s)
+GOVERNED_SWITCH_INTERVAL_S = 0.001
 
 #: The balance protocols ``labflux emulate --balance`` serves (the rig file's ``[balance] driver``).
 BALANCE_EMULATORS = {"mtsics": MtSicsEmulator, "sbi": SbiEmulator}
@@ -113,8 +117,14 @@ class EmulatedRig:
         self.clock_server = TcpServer(ClockService(self.clock, self.scale_monitor))
         self.clock_server.start()
         serve_in_process(self.clock_server.url, self.clock)  # a run in this process reads the object
+        self._switch_interval_s = None
         if governed:  # the world waits for a balance stream that cannot keep its line rate
             self.clock.add_pacer(self.balance.paced_until_rig_s)
+            # and the run's threads in this process (its balance reader above all) get the
+            # interpreter within a millisecond, not Python's 5 ms: at x 50 that is 0.05 rig s
+            # of a line's stamp, not 0.25 (restored at close)
+            self._switch_interval_s = sys.getswitchinterval()
+            sys.setswitchinterval(min(self._switch_interval_s, GOVERNED_SWITCH_INTERVAL_S))
         self.faults = parse_faults(faults) if isinstance(faults, str) else list(faults or [])
         self.fault_log: list[tuple[float, str, str]] = []
         self.on_fault = on_fault
@@ -333,6 +343,9 @@ class EmulatedRig:
         for s in self.servers:
             s.close()
         withdraw_in_process(self.clock_server.url)
+        if self._switch_interval_s is not None:
+            sys.setswitchinterval(self._switch_interval_s)
+            self._switch_interval_s = None
         self.clock_server.close()
         self.scale_monitor.stop()
         shutil.rmtree(self._link_dir, ignore_errors=True)
