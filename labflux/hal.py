@@ -250,6 +250,10 @@ class Rig:
     closers: list = field(default_factory=list)
     #: Seconds of rig time per balance chunk: each chunk is written and flushed as it arrives.
     stream_chunk_s: float = 1.0
+    #: Wall seconds a chunk may wait before it is written to the ``.csv.part`` (``RepeatWriter``):
+    #: 0 writes and flushes each as it arrives (hardware: the live view reads it; a crash keeps
+    #: it); the unpaced simulated rig holds them (a repeat takes milliseconds there).
+    chunk_flush_after_s: float = 0.0
     #: fsync each finished repeat (hardware: data that cannot be taken again).
     durable: bool = True
     #: Output off over a path that does not wait on a stalled exchange (the watchdog's):

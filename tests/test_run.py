@@ -202,7 +202,13 @@ def test_interrupt_mid_acquisition_ramps_down_before_switching_off(tmp_path, wri
     assert not world.output_on and world.gamma_at(world.clock.now()) == 0.0
     t_off = next(t for t, what, *_ in rig.shaker.events if what == "off")
     assert t_off - world.config.sim_shaker.ramp_down_s >= max(t for t, what, *_ in rig.shaker.events if what == "drive")
-    assert list((store.data_dir).glob("*.csv.part"))  # what was measured is kept
+    # what was measured is kept: the chunk acquired before the interrupt, though the unpaced
+    # simulated rig holds its chunks until the repeat's end
+    from labflux.store import read_mt_partial
+
+    (part,) = store.data_dir.glob("*.csv.part")
+    assert rig.chunk_flush_after_s > 0
+    assert len(read_mt_partial(part)[0]) == round(rig.stream_chunk_s * rig.balance.rate_hz)
     assert json.loads(store.manifest_path.read_text())["status"] == "interrupted"
 
 
@@ -335,3 +341,10 @@ def test_every_vibrated_acquisition_is_tared_after_gamma_held_1_s_within_0_1_db(
         for r in held:
             assert abs(20 * math.log10(r.gamma_mean / target)) < 0.1
             assert abs(20 * math.log10(r.gamma_a / target)) < 0.15 and abs(20 * math.log10(r.gamma_b / target)) < 0.15
+
+
+def test_a_paced_simulation_writes_each_chunk_as_it_arrives_an_unpaced_one_holds_them():
+    """``--speed`` is for watching a run unfold (``labflux watch`` reads the ``.csv.part``); unpaced,
+    a repeat takes milliseconds and its chunks are written together."""
+    assert build_sim_rig(speed=20.0).chunk_flush_after_s == 0.0
+    assert build_sim_rig().chunk_flush_after_s > 0.0

@@ -162,6 +162,62 @@ def test_an_abandoned_attempt_is_kept_beside_the_repeat_which_is_then_redone_und
     w.abort()  # closed already: nothing more to do
 
 
+def test_a_writer_that_holds_its_chunks_leaves_a_readable_part_and_writes_them_all_when_stopped(store):
+    """The unpaced simulated rig's writer (``flush_after_s``) writes its chunks at the repeat's
+    end: until then the ``.csv.part`` reads as the repeat's metadata and no rows; stopped
+    mid-repeat (Ctrl-C, a fault: ``abort``), it keeps every chunk appended."""
+    from labflux.store import read_mt_partial
+
+    w = store.repeat_writer(0, 1, {"point": 0}, flush_after_s=3600.0)
+    df, meta = read_mt_partial(w.part_path)
+    assert len(df) == 0 and meta == {"point": 0}
+    w.append([0.0, 0.1], [1e-3, 2e-3], [True, True], 2.5, 2.4, 0.05)
+    w.append([0.2], [3e-3], [False], 2.6, 2.5, 0.15)
+    assert len(read_mt_partial(w.part_path)[0]) == 0  # held
+    w.abort()
+    df, meta = read_mt_partial(w.part_path)
+    assert df["mass_kg"].tolist() == [1e-3, 2e-3, 3e-3] and df["gamma_a"].tolist() == [2.5, 2.5, 2.6]
+    assert df["gamma_t_s"].tolist() == [0.05, 0.05, 0.15] and meta == {"point": 0}
+
+
+def test_a_writer_that_holds_its_chunks_writes_the_same_files_as_one_writing_each(store, tmp_path):
+    from labflux.store import RunStore
+
+    other = RunStore(tmp_path / "other")
+    other.data_dir.mkdir(parents=True)
+    rng = np.random.default_rng(3)
+    chunks = [(np.round(np.arange(k * 100, (k + 1) * 100) * 0.1, 6), np.round(rng.random(100) * 1e-3, 8),
+               rng.random(100) > 0.5, float(rng.random()), float(rng.random()), round(float(rng.random()), 6))
+              for k in range(12)]
+    chunks[-1] = (*chunks[-1][:3], float("nan"), float("nan"), float("nan"))  # Γ not read
+    writers = [store.repeat_writer(0, 0, {"point": 0}), other.repeat_writer(0, 0, {"point": 0}, flush_after_s=3600.0)]
+    for w in writers:
+        for chunk in chunks:
+            w.append(*chunk)
+        w.finalize({"flux_kg_s": 1e-3}, durable=False)
+    each, held = writers
+    assert each.csv_path.read_bytes() == held.csv_path.read_bytes()
+    assert each.parquet_path.read_bytes() == held.parquet_path.read_bytes()
+    assert len(read_mt(held.csv_path)[0]) == 1200
+
+
+def test_a_writer_that_holds_its_chunks_writes_them_once_they_waited_long_enough(store, monkeypatch):
+    from labflux.store import read_mt_partial, writer
+
+    now = [100.0]
+    monkeypatch.setattr(writer, "_wall_s", lambda: now[0])
+    w = store.repeat_writer(0, 0, {}, flush_after_s=1.0)
+    w.append([0.0], [1e-3], [True], 2.5, 2.4)
+    now[0] += 0.5
+    w.append([0.1], [2e-3], [True], 2.5, 2.4)
+    assert len(read_mt_partial(w.part_path)[0]) == 0
+    now[0] += 0.5  # a second since the last write: both chunks written (a costly flux model's repeat)
+    w.append([0.2], [3e-3], [True], 2.5, 2.4)
+    assert read_mt_partial(w.part_path)[0]["mass_kg"].tolist() == [1e-3, 2e-3, 3e-3]
+    w.finalize({}, durable=False)
+    assert read_mt(w.csv_path)[0]["mass_kg"].tolist() == [1e-3, 2e-3, 3e-3]
+
+
 def test_an_abandoned_attempt_that_cannot_be_kept_is_a_storage_fault_naming_the_file(store):
     from labflux.errors import StorageFault
 

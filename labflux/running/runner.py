@@ -195,7 +195,8 @@ class Runner(JournalAndResume, Recovering, OperatorSteps, SafeShutdown, QualityG
                     "rate_hz": rig.balance.rate_hz, "backend": rig.backend,
                     "bed_start_kg": _finite_or_none(bed_start_kg),
                     "bed_start_layers": _finite_or_none(bed_start_kg / layer_kg)}
-        writer = self.store.repeat_writer(point.index, step.repeat, metadata)
+        writer = self.store.repeat_writer(point.index, step.repeat, metadata,
+                                          flush_after_s=getattr(rig, "chunk_flush_after_s", 0.0))
         self._writer = writer
         t0 = rig.clock.now()
         self._t0_s = t0

@@ -29,6 +29,10 @@ def load_sim_config(path: str | Path | None) -> SimRigConfig:
     return load_model(Path(path), SimRigConfig, what="simulated rig file")
 
 
+#: Wall seconds an unpaced simulation holds its m(t) chunks before writing them (``Rig``).
+UNPACED_CHUNK_FLUSH_AFTER_S = 1.0
+
+
 def build_sim_rig(config: SimRigConfig | None = None, speed: float | None = None) -> Rig:
     config = config or SimRigConfig()
     clock = VirtualClock(speed=speed)
@@ -47,5 +51,9 @@ def build_sim_rig(config: SimRigConfig | None = None, speed: float | None = None
         # every 10 s). The same at every --speed, so a paced run gives the very same data.
         stream_chunk_s=10.0,
         durable=False,
+        # Unpaced, a repeat takes milliseconds and nobody watches it unfold: its chunks are
+        # written together (at its end, or after a second of wall time: a costly flux model).
+        # Paced (--speed), each is written as it arrives, for the live view.
+        chunk_flush_after_s=UNPACED_CHUNK_FLUSH_AFTER_S if speed is None else 0.0,
         emergency_off=shaker.emergency_off,
     )

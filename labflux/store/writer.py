@@ -5,7 +5,10 @@
   for ``--resume``. A line torn by a crash is ignored on reading.
 - Each repeat's m(t) is streamed to ``data/pNNN_rRR.csv.part`` and flushed chunk by chunk while
   it is acquired, so a crash keeps what was measured; when the repeat ends the Parquet file is
-  written to a temporary name and renamed, then the CSV is renamed into place.
+  written to a temporary name and renamed, then the CSV is renamed into place. A writer given
+  ``flush_after_s`` (the unpaced simulated rig: a repeat in milliseconds, nobody to watch it)
+  holds its chunks until that much wall time passed since its last write, the repeat ends or
+  it is stopped (``abort``): the file is the same, written in fewer, larger writes.
 - ``summary.csv`` and ``summary.parquet`` are written atomically at the end of a run.
 - Each file put in place (an m(t) file renamed, the manifest or the summary written) has its
   SHA-256 journaled (``labflux.store.integrity``), so a reader can prove it intact.
@@ -22,6 +25,7 @@ import json
 import os
 import re
 import threading
+from time import monotonic as _wall_s  # the wall clock the held chunks wait on
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -80,40 +84,64 @@ def _placed_nowhere(path: Path, sha256: str, size: int) -> None:
 class RepeatWriter:
     """Streams one repeat's m(t) to CSV as it is acquired; finalizes Parquet and CSV atomically.
 
-    ``on_placed(path, sha256, size)`` is told each file renamed into place (the journal's record)."""
+    ``on_placed(path, sha256, size)`` is told each file renamed into place (the journal's record).
+    ``flush_after_s``: 0 (hardware, a paced simulation: ``labflux watch`` reads the ``.csv.part``
+    live) writes and flushes every chunk as it is appended; above 0, chunks wait until that many
+    wall seconds passed since the last write (``flush``), the repeat is prepared or aborted, and
+    the metadata and header lines are flushed at once: the ``.csv.part`` is a readable m(t) of
+    no rows until its chunks come."""
 
-    def __init__(self, data_dir: Path, point: int, repeat: int, metadata: dict, on_placed=None):
+    def __init__(self, data_dir: Path, point: int, repeat: int, metadata: dict, on_placed=None,
+                 flush_after_s: float = 0.0):
         self.on_placed = on_placed or _placed_nowhere
         self.stem = repeat_stem(point, repeat)
         self.csv_path = data_dir / f"{self.stem}.csv"
         self.parquet_path = data_dir / f"{self.stem}.parquet"
         self.part_path = data_dir / f"{self.stem}.csv.part"
         self.metadata = dict(metadata)
-        self._chunks: list[pa.RecordBatch] = []
-        self._columns: list[tuple[np.ndarray, ...]] = []  # the same readings, as numpy arrays
+        self.flush_after_s = flush_after_s
+        self._chunks: list[pa.RecordBatch] = []  # what was written to the CSV, as Arrow batches
+        self._columns: list[tuple[np.ndarray, ...]] = []  # every chunk appended, as numpy arrays
+        self._written = 0  #: chunks of ``_columns`` written to the CSV
         self.closed = False
         with storage(self.part_path, "m(t) file"):
             self._fh = open_new(self.part_path, read_back=True)
             self._fh.write(f"{MT_CSV_METADATA_PREFIX} {json.dumps(self.metadata, sort_keys=True)}\n".encode())
-            self._writer = pacsv.CSVWriter(self._fh, MT_SCHEMA)
+            self._writer = pacsv.CSVWriter(self._fh, MT_SCHEMA)  # writes the header line
+            if flush_after_s > 0:  # the chunks wait: which repeat this is shows at once
+                self._fh.flush()
+        self._flushed_at = _wall_s()
 
     def append(self, t_s, mass_kg, stable, gamma_a, gamma_b, gamma_t_s=np.nan) -> None:
         """One chunk of readings; Γ and its reading time held (or given per sample)."""
         n = len(t_s)
-        columns = (
+        self._columns.append((
             np.array(t_s, np.float64),
             np.array(mass_kg, np.float64),
             np.array(stable, bool),
-            np.broadcast_to(np.asarray(gamma_a, np.float64), (n,)).copy(),
-            np.broadcast_to(np.asarray(gamma_b, np.float64), (n,)).copy(),
-            np.broadcast_to(np.asarray(gamma_t_s, np.float64), (n,)).copy(),
-        )
+            _held(gamma_a, n),
+            _held(gamma_b, n),
+            _held(gamma_t_s, n),
+        ))
+        if self.flush_after_s <= 0 or _wall_s() - self._flushed_at >= self.flush_after_s:
+            self.flush()
+
+    def flush(self) -> None:
+        """The chunks not written yet to the ``.csv.part``, in one batch, flushed to the OS."""
+        pending = self._columns[self._written:]
+        if not pending:
+            return
+        if len(pending) == 1:
+            columns = pending[0]
+        else:
+            columns = tuple(np.concatenate([c[k] for c in pending]) for k in range(len(MT_SCHEMA)))
         batch = pa.RecordBatch.from_arrays([numeric_column(c) for c in columns], schema=MT_SCHEMA)
-        self._columns.append(columns)
-        self._chunks.append(batch)
         with storage(self.part_path, "m(t) file"):
             self._writer.write_batch(batch)
             self._fh.flush()
+        self._chunks.append(batch)
+        self._written = len(self._columns)
+        self._flushed_at = _wall_s()
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The repeat's readings so far, a numpy array a column (those appended, not read back
@@ -135,6 +163,7 @@ class RepeatWriter:
         ``.csv.part``): ``commit`` puts both in place. A run journals the repeat between the
         two, so a file in place is always a journaled repeat (``--resume`` never acquires it
         again) and a journaled repeat's files are in place or ready (``complete_commit``)."""
+        self.flush()
         with storage(self.parquet_path, "m(t) file"):
             self._finalize(extra_metadata, durable)
         self.closed = True
@@ -181,7 +210,7 @@ class RepeatWriter:
         """Close the partial CSV where it is (``.csv.part``): what was measured survives."""
         if self.closed:
             return
-        for close in (self._writer.close, self._fh.close):
+        for close in (self.flush, self._writer.close, self._fh.close):  # the chunks held written first
             try:
                 close()
             except Exception:  # noqa: BLE001 - broken by the fault being handled (a full disk)
@@ -197,6 +226,13 @@ class RepeatWriter:
         with storage(kept, "abandoned m(t) file"):
             os.replace(self.part_path, kept)
         return kept
+
+
+def _held(value, n: int) -> np.ndarray:
+    """A reading held over a chunk's ``n`` samples (or given per sample), as float64."""
+    if isinstance(value, (float, int)):
+        return np.full(n, value, np.float64)
+    return np.broadcast_to(np.asarray(value, np.float64), (n,)).copy()
 
 
 def complete_commit(data_dir: Path, stem: str, on_placed=None) -> bool:
@@ -350,8 +386,9 @@ class RunStore:
                 pass
 
     # -- data -------------------------------------------------------------------------------
-    def repeat_writer(self, point: int, repeat: int, metadata: dict) -> RepeatWriter:
-        return RepeatWriter(self.data_dir, point, repeat, metadata, on_placed=self._placed)
+    def repeat_writer(self, point: int, repeat: int, metadata: dict, flush_after_s: float = 0.0) -> RepeatWriter:
+        return RepeatWriter(self.data_dir, point, repeat, metadata, on_placed=self._placed,
+                            flush_after_s=flush_after_s)
 
     def write_summary(self, rows: list[dict], extra_columns: tuple[str, ...] = ()) -> None:
         """The contract's columns in order, then ``extra_columns`` (the protocol's ``[metadata]``
