@@ -148,6 +148,8 @@ class GammaLoop:
         self.settings = settings
         self.trace = trace
         self.state = LoopState()
+        #: (envelope, f, its Γ limit at f): the last ``max_gamma_at`` asked (every update asks it)
+        self._gamma_limit: tuple = (None, math.nan, math.nan)
 
     # -- Shaker role -------------------------------------------------------------------------
 
@@ -305,8 +307,16 @@ class GammaLoop:
         limit = self.output.max_vpp
         g = st.gain_gamma_per_vpp
         if g > 0 and math.isfinite(g):
-            limit = min(limit, self.settings.envelope_margin * self.envelope.max_gamma_at(st.frequency_hz) / g)
+            limit = min(limit, self.settings.envelope_margin * self._max_gamma_at(st.frequency_hz) / g)
         return max(self.output.min_vpp, limit)
+
+    def _max_gamma_at(self, frequency_hz: float) -> float:
+        """The envelope's Γ limit at f, worked out once a frequency (a pure function of the two)."""
+        envelope, f, limit = self._gamma_limit
+        if envelope is not self.envelope or f != frequency_hz:
+            limit = self.envelope.max_gamma_at(frequency_hz)
+            self._gamma_limit = (self.envelope, frequency_hz, limit)
+        return limit
 
     def _loop_check(self) -> None:
         st, s = self.state, self.settings
@@ -359,15 +369,15 @@ class GammaLoop:
             mismatch = abs(abs(a) / abs(b) - 1.0)
             phase = abs(math.degrees(cmath.phase(b / a)))
         bad = mismatch > s.mismatch_abort_fraction or phase > s.phase_abort_deg
-        what = (f"sensors disagree at {m.frequency_hz:g} Hz: Γ {abs(a):.3g} vs {abs(b):.3g} "
-                f"({mismatch * 100:.1f} %), phase {phase:.1f}°")
         if bad:
             st.disagree += 1
             if strict or st.disagree >= s.disagree_updates:
-                self._fault(what + " (rocking or a loose sensor); output switched off", SensorFault)
+                self._fault(_disagreement(m, mismatch, phase) + " (rocking or a loose sensor); output switched off",
+                            SensorFault)
         else:
             st.disagree = 0
         if bad or mismatch > s.mismatch_warn_fraction or phase > s.phase_warn_deg:
+            what = _disagreement(m, mismatch, phase)
             st.warnings.append(what)
             log.warning(what)
 
@@ -385,6 +395,13 @@ class GammaLoop:
 
     def _fault_guard(self) -> "_FaultGuard":
         return _FaultGuard(self)
+
+
+def _disagreement(m: Fundamentals, mismatch: float, phase: float) -> str:
+    """The sensors' disagreement in words (made only when it is told: every update checks it)."""
+    a, b = m.complex_a, m.complex_b
+    return (f"sensors disagree at {m.frequency_hz:g} Hz: Γ {abs(a):.3g} vs {abs(b):.3g} "
+            f"({mismatch * 100:.1f} %), phase {phase:.1f}°")
 
 
 class _FaultGuard:

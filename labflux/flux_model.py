@@ -9,7 +9,7 @@ the DEM model (``labflux.sim.dem``) plugs in behind the same protocol.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol
 
 from labflux import physics
@@ -44,16 +44,27 @@ class ContinuumFluxModel:
     params: physics.ContinuumParameters = physics.ContinuumParameters()
     name: str = "continuum"
     steady_state_only: bool = False
+    #: (Φ0, Φ/Φ0) by the state less its depth: pure functions of it and ``params``, asked again
+    #: for each tenth of a layer the bed drains (the depth's factor is the cheap one)
+    _factors: dict = field(default_factory=dict, init=False, compare=False, repr=False)
 
     def mean_flux_kg_s(self, state: FlowState) -> float:
         p = self.params
-        phi0 = physics.beverloo_flux_kg_s(
-            state.hole_diameter_m,
-            state.grain_diameter_m,
-            state.bulk_density_kg_m3,
-            p.beverloo_c,
-            p.beverloo_k,
-            p.g_m_s2,
-        )
-        ratio = physics.continuum_flux_ratio(state.frequency_hz, state.gamma, state.grain_diameter_m, p)
+        key = (state.hole_diameter_m, state.grain_diameter_m, state.bulk_density_kg_m3, state.frequency_hz,
+               state.gamma)
+        factors = self._factors.get(key)
+        if factors is None:
+            phi0 = physics.beverloo_flux_kg_s(
+                state.hole_diameter_m,
+                state.grain_diameter_m,
+                state.bulk_density_kg_m3,
+                p.beverloo_c,
+                p.beverloo_k,
+                p.g_m_s2,
+            )
+            ratio = physics.continuum_flux_ratio(state.frequency_hz, state.gamma, state.grain_diameter_m, p)
+            if len(self._factors) > 100_000:
+                self._factors.clear()
+            self._factors[key] = factors = (phi0, ratio)
+        phi0, ratio = factors
         return phi0 * ratio * physics.bed_mass_factor(state.bed_layers, p)

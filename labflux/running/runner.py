@@ -214,7 +214,7 @@ class Runner(JournalAndResume, Recovering, OperatorSteps, SafeShutdown, QualityG
                 gamma_n += 1
             else:  # no reading is taken of a vessel at rest
                 ga = gb = gt = float("nan")
-            writer.append(np.round(block.t_s - t0, 6), block.mass_kg, block.stable, ga, gb, round(gt, 6))
+            writer.append((block.t_s - t0).round(6), block.mass_kg, block.stable, ga, gb, round(gt, 6))
             chunk_s = float(block.t_s[-1] - block.t_s[0]) + 1.0 / rig.balance.rate_hz
             self.progress.advance(chunk_s)
             shown_s += chunk_s

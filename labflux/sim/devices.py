@@ -39,11 +39,11 @@ class SimBalance:
     def _display(self, gross_kg: np.ndarray) -> np.ndarray:
         net = gross_kg - self._tare_kg
         # Whole counts of the readability, printed without binary noise (as a balance shows them).
-        return np.round(np.round(net / self.readability_kg) * self.readability_kg, 10)
+        return (np.round(net / self.readability_kg) * self.readability_kg).round(10)
 
     def _check(self, gross_kg: np.ndarray, t_s: np.ndarray) -> None:
         over = gross_kg > self.capacity_kg
-        if np.any(over):
+        if over.any():
             t = float(np.asarray(t_s)[np.argmax(over)])
             raise BalanceOverload(
                 f"balance overloaded at t = {t:.1f} s: load above its {self.capacity_kg * 1e3:g} g capacity"

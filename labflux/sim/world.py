@@ -44,8 +44,15 @@ def flow_state(hole_diameter_m: float, grain_diameter_m: float, bulk_density_kg_
                gamma: float, bed_layers: float) -> FlowState:
     """The state a flux model is asked for, rounded so its cache sees a handful of states a point
     (an expensive model is given the set-point and the depth to ten layers: ``steady_state_only``)."""
-    return FlowState(hole_diameter_m, grain_diameter_m, bulk_density_kg_m3, round(frequency_hz, 6), round(gamma, 4),
-                     bed_layers)
+    return FlowState(*_flow_key(hole_diameter_m, grain_diameter_m, bulk_density_kg_m3, frequency_hz, gamma, bed_layers))
+
+
+def _flow_key(hole_diameter_m: float, grain_diameter_m: float, bulk_density_kg_m3: float, frequency_hz: float,
+              gamma: float, bed_layers: float) -> tuple[float, ...]:
+    """``flow_state``'s fields as a tuple: the SimWorld's cache key (cheaper to make and hash than
+    the dataclass, on every reading)."""
+    return (hole_diameter_m, grain_diameter_m, bulk_density_kg_m3, round(frequency_hz, 6), round(gamma, 4),
+            bed_layers)
 
 
 #: A world before its first operator step: no plate, no grains (the default densities).
@@ -69,7 +76,7 @@ class SimWorld:
         self.setpoint: tuple[float, float] = (0.0, 0.0)
         self.rng = np.random.default_rng(0)
         self.repeat_factor = 1.0
-        self._flux_cache: dict[FlowState, float] = {}
+        self._flux_cache: dict[tuple[float, ...], float] = {}  #: ``_flow_key`` → the model's flux
         #: Devices with state of their own (the shaker's control loop) register
         #: ``name: (get, set)`` here; it travels in the snapshot, so a resume continues exactly.
         self.state_hooks: dict = {}
@@ -146,13 +153,13 @@ class SimWorld:
                 f, gamma = self.setpoint if self.setpoint[1] > 0 else (f, float(f"{gamma:.2g}"))
             layers = round(self.bed_layers, -1)
         setup = self.setup
-        state = flow_state(setup.hole_diameter_m, setup.grain_diameter_m, setup.bulk_density_kg_m3, f, gamma, layers)
-        flux = self._flux_cache.get(state)
+        key = _flow_key(setup.hole_diameter_m, setup.grain_diameter_m, setup.bulk_density_kg_m3, f, gamma, layers)
+        flux = self._flux_cache.get(key)
         if flux is None:
-            flux = self.flux_model.mean_flux_kg_s(state)
+            flux = self.flux_model.mean_flux_kg_s(FlowState(*key))
             if len(self._flux_cache) > 100_000:
                 self._flux_cache.clear()
-            self._flux_cache[state] = flux
+            self._flux_cache[key] = flux
         return flux * self.repeat_factor
 
     def impact_load_kg(self, flux_kg_s: float) -> float:
@@ -174,8 +181,11 @@ class SimWorld:
         times_s = np.asarray(times_s, dtype=np.float64)
         if times_s.size == 0:
             return times_s
-        dts = np.diff(times_s, prepend=self.t_s)
-        if np.any(dts < -1e-12):
+        # the intervals from the world's time on (np.diff with prepend, without its concatenation)
+        dts = np.empty(times_s.shape)
+        dts[0] = times_s[0] - self.t_s
+        np.subtract(times_s[1:], times_s[:-1], out=dts[1:])
+        if (dts < -1e-12).any():
             raise ValueError("the simulated world cannot go back in time")
         flux = self.mean_flux_kg_s()
         setup = self.setup
@@ -190,7 +200,7 @@ class SimWorld:
                 increments = np.diff(cum, prepend=0.0)
                 total = self.vessel_mass_kg
             landed = 1.0 - self.collector_miss_fraction  # the rest misses the collector (a fault)
-            collected = self.collected_kg + np.cumsum(increments) * landed
+            collected = self.collected_kg + increments.cumsum() * landed
             self.collected_kg += total * landed
             self.vessel_mass_kg = max(0.0, self.vessel_mass_kg - total)
         else:
