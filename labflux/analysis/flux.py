@@ -103,14 +103,37 @@ def _window(t_s, mass_kg, transient_s: float) -> tuple[np.ndarray, np.ndarray]:
     return t[keep], m[keep]
 
 
+def median(x) -> float:
+    """``np.median`` of a 1-d array, the same value (the middle order statistic, or the mean of
+    the two), without its general machinery: three a repeat, on the acquisition's path (and
+    ``np.median`` imports ``numpy.ma`` to check for masked arrays)."""
+    x = np.asarray(x, dtype=np.float64)
+    n = x.size
+    if n == 0 or np.isnan(x).any():
+        return math.nan
+    h = n // 2
+    if n % 2:
+        return float(np.partition(x, h)[h])
+    part = np.partition(x, (h - 1, h))
+    return (float(part[h - 1]) + float(part[h])) / 2.0
+
+
+def _sorted_median(s: np.ndarray) -> float:
+    """The median of an array already sorted (without NaN): ``median``'s value."""
+    h = s.size // 2
+    return float(s[h]) if s.size % 2 else (float(s[h - 1]) + float(s[h])) / 2.0
+
+
 def _robust_sigma(x: np.ndarray) -> tuple[float, float]:
     """Median and a robust standard deviation: the larger of 1.4826 MAD and the mean absolute
     deviation of the central 95 % (× √(π/2)), which stays finite when readings in whole counts
     make most increments equal (MAD = 0)."""
-    med = float(np.median(x))
+    med = median(x)
     dev = np.abs(x - med)
-    central = np.sort(dev)[: max(1, int(0.95 * dev.size))]
-    return med, max(1.4826 * float(np.median(dev)), math.sqrt(math.pi / 2) * float(central.mean()))
+    ordered = np.sort(dev)  # the MAD is its middle: no second partition
+    central = ordered[: max(1, int(0.95 * dev.size))]
+    mad = _sorted_median(ordered) if not math.isnan(med) else math.nan
+    return med, max(1.4826 * mad, math.sqrt(math.pi / 2) * float(central.mean()))
 
 
 def _clean_increments(d: np.ndarray) -> tuple[np.ndarray, int]:
@@ -202,7 +225,17 @@ class _Reml:
 
     def evaluate(self, log_rho) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         log_rho = np.atleast_1d(np.asarray(log_rho, dtype=np.float64))
-        g = self.shapes(log_rho)
+        return self._at(self.shapes(log_rho))
+
+    def loglik(self, log_rho: float) -> float:
+        """``evaluate(log_rho)[0][0]`` for one finite log ρ, the same arithmetic on the same
+        shapes without the general path's conversions and checks (the golden-section search
+        asks a dozen a repeat)."""
+        rho = np.exp(np.array([min(max(log_rho, -700.0), 700.0)]))  # np.clip's value, one element
+        return float(self._at(1.0 + rho[:, None] * self.mu)[0][0])
+
+    def _at(self, g: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The log-likelihood, slope, scale and information for each row of eigenvalue shapes."""
         inv = 1.0 / g
         cc, cz = (inv @ self.moments).T
         flux = cz / cc
@@ -229,11 +262,11 @@ def _maximise(reml: _Reml) -> float:
         if f1 > f2:
             hi, x2, f2 = x2, x1, f1
             x1 = hi - golden * (hi - lo)
-            f1 = float(reml.evaluate(x1)[0][0])
+            f1 = reml.loglik(x1)
         else:
             lo, x1, f1 = x1, x2, f2
             x2 = lo + golden * (hi - lo)
-            f2 = float(reml.evaluate(x2)[0][0])
+            f2 = reml.loglik(x2)
     return 0.5 * (lo + hi)
 
 
@@ -251,13 +284,13 @@ def fit_flux(t_s, mass_kg, transient_s: float = 0.0, grain_kg: float | None = No
     if t.size < 8:
         raise UserError(f"m(t): {t.size} samples after the {transient_s:g} s transient; the flux needs at least 8")
     dt = np.diff(t)
-    if not np.all(dt > 0):
+    if not (dt > 0).all():
         raise UserError("m(t): times do not increase")
     n = _fast_length(dt.size)
     skip = dt.size - n
     t, dt = t[skip:], dt[skip:]
     d, n_outliers = _clean_increments(np.diff(m[skip:]))
-    step_s = float(np.median(dt))
+    step_s = median(dt)
     z, c = _dst(np.stack([d, dt]))
     reml = _Reml(z, c, _eigen_mu(n))
     log_rho = _maximise(reml)

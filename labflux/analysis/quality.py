@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from labflux.analysis.flux import median
 from labflux.rigspec import QualitySpec
 
 #: samples at each end of the m(t) whose median stands for its first and last mass (a spike on
@@ -143,16 +144,12 @@ def _longest_frozen_s(t: np.ndarray, m: np.ndarray) -> float:
     if len(m) < 2:
         return 0.0
     same = np.diff(m) == 0
-    best, start = 0.0, None
-    for k, s in enumerate(same):
-        if s and start is None:
-            start = k
-        elif not s and start is not None:
-            best = max(best, float(t[k] - t[start]))
-            start = None
-    if start is not None:
-        best = max(best, float(t[-1] - t[start]))
-    return best
+    # each run of unchanged readings: from the sample it starts at to the one it ends at
+    edges = np.diff(np.concatenate(([False], same, [False])).view(np.int8))
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    if not starts.size:
+        return 0.0
+    return max(0.0, float((t[ends] - t[starts]).max()))
 
 
 def _mass_gain(t: np.ndarray, m: np.ndarray, transient_s: float) -> tuple[float, float] | None:
@@ -163,7 +160,7 @@ def _mass_gain(t: np.ndarray, m: np.ndarray, transient_s: float) -> tuple[float,
     if len(t) < 4 * _END_SAMPLES:
         return None
     k = _END_SAMPLES
-    return float(np.median(m[-k:]) - np.median(m[:k])), float(np.median(t[-k:]) - np.median(t[:k]))
+    return median(m[-k:]) - median(m[:k]), median(t[-k:]) - median(t[:k])
 
 
 def notes_text(findings) -> str:

@@ -37,6 +37,7 @@ class ShakerPlant:
         self.on = False
         #: every Drive written to the world, in order (Γ's whole history, for diagnosis)
         self.history: list[Drive] = []
+        self._phase: tuple = (None, 0.0, 0.0, 0.0)  #: (config, f, Vpp, the response's phase): the last asked
 
     def gamma_history(self, t_s) -> np.ndarray:
         """True Γ at each time from the recorded drives (the SimWorld keeps only the latest)."""
@@ -85,7 +86,13 @@ class ShakerPlant:
         w.output_on = on
 
     def phase_rad(self) -> float:
-        return cmath.phase(self.response(self.frequency_hz, max(self.vpp, 1e-3))) if self.frequency_hz > 0 else 0.0
+        config, f, vpp, phase = self._phase
+        if config is not self.config or f != self.frequency_hz or vpp != self.vpp:
+            # each sensor reading asks; the drive changes less often
+            f, vpp = self.frequency_hz, self.vpp
+            phase = cmath.phase(self.response(f, max(vpp, 1e-3))) if f > 0 else 0.0
+            self._phase = (self.config, f, vpp, phase)
+        return phase
 
     def mean_gamma(self, t0: float, t1: float) -> float:
         """Mean Γ over [t0, t1] of the world's present drive (exact for its exponential)."""
@@ -202,7 +209,7 @@ class SimVibrationSensors:
         t1 = w.clock.now()
         gamma = p.mean_gamma(t0, t1) if w.drive.frequency_hz == frequency_hz else 0.0
         ph = p.phase_rad()
-        na, nb = w.rng.standard_normal(2)
+        na, nb = w.rng.standard_normal(2).tolist()  # the same draws, as floats (cheaper arithmetic)
         out = []
         for i, (gain, n, extra) in enumerate(((p.gain_a, na, 0.0), (p.gain_b, nb, p.config.sensor_phase_deg_b))):
             if self.dead[i]:
