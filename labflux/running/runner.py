@@ -203,11 +203,13 @@ class Runner(JournalAndResume, Recovering, OperatorSteps, SafeShutdown, QualityG
         gamma_sum = 0.0
         gamma_n = 0
         shown_s = 0.0  #: lab time of this repeat the progress was told of so far
-        self._beat(f"acquiring point {point.index} repeat {step.repeat}")
+        phase = f"acquiring point {point.index} repeat {step.repeat}"
+        vibrated, period_s = point.vibrated, 1.0 / rig.balance.rate_hz
+        self._beat(phase)
         for block in rig.balance.stream(proto.acquisition_s, rig.stream_chunk_s):
-            self._beat(f"acquiring point {point.index} repeat {step.repeat}")
+            self._beat(phase)
             # Γ is read once a chunk and held over the chunk's samples; gamma_t_s says when
-            if point.vibrated:
+            if vibrated:
                 vib = rig.accelerometers.read()
                 ga, gb, gt = vib.gamma_a, vib.gamma_b, vib.t_s - t0
                 gamma_sum += vib.gamma_mean
@@ -215,7 +217,7 @@ class Runner(JournalAndResume, Recovering, OperatorSteps, SafeShutdown, QualityG
             else:  # no reading is taken of a vessel at rest
                 ga = gb = gt = float("nan")
             writer.append((block.t_s - t0).round(6), block.mass_kg, block.stable, ga, gb, round(gt, 6))
-            chunk_s = float(block.t_s[-1] - block.t_s[0]) + 1.0 / rig.balance.rate_hz
+            chunk_s = float(block.t_s[-1] - block.t_s[0]) + period_s
             self.progress.advance(chunk_s)
             shown_s += chunk_s
         data = writer.arrays()

@@ -81,7 +81,7 @@ class SimBalance:
             times = t0 + period * np.arange(done + 1, done + n + 1)
             clock.sleep(float(times[-1]) - clock.now())
             flux = self.world.mean_flux_kg_s()
-            gross = self._gross(self.world.sample_collected(times), flux)
+            gross = self._gross(self.world.sample_collected(times, flux), flux)
             self._check(gross, times)
             done += n
             yield MassBlock(times, self._display(gross), np.full(n, self._stable(flux)))

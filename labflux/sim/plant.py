@@ -37,7 +37,8 @@ class ShakerPlant:
         self.on = False
         #: every Drive written to the world, in order (Γ's whole history, for diagnosis)
         self.history: list[Drive] = []
-        self._phase: tuple = (None, 0.0, 0.0, 0.0)  #: (config, f, Vpp, the response's phase): the last asked
+        #: (config, f, Vpp, response): the last asked (a drive set, then each reading, asks it)
+        self._response: tuple = (None, 0.0, 0.0, 0j)
 
     def gamma_history(self, t_s) -> np.ndarray:
         """True Γ at each time from the recorded drives (the SimWorld keeps only the latest)."""
@@ -54,11 +55,16 @@ class ShakerPlant:
         c = self.config
         if frequency_hz <= 0 or vpp <= 0:
             return 0j
+        last_c, last_f, last_v, last = self._response
+        if last_c is c and last_f == frequency_hz and last_v == vpp:
+            return last
         x = frequency_hz / c.resonance_hz
         hp = complex(-x * x, 0) / complex(1 - x * x, x / c.quality)  # acceleration of a driven oscillator
         lp = 1.0 / complex(1.0, frequency_hz / c.coil_cutoff_hz)
         comp = 1.0 / math.sqrt(1.0 + (vpp / c.compression_vpp) ** 2)
-        return c.gain_gamma_per_vpp * vpp * comp * hp * lp
+        out = c.gain_gamma_per_vpp * vpp * comp * hp * lp
+        self._response = (c, frequency_hz, vpp, out)
+        return out
 
     def nominal_gain(self, frequency_hz: float) -> float:
         """|Γ|/V at small drive: what a rig file would state as the shaker's gain."""
@@ -86,13 +92,7 @@ class ShakerPlant:
         w.output_on = on
 
     def phase_rad(self) -> float:
-        config, f, vpp, phase = self._phase
-        if config is not self.config or f != self.frequency_hz or vpp != self.vpp:
-            # each sensor reading asks; the drive changes less often
-            f, vpp = self.frequency_hz, self.vpp
-            phase = cmath.phase(self.response(f, max(vpp, 1e-3))) if f > 0 else 0.0
-            self._phase = (self.config, f, vpp, phase)
-        return phase
+        return cmath.phase(self.response(self.frequency_hz, max(self.vpp, 1e-3))) if self.frequency_hz > 0 else 0.0
 
     def mean_gamma(self, t0: float, t1: float) -> float:
         """Mean Γ over [t0, t1] of the world's present drive (exact for its exponential)."""

@@ -172,11 +172,12 @@ class SimWorld:
         if t_s > self.t_s:
             self.sample_collected(np.array([t_s]))
 
-    def sample_collected(self, times_s: np.ndarray) -> np.ndarray:
+    def sample_collected(self, times_s: np.ndarray, flux_kg_s: float | None = None) -> np.ndarray:
         """Collected mass at each (increasing, future) time, advancing the world to the last.
 
         The flux is evaluated once per call, at its start: callers ask for chunks of about a
-        second, over which the bed's depth and the drive do not change measurably.
+        second, over which the bed's depth and the drive do not change measurably. A caller
+        that asked ``mean_flux_kg_s()`` just before (the balance's stream) passes it on.
         """
         times_s = np.asarray(times_s, dtype=np.float64)
         if times_s.size == 0:
@@ -187,7 +188,7 @@ class SimWorld:
         np.subtract(times_s[1:], times_s[:-1], out=dts[1:])
         if (dts < -1e-12).any():
             raise ValueError("the simulated world cannot go back in time")
-        flux = self.mean_flux_kg_s()
+        flux = self.mean_flux_kg_s() if flux_kg_s is None else flux_kg_s
         setup = self.setup
         grain_kg = (physics.grain_mass_kg(setup.grain_diameter_m, setup.particle_density_kg_m3)
                     if setup.grain_diameter_m > 0 else 0.0)
