@@ -298,3 +298,13 @@ def test_an_exact_line_has_no_noise_and_no_outliers():
     t = np.arange(64) * 0.125
     fit = fit_flux(t, t / 256.0)  # binary fractions: every increment exactly the same
     assert fit.n_outliers == 0 and fit.flux_kg_s == 1 / 256.0
+
+
+def test_the_fits_median_is_numpys_the_middle_value_or_the_mean_of_the_two_and_nan_with_a_nan():
+    from labflux.analysis.flux import median
+
+    rng = np.random.default_rng(4)
+    for x in (rng.random(1151), rng.random(1150), rng.integers(0, 3, 40).astype(float), np.array([2.5]),
+              np.array([0.1, 0.2]), np.full(6, 1e-5)):
+        assert median(x) == np.median(x)
+    assert np.isnan(median(np.array([1.0, np.nan, 2.0]))) and np.isnan(median(np.array([])))

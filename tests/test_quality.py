@@ -185,3 +185,14 @@ def test_repeats_after_a_resume_that_do_not_match_those_before_flag_the_point():
     same = [{"flux_kg_s": 1.45e-3, "flux_stderr_kg_s": 1e-5, "segment": 1}]
     assert discontinuity_findings(before + same, SPEC) == []
     assert discontinuity_findings(before, SPEC) == []  # one segment: nothing to compare
+
+
+def test_the_longest_frozen_reading_is_the_longest_run_of_unchanged_readings_in_rig_seconds():
+    from labflux.analysis.quality import _longest_frozen_s
+
+    t = np.arange(12) * 0.5
+    m = np.array([0, 1, 1, 1, 2, 3, 3, 4, 5, 5, 5, 5], dtype=float)  # runs: 1.0 s, 0.5 s, then 1.5 s to the end
+    assert _longest_frozen_s(t, m) == 1.5
+    assert _longest_frozen_s(t[:8], m[:8]) == 1.0  # a run closed by a change
+    assert _longest_frozen_s(t, np.arange(12.0)) == 0.0 and _longest_frozen_s(t[:1], m[:1]) == 0.0
+    assert _longest_frozen_s(t, np.zeros(12)) == 5.5  # frozen throughout
