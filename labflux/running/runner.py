@@ -195,26 +195,29 @@ class Runner(JournalAndResume, Recovering, OperatorSteps, SafeShutdown, QualityG
                     "rate_hz": rig.balance.rate_hz, "backend": rig.backend,
                     "bed_start_kg": _finite_or_none(bed_start_kg),
                     "bed_start_layers": _finite_or_none(bed_start_kg / layer_kg)}
-        writer = self.store.repeat_writer(point.index, step.repeat, metadata)
+        writer = self.store.repeat_writer(point.index, step.repeat, metadata,
+                                          flush_after_s=getattr(rig, "chunk_flush_after_s", 0.0))
         self._writer = writer
         t0 = rig.clock.now()
         self._t0_s = t0
         gamma_sum = 0.0
         gamma_n = 0
         shown_s = 0.0  #: lab time of this repeat the progress was told of so far
-        self._beat(f"acquiring point {point.index} repeat {step.repeat}")
+        phase = f"acquiring point {point.index} repeat {step.repeat}"
+        vibrated, period_s = point.vibrated, 1.0 / rig.balance.rate_hz
+        self._beat(phase)
         for block in rig.balance.stream(proto.acquisition_s, rig.stream_chunk_s):
-            self._beat(f"acquiring point {point.index} repeat {step.repeat}")
+            self._beat(phase)
             # Γ is read once a chunk and held over the chunk's samples; gamma_t_s says when
-            if point.vibrated:
+            if vibrated:
                 vib = rig.accelerometers.read()
                 ga, gb, gt = vib.gamma_a, vib.gamma_b, vib.t_s - t0
                 gamma_sum += vib.gamma_mean
                 gamma_n += 1
             else:  # no reading is taken of a vessel at rest
                 ga = gb = gt = float("nan")
-            writer.append(np.round(block.t_s - t0, 6), block.mass_kg, block.stable, ga, gb, round(gt, 6))
-            chunk_s = float(block.t_s[-1] - block.t_s[0]) + 1.0 / rig.balance.rate_hz
+            writer.append((block.t_s - t0).round(6), block.mass_kg, block.stable, ga, gb, round(gt, 6))
+            chunk_s = float(block.t_s[-1] - block.t_s[0]) + period_s
             self.progress.advance(chunk_s)
             shown_s += chunk_s
         data = writer.arrays()

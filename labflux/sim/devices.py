@@ -39,11 +39,11 @@ class SimBalance:
     def _display(self, gross_kg: np.ndarray) -> np.ndarray:
         net = gross_kg - self._tare_kg
         # Whole counts of the readability, printed without binary noise (as a balance shows them).
-        return np.round(np.round(net / self.readability_kg) * self.readability_kg, 10)
+        return (np.round(net / self.readability_kg) * self.readability_kg).round(10)
 
     def _check(self, gross_kg: np.ndarray, t_s: np.ndarray) -> None:
         over = gross_kg > self.capacity_kg
-        if np.any(over):
+        if over.any():
             t = float(np.asarray(t_s)[np.argmax(over)])
             raise BalanceOverload(
                 f"balance overloaded at t = {t:.1f} s: load above its {self.capacity_kg * 1e3:g} g capacity"
@@ -81,7 +81,7 @@ class SimBalance:
             times = t0 + period * np.arange(done + 1, done + n + 1)
             clock.sleep(float(times[-1]) - clock.now())
             flux = self.world.mean_flux_kg_s()
-            gross = self._gross(self.world.sample_collected(times), flux)
+            gross = self._gross(self.world.sample_collected(times, flux), flux)
             self._check(gross, times)
             done += n
             yield MassBlock(times, self._display(gross), np.full(n, self._stable(flux)))

@@ -37,6 +37,8 @@ class ShakerPlant:
         self.on = False
         #: every Drive written to the world, in order (Γ's whole history, for diagnosis)
         self.history: list[Drive] = []
+        #: (config, f, Vpp, response): the last asked (a drive set, then each reading, asks it)
+        self._response: tuple = (None, 0.0, 0.0, 0j)
 
     def gamma_history(self, t_s) -> np.ndarray:
         """True Γ at each time from the recorded drives (the SimWorld keeps only the latest)."""
@@ -53,11 +55,16 @@ class ShakerPlant:
         c = self.config
         if frequency_hz <= 0 or vpp <= 0:
             return 0j
+        last_c, last_f, last_v, last = self._response
+        if last_c is c and last_f == frequency_hz and last_v == vpp:
+            return last
         x = frequency_hz / c.resonance_hz
         hp = complex(-x * x, 0) / complex(1 - x * x, x / c.quality)  # acceleration of a driven oscillator
         lp = 1.0 / complex(1.0, frequency_hz / c.coil_cutoff_hz)
         comp = 1.0 / math.sqrt(1.0 + (vpp / c.compression_vpp) ** 2)
-        return c.gain_gamma_per_vpp * vpp * comp * hp * lp
+        out = c.gain_gamma_per_vpp * vpp * comp * hp * lp
+        self._response = (c, frequency_hz, vpp, out)
+        return out
 
     def nominal_gain(self, frequency_hz: float) -> float:
         """|Γ|/V at small drive: what a rig file would state as the shaker's gain."""
@@ -202,7 +209,7 @@ class SimVibrationSensors:
         t1 = w.clock.now()
         gamma = p.mean_gamma(t0, t1) if w.drive.frequency_hz == frequency_hz else 0.0
         ph = p.phase_rad()
-        na, nb = w.rng.standard_normal(2)
+        na, nb = w.rng.standard_normal(2).tolist()  # the same draws, as floats (cheaper arithmetic)
         out = []
         for i, (gain, n, extra) in enumerate(((p.gain_a, na, 0.0), (p.gain_b, nb, p.config.sensor_phase_deg_b))):
             if self.dead[i]:
