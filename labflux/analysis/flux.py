@@ -241,7 +241,8 @@ class _Reml:
         flux = cz / cc
         # the residuals themselves, not zz − cz²/cc: the low modes of white noise cancel digits
         scale = np.sum((self.z - flux[:, None] * self.c) ** 2 * inv, axis=1) / (self.n - 1)
-        loglik = -0.5 * (self.n - 1) * np.log(scale) - 0.5 * np.log(g).sum(axis=1) - 0.5 * np.log(cc)
+        with np.errstate(divide="ignore"):  # a reading frozen on the pan: scale 0, log-likelihood +inf
+            loglik = -0.5 * (self.n - 1) * np.log(scale) - 0.5 * np.log(g).sum(axis=1) - 0.5 * np.log(cc)
         return loglik, flux, scale, cc
 
 
