@@ -108,3 +108,17 @@ class ConsoleAtTheSimulatedRig:
     def perform(self, step, door=None):
         self.console.perform(step, door)
         self.world.apply(step)
+
+
+#: The test files that keep a worker longest (30-140 s each at low load: whole protocols over
+#: the emulators, DEM scenes, the browser; `--durations=40` lists their tests). Collected first,
+#: so that the four workers (`-n 4 --dist loadfile`) start them at once instead of ending the
+#: suite with one worker still in one of them while the others are idle.
+LONG_TEST_FILES = ("test_resume_redo.py", "test_resume_world.py", "test_rig_faults.py", "test_dem_executor.py",
+                   "test_drivers_fuzz.py", "test_web_browser.py", "test_readme_fits.py", "test_dem_analysis.py",
+                   "test_analysis_cli.py", "test_dem_beverloo.py", "test_dem_engine.py", "test_drivers_sbi.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    order = {name: i for i, name in enumerate(LONG_TEST_FILES)}
+    items.sort(key=lambda item: order.get(item.path.name, len(order)))  # stable: each file's own order kept
