@@ -8,6 +8,13 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PROTOCOLS = ROOT / "protocols"
+
+# Some environments (CI images, this one) set PYTHONDONTWRITEBYTECODE: then each of the
+# hundreds of `labflux` children the tests start compiles labflux from source again (0.3-0.6 s
+# of CPU each). The suite lets Python keep its bytecode, as it does by default (__pycache__ is
+# ignored by git); what a test asserts does not depend on it.
+os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
+sys.dont_write_bytecode = False
 #: the DEM tests' guard against a hang, not a speed limit: numba's first compile of the kernels
 #: alone took over a minute with other work on the cores (their 60 s limit failed them)
 DEM_HANG_S = 900
