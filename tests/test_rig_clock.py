@@ -200,3 +200,22 @@ def test_a_governed_world_waits_for_a_balance_stream_that_falls_behind(monkeypat
     assert clock.now() == pytest.approx(held + 0.05)
     wall.t += scale_module.PACE_STALL_WALL_S + 0.01  # no line for longer: a blocked port, not a slow thread
     assert clock.now() > 5.0
+
+
+def test_governed_rigs_shorten_the_switch_interval_until_the_last_is_closed():
+    import sys
+
+    from labflux.sim.emulated_rig import GOVERNED_SWITCH_INTERVAL_S, EmulatedRig
+
+    before = sys.getswitchinterval()
+    first, second = EmulatedRig(time_scale=25.0), EmulatedRig(time_scale=25.0)
+    try:
+        assert sys.getswitchinterval() == min(before, GOVERNED_SWITCH_INTERVAL_S)
+        first.close()
+        assert sys.getswitchinterval() == min(before, GOVERNED_SWITCH_INTERVAL_S)  # the second still serves
+    finally:
+        first.close()  # twice: no effect
+        second.close()
+    assert sys.getswitchinterval() == before
+    with EmulatedRig(time_scale=25.0, governed=False):
+        assert sys.getswitchinterval() == before  # labflux emulate's rig leaves it alone

@@ -52,6 +52,24 @@ from labflux.sim.world import SimWorld
 
 #: The interpreter's thread switch interval while a governed rig serves a run in its process (s)
 GOVERNED_SWITCH_INTERVAL_S = 0.001
+_governed_serving = [0, None]  #: [governed rigs open in this process, the interval before the first]
+_governed_lock = threading.Lock()
+
+
+def _governed_opened() -> None:
+    with _governed_lock:
+        if _governed_serving[0] == 0:
+            _governed_serving[1] = sys.getswitchinterval()
+            sys.setswitchinterval(min(_governed_serving[1], GOVERNED_SWITCH_INTERVAL_S))
+        _governed_serving[0] += 1
+
+
+def _governed_closed() -> None:
+    """The interval as it was once the last governed rig of the process is closed."""
+    with _governed_lock:
+        _governed_serving[0] -= 1
+        if _governed_serving[0] == 0:
+            sys.setswitchinterval(_governed_serving[1])
 
 #: The balance protocols ``labflux emulate --balance`` serves (the rig file's ``[balance] driver``).
 BALANCE_EMULATORS = {"mtsics": MtSicsEmulator, "sbi": SbiEmulator}
@@ -117,14 +135,13 @@ class EmulatedRig:
         self.clock_server = TcpServer(ClockService(self.clock, self.scale_monitor))
         self.clock_server.start()
         serve_in_process(self.clock_server.url, self.clock)  # a run in this process reads the object
-        self._switch_interval_s = None
+        self._governed = governed
         if governed:  # the world waits for a balance stream that cannot keep its line rate
             self.clock.add_pacer(self.balance.paced_until_rig_s)
             # and the run's threads in this process (its balance reader above all) get the
             # interpreter within a millisecond, not Python's 5 ms: at x 50 that is 0.05 rig s
-            # of a line's stamp, not 0.25 (restored at close)
-            self._switch_interval_s = sys.getswitchinterval()
-            sys.setswitchinterval(min(self._switch_interval_s, GOVERNED_SWITCH_INTERVAL_S))
+            # of a line's stamp, not 0.25 (as it was once the last such rig is closed)
+            _governed_opened()
         self.faults = parse_faults(faults) if isinstance(faults, str) else list(faults or [])
         self.fault_log: list[tuple[float, str, str]] = []
         self.on_fault = on_fault
@@ -343,9 +360,9 @@ class EmulatedRig:
         for s in self.servers:
             s.close()
         withdraw_in_process(self.clock_server.url)
-        if self._switch_interval_s is not None:
-            sys.setswitchinterval(self._switch_interval_s)
-            self._switch_interval_s = None
+        if self._governed:
+            self._governed = False
+            _governed_closed()
         self.clock_server.close()
         self.scale_monitor.stop()
         shutil.rmtree(self._link_dir, ignore_errors=True)
