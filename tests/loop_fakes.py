@@ -79,6 +79,7 @@ class Measured:
     frequency_hz: float
     complex_a: complex
     complex_b: complex
+    diagnostics: object = None
 
 
 class Sensors:

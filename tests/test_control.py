@@ -294,7 +294,7 @@ def test_a_reading_outside_the_tolerance_restarts_the_hold():
 import cmath  # noqa: E402
 import logging  # noqa: E402
 import math  # noqa: E402
-from dataclasses import dataclass  # noqa: E402
+from loop_fakes import Measured  # noqa: E402
 
 from labflux.errors import LinkLost, SensorFault, ShakerLinkLost  # noqa: E402
 
@@ -337,14 +337,6 @@ class FakeOutput:
             raise OSError("generator gone")
         self.on = False
 
-
-@dataclass
-class Measured:
-    t_s: float
-    frequency_hz: float
-    complex_a: complex
-    complex_b: complex
-    diagnostics: object = None
 
 
 class FakeSensors:
