@@ -15,6 +15,7 @@ from typing import Callable
 
 import numpy as np
 
+from labflux.drivers.clock import or_wall
 from labflux.drivers.emulators.scpi import ScpiDevice
 
 
@@ -89,11 +90,6 @@ class DigitizerEmulator(ScpiDevice):
     def _scale(self) -> float:
         return getattr(self.clock, "time_scale", 1.0)
 
-    def _sleep_until(self, t_s: float) -> None:
-        """Until the world's clock reads ``t_s`` (it may stand still while the process is held up)."""
-        while (left := t_s - self._now()) > 0:
-            time.sleep(left / self._scale())
-
     def _srat(self, s, a, q):
         if q:
             return f"{self.rate_hz:+.6E}"
@@ -126,7 +122,7 @@ class DigitizerEmulator(ScpiDevice):
 
     def opc(self) -> str:
         if self._pending is not None:
-            self._sleep_until(self._pending[1])
+            or_wall(self.clock).sleep_until(self._pending[1])  # rig time: a governed world may stand still
             self._capture()
         return "1"
 

@@ -11,9 +11,10 @@ the scale does not hold when one in the last window exceeds ``TOLERANCE_RIG_S``.
 could not run (no thread of it read the clock for longer than ``HOLD_UP_WALL_S``: the monitor
 reads it every few milliseconds), the world stands still for that time instead of jumping
 ahead of instruments that could not keep up; and it never runs more than a little ahead of a
-balance stream whose thread falls behind its line rate (``add_pacer``). An emulated rig in the same process as the run
-(tests, benches) uses it, and the run reads that very clock; its time scale then holds in rig
-time whatever the load, only the wall time stretches.
+balance stream whose thread falls behind its line rate (``add_pacer``). An emulated rig in the
+same process as the run (tests, benches) uses it, and the run reads that very clock; its time
+scale then holds in rig time whatever the load, only the wall time stretches (``real_s`` is
+the wall time of a process never held up).
 
 ``ClockService`` serves the rig clock on its own socket: ``CLOCK?`` is answered
 ``<rig seconds> <time scale> HOLDING|BEHIND <worst hold-up, rig seconds>``, so that a client
@@ -82,10 +83,6 @@ class GovernedClock(MonotonicClock):
     def sleep(self, duration_s: float) -> None:
         if duration_s > 0:
             self.sleep_until(self.now() + duration_s)
-
-    def real_s(self, duration_s: float) -> float:
-        """Wall seconds ``duration_s`` takes when the process is not held up."""
-        return duration_s / self.time_scale
 
 
 class ScaleMonitor:
