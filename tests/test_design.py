@@ -11,7 +11,7 @@ import pytest
 from labflux import physics
 from labflux.cli import main as labflux_main
 from labflux.protocol.plan import make_plan
-from labflux.running.journal import new_manifest
+from labflux.running.manifest import new_manifest
 from labflux.running.runner import Runner
 from labflux.protocol.spec import load_protocol
 from labflux.protocol.labtime import OPERATOR_STEP_S

@@ -15,7 +15,7 @@ from labflux import physics
 from labflux.cli import main as labflux_main
 from labflux.errors import BalanceOverload
 from labflux.protocol.plan import make_plan
-from labflux.running.journal import new_manifest
+from labflux.running.manifest import new_manifest
 from labflux.running.runner import Runner
 from labflux.protocol.spec import load_protocol
 from labflux.sim.rig import build_sim_rig

@@ -346,7 +346,7 @@ def test_a_run_journals_the_web_confirmation_and_its_address(tmp_path):
     from conftest import SMALL_PROTOCOL
     from labflux.backends.operators import ConsoleOperator
     from labflux.protocol.plan import make_plan
-    from labflux.running.journal import new_manifest
+    from labflux.running.manifest import new_manifest
     from labflux.running.runner import Runner
     from labflux.protocol.spec import ProtocolSpec
     from labflux.sim.rig import build_sim_rig

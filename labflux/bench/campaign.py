@@ -12,7 +12,7 @@ from pathlib import Path
 from labflux.errors import UserError
 from labflux.protocol.plan import make_plan
 from labflux.protocol.spec import load_protocol
-from labflux.running.journal import new_manifest
+from labflux.running.manifest import new_manifest
 from labflux.running.runner import Runner
 from labflux.sim.rig import build_sim_rig
 from labflux.store import RunStore

@@ -212,10 +212,10 @@ class AdaptiveDesign:
         for (pi, _), rec in sorted(repeats.items()):
             if pi not in points:
                 continue
-            flux, err = rec.get("flux_kg_s"), rec.get("flux_stderr_kg_s")
+            flux, err = rec.flux_kg_s, rec.flux_stderr_kg_s
             if flux is None or not math.isfinite(flux) or flux <= 0:
                 continue
-            lo, hi = rec.get("bed_start_layers"), rec.get("bed_end_layers")
+            lo, hi = rec.bed_start_layers, rec.bed_end_layers
             factor = physics.bed_mass_factor(0.5 * (lo + hi)) if lo is not None and hi is not None else 1.0
             rel = err / flux if err is not None and math.isfinite(err) else 0.0
             per_point.setdefault(pi, []).append((math.log(flux / factor), rel * rel))

@@ -14,12 +14,17 @@ import math
 
 from labflux import physics
 from labflux.hal import OperatorStep, Rig, SetupSI
+from labflux.store.records import BedEstimate
 
 
 class BedDepth:
     def __init__(self, rig: Rig, vessel_diameter_m: float):
         self.rig = rig
         self.vessel_diameter_m = vessel_diameter_m
+        self.reset()
+
+    def reset(self) -> None:
+        """As before the first step (a resume rewound to a damaged repeat starts from here)."""
         self.vessel_kg = math.nan  #: the estimate; NaN before the first confirmed fill
         self.collector_kg = 0.0  #: the grains in the collector (hardware's estimate)
         self.grain_key: tuple | None = None
@@ -107,3 +112,13 @@ class BedDepth:
             self.collector_kg = float(collector_kg)
         if grain_key is not None:
             self.grain_key = tuple(grain_key)
+
+    def restore_estimate(self, estimate: BedEstimate | None) -> None:
+        """Resume: the estimate a journal record carries (None: it carries none)."""
+        if estimate is not None:
+            self.restore(estimate.bed_estimate_kg, estimate.bed_grains, estimate.bed_collector_kg)
+
+    def estimate(self) -> BedEstimate:
+        """What resuming needs to go on estimating the bed (hardware) after this step."""
+        return BedEstimate(None if math.isnan(self.vessel_kg) else self.vessel_kg,
+                           list(self.grain_key) if self.grain_key else None, self.collector_kg)

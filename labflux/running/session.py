@@ -151,7 +151,7 @@ def execute_run(prepared: PreparedRun, *, out: str | Path = "runs", progress=Non
     interruption or a fault the message is printed to stderr and the exception raised on.
     """
     # the run path and its store (pyarrow, pandas) load when a run executes, not for a dry run
-    from labflux.running.journal import new_manifest
+    from labflux.running.manifest import new_manifest
     from labflux.running.runner import Runner
     from labflux.store import RunStore
 

@@ -9,56 +9,46 @@ from contextlib import contextmanager
 
 from labflux.errors import LabfluxError
 from labflux.protocol.summary import summary_rows
-from labflux.running.stop import StopRequested
+from labflux.running.heartbeat import Heartbeat
+from labflux.running.state import RunState
 from labflux.store import utc_now
+from labflux.store.records import RunStopped
 
 
-class SafeShutdown:
-    """The ``Runner``'s part that stops a run early (``_shutdown``), on a fault, Ctrl-C, or a stop
-    asked from another process (``request_stop``, by ``labflux.running.stop.StopListener``)."""
+class Shutdown:
+    """Stops a run early (``__call__(exc)``): on a fault, Ctrl-C, or a stop asked from another
+    process (the heartbeat's stop request)."""
 
-    #: a stop asked from another process (the request: who and why), honoured at the next beat
-    _stop_request: dict | None = None
-    _stop_raised = False
-    #: how the shutdown left the output: "off" (confirmed) or "unknown"; None before one
-    shutdown_state: str | None = None
+    def __init__(self, plan, rig, store, state: RunState, heartbeat: Heartbeat):
+        self.plan, self.rig, self.store, self.state, self.heartbeat = plan, rig, store, state, heartbeat
 
-    def request_stop(self, request: dict) -> None:
-        """Stop at the next beat, as Ctrl-C would (called from the listener's thread)."""
-        self._stop_request = request
-
-    def _stop_if_asked(self) -> None:
-        """Raise ``StopRequested`` once, when a stop was asked."""
-        if self._stop_request is not None and not self._stop_raised:
-            self._stop_raised = True
-            raise StopRequested(f"stop requested by process {self._stop_request.get('from_pid')}")
-
-    def _shutdown(self, exc: BaseException) -> None:
+    def __call__(self, exc: BaseException) -> None:
         """Shaker down and off first, then files; record how the run ended."""
+        rig, store, state = self.rig, self.store, self.state
         shaker_error = None
         was_driven = None
         try:
-            was_driven = self.rig.shaker.driven
-            self.rig.shaker.stop()
+            was_driven = rig.shaker.driven
+            rig.shaker.stop()
         except BaseException as stop_exc:  # keep going: the files must still be closed
             shaker_error = stop_exc
-        if self._writer is not None:
-            self._writer.abort()
+        if state.attempt is not None:
+            state.attempt.writer.abort()
         interrupted = isinstance(exc, KeyboardInterrupt)
         status = "interrupted" if interrupted else "failed"
         reason = "interrupted by the user" if interrupted else f"{type(exc).__name__}: {exc}"
-        if interrupted and self._stop_request is not None:
-            reason = (f"stopped on request ({self._stop_request.get('reason') or 'labflux stop'}, "
-                      f"process {self._stop_request.get('from_pid')})")
+        request = self.heartbeat.stop_request
+        if interrupted and request is not None:
+            reason = f"stopped on request ({request.get('reason') or 'labflux stop'}, process {request.get('from_pid')})"
         # "off" only when stopping raised nothing and the shaker says it is not driven
-        shaker_off = shaker_error is None and not self.rig.shaker.driven
-        self.shutdown_state = "off" if shaker_off else "unknown"
+        shaker_off = shaker_error is None and not rig.shaker.driven
+        state.shutdown_state = "off" if shaker_off else "unknown"
         if shaker_off:
-            self.shutdown_summary = _how_it_went_off(was_driven, self._commanded_on) + ", files closed"
+            state.shutdown_summary = _how_it_went_off(bool(was_driven), state.commanded_on) + ", files closed"
         else:
             why = f" ({type(shaker_error).__name__}: {shaker_error})" if shaker_error else ""
-            self.shutdown_summary = (f"the shaker's output state is UNKNOWN{why}: switch the amplifier off by hand; "
-                                     f"files closed")
+            state.shutdown_summary = (f"the shaker's output state is UNKNOWN{why}: switch the amplifier off by hand; "
+                                      f"files closed")
         unrecorded = []  # a full disk may refuse these too: the run's end is then only in this message
 
         def record(what, write):
@@ -67,19 +57,20 @@ class SafeShutdown:
             except (LabfluxError, OSError) as record_exc:
                 unrecorded.append(f"{what} ({record_exc})")
 
-        if self.repeats:  # what was measured is summarized, even for a run that stopped early
-            record("the summary", lambda: self.store.write_summary(summary_rows(self.plan, self.repeats),
-                                                                   tuple(self.plan.protocol.metadata)))
-        record("the manifest", lambda: self.store.update_manifest(
+        if state.repeats:  # what was measured is summarized, even for a run that stopped early
+            record("the summary", lambda: store.write_summary(summary_rows(self.plan, state.repeats),
+                                                              tuple(self.plan.protocol.metadata)))
+        record("the manifest", lambda: store.update_manifest(
             status=status, reason=reason, finished_utc=utc_now(), shaker_state="off" if shaker_off else "unknown"))
-        record("the journal", lambda: self.store.journal(  # after the manifest's checksum: how the run ended is last
-            status, sync=True, reason=reason, shaker_off=shaker_off if shaker_off else None,
-            shaker_state="off" if shaker_off else "unknown", shaker_error=repr(shaker_error) if shaker_error else None))
+        stopped = RunStopped(reason, shaker_off if shaker_off else None, "off" if shaker_off else "unknown",
+                             repr(shaker_error) if shaker_error else None, interrupted=interrupted)
+        # after the manifest's checksum: how the run ended is last
+        record("the journal", lambda: store.journal(stopped.event, sync=True, **stopped.fields()))
         if unrecorded:
-            self.shutdown_summary += "; could not record the end in " + ", ".join(unrecorded)
-        self.store.close()
+            state.shutdown_summary += "; could not record the end in " + ", ".join(unrecorded)
+        store.close()
         try:
-            self.rig.close()
+            rig.close()
         except BaseException:
             pass
 
@@ -103,7 +94,7 @@ def sigterm_as_interrupt():
 
 
 def _how_it_went_off(was_driven: bool, commanded_on: bool) -> str:
-    """What stopping did to a shaker now confirmed off, in words (``Runner.shutdown_summary``)."""
+    """What stopping did to a shaker now confirmed off, in words (``RunState.shutdown_summary``)."""
     if was_driven:
         return "shaker ramped down and off"
     if commanded_on:

@@ -6,7 +6,7 @@ the collector) with what changed in the prompt. A setup the operator does not co
 run with exit 2 saying what did not match; nothing has been driven.
 
 ``differences`` is pure (the manifest's and the rig's descriptions, the readings);
-``WorldCheck`` is the ``Runner``'s part that applies it (``_check_world``)."""
+``WorldCheck`` applies it (``check``)."""
 
 from __future__ import annotations
 
@@ -15,6 +15,9 @@ import math
 
 from labflux.errors import LabfluxError, UserError
 from labflux.hal import OperatorStep
+from labflux.running.heartbeat import Heartbeat
+from labflux.running.state import RunState
+from labflux.store.records import Event, WorldChecked, WorldVerdict
 
 wlog = logging.getLogger("labflux.resume")
 
@@ -60,49 +63,54 @@ def collector_difference(last_reading_kg: float | None, reading_kg: float | None
 
 
 class WorldCheck:
-    """The ``Runner``'s part that checks the rig at a resume (hardware)."""
+    """Checks the rig at a resume (hardware): ``check(manifest)`` compares, tells, asks."""
 
-    def _check_world(self, manifest: dict) -> None:
-        """Compare, tell, ask; a setup the operator does not confirm raises ``UserError``."""
+    def __init__(self, plan, rig, store, state: RunState, progress, heartbeat: Heartbeat, notify):
+        self.plan, self.rig, self.store, self.state = plan, rig, store, state
+        self.progress, self.heartbeat, self.notify = progress, heartbeat, notify
+
+    def check(self, manifest: dict) -> None:
+        """Compare, tell, ask; a setup the operator does not confirm raises ``SetupNotConfirmed``."""
         if self.rig.backend != "hardware":
             return  # the simulated world is restored from the journal exactly
+        bed = self.state.bed
         found = self.rig.description.get("instruments")
         changed = identity_differences((manifest.get("rig") or {}).get("instruments"), found)
-        last = next((r for r in sorted(self.repeats.values(), key=lambda r: r["step"], reverse=True)
-                     if r.get("collector_reading_kg") is not None), None)
+        last = next((r for r in sorted(self.state.repeats.values(), key=lambda r: r.step, reverse=True)
+                     if r.collector_reading_kg is not None), None)
         reading_kg = None
         try:
             reading_kg = float(self.rig.balance.read().mass_kg)
         except (LabfluxError, OSError) as exc:
             wlog.warning("resume: the balance could not be read (%s)", exc)
-        bed_kg = None if math.isnan(self.bed.vessel_kg) else self.bed.vessel_kg
-        collector = collector_difference(last["collector_reading_kg"] if last else None, reading_kg, bed_kg,
+        bed_kg = None if math.isnan(bed.vessel_kg) else bed.vessel_kg
+        collector = collector_difference(last.collector_reading_kg if last else None, reading_kg, bed_kg,
                                          float(self.rig.balance.readability_kg))
         if collector:
             changed.append(collector)
         for line in changed:
             wlog.warning("resume: %s", line)
-        self.store.journal("world_checked", sync=True, changed=changed, instruments=found,
-                           balance_reading_kg=reading_kg)
+        self.store.journal(Event.WORLD_CHECKED, sync=True, **WorldChecked(changed, found, reading_kg).fields())
         if found is not None:
             self.store.update_manifest(rig={**(manifest.get("rig") or {}), "instruments_at_resume": found})
-        message = self._setup_prompt(changed, reading_kg)
-        confirmed = self._confirm(message)
-        self.store.journal("world_confirmed" if confirmed else "world_refused", sync=True, changed=changed)
+        confirmed = self._confirm(self._setup_prompt(changed, reading_kg))
+        verdict = WorldVerdict(changed, confirmed=confirmed)
+        self.store.journal(verdict.event, sync=True, **verdict.fields())
         if not confirmed:
             what = "; ".join(changed) if changed else "the operator did not confirm the setup"
             raise SetupNotConfirmed(f"--resume {self.store.run_dir}: the rig is not as the run left it, and this was not "
-                            f"confirmed: {what}")
+                                    f"confirmed: {what}")
 
     def _setup_prompt(self, changed: list[str], reading_kg: float | None) -> str:
-        step = next((s for s in self.plan.steps[self._first_new_step:] if hasattr(s, "point")), None)
+        bed = self.state.bed
+        step = next((s for s in self.plan.steps[self.state.first_new_step:] if hasattr(s, "point")), None)
         point = self.plan.points[step.point] if step is not None else self.plan.points[-1]
         s = point.setup
         layers = ""
-        if not math.isnan(self.bed.vessel_kg):
-            layer_kg = self.bed.layer_kg(s)
-            layers = f", the bed about {self.bed.vessel_kg / layer_kg:.0f} layers ({self.bed.vessel_kg * 1e3:.0f} g)"
-        collected = f", {self.bed.collector_kg * 1e3:.0f} g collected since the collector was last emptied"
+        if not math.isnan(bed.vessel_kg):
+            layer_kg = bed.layer_kg(s)
+            layers = f", the bed about {bed.vessel_kg / layer_kg:.0f} layers ({bed.vessel_kg * 1e3:.0f} g)"
+        collected = f", {bed.collector_kg * 1e3:.0f} g collected since the collector was last emptied"
         reading = f" (the balance reads {reading_kg * 1e3:.1f} g)" if reading_kg is not None else ""
         what = ("Changed since the run stopped: " + "; ".join(changed) + ". ") if changed else "Nothing changed was seen. "
         return (f"Resuming: confirm the rig is as the run left it: hole plate D = {s.hole_diameter_m * 1e3:g} mm, "
@@ -114,8 +122,7 @@ class WorldCheck:
         self.progress.note(f"{self.rig.operator.label}: {message}")
         if self.rig.operator.waits_for_person:
             self.notify("waiting-for-operator")
-        if self.watchdog is not None:
-            self.watchdog.pause("waiting for the operator to confirm the setup")
+        self.heartbeat.pause("waiting for the operator to confirm the setup")
         confirm = getattr(self.rig.operator, "confirm", None)
         if confirm is not None:
             answer = bool(confirm(message))
@@ -123,5 +130,5 @@ class WorldCheck:
             point = self.plan.points[0]
             self.rig.operator.perform(OperatorStep("inspect", message, point.setup))
             answer = True
-        self._beat("after the setup was confirmed")
+        self.heartbeat.beat("after the setup was confirmed")
         return answer

@@ -101,7 +101,7 @@ class BedEstimate:
 
     bed_estimate_kg: float | None = None
     bed_grains: list | None = None  #: the grains' key (diameter m, bulk density kg/m³)
-    bed_collector_kg: float = 0.0
+    bed_collector_kg: float | None = 0.0
 
     def fields(self) -> dict[str, Any]:
         return {"bed_estimate_kg": self.bed_estimate_kg, "bed_grains": self.bed_grains,
@@ -112,7 +112,7 @@ class BedEstimate:
         """The estimate a journal line carries (None: it carries none)."""
         if "bed_estimate_kg" not in ev:
             return None
-        return cls(ev.get("bed_estimate_kg"), ev.get("bed_grains"), ev.get("bed_collector_kg") or 0.0)
+        return cls(ev.get("bed_estimate_kg"), ev.get("bed_grains"), ev.get("bed_collector_kg"))
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,45 @@
+"""The run's heartbeat: every step and every chunk of balance readings beats it. A beat tells
+the watchdog the run is alive (at which phase), and is where a stop asked from another process
+(``labflux stop``, ``instrument shaker off``) is honoured, as Ctrl-C would be."""
+
+from __future__ import annotations
+
+from labflux.running.stop import StopRequested
+
+
+class Heartbeat:
+    def __init__(self, watchdog=None):
+        """``watchdog``: a ``Watchdog`` (started and stopped with the run), or None."""
+        self.watchdog = watchdog
+        #: a stop asked from another process (the request: who and why), honoured at the next beat
+        self.stop_request: dict | None = None
+        self._stop_raised = False
+
+    def start(self) -> None:
+        if self.watchdog is not None:
+            self.watchdog.start()
+
+    def stop(self) -> None:
+        if self.watchdog is not None:
+            self.watchdog.stop()
+
+    def request_stop(self, request: dict) -> None:
+        """Stop at the next beat, as Ctrl-C would (called from the stop listener's thread)."""
+        self.stop_request = request
+
+    def beat(self, phase: str, stoppable: bool = True) -> None:
+        if self.watchdog is not None:
+            self.watchdog.beat(phase)
+        if stoppable:
+            self.stop_if_asked()
+
+    def pause(self, phase: str) -> None:
+        """A wait with no deadline of the watchdog's (a person at the rig); the next beat ends it."""
+        if self.watchdog is not None:
+            self.watchdog.pause(phase)
+
+    def stop_if_asked(self) -> None:
+        """Raise ``StopRequested`` once, when a stop was asked."""
+        if self.stop_request is not None and not self._stop_raised:
+            self._stop_raised = True
+            raise StopRequested(f"stop requested by process {self.stop_request.get('from_pid')}")

@@ -1,0 +1,108 @@
+"""Resume: replaying the journal of an interrupted run (finished repeats, the bed's estimate,
+the design's decisions, the rig's state) so it goes on from the first step still to do, after
+redoing from a damaged repeat on (the simulated rig)."""
+
+from __future__ import annotations
+
+from labflux.errors import UserError
+from labflux.hal import Rig
+from labflux.protocol import labtime
+from labflux.protocol.plan import Plan
+from labflux.running.runlog import log
+from labflux.running.state import RunState
+from labflux.store.integrity import damaged_repeats
+from labflux.store.records import (BedEstimate, Event, PointRedone, RepeatRecord, Rewound, SkippedRepeat,
+                                   parse_event)
+
+
+class Resume:
+    """Reads back an interrupted run's journal into the ``RunState``: ``rewind_to_damaged``
+    first, then ``replay`` (the first step still to do)."""
+
+    def __init__(self, plan: Plan, rig: Rig, store, state: RunState, progress):
+        self.plan, self.rig, self.store, self.state, self.progress = plan, rig, store, state, progress
+
+    def replay(self) -> int:
+        """Restore finished repeats, the bed's estimate, the design's decisions and the rig's
+        state; return the first step still to do."""
+        state, bed = self.state, self.state.bed
+        next_step = 0
+        snapshot = None
+        states: dict[int, tuple[dict | None, dict]] = {}  #: step → (rig snapshot, its record) after it, for a rewind
+        events = self.store.events()
+        #: repeats acquired from now are of a new segment (a discontinuity: the rig was left)
+        state.segment = 1 + sum(1 for ev in events if ev["event"] == Event.RESUMED)
+        state.lab_done_s = labtime.LabTime.of_journal(events, self.plan.protocol.acquisition_s).total_s
+        for ev in events:
+            name = ev["event"]
+            if name == Event.STEP_DONE:
+                if ev["step"] != next_step:
+                    raise UserError(f"{self.store.journal_path}: steps out of order at step {ev['step']}")
+                next_step += 1
+                snapshot = ev.get("rig_state") or snapshot
+                bed.restore_estimate(BedEstimate.of(ev))
+                states[ev["step"]] = (snapshot, ev)
+                record = parse_event(ev)
+                if isinstance(record, RepeatRecord):
+                    state.repeats[record.key] = record
+                    # journaled, then stopped before its files were put in place: put them there
+                    self.store.commit_prepared(record.file)
+                elif isinstance(record, SkippedRepeat):
+                    state.skipped_points[record.point] = record.reason
+            elif name == Event.REWOUND:  # redo from a damaged repeat on: the steps after it are undone
+                next_step = ev["step"]
+                state.repeats = {k: r for k, r in state.repeats.items() if r.step < next_step}
+                state.skipped_points = {}
+                for _, done in (v for k, v in states.items() if k < next_step):
+                    skipped = parse_event(done)
+                    if isinstance(skipped, SkippedRepeat):
+                        state.skipped_points[skipped.point] = skipped.reason
+                snapshot, before = states.get(next_step - 1, (None, {}))
+                bed.reset()
+                if before:
+                    bed.restore_estimate(BedEstimate.of(before))
+                states = {k: v for k, v in states.items() if k < next_step}
+            elif name == Event.POINT_REDONE:  # its earlier repeats are acquired again, one by one
+                redone = PointRedone.from_fields(ev)
+                state.pending_redos[redone.point] = (redone.step, list(redone.repeats))
+                for r in redone.repeats:
+                    state.repeats.pop((redone.point, r), None)
+            elif name == Event.REPEAT_REDONE:
+                record = RepeatRecord.from_fields(ev)
+                state.repeats[record.key] = record
+                self.store.commit_prepared(record.file)
+                snapshot = ev.get("rig_state") or snapshot
+                bed.restore_estimate(BedEstimate.of(ev))
+                pending = state.pending_redos.get(record.point)
+                if pending and record.repeat in pending[1]:
+                    pending[1].remove(record.repeat)
+            elif name == Event.DESIGNED:
+                self.plan.replay(ev)
+            elif name in (Event.REPEAT_ABANDONED, Event.OPERATOR_STEP_EXTRA):
+                bed.restore_estimate(BedEstimate.of(ev))
+        if snapshot:
+            self.rig.restore(snapshot)
+        return next_step
+
+    def rewind_to_damaged(self) -> None:
+        """A finished repeat whose file is damaged or missing is redone, and every step after
+        it (the rig's state, the bed's depth follow the steps in order): the journal says
+        ``rewound`` to that step. Only a simulated rig is rewound; on hardware ``prepare_run``
+        refuses first, as the bench would have to be set up as it was then."""
+        events = self.store.events()
+        # journaled, stopped before their files were put in place: put them there first
+        placed = [self.store.commit_prepared(rec.file) for rec in map(parse_event, events)
+                  if isinstance(rec, RepeatRecord)]
+        if any(placed):  # their digests were journaled just now
+            events = self.store.events()
+        damaged = damaged_repeats(self.store.run_dir, events)
+        if not damaged:
+            return
+        step, name, why = damaged[0]
+        if self.rig.backend != "sim":
+            raise UserError(f"--resume {self.store.run_dir}: {name} is {why}; a damaged repeat is redone only on "
+                            f"the sim backend (set the rig up as at step {step} and start a new run)")
+        names = ", ".join(f"{n} ({w})" for _, n, w in damaged)
+        self.store.journal(Event.REWOUND, sync=True, **Rewound(step, [n for _, n, _ in damaged]).fields())
+        log.warning("resume: %d damaged repeat file(s): %s; redoing from step %d on", len(damaged), names, step)
+        self.progress.note(f"damaged: {names}; redoing from step {step} on")
