@@ -26,7 +26,8 @@ from labflux.analysis.report import analyse_runs, write_analysis
 from labflux.errors import DataError, UserError
 from labflux.protocol.spec import load_protocol as _load
 from labflux.running.progress import NullProgress, RichProgress
-from labflux.running.session import execute_run, prepare_run
+from labflux.running.prepare import prepare_run
+from labflux.running.session import execute_run
 from labflux.store import MANIFEST_NAME, SUMMARY_COLUMNS, mt_path, read_manifest, read_mt, read_summary
 from labflux.store.integrity import check_existing_files
 

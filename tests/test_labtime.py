@@ -11,7 +11,8 @@ from labflux.protocol.plan import make_plan
 from labflux.protocol.spec import load_protocol
 from labflux.rigspec import RigSpec
 from labflux.running.progress import NullProgress
-from labflux.running.session import execute_run, prepare_run
+from labflux.running.prepare import prepare_run
+from labflux.running.session import execute_run
 from labflux.store import read_journal
 from labflux.watch import read_frame
 

@@ -19,7 +19,7 @@ from labflux.protocol import labtime
 from labflux.protocol.labtime import format_lab_time
 from labflux.protocol.plan import AcquireStep
 from labflux.running.progress import NullProgress, RichProgress
-from labflux.running.session import prepare_run
+from labflux.running.prepare import prepare_run
 
 
 def configure(p) -> None:

@@ -4,6 +4,8 @@ redoing from a damaged repeat on (the simulated rig)."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
 from labflux.errors import UserError
 from labflux.hal import Rig
 from labflux.protocol import labtime
@@ -25,64 +27,79 @@ class Resume:
     def replay(self) -> int:
         """Restore finished repeats, the bed's estimate, the design's decisions and the rig's
         state; return the first step still to do."""
-        state, bed = self.state, self.state.bed
-        next_step = 0
-        snapshot = None
-        states: dict[int, tuple[dict | None, dict]] = {}  #: step → (rig snapshot, its record) after it, for a rewind
         events = self.store.events()
         #: repeats acquired from now are of a new segment (a discontinuity: the rig was left)
-        state.segment = 1 + sum(1 for ev in events if ev["event"] == Event.RESUMED)
-        state.lab_done_s = labtime.LabTime.of_journal(events, self.plan.protocol.acquisition_s).total_s
+        self.state.segment = 1 + sum(1 for ev in events if ev["event"] == Event.RESUMED)
+        self.state.lab_done_s = labtime.LabTime.of_journal(events, self.plan.protocol.acquisition_s).total_s
+        cursor = _Cursor()
         for ev in events:
-            name = ev["event"]
-            if name == Event.STEP_DONE:
-                if ev["step"] != next_step:
-                    raise UserError(f"{self.store.journal_path}: steps out of order at step {ev['step']}")
-                next_step += 1
-                snapshot = ev.get("rig_state") or snapshot
-                bed.restore_estimate(BedEstimate.of(ev))
-                states[ev["step"]] = (snapshot, ev)
-                record = parse_event(ev)
-                if isinstance(record, RepeatRecord):
-                    state.repeats[record.key] = record
-                    # journaled, then stopped before its files were put in place: put them there
-                    self.store.commit_prepared(record.file)
-                elif isinstance(record, SkippedRepeat):
-                    state.skipped_points[record.point] = record.reason
-            elif name == Event.REWOUND:  # redo from a damaged repeat on: the steps after it are undone
-                next_step = ev["step"]
-                state.repeats = {k: r for k, r in state.repeats.items() if r.step < next_step}
-                state.skipped_points = {}
-                for _, done in (v for k, v in states.items() if k < next_step):
-                    skipped = parse_event(done)
-                    if isinstance(skipped, SkippedRepeat):
-                        state.skipped_points[skipped.point] = skipped.reason
-                snapshot, before = states.get(next_step - 1, (None, {}))
-                bed.reset()
-                if before:
-                    bed.restore_estimate(BedEstimate.of(before))
-                states = {k: v for k, v in states.items() if k < next_step}
-            elif name == Event.POINT_REDONE:  # its earlier repeats are acquired again, one by one
-                redone = PointRedone.from_fields(ev)
-                state.pending_redos[redone.point] = (redone.step, list(redone.repeats))
-                for r in redone.repeats:
-                    state.repeats.pop((redone.point, r), None)
-            elif name == Event.REPEAT_REDONE:
-                record = RepeatRecord.from_fields(ev)
-                state.repeats[record.key] = record
-                self.store.commit_prepared(record.file)
-                snapshot = ev.get("rig_state") or snapshot
-                bed.restore_estimate(BedEstimate.of(ev))
-                pending = state.pending_redos.get(record.point)
-                if pending and record.repeat in pending[1]:
-                    pending[1].remove(record.repeat)
-            elif name == Event.DESIGNED:
-                self.plan.replay(ev)
-            elif name in (Event.REPEAT_ABANDONED, Event.OPERATOR_STEP_EXTRA):
-                bed.restore_estimate(BedEstimate.of(ev))
-        if snapshot:
-            self.rig.restore(snapshot)
-        return next_step
+            replay = self._REPLAY.get(ev["event"])
+            if replay is not None:
+                replay(self, cursor, ev)
+        if cursor.snapshot:
+            self.rig.restore(cursor.snapshot)
+        return cursor.next_step
+
+    def _step_done(self, cursor: "_Cursor", ev: dict) -> None:
+        if ev["step"] != cursor.next_step:
+            raise UserError(f"{self.store.journal_path}: steps out of order at step {ev['step']}")
+        cursor.next_step += 1
+        cursor.snapshot = ev.get("rig_state") or cursor.snapshot
+        self.state.bed.restore_estimate(BedEstimate.of(ev))
+        cursor.done[ev["step"]] = (cursor.snapshot, ev)
+        record = parse_event(ev)
+        if isinstance(record, RepeatRecord):
+            self.state.repeats[record.key] = record
+            # journaled, then stopped before its files were put in place: put them there
+            self.store.commit_prepared(record.file)
+        elif isinstance(record, SkippedRepeat):
+            self.state.skipped_points[record.point] = record.reason
+
+    def _rewound(self, cursor: "_Cursor", ev: dict) -> None:
+        """Redo from a damaged repeat on: the steps from it are undone."""
+        state, step = self.state, int(ev["step"])
+        cursor.next_step = step
+        state.repeats = {k: r for k, r in state.repeats.items() if r.step < step}
+        cursor.done = {k: v for k, v in cursor.done.items() if k < step}
+        state.skipped_points = {}
+        for _, done in cursor.done.values():
+            skipped = parse_event(done)
+            if isinstance(skipped, SkippedRepeat):
+                state.skipped_points[skipped.point] = skipped.reason
+        cursor.snapshot, before = cursor.done.get(step - 1, (None, {}))
+        state.bed.reset()
+        state.bed.restore_estimate(BedEstimate.of(before))
+
+    def _point_redone(self, cursor: "_Cursor", ev: dict) -> None:
+        """Its earlier repeats are acquired again, one by one."""
+        redone = PointRedone.from_fields(ev)
+        assert isinstance(redone, PointRedone)
+        self.state.pending_redos[redone.point] = (redone.step, list(redone.repeats))
+        for r in redone.repeats:
+            self.state.repeats.pop((redone.point, r), None)
+
+    def _repeat_redone(self, cursor: "_Cursor", ev: dict) -> None:
+        state = self.state
+        record = RepeatRecord.from_fields(ev)
+        state.repeats[record.key] = record
+        self.store.commit_prepared(record.file)
+        cursor.snapshot = ev.get("rig_state") or cursor.snapshot
+        state.bed.restore_estimate(BedEstimate.of(ev))
+        pending = state.pending_redos.get(record.point)
+        if pending and record.repeat in pending[1]:
+            pending[1].remove(record.repeat)
+
+    def _designed(self, cursor: "_Cursor", ev: dict) -> None:
+        self.plan.replay(ev)
+
+    def _bed_only(self, cursor: "_Cursor", ev: dict) -> None:
+        """An abandoned attempt's or an extra step's estimate of the bed."""
+        self.state.bed.restore_estimate(BedEstimate.of(ev))
+
+    #: an event → how it is replayed (the others change nothing a resume needs)
+    _REPLAY = {Event.STEP_DONE: _step_done, Event.REWOUND: _rewound, Event.POINT_REDONE: _point_redone,
+               Event.REPEAT_REDONE: _repeat_redone, Event.DESIGNED: _designed,
+               Event.REPEAT_ABANDONED: _bed_only, Event.OPERATOR_STEP_EXTRA: _bed_only}
 
     def rewind_to_damaged(self) -> None:
         """A finished repeat whose file is damaged or missing is redone, and every step after
@@ -106,3 +123,13 @@ class Resume:
         self.store.journal(Event.REWOUND, sync=True, **Rewound(step, [n for _, n, _ in damaged]).fields())
         log.warning("resume: %d damaged repeat file(s): %s; redoing from step %d on", len(damaged), names, step)
         self.progress.note(f"damaged: {names}; redoing from step {step} on")
+
+
+@dataclass
+class _Cursor:
+    """Where the replay of a journal is."""
+
+    next_step: int = 0
+    snapshot: dict | None = None  #: the rig's state after the last step replayed
+    #: step → (rig snapshot, its record) after it, for a rewind
+    done: dict[int, tuple[dict | None, dict]] = field(default_factory=dict)

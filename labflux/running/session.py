@@ -1,5 +1,5 @@
 """One run from start to end, the same for ``labflux run`` and for ``labflux.run`` in Python:
-a protocol and its overrides, a backend, the plan, the rig, the run folder, the run.
+a prepared run (``labflux.running.prepare``), the rig, the run folder, the run.
 
 Whatever stops a run early, the message says how the rig was left (only what was confirmed)
 and how to resume it; the exception is raised on to the caller (the CLI turns it into an exit
@@ -8,116 +8,22 @@ status, Python gets it as it is: ``KeyboardInterrupt``, ``RigFault``, ``UserErro
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
 import socket
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from labflux.backends import open_backend
-from labflux.errors import LabfluxError, RigFault, UserError
-from labflux.protocol.plan import make_plan
-from labflux.protocol.spec import ProtocolSpec, load_protocol
+from labflux.errors import LabfluxError, RigFault
+from labflux.running.manifest import new_manifest
+from labflux.running.prepare import PreparedRun, protocol_digest
 from labflux.running.progress import NullProgress
 from labflux.running.runlog import Notifier, RunLog, log
+from labflux.running.runner import Runner
 from labflux.running.stop import StopListener, StopRequested
 from labflux.running.watchdog import Watchdog, stop_stalled_run
 from labflux.running.world_check import SetupNotConfirmed
-
-
-def protocol_digest(protocol) -> str:
-    """What makes two protocols the same run: everything but an empty ``[metadata]`` (runs
-    started before the table existed resume as they were)."""
-    data = protocol.model_dump(mode="json")
-    if not data.get("metadata"):
-        data.pop("metadata", None)
-    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()
-
-
-@dataclass
-class PreparedRun:
-    """A protocol checked against a backend's rig and planned; nothing opened yet."""
-
-    protocol: object  #: ``ProtocolSpec`` with the overrides applied
-    protocol_source: str  #: the path or name it was given as (for the manifest and messages)
-    backend: object  #: ``labflux.backends.Backend``
-    plan: object  #: ``labflux.protocol.plan.Plan``
-    resume_dir: Path | None = None
-
-
-def _with_metadata(protocol, note: str | None):
-    if not note:
-        return protocol
-    return protocol.model_copy(update={"metadata": {**protocol.metadata, "note": note}})
-
-
-def prepare_run(protocol, *, protocol_source: str | None = None, backend: str = "sim", rig=None,
-                speed: float | None = None, resume=None, overrides: dict | None = None,
-                option_names: dict[str, str] | None = None, note: str | None = None, scenes=None,
-                dem_cache=None) -> PreparedRun:
-    """Load (a path or a shipped name) or take (a ``ProtocolSpec``) the protocol, apply the
-    overrides (None keeps the file's), open the backend's rig file and plan the run.
-
-    With ``resume`` (a run folder), the protocol must be the one that run started with, and the
-    overrides default to the ones it used. ``scenes`` and ``dem_cache``: where a DEM-backed
-    run's scenes are computed and kept. Raises ``UserError`` on any bad input.
-    """
-    overrides = dict(overrides or {})
-    if isinstance(protocol, ProtocolSpec):
-        base, source = protocol, protocol_source or protocol.name
-    else:
-        base, source = load_protocol(protocol), protocol_source or str(protocol)
-    resume_dir = None
-    if resume is not None:
-        resume_dir = Path(resume)
-        from labflux.store import RunStore  # the store (pyarrow, pandas): not for planning or a dry run
-
-        store = RunStore.open_existing(resume_dir)
-        manifest = _resumable_manifest(store)
-        if manifest.get("status") == "complete":
-            raise UserError(f"--resume {resume}: this run is already complete")
-        if manifest.get("backend") != backend:
-            raise UserError(f"--resume {resume}: the run used the {manifest.get('backend')} backend, not {backend}")
-        _refuse_damaged_on_hardware(store, backend)
-        saved = manifest["protocol"]
-        overrides = {k: saved[k] if overrides.get(k) is None else overrides[k] for k in base.overridable}
-        note = None  # the note is the started run's, in its protocol's metadata
-        base = base.model_copy(update={"metadata": saved.get("metadata") or {}})
-    spec = _with_metadata(base.with_overrides(option_names, **overrides), note)
-    if resume_dir is not None and protocol_digest(spec) != manifest.get("protocol_sha256"):
-        raise UserError(f"--resume {resume}: {source} (with these options) is not the protocol this run started with")
-    chosen = open_backend(backend, rig_path=rig, speed=speed, scenes=scenes, dem_cache=dem_cache)
-    plan = make_plan(spec, chosen.spec, chosen.planning_flux_model())
-    if plan.adaptive and resume_dir is None and overrides.get("repeats") is not None:
-        name = (option_names or {}).get("repeats", "repeats")
-        raise UserError(f"{name}: {source} has an adaptive sweep, which chooses its own repeats "
-                        f"(a new point gets the sweep's min_repeats)")
-    return PreparedRun(spec, source, chosen, plan, resume_dir)
-
-
-def _resumable_manifest(store) -> dict:
-    """The manifest of a run folder to resume, checked: a JSON object with its protocol, as its
-    checksum says."""
-    from labflux.store.reader import read_manifest
-
-    manifest = read_manifest(store.run_dir)
-    if not isinstance(manifest["protocol"], dict):
-        raise UserError(f"{store.manifest_path}: not a labflux manifest (its 'protocol' is not a table)")
-    return manifest
-
-
-def _refuse_damaged_on_hardware(store, backend: str) -> None:
-    """On hardware no finished repeat may be damaged: the simulated rig redoes one and the steps
-    after it (``Runner``); a bench would have to be set up again as it was, by hand, first."""
-    from labflux.store.integrity import damaged_repeats
-
-    damaged = damaged_repeats(store.run_dir, store.events()) if backend != "sim" else []
-    if damaged:
-        step, name, why = damaged[0]
-        raise UserError(f"--resume {store.run_dir}: {name} is {why}; on hardware a damaged repeat is not redone "
-                        f"by itself (labflux verify {store.run_dir} lists the damage)")
+from labflux.store import RunStore
 
 
 def _own_envelope(envelope, store) -> None:
@@ -150,25 +56,11 @@ def execute_run(prepared: PreparedRun, *, out: str | Path = "runs", progress=Non
     command told when the run ends or waits for the operator (``runlog.Notifier``). On an
     interruption or a fault the message is printed to stderr and the exception raised on.
     """
-    # the run path and its store (pyarrow, pandas) load when a run executes, not for a dry run
-    from labflux.running.manifest import new_manifest
-    from labflux.running.runner import Runner
-    from labflux.store import RunStore
-
     progress = progress or NullProgress()
     backend, plan = prepared.backend, prepared.plan
     backend.before_run(plan, status=note_line)
     rig = backend.build_rig(status=progress.status)
-    if prepared.resume_dir is not None:
-        store = RunStore.open_existing(prepared.resume_dir)
-    else:
-        manifest = new_manifest(plan, prepared.protocol_source, protocol_digest(prepared.protocol), rig,
-                                backend.flux_model_name)
-        try:
-            store = RunStore.create(Path(out), prepared.protocol.name, manifest)
-        except BaseException:
-            rig.close()
-            raise
+    store = _open_store(prepared, rig, out)
     if announce is not None:
         announce(store.run_dir)
     runlog = RunLog(store, rig.clock, log_level)
@@ -181,12 +73,7 @@ def execute_run(prepared: PreparedRun, *, out: str | Path = "runs", progress=Non
         raise
     notifier = Notifier(notify)
     notifier.run_dir = store.run_dir
-    watchdog = None
-    if rig.watchdog_s is not None:  # longer than the longest legitimate silence, the settle
-        deadline = max(rig.watchdog_s, 1.5 * prepared.protocol.settle.timeout_s)
-        watchdog = Watchdog(deadline, lambda phase, stalled_s: stop_stalled_run(
-            rig, store.run_dir, phase, stalled_s, notify=notifier))
-    runner = Runner(plan, rig, store, progress, notify=notifier, watchdog=watchdog)
+    runner = Runner(plan, rig, store, progress, notify=notifier, watchdog=_watchdog(prepared, rig, store, notifier))
     # the emergency stop from another process (labflux stop, instrument shaker off): who runs this
     # is in the manifest, the request is answered with the state the shutdown confirmed
     stop_listener = StopListener(runner.request_stop, rig.emergency_off, run_dir=store.run_dir).start()
@@ -195,24 +82,10 @@ def execute_run(prepared: PreparedRun, *, out: str | Path = "runs", progress=Non
         rows = runner.run(resume=prepared.resume_dir is not None)
         stop_listener.close("off", "the run had completed: shaker ramped down and off")
         notifier("complete")
-    except KeyboardInterrupt as exc:
-        stop_listener.close(runner.shutdown_state or "unknown", f"run stopped: {runner.shutdown_summary}")
-        resume = _resume_command(prepared, store)
-        how = "stopped on request" if isinstance(exc, StopRequested) else "interrupted"
-        message = f"Run {how}: {runner.shutdown_summary}. Resume with:\n  {resume}"
-        log.warning(message.replace("\n  ", " "))
-        print(message, file=sys.stderr)
-        notifier("interrupted")
-        raise
     except BaseException as exc:
         stop_listener.close(runner.shutdown_state or "unknown", f"run stopped: {runner.shutdown_summary}")
-        log.error("Run stopped by %s: %s: %s", type(exc).__name__, exc, runner.shutdown_summary)
-        if isinstance(exc, RigFault) and runner.shutdown_summary:  # a fault (an instrument, storage, a gate): resumable
-            print(f"Run stopped: {runner.shutdown_summary} ({store.run_dir}). Resume with:\n  "
-                  f"{_resume_command(prepared, store)}", file=sys.stderr)
-        elif isinstance(exc, LabfluxError) and runner.shutdown_summary and not isinstance(exc, SetupNotConfirmed):
-            print(f"Run stopped: {runner.shutdown_summary} ({store.run_dir}).", file=sys.stderr)
-        notifier("failed")
+        _say_how_it_stopped(exc, prepared, store, runner.shutdown_summary)
+        notifier("interrupted" if isinstance(exc, KeyboardInterrupt) else "failed")
         raise
     finally:
         stop_listener.close()
@@ -220,6 +93,45 @@ def execute_run(prepared: PreparedRun, *, out: str | Path = "runs", progress=Non
         store.close()  # recording may have journaled a checksum
         runlog.close()
     return FinishedRun(store.run_dir, rows, list(runner.warnings))
+
+
+def _open_store(prepared: PreparedRun, rig, out: str | Path) -> RunStore:
+    """The run folder: reopened to resume, or created with the run's manifest."""
+    if prepared.resume_dir is not None:
+        return RunStore.open_existing(prepared.resume_dir)
+    manifest = new_manifest(prepared.plan, prepared.protocol_source, protocol_digest(prepared.protocol), rig,
+                            prepared.backend.flux_model_name)
+    try:
+        return RunStore.create(Path(out), prepared.protocol.name, manifest)
+    except BaseException:
+        rig.close()
+        raise
+
+
+def _watchdog(prepared: PreparedRun, rig, store: RunStore, notifier) -> Watchdog | None:
+    """The rig's watchdog (None: a rig without one), its deadline longer than the longest
+    legitimate silence, the settle."""
+    if rig.watchdog_s is None:
+        return None
+    deadline = max(rig.watchdog_s, 1.5 * prepared.protocol.settle.timeout_s)
+    return Watchdog(deadline, lambda phase, stalled_s: stop_stalled_run(
+        rig, store.run_dir, phase, stalled_s, notify=notifier))
+
+
+def _say_how_it_stopped(exc: BaseException, prepared: PreparedRun, store: RunStore, summary: str) -> None:
+    """How the rig was left (only what was confirmed) and how to resume, on stderr and in run.log."""
+    if isinstance(exc, KeyboardInterrupt):
+        how = "stopped on request" if isinstance(exc, StopRequested) else "interrupted"
+        message = f"Run {how}: {summary}. Resume with:\n  {_resume_command(prepared, store)}"
+        log.warning(message.replace("\n  ", " "))
+        print(message, file=sys.stderr)
+        return
+    log.error("Run stopped by %s: %s: %s", type(exc).__name__, exc, summary)
+    if isinstance(exc, RigFault) and summary:  # a fault (an instrument, storage, a gate): resumable
+        print(f"Run stopped: {summary} ({store.run_dir}). Resume with:\n  "
+              f"{_resume_command(prepared, store)}", file=sys.stderr)
+    elif isinstance(exc, LabfluxError) and summary and not isinstance(exc, SetupNotConfirmed):
+        print(f"Run stopped: {summary} ({store.run_dir}).", file=sys.stderr)
 
 
 def _resume_command(prepared: PreparedRun, store) -> str:

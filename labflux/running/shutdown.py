@@ -24,32 +24,53 @@ class Shutdown:
 
     def __call__(self, exc: BaseException) -> None:
         """Shaker down and off first, then files; record how the run ended."""
-        rig, store, state = self.rig, self.store, self.state
-        shaker_error = None
-        was_driven = None
-        try:
-            was_driven = rig.shaker.driven
-            rig.shaker.stop()
-        except BaseException as stop_exc:  # keep going: the files must still be closed
-            shaker_error = stop_exc
-        if state.attempt is not None:
-            state.attempt.writer.abort()
+        was_driven, shaker_error = self._stop_shaker()
+        if self.state.attempt is not None:
+            self.state.attempt.writer.abort()
         interrupted = isinstance(exc, KeyboardInterrupt)
-        status = "interrupted" if interrupted else "failed"
         reason = "interrupted by the user" if interrupted else f"{type(exc).__name__}: {exc}"
         request = self.heartbeat.stop_request
         if interrupted and request is not None:
             reason = f"stopped on request ({request.get('reason') or 'labflux stop'}, process {request.get('from_pid')})"
         # "off" only when stopping raised nothing and the shaker says it is not driven
-        shaker_off = shaker_error is None and not rig.shaker.driven
+        shaker_off = shaker_error is None and not self.rig.shaker.driven
+        self._say_how(shaker_off, was_driven, shaker_error)
+        stopped = RunStopped(reason, shaker_off if shaker_off else None, "off" if shaker_off else "unknown",
+                             repr(shaker_error) if shaker_error else None, interrupted=interrupted)
+        unrecorded = self._record_end(stopped)
+        if unrecorded:
+            self.state.shutdown_summary += "; could not record the end in " + ", ".join(unrecorded)
+        self.store.close()
+        try:
+            self.rig.close()
+        except BaseException:
+            pass
+
+    def _stop_shaker(self) -> tuple[bool, BaseException | None]:
+        """Ramp down and off: (was it driven, what stopping raised)."""
+        was_driven = False
+        try:
+            was_driven = bool(self.rig.shaker.driven)
+            self.rig.shaker.stop()
+        except BaseException as stop_exc:  # keep going: the files must still be closed
+            return was_driven, stop_exc
+        return was_driven, None
+
+    def _say_how(self, shaker_off: bool, was_driven: bool, shaker_error: BaseException | None) -> None:
+        state = self.state
         state.shutdown_state = "off" if shaker_off else "unknown"
         if shaker_off:
-            state.shutdown_summary = _how_it_went_off(bool(was_driven), state.commanded_on) + ", files closed"
+            state.shutdown_summary = _how_it_went_off(was_driven, state.commanded_on) + ", files closed"
         else:
             why = f" ({type(shaker_error).__name__}: {shaker_error})" if shaker_error else ""
             state.shutdown_summary = (f"the shaker's output state is UNKNOWN{why}: switch the amplifier off by hand; "
                                       f"files closed")
-        unrecorded = []  # a full disk may refuse these too: the run's end is then only in this message
+
+    def _record_end(self, stopped: RunStopped) -> list[str]:
+        """The summary of what was measured, the manifest, then the journal's last word; what a
+        full disk refused is returned (the run's end is then only in the message)."""
+        store, state, plan = self.store, self.state, self.plan
+        unrecorded: list[str] = []
 
         def record(what, write):
             try:
@@ -58,21 +79,13 @@ class Shutdown:
                 unrecorded.append(f"{what} ({record_exc})")
 
         if state.repeats:  # what was measured is summarized, even for a run that stopped early
-            record("the summary", lambda: store.write_summary(summary_rows(self.plan, state.repeats),
-                                                              tuple(self.plan.protocol.metadata)))
+            record("the summary", lambda: store.write_summary(summary_rows(plan, state.repeats),
+                                                              tuple(plan.protocol.metadata)))
         record("the manifest", lambda: store.update_manifest(
-            status=status, reason=reason, finished_utc=utc_now(), shaker_state="off" if shaker_off else "unknown"))
-        stopped = RunStopped(reason, shaker_off if shaker_off else None, "off" if shaker_off else "unknown",
-                             repr(shaker_error) if shaker_error else None, interrupted=interrupted)
+            status=str(stopped.event), reason=stopped.reason, finished_utc=utc_now(), shaker_state=stopped.shaker_state))
         # after the manifest's checksum: how the run ended is last
         record("the journal", lambda: store.journal(stopped.event, sync=True, **stopped.fields()))
-        if unrecorded:
-            state.shutdown_summary += "; could not record the end in " + ", ".join(unrecorded)
-        store.close()
-        try:
-            rig.close()
-        except BaseException:
-            pass
+        return unrecorded
 
 
 @contextmanager
