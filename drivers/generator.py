@@ -92,6 +92,9 @@ class ScpiGenerator(ScpiInstrument):
     def set_vpp(self, vpp: float) -> None:
         if not self.min_vpp <= vpp <= self.max_vpp:
             raise UnsafeCommand(f"amplitude {vpp:g} Vpp outside {self.min_vpp:g}-{self.max_vpp:g} Vpp")
+        self._write_vpp(vpp)
+
+    def _write_vpp(self, vpp: float) -> None:
         self.write(self._src(f"VOLT {vpp:.6g}"))
         self.vpp = vpp
 
@@ -136,13 +139,23 @@ class ScpiGenerator(ScpiInstrument):
         return "unknown"
 
     def ramp_off(self, steps: int = 10, step_s: float = 0.02) -> None:
-        """Ramp the amplitude down to the minimum, then switch the output off."""
+        """Ramp the amplitude down to the minimum, then switch the output off.
+
+        Every step is below the amplitude the generator is at, so none is refused for being
+        above ``max_vpp``: an output found set higher than the rig file allows (by hand, from
+        the front panel) comes down in steps too. A step that fails (an error in the queue, a
+        link that stops answering) ends the ramp: the output goes off at once
+        (``output_off_now``, confirmed by ``OUTP?`` if it answers) and the error is raised."""
         v = self.vpp
-        for i in range(steps, 0, -1):
-            target = max(self.min_vpp, v * (i - 1) / steps)
-            if target < self.vpp:
-                self.set_vpp(target)
-            time.sleep(step_s)
+        try:
+            for i in range(steps, 0, -1):
+                target = max(self.min_vpp, v * (i - 1) / steps)
+                if target < self.vpp:
+                    self._write_vpp(target)
+                time.sleep(step_s)
+        except DriverError:
+            self.output_off_now()
+            raise
         self.output(False)
 
     def reset(self) -> None:

@@ -400,3 +400,61 @@ def test_shaker_off_of_a_silent_generator_sends_off_and_says_unknown(monkeypatch
         report = _shaker_off(monkeypatch, link)
     assert report.state == "unknown"
     assert "sent OUTP OFF; the output state is UNKNOWN" in report.lines[-1]
+
+
+# -- the ramp down when the generator is not where the rig file expects it -----------------------
+
+
+def test_a_live_output_above_max_vpp_is_ramped_down_in_steps_all_the_same():
+    # found at 8 Vpp (set by hand) with the rig file's max_vpp 5: every step is a step down
+    with ExpectedProtocol([
+        ("OUTP1?", "1"),
+        ("SOUR1:VOLT?", "+8.000000000000000E+00"),
+        *written("SOUR1:VOLT 7.2"),
+        *written("SOUR1:VOLT 6.4"),
+        *written("SOUR1:VOLT 5.6"),
+        *written("SOUR1:VOLT 4.8"),
+        *written("SOUR1:VOLT 4"),
+        *written("SOUR1:VOLT 3.2"),
+        *written("SOUR1:VOLT 2.4"),
+        *written("SOUR1:VOLT 1.6"),
+        *written("SOUR1:VOLT 0.8"),
+        *written("SOUR1:VOLT 0.01"),
+        *written("OUTP1 OFF"),
+        ("OUTP1?", "0"),
+    ]) as link:
+        gen = open_generator(link)  # max_vpp 5
+        assert gen.ramp_off_if_on() == 8.0
+    assert gen.output_state == "off"
+
+
+def test_a_ramp_step_the_generator_reports_an_error_for_ends_in_off_at_once_then_the_error():
+    with ExpectedProtocol([
+        ("OUTP1?", "1"),
+        ("SOUR1:VOLT?", "+1.000000000000000E+00"),
+        *written("SOUR1:VOLT 0.9"),
+        ("SOUR1:VOLT 0.8", None),
+        ("SYST:ERR?", '-222,"Data out of range"'),
+        ("SYST:ERR?", NO_ERROR),
+        ("OUTP1 OFF", None),  # off at once, no further steps and no SYST:ERR? first ...
+        ("OUTP1?", "0"),  # ... and confirmed
+    ]) as link:
+        gen = open_generator(link)
+        with pytest.raises(ScpiError, match="-222"):
+            gen.ramp_off_if_on()
+    assert gen.output_state == "off"
+
+
+def test_a_ramp_step_unanswered_ends_in_off_at_once_and_an_unknown_state():
+    with ExpectedProtocol([
+        ("OUTP1?", "1"),
+        ("SOUR1:VOLT?", "+1.000000000000000E+00"),
+        ("SOUR1:VOLT 0.9", None),
+        ("SYST:ERR?", None),  # silent
+        ("OUTP1 OFF", None),
+        ("OUTP1?", None),  # still silent
+    ]) as link:
+        gen = open_generator(link)
+        with pytest.raises(LinkTimeout):
+            gen.ramp_off_if_on()
+    assert gen.output_state == "unknown"
