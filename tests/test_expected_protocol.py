@@ -30,27 +30,31 @@ def test_text_means_the_link_line_end_and_bytes_mean_exactly_those_bytes():
 
 
 def test_a_wrong_command_fails_naming_its_index_what_was_expected_and_what_came():
-    with pytest.raises(AssertionError, match=re.escape("command #1: expected b'OUTP OFF\\r\\n', got b'OUTP ON\\r\\n'")):
+    message = "command #1: expected b'OUTP OFF\\r\\n', got b'OUTP ON\\r\\n'"
+    with pytest.raises(AssertionError, match=re.escape(message)):
         with ExpectedProtocol([("*CLS", None), ("OUTP OFF", None)]) as link:
             link.write_line("*CLS")
             link.write_line("OUTP ON")
 
 
 def test_an_unconsumed_pair_fails_on_leaving():
-    with pytest.raises(AssertionError, match=re.escape("1 expected pair(s) not consumed; the first is #1: b'OUTP?\\r\\n'")):
+    message = "1 expected pair(s) not consumed; the first is #1: b'OUTP?\\r\\n'"
+    with pytest.raises(AssertionError, match=re.escape(message)):
         with ExpectedProtocol([("OUTP OFF", None), ("OUTP?", "0")]) as link:
             link.write_line("OUTP OFF")
 
 
 def test_a_command_after_the_last_pair_fails():
-    with pytest.raises(AssertionError, match=re.escape("command #1: expected nothing more (1 pairs), got b'*RST\\r\\n'")):
+    message = "command #1: expected nothing more (1 pairs), got b'*RST\\r\\n'"
+    with pytest.raises(AssertionError, match=re.escape(message)):
         with ExpectedProtocol([("OUTP OFF", None)]) as link:
             link.write_line("OUTP OFF")
             link.write_line("*RST")
 
 
 def test_a_reply_left_unread_fails_at_the_next_command_and_on_leaving():
-    with pytest.raises(AssertionError, match=re.escape("command #1 b'OUTP OFF\\r\\n' sent while the reply to #0 is unread")):
+    message = "command #1 b'OUTP OFF\\r\\n' sent while the reply to #0 is unread"
+    with pytest.raises(AssertionError, match=re.escape(message)):
         with ExpectedProtocol([("OUTP?", "1"), ("OUTP OFF", None)]) as link:
             link.write_line("OUTP?")
             link.write_line("OUTP OFF")
