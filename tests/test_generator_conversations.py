@@ -458,3 +458,30 @@ def test_a_ramp_step_unanswered_ends_in_off_at_once_and_an_unknown_state():
         with pytest.raises(LinkTimeout):
             gen.ramp_off_if_on()
     assert gen.output_state == "unknown"
+
+
+# -- the emulator answers these conversations as the lists do ------------------------------------
+
+
+def _replayed(emu, pairs) -> list[tuple[str, str | None]]:
+    """Each command of ``pairs`` sent to ``emu`` in turn: (command, what it answered)."""
+    out = []
+    for command, _ in pairs:
+        reply = emu.handle(command.encode("ascii"))
+        out.append((command, reply.decode("ascii").removesuffix("\n") if reply else None))
+    return out
+
+
+def test_the_emulator_answers_prepare_and_the_ramp_down_as_listed_here():
+    from labflux.drivers.emulators.generator import GeneratorEmulator
+
+    emu = GeneratorEmulator(model="33522B")
+    emu.handle(b"OUTP1:LOAD INF")
+    emu.handle(b"SOUR1:VOLT 1")
+    emu.handle(b"OUTP1 ON")
+    live = [("OUTP1?", "1"), ("SOUR1:VOLT?", "+1.000000000000000E+00"), *RAMP_FROM_1_VPP]
+    assert _replayed(emu, live) == live
+    assert _replayed(emu, PREPARE_33522B_CH1) == PREPARE_33522B_CH1
+    s = emu.state
+    assert (s.output, s.function, s.load, s.offset_v, s.range_auto, s.frequency_hz, s.vpp) == \
+        (False, "SIN", "INF", 0.0, False, 37.5, 0.01)
