@@ -13,6 +13,7 @@ from labflux.backends import open_backend
 from labflux.errors import UserError
 from labflux.protocol.plan import make_plan
 from labflux.protocol.spec import ProtocolSpec, load_protocol
+from labflux.store.integrity import damaged_repeats
 
 
 def protocol_digest(protocol) -> str:
@@ -99,8 +100,6 @@ def _resumable_manifest(store) -> dict:
 def _refuse_damaged_on_hardware(store, backend: str) -> None:
     """On hardware no finished repeat may be damaged: the simulated rig redoes one and the steps
     after it (``Runner``); a bench would have to be set up again as it was, by hand, first."""
-    from labflux.store.integrity import damaged_repeats  # the store: only to resume, not for a dry run
-
     damaged = damaged_repeats(store.run_dir, store.events()) if backend != "sim" else []
     if damaged:
         step, name, why = damaged[0]
