@@ -17,7 +17,7 @@ import pytest
 
 from conftest import ROOT, labflux_cmd, sigint_default
 from labflux.cli import main
-from labflux.running import stop as stop_mod
+from labflux.safety import stop_request as stop_mod
 from labflux.sim.emulated_rig import EmulatedRig
 
 pytestmark = pytest.mark.timeout(120)  # a hang guard only: every wait below counts the run's progress

@@ -42,6 +42,16 @@ def test_planning_that_imports_running_breaks_a_contract(tmp_path):
     assert "Planning never imports running" in res.stdout and "BROKEN" in res.stdout
 
 
+def test_safety_that_imports_running_breaks_a_contract(tmp_path):
+    root = _copy_of_the_house(tmp_path)
+    watchdog = root / "labflux" / "safety" / "watchdog.py"
+    watchdog.write_text(watchdog.read_text() + "\nfrom labflux.running import runlog  # a crossing\n")
+    res = _lint(root)
+    out = res.stdout.replace("\n", " ")
+    assert res.returncode != 0
+    assert "Safety knows the store, the roles and the drivers" in out and "the simulator BROKEN" in out
+
+
 def test_a_driver_that_imports_the_simulator_breaks_a_contract(tmp_path):
     root = _copy_of_the_house(tmp_path)
     scpi = root / "drivers" / "scpi.py"
@@ -52,9 +62,10 @@ def test_a_driver_that_imports_the_simulator_breaks_a_contract(tmp_path):
 
 #: The modules of labflux/ that may import the drivers (installed as labflux.drivers from
 #: drivers/, which import-linter cannot follow there): the hardware backend, the instrument
-#: commands and the emulated rig.
+#: commands, the emergency off and the emulated rig.
 MAY_IMPORT_DRIVERS = ("labflux/backends/hardware.py", "labflux/backends/hardware_config.py",
-                      "labflux/backends/operators.py", "labflux/cli/instrument/", "labflux/sim/emulated_rig.py")
+                      "labflux/backends/operators.py", "labflux/cli/instrument/", "labflux/safety/emergency.py",
+                      "labflux/sim/emulated_rig.py")
 
 
 def _imports_of_drivers(root: Path) -> list[str]:

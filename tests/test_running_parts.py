@@ -18,7 +18,7 @@ from labflux.running.quality import QualityFault
 from labflux.running.recovery import RecoveringAcquisition
 from labflux.running.resume import Resume
 from labflux.running.state import RunState
-from labflux.running.stop import StopRequested
+from labflux.safety.stop_request import StopRequested
 from labflux.store.records import Event, RepeatRecord
 
 

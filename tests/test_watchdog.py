@@ -11,7 +11,7 @@ import time
 import pytest
 
 from conftest import SMALL_PROTOCOL
-from labflux.running.watchdog import Watchdog, stop_stalled_run
+from labflux.safety.watchdog import Watchdog, stop_stalled_run
 
 
 def test_it_fires_only_without_beats_and_not_while_paused():

@@ -1,4 +1,4 @@
-"""``labflux stop RUN_DIR``: the emergency stop of a run by its folder (``labflux.running.stop``):
+"""``labflux stop RUN_DIR``: the emergency stop of a run by its folder (``labflux.safety.stop_run``):
 the run's process is asked to stop (shaker ramped down and off, files closed) and its recorded
 state is said; a hardware run that does not answer gets the off over its generator's port
 (``instrument shaker off``'s path). Never refused: exit 0 when the output is confirmed off, 3
@@ -11,9 +11,9 @@ import sys
 
 from labflux.backends.hardware_config import GeneratorConfig
 from labflux.cli import options
-from labflux.cli.instrument.emergency import generator_off
 from labflux.errors import UserError
-from labflux.running.stop import stop_run
+from labflux.safety.emergency import generator_off
+from labflux.safety.stop_run import stop_run
 from labflux.tomlfile import validate_model
 
 

@@ -4,7 +4,7 @@ the watchdog the run is alive (at which phase), and is where a stop asked from a
 
 from __future__ import annotations
 
-from labflux.running.stop import StopRequested
+from labflux.safety.stop_request import StopRequested
 
 
 class Heartbeat:

@@ -20,9 +20,9 @@ from labflux.running.prepare import PreparedRun, protocol_digest
 from labflux.running.progress import NullProgress
 from labflux.running.runlog import Notifier, RunLog, log
 from labflux.running.runner import Runner
-from labflux.running.stop import StopListener, StopRequested
-from labflux.running.watchdog import Watchdog, stop_stalled_run
 from labflux.running.world_check import SetupNotConfirmed
+from labflux.safety.stop_request import StopListener, StopRequested
+from labflux.safety.watchdog import Watchdog, stop_stalled_run
 from labflux.store import RunStore
 
 

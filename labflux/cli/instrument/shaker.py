@@ -13,12 +13,12 @@ import sys
 
 from labflux.backends.hardware import Links, make_loop, make_sensors, open_instrument, rig_clock
 from labflux.cli.instrument.common import first_line, load_rig, section
-from labflux.cli.instrument.emergency import generator_off
 from labflux.drivers.errors import DriverError
 from labflux.errors import LabfluxError, UserError
 from labflux.hal import SettleCriteria, VibrationReading
 from labflux.running.shutdown import sigterm_as_interrupt
-from labflux.running.stop import StopListener
+from labflux.safety.emergency import generator_off
+from labflux.safety.stop_request import StopListener
 
 
 def off_command(args) -> int:

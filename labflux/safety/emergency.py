@@ -3,8 +3,8 @@ stop`` for a run that does not answer): never refused.
 
 When the port is free, the output is ramped down and switched off and "off" is said only once
 the generator answers ``OUTP?`` 0. When another labflux process holds the port (a run, ``shaker
-set``), that process is asked to stop (``labflux.running.stop``: it ramps down, switches off and
-answers with the state it confirmed); once it lets go of the port the generator is asked again
+set``), that process is asked to stop (``labflux.safety.stop_request``: it ramps down, switches off
+and answers with the state it confirmed); once it lets go of the port the generator is asked again
 here. A holder that does not answer within ``answer_s`` (stopped, hung, an older labflux) is
 said so, and the off is sent past its lock over the port: "off" if the generator answers so,
 else the state is UNKNOWN and the person is told to switch the amplifier off by hand.
@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from labflux.drivers import registry
 from labflux.drivers.errors import DriverError, PortInUse
 from labflux.drivers.transport import open_transport
-from labflux.running.stop import ANSWER_S, FINISH_S, ask_to_stop
+from labflux.safety.stop_request import ANSWER_S, FINISH_S, ask_to_stop
 
 
 @dataclass

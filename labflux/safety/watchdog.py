@@ -11,13 +11,15 @@ Operator steps pause it (a person may take an hour).
 
 from __future__ import annotations
 
+import logging
 import os
 import sys
 import threading
 import time
 from typing import Callable
 
-from labflux.running.runlog import log
+#: the run's logger, by its name (``labflux.running.runlog.log``: safety does not import running)
+log = logging.getLogger("labflux.run")
 
 
 class Watchdog:
