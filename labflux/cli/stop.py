@@ -12,9 +12,7 @@ import sys
 from labflux.backends.hardware_config import GeneratorConfig
 from labflux.cli import options
 from labflux.errors import UserError
-from labflux.safety.emergency import generator_off
 from labflux.safety.stop_run import stop_run
-from labflux.tomlfile import validate_model
 
 
 def configure(p) -> None:
@@ -26,15 +24,8 @@ def configure(p) -> None:
 def stop_command(args) -> int:
     if not (math.isfinite(args.wait_s) and 0 < args.wait_s <= 600):
         raise UserError(f"--wait-s must be in (0, 600] s (got {args.wait_s:g})")
-    report = stop_run(args.run_dir, answer_s=args.wait_s)
-    state, lines = report.state, list(report.lines)
-    if state != "off" and report.generator is not None:
-        section = validate_model(report.generator, GeneratorConfig, f"{args.run_dir}: the manifest's [generator]")
-        lines.append(f"sending the off over the run's generator port {section.port}")
-        off = generator_off(section, answer_s=args.wait_s, reason="labflux stop", ask_holder=not report.unanswered)
-        state = off.state
-        lines += off.lines
-    for line in lines[:-1]:
+    report = stop_run(args.run_dir, answer_s=args.wait_s, generator_model=GeneratorConfig)
+    for line in report.lines[:-1]:
         print(line, flush=True)
-    print(lines[-1], file=sys.stdout if state == "off" else sys.stderr, flush=True)
-    return 0 if state == "off" else 3
+    print(report.lines[-1], file=sys.stdout if report.state == "off" else sys.stderr, flush=True)
+    return report.exit_status

@@ -5,7 +5,7 @@ switched off over its port, ``labflux instrument shaker off``) and ``watchdog`` 
 stopped from outside its loop).
 
 The CLI, the Python API and the runner reach the same code here. Safety knows the store, the
-roles, the errors and the drivers (``emergency`` only); never running, planning, a backend or
-the simulator. Nothing is imported here, so the runner's ``stop_request`` and ``watchdog`` do
-not load the drivers.
+TOML checks, the roles, the errors and the drivers (``emergency`` only); never running,
+planning, a backend or the simulator. Nothing is imported here, so the runner's
+``stop_request`` and ``watchdog`` do not load the drivers.
 """

@@ -1,6 +1,10 @@
 """The emergency stop of a run by its folder (``labflux stop RUN_DIR``): the manifest names the
 process that runs it, which is asked to stop (``labflux.safety.stop_request``), and the state
 the run recorded when it shut down is reported: "off" only as the run (or its record) confirmed.
+A hardware run left unconfirmed (it did not answer, its process is gone) gets the off over its
+generator's port (``labflux.safety.emergency``, the path of ``instrument shaker off``) when the
+caller gives the model its rig file's ``[generator]`` is checked with (safety does not import
+the backends).
 """
 
 from __future__ import annotations
@@ -10,25 +14,54 @@ import socket
 import time
 from dataclasses import dataclass
 
+from labflux.safety.emergency import OffReport, generator_off
 from labflux.safety.stop_request import ANSWER_S, FINISH_S, ask_to_stop, process_alive
+from labflux.tomlfile import validate_model
 
 
 @dataclass
 class RunStopReport:
-    """What ``stop_run`` found and did: ``state`` "off" only as the run (or its record) confirmed."""
+    """What ``stop_run`` found and did: ``state`` "off" only as the run (or its record) confirmed,
+    or the generator itself when the off went over its port; ``lines`` say it, in order."""
 
     state: str
     lines: list[str]
-    #: the run's rig file's ``[generator]`` (a hardware run whose state is not confirmed: the
-    #: caller may send the off over that port itself)
+    #: the run's rig file's ``[generator]`` (a hardware run whose state is not confirmed: the off
+    #: goes over that port when ``stop_run`` is given its model, else the caller may send it)
     generator: dict | None = None
     #: the run's process was asked and did not answer (asking it again is no use)
     unanswered: bool = False
+    #: the off sent over the run's generator port (None: none was sent)
+    off: OffReport | None = None
+
+    @property
+    def exit_status(self) -> int:
+        """``labflux stop``'s: 0 when the output is confirmed off, 3 when it is not."""
+        return 0 if self.state == "off" else 3
 
 
-def stop_run(run_dir, answer_s: float = ANSWER_S, finish_s: float = FINISH_S) -> RunStopReport:
+def stop_run(run_dir, answer_s: float = ANSWER_S, finish_s: float = FINISH_S, generator_model=None,
+             reason: str = "labflux stop") -> RunStopReport:
     """Ask the process running ``run_dir`` to stop (the manifest names it) and report the state
-    the run recorded when it shut down. A folder that is not a run: ``UserError``."""
+    the run recorded when it shut down. With ``generator_model`` (the hardware rig file's
+    ``GeneratorConfig``), a hardware run whose state is not confirmed off gets the off over its
+    generator's port, and the report's state is then the generator's. ``reason`` names the
+    asker to the run (its manifest keeps it). A folder that is not a run, or a manifest whose
+    ``[generator]`` is not one: ``UserError``."""
+    report = _ask_the_run(run_dir, answer_s, finish_s, reason)
+    if generator_model is None or report.state == "off" or report.generator is None:
+        return report
+    section = validate_model(report.generator, generator_model, f"{run_dir}: the manifest's [generator]")
+    report.lines.append(f"sending the off over the run's generator port {section.port}")
+    report.off = generator_off(section, answer_s=answer_s, finish_s=finish_s, reason=reason,
+                               ask_holder=not report.unanswered)
+    report.state = report.off.state
+    report.lines += report.off.lines
+    return report
+
+
+def _ask_the_run(run_dir, answer_s: float, finish_s: float, reason: str) -> RunStopReport:
+    """The run's process asked to stop, and the state it (or its record) confirmed."""
     from labflux.store.reader import read_manifest  # pandas: only when a run is stopped, not for every run
 
     manifest = read_manifest(run_dir)
@@ -46,7 +79,7 @@ def stop_run(run_dir, answer_s: float = ANSWER_S, finish_s: float = FINISH_S) ->
     if host and host != socket.gethostname():
         return RunStopReport("unknown", [f"{run_dir}: runs on {host}, not on this machine: run labflux stop there; "
                                          "the output state is UNKNOWN here"])
-    outcome = ask_to_stop(pid, f"labflux stop (process {os.getpid()})", answer_s=answer_s, finish_s=finish_s)
+    outcome = ask_to_stop(pid, f"{reason} (process {os.getpid()})", answer_s=answer_s, finish_s=finish_s)
     if not outcome.alive:
         return RunStopReport("unknown", [f"{run_dir}: its process {pid} is gone but the manifest says running (killed?): "
                                          "the output state is UNKNOWN"], generator)
@@ -71,7 +104,7 @@ def stop_run(run_dir, answer_s: float = ANSWER_S, finish_s: float = FINISH_S) ->
 
 def _recorded_end(run_dir, pid: int, wait_s: float) -> dict | None:
     """The manifest once the run recorded how it ended (None: it still says running)."""
-    from labflux.store.reader import read_manifest  # as in stop_run
+    from labflux.store.reader import read_manifest  # as in _ask_the_run
 
     deadline = time.monotonic() + wait_s
     while True:
