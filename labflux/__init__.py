@@ -2,13 +2,14 @@
 
 From Python: ``labflux.run``, ``labflux.open_run``, ``labflux.runs``, ``labflux.load_protocol``
 (``labflux.api``); bad input raises ``labflux.UserError``, a damaged run file ``labflux.DataError``;
-``labflux.verify`` checks a run folder's files. They are imported on first use, so
-``import labflux`` and the ``labflux`` command stay fast.
+``labflux.verify`` checks a run folder's files; ``labflux.stop`` stops a run by its folder and
+``labflux.shaker_off`` switches a rig file's generator off (both say "off" only when confirmed).
+They are imported on first use, so ``import labflux`` and the ``labflux`` command stay fast.
 """
 
 from labflux.version import __version__
 
-_API = ("run", "open_run", "runs", "load_protocol", "verify", "Run")
+_API = ("run", "open_run", "runs", "load_protocol", "verify", "stop", "shaker_off", "Run")
 _ERRORS = ("UserError", "DataError", "RigFault", "LabfluxError")
 __all__ = [*_ERRORS, *_API, "__version__"]
 

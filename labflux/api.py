@@ -7,8 +7,11 @@
     run.analyze()                                              # the fits, as fits.json has them
     labflux.runs("runs")                                       # every run in a folder
     labflux.verify(run.path).intact                            # its files as the run wrote them?
+    labflux.stop("runs/quickstart-...").state                  # "off" only when confirmed
+    labflux.shaker_off("rig.toml").state                       # the generator off: "off" or "unknown"
 
-The CLI is a thin layer on the same functions (``labflux.running.session``): bad input raises
+The CLI is a thin layer on the same functions (``labflux.running.session``, ``labflux.safety``:
+``labflux stop`` and ``instrument shaker off`` are ``stop`` and ``shaker_off``): bad input raises
 ``labflux.UserError`` with the messages the CLI prints (a damaged run file: ``labflux.DataError``,
 one kind of it); Ctrl-C (``KeyboardInterrupt``) stops a
 run safely (shaker down and off, files closed) and leaves a folder ``--resume`` completes.
@@ -17,6 +20,7 @@ A run may be started from any thread; SIGTERM is only handled on the main thread
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -111,6 +115,45 @@ def verify(path: str | Path):
     from labflux.store.verify import verify_run
 
     return verify_run(path)
+
+
+def stop(run_dir: str | Path, *, wait_s: float = 5.0):
+    """Stop a run by its folder, as ``labflux stop RUN_DIR`` does: its process (the manifest names
+    it) is asked to stop (shaker ramped down and off, files closed); it is given ``wait_s`` to
+    answer. A hardware run that does not answer, or whose process is gone, gets the off over its
+    generator's port. A ``RunStopReport``: ``state`` "off" only as the run (or its record, or the
+    generator) confirmed, else "unknown"; ``lines`` say what was done, for a person. Never
+    refused; a folder that is not a run: ``UserError``."""
+    from labflux.backends.hardware_config import GeneratorConfig
+    from labflux.safety.stop_run import stop_run
+
+    return stop_run(run_dir, answer_s=_wait_s(wait_s), generator_model=GeneratorConfig, reason="labflux.stop")
+
+
+def shaker_off(rig: str | Path, *, wait_s: float = 5.0):
+    """Switch the shaker's generator off, as ``labflux instrument --rig RIG shaker off`` does:
+    ``rig`` is a hardware rig file, whose ``[generator]`` names the port. A labflux process that
+    holds the port (a run, ``shaker set``) is asked to stop and given ``wait_s`` to answer; one
+    that does not has the off sent past it. An ``OffReport``: ``state`` "off" only when the
+    generator answered that its output is off (``OUTP?`` 0), else "unknown" (switch the
+    amplifier off by hand); ``lines`` say what was done. Never refused; a rig file that cannot
+    be read, or whose ``[generator]`` is missing or wrong: ``UserError``."""
+    from labflux.backends.hardware_config import load_generator_config
+    from labflux.safety.emergency import generator_off
+
+    answer_s = _wait_s(wait_s)
+    return generator_off(load_generator_config(rig), answer_s=answer_s, reason="labflux.shaker_off")
+
+
+def _wait_s(wait_s) -> float:
+    """How long an emergency stop waits for the holder's answer: in (0, 600] s."""
+    try:
+        value = float(wait_s)
+    except (TypeError, ValueError):
+        raise UserError(f"wait_s must be a number of seconds in (0, 600] (got {wait_s!r})") from None
+    if not (math.isfinite(value) and 0 < value <= 600):
+        raise UserError(f"wait_s must be in (0, 600] s (got {value:g})")
+    return value
 
 
 def run(protocol, *, backend: str = "sim", rig: str | Path | None = None, out: str | Path = "runs",

@@ -65,8 +65,9 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from labflux.control import LoopSettings
 from labflux.drivers import registry
 from labflux.drivers.transport import SerialSettings
+from labflux.errors import UserError
 from labflux.rigspec import BalanceSpec, RigSpec
-from labflux.tomlfile import load_model
+from labflux.tomlfile import load_model, read_toml, validate_model
 
 
 class _Model(BaseModel):
@@ -253,3 +254,14 @@ class HardwareRigConfig(RigSpec):
 def load_hardware_config(path: str | Path) -> HardwareRigConfig:
     """Read and check a rig file; a bad one raises ``UserError`` naming the file and field."""
     return load_model(Path(path), HardwareRigConfig, what="rig file")
+
+
+def load_generator_config(path: str | Path) -> GeneratorConfig:
+    """Only the ``[generator]`` of a rig file, checked as in the whole file (the emergency off:
+    a rig file whose other tables are wrong still names the port to switch off); a file that
+    cannot be read, or has no ``[generator]`` table, raises ``UserError`` in one line."""
+    path = Path(path)
+    table = read_toml(path, "rig file").get("generator")
+    if not isinstance(table, dict):
+        raise UserError(f"{path}: no [generator] table: not a hardware rig file (the generator's port is needed)")
+    return validate_model(table, GeneratorConfig, f"{path} [generator]")

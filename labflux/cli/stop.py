@@ -1,8 +1,8 @@
-"""``labflux stop RUN_DIR``: the emergency stop of a run by its folder (``labflux.safety.stop_run``):
-the run's process is asked to stop (shaker ramped down and off, files closed) and its recorded
-state is said; a hardware run that does not answer gets the off over its generator's port
-(``instrument shaker off``'s path). Never refused: exit 0 when the output is confirmed off, 3
-when it is not (said so), 2 for a folder that is not a run."""
+"""``labflux stop RUN_DIR``: the emergency stop of a run by its folder (``labflux.safety.stop_run``,
+as ``labflux.stop`` from Python): the run's process is asked to stop (shaker ramped down and off,
+files closed) and its recorded state is said; a hardware run that does not answer gets the off
+over its generator's port (``instrument shaker off``'s path). Never refused: exit 0 when the
+output is confirmed off, 3 when it is not (said so), 2 for a folder that is not a run."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
-"""The emergency off of the shaker's generator (``labflux instrument shaker off``, and ``labflux
-stop`` for a run that does not answer): never refused.
+"""The emergency off of the shaker's generator (``labflux instrument shaker off``,
+``labflux.shaker_off``, and ``labflux stop`` for a run that does not answer): never refused.
 
 When the port is free, the output is ramped down and switched off and "off" is said only once
 the generator answers ``OUTP?`` 0. When another labflux process holds the port (a run, ``shaker

@@ -1,5 +1,6 @@
 """The emergency stop: asking the process that holds the rig (a run, ``instrument shaker set``)
-to stop, from another process (``labflux instrument shaker off``, ``labflux stop RUN_DIR``).
+to stop, from another process (``labflux instrument shaker off``, ``labflux stop RUN_DIR``, and
+``labflux.shaker_off``, ``labflux.stop`` from Python).
 
 The request is a file, not a signal. The holder polls for it on a thread of its own (a
 ``StopListener``), so the request reaches a run whatever thread it runs on (``labflux.run`` in

@@ -1,10 +1,10 @@
-"""The emergency stop of a run by its folder (``labflux stop RUN_DIR``): the manifest names the
-process that runs it, which is asked to stop (``labflux.safety.stop_request``), and the state
-the run recorded when it shut down is reported: "off" only as the run (or its record) confirmed.
-A hardware run left unconfirmed (it did not answer, its process is gone) gets the off over its
-generator's port (``labflux.safety.emergency``, the path of ``instrument shaker off``) when the
-caller gives the model its rig file's ``[generator]`` is checked with (safety does not import
-the backends).
+"""The emergency stop of a run by its folder (``labflux stop RUN_DIR``, ``labflux.stop``): the
+manifest names the process that runs it, which is asked to stop (``labflux.safety.stop_request``),
+and the state the run recorded when it shut down is reported: "off" only as the run (or its
+record) confirmed. A hardware run left unconfirmed (it did not answer, its process is gone)
+gets the off over its generator's port (``labflux.safety.emergency``, the path of ``instrument
+shaker off``) when the caller gives the model its rig file's ``[generator]`` is checked with
+(safety does not import the backends).
 """
 
 from __future__ import annotations
