@@ -1,7 +1,8 @@
-"""The emergency stop: ``labflux instrument shaker off`` and ``labflux stop RUN_DIR`` while a run
-holds the generator. The run is asked to stop, ramps down and off, records it, and the asker
-says off only once the generator answers so; a holder that does not answer (SIGSTOPped) is
-reported as unknown, never a refusal."""
+"""The emergency stop: ``labflux instrument shaker off`` and ``labflux stop RUN_DIR`` (and
+``labflux.shaker_off``, ``labflux.stop`` from Python) while a run holds the generator. The run
+is asked to stop, ramps down and off, records it, and the asker says off only once the
+generator answers so; a holder that does not answer (SIGSTOPped) is reported as unknown, never
+a refusal."""
 
 from __future__ import annotations
 
@@ -15,8 +16,11 @@ from pathlib import Path
 
 import pytest
 
+import labflux
 from conftest import ROOT, labflux_cmd, sigint_default
 from labflux.cli import main
+from labflux.drivers.emulators.base import TcpServer
+from labflux.drivers.emulators.generator import GeneratorEmulator
 from labflux.safety import stop_request as stop_mod
 from labflux.sim.emulated_rig import EmulatedRig
 
@@ -226,3 +230,91 @@ def test_labflux_stop_of_a_folder_that_is_not_a_run_is_one_line_exit_2(tmp_path)
     res = subprocess.run([sys.executable, "-m", "labflux.cli", "stop", str(tmp_path)], capture_output=True, text=True,
                          env={**os.environ, "PYTHONPATH": str(ROOT)}, timeout=60, preexec_fn=sigint_default)
     assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1 and "not a labflux run folder" in res.stderr
+
+
+# -- from Python: labflux.stop and labflux.shaker_off -------------------------------------------
+
+def test_labflux_stop_from_python_stops_a_run_by_its_folder(bench):
+    emu, rig, tmp_path = bench
+    proc, run_dir = _driven_run(emu, rig, tmp_path)
+    try:
+        report = labflux.stop(run_dir)
+    except BaseException:
+        proc.send_signal(signal.SIGTERM)
+        raise
+    run_rc, _, _ = _ended(proc)
+    assert report.state == "off" and report.exit_status == 0 and report.off is None  # the run confirmed it
+    assert f"process {proc.pid} answered: run stopped: shaker ramped down and off" in report.lines[0]
+    assert not emu.generator.state.output and run_rc == 130
+    manifest = _manifest(run_dir)
+    assert manifest["status"] == "interrupted" and manifest["shaker_state"] == "off"
+    assert "stopped on request (labflux.stop (process" in manifest["reason"]  # who asked, in the run's record
+
+
+def test_labflux_stop_from_python_of_a_killed_run_switches_its_generator_off_itself(bench):
+    emu, rig, tmp_path = bench
+    proc, run_dir = _driven_run(emu, rig, tmp_path)
+    proc.kill()  # no shutdown: the generator left driven, the manifest still says running
+    proc.communicate(timeout=60)
+    assert emu.generator.state.output
+    report = labflux.stop(run_dir)
+    assert report.state == "off" and report.off is not None and report.off.state == "off"
+    assert any("sending the off over the run's generator port" in line for line in report.lines)
+    assert "(confirmed)" in report.lines[-1] and not emu.generator.state.output
+
+
+@pytest.fixture
+def generator(tmp_path, monkeypatch):
+    """A lone emulated generator, its output on, and a rig file whose [generator] names it (its
+    [balance] is not valid: the emergency off reads the generator's table only)."""
+    from labflux.drivers.generator import ScpiGenerator
+    from labflux.drivers.transport import Transport
+
+    monkeypatch.setenv("LABFLUX_LOCK_DIR", str(tmp_path / "locks"))
+    emu = GeneratorEmulator(model="33522B")
+    with TcpServer(emu).start() as server:
+        with Transport(server.url, timeout_s=0.3) as t:
+            g = ScpiGenerator(t, channel=1)
+            g.prepare(40.0, 4.0)
+            g.set_vpp(2.0)
+            g.output(True)
+        rig = tmp_path / "rig.toml"
+        rig.write_text(f'[generator]\nport = "{server.url}"\ntimeout_s = 0.3\n\n[balance]\nport = ""\n')
+        yield emu, rig
+
+
+@pytest.mark.timeout(20)
+def test_labflux_shaker_off_from_python_says_off_once_the_generator_confirms(generator):
+    emu, rig = generator
+    assert emu.state.output
+    report = labflux.shaker_off(rig)
+    assert report.state == "off" and report.exit_status == 0
+    assert "ramped down from 2 Vpp and switched off (confirmed)" in report.lines[-1]
+    assert not emu.state.output
+
+
+@pytest.mark.timeout(20)
+def test_labflux_shaker_off_from_python_never_says_off_when_the_generator_does_not_answer(generator):
+    emu, rig = generator
+    emu.faults.silent = True
+    report = labflux.shaker_off(rig, wait_s=0.5)
+    assert report.state == "unknown" and report.exit_status == 3
+    assert "did not answer" in report.lines[-1] and "UNKNOWN" in report.lines[-1]
+    assert "switch the amplifier off by hand" in report.lines[-1]
+    assert not any("confirmed" in line for line in report.lines)
+
+
+@pytest.mark.timeout(20)
+def test_bad_input_to_the_python_emergency_stop_is_one_line(tmp_path):
+    sim_rig = ROOT / "protocols" / "rigs" / "dem_rehearsal.toml"  # a simulated rig's file: no generator
+    for call, expected in [
+        (lambda: labflux.shaker_off(tmp_path / "nowhere.toml"), f"{tmp_path / 'nowhere.toml'}: no such rig file"),
+        (lambda: labflux.shaker_off(tmp_path), "is a folder, not a rig file"),
+        (lambda: labflux.shaker_off(sim_rig), f"{sim_rig}: no [generator] table: not a hardware rig file"),
+        (lambda: labflux.stop(tmp_path), "not a labflux run folder"),
+        (lambda: labflux.stop(tmp_path, wait_s=0), "wait_s must be in (0, 600] s"),
+        (lambda: labflux.shaker_off(sim_rig, wait_s=float("nan")), "wait_s must be in (0, 600] s"),
+    ]:
+        with pytest.raises(labflux.UserError) as err:
+            call()
+        assert len(str(err.value).splitlines()) == 1 and expected in str(err.value)
