@@ -1,9 +1,11 @@
-"""How a plan is executed: ``session`` (one run from start to end, for ``labflux run`` and
-``labflux.run``), ``runner`` (settle → tare → acquire → store, the journal and resume,
-recovery, operator steps, safe shutdown), ``bed`` (the bed's depth as the run goes),
-``progress`` (the terminal's bar, in lab time), ``runlog`` (run.log, ``--notify``) and
-``watchdog`` (a stalled run is stopped from outside its loop).
+"""How a plan is executed: ``prepare`` (a protocol checked and planned, all a dry run needs),
+``session`` (one run from start to end, for ``labflux run`` and ``labflux.run``), ``runner``
+(the executor: a handler for each kind of plan step, the run's state in one ``RunState``) and
+its handlers (``acquisition``, ``recovery``, ``point_redo``, ``operator_steps``,
+``world_check``, ``resume``, ``shutdown``, ``quality``, ``heartbeat``), ``bed`` (the bed's
+depth as the run goes), ``progress`` (the terminal's bar, in lab time) and ``runlog`` (run.log,
+``--notify``). The stop request, the emergency off and the watchdog are ``labflux.safety``'s.
 
 Running knows the roles (``labflux.hal``), the backend interface (``labflux.backends``), the
-plan (``labflux.protocol``) and the store; never a driver nor the simulator.
+plan (``labflux.protocol``), safety and the store; never a driver nor the simulator.
 """
