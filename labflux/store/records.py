@@ -271,7 +271,8 @@ class OperatorWaiting(JournalRecord):
     wait: int  #: this run's waits before it (the confirmation door's number)
     kind: str
     message: str
-    operator_step: dict
+    #: the step itself (``OperatorStep.to_dict``); journals of before it was journaled lack it
+    operator_step: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -396,6 +397,24 @@ _BY_EVENT: dict[Event, type[JournalRecord]] = {
     cls.EVENT: cls for cls in (RepeatAbandoned, PointRedone, Rewound, OperatorWaiting, OperatorConfirmed,
                                OperatorStepExtra, WorldChecked, Designed)
 }
+
+
+def read_record(ev: dict) -> JournalRecord | None:
+    """``parse_event`` for the readers that show or check a journal as it is on disk (verify,
+    watch, the web, the benches), which may be damaged or edited by hand: a line whose fields do
+    not make its record (a required field missing, a number that is not one) is None too."""
+    try:
+        return parse_event(ev)
+    except (TypeError, ValueError):
+        return None
+
+
+def steps_done(events: list[dict]) -> list[RepeatRecord | SkippedRepeat | OperatorStepDone]:
+    """A journal's ``step_done`` records, in order (a step rewound and done again: each time),
+    read with ``read_record``; not ``repeat_redone``: a repeat of a point redone whole is no
+    step of the plan."""
+    return [rec for ev in events  # type: ignore[misc]
+            if ev.get("event") == Event.STEP_DONE and (rec := read_record(ev)) is not None]
 
 
 def schema_version(events: list[dict]) -> int:
