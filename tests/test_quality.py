@@ -176,13 +176,16 @@ def test_the_quality_section_is_checked_in_the_rig_file(tmp_path, capsys):
 
 def test_repeats_after_a_resume_that_do_not_match_those_before_flag_the_point():
     from labflux.analysis.quality import discontinuity_findings
+    from labflux.store.records import RepeatRecord
 
-    before = [{"flux_kg_s": 1.46e-3, "flux_stderr_kg_s": 1e-5, "segment": 0},
-              {"flux_kg_s": 1.47e-3, "flux_stderr_kg_s": 1e-5, "segment": 0}]
-    after = [{"flux_kg_s": 0.9e-3, "flux_stderr_kg_s": 1e-5, "segment": 1}]
+    def repeat(k: int, flux_kg_s: float, segment: int) -> RepeatRecord:
+        return RepeatRecord(step=k, point=0, repeat=k, flux_kg_s=flux_kg_s, flux_stderr_kg_s=1e-5, segment=segment)
+
+    before = [repeat(0, 1.46e-3, 0), repeat(1, 1.47e-3, 0)]
+    after = [repeat(2, 0.9e-3, 1)]
     found = discontinuity_findings(before + after, SPEC)
     assert [(f.gate, f.hard) for f in found] == [("discontinuity", False)] and "after resume 1" in found[0].text
-    same = [{"flux_kg_s": 1.45e-3, "flux_stderr_kg_s": 1e-5, "segment": 1}]
+    same = [repeat(2, 1.45e-3, 1)]
     assert discontinuity_findings(before + same, SPEC) == []
     assert discontinuity_findings(before, SPEC) == []  # one segment: nothing to compare
 

@@ -19,6 +19,7 @@ import numpy as np
 
 from labflux.analysis.flux import median
 from labflux.rigspec import QualitySpec
+from labflux.store.records import RepeatRecord
 
 #: samples at each end of the m(t) whose median stands for its first and last mass (a spike on
 #: the pan at the very end is not a mass gain)
@@ -97,17 +98,17 @@ def point_findings(stats, spec: QualitySpec) -> list[Finding]:
     return []
 
 
-def discontinuity_findings(repeats: list[dict], spec: QualitySpec) -> list[Finding]:
+def discontinuity_findings(repeats: list[RepeatRecord], spec: QualitySpec) -> list[Finding]:
     """A point's repeats acquired after a resume (``segment`` > the first's) against those
     before it: their means must agree within 3 σ, σ of a repeat the largest of the repeats'
     stated errors (rms), their scatter within each segment, and ``scatter_excess_fraction`` of Φ."""
     by_segment: dict[int, list[float]] = {}
     errors = []
     for d in repeats:
-        if d.get("flux_kg_s") is None or not math.isfinite(d["flux_kg_s"]):
+        if d.flux_kg_s is None or not math.isfinite(d.flux_kg_s):
             continue
-        by_segment.setdefault(int(d.get("segment") or 0), []).append(float(d["flux_kg_s"]))
-        e = d.get("flux_stderr_kg_s")
+        by_segment.setdefault(int(d.segment or 0), []).append(float(d.flux_kg_s))
+        e = d.flux_stderr_kg_s
         if e is not None and math.isfinite(e):
             errors.append(float(e))
     if len(by_segment) < 2:

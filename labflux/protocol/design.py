@@ -22,6 +22,7 @@ resumed run replays them, so it continues with the points it had chosen.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -32,6 +33,10 @@ from labflux.errors import EnvelopeError, UserError
 from labflux.protocol.points import Point, setup_si
 from labflux.protocol.summary import summary_rows
 from labflux.protocol.labtime import OPERATOR_STEP_S
+from labflux.store.records import RepeatRecord
+
+#: a run's finished repeats by (point, repeat), as the runner keeps them
+Repeats = Mapping[tuple[int, int], RepeatRecord]
 
 #: The relative scatter of one repeat's Φ assumed before the run has measured its own (the
 #: paper's error bars of "a few per cent"), and its weight in pseudo degrees of freedom.
@@ -158,7 +163,7 @@ class AdaptiveDesign:
                 "gamma": placed.gamma, "vmax_m_s": placed.vmax_m_s, "repeats": repeats, "first_repeat": first}
 
     # -- the run asks ------------------------------------------------------------------------
-    def extend(self, repeats: dict) -> dict | None:
+    def extend(self, repeats: Repeats) -> dict | None:
         """The next decision from the repeats finished so far (None once every setup is done)."""
         if self.finished:
             return None
@@ -203,7 +208,7 @@ class AdaptiveDesign:
             self.schedule.add(point, pl["repeats"], first_repeat=pl["first_repeat"])
 
     # -- the fit -----------------------------------------------------------------------------
-    def assess(self, repeats: dict) -> Fit:
+    def assess(self, repeats: Repeats) -> Fit:
         """Eqn 5 fitted to the current setup's finished repeats."""
         setup = self.setups[self.current]
         d = setup.grain_diameter_m
@@ -212,11 +217,11 @@ class AdaptiveDesign:
         for (pi, _), rec in sorted(repeats.items()):
             if pi not in points:
                 continue
-            flux, err = rec.get("flux_kg_s"), rec.get("flux_stderr_kg_s")
+            flux, err = rec.flux_kg_s, rec.flux_stderr_kg_s
             if flux is None or not math.isfinite(flux) or flux <= 0:
                 continue
-            lo, hi = rec.get("bed_start_layers"), rec.get("bed_end_layers")
-            factor = physics.bed_mass_factor(0.5 * (lo + hi)) if lo is not None and hi is not None else 1.0
+            layers = rec.bed_layers_mean  # NaN: the bed's depth not known at both ends
+            factor = physics.bed_mass_factor(layers) if math.isfinite(layers) else 1.0
             rel = err / flux if err is not None and math.isfinite(err) else 0.0
             per_point.setdefault(pi, []).append((math.log(flux / factor), rel * rel))
         fit = Fit(repeats_by_point={pi: len(v) for pi, v in per_point.items()})
@@ -293,7 +298,7 @@ class AdaptiveDesign:
             cov = None
         return a, b, cov, info
 
-    def _analysis_rel_error(self, repeats: dict, setup) -> float:
+    def _analysis_rel_error(self, repeats: Repeats, setup) -> float:
         """α's relative error as ``labflux analyze`` would state it for this setup now."""
         # heavy (pandas, the analysis' fits), and only a running design fits: not for planning
         import pandas as pd

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from labflux.store.records import OperatorStepDone, RepeatRecord, SkippedRepeat, steps_done
+
 #: Γ ramping to a new set-point before the hold starts (an estimate) [s].
 SETTLE_NEW_SETPOINT_S = 3.0
 #: The balance's tare before each repeat [s].
@@ -47,15 +49,14 @@ def repeat_s(acquisition_s: float, settle_s: float) -> float:
     return settle_s + TARE_S + acquisition_s
 
 
-def finished_step_s(record: dict, acquisition_s: float) -> float:
+def finished_step_s(record: RepeatRecord | SkippedRepeat | OperatorStepDone, acquisition_s: float) -> float:
     """Lab time of a finished step, from its journal record (``step_done``): a repeat with the
     settle it measured, an operator step at its estimate, a skipped repeat nothing."""
-    kind = record.get("kind")
-    if kind == "acquire":
-        return repeat_s(acquisition_s, float(record.get("settle_s") or 0.0))
-    if kind == "skipped":
+    if isinstance(record, RepeatRecord):
+        return repeat_s(acquisition_s, float(record.settle_s or 0.0))
+    if isinstance(record, SkippedRepeat):
         return 0.0
-    return operator_step_s(str(kind))
+    return operator_step_s(str(record.kind))
 
 
 @dataclass
@@ -83,16 +84,15 @@ class LabTime:
     def of_journal(cls, events, acquisition_s: float) -> "LabTime":
         """What a run's finished steps cost (its ``step_done`` records; each step once, the
         last record of a step counting, as a resumed run may journal it again)."""
-        last: dict[int, dict] = {}
-        for e in events:
-            if e.get("event") == "step_done":
-                last[int(e.get("step", len(last)))] = e
+        last: dict[int, RepeatRecord | SkippedRepeat | OperatorStepDone] = {}
+        for rec in steps_done(events):
+            last[int(rec.step)] = rec
         lab = cls()
-        for e in last.values():
-            if e.get("kind") == "acquire":
-                lab.add_repeat(acquisition_s, float(e.get("settle_s") or 0.0))
-            elif e.get("kind") != "skipped":
-                lab.add_operator_step(str(e.get("kind")))
+        for rec in last.values():
+            if isinstance(rec, RepeatRecord):
+                lab.add_repeat(acquisition_s, float(rec.settle_s or 0.0))
+            elif isinstance(rec, OperatorStepDone):
+                lab.add_operator_step(str(rec.kind))
         return lab
 
 

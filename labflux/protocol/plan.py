@@ -9,6 +9,7 @@ outside the envelope, naming it, before anything is driven.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 from labflux import physics
@@ -28,6 +29,7 @@ from labflux.protocol.spec import (
 )
 from labflux.protocol import labtime
 from labflux.rigspec import RigSpec
+from labflux.store.records import RepeatRecord
 from labflux.flux_model import ContinuumFluxModel, FlowState, FluxModel
 
 
@@ -56,7 +58,7 @@ class Plan:
     def adaptive(self) -> bool:
         return self.design is not None
 
-    def extend(self, repeats: dict[tuple[int, int], dict]) -> dict | None:
+    def extend(self, repeats: Mapping[tuple[int, int], RepeatRecord]) -> dict | None:
         """An adaptive plan's next acquisitions, from the repeats finished so far: appended to
         ``steps`` (and new points to ``points``); returns the decision as a journal record, or
         None when the design has finished (always None for a fixed plan)."""

@@ -1,31 +1,31 @@
-"""A run's summary: one row per point from its finished repeats (the journal's ``repeat_done``
-records), with the point statistics of ``labflux.analysis.repeats`` and the bed's mean depth."""
+"""A run's summary: one row per point from its finished repeats (the journal's ``RepeatRecord``s,
+``labflux.store.records``), with the point statistics of ``labflux.analysis.repeats`` and the
+bed's mean depth."""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 
 import numpy as np
 
 from labflux import physics
 from labflux.analysis.quality import discontinuity_findings, point_findings, quality_spec
 from labflux.analysis.repeats import point_statistics
+from labflux.store.records import RepeatRecord
 
 
-def summary_rows(plan, repeats: dict[tuple[int, int], dict]) -> list[dict]:
+def summary_rows(plan, repeats: Mapping[tuple[int, int], RepeatRecord]) -> list[dict]:
     """One row per point of ``plan`` (a ``Plan``: its points and protocol; not imported here,
-    as the plan's adaptive design uses this) from the finished repeats (the journal's
-    ``repeat_done`` records), then the protocol's ``[metadata]`` as columns of every row."""
+    as the plan's adaptive design uses this) from the finished repeats by (point, repeat), then
+    the protocol's ``[metadata]`` as columns of every row."""
     rows = []
     for p in plan.points:
         done = [repeats[key] for key in sorted(k for k in repeats if k[0] == p.index)]
-        gammas = [d["gamma_measured"] for d in done if d.get("gamma_measured") is not None]
-        starts = sorted(d["start_utc"] for d in done if d.get("start_utc"))
-        beds_kg = [0.5 * (d["bed_start_kg"] + d["bed_end_kg"]) for d in done
-                   if d.get("bed_start_kg") is not None and d.get("bed_end_kg") is not None]
-        layers = [0.5 * (d["bed_start_layers"] + d["bed_end_layers"])
-                  if d.get("bed_start_layers") is not None and d.get("bed_end_layers") is not None else math.nan
-                  for d in done]
+        gammas = [d.gamma_measured for d in done if d.gamma_measured is not None]
+        starts = sorted(d.start_utc for d in done if d.start_utc)
+        beds_kg = [kg for d in done if (kg := d.bed_kg_mean) is not None]
+        layers = [d.bed_layers_mean for d in done]
         beds_layers = [x for x in layers if math.isfinite(x)]
         # The repeats' own errors are tested about the bed-mass law: each repeat referred to
         # the point's mean depth (when every depth is known), as the analysis corrects Φ.
@@ -33,10 +33,9 @@ def summary_rows(plan, repeats: dict[tuple[int, int], dict]) -> list[dict]:
         if beds_layers and len(beds_layers) == len(done):
             mean_factor = physics.bed_mass_factor(float(np.mean(beds_layers)))
             to_mean = np.array([mean_factor / physics.bed_mass_factor(x) for x in layers])
-        stats = point_statistics([d["flux_kg_s"] for d in done],
-                                 [d.get("flux_stderr_kg_s", math.nan) for d in done], to_mean)
+        stats = point_statistics([d.flux_kg_s for d in done], [d.flux_stderr_kg_s for d in done], to_mean)
         # the quality gates' findings: each repeat's (journaled with it), then the point's scatter
-        notes = [f"r{d['repeat']}: {note}" for d in done for note in d.get("quality_notes") or []]
+        notes = [f"r{d.repeat}: {note}" for d in done for note in d.quality_notes or []]
         spec = quality_spec(getattr(plan, "rig", None))
         point_found = point_findings(stats, spec) + discontinuity_findings(done, spec)
         notes += [f.text for f in point_found]

@@ -15,6 +15,7 @@ from labflux.running.bed import BedDepth
 from labflux.running.runlog import log
 from labflux.store import utc_now
 from labflux.store.integrity import damaged_repeats
+from labflux.store.records import RepeatRecord
 from labflux.version import __version__
 
 
@@ -39,14 +40,14 @@ class JournalAndResume:
                 self.bed.restore(ev.get("bed_estimate_kg"), ev.get("bed_grains"), ev.get("bed_collector_kg"))
                 states[ev["step"]] = (snapshot, ev)
                 if ev.get("kind") == "acquire":
-                    self.repeats[(ev["point"], ev["repeat"])] = ev
+                    self.repeats[(ev["point"], ev["repeat"])] = RepeatRecord.from_fields(ev)
                     # journaled, then stopped before its files were put in place: put them there
                     self.store.commit_prepared(ev["file"])
                 elif ev.get("kind") == "skipped":
                     self._skipped_points[ev["point"]] = ev.get("reason", "")
             elif ev["event"] == "rewound":  # redo from a damaged repeat on: the steps after it are undone
                 next_step = ev["step"]
-                self.repeats = {k: r for k, r in self.repeats.items() if r["step"] < next_step}
+                self.repeats = {k: r for k, r in self.repeats.items() if r.step < next_step}
                 self._skipped_points = {}
                 for state in (v for k, v in states.items() if k < next_step):
                     if state[1].get("kind") == "skipped":
@@ -62,7 +63,7 @@ class JournalAndResume:
                 for r in ev["repeats"]:
                     self.repeats.pop((ev["point"], r), None)
             elif ev["event"] == "repeat_redone":
-                self.repeats[(ev["point"], ev["repeat"])] = ev
+                self.repeats[(ev["point"], ev["repeat"])] = RepeatRecord.from_fields(ev)
                 self.store.commit_prepared(ev["file"])
                 snapshot = ev.get("rig_state") or snapshot
                 self.bed.restore(ev.get("bed_estimate_kg"), ev.get("bed_grains"), ev.get("bed_collector_kg"))

@@ -99,7 +99,7 @@ class QualityGates:
         if any(isinstance(s, AcquireStep) and s.point == p for s in self.plan.steps[i + 1:]):
             return  # not the point's last repeat yet
         keys = sorted(k for k in self.repeats if k[0] == p)
-        before = [k[1] for k in keys if int(self.repeats[k].get("segment") or 0) < self._segment]
+        before = [k[1] for k in keys if int(self.repeats[k].segment or 0) < self._segment]
         if not before or len(before) == len(keys):
             return
         found = discontinuity_findings([self.repeats[k] for k in keys], quality_spec(self.plan.rig))
@@ -149,14 +149,14 @@ class QualityGates:
             p = row["point"]
             keys = sorted(k for k in self.repeats if k[0] == p)
             for key in keys:
-                notes = self.repeats[key].get("quality_notes") or []
+                notes = self.repeats[key].quality_notes or []
                 if notes:
                     flagged += 1
-                    for gate in self.repeats[key].get("quality_gates") or []:
+                    for gate in self.repeats[key].quality_gates or []:
                         why[gate] = why.get(gate, 0) + 1
                     lines.append(f"point {key[0]} repeat {key[1]}: {'; '.join(notes)}")
             for f in row.get("point_findings") or []:
-                unflagged = sum(1 for k in keys if not self.repeats[k].get("quality_notes"))
+                unflagged = sum(1 for k in keys if not self.repeats[k].quality_notes)
                 flagged += unflagged
                 why[f.gate] = why.get(f.gate, 0) + unflagged
                 lines.append(f"point {p}: {f.text}")

@@ -32,6 +32,7 @@ from labflux.running.runlog import log
 from labflux.running.shutdown import SafeShutdown, sigterm_as_interrupt
 from labflux.running.world_check import WorldCheck
 from labflux.store import RunStore, utc_now
+from labflux.store.records import RepeatRecord
 
 
 #: loop updates a settle makes over emulators before its timeout may fail it (``SettleCriteria``)
@@ -57,7 +58,7 @@ class Runner(JournalAndResume, Recovering, OperatorSteps, SafeShutdown, QualityG
             # seconds passed in a few loop updates: the loop looks this often first
             min_updates=SERVED_CLOCK_SETTLE_UPDATES if hasattr(rig.clock, "holding") else 0,
         )
-        self.repeats: dict[tuple[int, int], dict] = {}
+        self.repeats: dict[tuple[int, int], RepeatRecord] = {}
         self._segment = 0  #: resumes before this attempt (journal.py counts them)
         #: point → (step, repeats still to redo) of a point being redone whole (journal.py)
         self._pending_redos: dict[int, tuple[int, list[int]]] = {}
@@ -252,12 +253,13 @@ class Runner(JournalAndResume, Recovering, OperatorSteps, SafeShutdown, QualityG
             "collector_reading_kg": collected_kg,  #: the balance's last reading (this tare): a resume compares
             "segment": self._segment,  #: resumes before it: repeats of another segment are tested
         }
-        self.repeats[(point.index, step.repeat)] = record
+        self.repeats[(point.index, step.repeat)] = RepeatRecord.from_fields(record)
         self.store.journal(event, sync=rig.durable, **record, **self._bed_estimate(), rig_state=rig.snapshot())
         writer.commit()
         self._writer = None
         # the rest of the repeat's lab time (settle, tare), as ``labflux watch`` counts it from the record
-        self.progress.advance(labtime.finished_step_s(record, proto.acquisition_s) - shown_s)
+        self.progress.advance(labtime.finished_step_s(self.repeats[(point.index, step.repeat)], proto.acquisition_s)
+                              - shown_s)
         self._warn_findings(point.index, step.repeat, findings)
         self.progress.repeat_done(point, step.repeat, fit.flux_kg_s)
         log.info("point %d repeat %d: Φ = %.4f ± %.4f g/s (%s)", point.index, step.repeat, fit.flux_kg_s * 1e3,

@@ -68,15 +68,15 @@ class WorldCheck:
             return  # the simulated world is restored from the journal exactly
         found = self.rig.description.get("instruments")
         changed = identity_differences((manifest.get("rig") or {}).get("instruments"), found)
-        last = next((r for r in sorted(self.repeats.values(), key=lambda r: r["step"], reverse=True)
-                     if r.get("collector_reading_kg") is not None), None)
+        last = next((r for r in sorted(self.repeats.values(), key=lambda r: r.step, reverse=True)
+                     if r.collector_reading_kg is not None), None)
         reading_kg = None
         try:
             reading_kg = float(self.rig.balance.read().mass_kg)
         except (LabfluxError, OSError) as exc:
             wlog.warning("resume: the balance could not be read (%s)", exc)
         bed_kg = None if math.isnan(self.bed.vessel_kg) else self.bed.vessel_kg
-        collector = collector_difference(last["collector_reading_kg"] if last else None, reading_kg, bed_kg,
+        collector = collector_difference(last.collector_reading_kg if last else None, reading_kg, bed_kg,
                                          float(self.rig.balance.readability_kg))
         if collector:
             changed.append(collector)

@@ -33,9 +33,8 @@ from labflux.store.reader import (
     read_mt_partial,
     read_summary,
 )
-
-#: Journal events after which a run is no longer acquiring.
-END_EVENTS = ("finished", "interrupted", "failed")
+from labflux.store.records import (BEGIN_EVENTS, END_EVENTS, Event, OperatorStepDone, OperatorWaiting, RepeatAbandoned,
+                                   RepeatRecord, RunBegun, SkippedRepeat, read_record, steps_done)
 
 
 @dataclass(frozen=True)
@@ -143,8 +142,8 @@ def read_frame(run_dir, now: float | None = None, detail: bool = True) -> Frame:
     now = time.time() if now is None else now
     status = str(manifest.get("status") or "unknown")
 
-    done = [e for e in events if e.get("event") == "step_done"]
-    acquired = [e for e in done if e.get("kind") == "acquire"]
+    done = steps_done(events)
+    acquired = [r for r in done if isinstance(r, RepeatRecord)]
     current = (_current_repeat(run_dir, acquired, transient_s, acquisition_s) if detail or status == "running"
                else None)
     in_progress_s = _acquired_s(current) if current is not None and current.in_progress else 0.0
@@ -161,7 +160,7 @@ def read_frame(run_dir, now: float | None = None, detail: bool = True) -> Frame:
         n_points=int(manifest.get("n_points") or 0),
         n_repeats=int(protocol.get("repeats") or 0),
         n_acquisitions=int(manifest.get("n_acquisitions") or 0),
-        acquisitions_done=len({(e.get("point"), e.get("repeat")) for e in acquired}),
+        acquisitions_done=len({r.key for r in acquired}),
         lab_done_s=lab_done_s,
         lab_estimate_s=lab_estimate_s,
         wall_elapsed_s=wall_elapsed_s,
@@ -182,15 +181,19 @@ def _operator_wait(run_dir: pathlib.Path, events: list[dict]) -> OperatorWait | 
 
     for e in reversed(events):
         name = e.get("event")
-        if name == "operator_waiting":
+        if name == Event.OPERATOR_WAITING:
+            rec = read_record(e)
+            if not isinstance(rec, OperatorWaiting):
+                return None
             try:
-                wait = int(e["wait"])
+                wait = int(rec.wait)
                 confirmed = read_confirmation(run_dir, wait)
+                step = int(rec.step)
             except (KeyError, TypeError, ValueError):
                 return None
-            return OperatorWait(int(e.get("step", -1)), wait, str(e.get("kind") or ""),
-                                str(e.get("message") or ""), str(e.get("utc") or ""), confirmed)
-        if name in ("operator_confirmed", "step_done", "started", "resumed", *END_EVENTS):
+            return OperatorWait(step, wait, str(rec.kind or ""), str(rec.message or ""), str(e.get("utc") or ""),
+                                confirmed)
+        if name in (Event.OPERATOR_CONFIRMED, Event.STEP_DONE, *BEGIN_EVENTS, *END_EVENTS):
             return None
     return None
 
@@ -198,16 +201,15 @@ def _operator_wait(run_dir: pathlib.Path, events: list[dict]) -> OperatorWait | 
 def _flags(events: list[dict]) -> list[Flag]:
     flags = []
     for e in events:
-        name, kind = e.get("event"), e.get("kind")
-        if "point" not in e or "repeat" not in e:
-            continue
-        if name == "repeat_abandoned":
-            flags.append(Flag(int(e["point"]), int(e["repeat"]), "abandoned", str(e.get("fault") or "")))
-        elif name == "step_done" and kind == "skipped":
-            flags.append(Flag(int(e["point"]), int(e["repeat"]), "skipped", str(e.get("reason") or "")))
-        elif name == "step_done" and kind == "acquire" and int(e.get("flux_outliers") or 0) > 0:
-            flags.append(Flag(int(e["point"]), int(e["repeat"]), "outliers",
-                              f"{int(e['flux_outliers'])} sample(s) left out of the fit"))
+        rec = read_record(e)
+        if isinstance(rec, RepeatAbandoned):
+            flags.append(Flag(int(rec.point), int(rec.repeat), "abandoned", str(rec.fault or "")))
+        elif isinstance(rec, SkippedRepeat):
+            flags.append(Flag(int(rec.point), int(rec.repeat), "skipped", str(rec.reason or "")))
+        elif (isinstance(rec, RepeatRecord) and e.get("event") == Event.STEP_DONE
+              and int(rec.flux_outliers or 0) > 0):
+            flags.append(Flag(int(rec.point), int(rec.repeat), "outliers",
+                              f"{int(rec.flux_outliers)} sample(s) left out of the fit"))
     return flags
 
 
@@ -273,7 +275,7 @@ def _running_fit(t: np.ndarray, m: np.ndarray, transient_s: float, meta: dict) -
     return SlopeFit(flux.flux_kg_s, flux.stderr_kg_s, intercept, line.n_samples, line.t_start_s, line.t_end_s)
 
 
-def _current_repeat(run_dir: pathlib.Path, acquired: list[dict], transient_s: float,
+def _current_repeat(run_dir: pathlib.Path, acquired: list[RepeatRecord], transient_s: float,
                     acquisition_s: float) -> CurrentRepeat | None:
     found = _latest_repeat_data(run_dir, acquired)
     if found is None:
@@ -307,7 +309,7 @@ def _current_repeat(run_dir: pathlib.Path, acquired: list[dict], transient_s: fl
     )
 
 
-def _latest_repeat_data(run_dir: pathlib.Path, acquired: list[dict]):
+def _latest_repeat_data(run_dir: pathlib.Path, acquired: list[RepeatRecord]):
     """(m(t), metadata, stem, in progress) of the newest ``.csv.part``, else of the last
     finished repeat; None before the first repeat."""
     parts = sorted((run_dir / DATA_DIR_NAME).glob("p*_r*.csv.part"), key=_mtime)
@@ -327,7 +329,7 @@ def _latest_repeat_data(run_dir: pathlib.Path, acquired: list[dict]):
                 return data, meta, stem, False
     if not acquired:
         return None
-    path = mt_path(run_dir, acquired[-1]["point"], acquired[-1]["repeat"])
+    path = mt_path(run_dir, acquired[-1].point, acquired[-1].repeat)
     if path is None:
         return None
     data, meta = read_mt(path)
@@ -362,7 +364,7 @@ def _idle_s(run_dir: pathlib.Path, now: float) -> float | None:
 
 
 # -- the points so far --------------------------------------------------------------------------
-def _points(run_dir: pathlib.Path, status: str, acquired: list[dict]) -> list[PointFlux]:
+def _points(run_dir: pathlib.Path, status: str, acquired: list[RepeatRecord]) -> list[PointFlux]:
     """From the summary once the run has ended (it is rewritten then), else from the journal's
     finished repeats and each point's parameters in its first m(t) file's metadata."""
     if status != "running" and any((run_dir / n).is_file() for n in (SUMMARY_PARQUET_NAME, SUMMARY_CSV_NAME)):
@@ -370,15 +372,15 @@ def _points(run_dir: pathlib.Path, status: str, acquired: list[dict]) -> list[Po
         summary = summary[summary["n_repeats"] > 0]
         return [PointFlux(int(r.point), bool(r.vibrated), float(r.frequency_hz), float(r.gamma), float(r.vmax_m_s),
                           float(r.flux_kg_s), float(r.flux_std_kg_s), int(r.n_repeats)) for r in summary.itertuples()]
-    by_point: dict[int, dict[int, dict]] = {}
-    for e in acquired:
-        by_point.setdefault(int(e["point"]), {})[int(e["repeat"])] = e  # a resume redoes a repeat
+    by_point: dict[int, dict[int, RepeatRecord]] = {}
+    for r in acquired:
+        by_point.setdefault(int(r.point), {})[int(r.repeat)] = r  # a resume redoes a repeat
     points = []
     for index in sorted(by_point):
         records = list(by_point[index].values())
-        path = mt_path(run_dir, index, records[0]["repeat"])
+        path = mt_path(run_dir, index, records[0].repeat)
         meta = _finished_metadata(path) if path is not None else {}
-        stats = point_statistics([r["flux_kg_s"] for r in records])
+        stats = point_statistics([r.flux_kg_s for r in records])
         points.append(PointFlux(index, bool(meta.get("vibrated", False)), float(meta.get("frequency_hz", math.nan)),
                                 float(meta.get("gamma", math.nan)), float(meta.get("vmax_m_s", math.nan)),
                                 stats.flux_kg_s, stats.flux_std_kg_s, stats.n_repeats))
@@ -401,30 +403,29 @@ def _metadata_cached(path: str, size: int, mtime_ns: int) -> dict:
 
 
 # -- lab time and pace --------------------------------------------------------------------------
-def _step_lab_s(event: dict, acquisition_s: float) -> float:
+def _step_lab_s(record: RepeatRecord | SkippedRepeat | OperatorStepDone, acquisition_s: float) -> float:
     """Lab time of one finished step (``labflux.protocol.labtime``: settling as measured)."""
-    return finished_step_s(event, acquisition_s)
+    return finished_step_s(record, acquisition_s)
 
 
 def _pace(events, done, status, lab_done_s, in_progress_s, lab_estimate_s, acquisition_s, now):
     """Wall time since the latest start (or resume) and the ETA at the lab-time pace since then."""
-    starts = [e for e in events if e.get("event") in ("started", "resumed")]
-    if not starts:
+    starts = [k for k, e in enumerate(events) if e.get("event") in BEGIN_EVENTS]
+    begun = read_record(events[starts[-1]]) if starts else None
+    if not isinstance(begun, RunBegun):
         return None, None
-    start = starts[-1]
-    t0 = _utc_seconds(start.get("utc"))
+    t0 = _utc_seconds(events[starts[-1]].get("utc"))  # the store's time of the record
     if t0 is None:
         return None, None
-    ended = [e for e in events[events.index(start):] if e.get("event") in END_EVENTS]
+    ended = [e for e in events[starts[-1]:] if e.get("event") in END_EVENTS]
     t1 = _utc_seconds(ended[-1].get("utc")) if ended else None
     wall_s = max(0.0, (t1 if t1 is not None else now) - t0)
     if status == "complete":
         return wall_s, 0.0
     # The pace is wall time per lab second of acquiring (settle, tare, acquisition): an operator
     # step takes what the person (or the emulated operator) takes, not the plan's estimate.
-    first_step = int(start.get("first_step") or 0)
-    acquired_since_s = sum(_step_lab_s(e, acquisition_s) for e in done
-                           if e.get("kind") == "acquire" and int(e.get("step", 0)) >= first_step) + in_progress_s
+    acquired_since_s = sum(_step_lab_s(r, acquisition_s) for r in done
+                           if isinstance(r, RepeatRecord) and int(r.step) >= begun.first_step) + in_progress_s
     if status != "running" or acquired_since_s <= 0.0 or wall_s <= 0.0:
         return wall_s, None
     return wall_s, max(0.0, lab_estimate_s - lab_done_s) * wall_s / acquired_since_s
