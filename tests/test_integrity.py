@@ -373,12 +373,14 @@ def test_a_journaled_repeat_beside_its_place_or_redone_whole_is_not_called_damag
     data.mkdir()
     (data / "p000_r00.parquet.tmp").write_bytes(b"prepared")
     (data / "p000_r00.csv.part").write_text("t_s,mass_kg\n")
-    events = [{"event": "step_done", "kind": "acquire", "step": 1, "point": 0, "repeat": 0, "file": "p000_r00"}]
+    events = [{"event": "step_done", "kind": "acquire", "step": 1, "point": 0, "repeat": 0, "flux_kg_s": 5e-3,
+               "file": "p000_r00"}]
     assert damaged_repeats(tmp_path, events) == []
     (data / "p000_r00.parquet.tmp").unlink()  # neither in place nor beside it: missing
     assert damaged_repeats(tmp_path, events) == [(1, "data/p000_r00.parquet", "missing")]
-    events += [{"event": "step_done", "kind": "acquire", "step": 2, "point": 0, "repeat": 1, "file": "p000_r01"},
+    events += [{"event": "step_done", "kind": "acquire", "step": 2, "point": 0, "repeat": 1, "flux_kg_s": 5e-3,
+                "file": "p000_r01"},
                {"event": "point_redone", "step": 2, "point": 0, "repeats": [0]}]
     assert finished_repeats(events) == {"p000_r01": 2}
-    events.append({"event": "repeat_redone", "step": 2, "point": 0, "repeat": 0, "file": "p000_r00"})
+    events.append({"event": "repeat_redone", "step": 2, "point": 0, "repeat": 0, "flux_kg_s": 5e-3, "file": "p000_r00"})
     assert finished_repeats(events) == {"p000_r01": 2, "p000_r00": 2}

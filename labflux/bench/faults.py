@@ -30,6 +30,7 @@ from labflux.cli import main
 from labflux.errors import UserError
 from labflux.sim.emulated_rig import EmulatedRig
 from labflux.sim.rig_faults import KINDS, FaultSpec
+from labflux.store.records import RepeatAbandoned, RepeatRecord, read_record, steps_done
 
 PHASES = ("operator", "settling", "acquiring", "between")  #: as labflux.cli.bench's --phases help names them
 PROTOCOL = """name = "bench-faults"
@@ -119,9 +120,10 @@ def _cell(kind, phase, time_scale, clean_summary=None) -> dict:
         emu.close()
     done = _finished(tmp)
     events = run_events(tmp)
-    redone = sum(1 for e in events if e.get("event") == "repeat_abandoned")
-    hard = sorted({g for e in events if e.get("event") == "repeat_abandoned" for g in e.get("gates") or []})
-    soft = sorted({g for e in events if e.get("event") == "step_done" for g in e.get("quality_gates") or []}
+    abandoned = [r for e in events if isinstance(r := read_record(e), RepeatAbandoned)]
+    redone = len(abandoned)
+    hard = sorted({g for r in abandoned for g in r.gates or []})
+    soft = sorted({g for r in steps_done(events) if isinstance(r, RepeatRecord) for g in r.quality_gates or []}
                   | ({"scatter"} if any("scatter" in w for w in manifest.get("warnings") or []) else set()))
     gates = ",".join(hard) + ("+" + ",".join(soft) if soft else "")
     lost = len(set(injected.get("finished", [])) - set(done)) + (len(done) - len(set(done)))
@@ -183,7 +185,7 @@ def run_events(tmp) -> list[dict]:
 
 def _finished(tmp) -> list[tuple[int, int]]:
     """(point, repeat) of every finished repeat journaled so far (a repeat twice: listed twice)."""
-    return [(e["point"], e["repeat"]) for e in run_events(tmp) if e.get("event") == "step_done" and e.get("kind") == "acquire"]
+    return [r.key for r in steps_done(run_events(tmp)) if isinstance(r, RepeatRecord)]
 
 
 def _arm(emu, phase, inject) -> None:

@@ -43,6 +43,8 @@ from labflux.shipped import resolve_protocol
 from labflux.sim.emulated_rig import EmulatedRig
 from labflux.sim.rig_faults import FaultSpec
 from labflux.store.reader import read_journal, read_manifest
+from labflux.store.records import (Event, OperatorStepExtra, RepeatAbandoned, RepeatRecord, SkippedRepeat, read_record,
+                                   steps_done)
 
 #: kinds the draw takes, with the rig seconds each lasts (None: a kind without a duration)
 DRAWN_S = {"balance-drop": 5.0, "balance-silence": 10.0, "balance-garbage": None, "scope-drop": 5.0,
@@ -181,8 +183,11 @@ def _campaign(protocol_path, plan, time_scale, seed, faults, skip_sensor, out) -
     manifest = read_manifest(run)
 
     events = read_journal(run / "journal.jsonl")
-    done = [(e["point"], e["repeat"]) for e in events if e["event"] == "step_done" and e.get("kind") == "acquire"]
-    skipped = {(e["point"], e["repeat"]) for e in events if e["event"] == "step_done" and e.get("kind") == "skipped"}
+    records = [read_record(e) for e in events]
+    repeats = [r for r in steps_done(events) if isinstance(r, RepeatRecord)]
+    done = [r.key for r in repeats]
+    skipped = {(r.point, r.repeat) for r in steps_done(events) if isinstance(r, SkippedRepeat)}
+    extra = [r for r in records if isinstance(r, OperatorStepExtra)]
     planned = {(s.point, s.repeat) for s in plan.steps if isinstance(s, AcquireStep)}
     missing_files = [pr for pr in set(done) if not (run / "data" / f"p{pr[0]:03d}_r{pr[1]:02d}.csv").exists()]
     summary = pd.read_csv(run / "summary.csv") if manifest["status"] == "complete" else None
@@ -191,12 +196,10 @@ def _campaign(protocol_path, plan, time_scale, seed, faults, skip_sensor, out) -
         "generator_on": generator_on, "events": events, "fault_log": fault_log, "lab_s": lab_s, "wall_s": wall_s,
         "planned": len(planned), "finished": len(set(done)), "skipped": sorted(skipped),
         "lost": len(planned - set(done) - skipped) + len(missing_files), "duplicated": len(done) - len(set(done)),
-        "abandoned": sum(1 for e in events if e["event"] == "repeat_abandoned"), "summary": summary,
-        "no_flow": [(e["point"], e["repeat"]) for e in events if e["event"] == "step_done"
-                    and e.get("kind") == "acquire" and not e["flux_kg_s"] > 0],  # a vessel run dry
-        "extra_steps": [e["message"] for e in events if e["event"] == "operator_step_extra"],
-        "extra_kinds": [(e["kind"], "empty the collector" in e["message"].lower()) for e in events
-                        if e["event"] == "operator_step_extra"],
+        "abandoned": sum(1 for r in records if isinstance(r, RepeatAbandoned)), "summary": summary,
+        "no_flow": [r.key for r in repeats if not r.flux_kg_s > 0],  # a vessel run dry
+        "extra_steps": [r.message for r in extra],
+        "extra_kinds": [(r.kind, "empty the collector" in r.message.lower()) for r in extra],
     }
 
 
@@ -211,22 +214,27 @@ def _sim_reference(protocol_path, out) -> dict:
     return {"summary": pd.read_csv(run / "summary.csv"), "wall_s": time.monotonic() - t0}
 
 
-def _window(events, event, t_s, until_s) -> list[dict]:
-    return [e for e in events if e["event"] == event and t_s <= (e.get("rig_t_s") or -1) < until_s]
+def _abandoned(events) -> list[RepeatAbandoned]:
+    return [r for e in events if isinstance(r := read_record(e), RepeatAbandoned)]
+
+
+def _within(rig_t_s, t_s, until_s) -> bool:
+    return t_s <= (rig_t_s or -1) < until_s
 
 
 def _what_recovery_did(events, t_s, until_s) -> str:
     """The journal's account of the faults between rig times ``t_s`` and ``until_s``."""
-    abandoned = _window(events, "repeat_abandoned", t_s, until_s)
-    logged = _window(events, "log", t_s, until_s)
+    abandoned = [r for r in _abandoned(events) if _within(r.rig_t_s, t_s, until_s)]
+    # ``log`` lines are the store's, untyped (``labflux.running.runlog``): level, logger, message, rig_t_s
+    logged = [e for e in events if e.get("event") == Event.LOG and _within(e.get("rig_t_s"), t_s, until_s)]
     if abandoned:
         parts = []
-        for e in abandoned:
-            fault = e["fault"].split(":")[0]
-            if e["recovery"] == "skip_point":
-                parts.append(f"p{e['point']} r{e['repeat']} abandoned ({fault}), point {e['point']} skipped")
+        for r in abandoned:
+            fault = r.fault.split(":")[0]
+            if r.recovery == "skip_point":
+                parts.append(f"p{r.point} r{r.repeat} abandoned ({fault}), point {r.point} skipped")
             else:
-                parts.append(f"p{e['point']} r{e['repeat']} abandoned ({fault}), {e['recovery']}")
+                parts.append(f"p{r.point} r{r.repeat} abandoned ({fault}), {r.recovery}")
         return "; ".join(parts)
     waited = [e for e in logged if "operator" in e.get("message", "").lower()]
     if waited:
@@ -254,11 +262,10 @@ def _report_night(night, faults, time_scale) -> None:
           f"recorded it, {state[night['generator_on']]}")
     if night["outcome"] != "complete":
         print("  " + night["err"].strip().replace("\n", "\n  ")[-2000:])
-    unattributed = [e for e in night["events"] if e["event"] == "repeat_abandoned"
-                    and not any(a <= (e.get("rig_t_s") or -1) < b for a, b in windows)]
+    unattributed = [r for r in _abandoned(night["events"]) if not any(_within(r.rig_t_s, a, b) for a, b in windows)]
     if unattributed:
         print(f"abandoned with no injected fault shortly before: {len(unattributed)} (" + "; ".join(
-            f"p{e['point']} r{e['repeat']} at {e.get('rig_t_s')} s: {e['fault'][:150]}" for e in unattributed) + ")")
+            f"p{r.point} r{r.repeat} at {r.rig_t_s} s: {r.fault[:150]}" for r in unattributed) + ")")
     skipped_points = sorted({p for p, _ in night["skipped"]})
     print(f"repeats: {night['finished']} finished of {night['planned']} planned, {night['abandoned']} attempts "
           f"abandoned and redone or skipped, {len(night['skipped'])} skipped"

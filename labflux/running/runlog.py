@@ -16,6 +16,7 @@ import subprocess
 from pathlib import Path
 
 from labflux.store.contract import RUN_LOG_NAME
+from labflux.store.records import Event
 
 LEVELS = ("debug", "info", "warning", "error")
 log = logging.getLogger("labflux.run")
@@ -52,7 +53,7 @@ class _JournalHandler(logging.Handler):
             return
         self._inside = True
         try:
-            self.store.journal("log", level=record.levelname.lower(), logger=record.name, message=record.getMessage(),
+            self.store.journal(Event.LOG, level=record.levelname.lower(), logger=record.name, message=record.getMessage(),
                                rig_t_s=getattr(record, "rig_t_s", None))
         except Exception:  # noqa: BLE001 - the run's own handling reports storage faults
             pass

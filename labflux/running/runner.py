@@ -32,7 +32,7 @@ from labflux.running.runlog import log
 from labflux.running.shutdown import SafeShutdown, sigterm_as_interrupt
 from labflux.running.world_check import WorldCheck
 from labflux.store import RunStore, utc_now
-from labflux.store.records import RepeatRecord
+from labflux.store.records import RepeatRecord, RunBegun, record_event
 
 
 #: loop updates a settle makes over emulators before its timeout may fail it (``SettleCriteria``)
@@ -84,8 +84,9 @@ class Runner(JournalAndResume, Recovering, OperatorSteps, SafeShutdown, QualityG
             self._rewind_to_damaged()
         start = self._replay_journal() if resume else 0
         self._first_new_step = start
-        store.journal("resumed" if resume else "started", first_step=start, n_steps=len(plan.steps))
-        log.info("%s %s on the %s backend: step %d of %d, %d acquisitions planned", "resumed" if resume else "started",
+        begun = RunBegun(first_step=start, n_steps=len(plan.steps), resumed=resume)  # with the schema it writes
+        store.journal(record_event(begun), **begun.fields())
+        log.info("%s %s on the %s backend: step %d of %d, %d acquisitions planned", record_event(begun),
                  plan.protocol.name, rig.backend, start, len(plan.steps), plan.n_acquisitions)
         manifest = store.read_manifest()
         recorded = dict(manifest)  #: as the last attempt left it (the world check compares with it)

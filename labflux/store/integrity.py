@@ -21,9 +21,7 @@ import time
 
 from labflux.errors import DataError
 from labflux.store.contract import DATA_DIR_NAME, JOURNAL_NAME, repeat_stem
-
-#: The journal event that records a file's digest.
-FILE_EVENT = "file"
+from labflux.store.records import Event, PointRedone, RepeatRecord, Rewound, read_record
 
 #: A reader that finds a file newer than its record waits this long for the record (the store
 #: journals the digest just after the rename) before it calls the file damaged [s].
@@ -57,7 +55,7 @@ def recorded_digests(events) -> dict[str, dict]:
     """Each path's last ``file`` record among journal events."""
     out: dict[str, dict] = {}
     for ev in events:
-        if ev.get("event") == FILE_EVENT and isinstance(ev.get("path"), str) and isinstance(ev.get("sha256"), str):
+        if ev.get("event") == Event.FILE and isinstance(ev.get("path"), str) and isinstance(ev.get("sha256"), str):
             out[ev["path"]] = ev
     return out
 
@@ -171,16 +169,15 @@ def finished_repeats(events) -> dict[str, int]:
     whole (``point_redone``: its earlier repeats set aside until each ``repeat_redone``)."""
     done: dict[str, int] = {}
     for ev in events:
-        kind = ev.get("event")
-        if ((kind == "step_done" and ev.get("kind") == "acquire") or kind == "repeat_redone") \
-                and isinstance(ev.get("file"), str) and isinstance(ev.get("step"), int):
-            done[ev["file"]] = ev["step"]
-        elif kind == "rewound" and isinstance(ev.get("step"), int):
-            done = {f: s for f, s in done.items() if s < ev["step"]}
-        elif kind == "point_redone" and isinstance(ev.get("point"), int) and isinstance(ev.get("repeats"), list):
-            for r in ev["repeats"]:
+        rec = read_record(ev)  # a line damaged so that it is no record is none of these
+        if isinstance(rec, RepeatRecord) and isinstance(rec.file, str) and rec.file and isinstance(rec.step, int):
+            done[rec.file] = rec.step
+        elif isinstance(rec, Rewound) and isinstance(rec.step, int):
+            done = {f: s for f, s in done.items() if s < rec.step}
+        elif isinstance(rec, PointRedone) and isinstance(rec.point, int) and isinstance(rec.repeats, list):
+            for r in rec.repeats:
                 if isinstance(r, int):
-                    done.pop(repeat_stem(ev["point"], r), None)
+                    done.pop(repeat_stem(rec.point, r), None)
     return done
 
 

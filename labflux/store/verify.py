@@ -4,7 +4,8 @@ Every file the journal has a digest for (``labflux.store.integrity``) is compare
 finished repeat's m(t) files must be there; each CSV must hold what its Parquet copy holds (the
 m(t) files and the summary); the journal's lines must all be whole records (only its last may be
 torn, by a crash while it was written). What cannot be checked is said, not counted as damage:
-a file the journal has no digest for (a run written before digests were journaled).
+a file the journal has no digest for (a run written before digests were journaled). A journal
+of an older schema (``labflux.store.records``) is said too, and read as such.
 """
 
 from __future__ import annotations
@@ -28,7 +29,8 @@ from labflux.store.contract import (
     SUMMARY_CSV_NAME,
     SUMMARY_PARQUET_NAME,
 )
-from labflux.store.integrity import FILE_EVENT, damage, finished_repeats, recorded_digests
+from labflux.store.integrity import damage, finished_repeats, recorded_digests
+from labflux.store.records import SCHEMA_VERSION, Event, RunBegun, read_record
 
 
 @dataclass
@@ -141,9 +143,36 @@ def _journal_events(run_dir: pathlib.Path, report: Verification) -> list[dict]:
     if bad:
         report.problems.append((JOURNAL_NAME, f"line(s) {', '.join(map(str, bad[:5]))}"
                                               f"{' ...' if len(bad) > 5 else ''} are not JSON records (damaged)"))
-    if events and not any(e.get("event") == FILE_EVENT for e in events):
+    if events and not any(e.get("event") == Event.FILE for e in events):
         report.notes.append("the journal records no checksums (a run written before labflux journaled them)")
+    schema = _schema_note(events)
+    if schema:
+        report.notes.append(f"{JOURNAL_NAME}: {schema}")
     return events
+
+
+def _schema_note(events: list[dict]) -> str | None:
+    """What ``verify`` says of a journal not all of this code's schema: each attempt's version
+    (its ``started`` or ``resumed`` record's) where it changes, e.g. "schema 1 (...), read as
+    such; schema 2 from its resume at step 4"; None when every attempt wrote ``SCHEMA_VERSION``."""
+    begun = [rec for ev in events if isinstance(rec := read_record(ev), RunBegun)]
+    if all(rec.schema == SCHEMA_VERSION for rec in begun):
+        return None
+    parts: list[str] = []
+    for k, rec in enumerate(begun):
+        if k and rec.schema == begun[k - 1].schema:
+            continue
+        text = f"schema {rec.schema}"
+        if rec.schema == 1:
+            text += " (written before labflux declared its journal's schema), read as such"
+        elif rec.schema < SCHEMA_VERSION:
+            text += f" (older than this labflux's {SCHEMA_VERSION}), read as such"
+        elif rec.schema > SCHEMA_VERSION:
+            text += f" (newer than this labflux's {SCHEMA_VERSION}: fields it does not know are not checked)"
+        if k:
+            text += f" from its {'resume' if rec.resumed else 'start'} at step {rec.first_step}"
+        parts.append(text)
+    return "; ".join(parts)
 
 
 def _check_manifest(run_dir: pathlib.Path, report: Verification) -> None:

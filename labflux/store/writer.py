@@ -37,7 +37,8 @@ import pyarrow.parquet as pq
 from labflux.errors import StorageFault, UserError
 from labflux.safefile import atomic_write_bytes, open_append, open_new, remove_quietly
 from labflux.store.arrow_columns import numeric_column, table_from_rows
-from labflux.store.integrity import FILE_EVENT, relative_name
+from labflux.store.integrity import relative_name
+from labflux.store.records import Event
 from labflux.store.reader import read_journal, read_manifest
 from labflux.store.contract import (
     DATA_DIR_NAME,
@@ -341,7 +342,7 @@ class RunStore:
 
     def _placed(self, path: Path, sha256: str, size: int) -> None:
         """Journal a file's digest once it is in place."""
-        self.journal(FILE_EVENT, path=relative_name(self.run_dir, path), sha256=sha256, bytes=size)
+        self.journal(Event.FILE, path=relative_name(self.run_dir, path), sha256=sha256, bytes=size)
 
     def commit_prepared(self, stem: str) -> bool:
         """A journaled repeat's prepared files put in place on resume (``complete_commit``),

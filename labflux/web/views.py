@@ -9,6 +9,7 @@ import math
 
 import numpy as np
 
+from labflux.store.records import Event
 from labflux.watch.frame import Frame, read_frame, read_log_tail
 from labflux.watch.render import MAX_DRAWN_SAMPLES
 from labflux.web.catalog import RunRef, run_files
@@ -49,7 +50,7 @@ def row_json(ref: RunRef, frame: Frame) -> dict:
         "idle_s": _num(f.idle_s),
         "started_utc": f.started_utc or None,
         "flagged": [{"point": g.point, "repeat": g.repeat, "why": g.why, "detail": g.detail} for g in f.flagged],
-        "operator_waiting": f.operator_wait is not None,
+        Event.OPERATOR_WAITING: f.operator_wait is not None,  #: the run's last operator_waiting is open
     }
 
 
