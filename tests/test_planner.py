@@ -253,6 +253,26 @@ def test_a_points_parameters_are_the_data_contracts_columns():
             "frequency_hz": p.frequency_hz, "gamma": p.gamma,
             "amplitude_m": physics.amplitude_m(p.frequency_hz, p.gamma) if p.gamma > 0 else 0.0,
             "vmax_m_s": physics.peak_velocity_m_s(p.frequency_hz, p.gamma) if p.gamma > 0 else 0.0}
+
+
+def test_a_summary_row_is_the_data_contracts_columns_taken_by_name_and_a_missing_or_stray_one_is_an_error():
+    """``protocol.summary`` names no column list of its own: it takes each contract column by name."""
+    from labflux.protocol.summary import contract_row, summary_rows
+    from labflux.store.contract import SUMMARY_COLUMNS
+    from labflux.store.records import RepeatRecord
+
+    plan = make_plan(load_protocol(PROTOCOLS / "quickstart.toml"), RigSpec())
+    repeats = {(0, r): RepeatRecord(step=1 + r, point=0, repeat=r, flux_kg_s=5e-3 + r * 1e-5, flux_stderr_kg_s=1e-5)
+               for r in range(2)}
+    rows = summary_rows(plan, repeats)
+    assert [tuple(row) for row in rows] == [(*SUMMARY_COLUMNS, "point_findings")] * len(plan.points)
+    assert rows[0]["n_repeats"] == 2 and rows[0]["flux_kg_s"] == pytest.approx(5.005e-3)
+    assert [row["n_repeats"] for row in rows[1:]] == [0] * (len(plan.points) - 1)
+    whole = dict(rows[0])
+    with pytest.raises(LookupError, match="summary column 'quality_notes'"):
+        contract_row({k: v for k, v in whole.items() if k != "quality_notes"}, {})
+    with pytest.raises(LookupError, match="summary value.s. flux_median_kg_s: not columns of the data contract"):
+        contract_row(whole, {"flux_median_kg_s": 5e-3})
         assert s.name == plan.protocol.setups[s.index].name
 
 

@@ -1,9 +1,15 @@
 """A run's summary: one row per point from its finished repeats (the journal's ``RepeatRecord``s,
 ``labflux.store.records``), with the point statistics of ``labflux.analysis.repeats`` and the
-bed's mean depth."""
+bed's mean depth.
+
+The columns are the data contract's (``labflux.store.contract.SUMMARY_COLUMNS``), named there
+only: a row takes each by its name from the point's parameters, its statistics, the protocol's
+timing and the few values worked out here, and a contract column none of them gives is an error.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 
@@ -12,13 +18,15 @@ import numpy as np
 from labflux import physics
 from labflux.analysis.quality import discontinuity_findings, point_findings, quality_spec
 from labflux.analysis.repeats import point_statistics
+from labflux.store.contract import SUMMARY_COLUMNS
 from labflux.store.records import RepeatRecord
 
 
 def summary_rows(plan, repeats: Mapping[tuple[int, int], RepeatRecord]) -> list[dict]:
     """One row per point of ``plan`` (a ``Plan``: its points and protocol; not imported here,
-    as the plan's adaptive design uses this) from the finished repeats by (point, repeat), then
-    the protocol's ``[metadata]`` as columns of every row."""
+    as the plan's adaptive design uses this) from the finished repeats by (point, repeat), the
+    contract's columns in order, then the protocol's ``[metadata]`` as columns of every row;
+    ``point_findings`` (not a column) are the point's findings, which the run's warnings count."""
     rows = []
     for p in plan.points:
         done = [repeats[key] for key in sorted(k for k in repeats if k[0] == p.index)]
@@ -39,27 +47,36 @@ def summary_rows(plan, repeats: Mapping[tuple[int, int], RepeatRecord]) -> list[
         spec = quality_spec(getattr(plan, "rig", None))
         point_found = point_findings(stats, spec) + discontinuity_findings(done, spec)
         notes += [f.text for f in point_found]
-        rows.append({
-            **p.parameters(),
+        worked_out = {
             "gamma_measured": float(np.mean(gammas)) if gammas else math.nan,
-            "flux_kg_s": stats.flux_kg_s,
-            "flux_std_kg_s": stats.flux_std_kg_s,
-            "flux_sem_kg_s": stats.flux_sem_kg_s,
-            "n_repeats": stats.n_repeats,
             "acquisition_s": plan.protocol.acquisition_s,
             "transient_s": plan.protocol.transient_s,
-            "flux_weighted_kg_s": stats.flux_weighted_kg_s,
-            "flux_weighted_stderr_kg_s": stats.flux_weighted_stderr_kg_s,
-            "repeat_chi2_dof": stats.repeat_chi2_dof,
-            "repeat_excess_p": stats.repeat_excess_p,
-            "repeat_excess_fraction": stats.repeat_excess_fraction,
             "bed_kg_mean": float(np.mean(beds_kg)) if beds_kg else math.nan,
             "bed_layers_mean": float(np.mean(beds_layers)) if beds_layers else math.nan,
             "first_start_utc": starts[0] if starts else None,
             "last_start_utc": starts[-1] if starts else None,
             "quality": "flagged" if notes else "ok",
             "quality_notes": "; ".join(notes) or None,
-            "point_findings": point_found,  #: not a column: the run's warnings count them
-            **plan.protocol.metadata,
-        })
+        }
+        rows.append({**contract_row(p.parameters(), dataclasses.asdict(stats), worked_out),
+                     "point_findings": point_found, **plan.protocol.metadata})
     return rows
+
+
+def contract_row(*sources: Mapping) -> dict:
+    """The contract's summary columns in order, each from the first of ``sources`` that has it
+    (the point's parameters, its ``PointStatistics``, the values worked out above). A contract
+    column no source has, or a value worked out (the last source) that is no contract column, is
+    a ``LookupError``: the summary and the contract are kept in step by this, not by hand."""
+    *given, worked_out = sources
+    strays = [k for k in worked_out if k not in SUMMARY_COLUMNS]
+    if strays:
+        raise LookupError(f"summary value(s) {', '.join(strays)}: not columns of the data contract "
+                          f"(labflux.store.contract.SUMMARY_COLUMNS)")
+    row = {}
+    for column in SUMMARY_COLUMNS:
+        source = next((s for s in (*given, worked_out) if column in s), None)
+        if source is None:
+            raise LookupError(f"summary column {column!r} (labflux.store.contract): no value for it")
+        row[column] = source[column]
+    return row
