@@ -19,6 +19,7 @@ import numpy as np
 
 from labflux.analysis.flux import median
 from labflux.rigspec import QualitySpec
+from labflux.store.records import RepeatRecord
 
 #: samples at each end of the m(t) whose median stands for its first and last mass (a spike on
 #: the pan at the very end is not a mass gain)
@@ -97,7 +98,7 @@ def point_findings(stats, spec: QualitySpec) -> list[Finding]:
     return []
 
 
-def discontinuity_findings(repeats: list, spec: QualitySpec) -> list[Finding]:
+def discontinuity_findings(repeats: list[RepeatRecord], spec: QualitySpec) -> list[Finding]:
     """A point's repeats acquired after a resume (``segment`` > the first's) against those
     before it: their means must agree within 3 σ, σ of a repeat the largest of the repeats'
     stated errors (rms), their scatter within each segment, and ``scatter_excess_fraction`` of Φ."""

@@ -18,6 +18,8 @@ import threading
 import time
 from typing import Callable
 
+from labflux.store.records import RunStopped
+
 #: the run's logger, by its name (``labflux.running.runlog.log``: safety does not import running)
 log = logging.getLogger("labflux.run")
 
@@ -88,8 +90,8 @@ def stop_stalled_run(rig, run_dir, phase: str, stalled_s: float, notify=None, ex
     store = RunStore(run_dir)  # a handle of its own: the stalled thread may hold the other
     try:
         store.update_manifest(status="failed", reason=reason, finished_utc=utc_now(), shaker_state=state)
-        store.journal("failed", sync=True, reason=reason, shaker_off=True if state == "off" else None,
-                      shaker_state=state)
+        stopped = RunStopped(reason, True if state == "off" else None, state)
+        store.journal(stopped.event, sync=True, **stopped.fields())
     except Exception as exc:  # noqa: BLE001 - said below; the process still ends
         log.error("watchdog: could not record the stall: %s", exc)
     finally:
