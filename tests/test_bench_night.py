@@ -74,3 +74,5 @@ def test_bench_faults_compares_fluxes_at_one_depth_with_the_error_a_mean_of_repe
     # 1.5 % a repeat over √2 and the stated errors: 2 % is inside 3 σ, 6 % is not
     assert fluxes_agree(table(4.70e-3 * 1.02, 83.0), clean)
     assert not fluxes_agree(table(4.70e-3 * 1.06, 83.0), clean)
+    # a run that summarized fewer points does not agree on the ones it lacks
+    assert not fluxes_agree(table(4.70e-3, 83.0).iloc[:0], clean)

@@ -164,6 +164,8 @@ def fluxes_agree(summary, clean_summary) -> bool:
                  for e, k, f, n in zip(table["flux_weighted_stderr_kg_s"], factor, flux, table["n_repeats"])]
         return flux, sigma
 
+    if len(summary) != len(clean_summary):  # zip would compare the common points only
+        return False
     a, sa = corrected(summary)
     b, sb = corrected(clean_summary)
     return bool(all(abs(x - y) <= 3 * math.hypot(u, w) for x, y, u, w in zip(a, b, sa, sb)))
