@@ -18,7 +18,7 @@ from labflux.cli import main
 with contextlib.redirect_stdout(io.StringIO()):
     rc = main(sys.argv[1:])
 print(json.dumps({"rc": rc, "loaded": [m for m in %r if m in sys.modules]}))
-""" % (HEAVY,)
+""" % (HEAVY,)  # noqa: UP031 - the probe has braces of its own
 
 
 def _loaded(*argv):

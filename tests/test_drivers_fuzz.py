@@ -78,4 +78,4 @@ def test_fuzz_balance_generator_digitizer_on_the_wire(parrot, reply):
         sbi = SbiBalance(t, rate_hz=20.0, autoprint=autoprint)
         _only_driver_errors(sbi.identify)
         _only_driver_errors(sbi.read)
-        _only_driver_errors(lambda: list(sbi.lines(0.05)))
+        _only_driver_errors(lambda: list(sbi.lines(0.05)))  # noqa: B023 - called at once

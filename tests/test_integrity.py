@@ -348,7 +348,7 @@ def test_a_damaged_summary_is_refused_even_for_a_run_that_has_not_finished(run_c
     store.close()
     _overwrite_64_bytes(run_copy / "summary.parquet", offset=100)
     with pytest.raises(labflux.DataError, match=r"summary\.parquet: damaged: its SHA-256"):
-        labflux.Run(run_copy).summary
+        labflux.Run(run_copy).summary  # noqa: B018 - reading it is what raises
 
 
 def test_verify_names_a_journal_line_that_is_not_a_record_and_notes_a_torn_last_one(run_copy):

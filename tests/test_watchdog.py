@@ -69,7 +69,7 @@ def test_a_run_stalled_inside_the_balance_is_stopped_with_the_output_off(tmp_pat
         release.set()
 
     runner = Runner(plan, rig, store, watchdog=Watchdog(0.5, on_stall))
-    worker = threading.Thread(target=lambda: pytest.raises(Exception, runner.run), daemon=True)
+    worker = threading.Thread(target=lambda: pytest.raises(Exception, runner.run), daemon=True)  # noqa: B017
     worker.start()
     worker.join(timeout=40)
     assert stalled_at and outcome["state"] == "off" and not rig.shaker.driven

@@ -21,7 +21,7 @@ import pytest
 pytest.importorskip("starlette", reason="labflux[web] is not installed")
 webdriver = pytest.importorskip("selenium.webdriver", reason="selenium (the test extra) is not installed")
 
-from conftest import ROOT, labflux_cmd, run_labflux, sigint_default
+from conftest import ROOT, labflux_cmd, run_labflux, sigint_default  # noqa: E402
 from serve_helpers import Server  # noqa: E402
 from labflux.store import read_journal  # noqa: E402
 
@@ -197,7 +197,7 @@ def test_an_operator_step_of_an_emulated_hardware_run_is_confirmed_from_the_page
                 assert step["message"] in browser.find_element("id", "operator-message").text
                 emu.operator.perform(step["operator_step"])  # the person at the rig does the step ...
                 button.click()  # ... and confirms it from the tablet
-                _until(lambda: step["wait"] in {e["wait"] for e in read_journal(run_dir)
+                _until(lambda: step["wait"] in {e["wait"] for e in read_journal(run_dir)  # noqa: B023 - awaited here
                                                 if e["event"] == "operator_confirmed"}, run, "the run going on")
                 confirmed += 1
             assert run.wait(60) == 0, run.stderr.read()

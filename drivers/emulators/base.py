@@ -269,7 +269,7 @@ class PtyServer(_Server):
                     n = os.write(m, view)
                     view = view[n:]
 
-            why = self._serve_fd(lambda: os.read(m, 4096), write, m)
+            why = self._serve_fd(lambda: os.read(m, 4096), write, m)  # noqa: B023 - served within this iteration
             self.device.on_disconnect()
             self._close_fds()
             if why != "drop" or self.link_path is None:
@@ -329,7 +329,7 @@ class TcpServer(_Server):
                 self.connections += 1
                 conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
                 try:
-                    self._serve_fd(lambda: conn.recv(65536), conn.sendall, conn.fileno())
+                    self._serve_fd(lambda: conn.recv(65536), conn.sendall, conn.fileno())  # noqa: B023 - served here
                 finally:
                     self.device.on_disconnect()
                     try:

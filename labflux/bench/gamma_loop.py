@@ -29,7 +29,7 @@ def gamma_loop(args) -> int:
             world = SimWorld(cfg, ContinuumFluxModel(), clock)
             plant = ShakerPlant(world)
             loop = GammaLoop(SimDriveOutput(plant), SimVibrationSensors(plant), clock, cfg.envelope,
-                             lambda fr: args.nominal_gain_factor * plant.nominal_gain(fr))
+                             lambda fr: args.nominal_gain_factor * plant.nominal_gain(fr))  # noqa: B023 - this loop only
             loop.drive(f, g)
             rep = loop.wait_settled(SettleCriteria(tolerance_db=0.1, hold_s=0.0, timeout_s=30.0))
             t = np.linspace(0.0, clock.now(), 8000)

@@ -107,7 +107,7 @@ def fit_alpha(
     require_references(norm)
     keep = _alpha_cut(norm, gamma_min, vmax_max)
     fits, refused = [], []
-    for d_key, grp_all in vib.groupby(np.round(vib["grain_diameter_m"] * 1e7)):
+    for _, grp_all in vib.groupby(np.round(vib["grain_diameter_m"] * 1e7)):
         d = float(grp_all["grain_diameter_m"].iloc[0])
         grp = norm.loc[grp_all.index[keep.loc[grp_all.index].to_numpy()]]
         if len(grp) < MIN_ALPHA_POINTS:

@@ -109,10 +109,9 @@ def time_bed(scene: Scene, rst: Path, workdir: Path, ranks: int, nsteps: int) ->
     script.write_text(_TIME.format(rst=rst, nsteps=nsteps, **p))
     log = workdir / f"time_np{ranks}.log"
     _mpirun(ranks, script, log, workdir)
-    m = None
-    for m in _LOOP.finditer(log.read_text()):
-        pass
-    if m is None:
+    matches = list(_LOOP.finditer(log.read_text()))
+    if not matches:
         raise RuntimeError(f"no 'Loop time' line in {log}")
+    m = matches[-1]  # the last run's
     t, procs, steps, atoms = float(m.group(1)), int(m.group(2)), int(m.group(3)), int(m.group(4))
     return dict(loop_s=t, ranks=procs, steps=steps, n_particles=atoms, particle_steps_per_s=atoms * steps / t)
