@@ -31,7 +31,7 @@ from __future__ import annotations
 import math
 import re
 from pathlib import Path
-from typing import Annotated, ClassVar, Literal, Union
+from typing import Annotated, ClassVar, Literal
 
 import numpy as np
 from pydantic import (BaseModel, ConfigDict, Field, PositiveFloat, StrictBool, StrictInt, ValidationError,
@@ -72,7 +72,7 @@ class Span(_Model):
         return [float(v) for v in np.linspace(lo, self.stop, self.count)]
 
 
-Values = Union[Annotated[list[PositiveFloat], Field(min_length=1)], Span]
+Values = Annotated[list[PositiveFloat], Field(min_length=1)] | Span
 
 
 def _values(v: Values) -> list[float]:
@@ -198,7 +198,7 @@ class VmaxAdaptiveSweep(_Sweep):
 
 
 Sweep = Annotated[
-    Union[UnvibratedSweep, FrequencyGammaSweep, AmplitudeSweep, VmaxSweep, VmaxAdaptiveSweep],
+    UnvibratedSweep | FrequencyGammaSweep | AmplitudeSweep | VmaxSweep | VmaxAdaptiveSweep,
     Field(discriminator="kind"),
 ]
 
@@ -215,7 +215,7 @@ class SettleSpec(_Model):
 NAME_MAX_CHARS = 120
 
 #: A ``[metadata]`` value: text, a number or a flag.
-MetadataValue = Union[StrictBool, StrictInt, float, str]
+MetadataValue = StrictBool | StrictInt | float | str
 METADATA_KEY = re.compile(r"[a-z][a-z0-9_]*")
 
 
