@@ -65,19 +65,19 @@ def run(args) -> int:
             ours.append(o)
             line = f"  [{th} thread{'s' if th > 1 else ''}] run {k + 1}: labflux {o['particle_steps_per_s']:.3e} /s"
             if lig:
-                lg = liggghts.time_bed(scene, rst, wd, th, args.steps)
-                theirs.append(lg)
-                line += f"   LIGGGHTS ({th} rank{'s' if th > 1 else ''}) {lg['particle_steps_per_s']:.3e} /s   ratio {o['particle_steps_per_s'] / lg['particle_steps_per_s']:.2f}"
+                their = liggghts.time_bed(scene, rst, wd, th, args.steps)
+                theirs.append(their)
+                line += f"   LIGGGHTS ({th} rank{'s' if th > 1 else ''}) {their['particle_steps_per_s']:.3e} /s   ratio {o['particle_steps_per_s'] / their['particle_steps_per_s']:.2f}"
             say(line)
         med = statistics.median(o["particle_steps_per_s"] for o in ours)
         res = dict(threads=th, n_particles=ours[0]["n_particles"], steps=args.steps, particle_steps_per_s=med,
                    runs=[o["particle_steps_per_s"] for o in ours], neighbours_per_grain=ours[0]["neighbours_per_grain"],
                    rebuilds_per_run=statistics.median(o["rebuilds"] for o in ours))
         if theirs:
-            res["liggghts_particle_steps_per_s"] = statistics.median(lg["particle_steps_per_s"] for lg in theirs)
-            res["liggghts_runs"] = [lg["particle_steps_per_s"] for lg in theirs]
+            res["liggghts_particle_steps_per_s"] = statistics.median(their["particle_steps_per_s"] for their in theirs)
+            res["liggghts_runs"] = [their["particle_steps_per_s"] for their in theirs]
             res["ratio_median"] = statistics.median(
-                o["particle_steps_per_s"] / lg["particle_steps_per_s"] for o, lg in zip(ours, theirs))
+                o["particle_steps_per_s"] / their["particle_steps_per_s"] for o, their in zip(ours, theirs))
         runs.append(res)
     if args.json:
         top = dict(runs[-1])
