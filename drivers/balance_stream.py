@@ -17,13 +17,19 @@ import collections
 import math
 import queue
 import threading
-from typing import Callable, Iterator
+from typing import TYPE_CHECKING, Callable, Iterator, TypeVar
 
 import numpy as np
 
 from labflux.drivers.clock import or_wall
 from labflux.drivers.errors import LinkTimeout
 from labflux.hal import MassBlock, MassReading
+
+if TYPE_CHECKING:  # both balance drivers' replies (mtsics imports this module)
+    from labflux.drivers.mtsics import WeightReply
+
+#: a line's parsed reply, as the generic stream helpers hand it on
+R = TypeVar("R")
 
 
 class StampedBalance:
@@ -48,7 +54,21 @@ class StampedBalance:
         self.readability_kg = readability_kg
         self.stream_gap_s = stream_gap_s if stream_gap_s is not None else max(5.0 / self.rate_hz, transport.timeout_s)
         self.max_gap_s = max_gap_s if max_gap_s is not None else MAX_GAP_PERIODS / self.rate_hz
-        self.identity = None
+        self.identity: object | None = None  #: the subclass's identity reply, once identified
+
+    # -- what a subclass supplies --------------------------------------------------------------
+
+    def weigh_now(self) -> tuple[float, WeightReply]:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def start_stream(self) -> None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def parse_line(self, line: str) -> WeightReply:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def stop_stream(self, quiet: bool) -> None:  # pragma: no cover - interface
+        raise NotImplementedError
 
     def _now(self) -> float:
         return self.clock.now()
@@ -65,7 +85,7 @@ class StampedBalance:
         t, w = self.weigh_now()
         return MassReading(t, w.mass_kg, w.stable)
 
-    def lines(self, duration_s: float) -> Iterator[tuple[float, object]]:
+    def lines(self, duration_s: float) -> Iterator[tuple[float, WeightReply]]:
         """(arrival time, reply) per line for ``duration_s`` of rig time, stamped on arrival
         (``stamped_lines``); the stream is stopped at the end, on any error, or when the
         consumer stops (the generator closed)."""
@@ -111,8 +131,8 @@ RESTAMP_WINDOW_WALL_S = 0.25
 RESTAMP_PERIOD_FRACTION = 0.98
 
 
-def restamped(lines: Iterator[tuple[float, object]], period_s: float, max_gap_s: float = math.inf,
-              name: str = "balance", window_s: float = RESTAMP_WINDOW_S) -> Iterator[tuple[float, object]]:
+def restamped(lines: Iterator[tuple[float, R]], period_s: float, max_gap_s: float = math.inf,
+              name: str = "balance", window_s: float = RESTAMP_WINDOW_S) -> Iterator[tuple[float, R]]:
     """Arrival-stamped lines of a fixed-rate stream, each dated the latest time it can have
     been sent: ``min(arrival_j − (j − i)·P)`` over the line itself and the lines arriving in the
     next ``window_s`` (``P``: ``RESTAMP_PERIOD_FRACTION`` of ``period_s``). Lines come out
@@ -162,7 +182,7 @@ def restamped(lines: Iterator[tuple[float, object]], period_s: float, max_gap_s:
 
 
 def stamped_lines(transport, now: Callable[[], float], gap_s: float, duration_s: float,
-                  parse: Callable[[str], object], name: str = "balance-stream") -> Iterator[tuple[float, object]]:
+                  parse: Callable[[str], R], name: str = "balance-stream") -> Iterator[tuple[float, R]]:
     """(arrival time, ``parse(line)``) per line for ``duration_s`` of rig time, for a stream
     the caller has started and will stop (holding ``transport.exchange()`` throughout).
     Silence longer than ``gap_s`` raises ``LinkTimeout`` ("stopped streaming")."""
@@ -195,7 +215,7 @@ def stamped_lines(transport, now: Callable[[], float], gap_s: float, duration_s:
         thread.join(gap_s + 1.0)
 
 
-def mass_blocks(lines: Iterator[tuple[float, object]], chunk_s: float) -> Iterator[MassBlock]:
+def mass_blocks(lines: Iterator[tuple[float, WeightReply]], chunk_s: float) -> Iterator[MassBlock]:
     """Stamped weight replies (each with ``mass_kg`` and ``stable``) in blocks of ``chunk_s``; a
     failing stream's last lines come as a block before its error."""
     t_buf: list[float] = []

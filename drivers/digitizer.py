@@ -20,7 +20,7 @@ from labflux.drivers.errors import DriverError, LinkTimeout, require_text
 from labflux.drivers.scpi import ScpiInstrument, ScpiParseError, parse_block_header, parse_nrf
 from labflux.drivers.sinefit import HarmonicFit, fit_harmonics
 from labflux.drivers.registry import DriverInfo
-from labflux.drivers.transport import Transport
+from labflux.drivers.transport import LineTransport
 from labflux.hal import VibrationReading
 
 
@@ -77,7 +77,7 @@ class Acquisition:
 class ScpiDigitizer(ScpiInstrument):
     kind = "digitizer"
 
-    def __init__(self, transport: Transport, time_scale: float = 1.0, max_sample_rate_hz: float = 100_000.0):
+    def __init__(self, transport: LineTransport, time_scale: float = 1.0, max_sample_rate_hz: float = 100_000.0):
         super().__init__(transport)
         self.time_scale = time_scale
         self.max_sample_rate_hz = max_sample_rate_hz

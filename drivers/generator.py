@@ -13,14 +13,14 @@ import time
 from labflux.drivers.errors import DriverError, UnsafeCommand
 from labflux.drivers.scpi import ScpiInstrument
 from labflux.drivers.registry import DriverInfo
-from labflux.drivers.transport import Transport
+from labflux.drivers.transport import LineTransport
 
 
 class ScpiGenerator(ScpiInstrument):
     expected_models = ("33",)
     kind = "signal generator"
 
-    def __init__(self, transport: Transport, channel: int | None = None, min_vpp: float = 0.01, max_vpp: float = 10.0):
+    def __init__(self, transport: LineTransport, channel: int | None = None, min_vpp: float = 0.01, max_vpp: float = 10.0):
         super().__init__(transport)
         self.channel = channel
         self.min_vpp = min_vpp

@@ -15,6 +15,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import TextIO
 
 from labflux.drivers.errors import PortInUse
 
@@ -29,7 +30,7 @@ class PortLock:
     def __init__(self, port: str):
         self.port = port
         self.path = lock_dir() / f"{hashlib.sha1(port.encode()).hexdigest()[:16]}.lock"
-        self._fh = None
+        self._fh: TextIO | None = None
 
     @property
     def held(self) -> bool:

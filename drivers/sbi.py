@@ -251,6 +251,7 @@ class SbiBalance(StampedBalance):
                 last = (t, reply)
                 if reply.stable:
                     break
+            assert last is not None  # a stream yields a line or raises
             return last
         while True:
             t, reply = self.weigh_now()

@@ -9,7 +9,7 @@ import re
 from dataclasses import dataclass
 
 from labflux.drivers.errors import DriverError, LinkGarbage, ProtocolError, ScpiError, WrongInstrument, require_text
-from labflux.drivers.transport import Transport
+from labflux.drivers.transport import LineTransport
 
 _NRF = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$")
 
@@ -109,7 +109,7 @@ class ScpiInstrument:
     expected_models: tuple[str, ...] = ()
     kind = "instrument"
 
-    def __init__(self, transport: Transport):
+    def __init__(self, transport: LineTransport):
         self.transport = transport
         self.identity: Identity | None = None
 
@@ -120,7 +120,7 @@ class ScpiInstrument:
         return parse_nrf(self.query(command))
 
     def errors(self, limit: int = 32) -> list[tuple[int, str]]:
-        out = []
+        out: list[tuple[int, str]] = []
         with self.transport.exchange():
             for _ in range(limit):
                 code, msg = parse_error_reply(self.query("SYST:ERR?"))

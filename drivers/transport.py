@@ -356,17 +356,25 @@ class Transport(LineTransport):
         if port is not None:
             port.close()
 
+    def _open_serial(self) -> serial.SerialBase:
+        """The port; ``LinkDropped`` when a close (another thread's: an emergency off) took it."""
+        port = self._port
+        if port is None:
+            raise LinkDropped(f"{self.name}: port is closed")
+        return port
+
     def _write_bytes(self, data: bytes) -> None:
+        port = self._open_serial()
         try:
-            self._port.write(data)
-            self._port.flush()
+            port.write(data)
+            port.flush()
         except serial.SerialTimeoutException as exc:
             raise LinkTimeout(f"{self.name}: write timed out (handshake held?)") from exc
         except (serial.SerialException, OSError) as exc:
             raise LinkDropped(f"{self.name}: write failed: {exc}") from exc
 
     def _read_chunk(self, remaining_s: float, want: int | None = None) -> bytes:
-        port = self._port
+        port = self._open_serial()
         try:
             sock = getattr(port, "_socket", None)
             if sock is not None:
@@ -396,8 +404,9 @@ class Transport(LineTransport):
             raise LinkDropped(f"{self.name}: link dropped: {exc}") from exc
 
     def _reset_input(self) -> None:
+        port = self._open_serial()
         try:
-            self._port.reset_input_buffer()
+            port.reset_input_buffer()
         except (serial.SerialException, OSError) as exc:
             raise LinkDropped(f"{self.name}: link dropped: {exc}") from exc
 

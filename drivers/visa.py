@@ -16,10 +16,14 @@ from __future__ import annotations
 
 import os
 import warnings
+from typing import TYPE_CHECKING
 
 from labflux.drivers.errors import LinkDropped, LinkTimeout
 from labflux.drivers.transport import LineTransport
 from labflux.errors import UserError
+
+if TYPE_CHECKING:  # PyVISA is the visa extra: imported where a VISA link is opened
+    from pyvisa.resources import MessageBasedResource
 
 #: What to install when a VISA resource string is given and PyVISA is missing.
 INSTALL_HINT = "pip install 'labflux[visa]' (PyVISA and its pure-Python backend pyvisa-py)"
@@ -54,7 +58,7 @@ except ImportError:  # pragma: no cover - Windows
 class VisaTransport(LineTransport):
     """A link to a VISA resource (see the module's docstring)."""
 
-    _res = None
+    _res: MessageBasedResource | None = None
 
     def _open_port(self) -> None:
         rm = resource_manager()  # first: a missing PyVISA is one line saying what to install
@@ -89,7 +93,7 @@ class VisaTransport(LineTransport):
                     flow |= constants.ControlFlow.rts_cts
                 res.flow_control = flow
                 res.end_input = constants.SerialTermination.termination_char
-        except (pyvisa.Error, OSError, ValueError, AttributeError, *_TERMIOS_ERRORS) as exc:
+        except (pyvisa.Error, OSError, ValueError, AttributeError) + _TERMIOS_ERRORS as exc:
             res.close()
             raise LinkDropped(f"{self.name}: cannot set up the resource: {_one_line(exc)}") from exc
         self._res = res
@@ -99,12 +103,20 @@ class VisaTransport(LineTransport):
         if res is not None:
             res.close()
 
+    def _open_resource(self) -> MessageBasedResource:
+        """The resource; ``LinkDropped`` when a close (another thread's: an emergency off) took it."""
+        res = self._res
+        if res is None:
+            raise LinkDropped(f"{self.name}: port is closed")
+        return res
+
     def _write_bytes(self, data: bytes) -> None:
         import pyvisa
 
+        res = self._open_resource()
         try:
-            self._res.timeout = max(1, int(self.timeout_s * 1000))
-            self._res.write_raw(data)
+            res.timeout = max(1, int(self.timeout_s * 1000))
+            res.write_raw(data)
         except pyvisa.VisaIOError as exc:
             if exc.error_code == pyvisa.constants.StatusCode.error_timeout:
                 raise LinkTimeout(f"{self.name}: write timed out (handshake held?)") from exc
@@ -116,20 +128,20 @@ class VisaTransport(LineTransport):
         import pyvisa
         from pyvisa import constants
 
-        res = self._res
+        res = self._open_resource()
         try:
             res.timeout = max(1, int(remaining_s * 1000))
             if want is None:
                 data, _status = res.visalib.read(res.session, 65536)
                 return bytes(data)
             # a binary block: its bytes may hold line ends, so read them without the termchar
-            res.set_visa_attribute(constants.VI_ATTR_TERMCHAR_EN, constants.VI_FALSE)
+            res.set_visa_attribute(constants.ResourceAttribute.termchar_enabled, constants.VI_FALSE)
             try:
                 with warnings.catch_warnings():  # "max count read" is what a block read wants
                     warnings.simplefilter("ignore", pyvisa.VisaIOWarning)
                     data, _status = res.visalib.read(res.session, want)
             finally:
-                res.set_visa_attribute(constants.VI_ATTR_TERMCHAR_EN, constants.VI_TRUE)
+                res.set_visa_attribute(constants.ResourceAttribute.termchar_enabled, constants.VI_TRUE)
             return bytes(data)
         except pyvisa.VisaIOError as exc:
             if exc.error_code == constants.StatusCode.error_timeout:
@@ -142,8 +154,9 @@ class VisaTransport(LineTransport):
         import pyvisa
         from pyvisa import constants
 
+        res = self._open_resource()
         try:
-            self._res.flush(constants.BufferOperation.discard_read_buffer_no_io)
+            res.flush(constants.BufferOperation.discard_read_buffer_no_io)
         except (pyvisa.Error, NotImplementedError, ValueError):
             pass  # not every session has a buffer to discard; LineTransport's own is cleared
         except OSError as exc:

@@ -78,7 +78,7 @@ class Device:
 
 
 def _split_lines(buf: bytearray) -> list[bytes]:
-    out = []
+    out: list[bytes] = []
     while True:
         cut = next((i for i, b in enumerate(buf) if b in (0x0D, 0x0A)), None)
         if cut is None:
@@ -90,6 +90,8 @@ def _split_lines(buf: bytearray) -> list[bytes]:
 
 
 class _Server:
+    url: str  #: where a driver connects (the subclass's port)
+
     def __init__(self, device: Device):
         self.device = device
         self._stop = threading.Event()
@@ -97,6 +99,10 @@ class _Server:
         self._down_until = 0.0  #: time.monotonic() before which the port stays away
         self._thread = threading.Thread(target=self._run, name=f"emulator-{type(device).__name__}", daemon=True)
         self._wake_r, self._wake_w = os.pipe()
+
+    def _run(self) -> None:  # pragma: no cover - interface
+        """Serve the device until stopped (the subclass's port)."""
+        raise NotImplementedError
 
     def start(self):
         self._thread.start()

@@ -141,6 +141,7 @@ class DigitizerEmulator(ScpiDevice):
         return volts
 
     def _capture(self) -> None:
+        assert self._pending is not None, "a capture without an acquisition"
         t0, _ = self._pending
         self._pending = None
         volts = self.sensor_volts(t0, self.points, self.rate_hz)

@@ -236,6 +236,7 @@ class InfiniiVisionEmulator(DigitizerEmulator):
         self._data = None
 
     def _capture(self) -> None:
+        assert self._pending is not None, "a capture without an acquisition"
         t0, _ = self._pending
         self._pending = None
         volts = self.sensor_volts(t0, self.points, self.rate_hz)

@@ -50,6 +50,7 @@ class MtSicsEmulator(ScaleEmulator):
             status, net = self._weigh()
             if status in ("+", "-", "I"):
                 return self._line(f"{ident} {status}")
+            assert net is not None  # only + - I come without one
             if status == "S" or not need_stable:
                 return self._fmt(ident, status, net)
             if time.monotonic() >= deadline:
@@ -147,4 +148,5 @@ class MtSicsEmulator(ScaleEmulator):
         status, net = self._weigh(presample=False)
         if status in ("+", "-", "I"):
             return self._line(f"S {status}")
+        assert net is not None  # only + - I come without one
         return self._fmt("S", status, net)

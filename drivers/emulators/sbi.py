@@ -77,6 +77,7 @@ class SbiEmulator(ScaleEmulator):
             return self._special("L")
         if status == "I":
             return self._special("C")
+        assert net is not None  # only + - I come without one
         d = self._decimals()
         grams = round(net * 1e3, d)
         sign = "-" if grams < 0 else "+"
@@ -90,7 +91,7 @@ class SbiEmulator(ScaleEmulator):
     def command_ends(self, buf: bytearray) -> list[bytes]:
         """Whole commands at the front of ``buf`` (taken out of it); an incomplete one waits.
         Bytes before an ESC (CR, LF, anything) are dropped, as the balance ignores them."""
-        out = []
+        out: list[bytes] = []
         while True:
             start = buf.find(ESC)
             if start < 0:

@@ -37,6 +37,7 @@ class ScaleEmulator(Device):
         noise_kg: float = 2e-6,
         readability_kg: float = 1e-5,
         container_kg: float = 0.25,
+        *,  # the identity and the rest by name (a subclass's own model= cannot meet a positional one)
         model: str = "",
         serial_number: str = "",
         line_end: bytes = b"\r\n",
