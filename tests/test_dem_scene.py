@@ -41,6 +41,26 @@ def test_shipped_scenes_load_and_include_the_liggghts_bed():
     assert bed.resolved_dt() == 5e-6 and bed.run.skin_mm == 0.2
 
 
+def test_a_lattice_fill_without_its_spacing_gets_the_default_in_the_liggghts_input_too():
+    from labflux.sim.dem import liggghts
+    from labflux.sim.dem.fill import initial_grains
+
+    text = (ROOT / "protocols" / "scenes" / "liggghts_settled_bed.toml").read_text()
+    bed = parse_scene(_toml(text.replace("lattice_spacing_mm = 1.1\n", "")), where="test")
+    assert bed.fill.lattice_spacing_mm is None
+    a = bed.lattice_spacing_m()  # a packing fraction of 0.35 of the largest grains
+    assert a == pytest.approx(bed.d_m * (1 + bed.grains.size_spread) * (3.14159265 / 6 / 0.35) ** (1 / 3))
+    assert liggghts._fmt(bed, bed.resolved_dt())["a"] == a
+    x, _ = initial_grains(bed)
+    assert len(x) > 0
+
+
+def _toml(text):
+    import tomllib
+
+    return tomllib.loads(text)
+
+
 def _write(tmp_path, text):
     p = tmp_path / "scene.toml"
     p.write_text(text)

@@ -18,8 +18,7 @@ def initial_grains(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     d = scene.d_m
     if fl.method == "random":
         return _random_fill(scene)
-    dmax = d * (1 + gr.size_spread)
-    a = fl.lattice_spacing_mm * 1e-3 if fl.lattice_spacing_mm else dmax * (math.pi / 6 / 0.35) ** (1 / 3)
+    a = scene.lattice_spacing_m()
     lx, ly = c.box_x_mm * 1e-3, c.box_y_mm * 1e-3
     nx, ny = max(1, int(round(lx / a))), max(1, int(round(ly / a)))
     ax, ay = lx / nx, ly / ny

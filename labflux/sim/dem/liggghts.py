@@ -73,7 +73,7 @@ def _fmt(scene: Scene, dt: float) -> dict:
     skin = (scene.run.skin_mm or 0.2 * g.diameter_mm) * 1e-3
     common = _COMMON.format(skin=skin, E=g.youngs_modulus_pa, nu=g.poisson_ratio, e=g.restitution, mu=g.friction,
                             dt=dt, g=scene.run.g_m_s2)
-    return dict(common=common, L=c.box_x_mm * 1e-3, ztop=max(0.06, 1.2 * f.z_high_mm * 1e-3), a=f.lattice_spacing_mm * 1e-3,
+    return dict(common=common, L=c.box_x_mm * 1e-3, ztop=max(0.06, 1.2 * f.z_high_mm * 1e-3), a=scene.lattice_spacing_m(),
                 z0=f.z_low_mm * 1e-3, z1=f.z_high_mm * 1e-3, j=f.jitter_mm * 1e-3, seed=f.seed, d=g.diameter_mm * 1e-3,
                 rho=g.density_kg_m3)
 

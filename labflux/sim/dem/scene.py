@@ -174,6 +174,13 @@ class Scene(_Model):
     def d_m(self) -> float:
         return self.grains.diameter_mm * 1e-3
 
+    def lattice_spacing_m(self) -> float:
+        """The lattice fill's site spacing: the file's, or a packing fraction of 0.35 of the
+        largest grains (``lattice_spacing_mm``'s default)."""
+        if self.fill.lattice_spacing_mm:
+            return self.fill.lattice_spacing_mm * 1e-3
+        return self.d_m * (1 + self.grains.size_spread) * (math.pi / 6 / 0.35) ** (1 / 3)
+
     def impact_speed_m_s(self) -> float:
         """Fastest contact the scene should see: insertion fall, drive, a grain-sized drop."""
         g = self.run.g_m_s2 or physics.G_M_S2
