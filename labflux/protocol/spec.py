@@ -318,7 +318,9 @@ def _range_problem(name: str, info, value) -> str | None:
         return f"in {lo[0]}{lo[1]:g}, {hi[1]:g}{hi[0]}{unit}"
     if lo:
         return f"{'≥' if lo[0] == '[' else '>'} {lo[1]:g}{unit}"
-    return f"{'≤' if hi[0] == ']' else '<'} {hi[1]:g}{unit}"
+    if hi:
+        return f"{'≤' if hi[0] == ']' else '<'} {hi[1]:g}{unit}"
+    return "a finite number"  # a field without bounds, given inf or nan
 
 
 def load_protocol(path_or_name: str | Path) -> ProtocolSpec:
