@@ -56,10 +56,14 @@ class DriveOutput(Protocol):
 
 
 class Fundamentals(Protocol):
-    """A measurement: complex peak fundamentals in g of sensors a and b."""
+    """A measurement: complex peak fundamentals in g of sensors a and b (read-only members, as
+    a frozen dataclass has them)."""
 
-    t_s: float
-    frequency_hz: float
+    @property
+    def t_s(self) -> float: ...
+
+    @property
+    def frequency_hz(self) -> float: ...
 
     @property
     def complex_a(self) -> complex: ...

@@ -28,10 +28,14 @@ class FlowState:
 
 
 class FluxModel(Protocol):
-    name: str
+    # read-only members, as a frozen dataclass has them
+    @property
+    def name(self) -> str: ...
+
     #: True for a model too costly to follow transients (the DEM): the SimWorld then asks it
     #: for the shaker's set-point and the bed depth to ten layers only.
-    steady_state_only: bool
+    @property
+    def steady_state_only(self) -> bool: ...
 
     def mean_flux_kg_s(self, state: FlowState) -> float:
         """Mean flux [kg/s] in this state (0 when the hole cannot flow)."""
