@@ -71,7 +71,7 @@ class Fit:
 @dataclass
 class Candidate:
     kind: str  #: "new_point", "repeat" or "reference"
-    point: object  #: ``labflux.protocol.plan.Point``
+    point: Point
     repeats: int
     cost_s: float
     gain: float = 0.0  #: reduction of Var(ln α) per lab second
@@ -176,6 +176,7 @@ class AdaptiveDesign:
                 return {"action": "next_setup", **record, "reason": reason, "placements": self._start_setup()}
             self.finished = True
             return {"action": "finished", **record, "reason": reason, "placements": []}
+        assert choice is not None  # no choice is a reason to stop
         return {"action": choice.kind, **record, "gain_per_s": choice.gain,
                 "placements": [self._place(choice.point, choice.repeats)]}
 

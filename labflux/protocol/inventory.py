@@ -33,6 +33,7 @@ class Inventory:
     # -- the bed -----------------------------------------------------------------------------
     def layer_kg(self, setup: SetupSI | None = None) -> float:
         s = setup or self.setup
+        assert s is not None, "the bed's grains are known once a setup is fitted"
         return physics.layer_mass_kg(s.grain_diameter_m, s.bulk_density_kg_m3, self.vessel.diameter_mm * 1e-3)
 
     @property
@@ -57,7 +58,7 @@ class Inventory:
         if self.setup is not None and self._key(s) == self._key(self.setup):
             return None
         first = self.setup is None
-        new_grains = first or self._key(s)[1:] != self._key(self.setup)[1:]
+        new_grains = self.setup is None or self._key(s)[1:] != self._key(self.setup)[1:]
         full_g = self.vessel.max_layers * self.layer_kg(s) * 1e3
         hole, grain, layers = f"{s.hole_diameter_m * 1e3:g}", f"{s.grain_diameter_m * 1e3:g}", f"{self.vessel.max_layers:g}"
         if first:
@@ -105,6 +106,7 @@ class Inventory:
         empty = self.collected_kg + drain_kg > self.capacity_kg
         if not (refill or empty):
             return None
+        assert self.setup is not None, "an acquisition follows a fitted setup"
         parts = []
         if refill:
             parts.append(f"refill the vessel to {self.vessel.max_layers:g} layers "

@@ -49,8 +49,8 @@ class Plan:
     vessel_diameter_m: float = math.nan
     #: the rig's spec the plan was made for (the runner's inventory after a redone repeat)
     rig: RigSpec | None = None
-    #: an adaptive sweep's design (``labflux.protocol.design.AdaptiveDesign``), None for a fixed plan
-    design: object = None
+    #: an adaptive sweep's design, None for a fixed plan
+    design: AdaptiveDesign | None = None
 
     @property
     def adaptive(self) -> bool:
@@ -64,6 +64,8 @@ class Plan:
 
     def replay(self, decision: dict) -> None:
         """Apply a decision ``extend`` returned in an earlier attempt of the run (resume)."""
+        if self.design is None:
+            raise ValueError("a fixed plan has no decisions to replay")
         self.design.replay(decision)
 
     def repeats_of(self, point: int) -> int:
@@ -103,7 +105,7 @@ def expand_points(protocol: ProtocolSpec, rig: RigSpec) -> list[Point]:
         for t in targets:
             drives_by_setup[t] += drives
     check_size(protocol, sum(len(d) for d in drives_by_setup))
-    points = []
+    points: list[Point] = []
     for si, setup in enumerate(protocol.setups):
         s = setup_si(si, setup)
         for f, g in drives_by_setup[si]:
