@@ -31,6 +31,7 @@ import tempfile
 import threading
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 from labflux.drivers.clock import MonotonicClock, serve_in_process, withdraw_in_process
 from labflux.drivers.emulators.base import PtyServer, TcpServer
@@ -52,7 +53,7 @@ from labflux.sim.world import SimWorld
 
 #: The interpreter's thread switch interval while a governed rig serves a run in its process (s)
 GOVERNED_SWITCH_INTERVAL_S = 0.001
-_governed_serving = [0, None]  #: [governed rigs open in this process, the interval before the first]
+_governed_serving: list = [0, None]  #: [governed rigs open in this process, the interval before the first]
 _governed_lock = threading.Lock()
 
 
@@ -72,7 +73,7 @@ def _governed_closed() -> None:
             sys.setswitchinterval(_governed_serving[1])
 
 #: The balance protocols ``labflux emulate --balance`` serves (the rig file's ``[balance] driver``).
-BALANCE_EMULATORS = {"mtsics": MtSicsEmulator, "sbi": SbiEmulator}
+BALANCE_EMULATORS: dict[str, Any] = {"mtsics": MtSicsEmulator, "sbi": SbiEmulator}  # SBI's takes its menu too
 #: The digitizers it serves (``[digitizer] driver``): the InfiniiVision scope, or the generic one.
 DIGITIZER_EMULATORS = {"infiniivision": InfiniiVisionEmulator, "scpi": DigitizerEmulator}
 
@@ -87,7 +88,8 @@ class EmulatedRig:
         self.time_scale = time_scale
         self.seed = seed
         self.clock = GovernedClock(time_scale) if governed else MonotonicClock(time_scale)
-        self.world = SimWorld(self.sim_config, make_flux_model(self.sim_config), self.clock)
+        # the world reads the served clock's now() (an emulated rig is never snapshotted and restored)
+        self.world = SimWorld(self.sim_config, make_flux_model(self.sim_config), self.clock)  # type: ignore[arg-type]
         self.world.seed_repeat((seed, 0))
         self.plant = ShakerPlant(self.world)
         self.lock = threading.RLock()
@@ -137,6 +139,7 @@ class EmulatedRig:
         serve_in_process(self.clock_server.url, self.clock)  # a run in this process reads the object
         self._governed = governed
         if governed:  # the world waits for a balance stream that cannot keep its line rate
+            assert isinstance(self.clock, GovernedClock)
             self.clock.add_pacer(self.balance.paced_until_rig_s)
             # and the run's threads in this process (its balance reader above all) get the
             # interpreter within a millisecond, not Python's 5 ms: at x 50 that is 0.05 rig s

@@ -233,6 +233,7 @@ class Engine:
         if waiting.size == 0:
             return
         ins = self.ins
+        assert ins is not None, "grains wait for reinsertion only where the scene has a hole"
         zf = self.floor_z_lab(self.t) if (self.vib is not None and self.vib.frame == "floor") else 0.0
         _, vzf, _ = self.floor_state(self.t)
         for i in waiting:

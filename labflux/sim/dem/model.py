@@ -8,7 +8,9 @@ parameters are ``parameters.DemParameters`` (the ``[dem]`` section of a sim rig 
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from labflux import physics
 from labflux.flux_model import FlowState
@@ -55,11 +57,11 @@ class DemFluxModel:
             cache = params.cache_dir
         self.cache = Path(cache) if cache is not None else results_dir()
         self.cache.mkdir(parents=True, exist_ok=True)
-        self._run = runner or _runner.run_scene
+        self._run: Callable[..., Any] = runner or _runner.run_scene  # a result, or its dict (a test's runner)
         self.computed = 0  # points simulated by this instance (not read from the cache)
         #: called with one line of text while a scene computes (``labflux run`` shows it under
         #: its bar): a scene is minutes of wall time during which the virtual clock stands still
-        self.on_progress = None
+        self.on_progress: Callable[[str], None] | None = None
         #: scene hash → scene name for every scene this instance used, cached or computed
         self.scenes_used: dict[str, str] = {}
 

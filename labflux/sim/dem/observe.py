@@ -63,8 +63,8 @@ class Observers:
         self.nprof = 0
         self.phase_bins = np.zeros(20)
         self.phase_n = np.zeros(20)
-        self.ke = []
-        self.snaps = []
+        self.ke: list[tuple[float, float]] = []  #: (t, kinetic energy)
+        self.snaps: list[tuple[float, np.ndarray | None]] = []  #: (t, positions; None when sunk to snapshot_sink)
         self.next_snap = 0.0
 
     def __call__(self, eng: Engine) -> None:
@@ -96,7 +96,7 @@ class Observers:
             self.next_snap += self.snap_every
 
     def summary(self) -> dict:
-        out = {}
+        out: dict[str, object] = {}
         if self.want_profile and self.nprof:
             out["packing_profile"] = {"z_m": (0.5 * (self.zedges[1:] + self.zedges[:-1])).tolist(),
                                       "phi": (self.profile / self.nprof).tolist()}

@@ -26,7 +26,7 @@ def _insertion(scene: Scene, bed_top_m: float) -> Insertion | None:
     c = scene.container
     if c.hole_diameter_mm <= 0:
         return None
-    if c.insert_low_mm is not None:
+    if c.insert_low_mm is not None and c.insert_high_mm is not None:  # both or neither
         lo, hi = c.insert_low_mm * 1e-3, c.insert_high_mm * 1e-3
     else:
         lo, hi = bed_top_m + scene.d_m, bed_top_m + 6 * scene.d_m
@@ -44,7 +44,7 @@ def settled_engine(scene: Scene, threads: int | None = None, dt_s: float | None 
     eng = make_engine(scene, threads, dt)
     nsettle = int(round(scene.run.settle_s / dt))
     path = cache.settled_bed_path(scene, dt, cache_dir) if use_cache else None
-    if use_cache and nsettle > 0 and cache.load_settled_bed(path, eng):
+    if path is not None and nsettle > 0 and cache.load_settled_bed(path, eng):
         return eng, 0.0, 0
     t0 = time.perf_counter()
     chunk = max(1, int(round(0.05 / dt))) if progress is not None else max(nsettle, 1)
@@ -53,7 +53,7 @@ def settled_engine(scene: Scene, threads: int | None = None, dt_s: float | None 
         if progress is not None:
             progress(eng.t, scene.run.settle_s)
     wall = time.perf_counter() - t0
-    if use_cache and nsettle > 0:
+    if path is not None and nsettle > 0:
         cache.store_settled_bed(path, eng)
     return eng, wall, nsettle * len(eng.x)
 
@@ -200,7 +200,7 @@ def run_scene(scene: Scene, threads: int | None = None, progress=None, use_cache
         out.observables["outflow_steps"] = [int(k) for k in eng.counter.steps]
         out.observables["outflow_counts"] = [int(c) for c in eng.counter.counts]
     if keep_engine:
-        out.engine = eng
+        out.engine = eng  # type: ignore[attr-defined]  # rides on the result, outside its fields
     return out
 
 

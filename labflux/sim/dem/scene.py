@@ -74,7 +74,9 @@ class Container(_Model):
 
     @property
     def cylinder_m(self) -> float:
-        return self.cylinder_diameter_mm * 1e-3 if self.lateral == "cylinder" else 0.0
+        if self.lateral != "cylinder" or self.cylinder_diameter_mm is None:  # the second with the first
+            return 0.0
+        return self.cylinder_diameter_mm * 1e-3
 
 
 class Fill(_Model):
@@ -121,6 +123,7 @@ class Vibration(_Model):
         if gm is not None and a is not None:
             return physics.frequency_from_amplitude(a, gm), a
         # amplitude and vmax
+        assert a is not None and vm is not None  # two of the four are given (_two_of)
         return physics.frequency_from_amplitude_and_vmax(a, vm), a
 
 
@@ -186,7 +189,7 @@ class Scene(_Model):
         g = self.run.g_m_s2 or physics.G_M_S2
         v = math.sqrt(2 * g * max(self.fill.z_high_mm - self.fill.z_low_mm, 1.0) * 1e-3 * 0.1) + 0.1
         c = self.container
-        if c.insert_high_mm is not None:
+        if c.insert_low_mm is not None and c.insert_high_mm is not None:  # both or neither
             v = max(v, c.insert_speed_m_s + math.sqrt(2 * g * 0.5 * (c.insert_high_mm - c.insert_low_mm) * 1e-3))
         if c.hole_diameter_mm > 0:
             v = max(v, math.sqrt(2 * g * c.hole_diameter_mm * 1e-3))

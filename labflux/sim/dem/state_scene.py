@@ -54,8 +54,9 @@ def scene_for_state(state: FlowState, p: DemParameters = DemParameters()) -> Sce
     box = max(2.5 * dh_mm, p.box_grains * d_mm)
     layers = min(max(state.bed_layers, max(2 * dh_mm, 20 * d_mm) / d_mm), p.max_layers)
     height = layers * d_mm
-    data = {
-        "name": f"dem-d{d_mm:g}-D{dh_mm:g}-f{state.frequency_hz:g}-G{state.gamma:g}",
+    name = f"dem-d{d_mm:g}-D{dh_mm:g}-f{state.frequency_hz:g}-G{state.gamma:g}"
+    data: dict[str, object] = {
+        "name": name,
         "grains": {"diameter_mm": d_mm, "density_kg_m3": p.density_kg_m3,
                    "youngs_modulus_pa": softened_modulus(state, p, layers), "poisson_ratio": p.poisson_ratio,
                    "restitution": p.restitution, "friction": p.friction},
@@ -67,4 +68,4 @@ def scene_for_state(state: FlowState, p: DemParameters = DemParameters()) -> Sce
     }
     if state.frequency_hz > 0 and state.gamma > 0:
         data["vibration"] = {"frequency_hz": state.frequency_hz, "gamma": state.gamma, "frame": "vessel"}
-    return parse_scene(data, where=data["name"])
+    return parse_scene(data, where=name)
