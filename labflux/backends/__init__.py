@@ -86,9 +86,10 @@ def open_backend(name: str, rig_path: str | Path | None = None, speed: float | N
     module, cls = BACKENDS[name].split(":")
     from labflux.shipped import resolve_rig
 
-    options = {"rig_path": resolve_rig(rig_path) if rig_path else None, "speed": speed}
-    if options["rig_path"] is not None:
-        _refuse_other_backends_rig(name, options["rig_path"])
+    resolved = resolve_rig(rig_path) if rig_path else None
+    if resolved is not None:
+        _refuse_other_backends_rig(name, resolved)
+    options: dict[str, object] = {"rig_path": resolved, "speed": speed}
     if scenes is not None or dem_cache is not None:
         options |= {"scenes": scenes, "dem_cache": Path(dem_cache) if dem_cache else None}
     return getattr(importlib.import_module(module), cls)(**options)

@@ -19,7 +19,7 @@ from labflux.drivers.errors import DriverError
 from labflux.drivers.transport import open_transport
 from labflux.errors import UserError
 from labflux.flux_model import ContinuumFluxModel, FluxModel
-from labflux.hal import Rig
+from labflux.hal import Operator, Rig
 
 
 class Links:
@@ -62,9 +62,10 @@ def open_instrument(kind: str, section, links: Links, clock, identify: bool = Tr
 def make_sensors(config: HardwareRigConfig, digitizer, clock):
     """The two accelerometers of the rig file on its digitizer (certificates, conditioner gain)."""
     d = config.digitizer
+    a, b = (SensorCalibration(s.sensitivity_mv_per_g, s.serial_number, s.calibrated) for s in config.sensors)
     return DigitizerAccelerometers(
         digitizer,
-        tuple(SensorCalibration(s.sensitivity_mv_per_g, s.serial_number, s.calibrated) for s in config.sensors),
+        (a, b),
         clock=clock, cycles=d.cycles, min_window_s=d.min_window_s, conditioner_gain=d.conditioner_gain,
     )
 
@@ -108,6 +109,7 @@ def build_hardware_rig(config: HardwareRigConfig | str | Path) -> Rig:
         digitizer = open_instrument("digitizer", config.digitizer, links, clock)
         generator.ramp_off_if_on()  # left driven by an earlier session: down and off first
         loop = make_loop(config, generator, digitizer, clock)
+        operator: Operator
         if config.operator.mode == "emulator":
             operator = EmulatorOperator(links.open("operator", SerialFields(port=config.operator.port)), clock,
                                         wait_s=config.recovery.operator_wait_s,

@@ -46,7 +46,7 @@ class SimBackend:
         self.scenes = scenes  #: the DEM scene executor (``labflux.sim.dem.executor.ExecutorOptions``)
         self.spec = self.config
         self.flux_model_name = self.config.flux_model
-        self._model = None
+        self._model: FluxModel | None = None
 
     def planning_flux_model(self) -> FluxModel:
         # The planner asks for every repeat's depth: the continuum law is cheap, and the DEM's
@@ -108,10 +108,15 @@ class SimBackend:
 
     def build_rig(self, status: Callable[[str], None] | None = None) -> Rig:
         from labflux.sim.rig import build_sim_rig
+        from labflux.sim.world import SimWorld
 
         rig = build_sim_rig(self.config, speed=self.speed)
+        assert isinstance(rig.state, SimWorld)
         self._model = rig.state.flux_model
         if self.config.flux_model == "dem" and status is not None:
+            from labflux.sim.dem.model import DemFluxModel  # imported already: the rig's model is one
+
+            assert isinstance(self._model, DemFluxModel)
             self._model.on_progress = status  # minutes of wall time per new scene
         return rig
 

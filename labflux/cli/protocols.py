@@ -41,7 +41,7 @@ def list_command(args) -> int:
         protocol = load_protocol(path)
         plan = make_plan(protocol, RigSpec(), ContinuumFluxModel())
         what = protocol.description.splitlines()[0] if protocol.description else ""
-        if plan.adaptive:  # chosen as it runs: its budget, not its first points
+        if plan.design is not None:  # adaptive, chosen as it runs: its budget, not its first points
             budget_s = plan.design.budget_s * len(plan.design.setups)
             table.add_row(name, "adaptive", f"≤ {format_lab_time(budget_s)}", "as it runs", what)
         else:

@@ -132,8 +132,8 @@ def _one_scene(args, scene_path) -> int:
     if res.clogged_at_s is not None:
         print(f"  the hole clogged: no grain left after t = {res.clogged_at_s:.3f} s (an arch; run stopped at "
               f"{res.flow_s:.3f} s); Phi above is the flow before it")
-    settle = f"settle {res.settle_wall_s:.1f} s" if res.settle_wall_s > 0 else "settled bed from the cache"
-    print(f"  cost: {res.wall_s:.1f} s wall on {res.threads} threads ({settle}; flow {res.flow_wall_s:.1f} s for "
+    settled = f"settle {res.settle_wall_s:.1f} s" if res.settle_wall_s > 0 else "settled bed from the cache"
+    print(f"  cost: {res.wall_s:.1f} s wall on {res.threads} threads ({settled}; flow {res.flow_wall_s:.1f} s for "
           f"{res.steps} steps, {res.steps * res.n_grains / max(res.flow_wall_s, 1e-9):.3g} particle-steps/s)")
     print(f"  result: {stored}" + (f" and {out / 'result.json'}" if out else ""))
     if out is not None and res.observables.get("snapshots"):

@@ -11,6 +11,8 @@ from __future__ import annotations
 import argparse
 import math
 
+from pydantic import BaseModel
+
 from labflux.backends import hardware_config as H
 from labflux.backends.hardware_config import load_hardware_config
 from labflux.drivers.errors import DriverError
@@ -54,7 +56,9 @@ def load_rig(args):
 def section(args, kind: str):
     """The rig-file section for ``kind`` ("balance", "generator", "digitizer") with the
     command line's options over it; ``UserError`` when there is neither ``--port`` nor ``--rig``."""
-    model = {"balance": H.HardwareBalance, "generator": H.GeneratorConfig, "digitizer": H.DigitizerConfig}[kind]
+    models: dict[str, type[BaseModel]] = {"balance": H.HardwareBalance, "generator": H.GeneratorConfig,
+                                          "digitizer": H.DigitizerConfig}
+    model = models[kind]
     rig = load_rig(args)
     given = {k: getattr(args, k) for k in SERIAL_OPTIONS if getattr(args, k, None) is not None}
     if getattr(args, "port", None):

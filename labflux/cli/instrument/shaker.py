@@ -90,7 +90,7 @@ def set_command(args) -> int:
                 next_print = clock.now() + 1.0
                 while clock.now() < t_end:
                     if listener.requested:
-                        print(f"stop requested by process {listener.request.get('from_pid')}: ramping down",
+                        print(f"stop requested by process {(listener.request or {}).get('from_pid')}: ramping down",
                               file=sys.stderr, flush=True)
                         status = 130
                         break
