@@ -15,6 +15,7 @@ from labflux.protocol.spec import load_protocol
 from labflux.running.journal import new_manifest
 from labflux.running.runner import Runner
 from labflux.sim.rig import build_sim_rig
+from labflux.sim.world import SimWorld
 from labflux.store import RunStore
 
 
@@ -22,6 +23,7 @@ def _run_once(protocol_path: str, out: Path) -> tuple[float, float]:
     t0 = time.perf_counter()
     protocol = load_protocol(protocol_path)
     rig = build_sim_rig()
+    assert isinstance(rig.state, SimWorld)
     plan = make_plan(protocol, rig.state.config)
     store = RunStore.create(out, protocol.name, new_manifest(plan, protocol_path, "bench", rig, "continuum"))
     Runner(plan, rig, store).run()

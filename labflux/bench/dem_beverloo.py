@@ -71,7 +71,7 @@ def _points(rows) -> "pd.DataFrame":
     return pd.DataFrame(recs).sort_values("hole_diameter_m").reset_index(drop=True)
 
 
-def _same_grains(rows, but: set[str] = frozenset()) -> None:
+def _same_grains(rows, but: set[str] | frozenset[str] = frozenset()) -> None:
     first = rows[0][1].grains.model_dump(exclude=set(but))
     for path, scene, _ in rows[1:]:
         if scene.grains.model_dump(exclude=set(but)) != first:

@@ -54,7 +54,7 @@ def run(args) -> int:
             t1 = time.perf_counter()
             res = run_scene(sc, threads=args.threads, use_cache=True, dt_s=dt, keep_engine=True, cache_dir=beds)
             flow_wall = res.wall_s
-            eng = res.engine
+            eng = res.engine  # type: ignore[attr-defined]  # run_scene(keep_engine=True)
             times_s, _ = eng.counted()
             counts = np.asarray(eng.counter.counts, float)
             bin_s = 0.01

@@ -74,14 +74,14 @@ def _shake(base, f, gamma, cycles, threads):
 
 def run(args) -> int:
     say = (lambda *a: print(*a, file=sys.stderr)) if args.json else print
-    out = {}
+    out: dict = {}
     # 1. dt sweep up to the refusal limit: restitution of a 0.6 m/s impact, energy of an undamped gas
     ts = contact.time_scales(1e-3, 2500.0, 5e7, 0.3, 0.6)
     sweep = []
     say("dt sweep (d = 2 mm, E = 5e7 Pa): fraction of the Rayleigh time -> restitution (target 0.9), energy drift")
     for fr in (0.05, 0.1, 0.2, 0.26, 0.3, 0.35, 0.5):
         dt = fr * ts.rayleigh_s
-        row = dict(dt_s=dt, rayleigh_fraction=fr, steps_per_contact=ts.hertz_s / dt)
+        row: dict = dict(dt_s=dt, rayleigh_fraction=fr, steps_per_contact=ts.hertz_s / dt)
         try:
             contact.check_dt(dt, ts, "stress")
             row["accepted"] = True

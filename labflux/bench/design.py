@@ -51,7 +51,7 @@ def design_bench(args) -> int:
           f"operator steps)")
     print(f"{'seed':>4s}  {'design':14s} {'α':>7s} {'± stated':>9s} {'rel err':>8s} {'α/model−1':>10s} "
           f"{'points':>6s} {'acq.':>5s} {'lab h':>6s} {'wall s':>7s}")
-    rows = {"adaptive": [], "grid": []}
+    rows: dict[str, list] = {"adaptive": [], "grid": []}
     with tempfile.TemporaryDirectory(prefix="labflux-bench-design-") as tmp:
         for seed in seeds:
             for label, protocol in (("adaptive", args.protocol), ("grid", args.grid)):

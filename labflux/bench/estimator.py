@@ -14,6 +14,7 @@ from labflux.analysis.flux import fit_flux, flux_stderr_bound_kg_s, grain_count_
 from labflux.hal import OperatorStep, SetupSI
 from labflux.sim.config import SimRigConfig
 from labflux.sim.rig import build_sim_rig
+from labflux.sim.world import SimWorld
 
 RATE_HZ = 10.0
 DURATION_S = 120.0
@@ -95,6 +96,7 @@ def _simulated_rig(args, rng, header, grain_kg) -> None:
     cfg = cfg.model_copy(update={"continuum": physics.ContinuumParameters(repeat_scatter_fraction=0.0)})
     rig = build_sim_rig(cfg)
     world = rig.state
+    assert isinstance(world, SimWorld)
     rig.operator.perform(OperatorStep("prepare", "", setup, fill_to_layers=90.0))
     est, se, truth, spent = [], [], [], 0.0
     chunk_s = 10.0
@@ -103,15 +105,15 @@ def _simulated_rig(args, rng, header, grain_kg) -> None:
         world.collected_kg = 0.0
         rig.seed_repeat((args.seed, trial))
         rig.balance.tare()
-        t, m, flux = [], [], []
+        t_parts, m_parts, flux_parts = [], [], []
         t0 = rig.clock.now()
         chunk_flux = world.mean_flux_kg_s()  # the world's flux for the next chunk
         for block in rig.balance.stream(DURATION_S, chunk_s):
-            t.append(block.t_s - t0)
-            m.append(block.mass_kg)
-            flux.append(np.full(len(block.t_s), chunk_flux))
+            t_parts.append(block.t_s - t0)
+            m_parts.append(block.mass_kg)
+            flux_parts.append(np.full(len(block.t_s), chunk_flux))
             chunk_flux = world.mean_flux_kg_s()
-        t, m, flux = np.concatenate(t), np.concatenate(m), np.concatenate(flux)
+        t, m, flux = np.concatenate(t_parts), np.concatenate(m_parts), np.concatenate(flux_parts)
         c0 = time.perf_counter()
         fit = fit_flux(t, m, TRANSIENT_S, grain_kg=grain_kg)
         spent += time.perf_counter() - c0

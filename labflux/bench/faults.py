@@ -102,7 +102,7 @@ def _cell(kind, phase, time_scale, clean_summary=None) -> dict:
         if KINDS[kind].has_duration and math.isfinite(spec.end_s):
             threading.Timer(emu.clock.real_s(spec.end_s - spec.at_s), emu.end_fault, (kind,)).start()
 
-    inject.kind = kind
+    inject.kind = kind  # type: ignore[attr-defined]  # _arm reads the fault's kind off it
     if kind is not None:
         _arm(emu, phase, inject)
     t0 = time.monotonic()

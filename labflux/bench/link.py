@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 from labflux.backends.hardware import build_hardware_rig
+from labflux.control import GammaLoop
 from labflux.sim.emulated_rig import EmulatedRig
 
 
@@ -23,8 +24,10 @@ def link(args) -> int:
                     out.append((time.perf_counter() - t0) * 1e3)
                 return statistics.median(out), max(out)
 
-            bal, gen = rig.balance, rig.shaker.output
-            acc = rig.shaker.sensors
+            loop = rig.shaker  # the hardware rig's shaker is its Γ loop
+            assert isinstance(loop, GammaLoop)
+            bal, gen = rig.balance, loop.output
+            acc = loop.sensors
             rows = [
                 ("balance SI (pty)", timed(bal.read)),
                 ("generator VOLT + SYST:ERR? (socket)", timed(lambda: gen.set_vpp(0.1))),

@@ -28,7 +28,7 @@ def references_bench(args) -> int:
     seeds = _seeds(args.seeds)
     print(f"{args.protocol}: α/d slope [1/mm] (model {physics.ALPHA_SLOPE_PER_MM:g}), depth-corrected")
     print(f"{'seed':>4s} {'two references':>15s} {'first only':>11s}")
-    got = {"two": [], "one": []}
+    got: dict[str, list] = {"two": [], "one": []}
     with tempfile.TemporaryDirectory(prefix="labflux-bench-references-") as tmp:
         for seed in seeds:
             points = combined_points(load_runs([run(args.protocol, seed=seed, out=f"{tmp}/{seed}", progress=False).path]))

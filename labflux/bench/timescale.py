@@ -142,7 +142,7 @@ def one_scale(scale: float, seconds: float, folder: Path) -> ScaleResult:
                             f"{START_TIMEOUT_S:g} s (it said: {tail})")
         rig = build_hardware_rig(rig_file)
         try:
-            poller = _ClockPoller(rig.clock.transport, result)
+            poller = _ClockPoller(rig.clock.transport, result)  # type: ignore[attr-defined]  # a ServedClock's link
             try:
                 _stream(rig, seconds, scale, result)
             finally:
