@@ -25,7 +25,7 @@ def _loc_text(loc: tuple) -> str:
 
 def _strip_union_tags(loc: tuple, model: type[BaseModel]) -> tuple:
     """Drop the discriminator tags pydantic inserts into error locations ('sweep', 0, 'vmax', ...)."""
-    tags = getattr(model, "loc_tags", frozenset())
+    tags: frozenset[str] = getattr(model, "loc_tags", frozenset())
     return tuple(
         p for p in loc if not (isinstance(p, str) and (p in tags or "[" in p or p == "Span"))
     )
@@ -88,7 +88,7 @@ def format_validation_error(path: Path | str, exc: ValidationError, model: type[
     """One line a problem: ``path: field: message`` (``path`` may name where the data came from)."""
     lines = []
     errors = exc.errors()
-    located = {}
+    located: dict[str, list[str]] = {}
     for err in errors:
         located.setdefault(_loc_text(_strip_union_tags(tuple(err["loc"]), model)), []).append(err["type"])
     for err in errors:

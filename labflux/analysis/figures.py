@@ -8,6 +8,7 @@ None when the data hold nothing to plot.
 from __future__ import annotations
 
 import pathlib
+from typing import Literal
 
 import numpy as np
 import pandas as pd
@@ -27,7 +28,7 @@ DPI = 110
 MARKERS = ["o", "s", "^", "D", "v", "P", "X", "<", ">", "h"]
 
 
-def _new(figsize=(6.4, 4.8), layout: str | None = "constrained") -> Figure:
+def _new(figsize=(6.4, 4.8), layout: Literal["constrained", "compressed", "tight"] | None = "constrained") -> Figure:
     fig = Figure(figsize=figsize, layout=layout)
     FigureCanvasAgg(fig)
     return fig
@@ -389,17 +390,18 @@ def figure_mt_point(run: Run, row: pd.Series, out: pathlib.Path) -> pathlib.Path
 def all_figures(an: Analysis, runs: list[Run], out: pathlib.Path, mt: bool = True) -> dict:
     """Every figure; returns {"fig1": path|None, ..., "mt": {(run_id, point): path}}."""
     out = pathlib.Path(out)
+    mt_paths: dict[tuple[str, int], pathlib.Path] = {}
     paths = {
         "fig1": figure_beverloo(an, out),
         "fig2": figure_ratio_vs_amplitude(an, out),
         "fig3": figure_flux_three_panels(an, out),
         "fig4": figure_dilation_law(an, out),
-        "mt": {},
+        "mt": mt_paths,
     }
     if mt:
         by_id = {r.run_id: r for r in runs}
         for _, row in an.points.iterrows():
             p = figure_mt_point(by_id[row["run_id"]], row, out)
             if p is not None:
-                paths["mt"][(row["run_id"], int(row["point"]))] = p
+                mt_paths[(row["run_id"], int(row["point"]))] = p
     return paths

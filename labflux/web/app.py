@@ -219,7 +219,7 @@ class _NotFound(Exception):
 
 def run_signature(ref) -> tuple:
     """watch's ``folder_signature``, and the folders' times: a file added (``labflux analyze``'s)."""
-    times = []
+    times: list[int | None] = []
     for folder in (ref.path, ref.path / "analysis"):
         try:
             times.append(os.lstat(folder).st_mtime_ns)

@@ -97,7 +97,7 @@ class Catalog:
         status and progress): a few ``stat`` calls a run."""
         from labflux.store.contract import JOURNAL_NAME
 
-        sig = []
+        sig: list[tuple] = []
         for ref in self.runs():
             for name in (MANIFEST_NAME, JOURNAL_NAME):
                 try:

@@ -30,7 +30,7 @@ class CollapseResult:
     note: str | None = None
 
     def as_json(self) -> dict:
-        out = {name: est.as_json() for name, est in self.scatter.items()}
+        out: dict[str, object] = {name: est.as_json() for name, est in self.scatter.items()}
         out.update(
             n_points=self.n_points,
             gamma_min=json_number(self.gamma_min),

@@ -25,7 +25,8 @@ def phi0_references(points: pd.DataFrame) -> tuple[dict, dict]:
     per run, keyed (run_id, setup_key), and over all runs, keyed setup_key."""
     rows = points[(~points["vibrated"]) & np.isfinite(points["flux_kg_s"]) & (points["flux_kg_s"] > 0)]
     sem_all = point_sigma_kg_s(rows)
-    per_run, pooled = {}, {}
+    per_run: dict = {}
+    pooled: dict = {}
     for keys, table in ((["run_id", "setup_key"], per_run), (["setup_key"], pooled)):
         for key, grp in rows.groupby(keys if len(keys) > 1 else keys[0]):
             sem = sem_all[rows.index.get_indexer(grp.index)]
