@@ -322,7 +322,8 @@ class TcpServer(_Server):
     def _run(self):
         try:
             while not self._stop.is_set():
-                r, _, _ = select.select([self.listener, self._wake_r], [], [], 0.5)
+                waits: list[socket.socket | int] = [self.listener, self._wake_r]
+                r, _, _ = select.select(waits, [], [], 0.5)
                 if self._wake_r in r:
                     os.read(self._wake_r, 64)
                     self._drop.clear()  # nothing connected to drop

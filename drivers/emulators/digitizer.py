@@ -188,6 +188,7 @@ class DigitizerEmulator(ScpiDevice):
     def _wdata(self, s, a, q):
         if not self._ready():
             return None
+        assert self._data is not None  # _ready says so
         payload = self._data[self.wave_source - 1].tobytes()
         length = str(len(payload)).encode()
         return b"#" + str(len(length)).encode() + length + payload

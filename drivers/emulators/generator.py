@@ -65,6 +65,14 @@ def _choice(arg: str, table: dict[str, str]) -> str | None:
 
 
 class GeneratorEmulator(ScpiDevice):
+    def _choice_or_error(self, arg: str, table: dict[str, str]) -> str | None:
+        """``arg``'s name in ``table``, or None with -224 in the error queue."""
+        choice = _choice(arg, table)
+        if not choice:
+            self.push_error(-224, "Illegal parameter value")
+            return None
+        return choice
+
     def __init__(self, model: str = "33522B", on_change: Callable[[GeneratorState], None] | None = None,
                  seed: int = 0, drive_channel: int = 1):
         super().__init__(seed)
@@ -231,12 +239,12 @@ class GeneratorEmulator(ScpiDevice):
         names = {"IMM": "IMM", "IMMEDIATE": "IMM", "EXT": "EXT", "EXTERNAL": "EXT", "TIM": "TIM", "TIMER": "TIM",
                  "BUS": "BUS"}
         return self._setter(s, a, q, "trigger_source", lambda st: st.trigger_source,
-                            lambda a, st: _choice(a, names) or self.push_error(-224, "Illegal parameter value"))
+                            lambda a, st: self._choice_or_error(a, names))
 
     def _trig_slope(self, s, a, q):
         names = {"POS": "POS", "POSITIVE": "POS", "NEG": "NEG", "NEGATIVE": "NEG"}
         return self._setter(s, a, q, "trigger_slope", lambda st: st.trigger_slope,
-                            lambda a, st: _choice(a, names) or self.push_error(-224, "Illegal parameter value"))
+                            lambda a, st: self._choice_or_error(a, names))
 
     # -- output ------------------------------------------------------------------------------
 
@@ -251,7 +259,7 @@ class GeneratorEmulator(ScpiDevice):
     def _polarity(self, s, a, q):
         names = {"NORM": "NORM", "NORMAL": "NORM", "INV": "INV", "INVERTED": "INV"}
         return self._setter(s, a, q, "polarity", lambda st: st.polarity,
-                            lambda a, st: _choice(a, names) or self.push_error(-224, "Illegal parameter value"))
+                            lambda a, st: self._choice_or_error(a, names))
 
     def _sync(self, s, a, q):
         return self._setter(s, a, q, "sync", lambda st: "1" if st.sync else "0", lambda a, st: self.boolean(a))

@@ -341,6 +341,7 @@ class InfiniiVisionEmulator(DigitizerEmulator):
             return None
         if not self._ready():
             return None
+        assert self._data is not None  # _ready says so
         code8 = self._data[self.wave_source - 1]
         if self.wave_format == "ASC":
             yorg = self.offset_v[self.wave_source - 1]  # ASCii data are volts

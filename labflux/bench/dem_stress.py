@@ -36,7 +36,7 @@ def _impact_restitution(dt, e=0.9, v0=0.6, r=1e-3):
 
 
 def _bed(n=900, box_mm=16.0, E=5e7, d=2e-3, threads=None, dt=None):
-    data = {"name": "stress-bed", "grains": {"diameter_mm": d * 1e3, "youngs_modulus_pa": E, "friction": 0.5},
+    data: dict = {"name": "stress-bed", "grains": {"diameter_mm": d * 1e3, "youngs_modulus_pa": E, "friction": 0.5},
             "container": {"box_x_mm": box_mm, "box_y_mm": box_mm},
             "fill": {"method": "random", "z_low_mm": 1.0, "z_high_mm": 80.0, "count": n, "seed": 2},
             "run": {"settle_s": 0.2}}

@@ -84,6 +84,7 @@ def _cell(kind, phase, time_scale, clean_summary=None) -> dict:
     injected: dict = {}
     changes: list[tuple[float, bool]] = []  # (rig s, the emulated generator's output) at each change
     coupling = emu.generator.on_change
+    assert coupling is not None  # the emulated rig couples its generator to the world
 
     def on_change(state):
         coupling(state)

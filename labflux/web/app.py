@@ -90,9 +90,9 @@ class TokenGate:
             # the token goes into the cookie and out of the address bar (and the history)
             rest = [(k, v) for k, v in request.query_params.multi_items() if k != "token"]
             target = request.url.path + (f"?{urlencode(rest)}" if rest else "")
-            response = RedirectResponse(target, status_code=303, headers=SECURITY_HEADERS)
-            response.set_cookie(self.cookie, self.token, httponly=True, samesite="strict", path="/")
-            await response(scope, receive, send)
+            redirect = RedirectResponse(target, status_code=303, headers=SECURITY_HEADERS)
+            redirect.set_cookie(self.cookie, self.token, httponly=True, samesite="strict", path="/")
+            await redirect(scope, receive, send)
             return
 
         async def send_with_headers(message):

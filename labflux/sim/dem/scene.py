@@ -59,7 +59,7 @@ class Container(_Model):
             raise ValueError("hole_diameter_mm must be smaller than the box")
         if (self.insert_low_mm is None) != (self.insert_high_mm is None):
             raise ValueError("give both insert_low_mm and insert_high_mm, or neither")
-        if self.insert_low_mm is not None and self.insert_high_mm <= self.insert_low_mm:
+        if self.insert_low_mm is not None and self.insert_high_mm is not None and self.insert_high_mm <= self.insert_low_mm:
             raise ValueError("insert_high_mm must exceed insert_low_mm")
         if self.lateral == "cylinder":
             if self.cylinder_diameter_mm is None:
@@ -165,7 +165,7 @@ class Scene(_Model):
     @model_validator(mode="after")
     def _walls_clear_of_images(self):
         c = self.container
-        if c.lateral == "cylinder":
+        if c.lateral == "cylinder" and c.cylinder_diameter_mm is not None:  # the second with the first
             need = c.cylinder_diameter_mm + 2.0 * self.grains.diameter_mm * (1 + self.grains.size_spread)
             if min(c.box_x_mm, c.box_y_mm) < need:
                 raise ValueError(f"the box must exceed the cylinder by two grain diameters ({need:g} mm), "
