@@ -28,8 +28,13 @@ def gamma_loop(args) -> int:
             clock = VirtualClock()
             world = SimWorld(cfg, ContinuumFluxModel(), clock)
             plant = ShakerPlant(world)
-            loop = GammaLoop(SimDriveOutput(plant), SimVibrationSensors(plant), clock, cfg.envelope,
-                             lambda fr: args.nominal_gain_factor * plant.nominal_gain(fr))  # noqa: B023 - this loop only
+            loop = GammaLoop(
+                SimDriveOutput(plant),
+                SimVibrationSensors(plant),
+                clock,
+                cfg.envelope,
+                lambda fr: args.nominal_gain_factor * plant.nominal_gain(fr),  # noqa: B023 - this iteration's loop
+            )
             loop.drive(f, g)
             rep = loop.wait_settled(SettleCriteria(tolerance_db=0.1, hold_s=0.0, timeout_s=30.0))
             t = np.linspace(0.0, clock.now(), 8000)
