@@ -281,6 +281,9 @@ def _step_counts(kinds) -> str:
 def _compare(night, reference) -> bool:
     """Per point: Φ of the night's run against the reference's, within SIGMAS of the two
     standard errors combined. Prints the table; True when every point measured in both agrees."""
+    if reference is None:  # the reference run ended without a summary
+        print("the reference run wrote no summary: not compared")
+        return False
     if len(night) != len(reference):  # row k of one is point k of the other, or nothing compares
         print(f"the night's summary has {len(night)} points and the reference's {len(reference)}: not compared")
         return False
