@@ -78,7 +78,7 @@ class Device:
 
 
 def _split_lines(buf: bytearray) -> list[bytes]:
-    out = []
+    out: list[bytes] = []
     while True:
         cut = next((i for i, b in enumerate(buf) if b in (0x0D, 0x0A)), None)
         if cut is None:
@@ -90,6 +90,8 @@ def _split_lines(buf: bytearray) -> list[bytes]:
 
 
 class _Server:
+    url: str  #: where a driver connects (the subclass's port)
+
     def __init__(self, device: Device):
         self.device = device
         self._stop = threading.Event()
@@ -97,6 +99,10 @@ class _Server:
         self._down_until = 0.0  #: time.monotonic() before which the port stays away
         self._thread = threading.Thread(target=self._run, name=f"emulator-{type(device).__name__}", daemon=True)
         self._wake_r, self._wake_w = os.pipe()
+
+    def _run(self) -> None:  # pragma: no cover - interface
+        """Serve the device until stopped (the subclass's port)."""
+        raise NotImplementedError
 
     def start(self):
         self._thread.start()
@@ -269,7 +275,7 @@ class PtyServer(_Server):
                     n = os.write(m, view)
                     view = view[n:]
 
-            why = self._serve_fd(lambda: os.read(m, 4096), write, m)
+            why = self._serve_fd(lambda: os.read(m, 4096), write, m)  # noqa: B023 - served within this iteration
             self.device.on_disconnect()
             self._close_fds()
             if why != "drop" or self.link_path is None:
@@ -316,7 +322,8 @@ class TcpServer(_Server):
     def _run(self):
         try:
             while not self._stop.is_set():
-                r, _, _ = select.select([self.listener, self._wake_r], [], [], 0.5)
+                waits: list[socket.socket | int] = [self.listener, self._wake_r]
+                r, _, _ = select.select(waits, [], [], 0.5)
                 if self._wake_r in r:
                     os.read(self._wake_r, 64)
                     self._drop.clear()  # nothing connected to drop
@@ -329,7 +336,7 @@ class TcpServer(_Server):
                 self.connections += 1
                 conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
                 try:
-                    self._serve_fd(lambda: conn.recv(65536), conn.sendall, conn.fileno())
+                    self._serve_fd(lambda: conn.recv(65536), conn.sendall, conn.fileno())  # noqa: B023 - served here
                 finally:
                     self.device.on_disconnect()
                     try:

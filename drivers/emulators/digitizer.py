@@ -141,6 +141,7 @@ class DigitizerEmulator(ScpiDevice):
         return volts
 
     def _capture(self) -> None:
+        assert self._pending is not None, "a capture without an acquisition"
         t0, _ = self._pending
         self._pending = None
         volts = self.sensor_volts(t0, self.points, self.rate_hz)
@@ -187,6 +188,7 @@ class DigitizerEmulator(ScpiDevice):
     def _wdata(self, s, a, q):
         if not self._ready():
             return None
+        assert self._data is not None  # _ready says so
         payload = self._data[self.wave_source - 1].tobytes()
         length = str(len(payload)).encode()
         return b"#" + str(len(length)).encode() + length + payload

@@ -236,6 +236,7 @@ class InfiniiVisionEmulator(DigitizerEmulator):
         self._data = None
 
     def _capture(self) -> None:
+        assert self._pending is not None, "a capture without an acquisition"
         t0, _ = self._pending
         self._pending = None
         volts = self.sensor_volts(t0, self.points, self.rate_hz)
@@ -340,6 +341,7 @@ class InfiniiVisionEmulator(DigitizerEmulator):
             return None
         if not self._ready():
             return None
+        assert self._data is not None  # _ready says so
         code8 = self._data[self.wave_source - 1]
         if self.wave_format == "ASC":
             yorg = self.offset_v[self.wave_source - 1]  # ASCii data are volts

@@ -85,6 +85,7 @@ def _cell(kind, phase, time_scale, clean_summary=None) -> dict:
     injected: dict = {}
     changes: list[tuple[float, bool]] = []  # (rig s, the emulated generator's output) at each change
     coupling = emu.generator.on_change
+    assert coupling is not None  # the emulated rig couples its generator to the world
 
     def on_change(state):
         coupling(state)
@@ -103,7 +104,7 @@ def _cell(kind, phase, time_scale, clean_summary=None) -> dict:
         if KINDS[kind].has_duration and math.isfinite(spec.end_s):
             threading.Timer(emu.clock.real_s(spec.end_s - spec.at_s), emu.end_fault, (kind,)).start()
 
-    inject.kind = kind
+    inject.kind = kind  # type: ignore[attr-defined]  # _arm reads the fault's kind off it
     if kind is not None:
         _arm(emu, phase, inject)
     t0 = time.monotonic()
@@ -166,6 +167,8 @@ def fluxes_agree(summary, clean_summary) -> bool:
                  for e, k, f, n in zip(table["flux_weighted_stderr_kg_s"], factor, flux, table["n_repeats"])]
         return flux, sigma
 
+    if len(summary) != len(clean_summary):  # zip would compare the common points only
+        return False
     a, sa = corrected(summary)
     b, sb = corrected(clean_summary)
     return bool(all(abs(x - y) <= 3 * math.hypot(u, w) for x, y, u, w in zip(a, b, sa, sb)))

@@ -31,7 +31,7 @@ from __future__ import annotations
 import math
 import re
 from pathlib import Path
-from typing import Annotated, ClassVar, Literal, Union
+from typing import Annotated, ClassVar, Literal
 
 import numpy as np
 from pydantic import (BaseModel, ConfigDict, Field, PositiveFloat, StrictBool, StrictInt, ValidationError,
@@ -72,7 +72,7 @@ class Span(_Model):
         return [float(v) for v in np.linspace(lo, self.stop, self.count)]
 
 
-Values = Union[Annotated[list[PositiveFloat], Field(min_length=1)], Span]
+Values = Annotated[list[PositiveFloat], Field(min_length=1)] | Span
 
 
 def _values(v: Values) -> list[float]:
@@ -198,7 +198,7 @@ class VmaxAdaptiveSweep(_Sweep):
 
 
 Sweep = Annotated[
-    Union[UnvibratedSweep, FrequencyGammaSweep, AmplitudeSweep, VmaxSweep, VmaxAdaptiveSweep],
+    UnvibratedSweep | FrequencyGammaSweep | AmplitudeSweep | VmaxSweep | VmaxAdaptiveSweep,
     Field(discriminator="kind"),
 ]
 
@@ -215,7 +215,7 @@ class SettleSpec(_Model):
 NAME_MAX_CHARS = 120
 
 #: A ``[metadata]`` value: text, a number or a flag.
-MetadataValue = Union[StrictBool, StrictInt, float, str]
+MetadataValue = StrictBool | StrictInt | float | str
 METADATA_KEY = re.compile(r"[a-z][a-z0-9_]*")
 
 
@@ -318,7 +318,9 @@ def _range_problem(name: str, info, value) -> str | None:
         return f"in {lo[0]}{lo[1]:g}, {hi[1]:g}{hi[0]}{unit}"
     if lo:
         return f"{'≥' if lo[0] == '[' else '>'} {lo[1]:g}{unit}"
-    return f"{'≤' if hi[0] == ']' else '<'} {hi[1]:g}{unit}"
+    if hi:
+        return f"{'≤' if hi[0] == ']' else '<'} {hi[1]:g}{unit}"
+    return "a finite number"  # a field without bounds, given inf or nan
 
 
 def load_protocol(path_or_name: str | Path) -> ProtocolSpec:

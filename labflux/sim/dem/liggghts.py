@@ -73,7 +73,7 @@ def _fmt(scene: Scene, dt: float) -> dict:
     skin = (scene.run.skin_mm or 0.2 * g.diameter_mm) * 1e-3
     common = _COMMON.format(skin=skin, E=g.youngs_modulus_pa, nu=g.poisson_ratio, e=g.restitution, mu=g.friction,
                             dt=dt, g=scene.run.g_m_s2)
-    return dict(common=common, L=c.box_x_mm * 1e-3, ztop=max(0.06, 1.2 * f.z_high_mm * 1e-3), a=f.lattice_spacing_mm * 1e-3,
+    return dict(common=common, L=c.box_x_mm * 1e-3, ztop=max(0.06, 1.2 * f.z_high_mm * 1e-3), a=scene.lattice_spacing_m(),
                 z0=f.z_low_mm * 1e-3, z1=f.z_high_mm * 1e-3, j=f.jitter_mm * 1e-3, seed=f.seed, d=g.diameter_mm * 1e-3,
                 rho=g.density_kg_m3)
 
@@ -109,10 +109,9 @@ def time_bed(scene: Scene, rst: Path, workdir: Path, ranks: int, nsteps: int) ->
     script.write_text(_TIME.format(rst=rst, nsteps=nsteps, **p))
     log = workdir / f"time_np{ranks}.log"
     _mpirun(ranks, script, log, workdir)
-    m = None
-    for m in _LOOP.finditer(log.read_text()):
-        pass
-    if m is None:
+    matches = list(_LOOP.finditer(log.read_text()))
+    if not matches:
         raise RuntimeError(f"no 'Loop time' line in {log}")
+    m = matches[-1]  # the last run's
     t, procs, steps, atoms = float(m.group(1)), int(m.group(2)), int(m.group(3)), int(m.group(4))
     return dict(loop_s=t, ranks=procs, steps=steps, n_particles=atoms, particle_steps_per_s=atoms * steps / t)

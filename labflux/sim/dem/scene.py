@@ -59,7 +59,7 @@ class Container(_Model):
             raise ValueError("hole_diameter_mm must be smaller than the box")
         if (self.insert_low_mm is None) != (self.insert_high_mm is None):
             raise ValueError("give both insert_low_mm and insert_high_mm, or neither")
-        if self.insert_low_mm is not None and self.insert_high_mm <= self.insert_low_mm:
+        if self.insert_low_mm is not None and self.insert_high_mm is not None and self.insert_high_mm <= self.insert_low_mm:
             raise ValueError("insert_high_mm must exceed insert_low_mm")
         if self.lateral == "cylinder":
             if self.cylinder_diameter_mm is None:
@@ -74,7 +74,9 @@ class Container(_Model):
 
     @property
     def cylinder_m(self) -> float:
-        return self.cylinder_diameter_mm * 1e-3 if self.lateral == "cylinder" else 0.0
+        if self.lateral != "cylinder" or self.cylinder_diameter_mm is None:  # the second with the first
+            return 0.0
+        return self.cylinder_diameter_mm * 1e-3
 
 
 class Fill(_Model):
@@ -121,6 +123,7 @@ class Vibration(_Model):
         if gm is not None and a is not None:
             return physics.frequency_from_amplitude(a, gm), a
         # amplitude and vmax
+        assert a is not None and vm is not None  # two of the four are given (_two_of)
         return physics.frequency_from_amplitude_and_vmax(a, vm), a
 
 
@@ -162,7 +165,7 @@ class Scene(_Model):
     @model_validator(mode="after")
     def _walls_clear_of_images(self):
         c = self.container
-        if c.lateral == "cylinder":
+        if c.lateral == "cylinder" and c.cylinder_diameter_mm is not None:  # the second with the first
             need = c.cylinder_diameter_mm + 2.0 * self.grains.diameter_mm * (1 + self.grains.size_spread)
             if min(c.box_x_mm, c.box_y_mm) < need:
                 raise ValueError(f"the box must exceed the cylinder by two grain diameters ({need:g} mm), "
@@ -174,12 +177,19 @@ class Scene(_Model):
     def d_m(self) -> float:
         return self.grains.diameter_mm * 1e-3
 
+    def lattice_spacing_m(self) -> float:
+        """The lattice fill's site spacing: the file's, or a packing fraction of 0.35 of the
+        largest grains (``lattice_spacing_mm``'s default)."""
+        if self.fill.lattice_spacing_mm:
+            return self.fill.lattice_spacing_mm * 1e-3
+        return self.d_m * (1 + self.grains.size_spread) * (math.pi / 6 / 0.35) ** (1 / 3)
+
     def impact_speed_m_s(self) -> float:
         """Fastest contact the scene should see: insertion fall, drive, a grain-sized drop."""
         g = self.run.g_m_s2 or physics.G_M_S2
         v = math.sqrt(2 * g * max(self.fill.z_high_mm - self.fill.z_low_mm, 1.0) * 1e-3 * 0.1) + 0.1
         c = self.container
-        if c.insert_high_mm is not None:
+        if c.insert_low_mm is not None and c.insert_high_mm is not None:  # both or neither
             v = max(v, c.insert_speed_m_s + math.sqrt(2 * g * 0.5 * (c.insert_high_mm - c.insert_low_mm) * 1e-3))
         if c.hole_diameter_mm > 0:
             v = max(v, math.sqrt(2 * g * c.hole_diameter_mm * 1e-3))
