@@ -139,7 +139,7 @@ def run_command(args) -> int:
     )
     if args.dry_run:
         print_plan(prepared.plan, console)
-        for line in prepared.backend.describe_plan(prepared.plan):  # type: ignore[attr-defined]  # PreparedRun.backend: object
+        for line in prepared.backend.describe_plan(prepared.plan):
             console.print(line)
         console.print("Dry run: nothing was driven and no files were written.")
         return 0

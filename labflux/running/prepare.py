@@ -9,9 +9,9 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from labflux.backends import open_backend
+from labflux.backends import Backend, open_backend
 from labflux.errors import UserError
-from labflux.protocol.plan import make_plan
+from labflux.protocol.plan import Plan, make_plan
 from labflux.protocol.spec import ProtocolSpec, load_protocol
 from labflux.store.integrity import damaged_repeats
 
@@ -29,10 +29,10 @@ def protocol_digest(protocol) -> str:
 class PreparedRun:
     """A protocol checked against a backend's rig and planned; nothing opened yet."""
 
-    protocol: object  #: ``ProtocolSpec`` with the overrides applied
+    protocol: ProtocolSpec  #: with the overrides applied
     protocol_source: str  #: the path or name it was given as (for the manifest and messages)
-    backend: object  #: ``labflux.backends.Backend``
-    plan: object  #: ``labflux.protocol.plan.Plan``
+    backend: Backend
+    plan: Plan
     resume_dir: Path | None = None
 
 

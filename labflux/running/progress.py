@@ -7,7 +7,7 @@ operator steps) against the plan's estimate, as ``labflux watch`` does.
 from __future__ import annotations
 
 from rich.console import Console
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from labflux.protocol.plan import Plan
 
@@ -28,8 +28,8 @@ class RichProgress(NullProgress):
 
     def __init__(self, console=None):
         self.console = console or Console(stderr=True)
-        self._progress = None
-        self._task = None
+        self._progress: Progress | None = None
+        self._task: TaskID | None = None
         self._last_flux = ""
         self._where = ""
         self._status = ""
@@ -49,10 +49,13 @@ class RichProgress(NullProgress):
             refresh_per_second=4,
         )
         self._progress.start()
-        self._task = self._progress.add_task("starting", total=total, completed=done)
+        # lab seconds, not a count: rich keeps ``completed`` as a float whatever its annotation says
+        self._task = self._progress.add_task("starting", total=total, completed=done)  # type: ignore[arg-type]
 
     def _describe(self) -> None:
         status = f"\n  [dim]{self._status}[/dim]" if self._status else ""
+        if self._progress is None or self._task is None:
+            return
         self._progress.update(self._task, description=f"{self._where}{self._last_flux}{status}")
 
     def repeat_started(self, point, repeat: int) -> None:
@@ -62,11 +65,12 @@ class RichProgress(NullProgress):
         self._describe()
 
     def advance(self, lab_s: float) -> None:
-        self._progress.advance(self._task, lab_s)
+        if self._progress is not None and self._task is not None:
+            self._progress.advance(self._task, lab_s)
 
     def plan_extended(self, plan: Plan) -> None:
         """An adaptive design added acquisitions: the bar runs to the end of what is planned now."""
-        if self._progress is not None:
+        if self._progress is not None and self._task is not None:
             self._progress.update(self._task, total=plan.duration_s)
 
     def repeat_done(self, point, repeat: int, flux_kg_s: float) -> None:

@@ -71,7 +71,7 @@ class QualityGates:
         line a flagged repeat or point, and a last line saying how many repeats were flagged
         and why (empty: none)."""
         lines: list[str] = []
-        flagged, why = 0, {}
+        flagged, why = 0, dict[str, int]()
         for row in rows:
             p = row["point"]
             done = self.state.finished_repeats_of(p)

@@ -16,6 +16,7 @@ hardware resume), ``resume`` (replaying the journal), ``shutdown``, ``heartbeat`
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 from labflux.hal import OperatorStep, Rig
 from labflux.protocol.plan import AcquireStep, Plan
@@ -57,7 +58,7 @@ class Runner:
         self.resume = Resume(plan, rig, store, self.state, self.progress)
         self.shutdown = Shutdown(plan, rig, store, self.state, self.heartbeat)
         #: the command table: a plan step's type → its handler
-        self.handlers: dict[type, Callable[[int, object], None]] = {
+        self.handlers: dict[type, Callable[[int, Any], None]] = {
             AcquireStep: self._acquire_step,
             OperatorStep: self.operator,
         }
@@ -117,7 +118,7 @@ class Runner:
         rig.close()
         return rows
 
-    def _handler_of(self, step) -> Callable[[int, object], None]:
+    def _handler_of(self, step) -> Callable[[int, Any], None]:
         for kind in type(step).__mro__:
             if kind in self.handlers:
                 return self.handlers[kind]
@@ -150,8 +151,10 @@ class Runner:
         rows = summary_rows(plan, state.repeats)
         store.write_summary(rows, tuple(plan.protocol.metadata))
         state.warnings = self.gates.report(rows)  # quality gates: the flagged repeats and points
-        design = {"design": plan.design.outcomes, "n_points": len(plan.points),
-                  "n_acquisitions": plan.n_acquisitions, "estimated_lab_s": plan.duration_s} if plan.adaptive else {}
+        design = {}
+        if plan.design is not None:  # an adaptive plan: what its design decided
+            design = {"design": plan.design.outcomes, "n_points": len(plan.points),
+                      "n_acquisitions": plan.n_acquisitions, "estimated_lab_s": plan.duration_s}
         store.update_manifest(status="complete", finished_utc=utc_now(), warnings=state.warnings, **design)
         finished = RunFinished(state.warnings)
         store.journal(finished.EVENT, sync=True, **finished.fields())  # last: how the run ended

@@ -25,7 +25,7 @@ log = logging.getLogger("labflux.run")
 
 
 class Watchdog:
-    def __init__(self, deadline_s: float, on_stall: Callable[[str, float], None], clock=time.monotonic):
+    def __init__(self, deadline_s: float, on_stall: Callable[[str, float], object], clock=time.monotonic):
         if not deadline_s > 0:
             raise ValueError("the watchdog's deadline must be positive")
         self.deadline_s = float(deadline_s)

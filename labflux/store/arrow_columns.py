@@ -17,7 +17,7 @@ import pyarrow as pa
 _NUMPY_TYPES = {np.dtype(np.float64): pa.float64(), np.dtype(np.int64): pa.int64(), np.dtype(bool): pa.bool_()}
 
 
-def _bitmap(flags: np.ndarray) -> pa.Buffer:
+def _bitmap(flags: np.ndarray | list[bool]) -> pa.Buffer:
     """Arrow's bit-packed booleans (least significant bit first)."""
     return pa.py_buffer(np.packbits(np.asarray(flags, dtype=bool), bitorder="little"))
 

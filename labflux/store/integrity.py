@@ -148,7 +148,7 @@ def check_existing_files(run_dir) -> None:
     """``check_file`` on every recorded file of a run folder that exists; one ``DataError``
     naming each damaged one."""
     run_dir = pathlib.Path(run_dir)
-    damaged = []
+    damaged: list[str] = []
     for attempt in range(2):
         damaged = []
         for name, record in sorted(digests_of(run_dir).items()):

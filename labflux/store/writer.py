@@ -365,14 +365,15 @@ class RunStore:
         return open_append(self.journal_path)
 
     def _write_journal(self, event: str, sync: bool, fields: dict) -> None:
-        if self._journal is None:
-            self._journal = self._open_journal()
-            if self._journal.tell() > 0 and not self.journal_path.read_bytes().endswith(b"\n"):
-                self._journal.write("\n")  # end a line torn by a crash: the next event is a line of its own
-        self._journal.write(json.dumps({"event": event, "utc": utc_now(), **fields}) + "\n")
-        self._journal.flush()
+        journal = self._journal
+        if journal is None:
+            journal = self._journal = self._open_journal()
+            if journal.tell() > 0 and not self.journal_path.read_bytes().endswith(b"\n"):
+                journal.write("\n")  # end a line torn by a crash: the next event is a line of its own
+        journal.write(json.dumps({"event": event, "utc": utc_now(), **fields}) + "\n")
+        journal.flush()
         if sync:
-            os.fsync(self._journal.fileno())
+            os.fsync(journal.fileno())
 
     def events(self) -> list[dict]:
         """The journal's events; a line torn by a crash is skipped (``read_journal``)."""

@@ -209,7 +209,7 @@ def _flags(events: list[dict]) -> list[Flag]:
         elif (isinstance(rec, RepeatRecord) and e.get("event") == Event.STEP_DONE
               and int(rec.flux_outliers or 0) > 0):
             flags.append(Flag(int(rec.point), int(rec.repeat), "outliers",
-                              f"{int(rec.flux_outliers)} sample(s) left out of the fit"))
+                              f"{int(rec.flux_outliers or 0)} sample(s) left out of the fit"))
     return flags
 
 
