@@ -42,7 +42,8 @@ from labflux.protocol.spec import load_protocol
 from labflux.shipped import resolve_protocol
 from labflux.sim.emulated_rig import EmulatedRig
 from labflux.sim.rig_faults import FaultSpec
-from labflux.store.reader import read_journal, read_manifest
+from labflux.store.journal import read_journal
+from labflux.store.reader import read_manifest
 
 #: kinds the draw takes, with the rig seconds each lasts (None: a kind without a duration)
 DRAWN_S = {"balance-drop": 5.0, "balance-silence": 10.0, "balance-garbage": None, "scope-drop": 5.0,

@@ -1,6 +1,6 @@
 """The run folder: its data contract (``contract``), its crash-safe writers (``writer``: manifest,
-journal, m(t) files, summary) and the readers of its data (``reader``: manifest, journal, m(t) finished or in progress,
-summary).
+journal, m(t) files, summary) and the readers of its data (``reader``: manifest, m(t) finished or in progress,
+summary; ``journal``: the journal's events; ``integrity``: the checksums).
 
 The store owns the format; the runner writes through ``RunStore`` and the analysis reads
 through ``read_mt`` and ``read_summary``, so a column is named in one place.
@@ -15,7 +15,8 @@ _WHERE = {
                      "MT_METADATA_KEY", "MT_SCHEMA", "REQUIRED_SUMMARY_COLUMNS", "SUMMARY_BOOL_COLUMNS",
                      "SUMMARY_COLUMNS", "SUMMARY_CSV_NAME", "SUMMARY_PARQUET_NAME", "SUMMARY_UTC_COLUMNS",
                      "mt_path", "repeat_stem"), "contract"),
-    **dict.fromkeys(("read_journal", "read_manifest", "read_mt", "read_mt_metadata", "read_mt_partial",
+    "read_journal": "journal",
+    **dict.fromkeys(("read_manifest", "read_mt", "read_mt_metadata", "read_mt_partial",
                      "read_summary"), "reader"),
     **dict.fromkeys(("RepeatWriter", "RunStore", "utc_now"), "writer"),
 }

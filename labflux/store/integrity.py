@@ -21,6 +21,7 @@ import time
 
 from labflux.errors import DataError
 from labflux.store.contract import DATA_DIR_NAME, JOURNAL_NAME, repeat_stem
+from labflux.store.journal import read_journal
 
 #: The journal event that records a file's digest.
 FILE_EVENT = "file"
@@ -70,8 +71,6 @@ def run_dir_of(path) -> pathlib.Path:
 
 def digests_of(run_dir) -> dict[str, dict]:
     """The run folder's recorded digests, read again only when its journal changed."""
-    from labflux.store.reader import read_journal
-
     journal = pathlib.Path(run_dir) / JOURNAL_NAME
     try:
         st = journal.stat()

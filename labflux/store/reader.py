@@ -1,5 +1,5 @@
-"""Reading the run folder's data back: the manifest, the journal, one repeat's m(t) (finished,
-or still being written), and the summary checked against the contract. A missing or malformed
+"""Reading the run folder's data back: the manifest, the journal (``labflux.store.journal``), one
+repeat's m(t) (finished, or still being written), and the summary checked against the contract. A missing or malformed
 file is a ``UserError`` naming it; a file that does not match the digest the run journaled for
 it, or holds values no balance can give, is a ``DataError`` (``labflux.store.integrity``).
 
@@ -21,8 +21,8 @@ if TYPE_CHECKING:
 
 from labflux.errors import DataError, UserError
 from labflux.store.integrity import check_file
+from labflux.store.journal import read_journal  # noqa: F401 - with the other readers: labflux.store.writer reads it here
 from labflux.store.contract import (
-    JOURNAL_NAME,
     MANIFEST_NAME,
     MT_CSV_METADATA_PREFIX,
     MT_METADATA_KEY,
@@ -66,32 +66,6 @@ def read_manifest(run_dir, required: tuple[str, ...] = ("protocol",), check: boo
 def _one_line(exc: BaseException) -> str:
     text = " ".join(str(exc).split()) or type(exc).__name__
     return text if len(text) <= 200 else text[:197] + "..."
-
-
-def read_journal(path) -> list[dict]:
-    """The events of a journal (``journal.jsonl``, or the run folder holding it), in order.
-
-    A missing journal has no events; a line that is not a JSON object (torn by a crash, or
-    being written now) is skipped.
-    """
-    path = pathlib.Path(path)
-    if path.is_dir():
-        path = path / JOURNAL_NAME
-    try:
-        text = path.read_text(encoding="utf-8", errors="replace")
-    except FileNotFoundError:
-        return []
-    except OSError as exc:
-        raise UserError(f"{path}: unreadable journal ({exc})") from None
-    events = []
-    for line in text.splitlines():
-        try:
-            event = json.loads(line)
-        except (ValueError, RecursionError):  # torn, or nested past what a journal line holds
-            continue
-        if isinstance(event, dict):
-            events.append(event)
-    return events
 
 
 def read_mt_partial(path) -> tuple[pd.DataFrame, dict]:
