@@ -20,7 +20,7 @@ from labflux.drivers.errors import DriverError, LinkTimeout, require_text
 from labflux.drivers.scpi import ScpiInstrument, ScpiParseError, parse_block_header, parse_nrf
 from labflux.drivers.sinefit import HarmonicFit, fit_harmonics
 from labflux.drivers.registry import DriverInfo
-from labflux.drivers.transport import Transport
+from labflux.drivers.link import Transport
 from labflux.hal import VibrationReading
 
 

@@ -13,7 +13,7 @@ import time
 from labflux.drivers.errors import DriverError, UnsafeCommand
 from labflux.drivers.scpi import ScpiInstrument
 from labflux.drivers.registry import DriverInfo
-from labflux.drivers.transport import Transport
+from labflux.drivers.link import Transport
 
 
 class ScpiGenerator(ScpiInstrument):

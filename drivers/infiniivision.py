@@ -38,7 +38,7 @@ from labflux.drivers.digitizer import Acquisition, ScpiDigitizer, decode_words, 
 from labflux.drivers.errors import DriverError
 from labflux.drivers.scpi import ScpiParseError
 from labflux.drivers.registry import DriverInfo
-from labflux.drivers.transport import LineTransport
+from labflux.drivers.link import LineTransport
 
 #: *IDN? model prefixes of the InfiniiVision X-Series (DSO/MSO, 2000 X to 4000 X; "DSO-X" on older firmware).
 MODELS = ("DSOX", "MSOX", "DSO-X", "MSO-X", "EDUX")

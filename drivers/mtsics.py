@@ -29,7 +29,7 @@ from labflux.drivers.errors import (
 )
 from labflux.drivers.balance_stream import StampedBalance
 from labflux.drivers.registry import DriverInfo
-from labflux.drivers.transport import LineTransport
+from labflux.drivers.link import LineTransport
 
 #: Units a balance may report, in kg.
 UNITS_KG = {

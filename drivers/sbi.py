@@ -42,7 +42,7 @@ from labflux.drivers.errors import (
 )
 from labflux.drivers.mtsics import UNITS_KG, BalanceIdentity, WeightReply
 from labflux.drivers.registry import DriverInfo
-from labflux.drivers.transport import LineTransport
+from labflux.drivers.link import LineTransport
 
 ESC = "\x1b"
 PRINT, TARE = ESC + "P", ESC + "T"

@@ -9,7 +9,7 @@ import re
 from dataclasses import dataclass
 
 from labflux.drivers.errors import DriverError, LinkGarbage, ProtocolError, ScpiError, WrongInstrument, require_text
-from labflux.drivers.transport import Transport
+from labflux.drivers.link import Transport
 
 _NRF = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$")
 

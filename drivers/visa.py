@@ -18,7 +18,7 @@ import os
 import warnings
 
 from labflux.drivers.errors import LinkDropped, LinkTimeout
-from labflux.drivers.transport import LineTransport
+from labflux.drivers.link import LineTransport
 from labflux.errors import UserError
 
 #: What to install when a VISA resource string is given and PyVISA is missing.

@@ -64,7 +64,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from labflux.control import LoopSettings
 from labflux.drivers import registry
-from labflux.drivers.transport import SerialSettings
+from labflux.drivers.link import SerialSettings
 from labflux.rigspec import BalanceSpec, RigSpec
 from labflux.tomlfile import load_model
 
