@@ -81,3 +81,56 @@ def test_a_stray_driver_import_is_found(tmp_path):
     runner = root / "labflux" / "running" / "runner.py"
     runner.write_text(runner.read_text() + "\nfrom labflux.drivers import registry  # a crossing\n")
     assert any(w.startswith("labflux/running/runner.py") for w in _imports_of_drivers(root))
+
+
+def _as_installed(tmp_path: Path) -> Path:
+    """The tree as a wheel lays it out (drivers/ as labflux/drivers), so imports of
+    labflux.drivers.* are followed like any other."""
+    root = tmp_path / "installed"
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc")
+    shutil.copytree(ROOT / "labflux", root / "labflux", ignore=ignore)
+    shutil.copytree(ROOT / "drivers", root / "labflux" / "drivers", ignore=ignore)
+    return root
+
+
+def _import_circles(root: Path) -> list[list[str]]:
+    """Each set of modules that import one another round a circle (any import: at the top, in a
+    function or for type checking), sorted."""
+    import grimp
+
+    sys.path.insert(0, str(root))
+    try:
+        graph = grimp.build_graph("labflux", include_external_packages=False, cache_dir=None)
+    finally:
+        sys.path.remove(str(root))
+    imports = {m: graph.find_modules_directly_imported_by(m) for m in graph.modules}
+
+    def reached(start: str) -> set[str]:
+        seen, todo = set(), [start]
+        while todo:
+            for m in imports[todo.pop()]:
+                if m not in seen:
+                    seen.add(m)
+                    todo.append(m)
+        return seen
+
+    reach = {m: reached(m) for m in imports}
+    circles, placed = [], set()
+    for m in sorted(imports):
+        if m in reach[m] and m not in placed:
+            circle = sorted(o for o in reach[m] if m in reach[o])
+            placed.update(circle)
+            circles.append(circle)
+    return circles
+
+
+def test_no_module_imports_round_a_circle(tmp_path):
+    """A shared part lives below both of its users: a circle hidden in a function is a circle."""
+    assert _import_circles(_as_installed(tmp_path)) == []
+
+
+def test_a_circle_through_a_late_import_is_found(tmp_path):
+    root = _as_installed(tmp_path)
+    visa = root / "labflux" / "drivers" / "visa.py"
+    visa.write_text(visa.read_text() + "\n\ndef _late():\n    from labflux.drivers.transport import open_transport\n")
+    assert _import_circles(root) == [["labflux.drivers.transport", "labflux.drivers.visa"]]
