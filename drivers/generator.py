@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import time
 
-from labflux.drivers.errors import DriverError, UnsafeCommand
-from labflux.drivers.scpi import ScpiInstrument
+from labflux.drivers.errors import DriverError, LinkError, UnsafeCommand
+from labflux.drivers.scpi import ScpiInstrument, ScpiParseError
 from labflux.drivers.registry import DriverInfo
 from labflux.drivers.link import Transport
 
@@ -49,8 +49,6 @@ class ScpiGenerator(ScpiInstrument):
     def read_output(self) -> bool:
         reply = self.query(self._outp("?")).strip()
         if reply not in ("0", "1", "ON", "OFF"):
-            from labflux.drivers.scpi import ScpiParseError
-
             raise ScpiParseError(f"OUTP? reply {reply!r}")
         self._output = reply in ("1", "ON")
         return self._output
@@ -119,8 +117,6 @@ class ScpiGenerator(ScpiInstrument):
         """Output off from outside whatever holds the link (a stalled exchange): ``OUTP OFF``
         sent at once, then confirmed by ``OUTP?`` if the link comes free within
         ``confirm_wait_s``. Returns "off" only when the generator answered so, else "unknown"."""
-        from labflux.drivers.errors import LinkError
-
         self._output = None  # unknown until the generator answers
         try:
             self.transport.write_line_now(self._outp(" OFF"))

@@ -9,6 +9,7 @@ line is stamped on arrival with the rig's clock.
 from __future__ import annotations
 
 import math
+import re
 import time
 from dataclasses import dataclass
 
@@ -139,8 +140,6 @@ def parse_quoted(line: str, ident: str) -> str:
 
 def parse_quoted_all(line: str, ident: str) -> list[str]:
     """Every quoted field of an ``I1``-style reply: ``I1 A "01" "2.20" "2.20" "" ""``."""
-    import re
-
     parse_quoted(line, ident)  # the shape and the status
     return re.findall(r'"([^"]*)"', line)
 

@@ -25,10 +25,12 @@ as attributes: ``rate_hz``, ``capacity_g``, ``options`` ...) and the rig clock, 
 from __future__ import annotations
 
 import functools
+import importlib
 from dataclasses import dataclass
 from importlib import metadata
 from typing import Any, Callable
 
+from labflux.drivers.errors import LinkGarbage, LinkTimeout, ProtocolError, WrongInstrument
 from labflux.errors import UserError
 
 GROUP = "labflux.drivers"
@@ -56,8 +58,6 @@ class DriverInfo:
         """What a person is told about ``exc`` (one line, without the port): the driver's own
         text for its errors, then the link's (``LINK_TEXTS``); ``line`` names the line settings
         in use (``line_settings_text``) for a link that answers nothing valid."""
-        from labflux.drivers.errors import LinkGarbage, LinkTimeout, ProtocolError, WrongInstrument
-
         detail = first_line(exc)
         for cls, text in self.errors:
             if isinstance(exc, cls):
@@ -93,8 +93,6 @@ def line_settings_text(section) -> str:
 
 
 def _load(ref: str, origin: str) -> DriverInfo:
-    import importlib
-
     module, _, attr = ref.partition(":")
     try:
         info = getattr(importlib.import_module(module), attr)

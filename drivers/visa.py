@@ -15,6 +15,7 @@ peer that closed a raw socket as silence: that reads as ``LinkTimeout``, not ``L
 from __future__ import annotations
 
 import os
+import socket
 import warnings
 
 from labflux.drivers.errors import LinkDropped, LinkTimeout
@@ -31,7 +32,7 @@ def resource_manager():
     """The process's PyVISA resource manager (one per backend library), or a ``UserError``
     saying what to install."""
     try:
-        import pyvisa
+        import pyvisa  # optional (labflux[visa]): loaded by the first VISA link, never for a pyserial one
     except ImportError:
         raise UserError(f"VISA resource strings need PyVISA: {INSTALL_HINT}") from None
     library = os.environ.get("LABFLUX_VISA_LIBRARY", "@py")
@@ -58,8 +59,8 @@ class VisaTransport(LineTransport):
 
     def _open_port(self) -> None:
         rm = resource_manager()  # first: a missing PyVISA is one line saying what to install
-        import pyvisa
-        from pyvisa import constants
+        import pyvisa  # optional (labflux[visa]), as in resource_manager
+        from pyvisa import constants  # optional, as above
 
         s = self.settings
         term = "\r" if s.line_end == "CR" else "\n"
@@ -100,7 +101,7 @@ class VisaTransport(LineTransport):
             res.close()
 
     def _write_bytes(self, data: bytes) -> None:
-        import pyvisa
+        import pyvisa  # optional (labflux[visa]), as in resource_manager
 
         try:
             self._res.timeout = max(1, int(self.timeout_s * 1000))
@@ -113,8 +114,8 @@ class VisaTransport(LineTransport):
             raise LinkDropped(f"{self.name}: write failed: {_one_line(exc)}") from exc
 
     def _read_chunk(self, remaining_s: float, want: int | None = None) -> bytes:
-        import pyvisa
-        from pyvisa import constants
+        import pyvisa  # optional (labflux[visa]), as in resource_manager
+        from pyvisa import constants  # optional, as above
 
         res = self._res
         try:
@@ -139,8 +140,8 @@ class VisaTransport(LineTransport):
             raise LinkDropped(f"{self.name}: link dropped: {_one_line(exc)}") from exc
 
     def _reset_input(self) -> None:
-        import pyvisa
-        from pyvisa import constants
+        import pyvisa  # optional (labflux[visa]), as in resource_manager
+        from pyvisa import constants  # optional, as above
 
         try:
             self._res.flush(constants.BufferOperation.discard_read_buffer_no_io)
@@ -154,9 +155,7 @@ def _no_nagle(res) -> None:
     """No Nagle delay between a write and its ``SYST:ERR?`` (40 ms an exchange otherwise).
     pyvisa-py 0.8 refuses ``VI_ATTR_TCPIP_NODELAY`` on a SOCKET session although it has the
     setter, so the option goes on its socket when the attribute is refused."""
-    import socket
-
-    from pyvisa import constants
+    from pyvisa import constants  # optional (labflux[visa]), as in resource_manager
 
     try:
         res.set_visa_attribute(constants.VI_ATTR_TCPIP_NODELAY, constants.VI_TRUE)

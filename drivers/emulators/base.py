@@ -20,6 +20,8 @@ import threading
 import time
 import tty
 
+from labflux.drivers.emulators.uart import ClientSettings, mismatch
+
 
 class Faults:
     """Fault injection shared by an emulator and its server (thread-safe enough: flags)."""
@@ -223,8 +225,6 @@ class PtyServer(_Server):
         self.url = self.link_path or os.ttyname(self.slave)
 
     def _open_pty(self) -> None:
-        from labflux.drivers.emulators.uart import ClientSettings
-
         self.master, self.slave = pty.openpty()
         tty.setraw(self.slave)
         self._client = ClientSettings(self.slave)
@@ -239,8 +239,6 @@ class PtyServer(_Server):
     def _line_state(self) -> str | None:
         if self._closed:
             return None
-        from labflux.drivers.emulators.uart import mismatch
-
         client = self._client.now()  # read (and the pty parked) whether or not line settings are checked
         return None if self.line is None else mismatch(self.line, client)
 
