@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+from labflux.web import serve  # light: the web stack (Starlette, uvicorn) is loaded, or its absence said, in serve
+
 
 def configure(p) -> None:
     p.description = (
@@ -22,7 +24,5 @@ def configure(p) -> None:
 
 
 def serve_command(args) -> int:
-    from labflux.web import serve  # the extra's hint, when Starlette or uvicorn is missing, comes from here
-
     return serve(args.run_dirs or ["runs"], host=args.host, port=args.port, token_file=args.token_file,
                  allow_operator=args.allow_operator)

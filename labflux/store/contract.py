@@ -47,7 +47,7 @@ def __getattr__(name: str):
     """``MT_SCHEMA``, the m(t) files' Arrow schema, built on first use: planning reads this
     module's names and must not load pyarrow (``labflux protocols list``, ``--dry-run``)."""
     if name == "MT_SCHEMA":
-        import pyarrow as pa
+        import pyarrow as pa  # heavy: planning and a dry run read this module, never the schema
 
         schema = pa.schema([(col, getattr(pa, kind)()) for col, kind in MT_COLUMN_TYPES])
         globals()["MT_SCHEMA"] = schema

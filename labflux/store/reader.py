@@ -20,13 +20,13 @@ if TYPE_CHECKING:
     import pandas as pd
 
 from labflux.errors import DataError, UserError
+from labflux.store import contract
 from labflux.store.integrity import check_file
 from labflux.store.journal import read_journal  # noqa: F401 - with the other readers: labflux.store.writer reads it here
 from labflux.store.contract import (
     MANIFEST_NAME,
     MT_CSV_METADATA_PREFIX,
     MT_METADATA_KEY,
-    MT_SCHEMA,
     REQUIRED_SUMMARY_COLUMNS,
     SUMMARY_BOOL_COLUMNS,
     SUMMARY_CSV_NAME,
@@ -79,7 +79,7 @@ def read_mt_partial(path) -> tuple[pd.DataFrame, dict]:
         raw = path.read_bytes()
     except OSError as exc:
         raise UserError(f"{path}: unreadable m(t) file ({exc})") from None
-    import pandas as pd  # after the read: the file may be renamed into place meanwhile
+    import pandas as pd  # heavy (a run reads manifests here, never m(t)); after the read: a rename may come between
     text = raw[: raw.rfind(b"\n") + 1].decode("utf-8", errors="replace")
     meta: dict = {}
     lines = text.splitlines(keepends=True)
@@ -92,7 +92,7 @@ def read_mt_partial(path) -> tuple[pd.DataFrame, dict]:
     if not isinstance(meta, dict):
         raise DataError(f"{path}: unreadable m(t) metadata (not a JSON object)")
     if not lines:
-        return MT_SCHEMA.empty_table().to_pandas(), meta
+        return contract.MT_SCHEMA.empty_table().to_pandas(), meta  # the schema at use: it loads pyarrow
     try:
         frame = pd.read_csv(io.StringIO("".join(lines)))
     except Exception as exc:  # pandas raises many kinds
@@ -105,7 +105,7 @@ def read_mt_partial(path) -> tuple[pd.DataFrame, dict]:
 
 def read_mt_metadata(path) -> dict:
     """Only the metadata of an m(t) file (Parquet schema, or the CSV's first line)."""
-    import pyarrow.parquet as pq
+    import pyarrow.parquet as pq  # heavy: not for a dry run, which reads no data file
 
     path = pathlib.Path(path)
     try:
@@ -129,8 +129,8 @@ def read_mt_metadata(path) -> dict:
 def read_mt(path) -> tuple[pd.DataFrame, dict]:
     """m(t) of one repeat (Parquet or CSV, by suffix) and its metadata (the ``labflux`` JSON
     object; empty when the file has none)."""
-    import pandas as pd
-    import pyarrow.parquet as pq
+    import pandas as pd  # heavy: as in read_mt_partial
+    import pyarrow.parquet as pq  # heavy: not for a dry run, which reads no data file
 
     path = pathlib.Path(path)
     meta: dict = {}
@@ -158,7 +158,7 @@ def read_mt(path) -> tuple[pd.DataFrame, dict]:
 def _checked_mt(frame: pd.DataFrame, path: pathlib.Path) -> pd.DataFrame:
     """The m(t) columns there are, as numbers a rig can give (``MT_VALUE_LIMITS``), times in
     order; else a ``DataError`` naming the file and the first bad column."""
-    import pandas as pd
+    import pandas as pd  # heavy: as in read_mt_partial
 
     for col, limit in MT_VALUE_LIMITS.items():
         if col not in frame.columns:
@@ -189,7 +189,7 @@ def read_summary(run_dir) -> pd.DataFrame:
     ``vibrated``, numbers for the rest, NaN where a cell is not one); other columns are carried
     along as read.
     """
-    import pandas as pd
+    import pandas as pd  # heavy: as in read_mt_partial
 
     run_dir = pathlib.Path(run_dir)
     if (run_dir / SUMMARY_PARQUET_NAME).is_file():
@@ -210,7 +210,7 @@ def read_summary(run_dir) -> pd.DataFrame:
 
 
 def _read_summary_file(run_dir: pathlib.Path) -> pd.DataFrame:
-    import pandas as pd
+    import pandas as pd  # heavy: as in read_mt_partial
 
     parquet = run_dir / SUMMARY_PARQUET_NAME
     csv = run_dir / SUMMARY_CSV_NAME

@@ -29,6 +29,7 @@ from labflux.store.contract import (
     SUMMARY_PARQUET_NAME,
 )
 from labflux.store.integrity import FILE_EVENT, damage, finished_repeats, recorded_digests
+from labflux.store.reader import read_manifest
 
 
 @dataclass
@@ -147,8 +148,6 @@ def _journal_events(run_dir: pathlib.Path, report: Verification) -> list[dict]:
 
 
 def _check_manifest(run_dir: pathlib.Path, report: Verification) -> None:
-    from labflux.store.reader import read_manifest
-
     try:
         read_manifest(run_dir)
     except LabfluxError as exc:

@@ -22,9 +22,10 @@ from labflux.analysis.flux import SlopeFit, fit_flux, fit_slope
 from labflux.analysis.repeats import point_statistics
 from labflux.errors import UserError
 from labflux.protocol.labtime import finished_step_s
+from labflux.store.confirm import read_confirmation
 from labflux.store.integrity import check_existing_files
-from labflux.store.contract import (DATA_DIR_NAME, JOURNAL_NAME, RUN_LOG_NAME, SUMMARY_CSV_NAME, SUMMARY_PARQUET_NAME,
-                                    mt_path)
+from labflux.store.contract import (DATA_DIR_NAME, JOURNAL_NAME, MANIFEST_NAME, RUN_LOG_NAME, SUMMARY_CSV_NAME,
+                                    SUMMARY_PARQUET_NAME, mt_path)
 from labflux.store.reader import (
     read_journal,
     read_manifest,
@@ -178,8 +179,6 @@ def read_frame(run_dir, now: float | None = None, detail: bool = True) -> Frame:
 # -- the operator and the repeats to look at ----------------------------------------------------
 def _operator_wait(run_dir: pathlib.Path, events: list[dict]) -> OperatorWait | None:
     """The last ``operator_waiting`` when nothing has happened since (confirmed, ended, resumed)."""
-    from labflux.store.confirm import read_confirmation
-
     for e in reversed(events):
         name = e.get("event")
         if name == "operator_waiting":
@@ -234,7 +233,6 @@ def folder_signature(run_dir) -> tuple:
     journal, run.log, the summary, the confirmations and the m(t) files being written. A few
     ``stat`` calls, so it can be polled often; equal signatures mean an unchanged frame."""
     run_dir = pathlib.Path(run_dir)
-    from labflux.store.contract import MANIFEST_NAME
 
     names = (MANIFEST_NAME, JOURNAL_NAME, RUN_LOG_NAME, SUMMARY_CSV_NAME, SUMMARY_PARQUET_NAME)
     sig = [_stat_key(run_dir / n) for n in names]

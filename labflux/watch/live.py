@@ -7,6 +7,10 @@ import os
 import sys
 import threading
 
+from rich.console import Console
+from rich.live import Live
+from rich.text import Text
+
 from labflux.errors import UserError
 from labflux.watch.frame import read_frame
 from labflux.watch.render import draw_figure, render_text
@@ -27,10 +31,6 @@ def live_view(run_dir, stop_event: threading.Event, interval_s: float = 1.0, con
               screen: bool = True) -> None:
     """Redraw the frame of ``run_dir`` in place every ``interval_s`` until ``stop_event`` is set
     (or Ctrl-C, in the main thread). The terminal is restored on the way out."""
-    from rich.console import Console
-    from rich.live import Live
-    from rich.text import Text
-
     console = console or Console()
     with Live(console=console, screen=screen, auto_refresh=False, transient=not screen) as live:
         while True:
@@ -81,7 +81,7 @@ def no_display_reason() -> str | None:
     """Why no matplotlib window can open here, in words; None when one can."""
     if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         return "no display here (DISPLAY and WAYLAND_DISPLAY are not set)"
-    import matplotlib
+    import matplotlib  # heavy: only for a window, never for the terminal's view
 
     backend = matplotlib.get_backend().lower()
     if backend in NON_INTERACTIVE_BACKENDS:
@@ -92,7 +92,7 @@ def no_display_reason() -> str | None:
 def window_loop(run_dir, interval_s: float, once: bool = False) -> None:
     """The frame in a matplotlib window, redrawn every ``interval_s`` until it is closed
     (``once``: drawn once, shown until closed)."""
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # heavy: only for a window, never for the terminal's view
 
     fig = plt.figure("labflux watch", figsize=(11, 7))
     draw_figure(read_frame(run_dir), fig)

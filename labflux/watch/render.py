@@ -72,7 +72,7 @@ def point_lines(points: list[PointFlux], limit: int) -> list[str]:
 # -- the terminal -------------------------------------------------------------------------------
 def render_text(frame: Frame, width: int = 100, height: int = 32, color: bool = False) -> str:
     """The whole frame as text, ``width`` × ``height`` characters at most."""
-    import plotext as plt
+    import plotext as plt  # 0.2 s to import: only where text is drawn, not for the web's views of a frame
 
     width = max(60, int(width))
     height = max(HEADER_LINES + 16, int(height))
@@ -106,7 +106,7 @@ def _chart(plt, draw, data, width: int, height: int, color: bool) -> list[str]:
 
 def _beside(left: list[str], right: list[str], left_width: int) -> list[str]:
     """Two blocks of lines side by side (the left one padded to its width, colours aside)."""
-    import plotext as plt
+    import plotext as plt  # as in render_text
 
     rows = []
     for i in range(max(len(left), len(right))):

@@ -5,19 +5,19 @@ request). ``catalog`` finds runs and files safely, ``views`` turns watch's frame
 Starlette and uvicorn come with the optional extra ``labflux[web]``.
 """
 
+from labflux.errors import UserError
+
 #: The one line said when the extra is missing.
 MISSING_EXTRA = "labflux serve needs the web extra: pip install 'labflux[web]'"
 
 
 def serve(run_dirs, host: str = "127.0.0.1", port: int = 8765, token_file=None, allow_operator: bool = False) -> int:
     """Serve the runs under ``run_dirs`` until Ctrl-C; prints the URL with its token."""
-    from labflux.errors import UserError
-
     try:
-        import starlette  # noqa: F401
-        import uvicorn  # noqa: F401
+        import starlette  # noqa: F401 - the optional web stack (labflux[web]): is it installed?
+        import uvicorn  # noqa: F401 - as starlette
     except ImportError:
         raise UserError(MISSING_EXTRA) from None
-    from labflux.web.server import serve as _serve
+    from labflux.web.server import serve as _serve  # the web stack: only once it is known to be there
 
     return _serve(run_dirs, host=host, port=port, token_file=token_file, allow_operator=allow_operator)

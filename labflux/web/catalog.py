@@ -15,7 +15,7 @@ import re
 from dataclasses import dataclass
 
 from labflux.errors import UserError
-from labflux.store.contract import MANIFEST_NAME
+from labflux.store.contract import JOURNAL_NAME, MANIFEST_NAME
 
 #: What a run id may be: a folder name as ``labflux run`` makes them (``quickstart-20260101T...``).
 RUN_ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._+-]{0,199}")
@@ -95,8 +95,6 @@ class Catalog:
     def signature(self) -> tuple:
         """Changes when a run is added or removed or a manifest or journal changes (a run's
         status and progress): a few ``stat`` calls a run."""
-        from labflux.store.contract import JOURNAL_NAME
-
         sig = []
         for ref in self.runs():
             for name in (MANIFEST_NAME, JOURNAL_NAME):

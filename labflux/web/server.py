@@ -6,7 +6,11 @@ from __future__ import annotations
 import socket
 import sys
 
+import uvicorn
+
 from labflux.errors import UserError
+from labflux.web.app import create_app
+from labflux.web.auth import load_or_create_token, new_token
 
 #: Hosts that mean "every address of this machine": the URL names the machine instead.
 ANY_HOST = ("0.0.0.0", "::", "")
@@ -40,11 +44,6 @@ def url_for(host: str, port: int, token: str) -> str:
 
 
 def serve(run_dirs, host: str = "127.0.0.1", port: int = 8765, token_file=None, allow_operator: bool = False) -> int:
-    import uvicorn
-
-    from labflux.web.app import create_app
-    from labflux.web.auth import load_or_create_token, new_token
-
     token = load_or_create_token(token_file) if token_file else new_token()
     run_dirs = [str(d) for d in (run_dirs or ["runs"])]
     sock = bind(host, port)

@@ -9,6 +9,7 @@ import math
 
 import numpy as np
 
+from labflux.errors import UserError
 from labflux.watch.frame import Frame, read_frame, read_log_tail
 from labflux.watch.render import MAX_DRAWN_SAMPLES
 from labflux.web.catalog import RunRef, run_files
@@ -100,8 +101,6 @@ def detail_json(ref: RunRef, frame: Frame, allow_operator: bool) -> dict:
 
 def read_row(ref: RunRef) -> dict:
     """The list's row of one run; a folder that cannot be read now says why in ``error``."""
-    from labflux.errors import UserError
-
     try:
         return row_json(ref, read_frame(ref.path, detail=False))
     except (UserError, OSError, ValueError, KeyError) as exc:
