@@ -23,6 +23,8 @@ from labflux.errors import UserError
 from labflux.flux_model import FluxModel
 from labflux.hal import Rig
 from labflux.rigspec import RigSpec
+from labflux.shipped import resolve_rig
+from labflux.tomlfile import read_toml
 
 #: Backend name → "module:class". A new backend is one module and one line here.
 BACKENDS = {
@@ -84,14 +86,12 @@ def open_backend(name: str, rig_path: str | Path | None = None, speed: float | N
     if rig_path is not None:
         _refuse_other_backends_rig(name, Path(rig_path))
     module, cls = BACKENDS[name].split(":")
-    from labflux.shipped import resolve_rig
-
     options = {"rig_path": resolve_rig(rig_path) if rig_path else None, "speed": speed}
     if options["rig_path"] is not None:
         _refuse_other_backends_rig(name, options["rig_path"])
     if scenes is not None or dem_cache is not None:
         options |= {"scenes": scenes, "dem_cache": Path(dem_cache) if dem_cache else None}
-    return getattr(importlib.import_module(module), cls)(**options)
+    return getattr(importlib.import_module(module), cls)(**options)  # by name: only the backend asked for loads
 
 
 #: Sections only one backend's rig file has: a file with them given to the other backend is
@@ -103,8 +103,6 @@ _TELL_TALE_SECTIONS = {
 
 
 def _refuse_other_backends_rig(name: str, path: Path) -> None:
-    from labflux.tomlfile import read_toml
-
     if not path.is_file():
         return  # the backend's own loader says so
     data = read_toml(path, "rig file")

@@ -10,6 +10,7 @@ import sys
 import threading
 
 from labflux.drivers.clock import or_wall
+from labflux.drivers.errors import LinkTimeout, ProtocolError
 from labflux.errors import RigFault
 from labflux.hal import OperatorStep
 
@@ -144,8 +145,6 @@ class EmulatorOperator:
         return self.clock.now()
 
     def perform(self, step: OperatorStep) -> None:
-        from labflux.drivers.errors import LinkTimeout, ProtocolError
-
         started = self._now()
         message = json.dumps(step.to_dict())
         while True:

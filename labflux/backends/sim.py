@@ -14,9 +14,12 @@ import sys
 from pathlib import Path
 from typing import Callable
 
-from labflux.errors import UserError
+from labflux.errors import RigFault, UserError
 from labflux.flux_model import ContinuumFluxModel, FluxModel
 from labflux.hal import Rig
+from labflux.sim.dem.parameters import DemParameters
+from labflux.sim.rig import build_sim_rig, load_sim_config
+from labflux.sim.world import flow_state
 
 
 class SimBackend:
@@ -24,8 +27,6 @@ class SimBackend:
 
     def __init__(self, rig_path: Path | None = None, speed: float | None = None, scenes=None,
                  dem_cache: Path | None = None):
-        from labflux.sim.rig import load_sim_config
-
         if speed is not None and not (math.isfinite(speed) and speed > 0):
             raise UserError(f"--speed must be a positive number (got {speed:g})")
         self.rig_path = rig_path
@@ -35,12 +36,10 @@ class SimBackend:
             raise UserError("--workers, --scheduler, --cluster and --cache apply to the DEM flux model "
                             "(flux_model = \"dem\" in the --rig file)")
         if dem_cache is not None:
-            from labflux.sim.dem.parameters import DemParameters
-
             dem = (self.config.dem or DemParameters()).model_copy(update={"cache_dir": str(dem_cache)})
             self.config = self.config.model_copy(update={"dem": dem})
         if scenes is not None:
-            from labflux.sim.dem.executor import load_options
+            from labflux.sim.dem.executor import load_options  # a DEM rig only (its scenes: 0.05 s of pydantic models)
 
             scenes = load_options(scenes.get("workers"), scenes.get("scheduler"), scenes.get("cluster_file"))
         self.scenes = scenes  #: the DEM scene executor (``labflux.sim.dem.executor.ExecutorOptions``)
@@ -55,10 +54,9 @@ class SimBackend:
 
     def _dem_sweep(self, plan):
         """Every DEM scene the plan's points will ask for, at every depth band of the vessel."""
-        from labflux.sim.dem.executor import Sweep
-        from labflux.sim.dem.model import DemFluxModel
-        from labflux.sim.dem.state_scene import scene_for_state
-        from labflux.sim.world import flow_state
+        from labflux.sim.dem.executor import Sweep  # a DEM rig only
+        from labflux.sim.dem.model import DemFluxModel  # a DEM rig only
+        from labflux.sim.dem.state_scene import scene_for_state  # a DEM rig only
 
         params = DemFluxModel.parameters_of(self.config)
         vessel = self.config.vessel
@@ -78,8 +76,8 @@ class SimBackend:
     def describe_plan(self, plan) -> list[str]:
         if self.config.flux_model != "dem":
             return []
-        from labflux.sim.dem.executor import ExecutorOptions, estimated_core_s, format_wall_s
-        from labflux.sim.dem.model import DemFluxModel
+        from labflux.sim.dem.executor import ExecutorOptions, estimated_core_s, format_wall_s  # a DEM rig only
+        from labflux.sim.dem.model import DemFluxModel  # a DEM rig only
 
         sweep = self._dem_sweep(plan)
         cache = DemFluxModel.cache_of(self.config)
@@ -96,9 +94,8 @@ class SimBackend:
         """With an executor: compute every DEM scene the plan will ask for, all at once."""
         if self.config.flux_model != "dem" or self.scenes is None:
             return
-        from labflux.errors import RigFault
-        from labflux.sim.dem.executor import run_sweep
-        from labflux.sim.dem.model import DemFluxModel
+        from labflux.sim.dem.executor import run_sweep  # a DEM rig only
+        from labflux.sim.dem.model import DemFluxModel  # a DEM rig only
 
         outcomes = run_sweep(self._dem_sweep(plan), self.scenes, DemFluxModel.cache_of(self.config), on_status=status)
         failed = [o for o in outcomes if o.error]
@@ -107,8 +104,6 @@ class SimBackend:
                            + "; ".join(f"{o.label}: {o.error}" for o in failed))
 
     def build_rig(self, status: Callable[[str], None] | None = None) -> Rig:
-        from labflux.sim.rig import build_sim_rig
-
         rig = build_sim_rig(self.config, speed=self.speed)
         self._model = rig.state.flux_model
         if self.config.flux_model == "dem" and status is not None:

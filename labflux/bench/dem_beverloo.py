@@ -168,10 +168,10 @@ def _meeting_friction(mu: np.ndarray, ratio: np.ndarray, ratio_err: np.ndarray) 
 
 
 def _figure(pts, free, fixed, path: str) -> None:
-    import matplotlib
+    import matplotlib  # heavy, and set to Agg here: only when the figure is asked for
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # after use("Agg"), as above
 
     d = float(pts["grain_diameter_m"].iloc[0])
     rho = float(pts["bulk_density_kg_m3"].mean())

@@ -84,10 +84,10 @@ def run(args) -> int:
 
 
 def _plot(rows, ref, out):
-    import matplotlib
+    import matplotlib  # heavy, and set to Agg here: only when the figure is asked for
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # after use("Agg"), as above
 
     fig, ax = plt.subplots(figsize=(6, 4.2))
     keys = sorted({(r["box_mm"], r["dt_s"]) for r in rows})

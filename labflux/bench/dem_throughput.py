@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import os
 import statistics
 import sys
 import time
@@ -14,7 +16,7 @@ from labflux.sim.dem import liggghts
 from labflux.sim.dem.cache import cache_dir
 from labflux.sim.dem.runner import restart, settled_engine
 from labflux.sim.dem.scene import load_scene
-from labflux.sim.dem.threads import choose_threads
+from labflux.sim.dem.threads import choose_threads, usable_cores
 
 
 def _ours(settled, threads: int | None, nsteps: int) -> dict:
@@ -82,7 +84,7 @@ def run(args) -> int:
     if args.json:
         top = dict(runs[-1])
         top["by_threads"] = runs
-        print(__import__("json").dumps(top))
+        print(json.dumps(top))
         return 0
     print(f"\n{scene.name}: {runs[0]['n_particles']} grains, {args.steps} steps, median of {args.repeats}")
     print(f"{'threads':>7} {'labflux /s':>12} {'LIGGGHTS /s':>12} {'ratio':>6}")
@@ -103,12 +105,6 @@ def run(args) -> int:
 def _busy(args, scene) -> int:
     """The default thread count (chosen at each run from the cores and their load), one thread
     and all cores, alternately, with ``args.busy`` CPU-bound processes running beside them."""
-    import json
-    import os
-
-    from labflux.sim.dem.runner import settled_engine
-    from labflux.sim.dem.threads import usable_cores
-
     say = (lambda *a: print(*a, file=sys.stderr)) if args.json else print
     cores = usable_cores()
     say(f"settling {scene.name} ({scene.run.settle_s} s; cached after the first time) ...")

@@ -36,7 +36,7 @@ import pandas as pd
 
 from labflux.backends import open_backend
 from labflux.cli import main
-from labflux.errors import UserError
+from labflux.errors import RigFault, UserError
 from labflux.protocol.plan import AcquireStep, make_plan
 from labflux.protocol.spec import load_protocol
 from labflux.shipped import resolve_protocol
@@ -174,8 +174,6 @@ def _campaign(protocol_path, plan, time_scale, seed, faults, skip_sensor, out) -
     wall_s = time.monotonic() - t0
     runs = sorted((out / "run").glob("*/manifest.json"))
     if not runs:
-        from labflux.errors import RigFault
-
         raise RigFault(f"the run over the emulators did not start (exit {rc}): {err.strip()[-500:]}")
     run = runs[0].parent
 
@@ -205,8 +203,6 @@ def _sim_reference(protocol_path, out) -> dict:
     t0 = time.monotonic()
     rc, err = _quiet_main(["run", str(protocol_path), "--out", str(out), "--quiet"])
     if rc != 0:
-        from labflux.errors import RigFault
-
         raise RigFault(f"the simulated reference run failed (exit {rc}): {err.strip()[-300:]}")
     run = next(out.iterdir())
     return {"summary": pd.read_csv(run / "summary.csv"), "wall_s": time.monotonic() - t0}

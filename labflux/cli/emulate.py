@@ -12,7 +12,8 @@ from pathlib import Path
 from labflux.cli import options
 from labflux.errors import UserError
 from labflux.sim.emulated_rig import EmulatedRig, LineSettings
-from labflux.sim.rig_faults import describe_event
+from labflux.sim.rig import load_sim_config
+from labflux.sim.rig_faults import KINDS, describe_event, parse_faults
 
 
 def configure(p) -> None:
@@ -38,8 +39,6 @@ def configure(p) -> None:
     # ---
     p.add_argument("--visa", action="store_true",
                    help="write the rig file's ports as VISA resource strings (needs labflux[visa])")
-    from labflux.sim.rig_faults import KINDS  # light: the fault table only
-
     p.add_argument("--fault", metavar="KIND@T[:DURATION],...",
                    help="inject faults at T seconds of rig time (DURATION: how long they last). KIND: "
                    + ", ".join(KINDS))
@@ -51,13 +50,9 @@ def emulate_command(args) -> int:
         raise UserError(f"--time-scale must be in (0, 1000] (got {args.time_scale:g})")
     sim_config = None
     if args.rig:
-        from labflux.sim.rig import load_sim_config
-
         sim_config = load_sim_config(args.rig)
     faults = None
     if args.fault is not None:
-        from labflux.sim.rig_faults import parse_faults
-
         faults = parse_faults(args.fault)
     out = Path(args.rig_out)
     if out.parent and not out.parent.exists():

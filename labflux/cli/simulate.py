@@ -12,12 +12,15 @@ import sys
 import time
 from pathlib import Path
 
+import numba
+
 from labflux.cli import options
 from labflux.errors import UserError
 from labflux.sim.dem.cache import result_dict, store_result
 from labflux.sim.dem.executor import ExecutorOptions, Sweep, load_options, run_sweep
 from labflux.sim.dem.runner import run_scene
 from labflux.sim.dem.scene import load_scene
+from labflux.sim.dem.threads import choose_threads
 
 
 def configure(p) -> None:
@@ -143,8 +146,4 @@ def _one_scene(args, scene_path) -> int:
 
 def _thread_choice(asked: int | None):
     """The threads a scene runs on (``threads.choose_threads``: asked, or the free cores)."""
-    import numba
-
-    from labflux.sim.dem.threads import choose_threads
-
     return choose_threads(asked, limit=numba.config.NUMBA_NUM_THREADS)

@@ -11,9 +11,11 @@ from typing import Iterator
 
 import numpy as np
 
+from labflux.control import GammaLoop, LoopSettings
 from labflux.errors import BalanceOverload
 from labflux.hal import MassBlock, MassReading, OperatorStep, SettleCriteria, SettleReport
 from labflux.rigspec import Envelope
+from labflux.sim.plant import ShakerPlant, SimDriveOutput, SimVibrationSensors
 from labflux.sim.world import Drive, SimWorld
 
 
@@ -98,9 +100,6 @@ class SimShaker:
     −20 dB, clipped dB steps, envelope clamp, abort checks, ramp down on stop."""
 
     def __init__(self, world: SimWorld, envelope: Envelope):
-        from labflux.control import GammaLoop, LoopSettings
-        from labflux.sim.plant import ShakerPlant, SimDriveOutput, SimVibrationSensors
-
         self.world = world
         self.envelope = envelope
         self.plant = ShakerPlant(world)

@@ -10,12 +10,13 @@ from labflux.sim.config import SimRigConfig
 from labflux.sim.devices import SimBalance, SimOperator, SimShaker
 from labflux.flux_model import ContinuumFluxModel, FluxModel
 from labflux.sim.world import SimWorld
+from labflux.tomlfile import load_model
 
 
 def make_flux_model(config: SimRigConfig) -> FluxModel:
     if config.flux_model == "continuum":
         return ContinuumFluxModel(config.continuum)
-    from labflux.sim.dem.model import DemFluxModel  # heavy (numba): only when asked for
+    from labflux.sim.dem.model import DemFluxModel  # the DEM (its scene modules, numba when it runs): a DEM rig only
 
     return DemFluxModel.from_rig_config(config)
 
@@ -24,8 +25,6 @@ def load_sim_config(path: str | Path | None) -> SimRigConfig:
     """The simulated rig's configuration from a TOML file, or the defaults."""
     if path is None:
         return SimRigConfig()
-    from labflux.tomlfile import load_model
-
     return load_model(Path(path), SimRigConfig, what="simulated rig file")
 
 

@@ -13,6 +13,7 @@ reported with its error while the sweep goes on. Workers run one numba thread ea
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import time
@@ -21,8 +22,9 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 from labflux.errors import UserError
-from labflux.sim.dem.cache import load_cached_result, results_dir, store_result
-from labflux.sim.dem.scene import Scene
+from labflux.sim.dem.cache import load_cached_result, result_dict, results_dir, store_result
+from labflux.sim.dem.scene import Scene, parse_scene
+from labflux.tomlfile import read_toml
 
 #: What one core does, measured on the LIGGGHTS settled bed (docs/dem.md): the basis of the
 #: compute estimates a dry run prints.
@@ -67,7 +69,7 @@ class ExecutorOptions:
 
 def _distributed():
     try:
-        import distributed
+        import distributed  # optional (labflux[cluster]), and heavy: only when scenes go to Dask
     except ImportError:
         raise UserError(MISSING_HINT) from None
     return distributed
@@ -90,8 +92,6 @@ class ClusterSpec:
     KEYS = {"kind", "queue", "cores", "memory", "walltime", "jobs", "account", "job_extra_directives"}
 
     def __init__(self, path: Path):
-        from labflux.tomlfile import read_toml
-
         data = read_toml(Path(path), "cluster file").get("cluster")
         if not isinstance(data, dict):
             raise UserError(f"{path}: needs a [cluster] table (kind, queue, cores, memory, walltime, jobs)")
@@ -109,7 +109,7 @@ class ClusterSpec:
 
     def start(self):
         try:
-            import dask_jobqueue
+            import dask_jobqueue  # optional (labflux[cluster]): only for a --cluster file
         except ImportError:
             raise UserError("a --cluster file needs dask-jobqueue: pip install 'labflux[cluster]'") from None
         d = dict(self.data)
@@ -123,8 +123,6 @@ class ClusterSpec:
 
 def open_client(options: ExecutorOptions):
     """A Dask client for ``options`` and a function that closes what was started for it."""
-    import logging
-
     distributed = _distributed()
     # Dask's own chatter (workers starting and closing) is not for the person at the terminal
     logging.getLogger("distributed").setLevel(logging.ERROR)
@@ -155,16 +153,14 @@ def compute_scene(scene_data: dict, expected_hash: str, settle_cache: str | None
     """The task a worker runs: rebuild the scene, check it is the one submitted, run it on one
     thread, and return its result (with the worker's address). ``settle_cache``: where the
     settled bed is kept (default: the DEM cache)."""
-    from labflux.sim.dem.cache import result_dict
-    from labflux.sim.dem.runner import run_scene
-    from labflux.sim.dem.scene import parse_scene
+    from labflux.sim.dem.runner import run_scene  # the engine (numba): not for a dry run's estimate of the scenes
 
     scene = parse_scene(scene_data, where=str(scene_data.get("name", "scene")))
     if scene.hash() != expected_hash:
         raise RuntimeError(f"scene {scene.name} changed in transit: hash {scene.hash()}, submitted {expected_hash}")
     result = result_dict(run_scene(scene, threads=1, cache_dir=Path(settle_cache) if settle_cache else None))
     try:
-        from distributed import get_worker
+        from distributed import get_worker  # optional: a scene run in this process has no worker
 
         result["worker"] = get_worker().address
     except (ImportError, ValueError):

@@ -8,6 +8,7 @@ parameters are ``parameters.DemParameters`` (the ``[dem]`` section of a sim rig 
 from __future__ import annotations
 
 import os
+import shutil
 from pathlib import Path
 
 from labflux import physics
@@ -48,7 +49,7 @@ class DemFluxModel:
     def __init__(self, params: DemParameters = DemParameters(), cache: str | os.PathLike | None = None, runner=None):
         """``cache``: the folder of scene results (default ``params.cache_dir``, else
         ``cache.results_dir()``); ``runner``: what runs a scene (default ``runner.run_scene``)."""
-        from labflux.sim.dem import runner as _runner
+        from labflux.sim.dem import runner as _runner  # the engine (numba): not for a dry run (class methods only)
 
         self.params = params
         if cache is None:
@@ -84,8 +85,6 @@ class DemFluxModel:
     def record_in(self, run_dir: Path) -> list[dict]:
         """Copy the results of the scenes used into ``run_dir/dem_results/`` (a run folder then
         says which DEM points it used, whatever happens to the cache) and list them."""
-        import shutil
-
         dest = Path(run_dir) / "dem_results"
         listed = []
         for h, name in sorted(self.scenes_used.items(), key=lambda kv: kv[1]):

@@ -25,7 +25,7 @@ def write_snapshot(path: Path, eng: Engine) -> None:
     """The grains in play (parked outflow excluded) at eng.t, one Parquet file, atomically:
     columns grain, t_s, x_m, y_m, z_m (lab frame: the floor's offset added), radius_m, vx_m_s,
     vy_m_s, vz_m_s."""
-    import pandas as pd
+    import pandas as pd  # heavy: only for a run that asks for snapshots, not on every scene worker
 
     a = eng.active.astype(bool)
     zf = vf = 0.0

@@ -17,6 +17,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from labflux import physics
+from labflux.shipped import resolve_scene
 from labflux.sim.dem import contact
 from labflux.tomlfile import read_toml, validate_model
 
@@ -231,7 +232,5 @@ def parse_scene(data: dict, where: str = "scene") -> Scene:
 def load_scene(path: str | Path) -> Scene:
     """A scene file, or a shipped scene by name, checked as ``parse_scene`` checks it
     (``labflux.tomlfile``'s messages)."""
-    from labflux.shipped import resolve_scene
-
     p = resolve_scene(path)
     return parse_scene(read_toml(p, "scene file"), str(p))
