@@ -8,9 +8,11 @@ None when the data hold nothing to plot.
 from __future__ import annotations
 
 import pathlib
+import textwrap
 
 import numpy as np
 import pandas as pd
+from matplotlib import colormaps
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
@@ -44,16 +46,12 @@ def _setup_label(D: float, d: float) -> str:
 
 
 def _gamma_colours(gammas) -> dict:
-    from matplotlib import colormaps
-
     vals = sorted({round(float(g), 6) for g in gammas})
     cmap = colormaps["viridis"]
     return {g: cmap(0.9 * i / max(len(vals) - 1, 1)) for i, g in enumerate(vals)}
 
 
 def _setup_colours(keys) -> dict:
-    from matplotlib import colormaps
-
     cmap = colormaps["tab10"]
     return {k: cmap(i % 10) for i, k in enumerate(sorted(set(keys)))}
 
@@ -109,8 +107,6 @@ def figure_beverloo(an: Analysis, out: pathlib.Path) -> pathlib.Path | None:
 
 
 def _wrap(text: str, width: int = 60) -> str:
-    import textwrap
-
     return "\n".join(textwrap.wrap(text, width))
 
 

@@ -354,7 +354,7 @@ def _variance_dof(walk_kg2: float, white_kg2: float, mu: np.ndarray, c: np.ndarr
 def _t_inflation(dof: float) -> float:
     """Student's 97.5 % point over the normal's for ``dof`` (1 for many): the stated error
     times this gives 95 % intervals of ±1.96 stated errors."""
-    from scipy.special import stdtrit
+    from scipy.special import stdtrit  # heavy (0.1 s): not for planning, which imports this module (protocols list)
 
     if not math.isfinite(dof) or dof > 1e6:
         return 1.0

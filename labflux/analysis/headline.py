@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import pathlib
 
+from labflux.analysis.fits.cuts import fits_within_reach
 from labflux.errors import UserError
 
 
@@ -19,7 +20,7 @@ def headline_text(run_dir: pathlib.Path) -> str | None:
     "α = 21.2 ± 0.4 at d = 0.91 mm (χ²/dof 1.1, Γ ≥ 2 and v_max ≤ 0.3 m/s)". Never raises
     for a run whose data support no fit; a folder that is not a run is a UserError.
     """
-    from labflux.analysis.report import analyse_runs
+    from labflux.analysis.report import analyse_runs  # pandas and scipy.optimize: not for a run no fit is made of
 
     _, an = analyse_runs([pathlib.Path(run_dir)])
     parts = []
@@ -50,8 +51,6 @@ def safe_headline_text(run_dir: pathlib.Path, rows: list[dict] | None = None) ->
     """``headline_text`` that turns a UserError into None (for the end of a run). With the run's
     summary ``rows``, a run whose points are too few for any fit (``fits_within_reach``) gets
     None without loading the analysis (pandas, scipy.optimize: half a second of CPU)."""
-    from labflux.analysis.fits.cuts import fits_within_reach
-
     if rows is not None and not fits_within_reach(rows):
         return None
     try:

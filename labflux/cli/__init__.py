@@ -60,7 +60,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     for name, module, help_text in COMMANDS:
         p = sub.add_parser(name, help=help_text, description=help_text[:1].upper() + help_text[1:] + ".")
         if argv is None or name == chosen:
-            importlib.import_module(module).configure(p)
+            importlib.import_module(module).configure(p)  # on purpose: only the command run is loaded
     return parser
 
 

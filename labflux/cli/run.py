@@ -12,6 +12,7 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
+from labflux.analysis.headline import safe_headline_text
 from labflux.cli import options
 from labflux.errors import UserError
 from labflux.hal import OperatorStep
@@ -19,7 +20,8 @@ from labflux.protocol import labtime
 from labflux.protocol.labtime import format_lab_time
 from labflux.protocol.plan import AcquireStep
 from labflux.running.progress import NullProgress, RichProgress
-from labflux.running.session import prepare_run
+from labflux.running.session import execute_run, prepare_run
+from labflux.store.reader import read_manifest
 
 
 def configure(p) -> None:
@@ -148,18 +150,13 @@ def run_command(args) -> int:
 
 def _execute(args, prepared, console) -> int:
     """The run itself, then its points, the design's outcome and the fits' headline."""
-    # the run path's store and analysis (pyarrow, pandas, scipy.optimize) load here, not for a dry run
-    from labflux.analysis.headline import safe_headline_text
-    from labflux.running.session import execute_run
-    from labflux.store.reader import read_manifest
-
     progress = NullProgress() if args.quiet or args.live else RichProgress()
     views = []
 
     def announce(run_dir: Path) -> None:
         console.print(f"Run folder: {run_dir}")
         if args.live and not args.quiet:
-            from labflux.watch import start_live_view  # the live view's reading and fitting: only with --live
+            from labflux.watch.live import start_live_view  # the live view (pyarrow, rich.live): only with --live
 
             views.append(start_live_view(run_dir))  # --live: labflux watch's view, in a background thread
 

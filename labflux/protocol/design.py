@@ -270,8 +270,7 @@ class AdaptiveDesign:
     def _fit_eqn5(chosen, per_point, x_of, scatter2, a0, b0):
         """Weighted least squares of ln Φ = a − 3 ln(1 + x e^−b) on the chosen points' repeats:
         (a, b, covariance, information)."""
-        # heavy (scipy.optimize), and only a running design fits: not for planning or listing
-        from scipy.optimize import least_squares
+        from scipy.optimize import least_squares  # heavy: only a running design fits, not planning or listing
 
         x = np.array([x_of[pi] for pi in chosen for _ in per_point[pi]], float)
         y = np.array([yy for pi in chosen for yy, _ in per_point[pi]], float)
@@ -295,13 +294,12 @@ class AdaptiveDesign:
 
     def _analysis_rel_error(self, repeats: dict, setup) -> float:
         """α's relative error as ``labflux analyze`` would state it for this setup now."""
-        # heavy (pandas, the analysis' fits), and only a running design fits: not for planning
-        import pandas as pd
+        import pandas as pd  # heavy: only a running design fits, not planning or listing
 
-        from labflux.analysis.fits.depth import correct_for_depth
-        from labflux.analysis.fits.dilation import fit_alpha
-        from labflux.analysis.fits.reference import normalize
-        from labflux.analysis.runs import setup_keys
+        from labflux.analysis.fits.depth import correct_for_depth  # pandas: as above
+        from labflux.analysis.fits.dilation import fit_alpha  # pandas and scipy.optimize: as above
+        from labflux.analysis.fits.reference import normalize  # pandas: as above
+        from labflux.analysis.runs import setup_keys  # pandas and the store's readers: as above
 
         rows = [r for r in summary_rows(self.plan, repeats) if r["setup"] == setup.index and r["n_repeats"] > 0]
         if not rows:
