@@ -1,5 +1,6 @@
 """The house's layers are import-linter contracts (pyproject.toml): a crossing fails here."""
 
+import json
 import os
 import shutil
 import subprocess
@@ -93,35 +94,43 @@ def _as_installed(tmp_path: Path) -> Path:
     return root
 
 
+#: Prints the circles of the tree on PYTHONPATH as JSON: run in a child, because grimp finds a
+#: package through the import system, and this process has the checkout's labflux imported.
+_CIRCLES = """
+import importlib.util, json, grimp
+graph = grimp.build_graph("labflux", include_external_packages=False, cache_dir=None)
+imports = {m: graph.find_modules_directly_imported_by(m) for m in graph.modules}
+
+def reached(start):
+    seen, todo = set(), [start]
+    while todo:
+        for m in imports[todo.pop()]:
+            if m not in seen:
+                seen.add(m)
+                todo.append(m)
+    return seen
+
+reach = {m: reached(m) for m in imports}
+circles, placed = [], set()
+for m in sorted(imports):
+    if m in reach[m] and m not in placed:
+        circle = sorted(o for o in reach[m] if m in reach[o])
+        placed.update(circle)
+        circles.append(circle)
+print(json.dumps({"package": importlib.util.find_spec("labflux").origin, "circles": circles}))
+"""
+
+
 def _import_circles(root: Path) -> list[list[str]]:
     """Each set of modules that import one another round a circle (any import: at the top, in a
     function or for type checking), sorted."""
-    import grimp
-
-    sys.path.insert(0, str(root))
-    try:
-        graph = grimp.build_graph("labflux", include_external_packages=False, cache_dir=None)
-    finally:
-        sys.path.remove(str(root))
-    imports = {m: graph.find_modules_directly_imported_by(m) for m in graph.modules}
-
-    def reached(start: str) -> set[str]:
-        seen, todo = set(), [start]
-        while todo:
-            for m in imports[todo.pop()]:
-                if m not in seen:
-                    seen.add(m)
-                    todo.append(m)
-        return seen
-
-    reach = {m: reached(m) for m in imports}
-    circles, placed = [], set()
-    for m in sorted(imports):
-        if m in reach[m] and m not in placed:
-            circle = sorted(o for o in reach[m] if m in reach[o])
-            placed.update(circle)
-            circles.append(circle)
-    return circles
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    res = subprocess.run([sys.executable, "-c", _CIRCLES], capture_output=True, text=True, timeout=120, cwd=root,
+                         env=env, preexec_fn=sigint_default)
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout)
+    assert Path(out["package"]).parent == root / "labflux"  # the copy was read, not the checkout
+    return out["circles"]
 
 
 def test_no_module_imports_round_a_circle(tmp_path):
