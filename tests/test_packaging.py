@@ -95,3 +95,77 @@ def test_a_scene_is_found_by_name_or_clone_path(tmp_path, monkeypatch):
     assert load_scene("liggghts_discharge").hash() == load_scene(shipped_scenes()["liggghts_discharge"]).hash()
     with pytest.raises(UserError, match="no_such_scene"):
         load_scene("no_such_scene")
+
+
+# -- one tree: labflux.drivers and labflux.protocols are labflux's own -------------------------
+
+#: A first clone's editable finder, as setuptools writes it: labflux.drivers and
+#: labflux.protocols by name to FIRST's folders, after the path's own finder (and before this
+#: environment's own editable finder, if it has one).
+_FIRST_CLONES_FINDER = """
+import importlib.machinery, importlib.util, sys
+FIRST = sys.argv[1]
+
+class EditableFinder:
+    @staticmethod
+    def find_spec(name, path=None, target=None):
+        folder = {"labflux.drivers": "drivers", "labflux.protocols": "protocols"}.get(name)
+        if folder:
+            return importlib.util.spec_from_file_location(
+                name, f"{FIRST}/{folder}/__init__.py", submodule_search_locations=[f"{FIRST}/{folder}"])
+
+sys.meta_path.insert(sys.meta_path.index(importlib.machinery.PathFinder) + 1, EditableFinder)
+"""
+
+
+def _copy(tmp_path, layout: str) -> Path:
+    """The tree as a second clone has it (``clone``: drivers/ and protocols/ beside labflux/) or as
+    a wheel installs it (``wheel``: inside labflux/)."""
+    import shutil
+
+    root = tmp_path / layout
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc")
+    shutil.copytree(ROOT / "labflux", root / "labflux", ignore=ignore)
+    inside = root / "labflux" if layout == "wheel" else root
+    for folder in ("drivers", "protocols"):
+        shutil.copytree(ROOT / folder, inside / folder, ignore=ignore)
+    return root
+
+
+def _python(root: Path, code: str, first: Path):
+    import os
+    import subprocess
+    import sys
+
+    from conftest import sigint_default
+
+    env = {**os.environ, "PYTHONPATH": str(root), "COLUMNS": "200"}
+    return subprocess.run([sys.executable, "-c", _FIRST_CLONES_FINDER + code, str(first)], capture_output=True,
+                          text=True, timeout=120, cwd=root, env=env, preexec_fn=sigint_default)
+
+
+@pytest.mark.parametrize("package", ["labflux.drivers", "labflux.protocols"])
+def test_a_second_clone_refuses_the_first_clones_drivers_and_protocols(tmp_path, package):
+    second = _copy(tmp_path, "clone")
+    res = _python(second, f"import {package}", first=ROOT)
+    last = res.stderr.strip().splitlines()[-1]
+    assert res.returncode == 1 and last.startswith("labflux.tree.OtherTreeError: ")
+    assert f"{package} is {ROOT / package.split('.')[1]} but labflux is {second / 'labflux'}" in last
+    assert f"in {second}, use a venv of its own with `pip install -e .` there" in last
+    cli = _python(second, "from labflux.cli import main; sys.exit(main(['protocols', 'list']))", first=ROOT)
+    assert cli.returncode == 2 and cli.stderr.count("\n") == 1 and "Traceback" not in cli.stderr
+    assert cli.stderr.startswith(f"labflux: error: labflux.protocols is {ROOT / 'protocols'} but labflux is")
+    drivers = _python(second, "from labflux.cli import main; sys.exit(main(['instrument', 'drivers']))", first=ROOT)
+    assert drivers.returncode == 2 and drivers.stderr.count("\n") == 1  # refused while the parser is built
+
+
+def test_a_wheel_and_a_clone_with_its_own_install_pass(tmp_path):
+    check = ("import labflux.drivers.registry, labflux.protocols\n"
+             "from labflux.cli import main; sys.exit(main(['protocols', 'list']))")
+    wheel = _copy(tmp_path, "wheel")  # drivers/ and protocols/ inside site-packages/labflux/, as the wheel has them
+    res = _python(wheel, check, first=tmp_path / "nowhere")
+    assert res.returncode == 0, res.stderr
+    assert "quickstart" in res.stdout
+    clone = _copy(tmp_path, "clone")  # a clone whose editable install is its own
+    res = _python(clone, check, first=clone)
+    assert res.returncode == 0, res.stderr
