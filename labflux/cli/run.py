@@ -13,12 +13,14 @@ from rich.console import Console
 from rich.table import Table
 
 from labflux.analysis.headline import safe_headline_text
+from labflux.backends import BACKENDS
 from labflux.cli import options
 from labflux.errors import UserError
 from labflux.hal import OperatorStep
 from labflux.protocol import labtime
 from labflux.protocol.labtime import format_lab_time
 from labflux.protocol.plan import AcquireStep
+from labflux.protocol.spec import ProtocolSpec
 from labflux.running.progress import NullProgress, RichProgress
 from labflux.running.session import execute_run, prepare_run
 from labflux.store.reader import read_manifest
@@ -28,15 +30,16 @@ def configure(p) -> None:
     p.description = ("Plan a protocol, check it against the rig's envelope and inventory, and run it: "
                      "m(t) for every repeat, a summary with Φ and its error bar per point.")
     p.add_argument("protocol", metavar="PROTOCOL", help="protocol TOML file, or a shipped protocol by name (labflux protocols list), e.g. quickstart")
-    p.add_argument("--backend", choices=["sim", "hardware"], default="sim", help="simulated rig (default) or instruments")
+    p.add_argument("--backend", choices=list(BACKENDS), default="sim", help="simulated rig (default) or instruments")
     options.rig(p, help=options.RIG_HELP + "; required for hardware")
     p.add_argument("--out", metavar="DIR", default="runs", help="where run folders are created (default: runs)")
     p.add_argument("--dry-run", action="store_true", help="print the plan and its duration; drive nothing")
     p.add_argument("--resume", metavar="RUN_DIR", help="complete an interrupted run in RUN_DIR")
     p.add_argument("--speed", type=float, metavar="X", help="simulated rig: pace virtual time at X × real time")
-    p.add_argument("--seed", type=int, metavar="N", help="override the protocol's seed")
-    p.add_argument("--acquisition-s", type=float, metavar="T", help="override the acquisition time per repeat [s]")
-    p.add_argument("--repeats", type=int, metavar="N", help="override the repeats per point")
+    for name, option in OVERRIDE_OPTIONS.items():  # --seed, --acquisition-s, --repeats
+        field = ProtocolSpec.model_fields[name]
+        p.add_argument(option, type=field.annotation, metavar="T" if name.endswith("_s") else "N",
+                       help=f"override the protocol's {field.description}")
     p.add_argument("--note", metavar="TEXT", help="a note on this run, kept in the manifest and the summary")
     dem = p.add_argument_group("DEM flux model (flux_model = \"dem\" in the --rig file)")
     options.scene_executor(dem, what="the run's scenes first")
@@ -49,8 +52,9 @@ def configure(p) -> None:
     p.set_defaults(func=run_command)
 
 
-#: How ``labflux run`` names the protocol fields it can override (for messages).
-OVERRIDE_OPTIONS = {"seed": "--seed", "acquisition_s": "--acquisition-s", "repeats": "--repeats"}
+#: The options of the protocol fields a run may override, by field (``--acquisition-s``), for
+#: the parser and for messages.
+OVERRIDE_OPTIONS = {name: "--" + name.replace("_", "-") for name in ProtocolSpec.overridable}
 
 
 def _scene_executor(args) -> dict | None:
@@ -136,7 +140,7 @@ def run_command(args) -> int:
     _check_args(args)
     prepared = prepare_run(
         args.protocol, backend=args.backend, rig=args.rig, speed=args.speed, resume=args.resume,
-        overrides={"seed": args.seed, "acquisition_s": args.acquisition_s, "repeats": args.repeats},
+        overrides={name: getattr(args, name) for name in OVERRIDE_OPTIONS},
         option_names=OVERRIDE_OPTIONS, note=args.note, scenes=_scene_executor(args), dem_cache=args.cache,
     )
     if args.dry_run:

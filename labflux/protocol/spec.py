@@ -31,7 +31,7 @@ from __future__ import annotations
 import math
 import re
 from pathlib import Path
-from typing import Annotated, ClassVar, Literal, Union
+from typing import Annotated, ClassVar, Literal, Union, get_args
 
 import numpy as np
 from pydantic import (BaseModel, ConfigDict, Field, PositiveFloat, StrictBool, StrictInt, ValidationError,
@@ -197,10 +197,11 @@ class VmaxAdaptiveSweep(_Sweep):
                                      description="s/d at which the plateau starts (paper: 0.4)")
 
 
-Sweep = Annotated[
-    Union[UnvibratedSweep, FrequencyGammaSweep, AmplitudeSweep, VmaxSweep, VmaxAdaptiveSweep],
-    Field(discriminator="kind"),
-]
+#: The sweeps a protocol may have, one class a kind (its ``kind`` literal).
+SWEEP_CLASSES = (UnvibratedSweep, FrequencyGammaSweep, AmplitudeSweep, VmaxSweep, VmaxAdaptiveSweep)
+#: The sweep kinds, read from the classes: ``("unvibrated", "frequency_gamma", ...)``.
+SWEEP_KINDS: tuple[str, ...] = tuple(get_args(c.model_fields["kind"].annotation)[0] for c in SWEEP_CLASSES)
+Sweep = Annotated[Union[SWEEP_CLASSES], Field(discriminator="kind")]
 
 
 class SettleSpec(_Model):
@@ -223,9 +224,9 @@ class ProtocolSpec(_Model):
     #: names the run folder (``<name>-<UTC time>``): a file name's length at most
     name: str = Field(min_length=1, max_length=NAME_MAX_CHARS)
     description: str = Field("", max_length=10_000)
-    seed: int = Field(0, ge=0, le=2**63 - 1)
-    acquisition_s: float = Field(120.0, gt=0, le=3600)
-    repeats: int = Field(5, ge=1, le=100)
+    seed: int = Field(0, ge=0, le=2**63 - 1, description="seed")
+    acquisition_s: float = Field(120.0, gt=0, le=3600, description="acquisition time per repeat [s]")
+    repeats: int = Field(5, ge=1, le=100, description="repeats per point")
     transient_s: float = Field(2.0, ge=0, description="start of each m(t) left out of the flux fit")
     setups: Annotated[list[Setup], Field(min_length=1, alias="setup")]
     sweeps: Annotated[list[Sweep], Field(min_length=1, alias="sweep")]
@@ -235,7 +236,7 @@ class ProtocolSpec(_Model):
     metadata: dict[str, MetadataValue] = Field(default_factory=dict)
 
     #: Names pydantic puts into error locations for union members; hidden from people.
-    loc_tags: ClassVar[frozenset[str]] = frozenset({"unvibrated", "frequency_gamma", "amplitude", "vmax", "vmax_adaptive"})
+    loc_tags: ClassVar[frozenset[str]] = frozenset(SWEEP_KINDS)
 
     @field_validator("name")
     @classmethod
@@ -265,7 +266,8 @@ class ProtocolSpec(_Model):
                     raise ValueError(f"sweep[{i}].setups: no setup {s} (there are {len(self.setups)}, from 0)")
         return self
 
-    #: Fields a run may override (``labflux run --seed/--acquisition-s/--repeats``).
+    #: Fields a run may override: the one list (``labflux run`` makes its options
+    #: ``--seed/--acquisition-s/--repeats`` of it, ``with_overrides`` and a resume read it).
     overridable: ClassVar[tuple[str, ...]] = ("seed", "acquisition_s", "repeats")
 
     def with_overrides(self, names: dict[str, str] | None = None, **overrides) -> "ProtocolSpec":
@@ -326,5 +328,5 @@ def load_protocol(path_or_name: str | Path) -> ProtocolSpec:
     return load_model(resolve_protocol(path_or_name), ProtocolSpec, what="protocol file")
 
 
-__all__ = ["ProtocolSpec", "Setup", "Sweep", "SettleSpec", "Span", "VmaxAdaptiveSweep", "VmaxRange", "load_protocol",
+__all__ = ["ProtocolSpec", "Setup", "Sweep", "SWEEP_KINDS", "SettleSpec", "Span", "VmaxAdaptiveSweep", "VmaxRange", "load_protocol",
            "_values"]
