@@ -143,3 +143,31 @@ def test_a_circle_through_a_late_import_is_found(tmp_path):
     visa = root / "labflux" / "drivers" / "visa.py"
     visa.write_text(visa.read_text() + "\n\ndef _late():\n    from labflux.drivers.transport import open_transport\n")
     assert _import_circles(root) == [["labflux.drivers.transport", "labflux.drivers.visa"]]
+
+
+def _readme_floors() -> dict[int, set[str]]:
+    """The README's layout table: floor → the modules on it (``labflux/bench/`` → labflux.bench;
+    a bare ``rigspec.py`` is labflux's)."""
+    import re
+
+    text = (ROOT / "README.md").read_text()
+    table = text[text.index("| floor | folder |"):].split("\n\n", 1)[0]
+    floors: dict[int, set[str]] = {}
+    for row in table.splitlines()[2:]:
+        floor, folder = (cell.strip() for cell in row.strip("|").split("|")[:2])
+        if not floor.isdigit():
+            continue  # drivers/, protocols/, tests/: beside the floors
+        for path in re.findall(r"`([^`]+)`", folder):
+            path = path if path.startswith("labflux/") else f"labflux/{path}"
+            floors.setdefault(int(floor), set()).add(path.removesuffix("/").removesuffix(".py").replace("/", "."))
+    return floors
+
+
+def test_the_readmes_layout_table_has_the_contracts_layers():
+    """The README's floors are pyproject's layers, top down, module for module."""
+    import tomllib
+
+    config = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]["contracts"]
+    (layers,) = [c["layers"] for c in config if c["type"] == "layers"]
+    from_pyproject = {i + 1: {m.strip() for m in layer.split("|")} for i, layer in enumerate(layers)}
+    assert _readme_floors() == from_pyproject
