@@ -22,7 +22,7 @@ from labflux.protocol.labtime import format_lab_time
 from labflux.protocol.plan import AcquireStep
 from labflux.protocol.spec import ProtocolSpec
 from labflux.running.progress import NullProgress, RichProgress
-from labflux.running.session import execute_run, prepare_run
+from labflux.running.prepare import prepare_run
 from labflux.store.reader import read_manifest
 
 
@@ -154,6 +154,8 @@ def run_command(args) -> int:
 
 def _execute(args, prepared, console) -> int:
     """The run itself, then its points, the design's outcome and the fits' headline."""
+    from labflux.running.session import execute_run  # the run: its runner and store (pyarrow), never a dry run's
+
     progress = NullProgress() if args.quiet or args.live else RichProgress()
     views = []
 

@@ -1,8 +1,8 @@
-"""``labflux stop RUN_DIR``: the emergency stop of a run by its folder (``labflux.running.stop``):
-the run's process is asked to stop (shaker ramped down and off, files closed) and its recorded
-state is said; a hardware run that does not answer gets the off over its generator's port
-(``instrument shaker off``'s path). Never refused: exit 0 when the output is confirmed off, 3
-when it is not (said so), 2 for a folder that is not a run."""
+"""``labflux stop RUN_DIR``: the emergency stop of a run by its folder (``labflux.safety.stop_run``,
+as ``labflux.stop`` from Python): the run's process is asked to stop (shaker ramped down and off,
+files closed) and its recorded state is said; a hardware run that does not answer gets the off
+over its generator's port (``instrument shaker off``'s path). Never refused: exit 0 when the
+output is confirmed off, 3 when it is not (said so), 2 for a folder that is not a run."""
 
 from __future__ import annotations
 
@@ -11,10 +11,8 @@ import sys
 
 from labflux.backends.hardware_config import GeneratorConfig
 from labflux.cli import options
-from labflux.cli.instrument.emergency import generator_off
 from labflux.errors import UserError
-from labflux.running.stop import stop_run
-from labflux.tomlfile import validate_model
+from labflux.safety.stop_run import stop_run
 
 
 def configure(p) -> None:
@@ -26,15 +24,8 @@ def configure(p) -> None:
 def stop_command(args) -> int:
     if not (math.isfinite(args.wait_s) and 0 < args.wait_s <= 600):
         raise UserError(f"--wait-s must be in (0, 600] s (got {args.wait_s:g})")
-    report = stop_run(args.run_dir, answer_s=args.wait_s)
-    state, lines = report.state, list(report.lines)
-    if state != "off" and report.generator is not None:
-        section = validate_model(report.generator, GeneratorConfig, f"{args.run_dir}: the manifest's [generator]")
-        lines.append(f"sending the off over the run's generator port {section.port}")
-        off = generator_off(section, answer_s=args.wait_s, reason="labflux stop", ask_holder=not report.unanswered)
-        state = off.state
-        lines += off.lines
-    for line in lines[:-1]:
+    report = stop_run(args.run_dir, answer_s=args.wait_s, generator_model=GeneratorConfig)
+    for line in report.lines[:-1]:
         print(line, flush=True)
-    print(lines[-1], file=sys.stdout if state == "off" else sys.stderr, flush=True)
-    return 0 if state == "off" else 3
+    print(report.lines[-1], file=sys.stdout if report.state == "off" else sys.stderr, flush=True)
+    return report.exit_status
