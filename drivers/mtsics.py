@@ -9,6 +9,7 @@ line is stamped on arrival with the rig's clock.
 from __future__ import annotations
 
 import math
+import re
 import time
 from dataclasses import dataclass
 
@@ -29,7 +30,7 @@ from labflux.drivers.errors import (
 )
 from labflux.drivers.balance_stream import StampedBalance
 from labflux.drivers.registry import DriverInfo
-from labflux.drivers.transport import LineTransport
+from labflux.drivers.link import LineTransport
 
 #: Units a balance may report, in kg.
 UNITS_KG = {
@@ -139,8 +140,6 @@ def parse_quoted(line: str, ident: str) -> str:
 
 def parse_quoted_all(line: str, ident: str) -> list[str]:
     """Every quoted field of an ``I1``-style reply: ``I1 A "01" "2.20" "2.20" "" ""``."""
-    import re
-
     parse_quoted(line, ident)  # the shape and the status
     return re.findall(r'"([^"]*)"', line)
 

@@ -30,6 +30,7 @@ from labflux.store.contract import (
     SUMMARY_PARQUET_NAME,
 )
 from labflux.store.integrity import damage, finished_repeats, recorded_digests
+from labflux.store.reader import read_manifest
 from labflux.store.records import SCHEMA_VERSION, Event, RunBegun, read_record
 
 
@@ -176,8 +177,6 @@ def _schema_note(events: list[dict]) -> str | None:
 
 
 def _check_manifest(run_dir: pathlib.Path, report: Verification) -> None:
-    from labflux.store.reader import read_manifest
-
     try:
         read_manifest(run_dir)
     except LabfluxError as exc:
