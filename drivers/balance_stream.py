@@ -17,7 +17,8 @@ import collections
 import math
 import queue
 import threading
-from typing import TYPE_CHECKING, Callable, Iterator, TypeVar
+from dataclasses import dataclass
+from typing import Callable, Iterator, TypeVar
 
 import numpy as np
 
@@ -25,8 +26,16 @@ from labflux.drivers.clock import or_wall
 from labflux.drivers.errors import LinkTimeout
 from labflux.hal import MassBlock, MassReading
 
-if TYPE_CHECKING:  # both balance drivers' replies (mtsics imports this module)
-    from labflux.drivers.mtsics import WeightReply
+
+@dataclass(frozen=True)
+class WeightReply:
+    """A parsed weight line, as both balance drivers parse one: value in kg, stability, and
+    what the balance printed."""
+
+    mass_kg: float
+    stable: bool
+    unit: str
+    text: str
 
 #: a line's parsed reply, as the generic stream helpers hand it on
 R = TypeVar("R")

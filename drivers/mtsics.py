@@ -28,7 +28,7 @@ from labflux.drivers.errors import (
     ProtocolError,
     WrongInstrument,
 )
-from labflux.drivers.balance_stream import StampedBalance
+from labflux.drivers.balance_stream import StampedBalance, WeightReply
 from labflux.drivers.registry import DriverInfo
 from labflux.drivers.link import LineTransport
 
@@ -46,16 +46,6 @@ UNITS_KG = {
 
 class MtSicsParseError(ProtocolError, LinkGarbage):
     """A line that is not an MT-SICS reply of the expected shape."""
-
-
-@dataclass(frozen=True)
-class WeightReply:
-    """A parsed weight line: value in kg, stability, and what the balance printed."""
-
-    mass_kg: float
-    stable: bool
-    unit: str
-    text: str
 
 
 def _split(line: str) -> list[str]:

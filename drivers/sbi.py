@@ -27,7 +27,7 @@ import re
 from dataclasses import dataclass, field
 from typing import Iterator
 
-from labflux.drivers.balance_stream import StampedBalance, line_rate_limit_hz
+from labflux.drivers.balance_stream import StampedBalance, WeightReply, line_rate_limit_hz
 from labflux.drivers.errors import (
     require_text,
     DriverError,
@@ -40,7 +40,7 @@ from labflux.drivers.errors import (
     SbiUnderload,
     WrongInstrument,
 )
-from labflux.drivers.mtsics import UNITS_KG, BalanceIdentity, WeightReply
+from labflux.drivers.mtsics import UNITS_KG, BalanceIdentity
 from labflux.drivers.registry import DriverInfo
 from labflux.drivers.link import LineTransport
 

@@ -23,7 +23,7 @@ import itertools
 import time
 from typing import Iterable
 
-from labflux.drivers.transport import LineTransport, SerialSettings
+from labflux.drivers.link import LineTransport, SerialSettings
 
 _ids = itertools.count()
 

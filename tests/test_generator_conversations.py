@@ -19,7 +19,7 @@ import pytest
 
 from expected_protocol import ExpectedProtocol
 from labflux.backends.hardware_config import GeneratorConfig
-from labflux.cli.instrument import emergency
+from labflux.safety import emergency
 from labflux.drivers import registry
 from labflux.drivers.errors import DriverError, LinkTimeout, ScpiError, UnsafeCommand, WrongInstrument
 

@@ -253,6 +253,7 @@ def test_a_points_parameters_are_the_data_contracts_columns():
             "frequency_hz": p.frequency_hz, "gamma": p.gamma,
             "amplitude_m": physics.amplitude_m(p.frequency_hz, p.gamma) if p.gamma > 0 else 0.0,
             "vmax_m_s": physics.peak_velocity_m_s(p.frequency_hz, p.gamma) if p.gamma > 0 else 0.0}
+        assert s.name == plan.protocol.setups[s.index].name
 
 
 def test_a_summary_row_is_the_data_contracts_columns_taken_by_name_and_a_missing_or_stray_one_is_an_error():
@@ -273,7 +274,6 @@ def test_a_summary_row_is_the_data_contracts_columns_taken_by_name_and_a_missing
         contract_row({k: v for k, v in whole.items() if k != "quality_notes"}, {})
     with pytest.raises(LookupError, match="summary value.s. flux_median_kg_s: not columns of the data contract"):
         contract_row(whole, {"flux_median_kg_s": 5e-3})
-        assert s.name == plan.protocol.setups[s.index].name
 
 
 def test_many_points_outside_the_envelope_are_listed_eight_then_counted(write_protocol):
