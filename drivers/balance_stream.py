@@ -17,8 +17,9 @@ import collections
 import math
 import queue
 import threading
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import Callable, Iterator, TypeVar
+from typing import TypeVar
 
 import numpy as np
 
@@ -37,6 +38,7 @@ class WeightReply:
     unit: str
     text: str
 
+
 #: a line's parsed reply, as the generic stream helpers hand it on
 R = TypeVar("R")
 
@@ -54,8 +56,16 @@ class StampedBalance:
     beyond which the stream has a hole (default ``MAX_GAP_PERIODS`` line periods).
     """
 
-    def __init__(self, transport, clock=None, rate_hz: float = 10.0, capacity_kg: float | None = None,
-                 readability_kg: float = 1e-5, stream_gap_s: float | None = None, max_gap_s: float | None = None):
+    def __init__(
+        self,
+        transport,
+        clock=None,
+        rate_hz: float = 10.0,
+        capacity_kg: float | None = None,
+        readability_kg: float = 1e-5,
+        stream_gap_s: float | None = None,
+        max_gap_s: float | None = None,
+    ):
         self.transport = transport
         self.clock = or_wall(clock)
         self.rate_hz = float(rate_hz)
@@ -102,8 +112,14 @@ class StampedBalance:
             self.start_stream()
             ok = False
             try:
-                yield from stamped_lines(self.transport, self._now, self.stream_gap_s, duration_s, self.parse_line,
-                                         name=f"{type(self).__name__}-stream")
+                yield from stamped_lines(
+                    self.transport,
+                    self._now,
+                    self.stream_gap_s,
+                    duration_s,
+                    self.parse_line,
+                    name=f"{type(self).__name__}-stream",
+                )
                 ok = True
             finally:
                 self.stop_stream(quiet=not ok)
@@ -140,8 +156,13 @@ RESTAMP_WINDOW_WALL_S = 0.25
 RESTAMP_PERIOD_FRACTION = 0.98
 
 
-def restamped(lines: Iterator[tuple[float, R]], period_s: float, max_gap_s: float = math.inf,
-              name: str = "balance", window_s: float = RESTAMP_WINDOW_S) -> Iterator[tuple[float, R]]:
+def restamped(
+    lines: Iterator[tuple[float, R]],
+    period_s: float,
+    max_gap_s: float = math.inf,
+    name: str = "balance",
+    window_s: float = RESTAMP_WINDOW_S,
+) -> Iterator[tuple[float, R]]:
     """Arrival-stamped lines of a fixed-rate stream, each dated the latest time it can have
     been sent: ``min(arrival_j − (j − i)·P)`` over the line itself and the lines arriving in the
     next ``window_s`` (``P``: ``RESTAMP_PERIOD_FRACTION`` of ``period_s``). Lines come out
@@ -160,8 +181,10 @@ def restamped(lines: Iterator[tuple[float, R]], period_s: float, max_gap_s: floa
             lows.popleft()
         t = lows[0][1] + i * p
         if previous is not None and t - previous > max_gap_s:
-            raise LinkTimeout(f"{name}: the balance fell silent for {t - previous:.2f} s of rig time "
-                              f"(more than {max_gap_s:g} s between two lines); the stream has a hole")
+            raise LinkTimeout(
+                f"{name}: the balance fell silent for {t - previous:.2f} s of rig time "
+                f"(more than {max_gap_s:g} s between two lines); the stream has a hole"
+            )
         previous = t
         return t, reply
 
@@ -190,8 +213,14 @@ def restamped(lines: Iterator[tuple[float, R]], period_s: float, max_gap_s: floa
             close()
 
 
-def stamped_lines(transport, now: Callable[[], float], gap_s: float, duration_s: float,
-                  parse: Callable[[str], R], name: str = "balance-stream") -> Iterator[tuple[float, R]]:
+def stamped_lines(
+    transport,
+    now: Callable[[], float],
+    gap_s: float,
+    duration_s: float,
+    parse: Callable[[str], R],
+    name: str = "balance-stream",
+) -> Iterator[tuple[float, R]]:
     """(arrival time, ``parse(line)``) per line for ``duration_s`` of rig time, for a stream
     the caller has started and will stop (holding ``transport.exchange()`` throughout).
     Silence longer than ``gap_s`` raises ``LinkTimeout`` ("stopped streaming")."""

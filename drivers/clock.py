@@ -33,7 +33,6 @@ class MonotonicClock:
         """Wall-clock seconds that ``duration_s`` of this clock's time takes."""
         return duration_s / self.time_scale
 
-
     def sleep_until(self, t_s: float) -> None:
         """Return once ``now()`` has reached ``t_s`` (at once if it has)."""
         while (left := t_s - self.now()) > 0:

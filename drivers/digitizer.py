@@ -17,10 +17,10 @@ import numpy as np
 
 from labflux.drivers.clock import or_wall
 from labflux.drivers.errors import DriverError, LinkTimeout, require_text
+from labflux.drivers.link import LineTransport
+from labflux.drivers.registry import DriverInfo
 from labflux.drivers.scpi import ScpiInstrument, ScpiParseError, parse_block_header, parse_nrf
 from labflux.drivers.sinefit import HarmonicFit, fit_harmonics
-from labflux.drivers.registry import DriverInfo
-from labflux.drivers.link import LineTransport
 from labflux.hal import VibrationReading
 
 
@@ -253,14 +253,23 @@ class DigitizerAccelerometers:
         return VibrationReading(m.t_s, f, m.gamma_a, m.gamma_b, m.phase_deg_b)
 
 
-__all__ = ["Acquisition", "DigitizerAccelerometers", "LinkTimeout", "Preamble", "ScpiDigitizer",
-           "SensorCalibration", "VibrationMeasurement", "decode_words", "parse_preamble"]
+__all__ = [
+    "Acquisition",
+    "DigitizerAccelerometers",
+    "LinkTimeout",
+    "Preamble",
+    "ScpiDigitizer",
+    "SensorCalibration",
+    "VibrationMeasurement",
+    "decode_words",
+    "parse_preamble",
+]
 
 
 def _open(transport, section, clock) -> ScpiDigitizer:
-    return ScpiDigitizer(transport, time_scale=or_wall(clock).time_scale,
-                         max_sample_rate_hz=section.max_sample_rate_hz)
+    return ScpiDigitizer(transport, time_scale=or_wall(clock).time_scale, max_sample_rate_hz=section.max_sample_rate_hz)
 
 
-DRIVER = DriverInfo("digitizer", "scpi", _open,
-                    "generic two-channel SCPI digitizer (ACQ:SRAT, ACQ:POIN, DIG, WAV:PRE?, WAV:DATA?)")
+DRIVER = DriverInfo(
+    "digitizer", "scpi", _open, "generic two-channel SCPI digitizer (ACQ:SRAT, ACQ:POIN, DIG, WAV:PRE?, WAV:DATA?)"
+)

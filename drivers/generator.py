@@ -11,16 +11,18 @@ from __future__ import annotations
 import time
 
 from labflux.drivers.errors import DriverError, LinkError, UnsafeCommand
-from labflux.drivers.scpi import ScpiInstrument, ScpiParseError
-from labflux.drivers.registry import DriverInfo
 from labflux.drivers.link import LineTransport
+from labflux.drivers.registry import DriverInfo
+from labflux.drivers.scpi import ScpiInstrument, ScpiParseError
 
 
 class ScpiGenerator(ScpiInstrument):
     expected_models = ("33",)
     kind = "signal generator"
 
-    def __init__(self, transport: LineTransport, channel: int | None = None, min_vpp: float = 0.01, max_vpp: float = 10.0):
+    def __init__(
+        self, transport: LineTransport, channel: int | None = None, min_vpp: float = 0.01, max_vpp: float = 10.0
+    ):
         super().__init__(transport)
         self.channel = channel
         self.min_vpp = min_vpp
@@ -43,7 +45,7 @@ class ScpiGenerator(ScpiInstrument):
 
     @property
     def output_state(self) -> str:
-        """"on", "off" or "unknown" (not confirmed since a command to it failed)."""
+        """ "on", "off" or "unknown" (not confirmed since a command to it failed)."""
         return {True: "on", False: "off", None: "unknown"}[self._output]
 
     def read_output(self) -> bool:
@@ -169,5 +171,9 @@ def _open(transport, section, clock) -> ScpiGenerator:
     return ScpiGenerator(transport, channel=section.channel or None, min_vpp=section.min_vpp, max_vpp=section.max_vpp)
 
 
-DRIVER = DriverInfo("generator", "keysight-33500", _open,
-                    "Keysight 33500B/33220A function generator (SCPI: FUNC SIN, FREQ, VOLT Vpp, OUTP)")
+DRIVER = DriverInfo(
+    "generator",
+    "keysight-33500",
+    _open,
+    "Keysight 33500B/33220A function generator (SCPI: FUNC SIN, FREQ, VOLT Vpp, OUTP)",
+)

@@ -36,9 +36,9 @@ import numpy as np
 
 from labflux.drivers.digitizer import Acquisition, ScpiDigitizer, decode_words, parse_preamble
 from labflux.drivers.errors import DriverError
-from labflux.drivers.scpi import ScpiParseError
-from labflux.drivers.registry import DriverInfo
 from labflux.drivers.link import LineTransport
+from labflux.drivers.registry import DriverInfo
+from labflux.drivers.scpi import ScpiParseError
 
 #: *IDN? model prefixes of the InfiniiVision X-Series (DSO/MSO, 2000 X to 4000 X; "DSO-X" on older firmware).
 MODELS = ("DSOX", "MSOX", "DSO-X", "MSO-X", "EDUX")
@@ -58,8 +58,14 @@ class InfiniiVisionScope(ScpiDigitizer):
     kind = "InfiniiVision X-Series oscilloscope"
     expected_models = MODELS
 
-    def __init__(self, transport: LineTransport, time_scale: float = 1.0, max_sample_rate_hz: float = 1e6,
-                 volts_full_scale: float = 2.0, channels: tuple[int, ...] = (1, 2)):
+    def __init__(
+        self,
+        transport: LineTransport,
+        time_scale: float = 1.0,
+        max_sample_rate_hz: float = 1e6,
+        volts_full_scale: float = 2.0,
+        channels: tuple[int, ...] = (1, 2),
+    ):
         super().__init__(transport, time_scale=time_scale, max_sample_rate_hz=max_sample_rate_hz)
         if not (math.isfinite(volts_full_scale) and volts_full_scale > 0):
             raise ValueError(f"volts_full_scale must be > 0, not {volts_full_scale}")
@@ -140,8 +146,11 @@ class InfiniiVisionScope(ScpiDigitizer):
                 screen_v = 4 * self.v_per_div[ch]
                 peak = float(np.max(np.abs(v))) if len(v) else 0.0
                 if peak >= screen_v * CLIP_FRACTION:
-                    raise _Clipped(ch, f"{self.transport.name}: channel {ch} clipped at ±{screen_v:.3g} V (raise "
-                                       "[digitizer] volts_full_scale, or lower the conditioner's gain)")
+                    raise _Clipped(
+                        ch,
+                        f"{self.transport.name}: channel {ch} clipped at ±{screen_v:.3g} V (raise "
+                        "[digitizer] volts_full_scale, or lower the conditioner's gain)",
+                    )
                 if peak < RANGE_LOW * screen_v:
                     self._set_scale(ch, peak / TARGET_FRACTION / 4)
         return Acquisition(rate, x0, np.vstack(volts))
@@ -154,9 +163,17 @@ class _Clipped(DriverError):
 
 
 def _open(transport, section, clock) -> InfiniiVisionScope:
-    return InfiniiVisionScope(transport, time_scale=getattr(clock, "time_scale", 1.0),
-                              max_sample_rate_hz=section.max_sample_rate_hz, volts_full_scale=section.volts_full_scale)
+    return InfiniiVisionScope(
+        transport,
+        time_scale=getattr(clock, "time_scale", 1.0),
+        max_sample_rate_hz=section.max_sample_rate_hz,
+        volts_full_scale=section.volts_full_scale,
+    )
 
 
-DRIVER = DriverInfo("digitizer", "infiniivision", _open,
-                    "Keysight InfiniiVision 2000/3000/4000 X-Series oscilloscope (the guide's :WAVeform subsystem)")
+DRIVER = DriverInfo(
+    "digitizer",
+    "infiniivision",
+    _open,
+    "Keysight InfiniiVision 2000/3000/4000 X-Series oscilloscope (the guide's :WAVeform subsystem)",
+)

@@ -21,12 +21,17 @@ from typing import TextIO
 
 import serial
 
-from labflux.drivers.locks import PortLock, Unowned
 from labflux.drivers.errors import LinkDropped, LinkGarbage, LinkTimeout
+from labflux.drivers.locks import PortLock, Unowned
 
 _EOLS = {"CRLF": "\r\n", "CR": "\r", "LF": "\n"}
-_PARITIES = {"N": serial.PARITY_NONE, "E": serial.PARITY_EVEN, "O": serial.PARITY_ODD,
-             "M": serial.PARITY_MARK, "S": serial.PARITY_SPACE}
+_PARITIES = {
+    "N": serial.PARITY_NONE,
+    "E": serial.PARITY_EVEN,
+    "O": serial.PARITY_ODD,
+    "M": serial.PARITY_MARK,
+    "S": serial.PARITY_SPACE,
+}
 
 
 @dataclass(frozen=True)

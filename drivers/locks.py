@@ -58,8 +58,16 @@ class PortLock:
             raise error from None
         fh.seek(0)
         fh.truncate()
-        fh.write(json.dumps({"pid": os.getpid(), "command": " ".join(sys.argv[:4]) or "python", "port": self.port,
-                             "since": time.strftime("%Y-%m-%dT%H:%M:%S")}))
+        fh.write(
+            json.dumps(
+                {
+                    "pid": os.getpid(),
+                    "command": " ".join(sys.argv[:4]) or "python",
+                    "port": self.port,
+                    "since": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                }
+            )
+        )
         fh.flush()
         self._fh = fh
 

@@ -13,8 +13,8 @@ import re
 import time
 from dataclasses import dataclass
 
+from labflux.drivers.balance_stream import StampedBalance, WeightReply
 from labflux.drivers.errors import (
-    require_text,
     BalanceBusy,
     BalanceWeightError,
     DriverError,
@@ -27,10 +27,10 @@ from labflux.drivers.errors import (
     MtSicsUnderload,
     ProtocolError,
     WrongInstrument,
+    require_text,
 )
-from labflux.drivers.balance_stream import StampedBalance, WeightReply
-from labflux.drivers.registry import DriverInfo
 from labflux.drivers.link import LineTransport
+from labflux.drivers.registry import DriverInfo
 
 #: Units a balance may report, in kg.
 UNITS_KG = {
@@ -86,8 +86,9 @@ def parse_weight(line: str, ids: tuple[str, ...] = ("S", "SI")) -> WeightReply:
     if status == "+" and len(tokens) == 2:
         raise MtSicsOverload("the balance is overloaded (above its capacity; it answered S +): take load off the pan")
     if status == "-" and len(tokens) == 2:
-        raise MtSicsUnderload("the balance is underloaded (below its zero range; it answered S -): "
-                              "is the collector on the pan?")
+        raise MtSicsUnderload(
+            "the balance is underloaded (below its zero range; it answered S -): is the collector on the pan?"
+        )
     if status not in ("S", "D"):
         raise MtSicsParseError(f"unknown weight status {status!r} in {line!r}")
     rest = tokens[2:]
@@ -164,14 +165,19 @@ def parse_ack(line: str, ident: str) -> WeightReply | None:
     status = tokens[1]
     if len(tokens) == 2:
         if status == "I":
-            raise BalanceBusy(f"the balance could not {_ACTS.get(ident, ident)}: busy, or not stable in time "
-                              f"(it answered {ident} I)")
+            raise BalanceBusy(
+                f"the balance could not {_ACTS.get(ident, ident)}: busy, or not stable in time (it answered {ident} I)"
+            )
         if status == "+":
-            raise MtSicsOverload(f"the balance is overloaded (above its capacity; it answered {ident} +) and could "
-                                 f"not {_ACTS.get(ident, ident)}: take load off the pan")
+            raise MtSicsOverload(
+                f"the balance is overloaded (above its capacity; it answered {ident} +) and could "
+                f"not {_ACTS.get(ident, ident)}: take load off the pan"
+            )
         if status == "-":
-            raise MtSicsUnderload(f"the balance is underloaded (below its zero range; it answered {ident} -) and "
-                                  f"could not {_ACTS.get(ident, ident)}: is the collector on the pan?")
+            raise MtSicsUnderload(
+                f"the balance is underloaded (below its zero range; it answered {ident} -) and "
+                f"could not {_ACTS.get(ident, ident)}: is the collector on the pan?"
+            )
         if status in ("A", "D", "S"):
             return None
         raise MtSicsParseError(f"unknown {ident} status {status!r}")
@@ -313,8 +319,14 @@ class MtSicsBalance(StampedBalance):
 
 
 def _open(transport, section, clock) -> MtSicsBalance:
-    return MtSicsBalance(transport, clock=clock, rate_hz=section.rate_hz, capacity_kg=section.capacity_g * 1e-3,
-                         readability_kg=section.readability_g * 1e-3, stable_timeout_s=section.stable_timeout_s)
+    return MtSicsBalance(
+        transport,
+        clock=clock,
+        rate_hz=section.rate_hz,
+        capacity_kg=section.capacity_g * 1e-3,
+        readability_kg=section.readability_g * 1e-3,
+        stable_timeout_s=section.stable_timeout_s,
+    )
 
 
 def probe(transport) -> str:
@@ -335,8 +347,13 @@ def _identification(transport, ident: str) -> str:
 
 
 DRIVER = DriverInfo(
-    "balance", "mtsics", _open, "Mettler Toledo MT-SICS (level 0/1: S, SI, SIR, T, Z, I2, I4)",
-    instrument="an MT-SICS balance", probe=probe, probe_sends="MT-SICS I2",
+    "balance",
+    "mtsics",
+    _open,
+    "Mettler Toledo MT-SICS (level 0/1: S, SI, SIR, T, Z, I2, I4)",
+    instrument="an MT-SICS balance",
+    probe=probe,
+    probe_sends="MT-SICS I2",
     errors=(
         (MtSicsOverload, "balance overloaded: take load off the pan"),
         (MtSicsUnderload, "balance underloaded (below its zero range): is the collector on the pan?"),
@@ -345,4 +362,5 @@ DRIVER = DriverInfo(
         (MtSicsSyntaxError, "not an MT-SICS balance: it does not know the command (ES)"),
         (MtSicsLogicError, "the balance cannot do that now (EL)"),
         (MtSicsTransmissionError, "the balance received garbled bytes (ET): check the line settings"),
-    ))
+    ),
+)

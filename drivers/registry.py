@@ -26,9 +26,10 @@ from __future__ import annotations
 
 import functools
 import importlib
+from collections.abc import Callable
 from dataclasses import dataclass
 from importlib import metadata
-from typing import Any, Callable
+from typing import Any
 
 from labflux.drivers.errors import LinkGarbage, LinkTimeout, ProtocolError, WrongInstrument
 from labflux.errors import UserError
@@ -65,8 +66,11 @@ class DriverInfo:
         if isinstance(exc, WrongInstrument):
             return detail
         what = self.instrument or f"a {self.name} {self.kind}"
-        hint = f"check the line settings ({line}), the cable and the power" if line else \
-            "check the cable, the power and the line settings"
+        hint = (
+            f"check the line settings ({line}), the cable and the power"
+            if line
+            else "check the cable, the power and the line settings"
+        )
         if isinstance(exc, LinkTimeout):
             return f"no valid answer from {what}: {hint} ({detail})"
         if isinstance(exc, LinkGarbage) and not isinstance(exc, ProtocolError):
@@ -89,7 +93,7 @@ def line_settings_text(section) -> str:
     if port.startswith(("socket://", "rfc2217://", "TCPIP", "USB", "GPIB")):
         return ""
     handshake = "RTS/CTS" if section.rtscts else ("XON/XOFF" if section.xonxoff else "no handshake")
-    return (f"{section.baudrate} baud, {section.bytesize}{section.parity}{section.stopbits:g}, {handshake}")
+    return f"{section.baudrate} baud, {section.bytesize}{section.parity}{section.stopbits:g}, {handshake}"
 
 
 def _load(ref: str, origin: str) -> DriverInfo:
@@ -112,8 +116,10 @@ def _builtin() -> dict[str, dict[str, str]]:
         if dist is not None and dist.name == "labflux":
             found[_load(ep.value, f"{ep.name!r} ({ep.value})").kind][ep.name] = ep.value
     if not any(found.values()):
-        raise UserError("labflux's own drivers are not registered: install labflux (pip install -e .) "
-                        "so that its entry points (pyproject.toml) are known")
+        raise UserError(
+            "labflux's own drivers are not registered: install labflux (pip install -e .) "
+            "so that its entry points (pyproject.toml) are known"
+        )
     return found
 
 
@@ -144,8 +150,7 @@ def drivers(kind: str) -> dict[str, DriverInfo]:
         info = _load(ep.value, f"{ep.name!r} from entry point group {GROUP}")
         if info.kind == kind:
             if info.name in found and found[info.name].open is not info.open:
-                raise UserError(f"two {kind} drivers are called {info.name!r} ({ep.value} and another); "
-                                "uninstall one")
+                raise UserError(f"two {kind} drivers are called {info.name!r} ({ep.value} and another); uninstall one")
             found[info.name] = info
     return found
 
@@ -158,6 +163,8 @@ def get(kind: str, name: str) -> DriverInfo:
     """The ``kind`` driver called ``name``, or a ``UserError`` listing the installed ones."""
     found = drivers(kind)
     if name not in found:
-        raise UserError(f"no {kind} driver {name!r} is installed (installed: {', '.join(found)}; "
-                        "`labflux instrument drivers` lists them)")
+        raise UserError(
+            f"no {kind} driver {name!r} is installed (installed: {', '.join(found)}; "
+            "`labflux instrument drivers` lists them)"
+        )
     return found[name]

@@ -24,12 +24,11 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Iterator
 
 from labflux.drivers.balance_stream import StampedBalance, WeightReply, line_rate_limit_hz
 from labflux.drivers.errors import (
-    require_text,
     DriverError,
     LinkGarbage,
     LinkTimeout,
@@ -39,10 +38,11 @@ from labflux.drivers.errors import (
     SbiOverload,
     SbiUnderload,
     WrongInstrument,
+    require_text,
 )
+from labflux.drivers.link import LineTransport
 from labflux.drivers.mtsics import UNITS_KG, BalanceIdentity
 from labflux.drivers.registry import DriverInfo
-from labflux.drivers.link import LineTransport
 
 ESC = "\x1b"
 PRINT, TARE = ESC + "P", ESC + "T"
@@ -68,8 +68,9 @@ def parse_reading(line: str, blank_unit: str = "g") -> WeightReply:
     """
     require_text(line, SbiParseError)
     if len(line) not in (BODY_LEN, ID_LEN + BODY_LEN):
-        raise SbiParseError(f"an SBI reply is {BODY_LEN} or {ID_LEN + BODY_LEN} characters before CR LF, "
-                            f"not {len(line)}: {line!r}")
+        raise SbiParseError(
+            f"an SBI reply is {BODY_LEN} or {ID_LEN + BODY_LEN} characters before CR LF, not {len(line)}: {line!r}"
+        )
     if not all(0x20 <= ord(c) < 0x7F for c in line):
         raise SbiParseError(f"non-printing characters in {line!r}")
     ident = line[:-BODY_LEN].strip()
@@ -137,14 +138,18 @@ class SbiIdentity(BalanceIdentity):
             found += f", {self.line_chars}-character lines{' (ID codes)' if self.line_chars == 22 else ''}"
         if self.configured is not None:
             mode, chars = self.configured
-            differ = [f"autoprint = {str(mode == 'auto').lower()}"] if self.print_mode and mode != self.print_mode else []
+            differ = (
+                [f"autoprint = {str(mode == 'auto').lower()}"] if self.print_mode and mode != self.print_mode else []
+            )
             differ += [f"line_chars = {chars}"] if chars and self.line_chars and chars != self.line_chars else []
             if differ:
                 found += f"; the rig file says {', '.join(differ)}: it works with what the balance sends"
         if self.too_fast is not None:
             rate, limit = self.too_fast
-            found += (f"; at these line settings it can send at most {limit:.1f} lines a second, fewer than "
-                      f"rate_hz = {rate:g}: raise the baud rate (balance and rig file)")
+            found += (
+                f"; at these line settings it can send at most {limit:.1f} lines a second, fewer than "
+                f"rate_hz = {rate:g}: raise the baud rate (balance and rig file)"
+            )
         return f"{self.model} ({found})"
 
 
@@ -193,13 +198,16 @@ class SbiBalance(StampedBalance):
         except ProtocolError as exc:
             raise WrongInstrument(f"{self.transport.name}: not an SBI balance ({exc})") from exc
         if found["model"].split()[:1] in (["ES"], ["ET"], ["EL"]):
-            raise WrongInstrument(f"{self.transport.name}: not an SBI balance: it answers {found['model']!r} "
-                                  "to ESC x1_ (an MT-SICS balance?)")
+            raise WrongInstrument(
+                f"{self.transport.name}: not an SBI balance: it answers {found['model']!r} "
+                "to ESC x1_ (an MT-SICS balance?)"
+            )
         mode, chars = self.detect_print_mode()
         limit = line_rate_limit_hz(self.transport, chars or self.configured[1] or 16)
         too_fast = (self.rate_hz, limit) if limit is not None and limit < self.rate_hz else None
-        self.identity = SbiIdentity(found["model"], None, found["serial_number"], found["software"], mode, chars,
-                                    self.configured, too_fast)
+        self.identity = SbiIdentity(
+            found["model"], None, found["serial_number"], found["software"], mode, chars, self.configured, too_fast
+        )
         return self.identity
 
     def detect_print_mode(self) -> tuple[str, int | None]:
@@ -305,17 +313,26 @@ class SbiBalance(StampedBalance):
                     return
                 except LinkGarbage:
                     continue
-            raise ProtocolError(f"{self.transport.name}: autoprint did not stop on ESC P "
-                                "(is the balance's print menu set to autoprint?)")
+            raise ProtocolError(
+                f"{self.transport.name}: autoprint did not stop on ESC P "
+                "(is the balance's print menu set to autoprint?)"
+            )
         except DriverError:
             if not quiet:
                 raise
 
 
 def _open(transport, section, clock) -> SbiBalance:
-    return SbiBalance(transport, clock=clock, rate_hz=section.rate_hz, capacity_kg=section.capacity_g * 1e-3,
-                      readability_kg=section.readability_g * 1e-3, autoprint=section.autoprint,
-                      stable_timeout_s=section.stable_timeout_s, line_chars=section.line_chars)
+    return SbiBalance(
+        transport,
+        clock=clock,
+        rate_hz=section.rate_hz,
+        capacity_kg=section.capacity_g * 1e-3,
+        readability_kg=section.readability_g * 1e-3,
+        autoprint=section.autoprint,
+        stable_timeout_s=section.stable_timeout_s,
+        line_chars=section.line_chars,
+    )
 
 
 def probe(transport) -> str:
@@ -325,10 +342,16 @@ def probe(transport) -> str:
 
 
 DRIVER = DriverInfo(
-    "balance", "sbi", _open, "Sartorius SBI (ESC P print/autoprint, ESC T tare, ESC x1_-x3_)",
-    instrument="an SBI balance", probe=probe, probe_sends="SBI ESC x1_",
+    "balance",
+    "sbi",
+    _open,
+    "Sartorius SBI (ESC P print/autoprint, ESC T tare, ESC x1_-x3_)",
+    instrument="an SBI balance",
+    probe=probe,
+    probe_sends="SBI ESC x1_",
     errors=(
         (SbiOverload, "balance overloaded (H): take load off the pan"),
         (SbiUnderload, "balance underloaded (L, below its zero range): is the collector on the pan?"),
         (SbiBusy, "balance busy: calibration or adjustment under way (C); try again when it is done"),
-    ))
+    ),
+)

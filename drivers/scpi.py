@@ -98,8 +98,9 @@ def probe(transport) -> str:
         if transport.query("SYST:ERR?").strip().split(",")[0].lstrip("+") in ("0", ""):
             break
     transport.discard_input()
-    return (f"SCPI instrument: {ident.manufacturer} {ident.model} (serial {ident.serial_number}, "
-            f"firmware {ident.firmware})")
+    return (
+        f"SCPI instrument: {ident.manufacturer} {ident.model} (serial {ident.serial_number}, firmware {ident.firmware})"
+    )
 
 
 class ScpiInstrument:
@@ -150,5 +151,14 @@ class ScpiInstrument:
         return ident
 
 
-__all__ = ["DriverError", "Identity", "ScpiInstrument", "ScpiParseError", "parse_block", "parse_block_header",
-           "parse_error_reply", "parse_idn", "parse_nrf"]
+__all__ = [
+    "DriverError",
+    "Identity",
+    "ScpiInstrument",
+    "ScpiParseError",
+    "parse_block",
+    "parse_block_header",
+    "parse_error_reply",
+    "parse_idn",
+    "parse_nrf",
+]

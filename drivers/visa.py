@@ -56,6 +56,7 @@ try:  # a serial port that refuses its line settings (a pty refuses 7 data bits 
 except ImportError:  # pragma: no cover - Windows
     _TERMIOS_ERRORS = ()
 
+
 class VisaTransport(LineTransport):
     """A link to a VISA resource (see the module's docstring)."""
 
@@ -82,11 +83,18 @@ class VisaTransport(LineTransport):
             if self.url.upper().startswith("ASRL"):
                 res.baud_rate = s.baudrate
                 res.data_bits = s.bytesize
-                res.parity = {"N": constants.Parity.none, "E": constants.Parity.even,
-                              "O": constants.Parity.odd, "M": constants.Parity.mark,
-                              "S": constants.Parity.space}[s.parity]
-                res.stop_bits = {1: constants.StopBits.one, 1.5: constants.StopBits.one_and_a_half,
-                                 2: constants.StopBits.two}[s.stopbits]
+                res.parity = {
+                    "N": constants.Parity.none,
+                    "E": constants.Parity.even,
+                    "O": constants.Parity.odd,
+                    "M": constants.Parity.mark,
+                    "S": constants.Parity.space,
+                }[s.parity]
+                res.stop_bits = {
+                    1: constants.StopBits.one,
+                    1.5: constants.StopBits.one_and_a_half,
+                    2: constants.StopBits.two,
+                }[s.stopbits]
                 flow = constants.ControlFlow.none
                 if s.xonxoff:
                     flow |= constants.ControlFlow.xon_xoff

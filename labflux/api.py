@@ -29,8 +29,8 @@ import pandas as pd
 from labflux.analysis.report import analyse_runs, write_analysis
 from labflux.errors import DataError, UserError
 from labflux.protocol.spec import load_protocol as _load
-from labflux.running.progress import NullProgress, RichProgress
 from labflux.running.prepare import prepare_run
+from labflux.running.progress import NullProgress, RichProgress
 from labflux.running.session import execute_run
 from labflux.store import MANIFEST_NAME, SUMMARY_COLUMNS, mt_path, read_manifest, read_mt, read_summary
 from labflux.store.integrity import check_existing_files
@@ -156,10 +156,23 @@ def _wait_s(wait_s) -> float:
     return value
 
 
-def run(protocol, *, backend: str = "sim", rig: str | Path | None = None, out: str | Path = "runs",
-        seed: int | None = None, progress: bool = True, speed: float | None = None, note: str | None = None,
-        resume: str | Path | None = None, workers: int | None = None, scheduler: str | None = None,
-        cluster: str | Path | None = None, cache: str | Path | None = None, **overrides) -> Run:
+def run(
+    protocol,
+    *,
+    backend: str = "sim",
+    rig: str | Path | None = None,
+    out: str | Path = "runs",
+    seed: int | None = None,
+    progress: bool = True,
+    speed: float | None = None,
+    note: str | None = None,
+    resume: str | Path | None = None,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    cluster: str | Path | None = None,
+    cache: str | Path | None = None,
+    **overrides,
+) -> Run:
     """Run a protocol (a path, a shipped name or a ``ProtocolSpec``) to its end; the ``Run``.
 
     ``overrides``: ``acquisition_s``, ``repeats``. With the DEM flux model, ``workers``,
@@ -170,8 +183,17 @@ def run(protocol, *, backend: str = "sim", rig: str | Path | None = None, out: s
     scenes = None
     if workers is not None or scheduler is not None or cluster is not None:
         scenes = {"workers": workers, "scheduler": scheduler, "cluster_file": cluster}
-    prepared = prepare_run(protocol, backend=backend, rig=rig, speed=speed, resume=resume,
-                           overrides={"seed": seed, **overrides}, note=note, scenes=scenes, dem_cache=cache)
+    prepared = prepare_run(
+        protocol,
+        backend=backend,
+        rig=rig,
+        speed=speed,
+        resume=resume,
+        overrides={"seed": seed, **overrides},
+        note=note,
+        scenes=scenes,
+        dem_cache=cache,
+    )
     done = execute_run(prepared, out=out, progress=RichProgress() if progress else NullProgress())
     return Run(done.run_dir)
 
@@ -185,15 +207,17 @@ def runs(directory: str | Path = "runs") -> pd.DataFrame:
             m = read_manifest(manifest_path.parent)
         except UserError:
             continue  # not readable as a run (damaged, not a manifest): not listed
-        rows.append({
-            "id": manifest_path.parent.name,
-            "protocol": (m.get("protocol") or {}).get("name"),
-            "status": m.get("status"),
-            "backend": m.get("backend"),
-            "points": m.get("n_points"),
-            "started": m.get("started_utc"),
-            "finished": m.get("finished_utc"),
-            "path": str(manifest_path.parent),
-        })
+        rows.append(
+            {
+                "id": manifest_path.parent.name,
+                "protocol": (m.get("protocol") or {}).get("name"),
+                "status": m.get("status"),
+                "backend": m.get("backend"),
+                "points": m.get("n_points"),
+                "started": m.get("started_utc"),
+                "finished": m.get("finished_utc"),
+                "path": str(manifest_path.parent),
+            }
+        )
     columns = ["id", "protocol", "status", "backend", "points", "started", "finished", "path"]
     return pd.DataFrame(rows, columns=columns).sort_values("started", kind="stable").reset_index(drop=True)

@@ -26,8 +26,9 @@ from __future__ import annotations
 import cmath
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable, Protocol
+from typing import Protocol
 
 from labflux.errors import EnvelopeError, LinkLost, SensorFault, ShakerFault, ShakerLinkLost
 from labflux.hal import Clock, SettleCriteria, SettleReport, VibrationReading
@@ -267,7 +268,8 @@ class GammaLoop:
             self._fault(
                 f"Γ {mean:.3g} is {err:+.1f} dB from the set-point {st.target_gamma:g} after settling "
                 f"(sensors {r.gamma_a:.3g}, {r.gamma_b:.3g}): lost control or a silent sensor",
-                SensorFault if st.disagree else ShakerFault)
+                SensorFault if st.disagree else ShakerFault,
+            )
         if mean > 0 and st.vpp > 0 and st.plant_settled:
             # only a measurement the plant had time to settle for gives the gain (a lagging
             # one underestimates it, and V_max(f) would then let Γ past the envelope)
@@ -343,12 +345,15 @@ class GammaLoop:
                 self._fault(
                     f"loop check at {f:g} Hz: sensor {name} reads Γ {g:.3g} at {v0:.3g} Vpp where about "
                     f"{expected:.3g} was expected (open or unplugged sensor, amplifier off?); output switched off",
-                    SensorFault)
+                    SensorFault,
+                )
             if g > expected * tol:
                 self._fault(
                     f"loop check at {f:g} Hz: sensor {name} reads Γ {g:.3g} at {v0:.3g} Vpp, over "
                     f"{s.loop_check_tolerance_db:g} dB above the {expected:.3g} expected (wrong gain or sensitivity "
-                    f"in the rig file?); output switched off", SensorFault)
+                    f"in the rig file?); output switched off",
+                    SensorFault,
+                )
         self._check_agreement(m, strict=True)
         mean = abs(0.5 * (m.complex_a + m.complex_b))
         st.gain_gamma_per_vpp = mean / v0
@@ -376,8 +381,9 @@ class GammaLoop:
         if bad:
             st.disagree += 1
             if strict or st.disagree >= s.disagree_updates:
-                self._fault(_disagreement(m, mismatch, phase) + " (rocking or a loose sensor); output switched off",
-                            SensorFault)
+                self._fault(
+                    _disagreement(m, mismatch, phase) + " (rocking or a loose sensor); output switched off", SensorFault
+                )
         else:
             st.disagree = 0
         if bad or mismatch > s.mismatch_warn_fraction or phase > s.phase_warn_deg:
@@ -397,15 +403,17 @@ class GammaLoop:
         self._off_now()
         raise kind(message)
 
-    def _fault_guard(self) -> "_FaultGuard":
+    def _fault_guard(self) -> _FaultGuard:
         return _FaultGuard(self)
 
 
 def _disagreement(m: Fundamentals, mismatch: float, phase: float) -> str:
     """The sensors' disagreement in words (made only when it is told: every update checks it)."""
     a, b = m.complex_a, m.complex_b
-    return (f"sensors disagree at {m.frequency_hz:g} Hz: Γ {abs(a):.3g} vs {abs(b):.3g} "
-            f"({mismatch * 100:.1f} %), phase {phase:.1f}°")
+    return (
+        f"sensors disagree at {m.frequency_hz:g} Hz: Γ {abs(a):.3g} vs {abs(b):.3g} "
+        f"({mismatch * 100:.1f} %), phase {phase:.1f}°"
+    )
 
 
 class _FaultGuard:
@@ -424,8 +432,10 @@ class _FaultGuard:
         if exc is not None and isinstance(exc, Exception):
             self.loop._off_now()
             if isinstance(exc, LinkLost) and not isinstance(exc, ShakerFault):
-                raise ShakerLinkLost(f"shaker loop lost a link ({type(exc).__name__}: {exc}); output switched off "
-                                     f"(unconfirmed until the generator answers)") from exc
+                raise ShakerLinkLost(
+                    f"shaker loop lost a link ({type(exc).__name__}: {exc}); output switched off "
+                    f"(unconfirmed until the generator answers)"
+                ) from exc
             if not isinstance(exc, (ShakerFault, EnvelopeError)):
                 raise ShakerFault(f"shaker loop failed ({type(exc).__name__}: {exc}); output switched off") from exc
         return False

@@ -54,8 +54,7 @@ class ContinuumFluxModel:
 
     def mean_flux_kg_s(self, state: FlowState) -> float:
         p = self.params
-        key = (state.hole_diameter_m, state.grain_diameter_m, state.bulk_density_kg_m3, state.frequency_hz,
-               state.gamma)
+        key = (state.hole_diameter_m, state.grain_diameter_m, state.bulk_density_kg_m3, state.frequency_hz, state.gamma)
         factors = self._factors.get(key)
         if factors is None:
             phi0 = physics.beverloo_flux_kg_s(

@@ -8,8 +8,9 @@ rig, monotonic on hardware).
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
-from typing import Callable, Iterator, Protocol, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -126,7 +127,7 @@ class OperatorStep:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict) -> "OperatorStep":
+    def from_dict(cls, data: dict) -> OperatorStep:
         """From ``to_dict``'s form; a setup's ``index`` and ``name`` and the ``message`` may be
         left out (they are for people, not for what the step does)."""
         fields = {"message": "", **data}
@@ -258,7 +259,7 @@ class Rig:
     durable: bool = True
     #: Output off over a path that does not wait on a stalled exchange (the watchdog's):
     #: returns "off" only when the instrument confirmed it, else "unknown".
-    emergency_off: "Callable[[], str] | None" = None
+    emergency_off: Callable[[], str] | None = None
     #: Wall seconds without progress after which the watchdog stops the run (None: no watchdog,
     #: as on the simulated rig, where a DEM scene may compute for minutes).
     watchdog_s: float | None = None

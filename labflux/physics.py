@@ -161,12 +161,7 @@ def _bed_rest_fraction_cached(gamma: float) -> float:
     # Height of a completely inelastic bed above the floor, in units of A, against the
     # phase advanced since take-off (floor at sin φ, bed in free fall with g/(Aω²) = 1/Γ).
     def height(dphi: float) -> float:
-        return (
-            math.sin(phi0)
-            + math.cos(phi0) * dphi
-            - dphi * dphi / (2.0 * gamma)
-            - math.sin(phi0 + dphi)
-        )
+        return math.sin(phi0) + math.cos(phi0) * dphi - dphi * dphi / (2.0 * gamma) - math.sin(phi0 + dphi)
 
     # The first landing: scan one cycle on a fine grid (all at once), then bisect its step.
     n = 4000

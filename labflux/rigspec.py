@@ -13,7 +13,6 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from labflux import physics
 
 
-
 class _Model(BaseModel):
     #: inf and nan are no limit of a rig: refused as not finite
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
@@ -30,8 +29,11 @@ class Envelope(_Model):
     min_gamma: float = Field(1.25, gt=0, le=100)
     max_gamma: float = Field(10.0, gt=0, le=100)
     max_vmax_m_s: float = Field(2.0, gt=0, le=20, description="peak velocity limit of the shaker")
-    min_hole_to_grain_ratio: float = Field(physics.MIN_HOLE_TO_GRAIN_RATIO, ge=physics.HOLE_TO_GRAIN_RATIO_RANGE[0],
-                                           le=physics.HOLE_TO_GRAIN_RATIO_RANGE[1])
+    min_hole_to_grain_ratio: float = Field(
+        physics.MIN_HOLE_TO_GRAIN_RATIO,
+        ge=physics.HOLE_TO_GRAIN_RATIO_RANGE[0],
+        le=physics.HOLE_TO_GRAIN_RATIO_RANGE[1],
+    )
 
     @model_validator(mode="after")
     def _ordered(self):
@@ -92,9 +94,7 @@ class Envelope(_Model):
     def setup_problems(self, hole_diameter_m: float, grain_diameter_m: float) -> list[str]:
         ratio = hole_diameter_m / grain_diameter_m
         if ratio < self.min_hole_to_grain_ratio:
-            return [
-                f"D/d = {ratio:.3g} is below {self.min_hole_to_grain_ratio:g} (grains would not flow unvibrated)"
-            ]
+            return [f"D/d = {ratio:.3g} is below {self.min_hole_to_grain_ratio:g} (grains would not flow unvibrated)"]
         return []
 
 

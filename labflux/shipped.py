@@ -76,7 +76,7 @@ def resolve_scene(name_or_path: str | Path) -> Path:
         return path
     parts = path.parts
     if "scenes" in parts:  # protocols/scenes/... from outside a clone
-        inside = scenes_dir().joinpath(*parts[parts.index("scenes") + 1:])
+        inside = scenes_dir().joinpath(*parts[parts.index("scenes") + 1 :])
         if inside.exists():
             return inside
     stem = path.name[:-5] if path.name.endswith(".toml") else path.name

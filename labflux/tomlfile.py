@@ -26,9 +26,7 @@ def _loc_text(loc: tuple) -> str:
 def _strip_union_tags(loc: tuple, model: type[BaseModel]) -> tuple:
     """Drop the discriminator tags pydantic inserts into error locations ('sweep', 0, 'vmax', ...)."""
     tags: frozenset[str] = getattr(model, "loc_tags", frozenset())
-    return tuple(
-        p for p in loc if not (isinstance(p, str) and (p in tags or "[" in p or p == "Span"))
-    )
+    return tuple(p for p in loc if not (isinstance(p, str) and (p in tags or "[" in p or p == "Span")))
 
 
 def _models_in(annotation) -> list[type[BaseModel]]:
@@ -81,7 +79,7 @@ def _short_repr(value, limit: int = 60) -> str:
         text = repr(value)
     except ValueError:  # an int past Python's digit limit for str()
         return f"an integer of about {value.bit_length() * 0.30103:.0f} digits"
-    return text if len(text) <= limit else f"{text[:limit - 15]}... ({len(text)} characters)"
+    return text if len(text) <= limit else f"{text[: limit - 15]}... ({len(text)} characters)"
 
 
 def format_validation_error(path: Path | str, exc: ValidationError, model: type[BaseModel]) -> str:
@@ -95,8 +93,9 @@ def format_validation_error(path: Path | str, exc: ValidationError, model: type[
         loc = _loc_text(_strip_union_tags(tuple(err["loc"]), model))
         kind = err["type"]
         if kind in ("list_type", "model_type", "dict_type") and (
-                len(located[loc]) > 1 or any(other.startswith(loc + "[") or other.startswith(loc + ".")
-                                             for other in located)):
+            len(located[loc]) > 1
+            or any(other.startswith(loc + "[") or other.startswith(loc + ".") for other in located)
+        ):
             continue  # a union member that did not match; the other member's error says why
         if kind in ("extra_forbidden", "unexpected_keyword_argument"):
             try:
@@ -114,7 +113,7 @@ def format_validation_error(path: Path | str, exc: ValidationError, model: type[
             if "input" in err and not isinstance(err["input"], (dict, list)):
                 msg += f" (got {_short_repr(err['input'])})"
         if msg.startswith("Value error, "):
-            msg = msg[len("Value error, "):]
+            msg = msg[len("Value error, ") :]
         lines.append(f"{path}: {loc}: {msg}")
     return "\n".join(lines)
 

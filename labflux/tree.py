@@ -36,4 +36,5 @@ def refuse_other_tree(name: str, init_file: str) -> None:
     raise OtherTreeError(
         f"{name} is {here} but labflux is {labflux_dir}: two trees (an editable install of {here.parent} "
         f"used from {labflux_dir.parent}); in {labflux_dir.parent}, use a venv of its own with "
-        f"`pip install -e .` there")
+        f"`pip install -e .` there"
+    )

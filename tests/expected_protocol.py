@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import itertools
 import time
-from typing import Iterable
+from collections.abc import Iterable
 
 from labflux.drivers.link import LineTransport, SerialSettings
 

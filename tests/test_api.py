@@ -136,8 +136,8 @@ def test_points_and_repeats_are_numbered_from_zero_as_in_the_files(tmp_path):
     assert res.returncode == 0, res.stderr
     assert "before point 0 repeat 0: Fit the D = 6.4 mm hole plate" in res.stdout
     from labflux.protocol.plan import make_plan
-    from labflux.running.progress import RichProgress
     from labflux.rigspec import RigSpec
+    from labflux.running.progress import RichProgress
 
     plan = make_plan(labflux.load_protocol("quickstart"), RigSpec())
     shown = RichProgress()

@@ -9,7 +9,6 @@ make a second run fast; a fresh clone pays mypy's first run (docs/testing.md has
 from __future__ import annotations
 
 import importlib.util
-import json
 import subprocess
 import sys
 
@@ -20,13 +19,6 @@ from conftest import ROOT, sigint_default
 #: what ruff lints and what it formats: the code and, for the lint, the tests too
 LINTED = ("labflux", "drivers", "tests")
 FORMATTED = ("labflux", "drivers")
-
-#: What `ruff check --fix` settles by itself (import order, pyupgrade's rewrites, unused imports)
-#: and `ruff format` waits for one pass over the whole tree, after the restructuring's branches
-#: are merged; until then only the findings no autofix settles fail the suite.
-AUTOFIX_PASS = ("the tree gets `ruff check --fix` and `ruff format` in one pass after the restructuring's "
-                "branches are merged; remove this mark then")
-
 
 def _run(module: str, *args: str, timeout_s: float) -> subprocess.CompletedProcess:
     if importlib.util.find_spec(module) is None:
@@ -39,21 +31,11 @@ def _report(res: subprocess.CompletedProcess) -> str:
     return f"exit {res.returncode}\n{res.stdout}{res.stderr}"
 
 
-def test_ruff_finds_nothing_that_its_autofix_would_not_settle():
-    res = _run("ruff", "check", "--output-format", "json", "--exit-zero", *LINTED, timeout_s=120)
-    assert res.returncode == 0, _report(res)
-    by_hand = [f"{f['filename']}:{f['location']['row']}:{f['location']['column']}: {f['code']} {f['message']}"
-               for f in json.loads(res.stdout) if (f.get("fix") or {}).get("applicability") != "safe"]
-    assert not by_hand, "\n".join(by_hand)
-
-
-@pytest.mark.xfail(strict=False, reason=AUTOFIX_PASS)
 def test_ruff_finds_nothing():
     res = _run("ruff", "check", "--output-format", "concise", *LINTED, timeout_s=120)
     assert res.returncode == 0, _report(res)
 
 
-@pytest.mark.xfail(strict=False, reason=AUTOFIX_PASS)
 def test_the_code_is_formatted():
     res = _run("ruff", "format", "--check", *FORMATTED, timeout_s=120)
     assert res.returncode == 0, _report(res)

@@ -7,10 +7,10 @@ import pytest
 from labflux import physics
 from labflux.control import GammaLoop, LoopSettings
 from labflux.errors import EnvelopeError, ShakerFault
+from labflux.flux_model import ContinuumFluxModel
 from labflux.hal import SettleCriteria, VibrationReading
 from labflux.sim.clock import VirtualClock
 from labflux.sim.config import SimRigConfig
-from labflux.flux_model import ContinuumFluxModel
 from labflux.sim.plant import ShakerPlant, SimDriveOutput, SimVibrationSensors
 from labflux.sim.world import SimWorld
 
@@ -294,9 +294,9 @@ def test_a_reading_outside_the_tolerance_restarts_the_hold():
 import cmath  # noqa: E402
 import logging  # noqa: E402
 import math  # noqa: E402
-from loop_fakes import Measured  # noqa: E402
 
 from labflux.errors import LinkLost, SensorFault, ShakerLinkLost  # noqa: E402
+from loop_fakes import Measured  # noqa: E402
 
 WINDOW_S = 0.1
 

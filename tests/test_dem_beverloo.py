@@ -15,11 +15,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from conftest import DEM_HANG_S, sigint_default
 from labflux import physics
 from labflux.analysis.fits import fit_beverloo
 from labflux.errors import UserError
-
-from conftest import DEM_HANG_S, sigint_default
 
 pytestmark = pytest.mark.timeout(DEM_HANG_S)
 

@@ -5,10 +5,9 @@ import math
 import numpy as np
 import pytest
 
+from conftest import DEM_HANG_S
 from labflux.sim.dem import contact
 from labflux.sim.dem.engine import Engine, Material
-
-from conftest import DEM_HANG_S
 
 pytestmark = pytest.mark.timeout(DEM_HANG_S)
 

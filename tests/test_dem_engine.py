@@ -5,12 +5,11 @@ import math
 import numpy as np
 import pytest
 
-from labflux.sim.dem import observe, runner
-from labflux.sim.dem.gas import gas_engine
-from labflux.sim.dem.engine import Engine, Vibration
-from labflux.sim.dem.scene import parse_scene
-
 from conftest import DEM_HANG_S
+from labflux.sim.dem import observe, runner
+from labflux.sim.dem.engine import Engine, Vibration
+from labflux.sim.dem.gas import gas_engine
+from labflux.sim.dem.scene import parse_scene
 
 D = 2.0e-3
 

@@ -7,10 +7,9 @@ from pathlib import Path
 
 import pytest
 
+from conftest import DEM_HANG_S, sigint_default
 from labflux.errors import UserError
 from labflux.sim.dem.scene import load_scene, parse_scene
-
-from conftest import DEM_HANG_S, sigint_default
 
 pytestmark = pytest.mark.timeout(DEM_HANG_S)
 
@@ -134,9 +133,9 @@ def test_cli_bad_scene_one_line_exit_2(tmp_path):
 
 
 def test_dem_flux_model_builds_a_stable_scene_and_caches_by_hash(tmp_path):
+    from labflux.flux_model import FlowState
     from labflux.sim.dem.model import DemFluxModel
     from labflux.sim.dem.state_scene import scene_for_state
-    from labflux.flux_model import FlowState
 
     calls = []
 
@@ -164,8 +163,8 @@ def test_dem_flux_model_builds_a_stable_scene_and_caches_by_hash(tmp_path):
 
 
 def test_high_frequency_scenes_are_stiffer():
-    from labflux.sim.dem.state_scene import scene_for_state
     from labflux.flux_model import FlowState
+    from labflux.sim.dem.state_scene import scene_for_state
 
     low = scene_for_state(FlowState(6.4e-3, 0.91e-3, 1500.0, 20.0, 4.0, 30))
     high = scene_for_state(FlowState(6.4e-3, 0.91e-3, 1500.0, 400.0, 1.25, 30))
@@ -206,10 +205,10 @@ def test_dem_model_reports_progress_while_a_scene_computes(tmp_path):
     """`labflux run` on the DEM shows a line per chunk (error, target, time left), then clears it."""
     from types import SimpleNamespace
 
+    from labflux.flux_model import FlowState
     from labflux.sim.dem.model import DemFluxModel
     from labflux.sim.dem.progress import SceneProgressLine
     from labflux.sim.dem.state_scene import scene_for_state
-    from labflux.flux_model import FlowState
 
     lines = []
 
@@ -340,8 +339,8 @@ def test_a_run_folder_records_the_dem_scenes_it_used(tmp_path):
     import json
 
     from labflux.backends.sim import record_dem_scenes
-    from labflux.sim.dem.model import DemFluxModel
     from labflux.flux_model import FlowState
+    from labflux.sim.dem.model import DemFluxModel
     from labflux.store import RunStore
 
     def fake_run(scene, threads=None):

@@ -10,11 +10,11 @@ import pytest
 
 from labflux import physics
 from labflux.cli import main as labflux_main
+from labflux.protocol.labtime import OPERATOR_STEP_S
 from labflux.protocol.plan import make_plan
+from labflux.protocol.spec import load_protocol
 from labflux.running.manifest import new_manifest
 from labflux.running.runner import Runner
-from labflux.protocol.spec import load_protocol
-from labflux.protocol.labtime import OPERATOR_STEP_S
 from labflux.sim.rig import build_sim_rig
 from labflux.store import RunStore
 

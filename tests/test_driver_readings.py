@@ -12,9 +12,9 @@ import pytest
 from labflux.drivers.digitizer import DRIVER as SCPI_DIGITIZER
 from labflux.drivers.digitizer import DigitizerAccelerometers, SensorCalibration, parse_preamble
 from labflux.drivers.errors import WrongInstrument
-from labflux.drivers.sbi import DRIVER as SBI, SbiBalance, format_reading
+from labflux.drivers.sbi import DRIVER as SBI
+from labflux.drivers.sbi import SbiBalance, format_reading
 from labflux.drivers.scpi import ScpiParseError
-
 from scripted_link import ScriptedLink
 
 pytestmark = pytest.mark.timeout(30)

@@ -17,8 +17,16 @@ from labflux.drivers.emulators.generator import GeneratorEmulator
 from labflux.drivers.emulators.infiniivision import InfiniiVisionEmulator
 from labflux.drivers.emulators.mtsics import MtSicsEmulator
 from labflux.drivers.emulators.sbi import SbiEmulator
-from labflux.drivers.errors import (BalanceBusy, MtSicsOverload, MtSicsSyntaxError, MtSicsUnderload,
-                                    SbiBalanceError, SbiBusy, SbiOverload, SbiUnderload)
+from labflux.drivers.errors import (
+    BalanceBusy,
+    MtSicsOverload,
+    MtSicsSyntaxError,
+    MtSicsUnderload,
+    SbiBalanceError,
+    SbiBusy,
+    SbiOverload,
+    SbiUnderload,
+)
 from labflux.drivers.scpi import parse_block
 
 pytestmark = pytest.mark.timeout(30)

@@ -3,13 +3,14 @@ transport, into each driver. The driver only ever returns a reading or raises it
 ``DriverError`` (never a bare ValueError, IndexError, UnicodeError ...)."""
 
 import pytest
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from labflux.drivers.digitizer import ScpiDigitizer
-from labflux.drivers.infiniivision import InfiniiVisionScope
 from labflux.drivers.emulators.base import Device, Faults, TcpServer
 from labflux.drivers.errors import DriverError
 from labflux.drivers.generator import ScpiGenerator
+from labflux.drivers.infiniivision import InfiniiVisionScope
 from labflux.drivers.mtsics import MtSicsBalance
 from labflux.drivers.sbi import SbiBalance
 from labflux.drivers.transport import Transport

@@ -6,7 +6,8 @@ import time
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from labflux.drivers import errors as E
 from labflux.drivers.emulators.base import PtyServer, TcpServer

@@ -4,15 +4,23 @@ against the byte-level emulator, and ``labflux instrument balance ... --driver s
 import itertools
 
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from labflux.cli import main
 from labflux.drivers.emulators.base import PtyServer, TcpServer
 from labflux.drivers.emulators.generator import GeneratorEmulator
 from labflux.drivers.emulators.mtsics import MtSicsEmulator
 from labflux.drivers.emulators.sbi import SbiEmulator
-from labflux.drivers.errors import (DriverError, LinkTimeout, SbiBalanceError, SbiBusy, SbiOverload, SbiUnderload,
-                                    WrongInstrument)
+from labflux.drivers.errors import (
+    DriverError,
+    LinkTimeout,
+    SbiBalanceError,
+    SbiBusy,
+    SbiOverload,
+    SbiUnderload,
+    WrongInstrument,
+)
 from labflux.drivers.mtsics import UNITS_KG
 from labflux.drivers.sbi import SbiBalance, SbiParseError, format_reading, parse_reading
 from labflux.drivers.transport import Transport

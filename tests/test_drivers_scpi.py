@@ -7,15 +7,29 @@ import time
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from labflux.drivers import errors as E
-from labflux.drivers.digitizer import DigitizerAccelerometers, ScpiDigitizer, SensorCalibration, decode_words, parse_preamble
+from labflux.drivers.digitizer import (
+    DigitizerAccelerometers,
+    ScpiDigitizer,
+    SensorCalibration,
+    decode_words,
+    parse_preamble,
+)
 from labflux.drivers.emulators.base import TcpServer
 from labflux.drivers.emulators.digitizer import DigitizerEmulator, sine_source
 from labflux.drivers.emulators.generator import GeneratorEmulator
 from labflux.drivers.generator import ScpiGenerator
-from labflux.drivers.scpi import ScpiInstrument, parse_block, parse_block_header, parse_error_reply, parse_idn, parse_nrf
+from labflux.drivers.scpi import (
+    ScpiInstrument,
+    parse_block,
+    parse_block_header,
+    parse_error_reply,
+    parse_idn,
+    parse_nrf,
+)
 from labflux.drivers.sinefit import fit_harmonics
 from labflux.drivers.transport import Transport
 

@@ -4,7 +4,8 @@ import time
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from labflux.drivers.emulators.digitizer import DigitizerEmulator
 from labflux.drivers.emulators.generator import GeneratorEmulator

@@ -22,9 +22,8 @@ from pathlib import Path
 
 import pytest
 
-from labflux.store.records import Event, StepKind
-
 from conftest import ROOT
+from labflux.store.records import Event, StepKind
 
 #: the names that are ordinary words too: caught only where used as event names
 AMBIGUOUS = frozenset({"started", "resumed", "finished", "failed", "interrupted", "file", "log"})

@@ -18,7 +18,8 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, given, settings, strategies as st
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
 
 from labflux.drivers.digitizer import decode_words, parse_preamble
 from labflux.drivers.emulators.base import TcpServer

@@ -19,9 +19,9 @@ import pytest
 
 from expected_protocol import ExpectedProtocol
 from labflux.backends.hardware_config import GeneratorConfig
-from labflux.safety import emergency
 from labflux.drivers import registry
 from labflux.drivers.errors import DriverError, LinkTimeout, ScpiError, UnsafeCommand, WrongInstrument
+from labflux.safety import emergency
 
 pytestmark = pytest.mark.timeout(30)
 

@@ -8,12 +8,11 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from labflux.sim.emulated_rig import EmulatedRig
+from conftest import record_fsyncs
+from labflux.backends.hardware import build_hardware_rig, load_hardware_config
 from labflux.cli import main
 from labflux.errors import UserError
-from labflux.backends.hardware import build_hardware_rig, load_hardware_config
-
-from conftest import record_fsyncs
+from labflux.sim.emulated_rig import EmulatedRig
 
 ROOT = Path(__file__).resolve().parents[1]
 QUICKSTART = str(ROOT / "protocols" / "quickstart.toml")

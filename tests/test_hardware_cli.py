@@ -9,12 +9,11 @@ from pathlib import Path
 
 import pytest
 
+from conftest import sigint_default
+from labflux.cli import main
 from labflux.drivers.emulators.base import PtyServer, TcpServer
 from labflux.drivers.emulators.generator import GeneratorEmulator
 from labflux.drivers.emulators.mtsics import MtSicsEmulator
-from labflux.cli import main
-
-from conftest import sigint_default
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.timeout(20)
@@ -180,8 +179,8 @@ def test_balance_stream_into_a_closed_pipe_ends_without_a_traceback(tmp_path):
 
 
 def test_an_instruments_fault_reads_as_its_sentence(capsys, monkeypatch):
-    from labflux.drivers.mtsics import parse_ack
     from labflux.cli.instrument import balance
+    from labflux.drivers.mtsics import parse_ack
 
     def overloaded(args):
         parse_ack("TI +", "TI")

@@ -11,9 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from labflux.cli import main
-
 from conftest import sigint_default
+from labflux.cli import main
 from labflux.sim.emulated_rig import EmulatedRig
 
 ROOT = Path(__file__).resolve().parents[1]

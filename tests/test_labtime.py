@@ -6,17 +6,16 @@ import re
 
 import pytest
 
+from conftest import run_labflux
 from labflux.protocol import labtime
 from labflux.protocol.plan import make_plan
 from labflux.protocol.spec import load_protocol
 from labflux.rigspec import RigSpec
-from labflux.running.progress import NullProgress
 from labflux.running.prepare import prepare_run
+from labflux.running.progress import NullProgress
 from labflux.running.session import execute_run
 from labflux.store import read_journal
 from labflux.watch import read_frame
-
-from conftest import run_labflux
 
 
 class Recording(NullProgress):

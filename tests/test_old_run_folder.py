@@ -26,8 +26,18 @@ from labflux.protocol.spec import load_protocol
 from labflux.protocol.summary import summary_rows
 from labflux.rigspec import RigSpec
 from labflux.store import SUMMARY_COLUMNS, SUMMARY_UTC_COLUMNS, read_journal
-from labflux.store.records import (BEGIN_EVENTS, SCHEMA_VERSION, UNVERSIONED_SCHEMA, Event, RepeatRecord, RunBegun,
-                                   RunStopped, parse_event, repeats_of, schema_version)
+from labflux.store.records import (
+    BEGIN_EVENTS,
+    SCHEMA_VERSION,
+    UNVERSIONED_SCHEMA,
+    Event,
+    RepeatRecord,
+    RunBegun,
+    RunStopped,
+    parse_event,
+    repeats_of,
+    schema_version,
+)
 from labflux.watch import read_frame
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures"

@@ -9,12 +9,11 @@ import inspect
 import typing
 
 import labflux.api
+from conftest import ROOT
 from labflux.backends import BACKENDS
 from labflux.cli import build_parser
 from labflux.cli.run import OVERRIDE_OPTIONS
 from labflux.protocol.spec import SWEEP_KINDS, ProtocolSpec, Sweep
-
-from conftest import ROOT
 
 
 def _run_parser() -> argparse.ArgumentParser:

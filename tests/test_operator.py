@@ -2,8 +2,8 @@ import io
 
 import pytest
 
-from labflux.errors import RigFault
 from labflux.backends.operators import ConsoleOperator
+from labflux.errors import RigFault
 from labflux.hal import OperatorStep, SetupSI
 
 STEP = OperatorStep("refill", "Refill the vessel to 90 layers", SetupSI(0, "s", 6.4e-3, 0.91e-3, 1500.0, 2500.0), 90.0)

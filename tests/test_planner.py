@@ -5,14 +5,13 @@ import re
 import numpy as np
 import pytest
 
+from conftest import PROTOCOLS, SMALL_PROTOCOL
 from labflux import physics
 from labflux.errors import EnvelopeError, UserError
 from labflux.protocol.plan import OperatorStep, make_plan
 from labflux.protocol.spec import load_protocol
 from labflux.rigspec import BalanceSpec, Envelope, RigSpec
 from labflux.sim.rig import build_sim_rig
-
-from conftest import PROTOCOLS, SMALL_PROTOCOL
 
 
 def plan_of(write_protocol, text):

@@ -12,16 +12,14 @@ from __future__ import annotations
 
 import math
 import sys
-import tomllib
 
 import numpy as np
 import pytest
 
 import labflux
+from conftest import SMALL_PROTOCOL, run_labflux
 from labflux import physics
 from labflux.errors import ShakerFault
-
-from conftest import SMALL_PROTOCOL, run_labflux
 from loop_fakes import FAST, make_loop
 
 pytestmark = pytest.mark.timeout(120)

@@ -70,8 +70,8 @@ def test_another_process_is_named_and_a_killed_one_frees_the_port(locks):
 
 @pytest.mark.timeout(60)
 def test_a_link_holds_its_port_while_open_and_through_a_reconnect(locks):
-    from labflux.drivers.emulators.generator import GeneratorEmulator
     from labflux.drivers.emulators.base import TcpServer
+    from labflux.drivers.emulators.generator import GeneratorEmulator
     from labflux.drivers.transport import open_transport
 
     server = TcpServer(GeneratorEmulator(model="33522B"))

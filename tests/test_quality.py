@@ -5,7 +5,6 @@ failures stop a simulated run like a fault, soft findings flag the repeat and th
 
 import json
 import math
-from types import SimpleNamespace
 
 import numpy as np
 import pandas as pd

@@ -8,7 +8,6 @@ import pytest
 
 from labflux.cli import main
 from labflux.sim.emulated_rig import EmulatedRig
-
 from resume_helpers import QUICKSTART, TIME_SCALE, events_of, interrupted_run
 
 

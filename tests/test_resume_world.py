@@ -11,7 +11,6 @@ from labflux.backends.operators import EmulatorOperator
 from labflux.cli import main
 from labflux.running.world_check import collector_difference, identity_differences
 from labflux.sim.emulated_rig import EmulatedRig
-
 from resume_helpers import QUICKSTART, TIME_SCALE, events_of, interrupted_run
 
 

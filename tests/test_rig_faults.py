@@ -16,13 +16,12 @@ from pathlib import Path
 
 import pytest
 
+from conftest import sigint_default
 from labflux.bench.faults import PROTOCOL, run_events
 from labflux.cli import main
 from labflux.errors import UserError
 from labflux.sim.emulated_rig import EmulatedRig
 from labflux.sim.rig_faults import KINDS, FaultSpec, parse_faults
-
-from conftest import sigint_default
 
 TIME_SCALE = 25.0  # 250 balance lines a second: stamps hold on a busy machine (as test_hardware)
 

@@ -11,17 +11,16 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
+from conftest import PROTOCOLS, ROOT, SMALL_PROTOCOL, labflux_cmd, run_labflux, sigint_default
 from labflux import physics
 from labflux.cli import main as labflux_main
 from labflux.errors import BalanceOverload
 from labflux.protocol.plan import make_plan
+from labflux.protocol.spec import load_protocol
 from labflux.running.manifest import new_manifest
 from labflux.running.runner import Runner
-from labflux.protocol.spec import load_protocol
 from labflux.sim.rig import build_sim_rig
 from labflux.store import SUMMARY_UTC_COLUMNS, RunStore
-
-from conftest import PROTOCOLS, ROOT, SMALL_PROTOCOL, labflux_cmd, run_labflux, sigint_default
 
 
 def only_run(out: Path) -> Path:

@@ -77,15 +77,15 @@ def test_notify_is_told_how_the_run_ended_and_a_failing_command_changes_nothing(
 
 
 def test_a_console_operator_step_tells_notify_it_is_waiting(tmp_path):
+    import tomllib
+
     from labflux.backends.operators import ConsoleOperator
     from labflux.protocol.plan import make_plan
+    from labflux.protocol.spec import ProtocolSpec
     from labflux.running.manifest import new_manifest
     from labflux.running.runner import Runner
-    from labflux.protocol.spec import ProtocolSpec
     from labflux.sim.rig import build_sim_rig
     from labflux.store import RunStore
-
-    import tomllib
 
     protocol = ProtocolSpec.model_validate(tomllib.loads(SMALL_PROTOCOL)).with_overrides(repeats=1, acquisition_s=10)
     rig = build_sim_rig()

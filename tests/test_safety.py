@@ -16,12 +16,11 @@ import re
 import pytest
 
 import labflux
+from conftest import SMALL_PROTOCOL
 from labflux import physics
 from labflux.errors import EnvelopeError, LinkLost, SensorFault, ShakerFault, ShakerLinkLost
 from labflux.hal import SettleCriteria
 from labflux.rigspec import Envelope
-
-from conftest import SMALL_PROTOCOL
 from loop_fakes import FAST, make_loop
 
 pytestmark = pytest.mark.timeout(60)

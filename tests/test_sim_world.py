@@ -1,9 +1,8 @@
 """The SimWorld asks an expensive flux model for steady states only."""
 
+from labflux.hal import OperatorStep, SettleCriteria, SetupSI
 from labflux.sim.config import SimRigConfig
 from labflux.sim.rig import build_sim_rig
-from labflux.hal import OperatorStep, SetupSI
-from labflux.hal import SettleCriteria
 
 
 class CountingModel:

@@ -15,11 +15,10 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
+from conftest import ROOT, labflux_cmd, run_labflux, sigint_default
 from labflux.cli import main as labflux_main
 from labflux.store import read_journal, read_mt, read_mt_partial, read_summary
 from labflux.watch import LiveView, read_frame, render_text
-
-from conftest import ROOT, labflux_cmd, run_labflux, sigint_default
 
 
 @pytest.fixture(scope="module")

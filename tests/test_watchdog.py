@@ -39,9 +39,9 @@ def test_a_run_stalled_inside_the_balance_is_stopped_with_the_output_off(tmp_pat
     import tomllib
 
     from labflux.protocol.plan import make_plan
+    from labflux.protocol.spec import ProtocolSpec
     from labflux.running.manifest import new_manifest
     from labflux.running.runner import Runner
-    from labflux.protocol.spec import ProtocolSpec
     from labflux.sim.rig import build_sim_rig
     from labflux.store import RunStore
 

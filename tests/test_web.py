@@ -28,9 +28,9 @@ with warnings.catch_warnings():  # newer Starlette would rather have httpx2; htt
     from starlette.testclient import TestClient  # noqa: E402
 
 from conftest import ROOT, ConsoleAtTheSimulatedRig, run_labflux, sigint_default
-from serve_helpers import Server  # noqa: E402
 from labflux.store.confirm import claim_confirmation, confirmation_path, read_confirmation  # noqa: E402
 from labflux.web.app import create_app  # noqa: E402
+from serve_helpers import Server  # noqa: E402
 
 TOKEN = "t0k3n-" + "a" * 40
 BEARER = {"Authorization": f"Bearer {TOKEN}"}
@@ -346,9 +346,9 @@ def test_a_run_journals_the_web_confirmation_and_its_address(tmp_path):
     from conftest import SMALL_PROTOCOL
     from labflux.backends.operators import ConsoleOperator
     from labflux.protocol.plan import make_plan
+    from labflux.protocol.spec import ProtocolSpec
     from labflux.running.manifest import new_manifest
     from labflux.running.runner import Runner
-    from labflux.protocol.spec import ProtocolSpec
     from labflux.sim.rig import build_sim_rig
     from labflux.store import RunStore, read_journal
 

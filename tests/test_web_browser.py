@@ -22,8 +22,8 @@ pytest.importorskip("starlette", reason="labflux[web] is not installed")
 webdriver = pytest.importorskip("selenium.webdriver", reason="selenium (the test extra) is not installed")
 
 from conftest import ROOT, labflux_cmd, run_labflux, sigint_default  # noqa: E402
-from serve_helpers import Server  # noqa: E402
 from labflux.store import read_journal  # noqa: E402
+from serve_helpers import Server  # noqa: E402
 
 #: Chromium without a sandbox (root, containers), a GPU, or anything that talks to the internet.
 CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",

@@ -25,9 +25,8 @@ import numpy as np
 import pytest
 
 import labflux
-from labflux import physics
-
 from conftest import ROOT, SMALL_PROTOCOL, popen_labflux, record_fsyncs, run_labflux
+from labflux import physics
 from labflux.bench.faults import PROTOCOL as BENCH_PROTOCOL
 
 pytestmark = pytest.mark.timeout(120)

@@ -11,7 +11,7 @@ seeded noise, clips at ±range and quantises to int16. Faults per channel:
 from __future__ import annotations
 
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 

@@ -16,8 +16,8 @@ the SimWorld's amplifier input when coupled). ``hazards`` records unsafe command
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Callable
 
 from labflux.drivers.emulators.scpi import ScpiDevice
 
@@ -73,8 +73,13 @@ class GeneratorEmulator(ScpiDevice):
             return None
         return choice
 
-    def __init__(self, model: str = "33522B", on_change: Callable[[GeneratorState], None] | None = None,
-                 seed: int = 0, drive_channel: int = 1):
+    def __init__(
+        self,
+        model: str = "33522B",
+        on_change: Callable[[GeneratorState], None] | None = None,
+        seed: int = 0,
+        drive_channel: int = 1,
+    ):
         super().__init__(seed)
         self.model = model
         self.idn = f"Agilent Technologies,{model},MY{seed:08d},5.02-emulated"
@@ -157,28 +162,45 @@ class GeneratorEmulator(ScpiDevice):
     # -- waveform ------------------------------------------------------------------------------
 
     def _func(self, s, a, q):
-        names = {"SIN": "SIN", "SINUSOID": "SIN", "SQU": "SQU", "SQUARE": "SQU", "RAMP": "RAMP", "PULS": "PULS",
-                 "PULSE": "PULS", "NOIS": "NOIS", "NOISE": "NOIS", "DC": "DC", "TRI": "TRI", "TRIANGLE": "TRI",
-                 "PRBS": "PRBS", "ARB": "ARB"}
+        names = {
+            "SIN": "SIN",
+            "SINUSOID": "SIN",
+            "SQU": "SQU",
+            "SQUARE": "SQU",
+            "RAMP": "RAMP",
+            "PULS": "PULS",
+            "PULSE": "PULS",
+            "NOIS": "NOIS",
+            "NOISE": "NOIS",
+            "DC": "DC",
+            "TRI": "TRI",
+            "TRIANGLE": "TRI",
+            "PRBS": "PRBS",
+            "ARB": "ARB",
+        }
 
         def parse(a, st):
             f = _choice(a, names)
             if f is None:
                 self.push_error(-224, "Illegal parameter value")
             return f
+
         return self._setter(s, a, q, "function", lambda st: st.function, parse)
 
     def _symmetry(self, s, a, q):
-        return self._setter(s, a, q, "ramp_symmetry_pct", lambda st: nr3(st.ramp_symmetry_pct),
-                            lambda a, st: self.number(a, 0.0, 100.0))
+        return self._setter(
+            s, a, q, "ramp_symmetry_pct", lambda st: nr3(st.ramp_symmetry_pct), lambda a, st: self.number(a, 0.0, 100.0)
+        )
 
     def _pulse_width(self, s, a, q):
-        return self._setter(s, a, q, "pulse_width_s", lambda st: nr3(st.pulse_width_s),
-                            lambda a, st: self.number(a, 16e-9, 1e6))
+        return self._setter(
+            s, a, q, "pulse_width_s", lambda st: nr3(st.pulse_width_s), lambda a, st: self.number(a, 16e-9, 1e6)
+        )
 
     def _freq(self, s, a, q):
-        return self._setter(s, a, q, "frequency_hz", lambda st: nr3(st.frequency_hz),
-                            lambda a, st: self.number(a, 1e-6, 20e6))
+        return self._setter(
+            s, a, q, "frequency_hz", lambda st: nr3(st.frequency_hz), lambda a, st: self.number(a, 1e-6, 20e6)
+        )
 
     def _freq_mode(self, s, a, q):
         if q:
@@ -190,8 +212,9 @@ class GeneratorEmulator(ScpiDevice):
         return 20.0 if st.load_ohm >= INF_OHM else 10.0
 
     def _volt(self, s, a, q):
-        return self._setter(s, a, q, "vpp", lambda st: nr3(st.vpp),
-                            lambda a, st: self.number(a, self._vmax(st) / 10000, self._vmax(st)))
+        return self._setter(
+            s, a, q, "vpp", lambda st: nr3(st.vpp), lambda a, st: self.number(a, self._vmax(st) / 10000, self._vmax(st))
+        )
 
     def _high(self, s, a, q):
         return self._setter(s, a, q, "vpp", lambda st: nr3(st.offset_v + st.vpp / 2), self._read_only)
@@ -213,12 +236,14 @@ class GeneratorEmulator(ScpiDevice):
         return self._setter(s, a, q, "offset_v", lambda st: nr3(st.offset_v), lambda a, st: self.number(a, -5.0, 5.0))
 
     def _range_auto(self, s, a, q):
-        return self._setter(s, a, q, "range_auto", lambda st: "1" if st.range_auto else "0",
-                            lambda a, st: self.boolean(a))
+        return self._setter(
+            s, a, q, "range_auto", lambda st: "1" if st.range_auto else "0", lambda a, st: self.boolean(a)
+        )
 
     def _phase(self, s, a, q):
-        return self._setter(s, a, q, "phase_deg", lambda st: nr3(st.phase_deg),
-                            lambda a, st: self.number(a, -360.0, 360.0))
+        return self._setter(
+            s, a, q, "phase_deg", lambda st: nr3(st.phase_deg), lambda a, st: self.number(a, -360.0, 360.0)
+        )
 
     # -- burst and trigger (states only: no burst is generated) --------------------------------
 
@@ -232,19 +257,29 @@ class GeneratorEmulator(ScpiDevice):
             self.push_error(-221, "Settings conflict; only TRIGgered bursts emulated")
 
     def _burst_cycles(self, s, a, q):
-        return self._setter(s, a, q, "burst_cycles", lambda st: nr3(st.burst_cycles),
-                            lambda a, st: self.number(a, 1, 1e8))
+        return self._setter(
+            s, a, q, "burst_cycles", lambda st: nr3(st.burst_cycles), lambda a, st: self.number(a, 1, 1e8)
+        )
 
     def _trig_source(self, s, a, q):
-        names = {"IMM": "IMM", "IMMEDIATE": "IMM", "EXT": "EXT", "EXTERNAL": "EXT", "TIM": "TIM", "TIMER": "TIM",
-                 "BUS": "BUS"}
-        return self._setter(s, a, q, "trigger_source", lambda st: st.trigger_source,
-                            lambda a, st: self._choice_or_error(a, names))
+        names = {
+            "IMM": "IMM",
+            "IMMEDIATE": "IMM",
+            "EXT": "EXT",
+            "EXTERNAL": "EXT",
+            "TIM": "TIM",
+            "TIMER": "TIM",
+            "BUS": "BUS",
+        }
+        return self._setter(
+            s, a, q, "trigger_source", lambda st: st.trigger_source, lambda a, st: self._choice_or_error(a, names)
+        )
 
     def _trig_slope(self, s, a, q):
         names = {"POS": "POS", "POSITIVE": "POS", "NEG": "NEG", "NEGATIVE": "NEG"}
-        return self._setter(s, a, q, "trigger_slope", lambda st: st.trigger_slope,
-                            lambda a, st: self._choice_or_error(a, names))
+        return self._setter(
+            s, a, q, "trigger_slope", lambda st: st.trigger_slope, lambda a, st: self._choice_or_error(a, names)
+        )
 
     # -- output ------------------------------------------------------------------------------
 
@@ -254,12 +289,12 @@ class GeneratorEmulator(ScpiDevice):
             if v in ("INF", "INFINITY"):
                 return INF_OHM
             return self.number(v, 1, 10000)
+
         return self._setter(s, a, q, "load_ohm", lambda st: nr3(st.load_ohm), parse)
 
     def _polarity(self, s, a, q):
         names = {"NORM": "NORM", "NORMAL": "NORM", "INV": "INV", "INVERTED": "INV"}
-        return self._setter(s, a, q, "polarity", lambda st: st.polarity,
-                            lambda a, st: self._choice_or_error(a, names))
+        return self._setter(s, a, q, "polarity", lambda st: st.polarity, lambda a, st: self._choice_or_error(a, names))
 
     def _sync(self, s, a, q):
         return self._setter(s, a, q, "sync", lambda st: "1" if st.sync else "0", lambda a, st: self.boolean(a))

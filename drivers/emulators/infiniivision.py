@@ -30,7 +30,6 @@ fields, in the scope's ``HEADER;HEADER`` form) and the single preamble fields ar
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 
@@ -46,8 +45,15 @@ NO_MEASUREMENT = "+9.9E+37"
 
 
 class InfiniiVisionEmulator(DigitizerEmulator):
-    def __init__(self, *args, model: str = "DSOX3024T", max_srate_hz: float = 5e9,
-                 memory_points: int = 4_000_000, y_reference_shift: int = 0, **kw):
+    def __init__(
+        self,
+        *args,
+        model: str = "DSOX3024T",
+        max_srate_hz: float = 5e9,
+        memory_points: int = 4_000_000,
+        y_reference_shift: int = 0,
+        **kw,
+    ):
         super().__init__(*args, **kw)
         #: codes the reported y reference sits away from the format's own (the y origin moved
         #: with it, so the volts are the same): a driver must use both, not assume them 0
@@ -131,8 +137,8 @@ class InfiniiVisionEmulator(DigitizerEmulator):
     def _source_arg(self, text: str) -> int | None:
         m = text.strip().upper()
         for prefix in ("CHANNEL", "CHAN"):
-            if m.startswith(prefix) and m[len(prefix):].isdigit():
-                ch = int(m[len(prefix):])
+            if m.startswith(prefix) and m[len(prefix) :].isdigit():
+                ch = int(m[len(prefix) :])
                 if 1 <= ch <= CHANNELS:
                     return ch - 1
                 break
@@ -332,8 +338,7 @@ class InfiniiVisionEmulator(DigitizerEmulator):
         yinc, yorg, yref = self._y()
         xinc = 1.0 / self.rate_hz
         xorg = -5 * self.timebase_s_per_div  # the first point's time from the trigger (centre)
-        return (f"{fmt:+d},{typ:+d},{self.points:+d},+1,{xinc:+.6E},{xorg:+.6E},+0,"
-                f"{yinc:+.6E},{yorg:+.6E},{yref:+.0f}")
+        return f"{fmt:+d},{typ:+d},{self.points:+d},+1,{xinc:+.6E},{xorg:+.6E},+0,{yinc:+.6E},{yorg:+.6E},{yref:+.0f}"
 
     def _wdata(self, s, a, q):
         if not q:
@@ -366,6 +371,7 @@ class InfiniiVisionEmulator(DigitizerEmulator):
                 return None
             pre = self._wpre(s, a, q)
             return None if pre is None else pre.split(",")[index]
+
         return handler
 
     def _wtype(self, s, a, q):
@@ -396,8 +402,10 @@ class InfiniiVisionEmulator(DigitizerEmulator):
         if not q:
             self.push_error(-113, "Undefined header")
             return None
-        return (f":CHAN{ch + 1}:RANG {8 * self.v_per_div[ch]:+.5E};OFFS {self.offset_v[ch]:+.5E};"
-                f"COUP {self.coupling[ch]};IMP ONEM;DISP {int(self.display[ch])};BWL 0;INV 0")
+        return (
+            f":CHAN{ch + 1}:RANG {8 * self.v_per_div[ch]:+.5E};OFFS {self.offset_v[ch]:+.5E};"
+            f"COUP {self.coupling[ch]};IMP ONEM;DISP {int(self.display[ch])};BWL 0;INV 0"
+        )
 
     def _acq_complete(self, s, a, q):
         if q:
@@ -412,6 +420,7 @@ class InfiniiVisionEmulator(DigitizerEmulator):
                 self.push_error(-113, "Undefined header")
                 return None
             self.running = state == "RUN"
+
         return handler
 
     def _single(self, s, a, q):
@@ -466,7 +475,7 @@ class InfiniiVisionEmulator(DigitizerEmulator):
                 return f"{float(v.max() - v.min()):+.5E}"
             if what == "VRMS":
                 ac = any(x.upper() == "AC" for x in args)
-                return f"{float(np.sqrt(np.mean((v - v.mean()) ** 2 if ac else v ** 2))):+.5E}"
+                return f"{float(np.sqrt(np.mean((v - v.mean()) ** 2 if ac else v**2))):+.5E}"
             if what == "VAMP":  # top − base: the levels the trace spends most time near
                 lo, hi = np.percentile(v, [5, 95])
                 return f"{float(hi - lo):+.5E}"
@@ -475,6 +484,7 @@ class InfiniiVisionEmulator(DigitizerEmulator):
                 return NO_MEASUREMENT
             period_s = (crossings[-1] - crossings[0]) / (len(crossings) - 1) / self.rate_hz
             return f"{1.0 / period_s:+.5E}"
+
         return handler
 
 
@@ -482,6 +492,6 @@ def _one_two_five(x: float) -> float:
     """The least value of the 1-2-5 series not below ``x``."""
     exp = math.floor(math.log10(x)) if x > 0 else -3
     for m in (1, 2, 5, 10):
-        if m * 10 ** exp >= x:
-            return m * 10 ** exp
+        if m * 10**exp >= x:
+            return m * 10**exp
     return 10 ** (exp + 1)

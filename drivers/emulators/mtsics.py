@@ -14,20 +14,43 @@ import numpy as np
 
 from labflux.drivers.emulators.scale import ScaleEmulator
 
-
 #: (level, command) of every command this emulator implements, in the order ``I0`` lists them:
 #: all of level 0, and the level-1 commands the driver and common clients use.
-COMMANDS = ((0, "I0"), (0, "I1"), (0, "I2"), (0, "I3"), (0, "I4"), (0, "I5"), (0, "S"), (0, "SI"), (0, "SIR"),
-            (0, "Z"), (0, "ZI"), (0, "@"), (1, "T"), (1, "TA"), (1, "TAC"), (1, "TI"), (1, "D"),
-            (1, "DW"))
+COMMANDS = (
+    (0, "I0"),
+    (0, "I1"),
+    (0, "I2"),
+    (0, "I3"),
+    (0, "I4"),
+    (0, "I5"),
+    (0, "S"),
+    (0, "SI"),
+    (0, "SIR"),
+    (0, "Z"),
+    (0, "ZI"),
+    (0, "@"),
+    (1, "T"),
+    (1, "TA"),
+    (1, "TAC"),
+    (1, "TI"),
+    (1, "D"),
+    (1, "DW"),
+)
 
 
 class MtSicsEmulator(ScaleEmulator):
     #: the Excellence balances' factory line settings (``uart.LineSettings.parse``)
     FACTORY_LINE = "9600,8N1,xonxoff"
 
-    def __init__(self, *args, model: str = "MS6002S", serial_number: str = "B123456789",
-                 software: str = "2.10 10.28.0.493.142", software_id: str = "11671158C", **kw):
+    def __init__(
+        self,
+        *args,
+        model: str = "MS6002S",
+        serial_number: str = "B123456789",
+        software: str = "2.10 10.28.0.493.142",
+        software_id: str = "11671158C",
+        **kw,
+    ):
         # MS6002S: a 6200 g × 0.01 g precision balance
         super().__init__(*args, model=model, serial_number=serial_number, **kw)
         self.software = software  #: I3: the software version and type definition number
@@ -81,8 +104,10 @@ class MtSicsEmulator(ScaleEmulator):
         if head in ("I0", "I1", "I2", "I3", "I4", "I5") and len(parts) > 1:
             return self._line("ES")  # the identification commands take no parameter
         if head == "I0":  # one line a command: "B" while more follow, "A" on the last
-            return b"".join(self._line(f'I0 {"A" if i == len(COMMANDS) - 1 else "B"} {level} "{name}"')
-                            for i, (level, name) in enumerate(COMMANDS))
+            return b"".join(
+                self._line(f'I0 {"A" if i == len(COMMANDS) - 1 else "B"} {level} "{name}"')
+                for i, (level, name) in enumerate(COMMANDS)
+            )
         if head == "I1":  # level 0 complete, level 1 in part (its version still given)
             return self._line('I1 A "0" "2.20" "2.20" "" ""')
         if head == "I2":

@@ -88,8 +88,13 @@ class GovernedClock(MonotonicClock):
 class ScaleMonitor:
     """Hold-ups of a thread that wakes every ``period_s`` wall seconds, in rig seconds."""
 
-    def __init__(self, clock, period_s: float = PERIOD_WALL_S, window_s: float = WINDOW_WALL_S,
-                 tolerance_rig_s: float = TOLERANCE_RIG_S):
+    def __init__(
+        self,
+        clock,
+        period_s: float = PERIOD_WALL_S,
+        window_s: float = WINDOW_WALL_S,
+        tolerance_rig_s: float = TOLERANCE_RIG_S,
+    ):
         self.clock = clock
         self.period_s = period_s
         self.window_s = window_s
@@ -99,7 +104,7 @@ class ScaleMonitor:
         self._lock = threading.Lock()
         self._thread = threading.Thread(target=self._run, name="emulator-scale-monitor", daemon=True)
 
-    def start(self) -> "ScaleMonitor":
+    def start(self) -> ScaleMonitor:
         self._thread.start()
         return self
 
@@ -137,9 +142,11 @@ class ScaleMonitor:
         late = self.worst_late_rig_s()
         if late <= self.tolerance_rig_s:
             return f"time × {scale:g} holds (longest hold-up {late:.2f} rig s)"
-        return (f"cannot keep time × {scale:g}: the emulators were held up {late:.2f} rig s "
-                f"({late / scale * 1e3:.0f} ms of wall time; more than {self.tolerance_rig_s:g} rig s); "
-                f"use a smaller --time-scale")
+        return (
+            f"cannot keep time × {scale:g}: the emulators were held up {late:.2f} rig s "
+            f"({late / scale * 1e3:.0f} ms of wall time; more than {self.tolerance_rig_s:g} rig s); "
+            f"use a smaller --time-scale"
+        )
 
 
 class ClockService(Device):

@@ -36,9 +36,17 @@ class SbiEmulator(ScaleEmulator):
     #: factory setting is manual print
     FACTORY_LINE = "1200,7O1,rtscts"
 
-    def __init__(self, *args, model: str = "CP3202S", serial_number: str = "0012345678",
-                 software: str = "00-20-07", print_mode: str = "manual", line_chars: int = 16,
-                 has_uv: bool = False, **kw):
+    def __init__(
+        self,
+        *args,
+        model: str = "CP3202S",
+        serial_number: str = "0012345678",
+        software: str = "00-20-07",
+        print_mode: str = "manual",
+        line_chars: int = 16,
+        has_uv: bool = False,
+        **kw,
+    ):
         # the model string of a CP-series precision balance (the series' factory settings: 1200
         # baud, 7 data bits, odd parity, 1 stop bit, hardware handshake, manual print); SBI does
         # not report a capacity, and the pan's is the one given (the simulated rig's)

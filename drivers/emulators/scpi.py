@@ -9,7 +9,7 @@ bit 4 execution error (-2xx), bit 5 command error (-1xx)."""
 from __future__ import annotations
 
 import re
-from typing import Callable
+from collections.abc import Callable
 
 from labflux.drivers.emulators.base import Device, Faults
 
@@ -68,7 +68,7 @@ class ScpiDevice(Device):
             self.push_error(-113, "Undefined header")
             return None
         code, msg = self.errors.pop(0) if self.errors else (0, "No error")
-        return f"{code:+d},\"{msg}\""
+        return f'{code:+d},"{msg}"'
 
     def opc(self) -> str:
         return "1"

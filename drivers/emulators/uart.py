@@ -25,8 +25,10 @@ from dataclasses import dataclass
 from labflux.errors import UserError
 
 HANDSHAKES = ("none", "xonxoff", "rtscts")
-_SPEEDS = {getattr(termios, f"B{b}"): b for b in (50, 75, 110, 134, 150, 200, 300, 600, 1200, 1800, 2400, 4800,
-                                                   9600, 19200, 38400, 57600, 115200, 230400)}
+_SPEEDS = {
+    getattr(termios, f"B{b}"): b
+    for b in (50, 75, 110, 134, 150, 200, 300, 600, 1200, 1800, 2400, 4800, 9600, 19200, 38400, 57600, 115200, 230400)
+}
 
 
 @dataclass(frozen=True)
@@ -38,23 +40,31 @@ class LineSettings:
     handshake: str = "none"
 
     @classmethod
-    def parse(cls, text: str) -> "LineSettings":
+    def parse(cls, text: str) -> LineSettings:
         """``9600,8N1`` or ``1200,7O1,rtscts`` (handshake: none, xonxoff or rtscts)."""
         m = re.fullmatch(r"\s*(\d+)\s*,\s*([78])([NEO])([12])\s*(?:,\s*(none|xonxoff|rtscts)\s*)?", text, re.I)
         if not m or int(m.group(1)) not in _SPEEDS.values():
-            raise UserError(f"line settings {text!r}: write BAUD,8N1[,HANDSHAKE] (e.g. 9600,8N1,xonxoff or "
-                            f"1200,7O1,rtscts), baud one of {', '.join(str(b) for b in sorted(_SPEEDS.values()))}")
-        return cls(int(m.group(1)), int(m.group(2)), m.group(3).upper(), int(m.group(4)),
-                   (m.group(5) or "none").lower())
+            raise UserError(
+                f"line settings {text!r}: write BAUD,8N1[,HANDSHAKE] (e.g. 9600,8N1,xonxoff or "
+                f"1200,7O1,rtscts), baud one of {', '.join(str(b) for b in sorted(_SPEEDS.values()))}"
+            )
+        return cls(
+            int(m.group(1)), int(m.group(2)), m.group(3).upper(), int(m.group(4)), (m.group(5) or "none").lower()
+        )
 
     def text(self) -> str:
         return f"{self.baudrate},{self.bytesize}{self.parity}{self.stopbits},{self.handshake}"
 
     def rig_toml(self) -> list[str]:
         """The ``[balance]`` keys that set a host's port to these settings."""
-        return [f"baudrate = {self.baudrate}", f"bytesize = {self.bytesize}", f"parity = \"{self.parity}\"",
-                f"stopbits = {self.stopbits}", f"xonxoff = {str(self.handshake == 'xonxoff').lower()}",
-                f"rtscts = {str(self.handshake == 'rtscts').lower()}"]
+        return [
+            f"baudrate = {self.baudrate}",
+            f"bytesize = {self.bytesize}",
+            f'parity = "{self.parity}"',
+            f"stopbits = {self.stopbits}",
+            f"xonxoff = {str(self.handshake == 'xonxoff').lower()}",
+            f"rtscts = {str(self.handshake == 'rtscts').lower()}",
+        ]
 
 
 #: What the emulator leaves the pty's settings at once it has read the client's: 50 baud, no

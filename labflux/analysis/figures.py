@@ -83,7 +83,9 @@ def figure_beverloo(an: Analysis, out: pathlib.Path) -> pathlib.Path | None:
         if an.beverloo is not None:
             rho = float(g["bulk_density_kg_m3"].median())
             D = np.linspace(
-                max(an.beverloo.k.value * d * 1.001, 0.9 * g["hole_diameter_m"].min()), 1.05 * g["hole_diameter_m"].max(), 200
+                max(an.beverloo.k.value * d * 1.001, 0.9 * g["hole_diameter_m"].min()),
+                1.05 * g["hole_diameter_m"].max(),
+                200,
             )
             fit = physics.beverloo_flux_kg_s(D, d, rho, an.beverloo.c.value, an.beverloo.k.value)
             ax.plot(D * 1e3, fit * 1e3, "-", color=c, label=f"Beverloo fit, d = {d * 1e3:g} mm")
@@ -99,7 +101,14 @@ def figure_beverloo(an: Analysis, out: pathlib.Path) -> pathlib.Path | None:
             fontsize=9,
         )
     else:
-        ax.text(0.03, 0.97, "no Beverloo fit:\n" + _wrap(an.refused.get("beverloo", "")), transform=ax.transAxes, va="top", fontsize=8)
+        ax.text(
+            0.03,
+            0.97,
+            "no Beverloo fit:\n" + _wrap(an.refused.get("beverloo", "")),
+            transform=ax.transAxes,
+            va="top",
+            fontsize=8,
+        )
     ax.set_xlabel("hole diameter D [mm]")
     ax.set_ylabel("unvibrated flux $\\Phi_0$ [g/s]")
     ax.set_title("Fig. 1: dc flux against hole diameter")
@@ -141,9 +150,21 @@ def figure_ratio_vs_amplitude(an: Analysis, out: pathlib.Path) -> pathlib.Path |
     sources = sorted(set(pts["phi0_source"].dropna()))
     ax.set_title(f"Fig. 2: normalized flux against amplitude ($\\Phi_0$ from {', '.join(sources)})", fontsize=10)
     handles = [
-        Line2D([], [], color=scol[k], marker="o", ls="-", label=_setup_label(k[0] * 1e-7, k[1] * 1e-7)) for k in sorted(scol)
+        Line2D([], [], color=scol[k], marker="o", ls="-", label=_setup_label(k[0] * 1e-7, k[1] * 1e-7))
+        for k in sorted(scol)
     ]
-    handles += [Line2D([], [], color="0.3", marker=gmark[g], ls="none", mfc="none" if g < (an.gamma_min or 0) else "0.3", label=f"Γ = {g:g}") for g in gammas]
+    handles += [
+        Line2D(
+            [],
+            [],
+            color="0.3",
+            marker=gmark[g],
+            ls="none",
+            mfc="none" if g < (an.gamma_min or 0) else "0.3",
+            label=f"Γ = {g:g}",
+        )
+        for g in gammas
+    ]
     ax.legend(handles=handles, fontsize=8, loc="lower left")
     return _save(fig, out / "fig2_ratio_vs_amplitude.png")
 
@@ -193,14 +214,20 @@ def figure_flux_three_panels(an: Analysis, out: pathlib.Path) -> pathlib.Path | 
         ax.set_title(f"Fig. 3{tag}", fontsize=10, loc="left")
     handles = [Line2D([], [], color=gcol[g], marker="o", ls="none", label=f"Γ = {g:g}") for g in sorted(gcol)]
     if len(keys) > 1:
-        handles += [Line2D([], [], color="0.3", marker=smark[k], ls="none", label=_setup_label(k[0] * 1e-7, k[1] * 1e-7)) for k in keys]
+        handles += [
+            Line2D([], [], color="0.3", marker=smark[k], ls="none", label=_setup_label(k[0] * 1e-7, k[1] * 1e-7))
+            for k in keys
+        ]
     else:
         k = keys[0]
         handles.append(Line2D([], [], color="none", label=_setup_label(k[0] * 1e-7, k[1] * 1e-7)))
     if not ref.empty:
         handles.append(Line2D([], [], color="0.5", ls="--", label="$\\Phi_0$ (unvibrated)"))
     fig.legend(handles=handles, fontsize=8, loc="outside right center")
-    fig.suptitle("Flux under vibration against amplitude, peak velocity and acceleration (error bar: std of repeats)", fontsize=10)
+    fig.suptitle(
+        "Flux under vibration against amplitude, peak velocity and acceleration (error bar: std of repeats)",
+        fontsize=10,
+    )
     return _save(fig, out / "fig3_flux_vs_A_vmax_gamma.png")
 
 
@@ -238,13 +265,40 @@ def figure_dilation_law(an: Analysis, out: pathlib.Path) -> pathlib.Path | None:
         ):
             if sel.any():
                 s = g[sel]
-                ax.errorbar(s["vmax_m_s"], s["ratio"], yerr=s["ratio_err"].fillna(0), fmt=m, ms=5, capsize=2,
-                            **({"color": c} | kw))
+                ax.errorbar(
+                    s["vmax_m_s"],
+                    s["ratio"],
+                    yerr=s["ratio_err"].fillna(0),
+                    fmt=m,
+                    ms=5,
+                    capsize=2,
+                    **({"color": c} | kw),
+                )
         handles.append(Line2D([], [], color=c, marker=m, ls="none", label=f"d = {d * 1e3:g} mm, in the fit"))
         if rest.any():
-            handles.append(Line2D([], [], color=c, marker=m, mfc="white", ls="none", label=f"d = {d * 1e3:g} mm, outside the v_max cut"))
+            handles.append(
+                Line2D(
+                    [],
+                    [],
+                    color=c,
+                    marker=m,
+                    mfc="white",
+                    ls="none",
+                    label=f"d = {d * 1e3:g} mm, outside the v_max cut",
+                )
+            )
         if low.any():
-            handles.append(Line2D([], [], color="0.55", marker=m, mfc="none", ls="none", label=f"d = {d * 1e3:g} mm, Γ < {gmin:g} (not fitted)"))
+            handles.append(
+                Line2D(
+                    [],
+                    [],
+                    color="0.55",
+                    marker=m,
+                    mfc="none",
+                    ls="none",
+                    label=f"d = {d * 1e3:g} mm, Γ < {gmin:g} (not fitted)",
+                )
+            )
         if dk in fit_by_d:
             a = fit_by_d[dk]
             vmax_hi = float(pts["vmax_m_s"].max()) * 1.05
@@ -253,8 +307,15 @@ def figure_dilation_law(an: Analysis, out: pathlib.Path) -> pathlib.Path | None:
             if vcut is not None and vmax_hi > vcut:
                 v_out = np.linspace(vcut, vmax_hi, 200)
                 ax.plot(v_out, physics.dilation_flux_ratio(v_out, a.alpha.value, d), "--", color=c, lw=0.9)
-            handles.append(Line2D([], [], color=c, ls="-",
-                                  label=f"eq. 5, α = {a.alpha.value:.1f} ± {a.alpha.stderr:.1f} (χ²/dof {a.chi2_red:.2f})"))
+            handles.append(
+                Line2D(
+                    [],
+                    [],
+                    color=c,
+                    ls="-",
+                    label=f"eq. 5, α = {a.alpha.value:.1f} ± {a.alpha.stderr:.1f} (χ²/dof {a.chi2_red:.2f})",
+                )
+            )
     if vcut is not None:
         ax.axvline(vcut, color="0.7", ls=":", lw=1)
         handles.append(Line2D([], [], color="0.7", ls=":", label=f"fit range v_max ≤ {vcut:g} m/s"))
@@ -272,8 +333,13 @@ def figure_dilation_law(an: Analysis, out: pathlib.Path) -> pathlib.Path | None:
         ins.errorbar(d, av, yerr=ae, fmt="o", color="k", ms=4, capsize=2, label="fitted α")
         if an.slope is not None:
             dd = np.linspace(0, d.max() * 1.1, 50)
-            ins.plot(dd, physics.alpha_for_grain(dd * 1e-3, an.slope.slope_per_mm.value), "-", color="C3",
-                     label=f"slope {an.slope.slope_per_mm.value:.1f} ± {an.slope.slope_per_mm.stderr:.1f} /mm")
+            ins.plot(
+                dd,
+                physics.alpha_for_grain(dd * 1e-3, an.slope.slope_per_mm.value),
+                "-",
+                color="C3",
+                label=f"slope {an.slope.slope_per_mm.value:.1f} ± {an.slope.slope_per_mm.stderr:.1f} /mm",
+            )
         ins.set_xlim(0, d.max() * 1.15)
         ins.set_ylim(0, (av + ae).max() * 1.2)
         ins.set_xlabel("grain diameter d [mm]")
@@ -313,8 +379,18 @@ def figure_mt_point(run: Run, row: pd.Series, out: pathlib.Path) -> pathlib.Path
     if not series:
         return None
     fig = _new((9.0, 6.4), layout=None)  # fixed margins: constrained layout doubles the cost
-    gs = fig.add_gridspec(3, 2, width_ratios=[3, 1.2], height_ratios=[2.2, 1, 1], left=0.09, right=0.98, bottom=0.08,
-                          top=0.82, wspace=0.28, hspace=0.08)
+    gs = fig.add_gridspec(
+        3,
+        2,
+        width_ratios=[3, 1.2],
+        height_ratios=[2.2, 1, 1],
+        left=0.09,
+        right=0.98,
+        bottom=0.08,
+        top=0.82,
+        wspace=0.28,
+        hspace=0.08,
+    )
     ax, axr, axg = fig.add_subplot(gs[0, 0]), fig.add_subplot(gs[1, 0]), fig.add_subplot(gs[2, 0])
     axf = fig.add_subplot(gs[:, 1])
     axr.sharex(ax)
@@ -333,8 +409,13 @@ def figure_mt_point(run: Run, row: pd.Series, out: pathlib.Path) -> pathlib.Path
             axg.step(t[::step], df["gamma_a"].to_numpy(float)[::step], where="post", color=c, lw=0.8)
             axg.step(t[::step], df["gamma_b"].to_numpy(float)[::step], where="post", color=c, lw=0.8, ls="--")
         if fit is not None:
-            ax.plot([fit.t_start_s, fit.t_end_s], (fit.intercept_kg + fit.flux_kg_s * np.array([fit.t_start_s, fit.t_end_s])) * 1e3,
-                    "-", color="k", lw=0.8)
+            ax.plot(
+                [fit.t_start_s, fit.t_end_s],
+                (fit.intercept_kg + fit.flux_kg_s * np.array([fit.t_start_s, fit.t_end_s])) * 1e3,
+                "-",
+                color="k",
+                lw=0.8,
+            )
             res = m - (fit.intercept_kg + fit.flux_kg_s * t)
             axr.plot(t[::step], res[::step] * 1e3, ".", ms=2, color=c)
             fluxes.append(fit.flux_kg_s)
@@ -359,12 +440,24 @@ def figure_mt_point(run: Run, row: pd.Series, out: pathlib.Path) -> pathlib.Path
     ax.legend(fontsize=7, loc="lower left", bbox_to_anchor=(0.0, 1.01), ncol=4, markerscale=3, frameon=False)
     if fluxes:
         st = point_statistics(fluxes)
-        axf.errorbar(reps, np.array(fluxes) * 1e3, yerr=np.array(errs) * 1e3, fmt="o", color="k", capsize=3,
-                     label="repeat slope ± stderr")
+        axf.errorbar(
+            reps,
+            np.array(fluxes) * 1e3,
+            yerr=np.array(errs) * 1e3,
+            fmt="o",
+            color="k",
+            capsize=3,
+            label="repeat slope ± stderr",
+        )
         axf.axhline(st.flux_kg_s * 1e3, color="C3", lw=1, label="mean")
         if np.isfinite(st.flux_std_kg_s):
-            axf.axhspan((st.flux_kg_s - st.flux_std_kg_s) * 1e3, (st.flux_kg_s + st.flux_std_kg_s) * 1e3, color="C3",
-                        alpha=0.15, label="± std (error bar)")
+            axf.axhspan(
+                (st.flux_kg_s - st.flux_std_kg_s) * 1e3,
+                (st.flux_kg_s + st.flux_std_kg_s) * 1e3,
+                color="C3",
+                alpha=0.15,
+                label="± std (error bar)",
+            )
         axf.set_xticks(reps)
         axf.legend(fontsize=7, loc="lower left", bbox_to_anchor=(0.0, 1.01), frameon=False)
     axf.set_xlabel("repeat")
@@ -373,12 +466,16 @@ def figure_mt_point(run: Run, row: pd.Series, out: pathlib.Path) -> pathlib.Path
         drive = f"f = {row['frequency_hz']:.4g} Hz, Γ = {row['gamma']:g}, A = {row['amplitude_m'] * 1e3:.3g} mm, v_max = {row['vmax_m_s']:.3g} m/s"
     else:
         drive = "unvibrated"
-    spread = (f"± {row['flux_std_kg_s'] * 1e3:.2g} g/s (std of {n_rep} repeats)" if np.isfinite(row["flux_std_kg_s"])
-              else f"({n_rep} repeat: no std)")
+    spread = (
+        f"± {row['flux_std_kg_s'] * 1e3:.2g} g/s (std of {n_rep} repeats)"
+        if np.isfinite(row["flux_std_kg_s"])
+        else f"({n_rep} repeat: no std)"
+    )
     fig.suptitle(
         f"{run.run_id} point {point}: {_setup_label(row['hole_diameter_m'], row['grain_diameter_m'])}, {drive}\n"
         f"Φ = {row['flux_kg_s'] * 1e3:.4g} g/s {spread}",
-        fontsize=9, y=0.985,
+        fontsize=9,
+        y=0.985,
     )
     return _save(fig, out / "mt" / run.run_id / f"p{point:03d}.png", dpi=80)
 

@@ -34,9 +34,7 @@ def fit_slope(t_s, mass_kg, transient_s: float = 0.0) -> SlopeFit:
     """
     t, m = _window(t_s, mass_kg, transient_s)
     if t.size < 3:
-        raise UserError(
-            f"m(t): {t.size} samples after the {transient_s:g} s transient; a slope needs at least 3"
-        )
+        raise UserError(f"m(t): {t.size} samples after the {transient_s:g} s transient; a slope needs at least 3")
     t_mean = t.mean()
     m_mean = m.mean()
     dt = t - t_mean
@@ -164,7 +162,7 @@ def _clean_increments(d: np.ndarray) -> tuple[np.ndarray, int]:
         if abs(excess) <= OUTLIER_SIGMAS * sig * math.sqrt(n):
             d[lo:hi] = d[lo:hi].sum() / n
         else:
-            d[a:b + 1] = med
+            d[a : b + 1] = med
     return d, int(bad.sum())
 
 
@@ -199,9 +197,9 @@ def _dst(x: np.ndarray) -> np.ndarray:
     every run the 0.1–0.3 s of importing scipy.fft). It is its own inverse."""
     n = x.shape[-1]
     odd = np.zeros(x.shape[:-1] + (2 * (n + 1),))
-    odd[..., 1:n + 1] = x
-    odd[..., n + 2:] = -x[..., ::-1]
-    return np.fft.rfft(odd, axis=-1).imag[..., 1:n + 1] * -math.sqrt(0.5 / (n + 1))
+    odd[..., 1 : n + 1] = x
+    odd[..., n + 2 :] = -x[..., ::-1]
+    return np.fft.rfft(odd, axis=-1).imag[..., 1 : n + 1] * -math.sqrt(0.5 / (n + 1))
 
 
 class _Reml:

@@ -33,9 +33,19 @@ class Finding:
     text: str  #: what was seen, for people (run.log, the operator's prompt, quality_notes)
 
 
-def repeat_findings(t_s, mass_kg, fit, *, predicted_flux_kg_s: float, transient_s: float, readability_kg: float,
-                    spec: QualitySpec, bed_estimate_kg: float | None = None, bed_known_kg: float | None = None,
-                    layer_kg: float | None = None) -> list[Finding]:
+def repeat_findings(
+    t_s,
+    mass_kg,
+    fit,
+    *,
+    predicted_flux_kg_s: float,
+    transient_s: float,
+    readability_kg: float,
+    spec: QualitySpec,
+    bed_estimate_kg: float | None = None,
+    bed_known_kg: float | None = None,
+    layer_kg: float | None = None,
+) -> list[Finding]:
     """What is wrong with one finished repeat (empty: nothing).
 
     ``predicted_flux_kg_s``: the model's Φ for the point (NaN or ≤ 0: no flow expected, the flow
@@ -53,38 +63,72 @@ def repeat_findings(t_s, mass_kg, fit, *, predicted_flux_kg_s: float, transient_
     if expected:
         floor = spec.no_flow_fraction * predicted_flux_kg_s
         if not math.isfinite(flux) or flux <= floor:
-            out.append(Finding("flow", True, f"no flow: m(t) {'falls' if flux < 0 else 'is flat'} at Φ = "
-                                             f"{flux * 1e3:.4g} g/s where the model expects "
-                                             f"{predicted_flux_kg_s * 1e3:.4g} g/s{bed_text}"))
+            out.append(
+                Finding(
+                    "flow",
+                    True,
+                    f"no flow: m(t) {'falls' if flux < 0 else 'is flat'} at Φ = "
+                    f"{flux * 1e3:.4g} g/s where the model expects "
+                    f"{predicted_flux_kg_s * 1e3:.4g} g/s{bed_text}",
+                )
+            )
         frozen_s = _longest_frozen_s(t, m)
         limit_s = max(spec.frozen_s, 20 * readability_kg / floor)
         if frozen_s >= limit_s and not any(f.gate == "flow" for f in out):
-            out.append(Finding("frozen", True, f"the balance's reading did not change for {frozen_s:.1f} s while "
-                                               f"grains fall at {flux * 1e3:.4g} g/s (a jammed pan?){bed_text}"))
-    if (bed_estimate_kg is not None and bed_known_kg is not None and layer_kg
-            and math.isfinite(bed_estimate_kg) and math.isfinite(bed_known_kg)):
+            out.append(
+                Finding(
+                    "frozen",
+                    True,
+                    f"the balance's reading did not change for {frozen_s:.1f} s while "
+                    f"grains fall at {flux * 1e3:.4g} g/s (a jammed pan?){bed_text}",
+                )
+            )
+    if (
+        bed_estimate_kg is not None
+        and bed_known_kg is not None
+        and layer_kg
+        and math.isfinite(bed_estimate_kg)
+        and math.isfinite(bed_known_kg)
+    ):
         off_layers = (bed_estimate_kg - bed_known_kg) / layer_kg
         if abs(off_layers) > spec.budget_layers:
-            out.append(Finding("budget", True, f"the bed budget does not close: the fill less the grains collected "
-                                               f"since is {bed_estimate_kg * 1e3:.0f} g, the vessel holds "
-                                               f"{bed_known_kg * 1e3:.0f} g ({off_layers:+.1f} layers: grains went "
-                                               f"elsewhere, or the vessel is not what the plan thinks)"))
+            out.append(
+                Finding(
+                    "budget",
+                    True,
+                    f"the bed budget does not close: the fill less the grains collected "
+                    f"since is {bed_estimate_kg * 1e3:.0f} g, the vessel holds "
+                    f"{bed_known_kg * 1e3:.0f} g ({off_layers:+.1f} layers: grains went "
+                    f"elsewhere, or the vessel is not what the plan thinks)",
+                )
+            )
     gain = _mass_gain(t, m, transient_s)
     if gain is not None and math.isfinite(flux):
         gained_kg, span_s = gain
-        sigma_kg = math.hypot(math.sqrt(2.0) * _finite(fit.white_noise_kg),
-                              _finite(fit.stderr_kg_s) * span_s)
+        sigma_kg = math.hypot(math.sqrt(2.0) * _finite(fit.white_noise_kg), _finite(fit.stderr_kg_s) * span_s)
         tolerance_kg = spec.mass_gain_sigmas * sigma_kg + 2 * readability_kg
         if abs(gained_kg - flux * span_s) > tolerance_kg:
-            out.append(Finding("mass_gain", True, f"the collector gained {gained_kg * 1e3:.2f} g in {span_s:.1f} s "
-                                                  f"where Φ × time is {flux * span_s * 1e3:.2f} g (± "
-                                                  f"{tolerance_kg * 1e3:.2f} g: a step or a jam on the pan)"))
+            out.append(
+                Finding(
+                    "mass_gain",
+                    True,
+                    f"the collector gained {gained_kg * 1e3:.2f} g in {span_s:.1f} s "
+                    f"where Φ × time is {flux * span_s * 1e3:.2f} g (± "
+                    f"{tolerance_kg * 1e3:.2f} g: a step or a jam on the pan)",
+                )
+            )
     if expected and flux > spec.no_flow_fraction * predicted_flux_kg_s:
         ratio = flux / predicted_flux_kg_s
         if not (1 / spec.model_factor <= ratio <= spec.model_factor):
-            out.append(Finding("model", False, f"Φ = {flux * 1e3:.4g} g/s is {ratio:.2f} × the model's "
-                                               f"{predicted_flux_kg_s * 1e3:.4g} g/s (beyond its factor "
-                                               f"{spec.model_factor:g})"))
+            out.append(
+                Finding(
+                    "model",
+                    False,
+                    f"Φ = {flux * 1e3:.4g} g/s is {ratio:.2f} × the model's "
+                    f"{predicted_flux_kg_s * 1e3:.4g} g/s (beyond its factor "
+                    f"{spec.model_factor:g})",
+                )
+            )
     return out
 
 
@@ -93,8 +137,14 @@ def point_findings(stats, spec: QualitySpec) -> list[Finding]:
     of the repeats' own errors by more than ``scatter_excess_fraction`` of Φ."""
     p, excess = stats.repeat_excess_p, stats.repeat_excess_fraction
     if math.isfinite(p) and math.isfinite(excess) and p < 0.01 and excess > spec.scatter_excess_fraction:
-        return [Finding("scatter", False, f"the {stats.n_repeats} repeats scatter {excess * 100:.0f} % of Φ beyond "
-                                          f"their own errors (repeat-excess p = {p:.2g})")]
+        return [
+            Finding(
+                "scatter",
+                False,
+                f"the {stats.n_repeats} repeats scatter {excess * 100:.0f} % of Φ beyond "
+                f"their own errors (repeat-excess p = {p:.2g})",
+            )
+        ]
     return []
 
 
@@ -116,17 +166,26 @@ def discontinuity_findings(repeats: list[RepeatRecord], spec: QualitySpec) -> li
     groups = [np.asarray(v) for _, v in sorted(by_segment.items())]
     flux = float(np.mean(np.concatenate(groups)))
     within = [float(np.var(g, ddof=1)) for g in groups if len(g) > 1]
-    sigma = max(math.sqrt(np.mean(np.square(errors))) if errors else 0.0,
-                math.sqrt(np.mean(within)) if within else 0.0, spec.scatter_excess_fraction * abs(flux))
+    sigma = max(
+        math.sqrt(np.mean(np.square(errors))) if errors else 0.0,
+        math.sqrt(np.mean(within)) if within else 0.0,
+        spec.scatter_excess_fraction * abs(flux),
+    )
     first, out = groups[0], []
     for k, later in enumerate(groups[1:], start=1):
         diff = float(later.mean() - first.mean())
         allowed = 3 * sigma * math.sqrt(1 / len(first) + 1 / len(later))
         if abs(diff) > allowed:
-            out.append(Finding("discontinuity", False, f"the {len(later)} repeats after resume {k} average "
-                                                        f"{later.mean() * 1e3:.4g} g/s, the {len(first)} before "
-                                                        f"{first.mean() * 1e3:.4g} g/s (beyond 3 σ: {allowed * 1e3:.2g} "
-                                                        f"g/s): not the same rig state"))
+            out.append(
+                Finding(
+                    "discontinuity",
+                    False,
+                    f"the {len(later)} repeats after resume {k} average "
+                    f"{later.mean() * 1e3:.4g} g/s, the {len(first)} before "
+                    f"{first.mean() * 1e3:.4g} g/s (beyond 3 σ: {allowed * 1e3:.2g} "
+                    f"g/s): not the same rig state",
+                )
+            )
     return out
 
 
@@ -166,4 +225,3 @@ def _mass_gain(t: np.ndarray, m: np.ndarray, transient_s: float) -> tuple[float,
 
 def notes_text(findings) -> str:
     return "; ".join(f.text for f in findings)
-

@@ -38,8 +38,7 @@ def point_statistics(repeat_fluxes_kg_s, repeat_stderrs_kg_s=None, referred=None
     from scipy.special import chdtrc  # the χ² survival function; scipy.stats costs a second to import
 
     x = np.asarray(repeat_fluxes_kg_s, dtype=np.float64)
-    err = (np.full(x.shape, np.nan) if repeat_stderrs_kg_s is None
-           else np.asarray(repeat_stderrs_kg_s, dtype=np.float64))
+    err = np.full(x.shape, np.nan) if repeat_stderrs_kg_s is None else np.asarray(repeat_stderrs_kg_s, dtype=np.float64)
     k = np.ones(x.shape) if referred is None else np.asarray(referred, dtype=np.float64)
     ok = np.isfinite(x)
     x, err, k = x[ok], err[ok], k[ok]
@@ -60,7 +59,12 @@ def point_statistics(repeat_fluxes_kg_s, repeat_stderrs_kg_s=None, referred=None
     chi2 = float(np.sum(w * (x - wmean) ** 2))
     excess_var = max(0.0, float(np.var(x, ddof=1)) - float(np.mean(err**2)))
     return PointStatistics(
-        mean, std, sem, n, wmean, wstderr,
+        mean,
+        std,
+        sem,
+        n,
+        wmean,
+        wstderr,
         repeat_chi2_dof=chi2 / (n - 1),
         repeat_excess_p=float(chdtrc(n - 1, chi2)),  # P(χ²_{n−1} ≥ observed)
         repeat_excess_fraction=math.sqrt(excess_var) / abs(wmean) if wmean else math.nan,

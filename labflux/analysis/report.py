@@ -11,10 +11,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from labflux.version import __version__
 from labflux.analysis import fits as _fits
 from labflux.analysis.runs import Run, combined_points, load_runs
 from labflux.errors import UserError
+from labflux.version import __version__
 
 
 @dataclass
@@ -133,7 +133,7 @@ def _f(x, fmt="{:.3g}") -> str:
 
 
 def _pm_std(std) -> str:
-    """" ± std", or nothing for a point of one repeat (no spread to state)."""
+    """ " ± std", or nothing for a point of one repeat (no spread to state)."""
     return f" ± {_f(std, '{:.2g}')}" if math.isfinite(float(std)) else ""
 
 
@@ -158,8 +158,12 @@ def _flagged_points(runs) -> list[tuple[str, int, str]]:
 def render_report(an: _fits.Analysis, runs: list[Run], figs: dict, out: pathlib.Path) -> str:
     now = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     L = ["# labflux analysis", "", f"labflux {__version__}, {now}, from {len(runs)} run(s).", ""]
-    L += ["## Runs", "", "| run | protocol | backend | flux model | seed | status | points | started (UTC) | finished (UTC) |",
-          "|---|---|---|---|---|---|---|---|---|"]
+    L += [
+        "## Runs",
+        "",
+        "| run | protocol | backend | flux model | seed | status | points | started (UTC) | finished (UTC) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in runs:
         i = _run_info(r)
         L.append(
@@ -199,14 +203,22 @@ def render_report(an: _fits.Analysis, runs: list[Run], figs: dict, out: pathlib.
             )
         if an.collapse_all is not None and an.collapse_all.gamma_min != c.gamma_min:
             ca = an.collapse_all
-            vals = ", ".join(f"{lbl} {_pm(ca.scatter[n], 2)}" for n, lbl in (("vmax", "v_max"), ("amplitude", "A"), ("gamma", "Γ")))
-            L.append(f"| collapse scatter, all Γ | {vals} | | {ca.n_points} | the same measure with the Γ < {c.gamma_min:g} points |")
+            vals = ", ".join(
+                f"{lbl} {_pm(ca.scatter[n], 2)}" for n, lbl in (("vmax", "v_max"), ("amplitude", "A"), ("gamma", "Γ"))
+            )
+            L.append(
+                f"| collapse scatter, all Γ | {vals} | | {ca.n_points} | the same measure with the Γ < {c.gamma_min:g} points |"
+            )
     if an.collapse:
         sc = an.collapse.scatter
         best = min(sc, key=lambda n: sc[n].value)
         names = {"vmax": "v_max", "amplitude": "A", "gamma": "Γ"}
-        L += ["", f"Φ/Φ0 collapses most tightly against **{names[best]}**: scatter "
-              + ", ".join(f"{names[n]} {sc[n].value:.3g}" for n in ("vmax", "amplitude", "gamma")) + "."]
+        L += [
+            "",
+            f"Φ/Φ0 collapses most tightly against **{names[best]}**: scatter "
+            + ", ".join(f"{names[n]} {sc[n].value:.3g}" for n in ("vmax", "amplitude", "gamma"))
+            + ".",
+        ]
         if an.collapse.note:
             L += ["", f"> note: {an.collapse.note}."]
     if an.refused:
@@ -214,16 +226,29 @@ def render_report(an: _fits.Analysis, runs: list[Run], figs: dict, out: pathlib.
         L += [f"- {msg}" for msg in an.refused.values()]
     flagged = _flagged_points(runs)
     if flagged:
-        L += ["", "### Flagged points", "", "The run's quality gates flagged these points (their repeats count, with the "
-              "finding; README, \"Quality gates\"):", ""]
+        L += [
+            "",
+            "### Flagged points",
+            "",
+            "The run's quality gates flagged these points (their repeats count, with the "
+            'finding; README, "Quality gates"):',
+            "",
+        ]
         L += [f"- `{run_id}` point {point}: {notes}" for run_id, point, notes in flagged]
     # Φ0 references
     vib = an.points[an.points["vibrated"]]
     if not vib.empty:
-        L += ["", "### Φ0 references", "", "Φ/Φ0 divides each point by the Φ0 of its hole and grains: from the unvibrated points of "
-              "that setup in the same run (inverse-variance mean), else in the other runs given, else from the Beverloo fit "
-              "(for grain sizes it saw only).", "",
-              "| run | D [mm] | d [mm] | Φ0 ± standard error [g/s] | source | vibrated points |", "|---|---|---|---|---|---|"]
+        L += [
+            "",
+            "### Φ0 references",
+            "",
+            "Φ/Φ0 divides each point by the Φ0 of its hole and grains: from the unvibrated points of "
+            "that setup in the same run (inverse-variance mean), else in the other runs given, else from the Beverloo fit "
+            "(for grain sizes it saw only).",
+            "",
+            "| run | D [mm] | d [mm] | Φ0 ± standard error [g/s] | source | vibrated points |",
+            "|---|---|---|---|---|---|",
+        ]
         for (run_id, key), g in vib.groupby(["run_id", "setup_key"], sort=False):
             L.append(
                 f"| `{run_id}` | {key[0] * 1e-4:g} | {key[1] * 1e-4:g} | {_f(g['phi0_kg_s'].iloc[0] * 1e3, '{:.4g}')} ± "
@@ -245,13 +270,21 @@ def render_report(an: _fits.Analysis, runs: list[Run], figs: dict, out: pathlib.
             L += [f"![{cap}]({_rel(p, out)})", "", f"*{cap}*", ""]
     mt = figs.get("mt") or {}
     if mt:
-        L += ["m(t) quality figures, one per point (repeats with their fitted lines, residuals, repeat fluxes): `mt/<run>/pNNN.png`, "
-              "linked from the table below.", ""]
+        L += [
+            "m(t) quality figures, one per point (repeats with their fitted lines, residuals, repeat fluxes): `mt/<run>/pNNN.png`, "
+            "linked from the table below.",
+            "",
+        ]
     # points
-    L += ["## Points", "", "Φ ± the standard deviation of its repeats (the paper's error bar; — with one repeat); "
-          "Φ/Φ0 ± its propagated standard error. Points and repeats are numbered from 0, as in the file names.", "",
-          "| run | point | D [mm] | d [mm] | f [Hz] | Γ | A [mm] | v_max [m/s] | Φ ± std [g/s] | Φ/Φ0 ± stderr | Φ0 from | in α fit | m(t) |",
-          "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    L += [
+        "## Points",
+        "",
+        "Φ ± the standard deviation of its repeats (the paper's error bar; — with one repeat); "
+        "Φ/Φ0 ± its propagated standard error. Points and repeats are numbered from 0, as in the file names.",
+        "",
+        "| run | point | D [mm] | d [mm] | f [Hz] | Γ | A [mm] | v_max [m/s] | Φ ± std [g/s] | Φ/Φ0 ± stderr | Φ0 from | in α fit | m(t) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     used = set()
     for a in an.alpha:
         used |= set(a.used)
@@ -267,6 +300,13 @@ def render_report(an: _fits.Analysis, runs: list[Run], figs: dict, out: pathlib.
             f"{(_f(r['ratio'], '{:.3f}') + ' ± ' + _f(r['ratio_err'], '{:.2g}')) if vib_ and np.isfinite(r['ratio']) else '—'} | "
             f"{(r['phi0_source'] or '—') if vib_ else '(reference)'} | {'yes' if idx in used else ''} | {link} |"
         )
-    L += ["", "## Method", "", _fits.__doc__.split("Weights and errors, one policy for every fit:", 1)[-1].strip(), "",
-          _fits.collapse_measure.__doc__.strip().replace("\n    ", "\n"), ""]
+    L += [
+        "",
+        "## Method",
+        "",
+        _fits.__doc__.split("Weights and errors, one policy for every fit:", 1)[-1].strip(),
+        "",
+        _fits.collapse_measure.__doc__.strip().replace("\n    ", "\n"),
+        "",
+    ]
     return "\n".join(L) + "\n"

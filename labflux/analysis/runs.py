@@ -95,5 +95,9 @@ def combined_points(runs: list[Run]) -> pd.DataFrame:
 
 def setup_keys(points: pd.DataFrame) -> list[tuple[int, int]]:
     """One key per hole-and-grains pair, robust to float noise (0.1 µm resolution)."""
-    return list(zip(np.round(points["hole_diameter_m"] * 1e7).astype(int),
-                    np.round(points["grain_diameter_m"] * 1e7).astype(int)))
+    return list(
+        zip(
+            np.round(points["hole_diameter_m"] * 1e7).astype(int),
+            np.round(points["grain_diameter_m"] * 1e7).astype(int),
+        )
+    )

@@ -16,8 +16,9 @@ found by name here, so nothing above imports a particular one::
 from __future__ import annotations
 
 import importlib
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable, Protocol
+from typing import Protocol
 
 from labflux.errors import UserError
 from labflux.flux_model import FluxModel
@@ -72,8 +73,13 @@ class Backend(Protocol):
         resume command printed after an interruption)."""
 
 
-def open_backend(name: str, rig_path: str | Path | None = None, speed: float | None = None, scenes=None,
-                 dem_cache: str | Path | None = None) -> Backend:
+def open_backend(
+    name: str,
+    rig_path: str | Path | None = None,
+    speed: float | None = None,
+    scenes=None,
+    dem_cache: str | Path | None = None,
+) -> Backend:
     """The named backend with its rig file loaded and checked (no port is opened).
 
     ``scenes``: where the DEM's scenes run (``{"workers": N}``, ``{"scheduler": ADDR}`` or
@@ -111,6 +117,7 @@ def _refuse_other_backends_rig(name: str, path: Path) -> None:
         found = [s for s in sections if s in data]
         if other != name and found and not any(s in data for s in _TELL_TALE_SECTIONS[name]):
             hint = f"--backend {other} --rig {path}"
-            raise UserError(f"{path}: this is a {other} rig file (it has {', '.join(f'[{s}]' for s in found)}), "
-                            f"not a {name} one: run with {hint}")
-
+            raise UserError(
+                f"{path}: this is a {other} rig file (it has {', '.join(f'[{s}]' for s in found)}), "
+                f"not a {name} one: run with {hint}"
+            )

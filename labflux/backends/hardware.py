@@ -4,9 +4,9 @@ the generator and the accelerometers a shaker (the rig file: ``hardware_config``
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
-from typing import Callable
 
 from labflux.backends.hardware_config import HardwareRigConfig, SerialFields, load_hardware_config
 from labflux.backends.operators import ConsoleOperator, EmulatorOperator
@@ -32,8 +32,9 @@ class Links:
 
     def open(self, section: str, c: SerialFields):
         try:
-            t = open_transport(c.port, c.settings(), timeout_s=c.timeout_s, traffic_log=self.log,
-                               name=f"{section} {c.port}")
+            t = open_transport(
+                c.port, c.settings(), timeout_s=c.timeout_s, traffic_log=self.log, name=f"{section} {c.port}"
+            )
         except DriverError as exc:
             raise UserError(f"[{section}] port = {c.port!r}: {exc}") from None
         self.opened.append(t)
@@ -66,14 +67,23 @@ def make_sensors(config: HardwareRigConfig, digitizer, clock):
     return DigitizerAccelerometers(
         digitizer,
         (a, b),
-        clock=clock, cycles=d.cycles, min_window_s=d.min_window_s, conditioner_gain=d.conditioner_gain,
+        clock=clock,
+        cycles=d.cycles,
+        min_window_s=d.min_window_s,
+        conditioner_gain=d.conditioner_gain,
     )
 
 
 def make_loop(config: HardwareRigConfig, generator, digitizer, clock):
     """The closed Γ loop over the rig file's generator, digitizer and sensors."""
-    return GammaLoop(generator, make_sensors(config, digitizer, clock), clock, config.envelope,
-                     nominal_gain=config.generator.nominal_gain_gamma_per_vpp, settings=config.loop.settings())
+    return GammaLoop(
+        generator,
+        make_sensors(config, digitizer, clock),
+        clock,
+        config.envelope,
+        nominal_gain=config.generator.nominal_gain_gamma_per_vpp,
+        settings=config.loop.settings(),
+    )
 
 
 def rig_clock(config: HardwareRigConfig, links: Links | None = None):
@@ -111,9 +121,12 @@ def build_hardware_rig(config: HardwareRigConfig | str | Path) -> Rig:
         loop = make_loop(config, generator, digitizer, clock)
         operator: Operator
         if config.operator.mode == "emulator":
-            operator = EmulatorOperator(links.open("operator", SerialFields(port=config.operator.port)), clock,
-                                        wait_s=config.recovery.operator_wait_s,
-                                        reminder_s=config.recovery.operator_reminder_s)
+            operator = EmulatorOperator(
+                links.open("operator", SerialFields(port=config.operator.port)),
+                clock,
+                wait_s=config.recovery.operator_wait_s,
+                reminder_s=config.recovery.operator_reminder_s,
+            )
         else:
             operator = ConsoleOperator()
     except BaseException:

@@ -86,8 +86,9 @@ class SerialFields(_Model):
     timeout_s: float = Field(1.0, gt=0, le=60)
 
     def settings(self):
-        return SerialSettings(self.baudrate, self.bytesize, self.parity, self.stopbits, self.xonxoff, self.rtscts,
-                              self.line_end)
+        return SerialSettings(
+            self.baudrate, self.bytesize, self.parity, self.stopbits, self.xonxoff, self.rtscts, self.line_end
+        )
 
 
 def _installed(kind: str, name: str) -> str:
@@ -109,10 +110,14 @@ class DriverFields(_Model):
 class HardwareBalance(BalanceSpec, SerialFields, DriverFields):
     driver: str = Field("mtsics", description="mtsics (Mettler MT-SICS), sbi (Sartorius SBI) or a plug-in's name")
     stable_timeout_s: float = Field(5.0, gt=0, le=120, description="wait this long for a stable weight")
-    autoprint: bool = Field(True, description="SBI: the print menu is set to autoprint (ESC P starts/stops it); "
-                                              "false: manual print (ESC P: one line)")
-    line_chars: Literal[16, 22] = Field(16, description="SBI: the line format set in the menu: 16 characters, "
-                                                        "or 22 with ID codes")
+    autoprint: bool = Field(
+        True,
+        description="SBI: the print menu is set to autoprint (ESC P starts/stops it); "
+        "false: manual print (ESC P: one line)",
+    )
+    line_chars: Literal[16, 22] = Field(
+        16, description="SBI: the line format set in the menu: 16 characters, or 22 with ID codes"
+    )
 
     @field_validator("driver")
     @classmethod
@@ -140,8 +145,11 @@ class GeneratorConfig(SerialFields, DriverFields):
 
 
 class DigitizerConfig(SerialFields, DriverFields):
-    driver: str = Field("infiniivision", description="infiniivision (Keysight InfiniiVision X-Series), "
-                                                      "scpi (generic SCPI digitizer) or a plug-in's name")
+    driver: str = Field(
+        "infiniivision",
+        description="infiniivision (Keysight InfiniiVision X-Series), "
+        "scpi (generic SCPI digitizer) or a plug-in's name",
+    )
     conditioner_gain: float = Field(1.0, gt=0, le=1000, description="V/V of the IEPE signal conditioner")
     volts_full_scale: float = Field(2.0, gt=0, le=40, description="InfiniiVision: ±V on screen (4 × V/div)")
     max_sample_rate_hz: float = Field(100_000.0, gt=0)
@@ -185,7 +193,7 @@ class OperatorConfig(_Model):
     @model_validator(mode="after")
     def _port(self):
         if self.mode == "emulator" and not self.port:
-            raise ValueError("mode = \"emulator\" needs port = \"socket://127.0.0.1:PORT\"")
+            raise ValueError('mode = "emulator" needs port = "socket://127.0.0.1:PORT"')
         return self
 
 
@@ -212,8 +220,8 @@ class RecoveryConfig(_Model):
         n = self.reconnect_attempts - 1
         if n <= 0:
             return []
-        first = self.reconnect_window_s / (2 ** n - 1)
-        return [first * 2 ** i for i in range(n)]
+        first = self.reconnect_window_s / (2**n - 1)
+        return [first * 2**i for i in range(n)]
 
 
 class HardwareRigConfig(RigSpec):
@@ -227,9 +235,13 @@ class HardwareRigConfig(RigSpec):
     recovery: RecoveryConfig = RecoveryConfig()
     traffic_log: str | None = Field(None, description="file to log every byte on every link")
     watchdog_s: float | None = Field(
-        120.0, gt=0, le=86_400, description="wall seconds without progress (a hung instrument or driver) after "
+        120.0,
+        gt=0,
+        le=86_400,
+        description="wall seconds without progress (a hung instrument or driver) after "
         "which the watchdog switches the output off and stops the run; longer than the settle timeout and the "
-        "Γ loop's period; none: no watchdog")
+        "Γ loop's period; none: no watchdog",
+    )
 
     def gamma_loop_period_s(self) -> tuple[float, str]:
         """The longest one Γ loop update may take, and its parts in words: the plant's wait after
@@ -238,16 +250,20 @@ class HardwareRigConfig(RigSpec):
         settle_s = self.loop.settings().plant_settle_s
         window_s = max(self.digitizer.cycles / self.envelope.min_frequency_hz, self.digitizer.min_window_s)
         period_s = settle_s + window_s + self.digitizer.timeout_s
-        return period_s, (f"{settle_s:g} s plant settle + {window_s:.3g} s window at "
-                          f"{self.envelope.min_frequency_hz:g} Hz + {self.digitizer.timeout_s:g} s digitizer timeout")
+        return period_s, (
+            f"{settle_s:g} s plant settle + {window_s:.3g} s window at "
+            f"{self.envelope.min_frequency_hz:g} Hz + {self.digitizer.timeout_s:g} s digitizer timeout"
+        )
 
     @model_validator(mode="after")
     def _watchdog_after_the_loop(self):
         if self.watchdog_s is not None:
             period_s, parts = self.gamma_loop_period_s()
             if self.watchdog_s <= period_s:
-                raise ValueError(f"watchdog_s ({self.watchdog_s:g} s) must be longer than the Γ loop's period "
-                                 f"({period_s:.3g} s: {parts}): it would stop a run that is only measuring")
+                raise ValueError(
+                    f"watchdog_s ({self.watchdog_s:g} s) must be longer than the Γ loop's period "
+                    f"({period_s:.3g} s: {parts}): it would stop a run that is only measuring"
+                )
         return self
 
 

@@ -39,8 +39,11 @@ class ConsoleOperator:
     def perform(self, step: OperatorStep, door=None) -> None:
         print(f"\n>>> Operator step: {step.message}", file=self._out)
         elsewhere = " or confirm it on the run's web page" if door is not None else ""
-        print(f">>> The shaker is off. Press Enter when done{elsewhere} (Ctrl-C stops the run; it can be resumed).",
-              file=self._out, flush=True)
+        print(
+            f">>> The shaker is off. Press Enter when done{elsewhere} (Ctrl-C stops the run; it can be resumed).",
+            file=self._out,
+            flush=True,
+        )
         if door is None:
             line = self._lines.get() if self._lines is not None else self._in.readline()
             if line == "":
@@ -93,8 +96,9 @@ class ConsoleOperator:
         """The input's lines, read in a daemon thread so a prompt can also watch its door."""
         if self._lines is None:
             self._lines = queue.Queue()
-            threading.Thread(target=self._read_lines, args=(self._lines,), name="labflux-console-operator",
-                             daemon=True).start()
+            threading.Thread(
+                target=self._read_lines, args=(self._lines,), name="labflux-console-operator", daemon=True
+            ).start()
         return self._lines
 
     def _read_lines(self, lines: queue.Queue) -> None:
@@ -114,8 +118,12 @@ class ConsoleOperator:
     def confirm(self, message: str) -> bool:
         """Ask the person to confirm (``yes``); anything else, or closed input, is a no."""
         print(f"\n>>> {message}", file=self._out)
-        print(">>> The shaker is off. Type yes and Enter if the rig is as described (anything else stops the run; "
-              "it can be resumed).", file=self._out, flush=True)
+        print(
+            ">>> The shaker is off. Type yes and Enter if the rig is as described (anything else stops the run; "
+            "it can be resumed).",
+            file=self._out,
+            flush=True,
+        )
         return self._in.readline().strip().lower() in ("y", "yes")
 
 
@@ -149,18 +157,25 @@ class EmulatorOperator:
         message = json.dumps(step.to_dict())
         while True:
             try:
-                reply = self.transport.query(message, timeout_s=max(self.transport.timeout_s,
-                                                                     self._real_s(self.reminder_s)))
+                reply = self.transport.query(
+                    message, timeout_s=max(self.transport.timeout_s, self._real_s(self.reminder_s))
+                )
                 break
             except LinkTimeout:
                 waited_s = self._now() - started
                 if waited_s >= self.wait_s:
-                    raise RigFault(f"the operator did not answer the step within {self.wait_s:g} s "
-                                   f"([recovery] operator_wait_s); the shaker was switched off before it: {step.message}"
-                                   ) from None
+                    raise RigFault(
+                        f"the operator did not answer the step within {self.wait_s:g} s "
+                        f"([recovery] operator_wait_s); the shaker was switched off before it: {step.message}"
+                    ) from None
                 self.waits += 1
-                log.warning("the operator has not answered for %.0f s (step: %s); the shaker was switched off "
-                            "before the step; waiting (up to %g s)", waited_s, step.message, self.wait_s)
+                log.warning(
+                    "the operator has not answered for %.0f s (step: %s); the shaker was switched off "
+                    "before the step; waiting (up to %g s)",
+                    waited_s,
+                    step.message,
+                    self.wait_s,
+                )
                 self.transport.discard_input()
         if reply.strip() != "OK":
             raise ProtocolError(f"emulated operator refused the step: {reply!r}")

@@ -41,35 +41,59 @@ class HardwareRecovery:
         if output_state != "off":
             return Recovery(Recovery.STOP, self._unconfirmed_detail(output_state), output_state)
         if reconnected:
-            return Recovery(Recovery.STOP, "the generator's link was lost; it answered again after a reconnect and "
-                            "its output is confirmed off (OUTP? 0); the run stops: check the generator and resume",
-                            "off")
+            return Recovery(
+                Recovery.STOP,
+                "the generator's link was lost; it answered again after a reconnect and "
+                "its output is confirmed off (OUTP? 0); the run stops: check the generator and resume",
+                "off",
+            )
         if isinstance(fault, SensorFault):
             if p.skip_point_on_sensor_fault:
-                return Recovery(Recovery.SKIP_POINT, f"sensor fault, output confirmed off; skipping the point "
-                                f"([recovery] skip_point_on_sensor_fault): {fault}", "off")
+                return Recovery(
+                    Recovery.SKIP_POINT,
+                    f"sensor fault, output confirmed off; skipping the point "
+                    f"([recovery] skip_point_on_sensor_fault): {fault}",
+                    "off",
+                )
             # the fault's own message comes before this detail (the runner joins them): not again here
-            return Recovery(Recovery.STOP, "sensor fault, output confirmed off; the run stops "
-                            "([recovery] skip_point_on_sensor_fault = false)", "off")
+            return Recovery(
+                Recovery.STOP,
+                "sensor fault, output confirmed off; the run stops ([recovery] skip_point_on_sensor_fault = false)",
+                "off",
+            )
         if not isinstance(fault, LinkLost):
             return Recovery(Recovery.STOP, "a fault the run cannot go on after; output confirmed off", "off")
         if attempt > p.max_redos_per_repeat:
-            return Recovery(Recovery.STOP, f"this repeat was abandoned {attempt - 1} times "
-                            f"([recovery] max_redos_per_repeat = {p.max_redos_per_repeat}); output confirmed off", "off")
+            return Recovery(
+                Recovery.STOP,
+                f"this repeat was abandoned {attempt - 1} times "
+                f"([recovery] max_redos_per_repeat = {p.max_redos_per_repeat}); output confirmed off",
+                "off",
+            )
         if self.recoveries >= p.max_recoveries_per_run:
-            return Recovery(Recovery.STOP, f"{self.recoveries} recoveries in this run "
-                            f"([recovery] max_recoveries_per_run = {p.max_recoveries_per_run}); output confirmed off",
-                            "off")
+            return Recovery(
+                Recovery.STOP,
+                f"{self.recoveries} recoveries in this run "
+                f"([recovery] max_recoveries_per_run = {p.max_recoveries_per_run}); output confirmed off",
+                "off",
+            )
         self.recoveries += 1
         for role, inst in (("balance", self.balance), ("digitizer", self.digitizer)):
             tries, last = self._with_backoff(lambda inst=inst: self._reconnect(inst))
             if last is not None:
-                return Recovery(Recovery.STOP, f"the {role} did not come back after {tries} reconnect tries within "
-                                f"{p.reconnect_window_s:g} s ({last}); output confirmed off", "off")
+                return Recovery(
+                    Recovery.STOP,
+                    f"the {role} did not come back after {tries} reconnect tries within "
+                    f"{p.reconnect_window_s:g} s ({last}); output confirmed off",
+                    "off",
+                )
             if tries > 1:
                 log.warning("%s reconnected after %d tries", role, tries)
-        return Recovery(Recovery.REDO, f"links reconnected after {type(fault).__name__}: {fault}; "
-                        "output confirmed off; redoing the repeat", "off")
+        return Recovery(
+            Recovery.REDO,
+            f"links reconnected after {type(fault).__name__}: {fault}; output confirmed off; redoing the repeat",
+            "off",
+        )
 
     # -- pieces -----------------------------------------------------------------------------------
 
@@ -126,5 +150,7 @@ class HardwareRecovery:
 
     @staticmethod
     def _unconfirmed_detail(state: str) -> str:
-        return (f"the generator could not be reached: its output state is {state.upper()} — switch the amplifier "
-                "off by hand; the run stops")
+        return (
+            f"the generator could not be reached: its output state is {state.upper()} — switch the amplifier "
+            "off by hand; the run stops"
+        )

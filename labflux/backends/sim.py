@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import math
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 from labflux.errors import RigFault, UserError
 from labflux.flux_model import ContinuumFluxModel, FluxModel
@@ -25,16 +25,19 @@ from labflux.sim.world import SimWorld, flow_state
 class SimBackend:
     name = "sim"
 
-    def __init__(self, rig_path: Path | None = None, speed: float | None = None, scenes=None,
-                 dem_cache: Path | None = None):
+    def __init__(
+        self, rig_path: Path | None = None, speed: float | None = None, scenes=None, dem_cache: Path | None = None
+    ):
         if speed is not None and not (math.isfinite(speed) and speed > 0):
             raise UserError(f"--speed must be a positive number (got {speed:g})")
         self.rig_path = rig_path
         self.speed = speed
         self.config = load_sim_config(rig_path)
         if (scenes is not None or dem_cache is not None) and self.config.flux_model != "dem":
-            raise UserError("--workers, --scheduler, --cluster and --cache apply to the DEM flux model "
-                            "(flux_model = \"dem\" in the --rig file)")
+            raise UserError(
+                "--workers, --scheduler, --cluster and --cache apply to the DEM flux model "
+                '(flux_model = "dem" in the --rig file)'
+            )
         if dem_cache is not None:
             dem = (self.config.dem or DemParameters()).model_copy(update={"cache_dir": str(dem_cache)})
             self.config = self.config.model_copy(update={"dem": dem})
@@ -67,8 +70,9 @@ class SimBackend:
             if not DemFluxModel.can_flow(s.hole_diameter_m, s.grain_diameter_m):
                 continue
             for layers in bands:
-                state = flow_state(s.hole_diameter_m, s.grain_diameter_m, s.bulk_density_kg_m3, p.frequency_hz, p.gamma,
-                                   float(layers))
+                state = flow_state(
+                    s.hole_diameter_m, s.grain_diameter_m, s.bulk_density_kg_m3, p.frequency_hz, p.gamma, float(layers)
+                )
                 scene = scene_for_state(state, params)
                 scenes.append((scene, scene.name))
         return Sweep.of(scenes)
@@ -85,10 +89,15 @@ class SimBackend:
         core_s = sum(estimated_core_s(sweep.scenes[h][0]) for h in missing)
         options = self.scenes or ExecutorOptions(workers=1)
         cores = options.cores
-        on = (f", about {format_wall_s(core_s / min(cores, max(len(missing), 1)))} of wall time on {options.describe()}"
-              if cores else f" on {options.describe()}")
-        return [f"DEM: {len(sweep.scenes)} scene(s), {len(sweep.scenes) - len(missing)} already in {cache}; "
-                f"computing the other {len(missing)} costs at most {core_s / 3600:.2g} core-hours{on}"]
+        on = (
+            f", about {format_wall_s(core_s / min(cores, max(len(missing), 1)))} of wall time on {options.describe()}"
+            if cores
+            else f" on {options.describe()}"
+        )
+        return [
+            f"DEM: {len(sweep.scenes)} scene(s), {len(sweep.scenes) - len(missing)} already in {cache}; "
+            f"computing the other {len(missing)} costs at most {core_s / 3600:.2g} core-hours{on}"
+        ]
 
     def before_run(self, plan, status: Callable[[str], None] | None = None) -> None:
         """With an executor: compute every DEM scene the plan will ask for, all at once."""
@@ -100,8 +109,10 @@ class SimBackend:
         outcomes = run_sweep(self._dem_sweep(plan), self.scenes, DemFluxModel.cache_of(self.config), on_status=status)
         failed = [o for o in outcomes if o.error]
         if failed:
-            raise RigFault(f"{len(failed)} DEM scene(s) failed, nothing was run: "
-                           + "; ".join(f"{o.label}: {o.error}" for o in failed))
+            raise RigFault(
+                f"{len(failed)} DEM scene(s) failed, nothing was run: "
+                + "; ".join(f"{o.label}: {o.error}" for o in failed)
+            )
 
     def build_rig(self, status: Callable[[str], None] | None = None) -> Rig:
         rig = build_sim_rig(self.config, speed=self.speed)

@@ -40,8 +40,11 @@ def campaign(args) -> int:
             walls.append(wall)
             print(f"run {i + 1}: {wall:.2f} s wall (in process, logs included)")
         t0 = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "labflux.cli", "run", args.protocol, "--out", str(Path(tmp) / "cli"),
-                        "--quiet"], check=True, stdout=subprocess.DEVNULL)
+        subprocess.run(
+            [sys.executable, "-m", "labflux.cli", "run", args.protocol, "--out", str(Path(tmp) / "cli"), "--quiet"],
+            check=True,
+            stdout=subprocess.DEVNULL,
+        )
         command_s = time.perf_counter() - t0
     med = statistics.median(walls)
     print(f"protocol: {args.protocol}")

@@ -13,7 +13,7 @@ import contextlib
 import signal
 import subprocess
 import sys
-from typing import Iterator
+from collections.abc import Iterator
 
 from labflux.errors import UserError
 
@@ -41,9 +41,15 @@ def busy_processes(n: int) -> Iterator[list[subprocess.Popen]]:
     try:
         for _ in range(n):
             # quiet: a Ctrl-C at the terminal reaches them too, and each would print its traceback
-            procs.append(subprocess.Popen([sys.executable, "-c", "while True: pass"], stdin=subprocess.DEVNULL,
-                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                          preexec_fn=sigint_default))
+            procs.append(
+                subprocess.Popen(
+                    [sys.executable, "-c", "while True: pass"],
+                    stdin=subprocess.DEVNULL,
+                    stdout=subprocess.DEVNULL,
+                    stderr=subprocess.DEVNULL,
+                    preexec_fn=sigint_default,
+                )
+            )
         yield procs
     finally:
         for p in procs:

@@ -46,28 +46,32 @@ def _results(paths: list[str], threads: int | None, recompute: bool, quiet: bool
     return out
 
 
-def _points(rows) -> "pd.DataFrame":
+def _points(rows) -> pd.DataFrame:
     recs = []
     for path, scene, res in rows:
         if res.get("clogged_at_s") is not None:
-            raise UserError(f"{path}: the hole clogged at t = {res['clogged_at_s']:.3f} s in the DEM (no steady flow); "
-                            f"leave it out of the fit, or use a larger hole")
+            raise UserError(
+                f"{path}: the hole clogged at t = {res['clogged_at_s']:.3f} s in the DEM (no steady flow); "
+                f"leave it out of the fit, or use a larger hole"
+            )
         if res["grains_counted"] <= 0:
             raise UserError(f"{path}: no grains flowed (a clogged or closed hole); it cannot enter a Beverloo fit")
-        recs.append({
-            "scene": scene.name,
-            "hole_diameter_m": scene.container.hole_diameter_mm * 1e-3,
-            "grain_diameter_m": scene.d_m,
-            "bulk_density_kg_m3": res["packing_fraction_settled"] * scene.grains.density_kg_m3,
-            "flux_kg_s": res["flux_kg_s"],
-            "flux_sem_kg_s": res["flux_err_kg_s"],
-            "flux_std_kg_s": math.nan,
-            "n_repeats": 1,
-            "vibrated": res.get("vibration") is not None,
-            "grains_counted": res["grains_counted"],
-            "wall_s": res["wall_s"],
-            "friction": scene.grains.friction,
-        })
+        recs.append(
+            {
+                "scene": scene.name,
+                "hole_diameter_m": scene.container.hole_diameter_mm * 1e-3,
+                "grain_diameter_m": scene.d_m,
+                "bulk_density_kg_m3": res["packing_fraction_settled"] * scene.grains.density_kg_m3,
+                "flux_kg_s": res["flux_kg_s"],
+                "flux_sem_kg_s": res["flux_err_kg_s"],
+                "flux_std_kg_s": math.nan,
+                "n_repeats": 1,
+                "vibrated": res.get("vibration") is not None,
+                "grains_counted": res["grains_counted"],
+                "wall_s": res["wall_s"],
+                "friction": scene.grains.friction,
+            }
+        )
     return pd.DataFrame(recs).sort_values("hole_diameter_m").reset_index(drop=True)
 
 
@@ -75,8 +79,10 @@ def _same_grains(rows, but: set[str] | frozenset[str] = frozenset()) -> None:
     first = rows[0][1].grains.model_dump(exclude=set(but))
     for path, scene, _ in rows[1:]:
         if scene.grains.model_dump(exclude=set(but)) != first:
-            raise UserError(f"{path}: its [grains] differ from {rows[0][0]}'s; "
-                            f"a Beverloo fit needs one material{' (friction may differ)' if but else ''}")
+            raise UserError(
+                f"{path}: its [grains] differ from {rows[0][0]}'s; "
+                f"a Beverloo fit needs one material{' (friction may differ)' if but else ''}"
+            )
 
 
 def beverloo(args) -> int:
@@ -92,10 +98,17 @@ def beverloo(args) -> int:
     pts["beverloo_paper_kg_s"] = np.asarray(paper)
     summary = {
         "grain_diameter_m": d,
-        "holes": [{k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in r.items()}
-                  for r in pts.to_dict("records")],
-        "free_exponent": {"C": free.c.as_json(), "k": free.k.as_json(), "n": free.n.as_json(),
-                          "chi2_red": free.chi2_red, "dof": free.dof},
+        "holes": [
+            {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in r.items()}
+            for r in pts.to_dict("records")
+        ],
+        "free_exponent": {
+            "C": free.c.as_json(),
+            "k": free.k.as_json(),
+            "n": free.n.as_json(),
+            "chi2_red": free.chi2_red,
+            "dof": free.dof,
+        },
         "exponent_5_2": {"C": fixed.c.as_json(), "k": fixed.k.as_json(), "chi2_red": fixed.chi2_red, "dof": fixed.dof},
     }
     if args.out:
@@ -105,16 +118,24 @@ def beverloo(args) -> int:
         print(json.dumps(summary))
         return 0
     print(f"Beverloo on the DEM: d = {d * 1e3:g} mm, {len(pts)} holes, friction {pts['friction'].iloc[0]:g}")
-    print(f"{'D mm':>6} {'D/d':>6} {'Phi0 g/s':>9} {'+-':>6} {'grains':>7} {'paper g/s':>10} {'ratio':>6} {'wall s':>7}")
+    print(
+        f"{'D mm':>6} {'D/d':>6} {'Phi0 g/s':>9} {'+-':>6} {'grains':>7} {'paper g/s':>10} {'ratio':>6} {'wall s':>7}"
+    )
     for r in pts.itertuples():
-        print(f"{r.hole_diameter_m * 1e3:6.2f} {r.hole_diameter_m / d:6.2f} {r.flux_kg_s * 1e3:9.3f} "
-              f"{r.flux_sem_kg_s * 1e3:6.3f} {r.grains_counted:7d} {r.beverloo_paper_kg_s * 1e3:10.3f} "
-              f"{r.flux_kg_s / r.beverloo_paper_kg_s:6.3f} {r.wall_s:7.0f}")
+        print(
+            f"{r.hole_diameter_m * 1e3:6.2f} {r.hole_diameter_m / d:6.2f} {r.flux_kg_s * 1e3:9.3f} "
+            f"{r.flux_sem_kg_s * 1e3:6.3f} {r.grains_counted:7d} {r.beverloo_paper_kg_s * 1e3:10.3f} "
+            f"{r.flux_kg_s / r.beverloo_paper_kg_s:6.3f} {r.wall_s:7.0f}"
+        )
     print("(paper: C = 0.54, k = 1.3, n = 5/2, at each scene's own settled bulk density)")
-    print(f"exponent free: n = {free.n.value:.2f} +- {free.n.stderr:.2f}, C = {free.c.value:.3f} +- {free.c.stderr:.3f}, "
-          f"k = {free.k.value:.2f} +- {free.k.stderr:.2f}, chi2/dof = {free.chi2_red:.2f} ({free.dof} dof)")
-    print(f"n = 5/2:       C = {fixed.c.value:.3f} +- {fixed.c.stderr:.3f}, k = {fixed.k.value:.2f} +- {fixed.k.stderr:.2f}, "
-          f"chi2/dof = {fixed.chi2_red:.2f} ({fixed.dof} dof)")
+    print(
+        f"exponent free: n = {free.n.value:.2f} +- {free.n.stderr:.2f}, C = {free.c.value:.3f} +- {free.c.stderr:.3f}, "
+        f"k = {free.k.value:.2f} +- {free.k.stderr:.2f}, chi2/dof = {free.chi2_red:.2f} ({free.dof} dof)"
+    )
+    print(
+        f"n = 5/2:       C = {fixed.c.value:.3f} +- {fixed.c.stderr:.3f}, k = {fixed.k.value:.2f} +- {fixed.k.stderr:.2f}, "
+        f"chi2/dof = {fixed.chi2_red:.2f} ({fixed.dof} dof)"
+    )
     if args.out:
         print(f"figure: {args.out}")
     return 0
@@ -125,17 +146,29 @@ def calibrate(args) -> int:
     _same_grains(rows, but={"friction"})
     holes = {s.container.hole_diameter_mm for _, s, _ in rows}
     if len(holes) != 1:
-        raise UserError(f"bench dem calibrate compares frictions through one hole; the scenes have holes {sorted(holes)} mm")
+        raise UserError(
+            f"bench dem calibrate compares frictions through one hole; the scenes have holes {sorted(holes)} mm"
+        )
     pts = _points(rows).sort_values("friction").reset_index(drop=True)
-    paper = np.asarray(physics.beverloo_flux_kg_s(pts["hole_diameter_m"], pts["grain_diameter_m"], pts["bulk_density_kg_m3"]))
+    paper = np.asarray(
+        physics.beverloo_flux_kg_s(pts["hole_diameter_m"], pts["grain_diameter_m"], pts["bulk_density_kg_m3"])
+    )
     ratio = pts["flux_kg_s"].to_numpy() / paper
     ratio_err = pts["flux_sem_kg_s"].to_numpy() / paper
     mu = pts["friction"].to_numpy()
     best, best_err, how = _meeting_friction(mu, ratio, ratio_err)
-    out = {"hole_diameter_m": float(pts["hole_diameter_m"].iloc[0]), "grain_diameter_m": float(pts["grain_diameter_m"].iloc[0]),
-           "friction": mu.tolist(), "flux_kg_s": pts["flux_kg_s"].tolist(), "flux_err_kg_s": pts["flux_sem_kg_s"].tolist(),
-           "ratio_to_paper": ratio.tolist(), "ratio_err": ratio_err.tolist(), "calibrated_friction": best,
-           "calibrated_friction_err": best_err, "how": how}
+    out = {
+        "hole_diameter_m": float(pts["hole_diameter_m"].iloc[0]),
+        "grain_diameter_m": float(pts["grain_diameter_m"].iloc[0]),
+        "friction": mu.tolist(),
+        "flux_kg_s": pts["flux_kg_s"].tolist(),
+        "flux_err_kg_s": pts["flux_sem_kg_s"].tolist(),
+        "ratio_to_paper": ratio.tolist(),
+        "ratio_err": ratio_err.tolist(),
+        "calibrated_friction": best,
+        "calibrated_friction_err": best_err,
+        "how": how,
+    }
     if args.json:
         print(json.dumps(out))
         return 0
@@ -143,8 +176,10 @@ def calibrate(args) -> int:
     print(f"Friction calibration on the unvibrated flux: d = {d * 1e3:g} mm, D = {out['hole_diameter_m'] * 1e3:g} mm")
     print(f"{'mu':>5} {'Phi0 g/s':>9} {'+-':>6} {'rho_B':>6} {'paper g/s':>10} {'Phi0/paper':>10}")
     for m, r, p, q, e in zip(mu, pts.itertuples(), paper, ratio, ratio_err):
-        print(f"{m:5.2f} {r.flux_kg_s * 1e3:9.3f} {r.flux_sem_kg_s * 1e3:6.3f} {r.bulk_density_kg_m3:6.0f} "
-              f"{p * 1e3:10.3f} {q:6.3f} +- {e:.3f}")
+        print(
+            f"{m:5.2f} {r.flux_kg_s * 1e3:9.3f} {r.flux_sem_kg_s * 1e3:6.3f} {r.bulk_density_kg_m3:6.0f} "
+            f"{p * 1e3:10.3f} {q:6.3f} +- {e:.3f}"
+        )
     err = f" +- {best_err:.3f}" if math.isfinite(best_err) else ""
     print(f"calibrated friction: {best:.3f}{err} ({how})")
     return 0
@@ -178,14 +213,26 @@ def _figure(pts, free, fixed, path: str) -> None:
     D = pts["hole_diameter_m"].to_numpy()
     grid = np.linspace(max(D.min() * 0.85, 1.4 * d), D.max() * 1.1, 200)
     fig, (ax, axr) = plt.subplots(1, 2, figsize=(10, 4.2))
-    ax.errorbar(D * 1e3, pts["flux_kg_s"] * 1e3, yerr=pts["flux_sem_kg_s"] * 1e3, fmt="o", color="k", capsize=3,
-                label="DEM")
-    ax.plot(grid * 1e3, np.array([free.phi0(x, d, rho).value for x in grid]) * 1e3, "-", color="C0",
-            label=f"fit, n free: n = {free.n.value:.2f} ± {free.n.stderr:.2f}, k = {free.k.value:.2f}")
-    ax.plot(grid * 1e3, np.array([fixed.phi0(x, d, rho).value for x in grid]) * 1e3, "--", color="C1",
-            label=f"fit, n = 5/2: C = {fixed.c.value:.3f}, k = {fixed.k.value:.2f}")
-    ax.plot(grid * 1e3, physics.beverloo_flux_kg_s(grid, d, rho) * 1e3, ":", color="C2",
-            label="paper: C = 0.54, k = 1.3")
+    ax.errorbar(
+        D * 1e3, pts["flux_kg_s"] * 1e3, yerr=pts["flux_sem_kg_s"] * 1e3, fmt="o", color="k", capsize=3, label="DEM"
+    )
+    ax.plot(
+        grid * 1e3,
+        np.array([free.phi0(x, d, rho).value for x in grid]) * 1e3,
+        "-",
+        color="C0",
+        label=f"fit, n free: n = {free.n.value:.2f} ± {free.n.stderr:.2f}, k = {free.k.value:.2f}",
+    )
+    ax.plot(
+        grid * 1e3,
+        np.array([fixed.phi0(x, d, rho).value for x in grid]) * 1e3,
+        "--",
+        color="C1",
+        label=f"fit, n = 5/2: C = {fixed.c.value:.3f}, k = {fixed.k.value:.2f}",
+    )
+    ax.plot(
+        grid * 1e3, physics.beverloo_flux_kg_s(grid, d, rho) * 1e3, ":", color="C2", label="paper: C = 0.54, k = 1.3"
+    )
     ax.set_xlabel("hole diameter D (mm)")
     ax.set_ylabel("Φ0 (g/s)")
     ax.set_title(f"DEM, d = {d * 1e3:g} mm: unvibrated flux")

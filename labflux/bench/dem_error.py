@@ -25,15 +25,27 @@ from labflux.sim.dem.steady_flux import steady_flux
 
 def _scene(box_mm: float, dt_s: float, duration: float, hole_mm: float = 15.0, d_mm: float = 3.0):
     h = 60.0
-    return parse_scene({
-        "name": f"error-box{box_mm:g}-dt{dt_s:.2g}",
-        "grains": {"diameter_mm": d_mm, "youngs_modulus_pa": 5e7, "restitution": 0.9, "friction": 0.5},
-        "container": {"box_x_mm": box_mm, "box_y_mm": box_mm, "hole_diameter_mm": hole_mm, "sink_depth_mm": 3 * d_mm,
-                      "insert_low_mm": h + 2 * d_mm, "insert_high_mm": h + 6 * d_mm},
-        "fill": {"method": "random", "z_low_mm": 1.0, "z_high_mm": 2 * h,
-                 "count": int(0.6 * box_mm * box_mm * h / (math.pi / 6 * d_mm**3))},
-        "run": {"dt_s": dt_s, "settle_s": 0.2, "duration_s": duration},
-    })
+    return parse_scene(
+        {
+            "name": f"error-box{box_mm:g}-dt{dt_s:.2g}",
+            "grains": {"diameter_mm": d_mm, "youngs_modulus_pa": 5e7, "restitution": 0.9, "friction": 0.5},
+            "container": {
+                "box_x_mm": box_mm,
+                "box_y_mm": box_mm,
+                "hole_diameter_mm": hole_mm,
+                "sink_depth_mm": 3 * d_mm,
+                "insert_low_mm": h + 2 * d_mm,
+                "insert_high_mm": h + 6 * d_mm,
+            },
+            "fill": {
+                "method": "random",
+                "z_low_mm": 1.0,
+                "z_high_mm": 2 * h,
+                "count": int(0.6 * box_mm * box_mm * h / (math.pi / 6 * d_mm**3)),
+            },
+            "run": {"dt_s": dt_s, "settle_s": 0.2, "duration_s": duration},
+        }
+    )
 
 
 def run(args) -> int:
@@ -60,11 +72,21 @@ def run(args) -> int:
             bin_s = 0.01
             for T in times:
                 est = steady_flux(times_s, counts, 0.0, T, bin_s)
-                rows.append(dict(box_mm=box, dt_s=dt, sim_s=T, n_grains=res.n_grains,
-                                 flux_g_s=est.rate_per_s * m * 1e3, err_g_s=est.stderr_per_s * m * 1e3,
-                                 run_s=(t1 - t0) + flow_wall * T / max(times)))
-            say(f"  box {box:g} mm, dt {dt:.2g} s: {res.n_grains} grains, Phi({max(times)} s) = "
-                f"{rows[-1]['flux_g_s']:.2f} +- {rows[-1]['err_g_s']:.2f} g/s, {t1 - t0 + flow_wall:.0f} s wall")
+                rows.append(
+                    dict(
+                        box_mm=box,
+                        dt_s=dt,
+                        sim_s=T,
+                        n_grains=res.n_grains,
+                        flux_g_s=est.rate_per_s * m * 1e3,
+                        err_g_s=est.stderr_per_s * m * 1e3,
+                        run_s=(t1 - t0) + flow_wall * T / max(times),
+                    )
+                )
+            say(
+                f"  box {box:g} mm, dt {dt:.2g} s: {res.n_grains} grains, Phi({max(times)} s) = "
+                f"{rows[-1]['flux_g_s']:.2f} +- {rows[-1]['err_g_s']:.2f} g/s, {t1 - t0 + flow_wall:.0f} s wall"
+            )
     ref = [r for r in rows if r["box_mm"] == max(boxes) and r["dt_s"] == min(dts) and r["sim_s"] == max(times)][0]
     for r in rows:
         r["error_vs_ref"] = (r["flux_g_s"] - ref["flux_g_s"]) / ref["flux_g_s"]
@@ -72,12 +94,18 @@ def run(args) -> int:
     if args.json:
         print(json.dumps(dict(reference=ref, rows=rows)))
     else:
-        print(f"\nreference: box {ref['box_mm']:g} mm, dt {ref['dt_s']:.2g} s, {ref['sim_s']} s: "
-              f"{ref['flux_g_s']:.2f} +- {ref['err_g_s']:.2f} g/s")
-        print(f"{'box mm':>6} {'dt s':>8} {'sim s':>6} {'grains':>7} {'Phi g/s':>8} {'+-':>6} {'err vs ref':>10} {'stat':>6} {'run s':>7}")
+        print(
+            f"\nreference: box {ref['box_mm']:g} mm, dt {ref['dt_s']:.2g} s, {ref['sim_s']} s: "
+            f"{ref['flux_g_s']:.2f} +- {ref['err_g_s']:.2f} g/s"
+        )
+        print(
+            f"{'box mm':>6} {'dt s':>8} {'sim s':>6} {'grains':>7} {'Phi g/s':>8} {'+-':>6} {'err vs ref':>10} {'stat':>6} {'run s':>7}"
+        )
         for r in rows:
-            print(f"{r['box_mm']:>6g} {r['dt_s']:>8.2g} {r['sim_s']:>6g} {r['n_grains']:>7d} {r['flux_g_s']:>8.2f} "
-                  f"{r['err_g_s']:>6.2f} {100 * r['error_vs_ref']:>9.1f}% {100 * r['stat_rel']:>5.1f}% {r['run_s']:>7.0f}")
+            print(
+                f"{r['box_mm']:>6g} {r['dt_s']:>8.2g} {r['sim_s']:>6g} {r['n_grains']:>7d} {r['flux_g_s']:>8.2f} "
+                f"{r['err_g_s']:>6.2f} {100 * r['error_vs_ref']:>9.1f}% {100 * r['stat_rel']:>5.1f}% {r['run_s']:>7.0f}"
+            )
     _plot(rows, ref, args.out)
     say(f"saved {args.out}")
     return 0
@@ -93,8 +121,14 @@ def _plot(rows, ref, out):
     keys = sorted({(r["box_mm"], r["dt_s"]) for r in rows})
     for box, dt in keys:
         rr = [r for r in rows if r["box_mm"] == box and r["dt_s"] == dt]
-        ax.errorbar([r["run_s"] for r in rr], [100 * abs(r["error_vs_ref"]) for r in rr],
-                    yerr=[100 * r["stat_rel"] for r in rr], marker="o", capsize=3, label=f"box {box:g} mm, dt {dt:.2g} s")
+        ax.errorbar(
+            [r["run_s"] for r in rr],
+            [100 * abs(r["error_vs_ref"]) for r in rr],
+            yerr=[100 * r["stat_rel"] for r in rr],
+            marker="o",
+            capsize=3,
+            label=f"box {box:g} mm, dt {dt:.2g} s",
+        )
     ax.set_xscale("log")
     ax.set_xlabel("run time [s wall]")
     ax.set_ylabel("|Φ0 − Φ0,ref| / Φ0,ref [%]  (bars: statistical)")

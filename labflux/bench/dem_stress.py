@@ -36,10 +36,13 @@ def _impact_restitution(dt, e=0.9, v0=0.6, r=1e-3):
 
 
 def _bed(n=900, box_mm=16.0, E=5e7, d=2e-3, threads=None, dt=None):
-    data: dict = {"name": "stress-bed", "grains": {"diameter_mm": d * 1e3, "youngs_modulus_pa": E, "friction": 0.5},
-            "container": {"box_x_mm": box_mm, "box_y_mm": box_mm},
-            "fill": {"method": "random", "z_low_mm": 1.0, "z_high_mm": 80.0, "count": n, "seed": 2},
-            "run": {"settle_s": 0.2}}
+    data: dict = {
+        "name": "stress-bed",
+        "grains": {"diameter_mm": d * 1e3, "youngs_modulus_pa": E, "friction": 0.5},
+        "container": {"box_x_mm": box_mm, "box_y_mm": box_mm},
+        "fill": {"method": "random", "z_low_mm": 1.0, "z_high_mm": 80.0, "count": n, "seed": 2},
+        "run": {"settle_s": 0.2},
+    }
     if dt:
         data["run"]["dt_s"] = dt
     sc = parse_scene(data)
@@ -51,8 +54,16 @@ def _shake(base, f, gamma, cycles, threads):
     a = physics.amplitude_m(f, gamma)
     period = 1.0 / f
     dt = period / math.ceil(period / base.dt)
-    eng = Engine(base.x, base.rad, base.mat, (base.lx, base.ly), dt, velocities=base.v, threads=threads,
-                 vibration=Vibration(f, a, "vessel"))
+    eng = Engine(
+        base.x,
+        base.rad,
+        base.mat,
+        (base.lx, base.ly),
+        dt,
+        velocities=base.v,
+        threads=threads,
+        vibration=Vibration(f, a, "vessel"),
+    )
     eng.w[:] = base.w
     maxov = [0.0]
     ke = []
@@ -66,10 +77,20 @@ def _shake(base, f, gamma, cycles, threads):
     eng.run(steps, observe=obs, observe_every=max(1, int(round(period / dt)) // 20))
     nan = not np.isfinite(eng.x).all() or not np.isfinite(eng.v).all()
     lift = float(np.mean(eng.x[:, 2]) - np.mean(base.x[:, 2]))
-    return dict(f_hz=f, gamma=gamma, amplitude_m=a, dt_s=dt, steps=steps, cycles=cycles,
-                max_pair_overlap_over_d=maxov[0] * 2, max_floor_overlap_m=eng.max_floor_overlap,
-                floor_overlap_over_A=eng.max_floor_overlap / a, mean_ke_J=float(np.mean(ke)), nan=nan,
-                mean_lift_m=lift)
+    return dict(
+        f_hz=f,
+        gamma=gamma,
+        amplitude_m=a,
+        dt_s=dt,
+        steps=steps,
+        cycles=cycles,
+        max_pair_overlap_over_d=maxov[0] * 2,
+        max_floor_overlap_m=eng.max_floor_overlap,
+        floor_overlap_over_A=eng.max_floor_overlap / a,
+        mean_ke_J=float(np.mean(ke)),
+        nan=nan,
+        mean_lift_m=lift,
+    )
 
 
 def run(args) -> int:
@@ -97,9 +118,11 @@ def run(args) -> int:
         row["energy_drift_0.05s"] = (e1 - e0) / e0
         row["nan"] = not np.isfinite(g.x).all()
         sweep.append(row)
-        say(f"  {fr:4.2f} t_R  dt = {dt:.2e} s ({row['steps_per_contact']:.0f} steps/contact): e = {row['restitution']:.4f}, "
+        say(
+            f"  {fr:4.2f} t_R  dt = {dt:.2e} s ({row['steps_per_contact']:.0f} steps/contact): e = {row['restitution']:.4f}, "
             f"energy drift {100 * row['energy_drift_0.05s']:+.3f} %, NaN {row['nan']}, "
-            f"{'accepted' if row['accepted'] else 'REFUSED: ' + row['refusal']}")
+            f"{'accepted' if row['accepted'] else 'REFUSED: ' + row['refusal']}"
+        )
     out["dt_sweep"] = sweep
     # 2. Gamma = 10 at 15 Hz (A = 11 mm) on a settled bed
     t0 = time.perf_counter()
@@ -107,8 +130,10 @@ def run(args) -> int:
     r = _shake(base, 15.0, 10.0, 5, args.threads)
     r["wall_s"] = time.perf_counter() - t0
     out["gamma10_15hz"] = r
-    say(f"Gamma = 10 at 15 Hz (A = {r['amplitude_m'] * 1e3:.1f} mm, {r['cycles']} cycles, {r['steps']} steps): "
-        f"largest pair overlap {100 * r['max_pair_overlap_over_d']:.2f} % of d, NaN {r['nan']}, bed lifted {r['mean_lift_m'] * 1e3:.1f} mm")
+    say(
+        f"Gamma = 10 at 15 Hz (A = {r['amplitude_m'] * 1e3:.1f} mm, {r['cycles']} cycles, {r['steps']} steps): "
+        f"largest pair overlap {100 * r['max_pair_overlap_over_d']:.2f} % of d, NaN {r['nan']}, bed lifted {r['mean_lift_m'] * 1e3:.1f} mm"
+    )
     # 3. 400 Hz at Gamma = 1.25 (A = 1.9 um): the stiffness rule raises E so the static overlap stays << A
 
     st = FlowState(14e-3, 2e-3, 1500.0, 400.0, 1.25, 12)
@@ -119,8 +144,10 @@ def run(args) -> int:
     r["youngs_modulus_pa"] = E
     r["wall_s"] = time.perf_counter() - t0
     out["gamma1.25_400hz"] = r
-    say(f"Gamma = 1.25 at 400 Hz (A = {r['amplitude_m'] * 1e6:.2f} um, E = {E:.2e} Pa, dt = {r['dt_s']:.2e} s, {r['steps']} steps): "
-        f"floor overlap {r['max_floor_overlap_m'] * 1e6:.3f} um = {r['floor_overlap_over_A']:.2f} A, NaN {r['nan']}")
+    say(
+        f"Gamma = 1.25 at 400 Hz (A = {r['amplitude_m'] * 1e6:.2f} um, E = {E:.2e} Pa, dt = {r['dt_s']:.2e} s, {r['steps']} steps): "
+        f"floor overlap {r['max_floor_overlap_m'] * 1e6:.3f} um = {r['floor_overlap_over_A']:.2f} A, NaN {r['nan']}"
+    )
     # 4. a long undamped run: energy drift
     dt = 0.2 * ts.rayleigh_s
     g = gas_engine(dt, threads=args.threads)
@@ -134,13 +161,27 @@ def run(args) -> int:
         done += chunk
         drifts.append((g.total_kinetic_energy() + g.potential_energy() - e0) / e0)
     ov = g.pair_overlaps()
-    r = dict(steps=done, dt_s=dt, n=len(g.x), max_abs_energy_drift=float(np.max(np.abs(drifts))),
-             final_energy_drift=float(drifts[-1]), max_pair_overlap_over_d=float(ov.max() * 2) if ov.size else 0.0,
-             nan=not np.isfinite(g.x).all(), wall_s=time.perf_counter() - t0)
+    r = dict(
+        steps=done,
+        dt_s=dt,
+        n=len(g.x),
+        max_abs_energy_drift=float(np.max(np.abs(drifts))),
+        final_energy_drift=float(drifts[-1]),
+        max_pair_overlap_over_d=float(ov.max() * 2) if ov.size else 0.0,
+        nan=not np.isfinite(g.x).all(),
+        wall_s=time.perf_counter() - t0,
+    )
     out["long_run"] = r
-    say(f"long undamped run: {done} steps, {len(g.x)} grains: max |energy drift| {100 * r['max_abs_energy_drift']:.4f} %, "
-        f"NaN {r['nan']}")
-    anynan = any(s["nan"] for s in sweep if s["accepted"]) or out["gamma10_15hz"]["nan"] or out["gamma1.25_400hz"]["nan"] or r["nan"]
+    say(
+        f"long undamped run: {done} steps, {len(g.x)} grains: max |energy drift| {100 * r['max_abs_energy_drift']:.4f} %, "
+        f"NaN {r['nan']}"
+    )
+    anynan = (
+        any(s["nan"] for s in sweep if s["accepted"])
+        or out["gamma10_15hz"]["nan"]
+        or out["gamma1.25_400hz"]["nan"]
+        or r["nan"]
+    )
     refused = [s["rayleigh_fraction"] for s in sweep if not s["accepted"]]
     say(f"summary: NaN in an accepted run: {anynan}; refused dt (fractions of t_R): {refused}")
     if args.json:

@@ -20,12 +20,15 @@ from labflux.sim.dem.scene import parse_scene
 
 
 def bench_scene(seed: int, grains: int, flow_s: float):
-    return parse_scene({
-        "name": f"sweep-bench-{seed}", "grains": {"diameter_mm": 2.0, "youngs_modulus_pa": 5e7, "friction": 0.3},
-        "container": {"box_x_mm": 20, "box_y_mm": 20, "hole_diameter_mm": 9.0},
-        "fill": {"method": "random", "z_high_mm": 12 + grains / 8, "count": grains, "seed": seed},
-        "run": {"dt_s": 1e-5, "settle_s": 0.02, "duration_s": flow_s},
-    })
+    return parse_scene(
+        {
+            "name": f"sweep-bench-{seed}",
+            "grains": {"diameter_mm": 2.0, "youngs_modulus_pa": 5e7, "friction": 0.3},
+            "container": {"box_x_mm": 20, "box_y_mm": 20, "hole_diameter_mm": 9.0},
+            "fill": {"method": "random", "z_high_mm": 12 + grains / 8, "count": grains, "seed": seed},
+            "run": {"dt_s": 1e-5, "settle_s": 0.02, "duration_s": flow_s},
+        }
+    )
 
 
 def run(args) -> int:
@@ -42,8 +45,12 @@ def run(args) -> int:
             scenes = [bench_scene(seed + i, args.grains, args.flow_s) for i in range(args.scenes)]
             seed += args.scenes
             t0 = time.perf_counter()
-            outcomes = run_sweep(Sweep.of((s, s.name) for s in scenes), ExecutorOptions(workers=n),
-                                 Path(tmp) / f"results-{n}", settle_cache=Path(tmp) / "beds")
+            outcomes = run_sweep(
+                Sweep.of((s, s.name) for s in scenes),
+                ExecutorOptions(workers=n),
+                Path(tmp) / f"results-{n}",
+                settle_cache=Path(tmp) / "beds",
+            )
             wall = time.perf_counter() - t0
             failed = [o.error for o in outcomes if o.error]
             if failed:
@@ -60,7 +67,9 @@ def run(args) -> int:
     print(f"{args.scenes} fresh scenes of {args.grains} grains, {args.flow_s:g} s of flow each, per sweep:")
     print(f"{'workers':>8} {'wall (s)':>10} {'scene (s)':>10} {'speed-up':>9} {'efficiency':>11}")
     for r in rows:
-        print(f"{r['workers']:>8} {r['wall_s']:>10.1f} {r['scene_wall_s_median']:>10.1f} {r['speedup']:>9.2f} "
-              f"{r['efficiency']:>11.2f}")
+        print(
+            f"{r['workers']:>8} {r['wall_s']:>10.1f} {r['scene_wall_s_median']:>10.1f} {r['speedup']:>9.2f} "
+            f"{r['efficiency']:>11.2f}"
+        )
     print("(wall: the whole sweep, the cluster's start included; scene: one scene's own wall time, median)")
     return 0

@@ -30,9 +30,16 @@ def _ours(settled, threads: int | None, nsteps: int) -> dict:
     eng.run(nsteps)
     wall = time.perf_counter() - t0
     n = len(eng.x)
-    return dict(loop_s=wall, n_particles=n, steps=nsteps, particle_steps_per_s=n * nsteps / wall,
-                rebuilds=eng.rebuilds - r0, neighbours_per_grain=float(eng.nn.mean()), threads=eng.threads,
-                load=choice.load)
+    return dict(
+        loop_s=wall,
+        n_particles=n,
+        steps=nsteps,
+        particle_steps_per_s=n * nsteps / wall,
+        rebuilds=eng.rebuilds - r0,
+        neighbours_per_grain=float(eng.nn.mean()),
+        threads=eng.threads,
+        load=choice.load,
+    )
 
 
 def run(args) -> int:
@@ -72,14 +79,21 @@ def run(args) -> int:
                 line += f"   LIGGGHTS ({th} rank{'s' if th > 1 else ''}) {their['particle_steps_per_s']:.3e} /s   ratio {o['particle_steps_per_s'] / their['particle_steps_per_s']:.2f}"
             say(line)
         med = statistics.median(o["particle_steps_per_s"] for o in ours)
-        res = dict(threads=th, n_particles=ours[0]["n_particles"], steps=args.steps, particle_steps_per_s=med,
-                   runs=[o["particle_steps_per_s"] for o in ours], neighbours_per_grain=ours[0]["neighbours_per_grain"],
-                   rebuilds_per_run=statistics.median(o["rebuilds"] for o in ours))
+        res = dict(
+            threads=th,
+            n_particles=ours[0]["n_particles"],
+            steps=args.steps,
+            particle_steps_per_s=med,
+            runs=[o["particle_steps_per_s"] for o in ours],
+            neighbours_per_grain=ours[0]["neighbours_per_grain"],
+            rebuilds_per_run=statistics.median(o["rebuilds"] for o in ours),
+        )
         if theirs:
             res["liggghts_particle_steps_per_s"] = statistics.median(their["particle_steps_per_s"] for their in theirs)
             res["liggghts_runs"] = [their["particle_steps_per_s"] for their in theirs]
             res["ratio_median"] = statistics.median(
-                o["particle_steps_per_s"] / their["particle_steps_per_s"] for o, their in zip(ours, theirs))
+                o["particle_steps_per_s"] / their["particle_steps_per_s"] for o, their in zip(ours, theirs)
+            )
         runs.append(res)
     if args.json:
         top = dict(runs[-1])
@@ -90,10 +104,14 @@ def run(args) -> int:
     print(f"{'threads':>7} {'labflux /s':>12} {'LIGGGHTS /s':>12} {'ratio':>6}")
     for r in runs:
         lg = r.get("liggghts_particle_steps_per_s")
-        print(f"{r['threads']:>7} {r['particle_steps_per_s']:>12.3e} {'-' if lg is None else format(lg, '12.3e'):>12} "
-              f"{'' if lg is None else format(r['ratio_median'], '6.2f'):>6}")
+        print(
+            f"{r['threads']:>7} {r['particle_steps_per_s']:>12.3e} {'-' if lg is None else format(lg, '12.3e'):>12} "
+            f"{'' if lg is None else format(r['ratio_median'], '6.2f'):>6}"
+        )
     if any(r.get("liggghts_particle_steps_per_s") for r in runs):
-        print("ratio: the median of the per-run ratios, labflux against LIGGGHTS at the same core count (target >= 2.0)")
+        print(
+            "ratio: the median of the per-run ratios, labflux against LIGGGHTS at the same core count (target >= 2.0)"
+        )
     if len(runs) == 2 and runs[1].get("liggghts_particle_steps_per_s"):
         l1 = runs[0]["liggghts_particle_steps_per_s"]
         print(f"labflux on 2 threads / LIGGGHTS on 1 rank: {runs[1]['particle_steps_per_s'] / l1:.2f} (target >= 1.7)")
@@ -101,6 +119,7 @@ def run(args) -> int:
 
 
 # -- --busy N: the default threads against one thread with N CPU-bound processes beside them ------
+
 
 def _busy(args, scene) -> int:
     """The default thread count (chosen at each run from the cores and their load), one thread
@@ -116,36 +135,58 @@ def _busy(args, scene) -> int:
     runs: dict[str, list[dict]] = {name: [] for name, _ in variants}
     with busy_processes(args.busy):
         time.sleep(1.0)  # the spinners running
-        say(f"{args.busy} CPU-bound process(es) beside the bench on {cores} core(s); load average before "
-            f"{load0[0]:.2f}")
+        say(
+            f"{args.busy} CPU-bound process(es) beside the bench on {cores} core(s); load average before {load0[0]:.2f}"
+        )
         for k in range(args.repeats):
             parts = []
             for name, th in variants:
                 o = _ours(settled, th, args.steps)
                 runs[name].append(o)
-                parts.append(f"{name}" + (f" ({o['threads']})" if th is None else "")
-                             + f" {o['particle_steps_per_s']:.3e} /s")
+                parts.append(
+                    f"{name}" + (f" ({o['threads']})" if th is None else "") + f" {o['particle_steps_per_s']:.3e} /s"
+                )
             d, one = runs["default"][-1], runs["1 thread"][-1]
-            say(f"  run {k + 1}: " + "   ".join(parts) + f"   default/1 {d['particle_steps_per_s'] / one['particle_steps_per_s']:.2f}"
-                f"   (load {os.getloadavg()[0]:.2f})")
+            say(
+                f"  run {k + 1}: "
+                + "   ".join(parts)
+                + f"   default/1 {d['particle_steps_per_s'] / one['particle_steps_per_s']:.2f}"
+                f"   (load {os.getloadavg()[0]:.2f})"
+            )
     load1 = os.getloadavg()
 
     def ratio(name: str) -> float:
-        return statistics.median(a["particle_steps_per_s"] / b["particle_steps_per_s"]
-                                 for a, b in zip(runs[name], runs["1 thread"]))
+        return statistics.median(
+            a["particle_steps_per_s"] / b["particle_steps_per_s"] for a, b in zip(runs[name], runs["1 thread"])
+        )
 
-    out = dict(busy=args.busy, cores=cores, steps=args.steps, repeats=args.repeats, n_particles=len(settled.x),
-               load_before=load0[0], load_after=load1[0],
-               default_threads=[o["threads"] for o in runs["default"]],
-               default_load=[round(o["load"], 2) for o in runs["default"]],
-               by_variant={name: dict(particle_steps_per_s=statistics.median(o["particle_steps_per_s"] for o in rs),
-                                      runs=[o["particle_steps_per_s"] for o in rs]) for name, rs in runs.items()},
-               default_over_one=ratio("default"), all_cores_over_one=ratio(f"all {cores} cores"))
+    out = dict(
+        busy=args.busy,
+        cores=cores,
+        steps=args.steps,
+        repeats=args.repeats,
+        n_particles=len(settled.x),
+        load_before=load0[0],
+        load_after=load1[0],
+        default_threads=[o["threads"] for o in runs["default"]],
+        default_load=[round(o["load"], 2) for o in runs["default"]],
+        by_variant={
+            name: dict(
+                particle_steps_per_s=statistics.median(o["particle_steps_per_s"] for o in rs),
+                runs=[o["particle_steps_per_s"] for o in rs],
+            )
+            for name, rs in runs.items()
+        },
+        default_over_one=ratio("default"),
+        all_cores_over_one=ratio(f"all {cores} cores"),
+    )
     if args.json:
         print(json.dumps(out))
         return 0
-    print(f"\n{scene.name}: {out['n_particles']} grains, {args.steps} steps, {args.busy} busy process(es), "
-          f"median of {args.repeats}; load average {load0[0]:.2f} before, {load1[0]:.2f} after")
+    print(
+        f"\n{scene.name}: {out['n_particles']} grains, {args.steps} steps, {args.busy} busy process(es), "
+        f"median of {args.repeats}; load average {load0[0]:.2f} before, {load1[0]:.2f} after"
+    )
     for name, v in out["by_variant"].items():
         print(f"  {name:>14}: {v['particle_steps_per_s']:.3e} particle-steps/s")
     print(f"  default chose {sorted(set(out['default_threads']))} thread(s)")

@@ -46,11 +46,15 @@ def design_bench(args) -> int:
     spec = load_protocol(args.protocol)
     d = spec.setups[0].grain_diameter_m
     model = float(physics.alpha_for_grain(d))
-    print(f"α(d = {d * 1e3:g} mm): the model's {model:.2f}; {args.protocol} (adaptive) against {args.grid} (fixed grid), "
-          f"seeds {', '.join(map(str, seeds))}; lab hours as the planner counts them (acquisitions, settles, tares, "
-          f"operator steps)")
-    print(f"{'seed':>4s}  {'design':14s} {'α':>7s} {'± stated':>9s} {'rel err':>8s} {'α/model−1':>10s} "
-          f"{'points':>6s} {'acq.':>5s} {'lab h':>6s} {'wall s':>7s}")
+    print(
+        f"α(d = {d * 1e3:g} mm): the model's {model:.2f}; {args.protocol} (adaptive) against {args.grid} (fixed grid), "
+        f"seeds {', '.join(map(str, seeds))}; lab hours as the planner counts them (acquisitions, settles, tares, "
+        f"operator steps)"
+    )
+    print(
+        f"{'seed':>4s}  {'design':14s} {'α':>7s} {'± stated':>9s} {'rel err':>8s} {'α/model−1':>10s} "
+        f"{'points':>6s} {'acq.':>5s} {'lab h':>6s} {'wall s':>7s}"
+    )
     rows: dict[str, list] = {"adaptive": [], "grid": []}
     with tempfile.TemporaryDirectory(prefix="labflux-bench-design-") as tmp:
         for seed in seeds:
@@ -59,16 +63,21 @@ def design_bench(args) -> int:
                 alpha, err = _alpha_of(manifest["path"], d)
                 lab_h = manifest["estimated_lab_s"] / 3600
                 rows[label].append((alpha, err, lab_h))
-                print(f"{seed:>4d}  {label + ' ' + manifest['protocol']['name'][:5]:14s} {alpha:7.3f} {err:9.3f} "
-                      f"{err / alpha * 100:7.2f}% {(alpha / model - 1) * 100:+9.2f}% {manifest['n_points']:>6d} "
-                      f"{manifest['n_acquisitions']:>5d} {lab_h:6.2f} {wall:7.1f}", flush=True)
+                print(
+                    f"{seed:>4d}  {label + ' ' + manifest['protocol']['name'][:5]:14s} {alpha:7.3f} {err:9.3f} "
+                    f"{err / alpha * 100:7.2f}% {(alpha / model - 1) * 100:+9.2f}% {manifest['n_points']:>6d} "
+                    f"{manifest['n_acquisitions']:>5d} {lab_h:6.2f} {wall:7.1f}",
+                    flush=True,
+                )
     print()
     for label, got in rows.items():
         alpha = statistics.mean(a for a, _, _ in got)
         rel = statistics.mean(e / a for a, e, _ in got)
         hours = statistics.mean(h for _, _, h in got)
-        print(f"{label:9s} mean over {len(got)} seeds: α = {alpha:.3f} ({(alpha / model - 1) * 100:+.2f} % from the model), "
-              f"stated error {rel * 100:.2f} %, {hours:.2f} lab hours")
+        print(
+            f"{label:9s} mean over {len(got)} seeds: α = {alpha:.3f} ({(alpha / model - 1) * 100:+.2f} % from the model), "
+            f"stated error {rel * 100:.2f} %, {hours:.2f} lab hours"
+        )
     ha = statistics.mean(h for _, _, h in rows["adaptive"])
     hg = statistics.mean(h for _, _, h in rows["grid"])
     print(f"adaptive / grid lab hours: {ha / hg:.3f}")

@@ -45,7 +45,7 @@ def synthetic_mt(rng, q_kg2_s: float, white_kg: float, outliers: bool):
     m = FLUX_KG_S * t + walk + white_kg * rng.standard_normal(n) + 2e-3 * np.exp(-5.0 * t)
     if outliers:
         i = int(rng.integers(200, n - 200))
-        m[i:i + 2] += 0.05
+        m[i : i + 2] += 0.05
         j = int(rng.integers(200, n - 200))
         m[j:] += 0.02 * (1 if abs(j - i) > 3 else 0)
     return t, np.round(m / READABILITY_KG) * READABILITY_KG
@@ -56,17 +56,21 @@ def _row(name, est, se, truth, crb, ms):
     cover = np.mean(np.abs(est - truth) < 1.96 * se) * 100
     bias = np.mean(est / truth - 1.0) * 100
     spread = np.std(est - truth, ddof=1)
-    print(f"{name:34s} {cover:8.1f} {bias:+9.4f} {spread / np.mean(se):9.3f} {crb**2 / spread**2:8.3f} "
-          f"{np.mean(se) / np.mean(truth) * 100:9.4f} {ms:7.3f}")
+    print(
+        f"{name:34s} {cover:8.1f} {bias:+9.4f} {spread / np.mean(se):9.3f} {crb**2 / spread**2:8.3f} "
+        f"{np.mean(se) / np.mean(truth) * 100:9.4f} {ms:7.3f}"
+    )
 
 
 def estimator(args) -> int:
     grain_kg = physics.grain_mass_kg(0.91e-3)
     rng = np.random.default_rng(args.seed)
     window_s = DURATION_S - TRANSIENT_S
-    print(f"per-repeat flux: REML on random walk + white reading noise; {DURATION_S:g} s at {RATE_HZ:g} Hz, "
-          f"first {TRANSIENT_S:g} s left out, 95 % intervals ±1.96 σ_stated")
-    header = (f"{'case':34s} {'cover %':>8s} {'bias %':>9s} {'std/σ':>9s} {'CRB eff':>8s} {'σ/Φ %':>9s} {'ms/fit':>7s}")
+    print(
+        f"per-repeat flux: REML on random walk + white reading noise; {DURATION_S:g} s at {RATE_HZ:g} Hz, "
+        f"first {TRANSIENT_S:g} s left out, 95 % intervals ±1.96 σ_stated"
+    )
+    header = f"{'case':34s} {'cover %':>8s} {'bias %':>9s} {'std/σ':>9s} {'CRB eff':>8s} {'σ/Φ %':>9s} {'ms/fit':>7s}"
     print(f"\nsynthetic m(t), Φ = {FLUX_KG_S * 1e3:g} g/s, 0.01 g steps, a 2 g transient; {args.trials} trials a case")
     print(header)
     for name, q, white, outliers in synthetic_cases(grain_kg):
@@ -82,10 +86,12 @@ def estimator(args) -> int:
         crb = flux_stderr_bound_kg_s(q, white_eff, RATE_HZ, window_s)
         _row(name, est, se, np.full(len(est), FLUX_KG_S), crb, spent / args.trials * 1e3)
     _simulated_rig(args, rng, header, grain_kg)
-    print("\ncover: share of 95 % intervals holding the truth; std/σ: scatter of the estimates over their "
-          "mean stated error (1 = honest); CRB eff: Cramér–Rao variance of the same noise model (known "
-          "levels, m0 unknown; white includes the 0.01 g steps) over the estimates' variance; σ/Φ: mean stated "
-          "error. Simulated rig: truth is the world's mean flux over the fitted window.")
+    print(
+        "\ncover: share of 95 % intervals holding the truth; std/σ: scatter of the estimates over their "
+        "mean stated error (1 = honest); CRB eff: Cramér–Rao variance of the same noise model (known "
+        "levels, m0 unknown; white includes the 0.01 g steps) over the estimates' variance; σ/Φ: mean stated "
+        "error. Simulated rig: truth is the world's mean flux over the fitted window."
+    )
     return 0
 
 
@@ -123,11 +129,15 @@ def _simulated_rig(args, rng, header, grain_kg) -> None:
     phi = float(np.mean(truth))
     white = math.hypot(cfg.sim_balance.noise_g * 1e-3, READABILITY_KG / math.sqrt(12))
     crb = flux_stderr_bound_kg_s(phi * grain_kg, white, cfg.balance.rate_hz, DURATION_S - TRANSIENT_S)
-    print(f"\nsimulated rig (D = 6.4 mm, d = 0.91 mm, unvibrated, from 90 layers, repeat scatter off, "
-          f"Φ ≈ {phi * 1e3:.3f} g/s); {args.rig_trials} acquisitions")
+    print(
+        f"\nsimulated rig (D = 6.4 mm, d = 0.91 mm, unvibrated, from 90 layers, repeat scatter off, "
+        f"Φ ≈ {phi * 1e3:.3f} g/s); {args.rig_trials} acquisitions"
+    )
     print(header)
     _row("simulated balance", est, se, truth, crb, spent / args.rig_trials * 1e3)
     limit = grain_count_stderr_kg_s(phi, grain_kg, DURATION_S - TRANSIENT_S)
-    print(f"grain-count limit √(Φ m_grain / T) = {limit / phi * 100:.4f} %; least stated error "
-          f"{min(se) / phi * 100:.4f} %; the balance alone (white noise only) would allow "
-          f"{flux_stderr_bound_kg_s(0.0, white, cfg.balance.rate_hz, DURATION_S - TRANSIENT_S) / phi * 100:.2e} %")
+    print(
+        f"grain-count limit √(Φ m_grain / T) = {limit / phi * 100:.4f} %; least stated error "
+        f"{min(se) / phi * 100:.4f} %; the balance alone (white noise only) would allow "
+        f"{flux_stderr_bound_kg_s(0.0, white, cfg.balance.rate_hz, DURATION_S - TRANSIENT_S) / phi * 100:.2e} %"
+    )

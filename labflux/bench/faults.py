@@ -66,15 +66,20 @@ def faults_bench(args) -> int:
     phases = _choose(args.phases, PHASES, "phases")
     clean = _cell(None, None, args.time_scale)
     print(f"clean run: {clean['outcome']}, {clean['wall_s']:.1f} s wall at time × {args.time_scale:g}", flush=True)
-    print(f"{'fault':18s} {'phase':10s} {'outcome':16s} {'fault→off (rig s)':>18s} {'repeats lost':>13s} "
-          f"{'abandoned':>9s} {'gates':>18s} {'Φ within 3σ of clean':>21s} {'wall s':>7s}")
+    print(
+        f"{'fault':18s} {'phase':10s} {'outcome':16s} {'fault→off (rig s)':>18s} {'repeats lost':>13s} "
+        f"{'abandoned':>9s} {'gates':>18s} {'Φ within 3σ of clean':>21s} {'wall s':>7s}"
+    )
     for kind in kinds:
         for phase in phases:
             r = _cell(kind, phase, args.time_scale, clean.get("summary"))
             off = "—" if r["to_off_s"] is None else f"{r['to_off_s']:.1f}"
             match = {None: "—", True: "yes", False: "NO"}[r["match"]]
-            print(f"{kind:18s} {phase:10s} {r['outcome']:16s} {off:>18s} {r['lost']:>13d} {r['redone']:>9d} "
-                  f"{r['gates'] or '—':>18s} {match:>21s} {r['wall_s']:>7.1f}", flush=True)
+            print(
+                f"{kind:18s} {phase:10s} {r['outcome']:16s} {off:>18s} {r['lost']:>13d} {r['redone']:>9d} "
+                f"{r['gates'] or '—':>18s} {match:>21s} {r['wall_s']:>7.1f}",
+                flush=True,
+            )
     return 0
 
 
@@ -111,8 +116,19 @@ def _cell(kind, phase, time_scale, clean_summary=None) -> dict:
     try:
         rig = emu.write_rig(tmp / "rig.toml")
         with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-            rc = main(["run", str(tmp / "p.toml"), "--backend", "hardware", "--rig", str(rig),
-                       "--out", str(tmp / "run"), "--quiet"])
+            rc = main(
+                [
+                    "run",
+                    str(tmp / "p.toml"),
+                    "--backend",
+                    "hardware",
+                    "--rig",
+                    str(rig),
+                    "--out",
+                    str(tmp / "run"),
+                    "--quiet",
+                ]
+            )
         wall_s = time.monotonic() - t0
         run = next((tmp / "run").iterdir())
         manifest = json.loads((run / "manifest.json").read_text())
@@ -124,8 +140,10 @@ def _cell(kind, phase, time_scale, clean_summary=None) -> dict:
     abandoned = [r for e in events if isinstance(r := read_record(e), RepeatAbandoned)]
     redone = len(abandoned)
     hard = sorted({g for r in abandoned for g in r.gates or []})
-    soft = sorted({g for r in steps_done(events) if isinstance(r, RepeatRecord) for g in r.quality_gates or []}
-                  | ({"scatter"} if any("scatter" in w for w in manifest.get("warnings") or []) else set()))
+    soft = sorted(
+        {g for r in steps_done(events) if isinstance(r, RepeatRecord) for g in r.quality_gates or []}
+        | ({"scatter"} if any("scatter" in w for w in manifest.get("warnings") or []) else set())
+    )
     gates = ",".join(hard) + ("+" + ",".join(soft) if soft else "")
     lost = len(set(injected.get("finished", [])) - set(done)) + (len(done) - len(set(done)))
     if manifest["status"] == "complete":
@@ -147,8 +165,16 @@ def _cell(kind, phase, time_scale, clean_summary=None) -> dict:
     match = None
     if outcome in ("recovered", "complete, flagged") and clean_summary is not None and summary is not None:
         match = fluxes_agree(summary, clean_summary)
-    return {"outcome": outcome if rc in (0, 3) or manifest["status"] != "complete" else f"exit {rc}", "to_off_s": to_off,
-            "lost": lost, "redone": redone, "gates": gates, "match": match, "summary": summary, "wall_s": wall_s}
+    return {
+        "outcome": outcome if rc in (0, 3) or manifest["status"] != "complete" else f"exit {rc}",
+        "to_off_s": to_off,
+        "lost": lost,
+        "redone": redone,
+        "gates": gates,
+        "match": match,
+        "summary": summary,
+        "wall_s": wall_s,
+    }
 
 
 def fluxes_agree(summary, clean_summary) -> bool:
@@ -163,8 +189,10 @@ def fluxes_agree(summary, clean_summary) -> bool:
     def corrected(table):
         factor = [physics.bed_mass_factor(x) if math.isfinite(x) else 1.0 for x in table["bed_layers_mean"]]
         flux = table["flux_kg_s"] / factor
-        sigma = [math.hypot(e / k, scatter * f / math.sqrt(n))
-                 for e, k, f, n in zip(table["flux_weighted_stderr_kg_s"], factor, flux, table["n_repeats"])]
+        sigma = [
+            math.hypot(e / k, scatter * f / math.sqrt(n))
+            for e, k, f, n in zip(table["flux_weighted_stderr_kg_s"], factor, flux, table["n_repeats"])
+        ]
         return flux, sigma
 
     if len(summary) != len(clean_summary):  # zip would compare the common points only
@@ -214,10 +242,14 @@ def _arm(emu, phase, inject) -> None:
     commands = emu.balance.commands
     gen = emu.generator
     predicates = {
-        "settling": lambda: commands.count("SIR") == 2 and "SI" in commands[_last(commands, "SIR"):]
-        and gen.state.output and gen.state.frequency_hz == 100.0,
+        "settling": lambda: (
+            commands.count("SIR") == 2
+            and "SI" in commands[_last(commands, "SIR") :]
+            and gen.state.output
+            and gen.state.frequency_hz == 100.0
+        ),
         "acquiring": lambda: commands.count("SIR") >= 2,
-        "between": lambda: commands.count("SIR") == 1 and "SI" in commands[_last(commands, "SIR"):],
+        "between": lambda: commands.count("SIR") == 1 and "SI" in commands[_last(commands, "SIR") :],
     }
     delay_s = {"acquiring": 0.1}.get(phase, 0.0)
 

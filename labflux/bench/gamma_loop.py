@@ -2,6 +2,7 @@
 simulated plant across the envelope."""
 
 from __future__ import annotations
+
 import numpy as np
 from rich.console import Console
 from rich.table import Table
@@ -43,10 +44,19 @@ def gamma_loop(args) -> int:
             t1 = float(t[bad[-1] + 1]) if bad.size and bad[-1] + 1 < t.size else 0.0
             ratio = float(gam.max() / cfg.envelope.max_gamma_at(f))
             worst = (max(worst[0], t1), max(worst[1], rep.elapsed_s), max(worst[2], ratio))
-            table.add_row(f"{f:g}", f"{g:g}", f"{t1:.2f}", f"{rep.elapsed_s:.2f}", str(loop.state.updates),
-                          f"{(gam[-1] / g - 1) * 100:+.2f}", f"{ratio:.4f}")
+            table.add_row(
+                f"{f:g}",
+                f"{g:g}",
+                f"{t1:.2f}",
+                f"{rep.elapsed_s:.2f}",
+                str(loop.state.updates),
+                f"{(gam[-1] / g - 1) * 100:+.2f}",
+                f"{ratio:.4f}",
+            )
     console = Console()
     console.print(table)
-    console.print(f"worst: within 1 % after {worst[0]:.2f} s, settled after {worst[1]:.2f} s of simulated time; "
-                  f"largest Γ / envelope limit {worst[2]:.4f}")
+    console.print(
+        f"worst: within 1 % after {worst[0]:.2f} s, settled after {worst[1]:.2f} s of simulated time; "
+        f"largest Γ / envelope limit {worst[2]:.4f}"
+    )
     return 0

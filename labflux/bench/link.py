@@ -16,6 +16,7 @@ def link(args) -> int:
     with EmulatedRig(time_scale=1.0) as emu:
         rig = build_hardware_rig(emu.write_rig(Path(tempfile.mkdtemp()) / "rig.toml"))
         try:
+
             def timed(fn):
                 out = []
                 for _ in range(args.n):

@@ -44,28 +44,41 @@ from labflux.sim.emulated_rig import EmulatedRig
 from labflux.sim.rig_faults import FaultSpec
 from labflux.store.journal import read_journal
 from labflux.store.reader import read_manifest
-from labflux.store.records import (Event, OperatorStepExtra, RepeatAbandoned, RepeatRecord, SkippedRepeat, read_record,
-                                   steps_done)
+from labflux.store.records import (
+    Event,
+    OperatorStepExtra,
+    RepeatAbandoned,
+    RepeatRecord,
+    SkippedRepeat,
+    read_record,
+    steps_done,
+)
 
 #: kinds the draw takes, with the rig seconds each lasts (None: a kind without a duration)
-DRAWN_S = {"balance-drop": 5.0, "balance-silence": 10.0, "balance-garbage": None, "scope-drop": 5.0,
-           "operator-absent": 60.0}
+DRAWN_S = {
+    "balance-drop": 5.0,
+    "balance-silence": 10.0,
+    "balance-garbage": None,
+    "scope-drop": 5.0,
+    "operator-absent": 60.0,
+}
 #: drawn with ``--skip-point-on-sensor-fault`` (the point is skipped, the run goes on)
 SENSOR_S = {"sensor-dead": 10.0, "sensor-drift": 10.0}
 #: kinds left out of the draw, and why (docs/hardware.md, "Recovery")
 EXCLUDED = {
     "balance-overload": "not a lost link: the policy stops the run (a person must look at the pan)",
-    "generator-drop": "the generator unreachable is the dangerous case: the run stops once its output is "
-                      "confirmed off",
+    "generator-drop": "the generator unreachable is the dangerous case: the run stops once its output is confirmed off",
     "generator-hang": "as generator-drop (a hang within the link's timeout is only a slow reply)",
     "generator-error": "an error the generator reports stops the run",
     "balance-stuck": "plausible bad data, not a lost link: the quality gates redo the repeat once, then stop the "
-                     "run (labflux bench faults measures them)",
+    "run (labflux bench faults measures them)",
     "collector-miss": "plausible bad data: the quality gates flag the repeats (labflux bench faults measures them)",
     "vessel-empty": "a forgotten refill: the quality gates stop the run (labflux bench faults measures them)",
 }
-SENSOR_EXCLUDED = ("stops the point and the run ([recovery] skip_point_on_sensor_fault = false); "
-                   "--skip-point-on-sensor-fault draws them")
+SENSOR_EXCLUDED = (
+    "stops the point and the run ([recovery] skip_point_on_sensor_fault = false); "
+    "--skip-point-on-sensor-fault draws them"
+)
 SIGMAS = 3.0
 #: the collector's headroom the plan keeps (``[balance] load_margin_fraction``, default 0.05):
 #: the emulated repeats take the software's own wall time (the Γ loop's updates, a stream's
@@ -107,15 +120,21 @@ def night_bench(args) -> int:
     lab_s = plan.duration_s - plan.operator_total_s
     faults = draw_faults(lab_s, args.faults_per_hour, kinds, args.seed)
     p = plan.protocol
-    print(f"protocol {p.name}: {len(plan.points)} points x {p.repeats} repeats x {p.acquisition_s:g} s, "
-          f"{lab_s:,.0f} s of lab time planned without the operator's steps ({lab_s / 3600:.2f} h)")
-    print(f"time x {args.time_scale:g}, seed {args.seed}: {len(faults)} faults "
-          f"({args.faults_per_hour:g} a lab hour) drawn from {', '.join(sorted(kinds))}")
+    print(
+        f"protocol {p.name}: {len(plan.points)} points x {p.repeats} repeats x {p.acquisition_s:g} s, "
+        f"{lab_s:,.0f} s of lab time planned without the operator's steps ({lab_s / 3600:.2f} h)"
+    )
+    print(
+        f"time x {args.time_scale:g}, seed {args.seed}: {len(faults)} faults "
+        f"({args.faults_per_hour:g} a lab hour) drawn from {', '.join(sorted(kinds))}"
+    )
     excluded = {**EXCLUDED, **({} if args.skip_point_on_sensor_fault else dict.fromkeys(SENSOR_S, SENSOR_EXCLUDED))}
     for kind, why in excluded.items():
         print(f"  not drawn: {kind}: {why}")
-    print(f"the rig file keeps {LOAD_MARGIN_FRACTION:.0%} of the balance's capacity free (default 5 %): each "
-          "emulated repeat lasts the software's wall time x the time scale longer than planned")
+    print(
+        f"the rig file keeps {LOAD_MARGIN_FRACTION:.0%} of the balance's capacity free (default 5 %): each "
+        "emulated repeat lasts the software's wall time x the time scale longer than planned"
+    )
     with contextlib.ExitStack() as stack:
         if args.out:
             out = Path(args.out)
@@ -123,25 +142,36 @@ def night_bench(args) -> int:
         else:
             out = Path(tempfile.mkdtemp(prefix="labflux-bench-night-"))
             stack.callback(shutil.rmtree, out, True)
-        night = _campaign(protocol_path, plan, args.time_scale, args.seed, faults, args.skip_point_on_sensor_fault,
-                          out / "night")
+        night = _campaign(
+            protocol_path, plan, args.time_scale, args.seed, faults, args.skip_point_on_sensor_fault, out / "night"
+        )
         _report_night(night, faults, args.time_scale)
         if night["summary"] is None:
             return 1
         if args.reference == "sim":
             reference = _sim_reference(protocol_path, out / "reference")
-            print(f"reference: the simulated backend's run of {p.name} (same SimWorld and model; its own draws), "
-                  f"{reference['wall_s']:.1f} s wall")
+            print(
+                f"reference: the simulated backend's run of {p.name} (same SimWorld and model; its own draws), "
+                f"{reference['wall_s']:.1f} s wall"
+            )
         else:
-            reference = _campaign(protocol_path, plan, args.time_scale, args.seed, [], args.skip_point_on_sensor_fault,
-                                  out / "reference")
-            print(f"reference: a clean emulated run at time x {args.time_scale:g}: {reference['outcome']}, "
-                  f"{reference['wall_s']:.0f} s wall, {reference['abandoned']} attempts abandoned")
+            reference = _campaign(
+                protocol_path, plan, args.time_scale, args.seed, [], args.skip_point_on_sensor_fault, out / "reference"
+            )
+            print(
+                f"reference: a clean emulated run at time x {args.time_scale:g}: {reference['outcome']}, "
+                f"{reference['wall_s']:.0f} s wall, {reference['abandoned']} attempts abandoned"
+            )
         agree = _compare(night["summary"], reference["summary"])
         if args.out:
             print(f"run folders: {out}")
-    ok = (night["outcome"] == "complete" and night["lost"] == 0 and night["duplicated"] == 0 and not night["no_flow"]
-          and agree)
+    ok = (
+        night["outcome"] == "complete"
+        and night["lost"] == 0
+        and night["duplicated"] == 0
+        and not night["no_flow"]
+        and agree
+    )
     return 0 if ok else 1
 
 
@@ -166,8 +196,19 @@ def _campaign(protocol_path, plan, time_scale, seed, faults, skip_sensor, out) -
         rig = emu.write_rig(out / "rig.toml")
         if skip_sensor:
             rig.write_text(rig.read_text() + "\n[recovery]\nskip_point_on_sensor_fault = true\n")
-        rc, err = _quiet_main(["run", str(protocol_path), "--backend", "hardware", "--rig", str(rig),
-                               "--out", str(out / "run"), "--quiet"])
+        rc, err = _quiet_main(
+            [
+                "run",
+                str(protocol_path),
+                "--backend",
+                "hardware",
+                "--rig",
+                str(rig),
+                "--out",
+                str(out / "run"),
+                "--quiet",
+            ]
+        )
         lab_s = emu.clock.now()
         generator_on = emu.generator.state.output
         fault_log = list(emu.fault_log)
@@ -191,11 +232,22 @@ def _campaign(protocol_path, plan, time_scale, seed, faults, skip_sensor, out) -
     missing_files = [pr for pr in set(done) if not (run / "data" / f"p{pr[0]:03d}_r{pr[1]:02d}.csv").exists()]
     summary = pd.read_csv(run / "summary.csv") if manifest["status"] == "complete" else None
     return {
-        "outcome": manifest["status"], "rc": rc, "err": err, "shaker_state": manifest.get("shaker_state"),
-        "generator_on": generator_on, "events": events, "fault_log": fault_log, "lab_s": lab_s, "wall_s": wall_s,
-        "planned": len(planned), "finished": len(set(done)), "skipped": sorted(skipped),
-        "lost": len(planned - set(done) - skipped) + len(missing_files), "duplicated": len(done) - len(set(done)),
-        "abandoned": sum(1 for r in records if isinstance(r, RepeatAbandoned)), "summary": summary,
+        "outcome": manifest["status"],
+        "rc": rc,
+        "err": err,
+        "shaker_state": manifest.get("shaker_state"),
+        "generator_on": generator_on,
+        "events": events,
+        "fault_log": fault_log,
+        "lab_s": lab_s,
+        "wall_s": wall_s,
+        "planned": len(planned),
+        "finished": len(set(done)),
+        "skipped": sorted(skipped),
+        "lost": len(planned - set(done) - skipped) + len(missing_files),
+        "duplicated": len(done) - len(set(done)),
+        "abandoned": sum(1 for r in records if isinstance(r, RepeatAbandoned)),
+        "summary": summary,
         "no_flow": [r.key for r in repeats if not r.flux_kg_s > 0],  # a vessel run dry
         "extra_steps": [r.message for r in extra],
         "extra_kinds": [(r.kind, "empty the collector" in r.message.lower()) for r in extra],
@@ -246,34 +298,49 @@ def _report_night(night, faults, time_scale) -> None:
     windows = []  # (from, until) rig s of each injected fault's consequences
     for i, f in enumerate(faults):
         injected = i < len(started)
-        until = min(faults[i + 1].at_s if i + 1 < len(faults) else math.inf,
-                    f.at_s + (f.duration_s or 0.0) + ATTRIBUTE_S)
+        until = min(
+            faults[i + 1].at_s if i + 1 < len(faults) else math.inf, f.at_s + (f.duration_s or 0.0) + ATTRIBUTE_S
+        )
         if injected:
             windows.append((f.at_s - CLOCK_OFFSET_S, until))
-        what = (_what_recovery_did(night["events"], f.at_s - CLOCK_OFFSET_S, until) if injected
-                else "not reached (the run had ended)")
+        what = (
+            _what_recovery_did(night["events"], f.at_s - CLOCK_OFFSET_S, until)
+            if injected
+            else "not reached (the run had ended)"
+        )
         lasts = "—" if f.duration_s is None else f"{f.duration_s:g}"
         print(f"{i:>3d} {f.kind:16s} {f.at_s:>10.1f} {lasts:>9s}  {what}")
     state = {True: "the emulated generator's output ON", False: "the emulated generator's output off"}
-    print(f"outcome: {night['outcome']} (exit {night['rc']}), output {night['shaker_state'] or 'off'} as labflux "
-          f"recorded it, {state[night['generator_on']]}")
+    print(
+        f"outcome: {night['outcome']} (exit {night['rc']}), output {night['shaker_state'] or 'off'} as labflux "
+        f"recorded it, {state[night['generator_on']]}"
+    )
     if night["outcome"] != "complete":
         print("  " + night["err"].strip().replace("\n", "\n  ")[-2000:])
     unattributed = [r for r in _abandoned(night["events"]) if not any(_within(r.rig_t_s, a, b) for a, b in windows)]
     if unattributed:
-        print(f"abandoned with no injected fault shortly before: {len(unattributed)} (" + "; ".join(
-            f"p{r.point} r{r.repeat} at {r.rig_t_s} s: {r.fault[:150]}" for r in unattributed) + ")")
+        print(
+            f"abandoned with no injected fault shortly before: {len(unattributed)} ("
+            + "; ".join(f"p{r.point} r{r.repeat} at {r.rig_t_s} s: {r.fault[:150]}" for r in unattributed)
+            + ")"
+        )
     skipped_points = sorted({p for p, _ in night["skipped"]})
-    print(f"repeats: {night['finished']} finished of {night['planned']} planned, {night['abandoned']} attempts "
-          f"abandoned and redone or skipped, {len(night['skipped'])} skipped"
-          + (f" (points {', '.join(map(str, skipped_points))})" if skipped_points else "")
-          + f"; finished repeats lost {night['lost']}, duplicated {night['duplicated']}")
-    print(f"finished repeats with no flow (a vessel run dry): {len(night['no_flow'])}"
-          + (f" ({', '.join(f'p{p} r{r}' for p, r in night['no_flow'])})" if night["no_flow"] else "")
-          + f"; extra operator steps before a repeat: {len(night['extra_steps'])}"
-          + (f" ({_step_counts(night['extra_kinds'])})" if night["extra_steps"] else ""))
-    print(f"lab time {night['lab_s']:,.0f} s on the rig clock ({night['lab_s'] / 3600:.2f} h), "
-          f"{night['wall_s']:.0f} s wall ({night['lab_s'] / night['wall_s']:.0f} x real time at time x {time_scale:g})")
+    print(
+        f"repeats: {night['finished']} finished of {night['planned']} planned, {night['abandoned']} attempts "
+        f"abandoned and redone or skipped, {len(night['skipped'])} skipped"
+        + (f" (points {', '.join(map(str, skipped_points))})" if skipped_points else "")
+        + f"; finished repeats lost {night['lost']}, duplicated {night['duplicated']}"
+    )
+    print(
+        f"finished repeats with no flow (a vessel run dry): {len(night['no_flow'])}"
+        + (f" ({', '.join(f'p{p} r{r}' for p, r in night['no_flow'])})" if night["no_flow"] else "")
+        + f"; extra operator steps before a repeat: {len(night['extra_steps'])}"
+        + (f" ({_step_counts(night['extra_kinds'])})" if night["extra_steps"] else "")
+    )
+    print(
+        f"lab time {night['lab_s']:,.0f} s on the rig clock ({night['lab_s'] / 3600:.2f} h), "
+        f"{night['wall_s']:.0f} s wall ({night['lab_s'] / night['wall_s']:.0f} x real time at time x {time_scale:g})"
+    )
 
 
 def _step_counts(kinds) -> str:
@@ -306,10 +373,14 @@ def _compare(night, reference) -> bool:
         f = "—" if not a["vibrated"] else f"{a['frequency_hz']:.1f}"
         g = "—" if not a["vibrated"] else f"{a['gamma']:g}"
         mark = "" if not math.isfinite(z) or abs(z) <= SIGMAS else "  <- outside"
-        print(f"{int(a['point']):>5d} {f:>7s} {g:>5s} {a['flux_kg_s'] * 1e3:>8.4f} ± {a['flux_sem_kg_s'] * 1e3:.4f}"
-              f" {b['flux_kg_s'] * 1e3:>11.4f} ± {b['flux_sem_kg_s'] * 1e3:.4f} {z:>6.2f}{mark}")
+        print(
+            f"{int(a['point']):>5d} {f:>7s} {g:>5s} {a['flux_kg_s'] * 1e3:>8.4f} ± {a['flux_sem_kg_s'] * 1e3:.4f}"
+            f" {b['flux_kg_s'] * 1e3:>11.4f} ± {b['flux_sem_kg_s'] * 1e3:.4f} {z:>6.2f}{mark}"
+        )
     unmeasured = len(night) - n
     mean_z = sum(zs) / len(zs) if zs else math.nan
-    print(f"agreement: {agree} of {n} points within {SIGMAS:g} σ (max |z| {worst:.2f}, mean z {mean_z:+.2f})"
-          + (f"; {unmeasured} without a standard error in one run (skipped or one repeat)" if unmeasured else ""))
+    print(
+        f"agreement: {agree} of {n} points within {SIGMAS:g} σ (max |z| {worst:.2f}, mean z {mean_z:+.2f})"
+        + (f"; {unmeasured} without a standard error in one run (skipped or one repeat)" if unmeasured else "")
+    )
     return agree == n

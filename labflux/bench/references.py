@@ -31,7 +31,9 @@ def references_bench(args) -> int:
     got: dict[str, list] = {"two": [], "one": []}
     with tempfile.TemporaryDirectory(prefix="labflux-bench-references-") as tmp:
         for seed in seeds:
-            points = combined_points(load_runs([run(args.protocol, seed=seed, out=f"{tmp}/{seed}", progress=False).path]))
+            points = combined_points(
+                load_runs([run(args.protocol, seed=seed, out=f"{tmp}/{seed}", progress=False).path])
+            )
             if (~points["vibrated"]).groupby(points["setup"]).sum().min() < 2:
                 raise UserError(f"{args.protocol}: every setup needs two unvibrated points for this comparison")
             for key, pts in (("two", points), ("one", first_reference_only(points))):

@@ -87,11 +87,16 @@ def timescale_bench(args) -> int:
         raise UserError(f"--seconds must be in [{SETTLE_S + 1:g}, 600] (got {args.seconds:g})")
     check_busy(args.busy)
     load0 = os.getloadavg()
-    print(f"labflux emulate at time × {', '.join(f'{s:g}' for s in scales)}, {args.seconds:g} s of wall time each, "
-          f"a client streaming the balance; {args.busy} CPU-bound process(es) beside it; {os.cpu_count()} cores; "
-          f"load average {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f} at start", flush=True)
-    print(f"{'scale':>7} {'holds':>5} {'longest hold-up':>22} {'balance lines':>17} {'breaks':>6} {'warned':>6}",
-          flush=True)
+    print(
+        f"labflux emulate at time × {', '.join(f'{s:g}' for s in scales)}, {args.seconds:g} s of wall time each, "
+        f"a client streaming the balance; {args.busy} CPU-bound process(es) beside it; {os.cpu_count()} cores; "
+        f"load average {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f} at start",
+        flush=True,
+    )
+    print(
+        f"{'scale':>7} {'holds':>5} {'longest hold-up':>22} {'balance lines':>17} {'breaks':>6} {'warned':>6}",
+        flush=True,
+    )
     results = []
     with busy_processes(args.busy), tempfile.TemporaryDirectory(prefix="labflux-timescale-") as d:
         if args.busy:
@@ -102,17 +107,26 @@ def timescale_bench(args) -> int:
             print(_row(r), flush=True)
             if r.breaks:
                 more = f" (and {len(r.breaks) - 1} more)" if len(r.breaks) > 1 else ""
-                print(f"        the stream broke {len(r.breaks)} time(s), restarted each time; the first: {r.breaks[0]}{more}")
+                print(
+                    f"        the stream broke {len(r.breaks)} time(s), restarted each time; the first: {r.breaks[0]}{more}"
+                )
     load1 = os.getloadavg()
     held = [r.scale for r in results if r.holds]
     print(f"load average {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f} at end")
-    print(f"largest time scale that held: {'× ' + format(max(held), 'g') if held else 'none'}"
-          + ("" if not held or all(r.holds for r in results if r.scale <= max(held)) else
-             " (a smaller one did not: the load changed during the bench)"))
+    print(
+        f"largest time scale that held: {'× ' + format(max(held), 'g') if held else 'none'}"
+        + (
+            ""
+            if not held or all(r.holds for r in results if r.scale <= max(held))
+            else " (a smaller one did not: the load changed during the bench)"
+        )
+    )
     lossy = [r for r in results if r.holds and (r.expected - r.lines > SLACK_LINES or r.breaks)]
     for r in lossy:
-        print(f"note: × {r.scale:g} held on CLOCK? and the stream still lost "
-              f"{r.expected - r.lines} of {r.expected} lines" + (f", {len(r.breaks)} break(s)" if r.breaks else ""))
+        print(
+            f"note: × {r.scale:g} held on CLOCK? and the stream still lost "
+            f"{r.expected - r.lines} of {r.expected} lines" + (f", {len(r.breaks)} break(s)" if r.breaks else "")
+        )
     return 0
 
 
@@ -121,8 +135,10 @@ def _row(r: ScaleResult) -> str:
         late = f"{r.worst_late_rig_s:.2f} rig s {r.worst_late_ms:4.0f} ms"
     else:
         late = f"< {COUNTED_FROM_RIG_S:.2f} rig s"
-    return (f"{'× ' + format(r.scale, 'g'):>7} {'yes' if r.holds else 'no':>5} {late:>22} "
-            f"{f'{r.lines} / {r.expected}':>17} {len(r.breaks):>6} {r.warnings:>6}")
+    return (
+        f"{'× ' + format(r.scale, 'g'):>7} {'yes' if r.holds else 'no':>5} {late:>22} "
+        f"{f'{r.lines} / {r.expected}':>17} {len(r.breaks):>6} {r.warnings:>6}"
+    )
 
 
 def one_scale(scale: float, seconds: float, folder: Path) -> ScaleResult:
@@ -132,14 +148,20 @@ def one_scale(scale: float, seconds: float, folder: Path) -> ScaleResult:
     rig_file = folder / f"rig_x{scale:g}.toml"
     proc = subprocess.Popen(
         [sys.executable, "-m", "labflux.cli", "emulate", "--rig-out", str(rig_file), "--time-scale", f"{scale:g}"],
-        stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-        preexec_fn=sigint_default)
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        preexec_fn=sigint_default,
+    )
     console = _Console(proc)
     try:
         if not console.serving.wait(START_TIMEOUT_S):
             tail = " | ".join(console.lines[-5:]) or "nothing"
-            raise UserError(f"labflux emulate --time-scale {scale:g} did not start serving in "
-                            f"{START_TIMEOUT_S:g} s (it said: {tail})")
+            raise UserError(
+                f"labflux emulate --time-scale {scale:g} did not start serving in "
+                f"{START_TIMEOUT_S:g} s (it said: {tail})"
+            )
         rig = build_hardware_rig(rig_file)
         try:
             poller = _ClockPoller(rig.clock.transport, result)  # type: ignore[attr-defined]  # a ServedClock's link
@@ -228,8 +250,7 @@ class _Console:
         self.lines: list[str] = []
         self.warnings = 0
         self.serving = threading.Event()
-        self._thread = threading.Thread(target=self._read, args=(proc.stdout,), name="timescale-console",
-                                        daemon=True)
+        self._thread = threading.Thread(target=self._read, args=(proc.stdout,), name="timescale-console", daemon=True)
         self._thread.start()
 
     def _read(self, stream) -> None:

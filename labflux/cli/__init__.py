@@ -26,9 +26,16 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("analyze", "labflux.cli.analyze", "fit and plot one or more run folders (Beverloo C, k; Φ/Φ0; α; collapse)"),
     ("watch", "labflux.cli.watch", "live view of a run from its folder (m(t) and its fit, Φ so far, Γ, state, ETA)"),
     ("stop", "labflux.cli.stop", "emergency stop of a run by its folder: shaker ramped down and off, confirmed"),
-    ("emulate", "labflux.cli.emulate", "serve emulated instruments (balance, generator, digitizer) on one simulated world"),
-    ("instrument", "labflux.cli.instrument", "talk to one instrument (from --port or the rig file): balance, "
-                                             "accelerometers, shaker, probe, drivers"),
+    (
+        "emulate",
+        "labflux.cli.emulate",
+        "serve emulated instruments (balance, generator, digitizer) on one simulated world",
+    ),
+    (
+        "instrument",
+        "labflux.cli.instrument",
+        "talk to one instrument (from --port or the rig file): balance, accelerometers, shaker, probe, drivers",
+    ),
     ("verify", "labflux.cli.verify", "check run folders' files against their checksums (exit 1 naming any damage)"),
     ("serve", "labflux.cli.serve", "the runs in a web browser, live (read-only, behind an access token)"),
     ("bench", "labflux.cli.bench", "benchmarks: run time against error, throughput, stability"),
@@ -77,8 +84,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"labflux: error: {exc}", file=sys.stderr)
         return exc.exit_status
     except LabfluxError as exc:
-        print(f"labflux: {exc}" if exc.speaks_for_itself else f"labflux: {type(exc).__name__}: {exc}",
-              file=sys.stderr)
+        print(f"labflux: {exc}" if exc.speaks_for_itself else f"labflux: {type(exc).__name__}: {exc}", file=sys.stderr)
         return getattr(exc, "exit_status", 3)
     except KeyboardInterrupt:
         print("labflux: interrupted", file=sys.stderr)

@@ -15,6 +15,7 @@ from labflux.shipped import protocols_dir, scenes_dir
 
 def _lazy(module: str, name: str):
     """``func`` for a bench: ``labflux.bench.<module>.<name>(args)``, imported when it runs."""
+
     def run(args):
         return getattr(importlib.import_module(f"labflux.bench.{module}"), name)(args)
 
@@ -60,8 +61,12 @@ def _references(bench_sub) -> None:
 
 def _gamma_loop(bench_sub) -> None:
     p = bench_sub.add_parser("gamma-loop", help="Γ loop: settling time and envelope margin across f and Γ")
-    p.add_argument("--nominal-gain-factor", type=float, default=1.0,
-                   help="rig file's gain over the plant's true gain (loop-check level error)")
+    p.add_argument(
+        "--nominal-gain-factor",
+        type=float,
+        default=1.0,
+        help="rig file's gain over the plant's true gain (loop-check level error)",
+    )
     p.set_defaults(func=_lazy("gamma_loop", "gamma_loop"))
 
 
@@ -81,23 +86,35 @@ def _faults(bench_sub) -> None:
 
 def _night(bench_sub) -> None:
     q = bench_sub.add_parser("night", help="a whole campaign over the emulators with faults about once a lab hour")
-    q.add_argument("--protocol", default="fig3_frequency_sweep", help="protocol file or shipped name "
-                   "(default fig3_frequency_sweep: 61 points x 5 x 120 s)")
+    q.add_argument(
+        "--protocol",
+        default="fig3_frequency_sweep",
+        help="protocol file or shipped name (default fig3_frequency_sweep: 61 points x 5 x 120 s)",
+    )
     q.add_argument("--time-scale", type=float, default=100.0, help="emulated world speed-up (default 100)")
     q.add_argument("--faults-per-hour", type=float, default=1.0, help="faults per lab hour (default 1; 0: none)")
     q.add_argument("--seed", type=int, default=1, help="draws the faults and seeds the emulators (default 1)")
-    q.add_argument("--reference", choices=("emulated", "sim"), default="emulated",
-                   help="the clean run to compare with (default emulated: a clean run over fresh emulators at the "
-                   "same time scale; sim: the simulated backend's, quicker)")
-    q.add_argument("--skip-point-on-sensor-fault", action="store_true",
-                   help="the rig file's policy goes on after a sensor fault: draw the sensor faults too")
+    q.add_argument(
+        "--reference",
+        choices=("emulated", "sim"),
+        default="emulated",
+        help="the clean run to compare with (default emulated: a clean run over fresh emulators at the "
+        "same time scale; sim: the simulated backend's, quicker)",
+    )
+    q.add_argument(
+        "--skip-point-on-sensor-fault",
+        action="store_true",
+        help="the rig file's policy goes on after a sensor fault: draw the sensor faults too",
+    )
     q.add_argument("--out", help="keep the run folders here (default: a temporary folder, removed)")
     q.set_defaults(func=_lazy("night", "night_bench"))
 
 
 def _timescale(bench_sub) -> None:
-    q = bench_sub.add_parser("timescale", help="the largest labflux emulate --time-scale this machine keeps, "
-                             "with a client streaming the balance")
+    q = bench_sub.add_parser(
+        "timescale",
+        help="the largest labflux emulate --time-scale this machine keeps, with a client streaming the balance",
+    )
     q.add_argument("--scales", default="5,10,25,50,100", help="comma-separated time scales (default 5,10,25,50,100)")
     q.add_argument("--seconds", type=float, default=12.0, help="wall seconds a scale (default 12)")
     q.add_argument("--busy", type=int, default=0, metavar="N", help="run N CPU-bound processes beside the bench")
@@ -114,8 +131,13 @@ def _dem(bench_sub) -> None:
     t.add_argument("--repeats", type=int, default=3, help="repeats, interleaved with LIGGGHTS; medians reported")
     t.add_argument("--scene", default=str(scenes_dir() / "liggghts_settled_bed.toml"))
     t.add_argument("--no-liggghts", action="store_true", help="skip the LIGGGHTS side-by-side run")
-    t.add_argument("--busy", type=int, default=0, metavar="N",
-                   help="run N CPU-bound processes beside it and compare the default threads, 1 thread and all cores")
+    t.add_argument(
+        "--busy",
+        type=int,
+        default=0,
+        metavar="N",
+        help="run N CPU-bound processes beside it and compare the default threads, 1 thread and all cores",
+    )
     t.add_argument("--json", action="store_true", help="one JSON object")
     t.set_defaults(func=_lazy("dem_throughput", "run"))
 
@@ -126,7 +148,9 @@ def _dem(bench_sub) -> None:
     e.add_argument("--json", action="store_true")
     e.set_defaults(func=_lazy("dem_error", "run"))
 
-    s = sub.add_parser("stress", help="dt sweep to the refusal limit, Gamma = 10 at 15 Hz, 400 Hz at Gamma = 1.25, a long run")
+    s = sub.add_parser(
+        "stress", help="dt sweep to the refusal limit, Gamma = 10 at 15 Hz, 400 Hz at Gamma = 1.25, a long run"
+    )
     s.add_argument("--threads", type=int, default=None)
     s.add_argument("--long-steps", type=int, default=200_000, help="steps of the long run")
     s.add_argument("--json", action="store_true")

@@ -17,31 +17,59 @@ from labflux.sim.rig_faults import KINDS, describe_event, parse_faults
 
 
 def configure(p) -> None:
-    p.description = ("Start byte-level emulators of the rig's instruments, coupled to one simulated world, "
-                     "write a rig file that points at them, and serve until Ctrl-C. Then: "
-                     "labflux run PROTOCOL --backend hardware --rig FILE")
+    p.description = (
+        "Start byte-level emulators of the rig's instruments, coupled to one simulated world, "
+        "write a rig file that points at them, and serve until Ctrl-C. Then: "
+        "labflux run PROTOCOL --backend hardware --rig FILE"
+    )
     p.add_argument("--rig-out", metavar="FILE", required=True, help="where to write the matching rig file")
-    p.add_argument("--time-scale", type=float, default=1.0, metavar="X",
-                   help="run the emulated world X times faster than the wall clock (default 1)")
+    p.add_argument(
+        "--time-scale",
+        type=float,
+        default=1.0,
+        metavar="X",
+        help="run the emulated world X times faster than the wall clock (default 1)",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the emulators' noise")
     # --rig as in `run`: the simulated rig's parameters (--sim-rig: its earlier spelling)
-    options.rig(p, names=("--rig", "--sim-rig"), help="the simulated world's rig file (as `run --rig` for the sim backend)")
-    p.add_argument("--balance", choices=["mtsics", "sbi"], default="mtsics",
-                   help="the balance's protocol: Mettler MT-SICS (default) or Sartorius SBI")
+    options.rig(
+        p, names=("--rig", "--sim-rig"), help="the simulated world's rig file (as `run --rig` for the sim backend)"
+    )
+    p.add_argument(
+        "--balance",
+        choices=["mtsics", "sbi"],
+        default="mtsics",
+        help="the balance's protocol: Mettler MT-SICS (default) or Sartorius SBI",
+    )
     # --- the balance's menu settings (issue 22): drivers/emulators/uart.py, sbi.py --------------
-    p.add_argument("--balance-line", metavar="BAUD,8N1[,HANDSHAKE]",
-                   help="the emulated balance's serial line settings (default: the model's factory ones: "
-                        "MT-SICS 9600,8N1,xonxoff; SBI 1200,7O1,rtscts); a client set otherwise gets garbage or nothing")
-    p.add_argument("--sbi-print", choices=["manual", "auto"], default="manual",
-                   help="SBI print menu: manual (ESC P prints one line; the factory setting) or auto (ESC P starts/stops)")
-    p.add_argument("--sbi-format", type=int, choices=[16, 22], default=16,
-                   help="SBI line format: 16 characters, or 22 with ID codes (default 16)")
+    p.add_argument(
+        "--balance-line",
+        metavar="BAUD,8N1[,HANDSHAKE]",
+        help="the emulated balance's serial line settings (default: the model's factory ones: "
+        "MT-SICS 9600,8N1,xonxoff; SBI 1200,7O1,rtscts); a client set otherwise gets garbage or nothing",
+    )
+    p.add_argument(
+        "--sbi-print",
+        choices=["manual", "auto"],
+        default="manual",
+        help="SBI print menu: manual (ESC P prints one line; the factory setting) or auto (ESC P starts/stops)",
+    )
+    p.add_argument(
+        "--sbi-format",
+        type=int,
+        choices=[16, 22],
+        default=16,
+        help="SBI line format: 16 characters, or 22 with ID codes (default 16)",
+    )
     # ---
-    p.add_argument("--visa", action="store_true",
-                   help="write the rig file's ports as VISA resource strings (needs labflux[visa])")
-    p.add_argument("--fault", metavar="KIND@T[:DURATION],...",
-                   help="inject faults at T seconds of rig time (DURATION: how long they last). KIND: "
-                   + ", ".join(KINDS))
+    p.add_argument(
+        "--visa", action="store_true", help="write the rig file's ports as VISA resource strings (needs labflux[visa])"
+    )
+    p.add_argument(
+        "--fault",
+        metavar="KIND@T[:DURATION],...",
+        help="inject faults at T seconds of rig time (DURATION: how long they last). KIND: " + ", ".join(KINDS),
+    )
     p.set_defaults(func=emulate_command)
 
 
@@ -62,10 +90,18 @@ def emulate_command(args) -> int:
     previous = {sig: signal.signal(sig, lambda *a: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     if args.balance_line is not None:
         LineSettings.parse(args.balance_line)  # bad text: one line, before anything starts
-    emu = EmulatedRig(sim_config, time_scale=args.time_scale, seed=args.seed, balance=args.balance, faults=faults,
-                      governed=False,  # its runs are other processes: they read the clock over its socket
-                      balance_line=args.balance_line, sbi_print=args.sbi_print, sbi_format=args.sbi_format,
-                      on_fault=_say_fault)
+    emu = EmulatedRig(
+        sim_config,
+        time_scale=args.time_scale,
+        seed=args.seed,
+        balance=args.balance,
+        faults=faults,
+        governed=False,  # its runs are other processes: they read the clock over its socket
+        balance_line=args.balance_line,
+        sbi_print=args.sbi_print,
+        sbi_format=args.sbi_format,
+        on_fault=_say_fault,
+    )
     try:
         emu.write_rig(out, visa=args.visa)
         u = emu.visa_resources if args.visa else emu.urls
@@ -78,8 +114,10 @@ def emulate_command(args) -> int:
             f"  digitizer  {emu.digitizer.idn.split(',')[1]} scope on socket  {u['digitizer']}",
             f"  operator   steps on socket   {u['operator']}",
             f"  clock      rig time on socket {u['clock']} (CLOCK?)",
-            *(f"  fault      {f} (rig seconds of the emulators' clock, from their start; now {emu.clock.now():.2f})"
-              for f in faults or []),
+            *(
+                f"  fault      {f} (rig seconds of the emulators' clock, from their start; now {emu.clock.now():.2f})"
+                for f in faults or []
+            ),
             f"Rig file: {out}\nTry: labflux run quickstart --backend hardware --rig {out} --acquisition-s 10 --repeats 2",
             "Serving until Ctrl-C.",
         ]

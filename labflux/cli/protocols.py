@@ -16,8 +16,8 @@ from labflux.protocol.labtime import format_lab_time
 from labflux.protocol.plan import make_plan
 from labflux.protocol.spec import load_protocol
 from labflux.rigspec import RigSpec
-from labflux.shipped import shipped_protocols
 from labflux.safefile import atomic_write_bytes
+from labflux.shipped import shipped_protocols
 
 
 def configure(p) -> None:
@@ -33,8 +33,10 @@ def configure(p) -> None:
 
 
 def list_command(args) -> int:
-    table = Table(title="Shipped protocols (run one with: labflux run NAME)",
-                  caption=f"lab time: {labtime.MEANING}, on the default rig")
+    table = Table(
+        title="Shipped protocols (run one with: labflux run NAME)",
+        caption=f"lab time: {labtime.MEANING}, on the default rig",
+    )
     for col in ("name", "points", "lab time", "of it acquiring", "what it measures"):
         table.add_column(col, justify="left" if col in ("name", "what it measures") else "right")
     for name, path in shipped_protocols().items():
@@ -45,8 +47,13 @@ def list_command(args) -> int:
             budget_s = plan.design.budget_s * len(plan.design.setups)
             table.add_row(name, "adaptive", f"≤ {format_lab_time(budget_s)}", "as it runs", what)
         else:
-            table.add_row(name, str(len(plan.points)), format_lab_time(plan.duration_s),
-                          format_lab_time(plan.acquisition_total_s), what)
+            table.add_row(
+                name,
+                str(len(plan.points)),
+                format_lab_time(plan.duration_s),
+                format_lab_time(plan.acquisition_total_s),
+                what,
+            )
     Console().print(table)
     return 0
 

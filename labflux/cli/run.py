@@ -21,15 +21,21 @@ from labflux.protocol import labtime
 from labflux.protocol.labtime import format_lab_time
 from labflux.protocol.plan import AcquireStep
 from labflux.protocol.spec import ProtocolSpec
-from labflux.running.progress import NullProgress, RichProgress
 from labflux.running.prepare import prepare_run
+from labflux.running.progress import NullProgress, RichProgress
 from labflux.store.reader import read_manifest
 
 
 def configure(p) -> None:
-    p.description = ("Plan a protocol, check it against the rig's envelope and inventory, and run it: "
-                     "m(t) for every repeat, a summary with Φ and its error bar per point.")
-    p.add_argument("protocol", metavar="PROTOCOL", help="protocol TOML file, or a shipped protocol by name (labflux protocols list), e.g. quickstart")
+    p.description = (
+        "Plan a protocol, check it against the rig's envelope and inventory, and run it: "
+        "m(t) for every repeat, a summary with Φ and its error bar per point."
+    )
+    p.add_argument(
+        "protocol",
+        metavar="PROTOCOL",
+        help="protocol TOML file, or a shipped protocol by name (labflux protocols list), e.g. quickstart",
+    )
     p.add_argument("--backend", choices=list(BACKENDS), default="sim", help="simulated rig (default) or instruments")
     options.rig(p, help=options.RIG_HELP + "; required for hardware")
     p.add_argument("--out", metavar="DIR", default="runs", help="where run folders are created (default: runs)")
@@ -38,17 +44,33 @@ def configure(p) -> None:
     p.add_argument("--speed", type=float, metavar="X", help="simulated rig: pace virtual time at X × real time")
     for name, option in OVERRIDE_OPTIONS.items():  # --seed, --acquisition-s, --repeats
         field = ProtocolSpec.model_fields[name]
-        p.add_argument(option, type=field.annotation, metavar="T" if name.endswith("_s") else "N",
-                       help=f"override the protocol's {field.description}")
+        p.add_argument(
+            option,
+            type=field.annotation,
+            metavar="T" if name.endswith("_s") else "N",
+            help=f"override the protocol's {field.description}",
+        )
     p.add_argument("--note", metavar="TEXT", help="a note on this run, kept in the manifest and the summary")
-    dem = p.add_argument_group("DEM flux model (flux_model = \"dem\" in the --rig file)")
+    dem = p.add_argument_group('DEM flux model (flux_model = "dem" in the --rig file)')
     options.scene_executor(dem, what="the run's scenes first")
     options.quiet(p)
-    p.add_argument("--log-level", choices=["debug", "info", "warning", "error"], default="info",
-                   help="what run.log in the run folder keeps (default info)")
-    p.add_argument("--notify", metavar="CMD", help="run 'CMD RUN_DIR STATUS' when the run ends (complete, failed, "
-                   "interrupted) or waits for the operator (waiting-for-operator)")
-    p.add_argument("--live", action="store_true", help="show the live view (labflux watch) in this terminal instead of the progress bar")
+    p.add_argument(
+        "--log-level",
+        choices=["debug", "info", "warning", "error"],
+        default="info",
+        help="what run.log in the run folder keeps (default info)",
+    )
+    p.add_argument(
+        "--notify",
+        metavar="CMD",
+        help="run 'CMD RUN_DIR STATUS' when the run ends (complete, failed, "
+        "interrupted) or waits for the operator (waiting-for-operator)",
+    )
+    p.add_argument(
+        "--live",
+        action="store_true",
+        help="show the live view (labflux watch) in this terminal instead of the progress bar",
+    )
     p.set_defaults(func=run_command)
 
 
@@ -77,9 +99,12 @@ PLAN_ROWS = 200
 
 def print_plan(plan, console) -> None:
     proto = plan.protocol
-    title = (f"{proto.name}: the adaptive design's first {len(plan.points)} points, {plan.n_acquisitions} acquisitions "
-             f"× {proto.acquisition_s:g} s" if plan.adaptive else
-             f"{proto.name}: {len(plan.points)} points × {proto.repeats} repeats × {proto.acquisition_s:g} s")
+    title = (
+        f"{proto.name}: the adaptive design's first {len(plan.points)} points, {plan.n_acquisitions} acquisitions "
+        f"× {proto.acquisition_s:g} s"
+        if plan.adaptive
+        else f"{proto.name}: {len(plan.points)} points × {proto.repeats} repeats × {proto.acquisition_s:g} s"
+    )
     table = Table(title=title)
     for col in ("#", "setup", "f (Hz)", "Γ", "A (mm)", "v_max (m/s)", "Φ model (g/s)"):
         table.add_column(col, justify="right" if col != "setup" else "left")
@@ -88,9 +113,12 @@ def print_plan(plan, console) -> None:
         if len(shown) < len(plan.points) and k == 50:
             table.add_row("…", f"{len(plan.points) - len(shown)} more points", *[""] * 5)
         table.add_row(
-            str(p.index), p.setup.name,
-            f"{p.frequency_hz:.4g}" if p.vibrated else "–", f"{p.gamma:g}" if p.vibrated else "–",
-            f"{p.amplitude_m * 1e3:.3g}" if p.vibrated else "–", f"{p.vmax_m_s:.3g}" if p.vibrated else "–",
+            str(p.index),
+            p.setup.name,
+            f"{p.frequency_hz:.4g}" if p.vibrated else "–",
+            f"{p.gamma:g}" if p.vibrated else "–",
+            f"{p.amplitude_m * 1e3:.3g}" if p.vibrated else "–",
+            f"{p.vmax_m_s:.3g}" if p.vibrated else "–",
             f"{p.predicted_flux_kg_s * 1e3:.3f}",
         )
     console.print(table)
@@ -125,8 +153,10 @@ def print_points(rows, console) -> None:
         table.add_column(col, justify="right" if col != "setup" else "left")
     for r in rows:
         table.add_row(
-            str(r["point"]), r["label"],
-            f"{r['frequency_hz']:.4g}" if r["vibrated"] else "–", f"{r['gamma']:g}" if r["vibrated"] else "–",
+            str(r["point"]),
+            r["label"],
+            f"{r['frequency_hz']:.4g}" if r["vibrated"] else "–",
+            f"{r['gamma']:g}" if r["vibrated"] else "–",
             f"{r['vmax_m_s']:.3g}" if r["vibrated"] else "–",
             f"{r['flux_kg_s'] * 1e3:.3f}",
             f"{r['flux_std_kg_s'] * 1e3:.3f}" if math.isfinite(r["flux_std_kg_s"]) else "– (one repeat)",
@@ -139,9 +169,16 @@ def run_command(args) -> int:
     console = Console(stderr=False)
     _check_args(args)
     prepared = prepare_run(
-        args.protocol, backend=args.backend, rig=args.rig, speed=args.speed, resume=args.resume,
+        args.protocol,
+        backend=args.backend,
+        rig=args.rig,
+        speed=args.speed,
+        resume=args.resume,
         overrides={name: getattr(args, name) for name in OVERRIDE_OPTIONS},
-        option_names=OVERRIDE_OPTIONS, note=args.note, scenes=_scene_executor(args), dem_cache=args.cache,
+        option_names=OVERRIDE_OPTIONS,
+        note=args.note,
+        scenes=_scene_executor(args),
+        dem_cache=args.cache,
     )
     if args.dry_run:
         print_plan(prepared.plan, console)
@@ -167,9 +204,15 @@ def _execute(args, prepared, console) -> int:
             views.append(start_live_view(run_dir))  # --live: labflux watch's view, in a background thread
 
     try:
-        done = execute_run(prepared, out=args.out, progress=progress, announce=announce,
-                           note_line=None if args.quiet else lambda line: print(line, file=sys.stderr, flush=True),
-                           log_level=args.log_level, notify=args.notify)
+        done = execute_run(
+            prepared,
+            out=args.out,
+            progress=progress,
+            announce=announce,
+            note_line=None if args.quiet else lambda line: print(line, file=sys.stderr, flush=True),
+            log_level=args.log_level,
+            notify=args.notify,
+        )
     finally:
         for view in views:
             view.stop()

@@ -10,19 +10,31 @@ def configure(p) -> None:
     p.description = (
         "Serve the run folders under RUNS_DIR (default runs/) as web pages that update as the runs go on: the "
         "list of runs, and each run as labflux watch shows it, with /api/runs for scripts. Prints one URL with an "
-        "access token; without the token every page and API answers 401. Needs labflux[web].")
+        "access token; without the token every page and API answers 401. Needs labflux[web]."
+    )
     p.add_argument("run_dirs", nargs="*", metavar="RUNS_DIR", help="folders holding run folders (default: runs)")
-    p.add_argument("--host", default="127.0.0.1",
-                   help="address to listen on (default 127.0.0.1; 0.0.0.0: the lab network)")
+    p.add_argument(
+        "--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1; 0.0.0.0: the lab network)"
+    )
     p.add_argument("--port", type=int, default=8765, help="port (default 8765; 0: any free one)")
-    p.add_argument("--token-file", metavar="FILE",
-                   help="keep the access token in FILE (mode 0600), made there when missing, instead of a new one "
-                        "each start")
-    p.add_argument("--allow-operator", action="store_true",
-                   help="let a person with the token confirm a waiting operator step from the run's page")
+    p.add_argument(
+        "--token-file",
+        metavar="FILE",
+        help="keep the access token in FILE (mode 0600), made there when missing, instead of a new one each start",
+    )
+    p.add_argument(
+        "--allow-operator",
+        action="store_true",
+        help="let a person with the token confirm a waiting operator step from the run's page",
+    )
     p.set_defaults(func=serve_command)
 
 
 def serve_command(args) -> int:
-    return serve(args.run_dirs or ["runs"], host=args.host, port=args.port, token_file=args.token_file,
-                 allow_operator=args.allow_operator)
+    return serve(
+        args.run_dirs or ["runs"],
+        host=args.host,
+        port=args.port,
+        token_file=args.token_file,
+        allow_operator=args.allow_operator,
+    )

@@ -24,16 +24,29 @@ from labflux.sim.dem.threads import choose_threads
 
 
 def configure(p) -> None:
-    p.add_argument("scenes", nargs="+", metavar="SCENE",
-                   help="scene file(s) (TOML) or shipped scene name(s), e.g. liggghts_discharge")
+    p.add_argument(
+        "scenes",
+        nargs="+",
+        metavar="SCENE",
+        help="scene file(s) (TOML) or shipped scene name(s), e.g. liggghts_discharge",
+    )
     options.scene_executor(p, what="the scenes")
-    p.add_argument("--threads", type=int, default=None, help="numba threads (default: the cores this process may use less the load on them, at least 1)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="numba threads (default: the cores this process may use less the load on them, at least 1)",
+    )
     options.json_output(p)
     p.add_argument("--no-cache", action="store_true", help="do not reuse a cached settled bed")
     options.quiet(p)
-    p.add_argument("--out", default=None, metavar="DIR",
-                   help="also write result.json here, and the snapshots the scene asks for "
-                        "([observe] snapshots_every_s) as snapshot_NNNNN.parquet, each as it is taken")
+    p.add_argument(
+        "--out",
+        default=None,
+        metavar="DIR",
+        help="also write result.json here, and the snapshots the scene asks for "
+        "([observe] snapshots_every_s) as snapshot_NNNNN.parquet, each as it is taken",
+    )
     p.set_defaults(func=_main)
 
 
@@ -59,28 +72,39 @@ def _sweep(args, options) -> int:
         else:
             r = o.result
             how = "cached" if o.cached else f"{o.wall_s:.1f} s on {o.worker}"
-            print(f"{o.label} [{o.scene_hash}]: Phi = {r['flux_kg_s'] * 1e3:.3f} +- {r['flux_err_kg_s'] * 1e3:.3f} g/s "
-                  f"({how})", flush=True)
+            print(
+                f"{o.label} [{o.scene_hash}]: Phi = {r['flux_kg_s'] * 1e3:.3f} +- {r['flux_err_kg_s'] * 1e3:.3f} g/s "
+                f"({how})",
+                flush=True,
+            )
 
     def status(line: str) -> None:
         if not args.quiet and not args.json:
             print(f"  {line}", file=sys.stderr, flush=True)
 
-
     t0 = time.perf_counter()
     outcomes = run_sweep(sweep, options, cache, on_outcome=show, on_status=status)
     failed = [o for o in outcomes if o.error]
-    totals = {"scenes": len(outcomes), "computed": sum(not o.cached and not o.error for o in outcomes),
-              "cached": sum(o.cached for o in outcomes), "failed": len(failed),
-              "wall_s": round(time.perf_counter() - t0, 3), "executor": options.describe()}
+    totals = {
+        "scenes": len(outcomes),
+        "computed": sum(not o.cached and not o.error for o in outcomes),
+        "cached": sum(o.cached for o in outcomes),
+        "failed": len(failed),
+        "wall_s": round(time.perf_counter() - t0, 3),
+        "executor": options.describe(),
+    }
     if args.json:
         print(json.dumps({"totals": totals}), flush=True)
     else:
-        print(f"{totals['scenes']} scene(s): {totals['computed']} computed, {totals['cached']} from the cache, "
-              f"{totals['failed']} failed, in {totals['wall_s']:.1f} s on {totals['executor']}")
+        print(
+            f"{totals['scenes']} scene(s): {totals['computed']} computed, {totals['cached']} from the cache, "
+            f"{totals['failed']} failed, in {totals['wall_s']:.1f} s on {totals['executor']}"
+        )
     if failed:
-        print(f"labflux: {len(failed)} scene(s) failed: " + "; ".join(f"{o.label}: {o.error}" for o in failed),
-              file=sys.stderr)
+        print(
+            f"labflux: {len(failed)} scene(s) failed: " + "; ".join(f"{o.label}: {o.error}" for o in failed),
+            file=sys.stderr,
+        )
         return 3
     return 0
 
@@ -90,8 +114,11 @@ def _one_scene(args, scene_path) -> int:
 
     def progress(eng, est):
         if not args.quiet and not args.json:
-            print(f"  t = {eng.t:6.3f} s  counted {est.counted:6d}  rate {est.rate_per_s:8.1f} /s  "
-                  f"rel. error {100 * est.relative_error:6.2f} %  transient {est.transient_s:.2f} s", file=sys.stderr)
+            print(
+                f"  t = {eng.t:6.3f} s  counted {est.counted:6d}  rate {est.rate_per_s:8.1f} /s  "
+                f"rel. error {100 * est.relative_error:6.2f} %  transient {est.transient_s:.2f} s",
+                file=sys.stderr,
+            )
 
     def settle(t_s, settle_s):
         if not args.quiet and not args.json:
@@ -104,12 +131,20 @@ def _one_scene(args, scene_path) -> int:
         except OSError as exc:
             raise UserError(f"--out {out}: cannot create it ({exc.strerror})") from None
     elif scene.observe.snapshots_every_s > 0:
-        print(f"note: {scene_path} asks for snapshots; only their count is kept unless --out DIR is given",
-              file=sys.stderr)
+        print(
+            f"note: {scene_path} asks for snapshots; only their count is kept unless --out DIR is given",
+            file=sys.stderr,
+        )
     choice = _thread_choice(args.threads or scene.run.threads)
     print(f"scene {scene.name}: {choice.describe()}", file=sys.stderr if args.json else sys.stdout, flush=True)
-    res = run_scene(scene, threads=choice.threads, progress=progress, use_cache=not args.no_cache, snapshot_dir=out,
-                    settle_progress=settle)
+    res = run_scene(
+        scene,
+        threads=choice.threads,
+        progress=progress,
+        use_cache=not args.no_cache,
+        snapshot_dir=out,
+        settle_progress=settle,
+    )
     d = result_dict(res)
     stored = store_result(scene, d, Path(args.cache) if args.cache else None)  # reused by benches and the DEM model
     if out is not None:
@@ -117,27 +152,39 @@ def _one_scene(args, scene_path) -> int:
     if args.json:
         print(json.dumps(d))
         return 0
-    print(f"scene {res.scene} [{res.scene_hash}]: {res.n_grains} grains, dt = {res.dt_s:.3g} s, threads = {res.threads}")
+    print(
+        f"scene {res.scene} [{res.scene_hash}]: {res.n_grains} grains, dt = {res.dt_s:.3g} s, threads = {res.threads}"
+    )
     if res.vibration:
         v = res.vibration
-        print(f"  drive: f = {v['frequency_hz']:.2f} Hz, A = {v['amplitude_m'] * 1e3:.3f} mm, Gamma = {v['gamma']:.2f}, "
-              f"v_max = {v['vmax_m_s']:.3f} m/s ({v['frame']} frame)")
+        print(
+            f"  drive: f = {v['frequency_hz']:.2f} Hz, A = {v['amplitude_m'] * 1e3:.3f} mm, Gamma = {v['gamma']:.2f}, "
+            f"v_max = {v['vmax_m_s']:.3f} m/s ({v['frame']} frame)"
+        )
     print(f"  settled packing fraction {res.packing_fraction_settled:.3f}")
     if res.grains_counted > 0:
         rel = res.flux_err_kg_s / res.flux_kg_s
-        print(f"  Phi = {res.flux_kg_s * 1e3:.2f} +- {res.flux_err_kg_s * 1e3:.2f} g/s ({100 * rel:.1f} %), "
-              f"{res.grains_counted} grains counted in {res.window_s:.2f} s after a {res.transient_s:.2f} s transient")
+        print(
+            f"  Phi = {res.flux_kg_s * 1e3:.2f} +- {res.flux_err_kg_s * 1e3:.2f} g/s ({100 * rel:.1f} %), "
+            f"{res.grains_counted} grains counted in {res.window_s:.2f} s after a {res.transient_s:.2f} s transient"
+        )
         if res.beverloo_kg_s > 0:
-            print(f"  Beverloo (C = 0.54, k = 1.3, rho_B from the settled bed): {res.beverloo_kg_s * 1e3:.2f} g/s, "
-                  f"ratio {res.flux_kg_s / res.beverloo_kg_s:.3f}")
+            print(
+                f"  Beverloo (C = 0.54, k = 1.3, rho_B from the settled bed): {res.beverloo_kg_s * 1e3:.2f} g/s, "
+                f"ratio {res.flux_kg_s / res.beverloo_kg_s:.3f}"
+            )
     else:
         print("  no grains counted (closed floor or no flow)")
     if res.clogged_at_s is not None:
-        print(f"  the hole clogged: no grain left after t = {res.clogged_at_s:.3f} s (an arch; run stopped at "
-              f"{res.flow_s:.3f} s); Phi above is the flow before it")
+        print(
+            f"  the hole clogged: no grain left after t = {res.clogged_at_s:.3f} s (an arch; run stopped at "
+            f"{res.flow_s:.3f} s); Phi above is the flow before it"
+        )
     settled = f"settle {res.settle_wall_s:.1f} s" if res.settle_wall_s > 0 else "settled bed from the cache"
-    print(f"  cost: {res.wall_s:.1f} s wall on {res.threads} threads ({settled}; flow {res.flow_wall_s:.1f} s for "
-          f"{res.steps} steps, {res.steps * res.n_grains / max(res.flow_wall_s, 1e-9):.3g} particle-steps/s)")
+    print(
+        f"  cost: {res.wall_s:.1f} s wall on {res.threads} threads ({settled}; flow {res.flow_wall_s:.1f} s for "
+        f"{res.steps} steps, {res.steps * res.n_grains / max(res.flow_wall_s, 1e-9):.3g} particle-steps/s)"
+    )
     print(f"  result: {stored}" + (f" and {out / 'result.json'}" if out else ""))
     if out is not None and res.observables.get("snapshots"):
         print(f"  snapshots: {res.observables['snapshots']} in {out} (snapshot_NNNNN.parquet)")

@@ -10,7 +10,8 @@ def configure(p) -> None:
     p.description = (
         "Check every file of each run folder against the SHA-256 its run journaled, that every finished "
         "repeat's files are there, and that each CSV holds what its Parquet copy holds. Exit 0: intact; 1: each "
-        "damaged or missing file named, with what is wrong.")
+        "damaged or missing file named, with what is wrong."
+    )
     p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run folder(s)")
     p.set_defaults(func=verify_command)
 

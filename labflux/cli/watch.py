@@ -17,7 +17,8 @@ def configure(p) -> None:
         "Draw a run's current repeat (m(t) with its running fit, Γ on both sensors), Φ of every "
         "point so far against v_max, and the run's state and ETA, refreshed in place. It only reads the run "
         "folder, so it can watch a run started elsewhere (another terminal, over SSH) without disturbing it. "
-        "Ctrl-C stops watching (the run goes on).")
+        "Ctrl-C stops watching (the run goes on)."
+    )
     p.add_argument("run_dir", metavar="RUN_DIR", help="the run folder (runs/<protocol>-<time>)")
     p.add_argument("--once", action="store_true", help="print one frame and exit (for scripts)")
     p.add_argument("--interval", type=float, default=1.0, metavar="S", help="seconds between refreshes (default 1)")

@@ -30,9 +30,9 @@ import numpy as np
 from labflux import physics
 from labflux.analysis.fits.cuts import DEFAULT_VMAX_MAX_M_S, MIN_ALPHA_POINTS
 from labflux.errors import EnvelopeError, UserError
+from labflux.protocol.labtime import OPERATOR_STEP_S
 from labflux.protocol.points import Point, setup_si
 from labflux.protocol.summary import summary_rows
-from labflux.protocol.labtime import OPERATOR_STEP_S
 from labflux.store.records import RepeatRecord
 
 #: a run's finished repeats by (point, repeat), as the runner keeps them
@@ -67,10 +67,16 @@ class Fit:
         def num(x):
             return float(x) if math.isfinite(x) else None
 
-        return {"alpha": num(self.alpha), "alpha_rel_error": num(self.alpha_rel_error),
-                "alpha_rel_error_analysis": num(self.analysis_rel_error), "phi0_kg_s": num(self.phi0_kg_s),
-                "repeat_scatter_fraction": num(self.repeat_scatter_fraction), "fit_points": self.fit_points,
-                "plateau_points": self.plateau_points, "plateau_gap_ratio": num(self.plateau_gap_ratio_measured)}
+        return {
+            "alpha": num(self.alpha),
+            "alpha_rel_error": num(self.alpha_rel_error),
+            "alpha_rel_error_analysis": num(self.analysis_rel_error),
+            "phi0_kg_s": num(self.phi0_kg_s),
+            "repeat_scatter_fraction": num(self.repeat_scatter_fraction),
+            "fit_points": self.fit_points,
+            "plateau_points": self.plateau_points,
+            "plateau_gap_ratio": num(self.plateau_gap_ratio_measured),
+        }
 
 
 @dataclass
@@ -93,10 +99,15 @@ class AdaptiveDesign:
         self.plan = schedule.plan
         targets = self.sweep.setups if self.sweep.setups is not None else range(len(protocol.setups))
         self.setups = [setup_si(i, protocol.setups[i]) for i in targets]
-        problems = [f"{s.name}: " + "; ".join(why) for s in self.setups
-                    if (why := rig.envelope.setup_problems(s.hole_diameter_m, s.grain_diameter_m))]
+        problems = [
+            f"{s.name}: " + "; ".join(why)
+            for s in self.setups
+            if (why := rig.envelope.setup_problems(s.hole_diameter_m, s.grain_diameter_m))
+        ]
         if problems:
-            raise EnvelopeError("setup(s) outside the rig's safety envelope; nothing was driven:\n  " + "\n  ".join(problems))
+            raise EnvelopeError(
+                "setup(s) outside the rig's safety envelope; nothing was driven:\n  " + "\n  ".join(problems)
+            )
         self.current = -1  #: position in ``setups`` of the setup being designed
         self.setup_start_s = 0.0  #: the plan's lab time when the current setup began
         self.finished = False
@@ -134,15 +145,18 @@ class AdaptiveDesign:
             raise UserError(
                 f"protocol {self.protocol_name!r}, sweep[0].max_lab_hours: {s.max_lab_hours:g} h is less than the design's start needs "
                 f"({self.used_s / 3600:.2f} h for Φ0 and {s.initial_points} v_max × {s.min_repeats} repeats, with the "
-                f"operator's steps); raise max_lab_hours or lower initial_points or min_repeats")
+                f"operator's steps); raise max_lab_hours or lower initial_points or min_repeats"
+            )
 
     def _start_setup(self) -> list[dict]:
         self.current += 1
         self.setup_start_s = self.plan.duration_s
         s = self.setups[self.current]
         placements = [self._place(Point(len(self.plan.points), s, 0.0, 0.0), self.sweep.min_repeats)]
-        for k, v in enumerate(np.geomspace(self.sweep.vmax_m_s.start, self.sweep.vmax_m_s.stop, self.sweep.initial_points)):
-            gammas = self.sweep.gammas[k % len(self.sweep.gammas):] + self.sweep.gammas[:k % len(self.sweep.gammas)]
+        for k, v in enumerate(
+            np.geomspace(self.sweep.vmax_m_s.start, self.sweep.vmax_m_s.stop, self.sweep.initial_points)
+        ):
+            gammas = self.sweep.gammas[k % len(self.sweep.gammas) :] + self.sweep.gammas[: k % len(self.sweep.gammas)]
             point = next((p for g in gammas if (p := self._drivable(s, float(v), g)) is not None), None)
             if point is not None:
                 placements.append(self._place(point, self.sweep.min_repeats))
@@ -159,8 +173,15 @@ class AdaptiveDesign:
         """Schedule ``repeats`` acquisitions of ``point`` (new when its index is the next one)."""
         first = self.plan.repeats_of(point.index)
         placed = self.schedule.add(point, repeats, first_repeat=first)
-        return {"point": placed.index, "setup": placed.setup.index, "frequency_hz": placed.frequency_hz,
-                "gamma": placed.gamma, "vmax_m_s": placed.vmax_m_s, "repeats": repeats, "first_repeat": first}
+        return {
+            "point": placed.index,
+            "setup": placed.setup.index,
+            "frequency_hz": placed.frequency_hz,
+            "gamma": placed.gamma,
+            "vmax_m_s": placed.vmax_m_s,
+            "repeats": repeats,
+            "first_repeat": first,
+        }
 
     # -- the run asks ------------------------------------------------------------------------
     def extend(self, repeats: Repeats) -> dict | None:
@@ -171,8 +192,10 @@ class AdaptiveDesign:
         reason = self._stop_reason(fit)
         choice = None if reason else self._choose(fit)
         if reason is None and choice is None:
-            reason = (f"the budget of {self.sweep.max_lab_hours:g} lab hours has no room for another acquisition; "
-                      f"{self._alpha_text(fit)}")
+            reason = (
+                f"the budget of {self.sweep.max_lab_hours:g} lab hours has no room for another acquisition; "
+                f"{self._alpha_text(fit)}"
+            )
         record = {"setup": self.setups[self.current].index, "lab_s_used": self.used_s, **fit.as_record()}
         if reason:
             outcome = {**record, "grain_diameter_m": self.setups[self.current].grain_diameter_m, "reason": reason}
@@ -182,18 +205,36 @@ class AdaptiveDesign:
             self.finished = True
             return {"action": "finished", **record, "reason": reason, "placements": []}
         assert choice is not None  # no choice is a reason to stop
-        return {"action": choice.kind, **record, "gain_per_s": choice.gain,
-                "placements": [self._place(choice.point, choice.repeats)]}
+        return {
+            "action": choice.kind,
+            **record,
+            "gain_per_s": choice.gain,
+            "placements": [self._place(choice.point, choice.repeats)],
+        }
 
     def replay(self, decision: dict) -> None:
         """Apply a journaled decision of an earlier attempt of this run."""
         action = decision.get("action")
         if action in ("next_setup", "finished"):
-            keep = ("setup", "lab_s_used", "alpha", "alpha_rel_error", "alpha_rel_error_analysis", "phi0_kg_s",
-                    "repeat_scatter_fraction", "fit_points", "plateau_points", "plateau_gap_ratio")
-            self.outcomes.append({**{k: decision.get(k) for k in keep},
-                                  "grain_diameter_m": self.setups[self.current].grain_diameter_m,
-                                  "reason": decision.get("reason")})
+            keep = (
+                "setup",
+                "lab_s_used",
+                "alpha",
+                "alpha_rel_error",
+                "alpha_rel_error_analysis",
+                "phi0_kg_s",
+                "repeat_scatter_fraction",
+                "fit_points",
+                "plateau_points",
+                "plateau_gap_ratio",
+            )
+            self.outcomes.append(
+                {
+                    **{k: decision.get(k) for k in keep},
+                    "grain_diameter_m": self.setups[self.current].grain_diameter_m,
+                    "reason": decision.get("reason"),
+                }
+            )
         if action == "finished":
             self.finished = True
             return
@@ -203,9 +244,13 @@ class AdaptiveDesign:
         by_index = {p.index: p for p in self.plan.points}
         setups = {s.index: s for s in self.setups}
         for pl in decision.get("placements", []):
-            point = by_index.get(pl["point"]) or Point(pl["point"], setups[pl["setup"]], pl["frequency_hz"], pl["gamma"])
+            point = by_index.get(pl["point"]) or Point(
+                pl["point"], setups[pl["setup"]], pl["frequency_hz"], pl["gamma"]
+            )
             if pl["point"] not in by_index and pl["point"] != len(self.plan.points):
-                raise UserError(f"the journal's design places point {pl['point']}; the plan has {len(self.plan.points)}")
+                raise UserError(
+                    f"the journal's design places point {pl['point']}; the plan has {len(self.plan.points)}"
+                )
             self.schedule.add(point, pl["repeats"], first_repeat=pl["first_repeat"])
 
     # -- the fit -----------------------------------------------------------------------------
@@ -232,18 +277,20 @@ class AdaptiveDesign:
         stated = [e for obs in per_point.values() for _, e in obs]
         mean_stated = float(np.mean(stated)) if stated else 0.0
         total = (ss + REPEAT_SCATTER_PRIOR_DOF * (REPEAT_SCATTER_PRIOR_FRACTION**2 + mean_stated)) / (
-            dof + REPEAT_SCATTER_PRIOR_DOF)
+            dof + REPEAT_SCATTER_PRIOR_DOF
+        )
         scatter2 = max(total - mean_stated, 0.0)
         fit.repeat_scatter_fraction = math.sqrt(scatter2)
         reference = [pi for pi in per_point if not points[pi].vibrated]
         if not reference:
             return fit
         g_d = physics.G_M_S2 * d
-        x_of = {pi: points[pi].vmax_m_s**2 / g_d for pi in per_point}
+        x_of = {pi: points[pi].vmax_m_s ** 2 / g_d for pi in per_point}
         mean_y = {pi: float(np.mean([y for y, _ in obs])) for pi, obs in per_point.items()}
         a = float(np.mean([y for pi in reference for y, _ in per_point[pi]]))
-        vibrated = [pi for pi in per_point if points[pi].vibrated
-                    and points[pi].vmax_m_s <= DEFAULT_VMAX_MAX_M_S * (1 + 1e-9)]
+        vibrated = [
+            pi for pi in per_point if points[pi].vibrated and points[pi].vmax_m_s <= DEFAULT_VMAX_MAX_M_S * (1 + 1e-9)
+        ]
         plateau_share = self.sweep.plateau_gap_ratio
 
         def measured_gap(pi: int, ln_phi0: float) -> float:
@@ -255,15 +302,21 @@ class AdaptiveDesign:
         used: list[int] = []
         cov = None
         for _ in range(6):  # the fit's points and the fit, to a fixed point
-            chosen = [pi for pi in vibrated if x_of[pi] * math.exp(-b) < plateau_share
-                      and measured_gap(pi, a) < plateau_share]
+            chosen = [
+                pi for pi in vibrated if x_of[pi] * math.exp(-b) < plateau_share and measured_gap(pi, a) < plateau_share
+            ]
             a, b, cov, info = self._fit_eqn5(chosen + reference, per_point, x_of, scatter2, a, b)
             if chosen == used:
                 break
             used = chosen
         fit.fit_points = used
-        fit.plateau_points = [pi for pi in per_point if points[pi].vibrated and pi not in used
-                              and (measured_gap(pi, a) >= plateau_share or x_of[pi] * math.exp(-b) >= plateau_share)]
+        fit.plateau_points = [
+            pi
+            for pi in per_point
+            if points[pi].vibrated
+            and pi not in used
+            and (measured_gap(pi, a) >= plateau_share or x_of[pi] * math.exp(-b) >= plateau_share)
+        ]
         gaps = [g for g in (measured_gap(pi, a) for pi in fit.plateau_points) if math.isfinite(g)]
         fit.plateau_gap_ratio_measured = float(np.mean(gaps)) if gaps else math.nan
         fit.phi0_kg_s, fit.alpha, fit.information = math.exp(a), math.exp(b), info
@@ -323,7 +376,7 @@ class AdaptiveDesign:
     # -- the choice --------------------------------------------------------------------------
     def _stop_reason(self, fit: Fit) -> str | None:
         target = self.sweep.alpha_rel_error
-        enough = (len([pi for pi in fit.fit_points if fit.repeats_by_point.get(pi, 0) >= 2]) >= MIN_ALPHA_POINTS)
+        enough = len([pi for pi in fit.fit_points if fit.repeats_by_point.get(pi, 0) >= 2]) >= MIN_ALPHA_POINTS
         if enough and fit.alpha_rel_error <= target and fit.analysis_rel_error <= target:
             return self._alpha_text(fit)
         if self.used_s >= self.budget_s:
@@ -336,11 +389,15 @@ class AdaptiveDesign:
         if fit.plateau_points:
             by_index = {p.index: p for p in self.plan.points}
             onset = min(by_index[pi].vmax_m_s for pi in fit.plateau_points)
-            plateau = (f"; plateau from v_max = {onset:.3g} m/s (s/d = {fit.plateau_gap_ratio_measured:.2f} measured), "
-                       f"kept out of α's fit")
+            plateau = (
+                f"; plateau from v_max = {onset:.3g} m/s (s/d = {fit.plateau_gap_ratio_measured:.2f} measured), "
+                f"kept out of α's fit"
+            )
         worst = max(fit.alpha_rel_error, fit.analysis_rel_error)
-        return (f"α known to {worst * 100:.2f} % (target {self.sweep.alpha_rel_error * 100:g} %) after "
-                f"{self.used_s / 3600:.2f} lab hours{plateau}")
+        return (
+            f"α known to {worst * 100:.2f} % (target {self.sweep.alpha_rel_error * 100:g} %) after "
+            f"{self.used_s / 3600:.2f} lab hours{plateau}"
+        )
 
     def _candidates(self, fit: Fit) -> list[Candidate]:
         setup = self.setups[self.current]
@@ -367,7 +424,10 @@ class AdaptiveDesign:
             v = math.sqrt(share * self.sweep.plateau_gap_ratio * fit.alpha * physics.G_M_S2 * d)
             v = min(max(v, self.sweep.vmax_m_s.start), top)
             for g in sorted(self.sweep.gammas, key=lambda g: per_gamma[g]):
-                if any(p.vibrated and p.gamma == g and abs(p.vmax_m_s / v - 1) < SAME_VMAX_FRACTION for p in points.values()):
+                if any(
+                    p.vibrated and p.gamma == g and abs(p.vmax_m_s / v - 1) < SAME_VMAX_FRACTION
+                    for p in points.values()
+                ):
                     continue
                 p = self._drivable(setup, v, g)
                 if p is not None:

@@ -60,20 +60,33 @@ class Inventory:
         first = self.setup is None
         new_grains = self.setup is None or self._key(s)[1:] != self._key(self.setup)[1:]
         full_g = self.vessel.max_layers * self.layer_kg(s) * 1e3
-        hole, grain, layers = f"{s.hole_diameter_m * 1e3:g}", f"{s.grain_diameter_m * 1e3:g}", f"{self.vessel.max_layers:g}"
+        hole, grain, layers = (
+            f"{s.hole_diameter_m * 1e3:g}",
+            f"{s.grain_diameter_m * 1e3:g}",
+            f"{self.vessel.max_layers:g}",
+        )
         if first:
             kind = "prepare"
-            msg = (f"Fit the D = {hole} mm hole plate, load {grain} mm grains to {layers} layers ({full_g:.0f} g), "
-                   f"put the empty collector on the balance")
+            msg = (
+                f"Fit the D = {hole} mm hole plate, load {grain} mm grains to {layers} layers ({full_g:.0f} g), "
+                f"put the empty collector on the balance"
+            )
         elif new_grains:
             kind = "change_setup"
-            msg = (f"Change to the D = {hole} mm plate and {grain} mm grains: empty the vessel, "
-                   f"load {layers} layers ({full_g:.0f} g), empty the collector")
+            msg = (
+                f"Change to the D = {hole} mm plate and {grain} mm grains: empty the vessel, "
+                f"load {layers} layers ({full_g:.0f} g), empty the collector"
+            )
         else:
             kind = "change_setup"
             msg = f"Change the hole plate to D = {hole} mm"
-        step = OperatorStep(kind, msg, s, fill_to_layers=self.vessel.max_layers if new_grains else None,
-                            empty_collector=new_grains and self.collected_kg > 0)
+        step = OperatorStep(
+            kind,
+            msg,
+            s,
+            fill_to_layers=self.vessel.max_layers if new_grains else None,
+            empty_collector=new_grains and self.collected_kg > 0,
+        )
         self.setup = s
         if new_grains:
             self.vessel_kg = self.full_kg
@@ -109,12 +122,19 @@ class Inventory:
         assert self.setup is not None, "an acquisition follows a fitted setup"
         parts = []
         if refill:
-            parts.append(f"refill the vessel to {self.vessel.max_layers:g} layers "
-                         f"(add {(self.full_kg - self.vessel_kg) * 1e3:.0f} g)")
+            parts.append(
+                f"refill the vessel to {self.vessel.max_layers:g} layers "
+                f"(add {(self.full_kg - self.vessel_kg) * 1e3:.0f} g)"
+            )
         if empty:
             parts.append(f"empty the collector ({self.collected_kg * 1e3:.0f} g)")
-        step = OperatorStep("refill" if refill else "empty_collector", "; ".join(parts).capitalize(), self.setup,
-                            fill_to_layers=self.vessel.max_layers if refill else None, empty_collector=empty)
+        step = OperatorStep(
+            "refill" if refill else "empty_collector",
+            "; ".join(parts).capitalize(),
+            self.setup,
+            fill_to_layers=self.vessel.max_layers if refill else None,
+            empty_collector=empty,
+        )
         if refill:
             self.vessel_kg = self.full_kg
         if empty:

@@ -81,7 +81,7 @@ class LabTime:
         self.operator_s += operator_step_s(kind)
 
     @classmethod
-    def of_journal(cls, events, acquisition_s: float) -> "LabTime":
+    def of_journal(cls, events, acquisition_s: float) -> LabTime:
         """What a run's finished steps cost (its ``step_done`` records; each step once, the
         last record of a step counting, as a resumed run may journal it again)."""
         last: dict[int, RepeatRecord | SkippedRepeat | OperatorStepDone] = {}

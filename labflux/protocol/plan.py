@@ -14,7 +14,9 @@ from dataclasses import dataclass, field
 
 from labflux import physics
 from labflux.errors import EnvelopeError, UserError
+from labflux.flux_model import ContinuumFluxModel, FlowState, FluxModel
 from labflux.hal import OperatorStep
+from labflux.protocol import labtime
 from labflux.protocol.design import AdaptiveDesign
 from labflux.protocol.inventory import Inventory
 from labflux.protocol.points import Point, setup_si
@@ -27,10 +29,8 @@ from labflux.protocol.spec import (
     VmaxSweep,
     _values,
 )
-from labflux.protocol import labtime
 from labflux.rigspec import RigSpec
 from labflux.store.records import RepeatRecord
-from labflux.flux_model import ContinuumFluxModel, FlowState, FluxModel
 
 
 @dataclass(frozen=True)
@@ -99,7 +99,10 @@ def expand_points(protocol: ProtocolSpec, rig: RigSpec) -> list[Point]:
                     freqs = _values(sweep.frequencies_hz)
                 drives += [(f, gamma) for f in freqs]
         elif isinstance(sweep, AmplitudeSweep):
-            drives = [(physics.frequency_from_amplitude(a * 1e-3, sweep.gamma), sweep.gamma) for a in _values(sweep.amplitudes_mm)]
+            drives = [
+                (physics.frequency_from_amplitude(a * 1e-3, sweep.gamma), sweep.gamma)
+                for a in _values(sweep.amplitudes_mm)
+            ]
         elif isinstance(sweep, VmaxSweep):
             drives = [(physics.frequency_from_vmax(v, g), g) for g in sweep.gammas for v in _values(sweep.vmax_m_s)]
         else:  # pragma: no cover - the spec's union is closed
@@ -124,8 +127,10 @@ def check_size(protocol: ProtocolSpec, n_points: int) -> None:
     """Refuse a protocol of more than ``MAX_ACQUISITIONS`` acquisitions, in one line."""
     n = n_points * protocol.repeats
     if n > MAX_ACQUISITIONS:
-        raise UserError(f"protocol {protocol.name!r}: {n_points} points × {protocol.repeats} repeat{'s' if protocol.repeats != 1 else ''} = {n} acquisitions, "
-                        f"more than the {MAX_ACQUISITIONS} a protocol may hold; split it into several protocols")
+        raise UserError(
+            f"protocol {protocol.name!r}: {n_points} points × {protocol.repeats} repeat{'s' if protocol.repeats != 1 else ''} = {n} acquisitions, "
+            f"more than the {MAX_ACQUISITIONS} a protocol may hold; split it into several protocols"
+        )
 
 
 def check_envelope(points: list[Point], rig: RigSpec) -> None:
@@ -171,12 +176,22 @@ class Schedule:
 
     def flux_now(self, p: Point) -> float:
         s = p.setup
-        return self.flux_model.mean_flux_kg_s(FlowState(s.hole_diameter_m, s.grain_diameter_m, s.bulk_density_kg_m3,
-                                                        p.frequency_hz, p.gamma, self.inventory.layers))
+        return self.flux_model.mean_flux_kg_s(
+            FlowState(
+                s.hole_diameter_m,
+                s.grain_diameter_m,
+                s.bulk_density_kg_m3,
+                p.frequency_hz,
+                p.gamma,
+                self.inventory.layers,
+            )
+        )
 
     def repeat_cost_s(self, p: Point) -> float:
         """Lab time of the next repeat of ``p`` from where the schedule stands (no operator step)."""
-        settle_s = labtime.planned_settle_s(p.vibrated, (p.frequency_hz, p.gamma) != self.drive, self.protocol.settle.hold_s)
+        settle_s = labtime.planned_settle_s(
+            p.vibrated, (p.frequency_hz, p.gamma) != self.drive, self.protocol.settle.hold_s
+        )
         return labtime.repeat_s(self.protocol.acquisition_s, settle_s)
 
     def add(self, p: Point, repeats: int, first_repeat: int = 0) -> Point:

@@ -34,8 +34,17 @@ from pathlib import Path
 from typing import Annotated, ClassVar, Literal, get_args
 
 import numpy as np
-from pydantic import (BaseModel, ConfigDict, Field, PositiveFloat, StrictBool, StrictInt, ValidationError,
-                      field_validator, model_validator)
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PositiveFloat,
+    StrictBool,
+    StrictInt,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from labflux import physics
 from labflux.errors import UserError
@@ -84,8 +93,13 @@ _SETUP_RANGES = {
     "hole_diameter_mm": (physics.HOLE_DIAMETER_RANGE_MM, "mm"),
     "grain_diameter_mm": (physics.GRAIN_DIAMETER_RANGE_MM, "mm"),
     "particle_density_kg_m3": (physics.PARTICLE_DENSITY_RANGE_KG_M3, "kg/m³"),
-    "bulk_density_kg_m3": ((physics.PARTICLE_DENSITY_RANGE_KG_M3[0] * physics.PACKING_FRACTION_RANGE[0],
-                            physics.PARTICLE_DENSITY_RANGE_KG_M3[1] * physics.PACKING_FRACTION_RANGE[1]), "kg/m³"),
+    "bulk_density_kg_m3": (
+        (
+            physics.PARTICLE_DENSITY_RANGE_KG_M3[0] * physics.PACKING_FRACTION_RANGE[0],
+            physics.PARTICLE_DENSITY_RANGE_KG_M3[1] * physics.PACKING_FRACTION_RANGE[1],
+        ),
+        "kg/m³",
+    ),
 }
 
 
@@ -112,14 +126,18 @@ class Setup(_Model):
         lo, hi = physics.HOLE_TO_GRAIN_RATIO_RANGE
         ratio = self.hole_diameter_mm / self.grain_diameter_mm
         if not lo < ratio <= hi:
-            raise ValueError(f"hole_diameter_mm / grain_diameter_mm = {ratio:.4g}: the hole must hold more than "
-                             f"{lo:g} and at most {hi:g} grain diameters")
+            raise ValueError(
+                f"hole_diameter_mm / grain_diameter_mm = {ratio:.4g}: the hole must hold more than "
+                f"{lo:g} and at most {hi:g} grain diameters"
+            )
         fraction = self.bulk_density_kg_m3 / self.particle_density_kg_m3
         flo, fhi = physics.PACKING_FRACTION_RANGE
         if not flo <= fraction <= fhi:
-            raise ValueError(f"bulk_density_kg_m3 ({self.bulk_density_kg_m3:g}) must be {flo:g} to {fhi:g} of "
-                             f"particle_density_kg_m3 ({self.particle_density_kg_m3:g}): a bed of grains is below "
-                             f"the density of its solid (packing fraction {fraction:.3g})")
+            raise ValueError(
+                f"bulk_density_kg_m3 ({self.bulk_density_kg_m3:g}) must be {flo:g} to {fhi:g} of "
+                f"particle_density_kg_m3 ({self.particle_density_kg_m3:g}): a bed of grains is below "
+                f"the density of its solid (packing fraction {fraction:.3g})"
+            )
         return self
 
     @property
@@ -187,14 +205,16 @@ class VmaxAdaptiveSweep(_Sweep):
 
     kind: Literal["vmax_adaptive"]
     gammas: Annotated[list[Annotated[float, Field(ge=2.0)]], Field(min_length=1)] = Field(
-        description="accelerations to choose from (Γ ≥ 2: a fluidized bed, where Eqn 5 holds)")
+        description="accelerations to choose from (Γ ≥ 2: a fluidized bed, where Eqn 5 holds)"
+    )
     vmax_m_s: VmaxRange
     alpha_rel_error: float = Field(0.01, gt=0, lt=1, description="stop when α's relative standard error is this")
     max_lab_hours: float = Field(4.0, gt=0, le=200, description="stop when the sweep has used this much lab time")
     initial_points: int = Field(3, ge=1, le=20, description="log-spaced v_max measured before the first choice")
     min_repeats: int = Field(3, ge=2, le=20, description="repeats of a new point (its std needs several)")
-    plateau_gap_ratio: float = Field(physics.PLATEAU_GAP_RATIO, gt=0, le=2,
-                                     description="s/d at which the plateau starts (paper: 0.4)")
+    plateau_gap_ratio: float = Field(
+        physics.PLATEAU_GAP_RATIO, gt=0, le=2, description="s/d at which the plateau starts (paper: 0.4)"
+    )
 
 
 Sweep = Annotated[
@@ -261,8 +281,10 @@ class ProtocolSpec(_Model):
                 raise ValueError(f"metadata.{key}: the summary has a column of that name; choose another key")
         adaptive = [i for i, sweep in enumerate(self.sweeps) if isinstance(sweep, VmaxAdaptiveSweep)]
         if adaptive and len(self.sweeps) > 1:
-            raise ValueError(f"sweep[{adaptive[0]}]: a vmax_adaptive sweep is its protocol's only sweep "
-                             f"(it measures its own Φ0 and chooses its points); put the other sweeps in another protocol")
+            raise ValueError(
+                f"sweep[{adaptive[0]}]: a vmax_adaptive sweep is its protocol's only sweep "
+                f"(it measures its own Φ0 and chooses its points); put the other sweeps in another protocol"
+            )
         for i, sweep in enumerate(self.sweeps):
             for s in sweep.setups or []:
                 if not 0 <= s < len(self.setups):
@@ -273,7 +295,7 @@ class ProtocolSpec(_Model):
     #: ``--seed/--acquisition-s/--repeats`` of it, ``with_overrides`` and a resume read it).
     overridable: ClassVar[tuple[str, ...]] = ("seed", "acquisition_s", "repeats")
 
-    def with_overrides(self, names: dict[str, str] | None = None, **overrides) -> "ProtocolSpec":
+    def with_overrides(self, names: dict[str, str] | None = None, **overrides) -> ProtocolSpec:
         """This protocol with some fields replaced (a value of None keeps the file's).
 
         A bad value raises ``UserError`` naming the option as the person gave it: ``names``
@@ -300,19 +322,24 @@ class ProtocolSpec(_Model):
 
 def _range_problem(name: str, info, value) -> str | None:
     """The allowed range of a numeric field in words, when ``value`` is outside it."""
-    bounds = {type(m).__name__: getattr(m, type(m).__name__.lower()) for m in info.metadata
-              if type(m).__name__ in ("Ge", "Gt", "Le", "Lt")}
+    bounds = {
+        type(m).__name__: getattr(m, type(m).__name__.lower())
+        for m in info.metadata
+        if type(m).__name__ in ("Ge", "Gt", "Le", "Lt")
+    }
     unit = " s" if name.endswith("_s") else ""
     try:
         ok = math.isfinite(value)
     except TypeError:
         return None
-    ok = ok and all((
-        value >= bounds["Ge"] if "Ge" in bounds else True,
-        value > bounds["Gt"] if "Gt" in bounds else True,
-        value <= bounds["Le"] if "Le" in bounds else True,
-        value < bounds["Lt"] if "Lt" in bounds else True,
-    ))
+    ok = ok and all(
+        (
+            value >= bounds["Ge"] if "Ge" in bounds else True,
+            value > bounds["Gt"] if "Gt" in bounds else True,
+            value <= bounds["Le"] if "Le" in bounds else True,
+            value < bounds["Lt"] if "Lt" in bounds else True,
+        )
+    )
     if ok:
         return None
     lo = ("[", bounds["Ge"]) if "Ge" in bounds else ("(", bounds["Gt"]) if "Gt" in bounds else None
@@ -333,5 +360,15 @@ def load_protocol(path_or_name: str | Path) -> ProtocolSpec:
     return load_model(resolve_protocol(path_or_name), ProtocolSpec, what="protocol file")
 
 
-__all__ = ["ProtocolSpec", "Setup", "Sweep", "SWEEP_KINDS", "SettleSpec", "Span", "VmaxAdaptiveSweep", "VmaxRange", "load_protocol",
-           "_values"]
+__all__ = [
+    "ProtocolSpec",
+    "Setup",
+    "Sweep",
+    "SWEEP_KINDS",
+    "SettleSpec",
+    "Span",
+    "VmaxAdaptiveSweep",
+    "VmaxRange",
+    "load_protocol",
+    "_values",
+]

@@ -58,8 +58,13 @@ def summary_rows(plan, repeats: Mapping[tuple[int, int], RepeatRecord]) -> list[
             "quality": "flagged" if notes else "ok",
             "quality_notes": "; ".join(notes) or None,
         }
-        rows.append({**contract_row(p.parameters(), dataclasses.asdict(stats), worked_out),
-                     "point_findings": point_found, **plan.protocol.metadata})
+        rows.append(
+            {
+                **contract_row(p.parameters(), dataclasses.asdict(stats), worked_out),
+                "point_findings": point_found,
+                **plan.protocol.metadata,
+            }
+        )
     return rows
 
 
@@ -71,8 +76,10 @@ def contract_row(*sources: Mapping) -> dict:
     *given, worked_out = sources
     strays = [k for k in worked_out if k not in SUMMARY_COLUMNS]
     if strays:
-        raise LookupError(f"summary value(s) {', '.join(strays)}: not columns of the data contract "
-                          f"(labflux.store.contract.SUMMARY_COLUMNS)")
+        raise LookupError(
+            f"summary value(s) {', '.join(strays)}: not columns of the data contract "
+            f"(labflux.store.contract.SUMMARY_COLUMNS)"
+        )
     row = {}
     for column in SUMMARY_COLUMNS:
         source = next((s for s in (*given, worked_out) if column in s), None)

@@ -34,7 +34,9 @@ def settle_criteria(plan: Plan, rig: Rig) -> SettleCriteria:
     """The protocol's settle criteria for this rig."""
     settle = plan.protocol.settle
     return SettleCriteria(
-        tolerance_db=settle.tolerance_db, hold_s=settle.hold_s, timeout_s=settle.timeout_s,
+        tolerance_db=settle.tolerance_db,
+        hold_s=settle.hold_s,
+        timeout_s=settle.timeout_s,
         # over emulators (a served rig clock) sped up on a busy machine, the timeout's rig
         # seconds passed in a few loop updates: the loop looks this often first
         min_updates=SERVED_CLOCK_SETTLE_UPDATES if hasattr(rig.clock, "holding") else 0,
@@ -63,8 +65,16 @@ class Streamed:
 class Acquisition:
     """Acquires one repeat: ``acquire(i, step)`` → its ``RepeatRecord`` (journaled, files in place)."""
 
-    def __init__(self, plan: Plan, rig: Rig, store: RunStore, state: RunState, gates: QualityGates,
-                 progress, heartbeat: Heartbeat):
+    def __init__(
+        self,
+        plan: Plan,
+        rig: Rig,
+        store: RunStore,
+        state: RunState,
+        gates: QualityGates,
+        progress,
+        heartbeat: Heartbeat,
+    ):
         self.plan, self.rig, self.store, self.state = plan, rig, store, state
         self.gates, self.progress, self.heartbeat = gates, progress, heartbeat
         self.settle_criteria = settle_criteria(plan, rig)
@@ -77,8 +87,14 @@ class Acquisition:
         writer, metadata = self.open_writer(point, step.repeat, settled.start_utc)
         streamed = self.stream(point, step.repeat, writer)
         record = self.fit_gate_record(i, point, step.repeat, settled, streamed, writer, metadata, event)
-        log.info("point %d repeat %d: Φ = %.4f ± %.4f g/s (%s)", point.index, step.repeat, record.flux_kg_s * 1e3,
-                 record.flux_stderr_kg_s * 1e3, writer.stem)
+        log.info(
+            "point %d repeat %d: Φ = %.4f ± %.4f g/s (%s)",
+            point.index,
+            step.repeat,
+            record.flux_kg_s * 1e3,
+            record.flux_stderr_kg_s * 1e3,
+            writer.stem,
+        )
         return record
 
     def settle_and_tare(self, point: Point, repeat: int) -> Settled:
@@ -94,8 +110,15 @@ class Acquisition:
             state.commanded_on = True
             rig.shaker.drive(point.frequency_hz, point.gamma)
             settle = rig.shaker.wait_settled(self.settle_criteria)
-            log.info("point %d repeat %d: Γ settled at %g in %.2f s (sensors %.4g, %.4g)", point.index, repeat,
-                     point.gamma, settle.elapsed_s, settle.gamma_a, settle.gamma_b)
+            log.info(
+                "point %d repeat %d: Γ settled at %g in %.2f s (sensors %.4g, %.4g)",
+                point.index,
+                repeat,
+                point.gamma,
+                settle.elapsed_s,
+                settle.gamma_a,
+                settle.gamma_b,
+            )
         else:
             if rig.shaker.driven:
                 rig.shaker.stop()
@@ -109,13 +132,21 @@ class Acquisition:
         rig, proto, bed = self.rig, self.plan.protocol, self.state.bed
         layer_kg = bed.layer_kg(point.setup)
         bed_start_kg = bed.now_kg()
-        metadata = {**point.parameters(), "repeat": repeat, "seed": proto.seed, "start_utc": start_utc,
-                    "acquisition_s": proto.acquisition_s, "transient_s": proto.transient_s,
-                    "rate_hz": rig.balance.rate_hz, "backend": rig.backend,
-                    "bed_start_kg": finite_or_none(bed_start_kg),
-                    "bed_start_layers": finite_or_none(bed_start_kg / layer_kg)}
-        writer = self.store.repeat_writer(point.index, repeat, metadata,
-                                          flush_after_s=getattr(rig, "chunk_flush_after_s", 0.0))
+        metadata = {
+            **point.parameters(),
+            "repeat": repeat,
+            "seed": proto.seed,
+            "start_utc": start_utc,
+            "acquisition_s": proto.acquisition_s,
+            "transient_s": proto.transient_s,
+            "rate_hz": rig.balance.rate_hz,
+            "backend": rig.backend,
+            "bed_start_kg": finite_or_none(bed_start_kg),
+            "bed_start_layers": finite_or_none(bed_start_kg / layer_kg),
+        }
+        writer = self.store.repeat_writer(
+            point.index, repeat, metadata, flush_after_s=getattr(rig, "chunk_flush_after_s", 0.0)
+        )
         return writer, metadata
 
     def stream(self, point: Point, repeat: int, writer: RepeatWriter) -> Streamed:
@@ -145,11 +176,24 @@ class Acquisition:
 
     def fit(self, point: Point, streamed: Streamed) -> FluxFit:
         setup = point.setup
-        return fit_flux(streamed.data["t_s"], streamed.data["mass_kg"], self.plan.protocol.transient_s,
-                        grain_kg=physics.grain_mass_kg(setup.grain_diameter_m, setup.particle_density_kg_m3))
+        return fit_flux(
+            streamed.data["t_s"],
+            streamed.data["mass_kg"],
+            self.plan.protocol.transient_s,
+            grain_kg=physics.grain_mass_kg(setup.grain_diameter_m, setup.particle_density_kg_m3),
+        )
 
-    def fit_gate_record(self, i: int, point: Point, repeat: int, settled: Settled, streamed: Streamed,
-                        writer: RepeatWriter, metadata: dict, event: Event) -> RepeatRecord:
+    def fit_gate_record(
+        self,
+        i: int,
+        point: Point,
+        repeat: int,
+        settled: Settled,
+        streamed: Streamed,
+        writer: RepeatWriter,
+        metadata: dict,
+        event: Event,
+    ) -> RepeatRecord:
         """Fit Φ, apply the quality gates (a hard failure raises ``QualityFault``), count the grains
         out of the bed, then record: prepared beside its place, journaled, put in place."""
         state, bed, data = self.state, self.state.bed, streamed.data
@@ -162,18 +206,28 @@ class Acquisition:
         if ended_s is not None:  # drive to the last reading (not the fit after it: wall time, scaled over emulators)
             state.repeat_rig_s = [*state.repeat_rig_s[-4:], ended_s - settled.started_s]
         record = RepeatRecord(
-            step=i, point=point.index, repeat=repeat,
-            flux_kg_s=fit.flux_kg_s, flux_stderr_kg_s=fit.stderr_kg_s,
-            flux_random_walk_kg2_s=fit.random_walk_kg2_s, flux_white_noise_kg=fit.white_noise_kg,
+            step=i,
+            point=point.index,
+            repeat=repeat,
+            flux_kg_s=fit.flux_kg_s,
+            flux_stderr_kg_s=fit.stderr_kg_s,
+            flux_random_walk_kg2_s=fit.random_walk_kg2_s,
+            flux_white_noise_kg=fit.white_noise_kg,
             flux_outliers=fit.n_outliers,
             gamma_measured=streamed.gamma_measured if point.vibrated else None,
-            settle_s=settled.settle.elapsed_s if settled.settle else None, n_samples=int(len(data["t_s"])),
-            file=writer.stem, start_utc=settled.start_utc,
-            bed_start_kg=metadata["bed_start_kg"], bed_end_kg=finite_or_none(bed_end_kg),
-            bed_start_layers=metadata["bed_start_layers"], bed_end_layers=finite_or_none(bed_end_kg / layer_kg),
-            quality="flagged" if findings else "ok", quality_notes=[f.text for f in findings],
+            settle_s=settled.settle.elapsed_s if settled.settle else None,
+            n_samples=int(len(data["t_s"])),
+            file=writer.stem,
+            start_utc=settled.start_utc,
+            bed_start_kg=metadata["bed_start_kg"],
+            bed_end_kg=finite_or_none(bed_end_kg),
+            bed_start_layers=metadata["bed_start_layers"],
+            bed_end_layers=finite_or_none(bed_end_kg / layer_kg),
+            quality="flagged" if findings else "ok",
+            quality_notes=[f.text for f in findings],
             quality_gates=[f.gate for f in findings],
-            collector_reading_kg=collected_kg, segment=state.segment,
+            collector_reading_kg=collected_kg,
+            segment=state.segment,
         )
         self.keep(record, writer, streamed, event)
         self.gates.warn_findings(point.index, repeat, findings)
@@ -185,12 +239,17 @@ class Acquisition:
         record journaled with the bed's estimate and the rig's state, the files put in place."""
         rig, state = self.rig, self.state
         fields = record.fields()
-        writer.prepare(durable=rig.durable, extra_metadata={
-            **{k: fields[k] for k in _FIT_FIELDS}, "gamma_measured": streamed.gamma_measured,
-            **{k: fields[k] for k in _BED_FIELDS}, **{k: fields[k] for k in _QUALITY_FIELDS}})
+        writer.prepare(
+            durable=rig.durable,
+            extra_metadata={
+                **{k: fields[k] for k in _FIT_FIELDS},
+                "gamma_measured": streamed.gamma_measured,
+                **{k: fields[k] for k in _BED_FIELDS},
+                **{k: fields[k] for k in _QUALITY_FIELDS},
+            },
+        )
         state.repeats[record.key] = record
-        self.store.journal(event, sync=rig.durable, **fields, **state.bed.estimate().fields(),
-                           rig_state=rig.snapshot())
+        self.store.journal(event, sync=rig.durable, **fields, **state.bed.estimate().fields(), rig_state=rig.snapshot())
         writer.commit()
         state.attempt = None
         # the rest of the repeat's lab time (settle, tare), as ``labflux watch`` counts it from the record

@@ -120,5 +120,8 @@ class BedDepth:
 
     def estimate(self) -> BedEstimate:
         """What resuming needs to go on estimating the bed (hardware) after this step."""
-        return BedEstimate(None if math.isnan(self.vessel_kg) else self.vessel_kg,
-                           list(self.grain_key) if self.grain_key else None, self.collector_kg)
+        return BedEstimate(
+            None if math.isnan(self.vessel_kg) else self.vessel_kg,
+            list(self.grain_key) if self.grain_key else None,
+            self.collector_kg,
+        )

@@ -33,8 +33,9 @@ def new_manifest(plan: Plan, protocol_path: str, protocol_sha256: str, rig: Rig,
 
 def _git_commit() -> str | None:
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
-                             capture_output=True, text=True, timeout=2)
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True, text=True, timeout=2
+        )
         return out.stdout.strip() or None
     except (OSError, subprocess.SubprocessError):
         return None

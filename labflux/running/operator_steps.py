@@ -29,8 +29,12 @@ class OperatorSteps:
 
     def __call__(self, i: int, step: OperatorStep) -> None:
         self.perform(i, step)
-        self.store.journal(Event.STEP_DONE, **OperatorStepDone(i, step.kind, step.message).fields(),
-                           **self.state.bed.estimate().fields(), rig_state=self.rig.snapshot())
+        self.store.journal(
+            Event.STEP_DONE,
+            **OperatorStepDone(i, step.kind, step.message).fields(),
+            **self.state.bed.estimate().fields(),
+            rig_state=self.rig.snapshot(),
+        )
         self.progress.advance(labtime.operator_step_s(step.kind))
 
     def perform(self, i: int, step: OperatorStep) -> None:
@@ -57,15 +61,25 @@ class OperatorSteps:
         """The step shown to the person, confirmed at the console or on the run's web page
         (``labflux.store.confirm``: whichever comes first); the journal says which, from where."""
         wait = sum(1 for e in self.store.events() if e.get("event") == Event.OPERATOR_WAITING)
-        self.store.journal(Event.OPERATOR_WAITING, sync=True,
-                           **OperatorWaiting(i, wait, step.kind, step.message, step.to_dict()).fields())
+        self.store.journal(
+            Event.OPERATOR_WAITING,
+            sync=True,
+            **OperatorWaiting(i, wait, step.kind, step.message, step.to_dict()).fields(),
+        )
         door = ConfirmationDoor(self.store.run_dir, wait)
         self.rig.operator.perform(step, door)
         confirmed = door.confirmation() or {"by": "unknown"}
-        self.store.journal(Event.OPERATOR_CONFIRMED, sync=True,
-                           **OperatorConfirmed(i, wait, confirmed.get("by"), confirmed.get("address")).fields())
-        log.info("operator step %d confirmed: %s%s", i, confirmed.get("by"),
-                 f", from {confirmed['address']}" if confirmed.get("address") else "")
+        self.store.journal(
+            Event.OPERATOR_CONFIRMED,
+            sync=True,
+            **OperatorConfirmed(i, wait, confirmed.get("by"), confirmed.get("address")).fields(),
+        )
+        log.info(
+            "operator step %d confirmed: %s%s",
+            i,
+            confirmed.get("by"),
+            f", from {confirmed['address']}" if confirmed.get("address") else "",
+        )
 
     def top_up(self, i: int, step: AcquireStep) -> None:
         """Before each attempt on a rig whose bed is estimated (hardware): the refill or emptying
@@ -80,8 +94,9 @@ class OperatorSteps:
         inventory.setup = point.setup
         inventory.vessel_kg = float(bed.now_kg())  # plain floats: the step goes out as JSON
         inventory.collected_kg = float(bed.collector_kg)
-        per_repeat_s = labtime.repeat_s(self.plan.protocol.acquisition_s,
-                                        labtime.planned_settle_s(True, True, self.hold_s))
+        per_repeat_s = labtime.repeat_s(
+            self.plan.protocol.acquisition_s, labtime.planned_settle_s(True, True, self.hold_s)
+        )
         # a repeat that took longer on the rig's clock (a slow settle, an emulator behind its
         # time scale) drains more: plan the next one as long as the longest of the last ones
         per_repeat_s = max([per_repeat_s, *self.state.repeat_rig_s])
@@ -89,9 +104,18 @@ class OperatorSteps:
         extra = inventory.before_acquisition(float(flux_kg_s), per_repeat_s)
         if extra is None:
             return
-        log.warning("point %d repeat %d: the bed is at %.0f g with %.0f g collected, more than the plan foresaw "
-                    "(abandoned attempts, longer repeats); an extra step first: %s", step.point, step.repeat,
-                    inventory.vessel_kg * 1e3, bed.collector_kg * 1e3, extra.message)
+        log.warning(
+            "point %d repeat %d: the bed is at %.0f g with %.0f g collected, more than the plan foresaw "
+            "(abandoned attempts, longer repeats); an extra step first: %s",
+            step.point,
+            step.repeat,
+            inventory.vessel_kg * 1e3,
+            bed.collector_kg * 1e3,
+            extra.message,
+        )
         self.perform(i, extra)
-        self.store.journal(Event.OPERATOR_STEP_EXTRA, **OperatorStepExtra(i, extra.kind, extra.message).fields(),
-                           **bed.estimate().fields())
+        self.store.journal(
+            Event.OPERATOR_STEP_EXTRA,
+            **OperatorStepExtra(i, extra.kind, extra.message).fields(),
+            **bed.estimate().fields(),
+        )

@@ -25,7 +25,7 @@ class PointRedo:
         state, p = self.state, step.point
         if state.segment == 0 or p in state.skipped_points:
             return
-        if any(isinstance(s, AcquireStep) and s.point == p for s in self.plan.steps[i + 1:]):
+        if any(isinstance(s, AcquireStep) and s.point == p for s in self.plan.steps[i + 1 :]):
             return  # not the point's last repeat yet
         done = state.finished_repeats_of(p)
         before = [key[1] for key, rec in done if int(rec.segment or 0) < state.segment]
@@ -34,8 +34,12 @@ class PointRedo:
         found = discontinuity_findings([rec for _, rec in done], quality_spec(self.plan.rig))
         if not found:
             return
-        qlog.warning("point %d: %s; its %d repeats from before the resume are set aside and acquired again", p,
-                     notes_text(found), len(before))
+        qlog.warning(
+            "point %d: %s; its %d repeats from before the resume are set aside and acquired again",
+            p,
+            notes_text(found),
+            len(before),
+        )
         self.store.journal(Event.POINT_REDONE, sync=True, **PointRedone(i, p, before, notes_text(found)).fields())
         self._redo(i, p, before)
 

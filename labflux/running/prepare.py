@@ -42,10 +42,20 @@ def _with_metadata(protocol, note: str | None):
     return protocol.model_copy(update={"metadata": {**protocol.metadata, "note": note}})
 
 
-def prepare_run(protocol, *, protocol_source: str | None = None, backend: str = "sim", rig=None,
-                speed: float | None = None, resume=None, overrides: dict | None = None,
-                option_names: dict[str, str] | None = None, note: str | None = None, scenes=None,
-                dem_cache=None) -> PreparedRun:
+def prepare_run(
+    protocol,
+    *,
+    protocol_source: str | None = None,
+    backend: str = "sim",
+    rig=None,
+    speed: float | None = None,
+    resume=None,
+    overrides: dict | None = None,
+    option_names: dict[str, str] | None = None,
+    note: str | None = None,
+    scenes=None,
+    dem_cache=None,
+) -> PreparedRun:
     """Load (a path or a shipped name) or take (a ``ProtocolSpec``) the protocol, apply the
     overrides (None keeps the file's), open the backend's rig file and plan the run.
 
@@ -81,8 +91,10 @@ def prepare_run(protocol, *, protocol_source: str | None = None, backend: str = 
     plan = make_plan(spec, chosen.spec, chosen.planning_flux_model())
     if plan.adaptive and resume_dir is None and overrides.get("repeats") is not None:
         name = (option_names or {}).get("repeats", "repeats")
-        raise UserError(f"{name}: {source} has an adaptive sweep, which chooses its own repeats "
-                        f"(a new point gets the sweep's min_repeats)")
+        raise UserError(
+            f"{name}: {source} has an adaptive sweep, which chooses its own repeats "
+            f"(a new point gets the sweep's min_repeats)"
+        )
     return PreparedRun(spec, source, chosen, plan, resume_dir)
 
 
@@ -103,5 +115,7 @@ def _refuse_damaged_on_hardware(store, backend: str) -> None:
     damaged = damaged_repeats(store.run_dir, store.events()) if backend != "sim" else []
     if damaged:
         step, name, why = damaged[0]
-        raise UserError(f"--resume {store.run_dir}: {name} is {why}; on hardware a damaged repeat is not redone "
-                        f"by itself (labflux verify {store.run_dir} lists the damage)")
+        raise UserError(
+            f"--resume {store.run_dir}: {name} is {why}; on hardware a damaged repeat is not redone "
+            f"by itself (labflux verify {store.run_dir} lists the damage)"
+        )

@@ -53,9 +53,17 @@ class QualityGates:
         aside). An expensive model that may clog (the DEM) has its hard findings only warned of:
         no flow may be its physics."""
         findings = repeat_findings(
-            data["t_s"], data["mass_kg"], fit, predicted_flux_kg_s=float(point.predicted_flux_kg_s),
-            transient_s=self.plan.protocol.transient_s, readability_kg=float(self.rig.balance.readability_kg),
-            spec=self.spec, bed_estimate_kg=bed_estimate_kg, bed_known_kg=bed_known_kg, layer_kg=layer_kg)
+            data["t_s"],
+            data["mass_kg"],
+            fit,
+            predicted_flux_kg_s=float(point.predicted_flux_kg_s),
+            transient_s=self.plan.protocol.transient_s,
+            readability_kg=float(self.rig.balance.readability_kg),
+            spec=self.spec,
+            bed_estimate_kg=bed_estimate_kg,
+            bed_known_kg=bed_known_kg,
+            layer_kg=layer_kg,
+        )
         hard = tuple(f for f in findings if f.hard)
         if hard and not _may_clog(self.rig):
             raise QualityFault(f"point {point.index}: {notes_text(hard)}", hard)
@@ -63,8 +71,13 @@ class QualityGates:
 
     def warn_findings(self, point_index: int, repeat: int, findings) -> None:
         for f in findings:
-            qlog.warning("point %d repeat %d: %s%s", point_index, repeat, f.text,
-                         " (a hard gate, warned of only: the flux model may clog)" if f.hard else "")
+            qlog.warning(
+                "point %d repeat %d: %s%s",
+                point_index,
+                repeat,
+                f.text,
+                " (a hard gate, warned of only: the flux model may clog)" if f.hard else "",
+            )
 
     def report(self, rows: list[dict]) -> list[str]:
         """The run's warnings at its end, from its summary ``rows`` (their point findings): one
@@ -94,10 +107,15 @@ class QualityGates:
 
 
 #: a gate's finding, in the run's last line
-GATE_WORDS = {"model": "Φ far from the model", "scatter": "scattering in excess",
-              "discontinuity": "not matching the repeats before a resume", "flow": "no flow (warned of)",
-              "frozen": "a frozen reading (warned of)", "budget": "the bed budget (warned of)",
-              "mass_gain": "mass gain mismatch (warned of)"}
+GATE_WORDS = {
+    "model": "Φ far from the model",
+    "scatter": "scattering in excess",
+    "discontinuity": "not matching the repeats before a resume",
+    "flow": "no flow (warned of)",
+    "frozen": "a frozen reading (warned of)",
+    "budget": "the bed budget (warned of)",
+    "mass_gain": "mass gain mismatch (warned of)",
+}
 
 
 def _may_clog(rig) -> bool:

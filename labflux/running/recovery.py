@@ -28,8 +28,11 @@ from labflux.store.records import Event, RepeatAbandoned, SkippedRepeat
 trail = logging.getLogger("labflux.recovery")
 
 #: what becomes of the repeat, by the rig's decision
-_NEXT = {Recovery.REDO: "redoing the repeat", Recovery.SKIP_POINT: "skipping the point's remaining repeats",
-         Recovery.STOP: "the run stops"}
+_NEXT = {
+    Recovery.REDO: "redoing the repeat",
+    Recovery.SKIP_POINT: "skipping the point's remaining repeats",
+    Recovery.STOP: "the run stops",
+}
 
 
 class RecoveringAcquisition:
@@ -39,8 +42,17 @@ class RecoveringAcquisition:
     ``repeat_abandoned``); a point whose sensors failed is skipped when the rig's policy says so.
     The whole redo policy is here."""
 
-    def __init__(self, acquisition: Acquisition, operator: OperatorSteps, plan, rig, store, state: RunState,
-                 progress, heartbeat: Heartbeat):
+    def __init__(
+        self,
+        acquisition: Acquisition,
+        operator: OperatorSteps,
+        plan,
+        rig,
+        store,
+        state: RunState,
+        progress,
+        heartbeat: Heartbeat,
+    ):
         self.acquisition, self.operator = acquisition, operator
         self.plan, self.rig, self.store, self.state = plan, rig, store, state
         self.progress, self.heartbeat = progress, heartbeat
@@ -48,8 +60,9 @@ class RecoveringAcquisition:
     def __call__(self, i: int, step: AcquireStep, event: Event = Event.STEP_DONE) -> None:
         state = self.state
         if step.point in state.skipped_points:
-            self.store.journal(Event.STEP_DONE, **SkippedRepeat(i, step.point, step.repeat,
-                                                                state.skipped_points[step.point]).fields())
+            self.store.journal(
+                Event.STEP_DONE, **SkippedRepeat(i, step.point, step.repeat, state.skipped_points[step.point]).fields()
+            )
             return
         attempt = 0
         kept_files: list[str] = []
@@ -58,9 +71,14 @@ class RecoveringAcquisition:
                 self.operator.top_up(i, step)
                 self.acquisition.acquire(i, step, event)
                 if attempt:
-                    trail.warning("point %d repeat %d: redone after %d abandoned attempt%s (kept as %s)", step.point,
-                                  step.repeat, attempt, "" if attempt == 1 else "s",
-                                  ", ".join(kept_files) if kept_files else "nothing acquired")
+                    trail.warning(
+                        "point %d repeat %d: redone after %d abandoned attempt%s (kept as %s)",
+                        step.point,
+                        step.repeat,
+                        attempt,
+                        "" if attempt == 1 else "s",
+                        ", ".join(kept_files) if kept_files else "nothing acquired",
+                    )
                 return
             except QualityFault as fault:  # a hard quality gate: the attempt is set aside, redone once (hardware)
                 attempt += 1
@@ -83,18 +101,33 @@ class RecoveringAcquisition:
         self.heartbeat.beat(f"recovering point {step.point} repeat {step.repeat} (attempt {attempt})")
         outcome = self.rig.recover(fault, attempt)  # bounded by the policy's back-off window
         self.heartbeat.beat(f"recovered point {step.point} repeat {step.repeat}")
-        record = RepeatAbandoned(i, step.point, step.repeat, attempt, rig_t_s=round(float(self.rig.clock.now()), 3),
-                                 part_file=kept.name if kept else None, fault=f"{type(fault).__name__}: {fault}",
-                                 recovery=outcome.action, detail=outcome.detail, shaker_state=outcome.output_state)
+        record = RepeatAbandoned(
+            i,
+            step.point,
+            step.repeat,
+            attempt,
+            rig_t_s=round(float(self.rig.clock.now()), 3),
+            part_file=kept.name if kept else None,
+            fault=f"{type(fault).__name__}: {fault}",
+            recovery=outcome.action,
+            detail=outcome.detail,
+            shaker_state=outcome.output_state,
+        )
         self.store.journal(Event.REPEAT_ABANDONED, sync=True, **record.fields(), **self.state.bed.estimate().fields())
         self.progress.note(f"point {step.point} repeat {step.repeat}: {outcome.detail}")
         fate = _NEXT.get(outcome.action, outcome.action)
         said = f"{type(fault).__name__}: {fault}"
         did = outcome.detail.replace(said, type(fault).__name__)  # the fault once, not again in the rig's words
-        trail.warning("point %d repeat %d abandoned (attempt %d): %s; %s; the rig: %s%s",
-                      step.point, step.repeat, attempt, said,
-                      f"kept as data/{kept.name}" if kept is not None else "nothing acquired yet",
-                      did, "" if did.endswith(fate) else f"; {fate}")
+        trail.warning(
+            "point %d repeat %d abandoned (attempt %d): %s; %s; the rig: %s%s",
+            step.point,
+            step.repeat,
+            attempt,
+            said,
+            f"kept as data/{kept.name}" if kept is not None else "nothing acquired yet",
+            did,
+            "" if did.endswith(fate) else f"; {fate}",
+        )
         if outcome.action == Recovery.SKIP_POINT:
             self.state.skipped_points[step.point] = outcome.detail
             self.store.journal(Event.STEP_DONE, **SkippedRepeat(i, step.point, step.repeat, outcome.detail).fields())
@@ -116,12 +149,26 @@ class RecoveringAcquisition:
             action = "it failed again after the operator looked: the run stops"
         else:
             action = "on the simulated rig a hard gate fails only for a bug or an injected fault: the run stops"
-        qlog.warning("point %d repeat %d failed a quality gate (%s); attempt kept as %s; %s", step.point, step.repeat,
-                     notes_text(fault.findings), kept.name if kept else "nothing", action)
-        record = RepeatAbandoned(i, step.point, step.repeat, attempt, rig_t_s=round(float(self.rig.clock.now()), 3),
-                                 part_file=kept.name if kept else None, fault=f"QualityFault: {fault}",
-                                 gates=[f.gate for f in fault.findings], recovery="inspect_redo" if redo else "stop",
-                                 detail=action)
+        qlog.warning(
+            "point %d repeat %d failed a quality gate (%s); attempt kept as %s; %s",
+            step.point,
+            step.repeat,
+            notes_text(fault.findings),
+            kept.name if kept else "nothing",
+            action,
+        )
+        record = RepeatAbandoned(
+            i,
+            step.point,
+            step.repeat,
+            attempt,
+            rig_t_s=round(float(self.rig.clock.now()), 3),
+            part_file=kept.name if kept else None,
+            fault=f"QualityFault: {fault}",
+            gates=[f.gate for f in fault.findings],
+            recovery="inspect_redo" if redo else "stop",
+            detail=action,
+        )
         self.store.journal(Event.REPEAT_ABANDONED, sync=True, **record.fields(), **self.state.bed.estimate().fields())
         self.progress.note(f"point {step.point} repeat {step.repeat}: quality gate failed; {action}")
         if not redo:
@@ -132,9 +179,11 @@ class RecoveringAcquisition:
         """Before the one redo of a repeat that failed a hard gate (hardware): shaker off, the
         operator asked to look, told what was seen."""
         point = self.plan.points[step.point]
-        message = (f"point {step.point} repeat {step.repeat} failed a quality gate: {notes_text(fault.findings)}. "
-                   f"Look at the rig (the balance's pan, the collector under the hole, the vessel's grains), "
-                   f"put right what you find; the repeat is then redone once")
+        message = (
+            f"point {step.point} repeat {step.repeat} failed a quality gate: {notes_text(fault.findings)}. "
+            f"Look at the rig (the balance's pan, the collector under the hole, the vessel's grains), "
+            f"put right what you find; the repeat is then redone once"
+        )
         qlog.warning("%s", message)
         self.operator.perform(i, OperatorStep("inspect", message, point.setup))
 

@@ -13,8 +13,7 @@ from labflux.protocol.plan import Plan
 from labflux.running.runlog import log
 from labflux.running.state import RunState
 from labflux.store.integrity import damaged_repeats
-from labflux.store.records import (BedEstimate, Event, PointRedone, RepeatRecord, Rewound, SkippedRepeat,
-                                   parse_event)
+from labflux.store.records import BedEstimate, Event, PointRedone, RepeatRecord, Rewound, SkippedRepeat, parse_event
 
 
 class Resume:
@@ -40,7 +39,7 @@ class Resume:
             self.rig.restore(cursor.snapshot)
         return cursor.next_step
 
-    def _step_done(self, cursor: "_Cursor", ev: dict) -> None:
+    def _step_done(self, cursor: _Cursor, ev: dict) -> None:
         if ev["step"] != cursor.next_step:
             raise UserError(f"{self.store.journal_path}: steps out of order at step {ev['step']}")
         cursor.next_step += 1
@@ -55,7 +54,7 @@ class Resume:
         elif isinstance(record, SkippedRepeat):
             self.state.skipped_points[record.point] = record.reason
 
-    def _rewound(self, cursor: "_Cursor", ev: dict) -> None:
+    def _rewound(self, cursor: _Cursor, ev: dict) -> None:
         """Redo from a damaged repeat on: the steps from it are undone."""
         state, step = self.state, int(ev["step"])
         cursor.next_step = step
@@ -70,7 +69,7 @@ class Resume:
         state.bed.reset()
         state.bed.restore_estimate(BedEstimate.of(before))
 
-    def _point_redone(self, cursor: "_Cursor", ev: dict) -> None:
+    def _point_redone(self, cursor: _Cursor, ev: dict) -> None:
         """Its earlier repeats are acquired again, one by one."""
         redone = PointRedone.from_fields(ev)
         assert isinstance(redone, PointRedone)
@@ -78,7 +77,7 @@ class Resume:
         for r in redone.repeats:
             self.state.repeats.pop((redone.point, r), None)
 
-    def _repeat_redone(self, cursor: "_Cursor", ev: dict) -> None:
+    def _repeat_redone(self, cursor: _Cursor, ev: dict) -> None:
         state = self.state
         record = RepeatRecord.from_fields(ev)
         state.repeats[record.key] = record
@@ -89,17 +88,23 @@ class Resume:
         if pending and record.repeat in pending[1]:
             pending[1].remove(record.repeat)
 
-    def _designed(self, cursor: "_Cursor", ev: dict) -> None:
+    def _designed(self, cursor: _Cursor, ev: dict) -> None:
         self.plan.replay(ev)
 
-    def _bed_only(self, cursor: "_Cursor", ev: dict) -> None:
+    def _bed_only(self, cursor: _Cursor, ev: dict) -> None:
         """An abandoned attempt's or an extra step's estimate of the bed."""
         self.state.bed.restore_estimate(BedEstimate.of(ev))
 
     #: an event → how it is replayed (the others change nothing a resume needs)
-    _REPLAY = {Event.STEP_DONE: _step_done, Event.REWOUND: _rewound, Event.POINT_REDONE: _point_redone,
-               Event.REPEAT_REDONE: _repeat_redone, Event.DESIGNED: _designed,
-               Event.REPEAT_ABANDONED: _bed_only, Event.OPERATOR_STEP_EXTRA: _bed_only}
+    _REPLAY = {
+        Event.STEP_DONE: _step_done,
+        Event.REWOUND: _rewound,
+        Event.POINT_REDONE: _point_redone,
+        Event.REPEAT_REDONE: _repeat_redone,
+        Event.DESIGNED: _designed,
+        Event.REPEAT_ABANDONED: _bed_only,
+        Event.OPERATOR_STEP_EXTRA: _bed_only,
+    }
 
     def rewind_to_damaged(self) -> None:
         """A finished repeat whose file is damaged or missing is redone, and every step after
@@ -108,8 +113,9 @@ class Resume:
         refuses first, as the bench would have to be set up as it was then."""
         events = self.store.events()
         # journaled, stopped before their files were put in place: put them there first
-        placed = [self.store.commit_prepared(rec.file) for rec in map(parse_event, events)
-                  if isinstance(rec, RepeatRecord)]
+        placed = [
+            self.store.commit_prepared(rec.file) for rec in map(parse_event, events) if isinstance(rec, RepeatRecord)
+        ]
         if any(placed):  # their digests were journaled just now
             events = self.store.events()
         damaged = damaged_repeats(self.store.run_dir, events)
@@ -117,8 +123,10 @@ class Resume:
             return
         step, name, why = damaged[0]
         if self.rig.backend != "sim":
-            raise UserError(f"--resume {self.store.run_dir}: {name} is {why}; a damaged repeat is redone only on "
-                            f"the sim backend (set the rig up as at step {step} and start a new run)")
+            raise UserError(
+                f"--resume {self.store.run_dir}: {name} is {why}; a damaged repeat is redone only on "
+                f"the sim backend (set the rig up as at step {step} and start a new run)"
+            )
         names = ", ".join(f"{n} ({w})" for _, n, w in damaged)
         self.store.journal(Event.REWOUND, sync=True, **Rewound(step, [n for _, n, _ in damaged]).fields())
         log.warning("resume: %d damaged repeat file(s): %s; redoing from step %d on", len(damaged), names, step)

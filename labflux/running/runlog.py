@@ -53,8 +53,13 @@ class _JournalHandler(logging.Handler):
             return
         self._inside = True
         try:
-            self.store.journal(Event.LOG, level=record.levelname.lower(), logger=record.name, message=record.getMessage(),
-                               rig_t_s=getattr(record, "rig_t_s", None))
+            self.store.journal(
+                Event.LOG,
+                level=record.levelname.lower(),
+                logger=record.name,
+                message=record.getMessage(),
+                rig_t_s=getattr(record, "rig_t_s", None),
+            )
         except Exception:  # noqa: BLE001 - the run's own handling reports storage faults
             pass
         finally:
@@ -72,7 +77,9 @@ class RunLog:
         self.logger.setLevel(min(self.logger.getEffectiveLevel(), getattr(logging, level.upper())))
         self.file = logging.FileHandler(Path(store.run_dir) / RUN_LOG_NAME, encoding="utf-8")
         self.file.setLevel(getattr(logging, level.upper()))
-        self.file.setFormatter(logging.Formatter("%(utc)s  rig %(rig_t_s)10.2f s  %(levelname)-7s %(name)s: %(message)s"))
+        self.file.setFormatter(
+            logging.Formatter("%(utc)s  rig %(rig_t_s)10.2f s  %(levelname)-7s %(name)s: %(message)s")
+        )
         self.journal = _JournalHandler(store)
         self._filter = _RigTime(clock)
         for handler in (self.file, self.journal):
@@ -101,11 +108,21 @@ class Notifier:
         if not self.argv or self.run_dir is None:
             return
         try:
-            done = subprocess.run([*self.argv, str(self.run_dir), status], stdin=subprocess.DEVNULL,
-                                  capture_output=True, text=True, timeout=self.TIMEOUT_S)
+            done = subprocess.run(
+                [*self.argv, str(self.run_dir), status],
+                stdin=subprocess.DEVNULL,
+                capture_output=True,
+                text=True,
+                timeout=self.TIMEOUT_S,
+            )
         except (OSError, subprocess.SubprocessError) as exc:
             notify_log.warning("--notify %s %s: could not run it: %s", shlex.join(self.argv), status, exc)
             return
         if done.returncode != 0:
-            notify_log.warning("--notify %s %s: exit status %d%s", shlex.join(self.argv), status, done.returncode,
-                        f" ({done.stderr.strip().splitlines()[-1]})" if done.stderr.strip() else "")
+            notify_log.warning(
+                "--notify %s %s: exit status %d%s",
+                shlex.join(self.argv),
+                status,
+                done.returncode,
+                f" ({done.stderr.strip().splitlines()[-1]})" if done.stderr.strip() else "",
+            )

@@ -89,8 +89,15 @@ class Runner:
         state.first_new_step = start
         begun = RunBegun(start, len(plan.steps), SCHEMA_VERSION, resumed=resume)
         store.journal(begun.event, **begun.fields())
-        log.info("%s %s on the %s backend: step %d of %d, %d acquisitions planned", "resumed" if resume else "started",
-                 plan.protocol.name, rig.backend, start, len(plan.steps), plan.n_acquisitions)
+        log.info(
+            "%s %s on the %s backend: step %d of %d, %d acquisitions planned",
+            "resumed" if resume else "started",
+            plan.protocol.name,
+            rig.backend,
+            start,
+            len(plan.steps),
+            plan.n_acquisitions,
+        )
         recorded = self._mark_running(resume)
         self.progress.start(plan, done_lab_s=state.lab_done_s)
         self.heartbeat.start()
@@ -112,8 +119,9 @@ class Runner:
         finally:
             self.progress.stop()
             self.heartbeat.stop()
-        log.info("complete: %d points, summary written%s", len(rows),
-                 f"; {state.warnings[-1]}" if state.warnings else "")
+        log.info(
+            "complete: %d points, summary written%s", len(rows), f"; {state.warnings[-1]}" if state.warnings else ""
+        )
         store.close()
         rig.close()
         return rows
@@ -153,8 +161,12 @@ class Runner:
         state.warnings = self.gates.report(rows)  # quality gates: the flagged repeats and points
         design = {}
         if plan.design is not None:  # an adaptive plan: what its design decided
-            design = {"design": plan.design.outcomes, "n_points": len(plan.points),
-                      "n_acquisitions": plan.n_acquisitions, "estimated_lab_s": plan.duration_s}
+            design = {
+                "design": plan.design.outcomes,
+                "n_points": len(plan.points),
+                "n_acquisitions": plan.n_acquisitions,
+                "estimated_lab_s": plan.duration_s,
+            }
         store.update_manifest(status="complete", finished_utc=utc_now(), warnings=state.warnings, **design)
         finished = RunFinished(state.warnings)
         store.journal(finished.EVENT, sync=True, **finished.fields())  # last: how the run ended
@@ -169,8 +181,11 @@ class Runner:
         designed = Designed(decision)
         self.store.journal(designed.EVENT, sync=True, **designed.fields())
         # what is planned now, for the live view and for ``labflux runs``
-        self.store.update_manifest(n_points=len(self.plan.points), n_acquisitions=self.plan.n_acquisitions,
-                                   estimated_lab_s=self.plan.duration_s)
+        self.store.update_manifest(
+            n_points=len(self.plan.points),
+            n_acquisitions=self.plan.n_acquisitions,
+            estimated_lab_s=self.plan.duration_s,
+        )
         alpha, rel = decision.get("alpha"), decision.get("alpha_rel_error")
         where = f"α = {alpha:.4g} ± {rel * 100:.2f} %" if alpha is not None and rel is not None else "α not fitted yet"
         placed = ", ".join(f"point {p['point']} ({_drive_text(p)}) × {p['repeats']}" for p in decision["placements"])

@@ -45,8 +45,16 @@ class FinishedRun:
     warnings: list[str] = field(default_factory=list)
 
 
-def execute_run(prepared: PreparedRun, *, out: str | Path = "runs", progress=None, announce=None,
-                note_line=None, log_level: str = "info", notify: str | None = None) -> FinishedRun:
+def execute_run(
+    prepared: PreparedRun,
+    *,
+    out: str | Path = "runs",
+    progress=None,
+    announce=None,
+    note_line=None,
+    log_level: str = "info",
+    notify: str | None = None,
+) -> FinishedRun:
     """Compute what the plan makes known ahead (the backend's ``before_run``), build the rig,
     create (or reopen) the run folder and run the plan to its end.
 
@@ -99,8 +107,13 @@ def _open_store(prepared: PreparedRun, rig, out: str | Path) -> RunStore:
     """The run folder: reopened to resume, or created with the run's manifest."""
     if prepared.resume_dir is not None:
         return RunStore.open_existing(prepared.resume_dir)
-    manifest = new_manifest(prepared.plan, prepared.protocol_source, protocol_digest(prepared.protocol), rig,
-                            prepared.backend.flux_model_name)
+    manifest = new_manifest(
+        prepared.plan,
+        prepared.protocol_source,
+        protocol_digest(prepared.protocol),
+        rig,
+        prepared.backend.flux_model_name,
+    )
     try:
         return RunStore.create(Path(out), prepared.protocol.name, manifest)
     except BaseException:
@@ -114,8 +127,9 @@ def _watchdog(prepared: PreparedRun, rig, store: RunStore, notifier) -> Watchdog
     if rig.watchdog_s is None:
         return None
     deadline = max(rig.watchdog_s, 1.5 * prepared.protocol.settle.timeout_s)
-    return Watchdog(deadline, lambda phase, stalled_s: stop_stalled_run(
-        rig, store.run_dir, phase, stalled_s, notify=notifier))
+    return Watchdog(
+        deadline, lambda phase, stalled_s: stop_stalled_run(rig, store.run_dir, phase, stalled_s, notify=notifier)
+    )
 
 
 def _say_how_it_stopped(exc: BaseException, prepared: PreparedRun, store: RunStore, summary: str) -> None:
@@ -128,12 +142,15 @@ def _say_how_it_stopped(exc: BaseException, prepared: PreparedRun, store: RunSto
         return
     log.error("Run stopped by %s: %s: %s", type(exc).__name__, exc, summary)
     if isinstance(exc, RigFault) and summary:  # a fault (an instrument, storage, a gate): resumable
-        print(f"Run stopped: {summary} ({store.run_dir}). Resume with:\n  "
-              f"{_resume_command(prepared, store)}", file=sys.stderr)
+        print(
+            f"Run stopped: {summary} ({store.run_dir}). Resume with:\n  {_resume_command(prepared, store)}",
+            file=sys.stderr,
+        )
     elif isinstance(exc, LabfluxError) and summary and not isinstance(exc, SetupNotConfirmed):
         print(f"Run stopped: {summary} ({store.run_dir}).", file=sys.stderr)
 
 
 def _resume_command(prepared: PreparedRun, store) -> str:
-    return " ".join(["labflux run", prepared.protocol_source, *prepared.backend.command_options(),
-                     "--resume", str(store.run_dir)])
+    return " ".join(
+        ["labflux run", prepared.protocol_source, *prepared.backend.command_options(), "--resume", str(store.run_dir)]
+    )

@@ -31,12 +31,19 @@ class Shutdown:
         reason = "interrupted by the user" if interrupted else f"{type(exc).__name__}: {exc}"
         request = self.heartbeat.stop_request
         if interrupted and request is not None:
-            reason = f"stopped on request ({request.get('reason') or 'labflux stop'}, process {request.get('from_pid')})"
+            reason = (
+                f"stopped on request ({request.get('reason') or 'labflux stop'}, process {request.get('from_pid')})"
+            )
         # "off" only when stopping raised nothing and the shaker says it is not driven
         shaker_off = shaker_error is None and not self.rig.shaker.driven
         self._say_how(shaker_off, was_driven, shaker_error)
-        stopped = RunStopped(reason, shaker_off if shaker_off else None, "off" if shaker_off else "unknown",
-                             repr(shaker_error) if shaker_error else None, interrupted=interrupted)
+        stopped = RunStopped(
+            reason,
+            shaker_off if shaker_off else None,
+            "off" if shaker_off else "unknown",
+            repr(shaker_error) if shaker_error else None,
+            interrupted=interrupted,
+        )
         unrecorded = self._record_end(stopped)
         if unrecorded:
             self.state.shutdown_summary += "; could not record the end in " + ", ".join(unrecorded)
@@ -63,8 +70,9 @@ class Shutdown:
             state.shutdown_summary = _how_it_went_off(was_driven, state.commanded_on) + ", files closed"
         else:
             why = f" ({type(shaker_error).__name__}: {shaker_error})" if shaker_error else ""
-            state.shutdown_summary = (f"the shaker's output state is UNKNOWN{why}: switch the amplifier off by hand; "
-                                      f"files closed")
+            state.shutdown_summary = (
+                f"the shaker's output state is UNKNOWN{why}: switch the amplifier off by hand; files closed"
+            )
 
     def _record_end(self, stopped: RunStopped) -> list[str]:
         """The summary of what was measured, the manifest, then the journal's last word; what a
@@ -79,10 +87,19 @@ class Shutdown:
                 unrecorded.append(f"{what} ({record_exc})")
 
         if state.repeats:  # what was measured is summarized, even for a run that stopped early
-            record("the summary", lambda: store.write_summary(summary_rows(plan, state.repeats),
-                                                              tuple(plan.protocol.metadata)))
-        record("the manifest", lambda: store.update_manifest(
-            status=str(stopped.event), reason=stopped.reason, finished_utc=utc_now(), shaker_state=stopped.shaker_state))
+            record(
+                "the summary",
+                lambda: store.write_summary(summary_rows(plan, state.repeats), tuple(plan.protocol.metadata)),
+            )
+        record(
+            "the manifest",
+            lambda: store.update_manifest(
+                status=str(stopped.event),
+                reason=stopped.reason,
+                finished_utc=utc_now(),
+                shaker_state=stopped.shaker_state,
+            ),
+        )
         # after the manifest's checksum: how the run ended is last
         record("the journal", lambda: store.journal(stopped.event, sync=True, **stopped.fields()))
         return unrecorded
@@ -111,6 +128,5 @@ def _how_it_went_off(was_driven: bool, commanded_on: bool) -> str:
     if was_driven:
         return "shaker ramped down and off"
     if commanded_on:
-        return ("shaker off: its output had been switched off at once, without a ramp down "
-                "(by the Γ loop or a recovery)")
+        return "shaker off: its output had been switched off at once, without a ramp down (by the Γ loop or a recovery)"
     return "shaker off: it was not being driven (ramped down before, or never on)"

@@ -21,6 +21,7 @@ from labflux.store.records import Event, WorldChecked, WorldVerdict
 
 wlog = logging.getLogger("labflux.resume")
 
+
 class SetupNotConfirmed(UserError):
     """The operator did not confirm the rig at a resume: exit 2, nothing driven (one line)."""
 
@@ -44,8 +45,9 @@ def identity_differences(recorded: dict | None, found: dict | None) -> list[str]
     return out
 
 
-def collector_difference(last_reading_kg: float | None, reading_kg: float | None, bed_estimate_kg: float | None,
-                         readability_kg: float) -> str | None:
+def collector_difference(
+    last_reading_kg: float | None, reading_kg: float | None, bed_estimate_kg: float | None, readability_kg: float
+) -> str | None:
     """The balance's reading now against the journal's last (the last repeat's final reading,
     on the same tare): grains only add, and no more than the bed held. None: consistent."""
     if last_reading_kg is None:
@@ -54,11 +56,15 @@ def collector_difference(last_reading_kg: float | None, reading_kg: float | None
         return "the balance could not be read to compare the collector with the journal's last reading"
     tolerance_kg = max(MIN_CHANGE_KG, 100 * readability_kg)
     if reading_kg < last_reading_kg - tolerance_kg:
-        return (f"the balance reads {reading_kg * 1e3:.1f} g, less than the {last_reading_kg * 1e3:.1f} g of the last "
-                f"repeat's end: the collector was emptied or changed, or the balance re-zeroed or replaced")
+        return (
+            f"the balance reads {reading_kg * 1e3:.1f} g, less than the {last_reading_kg * 1e3:.1f} g of the last "
+            f"repeat's end: the collector was emptied or changed, or the balance re-zeroed or replaced"
+        )
     if bed_estimate_kg is not None and reading_kg > last_reading_kg + bed_estimate_kg + tolerance_kg:
-        return (f"the balance reads {reading_kg * 1e3:.1f} g, more than the last repeat's {last_reading_kg * 1e3:.1f} g "
-                f"and the whole bed's {bed_estimate_kg * 1e3:.0f} g together: not the collector the run left")
+        return (
+            f"the balance reads {reading_kg * 1e3:.1f} g, more than the last repeat's {last_reading_kg * 1e3:.1f} g "
+            f"and the whole bed's {bed_estimate_kg * 1e3:.0f} g together: not the collector the run left"
+        )
     return None
 
 
@@ -76,16 +82,23 @@ class WorldCheck:
         bed = self.state.bed
         found = self.rig.description.get("instruments")
         changed = identity_differences((manifest.get("rig") or {}).get("instruments"), found)
-        last = next((r for r in sorted(self.state.repeats.values(), key=lambda r: r.step, reverse=True)
-                     if r.collector_reading_kg is not None), None)
+        last = next(
+            (
+                r
+                for r in sorted(self.state.repeats.values(), key=lambda r: r.step, reverse=True)
+                if r.collector_reading_kg is not None
+            ),
+            None,
+        )
         reading_kg = None
         try:
             reading_kg = float(self.rig.balance.read().mass_kg)
         except (LabfluxError, OSError) as exc:
             wlog.warning("resume: the balance could not be read (%s)", exc)
         bed_kg = None if math.isnan(bed.vessel_kg) else bed.vessel_kg
-        collector = collector_difference(last.collector_reading_kg if last else None, reading_kg, bed_kg,
-                                         float(self.rig.balance.readability_kg))
+        collector = collector_difference(
+            last.collector_reading_kg if last else None, reading_kg, bed_kg, float(self.rig.balance.readability_kg)
+        )
         if collector:
             changed.append(collector)
         for line in changed:
@@ -98,12 +111,13 @@ class WorldCheck:
         self.store.journal(verdict.event, sync=True, **verdict.fields())
         if not confirmed:
             what = "; ".join(changed) if changed else "the operator did not confirm the setup"
-            raise SetupNotConfirmed(f"--resume {self.store.run_dir}: the rig is not as the run left it, and this was not "
-                                    f"confirmed: {what}")
+            raise SetupNotConfirmed(
+                f"--resume {self.store.run_dir}: the rig is not as the run left it, and this was not confirmed: {what}"
+            )
 
     def _setup_prompt(self, changed: list[str], reading_kg: float | None) -> str:
         bed = self.state.bed
-        step = next((s for s in self.plan.steps[self.state.first_new_step:] if hasattr(s, "point")), None)
+        step = next((s for s in self.plan.steps[self.state.first_new_step :] if hasattr(s, "point")), None)
         point = self.plan.points[step.point] if step is not None else self.plan.points[-1]
         s = point.setup
         layers = ""
@@ -112,10 +126,14 @@ class WorldCheck:
             layers = f", the bed about {bed.vessel_kg / layer_kg:.0f} layers ({bed.vessel_kg * 1e3:.0f} g)"
         collected = f", {bed.collector_kg * 1e3:.0f} g collected since the collector was last emptied"
         reading = f" (the balance reads {reading_kg * 1e3:.1f} g)" if reading_kg is not None else ""
-        what = ("Changed since the run stopped: " + "; ".join(changed) + ". ") if changed else "Nothing changed was seen. "
-        return (f"Resuming: confirm the rig is as the run left it: hole plate D = {s.hole_diameter_m * 1e3:g} mm, "
-                f"grains d = {s.grain_diameter_m * 1e3:g} mm{layers}, the collector on the balance{collected}{reading}. "
-                f"{what}")
+        what = (
+            ("Changed since the run stopped: " + "; ".join(changed) + ". ") if changed else "Nothing changed was seen. "
+        )
+        return (
+            f"Resuming: confirm the rig is as the run left it: hole plate D = {s.hole_diameter_m * 1e3:g} mm, "
+            f"grains d = {s.grain_diameter_m * 1e3:g} mm{layers}, the collector on the balance{collected}{reading}. "
+            f"{what}"
+        )
 
     def _confirm(self, message: str) -> bool:
         """The operator's answer (an operator without ``confirm``: a performed step confirms)."""

@@ -35,8 +35,13 @@ class OffReport:
         return 0 if self.state == "off" else 3
 
 
-def generator_off(section, answer_s: float = ANSWER_S, finish_s: float = FINISH_S,
-                  reason: str = "labflux instrument shaker off", ask_holder: bool = True) -> OffReport:
+def generator_off(
+    section,
+    answer_s: float = ANSWER_S,
+    finish_s: float = FINISH_S,
+    reason: str = "labflux instrument shaker off",
+    ask_holder: bool = True,
+) -> OffReport:
     """Switch the generator of ``section`` (a rig file's ``[generator]``) off, asking the labflux
     process that holds its port to stop first (``ask_holder`` False: it was asked already and
     did not answer; the off goes past its lock at once)."""
@@ -47,8 +52,10 @@ def generator_off(section, answer_s: float = ANSWER_S, finish_s: float = FINISH_
     except PortInUse as busy:
         transport = _past_the_holder(section, busy, report, answer_s, finish_s, reason, ask_holder)
     except DriverError as exc:
-        report.lines.append(f"{port}: could not open the port ({_first_line(exc)}): the output state is UNKNOWN; "
-                            "switch the amplifier off by hand")
+        report.lines.append(
+            f"{port}: could not open the port ({_first_line(exc)}): the output state is UNKNOWN; "
+            "switch the amplifier off by hand"
+        )
         return report
     if transport is None:
         return report
@@ -63,8 +70,9 @@ def _open(section, take_lock: bool = True):
     return open_transport(section.port, section.settings(), timeout_s=section.timeout_s, take_lock=take_lock)
 
 
-def _past_the_holder(section, busy: PortInUse, report: OffReport, answer_s: float, finish_s: float, reason: str,
-                     ask_holder: bool = True):
+def _past_the_holder(
+    section, busy: PortInUse, report: OffReport, answer_s: float, finish_s: float, reason: str, ask_holder: bool = True
+):
     """Ask the holder to stop and take the port it lets go of; or, when it does not answer, open
     the port past its lock. None: the port cannot be opened at all (said in ``report``)."""
     port = section.port
@@ -73,12 +81,13 @@ def _past_the_holder(section, busy: PortInUse, report: OffReport, answer_s: floa
     if not ask_holder:
         report.lines.append(f"{port}: still held by labflux process {pid}: sending the off over the port past its lock")
     elif not isinstance(pid, int):
-        report.lines.append(f"{port}: held by a labflux process the lock file does not name; sending the off "
-                            "over the port past its lock")
+        report.lines.append(
+            f"{port}: held by a labflux process the lock file does not name; sending the off "
+            "over the port past its lock"
+        )
     else:
         report.holder_pid = pid
-        report.lines.append(f"{port}: held by labflux process {pid} ({holder.get('command', '?')}); "
-                            "asking it to stop")
+        report.lines.append(f"{port}: held by labflux process {pid} ({holder.get('command', '?')}); asking it to stop")
         outcome = ask_to_stop(pid, f"{reason} (process {os.getpid()})", answer_s=answer_s, finish_s=finish_s)
         if outcome.answered and outcome.state is not None:
             where = f" ({outcome.run_dir})" if outcome.run_dir else ""
@@ -88,9 +97,11 @@ def _past_the_holder(section, busy: PortInUse, report: OffReport, answer_s: floa
         elif not outcome.alive:
             report.lines.append(f"process {pid} is gone")
         else:
-            report.lines.append(f"process {pid} did not answer within {answer_s:g} s (stopped, hung, or a labflux "
-                                f"that does not listen); the request stays ({outcome.request_path}): it stops "
-                                "when it runs again")
+            report.lines.append(
+                f"process {pid} did not answer within {answer_s:g} s (stopped, hung, or a labflux "
+                f"that does not listen); the request stays ({outcome.request_path}): it stops "
+                "when it runs again"
+            )
         deadline = time.monotonic() + answer_s  # a holder that stopped lets go of the port as it ends
         while outcome.answered:
             try:
@@ -106,8 +117,10 @@ def _past_the_holder(section, busy: PortInUse, report: OffReport, answer_s: floa
     try:
         return _open(section, take_lock=False)
     except DriverError as exc:
-        report.lines.append(f"{port}: could not open the port ({_first_line(exc)}): the output state is UNKNOWN; "
-                            "switch the amplifier off by hand")
+        report.lines.append(
+            f"{port}: could not open the port ({_first_line(exc)}): the output state is UNKNOWN; "
+            "switch the amplifier off by hand"
+        )
         return None
 
 
@@ -128,8 +141,10 @@ def _off_and_confirm(section, transport, report: OffReport) -> None:
             sent = "sent OUTP OFF; "
         except DriverError:
             sent = ""
-        report.lines.append(f"{section.port}: the generator did not answer ({_first_line(exc)}); {sent}the output "
-                            "state is UNKNOWN: switch the amplifier off by hand")
+        report.lines.append(
+            f"{section.port}: the generator did not answer ({_first_line(exc)}); {sent}the output "
+            "state is UNKNOWN: switch the amplifier off by hand"
+        )
         return
     report.state = "off"
     if was_vpp is not None:

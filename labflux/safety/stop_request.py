@@ -32,9 +32,9 @@ import os
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 #: the run's logger, by its name (``labflux.running.runlog.log``: safety does not import running)
 log = logging.getLogger("labflux.run")
@@ -90,14 +90,21 @@ class StopRequested(KeyboardInterrupt):
 
 # -- the holder's side ----------------------------------------------------------------------------
 
+
 class StopListener:
     """Watches for a stop request addressed to this process; ``on_request(request)`` is told
     once (from the listener's thread). ``fallback_off()`` (-> "off" | "unknown") switches the
     output off when no final answer came ``grace_s`` after the request. ``answer(state,
     detail)``: the holder's final word (the state its shutdown confirmed)."""
 
-    def __init__(self, on_request: Callable[[dict], None], fallback_off: Callable[[], str] | None = None,
-                 run_dir: Path | str | None = None, grace_s: float = GRACE_S, poll_s: float = 0.2):
+    def __init__(
+        self,
+        on_request: Callable[[dict], None],
+        fallback_off: Callable[[], str] | None = None,
+        run_dir: Path | str | None = None,
+        grace_s: float = GRACE_S,
+        poll_s: float = 0.2,
+    ):
         self.on_request = on_request
         self.fallback_off = fallback_off
         self.run_dir = str(run_dir) if run_dir is not None else None
@@ -116,7 +123,7 @@ class StopListener:
     def requested(self) -> bool:
         return self.request is not None
 
-    def start(self) -> "StopListener":
+    def start(self) -> StopListener:
         try:  # a request left for an earlier process of this id is not ours
             if self.request_path.stat().st_mtime < self._started - 1.0:
                 self.request_path.unlink()
@@ -131,8 +138,17 @@ class StopListener:
             if self.request is None:
                 return
             self._final.set()
-            _write_whole(self.answer_path, {"id": self.request.get("id"), "pid": self.pid, "state": state,
-                                            "detail": detail, "run_dir": self.run_dir, "utc": _utc()})
+            _write_whole(
+                self.answer_path,
+                {
+                    "id": self.request.get("id"),
+                    "pid": self.pid,
+                    "state": state,
+                    "detail": detail,
+                    "run_dir": self.run_dir,
+                    "utc": _utc(),
+                },
+            )
             try:
                 self.request_path.unlink()
             except OSError:
@@ -152,8 +168,17 @@ class StopListener:
             if request is None:
                 continue
             self.request = request
-            _write_whole(self.answer_path, {"id": request.get("id"), "pid": self.pid, "state": "stopping",
-                                            "detail": "stopping", "run_dir": self.run_dir, "utc": _utc()})
+            _write_whole(
+                self.answer_path,
+                {
+                    "id": request.get("id"),
+                    "pid": self.pid,
+                    "state": "stopping",
+                    "detail": "stopping",
+                    "run_dir": self.run_dir,
+                    "utc": _utc(),
+                },
+            )
             log.warning("stop requested by process %s: %s", request.get("from_pid"), request.get("reason"))
             try:
                 self.on_request(request)
@@ -167,19 +192,24 @@ class StopListener:
                     state = self.fallback_off()
                 except Exception as exc:  # noqa: BLE001 - the state stays unknown, and is said to be
                     log.error("stop request: switching the output off failed: %s", exc)
-            log.warning("stop request: the loop did not stop within %g s; output switched off at once: %s",
-                        self.grace_s, state)
+            log.warning(
+                "stop request: the loop did not stop within %g s; output switched off at once: %s", self.grace_s, state
+            )
             with self._lock:
                 if self._final.is_set():
                     return
-            self.answer(state, f"the holder's loop did not stop within {self.grace_s:g} s; its stop listener sent "
-                               f"the output off at once: " + ("off (confirmed by the generator)" if state == "off"
-                                                              else "the output state is UNKNOWN")
-                        + "; the run stops at its next step")
+            self.answer(
+                state,
+                f"the holder's loop did not stop within {self.grace_s:g} s; its stop listener sent "
+                f"the output off at once: "
+                + ("off (confirmed by the generator)" if state == "off" else "the output state is UNKNOWN")
+                + "; the run stops at its next step",
+            )
             return
 
 
 # -- the asker's side -----------------------------------------------------------------------------
+
 
 @dataclass
 class StopOutcome:
@@ -192,8 +222,9 @@ class StopOutcome:
     request_path: Path
 
 
-def ask_to_stop(pid: int, reason: str, answer_s: float = ANSWER_S, finish_s: float = FINISH_S,
-                poll_s: float = 0.05) -> StopOutcome:
+def ask_to_stop(
+    pid: int, reason: str, answer_s: float = ANSWER_S, finish_s: float = FINISH_S, poll_s: float = 0.05
+) -> StopOutcome:
     """Ask process ``pid`` to stop; wait ``answer_s`` for its answer and ``finish_s`` more for its
     final state. The request stays where no answer came (the holder stops when it runs again)."""
     request_path, answer_path = _paths(pid)
@@ -222,10 +253,16 @@ def ask_to_stop(pid: int, reason: str, answer_s: float = ANSWER_S, finish_s: flo
         elif not process_alive(pid):
             break
     state = answer.get("state")
-    return StopOutcome(pid, True, True, state if state in ("off", "unknown") else None, str(answer.get("detail", "")),
-                       answer.get("run_dir"), request_path)
+    return StopOutcome(
+        pid,
+        True,
+        True,
+        state if state in ("off", "unknown") else None,
+        str(answer.get("detail", "")),
+        answer.get("run_dir"),
+        request_path,
+    )
 
 
 def _utc() -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-

@@ -40,8 +40,9 @@ class RunStopReport:
         return 0 if self.state == "off" else 3
 
 
-def stop_run(run_dir, answer_s: float = ANSWER_S, finish_s: float = FINISH_S, generator_model=None,
-             reason: str = "labflux stop") -> RunStopReport:
+def stop_run(
+    run_dir, answer_s: float = ANSWER_S, finish_s: float = FINISH_S, generator_model=None, reason: str = "labflux stop"
+) -> RunStopReport:
     """Ask the process running ``run_dir`` to stop (the manifest names it) and report the state
     the run recorded when it shut down. With ``generator_model`` (the hardware rig file's
     ``GeneratorConfig``), a hardware run whose state is not confirmed off gets the off over its
@@ -53,8 +54,9 @@ def stop_run(run_dir, answer_s: float = ANSWER_S, finish_s: float = FINISH_S, ge
         return report
     section = validate_model(report.generator, generator_model, f"{run_dir}: the manifest's [generator]")
     report.lines.append(f"sending the off over the run's generator port {section.port}")
-    report.off = generator_off(section, answer_s=answer_s, finish_s=finish_s, reason=reason,
-                               ask_holder=not report.unanswered)
+    report.off = generator_off(
+        section, answer_s=answer_s, finish_s=finish_s, reason=reason, ask_holder=not report.unanswered
+    )
     report.state = report.off.state
     report.lines += report.off.lines
     return report
@@ -74,28 +76,59 @@ def _ask_the_run(run_dir, answer_s: float, finish_s: float, reason: str) -> RunS
         return RunStopReport(state, [line], generator if state != "off" else None)
     pid, host = manifest.get("pid"), manifest.get("host")
     if not isinstance(pid, int):
-        return RunStopReport("unknown", [f"{run_dir}: running, but its manifest does not say which process runs it "
-                                         "(a labflux before the emergency stop): the output state is UNKNOWN"], generator)
+        return RunStopReport(
+            "unknown",
+            [
+                f"{run_dir}: running, but its manifest does not say which process runs it "
+                "(a labflux before the emergency stop): the output state is UNKNOWN"
+            ],
+            generator,
+        )
     if host and host != socket.gethostname():
-        return RunStopReport("unknown", [f"{run_dir}: runs on {host}, not on this machine: run labflux stop there; "
-                                         "the output state is UNKNOWN here"])
+        return RunStopReport(
+            "unknown",
+            [
+                f"{run_dir}: runs on {host}, not on this machine: run labflux stop there; "
+                "the output state is UNKNOWN here"
+            ],
+        )
     outcome = ask_to_stop(pid, f"{reason} (process {os.getpid()})", answer_s=answer_s, finish_s=finish_s)
     if not outcome.alive:
-        return RunStopReport("unknown", [f"{run_dir}: its process {pid} is gone but the manifest says running (killed?): "
-                                         "the output state is UNKNOWN"], generator)
+        return RunStopReport(
+            "unknown",
+            [
+                f"{run_dir}: its process {pid} is gone but the manifest says running (killed?): "
+                "the output state is UNKNOWN"
+            ],
+            generator,
+        )
     if not outcome.answered:
-        return RunStopReport("unknown", [
-            f"{run_dir}: asked process {pid} to stop; it did not answer within {answer_s:g} s (stopped, hung, or busy): "
-            f"the run's state and the output are UNKNOWN; the request stays ({outcome.request_path}): it stops when it "
-            "runs again"], generator, unanswered=True)
+        return RunStopReport(
+            "unknown",
+            [
+                f"{run_dir}: asked process {pid} to stop; it did not answer within {answer_s:g} s (stopped, hung, or busy): "
+                f"the run's state and the output are UNKNOWN; the request stays ({outcome.request_path}): it stops when it "
+                "runs again"
+            ],
+            generator,
+            unanswered=True,
+        )
     if outcome.state is None:
-        return RunStopReport("unknown", [f"{run_dir}: process {pid} said it was stopping but gave no final state within "
-                                         f"{finish_s:g} s: the output state is UNKNOWN"], generator)
+        return RunStopReport(
+            "unknown",
+            [
+                f"{run_dir}: process {pid} said it was stopping but gave no final state within "
+                f"{finish_s:g} s: the output state is UNKNOWN"
+            ],
+            generator,
+        )
     lines = [f"{run_dir}: process {pid} answered: {outcome.detail}"]
     recorded = _recorded_end(run_dir, pid, finish_s)
     if recorded is not None:
-        lines.append(f"its manifest: status {recorded.get('status')}, output {recorded.get('shaker_state', 'off')}"
-                     + (f" ({recorded.get('reason')})" if recorded.get("reason") else ""))
+        lines.append(
+            f"its manifest: status {recorded.get('status')}, output {recorded.get('shaker_state', 'off')}"
+            + (f" ({recorded.get('reason')})" if recorded.get("reason") else "")
+        )
         state = "off" if outcome.state == "off" and recorded.get("shaker_state", "off") == "off" else "unknown"
     else:
         state = outcome.state

@@ -16,7 +16,7 @@ import os
 import sys
 import threading
 import time
-from typing import Callable
+from collections.abc import Callable
 
 from labflux.store.records import RunStopped
 
@@ -53,7 +53,7 @@ class Watchdog:
         self.phase = phase
         self._paused = True
 
-    def start(self) -> "Watchdog":
+    def start(self) -> Watchdog:
         self._thread.start()
         return self
 

@@ -7,7 +7,7 @@ sensor model (``labflux.sim.plant.SimVibrationSensors``) read through one loop.
 from __future__ import annotations
 
 import math
-from typing import Iterator
+from collections.abc import Iterator
 
 import numpy as np
 
@@ -106,14 +106,28 @@ class SimShaker:
         self.output = SimDriveOutput(self.plant)
         self.sensors = SimVibrationSensors(self.plant)
         self.loop = GammaLoop(
-            self.output, self.sensors, world.clock, envelope, nominal_gain=self.plant.nominal_gain,
+            self.output,
+            self.sensors,
+            world.clock,
+            envelope,
+            nominal_gain=self.plant.nominal_gain,
             settings=LoopSettings(ramp_down_s=world.config.sim_shaker.ramp_down_s),
         )
         self.events: list[tuple[float, str, float, float]] = []  #: (t_s, what, f, Γ) for diagnosis
         world.state_hooks["shaker"] = (self._get_state, self._set_state)
 
-    _LOOP_FIELDS = ("frequency_hz", "target_gamma", "vpp", "gain_gamma_per_vpp", "settled", "armed", "in_tolerance",
-                    "disagree", "updates", "drive_started_s")
+    _LOOP_FIELDS = (
+        "frequency_hz",
+        "target_gamma",
+        "vpp",
+        "gain_gamma_per_vpp",
+        "settled",
+        "armed",
+        "in_tolerance",
+        "disagree",
+        "updates",
+        "drive_started_s",
+    )
 
     def _get_state(self) -> dict:
         st, out = self.loop.state, self.output

@@ -50,7 +50,6 @@ from labflux.sim.rig import make_flux_model
 from labflux.sim.rig_faults import DRIFT_GAIN, GARBAGE_BYTES, KINDS, MISS_FRACTION, FaultSpec, parse_faults
 from labflux.sim.world import SimWorld
 
-
 #: The interpreter's thread switch interval while a governed rig serves a run in its process (s)
 GOVERNED_SWITCH_INTERVAL_S = 0.001
 _governed_serving: list = [0, None]  #: [governed rigs open in this process, the interval before the first]
@@ -72,6 +71,7 @@ def _governed_closed() -> None:
         if _governed_serving[0] == 0:
             sys.setswitchinterval(_governed_serving[1])
 
+
 #: The balance protocols ``labflux emulate --balance`` serves (the rig file's ``[balance] driver``).
 BALANCE_EMULATORS: dict[str, Any] = {"mtsics": MtSicsEmulator, "sbi": SbiEmulator}  # SBI's takes its menu too
 #: The digitizers it serves (``[digitizer] driver``): the InfiniiVision scope, or the generic one.
@@ -79,11 +79,23 @@ DIGITIZER_EMULATORS = {"infiniivision": InfiniiVisionEmulator, "scpi": Digitizer
 
 
 class EmulatedRig:
-    def __init__(self, sim_config=None, time_scale: float = 1.0, seed: int = 0,
-                 sensitivities_mv_per_g=(100.0, 100.0), balance: str = "mtsics", digitizer: str = "infiniivision",
-                 conditioner_gain: float = 1.0, faults: str | list[FaultSpec] | None = None,
-                 load_margin_fraction: float | None = None, balance_line: str | None = None,
-                 sbi_print: str = "manual", sbi_format: int = 16, on_fault=None, governed: bool = True):
+    def __init__(
+        self,
+        sim_config=None,
+        time_scale: float = 1.0,
+        seed: int = 0,
+        sensitivities_mv_per_g=(100.0, 100.0),
+        balance: str = "mtsics",
+        digitizer: str = "infiniivision",
+        conditioner_gain: float = 1.0,
+        faults: str | list[FaultSpec] | None = None,
+        load_margin_fraction: float | None = None,
+        balance_line: str | None = None,
+        sbi_print: str = "manual",
+        sbi_format: int = 16,
+        on_fault=None,
+        governed: bool = True,
+    ):
         self.sim_config = sim_config or SimRigConfig()
         self.time_scale = time_scale
         self.seed = seed
@@ -109,10 +121,15 @@ class EmulatedRig:
         self.balance_line = LineSettings.parse(balance_line or emulator.FACTORY_LINE)
         menu = {"print_mode": sbi_print, "line_chars": sbi_format} if balance == "sbi" else {}
         self.balance = emulator(
-            mass_source=self._pan_mass, clock=self.clock, rate_hz=cfg.balance.rate_hz,
-            capacity_kg=cfg.balance.capacity_g * 1e-3, noise_kg=cfg.sim_balance.noise_g * 1e-3,
-            readability_kg=cfg.balance.readability_g * 1e-3, container_kg=cfg.balance.collector_mass_g * 1e-3,
-            seed=seed, stable_band_kg=max(cfg.balance.readability_g * 1e-3, 3 * cfg.sim_balance.noise_g * 1e-3),
+            mass_source=self._pan_mass,
+            clock=self.clock,
+            rate_hz=cfg.balance.rate_hz,
+            capacity_kg=cfg.balance.capacity_g * 1e-3,
+            noise_kg=cfg.sim_balance.noise_g * 1e-3,
+            readability_kg=cfg.balance.readability_g * 1e-3,
+            container_kg=cfg.balance.collector_mass_g * 1e-3,
+            seed=seed,
+            stable_band_kg=max(cfg.balance.readability_g * 1e-3, 3 * cfg.sim_balance.noise_g * 1e-3),
             **menu,
         )
         # ---
@@ -123,13 +140,20 @@ class EmulatedRig:
         self.digitizer_driver = digitizer
         self.conditioner_gain = conditioner_gain
         self.digitizer = DIGITIZER_EMULATORS[digitizer](
-            source=self._acceleration, clock=self.clock, conditioner_gain=conditioner_gain,
-            sensitivity_mv_per_g=sensitivities_mv_per_g, seed=seed + 1)
+            source=self._acceleration,
+            clock=self.clock,
+            conditioner_gain=conditioner_gain,
+            sensitivity_mv_per_g=sensitivities_mv_per_g,
+            seed=seed + 1,
+        )
         self.operator = OperatorService(self._perform)
         self._link_dir = tempfile.mkdtemp(prefix="labflux-emulate-")
-        self.servers = [PtyServer(self.balance, link_path=Path(self._link_dir) / "balance", line=self.balance_line),
-                        TcpServer(self.generator),
-                        TcpServer(self.digitizer), TcpServer(self.operator)]
+        self.servers = [
+            PtyServer(self.balance, link_path=Path(self._link_dir) / "balance", line=self.balance_line),
+            TcpServer(self.generator),
+            TcpServer(self.digitizer),
+            TcpServer(self.operator),
+        ]
         for s in self.servers:
             s.start()
         # the rig clock, served beside the instruments, and whether they keep its scale
@@ -281,8 +305,13 @@ class EmulatedRig:
     @property
     def urls(self) -> dict:
         b, g, d, o = self.servers
-        return {"balance": b.url, "generator": g.url, "digitizer": d.url, "operator": o.url,
-                "clock": self.clock_server.url}
+        return {
+            "balance": b.url,
+            "generator": g.url,
+            "digitizer": d.url,
+            "operator": o.url,
+            "clock": self.clock_server.url,
+        }
 
     @property
     def visa_resources(self) -> dict:
@@ -300,14 +329,20 @@ class EmulatedRig:
             "# A real rig file has the same keys: replace the ports, sensors and limits.",
             "[clock]",
             f"time_scale = {self.time_scale!r}  # the emulated world runs this much faster than the wall clock",
-            f"port = \"{u['clock']}\"  # the emulated world's clock (CLOCK?), which the run reads",
+            f'port = "{u["clock"]}"  # the emulated world\'s clock (CLOCK?), which the run reads',
             "",
             "[balance]",
-            f"driver = \"{self.balance_driver}\"",
-            f"port = \"{u['balance']}\"",
+            f'driver = "{self.balance_driver}"',
+            f'port = "{u["balance"]}"',
             *self._line_toml(visa),
-            *([f"autoprint = {str(self.balance.print_mode == 'auto').lower()}",
-               f"line_chars = {self.balance.line_chars}"] if self.balance_driver == "sbi" else []),
+            *(
+                [
+                    f"autoprint = {str(self.balance.print_mode == 'auto').lower()}",
+                    f"line_chars = {self.balance.line_chars}",
+                ]
+                if self.balance_driver == "sbi"
+                else []
+            ),
             "timeout_s = 1.0",
             f"rate_hz = {cfg.balance.rate_hz!r}",
             f"capacity_g = {cfg.balance.capacity_g!r}",
@@ -319,25 +354,30 @@ class EmulatedRig:
         lines += [
             "",
             "[generator]",
-            f"port = \"{u['generator']}\"",
+            f'port = "{u["generator"]}"',
             "channel = 1",
             "max_vpp = 10.0",
             f"nominal_gain_gamma_per_vpp = {self.plant.config.gain_gamma_per_vpp!r}",
             "timeout_s = 1.0",
             "",
             "[digitizer]",
-            f"driver = \"{self.digitizer_driver}\"",
-            f"port = \"{u['digitizer']}\"",
+            f'driver = "{self.digitizer_driver}"',
+            f'port = "{u["digitizer"]}"',
             f"conditioner_gain = {self.conditioner_gain!r}  # the IEPE signal conditioner ahead of the scope",
             "timeout_s = 2.0",
             "",
         ]
         for i, s in enumerate(self.sensitivities):
-            lines += ["[[sensors]]", f"sensitivity_mv_per_g = {s!r}", f"serial_number = \"EMU-{'AB'[i]}\"",
-                      "calibrated = \"emulated\"", ""]
+            lines += [
+                "[[sensors]]",
+                f"sensitivity_mv_per_g = {s!r}",
+                f'serial_number = "EMU-{"AB"[i]}"',
+                'calibrated = "emulated"',
+                "",
+            ]
         lines += ["[envelope]"] + [f"{k} = {v!r}" for k, v in env.model_dump().items()] + [""]
         lines += ["[vessel]"] + [f"{k} = {v!r}" for k, v in vessel.model_dump().items()] + [""]
-        lines += ["[operator]", "mode = \"emulator\"", f"port = \"{u['operator']}\"", ""]
+        lines += ["[operator]", 'mode = "emulator"', f'port = "{u["operator"]}"', ""]
         return "\n".join(lines)
 
     def _line_toml(self, visa: bool) -> list[str]:
@@ -380,6 +420,6 @@ class EmulatedRig:
 def visa_resource(url: str) -> str:
     """A pyserial port of the emulators written as a VISA resource string."""
     if url.startswith("socket://"):
-        host, port = url[len("socket://"):].rsplit(":", 1)
+        host, port = url[len("socket://") :].rsplit(":", 1)
         return f"TCPIP0::{host}::{port}::SOCKET"
     return f"ASRL{url}::INSTR"

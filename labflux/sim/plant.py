@@ -18,6 +18,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+
 from labflux.sim.config import PlantConfig
 from labflux.sim.world import Drive, SimWorld
 
@@ -117,8 +118,11 @@ class ShakerPlant:
             return np.zeros((2, n))
         d = w.drive
         if d.tau_s > 0:
-            env = np.where(t <= d.t0_s, d.gamma_from,
-                           d.gamma_to + (d.gamma_from - d.gamma_to) * np.exp(-np.maximum(t - d.t0_s, 0) / d.tau_s))
+            env = np.where(
+                t <= d.t0_s,
+                d.gamma_from,
+                d.gamma_to + (d.gamma_from - d.gamma_to) * np.exp(-np.maximum(t - d.t0_s, 0) / d.tau_s),
+            )
         else:
             env = np.full(n, d.gamma_to)
         ph = self.phase_rad()

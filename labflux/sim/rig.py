@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from labflux.flux_model import ContinuumFluxModel, FluxModel
 from labflux.hal import Rig
 from labflux.sim.clock import VirtualClock
 from labflux.sim.config import SimRigConfig
 from labflux.sim.devices import SimBalance, SimOperator, SimShaker
-from labflux.flux_model import ContinuumFluxModel, FluxModel
 from labflux.sim.world import SimWorld
 from labflux.tomlfile import load_model
 

@@ -25,25 +25,34 @@ class FaultKind:
     has_duration: bool = True
 
 
-KINDS = {k.name: k for k in (
-    FaultKind("balance-drop", "the balance's port goes away, back after DURATION", 5.0),
-    FaultKind("balance-silence", "the balance answers nothing (and stops streaming) for DURATION", 10.0),
-    FaultKind("balance-garbage", "a burst of 64 noise bytes on the balance's line", None, has_duration=False),
-    FaultKind("balance-overload", "the balance reads overload for DURATION", 10.0),
-    FaultKind("generator-drop", "the generator's socket goes away, back after DURATION", 5.0),
-    FaultKind("generator-hang", "the generator accepts bytes and never replies, for DURATION", 10.0),
-    FaultKind("generator-error", "an entry (-222, Data out of range) in the generator's error queue", None,
-              has_duration=False),
-    FaultKind("scope-drop", "the digitizer's socket goes away, back after DURATION", 5.0),
-    FaultKind("sensor-dead", "sensor a's channel flat (an unplugged sensor) for DURATION", None),
-    FaultKind("sensor-drift", "sensor b's sensitivity falls 20 % for DURATION", None),
-    FaultKind("operator-absent", "the emulated operator does not answer for DURATION", 60.0),
-    FaultKind("balance-stuck", "the balance's reading freezes, still marked stable (a jammed pan), for DURATION",
-              30.0),
-    FaultKind("collector-miss", "a fraction (MISS_FRACTION) of the falling grains miss the collector, for DURATION",
-              30.0),
-    FaultKind("vessel-empty", "the vessel is emptied (as a forgotten refill leaves it)", None, has_duration=False),
-)}
+KINDS = {
+    k.name: k
+    for k in (
+        FaultKind("balance-drop", "the balance's port goes away, back after DURATION", 5.0),
+        FaultKind("balance-silence", "the balance answers nothing (and stops streaming) for DURATION", 10.0),
+        FaultKind("balance-garbage", "a burst of 64 noise bytes on the balance's line", None, has_duration=False),
+        FaultKind("balance-overload", "the balance reads overload for DURATION", 10.0),
+        FaultKind("generator-drop", "the generator's socket goes away, back after DURATION", 5.0),
+        FaultKind("generator-hang", "the generator accepts bytes and never replies, for DURATION", 10.0),
+        FaultKind(
+            "generator-error",
+            "an entry (-222, Data out of range) in the generator's error queue",
+            None,
+            has_duration=False,
+        ),
+        FaultKind("scope-drop", "the digitizer's socket goes away, back after DURATION", 5.0),
+        FaultKind("sensor-dead", "sensor a's channel flat (an unplugged sensor) for DURATION", None),
+        FaultKind("sensor-drift", "sensor b's sensitivity falls 20 % for DURATION", None),
+        FaultKind("operator-absent", "the emulated operator does not answer for DURATION", 60.0),
+        FaultKind(
+            "balance-stuck", "the balance's reading freezes, still marked stable (a jammed pan), for DURATION", 30.0
+        ),
+        FaultKind(
+            "collector-miss", "a fraction (MISS_FRACTION) of the falling grains miss the collector, for DURATION", 30.0
+        ),
+        FaultKind("vessel-empty", "the vessel is emptied (as a forgotten refill leaves it)", None, has_duration=False),
+    )
+}
 
 #: sensor b's sensitivity during ``sensor-drift`` (fraction of its certificate's)
 DRIFT_GAIN = 0.8

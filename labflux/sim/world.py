@@ -17,10 +17,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from labflux import physics
+from labflux.flux_model import FlowState, FluxModel
 from labflux.hal import OperatorStep, SetupSI
 from labflux.sim.clock import VirtualClock
 from labflux.sim.config import SimRigConfig
-from labflux.flux_model import FlowState, FluxModel
 
 
 @dataclass
@@ -40,19 +40,30 @@ class Drive:
         return self.gamma_to + (self.gamma_from - self.gamma_to) * w
 
 
-def flow_state(hole_diameter_m: float, grain_diameter_m: float, bulk_density_kg_m3: float, frequency_hz: float,
-               gamma: float, bed_layers: float) -> FlowState:
+def flow_state(
+    hole_diameter_m: float,
+    grain_diameter_m: float,
+    bulk_density_kg_m3: float,
+    frequency_hz: float,
+    gamma: float,
+    bed_layers: float,
+) -> FlowState:
     """The state a flux model is asked for, rounded so its cache sees a handful of states a point
     (an expensive model is given the set-point and the depth to ten layers: ``steady_state_only``)."""
     return FlowState(*_flow_key(hole_diameter_m, grain_diameter_m, bulk_density_kg_m3, frequency_hz, gamma, bed_layers))
 
 
-def _flow_key(hole_diameter_m: float, grain_diameter_m: float, bulk_density_kg_m3: float, frequency_hz: float,
-              gamma: float, bed_layers: float) -> tuple[float, ...]:
+def _flow_key(
+    hole_diameter_m: float,
+    grain_diameter_m: float,
+    bulk_density_kg_m3: float,
+    frequency_hz: float,
+    gamma: float,
+    bed_layers: float,
+) -> tuple[float, ...]:
     """``flow_state``'s fields as a tuple: the SimWorld's cache key (cheaper to make and hash than
     the dataclass, on every reading)."""
-    return (hole_diameter_m, grain_diameter_m, bulk_density_kg_m3, round(frequency_hz, 6), round(gamma, 4),
-            bed_layers)
+    return (hole_diameter_m, grain_diameter_m, bulk_density_kg_m3, round(frequency_hz, 6), round(gamma, 4), bed_layers)
 
 
 #: A world before its first operator step: no plate, no grains (the default densities).
@@ -122,8 +133,9 @@ class SimWorld:
     def layer_mass_kg(self) -> float:
         if self.setup.grain_diameter_m <= 0:
             return math.inf
-        return physics.layer_mass_kg(self.setup.grain_diameter_m, self.setup.bulk_density_kg_m3,
-                                     self.config.vessel.diameter_mm * 1e-3)
+        return physics.layer_mass_kg(
+            self.setup.grain_diameter_m, self.setup.bulk_density_kg_m3, self.config.vessel.diameter_mm * 1e-3
+        )
 
     def bed_mass_kg(self) -> float:
         """The grains in the vessel now (exact: the world follows every grain it lets fall)."""
@@ -190,8 +202,11 @@ class SimWorld:
             raise ValueError("the simulated world cannot go back in time")
         flux = self.mean_flux_kg_s() if flux_kg_s is None else flux_kg_s
         setup = self.setup
-        grain_kg = (physics.grain_mass_kg(setup.grain_diameter_m, setup.particle_density_kg_m3)
-                    if setup.grain_diameter_m > 0 else 0.0)
+        grain_kg = (
+            physics.grain_mass_kg(setup.grain_diameter_m, setup.particle_density_kg_m3)
+            if setup.grain_diameter_m > 0
+            else 0.0
+        )
         if flux > 0 and grain_kg > 0:
             grains = self.rng.poisson(np.maximum(dts, 0.0) * flux / grain_kg)
             increments = grains * grain_kg

@@ -11,13 +11,28 @@ import importlib
 #: name → the module of the store that defines it, imported on first use: the protocol's
 #: checks need the contract's column names, not pandas (the reader) nor the writers
 _WHERE = {
-    **dict.fromkeys(("DATA_DIR_NAME", "JOURNAL_NAME", "MANIFEST_NAME", "MT_COLUMNS", "MT_CSV_METADATA_PREFIX",
-                     "MT_METADATA_KEY", "MT_SCHEMA", "REQUIRED_SUMMARY_COLUMNS", "SUMMARY_BOOL_COLUMNS",
-                     "SUMMARY_COLUMNS", "SUMMARY_CSV_NAME", "SUMMARY_PARQUET_NAME", "SUMMARY_UTC_COLUMNS",
-                     "mt_path", "repeat_stem"), "contract"),
+    **dict.fromkeys(
+        (
+            "DATA_DIR_NAME",
+            "JOURNAL_NAME",
+            "MANIFEST_NAME",
+            "MT_COLUMNS",
+            "MT_CSV_METADATA_PREFIX",
+            "MT_METADATA_KEY",
+            "MT_SCHEMA",
+            "REQUIRED_SUMMARY_COLUMNS",
+            "SUMMARY_BOOL_COLUMNS",
+            "SUMMARY_COLUMNS",
+            "SUMMARY_CSV_NAME",
+            "SUMMARY_PARQUET_NAME",
+            "SUMMARY_UTC_COLUMNS",
+            "mt_path",
+            "repeat_stem",
+        ),
+        "contract",
+    ),
     "read_journal": "journal",
-    **dict.fromkeys(("read_manifest", "read_mt", "read_mt_metadata", "read_mt_partial",
-                     "read_summary"), "reader"),
+    **dict.fromkeys(("read_manifest", "read_mt", "read_mt_metadata", "read_mt_partial", "read_summary"), "reader"),
     **dict.fromkeys(("RepeatWriter", "RunStore", "utc_now"), "writer"),
 }
 __all__ = sorted(_WHERE)

@@ -68,8 +68,12 @@ def column(values: list) -> pa.Array:
         np.cumsum([len(b) for b in encoded], out=offsets[1:])
         if offsets[-1] >= 2**31:
             return pa.array(values)  # a large_string's worth: pyarrow's own choice
-        return pa.Array.from_buffers(pa.string(), n, [validity, pa.py_buffer(offsets.astype(np.int32)),
-                                                      pa.py_buffer(b"".join(encoded))], null_count=null_count)
+        return pa.Array.from_buffers(
+            pa.string(),
+            n,
+            [validity, pa.py_buffer(offsets.astype(np.int32)), pa.py_buffer(b"".join(encoded))],
+            null_count=null_count,
+        )
     if kind == "bool":
         data = _bitmap([bool(v) for v in values])
         return pa.Array.from_buffers(pa.bool_(), n, [validity, data], null_count=null_count)

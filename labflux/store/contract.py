@@ -54,18 +54,41 @@ def __getattr__(name: str):
         return schema
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
+
 #: The summary columns, one row per point, in file order.
 SUMMARY_COLUMNS: tuple[str, ...] = (
-    "point", "setup", "label", "hole_diameter_m", "grain_diameter_m", "bulk_density_kg_m3", "vibrated",
-    "frequency_hz", "gamma", "gamma_measured", "amplitude_m", "vmax_m_s", "flux_kg_s", "flux_std_kg_s",
-    "flux_sem_kg_s", "n_repeats", "acquisition_s", "transient_s",
+    "point",
+    "setup",
+    "label",
+    "hole_diameter_m",
+    "grain_diameter_m",
+    "bulk_density_kg_m3",
+    "vibrated",
+    "frequency_hz",
+    "gamma",
+    "gamma_measured",
+    "amplitude_m",
+    "vmax_m_s",
+    "flux_kg_s",
+    "flux_std_kg_s",
+    "flux_sem_kg_s",
+    "n_repeats",
+    "acquisition_s",
+    "transient_s",
     # the repeats' own errors (labflux.analysis.flux.point_statistics) and the bed's depth
-    "flux_weighted_kg_s", "flux_weighted_stderr_kg_s", "repeat_chi2_dof", "repeat_excess_p",
-    "repeat_excess_fraction", "bed_kg_mean", "bed_layers_mean",
+    "flux_weighted_kg_s",
+    "flux_weighted_stderr_kg_s",
+    "repeat_chi2_dof",
+    "repeat_excess_p",
+    "repeat_excess_fraction",
+    "bed_kg_mean",
+    "bed_layers_mean",
     # when the point's first and last repeat started (UTC, ISO 8601)
-    "first_start_utc", "last_start_utc",
+    "first_start_utc",
+    "last_start_utc",
     # the quality gates (labflux.analysis.quality): "ok" or "flagged", and what was found
-    "quality", "quality_notes",
+    "quality",
+    "quality_notes",
 )
 
 #: Summary columns of wall-clock time (UTC, ISO 8601): the only ones two runs of the same

@@ -158,8 +158,10 @@ def check_existing_files(run_dir) -> None:
             return
         if attempt == 0:
             time.sleep(RECORD_LAG_S)
-    raise DataError(f"{run_dir}: {len(damaged)} damaged file(s): {'; '.join(damaged[:5])}"
-                    f"{'; ...' if len(damaged) > 5 else ''}; refused (labflux verify {run_dir} lists them)")
+    raise DataError(
+        f"{run_dir}: {len(damaged)} damaged file(s): {'; '.join(damaged[:5])}"
+        f"{'; ...' if len(damaged) > 5 else ''}; refused (labflux verify {run_dir} lists them)"
+    )
 
 
 def finished_repeats(events) -> dict[str, int]:

@@ -21,8 +21,6 @@ if TYPE_CHECKING:
 
 from labflux.errors import DataError, UserError
 from labflux.store import contract
-from labflux.store.integrity import check_file
-from labflux.store.journal import read_journal  # noqa: F401 - with the other readers: labflux.store.writer reads it here
 from labflux.store.contract import (
     MANIFEST_NAME,
     MT_CSV_METADATA_PREFIX,
@@ -32,7 +30,8 @@ from labflux.store.contract import (
     SUMMARY_CSV_NAME,
     SUMMARY_PARQUET_NAME,
 )
-
+from labflux.store.integrity import check_file
+from labflux.store.journal import read_journal  # noqa: F401 - with the other readers: labflux.store.writer reads it here
 
 #: An m(t) value beyond these is no reading of the rig's balance or accelerometers: the file is
 #: damaged (bytes overwritten read back as 1e307), not data. Mass [kg], Γ, time [s].
@@ -80,6 +79,7 @@ def read_mt_partial(path) -> tuple[pd.DataFrame, dict]:
     except OSError as exc:
         raise UserError(f"{path}: unreadable m(t) file ({exc})") from None
     import pandas as pd  # heavy (a run reads manifests here, never m(t)); after the read: a rename may come between
+
     text = raw[: raw.rfind(b"\n") + 1].decode("utf-8", errors="replace")
     meta: dict = {}
     lines = text.splitlines(keepends=True)
@@ -166,16 +166,20 @@ def _checked_mt(frame: pd.DataFrame, path: pathlib.Path) -> pd.DataFrame:
         values = pd.to_numeric(frame[col], errors="coerce")
         text_cells = values.isna() & frame[col].notna()
         if text_cells.any():
-            raise DataError(f"{path}: damaged m(t) file: {col} has a cell that is not a number "
-                            f"(row {int(np.argmax(text_cells.to_numpy()))})")
+            raise DataError(
+                f"{path}: damaged m(t) file: {col} has a cell that is not a number "
+                f"(row {int(np.argmax(text_cells.to_numpy()))})"
+            )
         v = values.to_numpy(dtype=float)
         bad = np.isinf(v) | (np.abs(np.nan_to_num(v)) > limit)
         if col in ("t_s", "mass_kg"):
             bad |= np.isnan(v)
         if bad.any():
             row = int(np.argmax(bad))
-            raise DataError(f"{path}: damaged m(t) file: {col} = {v[row]:.6g} at row {row}, beyond any "
-                            f"reading of the rig (|{col}| ≤ {limit:g})")
+            raise DataError(
+                f"{path}: damaged m(t) file: {col} = {v[row]:.6g} at row {row}, beyond any "
+                f"reading of the rig (|{col}| ≤ {limit:g})"
+            )
         if col == "t_s" and len(v) > 1 and (np.diff(v) < 0).any():
             row = int(np.argmax(np.diff(v) < 0)) + 1
             raise DataError(f"{path}: damaged m(t) file: t_s goes back in time at row {row}")
@@ -221,9 +225,7 @@ def _read_summary_file(run_dir: pathlib.Path) -> pd.DataFrame:
             return pd.read_csv(csv, comment="#")
     except Exception as exc:  # pyarrow and pandas raise many kinds
         raise UserError(f"{run_dir}: unreadable summary ({exc})") from None
-    raise UserError(
-        f"{run_dir}: no {SUMMARY_PARQUET_NAME} or {SUMMARY_CSV_NAME} (has the run recorded a point yet?)"
-    )
+    raise UserError(f"{run_dir}: no {SUMMARY_PARQUET_NAME} or {SUMMARY_CSV_NAME} (has the run recorded a point yet?)")
 
 
 def _as_bool(value) -> bool:

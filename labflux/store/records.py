@@ -20,7 +20,8 @@ the store's); ``from_fields`` reads a line of any version.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields as dataclass_fields
+from dataclasses import dataclass, field
+from dataclasses import fields as dataclass_fields
 from enum import StrEnum
 from typing import Any, ClassVar
 
@@ -88,7 +89,7 @@ class JournalRecord:
         return {f.name: getattr(self, f.name) for f in dataclass_fields(self)}
 
     @classmethod
-    def from_fields(cls, ev: dict) -> "JournalRecord":
+    def from_fields(cls, ev: dict) -> JournalRecord:
         """The record of a journal line (any schema version: a missing field is its default)."""
         names = {f.name for f in dataclass_fields(cls)}
         return cls(**{k: v for k, v in ev.items() if k in names})
@@ -104,11 +105,14 @@ class BedEstimate:
     bed_collector_kg: float | None = 0.0
 
     def fields(self) -> dict[str, Any]:
-        return {"bed_estimate_kg": self.bed_estimate_kg, "bed_grains": self.bed_grains,
-                "bed_collector_kg": self.bed_collector_kg}
+        return {
+            "bed_estimate_kg": self.bed_estimate_kg,
+            "bed_grains": self.bed_grains,
+            "bed_collector_kg": self.bed_collector_kg,
+        }
 
     @classmethod
-    def of(cls, ev: dict) -> "BedEstimate | None":
+    def of(cls, ev: dict) -> BedEstimate | None:
         """The estimate a journal line carries (None: it carries none)."""
         if "bed_estimate_kg" not in ev:
             return None
@@ -170,7 +174,7 @@ class RepeatRecord(JournalRecord):
         return {"step": out.pop("step"), "kind": StepKind.ACQUIRE, **out}
 
     @classmethod
-    def from_fields(cls, ev: dict) -> "RepeatRecord":
+    def from_fields(cls, ev: dict) -> RepeatRecord:
         rec = super().from_fields(ev)
         assert isinstance(rec, RepeatRecord)
         return rec
@@ -216,8 +220,13 @@ class SkippedRepeat(JournalRecord):
     reason: str = ""
 
     def fields(self) -> dict[str, Any]:
-        return {"step": self.step, "kind": StepKind.SKIPPED, "point": self.point, "repeat": self.repeat,
-                "reason": self.reason}
+        return {
+            "step": self.step,
+            "kind": StepKind.SKIPPED,
+            "point": self.point,
+            "repeat": self.repeat,
+            "reason": self.reason,
+        }
 
 
 @dataclass(frozen=True)
@@ -327,7 +336,7 @@ class Designed(JournalRecord):
         return dict(self.decision)
 
     @classmethod
-    def from_fields(cls, ev: dict) -> "Designed":
+    def from_fields(cls, ev: dict) -> Designed:
         return cls({k: v for k, v in ev.items() if k not in ("event", "utc")})
 
 
@@ -353,8 +362,12 @@ class RunStopped(JournalRecord):
     interrupted: bool = field(default=False, repr=False)
 
     def fields(self) -> dict[str, Any]:
-        return {"reason": self.reason, "shaker_off": self.shaker_off, "shaker_state": self.shaker_state,
-                "shaker_error": self.shaker_error}
+        return {
+            "reason": self.reason,
+            "shaker_off": self.shaker_off,
+            "shaker_state": self.shaker_state,
+            "shaker_error": self.shaker_error,
+        }
 
     @property
     def event(self) -> Event:
@@ -380,22 +393,40 @@ def parse_event(ev: dict) -> JournalRecord | None:
     if name == Event.REPEAT_REDONE:
         return RepeatRecord.from_fields(ev)
     if name in BEGIN_EVENTS:
-        return RunBegun(int(ev.get("first_step") or 0), int(ev.get("n_steps") or 0),
-                        int(ev.get("schema") or UNVERSIONED_SCHEMA), resumed=name == Event.RESUMED)
+        return RunBegun(
+            int(ev.get("first_step") or 0),
+            int(ev.get("n_steps") or 0),
+            int(ev.get("schema") or UNVERSIONED_SCHEMA),
+            resumed=name == Event.RESUMED,
+        )
     if name in (Event.WORLD_CONFIRMED, Event.WORLD_REFUSED):
         return WorldVerdict(list(ev.get("changed") or []), confirmed=name == Event.WORLD_CONFIRMED)
     if name == Event.FINISHED:
         return RunFinished(list(ev.get("warnings") or []))
     if name in (Event.INTERRUPTED, Event.FAILED):
-        return RunStopped(str(ev.get("reason") or ""), ev.get("shaker_off"), str(ev.get("shaker_state") or "unknown"),
-                          ev.get("shaker_error"), interrupted=name == Event.INTERRUPTED)
+        return RunStopped(
+            str(ev.get("reason") or ""),
+            ev.get("shaker_off"),
+            str(ev.get("shaker_state") or "unknown"),
+            ev.get("shaker_error"),
+            interrupted=name == Event.INTERRUPTED,
+        )
     typed = _BY_EVENT.get(name)  # type: ignore[arg-type]
     return typed.from_fields(ev) if typed is not None else None
 
 
 _BY_EVENT: dict[Event, type[JournalRecord]] = {
-    cls.EVENT: cls for cls in (RepeatAbandoned, PointRedone, Rewound, OperatorWaiting, OperatorConfirmed,
-                               OperatorStepExtra, WorldChecked, Designed)
+    cls.EVENT: cls
+    for cls in (
+        RepeatAbandoned,
+        PointRedone,
+        Rewound,
+        OperatorWaiting,
+        OperatorConfirmed,
+        OperatorStepExtra,
+        WorldChecked,
+        Designed,
+    )
 }
 
 
@@ -413,8 +444,13 @@ def steps_done(events: list[dict]) -> list[RepeatRecord | SkippedRepeat | Operat
     """A journal's ``step_done`` records, in order (a step rewound and done again: each time),
     read with ``read_record``; not ``repeat_redone``: a repeat of a point redone whole is no
     step of the plan."""
-    return [rec for ev in events  # type: ignore[misc]
-            if ev.get("event") == Event.STEP_DONE and (rec := read_record(ev)) is not None]
+    out: list[RepeatRecord | SkippedRepeat | OperatorStepDone] = []
+    for ev in events:
+        if ev.get("event") == Event.STEP_DONE:
+            rec = read_record(ev)
+            if isinstance(rec, (RepeatRecord, SkippedRepeat, OperatorStepDone)):
+                out.append(rec)
+    return out
 
 
 def schema_version(events: list[dict]) -> int:
@@ -433,7 +469,8 @@ def repeats_of(events: list[dict]) -> dict[tuple[int, int], RepeatRecord]:
     for ev in events:
         name = ev.get("event")
         if name in (Event.STEP_DONE, Event.REPEAT_REDONE) and (
-                name == Event.REPEAT_REDONE or ev.get("kind") == StepKind.ACQUIRE):
+            name == Event.REPEAT_REDONE or ev.get("kind") == StepKind.ACQUIRE
+        ):
             rec = RepeatRecord.from_fields(ev)
             repeats[rec.key] = rec
         elif name == Event.REWOUND:

@@ -50,11 +50,17 @@ class Verification:
     def lines(self) -> list[str]:
         """What ``labflux verify`` prints for the folder."""
         if self.intact:
-            head = (f"{self.run_dir}: intact ({self.n_checked} file(s) match their checksums)" if self.n_checked else
-                    f"{self.run_dir}: no damage found, but not proven intact (no checksum to check against)")
+            head = (
+                f"{self.run_dir}: intact ({self.n_checked} file(s) match their checksums)"
+                if self.n_checked
+                else f"{self.run_dir}: no damage found, but not proven intact (no checksum to check against)"
+            )
             return [head, *(f"  note: {n}" for n in self.notes)]
-        return [f"{self.run_dir}: {len(self.problems)} problem(s)",
-                *(f"  {name}: {what}" for name, what in self.problems), *(f"  note: {n}" for n in self.notes)]
+        return [
+            f"{self.run_dir}: {len(self.problems)} problem(s)",
+            *(f"  {name}: {what}" for name, what in self.problems),
+            *(f"  note: {n}" for n in self.notes),
+        ]
 
 
 def verify_run(run_dir) -> Verification:
@@ -91,8 +97,10 @@ def verify_run(run_dir) -> Verification:
             report.problems.append((name, why))
     if unrecorded and digests:  # a run without any is said once (``_journal_events``)
         some = ", ".join(unrecorded[:3]) + (f" and {len(unrecorded) - 3} more" if len(unrecorded) > 3 else "")
-        report.notes.append(f"no checksum recorded for {some} (written before labflux journaled checksums, "
-                            f"or by hand): not proven intact")
+        report.notes.append(
+            f"no checksum recorded for {some} (written before labflux journaled checksums, "
+            f"or by hand): not proven intact"
+        )
     if MANIFEST_NAME in intact:
         _check_manifest(run_dir, report)
     for name in expected:
@@ -142,8 +150,13 @@ def _journal_events(run_dir: pathlib.Path, report: Verification) -> list[dict]:
         else:
             bad.append(n)
     if bad:
-        report.problems.append((JOURNAL_NAME, f"line(s) {', '.join(map(str, bad[:5]))}"
-                                              f"{' ...' if len(bad) > 5 else ''} are not JSON records (damaged)"))
+        report.problems.append(
+            (
+                JOURNAL_NAME,
+                f"line(s) {', '.join(map(str, bad[:5]))}"
+                f"{' ...' if len(bad) > 5 else ''} are not JSON records (damaged)",
+            )
+        )
     if events and not any(e.get("event") == Event.FILE for e in events):
         report.notes.append("the journal records no checksums (a run written before labflux journaled them)")
     schema = _schema_note(events)
@@ -195,8 +208,11 @@ def _same_content(parquet: pathlib.Path, csv: pathlib.Path, mt: bool) -> str | N
             csv_meta = json.loads(first.decode("utf-8").split(":", 1)[1])
             skip = 1
         types = {f.name: f.type for f in table.schema if not pa.types.is_null(f.type)}
-        other = pacsv.read_csv(csv, read_options=pacsv.ReadOptions(skip_rows=skip),
-                               convert_options=pacsv.ConvertOptions(column_types=types, strings_can_be_null=True))
+        other = pacsv.read_csv(
+            csv,
+            read_options=pacsv.ReadOptions(skip_rows=skip),
+            convert_options=pacsv.ConvertOptions(column_types=types, strings_can_be_null=True),
+        )
     except Exception as exc:  # noqa: BLE001 - pyarrow and json raise many kinds
         return f"cannot be compared ({' '.join(str(exc).split())[:200]})"
     if other.column_names != table.column_names:
@@ -221,6 +237,7 @@ def _same_cell(x, y) -> bool:
     if isinstance(x, float) and isinstance(y, float):
         return x == y or (math.isnan(x) and math.isnan(y))
     if x is None or y is None:
-        return (x is None or x == "" or (isinstance(x, float) and math.isnan(x))) and \
-               (y is None or y == "" or (isinstance(y, float) and math.isnan(y)))
+        return (x is None or x == "" or (isinstance(x, float) and math.isnan(x))) and (
+            y is None or y == "" or (isinstance(y, float) and math.isnan(y))
+        )
     return x == y

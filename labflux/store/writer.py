@@ -25,9 +25,9 @@ import json
 import os
 import re
 import threading
-from time import monotonic as _wall_s  # the wall clock the held chunks wait on
 from contextlib import contextmanager
 from pathlib import Path
+from time import monotonic as _wall_s  # the wall clock the held chunks wait on
 
 import numpy as np
 import pyarrow as pa
@@ -37,9 +37,6 @@ import pyarrow.parquet as pq
 from labflux.errors import StorageFault, UserError
 from labflux.safefile import atomic_write_bytes, open_append, open_new, remove_quietly
 from labflux.store.arrow_columns import numeric_column, table_from_rows
-from labflux.store.integrity import relative_name
-from labflux.store.records import Event
-from labflux.store.reader import read_journal, read_manifest
 from labflux.store.contract import (
     DATA_DIR_NAME,
     JOURNAL_NAME,
@@ -53,6 +50,9 @@ from labflux.store.contract import (
     SUMMARY_PARQUET_NAME,
     repeat_stem,
 )
+from labflux.store.integrity import relative_name
+from labflux.store.reader import read_journal, read_manifest
+from labflux.store.records import Event
 
 #: The longest protocol name a run folder's name starts with (the rest: its UTC time).
 RUN_NAME_MAX_CHARS = 120
@@ -92,8 +92,9 @@ class RepeatWriter:
     the metadata and header lines are flushed at once: the ``.csv.part`` is a readable m(t) of
     no rows until its chunks come."""
 
-    def __init__(self, data_dir: Path, point: int, repeat: int, metadata: dict, on_placed=None,
-                 flush_after_s: float = 0.0):
+    def __init__(
+        self, data_dir: Path, point: int, repeat: int, metadata: dict, on_placed=None, flush_after_s: float = 0.0
+    ):
         self.on_placed = on_placed or _placed_nowhere
         self.stem = repeat_stem(point, repeat)
         self.csv_path = data_dir / f"{self.stem}.csv"
@@ -116,20 +117,22 @@ class RepeatWriter:
     def append(self, t_s, mass_kg, stable, gamma_a, gamma_b, gamma_t_s=np.nan) -> None:
         """One chunk of readings; Γ and its reading time held (or given per sample)."""
         n = len(t_s)
-        self._columns.append((
-            np.array(t_s, np.float64),
-            np.array(mass_kg, np.float64),
-            np.array(stable, bool),
-            _held(gamma_a, n),
-            _held(gamma_b, n),
-            _held(gamma_t_s, n),
-        ))
+        self._columns.append(
+            (
+                np.array(t_s, np.float64),
+                np.array(mass_kg, np.float64),
+                np.array(stable, bool),
+                _held(gamma_a, n),
+                _held(gamma_b, n),
+                _held(gamma_t_s, n),
+            )
+        )
         if self.flush_after_s <= 0 or _wall_s() - self._flushed_at >= self.flush_after_s:
             self.flush()
 
     def flush(self) -> None:
         """The chunks not written yet to the ``.csv.part``, in one batch, flushed to the OS."""
-        pending = self._columns[self._written:]
+        pending = self._columns[self._written :]
         if not pending:
             return
         if len(pending) == 1:
@@ -204,8 +207,10 @@ class RepeatWriter:
         except BaseException:
             remove_quietly(tmp)
             raise
-        self._prepared = [(tmp, self.parquet_path, hashlib.sha256(data).hexdigest(), len(data)),
-                          (self.part_path, self.csv_path, csv_sha.hexdigest(), csv_size)]
+        self._prepared = [
+            (tmp, self.parquet_path, hashlib.sha256(data).hexdigest(), len(data)),
+            (self.part_path, self.csv_path, csv_sha.hexdigest(), csv_size),
+        ]
 
     def abort(self) -> None:
         """Close the partial CSV where it is (``.csv.part``): what was measured survives."""
@@ -217,7 +222,6 @@ class RepeatWriter:
             except Exception:  # noqa: BLE001 - broken by the fault being handled (a full disk)
                 pass
         self.closed = True
-
 
     def set_aside(self, attempt: int) -> Path:
         """Close an abandoned attempt and keep its partial CSV as ``pNNN_rRR.abandoned<attempt>.part``
@@ -266,7 +270,7 @@ class RunStore:
 
     # -- creation ---------------------------------------------------------------------------
     @classmethod
-    def create(cls, out_dir: Path, name: str, manifest: dict) -> "RunStore":
+    def create(cls, out_dir: Path, name: str, manifest: dict) -> RunStore:
         out_dir = Path(out_dir)
         try:
             out_dir.mkdir(parents=True, exist_ok=True)
@@ -282,8 +286,9 @@ class RunStore:
             except FileExistsError:
                 continue
             except OSError as exc:
-                raise UserError(f"--out {out_dir}: cannot create the run folder {run_dir.name}: "
-                                f"{exc.strerror or exc}") from None
+                raise UserError(
+                    f"--out {out_dir}: cannot create the run folder {run_dir.name}: {exc.strerror or exc}"
+                ) from None
         else:  # pragma: no cover
             raise UserError(f"--out {out_dir}: cannot find a free run folder name")
         store = cls(run_dir)
@@ -292,7 +297,7 @@ class RunStore:
         return store
 
     @classmethod
-    def open_existing(cls, run_dir: Path) -> "RunStore":
+    def open_existing(cls, run_dir: Path) -> RunStore:
         """A run folder to go on writing (``--resume``): its manifest and journal there, no
         symbolic link among its files (it would be written through), and writable."""
         store = cls(Path(run_dir))
@@ -312,8 +317,10 @@ class RunStore:
             pass
         for path in names:
             if path.is_symlink():
-                raise UserError(f"--resume {self.run_dir}: {relative_name(self.run_dir, path)} is a symbolic link "
-                                f"(to {os.readlink(path)}), not the run's own file; remove it and resume again")
+                raise UserError(
+                    f"--resume {self.run_dir}: {relative_name(self.run_dir, path)} is a symbolic link "
+                    f"(to {os.readlink(path)}), not the run's own file; remove it and resume again"
+                )
 
     def probe_writable(self) -> None:
         """A ``UserError`` when the folder or its ``data/`` cannot take a new file (read-only,
@@ -324,8 +331,7 @@ class RunStore:
                 with open_new(probe):
                     pass
             except OSError as exc:
-                raise UserError(f"--resume {self.run_dir}: cannot write in {folder}: "
-                                f"{exc.strerror or exc}") from None
+                raise UserError(f"--resume {self.run_dir}: cannot write in {folder}: {exc.strerror or exc}") from None
             finally:
                 remove_quietly(probe)
 
@@ -389,16 +395,16 @@ class RunStore:
 
     # -- data -------------------------------------------------------------------------------
     def repeat_writer(self, point: int, repeat: int, metadata: dict, flush_after_s: float = 0.0) -> RepeatWriter:
-        return RepeatWriter(self.data_dir, point, repeat, metadata, on_placed=self._placed,
-                            flush_after_s=flush_after_s)
+        return RepeatWriter(self.data_dir, point, repeat, metadata, on_placed=self._placed, flush_after_s=flush_after_s)
 
     def write_summary(self, rows: list[dict], extra_columns: tuple[str, ...] = ()) -> None:
         """The contract's columns in order, then ``extra_columns`` (the protocol's ``[metadata]``
         keys); every required column must be in each row, an optional one a row lacks is left
         empty, and other keys of the rows are not written."""
         columns = (*SUMMARY_COLUMNS, *(c for c in extra_columns if c not in SUMMARY_COLUMNS))
-        table = table_from_rows([{c: row[c] if c in REQUIRED_SUMMARY_COLUMNS else row.get(c) for c in columns}
-                                 for row in rows], columns)
+        table = table_from_rows(
+            [{c: row[c] if c in REQUIRED_SUMMARY_COLUMNS else row.get(c) for c in columns} for row in rows], columns
+        )
         for path, write in (
             (self.run_dir / SUMMARY_PARQUET_NAME, pq.write_table),
             (self.run_dir / SUMMARY_CSV_NAME, pacsv.write_csv),

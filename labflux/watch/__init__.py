@@ -4,8 +4,16 @@
 import importlib
 
 #: name → the module that defines it; imported on first use, so ``labflux --help`` stays fast
-_WHERE = {"CurrentRepeat": "frame", "Frame": "frame", "PointFlux": "frame", "read_frame": "frame",
-          "LiveView": "live", "live_view": "live", "start_live_view": "live", "render_text": "render"}
+_WHERE = {
+    "CurrentRepeat": "frame",
+    "Frame": "frame",
+    "PointFlux": "frame",
+    "read_frame": "frame",
+    "LiveView": "live",
+    "live_view": "live",
+    "start_live_view": "live",
+    "render_text": "render",
+}
 __all__ = sorted(_WHERE)
 
 

@@ -23,9 +23,16 @@ from labflux.analysis.repeats import point_statistics
 from labflux.errors import UserError
 from labflux.protocol.labtime import finished_step_s
 from labflux.store.confirm import read_confirmation
+from labflux.store.contract import (
+    DATA_DIR_NAME,
+    JOURNAL_NAME,
+    MANIFEST_NAME,
+    RUN_LOG_NAME,
+    SUMMARY_CSV_NAME,
+    SUMMARY_PARQUET_NAME,
+    mt_path,
+)
 from labflux.store.integrity import check_existing_files
-from labflux.store.contract import (DATA_DIR_NAME, JOURNAL_NAME, MANIFEST_NAME, RUN_LOG_NAME, SUMMARY_CSV_NAME,
-                                    SUMMARY_PARQUET_NAME, mt_path)
 from labflux.store.reader import (
     read_journal,
     read_manifest,
@@ -34,8 +41,19 @@ from labflux.store.reader import (
     read_mt_partial,
     read_summary,
 )
-from labflux.store.records import (BEGIN_EVENTS, END_EVENTS, Event, OperatorStepDone, OperatorWaiting, RepeatAbandoned,
-                                   RepeatRecord, RunBegun, SkippedRepeat, read_record, steps_done)
+from labflux.store.records import (
+    BEGIN_EVENTS,
+    END_EVENTS,
+    Event,
+    OperatorStepDone,
+    OperatorWaiting,
+    RepeatAbandoned,
+    RepeatRecord,
+    RunBegun,
+    SkippedRepeat,
+    read_record,
+    steps_done,
+)
 
 
 @dataclass(frozen=True)
@@ -145,8 +163,7 @@ def read_frame(run_dir, now: float | None = None, detail: bool = True) -> Frame:
 
     done = steps_done(events)
     acquired = [r for r in done if isinstance(r, RepeatRecord)]
-    current = (_current_repeat(run_dir, acquired, transient_s, acquisition_s) if detail or status == "running"
-               else None)
+    current = _current_repeat(run_dir, acquired, transient_s, acquisition_s) if detail or status == "running" else None
     in_progress_s = _acquired_s(current) if current is not None and current.in_progress else 0.0
     lab_done_s = sum(_step_lab_s(e, acquisition_s) for e in done) + in_progress_s
     lab_estimate_s = float(manifest.get("estimated_lab_s") or 0.0)
@@ -190,8 +207,9 @@ def _operator_wait(run_dir: pathlib.Path, events: list[dict]) -> OperatorWait | 
                 step = int(rec.step)
             except (KeyError, TypeError, ValueError):
                 return None
-            return OperatorWait(step, wait, str(rec.kind or ""), str(rec.message or ""), str(e.get("utc") or ""),
-                                confirmed)
+            return OperatorWait(
+                step, wait, str(rec.kind or ""), str(rec.message or ""), str(e.get("utc") or ""), confirmed
+            )
         if name in (Event.OPERATOR_CONFIRMED, Event.STEP_DONE, *BEGIN_EVENTS, *END_EVENTS):
             return None
     return None
@@ -205,10 +223,15 @@ def _flags(events: list[dict]) -> list[Flag]:
             flags.append(Flag(int(rec.point), int(rec.repeat), "abandoned", str(rec.fault or "")))
         elif isinstance(rec, SkippedRepeat):
             flags.append(Flag(int(rec.point), int(rec.repeat), "skipped", str(rec.reason or "")))
-        elif (isinstance(rec, RepeatRecord) and e.get("event") == Event.STEP_DONE
-              and int(rec.flux_outliers or 0) > 0):
-            flags.append(Flag(int(rec.point), int(rec.repeat), "outliers",
-                              f"{int(rec.flux_outliers or 0)} sample(s) left out of the fit"))
+        elif isinstance(rec, RepeatRecord) and e.get("event") == Event.STEP_DONE and int(rec.flux_outliers or 0) > 0:
+            flags.append(
+                Flag(
+                    int(rec.point),
+                    int(rec.repeat),
+                    "outliers",
+                    f"{int(rec.flux_outliers or 0)} sample(s) left out of the fit",
+                )
+            )
     return flags
 
 
@@ -273,8 +296,9 @@ def _running_fit(t: np.ndarray, m: np.ndarray, transient_s: float, meta: dict) -
     return SlopeFit(flux.flux_kg_s, flux.stderr_kg_s, intercept, line.n_samples, line.t_start_s, line.t_end_s)
 
 
-def _current_repeat(run_dir: pathlib.Path, acquired: list[RepeatRecord], transient_s: float,
-                    acquisition_s: float) -> CurrentRepeat | None:
+def _current_repeat(
+    run_dir: pathlib.Path, acquired: list[RepeatRecord], transient_s: float, acquisition_s: float
+) -> CurrentRepeat | None:
     found = _latest_repeat_data(run_dir, acquired)
     if found is None:
         return None
@@ -368,8 +392,19 @@ def _points(run_dir: pathlib.Path, status: str, acquired: list[RepeatRecord]) ->
     if status != "running" and any((run_dir / n).is_file() for n in (SUMMARY_PARQUET_NAME, SUMMARY_CSV_NAME)):
         summary = read_summary(run_dir)
         summary = summary[summary["n_repeats"] > 0]
-        return [PointFlux(int(r.point), bool(r.vibrated), float(r.frequency_hz), float(r.gamma), float(r.vmax_m_s),
-                          float(r.flux_kg_s), float(r.flux_std_kg_s), int(r.n_repeats)) for r in summary.itertuples()]
+        return [
+            PointFlux(
+                int(r.point),
+                bool(r.vibrated),
+                float(r.frequency_hz),
+                float(r.gamma),
+                float(r.vmax_m_s),
+                float(r.flux_kg_s),
+                float(r.flux_std_kg_s),
+                int(r.n_repeats),
+            )
+            for r in summary.itertuples()
+        ]
     by_point: dict[int, dict[int, RepeatRecord]] = {}
     for r in acquired:
         by_point.setdefault(int(r.point), {})[int(r.repeat)] = r  # a resume redoes a repeat
@@ -379,9 +414,18 @@ def _points(run_dir: pathlib.Path, status: str, acquired: list[RepeatRecord]) ->
         path = mt_path(run_dir, index, records[0].repeat)
         meta = _finished_metadata(path) if path is not None else {}
         stats = point_statistics([r.flux_kg_s for r in records])
-        points.append(PointFlux(index, bool(meta.get("vibrated", False)), float(meta.get("frequency_hz", math.nan)),
-                                float(meta.get("gamma", math.nan)), float(meta.get("vmax_m_s", math.nan)),
-                                stats.flux_kg_s, stats.flux_std_kg_s, stats.n_repeats))
+        points.append(
+            PointFlux(
+                index,
+                bool(meta.get("vibrated", False)),
+                float(meta.get("frequency_hz", math.nan)),
+                float(meta.get("gamma", math.nan)),
+                float(meta.get("vmax_m_s", math.nan)),
+                stats.flux_kg_s,
+                stats.flux_std_kg_s,
+                stats.n_repeats,
+            )
+        )
     return points
 
 
@@ -415,15 +459,21 @@ def _pace(events, done, status, lab_done_s, in_progress_s, lab_estimate_s, acqui
     t0 = _utc_seconds(events[starts[-1]].get("utc"))  # the store's time of the record
     if t0 is None:
         return None, None
-    ended = [e for e in events[starts[-1]:] if e.get("event") in END_EVENTS]
+    ended = [e for e in events[starts[-1] :] if e.get("event") in END_EVENTS]
     t1 = _utc_seconds(ended[-1].get("utc")) if ended else None
     wall_s = max(0.0, (t1 if t1 is not None else now) - t0)
     if status == "complete":
         return wall_s, 0.0
     # The pace is wall time per lab second of acquiring (settle, tare, acquisition): an operator
     # step takes what the person (or the emulated operator) takes, not the plan's estimate.
-    acquired_since_s = sum(_step_lab_s(r, acquisition_s) for r in done
-                           if isinstance(r, RepeatRecord) and int(r.step) >= begun.first_step) + in_progress_s
+    acquired_since_s = (
+        sum(
+            _step_lab_s(r, acquisition_s)
+            for r in done
+            if isinstance(r, RepeatRecord) and int(r.step) >= begun.first_step
+        )
+        + in_progress_s
+    )
     if status != "running" or acquired_since_s <= 0.0 or wall_s <= 0.0:
         return wall_s, None
     return wall_s, max(0.0, lab_estimate_s - lab_done_s) * wall_s / acquired_since_s

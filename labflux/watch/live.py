@@ -27,8 +27,7 @@ def frame_text(run_dir, width: int, height: int, color: bool) -> str:
         return f"labflux watch: {exc}"
 
 
-def live_view(run_dir, stop_event: threading.Event, interval_s: float = 1.0, console=None,
-              screen: bool = True) -> None:
+def live_view(run_dir, stop_event: threading.Event, interval_s: float = 1.0, console=None, screen: bool = True) -> None:
     """Redraw the frame of ``run_dir`` in place every ``interval_s`` until ``stop_event`` is set
     (or Ctrl-C, in the main thread). The terminal is restored on the way out."""
     console = console or Console()
@@ -61,7 +60,7 @@ class LiveView:
         except Exception as exc:  # the view must never stop the run
             self.error = exc
 
-    def start(self) -> "LiveView":
+    def start(self) -> LiveView:
         self._thread.start()
         return self
 

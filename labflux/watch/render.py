@@ -43,16 +43,22 @@ def header_lines(frame: Frame) -> list[str]:
     if c is None:
         where = "no repeat started yet"
     else:
-        doing = (f"acquiring {c.t_s[-1] if c.t_s.size else 0.0:.1f} of {c.acquisition_s:g} s" if c.in_progress and f.running
-                 else "partial, not finished" if c.in_progress else "finished")
+        doing = (
+            f"acquiring {c.t_s[-1] if c.t_s.size else 0.0:.1f} of {c.acquisition_s:g} s"
+            if c.in_progress and f.running
+            else "partial, not finished"
+            if c.in_progress
+            else "finished"
+        )
         where = f"point {c.point} of {_span(f.n_points)}, repeat {c.repeat} of {_span(f.n_repeats)} ({c.stem}, {doing})"
     idle = f" · last write {f.idle_s:.0f} s ago" if f.idle_s is not None and f.idle_s >= 30 else ""
     lines.append(f"{where} · repeats done {f.acquisitions_done}/{f.n_acquisitions}{idle}")
     pct = f" ({100 * f.lab_done_s / f.lab_estimate_s:.0f} %)" if f.lab_estimate_s > 0 else ""
-    eta = ("done" if f.status == "complete" else f"ETA {hms(f.eta_s)} at the pace so far" if f.running
-           else "not running")
-    lines.append(f"lab time {hms(f.lab_done_s)} of the plan's {hms(f.lab_estimate_s)}{pct} · "
-                 f"wall time {hms(f.wall_elapsed_s)} · {eta}")
+    eta = "done" if f.status == "complete" else f"ETA {hms(f.eta_s)} at the pace so far" if f.running else "not running"
+    lines.append(
+        f"lab time {hms(f.lab_done_s)} of the plan's {hms(f.lab_estimate_s)}{pct} · "
+        f"wall time {hms(f.wall_elapsed_s)} · {eta}"
+    )
     return lines
 
 
@@ -61,8 +67,11 @@ def point_lines(points: list[PointFlux], limit: int) -> list[str]:
     lines = ["point  f (Hz)    Γ  v_max (m/s)  Φ (g/s)  ± std    n"]
     for p in points[-limit:] if limit > 0 else []:
         std = f"{p.flux_std_kg_s * 1e3:7.3f}" if math.isfinite(p.flux_std_kg_s) else "      –"
-        drive = (f"{p.frequency_hz:6.4g} {p.gamma:4.3g} {p.vmax_m_s:12.3g}" if p.vibrated
-                 else f"{'–':>6} {'–':>4} {'unvibrated':>12}")
+        drive = (
+            f"{p.frequency_hz:6.4g} {p.gamma:4.3g} {p.vmax_m_s:12.3g}"
+            if p.vibrated
+            else f"{'–':>6} {'–':>4} {'unvibrated':>12}"
+        )
         lines.append(f"{p.point:5d} {drive} {p.flux_kg_s * 1e3:8.3f} {std} {p.n_repeats:4d}")
     if len(points) > limit > 0:
         lines.insert(1, f"  ... {len(points) - limit} earlier point(s)")
@@ -189,8 +198,12 @@ def draw_figure(frame: Frame, fig) -> None:
         ax_mt.plot(c.t_s, c.mass_kg * 1e3, lw=0.8, label="m")
         if c.fit is not None:
             ts = np.array([c.fit.t_start_s, c.fit.t_end_s])
-            ax_mt.plot(ts, (c.fit.intercept_kg + c.fit.flux_kg_s * ts) * 1e3, "--",
-                       label=f"fit Φ = {c.fit.flux_kg_s * 1e3:.3f} g/s")
+            ax_mt.plot(
+                ts,
+                (c.fit.intercept_kg + c.fit.flux_kg_s * ts) * 1e3,
+                "--",
+                label=f"fit Φ = {c.fit.flux_kg_s * 1e3:.3f} g/s",
+            )
         ax_mt.axvline(c.transient_s, color="0.6", lw=0.6)
         ax_mt.legend(loc="upper left", fontsize=7)
         if c.vibrated:
@@ -199,12 +212,19 @@ def draw_figure(frame: Frame, fig) -> None:
             ax_gamma.axhline(c.gamma, color="0.6", lw=0.6)
             ax_gamma.legend(loc="lower right", fontsize=7)
         ax_mt.set_title(c.stem, fontsize=8)
-    for group, fmt, label in (([p for p in frame.points if p.vibrated], "o", "vibrated"),
-                              ([p for p in frame.points if not p.vibrated], "x", "unvibrated")):
+    for group, fmt, label in (
+        ([p for p in frame.points if p.vibrated], "o", "vibrated"),
+        ([p for p in frame.points if not p.vibrated], "x", "unvibrated"),
+    ):
         if group:
-            ax_flux.errorbar([p.vmax_m_s if p.vibrated else 0.0 for p in group], [p.flux_kg_s * 1e3 for p in group],
-                             yerr=[p.flux_std_kg_s * 1e3 if math.isfinite(p.flux_std_kg_s) else 0.0 for p in group],
-                             fmt=fmt, capsize=3, label=label)
+            ax_flux.errorbar(
+                [p.vmax_m_s if p.vibrated else 0.0 for p in group],
+                [p.flux_kg_s * 1e3 for p in group],
+                yerr=[p.flux_std_kg_s * 1e3 if math.isfinite(p.flux_std_kg_s) else 0.0 for p in group],
+                fmt=fmt,
+                capsize=3,
+                label=label,
+            )
     if frame.points:
         ax_flux.legend(fontsize=7)
     ax_mt.set(xlabel="t (s)", ylabel="m (g)")

@@ -30,8 +30,14 @@ from urllib.parse import urlencode
 from starlette.applications import Starlette
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import Request
-from starlette.responses import (FileResponse, JSONResponse, PlainTextResponse, RedirectResponse, Response,
-                                 StreamingResponse)
+from starlette.responses import (
+    FileResponse,
+    JSONResponse,
+    PlainTextResponse,
+    RedirectResponse,
+    Response,
+    StreamingResponse,
+)
 from starlette.routing import Route
 
 from labflux.errors import UserError
@@ -49,13 +55,21 @@ KEEPALIVE_S = 15.0
 #: A running run is sent again this often even when its files did not change (wall time, ETA) [s].
 RUNNING_REFRESH_S = 5.0
 #: Files of a run shown in the browser (the rest are downloaded); never HTML or SVG.
-INLINE_TYPES = {".png": "image/png", ".csv": "text/plain", ".json": "text/plain", ".jsonl": "text/plain",
-                ".log": "text/plain", ".md": "text/plain", ".txt": "text/plain", ".toml": "text/plain",
-                ".part": "text/plain"}
+INLINE_TYPES = {
+    ".png": "image/png",
+    ".csv": "text/plain",
+    ".json": "text/plain",
+    ".jsonl": "text/plain",
+    ".log": "text/plain",
+    ".md": "text/plain",
+    ".txt": "text/plain",
+    ".toml": "text/plain",
+    ".part": "text/plain",
+}
 
 SECURITY_HEADERS = {
     "Content-Security-Policy": "default-src 'self'; img-src 'self' data:; style-src 'self'; script-src 'self'; "
-                               "connect-src 'self'; frame-ancestors 'none'; base-uri 'none'; form-action 'none'",
+    "connect-src 'self'; frame-ancestors 'none'; base-uri 'none'; form-action 'none'",
     "X-Content-Type-Options": "nosniff",
     "Referrer-Policy": "no-referrer",
     "X-Frame-Options": "DENY",
@@ -77,13 +91,19 @@ class TokenGate:
             return
         request = Request(scope)
         query_token = request.query_params.get("token")
-        presented = [auth.bearer(request.headers.get("authorization")), request.headers.get(auth.TOKEN_HEADER),
-                     request.cookies.get(self.cookie), query_token]
+        presented = [
+            auth.bearer(request.headers.get("authorization")),
+            request.headers.get(auth.TOKEN_HEADER),
+            request.cookies.get(self.cookie),
+            query_token,
+        ]
         if not any(auth.same_token(p, self.token) for p in presented):
             response = PlainTextResponse(
                 "401 Unauthorized: this labflux server needs its access token (open the URL it printed, "
-                "or send Authorization: Bearer TOKEN)\n", status_code=401,
-                headers={"WWW-Authenticate": 'Bearer realm="labflux"', **SECURITY_HEADERS})
+                "or send Authorization: Bearer TOKEN)\n",
+                status_code=401,
+                headers={"WWW-Authenticate": 'Bearer realm="labflux"', **SECURITY_HEADERS},
+            )
             await response(scope, receive, send)
             return
         if query_token is not None and request.method == "GET":
@@ -97,8 +117,11 @@ class TokenGate:
 
         async def send_with_headers(message):
             if message["type"] == "http.response.start":
-                headers = [(k, v) for k, v in message.get("headers", [])
-                           if k.decode("latin-1").lower() not in {h.lower() for h in SECURITY_HEADERS}]
+                headers = [
+                    (k, v)
+                    for k, v in message.get("headers", [])
+                    if k.decode("latin-1").lower() not in {h.lower() for h in SECURITY_HEADERS}
+                ]
                 headers += [(k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in SECURITY_HEADERS.items()]
                 message = {**message, "headers": headers}
             await send(message)
@@ -113,8 +136,11 @@ def create_app(run_dirs, token: str, port: int = 8765, allow_operator: bool = Fa
     pages = {name: (STATIC_DIR / name).read_text(encoding="utf-8") for name in ("index.html", "run.html")}
     # the page sends the token back in a header to confirm a step (a cross-site form cannot)
     pages["run.html"] = pages["run.html"].replace("{{operator_token}}", token if allow_operator else "")
-    static = {p.relative_to(STATIC_DIR).as_posix(): p for p in STATIC_DIR.rglob("*")
-              if p.is_file() and not p.name.endswith(".html")}
+    static = {
+        p.relative_to(STATIC_DIR).as_posix(): p
+        for p in STATIC_DIR.rglob("*")
+        if p.is_file() and not p.name.endswith(".html")
+    }
 
     rows_cache, details_cache = FrameCache(read_row), FrameCache(lambda ref: _detail(ref, allow_operator))
 
@@ -162,23 +188,35 @@ def create_app(run_dirs, token: str, port: int = 8765, allow_operator: bool = Fa
         return FileResponse(path, media_type=inline, content_disposition_type="inline", filename=path.name)
 
     async def stream_runs(request: Request):
-        return _event_stream(request, catalog.signature, rows,
-                             lambda payload: any(r.get("status") == "running" for r in payload), wrap="runs")
+        return _event_stream(
+            request,
+            catalog.signature,
+            rows,
+            lambda payload: any(r.get("status") == "running" for r in payload),
+            wrap="runs",
+        )
 
     async def stream_run(request: Request):
         ref = found(request)
-        return _event_stream(request, lambda: run_signature(ref),
-                             lambda: details_cache.get(ref), lambda payload: payload.get("status") == "running")
+        return _event_stream(
+            request,
+            lambda: run_signature(ref),
+            lambda: details_cache.get(ref),
+            lambda payload: payload.get("status") == "running",
+        )
 
     async def confirm_operator(request: Request):
         ref = found(request)
         if not allow_operator:
-            return JSONResponse({"error": "this server does not confirm operator steps (start it with "
-                                          "--allow-operator)"}, status_code=403)
+            return JSONResponse(
+                {"error": "this server does not confirm operator steps (start it with --allow-operator)"},
+                status_code=403,
+            )
         header = auth.bearer(request.headers.get("authorization")) or request.headers.get(auth.TOKEN_HEADER)
         if not auth.same_token(header, token):
-            return JSONResponse({"error": "the token must come in a header (X-Labflux-Token or Authorization)"},
-                                status_code=403)
+            return JSONResponse(
+                {"error": "the token must come in a header (X-Labflux-Token or Authorization)"}, status_code=403
+            )
         try:
             body = json.loads(await request.body() or b"{}")
             wait = body["wait"]
@@ -244,8 +282,11 @@ class FrameCache:
         now = time.monotonic()
         with self._lock:
             kept = self._kept.get(ref.path)
-        if kept is not None and kept[0] == sig and (kept[2].get("status") != "running"
-                                                    or now - kept[1] < RUNNING_REFRESH_S):
+        if (
+            kept is not None
+            and kept[0] == sig
+            and (kept[2].get("status") != "running" or now - kept[1] < RUNNING_REFRESH_S)
+        ):
             return kept[2]
         value = self.read(ref)
         with self._lock:

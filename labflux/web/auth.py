@@ -49,8 +49,10 @@ def load_or_create_token(path) -> str:
     if stat.S_ISLNK(st.st_mode) or not stat.S_ISREG(st.st_mode):
         raise UserError(f"--token-file {path}: not a regular file")
     if st.st_mode & 0o077:
-        raise UserError(f"--token-file {path}: others may read it (mode {stat.S_IMODE(st.st_mode):o}); "
-                        f"chmod 600 it or remove it for a new one")
+        raise UserError(
+            f"--token-file {path}: others may read it (mode {stat.S_IMODE(st.st_mode):o}); "
+            f"chmod 600 it or remove it for a new one"
+        )
     try:
         token = path.read_text(encoding="ascii").strip()
     except (OSError, UnicodeDecodeError) as exc:

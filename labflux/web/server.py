@@ -20,8 +20,9 @@ def bind(host: str, port: int) -> socket.socket:
     if not 0 <= port <= 65535:
         raise UserError(f"--port {port}: must be 0-65535")
     try:
-        family, kind, proto, _, address = socket.getaddrinfo(host or None, port, type=socket.SOCK_STREAM,
-                                                             flags=socket.AI_PASSIVE)[0]
+        family, kind, proto, _, address = socket.getaddrinfo(
+            host or None, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE
+        )[0]
     except socket.gaierror as exc:
         raise UserError(f"--host {host}: {exc.strerror}") from None
     sock = socket.socket(family, kind, proto)
@@ -57,10 +58,12 @@ def serve(run_dirs, host: str = "127.0.0.1", port: int = 8765, token_file=None, 
     print(f"labflux serve: the runs under {', '.join(run_dirs)} ({what}); Ctrl-C stops serving. Open:", flush=True)
     print(f"    {url_for(host, bound_port, token)}", flush=True)
     if host not in ("127.0.0.1", "localhost", "::1"):
-        print("labflux serve: listening beyond this machine; anyone with the URL (its token) sees the runs",
-              file=sys.stderr, flush=True)
-    config = uvicorn.Config(app, log_level="warning", access_log=False, lifespan="off",
-                            timeout_graceful_shutdown=1)
+        print(
+            "labflux serve: listening beyond this machine; anyone with the URL (its token) sees the runs",
+            file=sys.stderr,
+            flush=True,
+        )
+    config = uvicorn.Config(app, log_level="warning", access_log=False, lifespan="off", timeout_graceful_shutdown=1)
     try:
         uvicorn.Server(config).run(sockets=[sock])
     finally:

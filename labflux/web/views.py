@@ -62,19 +62,33 @@ def current_json(frame: Frame) -> dict | None:
     every = max(1, math.ceil(c.t_s.size / MAX_DRAWN_SAMPLES))
     fit = None
     if c.fit is not None:
-        fit = {"flux_kg_s": _num(c.fit.flux_kg_s), "stderr_kg_s": _num(c.fit.stderr_kg_s),
-               "intercept_kg": _num(c.fit.intercept_kg), "t_start_s": _num(c.fit.t_start_s),
-               "t_end_s": _num(c.fit.t_end_s), "n_samples": int(c.fit.n_samples)}
+        fit = {
+            "flux_kg_s": _num(c.fit.flux_kg_s),
+            "stderr_kg_s": _num(c.fit.stderr_kg_s),
+            "intercept_kg": _num(c.fit.intercept_kg),
+            "t_start_s": _num(c.fit.t_start_s),
+            "t_end_s": _num(c.fit.t_end_s),
+            "n_samples": int(c.fit.n_samples),
+        }
     return {
-        "point": c.point, "repeat": c.repeat, "stem": c.stem, "in_progress": c.in_progress,
-        "vibrated": c.vibrated, "frequency_hz": _num(c.frequency_hz), "gamma": _num(c.gamma),
-        "transient_s": _num(c.transient_s), "acquisition_s": _num(c.acquisition_s),
+        "point": c.point,
+        "repeat": c.repeat,
+        "stem": c.stem,
+        "in_progress": c.in_progress,
+        "vibrated": c.vibrated,
+        "frequency_hz": _num(c.frequency_hz),
+        "gamma": _num(c.gamma),
+        "transient_s": _num(c.transient_s),
+        "acquisition_s": _num(c.acquisition_s),
         "acquired_s": _num(c.t_s[-1]) if c.t_s.size else 0.0,
-        "n_samples": int(c.t_s.size), "every": every,
-        "t_s": _series(c.t_s, every), "mass_kg": _series(c.mass_kg, every),
+        "n_samples": int(c.t_s.size),
+        "every": every,
+        "t_s": _series(c.t_s, every),
+        "mass_kg": _series(c.mass_kg, every),
         "gamma_a": _series(c.gamma_a, every) if c.vibrated else [],
         "gamma_b": _series(c.gamma_b, every) if c.vibrated else [],
-        "fit": fit, "fit_note": c.fit_note or None,
+        "fit": fit,
+        "fit_note": c.fit_note or None,
     }
 
 
@@ -86,17 +100,36 @@ def detail_json(ref: RunRef, frame: Frame, allow_operator: bool) -> dict:
     return {
         **row_json(ref, frame),
         "current": current_json(frame),
-        "points": [{"point": p.point, "vibrated": p.vibrated, "frequency_hz": _num(p.frequency_hz),
-                    "gamma": _num(p.gamma), "vmax_m_s": _num(p.vmax_m_s), "flux_kg_s": _num(p.flux_kg_s),
-                    "flux_std_kg_s": _num(p.flux_std_kg_s), "n_repeats": p.n_repeats} for p in frame.points],
-        "operator": None if w is None else {"step": w.step, "wait": w.wait, "kind": w.kind, "message": w.message,
-                                            "since_utc": w.since_utc, "confirmed": w.confirmed},
+        "points": [
+            {
+                "point": p.point,
+                "vibrated": p.vibrated,
+                "frequency_hz": _num(p.frequency_hz),
+                "gamma": _num(p.gamma),
+                "vmax_m_s": _num(p.vmax_m_s),
+                "flux_kg_s": _num(p.flux_kg_s),
+                "flux_std_kg_s": _num(p.flux_std_kg_s),
+                "n_repeats": p.n_repeats,
+            }
+            for p in frame.points
+        ],
+        "operator": None
+        if w is None
+        else {
+            "step": w.step,
+            "wait": w.wait,
+            "kind": w.kind,
+            "message": w.message,
+            "since_utc": w.since_utc,
+            "confirmed": w.confirmed,
+        },
         "operator_allowed": allow_operator,
         "log_tail": read_log_tail(ref.path, LOG_TAIL_LINES),
         "files": files,
-        "analysis": {"report": "analysis/report.md" if "analysis/report.md" in files else None,
-                     "figures": [f for f in files if f.startswith("analysis/") and f.count("/") == 1
-                                 and f.endswith(".png")]},
+        "analysis": {
+            "report": "analysis/report.md" if "analysis/report.md" in files else None,
+            "figures": [f for f in files if f.startswith("analysis/") and f.count("/") == 1 and f.endswith(".png")],
+        },
     }
 
 

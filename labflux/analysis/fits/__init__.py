@@ -29,8 +29,19 @@ import importlib
 _WHERE = {
     **dict.fromkeys(("BeverlooFit", "fit_beverloo"), "beverloo"),
     **dict.fromkeys(("COLLAPSE_SPAN", "COLLAPSE_VARIABLES", "CollapseResult", "collapse_measure"), "collapse"),
-    **dict.fromkeys(("DEFAULT_GAMMA_MIN", "DEFAULT_VMAX_MAX_M_S", "MIN_ALPHA_POINTS", "MIN_BEVERLOO_HOLES",
-                     "MIN_BEVERLOO_HOLES_FREE_EXPONENT", "MIN_COLLAPSE_POINTS", "cut_text", "fits_within_reach"), "cuts"),
+    **dict.fromkeys(
+        (
+            "DEFAULT_GAMMA_MIN",
+            "DEFAULT_VMAX_MAX_M_S",
+            "MIN_ALPHA_POINTS",
+            "MIN_BEVERLOO_HOLES",
+            "MIN_BEVERLOO_HOLES_FREE_EXPONENT",
+            "MIN_COLLAPSE_POINTS",
+            "cut_text",
+            "fits_within_reach",
+        ),
+        "cuts",
+    ),
     **dict.fromkeys(("AlphaFit", "SlopeResult", "fit_alpha", "fit_alpha_slope"), "dilation"),
     **dict.fromkeys(("SIGMA_FLOOR_OF_MEDIAN", "Estimate", "floored_sigma", "point_sigma_kg_s"), "lsq"),
     **dict.fromkeys(("Analysis", "analyse"), "pipeline"),

@@ -38,8 +38,9 @@ class BeverlooFit:
 
         def f(p):
             n = p[2] if len(p) == 3 else physics.BEVERLOO_EXPONENT
-            return physics.beverloo_flux_kg_s(hole_diameter_m, grain_diameter_m, bulk_density_kg_m3, p[0], p[1],
-                                              exponent=n)
+            return physics.beverloo_flux_kg_s(
+                hole_diameter_m, grain_diameter_m, bulk_density_kg_m3, p[0], p[1], exponent=n
+            )
 
         p = [self.c.value, self.k.value] + ([self.n.value] if self.free_exponent else [])
         value = f(p)
@@ -98,11 +99,16 @@ def fit_beverloo(points: pd.DataFrame, free_exponent: bool = False) -> BeverlooF
             model, x, y, sigma, p0=[c0, k0], bounds=([1e-6, -10.0], [10.0, float(np.min(D / d))])
         )
         if free_exponent:  # from the 5/2 fit's C and k
+
             def model_n(x, c, k, n):
                 return physics.beverloo_flux_kg_s(x[0], x[1], x[2], c, k, exponent=n)
 
             popt, pcov, chi2_red, dof, weighting = weighted_fit(
-                model_n, x, y, sigma, p0=[popt[0], popt[1], physics.BEVERLOO_EXPONENT],
+                model_n,
+                x,
+                y,
+                sigma,
+                p0=[popt[0], popt[1], physics.BEVERLOO_EXPONENT],
                 bounds=([1e-6, -10.0, 0.5], [100.0, float(np.min(D / d)) - 1e-6, 6.0]),
             )
     except UserError as exc:

@@ -42,11 +42,13 @@ def cut_text(gamma_min, vmax_max) -> str:
     return " and ".join(parts) if parts else "no cut"
 
 
-def fits_within_reach(rows: list[dict], gamma_min: float = DEFAULT_GAMMA_MIN,
-                      vmax_max: float = DEFAULT_VMAX_MAX_M_S) -> list[str]:
+def fits_within_reach(
+    rows: list[dict], gamma_min: float = DEFAULT_GAMMA_MIN, vmax_max: float = DEFAULT_VMAX_MAX_M_S
+) -> list[str]:
     """The fits whose counts of points a run's summary ``rows`` meet, of "beverloo", "alpha" and
     "collapse": a necessary condition only (each fit asks more, e.g. a Φ0 reference), so an
     empty list means that no fit can be made and the analysis need not be loaded to say so."""
+
     def grain_key(row) -> int:
         return round(float(row["grain_diameter_m"]) * 1e7)
 
@@ -55,8 +57,9 @@ def fits_within_reach(rows: list[dict], gamma_min: float = DEFAULT_GAMMA_MIN,
         return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else float("nan")
 
     reach = []
-    unvibrated_holes = {round(number(r, "hole_diameter_m") * 1e7) for r in rows
-                        if not r.get("vibrated") and number(r, "flux_kg_s") > 0}
+    unvibrated_holes = {
+        round(number(r, "hole_diameter_m") * 1e7) for r in rows if not r.get("vibrated") and number(r, "flux_kg_s") > 0
+    }
     if len(unvibrated_holes) >= MIN_BEVERLOO_HOLES:
         reach.append("beverloo")
     vibrated = [r for r in rows if r.get("vibrated") and number(r, "gamma") >= gamma_min - CUT_TOL]

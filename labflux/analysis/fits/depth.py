@@ -30,7 +30,11 @@ def correct_for_depth(points: pd.DataFrame) -> pd.DataFrame:
 
 def correction_json(points: pd.DataFrame) -> dict:
     """The correction's size: how many points it touched and the range of Φ_measured/Φ_corrected − 1."""
-    has = np.isfinite(points["bed_layers_mean"].to_numpy(float)) if "bed_layers_mean" in points else np.zeros(len(points), bool)
+    has = (
+        np.isfinite(points["bed_layers_mean"].to_numpy(float))
+        if "bed_layers_mean" in points
+        else np.zeros(len(points), bool)
+    )
     size = points["bed_factor"].to_numpy(float)[has] - 1.0
     return {
         "law": "phi ∝ 1 + c ln(layers / reference_layers)",

@@ -75,7 +75,9 @@ def weighted_fit(model, x, y, sigma, p0, bounds=(-np.inf, np.inf)):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", OptimizeWarning)
             if weighted:
-                popt, pcov = curve_fit(model, x, y, p0=p0, sigma=sigma, absolute_sigma=True, bounds=bounds, maxfev=20000)
+                popt, pcov = curve_fit(
+                    model, x, y, p0=p0, sigma=sigma, absolute_sigma=True, bounds=bounds, maxfev=20000
+                )
             else:
                 popt, pcov = curve_fit(model, x, y, p0=p0, bounds=bounds, maxfev=20000)
     except (RuntimeError, ValueError) as exc:

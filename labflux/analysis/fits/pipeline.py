@@ -9,8 +9,8 @@ import pandas as pd
 
 from labflux.analysis.fits.beverloo import BeverlooFit, fit_beverloo
 from labflux.analysis.fits.collapse import CollapseResult, collapse_measure
-from labflux.analysis.fits.depth import correct_for_depth, correction_json
 from labflux.analysis.fits.cuts import DEFAULT_GAMMA_MIN, DEFAULT_VMAX_MAX_M_S
+from labflux.analysis.fits.depth import correct_for_depth, correction_json
 from labflux.analysis.fits.dilation import AlphaFit, SlopeResult, fit_alpha, fit_alpha_slope
 from labflux.analysis.fits.lsq import json_number
 from labflux.analysis.fits.reference import normalize
@@ -59,24 +59,39 @@ class Analysis:
         out["refused"] = dict(self.refused)
         return out
 
-
     def phi0_references(self) -> list[dict]:
         """The Φ0 each setup's vibrated points are divided by, one entry a run and setup."""
         vib = self.points[self.points["vibrated"] & self.points["phi0_kg_s"].notna()]
         out = []
         for (run_id, _), g in vib.groupby(["run_id", "setup_key"], sort=False):
             r = g.iloc[0]
-            out.append({"run_id": run_id, "hole_diameter_m": float(r["hole_diameter_m"]),
-                        "grain_diameter_m": float(r["grain_diameter_m"]), "value_kg_s": json_number(r["phi0_kg_s"]),
-                        "stderr_kg_s": json_number(r["phi0_stderr_kg_s"]), "source": r["phi0_source"]})
+            out.append(
+                {
+                    "run_id": run_id,
+                    "hole_diameter_m": float(r["hole_diameter_m"]),
+                    "grain_diameter_m": float(r["grain_diameter_m"]),
+                    "value_kg_s": json_number(r["phi0_kg_s"]),
+                    "stderr_kg_s": json_number(r["phi0_stderr_kg_s"]),
+                    "source": r["phi0_source"],
+                }
+            )
         return out
 
     def flux_ratios(self) -> list[dict]:
         """Φ/Φ0 of every vibrated point with a reference, with its propagated standard error."""
         vib = self.points[self.points["vibrated"] & self.points["ratio"].notna()]
-        return [{"run_id": r["run_id"], "point": int(r["point"]), "frequency_hz": float(r["frequency_hz"]),
-                 "gamma": float(r["gamma"]), "vmax_m_s": float(r["vmax_m_s"]), "value": json_number(r["ratio"]),
-                 "stderr": json_number(r["ratio_err"])} for _, r in vib.iterrows()]
+        return [
+            {
+                "run_id": r["run_id"],
+                "point": int(r["point"]),
+                "frequency_hz": float(r["frequency_hz"]),
+                "gamma": float(r["gamma"]),
+                "vmax_m_s": float(r["vmax_m_s"]),
+                "value": json_number(r["ratio"]),
+                "stderr": json_number(r["ratio_err"]),
+            }
+            for _, r in vib.iterrows()
+        ]
 
 
 def analyse(

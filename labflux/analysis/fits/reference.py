@@ -61,7 +61,12 @@ def normalize(points: pd.DataFrame, beverloo: BeverlooFit | None = None) -> pd.D
             phi0[i], phi0_err[i], source[i], ref_id[i] = ref["value"], ref["stderr"], "unvibrated", f"{run_id}:{key}"
         elif key in pooled:
             ref = pooled[key]
-            phi0[i], phi0_err[i], source[i], ref_id[i] = ref["value"], ref["stderr"], "unvibrated, other runs", f"*:{key}"
+            phi0[i], phi0_err[i], source[i], ref_id[i] = (
+                ref["value"],
+                ref["stderr"],
+                "unvibrated, other runs",
+                f"*:{key}",
+            )
         elif beverloo is not None and key[1] in fitted_d:
             est = beverloo.phi0(D, d, rho)
             if est.value > 0:
@@ -90,7 +95,9 @@ def require_references(norm: pd.DataFrame) -> None:
         raise UserError("Φ/Φ0 refused: the runs have no vibrated point")
     if vib["phi0_source"].notna().any():
         return
-    missing = sorted({(round(D * 1e3, 3), round(d * 1e3, 3)) for D, d in zip(vib["hole_diameter_m"], vib["grain_diameter_m"])})
+    missing = sorted(
+        {(round(D * 1e3, 3), round(d * 1e3, 3)) for D, d in zip(vib["hole_diameter_m"], vib["grain_diameter_m"])}
+    )
     names = ", ".join(f"D = {D:g} mm with d = {d:g} mm" for D, d in missing)
     raise UserError(
         f"Φ/Φ0 refused: no Φ0 reference for {names}; add an unvibrated point (vibrated = false) for that hole "

@@ -49,18 +49,27 @@ def configure(ip) -> None:
 
     sh = isub.add_parser("shaker", help="the shaker: its generator, and the closed Γ loop of the rig file")
     ssub = sh.add_subparsers(dest="action", metavar="ACTION")
-    so = ssub.add_parser("off", help="ramp the generator's output down and switch it off (never refused: a run "
-                                      "holding the generator is asked to stop first)")
+    so = ssub.add_parser(
+        "off",
+        help="ramp the generator's output down and switch it off (never refused: a run "
+        "holding the generator is asked to stop first)",
+    )
     serial_args(so)
     driver_arg(so, "generator", "keysight-33500")
-    so.add_argument("--channel", type=int, help="generator channel (0: no prefix, 33220A; default: the rig file's, or 1)")
+    so.add_argument(
+        "--channel", type=int, help="generator channel (0: no prefix, 33220A; default: the rig file's, or 1)"
+    )
     options.stop_wait(so)
     so.set_defaults(func=_lazy("shaker", "off_command"))
-    ss = ssub.add_parser("set", help="drive at f and Γ through the closed loop (needs --rig); ramped down and off "
-                                     "after --seconds or on Ctrl-C")
+    ss = ssub.add_parser(
+        "set",
+        help="drive at f and Γ through the closed loop (needs --rig); ramped down and off after --seconds or on Ctrl-C",
+    )
     ss.add_argument("--frequency-hz", type=float, required=True)
     ss.add_argument("--gamma", type=float, required=True, help="Γ = a_peak / g on both sensors")
-    ss.add_argument("--seconds", type=float, help="hold this long (rig time), then ramp down and off; default: until Ctrl-C")
+    ss.add_argument(
+        "--seconds", type=float, help="hold this long (rig time), then ramp down and off; default: until Ctrl-C"
+    )
     ss.add_argument("--tolerance-db", type=float, default=0.1, help="settled when within this (default 0.1 dB)")
     ss.add_argument("--settle-timeout-s", type=float, default=30.0, help="give up settling after this (default 30 s)")
     ss.set_defaults(func=_lazy("shaker", "set_command"))

@@ -4,9 +4,9 @@ balance: one line, exit 2."""
 
 from __future__ import annotations
 
+import math
 import os
 import sys
-import math
 
 from labflux.cli.instrument.common import load_rig, open_link, scpi_identity, section
 from labflux.drivers import registry
@@ -78,8 +78,10 @@ def tare_command(args) -> int:
         if not hasattr(bal, "tare_stable"):  # SBI: ESC T has no reply; the reading after it says whether it took
             bal.tare()
             _, w = bal.weigh_now()
-            print(f"tare sent (no acknowledgement in this protocol); the balance now reads {w.mass_kg * 1e3:.2f} g"
-                  f"{'' if w.stable else ' (not stable)'}")
+            print(
+                f"tare sent (no acknowledgement in this protocol); the balance now reads {w.mass_kg * 1e3:.2f} g"
+                f"{'' if w.stable else ' (not stable)'}"
+            )
         elif args.now:
             bal.tare()
             print("tared (immediately)")

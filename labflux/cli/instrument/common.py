@@ -25,14 +25,19 @@ SERIAL_OPTIONS = ("baudrate", "bytesize", "parity", "stopbits", "xonxoff", "rtsc
 
 
 def serial_args(p: argparse.ArgumentParser, timeout: float | None = None) -> None:
-    p.add_argument("--port", metavar="URL",
-                   help="device path, URL (socket://HOST:PORT) or VISA resource (TCPIP0::HOST::5025::SOCKET, "
-                        "USB0::...::INSTR); default: the rig file's (instrument --rig RIG.toml)")
+    p.add_argument(
+        "--port",
+        metavar="URL",
+        help="device path, URL (socket://HOST:PORT) or VISA resource (TCPIP0::HOST::5025::SOCKET, "
+        "USB0::...::INSTR); default: the rig file's (instrument --rig RIG.toml)",
+    )
     p.add_argument("--baudrate", type=int)
     p.add_argument("--bytesize", type=int, choices=[7, 8])
     p.add_argument("--parity", choices=["N", "E", "O"])
     p.add_argument("--stopbits", type=int, choices=[1, 2])
-    p.add_argument("--xonxoff", action="store_true", default=None, help="software handshake (Mettler Excellence default)")
+    p.add_argument(
+        "--xonxoff", action="store_true", default=None, help="software handshake (Mettler Excellence default)"
+    )
     p.add_argument("--rtscts", action="store_true", default=None, help="hardware handshake")
     p.add_argument("--line-end", choices=["CRLF", "CR", "LF"])
     p.add_argument("--timeout-s", type=float, help=f"reply timeout (default: the rig file's, or {timeout or 1.0:g} s)")
@@ -40,8 +45,11 @@ def serial_args(p: argparse.ArgumentParser, timeout: float | None = None) -> Non
 
 
 def driver_arg(p: argparse.ArgumentParser, kind: str, default: str) -> None:
-    p.add_argument("--driver", metavar="NAME",
-                   help=f"the {kind}'s driver (default: the rig file's, or {default}; `labflux instrument drivers`)")
+    p.add_argument(
+        "--driver",
+        metavar="NAME",
+        help=f"the {kind}'s driver (default: the rig file's, or {default}; `labflux instrument drivers`)",
+    )
     p.set_defaults(default_driver=default)
 
 
@@ -56,8 +64,11 @@ def load_rig(args):
 def section(args, kind: str):
     """The rig-file section for ``kind`` ("balance", "generator", "digitizer") with the
     command line's options over it; ``UserError`` when there is neither ``--port`` nor ``--rig``."""
-    models: dict[str, type[BaseModel]] = {"balance": H.HardwareBalance, "generator": H.GeneratorConfig,
-                                          "digitizer": H.DigitizerConfig}
+    models: dict[str, type[BaseModel]] = {
+        "balance": H.HardwareBalance,
+        "generator": H.GeneratorConfig,
+        "digitizer": H.DigitizerConfig,
+    }
     model = models[kind]
     rig = load_rig(args)
     given = {k: getattr(args, k) for k in SERIAL_OPTIONS if getattr(args, k, None) is not None}
@@ -70,8 +81,7 @@ def section(args, kind: str):
         where = f"{args.rig} [{kind}] with the command line's options"
     else:
         if "port" not in given:
-            raise UserError(f"give --port URL, or the rig file: "
-                            f"labflux instrument --rig RIG.toml {kind} ...")
+            raise UserError(f"give --port URL, or the rig file: labflux instrument --rig RIG.toml {kind} ...")
         base = {"driver": getattr(args, "default_driver", None)} if getattr(args, "default_driver", None) else {}
         if getattr(args, "default_timeout_s", None) is not None:
             base["timeout_s"] = args.default_timeout_s

@@ -38,8 +38,9 @@ def identify_port(transport, timeout_s: float, line: str = "") -> str:
         silence = f"no reply to {sent} within {timeout_s:g} s"
         if not line:  # a socket: no line settings to get wrong
             raise UserError(f"{transport.url}: nothing answers ({silence})")
-        raise UserError(f"{transport.url}: no valid answer: check the line settings ({line}), the cable and the "
-                        f"power ({silence})")
+        raise UserError(
+            f"{transport.url}: no valid answer: check the line settings ({line}), the cable and the power ({silence})"
+        )
     raise UserError(f"{transport.url}: something answers, but none of {sent} as expected: {first_line(last)}")
 
 
@@ -85,8 +86,10 @@ def _as_the_rig_file_says(kind: str, sec) -> str:
             try:
                 found = identify_port(transport, sec.timeout_s, f"the rig file has {line}" if line else "")
             except UserError as nothing:
-                raise UserError(f"not the {sec.driver} {kind} the rig file names ({first_line(exc)}); "
-                                f"{str(nothing).replace(sec.port + ': ', '')}") from None
+                raise UserError(
+                    f"not the {sec.driver} {kind} the rig file names ({first_line(exc)}); "
+                    f"{str(nothing).replace(sec.port + ': ', '')}"
+                ) from None
             raise UserError(f"not the {sec.driver} {kind} the rig file names: {found}") from None
         if hasattr(identity, "describe"):  # the driver says what it found (SBI: print mode, line length)
             return f"{sec.driver} {kind}: {identity.describe()}"

@@ -39,8 +39,10 @@ def off_command(args) -> int:
 def _need_rig(args, what: str):
     rig = load_rig(args)
     if rig is None:
-        raise UserError(f"{what} needs the rig file (generator, digitizer, sensors, envelope): "
-                        f"labflux instrument --rig RIG.toml {what} ...")
+        raise UserError(
+            f"{what} needs the rig file (generator, digitizer, sensors, envelope): "
+            f"labflux instrument --rig RIG.toml {what} ..."
+        )
     return rig
 
 
@@ -60,20 +62,29 @@ def _describe(reading, sensors) -> str:
     a, b = sensors
     mean = 0.5 * (reading.gamma_a + reading.gamma_b)
     agree = abs(reading.gamma_a - reading.gamma_b) / mean * 100 if mean > 0 else math.nan
-    return (f"Γ_a = {reading.gamma_a:.3f} ({a.serial_number or 'sensor a'}), Γ_b = {reading.gamma_b:.3f} "
-            f"({b.serial_number or 'sensor b'}), phase b−a = {reading.phase_deg_b:+.1f}°, agree within {agree:.1f} %")
+    return (
+        f"Γ_a = {reading.gamma_a:.3f} ({a.serial_number or 'sensor a'}), Γ_b = {reading.gamma_b:.3f} "
+        f"({b.serial_number or 'sensor b'}), phase b−a = {reading.phase_deg_b:+.1f}°, agree within {agree:.1f} %"
+    )
 
 
 def set_command(args) -> int:
     rig = _need_rig(args, "shaker set")
-    for name, value, lo, hi in (("--frequency-hz", args.frequency_hz, 0, math.inf), ("--gamma", args.gamma, 0, math.inf),
-                                ("--seconds", args.seconds, 0, 86_400)):
+    for name, value, lo, hi in (
+        ("--frequency-hz", args.frequency_hz, 0, math.inf),
+        ("--gamma", args.gamma, 0, math.inf),
+        ("--seconds", args.seconds, 0, 86_400),
+    ):
         if value is not None and not (math.isfinite(value) and lo < value <= hi):
-            raise UserError(f"{name} must be a positive number{'' if hi == math.inf else f' up to {hi:g}'} (got {value:g})")
+            raise UserError(
+                f"{name} must be a positive number{'' if hi == math.inf else f' up to {hi:g}'} (got {value:g})"
+            )
     problems = rig.envelope.drive_problems(args.frequency_hz, args.gamma)
     if problems:
-        raise UserError(f"f = {args.frequency_hz:g} Hz, Γ = {args.gamma:g} is outside the rig file's envelope: "
-                        + "; ".join(problems))
+        raise UserError(
+            f"f = {args.frequency_hz:g} Hz, Γ = {args.gamma:g} is outside the rig file's envelope: "
+            + "; ".join(problems)
+        )
     links, generator, loop, clock = _open_loop(rig)
     status = 0
     # an emergency off from another terminal (instrument shaker off, on this generator) ends the hold
@@ -84,14 +95,20 @@ def set_command(args) -> int:
                 generator.ramp_off_if_on()
                 loop.drive(args.frequency_hz, args.gamma)
                 report = loop.wait_settled(SettleCriteria(args.tolerance_db, 1.0, args.settle_timeout_s))
-                print(f"settled at f = {args.frequency_hz:g} Hz in {report.elapsed_s:.1f} s: "
-                      f"{_describe(loop.read(), loop.sensors.sensors)}", flush=True)
+                print(
+                    f"settled at f = {args.frequency_hz:g} Hz in {report.elapsed_s:.1f} s: "
+                    f"{_describe(loop.read(), loop.sensors.sensors)}",
+                    flush=True,
+                )
                 t_end = clock.now() + args.seconds if args.seconds else math.inf
                 next_print = clock.now() + 1.0
                 while clock.now() < t_end:
                     if listener.requested:
-                        print(f"stop requested by process {(listener.request or {}).get('from_pid')}: ramping down",
-                              file=sys.stderr, flush=True)
+                        print(
+                            f"stop requested by process {(listener.request or {}).get('from_pid')}: ramping down",
+                            file=sys.stderr,
+                            flush=True,
+                        )
                         status = 130
                         break
                     reading = loop.read()  # each reading is a loop update: Γ held, abort checks armed
@@ -107,9 +124,11 @@ def set_command(args) -> int:
     finally:
         status = _ramp_down_and_confirm(loop, generator, rig, status)
         links.close()  # first: the asker then finds the port free
-        listener.close("off" if generator.output_state == "off" else "unknown",
-                       "instrument shaker set ramped down: output " + ("off (confirmed by the generator)"
-                                                                      if generator.output_state == "off" else "UNKNOWN"))
+        listener.close(
+            "off" if generator.output_state == "off" else "unknown",
+            "instrument shaker set ramped down: output "
+            + ("off (confirmed by the generator)" if generator.output_state == "off" else "UNKNOWN"),
+        )
     return status
 
 
@@ -119,12 +138,19 @@ def _ramp_down_and_confirm(loop, generator, rig, status: int) -> int:
         loop.stop()
         off = not generator.read_output()
     except (DriverError, Exception) as exc:  # noqa: BLE001 - the state is then unknown, said so
-        print(f"the shaker's output state is UNKNOWN ({type(exc).__name__}: {first_line(exc)}): "
-              "switch the amplifier off by hand", file=sys.stderr, flush=True)
+        print(
+            f"the shaker's output state is UNKNOWN ({type(exc).__name__}: {first_line(exc)}): "
+            "switch the amplifier off by hand",
+            file=sys.stderr,
+            flush=True,
+        )
         return 3
     if not off:
-        print(f"[generator] {rig.generator.port}: still reports its output on: switch the amplifier off",
-              file=sys.stderr, flush=True)
+        print(
+            f"[generator] {rig.generator.port}: still reports its output on: switch the amplifier off",
+            file=sys.stderr,
+            flush=True,
+        )
         return 3
     print("ramped down and off (confirmed by the generator)", flush=True)
     return status
@@ -149,7 +175,9 @@ def accelerometers_read_command(args) -> int:
 
     reading = VibrationReading(m.t_s, args.frequency_hz, m.gamma_a, m.gamma_b, m.phase_deg_b)
     d = m.diagnostics()
-    print(f"at {args.frequency_hz:g} Hz: {_describe(reading, sensors.sensors)}; 2f/3f distortion "
-          f"{d['a']['distortion'] * 100:.1f} % / {d['b']['distortion'] * 100:.1f} % "
-          f"[{digitizer.identity.model if digitizer.identity else '?'}]")
+    print(
+        f"at {args.frequency_hz:g} Hz: {_describe(reading, sensors.sensors)}; 2f/3f distortion "
+        f"{d['a']['distortion'] * 100:.1f} % / {d['b']['distortion'] * 100:.1f} % "
+        f"[{digitizer.identity.model if digitizer.identity else '?'}]"
+    )
     return 0

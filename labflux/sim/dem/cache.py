@@ -33,7 +33,14 @@ def cache_dir() -> Path:
 
 
 def _settle_key(scene: Scene, dt: float) -> str:
-    data = scene.model_dump(include={"grains": True, "fill": True, "container": {"box_x_mm", "box_y_mm"}, "run": {"settle_s", "skin_mm", "g_m_s2"}})
+    data = scene.model_dump(
+        include={
+            "grains": True,
+            "fill": True,
+            "container": {"box_x_mm", "box_y_mm"},
+            "run": {"settle_s", "skin_mm", "g_m_s2"},
+        }
+    )
     data["dt"] = dt
     data["engine_version"] = ENGINE_VERSION
     if scene.container.lateral == "cylinder":

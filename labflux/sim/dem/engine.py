@@ -206,23 +206,39 @@ class Engine:
         ncz = max(1, int((zhi - zlo) / cell) + 1)
         cell_start = np.zeros(ncx * ncy * ncz + 1, np.int64)
         cell_items = np.zeros(self.x.shape[0], np.int64)
-        cid = kernels.bin_grains(self.x, self.active, self.lx, self.ly, zlo, cell, ncx, ncy, ncz, cell_start, cell_items)
+        cid = kernels.bin_grains(
+            self.x, self.active, self.lx, self.ly, zlo, cell, ncx, ncy, ncz, cell_start, cell_items
+        )
         while True:
             rows = np.empty((self.x.shape[0], self.maxn), np.int32)
             nn = np.zeros(self.x.shape[0], np.int32)
             longest = kernels.build_neighbours(
-                self.x, self.rad, cid, self.lx, self.ly, ncx, ncy, ncz, cell_start, cell_items, self.skin, rows, nn,
+                self.x,
+                self.rad,
+                cid,
+                self.lx,
+                self.ly,
+                ncx,
+                ncy,
+                ncz,
+                cell_start,
+                cell_items,
+                self.skin,
+                rows,
+                nn,
             )
             if longest <= self.maxn:
                 break
             self.maxn = int(longest) + 4
         self.first, self.firstc, self.nbr, self.pair_i, self.hist, self.hot_end = kernels.compress_neighbours(
-            rows, nn, self.x, self.rad, self.lx, self.ly, self.first, self.firstc, self.nbr, self.hist, self.friction)
+            rows, nn, self.x, self.rad, self.lx, self.ly, self.first, self.firstc, self.nbr, self.hist, self.friction
+        )
         ncold = self.nbr.shape[0] - self.hot_end
         # every cold group is computed at the next step: a history copied from the old list is zeroed there
         self.cold_dirty = np.ones(-(-ncold // kernels.COLD_GROUP), np.uint8)
-        self.ifirst, self.icold, self.inc, self.sgn = kernels.incidence(self.first, self.firstc, self.nbr, self.hot_end,
-                                                                        self.x.shape[0])
+        self.ifirst, self.icold, self.inc, self.sgn = kernels.incidence(
+            self.first, self.firstc, self.nbr, self.hot_end, self.x.shape[0]
+        )
         self.pf = np.zeros((self.pf.shape[0], self.nbr.shape[0]))  # a cold pair not yet computed has no force
         self.nn = nn
         self.x0[:] = self.x
@@ -239,11 +255,13 @@ class Engine:
         for i in waiting:
             r = self.rad[i]
             for _ in range(50):
-                p = np.array([
-                    self.rng.uniform(0.0, self.lx),
-                    self.rng.uniform(0.0, self.ly),
-                    zf + self.rng.uniform(ins.z_low_m + r, max(ins.z_high_m - r, ins.z_low_m + r)),
-                ])
+                p = np.array(
+                    [
+                        self.rng.uniform(0.0, self.lx),
+                        self.rng.uniform(0.0, self.ly),
+                        zf + self.rng.uniform(ins.z_low_m + r, max(ins.z_high_m - r, ins.z_low_m + r)),
+                    ]
+                )
                 if self.rcyl > 0.0 and math.hypot(p[0] - 0.5 * self.lx, p[1] - 0.5 * self.ly) > self.rcyl - r:
                     continue
                 if not kernels.overlaps_any(p, r, self.x, self.rad, self.active, self.lx, self.ly, 0.0):
@@ -265,20 +283,86 @@ class Engine:
         zf, vzf, gz = self.floor_state(t)
         m = self.mat
         cdamp = m.damping_coefficient
-        kernels.pair_forces(self.x, self.v, self.w, self.rad, self.mass, self.pair_i, self.nbr, self.hist, self.pf,
-                            self.hot_end, self.cold_dirty, self.cold_grain, self.lx, self.ly, m.e_eff, m.g_eff, cdamp,
-                            m.friction, self.dt, self.friction, self.threads)
+        kernels.pair_forces(
+            self.x,
+            self.v,
+            self.w,
+            self.rad,
+            self.mass,
+            self.pair_i,
+            self.nbr,
+            self.hist,
+            self.pf,
+            self.hot_end,
+            self.cold_dirty,
+            self.cold_grain,
+            self.lx,
+            self.ly,
+            m.e_eff,
+            m.g_eff,
+            cdamp,
+            m.friction,
+            self.dt,
+            self.friction,
+            self.threads,
+        )
         kernels.advance(
-            start, self.x, self.v, self.w, self.f, self.tq, self.rad, self.mass, self.inv_inertia, self.active,
-            self.whist, self.chist, self.x0, self.ifirst, self.icold, self.inc, self.sgn, self.pf, self.cold_grain,
-            self.dt, gz, zf, vzf, 0.5 * self.lx, 0.5 * self.ly, self.rhole,
-            self.rcyl, m.e_eff, m.g_eff, cdamp, m.friction, self.friction, self.lx, self.ly,
-            self.z_sink, self.thread_out,
+            start,
+            self.x,
+            self.v,
+            self.w,
+            self.f,
+            self.tq,
+            self.rad,
+            self.mass,
+            self.inv_inertia,
+            self.active,
+            self.whist,
+            self.chist,
+            self.x0,
+            self.ifirst,
+            self.icold,
+            self.inc,
+            self.sgn,
+            self.pf,
+            self.cold_grain,
+            self.dt,
+            gz,
+            zf,
+            vzf,
+            0.5 * self.lx,
+            0.5 * self.ly,
+            self.rhole,
+            self.rcyl,
+            m.e_eff,
+            m.g_eff,
+            cdamp,
+            m.friction,
+            self.friction,
+            self.lx,
+            self.ly,
+            self.z_sink,
+            self.thread_out,
         )
 
     def _start_pass(self) -> None:
-        kernels.start_pass(self.x, self.v, self.w, self.f, self.tq, self.mass, self.inv_inertia, self.active,
-                           self.x0, self.dt, self.friction, self.lx, self.ly, self.z_sink, self.thread_out)
+        kernels.start_pass(
+            self.x,
+            self.v,
+            self.w,
+            self.f,
+            self.tq,
+            self.mass,
+            self.inv_inertia,
+            self.active,
+            self.x0,
+            self.dt,
+            self.friction,
+            self.lx,
+            self.ly,
+            self.z_sink,
+            self.thread_out,
+        )
 
     def _start(self) -> None:
         """Forces at t = 0 so the first half kick has them."""
@@ -307,7 +391,9 @@ class Engine:
             if nexit > 0:
                 self.counter.steps.append(self.step)
                 self.counter.counts.append(int(nexit))
-            if tout[:, 1].max() > half_skin2 or (ins_every and self.step % ins_every == 0 and nexit + self.n_waiting > 0):
+            if tout[:, 1].max() > half_skin2 or (
+                ins_every and self.step % ins_every == 0 and nexit + self.n_waiting > 0
+            ):
                 self.rebuild()
             last = k == nsteps - 1
             obs = observe is not None and observe_every and self.step % observe_every == 0

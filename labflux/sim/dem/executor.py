@@ -17,9 +17,9 @@ import logging
 import math
 import os
 import time
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable
 
 from labflux.errors import UserError
 from labflux.sim.dem.cache import load_cached_result, result_dict, results_dir, store_result
@@ -45,8 +45,11 @@ class ExecutorOptions:
     cluster_file: Path | None = None
 
     def __post_init__(self):
-        given = [n for n, v in (("--workers", self.workers), ("--scheduler", self.scheduler),
-                                ("--cluster", self.cluster_file)) if v is not None]
+        given = [
+            n
+            for n, v in (("--workers", self.workers), ("--scheduler", self.scheduler), ("--cluster", self.cluster_file))
+            if v is not None
+        ]
         if len(given) > 1:
             raise UserError(f"give one of --workers, --scheduler, --cluster (got {', '.join(given)})")
         if self.workers is not None and not 1 <= self.workers <= 1024:
@@ -78,14 +81,14 @@ def _distributed():
 class ClusterSpec:
     """A dask-jobqueue cluster from a TOML file::
 
-        [cluster]
-        kind = "slurm"        # or "pbs"
-        queue = "short"
-        cores = 16            # per job
-        memory = "32GB"       # per job
-        walltime = "04:00:00"
-        jobs = 8              # how many jobs to start
-        # account = "...", job_extra_directives = ["--qos=normal"]
+    [cluster]
+    kind = "slurm"        # or "pbs"
+    queue = "short"
+    cores = 16            # per job
+    memory = "32GB"       # per job
+    walltime = "04:00:00"
+    jobs = 8              # how many jobs to start
+    # account = "...", job_extra_directives = ["--qos=normal"]
     """
 
     KINDS = {"slurm": "SLURMCluster", "pbs": "PBSCluster"}
@@ -115,8 +118,9 @@ class ClusterSpec:
         d = dict(self.data)
         kind, jobs = d.pop("kind"), int(d.pop("jobs", 1))
         # one single-threaded worker process per core: scenes are CPU-bound and hold no GIL
-        cluster = getattr(dask_jobqueue, self.KINDS[kind])(processes=d["cores"], job_script_prologue=[
-            "export NUMBA_NUM_THREADS=1 OMP_NUM_THREADS=1"], **d)
+        cluster = getattr(dask_jobqueue, self.KINDS[kind])(
+            processes=d["cores"], job_script_prologue=["export NUMBA_NUM_THREADS=1 OMP_NUM_THREADS=1"], **d
+        )
         cluster.scale(jobs=jobs)
         return cluster
 
@@ -136,7 +140,10 @@ def open_client(options: ExecutorOptions):
         cluster = ClusterSpec(options.cluster_file).start()
     else:
         cluster = distributed.LocalCluster(
-            n_workers=options.cores, threads_per_worker=1, processes=True, dashboard_address=":0",
+            n_workers=options.cores,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=":0",
             silence_logs=logging.ERROR,
             env={"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "NUMBA_THREADING_LAYER": "omp"},
         )
@@ -188,9 +195,16 @@ class SceneOutcome:
         def number(v):
             return v if isinstance(v, (int, float)) and math.isfinite(v) else None
 
-        return {"scene": self.label, "scene_hash": self.scene_hash, "flux_kg_s": number(r.get("flux_kg_s")),
-                "flux_stderr_kg_s": number(r.get("flux_err_kg_s")), "cached": self.cached,
-                "wall_s": round(self.wall_s, 3), "worker": self.worker, "error": self.error}
+        return {
+            "scene": self.label,
+            "scene_hash": self.scene_hash,
+            "flux_kg_s": number(r.get("flux_kg_s")),
+            "flux_stderr_kg_s": number(r.get("flux_err_kg_s")),
+            "cached": self.cached,
+            "wall_s": round(self.wall_s, 3),
+            "worker": self.worker,
+            "error": self.error,
+        }
 
 
 def scene_memory_bytes(scene: Scene) -> int:
@@ -206,7 +220,9 @@ def scene_memory_bytes(scene: Scene) -> int:
 def estimated_core_s(scene: Scene) -> float:
     """At most: the settle and the longest flow at the measured throughput of one core."""
     count = scene.fill.count or 10_000
-    steps = scene.run.settle_s / scene.base_dt() + (scene.run.duration_s or scene.run.max_duration_s) / scene.resolved_dt()
+    steps = (
+        scene.run.settle_s / scene.base_dt() + (scene.run.duration_s or scene.run.max_duration_s) / scene.resolved_dt()
+    )
     return count * steps / PARTICLE_STEPS_PER_CORE_S
 
 
@@ -217,7 +233,7 @@ class Sweep:
     scenes: dict[str, tuple[Scene, str]] = field(default_factory=dict)
 
     @classmethod
-    def of(cls, scenes: Iterable[tuple[Scene, str]]) -> "Sweep":
+    def of(cls, scenes: Iterable[tuple[Scene, str]]) -> Sweep:
         sweep = cls()
         for scene, label in scenes:
             sweep.scenes.setdefault(scene.hash(), (scene, label))
@@ -227,9 +243,14 @@ class Sweep:
         return [h for h, (s, _) in self.scenes.items() if load_cached_result(s, cache) is None]
 
 
-def run_sweep(sweep: Sweep, options: ExecutorOptions, cache: Path | None = None,
-              on_outcome: Callable[[SceneOutcome], None] | None = None,
-              on_status: Callable[[str], None] | None = None, settle_cache: Path | None = None) -> list[SceneOutcome]:
+def run_sweep(
+    sweep: Sweep,
+    options: ExecutorOptions,
+    cache: Path | None = None,
+    on_outcome: Callable[[SceneOutcome], None] | None = None,
+    on_status: Callable[[str], None] | None = None,
+    settle_cache: Path | None = None,
+) -> list[SceneOutcome]:
     """Compute every scene of ``sweep`` whose result is not in ``cache``; return one outcome a
     scene (cached ones first), calling ``on_outcome`` as each is known and ``on_status`` with
     one line of progress (done, running, queued, the ETA from the throughput so far).
@@ -259,14 +280,22 @@ def run_sweep(sweep: Sweep, options: ExecutorOptions, cache: Path | None = None,
         t0 = time.perf_counter()
         for h in todo:
             scene, _ = sweep.scenes[h]
-            fut = client.submit(compute_scene, scene.model_dump(mode="json"), h,
-                                str(settle_cache) if settle_cache else None, key=f"dem-scene-{h}-{os.getpid()}",
-                                pure=False, retries=1)
+            fut = client.submit(
+                compute_scene,
+                scene.model_dump(mode="json"),
+                h,
+                str(settle_cache) if settle_cache else None,
+                key=f"dem-scene-{h}-{os.getpid()}",
+                pure=False,
+                retries=1,
+            )
             futures[fut] = h
         done = 0
         if on_status is not None:
-            on_status(f"DEM scenes: {len(outcomes)} cached, 0 of {len(todo)} computed, {len(todo)} queued on "
-                      f"{options.describe()}")
+            on_status(
+                f"DEM scenes: {len(outcomes)} cached, 0 of {len(todo)} computed, {len(todo)} queued on "
+                f"{options.describe()}"
+            )
         for fut in distributed.as_completed(list(futures)):
             h = futures[fut]
             scene, label = sweep.scenes[h]
@@ -277,14 +306,19 @@ def run_sweep(sweep: Sweep, options: ExecutorOptions, cache: Path | None = None,
                 report(SceneOutcome(scene, label, h, error=f"{type(exc).__name__}: {exc}", wall_s=wall))
             else:
                 store_result(scene, result, cache)  # as it arrives: a stopped sweep keeps it
-                report(SceneOutcome(scene, label, h, result, wall_s=float(result.get("wall_s", wall)),
-                                    worker=result.get("worker")))
+                report(
+                    SceneOutcome(
+                        scene, label, h, result, wall_s=float(result.get("wall_s", wall)), worker=result.get("worker")
+                    )
+                )
             done += 1
             if on_status is not None:
                 rate = done / (time.perf_counter() - t0)
                 left = (len(todo) - done) / rate if rate > 0 else math.inf
-                on_status(f"DEM scenes: {done} of {len(todo)} computed ({len(outcomes) - done} cached), "
-                          f"{len(todo) - done} running or queued, about {format_wall_s(left)} left")
+                on_status(
+                    f"DEM scenes: {done} of {len(todo)} computed ({len(outcomes) - done} cached), "
+                    f"{len(todo) - done} running or queued, about {format_wall_s(left)} left"
+                )
     finally:
         for fut in futures:
             fut.cancel()
@@ -302,8 +336,10 @@ def _check_memory(client, scenes: list[Scene]) -> None:
     for scene in scenes:
         need = scene_memory_bytes(scene)
         if need > 0.8 * limit:  # workers pause at 80 % of their limit
-            raise UserError(f"scene {scene.name} needs about {need / 2**30:.1f} GiB, more than 80 % of a worker's "
-                            f"{limit / 2**30:.1f} GiB; give the workers more memory or fewer grains")
+            raise UserError(
+                f"scene {scene.name} needs about {need / 2**30:.1f} GiB, more than 80 % of a worker's "
+                f"{limit / 2**30:.1f} GiB; give the workers more memory or fewer grains"
+            )
 
 
 def format_wall_s(s: float) -> str:
@@ -320,5 +356,14 @@ def load_options(workers: int | None, scheduler: str | None, cluster_file: str |
     return ExecutorOptions(workers, scheduler, Path(cluster_file) if cluster_file else None)
 
 
-__all__ = ["ExecutorOptions", "SceneOutcome", "Sweep", "compute_scene", "estimated_core_s", "format_wall_s",
-           "load_options", "open_client", "run_sweep"]
+__all__ = [
+    "ExecutorOptions",
+    "SceneOutcome",
+    "Sweep",
+    "compute_scene",
+    "estimated_core_s",
+    "format_wall_s",
+    "load_options",
+    "open_client",
+    "run_sweep",
+]

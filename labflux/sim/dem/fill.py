@@ -72,7 +72,16 @@ def make_engine(scene: Scene, threads: int | None = None, dt_s: float | None = N
     dt = dt_s if dt_s is not None else scene.resolved_dt()
     skin = scene.run.skin_mm * 1e-3 if scene.run.skin_mm else 0.2 * scene.d_m
     return Engine(
-        x, r, material(scene), (c.box_x_mm * 1e-3, c.box_y_mm * 1e-3), dt,
-        skin_m=skin, hole_diameter_m=0.0, cylinder_diameter_m=c.cylinder_m, z_sink_m=-c.sink_depth_mm * 1e-3,
-        g_m_s2=scene.run.g_m_s2, threads=threads or scene.run.threads, seed=scene.fill.seed,
+        x,
+        r,
+        material(scene),
+        (c.box_x_mm * 1e-3, c.box_y_mm * 1e-3),
+        dt,
+        skin_m=skin,
+        hole_diameter_m=0.0,
+        cylinder_diameter_m=c.cylinder_m,
+        z_sink_m=-c.sink_depth_mm * 1e-3,
+        g_m_s2=scene.run.g_m_s2,
+        threads=threads or scene.run.threads,
+        seed=scene.fill.seed,
     )

@@ -156,8 +156,21 @@ def _pairs(k_lo, k_hi, x, v, w, rad, mass, pair_i, nbr, hist, pf, lx, ly, e_eff,
             vt0 = vr0 - vn * n0 - (wr1 * n2 - wr2 * n1)
             vt1 = vr1 - vn * n1 - (wr2 * n0 - wr0 * n2)
             vt2 = vr2 - vn * n2 - (wr0 * n1 - wr1 * n0)
-            s0, s1, s2, ft0, ft1, ft2 = _mindlin(hist[0, k], hist[1, k], hist[2, k], n0, n1, n2, vt0, vt1, vt2, dt,
-                                                 8.0 * g_eff * sqrd, mu * fn, tfac * root)
+            s0, s1, s2, ft0, ft1, ft2 = _mindlin(
+                hist[0, k],
+                hist[1, k],
+                hist[2, k],
+                n0,
+                n1,
+                n2,
+                vt0,
+                vt1,
+                vt2,
+                dt,
+                8.0 * g_eff * sqrd,
+                mu * fn,
+                tfac * root,
+            )
             keep = 1.0 if touch else 0.0  # out of contact: ξ = 0 (and so F_t = 0)
             hist[0, k] = s0 * keep
             hist[1, k] = s1 * keep
@@ -196,8 +209,29 @@ COLD_GROUP = 8
 
 
 @nb.njit(parallel=True, **_vec_opts)
-def pair_forces(x, v, w, rad, mass, pair_i, nbr, hist, pf, hot_end, cold_dirty, cold_grain, lx, ly, e_eff, g_eff, cdamp,
-                mu, dt, friction, nt):
+def pair_forces(
+    x,
+    v,
+    w,
+    rad,
+    mass,
+    pair_i,
+    nbr,
+    hist,
+    pf,
+    hot_end,
+    cold_dirty,
+    cold_grain,
+    lx,
+    ly,
+    e_eff,
+    g_eff,
+    cdamp,
+    mu,
+    dt,
+    friction,
+    nt,
+):
     """The pair forces of a step (``_pairs``) into pf.
 
     The list's pairs k < hot_end were in contact at the rebuild and are computed every step in
@@ -278,8 +312,21 @@ def _wall_contact(i, n0, n1, n2, delta, vwz, x, v, w, rad, mass, hist, e_eff, g_
         vt0 = vr0 - vn * n0 - (wr1 * n2 - wr2 * n1)
         vt1 = vr1 - vn * n1 - (wr2 * n0 - wr0 * n2)
         vt2 = vr2 - vn * n2 - (wr0 * n1 - wr1 * n0)
-        s0, s1, s2, ft0, ft1, ft2 = _mindlin(hist[i, 0], hist[i, 1], hist[i, 2], n0, n1, n2, vt0, vt1, vt2, dt,
-                                             8.0 * g_eff * sqrd, mu * fn, cdamp * math.sqrt(4.0 * g_eff / e_eff) * root)
+        s0, s1, s2, ft0, ft1, ft2 = _mindlin(
+            hist[i, 0],
+            hist[i, 1],
+            hist[i, 2],
+            n0,
+            n1,
+            n2,
+            vt0,
+            vt1,
+            vt2,
+            dt,
+            8.0 * g_eff * sqrd,
+            mu * fn,
+            cdamp * math.sqrt(4.0 * g_eff / e_eff) * root,
+        )
         hist[i, 0] = s0
         hist[i, 1] = s1
         hist[i, 2] = s2
@@ -300,7 +347,9 @@ def _clear(hist, i, friction):
 
 
 @nb.njit(**_opts, inline="always")
-def _wall_force(i, x, v, w, rad, mass, whist, chist, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, dt, friction, out):
+def _wall_force(
+    i, x, v, w, rad, mass, whist, chist, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, dt, friction, out
+):
     """Force and torque of the floor (plane z = zf with a hole of radius rhole at (cx, cy)) and,
     when rcyl > 0, of a vertical cylinder of radius rcyl about the same axis (moving with the
     floor). Returns the floor overlap."""
@@ -314,7 +363,27 @@ def _wall_force(i, x, v, w, rad, mass, whist, chist, zf, vzf, cx, cy, rhole, rcy
         rxy = math.sqrt(rxy2)
         dc = rxy + ri - rcyl
         if dc > 0.0 and rxy > 0.0:
-            _wall_contact(i, -ex / rxy, -ey / rxy, 0.0, dc, vzf, x, v, w, rad, mass, chist, e_eff, g_eff, cdamp, mu, dt, friction, out)
+            _wall_contact(
+                i,
+                -ex / rxy,
+                -ey / rxy,
+                0.0,
+                dc,
+                vzf,
+                x,
+                v,
+                w,
+                rad,
+                mass,
+                chist,
+                e_eff,
+                g_eff,
+                cdamp,
+                mu,
+                dt,
+                friction,
+                out,
+            )
         else:
             _clear(chist, i, friction)
     dz = x[i, 2] - zf
@@ -354,8 +423,37 @@ def _kick(a, i, h, scale, f0, f1, f2):
 
 
 @nb.njit(**_opts, inline="always")
-def _finish(i, im, keep, a, c, x, v, w, f, tq, rad, mass, inv_inertia, whist, chist, wf,
-            dt, gz, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, friction):
+def _finish(
+    i,
+    im,
+    keep,
+    a,
+    c,
+    x,
+    v,
+    w,
+    f,
+    tq,
+    rad,
+    mass,
+    inv_inertia,
+    whist,
+    chist,
+    wf,
+    dt,
+    gz,
+    zf,
+    vzf,
+    cx,
+    cy,
+    rhole,
+    rcyl,
+    e_eff,
+    g_eff,
+    cdamp,
+    mu,
+    friction,
+):
     """Second half kick of grain i: its pair force a and torque −r_i c (``_pair_sum``, two
     3-tuples: a call with more than 30 arguments is not inlined by numba), the walls, gravity
     gz along z. Returns (kinetic energy, rotational part, floor overlap, force,
@@ -364,12 +462,14 @@ def _finish(i, im, keep, a, c, x, v, w, f, tq, rad, mass, inv_inertia, whist, ch
     h = 0.5 * dt
     a0, a1, a2 = a
     c0, c1, c2 = c
-    ov = _wall_force(i, x, v, w, rad, mass, whist, chist, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, dt, friction, wf)
+    ov = _wall_force(
+        i, x, v, w, rad, mass, whist, chist, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, dt, friction, wf
+    )
     f0 = a0 + wf[0]
     f1 = a1 + wf[1]
     f2 = a2 + wf[2] + mass[i] * gz
     v0, v1, v2 = _kick(v, i, h, im, f0, f1, f2)
-    ke = 0.5 * mass[i] * (v0 ** 2 + v1 ** 2 + v2 ** 2)
+    ke = 0.5 * mass[i] * (v0**2 + v1**2 + v2**2)
     ker = 0.0
     b0 = 0.0
     b1 = 0.0
@@ -381,7 +481,7 @@ def _finish(i, im, keep, a, c, x, v, w, f, tq, rad, mass, inv_inertia, whist, ch
         b2 = wf[5] - ri * c2
         ii = inv_inertia[i]
         w0, w1, w2 = _kick(w, i, h, ii, b0, b1, b2)
-        ker = 0.5 / ii * (w0 ** 2 + w1 ** 2 + w2 ** 2)
+        ker = 0.5 / ii * (w0**2 + w1**2 + w2**2)
         if keep:
             tq[i, 0] = b0
             tq[i, 1] = b1
@@ -440,9 +540,41 @@ def _start(i, im, f0, f1, f2, b0, b1, b2, x, v, w, inv_inertia, active, x0, dt, 
 @nb.njit(parallel=True, **_sum_opts)
 def advance(
     do_start,
-    x, v, w, f, tq, rad, mass, inv_inertia, active, whist, chist, x0, ifirst, icold, inc, sgn, pf, cold_grain,
-    dt, gz, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, friction,
-    lx, ly, zsink, thread_out,
+    x,
+    v,
+    w,
+    f,
+    tq,
+    rad,
+    mass,
+    inv_inertia,
+    active,
+    whist,
+    chist,
+    x0,
+    ifirst,
+    icold,
+    inc,
+    sgn,
+    pf,
+    cold_grain,
+    dt,
+    gz,
+    zf,
+    vzf,
+    cx,
+    cy,
+    rhole,
+    rcyl,
+    e_eff,
+    g_eff,
+    cdamp,
+    mu,
+    friction,
+    lx,
+    ly,
+    zsink,
+    thread_out,
 ):
     """Grain by grain, after ``pair_forces``: the sum of its pairs, its second half kick
     (``_finish``) and, with ``do_start``, the next step's first half kick and drift (``_start``).
@@ -468,14 +600,44 @@ def advance(
             cold_grain[i] = 0
             im = 1.0 / mass[i]
             e, er, ov, f0, f1, f2, b0, b1, b2 = _finish(
-                i, im, not do_start, (a0, a1, a2), (c0, c1, c2), x, v, w, f, tq, rad, mass, inv_inertia, whist, chist,
-                wf, dt, gz, zf, vzf, cx, cy, rhole, rcyl, e_eff, g_eff, cdamp, mu, friction)
+                i,
+                im,
+                not do_start,
+                (a0, a1, a2),
+                (c0, c1, c2),
+                x,
+                v,
+                w,
+                f,
+                tq,
+                rad,
+                mass,
+                inv_inertia,
+                whist,
+                chist,
+                wf,
+                dt,
+                gz,
+                zf,
+                vzf,
+                cx,
+                cy,
+                rhole,
+                rcyl,
+                e_eff,
+                g_eff,
+                cdamp,
+                mu,
+                friction,
+            )
             ke += e
             ker += er
             if ov > wov:
                 wov = ov
             if do_start:
-                dd, gone = _start(i, im, f0, f1, f2, b0, b1, b2, x, v, w, inv_inertia, active, x0, dt, friction, lx, ly, zsink)
+                dd, gone = _start(
+                    i, im, f0, f1, f2, b0, b1, b2, x, v, w, inv_inertia, active, x0, dt, friction, lx, ly, zsink
+                )
                 nexit += gone
                 if dd > dmax:
                     dmax = dd
@@ -499,8 +661,27 @@ def start_pass(x, v, w, f, tq, mass, inv_inertia, active, x0, dt, friction, lx, 
         for i in range(lo, hi):
             if active[i] == 0:
                 continue
-            dd, gone = _start(i, 1.0 / mass[i], f[i, 0], f[i, 1], f[i, 2], tq[i, 0], tq[i, 1], tq[i, 2], x, v, w,
-                              inv_inertia, active, x0, dt, friction, lx, ly, zsink)
+            dd, gone = _start(
+                i,
+                1.0 / mass[i],
+                f[i, 0],
+                f[i, 1],
+                f[i, 2],
+                tq[i, 0],
+                tq[i, 1],
+                tq[i, 2],
+                x,
+                v,
+                w,
+                inv_inertia,
+                active,
+                x0,
+                dt,
+                friction,
+                lx,
+                ly,
+                zsink,
+            )
             nexit += gone
             if dd > dmax:
                 dmax = dd

@@ -71,16 +71,40 @@ def available() -> bool:
 def _fmt(scene: Scene, dt: float) -> dict:
     g, c, f = scene.grains, scene.container, scene.fill
     skin = (scene.run.skin_mm or 0.2 * g.diameter_mm) * 1e-3
-    common = _COMMON.format(skin=skin, E=g.youngs_modulus_pa, nu=g.poisson_ratio, e=g.restitution, mu=g.friction,
-                            dt=dt, g=scene.run.g_m_s2)
-    return dict(common=common, L=c.box_x_mm * 1e-3, ztop=max(0.06, 1.2 * f.z_high_mm * 1e-3), a=scene.lattice_spacing_m(),
-                z0=f.z_low_mm * 1e-3, z1=f.z_high_mm * 1e-3, j=f.jitter_mm * 1e-3, seed=f.seed, d=g.diameter_mm * 1e-3,
-                rho=g.density_kg_m3)
+    common = _COMMON.format(
+        skin=skin, E=g.youngs_modulus_pa, nu=g.poisson_ratio, e=g.restitution, mu=g.friction, dt=dt, g=scene.run.g_m_s2
+    )
+    return dict(
+        common=common,
+        L=c.box_x_mm * 1e-3,
+        ztop=max(0.06, 1.2 * f.z_high_mm * 1e-3),
+        a=scene.lattice_spacing_m(),
+        z0=f.z_low_mm * 1e-3,
+        z1=f.z_high_mm * 1e-3,
+        j=f.jitter_mm * 1e-3,
+        seed=f.seed,
+        d=g.diameter_mm * 1e-3,
+        rho=g.density_kg_m3,
+    )
 
 
 def _mpirun(ranks: int, script: Path, log: Path, cwd: Path) -> None:
-    cmd = ["mpirun", "--allow-run-as-root", "-np", str(ranks), "liggghts", "-nocite", "-echo", "none",
-           "-screen", "none", "-in", str(script), "-log", str(log)]
+    cmd = [
+        "mpirun",
+        "--allow-run-as-root",
+        "-np",
+        str(ranks),
+        "liggghts",
+        "-nocite",
+        "-echo",
+        "none",
+        "-screen",
+        "none",
+        "-in",
+        str(script),
+        "-log",
+        str(log),
+    ]
     r = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True)
     if r.returncode != 0:
         raise RuntimeError(f"LIGGGHTS failed ({r.returncode}): {r.stderr[-400:]}")

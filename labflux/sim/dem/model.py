@@ -28,7 +28,7 @@ class DemFluxModel:
     steady_state_only = True  # one scene per set-point and depth band, not one per loop step
 
     @classmethod
-    def from_rig_config(cls, config) -> "DemFluxModel":
+    def from_rig_config(cls, config) -> DemFluxModel:
         """From the sim rig config's optional ``dem`` section (``DemParameters``, or its dict)."""
         return cls(cls.parameters_of(config))
 

@@ -13,7 +13,9 @@ from labflux.sim.dem.engine import Engine
 from labflux.sim.dem.scene import Scene
 
 
-def packing_fraction(x: np.ndarray, r: np.ndarray, lx: float, ly: float, z0: float, z1: float, rcyl: float = 0.0) -> float:
+def packing_fraction(
+    x: np.ndarray, r: np.ndarray, lx: float, ly: float, z0: float, z1: float, rcyl: float = 0.0
+) -> float:
     """Volume fraction from grain centres in the slab z0 < z < z1 (as the reference counts it);
     inside the cylinder of radius rcyl when there is one."""
     m = (x[:, 2] > z0) & (x[:, 2] < z1)
@@ -33,9 +35,19 @@ def write_snapshot(path: Path, eng: Engine) -> None:
         zf = eng.floor_z_lab(eng.t)
         vf = eng.floor_vz_lab(eng.t)
     x, v = eng.x[a], eng.v[a]
-    df = pd.DataFrame({"grain": np.flatnonzero(a).astype(np.int32), "t_s": eng.t, "x_m": x[:, 0], "y_m": x[:, 1],
-                       "z_m": x[:, 2] + zf, "radius_m": eng.rad[a], "vx_m_s": v[:, 0], "vy_m_s": v[:, 1],
-                       "vz_m_s": v[:, 2] + vf})
+    df = pd.DataFrame(
+        {
+            "grain": np.flatnonzero(a).astype(np.int32),
+            "t_s": eng.t,
+            "x_m": x[:, 0],
+            "y_m": x[:, 1],
+            "z_m": x[:, 2] + zf,
+            "radius_m": eng.rad[a],
+            "vx_m_s": v[:, 0],
+            "vy_m_s": v[:, 1],
+            "vz_m_s": v[:, 2] + vf,
+        }
+    )
     tmp = path.with_name(path.name + ".part")
     df.to_parquet(tmp, index=False)
     os.replace(tmp, path)
@@ -98,8 +110,10 @@ class Observers:
     def summary(self) -> dict:
         out: dict[str, object] = {}
         if self.want_profile and self.nprof:
-            out["packing_profile"] = {"z_m": (0.5 * (self.zedges[1:] + self.zedges[:-1])).tolist(),
-                                      "phi": (self.profile / self.nprof).tolist()}
+            out["packing_profile"] = {
+                "z_m": (0.5 * (self.zedges[1:] + self.zedges[:-1])).tolist(),
+                "phi": (self.profile / self.nprof).tolist(),
+            }
         if self.want_phase:
             out["base_contacts_by_phase"] = (self.phase_bins / np.maximum(self.phase_n, 1)).tolist()
         if self.want_ke:

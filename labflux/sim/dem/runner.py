@@ -33,8 +33,14 @@ def _insertion(scene: Scene, bed_top_m: float) -> Insertion | None:
     return Insertion(lo, hi, c.insert_speed_m_s, c.insert_every_steps)
 
 
-def settled_engine(scene: Scene, threads: int | None = None, dt_s: float | None = None, use_cache: bool = True,
-                   progress=None, cache_dir: Path | None = None):
+def settled_engine(
+    scene: Scene,
+    threads: int | None = None,
+    dt_s: float | None = None,
+    use_cache: bool = True,
+    progress=None,
+    cache_dir: Path | None = None,
+):
     """Engine after the settle (hole closed, no drive); the settled state is cached on disk, in
     ``cache_dir`` (default ``cache.cache_dir()``).
 
@@ -60,9 +66,19 @@ def settled_engine(scene: Scene, threads: int | None = None, dt_s: float | None 
 
 def restart(eng: Engine, threads: int | None = None, dt_s: float | None = None) -> Engine:
     """A fresh engine (t = 0, no drive, floor closed) from another's grains."""
-    e = Engine(eng.x, eng.rad, eng.mat, (eng.lx, eng.ly), dt_s or eng.dt, skin_m=eng.skin, z_sink_m=eng.z_sink,
-               cylinder_diameter_m=2.0 * eng.rcyl,
-               g_m_s2=eng.g, threads=threads or eng.threads, velocities=eng.v)
+    e = Engine(
+        eng.x,
+        eng.rad,
+        eng.mat,
+        (eng.lx, eng.ly),
+        dt_s or eng.dt,
+        skin_m=eng.skin,
+        z_sink_m=eng.z_sink,
+        cylinder_diameter_m=2.0 * eng.rcyl,
+        g_m_s2=eng.g,
+        threads=threads or eng.threads,
+        velocities=eng.v,
+    )
     if threads is None:
         e.thread_choice = eng.thread_choice  # the same count, for the same reason
     e.w[:] = eng.w
@@ -92,7 +108,7 @@ class SceneResult:
     beverloo_kg_s: float
     vibration: dict | None = None
     observables: dict = field(default_factory=dict)
-    settle_wall_s: float = 0.0   # 0 when the settled bed came from the cache
+    settle_wall_s: float = 0.0  # 0 when the settled bed came from the cache
     flow_wall_s: float = 0.0
     #: the last outflow before an arch closed the hole (``steady_flux.clogged_since``); None: it flowed
     clogged_at_s: float | None = None
@@ -101,10 +117,18 @@ class SceneResult:
         return asdict(self)
 
 
-def run_scene(scene: Scene, threads: int | None = None, progress=None, use_cache: bool = True, dt_s: float | None = None,
-              vibration_frame: str | None = None, keep_engine: bool = False,
-              snapshot_dir: str | os.PathLike | None = None, settle_progress=None,
-              cache_dir: Path | None = None) -> SceneResult:
+def run_scene(
+    scene: Scene,
+    threads: int | None = None,
+    progress=None,
+    use_cache: bool = True,
+    dt_s: float | None = None,
+    vibration_frame: str | None = None,
+    keep_engine: bool = False,
+    snapshot_dir: str | os.PathLike | None = None,
+    settle_progress=None,
+    cache_dir: Path | None = None,
+) -> SceneResult:
     """Fill, settle (cached), open the hole, drive, count until the stopping rule is met.
 
     ``progress(engine, estimate)`` is called after each ~0.1 s chunk of flow,
@@ -117,8 +141,14 @@ def run_scene(scene: Scene, threads: int | None = None, progress=None, use_cache
     dt = dt_s if dt_s is not None else scene.resolved_dt()
     # the settle runs undriven at the scene's base step (shared by all drives of a scene);
     # the flow at dt, a whole fraction of the drive period
-    settled, settle_wall, settle_psteps = settled_engine(scene, threads, dt_s if dt_s is not None else scene.base_dt(), use_cache,
-                                                         progress=settle_progress, cache_dir=cache_dir)
+    settled, settle_wall, settle_psteps = settled_engine(
+        scene,
+        threads,
+        dt_s if dt_s is not None else scene.base_dt(),
+        use_cache,
+        progress=settle_progress,
+        cache_dir=cache_dir,
+    )
     t_flow0 = time.perf_counter()
     d = scene.d_m
     lx, ly = settled.lx, settled.ly
@@ -159,6 +189,7 @@ def run_scene(scene: Scene, threads: int | None = None, progress=None, use_cache
 
         def sink(k, eng_):
             write_snapshot(sdir / f"snapshot_{k:05d}.parquet", eng_)
+
     obs = Observers(scene, eng, vib, bed_top, snapshot_sink=sink)
     obs.snapshot(eng)  # the first at t = 0, as the flow starts
     est = None
@@ -185,14 +216,35 @@ def run_scene(scene: Scene, threads: int | None = None, progress=None, use_cache
     rho_b = phi_settled * scene.grains.density_kg_m3
     bev = physics.beverloo_flux_kg_s(c.hole_diameter_m, d, rho_b) if c.hole_diameter_m > 0 else 0.0
     out = SceneResult(
-        scene=scene.name, scene_hash=scene.hash(), flux_kg_s=est.rate_per_s * m, flux_err_kg_s=est.stderr_per_s * m,
-        rate_grains_s=est.rate_per_s, grains_counted=est.counted, transient_s=est.transient_s, window_s=est.window_s,
-        flow_s=eng.t, settle_s=scene.run.settle_s, n_grains=len(eng.x), dt_s=dt, steps=eng.step,
-        wall_s=time.perf_counter() - t_wall0, threads=eng.threads, packing_fraction_settled=phi_settled,
+        scene=scene.name,
+        scene_hash=scene.hash(),
+        flux_kg_s=est.rate_per_s * m,
+        flux_err_kg_s=est.stderr_per_s * m,
+        rate_grains_s=est.rate_per_s,
+        grains_counted=est.counted,
+        transient_s=est.transient_s,
+        window_s=est.window_s,
+        flow_s=eng.t,
+        settle_s=scene.run.settle_s,
+        n_grains=len(eng.x),
+        dt_s=dt,
+        steps=eng.step,
+        wall_s=time.perf_counter() - t_wall0,
+        threads=eng.threads,
+        packing_fraction_settled=phi_settled,
         beverloo_kg_s=bev,
-        vibration=None if vib is None else dict(frequency_hz=vib.frequency_hz, amplitude_m=vib.amplitude_m,
-                                                gamma=vib.gamma, vmax_m_s=vib.vmax_m_s, frame=vib.frame),
-        observables=obs.summary(), settle_wall_s=settle_wall, flow_wall_s=time.perf_counter() - t_flow0,
+        vibration=None
+        if vib is None
+        else dict(
+            frequency_hz=vib.frequency_hz,
+            amplitude_m=vib.amplitude_m,
+            gamma=vib.gamma,
+            vmax_m_s=vib.vmax_m_s,
+            frame=vib.frame,
+        ),
+        observables=obs.summary(),
+        settle_wall_s=settle_wall,
+        flow_wall_s=time.perf_counter() - t_flow0,
         clogged_at_s=clogged_at,
     )
     if scene.observe.flux:
@@ -202,5 +254,3 @@ def run_scene(scene: Scene, threads: int | None = None, progress=None, use_cache
     if keep_engine:
         out.engine = eng  # type: ignore[attr-defined]  # rides on the result, outside its fields
     return out
-
-

@@ -60,7 +60,11 @@ class Container(_Model):
             raise ValueError("hole_diameter_mm must be smaller than the box")
         if (self.insert_low_mm is None) != (self.insert_high_mm is None):
             raise ValueError("give both insert_low_mm and insert_high_mm, or neither")
-        if self.insert_low_mm is not None and self.insert_high_mm is not None and self.insert_high_mm <= self.insert_low_mm:
+        if (
+            self.insert_low_mm is not None
+            and self.insert_high_mm is not None
+            and self.insert_high_mm <= self.insert_low_mm
+        ):
             raise ValueError("insert_high_mm must exceed insert_low_mm")
         if self.lateral == "cylinder":
             if self.cylinder_diameter_mm is None:
@@ -90,7 +94,9 @@ class Fill(_Model):
     jitter_mm: float = Field(0.0, ge=0.0)
     z_low_mm: float = Field(0.5, ge=0.0)
     z_high_mm: float = Field(gt=0.0)
-    count: int | None = Field(None, ge=1, description="keep only the lowest `count` sites (before a cylinder cuts the fill)")
+    count: int | None = Field(
+        None, ge=1, description="keep only the lowest `count` sites (before a cylinder cuts the fill)"
+    )
     seed: int = 123457
 
 
@@ -169,8 +175,10 @@ class Scene(_Model):
         if c.lateral == "cylinder" and c.cylinder_diameter_mm is not None:  # the second with the first
             need = c.cylinder_diameter_mm + 2.0 * self.grains.diameter_mm * (1 + self.grains.size_spread)
             if min(c.box_x_mm, c.box_y_mm) < need:
-                raise ValueError(f"the box must exceed the cylinder by two grain diameters ({need:g} mm), "
-                                 "so grains never meet a periodic image through the wall")
+                raise ValueError(
+                    f"the box must exceed the cylinder by two grain diameters ({need:g} mm), "
+                    "so grains never meet a periodic image through the wall"
+                )
         return self
 
     # ---- derived quantities ------------------------------------------------------------
@@ -202,7 +210,9 @@ class Scene(_Model):
     def time_scales(self) -> contact.TimeScales:
         gr = self.grains
         rmin = 0.5 * self.d_m * (1.0 - gr.size_spread)
-        return contact.time_scales(rmin, gr.density_kg_m3, gr.youngs_modulus_pa, gr.poisson_ratio, self.impact_speed_m_s())
+        return contact.time_scales(
+            rmin, gr.density_kg_m3, gr.youngs_modulus_pa, gr.poisson_ratio, self.impact_speed_m_s()
+        )
 
     def base_dt(self, where: str = "scene") -> float:
         """dt given (and checked) or the cheapest stable one, before fitting it to the drive."""

@@ -20,7 +20,6 @@ from labflux.flux_model import FlowState
 from labflux.sim.dem.parameters import DemParameters
 from labflux.sim.dem.scene import Scene, parse_scene
 
-
 #: The LIGGGHTS discharge scene's softened E over its grain diameter: 5e7 Pa / 2 mm. At the
 #: same E/d (and so the same E/(ρ g d)) scenes of any d are the same dimensionless problem.
 LIGGGHTS_E_PER_D_PA_M = 5.0e7 / 2.0e-3
@@ -57,13 +56,28 @@ def scene_for_state(state: FlowState, p: DemParameters = DemParameters()) -> Sce
     name = f"dem-d{d_mm:g}-D{dh_mm:g}-f{state.frequency_hz:g}-G{state.gamma:g}"
     data: dict[str, object] = {
         "name": name,
-        "grains": {"diameter_mm": d_mm, "density_kg_m3": p.density_kg_m3,
-                   "youngs_modulus_pa": softened_modulus(state, p, layers), "poisson_ratio": p.poisson_ratio,
-                   "restitution": p.restitution, "friction": p.friction},
-        "container": {"box_x_mm": box, "box_y_mm": box, "hole_diameter_mm": dh_mm, "sink_depth_mm": 4 * d_mm,
-                      "insert_low_mm": height + 2 * d_mm, "insert_high_mm": height + 7 * d_mm},
-        "fill": {"method": "random", "z_low_mm": 0.5 * d_mm, "z_high_mm": 2 * height,
-                 "count": int(0.6 * box * box * height / (math.pi / 6 * d_mm**3))},
+        "grains": {
+            "diameter_mm": d_mm,
+            "density_kg_m3": p.density_kg_m3,
+            "youngs_modulus_pa": softened_modulus(state, p, layers),
+            "poisson_ratio": p.poisson_ratio,
+            "restitution": p.restitution,
+            "friction": p.friction,
+        },
+        "container": {
+            "box_x_mm": box,
+            "box_y_mm": box,
+            "hole_diameter_mm": dh_mm,
+            "sink_depth_mm": 4 * d_mm,
+            "insert_low_mm": height + 2 * d_mm,
+            "insert_high_mm": height + 7 * d_mm,
+        },
+        "fill": {
+            "method": "random",
+            "z_low_mm": 0.5 * d_mm,
+            "z_high_mm": 2 * height,
+            "count": int(0.6 * box * box * height / (math.pi / 6 * d_mm**3)),
+        },
         "run": {"settle_s": p.settle_s, "target_precision": p.target_precision, "max_duration_s": p.max_duration_s},
     }
     if state.frequency_hz > 0 and state.gamma > 0:

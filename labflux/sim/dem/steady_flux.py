@@ -17,11 +17,11 @@ import numpy as np
 
 @dataclass(frozen=True)
 class FluxEstimate:
-    rate_per_s: float          # grains per second
+    rate_per_s: float  # grains per second
     stderr_per_s: float
-    transient_s: float         # flow time discarded at the start
-    counted: int               # grains in the steady window
-    window_s: float            # length of the steady window
+    transient_s: float  # flow time discarded at the start
+    counted: int  # grains in the steady window
+    window_s: float  # length of the steady window
     poisson_per_s: float
     batch_per_s: float
 
@@ -85,8 +85,9 @@ CLOG_QUIET_S = 0.3
 CLOG_QUIET_INTERVALS = 30.0
 
 
-def clogged_since(times_s, t_now_s: float, quiet_s: float = CLOG_QUIET_S,
-                  quiet_intervals: float = CLOG_QUIET_INTERVALS) -> float | None:
+def clogged_since(
+    times_s, t_now_s: float, quiet_s: float = CLOG_QUIET_S, quiet_intervals: float = CLOG_QUIET_INTERVALS
+) -> float | None:
     """The time of the last outflow if the hole has been quiet since for longer than
     max(quiet_s, quiet_intervals × the mean interval between outflow events): an arch. None
     while grains still flow. A hole no grain ever left counts as clogged from t = 0 once

@@ -76,9 +76,11 @@ class ThreadChoice:
 
     def describe(self) -> str:
         how = "as asked" if self.given else f"of {self.cores} cores, load {self.load:.1f} on them"
-        return (f"{self.threads} thread{'s' if self.threads != 1 else ''} ({how}; numba "
-                f"{os.environ.get('NUMBA_THREADING_LAYER', LAYER)}, threads "
-                f"{os.environ.get('OMP_WAIT_POLICY', WAIT_POLICY).lower()} at barriers)")
+        return (
+            f"{self.threads} thread{'s' if self.threads != 1 else ''} ({how}; numba "
+            f"{os.environ.get('NUMBA_THREADING_LAYER', LAYER)}, threads "
+            f"{os.environ.get('OMP_WAIT_POLICY', WAIT_POLICY).lower()} at barriers)"
+        )
 
 
 def choose_threads(asked: int | None = None, limit: int | None = None) -> ThreadChoice:
