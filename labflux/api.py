@@ -112,7 +112,7 @@ def open_run(path: str | Path) -> Run:
 def verify(path: str | Path):
     """Check a run folder's files (``labflux verify``): a ``Verification`` whose ``intact`` is
     True when every file matches its checksum, else ``problems`` lists (file, what is wrong)."""
-    from labflux.store.verify import verify_run
+    from labflux.store.verify import verify_run  # pyarrow: only when a run is verified
 
     return verify_run(path)
 
@@ -124,6 +124,7 @@ def stop(run_dir: str | Path, *, wait_s: float = 5.0):
     generator's port. A ``RunStopReport``: ``state`` "off" only as the run (or its record, or the
     generator) confirmed, else "unknown"; ``lines`` say what was done, for a person. Never
     refused; a folder that is not a run: ``UserError``."""
+    # the hardware rig's config and the drivers (0.4 s): only for a stop, not for labflux.run
     from labflux.backends.hardware_config import GeneratorConfig
     from labflux.safety.stop_run import stop_run
 
@@ -138,6 +139,7 @@ def shaker_off(rig: str | Path, *, wait_s: float = 5.0):
     generator answered that its output is off (``OUTP?`` 0), else "unknown" (switch the
     amplifier off by hand); ``lines`` say what was done. Never refused; a rig file that cannot
     be read, or whose ``[generator]`` is missing or wrong: ``UserError``."""
+    # as in stop: the hardware rig's config and the drivers only for an emergency off
     from labflux.backends.hardware_config import load_generator_config
     from labflux.safety.emergency import generator_off
 

@@ -14,6 +14,7 @@ from labflux.errors import UserError
 from labflux.protocol.plan import Plan, make_plan
 from labflux.protocol.spec import ProtocolSpec, load_protocol
 from labflux.store.integrity import damaged_repeats
+from labflux.store.reader import read_manifest
 
 
 def protocol_digest(protocol) -> str:
@@ -101,7 +102,6 @@ def prepare_run(
 def _resumable_manifest(store) -> dict:
     """The manifest of a run folder to resume, checked: a JSON object with its protocol, as its
     checksum says."""
-    from labflux.store.reader import read_manifest  # pandas: only to resume, not for a dry run
 
     manifest = read_manifest(store.run_dir)
     if not isinstance(manifest["protocol"], dict):

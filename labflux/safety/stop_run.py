@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 from labflux.safety.emergency import OffReport, generator_off
 from labflux.safety.stop_request import ANSWER_S, FINISH_S, ask_to_stop, process_alive
+from labflux.store.reader import read_manifest
 from labflux.tomlfile import validate_model
 
 
@@ -64,7 +65,6 @@ def stop_run(
 
 def _ask_the_run(run_dir, answer_s: float, finish_s: float, reason: str) -> RunStopReport:
     """The run's process asked to stop, and the state it (or its record) confirmed."""
-    from labflux.store.reader import read_manifest  # pandas: only when a run is stopped, not for every run
 
     manifest = read_manifest(run_dir)
     status = manifest.get("status")
@@ -137,7 +137,6 @@ def _ask_the_run(run_dir, answer_s: float, finish_s: float, reason: str) -> RunS
 
 def _recorded_end(run_dir, pid: int, wait_s: float) -> dict | None:
     """The manifest once the run recorded how it ended (None: it still says running)."""
-    from labflux.store.reader import read_manifest  # as in _ask_the_run
 
     deadline = time.monotonic() + wait_s
     while True:

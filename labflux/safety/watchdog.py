@@ -18,6 +18,7 @@ import threading
 import time
 from collections.abc import Callable
 
+from labflux.store import RunStore, utc_now
 from labflux.store.records import RunStopped
 
 #: the run's logger, by its name (``labflux.running.runlog.log``: safety does not import running)
@@ -76,7 +77,6 @@ def stop_stalled_run(rig, run_dir, phase: str, stalled_s: float, notify=None, ex
     """What the watchdog does when it fires: output off (confirmed or not), the stall recorded,
     the person told, and (by default) the process ended with exit status 3. Returns the output
     state ("off" or "unknown")."""
-    from labflux.store import RunStore, utc_now
 
     state = "unknown"
     try:
