@@ -241,8 +241,9 @@ def test_quickstart_over_sbi_gives_the_fluxes_of_mtsics_within_error_bars(tmp_pa
 
     summaries = {}
     for balance in ("mtsics", "sbi"):
-        # autoprint: at × 50 a line period is 2 ms of wall time, shorter than an ESC P round trip
-        with EmulatedRig(time_scale=50.0, seed=4, balance=balance, sbi_print="auto") as emu:
+        # autoprint: at × 25 a line period is 4 ms of wall time, shorter than an ESC P round trip;
+        # at × 50 a busy machine (the suite's four workers beside other work) bent the fit by 10 %
+        with EmulatedRig(time_scale=25.0, seed=4, balance=balance, sbi_print="auto") as emu:
             rig = emu.write_rig(tmp_path / f"{balance}.toml")
             assert load_hardware_config(rig).balance.driver == balance
             out = tmp_path / balance
