@@ -101,19 +101,16 @@ class RecoveringAcquisition:
         self.heartbeat.beat(f"recovering point {step.point} repeat {step.repeat} (attempt {attempt})")
         outcome = self.rig.recover(fault, attempt)  # bounded by the policy's back-off window
         self.heartbeat.beat(f"recovered point {step.point} repeat {step.repeat}")
-        record = RepeatAbandoned(
+        self._journal_abandoned(
             i,
-            step.point,
-            step.repeat,
+            step,
             attempt,
-            rig_t_s=round(float(self.rig.clock.now()), 3),
-            part_file=kept.name if kept else None,
-            fault=f"{type(fault).__name__}: {fault}",
+            kept,
+            fault,
             recovery=outcome.action,
             detail=outcome.detail,
             shaker_state=outcome.output_state,
         )
-        self.store.journal(Event.REPEAT_ABANDONED, sync=True, **record.fields(), **self.state.bed.estimate().fields())
         self.progress.note(f"point {step.point} repeat {step.repeat}: {outcome.detail}")
         fate = _NEXT.get(outcome.action, outcome.action)
         said = f"{type(fault).__name__}: {fault}"
@@ -157,6 +154,24 @@ class RecoveringAcquisition:
             kept.name if kept else "nothing",
             action,
         )
+        self._journal_abandoned(
+            i,
+            step,
+            attempt,
+            kept,
+            fault,
+            recovery="inspect_redo" if redo else "stop",
+            detail=action,
+            gates=[f.gate for f in fault.findings],
+        )
+        self.progress.note(f"point {step.point} repeat {step.repeat}: quality gate failed; {action}")
+        if not redo:
+            raise QualityFault(f"{fault} — {action}", fault.findings) from None
+        self._inspect(i, step, fault)
+
+    def _journal_abandoned(self, i: int, step: AcquireStep, attempt: int, kept, fault: Exception, **how) -> None:
+        """The attempt set aside, journaled with what became of it (``how``: the record's
+        recovery, detail, and the confirmed output state or the gates failed) and the bed's estimate."""
         record = RepeatAbandoned(
             i,
             step.point,
@@ -164,16 +179,10 @@ class RecoveringAcquisition:
             attempt,
             rig_t_s=round(float(self.rig.clock.now()), 3),
             part_file=kept.name if kept else None,
-            fault=f"QualityFault: {fault}",
-            gates=[f.gate for f in fault.findings],
-            recovery="inspect_redo" if redo else "stop",
-            detail=action,
+            fault=f"{type(fault).__name__}: {fault}",
+            **how,
         )
         self.store.journal(Event.REPEAT_ABANDONED, sync=True, **record.fields(), **self.state.bed.estimate().fields())
-        self.progress.note(f"point {step.point} repeat {step.repeat}: quality gate failed; {action}")
-        if not redo:
-            raise QualityFault(f"{fault} — {action}", fault.findings) from None
-        self._inspect(i, step, fault)
 
     def _inspect(self, i: int, step: AcquireStep, fault: QualityFault) -> None:
         """Before the one redo of a repeat that failed a hard gate (hardware): shaker off, the
