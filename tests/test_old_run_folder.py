@@ -35,8 +35,7 @@ from labflux.store.records import (
     RunBegun,
     RunStopped,
     parse_event,
-    repeats_of,
-    schema_version,
+    steps_done,
 )
 from labflux.watch import read_frame
 
@@ -72,7 +71,8 @@ def test_the_fixture_is_a_schema_1_journal_of_an_interrupted_run():
     (run_dir,) = [p for p in (FIXTURES / "old_run").iterdir() if p.is_dir()]
     events = _events(run_dir)
     assert not any("schema" in e for e in events)
-    assert schema_version(events) == UNVERSIONED_SCHEMA == 1
+    (begun,) = [parse_event(e) for e in events if e["event"] in BEGIN_EVENTS]
+    assert begun.schema == UNVERSIONED_SCHEMA == 1
     assert json.loads((run_dir / "manifest.json").read_text())["commit"].startswith("43c1164")
     assert (run_dir / "data" / "p001_r01.csv.part").is_file()
     end = parse_event(events[-1])
@@ -83,7 +83,7 @@ def test_it_is_read_as_typed_records_and_as_a_run(old_run):
     events = _events(old_run)
     (begun,) = [parse_event(e) for e in events if e["event"] in BEGIN_EVENTS]
     assert begun == RunBegun(first_step=0, n_steps=7, schema=1)
-    repeats = repeats_of(events)
+    repeats = {r.key: r for r in steps_done(events) if isinstance(r, RepeatRecord)}
     assert set(repeats) == FINISHED
     assert all(isinstance(r, RepeatRecord) and r.flux_kg_s > 0 and r.file == f"p{p:03d}_r{k:02d}"
                and r.segment == 0 and r.quality == "ok" for (p, k), r in repeats.items())
@@ -174,8 +174,7 @@ def test_it_resumes_to_the_summary_of_an_uninterrupted_run_and_its_journal_reads
     begun = [parse_event(e) for e in events if e["event"] in BEGIN_EVENTS]
     assert [(b.event, b.schema, b.first_step) for b in begun] == [(Event.STARTED, 1, 0),
                                                                  (Event.RESUMED, SCHEMA_VERSION, 4)]
-    assert schema_version(events) == 1  # the journal's first attempt's
-    assert set(repeats_of(events)) == {(p, r) for p in range(3) for r in range(2)}
+    assert {r.key for r in steps_done(events) if isinstance(r, RepeatRecord)} == {(p, r) for p in range(3) for r in range(2)}
     assert parse_event(events[-1]).EVENT == Event.FINISHED
     capsys.readouterr()
     assert main(["verify", str(old_run)]) == 0

@@ -69,10 +69,6 @@ class StepKind(StrEnum):
     SKIPPED = "skipped"
 
 
-def _float_or_none(x: Any) -> float | None:
-    return None if x is None else float(x)
-
-
 def finite_or_none(x: float) -> float | None:
     """NaN (a bed no fill was confirmed for) is not JSON: journaled as null."""
     return float(x) if math.isfinite(x) else None
@@ -374,11 +370,6 @@ class RunStopped(JournalRecord):
         return Event.INTERRUPTED if self.interrupted else Event.FAILED
 
 
-def record_event(record: JournalRecord) -> Event:
-    """The event name a record is journaled under."""
-    return getattr(record, "event", None) or record.EVENT
-
-
 def parse_event(ev: dict) -> JournalRecord | None:
     """The typed record of a journal line the run wrote (None: a ``file`` or ``log`` line, or an
     event this version does not know)."""
@@ -451,32 +442,3 @@ def steps_done(events: list[dict]) -> list[RepeatRecord | SkippedRepeat | Operat
             if isinstance(rec, (RepeatRecord, SkippedRepeat, OperatorStepDone)):
                 out.append(rec)
     return out
-
-
-def schema_version(events: list[dict]) -> int:
-    """The schema version of a journal: its first ``started`` record's (1 when it has none)."""
-    for ev in events:
-        if ev.get("event") == Event.STARTED:
-            return int(ev.get("schema") or UNVERSIONED_SCHEMA)
-    return UNVERSIONED_SCHEMA
-
-
-def repeats_of(events: list[dict]) -> dict[tuple[int, int], RepeatRecord]:
-    """A journal's finished repeats by (point, repeat), as the run's summary counts them: the last
-    record of a repeat counts; a ``rewound`` undoes the repeats of its step and after; a
-    ``point_redone`` takes its earlier repeats out until each is redone."""
-    repeats: dict[tuple[int, int], RepeatRecord] = {}
-    for ev in events:
-        name = ev.get("event")
-        if name in (Event.STEP_DONE, Event.REPEAT_REDONE) and (
-            name == Event.REPEAT_REDONE or ev.get("kind") == StepKind.ACQUIRE
-        ):
-            rec = RepeatRecord.from_fields(ev)
-            repeats[rec.key] = rec
-        elif name == Event.REWOUND:
-            step = int(ev.get("step") or 0)
-            repeats = {k: r for k, r in repeats.items() if r.step < step}
-        elif name == Event.POINT_REDONE:
-            for r in ev.get("repeats") or []:
-                repeats.pop((ev.get("point"), r), None)  # type: ignore[arg-type]
-    return repeats
