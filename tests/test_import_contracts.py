@@ -157,11 +157,11 @@ def test_a_circle_through_a_late_import_is_found(tmp_path):
 
 
 def _readme_floors() -> dict[int, set[str]]:
-    """The README's layout table: floor → the modules on it (``labflux/bench/`` → labflux.bench;
+    """docs/design.md's layout table: floor → the modules on it (``labflux/bench/`` → labflux.bench;
     a bare ``rigspec.py`` is labflux's)."""
     import re
 
-    text = (ROOT / "README.md").read_text()
+    text = (ROOT / "docs" / "design.md").read_text()
     table = text[text.index("| floor | folder |"):].split("\n\n", 1)[0]
     floors: dict[int, set[str]] = {}
     for row in table.splitlines()[2:]:
@@ -175,7 +175,7 @@ def _readme_floors() -> dict[int, set[str]]:
 
 
 def test_the_readmes_layout_table_has_the_contracts_layers():
-    """The README's floors are pyproject's layers, top down, module for module."""
+    """docs/design.md's floors are pyproject's layers, top down, module for module."""
     import tomllib
 
     config = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]["contracts"]

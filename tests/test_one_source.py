@@ -36,8 +36,8 @@ def test_the_sweep_kinds_are_the_sweep_classes_literals():
     classes = typing.get_args(typing.get_args(Sweep)[0])
     assert SWEEP_KINDS == tuple(typing.get_args(c.model_fields["kind"].annotation)[0] for c in classes)
     assert ProtocolSpec.loc_tags == frozenset(SWEEP_KINDS)
-    readme = (ROOT / "README.md").read_text()
-    protocol_files = readme[readme.index("### Protocol files"):readme.index("### The safety envelope")]
+    guide = (ROOT / "docs" / "user-guide.md").read_text()
+    protocol_files = guide[guide.index("## Protocol files"):guide.index("## The safety envelope")]
     assert [k for k in SWEEP_KINDS if f'"{k}"' not in protocol_files] == []  # each one documented
 
 

@@ -1,4 +1,4 @@
-"""The README's fit table, through the commands a user types: `labflux run` on the shipped
+"""The user guide's fit table (docs/user-guide.md, "Analysis"), through the commands a user types: `labflux run` on the shipped
 figure protocols (simulated rig, defaults, the protocols' own seeds), then `labflux analyze`.
 
 Each number is checked against the README's value with the README's own ± (where it gives
@@ -9,7 +9,11 @@ import json
 
 import pytest
 
+from pathlib import Path
+
 from conftest import run_labflux
+
+ROOT = Path(__file__).resolve().parent.parent
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -72,3 +76,15 @@ def test_fig4_alpha_slope(analysed):
     alphas = {round(a["grain_diameter_m"] * 1e5): a["value"] for a in doc["alpha"]}
     assert alphas == {91: pytest.approx(20.8, abs=0.05), 200: pytest.approx(47.5, abs=0.05),
                       300: pytest.approx(62.9, abs=0.05)}
+
+
+def test_the_user_guides_fit_table_is_what_the_fits_give(analysed):
+    """The table in docs/user-guide.md is docs/generate.py's rendering of these very fits."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("docs_generate", ROOT / "docs" / "generate.py")
+    generate = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(generate)
+    fits = {name: analysed(name) for name in ("fig1_hole_diameter", "fig3_frequency_sweep", "fig4_grain_size")}
+    stale = generate.stale_blocks(names={"fits"}, fits=fits)
+    assert stale == [], f"stale: {stale}; rewrite with: python docs/generate.py --all"

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import NamedTuple
 
 from rich.console import Console
 from rich.table import Table
@@ -32,6 +33,35 @@ def configure(p) -> None:
     p.set_defaults(func=lambda args: p.print_help() or 2)
 
 
+class ProtocolRow(NamedTuple):
+    """One shipped protocol as planned on the default rig: what `protocols list` and the docs show."""
+
+    name: str
+    points: str
+    lab_time: str
+    acquiring: str
+    what: str
+
+
+def shipped_rows() -> list[ProtocolRow]:
+    rows = []
+    for name, path in shipped_protocols().items():
+        protocol = load_protocol(path)
+        plan = make_plan(protocol, RigSpec(), ContinuumFluxModel())
+        what = protocol.description.splitlines()[0] if protocol.description else ""
+        if plan.design is not None:  # adaptive, chosen as it runs: its budget, not its first points
+            budget_s = plan.design.budget_s * len(plan.design.setups)
+            rows.append(ProtocolRow(name, "adaptive", f"≤ {format_lab_time(budget_s)}", "as it runs", what))
+        else:
+            points, lab, acq = (
+                str(len(plan.points)),
+                format_lab_time(plan.duration_s),
+                format_lab_time(plan.acquisition_total_s),
+            )
+            rows.append(ProtocolRow(name, points, lab, acq, what))
+    return rows
+
+
 def list_command(args) -> int:
     table = Table(
         title="Shipped protocols (run one with: labflux run NAME)",
@@ -39,21 +69,8 @@ def list_command(args) -> int:
     )
     for col in ("name", "points", "lab time", "of it acquiring", "what it measures"):
         table.add_column(col, justify="left" if col in ("name", "what it measures") else "right")
-    for name, path in shipped_protocols().items():
-        protocol = load_protocol(path)
-        plan = make_plan(protocol, RigSpec(), ContinuumFluxModel())
-        what = protocol.description.splitlines()[0] if protocol.description else ""
-        if plan.design is not None:  # adaptive, chosen as it runs: its budget, not its first points
-            budget_s = plan.design.budget_s * len(plan.design.setups)
-            table.add_row(name, "adaptive", f"≤ {format_lab_time(budget_s)}", "as it runs", what)
-        else:
-            table.add_row(
-                name,
-                str(len(plan.points)),
-                format_lab_time(plan.duration_s),
-                format_lab_time(plan.acquisition_total_s),
-                what,
-            )
+    for row in shipped_rows():
+        table.add_row(*row)
     Console().print(table)
     return 0
 
