@@ -6,10 +6,9 @@ one), and against the paper's value with the paper's error bar. About 20 s in al
 """
 
 import json
+from pathlib import Path
 
 import pytest
-
-from pathlib import Path
 
 from conftest import run_labflux
 
