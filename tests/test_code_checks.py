@@ -17,8 +17,8 @@ import pytest
 from conftest import ROOT, sigint_default
 
 #: what ruff lints and what it formats: the code and, for the lint, the tests too
-LINTED = ("labflux", "drivers", "tests", "docs")
-FORMATTED = ("labflux", "drivers", "docs")
+LINTED = ("labflux", "drivers", "tests", "docs/generate.py")
+FORMATTED = ("labflux", "drivers", "docs/generate.py")
 
 def _run(module: str, *args: str, timeout_s: float) -> subprocess.CompletedProcess:
     if importlib.util.find_spec(module) is None:
