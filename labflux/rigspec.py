@@ -141,9 +141,66 @@ class QualitySpec(_Model):
     scatter_excess_fraction: float = Field(0.1, gt=0, le=10, description="repeats' excess scatter over Φ: flagged")
 
 
+class VisitsSpec(_Model):
+    """``[visits]``: when a person is at the bench, and how the planner groups what they do there.
+
+    ``batch``: at every visit the planner does all the vessel and the collector will need soon
+    (the vessel topped up to its full depth, the collector emptied) instead of only what forces
+    the visit, so the next one comes as late as the rig allows; it changes no point, no
+    acquisition and their order, only the bed's depth at them (which the analysis refers to one
+    depth anyway). ``hours``: the hours a person is present (``"08:00-20:00"``; empty: always);
+    a visit due outside them waits, with the shaker off, until they begin. ``max_unattended_h``:
+    the longest the rig should acquire with nobody present (the dry run names a stretch longer
+    than that). ``start``: the clock time a dry run's timetable starts at (empty: now)."""
+
+    batch: bool = Field(False, description="do at every visit what the next ones would need")
+    hours: str = Field("", description='when a person is present, "HH:MM-HH:MM" (empty: always)')
+    max_unattended_h: float = Field(14.0, gt=0, le=24 * 14, description="longest stretch acquiring with nobody there")
+    start: str = Field("", description='the timetable\'s start, "HH:MM" (empty: now)')
+
+    @model_validator(mode="after")
+    def _clock_times(self):
+        if self.hours:
+            parse_hours(self.hours)
+        if self.start:
+            parse_clock(self.start)
+        return self
+
+    @property
+    def hours_s(self) -> tuple[float, float] | None:
+        """The hours a person is present as seconds after midnight (start, end), None: always."""
+        return parse_hours(self.hours) if self.hours else None
+
+
+def parse_clock(text: str) -> float:
+    """``"08:30"`` → seconds after midnight; ValueError naming the text otherwise."""
+    try:
+        hh, mm = text.strip().split(":")
+        h, m = int(hh), int(mm)
+    except ValueError:
+        raise ValueError(f"{text!r} is not a clock time HH:MM") from None
+    if not (0 <= h <= 24 and 0 <= m < 60) or (h == 24 and m):
+        raise ValueError(f"{text!r} is not a clock time HH:MM")
+    return float(h * 3600 + m * 60)
+
+
+def parse_hours(text: str) -> tuple[float, float]:
+    """``"08:00-20:00"`` → (28800, 72000); the end after the start (no span over midnight)."""
+    try:
+        begin, end = text.split("-")
+    except ValueError:
+        raise ValueError(f"{text!r} is not hours HH:MM-HH:MM") from None
+    span = parse_clock(begin), parse_clock(end)
+    if span[1] <= span[0]:
+        raise ValueError(f"{text!r}: the hours must end after they begin, on the same day")
+    return span
+
+
 class RigSpec(_Model):
     envelope: Envelope = Envelope()
     vessel: VesselSpec = VesselSpec()
     balance: BalanceSpec = BalanceSpec()
     #: ``[quality]``: the gates' tolerances (documented defaults)
     quality: QualitySpec = QualitySpec()
+    #: ``[visits]``: attendance and the grouping of operator steps (documented defaults)
+    visits: VisitsSpec = VisitsSpec()

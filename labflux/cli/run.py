@@ -16,10 +16,8 @@ from labflux.analysis.headline import safe_headline_text
 from labflux.backends import BACKENDS
 from labflux.cli import options
 from labflux.errors import UserError
-from labflux.hal import OperatorStep
-from labflux.protocol import labtime
+from labflux.protocol import labtime, visits
 from labflux.protocol.labtime import format_lab_time
-from labflux.protocol.plan import AcquireStep
 from labflux.protocol.spec import ProtocolSpec
 from labflux.running.prepare import prepare_run
 from labflux.running.progress import NullProgress, RichProgress
@@ -122,20 +120,6 @@ def print_plan(plan, console) -> None:
             f"{p.predicted_flux_kg_s * 1e3:.3f}",
         )
     console.print(table)
-    console.print(f"Operator steps ({len(plan.operator_steps)}):")
-    nxt = None  # the acquisition after each step: one pass from the end, not a search from each step
-    lines = []
-    for step in reversed(plan.steps):
-        if isinstance(step, AcquireStep):
-            nxt = step
-        elif isinstance(step, OperatorStep):
-            where = f"before point {nxt.point} repeat {nxt.repeat}" if nxt else "at the end"
-            lines.append(f"  - {where}: {step.message}")
-    lines.reverse()
-    if len(lines) > PLAN_ROWS:
-        lines = lines[:50] + [f"  … {len(lines) - 60} more operator steps"] + lines[-10:]
-    for line in lines:
-        console.print(line)
     if plan.adaptive:
         for line in plan.design.budget_lines():
             console.print(line)
@@ -144,6 +128,29 @@ def print_plan(plan, console) -> None:
         f"{format_lab_time(plan.duration_s)} ({plan.n_acquisitions} acquisitions, "
         f"{format_lab_time(plan.acquisition_total_s, seconds=True)} acquiring, "
         f"{format_lab_time(plan.operator_total_s, seconds=True)} of operator steps)"
+    )
+
+
+def print_visits(prepared, console) -> None:
+    """The people's side of the plan: its visits to the bench as a timetable, and their count
+    with each step when it is forced and batched (``[visits]`` in the rig file)."""
+    plan = prepared.plan
+    if plan.adaptive:
+        console.print("Visits: an adaptive design chooses its acquisitions as it runs; its visits follow them.")
+        return
+    spec = plan.rig.visits
+    as_needed, batched = visits.as_needed_and_batched(plan.protocol, plan.rig, prepared.backend.planning_flux_model())
+    chosen = batched if spec.batch else as_needed
+    console.print(f"Visits to the bench ({'batched' if spec.batch else 'each step when it is needed'}):")
+    for line in chosen.lines():
+        console.print("  " + line, markup=False, highlight=False, soft_wrap=True)
+    console.print(chosen.summary(), markup=False, highlight=False, soft_wrap=True)
+    console.print(
+        f"Visits: {len(as_needed.visits)} with each step when it is needed, {len(batched.visits)} batched "
+        f"(the rig file's [visits] batch = {'true' if spec.batch else 'false'})",
+        markup=False,
+        highlight=False,
+        soft_wrap=True,
     )
 
 
@@ -182,6 +189,7 @@ def run_command(args) -> int:
     )
     if args.dry_run:
         print_plan(prepared.plan, console)
+        print_visits(prepared, console)
         for line in prepared.backend.describe_plan(prepared.plan):
             console.print(line)
         console.print("Dry run: nothing was driven and no files were written.")

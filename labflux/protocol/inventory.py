@@ -15,6 +15,9 @@ from labflux.rigspec import RigSpec
 
 #: The planner drains this much more than the model's flux, for the repeat-to-repeat scatter.
 DRAIN_MARGIN = 1.05
+#: A batched visit tops the vessel up, or empties the collector, when it is more than this many
+#: layers' mass from full or from empty (less is not worth the person's minute).
+BATCH_SLACK_LAYERS = 1.0
 
 
 class Inventory:
@@ -23,6 +26,8 @@ class Inventory:
     def __init__(self, rig: RigSpec):
         self.vessel = rig.vessel
         self.balance = rig.balance
+        #: ``[visits] batch``: a visit does all the vessel and the collector need, not only what forced it
+        self.batch = rig.visits.batch
         b = rig.balance
         #: what the collector may hold: the capacity less the margin and the empty collector
         self.capacity_kg = b.capacity_g * 1e-3 * (1.0 - b.load_margin_fraction) - b.collector_mass_g * 1e-3
@@ -120,6 +125,9 @@ class Inventory:
         if not (refill or empty):
             return None
         assert self.setup is not None, "an acquisition follows a fitted setup"
+        if self.batch:  # the person is here anyway: top the vessel up and empty the collector
+            refill = refill or self.vessel_kg < self.full_kg - BATCH_SLACK_LAYERS * self.layer_kg()
+            empty = empty or self.collected_kg > BATCH_SLACK_LAYERS * self.layer_kg()
         parts = []
         if refill:
             parts.append(

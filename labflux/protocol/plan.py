@@ -44,6 +44,8 @@ class Plan:
     protocol: ProtocolSpec
     points: list[Point]
     steps: list = field(default_factory=list)
+    #: each step's planned start [s of lab time from the run's start], index for index with steps
+    step_start_s: list[float] = field(default_factory=list)
     duration_s: float = 0.0  #: estimated lab time (``labtime``: acquiring + settling + taring + operator steps)
     acquisition_total_s: float = 0.0
     operator_total_s: float = 0.0
@@ -168,6 +170,7 @@ class Schedule:
     def _operator(self, step: OperatorStep | None) -> None:
         if step is None:
             return
+        self.plan.step_start_s.append(self.plan.duration_s)
         self.plan.steps.append(step)
         dt = labtime.operator_step_s(step.kind)
         self.plan.operator_total_s += dt
@@ -210,6 +213,7 @@ class Schedule:
             if step is not None:
                 self._operator(step)
                 flux = self.flux_now(p)
+            self.plan.step_start_s.append(self.plan.duration_s)
             self.plan.steps.append(AcquireStep(p.index, r))
             inventory.drain(flux * per_repeat_s)
             self.plan.acquisition_total_s += proto.acquisition_s

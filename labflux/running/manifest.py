@@ -25,6 +25,8 @@ def new_manifest(plan: Plan, protocol_path: str, protocol_sha256: str, rig: Rig,
         "n_points": len(plan.points),
         "n_acquisitions": plan.n_acquisitions,
         "estimated_lab_s": plan.duration_s,
+        # the operator steps' grouping the plan was made with: a resume plans with the same
+        "visits": plan.rig.visits.model_dump(mode="json") if plan.rig is not None else None,
         "started_utc": utc_now(),
         "finished_utc": None,
         "commit": _git_commit(),

@@ -13,6 +13,7 @@ from labflux.backends import Backend, open_backend
 from labflux.errors import UserError
 from labflux.protocol.plan import Plan, make_plan
 from labflux.protocol.spec import ProtocolSpec, load_protocol
+from labflux.rigspec import VisitsSpec
 from labflux.store.integrity import damaged_repeats
 from labflux.store.reader import read_manifest
 
@@ -56,13 +57,17 @@ def prepare_run(
     note: str | None = None,
     scenes=None,
     dem_cache=None,
+    visits=None,
 ) -> PreparedRun:
     """Load (a path or a shipped name) or take (a ``ProtocolSpec``) the protocol, apply the
     overrides (None keeps the file's), open the backend's rig file and plan the run.
 
     With ``resume`` (a run folder), the protocol must be the one that run started with, and the
     overrides default to the ones it used. ``scenes`` and ``dem_cache``: where a DEM-backed
-    run's scenes are computed and kept. Raises ``UserError`` on any bad input.
+    run's scenes are computed and kept. ``visits`` (a ``VisitsSpec``, a campaign's) replaces
+    the rig file's ``[visits]``; a resumed run plans with the visits it started with (its
+    manifest's; none recorded: the defaults, as it was planned). Raises ``UserError`` on any
+    bad input.
     """
     overrides = dict(overrides or {})
     if isinstance(protocol, ProtocolSpec):
@@ -85,11 +90,16 @@ def prepare_run(
         overrides = {k: saved[k] if overrides.get(k) is None else overrides[k] for k in base.overridable}
         note = None  # the note is the started run's, in its protocol's metadata
         base = base.model_copy(update={"metadata": saved.get("metadata") or {}})
+        try:
+            visits = VisitsSpec.model_validate(manifest.get("visits") or {})
+        except ValueError:  # pydantic's ValidationError is one
+            raise UserError(f"{store.manifest_path}: its 'visits' is not a [visits] table labflux wrote") from None
     spec = _with_metadata(base.with_overrides(option_names, **overrides), note)
     if resume_dir is not None and protocol_digest(spec) != manifest.get("protocol_sha256"):
         raise UserError(f"--resume {resume}: {source} (with these options) is not the protocol this run started with")
     chosen = open_backend(backend, rig_path=rig, speed=speed, scenes=scenes, dem_cache=dem_cache)
-    plan = make_plan(spec, chosen.spec, chosen.planning_flux_model())
+    rig_spec = chosen.spec if visits is None else chosen.spec.model_copy(update={"visits": visits})
+    plan = make_plan(spec, rig_spec, chosen.planning_flux_model())
     if plan.adaptive and resume_dir is None and overrides.get("repeats") is not None:
         name = (option_names or {}).get("repeats", "repeats")
         raise UserError(
