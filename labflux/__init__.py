@@ -1,6 +1,6 @@
 """labflux: instrument control, simulation and analysis for granular flux from a shaken vessel.
 
-From Python: ``labflux.run``, ``labflux.open_run``, ``labflux.runs``, ``labflux.load_protocol``
+From Python: ``labflux.run``, ``labflux.campaign``, ``labflux.open_run``, ``labflux.runs``, ``labflux.load_protocol``
 (``labflux.api``); bad input raises ``labflux.UserError``, a damaged run file ``labflux.DataError``;
 ``labflux.verify`` checks a run folder's files; ``labflux.stop`` stops a run by its folder and
 ``labflux.shaker_off`` switches a rig file's generator off (both say "off" only when confirmed).
@@ -9,7 +9,7 @@ They are imported on first use, so ``import labflux`` and the ``labflux`` comman
 
 from labflux.version import __version__
 
-_API = ("run", "open_run", "runs", "load_protocol", "verify", "stop", "shaker_off", "Run")
+_API = ("run", "campaign", "open_run", "runs", "load_protocol", "verify", "stop", "shaker_off", "Run")
 _ERRORS = ("UserError", "DataError", "RigFault", "LabfluxError")
 __all__ = [*_ERRORS, *_API, "__version__"]
 

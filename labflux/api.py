@@ -158,6 +158,32 @@ def _wait_s(wait_s) -> float:
     return value
 
 
+@dataclass(frozen=True)
+class CampaignRun:
+    """A campaign folder: its runs, in the campaign's order, and its status."""
+
+    path: Path
+    runs: list[Run]
+    status: str
+
+
+def campaign(
+    file: str | Path, *, out: str | Path = "campaigns", resume: str | Path | None = None, progress: bool = True
+):
+    """Run a campaign file's protocols in order, as ``labflux campaign run FILE`` does (``resume``:
+    a stopped campaign's folder, to go on with); a ``CampaignRun``. Raises as ``run`` does, after
+    the campaign's journal says where it stopped."""
+    from labflux.campaigns.runner import run_campaign  # a campaign's machinery only for a campaign
+
+    def execute(prepared, *, out, announce):
+        return execute_run(
+            prepared, out=out, announce=announce, progress=RichProgress() if progress else NullProgress()
+        )
+
+    result = run_campaign(file, out=out, resume=resume, execute=execute)
+    return CampaignRun(result.path, [Run(p) for p in result.run_dirs], result.status)
+
+
 def run(
     protocol,
     *,

@@ -22,6 +22,7 @@ from labflux.version import __version__
 #: The commands, in the order ``labflux --help`` lists them: name, module, one-line help.
 COMMANDS: list[tuple[str, str, str]] = [
     ("run", "labflux.cli.run", "run a protocol (simulated rig by default)"),
+    ("campaign", "labflux.cli.campaign", "run several protocols in order as one resumable campaign (or plan it)"),
     ("protocols", "labflux.cli.protocols", "the shipped protocols: list them, copy one to edit"),
     ("analyze", "labflux.cli.analyze", "fit and plot one or more run folders (Beverloo C, k; Φ/Φ0; α; collapse)"),
     ("watch", "labflux.cli.watch", "live view of a run from its folder (m(t) and its fit, Φ so far, Γ, state, ETA)"),

@@ -1,0 +1,193 @@
+"""Campaigns: protocols run in order as one resumable unit (``labflux campaign run``,
+``labflux.campaign``), surviving kill -9, with the visits to the bench planned in the dry run."""
+
+import json
+import os
+import signal
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+import labflux
+from conftest import popen_labflux, run_labflux
+
+pytestmark = pytest.mark.timeout(240)
+
+PAPER = """
+name = "paper"
+[[run]]
+protocol = "quickstart"
+[[run]]
+protocol = "fig1_hole_diameter"
+[[run]]
+protocol = "fig3_frequency_sweep"
+"""
+
+
+def _campaign_file(tmp_path: Path, text: str = PAPER, name: str = "campaign.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def _only_folder(out: Path) -> Path:
+    (folder,) = [p for p in out.iterdir() if p.is_dir()]
+    return folder
+
+
+def _events(folder: Path) -> list[dict]:
+    return [json.loads(line) for line in (folder / "campaign.jsonl").read_text().splitlines()]
+
+
+def _data(folder: Path) -> dict[str, pd.DataFrame]:
+    """Each run's summary (minus its UTC times) by protocol, in the campaign's order."""
+    out = {}
+    started = {e["index"]: e["run_dir"] for e in _events(folder) if e["event"] == "run_started"}
+    for run_dir in (folder / started[i] for i in sorted(started)):
+        summary = pd.read_csv(run_dir / "summary.csv")
+        out[json.loads((run_dir / "manifest.json").read_text())["protocol"]["name"]] = summary.drop(
+            columns=[c for c in summary.columns if "utc" in c]
+        )
+    return out
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    """The paper's campaign of quickstart, fig1 and fig3, run to its end without a stop."""
+    tmp = tmp_path_factory.mktemp("campaign")
+    res = run_labflux("campaign", "run", _campaign_file(tmp), "--out", tmp / "out", "--quiet", timeout=200)
+    assert res.returncode == 0, res.stderr
+    return _only_folder(tmp / "out")
+
+
+def test_a_campaign_runs_its_protocols_in_order_to_the_end(uninterrupted):
+    events = _events(uninterrupted)
+    assert [e["event"] for e in events][0] == "campaign_started"
+    assert events[-1]["event"] == "campaign_finished"
+    finished = [e["index"] for e in events if e["event"] == "run_finished" and e["status"] == "complete"]
+    assert finished == [0, 1, 2]
+    assert list(_data(uninterrupted)) == ["quickstart", "fig1_hole_diameter", "fig3_frequency_sweep"]
+    assert (uninterrupted / "campaign.toml").read_text() == PAPER
+    for run_dir in (uninterrupted / "runs").iterdir():
+        assert json.loads((run_dir / "manifest.json").read_text())["status"] == "complete"
+
+
+def test_a_campaign_killed_mid_run_resumes_to_the_same_data(tmp_path, uninterrupted):
+    campaign = _campaign_file(tmp_path)
+    out = tmp_path / "out"
+    child = popen_labflux("campaign", "run", campaign, "--out", out, "--quiet")
+    try:
+        deadline_polls = 4000  # progress, not wall time: fig3's journal growing
+        journal = None
+        for _ in range(deadline_polls):
+            runs = out.glob("*/runs/fig3_frequency_sweep-*/journal.jsonl")
+            journal = next(iter(runs), None)
+            if journal is not None and journal.read_text().count('"step_done"') >= 40:
+                break
+            assert child.poll() is None, "the campaign ended before it could be killed"
+            time.sleep(0.01)
+        assert journal is not None
+        os.kill(child.pid, signal.SIGKILL)
+        child.wait(timeout=30)
+    finally:
+        if child.poll() is None:
+            child.kill()
+    folder = _only_folder(out)
+    assert _events(folder)[-1]["event"] != "campaign_finished"
+    res = run_labflux("campaign", "run", campaign, "--resume", folder, "--quiet", timeout=200)
+    assert res.returncode == 0, res.stderr
+    events = _events(folder)
+    assert "campaign_resumed" in [e["event"] for e in events] and events[-1]["event"] == "campaign_finished"
+    fig3_journal = next(folder.glob("runs/fig3_frequency_sweep-*/journal.jsonl")).read_text()
+    assert '"resumed"' in fig3_journal  # the killed run was resumed, not started again
+    assert len(list((folder / "runs").iterdir())) == 3
+    again, first = _data(folder), _data(uninterrupted)
+    assert list(again) == list(first)
+    for name in first:
+        pd.testing.assert_frame_equal(again[name], first[name])
+
+
+def test_the_dry_run_prints_the_visits_and_their_count_both_ways(tmp_path):
+    text = PAPER + '\n[visits]\nbatch = true\nhours = "08:00-20:00"\nstart = "08:00"\n'
+    res = run_labflux("campaign", "run", _campaign_file(tmp_path, text), "--dry-run", timeout=120)
+    assert res.returncode == 0, res.stderr
+    lines = res.stdout.splitlines()
+    fig3 = next(line for line in lines if line.startswith("2. fig3_frequency_sweep"))
+    as_needed, batched = (int(fig3.split("visits ")[1].split(" as needed")[0]), int(fig3.split(", ")[-1].split()[0]))
+    assert batched < as_needed
+    assert any(line.startswith("  day 1 08:00") for line in lines)  # the first visit at the start
+    assert any("waited" in line for line in lines)  # a visit due in the night waits for 08:00
+    assert "Dry run: nothing was driven" in lines[-1]
+    assert not (tmp_path / "campaigns").exists()
+
+
+@pytest.mark.parametrize(
+    "text, words",
+    [
+        ('name = "x"\n[[run]]\nprotocol = "quickstart"\nspeed = 3\n', "speed"),
+        ('name = "x"\n[[run]]\nprotocol = "no_such_protocol"\n', "no_such_protocol"),
+        ('name = "x"\n', "run"),
+        ('name = "a/b"\n[[run]]\nprotocol = "quickstart"\n', "name"),
+        ('name = "x"\nbackend = "hardware"\n[[run]]\nprotocol = "quickstart"\n', "rig"),
+    ],
+)
+def test_a_bad_campaign_file_is_one_line_and_exit_2(tmp_path, text, words):
+    res = run_labflux("campaign", "run", _campaign_file(tmp_path, text), "--out", tmp_path / "out")
+    assert res.returncode == 2, res.stderr
+    assert "Traceback" not in res.stderr and words in res.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_campaign_resumes_only_with_its_own_file_and_not_twice(tmp_path):
+    small = 'name = "small"\n[[run]]\nprotocol = "quickstart"\nrepeats = 1\nacquisition_s = 10\n'
+    campaign = _campaign_file(tmp_path, small)
+    assert run_labflux("campaign", "run", campaign, "--out", tmp_path / "out", "--quiet").returncode == 0
+    folder = _only_folder(tmp_path / "out")
+    other = _campaign_file(tmp_path, small.replace("repeats = 1", "repeats = 2"), "other.toml")
+    res = run_labflux("campaign", "run", other, "--resume", folder)
+    assert res.returncode == 2 and "not the campaign file this campaign started with" in res.stderr
+    res = run_labflux("campaign", "run", campaign, "--resume", folder)
+    assert res.returncode == 2 and "already complete" in res.stderr
+
+
+def test_a_torn_last_line_of_the_campaign_journal_is_kept_aside(tmp_path):
+    from labflux.campaigns.journal import CampaignEvent, CampaignJournal
+
+    journal = CampaignJournal(tmp_path)
+    journal.append(CampaignEvent.STARTED, name="x", sha256="0")
+    with open(journal.path, "a") as f:
+        f.write('{"event": "run_sta')  # the crash came mid-line
+    assert [e["event"] for e in journal.events()] == ["campaign_started"]
+    journal.append(CampaignEvent.RUN_STARTING, index=0)
+    assert [e["event"] for e in journal.events()] == ["campaign_started", "run_starting"]
+    assert (tmp_path / "campaign.jsonl.torn").read_text() == '{"event": "run_sta'
+
+
+def test_a_run_folder_made_before_its_start_was_journaled_is_resumed_not_doubled(tmp_path):
+    """A campaign killed between a run's folder and its run_started record: the folder is found."""
+    small = 'name = "small"\n[[run]]\nprotocol = "quickstart"\nrepeats = 2\nacquisition_s = 10\n'
+    campaign = _campaign_file(tmp_path, small)
+    assert run_labflux("campaign", "run", campaign, "--out", tmp_path / "out", "--quiet").returncode == 0
+    folder = _only_folder(tmp_path / "out")
+    lines = (folder / "campaign.jsonl").read_text().splitlines()
+    keep = [line for line in lines if json.loads(line)["event"] in ("campaign_started", "run_starting")]
+    (folder / "campaign.jsonl").write_text("\n".join(keep) + "\n")
+    res = run_labflux("campaign", "run", campaign, "--resume", folder, "--quiet")
+    assert res.returncode == 0, res.stderr
+    assert len(list((folder / "runs").iterdir())) == 1
+    events = [e["event"] for e in _events(folder)]
+    assert events[-3:] == ["run_started", "run_finished", "campaign_finished"]
+
+
+def test_the_python_api_runs_a_campaign(tmp_path):
+    small = (
+        'name = "api"\n[[run]]\nprotocol = "quickstart"\nrepeats = 1\nacquisition_s = 10\n'
+        '[[run]]\nprotocol = "quickstart"\nrepeats = 2\nacquisition_s = 10\nseed = 3\n'
+    )
+    done = labflux.campaign(_campaign_file(tmp_path, small), out=tmp_path / "out", progress=False)
+    assert done.status == "complete" and len(done.runs) == 2
+    assert [len(r.summary) for r in done.runs] == [4, 4]
+    assert [int(r.summary["n_repeats"].iloc[0]) for r in done.runs] == [1, 2]
+    assert done.runs[1].manifest["seed"] == 3
