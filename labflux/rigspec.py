@@ -196,6 +196,21 @@ def parse_hours(text: str) -> tuple[float, float]:
     return span
 
 
+class NotifySpec(_Model):
+    """``[notify]``: where a run tells people what it needs, beside ``--notify CMD``.
+
+    ``urls``: notification channels as apprise URLs (``mailto://``, ``matrix://``, ``slack://``,
+    ``ntfy://``, ``json://host/path`` for a lab's own endpoint, ...; ``pip install
+    'labflux[notify]'``). Each message names the run, what to do and, with ``page_url`` (the
+    address ``labflux serve`` is reached at), the run's page. ``step_due_min``: how many minutes
+    of rig time before an operator step its notice goes out (0: none). A channel that fails is
+    logged and changes nothing."""
+
+    urls: list[str] = Field(default_factory=list, max_length=20, description="apprise URLs of the channels")
+    step_due_min: float = Field(5.0, ge=0, le=24 * 60, description="notice of the next operator step, minutes ahead")
+    page_url: str = Field("", max_length=500, description="where labflux serve is reached, for the run's page")
+
+
 class RigSpec(_Model):
     envelope: Envelope = Envelope()
     vessel: VesselSpec = VesselSpec()
@@ -204,3 +219,5 @@ class RigSpec(_Model):
     quality: QualitySpec = QualitySpec()
     #: ``[visits]``: attendance and the grouping of operator steps (documented defaults)
     visits: VisitsSpec = VisitsSpec()
+    #: ``[notify]``: the channels that tell people what a run needs (none by default)
+    notify: NotifySpec = NotifySpec()

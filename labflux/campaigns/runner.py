@@ -234,4 +234,17 @@ def run_campaign(
         result.run_dirs.append(finished_dir)
     journal.append(CampaignEvent.FINISHED, runs=[str(p.relative_to(folder)) for p in result.run_dirs])
     say(f"Campaign complete: {len(result.run_dirs)} runs in {folder}")
+    _tell_the_end(campaign, folder, len(result.run_dirs))
     return result
+
+
+def _tell_the_end(campaign: Campaign, folder: Path, n_runs: int) -> None:
+    """The campaign's end, to the rig file's [notify] channels (the runs told their own)."""
+    from labflux.running.notify import Notifications  # apprise: only when a campaign has ended
+
+    rig_spec = campaign.prepare(campaign.entries[-1]).backend.spec if campaign.entries else None
+    if rig_spec is None or not rig_spec.notify.urls:
+        return
+    notifications = Notifications(None, rig_spec.notify)
+    notifications.tell(f"campaign {campaign.spec.name} complete", f"{n_runs} runs in {folder}")
+    notifications.close()

@@ -4,7 +4,12 @@ the watchdog the run is alive (at which phase), and is where a stop asked from a
 
 from __future__ import annotations
 
+import logging
+from collections.abc import Callable
+
 from labflux.safety.stop_request import StopRequested
+
+log = logging.getLogger("labflux.run")
 
 
 class Heartbeat:
@@ -14,6 +19,8 @@ class Heartbeat:
         #: a stop asked from another process (the request: who and why), honoured at the next beat
         self.stop_request: dict | None = None
         self._stop_raised = False
+        #: told at every beat (e.g. the notice of an operator step due); one that fails is logged, never raised
+        self.listeners: list[Callable[[], None]] = []
 
     def start(self) -> None:
         if self.watchdog is not None:
@@ -30,6 +37,11 @@ class Heartbeat:
     def beat(self, phase: str, stoppable: bool = True) -> None:
         if self.watchdog is not None:
             self.watchdog.beat(phase)
+        for listener in self.listeners:
+            try:
+                listener()
+            except Exception as exc:  # noqa: BLE001 - a listener never stops the run
+                log.warning("a heartbeat listener failed: %s: %s", type(exc).__name__, exc)
         if stoppable:
             self.stop_if_asked()
 

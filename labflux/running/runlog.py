@@ -49,7 +49,9 @@ class _JournalHandler(logging.Handler):
         self._inside = False
 
     def emit(self, record: logging.LogRecord) -> None:
-        if self._inside or record.name == log.name:  # no record of a failing journal write, nor of the run's story
+        # no record of a failing journal write, nor of the run's story, nor of a notice's channel
+        # (run.log has those; a channel's answer may come after the journal's last word)
+        if self._inside or record.name in (log.name, notify_log.name):
             return
         self._inside = True
         try:

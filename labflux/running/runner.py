@@ -24,6 +24,7 @@ from labflux.protocol.summary import summary_rows
 from labflux.running.acquisition import Acquisition
 from labflux.running.bed import BedDepth
 from labflux.running.heartbeat import Heartbeat
+from labflux.running.notify import Notifications, NullNotifications, StepDueNotices
 from labflux.running.operator_steps import OperatorSteps
 from labflux.running.point_redo import PointRedo
 from labflux.running.progress import NullProgress
@@ -44,9 +45,13 @@ class Runner:
         ``watchdog``: a ``Watchdog`` the run beats at every step and chunk (started and stopped here)."""
         self.plan, self.rig, self.store = plan, rig, store
         self.progress = progress or NullProgress()
-        notify = notify or (lambda status: None)
+        notify = notify or NullNotifications()
         self.state = RunState(bed=BedDepth(rig, plan.vessel_diameter_m))
         self.heartbeat = Heartbeat(watchdog)
+        #: the notice of each operator step ahead of it (``[notify] step_due_min``), at every step and beat
+        self.due = StepDueNotices(plan, rig.clock.now, notify) if isinstance(notify, Notifications) else None
+        if self.due is not None:
+            self.heartbeat.listeners.append(self.due.tick)
         parts = (plan, rig, store, self.state)
         gates = QualityGates(plan, rig, self.state)
         self.gates = gates
@@ -109,6 +114,8 @@ class Runner:
                 i = start
                 while i < len(plan.steps) or self._extend():
                     step = plan.steps[i]
+                    if self.due is not None:
+                        self.due.at_step(i)
                     self._handler_of(step)(i, step)
                     i += 1
                 rows = self._finish()

@@ -16,9 +16,10 @@ from pathlib import Path
 
 from labflux.errors import LabfluxError, RigFault
 from labflux.running.manifest import new_manifest
+from labflux.running.notify import Notifications
 from labflux.running.prepare import PreparedRun, protocol_digest
 from labflux.running.progress import NullProgress
-from labflux.running.runlog import Notifier, RunLog, log
+from labflux.running.runlog import RunLog, log
 from labflux.running.runner import Runner
 from labflux.running.world_check import SetupNotConfirmed
 from labflux.safety.stop_request import StopListener, StopRequested
@@ -61,11 +62,13 @@ def execute_run(
     ``progress``: a ``labflux.running.progress`` display (None: nothing shown). ``announce``
     is called with the run folder once it exists; ``note_line`` with lines of progress before
     the run starts. The run logs to ``run.log`` in its folder at ``log_level``; ``notify`` is a
-    command told when the run ends or waits for the operator (``runlog.Notifier``). On an
+    command told when the run ends or waits for the operator, beside the rig file's ``[notify]``
+    channels (``labflux.running.notify``). On an
     interruption or a fault the message is printed to stderr and the exception raised on.
     """
     progress = progress or NullProgress()
     backend, plan = prepared.backend, prepared.plan
+    notifier = Notifications(notify, backend.spec.notify)  # a channel apprise cannot reach: refused before anything
     backend.before_run(plan, status=note_line)
     rig = backend.build_rig(status=progress.status)
     store = _open_store(prepared, rig, out)
@@ -78,9 +81,10 @@ def execute_run(
         rig.close()
         runlog.close()
         store.close()
+        notifier.close()
         raise
-    notifier = Notifier(notify)
-    notifier.run_dir = store.run_dir
+    notifier.attach(store.run_dir, store.journal, rig.clock.now)
+    notifier.watch_logs()
     runner = Runner(plan, rig, store, progress, notify=notifier, watchdog=_watchdog(prepared, rig, store, notifier))
     # the emergency stop from another process (labflux stop, instrument shaker off): who runs this
     # is in the manifest, the request is answered with the state the shutdown confirmed
@@ -89,16 +93,21 @@ def execute_run(
         store.update_manifest(pid=os.getpid(), host=socket.gethostname())
         rows = runner.run(resume=prepared.resume_dir is not None)
         stop_listener.close("off", "the run had completed: shaker ramped down and off")
-        notifier("complete")
+        flagged = f"; {runner.warnings[-1]}" if runner.warnings else "; no repeat flagged"
+        notifier("complete", f"{len(rows)} points in {store.run_dir}{flagged}")
     except BaseException as exc:
         stop_listener.close(runner.shutdown_state or "unknown", f"run stopped: {runner.shutdown_summary}")
         _say_how_it_stopped(exc, prepared, store, runner.shutdown_summary)
-        notifier("interrupted" if isinstance(exc, KeyboardInterrupt) else "failed")
+        notifier(
+            "interrupted" if isinstance(exc, KeyboardInterrupt) else "failed",
+            f"{runner.shutdown_summary or exc}. Resume with: {_resume_command(prepared, store)}",
+        )
         raise
     finally:
         stop_listener.close()
         backend.record_run(rig, store)
         store.close()  # recording may have journaled a checksum
+        notifier.close()  # the notices sent (or their failures in run.log) before the log closes
         runlog.close()
     return FinishedRun(store.run_dir, rows, list(runner.warnings))
 

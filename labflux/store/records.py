@@ -50,6 +50,7 @@ class Event(StrEnum):
     WORLD_CHECKED = "world_checked"  #: a hardware resume compared the rig with the run's record
     WORLD_CONFIRMED = "world_confirmed"
     WORLD_REFUSED = "world_refused"
+    NOTIFIED = "notified"  #: a notice sent to people (the next operator step due, a wait, the end)
     FINISHED = "finished"
     INTERRUPTED = "interrupted"
     FAILED = "failed"
@@ -278,6 +279,16 @@ class OperatorWaiting(JournalRecord):
     message: str
     #: the step itself (``OperatorStep.to_dict``); journals of before it was journaled lack it
     operator_step: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Notified(JournalRecord):
+    EVENT: ClassVar[Event] = Event.NOTIFIED
+    kind: str  #: step_due, waiting-for-operator, complete, failed, interrupted
+    message: str
+    step: int | None = None  #: the operator step it is about
+    due_in_s: float | None = None  #: rig seconds until that step, as planned, when it was sent
+    rig_t_s: float | None = None
 
 
 @dataclass(frozen=True)
