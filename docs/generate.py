@@ -29,6 +29,12 @@ DOCUMENTS = ("README.md", "docs/user-guide.md", "docs/benchmarks.md", "docs/data
 SLOW = frozenset({"fits"})
 
 
+def format_lab_time(s: float) -> str:
+    from labflux.protocol.labtime import format_lab_time as fmt
+
+    return fmt(s)
+
+
 def _labflux(*args: str, cwd: Path | None = None) -> str:
     env = {**os.environ, "COLUMNS": "100", "NO_COLOR": "1", "TERM": "dumb"}
     done = subprocess.run(
@@ -45,6 +51,27 @@ def protocols() -> str:
 
     lines = ["| name | points | lab time | of it acquiring | what it measures |", "|---|---|---|---|---|"]
     lines += [f"| `{r.name}` | {r.points} | {r.lab_time} | {r.acquiring} | {r.what} |" for r in shipped_rows()]
+    return "\n".join(lines) + "\n"
+
+
+def visits() -> str:
+    """The shipped protocols' visits to the bench, each step when it is needed and batched."""
+    from labflux.flux_model import ContinuumFluxModel
+    from labflux.protocol.spec import load_protocol
+    from labflux.protocol.visits import as_needed_and_batched
+    from labflux.rigspec import RigSpec
+    from labflux.shipped import shipped_protocols
+
+    lines = [
+        "| protocol | visits, each step when needed | visits, batched | a person's time, batched |",
+        "|---|---|---|---|",
+    ]
+    for name, path in shipped_protocols().items():
+        protocol = load_protocol(path)
+        if any(s.kind == "vmax_adaptive" for s in protocol.sweeps):
+            continue  # its visits follow the choices it makes as it runs
+        before, after = as_needed_and_batched(protocol, RigSpec(), ContinuumFluxModel())
+        lines.append(f"| `{name}` | {len(before.visits)} | {len(after.visits)} | {format_lab_time(after.person_s)} |")
     return "\n".join(lines) + "\n"
 
 
@@ -110,7 +137,11 @@ def run_figure_protocols() -> dict[str, dict]:
 
 
 def generators(fits: dict[str, dict] | None = None) -> dict[str, Callable[[], str]]:
-    table: dict[str, Callable[[], str]] = {"protocols": protocols, "quickstart-points": quickstart_points}
+    table: dict[str, Callable[[], str]] = {
+        "protocols": protocols,
+        "quickstart-points": quickstart_points,
+        "visits": visits,
+    }
     if fits is not None:
         table["fits"] = lambda: fits_table(fits)
     return table

@@ -29,7 +29,7 @@ def test_every_quick_generated_block_is_current():
 def test_the_blocks_are_where_the_docs_say():
     generate = _generate()
     found = {name for doc in generate.DOCUMENTS for name in generate.blocks(ROOT / doc)}
-    assert found == {"protocols", "quickstart-points", "fits"}
+    assert found == {"protocols", "quickstart-points", "fits", "visits"}
 
 
 def test_a_stale_block_is_found(tmp_path, monkeypatch):
