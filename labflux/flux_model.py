@@ -9,6 +9,8 @@ the DEM model (``labflux.sim.dem``) plugs in behind the same protocol.
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -71,3 +73,45 @@ class ContinuumFluxModel:
             self._factors[key] = factors = (phi0, ratio)
         phi0, ratio = factors
         return phi0 * ratio * physics.bed_mass_factor(state.bed_layers, p)
+
+
+#: The central difference's step, relative to the input (Γ, D, d): small against the model's
+#: curvature, far above the ``bed_rest_fraction`` cache's rounding of Γ (1e-9) and float noise.
+SENSITIVITY_RELATIVE_STEP = 1e-4
+
+
+@dataclass(frozen=True)
+class FluxSensitivities:
+    """How a model's flux moves with its inputs at one state: ∂ ln Φ / ∂x, the relative change
+    of Φ per unit of x (× Φ: the GUM's sensitivity coefficient c_x = ∂Φ/∂x). Zero for Γ where
+    the point is not vibrated; NaN where the model gives no flow to differentiate."""
+
+    per_gamma: float  #: ∂ ln Φ / ∂Γ
+    per_hole_diameter_m: float  #: ∂ ln Φ / ∂D [1/m]
+    per_grain_diameter_m: float  #: ∂ ln Φ / ∂d [1/m]
+
+
+def log_sensitivities(
+    model: FluxModel, state: FlowState, relative_step: float = SENSITIVITY_RELATIVE_STEP
+) -> FluxSensitivities:
+    """∂ ln Φ / ∂Γ, ∂D and ∂d of ``model`` at ``state``, by central differences of ln Φ with
+    a step ``relative_step`` × the input (the model stays the one source: any model, its laws
+    as they are, kinks included). The bed's depth is held: its factor cancels in ln Φ."""
+
+    def log_slope(name: str) -> float:
+        x = float(getattr(state, name))
+        h = relative_step * abs(x)
+        if not h > 0:
+            return math.nan
+        up = model.mean_flux_kg_s(dataclasses.replace(state, **{name: x + h}))
+        down = model.mean_flux_kg_s(dataclasses.replace(state, **{name: x - h}))
+        if not (up > 0 and down > 0):
+            return math.nan
+        return (math.log(up) - math.log(down)) / (2.0 * h)
+
+    vibrated = state.frequency_hz > 0 and state.gamma > 0
+    return FluxSensitivities(
+        per_gamma=log_slope("gamma") if vibrated else 0.0,
+        per_hole_diameter_m=log_slope("hole_diameter_m"),
+        per_grain_diameter_m=log_slope("grain_diameter_m"),
+    )

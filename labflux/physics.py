@@ -281,3 +281,12 @@ def stream_impact_load_kg(flux_kg_s: float, fall_height_m: float, g_m_s2: float 
     """Extra load on a balance of a stream landing after a free fall of ``fall_height_m``:
     the momentum flux Φ √(2 g h) over g, in kg (a balance reads force as mass)."""
     return flux_kg_s * math.sqrt(2.0 * g_m_s2 * fall_height_m) / g_m_s2
+
+
+def beverloo_log_sensitivities(hole_diameter_m: float, grain_diameter_m: float, k: float = BEVERLOO_K):
+    """∂ ln Φ0 / ∂D and ∂ ln Φ0 / ∂d [1/m] of Beverloo's law Φ0 ∝ (D − k d)^{5/2}:
+    5/2 / (D − k d) and −5/2 k / (D − k d) (NaN where the hole cannot flow, D ≤ k d)."""
+    gap_m = hole_diameter_m - k * grain_diameter_m
+    if not gap_m > 0:
+        return math.nan, math.nan
+    return BEVERLOO_EXPONENT / gap_m, -BEVERLOO_EXPONENT * k / gap_m

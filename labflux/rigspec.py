@@ -141,9 +141,32 @@ class QualitySpec(_Model):
     scatter_excess_fraction: float = Field(0.1, gt=0, le=10, description="repeats' excess scatter over Φ: flagged")
 
 
+class UncertaintySpec(_Model):
+    """``[uncertainty]``: the Type B inputs of each point's uncertainty budget
+    (``labflux.analysis.budget``), standard uncertainties as the GUM has them; the defaults and
+    their sources are in docs/pending/budget.md. A calibration record of the instrument (its
+    certificate: U / k) takes the place of a default where the rig has one."""
+
+    balance_scale_relative_u: float = Field(
+        1e-4, ge=0, lt=1, description="the balance's mass scale (sensitivity), relative standard uncertainty"
+    )
+    gamma_relative_u: float = Field(
+        0.01, ge=0, lt=1, description="Γ from the accelerometers' calibration, relative standard uncertainty"
+    )
+    hole_diameter_tolerance_mm: float = Field(
+        0.1, ge=0, le=50, description="± the hole's diameter tolerance (rectangular: u = a/√3)"
+    )
+    grain_diameter_relative_tolerance: float = Field(
+        0.05, ge=0, lt=1, description="± the grains' mean diameter tolerance over d (rectangular: u = a d/√3)"
+    )
+    coverage_factor: float = Field(2.0, ge=1, le=10, description="k of the expanded uncertainty U = k u_c")
+
+
 class RigSpec(_Model):
     envelope: Envelope = Envelope()
     vessel: VesselSpec = VesselSpec()
     balance: BalanceSpec = BalanceSpec()
     #: ``[quality]``: the gates' tolerances (documented defaults)
     quality: QualitySpec = QualitySpec()
+    #: ``[uncertainty]``: the budget's Type B inputs (documented defaults)
+    uncertainty: UncertaintySpec = UncertaintySpec()

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from labflux.analysis import fits as _fits
+from labflux.analysis.budget import BUDGET_COMPONENTS, uncertainty_spec_of_manifest
 from labflux.analysis.runs import Run, combined_points, load_runs
 from labflux.errors import UserError
 from labflux.version import __version__
@@ -155,6 +156,57 @@ def _flagged_points(runs) -> list[tuple[str, int, str]]:
     return out
 
 
+def budget_section(an: _fits.Analysis, runs: list[Run]) -> list[str]:
+    """The uncertainty budget of every point (``labflux.analysis.budget``): its inputs per run,
+    the formulas, and one row a point with each component, u_c and U."""
+    pts = an.points
+    if "flux_u_kg_s" not in pts:
+        return []
+    L = [
+        "",
+        "## Uncertainty budget",
+        "",
+        "Each point's Φ at its nominal Γ, D and d, in the manner of the GUM: components u_i = |c_i| u(x_i) "
+        "with c_i = ∂Φ/∂x_i = Φ ∂ln Φ_model/∂x_i (the continuum model's slope at the point, by central "
+        "differences), combined u_c = √(Σ u_i²) (the inputs uncorrelated within a point), U = k u_c. "
+        "u(repeats) = s/√n (Type A; one repeat: its fit's stated error); u(balance) = u_rel,balance Φ; "
+        "u(Γ) = |∂Φ/∂Γ| u_rel,Γ Γ (0 unvibrated); u(hole) = |∂Φ/∂D| a_D/√3; u(grains) = |∂Φ/∂d| a_d d/√3 "
+        "(tolerances ±a as rectangular distributions). The hole's, the grains', the balance's and Γ's "
+        "components are common to the points of one setup (they shift them together).",
+        "",
+        "| run | u_rel balance | u_rel Γ | hole ±a_D [mm] | grains ±a_d [of d] | k |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in runs:
+        spec = uncertainty_spec_of_manifest(r.manifest)
+        L.append(
+            f"| `{r.run_id}` | {spec.balance_scale_relative_u:g} | {spec.gamma_relative_u:g} | "
+            f"{spec.hole_diameter_tolerance_mm:g} | {spec.grain_diameter_relative_tolerance:g} | {spec.coverage_factor:g} |"
+        )
+    names = list(BUDGET_COMPONENTS)
+    L += [
+        "",
+        "| run | point | Φ [g/s] | "
+        + " | ".join(f"{BUDGET_COMPONENTS[n]} [g/s]" for n in names)
+        + " | u_c [g/s] | U [g/s] | largest share |",
+        "|---|---|---|" + "---|" * len(names) + "---|---|---|",
+    ]
+    for _, r in pts.iterrows():
+        parts = [float(r.get(n, math.nan)) for n in names]
+        uc = float(r["flux_u_kg_s"])
+        if math.isfinite(uc) and uc > 0:
+            i = max(range(len(parts)), key=lambda j: parts[j] if math.isfinite(parts[j]) else -1.0)
+            largest = f"{BUDGET_COMPONENTS[names[i]]} ({100 * parts[i] ** 2 / uc**2:.0f} %)"
+        else:
+            largest = "—"
+        L.append(
+            f"| `{r['run_id']}` | {int(r['point'])} | {_f(r['flux_kg_s'] * 1e3, '{:.4g}')} | "
+            + " | ".join(_f(x * 1e3, "{:.2g}") for x in parts)
+            + f" | {_f(uc * 1e3, '{:.2g}')} | {_f(float(r['flux_expanded_u_kg_s']) * 1e3, '{:.2g}')} | {largest} |"
+        )
+    return L
+
+
 def render_report(an: _fits.Analysis, runs: list[Run], figs: dict, out: pathlib.Path) -> str:
     now = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     L = ["# labflux analysis", "", f"labflux {__version__}, {now}, from {len(runs)} run(s).", ""]
@@ -279,11 +331,12 @@ def render_report(an: _fits.Analysis, runs: list[Run], figs: dict, out: pathlib.
     L += [
         "## Points",
         "",
-        "Φ ± the standard deviation of its repeats (the paper's error bar; — with one repeat); "
+        "Φ ± the standard deviation of its repeats (the paper's error bar; — with one repeat); u_c its "
+        "combined standard uncertainty (the budget below); "
         "Φ/Φ0 ± its propagated standard error. Points and repeats are numbered from 0, as in the file names.",
         "",
-        "| run | point | D [mm] | d [mm] | f [Hz] | Γ | A [mm] | v_max [m/s] | Φ ± std [g/s] | Φ/Φ0 ± stderr | Φ0 from | in α fit | m(t) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| run | point | D [mm] | d [mm] | f [Hz] | Γ | A [mm] | v_max [m/s] | Φ ± std [g/s] | u_c [g/s] | Φ/Φ0 ± stderr | Φ0 from | in α fit | m(t) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     used = set()
     for a in an.alpha:
@@ -297,9 +350,11 @@ def render_report(an: _fits.Analysis, runs: list[Run], figs: dict, out: pathlib.
             f"{_f(r['frequency_hz'], '{:.4g}') if vib_ else '0'} | {_f(r['gamma'], '{:g}') if vib_ else '0'} | "
             f"{_f(r['amplitude_m'] * 1e3) if vib_ else '0'} | {_f(r['vmax_m_s']) if vib_ else '0'} | "
             f"{_f(r['flux_kg_s'] * 1e3, '{:.4g}')}{_pm_std(r['flux_std_kg_s'] * 1e3)} | "
+            f"{_f(r.get('flux_u_kg_s', math.nan) * 1e3, '{:.2g}')} | "
             f"{(_f(r['ratio'], '{:.3f}') + ' ± ' + _f(r['ratio_err'], '{:.2g}')) if vib_ and np.isfinite(r['ratio']) else '—'} | "
             f"{(r['phi0_source'] or '—') if vib_ else '(reference)'} | {'yes' if idx in used else ''} | {link} |"
         )
+    L += budget_section(an, runs)
     L += [
         "",
         "## Method",

@@ -13,8 +13,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
+from labflux.analysis.budget import point_budget, uncertainty_spec_of_manifest
 from labflux.errors import UserError
 from labflux.store import MANIFEST_NAME, mt_path, read_manifest, read_summary
+from labflux.store.contract import BUDGET_COLUMNS
 from labflux.store.integrity import check_existing_files
 
 
@@ -65,7 +67,28 @@ def load_run(path) -> Run:
         run.notes.append(f"run {run.run_id} has status {status!r}: its summary may lack points")
     if summary.empty:
         run.notes.append(f"run {run.run_id} has no points in its summary")
+    elif not set(BUDGET_COLUMNS) <= set(summary.columns):
+        with_budget(run)
     return run
+
+
+def with_budget(run: Run) -> None:
+    """A summary written before the uncertainty budget: its budget worked out from the summary's
+    values and the run's recorded ``[uncertainty]`` (the defaults when it recorded none), said
+    in the run's notes. The run folder is not touched."""
+    spec = uncertainty_spec_of_manifest(run.manifest)
+    rows = [point_budget(row, spec).columns() for row in run.summary.to_dict("records")]
+    budget = pd.DataFrame(rows, index=run.summary.index, columns=list(BUDGET_COLUMNS))
+    run.summary = pd.concat([run.summary.drop(columns=[c for c in BUDGET_COLUMNS if c in run.summary]), budget], axis=1)
+    run.notes.append(
+        f"run {run.run_id}'s summary predates the uncertainty budget: worked out here from its points and "
+        f"the [uncertainty] {'it recorded' if _recorded_spec(run.manifest) else 'defaults'}"
+    )
+
+
+def _recorded_spec(manifest: dict) -> bool:
+    config = (manifest.get("rig") or {}).get("config") or {}
+    return isinstance(config, dict) and isinstance(config.get("uncertainty"), dict)
 
 
 def load_runs(paths) -> list[Run]:

@@ -1,6 +1,6 @@
 """A run's summary: one row per point from its finished repeats (the journal's ``RepeatRecord``s,
-``labflux.store.records``), with the point statistics of ``labflux.analysis.repeats`` and the
-bed's mean depth.
+``labflux.store.records``), with the point statistics of ``labflux.analysis.repeats``, the
+uncertainty budget of ``labflux.analysis.budget`` and the bed's mean depth.
 
 The columns are the data contract's (``labflux.store.contract.SUMMARY_COLUMNS``), named there
 only: a row takes each by its name from the point's parameters, its statistics, the protocol's
@@ -16,6 +16,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from labflux import physics
+from labflux.analysis.budget import point_budget, uncertainty_spec
 from labflux.analysis.quality import discontinuity_findings, point_findings, quality_spec
 from labflux.analysis.repeats import point_statistics
 from labflux.store.contract import SUMMARY_COLUMNS
@@ -58,9 +59,13 @@ def summary_rows(plan, repeats: Mapping[tuple[int, int], RepeatRecord]) -> list[
             "quality": "flagged" if notes else "ok",
             "quality_notes": "; ".join(notes) or None,
         }
+        point_values = p.parameters()
+        budget = point_budget(
+            {**point_values, **dataclasses.asdict(stats)}, uncertainty_spec(getattr(plan, "rig", None))
+        )
         rows.append(
             {
-                **contract_row(p.parameters(), dataclasses.asdict(stats), worked_out),
+                **contract_row(point_values, dataclasses.asdict(stats), budget.columns(), worked_out),
                 "point_findings": point_found,
                 **plan.protocol.metadata,
             }
@@ -70,7 +75,7 @@ def summary_rows(plan, repeats: Mapping[tuple[int, int], RepeatRecord]) -> list[
 
 def contract_row(*sources: Mapping) -> dict:
     """The contract's summary columns in order, each from the first of ``sources`` that has it
-    (the point's parameters, its ``PointStatistics``, the values worked out above). A contract
+    (the point's parameters, its ``PointStatistics``, its ``PointBudget``, the values worked out above). A contract
     column no source has, or a value worked out (the last source) that is no contract column, is
     a ``LookupError``: the summary and the contract are kept in step by this, not by hand."""
     *given, worked_out = sources

@@ -72,6 +72,10 @@ SUMMARY_COLUMNS: tuple[str, ...] = (
     "flux_kg_s",
     "flux_std_kg_s",
     "flux_sem_kg_s",
+    # the combined standard uncertainty of Φ and U = k u_c (labflux.analysis.budget), beside
+    # the repeats' error
+    "flux_u_kg_s",
+    "flux_expanded_u_kg_s",
     "n_repeats",
     "acquisition_s",
     "transient_s",
@@ -81,6 +85,16 @@ SUMMARY_COLUMNS: tuple[str, ...] = (
     "repeat_chi2_dof",
     "repeat_excess_p",
     "repeat_excess_fraction",
+    # the budget's components, its k and its sensitivity coefficients (BUDGET_COLUMNS below)
+    "u_repeats_kg_s",
+    "u_balance_kg_s",
+    "u_gamma_kg_s",
+    "u_hole_kg_s",
+    "u_grain_kg_s",
+    "coverage_factor",
+    "sens_gamma_kg_s",
+    "sens_hole_diameter_kg_s_m",
+    "sens_grain_diameter_kg_s_m",
     "bed_kg_mean",
     "bed_layers_mean",
     # when the point's first and last repeat started (UTC, ISO 8601)
@@ -90,6 +104,23 @@ SUMMARY_COLUMNS: tuple[str, ...] = (
     "quality",
     "quality_notes",
 )
+
+#: The uncertainty budget's summary columns (``labflux.analysis.budget.PointBudget``): a summary
+#: written before the budget has none of them, and its reader works them out from the defaults.
+BUDGET_COLUMNS: tuple[str, ...] = (
+    "u_repeats_kg_s",
+    "u_balance_kg_s",
+    "u_gamma_kg_s",
+    "u_hole_kg_s",
+    "u_grain_kg_s",
+    "flux_u_kg_s",
+    "flux_expanded_u_kg_s",
+    "coverage_factor",
+    "sens_gamma_kg_s",
+    "sens_hole_diameter_kg_s_m",
+    "sens_grain_diameter_kg_s_m",
+)
+assert set(BUDGET_COLUMNS) <= set(SUMMARY_COLUMNS)
 
 #: Summary columns of wall-clock time (UTC, ISO 8601): the only ones two runs of the same
 #: protocol and seed do not share.
