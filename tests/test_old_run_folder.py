@@ -26,6 +26,7 @@ from labflux.protocol.spec import load_protocol
 from labflux.protocol.summary import summary_rows
 from labflux.rigspec import RigSpec
 from labflux.store import SUMMARY_COLUMNS, SUMMARY_UTC_COLUMNS, read_journal
+from labflux.store.contract import BUDGET_COLUMNS
 from labflux.store.records import (
     BEGIN_EVENTS,
     SCHEMA_VERSION,
@@ -91,7 +92,10 @@ def test_it_is_read_as_typed_records_and_as_a_run(old_run):
     plan = make_plan(load_protocol(PROTOCOL).with_overrides(acquisition_s=ACQUISITION_S), RigSpec())
     rows = pd.DataFrame(summary_rows(plan, repeats)).drop(columns=["point_findings"])
     written = pd.read_csv(old_run / "summary.csv")
-    assert tuple(rows.columns) == tuple(written.columns) == SUMMARY_COLUMNS
+    # ... with the uncertainty budget's columns besides (labflux.analysis.budget), which it predates
+    assert tuple(rows.columns) == SUMMARY_COLUMNS
+    assert tuple(written.columns) == tuple(c for c in SUMMARY_COLUMNS if c not in BUDGET_COLUMNS)
+    rows = rows[list(written.columns)]
     rows["quality_notes"] = rows["quality_notes"].astype(float)  # None: an empty cell, read back as NaN
     pd.testing.assert_frame_equal(rows.drop(columns=list(SUMMARY_UTC_COLUMNS)),
                                   written.drop(columns=list(SUMMARY_UTC_COLUMNS)), check_dtype=False)
