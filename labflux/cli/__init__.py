@@ -36,6 +36,7 @@ COMMANDS: list[tuple[str, str, str]] = [
         "labflux.cli.instrument",
         "talk to one instrument (from --port or the rig file): balance, accelerometers, shaker, probe, drivers",
     ),
+    ("export", "labflux.cli.export", "write a run as NeXus/HDF5 or as an RO-Crate (the extra: labflux[export])"),
     ("verify", "labflux.cli.verify", "check run folders' files against their checksums (exit 1 naming any damage)"),
     ("serve", "labflux.cli.serve", "the runs in a web browser, live (read-only, behind an access token)"),
     ("bench", "labflux.cli.bench", "benchmarks: run time against error, throughput, stability"),

@@ -8,6 +8,7 @@ A run is one folder, ``<out>/<run-id>/``::
     data/pNNN_rRR.csv       ... and the same as CSV, its metadata on a first comment line
     summary.parquet         one row per point ...
     summary.csv             ... and the same as CSV
+    export/                 what ``labflux export`` wrote (NeXus, RO-Crate): derived, not checked by verify
 
 Column names carry SI units as suffixes.
 """
@@ -21,6 +22,7 @@ JOURNAL_NAME = "journal.jsonl"
 DATA_DIR_NAME = "data"
 SUMMARY_PARQUET_NAME = "summary.parquet"
 SUMMARY_CSV_NAME = "summary.csv"
+EXPORT_DIR_NAME = "export"  #: labflux export's default output: derived files, re-made at will
 RUN_LOG_NAME = "run.log"  #: written by labflux.running.runlog, read by watch and serve
 
 #: Where an m(t) file keeps its metadata (a JSON object): the Parquet schema metadata key, and

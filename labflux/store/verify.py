@@ -5,7 +5,9 @@ finished repeat's m(t) files must be there; each CSV must hold what its Parquet 
 m(t) files and the summary); the journal's lines must all be whole records (only its last may be
 torn, by a crash while it was written). What cannot be checked is said, not counted as damage:
 a file the journal has no digest for (a run written before digests were journaled). A journal
-of an older schema (``labflux.store.records``) is said too, and read as such.
+of an older schema (``labflux.store.records``) is said too, and read as such. The ``export/``
+subfolder (``labflux export``'s output) is derived from the run's files and not checked: it is
+named in a note.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import pyarrow.parquet as pq
 from labflux.errors import LabfluxError, UserError
 from labflux.store.contract import (
     DATA_DIR_NAME,
+    EXPORT_DIR_NAME,
     JOURNAL_NAME,
     MANIFEST_NAME,
     MT_CSV_METADATA_PREFIX,
@@ -114,6 +117,10 @@ def verify_run(run_dir) -> Verification:
         why = _same_content(run_dir / SUMMARY_PARQUET_NAME, run_dir / SUMMARY_CSV_NAME, mt=False)
         if why:
             report.problems.append((SUMMARY_CSV_NAME, f"differs from {SUMMARY_PARQUET_NAME}: {why}"))
+    if (run_dir / EXPORT_DIR_NAME).is_dir():
+        report.notes.append(
+            f"{EXPORT_DIR_NAME}/ holds what labflux export made of the run's files: derived, re-made at will, not checked"
+        )
     return report
 
 
