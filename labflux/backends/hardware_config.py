@@ -45,6 +45,13 @@ A rig file (TOML, lab units, every key but the ports optional)::
     [clock]
     time_scale = 1.0                # > 1 only with emulated instruments (labflux emulate)
 
+    [uncertainty]                   # optional: the budget's Type B inputs (labflux.rigspec.UncertaintySpec)
+    balance_scale_relative_u = 1e-4 # the balance's mass scale, relative standard uncertainty
+    gamma_relative_u = 0.01         # Γ from the accelerometers' calibration, relative
+    hole_diameter_tolerance_mm = 0.1
+    grain_diameter_relative_tolerance = 0.05
+    coverage_factor = 2.0           # U = k u_c
+
     [recovery]                      # optional: what a run does about a fault (docs/hardware.md)
     reconnect_attempts = 5          # tries to reconnect a link that dropped, fell silent or sent garbage
     reconnect_window_s = 60.0       # ... spread over this long (back-off doubling)

@@ -111,11 +111,11 @@ def _points(entry, run: Run) -> None:
     text = {}
     for column in summary.columns:
         unit = unit_of(column)
-        values = _numbers(summary[column]) if unit is not None else None
-        if values is None:
+        numbers = _numbers(summary[column]) if unit is not None else None
+        if unit is None or numbers is None:
             text[column] = [None if isinstance(v, float) and math.isnan(v) else v for v in summary[column].tolist()]
             continue
-        _dataset(nx, column, values, unit)
+        _dataset(nx, column, numbers, unit)
     if "flux_u_kg_s" in summary:
         errors = _dataset(nx, "flux_kg_s_errors", summary["flux_u_kg_s"].to_numpy(float), "kg/s")
         errors.attrs["long_name"] = "combined standard uncertainty u_c (labflux.analysis.budget)"

@@ -52,7 +52,7 @@ def _software(crate, m: dict):
 
     prov = m.get("provenance") or {}
     source = prov.get("source") or {}
-    props = {
+    props: dict[str, object] = {
         "name": "labflux",
         "softwareVersion": str(prov.get("labflux_version") or m.get("labflux_version") or "unknown"),
         "description": "instrument control and acquisition of the granular-flux experiment",
@@ -60,7 +60,8 @@ def _software(crate, m: dict):
     commit = source.get("commit") or m.get("commit")
     if commit:
         props["identifier"] = f"git:{commit}"
-        props["labflux:dirty"] = source.get("dirty")
+        dirty = source.get("dirty")
+        props["labflux:dirty"] = dirty if isinstance(dirty, bool) else "not recorded"
         if source.get("diff_sha256"):
             props["labflux:diff_sha256"] = source["diff_sha256"]
     requirements = []
@@ -88,7 +89,7 @@ def _software(crate, m: dict):
                 )
             )
     if not requirements:
-        props["description"] += " (the run recorded no versions of its dependencies)"
+        props["description"] = f"{props['description']} (the run recorded no versions of its dependencies)"
     app = crate.add(SoftwareApplication(crate, "#labflux-acquiring", properties=props))
     if requirements:
         app["softwareRequirements"] = requirements

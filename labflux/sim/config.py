@@ -9,6 +9,8 @@ Given as a TOML file to ``labflux run --rig SIMRIG.toml`` (all keys optional), e
     noise_g = 0.01
     [dem]                      # with flux_model = "dem"
     friction = 0.15
+    [uncertainty]              # the budget's inputs, as a hardware rig file has them
+    hole_diameter_tolerance_mm = 0.05
 """
 
 from __future__ import annotations
