@@ -199,3 +199,42 @@ def test_without_the_extra_the_command_says_what_to_install(run_dir, monkeypatch
     err = capsys.readouterr().err.strip()
     assert err == "labflux: error: labflux export needs h5py, which is not installed: pip install 'labflux[export]'"
     assert not (run_dir.parent / "none.nxs").exists()
+
+
+def test_a_hardware_runs_instruments_carry_their_serial_numbers_and_certificates(run_dir, tmp_path):
+    # the manifest of a hardware run as the backend and the calibration records write it
+    # (labflux.backends.hardware: rig.instruments; labflux.calibration: calibrations.certificates)
+    from rocrate.rocrate import ROCrate
+
+    from labflux.analysis.runs import load_run
+    from labflux.export.ro_crate import write_ro_crate
+
+    run = load_run(run_dir)
+    manifest = json.loads(json.dumps(run.manifest))
+    manifest["backend"] = "hardware"
+    manifest["rig"] = {
+        "backend": "hardware",
+        "config": {"sensors": [{"serial_number": "A1234", "sensitivity_mv_per_g": 100.3},
+                               {"serial_number": "A1235", "sensitivity_mv_per_g": 99.1}]},
+        "instruments": {"balance": {"model": "MS6002TS", "capacity_kg": 6.2, "serial_number": "B0042"},
+                        "generator": {"manufacturer": "Keysight", "model": "33521B", "serial_number": "MY123",
+                                      "firmware": "4.0"}},
+    }
+    manifest["calibrations"] = {"certificates": [
+        {"role": "accelerometer_a", "certificate_id": "K-2026-17", "laboratory": "PTB", "calibrated": "2026-03-01",
+         "due": "2027-03-01", "relative_standard_uncertainty": 0.005},
+    ]}
+    run.manifest = manifest
+    write_ro_crate(run, tmp_path / "crate")
+    crate = ROCrate(tmp_path / "crate")
+    balance = crate.get("#instrument-balance")
+    assert balance.type == "IndividualProduct" and balance["serialNumber"] == "B0042" and balance["model"] == "MS6002TS"
+    assert crate.get("#instrument-generator")["manufacturer"] == "Keysight"
+    sensor = crate.get("#instrument-accelerometer_a")
+    assert sensor["serialNumber"] == "A1234"
+    certificate = sensor["subjectOf"]
+    assert certificate.type == "CreativeWork" and certificate["identifier"] == "K-2026-17"
+    assert certificate["expires"] == "2027-03-01" and certificate["about"].id == sensor.id
+    action = crate.get(f"#run-{run_dir.name}")
+    assert {e.id for e in action["instrument"]} >= {"#instrument-balance", "#instrument-accelerometer_a"}
+    assert crate.get("#instrument-rig") is None  # no stand-in for a rig that named its instruments
