@@ -238,3 +238,40 @@ def test_a_hardware_runs_instruments_carry_their_serial_numbers_and_certificates
     action = crate.get(f"#run-{run_dir.name}")
     assert {e.id for e in action["instrument"]} >= {"#instrument-balance", "#instrument-accelerometer_a"}
     assert crate.get("#instrument-rig") is None  # no stand-in for a rig that named its instruments
+
+
+def test_an_export_that_fails_midway_leaves_the_one_before_and_no_part(run_dir, monkeypatch, capsys):
+    import labflux.export.nexus as nexus
+
+    assert main(["export", str(run_dir), "--to", "nexus", "--force"]) == 0
+    path = run_dir / EXPORT_DIR_NAME / f"{run_dir.name}.nxs"
+    before = path.read_bytes()
+
+    def disk_full(run, target):
+        target.write_bytes(b"half an HDF5 file")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(nexus, "write_nexus", disk_full)
+    capsys.readouterr()
+    assert main(["export", str(run_dir), "--to", "nexus", "--force"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "No space left on device" in err and str(path) in err
+    assert path.read_bytes() == before
+    assert not list(path.parent.glob(".*.part"))
+
+
+def test_an_old_interrupted_run_exports_with_its_budget_worked_out(tmp_path):
+    # the old-run fixture (a schema 1 journal, a summary before the budget, interrupted): both exports
+    from rocrate.rocrate import ROCrate
+
+    shutil.copytree(pathlib.Path(__file__).parent / "fixtures" / "old_run", tmp_path / "old")
+    (old,) = (tmp_path / "old").iterdir()
+    assert main(["export", str(old), "--to", "nexus", "--out", str(tmp_path / "old.nxs")]) == 0
+    with h5py.File(tmp_path / "old.nxs", "r") as f:
+        u = f["entry/points/flux_u_kg_s"][:]
+        assert np.isfinite(u[:2]).all() and np.isnan(u[2])  # its third point was never acquired
+        assert f["entry/points/flux_u_kg_s"].attrs["units"] == "kg/s"
+    assert main(["export", str(old), "--to", "ro-crate", "--out", str(tmp_path / "old.crate")]) == 0
+    action = ROCrate(tmp_path / "old.crate").get(f"#run-{old.name}")
+    assert action["actionStatus"] == "FailedActionStatus" and "interrupted" in action["description"]
+    assert not (old / EXPORT_DIR_NAME).exists()  # --out: nothing written into the run folder
