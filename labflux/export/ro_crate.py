@@ -124,7 +124,11 @@ def _instruments(crate, m: dict) -> list:
         if not isinstance(ident, dict):
             continue
         props = {"@type": "IndividualProduct", "name": role}
-        for key, schema_key in (("manufacturer", "manufacturer"), ("model", "model"), ("serial_number", "serialNumber")):
+        for key, schema_key in (
+            ("manufacturer", "manufacturer"),
+            ("model", "model"),
+            ("serial_number", "serialNumber"),
+        ):
             if ident.get(key):
                 props[schema_key] = str(ident[key])
         props["labflux:identity"] = json.dumps(ident, ensure_ascii=False, default=str)
