@@ -46,13 +46,13 @@ class PointBudget:
     """One point's budget: the components, the sensitivity coefficients and the combination
     [kg/s; the coefficients per unit Γ and per metre]. NaN where it cannot be stated."""
 
+    flux_u_kg_s: float  #: combined standard uncertainty u_c
+    flux_expanded_u_kg_s: float  #: U = k u_c
     u_repeats_kg_s: float
     u_balance_kg_s: float
     u_gamma_kg_s: float
     u_hole_kg_s: float
     u_grain_kg_s: float
-    flux_u_kg_s: float  #: combined standard uncertainty u_c
-    flux_expanded_u_kg_s: float  #: U = k u_c
     coverage_factor: float
     sens_gamma_kg_s: float  #: ∂Φ/∂Γ
     sens_hole_diameter_kg_s_m: float  #: ∂Φ/∂D
@@ -153,13 +153,13 @@ def point_budget(point: Mapping, spec: UncertaintySpec, model: FluxModel = _MODE
     components = (u_repeats, u_balance, u_gamma, u_hole, u_grain)
     combined = math.sqrt(sum(u * u for u in components))  # NaN when any component is unknown
     return PointBudget(
+        flux_u_kg_s=combined,
+        flux_expanded_u_kg_s=spec.coverage_factor * combined,
         u_repeats_kg_s=u_repeats,
         u_balance_kg_s=u_balance,
         u_gamma_kg_s=u_gamma,
         u_hole_kg_s=u_hole,
         u_grain_kg_s=u_grain,
-        flux_u_kg_s=combined,
-        flux_expanded_u_kg_s=spec.coverage_factor * combined,
         coverage_factor=spec.coverage_factor,
         sens_gamma_kg_s=sens_gamma,
         sens_hole_diameter_kg_s_m=sens_hole,

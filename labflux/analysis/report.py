@@ -156,17 +156,19 @@ def _flagged_points(runs) -> list[tuple[str, int, str]]:
     return out
 
 
-def budget_section(an: _fits.Analysis, runs: list[Run]) -> list[str]:
-    """The uncertainty budget of every point (``labflux.analysis.budget``): its inputs per run,
-    the formulas, and one row a point with each component, u_c and U."""
-    pts = an.points
-    if "flux_u_kg_s" not in pts:
+def budget_section(runs: list[Run]) -> list[str]:
+    """The uncertainty budget of every point (``labflux.analysis.budget``) as each run's summary
+    has it, of the measured Φ: its inputs per run, the formulas, and one row a point with each
+    component, u_c and U."""
+    runs = [r for r in runs if "flux_u_kg_s" in r.summary]
+    if not runs:
         return []
     L = [
         "",
         "## Uncertainty budget",
         "",
-        "Each point's Φ at its nominal Γ, D and d, in the manner of the GUM: components u_i = |c_i| u(x_i) "
+        "Each point's measured Φ (the mean of its repeats, as in the summary) at its nominal Γ, D and d, in the "
+        "manner of the GUM: components u_i = |c_i| u(x_i) "
         "with c_i = ∂Φ/∂x_i = Φ ∂ln Φ_model/∂x_i (the continuum model's slope at the point, by central "
         "differences), combined u_c = √(Σ u_i²) (the inputs uncorrelated within a point), U = k u_c. "
         "u(repeats) = s/√n (Type A; one repeat: its fit's stated error); u(balance) = u_rel,balance Φ; "
@@ -191,19 +193,20 @@ def budget_section(an: _fits.Analysis, runs: list[Run]) -> list[str]:
         + " | u_c [g/s] | U [g/s] | largest share |",
         "|---|---|---|" + "---|" * len(names) + "---|---|---|",
     ]
-    for _, r in pts.iterrows():
-        parts = [float(r.get(n, math.nan)) for n in names]
-        uc = float(r["flux_u_kg_s"])
-        if math.isfinite(uc) and uc > 0:
-            i = max(range(len(parts)), key=lambda j: parts[j] if math.isfinite(parts[j]) else -1.0)
-            largest = f"{BUDGET_COMPONENTS[names[i]]} ({100 * parts[i] ** 2 / uc**2:.0f} %)"
-        else:
-            largest = "—"
-        L.append(
-            f"| `{r['run_id']}` | {int(r['point'])} | {_f(r['flux_kg_s'] * 1e3, '{:.4g}')} | "
-            + " | ".join(_f(x * 1e3, "{:.2g}") for x in parts)
-            + f" | {_f(uc * 1e3, '{:.2g}')} | {_f(float(r['flux_expanded_u_kg_s']) * 1e3, '{:.2g}')} | {largest} |"
-        )
+    for run in runs:
+        for _, r in run.summary.iterrows():
+            parts = [float(r.get(n, math.nan)) for n in names]
+            uc = float(r["flux_u_kg_s"])
+            if math.isfinite(uc) and uc > 0:
+                i = max(range(len(parts)), key=lambda j: parts[j] if math.isfinite(parts[j]) else -1.0)
+                largest = f"{BUDGET_COMPONENTS[names[i]]} ({100 * parts[i] ** 2 / uc**2:.0f} %)"
+            else:
+                largest = "—"
+            L.append(
+                f"| `{run.run_id}` | {int(r['point'])} | {_f(r['flux_kg_s'] * 1e3, '{:.4g}')} | "
+                + " | ".join(_f(x * 1e3, "{:.2g}") for x in parts)
+                + f" | {_f(uc * 1e3, '{:.2g}')} | {_f(float(r['flux_expanded_u_kg_s']) * 1e3, '{:.2g}')} | {largest} |"
+            )
     return L
 
 
@@ -332,7 +335,7 @@ def render_report(an: _fits.Analysis, runs: list[Run], figs: dict, out: pathlib.
         "## Points",
         "",
         "Φ ± the standard deviation of its repeats (the paper's error bar; — with one repeat); u_c its "
-        "combined standard uncertainty (the budget below); "
+        "combined standard uncertainty, of the measured Φ (the budget below); "
         "Φ/Φ0 ± its propagated standard error. Points and repeats are numbered from 0, as in the file names.",
         "",
         "| run | point | D [mm] | d [mm] | f [Hz] | Γ | A [mm] | v_max [m/s] | Φ ± std [g/s] | u_c [g/s] | Φ/Φ0 ± stderr | Φ0 from | in α fit | m(t) |",
@@ -354,7 +357,7 @@ def render_report(an: _fits.Analysis, runs: list[Run], figs: dict, out: pathlib.
             f"{(_f(r['ratio'], '{:.3f}') + ' ± ' + _f(r['ratio_err'], '{:.2g}')) if vib_ and np.isfinite(r['ratio']) else '—'} | "
             f"{(r['phi0_source'] or '—') if vib_ else '(reference)'} | {'yes' if idx in used else ''} | {link} |"
         )
-    L += budget_section(an, runs)
+    L += budget_section(runs)
     L += [
         "",
         "## Method",

@@ -57,6 +57,26 @@ def __getattr__(name: str):
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
+#: The uncertainty budget's summary columns (``labflux.analysis.budget``: the method, and
+#: docs/pending/budget.md), (name, unit, meaning): the combined uncertainty first (the summary
+#: has it beside the repeats' error), then the components, k and the sensitivities (after the
+#: repeat statistics). They are the measured Φ's. A summary written before the budget has none
+#: of them; the analysis works them out from its points and the defaults.
+BUDGET_COLUMN_DEFS: tuple[tuple[str, str, str], ...] = (
+    ("flux_u_kg_s", "kg/s", "combined standard uncertainty u_c of Φ: √(Σ u_i²) of the five components below"),
+    ("flux_expanded_u_kg_s", "kg/s", "expanded uncertainty U = k u_c (k: `coverage_factor`)"),
+    ("u_repeats_kg_s", "kg/s", "the repeats' scatter (Type A): s/√n; one repeat: its fit's stated error"),
+    ("u_balance_kg_s", "kg/s", "the balance's mass scale: u_rel,balance Φ"),
+    ("u_gamma_kg_s", "kg/s", "Γ's calibration: |∂Φ/∂Γ| u_rel,Γ Γ (0 unvibrated)"),
+    ("u_hole_kg_s", "kg/s", "the hole's tolerance ±a_D: |∂Φ/∂D| a_D/√3"),
+    ("u_grain_kg_s", "kg/s", "the grains' tolerance ±a_d d: |∂Φ/∂d| a_d d/√3"),
+    ("coverage_factor", "1", "k of the expanded uncertainty"),
+    ("sens_gamma_kg_s", "kg/s", "sensitivity ∂Φ/∂Γ at the point (the continuum model's slope × Φ)"),
+    ("sens_hole_diameter_kg_s_m", "kg/s/m", "sensitivity ∂Φ/∂D"),
+    ("sens_grain_diameter_kg_s_m", "kg/s/m", "sensitivity ∂Φ/∂d"),
+)
+BUDGET_COLUMNS: tuple[str, ...] = tuple(name for name, _, _ in BUDGET_COLUMN_DEFS)
+
 #: The summary columns, one row per point, in file order.
 SUMMARY_COLUMNS: tuple[str, ...] = (
     "point",
@@ -76,8 +96,7 @@ SUMMARY_COLUMNS: tuple[str, ...] = (
     "flux_sem_kg_s",
     # the combined standard uncertainty of Φ and U = k u_c (labflux.analysis.budget), beside
     # the repeats' error
-    "flux_u_kg_s",
-    "flux_expanded_u_kg_s",
+    *BUDGET_COLUMNS[:2],
     "n_repeats",
     "acquisition_s",
     "transient_s",
@@ -87,16 +106,8 @@ SUMMARY_COLUMNS: tuple[str, ...] = (
     "repeat_chi2_dof",
     "repeat_excess_p",
     "repeat_excess_fraction",
-    # the budget's components, its k and its sensitivity coefficients (BUDGET_COLUMNS below)
-    "u_repeats_kg_s",
-    "u_balance_kg_s",
-    "u_gamma_kg_s",
-    "u_hole_kg_s",
-    "u_grain_kg_s",
-    "coverage_factor",
-    "sens_gamma_kg_s",
-    "sens_hole_diameter_kg_s_m",
-    "sens_grain_diameter_kg_s_m",
+    # the budget's components, its k and its sensitivity coefficients
+    *BUDGET_COLUMNS[2:],
     "bed_kg_mean",
     "bed_layers_mean",
     # when the point's first and last repeat started (UTC, ISO 8601)
@@ -106,23 +117,6 @@ SUMMARY_COLUMNS: tuple[str, ...] = (
     "quality",
     "quality_notes",
 )
-
-#: The uncertainty budget's summary columns (``labflux.analysis.budget.PointBudget``): a summary
-#: written before the budget has none of them, and its reader works them out from the defaults.
-BUDGET_COLUMNS: tuple[str, ...] = (
-    "u_repeats_kg_s",
-    "u_balance_kg_s",
-    "u_gamma_kg_s",
-    "u_hole_kg_s",
-    "u_grain_kg_s",
-    "flux_u_kg_s",
-    "flux_expanded_u_kg_s",
-    "coverage_factor",
-    "sens_gamma_kg_s",
-    "sens_hole_diameter_kg_s_m",
-    "sens_grain_diameter_kg_s_m",
-)
-assert set(BUDGET_COLUMNS) <= set(SUMMARY_COLUMNS)
 
 #: Summary columns of wall-clock time (UTC, ISO 8601): the only ones two runs of the same
 #: protocol and seed do not share.
@@ -145,6 +139,7 @@ REQUIRED_SUMMARY_COLUMNS: tuple[str, ...] = (
     "n_repeats",
 )
 assert set(REQUIRED_SUMMARY_COLUMNS) <= set(SUMMARY_COLUMNS)
+assert set(BUDGET_COLUMNS) <= set(SUMMARY_COLUMNS)
 
 #: The boolean summary column; every other required column is a number (``setup`` is an index).
 SUMMARY_BOOL_COLUMNS: tuple[str, ...] = ("vibrated",)

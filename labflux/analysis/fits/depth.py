@@ -9,18 +9,9 @@ import pandas as pd
 
 from labflux import physics
 from labflux.analysis.fits.lsq import json_number
-from labflux.store.contract import BUDGET_COLUMNS
 
-#: The columns scaled by the correction (the measured flux stays in ``flux_measured_kg_s``);
-#: the budget's components and sensitivities are proportional to Φ (its k is not)
-_FLUX_COLUMNS = (
-    "flux_kg_s",
-    "flux_std_kg_s",
-    "flux_sem_kg_s",
-    "flux_weighted_kg_s",
-    "flux_weighted_stderr_kg_s",
-    *(c for c in BUDGET_COLUMNS if c != "coverage_factor"),
-)
+#: The columns scaled by the correction (the measured flux stays in ``flux_measured_kg_s``).
+_FLUX_COLUMNS = ("flux_kg_s", "flux_std_kg_s", "flux_sem_kg_s", "flux_weighted_kg_s", "flux_weighted_stderr_kg_s")
 
 
 def correct_for_depth(points: pd.DataFrame) -> pd.DataFrame:
