@@ -266,6 +266,9 @@ class Rig:
     #: ``fault -> Recovery``: the backend's recovery policy (hardware: reconnect with back-off);
     #: None (the simulated rig): every fault stops the run.
     recoverer: Callable[[BaseException, int], Recovery] | None = None
+    #: The manifest's ``calibrations`` block: the certificates in force and the checks made
+    #: before the run (``labflux.calibration``); None on a rig with nothing calibrated (simulated).
+    calibrations: dict | None = None
 
     def recover(self, fault: BaseException, attempt: int = 1) -> Recovery:
         """Try to recover from ``fault``, the ``attempt``-th abandoned try of the repeat in

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from labflux import provenance
 from labflux.analysis import fits as _fits
 from labflux.analysis.runs import Run, combined_points, load_runs
 from labflux.errors import UserError
@@ -71,6 +72,7 @@ def write_analysis(
     doc = an.fits_json()
     doc["runs"] = [_run_info(r) for r in runs]
     doc["labflux_version"] = __version__
+    doc["analysed_by"] = provenance.current_code()
     fits_path = out / "fits.json"
     fits_path.write_text(json.dumps(doc, indent=2, ensure_ascii=False) + "\n")
     points_path = out / "points.csv"
@@ -95,6 +97,8 @@ def _run_info(run: Run) -> dict:
         "started_utc": m.get("started_utc"),
         "finished_utc": m.get("finished_utc"),
         "n_points": int(len(run.summary)),
+        "acquired_by": provenance.code_of(m),
+        "code_differences": run.code_differences,
     }
 
 

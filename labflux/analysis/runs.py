@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
+from labflux import provenance
 from labflux.errors import UserError
 from labflux.store import MANIFEST_NAME, mt_path, read_manifest, read_summary
 from labflux.store.integrity import check_existing_files
@@ -26,6 +27,8 @@ class Run:
     manifest: dict
     summary: pd.DataFrame
     notes: list[str] = field(default_factory=list)
+    #: where the code that analyses differs from the code that acquired (``provenance.differences``)
+    code_differences: list[str] = field(default_factory=list)
 
     @property
     def run_id(self) -> str:
@@ -65,6 +68,11 @@ def load_run(path) -> Run:
         run.notes.append(f"run {run.run_id} has status {status!r}: its summary may lack points")
     if summary.empty:
         run.notes.append(f"run {run.run_id} has no points in its summary")
+    run.code_differences = provenance.differences(provenance.code_of(manifest), provenance.current_code())
+    if run.code_differences:
+        run.notes.append(
+            f"run {run.run_id} was acquired by other code than analyses it: {'; '.join(run.code_differences)}"
+        )
     return run
 
 

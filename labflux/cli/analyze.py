@@ -102,6 +102,13 @@ def _main(args) -> int:
         )
         if an.collapse.note:
             print(f"  note: {an.collapse.note}")
+    for run in res.runs:
+        if run.code_differences:
+            print(
+                f"labflux: note: {run.run_id} was acquired by other code than analyses it: "
+                f"{'; '.join(run.code_differences)}",
+                file=sys.stderr,
+            )
     for msg in an.refused.values():
         print(f"refused: {msg}", file=sys.stderr)
     n_fig = sum(p is not None for k, p in res.figures.items() if k != "mt") + len(res.figures.get("mt") or {})

@@ -1,10 +1,13 @@
-"""A run's manifest when it starts: the resolved protocol, the rig, the backend, versions, times."""
+"""A run's manifest when it starts: the resolved protocol, the rig, the backend, versions, times.
+
+``provenance`` is ``labflux.provenance.collect()`` (the code, the environment, the host);
+``commit`` repeats its source commit (None unless labflux is its own checkout) for readers of
+the manifests before it; ``calibrations`` is the rig's (the certificates in force, the checks
+made before the run; empty on the simulated rig)."""
 
 from __future__ import annotations
 
-import subprocess
-from pathlib import Path
-
+from labflux import provenance as _provenance
 from labflux.hal import Rig
 from labflux.protocol.plan import Plan
 from labflux.store import utc_now
@@ -12,6 +15,7 @@ from labflux.version import __version__
 
 
 def new_manifest(plan: Plan, protocol_path: str, protocol_sha256: str, rig: Rig, flux_model: str) -> dict:
+    provenance = _provenance.collect()
     return {
         "labflux_version": __version__,
         "status": "planned",
@@ -27,15 +31,8 @@ def new_manifest(plan: Plan, protocol_path: str, protocol_sha256: str, rig: Rig,
         "estimated_lab_s": plan.duration_s,
         "started_utc": utc_now(),
         "finished_utc": None,
-        "commit": _git_commit(),
+        "commit": (provenance["source"] or {}).get("commit"),
+        "provenance": provenance,
+        "calibrations": rig.calibrations or {"certificates": [], "checks": []},
     }
 
-
-def _git_commit() -> str | None:
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True, text=True, timeout=2
-        )
-        return out.stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
-        return None

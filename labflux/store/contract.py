@@ -42,6 +42,44 @@ MT_COLUMN_TYPES: tuple[tuple[str, str], ...] = (
 )
 MT_COLUMNS: tuple[str, ...] = tuple(name for name, _ in MT_COLUMN_TYPES)
 
+#: The version of the m(t) files' shape this code writes (``mt_schema`` in their metadata):
+#: 2 adds the run's identity (``run_id``, ``labflux_version``, ``labflux_commit``,
+#: ``labflux_diff_sha256``), the columns' ``units`` to the metadata and each Parquet field's
+#: ``unit``; 1 (no ``mt_schema``) is the files before it, read the same way (those keys absent).
+MT_SCHEMA_VERSION = 2
+#: The version of the summary files' shape (``summary_schema`` in summary.parquet's metadata):
+#: 2 adds the run's identity as key-value metadata and each field's ``unit``; 1 has neither.
+SUMMARY_SCHEMA_VERSION = 2
+
+#: Each column's unit (UDUNITS strings; "1" dimensionless): the m(t) files' field metadata
+#: and their ``units``; Γ is the peak acceleration over g, a flag has none ("").
+COLUMN_UNITS: dict[str, str] = {
+    "t_s": "s",
+    "mass_kg": "kg",
+    "stable": "",
+    "gamma_a": "1",
+    "gamma_b": "1",
+    "gamma_t_s": "s",
+    "hole_diameter_m": "m",
+    "grain_diameter_m": "m",
+    "bulk_density_kg_m3": "kg/m3",
+    "frequency_hz": "Hz",
+    "gamma": "1",
+    "gamma_measured": "1",
+    "amplitude_m": "m",
+    "vmax_m_s": "m/s",
+    "flux_kg_s": "kg/s",
+    "flux_std_kg_s": "kg/s",
+    "flux_sem_kg_s": "kg/s",
+    "n_repeats": "1",
+    "acquisition_s": "s",
+    "transient_s": "s",
+    "flux_weighted_kg_s": "kg/s",
+    "flux_weighted_stderr_kg_s": "kg/s",
+    "bed_kg_mean": "kg",
+    "bed_layers_mean": "1",
+}
+
 
 def __getattr__(name: str):
     """``MT_SCHEMA``, the m(t) files' Arrow schema, built on first use: planning reads this
@@ -49,7 +87,9 @@ def __getattr__(name: str):
     if name == "MT_SCHEMA":
         import pyarrow as pa  # heavy: planning and a dry run read this module, never the schema
 
-        schema = pa.schema([(col, getattr(pa, kind)()) for col, kind in MT_COLUMN_TYPES])
+        schema = pa.schema(
+            [pa.field(col, getattr(pa, kind)(), metadata={"unit": COLUMN_UNITS[col]}) for col, kind in MT_COLUMN_TYPES]
+        )
         globals()["MT_SCHEMA"] = schema
         return schema
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

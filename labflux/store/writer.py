@@ -35,19 +35,24 @@ import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
 from labflux.errors import StorageFault, UserError
+from labflux.provenance import file_identity
 from labflux.safefile import atomic_write_bytes, open_append, open_new, remove_quietly
 from labflux.store.arrow_columns import numeric_column, table_from_rows
 from labflux.store.contract import (
+    COLUMN_UNITS,
     DATA_DIR_NAME,
     JOURNAL_NAME,
     MANIFEST_NAME,
+    MT_COLUMNS,
     MT_CSV_METADATA_PREFIX,
     MT_METADATA_KEY,
     MT_SCHEMA,
+    MT_SCHEMA_VERSION,
     REQUIRED_SUMMARY_COLUMNS,
     SUMMARY_COLUMNS,
     SUMMARY_CSV_NAME,
     SUMMARY_PARQUET_NAME,
+    SUMMARY_SCHEMA_VERSION,
     repeat_stem,
 )
 from labflux.store.integrity import relative_name
@@ -267,6 +272,7 @@ class RunStore:
         self.journal_path = self.run_dir / JOURNAL_NAME
         self._journal = None
         self._journal_lock = threading.Lock()  # the watchdog's thread may record too
+        self._identity: dict | None = None  #: ``file_identity``, read from the manifest once
 
     # -- creation ---------------------------------------------------------------------------
     @classmethod
@@ -394,7 +400,23 @@ class RunStore:
                 pass
 
     # -- data -------------------------------------------------------------------------------
+    def file_identity(self) -> dict:
+        """What each data file of the run says of where it came from, in its own metadata: the
+        run id, labflux's version, commit and diff hash (``labflux.provenance.file_identity``)."""
+        if self._identity is None:
+            manifest = self.read_manifest()
+            self._identity = file_identity(str(manifest.get("run_id") or self.run_dir.name), manifest.get("provenance"))
+        return self._identity
+
     def repeat_writer(self, point: int, repeat: int, metadata: dict, flush_after_s: float = 0.0) -> RepeatWriter:
+        """One repeat's m(t) writer; its files' metadata: ``metadata``, the run's identity, the
+        columns' units and the m(t) schema version."""
+        metadata = {
+            **metadata,
+            **self.file_identity(),
+            "units": {c: COLUMN_UNITS[c] for c in MT_COLUMNS},
+            "mt_schema": MT_SCHEMA_VERSION,
+        }
         return RepeatWriter(self.data_dir, point, repeat, metadata, on_placed=self._placed, flush_after_s=flush_after_s)
 
     def write_summary(self, rows: list[dict], extra_columns: tuple[str, ...] = ()) -> None:
@@ -405,13 +427,25 @@ class RunStore:
         table = table_from_rows(
             [{c: row[c] if c in REQUIRED_SUMMARY_COLUMNS else row.get(c) for c in columns} for row in rows], columns
         )
-        for path, write in (
-            (self.run_dir / SUMMARY_PARQUET_NAME, pq.write_table),
-            (self.run_dir / SUMMARY_CSV_NAME, pacsv.write_csv),
+        for path, tab, write in (
+            (self.run_dir / SUMMARY_PARQUET_NAME, self._with_identity(table), pq.write_table),
+            (self.run_dir / SUMMARY_CSV_NAME, table, pacsv.write_csv),
         ):
             buf = pa.BufferOutputStream()
-            write(table, buf)
+            write(tab, buf)
             data = buf.getvalue().to_pybytes()
             with storage(path, "summary"):
                 sha = atomic_write_bytes(path, data)
             self._placed(path, sha, len(data))
+
+    def _with_identity(self, table: pa.Table) -> pa.Table:
+        """The summary as summary.parquet keeps it: each field's unit, the run's identity and
+        the summary schema version as key-value metadata (``labflux``, a JSON object). The CSV
+        stays plain: its readers (``pandas.read_csv`` in scripts) take its first line for the header."""
+        fields = [
+            f.with_metadata({"unit": COLUMN_UNITS[f.name]}) if f.name in COLUMN_UNITS else f for f in table.schema
+        ]
+        meta = {**self.file_identity(), "summary_schema": SUMMARY_SCHEMA_VERSION}
+        return table.cast(pa.schema(fields)).replace_schema_metadata(
+            {MT_METADATA_KEY: json.dumps(meta, sort_keys=True)}
+        )
