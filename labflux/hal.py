@@ -91,8 +91,21 @@ class SetupSI:
 
 
 #: What an operator step can be: the first setup, a change of plate or grains, a refill of the
-#: vessel, emptying the collector, looking at the rig after a repeat failed a quality gate.
-OPERATOR_STEP_KINDS = ("prepare", "change_setup", "refill", "empty_collector", "inspect")
+#: vessel, emptying the collector, looking at the rig after a repeat failed a quality gate; and
+#: the calibration checks before a hardware run (``labflux.backends.calibration_checks``): the
+#: check weight put on the balance and taken off, the accelerometers mounted on the reference
+#: exciter and back on the rim.
+OPERATOR_STEP_KINDS = (
+    "prepare",
+    "change_setup",
+    "refill",
+    "empty_collector",
+    "inspect",
+    "check_weight_on",
+    "check_weight_off",
+    "back_to_back_on",
+    "back_to_back_off",
+)
 
 
 @dataclass(frozen=True)
@@ -100,7 +113,8 @@ class OperatorStep:
     """Something a person does with the shaker off (done at once by a simulated rig).
 
     ``setup`` is the setup fitted after the step; ``fill_to_layers`` (when set) is the bed
-    depth to fill the vessel to; ``empty_collector`` says the collector is emptied too.
+    depth to fill the vessel to; ``empty_collector`` says the collector is emptied too;
+    ``check`` is what a calibration check's step puts in place.
     """
 
     kind: str  #: one of ``OPERATOR_STEP_KINDS``
@@ -108,6 +122,9 @@ class OperatorStep:
     setup: SetupSI
     fill_to_layers: float | None = None
     empty_collector: bool = False
+    #: a calibration check's parameters (SI): ``{"mass_kg": ...}`` for the check weight,
+    #: ``{"frequency_hz": ..., "gamma": ...}`` for the reference exciter
+    check: dict | None = None
 
     def __post_init__(self):
         if self.kind not in OPERATOR_STEP_KINDS:

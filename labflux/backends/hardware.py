@@ -8,9 +8,13 @@ from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 
+from labflux.backends import calibration_checks
+from labflux.backends.calibration_config import records as calibration_records
+from labflux.backends.calibration_config import refuse_expired, sensor_roles, today_utc
 from labflux.backends.hardware_config import HardwareRigConfig, SerialFields, load_hardware_config
 from labflux.backends.operators import ConsoleOperator, EmulatorOperator
 from labflux.backends.recovery import HardwareRecovery
+from labflux.calibration import CalibrationRecords
 from labflux.control import GammaLoop
 from labflux.drivers import registry
 from labflux.drivers.clock import MonotonicClock, ServedClock, in_process_clock
@@ -19,7 +23,7 @@ from labflux.drivers.errors import DriverError
 from labflux.drivers.transport import open_transport
 from labflux.errors import UserError
 from labflux.flux_model import ContinuumFluxModel, FluxModel
-from labflux.hal import Operator, Rig
+from labflux.hal import Operator, Rig, SetupSI
 
 
 class Links:
@@ -101,15 +105,25 @@ def rig_clock(config: HardwareRigConfig, links: Links | None = None):
     return MonotonicClock(config.clock.time_scale)
 
 
-def build_hardware_rig(config: HardwareRigConfig | str | Path) -> Rig:
+def build_hardware_rig(
+    config: HardwareRigConfig | str | Path,
+    records: CalibrationRecords | None = None,
+    checks_setup: SetupSI | None = None,
+) -> Rig:
     """Open every instrument of the rig file, identify it, and bundle them as a ``Rig``.
 
     ``config`` is a loaded ``HardwareRigConfig`` or the path of a rig file. An instrument
     that is silent or is not what the file says raises ``UserError`` naming the port, with
-    everything opened so far closed again.
+    everything opened so far closed again; so does an expired certificate (``[calibration]``,
+    ``records``: the rig file's, read again when not given) and, given ``checks_setup`` (the
+    setup the operator steps name: the plan's first), a failed calibration check.
     """
+    rig_path = None
     if not isinstance(config, HardwareRigConfig):
+        rig_path = Path(config)
         config = load_hardware_config(config)
+    if records is None:
+        records = calibration_records(config, rig_path)
     links = Links(config.traffic_log)
     clock = None
     try:
@@ -129,6 +143,9 @@ def build_hardware_rig(config: HardwareRigConfig | str | Path) -> Rig:
             )
         else:
             operator = ConsoleOperator()
+        calibrations = _calibrations(config, records, balance, rig_path)
+        if checks_setup is not None:
+            calibrations["checks"] = _checks(config, balance, loop.sensors, operator, clock, checks_setup)
     except BaseException:
         getattr(clock, "close", lambda: None)()
         links.close()
@@ -156,7 +173,45 @@ def build_hardware_rig(config: HardwareRigConfig | str | Path) -> Rig:
         closers=[getattr(clock, "close", lambda: None), links.close],
         emergency_off=generator.emergency_off,
         watchdog_s=config.watchdog_s,
+        calibrations=calibrations,
     )
+
+
+def _calibrations(config: HardwareRigConfig, records: CalibrationRecords, balance, rig_path) -> dict:
+    """The certificates in force for the rig's instruments (the balance by the serial number it
+    reported), refused when one has expired and the rig file does not allow it."""
+    day = today_utc()
+    roles = sensor_roles(config)
+    serial = getattr(balance.identity, "serial_number", "") if balance.identity else ""
+    if serial:
+        roles = {"balance": ("balance", serial), **roles}
+    in_force = records.in_force(roles, day)
+    refuse_expired(in_force, records.allow_expired, str(rig_path or "rig file"), day)
+    found = {c.role for c in in_force}
+    return {
+        "checked_on": day.isoformat(),
+        "allow_expired": records.allow_expired,
+        "certificates": [c.to_manifest() for c in in_force],
+        "without_certificate": [f"{role} {number}" for role, (_, number) in roles.items() if role not in found]
+        + ([] if serial else ["balance (it reported no serial number)"]),
+        "checks": [],
+    }
+
+
+def _checks(config: HardwareRigConfig, balance, sensors, operator, clock, setup: SetupSI) -> list[dict]:
+    """The rig file's calibration checks, in order; a failed one raises (one line)."""
+    section = config.calibration
+    done = []
+    if section.check_weight is not None:
+        done.append(
+            calibration_checks.check_weight(
+                section.check_weight, balance, operator, clock, setup, config.balance.readability_g
+            )
+        )
+    if section.back_to_back is not None:
+        serials = (config.sensors[0].serial_number, config.sensors[1].serial_number)
+        done.append(calibration_checks.back_to_back(section.back_to_back, sensors, serials, operator, setup))
+    return done
 
 
 class HardwareBackend:
@@ -175,6 +230,13 @@ class HardwareBackend:
         self.rig_path = rig_path
         self.config = load_hardware_config(rig_path)
         self.spec = self.config
+        #: the certificates, checked now (an expired accelerometer's stops the run before any port opens)
+        self.records = calibration_records(self.config, rig_path)
+        day = today_utc()
+        refuse_expired(
+            self.records.in_force(sensor_roles(self.config), day), self.records.allow_expired, str(rig_path), day
+        )
+        self._checks_setup: SetupSI | None = None
 
     def planning_flux_model(self) -> FluxModel:
         return ContinuumFluxModel()  # the paper's laws: the inventory of real grains
@@ -183,10 +245,12 @@ class HardwareBackend:
         return []
 
     def before_run(self, plan, status: Callable[[str], None] | None = None) -> None:
-        """Nothing to compute ahead: the instruments measure."""
+        """Nothing to compute ahead (the instruments measure); the calibration checks' steps
+        name the plan's first setup."""
+        self._checks_setup = plan.points[0].setup if plan.points else None
 
     def build_rig(self, status: Callable[[str], None] | None = None) -> Rig:
-        return build_hardware_rig(self.config)
+        return build_hardware_rig(self.config, self.records, self._checks_setup)
 
     def record_run(self, rig: Rig, store) -> None:
         """Nothing beyond the protocol: the instruments' identities are in the manifest's rig."""

@@ -53,6 +53,9 @@ A rig file (TOML, lab units, every key but the ports optional)::
     skip_point_on_sensor_fault = false  # a dead or drifting sensor: stop (false) or go on to the next point
     operator_wait_s = 3600.0        # wait this long for the operator (shaker off), then stop
     operator_reminder_s = 60.0      # say that it is waiting this often
+
+    [calibration]                   # optional: certificates, expiry, checks (labflux.backends.calibration_config)
+    allow_expired = false           # an expired certificate stops a hardware run
 """
 
 from __future__ import annotations
@@ -62,6 +65,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from labflux.backends.calibration_config import CalibrationConfig
 from labflux.control import LoopSettings
 from labflux.drivers import registry
 from labflux.drivers.link import SerialSettings
@@ -233,6 +237,7 @@ class HardwareRigConfig(RigSpec):
     operator: OperatorConfig = OperatorConfig()
     clock: ClockConfig = ClockConfig()
     recovery: RecoveryConfig = RecoveryConfig()
+    calibration: CalibrationConfig = CalibrationConfig()
     traffic_log: str | None = Field(None, description="file to log every byte on every link")
     watchdog_s: float | None = Field(
         120.0,

@@ -143,6 +143,7 @@ class Acquisition:
             "backend": rig.backend,
             "bed_start_kg": finite_or_none(bed_start_kg),
             "bed_start_layers": finite_or_none(bed_start_kg / layer_kg),
+            **self.store.mt_metadata(),  # the run's identity and the units: a copied file names its run
         }
         writer = self.store.repeat_writer(
             point.index, repeat, metadata, flush_after_s=getattr(rig, "chunk_flush_after_s", 0.0)

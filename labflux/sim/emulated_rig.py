@@ -33,6 +33,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from labflux.drivers.clock import MonotonicClock, serve_in_process, withdraw_in_process
 from labflux.drivers.emulators.base import PtyServer, TcpServer
 from labflux.drivers.emulators.digitizer import DigitizerEmulator
@@ -95,6 +97,8 @@ class EmulatedRig:
         sbi_format: int = 16,
         on_fault=None,
         governed: bool = True,
+        balance_scale_error: float = 0.0,
+        accelerometer_gain_error: float = 0.0,
     ):
         self.sim_config = sim_config or SimRigConfig()
         self.time_scale = time_scale
@@ -106,6 +110,15 @@ class EmulatedRig:
         self.plant = ShakerPlant(self.world)
         self.lock = threading.RLock()
         self._tares = 0
+        #: a wrong calibration the emulators carry (fractions): the balance reads every mass
+        #: × (1 + balance_scale_error); the accelerometers' conditioner really has the rig
+        #: file's gain × (1 + accelerometer_gain_error), on both sensors alike
+        self.balance_scale_error = balance_scale_error
+        self.accelerometer_gain_error = accelerometer_gain_error
+        #: what the calibration checks' operator steps put in place: the check weight on the
+        #: pan [kg], and the reference exciter the sensors sit on ((f [Hz], peak Γ) or None)
+        self.check_weight_kg = 0.0
+        self.reference_exciter: tuple[float, float] | None = None
         cfg = self.sim_config
         self.sensitivities = sensitivities_mv_per_g
         #: the rig file's ``[balance] load_margin_fraction`` (None: the default): the planner's
@@ -142,7 +155,7 @@ class EmulatedRig:
         self.digitizer = DIGITIZER_EMULATORS[digitizer](
             source=self._acceleration,
             clock=self.clock,
-            conditioner_gain=conditioner_gain,
+            conditioner_gain=conditioner_gain * (1.0 + accelerometer_gain_error),
             sensitivity_mv_per_g=sensitivities_mv_per_g,
             seed=seed + 1,
         )
@@ -280,7 +293,8 @@ class EmulatedRig:
         with self.lock:
             w = self.world
             w.advance_to(self.clock.now())
-            return w.collected_kg + w.impact_load_kg(w.mean_flux_kg_s())
+            on_pan_kg = w.collected_kg + w.impact_load_kg(w.mean_flux_kg_s()) + self.check_weight_kg
+            return on_pan_kg * (1.0 + self.balance_scale_error)
 
     def _next_repeat(self) -> None:
         with self.lock:
@@ -294,11 +308,25 @@ class EmulatedRig:
 
     def _acceleration(self, t0, n, rate):
         with self.lock:
+            if self.reference_exciter is not None:  # both sensors back to back on the reference
+                f, gamma = self.reference_exciter
+                wave = gamma * np.sin(2 * np.pi * f * (t0 + np.arange(n) / rate))
+                return np.vstack([wave, wave])
             return self.plant.acceleration_g(t0, n, rate)
 
     def _perform(self, step: dict) -> None:
         with self.lock:
-            self.world.apply(OperatorStep.from_dict(step))
+            kind, check = step.get("kind"), step.get("check") or {}
+            if kind == "check_weight_on":
+                self.check_weight_kg = float(check["mass_kg"])
+            elif kind == "check_weight_off":
+                self.check_weight_kg = 0.0
+            elif kind == "back_to_back_on":
+                self.reference_exciter = (float(check["frequency_hz"]), float(check["gamma"]))
+            elif kind == "back_to_back_off":
+                self.reference_exciter = None
+            else:
+                self.world.apply(OperatorStep.from_dict(step))
 
     # -- the rig file ----------------------------------------------------------------------------
 

@@ -404,19 +404,23 @@ class RunStore:
         """What each data file of the run says of where it came from, in its own metadata: the
         run id, labflux's version, commit and diff hash (``labflux.provenance.file_identity``)."""
         if self._identity is None:
-            manifest = self.read_manifest()
+            try:
+                manifest = self.read_manifest()
+            except UserError:  # a store written without a manifest (a bare RunStore): the folder's name only
+                manifest = {}
             self._identity = file_identity(str(manifest.get("run_id") or self.run_dir.name), manifest.get("provenance"))
         return self._identity
 
-    def repeat_writer(self, point: int, repeat: int, metadata: dict, flush_after_s: float = 0.0) -> RepeatWriter:
-        """One repeat's m(t) writer; its files' metadata: ``metadata``, the run's identity, the
-        columns' units and the m(t) schema version."""
-        metadata = {
-            **metadata,
+    def mt_metadata(self) -> dict:
+        """What every m(t) file of the run carries beside its point's parameters: the run's
+        identity, the columns' units and the m(t) schema version (``MT_SCHEMA_VERSION``)."""
+        return {
             **self.file_identity(),
             "units": {c: COLUMN_UNITS[c] for c in MT_COLUMNS},
             "mt_schema": MT_SCHEMA_VERSION,
         }
+
+    def repeat_writer(self, point: int, repeat: int, metadata: dict, flush_after_s: float = 0.0) -> RepeatWriter:
         return RepeatWriter(self.data_dir, point, repeat, metadata, on_placed=self._placed, flush_after_s=flush_after_s)
 
     def write_summary(self, rows: list[dict], extra_columns: tuple[str, ...] = ()) -> None:
