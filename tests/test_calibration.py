@@ -56,7 +56,9 @@ def _rig(tmp_path: Path, emu: EmulatedRig, calibration: str) -> Path:
 
 
 def _hardware_run(tmp_path: Path, rig: Path) -> int:
-    return main(["run", "quickstart", "--backend", "hardware", "--rig", str(rig), "--out", str(tmp_path / "runs"), *QUICK])
+    return main(
+        ["run", "quickstart", "--backend", "hardware", "--rig", str(rig), "--out", str(tmp_path / "runs"), *QUICK]
+    )
 
 
 def _one_error_line(capsys) -> str:
@@ -81,9 +83,17 @@ def emulated():
 
 
 def test_a_certificate_gives_its_standard_uncertainty_and_expires_after_its_due_day():
-    cert = Certificate(serial_number="A1", quantity="sensitivity", certificate_id="C-1", laboratory="L",
-                       calibrated=dt.date(2026, 1, 5), due=dt.date(2027, 1, 5), value=100.0,
-                       expanded_uncertainty=1.2, coverage_factor=2.0)
+    cert = Certificate(
+        serial_number="A1",
+        quantity="sensitivity",
+        certificate_id="C-1",
+        laboratory="L",
+        calibrated=dt.date(2026, 1, 5),
+        due=dt.date(2027, 1, 5),
+        value=100.0,
+        expanded_uncertainty=1.2,
+        coverage_factor=2.0,
+    )
     assert cert.u == pytest.approx(0.6) and cert.relative_standard_uncertainty == pytest.approx(0.006)
     assert cert.unit == "mV/g" and cert.instrument == "accelerometer"
     assert not cert.expired_on(dt.date(2027, 1, 5)) and cert.expired_on(dt.date(2027, 1, 6))
@@ -97,11 +107,16 @@ def test_a_certificate_gives_its_standard_uncertainty_and_expires_after_its_due_
 
 def test_rig_file_calibration_errors_are_one_line_naming_the_file_and_the_field(tmp_path, emulated):
     rig = _rig(tmp_path, emulated, _calibration().replace("value = 100.0", "value = 101.0", 1))
-    with pytest.raises(UserError, match=r"rig\.toml: sensors\[0\]\.sensitivity_mv_per_g = 100 but the certificate "
-                                        r"ACC-2026-A of EMU-A says 101 mV/g"):
+    with pytest.raises(
+        UserError,
+        match=r"rig\.toml: sensors\[0\]\.sensitivity_mv_per_g = 100 but the certificate "
+        r"ACC-2026-A of EMU-A says 101 mV/g",
+    ):
         HardwareBackend(rig)
     rig.write_text(emulated.rig_toml() + _calibration().replace("due = 2099-01-05", "due = 2020-01-01", 1))
-    with pytest.raises(UserError, match=r"rig\.toml: calibration\.certificates\[0\]: due \(2020-01-01\) is before calibrated"):
+    with pytest.raises(
+        UserError, match=r"rig\.toml: calibration\.certificates\[0\]: due \(2020-01-01\) is before calibrated"
+    ):
         HardwareBackend(rig)
     rig.write_text(emulated.rig_toml() + _calibration().replace('quantity = "mass_scale"', 'quantity = "mass"'))
     with pytest.raises(UserError, match=r"rig\.toml: calibration\.certificates\[2\]\.quantity"):
@@ -115,7 +130,9 @@ def test_certificates_may_live_in_a_calibration_file_beside_the_rig_file(tmp_pat
     backend = HardwareBackend(rig)
     assert {c.certificate_id for c in backend.records.certificates} == {"ACC-2026-A", "ACC-2026-B", "BAL-2026"}
     (tmp_path / "certificates.toml").write_text(certs.replace("value = 1.0", "value = -1.0"))
-    with pytest.raises(UserError, match=r"certificates\.toml: certificates\[2\]\.value: Input should be greater than 0"):
+    with pytest.raises(
+        UserError, match=r"certificates\.toml: certificates\[2\]\.value: Input should be greater than 0"
+    ):
         HardwareBackend(rig)
 
 
@@ -192,8 +209,11 @@ def test_the_check_weight_catches_a_balance_scale_off_by_2_percent(tmp_path, cap
         rig = _rig(tmp_path, emu, _calibration(extra=CHECK_WEIGHT))
         assert _hardware_run(tmp_path, rig) == 2
         line = _one_error_line(capsys)
-        found = re.search(r"check weight: the balance read ([\d.]+) g for the 200 g check weight .*"
-                          r"\(([+-][\d.]+) %\), beyond the ±0\.2 g tolerance", line)
+        found = re.search(
+            r"check weight: the balance read ([\d.]+) g for the 200 g check weight .*"
+            r"\(([+-][\d.]+) %\), beyond the ±0\.2 g tolerance",
+            line,
+        )
         assert found, line
         assert float(found[1]) == pytest.approx(200 * (1 + error), abs=0.02)
         assert float(found[2]) == pytest.approx(error * 100, abs=0.02)
@@ -206,8 +226,11 @@ def test_the_back_to_back_check_catches_a_common_gain_off_by_2_percent(tmp_path,
         rig = _rig(tmp_path, emu, _calibration(extra=BACK_TO_BACK))
         assert _hardware_run(tmp_path, rig) == 2
         line = _one_error_line(capsys)
-        found = re.search(r"back-to-back check: the accelerometers read Γ ([\d.]+) and ([\d.]+) on .*"
-                          r"a gain error of ([+-][\d.]+) % common to both", line)
+        found = re.search(
+            r"back-to-back check: the accelerometers read Γ ([\d.]+) and ([\d.]+) on .*"
+            r"a gain error of ([+-][\d.]+) % common to both",
+            line,
+        )
         assert found, line
         assert float(found[1]) == pytest.approx(1.02, abs=0.003) and float(found[2]) == pytest.approx(1.02, abs=0.003)
         assert float(found[3]) == pytest.approx(2.0, abs=0.3)
@@ -228,3 +251,10 @@ def test_the_common_gain_error_is_invisible_to_the_two_sensor_agreement(tmp_path
             assert emu.world.gamma_at(emu.clock.now()) == pytest.approx(3.0 / 1.02, rel=0.005)
         finally:
             rig.close()
+
+
+def test_emulate_refuses_a_miscalibration_that_is_no_fraction_in_one_line(tmp_path, capsys):
+    rig = tmp_path / "rig.toml"
+    assert main(["emulate", "--rig-out", str(rig), "--accelerometer-gain-error", "2"]) == 2
+    assert "--accelerometer-gain-error must be a fraction in (-0.5, 0.5) (got 2)" in _one_error_line(capsys)
+    assert not rig.exists()

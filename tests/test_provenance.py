@@ -25,7 +25,9 @@ QUICK = ["--acquisition-s", "10", "--repeats", "2", "--quiet"]
 
 def _git(cwd: Path, *args: str) -> str:
     env = {"GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t", "GIT_COMMITTER_EMAIL": "t@t"}
-    out = subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True, timeout=30, env={**env, "PATH": "/usr/bin:/bin"})
+    out = subprocess.run(
+        ["git", *args], cwd=cwd, capture_output=True, text=True, timeout=30, env={**env, "PATH": "/usr/bin:/bin"}
+    )
     assert out.returncode == 0, out.stderr
     return out.stdout.strip()
 
@@ -79,8 +81,14 @@ def test_a_clone_with_an_edit_records_it_in_its_own_process(tmp_path):
     subprocess.run(["git", "clone", "-q", str(ROOT), str(clone)], check=True, timeout=60, capture_output=True)
     (clone / "labflux" / "physics.py").write_text((clone / "labflux" / "physics.py").read_text() + "\n# edited\n")
     code = "import json, labflux.provenance as p; print(json.dumps(p.collect()))"
-    out = subprocess.run([sys.executable, "-c", code], cwd=clone, env={"PYTHONPATH": str(clone), "PATH": "/usr/bin:/bin"},
-                         capture_output=True, text=True, timeout=60)
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=clone,
+        env={"PYTHONPATH": str(clone), "PATH": "/usr/bin:/bin"},
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     recorded = json.loads(out.stdout)
     assert recorded["source"]["commit"] == _git(clone, "rev-parse", "HEAD")
     assert recorded["source"]["dirty"] is True and len(recorded["source"]["diff_sha256"]) == 64
@@ -100,8 +108,14 @@ def test_labflux_installed_inside_another_repository_records_no_foreign_commit(t
 
     out = tmp_path / "runs"
     env = {"PYTHONPATH": str(site), "PATH": "/usr/bin:/bin", "HOME": str(tmp_path)}
-    done = subprocess.run([sys.executable, "-m", "labflux.cli", "run", "quickstart", "--out", str(out), *QUICK],
-                          cwd=lab, env=env, capture_output=True, text=True, timeout=120)
+    done = subprocess.run(
+        [sys.executable, "-m", "labflux.cli", "run", "quickstart", "--out", str(out), *QUICK],
+        cwd=lab,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert done.returncode == 0, done.stderr
     (run,) = out.iterdir()
     manifest = json.loads((run / "manifest.json").read_text())
@@ -143,7 +157,13 @@ def test_a_copied_mt_file_names_its_run_and_carries_units(tmp_path):
         assert meta["units"]["mass_kg"] == "kg" and meta["mt_schema"] == 2 and len(frame) > 0
     schema = pq.read_schema(copies / "some_name.parquet")
     assert {f.name: f.metadata[b"unit"].decode() for f in schema} == {
-        "t_s": "s", "mass_kg": "kg", "stable": "", "gamma_a": "1", "gamma_b": "1", "gamma_t_s": "s"}
+        "t_s": "s",
+        "mass_kg": "kg",
+        "stable": "",
+        "gamma_a": "1",
+        "gamma_b": "1",
+        "gamma_t_s": "s",
+    }
     summary = pq.read_schema(run / "summary.parquet")
     meta = json.loads(summary.metadata[b"labflux"])
     assert meta["run_id"] == run.name and meta["labflux_commit"] == manifest["commit"] and meta["summary_schema"] == 2
@@ -186,5 +206,27 @@ def test_analyze_names_an_old_runs_other_commit(tmp_path, capsys):
     old = tmp_path / "old"
     shutil.copytree(FIXTURES / "old_run", old)
     (run,) = old.iterdir()
+    main(["analyze", str(run), "--no-mt-figures", "--out", str(tmp_path / "a")])
+    assert "commit 43c11640de5b acquired" in capsys.readouterr().err
+
+
+@pytest.mark.timeout(120)
+def test_a_resume_records_its_own_code_and_its_files_name_it(tmp_path, capsys):
+    """The old fixture run (labflux at 43c1164), resumed by this code: the manifest keeps the
+    start's code and adds the resume's; the files the resume wrote name this code, not the old."""
+    (src,) = [p for p in (FIXTURES / "old_run").iterdir() if p.is_dir()]
+    run = tmp_path / src.name
+    shutil.copytree(src, run)
+    protocol = FIXTURES / "old_run.toml"
+    assert main(["run", str(protocol), "--acquisition-s", "20", "--resume", str(run), "--quiet"]) == 0
+    manifest = json.loads((run / "manifest.json").read_text())
+    assert manifest["commit"].startswith("43c1164") and "provenance" not in manifest  # the start's, as it was
+    (resume,) = manifest["resumes"]
+    assert resume["provenance"]["source"] == provenance.source_state()
+    assert resume["calibrations"] == {"certificates": [], "checks": []}  # the simulated rig: nothing calibrated
+    now = (provenance.source_state() or {}).get("commit")
+    assert read_mt_metadata(run / "data" / "p002_r01.parquet")["labflux_commit"] == now  # written by the resume
+    assert "labflux_commit" not in read_mt_metadata(run / "data" / "p000_r00.parquet")  # written by the old code
+    capsys.readouterr()
     main(["analyze", str(run), "--no-mt-figures", "--out", str(tmp_path / "a")])
     assert "commit 43c11640de5b acquired" in capsys.readouterr().err

@@ -68,12 +68,24 @@ def load_run(path) -> Run:
         run.notes.append(f"run {run.run_id} has status {status!r}: its summary may lack points")
     if summary.empty:
         run.notes.append(f"run {run.run_id} has no points in its summary")
-    run.code_differences = provenance.differences(provenance.code_of(manifest), provenance.current_code())
+    run.code_differences = _code_differences(manifest)
     if run.code_differences:
         run.notes.append(
             f"run {run.run_id} was acquired by other code than analyses it: {'; '.join(run.code_differences)}"
         )
     return run
+
+
+def _code_differences(manifest: dict) -> list[str]:
+    """Where this process's code differs from the code of the run's start and of each resume."""
+    acquired = [provenance.code_of(manifest)]
+    for resume in manifest.get("resumes") or []:
+        if isinstance(resume, dict) and isinstance(resume.get("provenance"), dict):
+            acquired.append(provenance.code_of({"provenance": resume["provenance"]}))
+    found: list[str] = []
+    for code in acquired:
+        found += [d for d in provenance.differences(code, provenance.current_code()) if d not in found]
+    return found
 
 
 def load_runs(paths) -> list[Run]:

@@ -20,6 +20,7 @@ block (``checks``) either way.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -73,7 +74,7 @@ def check_weight(config: CheckWeightConfig, balance, operator, clock, setup: Set
     operator.perform(
         OperatorStep("check_weight_off", f"Calibration check: take {name} off the balance pan", setup, check={})
     )
-    result = {
+    result: dict[str, Any] = {
         "check": "check_weight",
         "weight_id": config.weight_id,
         "mass_kg": mass_kg,
@@ -87,11 +88,12 @@ def check_weight(config: CheckWeightConfig, balance, operator, clock, setup: Set
             "nothing is driven; look at the pan (draughts, a touching collector) and run again",
             result,
         )
-    error_kg = result["read_kg"] - mass_kg
+    read_kg = read - zero
+    error_kg = read_kg - mass_kg
     result.update(error_kg=error_kg, relative_error=error_kg / mass_kg, passed=abs(error_kg) <= tolerance_kg)
     if not result["passed"]:
         raise CalibrationCheckFailed(
-            f"check weight: the balance read {result['read_kg'] * 1e3:.4f} g for {name}, {error_kg * 1e3:+.4f} g "
+            f"check weight: the balance read {read_kg * 1e3:.4f} g for {name}, {error_kg * 1e3:+.4f} g "
             f"({error_kg / mass_kg * 100:+.2f} %), beyond the ±{tolerance_kg * 1e3:g} g tolerance: its mass scale "
             "is off; adjust the balance (or check the weight) and run again; nothing is driven",
             result,

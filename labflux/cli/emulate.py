@@ -66,6 +66,20 @@ def configure(p) -> None:
         "--visa", action="store_true", help="write the rig file's ports as VISA resource strings (needs labflux[visa])"
     )
     p.add_argument(
+        "--balance-scale-error",
+        type=float,
+        default=0.0,
+        metavar="FRACTION",
+        help="a wrong calibration the balance carries: it reads every mass × (1 + FRACTION) (default 0)",
+    )
+    p.add_argument(
+        "--accelerometer-gain-error",
+        type=float,
+        default=0.0,
+        metavar="FRACTION",
+        help="a conditioner gain off by FRACTION on both accelerometers, unknown to the rig file (default 0)",
+    )
+    p.add_argument(
         "--fault",
         metavar="KIND@T[:DURATION],...",
         help="inject faults at T seconds of rig time (DURATION: how long they last). KIND: " + ", ".join(KINDS),
@@ -88,6 +102,10 @@ def emulate_command(args) -> int:
     stop = threading.Event()
     # Ctrl-C and SIGTERM both stop serving (SIGINT explicitly: a background job ignores it)
     previous = {sig: signal.signal(sig, lambda *a: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    for name in ("balance_scale_error", "accelerometer_gain_error"):
+        value = getattr(args, name)
+        if not (math.isfinite(value) and -0.5 < value < 0.5):
+            raise UserError(f"--{name.replace('_', '-')} must be a fraction in (-0.5, 0.5) (got {value:g})")
     if args.balance_line is not None:
         LineSettings.parse(args.balance_line)  # bad text: one line, before anything starts
     emu = EmulatedRig(
@@ -101,6 +119,8 @@ def emulate_command(args) -> int:
         sbi_print=args.sbi_print,
         sbi_format=args.sbi_format,
         on_fault=_say_fault,
+        balance_scale_error=args.balance_scale_error,
+        accelerometer_gain_error=args.accelerometer_gain_error,
     )
     try:
         emu.write_rig(out, visa=args.visa)

@@ -35,4 +35,3 @@ def new_manifest(plan: Plan, protocol_path: str, protocol_sha256: str, rig: Rig,
         "provenance": provenance,
         "calibrations": rig.calibrations or {"certificates": [], "checks": []},
     }
-

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from labflux.errors import LabfluxError, RigFault
+from labflux.provenance import collect as collect_provenance
 from labflux.running.manifest import new_manifest
 from labflux.running.prepare import PreparedRun, protocol_digest
 from labflux.running.progress import NullProgress
@@ -23,7 +24,7 @@ from labflux.running.runner import Runner
 from labflux.running.world_check import SetupNotConfirmed
 from labflux.safety.stop_request import StopListener, StopRequested
 from labflux.safety.watchdog import Watchdog, stop_stalled_run
-from labflux.store import RunStore
+from labflux.store import RunStore, utc_now
 
 
 def _own_envelope(envelope, store) -> None:
@@ -106,7 +107,9 @@ def execute_run(
 def _open_store(prepared: PreparedRun, rig, out: str | Path) -> RunStore:
     """The run folder: reopened to resume, or created with the run's manifest."""
     if prepared.resume_dir is not None:
-        return RunStore.open_existing(prepared.resume_dir)
+        store = RunStore.open_existing(prepared.resume_dir)
+        _record_resume(store, rig)
+        return store
     manifest = new_manifest(
         prepared.plan,
         prepared.protocol_source,
@@ -119,6 +122,16 @@ def _open_store(prepared: PreparedRun, rig, out: str | Path) -> RunStore:
     except BaseException:
         rig.close()
         raise
+
+
+def _record_resume(store: RunStore, rig) -> None:
+    """A resume's own code and calibrations, beside the first attempt's (``provenance`` and
+    ``calibrations`` stay as the run started): appended to ``resumes``; the files the resume
+    writes name its code (``RunStore.file_identity``)."""
+    manifest = store.read_manifest()
+    calibrations = rig.calibrations or {"certificates": [], "checks": []}
+    entry = {"utc": utc_now(), "provenance": collect_provenance(), "calibrations": calibrations}
+    store.update_manifest(resumes=[*(manifest.get("resumes") or []), entry])
 
 
 def _watchdog(prepared: PreparedRun, rig, store: RunStore, notifier) -> Watchdog | None:

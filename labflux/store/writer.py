@@ -408,7 +408,9 @@ class RunStore:
                 manifest = self.read_manifest()
             except UserError:  # a store written without a manifest (a bare RunStore): the folder's name only
                 manifest = {}
-            self._identity = file_identity(str(manifest.get("run_id") or self.run_dir.name), manifest.get("provenance"))
+            resumes = manifest.get("resumes") or [{}]  # a resumed run's files name the resume's code
+            code = resumes[-1].get("provenance") or manifest.get("provenance")
+            self._identity = file_identity(str(manifest.get("run_id") or self.run_dir.name), code)
         return self._identity
 
     def mt_metadata(self) -> dict:
