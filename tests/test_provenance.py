@@ -14,6 +14,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 
+from conftest import run_child, sigint_default
 from labflux import provenance
 from labflux.cli import main
 from labflux.store import read_mt, read_mt_metadata
@@ -25,9 +26,7 @@ QUICK = ["--acquisition-s", "10", "--repeats", "2", "--quiet"]
 
 def _git(cwd: Path, *args: str) -> str:
     env = {"GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t", "GIT_COMMITTER_EMAIL": "t@t"}
-    out = subprocess.run(
-        ["git", *args], cwd=cwd, capture_output=True, text=True, timeout=30, env={**env, "PATH": "/usr/bin:/bin"}
-    )
+    out = run_child(["git", *args], cwd=cwd, timeout=30, env={**env, "PATH": "/usr/bin:/bin"})
     assert out.returncode == 0, out.stderr
     return out.stdout.strip()
 
@@ -58,7 +57,9 @@ def test_a_modified_tree_is_recorded_dirty_with_the_hash_of_its_diff(tmp_path):
 
     (repo / "labflux" / "physics.py").write_text("G = 9.80665\n")  # a local edit: not the commit's physics
     edited = provenance.source_state(repo / "labflux")
-    diff = subprocess.run(["git", "diff", "HEAD", "--binary"], cwd=repo, capture_output=True, timeout=30).stdout
+    diff = subprocess.run(
+        ["git", "diff", "HEAD", "--binary"], cwd=repo, capture_output=True, timeout=30, preexec_fn=sigint_default
+    ).stdout
     assert edited["commit"] == clean["commit"] and edited["dirty"] is True
     assert edited["diff_sha256"] == hashlib.sha256(diff).hexdigest()
 
@@ -78,17 +79,10 @@ def test_a_modified_tree_is_recorded_dirty_with_the_hash_of_its_diff(tmp_path):
 def test_a_clone_with_an_edit_records_it_in_its_own_process(tmp_path):
     """The same through the package as Python imports it: a clone of this tree, edited."""
     clone = tmp_path / "clone"
-    subprocess.run(["git", "clone", "-q", str(ROOT), str(clone)], check=True, timeout=60, capture_output=True)
+    assert run_child(["git", "clone", "-q", str(ROOT), str(clone)], timeout=60).returncode == 0
     (clone / "labflux" / "physics.py").write_text((clone / "labflux" / "physics.py").read_text() + "\n# edited\n")
     code = "import json, labflux.provenance as p; print(json.dumps(p.collect()))"
-    out = subprocess.run(
-        [sys.executable, "-c", code],
-        cwd=clone,
-        env={"PYTHONPATH": str(clone), "PATH": "/usr/bin:/bin"},
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    out = run_child([sys.executable, "-c", code], cwd=clone, env={"PYTHONPATH": str(clone), "PATH": "/usr/bin:/bin"})
     recorded = json.loads(out.stdout)
     assert recorded["source"]["commit"] == _git(clone, "rev-parse", "HEAD")
     assert recorded["source"]["dirty"] is True and len(recorded["source"]["diff_sha256"]) == 64
@@ -108,13 +102,8 @@ def test_labflux_installed_inside_another_repository_records_no_foreign_commit(t
 
     out = tmp_path / "runs"
     env = {"PYTHONPATH": str(site), "PATH": "/usr/bin:/bin", "HOME": str(tmp_path)}
-    done = subprocess.run(
-        [sys.executable, "-m", "labflux.cli", "run", "quickstart", "--out", str(out), *QUICK],
-        cwd=lab,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=120,
+    done = run_child(
+        [sys.executable, "-m", "labflux.cli", "run", "quickstart", "--out", str(out), *QUICK], cwd=lab, env=env
     )
     assert done.returncode == 0, done.stderr
     (run,) = out.iterdir()
