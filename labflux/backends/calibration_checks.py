@@ -116,6 +116,7 @@ def back_to_back(config: BackToBackConfig, sensors, serials: tuple[str, str], op
         )
     )
     try:
+        sensors.measure(f)  # the first sets the digitizer's range (InfiniiVision: re-ranged after each): not kept
         readings = [sensors.measure(f) for _ in range(config.readings)]
     finally:
         operator.perform(
