@@ -103,14 +103,18 @@ def uncertainty_spec_of_manifest(manifest: Mapping) -> UncertaintySpec:
     config = (manifest.get("rig") or {}).get("config") or {}
     table = config.get("uncertainty") if isinstance(config, Mapping) else None
     spec = UncertaintySpec.model_validate(table) if isinstance(table, Mapping) else UncertaintySpec()
-    block = manifest.get("calibrations") or {}
+    return with_certificates(spec, relative_u_of_calibrations(manifest.get("calibrations")))
+
+
+def relative_u_of_calibrations(block) -> dict[str, float]:
+    """role → u(value)/value of each certificate in a ``calibrations`` block (the manifest's, or
+    the rig's as it starts a run: ``certificates``, each with its ``role``)."""
     entries = block.get("certificates", []) if isinstance(block, Mapping) else []
-    relative = {
+    return {
         str(e["role"]): float(e["relative_standard_uncertainty"])
         for e in entries
         if isinstance(e, Mapping) and "role" in e and isinstance(e.get("relative_standard_uncertainty"), int | float)
     }
-    return with_certificates(spec, relative)
 
 
 def _finite(x) -> float:

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
+from labflux import provenance
 from labflux.analysis.budget import point_budget, uncertainty_spec_of_manifest
 from labflux.errors import UserError
 from labflux.store import MANIFEST_NAME, mt_path, read_manifest, read_summary
@@ -28,6 +29,8 @@ class Run:
     manifest: dict
     summary: pd.DataFrame
     notes: list[str] = field(default_factory=list)
+    #: where the code that analyses differs from the code that acquired (``provenance.differences``)
+    code_differences: list[str] = field(default_factory=list)
 
     @property
     def run_id(self) -> str:
@@ -69,6 +72,11 @@ def load_run(path) -> Run:
         run.notes.append(f"run {run.run_id} has no points in its summary")
     elif not set(BUDGET_COLUMNS) <= set(summary.columns):
         with_budget(run)
+    run.code_differences = _code_differences(manifest)
+    if run.code_differences:
+        run.notes.append(
+            f"run {run.run_id} was acquired by other code than analyses it: {'; '.join(run.code_differences)}"
+        )
     return run
 
 
@@ -89,6 +97,18 @@ def with_budget(run: Run) -> None:
 def _recorded_spec(manifest: dict) -> bool:
     config = (manifest.get("rig") or {}).get("config") or {}
     return isinstance(config, dict) and isinstance(config.get("uncertainty"), dict)
+
+
+def _code_differences(manifest: dict) -> list[str]:
+    """Where this process's code differs from the code of the run's start and of each resume."""
+    acquired = [provenance.code_of(manifest)]
+    for resume in manifest.get("resumes") or []:
+        if isinstance(resume, dict) and isinstance(resume.get("provenance"), dict):
+            acquired.append(provenance.code_of({"provenance": resume["provenance"]}))
+    found: list[str] = []
+    for code in acquired:
+        found += [d for d in provenance.differences(code, provenance.current_code()) if d not in found]
+    return found
 
 
 def load_runs(paths) -> list[Run]:

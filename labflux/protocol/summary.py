@@ -16,19 +16,24 @@ from collections.abc import Mapping
 import numpy as np
 
 from labflux import physics
-from labflux.analysis.budget import point_budget, uncertainty_spec
+from labflux.analysis.budget import point_budget, relative_u_of_calibrations, uncertainty_spec, with_certificates
 from labflux.analysis.quality import discontinuity_findings, point_findings, quality_spec
 from labflux.analysis.repeats import point_statistics
 from labflux.store.contract import SUMMARY_COLUMNS
 from labflux.store.records import RepeatRecord
 
 
-def summary_rows(plan, repeats: Mapping[tuple[int, int], RepeatRecord]) -> list[dict]:
+def summary_rows(plan, repeats: Mapping[tuple[int, int], RepeatRecord], calibrations=None) -> list[dict]:
     """One row per point of ``plan`` (a ``Plan``: its points and protocol; not imported here,
     as the plan's adaptive design uses this) from the finished repeats by (point, repeat), the
     contract's columns in order, then the protocol's ``[metadata]`` as columns of every row;
-    ``point_findings`` (not a column) are the point's findings, which the run's warnings count."""
+    ``point_findings`` (not a column) are the point's findings, which the run's warnings count.
+    ``calibrations``: the rig's certificates in force (``Rig.calibrations``), whose uncertainties
+    take the place of the rig file's ``[uncertainty]`` in each point's budget."""
     rows = []
+    budget_spec = with_certificates(
+        uncertainty_spec(getattr(plan, "rig", None)), relative_u_of_calibrations(calibrations)
+    )
     for p in plan.points:
         done = [repeats[key] for key in sorted(k for k in repeats if k[0] == p.index)]
         gammas = [d.gamma_measured for d in done if d.gamma_measured is not None]
@@ -60,9 +65,7 @@ def summary_rows(plan, repeats: Mapping[tuple[int, int], RepeatRecord]) -> list[
             "quality_notes": "; ".join(notes) or None,
         }
         point_values = p.parameters()
-        budget = point_budget(
-            {**point_values, **dataclasses.asdict(stats)}, uncertainty_spec(getattr(plan, "rig", None))
-        )
+        budget = point_budget({**point_values, **dataclasses.asdict(stats)}, budget_spec)
         rows.append(
             {
                 **contract_row(point_values, dataclasses.asdict(stats), budget.columns(), worked_out),

@@ -163,7 +163,7 @@ class Runner:
         self.heartbeat.beat("stopping the shaker", stoppable=False)
         self.rig.shaker.stop()
         state.commanded_on = False
-        rows = summary_rows(plan, state.repeats)
+        rows = summary_rows(plan, state.repeats, getattr(self.rig, "calibrations", None))
         store.write_summary(rows, tuple(plan.protocol.metadata))
         state.warnings = self.gates.report(rows)  # quality gates: the flagged repeats and points
         design = {}

@@ -89,7 +89,10 @@ class Shutdown:
         if state.repeats:  # what was measured is summarized, even for a run that stopped early
             record(
                 "the summary",
-                lambda: store.write_summary(summary_rows(plan, state.repeats), tuple(plan.protocol.metadata)),
+                lambda: store.write_summary(
+                    summary_rows(plan, state.repeats, getattr(self.rig, "calibrations", None)),
+                    tuple(plan.protocol.metadata),
+                ),
             )
         record(
             "the manifest",
