@@ -116,6 +116,7 @@ BUDGET_COLUMN_DEFS: tuple[tuple[str, str, str], ...] = (
     ("sens_grain_diameter_kg_s_m", "kg/s/m", "sensitivity ∂Φ/∂d"),
 )
 BUDGET_COLUMNS: tuple[str, ...] = tuple(name for name, _, _ in BUDGET_COLUMN_DEFS)
+COLUMN_UNITS.update({name: unit for name, unit, _ in BUDGET_COLUMN_DEFS})  # the summary's Parquet fields carry them
 
 #: The summary columns, one row per point, in file order.
 SUMMARY_COLUMNS: tuple[str, ...] = (
