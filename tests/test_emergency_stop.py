@@ -11,6 +11,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -97,6 +98,43 @@ def test_instrument_shaker_off_stops_the_run_holding_the_generator(bench, capsys
     assert events[-1]["event"] == "interrupted" and events[-1]["shaker_state"] == "off"
 
 
+@pytest.fixture
+def slow_bench(tmp_path, monkeypatch):
+    """The emulators at the rig's own pace (× 1): a settle outlasts the stop listener's grace."""
+    monkeypatch.setenv("LABFLUX_LOCK_DIR", str(tmp_path / "locks"))
+    emu = EmulatedRig(time_scale=1.0, seed=4)
+    rig = emu.write_rig(tmp_path / "rig.toml")
+    yield emu, rig, tmp_path
+    emu.close()
+
+
+@pytest.mark.parametrize("command", ["shaker off", "stop"])
+def test_an_emergency_off_during_a_settle_tells_one_story(slow_bench, capsys, command):
+    # issue 31: asked during a settle (no beat for longer than the listener's grace), the run's
+    # listener answered "the output state is UNKNOWN" before the run's shutdown confirmed off,
+    # and the asker printed that, then "output was already off (confirmed)"
+    emu, rig, tmp_path = slow_bench
+    proc, run_dir = _driven_run(emu, rig, tmp_path)
+    try:
+        argv = ("instrument", "--rig", rig, "shaker", "off") if command == "shaker off" else ("stop", run_dir)
+        rc, out, err = _cli(capsys, *argv)
+    except BaseException:
+        proc.send_signal(signal.SIGTERM)
+        raise
+    run_rc, _, run_err = _ended(proc)
+    lines = out.splitlines()
+    assert rc == 0 and err == "", (out, err)
+    assert "unknown" not in out.lower(), out  # confirmed off: never UNKNOWN on the way
+    if command == "shaker off":
+        assert "asking it to stop" in lines[0] and f"process {proc.pid} answered" in lines[1]
+        assert lines[-1].startswith(f"output off, as process {proc.pid} left it") and "(confirmed)" in lines[-1]
+    else:
+        assert f"process {proc.pid} answered: " in lines[0]
+        assert lines[-1].startswith("its manifest: status interrupted, output off")
+    assert not emu.generator.state.output and run_rc == 130 and "--resume" in run_err
+    assert _manifest(run_dir)["shaker_state"] == "off"
+
+
 def test_labflux_stop_stops_a_run_by_its_folder(bench, capsys):
     emu, rig, tmp_path = bench
     proc, run_dir = _driven_run(emu, rig, tmp_path)
@@ -125,10 +163,12 @@ def test_a_holder_that_does_not_answer_is_reported_unknown_never_refused(bench, 
         assert f"process {proc.pid} did not answer within 0.5 s" in out
         assert "sending the off over the port past its lock" in out
         assert "UNKNOWN" in err and "switch the amplifier off by hand" in err and "(confirmed)" not in out + err
+        assert "UNKNOWN" not in out and len(err.splitlines()) == 1  # said once, last: never confirmed
         assert "in use by" not in out + err and "Traceback" not in err
         rc, out, err = _cli(capsys, "stop", run_dir, "--wait-s", "0.5")
         assert rc == 3 and f"asked process {proc.pid} to stop; it did not answer within 0.5 s" in out
-        assert "the run's state and the output are UNKNOWN" in out and "UNKNOWN" in err
+        assert "the run's state and the output are not confirmed" in out and "UNKNOWN" in err
+        assert "UNKNOWN" not in out and len(err.splitlines()) == 1
         assert f"still held by labflux process {proc.pid}: sending the off over the port past its lock" in out
     finally:
         os.kill(proc.pid, signal.SIGCONT)
@@ -172,6 +212,7 @@ def test_labflux_stop_of_a_killed_run_switches_its_generator_off_itself(bench, c
     assert f"its process {proc.pid} is gone but the manifest says running (killed?)" in out
     assert "sending the off over the run's generator port" in out
     assert "ramped down from" in out.splitlines()[-1] and "(confirmed)" in out.splitlines()[-1]
+    assert "UNKNOWN" not in out + err  # the generator confirmed it: no alarm on the way
     assert not emu.generator.state.output
 
 
@@ -209,6 +250,41 @@ def test_a_listener_whose_loop_does_not_stop_switches_the_output_off_itself(tmp_
         listener.close()
     assert asked and asked[0]["reason"] == "a test" and offs == [1]
     assert outcome.answered and outcome.state == "off" and "did not stop within 0.2 s" in outcome.detail
+
+
+def test_a_listener_that_cannot_confirm_leaves_the_final_word_to_the_holders_shutdown(tmp_path, monkeypatch):
+    # issue 31: the listener's own "unknown" (its off not confirmed: the link already closed by
+    # the shutdown) was the answer read, though the shutdown confirmed off just after
+    monkeypatch.setenv("LABFLUX_LOCK_DIR", str(tmp_path / "locks"))
+    offs = []
+    listener = stop_mod.StopListener(lambda request: None, lambda: offs.append(1) or "unknown", grace_s=0.1,
+                                     poll_s=0.02)
+
+    def shutdown_confirms_off_after_the_listeners_off():
+        while not offs:
+            time.sleep(0.01)
+        time.sleep(0.3)
+        listener.close("off", "run stopped: shaker ramped down and off, files closed")
+
+    listener.on_request = lambda request: threading.Thread(target=shutdown_confirms_off_after_the_listeners_off).start()
+    listener.start()
+    try:
+        outcome = stop_mod.ask_to_stop(os.getpid(), "a test", answer_s=5, finish_s=5)
+    finally:
+        listener.close()
+    assert offs == [1]
+    assert outcome.state == "off" and outcome.detail == "run stopped: shaker ramped down and off, files closed"
+
+
+def test_a_holder_that_never_confirms_gives_no_final_state_never_a_guess(tmp_path, monkeypatch):
+    monkeypatch.setenv("LABFLUX_LOCK_DIR", str(tmp_path / "locks"))
+    listener = stop_mod.StopListener(lambda request: None, lambda: "unknown", grace_s=0.1, poll_s=0.02).start()
+    try:
+        outcome = stop_mod.ask_to_stop(os.getpid(), "a test", answer_s=5, finish_s=0.5)
+    finally:
+        listener.close()
+    assert outcome.answered and outcome.state is None
+    assert "not confirmed by the generator yet" in outcome.detail
 
 
 def test_a_stale_request_of_an_earlier_process_is_not_obeyed(tmp_path, monkeypatch):

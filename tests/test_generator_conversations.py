@@ -380,6 +380,8 @@ def test_shaker_off_answered_on_is_not_off_and_says_so(monkeypatch):
     assert report.state != "off" and report.exit_status == 3
     assert "output still on after OUTP1 OFF" in report.lines[-1]
     assert "switch the amplifier off by hand" in report.lines[-1]
+    # OUTP? answered 1: the generator answered (issue 31: it said "did not answer")
+    assert "did not answer" not in report.lines[-1] and "answered that its output is still ON" in report.lines[-1]
 
 
 def test_shaker_off_unanswered_is_unknown_never_off(monkeypatch):

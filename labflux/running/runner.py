@@ -73,6 +73,10 @@ class Runner:
         return self.state.shutdown_summary
 
     @property
+    def shutdown_error(self) -> str:
+        return self.state.shutdown_error
+
+    @property
     def warnings(self) -> list[str]:
         return self.state.warnings
 

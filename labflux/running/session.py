@@ -91,7 +91,7 @@ def execute_run(
         stop_listener.close("off", "the run had completed: shaker ramped down and off")
         notifier("complete")
     except BaseException as exc:
-        stop_listener.close(runner.shutdown_state or "unknown", f"run stopped: {runner.shutdown_summary}")
+        stop_listener.close(*_stop_answer(runner))
         _say_how_it_stopped(exc, prepared, store, runner.shutdown_summary)
         notifier("interrupted" if isinstance(exc, KeyboardInterrupt) else "failed")
         raise
@@ -101,6 +101,19 @@ def execute_run(
         store.close()  # recording may have journaled a checksum
         runlog.close()
     return FinishedRun(store.run_dir, rows, list(runner.warnings))
+
+
+def _stop_answer(runner: Runner) -> tuple[str, str]:
+    """The final answer to a stop request once the run stopped early: "off" with how, or
+    "unknown" saying the shutdown could not confirm it. Not in the words of the run's own
+    terminal ("UNKNOWN: switch the amplifier off by hand"): the asker goes on to ask the
+    generator itself, and its answer is the final word it prints."""
+    if runner.shutdown_state == "off":
+        return "off", f"run stopped: {runner.shutdown_summary}"
+    why = f" ({runner.shutdown_error})" if runner.shutdown_error else ""
+    if runner.shutdown_state is None:
+        return "unknown", "run stopped before its shutdown could switch the output off"
+    return "unknown", f"run stopped, files closed; its shutdown could not confirm the output off{why}"
 
 
 def _open_store(prepared: PreparedRun, rig, out: str | Path) -> RunStore:

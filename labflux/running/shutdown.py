@@ -70,6 +70,7 @@ class Shutdown:
             state.shutdown_summary = _how_it_went_off(was_driven, state.commanded_on) + ", files closed"
         else:
             why = f" ({type(shaker_error).__name__}: {shaker_error})" if shaker_error else ""
+            state.shutdown_error = why.strip(" ()")
             state.shutdown_summary = (
                 f"the shaker's output state is UNKNOWN{why}: switch the amplifier off by hand; files closed"
             )

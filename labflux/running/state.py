@@ -42,6 +42,8 @@ class RunState:
     shutdown_state: str | None = None
     #: how the rig was left when the run stopped early, in words (only what was confirmed)
     shutdown_summary: str = ""
+    #: why the shutdown could not confirm the output off ("" when it did, or said nothing)
+    shutdown_error: str = ""
     #: the run's quality warnings at its end (flagged repeats and points, then the count)
     warnings: list[str] = field(default_factory=list)
 

@@ -18,8 +18,10 @@ The holder answers "stopping" at once; its run stops at its next beat (a chunk o
 readings, a step) as Ctrl-C stops it (shaker ramped down and off, files closed, the state in
 the journal and manifest) and answers with the state its shutdown confirmed. If its loop does
 not get there within ``grace_s`` (a long call, an operator step), the listener switches the
-output off itself over the path that does not wait on a busy link (``Rig.emergency_off``) and
-answers with what the generator confirmed; the run stops at its next beat. A request stays
+output off itself over the path that does not wait on a busy link (``Rig.emergency_off``): "off"
+is answered when the generator confirmed it; otherwise the answer stays "stopping" (with what
+was sent) and the final word is the holder's own shutdown's, so an asker never reads "unknown"
+from the listener just before the shutdown confirms off. The run stops at its next beat. A request stays
 until it is answered: a stopped holder that runs again stops. Requests older than the
 listener are stale (a process id used again) and removed.
 """
@@ -195,16 +197,30 @@ class StopListener:
             log.warning(
                 "stop request: the loop did not stop within %g s; output switched off at once: %s", self.grace_s, state
             )
+            late = f"the holder's loop did not stop within {self.grace_s:g} s; its stop listener sent the output off at once"
+            with self._lock:
+                if self._final.is_set():  # the holder's shutdown answered meanwhile: its word stands
+                    return
+            if state == "off":
+                self.answer("off", f"{late}: off (confirmed by the generator); the run stops at its next step")
+                return
+            # not confirmed here (the link busy, or already closed by the holder's own shutdown):
+            # no final word from the listener, which would be read before the shutdown's own
+            # (the asker said "UNKNOWN", then found the output off): the holder's answer stays due
             with self._lock:
                 if self._final.is_set():
                     return
-            self.answer(
-                state,
-                f"the holder's loop did not stop within {self.grace_s:g} s; its stop listener sent "
-                f"the output off at once: "
-                + ("off (confirmed by the generator)" if state == "off" else "the output state is UNKNOWN")
-                + "; the run stops at its next step",
-            )
+                _write_whole(
+                    self.answer_path,
+                    {
+                        "id": request.get("id"),
+                        "pid": self.pid,
+                        "state": "stopping",
+                        "detail": f"{late}, not confirmed by the generator yet; waiting for the holder's shutdown",
+                        "run_dir": self.run_dir,
+                        "utc": _utc(),
+                    },
+                )
             return
 
 

@@ -5,6 +5,11 @@ record) confirmed. A hardware run left unconfirmed (it did not answer, its proce
 gets the off over its generator's port (``labflux.safety.emergency``, the path of ``instrument
 shaker off``) when the caller gives the model its rig file's ``[generator]`` is checked with
 (safety does not import the backends).
+
+The lines tell one story: what the run was asked, what it (and its record) answered, then the
+final state, last: the generator's answer when it was asked over the port; else "UNKNOWN",
+said once, there, when nothing confirmed the output off. What the run could not confirm is
+"not confirmed" on the way, never UNKNOWN before a confirmation.
 """
 
 from __future__ import annotations
@@ -34,6 +39,10 @@ class RunStopReport:
     unanswered: bool = False
     #: the off sent over the run's generator port (None: none was sent)
     off: OffReport | None = None
+    #: the run's process answered (a final state, or at least "stopping"): it is not asked again
+    answered: bool = False
+    #: the last line when nothing confirmed the output off and no off goes over the port
+    unknown_line: str = "the output state is UNKNOWN: switch the amplifier off by hand"
 
     @property
     def exit_status(self) -> int:
@@ -51,12 +60,20 @@ def stop_run(
     asker to the run (its manifest keeps it). A folder that is not a run, or a manifest whose
     ``[generator]`` is not one: ``UserError``."""
     report = _ask_the_run(run_dir, answer_s, finish_s, reason)
-    if generator_model is None or report.state == "off" or report.generator is None:
+    if report.state == "off":
+        return report
+    if generator_model is None or report.generator is None:
+        report.lines.append(report.unknown_line)
         return report
     section = validate_model(report.generator, generator_model, f"{run_dir}: the manifest's [generator]")
     report.lines.append(f"sending the off over the run's generator port {section.port}")
     report.off = generator_off(
-        section, answer_s=answer_s, finish_s=finish_s, reason=reason, ask_holder=not report.unanswered
+        section,
+        answer_s=answer_s,
+        finish_s=finish_s,
+        reason=reason,
+        ask_holder=not report.unanswered,
+        holder_answered=report.answered,
     )
     report.state = report.off.state
     report.lines += report.off.lines
@@ -72,7 +89,8 @@ def _ask_the_run(run_dir, answer_s: float, finish_s: float, reason: str) -> RunS
     generator = (config or {}).get("generator") if isinstance(config, dict) else None
     if status != "running":
         state = "off" if status == "complete" else manifest.get("shaker_state") or "unknown"
-        line = f"{run_dir}: not running (status {status}): nothing to stop; its record says the output is {state}"
+        recorded_as = "off" if state == "off" else "not confirmed off"
+        line = f"{run_dir}: not running (status {status}): nothing to stop; its record says the output is {recorded_as}"
         return RunStopReport(state, [line], generator if state != "off" else None)
     pid, host = manifest.get("pid"), manifest.get("host")
     if not isinstance(pid, int):
@@ -80,17 +98,15 @@ def _ask_the_run(run_dir, answer_s: float, finish_s: float, reason: str) -> RunS
             "unknown",
             [
                 f"{run_dir}: running, but its manifest does not say which process runs it "
-                "(a labflux before the emergency stop): the output state is UNKNOWN"
+                "(a labflux before the emergency stop): not asked"
             ],
             generator,
         )
     if host and host != socket.gethostname():
         return RunStopReport(
             "unknown",
-            [
-                f"{run_dir}: runs on {host}, not on this machine: run labflux stop there; "
-                "the output state is UNKNOWN here"
-            ],
+            [f"{run_dir}: runs on {host}, not on this machine: not asked"],
+            unknown_line=f"the output state is UNKNOWN here: run labflux stop {run_dir} on {host}",
         )
     outcome = ask_to_stop(pid, f"{reason} (process {os.getpid()})", answer_s=answer_s, finish_s=finish_s)
     if not outcome.alive:
@@ -98,7 +114,7 @@ def _ask_the_run(run_dir, answer_s: float, finish_s: float, reason: str) -> RunS
             "unknown",
             [
                 f"{run_dir}: its process {pid} is gone but the manifest says running (killed?): "
-                "the output state is UNKNOWN"
+                "the output was not confirmed off"
             ],
             generator,
         )
@@ -107,8 +123,8 @@ def _ask_the_run(run_dir, answer_s: float, finish_s: float, reason: str) -> RunS
             "unknown",
             [
                 f"{run_dir}: asked process {pid} to stop; it did not answer within {answer_s:g} s (stopped, hung, or busy): "
-                f"the run's state and the output are UNKNOWN; the request stays ({outcome.request_path}): it stops when it "
-                "runs again"
+                f"the run's state and the output are not confirmed; the request stays ({outcome.request_path}): it stops "
+                "when it runs again"
             ],
             generator,
             unanswered=True,
@@ -117,22 +133,25 @@ def _ask_the_run(run_dir, answer_s: float, finish_s: float, reason: str) -> RunS
         return RunStopReport(
             "unknown",
             [
-                f"{run_dir}: process {pid} said it was stopping but gave no final state within "
-                f"{finish_s:g} s: the output state is UNKNOWN"
+                f"{run_dir}: process {pid} said it was stopping ({outcome.detail}) but gave no final state "
+                f"within {finish_s:g} s: the output was not confirmed off"
             ],
             generator,
+            answered=True,
         )
     lines = [f"{run_dir}: process {pid} answered: {outcome.detail}"]
     recorded = _recorded_end(run_dir, pid, finish_s)
     if recorded is not None:
+        shaker_state = recorded.get("shaker_state", "off")
         lines.append(
-            f"its manifest: status {recorded.get('status')}, output {recorded.get('shaker_state', 'off')}"
+            f"its manifest: status {recorded.get('status')}, output "
+            + ("off" if shaker_state == "off" else "not confirmed off")
             + (f" ({recorded.get('reason')})" if recorded.get("reason") else "")
         )
-        state = "off" if outcome.state == "off" and recorded.get("shaker_state", "off") == "off" else "unknown"
+        state = "off" if outcome.state == "off" and shaker_state == "off" else "unknown"
     else:
         state = outcome.state
-    return RunStopReport(state, lines, generator if state != "off" else None)
+    return RunStopReport(state, lines, generator if state != "off" else None, answered=True)
 
 
 def _recorded_end(run_dir, pid: int, wait_s: float) -> dict | None:
