@@ -203,6 +203,16 @@ def _execute(args, prepared, console) -> int:
 
             views.append(start_live_view(run_dir))  # --live: labflux watch's view, in a background thread
 
+    def leave_the_views() -> None:
+        while views:
+            views.pop().stop()
+
+    def say_how_it_stopped(message: str) -> None:
+        """How the run stopped and its resume command: after the live view has left the screen
+        (printed while it is up, the full-screen view took it away: only run.log had it)."""
+        leave_the_views()
+        print(message, file=sys.stderr, flush=True)
+
     try:
         done = execute_run(
             prepared,
@@ -212,10 +222,10 @@ def _execute(args, prepared, console) -> int:
             note_line=None if args.quiet else lambda line: print(line, file=sys.stderr, flush=True),
             log_level=args.log_level,
             notify=args.notify,
+            say=say_how_it_stopped,
         )
     finally:
-        for view in views:
-            view.stop()
+        leave_the_views()
     print_points(done.rows, console)
     try:  # what an adaptive design reached and why it stopped, from the run's manifest
         outcomes = list(read_manifest(done.run_dir).get("design") or [])

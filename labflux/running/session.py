@@ -54,6 +54,7 @@ def execute_run(
     note_line=None,
     log_level: str = "info",
     notify: str | None = None,
+    say=None,
 ) -> FinishedRun:
     """Compute what the plan makes known ahead (the backend's ``before_run``), build the rig,
     create (or reopen) the run folder and run the plan to its end.
@@ -62,7 +63,9 @@ def execute_run(
     is called with the run folder once it exists; ``note_line`` with lines of progress before
     the run starts. The run logs to ``run.log`` in its folder at ``log_level``; ``notify`` is a
     command told when the run ends or waits for the operator (``runlog.Notifier``). On an
-    interruption or a fault the message is printed to stderr and the exception raised on.
+    interruption or a fault the message (how the rig was left, the resume command) is given to
+    ``say`` (None: printed to stderr; ``labflux run --live`` first leaves its full-screen view,
+    which would take the message away with it) and the exception raised on.
     """
     progress = progress or NullProgress()
     backend, plan = prepared.backend, prepared.plan
@@ -92,7 +95,7 @@ def execute_run(
         notifier("complete")
     except BaseException as exc:
         stop_listener.close(*_stop_answer(runner))
-        _say_how_it_stopped(exc, prepared, store, runner.shutdown_summary)
+        _say_how_it_stopped(exc, prepared, store, runner.shutdown_summary, say or _to_stderr)
         notifier("interrupted" if isinstance(exc, KeyboardInterrupt) else "failed")
         raise
     finally:
@@ -145,22 +148,23 @@ def _watchdog(prepared: PreparedRun, rig, store: RunStore, notifier) -> Watchdog
     )
 
 
-def _say_how_it_stopped(exc: BaseException, prepared: PreparedRun, store: RunStore, summary: str) -> None:
-    """How the rig was left (only what was confirmed) and how to resume, on stderr and in run.log."""
+def _to_stderr(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+def _say_how_it_stopped(exc: BaseException, prepared: PreparedRun, store: RunStore, summary: str, say) -> None:
+    """How the rig was left (only what was confirmed) and how to resume, to ``say`` and in run.log."""
     if isinstance(exc, KeyboardInterrupt):
         how = "stopped on request" if isinstance(exc, StopRequested) else "interrupted"
         message = f"Run {how}: {summary}. Resume with:\n  {_resume_command(prepared, store)}"
         log.warning(message.replace("\n  ", " "))
-        print(message, file=sys.stderr)
+        say(message)
         return
     log.error("Run stopped by %s: %s: %s", type(exc).__name__, exc, summary)
     if isinstance(exc, RigFault) and summary:  # a fault (an instrument, storage, a gate): resumable
-        print(
-            f"Run stopped: {summary} ({store.run_dir}). Resume with:\n  {_resume_command(prepared, store)}",
-            file=sys.stderr,
-        )
+        say(f"Run stopped: {summary} ({store.run_dir}). Resume with:\n  {_resume_command(prepared, store)}")
     elif isinstance(exc, LabfluxError) and summary and not isinstance(exc, SetupNotConfirmed):
-        print(f"Run stopped: {summary} ({store.run_dir}).", file=sys.stderr)
+        say(f"Run stopped: {summary} ({store.run_dir}).")
 
 
 def _resume_command(prepared: PreparedRun, store) -> str:
