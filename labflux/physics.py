@@ -243,7 +243,7 @@ def continuum_flux_ratio(
     frequency_hz: float,
     gamma: float,
     grain_diameter_m: float,
-    params: ContinuumParameters = ContinuumParameters(),
+    params: ContinuumParameters = ContinuumParameters(),  # noqa: B008 - frozen; ruff names this module after the clone folder (root __init__.py)
 ) -> float:
     """Φ/Φ0 of the continuum model for a sinusoidal drive (1 when not vibrated)."""
     if frequency_hz <= 0.0 or gamma <= 0.0:
@@ -257,7 +257,7 @@ def continuum_flux_ratio(
     return w + (1.0 - w) * dilated
 
 
-def bed_mass_factor(layers: float, params: ContinuumParameters = ContinuumParameters()) -> float:
+def bed_mass_factor(layers: float, params: ContinuumParameters = ContinuumParameters()) -> float:  # noqa: B008 - frozen, as above
     """Weak dependence of Φ on the bed's depth in grain layers (1 at ``reference_layers``)."""
     layers = max(float(layers), 1.0)
     return 1.0 + params.bed_mass_coefficient * math.log(layers / params.reference_layers)

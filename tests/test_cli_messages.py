@@ -11,12 +11,11 @@ import select
 import signal
 import struct
 import termios
-import time
 from pathlib import Path
 
 import pytest
 
-from conftest import ROOT, child_env, labflux_cmd, popen
+from conftest import child_env, labflux_cmd, popen
 
 #: the terminal's command that leaves the alternate screen (rich's full-screen Live): what was
 #: written before it, while the view was up, is gone from the person's screen

@@ -170,3 +170,32 @@ def test_a_wheel_and_a_clone_with_its_own_install_pass(tmp_path):
     clone = _copy(tmp_path, "clone")  # a clone whose editable install is its own
     res = _python(clone, check, first=clone)
     assert res.returncode == 0, res.stderr
+
+
+# -- Python started in the folder that holds the clone (issue 31) -------------------------------
+
+
+@pytest.mark.timeout(120)
+def test_python_started_beside_a_clone_named_labflux_imports_the_package_not_the_folder(tmp_path):
+    # `cd ..; python`: the clone's folder named labflux came first on the path and was an empty
+    # namespace package (AttributeError: module 'labflux' has no attribute 'run')
+    import os
+    import subprocess
+    import sys
+
+    from conftest import sigint_default
+
+    parent = tmp_path / "parent"
+    parent.mkdir()
+    (parent / "labflux").symlink_to(ROOT, target_is_directory=True)  # the clone, as `git clone` names it
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    code = ("import labflux, labflux.drivers.registry, labflux.protocols\n"
+            "print(labflux.__file__)\n"
+            "print(labflux.run.__module__, labflux.load_protocol('quickstart').name)\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=parent,
+                         env=env, preexec_fn=sigint_default)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.splitlines() == [str(parent / "labflux" / "labflux" / "__init__.py"), "labflux.api quickstart"]
+    cli = subprocess.run([sys.executable, "-m", "labflux.cli", "protocols", "list"], capture_output=True, text=True,
+                         timeout=120, cwd=parent, env={**env, "COLUMNS": "200"}, preexec_fn=sigint_default)
+    assert cli.returncode == 0 and "quickstart" in cli.stdout, cli.stderr

@@ -37,7 +37,7 @@ def sine_source(gamma=(1.0, 1.0), frequency_hz=50.0, phase_deg=(0.0, 0.0), secon
 class DigitizerEmulator(ScpiDevice):
     def __init__(
         self,
-        source: Callable[[float, int, float], np.ndarray] = sine_source(),
+        source: Callable[[float, int, float], np.ndarray] = sine_source(),  # noqa: B008 - pure; ruff names this module after the clone folder (root __init__.py)
         clock=None,
         sensitivity_mv_per_g=(100.0, 100.0),
         noise_v: float = 2e-4,
