@@ -398,3 +398,35 @@ def test_bench_throughput_prints_its_table_without_liggghts(tmp_path):
     out = __import__("json").loads(r.stdout)
     assert out["busy"] == 1 and set(out["by_variant"]) == {"default", "1 thread", f"all {out['cores']} cores"}
     assert out["default_over_one"] > 0 and len(out["default_threads"]) == 1
+
+
+@pytest.mark.timeout(DEM_HANG_S)
+def test_simulate_with_cache_computes_a_scene_once_and_answers_again_from_the_cache(tmp_path, monkeypatch, capsys):
+    # issue 31: `labflux simulate SCENE --cache DIR` computed the same scene again (244 s, then 224 s)
+    from labflux.cli import main
+    from labflux.cli import simulate as simulate_cli
+
+    monkeypatch.setenv("LABFLUX_DEM_CACHE", str(tmp_path / "beds"))
+    p = _write(tmp_path, SNAP.replace("duration_s = 0.02", "duration_s = 0.002").replace("snapshots_every_s = 0.005",
+                                                                                         "snapshots_every_s = 0"))
+    computed = []
+    real_run_scene = simulate_cli.run_scene
+
+    def counted(scene, **kw):  # the engine, counted
+        computed.append(scene.hash())
+        return real_run_scene(scene, **kw)
+
+    monkeypatch.setattr(simulate_cli, "run_scene", counted)
+    cache = tmp_path / "results"
+    argv = ["simulate", str(p), "--threads", "1", "--quiet", "--cache", str(cache)]
+    assert main(argv) == 0
+    first = capsys.readouterr().out
+    assert len(computed) == 1 and (cache / f"{computed[0]}.json").exists()
+    assert main(argv) == 0
+    again = capsys.readouterr().out
+    assert len(computed) == 1, "the second run computed the scene again"
+    assert f"[{computed[0]}]: from the result cache ({cache / (computed[0] + '.json')}): not computed again" in again
+    phi = [line for line in first.splitlines() if "settled packing fraction" in line]
+    assert phi and phi[0] in again  # the same result, said the same way
+    assert main([*argv, "--no-cache"]) == 0 and len(computed) == 2  # asked to compute again: it does
+    capsys.readouterr()

@@ -3,6 +3,10 @@
 One scene runs in this process on the free cores (``--threads``; ``threads.choose_threads``),
 with progress, its first line saying how many and why; several scenes, or
 ``--workers``/``--scheduler``/``--cluster``, run on Dask (``executor``), a scene a worker.
+Either way a scene whose result is in the result cache (by scene hash and engine version:
+``cache.load_cached_result``, in ``--cache`` or ``~/.cache/labflux/dem/results``) is not
+computed again; ``--no-cache`` computes it again from a fresh bed, and snapshots asked for with
+``--out`` are computed too (a cached result has none).
 """
 
 from __future__ import annotations
@@ -16,9 +20,9 @@ import numba
 
 from labflux.cli import options
 from labflux.errors import UserError
-from labflux.sim.dem.cache import result_dict, store_result
+from labflux.sim.dem.cache import load_cached_result, result_dict, result_path, store_result
 from labflux.sim.dem.executor import ExecutorOptions, Sweep, load_options, run_sweep
-from labflux.sim.dem.runner import run_scene
+from labflux.sim.dem.runner import SceneResult, run_scene
 from labflux.sim.dem.scene import load_scene
 from labflux.sim.dem.threads import choose_threads
 
@@ -38,7 +42,11 @@ def configure(p) -> None:
         help="numba threads (default: the cores this process may use less the load on them, at least 1)",
     )
     options.json_output(p)
-    p.add_argument("--no-cache", action="store_true", help="do not reuse a cached settled bed")
+    p.add_argument(
+        "--no-cache",
+        action="store_true",
+        help="compute the scene again: reuse neither its cached result nor a cached settled bed",
+    )
     options.quiet(p)
     p.add_argument(
         "--out",
@@ -135,26 +143,64 @@ def _one_scene(args, scene_path) -> int:
             f"note: {scene_path} asks for snapshots; only their count is kept unless --out DIR is given",
             file=sys.stderr,
         )
-    choice = _thread_choice(args.threads or scene.run.threads)
-    print(f"scene {scene.name}: {choice.describe()}", file=sys.stderr if args.json else sys.stdout, flush=True)
-    res = run_scene(
-        scene,
-        threads=choice.threads,
-        progress=progress,
-        use_cache=not args.no_cache,
-        snapshot_dir=out,
-        settle_progress=settle,
-    )
-    d = result_dict(res)
-    stored = store_result(scene, d, Path(args.cache) if args.cache else None)  # reused by benches and the DEM model
+    cache = Path(args.cache) if args.cache else None
+    wants_snapshots = out is not None and scene.observe.snapshots_every_s > 0
+    cached = None if args.no_cache or wants_snapshots else load_cached_result(scene, cache)
+    if cached is not None:  # the same scene, the same engine: its result, not a second computation
+        res = _result_of(cached)
+        d = cached
+        stored = result_path(scene, cache)
+    else:
+        choice = _thread_choice(args.threads or scene.run.threads)
+        print(f"scene {scene.name}: {choice.describe()}", file=sys.stderr if args.json else sys.stdout, flush=True)
+        res = run_scene(
+            scene,
+            threads=choice.threads,
+            progress=progress,
+            use_cache=not args.no_cache,
+            snapshot_dir=out,
+            settle_progress=settle,
+        )
+        d = result_dict(res)
+        stored = store_result(scene, d, cache)  # reused by benches and the DEM model
     if out is not None:
         (out / "result.json").write_text(json.dumps(d, indent=1))
     if args.json:
         print(json.dumps(d))
         return 0
+    if cached is not None:
+        print(
+            f"scene {res.scene} [{res.scene_hash}]: from the result cache ({stored}): not computed again "
+            "(--no-cache computes it again)"
+        )
+        _print_result(res)
+        print(f"  cost when it was computed: {res.wall_s:.1f} s wall on {res.threads} threads; now none")
+        if out is not None:
+            print(f"  result: {out / 'result.json'}")
+        return 0
     print(
         f"scene {res.scene} [{res.scene_hash}]: {res.n_grains} grains, dt = {res.dt_s:.3g} s, threads = {res.threads}"
     )
+    _print_result(res)
+    settled = f"settle {res.settle_wall_s:.1f} s" if res.settle_wall_s > 0 else "settled bed from the cache"
+    print(
+        f"  cost: {res.wall_s:.1f} s wall on {res.threads} threads ({settled}; flow {res.flow_wall_s:.1f} s for "
+        f"{res.steps} steps, {res.steps * res.n_grains / max(res.flow_wall_s, 1e-9):.3g} particle-steps/s)"
+    )
+    print(f"  result: {stored}" + (f" and {out / 'result.json'}" if out else ""))
+    if out is not None and res.observables.get("snapshots"):
+        print(f"  snapshots: {res.observables['snapshots']} in {out} (snapshot_NNNNN.parquet)")
+    return 0
+
+
+def _result_of(stored: dict) -> SceneResult:
+    """A stored result (``result_dict``) as the runner's ``SceneResult``, for the same lines."""
+    known = set(SceneResult.__dataclass_fields__)
+    return SceneResult(**{k: v for k, v in stored.items() if k in known})
+
+
+def _print_result(res: SceneResult) -> None:
+    """What the scene gave: drive, packing, Φ with its error and Beverloo's, a clog."""
     if res.vibration:
         v = res.vibration
         print(
@@ -180,15 +226,6 @@ def _one_scene(args, scene_path) -> int:
             f"  the hole clogged: no grain left after t = {res.clogged_at_s:.3f} s (an arch; run stopped at "
             f"{res.flow_s:.3f} s); Phi above is the flow before it"
         )
-    settled = f"settle {res.settle_wall_s:.1f} s" if res.settle_wall_s > 0 else "settled bed from the cache"
-    print(
-        f"  cost: {res.wall_s:.1f} s wall on {res.threads} threads ({settled}; flow {res.flow_wall_s:.1f} s for "
-        f"{res.steps} steps, {res.steps * res.n_grains / max(res.flow_wall_s, 1e-9):.3g} particle-steps/s)"
-    )
-    print(f"  result: {stored}" + (f" and {out / 'result.json'}" if out else ""))
-    if out is not None and res.observables.get("snapshots"):
-        print(f"  snapshots: {res.observables['snapshots']} in {out} (snapshot_NNNNN.parquet)")
-    return 0
 
 
 def _thread_choice(asked: int | None):
