@@ -73,3 +73,104 @@ def test_ctrl_c_prints_the_resume_command_on_the_terminal(tmp_path, live):
     (run,) = [p for p in tmp_path.iterdir() if p.is_dir()]
     assert "Run interrupted: shaker ramped down and off, files closed. Resume with:" in text, text
     assert f"labflux run quickstart --resume {run}" in text
+
+
+# -- where an operator step can be confirmed --------------------------------------------------------
+
+
+def _prompt(run_dir: Path) -> str:
+    """What the console says at an operator step of the run in ``run_dir`` (Enter pressed)."""
+    import io
+
+    from labflux.backends.operators import ConsoleOperator
+    from labflux.hal import OperatorStep, SetupSI
+    from labflux.store.confirm import ConfirmationDoor
+
+    out = io.StringIO()
+    step = OperatorStep("refill", "Refill the vessel to 90 layers", SetupSI(0, "s", 6.4e-3, 0.91e-3, 1500.0, 2500.0),
+                        90.0)
+    ConsoleOperator(io.StringIO("\n"), out).perform(step, ConfirmationDoor(run_dir, 0))
+    return out.getvalue()
+
+
+def test_the_console_offers_the_web_page_only_when_a_server_can_confirm_the_step(tmp_path, monkeypatch):
+    from labflux.store.confirm import announce_server, servers_dir, withdraw_server
+
+    monkeypatch.setenv("LABFLUX_LOCK_DIR", str(tmp_path / "locks"))
+    run_dir = tmp_path / "runs" / "quickstart-20260101-000000"
+    run_dir.mkdir(parents=True)
+    alone = _prompt(run_dir)  # issue 31: it offered the page with no server to take it
+    assert "web page" not in alone and "Press Enter here when done" in alone
+    assert "no labflux serve --allow-operator serves this run's folder" in alone
+    read_only = announce_server([tmp_path / "runs"], False, "http://127.0.0.1:9")  # serves it, confirms nothing
+    elsewhere = announce_server([tmp_path], True, "http://127.0.0.1:8")  # confirms, but another folder
+    servers_dir().joinpath("999999999.json").write_text(  # a server that is gone
+        '{"pid": 999999999, "folders": ["%s"], "allow_operator": true, "address": "http://gone"}' % (tmp_path / "runs"))
+    assert "web page" not in _prompt(run_dir)
+    withdraw_server(read_only)
+    withdraw_server(elsewhere)
+    serving = announce_server([tmp_path / "runs"], True, "http://127.0.0.1:8765/")
+    assert "or confirm it on the run's web page (http://127.0.0.1:8765/)" in _prompt(run_dir)
+    withdraw_server(serving)
+    assert "web page" not in _prompt(run_dir)
+
+
+@pytest.mark.timeout(120)
+def test_labflux_serve_allow_operator_announces_itself_while_it_serves(tmp_path, monkeypatch):
+    import subprocess
+
+    from labflux.store.confirm import confirming_servers
+
+    monkeypatch.setenv("LABFLUX_LOCK_DIR", str(tmp_path / "locks"))
+    runs = tmp_path / "runs"
+    (runs / "quickstart-20260101-000000").mkdir(parents=True)
+    proc = popen(labflux_cmd("serve", runs, "--allow-operator", "--port", "0"), stdout=subprocess.PIPE,
+                 stderr=subprocess.PIPE, text=True, env=child_env(LABFLUX_LOCK_DIR=str(tmp_path / "locks")))
+    try:
+        assert proc.stdout.readline().startswith("labflux serve: the runs under")
+        url = proc.stdout.readline().strip()
+        (address,) = confirming_servers(runs / "quickstart-20260101-000000")
+        assert url.startswith(address) and "token" not in address
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=60)
+    assert confirming_servers(runs / "quickstart-20260101-000000") == []  # withdrawn as it stopped
+
+
+# -- protocols list and copy ------------------------------------------------------------------------
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("columns", [80, 60, 40])
+def test_protocols_list_never_cuts_a_name_one_must_type(columns):
+    from conftest import run_child
+    from labflux.shipped import shipped_protocols
+
+    res = run_child(labflux_cmd("protocols", "list"), timeout=120, env=child_env(COLUMNS=str(columns)))
+    assert res.returncode == 0, res.stderr
+    lines = res.stdout.splitlines()
+    assert all(len(line) <= columns for line in lines)
+    first_cells = [line.split("│")[1].strip() for line in lines if line.startswith("│")]
+    for name in shipped_protocols():  # issue 31: "fig3_frequency…" at 80 columns
+        assert name in first_cells, (name, res.stdout)
+    assert "…" not in "".join(first_cells)
+    assert "what it measures" in res.stdout or "what it" in res.stdout  # the description stays, wrapped
+    if columns >= 80:
+        assert "lab time" in res.stdout  # dropped last, and only where the names need the room
+
+
+def test_protocols_copy_creates_a_folder_that_is_not_there_yet(tmp_path, capsys):
+    from labflux.cli import main
+
+    folder = tmp_path / "my" / "protocols"
+    assert main(["protocols", "copy", "quickstart", str(folder)]) == 0
+    out = capsys.readouterr().out
+    assert (folder / "quickstart.toml").is_file()
+    assert out.startswith(f"Created {folder}; copied quickstart to {folder / 'quickstart.toml'}")
+    assert main(["protocols", "copy", "quickstart", str(folder)]) == 2  # there now: never overwritten unasked
+    assert "exists; give --force" in capsys.readouterr().err
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    assert main(["protocols", "copy", "quickstart", str(a_file)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"{a_file}: not a folder" in err and a_file.read_text() == "x"

@@ -13,6 +13,7 @@ from labflux.drivers.clock import or_wall
 from labflux.drivers.errors import LinkTimeout, ProtocolError
 from labflux.errors import RigFault
 from labflux.hal import OperatorStep
+from labflux.store.confirm import confirming_servers
 
 log = logging.getLogger("labflux.recovery")
 
@@ -38,9 +39,16 @@ class ConsoleOperator:
 
     def perform(self, step: OperatorStep, door=None) -> None:
         print(f"\n>>> Operator step: {step.message}", file=self._out)
-        elsewhere = " or confirm it on the run's web page" if door is not None else ""
+        # the page is offered only where a server serves this run and takes confirmations
+        servers = confirming_servers(door.run_dir) if door is not None else []
+        if servers:
+            how = f"Press Enter when done, or confirm it on the run's web page ({', '.join(servers)})"
+        elif door is not None:
+            how = "Press Enter here when done (no labflux serve --allow-operator serves this run's folder)"
+        else:
+            how = "Press Enter when done"
         print(
-            f">>> The shaker is off. Press Enter when done{elsewhere} (Ctrl-C stops the run; it can be resumed).",
+            f">>> The shaker is off. {how}. Ctrl-C stops the run; it can be resumed.",
             file=self._out,
             flush=True,
         )

@@ -26,35 +26,71 @@ def configure(p) -> None:
     ls.set_defaults(func=list_command)
     cp = psub.add_parser("copy", help="copy a shipped protocol into a folder, to edit and run it")
     cp.add_argument("name", metavar="NAME", help="a shipped protocol (labflux protocols list)")
-    cp.add_argument("dir", metavar="DIR", nargs="?", default=".", help="where to copy it (default: here)")
+    cp.add_argument(
+        "dir",
+        metavar="DIR",
+        nargs="?",
+        default=".",
+        help="where to copy it, created if it is not there (default: here)",
+    )
     cp.add_argument("--force", action="store_true", help="overwrite a file of the same name")
     cp.set_defaults(func=copy_command)
     p.set_defaults(func=lambda args: p.print_help() or 2)
 
 
+#: the columns of ``protocols list`` beside the name, dropped from the last one first when the
+#: terminal is too narrow for the names whole and each column at its least width
+COLUMNS = ("points", "lab time", "of it acquiring", "what it measures")
+#: the least width "what it measures" is given (it wraps) before a column is dropped
+LEAST_WHAT_WIDTH = 16
+
+
+def _columns_that_fit(names, width: int) -> tuple[str, ...]:
+    """The columns beside the names that fit in ``width`` terminal columns: the names are what a
+    person types (``labflux run NAME``), so they are never cut; the other columns go instead,
+    "of it acquiring" first, then "points", then "lab time"."""
+    least = {"points": 8, "lab time": 12, "of it acquiring": 10, "what it measures": LEAST_WHAT_WIDTH}
+    name_w = max((len(n) for n in names), default=4)
+    kept = list(COLUMNS)
+    for drop in ("of it acquiring", "points", "lab time"):
+        needed = name_w + sum(least[c] for c in kept) + 3 * (len(kept) + 1) + 1  # cells' padding and rules
+        if needed <= width:
+            break
+        kept.remove(drop)
+    return tuple(kept)
+
+
 def list_command(args) -> int:
+    console = Console()
+    shipped = shipped_protocols()
+    columns = _columns_that_fit(shipped, console.width)
     table = Table(
         title="Shipped protocols (run one with: labflux run NAME)",
         caption=f"lab time: {labtime.MEANING}, on the default rig",
     )
-    for col in ("name", "points", "lab time", "of it acquiring", "what it measures"):
-        table.add_column(col, justify="left" if col in ("name", "what it measures") else "right")
-    for name, path in shipped_protocols().items():
+    table.add_column("name", no_wrap=True, min_width=max((len(n) for n in shipped), default=4))
+    for col in columns:
+        table.add_column(col, justify="left" if col == "what it measures" else "right")
+    for name, path in shipped.items():
         protocol = load_protocol(path)
         plan = make_plan(protocol, RigSpec(), ContinuumFluxModel())
         what = protocol.description.splitlines()[0] if protocol.description else ""
         if plan.design is not None:  # adaptive, chosen as it runs: its budget, not its first points
             budget_s = plan.design.budget_s * len(plan.design.setups)
-            table.add_row(name, "adaptive", f"≤ {format_lab_time(budget_s)}", "as it runs", what)
+            cells = {
+                "points": "adaptive",
+                "lab time": f"≤ {format_lab_time(budget_s)}",
+                "of it acquiring": "as it runs",
+            }
         else:
-            table.add_row(
-                name,
-                str(len(plan.points)),
-                format_lab_time(plan.duration_s),
-                format_lab_time(plan.acquisition_total_s),
-                what,
-            )
-    Console().print(table)
+            cells = {
+                "points": str(len(plan.points)),
+                "lab time": format_lab_time(plan.duration_s),
+                "of it acquiring": format_lab_time(plan.acquisition_total_s),
+            }
+        cells["what it measures"] = what
+        table.add_row(name, *(cells[col] for col in columns))
+    console.print(table)
     return 0
 
 
@@ -64,8 +100,14 @@ def copy_command(args) -> int:
     if name not in shipped:
         raise UserError(f"no shipped protocol {args.name!r} (shipped: {', '.join(shipped)})")
     folder = Path(args.dir)
-    if not folder.is_dir():
-        raise UserError(f"{folder}: no such folder")
+    created = not folder.exists() and not folder.is_symlink()
+    if created:  # a folder to be: made, with its parents (`protocols copy quickstart my/protocols`)
+        try:
+            folder.mkdir(parents=True)
+        except OSError as exc:
+            raise UserError(f"{folder}: cannot create the folder: {exc.strerror or exc}") from None
+    elif not folder.is_dir():
+        raise UserError(f"{folder}: not a folder (a file, or a link to nowhere, is there)")
     dest = folder / shipped[name].name
     if os.path.lexists(dest) and not args.force:  # a link, even one to nowhere, is something there
         raise UserError(f"{dest} exists; give --force to overwrite it")
@@ -73,5 +115,7 @@ def copy_command(args) -> int:
         atomic_write_bytes(dest, shipped[name].read_bytes())
     except OSError as exc:
         raise UserError(f"{dest}: cannot write it: {exc.strerror or exc}") from None
-    print(f"Copied {name} to {dest}; edit it, then: labflux run {dest}")
+    print(
+        f"{'Created ' + str(folder) + '; c' if created else 'C'}opied {name} to {dest}; edit it, then: labflux run {dest}"
+    )
     return 0

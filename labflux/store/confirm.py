@@ -8,6 +8,13 @@ creates it counts; the other finds it there. The runner then journals ``operator
 with who confirmed it and from where.
 
 This file is the only thing ``labflux serve`` ever writes into a run folder.
+
+A console prompt offers the web page only when a server can take the confirmation: a ``labflux
+serve --allow-operator`` says so while it serves (``announce_server``: a notice
+``serve/PID.json`` in ``LABFLUX_LOCK_DIR``, default ``/tmp/labflux-locks-<uid>``, beside the port
+locks; removed when it stops, ignored once its process is gone), and ``confirming_servers``
+lists the live ones that serve the folder a run is in. Otherwise the prompt says to confirm at
+the console (the page of a server started later still confirms: the door above is the same).
 """
 
 from __future__ import annotations
@@ -15,6 +22,7 @@ from __future__ import annotations
 import json
 import os
 import pathlib
+import tempfile
 
 from labflux.store.writer import utc_now
 
@@ -78,3 +86,75 @@ class ConfirmationDoor:
 
     def confirmation(self) -> dict | None:
         return read_confirmation(self.run_dir, self.wait)
+
+
+# -- which servers can confirm a run's steps ------------------------------------------------------
+
+
+def servers_dir() -> pathlib.Path:
+    """Where serving ``labflux serve`` processes leave their notice: ``serve/`` in the port locks'
+    folder (``LABFLUX_LOCK_DIR``, as ``drivers/locks.py``)."""
+    base = os.environ.get("LABFLUX_LOCK_DIR") or f"/tmp/labflux-locks-{os.getuid()}"
+    return pathlib.Path(base) / "serve"
+
+
+def announce_server(folders, allow_operator: bool, address: str) -> pathlib.Path:
+    """This process serves the runs in ``folders`` at ``address`` (its URL without the token);
+    ``allow_operator``: it confirms their operator steps. Returns the notice, for
+    ``withdraw_server``."""
+    where = servers_dir()
+    where.mkdir(parents=True, exist_ok=True)
+    notice = where / f"{os.getpid()}.json"
+    record = {
+        "pid": os.getpid(),
+        "folders": [os.path.realpath(f) for f in folders],
+        "allow_operator": bool(allow_operator),
+        "address": address,
+        "utc": utc_now(),
+    }
+    fd, tmp = tempfile.mkstemp(dir=where, prefix=f".{notice.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.write(json.dumps(record))
+    os.replace(tmp, notice)
+    return notice
+
+
+def withdraw_server(notice) -> None:
+    try:
+        pathlib.Path(notice).unlink()
+    except OSError:
+        pass
+
+
+def confirming_servers(run_dir) -> list[str]:
+    """The addresses of the live ``labflux serve --allow-operator`` processes on this machine
+    that serve the folder ``run_dir`` is in (its run page can confirm a step), oldest first."""
+    folder = os.path.realpath(pathlib.Path(run_dir).parent)
+    found = []
+    try:
+        notices = sorted(servers_dir().glob("*.json"))
+    except OSError:
+        return []
+    for notice in notices:
+        try:
+            record = json.loads(notice.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            continue
+        if not isinstance(record, dict) or not record.get("allow_operator"):
+            continue
+        pid = record.get("pid")
+        if not isinstance(pid, int) or not _alive(pid):
+            continue
+        if folder in (record.get("folders") or []):
+            found.append((record.get("utc") or "", str(record.get("address") or f"process {pid}")))
+    return [address for _, address in sorted(found)]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's: alive
+        return True
+    return True

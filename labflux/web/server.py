@@ -9,6 +9,7 @@ import sys
 import uvicorn
 
 from labflux.errors import UserError
+from labflux.store.confirm import announce_server, withdraw_server
 from labflux.web.app import create_app
 from labflux.web.auth import load_or_create_token, new_token
 
@@ -54,6 +55,9 @@ def serve(run_dirs, host: str = "127.0.0.1", port: int = 8765, token_file=None, 
     except BaseException:
         sock.close()
         raise
+    # a run's console prompt offers this page only while a server that confirms serves its folder
+    # (announced before the URL is printed; a notice left by a process that died is ignored)
+    notice = announce_server(run_dirs, allow_operator, url_for(host, bound_port, "").removesuffix("?token="))
     what = "operator steps can be confirmed from a run's page" if allow_operator else "read-only"
     print(f"labflux serve: the runs under {', '.join(run_dirs)} ({what}); Ctrl-C stops serving. Open:", flush=True)
     print(f"    {url_for(host, bound_port, token)}", flush=True)
@@ -67,5 +71,6 @@ def serve(run_dirs, host: str = "127.0.0.1", port: int = 8765, token_file=None, 
     try:
         uvicorn.Server(config).run(sockets=[sock])
     finally:
+        withdraw_server(notice)
         sock.close()
     return 0
