@@ -75,6 +75,22 @@ def test_ctrl_c_prints_the_resume_command_on_the_terminal(tmp_path, live):
     assert f"labflux run quickstart --resume {run}" in text
 
 
+@pytest.mark.timeout(120)
+def test_a_finished_run_says_what_to_do_next(tmp_path, write_protocol):
+    from conftest import SMALL_PROTOCOL, run_labflux
+
+    out = tmp_path / "my runs"  # a folder with a space: the commands are quoted to be typed as shown
+    res = run_labflux("run", write_protocol(SMALL_PROTOCOL), "--out", out, "--quiet")
+    assert res.returncode == 0, res.stderr
+    (run,) = [p for p in out.iterdir() if p.is_dir()]
+    lines = res.stdout.splitlines()
+    assert lines[-3:] == [
+        "Next:",
+        f"  labflux analyze '{run}'    # fits, figures and report.md, in its analysis/",
+        f"  labflux serve '{out}'    # the runs in a browser, live",
+    ]
+
+
 # -- where an operator step can be confirmed --------------------------------------------------------
 
 

@@ -6,6 +6,7 @@ API (``labflux.run``) uses too."""
 from __future__ import annotations
 
 import math
+import shlex
 import sys
 from pathlib import Path
 
@@ -245,4 +246,15 @@ def _execute(args, prepared, console) -> int:
     else:
         console.print("Quality: no repeat flagged")
     console.print(f"Data: {done.run_dir}")
+    for line in next_steps(done.run_dir, args.out):
+        console.print(line, highlight=False, soft_wrap=True)
     return 0
+
+
+def next_steps(run_dir: Path, out) -> list[str]:
+    """What a finished run's person does next, as commands to type (quoted for a shell)."""
+    return [
+        "Next:",
+        f"  labflux analyze {shlex.quote(str(run_dir))}    # fits, figures and report.md, in its analysis/",
+        f"  labflux serve {shlex.quote(str(out))}    # the runs in a browser, live",
+    ]
