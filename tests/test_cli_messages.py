@@ -8,6 +8,7 @@ import fcntl
 import os
 import pty
 import select
+import shlex
 import signal
 import struct
 import termios
@@ -64,15 +65,18 @@ def _run_in_a_terminal_and_interrupt(tmp_path: Path, *options: str) -> tuple[int
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize("live", [True, False], ids=["live", "progress bar"])
 def test_ctrl_c_prints_the_resume_command_on_the_terminal(tmp_path, live):
-    rc, seen = _run_in_a_terminal_and_interrupt(tmp_path, *(["--live"] if live else []))
+    out = tmp_path / "my runs"  # a space in the folder: the resume command is quoted to be typed as shown
+    out.mkdir()
+    rc, seen = _run_in_a_terminal_and_interrupt(out, *(["--live"] if live else []))
     assert rc == 130
     on_screen = seen[seen.rfind(LEAVE_ALT_SCREEN):] if live else seen  # after the live view left
     if live:
         assert LEAVE_ALT_SCREEN in seen  # the view was up
     text = on_screen.decode(errors="replace")
-    (run,) = [p for p in tmp_path.iterdir() if p.is_dir()]
+    (run,) = [p for p in out.iterdir() if p.is_dir()]
     assert "Run interrupted: shaker ramped down and off, files closed. Resume with:" in text, text
-    assert f"labflux run quickstart --resume {run}" in text
+    command = text.split("Resume with:")[1].strip().splitlines()[0]
+    assert shlex.split(command) == ["labflux", "run", "quickstart", "--resume", str(run)]
 
 
 @pytest.mark.timeout(120)

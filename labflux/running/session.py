@@ -9,6 +9,7 @@ status, Python gets it as it is: ``KeyboardInterrupt``, ``RigFault``, ``UserErro
 from __future__ import annotations
 
 import os
+import shlex
 import socket
 import sys
 from dataclasses import dataclass, field
@@ -168,6 +169,6 @@ def _say_how_it_stopped(exc: BaseException, prepared: PreparedRun, store: RunSto
 
 
 def _resume_command(prepared: PreparedRun, store) -> str:
-    return " ".join(
-        ["labflux run", prepared.protocol_source, *prepared.backend.command_options(), "--resume", str(store.run_dir)]
-    )
+    """The command that resumes the run, quoted for a shell (a folder with a space is one word)."""
+    words = [prepared.protocol_source, *prepared.backend.command_options(), "--resume", str(store.run_dir)]
+    return " ".join(["labflux run", *(shlex.quote(str(w)) for w in words)])
