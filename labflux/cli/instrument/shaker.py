@@ -127,7 +127,8 @@ def set_command(args) -> int:
         listener.close(
             "off" if generator.output_state == "off" else "unknown",
             "instrument shaker set ramped down: output "
-            + ("off (confirmed by the generator)" if generator.output_state == "off" else "UNKNOWN"),
+            # not UNKNOWN to the asker: it asks the generator itself next, and says its answer last
+            + ("off (confirmed by the generator)" if generator.output_state == "off" else "not confirmed off"),
         )
     return status
 
