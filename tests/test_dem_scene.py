@@ -404,19 +404,19 @@ def test_bench_throughput_prints_its_table_without_liggghts(tmp_path):
 def test_simulate_with_cache_computes_a_scene_once_and_answers_again_from_the_cache(tmp_path, monkeypatch, capsys):
     # issue 31: `labflux simulate SCENE --cache DIR` computed the same scene again (244 s, then 224 s)
     from labflux.cli import main
-    from labflux.cli import simulate as simulate_cli
+    from labflux.sim.dem import runner
 
     monkeypatch.setenv("LABFLUX_DEM_CACHE", str(tmp_path / "beds"))
     p = _write(tmp_path, SNAP.replace("duration_s = 0.02", "duration_s = 0.002").replace("snapshots_every_s = 0.005",
                                                                                          "snapshots_every_s = 0"))
     computed = []
-    real_run_scene = simulate_cli.run_scene
+    real_run_scene = runner.run_scene
 
     def counted(scene, **kw):  # the engine, counted
         computed.append(scene.hash())
         return real_run_scene(scene, **kw)
 
-    monkeypatch.setattr(simulate_cli, "run_scene", counted)
+    monkeypatch.setattr(runner, "run_scene", counted)
     cache = tmp_path / "results"
     argv = ["simulate", str(p), "--threads", "1", "--quiet", "--cache", str(cache)]
     assert main(argv) == 0

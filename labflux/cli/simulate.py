@@ -15,14 +15,12 @@ import json
 import sys
 import time
 from pathlib import Path
-
-import numba
+from types import SimpleNamespace
 
 from labflux.cli import options
 from labflux.errors import UserError
 from labflux.sim.dem.cache import load_cached_result, result_dict, result_path, store_result
 from labflux.sim.dem.executor import ExecutorOptions, Sweep, load_options, run_sweep
-from labflux.sim.dem.runner import SceneResult, run_scene
 from labflux.sim.dem.scene import load_scene
 from labflux.sim.dem.threads import choose_threads
 
@@ -151,6 +149,8 @@ def _one_scene(args, scene_path) -> int:
         d = cached
         stored = result_path(scene, cache)
     else:
+        from labflux.sim.dem.runner import run_scene  # the engine (numba): only for a scene to compute
+
         choice = _thread_choice(args.threads or scene.run.threads)
         print(f"scene {scene.name}: {choice.describe()}", file=sys.stderr if args.json else sys.stdout, flush=True)
         res = run_scene(
@@ -193,13 +193,13 @@ def _one_scene(args, scene_path) -> int:
     return 0
 
 
-def _result_of(stored: dict) -> SceneResult:
-    """A stored result (``result_dict``) as the runner's ``SceneResult``, for the same lines."""
-    known = set(SceneResult.__dataclass_fields__)
-    return SceneResult(**{k: v for k, v in stored.items() if k in known})
+def _result_of(stored: dict) -> SimpleNamespace:
+    """A stored result (``result_dict``: the runner's ``SceneResult`` as a dict) with its fields as
+    attributes, for the same lines; the engine is not loaded to answer from the cache."""
+    return SimpleNamespace(**{"vibration": None, "clogged_at_s": None, "observables": {}, **stored})
 
 
-def _print_result(res: SceneResult) -> None:
+def _print_result(res) -> None:
     """What the scene gave: drive, packing, Φ with its error and Beverloo's, a clog."""
     if res.vibration:
         v = res.vibration
@@ -230,4 +230,6 @@ def _print_result(res: SceneResult) -> None:
 
 def _thread_choice(asked: int | None):
     """The threads a scene runs on (``threads.choose_threads``: asked, or the free cores)."""
+    import numba
+
     return choose_threads(asked, limit=numba.config.NUMBA_NUM_THREADS)
