@@ -49,7 +49,7 @@ def _columns_that_fit(names, width: int) -> tuple[str, ...]:
     """The columns beside the names that fit in ``width`` terminal columns: the names are what a
     person types (``labflux run NAME``), so they are never cut; the other columns go instead,
     "of it acquiring" first, then "points", then "lab time"."""
-    least = {"points": 8, "lab time": 12, "of it acquiring": 10, "what it measures": LEAST_WHAT_WIDTH}
+    least = {"points": 8, "lab time": 12, "of it acquiring": 15, "what it measures": LEAST_WHAT_WIDTH}
     name_w = max((len(n) for n in names), default=4)
     kept = list(COLUMNS)
     for drop in ("of it acquiring", "points", "lab time"):
