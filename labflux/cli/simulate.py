@@ -16,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 from types import SimpleNamespace
+from typing import Any
 
 from labflux.cli import options
 from labflux.errors import UserError
@@ -144,6 +145,7 @@ def _one_scene(args, scene_path) -> int:
     cache = Path(args.cache) if args.cache else None
     wants_snapshots = out is not None and scene.observe.snapshots_every_s > 0
     cached = None if args.no_cache or wants_snapshots else load_cached_result(scene, cache)
+    res: Any  # the runner's SceneResult, or a stored one's fields (``_result_of``)
     if cached is not None:  # the same scene, the same engine: its result, not a second computation
         res = _result_of(cached)
         d = cached
