@@ -6,6 +6,7 @@ API (``labflux.run``) uses too."""
 from __future__ import annotations
 
 import math
+import shlex
 import sys
 from pathlib import Path
 
@@ -211,6 +212,16 @@ def _execute(args, prepared, console) -> int:
 
             views.append(start_live_view(run_dir))  # --live: labflux watch's view, in a background thread
 
+    def leave_the_views() -> None:
+        while views:
+            views.pop().stop()
+
+    def say_how_it_stopped(message: str) -> None:
+        """How the run stopped and its resume command: after the live view has left the screen
+        (printed while it is up, the full-screen view took it away: only run.log had it)."""
+        leave_the_views()
+        print(message, file=sys.stderr, flush=True)
+
     try:
         done = execute_run(
             prepared,
@@ -220,10 +231,10 @@ def _execute(args, prepared, console) -> int:
             note_line=None if args.quiet else lambda line: print(line, file=sys.stderr, flush=True),
             log_level=args.log_level,
             notify=args.notify,
+            say=say_how_it_stopped,
         )
     finally:
-        for view in views:
-            view.stop()
+        leave_the_views()
     print_points(done.rows, console)
     try:  # what an adaptive design reached and why it stopped, from the run's manifest
         outcomes = list(read_manifest(done.run_dir).get("design") or [])
@@ -243,4 +254,15 @@ def _execute(args, prepared, console) -> int:
     else:
         console.print("Quality: no repeat flagged")
     console.print(f"Data: {done.run_dir}")
+    for line in next_steps(done.run_dir, args.out):
+        console.print(line, highlight=False, soft_wrap=True)
     return 0
+
+
+def next_steps(run_dir: Path, out) -> list[str]:
+    """What a finished run's person does next, as commands to type (quoted for a shell)."""
+    return [
+        "Next:",
+        f"  labflux analyze {shlex.quote(str(run_dir))}    # fits, figures and report.md, in its analysis/",
+        f"  labflux serve {shlex.quote(str(out))}    # the runs in a browser, live",
+    ]

@@ -9,6 +9,7 @@ status, Python gets it as it is: ``KeyboardInterrupt``, ``RigFault``, ``UserErro
 from __future__ import annotations
 
 import os
+import shlex
 import socket
 import sys
 from dataclasses import dataclass, field
@@ -56,6 +57,7 @@ def execute_run(
     note_line=None,
     log_level: str = "info",
     notify: str | None = None,
+    say=None,
 ) -> FinishedRun:
     """Compute what the plan makes known ahead (the backend's ``before_run``), build the rig,
     create (or reopen) the run folder and run the plan to its end.
@@ -64,8 +66,10 @@ def execute_run(
     is called with the run folder once it exists; ``note_line`` with lines of progress before
     the run starts. The run logs to ``run.log`` in its folder at ``log_level``; ``notify`` is a
     command told when the run ends or waits for the operator, beside the rig file's ``[notify]``
-    channels (``labflux.running.notify``). On an
-    interruption or a fault the message is printed to stderr and the exception raised on.
+    channels (``labflux.running.notify``). On an interruption or a fault the message (how the rig
+    was left, the resume command) is given to ``say`` (None: printed to stderr; ``labflux run
+    --live`` first leaves its full-screen view, which would take the message away with it) and the
+    exception raised on.
     """
     progress = progress or NullProgress()
     backend, plan = prepared.backend, prepared.plan
@@ -97,8 +101,8 @@ def execute_run(
         flagged = f"; {runner.warnings[-1]}" if runner.warnings else "; no repeat flagged"
         notifier("complete", f"{len(rows)} points in {store.run_dir}{flagged}")
     except BaseException as exc:
-        stop_listener.close(runner.shutdown_state or "unknown", f"run stopped: {runner.shutdown_summary}")
-        _say_how_it_stopped(exc, prepared, store, runner.shutdown_summary)
+        stop_listener.close(*_stop_answer(runner))
+        _say_how_it_stopped(exc, prepared, store, runner.shutdown_summary, say or _to_stderr)
         notifier(
             "interrupted" if isinstance(exc, KeyboardInterrupt) else "failed",
             f"{runner.shutdown_summary or exc}. Resume with: {_resume_command(prepared, store)}",
@@ -111,6 +115,19 @@ def execute_run(
         notifier.close()  # the notices sent (or their failures in run.log) before the log closes
         runlog.close()
     return FinishedRun(store.run_dir, rows, list(runner.warnings))
+
+
+def _stop_answer(runner: Runner) -> tuple[str, str]:
+    """The final answer to a stop request once the run stopped early: "off" with how, or
+    "unknown" saying the shutdown could not confirm it. Not in the words of the run's own
+    terminal ("UNKNOWN: switch the amplifier off by hand"): the asker goes on to ask the
+    generator itself, and its answer is the final word it prints."""
+    if runner.shutdown_state == "off":
+        return "off", f"run stopped: {runner.shutdown_summary}"
+    why = f" ({runner.shutdown_error})" if runner.shutdown_error else ""
+    if runner.shutdown_state is None:
+        return "unknown", "run stopped before its shutdown could switch the output off"
+    return "unknown", f"run stopped, files closed; its shutdown could not confirm the output off{why}"
 
 
 def _open_store(prepared: PreparedRun, rig, out: str | Path) -> RunStore:
@@ -154,25 +171,26 @@ def _watchdog(prepared: PreparedRun, rig, store: RunStore, notifier) -> Watchdog
     )
 
 
-def _say_how_it_stopped(exc: BaseException, prepared: PreparedRun, store: RunStore, summary: str) -> None:
-    """How the rig was left (only what was confirmed) and how to resume, on stderr and in run.log."""
+def _to_stderr(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+def _say_how_it_stopped(exc: BaseException, prepared: PreparedRun, store: RunStore, summary: str, say) -> None:
+    """How the rig was left (only what was confirmed) and how to resume, to ``say`` and in run.log."""
     if isinstance(exc, KeyboardInterrupt):
         how = "stopped on request" if isinstance(exc, StopRequested) else "interrupted"
         message = f"Run {how}: {summary}. Resume with:\n  {_resume_command(prepared, store)}"
         log.warning(message.replace("\n  ", " "))
-        print(message, file=sys.stderr)
+        say(message)
         return
     log.error("Run stopped by %s: %s: %s", type(exc).__name__, exc, summary)
     if isinstance(exc, RigFault) and summary:  # a fault (an instrument, storage, a gate): resumable
-        print(
-            f"Run stopped: {summary} ({store.run_dir}). Resume with:\n  {_resume_command(prepared, store)}",
-            file=sys.stderr,
-        )
+        say(f"Run stopped: {summary} ({store.run_dir}). Resume with:\n  {_resume_command(prepared, store)}")
     elif isinstance(exc, LabfluxError) and summary and not isinstance(exc, SetupNotConfirmed):
-        print(f"Run stopped: {summary} ({store.run_dir}).", file=sys.stderr)
+        say(f"Run stopped: {summary} ({store.run_dir}).")
 
 
 def _resume_command(prepared: PreparedRun, store) -> str:
-    return " ".join(
-        ["labflux run", prepared.protocol_source, *prepared.backend.command_options(), "--resume", str(store.run_dir)]
-    )
+    """The command that resumes the run, quoted for a shell (a folder with a space is one word)."""
+    words = [prepared.protocol_source, *prepared.backend.command_options(), "--resume", str(store.run_dir)]
+    return " ".join(["labflux run", *(shlex.quote(str(w)) for w in words)])
