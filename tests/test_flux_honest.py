@@ -28,9 +28,17 @@ def _coverage(rng, q, white, outliers=False, trials=300):
     return np.mean(np.abs(est - FLUX_KG_S) < 1.96 * se), np.mean(est) / FLUX_KG_S - 1.0
 
 
-@pytest.mark.parametrize("q,white", [(FLUX_KG_S * GRAIN_KG, 0.0), (0.0, 5e-6), (FLUX_KG_S * GRAIN_KG, 5e-6),
-                                     (FLUX_KG_S * GRAIN_KG / 100, 2e-5), (FLUX_KG_S * GRAIN_KG / 1000, 2e-5)],
-                         ids=["walk", "white", "both", "weak walk", "walk seen by the lowest modes only"])
+@pytest.mark.parametrize(
+    "q,white",
+    [
+        (FLUX_KG_S * GRAIN_KG, 0.0),
+        (0.0, 5e-6),
+        (FLUX_KG_S * GRAIN_KG, 5e-6),
+        (FLUX_KG_S * GRAIN_KG / 100, 2e-5),
+        (FLUX_KG_S * GRAIN_KG / 1000, 2e-5),
+    ],
+    ids=["walk", "white", "both", "weak walk", "walk seen by the lowest modes only"],
+)
 def test_intervals_cover_the_truth_and_bias_is_below_0p1_percent(q, white):
     cover, bias = _coverage(np.random.default_rng(7), q, white, trials=1000)
     assert 0.93 <= cover <= 0.975  # the issue's 93–97 %; binomial(1000, 0.95) is ±0.7 % a σ
@@ -92,11 +100,15 @@ def test_point_statistics_weighted_mean_and_repeat_excess():
 
 
 def test_depth_correction_refers_each_point_to_the_reference_depth():
-    pts = pd.DataFrame({"flux_kg_s": [5e-3, 5e-3, 5e-3], "flux_std_kg_s": [1e-5] * 3, "bed_layers_mean": [90.0, 50.0, np.nan]})
+    pts = pd.DataFrame(
+        {"flux_kg_s": [5e-3, 5e-3, 5e-3], "flux_std_kg_s": [1e-5] * 3, "bed_layers_mean": [90.0, 50.0, np.nan]}
+    )
     out = correct_for_depth(pts)
     assert out["bed_factor"].tolist() == pytest.approx([1 + 0.03 * np.log(90 / 50), 1.0, 1.0])
-    assert out["flux_kg_s"].iloc[0] == pytest.approx(5e-3 / out["bed_factor"].iloc[0])
-    assert out["flux_measured_kg_s"].tolist() == [5e-3] * 3
+    # the corrected Φ has a name of its own; the measured one keeps the summary's name and value
+    assert out["flux_depth_corrected_kg_s"].iloc[0] == pytest.approx(5e-3 / out["bed_factor"].iloc[0])
+    assert out["flux_depth_corrected_std_kg_s"].iloc[0] == pytest.approx(1e-5 / out["bed_factor"].iloc[0])
+    assert out["flux_kg_s"].tolist() == [5e-3] * 3 and out["flux_std_kg_s"].tolist() == [1e-5] * 3
 
 
 @pytest.mark.timeout(120)
@@ -145,7 +157,13 @@ class _DenseReml:
 
     def at(self, log_rho):
         """(ℓ, flux, σ̂², cᵀG⁻¹c) at ln ρ (±inf: the pure cases)."""
-        g = self.mu if log_rho == np.inf else np.ones_like(self.mu) if log_rho == -np.inf else 1 + np.exp(log_rho) * self.mu
+        g = (
+            self.mu
+            if log_rho == np.inf
+            else np.ones_like(self.mu)
+            if log_rho == -np.inf
+            else 1 + np.exp(log_rho) * self.mu
+        )
         cc, cd = np.sum(self.zc**2 / g), np.sum(self.zc * self.zd / g)
         flux = cd / cc
         n = self.d.size
@@ -158,7 +176,13 @@ class _DenseReml:
         from scipy import stats
 
         n = self.d.size
-        walk, white = (0.0, scale) if log_rho == np.inf else (scale, 0.0) if log_rho == -np.inf else (scale, scale * np.exp(log_rho))
+        walk, white = (
+            (0.0, scale)
+            if log_rho == np.inf
+            else (scale, 0.0)
+            if log_rho == -np.inf
+            else (scale, scale * np.exp(log_rho))
+        )
         eig = walk + white * self.mu
         w = self.zc**2 / eig
         v = 1 / w.sum()
@@ -179,10 +203,18 @@ def _fit_log_rho(fit, step_s):
     return np.log(fit.white_noise_kg**2 / (fit.random_walk_kg2_s * step_s))
 
 
-@pytest.mark.parametrize("seed,q,white", [(1, FLUX_KG_S * GRAIN_KG, 5e-6), (2, FLUX_KG_S * GRAIN_KG / 20, 5e-6),
-                                          (3, 0.0, 5e-6), (1, 0.0, 5e-6), (4, FLUX_KG_S * GRAIN_KG, 0.0),
-                                          (5, FLUX_KG_S * GRAIN_KG, 0.0),
-                                          (163, FLUX_KG_S * GRAIN_KG, 0.0)])  # its best grid ratio is the least
+@pytest.mark.parametrize(
+    "seed,q,white",
+    [
+        (1, FLUX_KG_S * GRAIN_KG, 5e-6),
+        (2, FLUX_KG_S * GRAIN_KG / 20, 5e-6),
+        (3, 0.0, 5e-6),
+        (1, 0.0, 5e-6),
+        (4, FLUX_KG_S * GRAIN_KG, 0.0),
+        (5, FLUX_KG_S * GRAIN_KG, 0.0),
+        (163, FLUX_KG_S * GRAIN_KG, 0.0),
+    ],
+)  # its best grid ratio is the least
 def test_the_fit_is_the_restricted_likelihoods_maximum_and_its_numbers_are_that_likelihoods(seed, q, white):
     t, m = _record(seed, q, white)
     fit = fit_flux(t, m)
@@ -212,15 +244,18 @@ def test_pure_white_noise_is_found_as_such_and_gives_least_squares_and_a_pure_wa
     from scipy import stats  # least squares' error, Student's for its n − 2 degrees of freedom
 
     assert white.stderr_kg_s == pytest.approx(
-        ols.stderr_kg_s * stats.t.ppf(0.975, N_SAMPLES - 2) / stats.norm.ppf(0.975), rel=1e-6)
+        ols.stderr_kg_s * stats.t.ppf(0.975, N_SAMPLES - 2) / stats.norm.ppf(0.975), rel=1e-6
+    )
     t, m = _record(5, FLUX_KG_S * GRAIN_KG, 0.0)
     walk = fit_flux(t, m)
     d = np.diff(m)
     assert walk.white_noise_kg == 0.0
     assert walk.flux_kg_s == pytest.approx((m[-1] - m[0]) / (t[-1] - t[0]), rel=1e-9)
     assert walk.random_walk_kg2_s == pytest.approx(np.var(d, ddof=1) / 0.1, rel=1e-6)
-    assert walk.stderr_kg_s == pytest.approx(np.sqrt(walk.random_walk_kg2_s / (t[-1] - t[0]))
-                                             * stats.t.ppf(0.975, d.size - 1) / stats.norm.ppf(0.975), rel=1e-6)
+    assert walk.stderr_kg_s == pytest.approx(
+        np.sqrt(walk.random_walk_kg2_s / (t[-1] - t[0])) * stats.t.ppf(0.975, d.size - 1) / stats.norm.ppf(0.975),
+        rel=1e-6,
+    )
 
 
 def test_the_grain_counting_floor_refits_with_that_random_walk_and_leaves_a_larger_one_alone():
@@ -289,7 +324,7 @@ def test_the_outlier_threshold_is_six_robust_standard_deviations_of_the_incremen
     j = 600 + int(np.argmin(np.abs(d[600:900] - np.median(d))))  # an ordinary increment, to make a step of
     for size, replaced in ((7.5, 1), (3.0, 0)):
         bumped = m.copy()
-        bumped[j + 1:] += size * sigma
+        bumped[j + 1 :] += size * sigma
         assert fit_flux(t, bumped).n_outliers == replaced, size
 
 
@@ -304,7 +339,13 @@ def test_the_fits_median_is_numpys_the_middle_value_or_the_mean_of_the_two_and_n
     from labflux.analysis.flux import median
 
     rng = np.random.default_rng(4)
-    for x in (rng.random(1151), rng.random(1150), rng.integers(0, 3, 40).astype(float), np.array([2.5]),
-              np.array([0.1, 0.2]), np.full(6, 1e-5)):
+    for x in (
+        rng.random(1151),
+        rng.random(1150),
+        rng.integers(0, 3, 40).astype(float),
+        np.array([2.5]),
+        np.array([0.1, 0.2]),
+        np.full(6, 1e-5),
+    ):
         assert median(x) == np.median(x)
     assert np.isnan(median(np.array([1.0, np.nan, 2.0]))) and np.isnan(median(np.array([])))

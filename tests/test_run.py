@@ -66,7 +66,7 @@ def test_quickstart_gives_the_lab_data_and_beverloo_at_the_highest_frequency(tmp
     top = summary.loc[summary.frequency_hz.idxmax()]
     assert top.flux_kg_s == pytest.approx(physics.beverloo_flux_kg_s(6.4e-3, 0.91e-3), rel=0.03)
     assert top.flux_std_kg_s > 0 and top.n_repeats == 5
-    assert "Φ (g/s)" in res.stdout  # the closing table of points
+    assert "Φ measured (g/s)" in res.stdout  # the closing table of points
 
 
 def test_same_seed_same_data_other_seed_other_data(tmp_path, write_protocol):
@@ -98,9 +98,15 @@ def _start_paced(proto, out, speed, background=False):
     itself inherited: under nohup or ``&`` SIGINT is ignored, and children inherit that), or
     as a background job (``labflux run ... &``: SIGINT ignored)."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    return subprocess.Popen(labflux_cmd("run", proto, "--out", out, "--quiet", "--speed", speed),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT,
-                            preexec_fn=_sigint_ignored if background else sigint_default)
+    return subprocess.Popen(
+        labflux_cmd("run", proto, "--out", out, "--quiet", "--speed", speed),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+        cwd=ROOT,
+        preexec_fn=_sigint_ignored if background else sigint_default,
+    )
 
 
 def _wait_for_acquired(out: Path, n: int, proc, timeout_s=60.0) -> Path:
@@ -238,11 +244,31 @@ def test_a_fault_stops_the_shaker_and_marks_the_run_failed(tmp_path, write_proto
 BAD_INPUTS = [
     ("missing", None, "no such protocol file"),
     ("syntax", 'name = "x"\n[[setup]\n', "not valid TOML"),
-    ("unknown key", 'name = "x"\nrepeat = 5\n[[setup]]\nhole_diameter_mm = 6.4\ngrain_diameter_mm = 0.91\n[[sweep]]\nkind = "unvibrated"\n', "repeat: unknown key (allowed: name, "),
-    ("wrong type", 'name = "x"\nrepeats = "five"\n[[setup]]\nhole_diameter_mm = 6.4\ngrain_diameter_mm = 0.91\n[[sweep]]\nkind = "unvibrated"\n', "repeats: Input should be a valid integer"),
-    ("out of range", 'name = "x"\n[[setup]]\nhole_diameter_mm = -6.4\ngrain_diameter_mm = 0.91\n[[sweep]]\nkind = "unvibrated"\n', "setup[0].hole_diameter_mm: must be a finite number from 0.1 to 500 mm (got -6.4)"),
-    ("bad kind", 'name = "x"\n[[setup]]\nhole_diameter_mm = 6.4\ngrain_diameter_mm = 0.91\n[[sweep]]\nkind = "random"\n', "sweep[0]: kind must be one of"),
-    ("envelope", 'name = "x"\n[[setup]]\nhole_diameter_mm = 6.4\ngrain_diameter_mm = 0.91\n[[sweep]]\nkind = "frequency_gamma"\ngammas = [10.0]\nfrequencies_hz = [8.0]\n', "exceeds the 12 mm stroke"),
+    (
+        "unknown key",
+        'name = "x"\nrepeat = 5\n[[setup]]\nhole_diameter_mm = 6.4\ngrain_diameter_mm = 0.91\n[[sweep]]\nkind = "unvibrated"\n',
+        "repeat: unknown key (allowed: name, ",
+    ),
+    (
+        "wrong type",
+        'name = "x"\nrepeats = "five"\n[[setup]]\nhole_diameter_mm = 6.4\ngrain_diameter_mm = 0.91\n[[sweep]]\nkind = "unvibrated"\n',
+        "repeats: Input should be a valid integer",
+    ),
+    (
+        "out of range",
+        'name = "x"\n[[setup]]\nhole_diameter_mm = -6.4\ngrain_diameter_mm = 0.91\n[[sweep]]\nkind = "unvibrated"\n',
+        "setup[0].hole_diameter_mm: must be a finite number from 0.1 to 500 mm (got -6.4)",
+    ),
+    (
+        "bad kind",
+        'name = "x"\n[[setup]]\nhole_diameter_mm = 6.4\ngrain_diameter_mm = 0.91\n[[sweep]]\nkind = "random"\n',
+        "sweep[0]: kind must be one of",
+    ),
+    (
+        "envelope",
+        'name = "x"\n[[setup]]\nhole_diameter_mm = 6.4\ngrain_diameter_mm = 0.91\n[[sweep]]\nkind = "frequency_gamma"\ngammas = [10.0]\nfrequencies_hz = [8.0]\n',
+        "exceeds the 12 mm stroke",
+    ),
 ]
 
 
@@ -260,12 +286,15 @@ def test_bad_input_gives_one_clear_message_exit_2_and_writes_nothing(tmp_path, c
     assert not out.exists()
 
 
-@pytest.mark.parametrize("args,needle", [
-    (["--speed", "-1"], "--speed must be a positive number"),
-    (["--repeats", "0"], "--repeats must be between 1 and 100"),
-    (["--backend", "hardware"], "needs --rig"),
-    (["--resume", "/nonexistent"], "not a labflux run folder"),
-])
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["--speed", "-1"], "--speed must be a positive number"),
+        (["--repeats", "0"], "--repeats must be between 1 and 100"),
+        (["--backend", "hardware"], "needs --rig"),
+        (["--resume", "/nonexistent"], "not a labflux run folder"),
+    ],
+)
 def test_bad_options_give_exit_2(tmp_path, args, needle, capsys):
     out = tmp_path / "out"
     assert labflux_main(["run", str(PROTOCOLS / "quickstart.toml"), "--out", str(out), *args]) == 2
@@ -289,8 +318,10 @@ def test_help_lists_the_commands():
 def test_several_problems_in_one_protocol_file_give_one_message_each(tmp_path):
     """README: one message per problem, naming the file and the field; exit 2; nothing written."""
     path = tmp_path / "proto.toml"
-    path.write_text('name = "x"\nrepeat = 5\nacquisition_s = -3\n[[setup]]\nhole_diameter_mm = "big"\n'
-                    'grain_diameter_mm = 0.91\n[[sweep]]\nkind = "unvibrated"\n')
+    path.write_text(
+        'name = "x"\nrepeat = 5\nacquisition_s = -3\n[[setup]]\nhole_diameter_mm = "big"\n'
+        'grain_diameter_mm = 0.91\n[[sweep]]\nkind = "unvibrated"\n'
+    )
     res = run_labflux("run", path, "--out", tmp_path / "out")
     assert res.returncode == 2 and "Traceback" not in res.stderr
     lines = [line.removeprefix("labflux: error: ") for line in res.stderr.strip().splitlines()]
@@ -304,7 +335,7 @@ def test_several_problems_in_one_protocol_file_give_one_message_each(tmp_path):
 @pytest.mark.parametrize("backend", ["sim", "hardware"])
 def test_a_bad_rig_file_gives_exit_2_naming_the_file_and_field(tmp_path, backend):
     rig = tmp_path / "rig.toml"
-    rig.write_text('bogus = 1\n[balance]\ncapacity_g = -5\n')
+    rig.write_text("bogus = 1\n[balance]\ncapacity_g = -5\n")
     res = run_labflux("run", "quickstart", "--backend", backend, "--rig", rig, "--out", tmp_path / "out")
     assert res.returncode == 2 and "Traceback" not in res.stderr
     assert f"{rig}: balance.capacity_g: Input should be greater than 0 (got -5)" in res.stderr

@@ -20,8 +20,9 @@ from matplotlib.lines import Line2D
 from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
 
 from labflux import physics
+from labflux.analysis.columns import DEPTH_CORRECTED, MEASURED
 from labflux.analysis.fits import Analysis
-from labflux.analysis.flux import fit_slope
+from labflux.analysis.flux import runner_line
 from labflux.analysis.repeats import point_statistics
 from labflux.analysis.runs import Run
 from labflux.store import read_mt
@@ -61,20 +62,24 @@ def _setup_colours(keys) -> dict:
 
 
 def figure_beverloo(an: Analysis, out: pathlib.Path) -> pathlib.Path | None:
-    """Fig. 1: Φ0 against D with the Beverloo fit."""
-    pts = an.points[~an.points["vibrated"] & np.isfinite(an.points["flux_kg_s"])]
+    """Fig. 1: Φ0 (the analysis's Φ: depth-corrected) against D with the Beverloo fit."""
+    flux = an.flux
+    pts = an.points[~an.points["vibrated"] & np.isfinite(an.points[flux.value])]
     if pts.empty:
         return None
     fig = _new()
     ax = fig.add_subplot()
+    drawn = []  # every value drawn [g/s], so that the axis holds each error bar whole
     colours = _setup_colours(np.round(pts["grain_diameter_m"] * 1e7))
     for i, (dk, g) in enumerate(pts.groupby(np.round(pts["grain_diameter_m"] * 1e7))):
         d = float(g["grain_diameter_m"].iloc[0])
         c = colours[dk]
+        y, err = g[flux.value].to_numpy(float) * 1e3, g[flux.std].fillna(0).to_numpy(float) * 1e3
+        drawn += [*(y - err), *(y + err)]
         ax.errorbar(
             g["hole_diameter_m"] * 1e3,
-            g["flux_kg_s"] * 1e3,
-            yerr=g["flux_std_kg_s"].fillna(0) * 1e3,
+            y,
+            yerr=err,
             fmt=MARKERS[i % len(MARKERS)],
             color=c,
             capsize=3,
@@ -89,6 +94,7 @@ def figure_beverloo(an: Analysis, out: pathlib.Path) -> pathlib.Path | None:
             )
             fit = physics.beverloo_flux_kg_s(D, d, rho, an.beverloo.c.value, an.beverloo.k.value)
             ax.plot(D * 1e3, fit * 1e3, "-", color=c, label=f"Beverloo fit, d = {d * 1e3:g} mm")
+            drawn += [float(np.nanmin(fit)) * 1e3, float(np.nanmax(fit)) * 1e3]
     if an.beverloo is not None:
         b = an.beverloo
         ax.text(
@@ -109,8 +115,11 @@ def figure_beverloo(an: Analysis, out: pathlib.Path) -> pathlib.Path | None:
             va="top",
             fontsize=8,
         )
+    lo, hi = float(np.nanmin(drawn)), float(np.nanmax(drawn))
+    pad = 0.12 * (hi - lo) if hi > lo else max(0.05 * abs(hi), 1e-3)
+    ax.set_ylim(lo - pad, hi + 2.5 * pad)  # room above for the fit's words, below for the legend
     ax.set_xlabel("hole diameter D [mm]")
-    ax.set_ylabel("unvibrated flux $\\Phi_0$ [g/s]")
+    ax.set_ylabel(f"unvibrated flux $\\Phi_0$, {flux.words} [g/s]")
     ax.set_title("Fig. 1: dc flux against hole diameter")
     ax.legend(loc="lower right", fontsize=8)
     return _save(fig, out / "fig1_phi0_vs_hole_diameter.png")
@@ -171,7 +180,8 @@ def figure_ratio_vs_amplitude(an: Analysis, out: pathlib.Path) -> pathlib.Path |
 
 def figure_flux_three_panels(an: Analysis, out: pathlib.Path) -> pathlib.Path | None:
     """Fig. 3: Φ against A, v_max and Γ (one colour per Γ, one marker per hole)."""
-    pts = an.points[an.points["vibrated"] & np.isfinite(an.points["flux_kg_s"]) & (an.points["amplitude_m"] > 0)]
+    flux = an.flux
+    pts = an.points[an.points["vibrated"] & np.isfinite(an.points[flux.value]) & (an.points["amplitude_m"] > 0)]
     if pts.empty:
         return None
     fig = _new((13.0, 4.4))
@@ -179,7 +189,7 @@ def figure_flux_three_panels(an: Analysis, out: pathlib.Path) -> pathlib.Path | 
     gcol = _gamma_colours(pts["gamma"])
     keys = sorted(set(pts["setup_key"]))
     smark = {k: MARKERS[i % len(MARKERS)] for i, k in enumerate(keys)}
-    ref = an.points[~an.points["vibrated"] & np.isfinite(an.points["flux_kg_s"])]
+    ref = an.points[~an.points["vibrated"] & np.isfinite(an.points[flux.value])]
     for ax, col, scale, xlabel, log in (
         (axes[0], "amplitude_m", 1e3, "vibration amplitude A [mm]", True),
         (axes[1], "vmax_m_s", 1.0, "peak velocity $v_{max}$ [m/s]", True),
@@ -189,8 +199,8 @@ def figure_flux_three_panels(an: Analysis, out: pathlib.Path) -> pathlib.Path | 
             g = g.sort_values(col)
             ax.errorbar(
                 g[col] * scale,
-                g["flux_kg_s"] * 1e3,
-                yerr=g["flux_std_kg_s"].fillna(0) * 1e3,
+                g[flux.value] * 1e3,
+                yerr=g[flux.std].fillna(0) * 1e3,
                 fmt=smark[key],
                 ms=4.5,
                 color=gcol[gam],
@@ -200,7 +210,7 @@ def figure_flux_three_panels(an: Analysis, out: pathlib.Path) -> pathlib.Path | 
         for key in keys:
             r = ref[ref["setup_key"] == key]
             if not r.empty:
-                ax.axhline(float(r["flux_kg_s"].mean()) * 1e3, color="0.5", lw=0.8, ls="--")
+                ax.axhline(float(r[flux.value].mean()) * 1e3, color="0.5", lw=0.8, ls="--")
         if log:
             ax.set_xscale("log")
             lo, hi = float((pts[col] * scale).min()), float((pts[col] * scale).max())
@@ -209,7 +219,7 @@ def figure_flux_three_panels(an: Analysis, out: pathlib.Path) -> pathlib.Path | 
                 ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
             ax.xaxis.set_minor_formatter(NullFormatter())
         ax.set_xlabel(xlabel)
-    axes[0].set_ylabel("flux Φ [g/s]")
+    axes[0].set_ylabel(f"flux Φ, {flux.words} [g/s]")
     for ax, tag in zip(axes, "abc"):
         ax.set_title(f"Fig. 3{tag}", fontsize=10, loc="left")
     handles = [Line2D([], [], color=gcol[g], marker="o", ls="none", label=f"Γ = {g:g}") for g in sorted(gcol)]
@@ -222,10 +232,11 @@ def figure_flux_three_panels(an: Analysis, out: pathlib.Path) -> pathlib.Path | 
         k = keys[0]
         handles.append(Line2D([], [], color="none", label=_setup_label(k[0] * 1e-7, k[1] * 1e-7)))
     if not ref.empty:
-        handles.append(Line2D([], [], color="0.5", ls="--", label="$\\Phi_0$ (unvibrated)"))
+        handles.append(Line2D([], [], color="0.5", ls="--", label=f"$\\Phi_0$ (unvibrated, {flux.words})"))
     fig.legend(handles=handles, fontsize=8, loc="outside right center")
     fig.suptitle(
-        "Flux under vibration against amplitude, peak velocity and acceleration (error bar: std of repeats)",
+        f"Flux under vibration ({flux.words}) against amplitude, peak velocity and acceleration "
+        "(error bar: std of repeats)",
         fontsize=10,
     )
     return _save(fig, out / "fig3_flux_vs_A_vmax_gamma.png")
@@ -257,10 +268,12 @@ def figure_dilation_law(an: Analysis, out: pathlib.Path) -> pathlib.Path | None:
         m = MARKERS[i % len(MARKERS)]
         inf = g.index.isin(list(used))
         low = (g["gamma"] < gmin - 1e-9).to_numpy()
-        rest = ~inf & ~low
+        beyond = ~inf & ~low & ((g["vmax_m_s"] > vcut + 1e-12).to_numpy() if vcut is not None else False)
+        unfitted = ~inf & ~low & ~beyond  # within the cuts, yet no α for them (the report says why)
         for sel, kw in (
             (inf, dict(mfc=c)),
-            (rest, dict(mfc="white")),
+            (beyond, dict(mfc="white")),
+            (unfitted, dict(mfc=c, alpha=0.35)),
             (low, dict(mfc="none", mec="0.55", ecolor="0.55", color="0.55")),
         ):
             if sel.any():
@@ -274,19 +287,17 @@ def figure_dilation_law(an: Analysis, out: pathlib.Path) -> pathlib.Path | None:
                     capsize=2,
                     **({"color": c} | kw),
                 )
-        handles.append(Line2D([], [], color=c, marker=m, ls="none", label=f"d = {d * 1e3:g} mm, in the fit"))
-        if rest.any():
+        # one legend entry for each kind of point there is: none for a kind not drawn
+        words = f"d = {d * 1e3:g} mm"
+        if inf.any():
+            handles.append(Line2D([], [], color=c, marker=m, ls="none", label=f"{words}, in the fit"))
+        if beyond.any():
             handles.append(
-                Line2D(
-                    [],
-                    [],
-                    color=c,
-                    marker=m,
-                    mfc="white",
-                    ls="none",
-                    label=f"d = {d * 1e3:g} mm, outside the v_max cut",
-                )
+                Line2D([], [], color=c, marker=m, mfc="white", ls="none", label=f"{words}, outside the v_max cut")
             )
+        if unfitted.any():
+            why = "not fitted (the report says why)" if dk not in fit_by_d else "not in the fit"
+            handles.append(Line2D([], [], color=c, marker=m, alpha=0.35, ls="none", label=f"{words}, {why}"))
         if low.any():
             handles.append(
                 Line2D(
@@ -296,7 +307,7 @@ def figure_dilation_law(an: Analysis, out: pathlib.Path) -> pathlib.Path | None:
                     marker=m,
                     mfc="none",
                     ls="none",
-                    label=f"d = {d * 1e3:g} mm, Γ < {gmin:g} (not fitted)",
+                    label=f"{words}, Γ < {gmin:g} (not fitted)",
                 )
             )
         if dk in fit_by_d:
@@ -316,6 +327,15 @@ def figure_dilation_law(an: Analysis, out: pathlib.Path) -> pathlib.Path | None:
                     label=f"eq. 5, α = {a.alpha.value:.1f} ± {a.alpha.stderr:.1f} (χ²/dof {a.chi2_red:.2f})",
                 )
             )
+    if not an.alpha:
+        ax.text(
+            0.03,
+            0.04,
+            "no α fit:\n" + _wrap(an.refused.get("alpha", "")),
+            transform=ax.transAxes,
+            va="bottom",
+            fontsize=8,
+        )
     if vcut is not None:
         ax.axvline(vcut, color="0.7", ls=":", lw=1)
         handles.append(Line2D([], [], color="0.7", ls=":", label=f"fit range v_max ≤ {vcut:g} m/s"))
@@ -356,8 +376,17 @@ MAX_PLOT_SAMPLES = 300
 
 
 def figure_mt_point(run: Run, row: pd.Series, out: pathlib.Path) -> pathlib.Path | None:
+    """The m(t) quality figure of one point (``mt_point_figure``) as a PNG, or None."""
+    point = int(row["point"])
+    fig = mt_point_figure(run, row)
+    return None if fig is None else _save(fig, out / "mt" / run.run_id / f"p{point:03d}.png", dpi=80)
+
+
+def mt_point_figure(run: Run, row: pd.Series) -> Figure | None:
     """m(t) quality of one point: each repeat with its fitted line, the residuals, and the
-    repeats' fluxes with their mean ± std (the error bar)."""
+    repeats' fluxes with their mean ± std (the error bar). Every Φ here is the measured one,
+    as the run fitted each repeat (``runner_line``): the title's Φ and the mean line are one
+    number, the mean of the slopes drawn (the summary's ``flux_kg_s``)."""
     point = int(row["point"])
     n_rep = int(row["n_repeats"]) if np.isfinite(row["n_repeats"]) else 0
     transient = float(row.get("transient_s", np.nan))
@@ -370,9 +399,9 @@ def figure_mt_point(run: Run, row: pd.Series, out: pathlib.Path) -> pathlib.Path
             if r >= n_rep:
                 break
             continue
-        df, _ = read_mt(p)
+        df, meta = read_mt(p)
         try:
-            fit = fit_slope(df["t_s"].to_numpy(), df["mass_kg"].to_numpy(), transient)
+            fit = runner_line(df["t_s"].to_numpy(), df["mass_kg"].to_numpy(), transient, meta)
         except Exception:
             fit = None
         series.append((r, df, fit))
@@ -397,7 +426,9 @@ def figure_mt_point(run: Run, row: pd.Series, out: pathlib.Path) -> pathlib.Path
     axg.sharex(ax)
     ax.tick_params(labelbottom=False)
     axr.tick_params(labelbottom=False)
-    fluxes, errs, reps = [], [], []
+    fluxes: list[float] = []
+    errs: list[float] = []
+    reps: list[int] = []
     for i, (r, df, fit) in enumerate(series):
         t = df["t_s"].to_numpy(float)
         m = df["mass_kg"].to_numpy(float)
@@ -438,8 +469,8 @@ def figure_mt_point(run: Run, row: pd.Series, out: pathlib.Path) -> pathlib.Path
     axg.set_xlabel("time since acquisition start t [s]")
     # the legend sits above the data, never on it
     ax.legend(fontsize=7, loc="lower left", bbox_to_anchor=(0.0, 1.01), ncol=4, markerscale=3, frameon=False)
-    if fluxes:
-        st = point_statistics(fluxes)
+    st = point_statistics(fluxes) if fluxes else None  # the mean line, its band and the title
+    if st is not None:
         axf.errorbar(
             reps,
             np.array(fluxes) * 1e3,
@@ -461,23 +492,30 @@ def figure_mt_point(run: Run, row: pd.Series, out: pathlib.Path) -> pathlib.Path
         axf.set_xticks(reps)
         axf.legend(fontsize=7, loc="lower left", bbox_to_anchor=(0.0, 1.01), frameon=False)
     axf.set_xlabel("repeat")
-    axf.set_ylabel("flux Φ [g/s]")
+    axf.set_ylabel("flux Φ, measured [g/s]")
     if row.get("vibrated", False):
         drive = f"f = {row['frequency_hz']:.4g} Hz, Γ = {row['gamma']:g}, A = {row['amplitude_m'] * 1e3:.3g} mm, v_max = {row['vmax_m_s']:.3g} m/s"
     else:
         drive = "unvibrated"
-    spread = (
-        f"± {row['flux_std_kg_s'] * 1e3:.2g} g/s (std of {n_rep} repeats)"
-        if np.isfinite(row["flux_std_kg_s"])
-        else f"({n_rep} repeat: no std)"
-    )
+    # the title states the numbers the right-hand panel draws: the mean and std of these slopes
+    if st is None:
+        phi = "Φ measured: no repeat could be fitted"
+    else:
+        spread = (
+            f"± {st.flux_std_kg_s * 1e3:.2g} g/s (std of {st.n_repeats} repeats)"
+            if np.isfinite(st.flux_std_kg_s)
+            else f"({st.n_repeats} repeat: no std)"
+        )
+        phi = f"Φ measured = {st.flux_kg_s * 1e3:.4g} g/s {spread}"
+        corrected = row.get(DEPTH_CORRECTED.value, np.nan)
+        if np.isfinite(corrected) and corrected != row.get(MEASURED.value):
+            phi += f"; depth-corrected {corrected * 1e3:.4g} g/s"
     fig.suptitle(
-        f"{run.run_id} point {point}: {_setup_label(row['hole_diameter_m'], row['grain_diameter_m'])}, {drive}\n"
-        f"Φ = {row['flux_kg_s'] * 1e3:.4g} g/s {spread}",
+        f"{run.run_id} point {point}: {_setup_label(row['hole_diameter_m'], row['grain_diameter_m'])}, {drive}\n{phi}",
         fontsize=9,
         y=0.985,
     )
-    return _save(fig, out / "mt" / run.run_id / f"p{point:03d}.png", dpi=80)
+    return fig
 
 
 def all_figures(an: Analysis, runs: list[Run], out: pathlib.Path, mt: bool = True) -> dict:

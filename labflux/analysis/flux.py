@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from labflux import physics
 from labflux.errors import UserError
 
 
@@ -54,6 +55,34 @@ def fit_slope(t_s, mass_kg, transient_s: float = 0.0) -> SlopeFit:
         t_start_s=float(t[0]),
         t_end_s=float(t[-1]),
     )
+
+
+def runner_line(t_s, mass_kg, transient_s: float, metadata: dict) -> SlopeFit:
+    """One repeat's Φ and its error as the runner measured it, with the line through the
+    window's mean to draw: a finished repeat's fit from its m(t) file's ``metadata`` (what the
+    journal and the summary hold), else the runner's estimator (``fit_flux``) on the samples so
+    far; the least-squares slope while the series is too short for it. Every display of a
+    repeat's Φ (``labflux watch``, the web, the m(t) quality figure) draws this one."""
+    line = fit_slope(t_s, mass_kg, transient_s)
+    t, m = _window(t_s, mass_kg, transient_s)
+    recorded = metadata.get("flux_kg_s")
+    if isinstance(recorded, (int, float)) and math.isfinite(recorded):
+        stderr = metadata.get("flux_stderr_kg_s")
+        flux_kg_s = float(recorded)
+        stderr_kg_s = float(stderr) if isinstance(stderr, (int, float)) else math.nan
+    else:
+        try:
+            grain_kg = None
+            if metadata.get("grain_diameter_m") and metadata.get("particle_density_kg_m3"):
+                grain_kg = physics.grain_mass_kg(
+                    float(metadata["grain_diameter_m"]), float(metadata["particle_density_kg_m3"])
+                )
+            fit = fit_flux(t_s, mass_kg, transient_s, grain_kg)
+        except (UserError, ValueError):
+            return line
+        flux_kg_s, stderr_kg_s = fit.flux_kg_s, fit.stderr_kg_s
+    intercept = float(np.mean(m) - flux_kg_s * np.mean(t))
+    return SlopeFit(flux_kg_s, stderr_kg_s, intercept, line.n_samples, line.t_start_s, line.t_end_s)
 
 
 # -- the honest per-repeat estimator ------------------------------------------------------------

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from labflux.analysis import fits as _fits
+from labflux.analysis.columns import MEASURED, POINTS_COLUMNS
 from labflux.analysis.runs import Run, combined_points, load_runs
 from labflux.errors import UserError
 from labflux.version import __version__
@@ -107,7 +108,9 @@ def _points_table(an: _fits.Analysis):
     if an.beverloo is not None:
         df["in_beverloo_fit"] = df.index.isin(list(an.beverloo.used))
     df = df.drop(columns=["setup_key", "run_index", "phi0_ref"])
-    return df
+    # the run's id, the summary's columns as the run wrote them, then the analysis's (columns.py)
+    added = [c for c in POINTS_COLUMNS if c in df.columns]
+    return df[[added[0], *(c for c in df.columns if c not in POINTS_COLUMNS), *added[1:]]]
 
 
 # --------------------------------------------------------------------------------------------
@@ -173,8 +176,45 @@ def render_report(an: _fits.Analysis, runs: list[Run], figs: dict, out: pathlib.
     for r in runs:
         for note in r.notes:
             L.append(f"\n> note: {note}")
-    L += ["", "## Fits", "", "Values with standard errors (`fits.json` has every number).", ""]
-    L += ["| quantity | value | χ²/dof | points | notes |", "|---|---|---|---|---|"]
+    L += [
+        "",
+        "## Fits",
+        "",
+        f"Values with standard errors (`fits.json` has every number), of the {an.flux.words} Φ "
+        f"(`{an.flux.value}`: the measured Φ referred to the bed-mass law's reference depth).",
+        "",
+    ]
+    rows = _fit_rows(an)
+    if rows:
+        L += ["| quantity | value | χ²/dof | points | notes |", "|---|---|---|---|---|", *rows]
+    else:
+        L.append(
+            "No fit: these runs support none of the paper's fits (each is listed under *Not fitted* with what it "
+            "needs); the Φ0 references and every point's Φ/Φ0 are below."
+        )
+    L += _collapse_words(an)
+    if an.refused:
+        L += ["", "### Not fitted", ""]
+        L += [f"- {msg}" for msg in an.refused.values()]
+    flagged = _flagged_points(runs)
+    if flagged:
+        L += [
+            "",
+            "### Flagged points",
+            "",
+            "The run's quality gates flagged these points (their repeats count, with the "
+            'finding; README, "Quality gates"):',
+            "",
+        ]
+        L += [f"- `{run_id}` point {point}: {notes}" for run_id, point, notes in flagged]
+    L += _references_and_figures(an, figs, out)
+    L += _points_section(an, figs, out)
+    return "\n".join(L) + "\n"
+
+
+def _fit_rows(an: _fits.Analysis) -> list[str]:
+    """The fits table's rows, one a fitted quantity (none when nothing could be fitted)."""
+    L: list[str] = []
     if an.beverloo:
         b = an.beverloo
         note = f"Φ0 = C ρ_B g^½ (D − k d)^{{5/2}} on the unvibrated points; {b.n_holes} holes; weights {b.weighting}"
@@ -209,6 +249,12 @@ def render_report(an: _fits.Analysis, runs: list[Run], figs: dict, out: pathlib.
             L.append(
                 f"| collapse scatter, all Γ | {vals} | | {ca.n_points} | the same measure with the Γ < {c.gamma_min:g} points |"
             )
+    return L
+
+
+def _collapse_words(an: _fits.Analysis) -> list[str]:
+    """Which abscissa Φ/Φ0 collapses against most tightly, in words."""
+    L: list[str] = []
     if an.collapse:
         sc = an.collapse.scatter
         best = min(sc, key=lambda n: sc[n].value)
@@ -221,20 +267,11 @@ def render_report(an: _fits.Analysis, runs: list[Run], figs: dict, out: pathlib.
         ]
         if an.collapse.note:
             L += ["", f"> note: {an.collapse.note}."]
-    if an.refused:
-        L += ["", "### Not fitted", ""]
-        L += [f"- {msg}" for msg in an.refused.values()]
-    flagged = _flagged_points(runs)
-    if flagged:
-        L += [
-            "",
-            "### Flagged points",
-            "",
-            "The run's quality gates flagged these points (their repeats count, with the "
-            'finding; README, "Quality gates"):',
-            "",
-        ]
-        L += [f"- `{run_id}` point {point}: {notes}" for run_id, point, notes in flagged]
+    return L
+
+
+def _references_and_figures(an: _fits.Analysis, figs: dict, out: pathlib.Path) -> list[str]:
+    L: list[str] = []
     # Φ0 references
     vib = an.points[an.points["vibrated"]]
     if not vib.empty:
@@ -244,22 +281,22 @@ def render_report(an: _fits.Analysis, runs: list[Run], figs: dict, out: pathlib.
             "",
             "Φ/Φ0 divides each point by the Φ0 of its hole and grains: from the unvibrated points of "
             "that setup in the same run (inverse-variance mean), else in the other runs given, else from the Beverloo fit "
-            "(for grain sizes it saw only).",
+            "(for grain sizes it saw only). Φ0 is of the depth-corrected Φ, as Φ is.",
             "",
-            "| run | D [mm] | d [mm] | Φ0 ± standard error [g/s] | source | vibrated points |",
+            f"| run | D [mm] | d [mm] | Φ0 {an.flux.words} ± standard error [g/s] | source | vibrated points |",
             "|---|---|---|---|---|---|",
         ]
         for (run_id, key), g in vib.groupby(["run_id", "setup_key"], sort=False):
             L.append(
-                f"| `{run_id}` | {key[0] * 1e-4:g} | {key[1] * 1e-4:g} | {_f(g['phi0_kg_s'].iloc[0] * 1e3, '{:.4g}')} ± "
-                f"{_f(g['phi0_stderr_kg_s'].iloc[0] * 1e3, '{:.2g}')} | {g['phi0_source'].iloc[0] or 'none (no Φ/Φ0)'} | {len(g)} |"
+                f"| `{run_id}` | {key[0] * 1e-4:g} | {key[1] * 1e-4:g} | {_f(g[an.flux.phi0].iloc[0] * 1e3, '{:.4g}')} ± "
+                f"{_f(g[an.flux.phi0_stderr].iloc[0] * 1e3, '{:.2g}')} | {g['phi0_source'].iloc[0] or 'none (no Φ/Φ0)'} | {len(g)} |"
             )
     # figures
     L += ["", "## Figures", ""]
     captions = {
-        "fig1": "Fig. 1: unvibrated flux Φ0 against hole diameter D, with the Beverloo fit (error bars: std of repeats).",
+        "fig1": "Fig. 1: unvibrated flux Φ0 (depth-corrected) against hole diameter D, with the Beverloo fit (error bars: std of repeats).",
         "fig2": "Fig. 2: Φ/Φ0 against amplitude A, one colour per hole, one marker per Γ (open: Γ below the fit cut).",
-        "fig3": "Fig. 3: Φ against A (a), v_max (b) and Γ (c); one colour per Γ.",
+        "fig3": "Fig. 3: Φ (depth-corrected) against A (a), v_max (b) and Γ (c); one colour per Γ.",
         "fig4": "Fig. 4: Φ/Φ0 against v_max with the fitted eq. 5 (solid in the fit range, dashed beyond); inset α against d.",
     }
     for key, cap in captions.items():
@@ -271,19 +308,28 @@ def render_report(an: _fits.Analysis, runs: list[Run], figs: dict, out: pathlib.
     mt = figs.get("mt") or {}
     if mt:
         L += [
-            "m(t) quality figures, one per point (repeats with their fitted lines, residuals, repeat fluxes): `mt/<run>/pNNN.png`, "
+            "m(t) quality figures, one per point (repeats with their fitted lines, residuals, repeat fluxes; Φ measured, "
+            "as acquired): `mt/<run>/pNNN.png`, "
             "linked from the table below.",
             "",
         ]
+    return L
+
+
+def _points_section(an: _fits.Analysis, figs: dict, out: pathlib.Path) -> list[str]:
+    L: list[str] = []
+    mt = figs.get("mt") or {}
     # points
     L += [
         "## Points",
         "",
-        "Φ ± the standard deviation of its repeats (the paper's error bar; — with one repeat); "
+        "Φ measured (as acquired: the run's summary, `flux_kg_s`) and Φ depth-corrected (`flux_depth_corrected_kg_s`, "
+        "what the fits use) ± the standard deviation of its repeats (the paper's error bar; — with one repeat); "
         "Φ/Φ0 ± its propagated standard error. Points and repeats are numbered from 0, as in the file names.",
         "",
-        "| run | point | D [mm] | d [mm] | f [Hz] | Γ | A [mm] | v_max [m/s] | Φ ± std [g/s] | Φ/Φ0 ± stderr | Φ0 from | in α fit | m(t) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| run | point | D [mm] | d [mm] | f [Hz] | Γ | A [mm] | v_max [m/s] | Φ measured ± std [g/s] | Φ depth-corrected ± std [g/s] "
+        "| Φ/Φ0 ± stderr | Φ0 from | in α fit | m(t) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     used = set()
     for a in an.alpha:
@@ -296,7 +342,8 @@ def render_report(an: _fits.Analysis, runs: list[Run], figs: dict, out: pathlib.
             f"| `{r['run_id']}` | {int(r['point'])} | {r['hole_diameter_m'] * 1e3:g} | {r['grain_diameter_m'] * 1e3:g} | "
             f"{_f(r['frequency_hz'], '{:.4g}') if vib_ else '0'} | {_f(r['gamma'], '{:g}') if vib_ else '0'} | "
             f"{_f(r['amplitude_m'] * 1e3) if vib_ else '0'} | {_f(r['vmax_m_s']) if vib_ else '0'} | "
-            f"{_f(r['flux_kg_s'] * 1e3, '{:.4g}')}{_pm_std(r['flux_std_kg_s'] * 1e3)} | "
+            f"{_f(r[MEASURED.value] * 1e3, '{:.4g}')}{_pm_std(r[MEASURED.std] * 1e3)} | "
+            f"{_f(r[an.flux.value] * 1e3, '{:.4g}')}{_pm_std(r[an.flux.std] * 1e3)} | "
             f"{(_f(r['ratio'], '{:.3f}') + ' ± ' + _f(r['ratio_err'], '{:.2g}')) if vib_ and np.isfinite(r['ratio']) else '—'} | "
             f"{(r['phi0_source'] or '—') if vib_ else '(reference)'} | {'yes' if idx in used else ''} | {link} |"
         )
@@ -309,4 +356,4 @@ def render_report(an: _fits.Analysis, runs: list[Run], figs: dict, out: pathlib.
         _fits.collapse_measure.__doc__.strip().replace("\n    ", "\n"),
         "",
     ]
-    return "\n".join(L) + "\n"
+    return L

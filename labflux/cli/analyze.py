@@ -65,12 +65,15 @@ def _main(args) -> int:
         mt_figures=not args.no_mt_figures,
     )
     an = res.analysis
+    print(
+        f"Fits of the {an.flux.words} Φ ({an.flux.value}; the run's table and summary.csv give the measured Φ, flux_kg_s):"
+    )
     for ref in an.phi0_references():
         if ref["value_kg_s"] is None:
             continue
         error = f" ± {ref['stderr_kg_s'] * 1e3:.2g}" if ref["stderr_kg_s"] is not None else " (one repeat: no error)"
         print(
-            f"Φ0 (D = {ref['hole_diameter_m'] * 1e3:g} mm, d = {ref['grain_diameter_m'] * 1e3:g} mm) = "
+            f"Φ0 {an.flux.words} (D = {ref['hole_diameter_m'] * 1e3:g} mm, d = {ref['grain_diameter_m'] * 1e3:g} mm) = "
             f"{ref['value_kg_s'] * 1e3:.4g}{error} g/s ({ref['source']})"
         )
     ratios = [r for r in an.flux_ratios() if r["value"] is not None]

@@ -355,6 +355,7 @@ class AdaptiveDesign:
         """α's relative error as ``labflux analyze`` would state it for this setup now."""
         import pandas as pd  # heavy: only a running design fits, not planning or listing
 
+        from labflux.analysis.columns import DEPTH_CORRECTED
         from labflux.analysis.fits.depth import correct_for_depth  # pandas: as above
         from labflux.analysis.fits.dilation import fit_alpha  # pandas and scipy.optimize: as above
         from labflux.analysis.fits.reference import normalize  # pandas: as above
@@ -367,7 +368,7 @@ class AdaptiveDesign:
         df.insert(0, "run_id", "design")
         df["setup_key"] = setup_keys(df)
         try:
-            fits, _ = fit_alpha(normalize(correct_for_depth(df)))
+            fits, _ = fit_alpha(normalize(correct_for_depth(df), flux=DEPTH_CORRECTED))
         except UserError:
             return math.inf
         rel = [f.alpha.stderr / f.alpha.value for f in fits if f.alpha.value > 0]

@@ -55,41 +55,53 @@ def __getattr__(name: str):
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-#: The summary columns, one row per point, in file order.
-SUMMARY_COLUMNS: tuple[str, ...] = (
-    "point",
-    "setup",
-    "label",
-    "hole_diameter_m",
-    "grain_diameter_m",
-    "bulk_density_kg_m3",
-    "vibrated",
-    "frequency_hz",
-    "gamma",
-    "gamma_measured",
-    "amplitude_m",
-    "vmax_m_s",
-    "flux_kg_s",
-    "flux_std_kg_s",
-    "flux_sem_kg_s",
-    "n_repeats",
-    "acquisition_s",
-    "transient_s",
+#: The summary columns, one row per point, in file order: (name, unit, meaning). A column keeps
+#: its name and its meaning in every output that shows it (``analysis/points.csv``, the web's
+#: JSON, ``labflux watch``); a quantity worked out from one (the depth-corrected Φ) has a name
+#: of its own (``labflux.analysis.columns``).
+SUMMARY_COLUMN_DEFS: tuple[tuple[str, str, str], ...] = (
+    ("point", "1", "the point's number, from 0, as in the m(t) files' names (`p000_r00`)"),
+    ("setup", "1", "the setup's index in the protocol's `[[setup]]` list, from 0"),
+    ("label", "—", "the setup's label (`D6.4mm_d0.91mm` unless the protocol names it)"),
+    ("hole_diameter_m", "m", "hole diameter D"),
+    ("grain_diameter_m", "m", "grain diameter d"),
+    ("bulk_density_kg_m3", "kg/m³", "bulk density ρ_B of the grains at rest"),
+    ("vibrated", "bool", "the vessel is shaken (false: an unvibrated Φ0 reference point)"),
+    ("frequency_hz", "Hz", "drive frequency f (0 when unvibrated)"),
+    ("gamma", "1", "Γ = Aω²/g, the set-point"),
+    ("gamma_measured", "1", "Γ measured: the two sensors' mean over the point's repeats (NaN when unvibrated)"),
+    ("amplitude_m", "m", "peak amplitude A = Γ g / ω²"),
+    ("vmax_m_s", "m/s", "peak velocity v_max = A ω"),
+    ("flux_kg_s", "kg/s", "**Φ measured**: the mean of the repeats' fluxes, as acquired (no depth correction)"),
+    (
+        "flux_std_kg_s",
+        "kg/s",
+        "standard deviation of the repeats' measured fluxes, the paper's error bar (NaN: one repeat)",
+    ),
+    ("flux_sem_kg_s", "kg/s", "standard error of the mean measured Φ, std/√n"),
+    ("n_repeats", "1", "repeats that count"),
+    ("acquisition_s", "s", "each repeat's acquisition"),
+    ("transient_s", "s", "the start of each m(t) left out of its fit"),
     # the repeats' own errors (labflux.analysis.flux.point_statistics) and the bed's depth
-    "flux_weighted_kg_s",
-    "flux_weighted_stderr_kg_s",
-    "repeat_chi2_dof",
-    "repeat_excess_p",
-    "repeat_excess_fraction",
-    "bed_kg_mean",
-    "bed_layers_mean",
+    (
+        "flux_weighted_kg_s",
+        "kg/s",
+        "inverse-variance weighted mean of the repeats' measured fluxes, each referred to the point's mean bed depth",
+    ),
+    ("flux_weighted_stderr_kg_s", "kg/s", "its standard error, from the repeats' stated errors alone"),
+    ("repeat_chi2_dof", "1", "χ²/dof of the repeats about the weighted mean (1: their errors explain the scatter)"),
+    ("repeat_excess_p", "1", "P(χ² ≥ observed): small when the repeats scatter more than their errors allow"),
+    ("repeat_excess_fraction", "1", "the scatter beyond the repeats' errors, relative to the weighted mean"),
+    ("bed_kg_mean", "kg", "the bed's mass, mean over the point's repeats"),
+    ("bed_layers_mean", "layers", "the bed's depth in grain layers, mean over the point's repeats (NaN: unknown)"),
     # when the point's first and last repeat started (UTC, ISO 8601)
-    "first_start_utc",
-    "last_start_utc",
+    ("first_start_utc", "UTC", "when the point's first repeat started (ISO 8601)"),
+    ("last_start_utc", "UTC", "when its last repeat started"),
     # the quality gates (labflux.analysis.quality): "ok" or "flagged", and what was found
-    "quality",
-    "quality_notes",
+    ("quality", "—", "the quality gates' verdict: `ok` or `flagged`"),
+    ("quality_notes", "—", "what the gates found (empty when ok)"),
 )
+SUMMARY_COLUMNS: tuple[str, ...] = tuple(name for name, _, _ in SUMMARY_COLUMN_DEFS)
 
 #: Summary columns of wall-clock time (UTC, ISO 8601): the only ones two runs of the same
 #: protocol and seed do not share.

@@ -17,8 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from labflux import physics
-from labflux.analysis.flux import SlopeFit, fit_flux, fit_slope
+from labflux.analysis.flux import SlopeFit, runner_line
 from labflux.analysis.repeats import point_statistics
 from labflux.errors import UserError
 from labflux.protocol.labtime import finished_step_s
@@ -280,22 +279,6 @@ def _stat_key(path) -> tuple | None:
 
 
 # -- the current repeat -------------------------------------------------------------------------
-def _running_fit(t: np.ndarray, m: np.ndarray, transient_s: float, meta: dict) -> SlopeFit:
-    """The runner's estimator on the samples so far (its Φ and error), with the line through
-    the window's mean to draw; the least-squares slope while the series is too short for it."""
-    line = fit_slope(t, m, transient_s)
-    try:
-        grain_kg = None
-        if meta.get("grain_diameter_m") and meta.get("particle_density_kg_m3"):
-            grain_kg = physics.grain_mass_kg(float(meta["grain_diameter_m"]), float(meta["particle_density_kg_m3"]))
-        flux = fit_flux(t, m, transient_s, grain_kg)
-    except (UserError, ValueError):
-        return line
-    sel = (t >= line.t_start_s) & (t <= line.t_end_s)
-    intercept = float(np.mean(m[sel]) - flux.flux_kg_s * np.mean(t[sel]))
-    return SlopeFit(flux.flux_kg_s, flux.stderr_kg_s, intercept, line.n_samples, line.t_start_s, line.t_end_s)
-
-
 def _current_repeat(
     run_dir: pathlib.Path, acquired: list[RepeatRecord], transient_s: float, acquisition_s: float
 ) -> CurrentRepeat | None:
@@ -308,7 +291,7 @@ def _current_repeat(
     transient_s = float(meta.get("transient_s", transient_s))
     fit, note = None, ""
     try:
-        fit = _running_fit(t, m, transient_s, meta)
+        fit = runner_line(t, m, transient_s, meta)
     except UserError:
         note = f"fit after {transient_s:g} s: too few samples yet"
     vibrated = bool(meta.get("vibrated", False))

@@ -64,7 +64,7 @@ def header_lines(frame: Frame) -> list[str]:
 
 def point_lines(points: list[PointFlux], limit: int) -> list[str]:
     """One line a point: parameters and Φ ± std (std only with two repeats or more)."""
-    lines = ["point  f (Hz)    Γ  v_max (m/s)  Φ (g/s)  ± std    n"]
+    lines = ["point  f (Hz)    Γ  v_max (m/s)  Φ meas.  ± std    n  (Φ measured, g/s)"]
     for p in points[-limit:] if limit > 0 else []:
         std = f"{p.flux_std_kg_s * 1e3:7.3f}" if math.isfinite(p.flux_std_kg_s) else "      –"
         drive = (
@@ -169,8 +169,8 @@ def _draw_flux(plt, points: list[PointFlux]) -> str:
     margin = 0.1 * (hi - lo) if hi > lo else max(0.05 * abs(hi), 1e-3)
     plt.ylim(lo - margin, hi + margin)
     plt.xlabel("v_max (m/s)")
-    plt.ylabel("Φ (g/s)")
-    return "Φ of each point ± std of its repeats"
+    plt.ylabel("Φ measured (g/s)")
+    return "Φ measured of each point ± std of its repeats"
 
 
 def _draw_gamma(plt, c: CurrentRepeat | None) -> str:
@@ -228,6 +228,6 @@ def draw_figure(frame: Frame, fig) -> None:
     if frame.points:
         ax_flux.legend(fontsize=7)
     ax_mt.set(xlabel="t (s)", ylabel="m (g)")
-    ax_flux.set(xlabel="v_max (m/s)", ylabel="Φ (g/s)")
+    ax_flux.set(xlabel="v_max (m/s)", ylabel="Φ measured (g/s)")
     ax_gamma.set(xlabel="t (s)", ylabel="Γ")
     fig.tight_layout(rect=(0, 0, 1, 0.88))

@@ -9,6 +9,7 @@ import numpy as np
 import pandas as pd
 
 from labflux import physics
+from labflux.analysis.columns import MEASURED, FluxColumns
 from labflux.analysis.fits.cuts import MIN_BEVERLOO_HOLES, MIN_BEVERLOO_HOLES_FREE_EXPONENT
 from labflux.analysis.fits.lsq import Estimate, json_number, point_sigma_kg_s, weighted_fit
 from labflux.errors import UserError
@@ -64,12 +65,13 @@ class BeverlooFit:
         }
 
 
-def fit_beverloo(points: pd.DataFrame, free_exponent: bool = False) -> BeverlooFit:
+def fit_beverloo(points: pd.DataFrame, free_exponent: bool = False, flux: FluxColumns = MEASURED) -> BeverlooFit:
     """C and k of Φ0 = C ρ_B g^½ (D − k d)^{5/2} on the unvibrated points (ρ_B, d per point).
 
     With ``free_exponent`` the exponent n is fitted too, Φ0 = C ρ_B g^½ d^{5/2} (D/d − k)^n: the
-    test of the law itself (the DEM's hole sweep, ``labflux bench dem beverloo``)."""
-    rows = points[(~points["vibrated"]) & np.isfinite(points["flux_kg_s"]) & (points["flux_kg_s"] > 0)]
+    test of the law itself (the DEM's hole sweep, ``labflux bench dem beverloo``). ``flux``: which
+    Φ it fits (``labflux analyze``: the depth-corrected one)."""
+    rows = points[(~points["vibrated"]) & np.isfinite(points[flux.value]) & (points[flux.value] > 0)]
     holes = np.unique(np.round(rows["hole_diameter_m"].to_numpy() * 1e7))
     need = MIN_BEVERLOO_HOLES_FREE_EXPONENT if free_exponent else MIN_BEVERLOO_HOLES
     if holes.size < need:
@@ -81,8 +83,8 @@ def fit_beverloo(points: pd.DataFrame, free_exponent: bool = False) -> BeverlooF
     D = rows["hole_diameter_m"].to_numpy(float)
     d = rows["grain_diameter_m"].to_numpy(float)
     rho = rows["bulk_density_kg_m3"].to_numpy(float)
-    y = rows["flux_kg_s"].to_numpy(float)
-    sigma = point_sigma_kg_s(rows)
+    y = rows[flux.value].to_numpy(float)
+    sigma = point_sigma_kg_s(rows, flux)
 
     def model(x, c, k):
         return physics.beverloo_flux_kg_s(x[0], x[1], x[2], c, k)

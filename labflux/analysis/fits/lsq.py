@@ -11,6 +11,7 @@ import numpy as np
 import pandas as pd
 from scipy.optimize import OptimizeWarning, curve_fit
 
+from labflux.analysis.columns import MEASURED, FluxColumns
 from labflux.errors import UserError
 
 
@@ -31,14 +32,15 @@ def json_number(x):
     return x if math.isfinite(x) else None
 
 
-def point_sigma_kg_s(points: pd.DataFrame) -> np.ndarray:
-    """σ of each point's mean flux: ``flux_sem_kg_s`` if present, else std/√n (NaN if unknown)."""
-    std = points["flux_std_kg_s"].to_numpy(float)
+def point_sigma_kg_s(points: pd.DataFrame, flux: FluxColumns = MEASURED) -> np.ndarray:
+    """σ of each point's mean ``flux`` (the measured Φ unless told): its SEM column if present,
+    else std/√n (NaN if unknown)."""
+    std = points[flux.std].to_numpy(float)
     n = points["n_repeats"].to_numpy(float)
     with np.errstate(invalid="ignore", divide="ignore"):
         sem = np.where(n > 1, std / np.sqrt(n), np.nan)
-    if "flux_sem_kg_s" in points:
-        given = points["flux_sem_kg_s"].to_numpy(float)
+    if flux.sem in points:
+        given = points[flux.sem].to_numpy(float)
         sem = np.where(np.isfinite(given) & (given > 0), given, sem)
     return sem
 

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 
 import pandas as pd
 
+from labflux.analysis.columns import DEPTH_CORRECTED, FluxColumns
 from labflux.analysis.fits.beverloo import BeverlooFit, fit_beverloo
 from labflux.analysis.fits.collapse import CollapseResult, collapse_measure
 from labflux.analysis.fits.cuts import DEFAULT_GAMMA_MIN, DEFAULT_VMAX_MAX_M_S
@@ -28,6 +29,7 @@ class Analysis:
     refused: dict[str, str] = field(default_factory=dict)
     gamma_min: float | None = DEFAULT_GAMMA_MIN
     vmax_max: float | None = DEFAULT_VMAX_MAX_M_S
+    flux: FluxColumns = DEPTH_CORRECTED  #: the Φ the fits, Φ0 and Φ/Φ0 are of
 
     def fits_json(self) -> dict:
         out: dict = {}
@@ -51,6 +53,7 @@ class Analysis:
                     name: est.as_json() for name, est in self.collapse_all.scatter.items()
                 } | {"n_points": self.collapse_all.n_points}
         sources = self.points.loc[self.points["vibrated"], "phi0_source"].dropna()
+        out["flux"] = {"fitted": self.flux.words, "column": self.flux.value}
         out["phi0_source"] = sorted(set(sources))
         out["phi0"] = self.phi0_references()
         out["flux_ratio"] = self.flux_ratios()
@@ -61,7 +64,7 @@ class Analysis:
 
     def phi0_references(self) -> list[dict]:
         """The Φ0 each setup's vibrated points are divided by, one entry a run and setup."""
-        vib = self.points[self.points["vibrated"] & self.points["phi0_kg_s"].notna()]
+        vib = self.points[self.points["vibrated"] & self.points[self.flux.phi0].notna()]
         out = []
         for (run_id, _), g in vib.groupby(["run_id", "setup_key"], sort=False):
             r = g.iloc[0]
@@ -70,8 +73,9 @@ class Analysis:
                     "run_id": run_id,
                     "hole_diameter_m": float(r["hole_diameter_m"]),
                     "grain_diameter_m": float(r["grain_diameter_m"]),
-                    "value_kg_s": json_number(r["phi0_kg_s"]),
-                    "stderr_kg_s": json_number(r["phi0_stderr_kg_s"]),
+                    "value_kg_s": json_number(r[self.flux.phi0]),
+                    "stderr_kg_s": json_number(r[self.flux.phi0_stderr]),
+                    "flux": self.flux.words,
                     "source": r["phi0_source"],
                 }
             )
@@ -100,16 +104,18 @@ def analyse(
     vmax_max: float | None = DEFAULT_VMAX_MAX_M_S,
     collapse_gamma_min: float | None = DEFAULT_GAMMA_MIN,
 ) -> Analysis:
-    """Every fit the points support; each one they cannot support is in ``refused`` with why."""
+    """Every fit the points support, of the depth-corrected Φ; each one they cannot support is
+    in ``refused`` with why."""
     refused: dict[str, str] = {}
+    flux = DEPTH_CORRECTED
     points = correct_for_depth(points)
     bev = None
     try:
-        bev = fit_beverloo(points)
+        bev = fit_beverloo(points, flux=flux)
     except UserError as exc:
         refused["beverloo"] = str(exc)
-    norm = normalize(points, bev)
-    result = Analysis(points=norm, beverloo=bev, refused=refused, gamma_min=gamma_min, vmax_max=vmax_max)
+    norm = normalize(points, bev, flux)
+    result = Analysis(points=norm, beverloo=bev, refused=refused, gamma_min=gamma_min, vmax_max=vmax_max, flux=flux)
     if not norm["vibrated"].any():
         refused["alpha"] = "α fit refused: the runs have no vibrated point"
         refused["collapse"] = "collapse measure refused: the runs have no vibrated point"

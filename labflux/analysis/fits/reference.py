@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pandas as pd
 
+from labflux.analysis.columns import MEASURED, FluxColumns
 from labflux.analysis.fits.beverloo import MIN_BEVERLOO_HOLES, BeverlooFit
 from labflux.analysis.fits.lsq import point_sigma_kg_s
 from labflux.errors import UserError
@@ -20,34 +21,35 @@ def _pooled_reference(y: np.ndarray, sem: np.ndarray) -> tuple[float, float]:
     return float(np.mean(y)), (float(np.std(y, ddof=1) / math.sqrt(y.size)) if y.size > 1 else math.nan)
 
 
-def phi0_references(points: pd.DataFrame) -> tuple[dict, dict]:
+def phi0_references(points: pd.DataFrame, flux: FluxColumns = MEASURED) -> tuple[dict, dict]:
     """Φ0 of each hole-and-grains pair from its unvibrated points (inverse-variance mean):
     per run, keyed (run_id, setup_key), and over all runs, keyed setup_key."""
-    rows = points[(~points["vibrated"]) & np.isfinite(points["flux_kg_s"]) & (points["flux_kg_s"] > 0)]
-    sem_all = point_sigma_kg_s(rows)
+    rows = points[(~points["vibrated"]) & np.isfinite(points[flux.value]) & (points[flux.value] > 0)]
+    sem_all = point_sigma_kg_s(rows, flux)
     per_run: dict = {}
     pooled: dict = {}
     for keys, table in ((["run_id", "setup_key"], per_run), (["setup_key"], pooled)):
         for key, grp in rows.groupby(keys if len(keys) > 1 else keys[0]):
             sem = sem_all[rows.index.get_indexer(grp.index)]
-            value, stderr = _pooled_reference(grp["flux_kg_s"].to_numpy(float), sem)
+            value, stderr = _pooled_reference(grp[flux.value].to_numpy(float), sem)
             table[key] = {"value": value, "stderr": stderr, "n_points": int(len(grp))}
     return per_run, pooled
 
 
-def normalize(points: pd.DataFrame, beverloo: BeverlooFit | None = None) -> pd.DataFrame:
+def normalize(points: pd.DataFrame, beverloo: BeverlooFit | None = None, flux: FluxColumns = MEASURED) -> pd.DataFrame:
     """Φ/Φ0 for every point, with Φ0 from the unvibrated points of the same hole and grains
     (of the same run when it has them, else of the other runs), or else from the Beverloo fit
-    (only for grain sizes the fit saw).
+    (only for grain sizes the fit saw), all of the one Φ ``flux`` names (``labflux analyze``: the
+    depth-corrected one; the fit, if given, must be of the same).
 
-    Adds ``phi0_kg_s``, ``phi0_stderr_kg_s``, ``phi0_source`` ("unvibrated", "unvibrated,
+    Adds Φ0 and its standard error (``flux.phi0``, ``flux.phi0_stderr``), ``phi0_source`` ("unvibrated", "unvibrated,
     other runs", "beverloo" or None), ``phi0_ref`` (which reference: points sharing it share
     its error), ``ratio``, ``ratio_err`` (the error bar: the point's std and Φ0's stderr
     propagated), ``ratio_sem`` (the point's own σ of the mean, for weighting) and
     ``phi0_rel_err``.
     """
     out = points.copy()
-    per_run, pooled = phi0_references(points)
+    per_run, pooled = phi0_references(points, flux)
     phi0 = np.full(len(out), np.nan)
     phi0_err = np.full(len(out), np.nan)
     source: list[str | None] = [None] * len(out)
@@ -71,17 +73,17 @@ def normalize(points: pd.DataFrame, beverloo: BeverlooFit | None = None) -> pd.D
             est = beverloo.phi0(D, d, rho)
             if est.value > 0:
                 phi0[i], phi0_err[i], source[i], ref_id[i] = est.value, est.stderr, "beverloo", "beverloo"
-    flux = out["flux_kg_s"].to_numpy(float)
-    std = out["flux_std_kg_s"].to_numpy(float)
-    sem = point_sigma_kg_s(out)
+    value = out[flux.value].to_numpy(float)
+    std = out[flux.std].to_numpy(float)
+    sem = point_sigma_kg_s(out, flux)
     with np.errstate(invalid="ignore", divide="ignore"):
-        ratio = flux / phi0
+        ratio = value / phi0
         rel0 = phi0_err / phi0
         out["ratio"] = ratio
-        out["ratio_err"] = np.abs(ratio) * np.sqrt((std / flux) ** 2 + np.nan_to_num(rel0) ** 2)
-        out["ratio_sem"] = np.abs(ratio) * sem / flux
-    out["phi0_kg_s"] = phi0
-    out["phi0_stderr_kg_s"] = phi0_err
+        out["ratio_err"] = np.abs(ratio) * np.sqrt((std / value) ** 2 + np.nan_to_num(rel0) ** 2)
+        out["ratio_sem"] = np.abs(ratio) * sem / value
+    out[flux.phi0] = phi0
+    out[flux.phi0_stderr] = phi0_err
     out["phi0_rel_err"] = rel0
     out["phi0_source"] = source
     out["phi0_ref"] = ref_id

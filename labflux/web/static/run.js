@@ -70,7 +70,7 @@ function makePlots() {
                                    points: {show: true, size: 8, stroke: color, fill: color}});
   plots.flux = base("plot-flux", [
     {label: "v_max (m/s)"}, dots("vibrated", COLORS.vib), dots("unvibrated (v_max 0)", COLORS.ref),
-  ], [{label: "v_max (m/s)"}, {label: "Φ (g/s)"}], {
+  ], [{label: "v_max (m/s)"}, {label: "Φ measured (g/s)"}], {
     hooks: {draw: [errorBars]},
     scales: {x: {time: false, range: (u, min, max) => padRange(min, max)},
              y: {range: (u, min, max) => fluxRange(u)}},
