@@ -89,12 +89,15 @@ def test_keyboard_interrupt_stops_a_python_run_safely_and_it_resumes(tmp_path, w
     assert done.path == folder and done.status == "complete" and (done.summary["n_repeats"] == 3).all()
 
 
-METADATA_PROTOCOL = SMALL_PROTOCOL + """
+METADATA_PROTOCOL = (
+    SMALL_PROTOCOL
+    + """
 [metadata]
 operator = "A. Bench"
 bead_batch = "GB-2026-07"
 humidity_percent = 31.5
 """
+)
 
 
 @pytest.mark.timeout(120)
@@ -104,10 +107,14 @@ def test_metadata_and_note_reach_the_manifest_and_the_summary(tmp_path, write_pr
     assert res.returncode == 0, res.stderr
     (folder,) = (tmp_path / "runs").iterdir()
     manifest = json.loads((folder / "manifest.json").read_text())
-    assert manifest["protocol"]["metadata"] == {"operator": "A. Bench", "bead_batch": "GB-2026-07",
-                                                "humidity_percent": 31.5, "note": "new plate"}
+    assert manifest["protocol"]["metadata"] == {
+        "operator": "A. Bench",
+        "bead_batch": "GB-2026-07",
+        "humidity_percent": 31.5,
+        "note": "new plate",
+    }
     summary = pd.read_parquet(folder / "summary.parquet")
-    assert tuple(summary.columns[:len(SUMMARY_COLUMNS)]) == SUMMARY_COLUMNS
+    assert tuple(summary.columns[: len(SUMMARY_COLUMNS)]) == SUMMARY_COLUMNS
     assert (summary["operator"] == "A. Bench").all() and (summary["humidity_percent"] == 31.5).all()
     assert (summary["note"] == "new plate").all()
     # every repeat has its UTC start; the summary its first and last
@@ -154,7 +161,7 @@ def test_run_then_analyze_is_a_chain_that_exits_0_with_phi0_and_ratios(tmp_path)
     (folder,) = out.iterdir()
     res = run_labflux("analyze", folder, "--no-mt-figures")
     assert res.returncode == 0, res.stderr
-    assert "Φ0 (D = 6.4 mm, d = 0.91 mm)" in res.stdout and "Φ/Φ0 at 3 vibrated point(s)" in res.stdout
+    assert "Φ0 depth-corrected (D = 6.4 mm, d = 0.91 mm)" in res.stdout and "Φ/Φ0 at 3 vibrated point(s)" in res.stdout
     fits = json.loads((folder / "analysis" / "fits.json").read_text())
     assert fits["phi0"][0]["source"] == "unvibrated" and len(fits["flux_ratio"]) == 3
     assert "no fit these runs support" not in res.stderr

@@ -2,9 +2,12 @@
 estimate, the run's progress bar, ``labflux watch``, ``protocols list`` and the dry run agree,
 and a finished run's lab time done is what its journal says happened."""
 
+import io
 import re
+from pathlib import Path
 
 import pytest
+from rich.console import Console
 
 from conftest import run_labflux
 from labflux.protocol import labtime
@@ -12,17 +15,23 @@ from labflux.protocol.plan import make_plan
 from labflux.protocol.spec import load_protocol
 from labflux.rigspec import RigSpec
 from labflux.running.prepare import prepare_run
-from labflux.running.progress import NullProgress
+from labflux.running.progress import NullProgress, RichProgress
 from labflux.running.session import execute_run
 from labflux.store import read_journal
 from labflux.watch import read_frame
+from labflux.watch.render import header_lines
+from labflux.web.catalog import RunRef
+from labflux.web.views import row_json
 
 
 class Recording(NullProgress):
     """A progress display that keeps what the runner told it."""
 
-    def start(self, plan, done_lab_s=0.0):
+    def start(self, plan, done_lab_s=0.0, **costs):
         self.total_s, self.done_s = plan.duration_s, done_lab_s
+
+    def run_complete(self):
+        self.completed = True
 
     def advance(self, lab_s):
         self.done_s += lab_s
@@ -43,9 +52,9 @@ def test_a_finished_runs_lab_time_done_is_what_its_journal_says_happened(finishe
     steps = [e for e in events if e["event"] == "step_done"]
     acquired = [e for e in steps if e["kind"] == "acquire"]
     operator = [e for e in steps if e["kind"] not in ("acquire", "skipped")]
-    happened_s = (sum(10.0 + labtime.TARE_S + e["settle_s"] if e["settle_s"] else 10.0 + labtime.TARE_S
-                      for e in acquired)
-                  + sum(labtime.OPERATOR_STEP_S[e["kind"]] for e in operator))
+    happened_s = sum(
+        10.0 + labtime.TARE_S + e["settle_s"] if e["settle_s"] else 10.0 + labtime.TARE_S for e in acquired
+    ) + sum(labtime.OPERATOR_STEP_S[e["kind"]] for e in operator)
     frame = read_frame(run_dir)
     assert frame.lab_done_s == pytest.approx(happened_s)
     assert shown.done_s == pytest.approx(happened_s)  # the progress bar counted the same
@@ -84,3 +93,67 @@ def test_protocols_list_and_the_dry_run_state_the_same_lab_time():
     row = next(line for line in listed.stdout.splitlines() if line.strip("│ ").startswith("quickstart"))
     assert shown in row and labtime.format_lab_time(plan.acquisition_total_s) in row
     assert re.search(rf"Estimated lab time \({re.escape(labtime.MEANING)}\): {re.escape(shown)} ", dry.stdout)
+
+
+class Sampling(RichProgress):
+    """The progress bar, asked at each repeat's start what is left, beside ``labflux watch``'s
+    frame and the web's JSON of the run folder as it stands then, and the rig's clock then
+    (the last finished step's ``rig_state``)."""
+
+    def __init__(self):
+        super().__init__(Console(file=io.StringIO(), width=120))
+        self.run_dir = None
+        self.samples = []
+
+    def repeat_started(self, point, repeat):
+        super().repeat_started(point, repeat)
+        done = [e for e in read_journal(self.run_dir / "journal.jsonl") if e["event"] == "step_done"]
+        rig_now_s = done[-1]["rig_state"]["t_s"] if done else 0.0
+        frame = read_frame(self.run_dir)
+        web = row_json(RunRef(self.run_dir.name, self.run_dir, self.run_dir.parent), frame)
+        self.samples.append((rig_now_s, self.eta().rig_left_s, frame.rig_left_s, web["rig_left_s"]))
+
+
+@pytest.mark.timeout(120)
+def test_the_bar_watch_and_the_web_give_one_eta_within_10_percent_of_the_real_finish_in_rig_time(tmp_path):
+    # the simulated operator acts at once: its steps' planned minutes (a third of the quick
+    # start's lab time) cost no rig time, and no ETA may count them
+    prepared = prepare_run("quickstart")
+    assert prepared.plan.operator_total_s > 0.3 * prepared.plan.duration_s
+    shown = Sampling()
+    done = execute_run(prepared, out=tmp_path, progress=shown, announce=lambda d: setattr(shown, "run_dir", Path(d)))
+    steps = [e for e in read_journal(done.run_dir / "journal.jsonl") if e["event"] == "step_done"]
+    finish_rig_s = steps[-1]["rig_state"]["t_s"]
+    assert len(shown.samples) == prepared.plan.n_acquisitions
+    for rig_now_s, bar_s, watch_s, web_s in shown.samples:
+        real_left_s = finish_rig_s - rig_now_s
+        assert watch_s == pytest.approx(bar_s) and web_s == pytest.approx(bar_s)  # one function
+        assert bar_s == pytest.approx(real_left_s, rel=0.10), (rig_now_s, bar_s, real_left_s)
+    frame = read_frame(done.run_dir)
+    assert frame.rig_left_s == 0.0 and frame.eta_s == 0.0  # complete
+
+
+def test_an_operator_step_a_person_does_counts_in_what_is_left_a_simulated_one_does_not():
+    # done: 300 s of lab time, 100 s of it an operator step; the plan counted 310 s for them
+    common = dict(estimated_s=1000.0, estimated_operator_s=400.0, done=labtime.Done(300.0, 100.0, 310.0))
+    person = labtime.eta(**common, operator_spends_rig_time=True, spent_rig_s=300.0, wall_s=600.0)
+    sim = labtime.eta(**common, operator_spends_rig_time=False, spent_rig_s=200.0, wall_s=20.0)
+    assert person.rig_left_s == 690.0 and person.wall_left_s == pytest.approx(1380.0)
+    assert sim.rig_left_s == 390.0 and sim.wall_left_s == pytest.approx(39.0)
+    # nothing spent yet: the rig time left is known, the wall time it takes is not
+    assert labtime.eta(**common, operator_spends_rig_time=False, spent_rig_s=0.0, wall_s=5.0).wall_left_s is None
+
+
+@pytest.mark.timeout(120)
+def test_a_complete_run_stands_at_100_percent_on_the_bar_watch_and_the_web(tmp_path):
+    buf = io.StringIO()
+    shown = RichProgress(Console(file=buf, width=160, force_terminal=False))
+    done = execute_run(
+        prepare_run("quickstart", overrides={"acquisition_s": 10, "repeats": 2}), out=tmp_path, progress=shown
+    )
+    # the plan counts each settle at its estimate, which the measured settles undercut: done < estimate
+    frame = read_frame(done.run_dir)
+    assert frame.lab_done_s < frame.lab_estimate_s
+    assert "100.0%" in buf.getvalue().splitlines()[-1]
+    assert frame.progress == 1.0 and "(100 %)" in header_lines(frame)[2]
+    assert row_json(RunRef(done.run_dir.name, done.run_dir, tmp_path), frame)["progress"] == 1.0

@@ -10,6 +10,14 @@ The planner's estimate (``plan.Schedule``), the run's progress bar and ETA
 ``labflux protocols list``, the dry run and the README all count with this module, so they
 agree. A plan counts a settle at its estimate; a finished repeat counts the settle its journal
 record measured (``settle_s``), so a finished run's lab time done is what happened.
+
+**One ETA** (``eta``), for the progress bar, ``labflux watch`` and the web alike: the lab time
+left that the backend really spends on its clock (``rig_left_s``), and the wall time that takes
+at the pace so far. An operator step costs rig time only when a person does it (the operator
+``waits_for_person``): the simulated rig's operator and the emulated one act at once, so their
+planned minutes are left out of what is left and of the pace. **Progress** (``progress_fraction``)
+is lab time done against the plan's estimate, and 1 once the run is complete (the plan counts
+each settle at its estimate, which the run's measured settles undercut).
 """
 
 from __future__ import annotations
@@ -94,6 +102,89 @@ class LabTime:
             elif isinstance(rec, OperatorStepDone):
                 lab.add_operator_step(str(rec.kind))
         return lab
+
+
+def rig_spent_s(lab_s: float, operator_s: float, operator_spends_rig_time: bool) -> float:
+    """Of ``lab_s`` lab time (``operator_s`` of it operator steps), what the backend spends on
+    its clock: all of it when a person does the operator steps, else all but them."""
+    return lab_s if operator_spends_rig_time else max(0.0, lab_s - operator_s)
+
+
+def planned_step_s(
+    record: RepeatRecord | SkippedRepeat | OperatorStepDone, acquisition_s: float, hold_s: float
+) -> float:
+    """What the plan counted for a step now finished (``plan.Schedule``: a vibrated repeat at a
+    new set-point's settle, one at rest with none, an operator step at its estimate; a skipped
+    repeat as a vibrated one, the plan's larger count): the estimate it takes out of what is left."""
+    if isinstance(record, OperatorStepDone):
+        return operator_step_s(str(record.kind))
+    vibrated = not isinstance(record, RepeatRecord) or record.settle_s is not None
+    return repeat_s(acquisition_s, planned_settle_s(vibrated, True, hold_s))
+
+
+@dataclass
+class Done:
+    """The finished steps of a run, as every ETA counts them: their lab time as it happened
+    (``lab_s``, ``operator_s`` of it operator steps) and the plan's estimate of them (``planned_s``)."""
+
+    lab_s: float = 0.0
+    operator_s: float = 0.0
+    planned_s: float = 0.0
+
+    def add(self, record: RepeatRecord | SkippedRepeat | OperatorStepDone, acquisition_s: float, hold_s: float) -> None:
+        lab_s = finished_step_s(record, acquisition_s)
+        self.lab_s += lab_s
+        self.operator_s += lab_s if isinstance(record, OperatorStepDone) else 0.0
+        self.planned_s += planned_step_s(record, acquisition_s, hold_s)
+
+    @classmethod
+    def of_records(cls, records, acquisition_s: float, hold_s: float) -> Done:
+        """The tally of finished steps (each once: a step's last record, as a resumed run may
+        journal it again)."""
+        last = {int(r.step): r for r in records}
+        done = cls()
+        for rec in last.values():
+            done.add(rec, acquisition_s, hold_s)
+        return done
+
+
+@dataclass(frozen=True)
+class Eta:
+    """What is left of a run: the rig time the backend will still spend, and the wall time
+    that takes at the pace so far (None before anything was spent, or when unknown)."""
+
+    rig_left_s: float
+    wall_left_s: float | None
+
+
+def eta(
+    *,
+    estimated_s: float,
+    estimated_operator_s: float,
+    done: Done,
+    operator_spends_rig_time: bool,
+    spent_rig_s: float,
+    wall_s: float,
+) -> Eta:
+    """The one ETA of a run: the plan's lab time (``estimated_s``, ``estimated_operator_s`` of
+    it operator steps) less its estimate of the steps done, counting the operator steps left
+    only when they cost rig time; the wall time left is that at the pace of this attempt so far
+    (``wall_s`` for ``spent_rig_s`` of rig-spending lab time)."""
+    left_s = max(0.0, estimated_s - done.planned_s)
+    left_operator_s = min(left_s, max(0.0, estimated_operator_s - done.operator_s))
+    rig_left_s = rig_spent_s(left_s, left_operator_s, operator_spends_rig_time)
+    if spent_rig_s <= 0.0 or wall_s <= 0.0:
+        return Eta(rig_left_s, None if rig_left_s > 0.0 else 0.0)
+    return Eta(rig_left_s, rig_left_s * wall_s / spent_rig_s)
+
+
+def progress_fraction(done_s: float, estimated_s: float, complete: bool) -> float:
+    """How far a run is, 0 to 1: lab time done against the plan's estimate, 1 once complete."""
+    if complete:
+        return 1.0
+    if estimated_s <= 0.0:
+        return 0.0
+    return min(1.0, max(0.0, done_s / estimated_s))
 
 
 def format_lab_time(s: float, seconds: bool = False) -> str:

@@ -255,6 +255,7 @@ class Acquisition:
         # the rest of the repeat's lab time (settle, tare), as ``labflux watch`` counts it from the record
         lab_s = labtime.repeat_s(self.plan.protocol.acquisition_s, float(record.settle_s or 0.0))
         self.progress.advance(lab_s - streamed.shown_s)
+        self.progress.step_finished(record)
 
 
 #: the record's fields an m(t) file's metadata carries, in this order, after the point's

@@ -25,6 +25,10 @@ def new_manifest(plan: Plan, protocol_path: str, protocol_sha256: str, rig: Rig,
         "n_points": len(plan.points),
         "n_acquisitions": plan.n_acquisitions,
         "estimated_lab_s": plan.duration_s,
+        # what of it is operator steps, and whether they cost rig time (a person does them):
+        # every ETA counts with both (labflux.protocol.labtime.eta)
+        "estimated_operator_s": plan.operator_total_s,
+        "operator_spends_rig_time": bool(rig.operator.waits_for_person),
         "started_utc": utc_now(),
         "finished_utc": None,
         "commit": _git_commit(),

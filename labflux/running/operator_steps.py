@@ -35,7 +35,7 @@ class OperatorSteps:
             **self.state.bed.estimate().fields(),
             rig_state=self.rig.snapshot(),
         )
-        self.progress.advance(labtime.operator_step_s(step.kind))
+        self.progress.operator_step_done(step.kind)
 
     def perform(self, i: int, step: OperatorStep) -> None:
         """An operator step done with the shaker off (the watchdog paused while a person works)."""

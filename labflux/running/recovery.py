@@ -60,9 +60,9 @@ class RecoveringAcquisition:
     def __call__(self, i: int, step: AcquireStep, event: Event = Event.STEP_DONE) -> None:
         state = self.state
         if step.point in state.skipped_points:
-            self.store.journal(
-                Event.STEP_DONE, **SkippedRepeat(i, step.point, step.repeat, state.skipped_points[step.point]).fields()
-            )
+            skipped = SkippedRepeat(i, step.point, step.repeat, state.skipped_points[step.point])
+            self.store.journal(Event.STEP_DONE, **skipped.fields())
+            self.progress.step_finished(skipped)
             return
         attempt = 0
         kept_files: list[str] = []
@@ -127,7 +127,9 @@ class RecoveringAcquisition:
         )
         if outcome.action == Recovery.SKIP_POINT:
             self.state.skipped_points[step.point] = outcome.detail
-            self.store.journal(Event.STEP_DONE, **SkippedRepeat(i, step.point, step.repeat, outcome.detail).fields())
+            skipped = SkippedRepeat(i, step.point, step.repeat, outcome.detail)
+            self.store.journal(Event.STEP_DONE, **skipped.fields())
+            self.progress.step_finished(skipped)
             return True
         if outcome.action != Recovery.REDO:
             raise _with_detail(fault, outcome.detail) from fault

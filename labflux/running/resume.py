@@ -13,7 +13,16 @@ from labflux.protocol.plan import Plan
 from labflux.running.runlog import log
 from labflux.running.state import RunState
 from labflux.store.integrity import damaged_repeats
-from labflux.store.records import BedEstimate, Event, PointRedone, RepeatRecord, Rewound, SkippedRepeat, parse_event
+from labflux.store.records import (
+    BedEstimate,
+    Event,
+    PointRedone,
+    RepeatRecord,
+    Rewound,
+    SkippedRepeat,
+    parse_event,
+    steps_done,
+)
 
 
 class Resume:
@@ -29,7 +38,9 @@ class Resume:
         events = self.store.events()
         #: repeats acquired from now are of a new segment (a discontinuity: the rig was left)
         self.state.segment = 1 + sum(1 for ev in events if ev["event"] == Event.RESUMED)
-        self.state.lab_done_s = labtime.LabTime.of_journal(events, self.plan.protocol.acquisition_s).total_s
+        proto = self.plan.protocol
+        self.state.lab_done_s = labtime.LabTime.of_journal(events, proto.acquisition_s).total_s
+        self.state.done_before = labtime.Done.of_records(steps_done(events), proto.acquisition_s, proto.settle.hold_s)
         cursor = _Cursor()
         for ev in events:
             replay = self._REPLAY.get(ev["event"])

@@ -99,7 +99,12 @@ class Runner:
             plan.n_acquisitions,
         )
         recorded = self._mark_running(resume)
-        self.progress.start(plan, done_lab_s=state.lab_done_s)
+        self.progress.start(
+            plan,
+            done_lab_s=state.lab_done_s,
+            done=state.done_before,
+            operator_spends_rig_time=bool(rig.operator.waits_for_person),
+        )
         self.heartbeat.start()
         try:
             with sigterm_as_interrupt():
@@ -166,10 +171,12 @@ class Runner:
                 "n_points": len(plan.points),
                 "n_acquisitions": plan.n_acquisitions,
                 "estimated_lab_s": plan.duration_s,
+                "estimated_operator_s": plan.operator_total_s,
             }
         store.update_manifest(status="complete", finished_utc=utc_now(), warnings=state.warnings, **design)
         finished = RunFinished(state.warnings)
         store.journal(finished.EVENT, sync=True, **finished.fields())  # last: how the run ended
+        self.progress.run_complete()
         return rows
 
     def _extend(self) -> bool:
@@ -185,6 +192,7 @@ class Runner:
             n_points=len(self.plan.points),
             n_acquisitions=self.plan.n_acquisitions,
             estimated_lab_s=self.plan.duration_s,
+            estimated_operator_s=self.plan.operator_total_s,
         )
         alpha, rel = decision.get("alpha"), decision.get("alpha_rel_error")
         where = f"α = {alpha:.4g} ± {rel * 100:.2f} %" if alpha is not None and rel is not None else "α not fitted yet"

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from labflux.protocol import labtime
 from labflux.running.bed import BedDepth
 from labflux.store.records import RepeatRecord
 from labflux.store.writer import RepeatWriter
@@ -27,6 +28,8 @@ class RunState:
     segment: int = 0  #: resumes before this attempt of the run
     first_new_step: int = 0  #: the first step this attempt does (0, or where a resume goes on)
     lab_done_s: float = 0.0  #: lab time of the steps finished before this attempt (resume)
+    #: the steps finished before this attempt, as the ETA counts them (``labtime.Done``)
+    done_before: labtime.Done = field(default_factory=labtime.Done)
     #: point → (step, repeats still to redo) of a point being redone whole after a resume
     pending_redos: dict[int, tuple[int, list[int]]] = field(default_factory=dict)
     skipped_points: dict[int, str] = field(default_factory=dict)  #: point → why its repeats are skipped

@@ -20,6 +20,7 @@ import numpy as np
 from labflux.analysis.flux import SlopeFit, runner_line
 from labflux.analysis.repeats import point_statistics
 from labflux.errors import UserError
+from labflux.protocol import labtime
 from labflux.protocol.labtime import finished_step_s
 from labflux.store.confirm import read_confirmation
 from labflux.store.contract import (
@@ -129,13 +130,17 @@ class Frame:
     lab_done_s: float  #: estimated lab time of the steps done, plus the current repeat's acquired time
     lab_estimate_s: float  #: the plan's estimate for the whole run (manifest)
     wall_elapsed_s: float | None  #: wall time since the run (or its latest resume) started
-    eta_s: float | None  #: wall time left at the pace so far; None when unknown
+    eta_s: float | None  #: wall time left at the pace so far (``labtime.eta``); None when unknown
     idle_s: float | None  #: wall time since the run last wrote its journal or m(t); None if unknown
     current: CurrentRepeat | None
     points: list[PointFlux] = field(default_factory=list)
     started_utc: str = ""  #: when the run was first started (the manifest), ISO 8601 UTC
     operator_wait: OperatorWait | None = None  #: the operator step waiting for a person, if any
     flagged: list[Flag] = field(default_factory=list)  #: repeats to look at (abandoned, skipped, outliers)
+    #: lab time left that the backend spends on its clock (``labtime.eta``: operator steps only
+    #: where a person does them); 0 once complete, None when not running
+    rig_left_s: float | None = None
+    progress: float = 0.0  #: 0 to 1 (``labtime.progress_fraction``): 1 once complete
 
     @property
     def running(self) -> bool:
@@ -166,7 +171,7 @@ def read_frame(run_dir, now: float | None = None, detail: bool = True) -> Frame:
     in_progress_s = _acquired_s(current) if current is not None and current.in_progress else 0.0
     lab_done_s = sum(_step_lab_s(e, acquisition_s) for e in done) + in_progress_s
     lab_estimate_s = float(manifest.get("estimated_lab_s") or 0.0)
-    wall_elapsed_s, eta_s = _pace(events, done, status, lab_done_s, in_progress_s, lab_estimate_s, acquisition_s, now)
+    wall_elapsed_s, left = _pace(events, done, status, in_progress_s, manifest, acquisition_s, now)
     return Frame(
         run_dir=run_dir,
         run_id=str(manifest.get("run_id") or run_dir.name),
@@ -181,13 +186,15 @@ def read_frame(run_dir, now: float | None = None, detail: bool = True) -> Frame:
         lab_done_s=lab_done_s,
         lab_estimate_s=lab_estimate_s,
         wall_elapsed_s=wall_elapsed_s,
-        eta_s=eta_s,
+        eta_s=None if left is None else left.wall_left_s,
         idle_s=_idle_s(run_dir, now) if status == "running" else None,
         current=current,
         points=_points(run_dir, status, acquired) if detail else [],
         started_utc=str(manifest.get("started_utc") or ""),
         operator_wait=_operator_wait(run_dir, events) if status == "running" else None,
         flagged=_flags(events),
+        rig_left_s=None if left is None else left.rig_left_s,
+        progress=labtime.progress_fraction(lab_done_s, lab_estimate_s, status == "complete"),
     )
 
 
@@ -433,8 +440,10 @@ def _step_lab_s(record: RepeatRecord | SkippedRepeat | OperatorStepDone, acquisi
     return finished_step_s(record, acquisition_s)
 
 
-def _pace(events, done, status, lab_done_s, in_progress_s, lab_estimate_s, acquisition_s, now):
-    """Wall time since the latest start (or resume) and the ETA at the lab-time pace since then."""
+def _pace(events, done, status, in_progress_s, manifest, acquisition_s, now):
+    """Wall time since the latest start (or resume), and what is left (``labtime.eta``, the
+    progress bar's): the rig time the backend will still spend, and the wall time that takes
+    at the pace since that start. None for what is left of a run not running (0 once complete)."""
     starts = [k for k, e in enumerate(events) if e.get("event") in BEGIN_EVENTS]
     begun = read_record(events[starts[-1]]) if starts else None
     if not isinstance(begun, RunBegun):
@@ -446,20 +455,23 @@ def _pace(events, done, status, lab_done_s, in_progress_s, lab_estimate_s, acqui
     t1 = _utc_seconds(ended[-1].get("utc")) if ended else None
     wall_s = max(0.0, (t1 if t1 is not None else now) - t0)
     if status == "complete":
-        return wall_s, 0.0
-    # The pace is wall time per lab second of acquiring (settle, tare, acquisition): an operator
-    # step takes what the person (or the emulated operator) takes, not the plan's estimate.
-    acquired_since_s = (
-        sum(
-            _step_lab_s(r, acquisition_s)
-            for r in done
-            if isinstance(r, RepeatRecord) and int(r.step) >= begun.first_step
-        )
-        + in_progress_s
-    )
-    if status != "running" or acquired_since_s <= 0.0 or wall_s <= 0.0:
+        return wall_s, labtime.Eta(0.0, 0.0)
+    if status != "running":
         return wall_s, None
-    return wall_s, max(0.0, lab_estimate_s - lab_done_s) * wall_s / acquired_since_s
+    # a run from before the manifest said so counted its operator steps as rig time
+    spends = bool(manifest.get("operator_spends_rig_time", True))
+    settle = ((manifest.get("protocol") or {}).get("settle")) or {}
+    hold_s = float(settle.get("hold_s") or 0.0)
+    tally = labtime.Done.of_records(done, acquisition_s, hold_s)
+    since = labtime.Done.of_records([r for r in done if int(r.step) >= begun.first_step], acquisition_s, hold_s)
+    return wall_s, labtime.eta(
+        estimated_s=float(manifest.get("estimated_lab_s") or 0.0),
+        estimated_operator_s=float(manifest.get("estimated_operator_s") or 0.0),
+        done=tally,
+        operator_spends_rig_time=spends,
+        spent_rig_s=labtime.rig_spent_s(since.lab_s + in_progress_s, since.operator_s, spends),
+        wall_s=wall_s,
+    )
 
 
 def _utc_seconds(text) -> float | None:

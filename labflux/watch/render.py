@@ -53,8 +53,14 @@ def header_lines(frame: Frame) -> list[str]:
         where = f"point {c.point} of {_span(f.n_points)}, repeat {c.repeat} of {_span(f.n_repeats)} ({c.stem}, {doing})"
     idle = f" · last write {f.idle_s:.0f} s ago" if f.idle_s is not None and f.idle_s >= 30 else ""
     lines.append(f"{where} · repeats done {f.acquisitions_done}/{f.n_acquisitions}{idle}")
-    pct = f" ({100 * f.lab_done_s / f.lab_estimate_s:.0f} %)" if f.lab_estimate_s > 0 else ""
-    eta = "done" if f.status == "complete" else f"ETA {hms(f.eta_s)} at the pace so far" if f.running else "not running"
+    pct = f" ({math.floor(100 * f.progress)} %)" if f.lab_estimate_s > 0 or f.status == "complete" else ""
+    eta = (
+        "done"
+        if f.status == "complete"
+        else f"rig time left {hms(f.rig_left_s)}, ETA {hms(f.eta_s)} at the pace so far"
+        if f.running
+        else "not running"
+    )
     lines.append(
         f"lab time {hms(f.lab_done_s)} of the plan's {hms(f.lab_estimate_s)}{pct} · "
         f"wall time {hms(f.wall_elapsed_s)} · {eta}"

@@ -47,7 +47,9 @@ def row_json(ref: RunRef, frame: Frame) -> dict:
         "lab_done_s": _num(f.lab_done_s),
         "lab_estimate_s": _num(f.lab_estimate_s),
         "wall_elapsed_s": _num(f.wall_elapsed_s),
-        "eta_s": _num(f.eta_s),
+        "eta_s": _num(f.eta_s),  #: wall time left (labtime.eta, as the progress bar and watch)
+        "rig_left_s": _num(f.rig_left_s),  #: the rig time the backend will still spend
+        "progress": _num(f.progress),  #: 0 to 1; 1 once complete
         "idle_s": _num(f.idle_s),
         "started_utc": f.started_utc or None,
         "flagged": [{"point": g.point, "repeat": g.repeat, "why": g.why, "detail": g.detail} for g in f.flagged],

@@ -31,7 +31,8 @@ function el(tag, attrs, ...children) {
 }
 
 function progressText(r) {
-  const pct = r.lab_estimate_s > 0 ? ` (${Math.round(100 * r.lab_done_s / r.lab_estimate_s)} %)` : "";
+  // the server's fraction (labtime.progress_fraction): 100 % once the run is complete, never before
+  const pct = r.progress !== null && r.progress !== undefined ? ` (${Math.floor(100 * r.progress)} %)` : "";
   return `${hms(r.lab_done_s)} of ${hms(r.lab_estimate_s)}${pct}`;
 }
 

@@ -169,7 +169,7 @@ function drawState(r) {
   const eta = r.status === "complete" ? "done" : r.status === "running" ? `ETA ${hms(r.eta_s)} at the pace so far` : "not running";
   document.getElementById("progress").textContent =
     `lab time ${progressText(r)} · wall time ${hms(r.wall_elapsed_s)} · ${eta} · started ${utcText(r.started_utc)} (${localText(r.started_utc)} here)`;
-  const pct = r.lab_estimate_s > 0 ? Math.min(100, 100 * r.lab_done_s / r.lab_estimate_s) : 0;
+  const pct = r.progress !== null && r.progress !== undefined ? 100 * r.progress : 0;
   document.getElementById("bar-fill").style.width = `${r.status === "complete" ? 100 : pct}%`;
   document.getElementById("flags").textContent = r.flagged && r.flagged.length
     ? "flagged: " + r.flagged.map((f) => `p${f.point} r${f.repeat} ${f.why}`).join(" · ") : "";
