@@ -176,5 +176,5 @@ def test_a_point_of_one_repeat_prints_no_nan_and_analyses(tmp_path):
     (folder,) = out.iterdir()
     res = run_labflux("analyze", folder, "--no-mt-figures")
     assert res.returncode == 0 and "Traceback" not in res.stderr, res.stderr
-    assert "nan" not in res.stdout.lower() and "Φ0 (D = 6.4 mm, d = 0.91 mm)" in res.stdout
+    assert "nan" not in res.stdout.lower() and "Φ0 depth-corrected (D = 6.4 mm, d = 0.91 mm)" in res.stdout
     assert "nan" not in (folder / "analysis" / "report.md").read_text().lower()

@@ -74,11 +74,18 @@ def _state(rig) -> RunState:
 
 
 def _record(step, point, repeat, **kw) -> RepeatRecord:
-    return RepeatRecord(step=step, point=point, repeat=repeat, flux_kg_s=kw.pop("flux_kg_s", 5e-3),
-                        file=f"p{point:03d}_r{repeat:02d}", **kw)
+    return RepeatRecord(
+        step=step,
+        point=point,
+        repeat=repeat,
+        flux_kg_s=kw.pop("flux_kg_s", 5e-3),
+        file=f"p{point:03d}_r{repeat:02d}",
+        **kw,
+    )
 
 
 # -- the heartbeat --------------------------------------------------------------------------------
+
 
 def test_a_stop_asked_from_another_process_raises_at_the_next_stoppable_beat_and_once_only():
     watchdog = FakeWatchdog()
@@ -90,8 +97,13 @@ def test_a_stop_asked_from_another_process_raises_at_the_next_stoppable_beat_and
         heart.beat("acquiring")
     heart.beat("shutting down")  # raised once: the shutdown that follows is not interrupted again
     heart.pause("waiting for the operator")
-    assert watchdog.said == [("beat", "settling"), ("beat", "stopping the shaker"), ("beat", "acquiring"),
-                             ("beat", "shutting down"), ("pause", "waiting for the operator")]
+    assert watchdog.said == [
+        ("beat", "settling"),
+        ("beat", "stopping the shaker"),
+        ("beat", "acquiring"),
+        ("beat", "shutting down"),
+        ("pause", "waiting for the operator"),
+    ]
 
 
 def test_a_heartbeat_without_a_watchdog_still_honours_a_stop():
@@ -102,6 +114,7 @@ def test_a_heartbeat_without_a_watchdog_still_honours_a_stop():
 
 
 # -- the redo policy ------------------------------------------------------------------------------
+
 
 class FakeAcquisition:
     """Raises the given faults in turn, then records the repeat as done."""
@@ -137,7 +150,7 @@ def _recovering(backend, *faults, recover=None):
     operator = FakeOperator()
     acquisition = FakeAcquisition(state, *faults)
     plan = types.SimpleNamespace(points=[types.SimpleNamespace(setup=None)] * 3)
-    progress = types.SimpleNamespace(note=lambda text: None)
+    progress = types.SimpleNamespace(note=lambda text: None, step_finished=lambda record: None)
     part = RecoveringAcquisition(acquisition, operator, plan, rig, store, state, progress, Heartbeat(None))
     return part, acquisition, operator, store, state
 
@@ -149,10 +162,11 @@ def _gate_fault():
 
 def test_a_lost_link_the_rig_recovers_from_is_journaled_and_the_repeat_redone():
     part, acquisition, operator, store, state = _recovering(
-        "hardware", LinkLost("balance: no answer"), recover=lambda f, n: Recovery(Recovery.REDO, "reconnected", "off"))
+        "hardware", LinkLost("balance: no answer"), recover=lambda f, n: Recovery(Recovery.REDO, "reconnected", "off")
+    )
     part(3, AcquireStep(1, 0))
     assert acquisition.calls == 2 and (1, 0) in state.repeats
-    (event, fields), = store.journaled
+    ((event, fields),) = store.journaled
     assert event == Event.REPEAT_ABANDONED
     assert fields["attempt"] == 1 and fields["recovery"] == "redo" and fields["shaker_state"] == "off"
     assert "gates" not in fields and fields["fault"] == "LinkLost: balance: no answer"
@@ -161,7 +175,8 @@ def test_a_lost_link_the_rig_recovers_from_is_journaled_and_the_repeat_redone():
 
 def test_a_failed_sensor_skips_the_rest_of_its_point_when_the_policy_says_so():
     part, acquisition, _, store, state = _recovering(
-        "hardware", SensorFault("sensor b"), recover=lambda f, n: Recovery(Recovery.SKIP_POINT, "sensor b failed"))
+        "hardware", SensorFault("sensor b"), recover=lambda f, n: Recovery(Recovery.SKIP_POINT, "sensor b failed")
+    )
     part(3, AcquireStep(1, 0))
     part(4, AcquireStep(1, 1))  # the point's next repeat: skipped without an attempt
     assert acquisition.calls == 1 and not state.repeats
@@ -171,8 +186,9 @@ def test_a_failed_sensor_skips_the_rest_of_its_point_when_the_policy_says_so():
 
 
 def test_a_fault_the_rig_cannot_recover_from_stops_the_run_with_what_recovery_found():
-    part, _, _, store, _ = _recovering("hardware", LinkLost("generator"),
-                                       recover=lambda f, n: Recovery(Recovery.STOP, "gave up after 3 tries"))
+    part, _, _, store, _ = _recovering(
+        "hardware", LinkLost("generator"), recover=lambda f, n: Recovery(Recovery.STOP, "gave up after 3 tries")
+    )
     with pytest.raises(LinkLost, match="gave up after 3 tries"):
         part(0, AcquireStep(0, 0))
     assert store.journaled[0][1]["recovery"] == "stop"
@@ -201,10 +217,12 @@ def test_a_hard_gate_on_the_simulated_rig_stops_at_once():
 
 # -- the journal's replay -------------------------------------------------------------------------
 
+
 def _replay(events, backend="sim"):
     rig = _rig(backend)
     state = _state(rig)
-    plan = types.SimpleNamespace(protocol=types.SimpleNamespace(acquisition_s=120.0), replay=lambda ev: None)
+    protocol = types.SimpleNamespace(acquisition_s=120.0, settle=types.SimpleNamespace(hold_s=1.0))
+    plan = types.SimpleNamespace(protocol=protocol, replay=lambda ev: None)
     resume = Resume(plan, rig, FakeStore(events), state, progress=None)
     return resume, state, rig
 
@@ -214,12 +232,22 @@ def _done(step, point, repeat, **kw):
 
 
 def test_replay_restores_the_repeats_the_skips_and_the_rig_and_goes_on_after_the_last_step():
-    events = [{"event": "started", "first_step": 0, "n_steps": 6},
-              {"event": "step_done", "step": 0, "kind": "prepare", "message": "fill", "bed_estimate_kg": 2.0,
-               "bed_grains": [0.00091, 1500.0], "bed_collector_kg": 0.0},
-              _done(1, 0, 0), _done(2, 0, 1),
-              {"event": "step_done", "step": 3, "kind": "skipped", "point": 1, "repeat": 0, "reason": "sensor"},
-              {"event": "interrupted", "reason": "Ctrl-C"}]
+    events = [
+        {"event": "started", "first_step": 0, "n_steps": 6},
+        {
+            "event": "step_done",
+            "step": 0,
+            "kind": "prepare",
+            "message": "fill",
+            "bed_estimate_kg": 2.0,
+            "bed_grains": [0.00091, 1500.0],
+            "bed_collector_kg": 0.0,
+        },
+        _done(1, 0, 0),
+        _done(2, 0, 1),
+        {"event": "step_done", "step": 3, "kind": "skipped", "point": 1, "repeat": 0, "reason": "sensor"},
+        {"event": "interrupted", "reason": "Ctrl-C"},
+    ]
     resume, state, rig = _replay(events)
     assert resume.replay() == 4
     assert sorted(state.repeats) == [(0, 0), (0, 1)] and state.skipped_points == {1: "sensor"}
@@ -228,8 +256,13 @@ def test_replay_restores_the_repeats_the_skips_and_the_rig_and_goes_on_after_the
 
 
 def test_replay_of_a_rewound_journal_forgets_the_steps_from_the_damaged_one():
-    events = [_done(0, 0, 0), _done(1, 0, 1), _done(2, 1, 0), {"event": "rewound", "step": 1, "damaged": ["x"]},
-              _done(1, 0, 1, flux_kg_s=4e-3)]
+    events = [
+        _done(0, 0, 0),
+        _done(1, 0, 1),
+        _done(2, 1, 0),
+        {"event": "rewound", "step": 1, "damaged": ["x"]},
+        _done(1, 0, 1, flux_kg_s=4e-3),
+    ]
     resume, state, _ = _replay(events)
     assert resume.replay() == 2
     assert sorted(state.repeats) == [(0, 0), (0, 1)] and state.repeats[(0, 1)].flux_kg_s == 4e-3
@@ -242,10 +275,14 @@ def test_replay_refuses_a_journal_whose_steps_are_out_of_order():
 
 
 def test_a_point_being_redone_when_the_run_stopped_is_pending_with_the_repeats_not_yet_redone():
-    events = [_done(0, 0, 0), _done(1, 0, 1), {"event": "resumed", "first_step": 2, "n_steps": 3},
-              _done(2, 0, 2, segment=1),
-              {"event": "point_redone", "step": 2, "point": 0, "repeats": [0, 1], "reason": "not the same state"},
-              {"event": "repeat_redone", **_record(2, 0, 0, segment=1).fields()}]
+    events = [
+        _done(0, 0, 0),
+        _done(1, 0, 1),
+        {"event": "resumed", "first_step": 2, "n_steps": 3},
+        _done(2, 0, 2, segment=1),
+        {"event": "point_redone", "step": 2, "point": 0, "repeats": [0, 1], "reason": "not the same state"},
+        {"event": "repeat_redone", **_record(2, 0, 0, segment=1).fields()},
+    ]
     resume, state, _ = _replay(events)
     assert resume.replay() == 3
     assert state.pending_redos == {0: (2, [1])} and sorted(state.repeats) == [(0, 0), (0, 2)]
@@ -253,6 +290,7 @@ def test_a_point_being_redone_when_the_run_stopped_is_pending_with_the_repeats_n
 
 
 # -- the executor ---------------------------------------------------------------------------------
+
 
 def test_the_executor_finds_a_handler_for_each_kind_of_plan_step_and_refuses_an_unknown_one():
     from labflux.running.runner import Runner

@@ -150,6 +150,9 @@ class Runner:
             for stale in ("reason", "shaker_state", "finished_utc"):
                 manifest.pop(stale, None)
             manifest["resumed_utc"] = utc_now()
+        # what every ETA counts with (labtime.eta), also in a manifest written before it was there
+        manifest["estimated_operator_s"] = self.plan.operator_total_s
+        manifest["operator_spends_rig_time"] = bool(self.rig.operator.waits_for_person)
         self.store.write_manifest({**manifest, "status": "running"})
         return recorded
 
