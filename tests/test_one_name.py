@@ -11,7 +11,6 @@ import re
 import numpy as np
 import pandas as pd
 import pytest
-from matplotlib.lines import Line2D
 from rich.console import Console
 
 from labflux.analysis import figures
@@ -128,10 +127,11 @@ def test_the_mt_figures_title_and_its_mean_line_are_one_number_the_measured_phi(
     for _, row in summary.iterrows():
         fig = drawn[f"p{int(row['point']):03d}.png"]
         title = fig._suptitle.get_text()
-        said = float(re.search(r"Φ measured = ([0-9.]+) g/s", title).group(1))
+        said = float(re.search(r"Φ(?: measured)? = ([0-9.]+) g/s", title).group(1))
         (mean,) = [line for ax in fig.axes for line in ax.get_lines() if line.get_label() == "mean"]
         drawn_g_s = float(np.asarray(mean.get_ydata())[0])
-        assert said == pytest.approx(drawn_g_s, abs=0.5e-3 * 10 ** math.floor(math.log10(drawn_g_s)))
+        assert said == pytest.approx(drawn_g_s, abs=0.5e-3 * 10 ** math.floor(math.log10(drawn_g_s))), title
+        assert "Φ measured = " in title  # and says which Φ it is
         assert drawn_g_s == pytest.approx(row["flux_kg_s"] * 1e3, rel=1e-9)  # the summary's Φ, as measured
 
 
@@ -153,13 +153,11 @@ def test_a_single_setups_fig1_shows_each_error_bar_whole(quickstart):
     fig = drawn["fig1_phi0_vs_hole_diameter.png"]
     (ax,) = fig.axes
     lo, hi = ax.get_ylim()
-    points = analysis.analysis.points
-    ref = points[~points["vibrated"]]
-    y = ref[DEPTH_CORRECTED.value].to_numpy() * 1e3
-    err = ref[DEPTH_CORRECTED.std].to_numpy() * 1e3
+    (bars,) = ax.containers  # the unvibrated points' error bars, as drawn
+    ends = np.concatenate([seg[:, 1] for seg in bars.lines[2][0].get_segments()])
+    assert ends.size == 2 * len(analysis.analysis.points.query("not vibrated"))
     margin = 0.05 * (hi - lo)  # the caps inside the frame, not on it
-    assert lo + margin <= float(np.min(y - err)) and float(np.max(y + err)) <= hi - margin, (lo, hi, y, err)
-    assert any(isinstance(a, Line2D) for a in ax.get_children())
+    assert lo + margin <= float(ends.min()) and float(ends.max()) <= hi - margin, (lo, hi, ends)
 
 
 def test_a_single_setups_report_says_no_fit_instead_of_an_empty_table(quickstart):
