@@ -5,6 +5,7 @@ points) gives one value under one column or label name; the measured Φ and the 
 right Fig. 4 legend, a whole Fig. 1 error bar and a report that says what it could not fit."""
 
 import io
+import json
 import math
 import re
 
@@ -119,6 +120,7 @@ def test_no_two_outputs_give_different_values_under_one_name(quickstart):
     assert "depth-corrected" in cells[3] and _number(phi0_row[3]) == pytest.approx(phi0 * 1e3, rel=1e-3)
     doc = analysis.analysis.fits_json()
     assert doc["phi0"][0]["value_kg_s"] == pytest.approx(phi0) and doc["phi0"][0]["flux"] == "depth-corrected"
+    assert json.loads(analysis.fits_path.read_text())["points_schema"] == 2
 
 
 def test_the_mt_figures_title_and_its_mean_line_are_one_number_the_measured_phi(quickstart):

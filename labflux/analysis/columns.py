@@ -40,6 +40,11 @@ DEPTH_CORRECTED = FluxColumns(
     "depth-corrected",
 )
 
+#: The shape of ``analysis/points.csv``, stated in ``fits.json`` (``points_schema``): 2 since the
+#: measured Φ kept its summary name there and the depth-corrected one got its own (1: before,
+#: ``flux_kg_s`` depth-corrected and ``flux_measured_kg_s`` measured; labflux reads neither back).
+POINTS_SCHEMA_VERSION = 2
+
 #: The columns ``analysis/points.csv`` has besides the summary's: (name, unit, meaning), in file order.
 POINTS_COLUMN_DEFS: tuple[tuple[str, str, str], ...] = (
     ("run_id", "—", "the run folder's id (several runs are analysed together)"),

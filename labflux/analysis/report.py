@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from labflux.analysis import fits as _fits
-from labflux.analysis.columns import MEASURED, POINTS_COLUMNS
+from labflux.analysis.columns import MEASURED, POINTS_COLUMNS, POINTS_SCHEMA_VERSION
 from labflux.analysis.runs import Run, combined_points, load_runs
 from labflux.errors import UserError
 from labflux.version import __version__
@@ -72,6 +72,7 @@ def write_analysis(
     doc = an.fits_json()
     doc["runs"] = [_run_info(r) for r in runs]
     doc["labflux_version"] = __version__
+    doc["points_schema"] = POINTS_SCHEMA_VERSION  # points.csv's columns (labflux.analysis.columns)
     fits_path = out / "fits.json"
     fits_path.write_text(json.dumps(doc, indent=2, ensure_ascii=False) + "\n")
     points_path = out / "points.csv"
