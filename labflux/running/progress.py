@@ -12,6 +12,7 @@ import time
 
 from rich.console import Console
 from rich.progress import BarColumn, Progress, ProgressColumn, TaskID, TextColumn, TimeElapsedColumn
+from rich.table import Column
 from rich.text import Text
 
 from labflux.protocol import labtime
@@ -49,7 +50,7 @@ class _EtaColumn(ProgressColumn):
     steps' planned minutes as time spent)."""
 
     def __init__(self, progress: RichProgress):
-        super().__init__()
+        super().__init__(table_column=Column(no_wrap=True, min_width=len("ETA 0:00:00")))
         self.shown = progress
 
     def render(self, task) -> Text:
@@ -93,7 +94,7 @@ class RichProgress(NullProgress):
             TextColumn("{task.description}"),
             BarColumn(),
             TextColumn("{task.percentage:>5.1f}%"),
-            TimeElapsedColumn(),
+            TimeElapsedColumn(table_column=Column(no_wrap=True, min_width=len("0:00:00"))),
             _EtaColumn(self),
             console=self.console,
             transient=False,
