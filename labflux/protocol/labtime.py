@@ -162,15 +162,17 @@ def eta(
     estimated_s: float,
     estimated_operator_s: float,
     done: Done,
+    in_progress_s: float = 0.0,
     operator_spends_rig_time: bool,
     spent_rig_s: float,
     wall_s: float,
 ) -> Eta:
     """The one ETA of a run: the plan's lab time (``estimated_s``, ``estimated_operator_s`` of
-    it operator steps) less its estimate of the steps done, counting the operator steps left
-    only when they cost rig time; the wall time left is that at the pace of this attempt so far
-    (``wall_s`` for ``spent_rig_s`` of rig-spending lab time)."""
-    left_s = max(0.0, estimated_s - done.planned_s)
+    it operator steps) less its estimate of the steps done and the current step's lab time so
+    far (``in_progress_s``), counting the operator steps left only when they cost rig time; the
+    wall time left is that at the pace of this attempt so far (``wall_s`` for ``spent_rig_s`` of
+    rig-spending lab time)."""
+    left_s = max(0.0, estimated_s - done.planned_s - in_progress_s)
     left_operator_s = min(left_s, max(0.0, estimated_operator_s - done.operator_s))
     rig_left_s = rig_spent_s(left_s, left_operator_s, operator_spends_rig_time)
     if spent_rig_s <= 0.0 or wall_s <= 0.0:

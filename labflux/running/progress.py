@@ -74,6 +74,7 @@ class RichProgress(NullProgress):
         self._status = ""
         self._done = labtime.Done()  #: the finished steps (lab time as it happened, the plan's count)
         self._start = labtime.Done()  #: as they stood when this attempt started
+        self._step_s = 0.0  #: lab time of the step under way (its acquisition so far)
         self._spends = True
         self._t0 = time.monotonic()
 
@@ -112,6 +113,7 @@ class RichProgress(NullProgress):
             estimated_s=float(getattr(self.plan, "duration_s", 0.0)),
             estimated_operator_s=float(getattr(self.plan, "operator_total_s", 0.0)),
             done=self._done,
+            in_progress_s=self._step_s,
             operator_spends_rig_time=self._spends,
             spent_rig_s=labtime.rig_spent_s(spent_lab_s, spent_operator_s, self._spends),
             wall_s=time.monotonic() - self._t0,
@@ -131,18 +133,21 @@ class RichProgress(NullProgress):
 
     def advance(self, lab_s: float) -> None:
         self._done.lab_s += lab_s
+        self._step_s += lab_s
         if self._progress is not None and self._task is not None:
             self._progress.advance(self._task, lab_s)
 
     def step_finished(self, record) -> None:
         proto = self.plan.protocol
         self._done.planned_s += labtime.planned_step_s(record, proto.acquisition_s, proto.settle.hold_s)
+        self._step_s = 0.0
 
     def operator_step_done(self, kind: str) -> None:
         step_s = labtime.operator_step_s(kind)
         self._done.operator_s += step_s
         self._done.planned_s += step_s
         self.advance(step_s)
+        self._step_s = 0.0
 
     def plan_extended(self, plan: Plan) -> None:
         """An adaptive design added acquisitions: the bar runs to the end of what is planned now."""

@@ -468,6 +468,7 @@ def _pace(events, done, status, in_progress_s, manifest, acquisition_s, now):
         estimated_s=float(manifest.get("estimated_lab_s") or 0.0),
         estimated_operator_s=float(manifest.get("estimated_operator_s") or 0.0),
         done=tally,
+        in_progress_s=in_progress_s,
         operator_spends_rig_time=spends,
         spent_rig_s=labtime.rig_spent_s(since.lab_s + in_progress_s, since.operator_s, spends),
         wall_s=wall_s,
