@@ -148,7 +148,7 @@ def print_plan(plan, console) -> None:
 
 
 def print_points(rows, console) -> None:
-    table = Table(title="Points (Φ measured, as acquired; `labflux analyze` fits the depth-corrected Φ)")
+    table = Table(title="Points (Φ measured, as acquired; labflux analyze fits the depth-corrected Φ)")
     for col in ("#", "setup", "f (Hz)", "Γ", "v_max (m/s)", "Φ measured (g/s)", "± std (g/s)", "n"):
         table.add_column(col, justify="right" if col != "setup" else "left")
     for r in rows:
