@@ -75,6 +75,21 @@ def visits() -> str:
     return "\n".join(lines) + "\n"
 
 
+def summary_columns() -> str:
+    """The summary's columns as the store's contract declares them."""
+    from labflux.analysis.columns import columns_markdown
+    from labflux.store.contract import SUMMARY_COLUMN_DEFS
+
+    return columns_markdown(SUMMARY_COLUMN_DEFS).rstrip("\n") + "\n"
+
+
+def points_columns() -> str:
+    """analysis/points.csv's own columns as the analysis declares them."""
+    from labflux.analysis.columns import POINTS_COLUMN_DEFS, columns_markdown
+
+    return columns_markdown(POINTS_COLUMN_DEFS).rstrip("\n") + "\n"
+
+
 def quickstart_points() -> str:
     """The points table `labflux run quickstart` prints at its end (seeded: the same every run)."""
     with tempfile.TemporaryDirectory() as out:
@@ -141,6 +156,8 @@ def generators(fits: dict[str, dict] | None = None) -> dict[str, Callable[[], st
         "protocols": protocols,
         "quickstart-points": quickstart_points,
         "visits": visits,
+        "summary-columns": summary_columns,
+        "points-columns": points_columns,
     }
     if fits is not None:
         table["fits"] = lambda: fits_table(fits)

@@ -31,6 +31,10 @@ def new_manifest(plan: Plan, protocol_path: str, protocol_sha256: str, rig: Rig,
         "estimated_lab_s": plan.duration_s,
         # the operator steps' grouping the plan was made with: a resume plans with the same
         "visits": plan.rig.visits.model_dump(mode="json") if plan.rig is not None else None,
+        # what of it is operator steps, and whether they cost rig time (a person does them):
+        # every ETA counts with both (labflux.protocol.labtime.eta)
+        "estimated_operator_s": plan.operator_total_s,
+        "operator_spends_rig_time": bool(rig.operator.waits_for_person),
         "started_utc": utc_now(),
         "finished_utc": None,
         "commit": (provenance["source"] or {}).get("commit"),

@@ -53,8 +53,14 @@ def header_lines(frame: Frame) -> list[str]:
         where = f"point {c.point} of {_span(f.n_points)}, repeat {c.repeat} of {_span(f.n_repeats)} ({c.stem}, {doing})"
     idle = f" · last write {f.idle_s:.0f} s ago" if f.idle_s is not None and f.idle_s >= 30 else ""
     lines.append(f"{where} · repeats done {f.acquisitions_done}/{f.n_acquisitions}{idle}")
-    pct = f" ({100 * f.lab_done_s / f.lab_estimate_s:.0f} %)" if f.lab_estimate_s > 0 else ""
-    eta = "done" if f.status == "complete" else f"ETA {hms(f.eta_s)} at the pace so far" if f.running else "not running"
+    pct = f" ({math.floor(100 * f.progress)} %)" if f.lab_estimate_s > 0 or f.status == "complete" else ""
+    eta = (
+        "done"
+        if f.status == "complete"
+        else f"rig time left {hms(f.rig_left_s)}, ETA {hms(f.eta_s)} at the pace so far"
+        if f.running
+        else "not running"
+    )
     lines.append(
         f"lab time {hms(f.lab_done_s)} of the plan's {hms(f.lab_estimate_s)}{pct} · "
         f"wall time {hms(f.wall_elapsed_s)} · {eta}"
@@ -64,7 +70,7 @@ def header_lines(frame: Frame) -> list[str]:
 
 def point_lines(points: list[PointFlux], limit: int) -> list[str]:
     """One line a point: parameters and Φ ± std (std only with two repeats or more)."""
-    lines = ["point  f (Hz)    Γ  v_max (m/s)  Φ (g/s)  ± std    n"]
+    lines = ["point  f (Hz)    Γ  v_max (m/s)  Φ meas.  ± std    n  (Φ measured, g/s)"]
     for p in points[-limit:] if limit > 0 else []:
         std = f"{p.flux_std_kg_s * 1e3:7.3f}" if math.isfinite(p.flux_std_kg_s) else "      –"
         drive = (
@@ -169,8 +175,8 @@ def _draw_flux(plt, points: list[PointFlux]) -> str:
     margin = 0.1 * (hi - lo) if hi > lo else max(0.05 * abs(hi), 1e-3)
     plt.ylim(lo - margin, hi + margin)
     plt.xlabel("v_max (m/s)")
-    plt.ylabel("Φ (g/s)")
-    return "Φ of each point ± std of its repeats"
+    plt.ylabel("Φ measured (g/s)")
+    return "Φ measured of each point ± std of its repeats"
 
 
 def _draw_gamma(plt, c: CurrentRepeat | None) -> str:
@@ -228,6 +234,6 @@ def draw_figure(frame: Frame, fig) -> None:
     if frame.points:
         ax_flux.legend(fontsize=7)
     ax_mt.set(xlabel="t (s)", ylabel="m (g)")
-    ax_flux.set(xlabel="v_max (m/s)", ylabel="Φ (g/s)")
+    ax_flux.set(xlabel="v_max (m/s)", ylabel="Φ measured (g/s)")
     ax_gamma.set(xlabel="t (s)", ylabel="Γ")
     fig.tight_layout(rect=(0, 0, 1, 0.88))

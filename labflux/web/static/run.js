@@ -70,7 +70,7 @@ function makePlots() {
                                    points: {show: true, size: 8, stroke: color, fill: color}});
   plots.flux = base("plot-flux", [
     {label: "v_max (m/s)"}, dots("vibrated", COLORS.vib), dots("unvibrated (v_max 0)", COLORS.ref),
-  ], [{label: "v_max (m/s)"}, {label: "Φ (g/s)"}], {
+  ], [{label: "v_max (m/s)"}, {label: "Φ measured (g/s)"}], {
     hooks: {draw: [errorBars]},
     scales: {x: {time: false, range: (u, min, max) => padRange(min, max)},
              y: {range: (u, min, max) => fluxRange(u)}},
@@ -169,7 +169,7 @@ function drawState(r) {
   const eta = r.status === "complete" ? "done" : r.status === "running" ? `ETA ${hms(r.eta_s)} at the pace so far` : "not running";
   document.getElementById("progress").textContent =
     `lab time ${progressText(r)} · wall time ${hms(r.wall_elapsed_s)} · ${eta} · started ${utcText(r.started_utc)} (${localText(r.started_utc)} here)`;
-  const pct = r.lab_estimate_s > 0 ? Math.min(100, 100 * r.lab_done_s / r.lab_estimate_s) : 0;
+  const pct = r.progress !== null && r.progress !== undefined ? 100 * r.progress : 0;
   document.getElementById("bar-fill").style.width = `${r.status === "complete" ? 100 : pct}%`;
   document.getElementById("flags").textContent = r.flagged && r.flagged.length
     ? "flagged: " + r.flagged.map((f) => `p${f.point} r${f.repeat} ${f.why}`).join(" · ") : "";
