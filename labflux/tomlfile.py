@@ -1,4 +1,8 @@
-"""Read a TOML file into a pydantic model, with one clear message per problem for people."""
+"""Read a TOML file into a pydantic model, with one clear message per problem for people.
+
+Only a regular file of at most ``MAX_TOML_BYTES`` (1 MB) is read (not ``/dev/zero``, a FIFO,
+a folder: ``read_text_file``); a UTF-8 byte-order mark at its start is accepted.
+"""
 
 from __future__ import annotations
 
@@ -9,6 +13,7 @@ from typing import TypeVar
 from pydantic import BaseModel, ValidationError
 
 from labflux.errors import UserError
+from labflux.safefile import FileTooLarge, NotRegularFile, read_regular
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -118,17 +123,41 @@ def format_validation_error(path: Path | str, exc: ValidationError, model: type[
     return "\n".join(lines)
 
 
-def read_toml(path: Path, what: str) -> dict:
+#: the largest protocol, rig or scene file read (bytes): the shipped ones are under 5 kB
+MAX_TOML_BYTES = 1_000_000
+#: a UTF-8 byte-order mark, as some editors put at the start of a file
+_BOM = "\ufeff"
+
+
+def read_text_file(path: Path, what: str, limit_bytes: int = MAX_TOML_BYTES) -> str:
+    """The UTF-8 text of a file a person named (``what`` names its kind in messages): only a
+    regular file of at most ``limit_bytes`` (``safefile.read_regular``); a byte-order mark at
+    its start is dropped. Anything else: one ``UserError`` line."""
     try:
-        text = path.read_text(encoding="utf-8")
+        raw = read_regular(path, limit_bytes)
     except FileNotFoundError:
         raise UserError(f"{path}: no such {what} (cannot read it)") from None
-    except IsADirectoryError:
-        raise UserError(f"{path}: is a folder, not a {what}") from None
-    except UnicodeDecodeError as exc:
-        raise UserError(f"{path}: cannot read the {what}: not UTF-8 text (byte {exc.start})") from None
+    except NotRegularFile as exc:
+        if exc.kind == "a folder":
+            raise UserError(f"{path}: is a folder, not a {what}") from None
+        raise UserError(f"{path}: not a {what}: {exc.kind}, not a regular file") from None
+    except FileTooLarge as exc:
+        raise UserError(
+            f"{path}: not a {what}: over {exc.limit_bytes // 1_000_000} MB "
+            f"({'at least ' if exc.size_bytes == exc.limit_bytes + 1 else ''}{exc.size_bytes:,} bytes); "
+            f"a {what} is a few kB"
+        ) from None
     except OSError as exc:
         raise UserError(f"{path}: cannot read the {what}: {exc.strerror or exc}") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise UserError(f"{path}: cannot read the {what}: not UTF-8 text (byte {exc.start})") from None
+    return text[len(_BOM) :] if text.startswith(_BOM) else text
+
+
+def read_toml(path: Path, what: str) -> dict:
+    text = read_text_file(Path(path), what)
     if "\x00" in text:
         raise UserError(f"{path}: not a {what}: it holds a NUL byte (a binary file?)")
     try:

@@ -18,6 +18,7 @@ from labflux.protocol.spec import load_protocol
 from labflux.rigspec import RigSpec
 from labflux.safefile import atomic_write_bytes
 from labflux.shipped import shipped_protocols
+from labflux.tomlfile import read_text_file
 
 
 def configure(p) -> None:
@@ -69,8 +70,9 @@ def copy_command(args) -> int:
     dest = folder / shipped[name].name
     if os.path.lexists(dest) and not args.force:  # a link, even one to nowhere, is something there
         raise UserError(f"{dest} exists; give --force to overwrite it")
+    text = read_text_file(shipped[name], "protocol file")  # a regular file of at most 1 MB, as any protocol
     try:  # a new file renamed into place: a link at dest is replaced, never written through
-        atomic_write_bytes(dest, shipped[name].read_bytes())
+        atomic_write_bytes(dest, text.encode("utf-8"))
     except OSError as exc:
         raise UserError(f"{dest}: cannot write it: {exc.strerror or exc}") from None
     print(f"Copied {name} to {dest}; edit it, then: labflux run {dest}")
