@@ -7,6 +7,7 @@ people use lab units with the unit in the key (``max_stroke_mm``); properties gi
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -131,7 +132,15 @@ class QualitySpec(_Model):
     that does not match Φ × time within the balance's noise. Soft findings (the repeat counts,
     flagged): Φ outside [1/``model_factor``, ``model_factor``] × the model's (the model is a guide,
     not the truth), the point's repeats scattering in excess of their errors by more than
-    ``scatter_excess_fraction`` of Φ (the repeat-excess test, ``repeat_excess_p`` below 0.01)."""
+    ``scatter_excess_fraction`` of Φ (the repeat-excess test, ``repeat_excess_p`` below 0.01).
+
+    The scatter gate (``labflux.analysis.quality.outlier_finding``): a repeat further than
+    ``scatter_sigmas`` σ from the median of its point's other repeats, σ its own stated error,
+    the median's, the others' scatter and ``scatter_floor_fraction`` of Φ in quadrature, is
+    redone, up to the rig's redo limit (``[recovery] max_redos_per_repeat``; 3 on a simulated
+    rig). On hardware a repeat outside the model band is redone once after the operator looked.
+    A repeat still outside after its redos: ``after_redos`` says whether the run stops (the
+    repeat set aside, acquired again by ``--resume``) or keeps it, flagged."""
 
     model_factor: float = Field(2.0, gt=1, le=1000, description="Φ further than this factor from the model's: flagged")
     no_flow_fraction: float = Field(0.05, gt=0, lt=1, description="Φ below this fraction of the model's: no flow")
@@ -139,6 +148,15 @@ class QualitySpec(_Model):
     budget_layers: float = Field(3.0, gt=0, le=100, description="bed budget off by more layers: grains went elsewhere")
     mass_gain_sigmas: float = Field(6.0, gt=0, le=100, description="mass gain off Φ × time by more σ: a mismatch")
     scatter_excess_fraction: float = Field(0.1, gt=0, le=10, description="repeats' excess scatter over Φ: flagged")
+    scatter_sigmas: float = Field(
+        5.0, ge=2, le=1000, description="a repeat this many σ from the median of its point's others: redone"
+    )
+    scatter_floor_fraction: float = Field(
+        0.02, ge=0, le=1, description="repeat-to-repeat scatter of Φ a bed has beyond a repeat's stated error"
+    )
+    after_redos: Literal["stop", "flag"] = Field(
+        "stop", description="a repeat still outside the scatter gate or the model band after its redos: stop or flag"
+    )
 
 
 class RigSpec(_Model):

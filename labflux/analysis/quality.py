@@ -8,6 +8,8 @@ close (the bed as the rig knows it against the fill less the grains collected si
 than a few layers), the mass gain not matching Φ × time within the balance's noise. Soft
 findings (the repeat counts, flagged): Φ beyond the rig file's ``[quality] model_factor`` of the
 model's, a point's repeats scattering in excess of their own errors (the repeat-excess test).
+The scatter gate (``outlier_finding``): a point's repeat far beyond its stated error from the
+median of the others; the runner redoes it (``labflux.running.scatter_gate``).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from labflux.analysis.flux import median
+from labflux.analysis.repeats import depth_referral
 from labflux.rigspec import QualitySpec
 from labflux.store.records import RepeatRecord
 
@@ -28,7 +31,7 @@ _END_SAMPLES = 5
 
 @dataclass(frozen=True)
 class Finding:
-    gate: str  #: "flow", "frozen", "budget", "mass_gain", "model", "scatter"
+    gate: str  #: "flow", "frozen", "budget", "mass_gain", "model", "scatter", "outlier"
     hard: bool  #: a hard gate failed: the repeat is not kept
     text: str  #: what was seen, for people (run.log, the operator's prompt, quality_notes)
 
@@ -146,6 +149,73 @@ def point_findings(stats, spec: QualitySpec) -> list[Finding]:
             )
         ]
     return []
+
+
+@dataclass(frozen=True)
+class Outlier:
+    """A point's repeat the scatter gate redoes (``outlier_finding``)."""
+
+    repeat: int  #: the repeat's number in its point
+    sigmas: float  #: how many σ it lies from the median of the others
+    finding: Finding  #: gate "outlier", for run.log, the journal and the summary
+
+
+def outlier_finding(
+    repeats: list[RepeatRecord], spec: QualitySpec, predicted_flux_kg_s: float = math.nan
+) -> Outlier | None:
+    """The point's repeat furthest from its others, when it lies more than ``scatter_sigmas`` σ
+    from them (None: none does, or fewer than two repeats with a finite Φ and stated error).
+
+    Each repeat i is compared with the median of the others (Φ referred to the point's mean bed
+    depth, ``depth_referral``), σ_i² = e_i² + (π/2) ē²/(n−1) + s² + (f Φ_ref)²: its own stated
+    error e_i, the median's error from the others' stated errors (ē their rms), the others' own
+    scatter s (sample standard deviation, two or more others), and the floor f Φ_ref
+    (``scatter_floor_fraction``: the repeat-to-repeat scatter a real bed has beyond the stated
+    errors). The median of the others is not pulled by the outlier itself, and s by one other
+    outlier only makes the gate less eager. With two repeats the two are equally far from
+    each other: the one further from the model's Φ (``predicted_flux_kg_s``; the later repeat
+    without one) is the outlier."""
+    usable = [
+        d
+        for d in repeats
+        if d.flux_kg_s is not None
+        and math.isfinite(d.flux_kg_s)
+        and d.flux_stderr_kg_s is not None
+        and math.isfinite(d.flux_stderr_kg_s)
+    ]
+    n = len(usable)
+    if n < 2:
+        return None
+    k = depth_referral([d.bed_layers_mean for d in usable])
+    flux = np.array([d.flux_kg_s for d in usable]) * k
+    err = np.array([d.flux_stderr_kg_s for d in usable]) * k
+    z = np.zeros(n)
+    refs = np.zeros(n)
+    for i in range(n):
+        others = np.delete(np.arange(n), i)
+        ref = float(np.median(flux[others]))
+        median_var = (math.pi / 2) * float(np.mean(err[others] ** 2)) / len(others)
+        scatter_var = float(np.var(flux[others], ddof=1)) if len(others) > 1 else 0.0
+        sigma = math.sqrt(err[i] ** 2 + median_var + scatter_var + (spec.scatter_floor_fraction * ref) ** 2)
+        refs[i] = ref
+        z[i] = abs(flux[i] - ref) / sigma if sigma > 0 else (math.inf if flux[i] != ref else 0.0)
+    if n == 2:
+        model = predicted_flux_kg_s
+        if math.isfinite(model) and model > 0 and np.all(flux > 0):
+            worst = int(np.argmax(np.abs(np.log(flux / model))))
+        else:
+            worst = int(np.argmax([d.step for d in usable]))
+    else:
+        worst = int(np.argmax(z))
+    if not z[worst] > spec.scatter_sigmas:
+        return None
+    d = usable[worst]
+    text = (
+        f"r{d.repeat}: Φ = {flux[worst] * 1e3:.4g} g/s lies {z[worst]:.1f} σ from the "
+        f"{'other repeat' if n == 2 else f'median of the {n - 1} others'} ({refs[worst] * 1e3:.4g} g/s; "
+        f"the scatter gate's limit is {spec.scatter_sigmas:g} σ)"
+    )
+    return Outlier(d.repeat, float(z[worst]), Finding("outlier", False, text))
 
 
 def discontinuity_findings(repeats: list[RepeatRecord], spec: QualitySpec) -> list[Finding]:

@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from labflux import physics
+
 
 @dataclass(frozen=True)
 class PointStatistics:
@@ -69,3 +71,14 @@ def point_statistics(repeat_fluxes_kg_s, repeat_stderrs_kg_s=None, referred=None
         repeat_excess_p=float(chdtrc(n - 1, chi2)),  # P(χ²_{n−1} ≥ observed)
         repeat_excess_fraction=math.sqrt(excess_var) / abs(wmean) if wmean else math.nan,
     )
+
+
+def depth_referral(bed_layers) -> np.ndarray:
+    """Each repeat's factor to the point's mean bed depth (the bed-mass law,
+    ``physics.bed_mass_factor``): Φ times it is Φ at the mean depth. All ones unless every
+    repeat's depth is known (a finite number of layers)."""
+    layers = np.asarray(bed_layers, dtype=np.float64)
+    if not layers.size or not np.all(np.isfinite(layers)):
+        return np.ones(layers.shape)
+    mean_factor = physics.bed_mass_factor(float(layers.mean()))
+    return np.array([mean_factor / physics.bed_mass_factor(x) for x in layers])

@@ -15,9 +15,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from labflux import physics
-from labflux.analysis.quality import discontinuity_findings, point_findings, quality_spec
-from labflux.analysis.repeats import point_statistics
+from labflux.analysis.quality import discontinuity_findings, outlier_finding, point_findings, quality_spec
+from labflux.analysis.repeats import depth_referral, point_statistics
 from labflux.store.contract import SUMMARY_COLUMNS
 from labflux.store.records import RepeatRecord
 
@@ -37,15 +36,15 @@ def summary_rows(plan, repeats: Mapping[tuple[int, int], RepeatRecord]) -> list[
         beds_layers = [x for x in layers if math.isfinite(x)]
         # The repeats' own errors are tested about the bed-mass law: each repeat referred to
         # the point's mean depth (when every depth is known), as the analysis corrects Φ.
-        to_mean = np.ones(len(done))
-        if beds_layers and len(beds_layers) == len(done):
-            mean_factor = physics.bed_mass_factor(float(np.mean(beds_layers)))
-            to_mean = np.array([mean_factor / physics.bed_mass_factor(x) for x in layers])
+        to_mean = depth_referral(layers)
         stats = point_statistics([d.flux_kg_s for d in done], [d.flux_stderr_kg_s for d in done], to_mean)
         # the quality gates' findings: each repeat's (journaled with it), then the point's scatter
         notes = [f"r{d.repeat}: {note}" for d in done for note in d.quality_notes or []]
         spec = quality_spec(getattr(plan, "rig", None))
         point_found = point_findings(stats, spec) + discontinuity_findings(done, spec)
+        outlier = outlier_finding(done, spec, float(p.predicted_flux_kg_s))
+        if outlier is not None:  # a repeat the scatter gate would redo, kept (after_redos = "flag", or a DEM run)
+            point_found.append(outlier.finding)
         notes += [f.text for f in point_found]
         worked_out = {
             "gamma_measured": float(np.mean(gammas)) if gammas else math.nan,

@@ -51,11 +51,34 @@ class PointRedo:
         self.state.pending_redos.clear()
 
     def _redo(self, i: int, p: int, repeats: list[int]) -> None:
+        self.redo(i, p, repeats, f"superseded{self.state.segment}")
+
+    def set_aside(self, p: int, repeats: list[int], why: str) -> None:
+        """The repeats' files kept under a name that says ``why`` (``pNNN_rRR.<why>.parquet``;
+        ``<why>-2`` and on when taken: a file set aside before is never overwritten), their
+        records out of the run's state: they no longer count."""
         for r in repeats:
             stem = repeat_stem(p, r)
-            for suffix in (".parquet", ".csv"):  # kept, under a name that says why
+            tag = _free_tag(self.store.data_dir, stem, why)
+            for suffix in (".parquet", ".csv"):
                 old = self.store.data_dir / f"{stem}{suffix}"
                 if old.exists():
-                    old.replace(old.with_name(f"{stem}.superseded{self.state.segment}{suffix}"))
+                    old.replace(old.with_name(f"{stem}.{tag}{suffix}"))
             self.state.repeats.pop((p, r), None)
+
+    def redo(self, i: int, p: int, repeats: list[int], why: str) -> None:
+        """The point's ``repeats`` set aside (``set_aside``) and acquired again, one by one,
+        each journaled ``repeat_redone`` (the ``point_redone`` record is the caller's)."""
+        for r in repeats:
+            self.set_aside(p, [r], why)
             self.acquire(i, AcquireStep(p, r), event=Event.REPEAT_REDONE)
+
+
+def _free_tag(data_dir, stem: str, why: str) -> str:
+    """``why``, or ``why-2``, ``why-3``... : the first no file of the repeat is kept under."""
+    n = 1
+    while True:
+        tag = why if n == 1 else f"{why}-{n}"
+        if not any((data_dir / f"{stem}.{tag}{suffix}").exists() for suffix in (".parquet", ".csv")):
+            return tag
+        n += 1

@@ -65,7 +65,7 @@ class QualityGates:
             layer_kg=layer_kg,
         )
         hard = tuple(f for f in findings if f.hard)
-        if hard and not _may_clog(self.rig):
+        if hard and not may_clog(self.rig):
             raise QualityFault(f"point {point.index}: {notes_text(hard)}", hard)
         return findings
 
@@ -110,6 +110,7 @@ class QualityGates:
 GATE_WORDS = {
     "model": "Φ far from the model",
     "scatter": "scattering in excess",
+    "outlier": "far from the point's other repeats",
     "discontinuity": "not matching the repeats before a resume",
     "flow": "no flow (warned of)",
     "frozen": "a frozen reading (warned of)",
@@ -118,6 +119,6 @@ GATE_WORDS = {
 }
 
 
-def _may_clog(rig) -> bool:
+def may_clog(rig) -> bool:
     """The simulated rig on the DEM: no flow may be the model's physics, not a fault."""
     return rig.backend == "sim" and (rig.description.get("config") or {}).get("flux_model") == "dem"

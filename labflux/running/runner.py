@@ -9,7 +9,7 @@ and the manifest says how the run ended (``shutdown``).
 
 The parts, one module each: ``acquisition`` (settle and tare, stream, fit-gate-record),
 ``recovery`` (the redo policy: faults and hard gates), ``point_redo`` (a point's repeats that
-disagree across a resume), ``operator_steps``, ``quality`` (the gates), ``world_check`` (a
+disagree across a resume), ``scatter_gate`` (a repeat far from its point's others, redone), ``operator_steps``, ``quality`` (the gates), ``world_check`` (a
 hardware resume), ``resume`` (replaying the journal), ``shutdown``, ``heartbeat``.
 """
 
@@ -31,6 +31,7 @@ from labflux.running.quality import QualityGates
 from labflux.running.recovery import RecoveringAcquisition
 from labflux.running.resume import Resume
 from labflux.running.runlog import log
+from labflux.running.scatter_gate import ScatterGate
 from labflux.running.shutdown import Shutdown, sigterm_as_interrupt
 from labflux.running.state import RunState
 from labflux.running.world_check import WorldCheck
@@ -54,6 +55,7 @@ class Runner:
         acquisition = Acquisition(*parts, gates, self.progress, self.heartbeat)
         self.acquire = RecoveringAcquisition(acquisition, self.operator, *parts, self.progress, self.heartbeat)
         self.point_redo = PointRedo(self.acquire, plan, store, self.state)
+        self.scatter_gate = ScatterGate(self.point_redo, *parts)
         self.world_check = WorldCheck(*parts, self.progress, self.heartbeat, notify)
         self.resume = Resume(plan, rig, store, self.state, self.progress)
         self.shutdown = Shutdown(plan, rig, store, self.state, self.heartbeat)
@@ -105,7 +107,10 @@ class Runner:
             with sigterm_as_interrupt():
                 if resume:  # hardware: the instruments, the collector and the operator's word first
                     self.world_check.check(recorded)
+                    pending = dict(self.state.pending_redos)
                     self.point_redo.finish_pending()  # a point being redone whole when the run stopped
+                    for p, (step, _) in sorted(pending.items()):  # its repeats, redone, checked again
+                        self.scatter_gate.after_repeat(step, AcquireStep(p, 0))
                 i = start
                 while i < len(plan.steps) or self._extend():
                     step = plan.steps[i]
@@ -135,6 +140,7 @@ class Runner:
     def _acquire_step(self, i: int, step: AcquireStep) -> None:
         self.acquire(i, step)
         self.point_redo.after_repeat(i, step)  # repeats across a resume must agree
+        self.scatter_gate.after_repeat(i, step)  # a repeat far beyond its errors from the others is redone
 
     def _mark_running(self, resume: bool) -> dict:
         """The manifest says ``running``; returned as the last attempt left it (the world check

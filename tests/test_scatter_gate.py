@@ -1,0 +1,152 @@
+"""Issue 30, the scatter gate: a point whose repeats scatter far beyond their stated errors
+(``[quality] scatter_sigmas``, 5 σ) redoes its outlying repeat, up to the rig's redo limit, then
+stops or flags as the rig file's ``[quality] after_redos`` says; an honest run redoes nothing.
+
+The fault is what nothing measures independently: grains that miss the collector during one
+repeat (the simulated world's ``collector_miss_fraction``, as ``--fault collector-miss`` sets it)."""
+
+import json
+import math
+
+import pandas as pd
+import pytest
+
+from labflux.analysis.quality import outlier_finding
+from labflux.cli import main
+from labflux.rigspec import QualitySpec
+from labflux.sim.world import SimWorld
+from labflux.store.records import RepeatRecord
+
+PROTOCOL = """name = "scatter"
+seed = 3
+acquisition_s = 20
+repeats = 3
+[[setup]]
+hole_diameter_mm = 6.4
+grain_diameter_mm = 0.91
+[[sweep]]
+kind = "frequency_gamma"
+gammas = [4.0]
+frequencies_hz = [60.0]
+"""
+#: the bed budget's gate is wider here: the grains of several spoilt attempts went beside the
+#: collector, which that (hard) gate would otherwise stop on first
+RIG = "[quality]\nbudget_layers = 20\n"
+
+
+def _rec(repeat, flux_g_s, err_g_s=0.01, step=None):
+    return RepeatRecord(step=repeat if step is None else step, point=0, repeat=repeat, flux_kg_s=flux_g_s * 1e-3,
+                        flux_stderr_kg_s=err_g_s * 1e-3)
+
+
+def test_an_honest_point_has_no_outlier():
+    honest = [4.20, 4.29, 4.25, 4.18, 4.31]  # 1.3 % scatter, errors of 0.2 %: the bed's own scatter
+    assert outlier_finding([_rec(r, f) for r, f in enumerate(honest)], QualitySpec()) is None
+
+
+def test_the_repeat_far_from_the_median_of_the_others_is_the_outlier():
+    spoilt = [4.20, 4.29, 3.40, 4.18, 4.31]  # repeat 2 at -20 % (a pan that stuck for a while)
+    found = outlier_finding([_rec(r, f) for r, f in enumerate(spoilt)], QualitySpec())
+    assert found is not None and found.repeat == 2 and found.sigmas > 5
+    assert found.finding.gate == "outlier" and "median of the 4 others" in found.finding.text
+
+
+def test_two_repeats_that_disagree_name_the_one_further_from_the_model():
+    pair = [_rec(0, 4.25), _rec(1, 2.80)]
+    found = outlier_finding(pair, QualitySpec(), predicted_flux_kg_s=4.3e-3)
+    assert found is not None and found.repeat == 1
+    assert outlier_finding(pair[:1], QualitySpec()) is None  # one repeat: nothing to compare with
+
+
+def test_the_floor_and_the_threshold_are_the_rig_files():
+    spoilt = [_rec(0, 4.20), _rec(1, 4.29), _rec(2, 3.90)]  # -8 %
+    assert outlier_finding(spoilt, QualitySpec()) is None  # within 5 σ of a 2 % floor
+    assert outlier_finding(spoilt, QualitySpec(scatter_floor_fraction=0.005)) is not None
+
+
+def _miss(monkeypatch, point, repeat, fraction, times):
+    """Grains miss the collector during (point, repeat)'s first ``times`` attempts."""
+    seed = SimWorld.seed_repeat
+    hits = []
+
+    def seed_repeat(world, key):
+        seed(world, key)
+        hit = tuple(key[1:]) == (point, repeat) and len(hits) < times
+        if hit:
+            hits.append(key)
+        world.collector_miss_fraction = fraction if hit else 0.0
+
+    monkeypatch.setattr(SimWorld, "seed_repeat", seed_repeat)
+    return hits
+
+
+def _run(tmp_path, rig_extra="", resume=None):
+    proto = tmp_path / "p.toml"
+    proto.write_text(PROTOCOL)
+    rig = tmp_path / "rig.toml"
+    rig.write_text(RIG + rig_extra)
+    argv = ["run", str(proto), "--rig", str(rig), "--quiet"]
+    argv += ["--out", str(tmp_path / "out")] if resume is None else ["--resume", str(resume)]
+    rc = main(argv)
+    run = resume or next((tmp_path / "out").iterdir())
+    events = [json.loads(line) for line in (run / "journal.jsonl").read_text().splitlines()]
+    return rc, run, events, json.loads((run / "manifest.json").read_text())
+
+
+@pytest.mark.timeout(120)
+def test_an_outlying_repeat_is_set_aside_and_acquired_again(tmp_path, monkeypatch):
+    hits = _miss(monkeypatch, 0, 1, 0.3, times=1)
+    rc, run, events, manifest = _run(tmp_path)
+    assert hits and rc == 0 and manifest["status"] == "complete"
+    redone = [e for e in events if e["event"] == "point_redone"]
+    assert [(e["point"], e["repeats"]) for e in redone] == [(0, [1])] and "scatter gate" in redone[0]["reason"]
+    assert [(e["point"], e["repeat"]) for e in events if e["event"] == "repeat_redone"] == [(0, 1)]
+    assert (run / "data" / "p000_r01.outlier1.parquet").exists()  # what was measured is kept, not counted
+    summary = pd.read_csv(run / "summary.csv")
+    assert summary["quality"].tolist() == ["ok"] and summary["n_repeats"].tolist() == [3]
+    assert summary["flux_std_kg_s"][0] < 0.05 * summary["flux_kg_s"][0]  # the spoilt Φ (-30 %) is not among the kept
+    assert "scatter gate sets repeat 1 aside" in (run / "run.log").read_text()
+
+
+@pytest.mark.timeout(180)
+def test_an_outlier_past_the_redo_limit_stops_the_run_which_resume_finishes(tmp_path, monkeypatch, capsys):
+    _miss(monkeypatch, 0, 1, 0.3, times=4)  # the first attempt and all 3 redos
+    rc, run, events, manifest = _run(tmp_path)
+    err = capsys.readouterr().err
+    assert rc == 3 and manifest["status"] == "failed" and "Traceback" not in err
+    assert "redos ([recovery] max_redos_per_repeat) the point's repeats still disagree" in err
+    assert len([e for e in events if e["event"] == "repeat_redone"]) == 3
+    assert not (run / "data" / "p000_r01.parquet").exists()  # the outlier set aside, not kept as good
+    assert (run / "data" / "p000_r01.outlier4.parquet").exists()
+    rc, run, events, manifest = _run(tmp_path, resume=run)  # the collector put right: no miss now
+    assert rc == 0 and manifest["status"] == "complete"
+    assert pd.read_csv(run / "summary.csv")["quality"].tolist() == ["ok"]
+
+
+@pytest.mark.timeout(180)
+def test_an_outlier_past_the_redo_limit_is_kept_flagged_when_the_rig_file_says_flag(tmp_path, monkeypatch):
+    _miss(monkeypatch, 0, 1, 0.3, times=4)
+    rc, run, events, manifest = _run(tmp_path, 'after_redos = "flag"\n')
+    assert rc == 0 and manifest["status"] == "complete"
+    summary = pd.read_csv(run / "summary.csv")
+    assert summary["quality"].tolist() == ["flagged"] and "r1: Φ = " in summary["quality_notes"][0]
+    assert any("far from the point's other repeats" in w for w in manifest["warnings"])
+
+
+@pytest.mark.timeout(120)
+def test_an_honest_quickstart_redoes_nothing(tmp_path):
+    rc = main(["run", "quickstart", "--out", str(tmp_path / "out"), "--quiet"])
+    run = next((tmp_path / "out").iterdir())
+    events = [json.loads(line) for line in (run / "journal.jsonl").read_text().splitlines()]
+    assert rc == 0 and not [e for e in events if e["event"] in ("point_redone", "repeat_abandoned")]
+
+
+def test_the_scatter_gate_keys_are_checked_in_the_rig_file(tmp_path, capsys):
+    proto = tmp_path / "p.toml"
+    proto.write_text(PROTOCOL)
+    rig = tmp_path / "rig.toml"
+    rig.write_text('[quality]\nafter_redos = "ignore"\n')
+    assert main(["run", str(proto), "--rig", str(rig), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "quality.after_redos" in err and "Traceback" not in err
+    assert math.isclose(QualitySpec().scatter_sigmas, 5.0)
