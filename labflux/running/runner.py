@@ -9,8 +9,9 @@ and the manifest says how the run ended (``shutdown``).
 
 The parts, one module each: ``acquisition`` (settle and tare, stream, fit-gate-record),
 ``recovery`` (the redo policy: faults and hard gates), ``point_redo`` (a point's repeats that
-disagree across a resume), ``scatter_gate`` (a repeat far from its point's others, redone), ``operator_steps``, ``quality`` (the gates), ``world_check`` (a
-hardware resume), ``resume`` (replaying the journal), ``shutdown``, ``heartbeat``.
+disagree across a resume), ``scatter_gate`` (a repeat far from its point's others, redone),
+``operator_steps``, ``quality`` (the gates), ``world_check`` (a hardware resume), ``resume``
+(replaying the journal), ``shutdown``, ``heartbeat``.
 """
 
 from __future__ import annotations
