@@ -123,7 +123,8 @@ class ConsoleAtTheSimulatedRig:
 #: suite with one worker still in one of them while the others are idle.
 LONG_TEST_FILES = ("test_resume_redo.py", "test_resume_world.py", "test_rig_faults.py", "test_dem_executor.py",
                    "test_drivers_fuzz.py", "test_web_browser.py", "test_readme_fits.py", "test_dem_analysis.py",
-                   "test_analysis_cli.py", "test_dem_beverloo.py", "test_dem_engine.py", "test_drivers_sbi.py")
+                   "test_analysis_cli.py", "test_dem_beverloo.py", "test_dem_engine.py", "test_drivers_sbi.py",
+                   "test_bench_faults.py")
 
 
 def pytest_collection_modifyitems(config, items):

@@ -11,12 +11,20 @@ from labflux.sim.emulated_rig import EmulatedRig
 from resume_helpers import QUICKSTART, TIME_SCALE, events_of, interrupted_run
 
 
+def _wide_model_band(rig_file):
+    """The model band wide enough for Φ at 0.4 × the model's: on hardware a repeat outside it asks
+    the operator and stops the run when it stays outside (issue 30), before the two sides of the
+    resume could be compared, which is what these tests are about."""
+    rig_file.write_text(rig_file.read_text() + "\n[quality]\nmodel_factor = 5\n")
+
+
 @pytest.mark.timeout(240)
 def test_a_point_whose_repeats_after_a_resume_do_not_match_is_redone_whole(tmp_path, monkeypatch):
     emu = EmulatedRig(time_scale=TIME_SCALE, seed=4)
     try:
         rig_file, run_dir = interrupted_run(tmp_path, emu, monkeypatch)  # point 2: repeat 0 done, 1 and 2 to do
         emu.start_fault("collector-miss")  # after the resume, 60 % of the grains miss the collector
+        _wide_model_band(rig_file)
         assert main(["run", QUICKSTART, "--backend", "hardware", "--rig", str(rig_file), "--resume", str(run_dir),
                      "--quiet"]) == 0
     finally:
@@ -43,6 +51,7 @@ def test_a_run_stopped_while_a_point_is_redone_whole_finishes_the_redo_when_resu
     try:
         rig_file, run_dir = interrupted_run(tmp_path, emu, monkeypatch)
         emu.start_fault("collector-miss")
+        _wide_model_band(rig_file)
         real_journal = RunStore.journal
 
         def stop_at_the_redo(self, event, sync=False, **fields):

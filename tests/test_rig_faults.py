@@ -456,13 +456,36 @@ def test_a_jammed_pan_fails_the_repeat_which_is_redone_once_free(emu, tmp_path):
 
 
 @pytest.mark.timeout(120)
-def test_grains_missing_the_collector_flag_every_repeat_far_from_the_model(emu, tmp_path, capsys):
+def test_grains_missing_the_collector_the_whole_run_stop_it_after_the_operator_looked(emu, tmp_path, capsys):
+    """Issue 30: on hardware a Φ outside the model band asks the operator to look before the
+    repeat is kept (it was a soft flag only: the run ended complete at -60 %)."""
+    steps = []
+    perform = emu.operator.perform
+    emu.operator.perform = lambda step: (steps.append(step["kind"]), perform(step))[1]
     emu.start_fault("collector-miss")  # the whole run: 60 % of the grains land beside the collector
-    rc, run, events, manifest, _ = _run(tmp_path, emu)
+    rc, run, events, manifest, err = _run(tmp_path, emu, capsys=capsys)
+    _assert_stopped_off(rc, emu, events, manifest, err)
+    failed = _quality_abandoned(events)
+    assert [(e["recovery"], e["gates"]) for e in failed] == [("inspect_redo", ["model"]), ("stop", ["model"])]
+    assert steps.count("inspect") == 1 and "outside the model band again after the operator looked" in err
+    assert not (run / "data" / "p000_r00.parquet").exists()  # not kept as good
+
+
+@pytest.mark.timeout(180)
+def test_grains_missing_the_collector_are_kept_flagged_when_the_rig_file_says_flag(emu, tmp_path):
+    emu.start_fault("collector-miss")
+    proto = tmp_path / "p.toml"
+    proto.write_text(PROTOCOL)
+    rig = emu.write_rig(tmp_path / "rig.toml")
+    rig.write_text(rig.read_text() + '\n[quality]\nafter_redos = "flag"\n')
+    rc = main(["run", str(proto), "--backend", "hardware", "--rig", str(rig), "--out", str(tmp_path / "run"),
+               "--quiet"])
+    run = next((tmp_path / "run").iterdir())
+    manifest = json.loads((run / "manifest.json").read_text())
     assert rc == 0 and manifest["status"] == "complete"
     assert manifest["warnings"][-1].startswith("4 repeats flagged (4 Φ far from the model")
     import pandas as pd
 
     summary = pd.read_csv(run / "summary.csv")
     assert summary["quality"].tolist() == ["flagged", "flagged"]
-    assert "the model's" in summary["quality_notes"][0]
+    assert "kept after the operator looked" in summary["quality_notes"][0]

@@ -72,7 +72,8 @@ EXCLUDED = {
     "generator-error": "an error the generator reports stops the run",
     "balance-stuck": "plausible bad data, not a lost link: the quality gates redo the repeat once, then stop the "
     "run (labflux bench faults measures them)",
-    "collector-miss": "plausible bad data: the quality gates flag the repeats (labflux bench faults measures them)",
+    "collector-miss": "plausible bad data: the model band asks the operator to look and redoes the repeat once, "
+    "the scatter gate redoes an outlier (labflux bench faults measures them)",
     "vessel-empty": "a forgotten refill: the quality gates stop the run (labflux bench faults measures them)",
 }
 SENSOR_EXCLUDED = (

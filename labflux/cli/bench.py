@@ -81,6 +81,7 @@ def _faults(bench_sub) -> None:
     q.add_argument("--time-scale", type=float, default=25.0, help="emulated world speed-up (default 25)")
     q.add_argument("--kinds", help="comma-separated fault kinds (default: all)")
     q.add_argument("--phases", help="comma-separated phases of operator, settling, acquiring, between (default: all)")
+    q.add_argument("--markdown", action="store_true", help="then each kind's ending at each phase as a markdown table")
     q.set_defaults(func=_lazy("faults", "faults_bench"))
 
 

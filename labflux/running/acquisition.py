@@ -201,7 +201,9 @@ class Acquisition:
         layer_kg = bed.layer_kg(point.setup)
         collected_kg = float(data["mass_kg"][-1]) if len(data["mass_kg"]) else 0.0
         ended_s = streamed.t0_s + float(data["t_s"][-1]) if len(data["t_s"]) else None
-        findings = self.gates.gate_repeat(point, data, fit, bed.vessel_kg - collected_kg, bed.known_kg(), layer_kg)
+        findings = self.gates.gate_repeat(
+            point, repeat, data, fit, bed.vessel_kg - collected_kg, bed.known_kg(), layer_kg
+        )
         bed_end_kg = bed.acquisition_done(collected_kg, fit.flux_kg_s, ended_s)
         if ended_s is not None:  # drive to the last reading (not the fit after it: wall time, scaled over emulators)
             state.repeat_rig_s = [*state.repeat_rig_s[-4:], ended_s - settled.started_s]

@@ -10,7 +10,9 @@ the operator is asked to look; a second failure stops the run like a fault (exit
 On the simulated rig a hard failure is a bug or an injected fault: the run stops at once.
 
 Soft findings (the repeat counts, flagged): Φ outside the rig file's ``[quality] model_factor``
-of the model's, and a point whose repeats scatter in excess of their own errors (the
+of the model's (on the simulated rig; on hardware the model band asks the operator to look and
+redoes the repeat once, then stops or flags it as ``[quality] after_redos`` says: nothing on
+the rig measures grains that miss the collector), and a point whose repeats scatter in excess of their own errors (the
 repeat-excess test of ``labflux.analysis.repeats``). They are WARNINGs in run.log, ``log``
 records in the journal, and the summary's ``quality`` and ``quality_notes`` columns.
 
@@ -21,6 +23,7 @@ The checks are pure functions of the repeat's m(t), its fit and the run's estima
 from __future__ import annotations
 
 import logging
+from dataclasses import replace
 
 from labflux.analysis.quality import Finding, notes_text, quality_spec, repeat_findings
 from labflux.errors import RigFault
@@ -48,10 +51,12 @@ class QualityGates:
         self.plan, self.rig, self.state = plan, rig, state
         self.spec = quality_spec(plan.rig)
 
-    def gate_repeat(self, point, data, fit, bed_estimate_kg, bed_known_kg, layer_kg) -> list[Finding]:
+    def gate_repeat(self, point, repeat, data, fit, bed_estimate_kg, bed_known_kg, layer_kg) -> list[Finding]:
         """The repeat's findings; a hard one raises ``QualityFault`` (the caller sets the attempt
         aside). An expensive model that may clog (the DEM) has its hard findings only warned of:
-        no flow may be its physics."""
+        no flow may be its physics. On hardware a Φ outside the model band raises too, the first
+        time (the operator looks, the repeat is redone: ``recovery``); outside it again, the
+        run stops or keeps it flagged as ``[quality] after_redos`` says."""
         findings = repeat_findings(
             data["t_s"],
             data["mass_kg"],
@@ -67,6 +72,14 @@ class QualityGates:
         hard = tuple(f for f in findings if f.hard)
         if hard and not may_clog(self.rig):
             raise QualityFault(f"point {point.index}: {notes_text(hard)}", hard)
+        model = tuple(f for f in findings if f.gate == "model")
+        if model and self.rig.backend == "hardware":
+            looked = self.state.quality_failures.get((point.index, repeat), 0) > 0
+            if not looked or self.spec.after_redos == "stop":
+                raise QualityFault(f"point {point.index}: {notes_text(model)}", model)
+            findings = [
+                replace(f, text=f"{f.text}; kept after the operator looked") if f in model else f for f in findings
+            ]
         return findings
 
     def warn_findings(self, point_index: int, repeat: int, findings) -> None:

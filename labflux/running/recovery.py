@@ -142,6 +142,11 @@ class RecoveringAcquisition:
         redo = self.rig.backend == "hardware" and failures[key] == 1
         if redo:
             action = "the shaker off, the operator asked to look, the repeat redone once"
+        elif self.rig.backend == "hardware" and all(f.gate == "model" for f in fault.findings):
+            action = (
+                "Φ is outside the model band again after the operator looked: the run stops "
+                '([quality] after_redos = "stop"; "flag" keeps such a repeat, flagged, or widen [quality] model_factor)'
+            )
         elif self.rig.backend == "hardware":
             action = "it failed again after the operator looked: the run stops"
         else:
