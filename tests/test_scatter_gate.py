@@ -11,7 +11,6 @@ import math
 import pandas as pd
 import pytest
 
-from labflux.analysis.quality import outlier_finding
 from labflux.cli import main
 from labflux.rigspec import QualitySpec
 from labflux.sim.world import SimWorld
@@ -32,6 +31,12 @@ frequencies_hz = [60.0]
 #: the bed budget's gate is wider here: the grains of several spoilt attempts went beside the
 #: collector, which that (hard) gate would otherwise stop on first
 RIG = "[quality]\nbudget_layers = 20\n"
+
+
+def outlier_finding(*args, **kw):
+    from labflux.analysis.quality import outlier_finding  # when called: its absence fails each case
+
+    return outlier_finding(*args, **kw)
 
 
 def _rec(repeat, flux_g_s, err_g_s=0.01, step=None):
@@ -114,7 +119,7 @@ def test_an_outlier_past_the_redo_limit_stops_the_run_which_resume_finishes(tmp_
     rc, run, events, manifest = _run(tmp_path)
     err = capsys.readouterr().err
     assert rc == 3 and manifest["status"] == "failed" and "Traceback" not in err
-    assert "redos ([recovery] max_redos_per_repeat) the point's repeats still disagree" in err
+    assert "after 3 redos (the simulated rig's limit) the point's repeats still disagree" in err
     assert len([e for e in events if e["event"] == "repeat_redone"]) == 3
     assert not (run / "data" / "p000_r01.parquet").exists()  # the outlier set aside, not kept as good
     assert (run / "data" / "p000_r01.outlier4.parquet").exists()

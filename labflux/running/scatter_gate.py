@@ -36,6 +36,8 @@ class ScatterGate:
         self.spec = quality_spec(plan.rig)
         recovery = getattr(plan.rig, "recovery", None)
         self.limit = int(getattr(recovery, "max_redos_per_repeat", DEFAULT_REDO_LIMIT))
+        #: where the limit comes from, in the messages
+        self.limit_from = "[recovery] max_redos_per_repeat" if recovery is not None else "the simulated rig's limit"
 
     def after_repeat(self, i: int, step: AcquireStep) -> None:
         """After a repeat of ``step``'s point was kept (step ``i``): its outlier redone while the
@@ -83,16 +85,16 @@ class ScatterGate:
         why = outlier.finding.text
         if self.spec.after_redos == "flag":
             qlog.warning(
-                "point %d: %s after %d redo%s ([recovery] max_redos_per_repeat): kept, flagged "
-                '([quality] after_redos = "flag")',
+                'point %d: %s after %d redo%s (%s): kept, flagged ([quality] after_redos = "flag")',
                 p,
                 why,
                 self.limit,
                 "" if self.limit == 1 else "s",
+                self.limit_from,
             )
             return
         action = (
-            f"after {self.limit} redo{'' if self.limit == 1 else 's'} ([recovery] max_redos_per_repeat) the point's "
+            f"after {self.limit} redo{'' if self.limit == 1 else 's'} ({self.limit_from}) the point's "
             f"repeats still disagree: repeat {outlier.repeat} is set aside and the run stops "
             f'([quality] after_redos = "stop"); look at the rig (the collector under the hole, the balance\'s pan), '
             f"then --resume acquires it again"
