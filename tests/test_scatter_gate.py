@@ -155,3 +155,40 @@ def test_the_scatter_gate_keys_are_checked_in_the_rig_file(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "quality.after_redos" in err and "Traceback" not in err
     assert math.isclose(QualitySpec().scatter_sigmas, 5.0)
+
+
+@pytest.mark.timeout(180)
+def test_on_the_emulated_bench_a_repeat_partly_beside_the_collector_is_not_kept(tmp_path):
+    """The issue's case: grains miss the collector for part of one repeat (Φ some 30 % low, inside
+    the model band); the run completes with that repeat redone, none of its kept repeats low."""
+    import threading
+    import time
+
+    from labflux.sim.emulated_rig import EmulatedRig
+
+    emu = EmulatedRig(time_scale=25.0, seed=4)
+    try:
+        def inject():
+            deadline = time.monotonic() + 60
+            while emu.balance.commands.count("SIR") < 2 and time.monotonic() < deadline:
+                time.sleep(0.002)
+            emu.clock.sleep(2.5)  # 2.5 s into the second acquisition, for 4 rig s
+            emu.start_fault("collector-miss")
+            emu.clock.sleep(4.0)
+            emu.end_fault("collector-miss")
+
+        threading.Thread(target=inject, daemon=True).start()
+        proto = tmp_path / "p.toml"
+        proto.write_text(PROTOCOL.replace("acquisition_s = 20", "acquisition_s = 10"))
+        rig = emu.write_rig(tmp_path / "rig.toml")
+        rc = main(["run", str(proto), "--backend", "hardware", "--rig", str(rig), "--out", str(tmp_path / "out"),
+                   "--quiet"])
+    finally:
+        emu.close()
+    run = next((tmp_path / "out").iterdir())
+    events = [json.loads(line) for line in (run / "journal.jsonl").read_text().splitlines()]
+    assert rc == 0 and [k for _, k, _ in emu.fault_log] == ["collector-miss", "collector-miss"]
+    set_aside = [e for e in events if e["event"] in ("point_redone", "repeat_abandoned")]
+    assert set_aside and all(e.get("repeat", 1) == 1 or e.get("repeats") == [1] for e in set_aside)
+    summary = pd.read_csv(run / "summary.csv")
+    assert summary["quality"].tolist() == ["ok"] and summary["flux_std_kg_s"][0] < 0.05 * summary["flux_kg_s"][0]
