@@ -12,8 +12,8 @@ On the simulated rig a hard failure is a bug or an injected fault: the run stops
 Soft findings (the repeat counts, flagged): Φ outside the rig file's ``[quality] model_factor``
 of the model's (on the simulated rig; on hardware the model band asks the operator to look and
 redoes the repeat once, then stops or flags it as ``[quality] after_redos`` says: nothing on
-the rig measures grains that miss the collector), and a point whose repeats scatter in excess of their own errors (the
-repeat-excess test of ``labflux.analysis.repeats``). They are WARNINGs in run.log, ``log``
+the rig measures grains that miss the collector), and a point whose repeats scatter in excess
+of their own errors (the repeat-excess test of ``labflux.analysis.repeats``). They are WARNINGs in run.log, ``log``
 records in the journal, and the summary's ``quality`` and ``quality_notes`` columns.
 
 The checks are pure functions of the repeat's m(t), its fit and the run's estimates
