@@ -115,7 +115,7 @@ def test_an_outlying_repeat_is_set_aside_and_acquired_again(tmp_path, monkeypatc
 
 @pytest.mark.timeout(180)
 def test_an_outlier_past_the_redo_limit_stops_the_run_which_resume_finishes(tmp_path, monkeypatch, capsys):
-    _miss(monkeypatch, 0, 1, 0.3, times=4)  # the first attempt and all 3 redos
+    _miss(monkeypatch, 0, 1, 0.3, times=5)  # the first attempt, all 3 redos, and the first resume's
     rc, run, events, manifest = _run(tmp_path)
     err = capsys.readouterr().err
     assert rc == 3 and manifest["status"] == "failed" and "Traceback" not in err
@@ -123,6 +123,8 @@ def test_an_outlier_past_the_redo_limit_stops_the_run_which_resume_finishes(tmp_
     assert len([e for e in events if e["event"] == "repeat_redone"]) == 3
     assert not (run / "data" / "p000_r01.parquet").exists()  # the outlier set aside, not kept as good
     assert (run / "data" / "p000_r01.outlier4.parquet").exists()
+    rc, run, events, manifest = _run(tmp_path, resume=run)  # still off: the limit holds over the resume
+    assert rc == 3 and len([e for e in events if e["event"] == "repeat_redone"]) == 4
     rc, run, events, manifest = _run(tmp_path, resume=run)  # the collector put right: no miss now
     assert rc == 0 and manifest["status"] == "complete"
     assert pd.read_csv(run / "summary.csv")["quality"].tolist() == ["ok"]

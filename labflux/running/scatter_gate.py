@@ -7,11 +7,12 @@ record for that one repeat and its ``repeat_redone``.
 
 The gate looks once a point has three finished repeats (the median of the others can then tell
 which one is off), or at the point's last planned repeat when it has two (the one further from
-the model's Φ is the outlier). A point is redone at most the rig's redo limit times
-(``[recovery] max_redos_per_repeat``, 3 by default; 3 on a simulated rig, which has no
-``[recovery]``); after that ``[quality] after_redos`` says what happens: "stop" (the default)
-sets the outlier aside and stops the run like a fault (exit 3; ``--resume`` acquires it
-again after a person looked at the rig), "flag" keeps it, the point flagged in the summary.
+the model's Φ is the outlier). A point is redone at most the rig's redo limit times over the
+whole run, resumes included (``[recovery] max_redos_per_repeat``, 3 by default; 3 on a
+simulated rig, which has no ``[recovery]``); after that ``[quality] after_redos`` says what
+happens: "stop" (the default) sets the outlier aside and stops the run like a fault (exit 3;
+``--resume`` acquires it again after a person looked at the rig, and stops again at once if it
+is still off), "flag" keeps it, the point flagged in the summary.
 On the DEM (a model whose repeats may clog) the gate only warns: the scatter may be physics.
 """
 
@@ -24,10 +25,12 @@ from labflux.protocol.plan import AcquireStep
 from labflux.running.point_redo import PointRedo
 from labflux.running.quality import QualityFault, may_clog, qlog
 from labflux.running.state import RunState
-from labflux.store.records import Event, PointRedone
+from labflux.store.records import Event, PointRedone, read_record
 
 #: the redo limit of a rig without a ``[recovery]`` section (the simulated rig): the hardware default
 DEFAULT_REDO_LIMIT = 3
+#: how the reason of a ``point_redone`` record of this gate's redos begins (the journal counts them)
+_REDO_REASON = "scatter gate: "
 
 
 class ScatterGate:
@@ -51,7 +54,7 @@ class ScatterGate:
             if may_clog(self.rig):
                 qlog.warning("point %d: %s (warned of only: the flux model may clog)", p, why)
                 return
-            used = self.state.scatter_redos.get(p, 0)
+            used = self._redos_of(p)
             if used >= self.limit:
                 self._spent(i, p, outlier)
                 return
@@ -64,8 +67,20 @@ class ScatterGate:
                 used + 1,
                 self.limit,
             )
-            self._journal(i, p, outlier, f"scatter gate: {why}")
+            self._journal(i, p, outlier, f"{_REDO_REASON}{why}")
             self.redo.redo(i, p, [outlier.repeat], f"outlier{used + 1}")
+
+    def _redos_of(self, p: int) -> int:
+        """The point's scatter-gate redos so far, over every attempt of the run (the journal's
+        ``point_redone`` records of this gate, read once a point; counted here after)."""
+        if p not in self.state.scatter_redos:
+            records = [read_record(ev) for ev in self.store.events() if ev.get("event") == Event.POINT_REDONE]
+            self.state.scatter_redos[p] = sum(
+                1
+                for r in records
+                if isinstance(r, PointRedone) and r.point == p and str(r.reason).startswith(_REDO_REASON)
+            )
+        return self.state.scatter_redos[p]
 
     def _outlier(self, i: int, p: int) -> Outlier | None:
         if p in self.state.skipped_points:

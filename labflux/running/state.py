@@ -32,7 +32,7 @@ class RunState:
     skipped_points: dict[int, str] = field(default_factory=dict)  #: point → why its repeats are skipped
     #: (point, repeat) → how many times it failed a hard quality gate
     quality_failures: dict[tuple[int, int], int] = field(default_factory=dict)
-    #: point → repeats the scatter gate set aside and acquired again (this attempt of the run)
+    #: point → repeats the scatter gate set aside and acquired again (the journal's count, resumes included)
     scatter_redos: dict[int, int] = field(default_factory=dict)
     #: rig seconds the last repeats took, drive to last reading (the top-up plans with the longest)
     repeat_rig_s: list[float] = field(default_factory=list)
