@@ -18,6 +18,7 @@ import pytest
 
 import labflux
 from conftest import SMALL_PROTOCOL, run_labflux
+from journal_edits import as_before_the_chain
 from labflux.store import SUMMARY_UTC_COLUMNS, RunStore, read_journal
 
 
@@ -54,7 +55,8 @@ def _overwrite_64_bytes(path: Path, offset: int = 200) -> None:
 
 
 def _forget_checksums(run: Path) -> None:
-    """The run as one written before checksums were journaled."""
+    """The run as one written before checksums were journaled (and before the journal's chain)."""
+    as_before_the_chain(run)
     kept = [e for e in read_journal(run) if e["event"] != "file"]
     (run / "journal.jsonl").write_text("".join(json.dumps(e) + "\n" for e in kept))
 

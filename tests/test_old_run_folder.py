@@ -114,7 +114,9 @@ def test_it_verifies_intact_as_a_schema_1_journal(old_run, capsys):
     out = capsys.readouterr().out.splitlines()
     assert out == [f"{old_run}: intact (9 file(s) match their checksums)",
                    "  note: journal.jsonl: schema 1 (written before labflux declared its journal's schema), "
-                   "read as such"]
+                   "read as such",
+                   "  note: journal.jsonl: not chained (written before v3): an edited or deleted record cannot be "
+                   "found"]
 
 
 def test_it_is_watched(old_run, capsys, monkeypatch):
@@ -180,4 +182,5 @@ def test_it_resumes_to_the_summary_of_an_uninterrupted_run_and_its_journal_reads
     assert main(["verify", str(old_run)]) == 0
     assert capsys.readouterr().out.splitlines()[1:] == [
         "  note: journal.jsonl: schema 1 (written before labflux declared its journal's schema), read as such; "
-        f"schema {SCHEMA_VERSION} from its resume at step 4"]
+        f"schema {SCHEMA_VERSION} from its resume at step 4",
+        "  note: journal.jsonl: lines 1-19 not chained (written before v3); chained from line 20 on"]

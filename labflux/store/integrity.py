@@ -20,7 +20,7 @@ import pathlib
 import time
 
 from labflux.errors import DataError
-from labflux.store.contract import DATA_DIR_NAME, JOURNAL_NAME, repeat_stem
+from labflux.store.contract import DATA_DIR_NAME, JOURNAL_NAME, SUMMARY_CSV_NAME, SUMMARY_PARQUET_NAME, repeat_stem
 from labflux.store.journal import read_journal
 from labflux.store.records import Event, PointRedone, RepeatRecord, Rewound, read_record
 
@@ -180,6 +180,22 @@ def finished_repeats(events) -> dict[str, int]:
                 if isinstance(r, int):
                     done.pop(repeat_stem(rec.point, r), None)
     return done
+
+
+def finished_files(run_dir) -> list[str]:
+    """The run folder's finished data files (``data/*.parquet|csv``, the summary), as the
+    journal names them: what a missing or emptied journal would lose."""
+    run_dir = pathlib.Path(run_dir)
+    found = [n for n in (SUMMARY_PARQUET_NAME, SUMMARY_CSV_NAME) if (run_dir / n).is_file()]
+    try:
+        found += sorted(
+            f"{DATA_DIR_NAME}/{p.name}"
+            for p in (run_dir / DATA_DIR_NAME).iterdir()
+            if p.suffix in (".parquet", ".csv") and p.is_file()
+        )
+    except OSError:
+        pass
+    return found
 
 
 def damaged_repeats(run_dir, events) -> list[tuple[int, str, str]]:

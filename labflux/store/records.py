@@ -12,6 +12,10 @@ Schema versions:
   the quality fields, the flux fit's noise terms): they read as their defaults below.
 - 2: the ``started`` and ``resumed`` records carry ``schema`` (the version the appending code
   wrote; a v1 journal resumed by this code is v1 up to its first v2 ``resumed``).
+- 3: every record ends with ``seq`` and ``prev``, its place in the journal and the hash of the
+  line before it (``labflux.store.chain``); the manifest and the summary keep the journal's
+  head. v1 and v2 journals have no chain and read as before ("not chained (written before v3)");
+  one resumed by this code is chained from its first new line on.
 
 A record's ``fields()`` are the journal line's fields in their order (``event`` and ``utc`` are
 the store's); ``from_fields`` reads a line of any version.
@@ -26,7 +30,7 @@ from enum import StrEnum
 from typing import Any, ClassVar
 
 #: the version this code writes (the ``schema`` field of ``started`` and ``resumed``)
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 #: the version of a journal with no ``schema`` field
 UNVERSIONED_SCHEMA = 1
 

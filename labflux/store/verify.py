@@ -20,6 +20,7 @@ import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
 from labflux.errors import LabfluxError, UserError
+from labflux.store.chain import ANCHOR_KEY, NOT_A_RECORD, ChainCheck, check_anchor
 from labflux.store.contract import (
     DATA_DIR_NAME,
     JOURNAL_NAME,
@@ -29,7 +30,8 @@ from labflux.store.contract import (
     SUMMARY_CSV_NAME,
     SUMMARY_PARQUET_NAME,
 )
-from labflux.store.integrity import damage, finished_repeats, recorded_digests
+from labflux.store.integrity import damage, finished_files, finished_repeats, recorded_digests
+from labflux.store.journal import check_journal
 from labflux.store.reader import read_manifest
 from labflux.store.records import SCHEMA_VERSION, Event, RunBegun, read_record
 
@@ -42,6 +44,8 @@ class Verification:
     problems: list[tuple[str, str]] = field(default_factory=list)  #: (file, what is wrong)
     notes: list[str] = field(default_factory=list)  #: what could not be checked, and why
     n_checked: int = 0  #: files compared with their digest
+    chained: int = 0  #: journal lines whose links were all checked (0: not chained, or broken)
+    chain: ChainCheck | None = field(default=None, repr=False)
 
     @property
     def intact(self) -> bool:
@@ -103,6 +107,7 @@ def verify_run(run_dir) -> Verification:
         )
     if MANIFEST_NAME in intact:
         _check_manifest(run_dir, report)
+    _check_summary_anchor(run_dir, report)
     for name in expected:
         if name.endswith(".parquet") and name in intact and name[: -len(".parquet")] + ".csv" in intact:
             csv_name = name[: -len(".parquet")] + ".csv"
@@ -125,44 +130,67 @@ def _journal_events(run_dir: pathlib.Path, report: Verification) -> list[dict]:
     path = run_dir / JOURNAL_NAME
     if path.is_symlink() or not path.is_file():
         why = "a symbolic link" if path.is_symlink() else "a folder, not a file" if path.is_dir() else "missing"
-        report.problems.append((JOURNAL_NAME, why))
+        report.problems.append((JOURNAL_NAME, why + _beside_finished(run_dir) if why == "missing" else why))
         return []
     try:
         raw = path.read_bytes()
     except OSError as exc:
         report.problems.append((JOURNAL_NAME, f"unreadable ({exc.strerror or exc})"))
         return []
-    lines = raw.split(b"\n")
-    last_torn = bool(lines) and lines[-1] != b""
-    events = []
-    bad = []
-    for n, line in enumerate(lines, 1):
-        if not line.strip():
-            continue
-        try:
-            event = json.loads(line.decode("utf-8"))
-        except (UnicodeDecodeError, ValueError, RecursionError):
-            event = None
-        if isinstance(event, dict):
-            events.append(event)
-        elif n == len(lines) and last_torn:
-            report.notes.append(f"{JOURNAL_NAME}: its last line is torn (a crash while it was written)")
-        else:
-            bad.append(n)
-    if bad:
+    if not raw:
+        beside = _beside_finished(run_dir)
+        if beside:
+            report.problems.append((JOURNAL_NAME, "empty (0 bytes)" + beside))
+    chain = check_journal(path, raw)
+    if chain.torn:
+        report.notes.append(f"{JOURNAL_NAME}: its last line is torn (a crash while it was written)")
+    old = chain.unreadable
+    if old:
         report.problems.append(
             (
                 JOURNAL_NAME,
-                f"line(s) {', '.join(map(str, bad[:5]))}"
-                f"{' ...' if len(bad) > 5 else ''} are not JSON records (damaged)",
+                f"line(s) {', '.join(map(str, old[:5]))}{' ...' if len(old) > 5 else ''} are not JSON records (damaged)",
             )
         )
+    for problem in chain.problems:
+        if not problem.endswith(NOT_A_RECORD):  # listed together above
+            report.problems.append((JOURNAL_NAME, f"broken hash chain: {problem}"))
+    report.chain = chain
+    events = chain.records
     if events and not any(e.get("event") == Event.FILE for e in events):
         report.notes.append("the journal records no checksums (a run written before labflux journaled them)")
     schema = _schema_note(events)
     if schema:
         report.notes.append(f"{JOURNAL_NAME}: {schema}")
+    note = chain.note()
+    if note:
+        report.notes.append(f"{JOURNAL_NAME}: {note}")
+    elif chain.n_lines and not chain.problems:
+        report.chained = chain.n_lines
     return events
+
+
+def _beside_finished(run_dir: pathlib.Path) -> str:
+    """ ", beside N finished data file(s): damage, not a fresh start" ("" when there are none)."""
+    found = finished_files(run_dir)
+    if not found:
+        return ""
+    return f", beside {len(found)} finished data file(s): the run's record is lost (damage, not a fresh start)"
+
+
+def _check_summary_anchor(run_dir: pathlib.Path, report: Verification) -> None:
+    """The journal must hold the head the summary recorded when it was written."""
+    chain = report.chain
+    if chain is None or not (run_dir / SUMMARY_PARQUET_NAME).is_file():
+        return
+    try:
+        raw = (pq.read_schema(run_dir / SUMMARY_PARQUET_NAME).metadata or {}).get(MT_METADATA_KEY.encode())
+        recorded = json.loads(raw).get(ANCHOR_KEY) if raw else None
+    except Exception:  # noqa: BLE001 - a damaged summary is found by its checksum
+        return
+    why = check_anchor(chain, recorded, SUMMARY_PARQUET_NAME)
+    if why:
+        report.problems.append((JOURNAL_NAME, f"broken hash chain: {why}"))
 
 
 def _schema_note(events: list[dict]) -> str | None:
@@ -191,7 +219,7 @@ def _schema_note(events: list[dict]) -> str | None:
 
 def _check_manifest(run_dir: pathlib.Path, report: Verification) -> None:
     try:
-        read_manifest(run_dir)
+        read_manifest(run_dir, check=False)  # its digest was compared already
     except LabfluxError as exc:
         report.problems.append((MANIFEST_NAME, str(exc).split(": ", 1)[-1]))
 

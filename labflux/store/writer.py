@@ -1,8 +1,11 @@
 """Writing the run folder: manifest, append-only journal, m(t) files, summary — all crash-safe.
 
 - ``manifest.json`` is rewritten atomically (temporary file, then rename).
-- ``journal.jsonl`` gets one JSON line per event, flushed at once; it is the source of truth
-  for ``--resume``. A line torn by a crash is ignored on reading.
+- ``journal.jsonl`` gets one JSON line per event, flushed at once, each linked to the one
+  before it by its hash (``labflux.store.chain``); it is the source of truth for ``--resume``.
+  A last line torn by a crash is ignored on reading; the next writer sets it aside as
+  ``journal.jsonl.torn`` (said in run.log) so the chain goes on from the last whole record.
+  The manifest and the summary record the journal's head each time they are written.
 - Each repeat's m(t) is streamed to ``data/pNNN_rRR.csv.part`` and flushed chunk by chunk while
   it is acquired, so a crash keeps what was measured; when the repeat ends the Parquet file is
   written to a temporary name and renamed, then the CSV is renamed into place. A writer given
@@ -22,6 +25,7 @@ from __future__ import annotations
 import datetime as _dt
 import hashlib
 import json
+import logging
 import os
 import re
 import threading
@@ -37,6 +41,7 @@ import pyarrow.parquet as pq
 from labflux.errors import StorageFault, UserError
 from labflux.safefile import atomic_write_bytes, open_append, open_new, remove_quietly
 from labflux.store.arrow_columns import numeric_column, table_from_rows
+from labflux.store.chain import ANCHOR_KEY, GENESIS, anchor, line_hash, split_lines
 from labflux.store.contract import (
     DATA_DIR_NAME,
     JOURNAL_NAME,
@@ -50,12 +55,15 @@ from labflux.store.contract import (
     SUMMARY_PARQUET_NAME,
     repeat_stem,
 )
-from labflux.store.integrity import relative_name
+from labflux.store.integrity import finished_files, relative_name
 from labflux.store.reader import read_journal, read_manifest
 from labflux.store.records import Event
 
 #: The longest protocol name a run folder's name starts with (the rest: its UTC time).
 RUN_NAME_MAX_CHARS = 120
+
+#: the run's logger, by its name (``labflux.running.runlog.log``, which writes run.log)
+log = logging.getLogger("labflux.run")
 
 #: The run folder's own names: at ``--resume`` none may be a symbolic link.
 _RUN_FILE_NAMES = (MANIFEST_NAME, JOURNAL_NAME, SUMMARY_PARQUET_NAME, SUMMARY_CSV_NAME, "run.log")
@@ -176,7 +184,7 @@ class RepeatWriter:
         """Both files renamed into place, each one's digest told to ``on_placed`` (journaled)."""
         with storage(self.parquet_path, "m(t) file"):
             for tmp, final, sha, size in self._prepared:
-                os.replace(tmp, final)
+                put_in_place(tmp, final)
                 self.on_placed(final, sha, size)
 
     def _finalize(self, extra_metadata: dict, durable: bool) -> None:
@@ -240,6 +248,31 @@ def _held(value, n: int) -> np.ndarray:
     return np.broadcast_to(np.asarray(value, np.float64), (n,)).copy()
 
 
+def set_aside(path: Path, why: str) -> Path:
+    """Keep a finished file under a name that says why it left its place, never deleted nor
+    overwritten: ``data/p001_r01.parquet`` → ``data/p001_r01.<why>1.parquet`` (the first number
+    free). Returns where it is kept."""
+    path = Path(path)
+    stem, suffix = path.name.split(".", 1) if "." in path.name else (path.name, "")
+    for n in range(1, 10_000):
+        kept = path.with_name(f"{stem}.{why}{n}" + (f".{suffix}" if suffix else ""))
+        try:
+            os.link(path, kept, follow_symlinks=False)  # fails on an existing name: nothing overwritten
+        except FileExistsError:
+            continue
+        os.unlink(path)
+        return kept
+    raise StorageFault(f"cannot set {path} aside: no free name")  # pragma: no cover
+
+
+def put_in_place(src: Path, final: Path) -> None:
+    """Rename a finished file into its place; a finished file already there (a repeat redone
+    after a resume rewound the run) is set aside first (``superseded``), never overwritten."""
+    if os.path.lexists(final) and not os.path.islink(final):
+        set_aside(final, "superseded")
+    os.replace(src, final)
+
+
 def complete_commit(data_dir: Path, stem: str, on_placed=None) -> bool:
     """Put a prepared repeat's files in place (``RepeatWriter.prepare``): its ``.parquet.tmp``
     and ``.csv.part``, each one's digest (read back from the file) told to ``on_placed``; False
@@ -253,7 +286,7 @@ def complete_commit(data_dir: Path, stem: str, on_placed=None) -> bool:
         if not src.exists():  # never prepared, or put in place already (a stop between the two)
             continue
         data = src.read_bytes()
-        os.replace(src, final)
+        put_in_place(src, final)
         on_placed(final, hashlib.sha256(data).hexdigest(), len(data))
         moved = True
     return moved
@@ -267,6 +300,8 @@ class RunStore:
         self.journal_path = self.run_dir / JOURNAL_NAME
         self._journal = None
         self._journal_lock = threading.Lock()  # the watchdog's thread may record too
+        #: the chain's head: whole lines in the journal, the last one's link, the file's size
+        self._n_lines, self._head, self._size = 0, GENESIS, 0
 
     # -- creation ---------------------------------------------------------------------------
     @classmethod
@@ -301,11 +336,35 @@ class RunStore:
         """A run folder to go on writing (``--resume``): its manifest and journal there, no
         symbolic link among its files (it would be written through), and writable."""
         store = cls(Path(run_dir))
+        store.refuse_lost_journal()
         if not store.manifest_path.is_file() or not store.journal_path.is_file():
             raise UserError(f"--resume {run_dir}: not a labflux run folder (no manifest.json and journal.jsonl)")
         store.refuse_links()
         store.probe_writable()
         return store
+
+    def refuse_lost_journal(self) -> None:
+        """A ``UserError`` when the journal is missing or empty (0 bytes) beside finished data
+        files (``finished_files``): that is damage, never a fresh start (the run would acquire
+        again, over them, what it finished). Nothing is written."""
+        if self.journal_path.is_symlink():
+            return  # said by refuse_links
+        try:
+            size = self.journal_path.stat().st_size if self.journal_path.exists() else None
+        except OSError:
+            return
+        if size:
+            return
+        found = finished_files(self.run_dir)
+        if not found:
+            return
+        what = "missing" if size is None else "empty (0 bytes)"
+        names = ", ".join(found[:3]) + (f" and {len(found) - 3} more" if len(found) > 3 else "")
+        raise UserError(
+            f"--resume {self.run_dir}: {JOURNAL_NAME} is {what} beside {len(found)} finished data file(s) "
+            f"({names}): the run's record is lost, not a fresh start; nothing was changed (restore "
+            f"{JOURNAL_NAME} from a copy, or start a new run in another folder)"
+        )
 
     def refuse_links(self) -> None:
         """A ``UserError`` naming the first of the run folder's files that is a symbolic link
@@ -341,6 +400,9 @@ class RunStore:
         return read_manifest(self.run_dir, required=(), check=False)
 
     def write_manifest(self, manifest: dict) -> None:
+        """The manifest, with the journal's head as it is now (``chain.anchor``) under
+        ``ANCHOR_KEY``: a journal later cut short is found by its readers."""
+        manifest = {**manifest, ANCHOR_KEY: self.journal_head()}
         data = json.dumps(manifest, indent=2, sort_keys=True).encode()
         with storage(self.manifest_path, "manifest"):
             sha = atomic_write_bytes(self.manifest_path, data)
@@ -367,17 +429,77 @@ class RunStore:
         with storage(self.journal_path, "journal"), self._journal_lock:
             self._write_journal(event, sync, fields)
 
+    def journal_head(self) -> dict:
+        """The journal's head now (``chain.anchor``: its whole lines and the last one's link),
+        the journal opened (a torn last line set aside) if it was not yet."""
+        with storage(self.journal_path, "journal"), self._journal_lock:
+            self._opened_journal()
+            return anchor(self._n_lines, self._head)
+
     def _open_journal(self):
         return open_append(self.journal_path)
 
-    def _write_journal(self, event: str, sync: bool, fields: dict) -> None:
+    def _opened_journal(self):
+        """The journal open for appending, its chain's head known: read from the file when it
+        was opened, or again when another process appended since (its size changed)."""
         journal = self._journal
         if journal is None:
             journal = self._journal = self._open_journal()
-            if journal.tell() > 0 and not self.journal_path.read_bytes().endswith(b"\n"):
-                journal.write("\n")  # end a line torn by a crash: the next event is a line of its own
-        journal.write(json.dumps({"event": event, "utc": utc_now(), **fields}) + "\n")
+            self._read_head(journal)
+        elif os.fstat(journal.fileno()).st_size != self._size:
+            self._read_head(journal)
+        return journal
+
+    def _read_head(self, journal) -> None:
+        raw = self.journal_path.read_bytes()
+        lines, torn = split_lines(raw)
+        if torn:
+            self._mend_torn_line(journal, lines, torn)
+            raw = self.journal_path.read_bytes()
+            lines, torn = split_lines(raw)
+        self._n_lines = len(lines)
+        self._head = line_hash(lines[-1]) if lines else GENESIS
+        self._size = len(raw)
+
+    def _mend_torn_line(self, journal, lines: list[bytes], torn: bytes) -> None:
+        """A last line without its newline (a crash while it was written): a whole record
+        that links to the line before it only lacks its newline, which is added; anything else
+        is cut from the journal and kept as ``journal.jsonl.torn`` (said in run.log), so the
+        chain goes on from the last whole record and the resumed journal verifies intact."""
+        try:
+            record = json.loads(torn.decode("utf-8"))
+        except (UnicodeDecodeError, ValueError, RecursionError):
+            record = None
+        if isinstance(record, dict) and record.get("prev") == (line_hash(lines[-1]) if lines else GENESIS):
+            journal.write("\n")
+            journal.flush()
+            log.warning("journal: its last record lacked its newline (a crash as it was written): completed")
+            return
+        kept = self.journal_path.with_name(self.journal_path.name + ".torn")
+        n = 1
+        while os.path.lexists(kept):
+            n += 1
+            kept = self.journal_path.with_name(f"{self.journal_path.name}.torn{n}")
+        with open_new(kept) as fh:
+            fh.write(torn)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.truncate(self.journal_path, sum(len(line) + 1 for line in lines))
+        log.warning(
+            "journal: its last line was torn by a crash (%d bytes, not a whole record): cut from the "
+            "journal and kept as %s",
+            len(torn),
+            kept.name,
+        )
+
+    def _write_journal(self, event: str, sync: bool, fields: dict) -> None:
+        journal = self._opened_journal()
+        line = json.dumps({"event": event, "utc": utc_now(), **fields, "seq": self._n_lines, "prev": self._head})
+        journal.write(line + "\n")
         journal.flush()
+        self._n_lines += 1
+        self._head = line_hash(line.encode())
+        self._size = os.fstat(journal.fileno()).st_size
         if sync:
             os.fsync(journal.fileno())
 
@@ -405,12 +527,18 @@ class RunStore:
         table = table_from_rows(
             [{c: row[c] if c in REQUIRED_SUMMARY_COLUMNS else row.get(c) for c in columns} for row in rows], columns
         )
-        for path, write in (
-            (self.run_dir / SUMMARY_PARQUET_NAME, pq.write_table),
-            (self.run_dir / SUMMARY_CSV_NAME, pacsv.write_csv),
+        # the journal's head as the summary was made, in the Parquet file's metadata
+        head = json.dumps({ANCHOR_KEY: self.journal_head()}, sort_keys=True)
+        for path, write, what in (
+            (
+                self.run_dir / SUMMARY_PARQUET_NAME,
+                pq.write_table,
+                table.replace_schema_metadata({MT_METADATA_KEY: head}),
+            ),
+            (self.run_dir / SUMMARY_CSV_NAME, pacsv.write_csv, table),
         ):
             buf = pa.BufferOutputStream()
-            write(table, buf)
+            write(what, buf)
             data = buf.getvalue().to_pybytes()
             with storage(path, "summary"):
                 sha = atomic_write_bytes(path, data)
