@@ -34,6 +34,8 @@ from labflux.running.progress import NullProgress, RichProgress
 from labflux.running.session import execute_run
 from labflux.store import MANIFEST_NAME, SUMMARY_COLUMNS, mt_path, read_manifest, read_mt, read_summary
 from labflux.store.integrity import check_existing_files
+from labflux.store.journal import read_journal
+from labflux.store.standing import standing_of
 
 
 def load_protocol(path_or_name: str | Path, **overrides):
@@ -54,8 +56,22 @@ class Run:
 
     @property
     def status(self) -> str:
-        """running, complete, interrupted or failed."""
-        return str(self.manifest.get("status"))
+        """running, complete, interrupted or failed, as the manifest says, or as the folder shows
+        it: ``incomplete`` (complete, but files its journal says exist are missing: ``missing``),
+        ``stopped`` (running, but no live process holds the run: ``standing.resume_command``)."""
+        return self.standing.status
+
+    @property
+    def standing(self):
+        """Where the run stands (``labflux.store.standing.Standing``): its status, the files
+        missing, the resume command of a stopped run; ``standing.text()`` says it in one line."""
+        manifest = self.manifest  # first: the journal grows after it
+        return standing_of(self.path, manifest, read_journal(self.path))
+
+    @property
+    def missing(self) -> list[str]:
+        """The files the journal says the run wrote (or a complete run has) that are not there."""
+        return list(self.standing.missing)
 
     @property
     def warnings(self) -> list[str]:
@@ -102,10 +118,12 @@ class Run:
 
 def open_run(path: str | Path) -> Run:
     """A run folder; ``UserError`` when it is not one, ``DataError`` naming each of its files
-    that is not as its run wrote it (its journaled checksum)."""
+    that is not as its run wrote it (its journaled checksum), or a journal whose hash chain is
+    broken. Its ``status`` says "incomplete" or "stopped" where the folder shows it."""
     path = Path(path)
     read_manifest(path)
     check_existing_files(path)
+    read_journal(path)  # the chain (check_existing_files reads no journal without a manifest's digest)
     return Run(path)
 
 

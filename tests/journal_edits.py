@@ -70,3 +70,34 @@ def as_before_the_chain(run: Path) -> None:
     summary = run / "summary.parquet"
     if summary.is_file():
         pq.write_table(pq.read_table(summary).replace_schema_metadata(None), summary)
+
+
+def write_chained(run: Path, records: list[dict], tail: bytes = b"") -> None:
+    """The journal holding ``records``, chained as the store chains them (``seq``, ``prev``), and
+    ``tail`` after them (a torn line); the manifest's head made to match: a run folder made by
+    hand that is whole (a run stopped part-way, built from a finished one)."""
+    from labflux.store.chain import GENESIS, anchor, line_hash
+
+    head, lines = GENESIS, []
+    for n, record in enumerate(records):
+        body = {k: v for k, v in record.items() if k not in ("seq", "prev")}
+        line = json.dumps({**body, "seq": n, "prev": head}).encode()
+        lines.append(line)
+        head = line_hash(line)
+    (run / "journal.jsonl").write_bytes(b"".join(line + b"\n" for line in lines) + tail)
+    manifest = run / "manifest.json"
+    if manifest.is_file():
+        data = json.loads(manifest.read_text())
+        data[ANCHOR_KEY] = anchor(len(lines), head)
+        manifest.write_text(json.dumps(data, indent=2, sort_keys=True))
+
+
+#: run locks the tests hold for folders they made as if a run were writing them (released at exit)
+_HELD: list = []
+
+
+def hold_run_lock(run: Path) -> None:
+    """Hold the run folder's lock in this process, as the process running it would."""
+    from labflux.store.run_lock import RunLock
+
+    _HELD.append(RunLock(run).acquire())

@@ -16,6 +16,7 @@ import pandas as pd
 import pytest
 
 from conftest import ROOT, labflux_cmd, run_labflux, sigint_default
+from journal_edits import hold_run_lock, write_chained
 from labflux.cli import main as labflux_main
 from labflux.store import read_journal, read_mt, read_mt_partial, read_summary
 from labflux.watch import LiveView, read_frame, render_text
@@ -80,10 +81,8 @@ def _in_progress_copy(finished_run: Path, dest: Path, whole_steps: int) -> Path:
     kept = [e for e in events if e["event"] == "started"] + [e for e in events if e["event"] == "step_done"][:whole_steps]
     next_step = [e for e in events if e["event"] == "step_done"][whole_steps:]
     next_step = next(e for e in next_step if e.get("kind") == "acquire")
-    with (run / "journal.jsonl").open("w") as fh:
-        for e in kept:
-            fh.write(json.dumps(e) + "\n")
-        fh.write('{"event": "step_done", "step": 9, "kin')  # torn by a write in flight
+    write_chained(run, kept, tail=b'{"event": "step_done", "step": 9, "kin')  # torn by a write in flight
+    hold_run_lock(run)  # as the process writing it would
     done_files = {e["file"] for e in kept if e.get("kind") == "acquire"}
     for p in (run / "data").iterdir():
         if p.name.split(".")[0] not in done_files:

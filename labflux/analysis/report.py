@@ -90,7 +90,7 @@ def _run_info(run: Run) -> dict:
         "backend": m.get("backend"),
         "flux_model": m.get("flux_model"),
         "seed": m.get("seed"),
-        "status": m.get("status"),
+        "status": run.status_text or m.get("status"),
         "labflux_version": m.get("labflux_version"),
         "started_utc": m.get("started_utc"),
         "finished_utc": m.get("finished_utc"),

@@ -16,6 +16,8 @@ import pandas as pd
 from labflux.errors import UserError
 from labflux.store import MANIFEST_NAME, mt_path, read_manifest, read_summary
 from labflux.store.integrity import check_existing_files
+from labflux.store.journal import read_journal
+from labflux.store.standing import standing_of
 
 
 @dataclass
@@ -26,6 +28,10 @@ class Run:
     manifest: dict
     summary: pd.DataFrame
     notes: list[str] = field(default_factory=list)
+    #: the status as the folder shows it (``labflux.store.standing``): the manifest's, or
+    #: "incomplete" (files missing), "stopped" (its process gone); ``status_text`` in one line
+    status: str = ""
+    status_text: str = ""
 
     @property
     def run_id(self) -> str:
@@ -60,9 +66,12 @@ def load_run(path) -> Run:
     check_existing_files(path)  # a damaged file of the run (its checksum) is refused, named
     summary = read_summary(path)
     run = Run(path=path, manifest=manifest, summary=summary)
-    status = manifest.get("status")
-    if status != "complete":
-        run.notes.append(f"run {run.run_id} has status {status!r}: its summary may lack points")
+    standing = standing_of(path, manifest, read_journal(path))  # a broken hash chain is refused, named
+    run.status, run.status_text = standing.status, standing.text()
+    if standing.status == "incomplete":
+        run.notes.append(f"run {run.run_id} is {standing.text()}")
+    elif standing.status != "complete":
+        run.notes.append(f"run {run.run_id} has status {standing.text()!r}: its summary may lack points")
     if summary.empty:
         run.notes.append(f"run {run.run_id} has no points in its summary")
     return run

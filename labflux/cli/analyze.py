@@ -65,6 +65,9 @@ def _main(args) -> int:
         mt_figures=not args.no_mt_figures,
     )
     an = res.analysis
+    for run in res.runs:  # a run that is not whole is said first, never analysed as complete
+        if run.status in ("incomplete", "stopped"):
+            print(f"labflux: warning: {run.path}: {run.status_text}", file=sys.stderr)
     for ref in an.phi0_references():
         if ref["value_kg_s"] is None:
             continue

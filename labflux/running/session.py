@@ -24,6 +24,8 @@ from labflux.running.world_check import SetupNotConfirmed
 from labflux.safety.stop_request import StopListener, StopRequested
 from labflux.safety.watchdog import Watchdog, stop_stalled_run
 from labflux.store import RunStore
+from labflux.store.run_lock import RunLock
+from labflux.store.standing import RESUME_COMMAND_KEY
 
 
 def _own_envelope(envelope, store) -> None:
@@ -69,6 +71,11 @@ def execute_run(
     backend.before_run(plan, status=note_line)
     rig = backend.build_rig(status=progress.status)
     store = _open_store(prepared, rig, out)
+    try:  # held while this process runs the folder: readers tell a live run from a dead one
+        lock = RunLock(store.run_dir).acquire()
+    except BaseException:
+        rig.close()
+        raise
     if announce is not None:
         announce(store.run_dir)
     runlog = RunLog(store, rig.clock, log_level)
@@ -78,6 +85,7 @@ def execute_run(
         rig.close()
         runlog.close()
         store.close()
+        lock.release()
         raise
     notifier = Notifier(notify)
     notifier.run_dir = store.run_dir
@@ -86,7 +94,9 @@ def execute_run(
     # is in the manifest, the request is answered with the state the shutdown confirmed
     stop_listener = StopListener(runner.request_stop, rig.emergency_off, run_dir=store.run_dir).start()
     try:
-        store.update_manifest(pid=os.getpid(), host=socket.gethostname())
+        store.update_manifest(
+            pid=os.getpid(), host=socket.gethostname(), **{RESUME_COMMAND_KEY: _resume_command(prepared, store)}
+        )
         rows = runner.run(resume=prepared.resume_dir is not None)
         stop_listener.close("off", "the run had completed: shaker ramped down and off")
         notifier("complete")
@@ -100,6 +110,7 @@ def execute_run(
         backend.record_run(rig, store)
         store.close()  # recording may have journaled a checksum
         runlog.close()
+        lock.release()
     return FinishedRun(store.run_dir, rows, list(runner.warnings))
 
 

@@ -208,7 +208,7 @@ def damaged_repeats(run_dir, events) -> list[tuple[int, str, str]]:
     for stem, step in sorted(finished_repeats(events).items(), key=lambda item: item[1]):
         for suffix in (".parquet", ".csv"):
             name = f"{DATA_DIR_NAME}/{stem}{suffix}"
-            if _prepared(run_dir, stem, suffix):
+            if prepared_beside(run_dir, stem, suffix):
                 continue  # journaled, its file still beside its place: a resume puts it there first
             record = digests.get(name)
             if record is not None:
@@ -221,7 +221,7 @@ def damaged_repeats(run_dir, events) -> list[tuple[int, str, str]]:
     return out
 
 
-def _prepared(run_dir: pathlib.Path, stem: str, suffix: str) -> bool:
+def prepared_beside(run_dir: pathlib.Path, stem: str, suffix: str) -> bool:
     """A finished repeat's file written beside its place and not yet renamed (a stop between
     its journal line and the rename: ``RepeatWriter.prepare``), its place still empty."""
     data = run_dir / DATA_DIR_NAME

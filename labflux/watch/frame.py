@@ -54,6 +54,8 @@ from labflux.store.records import (
     read_record,
     steps_done,
 )
+from labflux.store.run_lock import lock_held
+from labflux.store.standing import standing_of
 
 
 @dataclass(frozen=True)
@@ -121,7 +123,9 @@ class Frame:
     run_id: str
     protocol: str
     backend: str
-    status: str  #: the manifest's status: planned, running, complete, interrupted, failed
+    #: the manifest's status (planned, running, complete, interrupted, failed), or as the folder shows
+    #: it: ``stopped`` (running, its process gone), ``incomplete`` (complete, files missing)
+    status: str
     reason: str  #: why a run stopped (the manifest's ``reason``), else ""
     n_points: int
     n_repeats: int  #: repeats per point
@@ -137,6 +141,11 @@ class Frame:
     started_utc: str = ""  #: when the run was first started (the manifest), ISO 8601 UTC
     operator_wait: OperatorWait | None = None  #: the operator step waiting for a person, if any
     flagged: list[Flag] = field(default_factory=list)  #: repeats to look at (abandoned, skipped, outliers)
+    #: the status in one line as a reader says it (``labflux.store.standing``): "incomplete: 2 files
+    #: missing (...)", "stopped (its process is gone; resume with: ...)"
+    status_text: str = ""
+    missing: list[str] = field(default_factory=list)  #: files the journal says exist that are not there
+    resume_command: str | None = None  #: a stopped run's
 
     @property
     def running(self) -> bool:
@@ -154,16 +163,21 @@ def read_frame(run_dir, now: float | None = None, detail: bool = True) -> Frame:
         raise UserError(f"{run_dir}: not a folder")
     manifest = read_manifest(run_dir)
     check_existing_files(run_dir)  # a damaged file (its journaled checksum) is refused, named
-    events = read_journal(run_dir / JOURNAL_NAME)
+    events = read_journal(run_dir / JOURNAL_NAME)  # a broken hash chain is refused, named
     protocol = manifest.get("protocol") or {}
     acquisition_s = float(protocol.get("acquisition_s") or 0.0)
     transient_s = float(protocol.get("transient_s") or 0.0)
     now = time.time() if now is None else now
-    status = str(manifest.get("status") or "unknown")
+    standing = standing_of(
+        run_dir, manifest, events
+    )  # a dead run is "stopped", a complete one missing files "incomplete"
+    recorded, status = standing.recorded, standing.status
 
     done = steps_done(events)
     acquired = [r for r in done if isinstance(r, RepeatRecord)]
-    current = _current_repeat(run_dir, acquired, transient_s, acquisition_s) if detail or status == "running" else None
+    current = (
+        _current_repeat(run_dir, acquired, transient_s, acquisition_s) if detail or recorded == "running" else None
+    )
     in_progress_s = _acquired_s(current) if current is not None and current.in_progress else 0.0
     lab_done_s = sum(_step_lab_s(e, acquisition_s) for e in done) + in_progress_s
     lab_estimate_s = float(manifest.get("estimated_lab_s") or 0.0)
@@ -174,7 +188,7 @@ def read_frame(run_dir, now: float | None = None, detail: bool = True) -> Frame:
         protocol=str(protocol.get("name") or manifest.get("protocol_path") or "?"),
         backend=str(manifest.get("backend") or "?"),
         status=status,
-        reason=str(manifest.get("reason") or ""),
+        reason=standing.detail or str(manifest.get("reason") or ""),
         n_points=int(manifest.get("n_points") or 0),
         n_repeats=int(protocol.get("repeats") or 0),
         n_acquisitions=int(manifest.get("n_acquisitions") or 0),
@@ -185,10 +199,13 @@ def read_frame(run_dir, now: float | None = None, detail: bool = True) -> Frame:
         eta_s=eta_s,
         idle_s=_idle_s(run_dir, now) if status == "running" else None,
         current=current,
-        points=_points(run_dir, status, acquired) if detail else [],
+        points=_points(run_dir, recorded, acquired) if detail else [],
         started_utc=str(manifest.get("started_utc") or ""),
         operator_wait=_operator_wait(run_dir, events) if status == "running" else None,
         flagged=_flags(events),
+        status_text=standing.text(),
+        missing=list(standing.missing),
+        resume_command=standing.resume_command,
     )
 
 
@@ -255,12 +272,14 @@ def read_log_tail(run_dir, max_lines: int = 40, max_bytes: int = 32_768) -> list
 
 def folder_signature(run_dir) -> tuple:
     """What changes when anything a frame shows changes: sizes and times of the manifest, the
-    journal, run.log, the summary, the confirmations and the m(t) files being written. A few
+    journal, run.log, the summary, ``data/``, the confirmations and the m(t) files being
+    written, and whether a process holds the run's lock. A few
     ``stat`` calls, so it can be polled often; equal signatures mean an unchanged frame."""
     run_dir = pathlib.Path(run_dir)
 
-    names = (MANIFEST_NAME, JOURNAL_NAME, RUN_LOG_NAME, SUMMARY_CSV_NAME, SUMMARY_PARQUET_NAME)
-    sig = [_stat_key(run_dir / n) for n in names]
+    names = (MANIFEST_NAME, JOURNAL_NAME, RUN_LOG_NAME, SUMMARY_CSV_NAME, SUMMARY_PARQUET_NAME, DATA_DIR_NAME)
+    sig = [_stat_key(run_dir / n) for n in names]  # data/'s time: a file in it added or removed
+    sig.append(("lock", lock_held(run_dir)))  # the run's process ended: "stopped"
     try:
         with os.scandir(run_dir) as entries:
             sig += sorted((e.name, _stat_key(e)) for e in entries if e.name.startswith("operator-"))

@@ -37,8 +37,11 @@ def _span(n: int) -> str:
 def header_lines(frame: Frame) -> list[str]:
     """The run's state in three lines: what, where, how far."""
     f = frame
-    stopped = f" ({f.reason})" if f.reason and not f.running else ""
-    lines = [f"labflux watch · {f.run_id} · protocol {f.protocol} · {f.backend} backend · status {f.status}{stopped}"]
+    if f.status_text and f.status_text != f.status:  # stopped (its process is gone ...), incomplete: ...
+        status = f.status_text
+    else:
+        status = f.status + (f" ({f.reason})" if f.reason and not f.running else "")
+    lines = [f"labflux watch · {f.run_id} · protocol {f.protocol} · {f.backend} backend · status {status}"]
     c = f.current
     if c is None:
         where = "no repeat started yet"

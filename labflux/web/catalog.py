@@ -15,7 +15,14 @@ import re
 from dataclasses import dataclass
 
 from labflux.errors import UserError
-from labflux.store.contract import JOURNAL_NAME, MANIFEST_NAME
+from labflux.store.contract import (
+    DATA_DIR_NAME,
+    JOURNAL_NAME,
+    MANIFEST_NAME,
+    SUMMARY_CSV_NAME,
+    SUMMARY_PARQUET_NAME,
+)
+from labflux.store.run_lock import lock_held
 
 #: What a run id may be: a folder name as ``labflux run`` makes them (``quickstart-20260101T...``).
 RUN_ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._+-]{0,199}")
@@ -93,16 +100,18 @@ class Catalog:
         return RunRef(name, path, root)
 
     def signature(self) -> tuple:
-        """Changes when a run is added or removed or a manifest or journal changes (a run's
-        status and progress): a few ``stat`` calls a run."""
+        """Changes when a run is added or removed, a manifest or journal changes (a run's
+        status and progress), a run's process ends (its lock: ``labflux.store.run_lock``) or a
+        file it needs goes missing (``data/``, the summary): a few ``stat`` calls a run."""
         sig: list[tuple] = []
         for ref in self.runs():
-            for name in (MANIFEST_NAME, JOURNAL_NAME):
+            for name in (MANIFEST_NAME, JOURNAL_NAME, DATA_DIR_NAME, SUMMARY_PARQUET_NAME, SUMMARY_CSV_NAME):
                 try:
                     st = os.lstat(ref.path / name)
                     sig.append((ref.run_id, name, st.st_size, st.st_mtime_ns))
                 except OSError:
                     sig.append((ref.run_id, name, None))
+            sig.append((ref.run_id, "lock", lock_held(ref.path)))  # a dead run shows "stopped"
         return tuple(sig)
 
 

@@ -40,6 +40,10 @@ def row_json(ref: RunRef, frame: Frame) -> dict:
         "backend": f.backend,
         "status": f.status,
         "reason": f.reason or None,
+        #: the status in one line: "incomplete: 2 files missing (...)", "stopped (its process is gone; ...)"
+        "status_text": f.status_text or f.status,
+        "missing": f.missing[:50],
+        "resume_command": f.resume_command,
         "acquisitions_done": f.acquisitions_done,
         "n_acquisitions": f.n_acquisitions,
         "n_points": f.n_points,
