@@ -8,7 +8,9 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 
-from labflux.store.chain import ANCHOR_KEY
+#: the manifest's key for the journal's head (``labflux.store.chain.ANCHOR_KEY``; by value, so
+#: these helpers load with code of before the chain, to show a test fails there)
+ANCHOR_KEY = "journal_chain"
 
 
 def journal_lines(run: Path) -> list[bytes]:

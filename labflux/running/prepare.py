@@ -76,11 +76,11 @@ def prepare_run(
 
         store = RunStore.open_existing(resume_dir)
         manifest = _resumable_manifest(store)
-        if manifest.get("status") == "complete":
-            raise UserError(f"--resume {resume}: this run is already complete")
         if manifest.get("backend") != backend:
             raise UserError(f"--resume {resume}: the run used the {manifest.get('backend')} backend, not {backend}")
-        _refuse_damaged_on_hardware(store, backend)
+        _refuse_damaged_on_hardware(store, backend, manifest.get("status") == "complete")
+        if manifest.get("status") == "complete" and not damaged_repeats(store.run_dir, store.events()):
+            raise UserError(f"--resume {resume}: this run is already complete")
         saved = manifest["protocol"]
         overrides = {k: saved[k] if overrides.get(k) is None else overrides[k] for k in base.overridable}
         note = None  # the note is the started run's, in its protocol's metadata
@@ -109,13 +109,25 @@ def _resumable_manifest(store) -> dict:
     return manifest
 
 
-def _refuse_damaged_on_hardware(store, backend: str) -> None:
+def _refuse_damaged_on_hardware(store, backend: str, complete: bool = False) -> None:
     """On hardware no finished repeat may be damaged: the simulated rig redoes one and the steps
-    after it (``Runner``); a bench would have to be set up again as it was, by hand, first."""
+    after it (``Runner``), a complete run's too; a bench would have to be set up again as it
+    was, by hand, first."""
     damaged = damaged_repeats(store.run_dir, store.events()) if backend != "sim" else []
     if damaged:
         step, name, why = damaged[0]
+        which = f"this run is complete but its repeat {_repeat_of(name)} ({name}) is {why}" if complete else None
         raise UserError(
-            f"--resume {store.run_dir}: {name} is {why}; on hardware a damaged repeat is not redone "
+            f"--resume {store.run_dir}: {which or f'{name} is {why}'}; on hardware a damaged repeat is not redone "
             f"by itself (labflux verify {store.run_dir} lists the damage)"
         )
+
+
+def _repeat_of(name: str) -> str:
+    """``data/p001_r02.parquet`` → "point 1, repeat 2"."""
+    stem = Path(name).name.split(".")[0]
+    try:
+        point, repeat = (int(part[1:]) for part in stem.split("_"))
+    except ValueError:
+        return stem
+    return f"point {point}, repeat {repeat}"

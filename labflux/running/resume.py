@@ -14,6 +14,7 @@ from labflux.running.runlog import log
 from labflux.running.state import RunState
 from labflux.store.integrity import damaged_repeats
 from labflux.store.records import BedEstimate, Event, PointRedone, RepeatRecord, Rewound, SkippedRepeat, parse_event
+from labflux.store.writer import set_aside
 
 
 class Resume:
@@ -128,8 +129,15 @@ class Resume:
                 f"the sim backend (set the rig up as at step {step} and start a new run)"
             )
         names = ", ".join(f"{n} ({w})" for _, n, w in damaged)
+        # the damaged files are kept (``pNNN_rRR.damagedN.*``), never deleted nor overwritten; a
+        # repeat's other file, intact, goes aside when the redone one is put in place (``superseded``)
+        kept = [
+            set_aside(self.store.run_dir / n, "damaged") for _, n, _ in damaged if (self.store.run_dir / n).is_file()
+        ]
         self.store.journal(Event.REWOUND, sync=True, **Rewound(step, [n for _, n, _ in damaged]).fields())
         log.warning("resume: %d damaged repeat file(s): %s; redoing from step %d on", len(damaged), names, step)
+        if kept:
+            log.warning("resume: damaged file(s) kept as %s", ", ".join(p.name for p in kept))
         self.progress.note(f"damaged: {names}; redoing from step {step} on")
 
 

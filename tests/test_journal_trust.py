@@ -1,0 +1,371 @@
+"""Issue 30, data you can trust: the journal as the root of trust (its hash chain and head), a
+lost journal never taken for a fresh start, a torn last line set aside, a complete run's damaged
+repeat redone (sim) or refused (hardware), and readers that say "incomplete" (files missing) and
+"stopped" (its process gone) instead of "complete" and "running".
+
+Each case plants the damage in a copy of one finished simulated run (the small protocol, 3
+points × 3 repeats) and asks every reader: ``labflux verify``, ``open_run``, ``analyze``,
+``watch``'s frame, the web list's row and ``run --resume``; a refused resume changes no byte."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import shutil
+import signal
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+import labflux
+from conftest import SMALL_PROTOCOL, popen_labflux, run_labflux
+from journal_edits import delete_record, edit_record, index_of, journal_lines, swap_records, write_lines
+from labflux.cli import main
+from labflux.store import SUMMARY_UTC_COLUMNS, RunStore, read_journal
+from labflux.store.verify import verify_run
+from labflux.watch import read_frame
+from labflux.web.catalog import Catalog
+from labflux.web.views import read_row
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    """A finished simulated run of the small protocol, and its protocol file."""
+    base = tmp_path_factory.mktemp("finished")
+    proto = base / "small.toml"
+    proto.write_text(SMALL_PROTOCOL)
+    res = run_labflux("run", proto, "--out", base / "runs", "--quiet")
+    assert res.returncode == 0, res.stderr
+    (run,) = (base / "runs").iterdir()
+    return run, proto
+
+
+@pytest.fixture
+def run_copy(finished, tmp_path):
+    run, _ = finished
+    return Path(shutil.copytree(run, tmp_path / "runs" / run.name, symlinks=True))
+
+
+def _hashes(run: Path) -> dict[str, str]:
+    """Every file of the folder, by path, with its SHA-256."""
+    return {p.relative_to(run).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(run.rglob("*")) if p.is_file()}
+
+
+def _row(run: Path) -> dict:
+    (ref,) = [r for r in Catalog([run.parent]).runs() if r.run_id == run.name]
+    return read_row(ref)
+
+
+def _one_line(capsys) -> str:
+    err = capsys.readouterr().err
+    assert "Traceback" not in err, err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1, err
+    return lines[0]
+
+
+def _first_acquire(run: Path) -> int:
+    return index_of(run, lambda e: e.get("event") == "step_done" and e.get("kind") == "acquire")
+
+
+def _edit_flux(run: Path) -> None:
+    k = _first_acquire(run)
+    flux = json.loads(journal_lines(run)[k])["flux_kg_s"]
+    edit_record(run, k, flux_kg_s=flux * 10)
+
+
+def _delete_a_repeat(run: Path) -> None:
+    delete_record(run, _first_acquire(run))
+
+
+def _insert_a_line(run: Path) -> None:
+    lines = journal_lines(run)
+    lines.insert(5, json.dumps({"event": "log", "utc": "2026-12-25T00:00:00+00:00", "text": "by hand"}).encode())
+    write_lines(run, lines)
+
+
+def _reorder(run: Path) -> None:
+    swap_records(run, _first_acquire(run))
+
+
+def _checksums_deleted_then_data_doubled(run: Path) -> None:
+    """Issue 30: deleting the checksum records and doubling a repeat's masses in both its files
+    passed everything."""
+    write_lines(run, [line for line in journal_lines(run) if json.loads(line)["event"] != "file"])
+    mt = run / "data" / "p000_r00.parquet"
+    frame = pd.read_parquet(mt)
+    frame["mass_kg"] *= 2
+    frame.to_parquet(mt)
+    csv = run / "data" / "p000_r00.csv"
+    head, body = csv.read_text().split("\n", 1)
+    table = pd.read_csv(csv, comment="#")
+    table["mass_kg"] *= 2
+    csv.write_text(head + "\n" + table.to_csv(index=False))
+
+
+def _cut_the_tail(run: Path) -> None:
+    write_lines(run, journal_lines(run)[:-6])
+
+
+def _emptied(run: Path) -> None:
+    (run / "journal.jsonl").write_bytes(b"")
+
+
+def _deleted(run: Path) -> None:
+    (run / "journal.jsonl").unlink()
+
+
+#: (plant, what verify names in the journal); the line numbers are 1-based
+CHAIN_CASES = {
+    "record edited": (_edit_flux, r"line \d+ edited \(line \d+ links to another record\)"),
+    "record deleted": (_delete_a_repeat, r"record \d+ deleted before line \d+"),
+    "line inserted": (_insert_a_line, r"line 6 has no link to the record before it"),
+    "records reordered": (_reorder, r"line \d+ is out of place: it follows line \d+ in the chain"),
+    "checksums deleted, data doubled": (_checksums_deleted_then_data_doubled, r"record.* deleted"),
+    "tail cut": (_cut_the_tail, r"cut short: it holds \d+ whole line\(s\) where manifest.json counted \d+"),
+}
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("case", list(CHAIN_CASES))
+def test_a_journal_edited_by_hand_is_named_by_verify_and_refused_by_every_reader(run_copy, finished, case, capsys):
+    _, proto = finished
+    plant, named = CHAIN_CASES[case]
+    plant(run_copy)
+    before = _hashes(run_copy)
+
+    report = verify_run(run_copy)
+    assert not report.intact
+    problems = [what for name, what in report.problems if name == "journal.jsonl"]
+    assert any(re.search(named, p) for p in problems), report.lines()
+    assert main(["verify", str(run_copy)]) == 1
+    capsys.readouterr()
+
+    with pytest.raises(labflux.DataError, match="broken hash chain"):
+        labflux.open_run(run_copy)
+    with pytest.raises(labflux.DataError, match="broken hash chain"):
+        read_frame(run_copy)
+    row = _row(run_copy)
+    assert row["status"] == "unreadable" and "broken hash chain" in row["error"]
+    assert main(["analyze", str(run_copy), "--no-mt-figures"]) == 2
+    assert "broken hash chain" in _one_line(capsys)
+    assert main(["watch", "--once", str(run_copy)]) == 2
+    assert "broken hash chain" in _one_line(capsys)
+    assert main(["run", str(proto), "--resume", str(run_copy), "--quiet"]) == 2
+    assert "broken hash chain" in _one_line(capsys)
+    assert _hashes(run_copy) == before  # nothing written, nothing overwritten
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("plant, what", [(_deleted, "missing"), (_emptied, "empty (0 bytes)")])
+def test_a_lost_journal_beside_finished_files_is_damage_never_a_fresh_start(run_copy, finished, plant, what, capsys):
+    _, proto = finished
+    store = RunStore.open_existing(run_copy)
+    store.update_manifest(status="interrupted")  # resumable, as a run stopped at its end would be
+    store.close()
+    plant(run_copy)
+    before = _hashes(run_copy)
+    assert main(["run", str(proto), "--resume", str(run_copy), "--quiet"]) == 2
+    line = _one_line(capsys)
+    assert line.startswith(f"labflux: error: --resume {run_copy}: journal.jsonl is {what} beside 20 finished data "
+                           f"file(s) (summary.parquet, summary.csv, data/p000_r00.csv and 17 more)"), line
+    assert "nothing was changed" in line
+    assert _hashes(run_copy) == before
+    assert main(["verify", str(run_copy)]) == 1
+    out = capsys.readouterr().out
+    assert f"journal.jsonl: {what}, beside 20 finished data file(s): the run's record is lost" in out
+
+
+@pytest.mark.timeout(300)
+def test_resume_keeps_every_finished_file_whatever_was_planted(finished, tmp_path, capsys):
+    """Every planted case, on the sim rig: refused in one line with no byte changed, or (a data
+    file deleted) redone with every other file's bytes kept; the counts are the issue's figures."""
+    run, proto = finished
+    cases = {**{k: v[0] for k, v in CHAIN_CASES.items()}, "journal deleted": _deleted, "journal emptied": _emptied}
+    caught, kept, files, missed = 0, 0, 0, []
+    for n, (case, plant) in enumerate(cases.items()):
+        copy = Path(shutil.copytree(run, tmp_path / f"c{n}" / run.name, symlinks=True))
+        store = RunStore.open_existing(copy)
+        store.update_manifest(status="interrupted")
+        store.close()
+        plant(copy)
+        before = _hashes(copy)
+        code = main(["run", str(proto), "--resume", str(copy), "--quiet"])
+        capsys.readouterr()
+        caught += code == 2
+        if code != 2:
+            missed.append(case)
+        after = _hashes(copy)
+        finished_files = [p for p in before if p.startswith("data/") or p.startswith("summary")]
+        files += len(finished_files)
+        kept += sum(after.get(p) == before[p] for p in finished_files)
+    print(f"planted {len(cases)}, refused {caught}; finished files kept byte for byte: {kept} of {files}")
+    assert (caught, kept) == (len(cases), files), (missed, kept, files)
+    # a finished repeat's file deleted: redone on the sim rig, the others' bytes all kept
+    copy = Path(shutil.copytree(run, tmp_path / "deleted" / run.name, symlinks=True))
+    store = RunStore.open_existing(copy)
+    store.update_manifest(status="interrupted")
+    store.close()
+    (copy / "data" / "p002_r01.csv").unlink()
+    before = _hashes(copy)
+    assert main(["run", str(proto), "--resume", str(copy), "--quiet"]) == 0
+    after = _hashes(copy)
+    kept_bytes = set(after.values())
+    assert all(h in kept_bytes for p, h in before.items() if p.startswith("data/")), "a finished file was lost"
+    assert verify_run(copy).intact
+
+
+@pytest.mark.timeout(300)
+def test_a_torn_last_line_is_set_aside_on_resume_and_the_run_verifies_intact(run_copy, finished, capsys):
+    _, proto = finished
+    store = RunStore.open_existing(run_copy)
+    store.update_manifest(status="interrupted")
+    store.close()
+    torn = b'{"event": "step_done", "utc": "2026-12-25T06:00:00+00:00", "step": 4, "ki'
+    with open(run_copy / "journal.jsonl", "ab") as fh:
+        fh.write(torn)  # a crash in the middle of a write
+    assert main(["run", str(proto), "--resume", str(run_copy), "--quiet"]) == 0
+    assert (run_copy / "journal.jsonl.torn").read_bytes() == torn
+    assert "its last line was torn by a crash" in (run_copy / "run.log").read_text()
+    assert torn not in (run_copy / "journal.jsonl").read_bytes()
+    report = verify_run(run_copy)
+    assert report.intact, report.lines()
+    assert not any("torn" in n for n in report.notes)
+    assert labflux.open_run(run_copy).status == "complete"
+
+
+def _overwrite_64_bytes(path: Path, offset: int = 200) -> None:
+    data = bytearray(path.read_bytes())
+    data[offset:offset + 64] = b"\x7f" * 64
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.timeout(300)
+def test_a_complete_run_with_a_damaged_repeat_is_repaired_on_the_sim_rig(run_copy, finished, capsys):
+    reference, proto = finished
+    damaged = run_copy / "data" / "p002_r01.parquet"
+    _overwrite_64_bytes(damaged)
+    bad = damaged.read_bytes()
+    with pytest.raises(labflux.DataError, match="p002_r01.parquet"):
+        labflux.open_run(run_copy)  # damaged: refused by the readers until it is redone
+    assert main(["run", str(proto), "--resume", str(run_copy), "--quiet"]) == 0
+    assert (run_copy / "data" / "p002_r01.damaged1.parquet").read_bytes() == bad  # kept, never deleted
+    report = verify_run(run_copy)
+    assert report.intact, report.lines()
+    pd.testing.assert_frame_equal(
+        pd.read_parquet(run_copy / "summary.parquet").drop(columns=list(SUMMARY_UTC_COLUMNS)),
+        pd.read_parquet(reference / "summary.parquet").drop(columns=list(SUMMARY_UTC_COLUMNS)))
+    assert [e["damaged"] for e in read_journal(run_copy) if e["event"] == "rewound"] == [["data/p002_r01.parquet"]]
+    assert labflux.open_run(run_copy).status == "complete"
+
+
+@pytest.mark.timeout(120)
+def test_a_complete_run_with_a_damaged_repeat_on_hardware_is_refused_naming_the_repeat(run_copy, finished, tmp_path,
+                                                                                           capsys):
+    _, proto = finished
+    store = RunStore.open_existing(run_copy)
+    store.update_manifest(backend="hardware")
+    store.close()
+    _overwrite_64_bytes(run_copy / "data" / "p001_r02.parquet")
+    before = _hashes(run_copy)
+    argv = ["run", str(proto), "--backend", "hardware", "--rig", str(tmp_path / "no-rig.toml"), "--resume",
+            str(run_copy)]
+    assert main(argv) == 2
+    assert _one_line(capsys) == (
+        f"labflux: error: --resume {run_copy}: this run is complete but its repeat point 1, repeat 2 "
+        f"(data/p001_r02.parquet) is damaged: its SHA-256 is not the one the run recorded; on hardware a damaged "
+        f"repeat is not redone by itself (labflux verify {run_copy} lists the damage)")
+    assert _hashes(run_copy) == before
+
+
+def _drop_data(run: Path) -> None:
+    shutil.rmtree(run / "data")
+
+
+MISSING_CASES = {
+    "an m(t) file": (lambda run: (run / "data" / "p001_r00.csv").unlink(), "1 file missing (data/p001_r00.csv)"),
+    "data/": (_drop_data, "19 files missing (data/, data/p000_r00.parquet, data/p000_r00.csv and 16 more)"),
+    "the journal": (_deleted, "1 file missing (journal.jsonl)"),
+    "the summaries": (lambda run: [(run / n).unlink() for n in ("summary.csv", "summary.parquet")],
+                      "2 files missing (summary.parquet, summary.csv)"),
+}
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("case", list(MISSING_CASES))
+def test_a_complete_run_missing_files_is_incomplete_for_every_reader(run_copy, case, capsys, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "400")  # watch cuts its lines to the terminal's width
+    plant, text = MISSING_CASES[case]
+    plant(run_copy)
+    run = labflux.open_run(run_copy)
+    assert run.status == "incomplete"
+    assert run.standing.text() == f"incomplete: {text}"
+    frame = read_frame(run_copy)
+    assert frame.status == "incomplete" and frame.status_text == f"incomplete: {text}"
+    row = _row(run_copy)
+    assert row["status"] == "incomplete" and row["status_text"] == f"incomplete: {text}"
+    assert main(["watch", "--once", str(run_copy)]) == 0
+    assert f"status incomplete: {text}" in capsys.readouterr().out
+    if case == "an m(t) file":
+        assert main(["analyze", str(run_copy), "--no-mt-figures", "--out", str(run_copy.parent / "an")]) == 0
+        assert f"labflux: warning: {run_copy}: incomplete: {text}" in capsys.readouterr().err
+        assert f"incomplete: {text}" in (run_copy.parent / "an" / "report.md").read_text()
+    assert main(["verify", str(run_copy)]) == 1
+
+
+@pytest.mark.timeout(300)
+def test_a_run_killed_by_sigkill_is_stopped_not_running_with_its_resume_command(finished, tmp_path, capsys,
+                                                                                monkeypatch):
+    """A real child process runs the protocol paced (slow enough to be killed mid-way); kill -9
+    leaves its manifest ``running``; every reader says "stopped (its process is gone)" with the
+    resume command, never an ETA, and the command resumes it."""
+    _, proto = finished
+    out = tmp_path / "runs"
+    child = popen_labflux("run", proto, "--out", out, "--speed", "20", "--quiet")
+    try:
+        run = None
+        while child.poll() is None:  # the run's progress is the deadline: its first repeat journaled
+            runs = list(out.glob("*/journal.jsonl"))
+            if runs and any(e.get("event") == "step_done" and e.get("kind") == "acquire"
+                            for e in _events_so_far(runs[0])):
+                run = runs[0].parent
+                break
+            time.sleep(0.05)
+        assert run is not None, "the child ended before its first repeat"
+        frame = read_frame(run)
+        assert frame.status == "running" and frame.status_text == "running"  # live: its process holds the lock
+        os.kill(child.pid, signal.SIGKILL)
+        child.wait(timeout=30)
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait(timeout=30)
+    assert json.loads((run / "manifest.json").read_text())["status"] == "running"  # as kill -9 left it
+    frame = read_frame(run)
+    assert frame.status == "stopped" and frame.eta_s is None and frame.idle_s is None
+    command = frame.resume_command
+    assert command is not None and command.startswith("labflux run ") and command.endswith(f"--resume {run}")
+    assert frame.status_text == f"stopped (its process is gone; resume with: {command})"
+    assert labflux.open_run(run).status == "stopped"
+    row = _row(run)
+    assert row["status"] == "stopped" and row["eta_s"] is None and "its process is gone" in row["reason"]
+    monkeypatch.setenv("COLUMNS", "400")  # watch cuts its lines to the terminal's width
+    assert main(["watch", "--once", str(run)]) == 0
+    shown = capsys.readouterr().out
+    assert f"status stopped (its process is gone; resume with: {command})" in shown
+    assert "ETA" not in shown and "not running" in shown
+    words = command.split()[1:]
+    assert main([*words, "--quiet"]) == 0  # the command it shows resumes it
+    assert labflux.open_run(run).status == "complete" and verify_run(run).intact
+
+
+def _events_so_far(journal: Path) -> list[dict]:
+    try:
+        return read_journal(journal)
+    except labflux.UserError:
+        return []
