@@ -219,19 +219,24 @@ def run(
 
 
 def runs(directory: str | Path = "runs") -> pd.DataFrame:
-    """One row a run folder under ``directory``: id, protocol, status, backend, points, started,
-    finished, path (oldest first)."""
+    """One row a run folder under ``directory``: id, protocol, status (as ``Run.status``, or
+    "damaged" for a journal whose chain is broken), backend, points, started, finished, path
+    (oldest first)."""
     rows = []
     for manifest_path in sorted(Path(directory).glob(f"*/{MANIFEST_NAME}")):
         try:
             m = read_manifest(manifest_path.parent)
         except UserError:
             continue  # not readable as a run (damaged, not a manifest): not listed
+        try:  # as the folder shows it: "stopped" (its process gone), "incomplete" (files missing)
+            status = standing_of(manifest_path.parent, m, read_journal(manifest_path.parent)).status
+        except UserError:
+            status = "damaged"  # a broken journal: labflux verify names it
         rows.append(
             {
                 "id": manifest_path.parent.name,
                 "protocol": (m.get("protocol") or {}).get("name"),
-                "status": m.get("status"),
+                "status": status,
                 "backend": m.get("backend"),
                 "points": m.get("n_points"),
                 "started": m.get("started_utc"),

@@ -338,7 +338,7 @@ def test_a_run_killed_by_sigkill_is_stopped_not_running_with_its_resume_command(
             time.sleep(0.05)
         assert run is not None, "the child ended before its first repeat"
         frame = read_frame(run)
-        assert frame.status == "running" and frame.status_text == "running"  # live: its process holds the lock
+        assert frame.status == "running" and frame.eta_s is not None  # live: its process holds the lock
         os.kill(child.pid, signal.SIGKILL)
         child.wait(timeout=30)
     finally:
