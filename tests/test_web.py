@@ -28,6 +28,7 @@ with warnings.catch_warnings():  # newer Starlette would rather have httpx2; htt
     from starlette.testclient import TestClient  # noqa: E402
 
 from conftest import ROOT, ConsoleAtTheSimulatedRig, run_labflux, sigint_default
+from journal_edits import hold_run_lock
 from labflux.store.confirm import claim_confirmation, confirmation_path, read_confirmation  # noqa: E402
 from labflux.web.app import create_app  # noqa: E402
 from serve_helpers import Server  # noqa: E402
@@ -68,11 +69,12 @@ def _make_waiting(run_dir: Path, wait: int = 0) -> None:
     """Make the run look like a running one whose operator step waits for a person."""
     from labflux.store import RunStore
 
-    RunStore.open_existing(run_dir).update_manifest(status="running")  # as the run does: its checksum journaled
-    with open(run_dir / "journal.jsonl", "a") as f:
-        f.write(json.dumps({"event": "resumed", "utc": "2026-01-01T00:00:00+00:00", "first_step": 3}) + "\n")
-        f.write(json.dumps({"event": "operator_waiting", "utc": "2026-01-01T00:00:01+00:00", "step": 3, "wait": wait,
-                            "kind": "refill", "message": "Refill the vessel to 90 layers"}) + "\n")
+    store = RunStore.open_existing(run_dir)
+    store.update_manifest(status="running")  # as the run does: its checksum journaled
+    store.journal("resumed", first_step=3)  # through the store: the journal's chain goes on
+    store.journal("operator_waiting", step=3, wait=wait, kind="refill", message="Refill the vessel to 90 layers")
+    store.close()
+    hold_run_lock(run_dir)  # as the process running it would: a live run, not a stopped one
 
 
 # -- the token ----------------------------------------------------------------------------------
