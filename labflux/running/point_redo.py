@@ -1,8 +1,9 @@
 """A point whose repeats were acquired on both sides of a ``--resume`` is tested at its last
 planned repeat: when the two sides do not agree (``discontinuity_findings``), the repeats from
-before the resume are set aside (kept as ``pNNN_rRR.supersededN``) and acquired again, so the
-point's repeats are of one rig state; the journal says so (``point_redone``, then a
-``repeat_redone`` record for each; a run stopped in between finishes the redo when resumed)."""
+before the resume are set aside (kept as ``pNNN_rRR.supersededN``, N the resume's number or the
+next free one) and acquired again, so the point's repeats are of one rig state; the journal says
+so (``point_redone``, then a ``repeat_redone`` record for each; a run stopped in between
+finishes the redo when resumed)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from labflux.running.recovery import RecoveringAcquisition
 from labflux.running.state import RunState
 from labflux.store.contract import repeat_stem
 from labflux.store.records import Event, PointRedone
+from labflux.store.writer import set_aside
 
 
 class PointRedo:
@@ -53,9 +55,9 @@ class PointRedo:
     def _redo(self, i: int, p: int, repeats: list[int]) -> None:
         for r in repeats:
             stem = repeat_stem(p, r)
-            for suffix in (".parquet", ".csv"):  # kept, under a name that says why
+            for suffix in (".parquet", ".csv"):  # kept, under a name that says why (never over another)
                 old = self.store.data_dir / f"{stem}{suffix}"
                 if old.exists():
-                    old.replace(old.with_name(f"{stem}.superseded{self.state.segment}{suffix}"))
+                    set_aside(old, "superseded", first=self.state.segment)
             self.state.repeats.pop((p, r), None)
             self.acquire(i, AcquireStep(p, r), event=Event.REPEAT_REDONE)

@@ -248,13 +248,13 @@ def _held(value, n: int) -> np.ndarray:
     return np.broadcast_to(np.asarray(value, np.float64), (n,)).copy()
 
 
-def set_aside(path: Path, why: str) -> Path:
+def set_aside(path: Path, why: str, first: int = 1) -> Path:
     """Keep a finished file under a name that says why it left its place, never deleted nor
     overwritten: ``data/p001_r01.parquet`` → ``data/p001_r01.<why>1.parquet`` (the first number
-    free). Returns where it is kept."""
+    from ``first`` that is free). Returns where it is kept."""
     path = Path(path)
     stem, suffix = path.name.split(".", 1) if "." in path.name else (path.name, "")
-    for n in range(1, 10_000):
+    for n in range(first, first + 10_000):
         kept = path.with_name(f"{stem}.{why}{n}" + (f".{suffix}" if suffix else ""))
         try:
             os.link(path, kept, follow_symlinks=False)  # fails on an existing name: nothing overwritten
