@@ -369,3 +369,25 @@ def _events_so_far(journal: Path) -> list[dict]:
         return read_journal(journal)
     except labflux.UserError:
         return []
+
+
+@pytest.mark.timeout(120)
+def test_a_run_folder_another_process_runs_is_refused_by_a_second_resume(run_copy, finished, capsys):
+    """The lock that tells readers a run is live keeps a second ``--resume`` from writing the
+    same folder beside it (two writers would fork the journal)."""
+    _, proto = finished
+    store = RunStore.open_existing(run_copy)
+    store.update_manifest(status="interrupted")
+    store.close()
+    from labflux.store.run_lock import RunLock
+
+    lock = RunLock(run_copy).acquire()  # as the process running it holds it
+    try:
+        before = _hashes(run_copy)
+        assert main(["run", str(proto), "--resume", str(run_copy), "--quiet"]) == 2
+        line = _one_line(capsys)
+        assert line.startswith(f"labflux: error: {run_copy}: run by labflux process {os.getpid()} on "), line
+        assert _hashes(run_copy) == before
+    finally:
+        lock.release()
+    assert main(["run", str(proto), "--resume", str(run_copy), "--quiet"]) == 0  # once it is free
