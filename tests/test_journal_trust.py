@@ -391,3 +391,17 @@ def test_a_run_folder_another_process_runs_is_refused_by_a_second_resume(run_cop
     finally:
         lock.release()
     assert main(["run", str(proto), "--resume", str(run_copy), "--quiet"]) == 0  # once it is free
+
+
+def test_the_web_list_and_a_run_page_hear_of_a_run_whose_process_ended(run_copy):
+    """The list and a run's page are sent again when what they show changes: the end of the
+    process that held a run's lock is such a change, though no file of the run changes."""
+    from labflux.store.run_lock import RunLock
+    from labflux.watch.frame import folder_signature
+
+    catalog = Catalog([run_copy.parent])
+    lock = RunLock(run_copy).acquire()
+    live = catalog.signature(), folder_signature(run_copy)
+    lock.release()  # as the kernel releases it when the process dies
+    gone = catalog.signature(), folder_signature(run_copy)
+    assert live[0] != gone[0] and live[1] != gone[1]
