@@ -405,3 +405,46 @@ def test_the_web_list_and_a_run_page_hear_of_a_run_whose_process_ended(run_copy)
     lock.release()  # as the kernel releases it when the process dies
     gone = catalog.signature(), folder_signature(run_copy)
     assert live[0] != gone[0] and live[1] != gone[1]
+
+
+def _chained_bytes(n: int, old: int = 0) -> list[bytes]:
+    """A journal of ``old`` lines written before the chain, then ``n`` chained ones, as the store
+    writes them."""
+    from labflux.store.chain import GENESIS, line_hash
+
+    lines = [json.dumps({"event": "log", "text": f"old {k}"}).encode() for k in range(old)]
+    head = line_hash(lines[-1]) if lines else GENESIS
+    for k in range(old, old + n):
+        line = json.dumps({"event": "log", "text": f"new {k}", "seq": k, "prev": head}).encode()
+        lines.append(line)
+        head = line_hash(line)
+    return lines
+
+
+@pytest.mark.parametrize("edit, named", [
+    (lambda ls: ls.pop(0), "the journal's first 1 record(s) deleted"),
+    (lambda ls: ls.__delitem__(slice(3, 5)), "records 3-4 deleted before line 4"),
+    (lambda ls: ls.__setitem__(2, ls[2].replace(b"new 2", b"new X")), "line 3 edited (line 4 links to another record)"),
+    (lambda ls: ls.__setitem__(2, ls[2].replace(b'"seq": 2', b'"seq": 7')), "line 3: its number (seq 7) edited"),
+    (lambda ls: ls.insert(2, ls[0]), "line 3 claims to be the journal's first record"),
+])
+def test_the_chain_names_what_was_done_to_a_journal(edit, named):
+    from labflux.store.chain import check_chain
+
+    lines = _chained_bytes(8)
+    assert check_chain(b"".join(line + b"\n" for line in lines)).problems == []
+    edit(lines)
+    problems = check_chain(b"".join(line + b"\n" for line in lines)).problems
+    assert problems and problems[0].startswith(named), problems
+
+
+def test_an_old_journal_resumed_is_chained_from_its_first_new_line_and_its_last_old_line_is_covered():
+    from labflux.store.chain import check_chain
+
+    lines = _chained_bytes(4, old=3)
+    chain = check_chain(b"".join(line + b"\n" for line in lines))
+    assert chain.problems == [] and chain.n_unchained == 3
+    assert chain.note() == "lines 1-3 not chained (written before v3); chained from line 4 on"
+    lines[2] = lines[2].replace(b"old 2", b"old X")  # the last old line: the first new one links to it
+    assert check_chain(b"".join(line + b"\n" for line in lines)).problems == [
+        "line 3 edited (line 4 links to another record)"]
