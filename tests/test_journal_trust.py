@@ -448,3 +448,16 @@ def test_an_old_journal_resumed_is_chained_from_its_first_new_line_and_its_last_
     lines[2] = lines[2].replace(b"old 2", b"old X")  # the last old line: the first new one links to it
     assert check_chain(b"".join(line + b"\n" for line in lines)).problems == [
         "line 3 edited (line 4 links to another record)"]
+
+
+def test_a_link_planted_at_the_run_lock_is_one_line_never_followed(tmp_path):
+    from labflux.store.run_lock import LOCK_NAME, RunLock
+
+    target = tmp_path / "elsewhere"
+    target.write_text("keep")
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / LOCK_NAME).symlink_to(target)
+    with pytest.raises(labflux.UserError, match="cannot take the run's lock"):
+        RunLock(run).acquire()
+    assert target.read_text() == "keep"

@@ -44,7 +44,10 @@ class RunLock:
         """Take the lock, or a ``UserError`` naming the process that runs the folder now."""
         if self._fd is not None:
             return self
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | _NOFOLLOW | _CLOEXEC, 0o644)
+        try:  # never through a symbolic link planted at its name
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | _NOFOLLOW | _CLOEXEC, 0o644)
+        except OSError as exc:
+            raise UserError(f"{self.path}: cannot take the run's lock ({exc.strerror or exc})") from None
         deadline = time.monotonic() + TAKE_S
         while True:
             try:
