@@ -1,8 +1,9 @@
 """A point whose repeats were acquired on both sides of a ``--resume`` is tested at its last
 planned repeat: when the two sides do not agree (``discontinuity_findings``), the repeats from
-before the resume are set aside (kept as ``pNNN_rRR.supersededN``) and acquired again, so the
-point's repeats are of one rig state; the journal says so (``point_redone``, then a
-``repeat_redone`` record for each; a run stopped in between finishes the redo when resumed)."""
+before the resume are set aside (kept as ``pNNN_rRR.supersededN``, N the resume's number or the
+next free one) and acquired again, so the point's repeats are of one rig state; the journal says
+so (``point_redone``, then a ``repeat_redone`` record for each; a run stopped in between
+finishes the redo when resumed)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from labflux.running.recovery import RecoveringAcquisition
 from labflux.running.state import RunState
 from labflux.store.contract import repeat_stem
 from labflux.store.records import Event, PointRedone
+from labflux.store.writer import set_aside
 
 
 class PointRedo:
@@ -51,34 +53,24 @@ class PointRedo:
         self.state.pending_redos.clear()
 
     def _redo(self, i: int, p: int, repeats: list[int]) -> None:
-        self.redo(i, p, repeats, f"superseded{self.state.segment}")
+        self.redo(i, p, repeats, "superseded", first=self.state.segment)
 
-    def set_aside(self, p: int, repeats: list[int], why: str) -> None:
-        """The repeats' files kept under a name that says ``why`` (``pNNN_rRR.<why>.parquet``;
-        ``<why>-2`` and on when taken: a file set aside before is never overwritten), their
-        records out of the run's state: they no longer count."""
+    def set_aside(self, p: int, repeats: list[int], why: str, first: int = 1) -> None:
+        """The repeats' files kept under a name that says ``why`` (``pNNN_rRR.<why>N.parquet``, N
+        the first free from ``first``: a file set aside before is never overwritten,
+        ``labflux.store.writer.set_aside``), their records out of the run's state: they no
+        longer count."""
         for r in repeats:
             stem = repeat_stem(p, r)
-            tag = _free_tag(self.store.data_dir, stem, why)
-            for suffix in (".parquet", ".csv"):
+            for suffix in (".parquet", ".csv"):  # kept, under a name that says why (never over another)
                 old = self.store.data_dir / f"{stem}{suffix}"
                 if old.exists():
-                    old.replace(old.with_name(f"{stem}.{tag}{suffix}"))
+                    set_aside(old, why, first=first)
             self.state.repeats.pop((p, r), None)
 
-    def redo(self, i: int, p: int, repeats: list[int], why: str) -> None:
+    def redo(self, i: int, p: int, repeats: list[int], why: str, first: int = 1) -> None:
         """The point's ``repeats`` set aside (``set_aside``) and acquired again, one by one,
         each journaled ``repeat_redone`` (the ``point_redone`` record is the caller's)."""
         for r in repeats:
-            self.set_aside(p, [r], why)
+            self.set_aside(p, [r], why, first)
             self.acquire(i, AcquireStep(p, r), event=Event.REPEAT_REDONE)
-
-
-def _free_tag(data_dir, stem: str, why: str) -> str:
-    """``why``, or ``why-2``, ``why-3``... : the first no file of the repeat is kept under."""
-    n = 1
-    while True:
-        tag = why if n == 1 else f"{why}-{n}"
-        if not any((data_dir / f"{stem}.{tag}{suffix}").exists() for suffix in (".parquet", ".csv")):
-            return tag
-        n += 1

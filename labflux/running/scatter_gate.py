@@ -68,7 +68,7 @@ class ScatterGate:
                 self.limit,
             )
             self._journal(i, p, outlier, f"{_REDO_REASON}{why}")
-            self.redo.redo(i, p, [outlier.repeat], f"outlier{used + 1}")
+            self.redo.redo(i, p, [outlier.repeat], "outlier", first=used + 1)
 
     def _redos_of(self, p: int) -> int:
         """The point's scatter-gate redos so far, over every attempt of the run (the journal's
@@ -116,5 +116,5 @@ class ScatterGate:
         )
         qlog.warning("point %d: %s; %s", p, why, action)
         self._journal(i, p, outlier, f"scatter gate, redos spent (the run stops): {why}")
-        self.redo.set_aside(p, [outlier.repeat], f"outlier{self.state.scatter_redos.get(p, 0) + 1}")
+        self.redo.set_aside(p, [outlier.repeat], "outlier", first=self.state.scatter_redos.get(p, 0) + 1)
         raise QualityFault(f"point {p}: {why} — {action}", (outlier.finding,))

@@ -27,6 +27,8 @@ from labflux.running.world_check import SetupNotConfirmed
 from labflux.safety.stop_request import StopListener, StopRequested
 from labflux.safety.watchdog import Watchdog, stop_stalled_run
 from labflux.store import RunStore, utc_now
+from labflux.store.run_lock import RunLock
+from labflux.store.standing import RESUME_COMMAND_KEY
 
 
 def _own_envelope(envelope, store) -> None:
@@ -77,16 +79,24 @@ def execute_run(
     backend.before_run(plan, status=note_line)
     rig = backend.build_rig(status=progress.status)
     store = _open_store(prepared, rig, out)
+    try:  # held while this process runs the folder: readers tell a live run from a dead one
+        lock = RunLock(store.run_dir).acquire()
+    except BaseException:
+        rig.close()
+        raise
     if announce is not None:
         announce(store.run_dir)
     runlog = RunLog(store, rig.clock, log_level)
     try:
+        if prepared.resume_dir is not None:  # once the folder is this process's, and its log open
+            _record_resume(store, rig)
         _own_envelope(backend.spec.envelope, store)
     except BaseException:
         rig.close()
         runlog.close()
         store.close()
         notifier.close()
+        lock.release()
         raise
     notifier.attach(store.run_dir, store.journal, rig.clock.now)
     notifier.watch_logs()
@@ -95,7 +105,9 @@ def execute_run(
     # is in the manifest, the request is answered with the state the shutdown confirmed
     stop_listener = StopListener(runner.request_stop, rig.emergency_off, run_dir=store.run_dir).start()
     try:
-        store.update_manifest(pid=os.getpid(), host=socket.gethostname())
+        store.update_manifest(
+            pid=os.getpid(), host=socket.gethostname(), **{RESUME_COMMAND_KEY: _resume_command(prepared, store)}
+        )
         rows = runner.run(resume=prepared.resume_dir is not None)
         stop_listener.close("off", "the run had completed: shaker ramped down and off")
         flagged = f"; {runner.warnings[-1]}" if runner.warnings else "; no repeat flagged"
@@ -114,6 +126,7 @@ def execute_run(
         store.close()  # recording may have journaled a checksum
         notifier.close()  # the notices sent (or their failures in run.log) before the log closes
         runlog.close()
+        lock.release()
     return FinishedRun(store.run_dir, rows, list(runner.warnings))
 
 
@@ -133,9 +146,7 @@ def _stop_answer(runner: Runner) -> tuple[str, str]:
 def _open_store(prepared: PreparedRun, rig, out: str | Path) -> RunStore:
     """The run folder: reopened to resume, or created with the run's manifest."""
     if prepared.resume_dir is not None:
-        store = RunStore.open_existing(prepared.resume_dir)
-        _record_resume(store, rig)
-        return store
+        return RunStore.open_existing(prepared.resume_dir)
     manifest = new_manifest(
         prepared.plan,
         prepared.protocol_source,

@@ -20,7 +20,7 @@ import pathlib
 import time
 
 from labflux.errors import DataError
-from labflux.store.contract import DATA_DIR_NAME, JOURNAL_NAME, repeat_stem
+from labflux.store.contract import DATA_DIR_NAME, JOURNAL_NAME, SUMMARY_CSV_NAME, SUMMARY_PARQUET_NAME, repeat_stem
 from labflux.store.journal import read_journal
 from labflux.store.records import Event, PointRedone, RepeatRecord, Rewound, read_record
 
@@ -182,6 +182,22 @@ def finished_repeats(events) -> dict[str, int]:
     return done
 
 
+def finished_files(run_dir) -> list[str]:
+    """The run folder's finished data files (``data/*.parquet|csv``, the summary), as the
+    journal names them: what a missing or emptied journal would lose."""
+    run_dir = pathlib.Path(run_dir)
+    found = [n for n in (SUMMARY_PARQUET_NAME, SUMMARY_CSV_NAME) if (run_dir / n).is_file()]
+    try:
+        found += sorted(
+            f"{DATA_DIR_NAME}/{p.name}"
+            for p in (run_dir / DATA_DIR_NAME).iterdir()
+            if p.suffix in (".parquet", ".csv") and p.is_file()
+        )
+    except OSError:
+        pass
+    return found
+
+
 def damaged_repeats(run_dir, events) -> list[tuple[int, str, str]]:
     """(step, file name, what is wrong) of each finished repeat whose m(t) file is damaged or
     missing (its Parquet or its CSV), in step order; a file without a record is judged only by
@@ -192,7 +208,7 @@ def damaged_repeats(run_dir, events) -> list[tuple[int, str, str]]:
     for stem, step in sorted(finished_repeats(events).items(), key=lambda item: item[1]):
         for suffix in (".parquet", ".csv"):
             name = f"{DATA_DIR_NAME}/{stem}{suffix}"
-            if _prepared(run_dir, stem, suffix):
+            if prepared_beside(run_dir, stem, suffix):
                 continue  # journaled, its file still beside its place: a resume puts it there first
             record = digests.get(name)
             if record is not None:
@@ -205,7 +221,7 @@ def damaged_repeats(run_dir, events) -> list[tuple[int, str, str]]:
     return out
 
 
-def _prepared(run_dir: pathlib.Path, stem: str, suffix: str) -> bool:
+def prepared_beside(run_dir: pathlib.Path, stem: str, suffix: str) -> bool:
     """A finished repeat's file written beside its place and not yet renamed (a stop between
     its journal line and the rename: ``RepeatWriter.prepare``), its place still empty."""
     data = run_dir / DATA_DIR_NAME
