@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -266,6 +266,11 @@ class Rig:
     #: ``fault -> Recovery``: the backend's recovery policy (hardware: reconnect with back-off);
     #: None (the simulated rig): every fault stops the run.
     recoverer: Callable[[BaseException, int], Recovery] | None = None
+    #: ``(run_dir, at_least_s) -> handle``: starts the shaker's guardian (``labflux.safety.guardian``),
+    #: a process that switches the output off when this one dies with it on (its heartbeat stale
+    #: after at least ``at_least_s``); the handle has ``pid``, ``beat(phase)``, ``pause(phase)`` and
+    #: ``end(output)``. None: no guardian (the simulated rig).
+    start_guardian: Callable[[Any, float], Any] | None = None
 
     def recover(self, fault: BaseException, attempt: int = 1) -> Recovery:
         """Try to recover from ``fault``, the ``attempt``-th abandoned try of the repeat in

@@ -56,6 +56,14 @@ def _driven_run(emu, rig, tmp_path) -> tuple[subprocess.Popen, Path]:
         time.sleep(0.02)
 
 
+def _kill_with_its_guardian(proc, run_dir: Path) -> None:
+    """kill -9 of the run and of its guardian (tests/test_guardian.py: the guardian alone would
+    switch the output off): no shutdown, the generator left driven, the manifest says running."""
+    os.kill(_manifest(run_dir)["guardian_pid"], signal.SIGKILL)
+    proc.kill()
+    proc.communicate(timeout=60)
+
+
 def _manifest(run_dir: Path) -> dict:
     try:
         return json.loads((run_dir / "manifest.json").read_text())
@@ -164,8 +172,7 @@ def test_instrument_shaker_off_ends_a_shaker_set_hold_in_another_terminal(bench,
 def test_labflux_stop_of_a_killed_run_switches_its_generator_off_itself(bench, capsys):
     emu, rig, tmp_path = bench
     proc, run_dir = _driven_run(emu, rig, tmp_path)
-    proc.kill()  # kill -9: no shutdown, the generator left driven, the manifest still says running
-    proc.communicate(timeout=60)
+    _kill_with_its_guardian(proc, run_dir)
     assert emu.generator.state.output and _manifest(run_dir)["status"] == "running"
     rc, out, err = _cli(capsys, "stop", run_dir)
     assert rc == 0, err
@@ -254,8 +261,7 @@ def test_labflux_stop_from_python_stops_a_run_by_its_folder(bench):
 def test_labflux_stop_from_python_of_a_killed_run_switches_its_generator_off_itself(bench):
     emu, rig, tmp_path = bench
     proc, run_dir = _driven_run(emu, rig, tmp_path)
-    proc.kill()  # no shutdown: the generator left driven, the manifest still says running
-    proc.communicate(timeout=60)
+    _kill_with_its_guardian(proc, run_dir)
     assert emu.generator.state.output
     report = labflux.stop(run_dir)
     assert report.state == "off" and report.off is not None and report.off.state == "off"

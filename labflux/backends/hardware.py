@@ -156,7 +156,18 @@ def build_hardware_rig(config: HardwareRigConfig | str | Path) -> Rig:
         closers=[getattr(clock, "close", lambda: None), links.close],
         emergency_off=generator.emergency_off,
         watchdog_s=config.watchdog_s,
+        start_guardian=lambda run_dir, at_least_s=0.0: guardian_of(config, run_dir, at_least_s),
     )
+
+
+def guardian_of(config: HardwareRigConfig, run_dir=None, at_least_s: float = 0.0):
+    """The shaker's guardian for this process's generator (``labflux.safety.guardian``): a run's
+    (``run_dir``) or ``instrument shaker set``'s (None). Its pulse is stale after the rig file's
+    ``guardian_stale_s``, or ``at_least_s`` (the run's watchdog deadline and a margin) if longer."""
+    from labflux.safety.guardian import start_guardian
+
+    stale_s = max(config.guardian_stale_s, at_least_s)
+    return start_guardian(config.generator.model_dump(mode="json"), run_dir, stale_s=stale_s)
 
 
 class HardwareBackend:

@@ -53,6 +53,10 @@ A rig file (TOML, lab units, every key but the ports optional)::
     skip_point_on_sensor_fault = false  # a dead or drifting sensor: stop (false) or go on to the next point
     operator_wait_s = 3600.0        # wait this long for the operator (shaker off), then stop
     operator_reminder_s = 60.0      # say that it is waiting this often
+
+    # top level, before any table:
+    # watchdog_s = 120.0            # no progress this long: the run's watchdog switches off and stops it
+    # guardian_stale_s = 180.0      # no heartbeat this long: the guardian process switches the output off
 """
 
 from __future__ import annotations
@@ -243,6 +247,15 @@ class HardwareRigConfig(RigSpec):
         "Γ loop's period; none: no watchdog",
     )
 
+    guardian_stale_s: float = Field(
+        180.0,
+        gt=0,
+        le=86_400,
+        description="wall seconds without a heartbeat of the run (not waiting for a person) after which the "
+        "shaker's guardian, a process of its own, switches the output off; longer than watchdog_s, which acts "
+        "first in the run's own process",
+    )
+
     def gamma_loop_period_s(self) -> tuple[float, str]:
         """The longest one Γ loop update may take, and its parts in words: the plant's wait after
         a drive change, the measurement window at the envelope's lowest frequency, and the
@@ -263,6 +276,11 @@ class HardwareRigConfig(RigSpec):
                 raise ValueError(
                     f"watchdog_s ({self.watchdog_s:g} s) must be longer than the Γ loop's period "
                     f"({period_s:.3g} s: {parts}): it would stop a run that is only measuring"
+                )
+            if self.guardian_stale_s <= self.watchdog_s:
+                raise ValueError(
+                    f"guardian_stale_s ({self.guardian_stale_s:g} s) must be longer than watchdog_s "
+                    f"({self.watchdog_s:g} s): the run's own watchdog acts first"
                 )
         return self
 

@@ -41,11 +41,15 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("bench", "labflux.cli.bench", "benchmarks: run time against error, throughput, stability"),
     ("simulate", "labflux.cli.simulate", "run DEM scene files and print the flux with its error and cost"),
 ]
+#: Commands labflux starts itself, not listed by ``labflux --help``: name, module.
+HIDDEN_COMMANDS: list[tuple[str, str]] = [
+    ("guardian", "labflux.cli.guardian"),  # the shaker's guardian process (labflux.safety.guardian)
+]
 
 
 def _command_named(argv: list[str]) -> str | None:
     """The command ``argv`` asks for (its first word that is not an option), if it is one."""
-    names = {name for name, _, _ in COMMANDS}
+    names = {name for name, _, _ in COMMANDS} | {name for name, _ in HIDDEN_COMMANDS}
     for word in argv:
         if not word.startswith("-"):
             return word if word in names else None
@@ -68,6 +72,9 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=help_text, description=help_text[:1].upper() + help_text[1:] + ".")
         if argv is None or name == chosen:
             importlib.import_module(module).configure(p)  # on purpose: only the command run is loaded
+    for name, module in HIDDEN_COMMANDS:
+        if chosen == name:  # never listed; configured only when it is the command run
+            importlib.import_module(module).configure(sub.add_parser(name))
     return parser
 
 

@@ -1,6 +1,7 @@
 """The run's heartbeat: every step and every chunk of balance readings beats it. A beat tells
-the watchdog the run is alive (at which phase), and is where a stop asked from another process
-(``labflux stop``, ``instrument shaker off``) is honoured, as Ctrl-C would be."""
+the watchdog the run is alive (at which phase), and the shaker's guardian too (a process of its
+own, reading the run's pulse file: ``labflux.safety.guardian``), and is where a stop asked from
+another process (``labflux stop``, ``instrument shaker off``) is honoured, as Ctrl-C would be."""
 
 from __future__ import annotations
 
@@ -8,9 +9,11 @@ from labflux.safety.stop_request import StopRequested
 
 
 class Heartbeat:
-    def __init__(self, watchdog=None):
-        """``watchdog``: a ``Watchdog`` (started and stopped with the run), or None."""
+    def __init__(self, watchdog=None, guardian=None):
+        """``watchdog``: a ``Watchdog`` (started and stopped with the run), or None; ``guardian``:
+        the guardian's handle (its pulse beaten and paused here), or None."""
         self.watchdog = watchdog
+        self.guardian = guardian
         #: a stop asked from another process (the request: who and why), honoured at the next beat
         self.stop_request: dict | None = None
         self._stop_raised = False
@@ -30,6 +33,8 @@ class Heartbeat:
     def beat(self, phase: str, stoppable: bool = True) -> None:
         if self.watchdog is not None:
             self.watchdog.beat(phase)
+        if self.guardian is not None:
+            self.guardian.beat(phase)
         if stoppable:
             self.stop_if_asked()
 
@@ -37,6 +42,8 @@ class Heartbeat:
         """A wait with no deadline of the watchdog's (a person at the rig); the next beat ends it."""
         if self.watchdog is not None:
             self.watchdog.pause(phase)
+        if self.guardian is not None:
+            self.guardian.pause(phase)
 
     def stop_if_asked(self) -> None:
         """Raise ``StopRequested`` once, when a stop was asked."""

@@ -39,14 +39,15 @@ from labflux.store.records import SCHEMA_VERSION, Designed, RunBegun, RunFinishe
 
 
 class Runner:
-    def __init__(self, plan: Plan, rig: Rig, store: RunStore, progress=None, notify=None, watchdog=None):
+    def __init__(self, plan: Plan, rig: Rig, store: RunStore, progress=None, notify=None, watchdog=None, guardian=None):
         """``notify(status)``: told when the run waits for a person (``waiting-for-operator``);
-        ``watchdog``: a ``Watchdog`` the run beats at every step and chunk (started and stopped here)."""
+        ``watchdog``: a ``Watchdog`` the run beats at every step and chunk (started and stopped here);
+        ``guardian``: the shaker's guardian's handle, beaten with it (its end is the session's)."""
         self.plan, self.rig, self.store = plan, rig, store
         self.progress = progress or NullProgress()
         notify = notify or (lambda status: None)
         self.state = RunState(bed=BedDepth(rig, plan.vessel_diameter_m))
-        self.heartbeat = Heartbeat(watchdog)
+        self.heartbeat = Heartbeat(watchdog, guardian)
         parts = (plan, rig, store, self.state)
         gates = QualityGates(plan, rig, self.state)
         self.gates = gates

@@ -81,22 +81,30 @@ def execute_run(
         raise
     notifier = Notifier(notify)
     notifier.run_dir = store.run_dir
-    runner = Runner(plan, rig, store, progress, notify=notifier, watchdog=_watchdog(prepared, rig, store, notifier))
+    watchdog = _watchdog(prepared, rig, store, notifier)
+    guardian = _guardian(rig, store, watchdog)
+    runner = Runner(plan, rig, store, progress, notify=notifier, watchdog=watchdog, guardian=guardian)
     # the emergency stop from another process (labflux stop, instrument shaker off): who runs this
     # is in the manifest, the request is answered with the state the shutdown confirmed
     stop_listener = StopListener(runner.request_stop, rig.emergency_off, run_dir=store.run_dir).start()
+    output = "unknown"  # as the run leaves the generator: "off" only when its end confirmed it
     try:
-        store.update_manifest(pid=os.getpid(), host=socket.gethostname())
+        guarded = {"guardian_pid": guardian.pid} if guardian is not None and guardian.pid else {}
+        store.update_manifest(pid=os.getpid(), host=socket.gethostname(), **guarded)
         rows = runner.run(resume=prepared.resume_dir is not None)
+        output = "off"
         stop_listener.close("off", "the run had completed: shaker ramped down and off")
         notifier("complete")
     except BaseException as exc:
-        stop_listener.close(runner.shutdown_state or "unknown", f"run stopped: {runner.shutdown_summary}")
+        output = runner.shutdown_state or "unknown"
+        stop_listener.close(output, f"run stopped: {runner.shutdown_summary}")
         _say_how_it_stopped(exc, prepared, store, runner.shutdown_summary)
         notifier("interrupted" if isinstance(exc, KeyboardInterrupt) else "failed")
         raise
     finally:
         stop_listener.close()
+        if guardian is not None:  # off: it ends; else it switches the output off itself
+            guardian.end(output)
         backend.record_run(rig, store)
         store.close()  # recording may have journaled a checksum
         runlog.close()
@@ -130,6 +138,20 @@ def _watchdog(prepared: PreparedRun, rig, store: RunStore, notifier) -> Watchdog
     return Watchdog(
         deadline, lambda phase, stalled_s: stop_stalled_run(rig, store.run_dir, phase, stalled_s, notify=notifier)
     )
+
+
+#: the guardian's pulse is stale this long after the watchdog's deadline at the least (wall s)
+GUARDIAN_AFTER_WATCHDOG_S = 30.0
+
+
+def _guardian(rig, store: RunStore, watchdog: Watchdog | None):
+    """The shaker's guardian of a rig that has one (hardware), started with the run: a process
+    of its own that switches the output off if this one dies with it on. Its heartbeat is stale
+    after the rig file's ``guardian_stale_s``, and never before the watchdog acted."""
+    if rig.start_guardian is None:
+        return None
+    at_least_s = watchdog.deadline_s + GUARDIAN_AFTER_WATCHDOG_S if watchdog is not None else 0.0
+    return rig.start_guardian(store.run_dir, at_least_s)
 
 
 def _say_how_it_stopped(exc: BaseException, prepared: PreparedRun, store: RunStore, summary: str) -> None:

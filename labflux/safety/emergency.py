@@ -29,6 +29,8 @@ class OffReport:
     state: str = "unknown"
     lines: list[str] = field(default_factory=list)  #: what was done, in order, for the person
     holder_pid: int | None = None
+    #: the port was held by this labflux process and left to it (``leave_holder``; -1: unnamed)
+    held_by: int | None = None
 
     @property
     def exit_status(self) -> int:
@@ -41,15 +43,24 @@ def generator_off(
     finish_s: float = FINISH_S,
     reason: str = "labflux instrument shaker off",
     ask_holder: bool = True,
+    leave_holder: bool = False,
 ) -> OffReport:
     """Switch the generator of ``section`` (a rig file's ``[generator]``) off, asking the labflux
     process that holds its port to stop first (``ask_holder`` False: it was asked already and
-    did not answer; the off goes past its lock at once)."""
+    did not answer; the off goes past its lock at once). ``leave_holder``: a port another labflux
+    process holds is left to it (the guardian: that process is in charge of the generator now);
+    the report names it (``held_by``) and the state stays unknown."""
     report = OffReport()
     port = section.port
     try:
         transport = _open(section)
     except PortInUse as busy:
+        if leave_holder:
+            holder = busy.holder or {}
+            pid = holder.get("pid")
+            report.held_by = pid if isinstance(pid, int) else -1
+            report.lines.append(f"{port}: held by labflux process {pid} ({holder.get('command', '?')})")
+            return report
         transport = _past_the_holder(section, busy, report, answer_s, finish_s, reason, ask_holder)
     except DriverError as exc:
         report.lines.append(

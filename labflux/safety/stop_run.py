@@ -51,6 +51,8 @@ def stop_run(
     asker to the run (its manifest keeps it). A folder that is not a run, or a manifest whose
     ``[generator]`` is not one: ``UserError``."""
     report = _ask_the_run(run_dir, answer_s, finish_s, reason)
+    if report.state != "off":
+        _stop_the_guardian(run_dir, report, answer_s, reason)
     if generator_model is None or report.state == "off" or report.generator is None:
         return report
     section = validate_model(report.generator, generator_model, f"{run_dir}: the manifest's [generator]")
@@ -61,6 +63,22 @@ def stop_run(
     report.state = report.off.state
     report.lines += report.off.lines
     return report
+
+
+def _stop_the_guardian(run_dir, report: RunStopReport, answer_s: float, reason: str) -> None:
+    """A person's stop ends the run's guardian (``labflux.safety.guardian``) too: from here on the
+    person, not the guardian, switches the output off (``stop_run`` sends the off itself)."""
+    try:
+        pid = read_manifest(run_dir).get("guardian_pid")
+    except Exception:  # noqa: BLE001 - read above already; being replaced: no guardian named
+        return
+    if not isinstance(pid, int) or not process_alive(pid):
+        return
+    outcome = ask_to_stop(pid, f"{reason} (process {os.getpid()})", answer_s=answer_s, finish_s=answer_s)
+    if outcome.answered:
+        report.lines.append(f"its guardian (process {pid}) stopped: {outcome.detail}")
+    else:
+        report.lines.append(f"its guardian (process {pid}) did not answer within {answer_s:g} s")
 
 
 def _ask_the_run(run_dir, answer_s: float, finish_s: float, reason: str) -> RunStopReport:

@@ -53,6 +53,9 @@ class Event(StrEnum):
     FINISHED = "finished"
     INTERRUPTED = "interrupted"
     FAILED = "failed"
+    #: the shaker's guardian (``labflux.safety.guardian``) switched the output off after the run's
+    #: process was gone (or stalled, or ended with the output unknown), or a person stopped it first
+    GUARDIAN = "guardian"
 
 
 #: the events that end an attempt of a run (the last of a journal says how the run ended)
@@ -337,6 +340,20 @@ class Designed(JournalRecord):
 
 
 @dataclass(frozen=True)
+class GuardianActed(JournalRecord):
+    """What the guardian did once the run left the generator unconfirmed: ``shaker_state``
+    "off" only when the generator answered ``OUTP?`` 0 over the guardian's own connection;
+    "unknown" when a person stopped it first (or someone else took the port)."""
+
+    EVENT: ClassVar[Event] = Event.GUARDIAN
+    cause: str  #: why it acted: the run's process gone, its heartbeat stale, its end unconfirmed
+    shaker_state: str = "unknown"
+    tries: int = 0  #: emergency offs sent over the guardian's connection
+    detail: str = ""  #: the last try's words (``OffReport.lines``), or who stopped it
+    guardian_pid: int | None = None
+
+
+@dataclass(frozen=True)
 class RunFinished(JournalRecord):
     EVENT: ClassVar[Event] = Event.FINISHED
     warnings: list[str] = field(default_factory=list)
@@ -417,6 +434,7 @@ _BY_EVENT: dict[Event, type[JournalRecord]] = {
         OperatorStepExtra,
         WorldChecked,
         Designed,
+        GuardianActed,
     )
 }
 

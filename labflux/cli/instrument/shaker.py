@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import sys
 
-from labflux.backends.hardware import Links, make_loop, make_sensors, open_instrument, rig_clock
+from labflux.backends.hardware import Links, guardian_of, make_loop, make_sensors, open_instrument, rig_clock
 from labflux.cli.instrument.common import first_line, load_rig, section
 from labflux.drivers.errors import DriverError
 from labflux.errors import LabfluxError, UserError
@@ -87,6 +87,8 @@ def set_command(args) -> int:
         )
     links, generator, loop, clock = _open_loop(rig)
     status = 0
+    # a process of its own switches the output off if this one dies with it on (kill -9, a crash)
+    guardian = guardian_of(rig)
     # an emergency off from another terminal (instrument shaker off, on this generator) ends the hold
     listener = StopListener(lambda request: None, generator.emergency_off).start()
     try:
@@ -112,6 +114,7 @@ def set_command(args) -> int:
                         status = 130
                         break
                     reading = loop.read()  # each reading is a loop update: Γ held, abort checks armed
+                    guardian.beat("instrument shaker set: holding")
                     if clock.now() >= next_print:
                         print(f"  t = {clock.now():.1f} s: {_describe(reading, loop.sensors.sensors)}", flush=True)
                         next_print += 1.0
@@ -124,6 +127,7 @@ def set_command(args) -> int:
     finally:
         status = _ramp_down_and_confirm(loop, generator, rig, status)
         links.close()  # first: the asker then finds the port free
+        guardian.end("off" if generator.output_state == "off" else "unknown")
         listener.close(
             "off" if generator.output_state == "off" else "unknown",
             "instrument shaker set ramped down: output "

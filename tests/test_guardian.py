@@ -1,0 +1,275 @@
+"""The shaker's guardian (``labflux.safety.guardian``, issue 30): a process of its own, started
+with every hardware run, that switches the generator off when the run is gone with it on, and
+says "off" only once the generator answered ``OUTP?`` 0.
+
+Over the emulators: kill -9 of a hardware run leaves the output confirmed off by the guardian;
+a generator that comes back after the run's reconnect window is switched off; a person's stop
+(``labflux stop``) ends the guardian. Every wait counts polling rounds of the emulated
+generator's state (a hang guard in rounds, not a speed limit)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from conftest import ROOT, labflux_cmd, sigint_default
+from labflux.safety import guardian as guardian_mod
+from labflux.safety.emergency import OffReport
+from labflux.safety.pulse import Pulse, pulse_path, read_pulse
+from labflux.safety.stop_request import ask_to_stop
+from labflux.sim.emulated_rig import EmulatedRig
+
+pytestmark = pytest.mark.timeout(180)  # a hang guard only: the waits below count polling rounds
+
+#: polling rounds of ``ROUND_S`` a wait may take before the test says what did not happen
+ROUNDS = 1200
+ROUND_S = 0.05
+
+
+@pytest.fixture
+def bench(tmp_path, monkeypatch):
+    monkeypatch.setenv("LABFLUX_LOCK_DIR", str(tmp_path / "locks"))
+    emu = EmulatedRig(time_scale=25.0, seed=4)
+    rig = emu.write_rig(tmp_path / "rig.toml")
+    yield emu, rig, tmp_path
+    emu.close()
+
+
+def _until(what: str, done, rounds: int = ROUNDS):
+    for _ in range(rounds):
+        value = done()
+        if value:
+            return value
+        time.sleep(ROUND_S)
+    raise AssertionError(f"not within {rounds} polling rounds: {what}")
+
+
+def _start_run(rig: Path, out: Path, repeats: int = 2) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "COLUMNS": "200"}
+    argv = labflux_cmd("run", "quickstart", "--backend", "hardware", "--rig", rig, "--acquisition-s", "10",
+                       "--repeats", str(repeats), "--out", out, "--quiet")
+    return subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=sigint_default)
+
+
+def _manifest(run_dir: Path) -> dict:
+    try:
+        return json.loads((run_dir / "manifest.json").read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _events(run_dir: Path) -> list[dict]:
+    return [json.loads(line) for line in (run_dir / "journal.jsonl").read_text().splitlines() if line.strip()]
+
+
+def _driven_run(emu, rig, tmp_path, repeats: int = 2) -> tuple[subprocess.Popen, Path, int]:
+    """A hardware run over the emulators once it drives the shaker, and its guardian's pid."""
+    out = tmp_path / "runs"
+    proc = _start_run(rig, out, repeats)
+
+    def driven():
+        assert proc.poll() is None, proc.communicate()
+        dirs = list(out.glob("quickstart-*")) if out.exists() else []
+        manifest = _manifest(dirs[0]) if dirs else {}
+        if manifest.get("status") == "running" and manifest.get("pid") == proc.pid and emu.generator.state.output:
+            return dirs[0], manifest
+
+    try:
+        run_dir, manifest = _until("the run drives the shaker", driven)
+    except BaseException:
+        proc.kill()
+        raise
+    assert isinstance(manifest.get("guardian_pid"), int), manifest
+    return proc, run_dir, manifest["guardian_pid"]
+
+
+def _gone(pid: int) -> bool:
+    return not guardian_mod.holder_alive(pid, None)
+
+
+def _guardian_records(run_dir: Path) -> list[dict]:
+    return [e for e in _events(run_dir) if e["event"] == "guardian"]
+
+
+def test_kill_9_of_a_hardware_run_leaves_the_output_confirmed_off_by_the_guardian(bench):
+    emu, rig, tmp_path = bench
+    proc, run_dir, guardian_pid = _driven_run(emu, rig, tmp_path)
+    assert os.getsid(guardian_pid) != os.getsid(proc.pid)  # a session of its own: a kill of the run's is not its
+    proc.kill()  # kill -9: no shutdown, the generator left driven
+    proc.communicate(timeout=60)
+    _until("the guardian switches the output off", lambda: not emu.generator.state.output)
+    _until("the guardian ends once the output is confirmed off", lambda: _gone(guardian_pid))
+    (record,) = _until("the guardian's journal record", lambda: _guardian_records(run_dir))
+    assert record["shaker_state"] == "off" and record["tries"] >= 1 and record["guardian_pid"] == guardian_pid
+    assert f"the process {proc.pid} that drove the generator is gone" in record["cause"]
+    assert "(confirmed)" in record["detail"]
+    log = (run_dir / "run.log").read_text()
+    assert "labflux.guardian: " in log and "confirmed by the generator (OUTP? 0)" in log
+    assert _manifest(run_dir)["status"] == "running"  # the guardian claims the output, nothing of the run
+
+
+def test_a_run_that_ends_with_the_output_off_ends_its_guardian_with_nothing_done(bench):
+    emu, rig, tmp_path = bench
+    proc, run_dir, guardian_pid = _driven_run(emu, rig, tmp_path, repeats=1)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    _until("the guardian ends by itself", lambda: _gone(guardian_pid))
+    assert not _guardian_records(run_dir) and "labflux.guardian" not in (run_dir / "run.log").read_text()
+    assert read_pulse(pulse_path(proc.pid)) == {**read_pulse(pulse_path(proc.pid)), "ended": True, "output": "off"}
+
+
+def test_a_generator_that_comes_back_after_the_reconnect_window_is_switched_off_by_the_guardian(bench):
+    emu, rig, tmp_path = bench
+    rig.write_text(rig.read_text() + "\n[recovery]\nreconnect_attempts = 2\nreconnect_window_s = 2.0\n")
+    proc, run_dir, guardian_pid = _driven_run(emu, rig, tmp_path)
+    emu.start_fault("generator-drop", 75.0)  # rig s: 3 wall s at x 25, far past the 2 s window
+    _, err = proc.communicate(timeout=120)
+    # the run gave up on the generator: it could not confirm the output off, and said so
+    assert proc.returncode == 3, err
+    assert _manifest(run_dir)["shaker_state"] == "unknown" and "UNKNOWN" in err
+    assert ("generator-drop", "end") not in [(k, p) for _, k, p in emu.fault_log]  # still away as the run ended
+    assert emu.generator.state.output  # and it still drives the amplifier
+    _until("the guardian switches the returned generator off", lambda: not emu.generator.state.output)
+    (record,) = _until("the guardian's journal record", lambda: _guardian_records(run_dir))
+    assert record["shaker_state"] == "off" and record["tries"] > 1  # tried while it was away
+    assert f"process {proc.pid} let go of the generator with its output unknown" in record["cause"]
+    _until("the guardian ends", lambda: _gone(guardian_pid))
+    assert _events(run_dir)[-1]["event"] == "guardian"  # after the run's own end, which said unknown
+
+
+def test_a_persons_stop_ends_the_guardian_and_it_never_says_off_unconfirmed(bench):
+    emu, rig, tmp_path = bench
+    proc, run_dir, guardian_pid = _driven_run(emu, rig, tmp_path)
+    emu.start_fault("generator-drop", 1e6)  # away for good: nothing can confirm the output
+    proc.kill()
+    proc.communicate(timeout=60)
+    log = run_dir / "run.log"
+    _until("the guardian's first try fails", lambda: "try 1: the output is not confirmed off" in log.read_text())
+    res = subprocess.run(labflux_cmd("stop", run_dir, "--wait-s", "2"), capture_output=True, text=True, cwd=ROOT,
+                         env={**os.environ, "PYTHONPATH": str(ROOT)}, timeout=120, preexec_fn=sigint_default)
+    assert res.returncode == 3 and "UNKNOWN" in res.stderr, res.stdout + res.stderr
+    assert f"its guardian (process {guardian_pid}) stopped" in res.stdout
+    _until("the guardian ends on the person's stop", lambda: _gone(guardian_pid))
+    (record,) = _guardian_records(run_dir)
+    assert record["shaker_state"] == "unknown" and "stopped by process" in record["detail"]
+    assert "UNKNOWN" in record["detail"] and "confirmed by the generator" not in log.read_text()
+
+
+# -- the watching loop, with a fake emergency off (no instrument) -------------------------------------
+
+
+class _Offs:
+    """A fake ``generator_off``: answers ``states`` in turn (the last one from then on)."""
+
+    def __init__(self, *states: str, held_by: int | None = None):
+        self.states, self.held_by, self.calls = list(states), held_by, []
+
+    def __call__(self, section, **kw):
+        self.calls.append(kw)
+        state = self.states.pop(0) if len(self.states) > 1 else self.states[0]
+        report = OffReport(state, ["output ramped down from 2 Vpp and switched off (confirmed) [fake]"
+                                   if state == "off" else "the generator did not answer"])
+        if self.held_by is not None and kw.get("leave_holder"):
+            report.state, report.held_by = "unknown", self.held_by
+        return report
+
+
+def _sleeper() -> subprocess.Popen:
+    return subprocess.Popen(["sleep", "600"], start_new_session=True)
+
+
+@pytest.fixture
+def locks(tmp_path, monkeypatch):
+    monkeypatch.setenv("LABFLUX_LOCK_DIR", str(tmp_path / "locks"))
+    return tmp_path
+
+
+def test_a_stale_heartbeat_of_a_live_process_is_acted_on_and_a_paused_one_is_not(locks):
+    holder = _sleeper()
+    try:
+        path = locks / "pulse.json"
+        path.write_text(json.dumps({"pid": holder.pid, "beat_s": time.time() - 100, "paused": True, "ended": False}))
+        offs = _Offs("off")
+        g = guardian_mod.Guardian(None, holder.pid, path, stale_s=5, poll_s=0.01, retry_s=0.01, off=offs)
+        result: list[int] = []
+        t = threading.Thread(target=lambda: result.append(g.watch()))
+        t.start()
+        _until("20 reads of the pulse", lambda: g.rounds >= 20)
+        assert not offs.calls and not g.stalled  # waiting for a person: never stale
+        path.write_text(json.dumps({"pid": holder.pid, "beat_s": time.time() - 100, "paused": False, "ended": False}))
+        t.join(timeout=30)
+        assert result == [0] and len(offs.calls) == 1 and g.stalled
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def test_a_stalled_holder_of_the_port_gets_the_off_past_its_lock_another_holder_is_left_alone(locks):
+    holder = _sleeper()
+    try:
+        path = locks / "pulse.json"
+        path.write_text(json.dumps({"pid": holder.pid, "beat_s": time.time() - 100, "ended": False}))
+        offs = _Offs("off", held_by=holder.pid)
+        g = guardian_mod.Guardian(None, holder.pid, path, stale_s=5, poll_s=0.01, retry_s=0.01, off=offs)
+        assert g.watch() == 0 and offs.calls[-1].get("ask_holder") is False
+        other = _Offs("off", held_by=1)  # a process that is not the holder took the port: in charge now
+        g = guardian_mod.Guardian(None, holder.pid, path, stale_s=5, poll_s=0.01, retry_s=0.01, off=other)
+        assert g.watch() == 3 and len(other.calls) == 1
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def test_the_guardian_tries_until_the_generator_answers_and_a_reused_pid_is_not_the_holder(locks):
+    holder = _sleeper()
+    path = locks / "pulse.json"
+    path.write_text(json.dumps({"pid": holder.pid, "beat_s": time.time(), "ended": False}))
+    since = guardian_mod.process_start_ticks(holder.pid)
+    assert guardian_mod.holder_alive(holder.pid, since) and not guardian_mod.holder_alive(holder.pid, since + 1)
+    holder.kill()  # not reaped yet: a zombie, which is gone
+    try:
+        _until("a killed process is a zombie", lambda: guardian_mod._proc_stat(holder.pid)[0] == "Z")
+        assert not guardian_mod.holder_alive(holder.pid, since)
+        offs = _Offs("unknown", "unknown", "unknown", "off")
+        g = guardian_mod.Guardian(None, holder.pid, path, since=since, poll_s=0.01, retry_s=0.01, off=offs)
+        assert g.watch() == 0 and len(offs.calls) == 4
+    finally:
+        holder.wait()
+
+
+def test_a_stop_request_ends_a_guardian_that_cannot_confirm_the_output(locks):
+    path = locks / "pulse.json"
+    path.write_text(json.dumps({"pid": 2**22 + 7, "beat_s": time.time(), "ended": False}))  # no such process
+    offs = _Offs("unknown")
+    g = guardian_mod.Guardian(None, 2**22 + 7, path, poll_s=0.01, retry_s=0.05, off=offs)
+    result: list[int] = []
+    t = threading.Thread(target=lambda: result.append(g.watch()))
+    t.start()
+    _until("the guardian has tried", lambda: len(offs.calls) >= 2)
+    outcome = ask_to_stop(os.getpid(), "a person", answer_s=5, finish_s=5)
+    t.join(timeout=10)
+    assert result == [3] and outcome.answered and outcome.state == "unknown"
+
+
+def test_the_pulse_says_its_end_and_is_beaten_at_most_every_half_second(locks):
+    now = [1000.0]
+    pulse = Pulse(locks / "p.json", clock=lambda: now[0])
+    pulse.beat("a")
+    assert read_pulse(pulse.path)["phase"] == "starting"  # within the half second: not written again
+    now[0] += 0.6
+    pulse.beat("b")
+    assert read_pulse(pulse.path)["phase"] == "b"
+    pulse.pause("operator")
+    assert read_pulse(pulse.path)["paused"] is True
+    pulse.beat("after")  # the end of a pause is said at once
+    assert read_pulse(pulse.path)["paused"] is False
+    pulse.end("maybe")  # only "off" or "unknown"
+    assert read_pulse(pulse.path)["ended"] is True and read_pulse(pulse.path)["output"] == "unknown"
