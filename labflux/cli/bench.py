@@ -24,7 +24,19 @@ def _lazy(module: str, name: str):
 
 def configure(parser) -> None:
     bench_sub = parser.add_subparsers(dest="bench", metavar="BENCH")
-    for add in (_campaign, _estimator, _design, _references, _gamma_loop, _link, _faults, _night, _timescale, _dem):
+    for add in (
+        _campaign,
+        _estimator,
+        _design,
+        _references,
+        _gamma_loop,
+        _link,
+        _faults,
+        _guardian,
+        _night,
+        _timescale,
+        _dem,
+    ):
         add(bench_sub)
     parser.set_defaults(func=lambda args: parser.print_help() or 2)
 
@@ -82,6 +94,18 @@ def _faults(bench_sub) -> None:
     q.add_argument("--kinds", help="comma-separated fault kinds (default: all)")
     q.add_argument("--phases", help="comma-separated phases of operator, settling, acquiring, between (default: all)")
     q.set_defaults(func=_lazy("faults", "faults_bench"))
+
+
+def _guardian(bench_sub) -> None:
+    q = bench_sub.add_parser(
+        "guardian",
+        help="kill -9 of a hardware run over the emulators: wall seconds until its guardian has the output off",
+    )
+    q.add_argument("--runs", type=int, default=5, help="runs killed, to take the median of (default 5)")
+    q.add_argument(
+        "--time-scale", type=float, default=25.0, help="the emulated world's speed-up (default 25, as the tests)"
+    )
+    q.set_defaults(func=_lazy("guardian", "guardian_bench"))
 
 
 def _night(bench_sub) -> None:
