@@ -271,6 +271,16 @@ class MtSicsBalance(StampedBalance):
         w = parse_ack(self.transport.query("T", timeout_s=max(self.stable_timeout_s, self.transport.timeout_s)), "T")
         return w.mass_kg if w is not None else math.nan
 
+    def tare_weight_kg(self) -> float:
+        """``TA``: the tare weight the balance holds now [kg] (``TA A 250.00 g``): the raw reading
+        is the net one plus it (the resume's world check compares like with like)."""
+        line = self.transport.query("TA")
+        tokens = _split(line)
+        _raise_general_error(tokens)
+        if tokens[:2] != ["TA", "A"]:
+            raise MtSicsParseError(f"expected a tare weight reply (TA A <value> <unit>), got {line!r}")
+        return parse_weight(" ".join(["TA", "S", *tokens[2:]]), ids=("TA",)).mass_kg
+
     def zero(self) -> None:
         """``Z``: zero on the next stable weight."""
         parse_ack(self.transport.query("Z", timeout_s=max(self.stable_timeout_s, self.transport.timeout_s)), "Z")

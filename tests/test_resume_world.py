@@ -4,6 +4,7 @@ with the journal's last, and the operator confirms the setup, told what changed;
 operator does not confirm stops with exit 2 naming it, nothing driven."""
 
 import json
+import types
 
 import pytest
 
@@ -11,6 +12,7 @@ from labflux.backends.operators import EmulatorOperator
 from labflux.cli import main
 from labflux.running.world_check import collector_difference, identity_differences
 from labflux.sim.emulated_rig import EmulatedRig
+from labflux.store.records import RepeatRecord
 from resume_helpers import QUICKSTART, TIME_SCALE, events_of, interrupted_run
 
 
@@ -100,3 +102,91 @@ def test_the_console_operator_confirms_only_with_yes():
     assert "Resuming: confirm" in out.getvalue() and "Type yes" in out.getvalue()
     assert ConsoleOperator(io.StringIO("\n"), io.StringIO()).confirm("x") is False
     assert ConsoleOperator(io.StringIO(""), io.StringIO()).confirm("x") is False  # input closed: not confirmed
+
+
+# -- like with like (issue 30): a fresh rig's untared reading is not the journal's tared one ---------
+
+
+def test_the_collector_is_compared_raw_with_raw_and_a_lost_tare_is_named():
+    # the issue's case: the journal's last repeat ended at 14.9 g on a tare of 250 g (the empty
+    # collector); a fresh balance holds no tare and reads the collector's 250 g untared
+    fresh = collector_difference(0.0149, 0.250, 0.600, 1e-5, last_raw_kg=0.2649, tare_kg=0.0)
+    assert fresh is not None and fresh.startswith("collector: ")
+    assert "250.0 g untared, less than the 264.9 g untared" in fresh and "0.0 g now, 250.0 g at the stop" in fresh
+    # a journal from before the raw reading was recorded: an untared balance now is not comparable
+    old = collector_difference(0.0149, 0.250, 0.600, 1e-5, last_raw_kg=None, tare_kg=0.0)
+    assert old is not None and "holds no tare now" in old and "cannot be compared" in old
+    # the same rig: the balance kept its tare, the collector as the run left it
+    assert collector_difference(0.0149, 0.0150, 0.600, 1e-5, last_raw_kg=0.2649, tare_kg=0.250) is None
+    # tared again on the same collector: the raw reading agrees, the new tare is named
+    retared = collector_difference(0.0149, 0.0, 0.600, 1e-5, last_raw_kg=0.2649, tare_kg=0.2649)
+    assert retared is not None and retared.startswith("balance: ") and "as the run left it" in retared
+    # grains beyond what the bed held, raw with raw: another collector or vessel
+    assert "collector or vessel" in collector_difference(0.0149, 0.0149 + 0.7, 0.600, 1e-5, 0.2649, 0.250)
+
+
+class _Balance:
+    readability_kg = 1e-5
+
+    def __init__(self, net_kg, tare_kg):
+        self.net_kg, self.tare_kg = net_kg, tare_kg
+
+    def read(self):
+        return types.SimpleNamespace(mass_kg=self.net_kg)
+
+    def tare_weight_kg(self):
+        return self.tare_kg
+
+
+def _world_check(balance, last: RepeatRecord):
+    """A ``WorldCheck`` over fakes: a hardware rig whose operator's answers are kept."""
+    from labflux.running.bed import BedDepth
+    from labflux.running.heartbeat import Heartbeat
+    from labflux.running.state import RunState
+    from labflux.running.world_check import WorldCheck
+
+    prompts, journaled = [], []
+    operator = types.SimpleNamespace(label="operator", waits_for_person=False,
+                                     confirm=lambda message: prompts.append(message) or True)
+    rig = types.SimpleNamespace(backend="hardware", description={"instruments": None}, balance=balance,
+                                operator=operator)
+    store = types.SimpleNamespace(run_dir="run", journal=lambda event, sync=False, **f: journaled.append((event, f)),
+                                  update_manifest=lambda **changes: None)
+    setup = types.SimpleNamespace(hole_diameter_m=6.4e-3, grain_diameter_m=0.91e-3)
+    plan = types.SimpleNamespace(steps=[types.SimpleNamespace(point=0)], points=[types.SimpleNamespace(setup=setup)])
+    state = RunState(bed=BedDepth(rig, 0.152), repeats={last.key: last}, first_new_step=0)
+    progress = types.SimpleNamespace(note=lambda text: None)
+    WorldCheck(plan, rig, store, state, progress, Heartbeat(), lambda status: None).check({})
+    return prompts[0], dict(journaled)
+
+
+def _last_repeat(raw_kg):
+    return RepeatRecord(step=3, point=0, repeat=1, flux_kg_s=5e-3, collector_reading_kg=0.0149,
+                        collector_raw_kg=raw_kg)
+
+
+@pytest.mark.parametrize("raw_kg", [0.2649, None], ids=["raw recorded", "a journal before the raw reading"])
+def test_a_fresh_rig_reading_untared_250_g_against_the_journals_tared_14_9_g_is_a_change(raw_kg):
+    prompt, journaled = _world_check(_Balance(0.250, 0.0), _last_repeat(raw_kg))
+    assert "Nothing changed was seen" not in prompt and "Changed since the run stopped: collector: " in prompt
+    (line,) = journaled["world_checked"]["changed"]
+    assert line.startswith("collector: ") and journaled["world_checked"]["balance_tare_kg"] == 0.0
+
+
+def test_the_same_rig_on_its_tare_is_nothing_changed():
+    prompt, journaled = _world_check(_Balance(0.0150, 0.250), _last_repeat(0.2649))
+    assert "Nothing changed was seen" in prompt and journaled["world_checked"]["changed"] == []
+
+
+def test_the_raw_reading_is_journaled_with_each_repeat_over_an_mt_sics_balance():
+    from labflux.drivers.emulators.base import TcpServer
+    from labflux.drivers.emulators.mtsics import MtSicsEmulator
+    from labflux.drivers.mtsics import MtSicsBalance
+    from labflux.drivers.transport import Transport
+
+    emu = MtSicsEmulator(mass_source=lambda: 0.2649, container_kg=0.0)
+    with TcpServer(emu).start() as server, Transport(server.url, timeout_s=1.0) as link:
+        balance = MtSicsBalance(link)
+        assert balance.tare_weight_kg() == 0.0
+        balance.tare()
+        assert balance.tare_weight_kg() == pytest.approx(0.2649, abs=1e-5)

@@ -22,6 +22,7 @@ from labflux.running.heartbeat import Heartbeat
 from labflux.running.quality import QualityGates
 from labflux.running.runlog import log
 from labflux.running.state import Attempt, RunState
+from labflux.running.world_check import tare_weight_kg
 from labflux.store import RunStore, utc_now
 from labflux.store.records import Event, RepeatRecord, finite_or_none
 from labflux.store.writer import RepeatWriter
@@ -50,6 +51,7 @@ class Settled:
     started_s: float  #: rig time the repeat began (before the drive)
     settle: SettleReport | None  #: None: the point is not vibrated
     start_utc: str  #: when acquiring began
+    tare_kg: float | None = None  #: the balance's tare weight (None: it does not say its tare)
 
 
 @dataclass(frozen=True)
@@ -124,7 +126,7 @@ class Acquisition:
                 rig.shaker.stop()
             state.commanded_on = False
         rig.balance.tare()
-        return Settled(started_s, settle, utc_now())
+        return Settled(started_s, settle, utc_now(), tare_weight_kg(rig.balance))
 
     def open_writer(self, point: Point, repeat: int, start_utc: str) -> tuple[RepeatWriter, dict]:
         """The repeat's m(t) writer, with the point's parameters and the bed's depth at its start
@@ -227,6 +229,7 @@ class Acquisition:
             quality_notes=[f.text for f in findings],
             quality_gates=[f.gate for f in findings],
             collector_reading_kg=collected_kg,
+            collector_raw_kg=collected_kg + settled.tare_kg if settled.tare_kg is not None else None,
             segment=state.segment,
         )
         self.keep(record, writer, streamed, event)

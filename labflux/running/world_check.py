@@ -1,8 +1,10 @@
 """A resume checks the world it comes back to (issue 21 §2): on hardware, before the first new
 acquisition, the instruments' identities are compared with the manifest's (recorded at the
 start: IDN strings, serial numbers), the balance is read and its reading compared with the
-journal's last, and the operator is asked to confirm the setup (hole plate, grains, bed depth,
-the collector) with what changed in the prompt. A setup the operator does not confirm stops the
+journal's last, like with like (issue 30): the raw (untared) reading now with the raw reading
+at the last repeat's end where the balance says its tare (MT-SICS ``TA``), a tare it lost
+named; the tared readings otherwise. The operator is asked to confirm the setup (hole plate,
+grains, bed depth, the collector) with what changed in the prompt. A setup the operator does not confirm stops the
 run with exit 2 saying what did not match; nothing has been driven.
 
 ``differences`` is pure (the manifest's and the rig's descriptions, the readings);
@@ -45,26 +47,70 @@ def identity_differences(recorded: dict | None, found: dict | None) -> list[str]
     return out
 
 
+def tare_weight_kg(balance) -> float | None:
+    """The tare weight ``balance`` holds now (kg), for a balance that says it (MT-SICS ``TA``:
+    ``tare_weight_kg()``); None: it does not (SBI, the simulated rig), or it did not answer."""
+    ask = getattr(balance, "tare_weight_kg", None)
+    if ask is None:
+        return None
+    try:
+        tare_kg = float(ask())
+    except (LabfluxError, OSError, ValueError) as exc:
+        wlog.debug("the balance's tare weight could not be read (%s)", exc)
+        return None
+    return tare_kg if math.isfinite(tare_kg) else None
+
+
 def collector_difference(
-    last_reading_kg: float | None, reading_kg: float | None, bed_estimate_kg: float | None, readability_kg: float
+    last_reading_kg: float | None,
+    reading_kg: float | None,
+    bed_estimate_kg: float | None,
+    readability_kg: float,
+    last_raw_kg: float | None = None,
+    tare_kg: float | None = None,
 ) -> str | None:
-    """The balance's reading now against the journal's last (the last repeat's final reading,
-    on the same tare): grains only add, and no more than the bed held. None: consistent."""
+    """The balance's reading now against the journal's last (the last repeat's final reading),
+    like with like: raw with raw when both the journal's raw reading (``last_raw_kg``) and the
+    balance's tare now (``tare_kg``) are known, else tared with tared. Grains only add, and no
+    more than the bed held; a balance that holds no tare now, where the run's reading was
+    tared, cannot be compared and is said so. None: consistent."""
     if last_reading_kg is None:
         return None
     if reading_kg is None or not math.isfinite(reading_kg):
         return "the balance could not be read to compare the collector with the journal's last reading"
     tolerance_kg = max(MIN_CHANGE_KG, 100 * readability_kg)
+    retared = ""
+    if tare_kg is not None and last_raw_kg is not None:  # raw with raw
+        last_tare_kg = last_raw_kg - last_reading_kg
+        if abs(tare_kg - last_tare_kg) > tolerance_kg:
+            retared = (
+                f"the balance's tare is {tare_kg * 1e3:.1f} g now, {last_tare_kg * 1e3:.1f} g at the stop "
+                "(tared again, zeroed, power-cycled or replaced)"
+            )
+        last_reading_kg, reading_kg, kind = last_raw_kg, reading_kg + tare_kg, "untared"
+    elif tare_kg is not None and abs(tare_kg) <= tolerance_kg:  # an untared reading now, a tared one then
+        return (
+            f"collector: the balance holds no tare now and reads {reading_kg * 1e3:.1f} g untared; the journal's last "
+            f"reading, {last_reading_kg * 1e3:.1f} g, was tared and its tare not recorded: they cannot be compared "
+            "(the balance was zeroed, power-cycled or replaced): check the collector and the vessel"
+        )
+    else:
+        kind = "tared"
+    also = f"; {retared}" if retared else ""
     if reading_kg < last_reading_kg - tolerance_kg:
         return (
-            f"the balance reads {reading_kg * 1e3:.1f} g, less than the {last_reading_kg * 1e3:.1f} g of the last "
-            f"repeat's end: the collector was emptied or changed, or the balance re-zeroed or replaced"
+            f"collector: the balance reads {reading_kg * 1e3:.1f} g {kind}, less than the {last_reading_kg * 1e3:.1f} g "
+            f"{kind} of the last repeat's end: the collector was emptied or changed, or the balance re-zeroed or "
+            f"replaced{also}"
         )
     if bed_estimate_kg is not None and reading_kg > last_reading_kg + bed_estimate_kg + tolerance_kg:
         return (
-            f"the balance reads {reading_kg * 1e3:.1f} g, more than the last repeat's {last_reading_kg * 1e3:.1f} g "
-            f"and the whole bed's {bed_estimate_kg * 1e3:.0f} g together: not the collector the run left"
+            f"collector or vessel: the balance reads {reading_kg * 1e3:.1f} g {kind}, more than the last repeat's "
+            f"{last_reading_kg * 1e3:.1f} g and the whole bed's {bed_estimate_kg * 1e3:.0f} g together: not the "
+            f"collector the run left, or grains from another vessel{also}"
         )
+    if retared:
+        return f"balance: {retared}; the collector reads untared as the run left it"
     return None
 
 
@@ -95,15 +141,22 @@ class WorldCheck:
             reading_kg = float(self.rig.balance.read().mass_kg)
         except (LabfluxError, OSError) as exc:
             wlog.warning("resume: the balance could not be read (%s)", exc)
+        tare_kg = tare_weight_kg(self.rig.balance)
         bed_kg = None if math.isnan(bed.vessel_kg) else bed.vessel_kg
         collector = collector_difference(
-            last.collector_reading_kg if last else None, reading_kg, bed_kg, float(self.rig.balance.readability_kg)
+            last.collector_reading_kg if last else None,
+            reading_kg,
+            bed_kg,
+            float(self.rig.balance.readability_kg),
+            last_raw_kg=last.collector_raw_kg if last else None,
+            tare_kg=tare_kg,
         )
         if collector:
             changed.append(collector)
         for line in changed:
             wlog.warning("resume: %s", line)
-        self.store.journal(Event.WORLD_CHECKED, sync=True, **WorldChecked(changed, found, reading_kg).fields())
+        checked = WorldChecked(changed, found, reading_kg, tare_kg)
+        self.store.journal(Event.WORLD_CHECKED, sync=True, **checked.fields())
         if found is not None:
             self.store.update_manifest(rig={**(manifest.get("rig") or {}), "instruments_at_resume": found})
         confirmed = self._confirm(self._setup_prompt(changed, reading_kg))

@@ -9,7 +9,8 @@ Schema versions:
 
 - 1: journals written before this module (no ``schema`` field anywhere). The same events and
   fields; older runs may lack fields added over time (``segment``, ``collector_reading_kg``,
-  the quality fields, the flux fit's noise terms): they read as their defaults below.
+  ``collector_raw_kg``, the quality fields, the flux fit's noise terms): they read as their
+  defaults below (``guardian`` records, too, are new; a reader that does not know one skips it).
 - 2: the ``started`` and ``resumed`` records carry ``schema`` (the version the appending code
   wrote; a v1 journal resumed by this code is v1 up to its first v2 ``resumed``).
 
@@ -165,6 +166,9 @@ class RepeatRecord(JournalRecord):
     quality_gates: list[str] = field(default_factory=list)
     #: the balance's last reading (this tare): a hardware resume compares the collector with it
     collector_reading_kg: float | None = None
+    #: the same reading raw (untared: net plus the balance's tare weight, MT-SICS ``TA``); None:
+    #: the balance does not say its tare (SBI), or a journal from before it was recorded
+    collector_raw_kg: float | None = None
     #: resumes before it: repeats of another segment are tested against each other
     segment: int = 0
 
@@ -306,6 +310,8 @@ class WorldChecked(JournalRecord):
     changed: list[str]
     instruments: dict | None = None
     balance_reading_kg: float | None = None
+    #: the balance's tare weight at the check (None: it does not say; journals before it)
+    balance_tare_kg: float | None = None
 
 
 @dataclass(frozen=True)
