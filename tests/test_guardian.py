@@ -95,7 +95,7 @@ def _gone(pid: int) -> bool:
 
 
 def _guardian_records(run_dir: Path) -> list[dict]:
-    return [e for e in _events(run_dir) if e["event"] == "guardian"]
+    return [e for e in _events(run_dir) if e["event"] == "guardian_acted"]
 
 
 def test_kill_9_of_a_hardware_run_leaves_the_output_confirmed_off_by_the_guardian(bench):
@@ -141,7 +141,7 @@ def test_a_generator_that_comes_back_after_the_reconnect_window_is_switched_off_
     assert record["shaker_state"] == "off" and record["tries"] > 1  # tried while it was away
     assert f"process {proc.pid} let go of the generator with its output unknown" in record["cause"]
     _until("the guardian ends", lambda: _gone(guardian_pid))
-    assert _events(run_dir)[-1]["event"] == "guardian"  # after the run's own end, which said unknown
+    assert _events(run_dir)[-1]["event"] == "guardian_acted"  # after the run's own end, which said unknown
 
 
 def test_a_persons_stop_ends_the_guardian_and_it_never_says_off_unconfirmed(bench):

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import asdict
+from functools import partial
 from pathlib import Path
 
 from labflux.backends.hardware_config import HardwareRigConfig, SerialFields, load_hardware_config
@@ -156,7 +157,7 @@ def build_hardware_rig(config: HardwareRigConfig | str | Path) -> Rig:
         closers=[getattr(clock, "close", lambda: None), links.close],
         emergency_off=generator.emergency_off,
         watchdog_s=config.watchdog_s,
-        start_guardian=lambda run_dir, at_least_s=0.0: guardian_of(config, run_dir, at_least_s),
+        start_guardian=partial(guardian_of, config),
     )
 
 

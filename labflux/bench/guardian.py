@@ -1,6 +1,6 @@
 """``labflux bench guardian``: kill -9 of a hardware run over the emulated instruments while it
 drives the shaker, and the wall seconds until its guardian (``labflux.safety.guardian``) has the
-emulated generator's output off, confirmed (the guardian's ``guardian`` journal record says
+emulated generator's output off, confirmed (the guardian's ``guardian_acted`` journal record says
 ``OUTP?`` answered 0). Each try is one run (``labflux run quickstart --backend hardware``, a
 child process, as a user starts it) over a fresh ``EmulatedRig``; printed per try, then the
 median, against the issue's 10 s.
@@ -124,4 +124,4 @@ def _guardian_record(run_dir: Path) -> dict | None:
         events = read_journal(run_dir / JOURNAL_NAME)
     except (OSError, ValueError):
         return None
-    return next((ev for ev in reversed(events) if ev.get("event") == Event.GUARDIAN), None)
+    return next((ev for ev in reversed(events) if ev.get("event") == Event.GUARDIAN_ACTED), None)

@@ -18,7 +18,7 @@ RUN_DIR``, ``labflux instrument shaker off``: a stop request to its process id, 
 A port another labflux process holds is left to that process (it is in charge now), except
 the stalled holder's own, where the off goes past its lock.
 
-What it did goes to run.log and to the journal (a ``guardian`` record, ``GuardianActed``), and
+What it did goes to run.log and to the journal (a ``guardian_acted`` record, ``GuardianActed``), and
 always to its own log, ``guardian/<holder pid>.guardian.log`` beside the pulses. It never says
 "off" unless the generator answered so.
 """

@@ -10,7 +10,7 @@ Schema versions:
 - 1: journals written before this module (no ``schema`` field anywhere). The same events and
   fields; older runs may lack fields added over time (``segment``, ``collector_reading_kg``,
   ``collector_raw_kg``, the quality fields, the flux fit's noise terms): they read as their
-  defaults below (``guardian`` records, too, are new; a reader that does not know one skips it).
+  defaults below (``guardian_acted`` records, too, are new; a reader that does not know one skips it).
 - 2: the ``started`` and ``resumed`` records carry ``schema`` (the version the appending code
   wrote; a v1 journal resumed by this code is v1 up to its first v2 ``resumed``).
 
@@ -56,7 +56,7 @@ class Event(StrEnum):
     FAILED = "failed"
     #: the shaker's guardian (``labflux.safety.guardian``) switched the output off after the run's
     #: process was gone (or stalled, or ended with the output unknown), or a person stopped it first
-    GUARDIAN = "guardian"
+    GUARDIAN_ACTED = "guardian_acted"
 
 
 #: the events that end an attempt of a run (the last of a journal says how the run ended)
@@ -351,7 +351,7 @@ class GuardianActed(JournalRecord):
     "off" only when the generator answered ``OUTP?`` 0 over the guardian's own connection;
     "unknown" when a person stopped it first (or someone else took the port)."""
 
-    EVENT: ClassVar[Event] = Event.GUARDIAN
+    EVENT: ClassVar[Event] = Event.GUARDIAN_ACTED
     cause: str  #: why it acted: the run's process gone, its heartbeat stale, its end unconfirmed
     shaker_state: str = "unknown"
     tries: int = 0  #: emergency offs sent over the guardian's connection
