@@ -129,13 +129,16 @@ def test_a_generator_that_comes_back_after_the_reconnect_window_is_switched_off_
     emu, rig, tmp_path = bench
     rig.write_text(rig.read_text() + "\n[recovery]\nreconnect_attempts = 2\nreconnect_window_s = 2.0\n")
     proc, run_dir, guardian_pid = _driven_run(emu, rig, tmp_path)
-    emu.start_fault("generator-drop", 75.0)  # rig s: 3 wall s at x 25, far past the 2 s window
+    emu.start_fault("generator-drop", 1e6)  # away far past the 2 rig s window, until it comes back below
     _, err = proc.communicate(timeout=120)
     # the run gave up on the generator: it could not confirm the output off, and said so
     assert proc.returncode == 3, err
     assert _manifest(run_dir)["shaker_state"] == "unknown" and "UNKNOWN" in err
-    assert ("generator-drop", "end") not in [(k, p) for _, k, p in emu.fault_log]  # still away as the run ended
     assert emu.generator.state.output  # and it still drives the amplifier
+    log = run_dir / "run.log"
+    _until("the guardian tries while it is away", lambda: "try 1: the output is not confirmed off" in log.read_text())
+    assert emu.generator.state.output
+    emu.end_fault("generator-drop")  # the port comes back, its output on
     _until("the guardian switches the returned generator off", lambda: not emu.generator.state.output)
     (record,) = _until("the guardian's journal record", lambda: _guardian_records(run_dir))
     assert record["shaker_state"] == "off" and record["tries"] > 1  # tried while it was away

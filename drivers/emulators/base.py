@@ -117,6 +117,11 @@ class _Server:
         self._drop.set()
         os.write(self._wake_w, b"x")
 
+    def come_back(self) -> None:
+        """End a drop now: the port answers again (its device kept its state meanwhile)."""
+        self._down_until = 0.0
+        self.wake()
+
     def wake(self) -> None:
         """Make the server look at its device's faults now (a burst to send)."""
         try:

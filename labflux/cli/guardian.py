@@ -1,6 +1,7 @@
 """``labflux guardian`` (hidden: started by a hardware run and by ``instrument shaker set``, not
 by people): the shaker's guardian process (``labflux.safety.guardian``). Its ``[generator]``
-comes as the rig file's table in JSON, checked here as in the rig file."""
+comes as the rig file's table in JSON (written by the run from its checked rig file), checked
+again as in the rig file when the guardian acts."""
 
 from __future__ import annotations
 
@@ -8,10 +9,8 @@ import json
 import math
 from pathlib import Path
 
-from labflux.backends.hardware_config import GeneratorConfig
 from labflux.errors import UserError
 from labflux.safety.guardian import STALE_S, Guardian
-from labflux.tomlfile import validate_model
 
 
 def configure(p) -> None:
@@ -33,7 +32,15 @@ def guardian_command(args) -> int:
         raise UserError(f"--generator: not JSON ({exc})") from None
     if not isinstance(table, dict):
         raise UserError("--generator: not a [generator] table")
-    section = validate_model(table, GeneratorConfig, "--generator")
+
+    def section():
+        """The ``[generator]`` checked as in the rig file: imported and made once the guardian acts
+        (its start, beside every run, stays light)."""
+        from labflux.backends.hardware_config import GeneratorConfig
+        from labflux.tomlfile import validate_model
+
+        return validate_model(table, GeneratorConfig, "--generator")
+
     guardian = Guardian(
         section,
         args.pid,

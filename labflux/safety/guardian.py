@@ -35,6 +35,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from labflux.errors import UserError
 from labflux.safety.pulse import Pulse, guardian_dir, read_pulse
 from labflux.safety.stop_request import StopListener, process_alive
 from labflux.store.contract import RUN_LOG_NAME
@@ -169,13 +170,13 @@ class Guardian:
         retry_s: float = RETRY_S,
         off=None,
     ):
+        #: the rig file's ``[generator]``, or a callable that makes it (the drivers and the rig file's
+        #: model are imported only when the guardian acts: a guardian that watches costs little)
         self.section, self.pid, self.pulse_path = section, pid, Path(pulse_path)
         self.stale_s, self.since = float(stale_s), since
         self.run_dir = Path(run_dir) if run_dir is not None else None
         self.poll_s, self.retry_s = float(poll_s), float(retry_s)
-        from labflux.safety.emergency import generator_off  # the drivers: only in the guardian's process
-
-        self._off = off or generator_off
+        self._off = off
         self.stalled = False  #: the holder's pulse went stale while it was alive
         self.rounds = 0  #: the pulse's reads so far
         self._stop = threading.Event()
@@ -226,6 +227,20 @@ class Guardian:
     # -- acting -------------------------------------------------------------------------------
     def _switch_off(self, cause: str) -> int:
         self.say(f"{cause}: switching the output off over the guardian's own connection", run_log=True)
+        if self._off is None:
+            from labflux.safety.emergency import generator_off  # the drivers: only once it acts
+
+            self._off = generator_off
+        if callable(self.section):
+            try:
+                self.section = self.section()
+            except UserError as exc:  # written by the run from its checked rig file: not expected
+                detail = (
+                    f"its [generator] is not one ({exc}): the output state is UNKNOWN; switch the amplifier off by hand"
+                )
+                self.say(detail, run_log=True)
+                self._journal(cause, "unknown", 0, detail)
+                return 2
         tries = 0
         while True:
             if self._stop.is_set():

@@ -243,8 +243,11 @@ class EmulatedRig:
         self._fault_happened(kind, "start", d)
 
     def end_fault(self, kind: str) -> None:
-        """End ``kind`` now (a dropped port comes back by itself after its down time)."""
-        if kind == "balance-silence":
+        """End ``kind`` now (a dropped port comes back by itself after its down time, or now)."""
+        drops = {"balance-drop": 0, "generator-drop": 1, "scope-drop": 2}
+        if kind in drops:
+            self.servers[drops[kind]].come_back()
+        elif kind == "balance-silence":
             self.balance.faults.silent = False
         elif kind == "balance-overload":
             self.balance.overload = False
