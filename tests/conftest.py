@@ -117,6 +117,17 @@ class ConsoleAtTheSimulatedRig:
         self.world.apply(step)
 
 
+@pytest.fixture(autouse=True)
+def _no_guardian_outlives_its_test():
+    """A run in this process over emulators starts a shaker's guardian (``labflux.safety.guardian``),
+    which would go on trying the emulated generator once the test closed it, if the run ended with
+    the output unknown: each test ends the guardians it started."""
+    yield
+    guardian = sys.modules.get("labflux.safety.guardian")
+    if guardian is not None:
+        guardian.stop_guardians("the test ended", wait_s=3.0)
+
+
 #: The test files that keep a worker longest (30-140 s each at low load: whole protocols over
 #: the emulators, DEM scenes, the browser; `--durations=40` lists their tests). Collected first,
 #: so that the four workers (`-n 4 --dist loadfile`) start them at once instead of ending the

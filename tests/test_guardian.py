@@ -21,7 +21,7 @@ import pytest
 from conftest import ROOT, labflux_cmd, sigint_default
 from labflux.safety import guardian as guardian_mod
 from labflux.safety.emergency import OffReport
-from labflux.safety.pulse import Pulse, pulse_path, read_pulse
+from labflux.safety.pulse import Pulse, guardian_log_path, pulse_path, read_pulse
 from labflux.safety.stop_request import ask_to_stop
 from labflux.sim.emulated_rig import EmulatedRig
 
@@ -122,7 +122,8 @@ def test_a_run_that_ends_with_the_output_off_ends_its_guardian_with_nothing_done
     assert proc.returncode == 0, err
     _until("the guardian ends by itself", lambda: _gone(guardian_pid))
     assert not _guardian_records(run_dir) and "labflux.guardian" not in (run_dir / "run.log").read_text()
-    assert read_pulse(pulse_path(proc.pid)) == {**read_pulse(pulse_path(proc.pid)), "ended": True, "output": "off"}
+    # it had nothing to do: neither the run's pulse nor its own log is left behind
+    assert not pulse_path(proc.pid).exists() and not guardian_log_path(proc.pid).exists()
 
 
 def test_a_generator_that_comes_back_after_the_reconnect_window_is_switched_off_by_the_guardian(bench):
@@ -222,6 +223,8 @@ def test_a_stalled_holder_of_the_port_gets_the_off_past_its_lock_another_holder_
         offs = _Offs("off", held_by=holder.pid)
         g = guardian_mod.Guardian(None, holder.pid, path, stale_s=5, poll_s=0.01, retry_s=0.01, off=offs)
         assert g.watch() == 0 and offs.calls[-1].get("ask_holder") is False
+        assert not path.exists()  # its pulse says nothing more once the guardian acted
+        path.write_text(json.dumps({"pid": holder.pid, "beat_s": time.time() - 100, "ended": False}))
         other = _Offs("off", held_by=1)  # a process that is not the holder took the port: in charge now
         g = guardian_mod.Guardian(None, holder.pid, path, stale_s=5, poll_s=0.01, retry_s=0.01, off=other)
         assert g.watch() == 3 and len(other.calls) == 1
@@ -275,3 +278,45 @@ def test_the_pulse_says_its_end_and_is_beaten_at_most_every_half_second(locks):
     assert read_pulse(pulse.path)["paused"] is False
     pulse.end("maybe")  # only "off" or "unknown"
     assert read_pulse(pulse.path)["ended"] is True and read_pulse(pulse.path)["output"] == "unknown"
+
+
+def test_kill_9_of_instrument_shaker_set_leaves_the_output_confirmed_off_by_its_guardian(bench):
+    emu, rig, tmp_path = bench
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    hold = subprocess.Popen(labflux_cmd("instrument", "--rig", rig, "shaker", "set", "--frequency-hz", "60", "--gamma",
+                                        "2", "--seconds", "86400"),
+                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=sigint_default)
+    try:
+        assert hold.stdout.readline().startswith("settled at f = 60 Hz")
+        assert emu.generator.state.output
+    finally:
+        hold.kill()
+        hold.communicate(timeout=60)
+    _until("the guardian switches the output off", lambda: not emu.generator.state.output)
+    log = guardian_log_path(hold.pid)
+    _until("the guardian's log says the generator confirmed it",
+           lambda: log.exists() and "output off, confirmed by the generator (OUTP? 0)" in log.read_text())
+
+
+def test_bench_guardian_prints_its_figure_and_refuses_bad_input_in_one_line(locks, capsys):
+    from labflux.cli import main
+
+    assert main(["bench", "guardian", "--runs", "0"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "--runs must be between 1 and 50" in err
+    assert main(["bench", "guardian", "--runs", "1"]) in (0, 1)  # the figure is printed; its size is no test
+    out = capsys.readouterr().out
+    assert "median of 1:" in out and "s to the output off" in out
+
+
+def test_a_pulse_that_is_gone_while_its_holder_lives_goes_stale_from_its_last_beat(locks):
+    holder = _sleeper()
+    try:
+        path = locks / "pulse.json"  # never written: no beat seen since the guardian started
+        offs = _Offs("off")
+        g = guardian_mod.Guardian(None, holder.pid, path, stale_s=0.3, poll_s=0.01, retry_s=0.01, off=offs)
+        assert g.watch() == 0 and g.stalled and len(offs.calls) == 1 and g.rounds >= 20  # 0.3 s of 0.01 s rounds
+    finally:
+        holder.kill()
+        holder.wait()

@@ -28,6 +28,7 @@ import pandas as pd
 from labflux import physics
 from labflux.cli import main
 from labflux.errors import UserError
+from labflux.safety.guardian import stop_guardians
 from labflux.sim.emulated_rig import EmulatedRig
 from labflux.sim.rig_faults import KINDS, FaultSpec
 from labflux.store.records import RepeatAbandoned, RepeatRecord, read_record, steps_done
@@ -134,6 +135,7 @@ def _cell(kind, phase, time_scale, clean_summary=None) -> dict:
         manifest = json.loads((run / "manifest.json").read_text())
         generator_on = emu.generator.state.output
     finally:
+        stop_guardians("bench faults: the cell ended")  # before its generator goes for good
         emu.close()
     done = _finished(tmp)
     events = run_events(tmp)

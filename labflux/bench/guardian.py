@@ -21,6 +21,8 @@ from pathlib import Path
 
 from labflux.bench.children import sigint_default
 from labflux.errors import UserError
+from labflux.safety.guardian import holder_alive
+from labflux.safety.stop_request import ask_to_stop
 from labflux.sim.emulated_rig import EmulatedRig
 from labflux.store.contract import JOURNAL_NAME
 from labflux.store.journal import read_journal
@@ -94,7 +96,20 @@ def _try(time_scale: float, seed: int) -> tuple[float, float, int]:
         if proc is not None and proc.poll() is None:
             proc.kill()
             proc.wait()
+        _stop_the_runs_guardian(tmp)  # a try that failed may leave it trying a generator about to go
         emu.close()
+
+
+def _stop_the_runs_guardian(tmp: Path) -> None:
+    """The killed run's guardian, if it still runs (a try that failed), asked to stop as a person
+    would (``labflux stop``'s way: a stop request to its process)."""
+    for manifest_path in (tmp / "runs").glob("*/manifest.json"):
+        try:
+            pid = json.loads(manifest_path.read_text()).get("guardian_pid")
+        except (OSError, ValueError):
+            continue
+        if isinstance(pid, int) and holder_alive(pid, None):
+            ask_to_stop(pid, "bench guardian: the try ended", answer_s=5.0, finish_s=5.0)
 
 
 def _until(deadline: float, get, what: str):

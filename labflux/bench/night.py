@@ -39,6 +39,7 @@ from labflux.cli import main
 from labflux.errors import RigFault, UserError
 from labflux.protocol.plan import AcquireStep, make_plan
 from labflux.protocol.spec import load_protocol
+from labflux.safety.guardian import stop_guardians
 from labflux.shipped import resolve_protocol
 from labflux.sim.emulated_rig import EmulatedRig
 from labflux.sim.rig_faults import FaultSpec
@@ -213,6 +214,7 @@ def _campaign(protocol_path, plan, time_scale, seed, faults, skip_sensor, out) -
         generator_on = emu.generator.state.output
         fault_log = list(emu.fault_log)
     finally:
+        stop_guardians("bench night: the night ended")  # before its generator goes for good
         emu.close()
     wall_s = time.monotonic() - t0
     runs = sorted((out / "run").glob("*/manifest.json"))

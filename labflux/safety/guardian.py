@@ -36,8 +36,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from labflux.errors import UserError
-from labflux.safety.pulse import Pulse, guardian_dir, read_pulse
-from labflux.safety.stop_request import StopListener, process_alive
+from labflux.safety.pulse import Pulse, guardian_dir, guardian_log_path, read_pulse
+from labflux.safety.stop_request import StopListener, ask_to_stop, process_alive
 from labflux.store.contract import RUN_LOG_NAME
 from labflux.store.records import GuardianActed
 
@@ -79,6 +79,33 @@ class GuardianHandle:
                 pass
 
 
+#: the guardians this process started (``stop_guardians``)
+_STARTED: list[GuardianHandle] = []
+
+
+def stop_guardians(reason: str, wait_s: float = 5.0) -> None:
+    """End the guardians this process started: each still running is given ``wait_s`` to finish
+    by itself (it may be confirming an output off), then asked to stop as a person would, and
+    killed if it does not. For a harness that runs labflux in its own process over emulators it
+    then closes (a bench, a test): a guardian would otherwise go on trying a generator that is
+    gone for good. A lab never calls it."""
+    while _STARTED:
+        process = _STARTED.pop().process
+        if process is None or process.poll() is not None:
+            continue
+        try:
+            process.wait(timeout=wait_s)
+            continue
+        except subprocess.TimeoutExpired:
+            pass
+        ask_to_stop(process.pid, reason, answer_s=wait_s, finish_s=wait_s)
+        try:
+            process.wait(timeout=wait_s)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+
+
 def start_guardian(generator: dict, run_dir: Path | None = None, stale_s: float = STALE_S) -> GuardianHandle:
     """Start the guardian of this process's generator (``generator``: the rig file's
     ``[generator]`` as JSON) in a session of its own. A guardian that cannot be started is said
@@ -109,7 +136,7 @@ def start_guardian(generator: dict, run_dir: Path | None = None, stale_s: float 
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (here, os.environ.get("PYTHONPATH")) if p)}
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        with open(folder / f"{pulse.pid}.guardian.log", "a", encoding="utf-8") as out:
+        with open(guardian_log_path(pulse.pid), "a", encoding="utf-8") as out:
             process = subprocess.Popen(
                 argv,
                 stdin=subprocess.DEVNULL,
@@ -122,7 +149,9 @@ def start_guardian(generator: dict, run_dir: Path | None = None, stale_s: float 
     except OSError as exc:
         print(f"labflux: warning: the shaker's guardian could not be started ({exc})", file=sys.stderr)
         return GuardianHandle(pulse, None)
-    return GuardianHandle(pulse, process)
+    handle = GuardianHandle(pulse, process)
+    _STARTED.append(handle)
+    return handle
 
 
 def process_start_ticks(pid: int) -> int | None:
@@ -189,14 +218,27 @@ class Guardian:
         try:
             cause = self._wait_for_trouble()
             if cause is None:
-                return self._stopped_by_a_person(None) if self._stop.is_set() else 0
+                if self._stop.is_set():
+                    return self._stopped_by_a_person(None)
+                self._remove(self.pulse_path, guardian_log_path(self.pid))  # nothing happened: nothing kept
+                return 0
             return self._switch_off(cause)
         finally:
+            self._remove(self.pulse_path)  # the holder is gone or let go: its pulse says nothing more
             self.listener.close()
+
+    @staticmethod
+    def _remove(*paths: Path) -> None:
+        for path in paths:
+            try:
+                path.unlink()
+            except OSError:
+                pass
 
     def _wait_for_trouble(self) -> str | None:
         """None once the holder let go with the output off (or a person stopped the guardian),
         else why the guardian must act."""
+        last_beat_s = time.time()
         while not self._stop.wait(self.poll_s):
             self.rounds += 1
             pulse = read_pulse(self.pulse_path) or {}
@@ -208,8 +250,10 @@ class Guardian:
                     return self._after_the_end(pulse)
                 return f"the process {self.pid} that drove the generator is gone without having switched it off"
             beat_s = pulse.get("beat_s")
-            if isinstance(beat_s, (int, float)) and not pulse.get("paused"):
-                silent_s = time.time() - beat_s
+            if isinstance(beat_s, (int, float)):
+                last_beat_s = beat_s
+            if not pulse.get("paused"):  # a pulse gone or unreadable counts from the last beat seen
+                silent_s = time.time() - last_beat_s
                 if silent_s > self.stale_s:
                     self.stalled = True
                     return (

@@ -35,6 +35,12 @@ def pulse_path(pid: int) -> Path:
     return guardian_dir() / f"{pid}.pulse.json"
 
 
+def guardian_log_path(pid: int) -> Path:
+    """The log of the guardian of process ``pid`` (kept once it acted, removed when it had
+    nothing to do)."""
+    return guardian_dir() / f"{pid}.guardian.log"
+
+
 class Pulse:
     """The holder's side: ``beat(phase)``, ``pause(phase)``, ``end(output)``."""
 
