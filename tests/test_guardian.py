@@ -186,7 +186,7 @@ class _Offs:
 
 
 def _sleeper() -> subprocess.Popen:
-    return subprocess.Popen(["sleep", "600"], start_new_session=True)
+    return subprocess.Popen(["sleep", "600"], start_new_session=True, preexec_fn=sigint_default)
 
 
 @pytest.fixture
