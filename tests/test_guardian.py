@@ -21,7 +21,7 @@ import pytest
 from conftest import ROOT, labflux_cmd, sigint_default
 from labflux.safety import guardian as guardian_mod
 from labflux.safety.emergency import OffReport
-from labflux.safety.pulse import Pulse, guardian_log_path, pulse_path, read_pulse
+from labflux.safety.pulse import Pulse, guardian_dir, guardian_log_path, pulse_path, read_pulse
 from labflux.safety.stop_request import ask_to_stop
 from labflux.sim.emulated_rig import EmulatedRig
 
@@ -123,7 +123,7 @@ def test_a_run_that_ends_with_the_output_off_ends_its_guardian_with_nothing_done
     _until("the guardian ends by itself", lambda: _gone(guardian_pid))
     assert not _guardian_records(run_dir) and "labflux.guardian" not in (run_dir / "run.log").read_text()
     # it had nothing to do: neither the run's pulse nor its own log is left behind
-    assert not pulse_path(proc.pid).exists() and not guardian_log_path(proc.pid).exists()
+    assert not list(guardian_dir().glob(f"{proc.pid}.*"))
 
 
 def test_a_generator_that_comes_back_after_the_reconnect_window_is_switched_off_by_the_guardian(bench):
@@ -264,6 +264,12 @@ def test_a_stop_request_ends_a_guardian_that_cannot_confirm_the_output(locks):
     assert result == [3] and outcome.answered and outcome.state == "unknown"
 
 
+def test_two_pulses_of_one_process_are_two_files_each_with_its_guardians_log():
+    a, b = pulse_path(os.getpid()), pulse_path(os.getpid())
+    assert a != b and a.name.startswith(f"{os.getpid()}.") and a.name.endswith(".pulse.json")
+    assert guardian_log_path(a) == a.with_name(a.name.replace(".pulse.json", ".guardian.log"))
+
+
 def test_the_pulse_says_its_end_and_is_beaten_at_most_every_half_second(locks):
     now = [1000.0]
     pulse = Pulse(locks / "p.json", clock=lambda: now[0])
@@ -294,9 +300,9 @@ def test_kill_9_of_instrument_shaker_set_leaves_the_output_confirmed_off_by_its_
         hold.kill()
         hold.communicate(timeout=60)
     _until("the guardian switches the output off", lambda: not emu.generator.state.output)
-    log = guardian_log_path(hold.pid)
+    (log,) = guardian_dir().glob(f"{hold.pid}.*.guardian.log")
     _until("the guardian's log says the generator confirmed it",
-           lambda: log.exists() and "output off, confirmed by the generator (OUTP? 0)" in log.read_text())
+           lambda: "output off, confirmed by the generator (OUTP? 0)" in log.read_text())
 
 
 def test_bench_guardian_prints_its_figure_and_refuses_bad_input_in_one_line(locks, capsys):

@@ -19,7 +19,7 @@ A port another labflux process holds is left to that process (it is in charge no
 the stalled holder's own, where the off goes past its lock.
 
 What it did goes to run.log and to the journal (a ``guardian_acted`` record, ``GuardianActed``), and
-always to its own log, ``guardian/<holder pid>.guardian.log`` beside the pulses. It never says
+always to its own log, ``guardian/<holder pid>.<token>.guardian.log`` beside its pulse. It never says
 "off" unless the generator answered so.
 """
 
@@ -136,7 +136,7 @@ def start_guardian(generator: dict, run_dir: Path | None = None, stale_s: float 
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (here, os.environ.get("PYTHONPATH")) if p)}
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        with open(guardian_log_path(pulse.pid), "a", encoding="utf-8") as out:
+        with open(guardian_log_path(pulse.path), "a", encoding="utf-8") as out:
             process = subprocess.Popen(
                 argv,
                 stdin=subprocess.DEVNULL,
@@ -220,7 +220,7 @@ class Guardian:
             if cause is None:
                 if self._stop.is_set():
                     return self._stopped_by_a_person(None)
-                self._remove(self.pulse_path, guardian_log_path(self.pid))  # nothing happened: nothing kept
+                self._remove(self.pulse_path, guardian_log_path(self.pulse_path))  # nothing happened: nothing kept
                 return 0
             return self._switch_off(cause)
         finally:

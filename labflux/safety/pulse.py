@@ -1,8 +1,8 @@
 """The run's pulse: its heartbeat as a file another process reads (the shaker's guardian,
 ``labflux.safety.guardian``).
 
-The run (or ``instrument shaker set``) writes ``guardian/<pid>.pulse.json`` in the port locks'
-folder (``LABFLUX_LOCK_DIR``, as ``drivers/locks.py``) at its beats, at most every
+The run (or ``instrument shaker set``) writes ``guardian/<pid>.<token>.pulse.json`` in the port locks'
+folder (the token: one a pulse, so two runs one after the other in a process have two) (``LABFLUX_LOCK_DIR``, as ``drivers/locks.py``) at its beats, at most every
 ``PULSE_EVERY_S`` wall seconds, and whole (written aside, then renamed)::
 
     {"pid": 1234, "beat_s": 1767000000.5, "phase": "streaming point 0 repeat 1",
@@ -19,10 +19,12 @@ from __future__ import annotations
 import json
 import os
 import time
+import uuid
 from pathlib import Path
 
 #: the least wall time between two writes of the pulse (a beat comes every chunk of readings)
 PULSE_EVERY_S = 0.5
+PULSE_SUFFIX = ".pulse.json"
 
 
 def guardian_dir() -> Path:
@@ -32,13 +34,16 @@ def guardian_dir() -> Path:
 
 
 def pulse_path(pid: int) -> Path:
-    return guardian_dir() / f"{pid}.pulse.json"
+    """A new pulse's file for process ``pid``."""
+    return guardian_dir() / f"{pid}.{uuid.uuid4().hex[:8]}{PULSE_SUFFIX}"
 
 
-def guardian_log_path(pid: int) -> Path:
-    """The log of the guardian of process ``pid`` (kept once it acted, removed when it had
-    nothing to do)."""
-    return guardian_dir() / f"{pid}.guardian.log"
+def guardian_log_path(pulse: Path) -> Path:
+    """The log of the guardian that reads ``pulse`` (kept once it acted, removed when it had
+    nothing to do): beside it, ``<pid>.<token>.guardian.log``."""
+    pulse = Path(pulse)
+    stem = pulse.name[: -len(PULSE_SUFFIX)] if pulse.name.endswith(PULSE_SUFFIX) else pulse.name
+    return pulse.with_name(f"{stem}.guardian.log")
 
 
 class Pulse:
