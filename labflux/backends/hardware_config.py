@@ -56,7 +56,7 @@ A rig file (TOML, lab units, every key but the ports optional)::
 
     # top level, before any table:
     # watchdog_s = 120.0            # no progress this long: the run's watchdog switches off and stops it
-    # guardian_stale_s = 180.0      # no heartbeat this long: the guardian process switches the output off
+    # guardian_stale_s = 180.0      # no heartbeat this long (at least watchdog + 30 s): the guardian switches off
 """
 
 from __future__ import annotations
@@ -252,8 +252,8 @@ class HardwareRigConfig(RigSpec):
         gt=0,
         le=86_400,
         description="wall seconds without a heartbeat of the run (not waiting for a person) after which the "
-        "shaker's guardian, a process of its own, switches the output off; longer than watchdog_s, which acts "
-        "first in the run's own process",
+        "shaker's guardian, a process of its own, switches the output off; a run makes it at least its "
+        "watchdog's deadline + 30 s (the watchdog, in the run's own process, acts first)",
     )
 
     def gamma_loop_period_s(self) -> tuple[float, str]:
@@ -276,11 +276,6 @@ class HardwareRigConfig(RigSpec):
                 raise ValueError(
                     f"watchdog_s ({self.watchdog_s:g} s) must be longer than the Γ loop's period "
                     f"({period_s:.3g} s: {parts}): it would stop a run that is only measuring"
-                )
-            if self.guardian_stale_s <= self.watchdog_s:
-                raise ValueError(
-                    f"guardian_stale_s ({self.guardian_stale_s:g} s) must be longer than watchdog_s "
-                    f"({self.watchdog_s:g} s): the run's own watchdog acts first"
                 )
         return self
 
