@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import signal
 import statistics
 import subprocess
@@ -98,6 +99,7 @@ def _try(time_scale: float, seed: int) -> tuple[float, float, int]:
             proc.wait()
         _stop_the_runs_guardian(tmp)  # a try that failed may leave it trying a generator about to go
         emu.close()
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def _stop_the_runs_guardian(tmp: Path) -> None:
