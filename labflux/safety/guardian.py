@@ -207,6 +207,7 @@ class Guardian:
         self.poll_s, self.retry_s = float(poll_s), float(retry_s)
         self._off = off
         self.stalled = False  #: the holder's pulse went stale while it was alive
+        self.confirmed_off = False  #: the generator answered ``OUTP?`` 0 to the guardian
         self.rounds = 0  #: the pulse's reads so far
         self._stop = threading.Event()
         self.listener = StopListener(lambda request: self._stop.set(), None, run_dir=run_dir, poll_s=0.05)
@@ -225,7 +226,13 @@ class Guardian:
             return self._switch_off(cause)
         finally:
             self._remove(self.pulse_path)  # the holder is gone or let go: its pulse says nothing more
-            self.listener.close()
+            # a stop asked meanwhile (labflux stop, shaker off) gets the guardian's own last word
+            if self.confirmed_off:
+                self.listener.close("off", f"the guardian of process {self.pid} switched the output off (confirmed)")
+            else:
+                self.listener.close(
+                    "unknown", f"the guardian of process {self.pid} stopped; it had not switched the output off"
+                )
 
     @staticmethod
     def _remove(*paths: Path) -> None:
@@ -307,6 +314,7 @@ class Guardian:
                     f"output off, confirmed by the generator (OUTP? 0) after {tries} tries: {detail}", run_log=True
                 )
                 self._journal(cause, "off", tries, detail)
+                self.confirmed_off = True
                 return 0
             if tries == 1 or tries % 30 == 0:
                 self.say(
@@ -325,9 +333,6 @@ class Guardian:
             self._journal(cause, "unknown", tries, detail)
         else:
             self.say(who)
-        self.listener.answer(
-            "unknown", f"the guardian of process {self.pid} stopped; it had not switched the output off"
-        )
         return 3
 
     # -- telling ------------------------------------------------------------------------------
