@@ -162,6 +162,9 @@ class Balance(Protocol):
         Raises ``BalanceOverload``/``BalanceUnderload`` or another ``RigFault``.
         """
 
+    # optional: ``tare_weight_kg() -> float``, the tare weight the balance holds now (MT-SICS
+    # ``TA``): a resume's world check then compares the raw reading with the run's raw reading
+
 
 @runtime_checkable
 class Accelerometers(Protocol):
