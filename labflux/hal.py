@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -179,6 +179,9 @@ class Balance(Protocol):
         Raises ``BalanceOverload``/``BalanceUnderload`` or another ``RigFault``.
         """
 
+    # optional: ``tare_weight_kg() -> float``, the tare weight the balance holds now (MT-SICS
+    # ``TA``): a resume's world check then compares the raw reading with the run's raw reading
+
 
 @runtime_checkable
 class Accelerometers(Protocol):
@@ -286,6 +289,11 @@ class Rig:
     #: The manifest's ``calibrations`` block: the certificates in force and the checks made
     #: before the run (``labflux.calibration``); None on a rig with nothing calibrated (simulated).
     calibrations: dict | None = None
+    #: ``(run_dir, at_least_s) -> handle``: starts the shaker's guardian (``labflux.safety.guardian``),
+    #: a process that switches the output off when this one dies with it on (its heartbeat stale
+    #: after at least ``at_least_s``); the handle has ``pid``, ``beat(phase)``, ``pause(phase)`` and
+    #: ``end(output)``. None: no guardian (the simulated rig).
+    start_guardian: Callable[[Any, float], Any] | None = None
 
     def recover(self, fault: BaseException, attempt: int = 1) -> Recovery:
         """Try to recover from ``fault``, the ``attempt``-th abandoned try of the repeat in

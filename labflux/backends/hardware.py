@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import asdict
+from functools import partial
 from pathlib import Path
 
 from labflux.backends import calibration_checks
@@ -174,6 +175,7 @@ def build_hardware_rig(
         emergency_off=generator.emergency_off,
         watchdog_s=config.watchdog_s,
         calibrations=calibrations,
+        start_guardian=partial(guardian_of, config),
     )
 
 
@@ -212,6 +214,16 @@ def _checks(config: HardwareRigConfig, balance, sensors, operator, clock, setup:
         serials = (config.sensors[0].serial_number, config.sensors[1].serial_number)
         done.append(calibration_checks.back_to_back(section.back_to_back, sensors, serials, operator, setup))
     return done
+
+
+def guardian_of(config: HardwareRigConfig, run_dir=None, at_least_s: float = 0.0):
+    """The shaker's guardian for this process's generator (``labflux.safety.guardian``): a run's
+    (``run_dir``) or ``instrument shaker set``'s (None). Its pulse is stale after the rig file's
+    ``guardian_stale_s``, or ``at_least_s`` (the run's watchdog deadline and a margin) if longer."""
+    from labflux.safety.guardian import start_guardian
+
+    stale_s = max(config.guardian_stale_s, at_least_s)
+    return start_guardian(config.generator.model_dump(mode="json"), run_dir, stale_s=stale_s)
 
 
 class HardwareBackend:

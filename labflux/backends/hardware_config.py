@@ -63,6 +63,9 @@ A rig file (TOML, lab units, every key but the ports optional)::
 
     [calibration]                   # optional: certificates, expiry, checks (labflux.backends.calibration_config)
     allow_expired = false           # an expired certificate stops a hardware run
+    # top level, before any table:
+    # watchdog_s = 120.0            # no progress this long: the run's watchdog switches off and stops it
+    # guardian_stale_s = 180.0      # no heartbeat this long (at least watchdog + 30 s): the guardian switches off
 """
 
 from __future__ import annotations
@@ -253,6 +256,15 @@ class HardwareRigConfig(RigSpec):
         description="wall seconds without progress (a hung instrument or driver) after "
         "which the watchdog switches the output off and stops the run; longer than the settle timeout and the "
         "Γ loop's period; none: no watchdog",
+    )
+
+    guardian_stale_s: float = Field(
+        180.0,
+        gt=0,
+        le=86_400,
+        description="wall seconds without a heartbeat of the run (not waiting for a person) after which the "
+        "shaker's guardian, a process of its own, switches the output off; a run makes it at least its "
+        "watchdog's deadline + 30 s (the watchdog, in the run's own process, acts first)",
     )
 
     def gamma_loop_period_s(self) -> tuple[float, str]:

@@ -42,14 +42,15 @@ from labflux.store.records import SCHEMA_VERSION, Designed, RunBegun, RunFinishe
 
 
 class Runner:
-    def __init__(self, plan: Plan, rig: Rig, store: RunStore, progress=None, notify=None, watchdog=None):
+    def __init__(self, plan: Plan, rig: Rig, store: RunStore, progress=None, notify=None, watchdog=None, guardian=None):
         """``notify(status)``: told when the run waits for a person (``waiting-for-operator``);
-        ``watchdog``: a ``Watchdog`` the run beats at every step and chunk (started and stopped here)."""
+        ``watchdog``: a ``Watchdog`` the run beats at every step and chunk (started and stopped here);
+        ``guardian``: the shaker's guardian's handle, beaten with it (its end is the session's)."""
         self.plan, self.rig, self.store = plan, rig, store
         self.progress = progress or NullProgress()
         notify = notify or NullNotifications()
         self.state = RunState(bed=BedDepth(rig, plan.vessel_diameter_m))
-        self.heartbeat = Heartbeat(watchdog)
+        self.heartbeat = Heartbeat(watchdog, guardian)
         #: the notice of each operator step ahead of it (``[notify] step_due_min``), at every step and beat
         self.due = StepDueNotices(plan, rig.clock.now, notify) if isinstance(notify, Notifications) else None
         if self.due is not None:

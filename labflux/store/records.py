@@ -9,7 +9,8 @@ Schema versions:
 
 - 1: journals written before this module (no ``schema`` field anywhere). The same events and
   fields; older runs may lack fields added over time (``segment``, ``collector_reading_kg``,
-  the quality fields, the flux fit's noise terms): they read as their defaults below.
+  ``collector_raw_kg``, the quality fields, the flux fit's noise terms): they read as their
+  defaults below (``guardian_acted`` records, too, are new; a reader that does not know one skips it).
 - 2: the ``started`` and ``resumed`` records carry ``schema`` (the version the appending code
   wrote; a v1 journal resumed by this code is v1 up to its first v2 ``resumed``).
 - 3: every record ends with ``seq`` and ``prev``, its place in the journal and the hash of the
@@ -58,6 +59,9 @@ class Event(StrEnum):
     FINISHED = "finished"
     INTERRUPTED = "interrupted"
     FAILED = "failed"
+    #: the shaker's guardian (``labflux.safety.guardian``) switched the output off after the run's
+    #: process was gone (or stalled, or ended with the output unknown), or a person stopped it first
+    GUARDIAN_ACTED = "guardian_acted"
 
 
 #: the events that end an attempt of a run (the last of a journal says how the run ended)
@@ -167,6 +171,9 @@ class RepeatRecord(JournalRecord):
     quality_gates: list[str] = field(default_factory=list)
     #: the balance's last reading (this tare): a hardware resume compares the collector with it
     collector_reading_kg: float | None = None
+    #: the same reading raw (untared: net plus the balance's tare weight, MT-SICS ``TA``); None:
+    #: the balance does not say its tare (SBI), or a journal from before it was recorded
+    collector_raw_kg: float | None = None
     #: resumes before it: repeats of another segment are tested against each other
     segment: int = 0
 
@@ -318,6 +325,8 @@ class WorldChecked(JournalRecord):
     changed: list[str]
     instruments: dict | None = None
     balance_reading_kg: float | None = None
+    #: the balance's tare weight at the check (None: it does not say; journals before it)
+    balance_tare_kg: float | None = None
 
 
 @dataclass(frozen=True)
@@ -349,6 +358,20 @@ class Designed(JournalRecord):
     @classmethod
     def from_fields(cls, ev: dict) -> Designed:
         return cls({k: v for k, v in ev.items() if k not in ("event", "utc")})
+
+
+@dataclass(frozen=True)
+class GuardianActed(JournalRecord):
+    """What the guardian did once the run left the generator unconfirmed: ``shaker_state``
+    "off" only when the generator answered ``OUTP?`` 0 over the guardian's own connection;
+    "unknown" when a person stopped it first (or someone else took the port)."""
+
+    EVENT: ClassVar[Event] = Event.GUARDIAN_ACTED
+    cause: str  #: why it acted: the run's process gone, its heartbeat stale, its end unconfirmed
+    shaker_state: str = "unknown"
+    tries: int = 0  #: emergency offs sent over the guardian's connection
+    detail: str = ""  #: the last try's words (``OffReport.lines``), or who stopped it
+    guardian_pid: int | None = None
 
 
 @dataclass(frozen=True)
@@ -432,6 +455,7 @@ _BY_EVENT: dict[Event, type[JournalRecord]] = {
         OperatorStepExtra,
         WorldChecked,
         Designed,
+        GuardianActed,
     )
 }
 

@@ -1,0 +1,328 @@
+"""The shaker's guardian (``labflux.safety.guardian``, issue 30): a process of its own, started
+with every hardware run, that switches the generator off when the run is gone with it on, and
+says "off" only once the generator answered ``OUTP?`` 0.
+
+Over the emulators: kill -9 of a hardware run leaves the output confirmed off by the guardian;
+a generator that comes back after the run's reconnect window is switched off; a person's stop
+(``labflux stop``) ends the guardian. Every wait counts polling rounds of the emulated
+generator's state (a hang guard in rounds, not a speed limit)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from conftest import ROOT, labflux_cmd, sigint_default
+from labflux.safety import guardian as guardian_mod
+from labflux.safety.emergency import OffReport
+from labflux.safety.pulse import Pulse, guardian_dir, guardian_log_path, pulse_path, read_pulse
+from labflux.safety.stop_request import ask_to_stop
+from labflux.sim.emulated_rig import EmulatedRig
+
+pytestmark = pytest.mark.timeout(180)  # a hang guard only: the waits below count polling rounds
+
+#: polling rounds of ``ROUND_S`` a wait may take before the test says what did not happen
+ROUNDS = 1200
+ROUND_S = 0.05
+
+
+@pytest.fixture
+def bench(tmp_path, monkeypatch):
+    monkeypatch.setenv("LABFLUX_LOCK_DIR", str(tmp_path / "locks"))
+    emu = EmulatedRig(time_scale=25.0, seed=4)
+    rig = emu.write_rig(tmp_path / "rig.toml")
+    yield emu, rig, tmp_path
+    emu.close()
+
+
+def _until(what: str, done, rounds: int = ROUNDS):
+    for _ in range(rounds):
+        value = done()
+        if value:
+            return value
+        time.sleep(ROUND_S)
+    raise AssertionError(f"not within {rounds} polling rounds: {what}")
+
+
+def _start_run(rig: Path, out: Path, repeats: int = 2) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "COLUMNS": "200"}
+    argv = labflux_cmd("run", "quickstart", "--backend", "hardware", "--rig", rig, "--acquisition-s", "10",
+                       "--repeats", str(repeats), "--out", out, "--quiet")
+    return subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=sigint_default)
+
+
+def _manifest(run_dir: Path) -> dict:
+    try:
+        return json.loads((run_dir / "manifest.json").read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _events(run_dir: Path) -> list[dict]:
+    return [json.loads(line) for line in (run_dir / "journal.jsonl").read_text().splitlines() if line.strip()]
+
+
+def _driven_run(emu, rig, tmp_path, repeats: int = 2) -> tuple[subprocess.Popen, Path, int]:
+    """A hardware run over the emulators once it drives the shaker, and its guardian's pid."""
+    out = tmp_path / "runs"
+    proc = _start_run(rig, out, repeats)
+
+    def driven():
+        assert proc.poll() is None, proc.communicate()
+        dirs = list(out.glob("quickstart-*")) if out.exists() else []
+        manifest = _manifest(dirs[0]) if dirs else {}
+        if manifest.get("status") == "running" and manifest.get("pid") == proc.pid and emu.generator.state.output:
+            return dirs[0], manifest
+
+    try:
+        run_dir, manifest = _until("the run drives the shaker", driven)
+    except BaseException:
+        proc.kill()
+        raise
+    assert isinstance(manifest.get("guardian_pid"), int), manifest
+    return proc, run_dir, manifest["guardian_pid"]
+
+
+def _gone(pid: int) -> bool:
+    return not guardian_mod.holder_alive(pid, None)
+
+
+def _guardian_records(run_dir: Path) -> list[dict]:
+    return [e for e in _events(run_dir) if e["event"] == "guardian_acted"]
+
+
+def test_kill_9_of_a_hardware_run_leaves_the_output_confirmed_off_by_the_guardian(bench):
+    emu, rig, tmp_path = bench
+    proc, run_dir, guardian_pid = _driven_run(emu, rig, tmp_path)
+    assert os.getsid(guardian_pid) != os.getsid(proc.pid)  # a session of its own: a kill of the run's is not its
+    proc.kill()  # kill -9: no shutdown, the generator left driven
+    proc.communicate(timeout=60)
+    _until("the guardian switches the output off", lambda: not emu.generator.state.output)
+    _until("the guardian ends once the output is confirmed off", lambda: _gone(guardian_pid))
+    (record,) = _until("the guardian's journal record", lambda: _guardian_records(run_dir))
+    assert record["shaker_state"] == "off" and record["tries"] >= 1 and record["guardian_pid"] == guardian_pid
+    assert f"the process {proc.pid} that drove the generator is gone" in record["cause"]
+    assert "(confirmed)" in record["detail"]
+    log = (run_dir / "run.log").read_text()
+    assert "labflux.guardian: " in log and "confirmed by the generator (OUTP? 0)" in log
+    assert _manifest(run_dir)["status"] == "running"  # the guardian claims the output, nothing of the run
+
+
+def test_a_run_that_ends_with_the_output_off_ends_its_guardian_with_nothing_done(bench):
+    emu, rig, tmp_path = bench
+    proc, run_dir, guardian_pid = _driven_run(emu, rig, tmp_path, repeats=1)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    _until("the guardian ends by itself", lambda: _gone(guardian_pid))
+    assert not _guardian_records(run_dir) and "labflux.guardian" not in (run_dir / "run.log").read_text()
+    # it had nothing to do: neither the run's pulse nor its own log is left behind
+    assert not list(guardian_dir().glob(f"{proc.pid}.*"))
+
+
+def test_a_generator_that_comes_back_after_the_reconnect_window_is_switched_off_by_the_guardian(bench):
+    emu, rig, tmp_path = bench
+    rig.write_text(rig.read_text() + "\n[recovery]\nreconnect_attempts = 2\nreconnect_window_s = 2.0\n")
+    proc, run_dir, guardian_pid = _driven_run(emu, rig, tmp_path)
+    emu.start_fault("generator-drop", 1e6)  # away far past the 2 rig s window, until it comes back below
+    _, err = proc.communicate(timeout=120)
+    # the run gave up on the generator: it could not confirm the output off, and said so
+    assert proc.returncode == 3, err
+    assert _manifest(run_dir)["shaker_state"] == "unknown" and "UNKNOWN" in err
+    assert emu.generator.state.output  # and it still drives the amplifier
+    log = run_dir / "run.log"
+    _until("the guardian tries while it is away", lambda: "try 1: the output is not confirmed off" in log.read_text())
+    assert emu.generator.state.output
+    emu.end_fault("generator-drop")  # the port comes back, its output on
+    _until("the guardian switches the returned generator off", lambda: not emu.generator.state.output)
+    (record,) = _until("the guardian's journal record", lambda: _guardian_records(run_dir))
+    assert record["shaker_state"] == "off" and record["tries"] > 1  # tried while it was away
+    assert f"process {proc.pid} let go of the generator with its output unknown" in record["cause"]
+    _until("the guardian ends", lambda: _gone(guardian_pid))
+    assert _events(run_dir)[-1]["event"] == "guardian_acted"  # after the run's own end, which said unknown
+
+
+def test_a_persons_stop_ends_the_guardian_and_it_never_says_off_unconfirmed(bench):
+    emu, rig, tmp_path = bench
+    proc, run_dir, guardian_pid = _driven_run(emu, rig, tmp_path)
+    emu.start_fault("generator-drop", 1e6)  # away for good: nothing can confirm the output
+    proc.kill()
+    proc.communicate(timeout=60)
+    log = run_dir / "run.log"
+    _until("the guardian's first try fails", lambda: "try 1: the output is not confirmed off" in log.read_text())
+    res = subprocess.run(labflux_cmd("stop", run_dir, "--wait-s", "2"), capture_output=True, text=True, cwd=ROOT,
+                         env={**os.environ, "PYTHONPATH": str(ROOT)}, timeout=120, preexec_fn=sigint_default)
+    assert res.returncode == 3 and "UNKNOWN" in res.stderr, res.stdout + res.stderr
+    assert f"its guardian (process {guardian_pid}) stopped" in res.stdout
+    _until("the guardian ends on the person's stop", lambda: _gone(guardian_pid))
+    (record,) = _guardian_records(run_dir)
+    assert record["shaker_state"] == "unknown" and "stopped by process" in record["detail"]
+    assert "UNKNOWN" in record["detail"] and "confirmed by the generator" not in log.read_text()
+
+
+# -- the watching loop, with a fake emergency off (no instrument) -------------------------------------
+
+
+class _Offs:
+    """A fake ``generator_off``: answers ``states`` in turn (the last one from then on)."""
+
+    def __init__(self, *states: str, held_by: int | None = None):
+        self.states, self.held_by, self.calls = list(states), held_by, []
+
+    def __call__(self, section, **kw):
+        self.calls.append(kw)
+        state = self.states.pop(0) if len(self.states) > 1 else self.states[0]
+        report = OffReport(state, ["output ramped down from 2 Vpp and switched off (confirmed) [fake]"
+                                   if state == "off" else "the generator did not answer"])
+        if self.held_by is not None and kw.get("leave_holder"):
+            report.state, report.held_by = "unknown", self.held_by
+        return report
+
+
+def _sleeper() -> subprocess.Popen:
+    return subprocess.Popen(["sleep", "600"], start_new_session=True, preexec_fn=sigint_default)
+
+
+@pytest.fixture
+def locks(tmp_path, monkeypatch):
+    monkeypatch.setenv("LABFLUX_LOCK_DIR", str(tmp_path / "locks"))
+    return tmp_path
+
+
+def test_a_stale_heartbeat_of_a_live_process_is_acted_on_and_a_paused_one_is_not(locks):
+    holder = _sleeper()
+    try:
+        path = locks / "pulse.json"
+        path.write_text(json.dumps({"pid": holder.pid, "beat_s": time.time() - 100, "paused": True, "ended": False}))
+        offs = _Offs("off")
+        g = guardian_mod.Guardian(None, holder.pid, path, stale_s=5, poll_s=0.01, retry_s=0.01, off=offs)
+        result: list[int] = []
+        t = threading.Thread(target=lambda: result.append(g.watch()))
+        t.start()
+        _until("20 reads of the pulse", lambda: g.rounds >= 20)
+        assert not offs.calls and not g.stalled  # waiting for a person: never stale
+        path.write_text(json.dumps({"pid": holder.pid, "beat_s": time.time() - 100, "paused": False, "ended": False}))
+        t.join(timeout=30)
+        assert result == [0] and len(offs.calls) == 1 and g.stalled
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def test_a_stalled_holder_of_the_port_gets_the_off_past_its_lock_another_holder_is_left_alone(locks):
+    holder = _sleeper()
+    try:
+        path = locks / "pulse.json"
+        path.write_text(json.dumps({"pid": holder.pid, "beat_s": time.time() - 100, "ended": False}))
+        offs = _Offs("off", held_by=holder.pid)
+        g = guardian_mod.Guardian(None, holder.pid, path, stale_s=5, poll_s=0.01, retry_s=0.01, off=offs)
+        assert g.watch() == 0 and offs.calls[-1].get("ask_holder") is False
+        assert not path.exists()  # its pulse says nothing more once the guardian acted
+        path.write_text(json.dumps({"pid": holder.pid, "beat_s": time.time() - 100, "ended": False}))
+        other = _Offs("off", held_by=1)  # a process that is not the holder took the port: in charge now
+        g = guardian_mod.Guardian(None, holder.pid, path, stale_s=5, poll_s=0.01, retry_s=0.01, off=other)
+        assert g.watch() == 3 and len(other.calls) == 1
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def test_the_guardian_tries_until_the_generator_answers_and_a_reused_pid_is_not_the_holder(locks):
+    holder = _sleeper()
+    path = locks / "pulse.json"
+    path.write_text(json.dumps({"pid": holder.pid, "beat_s": time.time(), "ended": False}))
+    since = guardian_mod.process_start_ticks(holder.pid)
+    assert guardian_mod.holder_alive(holder.pid, since) and not guardian_mod.holder_alive(holder.pid, since + 1)
+    holder.kill()  # not reaped yet: a zombie, which is gone
+    try:
+        _until("a killed process is a zombie", lambda: guardian_mod._proc_stat(holder.pid)[0] == "Z")
+        assert not guardian_mod.holder_alive(holder.pid, since)
+        offs = _Offs("unknown", "unknown", "unknown", "off")
+        g = guardian_mod.Guardian(None, holder.pid, path, since=since, poll_s=0.01, retry_s=0.01, off=offs)
+        assert g.watch() == 0 and len(offs.calls) == 4
+    finally:
+        holder.wait()
+
+
+def test_a_stop_request_ends_a_guardian_that_cannot_confirm_the_output(locks):
+    path = locks / "pulse.json"
+    path.write_text(json.dumps({"pid": 2**22 + 7, "beat_s": time.time(), "ended": False}))  # no such process
+    offs = _Offs("unknown")
+    g = guardian_mod.Guardian(None, 2**22 + 7, path, poll_s=0.01, retry_s=0.05, off=offs)
+    result: list[int] = []
+    t = threading.Thread(target=lambda: result.append(g.watch()))
+    t.start()
+    _until("the guardian has tried", lambda: len(offs.calls) >= 2)
+    outcome = ask_to_stop(os.getpid(), "a person", answer_s=5, finish_s=5)
+    t.join(timeout=10)
+    assert result == [3] and outcome.answered and outcome.state == "unknown"
+
+
+def test_two_pulses_of_one_process_are_two_files_each_with_its_guardians_log():
+    a, b = pulse_path(os.getpid()), pulse_path(os.getpid())
+    assert a != b and a.name.startswith(f"{os.getpid()}.") and a.name.endswith(".pulse.json")
+    assert guardian_log_path(a) == a.with_name(a.name.replace(".pulse.json", ".guardian.log"))
+
+
+def test_the_pulse_says_its_end_and_is_beaten_at_most_every_half_second(locks):
+    now = [1000.0]
+    pulse = Pulse(locks / "p.json", clock=lambda: now[0])
+    pulse.beat("a")
+    assert read_pulse(pulse.path)["phase"] == "starting"  # within the half second: not written again
+    now[0] += 0.6
+    pulse.beat("b")
+    assert read_pulse(pulse.path)["phase"] == "b"
+    pulse.pause("operator")
+    assert read_pulse(pulse.path)["paused"] is True
+    pulse.beat("after")  # the end of a pause is said at once
+    assert read_pulse(pulse.path)["paused"] is False
+    pulse.end("maybe")  # only "off" or "unknown"
+    assert read_pulse(pulse.path)["ended"] is True and read_pulse(pulse.path)["output"] == "unknown"
+
+
+def test_kill_9_of_instrument_shaker_set_leaves_the_output_confirmed_off_by_its_guardian(bench):
+    emu, rig, tmp_path = bench
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    hold = subprocess.Popen(labflux_cmd("instrument", "--rig", rig, "shaker", "set", "--frequency-hz", "60", "--gamma",
+                                        "2", "--seconds", "86400"),
+                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=sigint_default)
+    try:
+        assert hold.stdout.readline().startswith("settled at f = 60 Hz")
+        assert emu.generator.state.output
+    finally:
+        hold.kill()
+        hold.communicate(timeout=60)
+    _until("the guardian switches the output off", lambda: not emu.generator.state.output)
+    (log,) = guardian_dir().glob(f"{hold.pid}.*.guardian.log")
+    _until("the guardian's log says the generator confirmed it",
+           lambda: "output off, confirmed by the generator (OUTP? 0)" in log.read_text())
+
+
+def test_bench_guardian_prints_its_figure_and_refuses_bad_input_in_one_line(locks, capsys):
+    from labflux.cli import main
+
+    assert main(["bench", "guardian", "--runs", "0"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "--runs must be between 1 and 50" in err
+    assert main(["bench", "guardian", "--runs", "1"]) in (0, 1)  # the figure is printed; its size is no test
+    out = capsys.readouterr().out
+    assert "median of 1:" in out and "s to the output off" in out
+
+
+def test_a_pulse_that_is_gone_while_its_holder_lives_goes_stale_from_its_last_beat(locks):
+    holder = _sleeper()
+    try:
+        path = locks / "pulse.json"  # never written: no beat seen since the guardian started
+        offs = _Offs("off")
+        g = guardian_mod.Guardian(None, holder.pid, path, stale_s=0.3, poll_s=0.01, retry_s=0.01, off=offs)
+        assert g.watch() == 0 and g.stalled and len(offs.calls) == 1 and g.rounds >= 20  # 0.3 s of 0.01 s rounds
+    finally:
+        holder.kill()
+        holder.wait()
