@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 from labflux.web import serve  # light: the web stack (Starlette, uvicorn) is loaded, or its absence said, in serve
+from labflux.web.guard import MAX_CONNECTIONS, MAX_STREAMS_PER_CLIENT  # light: plain numbers
 
 
 def configure(p) -> None:
@@ -27,6 +28,18 @@ def configure(p) -> None:
         action="store_true",
         help="let a person with the token confirm a waiting operator step from the run's page",
     )
+    p.add_argument(
+        "--max-connections",
+        type=int,
+        metavar="N",
+        help=f"connections open at once (default {MAX_CONNECTIONS}); when full, the oldest without the token is closed",
+    )
+    p.add_argument(
+        "--max-streams-per-client",
+        type=int,
+        metavar="N",
+        help=f"live pages one client address may hold open at once (default {MAX_STREAMS_PER_CLIENT})",
+    )
     p.set_defaults(func=serve_command)
 
 
@@ -37,4 +50,6 @@ def serve_command(args) -> int:
         port=args.port,
         token_file=args.token_file,
         allow_operator=args.allow_operator,
+        max_connections=args.max_connections,
+        max_streams_per_client=args.max_streams_per_client,
     )

@@ -1,6 +1,8 @@
 """``labflux serve``: the run folders in a web browser, live, read-only (a token guards every
 request). ``catalog`` finds runs and files safely, ``views`` turns watch's frames into JSON,
-``auth`` keeps the token, ``app`` is the Starlette app, ``server`` runs it under uvicorn.
+``auth`` keeps the token, ``gate`` checks it on every request and bounds bodies, ``guard``
+bounds connections and streams, ``feeds`` shares each live stream among its clients, ``app``
+is the Starlette app, ``server`` runs it under uvicorn.
 
 Starlette and uvicorn come with the optional extra ``labflux[web]``.
 """
@@ -11,7 +13,15 @@ from labflux.errors import UserError
 MISSING_EXTRA = "labflux serve needs the web extra: pip install 'labflux[web]'"
 
 
-def serve(run_dirs, host: str = "127.0.0.1", port: int = 8765, token_file=None, allow_operator: bool = False) -> int:
+def serve(
+    run_dirs,
+    host: str = "127.0.0.1",
+    port: int = 8765,
+    token_file=None,
+    allow_operator: bool = False,
+    max_connections: int | None = None,
+    max_streams_per_client: int | None = None,
+) -> int:
     """Serve the runs under ``run_dirs`` until Ctrl-C; prints the URL with its token."""
     try:
         import starlette  # noqa: F401 - the optional web stack (labflux[web]): is it installed?
@@ -20,4 +30,12 @@ def serve(run_dirs, host: str = "127.0.0.1", port: int = 8765, token_file=None, 
         raise UserError(MISSING_EXTRA) from None
     from labflux.web.server import serve as _serve  # the web stack: only once it is known to be there
 
-    return _serve(run_dirs, host=host, port=port, token_file=token_file, allow_operator=allow_operator)
+    return _serve(
+        run_dirs,
+        host=host,
+        port=port,
+        token_file=token_file,
+        allow_operator=allow_operator,
+        max_connections=max_connections,
+        max_streams_per_client=max_streams_per_client,
+    )

@@ -12,29 +12,29 @@ Endpoints (nothing else answers but 404/405)::
     GET  /api/runs/<id>/stream             one run, sent again whenever its folder changes (SSE)
     POST /api/runs/<id>/operator           confirm the waiting operator step (--allow-operator)
 
-The streams poll the folders' sizes and times (``folder_signature``: a few ``stat`` calls each
-``POLL_S``) and read a frame only when something changed, so an idle server costs nothing
-to speak of. Every request needs the token (``labflux.web.auth``).
+The streams are shared (``labflux.web.feeds``): one task a thing watched polls the folders'
+sizes and times (``folder_signature``: a few ``stat`` calls each ``POLL_S``) and reads a frame
+only when something changed, once for every client watching, so an idle server costs nothing
+to speak of and a hundred open pages cost what one does. Every request needs the token
+(``labflux.web.gate``); connections and streams are bounded (``labflux.web.guard``); no
+answer names a path on the server (``labflux.web.views.public``).
 """
 
 from __future__ import annotations
 
-import asyncio
-import json
 import os
 import pathlib
 import threading
 import time
-from urllib.parse import urlencode
 
 from starlette.applications import Starlette
+from starlette.background import BackgroundTask
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import Request
 from starlette.responses import (
     FileResponse,
     JSONResponse,
     PlainTextResponse,
-    RedirectResponse,
     Response,
     StreamingResponse,
 )
@@ -45,15 +45,12 @@ from labflux.store.confirm import claim_confirmation
 from labflux.watch.frame import folder_signature, read_frame
 from labflux.web import auth
 from labflux.web.catalog import Catalog, run_file
-from labflux.web.views import read_detail, read_row
+from labflux.web.feeds import RUNNING_REFRESH_S, Feed, Feeds
+from labflux.web.gate import BodyRefused, TokenGate, read_small_json
+from labflux.web.guard import ConnectionGuard
+from labflux.web.views import public, read_detail, read_row, stray_row
 
 STATIC_DIR = pathlib.Path(__file__).parent / "static"
-#: How often a stream looks at its folders [s]: a new line shows within about this long.
-POLL_S = 0.5
-#: A stream sends a comment this often when nothing changed, so proxies keep it open [s].
-KEEPALIVE_S = 15.0
-#: A running run is sent again this often even when its files did not change (wall time, ETA) [s].
-RUNNING_REFRESH_S = 5.0
 #: Files of a run shown in the browser (the rest are downloaded); never HTML or SVG.
 INLINE_TYPES = {
     ".png": "image/png",
@@ -67,72 +64,13 @@ INLINE_TYPES = {
     ".part": "text/plain",
 }
 
-SECURITY_HEADERS = {
-    "Content-Security-Policy": "default-src 'self'; img-src 'self' data:; style-src 'self'; script-src 'self'; "
-    "connect-src 'self'; frame-ancestors 'none'; base-uri 'none'; form-action 'none'",
-    "X-Content-Type-Options": "nosniff",
-    "Referrer-Policy": "no-referrer",
-    "X-Frame-Options": "DENY",
-    "Cache-Control": "no-store",
-}
 
-
-class TokenGate:
-    """ASGI middleware: every HTTP request needs the token, else 401 and nothing of a run."""
-
-    def __init__(self, app, token: str, port: int):
-        self.app = app
-        self.token = token
-        self.cookie = auth.cookie_name(port)
-
-    async def __call__(self, scope, receive, send):
-        if scope["type"] != "http":
-            await self.app(scope, receive, send)
-            return
-        request = Request(scope)
-        query_token = request.query_params.get("token")
-        presented = [
-            auth.bearer(request.headers.get("authorization")),
-            request.headers.get(auth.TOKEN_HEADER),
-            request.cookies.get(self.cookie),
-            query_token,
-        ]
-        if not any(auth.same_token(p, self.token) for p in presented):
-            response = PlainTextResponse(
-                "401 Unauthorized: this labflux server needs its access token (open the URL it printed, "
-                "or send Authorization: Bearer TOKEN)\n",
-                status_code=401,
-                headers={"WWW-Authenticate": 'Bearer realm="labflux"', **SECURITY_HEADERS},
-            )
-            await response(scope, receive, send)
-            return
-        if query_token is not None and request.method == "GET":
-            # the token goes into the cookie and out of the address bar (and the history)
-            rest = [(k, v) for k, v in request.query_params.multi_items() if k != "token"]
-            target = request.url.path + (f"?{urlencode(rest)}" if rest else "")
-            redirect = RedirectResponse(target, status_code=303, headers=SECURITY_HEADERS)
-            redirect.set_cookie(self.cookie, self.token, httponly=True, samesite="strict", path="/")
-            await redirect(scope, receive, send)
-            return
-
-        async def send_with_headers(message):
-            if message["type"] == "http.response.start":
-                headers = [
-                    (k, v)
-                    for k, v in message.get("headers", [])
-                    if k.decode("latin-1").lower() not in {h.lower() for h in SECURITY_HEADERS}
-                ]
-                headers += [(k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in SECURITY_HEADERS.items()]
-                message = {**message, "headers": headers}
-            await send(message)
-
-        await self.app(scope, receive, send_with_headers)
-
-
-def create_app(run_dirs, token: str, port: int = 8765, allow_operator: bool = False) -> TokenGate:
+def create_app(run_dirs, token: str, port: int = 8765, allow_operator: bool = False, guard=None) -> TokenGate:
     """The app for the runs under ``run_dirs`` (a Starlette app behind ``TokenGate``); ``token``
-    is required of every request."""
+    is required of every request; ``guard`` (a ``ConnectionGuard``; a default one if None)
+    bounds the live streams a client holds."""
     catalog = Catalog(run_dirs)
+    guard = guard if guard is not None else ConnectionGuard()
     pages = {name: (STATIC_DIR / name).read_text(encoding="utf-8") for name in ("index.html", "run.html")}
     # the page sends the token back in a header to confirm a step (a cross-site form cannot)
     pages["run.html"] = pages["run.html"].replace("{{operator_token}}", token if allow_operator else "")
@@ -143,9 +81,15 @@ def create_app(run_dirs, token: str, port: int = 8765, allow_operator: bool = Fa
     }
 
     rows_cache, details_cache = FrameCache(read_row), FrameCache(lambda ref: _detail(ref, allow_operator))
+    roots = catalog.roots
+    feeds = Feeds()
 
     def rows() -> list[dict]:
-        return [rows_cache.get(ref) for ref in catalog.runs()]
+        listed = [rows_cache.get(ref) for ref in catalog.runs()]
+        return public([*listed, *(stray_row(name) for name in catalog.strays())], roots)
+
+    def detail(ref) -> dict:
+        return public(details_cache.get(ref), roots)
 
     # the list is read once at the start, so the first page does not wait for every journal
     threading.Thread(target=rows, name="labflux-serve-warm", daemon=True).start()
@@ -174,7 +118,7 @@ def create_app(run_dirs, token: str, port: int = 8765, allow_operator: bool = Fa
 
     async def api_run(request: Request):
         ref = found(request)
-        return JSONResponse(await run_in_threadpool(details_cache.get, ref))
+        return JSONResponse(await run_in_threadpool(detail, ref))
 
     async def run_file_response(request: Request):
         ref = found(request)
@@ -187,22 +131,46 @@ def create_app(run_dirs, token: str, port: int = 8765, allow_operator: bool = Fa
             return FileResponse(path, media_type="application/octet-stream", filename=path.name)
         return FileResponse(path, media_type=inline, content_disposition_type="inline", filename=path.name)
 
+    def stream(request: Request, key, make) -> Response:
+        ticket = guard.stream_opened(request.client)
+        if ticket is None:
+            return PlainTextResponse(
+                f"429 Too Many Requests: this address holds {guard.max_streams_per_client} live streams already "
+                f"(close a page, or start labflux serve with a larger --max-streams-per-client)\n",
+                status_code=429,
+            )
+
+        async def events():
+            try:
+                async for chunk in feeds.subscribe(key, make):
+                    yield chunk
+            finally:
+                ticket.release()
+
+        return StreamingResponse(
+            events(),
+            media_type="text/event-stream",
+            headers={"X-Accel-Buffering": "no"},
+            background=BackgroundTask(ticket.release),
+        )
+
     async def stream_runs(request: Request):
-        return _event_stream(
+        return stream(
             request,
-            catalog.signature,
-            rows,
-            lambda payload: any(r.get("status") == "running" for r in payload),
-            wrap="runs",
+            "runs",
+            lambda: Feed(
+                catalog.signature, rows, lambda payload: any(r.get("status") == "running" for r in payload), wrap="runs"
+            ),
         )
 
     async def stream_run(request: Request):
         ref = found(request)
-        return _event_stream(
+        return stream(
             request,
-            lambda: run_signature(ref),
-            lambda: details_cache.get(ref),
-            lambda payload: payload.get("status") == "running",
+            ("run", ref.path),
+            lambda: Feed(
+                lambda: run_signature(ref), lambda: detail(ref), lambda payload: payload.get("status") == "running"
+            ),
         )
 
     async def confirm_operator(request: Request):
@@ -218,9 +186,11 @@ def create_app(run_dirs, token: str, port: int = 8765, allow_operator: bool = Fa
                 {"error": "the token must come in a header (X-Labflux-Token or Authorization)"}, status_code=403
             )
         try:
-            body = json.loads(await request.body() or b"{}")
-            wait = body["wait"]
-        except (ValueError, KeyError, TypeError):
+            body = await read_small_json(request)
+        except BodyRefused as exc:
+            return JSONResponse({"error": str(exc)}, status_code=exc.status)
+        wait = body.get("wait") if isinstance(body, dict) else None
+        if wait is None:
             return JSONResponse({"error": 'the body must be JSON {"wait": N}'}, status_code=400)
         if isinstance(wait, bool) or not isinstance(wait, int):
             return JSONResponse({"error": "wait: must be an integer"}, status_code=400)
@@ -248,7 +218,8 @@ def create_app(run_dirs, token: str, port: int = 8765, allow_operator: bool = Fa
         Route("/api/runs/{run_id}/operator", confirm_operator, methods=["POST"]),
     ]
     app = Starlette(routes=routes, exception_handlers={_NotFound: not_found})
-    return TokenGate(app, token, port)
+    app.state.feeds, app.state.guard = feeds, guard  # for the tests and the bench
+    return TokenGate(app, token, port, guard)
 
 
 class _NotFound(Exception):
@@ -271,7 +242,7 @@ class FrameCache:
     is read once; a running one again when a file changed, or after ``RUNNING_REFRESH_S`` (its
     wall time and ETA go on). Shared by every request and stream; at most ``size`` runs."""
 
-    def __init__(self, read, size: int = 256):
+    def __init__(self, read, size: int = 4096):
         self.read = read
         self.size = size
         self._kept: dict[pathlib.Path, tuple[tuple, float, dict]] = {}
@@ -301,27 +272,3 @@ def _detail(ref, allow_operator: bool) -> dict:
         return read_detail(ref, allow_operator)
     except (UserError, OSError, ValueError, KeyError) as exc:  # a file torn or being replaced: said, not raised
         return {"id": ref.run_id, "status": "unreadable", "error": str(exc)}
-
-
-def _event_stream(request: Request, signature, payload, refresh_while, wrap: str | None = None) -> StreamingResponse:
-    """Server-sent events: ``payload()`` now, and again whenever ``signature()`` changes (or
-    every ``RUNNING_REFRESH_S`` while ``refresh_while(last payload)``)."""
-
-    async def events():
-        loop = asyncio.get_running_loop()
-        last_sig, last_sent, last = object(), loop.time(), None
-        while True:
-            sig = signature()
-            now = loop.time()
-            if sig != last_sig or (last is not None and refresh_while(last) and now - last_sent >= RUNNING_REFRESH_S):
-                last_sig = sig
-                last = await run_in_threadpool(payload)
-                data = json.dumps({wrap: last} if wrap else last, allow_nan=False)
-                yield f"data: {data}\n\n"
-                last_sent = now
-            elif now - last_sent >= KEEPALIVE_S:
-                yield ": keepalive\n\n"
-                last_sent = now
-            await asyncio.sleep(POLL_S)
-
-    return StreamingResponse(events(), media_type="text/event-stream", headers={"X-Accel-Buffering": "no"})

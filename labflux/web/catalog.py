@@ -92,6 +92,24 @@ class Catalog:
             return None
         return RunRef(name, path, root)
 
+    def strays(self) -> list[str]:
+        """Folders under the served directories that hold a manifest but whose names are no run
+        id (renamed by hand): listed as such, never served."""
+        found: list[str] = []
+        for root in self.roots:
+            try:
+                entries = sorted(os.scandir(root), key=lambda e: e.name)
+            except OSError:
+                continue
+            for entry in entries:
+                if RUN_ID_RE.fullmatch(entry.name):
+                    continue
+                path = root / entry.name
+                manifest = path / MANIFEST_NAME
+                if path.is_dir() and _inside(path, root) and manifest.is_file() and not manifest.is_symlink():
+                    found.append(entry.name)
+        return found
+
     def signature(self) -> tuple:
         """Changes when a run is added or removed or a manifest or journal changes (a run's
         status and progress): a few ``stat`` calls a run."""
@@ -121,7 +139,8 @@ def run_files(ref: RunRef) -> list[str]:
             if len(found) >= MAX_FILES or not FILE_PART_RE.fullmatch(e.name) or e.is_symlink():
                 continue
             if e.is_file(follow_symlinks=False):
-                found.append("/".join((*parts, e.name)))
+                if _one_name(e):
+                    found.append("/".join((*parts, e.name)))
             elif e.is_dir(follow_symlinks=False) and len(parts) + 1 < MAX_FILE_DEPTH:
                 walk(folder / e.name, (*parts, e.name))
 
@@ -147,4 +166,17 @@ def run_file(ref: RunRef, rel: str) -> pathlib.Path | None:
             return None
     if not path.is_file() or not _inside(path, base):
         return None
+    try:
+        if os.lstat(path).st_nlink != 1:  # a hard link: maybe to a file outside
+            return None
+    except OSError:
+        return None
     return path
+
+
+def _one_name(entry: os.DirEntry) -> bool:
+    """Whether the file has this one name (no hard link elsewhere)."""
+    try:
+        return entry.stat(follow_symlinks=False).st_nlink == 1
+    except OSError:
+        return False

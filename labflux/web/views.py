@@ -6,6 +6,8 @@ page: the JSON keeps the frame's SI names and units (``mass_kg``, ``flux_kg_s``)
 from __future__ import annotations
 
 import math
+import os
+import re
 
 import numpy as np
 
@@ -17,6 +19,50 @@ from labflux.web.catalog import RunRef, run_files
 
 #: Lines of run.log a run's page shows.
 LOG_TAIL_LINES = 40
+#: What the list says of a folder with a manifest whose name is no run id (``Catalog.strays``).
+STRAY_STATUS = "not a labflux run folder"
+#: An absolute path left in a message once the served folders are taken out: its last part is kept.
+_ABSOLUTE_PATH = re.compile(r"(?<![\w.~-])/(?:[^\s/:'\"()\[\]]+/)+(?=[^\s/:'\"()\[\]]+)")
+
+
+def public(payload, roots):
+    """``payload`` (JSON: dicts, lists, strings, numbers) with no path of the server in it:
+    a served folder's path is taken out (a run is named by its id, a file by its path in the
+    run), any other absolute path cut to its last part (``…/name``). A new object; ``payload``
+    is not changed."""
+    prefixes = sorted({str(r) for r in roots} | {os.path.realpath(r) for r in roots}, key=len, reverse=True)
+
+    def text(s: str) -> str:
+        if "/" not in s:
+            return s
+        for prefix in prefixes:
+            s = s.replace(prefix + os.sep, "").replace(prefix, ".")
+        return _ABSOLUTE_PATH.sub("…/", s)
+
+    def walk(x):
+        if isinstance(x, str):
+            return text(x)
+        if isinstance(x, dict):
+            return {k: walk(v) for k, v in x.items()}
+        if isinstance(x, list):
+            return [walk(v) for v in x]
+        return x
+
+    return walk(payload)
+
+
+def stray_row(name: str) -> dict:
+    """The list's row of a folder that holds a manifest but whose name is no run id: named
+    (printable, at most 120 characters), not linked, and what to do about it."""
+    shown = "".join(c if c.isprintable() else "?" for c in name)[:120]
+    return {
+        "id": shown,
+        "status": STRAY_STATUS,
+        "reason": "its name is not one labflux gives a run (letters, digits and . _ + -, starting with a letter "
+        "or digit): rename the folder to see it here",
+        "stray": True,
+        "flagged": [],
+    }
 
 
 def _num(x) -> float | None:

@@ -1,0 +1,305 @@
+"""``labflux serve`` holds against hostile clients (issue 30): one token value a request, a weak
+token file refused, bodies bounded in size and depth, an error answered without a traceback,
+no server path in an answer, only a run's own files served (no hard link out), a renamed run
+folder listed, not lost; against a real server: idle connections closed and bounded, a 401
+closing its connection, live streams bounded per client; and the list stream's cost shared.
+
+Waits count what the server did (a connection closed, an event sent); the socket timeouts are
+backstops, never the measure."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import shutil
+import socket
+import time
+import warnings
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("starlette", reason="labflux[web] is not installed")
+pytest.importorskip("httpx", reason="httpx (the test extra) is not installed")
+
+import httpx  # noqa: E402
+
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore")
+    from starlette.testclient import TestClient  # noqa: E402
+
+from conftest import run_labflux  # noqa: E402
+from labflux.web.app import create_app  # noqa: E402
+from serve_helpers import Server  # noqa: E402
+
+TOKEN = "Xq3v9L-2bTzR8mWc4Kd7HsPj0YfNaE6uGi1oVwQeZl5"
+BEARER = {"Authorization": f"Bearer {TOKEN}"}
+#: A backstop for a socket read [s]: a wait ends when the server acts, long before this.
+BACKSTOP_S = 60
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("runs")
+    res = run_labflux("run", "quickstart", "--out", out, "--quiet", "--repeats", "1", "--acquisition-s", "10")
+    assert res.returncode == 0, res.stderr
+    return next(p for p in out.iterdir() if p.is_dir())
+
+
+@pytest.fixture
+def runs(tmp_path, finished_run) -> Path:
+    served = tmp_path / "served"
+    served.mkdir()
+    shutil.copytree(finished_run, served / finished_run.name)
+    return served
+
+
+def _client(runs: Path, allow_operator: bool = False) -> TestClient:
+    return TestClient(create_app([runs], TOKEN, 8765, allow_operator), base_url="http://127.0.0.1:8765")
+
+
+def _strings(x):
+    if isinstance(x, str):
+        yield x
+    elif isinstance(x, dict):
+        for v in x.values():
+            yield from _strings(v)
+    elif isinstance(x, list):
+        for v in x:
+            yield from _strings(v)
+
+
+# -- the token -----------------------------------------------------------------------------------
+def test_a_request_carries_one_token_value(runs):
+    with _client(runs) as client:
+        res = client.get(f"/api/runs?token=bad&token={TOKEN}", follow_redirects=False)
+        assert res.status_code == 400 and "one token value" in res.text
+        res = client.get(f"/api/runs?token={TOKEN}&token=bad", follow_redirects=False)
+        assert res.status_code == 400
+        res = client.get("/api/runs", headers={**BEARER, "Cookie": "labflux_token_8765=bad"})
+        assert res.status_code == 400 and "quickstart" not in res.text
+        res = client.get("/api/runs", headers={"Authorization": "Bearer bad", "X-Labflux-Token": TOKEN})
+        assert res.status_code == 400
+        assert client.get("/api/runs", headers=BEARER).status_code == 200
+
+
+@pytest.mark.parametrize(
+    "weak",
+    [
+        "a" * 40,
+        "password" * 5,
+        "abcdefghijklmnopqrstuvwxyzABCDEFGHIJ",
+        "0123456789" * 4,
+        "correct-horse-battery-staple-correct",
+    ],
+)
+def test_a_token_file_with_less_than_128_bits_is_refused_in_one_line(tmp_path, weak):
+    from labflux.errors import UserError
+    from labflux.web.auth import load_or_create_token
+
+    path = tmp_path / "token"
+    path.write_text(weak + "\n")
+    path.chmod(0o600)
+    with pytest.raises(UserError, match="too easy to guess"):
+        load_or_create_token(path)
+    res = run_labflux("serve", tmp_path, "--port", "0", "--token-file", path, timeout=60)
+    assert res.returncode == 2 and res.stderr.strip().count("\n") == 0 and "128" in res.stderr
+
+
+def test_random_tokens_of_128_bits_are_kept(tmp_path):
+    import secrets
+
+    from labflux.web.auth import load_or_create_token
+
+    path = tmp_path / "token"
+    for token in (secrets.token_hex(16), secrets.token_urlsafe(24), secrets.token_urlsafe(32)):
+        path.write_text(token + "\n")
+        path.chmod(0o600)
+        assert load_or_create_token(path) == token
+
+
+# -- bodies and errors ---------------------------------------------------------------------------
+def test_a_body_too_large_is_413_and_one_nested_too_deep_400(runs, capfd):
+    run_id = next(runs.iterdir()).name
+    url = f"/api/runs/{run_id}/operator"
+    with _client(runs, allow_operator=True) as client:
+        res = client.post(url, headers=BEARER, content=b'{"wait": 0, "x": "' + b"y" * 100_000 + b'"}')
+        assert res.status_code == 413
+        res = client.post(url, headers=BEARER, content=(b"y" * 1000 for _ in range(200)))  # chunked: no length
+        assert res.status_code == 413
+        deep = '{"wait": ' + "[" * 1000 + "]" * 1000 + "}"
+        res = client.post(url, headers=BEARER, content=deep.encode())
+        assert res.status_code == 400 and "nests deeper" in res.json()["error"]
+        res = client.post(url, headers=BEARER, content=("[" * 100_000).encode())
+        assert res.status_code == 413
+        res = client.post(url, headers=BEARER, json={"wait": 0})
+        assert res.status_code == 409  # a good body still reaches the step check
+    err = capfd.readouterr().err
+    assert "Traceback" not in err
+
+
+def test_an_error_in_the_app_is_500_with_one_line_and_no_traceback(runs, capfd, monkeypatch):
+    import labflux.web.app as app_module
+
+    def broken(*a, **k):
+        raise RuntimeError("the disk said no")
+
+    monkeypatch.setattr(app_module, "read_detail", broken)
+    run_id = next(runs.iterdir()).name
+    with _client(runs) as client:
+        res = client.get(f"/api/runs/{run_id}", headers=BEARER)
+    assert res.status_code == 500 and "Traceback" not in res.text and "disk" not in res.text
+    err = capfd.readouterr().err
+    assert "Traceback" not in err and err.count("\n") == 1 and "the disk said no" in err
+
+
+# -- what an answer shows ------------------------------------------------------------------------
+def test_no_answer_names_a_path_on_the_server(runs):
+    run_id = next(runs.iterdir()).name
+    (runs / "torn").mkdir()
+    (runs / "torn" / "manifest.json").write_text("{not json")
+    with open(runs / run_id / "run.log", "a") as f:
+        f.write(f"resume it: labflux run --resume {runs / run_id}\nsee {Path.home() / 'notes' / 'rig.toml'}\n")
+    with _client(runs) as client:
+        listed = client.get("/api/runs", headers=BEARER).json()
+        one = client.get(f"/api/runs/{run_id}", headers=BEARER).json()
+        torn = client.get("/api/runs/torn", headers=BEARER).json()
+    for answer in (listed, one, torn):
+        for s in _strings(answer):
+            assert str(runs) not in s and os.path.realpath(runs) not in s and str(Path.home()) not in s, s
+    assert "unreadable manifest" in {r["id"]: r for r in listed["runs"]}["torn"]["error"]
+    assert any(f"--resume {run_id}" in line for line in one["log_tail"])
+
+
+def test_a_hard_link_to_a_file_outside_the_run_is_not_served(runs, tmp_path):
+    run_id = next(runs.iterdir()).name
+    secret = tmp_path / "secret.txt"
+    secret.write_text("not for the web")
+    os.link(secret, runs / run_id / "data" / "p000_r00_copy.csv")
+    with _client(runs) as client:
+        files = client.get(f"/api/runs/{run_id}", headers=BEARER).json()["files"]
+        assert "data/p000_r00_copy.csv" not in files and "manifest.json" in files
+        res = client.get(f"/runs/{run_id}/files/data/p000_r00_copy.csv", headers=BEARER)
+        assert res.status_code == 404 and "not for the web" not in res.text
+        assert client.get(f"/runs/{run_id}/files/manifest.json", headers=BEARER).status_code == 200
+
+
+def test_a_run_folder_renamed_outside_the_pattern_is_listed_as_not_a_run_folder(runs):
+    run_id = next(runs.iterdir()).name
+    shutil.copytree(runs / run_id, runs / "my run (copy)")
+    (runs / "no-manifest here").mkdir()
+    with _client(runs) as client:
+        rows = {r["id"]: r for r in client.get("/api/runs", headers=BEARER).json()["runs"]}
+        assert rows[run_id]["status"] == "complete"
+        stray = rows["my run (copy)"]
+        assert stray["status"] == "not a labflux run folder" and "rename" in stray["reason"]
+        assert "no-manifest here" not in rows
+        assert client.get("/api/runs/my%20run%20(copy)", headers=BEARER).status_code == 404
+
+
+# -- the list stream, shared ---------------------------------------------------------------------
+def test_the_list_stream_reads_once_a_change_however_many_clients_watch():
+    from labflux.web.feeds import Feed
+
+    state = {"sig": 0, "reads": 0}
+
+    def payload():
+        state["reads"] += 1
+        return [{"id": "r", "n": state["sig"]}]
+
+    async def main():
+        feed = Feed(lambda: state["sig"], payload, lambda p: False, wrap="runs", poll_s=0.005)
+        got: list[list[bytes]] = [[] for _ in range(50)]
+
+        async def client(i):
+            async for chunk in feed.subscribe():
+                got[i].append(chunk)
+                if len(got[i]) == 4:
+                    return
+
+        tasks = [asyncio.create_task(client(i)) for i in range(50)]
+        for change in range(1, 4):  # each change once every client has the one before
+            while not all(len(g) >= change for g in got):
+                await asyncio.sleep(0.005)
+            state["sig"] = change
+        await asyncio.gather(*tasks)
+        return got, feed
+
+    got, feed = asyncio.run(main())
+    assert state["reads"] == feed.reads == 4  # one read a change, not one a client
+    assert all(g == got[0] for g in got) and all(len(g) == 4 for g in got)
+    assert all(a is b for g in got for a, b in zip(g, got[0], strict=True))  # the same bytes, encoded once
+    assert feed.subscribers == 0
+
+
+# -- a real server -------------------------------------------------------------------------------
+def _host_port(server: Server) -> tuple[str, int]:
+    host, _, port = server.base.removeprefix("http://").rpartition(":")
+    return host, int(port)
+
+
+def _closed_by_server(sock: socket.socket) -> bool:
+    """Read until the server closes (True) or the backstop (False); what came is dropped."""
+    sock.settimeout(BACKSTOP_S)
+    try:
+        while sock.recv(4096):
+            pass
+        return True
+    except TimeoutError:
+        return False
+    except OSError:  # reset: closed too
+        return True
+
+
+@pytest.mark.timeout(180)
+def test_idle_connections_without_the_token_are_closed_and_do_not_block_a_token_holder(runs):
+    server = Server(runs, "--max-connections", "20")
+    idle: list[socket.socket] = []
+    try:
+        address = _host_port(server)
+        for _ in range(60):  # three times what it may hold, none sending a byte
+            idle.append(socket.create_connection(address, timeout=BACKSTOP_S))
+        res = httpx.get(
+            server.base + "/api/runs", headers={"Authorization": f"Bearer {server.token}"}, timeout=BACKSTOP_S
+        )
+        assert res.status_code == 200 and res.json()["runs"][0]["status"] == "complete"
+        assert all(_closed_by_server(s) for s in idle)  # the oldest to make room, the rest once their time is up
+        # a request without the token is answered 401 and its connection closed at once
+        raw = socket.create_connection(address, timeout=BACKSTOP_S)
+        raw.sendall(b"GET /api/runs HTTP/1.1\r\nHost: x\r\n\r\n")
+        raw.settimeout(BACKSTOP_S)
+        answer = b""
+        while chunk := raw.recv(4096):
+            answer += chunk
+        assert answer.startswith(b"HTTP/1.1 401") and b"quickstart" not in answer
+        raw.close()
+    finally:
+        for s in idle:
+            s.close()
+        server.close()
+    err = server.proc.stderr.read()
+    assert "Traceback" not in err and err.count("\n") <= 2, err[:2000]
+
+
+@pytest.mark.timeout(180)
+def test_a_client_holds_at_most_its_limit_of_live_streams(runs):
+    server = Server(runs, "--max-streams-per-client", "2")
+    headers = {"Authorization": f"Bearer {server.token}"}
+    try:
+        with httpx.Client(base_url=server.base, headers=headers, timeout=BACKSTOP_S) as c:
+            with c.stream("GET", "/api/stream") as first, c.stream("GET", "/api/stream") as second:
+                assert first.status_code == second.status_code == 200
+                lines = first.iter_lines()  # kept: a line iterator dropped closes its response
+                assert next(lines).startswith("data: ")
+                third = c.get("/api/stream")
+                assert third.status_code == 429 and "--max-streams-per-client" in third.text
+                assert c.get("/api/runs").status_code == 200  # plain calls go on
+            # both closed: streams are counted back (the server notices the close on its next send)
+            for _ in range(200):
+                with c.stream("GET", "/api/stream") as again:
+                    if again.status_code == 200:
+                        break
+                time.sleep(0.05)
+            assert again.status_code == 200
+    finally:
+        server.close()
