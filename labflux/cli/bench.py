@@ -24,7 +24,19 @@ def _lazy(module: str, name: str):
 
 def configure(parser) -> None:
     bench_sub = parser.add_subparsers(dest="bench", metavar="BENCH")
-    for add in (_campaign, _estimator, _design, _references, _gamma_loop, _link, _faults, _night, _timescale, _dem):
+    for add in (
+        _campaign,
+        _estimator,
+        _design,
+        _references,
+        _gamma_loop,
+        _link,
+        _faults,
+        _night,
+        _timescale,
+        _serve,
+        _dem,
+    ):
         add(bench_sub)
     parser.set_defaults(func=lambda args: parser.print_help() or 2)
 
@@ -119,6 +131,17 @@ def _timescale(bench_sub) -> None:
     q.add_argument("--seconds", type=float, default=12.0, help="wall seconds a scale (default 12)")
     q.add_argument("--busy", type=int, default=0, metavar="N", help="run N CPU-bound processes beside the bench")
     q.set_defaults(func=_lazy("timescale", "timescale_bench"))
+
+
+def _serve(bench_sub) -> None:
+    q = bench_sub.add_parser(
+        "serve", help="labflux serve pressed: API latency with idle connections and open list streams"
+    )
+    q.add_argument("--runs", type=int, default=200, help="run folders served (default 200)")
+    q.add_argument("--idle", type=int, default=1000, help="idle connections without the token (default 1000)")
+    q.add_argument("--streams", type=int, default=100, help="open list streams (default 100)")
+    q.add_argument("--calls", type=int, default=5, help="timed API calls a case; the median is reported (default 5)")
+    q.set_defaults(func=_lazy("serve", "serve_bench"))
 
 
 def _dem(bench_sub) -> None:
