@@ -4,7 +4,8 @@ It makes one simulated run (quickstart, one repeat a point), copies it to ``--ru
 folders, starts ``labflux serve`` on them as a user would, and times ``GET /api/runs`` (a new
 connection each call, as a script makes): alone; with ``--idle`` connections open that never
 send a byte (no token); and with ``--streams`` list pages open (``/api/stream``, each from its
-own loopback address, as that many browsers), reporting the median of ``--calls`` calls, the
+own loopback address, as that many browsers; ``--nofile N``: the server under an open-file
+limit of N, as many systems start a process), reporting the median of ``--calls`` calls, the
 slowest, the server's CPU (% of a core) and what the server did with the idle connections.
 """
 
@@ -26,12 +27,19 @@ from pathlib import Path
 CALL_TIMEOUT_S = 30.0
 
 
-def _serve(runs: Path) -> tuple[subprocess.Popen, str, int, str]:
+def _serve(runs: Path, nofile: int | None) -> tuple[subprocess.Popen, str, int, str]:
+    def limit_files():  # the server's open-file limit, soft and hard, as a stock system sets it
+        if nofile is not None:
+            import resource
+
+            resource.setrlimit(resource.RLIMIT_NOFILE, (nofile, nofile))
+
     proc = subprocess.Popen(
         [sys.executable, "-m", "labflux.cli", "serve", "--port", "0", str(runs)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        preexec_fn=limit_files,
     )
     assert proc.stdout is not None
     for line in proc.stdout:
@@ -160,7 +168,7 @@ def serve_bench(args) -> int:
         runs.mkdir()
         for i in range(args.runs):
             shutil.copytree(made, runs / f"{made.name}-{i:04d}")
-        proc, host, port, token = _serve(runs)
+        proc, host, port, token = _serve(runs, args.nofile)
         try:
             _call(host, port, token)  # the server reads every run once
             rows = [("alone", _timed(host, port, token, args.calls, proc.pid))]

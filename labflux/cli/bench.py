@@ -141,6 +141,7 @@ def _serve(bench_sub) -> None:
     q.add_argument("--idle", type=int, default=1000, help="idle connections without the token (default 1000)")
     q.add_argument("--streams", type=int, default=100, help="open list streams (default 100)")
     q.add_argument("--calls", type=int, default=5, help="timed API calls a case; the median is reported (default 5)")
+    q.add_argument("--nofile", type=int, help="run the server under this open-file limit (e.g. 1024, a stock default)")
     q.set_defaults(func=_lazy("serve", "serve_bench"))
 
 
