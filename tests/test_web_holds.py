@@ -303,3 +303,97 @@ def test_a_client_holds_at_most_its_limit_of_live_streams(runs):
             assert again.status_code == 200
     finally:
         server.close()
+
+
+# -- the console offers the page only where a server can take the step ---------------------------
+def _step():
+    from labflux.hal import OperatorStep, SetupSI
+
+    return OperatorStep(
+        "refill", "Refill the vessel to 90 layers", SetupSI(0, "s", 6.4e-3, 0.91e-3, 1500.0, 2500.0), 90.0
+    )
+
+
+def test_the_console_offers_the_web_page_only_while_a_server_can_confirm(tmp_path):
+    import io
+
+    from labflux.backends.operators import ConsoleOperator
+    from labflux.store.confirm import ConfirmationDoor, offer_confirmations, read_confirmation
+
+    run_dir = tmp_path / "run-1"
+    run_dir.mkdir()
+    out = io.StringIO()
+    ConsoleOperator(io.StringIO("\n"), out).perform(_step(), ConfirmationDoor(run_dir, 0))
+    assert "web page" not in out.getvalue() and read_confirmation(run_dir, 0)["by"] == "console"
+
+    fd = offer_confirmations(tmp_path)  # as labflux serve --allow-operator does for its folders
+    try:
+        out = io.StringIO()
+        ConsoleOperator(io.StringIO("\n"), out).perform(_step(), ConfirmationDoor(run_dir, 1))
+        assert "or confirm it on the run's web page" in out.getvalue()
+    finally:
+        os.close(fd)
+    out = io.StringIO()
+    ConsoleOperator(io.StringIO("\n"), out).perform(_step(), ConfirmationDoor(run_dir, 2))
+    assert "web page" not in out.getvalue()  # the server is gone: not offered again
+
+
+def test_a_server_started_during_the_wait_is_said_and_its_confirmation_counts(tmp_path):
+    import io
+    import threading
+
+    from labflux.backends.operators import ConsoleOperator
+    from labflux.store.confirm import ConfirmationDoor, claim_confirmation, offer_confirmations
+
+    run_dir = tmp_path / "run-1"
+    run_dir.mkdir()
+    read_end, write_end = os.pipe()  # nobody presses Enter
+    out = io.StringIO()
+    operator = ConsoleOperator(os.fdopen(read_end), out)
+    operator.poll_s = 0.01
+    held = []
+
+    def server_then_page():
+        held.append(offer_confirmations(tmp_path))
+        while "can now also be confirmed" not in out.getvalue():
+            threading.Event().wait(0.01)
+        claim_confirmation(run_dir, 0, "web", "192.0.2.7")
+
+    threading.Thread(target=server_then_page, daemon=True).start()
+    try:
+        operator.perform(_step(), ConfirmationDoor(run_dir, 0))
+    finally:
+        os.close(write_end)
+        for fd in held:
+            os.close(fd)
+    text = out.getvalue()
+    assert "Press Enter when done (" in text and "can now also be confirmed on the run's web page" in text
+    assert "Confirmed on the web page from 192.0.2.7" in text
+
+
+def test_a_confirmation_is_never_read_half_written(tmp_path):
+    from labflux.store.confirm import claim_confirmation, confirmation_path, read_confirmation
+
+    assert claim_confirmation(tmp_path, 3, "web", "192.0.2.7")
+    assert not claim_confirmation(tmp_path, 3, "console")
+    assert read_confirmation(tmp_path, 3)["by"] == "web" and os.stat(confirmation_path(tmp_path, 3)).st_nlink == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["operator-0003.confirmed.json"]  # no temporary left
+
+
+@pytest.mark.timeout(120)
+def test_serve_allow_operator_says_so_to_the_console_while_it_runs(runs):
+    from labflux.store.confirm import web_can_confirm
+
+    run_dir = next(runs.iterdir())
+    assert not web_can_confirm(run_dir)
+    server = Server(runs, "--allow-operator")
+    try:
+        assert web_can_confirm(run_dir)
+    finally:
+        server.close()
+    assert not web_can_confirm(run_dir)
+    plain = Server(runs)
+    try:
+        assert not web_can_confirm(run_dir)  # read-only: it cannot take the step
+    finally:
+        plain.close()

@@ -22,7 +22,8 @@ class ConsoleOperator:
 
     Given the run's ``door`` (``labflux.store.confirm.ConfirmationDoor``), the step may also be
     confirmed from the run's web page (``labflux serve --allow-operator``): whichever comes
-    first, Enter or the page, counts.
+    first, Enter or the page, counts. The page is offered only while such a server serves the
+    run's folder (said when one starts during the wait).
     """
 
     label = "operator"
@@ -38,7 +39,8 @@ class ConsoleOperator:
 
     def perform(self, step: OperatorStep, door=None) -> None:
         print(f"\n>>> Operator step: {step.message}", file=self._out)
-        elsewhere = " or confirm it on the run's web page" if door is not None else ""
+        offered = door is not None and door.web_can_confirm()  # only where a server can take it
+        elsewhere = " or confirm it on the run's web page" if offered else ""
         print(
             f">>> The shaker is off. Press Enter when done{elsewhere} (Ctrl-C stops the run; it can be resumed).",
             file=self._out,
@@ -49,9 +51,9 @@ class ConsoleOperator:
             if line == "":
                 raise self._input_closed(step)
             return
-        self._wait(step, door)
+        self._wait(step, door, offered)
 
-    def _wait(self, step: OperatorStep, door) -> None:
+    def _wait(self, step: OperatorStep, door, offered: bool = True) -> None:
         lines = self._reader()
         if self._stale:
             self._stale = False
@@ -64,6 +66,9 @@ class ConsoleOperator:
                 if confirmed is not None:
                     self._said_elsewhere(confirmed)
                     return
+                if not offered and door.web_can_confirm():  # a server that can take it started since
+                    offered = True
+                    print(">>> It can now also be confirmed on the run's web page.", file=self._out, flush=True)
                 continue
             if line == "":
                 confirmed = door.confirmation()

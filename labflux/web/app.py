@@ -219,7 +219,9 @@ def create_app(run_dirs, token: str, port: int = 8765, allow_operator: bool = Fa
     ]
     app = Starlette(routes=routes, exception_handlers={_NotFound: not_found})
     app.state.feeds, app.state.guard = feeds, guard  # for the tests and the bench
-    return TokenGate(app, token, port, guard)
+    gate = TokenGate(app, token, port, guard)
+    gate.catalog_roots = roots  # the served folders, resolved (the server marks them for the console)
+    return gate
 
 
 class _NotFound(Exception):

@@ -75,6 +75,7 @@ class TokenGate:
         self.token = token
         self.cookie = auth.cookie_name(port)
         self.guard = guard
+        self.catalog_roots: list = []  #: the served folders (set by ``create_app``)
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":

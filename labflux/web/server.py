@@ -11,6 +11,7 @@ stderr, at most one a second, never a traceback.
 from __future__ import annotations
 
 import asyncio
+import os
 import socket
 import sys
 import time
@@ -19,6 +20,7 @@ import uvicorn
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
 from labflux.errors import UserError
+from labflux.store.confirm import offer_confirmations
 from labflux.web.app import create_app
 from labflux.web.auth import load_or_create_token, new_token
 from labflux.web.gate import say
@@ -173,6 +175,7 @@ def serve(
             flush=True,
         )
         guard.max_connections = can_hold
+    held = [offer_confirmations(root) for root in app.catalog_roots] if allow_operator else []
     config = uvicorn.Config(
         app,
         http=guarded_protocol(guard),
@@ -192,4 +195,7 @@ def serve(
         asyncio.run(main())
     finally:
         sock.close()
+        for fd in held:
+            if fd is not None:
+                os.close(fd)
     return 0
