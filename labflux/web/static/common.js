@@ -30,6 +30,25 @@ function el(tag, attrs, ...children) {
   return e;
 }
 
+// Numbers as precise as they are: a frequency to 3 significant digits (9.57, 95.7, 400 Hz), a
+// value of a few decimals trimmed (10 s, 12.5 s), "–" for none.
+function hz(x) {
+  if (x === null || x === undefined || !isFinite(x)) return "–";
+  return x.toFixed(Math.abs(x) >= 100 ? 0 : Math.abs(x) >= 10 ? 1 : 2);
+}
+
+function num(x, decimals) {
+  if (x === null || x === undefined || !isFinite(x)) return "–";
+  return String(Number(x.toFixed(decimals === undefined ? 3 : decimals)));
+}
+
+function fmt(x, digits) { return x === null || x === undefined || !isFinite(x) ? "–" : x.toFixed(digits); }
+
+// A status as a CSS class: the known ones, else one word.
+function statusClass(status) {
+  return String(status || "").replace(/[^a-z]+/gi, "-");
+}
+
 function progressText(r) {
   const pct = r.lab_estimate_s > 0 ? ` (${Math.round(100 * r.lab_done_s / r.lab_estimate_s)} %)` : "";
   return `${hms(r.lab_done_s)} of ${hms(r.lab_estimate_s)}${pct}`;

@@ -7,13 +7,17 @@ const operatorToken = (document.querySelector('meta[name="labflux-operator-token
 // for the browser tests: one object a page load, and how many frames it has drawn
 window.labfluxPage = {loaded: Date.now(), updates: 0, status: null, plots: null};
 
-const COLORS = {m: "#0969da", fit: "#cf222e", a: "#1a7f37", b: "#8250df", set: "#6e7781", vib: "#0969da", ref: "#bc4c00"};
+const COLORS = {m: "#0969da", fit: "#cf222e", a: "#1a7f37", b: "#8250df", set: "#6e7781", ref: "#24292f"};
+// One colour per Γ in the Φ(v_max) plot (Okabe & Ito's, told apart by most eyes), in the order of Γ.
+const GAMMA_COLORS = ["#0072b2", "#e69f00", "#009e73", "#cc79a7", "#d55e00", "#56b4e9", "#f0e442", "#7f3c8d"];
 const plots = {};
 let transientS = null;
 let fluxErrors = [];
+let fluxColors = [];
+let fluxKey = null;
 
 function plotWidth(id) {
-  return Math.max(300, document.getElementById(id).clientWidth - 10);
+  return Math.max(200, document.getElementById(id).clientWidth - 4);
 }
 
 function vline(u, x, color) {
@@ -32,8 +36,8 @@ function errorBars(u) {
   ctx.save();
   ctx.lineWidth = devicePixelRatio;
   const xs = u.data[0];
-  for (let s = 1; s <= 2; s++) {
-    ctx.strokeStyle = s === 1 ? COLORS.vib : COLORS.ref;
+  for (let s = 1; s < u.data.length; s++) {
+    ctx.strokeStyle = fluxColors[s] || COLORS.ref;
     const ys = u.data[s];
     for (let i = 0; i < xs.length; i++) {
       const y = ys[i], e = fluxErrors[i];
@@ -50,31 +54,41 @@ function errorBars(u) {
   ctx.restore();
 }
 
-function makePlots() {
-  const base = (id, series, axes, extra) => new uPlot(Object.assign({
+function basePlot(id, series, axes, extra) {
+  return new uPlot(Object.assign({
     width: plotWidth(id), height: 260, scales: {x: {time: false}}, series, axes,
     legend: {live: false},
   }, extra || {}), series.map(() => []), document.getElementById(id));
-  plots.mt = base("plot-mt", [
+}
+
+// The Φ(v_max) plot for these groups ([{label, color}], one a Γ and the unvibrated): made again
+// when the groups change, so each Γ has its colour and its line in the legend.
+function makeFluxPlot(groups) {
+  if (plots.flux) plots.flux.destroy();
+  const dots = (label, color) => ({label, stroke: color, fill: color, paths: () => null,
+                                   points: {show: true, size: 8, stroke: color, fill: color}});
+  fluxColors = [null, ...groups.map((grp) => grp.color)];
+  plots.flux = basePlot("plot-flux", [{label: "v_max (m/s)"}, ...groups.map((grp) => dots(grp.label, grp.color))],
+    [{label: "v_max (m/s)"}, {label: "Φ (g/s)"}], {
+      hooks: {draw: [errorBars]},
+      scales: {x: {time: false, range: (u, min, max) => padRange(min, max)},
+               y: {range: (u, min, max) => fluxRange(u)}},
+    });
+}
+
+function makePlots() {
+  plots.mt = basePlot("plot-mt", [
     {label: "t (s)"},
     {label: "m (g)", stroke: COLORS.m, width: 1, points: {show: false}},
     {label: "running fit", stroke: COLORS.fit, width: 2, dash: [8, 4], points: {show: false}},
   ], [{label: "t (s)"}, {label: "m (g)"}], {hooks: {draw: [(u) => vline(u, transientS, COLORS.set)]}});
-  plots.gamma = base("plot-gamma", [
+  plots.gamma = basePlot("plot-gamma", [
     {label: "t (s)"},
     {label: "Γ sensor a", stroke: COLORS.a, width: 1, points: {show: false}},
     {label: "Γ sensor b", stroke: COLORS.b, width: 1, points: {show: false}},
     {label: "set-point", stroke: COLORS.set, width: 1, dash: [4, 4], points: {show: false}},
   ], [{label: "t (s)"}, {label: "Γ"}]);
-  const dots = (label, color) => ({label, stroke: color, fill: color, paths: () => null,
-                                   points: {show: true, size: 8, stroke: color, fill: color}});
-  plots.flux = base("plot-flux", [
-    {label: "v_max (m/s)"}, dots("vibrated", COLORS.vib), dots("unvibrated (v_max 0)", COLORS.ref),
-  ], [{label: "v_max (m/s)"}, {label: "Φ (g/s)"}], {
-    hooks: {draw: [errorBars]},
-    scales: {x: {time: false, range: (u, min, max) => padRange(min, max)},
-             y: {range: (u, min, max) => fluxRange(u)}},
-  });
+  makeFluxPlot([]);
   window.addEventListener("resize", () => {
     for (const [key, id] of [["mt", "plot-mt"], ["gamma", "plot-gamma"], ["flux", "plot-flux"]]) {
       plots[key].setSize({width: plotWidth(id), height: 260});
@@ -90,7 +104,7 @@ function padRange(min, max) {
 
 function fluxRange(u) {
   let lo = Infinity, hi = -Infinity;
-  for (let s = 1; s <= 2; s++) {
+  for (let s = 1; s < u.data.length; s++) {
     u.data[s].forEach((y, i) => {
       if (y === null) return;
       const e = fluxErrors[i] || 0;
@@ -101,7 +115,6 @@ function fluxRange(u) {
 }
 
 function g(x) { return x === null || x === undefined ? null : x * 1e3; }
-function fmt(x, digits) { return x === null || x === undefined ? "–" : x.toFixed(digits); }
 
 function drawCurrent(c) {
   const mtTitle = document.getElementById("mt-title"), gammaTitle = document.getElementById("gamma-title");
@@ -117,15 +130,15 @@ function drawCurrent(c) {
   if (c.fit) {
     const f = c.fit;
     fit = c.t_s.map((t) => (t >= f.t_start_s && t <= f.t_end_s ? g(f.intercept_kg + f.flux_kg_s * t) : null));
-    words = `fit t > ${c.transient_s} s: Φ = ${fmt(g(f.flux_kg_s), 3)} ± ${fmt(g(f.stderr_kg_s), 3)} g/s`;
+    words = `fit t > ${num(c.transient_s, 1)} s: Φ = ${fmt(g(f.flux_kg_s), 3)} ± ${fmt(g(f.stderr_kg_s), 3)} g/s`;
   }
-  const doing = c.in_progress ? `acquiring ${c.acquired_s.toFixed(1)} of ${c.acquisition_s} s` : "finished";
+  const doing = c.in_progress ? `acquiring ${fmt(c.acquired_s, 1)} of ${num(c.acquisition_s, 1)} s` : "finished";
   mtTitle.textContent = `m(t) · ${c.stem} (${doing}) · ${words}`;
   plots.mt.setData([c.t_s, m, fit]);
   if (c.vibrated) {
     const a = c.gamma_a, b = c.gamma_b;
     const last = (xs) => { for (let i = xs.length - 1; i >= 0; i--) if (xs[i] !== null) return xs[i]; return null; };
-    gammaTitle.textContent = `Γ · set ${c.gamma} at ${c.frequency_hz} Hz · now a ${fmt(last(a), 3)}, b ${fmt(last(b), 3)}`;
+    gammaTitle.textContent = `Γ · set ${fmt(c.gamma, 2)} at ${hz(c.frequency_hz)} Hz · now a ${fmt(last(a), 2)}, b ${fmt(last(b), 2)}`;
     plots.gamma.setData([c.t_s, a, b, c.t_s.map(() => c.gamma)]);
   } else {
     gammaTitle.textContent = `Γ · ${c.stem} is unvibrated (shaker off)`;
@@ -133,21 +146,27 @@ function drawCurrent(c) {
   }
 }
 
+function gammaOf(p) { return p.vibrated ? fmt(p.gamma, 2) : null; }
+
 function drawPoints(points) {
   const order = points.map((p, i) => i).sort((i, j) => xOf(points[i]) - xOf(points[j]));
   const xs = order.map((i) => xOf(points[i]));
-  const vib = order.map((i) => (points[i].vibrated ? g(points[i].flux_kg_s) : null));
-  const ref = order.map((i) => (points[i].vibrated ? null : g(points[i].flux_kg_s)));
+  const gammas = [...new Set(points.filter((p) => p.vibrated).map(gammaOf))].sort((a, b) => Number(a) - Number(b));
+  const groups = gammas.map((gm, k) => ({label: `Γ = ${gm}`, color: GAMMA_COLORS[k % GAMMA_COLORS.length], gamma: gm}));
+  if (points.some((p) => !p.vibrated)) groups.push({label: "unvibrated (v_max 0)", color: COLORS.ref, gamma: null});
+  const key = groups.map((grp) => grp.label).join("|");
+  if (key !== fluxKey) { makeFluxPlot(groups); fluxKey = key; }
   fluxErrors = order.map((i) => g(points[i].flux_std_kg_s));
   document.getElementById("flux-title").textContent = points.length
-    ? "Φ of each point ± std of its repeats, against v_max" : "Φ(v_max): no point finished yet";
-  plots.flux.setData([xs, vib, ref]);
+    ? "Φ of each point ± std of its repeats, against v_max, one colour per Γ" : "Φ(v_max): no point finished yet";
+  plots.flux.setData([xs, ...groups.map((grp) => order.map((i) => (gammaOf(points[i]) === grp.gamma
+    ? g(points[i].flux_kg_s) : null)))]);
   const body = document.querySelector("#points tbody");
   body.replaceChildren(...points.map((p) => el("tr", {},
     el("td", {class: "num"}, p.point),
-    el("td", {class: "num"}, p.vibrated ? fmt(p.frequency_hz, 1) : "–"),
+    el("td", {class: "num"}, p.vibrated ? hz(p.frequency_hz) : "–"),
     el("td", {class: "num"}, p.vibrated ? fmt(p.gamma, 2) : "–"),
-    el("td", {class: "num"}, p.vibrated ? fmt(p.vmax_m_s, 4) : "unvibrated"),
+    el("td", {class: "num"}, p.vibrated ? fmt(p.vmax_m_s, 3) : "unvibrated"),
     el("td", {class: "num"}, fmt(g(p.flux_kg_s), 3)),
     el("td", {class: "num"}, fmt(g(p.flux_std_kg_s), 3)),
     el("td", {class: "num"}, p.n_repeats))));
@@ -159,7 +178,7 @@ function drawState(r) {
   document.title = `labflux · ${r.id} · ${r.status}`;
   document.getElementById("title").textContent = `${r.id} · ${r.protocol || ""} · ${r.backend || ""} backend`;
   const status = document.getElementById("status");
-  status.textContent = r.status; status.className = `status ${r.status}`;
+  status.textContent = r.status; status.className = `status ${statusClass(r.status)}`;
   document.getElementById("reason").textContent = r.reason ? `(${r.reason})` : (r.error || "");
   const c = r.current;
   const where = c ? `point ${c.point} of 0–${r.n_points - 1}, repeat ${c.repeat} of 0–${r.n_repeats - 1} (${c.stem})`
