@@ -371,10 +371,22 @@ def test_a_server_started_during_the_wait_is_said_and_its_confirmation_counts(tm
     assert "Confirmed on the web page from 192.0.2.7" in text
 
 
-def test_a_confirmation_is_never_read_half_written(tmp_path):
+def test_a_confirmation_is_never_read_half_written(tmp_path, monkeypatch):
+    import labflux.store.confirm as confirm
     from labflux.store.confirm import claim_confirmation, confirmation_path, read_confirmation
 
+    seen = []
+    fdopen = os.fdopen
+
+    def looking_while_it_is_written(fd, *a, **k):  # the console looks just as the page writes
+        seen.append(read_confirmation(tmp_path, 3))
+        return fdopen(fd, *a, **k)
+
+    monkeypatch.setattr(confirm.os, "fdopen", looking_while_it_is_written)
     assert claim_confirmation(tmp_path, 3, "web", "192.0.2.7")
+    monkeypatch.undo()
+    assert seen == [None]  # not yet confirmed, never "confirmed by an unknown confirmer"
+
     assert not claim_confirmation(tmp_path, 3, "console")
     assert read_confirmation(tmp_path, 3)["by"] == "web" and os.stat(confirmation_path(tmp_path, 3)).st_nlink == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["operator-0003.confirmed.json"]  # no temporary left
