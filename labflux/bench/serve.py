@@ -90,7 +90,13 @@ def _timed(host, port, token, calls: int, pid: int, then=None) -> dict:
     settle_s = 5.0  # the server's own load beside the calls
     time.sleep(settle_s)
     cpu = (_cpu_s(pid) - cpu0) / (time.perf_counter() - t0)
-    return {"median_s": statistics.median(times), "max_s": max(times), "cpu_pct": 100 * cpu, "seen": seen}
+    failed = sum(t == float("inf") for t in times)
+    return {"median_s": statistics.median(times), "max_s": max(times), "cpu_pct": 100 * cpu, "seen": seen,
+            "failed": failed}  # fmt: skip
+
+
+def _ms(t_s: float) -> str:
+    return f"{1e3 * t_s:8.1f} ms" if t_s != float("inf") else "  failed   "
 
 
 def _closed(socks: list[socket.socket]) -> int:
@@ -206,9 +212,12 @@ def serve_bench(args) -> int:
         f"labflux bench serve: GET /api/runs over {args.runs} runs, a new connection each call, median of {args.calls}"
     )
     for name, f in rows:
+        failed = (
+            f"   {f['failed']} of {args.calls} calls failed or passed {CALL_TIMEOUT_S:.0f} s" if f["failed"] else ""
+        )
         print(
-            f"  {name:36s} median {1e3 * f['median_s']:8.1f} ms   max {1e3 * f['max_s']:8.1f} ms   "
-            f"server CPU {f['cpu_pct']:5.1f} % of a core"
+            f"  {name:36s} median {_ms(f['median_s'])}   max {_ms(f['max_s'])}   "
+            f"server CPU {f['cpu_pct']:5.1f} % of a core{failed}"
         )
         if f["seen"]:
             print(f"  {'':36s} ({f['seen']})")

@@ -28,6 +28,9 @@ from labflux.web.guard import ConnectionGuard
 
 #: Files the server keeps for itself beside its connections (the runs it reads, its own).
 SPARE_FILES = 256
+#: The listening queue, and the most connections the event loop accepts in one go before the
+#: guard has seen them (so the open files stay under connections + this + ``SPARE_FILES``).
+BACKLOG = 128
 #: The answer to a connection refused because every open one holds the token.
 BUSY = (
     b"HTTP/1.1 503 Service Unavailable\r\ncontent-type: text/plain\r\nconnection: close\r\n"
@@ -65,7 +68,7 @@ def files_for(max_connections: int) -> int:
     except ImportError:  # not a POSIX system: as asked
         return max_connections
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
-    want = max_connections + SPARE_FILES
+    want = max_connections + BACKLOG + SPARE_FILES
     if soft != resource.RLIM_INFINITY and soft < want:
         new = want if hard == resource.RLIM_INFINITY else min(want, hard)
         try:
@@ -74,7 +77,7 @@ def files_for(max_connections: int) -> int:
         except (ValueError, OSError):
             pass
     if soft != resource.RLIM_INFINITY and soft < want:
-        return max(1, soft - SPARE_FILES)
+        return max(1, soft - BACKLOG - SPARE_FILES)
     return max_connections
 
 
@@ -118,7 +121,7 @@ def bind(host: str, port: int) -> socket.socket:
     except OSError as exc:
         sock.close()
         raise UserError(f"cannot listen on {host}:{port}: {exc.strerror}") from None
-    sock.listen(64)
+    sock.listen(BACKLOG)
     sock.set_inheritable(True)
     return sock
 
@@ -183,7 +186,7 @@ def serve(
         access_log=False,
         lifespan="off",
         timeout_graceful_shutdown=1,
-        backlog=max(2048, guard.max_connections),
+        backlog=BACKLOG,
     )
     server = uvicorn.Server(config)
 
