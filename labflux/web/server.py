@@ -42,7 +42,7 @@ def guarded_protocol(guard: ConnectionGuard) -> type:
     """uvicorn's HTTP/1.1 protocol, each connection reported to ``guard``."""
 
     class GuardedProtocol(H11Protocol):
-        def connection_made(self, transport):  # type: ignore[override]
+        def connection_made(self, transport):
             super().connection_made(transport)
             if not guard.opened(self, self.client, transport.abort):
                 transport.write(BUSY)
