@@ -232,6 +232,27 @@ def test_the_list_stream_reads_once_a_change_however_many_clients_watch():
     assert feed.subscribers == 0
 
 
+def test_a_list_stream_that_fails_to_read_once_goes_on(capfd):
+    from labflux.web.feeds import Feed
+
+    state = {"sig": 0, "fail": True}
+
+    def payload():
+        if state["fail"]:
+            state["fail"] = False
+            raise OSError("a folder mid-rename")
+        return [{"id": "r"}]
+
+    async def main():
+        feed = Feed(lambda: state["sig"], payload, lambda p: False, wrap="runs", poll_s=0.005)
+        async for chunk in feed.subscribe():
+            return chunk
+
+    assert asyncio.run(main()) == b'data: {"runs": [{"id": "r"}]}\n\n'
+    err = capfd.readouterr().err
+    assert err.count("\n") == 1 and "a folder mid-rename" in err and "Traceback" not in err
+
+
 # -- a real server -------------------------------------------------------------------------------
 def _host_port(server: Server) -> tuple[str, int]:
     host, _, port = server.base.removeprefix("http://").rpartition(":")

@@ -15,6 +15,8 @@ import json
 
 from starlette.concurrency import run_in_threadpool
 
+from labflux.web.gate import say
+
 #: How often a feed looks at its folders [s]: a new line shows within about this long.
 POLL_S = 0.5
 #: A stream sends a comment this often when nothing changed, so proxies keep it open [s].
@@ -70,17 +72,22 @@ class Feed:
         loop = asyncio.get_running_loop()
         last_sig, last_read = object(), loop.time()
         while self.subscribers > 0:
-            sig = await run_in_threadpool(self.signature)
-            now = loop.time()
-            refresh = self.last is not None and self.refresh_while(self.last) and now - last_read >= RUNNING_REFRESH_S
-            if sig != last_sig or refresh:
-                last_sig, last_read = sig, now
-                self.last = await run_in_threadpool(self.payload)
-                self.reads += 1
-                self.message = event(self.last, self.wrap)
-                self.version += 1
-                changed, self._changed = self._changed, asyncio.Event()
-                changed.set()
+            try:
+                sig = await run_in_threadpool(self.signature)
+                now = loop.time()
+                refresh = (
+                    self.last is not None and self.refresh_while(self.last) and now - last_read >= RUNNING_REFRESH_S
+                )
+                if sig != last_sig or refresh:
+                    self.last = await run_in_threadpool(self.payload)
+                    last_sig, last_read = sig, now
+                    self.reads += 1
+                    self.message = event(self.last, self.wrap)
+                    self.version += 1
+                    changed, self._changed = self._changed, asyncio.Event()
+                    changed.set()
+            except Exception as exc:  # a folder mid-change, a bug: one line, and the next tick tries again
+                say(f"a live stream could not be read this time: {type(exc).__name__}: {exc}")
             await asyncio.sleep(self.poll_s)
 
 
