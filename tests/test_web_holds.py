@@ -375,6 +375,8 @@ def test_a_server_started_during_the_wait_is_said_and_its_confirmation_counts(tm
     held = []
 
     def server_then_page():
+        while "Press Enter when done" not in out.getvalue():  # the prompt first, without the page
+            threading.Event().wait(0.01)
         held.append(offer_confirmations(tmp_path))
         while "can now also be confirmed" not in out.getvalue():
             threading.Event().wait(0.01)
