@@ -160,6 +160,8 @@ def serve(
     except BaseException:
         sock.close()
         raise
+    # the console offers the page from now on (before the URL is out: whoever has it may confirm)
+    held = [offer_confirmations(root) for root in app.catalog_roots] if allow_operator else []
     what = "operator steps can be confirmed from a run's page" if allow_operator else "read-only"
     print(f"labflux serve: the runs under {', '.join(run_dirs)} ({what}); Ctrl-C stops serving. Open:", flush=True)
     print(f"    {url_for(host, bound_port, token)}", flush=True)
@@ -178,7 +180,6 @@ def serve(
             flush=True,
         )
         guard.max_connections = can_hold
-    held = [offer_confirmations(root) for root in app.catalog_roots] if allow_operator else []
     config = uvicorn.Config(
         app,
         http=guarded_protocol(guard),
