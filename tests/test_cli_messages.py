@@ -113,48 +113,44 @@ def _prompt(run_dir: Path) -> str:
     return out.getvalue()
 
 
-def test_the_console_offers_the_web_page_only_when_a_server_can_confirm_the_step(tmp_path, monkeypatch):
-    from labflux.store.confirm import announce_server, servers_dir, withdraw_server
+def test_the_console_offers_the_web_page_only_when_a_server_can_confirm_the_step(tmp_path):
+    import os
 
-    monkeypatch.setenv("LABFLUX_LOCK_DIR", str(tmp_path / "locks"))
+    from labflux.store.confirm import offer_confirmations
+
     run_dir = tmp_path / "runs" / "quickstart-20260101-000000"
     run_dir.mkdir(parents=True)
     alone = _prompt(run_dir)  # issue 31: it offered the page with no server to take it
     assert "web page" not in alone and "Press Enter here when done" in alone
     assert "no labflux serve --allow-operator serves this run's folder" in alone
-    read_only = announce_server([tmp_path / "runs"], False, "http://127.0.0.1:9")  # serves it, confirms nothing
-    elsewhere = announce_server([tmp_path], True, "http://127.0.0.1:8")  # confirms, but another folder
-    servers_dir().joinpath("999999999.json").write_text(  # a server that is gone
-        '{"pid": 999999999, "folders": ["%s"], "allow_operator": true, "address": "http://gone"}' % (tmp_path / "runs"))
+    elsewhere = offer_confirmations(tmp_path)  # a server that confirms, but for another folder
     assert "web page" not in _prompt(run_dir)
-    withdraw_server(read_only)
-    withdraw_server(elsewhere)
-    serving = announce_server([tmp_path / "runs"], True, "http://127.0.0.1:8765/")
-    assert "or confirm it on the run's web page (http://127.0.0.1:8765/)" in _prompt(run_dir)
-    withdraw_server(serving)
+    os.close(elsewhere)
+    serving = offer_confirmations(tmp_path / "runs")  # as labflux serve --allow-operator does
+    assert "or confirm it on the run's web page" in _prompt(run_dir)
+    os.close(serving)
     assert "web page" not in _prompt(run_dir)
 
 
 @pytest.mark.timeout(120)
-def test_labflux_serve_allow_operator_announces_itself_while_it_serves(tmp_path, monkeypatch):
+def test_labflux_serve_allow_operator_says_it_confirms_while_it_serves(tmp_path):
     import subprocess
 
-    from labflux.store.confirm import confirming_servers
+    from labflux.store.confirm import web_can_confirm
 
-    monkeypatch.setenv("LABFLUX_LOCK_DIR", str(tmp_path / "locks"))
     runs = tmp_path / "runs"
-    (runs / "quickstart-20260101-000000").mkdir(parents=True)
+    run_dir = runs / "quickstart-20260101-000000"
+    run_dir.mkdir(parents=True)
     proc = popen(labflux_cmd("serve", runs, "--allow-operator", "--port", "0"), stdout=subprocess.PIPE,
-                 stderr=subprocess.PIPE, text=True, env=child_env(LABFLUX_LOCK_DIR=str(tmp_path / "locks")))
+                 stderr=subprocess.PIPE, text=True, env=child_env())
     try:
         assert proc.stdout.readline().startswith("labflux serve: the runs under")
-        url = proc.stdout.readline().strip()
-        (address,) = confirming_servers(runs / "quickstart-20260101-000000")
-        assert url.startswith(address) and "token" not in address
+        assert proc.stdout.readline().strip().startswith("http://")
+        assert web_can_confirm(run_dir)
     finally:
         proc.send_signal(signal.SIGINT)
         proc.wait(timeout=60)
-    assert confirming_servers(runs / "quickstart-20260101-000000") == []  # withdrawn as it stopped
+    assert not web_can_confirm(run_dir)  # no longer once it stopped
 
 
 # -- protocols list and copy ------------------------------------------------------------------------

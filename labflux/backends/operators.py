@@ -13,7 +13,6 @@ from labflux.drivers.clock import or_wall
 from labflux.drivers.errors import LinkTimeout, ProtocolError
 from labflux.errors import RigFault
 from labflux.hal import OperatorStep
-from labflux.store.confirm import confirming_servers
 
 log = logging.getLogger("labflux.recovery")
 
@@ -23,7 +22,8 @@ class ConsoleOperator:
 
     Given the run's ``door`` (``labflux.store.confirm.ConfirmationDoor``), the step may also be
     confirmed from the run's web page (``labflux serve --allow-operator``): whichever comes
-    first, Enter or the page, counts.
+    first, Enter or the page, counts. The page is offered only while such a server serves the
+    run's folder (said when one starts during the wait).
     """
 
     label = "operator"
@@ -39,10 +39,9 @@ class ConsoleOperator:
 
     def perform(self, step: OperatorStep, door=None) -> None:
         print(f"\n>>> Operator step: {step.message}", file=self._out)
-        # the page is offered only where a server serves this run and takes confirmations
-        servers = confirming_servers(door.run_dir) if door is not None else []
-        if servers:
-            how = f"Press Enter when done, or confirm it on the run's web page ({', '.join(servers)})"
+        offered = door is not None and door.web_can_confirm()  # only where a server can take it
+        if offered:
+            how = "Press Enter when done, or confirm it on the run's web page"
         elif door is not None:
             how = "Press Enter here when done (no labflux serve --allow-operator serves this run's folder)"
         else:
@@ -57,9 +56,9 @@ class ConsoleOperator:
             if line == "":
                 raise self._input_closed(step)
             return
-        self._wait(step, door)
+        self._wait(step, door, offered)
 
-    def _wait(self, step: OperatorStep, door) -> None:
+    def _wait(self, step: OperatorStep, door, offered: bool = True) -> None:
         lines = self._reader()
         if self._stale:
             self._stale = False
@@ -72,6 +71,9 @@ class ConsoleOperator:
                 if confirmed is not None:
                     self._said_elsewhere(confirmed)
                     return
+                if not offered and door.web_can_confirm():  # a server that can take it started since
+                    offered = True
+                    print(">>> It can now also be confirmed on the run's web page.", file=self._out, flush=True)
                 continue
             if line == "":
                 confirmed = door.confirmation()

@@ -34,6 +34,7 @@ def configure(parser) -> None:
         _faults,
         _guardian,
         _night,
+        _serve,
         _timescale,
         _dem,
     ):
@@ -144,6 +145,18 @@ def _timescale(bench_sub) -> None:
     q.add_argument("--seconds", type=float, default=12.0, help="wall seconds a scale (default 12)")
     q.add_argument("--busy", type=int, default=0, metavar="N", help="run N CPU-bound processes beside the bench")
     q.set_defaults(func=_lazy("timescale", "timescale_bench"))
+
+
+def _serve(bench_sub) -> None:
+    q = bench_sub.add_parser(
+        "serve", help="labflux serve pressed: API latency with idle connections and open list streams"
+    )
+    q.add_argument("--runs", type=int, default=200, help="run folders served (default 200)")
+    q.add_argument("--idle", type=int, default=1000, help="idle connections without the token (default 1000)")
+    q.add_argument("--streams", type=int, default=100, help="open list streams (default 100)")
+    q.add_argument("--calls", type=int, default=5, help="timed API calls a case; the median is reported (default 5)")
+    q.add_argument("--nofile", type=int, help="run the server under this open-file limit (e.g. 1024, a stock default)")
+    q.set_defaults(func=_lazy("serve", "serve_bench"))
 
 
 def _dem(bench_sub) -> None:

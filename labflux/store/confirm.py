@@ -7,22 +7,22 @@ and the web page's button (``labflux serve --allow-operator``) both try, and the
 creates it counts; the other finds it there. The runner then journals ``operator_confirmed``
 with who confirmed it and from where.
 
-This file is the only thing ``labflux serve`` ever writes into a run folder.
+The file is written whole under a temporary name and then linked to its own (``os.link``:
+exclusive and atomic), so a reader never finds it half written. It and its temporary name
+are the only things ``labflux serve`` ever writes into a run folder.
 
-A console prompt offers the web page only when a server can take the confirmation: a ``labflux
-serve --allow-operator`` says so while it serves (``announce_server``: a notice
-``serve/PID.json`` in ``LABFLUX_LOCK_DIR``, default ``/tmp/labflux-locks-<uid>``, beside the port
-locks; removed when it stops, ignored once its process is gone), and ``confirming_servers``
-lists the live ones that serve the folder a run is in. Otherwise the prompt says to confirm at
-the console (the page of a server started later still confirms: the door above is the same).
+Whether a web page can confirm at all: a server started with ``--allow-operator`` holds a
+shared lock on ``CONFIRMER_LOCK_NAME`` in each folder of runs it serves, for as long as it
+runs (``offer_confirmations``); the console offers the page only while one does
+(``web_can_confirm``), so it never points a person at a page that cannot take the step.
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import pathlib
-import tempfile
 
 from labflux.store.writer import utc_now
 
@@ -30,6 +30,8 @@ from labflux.store.writer import utc_now
 CONFIRMATION_NAME = "operator-{wait:04d}.confirmed.json"
 #: Who may confirm a step.
 CONFIRMERS = ("console", "web")
+#: In a folder of runs: held (shared) by each ``labflux serve --allow-operator`` serving it.
+CONFIRMER_LOCK_NAME = ".labflux-serve-confirms.lock"
 
 
 def confirmation_path(run_dir, wait: int) -> pathlib.Path:
@@ -45,15 +47,22 @@ def claim_confirmation(run_dir, wait: int, by: str, address: str | None = None) 
         raise ValueError(f"confirmed by {by!r}: must be one of {CONFIRMERS}")
     path = confirmation_path(run_dir, wait)
     record = {"wait": wait, "by": by, "address": address, "utc": utc_now()}
-    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0)
-    try:
-        fd = os.open(path, flags, 0o644)
-    except FileExistsError:
+    if path.exists() or path.is_symlink():
         return False
-    with os.fdopen(fd, "w", encoding="utf-8") as f:
-        f.write(json.dumps(record) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
+    temporary = path.with_name(f"{path.name}.{os.getpid()}-{os.urandom(4).hex()}.tmp")
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0)
+    fd = os.open(temporary, flags, 0o644)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(json.dumps(record) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        try:
+            os.link(temporary, path, follow_symlinks=False)  # exclusive: the first one made counts
+        except FileExistsError:
+            return False
+    finally:
+        os.unlink(temporary)
     return True
 
 
@@ -87,74 +96,37 @@ class ConfirmationDoor:
     def confirmation(self) -> dict | None:
         return read_confirmation(self.run_dir, self.wait)
 
-
-# -- which servers can confirm a run's steps ------------------------------------------------------
-
-
-def servers_dir() -> pathlib.Path:
-    """Where serving ``labflux serve`` processes leave their notice: ``serve/`` in the port locks'
-    folder (``LABFLUX_LOCK_DIR``, as ``drivers/locks.py``)."""
-    base = os.environ.get("LABFLUX_LOCK_DIR") or f"/tmp/labflux-locks-{os.getuid()}"
-    return pathlib.Path(base) / "serve"
+    def web_can_confirm(self) -> bool:
+        return web_can_confirm(self.run_dir)
 
 
-def announce_server(folders, allow_operator: bool, address: str) -> pathlib.Path:
-    """This process serves the runs in ``folders`` at ``address`` (its URL without the token);
-    ``allow_operator``: it confirms their operator steps. Returns the notice, for
-    ``withdraw_server``."""
-    where = servers_dir()
-    where.mkdir(parents=True, exist_ok=True)
-    notice = where / f"{os.getpid()}.json"
-    record = {
-        "pid": os.getpid(),
-        "folders": [os.path.realpath(f) for f in folders],
-        "allow_operator": bool(allow_operator),
-        "address": address,
-        "utc": utc_now(),
-    }
-    fd, tmp = tempfile.mkstemp(dir=where, prefix=f".{notice.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w", encoding="utf-8") as f:
-        f.write(json.dumps(record))
-    os.replace(tmp, notice)
-    return notice
-
-
-def withdraw_server(notice) -> None:
+def offer_confirmations(runs_dir) -> int | None:
+    """Say, for as long as this process runs (or until ``os.close`` of the returned descriptor),
+    that a web page can confirm the steps of the runs in ``runs_dir``; None where the folder
+    cannot take the lock file (read-only): then nobody is told so."""
     try:
-        pathlib.Path(notice).unlink()
+        fd = os.open(
+            pathlib.Path(runs_dir) / CONFIRMER_LOCK_NAME, os.O_RDONLY | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), 0o644
+        )
     except OSError:
-        pass
+        return None
+    fcntl.flock(fd, fcntl.LOCK_SH)
+    return fd
 
 
-def confirming_servers(run_dir) -> list[str]:
-    """The addresses of the live ``labflux serve --allow-operator`` processes on this machine
-    that serve the folder ``run_dir`` is in (its run page can confirm a step), oldest first."""
-    folder = os.path.realpath(pathlib.Path(run_dir).parent)
-    found = []
+def web_can_confirm(run_dir) -> bool:
+    """Whether a ``labflux serve --allow-operator`` serving the folder of this run runs now."""
+    path = pathlib.Path(os.path.realpath(run_dir)).parent / CONFIRMER_LOCK_NAME
     try:
-        notices = sorted(servers_dir().glob("*.json"))
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
     except OSError:
-        return []
-    for notice in notices:
-        try:
-            record = json.loads(notice.read_text(encoding="utf-8"))
-        except (OSError, ValueError):
-            continue
-        if not isinstance(record, dict) or not record.get("allow_operator"):
-            continue
-        pid = record.get("pid")
-        if not isinstance(pid, int) or not _alive(pid):
-            continue
-        if folder in (record.get("folders") or []):
-            found.append((record.get("utc") or "", str(record.get("address") or f"process {pid}")))
-    return [address for _, address in sorted(found)]
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
         return False
-    except PermissionError:  # someone else's: alive
-        return True
-    return True
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True  # a server holds it
+    except OSError:
+        return False
+    finally:
+        os.close(fd)  # closing drops a lock taken here
+    return False
