@@ -1,6 +1,6 @@
 """The closed Γ loop: a signal generator and two accelerometers made into a ``Shaker``.
 
-Practice from ``reference/instruments.md``:
+The practice it follows, in the project's own words, is docs/hardware.md, "The closed Γ loop":
 
 - the set-point is checked against the envelope before anything is driven;
 - loop check: the drive starts 20 dB below the level the nominal gain predicts, and both

@@ -232,7 +232,7 @@ class NotifySpec(_Model):
 class UncertaintySpec(_Model):
     """``[uncertainty]``: the Type B inputs of each point's uncertainty budget
     (``labflux.analysis.budget``), standard uncertainties as the GUM has them; the defaults and
-    their sources are in docs/pending/budget.md. A calibration record of the instrument (its
+    their sources are in docs/user-guide.md ("Uncertainty budget and export"). A calibration record of the instrument (its
     certificate: U / k) takes the place of a default where the rig has one."""
 
     balance_scale_relative_u: float = Field(

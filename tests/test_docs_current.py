@@ -75,3 +75,16 @@ def test_every_link_between_the_docs_leads_somewhere():
                 if anchor not in {_slug(h) for h in headings}:
                     broken.append(f"{doc.name}: {target} (no such heading)")
     assert broken == []
+
+
+def test_the_code_cites_only_documents_the_repository_holds():
+    """A docstring that sends a reader to a document names one the repository has (issue 31:
+    labflux/control.py cited a reference file that was never in it)."""
+    import re
+
+    missing = []
+    for path in [*(ROOT / "labflux").rglob("*.py"), *(ROOT / "drivers").rglob("*.py")]:
+        for cited in re.findall(r"(?<![\w/.])((?:docs|reference)/[\w./-]+\.md)", path.read_text()):
+            if not (ROOT / cited).is_file():
+                missing.append(f"{path.relative_to(ROOT)}: {cited}")
+    assert missing == []

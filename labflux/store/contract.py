@@ -81,7 +81,7 @@ def __getattr__(name: str):
 
 
 #: The uncertainty budget's summary columns (``labflux.analysis.budget``: the method, and
-#: docs/pending/budget.md), (name, unit, meaning): the combined uncertainty first (the summary
+#: docs/user-guide.md ("Uncertainty budget and export")), (name, unit, meaning): the combined uncertainty first (the summary
 #: has it beside the repeats' error), then the components, k and the sensitivities (after the
 #: repeat statistics). They are the measured Φ's. A summary written before the budget has none
 #: of them; the analysis works them out from its points and the defaults.
