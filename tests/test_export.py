@@ -142,20 +142,14 @@ def test_operator_confirmations_are_actions_by_who_confirmed(run_dir, tmp_path):
 
     copy = tmp_path / run_dir.name
     shutil.copytree(run_dir, copy, ignore=shutil.ignore_patterns(EXPORT_DIR_NAME))
-    with (copy / "journal.jsonl").open("a") as journal:  # the journal's own shape (hash chain aside: not read here)
-        journal.write(
-            json.dumps(
-                {
-                    "event": "operator_confirmed",
-                    "utc": "2026-12-25T07:00:00+00:00",
-                    "step": 0,
-                    "wait": 1,
-                    "by": "web:alice",
-                    "address": "10.0.0.7",
-                }
-            )
-            + "\n"
-        )
+    from labflux.store import RunStore
+    from labflux.store.records import Event
+
+    store = RunStore.open_existing(copy)  # through the store's writer: the journal's hash chain holds
+    store.journal(
+        Event.OPERATOR_CONFIRMED, utc="2026-12-25T07:00:00+00:00", step=0, wait=1, by="web:alice", address="10.0.0.7"
+    )
+    store.close()
     write_ro_crate(load_run(copy), tmp_path / "crate")
     from rocrate.rocrate import ROCrate
 
