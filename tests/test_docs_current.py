@@ -88,3 +88,12 @@ def test_the_code_cites_only_documents_the_repository_holds():
             if not (ROOT / cited).is_file():
                 missing.append(f"{path.relative_to(ROOT)}: {cited}")
     assert missing == []
+
+
+def test_the_quick_starts_lab_time_in_the_readmes_words_is_the_planners():
+    """The install paragraph states the quick start's lab time in words; it is the table's (the
+    planner's) figure, not a number typed once."""
+    from labflux.cli.protocols import shipped_rows
+
+    (row,) = [r for r in shipped_rows() if r.name == "quickstart"]
+    assert f"{row.lab_time} of lab time" in " ".join((ROOT / "README.md").read_text().split())
