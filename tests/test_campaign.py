@@ -105,8 +105,14 @@ def test_a_campaign_killed_mid_run_resumes_to_the_same_data(tmp_path, uninterrup
     assert len(list((folder / "runs").iterdir())) == 3
     again, first = _data(folder), _data(uninterrupted)
     assert list(again) == list(first)
+    # the repeat the kill cut is acquired again after a settle from rest, as a resumed rig does: its
+    # bed starts a few mg from where the uninterrupted run's did, which moves Φ by about 1e-6
+    # (inside the default rtol of 1e-5) and the repeats' χ², which squares their differences over
+    # their errors, by up to 3e-4 (seen once: 245.196 against 245.134)
+    scatter = ["repeat_chi2_dof", "repeat_excess_p", "repeat_excess_fraction"]
     for name in first:
-        pd.testing.assert_frame_equal(again[name], first[name])
+        pd.testing.assert_frame_equal(again[name].drop(columns=scatter), first[name].drop(columns=scatter))
+        pd.testing.assert_frame_equal(again[name][scatter], first[name][scatter], rtol=1e-3)
 
 
 def test_the_dry_run_prints_the_visits_and_their_count_both_ways(tmp_path):
