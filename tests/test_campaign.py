@@ -109,10 +109,13 @@ def test_a_campaign_killed_mid_run_resumes_to_the_same_data(tmp_path, uninterrup
     # bed starts a few mg from where the uninterrupted run's did, which moves Φ by about 1e-6
     # (inside the default rtol of 1e-5) and the repeats' χ², which squares their differences over
     # their errors, by up to 3e-4 (seen once: 245.196 against 245.134)
-    scatter = ["repeat_chi2_dof", "repeat_excess_p", "repeat_excess_fraction"]
+    # (their tail probability, tiny there, by more: compared to 1e-6 absolute)
+    scatter = ["repeat_chi2_dof", "repeat_excess_fraction"]
     for name in first:
-        pd.testing.assert_frame_equal(again[name].drop(columns=scatter), first[name].drop(columns=scatter))
-        pd.testing.assert_frame_equal(again[name][scatter], first[name][scatter], rtol=1e-3)
+        a, b = again[name], first[name]
+        pd.testing.assert_frame_equal(a.drop(columns=[*scatter, "repeat_excess_p"]), b.drop(columns=[*scatter, "repeat_excess_p"]))
+        pd.testing.assert_frame_equal(a[scatter], b[scatter], rtol=1e-3)
+        pd.testing.assert_series_equal(a["repeat_excess_p"], b["repeat_excess_p"], rtol=0, atol=1e-6)
 
 
 def test_the_dry_run_prints_the_visits_and_their_count_both_ways(tmp_path):
