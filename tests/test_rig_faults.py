@@ -325,14 +325,17 @@ def test_a_redo_the_bed_cannot_afford_gets_a_refill_first(emu, tmp_path):
     emu.write_rig = lambda path: Path(path).write_text(rig_text) and Path(path)
     rc, run, events, manifest, _ = _run(tmp_path, emu)
     (abandoned,) = _assert_recovered(rc, run, events, manifest)
-    names = [e["event"] for e in events]
     extra = [e for e in events if e["event"] == "operator_step_extra"]
-    assert len(extra) == 1 and extra[0]["kind"] == "refill" and extra[0]["step"] == abandoned["step"]
+    # the abandoned attempt's grains are refilled before its redo; on a busy machine the emulators
+    # fall behind their time scale, repeats last longer in rig time and other repeats may need an
+    # extra refill too (seen: 4 in a full suite at load 7), each a refill, none a lost repeat
+    assert extra and all(e["kind"] == "refill" for e in extra)
+    (for_the_redo,) = [e for e in extra if e["step"] == abandoned["step"]]
     redo = next(e for e in events if e["event"] == "step_done" and e.get("step") == abandoned["step"])
-    assert names.index("repeat_abandoned") < names.index("operator_step_extra") < events.index(redo)
+    assert events.index(abandoned) < events.index(for_the_redo) < events.index(redo)
     assert redo["bed_start_layers"] >= 20.0  # the redo starts above the floor
     planned = sum(1 for e in events if e["event"] == "step_done" and e.get("kind") in ("prepare", "refill"))
-    assert len(emu.operator.steps) == planned + 1  # the emulated operator did the extra refill
+    assert len(emu.operator.steps) == planned + len(extra)  # the emulated operator did the extra refills
 
 
 @pytest.mark.timeout(90)
