@@ -10,6 +10,7 @@ campaign, with the rig left as the run left it, and the command that resumes the
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -17,7 +18,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from labflux.campaigns.journal import CampaignEvent, CampaignJournal
+from labflux.campaigns.journal import TIMETABLE_NAME, CampaignEvent, CampaignJournal
 from labflux.campaigns.spec import CampaignSpec, digest, load_campaign, resolve
 from labflux.errors import UserError
 from labflux.protocol import visits as visits_of
@@ -78,12 +79,44 @@ class CampaignResult:
     status: str = "complete"
 
 
-def dry_run(path: str | Path, say: Callable[[str], None]) -> None:
+#: The version of ``TIMETABLE_NAME``'s shape.
+TIMETABLE_SCHEMA = 1
+
+
+@dataclass
+class CampaignTimetable:
+    """What the dry run says of a campaign: a line a run, the campaign's line, its timetable of
+    visits (a line a visit) and the timetable's summary."""
+
+    run_lines: list[str]
+    campaign_line: str
+    visit_lines: list[str]
+    visits_summary: str | None
+
+    def lines(self) -> list[str]:
+        out = [*self.run_lines, self.campaign_line]
+        if self.visit_lines:
+            out += ["Timetable of visits:", *("  " + line for line in self.visit_lines)]
+        if self.visits_summary:
+            out.append(self.visits_summary)
+        return out
+
+    def to_json(self) -> dict:
+        return {
+            "schema": TIMETABLE_SCHEMA,
+            "runs": self.run_lines,
+            "campaign": self.campaign_line,
+            "visits": self.visit_lines,
+            "summary": self.visits_summary,
+        }
+
+
+def campaign_timetable(campaign: Campaign) -> CampaignTimetable:
     """Each run's points, lab time and visits, then the campaign's timetable of visits, back to
     back (the second run starting when the first ends); nothing is driven or written."""
-    campaign = Campaign.load(path)
     offset_s, total_before, total_after, all_visits = 0.0, 0, 0, []
     start = None
+    run_lines: list[str] = []
     for entry in campaign.entries:
         prepared = campaign.prepare(entry)
         plan = prepared.plan
@@ -92,13 +125,15 @@ def dry_run(path: str | Path, say: Callable[[str], None]) -> None:
         if start is None:
             start = visits_of.start_clock_s(rig.visits)
         if plan.adaptive:
-            say(f"{entry.index}. {plan.protocol.name}: adaptive, up to its budget; its visits follow its choices")
+            run_lines.append(
+                f"{entry.index}. {plan.protocol.name}: adaptive, up to its budget; its visits follow its choices"
+            )
             continue
         before, after = visits_of.as_needed_and_batched(plan.protocol, rig, prepared.backend.planning_flux_model())
         chosen = after if rig.visits.batch else before
         timed = visits_of.timetable(plan, rig.visits, start + offset_s)
         all_visits += [(offset_s, v) for v in timed.visits]
-        say(
+        run_lines.append(
             f"{entry.index}. {plan.protocol.name}: {len(plan.points)} points, {plan.n_acquisitions} acquisitions, "
             f"lab time {format_lab_time(plan.duration_s)}; visits {len(before.visits)} as needed, "
             f"{len(after.visits)} batched ({len(chosen.visits)} planned)"
@@ -106,19 +141,32 @@ def dry_run(path: str | Path, say: Callable[[str], None]) -> None:
         total_before += len(before.visits)
         total_after += len(after.visits)
         offset_s += timed.end_s
-    say(
+    campaign_line = (
         f"Campaign {campaign.spec.name}: {len(campaign.entries)} runs, {format_lab_time(offset_s)} from start to end; "
         f"visits {total_before} with each step when it is needed, {total_after} batched"
     )
+    visit_lines: list[str] = []
+    summary = None
     if all_visits:
         shifted = [replace(v, due_s=v.due_s + dt, at_s=v.at_s + dt) for dt, v in all_visits]
         spec = campaign.spec.visits or VisitsSpec()
         whole = visits_of.Timetable(shifted, start or 0.0, offset_s, offset_s, spec)
-        say("Timetable of visits:")
-        for line in whole.lines():
-            say("  " + line)
-        say(whole.summary())
+        visit_lines, summary = list(whole.lines()), whole.summary()
+    return CampaignTimetable(run_lines, campaign_line, visit_lines, summary)
+
+
+def dry_run(path: str | Path, say: Callable[[str], None]) -> None:
+    """The campaign's ``campaign_timetable``, said line by line; nothing is driven or written."""
+    for line in campaign_timetable(Campaign.load(path)).lines():
+        say(line)
     say("Dry run: nothing was driven and no files were written.")
+
+
+def _write_timetable(campaign: Campaign, folder: Path) -> None:
+    """The timetable of visits as the campaign starts, for the web page (which does not plan)."""
+    table = campaign_timetable(campaign)
+    data = json.dumps(table.to_json(), indent=1) + "\n"
+    atomic_write_bytes(folder / TIMETABLE_NAME, data.encode("utf-8"))
 
 
 def _new_folder(out: Path, name: str) -> Path:
@@ -170,6 +218,7 @@ def run_campaign(
     if resume is None:
         folder = _new_folder(Path(out), campaign.spec.name)
         atomic_write_bytes(folder / COPY_NAME, campaign.data)
+        _write_timetable(campaign, folder)
         journal = CampaignJournal(folder)
         journal.append(
             CampaignEvent.STARTED,

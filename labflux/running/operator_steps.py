@@ -72,12 +72,15 @@ class OperatorSteps:
         self.store.journal(
             Event.OPERATOR_CONFIRMED,
             sync=True,
-            **OperatorConfirmed(i, wait, confirmed.get("by"), confirmed.get("address")).fields(),
+            **OperatorConfirmed(
+                i, wait, confirmed.get("by"), confirmed.get("address"), _user(confirmed.get("user"))
+            ).fields(),
         )
         log.info(
-            "operator step %d confirmed: %s%s",
+            "operator step %d confirmed: %s%s%s",
             i,
             confirmed.get("by"),
+            f" ({_user(confirmed.get('user'))})" if _user(confirmed.get("user")) else "",
             f", from {confirmed['address']}" if confirmed.get("address") else "",
         )
 
@@ -119,3 +122,8 @@ class OperatorSteps:
             **OperatorStepExtra(i, extra.kind, extra.message).fields(),
             **bed.estimate().fields(),
         )
+
+
+def _user(name) -> str | None:
+    """The web page's person as the confirmation names them (a name only: at most 64 characters)."""
+    return name[:64] if isinstance(name, str) and name else None

@@ -40,13 +40,16 @@ def confirmation_path(run_dir, wait: int) -> pathlib.Path:
     return pathlib.Path(run_dir) / CONFIRMATION_NAME.format(wait=wait)
 
 
-def claim_confirmation(run_dir, wait: int, by: str, address: str | None = None) -> bool:
-    """Confirm wait ``wait`` of the run in ``run_dir`` as ``by`` (from ``address``); False when it
-    was already confirmed (by whoever came first). Never follows a symlink, never overwrites."""
+def claim_confirmation(run_dir, wait: int, by: str, address: str | None = None, user: str | None = None) -> bool:
+    """Confirm wait ``wait`` of the run in ``run_dir`` as ``by`` (from ``address``; ``user``: the
+    web page's person, ``labflux serve``'s user name); False when it was already confirmed (by
+    whoever came first). Never follows a symlink, never overwrites."""
     if by not in CONFIRMERS:
         raise ValueError(f"confirmed by {by!r}: must be one of {CONFIRMERS}")
     path = confirmation_path(run_dir, wait)
     record = {"wait": wait, "by": by, "address": address, "utc": utc_now()}
+    if user is not None:
+        record["user"] = user
     if path.exists() or path.is_symlink():
         return False
     temporary = path.with_name(f"{path.name}.{os.getpid()}-{os.urandom(4).hex()}.tmp")
@@ -90,8 +93,8 @@ class ConfirmationDoor:
         self.run_dir = pathlib.Path(run_dir)
         self.wait = wait
 
-    def claim(self, by: str, address: str | None = None) -> bool:
-        return claim_confirmation(self.run_dir, self.wait, by, address)
+    def claim(self, by: str, address: str | None = None, user: str | None = None) -> bool:
+        return claim_confirmation(self.run_dir, self.wait, by, address, user)
 
     def confirmation(self) -> dict | None:
         return read_confirmation(self.run_dir, self.wait)

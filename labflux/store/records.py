@@ -16,7 +16,9 @@ Schema versions:
 - 3: every record ends with ``seq`` and ``prev``, its place in the journal and the hash of the
   line before it (``labflux.store.chain``); the manifest and the summary keep the journal's
   head. v1 and v2 journals have no chain and read as before ("not chained (written before v3)");
-  one resumed by this code is chained from its first new line on.
+  one resumed by this code is chained from its first new line on. ``operator_confirmed`` gained
+  ``user`` (the web page's person, ``labflux serve``'s named tokens) within v3: a line without it
+  reads as None (the confirmer was the console, or a page of a server without users).
 
 A record's ``fields()`` are the journal line's fields in their order (``event`` and ``utc`` are
 the store's); ``from_fields`` reads a line of any version.
@@ -309,6 +311,8 @@ class OperatorConfirmed(JournalRecord):
     wait: int
     by: str | None = None  #: the console, or the web page's operator
     address: str | None = None
+    #: the web page's person (``labflux serve``'s user, "shared": its own token); absent before it
+    user: str | None = None
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,7 @@
 """``labflux serve``: the run folders in a web browser, live, read-only (a token guards every
 request). ``catalog`` finds runs and files safely, ``views`` turns watch's frames into JSON,
-``auth`` keeps the token, ``gate`` checks it on every request and bounds bodies, ``guard``
+``auth`` keeps the token, ``users`` the named tokens and their roles, ``actions`` what a person
+does (stop, start, resume, journaled), ``campaigns`` the campaign folders, ``gate`` checks it on every request and bounds bodies, ``guard``
 bounds connections and streams, ``feeds`` shares each live stream among its clients, ``app``
 is the Starlette app, ``server`` runs it under uvicorn.
 
@@ -21,6 +22,8 @@ def serve(
     allow_operator: bool = False,
     max_connections: int | None = None,
     max_streams_per_client: int | None = None,
+    users_file=None,
+    generator_model=None,
 ) -> int:
     """Serve the runs under ``run_dirs`` until Ctrl-C; prints the URL with its token."""
     try:
@@ -38,4 +41,6 @@ def serve(
         allow_operator=allow_operator,
         max_connections=max_connections,
         max_streams_per_client=max_streams_per_client,
+        users_file=users_file,
+        generator_model=generator_model,
     )

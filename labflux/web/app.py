@@ -10,7 +10,18 @@ Endpoints (nothing else answers but 404/405)::
     GET  /api/runs/<id>                    one run as JSON
     GET  /api/stream                       the list, sent again whenever it changes (SSE)
     GET  /api/runs/<id>/stream             one run, sent again whenever its folder changes (SSE)
-    POST /api/runs/<id>/operator           confirm the waiting operator step (--allow-operator)
+    GET  /api/me                           who the token is: name, role, what it may do
+    GET  /api/campaigns                    the campaigns (folders with a campaign.jsonl), their runs, timetables
+    GET  /api/queue                        the queued protocols and campaigns (queue/*.toml)
+    POST /api/runs/<id>/operator           confirm the waiting operator step (an operator)
+    POST /api/runs/<id>/stop               stop the run, as labflux stop (an operator)
+    POST /api/runs/<id>/resume             resume the stopped run (an admin)
+    POST /api/campaigns/<id>/resume        resume the stopped campaign (an admin)
+    POST /api/queue/start                  start a queued protocol or campaign, {"name": FILE} (an admin)
+
+Who may do what is the token's role (``labflux.web.users``); every POST needs the token in a
+header (a cross-site form cannot send one) and is journaled with who and when
+(``labflux.web.actions``).
 
 The streams are shared (``labflux.web.feeds``): one task a thing watched polls the folders'
 sizes and times (``folder_signature``: a few ``stat`` calls each ``POLL_S``) and reads a frame
@@ -43,11 +54,14 @@ from starlette.routing import Route
 from labflux.errors import UserError
 from labflux.store.confirm import claim_confirmation
 from labflux.watch.frame import folder_signature, read_frame
-from labflux.web import auth
+from labflux.web import actions, auth
+from labflux.web.campaigns import campaign_folders, campaign_json, find_campaign, resume_campaign_words
 from labflux.web.catalog import Catalog, run_file
 from labflux.web.feeds import RUNNING_REFRESH_S, Feed, Feeds
-from labflux.web.gate import BodyRefused, TokenGate, read_small_json
+from labflux.web.gate import TOKEN_KEY, BodyRefused, TokenGate, identity_of, read_small_json
+from labflux.web.gate import say as say_error
 from labflux.web.guard import ConnectionGuard
+from labflux.web.users import ABILITIES, CONFIRM, RESUME, START, STOP, UserBook
 from labflux.web.views import public, read_detail, read_row, stray_row
 
 STATIC_DIR = pathlib.Path(__file__).parent / "static"
@@ -65,22 +79,47 @@ INLINE_TYPES = {
 }
 
 
-def create_app(run_dirs, token: str, port: int = 8765, allow_operator: bool = False, guard=None) -> TokenGate:
+def create_app(
+    run_dirs,
+    token: str,
+    port: int = 8765,
+    allow_operator: bool = False,
+    guard=None,
+    users_file=None,
+    generator_model=None,
+) -> TokenGate:
     """The app for the runs under ``run_dirs`` (a Starlette app behind ``TokenGate``); ``token``
-    is required of every request; ``guard`` (a ``ConnectionGuard``; a default one if None)
-    bounds the live streams a client holds."""
+    (the shared one: an observer, an operator with ``allow_operator``) or a token of
+    ``users_file`` is required of every request; ``guard`` (a ``ConnectionGuard``; a default one
+    if None) bounds the live streams a client holds; ``generator_model`` (the hardware rig
+    file's ``GeneratorConfig``, given by the CLI) lets a stop send the off over a hardware run's
+    generator port as ``labflux stop`` does."""
     catalog = Catalog(run_dirs)
     guard = guard if guard is not None else ConnectionGuard()
+    book = UserBook(token, "operator" if allow_operator else "observer", users_file)
+    confirms = allow_operator or bool(book.roles() & {"operator", "admin"})
     pages = {name: (STATIC_DIR / name).read_text(encoding="utf-8") for name in ("index.html", "run.html")}
-    # the page sends the token back in a header to confirm a step (a cross-site form cannot)
-    pages["run.html"] = pages["run.html"].replace("{{operator_token}}", token if allow_operator else "")
+
+    def page(name: str, request: Request) -> Response:
+        # the page sends the token back in a header to act (a cross-site form cannot): only a
+        # token that may act is put in it, and only in its own holder's page
+        identity = identity_of(request)
+        acts = bool(ABILITIES.get(identity.role))
+        text = (
+            pages[name]
+            .replace("{{operator_token}}", request.scope[TOKEN_KEY] if acts else "")
+            .replace("{{role}}", identity.role)
+            .replace("{{user}}", identity.name)
+        )
+        return Response(text, media_type="text/html")
+
     static = {
         p.relative_to(STATIC_DIR).as_posix(): p
         for p in STATIC_DIR.rglob("*")
         if p.is_file() and not p.name.endswith(".html")
     }
 
-    rows_cache, details_cache = FrameCache(read_row), FrameCache(lambda ref: _detail(ref, allow_operator))
+    rows_cache, details_cache = FrameCache(read_row), FrameCache(lambda ref: _detail(ref, confirms))
     roots = catalog.roots
     feeds = Feeds()
 
@@ -101,11 +140,11 @@ def create_app(run_dirs, token: str, port: int = 8765, allow_operator: bool = Fa
         return ref
 
     async def index(request: Request):
-        return Response(pages["index.html"], media_type="text/html")
+        return page("index.html", request)
 
     async def run_page(request: Request):
         found(request)
-        return Response(pages["run.html"], media_type="text/html")
+        return page("run.html", request)
 
     async def static_file(request: Request):
         path = static.get(request.path_params["name"])
@@ -173,18 +212,37 @@ def create_app(run_dirs, token: str, port: int = 8765, allow_operator: bool = Fa
             ),
         )
 
-    async def confirm_operator(request: Request):
-        ref = found(request)
-        if not allow_operator:
-            return JSONResponse(
-                {"error": "this server does not confirm operator steps (start it with --allow-operator)"},
-                status_code=403,
-            )
+    def acting(request: Request, ability: str):
+        """(who, None) when the request may do ``ability``, else (None, the 403 to answer)."""
+        identity = identity_of(request)
+        if not identity.may(ability):
+            if ability == CONFIRM and identity.name == "shared":
+                why = "this server does not confirm operator steps (start it with --allow-operator)"
+            else:
+                needs = "an operator or an admin" if ability in (CONFIRM, STOP) else "an admin"
+                why = f"{identity.name} is {identity.role}: to {ability} needs {needs}"
+            return None, JSONResponse({"error": why}, status_code=403)
         header = auth.bearer(request.headers.get("authorization")) or request.headers.get(auth.TOKEN_HEADER)
-        if not auth.same_token(header, token):
-            return JSONResponse(
+        if not auth.same_token(header, request.scope[TOKEN_KEY]):
+            return None, JSONResponse(
                 {"error": "the token must come in a header (X-Labflux-Token or Authorization)"}, status_code=403
             )
+        return identity, None
+
+    def address_of(request: Request) -> str | None:
+        return request.client.host if request.client else None
+
+    async def logged(root, identity, address, action, target, outcome, **more) -> None:
+        try:
+            await run_in_threadpool(actions.journal_action, root, identity, address, action, target, outcome, **more)
+        except OSError as exc:  # the folder read-only or full: said, the action stands
+            say_error(f"the actions log of {root}: {exc}")
+
+    async def confirm_operator(request: Request):
+        ref = found(request)
+        identity, refused = acting(request, CONFIRM)
+        if refused is not None:
+            return refused
         try:
             body = await read_small_json(request)
         except BodyRefused as exc:
@@ -198,10 +256,103 @@ def create_app(run_dirs, token: str, port: int = 8765, allow_operator: bool = Fa
         waiting = frame.operator_wait
         if waiting is None or waiting.wait != wait:
             return JSONResponse({"error": "no such operator step is waiting"}, status_code=409)
-        address = request.client.host if request.client else None
-        if not await run_in_threadpool(claim_confirmation, ref.path, wait, "web", address):
+        address = address_of(request)
+        if not await run_in_threadpool(claim_confirmation, ref.path, wait, "web", address, identity.name):
             return JSONResponse({"error": "already confirmed", "confirmed": waiting.confirmed}, status_code=409)
-        return JSONResponse({"confirmed": True, "wait": wait, "by": "web", "address": address})
+        await logged(ref.root, identity, address, CONFIRM, ref.run_id, "confirmed", wait=wait)
+        return JSONResponse({"confirmed": True, "wait": wait, "by": "web", "user": identity.name, "address": address})
+
+    async def stop_run(request: Request):
+        ref = found(request)
+        identity, refused = acting(request, STOP)
+        if refused is not None:
+            return refused
+        address = address_of(request)
+        try:
+            said = await run_in_threadpool(actions.stop, ref.path, identity, address, generator_model)
+        except UserError as exc:
+            return JSONResponse({"error": str(exc)}, status_code=409)
+        await logged(ref.root, identity, address, STOP, ref.run_id, said["state"])
+        return JSONResponse(public({"stopped": ref.run_id, "by": identity.name, **said}, roots))
+
+    async def resume_run(request: Request):
+        ref = found(request)
+        identity, refused = acting(request, RESUME)
+        if refused is not None:
+            return refused
+        address = address_of(request)
+        row = await run_in_threadpool(rows_cache.read, ref)
+        try:
+            said = await run_in_threadpool(
+                actions.resume_run, ref.path, row.get("status"), row.get("status") == "running", identity, address
+            )
+        except actions.Refused as exc:
+            await logged(ref.root, identity, address, RESUME, ref.run_id, f"refused: {exc}")
+            return JSONResponse(public({"error": str(exc)}, roots), status_code=exc.status)
+        await logged(ref.root, identity, address, RESUME, ref.run_id, "started", pid=said["pid"])
+        return JSONResponse(public(said, roots))
+
+    def campaigns() -> list[dict]:
+        return public([{**campaign_json(cid, path)} for cid, path, _ in campaign_folders(roots)], roots)
+
+    async def api_campaigns(request: Request):
+        return JSONResponse({"campaigns": await run_in_threadpool(campaigns)})
+
+    async def resume_campaign(request: Request):
+        identity, refused = acting(request, RESUME)
+        if refused is not None:
+            return refused
+        cid = request.path_params["campaign_id"]
+        folder = find_campaign(roots, cid)
+        if folder is None:
+            raise _NotFound("no such campaign")
+        address = address_of(request)
+        shown = await run_in_threadpool(campaign_json, cid, folder)
+        if shown["status"] != "stopped":
+            return JSONResponse({"error": f"the campaign is {shown['status']}: nothing to resume"}, status_code=409)
+        try:
+            words = resume_campaign_words(folder)
+            pid, _ = await run_in_threadpool(actions.spawn, words, folder, f".resume.{int(time.time())}")
+        except (ValueError, actions.Refused) as exc:
+            await logged(folder.parent, identity, address, RESUME, cid, f"refused: {exc}")
+            return JSONResponse(public({"error": str(exc)}, roots), status_code=409)
+        await logged(folder.parent, identity, address, RESUME, cid, "started", pid=pid)
+        return JSONResponse(public({"resumed": cid, "pid": pid}, roots))
+
+    def queue() -> list[dict]:
+        return [{**e, "root": i} for i, root in enumerate(roots) for e in actions.queue_entries(root)]
+
+    async def api_queue(request: Request):
+        return JSONResponse(public({"queue": await run_in_threadpool(queue)}, roots))
+
+    async def start_queued(request: Request):
+        identity, refused = acting(request, START)
+        if refused is not None:
+            return refused
+        try:
+            body = await read_small_json(request)
+        except BodyRefused as exc:
+            return JSONResponse({"error": str(exc)}, status_code=exc.status)
+        name = body.get("name") if isinstance(body, dict) else None
+        if not isinstance(name, str):
+            return JSONResponse({"error": 'the body must be JSON {"name": "FILE.toml"}'}, status_code=400)
+        root = next((r for r in roots if any(e["name"] == name for e in actions.queue_entries(r))), None)
+        if root is None:
+            return JSONResponse({"error": f"no such queued file: {name[:100]}"}, status_code=404)
+        address = address_of(request)
+        try:
+            said = await run_in_threadpool(actions.start_queued, root, name, identity, address)
+        except actions.Refused as exc:
+            await logged(root, identity, address, START, name, f"refused: {exc}")
+            return JSONResponse(public({"error": str(exc)}, roots), status_code=exc.status)
+        await logged(root, identity, address, START, name, "started", pid=said["pid"], kind=said["kind"])
+        return JSONResponse(public(said, roots))
+
+    async def me(request: Request):
+        identity = identity_of(request)
+        return JSONResponse(
+            {"name": identity.name, "role": identity.role, "may": sorted(ABILITIES.get(identity.role, ()))}
+        )
 
     async def not_found(request: Request, exc):
         return PlainTextResponse(f"404 Not Found: {exc}\n", status_code=404)
@@ -216,10 +367,18 @@ def create_app(run_dirs, token: str, port: int = 8765, allow_operator: bool = Fa
         Route("/api/runs/{run_id}", api_run, methods=["GET"]),
         Route("/api/runs/{run_id}/stream", stream_run, methods=["GET"]),
         Route("/api/runs/{run_id}/operator", confirm_operator, methods=["POST"]),
+        Route("/api/runs/{run_id}/stop", stop_run, methods=["POST"]),
+        Route("/api/runs/{run_id}/resume", resume_run, methods=["POST"]),
+        Route("/api/me", me, methods=["GET"]),
+        Route("/api/campaigns", api_campaigns, methods=["GET"]),
+        Route("/api/campaigns/{campaign_id}/resume", resume_campaign, methods=["POST"]),
+        Route("/api/queue", api_queue, methods=["GET"]),
+        Route("/api/queue/start", start_queued, methods=["POST"]),
     ]
     app = Starlette(routes=routes, exception_handlers={_NotFound: not_found})
     app.state.feeds, app.state.guard = feeds, guard  # for the tests and the bench
-    gate = TokenGate(app, token, port, guard)
+    gate = TokenGate(app, token, port, guard, book)
+    gate.confirms = confirms  # whether a page can confirm a step (the server tells the console)
     gate.catalog_roots = roots  # the served folders, resolved (the server marks them for the console)
     return gate
 

@@ -1,5 +1,6 @@
 """The ASGI gate in front of ``labflux serve``'s app: the token on every request (one value a
-request), request bodies bounded, the security headers on every answer, and an error in the
+request; the shared token or a user's, ``labflux.web.users``: who it is goes into the request's
+scope, ``identity_of``), request bodies bounded, the security headers on every answer, and an error in the
 app answered 500 with one line on stderr, never a traceback.
 
 What a request may carry (``labflux.web.auth``): the token as ``?token=``, in the port's cookie,
@@ -20,6 +21,7 @@ from starlette.requests import Request
 from starlette.responses import PlainTextResponse, RedirectResponse
 
 from labflux.web import auth
+from labflux.web.users import Identity, UserBook
 
 #: The largest request body read [bytes]: the one body the server takes is ``{"wait": N}``.
 MAX_BODY_BYTES = 4096
@@ -33,6 +35,13 @@ SECURITY_HEADERS = {
     "Cache-Control": "no-store",
 }
 _SECURITY_NAMES = {h.lower() for h in SECURITY_HEADERS}
+#: Where the gate leaves, in the request's scope, who it is (``Identity``) and the token it showed.
+IDENTITY_KEY, TOKEN_KEY = "labflux.identity", "labflux.token"
+
+
+def identity_of(request: Request) -> Identity:
+    """Who sent ``request`` (the gate let it in)."""
+    return request.scope[IDENTITY_KEY]
 
 
 def say(line: str) -> None:
@@ -70,12 +79,15 @@ class TokenGate:
     """ASGI middleware: every HTTP request needs the token, else 401 and nothing of a run.
     ``guard`` (a ``ConnectionGuard`` or None) hears of each request that passed."""
 
-    def __init__(self, app, token: str, port: int, guard=None):
+    def __init__(self, app, token: str, port: int, guard=None, book=None):
         self.app = app
         self.token = token
+        #: the tokens it knows and who each is (``labflux.web.users``); the shared token alone if None
+        self.book = book if book is not None else UserBook(token)
         self.cookie = auth.cookie_name(port)
         self.guard = guard
         self.catalog_roots: list = []  #: the served folders (set by ``create_app``)
+        self.confirms = False  #: whether some token may confirm a step (set by ``create_app``)
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -86,7 +98,8 @@ class TokenGate:
         if two:
             await self._refuse(scope, receive, send, 400, "400 Bad Request: one token value a request (it came twice)")
             return
-        if not auth.same_token(given, self.token):
+        identity = self.book.who(given)
+        if identity is None:
             response = PlainTextResponse(
                 "401 Unauthorized: this labflux server needs its access token (open the URL it printed, "
                 "or send Authorization: Bearer TOKEN)\n",
@@ -108,10 +121,11 @@ class TokenGate:
             rest = [(k, v) for k, v in request.query_params.multi_items() if k != "token"]
             target = request.url.path + (f"?{urlencode(rest)}" if rest else "")
             redirect = RedirectResponse(target, status_code=303, headers=SECURITY_HEADERS)
-            redirect.set_cookie(self.cookie, self.token, httponly=True, samesite="strict", path="/")
+            redirect.set_cookie(self.cookie, given or "", httponly=True, samesite="strict", path="/")
             await redirect(scope, receive, send)
             return
 
+        scope[IDENTITY_KEY], scope[TOKEN_KEY] = identity, given
         started = False
 
         async def send_with_headers(message):

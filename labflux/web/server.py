@@ -141,6 +141,8 @@ def serve(
     allow_operator: bool = False,
     max_connections: int | None = None,
     max_streams_per_client: int | None = None,
+    users_file=None,
+    generator_model=None,
 ) -> int:
     guard = ConnectionGuard()
     if max_connections is not None:
@@ -156,13 +158,16 @@ def serve(
     sock = bind(host, port)
     bound_port = sock.getsockname()[1]  # --port 0: the one the system chose
     try:
-        app = create_app(run_dirs, token, bound_port, allow_operator, guard)  # a missing folder stops here (exit 2)
+        # a missing folder, a users file others may read: stops here (exit 2)
+        app = create_app(run_dirs, token, bound_port, allow_operator, guard, users_file, generator_model)
     except BaseException:
         sock.close()
         raise
     # the console offers the page from now on (before the URL is out: whoever has it may confirm)
-    held = [offer_confirmations(root) for root in app.catalog_roots] if allow_operator else []
+    held = [offer_confirmations(root) for root in app.catalog_roots] if app.confirms else []
     what = "operator steps can be confirmed from a run's page" if allow_operator else "read-only"
+    if users_file is not None and app.book.roles() - {app.book.shared.role}:
+        what += f"; the users of {users_file} act as their roles allow"
     print(f"labflux serve: the runs under {', '.join(run_dirs)} ({what}); Ctrl-C stops serving. Open:", flush=True)
     print(f"    {url_for(host, bound_port, token)}", flush=True)
     if host not in ("127.0.0.1", "localhost", "::1"):

@@ -4,6 +4,10 @@
 
 const runId = decodeURIComponent(location.pathname.split("/")[2] || "");
 const operatorToken = (document.querySelector('meta[name="labflux-operator-token"]') || {}).content || "";
+const role = (document.querySelector('meta[name="labflux-role"]') || {}).content || "observer";
+const userName = (document.querySelector('meta[name="labflux-user"]') || {}).content || "";
+// what the token may do (labflux.web.users): an operator confirms and stops, an admin also resumes
+const mayAct = role === "operator" || role === "admin";
 // for the browser tests: one object a page load, and how many frames it has drawn
 window.labfluxPage = {loaded: Date.now(), updates: 0, status: null, plots: null};
 
@@ -205,14 +209,16 @@ function drawOperator(r) {
   const note = document.getElementById("operator-note");
   if (op.confirmed) {
     button.hidden = true;
-    note.textContent = `Confirmed (${op.confirmed.by}${op.confirmed.address ? " from " + op.confirmed.address : ""}); the run goes on.`;
-  } else if (r.operator_allowed && operatorToken) {
+    note.textContent = `Confirmed (${op.confirmed.by}${op.confirmed.user ? " " + op.confirmed.user : ""}${op.confirmed.address ? " from " + op.confirmed.address : ""}); the run goes on.`;
+  } else if (mayAct && operatorToken) {
     button.hidden = false; button.disabled = confirming === op.wait;
     button.dataset.wait = op.wait;
     if (confirming !== op.wait) note.textContent = "Confirm only once the step is done at the rig (the console's Enter does the same; the first counts).";
   } else {
     button.hidden = true;
-    note.textContent = "Confirm it at the run's console (this server was not started with --allow-operator).";
+    note.textContent = r.operator_allowed
+      ? `Confirm it at the run's console, or ask an operator (${userName} is ${role}).`
+      : "Confirm it at the run's console (this server was not started with --allow-operator).";
   }
 }
 
@@ -232,6 +238,38 @@ async function confirmStep() {
   } catch (err) {
     note.textContent = `Not confirmed: ${err}`; confirming = null; button.disabled = false;
   }
+}
+
+let acting = false;
+
+function drawActions(r) {
+  // offered only to a token that may act: the server refuses the rest anyway (403)
+  const stop = document.getElementById("stop"), resume = document.getElementById("resume");
+  stop.hidden = !(mayAct && operatorToken && r.status === "running");
+  const stopped = r.status !== "running" && r.status !== "complete" && r.status !== "unreadable";
+  resume.hidden = !(role === "admin" && operatorToken && stopped && r.resume_command);
+  stop.disabled = resume.disabled = acting;
+}
+
+async function act(what, confirmText) {
+  if (acting || !window.confirm(confirmText)) return;
+  const note = document.getElementById("action-note");
+  acting = true; drawActions(window.labfluxPage.last || {});
+  note.textContent = what === "stop" ? "stopping… (as labflux stop: the run ramps the shaker down and off)" : "resuming…";
+  try {
+    const res = await fetch(`/api/runs/${encodeURIComponent(runId)}/${what}`, {
+      method: "POST", credentials: "same-origin",
+      headers: {"Content-Type": "application/json", "X-Labflux-Token": operatorToken}, body: "{}",
+    });
+    const body = await res.json().catch(() => ({}));
+    if (!res.ok) note.textContent = `Not done: ${body.error || res.status}`;
+    else if (what === "stop") note.textContent = `Stopped by ${body.by}: output ${body.state}. ${(body.lines || []).join(" · ")}`;
+    else note.textContent = `Resumed (process ${body.pid}): ${body.command}`;
+    window.labfluxPage.action = {what, status: res.status, body};
+  } catch (err) {
+    note.textContent = `Not done: ${err}`;
+  }
+  acting = false; drawActions(window.labfluxPage.last || {});
 }
 
 function drawFiles(r) {
@@ -263,6 +301,8 @@ function draw(r) {
     drawFiles(r);
   }
   drawOperator(r);
+  drawActions(r);
+  window.labfluxPage.last = r;
   if (!window.labfluxPage.updates) window.labfluxPage.firstDrawMs = performance.now();
   window.labfluxPage.updates += 1;
   window.labfluxPage.status = r.status;
@@ -272,5 +312,10 @@ document.addEventListener("DOMContentLoaded", () => {
   makePlots();
   window.labfluxPage.plots = plots;
   document.getElementById("confirm").addEventListener("click", confirmStep);
+  document.getElementById("who").textContent = userName ? ` ${userName} · ${role}` : "";
+  document.getElementById("stop").addEventListener("click",
+    () => act("stop", "Stop this run now? The shaker is ramped down and switched off; the run can be resumed."));
+  document.getElementById("resume").addEventListener("click",
+    () => act("resume", "Resume this run from where it stopped?"));
   liveStream(`/api/runs/${encodeURIComponent(runId)}/stream`, draw);
 });
