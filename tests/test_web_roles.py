@@ -262,3 +262,16 @@ def test_a_stopped_campaign_is_offered_to_resume_and_an_observer_may_not(tmp_pat
         res = client.post(f"/api/campaigns/{folder.name}/resume", headers=_bearer(token), json={})
         assert res.status_code == 403
     assert os.listdir(folder) == ["campaign.jsonl"]
+
+
+def test_opening_another_person_s_address_in_the_same_browser_signs_in_as_them(tmp_path, runs):
+    users_file = tmp_path / "users.json"
+    observer, operator = _add(users_file, "olga", "observer"), _add(users_file, "ada", "operator")
+    with _client(runs, users_file) as client:
+        client.cookies.set("labflux_token_8765", observer)
+        res = client.get(f"/?token={operator}", follow_redirects=False)
+        assert res.status_code == 303 and f"labflux_token_8765={operator}" in res.headers["set-cookie"]
+        client.cookies.set("labflux_token_8765", operator)
+        assert client.get("/api/me").json()["name"] == "ada"
+        # a header and a cookie that differ are still two values: refused
+        assert client.get("/api/me", headers=_bearer(observer)).status_code == 400

@@ -66,12 +66,15 @@ def _cookie_values(request: Request, name: str) -> list[str | None]:
 
 
 def presented(request: Request, cookie: str) -> list[str | None]:
-    """Every token value the request carries, wherever it carries them."""
+    """Every token value the request carries, wherever it carries them; a GET with ``?token=``
+    is a sign-in (another person's address opened in the same browser): its cookie, which the
+    answer replaces, does not count."""
+    signing_in = request.method == "GET" and bool(request.query_params.getlist("token"))
     return [
         *request.query_params.getlist("token"),
         *(auth.bearer(h) for h in request.headers.getlist("authorization")),
         *request.headers.getlist(auth.TOKEN_HEADER),
-        *_cookie_values(request, cookie),
+        *([] if signing_in else _cookie_values(request, cookie)),
     ]
 
 
