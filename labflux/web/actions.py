@@ -192,6 +192,9 @@ def resume_words(run_dir) -> list[str]:
         raise Refused(409, "the run's resume command cannot be read") from None
     if words[:2] != ["labflux", "run"] or "--resume" not in words:
         raise Refused(409, f"the run's resume command is not labflux run … --resume: {command}")
+    if any(w == "--notify" or w.startswith("--notify=") for w in words):
+        # a command of the shell's from a file in the run folder: not run on a web page's word
+        raise Refused(409, f"the run's resume command runs a --notify command: resume it at the console: {command}")
     return words[1:]
 
 
