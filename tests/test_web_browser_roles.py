@@ -22,9 +22,11 @@ pytest.importorskip("selenium.webdriver", reason="selenium (the test extra) is n
 from conftest import ROOT, labflux_cmd, run_labflux, sigint_default  # noqa: E402
 from labflux.shipped import resolve_protocol  # noqa: E402
 from labflux.store import read_journal  # noqa: E402
-from labflux.web.actions import ACTIONS_LOG_NAME  # noqa: E402
 from serve_helpers import Server  # noqa: E402
 from test_web_browser import _until, browser  # noqa: E402, F401 - the browser fixture and the waits
+
+#: The served folder's actions log (``labflux.web.actions.ACTIONS_LOG_NAME``).
+ACTIONS_LOG_NAME = ".labflux-serve-actions.jsonl"
 
 
 def _add(users_file: Path, name: str, role: str) -> str:
@@ -33,15 +35,15 @@ def _add(users_file: Path, name: str, role: str) -> str:
     return next(line.strip() for line in res.stdout.splitlines() if line.startswith("    "))
 
 
-def _as(browser, server: Server, token: str, path: str = "/") -> None:
+def _as(d, server: Server, token: str, path: str = "/") -> None:
     """Open ``path`` as the holder of ``token`` (its cookie replaces the one before)."""
-    browser.get(f"{server.base}{path}?token={token}")
-    browser.execute_script("window.confirm = () => true;")  # the person answers yes to "Stop this run?"
+    d.get(f"{server.base}{path}?token={token}")
+    d.execute_script("window.confirm = () => true;")  # the person answers yes to "Stop this run?"
 
 
-def _post(browser, url: str) -> int:
+def _post(d, url: str) -> int:
     """A POST from the page with the page's own token in the header, as its buttons send: the status."""
-    return browser.execute_async_script(
+    return d.execute_async_script(
         "const done = arguments[arguments.length - 1];"
         "const t = (document.querySelector('meta[name=\"labflux-operator-token\"]') || {}).content || '';"
         "fetch(arguments[0], {method: 'POST', headers: {'Content-Type': 'application/json', 'X-Labflux-Token': t},"
@@ -50,13 +52,13 @@ def _post(browser, url: str) -> int:
     )
 
 
-def _shown(browser, element_id: str) -> bool:
-    found = browser.find_elements("id", element_id)
+def _shown(d, element_id: str) -> bool:
+    found = d.find_elements("id", element_id)
     return bool(found) and found[0].is_displayed()
 
 
 @pytest.mark.timeout(300)
-def test_an_observer_cannot_stop_a_run_and_an_operator_can_and_the_journal_says_who(browser, tmp_path):
+def test_an_observer_cannot_stop_a_run_and_an_operator_can_and_the_journal_says_who(browser, tmp_path):  # noqa: F811 - the fixture
     served = tmp_path / "runs"
     served.mkdir()
     users_file = tmp_path / "users.json"
@@ -64,20 +66,31 @@ def test_an_observer_cannot_stop_a_run_and_an_operator_can_and_the_journal_says_
     server = Server(served, "--users-file", users_file)
     # a run that goes on for minutes of wall time (4 points x 60 s at the rig's pace)
     run = subprocess.Popen(
-        labflux_cmd("run", "quickstart", "--out", served, "--quiet", "--repeats", "1", "--acquisition-s", "60",
-                    "--speed", "1"),
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)},
+        labflux_cmd(
+            "run", "quickstart", "--out", served, "--quiet", "--repeats", "1", "--acquisition-s", "60", "--speed", "1"
+        ),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
         preexec_fn=sigint_default,
     )
     try:
-        run_dir = _until(lambda: next((p for p in served.iterdir() if (p / "journal.jsonl").exists()), None), run,
-                         "the run's folder")
-        _until(lambda: any(e["event"] == "step_started" or e["event"] == "started" for e in read_journal(run_dir)),
-               run, "the run under way")
+        run_dir = _until(
+            lambda: next((p for p in served.iterdir() if (p / "journal.jsonl").exists()), None), run, "the run's folder"
+        )
+        _until(
+            lambda: any(e["event"] == "step_started" or e["event"] == "started" for e in read_journal(run_dir)),
+            run,
+            "the run under way",
+        )
         # the observer: the page offers no stop, and the server refuses one (403)
         _as(browser, server, observer, f"/runs/{run_dir.name}")
-        _until(lambda: browser.execute_script("return (window.labfluxPage || {}).status") == "running", run,
-               "the observer's page showing the run running")
+        _until(
+            lambda: browser.execute_script("return (window.labfluxPage || {}).status") == "running",
+            run,
+            "the observer's page showing the run running",
+        )
         assert not _shown(browser, "stop")
         assert _post(browser, f"/api/runs/{run_dir.name}/stop") == 403
         assert run.poll() is None  # still running
@@ -86,23 +99,29 @@ def test_an_observer_cannot_stop_a_run_and_an_operator_can_and_the_journal_says_
         button = _until(lambda: _shown(browser, "stop") and browser.find_element("id", "stop"), run, "the stop button")
         button.click()
         assert run.wait(120) != 0  # interrupted (exit 130), not complete
-        action = _until(lambda: browser.execute_script("return (window.labfluxPage || {}).action"), None,
-                        "the page's answer")
+        action = _until(
+            lambda: browser.execute_script("return (window.labfluxPage || {}).action"), None, "the page's answer"
+        )
         assert action["status"] == 200 and action["body"]["state"] == "off", action
         assert action["body"]["by"] == "ada"
         assert "Stopped by ada: output off" in browser.find_element("id", "action-note").text
         events = read_journal(run_dir)
         last = events[-1]
         assert last["event"] == "interrupted" and last["shaker_state"] == "off"
-        assert re.search(r"stopped on request \(web page: operator ada from 127\.0\.0\.1 \(process \d+\), process \d+\)",
-                         last["reason"]), last["reason"]
+        assert re.search(
+            r"stopped on request \(web page: operator ada from 127\.0\.0\.1 \(process \d+\), process \d+\)",
+            last["reason"],
+        ), last["reason"]
         manifest = json.loads((run_dir / "manifest.json").read_text())
         assert manifest["status"] == "interrupted" and manifest["shaker_state"] == "off"
         logged = [json.loads(line) for line in (served / ACTIONS_LOG_NAME).read_text().splitlines()]
         assert [(a["who"], a["action"], a["outcome"]) for a in logged] == [("ada", "stop", "off")]
         # stopped: the stop is offered no more
-        _until(lambda: browser.execute_script("return (window.labfluxPage || {}).status") != "running", None,
-               "the page showing the run stopped")
+        _until(
+            lambda: browser.execute_script("return (window.labfluxPage || {}).status") != "running",
+            None,
+            "the page showing the run stopped",
+        )
         assert not _shown(browser, "stop")
     finally:
         if run.poll() is None:
@@ -112,7 +131,7 @@ def test_an_observer_cannot_stop_a_run_and_an_operator_can_and_the_journal_says_
 
 
 @pytest.mark.timeout(300)
-def test_an_admin_starts_a_queued_protocol_from_the_list_and_it_runs_to_the_end(browser, tmp_path):
+def test_an_admin_starts_a_queued_protocol_from_the_list_and_it_runs_to_the_end(browser, tmp_path):  # noqa: F811 - the fixture
     served = tmp_path / "runs"
     (served / "queue").mkdir(parents=True)
     text = resolve_protocol("quickstart").read_text()
@@ -126,20 +145,27 @@ def test_an_admin_starts_a_queued_protocol_from_the_list_and_it_runs_to_the_end(
         _until(lambda: browser.find_elements("css selector", "#queue-table tbody tr"), None, "the queue")
         assert not browser.find_elements("css selector", "#queue-table button.start")  # an observer starts nothing
         _as(browser, server, admin)
-        button = _until(lambda: browser.find_elements("css selector", "#queue-table button.start"), None,
-                        "the admin's start button")
+        button = _until(
+            lambda: browser.find_elements("css selector", "#queue-table button.start"), None, "the admin's start button"
+        )
         button[0].click()
-        action = _until(lambda: browser.execute_script("return (window.labfluxPeople || {}).action"), None,
-                        "the start's answer")
+        action = _until(
+            lambda: browser.execute_script("return (window.labfluxPeople || {}).action"), None, "the start's answer"
+        )
         assert action["status"] == 200, action
         pid = action["body"]["pid"]
         assert "started by root" in _until(
-            lambda: (browser.find_elements("css selector", "#queue-table tbody tr") or [None])[0].text, None,
-            "the queue saying it started")
+            lambda: (browser.find_elements("css selector", "#queue-table tbody tr") or [None])[0].text,
+            None,
+            "the queue saying it started",
+        )
         # the run shows up in the list and runs to the end in its own process (not the server's)
         assert pid != server.proc.pid
-        run_dir = _until(lambda: next((p for p in served.iterdir() if (p / "manifest.json").exists()), None), None,
-                         "the run's folder")
+        run_dir = _until(
+            lambda: next((p for p in served.iterdir() if (p / "manifest.json").exists()), None),
+            None,
+            "the run's folder",
+        )
 
         def complete():
             try:

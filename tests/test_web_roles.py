@@ -26,9 +26,10 @@ with warnings.catch_warnings():
 from conftest import run_labflux  # noqa: E402
 from labflux.store.confirm import read_confirmation  # noqa: E402
 from labflux.store.records import OperatorConfirmed  # noqa: E402
-from labflux.web import users  # noqa: E402
-from labflux.web.actions import ACTIONS_LOG_NAME  # noqa: E402
 from labflux.web.app import create_app  # noqa: E402
+
+#: The served folder's actions log (``labflux.web.actions.ACTIONS_LOG_NAME``: the name a user reads in the docs).
+ACTIONS_LOG_NAME = ".labflux-serve-actions.jsonl"
 
 SHARED_TOKEN = "s4ar3d-" + "b" * 40
 
@@ -123,6 +124,8 @@ def test_a_removed_user_s_token_opens_nothing(tmp_path, runs):
 
 
 def test_the_users_file_defaults_beside_the_token_file_else_the_config_folder(tmp_path, monkeypatch):
+    from labflux.web import users
+
     assert users.default_users_file(tmp_path / "t.token") == tmp_path.resolve() / users.USERS_FILE_NAME
     monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path / "xdg"))
     assert users.default_users_file() == tmp_path / "xdg" / "labflux" / users.USERS_FILE_NAME
@@ -181,9 +184,7 @@ def test_an_operator_confirms_with_their_name_and_the_actions_log_says_who(tmp_p
     confirmed = read_confirmation(runs / run_id, 0)
     assert confirmed["by"] == "web" and confirmed["user"] == "ada"
     logged = [json.loads(line) for line in (runs / ACTIONS_LOG_NAME).read_text().splitlines()]
-    assert [(a["who"], a["role"], a["action"], a["target"]) for a in logged] == [
-        ("ada", "operator", "confirm", run_id)
-    ]
+    assert [(a["who"], a["role"], a["action"], a["target"]) for a in logged] == [("ada", "operator", "confirm", run_id)]
     assert logged[0]["utc"].endswith("Z")
     # what the run journals of it (its OperatorConfirmed record), and an old line without a user
     record = OperatorConfirmed(3, 0, confirmed["by"], confirmed["address"], confirmed["user"])
@@ -199,7 +200,9 @@ def test_the_shared_token_keeps_its_meaning(tmp_path, runs):
         assert res.status_code == 403 and "--allow-operator" in res.json()["error"]
     with _client(runs, tmp_path / "none.json", allow_operator=True) as client:
         assert client.get("/api/me", headers=_bearer(SHARED_TOKEN)).json()["role"] == "operator"
-        assert client.post("/api/queue/start", headers=_bearer(SHARED_TOKEN), json={"name": "x.toml"}).status_code == 403
+        assert (
+            client.post("/api/queue/start", headers=_bearer(SHARED_TOKEN), json={"name": "x.toml"}).status_code == 403
+        )
         res = client.post(f"/api/runs/{run_id}/operator", headers=_bearer(SHARED_TOKEN), json={"wait": 0})
         assert res.status_code == 200
     assert read_confirmation(runs / run_id, 0)["user"] == "shared"
@@ -247,8 +250,15 @@ def test_a_stopped_campaign_is_offered_to_resume_and_an_observer_may_not(tmp_pat
     folder = served / "pair-20261225-000000"
     folder.mkdir(parents=True)
     lines = [
-        {"event": "campaign_started", "utc": "2026-12-25T00:00:00+00:00", "name": "pair", "sha256": "x",
-         "source": "pair.toml", "runs": ["/p/quickstart.toml"], "pid": 2**22 + 12345},
+        {
+            "event": "campaign_started",
+            "utc": "2026-12-25T00:00:00+00:00",
+            "name": "pair",
+            "sha256": "x",
+            "source": "pair.toml",
+            "runs": ["/p/quickstart.toml"],
+            "pid": 2**22 + 12345,
+        },
         {"event": "run_starting", "utc": "2026-12-25T00:00:01+00:00", "index": 0, "protocol": "/p/quickstart.toml"},
     ]
     (folder / "campaign.jsonl").write_text("".join(json.dumps(e) + "\n" for e in lines))
