@@ -63,6 +63,7 @@ def test_an_observer_cannot_stop_a_run_and_an_operator_can_and_the_journal_says_
     served.mkdir()
     users_file = tmp_path / "users.json"
     observer, operator = _add(users_file, "olga", "observer"), _add(users_file, "ada", "operator")
+    admin = _add(users_file, "root", "admin")
     server = Server(served, "--users-file", users_file)
     # a run that goes on for minutes of wall time (4 points x 60 s at the rig's pace)
     run = subprocess.Popen(
@@ -123,6 +124,28 @@ def test_an_observer_cannot_stop_a_run_and_an_operator_can_and_the_journal_says_
             "the page showing the run stopped",
         )
         assert not _shown(browser, "stop")
+        assert not _shown(browser, "resume")  # an operator does not resume
+        # the admin resumes it from its page, with the command its manifest records; it runs to the end
+        _as(browser, server, admin, f"/runs/{run_dir.name}")
+        _until(lambda: _shown(browser, "resume"), None, "the admin's resume button")
+        browser.find_element("id", "resume").click()
+        action = _until(
+            lambda: (
+                (browser.execute_script("return (window.labfluxPage || {}).action") or {}).get("what") == "resume"
+                and browser.execute_script("return window.labfluxPage.action")
+            ),
+            None,
+            "the resume's answer",
+        )
+        assert action["status"] == 200 and "--resume" in action["body"]["command"], action
+        _until(
+            lambda: json.loads((run_dir / "manifest.json").read_text()).get("status") == "complete",
+            _Pid(action["body"]["pid"]),
+            "the resumed run complete",
+        )
+        assert any(e["event"] == "resumed" for e in read_journal(run_dir))
+        logged = [json.loads(line) for line in (served / ACTIONS_LOG_NAME).read_text().splitlines()]
+        assert [(a["who"], a["action"]) for a in logged] == [("ada", "stop"), ("root", "resume")]
     finally:
         if run.poll() is None:
             run.terminate()

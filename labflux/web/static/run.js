@@ -246,8 +246,9 @@ function drawActions(r) {
   // offered only to a token that may act: the server refuses the rest anyway (403)
   const stop = document.getElementById("stop"), resume = document.getElementById("resume");
   stop.hidden = !(mayAct && operatorToken && r.status === "running");
-  const stopped = r.status !== "running" && r.status !== "complete" && r.status !== "unreadable";
-  resume.hidden = !(role === "admin" && operatorToken && stopped && r.resume_command);
+  // a run that stopped early (Ctrl-C, a stop, a fault, its process gone): its manifest says how to resume it
+  const stopped = ["interrupted", "failed", "stopped"].includes(r.status);
+  resume.hidden = !(role === "admin" && operatorToken && stopped);
   stop.disabled = resume.disabled = acting;
 }
 
