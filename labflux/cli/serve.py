@@ -15,7 +15,9 @@ def configure(p) -> None:
     p.description = (
         "Serve the run folders under RUNS_DIR (default runs/) as web pages that update as the runs go on: the "
         "list of runs, and each run as labflux watch shows it, with /api/runs for scripts. Prints one URL with an "
-        "access token; without the token every page and API answers 401. Needs labflux[web]."
+        "access token; without the token every page and API answers 401. People get tokens of their own with roles "
+        "(--add-user NAME --role observer|operator|admin): an operator confirms steps and stops a run from its page, "
+        "an admin also starts a queued protocol or campaign (RUNS_DIR/queue/*.toml) and resumes. Needs labflux[web]."
     )
     p.add_argument("run_dirs", nargs="*", metavar="RUNS_DIR", help="folders holding run folders (default: runs)")
     p.add_argument(

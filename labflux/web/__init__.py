@@ -1,9 +1,10 @@
-"""``labflux serve``: the run folders in a web browser, live, read-only (a token guards every
-request). ``catalog`` finds runs and files safely, ``views`` turns watch's frames into JSON,
-``auth`` keeps the token, ``users`` the named tokens and their roles, ``actions`` what a person
-does (stop, start, resume, journaled), ``campaigns`` the campaign folders, ``gate`` checks it on every request and bounds bodies, ``guard``
-bounds connections and streams, ``feeds`` shares each live stream among its clients, ``app``
-is the Starlette app, ``server`` runs it under uvicorn.
+"""``labflux serve``: the run folders and campaigns in a web browser, live (a token guards every
+request; what a token may do beyond seeing is its role's). ``catalog`` finds runs and files
+safely, ``views`` turns watch's frames into JSON, ``auth`` keeps the token, ``users`` the named
+tokens and their roles, ``actions`` what a person does (stop, start, resume: journaled),
+``campaigns`` the campaign folders and their timetables, ``gate`` checks the token on every
+request and bounds bodies, ``guard`` bounds connections and streams, ``feeds`` shares each live
+stream among its clients, ``app`` is the Starlette app, ``server`` runs it under uvicorn.
 
 Starlette and uvicorn come with the optional extra ``labflux[web]``.
 """
