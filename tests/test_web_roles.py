@@ -239,8 +239,14 @@ def test_a_campaign_writes_its_timetable_as_it_starts_and_the_page_lists_it_with
     assert table["schema"] == 1 and table["visits"] and table["summary"]
     with TestClient(create_app([served], SHARED_TOKEN, 8765), base_url="http://127.0.0.1:8765") as client:
         (shown,) = client.get("/api/campaigns", headers=_bearer(SHARED_TOKEN)).json()["campaigns"]
+        # the campaign's runs are the served folder's runs too: listed, each with its page (to stop it)
+        listed = {r["id"] for r in client.get("/api/runs", headers=_bearer(SHARED_TOKEN)).json()["runs"]}
+        assert listed == {p.name for p in (folder / "runs").iterdir()} and len(listed) == 2
+        for run_id in listed:
+            assert client.get(f"/api/runs/{run_id}", headers=_bearer(SHARED_TOKEN)).json()["status"] == "complete"
     assert shown["id"] == folder.name and shown["status"] == "complete" and shown["resume_command"] is None
     assert [(r["index"], r["status"]) for r in shown["runs"]] == [(0, "complete"), (1, "complete")]
+    assert {r["run_id"] for r in shown["runs"]} == listed
     assert shown["timetable"]["visits"] == table["visits"]
     assert str(tmp_path) not in json.dumps(shown)  # no path of the server
 

@@ -20,6 +20,8 @@ from labflux.errors import DataError
 from labflux.safefile import atomic_write_bytes, open_append
 
 JOURNAL_NAME = "campaign.jsonl"
+#: The campaign folder's folder of run folders.
+RUNS_FOLDER = "runs"
 #: The campaign's timetable of visits, written by the runner as the campaign starts (JSON: the
 #: dry run's lines; ``labflux serve`` shows it, as it does not plan).
 TIMETABLE_NAME = "timetable.json"

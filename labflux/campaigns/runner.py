@@ -18,7 +18,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from labflux.campaigns.journal import TIMETABLE_NAME, CampaignEvent, CampaignJournal
+from labflux.campaigns.journal import RUNS_FOLDER, TIMETABLE_NAME, CampaignEvent, CampaignJournal
 from labflux.campaigns.spec import CampaignSpec, digest, load_campaign, resolve
 from labflux.errors import UserError
 from labflux.protocol import visits as visits_of
@@ -30,7 +30,6 @@ from labflux.safefile import atomic_write_bytes
 from labflux.store.reader import read_manifest
 
 COPY_NAME = "campaign.toml"
-RUNS_FOLDER = "runs"
 
 
 @dataclass

@@ -2,7 +2,8 @@
 files, with nothing from a URL ever leading out of those directories.
 
 A run id is a folder name (one path component, checked against ``RUN_ID_RE``); a run is a
-folder directly under a served directory holding a ``manifest.json``. A folder (or any file in
+folder directly under a served directory, or in the ``runs/`` of a campaign folder directly
+under it, holding a ``manifest.json``. A folder (or any file in
 it) that is a symlink is followed only when it stays inside: a run folder must resolve inside
 its served directory, a file inside its run folder, and a symlinked file is never served.
 """
@@ -14,6 +15,8 @@ import pathlib
 import re
 from dataclasses import dataclass
 
+from labflux.campaigns.journal import JOURNAL_NAME as CAMPAIGN_JOURNAL_NAME
+from labflux.campaigns.journal import RUNS_FOLDER
 from labflux.errors import UserError
 from labflux.store.contract import (
     DATA_DIR_NAME,
@@ -64,19 +67,21 @@ class Catalog:
             raise UserError("no folder of runs to serve")
 
     def runs(self) -> list[RunRef]:
-        """Every run under the served directories, by id (the first directory wins a name)."""
+        """Every run under the served directories, by id (the first directory wins a name), and
+        the runs of each campaign there (``<campaign>/runs/<run>``)."""
         seen: dict[str, RunRef] = {}
         for root in self.roots:
-            try:
-                entries = sorted(os.scandir(root), key=lambda e: e.name)
-            except OSError:
-                continue
-            for entry in entries:
-                if entry.name in seen or not RUN_ID_RE.fullmatch(entry.name):
+            for parent in (root, *campaign_runs_dirs(root)):
+                try:
+                    entries = sorted(os.scandir(parent), key=lambda e: e.name)
+                except OSError:
                     continue
-                ref = self._ref(root, entry.name)
-                if ref is not None:
-                    seen[entry.name] = ref
+                for entry in entries:
+                    if entry.name in seen or not RUN_ID_RE.fullmatch(entry.name):
+                        continue
+                    ref = self._ref(root, entry.name, parent)
+                    if ref is not None:
+                        seen[entry.name] = ref
         return list(seen.values())
 
     def find(self, run_id: str) -> RunRef | None:
@@ -84,14 +89,15 @@ class Catalog:
         if not isinstance(run_id, str) or not RUN_ID_RE.fullmatch(run_id):
             return None
         for root in self.roots:
-            ref = self._ref(root, run_id)
-            if ref is not None:
-                return ref
+            for parent in (root, *campaign_runs_dirs(root)):
+                ref = self._ref(root, run_id, parent)
+                if ref is not None:
+                    return ref
         return None
 
     @staticmethod
-    def _ref(root: pathlib.Path, name: str) -> RunRef | None:
-        path = root / name
+    def _ref(root: pathlib.Path, name: str, parent: pathlib.Path | None = None) -> RunRef | None:
+        path = (parent if parent is not None else root) / name
         manifest = path / MANIFEST_NAME
         if not (path.is_dir() and _inside(path, root)):
             return None
@@ -131,6 +137,24 @@ class Catalog:
                     sig.append((ref.run_id, name, None))
             sig.append((ref.run_id, "lock", lock_held(ref.path)))  # a dead run shows "stopped"
         return tuple(sig)
+
+
+def campaign_runs_dirs(root: pathlib.Path) -> list[pathlib.Path]:
+    """The ``runs/`` folder of each campaign directly under ``root`` (a folder with a
+    ``campaign.jsonl``), inside ``root``, no symlink on the way."""
+    try:
+        entries = sorted(os.scandir(root), key=lambda e: e.name)
+    except OSError:
+        return []
+    found = []
+    for e in entries:
+        if not RUN_ID_RE.fullmatch(e.name) or not e.is_dir(follow_symlinks=False):
+            continue
+        runs = root / e.name / RUNS_FOLDER
+        journal = root / e.name / CAMPAIGN_JOURNAL_NAME
+        if journal.is_file() and not journal.is_symlink() and runs.is_dir() and not runs.is_symlink():
+            found.append(runs)
+    return found
 
 
 def run_files(ref: RunRef) -> list[str]:
