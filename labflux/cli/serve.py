@@ -32,7 +32,8 @@ def configure(p) -> None:
     p.add_argument(
         "--allow-operator",
         action="store_true",
-        help="let a person with the token confirm a waiting operator step from the run's page",
+        help="let a person with the server's own token (the printed URL's) confirm a waiting operator step and "
+        "stop a run from its page, as an operator (named users act by their --role)",
     )
     people = p.add_argument_group("people: named tokens with roles (observer, operator, admin)")
     people.add_argument(
