@@ -34,6 +34,8 @@ class Shutdown:
             reason = (
                 f"stopped on request ({request.get('reason') or 'labflux stop'}, process {request.get('from_pid')})"
             )
+        elif request is not None:  # a stop was asked, and the run ended on something else: who asked is kept
+            reason += f" (after a stop requested by {request.get('reason') or 'labflux stop'}, process {request.get('from_pid')})"
         # "off" only when stopping raised nothing and the shaker says it is not driven
         shaker_off = shaker_error is None and not self.rig.shaker.driven
         self._say_how(shaker_off, was_driven, shaker_error)
