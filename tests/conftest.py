@@ -132,10 +132,11 @@ def _no_guardian_outlives_its_test():
 #: the emulators, DEM scenes, the browser; `--durations=40` lists their tests). Collected first,
 #: so that the four workers (`-n 4 --dist loadfile`) start them at once instead of ending the
 #: suite with one worker still in one of them while the others are idle.
-LONG_TEST_FILES = ("test_resume_redo.py", "test_resume_world.py", "test_rig_faults.py", "test_dem_executor.py",
+LONG_TEST_FILES = ("test_bench_faults.py", "test_bench_faults_kinds.py", "test_guardian.py", "test_campaign.py",
+                   "test_web_browser_roles.py", "test_resume_redo.py", "test_resume_world.py", "test_rig_faults.py",
+                   "test_dem_executor.py",
                    "test_drivers_fuzz.py", "test_web_browser.py", "test_readme_fits.py", "test_dem_analysis.py",
-                   "test_analysis_cli.py", "test_dem_beverloo.py", "test_dem_engine.py", "test_drivers_sbi.py",
-                   "test_bench_faults.py")
+                   "test_analysis_cli.py", "test_dem_beverloo.py", "test_dem_engine.py", "test_drivers_sbi.py")
 
 
 def pytest_collection_modifyitems(config, items):

@@ -6,8 +6,7 @@ as ok."""
 
 import pytest
 
-from labflux.bench.faults import ENDINGS, PHASES, run_cell
-from labflux.sim.rig_faults import KINDS
+from labflux.bench.faults import PHASES, run_cell
 
 TIME_SCALE = 25.0
 
@@ -30,11 +29,3 @@ def test_grains_beside_the_collector_and_a_stuck_pan_end_stopped_or_redone(tmp_p
     assert cell["ending"] in ("stopped", "redone", "flagged"), cell
     assert cell["wrong_ok"] == 0 and cell["lost"] == 0 and cell["output"] == "off", cell
     assert cell["redone"] >= 1  # the spoilt repeat was set aside: stopped on its redo, or redone
-
-
-@pytest.mark.timeout(600)
-@pytest.mark.parametrize("kind", sorted(KINDS))
-def test_every_fault_kind_ends_stopped_redone_or_flagged_with_no_wrong_repeat_kept_ok(tmp_path, clean, kind):
-    cell = run_cell(kind, "acquiring", TIME_SCALE, clean, folder=tmp_path)
-    assert cell["ending"] in ENDINGS, cell
-    assert cell["wrong_ok"] == 0 and cell["output"] != "UNSAFE", cell
