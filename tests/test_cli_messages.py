@@ -7,6 +7,7 @@ from __future__ import annotations
 import fcntl
 import os
 import pty
+import re
 import select
 import shlex
 import signal
@@ -74,7 +75,9 @@ def test_ctrl_c_prints_the_resume_command_on_the_terminal(tmp_path, live):
         assert LEAVE_ALT_SCREEN in seen  # the view was up
     text = on_screen.decode(errors="replace")
     (run,) = [p for p in out.iterdir() if p.is_dir()]
-    assert "Run interrupted: shaker ramped down and off, files closed. Resume with:" in text, text
+    # how the shaker was left depends on where the Ctrl-C lands (driven, or between a ramp-down and
+    # the next drive: "it was not being driven"); the run says which, then the command
+    assert re.search(r"Run interrupted: shaker (ramped down and off|off: it was not being driven[^,]*), files closed\. Resume with:", text), text
     command = text.split("Resume with:")[1].strip().splitlines()[0]
     assert shlex.split(command) == ["labflux", "run", "quickstart", "--resume", str(run)]
 
