@@ -28,6 +28,16 @@ def emulated():
     emu.close()
 
 
+@pytest.fixture
+def emulated_at_10():
+    """The emulators at × 10: the comparison of Φ with the simulated backend is the one test here
+    whose numbers a machine too busy for × 25 bends (a fresh-clone suite: 60 Hz −9 %, once; the
+    slower pace leaves the emulators the CPU they need, as docs/hardware.md's time-scale table says)."""
+    emu = EmulatedRig(time_scale=10.0, seed=4)
+    yield emu
+    emu.close()
+
+
 @pytest.mark.timeout(10)
 def test_rig_file_errors_name_the_file_and_the_field(tmp_path, emulated):
     good = emulated.rig_toml()
@@ -135,8 +145,9 @@ def _summary(out: Path) -> pd.DataFrame:
 
 
 
-@pytest.mark.timeout(60)
-def test_quickstart_over_the_emulators_agrees_with_the_simulated_backend(tmp_path, emulated, capsys, monkeypatch):
+@pytest.mark.timeout(120)
+def test_quickstart_over_the_emulators_agrees_with_the_simulated_backend(tmp_path, emulated_at_10, capsys, monkeypatch):
+    emulated = emulated_at_10
     rig_file = emulated.write_rig(tmp_path / "rig.toml")
     hw_out, sim_out = tmp_path / "hw", tmp_path / "sim"
     common = ["--acquisition-s", "10", "--repeats", "2", "--quiet"]

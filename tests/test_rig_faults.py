@@ -330,9 +330,9 @@ def test_a_redo_the_bed_cannot_afford_gets_a_refill_first(emu, tmp_path):
     # fall behind their time scale, repeats last longer in rig time and other repeats may need an
     # extra refill too (seen: 4 in a full suite at load 7), each a refill, none a lost repeat
     assert extra and all(e["kind"] == "refill" for e in extra)
-    (for_the_redo,) = [e for e in extra if e["step"] == abandoned["step"]]
     redo = next(e for e in events if e["event"] == "step_done" and e.get("step") == abandoned["step"])
-    assert events.index(abandoned) < events.index(for_the_redo) < events.index(redo)
+    for_the_redo = [e for e in extra if e["step"] == abandoned["step"]]  # (another may precede the attempt)
+    assert any(events.index(abandoned) < events.index(e) < events.index(redo) for e in for_the_redo)
     assert redo["bed_start_layers"] >= 20.0  # the redo starts above the floor
     planned = sum(1 for e in events if e["event"] == "step_done" and e.get("kind") in ("prepare", "refill"))
     assert len(emu.operator.steps) == planned + len(extra)  # the emulated operator did the extra refills
