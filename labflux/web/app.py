@@ -79,6 +79,19 @@ INLINE_TYPES = {
 }
 
 
+async def body_value(request: Request, key: str, shape: str):
+    """(the JSON body's ``key``, None), or (None, the answer refusing the body: 413 or 400 when
+    it is too big, too deep or not JSON, 400 when it is not an object holding ``key``)."""
+    try:
+        body = await read_small_json(request)
+    except BodyRefused as exc:
+        return None, JSONResponse({"error": str(exc)}, status_code=exc.status)
+    value = body.get(key) if isinstance(body, dict) else None
+    if value is None:
+        return None, JSONResponse({"error": f"the body must be JSON {shape}"}, status_code=400)
+    return value, None
+
+
 def create_app(
     run_dirs,
     token: str,
@@ -243,13 +256,9 @@ def create_app(
         identity, refused = acting(request, CONFIRM)
         if refused is not None:
             return refused
-        try:
-            body = await read_small_json(request)
-        except BodyRefused as exc:
-            return JSONResponse({"error": str(exc)}, status_code=exc.status)
-        wait = body.get("wait") if isinstance(body, dict) else None
-        if wait is None:
-            return JSONResponse({"error": 'the body must be JSON {"wait": N}'}, status_code=400)
+        wait, refused = await body_value(request, "wait", '{"wait": N}')
+        if refused is not None:
+            return refused
         if isinstance(wait, bool) or not isinstance(wait, int):
             return JSONResponse({"error": "wait: must be an integer"}, status_code=400)
         frame = await run_in_threadpool(read_frame, ref.path, None, False)
@@ -329,13 +338,11 @@ def create_app(
         identity, refused = acting(request, START)
         if refused is not None:
             return refused
-        try:
-            body = await read_small_json(request)
-        except BodyRefused as exc:
-            return JSONResponse({"error": str(exc)}, status_code=exc.status)
-        name = body.get("name") if isinstance(body, dict) else None
-        if not isinstance(name, str):
-            return JSONResponse({"error": 'the body must be JSON {"name": "FILE.toml"}'}, status_code=400)
+        name, refused = await body_value(request, "name", '{"name": "FILE.toml"}')
+        if refused is None and not isinstance(name, str):
+            refused = JSONResponse({"error": 'the body must be JSON {"name": "FILE.toml"}'}, status_code=400)
+        if refused is not None:
+            return refused
         root = next((r for r in roots if any(e["name"] == name for e in actions.queue_entries(r))), None)
         if root is None:
             return JSONResponse({"error": f"no such queued file: {name[:100]}"}, status_code=404)
