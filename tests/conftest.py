@@ -142,3 +142,23 @@ LONG_TEST_FILES = ("test_bench_faults.py", "test_bench_faults_kinds.py", "test_g
 def pytest_collection_modifyitems(config, items):
     order = {name: i for i, name in enumerate(LONG_TEST_FILES)}
     items.sort(key=lambda item: order.get(item.path.name, len(order)))  # stable: each file's own order kept
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory) -> Path:
+    """A finished quick start (1 repeat × 10 s a point) on the simulated rig, made once a module."""
+    out = tmp_path_factory.mktemp("runs")
+    res = run_labflux("run", "quickstart", "--out", out, "--quiet", "--repeats", "1", "--acquisition-s", "10")
+    assert res.returncode == 0, res.stderr
+    return next(p for p in out.iterdir() if p.is_dir())
+
+
+@pytest.fixture
+def runs(tmp_path, finished_run) -> Path:
+    """A folder of runs to serve, holding a copy of ``finished_run``."""
+    import shutil
+
+    served = tmp_path / "served"
+    served.mkdir()
+    shutil.copytree(finished_run, served / finished_run.name)
+    return served

@@ -14,14 +14,13 @@ import re
 import shutil
 import subprocess
 import time
-from pathlib import Path
 
 import pytest
 
 pytest.importorskip("starlette", reason="labflux[web] is not installed")
 webdriver = pytest.importorskip("selenium.webdriver", reason="selenium (the test extra) is not installed")
 
-from conftest import ROOT, labflux_cmd, run_labflux, sigint_default  # noqa: E402
+from conftest import ROOT, labflux_cmd, sigint_default  # noqa: E402
 from labflux.store import read_journal  # noqa: E402
 from serve_helpers import Server  # noqa: E402
 
@@ -82,14 +81,6 @@ def _page(d) -> dict:
     return d.execute_script("const p = window.labfluxPage; return p ? {loaded: p.loaded, updates: p.updates, "
                             "status: p.status, mt: p.plots ? p.plots.mt.data[0].length : 0, "
                             "flux: p.plots ? p.plots.flux.data[0].length : 0} : null;")
-
-
-@pytest.fixture(scope="module")
-def finished_run(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("runs")
-    res = run_labflux("run", "quickstart", "--out", out, "--quiet", "--repeats", "1", "--acquisition-s", "10")
-    assert res.returncode == 0, res.stderr
-    return next(p for p in out.iterdir() if p.is_dir())
 
 
 @pytest.mark.timeout(180)

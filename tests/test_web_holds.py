@@ -38,22 +38,6 @@ BEARER = {"Authorization": f"Bearer {TOKEN}"}
 BACKSTOP_S = 60
 
 
-@pytest.fixture(scope="module")
-def finished_run(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("runs")
-    res = run_labflux("run", "quickstart", "--out", out, "--quiet", "--repeats", "1", "--acquisition-s", "10")
-    assert res.returncode == 0, res.stderr
-    return next(p for p in out.iterdir() if p.is_dir())
-
-
-@pytest.fixture
-def runs(tmp_path, finished_run) -> Path:
-    served = tmp_path / "served"
-    served.mkdir()
-    shutil.copytree(finished_run, served / finished_run.name)
-    return served
-
-
 def _client(runs: Path, allow_operator: bool = False) -> TestClient:
     return TestClient(create_app([runs], TOKEN, 8765, allow_operator), base_url="http://127.0.0.1:8765")
 

@@ -8,7 +8,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
 import stat
 from pathlib import Path
 
@@ -32,22 +31,6 @@ from labflux.web.app import create_app  # noqa: E402
 ACTIONS_LOG_NAME = ".labflux-serve-actions.jsonl"
 
 SHARED_TOKEN = "s4ar3d-" + "b" * 40
-
-
-@pytest.fixture(scope="module")
-def finished_run(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("runs")
-    res = run_labflux("run", "quickstart", "--out", out, "--quiet", "--repeats", "1", "--acquisition-s", "10")
-    assert res.returncode == 0, res.stderr
-    return next(p for p in out.iterdir() if p.is_dir())
-
-
-@pytest.fixture
-def runs(tmp_path, finished_run) -> Path:
-    served = tmp_path / "served"
-    served.mkdir()
-    shutil.copytree(finished_run, served / finished_run.name)
-    return served
 
 
 def _add(users_file: Path, name: str, role: str) -> str:
