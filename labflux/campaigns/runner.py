@@ -128,7 +128,9 @@ def campaign_timetable(campaign: Campaign) -> CampaignTimetable:
                 f"{entry.index}. {plan.protocol.name}: adaptive, up to its budget; its visits follow its choices"
             )
             continue
-        before, after = visits_of.as_needed_and_batched(plan.protocol, rig, prepared.backend.planning_flux_model())
+        before, after = visits_of.as_needed_and_batched(
+            plan.protocol, rig, prepared.backend.planning_flux_model(), plan=plan
+        )
         chosen = after if rig.visits.batch else before
         timed = visits_of.timetable(plan, rig.visits, start + offset_s)
         all_visits += [(offset_s, v) for v in timed.visits]
@@ -240,6 +242,7 @@ def run_campaign(
         journal.append(CampaignEvent.RESUMED, pid=os.getpid())
     say(f"Campaign folder: {folder}")
     result = CampaignResult(folder)
+    rig_spec = None  #: the rig as this attempt's last run opened it (its [notify] tells the end)
     for entry in campaign.entries:
         state = journal.state()
         rel = state.run_dirs.get(entry.index)
@@ -259,6 +262,7 @@ def run_campaign(
             say(f"{entry.index}. complete already: {run_dir}")
             continue
         prepared = campaign.prepare(entry, resume=run_dir)
+        rig_spec = prepared.backend.spec
         say(f"{entry.index}. {prepared.protocol.name}" + (f" (resumed: {run_dir})" if run_dir else ""))
         if run_dir is None:
             journal.append(CampaignEvent.RUN_STARTING, index=entry.index, protocol=entry.protocol)
@@ -282,15 +286,18 @@ def run_campaign(
         result.run_dirs.append(finished_dir)
     journal.append(CampaignEvent.FINISHED, runs=[str(p.relative_to(folder)) for p in result.run_dirs])
     say(f"Campaign complete: {len(result.run_dirs)} runs in {folder}")
-    _tell_the_end(campaign, folder, len(result.run_dirs))
+    _tell_the_end(campaign, folder, len(result.run_dirs), rig_spec)
     return result
 
 
-def _tell_the_end(campaign: Campaign, folder: Path, n_runs: int) -> None:
-    """The campaign's end, to the rig file's [notify] channels (the runs told their own)."""
+def _tell_the_end(campaign: Campaign, folder: Path, n_runs: int, rig_spec=None) -> None:
+    """The campaign's end, to the rig file's [notify] channels (the runs told their own);
+    ``rig_spec``: the rig as the last run of this attempt opened it (None: every run had completed
+    before, so the rig file is opened here)."""
     from labflux.running.notify import Notifications  # apprise: only when a campaign has ended
 
-    rig_spec = campaign.prepare(campaign.entries[-1]).backend.spec if campaign.entries else None
+    if rig_spec is None and campaign.entries:
+        rig_spec = campaign.prepare(campaign.entries[-1]).backend.spec
     if rig_spec is None or not rig_spec.notify.urls:
         return
     notifications = Notifications(None, rig_spec.notify)

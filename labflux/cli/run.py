@@ -140,7 +140,9 @@ def print_visits(prepared, console) -> None:
         console.print("Visits: an adaptive design chooses its acquisitions as it runs; its visits follow them.")
         return
     spec = plan.rig.visits
-    as_needed, batched = visits.as_needed_and_batched(plan.protocol, plan.rig, prepared.backend.planning_flux_model())
+    as_needed, batched = visits.as_needed_and_batched(
+        plan.protocol, plan.rig, prepared.backend.planning_flux_model(), plan=plan
+    )
     chosen = batched if spec.batch else as_needed
     console.print(f"Visits to the bench ({'batched' if spec.batch else 'each step when it is needed'}):")
     for line in chosen.lines():

@@ -185,14 +185,16 @@ def timetable(plan, spec: VisitsSpec, start_s: float) -> Timetable:
     return Timetable(visits, start_s, end_s, plan.duration_s, spec, long_unattended)
 
 
-def as_needed_and_batched(protocol, rig, flux_model) -> tuple[Timetable, Timetable]:
+def as_needed_and_batched(protocol, rig, flux_model, plan=None) -> tuple[Timetable, Timetable]:
     """The protocol's visits planned both ways on this rig: each operator step when it is forced
-    (``batch = false``) and batched (``batch = true``); the same points, acquisitions and order."""
+    (``batch = false``) and batched (``batch = true``); the same points, acquisitions and order.
+    ``plan``: the protocol already planned on ``rig`` (its own setting is not planned again)."""
     from labflux.protocol.plan import make_plan  # plan imports nothing of this module: no circle
 
     start = start_clock_s(rig.visits)
     tables = []
     for batch in (False, True):
         spec = rig.model_copy(update={"visits": rig.visits.model_copy(update={"batch": batch})})
-        tables.append(timetable(make_plan(protocol, spec, flux_model), spec.visits, start))
+        planned = plan if plan is not None and rig.visits.batch == batch else make_plan(protocol, spec, flux_model)
+        tables.append(timetable(planned, spec.visits, start))
     return tables[0], tables[1]
