@@ -160,7 +160,8 @@ def print_visits(prepared, console) -> None:
 def print_points(rows, console) -> None:
     table = Table(title="Points (Φ measured, as acquired; labflux analyze fits the depth-corrected Φ)")
     for col in ("#", "setup", "f (Hz)", "Γ", "v_max (m/s)", "Φ measured (g/s)", "± std (g/s)", "n"):
-        table.add_column(col, justify="right" if col != "setup" else "left")
+        # the setup's label whole (a person matches it to the protocol); on 80 columns the numbers' headers wrap
+        table.add_column(col, justify="right" if col != "setup" else "left", no_wrap=col == "setup")
     for r in rows:
         table.add_row(
             str(r["point"]),
