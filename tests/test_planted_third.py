@@ -276,6 +276,33 @@ def test_labflux_stop_never_takes_an_earlier_requests_answer_for_its_own(running
     assert request.exists()  # the request stays: the run stops when it runs again
 
 
+def test_an_answer_to_another_request_written_while_the_asker_waits_is_not_its_final_word(
+    running_manifest, monkeypatch
+):
+    """The same guard in the asker's second wait (its request answered "stopping", the final
+    state to come): an answer file of another request id that says "off" (another asker's, a
+    process of the same id), written once the asker read "stopping", is not this request's final
+    word; none came, so no state is said."""
+    _, answer = stop_request._paths(os.getpid())
+    read = stop_request._read
+
+    def asker_reads(path):
+        got = read(path)
+        if path == answer and got is not None and got.get("state") == "stopping":
+            answer.write_text(
+                json.dumps({"id": "another-request", "pid": os.getpid(), "state": "off", "detail": "off"})
+            )
+        return got
+
+    monkeypatch.setattr(stop_request, "_read", asker_reads)
+    listener = stop_request.StopListener(lambda request: None, None, grace_s=30, poll_s=0.02).start()
+    try:
+        outcome = stop_request.ask_to_stop(os.getpid(), "a test", answer_s=20, finish_s=0.5)
+    finally:
+        listener.close("unknown", "the test ended")  # its final word, after the asker gave up
+    assert outcome.answered and outcome.state is None and outcome.detail == "stopping"
+
+
 @pytest.mark.parametrize("status", ["failed", "interrupted"])
 def test_a_run_not_running_that_recorded_no_shaker_state_is_not_reported_off(tmp_path, monkeypatch, capsys, status):
     """Guards ``manifest.get("shaker_state") or "unknown"`` in ``stop_run._ask_the_run``: a run
