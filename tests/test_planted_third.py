@@ -383,6 +383,20 @@ def test_a_step_journaled_twice_by_a_resume_counts_once_in_the_lab_time_done(fin
     assert twice_done.operator_s == pytest.approx(once_done.operator_s)
 
 
+def test_the_watch_frame_counts_a_step_journaled_twice_once(finished_run, monkeypatch):
+    """The same rule in ``labflux watch`` and the web view (``watch.frame.read_frame``): a step a
+    resume journaled again is lab time done once, as ``labtime`` counts it (found beside the
+    planted bugs: the frame summed every ``step_done``, 647.0 s became 657.5 s)."""
+    from labflux.watch import frame as frame_mod
+
+    events = read_journal(finished_run / "journal.jsonl")
+    once = frame_mod.read_frame(finished_run, detail=False).lab_done_s
+    repeat = next(e for e in events if e["event"] == "step_done" and e["kind"] == "acquire")
+    monkeypatch.setattr(frame_mod, "read_journal", lambda path: [*events, dict(repeat)])
+    assert frame_mod.read_frame(finished_run, detail=False).lab_done_s == pytest.approx(once)
+    assert once > 0
+
+
 # -- 12. the planned settle at the same set-point --------------------------------------------------------------
 
 

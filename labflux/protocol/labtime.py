@@ -92,16 +92,19 @@ class LabTime:
     def of_journal(cls, events, acquisition_s: float) -> LabTime:
         """What a run's finished steps cost (its ``step_done`` records; each step once, the
         last record of a step counting, as a resumed run may journal it again)."""
-        last: dict[int, RepeatRecord | SkippedRepeat | OperatorStepDone] = {}
-        for rec in steps_done(events):
-            last[int(rec.step)] = rec
         lab = cls()
-        for rec in last.values():
+        for rec in each_step_once(steps_done(events)):
             if isinstance(rec, RepeatRecord):
                 lab.add_repeat(acquisition_s, float(rec.settle_s or 0.0))
             elif isinstance(rec, OperatorStepDone):
                 lab.add_operator_step(str(rec.kind))
         return lab
+
+
+def each_step_once(records):
+    """A run's finished-step records, each step once: its last record (a resumed run may journal
+    a step again; every tally of lab time counts it once)."""
+    return list({int(r.step): r for r in records}.values())
 
 
 def rig_spent_s(lab_s: float, operator_s: float, operator_spends_rig_time: bool) -> float:
@@ -141,9 +144,8 @@ class Done:
     def of_records(cls, records, acquisition_s: float, hold_s: float) -> Done:
         """The tally of finished steps (each once: a step's last record, as a resumed run may
         journal it again)."""
-        last = {int(r.step): r for r in records}
         done = cls()
-        for rec in last.values():
+        for rec in each_step_once(records):
             done.add(rec, acquisition_s, hold_s)
         return done
 

@@ -183,7 +183,7 @@ def read_frame(run_dir, now: float | None = None, detail: bool = True) -> Frame:
         _current_repeat(run_dir, acquired, transient_s, acquisition_s) if detail or recorded == "running" else None
     )
     in_progress_s = _acquired_s(current) if current is not None and current.in_progress else 0.0
-    lab_done_s = sum(_step_lab_s(e, acquisition_s) for e in done) + in_progress_s
+    lab_done_s = sum(_step_lab_s(e, acquisition_s) for e in labtime.each_step_once(done)) + in_progress_s
     lab_estimate_s = float(manifest.get("estimated_lab_s") or 0.0)
     wall_elapsed_s, left = _pace(events, done, status, in_progress_s, manifest, acquisition_s, now)
     return Frame(
