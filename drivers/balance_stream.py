@@ -1,19 +1,20 @@
 """What every streaming balance driver shares: lines stamped with the rig clock the moment
-they arrive (MT-SICS ``SIR``, SBI autoprint), and those lines gathered into ``MassBlock``s.
+they arrive (MT-SICS ``SIR``, SBI autoprint), dated by the balance's own cadence, and
+gathered into ``MassBlock``s.
 
-A reader thread stamps each line on arrival, so the stamps stay right while the consumer is
-busy between lines (the runner reads the accelerometers between chunks). A reader that was
-itself held up (the process descheduled, another thread holding the interpreter) reads the
-lines sent meanwhile in a burst, each stamped late; ``restamped`` gives each line the latest
-time it can have been sent (no later than any later line's arrival less the line periods
-between them), which undoes a hold-up without hiding a real silence (after one the lines come
-back at the line rate, not in a burst). A silence longer than ``max_gap_s`` of rig time
-between two lines is a fault (``LinkTimeout``): the stream has a hole the repeat cannot keep.
+A reader thread stamps each line on arrival, so the consumer's own pauses (the runner reads
+the accelerometers between chunks) cost nothing. A reader that was itself held up (the process
+descheduled, another thread holding the interpreter, a busy PC) reads the lines sent meanwhile
+late and in a burst; ``drivers.cadence`` dates each line by its slot on the balance's line
+grid (its configured rate, the drift and the grid's place from the earliest arrivals), so
+neither a late line nor a burst bends m(t), and says how the lines came (``stream_timing``:
+lines lost, late, the longest gap; the runner's timing gate reads it). A silence longer than
+``max_gap_s`` of rig time between two lines is a fault (``LinkTimeout``): the stream has a
+hole the repeat cannot keep.
 """
 
 from __future__ import annotations
 
-import collections
 import math
 import queue
 import threading
@@ -23,9 +24,10 @@ from typing import TypeVar
 
 import numpy as np
 
+from labflux.drivers.cadence import arrival_dated, cadence_dated
 from labflux.drivers.clock import or_wall
 from labflux.drivers.errors import LinkTimeout
-from labflux.hal import MassBlock, MassReading
+from labflux.hal import MassBlock, MassReading, StreamTiming
 
 
 @dataclass(frozen=True)
@@ -52,7 +54,7 @@ class StampedBalance:
     flight; errors raised unless ``quiet``).
 
     ``stream_gap_s``: wall seconds of silence after which the reader gives up on a stream (the
-    link's read timeout); ``max_gap_s``: rig seconds between two lines' (restamped) times
+    link's read timeout); ``max_gap_s``: rig seconds between two lines' (dated) times
     beyond which the stream has a hole (default ``MAX_GAP_PERIODS`` line periods).
     """
 
@@ -74,6 +76,8 @@ class StampedBalance:
         self.stream_gap_s = stream_gap_s if stream_gap_s is not None else max(5.0 / self.rate_hz, transport.timeout_s)
         self.max_gap_s = max_gap_s if max_gap_s is not None else MAX_GAP_PERIODS / self.rate_hz
         self.identity: object | None = None  #: the subclass's identity reply, once identified
+        #: how the last stream's lines came against the balance's cadence (None: none yet, or polled)
+        self.stream_timing: StreamTiming | None = None
 
     # -- what a subclass supplies --------------------------------------------------------------
 
@@ -124,11 +128,25 @@ class StampedBalance:
             finally:
                 self.stop_stream(quiet=not ok)
 
+    #: the lines come at the balance's own cadence (a stream it sends); False: each line is
+    #: a reading taken when asked (polled), dated on arrival
+    cadenced = True
+
     def stream(self, duration_s: float, chunk_s: float = 1.0) -> Iterator[MassBlock]:
+        """``lines`` for ``duration_s`` in ``MassBlock``s of ``chunk_s``, each line dated by the
+        balance's cadence (``drivers.cadence``); ``stream_timing`` then says how they came."""
+        self.stream_timing = None
+        if not self.cadenced:
+            return mass_blocks(arrival_dated(self.lines(duration_s), self.max_gap_s, self.transport.name), chunk_s)
         # a hold-up is wall time: on a sped-up (emulated) clock it spans more rig seconds
-        window_s = max(RESTAMP_WINDOW_S, RESTAMP_WINDOW_WALL_S * getattr(self.clock, "time_scale", 1.0))
-        lines = restamped(self.lines(duration_s), 1.0 / self.rate_hz, self.max_gap_s, self.transport.name, window_s)
+        window_s = max(DATING_WINDOW_S, DATING_WINDOW_WALL_S * getattr(self.clock, "time_scale", 1.0))
+        lines = cadence_dated(
+            self.lines(duration_s), 1.0 / self.rate_hz, self.max_gap_s, self.transport.name, window_s, self._timed
+        )
         return mass_blocks(lines, chunk_s)
+
+    def _timed(self, timing: StreamTiming) -> None:
+        self.stream_timing = timing
 
 
 def line_rate_limit_hz(transport, line_chars: int) -> float | None:
@@ -147,70 +165,10 @@ def line_rate_limit_hz(transport, line_chars: int) -> float | None:
 QUIET_WALL_S = 0.05
 #: a stream's hole: more than this many line periods between two lines (rig time)
 MAX_GAP_PERIODS = 10
-#: how far ahead ``restamped`` looks for the arrivals that date a line: rig seconds, and wall
-#: seconds (a stream's ``restamped`` window is the longer of the two on the rig's clock)
-RESTAMP_WINDOW_S = 2.0
-RESTAMP_WINDOW_WALL_S = 0.25
-#: the line period ``restamped`` assumes, as a fraction of the nominal one: a balance up to
-#: this much faster than its nominal rate is never dated early
-RESTAMP_PERIOD_FRACTION = 0.98
-
-
-def restamped(
-    lines: Iterator[tuple[float, R]],
-    period_s: float,
-    max_gap_s: float = math.inf,
-    name: str = "balance",
-    window_s: float = RESTAMP_WINDOW_S,
-) -> Iterator[tuple[float, R]]:
-    """Arrival-stamped lines of a fixed-rate stream, each dated the latest time it can have
-    been sent: ``min(arrival_j − (j − i)·P)`` over the line itself and the lines arriving in the
-    next ``window_s`` (``P``: ``RESTAMP_PERIOD_FRACTION`` of ``period_s``). Lines come out
-    ``window_s`` of lines late (all of them when the stream ends). Two
-    dated lines more than ``max_gap_s`` apart raise ``LinkTimeout``."""
-    p = RESTAMP_PERIOD_FRACTION * period_s
-    window = max(1, int(math.ceil(window_s / period_s)))
-    held: collections.deque = collections.deque()  # (index, arrival, reply) not yet dated
-    #: (index, arrival − index·P), increasing: the window's minimum first
-    lows: collections.deque = collections.deque()
-    previous = None  # the last line's date
-
-    def date(i, reply):
-        nonlocal previous
-        while lows[0][0] < i:
-            lows.popleft()
-        t = lows[0][1] + i * p
-        if previous is not None and t - previous > max_gap_s:
-            raise LinkTimeout(
-                f"{name}: the balance fell silent for {t - previous:.2f} s of rig time "
-                f"(more than {max_gap_s:g} s between two lines); the stream has a hole"
-            )
-        previous = t
-        return t, reply
-
-    try:
-        try:
-            for j, (arrival, reply) in enumerate(lines):
-                b = arrival - j * p
-                while lows and lows[-1][1] >= b:
-                    lows.pop()
-                lows.append((j, b))
-                held.append((j, reply))
-                if len(held) >= window:
-                    yield date(*held.popleft())
-        except Exception:  # the stream failed: what arrived before is still data (the attempt's .part)
-            try:
-                while held:
-                    yield date(*held.popleft())
-            except LinkTimeout:
-                pass
-            raise
-        while held:
-            yield date(*held.popleft())
-    finally:  # a hole, or the consumer stopping: the stream is cancelled now, not when collected
-        close = getattr(lines, "close", None)
-        if close is not None:
-            close()
+#: how long ``cadence_dated`` holds a line before dating it: rig seconds, and wall seconds (a
+#: stream's window is the longer of the two on the rig's clock: a hold-up is wall time)
+DATING_WINDOW_S = 5.0
+DATING_WINDOW_WALL_S = 0.5
 
 
 def stamped_lines(

@@ -281,6 +281,11 @@ class SbiBalance(StampedBalance):
         else:
             yield from self._polled(duration_s)
 
+    @property
+    def cadenced(self) -> bool:  # type: ignore[override]
+        """Autoprint streams at the balance's rate; manual print is polled (each line asked)."""
+        return self.autoprint
+
     def start_stream(self) -> None:
         self.transport.write_line(PRINT)  # as the print key: autoprint starts
 

@@ -37,6 +37,39 @@ class MassBlock:
 
 
 @dataclass(frozen=True)
+class StreamTiming:
+    """How a balance stream's lines came, against the balance's own cadence (a hardware
+    balance: ``drivers.cadence``): each line is dated by its slot on the balance's line grid,
+    so late or bursting arrivals do not bend m(t); this says what was seen, for the timing
+    gate (``labflux.analysis.quality.timing_findings``)."""
+
+    rate_hz: float  #: the configured output rate (the rig file's ``rate_hz``)
+    measured_rate_hz: float  #: the rate the earliest arrivals show (the grid's, drift corrected)
+    n_lines: int  #: lines received
+    n_lost: int  #: slots of the grid with no line (lost, or merged into another)
+    n_late: int  #: lines that arrived more than a line period after their slot (in bursts)
+    longest_gap_periods: float  #: the longest silence between two arrivals, in line periods
+    latest_periods: float  #: how late the latest line came after its slot, in line periods
+    #: how far the grid had to move lines already dated (the arrivals came earlier than the
+    #: grid allowed: a rate or a burst the dating window could not see), in line periods
+    regrid_periods: float = 0.0
+    #: the measured rate was outside what the dating follows: the grid kept the nearest it may
+    rate_clamped: bool = False
+
+    @property
+    def n_slots(self) -> int:
+        return self.n_lines + self.n_lost
+
+    @property
+    def lost_fraction(self) -> float:
+        return self.n_lost / self.n_slots if self.n_slots else 0.0
+
+    @property
+    def drift_fraction(self) -> float:
+        return self.measured_rate_hz / self.rate_hz - 1.0 if self.rate_hz > 0 else 0.0
+
+
+@dataclass(frozen=True)
 class VibrationReading:
     """The vessel's vibration as the two rim accelerometers see it.
 
@@ -181,6 +214,8 @@ class Balance(Protocol):
 
     # optional: ``tare_weight_kg() -> float``, the tare weight the balance holds now (MT-SICS
     # ``TA``): a resume's world check then compares the raw reading with the run's raw reading
+    # optional: ``stream_timing: StreamTiming | None``, how the last stream's lines came against
+    # the balance's cadence (hardware balances); the timing gate reads it after each repeat
 
 
 @runtime_checkable

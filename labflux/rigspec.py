@@ -140,7 +140,15 @@ class QualitySpec(_Model):
     redone, up to the rig's redo limit (``[recovery] max_redos_per_repeat``; 3 on a simulated
     rig). On hardware a repeat outside the model band is redone once after the operator looked.
     A repeat still outside after its redos: ``after_redos`` says whether the run stops (the
-    repeat set aside, acquired again by ``--resume``) or keeps it, flagged."""
+    repeat set aside, acquired again by ``--resume``) or keeps it, flagged.
+
+    The timing gate (a hardware balance's stream, dated by its cadence): a repeat whose lines
+    came with a silence longer than ``timing_gap_periods`` line periods between two arrivals
+    (a host that did not read the port: the lines then come late, in a burst), or with more
+    than ``timing_lost_fraction`` of the balance's lines lost or merged, is flagged; more than
+    ``timing_hard_lost_fraction`` lost (the fit drops a lost line's mass with its increment:
+    Φ low by about the fraction), lines already dated moved by ``timing_regrid_periods`` or more,
+    or a balance sending at a rate more than 2 % off ``rate_hz`` is hard: the fit cannot be trusted."""
 
     model_factor: float = Field(2.0, gt=1, le=1000, description="Φ further than this factor from the model's: flagged")
     no_flow_fraction: float = Field(0.05, gt=0, lt=1, description="Φ below this fraction of the model's: no flow")
@@ -156,6 +164,19 @@ class QualitySpec(_Model):
     )
     after_redos: Literal["stop", "flag"] = Field(
         "stop", description="a repeat still outside the scatter gate or the model band after its redos: stop or flag"
+    )
+    # the timing gate (hardware balances: lines dated by the balance's cadence, ``drivers.cadence``)
+    timing_gap_periods: float = Field(
+        10.0, gt=1, le=1000, description="a silence between two lines' arrivals of more line periods: flagged"
+    )
+    timing_lost_fraction: float = Field(
+        0.002, ge=0, le=1, description="more of the balance's lines lost (or merged) than this fraction: flagged"
+    )
+    timing_hard_lost_fraction: float = Field(
+        0.01, ge=0, le=1, description="more lines lost than this fraction: the fit cannot be trusted (hard)"
+    )
+    timing_regrid_periods: float = Field(
+        1.0, gt=0, le=1000, description="lines already dated moved by this many line periods or more: hard"
     )
 
 

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from labflux.analysis.flux import fit_flux
-from labflux.drivers.balance_stream import mass_blocks, restamped
+from labflux.drivers.balance_stream import mass_blocks
+from labflux.drivers.cadence import cadence_dated
 from labflux.drivers.errors import LinkTimeout
 
 PERIOD_S = 0.1
@@ -34,7 +35,7 @@ def test_a_held_up_reader_has_its_burst_dated_back_to_when_the_lines_were_sent()
     sent, m = _stream()
     arrivals = sent.copy()
     arrivals[500:540] = sent[539] + 1e-4 * np.arange(40)  # the reader held up 4 s: 40 lines read at once
-    dated = np.array([t for t, _ in restamped(iter(_lines(arrivals, m)), PERIOD_S, max_gap_s=1.0, window_s=10.0)])
+    dated = np.array([t for t, _ in cadence_dated(iter(_lines(arrivals, m)), PERIOD_S, max_gap_s=1.0, window_s=10.0)])
     assert len(dated) == len(sent)
     assert np.max(np.abs(dated - sent)) < 0.05 * 40 * PERIOD_S  # within the assumed period's 2 % over the burst
     # the arrival stamps bias the fit; the dated ones do not
@@ -50,9 +51,9 @@ def test_a_silent_balance_leaves_a_hole_that_is_a_fault():
     keep[500:520] = False  # 2 s without a line, then the stream goes on at its rate
     lines = _lines(sent[keep], m[keep])
     with pytest.raises(LinkTimeout, match="fell silent for 2.1"):
-        list(restamped(iter(lines), PERIOD_S, max_gap_s=1.0, window_s=10.0))
+        list(cadence_dated(iter(lines), PERIOD_S, max_gap_s=1.0, window_s=10.0))
     # not dated away: the lines after the hole keep their times
-    dated = [t for t, _ in restamped(iter(lines), PERIOD_S, window_s=10.0)]
+    dated = [t for t, _ in cadence_dated(iter(lines), PERIOD_S, window_s=10.0)]
     assert dated == pytest.approx(list(sent[keep]), abs=1e-12)
     # why it is a fault: the hole's mass arrives in one increment, which the fit drops
     hole = fit_flux(sent[keep], m[keep], 2.0)
@@ -69,7 +70,7 @@ def test_the_stream_is_closed_when_a_hole_stops_it():
             closed.append(True)
 
     with pytest.raises(LinkTimeout):
-        list(restamped(lines(), PERIOD_S, max_gap_s=1.0, window_s=0.1))
+        list(cadence_dated(lines(), PERIOD_S, max_gap_s=1.0, window_s=0.1))
     assert closed == [True]
 
 
@@ -80,6 +81,6 @@ def test_lines_held_for_dating_are_handed_on_before_a_stream_error():
 
     got = []
     with pytest.raises(LinkTimeout, match="no reply"):
-        for block in mass_blocks(restamped(lines(), PERIOD_S, max_gap_s=1.0, window_s=10.0), chunk_s=1.0):
+        for block in mass_blocks(cadence_dated(lines(), PERIOD_S, max_gap_s=1.0, window_s=10.0), chunk_s=1.0):
             got.extend(block.mass_kg)
     assert got == pytest.approx(list(np.arange(30) * 1e-3))  # every line before the fault is data (the .part)

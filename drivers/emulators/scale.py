@@ -2,7 +2,11 @@
 over- and underload, and the time it answers in.
 
 The mass on the pan comes from ``mass_source()`` (kg; the SimWorld's collector mass when
-coupled) plus the collector's own ``container_kg``; time from ``clock`` (world seconds).
+coupled) plus the collector's own ``container_kg``; time from ``clock`` (world seconds). A
+stream keeps the balance's cadence in world time whatever the load: a stream thread held up
+sends the lines it owes, each with the pan as it was when the line was due (``mass_at(t_s)``,
+the source's mass at a past world time, when given; else interpolated between the last line's
+and now).
 Stability: a reading counts as stable when the mass moved by less than ``stable_band_kg``
 since the previous reading. ``overload``/``underload``/``busy`` flags force those states;
 ``stick`` freezes the pan where it is (a jammed pan: the same gross reading, stable, whatever
@@ -25,6 +29,10 @@ PACE_LINES = 2.0
 #: a stream thread that sent no line for this long (wall s) is blocked (a port nobody reads):
 #: the world does not wait for it
 PACE_STALL_WALL_S = 0.25
+#: a stream thread this far behind (rig seconds, and at least a wall second) was paused, not
+#: held up: it starts again from now rather than send every line it owes (a balance's buffer
+#: would have overflowed)
+OWED_RIG_S = 30.0
 
 
 class ScaleEmulator(Device):
@@ -44,8 +52,11 @@ class ScaleEmulator(Device):
         seed: int = 0,
         stable_timeout_s: float = 1.0,
         stable_band_kg: float = 5e-5,
+        mass_at: Callable[[float], float] | None = None,
     ):
         self.mass_source = mass_source
+        #: the source's mass at a world time (a late line's due time), or None: interpolated
+        self.mass_at = mass_at
         self.clock = clock
         self.rate_hz = rate_hz
         self.capacity_kg = capacity_kg
@@ -80,9 +91,9 @@ class ScaleEmulator(Device):
         self._next_line_at = 0.0
         self._last_tick_wall_s = 0.0
         self._last: tuple[float, float] | None = None
-        #: world seconds the stream line being made is late (the server thread was held up): the
-        #: line reports the pan as it was when the line was due, as a balance's own clock would
-        self._lag_s = 0.0
+        #: the world time the stream line being made was due, when it is late (the server thread
+        #: was held up): the line reports the pan as it was then, as a balance's own clock would
+        self._due_s: float | None = None
         self._source_last: tuple[float, float] | None = None  #: (world s, mass_source) last reported
         self._lock = threading.Lock()
 
@@ -92,7 +103,7 @@ class ScaleEmulator(Device):
         return self.clock.now() if self.clock is not None else time.monotonic()
 
     def _world_now(self) -> float:
-        return self._rig_now() - self._lag_s
+        return self._rig_now() if self._due_s is None else self._due_s
 
     def _real_per_world(self) -> float:
         return 1.0 / getattr(self.clock, "time_scale", 1.0)
@@ -109,13 +120,18 @@ class ScaleEmulator(Device):
         return self._source_kg() + self.container_kg + float(self.rng.normal(0.0, self.noise_kg))
 
     def _source_kg(self) -> float:
-        """``mass_source()`` at the line's time: for a late line, interpolated between the last
-        value reported and now (the source only moves forward)."""
-        m = float(self.mass_source())
+        """The source's mass at the line's time: for a late line, ``mass_at`` its due time, or
+        without one interpolated between the last value reported and now (the source only moves
+        forward)."""
         t = self._world_now()
+        if self._due_s is not None and self.mass_at is not None:
+            m = float(self.mass_at(t))
+            self._source_last = (t, m)
+            return m
+        m = float(self.mass_source())
         last = self._source_last
-        if self._lag_s > 0 and last is not None:
-            t_now = t + self._lag_s
+        if self._due_s is not None and last is not None:
+            t_now = self._rig_now()
             if t <= last[0]:
                 m, t = last[1], last[0]
             elif t_now > last[0]:
@@ -187,17 +203,17 @@ class ScaleEmulator(Device):
         due = self._next_line_at
         self._next_line_at += 1.0 / self.rate_hz
         now = self._rig_now()
-        if self._next_line_at < now - 1.0 / self._real_per_world():  # a wall second behind (paused): don't burst
+        if self._next_line_at < now - max(OWED_RIG_S, 1.0 / self._real_per_world()):  # paused: start again
             self._next_line_at = now
             due = now
-        # a line sent late (this thread was held up) catches up in a burst, each line the pan
-        # at its due time: the driver dates a burst back from the lines after it (a governed
-        # world clock, rigclock.GovernedClock, stood still meanwhile: no burst)
-        self._lag_s = max(0.0, now - due)
+        # a line sent late (this thread was held up) catches up in a burst, each line the pan at
+        # its due time: the driver dates it by the balance's cadence (a governed world clock,
+        # rigclock.GovernedClock, stood still meanwhile: no burst)
+        self._due_s = due if due < now else None
         try:
             return self.stream_line()
         finally:
-            self._lag_s = 0.0
+            self._due_s = None
 
     def on_disconnect(self) -> None:
         self._streaming = False

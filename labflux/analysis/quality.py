@@ -8,6 +8,8 @@ close (the bed as the rig knows it against the fill less the grains collected si
 than a few layers), the mass gain not matching Φ × time within the balance's noise. Soft
 findings (the repeat counts, flagged): Φ beyond the rig file's ``[quality] model_factor`` of the
 model's, a point's repeats scattering in excess of their own errors (the repeat-excess test).
+The timing gate (``timing_findings``): a hardware balance's lines that came with gaps, bursts
+or lost lines beyond what its rate allows (hard when the fit cannot be trusted).
 The scatter gate (``outlier_finding``): a point's repeat far beyond its stated error from the
 median of the others; the runner redoes it (``labflux.running.scatter_gate``).
 """
@@ -21,6 +23,7 @@ import numpy as np
 
 from labflux.analysis.flux import median
 from labflux.analysis.repeats import depth_referral
+from labflux.hal import StreamTiming
 from labflux.rigspec import QualitySpec
 from labflux.store.records import RepeatRecord
 
@@ -31,7 +34,7 @@ _END_SAMPLES = 5
 
 @dataclass(frozen=True)
 class Finding:
-    gate: str  #: "flow", "frozen", "budget", "mass_gain", "model", "scatter", "outlier"
+    gate: str  #: "flow", "frozen", "budget", "mass_gain", "model", "scatter", "outlier", "timing"
     hard: bool  #: a hard gate failed: the repeat is not kept
     text: str  #: what was seen, for people (run.log, the operator's prompt, quality_notes)
 
@@ -133,6 +136,34 @@ def repeat_findings(
                 )
             )
     return out
+
+
+def timing_findings(timing: StreamTiming | None, spec: QualitySpec) -> list[Finding]:
+    """What the repeat's balance stream showed against the balance's cadence (``hal.StreamTiming``;
+    None: a balance with no cadence to check, e.g. the simulated rig's): one finding, gate
+    "timing", naming what was seen; hard when the fit cannot be trusted (see ``QualitySpec``)."""
+    if timing is None or timing.n_lines == 0:
+        return []
+    seen = []
+    hard = False
+    if timing.rate_clamped:
+        hard = True
+        seen.append(f"the balance sends {timing.measured_rate_hz:.3g} lines a second, not rate_hz = {timing.rate_hz:g}")
+    if timing.n_lost and timing.lost_fraction > spec.timing_lost_fraction:
+        hard = hard or timing.lost_fraction > spec.timing_hard_lost_fraction
+        seen.append(f"{timing.n_lost} of {timing.n_slots} lines lost or merged ({timing.lost_fraction * 100:.1f} %)")
+    if timing.longest_gap_periods > spec.timing_gap_periods:
+        seen.append(
+            f"the longest gap between two lines' arrivals was {timing.longest_gap_periods:.0f} line periods "
+            f"({timing.n_late} lines came late, in bursts)"
+        )
+    if timing.regrid_periods >= spec.timing_regrid_periods:
+        hard = True
+        seen.append(f"lines already dated moved by {timing.regrid_periods:.1f} line periods")
+    if not seen:
+        return []
+    why = "the fit cannot be trusted" if hard else "dated by the balance's cadence"
+    return [Finding("timing", hard, f"balance timing: {'; '.join(seen)} ({why})")]
 
 
 def point_findings(stats, spec: QualitySpec) -> list[Finding]:

@@ -14,7 +14,7 @@ import numpy as np
 
 from labflux import physics
 from labflux.analysis.flux import FluxFit, fit_flux
-from labflux.hal import Rig, SettleCriteria, SettleReport
+from labflux.hal import Rig, SettleCriteria, SettleReport, StreamTiming
 from labflux.protocol import labtime
 from labflux.protocol.plan import AcquireStep, Plan
 from labflux.protocol.points import Point
@@ -62,6 +62,8 @@ class Streamed:
     t0_s: float  #: the rig time m(t) counts from
     gamma_measured: float  #: the mean of the sensors' readings over the repeat (0.0: none taken)
     shown_s: float  #: lab time the progress display was told of while streaming
+    #: how the balance's lines came against its cadence (a hardware balance's; None: not known)
+    timing: StreamTiming | None = None
 
 
 class Acquisition:
@@ -175,7 +177,8 @@ class Acquisition:
             chunk_s = float(block.t_s[-1] - block.t_s[0]) + period_s
             self.progress.advance(chunk_s)
             shown_s += chunk_s
-        return Streamed(writer.arrays(), t0, gamma_sum / gamma_n if gamma_n else 0.0, shown_s)
+        timing = getattr(rig.balance, "stream_timing", None)
+        return Streamed(writer.arrays(), t0, gamma_sum / gamma_n if gamma_n else 0.0, shown_s, timing)
 
     def fit(self, point: Point, streamed: Streamed) -> FluxFit:
         setup = point.setup
@@ -205,7 +208,7 @@ class Acquisition:
         collected_kg = float(data["mass_kg"][-1]) if len(data["mass_kg"]) else 0.0
         ended_s = streamed.t0_s + float(data["t_s"][-1]) if len(data["t_s"]) else None
         findings = self.gates.gate_repeat(
-            point, repeat, data, fit, bed.vessel_kg - collected_kg, bed.known_kg(), layer_kg
+            point, repeat, data, fit, bed.vessel_kg - collected_kg, bed.known_kg(), layer_kg, streamed.timing
         )
         bed_end_kg = bed.acquisition_done(collected_kg, fit.flux_kg_s, ended_s)
         if ended_s is not None:  # drive to the last reading (not the fit after it: wall time, scaled over emulators)

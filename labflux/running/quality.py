@@ -5,7 +5,8 @@ Hard gates (the repeat is not kept as good): no flow where the model expects flo
 far below the model's, a reading frozen while grains should fall), a bed budget that does not
 close (the bed as the rig knows it against the fill less the grains that reached the collector
 since, by more than a few layers), the collector's mass gain not matching Φ × time within the
-balance's noise. On hardware such a repeat is redone once after the shaker is switched off and
+balance's noise, a hardware balance's lines lost beyond what the fit can take (the timing
+gate, ``timing_findings``). On hardware such a repeat is redone once after the shaker is switched off and
 the operator is asked to look; a second failure stops the run like a fault (exit 3, resumable).
 On the simulated rig a hard failure is a bug or an injected fault: the run stops at once.
 
@@ -13,7 +14,8 @@ Soft findings (the repeat counts, flagged): Φ outside the rig file's ``[quality
 of the model's (on the simulated rig; on hardware the model band asks the operator to look and
 redoes the repeat once, then stops or flags it as ``[quality] after_redos`` says: nothing on
 the rig measures grains that miss the collector), and a point whose repeats scatter in excess
-of their own errors (the repeat-excess test of ``labflux.analysis.repeats``). They are WARNINGs in run.log, ``log``
+of their own errors (the repeat-excess test of ``labflux.analysis.repeats``), and a hardware
+balance's lines that came with gaps or bursts beyond its rate (the timing gate). They are WARNINGs in run.log, ``log``
 records in the journal, and the summary's ``quality`` and ``quality_notes`` columns.
 
 The checks are pure functions of the repeat's m(t), its fit and the run's estimates
@@ -25,7 +27,7 @@ from __future__ import annotations
 import logging
 from dataclasses import replace
 
-from labflux.analysis.quality import Finding, notes_text, quality_spec, repeat_findings
+from labflux.analysis.quality import Finding, notes_text, quality_spec, repeat_findings, timing_findings
 from labflux.errors import RigFault
 from labflux.running.state import RunState
 
@@ -51,12 +53,15 @@ class QualityGates:
         self.plan, self.rig, self.state = plan, rig, state
         self.spec = quality_spec(plan.rig)
 
-    def gate_repeat(self, point, repeat, data, fit, bed_estimate_kg, bed_known_kg, layer_kg) -> list[Finding]:
+    def gate_repeat(
+        self, point, repeat, data, fit, bed_estimate_kg, bed_known_kg, layer_kg, timing=None
+    ) -> list[Finding]:
         """The repeat's findings; a hard one raises ``QualityFault`` (the caller sets the attempt
         aside). An expensive model that may clog (the DEM) has its hard findings only warned of:
         no flow may be its physics. On hardware a Φ outside the model band raises too, the first
         time (the operator looks, the repeat is redone: ``recovery``); outside it again, the
-        run stops or keeps it flagged as ``[quality] after_redos`` says."""
+        run stops or keeps it flagged as ``[quality] after_redos`` says. ``timing``: how the
+        balance's lines came (``hal.StreamTiming``; None: no cadence to check), the timing gate."""
         findings = repeat_findings(
             data["t_s"],
             data["mass_kg"],
@@ -68,7 +73,7 @@ class QualityGates:
             bed_estimate_kg=bed_estimate_kg,
             bed_known_kg=bed_known_kg,
             layer_kg=layer_kg,
-        )
+        ) + timing_findings(timing, self.spec)
         hard = tuple(f for f in findings if f.hard)
         if hard and not may_clog(self.rig):
             raise QualityFault(f"point {point.index}: {notes_text(hard)}", hard)
@@ -129,6 +134,7 @@ GATE_WORDS = {
     "frozen": "a frozen reading (warned of)",
     "budget": "the bed budget (warned of)",
     "mass_gain": "mass gain mismatch (warned of)",
+    "timing": "the balance's lines late, lost or in bursts",
 }
 
 

@@ -24,6 +24,7 @@ a symbolic link (``url``) so a dropped balance can come back on a fresh pty.
 
 from __future__ import annotations
 
+import bisect
 import math
 import shutil
 import sys
@@ -110,6 +111,10 @@ class EmulatedRig:
         self.plant = ShakerPlant(self.world)
         self.lock = threading.RLock()
         self._tares = 0
+        #: (world s, collected kg) as the balance's couplings advanced the world: a late line's
+        #: mass at its due time (``_pan_mass_at``)
+        self._collected_t: list[float] = []
+        self._collected_kg: list[float] = []
         #: a wrong calibration the emulators carry (fractions): the balance reads every mass
         #: × (1 + balance_scale_error); the accelerometers' conditioner really has the rig
         #: file's gain × (1 + accelerometer_gain_error), on both sensors alike
@@ -143,6 +148,7 @@ class EmulatedRig:
             container_kg=cfg.balance.collector_mass_g * 1e-3,
             seed=seed,
             stable_band_kg=max(cfg.balance.readability_g * 1e-3, 3 * cfg.sim_balance.noise_g * 1e-3),
+            mass_at=self._pan_mass_at,
             **menu,
         )
         # ---
@@ -293,11 +299,43 @@ class EmulatedRig:
     # -- couplings (each under the world's lock) -----------------------------------------------
 
     def _pan_mass(self) -> float:
+        return self._pan_mass_at(self.clock.now())
+
+    def _pan_mass_at(self, t_s: float) -> float:
+        """What the pan held at world time ``t_s``: the world advanced to it, or, when it is past
+        (a late stream line's due time, the world moved on meanwhile), the collected mass then,
+        interpolated between the world's states the balance saw around it."""
         with self.lock:
             w = self.world
-            w.advance_to(self.clock.now())
-            on_pan_kg = w.collected_kg + w.impact_load_kg(w.mean_flux_kg_s()) + self.check_weight_kg
+            if t_s >= w.t_s:
+                w.advance_to(t_s)
+                collected = w.collected_kg
+                self._note_collected(w.t_s, collected)
+            else:
+                collected = self._collected_then(t_s, w.collected_kg)
+            on_pan_kg = collected + w.impact_load_kg(w.mean_flux_kg_s()) + self.check_weight_kg
             return on_pan_kg * (1.0 + self.balance_scale_error)
+
+    def _note_collected(self, t_s: float, kg: float) -> None:
+        ts, ms = self._collected_t, self._collected_kg
+        if ts and t_s <= ts[-1]:
+            return
+        ts.append(t_s)
+        ms.append(kg)
+        if len(ts) > 4096:  # minutes of lines: older ones are never due again
+            del ts[:2048], ms[:2048]
+
+    def _collected_then(self, t_s: float, now_kg: float) -> float:
+        ts, ms = self._collected_t, self._collected_kg
+        i = bisect.bisect_right(ts, t_s)
+        if i == 0:  # before what was seen (an operator step cleared it): the mass now
+            return now_kg
+        if i == len(ts):  # after the last state seen, before the world's time: towards now
+            t1, m1 = self.world.t_s, now_kg
+        else:
+            t1, m1 = ts[i], ms[i]
+        t0, m0 = ts[i - 1], ms[i - 1]
+        return m0 + (m1 - m0) * (t_s - t0) / (t1 - t0) if t1 > t0 else m1
 
     def _next_repeat(self) -> None:
         with self.lock:
@@ -319,6 +357,8 @@ class EmulatedRig:
 
     def _perform(self, step: dict) -> None:
         with self.lock:
+            self._collected_t.clear()  # the collector emptied, the vessel filled: no past to interpolate
+            self._collected_kg.clear()
             kind, check = step.get("kind"), step.get("check") or {}
             if kind == "check_weight_on":
                 self.check_weight_kg = float(check["mass_kg"])

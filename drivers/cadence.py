@@ -1,0 +1,293 @@
+"""A streaming balance's lines dated by the balance's own cadence, not by when they arrived.
+
+A balance streams at its configured output rate: line k leaves it at t0 + k·T. The host
+stamps each line on arrival, and an arrival is never before the send, so the earliest
+arrivals (the lower envelope of arrival − k·T) say where the balance's line grid lies; every
+other arrival is later by the host's delay (a reader held up, a busy machine, a serial
+buffer read in a burst), which a stamp taken on arrival adds to m(t) and a fit takes for a
+slower flow (at load 3-6, 12-16 % low over the emulators).
+
+``CadenceDater`` gives each line its slot k on that grid and dates it t0 + k·T:
+
+- a line's slot is the latest the grid allows, ``floor((arrival − t0) / T)``, and never one
+  already taken: a line that arrives ``BURST_PERIODS`` or more before the next free slot came
+  in a burst (lines read together after a hold-up) and pushes the lines held before it back
+  to the slots they were sent in (lines are held ``window_s`` of rig time before they are
+  dated, so a burst can still move them); one that arrives less early takes the next slot,
+  and the grid moves to it (it was late by the least delay seen so far);
+- a line whose slot is more than one after the line before's leaves the slots between empty:
+  lines lost (a real silence of the balance, lines dropped or merged into one on the way);
+- T is the configured period, corrected for the balance's drift: the slope of the lower
+  convex hull of (slot, arrival) of the lines dated so far that came on time (less than
+  ``BURST_PERIODS`` after their slot: a burst says nothing of the rate) about their mean slot
+  (the chord between its vertices half their span apart), once they span ``DRIFT_SPAN_LINES``
+  (the slope's error times the span stays about the least delay: slots do not slip);
+  followed within ``MAX_DRIFT_FRACTION`` of the configured period (``rate_clamped`` beyond);
+- t0 is the envelope: min(arrival − k·T) over the dated lines (their hull) and those held.
+
+Two dated lines more than ``max_gap_s`` apart are a hole in m(t) and raise ``LinkTimeout``.
+``timing()`` says what was seen (``hal.StreamTiming``): lines lost, lines that came late,
+the longest gap between two arrivals, the rate measured, how far the grid had to move lines
+already dated. ``tests/test_cadence.py`` shows the dates and the fitted Φ unbiased for lines
+delivered late, in bursts, with lost lines, a drifting rate and a real silence.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+from collections.abc import Callable, Iterator
+from typing import TypeVar
+
+from labflux.drivers.errors import LinkTimeout
+from labflux.hal import StreamTiming
+
+R = TypeVar("R")
+
+#: how long a line is held before it is dated (rig seconds): a burst within it can still move it
+WINDOW_S = 5.0
+#: a line on the grid to within this fraction of a period is in its slot (rounding)
+SLOT_EPSILON = 1e-6
+#: a line arriving this many periods or more before the next free slot of the grid came in a
+#: burst (it was sent earlier, so were the lines held before it); less: the grid was late
+BURST_PERIODS = 0.5
+#: the dated lines' span (line periods) from which the hull's slope corrects the period
+DRIFT_SPAN_LINES = 20
+#: the most the period is followed away from the configured one (a fraction): a balance this
+#: far off its rate_hz has another rate set than the rig file says
+MAX_DRIFT_FRACTION = 0.02
+
+
+class CadenceDater:
+    """Lines in (``push(arrival, reply)``), dated lines out, ``window_s`` of lines late;
+    ``finish()`` dates the rest. See the module's docstring."""
+
+    def __init__(
+        self,
+        period_s: float,
+        window_s: float = WINDOW_S,
+        max_gap_s: float = math.inf,
+        name: str = "balance",
+        max_drift_fraction: float = MAX_DRIFT_FRACTION,
+    ):
+        if not period_s > 0:
+            raise ValueError(f"a line period must be > 0, not {period_s}")
+        self.nominal_s = float(period_s)
+        self.period_s = float(period_s)  #: the period the grid follows now
+        self.window_s = max(float(window_s), self.nominal_s)
+        self.max_gap_s = max_gap_s
+        self.name = name
+        self.max_drift_fraction = max_drift_fraction
+        self._held: collections.deque[list] = collections.deque()  #: [slot, arrival, reply], slots increasing
+        #: lower convex hull of (slot, arrival) of the dated lines that came on time
+        self._hull: list[tuple[int, float]] = []
+        self._t0: float | None = None
+        self._first_slot: int | None = None
+        self._last_slot: int | None = None
+        self._last_t: float | None = None
+        self._slot_sum = 0.0  #: of the lines on time (the hull's)
+        self._on_time = 0
+        self._last_arrival: float | None = None
+        self._measured_s = self.nominal_s
+        # what was seen
+        self.n_lines = 0
+        self.n_late = 0
+        self._latest_s = 0.0
+        self._longest_gap_s = 0.0
+        self._regrid_s = 0.0
+        self._clamped = False
+
+    # -- lines in, dated lines out ----------------------------------------------------------------
+
+    def push(self, arrival: float, reply: R) -> list[tuple[float, R]]:
+        """Take one line stamped on arrival; return the lines now dated (oldest first)."""
+        if self._last_arrival is not None:
+            self._longest_gap_s = max(self._longest_gap_s, arrival - self._last_arrival)
+        self._last_arrival = arrival
+        if self._t0 is None:
+            self._t0 = arrival
+        slot = math.floor((arrival - self._t0) / self.period_s + SLOT_EPSILON)
+        before = self._held[-1][0] if self._held else self._last_slot
+        burst = False
+        if before is not None and slot <= before:
+            # in a slot taken: the grid a little late (the next slot, the grid moves), or a burst
+            burst = arrival - (self._t0 + (before + 1) * self.period_s) < -BURST_PERIODS * self.period_s
+            slot = slot if burst else before + 1
+        self._held.append([slot, arrival, reply])
+        if burst:
+            self._push_back()
+        self._regrid(self._envelope())
+        out = []
+        while self._held and arrival - self._held[0][1] >= self.window_s:
+            out.append(self._date())
+        return out
+
+    def finish(self) -> list[tuple[float, R]]:
+        """The lines still held, dated (the stream has ended)."""
+        out = []
+        while self._held:
+            out.append(self._date())
+        return out
+
+    def drop_held(self) -> None:
+        self._held.clear()
+
+    def timing(self) -> StreamTiming:
+        slots = 0 if self._first_slot is None or self._last_slot is None else self._last_slot - self._first_slot + 1
+        return StreamTiming(
+            rate_hz=1.0 / self.nominal_s,
+            measured_rate_hz=1.0 / self._measured_s,
+            n_lines=self.n_lines,
+            n_lost=max(0, slots - self.n_lines),
+            n_late=self.n_late,
+            longest_gap_periods=self._longest_gap_s / self.nominal_s,
+            latest_periods=self._latest_s / self.nominal_s,
+            regrid_periods=self._regrid_s / self.nominal_s,
+            rate_clamped=self._clamped,
+        )
+
+    # -- the grid ----------------------------------------------------------------------------------
+
+    def _push_back(self) -> None:
+        """The newest line took a slot at or before the one before it: the lines held before it
+        were sent earlier, one slot each; the lines already dated keep theirs (then the held
+        lines go forward instead, and the envelope moves: they came earlier than it allowed)."""
+        held = self._held
+        for i in range(len(held) - 2, -1, -1):
+            if held[i][0] < held[i + 1][0]:
+                break
+            held[i][0] = held[i + 1][0] - 1
+        floor = self._last_slot
+        if floor is not None and held[0][0] <= floor:
+            slot = floor
+            for line in held:
+                line[0] = max(line[0], slot + 1)
+                slot = line[0]
+
+    def _envelope(self) -> float:
+        """t0: the earliest arrival less its slot's periods, over the dated lines (the lowest of
+        a line over points lies on their lower hull) and the lines held. Every line's slot is
+        the latest its arrival allows, so no line lies below the grid unless it came earlier
+        than the grid allows (then the grid was late, and moves)."""
+        period = self.period_s
+        t0 = min((a - k * period for k, a in self._hull), default=math.inf)
+        for k, a, _ in self._held:
+            t0 = min(t0, a - k * period)
+        return t0
+
+    def _regrid(self, t0: float) -> None:
+        """Use the grid ``t0`` (with ``period_s``), noting how far it moves the last dated line."""
+        if self._last_slot is not None and self._last_t is not None:
+            self._regrid_s = max(self._regrid_s, abs(t0 + self._last_slot * self.period_s - self._last_t))
+        self._t0 = t0
+
+    def _date(self) -> tuple[float, R]:
+        slot, arrival, reply = self._held.popleft()
+        assert self._t0 is not None
+        t = self._t0 + slot * self.period_s
+        if self._last_t is not None and t - self._last_t > self.max_gap_s:
+            raise LinkTimeout(
+                f"{self.name}: the balance fell silent for {t - self._last_t:.2f} s of rig time "
+                f"(more than {self.max_gap_s:g} s between two lines); the stream has a hole"
+            )
+        self.n_lines += 1
+        late_s = arrival - t
+        if late_s > self.nominal_s:
+            self.n_late += 1
+        self._latest_s = max(self._latest_s, late_s)
+        if self._first_slot is None:
+            self._first_slot = slot
+        self._last_slot, self._last_t = slot, t
+        if late_s < BURST_PERIODS * self.nominal_s:  # a burst's lines say nothing of the rate
+            self._slot_sum += slot
+            self._on_time += 1
+            self._hull_add(slot, arrival)
+            self._follow_drift()
+        return t, reply
+
+    def _hull_add(self, k: int, a: float) -> None:
+        hull = self._hull
+        while len(hull) >= 2:
+            (k1, a1), (k2, a2) = hull[-2], hull[-1]
+            if (k2 - k1) * (a - a1) - (a2 - a1) * (k - k1) > 0:  # a left turn: still convex
+                break
+            hull.pop()
+        hull.append((k, a))
+
+    def _follow_drift(self) -> None:
+        """The period from the hull about the on-time lines' mean slot, once they span enough:
+        the chord between its vertices half the span apart around the mean (a single short
+        edge's slope is as uncertain as the delays at its two ends over its length)."""
+        hull = self._hull
+        span = hull[-1][0] - hull[0][0]
+        if span < DRIFT_SPAN_LINES:
+            return
+        mean = self._slot_sum / self._on_time
+        half = span / 4
+        k1, a1 = max((v for v in hull if v[0] <= mean - half), default=hull[0])
+        k2, a2 = min((v for v in hull if v[0] >= mean + half), default=hull[-1])
+        if k2 - k1 < DRIFT_SPAN_LINES / 2:
+            k1, a1 = hull[0]
+            k2, a2 = hull[-1]
+        measured = (a2 - a1) / (k2 - k1)
+        self._measured_s = measured
+        lo, hi = self.nominal_s * (1 - self.max_drift_fraction), self.nominal_s * (1 + self.max_drift_fraction)
+        if not lo <= measured <= hi:
+            self._clamped = True
+        period = min(max(measured, lo), hi)
+        if period != self.period_s:
+            self.period_s = period
+            self._regrid(self._envelope())
+
+
+def cadence_dated(
+    lines: Iterator[tuple[float, R]],
+    period_s: float,
+    max_gap_s: float = math.inf,
+    name: str = "balance",
+    window_s: float = WINDOW_S,
+    on_timing: Callable[[StreamTiming], None] | None = None,
+) -> Iterator[tuple[float, R]]:
+    """Arrival-stamped lines of a balance streaming every ``period_s`` (nominal), dated by its
+    cadence (``CadenceDater``), ``window_s`` of lines late (all of them when the stream ends).
+    A failing stream's lines are handed on before its error. ``on_timing`` is told what was
+    seen when the stream ends, however it ends."""
+    dater = CadenceDater(period_s, window_s, max_gap_s, name)
+    try:
+        try:
+            for arrival, reply in lines:
+                yield from dater.push(arrival, reply)
+        except Exception:  # the stream failed: what arrived before is still data (the attempt's .part)
+            try:
+                yield from dater.finish()
+            except LinkTimeout:
+                dater.drop_held()
+            raise
+        yield from dater.finish()
+    finally:  # a hole, or the consumer stopping: the stream is cancelled now, not when collected
+        close = getattr(lines, "close", None)
+        if close is not None:
+            close()
+        if on_timing is not None:
+            on_timing(dater.timing())
+
+
+def arrival_dated(
+    lines: Iterator[tuple[float, R]], max_gap_s: float = math.inf, name: str = "balance"
+) -> Iterator[tuple[float, R]]:
+    """Lines dated on arrival (a polled balance: each reading taken when asked, no cadence);
+    two more than ``max_gap_s`` apart raise ``LinkTimeout`` (a hole)."""
+    last = None
+    try:
+        for t, reply in lines:
+            if last is not None and t - last > max_gap_s:
+                raise LinkTimeout(
+                    f"{name}: the balance fell silent for {t - last:.2f} s of rig time "
+                    f"(more than {max_gap_s:g} s between two lines); the stream has a hole"
+                )
+            last = t
+            yield t, reply
+    finally:
+        close = getattr(lines, "close", None)
+        if close is not None:
+            close()
