@@ -10,11 +10,11 @@ slower flow (at load 3-6, 12-16 % low over the emulators).
 ``CadenceDater`` gives each line its slot k on that grid and dates it t0 + k·T:
 
 - a line's slot is the latest the grid allows, ``floor((arrival − t0) / T)``, and never one
-  already taken: a line that arrives ``BURST_PERIODS`` or more before the next free slot came
-  in a burst (lines read together after a hold-up) and pushes the lines held before it back
-  to the slots they were sent in (lines are held ``window_s`` of rig time before they are
-  dated, so a burst can still move them); one that arrives less early takes the next slot,
-  and the grid moves to it (it was late by the least delay seen so far);
+  already taken: a line in a slot taken came in a burst (lines read together after a hold-up;
+  or the line before it came more than a period late and took the next slot) and pushes the
+  lines held before it back to the slots they were sent in (lines are held ``window_s`` of rig
+  time before they are dated, so a burst can still move them); pushed back onto a dated line,
+  they go forward instead and the grid moves (it was late: they came earlier than it allowed);
 - a line whose slot is more than one after the line before's leaves the slots between empty:
   lines lost (a real silence of the balance, lines dropped or merged into one on the way);
 - T is the configured period, corrected for the balance's drift: the slope of the lower
@@ -48,8 +48,8 @@ R = TypeVar("R")
 WINDOW_S = 5.0
 #: a line on the grid to within this fraction of a period is in its slot (rounding)
 SLOT_EPSILON = 1e-6
-#: a line arriving this many periods or more before the next free slot of the grid came in a
-#: burst (it was sent earlier, so were the lines held before it); less: the grid was late
+#: a dated line that came this many periods or more after its slot came in a burst (late): it
+#: says nothing of the balance's rate
 BURST_PERIODS = 0.5
 #: the dated lines' span (line periods) from which the hull's slope corrects the period
 DRIFT_SPAN_LINES = 20
@@ -108,13 +108,8 @@ class CadenceDater:
             self._t0 = arrival
         slot = math.floor((arrival - self._t0) / self.period_s + SLOT_EPSILON)
         before = self._held[-1][0] if self._held else self._last_slot
-        burst = False
-        if before is not None and slot <= before:
-            # in a slot taken: the grid a little late (the next slot, the grid moves), or a burst
-            burst = arrival - (self._t0 + (before + 1) * self.period_s) < -BURST_PERIODS * self.period_s
-            slot = slot if burst else before + 1
         self._held.append([slot, arrival, reply])
-        if burst:
+        if before is not None and slot <= before:
             self._push_back()
         self._regrid(self._envelope())
         out = []

@@ -36,6 +36,7 @@ def configure(parser) -> None:
         _night,
         _serve,
         _timescale,
+        _emulated_flux,
         _dem,
     ):
         add(bench_sub)
@@ -145,6 +146,20 @@ def _timescale(bench_sub) -> None:
     q.add_argument("--seconds", type=float, default=12.0, help="wall seconds a scale (default 12)")
     q.add_argument("--busy", type=int, default=0, metavar="N", help="run N CPU-bound processes beside the bench")
     q.set_defaults(func=_lazy("timescale", "timescale_bench"))
+
+
+def _emulated_flux(bench_sub) -> None:
+    q = bench_sub.add_parser(
+        "emulated-flux",
+        help="the quick start over the emulated balances against the simulated backend, beside busy processes",
+    )
+    q.add_argument("--runs", type=int, default=5, help="runs over fresh emulators (default 5)")
+    q.add_argument("--busy", type=int, default=0, metavar="N", help="run N CPU-bound processes beside the bench")
+    q.add_argument("--balances", default="mtsics,sbi", help="comma-separated balances (default mtsics,sbi)")
+    q.add_argument("--time-scale", type=float, default=10.0, help="the emulated world's speed-up (default 10)")
+    q.add_argument("--acquisition-s", type=float, default=10.0, help="seconds a repeat (default 10)")
+    q.add_argument("--repeats", type=int, default=2, help="repeats a point (default 2)")
+    q.set_defaults(func=_lazy("emulated_flux", "emulated_flux_bench"))
 
 
 def _serve(bench_sub) -> None:
