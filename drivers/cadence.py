@@ -14,14 +14,18 @@ slower flow (at load 3-6, 12-16 % low over the emulators).
   or the line before it came more than a period late and took the next slot) and pushes the
   lines held before it back to the slots they were sent in (lines are held ``window_s`` of rig
   time before they are dated, so a burst can still move them); pushed back onto a dated line,
-  they go forward instead and the grid moves (it was late: they came earlier than it allowed);
+  they go forward instead and the grid moves (it was late: they came earlier than it allowed).
+  A line in a slot taken by less than ``BURST_PERIODS`` that would push more than
+  ``LATE_RUN_LINES`` lines back is no burst: the grid was late, the line takes the next slot
+  (a lost slot held further back keeps it);
 - a line whose slot is more than one after the line before's leaves the slots between empty:
   lines lost (a real silence of the balance, lines dropped or merged into one on the way);
 - T is the configured period, corrected for the balance's drift: the slope of the lower
   convex hull of (slot, arrival) of the lines dated so far that came on time (less than
   ``BURST_PERIODS`` after their slot: a burst says nothing of the rate) about their mean slot
   (the chord between its vertices half their span apart), once they span ``DRIFT_SPAN_LINES``
-  (the slope's error times the span stays about the least delay: slots do not slip);
+  (the chord's error times the span stays about the spread of the least delays: slots do not
+  slip; a drift of 0.5 % slips half a slot before it is followed);
   followed within ``MAX_DRIFT_FRACTION`` of the configured period (``rate_clamped`` beyond);
 - t0 is the envelope: min(arrival − k·T) over the dated lines (their hull) and those held.
 
@@ -48,11 +52,16 @@ R = TypeVar("R")
 WINDOW_S = 5.0
 #: a line on the grid to within this fraction of a period is in its slot (rounding)
 SLOT_EPSILON = 1e-6
-#: a dated line that came this many periods or more after its slot came in a burst (late): it
-#: says nothing of the balance's rate
+#: a line arriving this many periods or more before the next free slot came in a burst; a dated
+#: line this late after its slot came in one, and says nothing of the balance's rate
 BURST_PERIODS = 0.5
+#: a push back that moves this many held lines or fewer undoes lines late by over a period
+LATE_RUN_LINES = 2
+#: a line the grid's move would date at or before the line before it is dated this many
+#: periods after it (m(t)'s times increase; the move is in ``regrid_periods``)
+MIN_STEP_PERIODS = 0.5
 #: the dated lines' span (line periods) from which the hull's slope corrects the period
-DRIFT_SPAN_LINES = 20
+DRIFT_SPAN_LINES = 100
 #: the most the period is followed away from the configured one (a fraction): a balance this
 #: far off its rate_hz has another rate set than the rig file says
 MAX_DRIFT_FRACTION = 0.02
@@ -108,6 +117,8 @@ class CadenceDater:
             self._t0 = arrival
         slot = math.floor((arrival - self._t0) / self.period_s + SLOT_EPSILON)
         before = self._held[-1][0] if self._held else self._last_slot
+        if before is not None and slot <= before and not self._burst(slot, arrival, before):
+            slot = before + 1  # the grid was late: this line came earlier on it than any before
         self._held.append([slot, arrival, reply])
         if before is not None and slot <= before:
             self._push_back()
@@ -142,6 +153,22 @@ class CadenceDater:
         )
 
     # -- the grid ----------------------------------------------------------------------------------
+
+    def _burst(self, slot: int, arrival: float, before: int) -> bool:
+        """Whether a line in a slot taken pushes the lines held before it back: it came in a
+        burst (``BURST_PERIODS`` or more before the next free slot), or the push moves no more
+        than ``LATE_RUN_LINES`` lines (lines more than a period late, each in the slot after its
+        own). Else it is the grid that was late: the line came earlier on it than any before,
+        and a lost slot held further back must not take the push."""
+        if (self._t0 or 0.0) + (before + 1) * self.period_s - arrival >= BURST_PERIODS * self.period_s:
+            return True
+        moved, need = 0, slot - 1
+        for held_slot, _, _ in reversed(self._held):
+            if held_slot <= need:
+                break
+            moved += 1
+            need -= 1
+        return moved <= LATE_RUN_LINES
 
     def _push_back(self) -> None:
         """The newest line took a slot at or before the one before it: the lines held before it
@@ -180,6 +207,8 @@ class CadenceDater:
         slot, arrival, reply = self._held.popleft()
         assert self._t0 is not None
         t = self._t0 + slot * self.period_s
+        if self._last_t is not None and t <= self._last_t:  # the grid moved back past it (regrid: said)
+            t = self._last_t + MIN_STEP_PERIODS * self.period_s
         if self._last_t is not None and t - self._last_t > self.max_gap_s:
             raise LinkTimeout(
                 f"{self.name}: the balance fell silent for {t - self._last_t:.2f} s of rig time "
