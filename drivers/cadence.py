@@ -9,25 +9,23 @@ slower flow (at load 3-6, 12-16 % low over the emulators).
 
 ``CadenceDater`` gives each line its slot k on that grid and dates it t0 + k·T:
 
-- a line's slot is the latest the grid allows, ``floor((arrival − t0) / T)``, and never one
-  already taken: a line in a slot taken came in a burst (lines read together after a hold-up;
-  or the line before it came more than a period late and took the next slot) and pushes the
-  lines held before it back to the slots they were sent in (lines are held ``window_s`` of rig
-  time before they are dated, so a burst can still move them); pushed back onto a dated line,
-  they go forward instead and the grid moves (it was late: they came earlier than it allowed).
-  A line in a slot taken by less than ``BURST_PERIODS`` that would push more than
-  ``LATE_RUN_LINES`` lines back is no burst: the grid was late, the line takes the next slot
-  (a lost slot held further back keeps it);
-- a line whose slot is more than one after the line before's leaves the slots between empty:
-  lines lost (a real silence of the balance, lines dropped or merged into one on the way);
+- lines take consecutive slots, as a balance sends them (a serial stream keeps its lines; a
+  reader held up reads them late, in a burst, in order);
+- a line is lost (a real silence of the balance, lines dropped or merged into one on the
+  way) when every line held after it (``window_s`` of rig time) came at least a period later
+  on the grid than the lines before: the least delay of the lines after it, in whole periods,
+  is the number of slots left empty before it (a hold-up is not a loss: the lines after its
+  burst come on time again; a loss is: they never do);
 - T is the configured period, corrected for the balance's drift: the slope of the lower
   convex hull of (slot, arrival) of the lines dated so far that came on time (less than
-  ``BURST_PERIODS`` after their slot: a burst says nothing of the rate) about their mean slot
+  ``LATE_PERIODS`` after their slot: a burst says nothing of the rate) about their mean slot
   (the chord between its vertices half their span apart), once they span ``DRIFT_SPAN_LINES``
   (the chord's error times the span stays about the spread of the least delays: slots do not
   slip; a drift of 0.5 % slips half a slot before it is followed);
   followed within ``MAX_DRIFT_FRACTION`` of the configured period (``rate_clamped`` beyond);
-- t0 is the envelope: min(arrival − k·T) over the dated lines (their hull) and those held.
+- t0 is the envelope: min(arrival − k·T) over the dated lines (their hull) and those held (it
+  only moves earlier: a line came earlier on the grid than any before; a move that reaches
+  lines already dated is ``regrid_periods``).
 
 Two dated lines more than ``max_gap_s`` apart are a hole in m(t) and raise ``LinkTimeout``.
 ``timing()`` says what was seen (``hal.StreamTiming``): lines lost, lines that came late,
@@ -50,13 +48,12 @@ R = TypeVar("R")
 
 #: how long a line is held before it is dated (rig seconds): a burst within it can still move it
 WINDOW_S = 5.0
-#: a line on the grid to within this fraction of a period is in its slot (rounding)
-SLOT_EPSILON = 1e-6
-#: a line arriving this many periods or more before the next free slot came in a burst; a dated
-#: line this late after its slot came in one, and says nothing of the balance's rate
-BURST_PERIODS = 0.5
-#: a push back that moves this many held lines or fewer undoes lines late by over a period
-LATE_RUN_LINES = 2
+#: the lines after a loss come on the grid up to this much earlier than the least delay before
+#: it (periods): a slot is lost when every line after it came at least 1 − this much later
+LOSS_TOLERANCE_PERIODS = 0.25
+#: a dated line this many periods or more after its slot came late (in a burst): it says
+#: nothing of the balance's rate
+LATE_PERIODS = 0.5
 #: a line the grid's move would date at or before the line before it is dated this many
 #: periods after it (m(t)'s times increase; the move is in ``regrid_periods``)
 MIN_STEP_PERIODS = 0.5
@@ -113,16 +110,14 @@ class CadenceDater:
         if self._last_arrival is not None:
             self._longest_gap_s = max(self._longest_gap_s, arrival - self._last_arrival)
         self._last_arrival = arrival
-        if self._t0 is None:
-            self._t0 = arrival
-        slot = math.floor((arrival - self._t0) / self.period_s + SLOT_EPSILON)
-        before = self._held[-1][0] if self._held else self._last_slot
-        if before is not None and slot <= before and not self._burst(slot, arrival, before):
-            slot = before + 1  # the grid was late: this line came earlier on it than any before
+        if self._held:
+            slot = self._held[-1][0] + 1
+        else:
+            slot = 0 if self._last_slot is None else self._last_slot + 1
         self._held.append([slot, arrival, reply])
-        if before is not None and slot <= before:
-            self._push_back()
-        self._regrid(self._envelope())
+        low = arrival - slot * self.period_s
+        if self._t0 is None or low < self._t0:
+            self._regrid(low)
         out = []
         while self._held and arrival - self._held[0][1] >= self.window_s:
             out.append(self._date())
@@ -132,7 +127,7 @@ class CadenceDater:
         """The lines still held, dated (the stream has ended)."""
         out = []
         while self._held:
-            out.append(self._date())
+            out.append(self._date(ending=True))
         return out
 
     def drop_held(self) -> None:
@@ -154,37 +149,14 @@ class CadenceDater:
 
     # -- the grid ----------------------------------------------------------------------------------
 
-    def _burst(self, slot: int, arrival: float, before: int) -> bool:
-        """Whether a line in a slot taken pushes the lines held before it back: it came in a
-        burst (``BURST_PERIODS`` or more before the next free slot), or the push moves no more
-        than ``LATE_RUN_LINES`` lines (lines more than a period late, each in the slot after its
-        own). Else it is the grid that was late: the line came earlier on it than any before,
-        and a lost slot held further back must not take the push."""
-        if (self._t0 or 0.0) + (before + 1) * self.period_s - arrival >= BURST_PERIODS * self.period_s:
-            return True
-        moved, need = 0, slot - 1
-        for held_slot, _, _ in reversed(self._held):
-            if held_slot <= need:
-                break
-            moved += 1
-            need -= 1
-        return moved <= LATE_RUN_LINES
-
-    def _push_back(self) -> None:
-        """The newest line took a slot at or before the one before it: the lines held before it
-        were sent earlier, one slot each; the lines already dated keep theirs (then the held
-        lines go forward instead, and the envelope moves: they came earlier than it allowed)."""
-        held = self._held
-        for i in range(len(held) - 2, -1, -1):
-            if held[i][0] < held[i + 1][0]:
-                break
-            held[i][0] = held[i + 1][0] - 1
-        floor = self._last_slot
-        if floor is not None and held[0][0] <= floor:
-            slot = floor
-            for line in held:
-                line[0] = max(line[0], slot + 1)
-                slot = line[0]
+    def _lost_before_oldest(self) -> int:
+        """Slots left empty before the oldest held line: the least delay on the grid of the lines
+        held from it on, in whole periods (every one of them came that much later than the grid
+        of the lines before: lines were lost, not held up)."""
+        assert self._t0 is not None
+        period = self.period_s
+        least = min(a - k * period for k, a, _ in self._held) - self._t0
+        return max(0, math.floor(least / period + LOSS_TOLERANCE_PERIODS))
 
     def _envelope(self) -> float:
         """t0: the earliest arrival less its slot's periods, over the dated lines (the lowest of
@@ -203,7 +175,16 @@ class CadenceDater:
             self._regrid_s = max(self._regrid_s, abs(t0 + self._last_slot * self.period_s - self._last_t))
         self._t0 = t0
 
-    def _date(self) -> tuple[float, R]:
+    def _date(self, ending: bool = False) -> tuple[float, R]:
+        """The oldest held line, dated. ``ending``: the stream has ended; the lines left after
+        the oldest show a loss only while they span half a window (a hold-up at the very end
+        leaves its last lines late with no line after them to come on time)."""
+        held = self._held
+        ending_short = ending and held[-1][1] - held[0][1] < 0.5 * self.window_s
+        lost = 0 if ending_short else self._lost_before_oldest()
+        if lost:
+            for line in self._held:
+                line[0] += lost
         slot, arrival, reply = self._held.popleft()
         assert self._t0 is not None
         t = self._t0 + slot * self.period_s
@@ -222,7 +203,7 @@ class CadenceDater:
         if self._first_slot is None:
             self._first_slot = slot
         self._last_slot, self._last_t = slot, t
-        if late_s < BURST_PERIODS * self.nominal_s:  # a burst's lines say nothing of the rate
+        if late_s < LATE_PERIODS * self.nominal_s:  # a burst's lines say nothing of the rate
             self._slot_sum += slot
             self._on_time += 1
             self._hull_add(slot, arrival)

@@ -3,6 +3,7 @@ said to hold or not; the runner plans a repeat as long as the last ones took on 
 
 import time
 
+import numpy as np
 import pytest
 
 from labflux.drivers.clock import ServedClock
@@ -175,6 +176,52 @@ def test_a_balance_stream_on_a_governed_clock_sends_no_burst_after_a_hold_up(mon
 
     assert lines_due_after_a_hold_up(GovernedClock(time_scale=25.0, hold_up_wall_s=0.010)) == 3  # (5 + 10) ms x 25
     assert lines_due_after_a_hold_up(MonotonicClock(25.0)) == 126  # 0.505 s x 25 = 12.6 rig s at 10 Hz
+
+
+def test_a_late_stream_thread_sends_the_lines_it_owes_with_the_masses_they_had_when_due(monkeypatch):
+    """Issue 34: a held-up emulator thread catches up with the lines it owes at the balance's
+    cadence, each reporting the pan at its due time (the world's past state), not the mass now;
+    and the emulated rig's pan answers for a past time from the world's states around it."""
+    from labflux.drivers.clock import MonotonicClock
+    from labflux.drivers.emulators.mtsics import MtSicsEmulator
+    from labflux.drivers.mtsics import parse_weight
+    from labflux.sim.emulated_rig import EmulatedRig
+
+    wall = SteppedWall()
+    monkeypatch.setattr(time, "monotonic", wall)
+    clock = MonotonicClock(10.0)
+    flux_kg_s = 5e-3
+
+    def pan_at(t_s):
+        return flux_kg_s * t_s
+
+    balance = MtSicsEmulator(
+        clock=clock, mass_source=lambda: pan_at(clock.now()), mass_at=pan_at, noise_kg=0.0, container_kg=0.0
+    )
+    balance.start_stream()
+    balance.tick()
+    wall.t += 0.3  # held up 3 rig s: 30 lines owed
+    dues, masses = [], []
+    while balance.next_tick_s() <= 0:
+        dues.append(balance._next_line_at)
+        masses.append(parse_weight(balance.tick().decode().strip()).mass_kg)
+    assert len(dues) >= 29 and dues == pytest.approx(0.1 * np.arange(1, len(dues) + 1))  # owed, none skipped
+    assert masses == pytest.approx([pan_at(t) for t in dues], abs=1e-5)  # each the pan when due
+    assert masses[0] < pan_at(clock.now()) - 0.9 * flux_kg_s * 3  # not the mass now
+    with EmulatedRig(time_scale=1.0) as emu:
+        world = emu.world
+
+        def advance_to(t_s):  # grains at a steady flux
+            if t_s > world.t_s:
+                world.collected_kg += flux_kg_s * (t_s - world.t_s)
+                world.t_s = t_s
+
+        monkeypatch.setattr(world, "advance_to", advance_to)
+        t0 = world.t_s
+        before = emu._pan_mass_at(t0 + 1.0)
+        after = emu._pan_mass_at(t0 + 3.0)
+        between = emu._pan_mass_at(t0 + 2.0)  # the world is at t0 + 3 now: the state then, interpolated
+        assert before < between < after and between == pytest.approx(0.5 * (before + after))
 
 
 def test_a_governed_world_waits_for_a_balance_stream_that_falls_behind(monkeypatch):

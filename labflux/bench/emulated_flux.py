@@ -42,8 +42,8 @@ def _run_quickstart(out: Path, extra: list[str], acquisition_s: float, repeats: 
 
 
 def _point_label(row) -> str:
-    f = row["frequency_hz"]
-    return "Φ0" if not (isinstance(f, float) and math.isfinite(f)) or f == 0 else f"{f:g} Hz"
+    f = float(row["frequency_hz"])
+    return f"{f:g} Hz" if math.isfinite(f) and f > 0 else "Φ0"
 
 
 def emulated_flux_bench(args) -> int:
