@@ -18,12 +18,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from labflux.analysis.flux import median
 from labflux.analysis.repeats import depth_referral
-from labflux.hal import StreamTiming
 from labflux.rigspec import QualitySpec
 from labflux.store.records import RepeatRecord
 
@@ -138,9 +138,10 @@ def repeat_findings(
     return out
 
 
-def timing_findings(timing: StreamTiming | None, spec: QualitySpec) -> list[Finding]:
+def timing_findings(timing: Any, spec: QualitySpec) -> list[Finding]:
     """What the repeat's balance stream showed against the balance's cadence (``hal.StreamTiming``;
-    None: a balance with no cadence to check, e.g. the simulated rig's): one finding, gate
+    None: a balance with no cadence to check, e.g. the simulated rig's; analysis does not import
+    the roles, so it is read by its fields): one finding, gate
     "timing", naming what was seen; hard when the fit cannot be trusted (see ``QualitySpec``)."""
     if timing is None or timing.n_lines == 0:
         return []

@@ -184,13 +184,12 @@ def _stream(rig, seconds: float, scale: float, result: ScaleResult) -> None:
     to the last line should carry at the balance's rate, so that the lines a break cost (its hole,
     the restart) count as missing.
 
-    The end is the driver's date (``restamped``: each line the latest time it can have been
-    sent, from the arrivals after it) of the last line but one, plus the last: the last line has
+    The end is the driver's date (``drivers.cadence``: each line its slot on the balance's
+    line grid) of the last line but one, plus the last: the last line has
     no later arrival to date it and carries its own reader's delay (at × 50, 5-11 ms of wall
     time were 2-6 line periods on a busy machine), which would count lines as lost that were
     not. With no break the count may still be a line or two off either way (the rig clock is
-    read just before the stream starts; ``restamped`` dates a burst's lines 98 % of a period
-    apart)."""
+    read just before the stream starts; the grid's place moves with the least delay seen)."""
     balance = rig.balance
     t_end = time.monotonic() + seconds
     t0_rig_s = rig.clock.now()
