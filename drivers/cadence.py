@@ -39,14 +39,15 @@ from __future__ import annotations
 import collections
 import math
 from collections.abc import Callable, Iterator
-from typing import TypeVar
+from typing import Generic, TypeVar
 
 from labflux.drivers.errors import LinkTimeout
 from labflux.hal import StreamTiming
 
 R = TypeVar("R")
 
-#: how long a line is held before it is dated (rig seconds): a burst within it can still move it
+#: how long a line is held before it is dated (rig seconds): the lines after it within it say
+#: whether lines were lost before it
 WINDOW_S = 5.0
 #: the lines after a loss come on the grid up to this much earlier than the least delay before
 #: it (periods): a slot is lost when every line after it came at least 1 − this much later
@@ -64,7 +65,7 @@ DRIFT_SPAN_LINES = 100
 MAX_DRIFT_FRACTION = 0.02
 
 
-class CadenceDater:
+class CadenceDater(Generic[R]):
     """Lines in (``push(arrival, reply)``), dated lines out, ``window_s`` of lines late;
     ``finish()`` dates the rest. See the module's docstring."""
 
@@ -84,7 +85,8 @@ class CadenceDater:
         self.max_gap_s = max_gap_s
         self.name = name
         self.max_drift_fraction = max_drift_fraction
-        self._held: collections.deque[list] = collections.deque()  #: [slot, arrival, reply], slots increasing
+        #: [slot, arrival, reply] of the lines not dated yet, slots consecutive but for losses found
+        self._held: collections.deque[list] = collections.deque()
         #: lower convex hull of (slot, arrival) of the dated lines that came on time
         self._hull: list[tuple[int, float]] = []
         self._t0: float | None = None
@@ -118,14 +120,14 @@ class CadenceDater:
         low = arrival - slot * self.period_s
         if self._t0 is None or low < self._t0:
             self._regrid(low)
-        out = []
+        out: list[tuple[float, R]] = []
         while self._held and arrival - self._held[0][1] >= self.window_s:
             out.append(self._date())
         return out
 
     def finish(self) -> list[tuple[float, R]]:
         """The lines still held, dated (the stream has ended)."""
-        out = []
+        out: list[tuple[float, R]] = []
         while self._held:
             out.append(self._date(ending=True))
         return out
@@ -160,9 +162,8 @@ class CadenceDater:
 
     def _envelope(self) -> float:
         """t0: the earliest arrival less its slot's periods, over the dated lines (the lowest of
-        a line over points lies on their lower hull) and the lines held. Every line's slot is
-        the latest its arrival allows, so no line lies below the grid unless it came earlier
-        than the grid allows (then the grid was late, and moves)."""
+        a line over points lies on their lower hull) and the lines held (a new period: the
+        drift followed)."""
         period = self.period_s
         t0 = min((a - k * period for k, a in self._hull), default=math.inf)
         for k, a, _ in self._held:
@@ -257,7 +258,7 @@ def cadence_dated(
     cadence (``CadenceDater``), ``window_s`` of lines late (all of them when the stream ends).
     A failing stream's lines are handed on before its error. ``on_timing`` is told what was
     seen when the stream ends, however it ends."""
-    dater = CadenceDater(period_s, window_s, max_gap_s, name)
+    dater: CadenceDater[R] = CadenceDater(period_s, window_s, max_gap_s, name)
     try:
         try:
             for arrival, reply in lines:

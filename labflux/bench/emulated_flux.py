@@ -75,7 +75,7 @@ def emulated_flux_bench(args) -> int:
     print(f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     with tempfile.TemporaryDirectory(prefix="labflux-bench-emulated-flux-") as tmp:
         root = Path(tmp)
-        labels = [_point_label(r) for _, r in _run_quickstart(root / "sim0", [], 1.0, 1).iterrows()]
+        labels = [_point_label(r) for _, r in _run_quickstart(root / "sim0", [], 5.0, 1).iterrows()]
         print(
             f"quick start, {args.repeats} × {args.acquisition_s:g} s a point, emulators at × {args.time_scale:g}, "
             f"{args.busy} busy processes; Φ over the emulators / Φ simulated (* beyond 1.5 % and 2 σ)"
