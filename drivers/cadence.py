@@ -177,12 +177,13 @@ class CadenceDater(Generic[R]):
         self._t0 = t0
 
     def _date(self, ending: bool = False) -> tuple[float, R]:
-        """The oldest held line, dated. ``ending``: the stream has ended; the lines left after
-        the oldest show a loss only while they span half a window (a hold-up at the very end
-        leaves its last lines late with no line after them to come on time)."""
+        """The oldest held line, dated. ``ending``: the stream has ended; the lines left from the
+        oldest on show a loss only when they came at the balance's cadence (spread over at
+        least half their periods: a real silence, then lines on time), not in a burst (a
+        hold-up at the very end leaves its last lines late, with no line after it on time)."""
         held = self._held
-        ending_short = ending and held[-1][1] - held[0][1] < 0.5 * self.window_s
-        lost = 0 if ending_short else self._lost_before_oldest()
+        bursting = ending and held[-1][1] - held[0][1] < 0.5 * (len(held) - 1) * self.period_s
+        lost = 0 if bursting or (ending and len(held) < 2) else self._lost_before_oldest()
         if lost:
             for line in self._held:
                 line[0] += lost

@@ -116,6 +116,14 @@ def test_a_real_silence_is_not_dated_away():
     with pytest.raises(LinkTimeout, match="fell silent for 1.6"):  # a hole beyond max_gap_s is a fault
         keep[600:615] = False
         _dated(arrivals[keep], m[keep], max_gap_s=1.0)
+    # at the stream's very end too (the lines after it, on time, are all there is)
+    with pytest.raises(LinkTimeout, match="fell silent for 3.1"):
+        _dated(np.delete(arrivals[:90], range(40, 70)), m[:60], max_gap_s=1.0)
+    # a hold-up at the very end is no silence: its burst is the last lines, dated back
+    late = arrivals[:90].copy()
+    late[60:] = late[-1] + 1e-6 * np.arange(30)
+    dated, _, timing = _dated(late, m[:90], max_gap_s=1.0)
+    assert np.ptp(dated - sent[:90]) < 0.1 * PERIOD_S and timing.n_lost == 0
 
 
 def test_the_timing_gate_names_what_was_seen_and_is_hard_when_the_fit_cannot_be_trusted():
