@@ -146,8 +146,9 @@ class QualitySpec(_Model):
     came with a silence longer than ``timing_gap_periods`` line periods between two arrivals
     (a host that did not read the port: the lines then come late, in a burst), or with more
     than ``timing_lost_fraction`` of the balance's lines lost or merged, is flagged; more than
-    ``timing_hard_lost_fraction`` lost (the fit drops a lost line's mass with its increment:
-    Φ low by about the fraction), lines already dated moved by ``timing_regrid_periods`` or more,
+    ``timing_hard_lost_fraction`` lost (a link that sick is not trusted, though the fit keeps a
+    lost line's mass in the increment over its two intervals), lines already dated moved by
+    ``timing_regrid_periods`` or more,
     or a balance sending at a rate more than 2 % off ``rate_hz`` is hard: the fit cannot be trusted."""
 
     model_factor: float = Field(2.0, gt=1, le=1000, description="Φ further than this factor from the model's: flagged")
@@ -173,7 +174,7 @@ class QualitySpec(_Model):
         0.002, ge=0, le=1, description="more of the balance's lines lost (or merged) than this fraction: flagged"
     )
     timing_hard_lost_fraction: float = Field(
-        0.01, ge=0, le=1, description="more lines lost than this fraction: the fit cannot be trusted (hard)"
+        0.05, ge=0, le=1, description="more lines lost than this fraction: the link cannot be trusted (hard)"
     )
     timing_regrid_periods: float = Field(
         1.0, gt=0, le=1000, description="lines already dated moved by this many line periods or more: hard"

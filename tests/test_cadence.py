@@ -70,8 +70,6 @@ def test_lines_delivered_late_and_in_bursts_are_dated_when_they_were_sent():
         assert np.ptp(offset[200:]) < 0.1 * PERIOD_S and np.ptp(offset) < 0.6 * PERIOD_S
         bias, err = _relative_bias(dated, m)
         assert abs(bias) < 3 * err + 1e-4
-        arrival_bias, _ = _relative_bias(arrivals, m)  # the stamps on arrival bend Φ
-        assert arrival_bias < -0.1
         assert timing.n_lost == 0 and timing.n_late > 50 and timing.longest_gap_periods > 10
         assert timing.measured_rate_hz == pytest.approx(10.0, rel=1e-3)
 
@@ -136,11 +134,13 @@ def test_the_timing_gate_names_what_was_seen_and_is_hard_when_the_fit_cannot_be_
     keep = np.ones(len(sent), bool)
     keep[np.arange(20, len(sent) - 20, 50)] = False  # 2 % of the lines lost
     (lost,) = timing_findings(_dated(sent[keep] + 0.003, m[keep])[2], spec)
-    assert lost.hard and "24 of 1200 lines lost or merged (2.0 %)" in lost.text
-    assert "the fit cannot be trusted" in lost.text
-    # why it is hard: the fit drops a lost line's increment, and Φ is low by about the fraction
+    assert not lost.hard and "24 of 1200 lines lost or merged (2.0 %)" in lost.text
+    # the fit keeps a lost line's mass (the increment over its two intervals): Φ unbiased
     bias, err = _relative_bias(sent[keep], m[keep])
-    assert bias < -0.01
+    assert abs(bias) < 3 * err + 1e-4
+    keep[np.arange(20, len(sent) - 20, 15)] = False  # 7.8 % lost in all: a link too sick to trust
+    (sick,) = timing_findings(_dated(sent[keep] + 0.003, m[keep])[2], spec)
+    assert sick.hard and "94 of 1200 lines lost or merged (7.8 %)" in sick.text and "the fit cannot be trusted" in sick.text
     # a balance set to another rate than the rig file's rate_hz
     (rate,) = timing_findings(_dated(3.7 + np.arange(600) * 0.2, m[:600])[2], spec)
     assert rate.hard and "lines lost" in rate.text

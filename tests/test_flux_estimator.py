@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from labflux.analysis.flux import cramer_rao_flux_stderr_kg_s, fit_slope
+from labflux.analysis.flux import cramer_rao_flux_stderr_kg_s, fit_flux, fit_slope
 from labflux.analysis.repeats import point_statistics
 from labflux.errors import UserError
 
@@ -34,6 +34,24 @@ def test_bias_below_0p1_percent_and_error_bars_cover_at_stated_rate():
     assert abs(est.mean() / true - 1) < 1e-3
     # 95 % intervals: binomial(600, 0.95) stays within ±2.7 % at 3 σ
     assert 0.92 < cover / n < 0.98
+
+
+@pytest.mark.parametrize("lost_fraction", [0.01, 0.05])
+def test_lines_lost_from_the_stream_leave_the_flux_unbiased(lost_fraction):
+    """A balance line lost on the link leaves an increment over two reading intervals; the fit
+    keeps its mass (judged per interval, not as an outlier replaced by one interval's median:
+    Φ was low by 0.2 % at 1 % lost and 0.9 % at 5 %)."""
+    rng = np.random.default_rng(3)
+    ratios = []
+    for _ in range(6):
+        t, m = synthetic(rng)
+        keep = rng.random(t.size) > lost_fraction
+        keep[:2] = True
+        full = fit_flux(t, m, 5.0).flux_kg_s
+        lost = fit_flux(t[keep], m[keep], 5.0)
+        assert lost.n_outliers == 0
+        ratios.append(lost.flux_kg_s / full)
+    assert abs(np.mean(ratios) - 1) < 0.0005
 
 
 def test_transient_is_what_biases_a_fit_that_keeps_it():

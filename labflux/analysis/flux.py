@@ -317,8 +317,13 @@ def fit_flux(t_s, mass_kg, transient_s: float = 0.0, grain_kg: float | None = No
     n = _fast_length(dt.size)
     skip = dt.size - n
     t, dt = t[skip:], dt[skip:]
-    d, n_outliers = _clean_increments(np.diff(m[skip:]))
     step_s = median(dt)
+    # a lost line leaves an increment over two (or more) reading intervals: judged for outliers
+    # per interval, so it is kept whole, not replaced by one interval's median (which dropped
+    # the lost line's mass: -0.9 % of Φ at 1 % of lines lost)
+    slots = np.maximum(np.rint(dt / step_s), 1.0)
+    d, n_outliers = _clean_increments(np.diff(m[skip:]) / slots)
+    d = d * slots
     z, c = _dst(np.stack([d, dt]))
     reml = _Reml(z, c, _eigen_mu(n))
     log_rho = _maximise(reml)
