@@ -261,7 +261,7 @@ class GammaLoop:
         if callable(diag):
             st.diagnostics = diag()
             log.debug("f = %g Hz, Γ a/b = %.4g/%.4g, %s", st.frequency_hz, r.gamma_a, r.gamma_b, st.diagnostics)
-        self._check_agreement(m)
+        self._check_agreement(m, reading=r)
         mean = abs(0.5 * (m.complex_a + m.complex_b))
         err = self._error_db(r, mean)
         if st.armed and abs(err) > s.abort_deviation_db:
@@ -369,14 +369,18 @@ class GammaLoop:
             st.vpp = vi
             self.clock.sleep(s.ramp_up_step_s if i < n else s.plant_settle_s)
 
-    def _check_agreement(self, m: Fundamentals, strict: bool = False) -> None:
+    def _check_agreement(self, m: Fundamentals, strict: bool = False, reading: VibrationReading | None = None) -> None:
+        """The sensors' agreement in magnitude and phase; ``reading``: ``_reading(m)``, whose
+        magnitudes and phase are the ones compared (every update has it: not worked out twice)."""
         st, s = self.state, self.settings
-        a, b = m.complex_a, m.complex_b
-        if abs(a) == 0 or abs(b) == 0:
+        if reading is None:
+            reading = self._reading(m)
+        abs_a, abs_b = reading.gamma_a, reading.gamma_b
+        if abs_a == 0 or abs_b == 0:
             mismatch, phase = math.inf, 180.0
         else:
-            mismatch = abs(abs(a) / abs(b) - 1.0)
-            phase = abs(math.degrees(cmath.phase(b / a)))
+            mismatch = abs(abs_a / abs_b - 1.0)
+            phase = abs(reading.phase_deg_b)
         bad = mismatch > s.mismatch_abort_fraction or phase > s.phase_abort_deg
         if bad:
             st.disagree += 1

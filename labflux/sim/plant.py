@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import cmath
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -40,6 +40,8 @@ class ShakerPlant:
         self.history: list[Drive] = []
         #: (config, f, Vpp, response): the last asked (a drive set, then each reading, asks it)
         self._response: tuple = (None, 0.0, 0.0, 0j)
+        #: (config, f, high-pass, coil low-pass): the response's factors of f alone, for the last f
+        self._filters: tuple = (None, 0.0, 0j, 0j)
 
     def gamma_history(self, t_s) -> np.ndarray:
         """True Γ at each time from the recorded drives (the SimWorld keeps only the latest)."""
@@ -59,9 +61,12 @@ class ShakerPlant:
         last_c, last_f, last_v, last = self._response
         if last_c is c and last_f == frequency_hz and last_v == vpp:
             return last
-        x = frequency_hz / c.resonance_hz
-        hp = complex(-x * x, 0) / complex(1 - x * x, x / c.quality)  # acceleration of a driven oscillator
-        lp = 1.0 / complex(1.0, frequency_hz / c.coil_cutoff_hz)
+        filter_c, filter_f, hp, lp = self._filters
+        if filter_c is not c or filter_f != frequency_hz:  # the loop steps the drive at one f
+            x = frequency_hz / c.resonance_hz
+            hp = complex(-x * x, 0) / complex(1 - x * x, x / c.quality)  # acceleration of a driven oscillator
+            lp = 1.0 / complex(1.0, frequency_hz / c.coil_cutoff_hz)
+            self._filters = (c, frequency_hz, hp, lp)
         comp = 1.0 / math.sqrt(1.0 + (vpp / c.compression_vpp) ** 2)
         out = c.gain_gamma_per_vpp * vpp * comp * hp * lp
         self._response = (c, frequency_hz, vpp, out)
@@ -176,8 +181,10 @@ class SimDriveOutput:
         self.output(False)
 
 
-@dataclass(frozen=True)
-class SimFundamentals:
+class SimFundamentals(NamedTuple):
+    """One measurement's fundamentals (read-only fields, as ``Fundamentals`` asks; a named
+    tuple: the loop makes one every update, and a frozen dataclass costs three times as much)."""
+
     t_s: float
     frequency_hz: float
     complex_a: complex
@@ -201,24 +208,33 @@ class SimVibrationSensors:
         self.dead = [False, False]
         self.extra_gain = [1.0, 1.0]
         self.extra_phase_deg = [0.0, 0.0]
+        #: ((cycles, min_window_s, f), window): the last ``window_s`` asked
+        self._window: tuple = (None, math.nan)
 
     def window_s(self, frequency_hz: float) -> float:
-        cycles = max(self.cycles, math.ceil(self.min_window_s * frequency_hz))
-        return cycles / frequency_hz
+        key = (self.cycles, self.min_window_s, frequency_hz)
+        if self._window[0] != key:  # the loop measures at one f for many updates
+            cycles = max(self.cycles, math.ceil(self.min_window_s * frequency_hz))
+            self._window = (key, cycles / frequency_hz)
+        return self._window[1]
 
     def measure(self, frequency_hz: float) -> SimFundamentals:
         p, w = self.plant, self.plant.world
-        t0 = w.clock.now()
-        w.clock.sleep(self.window_s(frequency_hz))
-        t1 = w.clock.now()
+        clock = w.clock
+        t0 = clock.now()
+        clock.sleep(self.window_s(frequency_hz))
+        t1 = clock.now()
         gamma = p.mean_gamma(t0, t1) if w.drive.frequency_hz == frequency_hz else 0.0
         ph = p.phase_rad()
         na, nb = w.rng.standard_normal(2).tolist()  # the same draws, as floats (cheaper arithmetic)
-        out = []
-        for i, (gain, n, extra) in enumerate(((p.gain_a, na, 0.0), (p.gain_b, nb, p.config.sensor_phase_deg_b))):
-            if self.dead[i]:
-                out.append(complex(p.noise_fraction * 0.01 * n, 0.0))
-                continue
-            mag = gamma * gain * self.extra_gain[i] * (1.0 + p.noise_fraction * n)
-            out.append(cmath.rect(max(mag, 0.0), ph + math.radians(extra + self.extra_phase_deg[i])))
-        return SimFundamentals(t1, frequency_hz, out[0], out[1])
+        a = self._fundamental(0, gamma, p.gain_a, na, ph, 0.0)
+        b = self._fundamental(1, gamma, p.gain_b, nb, ph, p.config.sensor_phase_deg_b)
+        return SimFundamentals(t1, frequency_hz, a, b)
+
+    def _fundamental(self, i: int, gamma: float, gain: float, n: float, ph: float, extra_deg: float) -> complex:
+        """Sensor ``i``'s complex fundamental for the window's mean Γ, its noise draw ``n``."""
+        noise = self.plant.noise_fraction
+        if self.dead[i]:
+            return complex(noise * 0.01 * n, 0.0)
+        mag = gamma * gain * self.extra_gain[i] * (1.0 + noise * n)
+        return cmath.rect(max(mag, 0.0), ph + math.radians(extra_deg + self.extra_phase_deg[i]))

@@ -93,6 +93,7 @@ class SimWorld:
         self.state_hooks: dict = {}
         #: the fraction of the falling grains that miss the collector (an injected fault, 0 normally)
         self.collector_miss_fraction = 0.0
+        self._masses: tuple = (None, (math.inf, 0.0))  #: (setup, ``_setup_masses()``)
 
     # -- noise ---------------------------------------------------------------------------
     def seed_repeat(self, key: tuple[int, ...]) -> None:
@@ -131,11 +132,24 @@ class SimWorld:
     # -- state -----------------------------------------------------------------------------
     @property
     def layer_mass_kg(self) -> float:
-        if self.setup.grain_diameter_m <= 0:
-            return math.inf
-        return physics.layer_mass_kg(
-            self.setup.grain_diameter_m, self.setup.bulk_density_kg_m3, self.config.vessel.diameter_mm * 1e-3
-        )
+        return self._setup_masses()[0]
+
+    def _setup_masses(self) -> tuple[float, float]:
+        """(a grain layer's mass in the vessel, one grain's mass) for the setup fitted, worked
+        out once a setup (every reading asks them); inf and 0 before grains are fitted."""
+        setup, masses = self._masses
+        if setup is not self.setup:
+            d = self.setup.grain_diameter_m
+            masses = (
+                (
+                    physics.layer_mass_kg(d, self.setup.bulk_density_kg_m3, self.config.vessel.diameter_mm * 1e-3),
+                    physics.grain_mass_kg(d, self.setup.particle_density_kg_m3),
+                )
+                if d > 0
+                else (math.inf, 0.0)
+            )
+            self._masses = (self.setup, masses)
+        return masses
 
     def bed_mass_kg(self) -> float:
         """The grains in the vessel now (exact: the world follows every grain it lets fall)."""
@@ -198,15 +212,10 @@ class SimWorld:
         dts = np.empty(times_s.shape)
         dts[0] = times_s[0] - self.t_s
         np.subtract(times_s[1:], times_s[:-1], out=dts[1:])
-        if (dts < -1e-12).any():
+        if dts.min() < -1e-12:  # (a NaN interval passes, as it passed ``(dts < -1e-12).any()``)
             raise ValueError("the simulated world cannot go back in time")
         flux = self.mean_flux_kg_s() if flux_kg_s is None else flux_kg_s
-        setup = self.setup
-        grain_kg = (
-            physics.grain_mass_kg(setup.grain_diameter_m, setup.particle_density_kg_m3)
-            if setup.grain_diameter_m > 0
-            else 0.0
-        )
+        grain_kg = self._setup_masses()[1]
         if flux > 0 and grain_kg > 0:
             grains = self.rng.poisson(np.maximum(dts, 0.0) * flux / grain_kg)
             increments = grains * grain_kg
@@ -216,7 +225,8 @@ class SimWorld:
                 increments = np.diff(cum, prepend=0.0)
                 total = self.vessel_mass_kg
             landed = 1.0 - self.collector_miss_fraction  # the rest misses the collector (a fault)
-            collected = self.collected_kg + increments.cumsum() * landed
+            cum = increments.cumsum()
+            collected = self.collected_kg + (cum * landed if landed != 1.0 else cum)  # x · 1.0 is x, bit for bit
             self.collected_kg += total * landed
             self.vessel_mass_kg = max(0.0, self.vessel_mass_kg - total)
         else:

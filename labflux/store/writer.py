@@ -116,7 +116,8 @@ class RepeatWriter:
         self.metadata = dict(metadata)
         self.flush_after_s = flush_after_s
         self._chunks: list[pa.RecordBatch] = []  # what was written to the CSV, as Arrow batches
-        self._columns: list[tuple[np.ndarray, ...]] = []  # every chunk appended, as numpy arrays
+        #: every chunk appended: numpy arrays, and a reading held over the chunk as one float
+        self._columns: list[tuple[np.ndarray | float, ...]] = []
         self._written = 0  #: chunks of ``_columns`` written to the CSV
         self.closed = False
         with storage(self.part_path, "m(t) file"):
@@ -148,11 +149,7 @@ class RepeatWriter:
         pending = self._columns[self._written :]
         if not pending:
             return
-        if len(pending) == 1:
-            columns = pending[0]
-        else:
-            columns = tuple(np.concatenate([c[k] for c in pending]) for k in range(len(MT_SCHEMA)))
-        batch = pa.RecordBatch.from_arrays([numeric_column(c) for c in columns], schema=MT_SCHEMA)
+        batch = pa.RecordBatch.from_arrays([numeric_column(c) for c in _joined(pending)], schema=MT_SCHEMA)
         with storage(self.part_path, "m(t) file"):
             self._writer.write_batch(batch)
             self._fh.flush()
@@ -165,7 +162,7 @@ class RepeatWriter:
         from Arrow: its ``to_numpy`` imports pandas)."""
         if not self._columns:
             return {name: np.empty(0, dtype=bool if name == "stable" else np.float64) for name in MT_SCHEMA.names}
-        return {name: np.concatenate([c[k] for c in self._columns]) for k, name in enumerate(MT_SCHEMA.names)}
+        return dict(zip(MT_SCHEMA.names, _joined(self._columns)))
 
     def finalize(self, extra_metadata: dict, durable: bool = True) -> None:
         """Parquet (with the point's parameters and the fit in its metadata), then the CSV.
@@ -246,11 +243,27 @@ class RepeatWriter:
         return kept
 
 
-def _held(value, n: int) -> np.ndarray:
-    """A reading held over a chunk's ``n`` samples (or given per sample), as float64."""
+def _held(value, n: int) -> np.ndarray | float:
+    """A reading held over a chunk's ``n`` samples, kept as one float (``_joined`` repeats it
+    once a repeat, not once a chunk), or given per sample, as float64."""
     if isinstance(value, (float, int)):
-        return np.full(n, value, np.float64)
+        return float(value)
     return np.broadcast_to(np.asarray(value, np.float64), (n,)).copy()
+
+
+def _joined(chunks: list[tuple[np.ndarray | float, ...]]) -> tuple[np.ndarray, ...]:
+    """The chunks' columns end to end as numpy arrays, a held reading repeated over its chunk."""
+    sizes = [len(chunk[0]) for chunk in chunks]  # (the times: always an array)
+    columns = []
+    for k in range(len(MT_SCHEMA)):
+        parts = [chunk[k] for chunk in chunks]
+        if all(isinstance(v, float) for v in parts):
+            columns.append(np.repeat(np.array(parts, np.float64), sizes))
+        else:
+            columns.append(
+                np.concatenate([np.full(n, v, np.float64) if isinstance(v, float) else v for v, n in zip(parts, sizes)])
+            )
+    return tuple(columns)
 
 
 def set_aside(path: Path, why: str, first: int = 1) -> Path:
