@@ -50,23 +50,28 @@ class ContinuumFluxModel:
     params: physics.ContinuumParameters = physics.ContinuumParameters()
     name: str = "continuum"
     steady_state_only: bool = False
-    #: (Φ0, Φ/Φ0) by the state less its depth: pure functions of it and ``params``, asked again
-    #: for each tenth of a layer the bed drains (the depth's factor is the cheap one)
+    #: (Φ0, Φ/Φ0) by the state less its depth, and Φ0 by the setup (D, d, ρ_B): pure functions
+    #: of them and ``params``, asked again for each tenth of a layer the bed drains (the depth's
+    #: factor is the cheap one)
     _factors: dict = field(default_factory=dict, init=False, compare=False, repr=False)
+    _phi0: dict = field(default_factory=dict, init=False, compare=False, repr=False)
 
     def mean_flux_kg_s(self, state: FlowState) -> float:
         p = self.params
         key = (state.hole_diameter_m, state.grain_diameter_m, state.bulk_density_kg_m3, state.frequency_hz, state.gamma)
         factors = self._factors.get(key)
         if factors is None:
-            phi0 = physics.beverloo_flux_kg_s(
-                state.hole_diameter_m,
-                state.grain_diameter_m,
-                state.bulk_density_kg_m3,
-                p.beverloo_c,
-                p.beverloo_k,
-                p.g_m_s2,
-            )
+            # Φ0 by the setup alone: the loop's Γ steps make a new key each chunk, not a new Φ0
+            phi0 = self._phi0.get(key[:3])
+            if phi0 is None:
+                phi0 = self._phi0[key[:3]] = physics.beverloo_flux_kg_s(
+                    state.hole_diameter_m,
+                    state.grain_diameter_m,
+                    state.bulk_density_kg_m3,
+                    p.beverloo_c,
+                    p.beverloo_k,
+                    p.g_m_s2,
+                )
             ratio = physics.continuum_flux_ratio(state.frequency_hz, state.gamma, state.grain_diameter_m, p)
             if len(self._factors) > 100_000:
                 self._factors.clear()
