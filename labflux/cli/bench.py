@@ -43,7 +43,7 @@ def configure(parser) -> None:
 
 
 def _campaign(bench_sub) -> None:
-    p = bench_sub.add_parser("campaign", help="simulate the fig3 campaign: wall time against lab time")
+    p = bench_sub.add_parser("campaign", help="simulate the fig3 campaign: wall and CPU time against lab time")
     p.add_argument("--protocol", default=str(protocols_dir() / "fig3_frequency_sweep.toml"), help="protocol to run")
     p.add_argument("--runs", type=int, default=5, help="runs to take the median of (default 5)")
     p.set_defaults(func=_lazy("campaign", "campaign"))
