@@ -32,6 +32,7 @@ import threading
 from contextlib import contextmanager
 from pathlib import Path
 from time import monotonic as _wall_s  # the wall clock the held chunks wait on
+from typing import cast
 
 import numpy as np
 import pyarrow as pa
@@ -253,7 +254,7 @@ def _held(value, n: int) -> np.ndarray | float:
 
 def _joined(chunks: list[tuple[np.ndarray | float, ...]]) -> tuple[np.ndarray, ...]:
     """The chunks' columns end to end as numpy arrays, a held reading repeated over its chunk."""
-    sizes = [len(chunk[0]) for chunk in chunks]  # (the times: always an array)
+    sizes = [len(cast(np.ndarray, chunk[0])) for chunk in chunks]  # (the times: always an array)
     columns = []
     for k in range(len(MT_SCHEMA)):
         parts = [chunk[k] for chunk in chunks]
