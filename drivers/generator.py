@@ -8,12 +8,19 @@ ramped down before it is switched off.
 
 from __future__ import annotations
 
+import threading
 import time
 
 from labflux.drivers.errors import DriverError, LinkError, UnsafeCommand
 from labflux.drivers.link import LineTransport
 from labflux.drivers.registry import DriverInfo
 from labflux.drivers.scpi import ScpiInstrument, ScpiParseError
+
+#: how many of the link's timeouts the answer to ``OUTP?`` after an off is waited for (4 s at a
+#: rig file's default ``timeout_s = 1.0``): a generator answers in milliseconds, but a busy PC
+#: can run the reading thread late; the off is said only on that answer, so it is waited for
+#: before the state is given up as unknown (a generator that never answers still ends unknown)
+OFF_CONFIRM_TIMEOUTS = 4
 
 
 class ScpiGenerator(ScpiInstrument):
@@ -31,6 +38,10 @@ class ScpiGenerator(ScpiInstrument):
         self.frequency_hz = 0.0
         #: the output as last confirmed: True, False, or None (unknown: a command or its check failed)
         self._output: bool | None = False
+        #: ``OUTP?`` answered off and no ON was sent since (the start's False is not a confirmation)
+        self._off_confirmed = False
+        #: the two above change together (an emergency off's thread reads them beside the run's)
+        self._state_lock = threading.Lock()
 
     def _src(self, cmd: str) -> str:
         return f"SOUR{self.channel}:{cmd}" if self.channel else cmd
@@ -48,12 +59,22 @@ class ScpiGenerator(ScpiInstrument):
         """ "on", "off" or "unknown" (not confirmed since a command to it failed)."""
         return {True: "on", False: "off", None: "unknown"}[self._output]
 
-    def read_output(self) -> bool:
-        reply = self.query(self._outp("?")).strip()
+    def read_output(self, patience: int = 1) -> bool:
+        """``OUTP?``: True when the output is on. ``patience``: its one answer is waited for up to
+        this many link timeouts (``OUTP?`` is sent once, so a late answer is never taken for
+        another query's)."""
+        reply = self.query(self._outp("?"), timeout_s=max(1, patience) * self.transport.timeout_s).strip()
         if reply not in ("0", "1", "ON", "OFF"):
             raise ScpiParseError(f"OUTP? reply {reply!r}")
-        self._output = reply in ("1", "ON")
-        return self._output
+        on = reply in ("1", "ON")
+        self._set_state(on, confirmed=True)
+        return on
+
+    def _set_state(self, output: bool | None, confirmed: bool = False) -> None:
+        """The output's state: ``confirmed`` when ``OUTP?`` answered it (only an answered off
+        counts as a confirmed off)."""
+        with self._state_lock:
+            self._output, self._off_confirmed = output, confirmed and output is False
 
     def read_vpp(self) -> float:
         """The amplitude the generator is set to now [Vpp] (``VOLT?``)."""
@@ -99,30 +120,37 @@ class ScpiGenerator(ScpiInstrument):
         self.vpp = vpp
 
     def output(self, on: bool) -> None:
-        """Switch the output; off is confirmed by ``OUTP?`` (until then the state is unknown)."""
-        self._output = None
+        """Switch the output; off is confirmed by ``OUTP?`` (until then the state is unknown),
+        its answer waited for up to ``OFF_CONFIRM_TIMEOUTS`` link timeouts."""
+        self._set_state(None)
         self.write(self._outp(" ON" if on else " OFF"))
         if on:
-            self._output = True
+            self._set_state(True)
             return
-        if self.read_output():  # OUTP? answered on: the state is known, and wrong
+        if self.read_output(patience=OFF_CONFIRM_TIMEOUTS):  # OUTP? answered on: the state is known, and wrong
             raise DriverError(f"{self.kind}: output still on after {self._outp(' OFF')} (OUTP? says on)")
 
     def output_off_now(self) -> None:
         """Output off at once (hard fault path): no ramp, then ``OUTP?`` to confirm. Until it
         answers off the state stays unknown; a failure here is not raised (the command may be out)."""
-        self._output = None
+        self._set_state(None)
         try:
             self.transport.write_line(self._outp(" OFF"))
-            self.read_output()
+            self.read_output(patience=OFF_CONFIRM_TIMEOUTS)
         except DriverError:
-            self._output = None
+            self._set_state(None)
 
     def emergency_off(self, confirm_wait_s: float = 2.0) -> str:
         """Output off from outside whatever holds the link (a stalled exchange): ``OUTP OFF``
         sent at once, then confirmed by ``OUTP?`` if the link comes free within
-        ``confirm_wait_s``. Returns "off" only when the generator answered so, else "unknown"."""
-        self._output = None  # unknown until the generator answers
+        ``confirm_wait_s``. Returns "off" only when the generator answered so, else "unknown".
+
+        It runs beside the thread that holds the link (a run's shutdown): an off that thread has
+        confirmed stays confirmed (an ``OUTP OFF`` cannot switch an output on), so an emergency
+        off whose own ``OUTP?`` is not answered in time never turns it into "unknown"."""
+        with self._state_lock:
+            if not self._off_confirmed:
+                self._output = None  # unknown until the generator answers
         try:
             self.transport.write_line_now(self._outp(" OFF"))
         except LinkError:
@@ -132,8 +160,10 @@ class ScpiGenerator(ScpiInstrument):
         except DriverError:
             return "unknown"
         if reply is not None and reply.strip() in ("0", "OFF"):
-            self._output = False
+            self._set_state(False, confirmed=True)
             return "off"
+        if reply is not None:  # an answer, and not off: nothing confirms the off any more
+            self._set_state(None)
         return "unknown"
 
     def ramp_off(self, steps: int = 10, step_s: float = 0.02) -> None:

@@ -199,10 +199,11 @@ class LineTransport:
                 raise
 
     def _read_some(self, deadline: float, want: int | None = None) -> bytes:
+        """What has arrived by ``deadline``. Past it, the port is still looked at once without
+        waiting: a reader that a busy PC ran late finds the reply that came in time, instead of a
+        timeout with the reply waiting in the port."""
         self._need_open()
-        remaining = deadline - time.monotonic()
-        if remaining <= 0:
-            return b""
+        remaining = max(0.0, deadline - time.monotonic())
         try:
             chunk = self._read_chunk(remaining, want)
         except LinkDropped:

@@ -382,3 +382,25 @@ def test_a_refused_command_is_named_in_the_error(gen):
     _, _, g = gen
     with pytest.raises(E.ScpiError, match=re.escape("'SOUR1:FREQ 3e9': instrument reports -222,'Data out of range'")):
         g.write("SOUR1:FREQ 3e9")
+
+
+def test_a_reply_that_came_in_time_is_read_by_a_reader_a_busy_pc_ran_late():
+    # issue 35: a thread run after its deadline (a busy PC) timed out without looking at the
+    # port, where the reply had been waiting; it is now read, and silence is still a timeout
+    emu = GeneratorEmulator(model="33522B")
+    with TcpServer(emu).start() as server, Transport(server.url, timeout_s=1.0) as link:
+        link.write_line("OUTP1?")
+        waited = 0
+        while not _bytes_waiting(link) and waited < 2000:  # the answer is in the port (progress, not time)
+            time.sleep(0.005)
+            waited += 1
+        assert link.read_line(timeout_s=0.0) == "0"  # its deadline already past when it reads
+        with pytest.raises(E.LinkTimeout):
+            link.read_line(timeout_s=0.0)
+
+
+def _bytes_waiting(link) -> bool:
+    import select
+
+    ready, _, _ = select.select([link._port._socket], [], [], 0)
+    return bool(ready)

@@ -15,6 +15,8 @@ text and LF, as the instrument ends its replies (``expected_protocol``).
 
 from __future__ import annotations
 
+import threading
+
 import pytest
 
 from expected_protocol import ExpectedProtocol
@@ -461,6 +463,71 @@ def test_a_ramp_step_unanswered_ends_in_off_at_once_and_an_unknown_state():
             gen.ramp_off_if_on()
     assert gen.output_state == "unknown"
 
+
+
+# -- a busy PC: a late answer is waited for, a confirmed off is kept ---------------------------------
+
+
+def _scripted_generator(outp_delay_s: float = 0.0, outp_answered: bool = True, timeout_s: float = 0.2):
+    """A scripted 33500B whose OUTP? answer (0) comes ``outp_delay_s`` after the question (a
+    reading thread run late by a busy PC sees it that late), or never."""
+    from scripted_link import ScriptedLink
+
+    def answer(command):
+        return {"OUTP1?": ["0"] if outp_answered else [], "SYST:ERR?": [NO_ERROR]}.get(command, [])
+
+    link = ScriptedLink(answer, timeout_s=timeout_s,
+                        delay_s=lambda command: outp_delay_s if command == "OUTP1?" else 0.0)
+    return link, open_generator(link)
+
+
+def _emergency_off_while_the_link_is_held(gen, link) -> str:
+    """``emergency_off`` from another thread while this one holds the link (the run's shutdown
+    in an exchange): its OUTP? cannot be asked within its wait."""
+    result = []
+    with link.exchange():
+        worker = threading.Thread(target=lambda: result.append(gen.emergency_off(confirm_wait_s=0.05)))
+        worker.start()
+        worker.join(5)
+    return result[0]
+
+
+def test_an_off_whose_outp_answer_comes_after_the_link_timeout_is_confirmed_off():
+    # issue 35: beside four busy processes an emergency off ended "unknown" with OUTP? answered
+    # later than the link's timeout; the answer to an off is waited for several timeouts
+    from labflux.drivers.generator import OFF_CONFIRM_TIMEOUTS
+
+    assert OFF_CONFIRM_TIMEOUTS * 0.2 > 0.5
+    link, gen = _scripted_generator(outp_delay_s=0.5)  # 2.5 timeouts of 0.2 s
+    gen.output(False)
+    assert gen.output_state == "off" and not gen.output_on
+    assert link.commands == ["OUTP1 OFF", "SYST:ERR?", "OUTP1?"]  # asked once: no second answer left unread
+    gen.output_off_now()
+    assert gen.output_state == "off" and link.commands[-2:] == ["OUTP1 OFF", "OUTP1?"]
+    # an answer that never comes is still never an off
+    link, gen = _scripted_generator(outp_answered=False, timeout_s=0.05)
+    with pytest.raises(LinkTimeout):
+        gen.output(False)
+    assert gen.output_state == "unknown" and gen.output_on
+
+
+def test_an_emergency_off_beside_the_runs_confirmed_off_never_makes_it_unknown():
+    # issue 35: the stop listener's emergency off (its OUTP? not asked within its wait) ran
+    # beside the run's shutdown, which had just had OUTP? 0: the driver's state went to unknown,
+    # and the run recorded the shaker's state UNKNOWN for an output the generator said was off
+    link, gen = _scripted_generator()
+    gen.output(False)
+    assert _emergency_off_while_the_link_is_held(gen, link) == "unknown"  # its own OUTP? not asked
+    assert gen.output_state == "off" and not gen.output_on  # the off the generator answered stands
+    assert link.commands[-1] == "OUTP1 OFF"  # the emergency off was still sent
+    # an output not confirmed off is unknown after an unconfirmed emergency off, as before
+    link, gen = _scripted_generator()
+    gen.output(True)
+    assert _emergency_off_while_the_link_is_held(gen, link) == "unknown"
+    assert gen.output_state == "unknown" and gen.output_on
+    # and the start's "off" (nothing asked yet) is no confirmation
+    link, gen = _scripted_generator()
+    assert _emergency_off_while_the_link_is_held(gen, link) == "unknown" and gen.output_state == "unknown"
 
 # -- the emulator answers these conversations as the lists do ------------------------------------
 
