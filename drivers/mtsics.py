@@ -191,6 +191,11 @@ class BalanceIdentity:
     serial_number: str
 
 
+#: how many link timeouts the answer to ``TA`` is waited for (``TA`` is sent once, so a late
+#: answer is never taken for another command's)
+TA_ANSWER_TIMEOUTS = 4
+
+
 class MtSicsBalance(StampedBalance):
     """The ``Balance`` role over MT-SICS.
 
@@ -273,8 +278,10 @@ class MtSicsBalance(StampedBalance):
 
     def tare_weight_kg(self) -> float:
         """``TA``: the tare weight the balance holds now [kg] (``TA A 250.00 g``): the raw reading
-        is the net one plus it (the resume's world check compares like with like)."""
-        line = self.transport.query("TA")
+        is the net one plus it (the resume's world check compares like with like). Its one answer
+        is waited for up to ``TA_ANSWER_TIMEOUTS`` link timeouts: a busy PC runs the reader late,
+        and a tare not read leaves the repeat's raw reading out of the journal."""
+        line = self.transport.query("TA", timeout_s=TA_ANSWER_TIMEOUTS * self.transport.timeout_s)
         tokens = _split(line)
         _raise_general_error(tokens)
         if tokens[:2] != ["TA", "A"]:

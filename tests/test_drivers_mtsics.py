@@ -656,3 +656,19 @@ def test_a_balance_that_swallowed_the_si_gets_it_again_and_one_that_never_stops_
     with pytest.raises(E.LinkTimeout, match=re.escape("scripted: the balance did not stop streaming after SI (twice)")):
         list(bal.lines(0.05))
     assert link.commands == ["SIR", "SI", "SI"]
+
+
+def test_a_tare_weight_answered_after_the_link_timeout_is_read():
+    # issue 35: TA answered late on a busy PC (the resume's world check, each repeat's raw
+    # reading) was a timeout; its one answer is waited for several link timeouts
+    from labflux.drivers.mtsics import TA_ANSWER_TIMEOUTS
+    from scripted_link import ScriptedLink
+
+    link = ScriptedLink(lambda command: ["TA A 250.00 g"] if command == "TA" else [], timeout_s=0.2,
+                        delay_s=lambda command: 0.5)  # 2.5 link timeouts
+    assert TA_ANSWER_TIMEOUTS * 0.2 > 0.5
+    assert MtSicsBalance(link).tare_weight_kg() == pytest.approx(0.250)
+    assert link.commands == ["TA"]  # asked once
+    silent = ScriptedLink(lambda command: [], timeout_s=0.05)
+    with pytest.raises(E.LinkTimeout):
+        MtSicsBalance(silent).tare_weight_kg()

@@ -178,6 +178,24 @@ def test_the_same_rig_on_its_tare_is_nothing_changed():
     assert "Nothing changed was seen" in prompt and journaled["world_checked"]["changed"] == []
 
 
+class _BalanceSilentOnItsTare(_Balance):
+    def tare_weight_kg(self):
+        from labflux.drivers.errors import LinkTimeout
+
+        raise LinkTimeout("balance: no reply within 1 s")
+
+
+def test_a_balance_that_does_not_say_its_tare_at_the_resume_is_named_never_passed():
+    # issue 35: beside busy processes the fresh balance's TA went unanswered, and its untared
+    # 250 g was compared with the journal's tared 14.9 g: "consistent", the emptied collector not named
+    prompt, journaled = _world_check(_BalanceSilentOnItsTare(0.250, 0.0), _last_repeat(0.2649))
+    assert "Nothing changed was seen" not in prompt
+    (line,) = journaled["world_checked"]["changed"]
+    assert line.startswith("collector: the balance did not say its tare (balance: no reply within 1 s)")
+    assert "250.0 g" in line and "cannot be compared" in line
+    assert journaled["world_checked"]["balance_tare_kg"] is None  # not said: not recorded as 0
+
+
 def test_the_raw_reading_is_journaled_with_each_repeat_over_an_mt_sics_balance():
     from labflux.drivers.emulators.base import TcpServer
     from labflux.drivers.emulators.mtsics import MtSicsEmulator

@@ -3,7 +3,8 @@ acquisition, the instruments' identities are compared with the manifest's (recor
 start: IDN strings, serial numbers), the balance is read and its reading compared with the
 journal's last, like with like (issue 30): the raw (untared) reading now with the raw reading
 at the last repeat's end where the balance says its tare (MT-SICS ``TA``), a tare it lost
-named; the tared readings otherwise. The operator is asked to confirm the setup (hole plate,
+named; the tared readings otherwise; a balance that says its tare but did not say it now (a
+busy PC's late reader, a link fault) is named, its reading not compared. The operator is asked to confirm the setup (hole plate,
 grains, bed depth, the collector) with what changed in the prompt. A setup the operator does not confirm stops the
 run with exit 2 saying what did not match; nothing has been driven.
 
@@ -50,15 +51,34 @@ def identity_differences(recorded: dict | None, found: dict | None) -> list[str]
 def tare_weight_kg(balance) -> float | None:
     """The tare weight ``balance`` holds now (kg), for a balance that says it (MT-SICS ``TA``:
     ``tare_weight_kg()``); None: it does not (SBI, the simulated rig), or it did not answer."""
+    return read_tare(balance)[0]
+
+
+def read_tare(balance) -> tuple[float | None, str | None]:
+    """(the tare weight ``balance`` holds now in kg, why a balance that says its tare did not
+    say it now): (None, None) for a balance that does not say it (SBI, the simulated rig)."""
     ask = getattr(balance, "tare_weight_kg", None)
     if ask is None:
-        return None
+        return None, None
     try:
         tare_kg = float(ask())
     except (LabfluxError, OSError, ValueError) as exc:
         wlog.debug("the balance's tare weight could not be read (%s)", exc)
-        return None
-    return tare_kg if math.isfinite(tare_kg) else None
+        return None, str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    if not math.isfinite(tare_kg):
+        return None, f"it answered a tare of {tare_kg}"
+    return tare_kg, None
+
+
+def tare_unread_difference(reading_kg: float | None, why: str) -> str:
+    """The collector's line when a balance that says its tare did not say it at the resume: its
+    reading is then neither raw nor known to be tared like the journal's, so it is not compared
+    (a fresh balance's untared collector would pass as "consistent" with a tared reading)."""
+    reading = f"it reads {reading_kg * 1e3:.1f} g, " if reading_kg is not None and math.isfinite(reading_kg) else ""
+    return (
+        f"collector: the balance did not say its tare ({why}): {reading}which cannot be compared with the "
+        "journal's last reading: check the collector and the vessel"
+    )
 
 
 def collector_difference(
@@ -141,16 +161,19 @@ class WorldCheck:
             reading_kg = float(self.rig.balance.read().mass_kg)
         except (LabfluxError, OSError) as exc:
             wlog.warning("resume: the balance could not be read (%s)", exc)
-        tare_kg = tare_weight_kg(self.rig.balance)
+        tare_kg, tare_unread = read_tare(self.rig.balance)
         bed_kg = None if math.isnan(bed.vessel_kg) else bed.vessel_kg
-        collector = collector_difference(
-            last.collector_reading_kg if last else None,
-            reading_kg,
-            bed_kg,
-            float(self.rig.balance.readability_kg),
-            last_raw_kg=last.collector_raw_kg if last else None,
-            tare_kg=tare_kg,
-        )
+        if tare_unread is not None and last is not None and reading_kg is not None:
+            collector: str | None = tare_unread_difference(reading_kg, tare_unread)
+        else:
+            collector = collector_difference(
+                last.collector_reading_kg if last else None,
+                reading_kg,
+                bed_kg,
+                float(self.rig.balance.readability_kg),
+                last_raw_kg=last.collector_raw_kg if last else None,
+                tare_kg=tare_kg,
+            )
         if collector:
             changed.append(collector)
         for line in changed:
