@@ -39,16 +39,21 @@ def dem_cache(tmp_path, monkeypatch):
 
 
 @pytest.mark.timeout(240)
-def test_two_workers_compute_every_scene_once_and_the_cache_answers_again(dem_cache):
+def test_two_workers_compute_every_scene_once_and_the_cache_answers_again(dem_cache, monkeypatch):
     sweep = Sweep.of((tiny_scene(s), f"tiny{s}") for s in range(4))
     first = run_sweep(sweep, ExecutorOptions(workers=2), dem_cache)
     assert len(first) == 4 and not any(o.error for o in first) and not any(o.cached for o in first)
     assert len({o.worker for o in first}) == 2  # both workers took scenes
     assert all(o.result["flux_kg_s"] > 0 for o in first)
     assert sorted(p.stem for p in dem_cache.glob("*.json")) == sorted(sweep.scenes)
-    t0 = time.perf_counter()
+    from labflux.sim.dem import executor
+
+    def no_cluster(options):
+        raise AssertionError("a cluster was started for a sweep the cache answers")
+
+    monkeypatch.setattr(executor, "open_client", no_cluster)  # the event, not a wall-clock bound (was < 10 s)
     again = run_sweep(sweep, ExecutorOptions(workers=2), dem_cache)
-    assert all(o.cached for o in again) and time.perf_counter() - t0 < 10  # no cluster is even started
+    assert all(o.cached for o in again)
     assert {o.scene_hash: o.result["flux_kg_s"] for o in again} == {o.scene_hash: o.result["flux_kg_s"] for o in first}
 
 

@@ -307,17 +307,23 @@ def test_sbi_autoprint_starts_and_stops_on_esc_p_without_cr_lf(chars):
     with PtyServer(emu).start() as server:
         fd = os.open(server.url, os.O_RDWR | os.O_NOCTTY)
         try:
-            def read_for(seconds):
+            def read_for(seconds, enough=None):
                 got, end = b"", time.monotonic() + seconds
-                while time.monotonic() < end:
+                while time.monotonic() < end and not (enough and enough(got)):
                     if select.select([fd], [], [], 0.02)[0]:
                         got += os.read(fd, 4096)
                 return got
 
+            # counted in lines and in the emulator's own state, with hang guards in wall seconds
+            # (a 0.3 s read for 5 lines, then 0.1 s for what was in flight, raced a busy machine)
             os.write(fd, ESC + b"P")
-            lines = read_for(0.3).split(b"\r\n")
+            lines = read_for(30.0, lambda got: got.count(b"\r\n") >= 6).split(b"\r\n")
             assert len(lines) >= 5 and all(len(x) + 2 == chars for x in lines[:-1]), lines
             os.write(fd, ESC + b"P")
+            for _ in range(3000):
+                if not emu._streaming:
+                    break
+                time.sleep(0.01)
             read_for(0.1)  # what was in flight
             assert read_for(0.2) == b"" and not emu._streaming
         finally:

@@ -365,7 +365,7 @@ def generator(tmp_path, monkeypatch):
         yield emu, rig
 
 
-@pytest.mark.timeout(20)
+@pytest.mark.timeout(60)
 def test_labflux_shaker_off_from_python_says_off_once_the_generator_confirms(generator):
     emu, rig = generator
     assert emu.state.output
@@ -375,7 +375,7 @@ def test_labflux_shaker_off_from_python_says_off_once_the_generator_confirms(gen
     assert not emu.state.output
 
 
-@pytest.mark.timeout(20)
+@pytest.mark.timeout(60)
 def test_labflux_shaker_off_from_python_never_says_off_when_the_generator_does_not_answer(generator):
     emu, rig = generator
     emu.faults.silent = True
@@ -386,7 +386,7 @@ def test_labflux_shaker_off_from_python_never_says_off_when_the_generator_does_n
     assert not any("confirmed" in line for line in report.lines)
 
 
-@pytest.mark.timeout(20)
+@pytest.mark.timeout(60)
 def test_bad_input_to_the_python_emergency_stop_is_one_line(tmp_path):
     sim_rig = ROOT / "protocols" / "rigs" / "dem_rehearsal.toml"  # a simulated rig's file: no generator
     for call, expected in [

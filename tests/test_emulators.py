@@ -49,7 +49,8 @@ def test_emulated_rig_couples_all_instruments_to_one_world():
                       "fill_to_layers": 90})
         m0 = emu._pan_mass()
         t0 = w.t_s  # the world time that mass is of
-        time.sleep(0.1)  # about 2 s of world time: the rate is taken over the world time that passed
+        while emu.clock.now() - t0 < 2.0:  # 2 s of world time (a 0.1 s sleep gave less on a busy machine's held clock)
+            time.sleep(0.01)
         m1 = emu._pan_mass()
         t1 = w.t_s
         assert t1 - t0 >= 1.0

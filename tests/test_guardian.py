@@ -117,6 +117,10 @@ def test_kill_9_of_a_hardware_run_leaves_the_output_confirmed_off_by_the_guardia
 
 def test_a_run_that_ends_with_the_output_off_ends_its_guardian_with_nothing_done(bench):
     emu, rig, tmp_path = bench
+    # the guardian, not the flux: a busy machine's late balance lines (issue 34) bent one point's
+    # Φ past the model band and the run stopped on the quality gate (exit 3) in a run beside four
+    # busy processes; flagged, the run completes whatever load does to Φ
+    rig.write_text(rig.read_text() + '\n[quality]\nafter_redos = "flag"\n')
     proc, run_dir, guardian_pid = _driven_run(emu, rig, tmp_path, repeats=1)
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 0, err

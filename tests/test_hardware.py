@@ -38,7 +38,7 @@ def emulated_at_10():
     emu.close()
 
 
-@pytest.mark.timeout(10)
+@pytest.mark.timeout(60)  # a hang guard: a busy machine runs a settle over the emulators slowly
 def test_rig_file_errors_name_the_file_and_the_field(tmp_path, emulated):
     good = emulated.rig_toml()
     cfg = load_hardware_config(emulated.write_rig(tmp_path / "rig.toml"))
@@ -57,7 +57,7 @@ def test_rig_file_errors_name_the_file_and_the_field(tmp_path, emulated):
         load_hardware_config(tmp_path / "missing.toml")
 
 
-@pytest.mark.timeout(10)
+@pytest.mark.timeout(60)  # a hang guard: a busy machine runs a settle over the emulators slowly
 def test_build_refuses_a_port_with_the_wrong_instrument(tmp_path, emulated):
     text = emulated.rig_toml().replace(emulated.urls["balance"], emulated.urls["generator"])
     path = tmp_path / "rig.toml"
@@ -69,7 +69,7 @@ def test_build_refuses_a_port_with_the_wrong_instrument(tmp_path, emulated):
         build_hardware_rig(path)
 
 
-@pytest.mark.timeout(10)
+@pytest.mark.timeout(60)  # a hang guard: a busy machine runs a settle over the emulators slowly
 def test_built_rig_drives_holds_and_stops_through_the_emulators(tmp_path, emulated):
     from labflux.hal import SettleCriteria
 
@@ -95,7 +95,7 @@ def test_built_rig_drives_holds_and_stops_through_the_emulators(tmp_path, emulat
         rig.close()
 
 
-@pytest.mark.timeout(10)
+@pytest.mark.timeout(60)  # a hang guard: a busy machine runs a settle over the emulators slowly
 def test_silent_digitizer_during_hold_switches_the_output_off(tmp_path, emulated):
     from labflux.errors import ShakerFault
     from labflux.hal import SettleCriteria
@@ -114,7 +114,7 @@ def test_silent_digitizer_during_hold_switches_the_output_off(tmp_path, emulated
         rig.close()
 
 
-@pytest.mark.timeout(10)
+@pytest.mark.timeout(60)  # a hang guard: a busy machine runs a settle over the emulators slowly
 def test_sensor_going_dead_during_hold_aborts_with_output_off(tmp_path, emulated):
     from labflux.errors import ShakerFault
     from labflux.hal import SettleCriteria
@@ -184,7 +184,7 @@ def test_quickstart_over_the_emulators_agrees_with_the_simulated_backend(tmp_pat
     assert hw["flux_kg_s"].iloc[0] < 0.5 * hw["flux_kg_s"].iloc[2]
 
 
-@pytest.mark.timeout(30)
+@pytest.mark.timeout(120)
 def test_balance_that_stops_streaming_mid_run_fails_the_run_with_the_shaker_off(tmp_path, emulated, capsys):
     rig_file = emulated.write_rig(tmp_path / "rig.toml")
     emulated.balance.stream_stop_after = 30  # 3 s into the first acquisition

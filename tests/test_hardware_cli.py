@@ -16,7 +16,7 @@ from labflux.drivers.emulators.generator import GeneratorEmulator
 from labflux.drivers.emulators.mtsics import MtSicsEmulator
 
 ROOT = Path(__file__).resolve().parents[1]
-pytestmark = pytest.mark.timeout(20)
+pytestmark = pytest.mark.timeout(120)  # a hang guard, not a speed limit: these start labflux children and emulators
 
 
 @pytest.fixture
@@ -119,7 +119,7 @@ def test_emulate_serves_a_rig_file_until_interrupted(tmp_path):
                             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=sigint_default)
     try:
-        deadline = time.monotonic() + 15
+        deadline = time.monotonic() + 90  # a hang guard: a busy machine starts a Python child slowly
         while not rig.exists() and time.monotonic() < deadline:
             time.sleep(0.1)
         assert rig.exists()
@@ -131,7 +131,7 @@ def test_emulate_serves_a_rig_file_until_interrupted(tmp_path):
         assert main(["instrument", "probe", "--port", cfg.digitizer.port]) == 0
     finally:
         proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=10)
+        out, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err
     assert "Serving until Ctrl-C" in out and "Emulators stopped" in out
     assert f"Try: labflux run quickstart --backend hardware --rig {rig} --acquisition-s 10 --repeats 2" in out

@@ -52,7 +52,7 @@ def test_interrupted_hardware_run_resumes_with_the_printed_command(tmp_path, emu
     assert "interrupted" in events and events[-1] == "finished"  # the history stays in the journal
 
 
-@pytest.mark.timeout(20)
+@pytest.mark.timeout(60)
 def test_a_rig_file_of_the_other_backend_is_named_in_one_line(tmp_path, emulated, capsys):
     rig_file = emulated.write_rig(tmp_path / "rig.toml")
     rc = main(["run", QUICKSTART, "--rig", str(rig_file), "--dry-run"])

@@ -88,7 +88,9 @@ def test_probe_says_which_instrument_is_not_what_the_rig_file_names(capsys, emul
 def test_accelerometers_read_gives_gamma_phase_and_agreement(capsys, emulated):
     emu, rig = emulated
     emu.plant.set_drive(40.0, 1.5, True)
-    time.sleep(0.3)
+    started_s = emu.clock.now()
+    while emu.clock.now() < started_s + 3.0:  # 3 rig s for the plant (was a 0.3 s sleep: fewer on a busy machine)
+        time.sleep(0.01)
     rc, out, err = run(capsys, "instrument", "--rig", rig, "accelerometers", "read", "--frequency-hz", 40)
     assert rc == 0, err
     gamma = emu.world.gamma_at(emu.clock.now())

@@ -56,7 +56,7 @@ def test_another_process_is_named_and_a_killed_one_frees_the_port(locks):
     finally:
         holder.send_signal(signal.SIGKILL)
         holder.wait(timeout=10)
-    deadline = time.monotonic() + 5
+    deadline = time.monotonic() + 30  # a hang guard: the kernel frees the lock as the holder dies
     lock = PortLock("/dev/ttyUSB7")
     while True:
         try:

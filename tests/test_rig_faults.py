@@ -40,7 +40,7 @@ def test_fault_text_parses_and_bad_text_is_one_user_error():
             parse_faults(bad)
 
 
-@pytest.mark.timeout(20)
+@pytest.mark.timeout(60)
 def test_emulate_refuses_bad_fault_text_with_exit_2(tmp_path, capsys):
     rc = main(["emulate", "--rig-out", str(tmp_path / "rig.toml"), "--fault", "balance-drop@soon"])
     err = capsys.readouterr().err
@@ -48,12 +48,13 @@ def test_emulate_refuses_bad_fault_text_with_exit_2(tmp_path, capsys):
     assert not (tmp_path / "rig.toml").exists()
 
 
-@pytest.mark.timeout(20)
+@pytest.mark.timeout(60)
 def test_scheduled_faults_start_and_end_at_their_rig_times():
     emu = EmulatedRig(time_scale=TIME_SCALE, faults="balance-silence@2:3,generator-error@1,sensor-drift@2.5:1")
     try:
-        deadline = time.monotonic() + 5
-        while len(emu.fault_log) < 5 and time.monotonic() < deadline:
+        # the schedule's last end is at 5 rig s: waited for in rig time (the emulators' clock),
+        # not 5 wall seconds, which a busy machine's held-up fault thread ran past
+        while len(emu.fault_log) < 5 and emu.clock.now() < 60.0:
             time.sleep(0.02)
         log = [(kind, what) for _, kind, what in emu.fault_log]
         assert log == [("generator-error", "start"), ("balance-silence", "start"), ("sensor-drift", "start"),
@@ -97,7 +98,7 @@ def test_emulate_says_when_each_fault_starts_and_ends_in_rig_and_wall_time(tmp_p
     assert walls == sorted(walls) and all(w.tzinfo is not None for w in walls)  # UTC wall time
 
 
-@pytest.mark.timeout(20)
+@pytest.mark.timeout(60)
 def test_dropped_balance_port_comes_back_for_a_reconnect():
     from labflux.drivers.errors import LinkDropped
     from labflux.drivers.transport import Transport
@@ -106,12 +107,14 @@ def test_dropped_balance_port_comes_back_for_a_reconnect():
     try:
         with Transport(emu.urls["balance"], timeout_s=0.5) as t:
             assert t.query("I4").startswith("I4 A")
-            emu.start_fault("balance-drop", 0.5 * TIME_SCALE)  # half a real second away
-            time.sleep(0.1)
+            # away until it is brought back below (it was half a wall second, which a busy
+            # machine's 0.1 s sleep outlasted: the port was back before the test looked)
+            emu.start_fault("balance-drop", 1e6)
             with pytest.raises(LinkDropped):
                 t.query("I4")
             with pytest.raises(LinkDropped):
                 t.reconnect(attempts=1)
+            emu.end_fault("balance-drop")
             t.reconnect(attempts=20, delay_s=0.1)
             assert t.query("I4").startswith("I4 A")
     finally:
@@ -136,8 +139,10 @@ def emu():
     rig.close()
 
 
-def _when(predicate, action, timeout_s=30.0):
-    """Run ``action`` on a thread once ``predicate()`` holds (the fault at a phase of the run)."""
+def _when(predicate, action, timeout_s=600.0):
+    """Run ``action`` on a thread once ``predicate()`` holds (the fault at a phase of the run);
+    ``timeout_s`` only ends the watching thread (the test's own timeout guards a hang: a phase
+    a busy machine reaches late must still get its fault)."""
 
     def watch():
         deadline = time.monotonic() + timeout_s

@@ -209,7 +209,10 @@ def test_live_view_thread_draws_the_run_and_stops(finished_run):
     buf = io.StringIO()
     console = Console(file=buf, force_terminal=True, width=100, height=30)
     view = LiveView(finished_run, interval_s=0.05, console=console).start()
-    time.sleep(0.3)
+    for _ in range(2000):  # until it drew a frame (was a 0.3 s sleep: a busy machine drew none by then)
+        if "status complete" in buf.getvalue():
+            break
+        time.sleep(0.01)
     view.stop()
     assert not view._thread.is_alive() and view.error is None
     assert "status complete" in buf.getvalue()

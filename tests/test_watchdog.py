@@ -14,21 +14,47 @@ from conftest import SMALL_PROTOCOL
 from labflux.safety.watchdog import Watchdog, stop_stalled_run
 
 
+class _Clock:
+    """The watchdog's clock as the test moves it; counts its reads (the watching thread's polls)."""
+
+    def __init__(self):
+        self.t_s, self.reads = 0.0, 0
+
+    def __call__(self) -> float:
+        self.reads += 1
+        return self.t_s
+
+
+def _polled(clock: _Clock, times: int = 3) -> None:
+    """Until the watching thread has read the clock ``times`` more times (progress, not wall
+    time: a sleep-then-assert raced a busy machine, where 50 ms between beats ran past 0.3 s)."""
+    start = clock.reads
+    for _ in range(6000):  # a hang guard in rounds
+        if clock.reads >= start + times:
+            return
+        time.sleep(0.01)
+    raise AssertionError("the watchdog's thread did not look at its clock")
+
+
 def test_it_fires_only_without_beats_and_not_while_paused():
-    fired = []
-    dog = Watchdog(0.3, lambda phase, s: fired.append((phase, s))).start()
+    fired, clock = [], _Clock()
+    dog = Watchdog(0.3, lambda phase, s: fired.append((phase, s)), clock=clock).start()
     try:
         for _ in range(10):
+            clock.t_s += 0.05
             dog.beat("acquiring")
-            time.sleep(0.05)
+            _polled(clock, 1)
         assert not fired
         dog.pause("waiting for the operator")
-        time.sleep(0.6)
+        clock.t_s += 0.6
+        _polled(clock)
         assert not fired  # a person may take an hour
         dog.beat("acquiring point 1 repeat 0")
-        deadline = time.monotonic() + 5
-        while not fired and time.monotonic() < deadline:
-            time.sleep(0.05)
+        clock.t_s += 0.31
+        for _ in range(6000):  # a hang guard in rounds
+            if fired:
+                break
+            time.sleep(0.01)
         assert fired and fired[0][0] == "acquiring point 1 repeat 0" and fired[0][1] > 0.3
     finally:
         dog.stop()
@@ -106,7 +132,10 @@ def test_the_generator_is_said_off_only_once_it_answers_so():
         threading.Thread(target=stalled_exchange, daemon=True).start()
         held.wait(5)
         assert gen.emergency_off(confirm_wait_s=0.5) == "unknown"  # sent, but not confirmed
-        time.sleep(0.2)
+        for _ in range(6000):  # until the emulator has handled them (was a 0.2 s sleep, then the assert)
+            if not emulator.state.output:
+                break
+            time.sleep(0.01)
         assert not emulator.state.output  # the bytes did reach the generator
         done.set()
         assert gen.emergency_off(confirm_wait_s=2.0) == "off"  # now confirmed by OUTP?
