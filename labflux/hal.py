@@ -68,6 +68,18 @@ class SettleCriteria:
     min_updates: int = 0
 
 
+#: loop updates a settle makes over emulators before its timeout may fail it (``SettleCriteria``)
+SERVED_CLOCK_SETTLE_UPDATES = 40
+
+
+def settle_update_floor(clock) -> int:
+    """``SettleCriteria.min_updates`` for a loop on ``clock``: over emulators (a served rig clock,
+    which says whether it is ``holding`` its time scale) sped up on a busy machine, a timeout's rig
+    seconds pass in a few loop updates, so the loop looks ``SERVED_CLOCK_SETTLE_UPDATES`` times
+    first; on a real rig's clock, 0. The run's settles and ``instrument shaker set`` take it."""
+    return SERVED_CLOCK_SETTLE_UPDATES if hasattr(clock, "holding") else 0
+
+
 @dataclass(frozen=True)
 class SettleReport:
     """How the shaker reached its set-point."""

@@ -116,6 +116,27 @@ def test_shaker_set_settles_holds_then_ramps_down_and_off(capsys, emulated):
     assert len(ramp) >= 5 and ramp[0] > 0.5 and ramp[-1] < 0.1 * ramp[0]
 
 
+def test_shaker_set_over_emulators_looks_as_often_as_a_runs_settle_before_giving_up(capsys, emulated, monkeypatch):
+    # issue 35: beside busy processes `shaker set` over the emulators ended "not settled" (its
+    # rig-time timeout passed in a few loop updates) and ramped down before its hold; a run's
+    # settle makes SERVED_CLOCK_SETTLE_UPDATES updates first, and so does shaker set now
+    from labflux.control import GammaLoop
+    from labflux.hal import SERVED_CLOCK_SETTLE_UPDATES
+
+    from labflux.backends import hardware
+
+    asked = []
+    real = GammaLoop.wait_settled
+    monkeypatch.setattr(GammaLoop, "wait_settled", lambda self, criteria: asked.append(criteria) or real(self, criteria))
+    # the rig clock over its port (CLOCK?), as `shaker set` in a terminal of its own reads it
+    monkeypatch.setattr(hardware, "in_process_clock", lambda port: None)
+    emu, rig = emulated
+    rc, out, err = run(capsys, "instrument", "--rig", rig, "shaker", "set", "--frequency-hz", 50, "--gamma", 2,
+                       "--seconds", 1)
+    assert rc == 0, err
+    assert [c.min_updates for c in asked] == [SERVED_CLOCK_SETTLE_UPDATES] and "settled at f = 50 Hz" in out
+
+
 @pytest.mark.parametrize("argv,expected", [
     (["--frequency-hz", 3, "--gamma", 2], "outside the rig file's envelope"),
     (["--frequency-hz", 50, "--gamma", 40], "outside the rig file's envelope"),

@@ -14,7 +14,7 @@ import numpy as np
 
 from labflux import physics
 from labflux.analysis.flux import FluxFit, fit_flux
-from labflux.hal import Rig, SettleCriteria, SettleReport
+from labflux.hal import Rig, SettleCriteria, SettleReport, settle_update_floor
 from labflux.protocol import labtime
 from labflux.protocol.plan import AcquireStep, Plan
 from labflux.protocol.points import Point
@@ -27,9 +27,6 @@ from labflux.store import RunStore, utc_now
 from labflux.store.records import Event, RepeatRecord, finite_or_none
 from labflux.store.writer import RepeatWriter
 
-#: loop updates a settle makes over emulators before its timeout may fail it (``SettleCriteria``)
-SERVED_CLOCK_SETTLE_UPDATES = 40
-
 
 def settle_criteria(plan: Plan, rig: Rig) -> SettleCriteria:
     """The protocol's settle criteria for this rig."""
@@ -40,7 +37,7 @@ def settle_criteria(plan: Plan, rig: Rig) -> SettleCriteria:
         timeout_s=settle.timeout_s,
         # over emulators (a served rig clock) sped up on a busy machine, the timeout's rig
         # seconds passed in a few loop updates: the loop looks this often first
-        min_updates=SERVED_CLOCK_SETTLE_UPDATES if hasattr(rig.clock, "holding") else 0,
+        min_updates=settle_update_floor(rig.clock),
     )
 
 

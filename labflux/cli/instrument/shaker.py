@@ -15,7 +15,7 @@ from labflux.backends.hardware import Links, guardian_of, make_loop, make_sensor
 from labflux.cli.instrument.common import first_line, load_rig, section
 from labflux.drivers.errors import DriverError
 from labflux.errors import LabfluxError, UserError
-from labflux.hal import SettleCriteria, VibrationReading
+from labflux.hal import SettleCriteria, VibrationReading, settle_update_floor
 from labflux.running.shutdown import sigterm_as_interrupt
 from labflux.safety.emergency import generator_off
 from labflux.safety.stop_request import StopListener
@@ -47,13 +47,18 @@ def _need_rig(args, what: str):
 
 
 def _open_loop(rig):
-    clock = rig_clock(rig)
     links = Links(rig.traffic_log)
+    clock = None
     try:
+        # the emulated world's clock when the rig file names one ([clock] port), as a run reads
+        # it: a settle's rig seconds are the world's, not the wall clock times the scale, which
+        # a busy machine's starved process saw pass in a few loop updates ("not settled")
+        clock = rig_clock(rig, links)
         generator = open_instrument("generator", rig.generator, links, clock)
         digitizer = open_instrument("digitizer", rig.digitizer, links, clock)
         return links, generator, make_loop(rig, generator, digitizer, clock), clock
     except BaseException:
+        getattr(clock, "close", lambda: None)()
         links.close()
         raise
 
@@ -96,7 +101,12 @@ def set_command(args) -> int:
             try:
                 generator.ramp_off_if_on()
                 loop.drive(args.frequency_hz, args.gamma)
-                report = loop.wait_settled(SettleCriteria(args.tolerance_db, 1.0, args.settle_timeout_s))
+                # over emulators on a busy machine the timeout's rig seconds passed in a few
+                # updates and the hold ended "not settled" (the run's settles had the floor already)
+                criteria = SettleCriteria(
+                    args.tolerance_db, 1.0, args.settle_timeout_s, min_updates=settle_update_floor(clock)
+                )
+                report = loop.wait_settled(criteria)
                 print(
                     f"settled at f = {args.frequency_hz:g} Hz in {report.elapsed_s:.1f} s: "
                     f"{_describe(loop.read(), loop.sensors.sensors)}",
@@ -126,6 +136,7 @@ def set_command(args) -> int:
         status = 3
     finally:
         status = _ramp_down_and_confirm(loop, generator, rig, status)
+        getattr(clock, "close", lambda: None)()
         links.close()  # first: the asker then finds the port free
         guardian.end("off" if generator.output_state == "off" else "unknown")
         listener.close(
