@@ -77,7 +77,10 @@ def test_ctrl_c_prints_the_resume_command_on_the_terminal(tmp_path, live):
     (run,) = [p for p in out.iterdir() if p.is_dir()]
     # how the shaker was left depends on where the Ctrl-C lands (driven, or between a ramp-down and
     # the next drive: "it was not being driven"); the run says which, then the command
-    assert re.search(r"Run interrupted: shaker (ramped down and off|off: it was not being driven[^,]*), files closed\. Resume with:", text), text
+    # (the not-driven words hold a comma of their own: "(ramped down before, or never on)"; a
+    # Ctrl-C landing between two drives, which a busy machine makes likelier, failed on it)
+    assert re.search(r"Run interrupted: shaker (ramped down and off|off: it was not being driven( \([^)]*\))?), "
+                     r"files closed\. Resume with:", text), text
     command = text.split("Resume with:")[1].strip().splitlines()[0]
     assert shlex.split(command) == ["labflux", "run", "quickstart", "--resume", str(run)]
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -75,6 +76,16 @@ def _manifest(run_dir: Path) -> dict:
 def _ended(proc) -> tuple[int, str, str]:
     out, err = proc.communicate(timeout=60)
     return proc.returncode, out, err
+
+
+def _answered_off(pid: int, line: str) -> bool:
+    """The run's answer confirmed off, by its shutdown's ramp or, when a busy machine kept its
+    loop from its next beat past the listener's grace, by the listener's off at once (either
+    way the generator said off; which one depends on the machine's load, not on the product)."""
+    return re.search(
+        rf"process {pid} answered: (run stopped: shaker (ramped down and off|off: its output had been switched off "
+        r"at once)|the holder's loop did not stop within [0-9.]+ s; its stop listener sent the output off at once: "
+        r"off \(confirmed by the generator\))", line) is not None
 
 
 def _cli(capsys, *argv) -> tuple[int, str, str]:
@@ -153,7 +164,7 @@ def test_labflux_stop_stops_a_run_by_its_folder(bench, capsys):
         raise
     run_rc, _, _ = _ended(proc)
     assert rc == 0, err
-    assert f"process {proc.pid} answered: run stopped: shaker ramped down and off" in out
+    assert _answered_off(proc.pid, out), out
     assert "its manifest: status interrupted, output off (stopped on request (labflux stop" in out
     assert not emu.generator.state.output and run_rc == 130
     # asked again, a stopped run is nothing to stop, and says its recorded state
@@ -325,9 +336,9 @@ def test_labflux_stop_from_python_stops_a_run_by_its_folder(bench):
     except BaseException:
         proc.send_signal(signal.SIGTERM)
         raise
-    run_rc, _, _ = _ended(proc)
-    assert report.state == "off" and report.exit_status == 0 and report.off is None  # the run confirmed it
-    assert f"process {proc.pid} answered: run stopped: shaker ramped down and off" in report.lines[0]
+    run_rc, _, run_err = _ended(proc)
+    assert report.state == "off" and report.exit_status == 0 and report.off is None, (report.lines, run_err)
+    assert _answered_off(proc.pid, report.lines[0]), (report.lines, run_err)  # the run confirmed it
     assert not emu.generator.state.output and run_rc == 130
     manifest = _manifest(run_dir)
     assert manifest["status"] == "interrupted" and manifest["shaker_state"] == "off"

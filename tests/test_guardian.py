@@ -326,7 +326,11 @@ def test_a_pulse_that_is_gone_while_its_holder_lives_goes_stale_from_its_last_be
         path = locks / "pulse.json"  # never written: no beat seen since the guardian started
         offs = _Offs("off")
         g = guardian_mod.Guardian(None, holder.pid, path, stale_s=0.3, poll_s=0.01, retry_s=0.01, off=offs)
-        assert g.watch() == 0 and g.stalled and len(offs.calls) == 1 and g.rounds >= 20  # 0.3 s of 0.01 s rounds
+        started_s = time.time()
+        assert g.watch() == 0 and g.stalled and len(offs.calls) == 1
+        # stale from its start, not at once: 0.3 s at least (a lower bound, which load only lengthens;
+        # "20 rounds of 0.01 s" was a quiet machine's figure: beside busy processes it made 13)
+        assert time.time() - started_s >= 0.3 and g.rounds >= 2
     finally:
         holder.kill()
         holder.wait()
