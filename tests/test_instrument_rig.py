@@ -120,10 +120,9 @@ def test_shaker_set_over_emulators_looks_as_often_as_a_runs_settle_before_giving
     # issue 35: beside busy processes `shaker set` over the emulators ended "not settled" (its
     # rig-time timeout passed in a few loop updates) and ramped down before its hold; a run's
     # settle makes SERVED_CLOCK_SETTLE_UPDATES updates first, and so does shaker set now
+    from labflux.backends import hardware
     from labflux.control import GammaLoop
     from labflux.hal import SERVED_CLOCK_SETTLE_UPDATES
-
-    from labflux.backends import hardware
 
     asked = []
     real = GammaLoop.wait_settled
