@@ -24,7 +24,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from labflux.bench.children import busy_processes, check_busy, sigint_default  # noqa: E402
+from labflux.bench.children import MAX_BUSY, busy_processes, sigint_default  # noqa: E402
 from labflux.errors import UserError  # noqa: E402
 
 
@@ -49,7 +49,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=1, help="run pytest this many times in a row (default 1)")
     args = parser.parse_args(own)
     try:
-        check_busy(args.busy)
+        if not 0 <= args.busy <= MAX_BUSY:
+            raise UserError(f"N must be between 0 and {MAX_BUSY} busy processes (got {args.busy})")
         if args.rounds < 1:
             raise UserError(f"--rounds must be at least 1 (got {args.rounds})")
     except UserError as exc:
