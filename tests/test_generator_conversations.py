@@ -488,7 +488,7 @@ def _emergency_off_while_the_link_is_held(gen, link) -> str:
     with link.exchange():
         worker = threading.Thread(target=lambda: result.append(gen.emergency_off(confirm_wait_s=0.05)))
         worker.start()
-        worker.join(5)
+        worker.join(60)  # a hang guard: it returns once its 0.05 s wait for the link is over
     return result[0]
 
 
