@@ -117,6 +117,10 @@ def test_kill_9_of_a_hardware_run_leaves_the_output_confirmed_off_by_the_guardia
 
 def test_a_run_that_ends_with_the_output_off_ends_its_guardian_with_nothing_done(bench):
     emu, rig, tmp_path = bench
+    # the guardian, not the flux: a busy machine's late balance lines (issue 34) bent one point's
+    # Φ past the model band and the run stopped on the quality gate (exit 3) in a run beside four
+    # busy processes; flagged, the run completes whatever load does to Φ
+    rig.write_text(rig.read_text() + '\n[quality]\nafter_redos = "flag"\n')
     proc, run_dir, guardian_pid = _driven_run(emu, rig, tmp_path, repeats=1)
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 0, err
@@ -322,7 +326,11 @@ def test_a_pulse_that_is_gone_while_its_holder_lives_goes_stale_from_its_last_be
         path = locks / "pulse.json"  # never written: no beat seen since the guardian started
         offs = _Offs("off")
         g = guardian_mod.Guardian(None, holder.pid, path, stale_s=0.3, poll_s=0.01, retry_s=0.01, off=offs)
-        assert g.watch() == 0 and g.stalled and len(offs.calls) == 1 and g.rounds >= 20  # 0.3 s of 0.01 s rounds
+        started_s = time.time()
+        assert g.watch() == 0 and g.stalled and len(offs.calls) == 1
+        # stale from its start, not at once: 0.3 s at least (a lower bound, which load only lengthens;
+        # "20 rounds of 0.01 s" was a quiet machine's figure: beside busy processes it made 13)
+        assert time.time() - started_s >= 0.3 and g.rounds >= 2
     finally:
         holder.kill()
         holder.wait()

@@ -88,7 +88,9 @@ def test_probe_says_which_instrument_is_not_what_the_rig_file_names(capsys, emul
 def test_accelerometers_read_gives_gamma_phase_and_agreement(capsys, emulated):
     emu, rig = emulated
     emu.plant.set_drive(40.0, 1.5, True)
-    time.sleep(0.3)
+    started_s = emu.clock.now()
+    while emu.clock.now() < started_s + 3.0:  # 3 rig s for the plant (was a 0.3 s sleep: fewer on a busy machine)
+        time.sleep(0.01)
     rc, out, err = run(capsys, "instrument", "--rig", rig, "accelerometers", "read", "--frequency-hz", 40)
     assert rc == 0, err
     gamma = emu.world.gamma_at(emu.clock.now())
@@ -112,6 +114,26 @@ def test_shaker_set_settles_holds_then_ramps_down_and_off(capsys, emulated):
         start -= 1
     ramp = volts[start:]  # the final run of falling levels: a ramp down from the held level, not a cut
     assert len(ramp) >= 5 and ramp[0] > 0.5 and ramp[-1] < 0.1 * ramp[0]
+
+
+def test_shaker_set_over_emulators_looks_as_often_as_a_runs_settle_before_giving_up(capsys, emulated, monkeypatch):
+    # issue 35: beside busy processes `shaker set` over the emulators ended "not settled" (its
+    # rig-time timeout passed in a few loop updates) and ramped down before its hold; a run's
+    # settle makes SERVED_CLOCK_SETTLE_UPDATES updates first, and so does shaker set now
+    from labflux.backends import hardware
+    from labflux.control import GammaLoop
+    from labflux.hal import SERVED_CLOCK_SETTLE_UPDATES
+
+    asked = []
+    real = GammaLoop.wait_settled
+    monkeypatch.setattr(GammaLoop, "wait_settled", lambda self, criteria: asked.append(criteria) or real(self, criteria))
+    # the rig clock over its port (CLOCK?), as `shaker set` in a terminal of its own reads it
+    monkeypatch.setattr(hardware, "in_process_clock", lambda port: None)
+    emu, rig = emulated
+    rc, out, err = run(capsys, "instrument", "--rig", rig, "shaker", "set", "--frequency-hz", 50, "--gamma", 2,
+                       "--seconds", 1)
+    assert rc == 0, err
+    assert [c.min_updates for c in asked] == [SERVED_CLOCK_SETTLE_UPDATES] and "settled at f = 50 Hz" in out
 
 
 @pytest.mark.parametrize("argv,expected", [
