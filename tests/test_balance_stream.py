@@ -55,9 +55,10 @@ def test_a_silent_balance_leaves_a_hole_that_is_a_fault():
     # not dated away: the lines after the hole keep their times
     dated = [t for t, _ in cadence_dated(iter(lines), PERIOD_S, window_s=10.0)]
     assert dated == pytest.approx(list(sent[keep]), abs=1e-12)
-    # why it is a fault: the hole's mass arrives in one increment, which the fit drops
+    # the fit keeps the hole's mass (its increment judged per interval); the hole is a fault
+    # for the link's sake (a balance silent that long was not heard), not the fit's
     hole = fit_flux(sent[keep], m[keep], 2.0)
-    assert hole.n_outliers >= 1 and abs(hole.flux_kg_s - FLUX_KG_S) > 3 * hole.stderr_kg_s
+    assert hole.n_outliers == 0 and abs(hole.flux_kg_s - FLUX_KG_S) < 3 * hole.stderr_kg_s
 
 
 def test_the_stream_is_closed_when_a_hole_stops_it():
