@@ -50,6 +50,28 @@ MODULES: dict[str, tuple[list[str], list[str]]] = {
                    "drivers/emulators/infiniivision.py", "drivers/emulators/generator.py"],
                   ["tests/test_fuzz_properties.py", "tests/test_emulator_variations.py", "tests/test_emulators.py",
                    "tests/test_drivers_mtsics.py", "tests/test_drivers_sbi.py", "tests/test_drivers_infiniivision.py"]),
+    "gates": (["labflux/analysis/quality.py", "labflux/running/quality.py", "labflux/running/scatter_gate.py"],
+              ["tests/test_quality.py", "tests/test_scatter_gate.py", "tests/test_running_parts.py",
+               # the emulated bench at × 25 in wall time: under mutmut's tracing it fails the clean run
+               "--deselect=tests/test_scatter_gate.py::test_on_the_emulated_bench_a_repeat_partly_beside_the_collector_is_not_kept"]),
+    "files": (["labflux/store/integrity.py", "labflux/store/verify.py", "labflux/safefile.py"],
+              ["tests/test_integrity.py", "tests/test_journal_trust.py", "tests/test_bounded_input.py",
+               # whole runs and every command on a damaged manifest: 10 to 20 s a mutant each, under load
+               "--deselect=tests/test_integrity.py::test_resume_on_the_sim_backend_redoes_a_damaged_repeat_and_every_step_after_it",
+               "--deselect=tests/test_integrity.py::test_analyze_and_watch_refuse_a_damaged_file_in_one_line_naming_it",
+               "--deselect=tests/test_integrity.py::test_a_damaged_manifest_is_one_line_and_exit_2_for_every_command",
+               "--deselect=tests/test_integrity.py::test_protocols_copy_never_writes_through_a_link",
+               "--deselect=tests/test_journal_trust.py::test_a_run_killed_by_sigkill_is_stopped_not_running_with_its_resume_command"]),
+    "stop": (["labflux/safety/stop_request.py", "labflux/safety/stop_run.py", "labflux/safety/emergency.py"],
+             ["tests/test_emergency_stop.py", "tests/test_watchdog.py", "tests/test_running_parts.py"]),
+    "world": (["labflux/running/world_check.py"], ["tests/test_resume_world.py"]),
+    "web_guard": (["labflux/web/auth.py", "labflux/web/gate.py", "labflux/web/guard.py", "labflux/web/catalog.py"],
+                  ["tests/test_web.py", "tests/test_web_holds.py"]),
+    "labtime": (["labflux/protocol/labtime.py"], ["tests/test_labtime.py", "tests/test_planner.py"]),
+    "chain": (["labflux/store/chain.py", "labflux/store/standing.py"], ["tests/test_journal_trust.py"]),
+    "guardian": (["labflux/safety/guardian.py", "labflux/safety/pulse.py"], ["tests/test_guardian.py"]),
+    "campaign": (["labflux/campaigns/runner.py", "labflux/campaigns/journal.py"], ["tests/test_campaign.py"]),
+    "roles": (["labflux/web/users.py"], ["tests/test_web_roles.py"]),
 }
 
 
@@ -69,11 +91,14 @@ def _copy_tree(dest: Path) -> None:
 def _configure(dest: Path, sources: list[str], tests: list[str]) -> list[str]:
     """mutmut's settings in the copy's pyproject.toml; returns the paths it mutates there.
 
-    drivers/ installs as labflux.drivers, and mutmut names a mutant by its file's path: in the
-    copy drivers/ is moved to labflux/drivers/, so that path and the import name agree."""
-    if any(s.startswith("drivers/") for s in sources):
-        shutil.move(dest / "drivers", dest / "labflux" / "drivers")
-        sources = [f"labflux/{s}" if s.startswith("drivers/") else s for s in sources]
+    drivers/ and protocols/ install as labflux.drivers and labflux.protocols, and mutmut names a
+    mutant by its file's path: in the copy drivers/ is moved to labflux/drivers/ and protocols/
+    copied to labflux/protocols/, so that path and the import name agree, and both are imported
+    from the copy (the venv's editable install maps them to this tree, which ``labflux.tree``
+    refuses beside the copy's ``labflux``)."""
+    shutil.move(dest / "drivers", dest / "labflux" / "drivers")
+    shutil.copytree(dest / "protocols", dest / "labflux" / "protocols")
+    sources = [f"labflux/{s}" if s.startswith("drivers/") else s for s in sources]
     text = (dest / "pyproject.toml").read_text()
     text = re.sub(r"\n\[tool\.mutmut\][^\[]*", "\n", text)
     text += ("\n[tool.mutmut]\n"
@@ -81,22 +106,36 @@ def _configure(dest: Path, sources: list[str], tests: list[str]) -> list[str]:
              f"only_mutate = {json.dumps(sources)}\n"
              'also_copy = ["protocols/"]\n'
              f"pytest_add_cli_args_test_selection = {json.dumps(tests)}\n"
-             'pytest_add_cli_args = ["-p", "no:cacheprovider", "-q", "-x"]\n')
+             'pytest_add_cli_args = ["-p", "no:cacheprovider", "-q", "-x", "-n", "0"]\n')
     (dest / "pyproject.toml").write_text(text)
     return sources
 
 
-def run_module(name: str, max_children: int, sample: str | None = None) -> dict:
+def _refresh_tests(dest: Path) -> None:
+    """The tree's tests/ copied over the copy's (mutmut copies them on into its mutants/)."""
+    for src in (ROOT / "tests").rglob("*"):
+        if src.is_file() and "__pycache__" not in src.parts:
+            (dest / src.relative_to(ROOT)).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, dest / src.relative_to(ROOT))
+
+
+def run_module(name: str, max_children: int, sample: str | None = None, again: bool = False,
+               names: list[str] | None = None) -> dict:
     """One module's mutation run; ``sample``: an fnmatch pattern on the mutants' names (``*[05]``:
-    those whose number ends in 0 or 5, a fifth), the others are neither run nor counted."""
+    those whose number ends in 0 or 5, a fifth), the others are neither run nor counted.
+    ``again``: go on in the copy a run left (its results stand, mutmut's test stats are kept),
+    with the tree's tests copied in; ``names``: the mutants to run again (survivors, by name)."""
     sources, tests = MODULES[name]
     dest = ROOT / "build" / "mutation" / name
-    _copy_tree(dest)
-    _configure(dest, sources, tests)
+    if again and (dest / "mutants").is_dir():
+        _refresh_tests(dest)
+    else:
+        _copy_tree(dest)
+        _configure(dest, sources, tests)
     env = {**os.environ, "PYTHONPATH": str(dest)}
     t0 = time.monotonic()
     subprocess.run([sys.executable, "-m", "mutmut", "run", "--max-children", str(max_children),
-                    *([sample] if sample else [])], cwd=dest, env=env)
+                    *(names or ([sample] if sample else []))], cwd=dest, env=env)
     wall_s = time.monotonic() - t0
     out = subprocess.run([sys.executable, "-m", "mutmut", "results", "--all", "true"], cwd=dest, env=env,
                          capture_output=True, text=True).stdout
@@ -128,6 +167,10 @@ def main() -> int:
     parser.add_argument("--json", type=Path, help="write the results here")
     parser.add_argument("--sample", metavar="GLOB",
                         help="run only the mutants whose name matches (e.g. '*[05]': about a fifth)")
+    parser.add_argument("--again", action="store_true",
+                        help="go on in the copy the last run of the module left (its results stand), the tree's tests copied in")
+    parser.add_argument("--mutant", action="append", metavar="NAME",
+                        help="with --again and one module: run this mutant again (repeatable; survivors after new tests)")
     args = parser.parse_args()
     if args.list:
         for name, (sources, tests) in MODULES.items():
@@ -137,7 +180,7 @@ def main() -> int:
     if unknown:
         print(f"unknown module(s) {', '.join(unknown)}; choose from {', '.join(MODULES)}", file=sys.stderr)
         return 2
-    results = [run_module(m, args.max_children, args.sample) for m in (args.modules or MODULES)]
+    results = [run_module(m, args.max_children, args.sample, args.again, args.mutant) for m in (args.modules or MODULES)]
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
     return 0

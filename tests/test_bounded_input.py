@@ -117,3 +117,41 @@ def test_a_byte_order_mark_at_the_start_of_a_toml_file_is_accepted(tmp_path, cap
     rig.write_bytes(b"\xef\xbb\xbf[quality]\nmodel_factor = 3\n")
     rc = main(["run", str(proto), "--rig", str(rig), "--out", str(tmp_path / "out"), "--quiet"])
     assert rc == 0, capsys.readouterr().err
+
+
+def test_what_stands_where_a_file_was_named_is_said_by_its_kind(tmp_path, fifo):
+    """The one-line refusal names what is there instead of a file: a FIFO, a socket, a folder."""
+    import socket
+    import stat
+
+    with pytest.raises(safefile.NotRegularFile) as got:
+        safefile.read_regular(fifo, 1000)
+    assert got.value.kind == "a FIFO (a named pipe)" and str(got.value).endswith("a FIFO (a named pipe), not a regular file")
+    sock_path = tmp_path / "s"
+    with socket.socket(socket.AF_UNIX) as sock:
+        sock.bind(str(sock_path))
+        with pytest.raises(safefile.NotRegularFile) as got:
+            safefile.read_regular(sock_path, 1000)
+    assert got.value.kind == "a socket"
+    assert safefile.file_kind(stat.S_IFREG | 0o644) == "a regular file"
+    assert safefile.file_kind(stat.S_IFLNK | 0o777) == "not a file"
+
+
+def test_a_file_of_exactly_the_limit_is_read_and_one_byte_more_is_refused(tmp_path):
+    path = tmp_path / "p.toml"
+    path.write_bytes(b"x" * 64)
+    assert safefile.read_regular(path, 64) == b"x" * 64
+    with pytest.raises(safefile.FileTooLarge) as got:
+        safefile.read_regular(path, 63)
+    assert (got.value.size_bytes, got.value.limit_bytes) == (64, 63)
+
+
+@pytest.mark.timeout(30)
+def test_a_fifo_put_in_place_between_the_check_and_the_open_is_refused_naming_the_file(tmp_path, fifo, monkeypatch):
+    regular = tmp_path / "regular.toml"
+    regular.write_text("name = 'x'\n")
+    real_stat = os.stat
+    monkeypatch.setattr(safefile.os, "stat", lambda p, *a, **k: real_stat(regular if str(p) == str(fifo) else p))
+    with pytest.raises(safefile.NotRegularFile) as got:
+        safefile.read_regular(fifo, 1000)
+    assert got.value.kind == "a FIFO (a named pipe)" and str(got.value).startswith(f"{fifo}: ")

@@ -386,3 +386,31 @@ def test_a_journaled_repeat_beside_its_place_or_redone_whole_is_not_called_damag
     assert finished_repeats(events) == {"p000_r01": 2}
     events.append({"event": "repeat_redone", "step": 2, "point": 0, "repeat": 0, "flux_kg_s": 5e-3, "file": "p000_r00"})
     assert finished_repeats(events) == {"p000_r01": 2, "p000_r00": 2}
+
+
+def test_a_finished_repeat_without_a_checksum_is_judged_by_being_there_as_a_file(tmp_path):
+    """A run written before checksums were journaled: its repeats' files, there as files, are not
+    damaged (a resume keeps them); one replaced by a symbolic link is not the file the run wrote."""
+    from labflux.store.integrity import damaged_repeats
+
+    data = tmp_path / "data"
+    data.mkdir()
+    for suffix in (".parquet", ".csv"):
+        (data / f"p000_r00{suffix}").write_bytes(b"written by the run")
+    events = [{"event": "step_done", "kind": "acquire", "step": 1, "point": 0, "repeat": 0, "flux_kg_s": 5e-3,
+               "file": "p000_r00"}]
+    assert damaged_repeats(tmp_path, events) == []
+    (tmp_path / "elsewhere.csv").write_bytes(b"not the run's")
+    (data / "p000_r00.csv").unlink()
+    (data / "p000_r00.csv").symlink_to(tmp_path / "elsewhere.csv")
+    assert damaged_repeats(tmp_path, events) == [(1, "data/p000_r00.csv", "missing")]
+
+
+def test_verify_says_what_is_wrong_with_a_manifest_it_cannot_read_whole(tmp_path):
+    """A manifest without a checksum that is not UTF-8: verify names it and why, the words after
+    its path kept whole (they hold a colon of their own)."""
+    from labflux.store.verify import verify_run
+
+    (tmp_path / "manifest.json").write_bytes(b'{"protocol": "\xff"}')
+    problems = dict(verify_run(tmp_path).problems)
+    assert problems["manifest.json"] == "unreadable manifest (not UTF-8 text: byte 14)"
