@@ -136,7 +136,13 @@ def run_module(name: str, max_children: int, sample: str | None = None, again: b
     t0 = time.monotonic()
     subprocess.run([sys.executable, "-m", "mutmut", "run", "--max-children", str(max_children),
                     *(names or ([sample] if sample else []))], cwd=dest, env=env)
-    wall_s = time.monotonic() - t0
+    return results(name, sample, time.monotonic() - t0)
+
+
+def results(name: str, sample: str | None = None, wall_s: float = 0.0) -> dict:
+    """What the copy of ``name`` holds (``--results``: after a run stopped part-way too)."""
+    dest = ROOT / "build" / "mutation" / name
+    env = {**os.environ, "PYTHONPATH": str(dest)}
     out = subprocess.run([sys.executable, "-m", "mutmut", "results", "--all", "true"], cwd=dest, env=env,
                          capture_output=True, text=True).stdout
     status = dict(re.findall(r"^\s*(\S+): (\w[\w ]*)$", out, re.M))
@@ -146,7 +152,8 @@ def run_module(name: str, max_children: int, sample: str | None = None, again: b
     for s in status.values():
         counts[s] = counts.get(s, 0) + 1
     survivors = sorted(m for m, s in status.items() if s in ("survived", "no tests"))
-    total = len(status)
+    # a run stopped part-way (Ctrl-C, a time limit) leaves mutants "not checked": not counted
+    total = len(status) - counts.get("not checked", 0)
     killed = counts.get("killed", 0) + counts.get("timeout", 0)
     result = {"module": name, "sample": sample, "mutants": total, "killed": killed, "survived": len(survivors),
               "other": {k: v for k, v in counts.items() if k not in ("killed", "timeout", "survived", "no tests")},
@@ -169,6 +176,8 @@ def main() -> int:
                         help="run only the mutants whose name matches (e.g. '*[05]': about a fifth)")
     parser.add_argument("--again", action="store_true",
                         help="go on in the copy the last run of the module left (its results stand), the tree's tests copied in")
+    parser.add_argument("--results", action="store_true",
+                        help="only count what the copy holds (a run stopped part-way: its mutants not run are left out)")
     parser.add_argument("--mutant", action="append", metavar="NAME",
                         help="with --again and one module: run this mutant again (repeatable; survivors after new tests)")
     args = parser.parse_args()
@@ -180,9 +189,12 @@ def main() -> int:
     if unknown:
         print(f"unknown module(s) {', '.join(unknown)}; choose from {', '.join(MODULES)}", file=sys.stderr)
         return 2
-    results = [run_module(m, args.max_children, args.sample, args.again, args.mutant) for m in (args.modules or MODULES)]
+    if args.results:
+        found = [results(m, args.sample) for m in (args.modules or MODULES)]
+    else:
+        found = [run_module(m, args.max_children, args.sample, args.again, args.mutant) for m in (args.modules or MODULES)]
     if args.json:
-        args.json.write_text(json.dumps(results, indent=2))
+        args.json.write_text(json.dumps(found, indent=2))
     return 0
 
 

@@ -414,3 +414,53 @@ def test_verify_says_what_is_wrong_with_a_manifest_it_cannot_read_whole(tmp_path
     (tmp_path / "manifest.json").write_bytes(b'{"protocol": "\xff"}')
     problems = dict(verify_run(tmp_path).problems)
     assert problems["manifest.json"] == "unreadable manifest (not UTF-8 text: byte 14)"
+
+
+def test_verify_names_each_schema_a_journal_was_written_in_where_it_changes():
+    """A journal begun by an old labflux and resumed by others: each schema is said where it
+    changes (an attempt in the same schema as the one before adds nothing), older and newer alike."""
+    from labflux.store.records import SCHEMA_VERSION
+    from labflux.store.verify import _schema_note
+
+    def begun(event, first_step, schema):
+        return {"event": event, "first_step": first_step, "n_steps": 7, "schema": schema}
+
+    note = _schema_note([begun("started", 0, 1), begun("resumed", 3, 1), begun("resumed", 5, SCHEMA_VERSION)])
+    assert note == (
+        "schema 1 (written before labflux declared its journal's schema), read as such; "
+        f"schema {SCHEMA_VERSION} from its resume at step 5"
+    )
+    older, newer = SCHEMA_VERSION - 1, SCHEMA_VERSION + 1
+    assert _schema_note([begun("started", 0, older), begun("resumed", 2, newer)]) == (
+        f"schema {older} (older than this labflux's {SCHEMA_VERSION}), read as such; schema {newer} (newer than "
+        f"this labflux's {SCHEMA_VERSION}: fields it does not know are not checked) from its resume at step 2"
+    )
+    assert _schema_note([begun("started", 0, SCHEMA_VERSION), begun("resumed", 2, SCHEMA_VERSION)]) is None
+
+
+def test_verify_in_python_refuses_a_folder_that_is_no_run_and_names_a_missing_repeat(tmp_path):
+    from labflux.errors import UserError
+    from labflux.store.verify import verify_run
+
+    with pytest.raises(UserError, match=f"^{tmp_path}: not a labflux run folder "):
+        verify_run(tmp_path)
+    step = {"event": "step_done", "kind": "acquire", "step": 1, "point": 0, "repeat": 0, "flux_kg_s": 5e-3,
+            "file": "p000_r00"}
+    (tmp_path / "journal.jsonl").write_text(json.dumps(step) + "\n")
+    problems = dict(verify_run(tmp_path).problems)
+    assert problems["data/p000_r00.parquet"] == "missing" and problems["data/p000_r00.csv"] == "missing"
+
+
+def test_verify_says_a_csv_differs_where_it_holds_a_value_and_its_parquet_none(tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from labflux.store.verify import _same_content
+
+    pq.write_table(pa.table({"t_s": [0.0, 0.1], "mass_kg": [1e-3, None]}), tmp_path / "x.parquet")
+    (tmp_path / "x.csv").write_text("t_s,mass_kg\n0.0,0.001\n0.1,\n")
+    assert _same_content(tmp_path / "x.parquet", tmp_path / "x.csv", mt=False) is None
+    (tmp_path / "x.csv").write_text("t_s,mass_kg\n0.0,0.001\n0.1,0.002\n")
+    assert _same_content(tmp_path / "x.parquet", tmp_path / "x.csv", mt=False) == (
+        "mass_kg at row 1: 0.002 where the Parquet file has None"
+    )
