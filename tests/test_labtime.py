@@ -157,3 +157,50 @@ def test_a_complete_run_stands_at_100_percent_on_the_bar_watch_and_the_web(tmp_p
     assert "100.0%" in buf.getvalue().splitlines()[-1]
     assert frame.progress == 1.0 and "(100 %)" in header_lines(frame)[2]
     assert row_json(RunRef(done.run_dir.name, done.run_dir, tmp_path), frame)["progress"] == 1.0
+
+
+def test_a_journals_lab_time_counts_each_step_once_at_its_last_record():
+    """A resumed run journals a step again: its lab time done counts the step once, as its last
+    record says (the settle it measured, a repeat at rest none); an operator step at its estimate;
+    a skipped repeat nothing."""
+    def repeat(step, settle_s):
+        return {"event": "step_done", "kind": "acquire", "step": step, "point": 0, "repeat": step - 1,
+                "flux_kg_s": 5e-3, "file": f"p000_r{step - 1:02d}", "settle_s": settle_s}
+
+    events = [
+        {"event": "step_done", "kind": "prepare", "step": 0, "message": "load the grains"},
+        repeat(1, 4.0),
+        repeat(2, 9.0),  # the attempt that was stopped
+        repeat(2, 2.5),  # journaled again by the resume: this one counts
+        repeat(3, None),  # a repeat at rest: no settle
+        {"event": "step_done", "kind": "skipped", "step": 4, "point": 1, "repeat": 0, "reason": "drained"},
+    ]
+    lab = labtime.LabTime.of_journal(events, acquisition_s=10.0)
+    assert lab.acquiring_s == 30.0 and lab.settling_s == 6.5 and lab.taring_s == 3 * labtime.TARE_S
+    assert lab.operator_s == labtime.OPERATOR_STEP_S["prepare"]
+    assert lab.total_s == 30.0 + 6.5 + 3 * labtime.TARE_S + labtime.OPERATOR_STEP_S["prepare"]
+
+
+def test_a_repeat_at_the_set_point_before_is_planned_without_the_ramp():
+    assert labtime.planned_settle_s(True, True, 5.0) == labtime.SETTLE_NEW_SETPOINT_S + 5.0
+    assert labtime.planned_settle_s(True, False, 5.0) == 5.0  # the same (f, Γ): only the hold
+    assert labtime.planned_settle_s(False, True, 5.0) == 0.0  # at rest: no settle
+
+
+def test_the_eta_after_a_moment_of_rig_time_and_with_under_a_second_left():
+    done = labtime.Done(100.0, 0.0, 100.0)
+    half = labtime.eta(estimated_s=200.0, estimated_operator_s=0.0, done=done, operator_spends_rig_time=True,
+                       spent_rig_s=0.5, wall_s=1.0)
+    assert half.rig_left_s == 100.0 and half.wall_left_s == pytest.approx(200.0)  # the pace of half a rig second
+    almost = labtime.eta(estimated_s=100.5, estimated_operator_s=0.0, done=done, operator_spends_rig_time=True,
+                         spent_rig_s=0.0, wall_s=0.0)
+    assert almost.rig_left_s == 0.5 and almost.wall_left_s is None  # something left, at a pace not known yet
+
+
+def test_progress_is_lab_time_done_over_the_estimate_and_lab_time_reads_in_hours_minutes_seconds():
+    assert labtime.progress_fraction(30.0, 120.0, complete=False) == 0.25
+    assert labtime.progress_fraction(130.0, 120.0, complete=False) == 1.0
+    assert labtime.progress_fraction(0.0, 0.0, complete=False) == 0.0
+    assert labtime.format_lab_time(3599.0) == "59 min" and labtime.format_lab_time(3600.0) == "1 h 00 min"
+    assert labtime.format_lab_time(125.0, seconds=True) == "2 min 05 s"
+    assert labtime.format_lab_time(4380.0) == "1 h 13 min"
