@@ -194,3 +194,68 @@ def test_on_the_emulated_bench_a_repeat_partly_beside_the_collector_is_not_kept(
     assert set_aside and all(e.get("repeat", 1) == 1 or e.get("repeats") == [1] for e in set_aside)
     summary = pd.read_csv(run / "summary.csv")
     assert summary["quality"].tolist() == ["ok"] and summary["flux_std_kg_s"][0] < 0.05 * summary["flux_kg_s"][0]
+
+
+def _gate(after_redos="stop", events=(), flux_model="continuum", backend="sim"):
+    """The scatter gate over fakes of its collaborators, which record what it asked of them."""
+    from types import SimpleNamespace
+
+    from labflux.running.scatter_gate import ScatterGate
+
+    asked = SimpleNamespace(journaled=[], set_aside=[])
+    plan = SimpleNamespace(rig=SimpleNamespace(quality=QualitySpec(after_redos=after_redos)), steps=[], points=[])
+    rig = SimpleNamespace(backend=backend, description={"config": {"flux_model": flux_model}})
+    store = SimpleNamespace(events=lambda: list(events),
+                            journal=lambda event, sync=False, **fields: asked.journaled.append((event, fields)))
+    redo = SimpleNamespace(set_aside=lambda p, repeats, kind, first: asked.set_aside.append((p, repeats, kind, first)))
+    state = SimpleNamespace(scatter_redos={}, skipped_points=set())
+    return ScatterGate(redo, plan, rig, store, state), asked
+
+
+def _outlier():
+    from labflux.analysis.quality import Finding, Outlier
+
+    return Outlier(1, 7.5, Finding("outlier", False, "r1: Φ = 3.5 g/s lies 7.5 σ from the median of the 2 others"))
+
+
+def test_the_redos_a_point_had_are_counted_from_the_journal_one_each():
+    events = [
+        {"event": "point_redone", "step": 4, "point": 0, "repeats": [1], "reason": "scatter gate: r1 off"},
+        {"event": "point_redone", "step": 6, "point": 0, "repeats": [1], "reason": "scatter gate: r1 off again"},
+        {"event": "point_redone", "step": 6, "point": 0, "repeats": [0, 1, 2], "reason": "the operator redid it"},
+        {"event": "point_redone", "step": 9, "point": 1, "repeats": [0], "reason": "scatter gate: r0 off"},
+    ]
+    gate, _ = _gate(events=events)
+    assert gate._redos_of(0) == 2 and gate._redos_of(1) == 1 and gate._redos_of(2) == 0
+
+
+def test_spent_redos_flagged_say_how_many_and_whose_limit(caplog):
+    gate, asked = _gate(after_redos="flag")
+    with caplog.at_level("WARNING", logger="labflux.quality"):
+        gate._spent(7, 0, _outlier())
+    assert "after 3 redos (the simulated rig's limit): kept, flagged" in caplog.text
+    assert asked.set_aside == [] and asked.journaled == []
+
+
+def test_spent_redos_stopping_set_the_outlier_aside_and_name_its_finding():
+    from labflux.running.quality import QualityFault
+
+    gate, asked = _gate(after_redos="stop")
+    outlier = _outlier()
+    with pytest.raises(QualityFault) as got:
+        gate._spent(7, 0, outlier)
+    assert got.value.findings == (outlier.finding,)
+    assert asked.set_aside == [(0, [1], "outlier", 1)]
+    assert asked.journaled[0][1]["repeats"] == [1] and "redos spent" in asked.journaled[0][1]["reason"]
+
+
+def test_only_the_simulated_rig_on_the_dem_may_clog():
+    from types import SimpleNamespace
+
+    from labflux.running.quality import may_clog
+
+    def rig(backend, model):
+        return SimpleNamespace(backend=backend, description={"config": {"flux_model": model}})
+
+    assert may_clog(rig("sim", "dem")) and not may_clog(rig("sim", "continuum"))
+    assert not may_clog(rig("hardware", "dem")) and not may_clog(SimpleNamespace(backend="sim", description={}))
