@@ -198,3 +198,70 @@ def test_the_longest_frozen_reading_is_the_longest_run_of_unchanged_readings_in_
     assert _longest_frozen_s(t[:8], m[:8]) == 1.0  # a run closed by a change
     assert _longest_frozen_s(t, np.arange(12.0)) == 0.0 and _longest_frozen_s(t[:1], m[:1]) == 0.0
     assert _longest_frozen_s(t, np.zeros(12)) == 5.5  # frozen throughout
+
+
+def _gates(backend="sim", after_redos="stop", looked=False):
+    """The runner's gates over fakes of the plan, the rig and the run's state."""
+    from types import SimpleNamespace
+
+    from labflux.running.quality import QualityGates
+
+    plan = SimpleNamespace(rig=SimpleNamespace(quality=QualitySpec(after_redos=after_redos)),
+                           protocol=SimpleNamespace(transient_s=2.0))
+    rig = SimpleNamespace(backend=backend, description={"config": {"flux_model": "continuum"}},
+                          balance=SimpleNamespace(readability_kg=READABILITY_KG))
+    state = SimpleNamespace(quality_failures={(0, 1): 1} if looked else {})
+    return QualityGates(plan, rig, state), SimpleNamespace(index=0, predicted_flux_kg_s=5e-3)
+
+
+def _gate(gates, point, t, m, **bed):
+    fit = fit_flux(t, m, 2.0, grain_kg=1e-6)
+    return gates.gate_repeat(point, 1, {"t_s": t, "mass_kg": m}, fit, bed.get("estimate"), bed.get("known"), 0.025)
+
+
+def test_the_runners_gate_stops_a_repeat_whose_bed_budget_does_not_close():
+    from labflux.running.quality import QualityFault
+
+    gates, point = _gates()
+    t, m = _mt()
+    assert _gate(gates, point, t, m, estimate=1.0, known=1.001) == []
+    with pytest.raises(QualityFault) as got:
+        _gate(gates, point, t, m, estimate=1.0, known=0.9)  # 4 layers went elsewhere
+    assert [f.gate for f in got.value.findings] == ["budget"]
+
+
+def test_on_hardware_a_flux_far_from_the_model_is_looked_at_once_then_stopped_or_kept_as_the_rig_file_says():
+    from labflux.running.quality import QualityFault
+
+    t, m = _mt(flux_kg_s=2e-3)
+    gates, point = _gates(backend="hardware")
+    with pytest.raises(QualityFault) as got:
+        _gate(gates, point, t, m)
+    assert [f.gate for f in got.value.findings] == ["model"]
+    gates, point = _gates(backend="hardware", after_redos="flag", looked=True)
+    kept = _gate(gates, point, t, m)
+    assert [f.gate for f in kept] == ["model"] and kept[0].text.endswith("; kept after the operator looked")
+    gates, point = _gates(backend="hardware", after_redos="stop", looked=True)
+    with pytest.raises(QualityFault):
+        _gate(gates, point, t, m)
+    gates, point = _gates(backend="sim")
+    assert [f.gate for f in _gate(gates, point, t, m)] == ["model"]  # the simulated rig: flagged only
+
+
+def test_the_runs_last_warnings_name_each_flagged_repeat_and_count_them_by_gate():
+    from types import SimpleNamespace
+
+    from labflux.analysis.quality import Finding
+
+    gates, _ = _gates()
+    flagged = SimpleNamespace(quality_notes=["Φ = 2 g/s is 0.40 × the model's"], quality_gates=["model"])
+    clean = SimpleNamespace(quality_notes=[], quality_gates=[])
+    gates.state.finished_repeats_of = lambda p: [((p, 0), flagged), ((p, 1), clean)]
+    scatter = Finding("scatter", False, "the 2 repeats scatter 20 % of Φ")
+    lines = gates.report([{"point": 0}, {"point": 1, "point_findings": [scatter]}])
+    assert lines == [
+        "point 0 repeat 0: Φ = 2 g/s is 0.40 × the model's",
+        "point 1 repeat 0: Φ = 2 g/s is 0.40 × the model's",
+        "point 1: the 2 repeats scatter 20 % of Φ",
+        "3 repeats flagged (2 Φ far from the model, 1 scattering in excess)",
+    ]
