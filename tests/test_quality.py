@@ -237,7 +237,7 @@ def test_on_hardware_a_flux_far_from_the_model_is_looked_at_once_then_stopped_or
     gates, point = _gates(backend="hardware")
     with pytest.raises(QualityFault) as got:
         _gate(gates, point, t, m)
-    assert [f.gate for f in got.value.findings] == ["model"]
+    assert [f.gate for f in got.value.findings] == ["model"] and str(got.value).startswith("point 0: Φ = ")
     gates, point = _gates(backend="hardware", after_redos="flag", looked=True)
     kept = _gate(gates, point, t, m)
     assert [f.gate for f in kept] == ["model"] and kept[0].text.endswith("; kept after the operator looked")

@@ -196,7 +196,7 @@ def test_on_the_emulated_bench_a_repeat_partly_beside_the_collector_is_not_kept(
     assert summary["quality"].tolist() == ["ok"] and summary["flux_std_kg_s"][0] < 0.05 * summary["flux_kg_s"][0]
 
 
-def _gate(after_redos="stop", events=(), flux_model="continuum", backend="sim"):
+def _gate(after_redos="stop", events=(), flux_model="continuum", backend="sim", recovery=None):
     """The scatter gate over fakes of its collaborators, which record what it asked of them."""
     from types import SimpleNamespace
 
@@ -204,6 +204,8 @@ def _gate(after_redos="stop", events=(), flux_model="continuum", backend="sim"):
 
     asked = SimpleNamespace(journaled=[], set_aside=[])
     plan = SimpleNamespace(rig=SimpleNamespace(quality=QualitySpec(after_redos=after_redos)), steps=[], points=[])
+    if recovery is not None:
+        plan.rig.recovery = recovery
     rig = SimpleNamespace(backend=backend, description={"config": {"flux_model": flux_model}})
     store = SimpleNamespace(events=lambda: list(events),
                             journal=lambda event, sync=False, **fields: asked.journaled.append((event, fields)))
@@ -259,3 +261,13 @@ def test_only_the_simulated_rig_on_the_dem_may_clog():
 
     assert may_clog(rig("sim", "dem")) and not may_clog(rig("sim", "continuum"))
     assert not may_clog(rig("hardware", "dem")) and not may_clog(SimpleNamespace(backend="sim", description={}))
+
+
+def test_the_redo_limit_is_the_rig_files_where_it_has_a_recovery_section(caplog):
+    from types import SimpleNamespace
+
+    gate, _ = _gate(after_redos="flag", recovery=SimpleNamespace(max_redos_per_repeat=1))
+    assert gate.limit == 1
+    with caplog.at_level("WARNING", logger="labflux.quality"):
+        gate._spent(7, 0, _outlier())
+    assert "after 1 redo ([recovery] max_redos_per_repeat): kept, flagged" in caplog.text
