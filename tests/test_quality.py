@@ -265,3 +265,77 @@ def test_the_runs_last_warnings_name_each_flagged_repeat_and_count_them_by_gate(
         "point 1: the 2 repeats scatter 20 % of Φ",
         "3 repeats flagged (2 Φ far from the model, 1 scattering in excess)",
     ]
+
+
+def test_each_finding_says_its_figures_in_grams_and_layers():
+    """The words the operator's prompt, run.log and quality_notes carry, with their figures."""
+    t, m = _mt(flux_kg_s=0.0)
+    (flow,) = _findings(t, m, bed_estimate_kg=1.27, layer_kg=0.025)
+    assert flow.text == (
+        "no flow: m(t) falls at Φ = -7.118e-05 g/s where the model expects 5 g/s (the bed estimate is 51 layers, 1270 g)"
+    )
+    (flat,) = _findings(np.arange(0, 30, 0.1), np.zeros(300), bed_estimate_kg=1.27)  # no layer mass: no bed words
+    assert flat.text == "no flow: m(t) is flat at Φ = 0 g/s where the model expects 5 g/s"
+    t, m = _mt()
+    m[-3:] += 0.02
+    (gain,) = _findings(t, m)
+    assert gain.text == (
+        "the collector gained 158.23 g in 27.5 s where Φ × time is 138.32 g (± 2.28 g: a step or a jam on the pan)"
+    )
+    (model,) = _findings(*_mt(flux_kg_s=2e-3), predicted=5e-3)
+    assert model.text == "Φ = 2.017 g/s is 0.40 × the model's 5 g/s (beyond its factor 2)"
+    stats = point_statistics([5e-3, 4e-3, 5.2e-3], [1e-5, 1e-5, 1e-5])
+    (scatter,) = point_findings(stats, SPEC)
+    assert scatter.text.startswith(f"the 3 repeats scatter {stats.repeat_excess_fraction * 100:.0f} % of Φ beyond")
+
+
+def test_a_coarse_balance_at_a_slow_flow_is_given_time_before_its_reading_counts_as_frozen():
+    """The frozen limit is the longer of ``frozen_s`` and 20 readability steps at the no-flow floor:
+    a 0.1 g balance at the floor of 5 g/s (0.25 g/s) takes 8 s for those; 4.9 s unchanged is not frozen."""
+    t = np.arange(0, 60, 0.1)
+    m = np.round(5e-3 * t / 1e-4) * 1e-4
+    m[200:250] = m[200]  # 4.9 s unchanged (the 50th reading changes), then on again
+    fit = fit_flux(t, m, 2.0, grain_kg=1e-6)
+
+    def gates(readability_kg):
+        found = repeat_findings(t, m, fit, predicted_flux_kg_s=5e-3, transient_s=2.0, readability_kg=readability_kg,
+                                spec=SPEC)
+        return found
+
+    assert gates(1e-4) == []
+    (frozen,) = gates(1e-5)  # a fine balance: 3 s (frozen_s) is the limit
+    assert frozen.gate == "frozen" and frozen.text.startswith(
+        f"the balance's reading did not change for 4.9 s while grains fall at {fit.flux_kg_s * 1e3:.4g} g/s"
+    )
+
+
+def test_a_point_of_two_repeats_names_the_other_repeat_and_each_sigma_counts_the_others_scatter():
+    from labflux.analysis.quality import outlier_finding
+    from labflux.store.records import RepeatRecord
+
+    def rec(k, flux_g_s):
+        return RepeatRecord(step=k, point=0, repeat=k, flux_kg_s=flux_g_s * 1e-3, flux_stderr_kg_s=1e-5)
+
+    two = outlier_finding([rec(0, 5.0), rec(1, 3.0)], SPEC, predicted_flux_kg_s=5e-3)
+    assert two.repeat == 1 and "from the other repeat (5 g/s;" in two.finding.text
+    flux = [5.0e-3, 5.2e-3, 4.8e-3, 3.0e-3]
+    four = outlier_finding([rec(k, f * 1e3) for k, f in enumerate(flux)], SPEC)
+    others = np.array(flux[:3])
+    ref = float(np.median(others))
+    sigma = math.sqrt(1e-10 + (math.pi / 2) * 1e-10 / 3 + np.var(others, ddof=1) + (SPEC.scatter_floor_fraction * ref) ** 2)
+    assert four.repeat == 3 and four.sigmas == pytest.approx(abs(flux[3] - ref) / sigma, rel=1e-9)
+
+
+def test_a_resumed_points_repeats_are_compared_with_the_scatter_of_two_and_the_size_of_each_side():
+    from labflux.analysis.quality import discontinuity_findings
+    from labflux.store.records import RepeatRecord
+
+    def recs(segment, *flux):
+        return [RepeatRecord(step=10 * segment + k, point=0, repeat=10 * segment + k, flux_kg_s=f,
+                             flux_stderr_kg_s=1e-5, segment=segment) for k, f in enumerate(flux)]
+
+    # two repeats before that scatter widely: a third after, 1.7 away, is within their scatter
+    assert discontinuity_findings(recs(0, 1.0, 2.0) + recs(1, 3.2), SPEC) == []
+    # two and two that agree within each side: 0.4 apart is beyond 3 σ √(1/2 + 1/2)
+    found = discontinuity_findings(recs(0, 1.0, 1.0) + recs(1, 1.4, 1.4), SPEC)
+    assert [f.gate for f in found] == ["discontinuity"]

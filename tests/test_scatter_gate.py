@@ -7,6 +7,7 @@ repeat (the simulated world's ``collector_miss_fraction``, as ``--fault collecto
 
 import json
 import math
+from types import SimpleNamespace
 
 import pandas as pd
 import pytest
@@ -271,3 +272,18 @@ def test_the_redo_limit_is_the_rig_files_where_it_has_a_recovery_section(caplog)
     with caplog.at_level("WARNING", logger="labflux.quality"):
         gate._spent(7, 0, _outlier())
     assert "after 1 redo ([recovery] max_redos_per_repeat): kept, flagged" in caplog.text
+
+
+def test_two_repeats_are_judged_only_at_the_points_last_planned_repeat():
+    """With two repeats done the gate waits while a third is planned (the median of the others
+    then tells which is off); at the point's last planned repeat two are judged."""
+    from labflux.protocol.plan import AcquireStep
+
+    gate, _ = _gate()
+    gate.plan.points = [SimpleNamespace(predicted_flux_kg_s=5e-3)]
+    gate.plan.steps = [AcquireStep(0, 0), AcquireStep(0, 1), AcquireStep(0, 2)]
+    done = [_rec(0, 5.0), _rec(1, 3.0)]
+    gate.state.finished_repeats_of = lambda p: [((p, r.repeat), r) for r in done]
+    assert gate._outlier(1, 0) is None  # repeat 2 still to come
+    gate.plan.steps = gate.plan.steps[:2]
+    assert gate._outlier(1, 0).repeat == 1
