@@ -284,9 +284,8 @@ def test_each_finding_says_its_figures_in_grams_and_layers():
     )
     (model,) = _findings(*_mt(flux_kg_s=2e-3), predicted=5e-3)
     assert model.text == "Φ = 2.017 g/s is 0.40 × the model's 5 g/s (beyond its factor 2)"
-    stats = point_statistics([5e-3, 4e-3, 5.2e-3], [1e-5, 1e-5, 1e-5])
-    (scatter,) = point_findings(stats, SPEC)
-    assert scatter.text.startswith(f"the 3 repeats scatter {stats.repeat_excess_fraction * 100:.0f} % of Φ beyond")
+    (scatter,) = point_findings(point_statistics([5e-3, 1.5e-3, 8.5e-3], [1e-5, 1e-5, 1e-5]), SPEC)
+    assert scatter.text.startswith("the 3 repeats scatter 70 % of Φ beyond their own errors")
 
 
 def test_a_coarse_balance_at_a_slow_flow_is_given_time_before_its_reading_counts_as_frozen():
