@@ -64,7 +64,13 @@ MODULES: dict[str, tuple[list[str], list[str]]] = {
                "--deselect=tests/test_journal_trust.py::test_a_run_killed_by_sigkill_is_stopped_not_running_with_its_resume_command"]),
     "stop": (["labflux/safety/stop_request.py", "labflux/safety/stop_run.py", "labflux/safety/emergency.py"],
              ["tests/test_emergency_stop.py", "tests/test_watchdog.py", "tests/test_running_parts.py"]),
-    "world": (["labflux/running/world_check.py"], ["tests/test_resume_world.py"]),
+    "world": (["labflux/running/world_check.py"],
+              ["tests/test_resume_world.py",
+               # resumes over the emulated rig in wall time: a minute a mutant under load; the check
+               # itself is tested in process over fakes in the same file
+               "--deselect=tests/test_resume_world.py::test_a_resume_against_a_changed_rig_names_the_changes_and_stops_unless_confirmed",
+               "--deselect=tests/test_resume_world.py::test_a_resume_against_the_same_rig_asks_the_emulated_operator_and_goes_on",
+               "--deselect=tests/test_resume_world.py::test_the_raw_reading_is_journaled_with_each_repeat_over_an_mt_sics_balance"]),
     "web_guard": (["labflux/web/auth.py", "labflux/web/gate.py", "labflux/web/guard.py", "labflux/web/catalog.py"],
                   ["tests/test_web.py", "tests/test_web_holds.py"]),
     "labtime": (["labflux/protocol/labtime.py"], ["tests/test_labtime.py", "tests/test_planner.py"]),

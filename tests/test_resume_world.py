@@ -190,3 +190,101 @@ def test_the_raw_reading_is_journaled_with_each_repeat_over_an_mt_sics_balance()
         assert balance.tare_weight_kg() == 0.0
         balance.tare()
         assert balance.tare_weight_kg() == pytest.approx(0.2649, abs=1e-5)
+
+
+# -- WorldCheck.check in process, over fakes of the rig, the store and the run's state ---------
+
+
+class _Bed:
+    vessel_kg = 1.0
+    collector_kg = 0.150
+
+    def layer_kg(self, setup):
+        return 0.025
+
+
+class _Balance:
+    readability_kg = 1e-5
+
+    def __init__(self, reading_kg):
+        self.reading_kg = reading_kg
+
+    def read(self):
+        from labflux.errors import LinkLost
+
+        if self.reading_kg is None:
+            raise LinkLost("no answer")
+        return types.SimpleNamespace(mass_kg=self.reading_kg)
+
+
+def _world(reading_kg=0.150, serial="B1", answer=True, waits_for_person=True, confirm=True):
+    from labflux.running.world_check import WorldCheck
+
+    told, journaled, manifests, notified, performed = [], [], [], [], []
+    setup = types.SimpleNamespace(hole_diameter_m=6.4e-3, grain_diameter_m=0.91e-3)
+    plan = types.SimpleNamespace(steps=[types.SimpleNamespace(point=0)], points=[types.SimpleNamespace(setup=setup)])
+    operator = types.SimpleNamespace(label="Operator", waits_for_person=waits_for_person,
+                                     perform=lambda step: performed.append(step))
+    if confirm:
+        operator.confirm = lambda message: (told.append(message), answer)[1]
+    rig = types.SimpleNamespace(backend="hardware", balance=_Balance(reading_kg), operator=operator,
+                                description={"instruments": {"balance": {"serial_number": serial}}})
+    store = types.SimpleNamespace(run_dir="runs/r1",
+                                  journal=lambda event, sync=False, **fields: journaled.append((str(event), fields)),
+                                  update_manifest=lambda **fields: manifests.append(fields))
+    last = RepeatRecord(step=3, point=0, repeat=1, flux_kg_s=5e-3, collector_reading_kg=0.150)
+    state = types.SimpleNamespace(bed=_Bed(), repeats={(0, 1): last}, first_new_step=0)
+    beats = types.SimpleNamespace(pause=lambda why: None, beat=lambda why: None)
+    progress = types.SimpleNamespace(note=lambda text: None)
+    check = WorldCheck(plan, rig, store, state, progress, beats, notified.append)
+    manifest = {"rig": {"instruments": {"balance": {"serial_number": "B1"}}}}
+    return check, manifest, types.SimpleNamespace(told=told, journaled=journaled, manifests=manifests,
+                                                  notified=notified, performed=performed)
+
+
+def test_the_world_check_asks_the_operator_with_the_setup_and_journals_what_it_saw():
+    check, manifest, seen = _world()
+    check.check(manifest)
+    assert seen.told == [
+        "Resuming: confirm the rig is as the run left it: hole plate D = 6.4 mm, grains d = 0.91 mm, the bed about "
+        "40 layers (1000 g), the collector on the balance, 150 g collected since the collector was last emptied "
+        "(the balance reads 150.0 g). Nothing changed was seen. "
+    ]
+    assert [e for e, _ in seen.journaled] == ["world_checked", "world_confirmed"]
+    checked = seen.journaled[0][1]
+    assert checked["changed"] == [] and checked["balance_reading_kg"] == 0.150
+    assert seen.manifests == [{"rig": {"instruments": {"balance": {"serial_number": "B1"}},
+                                       "instruments_at_resume": {"balance": {"serial_number": "B1"}}}}]
+    assert seen.notified == ["waiting-for-operator"]
+
+
+def test_a_world_check_not_confirmed_stops_naming_each_change():
+    from labflux.running.world_check import SetupNotConfirmed
+
+    check, manifest, seen = _world(reading_kg=0.020, serial="B999", answer=False, waits_for_person=False)
+    with pytest.raises(SetupNotConfirmed) as got:
+        check.check(manifest)
+    message = str(got.value)
+    assert message.startswith("--resume runs/r1: the rig is not as the run left it, and this was not confirmed: ")
+    assert "balance serial_number: 'B1' at the start, 'B999' now" in message and "less than the 150.0 g" in message
+    assert "Changed since the run stopped: balance serial_number" in seen.told[0]
+    assert [e for e, _ in seen.journaled] == ["world_checked", "world_refused"]
+    assert seen.notified == []  # the operator acts at once: nobody is called
+
+
+def test_a_world_check_with_a_balance_that_does_not_answer_says_so_and_an_operator_without_confirm_inspects():
+    check, manifest, seen = _world(reading_kg=None, confirm=False)
+    check.check(manifest)
+    assert seen.journaled[0][1]["changed"] == [
+        "the balance could not be read to compare the collector with the journal's last reading"
+    ]
+    assert seen.journaled[0][1]["balance_reading_kg"] is None
+    assert [s.kind for s in seen.performed] == ["inspect"] and "(the balance reads" not in seen.performed[0].message
+    assert seen.journaled[-1][0] == "world_confirmed"
+
+
+def test_the_simulated_rig_is_not_checked():
+    check, manifest, seen = _world()
+    check.rig.backend = "sim"
+    check.check(manifest)
+    assert seen.journaled == [] and seen.told == []
