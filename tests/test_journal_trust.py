@@ -461,3 +461,33 @@ def test_a_link_planted_at_the_run_lock_is_one_line_never_followed(tmp_path):
     with pytest.raises(labflux.UserError, match="cannot take the run's lock"):
         RunLock(run).acquire()
     assert target.read_text() == "keep"
+
+
+def test_a_run_of_before_the_lock_is_judged_by_its_process_on_this_host_only(tmp_path):
+    """No lock file (a labflux before the lock): the manifest's process on this host says live or
+    gone; another host's, or no process id, is unknown (never "stopped" on a guess)."""
+    import socket
+    import subprocess
+    import sys
+
+    from labflux.store.standing import liveness
+
+    host = socket.gethostname()
+    assert liveness(tmp_path, {"pid": os.getpid(), "host": host}) == "live"
+    ended = subprocess.Popen([sys.executable, "-c", "pass"])
+    ended.wait(timeout=60)
+    assert liveness(tmp_path, {"pid": ended.pid, "host": host}) == "gone"
+    assert liveness(tmp_path, {"pid": os.getpid(), "host": host + "-elsewhere"}) == "unknown"
+    assert liveness(tmp_path, {"pid": True, "host": host}) == "unknown" and liveness(tmp_path, {}) == "unknown"
+
+
+def test_a_stopped_runs_resume_command_is_made_from_its_manifest_when_its_start_recorded_none():
+    from labflux.store.standing import RESUME_COMMAND_KEY, resume_command
+
+    hardware = {"protocol_path": "/lab/my sweep.toml", "backend": "hardware"}
+    assert resume_command("/runs/r 1", hardware) == (
+        "labflux run '/lab/my sweep.toml' --backend hardware --rig RIG --resume '/runs/r 1'"
+    )
+    assert resume_command("/runs/r1", {"backend": "sim"}) == "labflux run PROTOCOL --resume /runs/r1"
+    assert resume_command("/runs/r1", {}) == "labflux run PROTOCOL --resume /runs/r1"
+    assert resume_command("/runs/r1", {RESUME_COMMAND_KEY: "labflux run x --resume y"}) == "labflux run x --resume y"
