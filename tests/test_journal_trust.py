@@ -491,3 +491,12 @@ def test_a_stopped_runs_resume_command_is_made_from_its_manifest_when_its_start_
     assert resume_command("/runs/r1", {"backend": "sim"}) == "labflux run PROTOCOL --resume /runs/r1"
     assert resume_command("/runs/r1", {}) == "labflux run PROTOCOL --resume /runs/r1"
     assert resume_command("/runs/r1", {RESUME_COMMAND_KEY: "labflux run x --resume y"}) == "labflux run x --resume y"
+
+
+def test_a_manifest_without_a_status_stands_unknown(tmp_path):
+    from labflux.store.standing import standing_of
+
+    (tmp_path / "data").mkdir()
+    (tmp_path / "journal.jsonl").write_text('{"event": "started"}\n')
+    standing = standing_of(tmp_path, {}, [])
+    assert (standing.status, standing.recorded, standing.text()) == ("unknown", "unknown", "unknown")
