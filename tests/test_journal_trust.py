@@ -500,3 +500,30 @@ def test_a_manifest_without_a_status_stands_unknown(tmp_path):
     (tmp_path / "journal.jsonl").write_text('{"event": "started"}\n')
     standing = standing_of(tmp_path, {}, [])
     assert (standing.status, standing.recorded, standing.text()) == ("unknown", "unknown", "unknown")
+
+
+def test_a_run_whose_process_is_gone_stands_stopped_with_its_own_resume_command(tmp_path):
+    import socket
+    import subprocess
+    import sys
+
+    from labflux.store.standing import standing_of
+
+    (tmp_path / "data").mkdir()
+    (tmp_path / "journal.jsonl").write_text('{"event": "started"}\n')
+    ended = subprocess.Popen([sys.executable, "-c", "pass"])
+    ended.wait(timeout=60)
+    manifest = {"status": "running", "pid": ended.pid, "host": socket.gethostname(), "backend": "sim"}
+    standing = standing_of(tmp_path, manifest, [])
+    assert standing.status == "stopped"
+    assert standing.text() == f"stopped (its process is gone; resume with: labflux run PROTOCOL --resume {tmp_path})"
+
+
+def test_an_empty_journal_is_a_missing_one(tmp_path):
+    from labflux.store.standing import missing_files
+
+    (tmp_path / "data").mkdir()
+    (tmp_path / "journal.jsonl").write_bytes(b"")
+    assert missing_files(tmp_path, []) == ["journal.jsonl"]
+    (tmp_path / "journal.jsonl").write_bytes(b"\n")
+    assert missing_files(tmp_path, []) == []
