@@ -527,3 +527,21 @@ def test_an_empty_journal_is_a_missing_one(tmp_path):
     assert missing_files(tmp_path, []) == ["journal.jsonl"]
     (tmp_path / "journal.jsonl").write_bytes(b"\n")
     assert missing_files(tmp_path, []) == []
+
+
+def test_a_stray_byte_in_a_journal_line_leaves_the_record_readable():
+    from labflux.store.chain import check_chain
+
+    chain = check_chain(b'{"event": "started", "first_step": 0}\n{"event": "log", "text": "caf\xff"}\n')
+    assert [r["event"] for r in chain.records] == ["started", "log"] and chain.unreadable == []
+
+
+def test_a_head_record_with_a_count_but_no_digest_is_said_damaged():
+    from labflux.store.chain import check_anchor, check_chain
+
+    chain = check_chain(b'{"event": "started", "first_step": 0}\n')
+    for recorded in ({"records": 1, "head_sha256": 5}, {"records": "1", "head_sha256": "ab"}, {"records": -1,
+                                                                                               "head_sha256": "ab"}):
+        assert check_anchor(chain, recorded, "summary.parquet") == "summary.parquet's record of the journal's head is damaged"
+    assert check_anchor(chain, {"records": 0, "head_sha256": "ab"}, "summary.parquet") is None
+    assert check_anchor(chain, {"records": 1, "head_sha256": chain.line_hashes[0]}, "summary.parquet") is None
