@@ -545,3 +545,12 @@ def test_a_head_record_with_a_count_but_no_digest_is_said_damaged():
         assert check_anchor(chain, recorded, "summary.parquet") == "summary.parquet's record of the journal's head is damaged"
     assert check_anchor(chain, {"records": 0, "head_sha256": "ab"}, "summary.parquet") is None
     assert check_anchor(chain, {"records": 1, "head_sha256": chain.line_hashes[0]}, "summary.parquet") is None
+
+
+def test_a_damaged_line_of_an_old_unchained_journal_is_named_and_the_records_after_it_still_read():
+    from labflux.store.chain import check_chain
+
+    chain = check_chain(b'{"event": "started", "first_step": 0}\ngarbage\n{"event": "step_done", "step": 0}\n')
+    assert chain.unreadable == [2] and chain.problems == [] and chain.n_unchained == 3
+    assert [r["event"] for r in chain.records] == ["started", "step_done"]
+    assert chain.note() == "not chained (written before v3): an edited or deleted record cannot be found"
