@@ -195,7 +195,7 @@ def test_the_raw_reading_is_journaled_with_each_repeat_over_an_mt_sics_balance()
 # -- WorldCheck.check in process, over fakes of the rig, the store and the run's state ---------
 
 
-class _Bed:
+class _FakeBed:
     vessel_kg = 1.0
     collector_kg = 0.150
 
@@ -203,7 +203,7 @@ class _Bed:
         return 0.025
 
 
-class _Balance:
+class _AnsweringBalance:
     readability_kg = 1e-5
 
     def __init__(self, reading_kg):
@@ -227,13 +227,13 @@ def _world(reading_kg=0.150, serial="B1", answer=True, waits_for_person=True, co
                                      perform=lambda step: performed.append(step))
     if confirm:
         operator.confirm = lambda message: (told.append(message), answer)[1]
-    rig = types.SimpleNamespace(backend="hardware", balance=_Balance(reading_kg), operator=operator,
+    rig = types.SimpleNamespace(backend="hardware", balance=_AnsweringBalance(reading_kg), operator=operator,
                                 description={"instruments": {"balance": {"serial_number": serial}}})
     store = types.SimpleNamespace(run_dir="runs/r1",
                                   journal=lambda event, sync=False, **fields: journaled.append((str(event), fields)),
                                   update_manifest=lambda **fields: manifests.append(fields))
     last = RepeatRecord(step=3, point=0, repeat=1, flux_kg_s=5e-3, collector_reading_kg=0.150)
-    state = types.SimpleNamespace(bed=_Bed(), repeats={(0, 1): last}, first_new_step=0)
+    state = types.SimpleNamespace(bed=_FakeBed(), repeats={(0, 1): last}, first_new_step=0)
     beats = types.SimpleNamespace(pause=lambda why: None, beat=lambda why: None)
     progress = types.SimpleNamespace(note=lambda text: None)
     check = WorldCheck(plan, rig, store, state, progress, beats, notified.append)
