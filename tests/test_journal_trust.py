@@ -554,3 +554,15 @@ def test_a_damaged_line_of_an_old_unchained_journal_is_named_and_the_records_aft
     assert chain.unreadable == [2] and chain.problems == [] and chain.n_unchained == 3
     assert [r["event"] for r in chain.records] == ["started", "step_done"]
     assert chain.note() == "not chained (written before v3): an edited or deleted record cannot be found"
+
+
+def test_a_record_number_edited_into_words_is_named_and_the_lines_after_it_are_still_checked():
+    from labflux.store.chain import GENESIS, check_chain, line_hash
+
+    lines, prev = [], GENESIS
+    for seq in (0, "one", 2, 3):
+        line = json.dumps({"event": "log", "seq": seq, "prev": prev}).encode()
+        lines.append(line)
+        prev = line_hash(line)
+    chain = check_chain(b"\n".join(lines) + b"\n")
+    assert chain.problems == ["line 2: its number (seq 'one') edited"] and len(chain.records) == 4
