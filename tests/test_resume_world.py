@@ -217,29 +217,39 @@ class _AnsweringBalance:
         return types.SimpleNamespace(mass_kg=self.reading_kg)
 
 
-def _world(reading_kg=0.150, serial="B1", answer=True, waits_for_person=True, confirm=True):
+def _world(reading_kg=0.150, serial="B1", answer=True, waits_for_person=True, confirm=True, repeats=None,
+           tare_kg=None, vessel_kg=1.0, first_new_step=0):
     from labflux.running.world_check import WorldCheck
 
-    told, journaled, manifests, notified, performed = [], [], [], [], []
+    told, journaled, manifests, notified, performed, paused = [], [], [], [], [], []
     setup = types.SimpleNamespace(hole_diameter_m=6.4e-3, grain_diameter_m=0.91e-3)
-    plan = types.SimpleNamespace(steps=[types.SimpleNamespace(point=0)], points=[types.SimpleNamespace(setup=setup)])
+    other = types.SimpleNamespace(hole_diameter_m=9.6e-3, grain_diameter_m=2e-3)
+    plan = types.SimpleNamespace(steps=[types.SimpleNamespace(kind="prepare"), types.SimpleNamespace(point=0)],
+                                 points=[types.SimpleNamespace(setup=setup), types.SimpleNamespace(setup=other)])
     operator = types.SimpleNamespace(label="Operator", waits_for_person=waits_for_person,
                                      perform=lambda step: performed.append(step))
     if confirm:
         operator.confirm = lambda message: (told.append(message), answer)[1]
-    rig = types.SimpleNamespace(backend="hardware", balance=_AnsweringBalance(reading_kg), operator=operator,
+    balance = _AnsweringBalance(reading_kg)
+    if tare_kg is not None:
+        balance.tare_weight_kg = lambda: tare_kg
+    rig = types.SimpleNamespace(backend="hardware", balance=balance, operator=operator,
                                 description={"instruments": {"balance": {"serial_number": serial}}})
     store = types.SimpleNamespace(run_dir="runs/r1",
                                   journal=lambda event, sync=False, **fields: journaled.append((str(event), fields)),
                                   update_manifest=lambda **fields: manifests.append(fields))
-    last = RepeatRecord(step=3, point=0, repeat=1, flux_kg_s=5e-3, collector_reading_kg=0.150)
-    state = types.SimpleNamespace(bed=_FakeBed(), repeats={(0, 1): last}, first_new_step=0)
-    beats = types.SimpleNamespace(pause=lambda why: None, beat=lambda why: None)
+    if repeats is None:
+        repeats = [RepeatRecord(step=3, point=0, repeat=1, flux_kg_s=5e-3, collector_reading_kg=0.150)]
+    bed = _FakeBed()
+    bed.vessel_kg = vessel_kg
+    state = types.SimpleNamespace(bed=bed, repeats={(r.point, r.repeat): r for r in repeats},
+                                  first_new_step=first_new_step)
+    beats = types.SimpleNamespace(pause=paused.append, beat=lambda why: None)
     progress = types.SimpleNamespace(note=lambda text: None)
     check = WorldCheck(plan, rig, store, state, progress, beats, notified.append)
     manifest = {"rig": {"instruments": {"balance": {"serial_number": "B1"}}}}
     return check, manifest, types.SimpleNamespace(told=told, journaled=journaled, manifests=manifests,
-                                                  notified=notified, performed=performed)
+                                                  notified=notified, performed=performed, paused=paused, setup=setup)
 
 
 def test_the_world_check_asks_the_operator_with_the_setup_and_journals_what_it_saw():
@@ -280,6 +290,8 @@ def test_a_world_check_with_a_balance_that_does_not_answer_says_so_and_an_operat
     ]
     assert seen.journaled[0][1]["balance_reading_kg"] is None
     assert [s.kind for s in seen.performed] == ["inspect"] and "(the balance reads" not in seen.performed[0].message
+    assert seen.performed[0].setup is seen.setup
+    assert seen.paused == ["waiting for the operator to confirm the setup"]
     assert seen.journaled[-1][0] == "world_confirmed"
 
 
@@ -288,3 +300,59 @@ def test_the_simulated_rig_is_not_checked():
     check.rig.backend = "sim"
     check.check(manifest)
     assert seen.journaled == [] and seen.told == []
+
+
+def _changed(**world):
+    check, manifest, seen = _world(**world)
+    check.check(manifest)
+    return seen.journaled[0][1]["changed"]
+
+
+def test_the_world_check_compares_with_the_last_repeat_raw_with_raw_and_against_the_whole_bed():
+    earlier = RepeatRecord(step=1, point=0, repeat=0, flux_kg_s=5e-3, collector_reading_kg=0.100)
+    last = RepeatRecord(step=3, point=0, repeat=1, flux_kg_s=5e-3, collector_reading_kg=0.150, collector_raw_kg=0.400)
+    (less,) = _changed(reading_kg=0.120, repeats=[last, earlier])  # the last repeat's 150 g, not the earlier 100 g
+    assert "less than the 150.0 g tared of the last repeat's end" in less
+    (more,) = _changed(reading_kg=1.3, repeats=[earlier])
+    assert more.startswith("collector or vessel: the balance reads 1300.0 g tared, more than the last repeat's "
+                           "100.0 g and the whole bed's 1000 g together")
+    (retared,) = _changed(reading_kg=0.150, repeats=[last], tare_kg=0.300)
+    assert retared.startswith("balance: the balance's tare is 300.0 g now, 250.0 g at the stop")
+
+
+def test_the_setup_prompt_names_the_point_to_come_and_leaves_out_an_unknown_bed():
+    check, manifest, seen = _world(vessel_kg=float("nan"))
+    check.check(manifest)
+    assert "hole plate D = 6.4 mm, grains d = 0.91 mm, the collector" in seen.told[0]
+    check, manifest, seen = _world(first_new_step=2)  # every step done: the last point's setup
+    check.check(manifest)
+    assert "hole plate D = 9.6 mm, grains d = 2 mm, the bed about 40 layers" in seen.told[0]
+
+
+def test_a_setup_not_confirmed_with_nothing_changed_says_the_operator_did_not_confirm(caplog):
+    from labflux.running.world_check import SetupNotConfirmed
+
+    check, manifest, _ = _world(answer=False)
+    with pytest.raises(SetupNotConfirmed, match="this was not confirmed: the operator did not confirm the setup$"):
+        check.check(manifest)
+    check, manifest, _ = _world(serial="B999")
+    with caplog.at_level("WARNING", logger="labflux.resume"):
+        check.check(manifest)
+    assert "resume: balance serial_number: 'B1' at the start, 'B999' now" in caplog.messages
+
+
+def test_an_instrument_field_gone_or_added_is_a_difference():
+    recorded = {"balance": {"serial_number": "B1", "firmware": "2.1"}, "generator": {"model": "33522B"}}
+    found = {"balance": {"serial_number": "B1", "model": "XPE"}}
+    assert identity_differences(recorded, found) == [
+        "balance firmware: '2.1' at the start, None now",
+        "balance model: None at the start, 'XPE' now",
+        "generator model: '33522B' at the start, None now",
+    ]
+
+
+def test_the_collectors_messages_give_their_grams():
+    lost = collector_difference(0.0149, 0.250, 1.0, 1e-5, tare_kg=0.0)
+    assert lost.startswith("collector: the balance holds no tare now and reads 250.0 g untared; the journal's last "
+                           "reading, 14.9 g, was tared and its tare not recorded: they cannot be compared "
+                           "(the balance was zeroed, power-cycled or replaced)")
