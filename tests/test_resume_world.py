@@ -233,6 +233,8 @@ def _world(reading_kg=0.150, serial="B1", answer=True, waits_for_person=True, co
     balance = _AnsweringBalance(reading_kg)
     if tare_kg is not None:
         balance.tare_weight_kg = lambda: tare_kg
+    elif reading_kg is None:  # a balance that does not answer: its tare neither
+        balance.tare_weight_kg = balance.read
     rig = types.SimpleNamespace(backend="hardware", balance=balance, operator=operator,
                                 description={"instruments": {"balance": {"serial_number": serial}}})
     store = types.SimpleNamespace(run_dir="runs/r1",
@@ -282,9 +284,12 @@ def test_a_world_check_not_confirmed_stops_naming_each_change():
     assert seen.notified == []  # the operator acts at once: nobody is called
 
 
-def test_a_world_check_with_a_balance_that_does_not_answer_says_so_and_an_operator_without_confirm_inspects():
+def test_a_world_check_with_a_balance_that_does_not_answer_says_so_and_an_operator_without_confirm_inspects(caplog):
     check, manifest, seen = _world(reading_kg=None, confirm=False)
-    check.check(manifest)
+    with caplog.at_level("DEBUG", logger="labflux.resume"):
+        check.check(manifest)
+    assert "resume: the balance could not be read (no answer)" in caplog.messages
+    assert "the balance's tare weight could not be read (no answer)" in caplog.messages
     assert seen.journaled[0][1]["changed"] == [
         "the balance could not be read to compare the collector with the journal's last reading"
     ]
