@@ -461,3 +461,108 @@ def test_a_link_planted_at_the_run_lock_is_one_line_never_followed(tmp_path):
     with pytest.raises(labflux.UserError, match="cannot take the run's lock"):
         RunLock(run).acquire()
     assert target.read_text() == "keep"
+
+
+def test_a_run_of_before_the_lock_is_judged_by_its_process_on_this_host_only(tmp_path):
+    """No lock file (a labflux before the lock): the manifest's process on this host says live or
+    gone; another host's, or no process id, is unknown (never "stopped" on a guess)."""
+    import socket
+    import subprocess
+    import sys
+
+    from labflux.store.standing import liveness
+
+    host = socket.gethostname()
+    assert liveness(tmp_path, {"pid": os.getpid(), "host": host}) == "live"
+    ended = subprocess.Popen([sys.executable, "-c", "pass"])
+    ended.wait(timeout=60)
+    assert liveness(tmp_path, {"pid": ended.pid, "host": host}) == "gone"
+    assert liveness(tmp_path, {"pid": os.getpid(), "host": host + "-elsewhere"}) == "unknown"
+    assert liveness(tmp_path, {"pid": True, "host": host}) == "unknown" and liveness(tmp_path, {}) == "unknown"
+
+
+def test_a_stopped_runs_resume_command_is_made_from_its_manifest_when_its_start_recorded_none():
+    from labflux.store.standing import RESUME_COMMAND_KEY, resume_command
+
+    hardware = {"protocol_path": "/lab/my sweep.toml", "backend": "hardware"}
+    assert resume_command("/runs/r 1", hardware) == (
+        "labflux run '/lab/my sweep.toml' --backend hardware --rig RIG --resume '/runs/r 1'"
+    )
+    assert resume_command("/runs/r1", {"backend": "sim"}) == "labflux run PROTOCOL --resume /runs/r1"
+    assert resume_command("/runs/r1", {}) == "labflux run PROTOCOL --resume /runs/r1"
+    assert resume_command("/runs/r1", {RESUME_COMMAND_KEY: "labflux run x --resume y"}) == "labflux run x --resume y"
+
+
+def test_a_manifest_without_a_status_stands_unknown(tmp_path):
+    from labflux.store.standing import standing_of
+
+    (tmp_path / "data").mkdir()
+    (tmp_path / "journal.jsonl").write_text('{"event": "started"}\n')
+    standing = standing_of(tmp_path, {}, [])
+    assert (standing.status, standing.recorded, standing.text()) == ("unknown", "unknown", "unknown")
+
+
+def test_a_run_whose_process_is_gone_stands_stopped_with_its_own_resume_command(tmp_path):
+    import socket
+    import subprocess
+    import sys
+
+    from labflux.store.standing import standing_of
+
+    (tmp_path / "data").mkdir()
+    (tmp_path / "journal.jsonl").write_text('{"event": "started"}\n')
+    ended = subprocess.Popen([sys.executable, "-c", "pass"])
+    ended.wait(timeout=60)
+    manifest = {"status": "running", "pid": ended.pid, "host": socket.gethostname(), "backend": "sim"}
+    standing = standing_of(tmp_path, manifest, [])
+    assert standing.status == "stopped"
+    assert standing.text() == f"stopped (its process is gone; resume with: labflux run PROTOCOL --resume {tmp_path})"
+
+
+def test_an_empty_journal_is_a_missing_one(tmp_path):
+    from labflux.store.standing import missing_files
+
+    (tmp_path / "data").mkdir()
+    (tmp_path / "journal.jsonl").write_bytes(b"")
+    assert missing_files(tmp_path, []) == ["journal.jsonl"]
+    (tmp_path / "journal.jsonl").write_bytes(b"\n")
+    assert missing_files(tmp_path, []) == []
+
+
+def test_a_stray_byte_in_a_journal_line_leaves_the_record_readable():
+    from labflux.store.chain import check_chain
+
+    chain = check_chain(b'{"event": "started", "first_step": 0}\n{"event": "log", "text": "caf\xff"}\n')
+    assert [r["event"] for r in chain.records] == ["started", "log"] and chain.unreadable == []
+
+
+def test_a_head_record_with_a_count_but_no_digest_is_said_damaged():
+    from labflux.store.chain import check_anchor, check_chain
+
+    chain = check_chain(b'{"event": "started", "first_step": 0}\n')
+    for recorded in ({"records": 1, "head_sha256": 5}, {"records": "1", "head_sha256": "ab"}, {"records": -1,
+                                                                                               "head_sha256": "ab"}):
+        assert check_anchor(chain, recorded, "summary.parquet") == "summary.parquet's record of the journal's head is damaged"
+    assert check_anchor(chain, {"records": 0, "head_sha256": "ab"}, "summary.parquet") is None
+    assert check_anchor(chain, {"records": 1, "head_sha256": chain.line_hashes[0]}, "summary.parquet") is None
+
+
+def test_a_damaged_line_of_an_old_unchained_journal_is_named_and_the_records_after_it_still_read():
+    from labflux.store.chain import check_chain
+
+    chain = check_chain(b'{"event": "started", "first_step": 0}\ngarbage\n{"event": "step_done", "step": 0}\n')
+    assert chain.unreadable == [2] and chain.problems == [] and chain.n_unchained == 3
+    assert [r["event"] for r in chain.records] == ["started", "step_done"]
+    assert chain.note() == "not chained (written before v3): an edited or deleted record cannot be found"
+
+
+def test_a_record_number_edited_into_words_is_named_and_the_lines_after_it_are_still_checked():
+    from labflux.store.chain import GENESIS, check_chain, line_hash
+
+    lines, prev = [], GENESIS
+    for seq in (0, "one", 2, 3):
+        line = json.dumps({"event": "log", "seq": seq, "prev": prev}).encode()
+        lines.append(line)
+        prev = line_hash(line)
+    chain = check_chain(b"\n".join(lines) + b"\n")
+    assert chain.problems == ["line 2: its number (seq 'one') edited"] and len(chain.records) == 4

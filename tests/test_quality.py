@@ -198,3 +198,143 @@ def test_the_longest_frozen_reading_is_the_longest_run_of_unchanged_readings_in_
     assert _longest_frozen_s(t[:8], m[:8]) == 1.0  # a run closed by a change
     assert _longest_frozen_s(t, np.arange(12.0)) == 0.0 and _longest_frozen_s(t[:1], m[:1]) == 0.0
     assert _longest_frozen_s(t, np.zeros(12)) == 5.5  # frozen throughout
+
+
+def _gates(backend="sim", after_redos="stop", looked=False):
+    """The runner's gates over fakes of the plan, the rig and the run's state."""
+    from types import SimpleNamespace
+
+    from labflux.running.quality import QualityGates
+
+    plan = SimpleNamespace(rig=SimpleNamespace(quality=QualitySpec(after_redos=after_redos)),
+                           protocol=SimpleNamespace(transient_s=2.0))
+    rig = SimpleNamespace(backend=backend, description={"config": {"flux_model": "continuum"}},
+                          balance=SimpleNamespace(readability_kg=READABILITY_KG))
+    state = SimpleNamespace(quality_failures={(0, 1): 1} if looked else {})
+    return QualityGates(plan, rig, state), SimpleNamespace(index=0, predicted_flux_kg_s=5e-3)
+
+
+def _gate(gates, point, t, m, **bed):
+    fit = fit_flux(t, m, 2.0, grain_kg=1e-6)
+    return gates.gate_repeat(point, 1, {"t_s": t, "mass_kg": m}, fit, bed.get("estimate"), bed.get("known"), 0.025)
+
+
+def test_the_runners_gate_stops_a_repeat_whose_bed_budget_does_not_close():
+    from labflux.running.quality import QualityFault
+
+    gates, point = _gates()
+    t, m = _mt()
+    assert _gate(gates, point, t, m, estimate=1.0, known=1.001) == []
+    with pytest.raises(QualityFault) as got:
+        _gate(gates, point, t, m, estimate=1.0, known=0.9)  # 4 layers went elsewhere
+    assert [f.gate for f in got.value.findings] == ["budget"]
+
+
+def test_on_hardware_a_flux_far_from_the_model_is_looked_at_once_then_stopped_or_kept_as_the_rig_file_says():
+    from labflux.running.quality import QualityFault
+
+    t, m = _mt(flux_kg_s=2e-3)
+    gates, point = _gates(backend="hardware")
+    with pytest.raises(QualityFault) as got:
+        _gate(gates, point, t, m)
+    assert [f.gate for f in got.value.findings] == ["model"] and str(got.value).startswith("point 0: Φ = ")
+    gates, point = _gates(backend="hardware", after_redos="flag", looked=True)
+    kept = _gate(gates, point, t, m)
+    assert [f.gate for f in kept] == ["model"] and kept[0].text.endswith("; kept after the operator looked")
+    gates, point = _gates(backend="hardware", after_redos="stop", looked=True)
+    with pytest.raises(QualityFault):
+        _gate(gates, point, t, m)
+    gates, point = _gates(backend="sim")
+    assert [f.gate for f in _gate(gates, point, t, m)] == ["model"]  # the simulated rig: flagged only
+
+
+def test_the_runs_last_warnings_name_each_flagged_repeat_and_count_them_by_gate():
+    from types import SimpleNamespace
+
+    from labflux.analysis.quality import Finding
+
+    gates, _ = _gates()
+    flagged = SimpleNamespace(quality_notes=["Φ = 2 g/s is 0.40 × the model's"], quality_gates=["model"])
+    clean = SimpleNamespace(quality_notes=[], quality_gates=[])
+    gates.state.finished_repeats_of = lambda p: [((p, 0), flagged), ((p, 1), clean)]
+    scatter = Finding("scatter", False, "the 2 repeats scatter 20 % of Φ")
+    lines = gates.report([{"point": 0}, {"point": 1, "point_findings": [scatter]}])
+    assert lines == [
+        "point 0 repeat 0: Φ = 2 g/s is 0.40 × the model's",
+        "point 1 repeat 0: Φ = 2 g/s is 0.40 × the model's",
+        "point 1: the 2 repeats scatter 20 % of Φ",
+        "3 repeats flagged (2 Φ far from the model, 1 scattering in excess)",
+    ]
+
+
+def test_each_finding_says_its_figures_in_grams_and_layers():
+    """The words the operator's prompt, run.log and quality_notes carry, with their figures."""
+    t, m = _mt(flux_kg_s=0.0)
+    (flow,) = _findings(t, m, bed_estimate_kg=1.27, layer_kg=0.025)
+    assert flow.text == (
+        "no flow: m(t) falls at Φ = -7.118e-05 g/s where the model expects 5 g/s (the bed estimate is 51 layers, 1270 g)"
+    )
+    (flat,) = _findings(np.arange(0, 30, 0.1), np.zeros(300), bed_estimate_kg=1.27)  # no layer mass: no bed words
+    assert flat.text == "no flow: m(t) is flat at Φ = 0 g/s where the model expects 5 g/s"
+    t, m = _mt()
+    m[-3:] += 0.02
+    (gain,) = _findings(t, m)
+    assert gain.text == (
+        "the collector gained 158.23 g in 27.5 s where Φ × time is 138.32 g (± 2.28 g: a step or a jam on the pan)"
+    )
+    (model,) = _findings(*_mt(flux_kg_s=2e-3), predicted=5e-3)
+    assert model.text == "Φ = 2.017 g/s is 0.40 × the model's 5 g/s (beyond its factor 2)"
+    (scatter,) = point_findings(point_statistics([5e-3, 1.5e-3, 8.5e-3], [1e-5, 1e-5, 1e-5]), SPEC)
+    assert scatter.text.startswith("the 3 repeats scatter 70 % of Φ beyond their own errors")
+
+
+def test_a_coarse_balance_at_a_slow_flow_is_given_time_before_its_reading_counts_as_frozen():
+    """The frozen limit is the longer of ``frozen_s`` and 20 readability steps at the no-flow floor:
+    a 0.1 g balance at the floor of 5 g/s (0.25 g/s) takes 8 s for those; 4.9 s unchanged is not frozen."""
+    t = np.arange(0, 60, 0.1)
+    m = np.round(5e-3 * t / 1e-4) * 1e-4
+    m[200:250] = m[200]  # 4.9 s unchanged (the 50th reading changes), then on again
+    fit = fit_flux(t, m, 2.0, grain_kg=1e-6)
+
+    def gates(readability_kg):
+        found = repeat_findings(t, m, fit, predicted_flux_kg_s=5e-3, transient_s=2.0, readability_kg=readability_kg,
+                                spec=SPEC)
+        return found
+
+    assert gates(1e-4) == []
+    (frozen,) = gates(1e-5)  # a fine balance: 3 s (frozen_s) is the limit
+    assert frozen.gate == "frozen" and frozen.text.startswith(
+        f"the balance's reading did not change for 4.9 s while grains fall at {fit.flux_kg_s * 1e3:.4g} g/s"
+    )
+
+
+def test_a_point_of_two_repeats_names_the_other_repeat_and_each_sigma_counts_the_others_scatter():
+    from labflux.analysis.quality import outlier_finding
+    from labflux.store.records import RepeatRecord
+
+    def rec(k, flux_g_s):
+        return RepeatRecord(step=k, point=0, repeat=k, flux_kg_s=flux_g_s * 1e-3, flux_stderr_kg_s=1e-5)
+
+    two = outlier_finding([rec(0, 5.0), rec(1, 3.0)], SPEC, predicted_flux_kg_s=5e-3)
+    assert two.repeat == 1 and "from the other repeat (5 g/s;" in two.finding.text
+    flux = [5.0e-3, 5.2e-3, 4.8e-3, 3.0e-3]
+    four = outlier_finding([rec(k, f * 1e3) for k, f in enumerate(flux)], SPEC)
+    others = np.array(flux[:3])
+    ref = float(np.median(others))
+    sigma = math.sqrt(1e-10 + (math.pi / 2) * 1e-10 / 3 + np.var(others, ddof=1) + (SPEC.scatter_floor_fraction * ref) ** 2)
+    assert four.repeat == 3 and four.sigmas == pytest.approx(abs(flux[3] - ref) / sigma, rel=1e-9)
+
+
+def test_a_resumed_points_repeats_are_compared_with_the_scatter_of_two_and_the_size_of_each_side():
+    from labflux.analysis.quality import discontinuity_findings
+    from labflux.store.records import RepeatRecord
+
+    def recs(segment, *flux):
+        return [RepeatRecord(step=10 * segment + k, point=0, repeat=10 * segment + k, flux_kg_s=f,
+                             flux_stderr_kg_s=1e-5, segment=segment) for k, f in enumerate(flux)]
+
+    # two repeats before that scatter widely: a third after, 1.7 away, is within their scatter
+    assert discontinuity_findings(recs(0, 1.0, 2.0) + recs(1, 3.2), SPEC) == []
+    # two and two that agree within each side: 0.4 apart is beyond 3 σ √(1/2 + 1/2)
+    found = discontinuity_findings(recs(0, 1.0, 1.0) + recs(1, 1.4, 1.4), SPEC)
+    assert [f.gate for f in found] == ["discontinuity"]
