@@ -427,6 +427,8 @@ def _chained_bytes(n: int, old: int = 0) -> list[bytes]:
     (lambda ls: ls.__setitem__(2, ls[2].replace(b"new 2", b"new X")), "line 3 edited (line 4 links to another record)"),
     (lambda ls: ls.__setitem__(2, ls[2].replace(b'"seq": 2', b'"seq": 7')), "line 3: its number (seq 7) edited"),
     (lambda ls: ls.insert(2, ls[0]), "line 3 claims to be the journal's first record"),
+    # the first record's own link changed: line 1 is named, never a "line 0" that does not exist
+    (lambda ls: ls.__setitem__(0, ls[0].replace(b'"prev": "', b'"prev": "0')), "line 1 edited"),
 ])
 def test_the_chain_names_what_was_done_to_a_journal(edit, named):
     from labflux.store.chain import check_chain

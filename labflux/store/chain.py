@@ -123,6 +123,10 @@ def check_chain(raw: bytes) -> ChainCheck:
                 out.problems.append(f"{gone} deleted before line {n}")
             elif isinstance(seq, int) and last_seq is None and n == 1 and seq > 0:
                 out.problems.append(f"the journal's first {seq} record(s) deleted")
+            elif n == 1:
+                out.problems.append(
+                    "line 1 edited: its link does not start a journal (records before it deleted, or it was edited)"
+                )
             else:
                 out.problems.append(f"line {n - 1} edited (line {n} links to another record)")
         elif not seq_ok:
