@@ -138,19 +138,18 @@ class Engine:
         # half list in compressed rows, in two parts (kernels.compress_neighbours): the pairs in
         # contact at the rebuild (hot: row i's partners are nbr[first[i]:first[i + 1]]), then the
         # others (cold: nbr[firstc[i]:firstc[i + 1]], from hot_end on); nn[i] partners in all.
-        # pair_i[k] is the row of pair k; inc[ifirst[i]:ifirst[i + 1]] are all pairs of grain i,
-        # sgn the sign of their force on it (kernels.incidence).
+        # pair_i[k] is the row of pair k; rinc[rfirst[i]:rfirst[i + 1]] are the pairs where grain i
+        # is the partner, hot ones before rcold[i] (kernels.incidence).
         self.first = np.zeros(n + 1, np.int64)
         self.firstc = np.zeros(n + 1, np.int64)
         self.hot_end = 0
         self.cold_dirty = np.zeros(0, np.uint8)  # a group of cold pairs computed at the last step
         self.nbr = np.zeros(0, np.int32)
         self.pair_i = np.zeros(0, np.int32)
-        self.ifirst = np.zeros(n + 1, np.int64)
-        self.icold = np.zeros(n, np.int64)
+        self.rfirst = np.zeros(n + 1, np.int64)
+        self.rcold = np.zeros(n, np.int64)
         self.cold_grain = np.zeros(n, np.uint8)  # grains with a cold pair computed this step
-        self.inc = np.zeros(0, np.int32)
-        self.sgn = np.zeros(0)
+        self.rinc = np.zeros(0, np.int32)
         self.nn = np.zeros(n, np.int32)
         # tangential displacement of each pair, one row a component: hist[:, k]
         self.hist = np.zeros((3, 0)) if self.friction else np.zeros((3, 1))
@@ -236,9 +235,7 @@ class Engine:
         ncold = self.nbr.shape[0] - self.hot_end
         # every cold group is computed at the next step: a history copied from the old list is zeroed there
         self.cold_dirty = np.ones(-(-ncold // kernels.COLD_GROUP), np.uint8)
-        self.ifirst, self.icold, self.inc, self.sgn = kernels.incidence(
-            self.first, self.firstc, self.nbr, self.hot_end, self.x.shape[0]
-        )
+        self.rfirst, self.rcold, self.rinc = kernels.incidence(self.nbr, self.hot_end, self.x.shape[0])
         self.pf = np.zeros((self.pf.shape[0], self.nbr.shape[0]))  # a cold pair not yet computed has no force
         self.nn = nn
         self.x0[:] = self.x
@@ -320,10 +317,11 @@ class Engine:
             self.whist,
             self.chist,
             self.x0,
-            self.ifirst,
-            self.icold,
-            self.inc,
-            self.sgn,
+            self.first,
+            self.firstc,
+            self.rfirst,
+            self.rcold,
+            self.rinc,
             self.pf,
             self.cold_grain,
             self.dt,

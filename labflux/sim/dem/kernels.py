@@ -5,8 +5,9 @@ with i < j is pair k, ``pair_i[k] = i``, ``nbr[k] = j``) in compressed rows and 
 the pairs in contact at the rebuild (hot: row i's are k in ``first[i]:first[i + 1]``, all
 below ``hot_end``), then the others (cold: ``firstc[i]:firstc[i + 1]``). The tangential
 displacement of pair k is ``hist[:, k]`` (three rows, one a component, so that a step reads
-them as vectors). ``inc[ifirst[i]:ifirst[i + 1]]`` are all the pairs of grain i, hot ones
-before ``icold[i]``, with the sign of their force on it in ``sgn`` (``incidence``).
+them as vectors). A grain's own row is its pairs with force +pf; ``rinc[rfirst[i]:rfirst[i + 1]]``
+are the pairs where grain i is the partner (force −pf), hot ones before ``rcold[i]``
+(``incidence``): no per-pair sign or index for the row's own pairs, which are contiguous.
 
 One step of velocity Verlet is ``_start`` (half kick, drift) → pair forces → ``_finish`` (sum
 forces, walls, gravity, half kick). A step is two passes: ``pair_forces`` computes each pair
@@ -265,28 +266,38 @@ def pair_forces(
 
 
 @nb.njit(**_opts, inline="always")
-def _pair_sum(i, ifirst, icold, inc, sgn, pf, cold, friction):
+def _pair_sum(i, first, firstc, rfirst, rcold, rinc, pf, cold, friction):
     """Grain i's part of the pair forces: (force, n × F_t summed); its torque is −r_i times the
-    second. inc[ifirst[i]:ifirst[i + 1]] are its pairs (``incidence``), hot ones before
-    icold[i], sgn the sign of each pair's force on it; the cold ones are summed only with
-    ``cold`` (else their forces are zero)."""
+    second. In one fixed order: its row's hot pairs (first[i]:first[i + 1], force +pf), the hot
+    pairs where it is the partner (rinc[rfirst[i]:rcold[i]], force −pf), and, with ``cold``
+    only (else their forces are zero), its row's cold pairs and the cold ones where it is the
+    partner (``incidence``)."""
     a0 = 0.0
     a1 = 0.0
     a2 = 0.0
     c0 = 0.0
     c1 = 0.0
     c2 = 0.0
-    end = ifirst[i + 1] if cold else icold[i]
-    for q in range(ifirst[i], end):
-        k = inc[q]
-        sg = sgn[q]
-        a0 += sg * pf[0, k]
-        a1 += sg * pf[1, k]
-        a2 += sg * pf[2, k]
-        if friction:
-            c0 += pf[3, k]
-            c1 += pf[4, k]
-            c2 += pf[5, k]
+    for part in range(2 if cold else 1):
+        lo, hi = (first[i], first[i + 1]) if part == 0 else (firstc[i], firstc[i + 1])
+        for k in range(lo, hi):
+            a0 += pf[0, k]
+            a1 += pf[1, k]
+            a2 += pf[2, k]
+            if friction:
+                c0 += pf[3, k]
+                c1 += pf[4, k]
+                c2 += pf[5, k]
+        qlo, qhi = (rfirst[i], rcold[i]) if part == 0 else (rcold[i], rfirst[i + 1])
+        for q in range(qlo, qhi):
+            k = rinc[q]
+            a0 -= pf[0, k]
+            a1 -= pf[1, k]
+            a2 -= pf[2, k]
+            if friction:
+                c0 += pf[3, k]
+                c1 += pf[4, k]
+                c2 += pf[5, k]
     return a0, a1, a2, c0, c1, c2
 
 
@@ -552,10 +563,11 @@ def advance(
     whist,
     chist,
     x0,
-    ifirst,
-    icold,
-    inc,
-    sgn,
+    first,
+    firstc,
+    rfirst,
+    rcold,
+    rinc,
     pf,
     cold_grain,
     dt,
@@ -596,7 +608,7 @@ def advance(
         for i in range(lo, hi):
             if active[i] == 0:
                 continue
-            a0, a1, a2, c0, c1, c2 = _pair_sum(i, ifirst, icold, inc, sgn, pf, cold_grain[i], friction)
+            a0, a1, a2, c0, c1, c2 = _pair_sum(i, first, firstc, rfirst, rcold, rinc, pf, cold_grain[i], friction)
             cold_grain[i] = 0
             im = 1.0 / mass[i]
             e, er, ov, f0, f1, f2, b0, b1, b2 = _finish(
@@ -823,11 +835,11 @@ def compress_neighbours(rows, nn, x, rad, lx, ly, old_first, old_firstc, old_nbr
 
 
 @nb.njit(**_opts)
-def incidence(first, firstc, nbr, hot_end, n):
-    """(ifirst, icold, inc, sgn): inc[ifirst[i]:ifirst[i + 1]] are the pairs k of grain i, the
-    hot ones (k < hot_end) before icold[i]; in each part its row's pairs (sign +1) and then
-    those where it is the partner (in increasing k, sign −1: the force of pair k on its partner
-    is −pf[0:3, k])."""
+def incidence(nbr, hot_end, n):
+    """(rfirst, rcold, rinc): rinc[rfirst[i]:rfirst[i + 1]] are the pairs k where grain i is
+    the partner (nbr[k] = i; its force from pair k is −pf[0:3, k]), in increasing k, the hot
+    ones (k < hot_end) before rcold[i]. A grain's own row is first[i]:first[i + 1] (hot) and
+    firstc[i]:firstc[i + 1] (cold)."""
     nrev_hot = np.zeros(n, np.int64)
     nrev_cold = np.zeros(n, np.int64)
     for k in range(nbr.shape[0]):
@@ -835,35 +847,23 @@ def incidence(first, firstc, nbr, hot_end, n):
             nrev_hot[nbr[k]] += 1
         else:
             nrev_cold[nbr[k]] += 1
-    ifirst = np.zeros(n + 1, np.int64)
-    icold = np.zeros(n, np.int64)
+    rfirst = np.zeros(n + 1, np.int64)
+    rcold = np.zeros(n, np.int64)
     for i in range(n):
-        icold[i] = ifirst[i] + (first[i + 1] - first[i]) + nrev_hot[i]
-        ifirst[i + 1] = icold[i] + (firstc[i + 1] - firstc[i]) + nrev_cold[i]
-    inc = np.empty(ifirst[n], np.int32)
-    sgn = np.empty(ifirst[n])
-    fill_hot = ifirst[:-1].copy()
-    fill_cold = icold.copy()
-    for i in range(n):
-        for k in range(first[i], first[i + 1]):
-            inc[fill_hot[i]] = k
-            sgn[fill_hot[i]] = 1.0
-            fill_hot[i] += 1
-        for k in range(firstc[i], firstc[i + 1]):
-            inc[fill_cold[i]] = k
-            sgn[fill_cold[i]] = 1.0
-            fill_cold[i] += 1
+        rcold[i] = rfirst[i] + nrev_hot[i]
+        rfirst[i + 1] = rcold[i] + nrev_cold[i]
+    rinc = np.empty(rfirst[n], np.int32)
+    fill_hot = rfirst[:-1].copy()
+    fill_cold = rcold.copy()
     for k in range(nbr.shape[0]):  # in increasing k
         j = nbr[k]
         if k < hot_end:
-            inc[fill_hot[j]] = k
-            sgn[fill_hot[j]] = -1.0
+            rinc[fill_hot[j]] = k
             fill_hot[j] += 1
         else:
-            inc[fill_cold[j]] = k
-            sgn[fill_cold[j]] = -1.0
+            rinc[fill_cold[j]] = k
             fill_cold[j] += 1
-    return ifirst, icold, inc, sgn
+    return rfirst, rcold, rinc
 
 
 @nb.njit(**_opts)
