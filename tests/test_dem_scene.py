@@ -401,6 +401,34 @@ def test_bench_throughput_prints_its_table_without_liggghts(tmp_path):
 
 
 @pytest.mark.timeout(DEM_HANG_S)
+def test_bench_throughput_busy_gives_the_cpu_time_a_step_with_and_without_the_busy_processes(tmp_path):
+    """Issue 34: the CPU time a step takes on one thread beside N busy processes must be within
+    1.3x of the quiet figure; `bench dem throughput --busy N` measures both, alternately, and
+    says their ratio (the median of the per-round ratios)."""
+    import json
+    import os
+
+    text = (ROOT / "protocols" / "scenes" / "liggghts_settled_bed.toml").read_text()
+    text = text.replace("box_x_mm = 20.9", "box_x_mm = 6.6").replace("box_y_mm = 20.9", "box_y_mm = 6.6")
+    text = text.replace("z_high_mm = 50.0", "z_high_mm = 5.0").replace("settle_s = 0.125", "settle_s = 0.001")
+    p = _write(tmp_path, text)
+    env = {**os.environ, "LABFLUX_DEM_CACHE": str(tmp_path / "cache")}
+    cmd = [sys.executable, "-m", "labflux.cli", "bench", "dem", "throughput", "--scene", str(p), "--busy", "1",
+           "--steps", "100", "--repeats", "2"]
+    r = subprocess.run([*cmd, "--json"], capture_output=True, text=True, cwd=ROOT, env=env, timeout=DEM_HANG_S - 60,
+                       preexec_fn=sigint_default)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    quiet, busy = out["cpu_s_per_step_quiet"], out["cpu_s_per_step_busy"]
+    assert quiet > 0 and busy > 0 and out["cpu_busy_over_quiet"] > 0
+    assert "ms without them" in r.stderr and "ms beside them" in r.stderr  # each round's pair, as it runs
+    r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env, timeout=DEM_HANG_S - 60,
+                       preexec_fn=sigint_default)
+    assert r.returncode == 0, r.stderr
+    assert "CPU time a step on 1 thread:" in r.stdout and "target <= 1.3" in r.stdout
+
+
+@pytest.mark.timeout(DEM_HANG_S)
 def test_simulate_with_cache_computes_a_scene_once_and_answers_again_from_the_cache(tmp_path, monkeypatch, capsys):
     # issue 31: `labflux simulate SCENE --cache DIR` computed the same scene again (244 s, then 224 s)
     from labflux.cli import main

@@ -26,12 +26,15 @@ def _ours(settled, threads: int | None, nsteps: int) -> dict:
     eng = restart(settled, choice.threads)
     eng.run(20)  # lists, first forces, any compilation
     r0 = eng.rebuilds
+    c0 = time.process_time()
     t0 = time.perf_counter()
     eng.run(nsteps)
     wall = time.perf_counter() - t0
+    cpu = time.process_time() - c0  # every thread's
     n = len(eng.x)
     return dict(
         loop_s=wall,
+        cpu_s_per_step=cpu / nsteps,
         n_particles=n,
         steps=nsteps,
         particle_steps_per_s=n * nsteps / wall,
@@ -123,7 +126,10 @@ def run(args) -> int:
 
 def _busy(args, scene) -> int:
     """The default thread count (chosen at each run from the cores and their load), one thread
-    and all cores, alternately, with ``args.busy`` CPU-bound processes running beside them."""
+    and all cores, alternately, with ``args.busy`` CPU-bound processes running beside them; and
+    in each round one thread without them first, so that the CPU time a step takes on one
+    thread is compared with and without the busy processes (the host's own load is there in
+    both)."""
     say = (lambda *a: print(*a, file=sys.stderr)) if args.json else print
     cores = usable_cores()
     say(f"settling {scene.name} ({scene.run.settle_s} s; cached after the first time) ...")
@@ -133,12 +139,12 @@ def _busy(args, scene) -> int:
     variants = [("default", args.threads), ("1 thread", 1), (f"all {cores} cores", cores)]
     load0 = os.getloadavg()
     runs: dict[str, list[dict]] = {name: [] for name, _ in variants}
-    with busy_processes(args.busy):
-        time.sleep(1.0)  # the spinners running
-        say(
-            f"{args.busy} CPU-bound process(es) beside the bench on {cores} core(s); load average before {load0[0]:.2f}"
-        )
-        for k in range(args.repeats):
+    quiet: list[dict] = []  # 1 thread, without the busy processes
+    say(f"{args.busy} CPU-bound process(es) beside the bench on {cores} core(s); load average before {load0[0]:.2f}")
+    for k in range(args.repeats):
+        quiet.append(_ours(settled, 1, args.steps))
+        with busy_processes(args.busy):
+            time.sleep(1.0)  # the spinners running
             parts = []
             for name, th in variants:
                 o = _ours(settled, th, args.steps)
@@ -151,6 +157,8 @@ def _busy(args, scene) -> int:
                 f"  run {k + 1}: "
                 + "   ".join(parts)
                 + f"   default/1 {d['particle_steps_per_s'] / one['particle_steps_per_s']:.2f}"
+                f"   CPU a step on 1 thread: {quiet[-1]['cpu_s_per_step'] * 1e3:.3f} ms without them, "
+                f"{one['cpu_s_per_step'] * 1e3:.3f} ms beside them"
                 f"   (load {os.getloadavg()[0]:.2f})"
             )
     load1 = os.getloadavg()
@@ -179,6 +187,12 @@ def _busy(args, scene) -> int:
         },
         default_over_one=ratio("default"),
         all_cores_over_one=ratio(f"all {cores} cores"),
+        cpu_s_per_step_quiet=statistics.median(o["cpu_s_per_step"] for o in quiet),
+        cpu_s_per_step_busy=statistics.median(o["cpu_s_per_step"] for o in runs["1 thread"]),
+        # the median of the per-round ratios: CPU time a step beside the busy processes over without
+        cpu_busy_over_quiet=statistics.median(
+            b["cpu_s_per_step"] / q["cpu_s_per_step"] for b, q in zip(runs["1 thread"], quiet)
+        ),
     )
     if args.json:
         print(json.dumps(out))
@@ -192,4 +206,9 @@ def _busy(args, scene) -> int:
     print(f"  default chose {sorted(set(out['default_threads']))} thread(s)")
     print(f"  default / 1 thread: {out['default_over_one']:.2f} (median of the per-run ratios; target >= 1)")
     print(f"  all {cores} cores / 1 thread: {out['all_cores_over_one']:.2f}")
+    print(
+        f"  CPU time a step on 1 thread: {out['cpu_s_per_step_quiet'] * 1e3:.3f} ms without the busy processes, "
+        f"{out['cpu_s_per_step_busy'] * 1e3:.3f} ms beside them: {out['cpu_busy_over_quiet']:.2f} "
+        "(median of the per-round ratios; target <= 1.3)"
+    )
     return 0
