@@ -31,6 +31,8 @@ BULK_DENSITY_KG_M3 = 1500.0
 PARTICLE_DENSITY_KG_M3 = 2500.0
 #: Slope of the dilation parameter α against grain diameter [1/mm] (paper: 23.4 ± 1.0).
 ALPHA_SLOPE_PER_MM = 23.4
+#: Its standard error [1/mm] (paper: ± 1.0), so α(0.91 mm) = 21.3 ± 0.9.
+ALPHA_SLOPE_STDERR_PER_MM = 1.0
 #: The gap ratio s/d at which Φ/Φ0 stops falling with v_max (paper: a plateau at s/d ≈ 0.4).
 PLATEAU_GAP_RATIO = 0.4
 #: Inner diameter of the paper's vessel [m].

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import importlib
 
+from labflux.cli import options
 from labflux.shipped import protocols_dir, scenes_dir
 
 
@@ -211,6 +212,32 @@ def _dem(bench_sub) -> None:
         q.add_argument("--threads", type=int, default=None, help="threads for scenes not in the result cache")
         q.add_argument("--recompute", action="store_true", help="simulate even the scenes whose result is cached")
         q.add_argument("--json", action="store_true", help="one JSON object")
+    a = sub.add_parser(
+        "alpha", help="the paper's alpha from the DEM: vibrated scenes on Dask, Phi/Phi0 fitted with the paper's law"
+    )
+    a.add_argument(
+        "scenes",
+        nargs="*",
+        metavar="SCENE",
+        help="one unvibrated scene and vibrated ones of the same grains and hole (default: the paper's beads, "
+        "paper_beads/calibration_d0.91_mu0.15_D6.4.toml and paper_beads/vibrated_d0.91_mu0.15_D6.4_v*.toml)",
+    )
+    options.scene_executor(a, what="the scenes not in the result cache")
+    a.add_argument(
+        "--from-cache",
+        action="store_true",
+        help="compute nothing: the table from the results already in the cache, the missing scenes listed",
+    )
+    a.add_argument(
+        "--vmax-max",
+        type=float,
+        default=None,
+        metavar="M_S",
+        help="the fit's cut on v_max in m/s (default 0.3, the paper's); every point is fitted too",
+    )
+    options.quiet(a)
+    options.json_output(a)
+    a.set_defaults(func=_lazy("dem_alpha", "run"))
     b.set_defaults(func=_lazy("dem_beverloo", "beverloo"))
     c.set_defaults(func=_lazy("dem_beverloo", "calibrate"))
     p.set_defaults(func=lambda args: p.print_help() or 2)
