@@ -45,6 +45,9 @@ def _result(scene, flux, err, wall_s=600.0, clogged=None):
         "flow_s": 1.0,
         "wall_s": wall_s,
         "threads": 1,
+        "steps": 100_000,
+        "n_grains": 17000,
+        "settle_wall_s": 0.0,
         "packing_fraction_settled": 0.614,
         "clogged_at_s": clogged,
         "vibration": None,
@@ -156,6 +159,7 @@ def test_cli_prints_the_table_alpha_chi2_and_cost_against_the_paper(tmp_path):
     assert "chi2/dof = 0.00" in out  # exact law: no scatter
     assert "against the paper's 21.29 +- 0.91" in out and "sigma)" in out
     assert "cost: 1.17 core-hours for 7 scenes" in out  # 7 × 600 s on one thread each
+    assert "1.19e+10 particle-steps: 0.83 core-hours at 4.0e+06 particle-steps/s a core" in out
 
     j = _cli(tmp_path, "--from-cache", "--json")
     assert j.returncode == 0, j.stderr
@@ -232,7 +236,10 @@ def test_a_failed_scene_is_reported_while_the_table_has_the_others(tmp_path, mon
                 out.append(SceneOutcome(s, label, h, error="RuntimeError: worker lost twice"))
                 continue
             ratio = 1.0 if s.vibration is None else float(physics.dilation_flux_ratio(s.vibration.vmax_m_s, 21.3, D_M))
-            out.append(SceneOutcome(s, label, h, _result(s, PHI0 * ratio, 0.02 * PHI0 * ratio), wall_s=600.0))
+            res = _result(s, PHI0 * ratio, 0.02 * PHI0 * ratio)
+            if s.vibration is None:
+                res["settle_wall_s"] = 100.0  # this one settled the bed: its settle is work done too
+            out.append(SceneOutcome(s, label, h, res, wall_s=600.0))
         return out
 
     monkeypatch.setattr(dem_alpha, "run_sweep", sweep)
@@ -253,3 +260,5 @@ def test_a_failed_scene_is_reported_while_the_table_has_the_others(tmp_path, mon
     assert "vibrated_d0.91_mu0.15_D6.4_v0.5.toml: FAILED: RuntimeError: worker lost twice" in out
     assert "alpha, paper's cut (Γ ≥ 2 and v_max ≤ 0.3 m/s, 4 points): 21.30" in out
     assert "1 scene(s) failed" in err
+    # 6 flows of 100,000 steps and one settle of 0.25 s / 6.745 µs, of 17,000 grains each
+    assert f"{(6 * 100_000 + round(0.25 / 6.745e-6)) * 17000:.3g} particle-steps" in out

@@ -31,7 +31,7 @@ from labflux.analysis.runs import setup_keys
 from labflux.errors import UserError
 from labflux.shipped import scenes_dir
 from labflux.sim.dem.cache import load_cached_result, results_dir
-from labflux.sim.dem.executor import ExecutorOptions, Sweep, load_options, run_sweep
+from labflux.sim.dem.executor import PARTICLE_STEPS_PER_CORE_S, ExecutorOptions, Sweep, load_options, run_sweep
 from labflux.sim.dem.scene import Scene, load_scene
 
 #: The shipped set: the calibrated paper beads' unvibrated scene and its vibrated copies.
@@ -117,6 +117,7 @@ def points_table(rows: list[SceneRow]) -> pd.DataFrame:
                 "flow_s": float(res.get("flow_s", math.nan)),
                 "wall_s": float(res.get("wall_s", math.nan)),
                 "core_h": float(res.get("wall_s", math.nan)) * int(res.get("threads", 1)) / 3600.0,
+                "particle_steps": _particle_steps(r.scene, res),
                 "cached": r.cached,
             }
         )
@@ -126,6 +127,16 @@ def points_table(rows: list[SceneRow]) -> pd.DataFrame:
         return pts
     pts["setup_key"] = setup_keys(pts)
     return pts.sort_values(["vibrated", "vmax_m_s"]).reset_index(drop=True)
+
+
+def _particle_steps(scene: Scene, res: dict) -> float:
+    """The work a result did: its flow's steps × grains, and its settle's when it settled its
+    own bed (a bed from the cache cost it nothing)."""
+    n = float(res.get("n_grains", scene.fill.count or 0))
+    steps = float(res.get("steps", 0))
+    if float(res.get("settle_wall_s", 0.0)) > 0:
+        steps += round(scene.run.settle_s / scene.base_dt())
+    return steps * n
 
 
 def paper_alpha(grain_diameter_m: float) -> tuple[float, float]:
@@ -207,6 +218,9 @@ def fit_report(pts: pd.DataFrame, vmax_max: float | None = DEFAULT_VMAX_MAX_M_S)
             "core_h": float(pts["core_h"].sum()),
             "core_h_now": float(pts.loc[~pts["cached"], "core_h"].sum()),
             "wall_s_longest": float(pts["wall_s"].max()),
+            "particle_steps": float(pts["particle_steps"].sum()),
+            "core_h_quiet": float(pts["particle_steps"].sum()) / PARTICLE_STEPS_PER_CORE_S / 3600.0,
+            "particle_steps_per_core_s": PARTICLE_STEPS_PER_CORE_S,
         },
     }
 
@@ -256,8 +270,13 @@ def format_report(rep: dict, friction: float, missing: list[str]) -> str:
     )
     c = rep["cost"]
     lines.append(
-        f"cost: {c['core_h']:.2f} core-hours for {c['scenes']} scenes (wall x threads, settles included where a scene "
-        f"settled its bed), {c['core_h_now']:.2f} of them computed now; longest scene {c['wall_s_longest']:.0f} s"
+        f"cost: {c['core_h']:.2f} core-hours for {c['scenes']} scenes (wall x threads where they ran, settles included "
+        f"where a scene settled its bed), {c['core_h_now']:.2f} of them computed now; longest scene "
+        f"{c['wall_s_longest']:.0f} s"
+    )
+    lines.append(
+        f"      {c['particle_steps']:.3g} particle-steps: {c['core_h_quiet']:.2f} core-hours at "
+        f"{c['particle_steps_per_core_s']:.1e} particle-steps/s a core (a quiet core, docs/dem.md)"
     )
     for m in missing:
         lines.append(f"not in this table: {m}")
