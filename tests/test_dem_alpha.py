@@ -262,3 +262,24 @@ def test_a_failed_scene_is_reported_while_the_table_has_the_others(tmp_path, mon
     assert "1 scene(s) failed" in err
     # 6 flows of 100,000 steps and one settle of 0.25 s / 6.745 µs, of 17,000 grains each
     assert f"{(6 * 100_000 + round(0.25 / 6.745e-6)) * 17000:.3g} particle-steps" in out
+
+
+def test_a_failed_reference_scene_exits_3_without_a_table(tmp_path, monkeypatch, capsys):
+    from labflux.bench import dem_alpha
+    from labflux.sim.dem.executor import SceneOutcome
+
+    def sweep(sw, options, cache=None, on_outcome=None, on_status=None, settle_cache=None):
+        return [
+            SceneOutcome(s, label, h, error="MemoryError: worker killed")
+            if s.vibration is None
+            else SceneOutcome(s, label, h, _result(s, 0.5 * PHI0, 0.01 * PHI0), wall_s=600.0)
+            for h, (s, label) in sw.scenes.items()
+        ]
+
+    monkeypatch.setattr(dem_alpha, "run_sweep", sweep)
+    args = SimpleNamespace(scenes=[], workers=1, scheduler=None, cluster=None, cache=str(tmp_path), from_cache=False,
+                           vmax_max=None, quiet=True, json=False)
+    assert dem_alpha.run(args) == 3
+    out, err = capsys.readouterr()
+    assert out == ""
+    assert "the unvibrated scene paper_beads/calibration_d0.91_mu0.15_D6.4.toml failed (MemoryError" in err

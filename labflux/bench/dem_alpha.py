@@ -346,9 +346,12 @@ def run(args) -> int:
     ]
     if ref.result is None:
         have = sum(r.result is not None for r in rows)
-        why = f"failed ({ref.error})" if ref.error else "has no result in the result cache yet"
+        if ref.error:  # a scene that failed is not the user's doing: exit 3, as a sweep's failed scene
+            print(f"labflux: the unvibrated scene {ref.label} failed ({ref.error}); no Phi/Phi0", file=sys.stderr)
+            return 3
         raise UserError(
-            f"bench dem alpha: the unvibrated scene {ref.label} {why}; {have} of {len(rows)} scenes have one"
+            f"bench dem alpha: the unvibrated scene {ref.label} has no result in the result cache yet; "
+            f"{have} of {len(rows)} scenes have one"
             + (" (run without --from-cache to compute the rest)" if args.from_cache else "")
         )
     rep = fit_report(points_table(rows), vmax_max)
