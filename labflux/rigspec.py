@@ -171,7 +171,7 @@ class QualitySpec(_Model):
         10.0, gt=1, le=1000, description="a silence between two lines' arrivals of more line periods: flagged"
     )
     timing_lost_fraction: float = Field(
-        0.002, ge=0, le=1, description="more of the balance's lines lost (or merged) than this fraction: flagged"
+        0.02, ge=0, le=1, description="more of the balance's lines lost (or merged) than this fraction: flagged"
     )
     timing_hard_lost_fraction: float = Field(
         0.05, ge=0, le=1, description="more lines lost than this fraction: the link cannot be trusted (hard)"

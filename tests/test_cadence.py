@@ -132,15 +132,17 @@ def test_the_timing_gate_names_what_was_seen_and_is_hard_when_the_fit_cannot_be_
     assert busy.gate == "timing" and not busy.hard
     assert "longest gap between two lines' arrivals was" in busy.text and "line periods" in busy.text
     keep = np.ones(len(sent), bool)
-    keep[np.arange(20, len(sent) - 20, 50)] = False  # 2 % of the lines lost
+    keep[np.arange(20, len(sent) - 20, 50)] = False  # 2 % of the lines lost: the link's business, not flagged
+    assert timing_findings(_dated(sent[keep] + 0.003, m[keep])[2], spec) == []
+    keep[np.arange(45, len(sent) - 20, 100)] = False  # 3 % lost: flagged, not hard
     (lost,) = timing_findings(_dated(sent[keep] + 0.003, m[keep])[2], spec)
-    assert not lost.hard and "24 of 1200 lines lost or merged (2.0 %)" in lost.text
+    assert not lost.hard and "36 of 1200 lines lost or merged (3.0 %)" in lost.text
     # the fit keeps a lost line's mass (the increment over its two intervals): Φ unbiased
     bias, err = _relative_bias(sent[keep], m[keep])
     assert abs(bias) < 3 * err + 1e-4
-    keep[np.arange(20, len(sent) - 20, 15)] = False  # 7.8 % lost in all: a link too sick to trust
+    keep[np.arange(20, len(sent) - 20, 15)] = False  # 8.5 % lost in all: a link too sick to trust
     (sick,) = timing_findings(_dated(sent[keep] + 0.003, m[keep])[2], spec)
-    assert sick.hard and "94 of 1200 lines lost or merged (7.8 %)" in sick.text and "the fit cannot be trusted" in sick.text
+    assert sick.hard and "102 of 1200 lines lost or merged (8.5 %)" in sick.text and "the fit cannot be trusted" in sick.text
     # a balance set to another rate than the rig file's rate_hz
     (rate,) = timing_findings(_dated(3.7 + np.arange(600) * 0.2, m[:600])[2], spec)
     assert rate.hard and "lines lost" in rate.text
