@@ -72,7 +72,18 @@ MODULES: dict[str, tuple[list[str], list[str]]] = {
                "--deselect=tests/test_resume_world.py::test_a_resume_against_the_same_rig_asks_the_emulated_operator_and_goes_on",
                "--deselect=tests/test_resume_world.py::test_the_raw_reading_is_journaled_with_each_repeat_over_an_mt_sics_balance"]),
     "web_guard": (["labflux/web/auth.py", "labflux/web/gate.py", "labflux/web/guard.py", "labflux/web/catalog.py"],
-                  ["tests/test_web.py", "tests/test_web_holds.py"]),
+                  ["tests/test_web.py", "tests/test_web_holds.py",
+                   # ``labflux serve`` in a subprocess: under mutmut's test statistics its trampolines
+                   # fail (mutmut is not configured there: every request is 500), so the clean run fails
+                   *(f"--deselect=tests/{t}" for t in (
+                       "test_web.py::test_the_stream_sends_a_run_again_when_its_folder_changes",
+                       "test_web.py::test_the_server_prints_one_url_and_the_token_file_keeps_it",
+                       "test_web.py::test_bad_input_is_one_line_and_exit_2",
+                       "test_web.py::test_without_the_web_extra_the_command_says_how_to_get_it",
+                       "test_web_holds.py::test_a_token_file_with_less_than_128_bits_is_refused_in_one_line",
+                       "test_web_holds.py::test_idle_connections_without_the_token_are_closed_and_do_not_block_a_token_holder",
+                       "test_web_holds.py::test_a_client_holds_at_most_its_limit_of_live_streams",
+                       "test_web_holds.py::test_serve_allow_operator_says_so_to_the_console_while_it_runs"))]),
     "labtime": (["labflux/protocol/labtime.py"], ["tests/test_labtime.py", "tests/test_planner.py"]),
     "chain": (["labflux/store/chain.py", "labflux/store/standing.py"], ["tests/test_journal_trust.py"]),
     "guardian": (["labflux/safety/guardian.py", "labflux/safety/pulse.py"], ["tests/test_guardian.py"]),

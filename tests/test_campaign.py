@@ -12,6 +12,7 @@ import pytest
 
 import labflux
 from conftest import popen_labflux, run_labflux
+from labflux.errors import UserError
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -200,3 +201,89 @@ def test_the_python_api_runs_a_campaign(tmp_path):
     assert [len(r.summary) for r in done.runs] == [4, 4]
     assert [int(r.summary["n_repeats"].iloc[0]) for r in done.runs] == [1, 2]
     assert done.runs[1].manifest["seed"] == 3
+
+
+# -- the campaign's resume, in process (the runner's decisions, over real runs of the sim rig) -----
+SMALL = (
+    'name = "small"\n[[run]]\nprotocol = "quickstart"\nrepeats = 1\nacquisition_s = 10\n'
+    '[[run]]\nprotocol = "quickstart"\nrepeats = 1\nacquisition_s = 10\nseed = 3\n'
+)
+
+
+def _execute(prepared, *, out, announce):
+    from labflux.running.progress import NullProgress
+    from labflux.running.session import execute_run
+
+    return execute_run(prepared, out=out, announce=announce, progress=NullProgress())
+
+
+def _interrupted_at(index: int, journal_start: bool = True):
+    """An ``execute`` that runs the campaign's runs and is stopped at run ``index``: before it
+    starts (``journal_start``) or after it completed, its folder never journaled (killed between)."""
+    calls = []
+
+    def execute(prepared, *, out, announce):
+        calls.append(prepared)
+        if len(calls) - 1 == index:
+            if journal_start:
+                raise KeyboardInterrupt
+            _execute(prepared, out=out, announce=lambda run_dir: None)
+            raise RuntimeError("killed after the run, before its start was journaled")
+        return _execute(prepared, out=out, announce=announce)
+
+    return execute
+
+
+def test_a_campaign_stopped_at_a_run_says_why_and_how_to_resume_and_resumes_only_what_is_left(tmp_path):
+    from labflux.campaigns.runner import run_campaign
+
+    campaign = _campaign_file(tmp_path, SMALL)
+    said: list[str] = []
+    with pytest.raises(KeyboardInterrupt):
+        run_campaign(campaign, out=tmp_path / "out", execute=_interrupted_at(1), say=said.append)
+    folder = _only_folder(tmp_path / "out")
+    assert said[-1] == f"Campaign stopped at run 1. Resume the campaign with:\n  labflux campaign run {campaign} --resume {folder}"
+    stopped = _events(folder)[-1]
+    assert stopped["event"] == "campaign_stopped" and stopped["index"] == 1 and stopped["why"] == "interrupted"
+    assert (folder / "campaign.toml").read_bytes() == campaign.read_bytes()
+    first = [e["run_dir"] for e in _events(folder) if e["event"] == "run_started"]
+    assert len(first) == 1
+    said.clear()
+    done = run_campaign(campaign, resume=folder, execute=_execute, say=said.append)
+    assert done.status == "complete" and len(done.run_dirs) == 2 and done.run_dirs[0] == folder / first[0]
+    assert f"0. complete already: {folder / first[0]}" in said and said[-1] == f"Campaign complete: 2 runs in {folder}"
+    events = [e["event"] for e in _events(folder)]
+    assert events.count("campaign_resumed") == 1 and events.count("campaign_finished") == 1
+    assert events.count("run_starting") == 3 and len(list((folder / "runs").iterdir())) == 2
+    with pytest.raises(UserError, match="already complete"):
+        run_campaign(campaign, resume=folder, execute=_execute)
+
+
+def test_a_run_that_failed_stops_the_campaign_with_its_error_and_a_run_done_before_its_start_was_journaled_is_kept(
+    tmp_path,
+):
+    from labflux.campaigns.runner import run_campaign
+
+    campaign = _campaign_file(tmp_path, SMALL)
+    with pytest.raises(RuntimeError):
+        run_campaign(campaign, out=tmp_path / "out", execute=_interrupted_at(0, journal_start=False))
+    folder = _only_folder(tmp_path / "out")
+    stopped = _events(folder)[-1]
+    assert stopped["why"] == "RuntimeError: killed after the run, before its start was journaled"
+    (orphan,) = (folder / "runs").iterdir()
+    (folder / "runs" / "not-a-run").mkdir()  # a stray folder beside it is no run of the campaign
+    said: list[str] = []
+    runs_executed = []
+
+    def execute(prepared, *, out, announce):
+        runs_executed.append(prepared.resume_dir)
+        return _execute(prepared, out=out, announce=announce)
+
+    done = run_campaign(campaign, resume=folder, execute=execute, say=said.append)
+    assert done.run_dirs[0] == orphan and len(runs_executed) == 1 and runs_executed[0] is None  # only run 1 ran
+    assert f"0. complete already: {orphan}" in said
+    started = [e for e in _events(folder) if e["event"] in ("run_started", "run_finished") and e["index"] == 0]
+    assert [(e["event"], e.get("run_dir"), e.get("status")) for e in started] == [
+        ("run_started", str(orphan.relative_to(folder)), None),
+        ("run_finished", None, "complete"),
+    ]

@@ -455,3 +455,17 @@ def test_the_server_prints_one_url_and_the_token_file_keeps_it(runs, tmp_path):
         assert second.token == first.token
     finally:
         second.close()
+
+
+def test_a_run_lists_its_files_in_its_folders_and_the_list_changes_when_its_process_ends(runs):
+    from labflux.web.catalog import Catalog, run_files
+
+    catalog = Catalog([runs])
+    (ref,) = catalog.runs()
+    rel = [p.relative_to(ref.path) for p in ref.path.rglob("*") if p.is_file()]
+    on_disk = sorted(str(r) for r in rel if len(r.parts) <= 4 and not any(part.startswith(".") for part in r.parts))
+    listed = run_files(ref)
+    assert listed == on_disk and any(name.startswith("data/") for name in listed)
+    before = catalog.signature()
+    hold_run_lock(ref.path)  # a process running it: the page must hear that it is no longer stopped
+    assert catalog.signature() != before

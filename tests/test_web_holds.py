@@ -10,6 +10,7 @@ backstops, never the measure."""
 from __future__ import annotations
 
 import asyncio
+import math
 import os
 import shutil
 import socket
@@ -416,3 +417,155 @@ def test_serve_allow_operator_says_so_to_the_console_while_it_runs(runs):
         assert not web_can_confirm(run_dir)  # read-only: it cannot take the step
     finally:
         plain.close()
+
+
+# -- the connection guard's bookkeeping, in process (what the real server above relies on) ------
+class _Conn:
+    """A connection as the server's protocol reports it: closed when the guard says so."""
+
+    def __init__(self, port: int, host: str = "10.0.0.1"):
+        self.client, self.closes = (host, port), 0
+
+    def close(self) -> None:
+        self.closes += 1
+
+
+def _open(guard, port: int, host: str = "10.0.0.1") -> tuple[_Conn, bool]:
+    conn = _Conn(port, host)
+    return conn, guard.opened(conn, conn.client, conn.close)
+
+
+def test_a_full_server_closes_the_oldest_connection_without_the_token_and_refuses_only_when_all_hold_it():
+    from labflux.web.guard import ConnectionGuard
+
+    guard = ConnectionGuard(max_connections=3)
+    a, _ = _open(guard, 1)
+    b, _ = _open(guard, 2)
+    c, _ = _open(guard, 3)
+    guard.authenticated(a.client)  # the oldest showed the token: it stays
+    d, ok = _open(guard, 4)
+    assert ok and (a.closes, b.closes, c.closes) == (0, 1, 0)  # the oldest without the token made room
+    assert guard.open_connections() == (3, 1) and guard.counts["evicted"] == 1
+    guard.authenticated(c.client)
+    guard.authenticated(d.client)
+    e, ok = _open(guard, 5)
+    assert not ok and e.closes == 0 and guard.counts["refused"] == 1  # every open one holds the token: 503
+    assert guard.open_connections() == (3, 3) and (a.closes, c.closes, d.closes) == (0, 0, 0)
+    guard.closed(a)  # one leaves: the next one is let in
+    f, ok = _open(guard, 6)
+    assert ok and guard.open_connections() == (3, 2)
+    guard.authenticated(b.client)  # a closed connection's address showing the token later changes nothing
+    assert guard.open_connections() == (3, 2)
+    with pytest.raises(ValueError):
+        ConnectionGuard(max_connections=0)
+    with pytest.raises(ValueError):
+        ConnectionGuard(max_streams_per_client=0)
+    assert ConnectionGuard(max_connections=1, max_streams_per_client=1).max_connections == 1
+
+
+def test_a_connection_without_the_token_is_closed_at_its_deadline_and_one_with_it_stays():
+    from labflux.web.guard import FIRST_REQUEST_S, ConnectionGuard
+
+    guard = ConnectionGuard()
+    assert guard.first_request_s == FIRST_REQUEST_S == 5.0
+    idle, _ = _open(guard, 1)
+    holder, _ = _open(guard, 2)
+    guard.authenticated(holder.client)
+    guard.authenticated(None)  # a connection with no address: nothing to mark
+    guard.expire(idle)
+    guard.expire(holder)
+    assert (idle.closes, holder.closes) == (1, 0) and guard.counts["expired"] == 1
+    assert guard.open_connections() == (1, 1)
+    guard.expire(idle)  # already gone: not closed twice
+    assert idle.closes == 1 and guard.counts["expired"] == 1
+    # the same address and port reused by a new connection: the old one's close leaves it be
+    again, _ = _open(guard, 1)
+    guard.closed(idle)
+    guard.authenticated(again.client)
+    assert guard.open_connections() == (2, 2)
+
+
+def test_live_streams_are_counted_per_address_and_each_given_back_once():
+    from labflux.web.guard import MAX_STREAMS_PER_CLIENT, ConnectionGuard
+
+    assert ConnectionGuard().max_streams_per_client == MAX_STREAMS_PER_CLIENT == 16
+    guard = ConnectionGuard(max_streams_per_client=2)
+    first = guard.stream_opened(("10.0.0.1", 1))
+    second = guard.stream_opened(("10.0.0.1", 2))
+    assert first is not None and second is not None and guard.streams("10.0.0.1") == 2
+    assert guard.stream_opened(("10.0.0.1", 3)) is None and guard.counts["streams_refused"] == 1
+    other = guard.stream_opened(("10.0.0.2", 1))  # another address has its own limit
+    assert other is not None and guard.streams("10.0.0.2") == 1
+    first.release()
+    first.release()  # given back once, however often called
+    assert guard.streams("10.0.0.1") == 1
+    assert guard.stream_opened(("10.0.0.1", 4)) is not None and guard.streams("10.0.0.1") == 2
+    other.release()
+    assert guard.streams("10.0.0.2") == 0 and "10.0.0.2" not in guard._streams
+
+
+# -- the token's entropy, the refusals' connection, the body's checks, in process -----------------
+def test_a_token_s_entropy_counts_its_alphabet_and_a_patterned_one_its_patterns():
+    from labflux.web.auth import new_token, token_entropy_bits
+
+    assert token_entropy_bits("") == 0.0
+    assert token_entropy_bits("3f9a0c7be1d45268a9f0b3c71e5d2a84") == pytest.approx(128.0)  # 32 hex digits
+    assert token_entropy_bits("3F9A0C7BE1D45268A9F0B3C71E5D2A84") == pytest.approx(128.0)
+    letters_digits = "k3x9q2m7w1z8r4t6y0p5vbnhgjusoiaeldcf"  # lower case and digits: 36 symbols
+    assert token_entropy_bits(letters_digits) == pytest.approx(36 * math.log2(36))
+    assert token_entropy_bits(letters_digits.upper()) == pytest.approx(36 * math.log2(36))
+    assert token_entropy_bits(new_token()) > 250  # 43 of 64 symbols: about 258
+    # patterned: the Shannon entropy of its characters or of its steps, whichever is less
+    assert token_entropy_bits("a" * 40) == 0.0
+    h = -(20 / 39) * math.log2(20 / 39) - (19 / 39) * math.log2(19 / 39)  # steps +1 twenty times, -1 nineteen
+    assert token_entropy_bits("ab" * 20) == pytest.approx(40 * h)
+    assert token_entropy_bits("abc" * 12) == pytest.approx(36 * min(math.log2(3), _h([24, 11])))  # steps +1, +1, -2
+
+
+def _h(counts) -> float:
+    n = sum(counts)
+    return -sum(c / n * math.log2(c / n) for c in counts)
+
+
+@pytest.mark.parametrize("weak", ["a" * 40, "password" * 5, "abcdefghijklmnopqrstuvwxyzABCDEFGHIJ", "0123456789" * 4])
+def test_a_weak_token_file_is_refused_naming_its_bits(tmp_path, weak):
+    from labflux.errors import UserError
+    from labflux.web.auth import load_or_create_token
+
+    path = tmp_path / "token"
+    path.write_text(weak + "\n")
+    path.chmod(0o600)
+    with pytest.raises(UserError, match=r"too easy to guess \(about \d+ bits, 128 needed\)"):
+        load_or_create_token(path)
+
+
+def test_a_refused_request_closes_its_connection_and_a_body_that_is_not_utf8_or_json_is_400(runs):
+    run_id = next(runs.iterdir()).name
+    url = f"/api/runs/{run_id}/operator"
+    with _client(runs, allow_operator=True) as client:
+        res = client.get(f"/api/runs?token=bad&token={TOKEN}", follow_redirects=False)
+        assert res.status_code == 400 and res.headers["connection"] == "close"
+        res = client.post(url, headers={**BEARER, "Content-Length": "5000"}, content=b"{}" + b" " * 4998)
+        assert res.status_code == 413 and res.headers["connection"] == "close"
+        res = client.post(url, headers=BEARER, content=b'{"wait": "\xff\xfe"}')
+        assert res.status_code == 400 and res.json()["error"] == "the body is not UTF-8"
+        res = client.post(url, headers=BEARER, content=b'{"wait": 0')
+        assert res.status_code == 400 and res.json()["error"] == "the body is not JSON"
+        # brackets and escaped quotes inside a string are no nesting: the step check answers
+        res = client.post(url, headers=BEARER, content=b'{"wait": 0, "x": "\\"' + b"[" * 20 + b'\\\\"}')
+        assert res.status_code == 409
+
+
+def test_a_request_with_the_token_lets_its_connection_stay_when_the_server_is_full(runs):
+    from labflux.web.guard import ConnectionGuard
+
+    guard = ConnectionGuard(max_connections=2)
+    app = create_app([runs], TOKEN, 8765, False, guard)
+    with TestClient(app, base_url="http://127.0.0.1:8765") as client:
+        held, idle = _Conn(50000, "testclient"), _Conn(50001, "testclient")
+        assert guard.opened(held, held.client, held.close) and guard.opened(idle, idle.client, idle.close)
+        assert client.get("/api/runs").status_code == 401 and guard.open_connections() == (2, 0)
+        assert client.get("/api/runs", headers=BEARER).status_code == 200  # the test client is port 50000
+        assert guard.open_connections() == (2, 1)
+        newcomer, _ = _open(guard, 50002)
+        assert (held.closes, idle.closes) == (0, 1)  # room made by closing the one without the token

@@ -274,3 +274,105 @@ def test_opening_another_person_s_address_in_the_same_browser_signs_in_as_them(t
         assert client.get("/api/me").json()["name"] == "ada"
         # a header and a cookie that differ are still two values: refused
         assert client.get("/api/me", headers=_bearer(observer)).status_code == 400
+
+
+# -- the users file and the book of tokens, in process (what the commands and the server above use) ---
+def _write_json(path: Path, data) -> None:
+    path.write_text(data if isinstance(data, str) else json.dumps(data))
+    path.chmod(0o600)
+
+
+def test_the_users_file_keeps_one_hash_a_user_and_is_replaced_whole(tmp_path):
+    from labflux.errors import UserError
+    from labflux.web import users
+
+    path = tmp_path / "conf" / "users.json"
+    assert users.read_users(path) == [] and users.list_users(path) == []
+    token = users.add_user(path, "ada", "operator")
+    (kept,) = users.read_users(path)
+    assert kept["name"] == "ada" and kept["role"] == "operator" and kept["sha256"] == users.token_hash(token)
+    assert kept["sha256"] == hashlib.sha256(token.encode()).hexdigest() and token not in path.read_text()
+    assert json.loads(path.read_text())["schema"] == users.USERS_SCHEMA == 1
+    assert len(kept["created_utc"]) == 20 and kept["created_utc"].endswith("Z")
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600 and stat.S_IMODE(path.parent.stat().st_mode) == 0o700
+    with pytest.raises(UserError, match="--add-user ada: already in"):
+        users.add_user(path, "ada", "admin")
+    other = users.add_user(path, "bob", "admin")
+    assert other != token and users.list_users(path) == [("ada", "operator"), ("bob", "admin")]
+    users.remove_user(path, "ada")
+    assert users.list_users(path) == [("bob", "admin")]
+    with pytest.raises(UserError, match="--remove-user ada: no such user"):
+        users.remove_user(path, "ada")
+    assert [p.name for p in path.parent.iterdir()] == ["users.json"]  # written aside, then renamed
+    for name in ("a" * 64, "A.b_c-9"):
+        assert users.check_name(name) == name
+    for bad in ("a" * 65, "-x", ".x", "", "a/b", users.SHARED):
+        with pytest.raises(UserError, match="a name is 1-64 of"):
+            users.check_name(bad)
+    with pytest.raises(UserError, match="'shared' is the server's own token"):
+        users.check_name("shared")
+    with pytest.raises(UserError, match="--role 'root': must be one of observer, operator, admin"):
+        users.check_role("root")
+
+
+@pytest.mark.parametrize(
+    "content, says",
+    [
+        ("not json", "not a labflux users file"),
+        ({"schema": 2, "users": []}, "schema 1 with a list of users"),
+        ({"schema": 1, "users": {}}, "schema 1 with a list of users"),
+        ([], "schema 1 with a list of users"),
+        ({"schema": 1, "users": [{"name": "x", "role": "king", "sha256": "0" * 64}]}, "a user entry is damaged"),
+        ({"schema": 1, "users": [{"name": "x", "role": "admin", "sha256": "0" * 63}]}, "a user entry is damaged"),
+        ({"schema": 1, "users": [{"name": "x", "role": "admin", "sha256": "G" * 64}]}, "a user entry is damaged"),
+        ({"schema": 1, "users": [{"name": 7, "role": "admin", "sha256": "0" * 64}]}, "a user entry is damaged"),
+        ({"schema": 1, "users": [{"name": "x", "role": "admin", "sha256": 7}]}, "a user entry is damaged"),
+        ({"schema": 1, "users": ["x"]}, "a user entry is damaged"),
+    ],
+)
+def test_a_damaged_users_file_is_refused_in_one_line(tmp_path, content, says):
+    from labflux.errors import UserError
+    from labflux.web import users
+
+    path = tmp_path / "users.json"
+    _write_json(path, content)
+    with pytest.raises(UserError, match=says) as refused:
+        users.read_users(path)
+    assert str(refused.value).startswith(f"--users-file {path}: ") and "\n" not in str(refused.value)
+
+
+def test_a_users_file_that_is_a_link_or_a_folder_is_refused(tmp_path):
+    from labflux.errors import UserError
+    from labflux.web import users
+
+    real = tmp_path / "real.json"
+    _write_json(real, {"schema": 1, "users": []})
+    (tmp_path / "link.json").symlink_to(real)
+    (tmp_path / "folder.json").mkdir()
+    for name in ("link.json", "folder.json"):
+        with pytest.raises(UserError, match="not a regular file"):
+            users.read_users(tmp_path / name)
+    assert users.read_users(real) == []
+
+
+def test_the_book_knows_the_shared_token_and_each_user_and_reads_the_file_again_when_it_changes(tmp_path):
+    from labflux.web import users
+
+    path = tmp_path / "users.json"
+    ada = users.add_user(path, "ada", "operator")
+    book = users.UserBook(SHARED_TOKEN, path=path)
+    assert book.who(None) is None and book.who("") is None and book.who("x" * 43) is None
+    assert book.who(SHARED_TOKEN) == users.Identity("shared", "observer")
+    assert book.who(ada) == users.Identity("ada", "operator") and book.roles() == {"observer", "operator"}
+    bob = users.add_user(path, "bob", "admin")  # added while serving: known at once
+    assert book.who(bob) == users.Identity("bob", "admin")
+    path.write_text("damaged")  # damaged while serving: the users read last stay
+    assert book.who(ada) == users.Identity("ada", "operator")
+    assert users.UserBook(SHARED_TOKEN, "operator").who(SHARED_TOKEN) == users.Identity("shared", "operator")
+    assert users.UserBook(SHARED_TOKEN).who(ada) is None  # no users file: the shared token alone
+    observer, operator, admin = (users.Identity("x", r) for r in users.ROLES)
+    assert not any(observer.may(a) for a in (users.CONFIRM, users.STOP, users.START, users.RESUME))
+    assert operator.may(users.CONFIRM) and operator.may(users.STOP)
+    assert not operator.may(users.START) and not operator.may(users.RESUME)
+    assert all(admin.may(a) for a in (users.CONFIRM, users.STOP, users.START, users.RESUME))
+    assert not users.Identity("x", "king").may(users.CONFIRM)

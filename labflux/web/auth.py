@@ -103,7 +103,8 @@ def token_entropy_bits(token: str) -> float:
         for x in symbols:
             counts[x] = counts.get(x, 0) + 1
         n = sum(counts.values())
-        return -sum(c / n * math.log2(c / n) for c in counts.values()) if n else 0.0
+        # max: one symbol gives -0.0, said "about -0 bits"
+        return max(0.0, -sum(c / n * math.log2(c / n) for c in counts.values())) if n else 0.0
 
     return len(token) * min(per_symbol(codes), per_symbol(steps) if steps else 0.0)
 
