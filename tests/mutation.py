@@ -87,7 +87,14 @@ MODULES: dict[str, tuple[list[str], list[str]]] = {
     "labtime": (["labflux/protocol/labtime.py"], ["tests/test_labtime.py", "tests/test_planner.py"]),
     "chain": (["labflux/store/chain.py", "labflux/store/standing.py"], ["tests/test_journal_trust.py"]),
     "guardian": (["labflux/safety/guardian.py", "labflux/safety/pulse.py"], ["tests/test_guardian.py"]),
-    "campaign": (["labflux/campaigns/runner.py", "labflux/campaigns/journal.py"], ["tests/test_campaign.py"]),
+    # the in-process tests only: ``labflux campaign run`` in a subprocess records no test statistics
+    # for mutmut, so those tests (whole campaigns, minutes) are never picked for a mutant
+    "campaign": (["labflux/campaigns/runner.py", "labflux/campaigns/journal.py"],
+                 [f"tests/test_campaign.py::{t}" for t in (
+                     "test_the_python_api_runs_a_campaign",
+                     "test_a_campaign_stopped_at_a_run_says_why_and_how_to_resume_and_resumes_only_what_is_left",
+                     "test_a_run_that_failed_stops_the_campaign_with_its_error_and_a_run_done_before_its_start_was_journaled_is_kept",
+                     "test_a_torn_last_line_of_the_campaign_journal_is_kept_aside")]),
     "roles": (["labflux/web/users.py"], ["tests/test_web_roles.py"]),
 }
 

@@ -469,3 +469,13 @@ def test_a_run_lists_its_files_in_its_folders_and_the_list_changes_when_its_proc
     before = catalog.signature()
     hold_run_lock(ref.path)  # a process running it: the page must hear that it is no longer stopped
     assert catalog.signature() != before
+
+
+def test_serving_no_folder_is_refused_in_one_line(tmp_path):
+    from labflux.errors import UserError
+    from labflux.web.catalog import Catalog
+
+    with pytest.raises(UserError, match="^no folder of runs to serve$"):
+        Catalog([])
+    with pytest.raises(UserError, match="no such folder of runs"):
+        Catalog([tmp_path / "nosuch"])

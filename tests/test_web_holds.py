@@ -543,6 +543,9 @@ def test_a_refused_request_closes_its_connection_and_a_body_that_is_not_utf8_or_
     run_id = next(runs.iterdir()).name
     url = f"/api/runs/{run_id}/operator"
     with _client(runs, allow_operator=True) as client:
+        res = client.get("/api/runs")  # no token: 401, the connection closed, how to sign in said
+        assert res.status_code == 401 and res.headers["connection"] == "close"
+        assert res.headers["www-authenticate"] == 'Bearer realm="labflux"' and res.headers["x-frame-options"] == "DENY"
         res = client.get(f"/api/runs?token=bad&token={TOKEN}", follow_redirects=False)
         assert res.status_code == 400 and res.headers["connection"] == "close"
         res = client.post(url, headers={**BEARER, "Content-Length": "5000"}, content=b"{}" + b" " * 4998)
