@@ -112,6 +112,9 @@ def test_the_users_file_defaults_beside_the_token_file_else_the_config_folder(tm
     assert users.default_users_file(tmp_path / "t.token") == tmp_path.resolve() / users.USERS_FILE_NAME
     monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path / "xdg"))
     assert users.default_users_file() == tmp_path / "xdg" / "labflux" / users.USERS_FILE_NAME
+    monkeypatch.delenv("XDG_CONFIG_HOME")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert users.default_users_file() == tmp_path / "home" / ".config" / "labflux" / users.USERS_FILE_NAME
 
 
 # -- what each role may do --------------------------------------------------------------------------
@@ -307,8 +310,9 @@ def test_the_users_file_keeps_one_hash_a_user_and_is_replaced_whole(tmp_path):
     for name in ("a" * 64, "A.b_c-9"):
         assert users.check_name(name) == name
     for bad in ("a" * 65, "-x", ".x", "", "a/b", users.SHARED):
-        with pytest.raises(UserError, match="a name is 1-64 of"):
+        with pytest.raises(UserError, match="a name is 1-64 of") as refused:
             users.check_name(bad)
+        assert ("the server's own token" in str(refused.value)) == (bad == users.SHARED)
     with pytest.raises(UserError, match="'shared' is the server's own token"):
         users.check_name("shared")
     with pytest.raises(UserError, match="--role 'root': must be one of observer, operator, admin"):
@@ -339,6 +343,20 @@ def test_a_damaged_users_file_is_refused_in_one_line(tmp_path, content, says):
     with pytest.raises(UserError, match=says) as refused:
         users.read_users(path)
     assert str(refused.value).startswith(f"--users-file {path}: ") and "\n" not in str(refused.value)
+
+
+@pytest.mark.parametrize("mode", [0o640, 0o604, 0o620, 0o660])
+def test_a_users_file_others_may_read_or_write_is_refused_naming_its_mode(tmp_path, mode):
+    from labflux.errors import UserError
+    from labflux.web import users
+
+    path = tmp_path / "users.json"
+    users.add_user(path, "ada", "observer")
+    path.chmod(mode)
+    with pytest.raises(UserError, match=f"others may read it \\(mode {mode:o}\\); chmod 600 it"):
+        users.read_users(path)
+    path.chmod(0o600)
+    assert users.list_users(path) == [("ada", "observer")]
 
 
 def test_a_users_file_that_is_a_link_or_a_folder_is_refused(tmp_path):
