@@ -287,3 +287,140 @@ def test_a_run_that_failed_stops_the_campaign_with_its_error_and_a_run_done_befo
         ("run_started", str(orphan.relative_to(folder)), None),
         ("run_finished", None, "complete"),
     ]
+
+
+def test_a_run_stopped_in_its_folder_is_resumed_in_that_folder_and_the_campaign_s_journal_names_its_runs(tmp_path):
+    from datetime import datetime
+
+    from labflux.campaigns.runner import run_campaign
+
+    campaign = _campaign_file(tmp_path, SMALL)
+    calls = []
+
+    def stopped_in_its_folder(prepared, *, out, announce):
+        calls.append(prepared)
+        if len(calls) < 2:
+            return _execute(prepared, out=out, announce=announce)
+
+        from labflux.running.progress import NullProgress
+        from labflux.running.session import execute_run
+
+        class CtrlC(NullProgress):
+            def repeat_done(self, point, repeat, flux_kg_s):
+                raise KeyboardInterrupt  # Ctrl-C after the run's first repeat
+
+        return execute_run(prepared, out=out, announce=announce, progress=CtrlC())
+
+    with pytest.raises(KeyboardInterrupt):
+        run_campaign(campaign, out=tmp_path / "out", execute=stopped_in_its_folder)
+    folder = _only_folder(tmp_path / "out")
+    started = {e["index"]: e["run_dir"] for e in _events(folder) if e["event"] == "run_started"}
+    assert sorted(started) == [0, 1]
+    resumed = []
+
+    def execute(prepared, *, out, announce):
+        resumed.append(prepared.resume_dir)
+        return _execute(prepared, out=out, announce=announce)
+
+    done = run_campaign(campaign, resume=folder, execute=execute)
+    assert resumed == [folder / started[1]] and done.run_dirs == [folder / started[0], folder / started[1]]
+    assert len(list((folder / "runs").iterdir())) == 2  # resumed in its folder, never started again
+    events = _events(folder)
+    assert events[-1]["event"] == "campaign_finished" and events[-1]["runs"] == [started[0], started[1]]
+    first = events[0]
+    assert first["event"] == "campaign_started" and first["name"] == "small" and first["source"] == str(campaign)
+    assert first["runs"] == ["quickstart", "quickstart"] and len(first["sha256"]) == 64
+    assert all(datetime.fromisoformat(e["utc"]).tzinfo is not None for e in events)
+
+
+def test_a_campaign_s_rig_file_beside_it_is_the_rig_its_runs_are_prepared_on(tmp_path):
+    from labflux.campaigns.runner import Campaign
+
+    (tmp_path / "rigs").mkdir()
+    (tmp_path / "rigs" / "bench.toml").write_text("[uncertainty]\nhole_diameter_tolerance_mm = 0.0\n")
+    campaign = Campaign.load(_campaign_file(tmp_path, 'name = "x"\nrig = "rigs/bench.toml"\n' + SMALL.split("\n", 1)[1]))
+    assert campaign.rig == str((tmp_path / "rigs" / "bench.toml").resolve())
+    prepared = campaign.prepare(campaign.entries[0])
+    assert prepared.backend.spec.uncertainty.hole_diameter_tolerance_mm == 0.0
+    default = Campaign.load(_campaign_file(tmp_path, SMALL, "plain.toml"))
+    assert default.rig is None and default.prepare(default.entries[0]).backend.spec.uncertainty.hole_diameter_tolerance_mm > 0
+
+
+def test_the_dry_run_in_process_says_each_run_the_campaign_its_visits_and_their_summary(tmp_path):
+    from labflux.campaigns.runner import Campaign, campaign_timetable, dry_run
+
+    text = PAPER + '\n[visits]\nbatch = true\nhours = "08:00-20:00"\nstart = "08:00"\n'
+    said: list[str] = []
+    dry_run(_campaign_file(tmp_path, text), said.append)
+    table = campaign_timetable(Campaign.load(tmp_path / "campaign.toml"))
+    assert table.visits_summary and said[-2] == table.visits_summary and said[-1].startswith("Dry run: nothing")
+    assert said[: len(table.run_lines)] == table.run_lines and "Timetable of visits:" in said
+    fig3 = table.run_lines[2]
+    as_needed, batched = (int(fig3.split("visits ")[1].split(" as needed")[0]), int(fig3.split(", ")[-1].split()[0]))
+    assert fig3.startswith("2. fig3_frequency_sweep") and batched < as_needed
+    assert table.campaign_line.startswith("Campaign paper: 3 runs, ")
+    assert table.to_json() == {"schema": 1, "runs": table.run_lines, "campaign": table.campaign_line,
+                               "visits": table.visit_lines, "summary": table.visits_summary}
+    quiet = campaign_timetable(Campaign.load(_campaign_file(tmp_path, SMALL, "small.toml")))
+    if not quiet.visit_lines:  # no visit planned: no summary, null in the page's JSON
+        assert quiet.to_json()["summary"] is None
+
+
+def test_a_campaign_writes_its_timetable_and_each_campaign_gets_its_own_folder(tmp_path):
+    import re
+
+    from labflux.campaigns.runner import Campaign, _new_folder, campaign_timetable, run_campaign
+
+    campaign = _campaign_file(tmp_path, SMALL)
+    done = run_campaign(campaign, out=tmp_path / "out", execute=_execute)
+    table = json.loads((done.path / "timetable.json").read_text())
+    now = campaign_timetable(Campaign.load(campaign)).to_json()  # its clock starts now: times may differ
+    assert (table["schema"], table["runs"], table["campaign"]) == (now["schema"], now["runs"], now["campaign"])
+    assert len(table["visits"]) == len(now["visits"]) > 1 and table["summary"].split(":")[0] == now["summary"].split(":")[0]
+    assert re.fullmatch(r"small-\d{8}-\d{6}", done.path.name)
+    again = _new_folder(tmp_path / "out", "small")  # the same out folder, maybe the same second
+    assert again != done.path and again.parent == tmp_path / "out"
+    assert re.fullmatch(r"small-\d{8}-\d{6}(-\d+)?", again.name)
+
+
+def test_the_campaign_s_end_is_told_to_the_rig_s_notify_channels(tmp_path, monkeypatch):
+    from types import SimpleNamespace
+
+    import labflux.running.notify as notify
+    from labflux.campaigns.runner import Campaign, _tell_the_end
+
+    told = []
+
+    class Recorder:
+        def __init__(self, store, spec):
+            told.append(("opened", spec))
+
+        def tell(self, title, body):
+            told.append((title, body))
+
+        def close(self):
+            told.append("closed")
+
+    monkeypatch.setattr(notify, "Notifications", Recorder)
+    campaign = Campaign.load(_campaign_file(tmp_path, SMALL))
+    channels = SimpleNamespace(urls=["json://localhost"])
+    _tell_the_end(campaign, tmp_path / "folder", 2, SimpleNamespace(notify=channels))
+    assert told == [("opened", channels), ("campaign small complete", f"2 runs in {tmp_path / 'folder'}"), "closed"]
+    told.clear()
+    _tell_the_end(campaign, tmp_path / "folder", 2, SimpleNamespace(notify=SimpleNamespace(urls=[])))
+    assert told == []  # no channel: nothing opened
+
+
+def test_a_damaged_line_of_the_campaign_journal_is_named(tmp_path):
+    from labflux.campaigns.journal import CampaignEvent, CampaignJournal
+    from labflux.errors import DataError
+
+    journal = CampaignJournal(tmp_path)
+    journal.append(CampaignEvent.STARTED, name="x", sha256="0")
+    with open(journal.path, "a") as f:
+        f.write("not json\n")
+    with pytest.raises(DataError, match=r"campaign.jsonl: line 2 is not JSON: the campaign journal is damaged"):
+        journal.events()
+    journal.path.write_text('{"event": "campaign_started"}\n[1, 2]\n')
+    with pytest.raises(DataError, match=r"campaign.jsonl: line 2 is not a campaign event"):
+        journal.state()
