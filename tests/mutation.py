@@ -86,7 +86,15 @@ MODULES: dict[str, tuple[list[str], list[str]]] = {
                        "test_web_holds.py::test_serve_allow_operator_says_so_to_the_console_while_it_runs"))]),
     "labtime": (["labflux/protocol/labtime.py"], ["tests/test_labtime.py", "tests/test_planner.py"]),
     "chain": (["labflux/store/chain.py", "labflux/store/standing.py"], ["tests/test_journal_trust.py"]),
-    "guardian": (["labflux/safety/guardian.py", "labflux/safety/pulse.py"], ["tests/test_guardian.py"]),
+    # the guardian's tests over fakes and live sleepers; the five whole runs over the emulated bench
+    # start the guardian in a subprocess of a subprocess: never picked for a mutant (docs/testing.md)
+    "guardian": (["labflux/safety/guardian.py", "labflux/safety/pulse.py"],
+                 ["tests/test_guardian.py", *(f"--deselect=tests/test_guardian.py::{t}" for t in (
+                     "test_kill_9_of_a_hardware_run_leaves_the_output_confirmed_off_by_the_guardian",
+                     "test_a_run_that_ends_with_the_output_off_ends_its_guardian_with_nothing_done",
+                     "test_a_generator_that_comes_back_after_the_reconnect_window_is_switched_off_by_the_guardian",
+                     "test_a_persons_stop_ends_the_guardian_and_it_never_says_off_unconfirmed",
+                     "test_kill_9_of_instrument_shaker_set_leaves_the_output_confirmed_off_by_its_guardian"))]),
     # the in-process tests only: ``labflux campaign run`` in a subprocess records no test statistics
     # for mutmut, so those tests (whole campaigns, minutes) are never picked for a mutant
     "campaign": (["labflux/campaigns/runner.py", "labflux/campaigns/journal.py"],

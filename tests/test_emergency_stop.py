@@ -400,3 +400,22 @@ def test_bad_input_to_the_python_emergency_stop_is_one_line(tmp_path):
         with pytest.raises(labflux.UserError) as err:
             call()
         assert len(str(err.value).splitlines()) == 1 and expected in str(err.value)
+
+
+def test_a_listener_names_its_run_and_its_log_says_who_asked_and_why_its_off_failed(tmp_path, monkeypatch, caplog):
+    monkeypatch.setenv("LABFLUX_LOCK_DIR", str(tmp_path / "locks"))
+
+    def off_fails():
+        raise RuntimeError("the link is busy")
+
+    run_dir = tmp_path / "run"
+    listener = stop_mod.StopListener(lambda request: None, off_fails, run_dir=run_dir, grace_s=0.1, poll_s=0.02)
+    with caplog.at_level("WARNING", logger=stop_mod.log.name):
+        listener.start()
+        try:
+            outcome = stop_mod.ask_to_stop(os.getpid(), "a test", answer_s=5, finish_s=0.5)
+        finally:
+            listener.close()
+    assert outcome.answered and outcome.state is None and outcome.run_dir == str(run_dir)  # never a guess
+    assert f"stop requested by process {os.getpid()}: a test" in caplog.text
+    assert "stop request: switching the output off failed: the link is busy" in caplog.text
