@@ -419,3 +419,24 @@ def test_a_listener_names_its_run_and_its_log_says_who_asked_and_why_its_off_fai
     assert outcome.answered and outcome.state is None and outcome.run_dir == str(run_dir)  # never a guess
     assert f"stop requested by process {os.getpid()}: a test" in caplog.text
     assert "stop request: switching the output off failed: the link is busy" in caplog.text
+
+
+def test_a_port_whose_lock_names_no_process_is_said_so_and_a_port_that_cannot_open_is_unknown(tmp_path):
+    import socket
+
+    from labflux.drivers.errors import PortInUse
+    from labflux.safety.emergency import OffReport, _past_the_holder
+
+    with socket.socket() as s:  # a port nothing listens on once closed
+        s.bind(("127.0.0.1", 0))
+        port = f"tcp://127.0.0.1:{s.getsockname()[1]}"
+    from labflux.backends.hardware_config import GeneratorConfig
+
+    section = GeneratorConfig(port=port, timeout_s=0.2)
+    busy = PortInUse(f"{port} is held")
+    busy.holder = {"command": "run"}  # a lock file that names no process
+    report = OffReport()
+    assert _past_the_holder(section, busy, report, 0.2, 0.2, "a test") is None
+    assert report.lines[0] == f"{port}: held by a labflux process the lock file does not name; sending the off over the port past its lock"
+    assert "the output state is UNKNOWN; switch the amplifier off by hand" in report.lines[-1]
+    assert report.state == "unknown" and report.holder_pid is None
