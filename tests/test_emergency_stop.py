@@ -440,3 +440,9 @@ def test_a_port_whose_lock_names_no_process_is_said_so_and_a_port_that_cannot_op
     assert report.lines[0] == f"{port}: held by a labflux process the lock file does not name; sending the off over the port past its lock"
     assert "the output state is UNKNOWN; switch the amplifier off by hand" in report.lines[-1]
     assert report.state == "unknown" and report.holder_pid is None
+    gone = 2**22 + 7  # no such process
+    busy.holder = {"pid": gone, "command": "run"}
+    report = OffReport()
+    assert _past_the_holder(section, busy, report, 0.2, 0.2, "a test") is None
+    assert report.lines[:2] == [f"{port}: held by labflux process {gone} (run); asking it to stop", f"process {gone} is gone"]
+    assert report.holder_pid == gone and "UNKNOWN" in report.lines[-1]
