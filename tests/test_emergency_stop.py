@@ -446,3 +446,41 @@ def test_a_port_whose_lock_names_no_process_is_said_so_and_a_port_that_cannot_op
     assert _past_the_holder(section, busy, report, 0.2, 0.2, "a test") is None
     assert report.lines[:2] == [f"{port}: held by labflux process {gone} (run); asking it to stop", f"process {gone} is gone"]
     assert report.holder_pid == gone and "UNKNOWN" in report.lines[-1]
+
+
+def test_the_guardian_s_off_leaves_a_port_another_process_holds_and_a_holder_that_answered_gets_its_time(monkeypatch):
+    from labflux.backends.hardware_config import GeneratorConfig
+    from labflux.drivers.errors import DriverError, PortInUse
+    from labflux.safety import emergency
+
+    opened = []
+
+    def held(section, take_lock=True):
+        opened.append(take_lock)
+        if not take_lock:
+            raise DriverError("connection refused")
+        busy = PortInUse(f"{section.port} is held")
+        busy.holder = {"pid": 4242, "command": "run"}
+        raise busy
+
+    monkeypatch.setattr(emergency, "_open", held)
+    section = GeneratorConfig(port="tcp://127.0.0.1:9", timeout_s=0.2)
+    report = emergency.generator_off(section, leave_holder=True)
+    assert report.held_by == 4242 and report.state == "unknown"
+    assert report.lines == ["tcp://127.0.0.1:9: held by labflux process 4242 (run)"] and opened == [True]
+    opened.clear()
+    report = emergency.generator_off(section, answer_s=0.2, holder_answered=True)  # it answered: it may let go
+    assert opened[0] is True and opened.count(True) > 1 and opened[-1] is False  # tried again, then past its lock
+    assert report.lines[0] == "tcp://127.0.0.1:9: still held by labflux process 4242, which answered: waiting for it to let go"
+    assert report.lines[1] == "process 4242 still holds tcp://127.0.0.1:9: sending the off over the port past its lock"
+    assert report.state == "unknown" and "UNKNOWN" in report.lines[-1]
+
+
+def test_a_stop_listener_left_open_never_keeps_python_from_ending(tmp_path, monkeypatch):
+    monkeypatch.setenv("LABFLUX_LOCK_DIR", str(tmp_path / "locks"))
+    stop_mod.StopListener(lambda request: None).start().close()  # in this process too: closed at once
+    code = "from labflux.safety.stop_request import StopListener; StopListener(lambda r: None).start(); print('left open')"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT, timeout=60,
+                         preexec_fn=sigint_default)  # the timeout: a backstop for a process that never ends
+    assert res.returncode == 0 and res.stdout.strip() == "left open", res.stderr
