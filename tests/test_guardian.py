@@ -322,7 +322,11 @@ def test_a_pulse_that_is_gone_while_its_holder_lives_goes_stale_from_its_last_be
         path = locks / "pulse.json"  # never written: no beat seen since the guardian started
         offs = _Offs("off")
         g = guardian_mod.Guardian(None, holder.pid, path, stale_s=0.3, poll_s=0.01, retry_s=0.01, off=offs)
-        assert g.watch() == 0 and g.stalled and len(offs.calls) == 1 and g.rounds >= 20  # 0.3 s of 0.01 s rounds
+        started = time.monotonic()
+        assert g.watch() == 0 and g.stalled and len(offs.calls) == 1
+        # stale only stale_s after the guardian started (its last beat): a lower bound, which a busy
+        # machine only makes longer (a count of its 0.01 s rounds was fewer under load)
+        assert time.monotonic() - started >= 0.3
     finally:
         holder.kill()
         holder.wait()
