@@ -330,3 +330,121 @@ def test_a_pulse_that_is_gone_while_its_holder_lives_goes_stale_from_its_last_be
     finally:
         holder.kill()
         holder.wait()
+
+
+# -- what the guardian leaves in the run's folder, in process ------------------------------------
+@pytest.fixture
+def run_folder(locks, finished_run):
+    import shutil
+
+    run = locks / "run"
+    shutil.copytree(finished_run, run)
+    return run
+
+
+def _last_record(run: Path) -> dict:
+    return json.loads((run / "journal.jsonl").read_text().splitlines()[-1])
+
+
+def _stale_pulse(path: Path, pid: int, phase: str = "acquiring") -> None:
+    path.write_text(json.dumps({"pid": pid, "beat_s": time.time() - 100, "phase": phase, "ended": False}))
+
+
+def test_a_guardian_that_switched_the_output_off_says_so_in_the_run_s_log_and_journal(run_folder):
+    holder = _sleeper()
+    try:
+        path = run_folder.parent / "pulse.json"
+        _stale_pulse(path, holder.pid)
+        offs = _Offs("off")
+        g = guardian_mod.Guardian(None, holder.pid, path, stale_s=5, run_dir=run_folder, poll_s=0.01, retry_s=0.01,
+                                  off=offs)
+        assert g.watch() == 0
+        assert offs.calls[0]["reason"] == f"labflux guardian (process {os.getpid()})"
+        record = _last_record(run_folder)
+        assert record["shaker_state"] == "off" and record["tries"] == 1 and record["guardian_pid"] == os.getpid()
+        assert record["cause"].startswith(f"process {holder.pid} has not beaten for ")
+        assert record["cause"].endswith("(more than 5 s; last at 'acquiring')")
+        log = (run_folder / "run.log").read_text().splitlines()
+        assert any("ERROR   labflux.guardian: " in line and "switching the output off" in line for line in log)
+        assert any("WARNING labflux.guardian: output off, confirmed by the generator (OUTP? 0) after 1 tries" in line
+                   for line in log)
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def test_a_guardian_stopped_by_a_person_or_left_by_another_holder_records_unknown(run_folder):
+    path = run_folder.parent / "pulse.json"
+    gone = 2**22 + 7  # no such process: the guardian acts at once
+    path.write_text(json.dumps({"pid": gone, "beat_s": time.time(), "ended": False}))
+    offs = _Offs("unknown")
+    g = guardian_mod.Guardian(None, gone, path, run_dir=run_folder, poll_s=0.01, retry_s=0.05, off=offs)
+    result: list[int] = []
+    t = threading.Thread(target=lambda: result.append(g.watch()))
+    t.start()
+    _until("the guardian has tried", lambda: len(offs.calls) >= 2)
+    ask_to_stop(os.getpid(), "a person", answer_s=5, finish_s=5)
+    t.join(timeout=30)
+    record = _last_record(run_folder)
+    assert result == [3] and record["shaker_state"] == "unknown"
+    assert record["detail"].startswith(f"stopped by process {os.getpid()} (a person) before the generator confirmed")
+    assert record["cause"] == f"the process {gone} that drove the generator is gone without having switched it off"
+    log = (run_folder / "run.log").read_text()
+    assert f"stopped by process {os.getpid()} (a person)" in log
+    assert "try 1: the output is not confirmed off (the generator did not answer)" in log
+    path.write_text(json.dumps({"pid": gone, "beat_s": time.time(), "ended": False}))
+    other = _Offs("off", held_by=1)
+    assert guardian_mod.Guardian(None, gone, path, run_dir=run_folder, poll_s=0.01, off=other).watch() == 3
+    record = _last_record(run_folder)
+    assert record["shaker_state"] == "unknown" and "it is in charge of the generator now" in record["detail"]
+    assert "the guardian leaves it" in (run_folder / "run.log").read_text()
+
+
+def test_a_guardian_whose_generator_section_is_bad_records_unknown_and_a_torn_journal_is_left_last(run_folder):
+    from labflux.errors import UserError
+
+    def bad_section():
+        raise UserError("no port")
+
+    path = run_folder.parent / "pulse.json"
+    gone = 2**22 + 7
+    path.write_text(json.dumps({"pid": gone, "beat_s": time.time(), "ended": False}))
+    g = guardian_mod.Guardian(bad_section, gone, path, run_dir=run_folder, poll_s=0.01, off=_Offs("off"))
+    assert g.watch() == 2
+    record = _last_record(run_folder)
+    assert record["shaker_state"] == "unknown" and record["tries"] == 0
+    assert record["detail"] == "its [generator] is not one (no port): the output state is UNKNOWN; switch the amplifier off by hand"
+    journal = run_folder / "journal.jsonl"
+    with open(journal, "a") as f:
+        f.write('{"event": "repeat_fin')  # killed as it wrote
+    torn = journal.read_bytes()
+    path.write_text(json.dumps({"pid": gone, "beat_s": time.time(), "ended": False}))
+    assert guardian_mod.Guardian(None, gone, path, run_dir=run_folder, poll_s=0.01, off=_Offs("off")).watch() == 0
+    assert journal.read_bytes() == torn  # the torn line stays last, for the resume to set aside
+    assert "the journal's last line is torn (the run was killed as it wrote)" in (run_folder / "run.log").read_text()
+
+
+def test_a_holder_that_said_its_end_with_the_output_off_and_lives_on_is_left_alone(locks):
+    holder = _sleeper()
+    try:
+        path = locks / "pulse.json"
+        path.write_text(json.dumps({"pid": holder.pid, "beat_s": time.time() - 100, "ended": True, "output": "off"}))
+        offs = _Offs("off")
+        g = guardian_mod.Guardian(None, holder.pid, path, stale_s=5, poll_s=0.01, off=offs)
+        assert g.watch() == 0 and not offs.calls and not g.stalled  # a notebook that ran on: no off sent
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def test_a_guardian_started_for_this_process_ends_by_itself_when_the_end_is_said_off(locks):
+    handle = guardian_mod.start_guardian({"driver": "keysight_33500b", "port": "tcp://127.0.0.1:9"})
+    try:
+        assert handle.pid is not None and handle in guardian_mod._STARTED
+        log = guardian_log_path(handle.pulse.path)
+        _until("the guardian watches", lambda: log.exists() and f"watching process {os.getpid()}" in log.read_text())
+        handle.end("off")
+        assert handle.process.wait(timeout=60) == 0  # a backstop: it ends once it reads the end
+        assert not log.exists() and not handle.pulse.path.exists()  # nothing happened: nothing kept
+    finally:
+        guardian_mod.stop_guardians("the test ended", wait_s=5)
