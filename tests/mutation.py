@@ -72,11 +72,37 @@ MODULES: dict[str, tuple[list[str], list[str]]] = {
                "--deselect=tests/test_resume_world.py::test_a_resume_against_the_same_rig_asks_the_emulated_operator_and_goes_on",
                "--deselect=tests/test_resume_world.py::test_the_raw_reading_is_journaled_with_each_repeat_over_an_mt_sics_balance"]),
     "web_guard": (["labflux/web/auth.py", "labflux/web/gate.py", "labflux/web/guard.py", "labflux/web/catalog.py"],
-                  ["tests/test_web.py", "tests/test_web_holds.py"]),
+                  ["tests/test_web.py", "tests/test_web_holds.py",
+                   # ``labflux serve`` in a subprocess: under mutmut's test statistics its trampolines
+                   # fail (mutmut is not configured there: every request is 500), so the clean run fails
+                   *(f"--deselect=tests/{t}" for t in (
+                       "test_web.py::test_the_stream_sends_a_run_again_when_its_folder_changes",
+                       "test_web.py::test_the_server_prints_one_url_and_the_token_file_keeps_it",
+                       "test_web.py::test_bad_input_is_one_line_and_exit_2",
+                       "test_web.py::test_without_the_web_extra_the_command_says_how_to_get_it",
+                       "test_web_holds.py::test_a_token_file_with_less_than_128_bits_is_refused_in_one_line",
+                       "test_web_holds.py::test_idle_connections_without_the_token_are_closed_and_do_not_block_a_token_holder",
+                       "test_web_holds.py::test_a_client_holds_at_most_its_limit_of_live_streams",
+                       "test_web_holds.py::test_serve_allow_operator_says_so_to_the_console_while_it_runs"))]),
     "labtime": (["labflux/protocol/labtime.py"], ["tests/test_labtime.py", "tests/test_planner.py"]),
     "chain": (["labflux/store/chain.py", "labflux/store/standing.py"], ["tests/test_journal_trust.py"]),
-    "guardian": (["labflux/safety/guardian.py", "labflux/safety/pulse.py"], ["tests/test_guardian.py"]),
-    "campaign": (["labflux/campaigns/runner.py", "labflux/campaigns/journal.py"], ["tests/test_campaign.py"]),
+    # the guardian's tests over fakes and live sleepers; the five whole runs over the emulated bench
+    # start the guardian in a subprocess of a subprocess: never picked for a mutant (docs/testing.md)
+    "guardian": (["labflux/safety/guardian.py", "labflux/safety/pulse.py"],
+                 ["tests/test_guardian.py", *(f"--deselect=tests/test_guardian.py::{t}" for t in (
+                     "test_kill_9_of_a_hardware_run_leaves_the_output_confirmed_off_by_the_guardian",
+                     "test_a_run_that_ends_with_the_output_off_ends_its_guardian_with_nothing_done",
+                     "test_a_generator_that_comes_back_after_the_reconnect_window_is_switched_off_by_the_guardian",
+                     "test_a_persons_stop_ends_the_guardian_and_it_never_says_off_unconfirmed",
+                     "test_kill_9_of_instrument_shaker_set_leaves_the_output_confirmed_off_by_its_guardian"))]),
+    # the in-process tests only: ``labflux campaign run`` in a subprocess records no test statistics
+    # for mutmut, so those tests (whole campaigns, minutes) are never picked for a mutant
+    "campaign": (["labflux/campaigns/runner.py", "labflux/campaigns/journal.py"],
+                 [f"tests/test_campaign.py::{t}" for t in (
+                     "test_the_python_api_runs_a_campaign",
+                     "test_a_campaign_stopped_at_a_run_says_why_and_how_to_resume_and_resumes_only_what_is_left",
+                     "test_a_run_that_failed_stops_the_campaign_with_its_error_and_a_run_done_before_its_start_was_journaled_is_kept",
+                     "test_a_torn_last_line_of_the_campaign_journal_is_kept_aside")]),
     "roles": (["labflux/web/users.py"], ["tests/test_web_roles.py"]),
 }
 
