@@ -21,6 +21,11 @@ from typing import TextIO
 
 import serial
 
+try:  # a pty or tty gone under a write: pyserial's flush raises termios.error, not an OSError
+    from termios import error as _TermiosError
+except ImportError:  # pragma: no cover - not POSIX
+    _TermiosError = OSError  # type: ignore[misc,assignment]
+
 from labflux.drivers.errors import LinkDropped, LinkGarbage, LinkTimeout
 from labflux.drivers.locks import PortLock, Unowned
 
@@ -373,7 +378,7 @@ class Transport(LineTransport):
             port.flush()
         except serial.SerialTimeoutException as exc:
             raise LinkTimeout(f"{self.name}: write timed out (handshake held?)") from exc
-        except (serial.SerialException, OSError) as exc:
+        except (serial.SerialException, OSError, _TermiosError) as exc:
             raise LinkDropped(f"{self.name}: write failed: {exc}") from exc
 
     def _read_chunk(self, remaining_s: float, want: int | None = None) -> bytes:

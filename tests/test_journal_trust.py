@@ -22,7 +22,7 @@ import pandas as pd
 import pytest
 
 import labflux
-from conftest import SMALL_PROTOCOL, popen_labflux, run_labflux
+from conftest import SMALL_PROTOCOL, popen_labflux, run_labflux, sigint_default
 from journal_edits import delete_record, edit_record, index_of, journal_lines, swap_records, write_lines
 from labflux.cli import main
 from labflux.store import SUMMARY_UTC_COLUMNS, RunStore, read_journal
@@ -476,7 +476,7 @@ def test_a_run_of_before_the_lock_is_judged_by_its_process_on_this_host_only(tmp
 
     host = socket.gethostname()
     assert liveness(tmp_path, {"pid": os.getpid(), "host": host}) == "live"
-    ended = subprocess.Popen([sys.executable, "-c", "pass"])
+    ended = subprocess.Popen([sys.executable, "-c", "pass"], preexec_fn=sigint_default)
     ended.wait(timeout=60)
     assert liveness(tmp_path, {"pid": ended.pid, "host": host}) == "gone"
     assert liveness(tmp_path, {"pid": os.getpid(), "host": host + "-elsewhere"}) == "unknown"
@@ -513,7 +513,7 @@ def test_a_run_whose_process_is_gone_stands_stopped_with_its_own_resume_command(
 
     (tmp_path / "data").mkdir()
     (tmp_path / "journal.jsonl").write_text('{"event": "started"}\n')
-    ended = subprocess.Popen([sys.executable, "-c", "pass"])
+    ended = subprocess.Popen([sys.executable, "-c", "pass"], preexec_fn=sigint_default)
     ended.wait(timeout=60)
     manifest = {"status": "running", "pid": ended.pid, "host": socket.gethostname(), "backend": "sim"}
     standing = standing_of(tmp_path, manifest, [])
