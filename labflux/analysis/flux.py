@@ -320,7 +320,7 @@ def fit_flux(t_s, mass_kg, transient_s: float = 0.0, grain_kg: float | None = No
     step_s = median(dt)
     # a lost line leaves an increment over two (or more) reading intervals: judged for outliers
     # per interval, so it is kept whole, not replaced by one interval's median (which dropped
-    # the lost line's mass: -0.9 % of Φ at 1 % of lines lost)
+    # the lost line's mass: Φ 0.2 % low at 1 % of lines lost, 0.9 % at 5 %)
     slots = np.maximum(np.rint(dt / step_s), 1.0)
     d, n_outliers = _clean_increments(np.diff(m[skip:]) / slots)
     d = d * slots
