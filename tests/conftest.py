@@ -162,3 +162,18 @@ def runs(tmp_path, finished_run) -> Path:
     served.mkdir()
     shutil.copytree(finished_run, served / finished_run.name)
     return served
+
+
+#: the fault bench's time scale in the tests (``labflux bench faults`` defaults to it too)
+FAULT_BENCH_TIME_SCALE = 25.0
+
+
+@pytest.fixture(scope="module")
+def fault_bench_clean(tmp_path_factory):
+    """The fault bench's clean cell (no fault injected), once a module: the summary each
+    faulted cell is compared with."""
+    from labflux.bench.faults import run_cell
+
+    cell = run_cell(None, None, FAULT_BENCH_TIME_SCALE, folder=tmp_path_factory.mktemp("clean"))
+    assert cell["ending"] == "redone" and cell["redone"] == 0 and cell["summary"] is not None
+    return cell["summary"]

@@ -6,23 +6,15 @@ as ok."""
 
 import pytest
 
+from conftest import FAULT_BENCH_TIME_SCALE
 from labflux.bench.faults import PHASES, run_cell
-
-TIME_SCALE = 25.0
-
-
-@pytest.fixture(scope="module")
-def clean(tmp_path_factory):
-    cell = run_cell(None, None, TIME_SCALE, folder=tmp_path_factory.mktemp("clean"))
-    assert cell["ending"] == "redone" and cell["redone"] == 0 and cell["summary"] is not None
-    return cell["summary"]
 
 
 @pytest.mark.timeout(600)
 @pytest.mark.parametrize("kind", ["collector-miss", "balance-stuck"])
 @pytest.mark.parametrize("phase", PHASES)
-def test_grains_beside_the_collector_and_a_stuck_pan_end_stopped_or_redone(tmp_path, clean, kind, phase):
-    cell = run_cell(kind, phase, TIME_SCALE, clean, folder=tmp_path)
+def test_grains_beside_the_collector_and_a_stuck_pan_end_stopped_or_redone(tmp_path, fault_bench_clean, kind, phase):
+    cell = run_cell(kind, phase, FAULT_BENCH_TIME_SCALE, fault_bench_clean, folder=tmp_path)
     # stopped or redone; on a machine so busy that the fault's 30 rig s outlast the redo, the redo
     # may be spoilt too, less: then it is flagged, never kept as ok (seen once in a full suite at
     # load 7: collector-miss while settling, the redo at -27 %, flagged for scatter)
