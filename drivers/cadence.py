@@ -151,13 +151,18 @@ class CadenceDater(Generic[R]):
 
     # -- the grid ----------------------------------------------------------------------------------
 
-    def _lost_before_oldest(self) -> int:
+    def _lost_before_oldest(self, ending: bool = False) -> int:
         """Slots left empty before the oldest held line: the least delay on the grid of the lines
         held from it on, in whole periods (every one of them came that much later than the grid
-        of the lines before: lines were lost, not held up)."""
+        of the lines before: lines were lost, not held up). ``ending``: the lines held are the
+        stream's last, less than a window of them: a delay no longer than the latest any dated
+        line came (the host's own lateness) is no evidence of a loss (a host that got slower for
+        the stream's last lines delays them all the same)."""
         assert self._t0 is not None
         period = self.period_s
         least = min(a - k * period for k, a, _ in self._held) - self._t0
+        if ending and least <= self._latest_s:
+            return 0
         return max(0, math.floor(least / period + LOSS_TOLERANCE_PERIODS))
 
     def _envelope(self) -> float:
@@ -183,7 +188,7 @@ class CadenceDater(Generic[R]):
         hold-up at the very end leaves its last lines late, with no line after it on time)."""
         held = self._held
         bursting = ending and held[-1][1] - held[0][1] < 0.5 * (len(held) - 1) * self.period_s
-        lost = 0 if bursting or (ending and len(held) < 2) else self._lost_before_oldest()
+        lost = 0 if bursting or (ending and len(held) < 2) else self._lost_before_oldest(ending)
         if lost:
             for line in self._held:
                 line[0] += lost

@@ -142,7 +142,11 @@ def test_the_timing_gate_names_what_was_seen_and_is_hard_when_the_fit_cannot_be_
     assert abs(bias) < 3 * err + 1e-4
     keep[np.arange(20, len(sent) - 20, 15)] = False  # 8.5 % lost in all: a link too sick to trust
     (sick,) = timing_findings(_dated(sent[keep] + 0.003, m[keep])[2], spec)
-    assert sick.hard and "102 of 1200 lines lost or merged (8.5 %)" in sick.text and "the fit cannot be trusted" in sick.text
+    assert (
+        sick.hard
+        and "102 of 1200 lines lost or merged (8.5 %)" in sick.text
+        and "the fit cannot be trusted" in sick.text
+    )
     # a balance set to another rate than the rig file's rate_hz
     (rate,) = timing_findings(_dated(3.7 + np.arange(600) * 0.2, m[:600])[2], spec)
     assert rate.hard and "lines lost" in rate.text
@@ -224,3 +228,23 @@ def test_a_balance_stream_over_a_busy_host_gives_an_unbiased_flux_and_says_how_i
     timing = balance.stream_timing
     assert timing is not None and timing.n_lines == len(sent) and timing.n_late > 50
     assert math.isclose(timing.rate_hz, 10.0)
+
+
+def test_a_host_slower_for_the_streams_last_lines_loses_none_of_them():
+    """The last lines of a stream (less than a window of them: no line after them on time to
+    tell) all came three periods late, at the balance's cadence: a host that got slower at the
+    end, as it had been as late before. No loss is claimed (on the emulated rig at × 50 under
+    load the timing gate called "3 of 42 lines lost" hard for this); a real loss there, on a host
+    that was never that late, still is."""
+    sent, m = _sent(n=42, seed=8)
+    arrivals = sent + np.random.default_rng(8).exponential(0.005, 42)
+    arrivals[10:14] = sent[13] + 0.3 + 1e-6 * np.arange(4)  # a hold-up of 0.3 s earlier, read in a burst
+    arrivals[30:] = sent[30:] + 0.3  # the last 12 lines 3 periods late, at the cadence
+    dated, _, timing = _dated(arrivals, m, max_gap_s=1.0)
+    assert timing.n_lost == 0 and timing.n_lines == 42
+    assert np.ptp(dated - sent) < 0.1 * PERIOD_S
+    # the host never more than a few ms late: the last 12 lines a period later are a lost line
+    quiet = sent + np.random.default_rng(9).exponential(0.002, 42)
+    dated, _, timing = _dated(np.delete(quiet, 29), np.delete(m, 29), max_gap_s=1.0)
+    assert timing.n_lost == 1
+    assert np.ptp(dated - np.delete(sent, 29)) < 0.1 * PERIOD_S
