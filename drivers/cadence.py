@@ -15,7 +15,9 @@ slower flow (at load 3-6, 12-16 % low over the emulators).
   way) when every line held after it (``window_s`` of rig time) came at least a period later
   on the grid than the lines before: the least delay of the lines after it, in whole periods,
   is the number of slots left empty before it (a hold-up is not a loss: the lines after its
-  burst come on time again; a loss is: they never do);
+  burst come on time again; a loss is: they never do); the stream's last lines, less than a
+  window of them, show a loss only by a delay longer than any dated line came late (a host
+  that got slower at the end delays them all the same);
 - T is the configured period, corrected for the balance's drift: the slope of the lower
   convex hull of (slot, arrival) of the lines dated so far that came on time (less than
   ``LATE_PERIODS`` after their slot: a burst says nothing of the rate) about their mean slot
