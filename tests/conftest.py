@@ -32,8 +32,27 @@ def sigint_default():
 
 
 def child_env(**extra) -> dict:
-    """The environment of a child that runs labflux from this checkout."""
-    return {**os.environ, "PYTHONPATH": str(ROOT), **extra}
+    """The environment of a child that runs labflux from this checkout; its Python dumps every
+    thread's stack on SIGABRT (``faulthandler``: ``stop_child`` asks for it from a child that hangs)."""
+    return {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONFAULTHANDLER": "1", **extra}
+
+
+def stop_child(proc: subprocess.Popen, sig=signal.SIGINT, timeout_s: float = 60.0) -> int:
+    """Send ``sig`` (Ctrl-C) and wait for the child to end; its exit status. A child still there
+    after ``timeout_s`` is made to dump its threads' stacks (SIGABRT, ``child_env``'s
+    faulthandler), killed, and the test fails with what it wrote: a hang is said, with where it
+    hung, and leaves no process behind."""
+    proc.send_signal(sig)
+    try:
+        return proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGABRT)
+        try:
+            _, err = proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            _, err = proc.communicate()
+        pytest.fail(f"{proc.args[2:]} did not end {timeout_s:g} s after signal {int(sig)}; its stacks:\n{err}")
 
 
 def popen(argv, **kw) -> subprocess.Popen:
@@ -132,11 +151,25 @@ def _no_guardian_outlives_its_test():
 #: the emulators, DEM scenes, the browser; `--durations=40` lists their tests). Collected first,
 #: so that the four workers (`-n 4 --dist loadfile`) start them at once instead of ending the
 #: suite with one worker still in one of them while the others are idle.
-LONG_TEST_FILES = ("test_bench_faults.py", "test_bench_faults_kinds.py", "test_guardian.py", "test_campaign.py",
-                   "test_web_browser_roles.py", "test_resume_redo.py", "test_resume_world.py", "test_rig_faults.py",
-                   "test_dem_executor.py",
-                   "test_drivers_fuzz.py", "test_web_browser.py", "test_readme_fits.py", "test_dem_analysis.py",
-                   "test_analysis_cli.py", "test_dem_beverloo.py", "test_dem_engine.py", "test_drivers_sbi.py")
+LONG_TEST_FILES = (
+    "test_bench_faults.py",
+    "test_bench_faults_kinds.py",
+    "test_guardian.py",
+    "test_campaign.py",
+    "test_web_browser_roles.py",
+    "test_resume_redo.py",
+    "test_resume_world.py",
+    "test_rig_faults.py",
+    "test_dem_executor.py",
+    "test_drivers_fuzz.py",
+    "test_web_browser.py",
+    "test_readme_fits.py",
+    "test_dem_analysis.py",
+    "test_analysis_cli.py",
+    "test_dem_beverloo.py",
+    "test_dem_engine.py",
+    "test_drivers_sbi.py",
+)
 
 
 def pytest_collection_modifyitems(config, items):

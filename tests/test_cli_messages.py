@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import child_env, labflux_cmd, popen
+from conftest import child_env, labflux_cmd, popen, stop_child
 
 #: the terminal's command that leaves the alternate screen (rich's full-screen Live): what was
 #: written before it, while the view was up, is gone from the person's screen
@@ -32,8 +32,13 @@ def _run_in_a_terminal_and_interrupt(tmp_path: Path, *options: str) -> tuple[int
     fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 120, 0, 0))
     env = child_env(TERM="xterm-256color")
     env.pop("COLUMNS", None)
-    proc = popen(labflux_cmd("run", "quickstart", "--out", tmp_path, "--speed", "20", *options),
-                 stdin=slave, stdout=slave, stderr=slave, env=env)
+    proc = popen(
+        labflux_cmd("run", "quickstart", "--out", tmp_path, "--speed", "20", *options),
+        stdin=slave,
+        stdout=slave,
+        stderr=slave,
+        env=env,
+    )
     os.close(slave)
     seen, sent = b"", False
     try:
@@ -70,7 +75,7 @@ def test_ctrl_c_prints_the_resume_command_on_the_terminal(tmp_path, live):
     out.mkdir()
     rc, seen = _run_in_a_terminal_and_interrupt(out, *(["--live"] if live else []))
     assert rc == 130
-    on_screen = seen[seen.rfind(LEAVE_ALT_SCREEN):] if live else seen  # after the live view left
+    on_screen = seen[seen.rfind(LEAVE_ALT_SCREEN) :] if live else seen  # after the live view left
     if live:
         assert LEAVE_ALT_SCREEN in seen  # the view was up
     text = on_screen.decode(errors="replace")
@@ -79,8 +84,11 @@ def test_ctrl_c_prints_the_resume_command_on_the_terminal(tmp_path, live):
     # the next drive: "it was not being driven"); the run says which, then the command
     # (the not-driven words hold a comma of their own: "(ramped down before, or never on)"; a
     # Ctrl-C landing between two drives, which a busy machine makes likelier, failed on it)
-    assert re.search(r"Run interrupted: shaker (ramped down and off|off: it was not being driven( \([^)]*\))?), "
-                     r"files closed\. Resume with:", text), text
+    assert re.search(
+        r"Run interrupted: shaker (ramped down and off|off: it was not being driven( \([^)]*\))?), "
+        r"files closed\. Resume with:",
+        text,
+    ), text
     command = text.split("Resume with:")[1].strip().splitlines()[0]
     assert shlex.split(command) == ["labflux", "run", "quickstart", "--resume", str(run)]
 
@@ -113,8 +121,9 @@ def _prompt(run_dir: Path) -> str:
     from labflux.store.confirm import ConfirmationDoor
 
     out = io.StringIO()
-    step = OperatorStep("refill", "Refill the vessel to 90 layers", SetupSI(0, "s", 6.4e-3, 0.91e-3, 1500.0, 2500.0),
-                        90.0)
+    step = OperatorStep(
+        "refill", "Refill the vessel to 90 layers", SetupSI(0, "s", 6.4e-3, 0.91e-3, 1500.0, 2500.0), 90.0
+    )
     ConsoleOperator(io.StringIO("\n"), out).perform(step, ConfirmationDoor(run_dir, 0))
     return out.getvalue()
 
@@ -147,15 +156,19 @@ def test_labflux_serve_allow_operator_says_it_confirms_while_it_serves(tmp_path)
     runs = tmp_path / "runs"
     run_dir = runs / "quickstart-20260101-000000"
     run_dir.mkdir(parents=True)
-    proc = popen(labflux_cmd("serve", runs, "--allow-operator", "--port", "0"), stdout=subprocess.PIPE,
-                 stderr=subprocess.PIPE, text=True, env=child_env())
+    proc = popen(
+        labflux_cmd("serve", runs, "--allow-operator", "--port", "0"),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=child_env(),
+    )
     try:
         assert proc.stdout.readline().startswith("labflux serve: the runs under")
         assert proc.stdout.readline().strip().startswith("http://")
         assert web_can_confirm(run_dir)
     finally:
-        proc.send_signal(signal.SIGINT)
-        proc.wait(timeout=60)
+        stop_child(proc)
     assert not web_can_confirm(run_dir)  # no longer once it stopped
 
 
