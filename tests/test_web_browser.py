@@ -64,10 +64,16 @@ def browser(tmp_path_factory):
 
 def _until(condition, while_alive=None, what: str = ""):
     """Look at ``condition()`` until it is true: as long as ``while_alive`` (a process) runs, and
-    then ``CATCH_UP_LOOKS`` more looks; without a process, ``CATCH_UP_LOOKS`` looks."""
+    then ``CATCH_UP_LOOKS`` more looks; without a process, ``CATCH_UP_LOOKS`` looks. An element
+    the page redrew between finding it and using it is a look that found nothing yet."""
+    from selenium.common.exceptions import StaleElementReferenceException
+
     left = CATCH_UP_LOOKS
     while True:
-        value = condition()
+        try:
+            value = condition()
+        except StaleElementReferenceException:  # the page redrew what was found: look again
+            value = None
         if value:
             return value
         if while_alive is None or while_alive.poll() is not None:
@@ -172,9 +178,7 @@ def test_an_operator_step_of_an_emulated_hardware_run_is_confirmed_from_the_page
                                                served, "--quiet", "--repeats", "1", "--acquisition-s", "10"),
                                    stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                    text=True, env={**os.environ, "PYTHONPATH": str(ROOT)}, preexec_fn=sigint_default)
-            link = _until(lambda: browser.find_elements("css selector", "#runs tbody tr a"), run, "the run in the list")
-            run_dir = served / link[0].text
-            link[0].click()
+            run_dir = served / _until(lambda: _open_first_run(browser), run, "the run in the list")
             confirmed = 0
             while run.poll() is None:
                 events = read_journal(run_dir)
@@ -184,10 +188,11 @@ def test_an_operator_step_of_an_emulated_hardware_run_is_confirmed_from_the_page
                     time.sleep(LOOK_S)
                     continue
                 step = waiting[-1]
-                button = _until(lambda: _enabled(browser), run, "the confirm button")
-                assert step["message"] in browser.find_element("id", "operator-message").text
+                _until(lambda: _enabled(browser), run, "the confirm button")
+                _until(lambda: step["message"] in browser.find_element("id", "operator-message").text,  # noqa: B023
+                       run, "the step's words on the page")
                 emu.operator.perform(step["operator_step"])  # the person at the rig does the step ...
-                button.click()  # ... and confirms it from the tablet
+                _until(lambda: _click(_enabled(browser)), run, "the confirm button clicked")  # ... confirms it
                 _until(lambda: step["wait"] in {e["wait"] for e in read_journal(run_dir)  # noqa: B023 - awaited here
                                                 if e["event"] == "operator_confirmed"}, run, "the run going on")
                 confirmed += 1
@@ -207,6 +212,23 @@ def test_an_operator_step_of_an_emulated_hardware_run_is_confirmed_from_the_page
             if run is not None:
                 run.stdin.close()
             server.close()
+
+
+def _open_first_run(d) -> str | None:
+    """Open the first run of the list; its folder's name (None: no run listed yet)."""
+    links = d.find_elements("css selector", "#runs tbody tr a")
+    if not links:
+        return None
+    name = links[0].text
+    links[0].click()
+    return name
+
+
+def _click(element) -> bool:
+    if element is None:
+        return False
+    element.click()
+    return True
 
 
 def _enabled(d):
