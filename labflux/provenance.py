@@ -24,6 +24,7 @@ from the code that acquired it (``labflux analyze``).
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import importlib.metadata
 import os
@@ -148,7 +149,16 @@ def host() -> dict:
 
 
 def collect() -> dict:
-    """The manifest's ``provenance`` block (the module's docstring says what is in it)."""
+    """The manifest's ``provenance`` block (the module's docstring says what is in it), a fresh
+    copy each call of what this process worked out once (``_collected``)."""
+    return copy.deepcopy(_collected())
+
+
+@cache
+def _collected() -> dict:
+    """``collect``'s block, worked out once a process: the code a process runs is what it
+    imported, so a run's manifest, a resume's and the closing headline's ``current_code`` ask
+    git and the installed versions once (five git processes and 14 metadata reads a time)."""
     return {
         "labflux_version": __version__,
         "source": source_state(),
@@ -192,8 +202,8 @@ def code_of(manifest: dict) -> dict:
 
 @cache
 def current_code() -> dict:
-    """``code_of`` this process's own labflux (worked out once a process: an analysis is short)."""
-    return code_of({"provenance": collect()})
+    """``code_of`` this process's own labflux (worked out once a process, with ``collect``)."""
+    return code_of({"provenance": _collected()})
 
 
 def differences(recorded: dict, current: dict) -> list[str]:
