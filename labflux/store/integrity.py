@@ -88,6 +88,25 @@ def digests_of(run_dir) -> dict[str, dict]:
 _seen: dict[tuple, tuple[str, int]] = {}
 
 
+def _seen_key(path: pathlib.Path, st: os.stat_result) -> tuple:
+    return (str(path), st.st_ino, st.st_size, st.st_mtime_ns)
+
+
+def remember_digest(path, sha256: str, size: int) -> None:
+    """The digest of a file this process has just put in place, computed from the bytes it
+    wrote: a reader of the same process (the closing headline, a live view) trusts it while
+    the file keeps its inode, size and mtime, as it trusts a digest it computed itself, and
+    hashes again a file changed since."""
+    path = pathlib.Path(path)
+    try:
+        st = os.stat(path, follow_symlinks=False)
+    except OSError:
+        return
+    if len(_seen) > 100_000:
+        _seen.clear()
+    _seen[_seen_key(path, st)] = (sha256, size)
+
+
 def damage(path, record: dict, cached: bool = False) -> str | None:
     """What is wrong with a file against its record, in words; None when it matches.
     ``cached``: trust a digest computed before for the same inode, size and mtime."""
@@ -97,8 +116,7 @@ def damage(path, record: dict, cached: bool = False) -> str | None:
             return f"a symbolic link (to {os.readlink(path)}), not the file the run wrote"
         key = None
         if cached:
-            st = path.stat()
-            key = (str(path), st.st_ino, st.st_size, st.st_mtime_ns)
+            key = _seen_key(path, path.stat())
         if key is not None and key in _seen:
             sha, size = _seen[key]
         else:

@@ -61,7 +61,7 @@ from labflux.store.contract import (
     SUMMARY_SCHEMA_VERSION,
     repeat_stem,
 )
-from labflux.store.integrity import finished_files, relative_name
+from labflux.store.integrity import finished_files, relative_name, remember_digest
 from labflux.store.reader import read_journal, read_manifest
 from labflux.store.records import Event
 
@@ -120,6 +120,8 @@ class RepeatWriter:
         #: every chunk appended: numpy arrays, and a reading held over the chunk as one float
         self._columns: list[tuple[np.ndarray | float, ...]] = []
         self._written = 0  #: chunks of ``_columns`` written to the CSV
+        #: (chunks, their columns joined): ``arrays`` of the repeat, which ``flush`` writes as they are
+        self._joined_all: tuple[int, tuple[np.ndarray, ...]] = (0, ())
         self.closed = False
         with storage(self.part_path, "m(t) file"):
             self._fh = open_new(self.part_path, read_back=True)
@@ -150,7 +152,8 @@ class RepeatWriter:
         pending = self._columns[self._written :]
         if not pending:
             return
-        batch = pa.RecordBatch.from_arrays([numeric_column(c) for c in _joined(pending)], schema=MT_SCHEMA)
+        columns = self._all_joined() if self._written == 0 else _joined(pending)
+        batch = pa.RecordBatch.from_arrays([numeric_column(c) for c in columns], schema=MT_SCHEMA)
         with storage(self.part_path, "m(t) file"):
             self._writer.write_batch(batch)
             self._fh.flush()
@@ -163,7 +166,18 @@ class RepeatWriter:
         from Arrow: its ``to_numpy`` imports pandas)."""
         if not self._columns:
             return {name: np.empty(0, dtype=bool if name == "stable" else np.float64) for name in MT_SCHEMA.names}
-        return dict(zip(MT_SCHEMA.names, _joined(self._columns)))
+        return dict(zip(MT_SCHEMA.names, self._all_joined()))
+
+    def _all_joined(self) -> tuple[np.ndarray, ...]:
+        """Every chunk's columns joined (``_joined``), once for ``arrays`` and the unpaced
+        rig's single ``flush`` together; read-only, as the CSV and Parquet files share them."""
+        count, columns = self._joined_all
+        if count != len(self._columns):
+            columns = _joined(self._columns)
+            for column in columns:
+                column.setflags(write=False)
+            self._joined_all = (len(self._columns), columns)
+        return columns
 
     def finalize(self, extra_metadata: dict, durable: bool = True) -> None:
         """Parquet (with the point's parameters and the fit in its metadata), then the CSV.
@@ -429,8 +443,9 @@ class RunStore:
         self._placed(self.manifest_path, sha, len(data))
 
     def _placed(self, path: Path, sha256: str, size: int) -> None:
-        """Journal a file's digest once it is in place."""
+        """Journal a file's digest once it is in place (and remember it: ``remember_digest``)."""
         self.journal(Event.FILE, path=relative_name(self.run_dir, path), sha256=sha256, bytes=size)
+        remember_digest(path, sha256, size)
 
     def commit_prepared(self, stem: str) -> bool:
         """A journaled repeat's prepared files put in place on resume (``complete_commit``),
