@@ -7,17 +7,23 @@ is made of its folder, as ``labflux run`` does at its end.
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
 import pytest
 
 from labflux import provenance
 from labflux.analysis.headline import headline_text
+from labflux.analysis.quality import outlier_finding
 from labflux.errors import DataError
 from labflux.protocol.plan import make_plan
 from labflux.protocol.spec import load_protocol
+from labflux.rigspec import QualitySpec
 from labflux.running.manifest import new_manifest
 from labflux.running.runner import Runner
 from labflux.sim.rig import build_sim_rig
 from labflux.store import RunStore, integrity
+from labflux.store.records import RepeatRecord
 
 #: Φ0 and three vibrated points at Γ = 4 within the α fit's v_max cut: the headline fits α
 PROTOCOL = """
@@ -94,3 +100,42 @@ def test_the_headline_hashes_no_file_the_run_just_wrote_and_refuses_one_changed_
     with pytest.raises(DataError, match="p001_r01.csv"):
         headline_text(run_dir)
     assert victim in hashed
+
+
+def _outlier_sigmas_one_repeat_at_a_time(flux, err, floor_fraction):
+    """The scatter gate's σ distances as it worked them out before, one repeat at a time."""
+    n = len(flux)
+    z = np.zeros(n)
+    for i in range(n):
+        others = np.delete(np.arange(n), i)
+        ref = float(np.median(flux[others]))
+        median_var = (math.pi / 2) * float(np.mean(err[others] ** 2)) / len(others)
+        scatter_var = float(np.var(flux[others], ddof=1)) if len(others) > 1 else 0.0
+        sigma = math.sqrt(err[i] ** 2 + median_var + scatter_var + (floor_fraction * ref) ** 2)
+        z[i] = abs(flux[i] - ref) / sigma if sigma > 0 else (math.inf if flux[i] != ref else 0.0)
+    return z
+
+
+def test_the_scatter_gate_finds_the_same_outlier_at_the_same_sigmas_as_one_repeat_at_a_time():
+    """The gate's numbers for a point are worked out in one pass over its repeats, to the bit
+    the ones a repeat at a time gave (a redo decided, its σ in run.log and the journal)."""
+    spec = QualitySpec()
+    rng = np.random.default_rng(11)
+    seen = 0
+    for _ in range(3000):
+        n = int(rng.integers(2, 9))
+        flux = rng.normal(5e-3, float(rng.choice([1e-5, 1e-4, 1e-3])), n)
+        err = np.abs(rng.normal(5e-5, 3e-5, n))
+        records = [
+            RepeatRecord(step=i, point=1, repeat=i, flux_kg_s=float(f), flux_stderr_kg_s=float(e))
+            for i, (f, e) in enumerate(zip(flux, err))
+        ]
+        z = _outlier_sigmas_one_repeat_at_a_time(flux, err, spec.scatter_floor_fraction)
+        found = outlier_finding(records, spec, 5e-3)
+        if n > 2:
+            worst = int(np.argmax(z))
+            assert (found is None) == (not z[worst] > spec.scatter_sigmas)
+            if found is not None:
+                seen += 1
+                assert (found.repeat, found.sigmas) == (worst, float(z[worst]))
+    assert seen > 100  # the comparison saw outliers, not only quiet points

@@ -16,6 +16,7 @@ median of the others; the runner redoes it (``labflux.running.scatter_gate``).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -192,6 +193,14 @@ class Outlier:
     finding: Finding  #: gate "outlier", for run.log, the journal and the summary
 
 
+@functools.lru_cache(maxsize=16)
+def _others_of(n: int) -> np.ndarray:
+    """(n, n − 1) indices: row i lists 0 … n − 1 without i."""
+    others = np.array([[j for j in range(n) if j != i] for i in range(n)], dtype=np.intp).reshape(n, n - 1)
+    others.setflags(write=False)
+    return others
+
+
 def outlier_finding(
     repeats: list[RepeatRecord], spec: QualitySpec, predicted_flux_kg_s: float = math.nan
 ) -> Outlier | None:
@@ -222,14 +231,18 @@ def outlier_finding(
     flux = np.array([d.flux_kg_s for d in usable]) * k
     err = np.array([d.flux_stderr_kg_s for d in usable]) * k
     z = np.zeros(n)
-    refs = np.zeros(n)
+    # row i: the others of repeat i, in order; numpy's median, mean and variance along a row are
+    # the same arithmetic as on the row alone (one call for the point, not three a repeat)
+    others = _others_of(n)
+    flux_others = flux[others]
+    refs = np.median(flux_others, axis=1)
+    median_vars = (math.pi / 2) * np.mean(err[others] ** 2, axis=1)
+    scatter_vars = np.var(flux_others, axis=1, ddof=1) if n > 2 else np.zeros(n)
     for i in range(n):
-        others = np.delete(np.arange(n), i)
-        ref = float(np.median(flux[others]))
-        median_var = (math.pi / 2) * float(np.mean(err[others] ** 2)) / len(others)
-        scatter_var = float(np.var(flux[others], ddof=1)) if len(others) > 1 else 0.0
+        ref = float(refs[i])
+        median_var = float(median_vars[i]) / (n - 1)
+        scatter_var = float(scatter_vars[i])
         sigma = math.sqrt(err[i] ** 2 + median_var + scatter_var + (spec.scatter_floor_fraction * ref) ** 2)
-        refs[i] = ref
         z[i] = abs(flux[i] - ref) / sigma if sigma > 0 else (math.inf if flux[i] != ref else 0.0)
     if n == 2:
         model = predicted_flux_kg_s
