@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import threading
 import time
@@ -277,6 +278,9 @@ def test_two_pulses_of_one_process_are_two_files_each_with_its_guardians_log():
 def test_the_pulse_says_its_end_and_is_beaten_at_most_every_half_second(locks):
     now = [1000.0]
     pulse = Pulse(locks / "p.json", clock=lambda: now[0])
+    # the documented fields (labflux.safety.pulse), read by a guardian of another labflux version too
+    assert read_pulse(pulse.path) == {"pid": os.getpid(), "beat_s": 1000.0, "phase": "starting", "paused": False,
+                                      "ended": False, "output": None}
     pulse.beat("a")
     assert read_pulse(pulse.path)["phase"] == "starting"  # within the half second: not written again
     now[0] += 0.6
@@ -452,3 +456,199 @@ def test_a_guardian_started_for_this_process_ends_by_itself_when_the_end_is_said
         assert not log.exists() and not handle.pulse.path.exists()  # nothing happened: nothing kept
     finally:
         guardian_mod.stop_guardians("the test ended", wait_s=5)
+
+
+# -- what the guardian's mutation run left (docs/testing.md, "Survivors, the guardian"), in process ------
+_GONE = 2**22 + 7  # no such process: a guardian watching it acts at its first round
+
+
+def _pulse_of(path: Path, pid: int = _GONE, **fields) -> Path:
+    path.write_text(json.dumps({"pid": pid, "beat_s": time.time(), "ended": False, **fields}))
+    return path
+
+
+def test_the_guardian_s_journal_record_is_synced_to_disk_before_it_goes_on(run_folder, monkeypatch):
+    synced: list[tuple[int, int]] = []
+    fsync = os.fsync
+
+    def recording_fsync(fd):
+        st = os.fstat(fd)
+        synced.append((st.st_dev, st.st_ino))
+        fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", recording_fsync)
+    path = _pulse_of(run_folder.parent / "pulse.json")
+    assert guardian_mod.Guardian(None, _GONE, path, run_dir=run_folder, poll_s=0.01, off=_Offs("off")).watch() == 0
+    journal = os.stat(run_folder / "journal.jsonl")
+    assert _last_record(run_folder)["event"] == "guardian_acted"
+    assert (journal.st_dev, journal.st_ino) in synced  # the record survives a power cut once said
+
+
+def test_an_end_said_off_just_before_the_holder_went_is_read_and_no_off_is_sent(locks, monkeypatch):
+    path = _pulse_of(locks / "pulse.json")
+
+    def said_its_end_and_went(pid, since):  # between the guardian's read of the pulse and its look at the process
+        _pulse_of(path, ended=True, output="off")
+        return False
+
+    monkeypatch.setattr(guardian_mod, "holder_alive", said_its_end_and_went)
+    offs = _Offs("off")
+    g = guardian_mod.Guardian(None, _GONE, path, poll_s=0.01, off=offs)
+    assert g.watch() == 0 and not offs.calls and not g.confirmed_off  # it let go with the output off: nothing to do
+
+
+def _watching(handle, log: Path) -> bool:
+    """The started guardian says it watches (an AssertionError with its log if it ended first)."""
+    if log.exists() and f"watching process {os.getpid()}" in log.read_text():
+        return True
+    assert handle.process.poll() is None, f"the guardian ended ({handle.process.returncode}): {log.read_text()}"
+    return False
+
+
+def test_a_guardian_that_fails_as_it_starts_says_why_in_its_own_log(locks):
+    handle = guardian_mod.start_guardian({"driver": "keysight-33500", "port": "tcp://127.0.0.1:9"}, stale_s=-1.0)
+    try:
+        assert handle.process.wait(timeout=60) == 2  # a hang guard: it ends at once
+        log = guardian_log_path(handle.pulse.path).read_text()
+        assert "--stale-s must be a positive number of seconds (got -1)" in log  # its stderr: not lost
+    finally:
+        guardian_mod.stop_guardians("the test ended", wait_s=5)
+
+
+def test_the_guardian_runs_the_labflux_that_started_it_and_keeps_the_callers_pythonpath(locks, monkeypatch):
+    decoy = locks / "decoy"  # an older labflux on the caller's PYTHONPATH, and a module of the caller's there
+    (decoy / "labflux").mkdir(parents=True)
+    (decoy / "labflux" / "__init__.py").write_text('raise ImportError("an older labflux on PYTHONPATH")\n')
+    (decoy / "sitecustomize.py").write_text('import sys\nprint("the caller\'s PYTHONPATH reached it", file=sys.stderr)\n')
+    monkeypatch.setenv("PYTHONPATH", str(decoy))
+    monkeypatch.chdir(locks)  # not a checkout: ``python -m`` puts the working folder first on the path
+    handle = guardian_mod.start_guardian({"driver": "keysight-33500", "port": "tcp://127.0.0.1:9"})
+    try:
+        log = guardian_log_path(handle.pulse.path)
+        _until("the guardian watches", lambda: _watching(handle, log))
+        assert "the caller's PYTHONPATH reached it" in log.read_text()
+        handle.end("off")
+        assert handle.process.wait(timeout=60) == 0
+    finally:
+        guardian_mod.stop_guardians("the test ended", wait_s=5)
+
+
+class _HeldOffs(_Offs):
+    """``_Offs`` whose second call waits until ``release`` is set (the guardian held there)."""
+
+    def __init__(self, *states: str, **kw):
+        super().__init__(*states, **kw)
+        self.reached, self.release = threading.Event(), threading.Event()
+
+    def __call__(self, section, **kw):
+        if len(self.calls) == 1:
+            self.reached.set()
+            assert self.release.wait(60), "the test did not release the guardian"
+        return super().__call__(section, **kw)
+
+
+@pytest.mark.parametrize("run_log", ["none", "a folder in its place"])
+def test_the_guardian_s_own_log_is_written_at_once_readable_while_it_still_runs(run_folder, monkeypatch, run_log):
+    own_log = run_folder.parent / "own.guardian.log"
+    run_dir = None
+    if run_log != "none":  # run.log cannot be written: that is said in the guardian's own log, at once too
+        (run_folder / "run.log").unlink()
+        (run_folder / "run.log").mkdir()
+        run_dir = run_folder
+    path = _pulse_of(run_folder.parent / "pulse.json")
+    offs = _HeldOffs("unknown")
+    with open(own_log, "w", encoding="utf-8") as out:  # block-buffered, as the child's stdout into its log
+        monkeypatch.setattr("sys.stdout", out)
+        g = guardian_mod.Guardian(None, _GONE, path, run_dir=run_dir, poll_s=0.01, retry_s=0.01, off=offs)
+        result: list[int] = []
+        t = threading.Thread(target=lambda: result.append(g.watch()))
+        t.start()
+        try:
+            assert offs.reached.wait(60), "the guardian never tried a second time"
+            said = own_log.read_text().splitlines()  # it still runs: held in its second try
+        finally:
+            offs.release.set()
+            ask_to_stop(os.getpid(), "a person", answer_s=5, finish_s=5)
+            t.join(timeout=30)
+    assert result == [3]
+    assert said and f"guardian of process {_GONE}: watching process {_GONE}" in said[0], "its log is empty meanwhile"
+    assert any("switching the output off over the guardian's own connection" in line for line in said)
+    assert any("try 1: the output is not confirmed off" in line for line in said)
+    if run_dir is not None:  # each of the two lines meant for run.log says that it could not go there
+        assert sum(f"could not write {run_folder / 'run.log'}" in line for line in said) == 2
+        assert said[-1].endswith("Is a directory: " + repr(str(run_folder / "run.log")))
+
+
+def test_the_guardian_looks_for_a_persons_stop_at_least_every_other_round_of_its_watch(locks, monkeypatch):
+    from labflux.safety import stop_request
+
+    looks: list[int] = []
+    read = stop_request._read
+
+    def counting_read(path):
+        if path.name.endswith(".request.json"):
+            looks.append(1)
+        return read(path)
+
+    monkeypatch.setattr(stop_request, "_read", counting_read)
+    holder = _sleeper()
+    try:  # a holder waiting for a person: the guardian watches, with its own round (POLL_S)
+        path = _pulse_of(locks / "pulse.json", holder.pid, paused=True)
+        g = guardian_mod.Guardian(None, holder.pid, path, off=_Offs("off"))
+        result: list[int] = []
+        t = threading.Thread(target=lambda: result.append(g.watch()))
+        t.start()
+        _until("20 rounds of the watch", lambda: g.rounds >= 20, rounds=ROUNDS * 10)
+        rounds, looked = g.rounds, len(looks)
+        ask_to_stop(os.getpid(), "a person", answer_s=5, finish_s=5)
+        t.join(timeout=30)
+        assert result == [3]
+        assert looked >= rounds // 2, f"{looked} looks for a stop request in {rounds} rounds"
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def test_the_unconfirmed_tries_are_said_at_the_first_and_every_thirtieth(run_folder):
+    path = _pulse_of(run_folder.parent / "pulse.json")
+    offs = _Offs(*["unknown"] * 61, "off")
+    g = guardian_mod.Guardian(None, _GONE, path, run_dir=run_folder, poll_s=0.01, retry_s=0, off=offs)
+    assert g.watch() == 0 and len(offs.calls) == 62
+    log = (run_folder / "run.log").read_text()
+    assert [int(n) for n in re.findall(r"try (\d+): the output is not confirmed off", log)] == [1, 30, 60]
+    assert "confirmed by the generator (OUTP? 0) after 62 tries" in log
+
+
+def test_stop_guardians_tells_its_guardian_why_and_the_journal_says_who_stopped_it(run_folder):
+    handle = guardian_mod.start_guardian({"driver": "keysight-33500", "port": "tcp://127.0.0.1:9"},
+                                         run_dir=run_folder)
+    try:
+        _until("the guardian watches", lambda: _watching(handle, guardian_log_path(handle.pulse.path)))
+        handle.end("unknown")  # let go with the output not confirmed: the guardian acts (a port nobody answers)
+        _until("the guardian's first try fails",
+               lambda: "try 1: the output is not confirmed off" in (run_folder / "run.log").read_text())
+    finally:
+        guardian_mod.stop_guardians("the bench closed its emulators", wait_s=3)
+    assert handle.process.returncode == 3
+    record = _last_record(run_folder)
+    assert record["event"] == "guardian_acted" and record["shaker_state"] == "unknown"
+    assert record["detail"].startswith(f"stopped by process {os.getpid()} (the bench closed its emulators) before")
+
+
+def test_a_process_that_took_the_gone_holders_pid_and_holds_the_port_is_left_in_charge(locks):
+    other = _sleeper()  # started after the holder under its pid: its start ticks are not the holder's
+    try:
+        since = guardian_mod.process_start_ticks(other.pid) - 1
+        path = _pulse_of(locks / "pulse.json", other.pid)
+        offs = _Offs("off", held_by=other.pid)
+        g = guardian_mod.Guardian(None, other.pid, path, since=since, poll_s=0.01, retry_s=0.01, off=offs)
+        result: list[int] = []
+        t = threading.Thread(target=lambda: result.append(g.watch()))
+        t.start()
+        _until("the guardian decides", lambda: result or len(offs.calls) > 5)
+        g._stop.set()  # a guardian that tries again and again is ended here
+        t.join(timeout=30)
+        assert result == [3] and len(offs.calls) == 1  # left to it at once, never tried past its lock
+    finally:
+        other.kill()
+        other.wait()
