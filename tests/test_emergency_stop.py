@@ -495,3 +495,25 @@ def test_a_stop_listener_left_open_never_keeps_python_from_ending(tmp_path, monk
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT, timeout=60,
                          preexec_fn=sigint_default)  # the timeout: a backstop for a process that never ends
     assert res.returncode == 0 and res.stdout.strip() == "left open", res.stderr
+
+
+def test_a_generator_whose_output_stays_on_after_the_off_is_said_on_never_silent(monkeypatch):
+    """A stuck output relay (``OUTP?`` answers 1 after ``OUTP OFF``): the generator answered, and
+    its answer is that the output is still ON; the person is told that, not that it was silent."""
+    from labflux.backends.hardware_config import GeneratorConfig
+    from labflux.safety import emergency
+    from scripted_link import ScriptedLink
+
+    def stuck_on(command: str):
+        answers = {"*IDN?": "Agilent Technologies,33522B,MY00000001,4.00", "SYST:ERR?": '+0,"No error"',
+                   "OUTP1?": "1", "SOUR1:VOLT?": "+2.000000000000000E+00"}
+        return [answers[command]] if command in answers else []
+
+    link = ScriptedLink(stuck_on, timeout_s=0.05)
+    monkeypatch.setattr(emergency, "_open", lambda section, take_lock=True: link)
+    report = emergency.generator_off(GeneratorConfig(port="tcp://127.0.0.1:9", timeout_s=0.05))
+    assert report.state == "unknown" and report.exit_status == 3
+    (line,) = report.lines
+    assert line.startswith("tcp://127.0.0.1:9: the generator answered that its output is still ON (")
+    assert line.endswith("); sent OUTP OFF once more, unconfirmed: switch the amplifier off by hand")
+    assert "did not answer" not in line and link.commands[-1] == "OUTP1 OFF"  # the off sent once more
