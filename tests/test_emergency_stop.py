@@ -517,3 +517,181 @@ def test_a_generator_whose_output_stays_on_after_the_off_is_said_on_never_silent
     assert line.startswith("tcp://127.0.0.1:9: the generator answered that its output is still ON (")
     assert line.endswith("); sent OUTP OFF once more, unconfirmed: switch the amplifier off by hand")
     assert "did not answer" not in line and link.commands[-1] == "OUTP1 OFF"  # the off sent once more
+
+
+# -- labflux stop of a run folder, in process: each way a run is found, asked and answered -------------------
+#: the scripted generator's port (never opened: the link is a script)
+_PORT = "tcp://127.0.0.1:9"
+
+
+def _scripted_generator(output: str = "0"):
+    """A generator over a script whose ``OUTP?`` answers ``output`` (0: off)."""
+    from scripted_link import ScriptedLink
+
+    answers = {"*IDN?": "Agilent Technologies,33522B,MY00000001,4.00", "SYST:ERR?": '+0,"No error"',
+               "OUTP1?": output, "SOUR1:VOLT?": "+2.000000000000000E+00"}
+    return ScriptedLink(lambda command: [answers[command]] if command in answers else [], timeout_s=0.05)
+
+
+@pytest.fixture
+def run_record(tmp_path, monkeypatch):
+    """``run_record(**manifest)``: the store of a run folder whose manifest says ``manifest`` (a
+    simulated run unless it says otherwise); the stop's files in the test's own folder."""
+    from labflux.store import RunStore
+
+    monkeypatch.setenv("LABFLUX_LOCK_DIR", str(tmp_path / "locks"))
+    stores = []
+
+    def make(**manifest):
+        stores.append(RunStore.create(tmp_path / "runs", "demo",
+                                      {"protocol": {"name": "demo"}, "backend": "sim", **manifest}))
+        return stores[-1]
+
+    yield make
+    for store in stores:
+        store.close()
+
+
+def _on_hardware(port: str = _PORT) -> dict:
+    return {"backend": "hardware", "rig": {"config": {"generator": {"port": port, "timeout_s": 0.05}}}}
+
+
+def _here(pid: int) -> dict:
+    import socket
+
+    return {"status": "running", "pid": pid, "host": socket.gethostname()}
+
+
+def test_labflux_stop_of_a_run_that_is_not_running_reports_its_record(run_record):
+    from labflux.safety.stop_run import stop_run
+
+    done = run_record(status="complete").run_dir  # a complete run records no shaker_state: its end switched off
+    report = stop_run(done, answer_s=0.2, finish_s=0.2)
+    assert report.state == "off" and report.exit_status == 0 and report.generator is None
+    assert report.lines == [f"{done}: not running (status complete): nothing to stop; its record says the output is off"]
+    killed = run_record(status="interrupted", shaker_state="unknown", **_on_hardware()).run_dir
+    report = stop_run(killed, answer_s=0.2, finish_s=0.2)
+    assert report.state == "unknown" and report.generator == {"port": _PORT, "timeout_s": 0.05}  # the off may go there
+    assert report.lines[-1] == report.unknown_line
+    simulated = run_record(status="interrupted", shaker_state="unknown").run_dir
+    assert stop_run(simulated, answer_s=0.2, finish_s=0.2).generator is None  # no port to send an off over
+
+
+def test_labflux_stop_of_a_running_run_it_cannot_ask_says_why_and_never_off(run_record):
+    import socket
+
+    from labflux.safety.stop_run import stop_run
+
+    unnamed = run_record(status="running").run_dir
+    report = stop_run(unnamed, answer_s=0.2, finish_s=0.2)
+    assert report.state == "unknown" and report.lines == [
+        f"{unnamed}: running, but its manifest does not say which process runs it (a labflux before the emergency "
+        "stop): not asked", report.unknown_line]
+    elsewhere = run_record(status="running", pid=os.getpid(), host="another-host").run_dir
+    report = stop_run(elsewhere, answer_s=0.2, finish_s=0.2)
+    assert report.state == "unknown" and report.lines == [
+        f"{elsewhere}: runs on another-host, not on this machine: not asked",
+        f"the output state is UNKNOWN here: run labflux stop {elsewhere} on another-host"]
+    gone = 2**22 + 7
+    killed = run_record(status="running", pid=gone, host=socket.gethostname()).run_dir
+    report = stop_run(killed, answer_s=0.2, finish_s=0.2)
+    assert report.state == "unknown" and report.lines[0] == (
+        f"{killed}: its process {gone} is gone but the manifest says running (killed?): the output was not confirmed off")
+
+
+def test_labflux_stop_of_a_run_that_does_not_answer_sends_the_off_past_its_lock_without_asking_again(
+    run_record, monkeypatch
+):
+    from labflux.backends.hardware_config import GeneratorConfig
+    from labflux.drivers.errors import PortInUse
+    from labflux.safety import emergency
+    from labflux.safety.stop_run import stop_run
+
+    holder = subprocess.Popen(["sleep", "600"], start_new_session=True, preexec_fn=sigint_default)  # hung: no answer
+    opened: list[bool] = []
+
+    def held_by_the_run(section, take_lock=True):
+        opened.append(take_lock)
+        if take_lock:
+            busy = PortInUse(f"{section.port} is held")
+            busy.holder = {"pid": holder.pid, "command": "run"}
+            raise busy
+        return _scripted_generator("0")
+
+    monkeypatch.setattr(emergency, "_open", held_by_the_run)
+    try:
+        run = run_record(**_here(holder.pid), **_on_hardware()).run_dir
+        report = stop_run(run, answer_s=0.3, finish_s=0.3, generator_model=GeneratorConfig)
+    finally:
+        holder.kill()
+        holder.wait()
+    assert report.unanswered and not report.answered
+    assert report.lines[0].startswith(f"{run}: asked process {holder.pid} to stop; it did not answer within 0.3 s")
+    assert report.lines[1:3] == [
+        f"sending the off over the run's generator port {_PORT}",
+        f"{_PORT}: still held by labflux process {holder.pid}: sending the off over the port past its lock"]
+    assert opened == [True, False]  # never asked a second time
+    assert report.state == "off" and report.off.state == "off" and report.lines[-1].endswith("(confirmed) [33522B]")
+
+
+@pytest.mark.parametrize("model", [False, True], ids=["no generator model", "its generator model"])
+def test_labflux_stop_of_a_run_that_said_stopping_but_gave_no_final_state(run_record, monkeypatch, model):
+    from labflux.backends.hardware_config import GeneratorConfig
+    from labflux.drivers.errors import PortInUse
+    from labflux.safety import emergency
+    from labflux.safety.stop_run import stop_run
+
+    opened: list[bool] = []
+
+    def let_go_once_asked(section, take_lock=True):  # the run lets go of the port as it ends
+        opened.append(take_lock)
+        if len(opened) == 1:
+            busy = PortInUse(f"{section.port} is held")
+            busy.holder = {"pid": os.getpid(), "command": "run"}
+            raise busy
+        return _scripted_generator("0")
+
+    monkeypatch.setattr(emergency, "_open", let_go_once_asked)
+    run = run_record(**_here(os.getpid()), **_on_hardware()).run_dir
+    listener = stop_mod.StopListener(lambda request: None, None, run_dir=run, grace_s=30, poll_s=0.02).start()
+    try:  # its loop never stops: "stopping", and no final word
+        report = stop_run(run, answer_s=20, finish_s=0.3, generator_model=GeneratorConfig if model else None)
+    finally:
+        listener.close()
+    assert report.answered and not report.unanswered
+    assert report.lines[0] == (f"{run}: process {os.getpid()} said it was stopping (stopping) but gave no final "
+                               "state within 0.3 s: the output was not confirmed off")
+    if not model:
+        assert report.state == "unknown" and report.lines[1:] == [report.unknown_line] and opened == []
+        return
+    assert report.lines[2] == f"{_PORT}: still held by labflux process {os.getpid()}, which answered: waiting for it to let go"
+    assert opened == [True, True]  # not asked again: given its time to let go, then the port taken
+    assert report.state == "off" and report.lines[-1] == (
+        f"output off, as process {os.getpid()} left it; sent OUTP OFF again (confirmed) [33522B]")
+
+
+@pytest.mark.parametrize(("status", "recorded", "said", "state"), [
+    ("complete", {}, "output off", "off"),  # it finished as it was asked: a complete run's end switched off
+    ("interrupted", {"shaker_state": "off", "reason": "stopped on request"}, "output off (stopped on request)", "off"),
+    ("interrupted", {"shaker_state": "unknown"}, "output not confirmed off", "unknown"),
+    ("interrupted", {}, "output not confirmed off", "unknown"),  # a record that says nothing says no off
+])
+def test_labflux_stop_reports_the_end_the_run_recorded_beside_its_answer(run_record, status, recorded, said, state):
+    from labflux.safety.stop_run import stop_run
+
+    store = run_record(**_here(os.getpid()), **_on_hardware())
+    listener = None
+
+    def shut_down(request):  # the run's shutdown: its record, then its answer (off, confirmed)
+        store.update_manifest(status=status, **recorded)
+        listener.answer("off", "run stopped: shaker ramped down and off")
+
+    listener = stop_mod.StopListener(shut_down, None, run_dir=store.run_dir, grace_s=30, poll_s=0.02).start()
+    try:
+        report = stop_run(store.run_dir, answer_s=20, finish_s=20)
+    finally:
+        listener.close()
+    assert report.lines[:2] == [f"{store.run_dir}: process {os.getpid()} answered: run stopped: shaker ramped down and off",
+                                f"its manifest: status {status}, {said}"]
+    assert report.state == state and report.answered
+    assert report.generator == (None if state == "off" else {"port": _PORT, "timeout_s": 0.05})

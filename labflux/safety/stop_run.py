@@ -160,7 +160,9 @@ def _ask_the_run(run_dir, answer_s: float, finish_s: float, reason: str) -> RunS
     lines = [f"{run_dir}: process {pid} answered: {outcome.detail}"]
     recorded = _recorded_end(run_dir, pid, finish_s)
     if recorded is not None:
-        shaker_state = recorded.get("shaker_state", "off")
+        # as for a run not running: a complete run's end switched the output off; any other end is
+        # off only where its record says so (a record that says nothing is no off)
+        shaker_state = "off" if recorded.get("status") == "complete" else recorded.get("shaker_state") or "unknown"
         lines.append(
             f"its manifest: status {recorded.get('status')}, output "
             + ("off" if shaker_state == "off" else "not confirmed off")
