@@ -695,3 +695,17 @@ def test_labflux_stop_reports_the_end_the_run_recorded_beside_its_answer(run_rec
                                 f"its manifest: status {status}, {said}"]
     assert report.state == state and report.answered
     assert report.generator == (None if state == "off" else {"port": _PORT, "timeout_s": 0.05})
+
+
+def test_a_lock_that_names_its_process_but_not_its_command_is_said_with_a_question_mark(tmp_path, monkeypatch):
+    from labflux.backends.hardware_config import GeneratorConfig
+    from labflux.drivers.errors import PortInUse
+    from labflux.safety.emergency import OffReport, _past_the_holder
+
+    monkeypatch.setenv("LABFLUX_LOCK_DIR", str(tmp_path / "locks"))
+    gone = 2**22 + 7
+    busy = PortInUse(f"{_PORT} is held")
+    busy.holder = {"pid": gone}  # a lock file of an older labflux: no command
+    report = OffReport()
+    _past_the_holder(GeneratorConfig(port=_PORT, timeout_s=0.05), busy, report, 0.2, 0.2, "a test")
+    assert report.lines[0] == f"{_PORT}: held by labflux process {gone} (?); asking it to stop"
