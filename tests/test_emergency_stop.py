@@ -709,3 +709,41 @@ def test_a_lock_that_names_its_process_but_not_its_command_is_said_with_a_questi
     report = OffReport()
     _past_the_holder(GeneratorConfig(port=_PORT, timeout_s=0.05), busy, report, 0.2, 0.2, "a test")
     assert report.lines[0] == f"{_PORT}: held by labflux process {gone} (?); asking it to stop"
+
+
+def test_an_answer_of_another_request_read_meanwhile_does_not_end_the_askers_wait_for_its_own(tmp_path, monkeypatch):
+    """Two people stop one run at once: the answer file, between the holder's "stopping" and its
+    final word to this asker, holds the answer to the other request. This asker waits on for its
+    own final word (the holder is alive) and reports it."""
+    monkeypatch.setenv("LABFLUX_LOCK_DIR", str(tmp_path / "locks"))
+    _, answer = stop_mod._paths(os.getpid())
+    read = stop_mod._read
+    foreign_read = threading.Event()
+
+    def asker_reads(path):
+        got = read(path)
+        if path != answer or got is None:
+            return got
+        if got.get("id") == "the-other-request":
+            foreign_read.set()  # the asker has read the other request's answer: now the holder's final word
+        elif got.get("state") == "stopping" and not foreign_read.is_set():  # the other asker's answer replaces it
+            stop_mod._write_whole(answer, {"id": "the-other-request", "state": "stopping", "detail": "stopping"})
+        return got
+
+    monkeypatch.setattr(stop_mod, "_read", asker_reads)
+    listener = None
+
+    def shut_down(request):
+        def final_word():
+            if foreign_read.wait(60):
+                listener.answer("off", "run stopped: shaker ramped down and off")
+
+        threading.Thread(target=final_word, daemon=True).start()
+
+    listener = stop_mod.StopListener(shut_down, None, grace_s=30, poll_s=0.02).start()
+    try:
+        outcome = stop_mod.ask_to_stop(os.getpid(), "a test", answer_s=20, finish_s=20)
+    finally:
+        listener.close()
+    assert foreign_read.is_set() and outcome.answered
+    assert outcome.state == "off" and outcome.detail == "run stopped: shaker ramped down and off"
