@@ -94,7 +94,19 @@ def test_a_run_stalled_inside_the_balance_is_stopped_with_the_output_off(tmp_pat
         outcome["phase"] = phase
         release.set()
 
-    runner = Runner(plan, rig, store, watchdog=Watchdog(0.5, on_stall))
+    class HungClock:
+        """The watchdog's clock: still while the run makes progress (however slow a busy machine
+        makes a step), 0.1 s a look of the watchdog's once the stream hangs: it fires after its
+        looks at a hung run, never at a slow one (0.5 wall seconds fired in a settle under load)."""
+
+        t_s = 0.0
+
+        def __call__(self) -> float:
+            if stalled_at:
+                self.t_s += 0.1
+            return self.t_s
+
+    runner = Runner(plan, rig, store, watchdog=Watchdog(0.5, on_stall, clock=HungClock()))
     worker = threading.Thread(target=lambda: pytest.raises(Exception, runner.run), daemon=True)  # noqa: B017
     worker.start()
     worker.join(timeout=40)
