@@ -46,16 +46,59 @@ def test_balance_read_tare_and_stream_from_the_rig_file(capsys, emulated):
     assert float(rows[-1][0]) == pytest.approx(2.0, abs=0.3)
 
 
+def test_a_balance_stream_counts_the_worlds_time_while_a_governed_world_stands_still(capsys, emulated):
+    """Beside four busy processes the SBI stream above gave 14 lines in its 2 s: the command
+    counted the wall clock times the scale while the governed emulated world stood still (its
+    process held up). It reads the world's clock, as a run does: here the world stands still
+    for 0.6 s of wall time (6 s at x 10) once the stream has started, and the 2 s are the world's."""
+    emu, rig = emulated
+    held: dict = {"weighed": 0}
+    gross_kg = emu.balance.gross_kg
+
+    def weighed() -> float:  # the pan weighed for a line: streamed (MT-SICS), or asked (SBI's ESC P)
+        held["weighed"] += 1
+        return gross_kg()
+
+    def stand_still() -> float:  # a pacer: the latest rig time the world may show (it reads no clock)
+        if "until_wall" not in held and held["weighed"] >= 5:
+            held.update(at_rig_s=emu.clock._last_rig_s, until_wall=time.monotonic() + 0.6)
+        if "until_wall" in held and time.monotonic() < held["until_wall"]:
+            return held["at_rig_s"]
+        return float("inf")
+
+    emu.balance.gross_kg = weighed
+    emu.clock.add_pacer(stand_still)
+    rc, out, err = run(capsys, "instrument", "--rig", rig, "balance", "stream", "--seconds", "2")
+    assert rc == 0, err
+    rows = [line.split(",") for line in out.splitlines() if line[:1].isdigit()]
+    assert "until_wall" in held and 15 <= len(rows) <= 30, out
+    assert float(rows[-1][0]) == pytest.approx(2.0, abs=0.3)
+
+
 def test_the_rig_files_line_settings_are_used_and_options_override_them(emulated):
     from labflux.cli.instrument.common import section
 
     emu, rig = emulated
-    args = argparse.Namespace(rig=str(rig), port=None, driver=None, baudrate=None, bytesize=None, parity=None,
-                              stopbits=None, xonxoff=None, rtscts=None, line_end=None, timeout_s=None)
+    args = argparse.Namespace(
+        rig=str(rig),
+        port=None,
+        driver=None,
+        baudrate=None,
+        bytesize=None,
+        parity=None,
+        stopbits=None,
+        xonxoff=None,
+        rtscts=None,
+        line_end=None,
+        timeout_s=None,
+    )
     sec = section(args, "balance")
     line = emu.balance_line  # the emulated model's factory settings (MT-SICS: XON/XOFF; SBI: RTS/CTS)
-    assert (sec.baudrate, sec.xonxoff, sec.rtscts) == (line.baudrate, line.handshake == "xonxoff",
-                                                       line.handshake == "rtscts")
+    assert (sec.baudrate, sec.xonxoff, sec.rtscts) == (
+        line.baudrate,
+        line.handshake == "xonxoff",
+        line.handshake == "rtscts",
+    )
     assert sec.port == emu.urls["balance"] and sec.driver == emu.balance_driver
     args.timeout_s, args.port = 0.2, "/dev/ttyUSB7"
     sec = section(args, "balance")
@@ -101,8 +144,9 @@ def test_accelerometers_read_gives_gamma_phase_and_agreement(capsys, emulated):
 
 def test_shaker_set_settles_holds_then_ramps_down_and_off(capsys, emulated):
     emu, rig = emulated
-    rc, out, err = run(capsys, "instrument", "--rig", rig, "shaker", "set", "--frequency-hz", 50, "--gamma", 2,
-                       "--seconds", 2)
+    rc, out, err = run(
+        capsys, "instrument", "--rig", rig, "shaker", "set", "--frequency-hz", 50, "--gamma", 2, "--seconds", 2
+    )
     assert rc == 0, err
     assert "settled at f = 50 Hz" in out and out.strip().endswith("ramped down and off (confirmed by the generator)")
     gammas = [float(x.split()[0]) for x in out.split("Γ_a = ")[1:]]
@@ -126,21 +170,27 @@ def test_shaker_set_over_emulators_looks_as_often_as_a_runs_settle_before_giving
 
     asked = []
     real = GammaLoop.wait_settled
-    monkeypatch.setattr(GammaLoop, "wait_settled", lambda self, criteria: asked.append(criteria) or real(self, criteria))
+    monkeypatch.setattr(
+        GammaLoop, "wait_settled", lambda self, criteria: asked.append(criteria) or real(self, criteria)
+    )
     # the rig clock over its port (CLOCK?), as `shaker set` in a terminal of its own reads it
     monkeypatch.setattr(hardware, "in_process_clock", lambda port: None)
     emu, rig = emulated
-    rc, out, err = run(capsys, "instrument", "--rig", rig, "shaker", "set", "--frequency-hz", 50, "--gamma", 2,
-                       "--seconds", 1)
+    rc, out, err = run(
+        capsys, "instrument", "--rig", rig, "shaker", "set", "--frequency-hz", 50, "--gamma", 2, "--seconds", 1
+    )
     assert rc == 0, err
     assert [c.min_updates for c in asked] == [SERVED_CLOCK_SETTLE_UPDATES] and "settled at f = 50 Hz" in out
 
 
-@pytest.mark.parametrize("argv,expected", [
-    (["--frequency-hz", 3, "--gamma", 2], "outside the rig file's envelope"),
-    (["--frequency-hz", 50, "--gamma", 40], "outside the rig file's envelope"),
-    (["--frequency-hz", 50, "--gamma", -1], "--gamma must be a positive number"),
-])
+@pytest.mark.parametrize(
+    "argv,expected",
+    [
+        (["--frequency-hz", 3, "--gamma", 2], "outside the rig file's envelope"),
+        (["--frequency-hz", 50, "--gamma", 40], "outside the rig file's envelope"),
+        (["--frequency-hz", 50, "--gamma", -1], "--gamma must be a positive number"),
+    ],
+)
 def test_shaker_set_refuses_bad_input_driving_nothing(capsys, emulated, argv, expected):
     emu, rig = emulated
     rc, out, err = run(capsys, "instrument", "--rig", rig, "shaker", "set", *argv)
@@ -149,7 +199,10 @@ def test_shaker_set_refuses_bad_input_driving_nothing(capsys, emulated, argv, ex
 
 
 def test_shaker_set_and_accelerometers_need_the_rig_file(capsys):
-    for argv in (["shaker", "set", "--frequency-hz", 50, "--gamma", 2], ["accelerometers", "read", "--frequency-hz", 50]):
+    for argv in (
+        ["shaker", "set", "--frequency-hz", 50, "--gamma", 2],
+        ["accelerometers", "read", "--frequency-hz", 50],
+    ):
         rc, out, err = run(capsys, "instrument", *argv)
         assert rc == 2 and len(err.strip().splitlines()) == 1 and "--rig RIG.toml" in err
 
@@ -169,9 +222,28 @@ def test_a_command_with_neither_port_nor_rig_says_so(capsys):
 def test_ctrl_c_during_shaker_set_ramps_down_and_off(emulated):
     emu, rig = emulated
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.Popen([sys.executable, "-m", "labflux.cli", "instrument", "--rig", str(rig), "shaker", "set",
-                             "--frequency-hz", "60", "--gamma", "3"], cwd=ROOT, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=sigint_default)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "labflux.cli",
+            "instrument",
+            "--rig",
+            str(rig),
+            "shaker",
+            "set",
+            "--frequency-hz",
+            "60",
+            "--gamma",
+            "3",
+        ],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=sigint_default,
+    )
     try:
         first = proc.stdout.readline()
         assert "settled at f = 60 Hz" in first, first + proc.stderr.read()

@@ -266,3 +266,75 @@ def test_governed_rigs_shorten_the_switch_interval_until_the_last_is_closed():
     assert sys.getswitchinterval() == before
     with EmulatedRig(time_scale=25.0, governed=False):
         assert sys.getswitchinterval() == before  # labflux emulate's rig leaves it alone
+
+
+def _read_held_up(monkeypatch, transport, every: int, hold_wall_s: float) -> list[int]:
+    """The transport's stream reader sleeps ``hold_wall_s`` of wall time before every
+    ``every``-th line (a run's reader thread starved of the CPU while the world's other
+    threads run on); returns the count of its reads so far, in a list."""
+    reads = [0]
+    read_line = transport.read_line_unlocked
+
+    def held_up(timeout_s=None):
+        reads[0] += 1
+        if reads[0] % every == 0:
+            time.sleep(hold_wall_s)
+        return read_line(timeout_s)
+
+    monkeypatch.setattr(transport, "read_line_unlocked", held_up)
+    return reads
+
+
+@pytest.mark.timeout(60)
+def test_a_governed_world_waits_for_the_reader_of_its_balance_stream(monkeypatch):
+    """Issues 34/35: a run's reader thread starved of the CPU for 40 ms of wall time (2 rig s at
+    x 50) while the world's other threads run on read the lines sent meanwhile late and in a
+    burst, and the timing gate flagged the repeat (the suite beside four busy processes). A
+    governed world waits for the stream's reader as for its sender: the lines arrive on the
+    balance's cadence, none of the gaps the gate flags."""
+    from labflux.analysis.quality import QualitySpec, timing_findings
+    from labflux.drivers.emulators.scale import PACE_LINES
+    from labflux.drivers.link import SerialSettings
+    from labflux.drivers.mtsics import MtSicsBalance
+    from labflux.drivers.transport import open_transport
+    from labflux.sim.emulated_rig import EmulatedRig
+
+    with EmulatedRig(time_scale=50.0, seed=3) as emu:
+        settings = SerialSettings(baudrate=emu.balance_line.baudrate, xonxoff=True)
+        with open_transport(emu.urls["balance"], settings, timeout_s=2.0) as transport:
+            balance = MtSicsBalance(transport, clock=emu.clock, rate_hz=10.0)
+            reads = _read_held_up(monkeypatch, transport, every=8, hold_wall_s=0.040)
+            t_s = np.concatenate([block.t_s for block in balance.stream(6.0)])
+            timing = balance.stream_timing
+    assert reads[0] >= 50 and timing is not None and timing.n_lines >= 50  # 6 rig s at 10 lines a second
+    # held up 6 times for 20 line periods each (before: the world ran on, a gap of 20 periods, or
+    # the dating took the burst for a silence); the world waits PACE_LINES past the oldest unread
+    # line, and the reader's own scheduling under load adds a period or two, not the gate's ten
+    spec = QualitySpec()
+    assert timing.longest_gap_periods <= min(PACE_LINES + 3, spec.timing_gap_periods / 2), timing
+    assert timing.n_lost == 0 and timing_findings(timing, spec) == []
+    assert np.diff(t_s) == pytest.approx(0.1, abs=1e-6)  # dated on the cadence, every slot kept
+
+
+@pytest.mark.timeout(60)
+def test_a_balance_port_nobody_reads_does_not_hold_a_governed_world():
+    """SBI's autoprint sends whether or not the host reads: a governed world waits a little for
+    lines not yet read (``PACE_STALL_WALL_S``), then goes on without a reader."""
+    from labflux.drivers.emulators.scale import PACE_STALL_WALL_S
+    from labflux.drivers.link import SerialSettings
+    from labflux.drivers.sbi import PRINT
+    from labflux.drivers.transport import open_transport
+    from labflux.sim.emulated_rig import EmulatedRig
+
+    with EmulatedRig(time_scale=50.0, balance="sbi", sbi_print="auto") as emu:
+        line = emu.balance_line
+        settings = SerialSettings(baudrate=line.baudrate, bytesize=8, rtscts=True)
+        with open_transport(emu.urls["balance"], settings, timeout_s=2.0) as transport:
+            transport.write_line(PRINT)  # autoprint on, as the print key
+            transport.read_line()  # it streams; from now on nobody reads the port
+            t0 = emu.clock.now()
+            while emu.clock.now() < t0 + 15.0:  # 150 lines, within the 4 kB a pty holds
+                time.sleep(0.01)
+            assert emu.balance._stream_sent >= 140  # they were sent, not read, and the world went on
+            oldest = emu.servers[0].unread.oldest()  # (due rig s, wall s nobody read) of the oldest unread line
+            assert oldest is not None and oldest[1] > PACE_STALL_WALL_S and oldest[0] < emu.clock.now() - 10.0

@@ -1,7 +1,9 @@
 """Serving an emulated device on a pty pair or a loopback TCP socket.
 
 A device implements ``handle(line) -> bytes`` (the framed reply, possibly empty),
-optionally ``tick() -> bytes`` with ``next_tick_s()`` for unsolicited output (MT-SICS SIR).
+optionally ``tick() -> bytes`` with ``next_tick_s()`` for unsolicited output (MT-SICS SIR),
+``tick_due_s`` the world time that output was due. A pty's server keeps which of those lines its
+client has not read yet (``unread``, an ``unread.UnreadLines``: a governed world waits for them).
 The server thread owns the I/O; faults (``silent``, ``garble_lines``, ``drop``) apply to
 every device, and ``burst`` (bytes sent once, unasked: noise on the line). A server's
 ``drop(down_s)`` takes the port away for ``down_s`` real seconds (a socket refuses its
@@ -21,6 +23,7 @@ import time
 import tty
 
 from labflux.drivers.emulators.uart import ClientSettings, mismatch
+from labflux.drivers.emulators.unread import UnreadLines
 
 
 class Faults:
@@ -58,6 +61,8 @@ class Device:
     """What a server needs from an emulated instrument."""
 
     faults: Faults
+    #: the world time (rig s) the last ``tick``'s output was due; None: the device does not say
+    tick_due_s: float | None = None
 
     def handle(self, line: bytes) -> bytes:  # pragma: no cover - interface
         raise NotImplementedError
@@ -167,6 +172,10 @@ class _Server:
         """What the client receives of the device's ``data``."""
         return data
 
+    def sent(self, n_bytes: int, due_s: float | None) -> None:
+        """``n_bytes`` were written to the client: the device's tick due at world time ``due_s``,
+        or (None) a reply or noise (a pty keeps which lines are not read yet: ``PtyServer``)."""
+
     def _serve_fd(self, read, write, fileno) -> str:
         """Serve one connection until it closes, a drop or a stop. Returns why it ended."""
         buf = bytearray()
@@ -187,6 +196,7 @@ class _Server:
                     write(burst)
                 except OSError:
                     return "eof"
+                self.sent(len(burst), None)
             if fileno in r:
                 try:
                     data = read()
@@ -206,14 +216,17 @@ class _Server:
                             write(reply)
                         except OSError:
                             return "eof"
+                        self.sent(len(reply), None)
             tick_in = dev.next_tick_s()
             if tick_in is not None and tick_in <= 0:
                 out = self.line_out(dev.tick())
                 if out and not dev.faults.silent:
+                    out = dev.faults.mangle(out)
                     try:
-                        write(dev.faults.mangle(out))
+                        write(out)
                     except OSError:
                         return "eof"
+                    self.sent(len(out), dev.tick_due_s)
         return "stop"
 
 
@@ -231,6 +244,8 @@ class PtyServer(_Server):
         #: the serial line settings the device is set to (``uart.LineSettings``), or None: any
         self.line = line
         self.link_path = os.fspath(link_path) if link_path is not None else None
+        #: the device's stream lines written to the pty and not read yet by its client
+        self.unread = UnreadLines()
         self._closed = True
         self._open_pty()
         self.url = self.link_path or os.ttyname(self.slave)
@@ -239,6 +254,7 @@ class PtyServer(_Server):
         self.master, self.slave = pty.openpty()
         tty.setraw(self.slave)
         self._client = ClientSettings(self.slave)
+        self.unread.attach(self.slave)
         self._closed = False
         if self.link_path is not None:
             tmp = self.link_path + ".new"
@@ -255,6 +271,9 @@ class PtyServer(_Server):
 
     def idle(self) -> None:
         self._line_state()
+
+    def sent(self, n_bytes: int, due_s: float | None) -> None:
+        self.unread.wrote(n_bytes, due_s)
 
     def line_in(self, data: bytes) -> bytes:
         state = self._line_state()
@@ -295,6 +314,7 @@ class PtyServer(_Server):
     def _close_fds(self):
         if not self._closed:
             self._closed = True
+            self.unread.detach()  # before the fds close: nobody asks a closed (or reused) fd
             for fd in (self.master, self.slave):
                 try:
                     os.close(fd)

@@ -24,10 +24,11 @@ import numpy as np
 
 from labflux.drivers.emulators.base import Device, Faults
 
-#: a governed world runs at most this many line periods ahead of the next stream line due
+#: a governed world runs at most this many line periods ahead of the next stream line due, and
+#: of the oldest line sent and not yet read by the host
 PACE_LINES = 2.0
-#: a stream thread that sent no line for this long (wall s) is blocked (a port nobody reads):
-#: the world does not wait for it
+#: a stream thread that sent no line for this long (wall s) is blocked (a port nobody reads),
+#: as is a host that read none of the lines sent for as long: the world does not wait for them
 PACE_STALL_WALL_S = 0.25
 #: a stream thread this far behind (rig seconds, and at least a wall second) was paused, not
 #: held up: it starts again from now rather than send every line it owes (a balance's buffer
@@ -57,6 +58,10 @@ class ScaleEmulator(Device):
         self.mass_source = mass_source
         #: the source's mass at a world time (a late line's due time), or None: interpolated
         self.mass_at = mass_at
+        #: (due rig s, idle wall s) of the oldest stream line sent and not yet read by the host,
+        #: or None (all read): the pty server's ``unread.UnreadLines.oldest``, when a governed
+        #: world also waits for the host's reader; None: it does not
+        self.unread_lines: Callable[[], tuple[float, float] | None] | None = None
         self.clock = clock
         self.rate_hz = rate_hz
         self.capacity_kg = capacity_kg
@@ -172,13 +177,19 @@ class ScaleEmulator(Device):
     def paced_until_rig_s(self) -> float:
         """The latest rig time a governed world may show (``rigclock.GovernedClock.add_pacer``):
         ``PACE_LINES`` line periods past the next line due while the stream runs and its thread
-        sends lines; no limit otherwise (no stream, or a thread blocked writing to a port nobody
-        reads for ``PACE_STALL_WALL_S``: the world does not wait for that)."""
-        if not self._streaming or (self.stream_stop_after is not None and self._stream_sent >= self.stream_stop_after):
-            return math.inf
-        if time.monotonic() - self._last_tick_wall_s > PACE_STALL_WALL_S:
-            return math.inf
-        return self._next_line_at + PACE_LINES / self.rate_hz
+        sends lines, and past the oldest line sent that the host has not read (``unread_lines``)
+        while it reads; no limit otherwise (no stream, a thread blocked writing to a port nobody
+        reads, or a host that read nothing, for ``PACE_STALL_WALL_S``: the world does not wait
+        for those)."""
+        ahead_s = PACE_LINES / self.rate_hz
+        limit = math.inf
+        stopped = self.stream_stop_after is not None and self._stream_sent >= self.stream_stop_after
+        if self._streaming and not stopped and time.monotonic() - self._last_tick_wall_s <= PACE_STALL_WALL_S:
+            limit = self._next_line_at + ahead_s
+        unread = self.unread_lines() if self.unread_lines is not None else None
+        if unread is not None and unread[1] <= PACE_STALL_WALL_S:
+            limit = min(limit, unread[0] + ahead_s)
+        return limit
 
     def start_stream(self) -> None:
         self._streaming = True
@@ -210,6 +221,7 @@ class ScaleEmulator(Device):
         # its due time: the driver dates it by the balance's cadence (a governed world clock,
         # rigclock.GovernedClock, stood still meanwhile: no burst)
         self._due_s = due if due < now else None
+        self.tick_due_s = due
         try:
             return self.stream_line()
         finally:

@@ -8,6 +8,7 @@ import math
 import os
 import sys
 
+from labflux.backends.hardware import rig_clock
 from labflux.cli.instrument.common import load_rig, open_link, scpi_identity, section
 from labflux.drivers import registry
 from labflux.drivers.clock import MonotonicClock
@@ -31,7 +32,10 @@ def open_balance(args):
     sec = sec.model_copy(update={"stable_timeout_s": max(sec.timeout_s, sec.stable_timeout_s)})
     info = registry.get("balance", sec.driver)
     transport = open_link(sec)
-    bal = info.open(transport, sec, MonotonicClock(rig.clock.time_scale if rig is not None else 1.0))
+    # the rig's clock as a run reads it: the emulated world's own when its emulators serve in this
+    # process (a stream's lines are then counted in the world's time, which a busy machine holds
+    # still at times); else monotonic seconds at the rig file's time_scale
+    bal = info.open(transport, sec, rig_clock(rig) if rig is not None else MonotonicClock(1.0))
     try:
         bal.identify()
     except LinkTimeout as exc:
