@@ -338,3 +338,64 @@ def test_a_balance_port_nobody_reads_does_not_hold_a_governed_world():
             assert emu.balance._stream_sent >= 140  # they were sent, not read, and the world went on
             oldest = emu.servers[0].unread.oldest()  # (due rig s, wall s nobody read) of the oldest unread line
             assert oldest is not None and oldest[1] > PACE_STALL_WALL_S and oldest[0] < emu.clock.now() - 10.0
+
+
+def test_a_pty_server_knows_which_stream_lines_its_client_has_not_read(monkeypatch):
+    """What the governed world waits for: the due time of the oldest stream line written to the
+    pty and not read yet, bytes still in flight to the tty counted as unread (FIONREAD alone
+    does not count them: 1994 of 2000 lines looked read as soon as written on a quiet machine,
+    4 of 2000 on a busy one; the kernel's worker decides), and how long the
+    client has read nothing while lines waited (``PACE_STALL_WALL_S``: nobody reads)."""
+    import fcntl
+    import os
+    import pty
+    import select
+    import struct
+    import termios
+    import tty
+
+    from labflux.drivers.emulators import unread as unread_module
+
+    wall = SteppedWall()
+    monkeypatch.setattr(unread_module.time, "monotonic", wall)
+    master, slave = pty.openpty()
+    tty.setraw(slave)
+    client = os.open(os.ttyname(slave), os.O_RDWR | os.O_NOCTTY)
+    tty.setraw(client)
+    unread = unread_module.UnreadLines()
+    unread.attach(slave)
+    line = b"S S      1.00 g\r\n"
+
+    def read_all(n_bytes: int) -> None:
+        got = 0
+        while got < n_bytes and select.select([client], [], [], 5.0)[0]:
+            got += len(os.read(client, 4096))
+        assert got == n_bytes
+
+    try:
+        assert unread.oldest() is None
+        for k in range(200):  # each line asked about as soon as written, in flight or not
+            os.write(master, line)
+            unread.wrote(len(line), due_s=0.1 * k)
+            assert unread.oldest() == (pytest.approx(0.1 * k), 0.0), k
+            read_all(len(line))
+            assert unread.oldest() is None, k
+        for k in range(3):
+            os.write(master, line)
+            unread.wrote(len(line), due_s=30.0 + k)
+        os.write(master, b"A\r\n")  # a reply: bytes, no line due
+        unread.wrote(3)
+        while struct.unpack("i", fcntl.ioctl(client, termios.FIONREAD, b"\0\0\0\0"))[0] < 3 * len(line) + 3:
+            select.select([client], [], [], 0.01)  # all in the tty's queue
+        assert unread.oldest() == (30.0, 0.0)
+        wall.t += 0.3  # the client reads nothing
+        assert unread.oldest() == (30.0, pytest.approx(0.3))
+        read_all(3 * len(line) + 3)
+        assert unread.oldest() is None  # all read
+        os.write(master, line)
+        unread.wrote(len(line), due_s=40.0)
+        unread.detach()  # the pty closes: nothing to wait for
+        assert unread.oldest() is None
+    finally:
+        for fd in (client, master, slave):
+            os.close(fd)
