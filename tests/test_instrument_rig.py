@@ -25,14 +25,23 @@ def emulated(request, tmp_path):
         yield emu, emu.write_rig(tmp_path / "rig.toml")
 
 
+@pytest.fixture(params=["mtsics", "sbi"])
+def streaming(request, tmp_path):
+    """The rig above at x 2 for the stream tests: SBI's manual print is polled, one `ESC P` and its
+    line a round trip, and the world's time runs on through it; at x 10 beside four busy processes
+    a 15 ms wall round trip was 0.15 s of rig time (14 lines in the 2 s). At x 2 it is 0.03 s."""
+    with EmulatedRig(time_scale=2.0, seed=2, balance=request.param) as emu:
+        yield emu, emu.write_rig(tmp_path / "rig.toml")
+
+
 def run(capsys, *argv):
     rc = main([str(a) for a in argv])
     out, err = capsys.readouterr()
     return rc, out, err
 
 
-def test_balance_read_tare_and_stream_from_the_rig_file(capsys, emulated):
-    emu, rig = emulated
+def test_balance_read_tare_and_stream_from_the_rig_file(capsys, streaming):
+    emu, rig = streaming
     rc, out, err = run(capsys, "instrument", "--rig", rig, "balance", "read")
     assert rc == 0 and out.startswith("250.00 g"), err  # the empty collector
     rc, out, err = run(capsys, "instrument", "--rig", rig, "balance", "tare")
@@ -46,12 +55,12 @@ def test_balance_read_tare_and_stream_from_the_rig_file(capsys, emulated):
     assert float(rows[-1][0]) == pytest.approx(2.0, abs=0.3)
 
 
-def test_a_balance_stream_counts_the_worlds_time_while_a_governed_world_stands_still(capsys, emulated):
+def test_a_balance_stream_counts_the_worlds_time_while_a_governed_world_stands_still(capsys, streaming):
     """Beside four busy processes the SBI stream above gave 14 lines in its 2 s: the command
     counted the wall clock times the scale while the governed emulated world stood still (its
     process held up). It reads the world's clock, as a run does: here the world stands still
-    for 0.6 s of wall time (6 s at x 10) once the stream has started, and the 2 s are the world's."""
-    emu, rig = emulated
+    for 0.6 s of wall time (1.2 s at x 2) once the stream has started, and the 2 s are the world's."""
+    emu, rig = streaming
     held: dict = {"weighed": 0}
     gross_kg = emu.balance.gross_kg
 
