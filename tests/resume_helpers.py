@@ -1,9 +1,11 @@
-"""A hardware run over an emulated rig stopped once point 2's first repeat is done, for the resume
-tests (``test_resume_world.py``, ``test_resume_redo.py``: two files, so that two test workers run them)."""
+"""A hardware run over an emulated rig stopped at the refill after point 2's first repeat, for the
+resume tests (``test_resume_world.py``, ``test_resume_redo.py``: two files, so that two test workers
+run them)."""
 
 import json
 from pathlib import Path
 
+from labflux.backends.operators import EmulatorOperator
 from labflux.cli import main
 from labflux.running.runner import Runner
 
@@ -15,25 +17,33 @@ TIME_SCALE = 25.0
 
 
 def interrupted_run(tmp_path, emu, monkeypatch):
-    """A hardware run stopped by Ctrl-C as point 2's second repeat begins: its first done, two to do.
+    """A hardware run stopped by Ctrl-C at the refill that follows point 2's first repeat (its
+    other two to do, the refill done first on the resume: the bed drained while nobody ran the rig).
 
-    Stopped at a step, not at the first operator step: the emulated world runs on while the host
-    works between repeats, so on a busy machine more grains fall than the plan foresaw and the run
-    adds a refill before point 2 (the bed's check, as it should); a stop at the first refill then
-    came before point 2 had a repeat, and the redo these tests resume into had nothing to redo."""
+    Not simply the first refill: the emulated world runs on while the host works between repeats,
+    so on a busy machine more grains fall than the plan foresaw and the run adds a refill before
+    point 2 (the bed's check, as it should); a stop there came before point 2 had a repeat, and the
+    redo these tests resume into had nothing to redo."""
     rig_file = emu.write_rig(tmp_path / "rig.toml")
-    real = Runner._acquire_step
+    acquire, perform = Runner._acquire_step, EmulatorOperator.perform
+    acquired = set()
 
-    def stop_at_point_2s_second_repeat(self, i, step):
-        if (step.point, step.repeat) == (2, 1):
+    def acquire_and_note(self, i, step):
+        acquire(self, i, step)
+        acquired.add((step.point, step.repeat))
+
+    def stop_at_the_refill_after_point_2s_first_repeat(self, step):
+        if step.kind == "refill" and (2, 0) in acquired:
             raise KeyboardInterrupt
-        return real(self, i, step)
+        return perform(self, step)
 
-    monkeypatch.setattr(Runner, "_acquire_step", stop_at_point_2s_second_repeat)
+    monkeypatch.setattr(Runner, "_acquire_step", acquire_and_note)
+    monkeypatch.setattr(EmulatorOperator, "perform", stop_at_the_refill_after_point_2s_first_repeat)
     rc = main(["run", QUICKSTART, "--backend", "hardware", "--rig", str(rig_file), "--out", str(tmp_path / "hw"),
                "--acquisition-s", "60", "--repeats", "3", "--quiet"])
-    assert rc == 130
-    monkeypatch.setattr(Runner, "_acquire_step", real)
+    assert rc == 130, f"the run was not stopped at a refill after point 2's first repeat (exit {rc})"
+    monkeypatch.setattr(Runner, "_acquire_step", acquire)
+    monkeypatch.setattr(EmulatorOperator, "perform", perform)
     run_dir = next((tmp_path / "hw").iterdir())
     return rig_file, run_dir
 
