@@ -80,6 +80,9 @@ class ServedClock(MonotonicClock):
     (``drivers.emulators.rigclock``), ``late_rig_s`` says by how much. A read that fails
     keeps the clock running at its scale from the last good one. ``close()`` stops the reads."""
 
+    #: an emulated world's time (``labflux.hal.settle_update_floor``)
+    emulated_world = True
+
     def __init__(self, transport, time_scale: float = 1.0, resync_s: float = 0.5):
         super().__init__(time_scale)
         self.transport = transport

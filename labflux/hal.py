@@ -106,11 +106,14 @@ SERVED_CLOCK_SETTLE_UPDATES = 40
 
 
 def settle_update_floor(clock) -> int:
-    """``SettleCriteria.min_updates`` for a loop on ``clock``: over emulators (a served rig clock,
-    which says whether it is ``holding`` its time scale) sped up on a busy machine, a timeout's rig
-    seconds pass in a few loop updates, so the loop looks ``SERVED_CLOCK_SETTLE_UPDATES`` times
-    first; on a real rig's clock, 0. The run's settles and ``instrument shaker set`` take it."""
-    return SERVED_CLOCK_SETTLE_UPDATES if hasattr(clock, "holding") else 0
+    """``SettleCriteria.min_updates`` for a loop on ``clock``: over emulators sped up on a busy
+    machine a timeout's rig seconds pass in a few loop updates, so the loop looks
+    ``SERVED_CLOCK_SETTLE_UPDATES`` times first; on a real rig's clock, 0. An emulated world's
+    clock says so with ``emulated_world``: the served one (a run in another process) and the
+    governed one a run in the emulators' own process reads (which stands still only while the
+    whole process is held up, not while its threads share the CPU, so each of the loop's
+    exchanges still costs rig time). The run's settles and ``instrument shaker set`` take it."""
+    return SERVED_CLOCK_SETTLE_UPDATES if getattr(clock, "emulated_world", False) else 0
 
 
 @dataclass(frozen=True)

@@ -625,3 +625,52 @@ def test_the_gain_follows_the_plant_from_measurements_it_had_time_to_settle_for(
     gain["g"] = 0.5 * 1.05  # the plant warms up: 0.42 dB more Γ per volt
     loop.wait_settled(FAST)
     assert loop.state.gain_gamma_per_vpp == pytest.approx(gain["g"], rel=1e-9)
+
+
+class StarvedWorldClock(VirtualClock):
+    """An emulated world's clock as a loop starved of the CPU sees it (the governed clock of an
+    in-process emulated rig beside busy processes): the world runs on while each of the loop's
+    exchanges waits its turn."""
+
+    emulated_world = True  #: as the emulators' governed and served clocks say
+
+
+def test_a_settle_over_a_starved_emulated_world_makes_its_loop_updates_before_timing_out():
+    """Beside busy processes, over the emulated rig at × 50 (bench night at 60 Hz, Γ = 4), the
+    generator's set-up, the loop check and the ramp took 24 rig s of the settle's 30 and one
+    loop update 5.8 (0.35 quiet): the first update, 0.13 dB short (the loop-check gain at
+    -20 dB misses the plant's compression), was the only one before the timeout failed the
+    settle with Γ in hand. The runner's criteria over an emulated world's clock make the loop
+    updates of a quiet settle first; Γ is then held inside the band and the envelope."""
+    from labflux.hal import SERVED_CLOCK_SETTLE_UPDATES, settle_update_floor
+
+    def gain(v):  # Γ/V as the emulated plant's was measured at 60 Hz: 2.027 at 0.2 Vpp, 1.998 at 1.97
+        return 2.03 / math.sqrt(1.0 + (v / 11.5) ** 2)
+
+    clock = StarvedWorldClock()
+    out = FakeOutput(clock)
+    sensors = FakeSensors(out, clock, gain)
+    trace = []
+    loop = GammaLoop(out, sensors, clock, CFG.envelope, 2.03, trace=lambda t, what, vpp, r: trace.append((t, r)))
+
+    def costs(fn, rig_s):
+        def exchange(*args, **kwargs):
+            clock.sleep(rig_s)  # answered late: the world ran on meanwhile
+            return fn(*args, **kwargs)
+
+        return exchange
+
+    out.prepare = costs(out.prepare, 12.0)  # a dozen commands, each checked with SYST:ERR?
+    out.output = costs(out.output, 1.5)
+    out.set_vpp = costs(out.set_vpp, 1.1)
+    sensors.measure = costs(sensors.measure, 5.6)  # DIG, *OPC?, two preambles and blocks
+
+    criteria = SettleCriteria(tolerance_db=0.1, hold_s=1.0, timeout_s=30.0, min_updates=settle_update_floor(clock))
+    loop.drive(60.0, 4.0)
+    assert clock.now() > 20.0  # the bring-up alone took most of the timeout
+    report = loop.wait_settled(criteria)
+    assert report.settled and report.elapsed_s > criteria.timeout_s  # a settle the old floor (0) failed
+    errors = [20 * math.log10(4.0 / r.gamma_mean) for _, r in trace[1:]]  # the loop check aside
+    assert errors[0] > 0.1 and all(abs(e) < 0.1 for e in errors[-3:])  # first out of band, the last three in
+    assert len(errors) < criteria.min_updates == SERVED_CLOCK_SETTLE_UPDATES  # a quiet settle's few
+    assert max(r.gamma_mean for _, r in trace) <= CFG.envelope.max_gamma_at(60.0)

@@ -266,3 +266,25 @@ def test_governed_rigs_shorten_the_switch_interval_until_the_last_is_closed():
     assert sys.getswitchinterval() == before
     with EmulatedRig(time_scale=25.0, governed=False):
         assert sys.getswitchinterval() == before  # labflux emulate's rig leaves it alone
+
+
+def test_a_settle_over_either_emulated_worlds_clock_makes_its_loop_updates_first(served):
+    """The served clock (a run in another process) and the governed one (a run in the emulators'
+    own process: tests, bench night) both ask a settle for SERVED_CLOCK_SETTLE_UPDATES loop
+    updates before its rig-time timeout may fail it; a real rig's clock asks none. The governed
+    clock asked none before: beside busy processes bench night's 60 Hz settle failed after one
+    update (``tests/test_control.py``'s starved world)."""
+    from labflux.drivers.clock import MonotonicClock
+    from labflux.drivers.emulators.rigclock import GovernedClock
+    from labflux.hal import SERVED_CLOCK_SETTLE_UPDATES, settle_update_floor
+    from labflux.sim.clock import VirtualClock
+
+    link, _ = served(FrozenClock(10.0))
+    over_port = ServedClock(link, time_scale=25.0, resync_s=3600.0)
+    try:
+        assert settle_update_floor(over_port) == SERVED_CLOCK_SETTLE_UPDATES
+    finally:
+        over_port.close()
+    assert settle_update_floor(GovernedClock(time_scale=50.0)) == SERVED_CLOCK_SETTLE_UPDATES
+    assert settle_update_floor(MonotonicClock(1.0)) == 0  # a real rig
+    assert settle_update_floor(VirtualClock()) == 0  # the simulated rig: nothing shares its time

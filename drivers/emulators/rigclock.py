@@ -47,7 +47,16 @@ class GovernedClock(MonotonicClock):
     """The wall clock sped up ``time_scale`` times, less every hold-up of its process: a gap of
     more than ``hold_up_wall_s`` between two reads (the ``ScaleMonitor`` reads it every
     ``PERIOD_WALL_S``) counts ``hold_up_wall_s`` only. It never goes back; ``held_wall_s`` is
-    the wall time the world has waited in all."""
+    the wall time the world has waited in all.
+
+    It does not wait for a process whose threads still run, only slowly (the CPU shared with
+    other work): a run's exchanges with the instruments then cost rig time (a loop update took
+    5.8 rig s at × 50 beside four busy processes and the test suite's workers, 0.35 quiet), so a settle over it makes its
+    loop updates before its rig-time timeout may fail it, as over a served clock
+    (``emulated_world``, ``labflux.hal.settle_update_floor``)."""
+
+    #: an emulated world's time (``labflux.hal.settle_update_floor``)
+    emulated_world = True
 
     def __init__(self, time_scale: float = 1.0, hold_up_wall_s: float = HOLD_UP_WALL_S):
         super().__init__(time_scale)
