@@ -67,6 +67,29 @@ def test_scheduled_faults_start_and_end_at_their_rig_times():
 
 
 @pytest.mark.timeout(60)
+def test_faults_counted_from_the_first_operator_step_wait_for_a_run_to_begin():
+    """bench night's faults count from the run's first operator step: beside busy processes a
+    run took longer than the first fault's 55 rig s to open its instruments, and a scope dropped
+    while it identified it (the night stopped before it began)."""
+    import json
+
+    emu = EmulatedRig(time_scale=TIME_SCALE, faults="balance-silence@2:1", faults_from_first_step=True)
+    try:
+        while emu.clock.now() < 6.0:  # three times the fault's time, in rig time: nothing yet
+            time.sleep(0.02)
+        assert emu.fault_log == [] and not emu.balance.faults.silent
+        assert emu.operator.handle(json.dumps({"kind": "check_weight_off"}).encode()).startswith(b"OK")
+        step_s = emu.faults_t0_s
+        assert step_s >= 6.0
+        while len(emu.fault_log) < 2 and emu.clock.now() < step_s + 60.0:
+            time.sleep(0.02)
+        (start_s, _, start), (end_s, _, end) = emu.fault_log
+        assert (start, end) == ("start", "end") and step_s + 2.0 <= start_s and step_s + 3.0 <= end_s
+    finally:
+        emu.close()
+
+
+@pytest.mark.timeout(60)
 def test_emulate_says_when_each_fault_starts_and_ends_in_rig_and_wall_time(tmp_path):
     root = Path(__file__).resolve().parents[1]
     proc = subprocess.Popen([sys.executable, "-m", "labflux.cli", "emulate", "--rig-out", str(tmp_path / "rig.toml"),

@@ -91,8 +91,8 @@ LOAD_MARGIN_FRACTION = 0.3
 #: rig seconds after a fault's end within which an abandoned attempt is put down to it (a port
 #: that dropped between repeats is found at the next tare)
 ATTRIBUTE_S = 300.0
-#: and before its start: the journal's times are the run's rig clock, which started when the
-#: run opened the instruments, some rig seconds after the emulators' (the faults' times)
+#: and before its start (the journal's and the faults' times are both the world's clock: a
+#: fault's effects are put down to it from a little before it was logged)
 CLOCK_OFFSET_S = 60.0
 
 
@@ -193,7 +193,16 @@ def _quiet_main(argv) -> tuple[int, str]:
 def _campaign(protocol_path, plan, time_scale, seed, faults, skip_sensor, out) -> dict:
     out.mkdir(parents=True)
     t0 = time.monotonic()
-    emu = EmulatedRig(time_scale=time_scale, seed=seed, faults=faults, load_margin_fraction=LOAD_MARGIN_FRACTION)
+    # the faults' times count from the run's first operator step, not the emulators' start: on a
+    # busy machine opening the instruments took longer than the first fault's 55 rig s (x 100),
+    # and a scope dropped while the run identified it stopped the night before it began
+    emu = EmulatedRig(
+        time_scale=time_scale,
+        seed=seed,
+        faults=faults,
+        load_margin_fraction=LOAD_MARGIN_FRACTION,
+        faults_from_first_step=True,
+    )
     try:
         rig = emu.write_rig(out / "rig.toml")
         if skip_sensor:
@@ -214,6 +223,7 @@ def _campaign(protocol_path, plan, time_scale, seed, faults, skip_sensor, out) -
         lab_s = emu.clock.now()
         generator_on = emu.generator.state.output
         fault_log = list(emu.fault_log)
+        faults_t0_s = emu.faults_t0_s
     finally:
         stop_guardians("bench night: the night ended")  # before its generator goes for good
         emu.close()
@@ -242,6 +252,7 @@ def _campaign(protocol_path, plan, time_scale, seed, faults, skip_sensor, out) -
         "generator_on": generator_on,
         "events": events,
         "fault_log": fault_log,
+        "faults_t0_s": faults_t0_s,
         "lab_s": lab_s,
         "wall_s": wall_s,
         "planned": len(planned),
@@ -299,20 +310,22 @@ def _report_night(night, faults, time_scale) -> None:
     started = [t for t, _, what in night["fault_log"] if what == "start"]
     print(f"{'#':>3s} {'fault':16s} {'rig t (s)':>10s} {'lasts (s)':>9s}  what recovery did")
     windows = []  # (from, until) rig s of each injected fault's consequences
+    t0 = night["faults_t0_s"]  # the world's time the faults' times count from (the run's first step)
     for i, f in enumerate(faults):
         injected = i < len(started)
+        at_s = t0 + f.at_s  # the world's time (the journal's clock)
         until = min(
-            faults[i + 1].at_s if i + 1 < len(faults) else math.inf, f.at_s + (f.duration_s or 0.0) + ATTRIBUTE_S
+            t0 + faults[i + 1].at_s if i + 1 < len(faults) else math.inf, at_s + (f.duration_s or 0.0) + ATTRIBUTE_S
         )
         if injected:
-            windows.append((f.at_s - CLOCK_OFFSET_S, until))
+            windows.append((at_s - CLOCK_OFFSET_S, until))
         what = (
-            _what_recovery_did(night["events"], f.at_s - CLOCK_OFFSET_S, until)
+            _what_recovery_did(night["events"], at_s - CLOCK_OFFSET_S, until)
             if injected
             else "not reached (the run had ended)"
         )
         lasts = "—" if f.duration_s is None else f"{f.duration_s:g}"
-        print(f"{i:>3d} {f.kind:16s} {f.at_s:>10.1f} {lasts:>9s}  {what}")
+        print(f"{i:>3d} {f.kind:16s} {at_s:>10.1f} {lasts:>9s}  {what}")
     state = {True: "the emulated generator's output ON", False: "the emulated generator's output off"}
     print(
         f"outcome: {night['outcome']} (exit {night['rc']}), output {night['shaker_state'] or 'off'} as labflux "

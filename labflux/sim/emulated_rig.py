@@ -15,7 +15,9 @@ Each tare draws the world's next repeat factor (a fresh bed state per repeat, as
 simulated rig reseeds per repeat). One lock serialises every touch of the world.
 
 ``faults`` (``rig_faults.FaultSpec``s, or the ``--fault`` text) are injected at their rig
-times (the world's clock, counted from the emulators' start) by a scheduler thread;
+times (the world's clock, counted from the emulators' start, or with ``faults_from_first_step``
+from the first operator step a run asks for: its instruments are open then, however long a
+busy machine took to open them) by a scheduler thread;
 ``start_fault``/``end_fault`` inject one now. ``fault_log`` lists (rig time, kind,
 "start"|"end") as they happened, and ``on_fault(rig_t_s, kind, phase, duration_s)`` is told of
 each as it happens (``labflux emulate`` says so on its console, with the wall time). The balance's pty is reached through
@@ -100,6 +102,7 @@ class EmulatedRig:
         governed: bool = True,
         balance_scale_error: float = 0.0,
         accelerometer_gain_error: float = 0.0,
+        faults_from_first_step: bool = False,
     ):
         self.sim_config = sim_config or SimRigConfig()
         self.time_scale = time_scale
@@ -194,6 +197,12 @@ class EmulatedRig:
         self.fault_log: list[tuple[float, str, str]] = []
         self.on_fault = on_fault
         self._stop_faults = threading.Event()
+        #: set when the faults' times start to count: at once, or at the first operator step
+        self._faults_armed = threading.Event()
+        #: the world's time the faults' times count from (rig s)
+        self.faults_t0_s = 0.0
+        if not faults_from_first_step:
+            self._faults_armed.set()
         self._fault_thread = None
         if self.faults:
             self._fault_thread = threading.Thread(target=self._schedule_faults, name="emulator-faults", daemon=True)
@@ -202,10 +211,14 @@ class EmulatedRig:
     # -- faults ----------------------------------------------------------------------------------
 
     def _schedule_faults(self) -> None:
+        while not self._faults_armed.wait(0.05):
+            if self._stop_faults.is_set():
+                return
+        t0 = self.faults_t0_s
         pending = sorted(((f.at_s, 0, i, f) for i, f in enumerate(self.faults)), key=lambda e: e[:3])
         while pending and not self._stop_faults.is_set():
             t, phase, i, f = pending[0]
-            wait_s = self.clock.real_s(t - self.clock.now())
+            wait_s = self.clock.real_s(t0 + t - self.clock.now())
             if wait_s > 0:
                 self._stop_faults.wait(min(wait_s, 0.05))
                 continue
@@ -358,6 +371,9 @@ class EmulatedRig:
             return self.plant.acceleration_g(t0, n, rate)
 
     def _perform(self, step: dict) -> None:
+        if not self._faults_armed.is_set():  # faults_from_first_step: a run has begun
+            self.faults_t0_s = self.clock.now()
+            self._faults_armed.set()
         with self.lock:
             self._collected_t.clear()  # the collector emptied, the vessel filled: no past to interpolate
             self._collected_kg.clear()
