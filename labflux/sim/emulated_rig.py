@@ -186,8 +186,9 @@ class EmulatedRig:
         self._governed = governed
         if governed:  # the world waits for a balance stream that cannot keep its line rate, and
             # for the run's reader of it (a thread starved of the CPU while the world's run on)
-            assert isinstance(self.clock, GovernedClock)
-            self.balance.unread_lines = self.servers[0].unread.oldest
+            balance_server = self.servers[0]
+            assert isinstance(self.clock, GovernedClock) and isinstance(balance_server, PtyServer)
+            self.balance.unread_lines = balance_server.unread.oldest
             self.clock.add_pacer(self.balance.paced_until_rig_s)
             # and the run's threads in this process (its balance reader above all) get the
             # interpreter within a millisecond, not Python's 5 ms: at x 50 that is 0.05 rig s
