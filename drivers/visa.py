@@ -17,19 +17,21 @@ from __future__ import annotations
 import os
 import socket
 import warnings
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, cast
 
 from labflux.drivers.errors import LinkDropped, LinkTimeout
 from labflux.drivers.link import LineTransport
 from labflux.errors import UserError
 
 if TYPE_CHECKING:  # PyVISA is the visa extra: imported where a VISA link is opened
-    from pyvisa.resources import MessageBasedResource
+    from pyvisa.resources import MessageBasedResource, SerialInstrument
 
 #: What to install when a VISA resource string is given and PyVISA is missing.
 INSTALL_HINT = "pip install 'labflux[visa]' (PyVISA and its pure-Python backend pyvisa-py)"
 
 _managers: dict[str, object] = {}
+#: the time a serial read is given for bytes that have already arrived (ms): the count ends it
+_READ_WAITING_MS = 1000
 
 
 def resource_manager():
@@ -61,6 +63,8 @@ class VisaTransport(LineTransport):
     """A link to a VISA resource (see the module's docstring)."""
 
     _res: MessageBasedResource | None = None
+    #: a serial (ASRL) resource: read for the bytes it has (``_read_chunk``)
+    _serial = False
 
     def _open_port(self) -> None:
         rm = resource_manager()  # first: a missing PyVISA is one line saying what to install
@@ -80,7 +84,8 @@ class VisaTransport(LineTransport):
             res.set_visa_attribute(constants.VI_ATTR_TERMCHAR_EN, constants.VI_TRUE)
             if self.url.upper().endswith("::SOCKET"):
                 _no_nagle(res)
-            if self.url.upper().startswith("ASRL"):
+            self._serial = self.url.upper().startswith("ASRL")
+            if self._serial:
                 res.baud_rate = s.baudrate
                 res.data_bits = s.bytesize
                 res.parity = {
@@ -141,7 +146,21 @@ class VisaTransport(LineTransport):
         try:
             res.timeout = max(1, int(remaining_s * 1000))
             if want is None:
-                data, _status = res.visalib.read(res.session, 65536)
+                count = 65536
+                if self._serial:
+                    # pyvisa-py reads a serial port a byte at a time and gives no bytes with a
+                    # timeout: a line already waiting, read past a short deadline by a thread a
+                    # busy PC held up, was thrown away (and the next read began mid-line: 6 to
+                    # 17 of 36-48 lines lost or merged in a rehearsal at x 25-50). So what has
+                    # arrived is read with time enough to take it (the count ends the read, not
+                    # the clock), and else one byte, which a timeout cannot leave half read.
+                    count = int(cast("SerialInstrument", res).bytes_in_buffer)
+                    if count > 0:
+                        res.timeout = max(res.timeout, _READ_WAITING_MS)
+                    count = max(1, count)
+                with warnings.catch_warnings():  # "max count read" is what that read wants
+                    warnings.simplefilter("ignore", pyvisa.VisaIOWarning)
+                    data, _status = res.visalib.read(res.session, count)
                 return bytes(data)
             # a binary block: its bytes may hold line ends, so read them without the termchar
             res.set_visa_attribute(constants.ResourceAttribute.termchar_enabled, constants.VI_FALSE)

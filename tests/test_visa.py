@@ -118,9 +118,44 @@ def test_the_same_driver_reads_the_same_balance_over_either_link(balance):
 
 
 @needs_pyvisa
+def test_a_serial_line_waiting_when_a_late_reader_looks_is_read_whole(monkeypatch):
+    """pyvisa-py reads a serial port a byte at a time and gives no bytes with a timeout: a
+    reader a busy PC ran late, looking once past its deadline, took part of a waiting line
+    within the 1 ms left and lost all of it (beside busy processes the timing gate stopped the
+    VISA rehearsal: lines lost and merged). Each byte's read is made slow here, as the
+    interpreter's wait makes it under load; the waiting line is read whole."""
+    import os
+    import pty
+    import time
+    import tty
+
+    master, slave = pty.openpty()
+    tty.setraw(slave)
+    try:
+        with open_transport(f"ASRL{os.ttyname(slave)}::INSTR", timeout_s=0.5) as link:
+            link.write(b"SIR\r\n")  # opens the resource
+            res = link._open_resource()
+            port = res.visalib.sessions[res.session].interface
+            read_byte = port.read
+            monkeypatch.setattr(port, "read", lambda n=1: (time.sleep(0.001), read_byte(n))[1])
+            os.write(master, b"S S      12.34 g\r\nS S      12.35 g\r\n")
+            time.sleep(0.05)  # both lines in the port
+            assert link.read_line(timeout_s=0.0) == "S S      12.34 g"  # the one look past the deadline
+            assert link.read_line(timeout_s=1.0) == "S S      12.35 g"
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+@needs_pyvisa
 @pytest.mark.timeout(90)
 def test_hardware_rehearsal_with_every_port_a_visa_resource(tmp_path):
-    with EmulatedRig(time_scale=50.0, seed=4) as emulated:
+    # x 10, not 50: pyvisa-py's serial session reads a line a byte at a time, each byte a wait
+    # for the interpreter, and beside six busy processes the balance's lines then came late and
+    # in bursts far beyond its cadence in rig time: the timing gate stopped the run at x 50 (10
+    # of 10 tries) and at x 25 (5 of 7), never at x 10 (3 of 3); a pty link passes at x 50. A
+    # real balance's 100 ms period is 2 ms of wall time at x 50, 10 ms at x 10.
+    with EmulatedRig(time_scale=10.0, seed=4) as emulated:
         rig_file = emulated.write_rig(tmp_path / "rig.toml", visa=True)
         text = rig_file.read_text()
         assert "socket://" not in text and text.count("::SOCKET") == 4 and "::INSTR" in text  # generator, scope, operator, clock
