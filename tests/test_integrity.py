@@ -388,6 +388,37 @@ def test_a_journaled_repeat_beside_its_place_or_redone_whole_is_not_called_damag
     assert finished_repeats(events) == {"p000_r01": 2, "p000_r00": 2}
 
 
+def test_a_resume_rewound_to_a_damaged_repeat_no_longer_counts_that_repeat_finished():
+    """``rewound`` at step N redoes the steps from N on: the repeat journaled at N itself (the
+    damaged one) is no longer finished, the ones before it still are (the files' mutation run:
+    ``s <= rec.step`` kept it)."""
+    from labflux.store.integrity import finished_repeats
+
+    events = [{"event": "step_done", "kind": "acquire", "step": s, "point": 0, "repeat": r, "flux_kg_s": 5e-3,
+               "file": f"p000_r{r:02d}"} for s, r in ((1, 0), (2, 1), (3, 2))]
+    events.append({"event": "rewound", "step": 2, "damaged": ["data/p000_r01.parquet"]})
+    assert finished_repeats(events) == {"p000_r00": 1}
+
+
+def test_a_files_digest_counts_every_byte_and_never_follows_a_symbolic_link(tmp_path):
+    """The size beside a digest is the whole file's, past the first 1 MiB read; a symbolic link
+    at the file's name is an ``OSError``, not the digest of what it points to (a link put in
+    place between a check and the read)."""
+    import hashlib
+    import os
+
+    from labflux.store.integrity import file_digest
+
+    big = tmp_path / "p000_r00.parquet"
+    payload = os.urandom((3 << 20) + 17)  # three reads and a bit
+    big.write_bytes(payload)
+    assert file_digest(big) == (hashlib.sha256(payload).hexdigest(), len(payload))
+    link = tmp_path / "p000_r01.parquet"
+    link.symlink_to(big)
+    with pytest.raises(OSError):
+        file_digest(link)
+
+
 def test_a_finished_repeat_without_a_checksum_is_judged_by_being_there_as_a_file(tmp_path):
     """A run written before checksums were journaled: its repeats' files, there as files, are not
     damaged (a resume keeps them); one replaced by a symbolic link is not the file the run wrote."""
@@ -449,6 +480,57 @@ def test_verify_in_python_refuses_a_folder_that_is_no_run_and_names_a_missing_re
     (tmp_path / "journal.jsonl").write_text(json.dumps(step) + "\n")
     problems = dict(verify_run(tmp_path).problems)
     assert problems["data/p000_r00.parquet"] == "missing" and problems["data/p000_r00.csv"] == "missing"
+
+
+def test_verify_in_python_names_a_journal_that_is_a_folder_and_its_lines_that_are_no_records(tmp_path):
+    """What verify says of the journal itself (the files' mutation run: "missing" for a folder,
+    the damaged lines not said, " ..." after two of them)."""
+    from labflux.store.verify import verify_run
+
+    (tmp_path / "manifest.json").write_text("{}")
+    (tmp_path / "journal.jsonl").mkdir()
+    assert dict(verify_run(tmp_path).problems)["journal.jsonl"] == "a folder, not a file"
+    (tmp_path / "journal.jsonl").rmdir()
+    (tmp_path / "journal.jsonl").write_text("not json\n{also not\n")
+    assert dict(verify_run(tmp_path).problems)["journal.jsonl"] == "line(s) 1, 2 are not JSON records (damaged)"
+    (tmp_path / "journal.jsonl").write_text("not json\n" * 7)
+    assert dict(verify_run(tmp_path).problems)["journal.jsonl"] == (
+        "line(s) 1, 2, 3, 4, 5 ... are not JSON records (damaged)"
+    )
+
+
+def test_verify_in_python_says_the_journals_schema_the_files_without_checksums_and_a_pair_that_differs(tmp_path):
+    """A journal begun by the first labflux (schema 1) is said so; three files without a
+    checksum are named, no "and 0 more"; a repeat's CSV that holds other values than its
+    Parquet is named (the files' mutation run left each unsaid)."""
+    import hashlib
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from labflux.store.verify import verify_run
+
+    (tmp_path / "manifest.json").write_text("{}")
+    data = tmp_path / "data"
+    data.mkdir()
+    pq.write_table(pa.table({"t_s": [0.0, 1.0], "mass_kg": [0.0, 0.001]}), data / "p000_r00.parquet")
+    (data / "p000_r00.csv").write_text("t_s,mass_kg\n0.0,0.0\n1.0,0.002\n")
+    summary = b"point,flux_kg_s\n0,0.001\n"
+    (tmp_path / "summary.csv").write_bytes(summary)
+    events = [
+        {"event": "started", "first_step": 0, "n_steps": 2, "schema": 1},
+        {"event": "file", "path": "summary.csv", "sha256": hashlib.sha256(summary).hexdigest(), "bytes": len(summary)},
+        {"event": "step_done", "kind": "acquire", "step": 1, "point": 0, "repeat": 0, "flux_kg_s": 1e-3,
+         "file": "p000_r00"},
+    ]
+    (tmp_path / "journal.jsonl").write_text("".join(json.dumps(e) + "\n" for e in events))
+    report = verify_run(tmp_path)
+    assert any(n.startswith("journal.jsonl: schema 1 (written before labflux declared") for n in report.notes)
+    (unproven,) = [n for n in report.notes if n.startswith("no checksum recorded for ")]
+    assert unproven.startswith(
+        "no checksum recorded for manifest.json, data/p000_r00.parquet, data/p000_r00.csv (written before"
+    ), unproven
+    assert dict(report.problems)["data/p000_r00.csv"].startswith("differs from p000_r00.parquet: ")
 
 
 def test_verify_says_a_csv_differs_where_it_holds_a_value_and_its_parquet_none(tmp_path):
