@@ -94,6 +94,26 @@ def write_protocol(tmp_path):
     return write
 
 
+def run_on_the_sim_rig(protocol_text: str, folder: Path, name: str = "protocol.toml") -> Path:
+    """A protocol's text run in this process on the simulated rig, as ``labflux run`` does (no
+    child process: a test can patch what the run calls); returns its run folder."""
+    from labflux.protocol.plan import make_plan
+    from labflux.protocol.spec import load_protocol
+    from labflux.running.manifest import new_manifest
+    from labflux.running.runner import Runner
+    from labflux.sim.rig import build_sim_rig
+    from labflux.store import RunStore
+
+    path = folder / name
+    path.write_text(protocol_text)
+    protocol = load_protocol(str(path))
+    rig = build_sim_rig()
+    plan = make_plan(protocol, rig.state.config)
+    store = RunStore.create(folder / "out", protocol.name, new_manifest(plan, str(path), "test", rig, "continuum"))
+    Runner(plan, rig, store).run()
+    return store.run_dir
+
+
 SMALL_PROTOCOL = """
 name = "small"
 seed = 7

@@ -12,17 +12,13 @@ import math
 import numpy as np
 import pytest
 
+from conftest import run_on_the_sim_rig
 from labflux import provenance
 from labflux.analysis.headline import headline_text
 from labflux.analysis.quality import outlier_finding
 from labflux.errors import DataError
-from labflux.protocol.plan import make_plan
-from labflux.protocol.spec import load_protocol
 from labflux.rigspec import QualitySpec
-from labflux.running.manifest import new_manifest
-from labflux.running.runner import Runner
-from labflux.sim.rig import build_sim_rig
-from labflux.store import RunStore, integrity
+from labflux.store import integrity
 from labflux.store.records import RepeatRecord
 
 #: Φ0 and three vibrated points at Γ = 4 within the α fit's v_max cut: the headline fits α
@@ -47,14 +43,7 @@ frequencies_hz = [40.0, 80.0, 160.0]
 
 
 def _run(tmp_path):
-    path = tmp_path / "cpu.toml"
-    path.write_text(PROTOCOL)
-    protocol = load_protocol(str(path))
-    rig = build_sim_rig()
-    plan = make_plan(protocol, rig.state.config)
-    store = RunStore.create(tmp_path / "out", protocol.name, new_manifest(plan, str(path), "test", rig, "continuum"))
-    Runner(plan, rig, store).run()
-    return store.run_dir
+    return run_on_the_sim_rig(PROTOCOL, tmp_path, "cpu.toml")
 
 
 @pytest.fixture

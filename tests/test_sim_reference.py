@@ -17,12 +17,7 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 
-from labflux.protocol.plan import make_plan
-from labflux.protocol.spec import load_protocol
-from labflux.running.manifest import new_manifest
-from labflux.running.runner import Runner
-from labflux.sim.rig import build_sim_rig
-from labflux.store import RunStore
+from conftest import run_on_the_sim_rig
 
 PROTOCOL = """
 name = "reference"
@@ -74,11 +69,4 @@ def _digest(run_dir: Path) -> str:
 
 
 def test_the_simulated_rig_writes_the_same_results_to_the_bit_as_before_the_speed_up(tmp_path):
-    path = tmp_path / "reference.toml"
-    path.write_text(PROTOCOL)
-    protocol = load_protocol(str(path))
-    rig = build_sim_rig()
-    plan = make_plan(protocol, rig.state.config)
-    store = RunStore.create(tmp_path / "out", protocol.name, new_manifest(plan, str(path), "test", rig, "continuum"))
-    Runner(plan, rig, store).run()
-    assert _digest(store.run_dir) == REFERENCE_SHA256
+    assert _digest(run_on_the_sim_rig(PROTOCOL, tmp_path, "reference.toml")) == REFERENCE_SHA256
